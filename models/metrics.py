@@ -1,0 +1,98 @@
+"""Quality criteria of the survey's section 7.2: mean average error in CIE Lab (Table 5) over the
+whole BTF and per view direction (Fig. 10).
+
+Colour assumptions (stated, since a BTF is scene-linear and has no absolute white):
+
+* the RGB values are **scene-linear with sRGB / Rec. 709 primaries and a D65 white point**
+  (the convention of ``btf.zarr``); no transfer curve is applied or removed;
+* values are **normalised by a white** ``white`` before conversion: RGB = (w, w, w) maps to
+  XYZ = D65 with Y = 1, i.e. L* = 100. ``white`` may be a scalar or an RGB triple. With
+  ``white=None`` the white is the **maximum luminance Y of the reference** (negative values
+  clipped), so the brightest reference texel has L* = 100; pass an explicit white to compare
+  numbers across BTFs;
+* the error per texel is the CIE 1976 colour difference Delta E*_ab (Euclidean distance in Lab);
+  MAE is its mean over texels, lights (and views).
+
+Values above the white and negative values are converted with the CIE formula's linear segment
+extended (finite for every finite input), never producing NaN.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+# Linear sRGB (D65) -> CIE XYZ, IEC 61966-2-1.
+RGB_TO_XYZ = np.array([[0.4124564, 0.3575761, 0.1804375],
+                       [0.2126729, 0.7151522, 0.0721750],
+                       [0.0193339, 0.1191920, 0.9503041]])
+D65_XYZ = np.array([0.95047, 1.00000, 1.08883])
+_DELTA = 6.0 / 29.0
+
+
+def luminance(rgb: np.ndarray) -> np.ndarray:
+    """Relative luminance Y of linear sRGB (..., 3)."""
+    return np.asarray(rgb, dtype=np.float64) @ RGB_TO_XYZ[1]
+
+
+def default_white(reference: np.ndarray) -> float:
+    """The white used when none is given: the maximum luminance of ``reference`` (at least tiny)."""
+    y = float(np.max(np.clip(luminance(reference), 0.0, None))) if np.size(reference) else 0.0
+    return y if y > 1e-12 else 1.0
+
+
+def _f(t: np.ndarray) -> np.ndarray:
+    # CIE f(t): cube root above delta^3, linear below (also for negative t; keeps values finite).
+    return np.where(t > _DELTA ** 3, np.cbrt(np.maximum(t, _DELTA ** 3)), t / (3 * _DELTA ** 2) + 4.0 / 29.0)
+
+
+def linear_rgb_to_lab(rgb: np.ndarray, white) -> np.ndarray:
+    """Scene-linear sRGB (..., 3) -> CIE L*a*b* (..., 3) float64, relative to ``white``.
+
+    ``white`` (scalar or RGB triple) is the linear RGB value taken as the reference white
+    (L* = 100, a* = b* = 0). See the module docstring for the assumptions.
+    """
+    rgb = np.asarray(rgb, dtype=np.float64)
+    if rgb.shape[-1] != 3:
+        raise ValueError(f"rgb must end in 3 channels, got {rgb.shape}")
+    white = np.broadcast_to(np.asarray(white, dtype=np.float64), (3,))
+    if not np.all(np.isfinite(white)) or np.any(white <= 0):
+        raise ValueError(f"white must be finite and positive, got {white}")
+    xyz = (rgb / white) @ RGB_TO_XYZ.T
+    # A white triple that is not grey still maps to D65: divide per channel before the matrix.
+    fx, fy, fz = (_f(xyz[..., c] / D65_XYZ[c]) for c in range(3))
+    return np.stack([116.0 * fy - 16.0, 500.0 * (fx - fy), 200.0 * (fy - fz)], axis=-1)
+
+
+def _delta_e(reference, estimate, white):
+    reference = np.asarray(reference)
+    estimate = np.asarray(estimate)
+    if reference.shape != estimate.shape:
+        raise ValueError(f"reference {reference.shape} and estimate {estimate.shape} differ in shape")
+    if not np.all(np.isfinite(estimate)):
+        raise ValueError(f"estimate has {int(np.count_nonzero(~np.isfinite(estimate)))} non-finite values")
+    if white is None:
+        white = default_white(reference)
+    d = linear_rgb_to_lab(reference, white) - linear_rgb_to_lab(estimate, white)
+    return np.sqrt(np.sum(d * d, axis=-1))
+
+
+def mae_lab(reference: np.ndarray, estimate: np.ndarray, white=None) -> float:
+    """Mean Delta E*_ab between two images or BTFs of equal shape (..., 3) (seed Table 5)."""
+    return float(np.mean(_delta_e(reference, estimate, white)))
+
+
+def mae_lab_per_view(reference: np.ndarray, estimate: np.ndarray, white=None) -> np.ndarray:
+    """Mean Delta E*_ab per view of two BTFs (n_views, n_lights, H, W, 3) -> (n_views,) (seed Fig. 10).
+
+    The white (if not given) is computed once from the whole reference, so per-view values average
+    to :func:`mae_lab`.
+    """
+    reference = np.asarray(reference)
+    if reference.ndim != 5:
+        raise ValueError(f"expected (n_views, n_lights, H, W, 3), got {reference.shape}")
+    if np.shape(estimate) != reference.shape:
+        raise ValueError(f"reference {reference.shape} and estimate {np.shape(estimate)} differ in shape")
+    if white is None:
+        white = default_white(reference)
+    nv = reference.shape[0]
+    return np.array([np.mean(_delta_e(reference[v], np.asarray(estimate)[v], white)) for v in range(nv)])

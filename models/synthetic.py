@@ -1,0 +1,74 @@
+"""Small analytic BTFs for tests, benchmarks and demos (no I/O): a height-field texture shaded
+with Lambertian + Blinn-Phong, with cast-shadow-free self-shading and a coloured albedo map.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from models.base import dirs_to_vectors
+
+# The Bonn / UBO sampling: 81 directions on 6 elevation rings (seed Fig. 4).
+BONN_RINGS = ((0.0, 1), (15.0, 6), (30.0, 12), (45.0, 18), (60.0, 20), (75.0, 24))
+
+
+def hemisphere_dirs(n: int, max_theta: float = 75.0) -> np.ndarray:
+    """(n, 2) (theta, phi) degrees: the 81-direction Bonn rings for n = 81; otherwise one direction
+    at the pole and r = ceil(sqrt((n - 1) / 2)) rings up to ``max_theta``, ring j holding a share
+    of the directions proportional to j (odd rings rotated by half a step)."""
+    if n < 1:
+        raise ValueError("n must be >= 1")
+    if n == 81 and max_theta == 75.0:
+        rings = list(BONN_RINGS)
+    else:
+        rings = [(0.0, 1)]
+        left = n - 1
+        r = int(np.ceil(np.sqrt(left / 2))) if left > 0 else 0
+        shares = np.arange(1, r + 1, dtype=float)
+        counts = np.floor(left * shares / max(shares.sum(), 1)).astype(int)
+        if r:
+            counts[-1] += left - counts.sum()
+        for j, m in enumerate(counts):
+            if m > 0:
+                rings.append((max_theta * (j + 1) / r, int(m)))
+    out = []
+    for j, (th, m) in enumerate(rings):
+        off = 0.5 * 360.0 / m if j % 2 == 0 and th > 0 else 0.0
+        for q in range(m):
+            out.append((th, (360.0 * q / m + off) % 360.0))
+    return np.array(out, dtype=np.float64)
+
+
+def height_field(h: int, w: int, seed: int = 0, smooth: float = 2.0) -> np.ndarray:
+    """A smooth random periodic height field (H, W), zero-mean, unit-ish amplitude."""
+    rng = np.random.default_rng(seed)
+    noise = rng.standard_normal((h, w))
+    fy = np.fft.fftfreq(h)[:, None]
+    fx = np.fft.fftfreq(w)[None, :]
+    filt = np.exp(-(fx ** 2 + fy ** 2) * (2 * np.pi * smooth) ** 2 / 2)
+    z = np.real(np.fft.ifft2(np.fft.fft2(noise) * filt))
+    return (z - z.mean()) / (z.std() + 1e-12)
+
+
+def make_btf(n_views: int = 9, n_lights: int = 9, h: int = 8, w: int = 8, seed: int = 0,
+             bump: float = 0.4, specular: float = 0.3, shininess: float = 20.0):
+    """Return (btf (n_views, n_lights, h, w, 3) float32, view_dirs, light_dirs)."""
+    rng = np.random.default_rng(seed)
+    z = height_field(h, w, seed, smooth=max(1.0, min(h, w) / 8))
+    gy, gx = np.gradient(z)
+    nrm = np.stack([-bump * gx, -bump * gy, np.ones_like(z)], axis=-1)
+    nrm /= np.linalg.norm(nrm, axis=-1, keepdims=True)
+    base = np.array([0.55, 0.35, 0.2])
+    albedo = base * (0.75 + 0.25 * np.tanh(z))[..., None] + 0.05 * rng.random((h, w, 3))
+    vd = hemisphere_dirs(n_views)
+    ld = hemisphere_dirs(n_lights)
+    vv = dirs_to_vectors(vd)
+    lv = dirs_to_vectors(ld)
+    out = np.empty((n_views, n_lights, h, w, 3), dtype=np.float32)
+    for a, v in enumerate(vv):
+        for b, l in enumerate(lv):
+            ndl = np.clip(nrm @ l, 0.0, None)
+            hv = (v + l) / np.linalg.norm(v + l)
+            spec = specular * np.clip(nrm @ hv, 0.0, None) ** shininess * (ndl > 0)
+            out[a, b] = (albedo * ndl[..., None] + spec[..., None]).astype(np.float32)
+    return out, vd, ld
