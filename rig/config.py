@@ -1,0 +1,238 @@
+"""The rig configuration file (``configs/*-rig.toml``): ports, axes, motion limits, geometry.
+
+A rig is described by the devices it has and by its kinematic topology. Every moving part is a
+*joint* with a name the kinematics knows (``camera``, ``turntable``, ``tilt``...), driven by one
+device axis: a GRBL axis letter on the gantry controller, or a DYNAMIXEL servo id on the servo bus.
+Each joint carries its limits and its motion parameters (speed, acceleration, settle time), which
+the drivers enforce and the acquisition planner uses for its time model.
+
+Units: GRBL axes in the controller's units (mm of arc length for the camera rail, degrees for a
+stage whose GRBL steps/mm are set so that 1 "mm" is 1 degree); servo joints in degrees; speeds per
+second. Angles in degrees throughout the file.
+
+A port is a device path (``/dev/ttyUSB0``) or ``"sim"``: :func:`sim.emulators.start_emulators`
+then starts an emulator on a pseudo-terminal and returns the slave path to use instead.
+
+Load with :func:`load_rig_config`; errors name the file, the field and what was expected.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, model_validator
+
+from btfrig.config import StrictModel, load_config, validate_config
+
+TOPOLOGY_JOINTS: dict[str, tuple[str, ...]] = {
+    # camera on a curved rail (gantry), sample on a turntable, light arcs (optionally rotating)
+    "gantry-turntable-arcs": ("camera", "turntable"),
+    # Bonn03-like: camera on a half-circle rail, fixed lamp, sample yaw / tilt / spin
+    "bonn03": ("camera", "yaw", "tilt", "spin"),
+    # Yale03-like: fixed camera, sample pan / tilt head, light on a two-axis arm
+    "yale03": ("pan", "tilt", "arm_azimuth", "arm_elevation"),
+}
+
+#: Joints that are rotations about a full circle (multi-turn capable): equivalent targets differ by 360.
+PERIODIC_JOINTS = {"turntable", "yaw", "spin", "pan", "arm_azimuth"}
+
+
+class JointSpec(StrictModel):
+    """Limits and motion parameters of one joint (in the joint's units)."""
+
+    joint: str = Field(min_length=1)
+    min: float
+    max: float
+    max_velocity: float = Field(gt=0, description="units per second")
+    acceleration: float = Field(gt=0, description="units per second squared")
+    settle_s: float = Field(default=0.1, ge=0)
+    home: float = Field(default=0.0, description="position after homing (park position)")
+    tolerance: float = Field(default=0.1, gt=0, description="in-position window")
+
+    @model_validator(mode="after")
+    def _check(self):
+        if not self.min < self.max:
+            raise ValueError(f"joint {self.joint!r}: min ({self.min}) must be below max ({self.max})")
+        if not self.min <= self.home <= self.max:
+            raise ValueError(f"joint {self.joint!r}: home {self.home} outside [{self.min}, {self.max}]")
+        return self
+
+
+class GrblAxis(JointSpec):
+    """A joint on a GRBL axis."""
+
+    letter: Literal["X", "Y", "Z"]
+    units: Literal["mm", "deg"] = "mm"
+
+
+class GantryConfig(StrictModel):
+    """The GRBL 1.1 motion controller."""
+
+    port: str = Field(min_length=1)
+    baudrate: int = 115200
+    homing: bool = Field(default=True, description="run $H on home(); needs $22=1 on the controller")
+    reply_timeout_s: float = Field(default=2.0, gt=0)
+    homing_timeout_s: float = Field(default=120.0, gt=0)
+    poll_interval_s: float = Field(default=0.02, gt=0)
+    status_retries: int = Field(default=5, ge=0, description="re-polls of a lost or garbled status report")
+    axes: list[GrblAxis] = Field(min_length=1)
+
+    @model_validator(mode="after")
+    def _unique(self):
+        letters = [a.letter for a in self.axes]
+        if len(set(letters)) != len(letters):
+            raise ValueError(f"gantry.axes: axis letters repeat: {letters}")
+        return self
+
+
+class ServoSpec(JointSpec):
+    """A joint driven by a DYNAMIXEL X-series servo (degrees)."""
+
+    id: int = Field(ge=0, le=252)
+    model_number: int = Field(default=1020, description="1020 = XM430-W350")
+    tolerance: float = Field(default=0.5, gt=0, description="in-position window, degrees")
+    move_timeout_margin_s: float = Field(default=2.0, ge=0)
+
+
+class ServoBusConfig(StrictModel):
+    """A DYNAMIXEL Protocol 2.0 bus (U2D2 or similar)."""
+
+    port: str = Field(min_length=1)
+    baudrate: int = 1000000
+    retries: int = Field(default=3, ge=0, description="retries of a failed transaction")
+    poll_interval_s: float = Field(default=0.01, gt=0)
+    servos: list[ServoSpec] = Field(min_length=1)
+
+    @model_validator(mode="after")
+    def _unique(self):
+        ids = [s.id for s in self.servos]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"servos.servos: ids repeat: {ids}")
+        return self
+
+
+class LightArc(StrictModel):
+    """An arc (or arm) of LEDs. ``index`` is the arc number on the light controller.
+
+    The LED ``k`` of the arc sits at elevation ``elevations_deg[k]`` (from the rig's vertical)
+    and at rig azimuth ``azimuth_deg`` plus, when the arc is rotated by a servo, that ``joint``.
+    """
+
+    index: int = Field(ge=0, le=15)
+    elevations_deg: list[float] = Field(min_length=1)
+    azimuth_deg: float = 0.0
+    joint: str | None = None
+
+    @model_validator(mode="after")
+    def _check(self):
+        for e in self.elevations_deg:
+            if not 0.0 <= e <= 90.0:
+                raise ValueError(f"arc {self.index}: LED elevation {e} outside [0, 90]")
+        return self
+
+
+class LightControllerConfig(StrictModel):
+    """The LED controller (line protocol documented in :mod:`rig.lights`)."""
+
+    port: str = Field(min_length=1)
+    baudrate: int = 115200
+    reply_timeout_s: float = Field(default=1.0, gt=0)
+    retries: int = Field(default=3, ge=0)
+    heartbeat_s: float = Field(default=0.5, gt=0)
+    watchdog_s: float = Field(default=2.0, gt=0, description="controller turns LEDs off after this silence")
+    max_temperature_c: float = Field(default=70.0)
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.heartbeat_s * 2 > self.watchdog_s:
+            raise ValueError("light_controller: heartbeat_s must be at most half of watchdog_s")
+        return self
+
+
+class CameraConfig(StrictModel):
+    backend: Literal["sim", "gphoto2"] = "sim"
+    model: str | None = Field(default=None, description="gphoto2: camera model to pick if several")
+
+
+class KinematicsConfig(StrictModel):
+    """Topology and geometry. Angles in degrees."""
+
+    topology: Literal["gantry-turntable-arcs", "bonn03", "yale03"]
+    rail_radius_mm: float | None = Field(default=None, gt=0, description="camera rail radius (arc length / angle)")
+    light_theta_deg: float = Field(default=45.0, description="bonn03: fixed lamp elevation in the rig frame")
+    light_phi_deg: float = Field(default=0.0, description="bonn03: fixed lamp azimuth in the rig frame")
+    max_view_theta_deg: float = Field(default=80.0, gt=0, le=90)
+    max_light_theta_deg: float = Field(default=85.0, gt=0, le=90)
+    light_tolerance_deg: float = Field(default=2.0, gt=0, description="max error of a discrete LED direction")
+    view_tolerance_deg: float = Field(default=0.05, gt=0)
+    min_separation_deg: float = Field(default=5.0, ge=0, description="camera and lamp closer than this occlude")
+    arcs: list[LightArc] = Field(min_length=1)
+
+
+class RigConfig(StrictModel):
+    """A whole rig. ``gantry`` / ``servos`` may be absent when the topology needs no joint on them."""
+
+    name: str = Field(min_length=1)
+    kinematics: KinematicsConfig
+    gantry: GantryConfig | None = None
+    servos: ServoBusConfig | None = None
+    light_controller: LightControllerConfig
+    camera: CameraConfig = CameraConfig()
+
+    @model_validator(mode="after")
+    def _joints(self):
+        joints: dict[str, str] = {}
+        for where, specs in (("gantry.axes", self.gantry.axes if self.gantry else []),
+                             ("servos.servos", self.servos.servos if self.servos else [])):
+            for s in specs:
+                if s.joint in joints:
+                    raise ValueError(f"{where}: joint {s.joint!r} is already driven by {joints[s.joint]}")
+                joints[s.joint] = where
+        needed = list(TOPOLOGY_JOINTS[self.kinematics.topology])
+        for arc in self.kinematics.arcs:
+            if arc.joint is not None:
+                if self.kinematics.topology != "gantry-turntable-arcs":
+                    raise ValueError(f"kinematics.arcs: arc {arc.index} has a joint, but only "
+                                     "gantry-turntable-arcs has rotating arcs")
+                needed.append(arc.joint)
+        missing = [j for j in needed if j not in joints]
+        if missing:
+            raise ValueError(f"topology {self.kinematics.topology!r} needs joints {needed}; "
+                             f"not driven by any device: {missing}")
+        extra = [j for j in joints if j not in needed]
+        if extra:
+            raise ValueError(f"joints {extra} are not used by topology {self.kinematics.topology!r}")
+        idx = [a.index for a in self.kinematics.arcs]
+        if len(set(idx)) != len(idx):
+            raise ValueError(f"kinematics.arcs: arc indices repeat: {idx}")
+        if self.kinematics.topology in ("gantry-turntable-arcs", "bonn03") and self.kinematics.rail_radius_mm is None:
+            raise ValueError("kinematics.rail_radius_mm is required for a camera rail")
+        return self
+
+    def joints(self) -> dict[str, JointSpec]:
+        """Every joint's spec by name (GRBL axes and servos alike)."""
+        out: dict[str, JointSpec] = {}
+        for s in (self.gantry.axes if self.gantry else []):
+            out[s.joint] = s
+        for s in (self.servos.servos if self.servos else []):
+            out[s.joint] = s
+        return out
+
+    def joint_device(self, joint: str) -> str:
+        """``"gantry"`` or ``"servos"``."""
+        if self.gantry and any(a.joint == joint for a in self.gantry.axes):
+            return "gantry"
+        if self.servos and any(s.joint == joint for s in self.servos.servos):
+            return "servos"
+        raise KeyError(joint)
+
+
+def load_rig_config(path: Path | str) -> RigConfig:
+    """Read and validate a rig TOML file; raise :class:`btfrig.config.ConfigError` on any problem."""
+    return load_config(path, RigConfig)
+
+
+def rig_config_from_dict(data: dict, path: str = "<rig config>") -> RigConfig:
+    """Validate an already-parsed mapping (tests, programmatic rigs)."""
+    return validate_config(data, RigConfig, path)

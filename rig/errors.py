@@ -1,0 +1,116 @@
+"""Exceptions raised by the rig drivers.
+
+Every device error names the device, the port it is on and, where there are any, the bytes that
+were sent or received, so an operator reading a journal at 3 a.m. can tell which cable to check.
+"""
+
+from __future__ import annotations
+
+
+def _hex(data: bytes | bytearray | list[int] | None) -> str:
+    if data is None:
+        return ""
+    return " ".join(f"{b:02X}" for b in bytes(data))
+
+
+class DeviceError(RuntimeError):
+    """A device did not do what it was asked.
+
+    Parameters
+    ----------
+    device : str
+        Human name of the device, e.g. ``"gantry (GRBL)"`` or ``"servo turntable (id 1)"``.
+    port : str
+        The serial port the device is on.
+    message : str
+        What went wrong.
+    data : bytes, optional
+        The bytes involved (a reply, a packet); shown as text and hex.
+    """
+
+    def __init__(self, device: str, port: str, message: str, data: bytes | bytearray | None = None):
+        self.device = device
+        self.port = port
+        self.message = message
+        self.data = None if data is None else bytes(data)
+        text = f"{device} on {port}: {message}"
+        if self.data is not None:
+            text += f" [bytes {self.data!r} = {_hex(self.data) or '(none)'}]"
+        super().__init__(text)
+
+
+class DeviceTimeout(DeviceError):
+    """A reply or an end of motion did not come in time."""
+
+
+class ProtocolError(DeviceError):
+    """A reply that does not parse (malformed, garbled, unexpected)."""
+
+
+class DeviceDisconnected(DeviceError):
+    """The port went away (cable pulled, device powered off, emulator stopped)."""
+
+
+class LimitError(DeviceError):
+    """A target outside the configured limits. Raised before anything is sent."""
+
+
+class GrblError(DeviceError):
+    """GRBL answered ``error:N``. ``code`` is N, ``meaning`` GRBL's text for it."""
+
+    def __init__(self, device, port, code: int, meaning: str, data=None, command: str = ""):
+        self.code = code
+        self.meaning = meaning
+        self.command = command
+        super().__init__(device, port, f"command {command!r} failed: error:{code} ({meaning})", data)
+
+
+class GrblAlarm(DeviceError):
+    """GRBL pushed ``ALARM:N``: motion is halted and G-code is locked until ``$X`` or ``$H``."""
+
+    def __init__(self, device, port, code: int, meaning: str, data=None):
+        self.code = code
+        self.meaning = meaning
+        super().__init__(device, port, f"ALARM:{code} ({meaning})", data)
+
+
+class DxlCommError(DeviceError):
+    """DYNAMIXEL communication failed after the bounded number of retries."""
+
+
+class DxlModelError(DeviceError):
+    """The servo answering the ping is not the configured model."""
+
+
+class DxlStatusError(DeviceError):
+    """The servo's status packet carried an error number (instruction, CRC, range, access...)."""
+
+
+class DxlHardwareError(DeviceError):
+    """The servo reports a Hardware Error Status (overload, overheating, ...): torque is off.
+
+    Recovery: :meth:`rig.dynamixel.DxlServo.recover` reboots the servo (REBOOT instruction),
+    which clears the status, then restores operating mode, profiles and the multi-turn offset.
+    Remove the cause (jammed sample, overheated motor) first.
+    """
+
+    def __init__(self, device, port, status: int, names: list[str], data=None):
+        self.status = status
+        self.names = names
+        super().__init__(
+            device, port,
+            f"hardware error status 0x{status:02X} ({', '.join(names) or 'unknown bits'}); torque is off. "
+            "Remove the cause, then recover() (REBOOT) and home again", data)
+
+
+class LightError(DeviceError):
+    """The light controller reported an error (``ERR n``) or a fault (watchdog, over-temperature)."""
+
+
+class UnreachableError(ValueError):
+    """A direction the rig cannot produce. ``reason`` says which constraint failed."""
+
+    def __init__(self, what: str, reason: str):
+        self.what = what
+        self.reason = reason
+        super().__init__(f"{what} is unreachable: {reason}")

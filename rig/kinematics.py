@@ -1,0 +1,358 @@
+"""Rig kinematics: axis positions <-> light and view directions in the sample frame.
+
+Frames
+------
+*Rig frame*: origin at the sample centre, z up (away from the sample holder), x towards the camera
+rail's positive end (or, for ``yale03``, an arbitrary horizontal reference). *Sample frame*: z =
+sample surface normal, x = the sample's reference edge, azimuth counter-clockwise from +x (seed
+Fig. 3). A rotation ``R`` maps sample-frame vectors to the rig frame; a direction ``d_r`` in the
+rig frame is ``d_s = R.T @ d_r`` in the sample frame.
+
+Topologies (see ``docs/rig.md`` for drawings):
+
+``gantry-turntable-arcs`` (default)
+    Camera on a curved rail of radius R in the rig xz plane, always aimed at the sample: joint
+    ``camera`` in mm of arc length, camera rig direction ``(sin c, 0, cos c)`` with ``c = X / R``
+    (negative X: the camera is on the far side, rig azimuth 180). Sample on a turntable, joint
+    ``turntable`` = psi (deg, counter-clockwise seen from above), ``R = Rz(psi)``. Light arcs carry
+    LEDs at fixed elevations, at rig azimuth ``alpha = arc.azimuth_deg + joint`` for a rotating arc.
+    So ``phi_v = 0 - psi`` (or ``180 - psi``) and ``phi_i = alpha - psi``.
+``bonn03``
+    Camera on a half-circle rail (as above), one fixed lamp at rig direction
+    (``light_theta_deg``, ``light_phi_deg``), sample held by a yaw / tilt / spin stage:
+    ``R = Rz(yaw) Ry(tilt) Rz(spin)``.
+``yale03``
+    Fixed camera on the rig z axis, sample on a pan / tilt head ``R = Ry(tilt) Rz(pan)`` (pan turns
+    the sample about its own normal), lamp on a two-axis arm at rig direction
+    (``arm_elevation``, ``arm_azimuth``).
+
+Inverse kinematics enumerates the equivalent solutions (camera on either side of the pole,
+ZYZ Euler flips, turntable angles 360 apart, free joints at singular configurations such as the
+view pole theta = 0 where phi is undefined), verifies every candidate with the forward model,
+drops those outside the joint limits and picks the one that is fastest to reach from the current
+position under the trapezoidal time model. An impossible target raises
+:class:`~rig.errors.UnreachableError` with every reason that ruled a candidate out.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from rig.base import Direction
+from rig.config import PERIODIC_JOINTS, JointSpec, KinematicsConfig, RigConfig
+from rig.errors import UnreachableError
+from rig.motion import move_time
+
+_EPS = 1e-9
+_POLE_DEG = 1e-6
+
+
+def rot_z(deg: float) -> np.ndarray:
+    a = math.radians(deg)
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def rot_y(deg: float) -> np.ndarray:
+    a = math.radians(deg)
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def sph(theta_deg: float, phi_deg: float) -> np.ndarray:
+    """Unit vector of (theta, phi) in degrees."""
+    return Direction(theta_deg, phi_deg).unit()
+
+
+def angle_between(a: np.ndarray, b: np.ndarray) -> float:
+    """Angle in degrees between two vectors (robust near 0 and 180)."""
+    a = np.asarray(a, float)
+    b = np.asarray(b, float)
+    return float(np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b)), np.dot(a, b))))
+
+
+@dataclass(frozen=True)
+class Led:
+    """One light source: arc number on the controller and LED index on the arc."""
+
+    arc: int
+    index: int
+
+
+@dataclass
+class Pose:
+    """A solution of the inverse kinematics (or an input of the forward one)."""
+
+    joints: dict[str, float]
+    led: Led
+    view: Direction
+    light: Direction
+    view_error_deg: float = 0.0
+    light_error_deg: float = 0.0
+    move_time_s: float = 0.0
+    notes: list[str] = field(default_factory=list)
+
+
+def _wrap_near(target_deg: float, current: float, spec: JointSpec) -> float | None:
+    """Among ``target + 360 k`` the value inside the limits nearest ``current``, or None."""
+    base = target_deg % 360.0
+    k0 = math.floor((current - base) / 360.0)
+    best = None
+    for k in range(k0 - 3, k0 + 5):
+        v = base + 360.0 * k
+        if spec.min - 1e-9 <= v <= spec.max + 1e-9:
+            if best is None or abs(v - current) < abs(best - current):
+                best = v
+    return best
+
+
+def _zyz(R: np.ndarray, current_a: float) -> list[tuple[float, float, float]]:
+    """All ZYZ Euler triples (a, b, g) in degrees with R = Rz(a) Ry(b) Rz(g)."""
+    b = math.degrees(math.acos(max(-1.0, min(1.0, R[2, 2]))))
+    if math.sin(math.radians(b)) > 1e-7:
+        a = math.degrees(math.atan2(R[1, 2], R[0, 2]))
+        g = math.degrees(math.atan2(R[2, 1], -R[2, 0]))
+        return [(a, b, g), (a + 180.0, -b, g + 180.0)]
+    # gimbal: only a + g (b = 0) or a - g (b = 180) is defined; keep a where it is
+    if R[2, 2] > 0:
+        total = math.degrees(math.atan2(R[1, 0], R[0, 0]))
+        return [(current_a, 0.0, total - current_a)]
+    diff = math.degrees(math.atan2(R[1, 0], -R[0, 0]))  # R = Rz(a) Ry(180) Rz(g): depends on a - g
+    return [(current_a, 180.0, current_a - diff)]
+
+
+def _frame(u: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Orthonormal frame (columns) with first axis u and w in the span of the first two."""
+    e1 = u / np.linalg.norm(u)
+    w2 = w - np.dot(w, e1) * e1
+    e2 = w2 / np.linalg.norm(w2)
+    return np.column_stack([e1, e2, np.cross(e1, e2)])
+
+
+class Kinematics:
+    """Forward and inverse kinematics of one rig configuration.
+
+    Parameters
+    ----------
+    cfg : RigConfig
+        The validated rig config; its ``kinematics`` section gives topology and geometry, the
+        device sections give each joint's limits and motion parameters.
+    """
+
+    def __init__(self, cfg: RigConfig):
+        self.cfg = cfg
+        self.k: KinematicsConfig = cfg.kinematics
+        self.topology = self.k.topology
+        self.specs: dict[str, JointSpec] = cfg.joints()
+        self.arcs = {a.index: a for a in self.k.arcs}
+
+    # ------------------------------------------------------------------ helpers
+    def home_joints(self) -> dict[str, float]:
+        return {n: s.home for n, s in self.specs.items()}
+
+    def leds(self) -> list[Led]:
+        return [Led(a.index, i) for a in self.k.arcs for i in range(len(a.elevations_deg))]
+
+    def _rail_dir(self, x_mm: float) -> np.ndarray:
+        c = math.degrees(x_mm / self.k.rail_radius_mm)
+        return np.array([math.sin(math.radians(c)), 0.0, math.cos(math.radians(c))])
+
+    def sample_rotation(self, j: dict[str, float]) -> np.ndarray:
+        """Rotation sample frame -> rig frame for joint positions ``j``."""
+        if self.topology == "gantry-turntable-arcs":
+            return rot_z(j["turntable"])
+        if self.topology == "bonn03":
+            return rot_z(j["yaw"]) @ rot_y(j["tilt"]) @ rot_z(j["spin"])
+        return rot_y(j["tilt"]) @ rot_z(j["pan"])
+
+    def camera_rig(self, j: dict[str, float]) -> np.ndarray:
+        """Unit vector sample centre -> camera in the rig frame."""
+        if self.topology == "yale03":
+            return np.array([0.0, 0.0, 1.0])
+        return self._rail_dir(j["camera"])
+
+    def light_rig(self, j: dict[str, float], led: Led) -> np.ndarray:
+        """Unit vector sample centre -> LED in the rig frame."""
+        if self.topology == "bonn03":
+            return sph(self.k.light_theta_deg, self.k.light_phi_deg)
+        if self.topology == "yale03":
+            return sph(j["arm_elevation"], j["arm_azimuth"])
+        arc = self.arcs[led.arc]
+        alpha = arc.azimuth_deg + (j[arc.joint] if arc.joint else 0.0)
+        return sph(arc.elevations_deg[led.index], alpha)
+
+    # ------------------------------------------------------------------ forward
+    def forward(self, joints: dict[str, float], led: Led | None = None) -> tuple[Direction, Direction]:
+        """Axis positions (and the LED switched on) -> (view, light) in the sample frame.
+
+        A direction below the sample's horizon is returned as it is (theta > 90): the caller
+        decides whether that matters (the inverse rejects it).
+        """
+        led = led or self.leds()[0]
+        Rt = self.sample_rotation(joints).T
+        v = Direction.from_unit(Rt @ self.camera_rig(joints))
+        l_ = Direction.from_unit(Rt @ self.light_rig(joints, led))
+        return v, l_
+
+    # ------------------------------------------------------------------ inverse
+    def inverse(self, view: Direction, light: Direction, current: dict[str, float] | None = None) -> Pose:
+        """Directions in the sample frame -> the best reachable axis targets and LED.
+
+        Parameters
+        ----------
+        view, light : Direction
+            Requested view and light directions (degrees, sample frame).
+        current : dict, optional
+            Current joint positions (default: the home positions); among equivalent solutions the
+            one fastest to reach from here wins, which also resolves the azimuth at the poles.
+
+        Raises
+        ------
+        UnreachableError
+            With the reasons every candidate failed (joint limit, no LED near enough, camera
+            occluding the lamp, direction below the horizon or beyond the maximum elevation).
+        """
+        cur = dict(self.home_joints())
+        if current:
+            cur.update({k: float(v) for k, v in current.items() if k in cur})
+        what = f"view (theta {view.theta_deg:.3f}, phi {view.phi_deg:.3f}) / light (theta {light.theta_deg:.3f}, phi {light.phi_deg:.3f})"
+        if not (0.0 <= view.theta_deg <= self.k.max_view_theta_deg):
+            raise UnreachableError(what, f"view theta {view.theta_deg:.3f} outside [0, {self.k.max_view_theta_deg}]")
+        if not (0.0 <= light.theta_deg <= self.k.max_light_theta_deg):
+            raise UnreachableError(what, f"light theta {light.theta_deg:.3f} outside [0, {self.k.max_light_theta_deg}]")
+        vs, ls = view.unit(), light.unit()
+        gen = {"gantry-turntable-arcs": self._cand_default, "bonn03": self._cand_bonn,
+               "yale03": self._cand_yale}[self.topology]
+        reasons: list[str] = []
+        best: Pose | None = None
+        for joints, led, note in gen(view, light, vs, ls, cur, reasons):
+            pose = self._finish(joints, led, note, vs, ls, cur, reasons)
+            if pose is not None and (best is None or pose.move_time_s < best.move_time_s - 1e-9):
+                best = pose
+        if best is None:
+            uniq = list(dict.fromkeys(reasons)) or ["no candidate solution"]
+            raise UnreachableError(what, "; ".join(uniq))
+        return best
+
+    def _finish(self, joints, led, note, vs, ls, cur, reasons) -> Pose | None:
+        out: dict[str, float] = {}
+        for name, spec in self.specs.items():
+            v = joints.get(name, cur[name])
+            if name in PERIODIC_JOINTS or self._is_arc_joint(name):
+                w = _wrap_near(v, cur[name], spec)
+                if w is None:
+                    reasons.append(f"{name} {v % 360.0:.2f} (mod 360) has no equivalent inside [{spec.min}, {spec.max}]")
+                    return None
+                v = w
+            elif not (spec.min - 1e-9 <= v <= spec.max + 1e-9):
+                reasons.append(f"{name} target {v:.3f} outside limits [{spec.min}, {spec.max}]")
+                return None
+            out[name] = float(v)
+        v_got, l_got = self.forward(out, led)
+        ev = angle_between(v_got.unit(), vs)
+        el = angle_between(l_got.unit(), ls)
+        if ev > self.k.view_tolerance_deg:
+            reasons.append(f"view error {ev:.3f} deg > tolerance {self.k.view_tolerance_deg}")
+            return None
+        if el > self.k.light_tolerance_deg:
+            reasons.append(f"nearest LED (arc {led.arc}, index {led.index}) is {el:.2f} deg off > tolerance "
+                           f"{self.k.light_tolerance_deg}")
+            return None
+        sep = angle_between(self.camera_rig(out), self.light_rig(out, led))
+        if sep < self.k.min_separation_deg:
+            reasons.append(f"camera and lamp {sep:.2f} deg apart < min_separation {self.k.min_separation_deg} (occlusion)")
+            return None
+        t = max((move_time(out[n] - cur[n], s.max_velocity, s.acceleration, s.settle_s)
+                 for n, s in self.specs.items()), default=0.0)
+        return Pose(out, led, v_got, l_got, ev, el, t, [note] if note else [])
+
+    def _is_arc_joint(self, name: str) -> bool:
+        return any(a.joint == name for a in self.k.arcs)
+
+    # -- default: camera rail + turntable + arcs
+    def _cand_default(self, view, light, vs, ls, cur, reasons):
+        R = self.k.rail_radius_mm
+        pole = view.theta_deg < _POLE_DEG
+        signs = (1.0,) if pole else (1.0, -1.0)
+        for s in signs:
+            x = s * math.radians(view.theta_deg) * R
+            cam_az = 0.0 if s > 0 else 180.0
+            for arc in self.k.arcs:
+                # LED nearest in elevation (the elevation is unaffected by any rotation about z)
+                k = int(np.argmin([abs(e - light.theta_deg) for e in arc.elevations_deg]))
+                led = Led(arc.index, k)
+                light_pole = arc.elevations_deg[k] < _POLE_DEG
+                if pole:
+                    if arc.joint is None and not light_pole:
+                        psi = arc.azimuth_deg - light.phi_deg      # turntable brings the light azimuth
+                    else:
+                        psi = cur["turntable"]                       # phi_v undefined: stay put
+                else:
+                    psi = cam_az - view.phi_deg
+                j = {"camera": x, "turntable": psi}
+                if arc.joint is not None:
+                    j[arc.joint] = cur[arc.joint] if light_pole else light.phi_deg + psi - arc.azimuth_deg
+                yield j, led, "pole" if pole else ""
+                if pole and arc.joint is not None and not light_pole:
+                    # the turntable could take the light azimuth instead of the arc
+                    j2 = {"camera": x, "turntable": arc.azimuth_deg + cur[arc.joint] - light.phi_deg}
+                    yield j2, led, "pole"
+
+    # -- bonn03: camera rail, fixed lamp, sample yaw/tilt/spin
+    def _cand_bonn(self, view, light, vs, ls, cur, reasons):
+        L = sph(self.k.light_theta_deg, self.k.light_phi_deg)
+        gamma = angle_between(vs, ls)
+        if gamma < self.k.min_separation_deg:
+            reasons.append(f"view and light {gamma:.2f} deg apart < min_separation {self.k.min_separation_deg} "
+                           "(the camera would occlude the lamp)")
+            return
+        # camera rail direction V(c) = (sin c, 0, cos c); need angle(V(c), L) = gamma
+        lx, lz = L[0], L[2]
+        rho, beta = math.hypot(lx, lz), math.atan2(lx, lz)
+        cg = math.cos(math.radians(gamma))
+        if rho < 1e-12 or abs(cg / rho) > 1.0:
+            reasons.append(f"no rail position sees the lamp at {gamma:.2f} deg")
+            return
+        d = math.acos(cg / rho)
+        spec = self.specs["camera"]
+        for c in (beta + d, beta - d, beta + d - 2 * math.pi, beta - d + 2 * math.pi):
+            x = c * self.k.rail_radius_mm
+            if not (spec.min - 1e-9 <= x <= spec.max + 1e-9):
+                reasons.append(f"camera rail position {x:.1f} mm outside [{spec.min}, {spec.max}]")
+                continue
+            V = self._rail_dir(x)
+            Rm = _frame(V, L) @ _frame(vs, ls).T
+            for a, b, g in _zyz(Rm, cur["yaw"]):
+                yield {"camera": x, "yaw": a, "tilt": b, "spin": g}, Led(self.k.arcs[0].index, 0), ""
+
+    # -- yale03: fixed camera, sample pan/tilt, lamp arm
+    def _cand_yale(self, view, light, vs, ls, cur, reasons):
+        pole = view.theta_deg < _POLE_DEG
+        opts = [(0.0, cur["pan"])] if pole else [(view.theta_deg, 180.0 - view.phi_deg),
+                                                  (-view.theta_deg, -view.phi_deg)]
+        for tilt, pan in opts:
+            R = rot_y(tilt) @ rot_z(pan)
+            Lr = R @ ls
+            e = math.degrees(math.acos(max(-1.0, min(1.0, Lr[2]))))
+            if math.hypot(Lr[0], Lr[1]) < 1e-9:
+                arms = [(e, cur["arm_azimuth"])]
+            else:
+                az = math.degrees(math.atan2(Lr[1], Lr[0]))
+                arms = [(e, az), (-e, az + 180.0)]
+            for el, az in arms:
+                yield {"tilt": tilt, "pan": pan, "arm_elevation": el, "arm_azimuth": az}, \
+                    Led(self.k.arcs[0].index, 0), "pole" if pole else ""
+
+    # ------------------------------------------------------------------ lights
+    def nearest_led(self, joints: dict[str, float], light: Direction) -> tuple[Led, float]:
+        """The LED whose direction (at these joint positions) is nearest ``light``; and the error."""
+        ls = light.unit()
+        best, err = None, 1e9
+        for led in self.leds():
+            d = angle_between(self.sample_rotation(joints).T @ self.light_rig(joints, led), ls)
+            if d < err:
+                best, err = led, d
+        return best, err
