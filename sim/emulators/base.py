@@ -1,0 +1,167 @@
+"""Pseudo-terminal plumbing shared by the device emulators.
+
+An emulator owns the master end of a pty; the driver opens the slave path (``emulator.port``)
+with pyserial exactly as it would open ``/dev/ttyUSB0``. The emulator runs in a daemon thread,
+reading whatever the driver writes and answering in bytes. Emulated time runs ``time_scale``
+times faster than the wall clock, so a 10 s move takes 0.5 s at ``time_scale=20`` while every
+timing stays checkable against the trapezoidal model (:mod:`rig.motion`).
+
+Fault injection on the output side: :meth:`PtyEmulator.inject` corrupts the next ``count``
+messages of a given kind (``"garble"`` flips bits of one byte, ``"drop"`` deletes one byte,
+``"mute"`` swallows the whole message); :meth:`PtyEmulator.disconnect` closes the master end
+as a pulled cable would.
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import threading
+import time
+import tty
+
+import numpy as np
+
+
+class PtyEmulator:
+    """Base class: a pty, a thread, emulated time and output fault injection.
+
+    Parameters
+    ----------
+    name : str
+        Used in thread names and logs.
+    time_scale : float
+        Emulated seconds per wall-clock second (>= 1 speeds tests up).
+    seed : int
+        Seed of the generator that picks which byte a fault hits.
+    """
+
+    tick_s = 0.002
+
+    def __init__(self, name: str, time_scale: float = 1.0, seed: int = 0):
+        if time_scale <= 0:
+            raise ValueError("time_scale must be positive")
+        self.name = name
+        self.time_scale = float(time_scale)
+        self.rng = np.random.default_rng(seed)
+        self.master, self._slave = os.openpty()
+        tty.setraw(self._slave)
+        self.port = os.ttyname(self._slave)
+        self.lock = threading.RLock()
+        self._stop = threading.Event()
+        self._t0 = time.monotonic()
+        self._faults: dict[str, list] = {}
+        self.injected: dict[str, int] = {}
+        self.connected = True
+        self.rx_log = bytearray()
+        self._thread = threading.Thread(target=self._run, name=f"emu-{name}", daemon=True)
+
+    # ---------------------------------------------------------------- time
+    def now(self) -> float:
+        """Emulated seconds since the emulator was created."""
+        return (time.monotonic() - self._t0) * self.time_scale
+
+    def wall(self, emulated_s: float) -> float:
+        """Wall-clock seconds that ``emulated_s`` emulated seconds take."""
+        return emulated_s / self.time_scale
+
+    # ---------------------------------------------------------------- lifecycle
+    def start(self) -> "PtyEmulator":
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=2.0)
+        for fd in (self.master, self._slave):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        self.connected = False
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.stop()
+
+    def disconnect(self) -> None:
+        """Pull the cable: close the master end; the driver sees EOF / EIO."""
+        with self.lock:
+            self.connected = False
+            try:
+                os.close(self.master)
+            except OSError:
+                pass
+
+    # ---------------------------------------------------------------- faults
+    def inject(self, kind: str, mode: str, count: int = 1) -> None:
+        """Corrupt the next ``count`` outgoing messages of ``kind`` (``"any"`` matches all).
+
+        ``mode`` is ``"garble"``, ``"drop"`` (one byte lost) or ``"mute"`` (message lost).
+        """
+        if mode not in ("garble", "drop", "mute"):
+            raise ValueError(f"unknown fault mode {mode!r}")
+        with self.lock:
+            self._faults[kind] = [mode, int(count)]
+
+    def _apply_faults(self, data: bytes, kind: str) -> bytes:
+        for key in (kind, "any"):
+            f = self._faults.get(key)
+            if f and f[1] > 0:
+                f[1] -= 1
+                self.injected[f[0]] = self.injected.get(f[0], 0) + 1
+                if f[0] == "mute":
+                    return b""
+                i = int(self.rng.integers(0, max(len(data) - 2, 1)))  # keep the line terminator
+                if f[0] == "drop":
+                    return data[:i] + data[i + 1:]
+                b = bytearray(data)
+                b[i] ^= 0x5A
+                return bytes(b)
+        return data
+
+    # ---------------------------------------------------------------- io
+    def send(self, data: bytes, kind: str = "reply") -> None:
+        """Write bytes to the driver, through the fault injector."""
+        with self.lock:
+            if not self.connected:
+                return
+            data = self._apply_faults(data, kind)
+            if data:
+                try:
+                    os.write(self.master, data)
+                except OSError:
+                    pass
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            if not self.connected:
+                time.sleep(self.tick_s)
+                continue
+            try:
+                r, _, _ = select.select([self.master], [], [], self.tick_s)
+            except (OSError, ValueError):
+                time.sleep(self.tick_s)
+                continue
+            if r:
+                try:
+                    data = os.read(self.master, 4096)
+                except OSError:
+                    data = b""
+                if data:
+                    with self.lock:
+                        self.rx_log += data
+                        self.on_bytes(data)
+            with self.lock:
+                if self.connected:
+                    self.on_tick()
+
+    # ---------------------------------------------------------------- hooks
+    def on_bytes(self, data: bytes) -> None:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def on_tick(self) -> None:
+        pass
