@@ -1,0 +1,57 @@
+"""Merging an exposure bracket of linear raw frames into scene-linear radiance.
+
+Each frame is demosaiced linearly (rawpy) to v_e = (raw - black) / (white - black) in [0, 1] and
+taken with exposure t_e. For a pixel that is unsaturated in exposure e, v_e / t_e estimates the
+radiance; with shot-noise-limited frames the variance of that estimate is proportional to
+1 / t_e, so the minimum-variance combination weights each estimate by t_e:
+
+    x = sum_e w_e v_e / sum_e w_e t_e,   w_e = 1 if e is unsaturated at the pixel, else 0
+
+(the maximum-likelihood estimate for Poisson counts). A pixel is *valid* when at least one
+exposure is unsaturated and the merged signal is above the noise floor of the longest
+unsaturated exposure or is genuinely dark (then the longest exposure measured it). Pixels
+saturated in every exposure get the lower bound 1 / t_min and are marked invalid.
+
+Units of x: full-scale fractions per second ("relative radiance"); the radiometric scale to
+physical units is calibration's job.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class Exposure:
+    rgb: np.ndarray         # (H, W, 3) float32, normalised linear values
+    saturated: np.ndarray   # (H, W) bool, unusable at this exposure
+    exposure_s: float
+
+
+def merge_linear(frames: list[Exposure]) -> tuple[np.ndarray, np.ndarray]:
+    """Merge a bracket; returns (radiance (H, W, 3) float32, valid (H, W) bool)."""
+    if not frames:
+        raise ValueError("HDR merge needs at least one exposure")
+    shape = frames[0].rgb.shape
+    for f in frames:
+        if f.rgb.shape != shape or f.saturated.shape != shape[:2]:
+            raise ValueError(f"HDR merge: frame shapes differ ({f.rgb.shape} vs {shape})")
+        if not (np.isfinite(f.exposure_s) and f.exposure_s > 0):
+            raise ValueError(f"HDR merge: exposure {f.exposure_s!r} is not a positive time")
+    num = np.zeros(shape, np.float64)
+    den = np.zeros(shape[:2], np.float64)
+    for f in frames:
+        ok = ~f.saturated
+        num += np.where(ok[..., None], f.rgb, 0.0)
+        den += np.where(ok, f.exposure_s, 0.0)
+    valid = den > 0
+    shortest = min(frames, key=lambda f: f.exposure_s)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        x = np.where(valid[..., None], num / np.where(den > 0, den, 1.0)[..., None],
+                     np.maximum(shortest.rgb, 1.0) / shortest.exposure_s)
+    x = np.maximum(x, 0.0).astype(np.float32)
+    if not np.all(np.isfinite(x)):
+        raise FloatingPointError("HDR merge produced non-finite values")
+    return x, valid

@@ -1,0 +1,48 @@
+"""The simulated Bayer sensor: scene radiance x exposure -> raw DN mosaic (uint16).
+
+    signal_DN = L_c * t * dn_per_radiance_s                  (channel c of the site's CFA colour)
+    electrons = signal_DN * full_well_e / (white - black)
+    with ``sensor_noise``: electrons ~ Poisson(electrons) (normal approximation above 50 e-),
+                           plus read noise N(0, read_noise_e^2)
+    DN = black + electrons * (white - black) / full_well_e, rounded;
+    with ``saturation`` clipped to [0, white], otherwise to the uint16 range.
+
+Random draws come from a Generator seeded by the caller, so a capture is reproducible bit for bit.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sim.scene import Scene
+
+PATTERN_INDEX = {  # colour index (0 R, 1 G, 2 B) of the 2x2 CFA tile, row-major
+    "RGGB": ((0, 1), (1, 2)), "BGGR": ((2, 1), (1, 0)), "GRBG": ((1, 0), (2, 1)), "GBRG": ((1, 2), (0, 1)),
+}
+
+
+def cfa_index(pattern: str, height: int, width: int) -> np.ndarray:
+    tile = np.asarray(PATTERN_INDEX[pattern], dtype=np.uint8)
+    return np.tile(tile, ((height + 1) // 2, (width + 1) // 2))[:height, :width]
+
+
+def expose(scene: Scene, radiance: np.ndarray, exposure_s: float, rng: np.random.Generator) -> np.ndarray:
+    """Raw mosaic (H, W) uint16 for scene radiance (H, W, 3) and an exposure time."""
+    if not (np.isfinite(exposure_s) and exposure_s > 0):
+        raise ValueError(f"exposure must be a positive time in seconds, got {exposure_s!r}")
+    s = scene.sensor
+    h, w = radiance.shape[:2]
+    idx = cfa_index(s.bayer, h, w)
+    L = np.take_along_axis(radiance, idx[..., None].astype(np.intp), axis=2)[..., 0].astype(np.float64)
+    span = s.white_level - s.black_level
+    e_per_dn = s.full_well_e / span
+    electrons = np.maximum(L, 0.0) * exposure_s * s.dn_per_radiance_s * e_per_dn
+    if scene.has("sensor_noise"):
+        small = electrons < 50
+        noisy = electrons + np.sqrt(electrons) * rng.standard_normal(electrons.shape)
+        if small.any():
+            noisy[small] = rng.poisson(electrons[small])
+        electrons = noisy + s.read_noise_e * rng.standard_normal(electrons.shape)
+    dn = s.black_level + electrons / e_per_dn
+    hi = s.white_level if scene.has("saturation") else 65535
+    return np.clip(np.rint(dn), 0, hi).astype(np.uint16)
