@@ -1,0 +1,186 @@
+"""LPCA BTF: clustered local PCA of the per-texel apparent BRDFs (Mueller et al. [71]; seed
+sec. 4.2.3).
+
+Each texel r contributes one vector x_r of length s n_i n_v (its RGB values under every light and
+view). The texels are partitioned into c clusters; each cluster m has a mean mu_m and k
+eigenvectors E_{m,k}, and each texel is represented by its cluster index m(r) and k weights:
+
+    BTF(r, i, v) ~ sum_{k=1}^{n_c} alpha_{m(r),k}(r) E_{m(r),k}(i, v) + mu_{m(r)}        (seed eq. 7)
+
+Clustering is the iterative vector quantisation of [71]: start from k-means++ seeds and a
+nearest-mean assignment, then repeat ``iterations`` times: fit a local PCA per cluster (exact,
+through the eigen-decomposition of the members' Gram matrix, members x members), then reassign
+every texel to the cluster whose local PCA reconstructs it with the smallest squared error
+||x - mu_m||^2 - ||E_m (x - mu_m)||^2. Empty clusters are re-seeded with the worst-reconstructed
+texel; a cluster with fewer than k + 1 members keeps zero eigenvectors beyond its rank (exact).
+
+Stored: the index image (n_r n_c, uint16), the c (k + 1) eigen/mean vectors of length s n_i n_v
+and the k per-texel weights (float32). Table 6's formula n_r n_c + s c n_i n_v (k + 1) omits the
+weights; both are reported (``params['table6_values']`` and ``stored_bytes``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from models.base import BTFModel, ModelError, check_btf, check_dirs, make_aux, read_model_folder
+
+METHOD = "lpca-btf"
+
+
+def default_clusters(h: int, w: int) -> int:
+    """The recommendation used in the survey (after [71]): 32 clusters per 256 x 256 texels."""
+    return max(1, int(round(32 * h * w / 256 ** 2)))
+
+
+class LPCABTFModel(BTFModel):
+    method = METHOD
+    equation = "seed eq. 7"
+
+    def _texels(self, cols: np.ndarray) -> np.ndarray:
+        """Reconstruct columns ``cols`` (indices into the s n_i n_v vector) for every texel."""
+        idx = self.arrays["index"].ravel().astype(np.int64)
+        e = self.arrays["eigenvectors"][:, :, cols]          # (c, k, m)
+        mu = self.arrays["means"][:, cols]                   # (c, m)
+        a = self.arrays["weights"].reshape(len(idx), -1)     # (n, k)
+        out = mu[idx].astype(np.float32)
+        for m in np.unique(idx):
+            sel = idx == m
+            out[sel] += a[sel] @ e[m]
+        return out
+
+    def evaluate(self, view_index: int, light_index: int) -> np.ndarray:
+        v, i = self._check_index(view_index, light_index)
+        nv, nl, h, w = self.shape
+        base = (v * nl + i) * 3
+        return self._texels(np.arange(base, base + 3)).reshape(h, w, 3)
+
+    def reconstruct_view(self, view_index: int) -> np.ndarray:
+        nv, nl, h, w = self.shape
+        base = int(view_index) * nl * 3
+        out = self._texels(np.arange(base, base + nl * 3))           # (n, n_i*3)
+        return out.reshape(h, w, nl, 3).transpose(2, 0, 1, 3)
+
+    def reconstruct(self) -> np.ndarray:
+        nv, nl, h, w = self.shape
+        out = self._texels(np.arange(nv * nl * 3))
+        return out.reshape(h, w, nv, nl, 3).transpose(2, 3, 0, 1, 4).copy()
+
+
+def _local_pca(x: np.ndarray, k: int, seed: int = 0):
+    """Mean and k leading eigenvectors (k, D) of the rows of x: exact via the Gram matrix for up to
+    512 members, otherwise the randomized range finder of :mod:`models.linalg` (no covariance)."""
+    mu = x.mean(axis=0)
+    xc = x - mu
+    e = np.zeros((k, x.shape[1]), dtype=np.float32)
+    if len(x) > 512 and k < min(xc.shape) // 2:
+        from models.linalg import randomized_svd
+
+        _, sv, vt = randomized_svd(xc, k, seed=seed)
+        good = sv > (sv[0] * 1e-5 if sv[0] > 0 else np.inf)
+        e[: good.sum()] = vt[good]
+        return mu.astype(np.float32), e
+    if len(x) > 1:
+        g = (xc @ xc.T).astype(np.float64)
+        vals, vecs = np.linalg.eigh(g)
+        order = np.argsort(vals)[::-1][:k]
+        vals, vecs = vals[order], vecs[:, order]
+        good = vals > max(vals[0], 0) * 1e-10 if len(vals) and vals[0] > 0 else np.zeros(len(vals), bool)
+        if good.any():
+            comp = (vecs[:, good].T @ xc.astype(np.float64)) / np.sqrt(vals[good])[:, None]
+            e[: good.sum()] = comp
+    return mu.astype(np.float32), e
+
+
+def _recon_errors(x: np.ndarray, xsq: np.ndarray, mus: np.ndarray, es: np.ndarray) -> np.ndarray:
+    """Squared local-PCA reconstruction error of every row of x for every cluster: (n, c)."""
+    c = len(mus)
+    err = np.empty((len(x), c))
+    for m in range(c):
+        # ||x - mu||^2 - ||E (x - mu)||^2 from one product x [E; mu]^T (no n x D temporaries)
+        prod = x @ np.concatenate([es[m], mus[m][None]]).T          # (n, k + 1)
+        proj = prod[:, :-1] - (es[m] @ mus[m])[None]
+        dsq = xsq - 2.0 * prod[:, -1] + float(mus[m] @ mus[m])
+        err[:, m] = dsq - np.sum(proj.astype(np.float64) ** 2, axis=1)
+    return np.maximum(err, 0.0)
+
+
+def fit(btf: np.ndarray, n_components: int, n_clusters: int | None = None, view_dirs=None, light_dirs=None,
+        iterations: int = 5, seed: int = 0) -> LPCABTFModel:
+    """Fit eq. 7 with c = ``n_clusters`` clusters (default: 32 per 256 x 256 texels) and k components."""
+    btf = check_btf(btf)
+    nv, nl, h, w, _ = btf.shape
+    view_dirs = check_dirs(view_dirs, nv, "view")
+    light_dirs = check_dirs(light_dirs, nl, "light")
+    n = h * w
+    d = nv * nl * 3
+    c = int(n_clusters) if n_clusters is not None else default_clusters(h, w)
+    k_req = int(n_components)
+    if k_req < 1 or c < 1:
+        raise ModelError(f"lpca-btf: need n_components >= 1 and n_clusters >= 1, got {k_req}, {c}")
+    if c > n:
+        raise ModelError(f"lpca-btf: {c} clusters for only {n} texels")
+    if c > 65535:
+        raise ModelError("lpca-btf: at most 65535 clusters")
+    k = min(k_req, d, n)
+    x = np.ascontiguousarray(btf.transpose(2, 3, 0, 1, 4).reshape(n, d))
+    xsq = np.einsum("ij,ij->i", x, x)
+    rng = np.random.default_rng(seed)
+    # k-means++ seeding on the texel vectors
+    centers = [int(rng.integers(n))]
+    dist = np.maximum(xsq - 2 * x @ x[centers[0]] + xsq[centers[0]], 0)
+    for _ in range(1, c):
+        tot = dist.sum()
+        nxt = int(rng.choice(n, p=dist / tot)) if tot > 0 else int(rng.integers(n))
+        centers.append(nxt)
+        dist = np.minimum(dist, np.maximum(xsq - 2 * x @ x[nxt] + xsq[nxt], 0))
+    cen = x[centers]
+    labels = np.argmin(xsq[:, None] - 2 * x @ cen.T + np.einsum("ij,ij->i", cen, cen)[None], axis=1)
+    mus = np.zeros((c, d), np.float32)
+    es = np.zeros((c, k, d), np.float32)
+    history = []
+    best = None
+    for it in range(max(1, int(iterations)) + 1):
+        for m in range(c):
+            members = np.flatnonzero(labels == m)
+            if len(members) == 0:
+                continue
+            mus[m], es[m] = _local_pca(x[members], k, seed + m)
+        err = _recon_errors(x, xsq, mus, es)
+        cur = err[np.arange(n), labels]
+        history.append(float(cur.sum()))
+        if best is None or history[-1] < best[0]:
+            best = (history[-1], labels.copy(), mus.copy(), es.copy())
+        elif history[-1] >= best[0]:
+            break                      # no longer improving: keep the best partition
+        if it == max(1, int(iterations)):
+            break
+        new = np.argmin(err, axis=1)
+        # re-seed empty clusters with the worst-reconstructed texels
+        for m in range(c):
+            if not np.any(new == m):
+                worst = int(np.argmax(err[np.arange(n), new]))
+                new[worst] = m
+                err[worst] = 0
+        if np.array_equal(new, labels):
+            break
+        labels = new
+    _, labels, mus, es = best
+    alpha = np.empty((n, k), np.float32)
+    for m in range(c):
+        sel = labels == m
+        alpha[sel] = (x[sel] - mus[m]) @ es[m].T
+    arrays = {"index": labels.astype(np.uint16).reshape(h, w), "eigenvectors": es, "means": mus,
+              "weights": alpha.reshape(h, w, k)}
+    meta = {"shape": [nv, nl, h, w], "n_components": k, "n_components_requested": k_req, "n_clusters": c,
+            "iterations": int(iterations), "seed": int(seed),
+            "report": {"squared_error_history": history,
+                       "cluster_sizes": np.bincount(labels, minlength=c).tolist()}}
+    return LPCABTFModel(arrays, meta, make_aux(view_dirs, light_dirs))
+
+
+def load(directory) -> LPCABTFModel:
+    doc, arrays, aux = read_model_folder(directory)
+    if doc["method"] != METHOD:
+        raise ModelError(f"{directory}: model method is {doc['method']!r}, not {METHOD!r}")
+    return LPCABTFModel(arrays, doc["meta"], aux)

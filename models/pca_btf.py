@@ -1,0 +1,80 @@
+"""PCA BTF: global factorisation of the whole BTF space (Koudelka et al.; seed sec. 4.2.2).
+
+All n_v n_i images (RGB stacked per texel) are the rows of A (n_v n_i x 3 n_r n_c); with the mean
+image mu removed, the k leading singular triplets give eigenimages E_k and weights alpha_k(i, v):
+
+    BTF(r, i, v) ~ sum_{k=1}^{n_c} alpha_k(i, v) E_k(r) + mu(r)                     (seed eq. 6)
+
+The survey attributes PCA BTF's long analysis time to forming the n_i n_v x n_i n_v covariance
+A A^T. Here no covariance is formed: for large matrices a randomized range finder with power
+iterations (``solver='randomized'``, Halko et al. 2011) computes the top-k subspace directly; for
+small ones (``'exact'``) LAPACK's thin SVD. ``benchmarks/bench_models.py`` compares both with
+numpy's full SVD and scikit-learn's ``randomized_svd`` on the same matrix, including the
+reconstruction error, so "as accurate" is a measured statement.
+
+Stored: s n_r n_c (k + 1) + k n_i n_v float32 values (Table 6). ``k`` above min(n_v n_i, 3 n_r n_c)
+is reduced to it (recorded).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from models.base import BTFModel, ModelError, check_btf, check_dirs, make_aux, read_model_folder
+from models.linalg import truncated_svd
+
+METHOD = "pca-btf"
+
+
+class PCABTFModel(BTFModel):
+    method = METHOD
+    equation = "seed eq. 6"
+
+    def evaluate(self, view_index: int, light_index: int) -> np.ndarray:
+        v, i = self._check_index(view_index, light_index)
+        _, _, h, w = self.shape
+        img = self.arrays["weights"][v, i] @ self.arrays["eigenimages"] + self.arrays["mean"]
+        return img.reshape(h, w, 3).astype(np.float32, copy=False)
+
+    def reconstruct_view(self, view_index: int) -> np.ndarray:
+        _, nl, h, w = self.shape
+        out = self.arrays["weights"][int(view_index)] @ self.arrays["eigenimages"] + self.arrays["mean"]
+        return out.reshape(nl, h, w, 3).astype(np.float32, copy=False)
+
+
+def fit(btf: np.ndarray, n_components: int, view_dirs=None, light_dirs=None,
+        solver: str = "auto", seed: int = 0) -> PCABTFModel:
+    """Fit eq. 6. ``solver`` is 'auto', 'exact' or 'randomized' (see module docstring)."""
+    btf = check_btf(btf)
+    nv, nl, h, w, _ = btf.shape
+    view_dirs = check_dirs(view_dirs, nv, "view")
+    light_dirs = check_dirs(light_dirs, nl, "light")
+    k_req = int(n_components)
+    if k_req < 1:
+        raise ModelError(f"pca-btf: n_components must be >= 1, got {n_components}")
+    a = btf.reshape(nv * nl, -1)
+    k = min(k_req, *a.shape)
+    mu = a.mean(axis=0, dtype=np.float64).astype(np.float32)
+    x = a - mu
+    scale = float(np.max(np.abs(x))) if x.size else 0.0
+    if scale == 0.0:  # constant BTF: the mean is exact; components are zero
+        u, s, vt = np.zeros((x.shape[0], k), np.float32), np.zeros(k, np.float32), np.zeros((k, x.shape[1]), np.float32)
+        used = "none (constant)"
+    else:
+        used = solver if solver != "auto" else ("exact" if min(a.shape) <= max(600, 4 * k + 64) else "randomized")
+        u, s, vt = truncated_svd(x, k, solver=used, seed=seed)
+    tot = float(np.sum(x.astype(np.float64) ** 2))
+    energy = float(np.sum(np.asarray(s, np.float64) ** 2) / tot) if tot > 0 else 1.0
+    arrays = {"eigenimages": np.ascontiguousarray(vt, dtype=np.float32),
+              "weights": (u * s).astype(np.float32).reshape(nv, nl, k),
+              "mean": mu}
+    meta = {"shape": [nv, nl, h, w], "n_components": k, "n_components_requested": k_req, "solver": used,
+            "report": {"captured_energy": energy}}
+    return PCABTFModel(arrays, meta, make_aux(view_dirs, light_dirs))
+
+
+def load(directory) -> PCABTFModel:
+    doc, arrays, aux = read_model_folder(directory)
+    if doc["method"] != METHOD:
+        raise ModelError(f"{directory}: model method is {doc['method']!r}, not {METHOD!r}")
+    return PCABTFModel(arrays, doc["meta"], aux)

@@ -1,0 +1,78 @@
+"""PTM RF: polynomial texture maps, one per view (Malzbender et al.; seed sec. 4.1.1).
+
+For every view v, texel r and colour channel the illumination dependence is the biquadratic
+
+    R_v(r, i) ~ a0 u_x^2 + a1 u_y^2 + a2 u_x u_y + a3 u_x + a4 u_y + a5               (seed eq. 2)
+
+where (u_x, u_y) are the x, y components of the unit light vector in the sample frame. The six
+coefficients are fitted by least squares through the SVD of the n_i x 6 design matrix (shared by
+every texel, so one pseudo-inverse serves the whole BTF). Singular values below ``rcond`` times
+the largest are dropped: with all lights at one elevation u_x^2 + u_y^2 is constant and the
+design has rank 5; the minimum-norm solution is then returned (it still fits the data in the
+least-squares sense) and the rank and condition number go into the fit report.
+
+Stored: 6 s n_r n_c n_v float32 values (Table 6). The light direction is an argument of the
+polynomial, so arbitrary light directions need no interpolation (seed sec. 7.4).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from models.base import BTFModel, ModelError, check_btf, check_dirs, dirs_to_vectors, make_aux, read_model_folder
+
+METHOD = "ptm-rf"
+
+
+def design(light_vecs: np.ndarray) -> np.ndarray:
+    """Rows [u_x^2, u_y^2, u_x u_y, u_x, u_y, 1] for unit light vectors (..., 3)."""
+    ux, uy = light_vecs[..., 0], light_vecs[..., 1]
+    return np.stack([ux * ux, uy * uy, ux * uy, ux, uy, np.ones_like(ux)], axis=-1)
+
+
+class PTMRFModel(BTFModel):
+    method = METHOD
+    equation = "seed eq. 2"
+
+    def evaluate_light_vector(self, view_index: int, light_vec) -> np.ndarray:
+        _, _, h, w = self.shape
+        b = design(np.asarray(light_vec, dtype=np.float64)).astype(np.float32)
+        c = self.arrays["coefficients"][int(view_index)]          # (6, H, W, 3)
+        return np.tensordot(b, c, axes=(0, 0)).astype(np.float32)
+
+    def evaluate(self, view_index: int, light_index: int) -> np.ndarray:
+        v, i = self._check_index(view_index, light_index)
+        return self.evaluate_light_vector(v, dirs_to_vectors(self.light_dirs[i]))
+
+    def reconstruct_view(self, view_index: int) -> np.ndarray:
+        b = design(dirs_to_vectors(self.light_dirs)).astype(np.float32)  # (n_i, 6)
+        return np.tensordot(b, self.arrays["coefficients"][int(view_index)], axes=(1, 0))
+
+
+def fit(btf: np.ndarray, light_dirs, view_dirs=None, rcond: float = 1e-6) -> PTMRFModel:
+    """Fit eq. 2 per view, texel and channel. ``light_dirs`` (n_lights, 2) degrees is required."""
+    btf = check_btf(btf)
+    nv, nl, h, w, _ = btf.shape
+    light_dirs = check_dirs(light_dirs, nl, "light", required=True)
+    view_dirs = check_dirs(view_dirs, nv, "view")
+    a = design(dirs_to_vectors(light_dirs))                       # (n_i, 6)
+    u, s, vt = np.linalg.svd(a, full_matrices=False)
+    keep = s > rcond * s[0] if s[0] > 0 else np.zeros_like(s, dtype=bool)
+    if not keep.any():
+        raise ModelError("ptm-rf: light directions give an all-zero design matrix")
+    pinv = (vt[keep].T / s[keep]) @ u[:, keep].T                  # (6, n_i)
+    rank = int(keep.sum())
+    cond = float(s[0] / s[keep][-1])
+    data = btf.reshape(nv, nl, -1)
+    coef = np.einsum("pi,vik->vpk", pinv.astype(np.float32), data, optimize=True)
+    coef = coef.reshape(nv, 6, h, w, 3).astype(np.float32)
+    meta = {"shape": [nv, nl, h, w], "rcond": rcond,
+            "report": {"design_rank": rank, "design_condition": cond, "underdetermined": rank < 6}}
+    return PTMRFModel({"coefficients": coef}, meta, make_aux(view_dirs, light_dirs))
+
+
+def load(directory) -> PTMRFModel:
+    doc, arrays, aux = read_model_folder(directory)
+    if doc["method"] != METHOD:
+        raise ModelError(f"{directory}: model method is {doc['method']!r}, not {METHOD!r}")
+    return PTMRFModel(arrays, doc["meta"], aux)
