@@ -15,6 +15,7 @@ status report is re-polled up to ``status_retries`` times (``stats["status_retri
 from __future__ import annotations
 
 import re
+import termios
 import time
 from dataclasses import dataclass
 
@@ -121,7 +122,7 @@ class GrblGantry:
         try:
             self.ser.write(data)
             self.ser.flush()
-        except (serial.SerialException, OSError) as exc:
+        except (serial.SerialException, OSError, termios.error) as exc:
             raise DeviceDisconnected(self.name, self.port, f"write failed: {exc}", data) from None
 
     def _readline(self, deadline: float) -> str:
@@ -142,7 +143,7 @@ class GrblGantry:
                 raise DeviceTimeout(self.name, self.port, "no complete reply in time", bytes(self._buf))
             try:
                 chunk = self.ser.read(max(1, self.ser.in_waiting))
-            except (serial.SerialException, OSError) as exc:
+            except (serial.SerialException, OSError, termios.error) as exc:
                 raise DeviceDisconnected(self.name, self.port, f"read failed: {exc}", bytes(self._buf)) from None
             self._buf += chunk
 
@@ -167,7 +168,7 @@ class GrblGantry:
         """Open the port, soft-reset, wait for the banner; return the GRBL version string."""
         try:
             self.ser = serial.Serial(self.port, self.cfg.baudrate, timeout=0.01, write_timeout=1.0)
-        except (serial.SerialException, OSError) as exc:
+        except (serial.SerialException, OSError, termios.error) as exc:
             raise DeviceDisconnected(self.name, self.port, f"cannot open port: {exc}") from None
         self.ser.reset_input_buffer()
         self._buf.clear()

@@ -1,0 +1,318 @@
+"""Driver for DYNAMIXEL X-series servos (XM430-W350 and kin) over Protocol 2.0, via dynamixel-sdk.
+
+Uses the official SDK's ``PortHandler`` and ``Protocol2PacketHandler`` unmodified: packets are
+built as the SDK's own ``read*TxRx`` / ``write*TxRx`` build them and sent through
+``PacketHandler.txRxPacket``, which also hands back the raw status packet, so every error can
+show the bytes sent and received.
+
+Per servo, :meth:`DxlServo.connect` pings and checks the model number, reads the Hardware Error
+Status, switches to Extended Position mode (operating mode 4, multi-turn) with torque off, writes
+the profile velocity / acceleration from the joint's motion parameters and enables torque.
+:meth:`DxlServo.move_to` checks the target against the joint limits (nothing sent otherwise),
+writes Goal Position and waits for Moving = 0 with the present position within tolerance.
+
+Communication failures (no status, corrupt status, port busy) are retried ``retries`` times
+(``bus.stats["retries"]`` counts them); reads and position writes are idempotent, so a retry
+cannot double a move. A status packet with the alert bit makes the driver read Hardware Error
+Status and raise :class:`~rig.errors.DxlHardwareError`; the documented recovery is
+:meth:`DxlServo.recover`: REBOOT (clears the error, torque off, multi-turn count lost), then
+re-initialise and restore the multi-turn offset from the last known position.
+"""
+
+from __future__ import annotations
+
+import struct
+import termios
+import time
+
+import serial
+from dynamixel_sdk import PacketHandler, PortHandler
+from dynamixel_sdk.robotis_def import (COMM_PORT_BUSY, COMM_RX_CORRUPT, COMM_RX_TIMEOUT, COMM_SUCCESS, COMM_TX_FAIL,
+                                       INST_PING, INST_READ, INST_REBOOT, INST_WRITE)
+
+from rig.config import ServoBusConfig, ServoSpec
+from rig.errors import (DeviceDisconnected, DeviceError, DeviceTimeout, DxlCommError, DxlHardwareError,
+                        DxlModelError, DxlStatusError, LimitError)
+from rig.motion import move_time
+
+ADDR_MODEL_NUMBER = 0
+ADDR_OPERATING_MODE = 11
+ADDR_TORQUE_ENABLE = 64
+ADDR_HARDWARE_ERROR = 70
+ADDR_PROFILE_ACCELERATION = 108
+ADDR_PROFILE_VELOCITY = 112
+ADDR_GOAL_POSITION = 116
+ADDR_MOVING = 122
+ADDR_PRESENT_POSITION = 132
+ADDR_PRESENT_TEMPERATURE = 146
+
+MODE_EXTENDED_POSITION = 4
+PULSES_PER_REV = 4096
+DEG_PER_PULSE = 360.0 / PULSES_PER_REV
+VEL_UNIT_DEG_S = 0.229 * 360.0 / 60.0          # profile velocity unit: 0.229 rev/min
+ACC_UNIT_DEG_S2 = 214.577 * 360.0 / 3600.0     # profile acceleration unit: 214.577 rev/min^2
+EXTENDED_LIMIT_PULSES = 1048575
+
+MODEL_NAMES = {1020: "XM430-W350", 1030: "XM430-W210", 1060: "XL430-W250", 1120: "XM540-W270", 1200: "XH430-W350"}
+STATUS_ERRORS = {1: "result fail", 2: "instruction error", 3: "CRC error", 4: "data range error",
+                 5: "data length error", 6: "data limit error", 7: "access error"}
+HW_ERROR_BITS = {0: "input voltage error", 2: "overheating", 3: "motor encoder error",
+                 4: "electrical shock", 5: "overload"}
+_RETRYABLE = {COMM_RX_TIMEOUT, COMM_RX_CORRUPT, COMM_TX_FAIL, COMM_PORT_BUSY}
+
+
+def hw_error_names(status: int) -> list[str]:
+    return [name for bit, name in HW_ERROR_BITS.items() if status & (1 << bit)]
+
+
+class DxlBus:
+    """One Protocol 2.0 bus (a U2D2 on a serial port) shared by several servos.
+
+    Parameters
+    ----------
+    cfg : ServoBusConfig
+    port : str, optional
+        Overrides ``cfg.port`` (the emulator's pty path for ``"sim"``).
+    """
+
+    def __init__(self, cfg: ServoBusConfig, port: str | None = None):
+        self.cfg = cfg
+        self.port = port or cfg.port
+        self.ph: PortHandler | None = None
+        self.pk = PacketHandler(2.0)
+        self.stats = {"retries": 0, "transactions": 0}
+
+    def open(self) -> None:
+        self.ph = PortHandler(self.port)
+        try:
+            ok = self.ph.openPort() and self.ph.setBaudRate(self.cfg.baudrate)
+        except (serial.SerialException, OSError) as exc:
+            self.ph = None
+            raise DeviceDisconnected("servo bus (DYNAMIXEL)", self.port, f"cannot open port: {exc}") from None
+        if not ok:
+            raise DeviceError("servo bus (DYNAMIXEL)", self.port, f"baud rate {self.cfg.baudrate} not supported")
+
+    def close(self) -> None:
+        if self.ph is not None and self.ph.is_open:
+            try:
+                self.ph.closePort()
+            except Exception:  # noqa: BLE001 - closing a dead port must not mask the original fault
+                pass
+        self.ph = None
+
+    def transact(self, name: str, dxl_id: int, inst: int, params: list[int]) -> tuple[bytes, int]:
+        """Send one instruction, return (status parameters, error byte). Retries comm failures.
+
+        Raises DxlCommError (after retries), DxlStatusError (error number in the status) or
+        DeviceDisconnected (the port is gone).
+        """
+        if self.ph is None:
+            raise DeviceDisconnected(name, self.port, "bus not open")
+        last_tx, last_rx, last_result = b"", b"", COMM_SUCCESS
+        for attempt in range(self.cfg.retries + 1):
+            if attempt:
+                self.stats["retries"] += 1
+            tx = [0] * (10 + len(params))
+            tx[4] = dxl_id
+            tx[5], tx[6] = (len(params) + 3) & 0xFF, ((len(params) + 3) >> 8) & 0xFF
+            tx[7] = inst
+            tx[8:8 + len(params)] = params
+            self.stats["transactions"] += 1
+            try:
+                rx, result, error = self.pk.txRxPacket(self.ph, tx)
+            except (serial.SerialException, OSError, termios.error) as exc:
+                self.ph.is_using = False
+                raise DeviceDisconnected(name, self.port, f"port failed: {exc}", bytes(tx)) from None
+            last_tx, last_rx, last_result = bytes(tx), bytes(rx or b""), result
+            if result == COMM_SUCCESS:
+                err = error & 0x7F
+                if err:
+                    raise DxlStatusError(name, self.port,
+                                         f"instruction 0x{inst:02X} answered error {err} "
+                                         f"({STATUS_ERRORS.get(err, 'unknown error number')})", bytes(rx))
+                plen = rx[5] | (rx[6] << 8)
+                return bytes(rx[9:7 + plen - 2]), error
+            if result not in _RETRYABLE:
+                break
+            time.sleep(0.002)
+        raise DxlCommError(name, self.port,
+                           f"no valid status after {self.cfg.retries + 1} attempts: "
+                           f"{self.pk.getTxRxResult(last_result)} (sent {last_tx.hex(' ')})", last_rx)
+
+    def read(self, name, dxl_id, addr, n, signed=False) -> tuple[int, int]:
+        data, err = self.transact(name, dxl_id, INST_READ, [addr & 0xFF, addr >> 8, n & 0xFF, n >> 8])
+        if len(data) != n:
+            raise DeviceError(name, self.port, f"read of {n} bytes at {addr} returned {len(data)}", data)
+        val = int.from_bytes(data, "little", signed=signed)
+        return val, err
+
+    def write(self, name, dxl_id, addr, n, value: int) -> int:
+        data = list((value & ((1 << (8 * n)) - 1)).to_bytes(n, "little"))
+        _, err = self.transact(name, dxl_id, INST_WRITE, [addr & 0xFF, addr >> 8] + data)
+        return err
+
+
+class DxlServo:
+    """One servo driving one joint (degrees), in Extended Position mode."""
+
+    def __init__(self, bus: DxlBus, spec: ServoSpec):
+        self.bus = bus
+        self.spec = spec
+        self.id = spec.id
+        self.name = f"servo {spec.joint} (DYNAMIXEL id {spec.id})"
+        self.offset_pulses = 0          # joint pulses = present pulses + offset (restored after reboot)
+        self.last_deg: float | None = None
+        self.model = 0
+
+    @property
+    def port(self):
+        return self.bus.port
+
+    # -------------------------------------------------------------- raw access with alert checks
+    def _check_alert(self, err: int) -> None:
+        if err & 0x80:
+            status, _ = self.bus.read(self.name, self.id, ADDR_HARDWARE_ERROR, 1)
+            raise DxlHardwareError(self.name, self.port, status, hw_error_names(status), bytes([status]))
+
+    def _read(self, addr, n, signed=False) -> int:
+        v, err = self.bus.read(self.name, self.id, addr, n, signed)
+        self._check_alert(err)
+        return v
+
+    def _write(self, addr, n, value) -> None:
+        self._check_alert(self.bus.write(self.name, self.id, addr, n, value))
+
+    # -------------------------------------------------------------- lifecycle
+    def ping(self) -> int:
+        data, err = self.bus.transact(self.name, self.id, INST_PING, [])
+        if len(data) != 3:
+            raise DeviceError(self.name, self.port, "malformed ping status", data)
+        return data[0] | (data[1] << 8)
+
+    def connect(self) -> int:
+        """Ping, check the model, check hardware errors, configure. Returns the model number."""
+        self.model = self.ping()
+        if self.model != self.spec.model_number:
+            raise DxlModelError(self.name, self.port,
+                                f"model number {self.model} ({MODEL_NAMES.get(self.model, 'unknown')}) but the "
+                                f"config expects {self.spec.model_number} "
+                                f"({MODEL_NAMES.get(self.spec.model_number, 'unknown')})",
+                                struct.pack("<H", self.model))
+        status, _ = self.bus.read(self.name, self.id, ADDR_HARDWARE_ERROR, 1)
+        if status:
+            raise DxlHardwareError(self.name, self.port, status, hw_error_names(status), bytes([status]))
+        self._configure()
+        return self.model
+
+    def _configure(self) -> None:
+        self._write(ADDR_TORQUE_ENABLE, 1, 0)
+        if self._read(ADDR_OPERATING_MODE, 1) != MODE_EXTENDED_POSITION:
+            self._write(ADDR_OPERATING_MODE, 1, MODE_EXTENDED_POSITION)
+        self._write(ADDR_PROFILE_VELOCITY, 4, max(1, round(self.spec.max_velocity / VEL_UNIT_DEG_S)))
+        self._write(ADDR_PROFILE_ACCELERATION, 4, max(1, round(self.spec.acceleration / ACC_UNIT_DEG_S2)))
+        self._write(ADDR_TORQUE_ENABLE, 1, 1)
+
+    @property
+    def profile(self) -> tuple[float, float]:
+        """(velocity deg/s, acceleration deg/s^2) as quantised into the servo's units."""
+        v = max(1, round(self.spec.max_velocity / VEL_UNIT_DEG_S)) * VEL_UNIT_DEG_S
+        a = max(1, round(self.spec.acceleration / ACC_UNIT_DEG_S2)) * ACC_UNIT_DEG_S2
+        return v, a
+
+    def position(self) -> float:
+        """Present joint angle in degrees."""
+        p = self._read(ADDR_PRESENT_POSITION, 4, signed=True)
+        self.last_deg = (p + self.offset_pulses) * DEG_PER_PULSE
+        return self.last_deg
+
+    def check_limits(self, deg: float) -> int:
+        s = self.spec
+        if not (s.min <= deg <= s.max) or deg != deg:
+            raise LimitError(self.name, self.port, f"target {deg} deg outside [{s.min}, {s.max}]; nothing sent")
+        raw = round(deg / DEG_PER_PULSE) - self.offset_pulses
+        if abs(raw) > EXTENDED_LIMIT_PULSES:
+            raise LimitError(self.name, self.port, f"target {deg} deg beyond the extended position range; nothing sent")
+        return raw
+
+    def start_move(self, deg: float) -> float:
+        """Check limits and write Goal Position; return the expected motion time (s)."""
+        raw = self.check_limits(deg)
+        here = self.last_deg if self.last_deg is not None else self.position()
+        self._write(ADDR_GOAL_POSITION, 4, raw)
+        v, a = self.profile
+        return move_time(abs(deg - here), v, a)
+
+    def wait(self, deg: float, timeout_s: float) -> float:
+        """Wait for Moving = 0 and the position within tolerance of ``deg``; return the position.
+
+        On timeout the servo is told to stay where it is and DeviceTimeout is raised.
+        """
+        deadline = time.monotonic() + timeout_s
+        while True:
+            moving = self._read(ADDR_MOVING, 1)
+            pos = self.position()
+            if not moving and abs(pos - deg) <= self.spec.tolerance:
+                return pos
+            if time.monotonic() > deadline:
+                self.hold()
+                raise DeviceTimeout(self.name, self.port,
+                                    f"not at {deg:.3f} deg after {timeout_s:.2f} s (at {pos:.3f}, moving={moving}); "
+                                    "goal reset to the present position")
+            time.sleep(self.bus.cfg.poll_interval_s)
+
+    def move_to(self, deg: float, timeout_s: float | None = None) -> float:
+        t = self.start_move(deg)
+        pos = self.wait(deg, timeout_s if timeout_s is not None else 1.5 * t + self.spec.move_timeout_margin_s)
+        time.sleep(self.spec.settle_s)
+        return pos
+
+    def home(self) -> float:
+        return self.move_to(self.spec.home)
+
+    def hold(self) -> None:
+        """Stop where it is (goal := present). Best effort."""
+        try:
+            p = self._read(ADDR_PRESENT_POSITION, 4, signed=True)
+            self._write(ADDR_GOAL_POSITION, 4, p)
+        except DeviceError:
+            pass
+
+    def torque_off(self) -> None:
+        try:
+            self.bus.write(self.name, self.id, ADDR_TORQUE_ENABLE, 1, 0)
+        except DeviceError:
+            pass
+
+    def temperature(self) -> int:
+        return self._read(ADDR_PRESENT_TEMPERATURE, 1)
+
+    def hardware_error(self) -> int:
+        v, _ = self.bus.read(self.name, self.id, ADDR_HARDWARE_ERROR, 1)
+        return v
+
+    def recover(self, boot_timeout_s: float = 2.0) -> float:
+        """Documented recovery from a hardware error: REBOOT, wait for the servo, re-configure.
+
+        The reboot clears Hardware Error Status, turns torque off and loses the multi-turn count
+        (present position restarts within one turn); the offset is restored from the last known
+        angle (the horn does not move while unpowered). Returns the joint angle afterwards.
+        """
+        known = self.last_deg
+        self.bus.transact(self.name, self.id, INST_REBOOT, [])
+        deadline = time.monotonic() + boot_timeout_s
+        while True:
+            try:
+                self.ping()
+                break
+            except DxlCommError:
+                if time.monotonic() > deadline:
+                    raise
+        status = self.hardware_error()
+        if status:
+            raise DxlHardwareError(self.name, self.port, status, hw_error_names(status), bytes([status]))
+        raw = self._read(ADDR_PRESENT_POSITION, 4, signed=True)
+        if known is not None:
+            k = round((known / DEG_PER_PULSE - raw) / PULSES_PER_REV)
+            self.offset_pulses = k * PULSES_PER_REV
+        self._configure()
+        return self.position()
