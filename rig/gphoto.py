@@ -1,0 +1,141 @@
+"""Real camera backend: a still camera over USB through libgphoto2 (python-gphoto2).
+
+The camera shoots RAW to its own storage (or SDRAM); the file is fetched, written whole to the
+requested path (temp file, fsync, rename) and decoded by the same rawpy path as the simulator's
+DNGs (:func:`rig.camera.decode_raw`), so both backends hand the executor identical RawFrames.
+
+The camera must be in manual mode with the image format set to RAW; the exposure time is set
+through the ``shutterspeed`` config widget, choosing the camera's nearest available speed (the
+speed actually used is in ``RawFrame.meta["shutterspeed"]`` and ``exposure_s``).
+"""
+
+from __future__ import annotations
+
+import os
+from fractions import Fraction
+from pathlib import Path
+
+from rig.base import RawFrame
+from rig.errors import DeviceError
+
+
+class NoCameraError(DeviceError):
+    """libgphoto2 found no camera on any USB port."""
+
+
+def _parse_speed(text: str) -> float | None:
+    t = text.strip().rstrip("s").strip()
+    try:
+        return float(Fraction(t))
+    except (ValueError, ZeroDivisionError):
+        return None
+
+
+def nearest_speed(choices: list[str], exposure_s: float) -> str:
+    """The shutter-speed choice nearest ``exposure_s`` in log space (``bulb`` etc. ignored)."""
+    import math
+
+    parsed = [(c, _parse_speed(c)) for c in choices]
+    parsed = [(c, v) for c, v in parsed if v and v > 0]
+    if not parsed:
+        raise ValueError(f"no numeric shutter speeds among {choices}")
+    return min(parsed, key=lambda cv: abs(math.log(cv[1] / exposure_s)))[0]
+
+
+class GphotoCamera:
+    """A gphoto2 camera. ``model``: substring of the camera name to pick when several are attached."""
+
+    def __init__(self, model: str | None = None):
+        self.model = model
+        self.name = "camera (gphoto2)"
+        self.port = "usb"
+        self.camera = None
+        self.camera_name = ""
+
+    def detect(self) -> list[tuple[str, str]]:
+        """(name, port) of every attached camera."""
+        import gphoto2 as gp
+
+        res = gp.gp_camera_autodetect()
+        cl = res[1] if isinstance(res, (list, tuple)) else res
+        if isinstance(res, (list, tuple)) and res[0] < 0:
+            raise DeviceError(self.name, self.port, f"autodetect failed: {gp.gp_result_as_string(res[0])}")
+        return [(cl.get_name(i), cl.get_value(i)) for i in range(cl.count())]
+
+    def connect(self) -> str:
+        """Open the (chosen) camera; raise :class:`NoCameraError` if none is attached."""
+        import gphoto2 as gp
+
+        found = self.detect()
+        if self.model:
+            found = [f for f in found if self.model.lower() in f[0].lower()]
+        if not found:
+            want = f" matching {self.model!r}" if self.model else ""
+            raise NoCameraError(self.name, self.port,
+                                f"no camera{want} attached (gphoto2 autodetect found none): check the USB cable, "
+                                "that the camera is on, and that no other program (gvfs) holds it")
+        name, addr = found[0]
+        self.port = addr
+        cam = gp.Camera()
+        abilities = gp.CameraAbilitiesList()
+        abilities.load()
+        cam.set_abilities(abilities[abilities.lookup_model(name)])
+        ports = gp.PortInfoList()
+        ports.load()
+        cam.set_port_info(ports[ports.lookup_path(addr)])
+        try:
+            cam.init()
+        except gp.GPhoto2Error as exc:
+            raise DeviceError(self.name, addr, f"cannot open {name}: {exc}") from None
+        self.camera, self.camera_name = cam, name
+        return name
+
+    def set_exposure(self, exposure_s: float) -> tuple[str, float]:
+        import gphoto2 as gp
+
+        try:
+            cfg = self.camera.get_config()
+            widget = cfg.get_child_by_name("shutterspeed")
+            choices = [widget.get_choice(i) for i in range(widget.count_choices())]
+            choice = nearest_speed(choices, exposure_s)
+            widget.set_value(choice)
+            self.camera.set_config(cfg)
+        except gp.GPhoto2Error as exc:
+            raise DeviceError(self.name, self.port, f"cannot set shutter speed {exposure_s} s: {exc}") from None
+        return choice, _parse_speed(choice)
+
+    def capture(self, exposure_s: float, path: Path) -> RawFrame:
+        """Expose, fetch the RAW file, write it whole to ``path``, decode it with rawpy."""
+        import gphoto2 as gp
+
+        from rig.camera import decode_raw  # the lead's shared rawpy path
+
+        if self.camera is None:
+            self.connect()
+        choice, actual = self.set_exposure(exposure_s)
+        path = Path(path)
+        tmp = path.with_name(path.name + ".part")
+        try:
+            fp = self.camera.capture(gp.GP_CAPTURE_IMAGE)
+            cfile = self.camera.file_get(fp.folder, fp.name, gp.GP_FILE_TYPE_NORMAL)
+            data = memoryview(cfile.get_data_and_size())
+            with open(tmp, "wb") as fh:
+                fh.write(data)
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp, path)
+        except gp.GPhoto2Error as exc:
+            tmp.unlink(missing_ok=True)
+            raise DeviceError(self.name, self.port, f"capture failed: {exc}") from None
+        frame = decode_raw(path)
+        frame.exposure_s = actual
+        frame.meta.update({"camera": self.camera_name, "shutterspeed": choice, "requested_exposure_s": exposure_s,
+                           "camera_file": f"{fp.folder}/{fp.name}"})
+        return frame
+
+    def close(self) -> None:
+        if self.camera is not None:
+            try:
+                self.camera.exit()
+            finally:
+                self.camera = None
