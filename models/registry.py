@@ -23,10 +23,13 @@ METHODS = {
     "gmrf": "models.mrf",
     "car2d": "models.mrf",
     "car3d": "models.mrf",
+    "tiling": "models.tiling",
 }
 
 # Defaults: the survey's averages over samples (Table 3) where it gives one, clipped by the data.
-DEFAULTS = {"pca-rf": {"k": 8}, "pca-btf": {"k": 41}, "lpca-btf": {"k": 19, "clusters": 8}}
+DEFAULTS = {"pca-rf": {"k": 8}, "pca-btf": {"k": 41}, "lpca-btf": {"k": 19}}
+PIXELWISE = ("ptm-rf", "plm-rf", "pca-rf", "pca-btf", "lpca-btf")
+PROBABILISTIC = ("gmrf", "car2d", "car3d")
 
 
 def module(name: str):
@@ -48,6 +51,8 @@ def fit_method(name: str, btf, view_dirs=None, light_dirs=None, *, k: int | None
         return mod.fit(btf, k, view_dirs=view_dirs, light_dirs=light_dirs, seed=seed, **extra)
     if name == "lpca-btf":
         return mod.fit(btf, k, clusters, view_dirs=view_dirs, light_dirs=light_dirs, seed=seed, **extra)
+    if name == "tiling":
+        return mod.fit(btf, extra.pop("tile", None), view_dirs=view_dirs, light_dirs=light_dirs)
     if name in ("ptm-rf", "plm-rf"):
         return mod.fit(btf, light_dirs=light_dirs, view_dirs=view_dirs, **extra)
     # probabilistic models: --clusters is the number c of subspace images
