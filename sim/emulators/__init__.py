@@ -1,0 +1,98 @@
+"""Device emulators that speak the real wire protocols on pseudo-terminals.
+
+:func:`start_emulators` starts, for every port of a :class:`~rig.config.RigConfig` that says
+``"sim"``, the matching emulator (GRBL, DYNAMIXEL bus, light controller) on a pty, and yields an
+:class:`EmulatedRig` holding the emulators, their slave paths and a copy of the config with those
+paths filled in, ready for :class:`rig.hardware.DeviceRig`. A simulated camera can read the
+*actual* emulated axis positions (:meth:`EmulatedRig.joint_positions`) and lit LEDs
+(:meth:`EmulatedRig.lit`) to render from the pose the rig really reached.
+"""
+
+from __future__ import annotations
+
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Iterator
+
+from rig.config import RigConfig
+from sim.emulators.dynamixel import DynamixelEmulator
+from sim.emulators.grbl import GrblEmulator
+from sim.emulators.lights import LightEmulator
+
+
+@dataclass
+class EmulatedRig:
+    """Running emulators for one rig config."""
+
+    config: RigConfig                     # the input config with "sim" ports replaced by pty paths
+    ports: dict[str, str] = field(default_factory=dict)   # "gantry" / "servos" / "light_controller" -> path
+    grbl: GrblEmulator | None = None
+    dynamixel: DynamixelEmulator | None = None
+    lights: LightEmulator | None = None
+
+    def joint_positions(self) -> dict[str, float]:
+        """True (emulated) position of every joint, by joint name, in the joint's units."""
+        out: dict[str, float] = {}
+        if self.grbl is not None:
+            out.update(self.grbl.position())
+        if self.dynamixel is not None:
+            out.update(self.dynamixel.position())
+        return out
+
+    def lit(self) -> dict[tuple[int, int], float]:
+        """LEDs currently on: {(arc, led): level 0..1}."""
+        return self.lights.lit() if self.lights is not None else {}
+
+    def stop(self) -> None:
+        for emu in (self.grbl, self.dynamixel, self.lights):
+            if emu is not None:
+                emu.stop()
+
+
+def leds_per_arc(cfg: RigConfig) -> list[int]:
+    """LED count of each controller arc 0..max index (arcs not in the config get 0 LEDs)."""
+    n = max(a.index for a in cfg.kinematics.arcs) + 1
+    out = [0] * n
+    for a in cfg.kinematics.arcs:
+        out[a.index] = len(a.elevations_deg)
+    return out
+
+
+@contextmanager
+def start_emulators(cfg: RigConfig, time_scale: float = 1.0, seed: int = 0,
+                    initial_deg: dict[int, float] | None = None) -> Iterator[EmulatedRig]:
+    """Start an emulator for every ``"sim"`` port of ``cfg``; stop them all on exit.
+
+    Parameters
+    ----------
+    cfg : RigConfig
+    time_scale : float
+        Emulated seconds per wall second for motion (the light watchdog stays on wall time).
+    seed : int
+        Seeds the fault injectors.
+    initial_deg : dict, optional
+        Power-up angle of servos by id.
+    """
+    rig = EmulatedRig(config=cfg)
+    update: dict = {}
+    try:
+        if cfg.gantry is not None and cfg.gantry.port == "sim":
+            rig.grbl = GrblEmulator(cfg.gantry, time_scale, seed, homing_enabled=cfg.gantry.homing).start()
+            rig.ports["gantry"] = rig.grbl.port
+            update["gantry"] = cfg.gantry.model_copy(update={"port": rig.grbl.port})
+        if cfg.servos is not None and cfg.servos.port == "sim":
+            rig.dynamixel = DynamixelEmulator(cfg.servos, time_scale, seed + 1, initial_deg=initial_deg).start()
+            rig.ports["servos"] = rig.dynamixel.port
+            update["servos"] = cfg.servos.model_copy(update={"port": rig.dynamixel.port})
+        if cfg.light_controller.port == "sim":
+            rig.lights = LightEmulator(leds_per_arc(cfg), time_scale, seed + 2,
+                                       max_temperature_c=cfg.light_controller.max_temperature_c).start()
+            rig.ports["light_controller"] = rig.lights.port
+            update["light_controller"] = cfg.light_controller.model_copy(update={"port": rig.lights.port})
+        rig.config = cfg.model_copy(update=update)
+        yield rig
+    finally:
+        rig.stop()
+
+
+__all__ = ["EmulatedRig", "start_emulators", "leds_per_arc", "GrblEmulator", "DynamixelEmulator", "LightEmulator"]

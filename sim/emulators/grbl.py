@@ -269,7 +269,11 @@ class GrblEmulator(PtyEmulator):
         return self.pos
 
     def _next_move(self):
-        if self.seg is not None or self.hold is not None or not self.queue:
+        if self.seg is not None or self.hold is not None:
+            return
+        if not self.queue:
+            if self.state == "Run":
+                self.state = "Idle"
             return
         target, rate = self.queue.pop(0)
         self._last_feed = rate

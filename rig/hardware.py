@@ -1,0 +1,242 @@
+"""DeviceRig: the RigBackend of a rig built from GRBL, DYNAMIXEL and light-controller devices.
+
+Composes :class:`~rig.kinematics.Kinematics` (directions <-> joint targets) with the drivers
+(:class:`~rig.grbl.GrblGantry`, :class:`~rig.dynamixel.DxlServo` on a :class:`~rig.dynamixel.DxlBus`,
+:class:`~rig.lights.LightController`) and a camera object passed in (anything with
+``capture(exposure_s, path) -> RawFrame``: the simulated DNG camera, :class:`~rig.gphoto.GphotoCamera`).
+The same class runs the real rig and the emulated one; only the port paths differ.
+
+Safety: every method that moves or switches light calls :meth:`DeviceRig.make_safe` on any
+exception, including KeyboardInterrupt, before re-raising; ``make_safe`` (lights off, gantry
+feed hold, servos hold) is idempotent and never raises; the context manager and :meth:`close`
+call it too. Targets are checked against every joint's limits before any device is sent anything.
+"""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+from rig.base import Direction, RawFrame
+from rig.config import RigConfig
+from rig.dynamixel import DxlBus, DxlServo
+from rig.errors import DeviceError, UnreachableError
+from rig.grbl import GrblGantry
+from rig.kinematics import Kinematics, Led, Pose
+from rig.lights import LightController
+
+
+class DeviceRig:
+    """A rig of real (or emulated) devices implementing :class:`rig.base.RigBackend`.
+
+    Parameters
+    ----------
+    cfg : RigConfig
+        Ports must be device paths (for ``"sim"`` ports, pass the config returned by
+        :func:`sim.emulators.start_emulators`, whose ports are the emulators' ptys).
+    camera : object, optional
+        With ``capture(exposure_s, path) -> RawFrame``; optional ``connect()`` / ``close()``.
+    move_timeout_s : float, optional
+        Override of every move's timeout (default: 1.5 x the trapezoid time + margin).
+    """
+
+    def __init__(self, cfg: RigConfig, camera=None, move_timeout_s: float | None = None):
+        for section in ("gantry", "servos"):
+            sec = getattr(cfg, section)
+            if sec is not None and sec.port == "sim":
+                raise ValueError(f"{section}.port is 'sim': start the emulators first (sim.emulators.start_emulators)")
+        if cfg.light_controller.port == "sim":
+            raise ValueError("light_controller.port is 'sim': start the emulators first")
+        self.cfg = cfg
+        self.kin = Kinematics(cfg)
+        self.camera = camera
+        self.move_timeout_s = move_timeout_s
+        self.gantry = GrblGantry(cfg.gantry) if cfg.gantry else None
+        self.bus = DxlBus(cfg.servos) if cfg.servos else None
+        self.servos = {s.joint: DxlServo(self.bus, s) for s in cfg.servos.servos} if cfg.servos else {}
+        self.lights = LightController(cfg.light_controller)
+        self.joints: dict[str, float] = {}
+        self.last_pose: Pose | None = None
+        self.found: dict[str, str] = {}
+        self._connected = False
+
+    # ---------------------------------------------------------------- safety wrapper
+    def _guard(self, fn, *args):
+        try:
+            return fn(*args)
+        except BaseException:
+            self.make_safe()
+            raise
+
+    def make_safe(self) -> None:
+        """Lights off, gantry feed hold, servos hold position. Idempotent; never raises."""
+        try:
+            self.lights.safe_off()
+        except Exception:  # noqa: BLE001 - make_safe must reach every device
+            pass
+        if self.gantry is not None:
+            self.gantry.stop()
+        for s in self.servos.values():
+            if self.bus is not None and self.bus.ph is not None:
+                s.hold()
+
+    # ---------------------------------------------------------------- lifecycle
+    def connect(self) -> dict[str, str]:
+        """Open and identify every device; returns what was found (device -> description)."""
+        return self._guard(self._connect)
+
+    def _connect(self):
+        found = {}
+        ident = self.lights.connect()
+        found["light_controller"] = f"{ident} on {self.lights.port}"
+        self.lights.off()
+        if self.gantry is not None:
+            v = self.gantry.connect()
+            found["gantry"] = f"GRBL {v} on {self.gantry.port}, axes " + ", ".join(
+                f"{a.letter}={a.joint}" for a in self.cfg.gantry.axes)
+        if self.bus is not None:
+            self.bus.open()
+            for joint, s in self.servos.items():
+                m = s.connect()
+                found[f"servo {joint}"] = f"id {s.id} model {m} on {self.bus.port}"
+        if self.camera is not None and hasattr(self.camera, "connect"):
+            found["camera"] = str(self.camera.connect())
+        self.found = found
+        self._connected = True
+        return found
+
+    def home(self) -> dict[str, float]:
+        """Home the gantry ($H) and bring every servo to its home angle, concurrently."""
+        return self._guard(self._home)
+
+    def _home(self):
+        targets = {n: s.spec.home for n, s in self.servos.items()}
+        err: list[BaseException] = []
+
+        def gantry_home():
+            try:
+                self.gantry.home()
+                self.gantry.move_to({a.joint: a.home for a in self.cfg.gantry.axes}, self.move_timeout_s)
+            except BaseException as exc:  # noqa: BLE001 - re-raised in the caller's thread
+                err.append(exc)
+
+        t = threading.Thread(target=gantry_home, name="gantry-home") if self.gantry else None
+        if t:
+            t.start()
+        try:
+            self._servo_moves(targets)
+        finally:
+            if t:
+                t.join()
+        if err:
+            raise err[0]
+        return self.positions()
+
+    def close(self) -> None:
+        self.make_safe()
+        self.lights.close()
+        if self.gantry is not None:
+            self.gantry.close()
+        if self.bus is not None:
+            self.bus.close()
+        if self.camera is not None and hasattr(self.camera, "close"):
+            self.camera.close()
+        self._connected = False
+
+    def __enter__(self):
+        self.connect()
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # ---------------------------------------------------------------- motion
+    def positions(self) -> dict[str, float]:
+        """Every joint's present position read from the devices."""
+        pos = {}
+        if self.gantry is not None:
+            pos.update(self.gantry.positions())
+        for n, s in self.servos.items():
+            pos[n] = s.position()
+        self.joints = pos
+        return pos
+
+    def plan(self, view: Direction, light: Direction) -> Pose:
+        """Inverse kinematics from the present position (no motion)."""
+        cur = self.joints or self.positions()
+        return self.kin.inverse(view, light, cur)
+
+    def move_to(self, view: Direction, light: Direction) -> dict[str, float]:
+        """Move every joint for ``view`` / ``light``; returns the joint positions reached."""
+        return self._guard(self._move_to, view, light)
+
+    def _move_to(self, view, light):
+        pose = self.plan(view, light)
+        self.move_joints(pose.joints)
+        self.last_pose = pose
+        return dict(self.joints)
+
+    def move_joints(self, targets: dict[str, float]) -> dict[str, float]:
+        """Move joints to ``targets`` concurrently (gantry in a thread, servos together)."""
+        gt = {j: v for j, v in targets.items() if j not in self.servos}
+        st = {j: v for j, v in targets.items() if j in self.servos}
+        # every limit checked before anything moves
+        if gt:
+            if self.gantry is None:
+                raise DeviceError("rig", "-", f"no device drives joints {sorted(gt)}")
+            self.gantry.check_limits(gt)
+        for j, v in st.items():
+            self.servos[j].check_limits(v)
+        err: list[BaseException] = []
+
+        def gantry_move():
+            try:
+                self.gantry.move_to(gt, self.move_timeout_s)
+            except BaseException as exc:  # noqa: BLE001
+                err.append(exc)
+
+        t = threading.Thread(target=gantry_move, name="gantry-move") if gt else None
+        if t:
+            t.start()
+        try:
+            self._servo_moves(st)
+        finally:
+            if t:
+                t.join()
+        if err:
+            raise err[0]
+        return self.positions()
+
+    def _servo_moves(self, targets: dict[str, float]) -> None:
+        times = {j: self.servos[j].start_move(v) for j, v in targets.items()}
+        for j, v in targets.items():
+            s = self.servos[j]
+            timeout = self.move_timeout_s if self.move_timeout_s is not None else \
+                1.5 * times[j] + s.spec.move_timeout_margin_s
+            s.wait(v, timeout)
+        settle = max((self.servos[j].spec.settle_s for j in targets), default=0.0)
+        if settle:
+            threading.Event().wait(settle)
+
+    # ---------------------------------------------------------------- light and camera
+    def light_on(self, light: Direction, level: float = 1.0) -> Led:
+        """Switch on (alone) the LED nearest ``light`` at the present pose."""
+        return self._guard(self._light_on, light, level)
+
+    def _light_on(self, light, level):
+        cur = self.joints or self.positions()
+        led, err = self.kin.nearest_led(cur, light)
+        if err > self.cfg.kinematics.light_tolerance_deg:
+            raise UnreachableError(f"light (theta {light.theta_deg:.3f}, phi {light.phi_deg:.3f})",
+                                   f"nearest LED (arc {led.arc}, index {led.index}) is {err:.2f} deg off at the "
+                                   "present pose; move_to first")
+        self.lights.solo(led.arc, led.index, level)
+        return led
+
+    def lights_off(self) -> None:
+        self._guard(self.lights.off)
+
+    def capture(self, exposure_s: float, path: Path) -> RawFrame:
+        if self.camera is None:
+            raise DeviceError("camera", "-", "no camera backend given to DeviceRig")
+        return self._guard(self.camera.capture, exposure_s, path)

@@ -1,0 +1,134 @@
+"""DeviceRig (kinematics + all drivers) against the emulators of a whole rig on ptys."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rig.base import Direction, RigBackend
+from rig.config import load_rig_config, rig_config_from_dict
+from rig.errors import DxlHardwareError, LimitError
+from rig.hardware import DeviceRig
+from rig.kinematics import angle_between
+from sim.emulators import start_emulators
+
+CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+SCALE = 25.0
+pytestmark = pytest.mark.timeout(60)
+
+
+def fast_cfg(name):
+    """The shipped config with settle times cut (settling is wall time, not emulated time)."""
+    data = load_rig_config(CONFIGS / f"{name}-rig.toml").model_dump()
+    for sec in ("gantry", "servos"):
+        if data.get(sec):
+            for ax in data[sec]["axes" if sec == "gantry" else "servos"]:
+                ax["settle_s"] = 0.01
+    data["light_controller"]["reply_timeout_s"] = 0.3
+    return rig_config_from_dict(data)
+
+
+class FakeCamera:
+    """Stands in for the lead's camera; raises a Ctrl-C mid-exposure when asked."""
+
+    def __init__(self):
+        self.interrupt = False
+        self.calls = 0
+
+    def capture(self, exposure_s, path):
+        self.calls += 1
+        if self.interrupt:
+            raise KeyboardInterrupt
+        return None
+
+
+@pytest.mark.parametrize("name", ["default", "bonn03", "yale03"])
+def test_move_to_reaches_the_directions(name):
+    cfg = fast_cfg(name)
+    rng = np.random.default_rng(7)
+    with start_emulators(cfg, time_scale=SCALE) as emu:
+        rig = DeviceRig(emu.config, camera=FakeCamera())
+        assert isinstance(rig, RigBackend)
+        with rig:
+            rig.home()
+            for _ in range(3):
+                view = Direction(rng.uniform(0, 60), rng.uniform(0, 360))
+                light = Direction(rng.uniform(10, 60), rng.uniform(0, 360))
+                try:
+                    rig.plan(view, light)
+                except Exception:
+                    continue
+                reached = rig.move_to(view, light)
+                true = emu.joint_positions()
+                for j, v in reached.items():
+                    assert true[j] == pytest.approx(v, abs=0.1)
+                # forward kinematics of the *emulated* pose gives the requested view
+                led = rig.light_on(light)
+                v_got, l_got = rig.kin.forward(true, led)
+                assert angle_between(v_got.unit(), view.unit()) < 0.2
+                assert angle_between(l_got.unit(), light.unit()) < cfg.kinematics.light_tolerance_deg + 0.2
+                assert emu.lit() == {(led.arc, led.index): 1.0}
+                rig.lights_off()
+                assert emu.lit() == {}
+
+
+def test_limits_checked_before_anything_moves():
+    cfg = fast_cfg("default")
+    with start_emulators(cfg, time_scale=SCALE) as emu:
+        with DeviceRig(emu.config) as rig:
+            rig.home()
+            n_g, n_d = len(emu.grbl.rx_log), emu.dynamixel.packets_in
+            with pytest.raises(LimitError, match="turntable"):
+                rig.move_joints({"camera": 100.0, "turntable": 9999.0})
+            assert len(emu.grbl.rx_log) == n_g and emu.dynamixel.packets_in == n_d
+
+
+def test_fault_mid_move_leaves_rig_safe():
+    cfg = fast_cfg("default")
+    with start_emulators(cfg, time_scale=SCALE) as emu:
+        with DeviceRig(emu.config) as rig:
+            rig.home()
+            rig.move_to(Direction(30.0, 0.0), Direction(45.0, 90.0))
+            rig.light_on(Direction(45.0, 90.0))
+            assert emu.lit()
+            # the turntable overloads while the next move is under way
+            rig.move_timeout_s = 5.0
+            import threading
+            threading.Timer(0.05, emu.dynamixel.overload, args=(1,)).start()
+            with pytest.raises(DxlHardwareError, match="overload"):
+                rig.move_to(Direction(60.0, 200.0), Direction(30.0, 10.0))
+            assert emu.lit() == {}                                  # lights off
+            assert emu.grbl.state in ("Idle", "Hold:0", "Hold:1")   # gantry stopped or done
+            rig.make_safe()
+            rig.make_safe()                                         # idempotent
+            # documented recovery: reboot the servo, home again, carry on
+            rig.servos["turntable"].recover()
+            rig.home()
+            rig.move_to(Direction(20.0, 10.0), Direction(30.0, 10.0))
+
+
+def test_ctrl_c_during_capture_turns_lights_off(tmp_path):
+    cfg = fast_cfg("default")
+    cam = FakeCamera()
+    with start_emulators(cfg, time_scale=SCALE) as emu:
+        rig = DeviceRig(emu.config, camera=cam)
+        with pytest.raises(KeyboardInterrupt):
+            with rig:
+                rig.home()
+                rig.move_to(Direction(0.0, 0.0), Direction(30.0, 0.0))
+                rig.light_on(Direction(30.0, 0.0))
+                assert emu.lit()
+                cam.interrupt = True
+                rig.capture(0.01, tmp_path / "f.dng")
+        assert emu.lit() == {}
+        assert emu.lights.history[-1][1] == {}
+
+
+def test_disconnected_light_controller_make_safe_does_not_raise():
+    cfg = fast_cfg("default")
+    with start_emulators(cfg, time_scale=SCALE) as emu:
+        rig = DeviceRig(emu.config)
+        rig.connect()
+        emu.lights.disconnect()
+        rig.make_safe()
+        rig.close()
