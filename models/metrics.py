@@ -35,8 +35,13 @@ def luminance(rgb: np.ndarray) -> np.ndarray:
 
 
 def default_white(reference: np.ndarray) -> float:
-    """The white used when none is given: the maximum luminance of ``reference`` (at least tiny)."""
-    y = float(np.max(np.clip(luminance(reference), 0.0, None))) if np.size(reference) else 0.0
+    """The white used when none is given: the maximum luminance of ``reference`` (1 if it is black)."""
+    reference = np.asarray(reference)
+    if not reference.size:
+        return 1.0
+    rows = reference.reshape(-1, 3)
+    y = max(float(np.max(rows[j:j + (1 << 20)] @ RGB_TO_XYZ[1].astype(rows.dtype)))
+            for j in range(0, len(rows), 1 << 20))
     return y if y > 1e-12 else 1.0
 
 
@@ -77,7 +82,18 @@ def _delta_e(reference, estimate, white):
 
 
 def mae_lab(reference: np.ndarray, estimate: np.ndarray, white=None) -> float:
-    """Mean Delta E*_ab between two images or BTFs of equal shape (..., 3) (seed Table 5)."""
+    """Mean Delta E*_ab between two images or BTFs of equal shape (..., 3) (seed Table 5).
+
+    Arrays of more than three axes are processed one leading index at a time (bounded memory)."""
+    reference = np.asarray(reference)
+    if np.shape(estimate) != reference.shape:
+        raise ValueError(f"reference {reference.shape} and estimate {np.shape(estimate)} differ in shape")
+    if white is None:
+        white = default_white(reference)
+    if reference.ndim > 3 and reference.shape[0] > 1:
+        estimate = np.asarray(estimate)
+        total = sum(float(np.sum(_delta_e(reference[j], estimate[j], white))) for j in range(reference.shape[0]))
+        return total / (reference.size // 3)
     return float(np.mean(_delta_e(reference, estimate, white)))
 
 

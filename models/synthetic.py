@@ -51,8 +51,14 @@ def height_field(h: int, w: int, seed: int = 0, smooth: float = 2.0) -> np.ndarr
 
 
 def make_btf(n_views: int = 9, n_lights: int = 9, h: int = 8, w: int = 8, seed: int = 0,
-             bump: float = 0.4, specular: float = 0.3, shininess: float = 20.0):
-    """Return (btf (n_views, n_lights, h, w, 3) float32, view_dirs, light_dirs)."""
+             bump: float = 0.4, specular: float = 0.3, shininess: float = 20.0,
+             relief: float = 0.0):
+    """Return (btf (n_views, n_lights, h, w, 3) float32, view_dirs, light_dirs).
+
+    ``relief`` > 0 adds the effects that make a real BTF more than a BRDF per texel: the height
+    field (``relief`` texels high) casts shadows (horizon test along the light azimuth) and
+    shifts the texels seen from oblique views (parallax / masking).
+    """
     rng = np.random.default_rng(seed)
     z = height_field(h, w, seed, smooth=max(1.0, min(h, w) / 8))
     gy, gx = np.gradient(z)
@@ -64,11 +70,33 @@ def make_btf(n_views: int = 9, n_lights: int = 9, h: int = 8, w: int = 8, seed: 
     ld = hemisphere_dirs(n_lights)
     vv = dirs_to_vectors(vd)
     lv = dirs_to_vectors(ld)
+    zt = relief * (z - z.min()) / max(np.ptp(z), 1e-12)
+    yy, xx = np.mgrid[0:h, 0:w]
+    shadows = []
+    for l in lv:
+        lit = np.ones((h, w), bool)
+        rxy = np.hypot(l[0], l[1])
+        if relief > 0 and rxy > 1e-6:
+            dx, dy = l[0] / rxy, l[1] / rxy
+            rise = l[2] / rxy                      # height gained per texel along the ray
+            for t in range(1, max(2, int(np.ceil(4 * relief)) + 1) * 2):
+                sy = np.round(yy + t * dy).astype(int) % h
+                sx = np.round(xx + t * dx).astype(int) % w
+                lit &= zt[sy, sx] <= zt + t * rise
+        shadows.append(lit)
     out = np.empty((n_views, n_lights, h, w, 3), dtype=np.float32)
     for a, v in enumerate(vv):
+        if relief > 0:
+            tan_v = np.hypot(v[0], v[1]) / max(v[2], 1e-3)
+            off = zt * tan_v
+            sy = np.round(yy + off * (v[1] / max(np.hypot(v[0], v[1]), 1e-12))).astype(int) % h
+            sx = np.round(xx + off * (v[0] / max(np.hypot(v[0], v[1]), 1e-12))).astype(int) % w
+        else:
+            sy, sx = yy, xx
+        n_v, alb_v = nrm[sy, sx], albedo[sy, sx]
         for b, l in enumerate(lv):
-            ndl = np.clip(nrm @ l, 0.0, None)
+            ndl = np.clip(n_v @ l, 0.0, None) * shadows[b][sy, sx]
             hv = (v + l) / np.linalg.norm(v + l)
-            spec = specular * np.clip(nrm @ hv, 0.0, None) ** shininess * (ndl > 0)
-            out[a, b] = (albedo * ndl[..., None] + spec[..., None]).astype(np.float32)
+            spec = specular * np.clip(n_v @ hv, 0.0, None) ** shininess * (ndl > 0)
+            out[a, b] = (alb_v * ndl[..., None] + spec[..., None]).astype(np.float32)
     return out, vd, ld
