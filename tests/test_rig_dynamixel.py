@@ -4,7 +4,7 @@ import time
 from pathlib import Path
 
 import pytest
-from dynamixel_sdk import PacketHandler, PortHandler
+from dynamixel_sdk import PacketHandler
 from dynamixel_sdk.robotis_def import COMM_SUCCESS
 
 from rig.config import load_rig_config
@@ -46,12 +46,10 @@ def test_stuffing_and_crc_match_the_sdk():
 
 def test_sdk_ping_and_read_raw(bus):
     emu, b = bus
-    ph = PortHandler(emu.port)          # a second, plain SDK client on the same pty
     model, result, error = b.pk.ping(b.ph, 1)
     assert (model, result, error) == (1020, COMM_SUCCESS, 0)
     pos, result, _ = b.pk.read4ByteTxRx(b.ph, 1, 132)
     assert result == COMM_SUCCESS and pos == round(10.0 / 360 * 4096)
-    del ph
 
 
 def test_connect_configures_extended_mode_and_profiles(bus):
@@ -182,3 +180,13 @@ def test_disconnect_mid_move(bus):
         s.wait(300.0, 2.0)
     assert emu.port in str(ei.value)
     s.torque_off()                                          # safe path never raises
+
+
+def test_unknown_status_error_number(bus):
+    emu, b = bus
+    s = turntable(b)
+    s.connect()
+    emu.replace_next("status", build_packet(1, 0x55, bytes([0x09, 0, 0, 0, 0])))
+    with pytest.raises(DxlStatusError, match=r"error 9 \(unknown error number\)") as ei:
+        s.position()
+    assert ei.value.data == build_packet(1, 0x55, bytes([0x09, 0, 0, 0, 0]))

@@ -165,3 +165,36 @@ def test_soft_reset_while_moving_raises_alarm_3(rig):
     g.soft_reset()
     assert any(m == "ALARM:3" for m in g.messages)
     assert g.status().state == "Alarm"
+
+
+def test_unknown_error_code_and_malformed_reply(rig):
+    emu, g = rig
+    g.connect()
+    g.home()
+    emu.replace_next("reply", b"error:99\r\n")
+    with pytest.raises(GrblError) as ei:
+        g.command("G90")
+    assert ei.value.code == 99 and ei.value.meaning == "unknown error code"
+    emu.replace_next("reply", b"okay\r\n")
+    with pytest.raises(ProtocolError, match="unexpected reply to 'G90'") as ei:
+        g.command("G90")
+    assert ei.value.data == b"okay" and g.port in str(ei.value)
+    emu.replace_next("alarm", b"ALARM:42\r\n")
+    emu.alarm(1)
+    with pytest.raises(GrblAlarm) as ei:
+        g.status()
+    assert ei.value.code == 42 and ei.value.meaning == "unknown alarm code"
+
+
+def test_wrong_banner_is_rejected():
+    emu = GrblEmulator(CFG.gantry, time_scale=SCALE)
+    emu.start()
+    g = GrblGantry(CFG.gantry, port=emu.port)
+    try:
+        emu.replace_next("banner", b"\r\nMarlin 2.1 ready\r\n")
+        with pytest.raises(ProtocolError, match="expected the 'Grbl 1.1x' banner") as ei:
+            g.connect()
+        assert b"Marlin" in ei.value.data
+    finally:
+        g.close()
+        emu.stop()

@@ -51,7 +51,10 @@ def test_move_to_reaches_the_directions(name):
         assert isinstance(rig, RigBackend)
         with rig:
             rig.home()
-            for _ in range(3):
+            moved = 0
+            for _ in range(6):
+                if moved == 3:
+                    break
                 view = Direction(rng.uniform(0, 60), rng.uniform(0, 360))
                 light = Direction(rng.uniform(10, 60), rng.uniform(0, 360))
                 try:
@@ -59,6 +62,7 @@ def test_move_to_reaches_the_directions(name):
                 except Exception:
                     continue
                 reached = rig.move_to(view, light)
+                moved += 1
                 true = emu.joint_positions()
                 for j, v in reached.items():
                     assert true[j] == pytest.approx(v, abs=0.1)
@@ -70,6 +74,7 @@ def test_move_to_reaches_the_directions(name):
                 assert emu.lit() == {(led.arc, led.index): 1.0}
                 rig.lights_off()
                 assert emu.lit() == {}
+            assert moved == 3
 
 
 def test_limits_checked_before_anything_moves():
@@ -132,3 +137,24 @@ def test_disconnected_light_controller_make_safe_does_not_raise():
         emu.lights.disconnect()
         rig.make_safe()
         rig.close()
+
+
+def test_axes_move_concurrently():
+    import time
+
+    from rig.motion import Trapezoid
+
+    cfg = fast_cfg("default")
+    with start_emulators(cfg, time_scale=SCALE) as emu:
+        with DeviceRig(emu.config) as rig:
+            rig.home()
+            targets = {"camera": 400.0, "turntable": 270.0, "arc": 180.0}
+            model = {"camera": Trapezoid(400.0, 100.0, 200.0).duration,
+                     "turntable": Trapezoid(270.0, *rig.servos["turntable"].profile).duration,
+                     "arc": Trapezoid(180.0, *rig.servos["arc"].profile).duration}
+            t0 = time.monotonic()
+            reached = rig.move_joints(targets)
+            wall = time.monotonic() - t0
+            assert reached["camera"] == pytest.approx(400.0) and reached["arc"] == pytest.approx(180.0, abs=0.3)
+            longest, total = max(model.values()) / SCALE, sum(model.values()) / SCALE
+            assert longest <= wall < longest + 0.5 * (total - longest)

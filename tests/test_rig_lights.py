@@ -137,3 +137,16 @@ def test_disconnect(lights):
         lc.state()
     assert emu.port in str(ei.value)
     lc.safe_off()                                        # never raises
+
+
+def test_unknown_error_code_and_malformed_reply(lights):
+    emu, lc = lights
+    lc.connect()
+    lc.stop_heartbeat()
+    emu.replace_next("reply", frame("ERR 42 flux capacitor"))
+    with pytest.raises(LightError, match=r"ERR 42 \(unknown error code\)"):
+        lc.off()
+    emu.replace_next("reply", frame("YES"))
+    with pytest.raises(ProtocolError, match="unexpected reply to 'OFF'") as ei:
+        lc.off()
+    assert ei.value.data == frame("YES")

@@ -51,6 +51,7 @@ class PtyEmulator:
         self._stop = threading.Event()
         self._t0 = time.monotonic()
         self._faults: dict[str, list] = {}
+        self._replace: dict[str, bytes] = {}
         self.injected: dict[str, int] = {}
         self.connected = True
         self.rx_log = bytearray()
@@ -107,7 +108,15 @@ class PtyEmulator:
         with self.lock:
             self._faults[kind] = [mode, int(count)]
 
+    def replace_next(self, kind: str, data: bytes) -> None:
+        """Send ``data`` instead of the next outgoing message of ``kind`` (malformed replies)."""
+        with self.lock:
+            self._replace[kind] = bytes(data)
+
     def _apply_faults(self, data: bytes, kind: str) -> bytes:
+        if kind in self._replace:
+            self.injected["replace"] = self.injected.get("replace", 0) + 1
+            return self._replace.pop(kind)
         for key in (kind, "any"):
             f = self._faults.get(key)
             if f and f[1] > 0:
