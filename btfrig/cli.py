@@ -13,6 +13,7 @@ from btfrig import __version__
 COMMAND_MODULES = [
     "btfrig.commands.models",
     "btfrig.commands.devices",
+    "btfrig.commands.pipeline",
 ]
 
 

@@ -19,12 +19,23 @@ from rectify.board import FiducialBoard, tag_layout
 _DETECTORS: dict[str, object] = {}
 
 
+def _release_detectors() -> None:
+    # A Detector left for interpreter teardown is freed after the modules it needs are gone, which
+    # corrupts the heap (glibc aborts the process, exit code 134). Free them while all is alive.
+    _DETECTORS.clear()
+
+
 def detector(family: str = "tag36h11"):
-    """One long-lived pupil-apriltags Detector per family (destroying Detectors can crash)."""
+    """One long-lived pupil-apriltags Detector per family, released once at exit."""
     if family not in _DETECTORS:
+        import atexit
+
         import pupil_apriltags
 
-        _DETECTORS[family] = pupil_apriltags.Detector(families=family, nthreads=2, quad_decimate=1.0,
+        if not _DETECTORS:
+            atexit.register(_release_detectors)
+
+        _DETECTORS[family] = pupil_apriltags.Detector(families=family, nthreads=1, quad_decimate=1.0,
                                                       refine_edges=True)
     return _DETECTORS[family]
 

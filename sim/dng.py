@@ -15,6 +15,7 @@ import numpy as np
 import tifffile
 
 # CFA colour codes in TIFF/EP: 0 = red, 1 = green, 2 = blue.
+MIN_SIDE_PX = 22   # LibRaw refuses smaller images as "not a RAW file"
 CFA_CODES = {"RGGB": (0, 1, 1, 2), "BGGR": (2, 1, 1, 0), "GRBG": (1, 0, 2, 1), "GBRG": (1, 2, 0, 1)}
 
 
@@ -29,6 +30,9 @@ def dng_bytes(mosaic: np.ndarray, pattern: str, black_level: int, white_level: i
     mosaic = np.ascontiguousarray(mosaic)
     if mosaic.dtype != np.uint16 or mosaic.ndim != 2:
         raise ValueError(f"mosaic must be a 2-D uint16 array, got {mosaic.dtype} {mosaic.shape}")
+    if min(mosaic.shape) < MIN_SIDE_PX:
+        raise ValueError(f"mosaic {mosaic.shape} is too small: LibRaw reads DNGs of at least "
+                         f"{MIN_SIDE_PX} x {MIN_SIDE_PX} px")
     if pattern not in CFA_CODES:
         raise ValueError(f"unknown Bayer pattern {pattern!r}; expected one of {sorted(CFA_CODES)}")
     identity = [v for i in range(3) for j in range(3) for v in _rational(1.0 if i == j else 0.0)]

@@ -88,8 +88,8 @@ class CameraSpec(StrictModel):
     @field_validator("resolution")
     @classmethod
     def _res(cls, v):
-        if min(v) < 16 or max(v) > 8192:
-            raise ValueError("resolution must be between 16 and 8192 pixels per side")
+        if min(v) < 32 or max(v) > 8192:
+            raise ValueError("resolution must be between 32 and 8192 pixels per side")
         return v
 
     def K(self):

@@ -1,0 +1,207 @@
+"""The stages of a scan as plain functions, shared by the CLI, the tests and the demo.
+
+scan folder -> (rig) capture -> hdr/ -> rectify -> btf.zarr -> model -> report/
+"""
+
+from __future__ import annotations
+
+import time
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from acquisition.executor import ScanSummary, completed_steps, run_steps
+from acquisition.schedule import Schedule, direction_table, full_product, load_schedule
+from acquisition.store import ScanFolder
+from btfrig.btfzarr import open_btf
+from btfrig.config import validate_config
+from calibration.camera import CameraModel
+from rectify.board import FiducialBoard
+from rectify.scan import RectifySummary, rectify_scan
+from rig.base import Direction
+from sim.scene import Scene, load_scene
+
+CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+DEMO_SCENE = CONFIGS / "scenes" / "flat.toml"
+DEMO_SCHEDULE = CONFIGS / "schedules" / "demo-9x9.toml"
+
+
+@contextmanager
+def progress_bar(total: int, description: str, enabled: bool = True) -> Iterator:
+    """A rich progress bar with ETA; yields a callable that advances it by one."""
+    if not enabled:
+        yield lambda *a, **k: None
+        return
+    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
+                               TimeElapsedColumn, TimeRemainingColumn)
+
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                  TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(), transient=False) as prog:
+        task = prog.add_task(description, total=total)
+        yield lambda *a, **k: prog.advance(task)
+
+
+def schedule_tables(schedule: Schedule) -> tuple[list[Direction], list[Direction]]:
+    return schedule.views.resolve(), schedule.lights.resolve()
+
+
+def create_sim_scan(out: Path, scene: Scene, schedule: Schedule, scene_path: str | None = None,
+                    schedule_path: str | None = None) -> ScanFolder:
+    """A new scan folder for the simulated rig, its manifest holding every resolved config."""
+    views, lights = schedule_tables(schedule)
+    folder = ScanFolder(out)
+    camera = CameraModel(scene.camera.K(), np.asarray(scene.camera.distortion, float), scene.camera.resolution,
+                         source="scene nominal camera (uncalibrated)")
+    folder.create({
+        "rig": {"backend": "simulated", "description": "in-process simulated rig (sim.rig.SimulatedRig)"},
+        "scene": scene.model_dump(mode="json"),
+        "scene_path": scene_path,
+        "schedule": schedule.model_dump(mode="json"),
+        "schedule_path": schedule_path,
+        "order": "view-major",
+        "n_steps": len(views) * len(lights),
+        "view_dirs": direction_table(views).tolist(),
+        "light_dirs": direction_table(lights).tolist(),
+        "exposure_bracket_s": list(schedule.exposure.bracket_s),
+        "camera_model": camera.as_dict(),
+        "board": scene.board.model_dump(mode="json"),
+        "sample_size_mm": list(scene.sample.size_mm),
+    })
+    return folder
+
+
+def rig_for(folder: ScanFolder):
+    man = folder.manifest()
+    backend = man["rig"]["backend"]
+    if backend == "simulated":
+        from sim.rig import SimulatedRig
+
+        return SimulatedRig(validate_config(man["scene"], Scene, folder.manifest_path))
+    raise ValueError(f"{folder.manifest_path}: rig backend {backend!r} is not supported by this btfrig")
+
+
+def steps_of(folder: ScanFolder):
+    man = folder.manifest()
+    sch = validate_config(man["schedule"], Schedule, folder.manifest_path)
+    views, lights = schedule_tables(sch)
+    return full_product(views, lights), sch
+
+
+def scan(folder: ScanFolder, progress: bool = True) -> ScanSummary:
+    """Capture every step of the folder's schedule that is not already complete."""
+    steps, sch = steps_of(folder)
+    rig = rig_for(folder)
+    rig.connect()
+    try:
+        rig.home()
+        with progress_bar(len(steps), "scan", progress) as advance:
+            return run_steps(rig, folder, steps, list(sch.exposure.bracket_s), on_step=lambda s, r: advance())
+    finally:
+        rig.close()
+
+
+def status(folder: ScanFolder, verify: bool = False) -> dict:
+    man = folder.manifest()
+    total = int(man["n_steps"])
+    st = folder.read_journal()
+    recs = sorted(st.records.values(), key=lambda r: r["t_end"])
+    done = len(st.records)
+    problems = []
+    if verify:
+        ok, problems = completed_steps(folder, verify=True)
+        done = len(ok)
+    durations = [r["t_end"] - r["t_start"] for r in recs]
+    mean_step = float(np.mean(durations)) if durations else None
+    return {
+        "folder": str(folder.root), "steps_total": total, "steps_done": done,
+        "fraction": done / total if total else 1.0, "complete": done >= total,
+        "mean_step_s": mean_step,
+        "eta_s": (total - done) * mean_step if mean_step is not None else None,
+        "last_step_end": recs[-1]["t_end"] if recs else None,
+        "journal_torn_tail": st.torn_tail, "journal_bad_lines": st.bad_lines, "problems": problems,
+    }
+
+
+def rectify(folder: ScanFolder, camera: CameraModel | None = None, progress: bool = True) -> RectifySummary:
+    man = folder.manifest()
+    sch = validate_config(man["schedule"], Schedule, folder.manifest_path)
+    camera = camera or CameraModel.from_dict(man["camera_model"])
+    board = validate_config(man["board"], FiducialBoard, folder.manifest_path)
+    n = int(man["n_steps"])
+    with progress_bar(n, "rectify", progress) as advance:
+        return rectify_scan(folder, camera, board, tuple(man["sample_size_mm"]), sch.output.resolution_px,
+                            sch.output.dtype, on_image=advance)
+
+
+def write_sim_truth(folder: ScanFolder) -> Path:
+    from sim.truth import write_truth
+
+    man = folder.manifest()
+    scene = validate_config(man["scene"], Scene, folder.manifest_path)
+    sch = validate_config(man["schedule"], Schedule, folder.manifest_path)
+    views, lights = schedule_tables(sch)
+    return write_truth(folder.root, scene, views, lights, sch.output.resolution_px)
+
+
+def fit_pca_rf(folder: ScanFolder, n_components: int) -> tuple[object, dict]:
+    from models import pca_rf
+
+    data = open_btf(folder.btf_path)
+    t0 = time.perf_counter()
+    model = pca_rf.fit(data.btf, n_components, data.view_dirs, data.light_dirs)
+    seconds = time.perf_counter() - t0
+    out = folder.root / "models" / "pca-rf"
+    model.save(out)
+    info = {"method": "pca-rf", "n_components": n_components, "analysis_s": round(seconds, 4),
+            "stored_bytes": int(model.stored_bytes), "compression_ratio": float(model.compression_ratio),
+            "path": str(out)}
+    return model, info
+
+
+def report(folder: ScanFolder, model, model_info: dict, extra: dict | None = None) -> dict:
+    from btfrig.report import write_report
+
+    data = open_btf(folder.btf_path)
+    truth_path = folder.root / "truth" / "btf.zarr"
+    truth = open_btf(truth_path).btf if truth_path.exists() else None
+    return write_report(folder.root / "report", data.btf, model.reconstruct(), data.view_dirs,
+                        data.light_dirs, model_info, truth, extra)
+
+
+def demo(out: Path, progress: bool = True, n_components: int = 4, scene_path: Path = DEMO_SCENE,
+         schedule_path: Path = DEMO_SCHEDULE) -> dict:
+    """The main job on the simulated rig: scan -> HDR -> rectify -> btf.zarr -> PCA RF -> report."""
+    timings = {}
+    t = time.perf_counter()
+    scene = load_scene(scene_path)
+    schedule = load_schedule(schedule_path)
+    folder = create_sim_scan(Path(out), scene, schedule, str(scene_path), str(schedule_path))
+    summary = scan(folder, progress)
+    timings["scan_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    write_sim_truth(folder)
+    timings["truth_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    rect = rectify(folder, progress=progress)
+    timings["rectify_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    model, info = fit_pca_rf(folder, n_components)
+    timings["fit_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    reg = [v.as_dict() for v in rect.views]
+    extra = {
+        "steps": summary.steps_total, "frames": summary.frames,
+        "registration_rms_px_max": max(v["rms_px"] for v in reg),
+        "registration_tags_min": min(v["n_tags"] for v in reg),
+        "rectified_valid_fraction": rect.valid_fraction,
+        "pixel_pitch_mm": rect.pitch_mm,
+    }
+    result = report(folder, model, info, extra)
+    timings["report_s"] = time.perf_counter() - t
+    result["timings_s"] = {k: round(v, 3) for k, v in timings.items()}
+    result["scan_folder"] = str(folder.root)
+    result["btf"] = str(folder.btf_path)
+    result["truth"] = str(folder.root / "truth")
+    return result

@@ -1,0 +1,123 @@
+"""Scan reports: figures a person looks at, and the numbers behind them.
+
+``report/figure.png``      measured (rectified) vs reconstructed images for a few (view, light) pairs,
+                           with the per-pixel Delta E*ab, and the ground truth where the scan has one
+``report/mae_per_view.png`` MAE in CIE Lab per view (seed Fig. 10)
+``report/report.json`` / ``report/report.md`` the figures' numbers
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from models.metrics import default_white, linear_rgb_to_lab, mae_lab, mae_lab_per_view  # noqa: E402
+
+
+def to_display(rgb: np.ndarray, white: float) -> np.ndarray:
+    """Scene-linear RGB -> sRGB-encoded display values in [0, 1] (white -> 1)."""
+    x = np.clip(np.asarray(rgb, np.float64) / white, 0.0, 1.0)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+
+
+def pick_pairs(view_dirs: np.ndarray, light_dirs: np.ndarray, n: int = 4) -> list[tuple[int, int]]:
+    """A few (view, light) pairs spread over the schedule: from near-normal to the most grazing."""
+    nv, nl = len(view_dirs), len(light_dirs)
+    vs = np.unique(np.linspace(0, nv - 1, n).round().astype(int))
+    ls = np.unique(np.linspace(0, nl - 1, n).round().astype(int))
+    return [(int(v), int(ls[k % len(ls)])) for k, v in enumerate(vs)]
+
+
+def delta_e_image(ref: np.ndarray, est: np.ndarray, white: float) -> np.ndarray:
+    return np.linalg.norm(linear_rgb_to_lab(ref, white) - linear_rgb_to_lab(est, white), axis=-1)
+
+
+def write_report(out_dir: Path, btf: np.ndarray, recon: np.ndarray, view_dirs: np.ndarray,
+                 light_dirs: np.ndarray, model_info: dict, truth: np.ndarray | None = None,
+                 extra: dict | None = None) -> dict:
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    white = default_white(btf)
+    # Display white: the 95th percentile of luminance, so specular peaks clip but the texture shows.
+    lum = btf @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+    disp_white = float(max(np.percentile(lum, 95), 1e-12))
+    per_view = mae_lab_per_view(btf, recon, white)
+    result = {
+        "model": model_info,
+        "white": white,
+        "display_white": disp_white,
+        "mae_lab_model_vs_measured": float(np.mean(per_view)),
+        "mae_lab_model_vs_measured_per_view": per_view.tolist(),
+        **(extra or {}),
+    }
+    if truth is not None:
+        pv_truth = mae_lab_per_view(truth, btf, white)
+        result["mae_lab_measured_vs_truth"] = float(np.mean(pv_truth))
+        result["mae_lab_measured_vs_truth_per_view"] = pv_truth.tolist()
+        result["mae_lab_model_vs_truth"] = mae_lab(truth, recon, white)
+
+    pairs = pick_pairs(view_dirs, light_dirs)
+    rows = ["measured", "reconstructed", "Delta E*ab"] + (["truth"] if truth is not None else [])
+    fig, axes = plt.subplots(len(rows), len(pairs), figsize=(2.4 * len(pairs) + 1.0, 2.5 * len(rows)),
+                             squeeze=False, layout="constrained")
+    de_max = 10.0
+    for c, (v, l) in enumerate(pairs):
+        de = delta_e_image(btf[v, l], recon[v, l], white)
+        panels = [to_display(btf[v, l], disp_white), to_display(recon[v, l], disp_white), de]
+        if truth is not None:
+            panels.append(to_display(truth[v, l], disp_white))
+        for r, img in enumerate(panels):
+            ax = axes[r, c]
+            if rows[r] == "Delta E*ab":
+                im = ax.imshow(img, cmap="magma", vmin=0, vmax=de_max, interpolation="nearest")
+                ax.set_title(f"mean {img.mean():.2f}", fontsize=8)
+            else:
+                ax.imshow(img, interpolation="nearest")
+            if r == 0:
+                ax.set_title(f"view {v} ({view_dirs[v, 0]:.0f}, {view_dirs[v, 1]:.0f})\n"
+                             f"light {l} ({light_dirs[l, 0]:.0f}, {light_dirs[l, 1]:.0f})", fontsize=8)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if c == 0:
+                ax.set_ylabel(rows[r])
+    fig.colorbar(im, ax=axes[2, -1], shrink=0.9, label="Delta E*ab")
+    fig.suptitle(f"{model_info.get('method', 'model')}: MAE {result['mae_lab_model_vs_measured']:.2f} "
+                 f"(CIE Lab), {model_info.get('compression_ratio', float('nan')):.1f}:1", fontsize=10)
+    fig.savefig(out_dir / "figure.png", dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(6, 3.2))
+    ax.plot(np.arange(len(per_view)), per_view, "o-", label="model vs measured")
+    if truth is not None:
+        ax.plot(np.arange(len(per_view)), result["mae_lab_measured_vs_truth_per_view"], "s--",
+                label="measured vs truth")
+    ax.set_xlabel("view index (0 = top of the hemisphere)")
+    ax.set_ylabel("MAE in CIE Lab")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out_dir / "mae_per_view.png", dpi=110)
+    plt.close(fig)
+
+    result["figures"] = [str(out_dir / "figure.png"), str(out_dir / "mae_per_view.png")]
+    (out_dir / "report.json").write_text(json.dumps(result, indent=2) + "\n")
+    md = [f"# Report: {model_info.get('method', 'model')}", "",
+          "| quantity | value |", "|---|---|",
+          f"| MAE CIE Lab, model vs measured | {result['mae_lab_model_vs_measured']:.3f} |"]
+    if truth is not None:
+        md += [f"| MAE CIE Lab, measured vs truth | {result['mae_lab_measured_vs_truth']:.3f} |",
+               f"| MAE CIE Lab, model vs truth | {result['mae_lab_model_vs_truth']:.3f} |"]
+    for k, v in model_info.items():
+        md.append(f"| model {k} | {v} |")
+    for k, v in (extra or {}).items():
+        if not isinstance(v, (list, dict)):
+            md.append(f"| {k} | {v} |")
+    md += ["", "![figure](figure.png)", "", "![MAE per view](mae_per_view.png)", ""]
+    (out_dir / "report.md").write_text("\n".join(md))
+    return result

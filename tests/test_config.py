@@ -1,0 +1,90 @@
+"""Config files are validated on load; errors name the file, the field and the expectation."""
+
+from pathlib import Path
+
+import pytest
+
+from acquisition.schedule import load_schedule
+from btfrig.cli import main
+from btfrig.config import ConfigError
+from sim.scene import load_scene
+
+from conftest import ROOT
+
+
+def write(tmp_path: Path, name: str, text: str) -> Path:
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def test_shipped_configs_load():
+    for p in sorted((ROOT / "configs" / "scenes").glob("*.toml")):
+        assert load_scene(p).name
+    for p in sorted((ROOT / "configs" / "schedules").glob("*.toml")):
+        sch = load_schedule(p)
+        assert len(sch.views.resolve()) >= 1 and len(sch.lights.resolve()) >= 1
+
+
+def test_wrong_type_names_file_field_and_expectation(tmp_path):
+    p = write(tmp_path, "bad.toml", 'name = "x"\n[camera]\nresolution = [480, "wide"]\n')
+    with pytest.raises(ConfigError) as ei:
+        load_scene(p)
+    msg = str(ei.value)
+    assert str(p) in msg
+    assert "camera.resolution[1]" in msg
+    assert "integer" in msg and "'wide'" in msg
+
+
+def test_unknown_field_is_an_error(tmp_path):
+    p = write(tmp_path, "typo.toml", 'name = "x"\n[sensor]\nblack_levle = 12\n')
+    with pytest.raises(ConfigError) as ei:
+        load_scene(p)
+    assert "sensor.black_levle: unknown field" in str(ei.value)
+
+
+def test_missing_required_field(tmp_path):
+    p = write(tmp_path, "s.toml", '[views]\nkind = "bonn81"\n[lights]\nkind = "bonn81"\n')
+    with pytest.raises(ConfigError) as ei:
+        load_schedule(p)
+    msg = str(ei.value)
+    assert "name: required field is missing" in msg
+    assert "exposure: required field is missing" in msg
+
+
+def test_cross_field_rules(tmp_path):
+    p = write(tmp_path, "s.toml", 'name = "x"\n[views]\nkind = "rings"\ntheta_deg = [0, 30]\nn_phi = [1]\n'
+              '[lights]\nkind = "bonn81"\n[exposure]\nbracket_s = [0.04, 0.01]\n')
+    with pytest.raises(ConfigError) as ei:
+        load_schedule(p)
+    msg = str(ei.value)
+    assert "views" in msg and "theta_deg has 2 entries but n_phi has 1" in msg
+    assert "exposure" in msg and "strictly increasing" in msg
+
+
+def test_scene_geometry_rules(tmp_path):
+    p = write(tmp_path, "s.toml", 'name = "x"\n[sample]\nsize_mm = [70.0, 70.0]\n')
+    with pytest.raises(ConfigError, match="overlaps the tag ring"):
+        load_scene(p)
+    p = write(tmp_path, "s2.toml", 'name = "x"\n[sensor]\nblack_level = 5000\nwhite_level = 4095\n')
+    with pytest.raises(ConfigError, match="white_level must be above black_level"):
+        load_scene(p)
+
+
+def test_toml_syntax_and_unreadable(tmp_path):
+    p = write(tmp_path, "broken.toml", 'name = "x\n')
+    with pytest.raises(ConfigError, match="TOML syntax error"):
+        load_scene(p)
+    with pytest.raises(ConfigError, match="cannot read file"):
+        load_scene(tmp_path / "nope.toml")
+
+
+def test_cli_invalid_config_runs_nothing(tmp_path, capsys):
+    bad = write(tmp_path, "bad.toml", 'name = "x"\n[camera]\nfocal_px = -3\n')
+    out = tmp_path / "scan"
+    rc = main(["scan", "--scene", str(bad), "--schedule", str(ROOT / "configs/schedules/demo-9x9.toml"),
+               "--out", str(out), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert "camera.focal_px" in err and "greater than 0" in err
+    assert not out.exists()

@@ -1,0 +1,43 @@
+import numpy as np
+import pytest
+
+from acquisition.schedule import DirectionSet, direction_table, full_product, uniform_hemisphere
+from rig.base import Direction
+
+
+def test_bonn81_hemisphere():
+    dirs = DirectionSet(kind="bonn81").resolve()
+    t = direction_table(dirs)
+    assert len(dirs) == 81
+    thetas, counts = np.unique(t[:, 0], return_counts=True)
+    assert thetas.tolist() == [0, 15, 30, 45, 60, 75]
+    assert counts.tolist() == [1, 6, 12, 18, 20, 24]
+    ring = t[t[:, 0] == 75, 1]
+    assert np.allclose(np.diff(ring), 15.0)
+
+
+def test_uniform_hemisphere_is_equal_area():
+    dirs = uniform_hemisphere(400, 90.0)
+    z = np.array([d.unit()[2] for d in dirs])
+    # Equal area on the hemisphere: z is uniform on [0, 1].
+    hist, _ = np.histogram(z, bins=10, range=(0, 1))
+    assert hist.min() >= 39 and hist.max() <= 41
+    assert max(d.theta_deg for d in uniform_hemisphere(50, 60.0)) <= 60.0
+
+
+def test_list_and_product():
+    views = DirectionSet(kind="list", directions=[(0, 0), (45, 370)]).resolve()
+    assert views[1] == Direction(45.0, 10.0)
+    steps = full_product(views, views)
+    assert [(s.view_index, s.light_index) for s in steps] == [(0, 0), (0, 1), (1, 0), (1, 1)]
+    assert [s.index for s in steps] == [0, 1, 2, 3]
+
+
+def test_direction_unit_round_trip_including_pole_and_wrap():
+    for d in [Direction(0.0, 0.0), Direction(30.0, 359.9), Direction(85.0, 0.05), Direction(60.0, 180.0)]:
+        back = Direction.from_unit(d.unit())
+        assert back.theta_deg == pytest.approx(d.theta_deg, abs=1e-9)
+        if d.theta_deg > 0:
+            assert (back.phi_deg - d.phi_deg + 180) % 360 - 180 == pytest.approx(0, abs=1e-9)
+    with pytest.raises(ValueError):
+        Direction.from_unit(np.zeros(3))
