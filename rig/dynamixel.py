@@ -134,7 +134,9 @@ class DxlBus:
                 return bytes(rx[9:7 + plen - 2]), error
             if result not in _RETRYABLE:
                 break
-            time.sleep(0.002)
+            # back off (5, 15, 45, 100 ms...): a bus glitch or a busy host passes, and a late
+            # status from this attempt is flushed by the SDK before the next one is sent
+            time.sleep(min(0.005 * 3 ** attempt, 0.1))
         raise DxlCommError(name, self.port,
                            f"no valid status after {self.cfg.retries + 1} attempts: "
                            f"{self.pk.getTxRxResult(last_result)} (sent {last_tx.hex(' ')})", last_rx)

@@ -12,7 +12,8 @@ from rig.dynamixel import DxlBus, DxlServo
 from rig.errors import (DeviceDisconnected, DeviceTimeout, DxlCommError, DxlHardwareError, DxlModelError,
                         DxlStatusError, LimitError)
 from rig.motion import Trapezoid
-from sim.emulators.dynamixel import DynamixelEmulator, build_packet, crc16, stuff, unstuff
+from sim.emulators.dynamixel import build_packet, crc16, stuff, unstuff
+from sim.emulators.process import dynamixel_process
 
 CFG = load_rig_config(Path(__file__).resolve().parent.parent / "configs" / "default-rig.toml")
 SCALE = 20.0
@@ -21,7 +22,8 @@ pytestmark = pytest.mark.timeout(30)
 
 @pytest.fixture
 def bus():
-    emu = DynamixelEmulator(CFG.servos, time_scale=SCALE, seed=3, initial_deg={1: 10.0}).start()
+    # the emulator runs in its own process, as a real servo would (see sim.emulators.process)
+    emu = dynamixel_process(CFG.servos, time_scale=SCALE, seed=3, initial_deg={1: 10.0}).start()
     b = DxlBus(CFG.servos, port=emu.port)
     b.open()
     try:
@@ -56,9 +58,8 @@ def test_connect_configures_extended_mode_and_profiles(bus):
     emu, b = bus
     s = turntable(b)
     assert s.connect() == 1020
-    st = emu.servos[1]
-    assert st.table[11] == 4 and st.table[64] == 1
-    assert st.u32(112) == 44 and st.u32(108) == 6          # 60 deg/s, 120 deg/s^2 in servo units
+    assert emu.get("servos[1].table[11]") == 4 and emu.get("servos[1].table[64]") == 1
+    assert emu.get("servos[1].u32(112)") == 44 and emu.get("servos[1].u32(108)") == 6         # 60 deg/s, 120 deg/s^2 in servo units
     assert s.position() == pytest.approx(10.0, abs=0.05)
 
 
@@ -73,19 +74,19 @@ def test_multi_turn_move_timing_follows_trapezoid(bus):
     assert emu.angle_deg(1) == pytest.approx(400.0, abs=0.05)
     v, a = s.profile
     model = Trapezoid(390.0, v, a).duration
-    mv = emu.servos[1].moves[-1]
+    mv = emu.get("servos[1].moves[-1]")
     assert mv["t_end"] - mv["t_start"] == pytest.approx(model, rel=1e-3)
     assert model / SCALE <= wall < model / SCALE + 0.3 + s.spec.settle_s
 
 
 def test_wrong_model_number():
-    emu = DynamixelEmulator(CFG.servos, time_scale=SCALE, model_override={1: 1060}).start()
+    emu = dynamixel_process(CFG.servos, time_scale=SCALE, model_override={1: 1060}).start()
     b = DxlBus(CFG.servos, port=emu.port)
     b.open()
     try:
         with pytest.raises(DxlModelError, match=r"model number 1060 \(XL430-W250\) but the config expects 1020"):
             turntable(b).connect()
-        assert emu.servos[1].table[64] == 0                 # nothing was enabled
+        assert emu.get("servos[1].table[64]") == 0          # nothing was enabled
     finally:
         b.close()
         emu.stop()
@@ -95,10 +96,10 @@ def test_out_of_range_target_sends_nothing(bus):
     emu, b = bus
     s = turntable(b)
     s.connect()
-    n = emu.packets_in
+    n = emu.get("packets_in")
     with pytest.raises(LimitError, match=r"target 721.0 deg outside \[-720.0, 720.0\]; nothing sent"):
         s.start_move(721.0)
-    assert emu.packets_in == n
+    assert emu.get("packets_in") == n
 
 
 def test_status_error_is_named(bus):
@@ -137,12 +138,12 @@ def test_overload_then_reboot_recovery(bus):
     emu.overload(1)
     with pytest.raises(DxlHardwareError, match="overload") as ei:
         s.wait(500.0, 5.0)
-    assert ei.value.status == 0x20 and emu.servos[1].table[64] == 0     # torque off: safe
+    assert ei.value.status == 0x20 and emu.get("servos[1].table[64]") == 0     # torque off: safe
     here = emu.angle_deg(1)
     assert 380.0 < here < 500.0
     pos = s.recover()
     assert pos == pytest.approx(here, abs=0.1)             # multi-turn offset restored after reboot
-    assert emu.servos[1].table[70] == 0
+    assert emu.get("servos[1].table[70]") == 0
     assert s.move_to(450.0) == pytest.approx(450.0, abs=0.3)
     assert emu.angle_deg(1) == pytest.approx(450.0, abs=0.05)
 
@@ -186,7 +187,7 @@ def test_unknown_status_error_number(bus):
     emu, b = bus
     s = turntable(b)
     s.connect()
-    emu.replace_next("status", build_packet(1, 0x55, bytes([0x09, 0, 0, 0, 0])))
+    emu.replace_next("status", list(build_packet(1, 0x55, bytes([0x09, 0, 0, 0, 0]))))
     with pytest.raises(DxlStatusError, match=r"error 9 \(unknown error number\)") as ei:
         s.position()
     assert ei.value.data == build_packet(1, 0x55, bytes([0x09, 0, 0, 0, 0]))

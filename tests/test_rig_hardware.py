@@ -82,10 +82,10 @@ def test_limits_checked_before_anything_moves():
     with start_emulators(cfg, time_scale=SCALE) as emu:
         with DeviceRig(emu.config) as rig:
             rig.home()
-            n_g, n_d = len(emu.grbl.rx_log), emu.dynamixel.packets_in
+            n_g, n_d = len(emu.grbl.rx_log), emu.dynamixel.get("packets_in")
             with pytest.raises(LimitError, match="turntable"):
                 rig.move_joints({"camera": 100.0, "turntable": 9999.0})
-            assert len(emu.grbl.rx_log) == n_g and emu.dynamixel.packets_in == n_d
+            assert len(emu.grbl.rx_log) == n_g and emu.dynamixel.get("packets_in") == n_d
 
 
 def test_fault_mid_move_leaves_rig_safe():

@@ -14,10 +14,10 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Iterator
 
-from rig.config import RigConfig
-from sim.emulators.dynamixel import DynamixelEmulator
-from sim.emulators.grbl import GrblEmulator
-from sim.emulators.lights import LightEmulator
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # imported lazily: the DYNAMIXEL child process imports this package too
+    from rig.config import RigConfig
 
 
 @dataclass
@@ -26,9 +26,9 @@ class EmulatedRig:
 
     config: RigConfig                     # the input config with "sim" ports replaced by pty paths
     ports: dict[str, str] = field(default_factory=dict)   # "gantry" / "servos" / "light_controller" -> path
-    grbl: GrblEmulator | None = None
-    dynamixel: DynamixelEmulator | None = None
-    lights: LightEmulator | None = None
+    grbl: Any = None         # sim.emulators.grbl.GrblEmulator
+    dynamixel: Any = None    # sim.emulators.process.EmulatorProcess (or an in-thread DynamixelEmulator)
+    lights: Any = None       # sim.emulators.lights.LightEmulator
 
     def joint_positions(self) -> dict[str, float]:
         """True (emulated) position of every joint, by joint name, in the joint's units."""
@@ -73,6 +73,10 @@ def start_emulators(cfg: RigConfig, time_scale: float = 1.0, seed: int = 0,
     initial_deg : dict, optional
         Power-up angle of servos by id.
     """
+    from sim.emulators.grbl import GrblEmulator
+    from sim.emulators.lights import LightEmulator
+    from sim.emulators.process import dynamixel_process
+
     rig = EmulatedRig(config=cfg)
     update: dict = {}
     try:
@@ -81,7 +85,7 @@ def start_emulators(cfg: RigConfig, time_scale: float = 1.0, seed: int = 0,
             rig.ports["gantry"] = rig.grbl.port
             update["gantry"] = cfg.gantry.model_copy(update={"port": rig.grbl.port})
         if cfg.servos is not None and cfg.servos.port == "sim":
-            rig.dynamixel = DynamixelEmulator(cfg.servos, time_scale, seed + 1, initial_deg=initial_deg).start()
+            rig.dynamixel = dynamixel_process(cfg.servos, time_scale, seed + 1, initial_deg=initial_deg).start()
             rig.ports["servos"] = rig.dynamixel.port
             update["servos"] = cfg.servos.model_copy(update={"port": rig.dynamixel.port})
         if cfg.light_controller.port == "sim":
@@ -95,4 +99,4 @@ def start_emulators(cfg: RigConfig, time_scale: float = 1.0, seed: int = 0,
         rig.stop()
 
 
-__all__ = ["EmulatedRig", "start_emulators", "leds_per_arc", "GrblEmulator", "DynamixelEmulator", "LightEmulator"]
+__all__ = ["EmulatedRig", "start_emulators", "leds_per_arc"]

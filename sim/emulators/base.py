@@ -15,12 +15,13 @@ as a pulled cable would.
 from __future__ import annotations
 
 import os
+import random
 import select
+import sys
 import threading
 import time
 import tty
 
-import numpy as np
 
 
 class PtyEmulator:
@@ -37,13 +38,14 @@ class PtyEmulator:
     """
 
     tick_s = 0.002
+    switch_interval_s = 0.0005
 
     def __init__(self, name: str, time_scale: float = 1.0, seed: int = 0):
         if time_scale <= 0:
             raise ValueError("time_scale must be positive")
         self.name = name
         self.time_scale = float(time_scale)
-        self.rng = np.random.default_rng(seed)
+        self.rng = random.Random(seed)
         self.master, self._slave = os.openpty()
         tty.setraw(self._slave)
         self.port = os.ttyname(self._slave)
@@ -68,6 +70,10 @@ class PtyEmulator:
 
     # ---------------------------------------------------------------- lifecycle
     def start(self) -> "PtyEmulator":
+        # the emulator shares the interpreter with drivers that busy-wait (dynamixel-sdk polls
+        # with timeout=0): hand the GIL over quickly so replies come within the SDK's ~34 ms
+        if sys.getswitchinterval() > self.switch_interval_s:
+            sys.setswitchinterval(self.switch_interval_s)
         self._thread.start()
         return self
 
@@ -124,7 +130,7 @@ class PtyEmulator:
                 self.injected[f[0]] = self.injected.get(f[0], 0) + 1
                 if f[0] == "mute":
                     return b""
-                i = int(self.rng.integers(0, max(len(data) - 2, 1)))  # keep the line terminator
+                i = self.rng.randrange(0, max(len(data) - 2, 1))  # keep the line terminator
                 if f[0] == "drop":
                     return data[:i] + data[i + 1:]
                 b = bytearray(data)

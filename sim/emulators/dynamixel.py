@@ -21,10 +21,13 @@ stops: Moving stays 1), :meth:`disconnect`, and garbled / dropped / muted status
 from __future__ import annotations
 
 import struct
+from typing import TYPE_CHECKING
 
-from rig.config import ServoBusConfig
 from rig.motion import Trapezoid
 from sim.emulators.base import PtyEmulator
+
+if TYPE_CHECKING:
+    from rig.config import ServoBusConfig
 
 PULSES_PER_REV = 4096
 VEL_UNIT_PULSES_S = 0.229 / 60.0 * PULSES_PER_REV           # one profile-velocity unit in pulses/s
