@@ -123,6 +123,10 @@ class DxlBus:
             except (serial.SerialException, OSError, termios.error) as exc:
                 self.ph.is_using = False
                 raise DeviceDisconnected(name, self.port, f"port failed: {exc}", bytes(tx)) from None
+            except BaseException:
+                # Ctrl-C inside the SDK leaves its port flagged busy: clear it so make_safe can talk
+                self.ph.is_using = False
+                raise
             last_tx, last_rx, last_result = bytes(tx), bytes(rx or b""), result
             if result == COMM_SUCCESS:
                 err = error & 0x7F

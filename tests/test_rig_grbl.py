@@ -198,3 +198,28 @@ def test_wrong_banner_is_rejected():
     finally:
         g.close()
         emu.stop()
+
+
+def test_homing_disabled_on_controller_is_error_5():
+    emu = GrblEmulator(CFG.gantry, time_scale=SCALE, homing_enabled=False).start()
+    g = GrblGantry(CFG.gantry, port=emu.port)
+    try:
+        g.connect()
+        assert g.status().state == "Idle"
+        with pytest.raises(GrblError) as ei:
+            g.home()
+        assert ei.value.code == 5 and "Homing cycle is not enabled" in ei.value.meaning
+    finally:
+        g.close()
+        emu.stop()
+
+
+def test_controller_soft_limit_alarm_2(rig):
+    emu, g = rig
+    g.connect()
+    g.home()
+    # bypassing the driver's own check, the controller's soft limits still catch it
+    with pytest.raises(GrblAlarm) as ei:
+        g.command("G1 X2000 F600")
+    assert ei.value.code == 2 and "exceeds machine travel" in ei.value.meaning
+    assert g.positions()["camera"] == pytest.approx(0.0)   # nothing moved

@@ -143,3 +143,20 @@ def test_config_errors_name_file_and_field(tmp_path):
     p.write_text(text.replace("max_velocity = -1.0", "max_velocity = 100.0").replace('joint = "arc"\nid = 2', 'joint = "arcx"\nid = 2'))
     with pytest.raises(ConfigError, match=r"not driven by any device: \['arc'\]"):
         load_rig_config(p)
+
+
+def test_light_pole_keeps_arc():
+    k = kin("default")
+    cur = k.home_joints()
+    cur["arc"] = 123.0
+    pose = _check(k, Direction(40.0, 30.0), Direction(0.0, 0.0), cur)
+    assert pose.led.index == 0 and pose.joints["arc"] == pytest.approx(123.0)
+
+
+def test_both_poles():
+    for name in TOPOLOGIES:
+        k = kin(name)
+        try:
+            _check(k, Direction(0.0, 0.0), Direction(0.0, 0.0))
+        except UnreachableError as e:
+            assert "min_separation" in e.reason     # camera and lamp cannot coincide on these rigs
