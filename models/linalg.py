@@ -8,7 +8,31 @@ import numpy as np
 
 
 def exact_svd(x: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Top-k SVD by LAPACK gesdd on the thin matrix: U (m, k), s (k,), Vt (k, n)."""
+    """Exact top-k SVD: U (m, k), s (k,), Vt (k, n).
+
+    When one side is short (<= 4096) the short-side Gram matrix is eigen-decomposed in float64
+    (seed sec. 4.2.1's A A^T route, n_i x n_i for a reflectance field) and the long-side vectors
+    are recovered as X^T U / s. The rank-k reconstruction U U^T X is then an orthogonal projection
+    to float64 precision; singular values below ~1e-7 s_max (invisible in the reconstruction)
+    are returned as zero with zero vectors. Otherwise LAPACK's gesdd on the thin matrix."""
+    m, n = x.shape
+    short = min(m, n)
+    if short <= 4096 and max(m, n) >= 2 * short:
+        xd = x.astype(np.float64, copy=False)
+        wide = n >= m
+        g = xd @ xd.T if wide else xd.T @ xd
+        vals, vecs = np.linalg.eigh(g)
+        order = np.argsort(vals)[::-1][:k]
+        vals = np.clip(vals[order], 0.0, None)
+        vecs = vecs[:, order]
+        s = np.sqrt(vals)
+        good = s > (s[0] * 1e-7 if s.size and s[0] > 0 else np.inf)
+        other = (vecs.T @ xd) if wide else (xd @ vecs).T          # (k, long side), rows scaled by s
+        other = np.where(good[:, None], other / np.where(good, s, 1.0)[:, None], 0.0)
+        s = np.where(good, s, 0.0)
+        if wide:
+            return vecs, s, other
+        return other.T, s, vecs.T
     u, s, vt = np.linalg.svd(x, full_matrices=False)
     return u[:, :k], s[:k], vt[:k]
 

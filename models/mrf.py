@@ -316,16 +316,21 @@ def bump_shading(normals: np.ndarray, light_vec: np.ndarray) -> np.ndarray:
 # K-means selection of subspace images
 # ---------------------------------------------------------------------------------------------
 def _histogram_features(btf: np.ndarray, bins: int = 16) -> np.ndarray:
+    """Cumulative CIE Lab histograms (per channel, ``bins`` bins) of every BTF image: (n_v n_i, 3 bins).
+    Computed a view at a time (bounded memory); bin ranges L* [0, 100], a*, b* [-100, 100]
+    (values outside are clipped into the end bins)."""
     nv, nl = btf.shape[:2]
     white = default_white(btf)
-    lab = linear_rgb_to_lab(btf.reshape(nv * nl, -1, 3), white)
-    ranges = [(0.0, max(100.0, lab[..., 0].max())), (lab[..., 1].min() - 1e-6, lab[..., 1].max() + 1e-6),
-              (lab[..., 2].min() - 1e-6, lab[..., 2].max() + 1e-6)]
-    feats = []
-    for c, (lo, hi) in enumerate(ranges):
-        edges = np.linspace(lo, hi + 1e-9, bins + 1)[1:]
-        feats.append(np.mean(lab[..., c][:, :, None] <= edges[None, None, :], axis=1))
-    return np.concatenate(feats, axis=1)
+    ranges = ((0.0, 100.0), (-100.0, 100.0), (-100.0, 100.0))
+    feats = np.empty((nv * nl, 3 * bins))
+    npix = btf.shape[2] * btf.shape[3]
+    for v in range(nv):
+        lab = linear_rgb_to_lab(btf[v].reshape(nl, -1, 3), white)
+        for c, (lo, hi) in enumerate(ranges):
+            b = np.clip(((lab[..., c] - lo) / (hi - lo) * bins).astype(np.int64), 0, bins - 1)
+            counts = np.bincount((np.arange(nl)[:, None] * bins + b).ravel(), minlength=nl * bins)
+            feats[v * nl:(v + 1) * nl, c * bins:(c + 1) * bins] = np.cumsum(counts.reshape(nl, bins), axis=1) / npix
+    return feats
 
 
 def kmeans(x: np.ndarray, c: int, rng, iters: int = 50) -> np.ndarray:

@@ -8,7 +8,8 @@ singular vectors are the eigenimages E_{v,k} and the projections the weights alp
 
 Stored per view: k eigenimages and the mean (s n_r n_c (k + 1) values) and the n_i x k weights,
 i.e. exactly (s n_r n_c (k+1) + k n_i) n_v float32 values (Table 6). The thin SVD of the
-centred n_i x 3 n_r n_c matrix is computed directly (exact, no covariance formed).
+centred n_i x 3 n_r n_c matrix is computed exactly without forming a covariance (QR of the
+long side, then the small n_i x n_i SVD; :func:`models.linalg.exact_svd`).
 
 ``k`` larger than n_i is reduced to n_i (a reflectance field has at most n_i - 1 non-trivial
 components; components beyond the rank have zero weight and reconstruct exactly); the requested
@@ -20,6 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from models.base import BTFModel, ModelError, check_btf, check_dirs, make_aux, read_model_folder
+from models.linalg import exact_svd
 
 METHOD = "pca-rf"
 
@@ -61,7 +63,7 @@ def fit(btf: np.ndarray, n_components: int, view_dirs=None, light_dirs=None) -> 
         a = btf[v].reshape(nl, p).astype(np.float64)
         mu = a.mean(axis=0)
         x = a - mu
-        u, s, vt = np.linalg.svd(x, full_matrices=False)
+        u, s, vt = exact_svd(x, min(nl, p))
         kk = min(k, len(s))
         eig[v, :kk] = vt[:kk]
         wts[v, :, :kk] = u[:, :kk] * s[:kk]
