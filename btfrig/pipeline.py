@@ -6,7 +6,7 @@ scan folder -> (rig) capture -> hdr/ -> rectify -> btf.zarr -> model -> report/
 from __future__ import annotations
 
 import time
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from typing import Iterator
 
@@ -26,6 +26,10 @@ from sim.scene import Scene, load_scene
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 DEMO_SCENE = CONFIGS / "scenes" / "flat.toml"
 DEMO_SCHEDULE = CONFIGS / "schedules" / "demo-9x9.toml"
+DEMO_RIG = CONFIGS / "default-rig.toml"
+# Emulated motion runs this many times faster than real time in the demo and the tests; the
+# journal's step times are wall times, the emulators' clocks are scaled.
+SIM_TIME_SCALE = 50.0
 
 
 @contextmanager
@@ -48,14 +52,26 @@ def schedule_tables(schedule: Schedule) -> tuple[list[Direction], list[Direction
 
 
 def create_sim_scan(out: Path, scene: Scene, schedule: Schedule, scene_path: str | None = None,
-                    schedule_path: str | None = None) -> ScanFolder:
-    """A new scan folder for the simulated rig, its manifest holding every resolved config."""
+                    schedule_path: str | None = None, rig_config=None, rig_path: str | None = None,
+                    time_scale: float = SIM_TIME_SCALE) -> ScanFolder:
+    """A new scan folder, its manifest holding every resolved config.
+
+    Without ``rig_config`` the scan runs on the in-process simulated rig (directions set
+    directly). With a :class:`rig.config.RigConfig` it runs through the real drivers; its
+    ``"sim"`` ports are served by the device emulators on pseudo-terminals and a ``"sim"``
+    camera renders ``scene`` from the emulated axis positions.
+    """
     views, lights = schedule_tables(schedule)
     folder = ScanFolder(out)
     camera = CameraModel(scene.camera.K(), np.asarray(scene.camera.distortion, float), scene.camera.resolution,
                          source="scene nominal camera (uncalibrated)")
+    if rig_config is None:
+        rig = {"backend": "simulated", "description": "in-process simulated rig (sim.rig.SimulatedRig)"}
+    else:
+        rig = {"backend": "devices", "config": rig_config.model_dump(mode="json"), "config_path": rig_path,
+               "time_scale": float(time_scale)}
     folder.create({
-        "rig": {"backend": "simulated", "description": "in-process simulated rig (sim.rig.SimulatedRig)"},
+        "rig": rig,
         "scene": scene.model_dump(mode="json"),
         "scene_path": scene_path,
         "schedule": schedule.model_dump(mode="json"),
@@ -72,14 +88,44 @@ def create_sim_scan(out: Path, scene: Scene, schedule: Schedule, scene_path: str
     return folder
 
 
-def rig_for(folder: ScanFolder):
+@contextmanager
+def open_rig(folder: ScanFolder) -> Iterator:
+    """The rig backend a scan folder was made for (emulators started and stopped around it)."""
     man = folder.manifest()
     backend = man["rig"]["backend"]
+    scene = validate_config(man["scene"], Scene, folder.manifest_path) if man.get("scene") else None
     if backend == "simulated":
         from sim.rig import SimulatedRig
 
-        return SimulatedRig(validate_config(man["scene"], Scene, folder.manifest_path))
-    raise ValueError(f"{folder.manifest_path}: rig backend {backend!r} is not supported by this btfrig")
+        yield SimulatedRig(scene)
+        return
+    if backend != "devices":
+        raise ValueError(f"{folder.manifest_path}: rig backend {backend!r} is not supported by this btfrig")
+    from rig.config import rig_config_from_dict
+    from rig.hardware import DeviceRig
+    from rig.kinematics import Kinematics
+
+    cfg = rig_config_from_dict(man["rig"]["config"], str(folder.manifest_path))
+    with ExitStack() as stack:
+        emulated = None
+        ports = [d.port for d in (cfg.gantry, cfg.servos, cfg.light_controller) if d is not None]
+        if "sim" in ports:
+            from sim.emulators import start_emulators
+
+            emulated = stack.enter_context(start_emulators(cfg, time_scale=float(man["rig"].get("time_scale", 1.0)),
+                                                           seed=scene.seed if scene else 0))
+            cfg = emulated.config
+        if cfg.camera.backend == "sim":
+            if emulated is None or scene is None:
+                raise ValueError(f"{folder.manifest_path}: a simulated camera needs a scene and emulated devices")
+            from sim.camera import SimCamera
+
+            camera = SimCamera(scene, emulated, Kinematics(cfg))
+        else:
+            from rig.gphoto import GphotoCamera
+
+            camera = GphotoCamera()
+        yield DeviceRig(cfg, camera=camera)
 
 
 def steps_of(folder: ScanFolder):
@@ -92,14 +138,14 @@ def steps_of(folder: ScanFolder):
 def scan(folder: ScanFolder, progress: bool = True) -> ScanSummary:
     """Capture every step of the folder's schedule that is not already complete."""
     steps, sch = steps_of(folder)
-    rig = rig_for(folder)
-    rig.connect()
-    try:
-        rig.home()
-        with progress_bar(len(steps), "scan", progress) as advance:
-            return run_steps(rig, folder, steps, list(sch.exposure.bracket_s), on_step=lambda s, r: advance())
-    finally:
-        rig.close()
+    with open_rig(folder) as rig:
+        rig.connect()
+        try:
+            rig.home()
+            with progress_bar(len(steps), "scan", progress) as advance:
+                return run_steps(rig, folder, steps, list(sch.exposure.bracket_s), on_step=lambda s, r: advance())
+        finally:
+            rig.close()
 
 
 def status(folder: ScanFolder, verify: bool = False) -> dict:
@@ -171,13 +217,22 @@ def report(folder: ScanFolder, model, model_info: dict, extra: dict | None = Non
 
 
 def demo(out: Path, progress: bool = True, n_components: int = 4, scene_path: Path = DEMO_SCENE,
-         schedule_path: Path = DEMO_SCHEDULE) -> dict:
-    """The main job on the simulated rig: scan -> HDR -> rectify -> btf.zarr -> PCA RF -> report."""
+         schedule_path: Path = DEMO_SCHEDULE, rig_path: Path | None = DEMO_RIG) -> dict:
+    """The main job on the simulated rig: scan -> HDR -> rectify -> btf.zarr -> PCA RF -> report.
+
+    With ``rig_path`` (the default: configs/sim-rig.toml) the scan goes through the real drivers
+    to the device emulators; with ``None`` through the in-process simulated rig."""
     timings = {}
     t = time.perf_counter()
     scene = load_scene(scene_path)
     schedule = load_schedule(schedule_path)
-    folder = create_sim_scan(Path(out), scene, schedule, str(scene_path), str(schedule_path))
+    rig_cfg = None
+    if rig_path is not None:
+        from rig.config import load_rig_config
+
+        rig_cfg = load_rig_config(rig_path)
+    folder = create_sim_scan(Path(out), scene, schedule, str(scene_path), str(schedule_path),
+                             rig_cfg, str(rig_path) if rig_path else None)
     summary = scan(folder, progress)
     timings["scan_s"] = time.perf_counter() - t
     t = time.perf_counter()
@@ -201,6 +256,7 @@ def demo(out: Path, progress: bool = True, n_components: int = 4, scene_path: Pa
     result = report(folder, model, info, extra)
     timings["report_s"] = time.perf_counter() - t
     result["timings_s"] = {k: round(v, 3) for k, v in timings.items()}
+    result["rig"] = folder.manifest()["rig"]["backend"]
     result["scan_folder"] = str(folder.root)
     result["btf"] = str(folder.btf_path)
     result["truth"] = str(folder.root / "truth")

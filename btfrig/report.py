@@ -44,14 +44,11 @@ def write_report(out_dir: Path, btf: np.ndarray, recon: np.ndarray, view_dirs: n
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     white = default_white(btf)
-    # Display white: the 95th percentile of luminance, so specular peaks clip but the texture shows.
-    lum = btf @ np.array([0.2126, 0.7152, 0.0722], np.float32)
-    disp_white = float(max(np.percentile(lum, 95), 1e-12))
+    lum_w = np.array([0.2126, 0.7152, 0.0722], np.float32)
     per_view = mae_lab_per_view(btf, recon, white)
     result = {
         "model": model_info,
         "white": white,
-        "display_white": disp_white,
         "mae_lab_model_vs_measured": float(np.mean(per_view)),
         "mae_lab_model_vs_measured_per_view": per_view.tolist(),
         **(extra or {}),
@@ -69,6 +66,9 @@ def write_report(out_dir: Path, btf: np.ndarray, recon: np.ndarray, view_dirs: n
     de_max = 10.0
     for c, (v, l) in enumerate(pairs):
         de = delta_e_image(btf[v, l], recon[v, l], white)
+        # Display white per column: the 99th percentile of the measured image's luminance, so a
+        # specular image and a dim grazing one are both readable (the colour scale is per column).
+        disp_white = float(max(np.percentile(btf[v, l] @ lum_w, 99), 1e-12))
         panels = [to_display(btf[v, l], disp_white), to_display(recon[v, l], disp_white), de]
         if truth is not None:
             panels.append(to_display(truth[v, l], disp_white))
@@ -81,7 +81,8 @@ def write_report(out_dir: Path, btf: np.ndarray, recon: np.ndarray, view_dirs: n
                 ax.imshow(img, interpolation="nearest")
             if r == 0:
                 ax.set_title(f"view {v} ({view_dirs[v, 0]:.0f}, {view_dirs[v, 1]:.0f})\n"
-                             f"light {l} ({light_dirs[l, 0]:.0f}, {light_dirs[l, 1]:.0f})", fontsize=8)
+                             f"light {l} ({light_dirs[l, 0]:.0f}, {light_dirs[l, 1]:.0f})\n"
+                             f"display white {disp_white:.3g}", fontsize=8)
             ax.set_xticks([])
             ax.set_yticks([])
             if c == 0:

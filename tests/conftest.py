@@ -25,7 +25,7 @@ def small_schedule() -> Schedule:
     return Schedule.model_validate({
         "name": "test-3x3",
         "views": {"kind": "rings", "theta_deg": [0.0, 40.0], "n_phi": [1, 2]},
-        "lights": {"kind": "rings", "theta_deg": [0.0, 45.0], "n_phi": [1, 2], "phi0_deg": 30.0},
+        "lights": {"kind": "rings", "theta_deg": [7.5, 45.0], "n_phi": [1, 2], "phi0_deg": 30.0},
         "exposure": {"bracket_s": [0.01, 0.04, 0.16]},
         "output": {"resolution_px": 16, "dtype": "float32"},
     })

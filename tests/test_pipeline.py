@@ -14,6 +14,7 @@ from btfrig.btfzarr import open_btf
 from btfrig.cli import main
 from models import pca_rf
 from models.metrics import mae_lab
+from rig.base import Direction
 
 
 @pytest.fixture
@@ -133,6 +134,40 @@ def test_fit_and_report_on_a_scan(captured):
     assert res["mae_lab_model_vs_measured"] == pytest.approx(mae_lab(meas, model.reconstruct()), rel=1e-6)
 
 
+def test_scan_through_drivers_and_emulators(tmp_path, small_scene, small_schedule):
+    """The same scan through the GRBL, DYNAMIXEL and light-controller drivers talking to their
+    emulators on ptys; the simulated camera renders from the emulated axis positions."""
+    from acquisition.executor import run_steps
+    from rig.config import load_rig_config
+    from rig.kinematics import Kinematics
+
+    cfg = load_rig_config(pipeline.DEMO_RIG)
+    folder = pipeline.create_sim_scan(tmp_path / "dev", small_scene, small_schedule, rig_config=cfg)
+    steps, sch = pipeline.steps_of(folder)
+    with pipeline.open_rig(folder) as rig:
+        rig.connect()
+        rig.home()
+        summary = run_steps(rig, folder, steps, list(sch.exposure.bracket_s))
+        emulated = rig.camera.emulated
+        assert emulated.lit() == {}                   # every light off after the scan
+        joints = emulated.joint_positions()
+        rig.close()
+    assert summary.steps_captured == 9
+    kin = Kinematics(cfg)
+    for rec in folder.read_journal().records.values():
+        led = kin.inverse(Direction(*rec["view"]), Direction(*rec["light"])).led
+        view, light = kin.forward(rec["axes"], led)
+        assert abs(view.theta_deg - rec["view"][0]) < 0.1 and abs(light.theta_deg - rec["light"][0]) < 0.1
+    assert set(joints) >= {"camera", "turntable", "arc"}
+    rect = pipeline.rectify(folder, progress=False)
+    pipeline.write_sim_truth(folder)
+    meas = open_btf(folder.btf_path).btf
+    truth = open_btf(folder.root / "truth" / "btf.zarr").btf
+    assert all(v.n_tags == 8 for v in rect.views)
+    ratio = meas.mean(axis=(2, 3, 4)) / truth.mean(axis=(2, 3, 4))
+    assert np.all(np.abs(ratio - 1) < 0.03), ratio
+
+
 def test_demo_end_to_end(tmp_path, capsys):
     out = tmp_path / "demo"
     assert main(["demo", "--out", str(out), "--quiet", "--json"]) == 0
@@ -140,6 +175,7 @@ def test_demo_end_to_end(tmp_path, capsys):
     data = open_btf(out / "btf.zarr")
     assert data.btf.shape == (9, 9, 64, 64, 3)
     assert res["steps"] == 81 and res["frames"] == 243
+    assert res["rig"] == "devices"
     assert res["registration_tags_min"] == 8
     assert res["mae_lab_measured_vs_truth"] < 2.5
     assert res["mae_lab_model_vs_measured"] < 1.0
