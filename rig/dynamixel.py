@@ -31,7 +31,7 @@ from dynamixel_sdk.robotis_def import (COMM_PORT_BUSY, COMM_RX_CORRUPT, COMM_RX_
                                        INST_PING, INST_READ, INST_REBOOT, INST_WRITE)
 
 from rig.config import ServoBusConfig, ServoSpec
-from rig.errors import (DeviceDisconnected, DeviceError, DeviceTimeout, DxlCommError, DxlHardwareError,
+from rig.errors import (Aborted, DeviceDisconnected, DeviceError, DeviceTimeout, DxlCommError, DxlHardwareError,
                         DxlModelError, DxlStatusError, LimitError)
 from rig.motion import move_time
 
@@ -248,10 +248,11 @@ class DxlServo:
         v, a = self.profile
         return move_time(abs(deg - here), v, a)
 
-    def wait(self, deg: float, timeout_s: float) -> float:
+    def wait(self, deg: float, timeout_s: float, abort=None) -> float:
         """Wait for Moving = 0 and the position within tolerance of ``deg``; return the position.
 
-        On timeout the servo is told to stay where it is and DeviceTimeout is raised.
+        On timeout the servo is told to stay where it is and DeviceTimeout is raised. ``abort``
+        (a ``threading.Event``) ends the wait early with DeviceError: another axis failed.
         """
         deadline = time.monotonic() + timeout_s
         while True:
@@ -259,6 +260,9 @@ class DxlServo:
             pos = self.position()
             if not moving and abs(pos - deg) <= self.spec.tolerance:
                 return pos
+            if abort is not None and abort.is_set():
+                self.hold()
+                raise Aborted(self.name, self.port, f"wait for {deg:.3f} deg aborted at {pos:.3f}: another axis failed")
             if time.monotonic() > deadline:
                 self.hold()
                 raise DeviceTimeout(self.name, self.port,

@@ -43,6 +43,10 @@ class DeviceTimeout(DeviceError):
     """A reply or an end of motion did not come in time."""
 
 
+class Aborted(DeviceError):
+    """A wait ended early because another device failed (a consequence, not the cause)."""
+
+
 class ProtocolError(DeviceError):
     """A reply that does not parse (malformed, garbled, unexpected)."""
 

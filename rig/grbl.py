@@ -16,13 +16,14 @@ from __future__ import annotations
 
 import re
 import termios
+import threading
 import time
 from dataclasses import dataclass
 
 import serial
 
 from rig.config import GantryConfig
-from rig.errors import (DeviceDisconnected, DeviceError, DeviceTimeout, GrblAlarm, GrblError, LimitError,
+from rig.errors import (Aborted, DeviceDisconnected, DeviceError, DeviceTimeout, GrblAlarm, GrblError, LimitError,
                         ProtocolError)
 from rig.motion import move_time
 
@@ -114,6 +115,7 @@ class GrblGantry:
         self.messages: list[str] = []
         self.stats = {"status_retries": 0, "polls": 0}
         self._target: dict[str, float] | None = None
+        self._abort = threading.Event()
 
     # ---------------------------------------------------------------- io
     def _write(self, data: bytes) -> None:
@@ -159,8 +161,8 @@ class GrblGantry:
             self.messages.append(line)
             return True
         if _BANNER.match(line):
-            self.messages.append(line)
-            return True
+            raise DeviceError(self.name, self.port, "controller reset itself (startup banner seen): "
+                              "queued motion is lost and the position may be; home again", line.encode())
         return False
 
     # ---------------------------------------------------------------- lifecycle
@@ -268,6 +270,13 @@ class GrblGantry:
     def home(self) -> None:
         """Home (``$H``) if configured, else unlock (``$X``); then set absolute mm mode."""
         self._drain_messages()
+        self._abort.clear()
+        st = self.status()
+        if st.state.startswith(("Hold", "Run", "Jog", "Door")):
+            # after a feed hold (make_safe) the queue still holds the interrupted move: flush it
+            # with a soft reset (GRBL then reports ALARM:3 and wants $H / $X, which follows)
+            self.soft_reset()
+            self._drain_messages()
         if self.cfg.homing:
             self.command("$H", timeout_s=self.cfg.homing_timeout_s)
         else:
@@ -283,7 +292,7 @@ class GrblGantry:
                 line = self._readline(deadline)
                 if line.startswith("<") and line.endswith(">"):
                     continue                  # a late status report
-                if line.startswith("ALARM:"):
+                if line.startswith("ALARM:") or _BANNER.match(line):
                     self.messages.append(line)  # already being recovered from
                     continue
                 if not self._push(line):
@@ -309,6 +318,7 @@ class GrblGantry:
         cur = self._target if self._target is not None else self.positions()
         words = " ".join(f"{self.axes[j].letter}{v:.3f}" for j, v in targets.items())
         feed = min(self.axes[j].max_velocity for j in targets) * 60.0
+        self._abort.clear()
         self.command(f"G1 {words} F{feed:.1f}")
         self._target = {**cur, **targets}
         return max(move_time(abs(v - cur.get(j, v)), self.axes[j].max_velocity, self.axes[j].acceleration)
@@ -331,6 +341,9 @@ class GrblGantry:
                 raise DeviceError(self.name, self.port, f"idle but not at target: offsets {off}", st.raw.encode())
             if st.state == "Alarm":
                 raise GrblAlarm(self.name, self.port, 0, "controller in Alarm state", st.raw.encode())
+            if self._abort.is_set():
+                raise Aborted(self.name, self.port, f"wait aborted by stop() (state {st.state}, position {pos})",
+                                  st.raw.encode())
             if time.monotonic() > deadline:
                 self.feed_hold()
                 raise DeviceTimeout(self.name, self.port,
@@ -367,7 +380,8 @@ class GrblGantry:
                 continue
 
     def stop(self) -> None:
-        """Best-effort safe stop for make_safe: feed hold, never raises."""
+        """Best-effort safe stop for make_safe: feed hold, never raises; ends a pending wait_idle."""
+        self._abort.set()
         try:
             if self.ser is not None:
                 self._write(b"!")

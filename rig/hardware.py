@@ -20,7 +20,7 @@ from pathlib import Path
 from rig.base import Direction, RawFrame
 from rig.config import RigConfig
 from rig.dynamixel import DxlBus, DxlServo
-from rig.errors import DeviceError, UnreachableError
+from rig.errors import Aborted, DeviceError, UnreachableError
 from rig.grbl import GrblGantry
 from rig.kinematics import Kinematics, Led, Pose
 from rig.lights import LightController
@@ -125,6 +125,9 @@ class DeviceRig:
             t.start()
         try:
             self._servo_moves(targets)
+        except BaseException:
+            self.make_safe()
+            raise
         finally:
             if t:
                 t.join()
@@ -188,32 +191,38 @@ class DeviceRig:
         for j, v in st.items():
             self.servos[j].check_limits(v)
         err: list[BaseException] = []
+        abort = threading.Event()
 
         def gantry_move():
             try:
                 self.gantry.move_to(gt, self.move_timeout_s)
-            except BaseException as exc:  # noqa: BLE001
+            except BaseException as exc:  # noqa: BLE001 - re-raised in the caller's thread
                 err.append(exc)
+                abort.set()
 
         t = threading.Thread(target=gantry_move, name="gantry-move") if gt else None
         if t:
             t.start()
         try:
-            self._servo_moves(st)
+            self._servo_moves(st, abort)
+        except BaseException as exc:
+            err.append(exc)
+            self.make_safe()          # stop the gantry now, not when its own wait times out
         finally:
             if t:
                 t.join()
         if err:
-            raise err[0]
+            # report the cause, not the waits it aborted
+            raise next((e for e in err if not isinstance(e, Aborted)), err[0])
         return self.positions()
 
-    def _servo_moves(self, targets: dict[str, float]) -> None:
+    def _servo_moves(self, targets: dict[str, float], abort: threading.Event | None = None) -> None:
         times = {j: self.servos[j].start_move(v) for j, v in targets.items()}
         for j, v in targets.items():
             s = self.servos[j]
             timeout = self.move_timeout_s if self.move_timeout_s is not None else \
                 1.5 * times[j] + s.spec.move_timeout_margin_s
-            s.wait(v, timeout)
+            s.wait(v, timeout, abort)
         settle = max((self.servos[j].spec.settle_s for j in targets), default=0.0)
         if settle:
             threading.Event().wait(settle)

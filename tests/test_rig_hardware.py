@@ -158,3 +158,26 @@ def test_axes_move_concurrently():
             assert reached["camera"] == pytest.approx(400.0) and reached["arc"] == pytest.approx(180.0, abs=0.3)
             longest, total = max(model.values()) / SCALE, sum(model.values()) / SCALE
             assert longest <= wall < longest + 0.5 * (total - longest)
+
+
+def test_gantry_alarm_aborts_servo_moves_and_recovers():
+    import threading
+    import time
+
+    cfg = fast_cfg("default")
+    with start_emulators(cfg, time_scale=SCALE) as emu:
+        with DeviceRig(emu.config) as rig:
+            rig.home()
+            rig.lights.solo(0, 3, 1.0)
+            threading.Timer(0.03, emu.grbl.alarm, args=(1,)).start()
+            t0 = time.monotonic()
+            from rig.errors import GrblAlarm
+            with pytest.raises(GrblAlarm, match="ALARM:1"):
+                rig.move_joints({"camera": 800.0, "turntable": 700.0})   # turntable alone: ~0.47 s wall
+            assert time.monotonic() - t0 < 0.3                          # servos did not run to the end
+            assert emu.lit() == {}
+            true = emu.dynamixel.angle_deg(1)
+            time.sleep(0.05)
+            assert emu.dynamixel.angle_deg(1) == pytest.approx(true, abs=0.5)   # servo held
+            rig.home()                                                   # $H clears the alarm
+            assert rig.move_joints({"camera": 50.0})["camera"] == pytest.approx(50.0)
