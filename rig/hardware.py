@@ -227,6 +227,15 @@ class DeviceRig:
         if settle:
             threading.Event().wait(settle)
 
+    def directions(self, led: Led | None = None) -> tuple[Direction, Direction]:
+        """(view, light) in the sample frame at the *measured* joint positions (for the journal).
+
+        ``led`` defaults to the LED chosen by the last move (or the first LED).
+        """
+        if led is None and self.last_pose is not None:
+            led = self.last_pose.led
+        return self.kin.forward(self.positions(), led)
+
     # ---------------------------------------------------------------- light and camera
     def light_on(self, light: Direction, level: float = 1.0) -> Led:
         """Switch on (alone) the LED nearest ``light`` at the present pose."""

@@ -63,6 +63,8 @@ def test_move_to_reaches_the_directions(name):
                     continue
                 reached = rig.move_to(view, light)
                 moved += 1
+                v_meas, _ = rig.directions()
+                assert angle_between(v_meas.unit(), view.unit()) < 0.2
                 true = emu.joint_positions()
                 for j, v in reached.items():
                     assert true[j] == pytest.approx(v, abs=0.1)

@@ -17,7 +17,6 @@ garbled / dropped / muted output (kinds ``"status"``, ``"reply"``, ``"banner"``)
 
 from __future__ import annotations
 
-import math
 import re
 
 import numpy as np
