@@ -41,15 +41,21 @@ def bench_svd(a: np.ndarray, k: int, seed: int = 0) -> dict:
     out["numpy_full_rel_err"] = rel_err(u[:, :k], s[:k], vt[:k])
     del u, vt
     t = time.perf_counter()
-    u, s, vt = sk_rsvd(x, k, n_oversamples=10, n_iter=4, random_state=seed)
+    u, s, vt = sk_rsvd(x, k, random_state=seed)              # scikit-learn's defaults
+    out["sklearn_default_s"] = time.perf_counter() - t
+    out["sklearn_default_rel_err"] = rel_err(u, s, vt)
+    out["sklearn_default_sv_max_rel_dev"] = float(np.max(np.abs(s - s_ref) / s_ref))
+    t = time.perf_counter()
+    u, s, vt = sk_rsvd(x, k, n_oversamples=30, n_iter=8, random_state=seed)   # btfrig's settings
     out["sklearn_randomized_s"] = time.perf_counter() - t
     out["sklearn_randomized_rel_err"] = rel_err(u, s, vt)
     out["sklearn_sv_max_rel_dev"] = float(np.max(np.abs(s - s_ref) / s_ref))
     t = time.perf_counter()
-    u, s, vt = randomized_svd(x, k, oversample=10, n_iter=4, seed=seed)
+    u, s, vt = randomized_svd(x, k, oversample=30, n_iter=8, seed=seed)
     out["btfrig_randomized_s"] = time.perf_counter() - t
     out["btfrig_randomized_rel_err"] = rel_err(u, s, vt)
     out["btfrig_sv_max_rel_dev"] = float(np.max(np.abs(s - s_ref) / s_ref))
+    out["ratio_numpy_over_sklearn_default"] = out["numpy_full_s"] / out["sklearn_default_s"]
     out["ratio_numpy_over_sklearn"] = out["numpy_full_s"] / out["sklearn_randomized_s"]
     out["ratio_numpy_over_btfrig"] = out["numpy_full_s"] / out["btfrig_randomized_s"]
     out["ratio_sklearn_over_btfrig"] = out["sklearn_randomized_s"] / out["btfrig_randomized_s"]
@@ -77,12 +83,15 @@ def main(argv=None) -> int:
     if not args.json:
         print(f"PCA BTF matrix {s['matrix'][0]} x {s['matrix'][1]} {s['dtype']}, k = {s['k']}")
         print(f"  numpy full SVD        {s['numpy_full_s']:8.2f} s   rel. error {s['numpy_full_rel_err']:.6f}")
-        print(f"  sklearn randomized    {s['sklearn_randomized_s']:8.2f} s   rel. error {s['sklearn_randomized_rel_err']:.6f}"
+        print(f"  sklearn rsvd default  {s['sklearn_default_s']:8.2f} s   rel. error {s['sklearn_default_rel_err']:.6f}"
+              f"   max singular-value deviation {s['sklearn_default_sv_max_rel_dev']:.2e}")
+        print(f"  sklearn rsvd (30, 8)  {s['sklearn_randomized_s']:8.2f} s   rel. error {s['sklearn_randomized_rel_err']:.6f}"
               f"   max singular-value deviation {s['sklearn_sv_max_rel_dev']:.2e}")
-        print(f"  btfrig randomized     {s['btfrig_randomized_s']:8.2f} s   rel. error {s['btfrig_randomized_rel_err']:.6f}"
+        print(f"  btfrig rsvd (30, 8)   {s['btfrig_randomized_s']:8.2f} s   rel. error {s['btfrig_randomized_rel_err']:.6f}"
               f"   max singular-value deviation {s['btfrig_sv_max_rel_dev']:.2e}")
-        print(f"  speed-up vs numpy full: sklearn {s['ratio_numpy_over_sklearn']:.1f}x, btfrig {s['ratio_numpy_over_btfrig']:.1f}x;"
-              f" sklearn / btfrig time {s['ratio_sklearn_over_btfrig']:.2f}")
+        print(f"  speed-up vs numpy full: sklearn default {s['ratio_numpy_over_sklearn_default']:.1f}x, "
+              f"sklearn (30, 8) {s['ratio_numpy_over_sklearn']:.1f}x, btfrig (30, 8) {s['ratio_numpy_over_btfrig']:.1f}x;"
+              f" time sklearn / btfrig at equal settings {s['ratio_sklearn_over_btfrig']:.2f}")
     methods = () if args.methods == "none" else (compare.ALL if args.methods == "all" else tuple(args.methods.split(",")))
     if methods:
         cmp = compare.run_comparison(btf, vd, ld, methods)

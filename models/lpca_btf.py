@@ -76,7 +76,7 @@ def _local_pca(x: np.ndarray, k: int, seed: int = 0):
     if len(x) > 512 and k < min(xc.shape) // 2:
         from models.linalg import randomized_svd
 
-        _, sv, vt = randomized_svd(xc, k, seed=seed)
+        _, sv, vt = randomized_svd(xc, k, oversample=20, n_iter=6, seed=seed)
         good = sv > (sv[0] * 1e-5 if sv[0] > 0 else np.inf)
         e[: good.sum()] = vt[good]
         return mu.astype(np.float32), e

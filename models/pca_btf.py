@@ -7,8 +7,9 @@ image mu removed, the k leading singular triplets give eigenimages E_k and weigh
 
 The survey attributes PCA BTF's long analysis time to forming the n_i n_v x n_i n_v covariance
 A A^T. Here no covariance is formed: for large matrices a randomized range finder with power
-iterations (``solver='randomized'``, Halko et al. 2011) computes the top-k subspace directly; for
-small ones (``'exact'``) LAPACK's thin SVD. ``benchmarks/bench_models.py`` compares both with
+iterations (``solver='randomized'``, Halko et al. 2011; 30 extra samples, 8 power iterations)
+computes the top-k subspace directly; for small ones (``'exact'``) the exact SVD of
+:func:`models.linalg.exact_svd`. ``benchmarks/bench_models.py`` compares both with
 numpy's full SVD and scikit-learn's ``randomized_svd`` on the same matrix, including the
 reconstruction error, so "as accurate" is a measured statement.
 
