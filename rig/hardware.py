@@ -14,6 +14,7 @@ call it too. Targets are checked against every joint's limits before any device 
 
 from __future__ import annotations
 
+import signal
 import threading
 from pathlib import Path
 
@@ -24,6 +25,20 @@ from rig.errors import Aborted, DeviceError, UnreachableError
 from rig.grbl import GrblGantry
 from rig.kinematics import Kinematics, Led, Pose
 from rig.lights import LightController
+
+
+def exit_on_sigterm() -> None:
+    """Turn SIGTERM (systemd stopping a scheduled scan, ``kill``) into SystemExit in the main thread.
+
+    Python's default SIGTERM action kills the process without unwinding, so no ``finally`` and
+    no ``make_safe`` would run; with this, DeviceRig's context manager switches the lights off
+    and stops motion as on Ctrl-C. (The light controller's watchdog is the last line of defence.)
+    """
+    def handler(signum, frame):
+        raise SystemExit(128 + signum)
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, handler)
 
 
 class DeviceRig:

@@ -29,6 +29,7 @@ It turns everything off on :meth:`close`, and :class:`~rig.hardware.DeviceRig` c
 
 from __future__ import annotations
 
+import atexit
 import re
 import termios
 import threading
@@ -186,6 +187,7 @@ class LightController:
         self._hb_stop.clear()
         self._hb_thread = threading.Thread(target=self._heartbeat, name="light-heartbeat", daemon=True)
         self._hb_thread.start()
+        atexit.register(self.close)      # lights off even if the caller forgets close()
         return ident
 
     def _heartbeat(self) -> None:
@@ -205,7 +207,8 @@ class LightController:
         self._hb_thread = None
 
     def close(self) -> None:
-        """All LEDs off (best effort), stop the heartbeat, close the port."""
+        """All LEDs off (best effort), stop the heartbeat, close the port. Idempotent."""
+        atexit.unregister(self.close)
         self.stop_heartbeat()
         if self.ser is not None:
             try:

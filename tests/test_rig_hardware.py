@@ -183,3 +183,39 @@ def test_gantry_alarm_aborts_servo_moves_and_recovers():
             assert emu.dynamixel.angle_deg(1) == pytest.approx(true, abs=0.5)   # servo held
             rig.home()                                                   # $H clears the alarm
             assert rig.move_joints({"camera": 50.0})["camera"] == pytest.approx(50.0)
+
+
+def test_sigterm_in_a_child_process_turns_lights_off(tmp_path):
+    """A scan process killed by SIGTERM (systemd) still switches the lights off."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    cfg = fast_cfg("default")
+    with start_emulators(cfg, time_scale=SCALE) as emu:
+        script = tmp_path / "scan.py"
+        script.write_text(
+            "import sys, time\n"
+            "from rig.config import rig_config_from_dict\n"
+            "from rig.hardware import DeviceRig, exit_on_sigterm\n"
+            "import json\n"
+            f"cfg = rig_config_from_dict(json.loads({emu.config.model_dump_json()!r}))\n"
+            "exit_on_sigterm()\n"
+            "with DeviceRig(cfg) as rig:\n"
+            "    rig.lights.solo(0, 2, 1.0)\n"
+            "    print('lit', flush=True)\n"
+            "    time.sleep(30)\n")
+        p = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True,
+                             cwd=Path(__file__).resolve().parent.parent)
+        try:
+            assert p.stdout.readline().strip() == "lit"
+            assert emu.lit() == {(0, 2): 1.0}
+            os.kill(p.pid, signal.SIGTERM)
+            assert p.wait(timeout=10) == 128 + signal.SIGTERM
+        finally:
+            if p.poll() is None:
+                p.kill()
+        assert emu.lit() == {}
+        assert "WDT" not in emu.lights.flags      # switched off by the host, not by the watchdog

@@ -30,9 +30,10 @@ def register(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     from rig.config import load_rig_config
     from rig.errors import DeviceError
-    from rig.hardware import DeviceRig
+    from rig.hardware import DeviceRig, exit_on_sigterm
 
     console = Console()
+    exit_on_sigterm()
     try:
         cfg = load_rig_config(args.config)
     except ConfigError as exc:
