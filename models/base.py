@@ -91,7 +91,8 @@ class BTFModel:
     method = ""
     equation = ""
     pixelwise = True      # reconstructs the measured texels (MAE meaningful, seed sec. 7.2)
-    enlarges = False      # can synthesize a texture of any size (``synthesize``)
+    enlarges = False      # can synthesize a texture of any size (``synthesizer``)
+    direct_light = False  # light direction is an argument of the model (PTM, PLM; sec. 7.4)
 
     def __init__(self, arrays: dict, meta: dict, aux: dict | None = None):
         self.arrays = dict(arrays)
@@ -193,8 +194,7 @@ class BTFModel:
         lvec = dirs_to_vectors(np.asarray(light_dir, dtype=np.float64))
         _, _, h, w = self.shape
         out = np.zeros((h, w, 3), dtype=np.float64)
-        direct = self.evaluate_light_vector(int(vidx[0]), lvec)
-        if direct is not None:
+        if self.direct_light:
             for v, wv in zip(vidx, vw):
                 if wv > 0:
                     out += wv * self.evaluate_light_vector(int(v), lvec)

@@ -15,9 +15,11 @@ Pipeline (shared, after Haindl & Filip [29]-[32]):
    2D CAR); 3D CAR models all 3c planes jointly and skips it.
 4. **Gaussian-Laplacian pyramid** with p levels (periodic boundaries); every band is modelled:
    * GMRF, eq. 8, Y_r = gamma X_r + e_r with a symmetric second-order neighbourhood
-     (X_r sums the pair Y_{r+s} + Y_{r-s} for s in {(0,1), (1,0), (1,1), (1,-1)}); gamma and
-     sigma^2 by least squares under the conditional-independence approximation; synthesised on
-     the torus by FFT with spectral density S(w) = sigma^2 / (1 - 2 sum_s gamma_s cos(w . s)).
+     (X_r sums the pair Y_{r+s} + Y_{r-s} for s in {(0,1), (1,0), (1,1), (1,-1)}); gamma by
+     least squares under the conditional-independence approximation; sigma^2 is then set so the
+     model's field variance mean_w(sigma^2 / D(w)) equals the band's variance (the least-squares
+     residual variance underestimates it for strongly correlated bands); synthesised on the torus
+     by FFT with spectral density S(w) = sigma^2 / D(w), D(w) = 1 - 2 sum_s gamma_s cos(w . s).
      If the denominator is not positive everywhere the estimate is not a valid GMRF: gamma is
      shrunk (bisection on a scale factor, dense frequency grid, margin 1e-3) until it is, and the
      projection is recorded.

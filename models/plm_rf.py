@@ -57,6 +57,7 @@ def _poly(coef: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 class PLMRFModel(BTFModel):
     method = METHOD
+    direct_light = True
     equation = "seed eqs. 3-4"
 
     def _lafortune(self, v: int, u: np.ndarray) -> np.ndarray:

@@ -32,6 +32,7 @@ def design(light_vecs: np.ndarray) -> np.ndarray:
 
 class PTMRFModel(BTFModel):
     method = METHOD
+    direct_light = True
     equation = "seed eq. 2"
 
     def evaluate_light_vector(self, view_index: int, light_vec) -> np.ndarray:

@@ -122,7 +122,8 @@ class PixelwiseEnlarger:
     def __init__(self, model: BTFModel, size: tuple[int, int], seed: int = 0, guide: np.ndarray | None = None):
         nv, nl, h, w = model.shape
         if guide is None:
-            imgs = [model.evaluate(v, i) for v, i in {(0, 0), (nv // 2, nl // 2), (nv - 1, nl - 1)}]
+            pairs = list(dict.fromkeys([(0, 0), (nv // 2, nl // 2), (nv - 1, nl - 1)]))
+            imgs = [model.evaluate(v, i) for v, i in pairs]
             guide = np.stack([im @ np.array([0.2126, 0.7152, 0.0722]) for im in imgs], axis=-1)
         self.model = model
         self.ys, self.xs = quilt_index_map(guide, size, seed=seed)
