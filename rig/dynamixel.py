@@ -130,6 +130,8 @@ class DxlBus:
             last_tx, last_rx, last_result = bytes(tx), bytes(rx or b""), result
             if result == COMM_SUCCESS:
                 err = error & 0x7F
+                if err == 3 and attempt < self.cfg.retries:
+                    continue                          # our packet arrived corrupted: send it again
                 if err:
                     raise DxlStatusError(name, self.port,
                                          f"instruction 0x{inst:02X} answered error {err} "

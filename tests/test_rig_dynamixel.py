@@ -191,3 +191,16 @@ def test_unknown_status_error_number(bus):
     with pytest.raises(DxlStatusError, match=r"error 9 \(unknown error number\)") as ei:
         s.position()
     assert ei.value.data == build_packet(1, 0x55, bytes([0x09, 0, 0, 0, 0]))
+
+
+def test_garbled_instruction_gets_crc_error_and_is_resent(bus):
+    emu, b = bus
+    s = turntable(b)
+    s.connect()
+    r0 = b.stats["retries"]
+    for _ in range(6):
+        emu.inject("rx", "garble", 1)             # the servo receives a corrupted READ
+        assert s.position() == pytest.approx(10.0, abs=0.05)
+    # a hit in the body fails the CRC (status error 3: resent); a hit in the header or id goes
+    # unanswered (SDK timeout: resent); either way exactly one retry per corrupted packet
+    assert emu.get("crc_errors") >= 1 and b.stats["retries"] - r0 == 6

@@ -150,3 +150,13 @@ def test_unknown_error_code_and_malformed_reply(lights):
     with pytest.raises(ProtocolError, match="unexpected reply to 'OFF'") as ei:
         lc.off()
     assert ei.value.data == frame("YES")
+
+
+def test_garbled_command_gets_checksum_error_and_is_resent(lights):
+    emu, lc = lights
+    lc.connect()
+    lc.stop_heartbeat()
+    r0 = lc.stats["retries"]
+    emu.inject("rx", "garble", 1)
+    lc.solo(0, 4, 0.5)
+    assert emu.lit() == {(0, 4): 0.5} and lc.stats["retries"] - r0 == 1

@@ -107,6 +107,8 @@ class PtyEmulator:
     def inject(self, kind: str, mode: str, count: int = 1) -> None:
         """Corrupt the next ``count`` outgoing messages of ``kind`` (``"any"`` matches all).
 
+        Kind ``"rx"`` corrupts what the emulator *receives* instead (the host -> device line).
+
         ``mode`` is ``"garble"``, ``"drop"`` (one byte lost) or ``"mute"`` (message lost).
         """
         if mode not in ("garble", "drop", "mute"):
@@ -123,7 +125,7 @@ class PtyEmulator:
         if kind in self._replace:
             self.injected["replace"] = self.injected.get("replace", 0) + 1
             return self._replace.pop(kind)
-        for key in (kind, "any"):
+        for key in ((kind,) if kind == "rx" else (kind, "any")):
             f = self._faults.get(key)
             if f and f[1] > 0:
                 f[1] -= 1
@@ -169,7 +171,9 @@ class PtyEmulator:
                 if data:
                     with self.lock:
                         self.rx_log += data
-                        self.on_bytes(data)
+                        data = self._apply_faults(data, "rx")   # faults on the host -> device line
+                        if data:
+                            self.on_bytes(data)
             with self.lock:
                 if self.connected:
                     self.on_tick()

@@ -21,6 +21,7 @@ stops: Moving stays 1), :meth:`disconnect`, and garbled / dropped / muted status
 from __future__ import annotations
 
 import struct
+import time
 from typing import TYPE_CHECKING
 
 from rig.motion import Trapezoid
@@ -117,6 +118,7 @@ class DynamixelEmulator(PtyEmulator):
     """
 
     boot_time_s = 0.3
+    packet_timeout_s = 0.01
 
     def __init__(self, cfg: ServoBusConfig, time_scale: float = 1.0, seed: int = 0,
                  initial_deg: dict[int, float] | None = None, model_override: dict[int, int] | None = None):
@@ -128,6 +130,7 @@ class DynamixelEmulator(PtyEmulator):
                        for s in cfg.servos}
         self.joint_of = {s.id: s.joint for s in cfg.servos}
         self._buf = bytearray()
+        self._last_rx = 0.0
         self.packets_in = 0
         self.crc_errors = 0
 
@@ -193,6 +196,7 @@ class DynamixelEmulator(PtyEmulator):
     # ---------------------------------------------------------------- protocol
     def on_bytes(self, data: bytes) -> None:
         self._buf += data
+        self._last_rx = time.monotonic()
         while True:
             i = self._buf.find(b"\xff\xff\xfd\x00")
             if i < 0:
@@ -300,3 +304,7 @@ class DynamixelEmulator(PtyEmulator):
     def on_tick(self) -> None:
         for s in self.servos.values():
             self._advance(s)
+        # like the firmware's packet timeout: an incomplete packet (e.g. a corrupted length
+        # field) is dropped after a silence, so one bad packet cannot swallow the next ones
+        if self._buf and time.monotonic() - self._last_rx > self.packet_timeout_s:
+            self._buf.clear()
