@@ -63,6 +63,8 @@ def fit_method(name: str, btf, view_dirs=None, light_dirs=None, *, k: int | None
 def load(directory):
     """Load any saved model folder by its ``model.json`` method."""
     path = Path(directory) / "model.json"
+    if not path.is_file():
+        raise ModelError(f"{directory}: not a model folder (no model.json)")
     try:
         method = json.loads(path.read_text()).get("method")
     except (OSError, json.JSONDecodeError) as exc:

@@ -213,7 +213,7 @@ def write_mae_png(path: Path, result: dict) -> None:
     for r in result["methods"]:
         if r.get("mae_lab_per_view"):
             ax.plot(np.arange(1, len(r["mae_lab_per_view"]) + 1), r["mae_lab_per_view"], label=r["method"], lw=1.3)
-    ax.set_xlabel("view index (0 = top of the hemisphere)")
+    ax.set_xlabel("view number (1 = top of the hemisphere, as in the btf.zarr view table)")
     ax.set_ylabel("MAE in CIE Lab (Delta E*ab)")
     ax.set_title("Per-view reconstruction error (cf. seed Fig. 10)")
     ax.grid(alpha=0.3)
