@@ -10,7 +10,9 @@ use it for their range map. The same index map serves every (view, light) pair, 
 enlargement is consistent across the whole BTF.
 
 :class:`TilingModel` ("tiling" in the registry) is the sampling method of Table 7: it stores a
-tile of the BTF itself and enlarges it by quilting.
+seamless toroidal tile cut from the BTF itself (:func:`toroidal_tile`, after [81]: a window whose
+continuation best matches its start, joined along minimum-error cuts) and enlarges it by
+periodic repetition, or by quilting.
 """
 
 from __future__ import annotations
@@ -135,6 +137,16 @@ class PixelwiseEnlarger:
         return self.model.reconstruct_view(view_index)[:, self.ys, self.xs]
 
 
+class _Repeater(PixelwiseEnlarger):
+    def __init__(self, model, size, seed):
+        _, _, th, tw = model.shape
+        rng = np.random.default_rng(seed)
+        oy, ox = int(rng.integers(th)), int(rng.integers(tw))
+        yy, xx = np.mgrid[0:int(size[0]), 0:int(size[1])]
+        self.model = model
+        self.ys, self.xs = (yy + oy) % th, (xx + ox) % tw
+
+
 class TilingModel(BTFModel):
     """The BTF tile itself (sampling method, seed sec. 5.1 / Table 7 '10 BTF tiles')."""
 
@@ -156,13 +168,60 @@ class TilingModel(BTFModel):
     def reconstruct_view(self, view_index: int) -> np.ndarray:
         return self.arrays["tile"][int(view_index)]
 
-    def synthesizer(self, size, seed: int = 0):
-        return PixelwiseEnlarger(self, size, seed, guide=guide_from_btf(self.arrays["tile"]))
+    def synthesizer(self, size, seed: int = 0, mode: str = "repeat"):
+        """``mode='repeat'``: the toroidal tile repeated (seamless by construction, with a random
+        offset from ``seed``); ``'quilt'``: image quilting from the tile."""
+        if mode == "quilt":
+            return PixelwiseEnlarger(self, size, seed, guide=guide_from_btf(self.arrays["tile"]))
+        if mode != "repeat":
+            raise ModelError(f"tiling: mode must be 'repeat' or 'quilt', got {mode!r}")
+        return _Repeater(self, size, seed)
 
 
-def fit(btf: np.ndarray, tile: tuple[int, int] | None = None, view_dirs=None, light_dirs=None) -> TilingModel:
-    """Cut the tile (th, tw) with the most seamless toroidal wrap (smallest squared difference
-    across its opposite edges on the guide) from ``btf``; default the whole sample."""
+def toroidal_tile(guide: np.ndarray, tile: tuple[int, int], overlap: int | None = None):
+    """A seamlessly repeatable (toroidal) tile cut from the source, in the spirit of [81].
+
+    A window of (th + o) x (tw + o) texels is chosen where the o extra columns (rows) past the
+    tile best match its first o columns (rows); the tile's first o columns are then joined to
+    that continuation along the minimum-error cut, and likewise for the rows. Repeating the tile
+    periodically puts, left of the cut, the texels that truly continue the tile's last column, and
+    across the cut the smallest-error transition. Returns ((y0, x0), rows (th, tw), cols (th, tw),
+    seam error) with rows/cols source coordinates.
+    """
+    g = np.asarray(guide, dtype=np.float64)
+    if g.ndim == 2:
+        g = g[..., None]
+    h, w, _ = g.shape
+    th, tw = int(tile[0]), int(tile[1])
+    o = int(overlap) if overlap is not None else max(1, min(th, tw) // 4)
+    o = max(0, min(o, h - th, w - tw, th, tw))
+    best, pos = np.inf, (0, 0)
+    for y in range(h - th - o + 1):
+        for x in range(w - tw - o + 1):
+            win = g[y:y + th + o, x:x + tw + o]
+            if o > 0:
+                e = np.mean((win[:th, tw:tw + o] - win[:th, :o]) ** 2) + np.mean((win[th:th + o, :tw] - win[:o, :tw]) ** 2)
+            else:
+                e = np.mean((win[0] - win[-1]) ** 2) + np.mean((win[:, 0] - win[:, -1]) ** 2)
+            if e < best:
+                best, pos = e, (y, x)
+    y0, x0 = pos
+    rows, cols = np.mgrid[0:th, 0:tw]
+    if o > 0:
+        win = g[y0:y0 + th + o, x0:x0 + tw + o]
+        ec = np.sum((win[:th, tw:tw + o] - win[:th, :o]) ** 2, axis=-1)        # (th, o)
+        pc = _min_cut_path(ec)
+        cols = np.where(np.arange(tw)[None, :] < pc[:, None], cols + tw, cols)
+        er = np.sum((win[th:th + o, :tw] - win[:o, :tw]) ** 2, axis=-1).T      # (tw, o)
+        pr = _min_cut_path(er)
+        rows = np.where(np.arange(th)[:, None] < pr[None, :], rows + th, rows)
+    return (y0, x0), rows + y0, cols + x0, float(best)
+
+
+def fit(btf: np.ndarray, tile: tuple[int, int] | None = None, view_dirs=None, light_dirs=None,
+        overlap: int | None = None) -> TilingModel:
+    """Cut a seamless toroidal tile (th, tw) from ``btf`` (:func:`toroidal_tile`, one cut for all
+    directions); default the whole sample (then the tile is the sample itself)."""
     btf = check_btf(btf)
     nv, nl, h, w, _ = btf.shape
     view_dirs = check_dirs(view_dirs, nv, "view")
@@ -171,17 +230,10 @@ def fit(btf: np.ndarray, tile: tuple[int, int] | None = None, view_dirs=None, li
     if not (1 <= th <= h and 1 <= tw <= w):
         raise ModelError(f"tiling: tile {th}x{tw} must fit in the sample {h}x{w}")
     g = guide_from_btf(btf)
-    best, pos = np.inf, (0, 0)
-    for y in range(h - th + 1):
-        for x in range(w - tw + 1):
-            t = g[y:y + th, x:x + tw]
-            e = np.mean((t[0] - t[-1]) ** 2) + np.mean((t[:, 0] - t[:, -1]) ** 2)
-            if e < best:
-                best, pos = e, (y, x)
-    y, x = pos
-    arr = np.ascontiguousarray(btf[:, :, y:y + th, x:x + tw])
-    meta = {"shape": [nv, nl, th, tw], "tile_origin": [y, x], "source_size": [h, w],
-            "report": {"wrap_seam_error": float(best)}}
+    (y, x), rows, cols, err = toroidal_tile(g, (th, tw), overlap)
+    arr = np.ascontiguousarray(btf[:, :, rows, cols])
+    meta = {"shape": [nv, nl, th, tw], "tile_origin": [int(y), int(x)], "source_size": [h, w],
+            "report": {"seam_error": err}}
     m = TilingModel({"tile": arr}, meta, make_aux(view_dirs, light_dirs))
     m.pixelwise = (th, tw) == (h, w)
     return m

@@ -155,3 +155,18 @@ def test_pixelwise_enlargement_and_tiling_model(tex, tmp_path):
     assert registry.load(tmp_path / "t").shape == (5, 9, 8, 8)
     with pytest.raises(ModelError):
         tiling.fit(btf, (32, 8))
+
+
+def test_toroidal_tile_repeats_more_seamlessly_than_a_plain_crop():
+    g = height_field(48, 48, seed=5, smooth=2.5)
+    (y0, x0), rows, cols, err = tiling.toroidal_tile(g, (20, 20), overlap=6)
+    tile = g[rows, cols]
+    plain = g[y0:y0 + 20, x0:x0 + 20]
+
+    def seam(t):  # squared jump across the periodic boundary, columns and rows
+        return np.mean((t[:, 0] - t[:, -1]) ** 2) + np.mean((t[0] - t[-1]) ** 2)
+
+    interior = np.mean(np.diff(g, axis=1) ** 2) + np.mean(np.diff(g, axis=0) ** 2)
+    assert seam(tile) < seam(plain)
+    assert seam(tile) < 2.0 * interior
+    assert rows.max() < 48 and cols.max() < 48
