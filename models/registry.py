@@ -40,13 +40,14 @@ def module(name: str):
 
 def fit_method(name: str, btf, view_dirs=None, light_dirs=None, *, k: int | None = None,
                clusters: int | None = None, seed: int = 0, **extra):
-    """Fit method ``name`` with the common options; unspecified ones take :data:`DEFAULTS`."""
+    """Fit method ``name`` with the common options; unspecified ones take :data:`DEFAULTS`.
+    ``extra`` goes to the method's ``fit``: an option the method does not take is a TypeError."""
     mod = module(name)
     d = DEFAULTS.get(name, {})
     k = k if k is not None else d.get("k")
     clusters = clusters if clusters is not None else d.get("clusters")
     if name == "pca-rf":
-        return mod.fit(btf, k, view_dirs=view_dirs, light_dirs=light_dirs)
+        return mod.fit(btf, k, view_dirs=view_dirs, light_dirs=light_dirs, **extra)
     if name == "pca-btf":
         return mod.fit(btf, k, view_dirs=view_dirs, light_dirs=light_dirs, seed=seed, **extra)
     if name == "lpca-btf":

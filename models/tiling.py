@@ -151,7 +151,7 @@ class TilingModel(BTFModel):
     """The BTF tile itself (sampling method, seed sec. 5.1 / Table 7 '10 BTF tiles')."""
 
     method = METHOD
-    equation = "image quilting, minimum-error cut (seed [18], sec. 5.1)"
+    equation = "toroidal tile with minimum-error cuts (seed [81], sec. 5.1); quilting [18]"
     enlarges = True
 
     @property

@@ -97,3 +97,9 @@ def test_compare_writes_tables(scan, tmp_path, capsys):
     assert (tmp_path / "c" / "mae_per_view.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     code, _, err = run(["compare", str(root), "--methods", "nope"], capsys)
     assert code == 2 and "unknown" in err
+
+
+def test_fit_rejects_an_option_the_method_does_not_take(scan, capsys):
+    root, _ = scan
+    code, _, err = run(["fit", str(root), "--method", "pca-rf", "--levels", "3"], capsys)
+    assert code == 2 and "not applicable" in err

@@ -90,8 +90,11 @@ def cmd_fit(args) -> int:
     try:
         model = registry.fit_method(args.method, data.btf, data.view_dirs, data.light_dirs, k=args.k,
                                     clusters=args.clusters, seed=args.seed, **extra)
-    except (ModelError, TypeError) as exc:
+    except ModelError as exc:
         _err(f"{args.method}: {exc}")
+        return EXIT_USAGE
+    except TypeError as exc:  # an option the method does not take
+        _err(f"{args.method}: option not applicable to this method ({exc})")
         return EXIT_USAGE
     analysis = time.perf_counter() - t0
     out = Path(args.out) if args.out else _default_model_dir(Path(args.src), path, args.method)
@@ -197,7 +200,9 @@ def cmd_synth(args) -> int:
     write_exr(out / "preview.exr", syn.image(v0, int(np.argmin(model.light_dirs[:, 0]))))
     res = {"model": str(args.model), "method": model.method, "size": [w, h], "seed": args.seed,
            "btf": str(out / "btf.zarr"), "preview": str(out / "preview.exr"), "synthesis_s": seconds,
-           "enlarged_by": "mrf synthesis" if not model.pixelwise else "quilting of the parametric planes"}
+           "enlarged_by": ("mrf synthesis" if model.method in ("gmrf", "car2d", "car3d") else
+                           "periodic repetition of the toroidal tile" if model.method == "tiling" else
+                           "quilting of the parametric planes")}
     print(json.dumps(res, indent=2) if args.json else
           f"wrote {out / 'btf.zarr'} ({nv} x {nl} images of {w} x {h}) in {seconds:.1f} s ({res['enlarged_by']})")
     return EXIT_OK
