@@ -9,6 +9,7 @@ the journal holds exactly the steps whose files are complete, so ``resume`` can 
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,11 +26,18 @@ from rig.camera import demosaic_linear, saturated_mask
 EXIT_OK = 0
 EXIT_FAILED = 1          # a device or I/O fault; the scan folder is consistent and resumable
 EXIT_USAGE = 2           # bad command line or config; nothing was run
+EXIT_INCOMPLETE = 3      # `btfrig status`: the scan is not complete
+EXIT_NO_SPACE = 4        # not enough free disk space (before or during the scan); resumable
+EXIT_LOCKED = 5          # another scan holds the rig or the folder
 EXIT_INTERRUPTED = 130   # Ctrl-C / SIGTERM; resumable
 
 
 class ScanInterrupted(Exception):
     """The operator (or a signal) stopped the scan; the journal is consistent."""
+
+
+class DiskSpaceLow(RuntimeError):
+    """Free space is below what the rest of the scan needs; the scan stopped cleanly."""
 
 
 class StepFailed(RuntimeError):
@@ -118,11 +126,59 @@ def capture_step(rig: RigBackend, folder: ScanFolder, step: Step, bracket_s: lis
     }
 
 
+def step_bytes_estimate(folder: ScanFolder, n_frames: int) -> int:
+    """Bytes one step writes: measured from the journal once a step exists, else from the
+    camera resolution (uncompressed 16-bit DNG per frame + half-float RGB EXR)."""
+    recs = folder.read_journal().records
+    if recs:
+        rec = next(iter(recs.values()))
+        sizes = [(folder.root / f["path"]).stat().st_size for f in rec["files"] if (folder.root / f["path"]).exists()]
+        if sizes:
+            return int(sum(sizes) * 1.05)
+    w, h = folder.manifest().get("camera_model", {}).get("resolution", (4000, 3000))
+    return int(n_frames * (w * h * 2 + 16384) + w * h * 6 + 4096)
+
+
+def free_bytes(path: Path) -> int:
+    return shutil.disk_usage(path).free
+
+
+def check_disk(folder: ScanFolder, steps_left: int, n_frames: int, min_free_mb: float) -> None:
+    need = steps_left * step_bytes_estimate(folder, n_frames) + int(min_free_mb * 1e6)
+    free = free_bytes(folder.root)
+    if free < need:
+        raise DiskSpaceLow(f"{folder.root}: {free / 1e6:.0f} MB free, the remaining {steps_left} steps need "
+                           f"about {need / 1e6:.0f} MB (including the {min_free_mb:.0f} MB reserve)")
+
+
+def _recover(rig: RigBackend, log: ScanLog) -> None:
+    """After a fault: reconnect and re-home, so the next try starts from a known state."""
+    try:
+        rig.close()
+    except Exception as exc:  # noqa: BLE001 - closing a faulted rig may fail; reconnecting decides
+        log("recover_close_failed", error=f"{type(exc).__name__}: {exc}")
+    rig.connect()
+    rig.home()
+
+
 def run_steps(rig: RigBackend, folder: ScanFolder, steps: list[Step], bracket_s: list[float],
-              on_step: Callable[[Step, dict | None], None] | None = None) -> ScanSummary:
-    """Capture every step not already complete in ``folder``, in the given order."""
+              on_step: Callable[[Step, dict | None], None] | None = None, retries: int = 0,
+              backoff_s: float = 1.0, min_free_mb: float = 0.0,
+              sleep: Callable[[float], None] = time.sleep) -> ScanSummary:
+    """Capture every step not already complete in ``folder``, in the given order.
+
+    A step that raises is retried up to ``retries`` times: the rig is made safe, the executor
+    waits ``backoff_s`` (doubling each time), reconnects and re-homes the rig, and tries the step
+    again. When the tries are exhausted the rig is left safe and :class:`StepFailed` is raised;
+    the journal holds every completed step, so the scan resumes from there. Free disk space is
+    checked before the first capture and before every step (:class:`DiskSpaceLow`).
+    """
     log = ScanLog(folder.log_path)
     t0 = time.time()
+    for sub in ("raw", "hdr"):
+        for tmp in (folder.root / sub).glob(".*.tmp-*"):
+            tmp.unlink()                 # a write that a killed run did not finish
+            log("temp_removed", path=str(tmp.relative_to(folder.root)))
     st = folder.read_journal()
     journaled = set(st.records)
     done, problems = completed_steps(folder, verify=True)
@@ -130,27 +186,45 @@ def run_steps(rig: RigBackend, folder: ScanFolder, steps: list[Step], bracket_s:
     for p in problems:
         log("recapture", problem=p)
     log("scan_start", steps=len(steps), already_done=len(done))
+    left = sum(1 for s in steps if s.index not in done)
     try:
+        check_disk(folder, left, len(bracket_s), min_free_mb)
         for step in steps:
             if step.index in done:
                 if on_step:
                     on_step(step, None)
                 continue
-            try:
-                rec = capture_step(rig, folder, step, bracket_s)
-            except KeyboardInterrupt:
-                raise
-            except Exception as exc:
-                rig.make_safe()
-                log("step_failed", step=step.index, error=f"{type(exc).__name__}: {exc}")
-                raise StepFailed(step, exc) from exc
+            check_disk(folder, 1, len(bracket_s), min_free_mb)
+            attempt = 0
+            while True:
+                try:
+                    rec = capture_step(rig, folder, step, bracket_s)
+                    break
+                except KeyboardInterrupt:
+                    raise
+                except Exception as exc:
+                    rig.make_safe()
+                    log("step_failed", step=step.index, attempt=attempt + 1, error=f"{type(exc).__name__}: {exc}")
+                    if attempt >= retries:
+                        raise StepFailed(step, exc) from exc
+                    sleep(backoff_s * (2 ** attempt))
+                    attempt += 1
+                    try:
+                        _recover(rig, log)
+                    except KeyboardInterrupt:
+                        raise
+                    except Exception as exc2:
+                        rig.make_safe()
+                        log("recover_failed", step=step.index, error=f"{type(exc2).__name__}: {exc2}")
+                        raise StepFailed(step, exc2) from exc2
             folder.append_record(rec)
             summary.frames += len(bracket_s)
             if step.index in journaled:
                 summary.steps_recaptured += 1
             else:
                 summary.steps_captured += 1
-            log("step", step=step.index, view=step.view_index, light=step.light_index,
+            left -= 1
+            log("step", step=step.index, view=step.view_index, light=step.light_index, attempts=attempt + 1,
                 seconds=round(rec["t_end"] - rec["t_start"], 4), valid_fraction=rec["valid_fraction"])
             if on_step:
                 on_step(step, rec)
@@ -158,6 +232,10 @@ def run_steps(rig: RigBackend, folder: ScanFolder, steps: list[Step], bracket_s:
         rig.make_safe()
         log("interrupted")
         raise ScanInterrupted("scan interrupted; resume with `btfrig scan --resume`") from None
+    except DiskSpaceLow as exc:
+        rig.make_safe()
+        log("disk_low", error=str(exc))
+        raise
     finally:
         summary.seconds = time.time() - t0
     log("scan_end", captured=summary.steps_captured, recaptured=summary.steps_recaptured,

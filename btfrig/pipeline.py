@@ -12,7 +12,7 @@ from typing import Iterator
 
 import numpy as np
 
-from acquisition.executor import ScanSummary, completed_steps, run_steps
+from acquisition.executor import ScanLog, ScanSummary, completed_steps, run_steps
 from acquisition.schedule import Schedule, direction_table, full_product, load_schedule
 from acquisition.store import ScanFolder
 from btfrig.btfzarr import open_btf
@@ -27,6 +27,7 @@ CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 DEMO_SCENE = CONFIGS / "scenes" / "flat.toml"
 DEMO_SCHEDULE = CONFIGS / "schedules" / "demo-9x9.toml"
 DEMO_RIG = CONFIGS / "default-rig.toml"
+DEMO_JOB = CONFIGS / "demo-scan.toml"
 # Emulated motion runs this many times faster than real time in the demo and the tests; the
 # journal's step times are wall times, the emulators' clocks are scaled.
 SIM_TIME_SCALE = 50.0
@@ -53,7 +54,8 @@ def schedule_tables(schedule: Schedule) -> tuple[list[Direction], list[Direction
 
 def create_sim_scan(out: Path, scene: Scene, schedule: Schedule, scene_path: str | None = None,
                     schedule_path: str | None = None, rig_config=None, rig_path: str | None = None,
-                    time_scale: float = SIM_TIME_SCALE) -> ScanFolder:
+                    time_scale: float = SIM_TIME_SCALE, order: list[int] | None = None,
+                    executor: dict | None = None, plan: dict | None = None) -> ScanFolder:
     """A new scan folder, its manifest holding every resolved config.
 
     Without ``rig_config`` the scan runs on the in-process simulated rig (directions set
@@ -76,7 +78,10 @@ def create_sim_scan(out: Path, scene: Scene, schedule: Schedule, scene_path: str
         "scene_path": scene_path,
         "schedule": schedule.model_dump(mode="json"),
         "schedule_path": schedule_path,
-        "order": "view-major",
+        "order": "planned" if order is not None else "view-major",
+        "step_order": order if order is not None else list(range(len(views) * len(lights))),
+        "plan": plan,
+        "executor": executor or {},
         "n_steps": len(views) * len(lights),
         "view_dirs": direction_table(views).tolist(),
         "light_dirs": direction_table(lights).tolist(),
@@ -129,23 +134,108 @@ def open_rig(folder: ScanFolder) -> Iterator:
 
 
 def steps_of(folder: ScanFolder):
+    """The folder's steps in the order they are to be captured, and its schedule."""
     man = folder.manifest()
     sch = validate_config(man["schedule"], Schedule, folder.manifest_path)
     views, lights = schedule_tables(sch)
-    return full_product(views, lights), sch
+    steps = full_product(views, lights)
+    order = man.get("step_order") or list(range(len(steps)))
+    if sorted(order) != list(range(len(steps))):
+        raise ValueError(f"{folder.manifest_path}: step_order is not a permutation of the {len(steps)} steps")
+    return [steps[i] for i in order], sch
 
 
-def scan(folder: ScanFolder, progress: bool = True) -> ScanSummary:
+def plan_job(job):
+    """Plan a job's scan on its rig (kinematics + motion model), without touching any device."""
+    from acquisition.planner import CaptureTiming, plan_scan
+    from rig.kinematics import Kinematics
+
+    views, lights = schedule_tables(job.schedule)
+    t = job.timing
+    return plan_scan(Kinematics(job.rig), full_product(views, lights), list(job.schedule.exposure.bracket_s),
+                     CaptureTiming(t.readout_s, t.io_s, t.light_s), job.executor.plan_budget_s)
+
+
+class UnreachableSteps(ValueError):
+    pass
+
+
+def create_scan_from_job(out: Path, job) -> ScanFolder:
+    """Plan the job and create its scan folder (refused if any step is unreachable)."""
+    plan = plan_job(job)
+    if plan.unreachable:
+        u = plan.unreachable[0]
+        raise UnreachableSteps(
+            f"{job.path}: {len(plan.unreachable)} steps are unreachable on rig {job.rig.name!r}, e.g. step "
+            f"{u['step']} (view {u['view']}, light {u['light']}): {u['reason']}; "
+            "change the schedule (`btfrig plan` lists them all)")
+    if job.scene is None:
+        raise ValueError(f"{job.path}: only simulated scans are supported by this btfrig (set scene = ...)")
+    return create_sim_scan(out, job.scene, job.schedule, str(job.scene_path), str(job.schedule_path),
+                           job.rig, str(job.rig_path), job.executor.time_scale,
+                           order=[p.step.index for p in plan.order],
+                           executor=job.executor.model_dump(mode="json"), plan=plan.summary())
+
+
+@contextmanager
+def sigterm_as_interrupt() -> Iterator[None]:
+    """SIGTERM (systemd stop, kill) ends the scan like Ctrl-C: current step abandoned cleanly."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def scan_locks(folder: ScanFolder) -> list:
+    """The folder's writer lock, and the rig's lock when the rig has real device ports."""
+    from acquisition.lock import LockFile, rig_lock_path
+
+    locks = [LockFile(folder.root / ".lock", f"scan folder {folder.root}")]
+    rig = folder.manifest()["rig"]
+    if rig["backend"] == "devices":
+        cfg = rig["config"]
+        ports = [cfg[k]["port"] for k in ("gantry", "servos", "light_controller") if cfg.get(k)]
+        real = [p for p in ports if p != "sim"]
+        if real:
+            locks.append(LockFile(rig_lock_path(real), f"rig {cfg.get('name')!r} ({', '.join(real)})"))
+    return locks
+
+
+def scan(folder: ScanFolder, progress: bool = True, notes: list[str] | None = None) -> ScanSummary:
     """Capture every step of the folder's schedule that is not already complete."""
     steps, sch = steps_of(folder)
-    with open_rig(folder) as rig:
-        rig.connect()
-        try:
-            rig.home()
-            with progress_bar(len(steps), "scan", progress) as advance:
-                return run_steps(rig, folder, steps, list(sch.exposure.bracket_s), on_step=lambda s, r: advance())
-        finally:
-            rig.close()
+    ex = folder.manifest().get("executor") or {}
+    with ExitStack() as stack:
+        for lock in scan_locks(folder):
+            stack.enter_context(lock)
+            if lock.stale_report:
+                ScanLog(folder.log_path)("stale_lock", report=lock.stale_report)
+                if notes is not None:
+                    notes.append(lock.stale_report)
+        stack.enter_context(sigterm_as_interrupt())
+        with open_rig(folder) as rig:
+            try:
+                rig.connect()
+                rig.home()
+                with progress_bar(len(steps), "scan", progress) as advance:
+                    return run_steps(rig, folder, steps, list(sch.exposure.bracket_s),
+                                     on_step=lambda s, r: advance(), retries=int(ex.get("retries", 0)),
+                                     backoff_s=float(ex.get("backoff_s", 1.0)),
+                                     min_free_mb=float(ex.get("min_free_mb", 0.0)))
+            finally:
+                rig.make_safe()
+                rig.close()
 
 
 def status(folder: ScanFolder, verify: bool = False) -> dict:
@@ -216,23 +306,17 @@ def report(folder: ScanFolder, model, model_info: dict, extra: dict | None = Non
                         data.light_dirs, model_info, truth, extra)
 
 
-def demo(out: Path, progress: bool = True, n_components: int = 4, scene_path: Path = DEMO_SCENE,
-         schedule_path: Path = DEMO_SCHEDULE, rig_path: Path | None = DEMO_RIG) -> dict:
-    """The main job on the simulated rig: scan -> HDR -> rectify -> btf.zarr -> PCA RF -> report.
+def demo(out: Path, progress: bool = True, n_components: int = 4, job_path: Path = DEMO_JOB) -> dict:
+    """The main job on the simulated rig: plan -> scan (real drivers, emulated devices) -> HDR ->
+    rectify -> btf.zarr -> PCA RF -> report."""
+    from acquisition.job import load_job
 
-    With ``rig_path`` (the default: configs/sim-rig.toml) the scan goes through the real drivers
-    to the device emulators; with ``None`` through the in-process simulated rig."""
     timings = {}
     t = time.perf_counter()
-    scene = load_scene(scene_path)
-    schedule = load_schedule(schedule_path)
-    rig_cfg = None
-    if rig_path is not None:
-        from rig.config import load_rig_config
-
-        rig_cfg = load_rig_config(rig_path)
-    folder = create_sim_scan(Path(out), scene, schedule, str(scene_path), str(schedule_path),
-                             rig_cfg, str(rig_path) if rig_path else None)
+    job = load_job(job_path)
+    folder = create_scan_from_job(Path(out), job)
+    timings["plan_s"] = time.perf_counter() - t
+    t = time.perf_counter()
     summary = scan(folder, progress)
     timings["scan_s"] = time.perf_counter() - t
     t = time.perf_counter()
@@ -256,7 +340,9 @@ def demo(out: Path, progress: bool = True, n_components: int = 4, scene_path: Pa
     result = report(folder, model, info, extra)
     timings["report_s"] = time.perf_counter() - t
     result["timings_s"] = {k: round(v, 3) for k, v in timings.items()}
-    result["rig"] = folder.manifest()["rig"]["backend"]
+    man = folder.manifest()
+    result["rig"] = man["rig"]["backend"]
+    result["plan"] = man["plan"]
     result["scan_folder"] = str(folder.root)
     result["btf"] = str(folder.btf_path)
     result["truth"] = str(folder.root / "truth")

@@ -81,10 +81,22 @@ def test_toml_syntax_and_unreadable(tmp_path):
 
 def test_cli_invalid_config_runs_nothing(tmp_path, capsys):
     bad = write(tmp_path, "bad.toml", 'name = "x"\n[camera]\nfocal_px = -3\n')
+    job = write(tmp_path, "job.toml", f'rig = "{ROOT}/configs/default-rig.toml"\n'
+                f'schedule = "{ROOT}/configs/schedules/demo-9x9.toml"\nscene = "bad.toml"\n')
     out = tmp_path / "scan"
-    rc = main(["scan", "--scene", str(bad), "--schedule", str(ROOT / "configs/schedules/demo-9x9.toml"),
-               "--out", str(out), "--quiet"])
+    rc = main(["scan", str(job), "--out", str(out), "--quiet"])
     err = capsys.readouterr().err
     assert rc == 2
-    assert "camera.focal_px" in err and "greater than 0" in err
+    assert str(bad) in err and "camera.focal_px" in err and "greater than 0" in err
     assert not out.exists()
+
+
+def test_job_file_errors_name_the_referenced_file(tmp_path, capsys):
+    job = write(tmp_path, "job.toml", 'rig = "missing-rig.toml"\nschedule = "s.toml"\n')
+    assert main(["plan", str(job)]) == 2
+    err = capsys.readouterr().err
+    assert str(job) in err and "rig: file 'missing-rig.toml' not found" in err
+    job = write(tmp_path, "job2.toml", f'rig = "{ROOT}/configs/default-rig.toml"\n'
+                f'schedule = "{ROOT}/configs/schedules/demo-9x9.toml"\n')
+    assert main(["scan", str(job), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    assert "scene: required when the rig's camera backend is 'sim'" in capsys.readouterr().err

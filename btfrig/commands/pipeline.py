@@ -7,7 +7,8 @@ import json
 import sys
 from pathlib import Path
 
-from acquisition.executor import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, ScanInterrupted, StepFailed
+from acquisition.executor import (EXIT_FAILED, EXIT_INCOMPLETE, EXIT_INTERRUPTED, EXIT_LOCKED, EXIT_NO_SPACE,
+                                  EXIT_OK, EXIT_USAGE, DiskSpaceLow, ScanInterrupted, StepFailed)
 from acquisition.store import ScanFolder, ScanFolderError
 from btfrig import pipeline
 from btfrig.btfzarr import BTFFormatError
@@ -49,32 +50,86 @@ def cmd_demo(args) -> int:
     return EXIT_OK
 
 
+def cmd_plan(args) -> int:
+    from acquisition.job import load_job
+
+    job = load_job(args.job)
+    plan = pipeline.plan_job(job)
+    d = plan.summary()
+    if args.json:
+        if args.steps:
+            d["order"] = [{"step": p.step.index, "view_index": p.step.view_index, "light_index": p.step.light_index,
+                           "joints": p.joints, "motion_s": round(p.motion_s, 4), "settle_s": round(p.settle_s, 4)}
+                          for p in plan.order]
+        print(json.dumps(d, indent=2))
+        return EXIT_OK
+    from rich.console import Console
+    from rich.table import Table
+
+    def hms(x: float) -> str:
+        return f"{int(x // 3600)}:{int(x % 3600 // 60):02d}:{x % 60:04.1f}"
+
+    t = Table(title=f"plan: {job.schedule.name} on {job.rig.name} ({d['steps']} steps)")
+    t.add_column("")
+    for c in ("total", "motion", "settle", "exposure", "io"):
+        t.add_column(c, justify="right")
+    for name, tot, br in (("planned order", d["estimated_s"], d["breakdown"]),
+                          ("naive (view-major)", d["naive_estimated_s"], d["naive_breakdown"])):
+        t.add_row(name, hms(tot), *(hms(br[k]) for k in ("motion_s", "settle_s", "exposure_s", "io_s")))
+    t.add_row("lower bound", hms(d["lower_bound_s"]), "", "", "", "")
+    Console().print(t)
+    print(f"planned order is {d['speedup_vs_naive']:.2f}x faster than view-major; "
+          f"planning took {d['planning_s']:.1f} s")
+    if d["unreachable"]:
+        print(f"{len(d['unreachable'])} unreachable steps:")
+        for u in d["unreachable"][:20]:
+            print(f"  step {u['step']}: view {u['view']}, light {u['light']}: {u['reason']}")
+        if len(d["unreachable"]) > 20:
+            print(f"  ... and {len(d['unreachable']) - 20} more (--json lists all)")
+    return EXIT_OK
+
+
 def cmd_scan(args) -> int:
+    from acquisition.lock import LockedError
+
     if args.resume:
         folder = ScanFolder(Path(args.resume))
+        folder.manifest()
     else:
-        if not (args.scene and args.schedule and args.out):
-            _err("a new scan needs --scene, --schedule and --out (or --resume DIR)")
+        if not (args.job and args.out):
+            _err("a new scan needs JOB and --out DIR (or --resume DIR)")
             return EXIT_USAGE
-        scene = pipeline.load_scene(args.scene)
-        schedule = pipeline.load_schedule(args.schedule)
-        folder = pipeline.create_sim_scan(Path(args.out), scene, schedule, args.scene, args.schedule)
+        from acquisition.job import load_job
+
+        try:
+            folder = pipeline.create_scan_from_job(Path(args.out), load_job(args.job))
+        except pipeline.UnreachableSteps as exc:
+            _err(str(exc))
+            return EXIT_USAGE
+    notes: list[str] = []
     try:
-        summary = pipeline.scan(folder, progress=not args.quiet)
-    except ScanInterrupted as exc:
+        summary = pipeline.scan(folder, progress=not args.quiet, notes=notes)
+    except LockedError as exc:
         _err(str(exc))
+        return EXIT_LOCKED
+    except ScanInterrupted as exc:
+        _err(f"{exc} {folder.root}")
         return EXIT_INTERRUPTED
+    except DiskSpaceLow as exc:
+        _err(f"{exc}\n  the rig was made safe; free space, then `btfrig scan --resume {folder.root}`")
+        return EXIT_NO_SPACE
     except StepFailed as exc:
         _err(f"{exc}\n  the rig was made safe; the scan folder is consistent: "
              f"resume with `btfrig scan --resume {folder.root}`")
         return EXIT_FAILED
     d = summary.as_dict()
+    d["notes"] = notes
     if args.json:
         print(json.dumps(d, indent=2))
     else:
         print(f"scan {folder.root}: {d['steps_captured']} captured, {d['steps_recaptured']} recaptured, "
               f"{d['steps_done_before']} already done of {d['steps_total']} in {d['seconds']:.1f} s")
-        for p in d["problems"]:
+        for p in d["problems"] + notes:
             print(f"  note: {p}")
     return EXIT_OK
 
@@ -89,7 +144,7 @@ def cmd_status(args) -> int:
               f"({100 * st['fraction']:.1f} %), eta {eta}")
         for p in st["problems"]:
             print(f"  problem: {p}")
-    return EXIT_OK if st["complete"] else 3
+    return EXIT_OK if st["complete"] else EXIT_INCOMPLETE
 
 
 def cmd_rectify(args) -> int:
@@ -135,7 +190,7 @@ def _guard(fn):
     def run(args):
         try:
             return fn(args)
-        except (ConfigError, ScanFolderError, BTFFormatError, FileNotFoundError) as exc:
+        except (ConfigError, ScanFolderError, BTFFormatError, FileNotFoundError, ValueError) as exc:
             _err(str(exc))
             return EXIT_USAGE
     return run
@@ -150,9 +205,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(handler=_guard(cmd_demo))
 
+    p = sub.add_parser("plan", help="order a job's steps for the least scan time and estimate it")
+    p.add_argument("job", help="scan job TOML (rig, schedule, scene)")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--steps", action="store_true", help="with --json: list every step's joints and times")
+    p.set_defaults(handler=_guard(cmd_plan))
+
     p = sub.add_parser("scan", help="run (or resume) a scan")
-    p.add_argument("--scene", help="scene TOML (simulated rig)")
-    p.add_argument("--schedule", help="schedule TOML")
+    p.add_argument("job", nargs="?", help="scan job TOML (rig, schedule, scene)")
     p.add_argument("--out", help="new scan folder")
     p.add_argument("--resume", metavar="DIR", help="continue the scan in DIR")
     p.add_argument("--json", action="store_true")

@@ -1,0 +1,261 @@
+"""Acquisition on the simulated rig through the real drivers: planner vs naive order, resume
+identity after kill -9 at random points, Ctrl-C and faults leaving the rig safe, locks, disk space."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from acquisition.executor import DiskSpaceLow, StepFailed, run_steps
+from acquisition.job import load_job
+from acquisition.lock import LockedError, LockFile
+from acquisition.planner import CaptureTiming, plan_scan
+from acquisition.schedule import full_product, load_schedule
+from acquisition.store import ScanFolder
+from btfrig import pipeline
+from btfrig.cli import main
+from rig.config import load_rig_config
+from rig.kinematics import Kinematics
+
+from conftest import ROOT
+
+SCENE = """
+name = "acq-test"
+seed = 11
+effects = ["specular", "sensor_noise", "saturation"]
+[sample.material]
+specular = 0.2
+roughness = 0.3
+[sample.material.diffuse]
+kind = "checker"
+base = [0.6, 0.5, 0.4]
+alt = [0.2, 0.3, 0.5]
+scale_mm = 8.0
+[camera]
+resolution = [160, 160]
+focal_px = 900.0
+distance_mm = 600.0
+"""
+
+SCHEDULE = """
+name = "acq-3x4"
+[views]
+kind = "rings"
+theta_deg = [0.0, 45.0]
+n_phi = [1, 2]
+[lights]
+kind = "rings"
+theta_deg = [15.0, 60.0]
+n_phi = [2, 2]
+phi0_deg = 45.0
+[exposure]
+bracket_s = [0.02, 0.08]
+[output]
+resolution_px = 8
+dtype = "float32"
+"""
+
+
+@pytest.fixture
+def job_path(tmp_path) -> Path:
+    (tmp_path / "scene.toml").write_text(SCENE)
+    (tmp_path / "schedule.toml").write_text(SCHEDULE)
+    p = tmp_path / "job.toml"
+    p.write_text(f'rig = "{ROOT}/configs/default-rig.toml"\nschedule = "schedule.toml"\nscene = "scene.toml"\n'
+                 "[executor]\nretries = 1\nbackoff_s = 0.01\nmin_free_mb = 1\ntime_scale = 100.0\n")
+    return p
+
+
+def checksums(folder: Path) -> dict[int, list[str]]:
+    recs = ScanFolder(folder).read_journal().records
+    return {i: [f["sha256"] for f in r["files"]] for i, r in recs.items()}
+
+
+@pytest.mark.parametrize("rig", ["default-rig", "bonn03-rig", "yale03-rig"])
+def test_planner_beats_naive_on_shipped_rigs(rig):
+    kin = Kinematics(load_rig_config(ROOT / "configs" / f"{rig}.toml"))
+    sch = load_schedule(ROOT / "configs" / "schedules" / "demo-9x9.toml")
+    steps = full_product(sch.views.resolve(), sch.lights.resolve())
+    plan = plan_scan(kin, steps, list(sch.exposure.bracket_s), CaptureTiming(), budget_s=1.0)
+    s = plan.summary()
+    assert s["steps"] + len(s["unreachable"]) == 81
+    assert s["lower_bound_s"] <= s["estimated_s"] < s["naive_estimated_s"]
+    assert s["speedup_vs_naive"] > 1.1
+    br = s["breakdown"]
+    assert br["exposure_s"] == pytest.approx(s["steps"] * sum(sch.exposure.bracket_s), rel=1e-3)
+    assert sum(br.values()) == pytest.approx(s["estimated_s"], abs=0.01)
+    assert sorted(p.step.index for p in plan.order) == sorted(
+        set(range(81)) - {u["step"] for u in s["unreachable"]})
+    for u in s["unreachable"]:
+        assert u["reason"]
+
+
+def test_plan_cli_reports_unreachable(tmp_path, capsys):
+    (tmp_path / "s.toml").write_text(SCHEDULE.replace('theta_deg = [15.0, 60.0]', 'theta_deg = [0.0, 88.0]'))
+    (tmp_path / "scene.toml").write_text(SCENE)
+    job = tmp_path / "j.toml"
+    job.write_text(f'rig = "{ROOT}/configs/default-rig.toml"\nschedule = "s.toml"\nscene = "scene.toml"\n')
+    assert main(["plan", str(job), "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    reasons = " ".join(u["reason"] for u in d["unreachable"])
+    assert "occlusion" in reasons and "light theta 88.000 outside" in reasons
+    assert main(["scan", str(job), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    assert "unreachable" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+def _scan_cmd(*args) -> list[str]:
+    return [sys.executable, "-m", "btfrig.cli", "scan", *args, "--quiet"]
+
+
+def test_resume_after_kill_9_is_identical(tmp_path, job_path):
+    ref = tmp_path / "ref"
+    assert subprocess.run(_scan_cmd(str(job_path), "--out", str(ref)), cwd=ROOT, timeout=240).returncode == 0
+    want = checksums(ref)
+    assert len(want) == 12
+    rng = np.random.default_rng(5)
+    out = tmp_path / "killed"
+    first = True
+    kills = 0
+    for _ in range(6):
+        args = _scan_cmd(str(job_path), "--out", str(out)) if first else _scan_cmd("--resume", str(out))
+        first = False
+        proc = subprocess.Popen(args, cwd=ROOT)
+        time.sleep(float(rng.uniform(1.5, 4.0)))
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGKILL)
+            kills += 1
+        proc.wait(timeout=60)
+        if len(ScanFolder(out).read_journal().records) == 12 and proc.returncode == 0:
+            break
+    assert kills >= 2
+    # The lock of the killed process is stale: the resume reports it and takes over.
+    r = subprocess.run(_scan_cmd("--resume", str(out), "--json"), cwd=ROOT, timeout=240,
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert checksums(out) == want
+    files = sorted(p.relative_to(out) for p in out.rglob("*") if p.is_file() and p.suffix in (".dng", ".exr"))
+    assert files == sorted(p.relative_to(ref) for p in ref.rglob("*") if p.is_file() and p.suffix in (".dng", ".exr"))
+    assert not list(out.rglob(".*.tmp-*"))      # half-written temp files of killed runs are cleaned up
+
+
+def test_ctrl_c_leaves_lights_off_and_journal_consistent(tmp_path, job_path):
+    job = load_job(job_path)
+    folder = pipeline.create_scan_from_job(tmp_path / "s", job)
+    steps, sch = pipeline.steps_of(folder)
+    seen = {}
+    with pipeline.open_rig(folder) as rig:
+        rig.connect()
+        rig.home()
+
+        def interrupt_after(step, rec):
+            if rec is not None and len(folder.read_journal().records) == 5:
+                rig.light_on(steps[5].light)          # a light is on when the operator hits Ctrl-C
+                seen["lit_before"] = dict(rig.camera.emulated.lit())
+                raise KeyboardInterrupt
+
+        from acquisition.executor import ScanInterrupted
+
+        with pytest.raises(ScanInterrupted):
+            run_steps(rig, folder, steps, list(sch.exposure.bracket_s), on_step=interrupt_after)
+        seen["lit_after"] = dict(rig.camera.emulated.lit())
+        rig.close()
+    assert seen["lit_before"] and seen["lit_after"] == {}
+    recs = folder.read_journal()
+    assert not recs.torn_tail and len(recs.records) == 5
+    assert all(not folder.verify_record(r) for r in recs.records.values())
+    assert '"event":"interrupted"' in folder.log_path.read_text()
+
+
+class FlakyRig:
+    """Wraps a rig; capture raises ``n_faults`` times at capture number ``at``."""
+
+    def __init__(self, rig, at: int, n_faults: int):
+        self.rig, self.at, self.left, self.n = rig, at, n_faults, 0
+        self.reconnects = 0
+
+    def __getattr__(self, name):
+        return getattr(self.rig, name)
+
+    def connect(self):
+        self.reconnects += 1
+        return self.rig.connect()
+
+    def capture(self, exposure_s, path):
+        self.n += 1
+        if self.n >= self.at and self.left > 0:
+            self.left -= 1
+            from rig.errors import DeviceTimeout
+
+            raise DeviceTimeout("camera", "sim", "no frame within 2 s")
+        return self.rig.capture(exposure_s, path)
+
+
+def test_fault_retried_with_backoff_then_fails_safe_and_resumable(tmp_path, job_path):
+    job = load_job(job_path)
+    folder = pipeline.create_scan_from_job(tmp_path / "s", job)
+    steps, sch = pipeline.steps_of(folder)
+    sleeps = []
+    with pipeline.open_rig(folder) as rig:
+        rig.connect()
+        rig.home()
+        flaky = FlakyRig(rig, at=3, n_faults=1)          # one fault: the retry succeeds
+        s = run_steps(flaky, folder, steps[:4], list(sch.exposure.bracket_s), retries=2, backoff_s=0.01,
+                      sleep=sleeps.append)
+        assert s.steps_captured == 4 and sleeps == [0.01] and flaky.reconnects == 1
+        flaky = FlakyRig(rig, at=1, n_faults=10)         # a persistent fault: give up after 3 tries
+        with pytest.raises(StepFailed, match="DeviceTimeout"):
+            run_steps(flaky, folder, steps, list(sch.exposure.bracket_s), retries=2, backoff_s=0.01,
+                      sleep=sleeps.append)
+        assert sleeps == [0.01, 0.01, 0.02]
+        assert rig.camera.emulated.lit() == {}
+        rig.close()
+    assert len(folder.read_journal().records) == 4
+    log = folder.log_path.read_text()
+    assert log.count('"event":"step_failed"') == 4
+
+
+def test_disk_space_checked_before_and_during(tmp_path, job_path, monkeypatch):
+    job = load_job(job_path)
+    folder = pipeline.create_scan_from_job(tmp_path / "s", job)
+    import acquisition.executor as ex
+
+    monkeypatch.setattr(ex, "free_bytes", lambda p: 10_000)
+    with pytest.raises(DiskSpaceLow, match="MB free"):
+        pipeline.scan(folder, progress=False)
+    assert folder.read_journal().records == {}
+    # Space that runs out after three steps: the scan stops cleanly, resumable.
+    calls = {"n": 0}
+
+    def shrinking(p):
+        calls["n"] += 1
+        return 10**12 if calls["n"] <= 4 else 10_000
+
+    monkeypatch.setattr(ex, "free_bytes", shrinking)
+    assert main(["scan", "--resume", str(folder.root), "--quiet"]) == 4
+    assert len(folder.read_journal().records) == 3
+    monkeypatch.setattr(ex, "free_bytes", lambda p: 10**12)
+    assert main(["scan", "--resume", str(folder.root), "--quiet"]) == 0
+    assert len(folder.read_journal().records) == 12
+
+
+def test_lock_prevents_two_scans_and_stale_lock_is_reported(tmp_path):
+    p = tmp_path / "x.lock"
+    with LockFile(p, "rig A"):
+        with pytest.raises(LockedError, match=f"rig A is in use by pid {os.getpid()}"):
+            LockFile(p, "rig A").acquire()
+    assert not p.exists()
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    import socket
+
+    p.write_text(json.dumps({"pid": dead.pid, "host": socket.gethostname(), "started": "earlier"}))
+    lock = LockFile(p, "rig A").acquire()
+    assert lock.stale_report and f"pid {dead.pid}" in lock.stale_report
+    lock.release()
