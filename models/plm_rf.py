@@ -166,29 +166,36 @@ def _lm(y: np.ndarray, u: np.ndarray, p: np.ndarray, iters: int, n_max: float) -
 
 def _histogram_polys(yhat: np.ndarray, ref: np.ndarray, degree: int = 4) -> np.ndarray:
     """Eq. 4 coefficients (powers 0..degree) mapping sorted yhat to sorted ref, per image/channel.
-    yhat, ref: (n_i, P_img, 3). Returns (n_i, 3, degree + 1)."""
-    ni, _, s = yhat.shape
-    out = np.zeros((ni, s, degree + 1))
-    for i in range(ni):
-        for c in range(s):
-            y = yhat[i, :, c].astype(np.float64)
-            r = ref[i, :, c].astype(np.float64)
-            ident = np.zeros(degree + 1)
-            ident[1] = 1.0
-            scale = float(np.max(np.abs(y)))
-            if scale <= 0:
-                ident[:] = 0
-                ident[0] = float(np.mean(r))       # black model image: the best constant
-                out[i, c] = ident
-                continue
-            t = np.sort(y) / scale
-            vand = t[:, None] ** np.arange(degree + 1)
-            coef, *_ = np.linalg.lstsq(vand, np.sort(r), rcond=1e-10)
-            coef = coef / scale ** np.arange(degree + 1)
-            err_c = np.sum((_poly(coef, y) - r) ** 2)
-            err_i = np.sum((y - r) ** 2)
-            out[i, c] = coef if (np.isfinite(err_c) and err_c < err_i) else ident
-    return out
+    yhat, ref: (n_i, P_img, 3). Returns (n_i, 3, degree + 1). All images at once: the values are
+    scaled by their maximum, the (degree+1)^2 normal equations solved by SVD-based least squares
+    per image (minimum norm when an image is constant)."""
+    ni, npx, s = yhat.shape
+    y = np.moveaxis(yhat.astype(np.float64), 2, 1).reshape(ni * s, npx)     # (m, P)
+    r = np.moveaxis(ref.astype(np.float64), 2, 1).reshape(ni * s, npx)
+    scale = np.max(np.abs(y), axis=1)
+    ok = scale > 0
+    t = np.sort(y, axis=1) / np.where(ok, scale, 1.0)[:, None]
+    rs = np.sort(r, axis=1)
+    powers = np.arange(degree + 1)
+    vand = t[:, :, None] ** powers                                             # (m, P, d+1)
+    ata = np.einsum("mpa,mpb->mab", vand, vand)
+    atb = np.einsum("mpa,mp->ma", vand, rs)
+    u, sv, vt = np.linalg.svd(ata)
+    keep = sv > 1e-12 * sv[:, :1]
+    inv = np.where(keep, 1.0 / np.where(keep, sv, 1.0), 0.0)
+    coef = np.einsum("mba,mb,mcb,mc->ma", vt, inv, u, atb)
+    coef = coef / np.where(ok, scale, 1.0)[:, None] ** powers
+    ident = np.zeros_like(coef)
+    ident[:, 1] = 1.0
+    # a black model image: the best constant
+    ident[~ok] = 0.0
+    ident[~ok, 0] = r[~ok].mean(axis=1)
+    coef[~ok] = ident[~ok]
+    err_c = np.sum((_poly(coef[:, None, :], y) - r) ** 2, axis=1)
+    err_i = np.sum((_poly(ident[:, None, :], y) - r) ** 2, axis=1)
+    use = np.isfinite(err_c) & (err_c < err_i)
+    out = np.where(use[:, None], coef, ident)
+    return out.reshape(ni, s, degree + 1)
 
 
 def fit(btf: np.ndarray, light_dirs, view_dirs=None, iterations: int = 6, n_max: float = 256.0) -> PLMRFModel:
