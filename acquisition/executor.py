@@ -17,7 +17,7 @@ from typing import Callable
 
 import numpy as np
 
-from acquisition.hdr import Exposure, merge_linear
+from acquisition.hdr import AutoBracket, Exposure, merge_linear
 from acquisition.schedule import Step
 from acquisition.store import ScanFolder, sha256_file, write_exr_atomic
 from rig.base import RigBackend
@@ -95,20 +95,30 @@ def completed_steps(folder: ScanFolder, verify: bool = True) -> tuple[set[int], 
     return done, problems
 
 
-def capture_step(rig: RigBackend, folder: ScanFolder, step: Step, bracket_s: list[float]) -> dict:
-    """Capture one step and write its files; returns the journal record (not yet appended)."""
+def capture_step(rig: RigBackend, folder: ScanFolder, step: Step, bracket) -> dict:
+    """Capture one step and write its files; returns the journal record (not yet appended).
+
+    ``bracket`` is a list of exposure times or an :class:`acquisition.hdr.AutoBracket`."""
     t_start = time.time()
     axes = rig.move_to(step.view, step.light)
     rig.light_on(step.light)
-    exposures, files = [], []
+    files = []
+    notes: list[str] = []
+
+    def capture(t: float) -> Exposure:
+        path = folder.raw_path(step.view_index, step.light_index, len(files))
+        frame = rig.capture(t, path)
+        files.append(path)
+        return Exposure(demosaic_linear(frame), saturated_mask(frame), t)
+
     try:
-        for ei, t in enumerate(bracket_s):
-            path = folder.raw_path(step.view_index, step.light_index, ei)
-            frame = rig.capture(t, path)
-            exposures.append(Exposure(demosaic_linear(frame), saturated_mask(frame), t))
-            files.append(path)
+        if isinstance(bracket, AutoBracket):
+            exposures, notes = bracket.run(capture)
+        else:
+            exposures = [capture(t) for t in bracket]
     finally:
         rig.lights_off()
+    bracket_s = [e.exposure_s for e in exposures]
     radiance, valid = merge_linear(exposures)
     hdr = folder.hdr_path(step.view_index, step.light_index)
     write_exr_atomic(hdr, radiance, valid)
@@ -121,6 +131,7 @@ def capture_step(rig: RigBackend, folder: ScanFolder, step: Step, bracket_s: lis
         "axes": {k: float(v) for k, v in axes.items()},
         "exposures_s": list(map(float, bracket_s)),
         "valid_fraction": float(np.mean(valid)),
+        **({"exposure_notes": notes} if notes else {}),
         "files": [{"path": str(p.relative_to(folder.root)), "sha256": sha256_file(p)} for p in files],
         "t_start": round(t_start, 3), "t_end": round(time.time(), 3),
     }
@@ -161,7 +172,7 @@ def _recover(rig: RigBackend, log: ScanLog) -> None:
     rig.home()
 
 
-def run_steps(rig: RigBackend, folder: ScanFolder, steps: list[Step], bracket_s: list[float],
+def run_steps(rig: RigBackend, folder: ScanFolder, steps: list[Step], bracket_s,
               on_step: Callable[[Step, dict | None], None] | None = None, retries: int = 0,
               backoff_s: float = 1.0, min_free_mb: float = 0.0,
               sleep: Callable[[float], None] = time.sleep) -> ScanSummary:
@@ -187,14 +198,15 @@ def run_steps(rig: RigBackend, folder: ScanFolder, steps: list[Step], bracket_s:
         log("recapture", problem=p)
     log("scan_start", steps=len(steps), already_done=len(done))
     left = sum(1 for s in steps if s.index not in done)
+    n_frames = bracket_s.max_frames if isinstance(bracket_s, AutoBracket) else len(bracket_s)
     try:
-        check_disk(folder, left, len(bracket_s), min_free_mb)
+        check_disk(folder, left, n_frames, min_free_mb)
         for step in steps:
             if step.index in done:
                 if on_step:
                     on_step(step, None)
                 continue
-            check_disk(folder, 1, len(bracket_s), min_free_mb)
+            check_disk(folder, 1, n_frames, min_free_mb)
             attempt = 0
             while True:
                 try:
@@ -218,7 +230,7 @@ def run_steps(rig: RigBackend, folder: ScanFolder, steps: list[Step], bracket_s:
                         log("recover_failed", step=step.index, error=f"{type(exc2).__name__}: {exc2}")
                         raise StepFailed(step, exc2) from exc2
             folder.append_record(rec)
-            summary.frames += len(bracket_s)
+            summary.frames += len(rec["exposures_s"])
             if step.index in journaled:
                 summary.steps_recaptured += 1
             else:

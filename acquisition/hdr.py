@@ -55,3 +55,55 @@ def merge_linear(frames: list[Exposure]) -> tuple[np.ndarray, np.ndarray]:
     if not np.all(np.isfinite(x)):
         raise FloatingPointError("HDR merge produced non-finite values")
     return x, valid
+
+
+@dataclass(frozen=True)
+class AutoBracket:
+    """Per-step automatic bracketing: every pixel gets at least one unsaturated exposure and, where
+    the exposure limits allow, its darkest pixels (the ``dark_percentile`` of the merged radiance
+    over pixels that are not black) reach ``floor`` of full scale in the longest one.
+
+    The sequence is meter -> shorter by ``ratio`` while anything saturates (down to ``min_s``) ->
+    longer by ``ratio`` than the meter while the dark pixels are below the floor (up to
+    ``max_s``); at most ``max_frames`` frames in all, returned sorted by time.
+    """
+
+    meter_s: float
+    ratio: float
+    min_s: float
+    max_s: float
+    max_frames: int
+    floor: float
+    dark_percentile: float
+
+    def run(self, capture) -> tuple[list[Exposure], list[str]]:
+        """``capture(t) -> Exposure``; returns the frames and notes on limits that were hit."""
+        frames = [capture(self.meter_s)]
+        notes = []
+        t = self.meter_s
+        while frames[-1].saturated.any() and len(frames) < self.max_frames:
+            if t <= self.min_s * (1 + 1e-9):
+                notes.append(f"saturated at the shortest exposure {self.min_s:g} s")
+                break
+            t = max(t / self.ratio, self.min_s)
+            frames.append(capture(t))
+        if frames[-1].saturated.any() and len(frames) >= self.max_frames:
+            notes.append(f"still saturated after {self.max_frames} frames")
+        t = self.meter_s
+        while len(frames) < self.max_frames:
+            x, valid = merge_linear(frames)
+            lum = x.mean(axis=-1)
+            longest = max(f.exposure_s for f in frames)
+            # "black" pixels: below a tenth of the floor even at the longest exposure so far
+            lit = lum * longest > 0.1 * self.floor / (self.ratio ** 2)
+            if not lit.any():
+                break
+            dark = float(np.percentile(lum[lit], self.dark_percentile))
+            if dark * longest >= self.floor:
+                break
+            if t >= self.max_s * (1 - 1e-9):
+                notes.append(f"dark pixels below the floor at the longest exposure {self.max_s:g} s")
+                break
+            t = min(t * self.ratio, self.max_s)
+            frames.append(capture(t))
+        return sorted(frames, key=lambda f: f.exposure_s), notes

@@ -68,17 +68,52 @@ class DirectionSet(StrictModel):
 
 
 class ExposureSpec(StrictModel):
-    """A fixed exposure bracket, shortest first."""
+    """The exposure bracket of every step.
 
-    bracket_s: list[float] = Field(min_length=1, max_length=16)
+    ``mode = "fixed"``: the times in ``bracket_s`` (strictly increasing).
+    ``mode = "auto"``: metered per step (see :class:`acquisition.hdr.AutoBracket`): starting at
+    ``meter_s``, shorter by ``ratio`` until no pixel saturates, then longer by ``ratio`` until the
+    darkest pixels reach ``floor`` of full scale, within [``min_s``, ``max_s``] and at most
+    ``max_frames`` frames. The metering frames are part of the bracket.
+    """
+
+    mode: Literal["fixed", "auto"] = "fixed"
+    bracket_s: list[float] | None = Field(None, min_length=1, max_length=16)
+    meter_s: float = Field(0.04, gt=0)
+    ratio: float = Field(4.0, gt=1.0, le=64.0)
+    min_s: float = Field(1e-4, gt=0)
+    max_s: float = Field(2.0, gt=0)
+    max_frames: int = Field(6, ge=1, le=16)
+    floor: float = Field(0.02, gt=0, lt=1)
+    dark_percentile: float = Field(1.0, ge=0, le=50)
 
     @model_validator(mode="after")
     def _check(self):
-        if any(not (t > 0) for t in self.bracket_s):
-            raise ValueError("exposure times must be positive seconds")
-        if sorted(self.bracket_s) != list(self.bracket_s) or len(set(self.bracket_s)) != len(self.bracket_s):
-            raise ValueError("bracket_s must be strictly increasing")
+        if self.mode == "fixed":
+            if not self.bracket_s:
+                raise ValueError("mode 'fixed' needs bracket_s = [t1, t2, ...] in seconds")
+            if any(not (t > 0) for t in self.bracket_s):
+                raise ValueError("exposure times must be positive seconds")
+            if sorted(self.bracket_s) != list(self.bracket_s) or len(set(self.bracket_s)) != len(self.bracket_s):
+                raise ValueError("bracket_s must be strictly increasing")
+        elif not (self.min_s <= self.meter_s <= self.max_s):
+            raise ValueError(f"meter_s {self.meter_s} must lie in [min_s {self.min_s}, max_s {self.max_s}]")
         return self
+
+    def bracket(self):
+        """What the executor takes: a fixed list of times, or an :class:`AutoBracket`."""
+        if self.mode == "fixed":
+            return list(self.bracket_s)
+        from acquisition.hdr import AutoBracket
+
+        return AutoBracket(self.meter_s, self.ratio, self.min_s, self.max_s, self.max_frames, self.floor,
+                           self.dark_percentile)
+
+    def planning_bracket(self) -> list[float]:
+        """Times the planner assumes per step (auto: the metering exposure and one either side)."""
+        if self.mode == "fixed":
+            return list(self.bracket_s)
+        return [max(self.meter_s / self.ratio, self.min_s), self.meter_s, min(self.meter_s * self.ratio, self.max_s)]
 
 
 class OutputSpec(StrictModel):

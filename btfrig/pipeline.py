@@ -85,7 +85,8 @@ def create_sim_scan(out: Path, scene: Scene, schedule: Schedule, scene_path: str
         "n_steps": len(views) * len(lights),
         "view_dirs": direction_table(views).tolist(),
         "light_dirs": direction_table(lights).tolist(),
-        "exposure_bracket_s": list(schedule.exposure.bracket_s),
+        "exposure_bracket_s": schedule.exposure.bracket_s and list(schedule.exposure.bracket_s),
+        "exposure_mode": schedule.exposure.mode,
         "camera_model": camera.as_dict(),
         "board": scene.board.model_dump(mode="json"),
         "sample_size_mm": list(scene.sample.size_mm),
@@ -152,7 +153,7 @@ def plan_job(job):
 
     views, lights = schedule_tables(job.schedule)
     t = job.timing
-    return plan_scan(Kinematics(job.rig), full_product(views, lights), list(job.schedule.exposure.bracket_s),
+    return plan_scan(Kinematics(job.rig), full_product(views, lights), job.schedule.exposure.planning_bracket(),
                      CaptureTiming(t.readout_s, t.io_s, t.light_s), job.executor.plan_budget_s)
 
 
@@ -229,7 +230,7 @@ def scan(folder: ScanFolder, progress: bool = True, notes: list[str] | None = No
                 rig.connect()
                 rig.home()
                 with progress_bar(len(steps), "scan", progress) as advance:
-                    return run_steps(rig, folder, steps, list(sch.exposure.bracket_s),
+                    return run_steps(rig, folder, steps, sch.exposure.bracket(),
                                      on_step=lambda s, r: advance(), retries=int(ex.get("retries", 0)),
                                      backoff_s=float(ex.get("backoff_s", 1.0)),
                                      min_free_mb=float(ex.get("min_free_mb", 0.0)))

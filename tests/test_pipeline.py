@@ -183,3 +183,20 @@ def test_demo_end_to_end(tmp_path, capsys):
         assert (out / "report" / f.split("/")[-1]).exists()
     # Running it again into the same folder is refused without --force.
     assert main(["demo", "--out", str(out), "--quiet"]) == 2
+
+
+def test_auto_exposure_scan(tmp_path, small_scene, small_schedule):
+    sch = small_schedule.model_copy(update={"exposure": small_schedule.exposure.model_validate(
+        {"mode": "auto", "meter_s": 0.04, "ratio": 4.0, "max_frames": 5})})
+    glossy = small_scene.model_copy(update={"sample": small_scene.sample.model_validate(
+        {"size_mm": [40.0, 40.0], "material": {"specular": 0.9, "roughness": 0.1}})})
+    folder = pipeline.create_sim_scan(tmp_path / "auto", glossy, sch)
+    summary = pipeline.scan(folder, progress=False)
+    recs = folder.read_journal().records
+    assert summary.steps_captured == 9
+    brackets = {tuple(r["exposures_s"]) for r in recs.values()}
+    assert len(brackets) > 1                       # metered per step, not one fixed bracket
+    assert min(min(b) for b in brackets) < 0.04    # a highlight made some step meter shorter
+    for r in recs.values():
+        assert 0.04 in r["exposures_s"] and len(r["files"]) == len(r["exposures_s"]) + 1
+        assert r["valid_fraction"] > 0.999

@@ -108,3 +108,54 @@ def test_hdr_merge_rejects_bad_input():
     f = Exposure(np.zeros((4, 4, 3), np.float32), np.zeros((4, 4), bool), 0.0)
     with pytest.raises(ValueError, match="positive time"):
         merge_linear([f])
+
+
+def test_auto_bracket_covers_highlight_and_dark_region(tmp_path):
+    from acquisition.hdr import AutoBracket
+
+    scene = Scene(name="t", effects=["sensor_noise", "saturation"])
+    L = np.full((48, 48, 3), 0.3, np.float32)
+    L[:16] = 40.0
+    L[32:] = 0.004
+    L[44:, 44:] = 0.0                      # truly black: must not drive the bracket to max_s
+    n = {"i": 0}
+
+    def capture(t):
+        n["i"] += 1
+        m = expose(scene, L, t, np.random.default_rng([9, n["i"]]))
+        p = tmp_path / f"a{n['i']}.dng"
+        write_atomic(p, dng_bytes(m, "RGGB", scene.sensor.black_level, scene.sensor.white_level, t))
+        f = decode_raw(p, t)
+        return Exposure(demosaic_linear(f), saturated_mask(f), t)
+
+    ab = AutoBracket(meter_s=0.04, ratio=4.0, min_s=1e-4, max_s=4.0, max_frames=8, floor=0.02, dark_percentile=1.0)
+    frames, notes = ab.run(capture)
+    times = [f.exposure_s for f in frames]
+    assert times == sorted(times) and 0.04 in times
+    assert not frames[0].saturated[3:13, 3:-3].any()            # the shortest frame holds the highlight
+    x, valid = merge_linear(frames)
+    scale = scene.sensor.dn_per_radiance_s / (scene.sensor.white_level - scene.sensor.black_level)
+    assert valid[3:-3, 3:-3].all()
+    assert np.median(np.abs(x[3:13, 3:-3] / (40.0 * scale) - 1)) < 0.02
+    dark = x[35:42, 3:40].mean(axis=-1)
+    assert dark.mean() * max(times) >= 0.02 * 0.9               # dark region reached the floor
+    assert abs(dark.mean() / (0.004 * scale) - 1) < 0.03
+    assert max(times) < 4.0 and notes == []
+
+
+def test_auto_bracket_reports_limits(tmp_path):
+    from acquisition.hdr import AutoBracket
+
+    scene = Scene(name="t", effects=["saturation"])
+    L = np.full((24, 24, 3), 1e6, np.float32)
+
+    def capture(t):
+        m = expose(scene, L, t, np.random.default_rng(0))
+        p = tmp_path / f"b{t}.dng"
+        write_atomic(p, dng_bytes(m, "RGGB", scene.sensor.black_level, scene.sensor.white_level, t))
+        f = decode_raw(p, t)
+        return Exposure(demosaic_linear(f), saturated_mask(f), t)
+
+    frames, notes = AutoBracket(0.01, 4.0, 1e-3, 1.0, 6, 0.02, 1.0).run(capture)
+    assert min(f.exposure_s for f in frames) == pytest.approx(1e-3)
+    assert any("saturated at the shortest exposure" in n for n in notes)
