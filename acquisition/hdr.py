@@ -40,18 +40,20 @@ def merge_linear(frames: list[Exposure]) -> tuple[np.ndarray, np.ndarray]:
             raise ValueError(f"HDR merge: frame shapes differ ({f.rgb.shape} vs {shape})")
         if not (np.isfinite(f.exposure_s) and f.exposure_s > 0):
             raise ValueError(f"HDR merge: exposure {f.exposure_s!r} is not a positive time")
-    num = np.zeros(shape, np.float64)
-    den = np.zeros(shape[:2], np.float64)
+    # float32 accumulation: at most 16 frames of values in [0, 1], far inside its precision.
+    num = np.zeros(shape, np.float32)
+    den = np.zeros(shape[:2], np.float32)
     for f in frames:
         ok = ~f.saturated
-        num += np.where(ok[..., None], f.rgb, 0.0)
-        den += np.where(ok, f.exposure_s, 0.0)
+        num += f.rgb * ok[..., None]
+        den += ok * np.float32(f.exposure_s)
     valid = den > 0
-    shortest = min(frames, key=lambda f: f.exposure_s)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        x = np.where(valid[..., None], num / np.where(den > 0, den, 1.0)[..., None],
-                     np.maximum(shortest.rgb, 1.0) / shortest.exposure_s)
-    x = np.maximum(x, 0.0).astype(np.float32)
+    x = num
+    np.maximum(x, 0.0, out=x)
+    x /= np.where(valid, den, np.float32(1.0))[..., None]
+    if not valid.all():
+        shortest = min(frames, key=lambda f: f.exposure_s)
+        x[~valid] = np.maximum(shortest.rgb[~valid], 1.0) / np.float32(shortest.exposure_s)
     if not np.all(np.isfinite(x)):
         raise FloatingPointError("HDR merge produced non-finite values")
     return x, valid
