@@ -100,8 +100,10 @@ class ServoBusConfig(StrictModel):
 
     port: str = Field(min_length=1)
     baudrate: int = 1000000
-    retries: int = Field(default=3, ge=0, description="retries of a failed transaction")
+    retries: int = Field(default=5, ge=0, description="retries of a failed transaction (with backoff)")
     poll_interval_s: float = Field(default=0.01, gt=0)
+    late_status_s: float = Field(default=0.25, ge=0,
+                                 description="after the SDK's ~34 ms, listen this long for a late status before resending")
     servos: list[ServoSpec] = Field(min_length=1)
 
     @model_validator(mode="after")

@@ -80,7 +80,7 @@ class DxlBus:
         self.port = port or cfg.port
         self.ph: PortHandler | None = None
         self.pk = PacketHandler(2.0)
-        self.stats = {"retries": 0, "transactions": 0}
+        self.stats = {"retries": 0, "transactions": 0, "late_status": 0}
 
     def open(self) -> None:
         self.ph = PortHandler(self.port)
@@ -127,6 +127,12 @@ class DxlBus:
                 # Ctrl-C inside the SDK leaves its port flagged busy: clear it so make_safe can talk
                 self.ph.is_using = False
                 raise
+            if result == COMM_RX_TIMEOUT and self.cfg.late_status_s > 0:
+                # nothing at all within the SDK's ~34 ms: keep listening a little longer before
+                # resending (a busy host or bus; also spares a non-idempotent REBOOT a resend)
+                rx, result, error = self._late_status(dxl_id)
+                if result == COMM_SUCCESS:
+                    self.stats["late_status"] += 1
             last_tx, last_rx, last_result = bytes(tx), bytes(rx or b""), result
             if result == COMM_SUCCESS:
                 err = error & 0x7F
@@ -146,6 +152,19 @@ class DxlBus:
         raise DxlCommError(name, self.port,
                            f"no valid status after {self.cfg.retries + 1} attempts: "
                            f"{self.pk.getTxRxResult(last_result)} (sent {last_tx.hex(' ')})", last_rx)
+
+    def _late_status(self, dxl_id: int):
+        """Wait up to ``late_status_s`` for the status packet with the SDK's own receiver."""
+        self.ph.setPacketTimeoutMillis(self.cfg.late_status_s * 1000.0)
+        self.ph.is_using = True
+        try:
+            while True:
+                rx, result = self.pk.rxPacket(self.ph, False)
+                if result != COMM_SUCCESS or rx[4] == dxl_id:
+                    break
+        finally:
+            self.ph.is_using = False
+        return rx, result, (rx[8] if result == COMM_SUCCESS else 0)
 
     def read(self, name, dxl_id, addr, n, signed=False) -> tuple[int, int]:
         data, err = self.transact(name, dxl_id, INST_READ, [addr & 0xFF, addr >> 8, n & 0xFF, n >> 8])

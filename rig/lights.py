@@ -4,20 +4,21 @@ Protocol (version 1), 115200 8N1, ASCII lines terminated by ``\\n``. Every line 
 direction ends with ``*CK``: two upper-case hex digits, the XOR of all payload bytes before the
 ``*`` (NMEA style), so a garbled byte is detected rather than obeyed.
 
-Host -> controller (``level`` is an integer 0..1000, per mille of full drive current)::
+Host -> controller (``level`` is an integer 0..1000, per mille of full drive current). Every
+reply echoes the command word, so a late reply to an earlier command is recognised and skipped::
 
-    ID?                    -> OK BTFLIGHT <fw> ARCS <n> LEDS <n0>,<n1>,...
-    SET <arc> <led> <lvl>  -> OK              set one LED (others unchanged)
-    SOLO <arc> <led> <lvl> -> OK              all others off, then this one (atomic)
-    OFF                    -> OK              all LEDs off
-    STATE?                 -> OK <n> [<arc>:<led>:<lvl> ...] [WDT] [HOT]
-    TEMP?                  -> OK <t_arc0> <t_arc1> ...   (degrees C, one decimal)
-    HB                     -> OK              heartbeat: resets the watchdog
-    WDT <ms>               -> OK              watchdog timeout, 100..60000 ms
-    CLR                    -> OK              clear the latched WDT / HOT flags
+    ID?                    -> OK ID? BTFLIGHT <fw> ARCS <n> LEDS <n0>,<n1>,...
+    SET <arc> <led> <lvl>  -> OK SET            set one LED (others unchanged)
+    SOLO <arc> <led> <lvl> -> OK SOLO           all others off, then this one (atomic)
+    OFF                    -> OK OFF            all LEDs off
+    STATE?                 -> OK STATE? <n> [<arc>:<led>:<lvl> ...] [WDT] [HOT]
+    TEMP?                  -> OK TEMP? <t_arc0> <t_arc1> ...   (degrees C, one decimal)
+    HB                     -> OK HB             heartbeat: resets the watchdog
+    WDT <ms>               -> OK WDT            watchdog timeout, 100..60000 ms
+    CLR                    -> OK CLR            clear the latched WDT / HOT flags
 
-Errors: ``ERR <n> <text>`` with n = 1 unknown command, 2 bad argument, 3 no such LED,
-4 over temperature, 5 checksum. Pushed lines (unsolicited): ``!WATCHDOG`` (no command for the
+Errors: ``ERR <cmd> <n> <text>`` (``<cmd>`` is ``?`` when the line could not be read) with
+n = 1 unknown command, 2 bad argument, 3 no such LED, 4 over temperature, 5 checksum. Pushed lines (unsolicited): ``!WATCHDOG`` (no command for the
 watchdog time: every LED was switched off) and ``!OVERTEMP`` (an arc exceeded its temperature
 limit: every LED was switched off). Any received command resets the watchdog.
 
@@ -85,7 +86,7 @@ class LightController:
         self.leds_per_arc: list[int] = []
         self.firmware = ""
         self.pushed: list[str] = []
-        self.stats = {"retries": 0, "heartbeats": 0}
+        self.stats = {"retries": 0, "heartbeats": 0, "stale": 0}
         self._lock = threading.Lock()
         self._buf = bytearray()
         self._hb_stop = threading.Event()
@@ -116,6 +117,7 @@ class LightController:
         if self.ser is None:
             raise DeviceDisconnected(self.name, self.port, "not connected")
         last = b""
+        cmd = payload.split(" ", 1)[0]
         with self._lock:
             for attempt in range(self.cfg.retries + 1):
                 if attempt:
@@ -136,13 +138,20 @@ class LightController:
                             self.pushed.append(text)
                             self._tripped = text
                             continue
-                        if text == "OK" or text.startswith("OK "):
-                            reply = text[3:]
+                        if text.startswith("OK "):
+                            _, echo, *rest = text.split(" ", 2)
+                            if echo != cmd:
+                                self.stats["stale"] += 1
+                                continue                # a late reply to an earlier command
+                            reply = rest[0] if rest else ""
                             break
                         if text.startswith("ERR "):
-                            parts = text.split(" ", 2)
+                            parts = text.split(" ", 3)
+                            if len(parts) >= 2 and parts[1] not in (cmd, "?"):
+                                self.stats["stale"] += 1
+                                continue
                             try:
-                                code = int(parts[1])
+                                code = int(parts[2])
                             except (IndexError, ValueError):
                                 raise ProtocolError(self.name, self.port, f"malformed error reply to {payload!r}", raw) from None
                             if code == 5:               # our command arrived garbled: resend

@@ -123,9 +123,23 @@ def test_garbled_and_dropped_status_retried(bus):
     emu.inject("status", "mute", 2)
     assert s.position() == pytest.approx(10.0, abs=0.05)
     assert b.stats["retries"] - r0 == 4
+    assert b.stats["late_status"] == 0
     emu.inject("status", "mute", 10)
-    with pytest.raises(DxlCommError, match=r"no valid status after 4 attempts.*There is no status packet"):
+    with pytest.raises(DxlCommError, match=r"no valid status after 6 attempts.*There is no status packet"):
         s.position()
+
+
+def test_late_status_is_awaited_not_resent(bus):
+    emu, b = bus
+    s = turntable(b)
+    s.connect()
+    r0, n0 = b.stats["retries"], emu.get("packets_in")
+    emu.inject("status", "late", 1, 0.12)         # 120 ms: well past the SDK's ~34 ms
+    t0 = time.monotonic()
+    assert s.position() == pytest.approx(10.0, abs=0.05)
+    assert 0.12 <= time.monotonic() - t0 < 0.25 + 0.1
+    assert b.stats["late_status"] == 1 and b.stats["retries"] == r0
+    assert emu.get("packets_in") == n0 + 1        # the instruction went out once
 
 
 def test_overload_then_reboot_recovery(bus):

@@ -73,7 +73,7 @@ def test_controller_error_is_named(lights):
     lc.connect()
     with pytest.raises(LightError, match=r"ERR 3 \(no such LED\)") as ei:
         lc.transact("SET 7 0 100")
-    assert ei.value.data.startswith(b"ERR 3") and emu.port in str(ei.value)
+    assert ei.value.data.startswith(b"ERR SET 3") and emu.port in str(ei.value)
     with pytest.raises(LightError, match=r"ERR 1 \(unknown command\)"):
         lc.transact("FLASH")
 
@@ -143,7 +143,7 @@ def test_unknown_error_code_and_malformed_reply(lights):
     emu, lc = lights
     lc.connect()
     lc.stop_heartbeat()
-    emu.replace_next("reply", frame("ERR 42 flux capacitor"))
+    emu.replace_next("reply", frame("ERR OFF 42 flux capacitor"))
     with pytest.raises(LightError, match=r"ERR 42 \(unknown error code\)"):
         lc.off()
     emu.replace_next("reply", frame("YES"))
@@ -160,3 +160,18 @@ def test_garbled_command_gets_checksum_error_and_is_resent(lights):
     emu.inject("rx", "garble", 1)
     lc.solo(0, 4, 0.5)
     assert emu.lit() == {(0, 4): 0.5} and lc.stats["retries"] - r0 == 1
+
+
+def test_late_reply_to_an_earlier_command_is_skipped(lights):
+    emu, lc = lights
+    lc.connect()
+    lc.stop_heartbeat()
+    lc.transact("WDT 60000")
+    emu.inject("reply", "late", 1, 0.3)           # the reply to SOLO comes after the driver gave up
+    lc.solo(0, 6, 1.0)                            # resent; the late "OK SOLO" arrives later
+    deadline = time.monotonic() + 2
+    while len(emu.history) < 2 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    time.sleep(0.35)                              # let the late reply land in the driver's input
+    assert lc.state()["on"] == {(0, 6): 1.0}      # not confused by the stale "OK SOLO"
+    assert lc.stats["stale"] == 1 and lc.stats["retries"] >= 1

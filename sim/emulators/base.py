@@ -104,17 +104,18 @@ class PtyEmulator:
                 pass
 
     # ---------------------------------------------------------------- faults
-    def inject(self, kind: str, mode: str, count: int = 1) -> None:
+    def inject(self, kind: str, mode: str, count: int = 1, delay_s: float = 0.1) -> None:
         """Corrupt the next ``count`` outgoing messages of ``kind`` (``"any"`` matches all).
 
         Kind ``"rx"`` corrupts what the emulator *receives* instead (the host -> device line).
 
-        ``mode`` is ``"garble"``, ``"drop"`` (one byte lost) or ``"mute"`` (message lost).
+        ``mode`` is ``"garble"``, ``"drop"`` (one byte lost), ``"mute"`` (message lost) or
+        ``"late"`` (message sent ``delay_s`` wall seconds late, e.g. a busy bus).
         """
-        if mode not in ("garble", "drop", "mute"):
+        if mode not in ("garble", "drop", "mute", "late"):
             raise ValueError(f"unknown fault mode {mode!r}")
         with self.lock:
-            self._faults[kind] = [mode, int(count)]
+            self._faults[kind] = [mode, int(count), float(delay_s)]
 
     def replace_next(self, kind: str, data: bytes) -> None:
         """Send ``data`` instead of the next outgoing message of ``kind`` (malformed replies)."""
@@ -132,6 +133,9 @@ class PtyEmulator:
                 self.injected[f[0]] = self.injected.get(f[0], 0) + 1
                 if f[0] == "mute":
                     return b""
+                if f[0] == "late":
+                    threading.Timer(f[2], self._write_raw, args=(data,)).start()
+                    return b""
                 i = self.rng.randrange(0, max(len(data) - 2, 1))  # keep the line terminator
                 if f[0] == "drop":
                     return data[:i] + data[i + 1:]
@@ -141,6 +145,14 @@ class PtyEmulator:
         return data
 
     # ---------------------------------------------------------------- io
+    def _write_raw(self, data: bytes) -> None:
+        with self.lock:
+            if self.connected:
+                try:
+                    os.write(self.master, data)
+                except OSError:
+                    pass
+
     def send(self, data: bytes, kind: str = "reply") -> None:
         """Write bytes to the driver, through the fault injector."""
         with self.lock:

@@ -62,7 +62,7 @@ class LightEmulator(PtyEmulator):
             self.last_rx = time.monotonic()
             text = unframe(raw)
             if text is None:
-                self._reply("ERR 5 checksum")
+                self._reply("ERR ? 5 checksum")
                 continue
             self._command(text)
 
@@ -75,23 +75,23 @@ class LightEmulator(PtyEmulator):
     def _command(self, text: str):
         parts = text.split()
         if not parts:
-            return self._reply("ERR 1 unknown command")
+            return self._reply("ERR ? 1 unknown command")
         cmd, args = parts[0], parts[1:]
         try:
             if cmd == "ID?":
-                return self._reply(f"OK BTFLIGHT 1.0 ARCS {len(self.leds_per_arc)} LEDS "
+                return self._reply(f"OK {cmd} BTFLIGHT 1.0 ARCS {len(self.leds_per_arc)} LEDS "
                                    + ",".join(str(n) for n in self.leds_per_arc))
             if cmd in ("SET", "SOLO"):
                 if len(args) != 3:
-                    return self._reply("ERR 2 bad argument")
+                    return self._reply(f"ERR {cmd} 2 bad argument")
                 key = self._led(args[0], args[1])
                 lvl = int(args[2])
                 if key is None:
-                    return self._reply("ERR 3 no such LED")
+                    return self._reply(f"ERR {cmd} 3 no such LED")
                 if not 0 <= lvl <= 1000:
-                    return self._reply("ERR 2 bad argument")
+                    return self._reply(f"ERR {cmd} 2 bad argument")
                 if "HOT" in self.flags and lvl > 0:
-                    return self._reply("ERR 4 over temperature")
+                    return self._reply(f"ERR {cmd} 4 over temperature")
                 if cmd == "SOLO":
                     self.levels.clear()
                 if lvl:
@@ -99,30 +99,30 @@ class LightEmulator(PtyEmulator):
                 else:
                     self.levels.pop(key, None)
                 self._changed()
-                return self._reply("OK")
+                return self._reply(f"OK {cmd}")
             if cmd == "OFF":
                 self._all_off()
-                return self._reply("OK")
+                return self._reply(f"OK {cmd}")
             if cmd == "STATE?":
                 items = [f"{a}:{i}:{v}" for (a, i), v in sorted(self.levels.items())]
-                return self._reply(" ".join(["OK", str(len(items))] + items + sorted(self.flags)))
+                return self._reply(" ".join(["OK", cmd, str(len(items))] + items + sorted(self.flags)))
             if cmd == "TEMP?":
                 self._thermal()
-                return self._reply("OK " + " ".join(f"{t:.1f}" for t in self.temps))
+                return self._reply(f"OK {cmd} " + " ".join(f"{t:.1f}" for t in self.temps))
             if cmd == "HB":
-                return self._reply("OK")
+                return self._reply(f"OK {cmd}")
             if cmd == "WDT":
                 ms = int(args[0])
                 if not 100 <= ms <= 60000:
-                    return self._reply("ERR 2 bad argument")
+                    return self._reply(f"ERR {cmd} 2 bad argument")
                 self.watchdog_ms = ms
-                return self._reply("OK")
+                return self._reply(f"OK {cmd}")
             if cmd == "CLR":
                 self.flags.clear()
-                return self._reply("OK")
+                return self._reply(f"OK {cmd}")
         except (ValueError, IndexError):
-            return self._reply("ERR 2 bad argument")
-        return self._reply("ERR 1 unknown command")
+            return self._reply(f"ERR {cmd} 2 bad argument")
+        return self._reply(f"ERR {cmd} 1 unknown command")
 
     def _thermal(self):
         now = self.now()
