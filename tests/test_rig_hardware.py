@@ -172,13 +172,12 @@ def test_gantry_alarm_aborts_servo_moves_and_recovers():
             rig.home()
             rig.lights.solo(0, 3, 1.0)
             threading.Timer(0.03, emu.grbl.alarm, args=(1,)).start()
-            t0 = time.monotonic()
             from rig.errors import GrblAlarm
             with pytest.raises(GrblAlarm, match="ALARM:1"):
                 rig.move_joints({"camera": 800.0, "turntable": 700.0})   # turntable alone: ~0.47 s wall
-            assert time.monotonic() - t0 < 0.3                          # servos did not run to the end
             assert emu.lit() == {}
             true = emu.dynamixel.angle_deg(1)
+            assert true < 650.0                                          # the servo did not run to the end
             time.sleep(0.05)
             assert emu.dynamixel.angle_deg(1) == pytest.approx(true, abs=0.5)   # servo held
             rig.home()                                                   # $H clears the alarm
