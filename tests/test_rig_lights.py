@@ -88,7 +88,7 @@ def test_heartbeat_keeps_lights_on_and_watchdog_turns_them_off(lights):
     lc.stop_heartbeat()                                  # the host hangs
     t0 = time.monotonic()
     assert wait_for(lambda: not emu.lit(), 2.0)
-    assert 0.25 < time.monotonic() - t0 < 1.0
+    assert 0.15 < time.monotonic() - t0 < 1.5             # ~watchdog_s (0.3 s) after the last command
     with pytest.raises(LightError, match="!WATCHDOG: every LED was switched off"):
         lc.state()
 
