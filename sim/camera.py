@@ -4,6 +4,11 @@
 The camera never hears of directions: it reads the GRBL, DYNAMIXEL and light-controller
 emulators' state (what the drivers really did over their ptys), applies the rig's forward
 kinematics, and renders. A driver bug that moves the wrong axis shows up in the images.
+
+With ``positioning_error`` the joints are taken to have landed off the reported positions by a
+seeded error (:func:`sim.effects.perturb_joints`); with ``vibration_blur`` an exposure that starts
+less than ``vibration.settle_s`` (emulated time) after the last move ended is blurred. Both are
+recorded in the frame's ``meta`` and, for a scan, in ``truth/captures.jsonl``.
 """
 
 from __future__ import annotations
@@ -15,8 +20,8 @@ import numpy as np
 from rig.base import Direction, RawFrame
 from rig.camera import decode_raw
 from sim.dng import dng_bytes, write_atomic
-from sim.render import AlbedoMaps, camera_pose_from_axes, shade, view_geometry
-from sim.rig import capture_seed
+from sim.render import SceneRenderer, camera_pose_from_axes
+from sim.rig import blur_if_unsettled, capture_seed, record_true_pose
 from sim.scene import Scene
 from sim.sensor import expose
 
@@ -32,18 +37,31 @@ class SimCamera:
         self.emulated = emulated
         self.kin = kinematics
         self.supersample = supersample
-        self.maps = AlbedoMaps(scene)
+        self.renderer = SceneRenderer(scene, supersample)
+        self.maps = self.renderer.maps
         self._geom_key = None
         self._geom = None
         self._rad_key = None
         self._radiance = None
         self.captures = 0
+        gantry = getattr(kinematics.cfg, "gantry", None)
+        self.linear_joints = {a.joint for a in gantry.axes if a.units == "mm"} if gantry is not None else set()
+
+    def true_joints(self) -> tuple[dict[str, float], dict[str, float]]:
+        """(emulated joint positions, where the axes really are)."""
+        joints = self.emulated.joint_positions()
+        if not self.scene.has("positioning_error"):
+            return joints, joints
+        from sim.effects import perturb_joints
+
+        return joints, perturb_joints(self.scene, joints, self.linear_joints)
 
     def state(self) -> tuple[Direction, list[tuple[Direction, float]], tuple]:
         """(true view, [(true light, level) for each lit LED], cache key) from the emulators."""
         from rig.kinematics import Led
 
-        joints = self.emulated.joint_positions()
+        _, joints = self.true_joints()
+        self._joints = joints
         Rt = self.kin.sample_rotation(joints).T
         cdir = Rt @ self.kin.camera_rig(joints)
         xax = Rt @ RIG_CAMERA_X
@@ -54,30 +72,55 @@ class SimCamera:
         geom_key = tuple(np.round(np.r_[cdir, xax], 9))
         return Direction.from_unit(cdir), lights, geom_key
 
+    def since_last_move(self) -> float | None:
+        """Emulated seconds since the last move of any emulated axis ended (0 while moving),
+        None when no move is on record."""
+        ends, now = [], None
+        g = self.emulated.grbl
+        if g is not None and g.moves_done:
+            now = g.now()
+            ends.append(g.moves_done[-1]["t_end"])
+        d = self.emulated.dynamixel
+        if d is not None:
+            try:
+                t = d.get("[emu.now()] + [m['t_end'] for s in emu.servos.values() for m in s.moves[-1:]]")
+                if len(t) > 1:
+                    ends += [None if e is None else e - t[0] + (now if now is not None else t[0]) for e in t[1:]]
+                    now = now if now is not None else t[0]
+            except (RuntimeError, AttributeError, TypeError):
+                pass
+        if now is None or not ends:
+            return None
+        if any(e is None for e in ends):
+            return 0.0
+        return max(0.0, round(now - max(ends), 3))
+
     def capture(self, exposure_s: float, path: Path) -> RawFrame:
         view, lights, geom_key = self.state()
         if geom_key != self._geom_key:
-            joints_dir = np.array(geom_key[:3])
-            pose = camera_pose_from_axes(joints_dir, np.array(geom_key[3:]), self.scene.camera.distance_mm)
-            self._geom = view_geometry(self.scene, self.maps, pose, self.supersample)
+            pose = camera_pose_from_axes(np.array(geom_key[:3]), np.array(geom_key[3:]), self.scene.camera.distance_mm)
+            self._geom = self.renderer.geometry(pose)
+            self._pose = pose
             self._geom_key = geom_key
             self._rad_key = None
         rad_key = (geom_key, tuple((round(l.theta_deg, 7), round(l.phi_deg, 7), lv) for l, lv in lights))
         if rad_key != self._rad_key:
-            w, h = self.scene.camera.resolution
-            rad = np.zeros((h, w, 3), np.float32)
-            for light, level in lights:
-                if light.theta_deg < 90.0:
-                    rad += shade(self.scene, self._geom, light, level)
-            self._radiance, self._rad_key = rad, rad_key
+            self._radiance, self._rad_key = self.renderer.radiance(self._geom, lights), rad_key
+        since = self.since_last_move() if self.scene.has("vibration_blur") else None
+        radiance, blurred = blur_if_unsettled(self.scene, self._radiance, since, exposure_s)
         first = lights[0][0] if lights else None
         rounded = Direction(round(view.theta_deg, 6), round(view.phi_deg, 6))
         lr = Direction(round(first.theta_deg, 6), round(first.phi_deg, 6)) if first else None
-        mosaic = expose(self.scene, self._radiance, exposure_s, capture_seed(self.scene.seed, rounded, lr, exposure_s))
+        mosaic = expose(self.scene, radiance, exposure_s, capture_seed(self.scene.seed, rounded, lr, exposure_s))
         s = self.scene.sensor
         write_atomic(Path(path), dng_bytes(mosaic, s.bayer, s.black_level, s.white_level, exposure_s))
         self.captures += 1
         frame = decode_raw(path, exposure_s)
         frame.meta.update({"true_view": [view.theta_deg, view.phi_deg],
-                           "true_lights": [[l.theta_deg, l.phi_deg, lv] for l, lv in lights]})
+                           "true_lights": [[l.theta_deg, l.phi_deg, lv] for l, lv in lights],
+                           "vibration_blur": blurred, "since_move_s": since, "render_path": self.renderer.path})
+        if self.scene.has("positioning_error") or blurred:
+            record_true_pose(path, {"true_view": frame.meta["true_view"], "true_lights": frame.meta["true_lights"],
+                                    "true_joints": self._joints, "pose": self._pose.as_dict(),
+                                    "vibration_blur": blurred})
         return frame

@@ -24,7 +24,7 @@ import numpy as np
 from rectify.board import board_albedo_map
 from rig.base import Direction
 from sim.scene import Scene
-from sim.texture import sample_albedo_map
+from sim.texture import sample_albedo_map, scalar_map
 
 ALBEDO_MM_PER_PX = 0.05
 BACKGROUND_ALBEDO = 0.02
@@ -69,16 +69,23 @@ class ViewGeometry:
     """Everything about one camera pose that does not depend on the light."""
 
     pose: CameraPose
-    points_mm: np.ndarray     # (H*s, W*s, 2) board-plane hit points (x, y); nan where missed
+    points_mm: np.ndarray     # (H*s, W*s, 2) surface-point (x, y); nan where missed
     albedo: np.ndarray        # (H*s, W*s, 3) diffuse albedo at the hit points
     specular_mask: np.ndarray # (H*s, W*s) 1 on the sample, 0 on the board and background
     view_vec: np.ndarray      # (H*s, W*s, 3) unit vectors from the surface point to the camera
     hit: np.ndarray           # (H*s, W*s) bool
     supersample: int
+    points3: np.ndarray | None = None   # (H*s, W*s, 3) surface points (relief / masking)
+    normals: np.ndarray | None = None   # (H*s, W*s, 3) surface normals (None: +z everywhere)
+    spec: np.ndarray | float | None = None    # specular albedo map at the points (None: material)
+    rough: np.ndarray | float | None = None   # roughness map at the points (None: material)
+    maps: "AlbedoMaps | None" = None
+    raster: object = None                     # sim.gl.Rasterizer for shadows
 
 
 class AlbedoMaps:
-    """The board (with tags) and the sample's albedo, rasterised once per scene."""
+    """The board (with tags) and the sample's reflectance maps and relief, rasterised once per
+    scene. Specular and roughness are maps only when the scene makes them vary."""
 
     def __init__(self, scene: Scene):
         b = scene.board
@@ -86,88 +93,213 @@ class AlbedoMaps:
         rgb = np.repeat(grey[:, :, None], 3, axis=2)
         n = rgb.shape[0]
         sx, sy = scene.sample.size_mm
-        sample = sample_albedo_map(scene.sample.material.diffuse, sx, sy, ALBEDO_MM_PER_PX, scene.seed)
+        mat = scene.sample.material
+        sample = sample_albedo_map(mat.diffuse, sx, sy, ALBEDO_MM_PER_PX, scene.seed)
         mask = np.zeros((n, n), np.float32)
         # Sample rectangle in map pixels (row 0 at +y).
         c0 = int(round((b.size_mm / 2 - sx / 2) / ALBEDO_MM_PER_PX))
         r0 = int(round((b.size_mm / 2 - sy / 2) / ALBEDO_MM_PER_PX))
-        rgb[r0:r0 + sample.shape[0], c0:c0 + sample.shape[1]] = sample
-        mask[r0:r0 + sample.shape[0], c0:c0 + sample.shape[1]] = 1.0
+        sl = (slice(r0, r0 + sample.shape[0]), slice(c0, c0 + sample.shape[1]))
+        rgb[sl] = sample
+        mask[sl] = 1.0
         self.rgb = np.ascontiguousarray(rgb, dtype=np.float32)
         self.mask = mask
         self.size_mm = b.size_mm
         self.sample_rgb = sample
+        self.spec_value = scalar_map(mat.specular, sx, sy, ALBEDO_MM_PER_PX, scene.seed)
+        self.rough_value = scalar_map(mat.roughness, sx, sy, ALBEDO_MM_PER_PX, scene.seed + 1)
+        self.spec_map = self.rough_map = None
+        if not isinstance(self.spec_value, float):
+            self.spec_map = np.zeros((n, n), np.float32)
+            self.spec_map[sl] = self.spec_value
+        if not isinstance(self.rough_value, float):
+            self.rough_map = np.ones((n, n), np.float32)
+            self.rough_map[sl] = np.maximum(self.rough_value, 0.01)
+        h = scene.sample.height
+        self.height = None
+        if h.kind != "flat" and h.amplitude_mm > 0:
+            from sim.heightfield import height_map
 
-    def lookup(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Bilinear lookup at board points (..., 2) in mm; outside the board: background."""
+            self.height = height_map(h, (sx, sy), scene.seed)
+        self._sky = None
+
+    @property
+    def relief(self) -> bool:
+        return self.height is not None and not self.height.flat
+
+    def sky(self) -> np.ndarray:
+        if self._sky is None:
+            from sim.heightfield import sky_visibility
+
+            self._sky = sky_visibility(self.height)
+        return self._sky
+
+    def _coords(self, pts):
         map_x = ((pts[..., 0] + self.size_mm / 2) / ALBEDO_MM_PER_PX - 0.5).astype(np.float32)
         map_y = ((self.size_mm / 2 - pts[..., 1]) / ALBEDO_MM_PER_PX - 0.5).astype(np.float32)
         bad = ~np.isfinite(map_x) | ~np.isfinite(map_y)
         map_x[bad] = -1e6
         map_y[bad] = -1e6
+        return map_x, map_y
+
+    def lookup(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Bilinear lookup at board points (..., 2) in mm; outside the board: background."""
+        map_x, map_y = self._coords(pts)
         rgb = cv2.remap(self.rgb, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                         borderValue=(BACKGROUND_ALBEDO,) * 3)
         mask = cv2.remap(self.mask, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         return rgb, mask
 
+    def lookup_scalar(self, which: str, pts: np.ndarray):
+        m = self.spec_map if which == "spec" else self.rough_map
+        if m is None:
+            return None
+        map_x, map_y = self._coords(pts)
+        border = 0.0 if which == "spec" else 1.0
+        return cv2.remap(m, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=border)
 
-def view_geometry(scene: Scene, maps: AlbedoMaps, pose: CameraPose, supersample: int = 2) -> ViewGeometry:
+
+def pixel_rays(scene: Scene, supersample: int) -> np.ndarray:
+    """Camera-frame ray directions (H*s, W*s, 3), z = 1, through every sub-pixel sample centre
+    (pixel centres at integers). With ``lens_distortion`` the sample positions are *distorted*
+    pixel coordinates and the rays go through their undistorted (ideal) positions, so an image
+    rectified with the true camera model is undistorted exactly."""
     w, h = scene.camera.resolution
     s = supersample
     K = scene.camera.K()
-    # Sub-pixel sample positions, pixel centres at integers.
     offs = (np.arange(s) + 0.5) / s - 0.5
     us = (np.arange(w)[:, None] + offs[None, :]).ravel()
     vs = (np.arange(h)[:, None] + offs[None, :]).ravel()
     U, V = np.meshgrid(us, vs)
-    rays_c = np.stack([(U - K[0, 2]) / K[0, 0], (V - K[1, 2]) / K[1, 1], np.ones_like(U)], axis=-1)
+    if scene.has("lens_distortion") and any(scene.camera.distortion):
+        from sim.effects import undistort_normalized
+
+        xn, yn = undistort_normalized(U, V, K, np.asarray(scene.camera.distortion, float))
+    else:
+        xn, yn = (U - K[0, 2]) / K[0, 0], (V - K[1, 2]) / K[1, 1]
+    return np.stack([xn, yn, np.ones_like(U)], axis=-1)
+
+
+def view_geometry(scene: Scene, maps: AlbedoMaps, pose: CameraPose, supersample: int = 2,
+                  raster=None) -> ViewGeometry:
+    """Surface points, normals and material seen by every sub-pixel of the camera at ``pose``.
+
+    Without ``masking`` the ray meets the board plane z = 0 (a relief only tilts the normals and,
+    with ``shadows``, lifts the point to its height). With ``masking`` the rasteriser's depth
+    buffer gives the first surface along the ray (``raster``: a :class:`sim.gl.Rasterizer`)."""
+    rays_c = pixel_rays(scene, supersample)
     rays_w = rays_c @ pose.R          # R^T applied to row vectors
-    dz = rays_w[..., 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        tpar = -pose.C[2] / dz
-    hit = (dz < -1e-9) & (tpar > 0)
-    pts = pose.C[:2] + tpar[..., None] * rays_w[..., :2]
-    pts[~hit] = np.nan
+    if scene.has("masking"):
+        if raster is None:
+            raise ValueError("masking needs a rasteriser (sim.gl.Rasterizer)")
+        from sim.effects import depth_along_rays
+
+        z = depth_along_rays(raster, scene, pose, rays_c, supersample)
+        hit = z > 0
+        p3 = pose.C + z[..., None] * rays_w
+    else:
+        dz = rays_w[..., 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tpar = -pose.C[2] / dz
+        hit = (dz < -1e-9) & (tpar > 0)
+        p3 = pose.C + tpar[..., None] * rays_w
+        p3[..., 2] = 0.0
+    p3[~hit] = np.nan
+    pts = p3[..., :2]
     albedo, mask = maps.lookup(pts)
     albedo[~hit] = BACKGROUND_ALBEDO
     mask[~hit] = 0.0
-    p3 = np.concatenate([pts, np.zeros_like(pts[..., :1])], axis=-1)
-    vv = pose.C - p3
+    normals = None
+    if maps.relief:
+        if not scene.has("masking") and scene.has("shadows"):
+            p3[..., 2] = np.where(hit, maps.height.height_at(pts), np.nan)
+        normals = maps.height.normal_at(pts)
+        normals[~hit] = (0.0, 0.0, 1.0)
+    vv = pose.C - np.where(hit[..., None], p3, 0.0)
     vv /= np.linalg.norm(vv, axis=-1, keepdims=True)
     vv[~hit] = (0.0, 0.0, 1.0)
-    return ViewGeometry(pose, pts, albedo.astype(np.float32), mask.astype(np.float32),
-                        vv.astype(np.float32), hit, s)
+    geom = ViewGeometry(pose, pts, albedo.astype(np.float32), mask.astype(np.float32), vv.astype(np.float32),
+                        hit, supersample)
+    geom.points3 = p3
+    geom.normals = normals
+    geom.spec = maps.lookup_scalar("spec", pts)
+    geom.rough = maps.lookup_scalar("rough", pts)
+    geom.maps = maps
+    geom.raster = raster
+    return geom
 
 
-def blinn_phong_exponent(roughness: float) -> float:
-    return max(2.0 / roughness ** 2 - 2.0, 0.0)
+def blinn_phong_exponent(roughness):
+    return np.maximum(2.0 / np.asarray(roughness, np.float64) ** 2 - 2.0, 0.0) if not isinstance(roughness, float) \
+        else max(2.0 / roughness ** 2 - 2.0, 0.0)
 
 
-def brdf_cos(scene: Scene, albedo: np.ndarray, spec_mask: np.ndarray, l: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """cos(theta_i) * (rho_d + specular lobe) for unit light ``l`` (... ,3) and view ``v`` (..., 3)."""
-    cos_i = np.clip(l[..., 2], 0.0, None)
-    out = albedo * cos_i[..., None]
+def brdf_cos(scene: Scene, albedo: np.ndarray, spec_mask: np.ndarray, l: np.ndarray, v: np.ndarray,
+             normals: np.ndarray | None = None, spec=None, rough=None) -> np.ndarray:
+    """cos(theta_i) * (rho_d + specular lobe) for unit light ``l`` (..., 3) and view ``v`` (..., 3)
+    about the surface normal (``normals``, default +z); ``spec`` / ``rough``: per-point maps
+    (default: the material's constants). The lobe is evaluated only with the ``specular`` effect.
+    """
     mat = scene.sample.material
-    if scene.has("specular") and mat.specular > 0:
-        n = blinn_phong_exponent(mat.roughness)
+    if normals is None:
+        cos_i = np.clip(l[..., 2], 0.0, None)
+        cos_v = v[..., 2]
+    else:
+        cos_i = np.clip(np.einsum("...k,...k->...", normals, l), 0.0, None)
+        cos_v = np.einsum("...k,...k->...", normals, v)
+    out = albedo * cos_i[..., None]
+    if scene.has("specular") and mat.has_specular():
+        ks = mat.specular if spec is None else spec
+        r = mat.roughness if rough is None else rough
+        if not isinstance(r, float | int):
+            r = np.asarray(r)
         hv = l + v
         hv = hv / np.maximum(np.linalg.norm(hv, axis=-1, keepdims=True), 1e-12)
-        cos_h = np.clip(hv[..., 2], 0.0, 1.0)
-        lobe = mat.specular * (n + 2.0) / 2.0 * cos_h ** n
-        front = (v[..., 2] > 0).astype(np.float32)
-        out = out + (spec_mask * lobe * cos_i * front)[..., None]
+        cos_h = np.clip(hv[..., 2] if normals is None else np.einsum("...k,...k->...", normals, hv), 0.0, 1.0)
+        n_u = blinn_phong_exponent(r if isinstance(r, float | int) else np.maximum(r, 0.01))
+        if mat.anisotropy > 0:
+            from sim.effects import anisotropic_lobe
+
+            lobe = anisotropic_lobe(mat, hv, cos_h, normals, r)
+        else:
+            lobe = (n_u + 2.0) / 2.0 * cos_h ** n_u
+        front = (cos_v > 0).astype(np.float32)
+        out = out + (spec_mask * ks * lobe * cos_i * front)[..., None]
     return out
 
 
-def shade(scene: Scene, geom: ViewGeometry, light: Direction, level: float = 1.0) -> np.ndarray:
+def shade(scene: Scene, geom: ViewGeometry, light: Direction, level: float = 1.0,
+          falloff: bool | None = None, downsample: bool = True) -> np.ndarray:
     """Scene radiance (H, W, 3) float32 seen by the camera for one light (box-filtered over the
-    supersamples)."""
-    l = light.unit().astype(np.float32)
-    L = brdf_cos(scene, geom.albedo, geom.specular_mask, np.broadcast_to(l, geom.view_vec.shape), geom.view_vec)
+    supersamples). Each effect's code runs only when the scene lists it:
+    ``light_falloff`` (LED at ``lights.distance_mm``: inverse square and cone, relative to the
+    sample centre), ``shadows`` (rasterised), ``interreflection`` (one-bounce approximation,
+    sim/effects.py)."""
+    l = light.unit()
+    falloff = scene.has("light_falloff") if falloff is None else falloff
+    shape = geom.view_vec.shape
+    if falloff:
+        from sim.effects import led_falloff
+
+        lv, gain = led_falloff(scene, l, geom.points3 if geom.points3 is not None else geom.points_mm, geom.hit)
+    else:
+        lv, gain = np.broadcast_to(l.astype(np.float32), shape), None
+    L = brdf_cos(scene, geom.albedo, geom.specular_mask, lv, geom.view_vec, geom.normals, geom.spec, geom.rough)
+    if scene.has("shadows") and l[2] > 0:
+        if geom.raster is None:
+            raise ValueError("shadows need a rasteriser (sim.gl.Rasterizer)")
+        sh = geom.raster.shadowed(l, np.where(geom.hit[..., None], geom.points3, 0.0), geom.normals)
+        L[sh & geom.hit] = 0.0
+    if scene.has("interreflection") and geom.maps is not None and geom.maps.relief:
+        from sim.effects import indirect_radiance
+
+        L += indirect_radiance(scene, geom, l)
+    if gain is not None:
+        L *= gain[..., None]
     L *= np.float32(scene.lights.intensity * level)
     L[~geom.hit] = 0.0
     s = geom.supersample
-    if s > 1:
+    if s > 1 and downsample:
         hs, ws = L.shape[:2]
         L = L.reshape(hs // s, s, ws // s, s, 3).mean(axis=(1, 3))
     return L.astype(np.float32)
@@ -186,3 +318,49 @@ def camera_pose_from_axes(center_dir: np.ndarray, x_axis: np.ndarray, distance_m
     x_c = x / n
     y_c = np.cross(z_c, x_c)
     return CameraPose(R=np.stack([x_c, y_c, z_c]), C=distance_mm * c)
+
+
+class SceneRenderer:
+    """A scene's renderer: camera pose -> :class:`ViewGeometry` -> radiance for the lit LEDs ->
+    camera-side image stages. Takes the analytic path (numpy only) unless the scene asks for
+    ``masking`` or ``shadows``; only then is pyrender imported and a rasteriser built."""
+
+    def __init__(self, scene: Scene, supersample: int = 2, maps: AlbedoMaps | None = None):
+        self.scene = scene
+        self.supersample = supersample
+        self.maps = maps or AlbedoMaps(scene)
+        self.raster = None
+        if scene.geometric:
+            from sim.gl import Rasterizer
+
+            self.raster = Rasterizer(scene, self.maps.height)
+        self._vignette = None
+
+    @property
+    def path(self) -> str:
+        return "pyrender" if self.raster is not None else "analytic"
+
+    def geometry(self, pose: CameraPose) -> ViewGeometry:
+        return view_geometry(self.scene, self.maps, pose, self.supersample, self.raster)
+
+    def radiance(self, geom: ViewGeometry, lights) -> np.ndarray:
+        """Focal-plane radiance (H, W, 3) for ``lights`` = [(Direction, level), ...]."""
+        w, h = self.scene.camera.resolution
+        rad = np.zeros((h, w, 3), np.float32)
+        for light, level in lights:
+            if level > 0 and light.theta_deg < 90.0:
+                rad += shade(self.scene, geom, light, level)
+        if self.scene.has("vignetting"):
+            if self._vignette is None:
+                from sim.effects import vignetting_map
+
+                self._vignette = vignetting_map(self.scene)
+            rad *= self._vignette[..., None]
+        return rad
+
+    def render(self, pose: CameraPose, lights) -> np.ndarray:
+        return self.radiance(self.geometry(pose), lights)
+
+    def close(self) -> None:
+        if self.raster is not None:
+            self.raster.close()

@@ -1,15 +1,23 @@
 """An in-process simulated rig: a :class:`rig.base.RigBackend` that renders the scene for the
 requested directions and writes DNG frames from the simulated sensor.
 
-This backend positions the virtual camera and light exactly at the requested directions; it is
-the minimal rig behind ``btfrig demo``. The device-level simulation (GRBL, DYNAMIXEL and the light
-controller emulated on pseudo-terminals, driven by the real drivers) replaces the positioning part
-without changing the camera side.
+This backend positions the virtual camera and light at the requested directions (off by a seeded
+error with ``positioning_error``; the true directions are in each frame's ``meta`` and in
+``truth/captures.jsonl``); the device-level simulation (GRBL, DYNAMIXEL and the light controller
+emulated on pseudo-terminals, driven by the real drivers, :mod:`sim.camera`) replaces the
+positioning part without changing the camera side.
+
+Stages of a capture, each run only when the scene lists its effect: geometry (analytic, or
+pyrender for ``masking``/``shadows``) -> shading per light (``specular``, ``shadows``,
+``interreflection``, ``light_falloff``) -> ``vignetting`` -> ``vibration_blur`` -> sensor
+(``sensor_noise``, ``saturation``) -> DNG -> rawpy decode.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
+import os
 import struct
 from pathlib import Path
 
@@ -18,7 +26,7 @@ import numpy as np
 from rig.base import Direction, RawFrame
 from rig.camera import decode_raw
 from sim.dng import dng_bytes, write_atomic
-from sim.render import AlbedoMaps, CameraPose, ViewGeometry, camera_pose, shade, view_geometry
+from sim.render import CameraPose, SceneRenderer, ViewGeometry, camera_pose
 from sim.scene import Scene
 from sim.sensor import expose
 
@@ -32,36 +40,95 @@ def capture_seed(seed: int, view: Direction, light: Direction | None, exposure_s
     return np.random.default_rng(words)
 
 
+def blur_if_unsettled(scene: Scene, radiance: np.ndarray, since_move_s: float | None, exposure_s: float
+                      ) -> tuple[np.ndarray, bool]:
+    """The ``vibration_blur`` stage: radiance integrated over the exposure while the camera rings
+    after a move (``since_move_s``: time from the end of the move to the exposure)."""
+    if not scene.has("vibration_blur") or since_move_s is None:
+        return radiance, False
+    from sim.effects import apply_kernel, vibration_kernel
+
+    k = vibration_kernel(scene.vibration, since_move_s, exposure_s)
+    if k is None:
+        return radiance, False
+    return apply_kernel(radiance, k), True
+
+
+def record_true_pose(path: Path, record: dict) -> None:
+    """Append a capture's true state to ``<scan>/truth/captures.jsonl`` when ``path`` is a scan's
+    ``raw/`` file (the simulator knows the truth; the rig's own records hold what it was told)."""
+    path = Path(path)
+    if path.parent.name != "raw":
+        return
+    tdir = path.parent.parent / "truth"
+    tdir.mkdir(exist_ok=True)
+    line = json.dumps({"file": path.name, **record}) + "\n"
+    fd = os.open(tdir / "captures.jsonl", os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    try:
+        os.write(fd, line.encode())
+    finally:
+        os.close(fd)
+
+
 class SimulatedRig:
     """Simulated rig (camera, turntable and lights reduced to their effect on the image)."""
 
     def __init__(self, scene: Scene, supersample: int = 2):
         self.scene = scene
         self.supersample = supersample
-        self.maps: AlbedoMaps | None = None
+        self.renderer: SceneRenderer | None = None
         self._view: Direction | None = None
+        self._true_view: Direction | None = None
         self._geom: ViewGeometry | None = None
         self._light: Direction | None = None
+        self._true_light: Direction | None = None
         self._level = 0.0
         self._radiance: np.ndarray | None = None
+        self._target_light: Direction | None = None
+        self._since_move: float | None = None
         self.connected = False
         self.captures = 0
 
+    @property
+    def maps(self):
+        return self.renderer.maps if self.renderer else None
+
     # -- RigBackend -------------------------------------------------------------------------
     def connect(self) -> None:
-        self.maps = AlbedoMaps(self.scene)
+        if self.renderer is None:
+            self.renderer = SceneRenderer(self.scene, self.supersample)
         self.connected = True
 
     def home(self) -> None:
         self._view = None
         self._geom = None
 
+    def true_view(self, view: Direction) -> Direction:
+        """Where the camera really is for a nominal ``view`` (``positioning_error``)."""
+        if not self.scene.has("positioning_error"):
+            return view
+        from sim.effects import perturb_direction
+
+        return perturb_direction(self.scene, view, "view", (view.theta_deg, view.phi_deg))
+
+    def true_light(self, view: Direction, light: Direction) -> Direction:
+        if not self.scene.has("positioning_error"):
+            return light
+        from sim.effects import perturb_direction
+
+        return perturb_direction(self.scene, light, "light", (view.theta_deg, view.phi_deg,
+                                                              light.theta_deg, light.phi_deg))
+
     def move_to(self, view: Direction, light: Direction) -> dict[str, float]:
         self._require()
         if self._view != view:
             self._view = view
-            self._geom = view_geometry(self.scene, self.maps, self.pose(view), self.supersample)
+            self._true_view = self.true_view(view)
+            self._geom = self.renderer.geometry(self.pose(self._true_view))
             self._radiance = None
+            self._since_move = self.scene.vibration.capture_delay_s
+        elif light != self._target_light:
+            self._since_move = self.scene.vibration.capture_delay_s   # a light arc moved
         self._target_light = light
         return {"view_theta_deg": view.theta_deg, "view_phi_deg": view.phi_deg,
                 "light_theta_deg": light.theta_deg, "light_phi_deg": light.phi_deg}
@@ -71,6 +138,8 @@ class SimulatedRig:
         if (self._light, self._level) != (light, level):
             self._radiance = None
         self._light, self._level = light, level
+        if self._view is not None:
+            self._true_light = self.true_light(self._view, light)
 
     def lights_off(self) -> None:
         if self._light is not None:
@@ -82,17 +151,30 @@ class SimulatedRig:
         if self._geom is None:
             raise RuntimeError("simulated rig: capture before any move")
         if self._radiance is None:
-            if self._light is None:
-                h, w = self.scene.camera.resolution[::-1]
-                self._radiance = np.zeros((h, w, 3), np.float32)
-            else:
-                self._radiance = shade(self.scene, self._geom, self._light, self._level)
+            lights = [] if self._light is None else [(self._true_light, self._level)]
+            self._radiance = self.renderer.radiance(self._geom, lights)
+        # the in-process rig exposes vibration.capture_delay_s after a move, the exposures of a
+        # bracket one after the other
+        since = self._since_move
+        radiance, blurred = blur_if_unsettled(self.scene, self._radiance, since, exposure_s)
+        if since is not None:
+            self._since_move = since + exposure_s
         rng = capture_seed(self.scene.seed, self._view, self._light, exposure_s)
-        mosaic = expose(self.scene, self._radiance, exposure_s, rng)
+        mosaic = expose(self.scene, radiance, exposure_s, rng)
         s = self.scene.sensor
         write_atomic(Path(path), dng_bytes(mosaic, s.bayer, s.black_level, s.white_level, exposure_s))
         self.captures += 1
-        return decode_raw(path, exposure_s)
+        frame = decode_raw(path, exposure_s)
+        tv = self._true_view
+        tl = self._true_light if self._light is not None else None
+        frame.meta.update({"true_view": [tv.theta_deg, tv.phi_deg],
+                           "true_lights": [[tl.theta_deg, tl.phi_deg, self._level]] if tl else [],
+                           "vibration_blur": blurred, "render_path": self.renderer.path})
+        if self.scene.has("positioning_error"):
+            record_true_pose(path, {"view": [self._view.theta_deg, self._view.phi_deg],
+                                    "true_view": frame.meta["true_view"], "true_lights": frame.meta["true_lights"],
+                                    "pose": self.pose(tv).as_dict()})
+        return frame
 
     def make_safe(self) -> None:
         self.lights_off()

@@ -25,19 +25,43 @@ Effect = Literal[
 ]
 
 
+class Patch(StrictModel):
+    """A rectangle of the sample (sample-frame mm, origin at the sample centre) painted with a
+    constant value over whatever the texture draws there (e.g. a black region)."""
+
+    rect_mm: tuple[float, float, float, float]     # x0, y0, x1, y1
+    value: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @model_validator(mode="after")
+    def _rect(self):
+        x0, y0, x1, y1 = self.rect_mm
+        if not (x1 > x0 and y1 > y0):
+            raise ValueError("rect_mm must be (x0, y0, x1, y1) with x1 > x0 and y1 > y0")
+        if any(not (0.0 <= c <= 1.0) for c in self.value):
+            raise ValueError("each component of value must be in [0, 1]")
+        return self
+
+
 class Texture(StrictModel):
-    """A procedural spatially varying reflectance map over the sample.
+    """A spatially varying reflectance map over the sample (procedural and seeded, or an image).
 
     ``kind = "constant"`` is ``base`` everywhere. ``kind = "blobs"`` mixes ``base`` and ``alt``
     with a smooth random field of feature size ``scale_mm`` (seeded). ``kind = "stripes"``
     alternates them with period ``scale_mm`` along x (a woven-like pattern with ``cross`` set).
+    ``kind = "wood"``: growth rings of period ``scale_mm`` (distorted by a seeded smooth field)
+    mixing ``base`` (early wood) and ``alt`` (late wood). ``kind = "image"`` reads ``image``
+    (8/16-bit PNG or TIFF, sRGB-encoded unless ``image_linear``), stretched over the sample.
+    ``patches`` are painted on top.
     """
 
-    kind: Literal["constant", "blobs", "stripes", "checker"] = "constant"
+    kind: Literal["constant", "blobs", "stripes", "checker", "wood", "image"] = "constant"
     base: tuple[float, float, float] = (0.5, 0.5, 0.5)
     alt: tuple[float, float, float] = (0.2, 0.2, 0.2)
     scale_mm: float = Field(4.0, gt=0)
     cross: bool = False
+    image: str | None = None
+    image_linear: bool = False
+    patches: list[Patch] = []
 
     @field_validator("base", "alt")
     @classmethod
@@ -46,19 +70,97 @@ class Texture(StrictModel):
             raise ValueError("each component must be in [0, 1]")
         return v
 
+    @model_validator(mode="after")
+    def _image(self):
+        if self.kind == "image" and not self.image:
+            raise ValueError("kind = 'image' needs an image path")
+        return self
+
+
+class ScalarMap(StrictModel):
+    """A spatially varying scalar (specular albedo, roughness): the patterns of :class:`Texture`
+    with scalar ``base`` and ``alt``."""
+
+    kind: Literal["constant", "blobs", "stripes", "checker", "wood", "image"] = "constant"
+    base: float = Field(0.5, ge=0.0, le=1.0)
+    alt: float = Field(0.2, ge=0.0, le=1.0)
+    scale_mm: float = Field(4.0, gt=0)
+    cross: bool = False
+    image: str | None = None
+    image_linear: bool = True
+    patches: list[Patch] = []
+
+    def as_texture(self) -> Texture:
+        p = [Patch(rect_mm=q.rect_mm, value=q.value) for q in self.patches]
+        return Texture(kind=self.kind, base=(self.base,) * 3, alt=(self.alt,) * 3, scale_mm=self.scale_mm,
+                       cross=self.cross, image=self.image, image_linear=self.image_linear, patches=p)
+
+
+class HeightField(StrictModel):
+    """The sample's relief above the board plane (z, mm), sampled every ``pitch_mm``.
+
+    ``kind = "flat"``: z = 0. ``kind = "procedural"``: ``pattern = "noise"`` (smooth seeded
+    random relief of feature size ``scale_mm``), ``"weave"`` (a plain weave of threads of pitch
+    ``scale_mm``, plus ``noise`` of the amplitude as fibre roughness) or ``"ridges"``
+    (cosine grooves of period ``scale_mm`` along x). ``kind = "image"``: grey levels of
+    ``image`` (black 0, white ``amplitude_mm``). The relief spans [0, ``amplitude_mm``] and is
+    tapered to 0 over ``border_mm`` at the sample's edge so the sample meets the board."""
+
+    kind: Literal["flat", "procedural", "image"] = "flat"
+    pattern: Literal["noise", "weave", "ridges"] = "noise"
+    amplitude_mm: float = Field(0.5, ge=0.0, le=20.0)
+    scale_mm: float = Field(2.0, gt=0)
+    noise: float = Field(0.0, ge=0.0, le=1.0)
+    image: str | None = None
+    pitch_mm: float = Field(0.1, gt=0.005, le=5.0)
+    border_mm: float = Field(1.0, ge=0.0)
+
+    @model_validator(mode="after")
+    def _image(self):
+        if self.kind == "image" and not self.image:
+            raise ValueError("kind = 'image' needs an image path")
+        return self
+
 
 class Material(StrictModel):
     """Reflectance of the sample: Lambertian diffuse albedo plus a normalised Blinn-Phong lobe
-    (``specular`` is the lobe's albedo, ``roughness`` maps to the exponent n = 2 / r^2 - 2)."""
+    (``specular`` is the lobe's albedo, ``roughness`` maps to the exponent n = 2 / r^2 - 2).
+    Either may be a number or a :class:`ScalarMap`. ``anisotropy`` in [0, 1) stretches the lobe
+    (Ashikhmin-Shirley exponents n_u = n, n_v from roughness r / (1 - anisotropy)) with the
+    smooth direction along ``anisotropy_angle_deg`` from the sample's x axis (brushed metal,
+    wood grain)."""
 
     diffuse: Texture = Texture()
-    specular: float = Field(0.0, ge=0.0, le=1.0)
-    roughness: float = Field(0.3, gt=0.0, le=1.0)
+    specular: float | ScalarMap = Field(0.0)
+    roughness: float | ScalarMap = Field(0.3)
+    anisotropy: float = Field(0.0, ge=0.0, lt=1.0)
+    anisotropy_angle_deg: float = 0.0
+
+    @field_validator("specular")
+    @classmethod
+    def _spec(cls, v):
+        if isinstance(v, float | int) and not (0.0 <= v <= 1.0):
+            raise ValueError("specular must be in [0, 1]")
+        return v
+
+    @field_validator("roughness")
+    @classmethod
+    def _rough(cls, v):
+        if isinstance(v, float | int) and not (0.0 < v <= 1.0):
+            raise ValueError("roughness must be in (0, 1]")
+        if isinstance(v, ScalarMap) and min(v.base, v.alt) <= 0.0:
+            raise ValueError("roughness map values must be in (0, 1]")
+        return v
+
+    def has_specular(self) -> bool:
+        s = self.specular
+        return (s > 0) if isinstance(s, float | int) else (max(s.base, s.alt) > 0 or s.kind == "image")
 
 
 class Sample(StrictModel):
     size_mm: tuple[float, float] = (40.0, 40.0)
     material: Material = Material()
+    height: HeightField = HeightField()
 
     @field_validator("size_mm")
     @classmethod
@@ -83,7 +185,17 @@ class CameraSpec(StrictModel):
     intrinsics: Intrinsics | None = None      # default: fx = fy = focal_px, centre of the frame
     focal_px: float = Field(1400.0, gt=0)
     distance_mm: float = Field(300.0, gt=0)
-    distortion: tuple[float, ...] = ()        # OpenCV (k1, k2, p1, p2[, k3])
+    distortion_model: Literal["opencv"] = "opencv"
+    distortion: tuple[float, ...] = ()        # OpenCV (k1, k2, p1, p2[, k3]) with lens_distortion
+    vignetting_cos4: bool = True              # natural cos^4 falloff with vignetting
+    vignetting_poly: tuple[float, ...] = ()   # 1 + a1 r^2 + a2 r^4 + ... (r: half-diagonal = 1)
+
+    @field_validator("distortion")
+    @classmethod
+    def _dist(cls, v):
+        if len(v) not in (0, 4, 5):
+            raise ValueError("distortion must have 0, 4 (k1, k2, p1, p2) or 5 (k1, k2, p1, p2, k3) coefficients")
+        return v
 
     @field_validator("resolution")
     @classmethod
@@ -111,6 +223,7 @@ class SensorSpec(StrictModel):
     full_well_e: float = Field(20000.0, gt=0)
     read_noise_e: float = Field(3.0, ge=0)
     dn_per_radiance_s: float = Field(60000.0, gt=0)
+    gain: float = Field(1.0, gt=0)            # analogue gain (ISO): DN per DN at gain 1
 
     @model_validator(mode="after")
     def _levels(self):
@@ -121,11 +234,36 @@ class SensorSpec(StrictModel):
 
 class LightSpec(StrictModel):
     """The rig's LEDs as seen by the sample: radiance scale and (with ``light_falloff``)
-    distance and cone."""
+    distance and cone. Directions come from the rig's kinematics (the schedule and the rig
+    config); the scene only says what one LED is like. ``cone_half_angle_deg`` is the angle off
+    the LED's axis (aimed at the sample centre) where its intensity has halved."""
 
     intensity: float = Field(1.0, gt=0)
     distance_mm: float = Field(500.0, gt=0)
     cone_half_angle_deg: float = Field(30.0, gt=0, le=90)
+
+
+class PositioningSpec(StrictModel):
+    """With ``positioning_error``: every axis lands off its target by a normal error of this
+    standard deviation (angular joints in degrees, linear ones in mm), drawn from the scene
+    seed and the target (the same target lands at the same wrong place)."""
+
+    sigma_deg: float = Field(0.1, ge=0)
+    sigma_mm: float = Field(0.2, ge=0)
+
+
+class VibrationSpec(StrictModel):
+    """With ``vibration_blur``: after a move the camera rings as a damped oscillation of
+    ``amplitude_px`` at ``frequency_hz`` along image direction ``direction_deg``, decaying to 1 %
+    at ``settle_s``; an exposure that starts before then integrates the motion (blur).
+    ``capture_delay_s`` is the time from the end of a move to the exposure on the in-process
+    simulated rig (on emulated devices the real emulated time is used)."""
+
+    amplitude_px: float = Field(3.0, ge=0)
+    frequency_hz: float = Field(12.0, gt=0)
+    direction_deg: float = 90.0
+    settle_s: float = Field(0.3, gt=0)
+    capture_delay_s: float = Field(0.02, ge=0)
 
 
 class Scene(StrictModel):
@@ -136,7 +274,12 @@ class Scene(StrictModel):
     camera: CameraSpec = CameraSpec()
     sensor: SensorSpec = SensorSpec()
     lights: LightSpec = LightSpec()
+    positioning: PositioningSpec = PositioningSpec()
+    vibration: VibrationSpec = VibrationSpec()
     effects: list[Effect] = ["specular", "sensor_noise", "saturation"]
+    # (view theta, view phi, light theta, light phi) in degrees: the directions ``btfrig sim``
+    # renders for a preview or a cost measurement.
+    preview: list[tuple[float, float, float, float]] = [(30.0, 0.0, 30.0, 180.0)]
 
     @model_validator(mode="after")
     def _geometry(self):
@@ -155,6 +298,51 @@ class Scene(StrictModel):
     def has(self, effect: str) -> bool:
         return effect in self.effects
 
+    @property
+    def geometric(self) -> bool:
+        """True when the scene needs the rasterising (pyrender) path."""
+        return self.has("masking") or self.has("shadows")
+
+    def with_effects(self, effects) -> "Scene":
+        return self.model_copy(update={"effects": list(effects)})
+
+
+def _resolve_images(data, base: Path):
+    """Relative ``image`` paths in a scene file are relative to the file."""
+    if isinstance(data, dict):
+        out = {}
+        for k, v in data.items():
+            if k == "image" and isinstance(v, str) and not Path(v).is_absolute():
+                out[k] = str((base / v).resolve())
+            else:
+                out[k] = _resolve_images(v, base)
+        return out
+    if isinstance(data, list):
+        return [_resolve_images(v, base) for v in data]
+    return data
+
 
 def load_scene(path: Path | str) -> Scene:
-    return load_config(path, Scene)
+    import tomllib
+
+    from btfrig.config import ConfigError, validate_config
+
+    path = Path(path)
+    scene = load_config(path, Scene)   # every syntax and schema error, with file and field
+    raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    scene = validate_config(_resolve_images(raw, path.parent), Scene, path)
+    missing = [f"{where}: image file {img} does not exist"
+               for where, img in _image_fields(scene) if not Path(img).is_file()]
+    if missing:
+        raise ConfigError(path, missing)
+    return scene
+
+
+def _image_fields(scene: Scene):
+    m = scene.sample.material
+    cands = [("sample.material.diffuse.image", m.diffuse.image), ("sample.height.image", scene.sample.height.image)]
+    for name in ("specular", "roughness"):
+        v = getattr(m, name)
+        if isinstance(v, ScalarMap):
+            cands.append((f"sample.material.{name}.image", v.image))
+    return [(w, i) for w, i in cands if i]
