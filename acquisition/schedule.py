@@ -10,6 +10,14 @@ bracket and the rectified output size. Direction sets:
 ``uniform``  ``n`` directions spread uniformly over the hemisphere up to ``max_theta_deg``
              (a Fibonacci lattice: equal solid angle per direction).
 ``list``     explicit ``directions = [[theta, phi], ...]``.
+``file``     a CSV file of ``theta,phi`` rows (degrees; a header row and ``#`` comments allowed),
+             ``path`` relative to the schedule file; resolved into a ``list`` when loaded.
+
+Steps are the full view x light product unless the schedule lists sparse ``pairs`` of
+(view index, light index). ``[specular]`` densifies the lights near each view's mirror direction
+(seed section 2: non-uniform sampling so a narrow specular peak is not missed): for every view it
+adds the mirror direction and ``n`` lights on a ring of ``cone_deg`` around it, measured with that
+view only.
 """
 
 from __future__ import annotations
@@ -29,7 +37,8 @@ BONN81_NPHI = (1, 6, 12, 18, 20, 24)
 
 
 class DirectionSet(StrictModel):
-    kind: Literal["rings", "bonn81", "uniform", "list"]
+    kind: Literal["rings", "bonn81", "uniform", "list", "file"]
+    path: str | None = None
     theta_deg: list[float] | None = None
     n_phi: list[int] | None = None
     phi0_deg: float = 0.0
@@ -50,6 +59,8 @@ class DirectionSet(StrictModel):
                 raise ValueError("theta_deg must lie in [0, 89] degrees")
         if self.kind == "uniform" and self.n is None:
             raise ValueError("kind 'uniform' needs n")
+        if self.kind == "file" and not self.path:
+            raise ValueError("kind 'file' needs path = \"directions.csv\"")
         if self.kind == "list":
             if not self.directions:
                 raise ValueError("kind 'list' needs directions = [[theta, phi], ...]")
@@ -64,6 +75,8 @@ class DirectionSet(StrictModel):
             return rings(self.theta_deg, self.n_phi, self.phi0_deg)
         if self.kind == "uniform":
             return uniform_hemisphere(self.n, self.max_theta_deg)
+        if self.kind == "file":
+            raise ValueError(f"direction file {self.path!r} was not resolved (load the schedule with load_schedule)")
         return [Direction(float(t), float(p) % 360.0) for t, p in self.directions]
 
 
@@ -121,12 +134,89 @@ class OutputSpec(StrictModel):
     dtype: Literal["float16", "float32"] = "float16"
 
 
+class SpecularDensify(StrictModel):
+    n: int = Field(6, ge=0, le=64)
+    cone_deg: float = Field(10.0, gt=0, le=45)
+    max_theta_deg: float = Field(85.0, gt=0, le=89)
+
+
 class Schedule(StrictModel):
     name: str
     views: DirectionSet
     lights: DirectionSet
     exposure: ExposureSpec
     output: OutputSpec = OutputSpec()
+    pairs: list[tuple[int, int]] | None = None
+    specular: SpecularDensify | None = None
+
+    @model_validator(mode="after")
+    def _pairs(self):
+        if self.pairs is not None and self.specular is not None:
+            raise ValueError("give either pairs or [specular], not both")
+        if self.pairs is not None:
+            if not self.pairs:
+                raise ValueError("pairs is empty")
+            if self.views.kind == "file" or self.lights.kind == "file":
+                return self          # checked again once the files are read
+            nv, nl = len(self.views.resolve()), len(self.lights.resolve())
+            bad = [p for p in self.pairs if not (0 <= p[0] < nv and 0 <= p[1] < nl)]
+            if bad:
+                raise ValueError(f"pairs {bad[:3]} index outside the {nv} views x {nl} lights")
+            if len(set(self.pairs)) != len(self.pairs):
+                raise ValueError("pairs lists a (view, light) pair twice")
+        return self
+
+    def tables(self) -> tuple[list[Direction], list[Direction]]:
+        """(view directions, light directions), the lights including any specular densification."""
+        views = self.views.resolve()
+        lights = self.lights.resolve()
+        if self.specular is not None:
+            lights = lights + [d for d in self._specular_extra(views)[1] if d not in lights]
+        return views, lights
+
+    def _specular_extra(self, views: list[Direction]) -> tuple[list[tuple[int, Direction]], list[Direction]]:
+        sp = self.specular
+        per_view, table = [], []
+        for vi, v in enumerate(views):
+            m = Direction(v.theta_deg, (v.phi_deg + 180.0) % 360.0)
+            cands = [m] + cone_ring(m, sp.cone_deg, sp.n)
+            for d in cands:
+                d = Direction(round(d.theta_deg, 9), round(d.phi_deg, 9) % 360.0)
+                if d.theta_deg <= sp.max_theta_deg:
+                    per_view.append((vi, d))
+                    if d not in table:
+                        table.append(d)
+        return per_view, table
+
+    def steps(self) -> list[Step]:
+        """The steps in schedule order (view-major), numbered 0..n-1."""
+        views, lights = self.tables()
+        if self.pairs is not None:
+            pairs = sorted(self.pairs)
+        elif self.specular is not None:
+            n_base = len(self.lights.resolve())
+            index = {d: i for i, d in enumerate(lights)}
+            pairs = {(vi, li) for vi in range(len(views)) for li in range(n_base)}
+            pairs |= {(vi, index[d]) for vi, d in self._specular_extra(views)[0]}
+            pairs = sorted(pairs)
+        else:
+            return full_product(views, lights)
+        return [Step(k, vi, li, views[vi], lights[li]) for k, (vi, li) in enumerate(pairs)]
+
+
+def cone_ring(center: Direction, radius_deg: float, n: int) -> list[Direction]:
+    """``n`` directions at angular distance ``radius_deg`` around ``center``, evenly spaced."""
+    c = center.unit()
+    a = np.cross(c, [0.0, 0.0, 1.0]) if abs(c[2]) < 0.999 else np.array([1.0, 0.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(c, a)
+    r = np.radians(radius_deg)
+    out = []
+    for k in range(n):
+        w = 2 * np.pi * k / n
+        v = np.cos(r) * c + np.sin(r) * (np.cos(w) * a + np.sin(w) * b)
+        out.append(Direction.from_unit(v))
+    return out
 
 
 @dataclass(frozen=True)
@@ -175,5 +265,45 @@ def full_product(views: list[Direction], lights: list[Direction]) -> list[Step]:
     return steps
 
 
+def read_direction_csv(path: Path) -> list[tuple[float, float]]:
+    out = []
+    for no, line in enumerate(Path(path).read_text().splitlines(), 1):
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        parts = [p.strip() for p in line.replace(";", ",").split(",")]
+        try:
+            t, ph = float(parts[0]), float(parts[1])
+        except (ValueError, IndexError):
+            if no == 1:
+                continue          # a header row
+            raise ValueError(f"{path}:{no}: expected 'theta,phi' in degrees, got {line!r}") from None
+        out.append((t, ph))
+    if not out:
+        raise ValueError(f"{path}: no directions")
+    return out
+
+
 def load_schedule(path: Path | str) -> Schedule:
-    return load_config(path, Schedule)
+    """Load a schedule; direction files are read and inlined, so the result is self-contained."""
+    import tomllib
+
+    from btfrig.config import ConfigError, validate_config
+
+    path = Path(path)
+    sch = load_config(path, Schedule)
+    if sch.views.kind != "file" and sch.lights.kind != "file":
+        return sch
+    data = tomllib.loads(path.read_text())
+    for key in ("views", "lights"):
+        ds = getattr(sch, key)
+        if ds.kind == "file":
+            f = (path.parent / ds.path)
+            try:
+                dirs = read_direction_csv(f)
+            except OSError as exc:
+                raise ConfigError(path, [f"{key}.path: cannot read {f} ({exc.strerror or exc})"]) from None
+            except ValueError as exc:
+                raise ConfigError(path, [f"{key}.path: {exc}"]) from None
+            data[key] = {"kind": "list", "directions": dirs}
+    return validate_config(data, Schedule, path)

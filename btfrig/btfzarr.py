@@ -5,6 +5,8 @@ Arrays
     ``view_dirs``   (n_views, 2) float64, (theta, phi) in degrees in the sample frame
     ``light_dirs``  (n_lights, 2) float64, same convention
     ``valid``       optional (n_views, n_lights, H, W) bool, pixels that had a valid HDR value
+    ``measured``    optional (n_views, n_lights) bool, images the schedule captured (a sparse
+                    schedule leaves the others NaN)
 Attributes
     ``format`` = "btfrig-btf", ``version`` = 1, ``frame`` (the sample-frame convention),
     ``pixel_pitch_mm`` (size of one rectified texel on the sample), ``units`` and free provenance.
@@ -40,6 +42,7 @@ class BTFData:
     pixel_pitch_mm: float
     attrs: dict = field(default_factory=dict)
     valid: np.ndarray | None = None
+    measured: np.ndarray | None = None
 
     @property
     def shape(self) -> tuple[int, ...]:
@@ -92,8 +95,11 @@ def write_btf(path: Path, btf: np.ndarray, view_dirs: np.ndarray, light_dirs: np
         root["valid"][...] = np.asarray(valid, dtype=bool)
 
 
-def open_btf(path: Path, load: bool = True) -> BTFData:
-    """Open a ``btf.zarr``; with ``load`` the cube is read into memory as float32."""
+def open_btf(path: Path, load: bool = True, allow_sparse: bool = False) -> BTFData:
+    """Open a ``btf.zarr``; with ``load`` the cube is read into memory as float32.
+
+    A sparse BTF (not every (view, light) image measured) is refused unless ``allow_sparse``:
+    the methods that take a full cube must not receive its NaN placeholders."""
     path = Path(path)
     if not path.exists():
         raise BTFFormatError(f"{path}: no such btf.zarr")
@@ -117,13 +123,19 @@ def open_btf(path: Path, load: bool = True) -> BTFData:
         raise BTFFormatError(f"{path}: btf shape {arr.shape} does not match view_dirs {vd.shape} "
                              f"and light_dirs {ld.shape}")
     valid = root["valid"] if "valid" in root else None
+    measured = np.asarray(root["measured"][...], bool) if "measured" in root else None
+    if measured is not None and not measured.all() and not allow_sparse:
+        raise BTFFormatError(f"{path}: sparse BTF ({int(measured.sum())} of {measured.size} images measured); "
+                             "this needs a full view x light cube")
     btf = arr
     if load:
         btf = np.asarray(arr[...], dtype=np.float32)
         if valid is not None:
             valid = np.asarray(valid[...], dtype=bool)
-        if not np.all(np.isfinite(btf)):
-            bad = int(np.count_nonzero(~np.isfinite(btf)))
+        check = btf if measured is None else btf[measured]
+        if not np.all(np.isfinite(check)):
+            bad = int(np.count_nonzero(~np.isfinite(check)))
             raise BTFFormatError(f"{path}: {bad} non-finite values in 'btf' (unwritten images?)")
     return BTFData(btf=btf, view_dirs=vd, light_dirs=ld,
-                   pixel_pitch_mm=float(attrs.get("pixel_pitch_mm", float("nan"))), attrs=attrs, valid=valid)
+                   pixel_pitch_mm=float(attrs.get("pixel_pitch_mm", float("nan"))), attrs=attrs, valid=valid,
+                   measured=measured)

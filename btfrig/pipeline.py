@@ -49,7 +49,7 @@ def progress_bar(total: int, description: str, enabled: bool = True) -> Iterator
 
 
 def schedule_tables(schedule: Schedule) -> tuple[list[Direction], list[Direction]]:
-    return schedule.views.resolve(), schedule.lights.resolve()
+    return schedule.tables()
 
 
 def create_sim_scan(out: Path, scene: Scene, schedule: Schedule, scene_path: str | None = None,
@@ -79,10 +79,11 @@ def create_sim_scan(out: Path, scene: Scene, schedule: Schedule, scene_path: str
         "schedule": schedule.model_dump(mode="json"),
         "schedule_path": schedule_path,
         "order": "planned" if order is not None else "view-major",
-        "step_order": order if order is not None else list(range(len(views) * len(lights))),
+        "step_order": order if order is not None else list(range(len(schedule.steps()))),
         "plan": plan,
         "executor": executor or {},
-        "n_steps": len(views) * len(lights),
+        "n_steps": len(schedule.steps()),
+        "pairs": [[s.view_index, s.light_index] for s in schedule.steps()],
         "view_dirs": direction_table(views).tolist(),
         "light_dirs": direction_table(lights).tolist(),
         "exposure_bracket_s": schedule.exposure.bracket_s and list(schedule.exposure.bracket_s),
@@ -138,8 +139,7 @@ def steps_of(folder: ScanFolder):
     """The folder's steps in the order they are to be captured, and its schedule."""
     man = folder.manifest()
     sch = validate_config(man["schedule"], Schedule, folder.manifest_path)
-    views, lights = schedule_tables(sch)
-    steps = full_product(views, lights)
+    steps = sch.steps()
     order = man.get("step_order") or list(range(len(steps)))
     if sorted(order) != list(range(len(steps))):
         raise ValueError(f"{folder.manifest_path}: step_order is not a permutation of the {len(steps)} steps")
@@ -151,9 +151,8 @@ def plan_job(job):
     from acquisition.planner import CaptureTiming, plan_scan
     from rig.kinematics import Kinematics
 
-    views, lights = schedule_tables(job.schedule)
     t = job.timing
-    return plan_scan(Kinematics(job.rig), full_product(views, lights), job.schedule.exposure.planning_bracket(),
+    return plan_scan(Kinematics(job.rig), job.schedule.steps(), job.schedule.exposure.planning_bracket(),
                      CaptureTiming(t.readout_s, t.io_s, t.light_s), job.executor.plan_budget_s)
 
 

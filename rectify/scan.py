@@ -56,22 +56,26 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
     nv, nl = len(view_dirs), len(light_dirs)
     journal = folder.read_journal().records
     by_pair = {(r["view_index"], r["light_index"]): r for r in journal.values()}
-    missing = [(v, l) for v in range(nv) for l in range(nl) if (v, l) not in by_pair]
+    wanted = [tuple(p) for p in man.get("pairs") or [(v, l) for v in range(nv) for l in range(nl)]]
+    missing = [p for p in wanted if p not in by_pair]
     if missing:
-        raise RectifyError(f"{folder.root}: {len(missing)} of {nv * nl} images are not captured yet "
+        raise RectifyError(f"{folder.root}: {len(missing)} of {len(wanted)} images are not captured yet "
                            f"(first: view {missing[0][0]}, light {missing[0][1]}); resume the scan first")
+    measured = np.zeros((nv, nl), bool)
+    for v, l in wanted:
+        measured[v, l] = True
     pitch = sample_size_mm[0] / resolution_px
     n_y = int(round(sample_size_mm[1] / pitch))
     out = Path(out) if out else folder.btf_path
     root = create_btf(out, nv, nl, n_y, resolution_px, view_dirs, light_dirs, pitch, dtype,
                       attrs={"source_scan": str(folder.root.resolve()), "camera_model": camera.as_dict()})
     summary = RectifySummary(out, (nv, nl, n_y, resolution_px, 3), pitch)
-    measured = np.full((nv, 2), np.nan)
+    measured_dirs = np.full((nv, 2), np.nan)
     valid_sum = 0.0
     for v in range(nv):
-        images = [read_exr(folder.hdr_path(v, l)) for l in range(nl)]
+        images = {l: read_exr(folder.hdr_path(v, l)) for l in range(nl) if measured[v, l]}
         best: tuple[BoardDetection, int] | None = None
-        for l, (rgb, _) in enumerate(images):
+        for l, (rgb, _) in images.items():
             det = detect_board(rgb, board, camera)
             if det.H is None:
                 continue
@@ -83,16 +87,17 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
         det, l_best = best
         mv = view_direction_from_detection(det, camera)
         if mv is not None:
-            measured[v] = mv
+            measured_dirs[v] = mv
         summary.views.append(ViewRegistration(v, det.n_tags, det.rms_px, l_best, mv))
-        for l, (rgb, valid) in enumerate(images):
+        for l, (rgb, valid) in images.items():
             rect, ok = rectify_image(rgb, valid, det.H, camera, sample_size_mm, resolution_px, oversample)
             root["btf"][v, l] = rect.astype(dtype)
             root["valid"][v, l] = ok
             valid_sum += float(ok.mean())
             if on_image:
                 on_image()
-    root.create_array("view_dirs_measured", data=measured)
+    root.create_array("view_dirs_measured", data=measured_dirs)
+    root.create_array("measured", data=measured)
     root.attrs["registration"] = [r.as_dict() for r in summary.views]
-    summary.valid_fraction = valid_sum / (nv * nl)
+    summary.valid_fraction = valid_sum / len(wanted)
     return summary

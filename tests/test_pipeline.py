@@ -200,3 +200,17 @@ def test_auto_exposure_scan(tmp_path, small_scene, small_schedule):
     for r in recs.values():
         assert 0.04 in r["exposures_s"] and len(r["files"]) == len(r["exposures_s"]) + 1
         assert r["valid_fraction"] > 0.999
+
+
+def test_sparse_schedule_scan_and_rectify(tmp_path, small_scene, small_schedule):
+    from btfrig.btfzarr import BTFFormatError
+
+    sch = small_schedule.model_copy(update={"pairs": [(0, 0), (1, 2), (2, 1), (2, 2)]})
+    folder = pipeline.create_sim_scan(tmp_path / "sparse", small_scene, sch)
+    assert pipeline.scan(folder, progress=False).steps_captured == 4
+    pipeline.rectify(folder, progress=False)
+    with pytest.raises(BTFFormatError, match="sparse BTF .4 of 9 images measured"):
+        open_btf(folder.btf_path)
+    data = open_btf(folder.btf_path, allow_sparse=True)
+    assert data.measured.sum() == 4 and data.measured[1, 2] and not data.measured[1, 1]
+    assert np.all(np.isfinite(data.btf[data.measured])) and np.all(np.isnan(data.btf[~data.measured]))

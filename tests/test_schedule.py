@@ -41,3 +41,40 @@ def test_direction_unit_round_trip_including_pole_and_wrap():
             assert (back.phi_deg - d.phi_deg + 180) % 360 - 180 == pytest.approx(0, abs=1e-9)
     with pytest.raises(ValueError):
         Direction.from_unit(np.zeros(3))
+
+
+def test_csv_direction_file_and_errors(tmp_path):
+    from acquisition.schedule import load_schedule
+    from btfrig.config import ConfigError
+
+    (tmp_path / "v.csv").write_text("theta,phi\n0,0\n# a comment\n45, 90\n60;180\n")
+    (tmp_path / "s.toml").write_text('name = "f"\n[views]\nkind = "file"\npath = "v.csv"\n'
+                                     '[lights]\nkind = "bonn81"\n[exposure]\nbracket_s = [0.01]\n')
+    sch = load_schedule(tmp_path / "s.toml")
+    assert sch.views.kind == "list" and [tuple(d) for d in sch.views.directions] == [(0, 0), (45, 90), (60, 180)]
+    assert len(sch.steps()) == 3 * 81
+    (tmp_path / "v.csv").write_text("0,0\n45,abc\n")
+    with pytest.raises(ConfigError, match=r"views.path: .*v.csv:2: expected 'theta,phi'"):
+        load_schedule(tmp_path / "s.toml")
+
+
+def test_sparse_pairs_and_specular_densification():
+    from acquisition.schedule import Schedule
+
+    base = {"name": "p", "views": {"kind": "rings", "theta_deg": [0, 45], "n_phi": [1, 4]},
+            "lights": {"kind": "rings", "theta_deg": [30], "n_phi": [6]}, "exposure": {"bracket_s": [0.01]}}
+    sch = Schedule.model_validate({**base, "pairs": [[4, 5], [0, 1], [2, 3]]})
+    assert [(s.index, s.view_index, s.light_index) for s in sch.steps()] == [(0, 0, 1), (1, 2, 3), (2, 4, 5)]
+    with pytest.raises(ValueError, match="index outside"):
+        Schedule.model_validate({**base, "pairs": [[5, 0]]})
+    sp = Schedule.model_validate({**base, "specular": {"n": 4, "cone_deg": 8.0}})
+    views, lights = sp.tables()
+    steps = sp.steps()
+    assert len(lights) == 6 + 5 * 5                     # every view: its mirror + 4 around it
+    assert len(steps) == 5 * 6 + 5 * 5
+    for s in steps:
+        if s.light_index >= 6:                          # densified lights sit near that view's mirror
+            v = s.view.unit()
+            mirror = np.array([-v[0], -v[1], v[2]])
+            ang = np.degrees(np.arccos(np.clip(mirror @ s.light.unit(), -1, 1)))
+            assert ang <= 8.0 + 1e-6
