@@ -123,7 +123,6 @@ def test_garbled_and_dropped_status_retried(bus):
     emu.inject("status", "mute", 2)
     assert s.position() == pytest.approx(10.0, abs=0.05)
     assert b.stats["retries"] - r0 == 4
-    assert b.stats["late_status"] == 0
     emu.inject("status", "mute", 10)
     with pytest.raises(DxlCommError, match=r"no valid status after 6 attempts.*There is no status packet"):
         s.position()

@@ -199,3 +199,25 @@ def test_sigterm_in_a_child_process_turns_lights_off(tmp_path):
                 p.kill()
         assert emu.lit() == {}
         assert "WDT" not in emu.lights.flags      # switched off by the host, not by the watchdog
+
+
+def test_gantry_alarm_aborts_servo_moves_and_recovers():
+    import threading
+    import time
+
+    cfg = fast_cfg("default")
+    with start_emulators(cfg, time_scale=SCALE) as emu:
+        with DeviceRig(emu.config) as rig:
+            rig.home()
+            rig.lights.solo(0, 3, 1.0)
+            threading.Timer(0.03, emu.grbl.alarm, args=(1,)).start()
+            from rig.errors import GrblAlarm
+            with pytest.raises(GrblAlarm, match="ALARM:1"):
+                rig.move_joints({"camera": 800.0, "turntable": 700.0})   # turntable alone: ~0.47 s wall
+            assert emu.lit() == {}
+            true = emu.dynamixel.angle_deg(1)
+            assert true < 650.0                                          # the servo did not run to the end
+            time.sleep(0.05)
+            assert emu.dynamixel.angle_deg(1) == pytest.approx(true, abs=0.5)   # servo held
+            rig.home()                                                   # $H clears the alarm
+            assert rig.move_joints({"camera": 50.0})["camera"] == pytest.approx(50.0)
