@@ -239,6 +239,11 @@ def scan(folder: ScanFolder, progress: bool = True, notes: list[str] | None = No
 
 
 def status(folder: ScanFolder, verify: bool = False) -> dict:
+    """Progress, ETA, failures and whether a process is running the scan now."""
+    import json as _json
+
+    from acquisition.lock import _alive
+
     man = folder.manifest()
     total = int(man["n_steps"])
     st = folder.read_journal()
@@ -250,12 +255,41 @@ def status(folder: ScanFolder, verify: bool = False) -> dict:
         done = len(ok)
     durations = [r["t_end"] - r["t_start"] for r in recs]
     mean_step = float(np.mean(durations)) if durations else None
+    failures, last_error, interrupted = 0, None, False
+    if folder.log_path.exists():
+        for line in folder.log_path.read_text().splitlines():
+            try:
+                ev = _json.loads(line)
+            except _json.JSONDecodeError:
+                continue
+            if ev.get("event") == "step_failed":
+                failures += 1
+                last_error = ev.get("error")
+            elif ev.get("event") == "interrupted":
+                interrupted = True
+            elif ev.get("event") == "scan_start":
+                interrupted = False
+    lock = folder.root / ".lock"
+    state = "complete" if done >= total else "stopped"
+    owner = None
+    if lock.exists():
+        try:
+            owner = _json.loads(lock.read_text())
+        except (OSError, _json.JSONDecodeError):
+            owner = {}
+        pid = int(owner.get("pid", -1)) if owner else -1
+        if done < total:
+            state = "running" if pid > 0 and _alive(pid) else "stopped (stale lock: its process is gone)"
+    plan = man.get("plan") or {}
     return {
-        "folder": str(folder.root), "steps_total": total, "steps_done": done,
+        "folder": str(folder.root), "state": state, "steps_total": total, "steps_done": done,
         "fraction": done / total if total else 1.0, "complete": done >= total,
         "mean_step_s": mean_step,
         "eta_s": (total - done) * mean_step if mean_step is not None else None,
+        "planned_total_s": plan.get("estimated_s"),
         "last_step_end": recs[-1]["t_end"] if recs else None,
+        "failures": failures, "last_error": last_error, "interrupted": interrupted,
+        "lock_owner": owner,
         "journal_torn_tail": st.torn_tail, "journal_bad_lines": st.bad_lines, "problems": problems,
     }
 

@@ -259,3 +259,56 @@ def test_lock_prevents_two_scans_and_stale_lock_is_reported(tmp_path):
     lock = LockFile(p, "rig A").acquire()
     assert lock.stale_report and f"pid {dead.pid}" in lock.stale_report
     lock.release()
+
+
+def test_status_reports_failures_interruptions_and_stale_lock(tmp_path, job_path, capsys):
+    job = load_job(job_path)
+    folder = pipeline.create_scan_from_job(tmp_path / "s", job)
+    log = ScanFolder(folder.root).log_path
+    log.write_text('{"t":1,"event":"scan_start"}\n{"t":2,"event":"step_failed","error":"DeviceTimeout: x"}\n'
+                   '{"t":3,"event":"interrupted"}\n')
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    import socket
+
+    (folder.root / ".lock").write_text(json.dumps({"pid": dead.pid, "host": socket.gethostname()}))
+    assert main(["status", str(folder.root), "--json"]) == 3
+    st = json.loads(capsys.readouterr().out)
+    assert st["failures"] == 1 and st["last_error"] == "DeviceTimeout: x" and st["interrupted"]
+    assert st["state"].startswith("stopped (stale lock")
+    assert st["planned_total_s"] > 0 and st["steps_done"] == 0
+
+
+def test_motion_model_matches_emulators(tmp_path, job_path):
+    """The planner's per-joint trapezoid times against the motion the emulators actually ran
+    (GRBL's planner for the camera rail, the DYNAMIXEL profile generator with its quantised
+    velocity and acceleration units for the turntable and the arc)."""
+    from acquisition.planner import MotionModel
+
+    job = load_job(job_path)
+    folder = pipeline.create_scan_from_job(tmp_path / "m", job)
+    steps, _ = pipeline.steps_of(folder)
+    kin = Kinematics(job.rig)
+    model = MotionModel(kin)
+    predicted = dict.fromkeys(model.names, 0.0)
+    with pipeline.open_rig(folder) as rig:
+        rig.connect()
+        rig.home()
+        emu = rig.camera.emulated
+        n_grbl = len(emu.grbl.moves_done)
+        ids = {s.joint: s.id for s in job.rig.servos.servos}
+        n_dxl = {j: len(emu.dynamixel.get(f"servos[{i}].moves")) for j, i in ids.items()}
+        cur = rig.positions()
+        for step in steps:
+            reached = rig.move_to(step.view, step.light)
+            t, _ = model.joint_times(model.delta(model.vec(cur), model.vec(reached)))
+            for name, tj in zip(model.names, t):
+                predicted[name] += float(tj)
+            cur = reached
+        actual = {"camera": sum(m["profile"].duration for m in emu.grbl.moves_done[n_grbl:])}
+        for j, i in ids.items():
+            actual[j] = sum(m["profile"]["duration"] for m in emu.dynamixel.get(f"servos[{i}].moves")[n_dxl[j]:])
+        rig.close()
+    for name in model.names:
+        assert predicted[name] > 0.5, name
+        assert actual[name] == pytest.approx(predicted[name], rel=0.05), (name, actual[name], predicted[name])

@@ -140,8 +140,12 @@ def cmd_status(args) -> int:
         print(json.dumps(st, indent=2))
     else:
         eta = f"{st['eta_s']:.0f} s" if st["eta_s"] is not None else "unknown"
-        print(f"{st['folder']}: {st['steps_done']}/{st['steps_total']} steps "
+        print(f"{st['folder']}: {st['state']}, {st['steps_done']}/{st['steps_total']} steps "
               f"({100 * st['fraction']:.1f} %), eta {eta}")
+        if st["failures"]:
+            print(f"  {st['failures']} failed attempts; last: {st['last_error']}")
+        if st["interrupted"]:
+            print("  the last run was interrupted; resume with `btfrig scan --resume`")
         for p in st["problems"]:
             print(f"  problem: {p}")
     return EXIT_OK if st["complete"] else EXIT_INCOMPLETE
