@@ -195,8 +195,11 @@ class DynamixelEmulator(PtyEmulator):
 
     # ---------------------------------------------------------------- protocol
     def on_bytes(self, data: bytes) -> None:
+        now = time.monotonic()
+        if self._buf and now - self._last_rx > self.packet_timeout_s:
+            self._buf.clear()            # stale partial packet: the new bytes start afresh
         self._buf += data
-        self._last_rx = time.monotonic()
+        self._last_rx = now
         while True:
             i = self._buf.find(b"\xff\xff\xfd\x00")
             if i < 0:
