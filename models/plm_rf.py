@@ -115,6 +115,11 @@ def _initial(y: np.ndarray, u: np.ndarray, n_max: float) -> np.ndarray:
 
 def _lm(y: np.ndarray, u: np.ndarray, p: np.ndarray, iters: int, n_max: float) -> tuple[np.ndarray, np.ndarray]:
     """Batched Levenberg-Marquardt for eq. 3: y (n_i, P), p (5, P). Returns (params, rms)."""
+    # The per-sample arithmetic runs in float32 (half the memory traffic); the 5 x 5 solves and
+    # the acceptance test in float64.
+    y = y.astype(np.float32)
+    p = p.astype(np.float32)
+    u = u.astype(np.float32)
     lam = np.full(p.shape[1], 1e-2)
     ux, uy, uz = u[:, 0, None], u[:, 1, None], u[:, 2, None]
 
@@ -123,22 +128,24 @@ def _lm(y: np.ndarray, u: np.ndarray, p: np.ndarray, iters: int, n_max: float) -
         raw = ux * a1 + uy * a2 + uz * a3
         base = np.maximum(raw, _EPS)
         lg = np.log(base)
-        e = np.exp(np.minimum(n * lg, _MAXLOG))               # base^n, overflow-safe
-        return rho * e, (raw > _EPS), base, lg, e
+        e = np.exp(np.minimum(n * lg, _MAXLOG))               # base^n <= e^60, finite in float32
+        with np.errstate(divide="ignore"):
+            f = np.where(rho > 0, np.exp(np.minimum(n * lg + np.log(rho), 80.0)), 0.0).astype(np.float32)
+        return f, (raw > _EPS), base, lg, e
 
     def normal_eq(p, f, active, base, lg, e, r):
-        rho, n = p[0], p[4]
-        dnb = np.where(active, rho * n * e / base, 0.0)
+        n = p[4]
+        dnb = np.where(active, n * f / base, 0.0)
         jac = (e, dnb * ux, dnb * uy, dnb * uz, f * lg)       # each (n_i, P)
-        jtj = np.empty((p.shape[1], 5, 5))
+        jtj = np.empty((p.shape[1], 5, 5), dtype=np.float64)
         for a in range(5):
             for b in range(a, 5):
-                jtj[:, a, b] = jtj[:, b, a] = np.einsum("ip,ip->p", jac[a], jac[b])
-        jtr = np.stack([np.einsum("ip,ip->p", j, r) for j in jac], axis=-1)
+                jtj[:, a, b] = jtj[:, b, a] = np.einsum("ip,ip->p", jac[a], jac[b], dtype=np.float64)
+        jtr = np.stack([np.einsum("ip,ip->p", j, r, dtype=np.float64) for j in jac], axis=-1)
         return jtj, jtr
 
     f, active, base, lg, e = model(p)
-    cost = np.sum((f - y) ** 2, axis=0)
+    cost = np.sum((f - y).astype(np.float64) ** 2, axis=0)
     for _ in range(iters):
         jtj, jtr = normal_eq(p, f, active, base, lg, e, f - y)
         diag = np.einsum("paa->pa", jtj)
@@ -148,20 +155,20 @@ def _lm(y: np.ndarray, u: np.ndarray, p: np.ndarray, iters: int, n_max: float) -
                 step = np.linalg.solve(a_mat, -jtr[..., None])[..., 0]
             except np.linalg.LinAlgError:
                 step = np.stack([np.linalg.lstsq(m, -b, rcond=None)[0] for m, b in zip(a_mat, jtr)])
-        q = p + step.T
+        q = (p + step.T).astype(np.float32)
         q[0] = np.maximum(q[0], 0.0)
         q[4] = np.clip(q[4], 0.0, n_max)
         ok_step = np.all(np.isfinite(q), axis=0)
         q = np.where(ok_step, q, p)
         fq, aq, bq, lq, eq = model(q)
-        cq = np.sum((fq - y) ** 2, axis=0)
+        cq = np.sum((fq - y).astype(np.float64) ** 2, axis=0)
         better = ok_step & np.isfinite(cq) & (cq < cost)
         p = np.where(better, q, p)
         f, active, base, lg, e = (np.where(better, new, old) for new, old in
                                   ((fq, f), (aq, active), (bq, base), (lq, lg), (eq, e)))
         cost = np.where(better, cq, cost)
         lam = np.where(better, lam / 3.0, np.minimum(lam * 4.0, 1e8))
-    return p, np.sqrt(cost / y.shape[0])
+    return p.astype(np.float64), np.sqrt(cost / y.shape[0])
 
 
 def _histogram_polys(yhat: np.ndarray, ref: np.ndarray, degree: int = 4) -> np.ndarray:

@@ -169,3 +169,18 @@ def test_registry_roundtrip_every_pixelwise_method(name, small, tmp_path):
     assert img.shape == (8, 8, 3) and np.all(np.isfinite(img))
     # at a measured pair the interpolation is the measured reconstruction
     np.testing.assert_allclose(m2.evaluate_dir(ld[4], vd[2]), m.reconstruct()[2, 4], atol=1e-5)
+
+
+def test_plm_lm_from_an_overflowing_start_stays_finite_and_never_increases_error():
+    ld = hemisphere_dirs(25)
+    u = dirs_to_vectors(ld)
+    rng = np.random.default_rng(0)
+    y = rng.uniform(0.0, 1.0, (25, 40))
+    p = plm_rf._initial(y, u, 256.0)
+    p[0, :20] = 1e30          # rho far beyond float32 range of the model
+    p[4, :20] = 250.0         # and an exponent at the clamp
+    f0 = plm_rf.lafortune(p.reshape(5, 40), u)
+    cost0 = np.sum((np.nan_to_num(f0, posinf=1e300) - y) ** 2, axis=0)
+    q, rms = plm_rf._lm(y, u, p, 10, 256.0)
+    assert np.all(np.isfinite(q)) and np.all(np.isfinite(rms))
+    assert np.all(rms ** 2 * 25 <= cost0 * (1 + 1e-4))          # float32 model arithmetic
