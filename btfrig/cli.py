@@ -11,6 +11,7 @@ from btfrig import __version__
 
 # One module per group of subcommands; each defines register(subparsers).
 COMMAND_MODULES = [
+    "btfrig.commands.sim",
     "btfrig.commands.models",
     "btfrig.commands.devices",
     "btfrig.commands.pipeline",

@@ -49,7 +49,7 @@ def undistort_normalized(U: np.ndarray, V: np.ndarray, K: np.ndarray, dist: np.n
     """Normalised ideal coordinates (x, y) of distorted pixel coordinates (U, V)."""
     pts = np.stack([U.ravel(), V.ravel()], axis=-1).reshape(-1, 1, 2).astype(np.float64)
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-14)
-    und = cv2.undistortPointsIter(pts, K, dist, None, None, crit).reshape(-1, 2)
+    und = cv2.undistortPoints(pts, K, dist, R=None, P=None, criteria=crit).reshape(-1, 2)
     return und[:, 0].reshape(U.shape), und[:, 1].reshape(U.shape)
 
 

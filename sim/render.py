@@ -159,7 +159,24 @@ class AlbedoMaps:
         return cv2.remap(m, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=border)
 
 
+_RAYS: dict = {}
+
+
 def pixel_rays(scene: Scene, supersample: int) -> np.ndarray:
+    """Cached per camera and supersampling (the rays do not depend on the pose); see
+    :func:`_pixel_rays`."""
+    lens = scene.has("lens_distortion") and any(scene.camera.distortion)
+    key = (scene.camera.model_dump_json(), supersample, lens)
+    r = _RAYS.get(key)
+    if r is None:
+        if len(_RAYS) > 8:
+            _RAYS.clear()
+        r = _RAYS[key] = _pixel_rays(scene, supersample)
+        r.setflags(write=False)
+    return r
+
+
+def _pixel_rays(scene: Scene, supersample: int) -> np.ndarray:
     """Camera-frame ray directions (H*s, W*s, 3), z = 1, through every sub-pixel sample centre
     (pixel centres at integers). With ``lens_distortion`` the sample positions are *distorted*
     pixel coordinates and the rays go through their undistorted (ideal) positions, so an image

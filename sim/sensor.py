@@ -4,7 +4,7 @@
     electrons = signal_DN * full_well_e / (white - black)
     with ``sensor_noise``: electrons ~ Poisson(electrons) (normal approximation above 50 e-),
                            plus read noise N(0, read_noise_e^2)
-    DN = black + electrons * (white - black) / full_well_e, rounded;
+    DN = black + gain * electrons * (white - black) / full_well_e, rounded;
     with ``saturation`` clipped to [0, white], otherwise to the uint16 range.
 
 Random draws come from a Generator seeded by the caller, so a capture is reproducible bit for bit.
@@ -36,13 +36,13 @@ def expose(scene: Scene, radiance: np.ndarray, exposure_s: float, rng: np.random
     L = np.take_along_axis(radiance, idx[..., None].astype(np.intp), axis=2)[..., 0].astype(np.float64)
     span = s.white_level - s.black_level
     e_per_dn = s.full_well_e / span
-    electrons = np.maximum(L, 0.0) * exposure_s * s.dn_per_radiance_s * e_per_dn
+    electrons = np.maximum(L, 0.0) * exposure_s * s.dn_per_radiance_s * e_per_dn   # photo-electrons
     if scene.has("sensor_noise"):
         small = electrons < 50
         noisy = electrons + np.sqrt(electrons) * rng.standard_normal(electrons.shape)
         if small.any():
             noisy[small] = rng.poisson(electrons[small])
         electrons = noisy + s.read_noise_e * rng.standard_normal(electrons.shape)
-    dn = s.black_level + electrons / e_per_dn
+    dn = s.black_level + electrons * (s.gain / e_per_dn)
     hi = s.white_level if scene.has("saturation") else 65535
     return np.clip(np.rint(dn), 0, hi).astype(np.uint16)

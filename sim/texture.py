@@ -40,8 +40,12 @@ def sample_albedo_map(tex: Texture, width_mm: float, height_mm: float, mm_per_px
         x = (np.arange(w) + 0.5) * mm_per_px
         y = (np.arange(h) + 0.5) * mm_per_px
         X, Y = np.meshgrid(x, y)
-        warp = ndimage.gaussian_filter(rng.standard_normal((h, w)).astype(np.float32),
-                                       max(tex.scale_mm * 3 / mm_per_px, 1.0), mode="wrap")
+        # a smooth field of feature size ~3 x scale, made on a coarse grid and interpolated
+        f = max(int(tex.scale_mm / mm_per_px / 2), 1)
+        hc, wc = max(h // f, 2), max(w // f, 2)
+        coarse = ndimage.gaussian_filter(rng.standard_normal((hc, wc)).astype(np.float32),
+                                         max(tex.scale_mm * 3 / mm_per_px / f, 1.0), mode="wrap")
+        warp = cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC)
         warp /= warp.std() + 1e-12
         # rings far from a pith below the sample: nearly straight grain along x, wavy
         r = np.hypot(Y + 8 * tex.scale_mm * 10, (X - X.mean()) * 0.15) + 0.6 * tex.scale_mm * warp

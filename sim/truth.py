@@ -2,11 +2,19 @@
 
 ``truth/btf.zarr``  the exact BTF for the scan's nominal directions, in the sample frame, laid out
                     like the measured ``btf.zarr``, in the HDR images' units (full-scale fraction
-                    per second): texel value = mean over the texel's square of
-                    I cos(theta_i) (rho_d + specular lobe) x dn_per_radiance_s / (white - black),
-                    evaluated for the nominal (distant, orthographic) view and light directions.
-``truth/truth.json`` the true camera model, the true camera pose per view, the true light
-                    directions and intensities, and the HDR unit.
+                    per second): texel value = mean over the texel's square of the radiance the
+                    ideal orthographic camera at the nominal view direction sees through that
+                    square of the reference plane z = 0 under the nominal distant light, times
+                    ``dn_per_radiance_s * gain / (white - black)``. The same shading code as the
+                    camera renders (sim/render.py ``shade``), with the scene's material effects
+                    (``specular``, ``masking``, ``shadows``, ``interreflection``) and none of
+                    the rig's or the camera's (no light falloff, lens, vignetting, noise, blur,
+                    positioning error). For a relief with ``masking`` the orthographic camera is
+                    rasterised with the same pyrender machinery (sim/gl.py).
+``truth/truth.json`` the true camera model (intrinsics, distortion, vignetting), the true camera
+                    pose (sample-plane pose) per view, the true light directions and intensities
+                    (LED distance and cone), the HDR unit; with ``positioning_error`` also the
+                    true (perturbed) state of every capture from ``truth/captures.jsonl``.
 
 A measured BTF differs from this truth by everything the rig and the pipeline do: perspective (the
 view direction varies over the sample), sensor noise, demosaicing, registration.
@@ -22,31 +30,102 @@ import numpy as np
 
 from btfrig.btfzarr import write_btf
 from rig.base import Direction
-from sim.render import AlbedoMaps, brdf_cos, camera_pose
+from sim.render import AlbedoMaps, ViewGeometry, brdf_cos, camera_pose, shade
 from sim.scene import Scene
+
+TRUTH_OVERSAMPLE = 4
 
 
 def hdr_unit_scale(scene: Scene) -> float:
     s = scene.sensor
-    return s.dn_per_radiance_s / (s.white_level - s.black_level)
+    return s.dn_per_radiance_s * s.gain / (s.white_level - s.black_level)
+
+
+def _simple(scene: Scene, maps: AlbedoMaps) -> bool:
+    """Flat, uniform specular and roughness: the texel mean is the shading of the mean albedo."""
+    return not maps.relief and maps.spec_map is None and maps.rough_map is None and not scene.has("shadows")
+
+
+def _texel_points(scene: Scene, resolution_px: int, o: int) -> np.ndarray:
+    from rectify.warp import texel_grid
+
+    grid, _ = texel_grid(tuple(scene.sample.size_mm), resolution_px, o)
+    return grid
+
+
+def truth_geometry(scene: Scene, maps: AlbedoMaps, view: Direction, q: np.ndarray, o: int, raster=None
+                   ) -> ViewGeometry:
+    """What the ideal orthographic camera along ``view`` sees through the reference-plane points
+    ``q`` (..., 2), as a :class:`ViewGeometry` with ``supersample = o``."""
+    v = view.unit()
+    p3 = np.concatenate([q, np.zeros(q.shape[:-1] + (1,))], axis=-1)
+    if maps.relief and scene.has("masking"):
+        sx, sy = scene.sample.size_mm
+        ov = raster.ortho_depth(v, float(np.ptp(q[..., 0])) / q.shape[1] / 2,
+                                extent_mm=max(sx, sy) / 2 + 2 * float(maps.height.z.max()) + 1.0)
+        col, row, zq = ov.project(p3)
+        d = ov.sample(col, row)
+        p3 = p3 + (zq - d)[..., None] * v
+    elif maps.relief:
+        p3[..., 2] = maps.height.height_at(q)
+    pts = p3[..., :2]
+    albedo, mask = maps.lookup(pts)
+    shape = q.shape[:-1]
+    g = ViewGeometry(None, pts, albedo.astype(np.float32), mask.astype(np.float32),
+                     np.broadcast_to(v.astype(np.float32), shape + (3,)).copy(), np.ones(shape, bool), o)
+    g.points3 = p3
+    g.normals = maps.height.normal_at(pts) if maps.relief else None
+    g.spec = maps.lookup_scalar("spec", pts)
+    g.rough = maps.lookup_scalar("rough", pts)
+    g.maps = maps
+    g.raster = raster
+    return g
 
 
 def truth_btf(scene: Scene, views: list[Direction], lights: list[Direction], resolution_px: int,
-              maps: AlbedoMaps | None = None) -> np.ndarray:
+              maps: AlbedoMaps | None = None, raster=None) -> np.ndarray:
+    """(n_views, n_lights, n_y, n_x, 3) float32 ground-truth BTF (see the module docstring)."""
     maps = maps or AlbedoMaps(scene)
     sx, sy = scene.sample.size_mm
     n_x = resolution_px
     n_y = int(round(sy / (sx / n_x)))
-    albedo = cv2.resize(maps.sample_rgb, (n_x, n_y), interpolation=cv2.INTER_AREA).astype(np.float64)
-    ones = np.ones((n_y, n_x), np.float64)
     out = np.empty((len(views), len(lights), n_y, n_x, 3), np.float32)
-    k = scene.lights.intensity * hdr_unit_scale(scene)
+    unit = hdr_unit_scale(scene)
+    if _simple(scene, maps):
+        albedo = cv2.resize(maps.sample_rgb, (n_x, n_y), interpolation=cv2.INTER_AREA).astype(np.float64)
+        ones = np.ones((n_y, n_x), np.float64)
+        k = scene.lights.intensity * unit
+        for vi, v in enumerate(views):
+            vv = np.broadcast_to(v.unit(), (n_y, n_x, 3))
+            for li, l in enumerate(lights):
+                ll = np.broadcast_to(l.unit(), (n_y, n_x, 3))
+                out[vi, li] = (k * brdf_cos(scene, albedo, ones, ll, vv)).astype(np.float32)
+        return out
+    if scene.geometric and raster is None:
+        from sim.gl import Rasterizer
+
+        raster = Rasterizer(scene, maps.height)
+    o = TRUTH_OVERSAMPLE
+    q = _texel_points(scene, resolution_px, o)
     for vi, v in enumerate(views):
-        vv = np.broadcast_to(v.unit(), (n_y, n_x, 3))
+        g = truth_geometry(scene, maps, v, q, o, raster)
         for li, l in enumerate(lights):
-            ll = np.broadcast_to(l.unit(), (n_y, n_x, 3))
-            out[vi, li] = (k * brdf_cos(scene, albedo, ones, ll, vv)).astype(np.float32)
+            out[vi, li] = shade(scene, g, l, 1.0, falloff=False) * np.float32(unit)
     return out
+
+
+def _captures(tdir: Path) -> list[dict]:
+    p = tdir / "captures.jsonl"
+    if not p.exists():
+        return []
+    recs = {}
+    for line in p.read_text().splitlines():
+        try:
+            r = json.loads(line)
+        except json.JSONDecodeError:
+            continue   # a torn last line after a power cut
+        recs[r["file"]] = r     # a recapture replaces the earlier record
+    return [recs[k] for k in sorted(recs)]
 
 
 def write_truth(root: Path, scene: Scene, views: list[Direction], lights: list[Direction],
@@ -58,15 +137,26 @@ def write_truth(root: Path, scene: Scene, views: list[Direction], lights: list[D
     ld = np.array([[d.theta_deg, d.phi_deg] for d in lights])
     pitch = scene.sample.size_mm[0] / resolution_px
     write_btf(tdir / "btf.zarr", btf, vd, ld, pitch, dtype=dtype, attrs={"truth": True, "scene": scene.name})
+    cam = scene.camera
     doc = {
         "scene": scene.model_dump(mode="json"),
-        "camera": {"K": scene.camera.K().tolist(), "dist": list(scene.camera.distortion),
-                   "resolution": list(scene.camera.resolution)},
-        "poses": [camera_pose(v, scene.camera.distance_mm).as_dict() for v in views],
+        "effects": list(scene.effects),
+        "camera": {"K": cam.K().tolist(),
+                   "dist": list(cam.distortion) if scene.has("lens_distortion") else [],
+                   "distortion_model": cam.distortion_model,
+                   "resolution": list(cam.resolution),
+                   "vignetting": ({"cos4": cam.vignetting_cos4, "poly": list(cam.vignetting_poly)}
+                                  if scene.has("vignetting") else None)},
+        "poses": [camera_pose(v, cam.distance_mm).as_dict() for v in views],
+        "pose_convention": "x_cam = R x_sample + t (mm); camera x right, y down, z forward",
         "view_dirs": vd.tolist(),
         "light_dirs": ld.tolist(),
         "light_intensity": [scene.lights.intensity] * len(lights),
+        "light_model": ({"distance_mm": scene.lights.distance_mm,
+                         "cone_half_angle_deg": scene.lights.cone_half_angle_deg}
+                        if scene.has("light_falloff") else "distant"),
         "hdr_unit_per_radiance": hdr_unit_scale(scene),
+        "true_captures": _captures(tdir),
     }
     (tdir / "truth.json").write_text(json.dumps(doc, indent=2) + "\n")
     return tdir
