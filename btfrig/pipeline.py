@@ -95,6 +95,18 @@ def create_sim_scan(out: Path, scene: Scene, schedule: Schedule, scene_path: str
     return folder
 
 
+def scaled_settle(cfg, factor: float):
+    """A copy of a rig config with every joint's settle time multiplied by ``factor``."""
+    upd = {}
+    if cfg.gantry is not None:
+        upd["gantry"] = cfg.gantry.model_copy(update={"axes": [
+            a.model_copy(update={"settle_s": a.settle_s * factor}) for a in cfg.gantry.axes]})
+    if cfg.servos is not None:
+        upd["servos"] = cfg.servos.model_copy(update={"servos": [
+            s.model_copy(update={"settle_s": s.settle_s * factor}) for s in cfg.servos.servos]})
+    return cfg.model_copy(update=upd)
+
+
 @contextmanager
 def open_rig(folder: ScanFolder) -> Iterator:
     """The rig backend a scan folder was made for (emulators started and stopped around it)."""
@@ -119,9 +131,11 @@ def open_rig(folder: ScanFolder) -> Iterator:
         if "sim" in ports:
             from sim.emulators import start_emulators
 
-            emulated = stack.enter_context(start_emulators(cfg, time_scale=float(man["rig"].get("time_scale", 1.0)),
-                                                           seed=scene.seed if scene else 0))
-            cfg = emulated.config
+            scale = float(man["rig"].get("time_scale", 1.0))
+            emulated = stack.enter_context(start_emulators(cfg, time_scale=scale, seed=scene.seed if scene else 0))
+            # Emulated time runs `scale` times faster, settling included: the drivers' settle
+            # waits are real sleeps, so they shrink by the same factor.
+            cfg = scaled_settle(emulated.config, 1.0 / scale)
         if cfg.camera.backend == "sim":
             if emulated is None or scene is None:
                 raise ValueError(f"{folder.manifest_path}: a simulated camera needs a scene and emulated devices")

@@ -312,3 +312,23 @@ def test_motion_model_matches_emulators(tmp_path, job_path):
     for name in model.names:
         assert predicted[name] > 0.5, name
         assert actual[name] == pytest.approx(predicted[name], rel=0.05), (name, actual[name], predicted[name])
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_cli_stops_cleanly_on_ctrl_c_and_sigterm(tmp_path, job_path, sig, capsys):
+    out = tmp_path / "s"
+    proc = subprocess.Popen(_scan_cmd(str(job_path), "--out", str(out)), cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(ScanFolder(out).read_journal().records if (out / "manifest.json").exists()
+                                         else {}) < 2:
+        time.sleep(0.05)
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "interrupted" in err and "--resume" in err
+    st = ScanFolder(out).read_journal()
+    assert not st.torn_tail and 2 <= len(st.records) < 12
+    assert all(not ScanFolder(out).verify_record(r) for r in st.records.values())
+    assert not (out / ".lock").exists()
+    assert main(["status", str(out), "--json"]) == 3
+    assert json.loads(capsys.readouterr().out)["interrupted"] is True
