@@ -68,27 +68,23 @@ class LPCABTFModel(BTFModel):
 
 
 def _local_pca(x: np.ndarray, k: int, seed: int = 0):
-    """Mean and k leading eigenvectors (k, D) of the rows of x: exact via the Gram matrix for up to
-    512 members, otherwise the randomized range finder of :mod:`models.linalg` (no covariance)."""
+    """Mean and k leading eigenvectors (k, D) of the rows of x. Exact (Gram matrix of the short
+    side, :func:`models.linalg.exact_svd`) when the short side is at most max(600, 4 k + 64);
+    otherwise the randomized range finder (20 extra samples, 6 power steps). No covariance D x D."""
+    from models.linalg import exact_svd, randomized_svd
+
     mu = x.mean(axis=0)
     xc = x - mu
     e = np.zeros((k, x.shape[1]), dtype=np.float32)
-    if len(x) > 512 and k < min(xc.shape) // 2:
-        from models.linalg import randomized_svd
-
-        _, sv, vt = randomized_svd(xc, k, oversample=20, n_iter=6, seed=seed)
-        good = sv > (sv[0] * 1e-5 if sv[0] > 0 else np.inf)
-        e[: good.sum()] = vt[good]
+    kk = min(k, *xc.shape)
+    if len(x) < 2 or kk < 1:
         return mu.astype(np.float32), e
-    if len(x) > 1:
-        g = (xc @ xc.T).astype(np.float64)
-        vals, vecs = np.linalg.eigh(g)
-        order = np.argsort(vals)[::-1][:k]
-        vals, vecs = vals[order], vecs[:, order]
-        good = vals > max(vals[0], 0) * 1e-10 if len(vals) and vals[0] > 0 else np.zeros(len(vals), bool)
-        if good.any():
-            comp = (vecs[:, good].T @ xc.astype(np.float64)) / np.sqrt(vals[good])[:, None]
-            e[: good.sum()] = comp
+    if min(xc.shape) <= max(600, 4 * k + 64):
+        _, sv, vt = exact_svd(xc, kk)
+    else:
+        _, sv, vt = randomized_svd(xc, kk, oversample=20, n_iter=6, seed=seed)
+    good = sv > (sv[0] * 1e-6 if sv[0] > 0 else np.inf)
+    e[: int(good.sum())] = vt[good]
     return mu.astype(np.float32), e
 
 
