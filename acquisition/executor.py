@@ -95,12 +95,18 @@ def completed_steps(folder: ScanFolder, verify: bool = True) -> tuple[set[int], 
     return done, problems
 
 
-def capture_step(rig: RigBackend, folder: ScanFolder, step: Step, bracket) -> dict:
+def capture_step(rig: RigBackend, folder: ScanFolder, step: Step, bracket, joints: dict | None = None) -> dict:
     """Capture one step and write its files; returns the journal record (not yet appended).
 
-    ``bracket`` is a list of exposure times or an :class:`acquisition.hdr.AutoBracket`."""
+    ``bracket`` is a list of exposure times or an :class:`acquisition.hdr.AutoBracket`.
+    ``joints`` are the planned axis targets: with them the rig goes to exactly those positions
+    (so a resumed scan reproduces an uninterrupted one, whatever the path), otherwise it solves
+    the directions from where it stands."""
     t_start = time.time()
-    axes = rig.move_to(step.view, step.light)
+    if joints is not None:
+        axes = rig.move_joints(joints)
+    else:
+        axes = rig.move_to(step.view, step.light)
     rig.light_on(step.light)
     files = []
     notes: list[str] = []
@@ -175,7 +181,8 @@ def _recover(rig: RigBackend, log: ScanLog) -> None:
 def run_steps(rig: RigBackend, folder: ScanFolder, steps: list[Step], bracket_s,
               on_step: Callable[[Step, dict | None], None] | None = None, retries: int = 0,
               backoff_s: float = 1.0, min_free_mb: float = 0.0,
-              sleep: Callable[[float], None] = time.sleep) -> ScanSummary:
+              sleep: Callable[[float], None] = time.sleep,
+              joints: dict[int, dict[str, float]] | None = None) -> ScanSummary:
     """Capture every step not already complete in ``folder``, in the given order.
 
     A step that raises is retried up to ``retries`` times: the rig is made safe, the executor
@@ -210,7 +217,7 @@ def run_steps(rig: RigBackend, folder: ScanFolder, steps: list[Step], bracket_s,
             attempt = 0
             while True:
                 try:
-                    rec = capture_step(rig, folder, step, bracket_s)
+                    rec = capture_step(rig, folder, step, bracket_s, (joints or {}).get(step.index))
                     break
                 except KeyboardInterrupt:
                     raise

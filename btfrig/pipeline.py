@@ -55,7 +55,8 @@ def schedule_tables(schedule: Schedule) -> tuple[list[Direction], list[Direction
 def create_sim_scan(out: Path, scene: Scene, schedule: Schedule, scene_path: str | None = None,
                     schedule_path: str | None = None, rig_config=None, rig_path: str | None = None,
                     time_scale: float = SIM_TIME_SCALE, order: list[int] | None = None,
-                    executor: dict | None = None, plan: dict | None = None) -> ScanFolder:
+                    executor: dict | None = None, plan: dict | None = None,
+                    step_joints: dict[int, dict[str, float]] | None = None) -> ScanFolder:
     """A new scan folder, its manifest holding every resolved config.
 
     Without ``rig_config`` the scan runs on the in-process simulated rig (directions set
@@ -81,6 +82,7 @@ def create_sim_scan(out: Path, scene: Scene, schedule: Schedule, scene_path: str
         "order": "planned" if order is not None else "view-major",
         "step_order": order if order is not None else list(range(len(schedule.steps()))),
         "plan": plan,
+        "step_joints": {str(k): v for k, v in step_joints.items()} if step_joints else None,
         "executor": executor or {},
         "n_steps": len(schedule.steps()),
         "pairs": [[s.view_index, s.light_index] for s in schedule.steps()],
@@ -188,7 +190,8 @@ def create_scan_from_job(out: Path, job) -> ScanFolder:
     return create_sim_scan(out, job.scene, job.schedule, str(job.scene_path), str(job.schedule_path),
                            job.rig, str(job.rig_path), job.executor.time_scale,
                            order=[p.step.index for p in plan.order],
-                           executor=job.executor.model_dump(mode="json"), plan=plan.summary())
+                           executor=job.executor.model_dump(mode="json"), plan=plan.summary(),
+                           step_joints={p.step.index: p.joints for p in plan.order})
 
 
 @contextmanager
@@ -229,7 +232,9 @@ def scan_locks(folder: ScanFolder) -> list:
 def scan(folder: ScanFolder, progress: bool = True, notes: list[str] | None = None) -> ScanSummary:
     """Capture every step of the folder's schedule that is not already complete."""
     steps, sch = steps_of(folder)
-    ex = folder.manifest().get("executor") or {}
+    man = folder.manifest()
+    ex = man.get("executor") or {}
+    joints = {int(k): v for k, v in (man.get("step_joints") or {}).items()}
     with ExitStack() as stack:
         for lock in scan_locks(folder):
             stack.enter_context(lock)
@@ -246,7 +251,7 @@ def scan(folder: ScanFolder, progress: bool = True, notes: list[str] | None = No
                     return run_steps(rig, folder, steps, sch.exposure.bracket(),
                                      on_step=lambda s, r: advance(), retries=int(ex.get("retries", 0)),
                                      backoff_s=float(ex.get("backoff_s", 1.0)),
-                                     min_free_mb=float(ex.get("min_free_mb", 0.0)))
+                                     min_free_mb=float(ex.get("min_free_mb", 0.0)), joints=joints or None)
             finally:
                 rig.make_safe()
                 rig.close()

@@ -126,13 +126,22 @@ def test_resume_after_kill_9_is_identical(tmp_path, job_path):
     for _ in range(6):
         args = _scan_cmd(str(job_path), "--out", str(out)) if first else _scan_cmd("--resume", str(out))
         first = False
+        before = len(ScanFolder(out).read_journal().records) if (out / "manifest.json").exists() else 0
+        target = min(before + int(rng.integers(1, 4)), 11)
         proc = subprocess.Popen(args, cwd=ROOT)
-        time.sleep(float(rng.uniform(1.5, 4.0)))
+        # kill -9 once the journal has reached a random step, a random moment into the next one
+        deadline = time.time() + 120
+        while proc.poll() is None and time.time() < deadline:
+            n = len(ScanFolder(out).read_journal().records) if (out / "manifest.json").exists() else 0
+            if n >= target:
+                time.sleep(float(rng.uniform(0.0, 0.3)))
+                break
+            time.sleep(0.01)
         if proc.poll() is None:
             proc.send_signal(signal.SIGKILL)
             kills += 1
         proc.wait(timeout=60)
-        if len(ScanFolder(out).read_journal().records) == 12 and proc.returncode == 0:
+        if len(ScanFolder(out).read_journal().records) >= 11:
             break
     assert kills >= 2
     # The lock of the killed process is stale: the resume reports it and takes over.
