@@ -26,7 +26,7 @@ from sim.scene import Scene, load_scene
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 DEMO_SCENE = CONFIGS / "scenes" / "flat.toml"
 DEMO_SCHEDULE = CONFIGS / "schedules" / "demo-9x9.toml"
-DEMO_RIG = CONFIGS / "default-rig.toml"
+DEMO_RIG = CONFIGS / "sim-rig.toml"
 DEMO_JOB = CONFIGS / "demo-scan.toml"
 # Emulated motion runs this many times faster than real time in the demo and the tests; the
 # journal's step times are wall times, the emulators' clocks are scaled.

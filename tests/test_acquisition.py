@@ -67,7 +67,7 @@ def job_path(tmp_path) -> Path:
     (tmp_path / "scene.toml").write_text(SCENE)
     (tmp_path / "schedule.toml").write_text(SCHEDULE)
     p = tmp_path / "job.toml"
-    p.write_text(f'rig = "{ROOT}/configs/default-rig.toml"\nschedule = "schedule.toml"\nscene = "scene.toml"\n'
+    p.write_text(f'rig = "{ROOT}/configs/sim-rig.toml"\nschedule = "schedule.toml"\nscene = "scene.toml"\n'
                  "[executor]\nretries = 1\nbackoff_s = 0.01\nmin_free_mb = 1\ntime_scale = 100.0\n")
     return p
 
@@ -77,7 +77,7 @@ def checksums(folder: Path) -> dict[int, list[str]]:
     return {i: [f["sha256"] for f in r["files"]] for i, r in recs.items()}
 
 
-@pytest.mark.parametrize("rig", ["default-rig", "bonn03-rig", "yale03-rig"])
+@pytest.mark.parametrize("rig", ["sim-rig", "bonn03-rig", "yale03-rig"])
 def test_planner_beats_naive_on_shipped_rigs(rig):
     kin = Kinematics(load_rig_config(ROOT / "configs" / f"{rig}.toml"))
     sch = load_schedule(ROOT / "configs" / "schedules" / "demo-9x9.toml")
@@ -100,7 +100,7 @@ def test_plan_cli_reports_unreachable(tmp_path, capsys):
     (tmp_path / "s.toml").write_text(SCHEDULE.replace('theta_deg = [15.0, 60.0]', 'theta_deg = [0.0, 88.0]'))
     (tmp_path / "scene.toml").write_text(SCENE)
     job = tmp_path / "j.toml"
-    job.write_text(f'rig = "{ROOT}/configs/default-rig.toml"\nschedule = "s.toml"\nscene = "scene.toml"\n')
+    job.write_text(f'rig = "{ROOT}/configs/sim-rig.toml"\nschedule = "s.toml"\nscene = "scene.toml"\n')
     assert main(["plan", str(job), "--json"]) == 0
     d = json.loads(capsys.readouterr().out)
     reasons = " ".join(u["reason"] for u in d["unreachable"])

@@ -81,7 +81,7 @@ def test_toml_syntax_and_unreadable(tmp_path):
 
 def test_cli_invalid_config_runs_nothing(tmp_path, capsys):
     bad = write(tmp_path, "bad.toml", 'name = "x"\n[camera]\nfocal_px = -3\n')
-    job = write(tmp_path, "job.toml", f'rig = "{ROOT}/configs/default-rig.toml"\n'
+    job = write(tmp_path, "job.toml", f'rig = "{ROOT}/configs/sim-rig.toml"\n'
                 f'schedule = "{ROOT}/configs/schedules/demo-9x9.toml"\nscene = "bad.toml"\n')
     out = tmp_path / "scan"
     rc = main(["scan", str(job), "--out", str(out), "--quiet"])
@@ -96,7 +96,21 @@ def test_job_file_errors_name_the_referenced_file(tmp_path, capsys):
     assert main(["plan", str(job)]) == 2
     err = capsys.readouterr().err
     assert str(job) in err and "rig: file 'missing-rig.toml' not found" in err
-    job = write(tmp_path, "job2.toml", f'rig = "{ROOT}/configs/default-rig.toml"\n'
+    job = write(tmp_path, "job2.toml", f'rig = "{ROOT}/configs/sim-rig.toml"\n'
                 f'schedule = "{ROOT}/configs/schedules/demo-9x9.toml"\n')
     assert main(["scan", str(job), "--out", str(tmp_path / "o"), "--quiet"]) == 2
     assert "scene: required when the rig's camera backend is 'sim'" in capsys.readouterr().err
+
+
+def test_real_rig_example_validates_and_fails_cleanly_without_devices(capsys):
+    from rig.config import load_rig_config
+
+    cfg = load_rig_config(ROOT / "configs" / "real-rig.toml")
+    assert cfg.camera.backend == "gphoto2"
+    assert all(p.startswith("/dev/serial/by-id/") for p in (cfg.gantry.port, cfg.servos.port, cfg.light_controller.port))
+    rc = main(["devices", str(ROOT / "configs" / "real-rig.toml"), "--no-home"])
+    cap = capsys.readouterr()
+    said = " ".join((cap.out + cap.err).split())
+    assert rc == 1
+    assert "/dev/serial/by-id/usb-btfrig_light_controller-if00: cannot open port" in said
+    assert "rig left safe" in said

@@ -28,7 +28,7 @@ def test_devices_identifies_and_homes(name, capsys):
 
 def test_devices_bad_config(tmp_path, capsys):
     p = tmp_path / "x-rig.toml"
-    p.write_text((CONFIGS / "default-rig.toml").read_text().replace("id = 2", "id = 300"))
+    p.write_text((CONFIGS / "sim-rig.toml").read_text().replace("id = 2", "id = 300"))
     assert run(["devices", str(p)]) == 2
     out = capsys.readouterr().out
     assert "x-rig.toml" in out and "servos.servos[1].id" in out
@@ -36,7 +36,7 @@ def test_devices_bad_config(tmp_path, capsys):
 
 def test_devices_missing_port(tmp_path, capsys):
     p = tmp_path / "y-rig.toml"
-    text = (CONFIGS / "default-rig.toml").read_text()
+    text = (CONFIGS / "sim-rig.toml").read_text()
     text = text.replace('[light_controller]\nport = "sim"', '[light_controller]\nport = "/dev/does-not-exist"')
     p.write_text(text)
     assert run(["devices", str(p)]) == 1

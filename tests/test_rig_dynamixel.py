@@ -15,7 +15,7 @@ from rig.motion import Trapezoid
 from sim.emulators.dynamixel import build_packet, crc16, stuff, unstuff
 from sim.emulators.process import dynamixel_process
 
-CFG = load_rig_config(Path(__file__).resolve().parent.parent / "configs" / "default-rig.toml")
+CFG = load_rig_config(Path(__file__).resolve().parent.parent / "configs" / "sim-rig.toml")
 SCALE = 20.0
 pytestmark = pytest.mark.timeout(30)
 

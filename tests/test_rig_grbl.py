@@ -11,7 +11,7 @@ from rig.grbl import GrblGantry
 from rig.motion import Trapezoid
 from sim.emulators.grbl import GrblEmulator
 
-CFG = load_rig_config(Path(__file__).resolve().parent.parent / "configs" / "default-rig.toml")
+CFG = load_rig_config(Path(__file__).resolve().parent.parent / "configs" / "sim-rig.toml")
 SCALE = 20.0
 pytestmark = pytest.mark.timeout(30)
 

@@ -110,7 +110,7 @@ def test_unreachable_reasons():
 
 
 def test_turntable_limits_reported():
-    data = load_rig_config(CONFIGS / "default-rig.toml").model_dump()
+    data = load_rig_config(CONFIGS / "sim-rig.toml").model_dump()
     data["servos"]["servos"][0].update(min=-10.0, max=10.0)
     k = Kinematics(rig_config_from_dict(data))
     with pytest.raises(UnreachableError, match=r"turntable .* no equivalent inside \[-10.0, 10.0\]"):
@@ -118,7 +118,7 @@ def test_turntable_limits_reported():
 
 
 def test_fixed_arc_led_choice():
-    data = load_rig_config(CONFIGS / "default-rig.toml").model_dump()
+    data = load_rig_config(CONFIGS / "sim-rig.toml").model_dump()
     data["servos"]["servos"] = data["servos"]["servos"][:1]
     data["kinematics"]["arcs"] = [{"index": 0, "azimuth_deg": 0.0, "elevations_deg": [0.0, 30.0, 60.0]},
                                   {"index": 1, "azimuth_deg": 180.0, "elevations_deg": [30.0, 60.0]}]
@@ -134,7 +134,7 @@ def test_fixed_arc_led_choice():
 
 
 def test_config_errors_name_file_and_field(tmp_path):
-    text = (CONFIGS / "default-rig.toml").read_text().replace("max_velocity = 100.0", "max_velocity = -1.0")
+    text = (CONFIGS / "sim-rig.toml").read_text().replace("max_velocity = 100.0", "max_velocity = -1.0")
     p = tmp_path / "bad-rig.toml"
     p.write_text(text)
     with pytest.raises(ConfigError) as ei:

@@ -10,7 +10,7 @@ from rig.errors import DeviceDisconnected, DeviceTimeout, LightError, ProtocolEr
 from rig.lights import LightController, frame, unframe
 from sim.emulators.lights import LightEmulator
 
-CFG = load_rig_config(Path(__file__).resolve().parent.parent / "configs" / "default-rig.toml")
+CFG = load_rig_config(Path(__file__).resolve().parent.parent / "configs" / "sim-rig.toml")
 LC = CFG.light_controller.model_copy(update={"heartbeat_s": 0.05, "watchdog_s": 0.3, "reply_timeout_s": 0.2})
 pytestmark = pytest.mark.timeout(30)
 
