@@ -33,7 +33,12 @@ def cmd_demo(args) -> int:
         print(json.dumps(res, indent=2))
         return EXIT_OK
     t = res["timings_s"]
-    print(f"\nbtfrig demo: simulated rig, {res['steps']} steps ({res['frames']} raw frames)")
+    print(f"\nbtfrig demo: simulated rig ({res['rig']}: drivers talking to emulated devices), "
+          f"{res['steps']} steps ({res['frames']} raw frames)")
+    plan = res.get("plan") or {}
+    if plan:
+        print(f"  plan            {plan['estimated_s'] / 60:.1f} min on the real rig in planned order, "
+              f"{plan['naive_estimated_s'] / 60:.1f} min view-major, lower bound {plan['lower_bound_s'] / 60:.1f} min")
     print(f"  scan folder     {res['scan_folder']}")
     print(f"  BTF             {res['btf']}  (pitch {res['pixel_pitch_mm']:.3f} mm)")
     print(f"  ground truth    {res['truth']}")
@@ -43,7 +48,7 @@ def cmd_demo(args) -> int:
           f">= {res['registration_tags_min']} tags per view")
     print(f"  MAE CIE Lab     model vs measured {res['mae_lab_model_vs_measured']:.3f}, "
           f"measured vs truth {res['mae_lab_measured_vs_truth']:.3f}")
-    print(f"  time            scan {t['scan_s']:.1f} s, rectify {t['rectify_s']:.1f} s, fit {t['fit_s']:.2f} s, "
+    print(f"  time (here)     plan {t['plan_s']:.1f} s, scan {t['scan_s']:.1f} s, rectify {t['rectify_s']:.1f} s, fit {t['fit_s']:.2f} s, "
           f"report {t['report_s']:.1f} s")
     for f in res["figures"]:
         print(f"  figure          {f}")
