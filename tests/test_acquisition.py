@@ -310,7 +310,7 @@ def test_motion_model_matches_emulators(tmp_path, job_path):
         cur = rig.positions()
         for step in steps:
             reached = rig.move_to(step.view, step.light)
-            t, _ = model.joint_times(model.delta(model.vec(cur), model.vec(reached)))
+            t, _ = model.joint_times(np.abs(model.vec(reached) - model.vec(cur)))
             for name, tj in zip(model.names, t):
                 predicted[name] += float(tj)
             cur = reached

@@ -20,7 +20,7 @@ def run(argv):
 
 @pytest.mark.parametrize("name", ["default", "bonn03", "yale03"])
 def test_devices_identifies_and_homes(name, capsys):
-    assert run(["devices", str(CONFIGS / f"{name}-rig.toml"), "--time-scale", "40"]) == 0
+    assert run(["devices", str(CONFIGS / f"{'sim' if name == 'default' else name}-rig.toml"), "--time-scale", "40"]) == 0
     out = capsys.readouterr().out
     assert "GRBL 1.1h" in out and "model 1020" in out and "BTFLIGHT 1.0" in out
     assert "homed" in out and "all devices ready" in out

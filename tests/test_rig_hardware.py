@@ -19,7 +19,7 @@ pytestmark = pytest.mark.timeout(60)
 
 def fast_cfg(name):
     """The shipped config with settle times cut (settling is wall time, not emulated time)."""
-    data = load_rig_config(CONFIGS / f"{name}-rig.toml").model_dump()
+    data = load_rig_config(CONFIGS / f"{'sim' if name == 'default' else name}-rig.toml").model_dump()
     for sec in ("gantry", "servos"):
         if data.get(sec):
             for ax in data[sec]["axes" if sec == "gantry" else "servos"]:

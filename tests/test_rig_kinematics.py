@@ -16,7 +16,7 @@ TOPOLOGIES = ["default", "bonn03", "yale03"]
 
 
 def kin(name):
-    return Kinematics(load_rig_config(CONFIGS / f"{name}-rig.toml"))
+    return Kinematics(load_rig_config(CONFIGS / f"{'sim' if name == 'default' else name}-rig.toml"))
 
 
 def _check(k, view, light, cur=None):
