@@ -63,6 +63,7 @@ class Plan:
     naive_breakdown: dict = field(default_factory=dict)
     lower_bound_s: float = 0.0
     planning_s: float = 0.0
+    estimated_bytes: int | None = None
 
     @property
     def steps(self) -> list[Step]:
@@ -79,6 +80,7 @@ class Plan:
             "lower_bound_s": round(self.lower_bound_s, 3),
             "unreachable": self.unreachable,
             "planning_s": round(self.planning_s, 3),
+            "estimated_bytes": self.estimated_bytes,
         }
 
 

@@ -168,8 +168,14 @@ def plan_job(job):
     from rig.kinematics import Kinematics
 
     t = job.timing
-    return plan_scan(Kinematics(job.rig), job.schedule.steps(), job.schedule.exposure.planning_bracket(),
+    bracket = job.schedule.exposure.planning_bracket()
+    plan = plan_scan(Kinematics(job.rig), job.schedule.steps(), bracket,
                      CaptureTiming(t.readout_s, t.io_s, t.light_s), job.executor.plan_budget_s)
+    if job.scene is not None:
+        # raw frames as uncompressed 16-bit DNG, the merged image as half-float RGB EXR (an upper bound)
+        w, h = job.scene.camera.resolution
+        plan.estimated_bytes = len(plan.order) * (len(bracket) * (w * h * 2 + 16384) + w * h * 6 + 4096)
+    return plan
 
 
 class UnreachableSteps(ValueError):

@@ -85,6 +85,8 @@ def cmd_plan(args) -> int:
     Console().print(t)
     print(f"planned order is {d['speedup_vs_naive']:.2f}x faster than view-major; "
           f"planning took {d['planning_s']:.1f} s")
+    if d.get("estimated_bytes"):
+        print(f"the scan writes about {d['estimated_bytes'] / 1e9:.2f} GB (raw DNG + HDR EXR)")
     if d["unreachable"]:
         print(f"{len(d['unreachable'])} unreachable steps:")
         for u in d["unreachable"][:20]:
