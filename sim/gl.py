@@ -26,10 +26,24 @@ MAX_SIDE = 4096
 _RENDERER = None   # one offscreen renderer per process: deleting one terminates the EGL display
 
 
+def _release_renderer() -> None:
+    """Tear the EGL context down while the interpreter is whole (not in its finalisation)."""
+    global _RENDERER
+    if _RENDERER is not None:
+        try:
+            _RENDERER.delete()
+        except Exception:  # noqa: BLE001 - best effort at exit
+            pass
+        _RENDERER = None
+
+
 def _shared_renderer(pr, w: int, h: int):
     global _RENDERER
     if _RENDERER is None:
+        import atexit
+
         _RENDERER = pr.OffscreenRenderer(w, h)
+        atexit.register(_release_renderer)
     elif (_RENDERER.viewport_width, _RENDERER.viewport_height) != (w, h):
         _RENDERER.viewport_width, _RENDERER.viewport_height = w, h
     return _RENDERER
@@ -113,10 +127,17 @@ class OrthoView:
         return col, row, z
 
     def sample(self, col: np.ndarray, row: np.ndarray) -> np.ndarray:
+        """Bilinear depth at (col, row) of any shape."""
         import cv2
 
-        return cv2.remap(self.depth, col.astype(np.float32), row.astype(np.float32), cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_REPLICATE)
+        shape = np.shape(col)
+        n = int(np.prod(shape))
+        w = min(max(n, 1), 4096)
+        pad = (-n) % w
+        c = np.pad(np.ravel(col).astype(np.float32), (0, pad)).reshape(-1, w)
+        r = np.pad(np.ravel(row).astype(np.float32), (0, pad)).reshape(-1, w)
+        out = cv2.remap(self.depth, c, r, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return out.ravel()[:n].reshape(shape)
 
 
 def _frame(d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -170,7 +191,8 @@ class Rasterizer:
         pr = self._pr
         dist = float(np.linalg.norm(C))
         reach = 2.0 * self.half_plane + self.z_max
-        znear = max(dist - 2.0 * self.half_board - self.z_max, 1.0)
+        # the board plane runs under the camera: its nearest point is C_z above it
+        znear = max(min(dist - 2.0 * self.half_board - self.z_max, 0.9 * (float(C[2]) - self.z_max)), 0.5)
         du, dv = sample_offset(pr)
         cam = pr.IntrinsicsCamera(K[0, 0], K[1, 1], K[0, 2] + 0.5 + du, K[1, 2] + 0.5 + dv, znear=znear,
                                   zfar=dist + reach)

@@ -128,7 +128,7 @@ def sky_visibility(hm: HeightMap, n_azimuth: int = 12, max_mm: float | None = No
     return (vis / n_azimuth).astype(np.float32)
 
 
-PLANE_SCALE = 20.0
+PLANE_SCALE = 200.0
 
 
 def board_mesh(scene: Scene, hm: HeightMap | None):

@@ -46,6 +46,14 @@ def _simple(scene: Scene, maps: AlbedoMaps) -> bool:
     return not maps.relief and maps.spec_map is None and maps.rough_map is None and not scene.has("shadows")
 
 
+def truth_oversample(scene: Scene, maps: AlbedoMaps, resolution_px: int) -> int:
+    """Samples per texel side: at least TRUTH_OVERSAMPLE, and fine enough (<= 2 relief or map
+    samples apart) that the texel mean is an area mean, not an aliased point sample."""
+    texel = scene.sample.size_mm[0] / resolution_px
+    fine = 2 * (maps.height.pitch_mm if maps.relief else 0.1)
+    return int(min(max(TRUTH_OVERSAMPLE, np.ceil(texel / fine)), 32))
+
+
 def _texel_points(scene: Scene, resolution_px: int, o: int) -> np.ndarray:
     from rectify.warp import texel_grid
 
@@ -105,7 +113,7 @@ def truth_btf(scene: Scene, views: list[Direction], lights: list[Direction], res
         from sim.gl import Rasterizer
 
         raster = Rasterizer(scene, maps.height)
-    o = TRUTH_OVERSAMPLE
+    o = truth_oversample(scene, maps, resolution_px)
     q = _texel_points(scene, resolution_px, o)
     for vi, v in enumerate(views):
         g = truth_geometry(scene, maps, v, q, o, raster)
