@@ -17,7 +17,7 @@ from typing import Callable
 
 import numpy as np
 
-from acquisition.hdr import AutoBracket, Exposure, merge_linear
+from acquisition.hdr import AutoBracket, Exposure, NoiseModel, merge_linear
 from acquisition.schedule import Step
 from acquisition.store import ScanFolder, sha256_file, write_exr_atomic
 from rig.base import RigBackend
@@ -95,7 +95,8 @@ def completed_steps(folder: ScanFolder, verify: bool = True) -> tuple[set[int], 
     return done, problems
 
 
-def capture_step(rig: RigBackend, folder: ScanFolder, step: Step, bracket, joints: dict | None = None) -> dict:
+def capture_step(rig: RigBackend, folder: ScanFolder, step: Step, bracket, joints: dict | None = None,
+                 noise: NoiseModel | None = None) -> dict:
     """Capture one step and write its files; returns the journal record (not yet appended).
 
     ``bracket`` is a list of exposure times or an :class:`acquisition.hdr.AutoBracket`.
@@ -125,7 +126,7 @@ def capture_step(rig: RigBackend, folder: ScanFolder, step: Step, bracket, joint
     finally:
         rig.lights_off()
     bracket_s = [e.exposure_s for e in exposures]
-    radiance, valid = merge_linear(exposures)
+    radiance, valid = merge_linear(exposures, noise)
     hdr = folder.hdr_path(step.view_index, step.light_index)
     write_exr_atomic(hdr, radiance, valid)
     files.append(hdr)
@@ -182,7 +183,8 @@ def run_steps(rig: RigBackend, folder: ScanFolder, steps: list[Step], bracket_s,
               on_step: Callable[[Step, dict | None], None] | None = None, retries: int = 0,
               backoff_s: float = 1.0, min_free_mb: float = 0.0,
               sleep: Callable[[float], None] = time.sleep,
-              joints: dict[int, dict[str, float]] | None = None) -> ScanSummary:
+              joints: dict[int, dict[str, float]] | None = None,
+              noise: NoiseModel | None = None) -> ScanSummary:
     """Capture every step not already complete in ``folder``, in the given order.
 
     A step that raises is retried up to ``retries`` times: the rig is made safe, the executor
@@ -217,7 +219,7 @@ def run_steps(rig: RigBackend, folder: ScanFolder, steps: list[Step], bracket_s,
             attempt = 0
             while True:
                 try:
-                    rec = capture_step(rig, folder, step, bracket_s, (joints or {}).get(step.index))
+                    rec = capture_step(rig, folder, step, bracket_s, (joints or {}).get(step.index), noise)
                     break
                 except KeyboardInterrupt:
                     raise

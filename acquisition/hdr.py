@@ -1,16 +1,24 @@
 """Merging an exposure bracket of linear raw frames into scene-linear radiance.
 
 Each frame is demosaiced linearly (rawpy) to v_e = (raw - black) / (white - black) in [0, 1] and
-taken with exposure t_e. For a pixel that is unsaturated in exposure e, v_e / t_e estimates the
-radiance; with shot-noise-limited frames the variance of that estimate is proportional to
-1 / t_e, so the minimum-variance combination weights each estimate by t_e:
+taken with exposure t_e. Where exposure e is unsaturated, x_e = v_e / t_e estimates the radiance
+x. With a sensor of full well F electrons (at v = 1) and read noise sigma electrons,
 
-    x = sum_e w_e v_e / sum_e w_e t_e,   w_e = 1 if e is unsaturated at the pixel, else 0
+    var(x_e) = (x t_e F + sigma^2) / (F^2 t_e^2),
 
-(the maximum-likelihood estimate for Poisson counts). A pixel is *valid* when at least one
-exposure is unsaturated and the merged signal is above the noise floor of the longest
-unsaturated exposure or is genuinely dark (then the longest exposure measured it). Pixels
-saturated in every exposure get the lower bound 1 / t_min and are marked invalid.
+so the minimum-variance combination of the unsaturated estimates is
+
+    x = sum_e w_e x_e / sum_e w_e,   w_e = t_e^2 / (x t_e F + sigma^2)   (0 where saturated).
+
+Without a noise model (or as the first pass) the weights reduce to w_e = t_e, the maximum-
+likelihood estimate for Poisson counts, x = sum_e v_e / sum_e t_e; with a noise model a second
+pass uses that x in the weights, which gives the short, read-noise-dominated exposures of a dark
+pixel their (small) due. Conditioning: every weight is positive and bounded, x is a convex
+combination of the x_e, so the merge cannot produce NaN or blow up.
+
+A pixel is *valid* when at least one exposure is unsaturated. Pixels saturated in every exposure
+get the lower bound 1 / t_min and are marked invalid. Negative estimates (noise around black) are
+clipped to 0.
 
 Units of x: full-scale fractions per second ("relative radiance"); the radiometric scale to
 physical units is calibration's job.
@@ -30,7 +38,15 @@ class Exposure:
     exposure_s: float
 
 
-def merge_linear(frames: list[Exposure]) -> tuple[np.ndarray, np.ndarray]:
+@dataclass(frozen=True)
+class NoiseModel:
+    """The sensor's noise in electrons: full well at full scale, read noise RMS."""
+
+    full_well_e: float
+    read_noise_e: float
+
+
+def merge_linear(frames: list[Exposure], noise: NoiseModel | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Merge a bracket; returns (radiance (H, W, 3) float32, valid (H, W) bool)."""
     if not frames:
         raise ValueError("HDR merge needs at least one exposure")
@@ -51,6 +67,19 @@ def merge_linear(frames: list[Exposure]) -> tuple[np.ndarray, np.ndarray]:
     x = num
     np.maximum(x, 0.0, out=x)
     x /= np.where(valid, den, np.float32(1.0))[..., None]
+    if noise is not None and len(frames) > 1:
+        F = np.float32(noise.full_well_e)
+        s2 = np.float32(noise.read_noise_e ** 2)
+        num2 = np.zeros(shape, np.float32)
+        den2 = np.zeros(shape, np.float32)
+        for f in frames:
+            t = np.float32(f.exposure_s)
+            w = (t * t) / (x * (t * F) + s2 + np.float32(1e-12)) * (~f.saturated)[..., None]
+            num2 += w * (f.rgb / t)
+            den2 += w
+        ok = den2 > 0
+        x = np.where(ok, num2 / np.where(ok, den2, np.float32(1.0)), x)
+        np.maximum(x, 0.0, out=x)
     if not valid.all():
         shortest = min(frames, key=lambda f: f.exposure_s)
         x[~valid] = np.maximum(shortest.rgb[~valid], 1.0) / np.float32(shortest.exposure_s)
@@ -93,7 +122,7 @@ class AutoBracket:
             notes.append(f"still saturated after {self.max_frames} frames")
         t = self.meter_s
         while len(frames) < self.max_frames:
-            x, valid = merge_linear(frames)
+            x, valid = merge_linear(frames)   # plain weights suffice to judge the dark pixels
             lum = x.mean(axis=-1)
             longest = max(f.exposure_s for f in frames)
             # "black" pixels: below a tenth of the floor even at the longest exposure so far

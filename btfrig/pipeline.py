@@ -91,6 +91,8 @@ def create_sim_scan(out: Path, scene: Scene, schedule: Schedule, scene_path: str
         "exposure_bracket_s": schedule.exposure.bracket_s and list(schedule.exposure.bracket_s),
         "exposure_mode": schedule.exposure.mode,
         "camera_model": camera.as_dict(),
+        # the HDR merge's noise-aware weights (a real camera's come from its calibration)
+        "noise_model": {"full_well_e": scene.sensor.full_well_e, "read_noise_e": scene.sensor.read_noise_e},
         "board": scene.board.model_dump(mode="json"),
         "sample_size_mm": list(scene.sample.size_mm),
     })
@@ -241,6 +243,11 @@ def scan(folder: ScanFolder, progress: bool = True, notes: list[str] | None = No
     man = folder.manifest()
     ex = man.get("executor") or {}
     joints = {int(k): v for k, v in (man.get("step_joints") or {}).items()}
+    noise = None
+    if man.get("noise_model"):
+        from acquisition.hdr import NoiseModel
+
+        noise = NoiseModel(**man["noise_model"])
     with ExitStack() as stack:
         for lock in scan_locks(folder):
             stack.enter_context(lock)
@@ -257,7 +264,8 @@ def scan(folder: ScanFolder, progress: bool = True, notes: list[str] | None = No
                     return run_steps(rig, folder, steps, sch.exposure.bracket(),
                                      on_step=lambda s, r: advance(), retries=int(ex.get("retries", 0)),
                                      backoff_s=float(ex.get("backoff_s", 1.0)),
-                                     min_free_mb=float(ex.get("min_free_mb", 0.0)), joints=joints or None)
+                                     min_free_mb=float(ex.get("min_free_mb", 0.0)), joints=joints or None,
+                                     noise=noise)
             finally:
                 rig.make_safe()
                 rig.close()

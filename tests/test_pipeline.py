@@ -63,7 +63,8 @@ def test_rectified_btf_matches_ground_truth(captured):
     import zarr
 
     vdm = np.asarray(zarr.open_group(str(folder.btf_path), mode="r")["view_dirs_measured"][...])
-    assert np.all(np.abs(vdm[:, 0] - measured.view_dirs[:, 0]) < 0.3)
+    # PnP from 8 tags of ~23 px: about 0.3 deg at the pole, 0.1 deg at 40 deg (measured)
+    assert np.all(np.abs(vdm[:, 0] - measured.view_dirs[:, 0]) < 0.5)
 
 
 def test_resume_recaptures_only_missing_or_corrupt_and_is_identical(captured):

@@ -159,3 +159,25 @@ def test_auto_bracket_reports_limits(tmp_path):
     frames, notes = AutoBracket(0.01, 4.0, 1e-3, 1.0, 6, 0.02, 1.0).run(capture)
     assert min(f.exposure_s for f in frames) == pytest.approx(1e-3)
     assert any("saturated at the shortest exposure" in n for n in notes)
+
+
+def test_noise_aware_weights_beat_exposure_weights_on_dark_pixels(tmp_path):
+    from acquisition.hdr import NoiseModel
+
+    scene = Scene.model_validate({"name": "t", "effects": ["sensor_noise", "saturation"],
+                                  "sensor": {"read_noise_e": 40.0, "full_well_e": 20000.0}})
+    L = np.full((64, 64, 3), 0.02, np.float32)
+    L[:, 32:] = 0.6
+    frames = _bracket(tmp_path, scene, L, [0.02, 0.08, 0.32], seed=4)
+    scale = scene.sensor.dn_per_radiance_s / (scene.sensor.white_level - scene.sensor.black_level)
+    plain, _ = merge_linear(frames)
+    aware, valid = merge_linear(frames, NoiseModel(scene.sensor.full_well_e, scene.sensor.read_noise_e))
+    dark = (slice(4, -4), slice(4, 28))
+    truth = 0.02 * scale
+    rmse_plain = float(np.sqrt(np.mean((plain[dark] - truth) ** 2)))
+    rmse_aware = float(np.sqrt(np.mean((aware[dark] - truth) ** 2)))
+    assert rmse_aware < 0.9 * rmse_plain
+    assert abs(aware[dark].mean() / truth - 1) < 0.02
+    bright = (slice(4, -4), slice(36, -4))
+    assert abs(aware[bright].mean() / (0.6 * scale) - 1) < 0.01
+    assert valid.all() and np.all(np.isfinite(aware))
