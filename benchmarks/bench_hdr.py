@@ -19,7 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from acquisition.hdr import Exposure, merge_linear
+from acquisition.hdr import Exposure, NoiseModel, merge_linear
 from rig.camera import decode_raw, demosaic_linear, saturated_mask
 from sim.dng import dng_bytes, write_atomic
 from sim.scene import Scene
@@ -84,6 +84,9 @@ def main() -> None:
     rows = []
     (x, _), t_ours = timed(lambda: merge_linear(frames))
     rows.append(("btfrig merge_linear (float, linear raw)", x, t_ours))
+    nm = NoiseModel(scene.sensor.full_well_e, scene.sensor.read_noise_e)
+    (x2, _), t2 = timed(lambda: merge_linear(frames, nm))
+    rows.append(("btfrig merge_linear + noise-aware weights", x2, t2))
     imgs8 = [np.clip(f.rgb * 255.0 + 0.5, 0, 255).astype(np.uint8)[..., ::-1].copy() for f in frames]
     tt = np.array(times, np.float32)
     lin = np.tile(np.linspace(1e-3, 1.0, 256, dtype=np.float32)[:, None, None], (1, 1, 3))
@@ -100,7 +103,7 @@ def main() -> None:
     for name, est, t in rows:
         est = np.asarray(est, np.float64)
         # OpenCV's radiance is up to an unknown scale: give it the best least-squares scale.
-        if not name.startswith("btfrig"):
+        if name.startswith("OpenCV"):
             s = float(np.median(truth[okc] / np.maximum(est[okc], 1e-30)))
             est = est * s
         med, p95 = rel_err(est, truth, okc)
