@@ -44,7 +44,6 @@ def write_report(out_dir: Path, btf: np.ndarray, recon: np.ndarray, view_dirs: n
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     white = default_white(btf)
-    lum_w = np.array([0.2126, 0.7152, 0.0722], np.float32)
     per_view = mae_lab_per_view(btf, recon, white)
     result = {
         "model": model_info,
@@ -66,9 +65,10 @@ def write_report(out_dir: Path, btf: np.ndarray, recon: np.ndarray, view_dirs: n
     de_max = 10.0
     for c, (v, l) in enumerate(pairs):
         de = delta_e_image(btf[v, l], recon[v, l], white)
-        # Display white per column: the 99th percentile of the measured image's luminance, so a
-        # specular image and a dim grazing one are both readable (the colour scale is per column).
-        disp_white = float(max(np.percentile(btf[v, l] @ lum_w, 99), 1e-12))
+        # Display white per column: the 99th percentile of the measured image's brightest channel,
+        # so a specular image and a dim grazing one are both readable and colours do not clip
+        # (the scale is per column, printed above it).
+        disp_white = float(max(np.percentile(btf[v, l].max(axis=-1), 99), 1e-12))
         panels = [to_display(btf[v, l], disp_white), to_display(recon[v, l], disp_white), de]
         if truth is not None:
             panels.append(to_display(truth[v, l], disp_white))
