@@ -4,6 +4,10 @@ executor's timing, retry and disk-space settings. Paths are relative to the job 
     rig = "sim-rig.toml"
     schedule = "schedules/demo-9x9.toml"
     scene = "scenes/flat.toml"          # only for a rig whose camera is "sim"
+    sample_size_mm = [40.0, 40.0]       # a real camera: the sample region and the board
+    camera_model = "calib/camera.json"  # optional: a calibrated camera model (JSON)
+    [board]                             # a real camera: the fiducial board (rectify/board.py)
+    tag_size_mm = 10.0
 
     [timing]                            # capture times the planner adds to motion
     readout_s = 0.05
@@ -24,6 +28,7 @@ from pathlib import Path
 from pydantic import Field
 
 from btfrig.config import ConfigError, StrictModel, load_config
+from rectify.board import FiducialBoard
 
 
 class TimingSpec(StrictModel):
@@ -38,12 +43,23 @@ class ExecutorSpec(StrictModel):
     min_free_mb: float = Field(200.0, ge=0)
     time_scale: float = Field(50.0, gt=0, le=10000)
     plan_budget_s: float = Field(3.0, ge=0, le=600)
+    skip_unreachable: bool = False   # capture the reachable steps only (the BTF is then sparse)
+
+
+class NoiseSpec(StrictModel):
+    full_well_e: float = Field(gt=0)
+    read_noise_e: float = Field(ge=0)
 
 
 class JobFile(StrictModel):
     rig: str
     schedule: str
     scene: str | None = None
+    # A real camera: what the rig looks at, and (optionally) its calibration.
+    board: FiducialBoard | None = None
+    sample_size_mm: tuple[float, float] | None = None
+    camera_model: str | None = None
+    noise: NoiseSpec | None = None
     timing: TimingSpec = TimingSpec()
     executor: ExecutorSpec = ExecutorSpec()
 
@@ -59,6 +75,10 @@ class Job:
     scene: object | None  # sim.scene.Scene
     timing: TimingSpec
     executor: ExecutorSpec
+    board: FiducialBoard | None = None
+    sample_size_mm: tuple[float, float] | None = None
+    camera_model_path: Path | None = None
+    noise: NoiseSpec | None = None
 
 
 def load_job(path: Path | str) -> Job:
@@ -89,4 +109,9 @@ def load_job(path: Path | str) -> Job:
     if rig.camera.backend == "sim" and scene is None:
         raise ConfigError(path, ["scene: required when the rig's camera backend is 'sim' "
                                  f"({rig_path.name} [camera] backend = \"sim\")"])
-    return Job(path, rig_path, sched_path, scene_path, rig, schedule, scene, jf.timing, jf.executor)
+    if scene is None and (jf.board is None or jf.sample_size_mm is None):
+        raise ConfigError(path, ["board, sample_size_mm: required for a real camera (no scene): the fiducial "
+                                 "board and the sample region to rectify"])
+    cam = resolve(jf.camera_model, "camera_model") if jf.camera_model else None
+    return Job(path, rig_path, sched_path, scene_path, rig, schedule, scene, jf.timing, jf.executor,
+               jf.board, jf.sample_size_mm, cam, jf.noise)

@@ -52,30 +52,46 @@ def schedule_tables(schedule: Schedule) -> tuple[list[Direction], list[Direction
     return schedule.tables()
 
 
-def create_sim_scan(out: Path, scene: Scene, schedule: Schedule, scene_path: str | None = None,
-                    schedule_path: str | None = None, rig_config=None, rig_path: str | None = None,
-                    time_scale: float = SIM_TIME_SCALE, order: list[int] | None = None,
-                    executor: dict | None = None, plan: dict | None = None,
-                    step_joints: dict[int, dict[str, float]] | None = None) -> ScanFolder:
+def create_scan(out: Path, schedule: Schedule, scene: Scene | None = None, schedule_path: str | None = None,
+                scene_path: str | None = None, rig_config=None, rig_path: str | None = None,
+                time_scale: float = SIM_TIME_SCALE, order: list[int] | None = None,
+                executor: dict | None = None, plan: dict | None = None,
+                step_joints: dict[int, dict[str, float]] | None = None,
+                board: FiducialBoard | None = None, sample_size_mm: tuple[float, float] | None = None,
+                camera_model: CameraModel | None = None, noise_model: dict | None = None) -> ScanFolder:
     """A new scan folder, its manifest holding every resolved config.
 
     Without ``rig_config`` the scan runs on the in-process simulated rig (directions set
-    directly). With a :class:`rig.config.RigConfig` it runs through the real drivers; its
-    ``"sim"`` ports are served by the device emulators on pseudo-terminals and a ``"sim"``
-    camera renders ``scene`` from the emulated axis positions.
+    directly, ``scene`` required). With a :class:`rig.config.RigConfig` it runs through the real
+    drivers; its ``"sim"`` ports are served by the device emulators on pseudo-terminals and a
+    ``"sim"`` camera renders ``scene`` from the emulated axis positions. A real camera needs no
+    scene: the fiducial ``board`` and the ``sample_size_mm`` then say what to rectify, and
+    ``camera_model`` / ``noise_model`` come from a calibration (optional here: `btfrig rectify
+    --camera` takes one later).
     """
     views, lights = schedule_tables(schedule)
     folder = ScanFolder(out)
-    camera = CameraModel(scene.camera.K(), np.asarray(scene.camera.distortion, float), scene.camera.resolution,
-                         source="scene nominal camera (uncalibrated)")
+    if scene is not None:
+        camera_model = camera_model or CameraModel(
+            scene.camera.K(), np.asarray(scene.camera.distortion, float), scene.camera.resolution,
+            source="scene nominal camera (uncalibrated)")
+        # the HDR merge's noise-aware weights (a real camera's come from its calibration)
+        noise_model = noise_model or {"full_well_e": scene.sensor.full_well_e,
+                                      "read_noise_e": scene.sensor.read_noise_e}
+        board = board or scene.board
+        sample_size_mm = sample_size_mm or tuple(scene.sample.size_mm)
+    if board is None or sample_size_mm is None:
+        raise ValueError(f"{out}: a scan needs the fiducial board and the sample size (from the scene or the job)")
     if rig_config is None:
+        if scene is None:
+            raise ValueError(f"{out}: the in-process simulated rig needs a scene")
         rig = {"backend": "simulated", "description": "in-process simulated rig (sim.rig.SimulatedRig)"}
     else:
         rig = {"backend": "devices", "config": rig_config.model_dump(mode="json"), "config_path": rig_path,
                "time_scale": float(time_scale)}
     folder.create({
         "rig": rig,
-        "scene": scene.model_dump(mode="json"),
+        "scene": scene.model_dump(mode="json") if scene is not None else None,
         "scene_path": scene_path,
         "schedule": schedule.model_dump(mode="json"),
         "schedule_path": schedule_path,
@@ -90,11 +106,10 @@ def create_sim_scan(out: Path, scene: Scene, schedule: Schedule, scene_path: str
         "light_dirs": direction_table(lights).tolist(),
         "exposure_bracket_s": schedule.exposure.bracket_s and list(schedule.exposure.bracket_s),
         "exposure_mode": schedule.exposure.mode,
-        "camera_model": camera.as_dict(),
-        # the HDR merge's noise-aware weights (a real camera's come from its calibration)
-        "noise_model": {"full_well_e": scene.sensor.full_well_e, "read_noise_e": scene.sensor.read_noise_e},
-        "board": scene.board.model_dump(mode="json"),
-        "sample_size_mm": list(scene.sample.size_mm),
+        "camera_model": camera_model.as_dict() if camera_model is not None else None,
+        "noise_model": noise_model,
+        "board": board.model_dump(mode="json"),
+        "sample_size_mm": list(sample_size_mm),
     })
     return folder
 
@@ -149,7 +164,7 @@ def open_rig(folder: ScanFolder) -> Iterator:
         else:
             from rig.gphoto import GphotoCamera
 
-            camera = GphotoCamera()
+            camera = GphotoCamera(cfg.camera.model)
         yield DeviceRig(cfg, camera=camera)
 
 
@@ -184,22 +199,42 @@ class UnreachableSteps(ValueError):
     pass
 
 
-def create_scan_from_job(out: Path, job) -> ScanFolder:
-    """Plan the job and create its scan folder (refused if any step is unreachable)."""
+def create_scan_from_job(out: Path, job, skip_unreachable: bool = False) -> ScanFolder:
+    """Plan the job and create its scan folder. Unreachable steps refuse the scan unless
+    ``skip_unreachable`` (or the job's ``executor.skip_unreachable``): then the schedule becomes
+    the sparse list of reachable (view, light) pairs and the manifest's plan lists what was left out."""
     plan = plan_job(job)
-    if plan.unreachable:
+    schedule = job.schedule
+    order = [p.step.index for p in plan.order]
+    step_joints = {p.step.index: p.joints for p in plan.order}
+    if plan.unreachable and (skip_unreachable or job.executor.skip_unreachable):
+        pairs = sorted((p.step.view_index, p.step.light_index) for p in plan.order)
+        from acquisition.schedule import DirectionSet
+
+        views, lights = schedule.tables()     # explicit tables: densified lights keep their indices
+        schedule = schedule.model_copy(update={
+            "views": DirectionSet(kind="list", directions=[(d.theta_deg, d.phi_deg) for d in views]),
+            "lights": DirectionSet(kind="list", directions=[(d.theta_deg, d.phi_deg) for d in lights]),
+            "pairs": pairs, "specular": None})
+        new = {vl: i for i, vl in enumerate(pairs)}
+        order = [new[(p.step.view_index, p.step.light_index)] for p in plan.order]
+        step_joints = {new[(p.step.view_index, p.step.light_index)]: p.joints for p in plan.order}
+    elif plan.unreachable:
         u = plan.unreachable[0]
         raise UnreachableSteps(
             f"{job.path}: {len(plan.unreachable)} steps are unreachable on rig {job.rig.name!r}, e.g. step "
             f"{u['step']} (view {u['view']}, light {u['light']}): {u['reason']}; "
-            "change the schedule (`btfrig plan` lists them all)")
-    if job.scene is None:
-        raise ValueError(f"{job.path}: only simulated scans are supported by this btfrig (set scene = ...)")
-    return create_sim_scan(out, job.scene, job.schedule, str(job.scene_path), str(job.schedule_path),
-                           job.rig, str(job.rig_path), job.executor.time_scale,
-                           order=[p.step.index for p in plan.order],
-                           executor=job.executor.model_dump(mode="json"), plan=plan.summary(),
-                           step_joints={p.step.index: p.joints for p in plan.order})
+            "change the schedule (`btfrig plan` lists them all) or skip them (--skip-unreachable)")
+    camera = None
+    if job.camera_model_path is not None:
+        camera = CameraModel.from_dict(__import__("json").loads(job.camera_model_path.read_text()))
+    return create_scan(out, schedule, job.scene, str(job.schedule_path),
+                       str(job.scene_path) if job.scene_path else None, job.rig, str(job.rig_path),
+                       job.executor.time_scale, order=order,
+                       executor=job.executor.model_dump(mode="json"), plan=plan.summary(),
+                       step_joints=step_joints,
+                       board=job.board, sample_size_mm=job.sample_size_mm, camera_model=camera,
+                       noise_model=job.noise.model_dump() if job.noise else None)
 
 
 @contextmanager
@@ -330,7 +365,10 @@ def status(folder: ScanFolder, verify: bool = False) -> dict:
 def rectify(folder: ScanFolder, camera: CameraModel | None = None, progress: bool = True) -> RectifySummary:
     man = folder.manifest()
     sch = validate_config(man["schedule"], Schedule, folder.manifest_path)
-    camera = camera or CameraModel.from_dict(man["camera_model"])
+    if camera is None:
+        if not man.get("camera_model"):
+            raise ValueError(f"{folder.manifest_path}: no camera model recorded; pass one (btfrig rectify --camera)")
+        camera = CameraModel.from_dict(man["camera_model"])
     board = validate_config(man["board"], FiducialBoard, folder.manifest_path)
     n = int(man["n_steps"])
     with progress_bar(n, "rectify", progress) as advance:

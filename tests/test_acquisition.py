@@ -341,3 +341,48 @@ def test_cli_stops_cleanly_on_ctrl_c_and_sigterm(tmp_path, job_path, sig, capsys
     assert not (out / ".lock").exists()
     assert main(["status", str(out), "--json"]) == 3
     assert json.loads(capsys.readouterr().out)["interrupted"] is True
+
+
+def test_real_camera_job_runs_the_device_path_and_fails_cleanly_without_a_camera(tmp_path, capsys):
+    """A job for a real camera (no scene): planned, its folder created from the job's board and
+    sample size; with the devices emulated and no camera attached the scan fails at the first
+    capture with exit 1, the rig safe and the folder resumable."""
+    import tomllib
+
+    rig = tomllib.loads((ROOT / "configs" / "sim-rig.toml").read_text())
+    text = (ROOT / "configs" / "sim-rig.toml").read_text().replace('backend = "sim"', 'backend = "gphoto2"')
+    (tmp_path / "rig.toml").write_text(text)
+    (tmp_path / "schedule.toml").write_text(SCHEDULE)
+    job = tmp_path / "job.toml"
+    job.write_text('rig = "rig.toml"\nschedule = "schedule.toml"\nsample_size_mm = [40.0, 40.0]\n'
+                   "[board]\ntag_size_mm = 10.0\n[executor]\nretries = 0\ntime_scale = 100.0\n")
+    assert rig["camera"]["backend"] == "sim"
+    out = tmp_path / "real"
+    assert main(["scan", str(job), "--out", str(out), "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert "camera" in err and "resume with" in err
+    man = ScanFolder(out).manifest()
+    assert man["scene"] is None and man["camera_model"] is None and man["board"]["tag_size_mm"] == 10.0
+    assert ScanFolder(out).read_journal().records == {}
+    bad = tmp_path / "job2.toml"
+    bad.write_text('rig = "rig.toml"\nschedule = "schedule.toml"\n')
+    assert main(["plan", str(bad)]) == 2
+    assert "required for a real camera" in capsys.readouterr().err
+
+
+def test_skip_unreachable_makes_a_sparse_scan(tmp_path, capsys):
+    (tmp_path / "scene.toml").write_text(SCENE)
+    (tmp_path / "s.toml").write_text(SCHEDULE.replace('theta_deg = [15.0, 60.0]\nn_phi = [2, 2]\nphi0_deg = 45.0',
+                                                      'theta_deg = [0.0, 45.0]\nn_phi = [1, 2]\nphi0_deg = 0.0'))
+    job = tmp_path / "j.toml"
+    job.write_text(f'rig = "{ROOT}/configs/sim-rig.toml"\nschedule = "s.toml"\nscene = "scene.toml"\n'
+                   "[executor]\ntime_scale = 100.0\n")
+    out = tmp_path / "o"
+    assert main(["scan", str(job), "--out", str(out), "--quiet"]) == 2
+    assert "--skip-unreachable" in capsys.readouterr().err
+    assert main(["scan", str(job), "--out", str(out), "--quiet", "--skip-unreachable"]) == 0
+    man = ScanFolder(out).manifest()
+    skipped = {(u["view_index"], u["light_index"]) for u in man["plan"]["unreachable"]}
+    assert skipped == {(0, 0), (1, 1), (2, 2)}            # camera and lamp coincide
+    assert man["n_steps"] == 6 and {tuple(p) for p in man["pairs"]}.isdisjoint(skipped)
+    assert len(ScanFolder(out).read_journal().records) == 6

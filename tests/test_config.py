@@ -19,6 +19,11 @@ def write(tmp_path: Path, name: str, text: str) -> Path:
 
 
 def test_shipped_configs_load():
+    from acquisition.job import load_job
+
+    for p in sorted((ROOT / "configs").glob("*-scan.toml")):
+        job = load_job(p)
+        assert job.rig.name and job.schedule.steps()
     for p in sorted((ROOT / "configs" / "scenes").glob("*.toml")):
         assert load_scene(p).name
     for p in sorted((ROOT / "configs" / "schedules").glob("*.toml")):

@@ -19,7 +19,7 @@ from rig.base import Direction
 
 @pytest.fixture
 def captured(tmp_path, small_scene, small_schedule):
-    folder = pipeline.create_sim_scan(tmp_path / "scan", small_scene, small_schedule)
+    folder = pipeline.create_scan(tmp_path / "scan", small_schedule, small_scene)
     summary = pipeline.scan(folder, progress=False)
     return folder, summary
 
@@ -109,11 +109,11 @@ def test_new_scan_refuses_existing_folder(captured, small_scene, small_schedule)
     from acquisition.store import ScanFolderError
 
     with pytest.raises(ScanFolderError, match="already exists"):
-        pipeline.create_sim_scan(folder.root, small_scene, small_schedule)
+        pipeline.create_scan(folder.root, small_schedule, small_scene)
 
 
 def test_rectify_refuses_incomplete_scan(tmp_path, small_scene, small_schedule, capsys):
-    folder = pipeline.create_sim_scan(tmp_path / "s", small_scene, small_schedule)
+    folder = pipeline.create_scan(tmp_path / "s", small_schedule, small_scene)
     from rectify.scan import RectifyError
 
     with pytest.raises(RectifyError, match="not captured yet"):
@@ -143,7 +143,7 @@ def test_scan_through_drivers_and_emulators(tmp_path, small_scene, small_schedul
     from rig.kinematics import Kinematics
 
     cfg = load_rig_config(pipeline.DEMO_RIG)
-    folder = pipeline.create_sim_scan(tmp_path / "dev", small_scene, small_schedule, rig_config=cfg)
+    folder = pipeline.create_scan(tmp_path / "dev", small_schedule, small_scene, rig_config=cfg)
     steps, sch = pipeline.steps_of(folder)
     with pipeline.open_rig(folder) as rig:
         rig.connect()
@@ -191,7 +191,7 @@ def test_auto_exposure_scan(tmp_path, small_scene, small_schedule):
         {"mode": "auto", "meter_s": 0.04, "ratio": 4.0, "max_frames": 5})})
     glossy = small_scene.model_copy(update={"sample": small_scene.sample.model_validate(
         {"size_mm": [40.0, 40.0], "material": {"specular": 0.9, "roughness": 0.1}})})
-    folder = pipeline.create_sim_scan(tmp_path / "auto", glossy, sch)
+    folder = pipeline.create_scan(tmp_path / "auto", sch, glossy)
     summary = pipeline.scan(folder, progress=False)
     recs = folder.read_journal().records
     assert summary.steps_captured == 9
@@ -207,7 +207,7 @@ def test_sparse_schedule_scan_and_rectify(tmp_path, small_scene, small_schedule)
     from btfrig.btfzarr import BTFFormatError
 
     sch = small_schedule.model_copy(update={"pairs": [(0, 0), (1, 2), (2, 1), (2, 2)]})
-    folder = pipeline.create_sim_scan(tmp_path / "sparse", small_scene, sch)
+    folder = pipeline.create_scan(tmp_path / "sparse", sch, small_scene)
     assert pipeline.scan(folder, progress=False).steps_captured == 4
     pipeline.rectify(folder, progress=False)
     with pytest.raises(BTFFormatError, match="sparse BTF .4 of 9 images measured"):

@@ -98,6 +98,7 @@ def cmd_plan(args) -> int:
 
 def cmd_scan(args) -> int:
     from acquisition.lock import LockedError
+    from rig.errors import DeviceError
 
     if args.resume:
         folder = ScanFolder(Path(args.resume))
@@ -109,7 +110,7 @@ def cmd_scan(args) -> int:
         from acquisition.job import load_job
 
         try:
-            folder = pipeline.create_scan_from_job(Path(args.out), load_job(args.job))
+            folder = pipeline.create_scan_from_job(Path(args.out), load_job(args.job), args.skip_unreachable)
         except pipeline.UnreachableSteps as exc:
             _err(str(exc))
             return EXIT_USAGE
@@ -128,6 +129,10 @@ def cmd_scan(args) -> int:
     except StepFailed as exc:
         _err(f"{exc}\n  the rig was made safe; the scan folder is consistent: "
              f"resume with `btfrig scan --resume {folder.root}`")
+        return EXIT_FAILED
+    except DeviceError as exc:
+        _err(f"device error while connecting or homing: {exc}\n  the rig was made safe; "
+             f"resume with `btfrig scan --resume {folder.root}` once it is fixed")
         return EXIT_FAILED
     d = summary.as_dict()
     d["notes"] = notes
@@ -225,6 +230,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("scan", help="run (or resume) a scan")
     p.add_argument("job", nargs="?", help="scan job TOML (rig, schedule, scene)")
     p.add_argument("--out", help="new scan folder")
+    p.add_argument("--skip-unreachable", action="store_true",
+                   help="capture only the steps the rig can reach (the BTF is then sparse)")
     p.add_argument("--resume", metavar="DIR", help="continue the scan in DIR")
     p.add_argument("--json", action="store_true")
     p.add_argument("--quiet", action="store_true")
