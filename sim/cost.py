@@ -65,7 +65,7 @@ def time_capture(scene: Scene, view: Direction, light: Direction, exposure_s: fl
         path = Path(tmp) / "f.dng"
         for k in range(repeat + 1):                      # the first run warms caches up
             if k == 1:
-                r.raster and r.raster.close()            # light maps: count them in every run
+                r.raster and r.raster.clear_cache()      # light maps: count them in every run
             t = [time.perf_counter()]
             g = r.geometry(pose)
             t.append(time.perf_counter())
@@ -80,6 +80,7 @@ def time_capture(scene: Scene, view: Direction, light: Direction, exposure_s: fl
             t.append(time.perf_counter())
             if k:
                 rows.append(np.diff(t))
+                r.raster and r.raster.clear_cache()
             assert np.array_equal(frame.mosaic, mosaic)
     med = [statistics.median(x[i] for x in rows) for i in range(5)]
     out = dict(zip(("geometry_s", "shade_s", "camera_s", "sensor_s", "dng_s"), med))

@@ -27,14 +27,30 @@ _RENDERER = None   # one offscreen renderer per process: deleting one terminates
 
 
 def _release_renderer() -> None:
-    """Tear the EGL context down while the interpreter is whole (not in its finalisation)."""
+    """Tear the EGL context down while the interpreter is whole (not in its finalisation), and in
+    the order EGL wants: release the context from the thread *before* destroying it, then
+    terminate the display and release the thread (pyrender's own ``delete`` destroys the context
+    while it is still current). Used by the in-process mode; the worker just exits."""
     global _RENDERER
-    if _RENDERER is not None:
-        try:
-            _RENDERER.delete()
-        except Exception:  # noqa: BLE001 - best effort at exit
-            pass
-        _RENDERER = None
+    r, _RENDERER = _RENDERER, None
+    if r is None:
+        return
+    try:
+        from OpenGL import EGL
+
+        p = r._platform
+        p.make_current()
+        r._renderer.delete()
+        EGL.eglMakeCurrent(p._egl_display, EGL.EGL_NO_SURFACE, EGL.EGL_NO_SURFACE, EGL.EGL_NO_CONTEXT)
+        EGL.eglDestroyContext(p._egl_display, p._egl_context)
+        p._egl_context = None
+        EGL.eglTerminate(p._egl_display)
+        p._egl_display = None
+        EGL.eglReleaseThread()
+    except Exception:  # noqa: BLE001 - best effort at exit
+        pass
+    r._renderer = None
+    r._platform = None
 
 
 def _shared_renderer(pr, w: int, h: int):
@@ -47,6 +63,80 @@ def _shared_renderer(pr, w: int, h: int):
     elif (_RENDERER.viewport_width, _RENDERER.viewport_height) != (w, h):
         _RENDERER.viewport_width, _RENDERER.viewport_height = w, h
     return _RENDERER
+
+
+class _Worker:
+    """The GL worker process (``python -m sim.gl_worker``): pickled requests on its stdin,
+    pickled replies on its stdout."""
+
+    def __init__(self):
+        import subprocess
+        import sys
+        import threading
+        from pathlib import Path
+
+        env = dict(os.environ)
+        env.setdefault("PYOPENGL_PLATFORM", "egl")
+        root = str(Path(__file__).resolve().parent.parent)
+        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        self.proc = subprocess.Popen([sys.executable, "-m", "sim.gl_worker"], stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, env=env, cwd=root)
+        self.lock = threading.Lock()
+
+    def call(self, *msg):
+        import pickle
+
+        with self.lock:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"GL worker (pyrender) exited with code {self.proc.returncode}")
+            try:
+                pickle.dump(msg, self.proc.stdin, protocol=pickle.HIGHEST_PROTOCOL)
+                self.proc.stdin.flush()
+                status, result = pickle.load(self.proc.stdout)
+            except (EOFError, BrokenPipeError, pickle.UnpicklingError) as exc:
+                raise RuntimeError(f"GL worker (pyrender) died during {msg[0]!r}: {type(exc).__name__}; "
+                                   "its messages are on stderr") from None
+        if status != "ok":
+            raise RuntimeError(f"GL worker: {result}")
+        return result
+
+    def close(self) -> None:
+        import pickle
+
+        try:
+            with self.lock:
+                pickle.dump(("quit",), self.proc.stdin)
+                self.proc.stdin.close()
+            self.proc.wait(timeout=5)
+        except Exception:  # noqa: BLE001 - at exit
+            self.proc.kill()
+            self.proc.wait(timeout=5)
+        finally:
+            for f in (self.proc.stdout,):
+                try:
+                    f.close()
+                except OSError:
+                    pass
+
+
+_WORKER: _Worker | None = None
+
+
+def _worker() -> _Worker:
+    global _WORKER
+    if _WORKER is None or _WORKER.proc.poll() is not None:
+        import atexit
+
+        _WORKER = _Worker()
+        atexit.register(_close_worker)
+    return _WORKER
+
+
+def _close_worker() -> None:
+    global _WORKER
+    w, _WORKER = _WORKER, None
+    if w is not None:
+        w.close()
 
 
 def import_pyrender():
@@ -149,29 +239,22 @@ def _frame(d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return x, y, z
 
 
-class Rasterizer:
-    """The board and the sample's relief as one pyrender mesh, with an offscreen renderer."""
+class GLScene:
+    """The board and the sample's relief as one pyrender mesh (lives in the GL worker process,
+    or in-process with ``BTFRIG_GL_INPROCESS=1``), rendered by the process's one renderer."""
 
-    def __init__(self, scene: Scene, hm: HeightMap | None):
+    def __init__(self, verts: np.ndarray, faces: np.ndarray, half_board: float):
         pyrender = import_pyrender()
         import trimesh
 
         self._pr = pyrender
-        verts, faces = board_mesh(scene, hm)
         mesh = pyrender.Mesh.from_trimesh(trimesh.Trimesh(verts, faces, process=False), smooth=False)
         self.gl_scene = pyrender.Scene()
         self.gl_scene.add(mesh)
-        self.half_board = scene.board.size_mm / 2 * 1.1          # what shadow maps cover
+        self.half_board = half_board
         self.half_plane = float(np.abs(verts[:, :2]).max())
         self.z_max = float(verts[:, 2].max())
-        self.relief_pitch = hm.pitch_mm if hm is not None else 0.2
-        self._light_cache: dict = {}
         self.renders = 0
-
-    def close(self) -> None:
-        """Drop this scene's cached light maps (the process-wide renderer stays: deleting an
-        EGL renderer terminates the display every other renderer uses)."""
-        self._light_cache.clear()
 
     def _render(self, camera, pose4: np.ndarray, w: int, h: int) -> np.ndarray:
         pr = self._pr
@@ -230,6 +313,60 @@ class Rasterizer:
         depth[ok] = f + n - n * f / dp[ok]
         return OrthoView(depth.astype(np.float32), origin, x, y, z, (2 * ha / W, 2 * hb / H), (ha, hb),
                          sample_offset(pr))
+
+
+class Rasterizer:
+    """Visibility of one scene's board and relief: camera depth, orthographic depth, shadows.
+
+    The pyrender work runs in a separate worker process (:mod:`sim.gl_worker`), so the GL driver
+    (its threads, its EGL teardown at exit, a driver crash) stays out of the caller's process and
+    pyrender is never imported there; arrays come back by pickle over a pipe (no measurable cost
+    next to the render at 1024 px). ``BTFRIG_GL_INPROCESS=1`` renders in-process.
+    """
+
+    def __init__(self, scene: Scene, hm: HeightMap | None):
+        verts, faces = board_mesh(scene, hm)
+        self.half_board = scene.board.size_mm / 2 * 1.1          # what shadow maps cover
+        self.z_max = float(verts[:, 2].max())
+        self.relief_pitch = hm.pitch_mm if hm is not None else 0.2
+        self._light_cache: dict = {}
+        self.renders = 0
+        if os.environ.get("BTFRIG_GL_INPROCESS") == "1":
+            self._local = GLScene(verts, faces, self.half_board)
+            self._key = None
+        else:
+            self._local = None
+            self._key = _worker().call("mesh", verts, faces, self.half_board)
+
+    def _call(self, op: str, *args):
+        self.renders += 1
+        if self._local is not None:
+            return getattr(self._local, op)(*args)
+        return _worker().call(op, self._key, *args)
+
+    def camera_depth(self, K: np.ndarray, R: np.ndarray, C: np.ndarray, w: int, h: int) -> np.ndarray:
+        """See :meth:`GLScene.camera_depth`."""
+        return self._call("camera_depth", np.asarray(K, float), np.asarray(R, float), np.asarray(C, float),
+                          int(w), int(h))
+
+    def ortho_depth(self, d: np.ndarray, px_mm: float, extent_mm: float | None = None) -> OrthoView:
+        """See :meth:`GLScene.ortho_depth`."""
+        return self._call("ortho_depth", np.asarray(d, float), float(px_mm), extent_mm)
+
+    def clear_cache(self) -> None:
+        """Forget the light depth maps (they are rendered again when needed)."""
+        self._light_cache.clear()
+
+    def close(self) -> None:
+        """Drop this scene's light maps and its mesh in the worker (the rasteriser is unusable
+        afterwards)."""
+        self._light_cache.clear()
+        if self._key is not None and _WORKER is not None:
+            try:
+                _WORKER.call("drop", self._key)
+            except RuntimeError:
+                pass
+            self._key = None
 
     def light_view(self, l: np.ndarray) -> OrthoView:
         key = tuple(np.round(l, 9))
