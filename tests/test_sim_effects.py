@@ -185,3 +185,26 @@ def test_anisotropic_lobe_reduces_to_blinn_phong_and_stretches():
     assert lobe[2] == pytest.approx(np.sqrt((n_u + 2) * (n_v + 2)) / 2 * np.cos(0.1) ** n_v, rel=1e-6)
     assert lobe[2] > lobe[1]       # broader across the grain
     assert s_iso.sample.material.anisotropy == 0
+
+
+def test_interreflection_adds_light_only_in_cavities():
+    """The one-bounce approximation: nothing on a plane; on a relief only where the sky is hidden
+    (1 - V > 0), never more than the local mean lit radiance times the hidden fraction."""
+    from sim.heightfield import height_map, sky_visibility
+
+    flat = tiny(["interreflection"], res=48)
+    pose, light = camera_pose(Direction(0, 0), 300.0), [(Direction(30, 0), 1.0)]
+    assert np.array_equal(SceneRenderer(flat).render(pose, light), SceneRenderer(flat.with_effects([])).render(pose, light))
+    relief = {"size_mm": [40.0, 40.0], "height": {"kind": "procedural", "pattern": "ridges", "amplitude_mm": 1.0,
+                                                  "scale_mm": 2.0, "pitch_mm": 0.1, "border_mm": 0.0},
+              "material": {"diffuse": {"kind": "constant", "base": [0.8, 0.8, 0.8]}}}
+    s = tiny(["interreflection"], res=48, sample=relief)
+    hm = height_map(s.sample.height, (40.0, 40.0), s.seed)
+    V = sky_visibility(hm)
+    xs, _ = hm.grid_xy()
+    crest, groove = int(np.argmin(np.abs(xs - 0.0))), int(np.argmin(np.abs(xs - 1.0)))   # cos ridges: crest at 0
+    assert V[200, crest] > 0.99 and V[200, groove] < 0.9
+    maps = AlbedoMaps(s)
+    grid = fx.indirect_grid(s, maps, None, Direction(0, 0).unit())
+    assert grid[200, crest].max() < 1e-3 and grid[200, groove].min() > 0.01
+    assert np.all(grid[..., 0] <= (1 - V) * 0.8 + 1e-6)     # rho E <= 0.8 x 1 under a light from the zenith
