@@ -233,7 +233,7 @@ def view_geometry(scene: Scene, maps: AlbedoMaps, pose: CameraPose, supersample:
         normals = maps.height.normal_at(pts)
         normals[~hit] = (0.0, 0.0, 1.0)
     vv = pose.C - np.where(hit[..., None], p3, 0.0)
-    vv /= np.linalg.norm(vv, axis=-1, keepdims=True)
+    vv /= np.sqrt(np.einsum("...k,...k->...", vv, vv))[..., None]
     vv[~hit] = (0.0, 0.0, 1.0)
     geom = ViewGeometry(pose, pts, albedo.astype(np.float32), mask.astype(np.float32), vv.astype(np.float32),
                         hit, supersample)
@@ -271,7 +271,7 @@ def brdf_cos(scene: Scene, albedo: np.ndarray, spec_mask: np.ndarray, l: np.ndar
         if not isinstance(r, float | int):
             r = np.asarray(r)
         hv = l + v
-        hv = hv / np.maximum(np.linalg.norm(hv, axis=-1, keepdims=True), 1e-12)
+        hv = hv / np.maximum(np.sqrt(np.einsum("...k,...k->...", hv, hv)), 1e-12)[..., None]
         cos_h = np.clip(hv[..., 2] if normals is None else np.einsum("...k,...k->...", normals, hv), 0.0, 1.0)
         n_u = blinn_phong_exponent(r if isinstance(r, float | int) else np.maximum(r, 0.01))
         if mat.anisotropy > 0:
@@ -318,7 +318,8 @@ def shade(scene: Scene, geom: ViewGeometry, light: Direction, level: float = 1.0
     s = geom.supersample
     if s > 1 and downsample:
         hs, ws = L.shape[:2]
-        L = L.reshape(hs // s, s, ws // s, s, 3).mean(axis=(1, 3))
+        # box mean over each pixel's s x s supersamples (INTER_AREA is exact for an integer factor)
+        L = cv2.resize(np.ascontiguousarray(L, np.float32), (ws // s, hs // s), interpolation=cv2.INTER_AREA)
     return L.astype(np.float32)
 
 
