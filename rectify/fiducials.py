@@ -20,13 +20,17 @@ _DETECTORS: dict[str, object] = {}
 
 
 def _release_detectors() -> None:
-    # A Detector left for interpreter teardown is freed after the modules it needs are gone, which
-    # corrupts the heap (glibc aborts the process, exit code 134). Free them while all is alive.
+    # pupil-apriltags' Detector.__del__ frees the tag family before the detector, whose destroy
+    # then writes into the freed family (a use-after-free seen with valgrind; glibc aborts the
+    # process at exit with code 134). At exit the process is ending anyway: leave the C objects to
+    # the OS by clearing the pointer __del__ checks.
+    for det in _DETECTORS.values():
+        det.tag_detector_ptr = None
     _DETECTORS.clear()
 
 
 def detector(family: str = "tag36h11"):
-    """One long-lived pupil-apriltags Detector per family, released once at exit."""
+    """One long-lived pupil-apriltags Detector per family (never destroyed: see _release_detectors)."""
     if family not in _DETECTORS:
         import atexit
 
