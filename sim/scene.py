@@ -293,6 +293,10 @@ class Scene(StrictModel):
             raise ValueError(f"tag ring ({b.ring_mm} mm) does not fit on the board ({b.size_mm} mm)")
         if len(set(self.effects)) != len(self.effects):
             raise ValueError("effects lists an effect twice")
+        if any(self.camera.distortion) and "lens_distortion" not in self.effects:
+            # the scan's camera model would claim a distortion the images do not have
+            raise ValueError("camera.distortion is set but effects does not list 'lens_distortion' "
+                             "(list it, or remove the coefficients)")
         return self
 
     def has(self, effect: str) -> bool:

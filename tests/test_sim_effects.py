@@ -41,8 +41,9 @@ def test_unrequested_effect_code_is_not_run(monkeypatch):
         monkeypatch.setattr(fx, name, _boom)
     monkeypatch.setattr(sim.gl, "Rasterizer", _boom)
     monkeypatch.setattr(sim.heightfield, "sky_visibility", _boom)
-    scene = tiny(["specular", "sensor_noise", "saturation"], camera={
-        "resolution": [64, 64], "focal_px": 190.0, "distance_mm": 300.0, "distortion": [-0.1, 0.0, 0.0, 0.0]})
+    scene = tiny(["specular", "sensor_noise", "saturation", "lens_distortion"], camera={
+        "resolution": [64, 64], "focal_px": 190.0, "distance_mm": 300.0, "distortion": [-0.1, 0.0, 0.0, 0.0]}
+                 ).with_effects(["specular", "sensor_noise", "saturation"])   # coefficients present, effect off
     from sim.rig import SimulatedRig
 
     rig = SimulatedRig(scene)
@@ -74,11 +75,11 @@ def test_analytic_scene_never_imports_pyrender():
 def test_every_effect_changes_the_image_where_it_applies():
     """With each effect switched on alone the render differs from the effect-free one (on a scene
     built so that every effect has something to act on)."""
-    base = tiny([], res=64, sample={"size_mm": [40.0, 40.0], "height": {"kind": "procedural", "pattern": "ridges",
+    base = tiny(["lens_distortion"], res=64, sample={"size_mm": [40.0, 40.0], "height": {"kind": "procedural", "pattern": "ridges",
                                     "amplitude_mm": 0.8, "scale_mm": 3.0, "pitch_mm": 0.2},
                                     "material": {"specular": 0.3, "roughness": 0.2}},
                 camera={"resolution": [64, 64], "focal_px": 190.0, "distance_mm": 300.0,
-                        "distortion": [-0.2, 0.05, 0.0, 0.0]})
+                        "distortion": [-0.2, 0.05, 0.0, 0.0]}).with_effects([])
     view, light = Direction(40, 0), Direction(70, 180)
     ref = SceneRenderer(base).render(camera_pose(view, 300.0), [(light, 1.0)])
     image_effects = ["masking", "shadows", "specular", "interreflection", "lens_distortion", "vignetting",

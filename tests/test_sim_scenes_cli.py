@@ -82,6 +82,9 @@ def test_image_maps_and_relative_paths(tmp_path):
     with pytest.raises(ConfigError) as ei:
         load_scene(tmp_path / "bad2.toml")
     assert "effects[0]" in str(ei.value) and "sample.material.roughness" in str(ei.value)
+    (tmp_path / "bad3.toml").write_text('name = "x"\neffects = []\n[camera]\ndistortion = [-0.1, 0.0, 0.0, 0.0]\n')
+    with pytest.raises(ConfigError, match="camera.distortion is set but effects does not list 'lens_distortion'"):
+        load_scene(tmp_path / "bad3.toml")
 
 
 def test_sim_cost_render_info_cli(tmp_path, capsys):
