@@ -160,3 +160,23 @@ def test_vibration_blur_when_capturing_before_settle(tmp_path):
     # blur lowers the local contrast (board tags' edges) along the vibration direction
     grad = lambda m: np.abs(np.diff(m[0::2, 0::2], axis=0)).mean()
     assert grad(frames["shaky"][1]) < 0.85 * grad(frames["sharp"][1])
+
+
+def test_same_bits_in_separate_processes(tmp_path):
+    """Determinism does not depend on the process: two fresh processes (each with its own GL
+    worker) write the same DNG for the relief scene."""
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    outs = []
+    for tag in ("a", "b"):
+        code = ("import sys\nfrom btfrig.cli import main\n"
+                f"sys.exit(main(['sim', 'render', r'{ROOT / 'configs/scenes/fabric.toml'}', '--size', '48', "
+                f"'--out', r'{tmp_path / tag}']))\n")
+        r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+        assert json.loads(r.stdout)["path"] == "pyrender"
+        outs.append(hashlib.sha256((tmp_path / f"{tag}.dng").read_bytes()).hexdigest())
+    assert outs[0] == outs[1]
