@@ -76,7 +76,8 @@ def create_scan(out: Path, schedule: Schedule, scene: Scene | None = None, sched
             scene.camera.K(), np.asarray(scene.camera.distortion, float), scene.camera.resolution,
             source="scene nominal camera (uncalibrated)")
         # the HDR merge's noise-aware weights (a real camera's come from its calibration)
-        noise_model = noise_model or {"full_well_e": scene.sensor.full_well_e,
+        # (electrons at full scale: the full well divided by the analogue gain)
+        noise_model = noise_model or {"full_well_e": scene.sensor.full_well_e / scene.sensor.gain,
                                       "read_noise_e": scene.sensor.read_noise_e}
         board = board or scene.board
         sample_size_mm = sample_size_mm or tuple(scene.sample.size_mm)
