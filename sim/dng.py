@@ -8,11 +8,12 @@ as-shot white balance, so that a linear decode of the file returns the simulated
 from __future__ import annotations
 
 import io
-import os
 from pathlib import Path
 
 import numpy as np
 import tifffile
+
+from acquisition.store import write_bytes_atomic as write_atomic  # noqa: F401  (one atomic writer)
 
 # CFA colour codes in TIFF/EP: 0 = red, 1 = green, 2 = blue.
 MIN_SIDE_PX = 22   # LibRaw refuses smaller images as "not a RAW file"
@@ -58,24 +59,3 @@ def dng_bytes(mosaic: np.ndarray, pattern: str, black_level: int, white_level: i
                      subfiletype=0, description=extra_description or None, software="btfrig",
                      metadata=None, extratags=extratags)
     return buf.getvalue()
-
-
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` whole or not at all: temp file, fsync, rename, fsync dir."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-    try:
-        view = memoryview(data)
-        while view:
-            n = os.write(fd, view)
-            view = view[n:]
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-    os.replace(tmp, path)
-    dfd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dfd)
-    finally:
-        os.close(dfd)
