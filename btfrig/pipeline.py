@@ -449,7 +449,8 @@ def demo(out: Path, progress: bool = True, n_components: int = 4, job_path: Path
     man = folder.manifest()
     result["rig"] = man["rig"]["backend"]
     result["plan"] = man["plan"]
-    result["scan_folder"] = str(folder.root)
-    result["btf"] = str(folder.btf_path)
-    result["truth"] = str(folder.root / "truth")
+    root = folder.root.resolve()
+    result["scan_folder"] = str(root)
+    result["btf"] = str(root / "btf.zarr")
+    result["truth"] = str(root / "truth")
     return result

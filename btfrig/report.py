@@ -106,7 +106,7 @@ def write_report(out_dir: Path, btf: np.ndarray, recon: np.ndarray, view_dirs: n
     fig.savefig(out_dir / "mae_per_view.png", dpi=110)
     plt.close(fig)
 
-    result["figures"] = [str(out_dir / "figure.png"), str(out_dir / "mae_per_view.png")]
+    result["figures"] = [str((out_dir / "figure.png").resolve()), str((out_dir / "mae_per_view.png").resolve())]
     (out_dir / "report.json").write_text(json.dumps(result, indent=2) + "\n")
     md = [f"# Report: {model_info.get('method', 'model')}", "",
           "| quantity | value |", "|---|---|",
