@@ -108,7 +108,13 @@ def capture_step(rig: RigBackend, folder: ScanFolder, step: Step, bracket, joint
         axes = rig.move_joints(joints)
     else:
         axes = rig.move_to(step.view, step.light)
-    rig.light_on(step.light)
+    led = rig.light_on(step.light)
+    actual = None
+    if led is not None and hasattr(rig, "directions"):
+        # the directions the rig really produced: the LED's, at the measured joint positions
+        v_act, l_act = rig.directions(led)
+        actual = {"view_actual": [v_act.theta_deg, v_act.phi_deg], "light_actual": [l_act.theta_deg, l_act.phi_deg],
+                  "led": [int(led.arc), int(led.index)]}
     files = []
     notes: list[str] = []
 
@@ -136,6 +142,7 @@ def capture_step(rig: RigBackend, folder: ScanFolder, step: Step, bracket, joint
         "view": [step.view.theta_deg, step.view.phi_deg],
         "light": [step.light.theta_deg, step.light.phi_deg],
         "axes": {k: float(v) for k, v in axes.items()},
+        **(actual or {}),
         "exposures_s": list(map(float, bracket_s)),
         "valid_fraction": float(np.mean(valid)),
         **({"exposure_notes": notes} if notes else {}),

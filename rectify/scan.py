@@ -97,6 +97,16 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
             if on_image:
                 on_image()
     root.create_array("view_dirs_measured", data=measured_dirs)
+    # Per image, the directions the rig reported (kinematics at the measured joint positions, the
+    # LED actually lit); NaN where the rig does not report them.
+    act_v = np.full((nv, nl, 2), np.nan)
+    act_l = np.full((nv, nl, 2), np.nan)
+    for (v, l), rec in by_pair.items():
+        if "view_actual" in rec and v < nv and l < nl:
+            act_v[v, l] = rec["view_actual"]
+            act_l[v, l] = rec["light_actual"]
+    root.create_array("view_dirs_actual", data=act_v)
+    root.create_array("light_dirs_actual", data=act_l)
     root.create_array("measured", data=measured)
     root.attrs["registration"] = [r.as_dict() for r in summary.views]
     summary.valid_fraction = valid_sum / len(wanted)

@@ -160,6 +160,11 @@ def test_scan_through_drivers_and_emulators(tmp_path, small_scene, small_schedul
         view, light = kin.forward(rec["axes"], led)
         assert abs(view.theta_deg - rec["view"][0]) < 0.1 and abs(light.theta_deg - rec["light"][0]) < 0.1
     assert set(joints) >= {"camera", "turntable", "arc"}
+    for rec in folder.read_journal().records.values():
+        # the LED's direction at the measured pose: within the rig's LED tolerance of the nominal
+        ang = np.degrees(np.arccos(np.clip(Direction(*rec["light_actual"]).unit() @ Direction(*rec["light"]).unit(), -1, 1)))
+        assert ang <= cfg.kinematics.light_tolerance_deg + 1e-6
+        assert abs(rec["view_actual"][0] - rec["view"][0]) < 0.1
     rect = pipeline.rectify(folder, progress=False)
     pipeline.write_sim_truth(folder)
     meas = open_btf(folder.btf_path).btf
@@ -167,6 +172,10 @@ def test_scan_through_drivers_and_emulators(tmp_path, small_scene, small_schedul
     assert all(v.n_tags == 8 for v in rect.views)
     ratio = meas.mean(axis=(2, 3, 4)) / truth.mean(axis=(2, 3, 4))
     assert np.all(np.abs(ratio - 1) < 0.03), ratio
+    import zarr
+
+    act = np.asarray(zarr.open_group(str(folder.btf_path), mode="r")["light_dirs_actual"][...])
+    assert np.all(np.isfinite(act)) and np.allclose(act[..., 0], open_btf(folder.btf_path).light_dirs[None, :, 0], atol=4.0)
 
 
 def test_demo_end_to_end(tmp_path, capsys):
