@@ -151,16 +151,19 @@ def capture_step(rig: RigBackend, folder: ScanFolder, step: Step, bracket, joint
     }
 
 
-def step_bytes_estimate(folder: ScanFolder, n_frames: int) -> int:
-    """Bytes one step writes: measured from the journal once a step exists, else from the
+def record_bytes(folder: ScanFolder, rec: dict) -> int:
+    """Bytes a journaled step's files take on disk (0 for files that are gone)."""
+    return sum((folder.root / f["path"]).stat().st_size for f in rec["files"] if (folder.root / f["path"]).exists())
+
+
+def step_bytes_estimate(folder: ScanFolder, n_frames: int, records: dict[int, dict]) -> int:
+    """Bytes one step writes: measured from a journaled step where there is one, else from the
     camera resolution (uncompressed 16-bit DNG per frame + half-float RGB EXR)."""
-    recs = folder.read_journal().records
-    if recs:
-        rec = next(iter(recs.values()))
-        sizes = [(folder.root / f["path"]).stat().st_size for f in rec["files"] if (folder.root / f["path"]).exists()]
-        if sizes:
-            return int(sum(sizes) * 1.05)
-    w, h = folder.manifest().get("camera_model", {}).get("resolution", (4000, 3000))
+    for rec in records.values():
+        size = record_bytes(folder, rec)
+        if size:
+            return int(size * 1.05)
+    w, h = (folder.manifest().get("camera_model") or {}).get("resolution", (4000, 3000))
     return int(n_frames * (w * h * 2 + 16384) + w * h * 6 + 4096)
 
 
@@ -168,8 +171,8 @@ def free_bytes(path: Path) -> int:
     return shutil.disk_usage(path).free
 
 
-def check_disk(folder: ScanFolder, steps_left: int, n_frames: int, min_free_mb: float) -> None:
-    need = steps_left * step_bytes_estimate(folder, n_frames) + int(min_free_mb * 1e6)
+def check_disk(folder: ScanFolder, steps_left: int, step_bytes: int, min_free_mb: float) -> None:
+    need = steps_left * step_bytes + int(min_free_mb * 1e6)
     free = free_bytes(folder.root)
     if free < need:
         raise DiskSpaceLow(f"{folder.root}: {free / 1e6:.0f} MB free, the remaining {steps_left} steps need "
@@ -216,13 +219,16 @@ def run_steps(rig: RigBackend, folder: ScanFolder, steps: list[Step], bracket_s,
     left = sum(1 for s in steps if s.index not in done)
     n_frames = bracket_s.max_frames if isinstance(bracket_s, AutoBracket) else len(bracket_s)
     try:
-        check_disk(folder, left, n_frames, min_free_mb)
+        # the journal is read once here; the per-step estimate is then refined from the first capture
+        step_bytes = step_bytes_estimate(folder, n_frames, st.records)
+        measured = bool(st.records)
+        check_disk(folder, left, step_bytes, min_free_mb)
         for step in steps:
             if step.index in done:
                 if on_step:
                     on_step(step, None)
                 continue
-            check_disk(folder, 1, n_frames, min_free_mb)
+            check_disk(folder, 1, step_bytes, min_free_mb)
             attempt = 0
             while True:
                 try:
@@ -246,6 +252,8 @@ def run_steps(rig: RigBackend, folder: ScanFolder, steps: list[Step], bracket_s,
                         log("recover_failed", step=step.index, error=f"{type(exc2).__name__}: {exc2}")
                         raise StepFailed(step, exc2) from exc2
             folder.append_record(rec)
+            if not measured:
+                step_bytes, measured = int(record_bytes(folder, rec) * 1.05), True
             summary.frames += len(rec["exposures_s"])
             if step.index in journaled:
                 summary.steps_recaptured += 1
