@@ -26,10 +26,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from acquisition.schedule import Step
-from rig.base import Direction
-
-PERIODIC_EXTRA = ("arc",)
-
 
 @dataclass(frozen=True)
 class CaptureTiming:
@@ -239,7 +235,3 @@ def plan_scan(kin, steps: list[Step], bracket_s: list[float], timing: CaptureTim
         plan.order, plan.breakdown, plan.estimated_s = planned, tot, sum(tot.values())
     plan.planning_s = time.perf_counter() - t0
     return plan
-
-
-def direction_of(d) -> Direction:
-    return d if isinstance(d, Direction) else Direction(float(d[0]), float(d[1]))

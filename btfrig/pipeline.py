@@ -13,19 +13,16 @@ from typing import Iterator
 import numpy as np
 
 from acquisition.executor import ScanLog, ScanSummary, completed_steps, run_steps
-from acquisition.schedule import Schedule, direction_table, full_product, load_schedule
+from acquisition.schedule import Schedule, direction_table
 from acquisition.store import ScanFolder
 from btfrig.btfzarr import open_btf
 from btfrig.config import validate_config
 from calibration.camera import CameraModel
 from rectify.board import FiducialBoard
 from rectify.scan import RectifySummary, rectify_scan
-from rig.base import Direction
-from sim.scene import Scene, load_scene
+from sim.scene import Scene
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
-DEMO_SCENE = CONFIGS / "scenes" / "flat.toml"
-DEMO_SCHEDULE = CONFIGS / "schedules" / "demo-9x9.toml"
 DEMO_RIG = CONFIGS / "sim-rig.toml"
 DEMO_JOB = CONFIGS / "demo-scan.toml"
 # Emulated motion runs this many times faster than real time in the demo and the tests; the
@@ -48,10 +45,6 @@ def progress_bar(total: int, description: str, enabled: bool = True) -> Iterator
         yield lambda *a, **k: prog.advance(task)
 
 
-def schedule_tables(schedule: Schedule) -> tuple[list[Direction], list[Direction]]:
-    return schedule.tables()
-
-
 def create_scan(out: Path, schedule: Schedule, scene: Scene | None = None, schedule_path: str | None = None,
                 scene_path: str | None = None, rig_config=None, rig_path: str | None = None,
                 time_scale: float = SIM_TIME_SCALE, order: list[int] | None = None,
@@ -69,7 +62,7 @@ def create_scan(out: Path, schedule: Schedule, scene: Scene | None = None, sched
     ``camera_model`` / ``noise_model`` come from a calibration (optional here: `btfrig rectify
     --camera` takes one later).
     """
-    views, lights = schedule_tables(schedule)
+    views, lights = schedule.tables()
     folder = ScanFolder(out)
     if scene is not None:
         camera_model = camera_model or CameraModel(
@@ -383,7 +376,7 @@ def write_sim_truth(folder: ScanFolder) -> Path:
     man = folder.manifest()
     scene = validate_config(man["scene"], Scene, folder.manifest_path)
     sch = validate_config(man["schedule"], Schedule, folder.manifest_path)
-    views, lights = schedule_tables(sch)
+    views, lights = sch.tables()
     return write_truth(folder.root, scene, views, lights, sch.output.resolution_px)
 
 

@@ -81,21 +81,18 @@ def detect_board(rgb: np.ndarray, board: FiducialBoard, camera: CameraModel) -> 
         H0, _ = cv2.findHomography(centres_mm, centres_img, 0)
     else:
         H0 = None
-    for d, cimg in zip(dets, centres_img):
+    for d in dets:
         corners = camera.undistort_pixels(np.asarray(d.corners, float) - 0.5)
         truth = layout[d.tag_id].corners_mm
         if H0 is not None:
+            # match each board corner to the nearest detected one under the centres' homography
             pred = cv2.perspectiveTransform(truth.reshape(-1, 1, 2), H0).reshape(-1, 2)
-        else:  # few tags: match by angle around the tag centre, assuming no mirror image
-            pred = None
-        if pred is not None:
-            dist = np.linalg.norm(corners[:, None, :] - pred[None, :, :], axis=2)
-            order = np.argmin(dist, axis=0)
+            order = np.argmin(np.linalg.norm(corners[:, None, :] - pred[None, :, :], axis=2), axis=0)
             if len(set(order.tolist())) != 4:
                 continue
-            img_pts.append(corners[order])
-        else:
-            img_pts.append(corners[[0, 1, 2, 3]])
+            corners = corners[order]
+        # with fewer than 4 tags there is no first homography: the detector's order is taken as is
+        img_pts.append(corners)
         brd_pts.append(truth)
         ids.append(d.tag_id)
     if len(ids) < 2:

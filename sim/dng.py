@@ -8,7 +8,6 @@ as-shot white balance, so that a linear decode of the file returns the simulated
 from __future__ import annotations
 
 import io
-from pathlib import Path
 
 import numpy as np
 import tifffile
