@@ -16,31 +16,25 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+from btfrig.acquisition.hdr import AutoBracket, Exposure, NoiseModel, merge_linear
+from btfrig.acquisition.schedule import Step
+from btfrig.rig.base import RigBackend
+from btfrig.rig.camera import demosaic_linear, saturated_mask
 
-from acquisition.hdr import AutoBracket, Exposure, NoiseModel, merge_linear
-from acquisition.schedule import Step
-from acquisition.store import ScanFolder, sha256_file, write_exr_atomic
-from rig.base import RigBackend
-from rig.camera import demosaic_linear, saturated_mask
-
-EXIT_OK = 0
-EXIT_FAILED = 1          # a device or I/O fault; the scan folder is consistent and resumable
-EXIT_USAGE = 2           # bad command line or config; nothing was run
-EXIT_INCOMPLETE = 3      # `btfrig status`: the scan is not complete
-EXIT_NO_SPACE = 4        # not enough free disk space (before or during the scan); resumable
-EXIT_LOCKED = 5          # another scan holds the rig or the folder
-EXIT_INTERRUPTED = 130   # Ctrl-C / SIGTERM; resumable
+from btfrig.core.errors import DeviceFault, Interrupted, NoSpace
+from btfrig.core.io import sha256_file, write_exr_atomic
+from btfrig.formats.scan import ScanFolder
 
 
-class ScanInterrupted(Exception):
+class ScanInterrupted(Interrupted):
     """The operator (or a signal) stopped the scan; the journal is consistent."""
 
 
-class DiskSpaceLow(RuntimeError):
+class DiskSpaceLow(NoSpace):
     """Free space is below what the rest of the scan needs; the scan stopped cleanly."""
 
 
-class StepFailed(RuntimeError):
+class StepFailed(DeviceFault):
     """A step could not be completed; the rig has been made safe."""
 
     def __init__(self, step: Step, cause: BaseException):

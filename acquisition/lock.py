@@ -17,8 +17,10 @@ import socket
 import time
 from pathlib import Path
 
+from btfrig.core.errors import Busy
 
-class LockedError(RuntimeError):
+
+class LockedError(Busy):
     """Another live process holds the lock."""
 
 

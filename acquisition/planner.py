@@ -24,8 +24,8 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from btfrig.acquisition.schedule import Step
 
-from acquisition.schedule import Step
 
 @dataclass(frozen=True)
 class CaptureTiming:
@@ -90,7 +90,7 @@ class MotionModel:
         self.v = np.array([s.max_velocity for s in specs], float)
         self.a = np.array([s.acceleration for s in specs], float)
         self.settle = np.array([s.settle_s for s in specs], float)
-        from rig.config import PERIODIC_JOINTS
+        from btfrig.rig.config import PERIODIC_JOINTS
 
         self.periodic = np.array([n in PERIODIC_JOINTS or kinematics._is_arc_joint(n) for n in self.names])
 
@@ -117,7 +117,7 @@ class MotionModel:
 
 def solve_steps(kin, steps: list[Step]) -> tuple[list[tuple[Step, dict]], list[dict]]:
     """Each step's joint targets solved from home; unreachable steps with their reasons."""
-    from rig.errors import UnreachableError
+    from btfrig.rig.errors import UnreachableError
 
     ok, bad = [], []
     for s in steps:

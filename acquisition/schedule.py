@@ -29,8 +29,8 @@ from typing import Literal
 import numpy as np
 from pydantic import Field, model_validator
 
-from btfrig.config import StrictModel, load_config
-from rig.base import Direction
+from btfrig.core.config import StrictModel, load_config
+from btfrig.core.directions import Direction
 
 BONN81_THETA = (0.0, 15.0, 30.0, 45.0, 60.0, 75.0)
 BONN81_NPHI = (1, 6, 12, 18, 20, 24)
@@ -117,7 +117,7 @@ class ExposureSpec(StrictModel):
         """What the executor takes: a fixed list of times, or an :class:`AutoBracket`."""
         if self.mode == "fixed":
             return list(self.bracket_s)
-        from acquisition.hdr import AutoBracket
+        from btfrig.acquisition.hdr import AutoBracket
 
         return AutoBracket(self.meter_s, self.ratio, self.min_s, self.max_s, self.max_frames, self.floor,
                            self.dark_percentile)
@@ -252,10 +252,6 @@ def uniform_hemisphere(n: int, max_theta_deg: float = 90.0) -> list[Direction]:
     return [Direction(float(t), float(p)) for t, p in zip(theta, phi)]
 
 
-def direction_table(dirs: list[Direction]) -> np.ndarray:
-    return np.array([[d.theta_deg, d.phi_deg] for d in dirs], dtype=np.float64).reshape(-1, 2)
-
-
 def full_product(views: list[Direction], lights: list[Direction]) -> list[Step]:
     """Every (view, light) pair, view-major (the order a plain script would take)."""
     steps = []
@@ -288,7 +284,7 @@ def load_schedule(path: Path | str) -> Schedule:
     """Load a schedule; direction files are read and inlined, so the result is self-contained."""
     import tomllib
 
-    from btfrig.config import ConfigError, validate_config
+    from btfrig.core.config import ConfigError, validate_config
 
     path = Path(path)
     sch = load_config(path, Schedule)

@@ -18,12 +18,13 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from btfrig.acquisition.hdr import Exposure, NoiseModel, merge_linear
+from btfrig.rig.camera import decode_raw, demosaic_linear, saturated_mask
+from btfrig.sim.dng import dng_bytes
+from btfrig.sim.scene import Scene
+from btfrig.sim.sensor import expose
 
-from acquisition.hdr import Exposure, NoiseModel, merge_linear
-from rig.camera import decode_raw, demosaic_linear, saturated_mask
-from sim.dng import dng_bytes, write_atomic
-from sim.scene import Scene
-from sim.sensor import expose
+from btfrig.core.io import write_bytes_atomic
 
 
 def radiance_field(n: int) -> np.ndarray:
@@ -60,7 +61,7 @@ def main() -> None:
     for i, t in enumerate(times):
         m = expose(scene, L, t, np.random.default_rng([1, i]))
         p = tmp / f"f{i}.dng"
-        write_atomic(p, dng_bytes(m, "RGGB", scene.sensor.black_level, scene.sensor.white_level, t))
+        write_bytes_atomic(p, dng_bytes(m, "RGGB", scene.sensor.black_level, scene.sensor.white_level, t))
         f = decode_raw(p, t)
         raws.append(f)
         frames.append(Exposure(demosaic_linear(f), saturated_mask(f), t))

@@ -20,9 +20,8 @@ import numpy as np
 
 
 def bench_svd(a: np.ndarray, k: int, seed: int = 0) -> dict:
+    from btfrig.models.linalg import randomized_svd
     from sklearn.utils.extmath import randomized_svd as sk_rsvd
-
-    from models.linalg import randomized_svd
 
     x = a - a.mean(axis=0)
     total = float(np.sum(x.astype(np.float64) ** 2))
@@ -73,8 +72,8 @@ def main(argv=None) -> int:
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
 
-    from models import compare
-    from models.synthetic import make_btf
+    from btfrig.models import compare
+    from btfrig.models.synthetic import make_btf
 
     btf, vd, ld = make_btf(args.views, args.lights, args.px, args.px, seed=0, relief=args.relief)
     a = btf.reshape(args.views * args.lights, -1)

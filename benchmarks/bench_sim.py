@@ -21,9 +21,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from rig.base import Direction  # noqa: E402
-from sim.cost import at_resolution, format_rows, measure_cost  # noqa: E402
-from sim.scene import load_scene  # noqa: E402
+from btfrig.sim.cost import at_resolution, format_rows, measure_cost  # noqa: E402
+from btfrig.sim.scene import load_scene  # noqa: E402
+
+from btfrig.core.directions import Direction  # noqa: E402
 
 SCENES = ["flat", "fabric", "lacquered-wood", "hard"]
 
@@ -31,9 +32,9 @@ SCENES = ["flat", "fabric", "lacquered-wood", "hard"]
 def dng_round_trip(n: int = 20) -> dict:
     """Max |decoded - written| over random mosaics of every Bayer pattern and over the linear
     values of simulated captures (what the sensor model wrote vs what rawpy returns)."""
-    from rig.camera import decode_raw, normalized_mosaic
-    from sim.dng import dng_bytes
-    from sim.rig import SimulatedRig
+    from btfrig.rig.camera import decode_raw, normalized_mosaic
+    from btfrig.sim.dng import dng_bytes
+    from btfrig.sim.rig import SimulatedRig
 
     rng = np.random.default_rng(0)
     worst_dn = 0
@@ -49,8 +50,8 @@ def dng_round_trip(n: int = 20) -> dict:
         rig.connect()
         rig.move_to(Direction(30, 0), Direction(30, 180))
         rig.light_on(Direction(30, 180))
-        from sim.rig import capture_seed
-        from sim.sensor import expose
+        from btfrig.sim.rig import capture_seed
+        from btfrig.sim.sensor import expose
 
         f = rig.capture(0.04, p)
         m = expose(scene, rig.current_radiance(), 0.04, capture_seed(scene.seed, Direction(30, 0), Direction(30, 180), 0.04))
@@ -65,7 +66,7 @@ def dng_round_trip(n: int = 20) -> dict:
 def path_agreement(side: int = 256) -> list[dict]:
     """Analytic vs pyrender on the flat scene, noise-free, in units of the shot+read noise sigma of
     a frame exposed to half of full scale."""
-    from sim.render import SceneRenderer, camera_pose
+    from btfrig.sim.render import SceneRenderer, camera_pose
 
     flat = at_resolution(load_scene(ROOT / "configs/scenes/flat.toml"), side).with_effects(["specular"])
     a = SceneRenderer(flat)

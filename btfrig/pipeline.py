@@ -8,23 +8,27 @@ from __future__ import annotations
 import time
 from contextlib import ExitStack, contextmanager
 from pathlib import Path
-from typing import Iterator
+from typing import TYPE_CHECKING, Iterator
 
 import numpy as np
 
-from acquisition.executor import ScanLog, ScanSummary, completed_steps, run_steps
-from acquisition.schedule import Schedule, direction_table
-from acquisition.store import ScanFolder
-from btfrig.btfzarr import open_btf
-from btfrig.config import validate_config
-from calibration.camera import CameraModel
-from rectify.board import FiducialBoard
-from rectify.scan import RectifySummary, rectify_scan
-from sim.scene import Scene
+from btfrig.acquisition.executor import ScanLog, ScanSummary, completed_steps, run_steps
+from btfrig.acquisition.schedule import Schedule
+from btfrig.calibration.camera import CameraModel
+from btfrig.core.board import FiducialBoard
+from btfrig.core.config import validate_config
+from btfrig.core.directions import direction_table
+from btfrig.core.errors import InputError
+from btfrig.core.resources import config_path
+from btfrig.formats.btfzarr import open_btf
+from btfrig.formats.scan import ScanFolder, ScanFolderError
+from btfrig.rectify.scan import RectifySummary, rectify_scan
 
-CONFIGS = Path(__file__).resolve().parent.parent / "configs"
-DEMO_RIG = CONFIGS / "sim-rig.toml"
-DEMO_JOB = CONFIGS / "demo-scan.toml"
+if TYPE_CHECKING:
+    from btfrig.sim.scene import Scene
+
+DEMO_RIG = config_path("sim-rig.toml")
+DEMO_JOB = config_path("demo-scan.toml")
 # Emulated motion runs this many times faster than real time in the demo and the tests; the
 # journal's step times are wall times, the emulators' clocks are scaled.
 SIM_TIME_SCALE = 50.0
@@ -36,8 +40,14 @@ def progress_bar(total: int, description: str, enabled: bool = True) -> Iterator
     if not enabled:
         yield lambda *a, **k: None
         return
-    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
-                               TimeElapsedColumn, TimeRemainingColumn)
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                   TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(), transient=False) as prog:
@@ -75,10 +85,10 @@ def create_scan(out: Path, schedule: Schedule, scene: Scene | None = None, sched
         board = board or scene.board
         sample_size_mm = sample_size_mm or tuple(scene.sample.size_mm)
     if board is None or sample_size_mm is None:
-        raise ValueError(f"{out}: a scan needs the fiducial board and the sample size (from the scene or the job)")
+        raise InputError(f"{out}: a scan needs the fiducial board and the sample size (from the scene or the job)")
     if rig_config is None:
         if scene is None:
-            raise ValueError(f"{out}: the in-process simulated rig needs a scene")
+            raise InputError(f"{out}: the in-process simulated rig needs a scene")
         rig = {"backend": "simulated", "description": "in-process simulated rig (sim.rig.SimulatedRig)"}
     else:
         rig = {"backend": "devices", "config": rig_config.model_dump(mode="json"), "config_path": rig_path,
@@ -120,29 +130,40 @@ def scaled_settle(cfg, factor: float):
     return cfg.model_copy(update=upd)
 
 
+def manifest_scene(folder: ScanFolder) -> "Scene | None":
+    """The simulated scene a scan folder was made with (None for a real camera); the simulator is
+    imported only when there is one."""
+    doc = folder.manifest().get("scene")
+    if not doc:
+        return None
+    from btfrig.sim.scene import Scene
+
+    return validate_config(doc, Scene, folder.manifest_path)
+
+
 @contextmanager
 def open_rig(folder: ScanFolder) -> Iterator:
     """The rig backend a scan folder was made for (emulators started and stopped around it)."""
     man = folder.manifest()
     backend = man["rig"]["backend"]
-    scene = validate_config(man["scene"], Scene, folder.manifest_path) if man.get("scene") else None
+    scene = manifest_scene(folder)
     if backend == "simulated":
-        from sim.rig import SimulatedRig
+        from btfrig.sim.rig import SimulatedRig
 
         yield SimulatedRig(scene)
         return
     if backend != "devices":
-        raise ValueError(f"{folder.manifest_path}: rig backend {backend!r} is not supported by this btfrig")
-    from rig.config import rig_config_from_dict
-    from rig.hardware import DeviceRig
-    from rig.kinematics import Kinematics
+        raise ScanFolderError(f"{folder.manifest_path}: rig backend {backend!r} is not supported by this btfrig")
+    from btfrig.rig.config import rig_config_from_dict
+    from btfrig.rig.hardware import DeviceRig
+    from btfrig.rig.kinematics import Kinematics
 
     cfg = rig_config_from_dict(man["rig"]["config"], str(folder.manifest_path))
     with ExitStack() as stack:
         emulated = None
         ports = [d.port for d in (cfg.gantry, cfg.servos, cfg.light_controller) if d is not None]
         if "sim" in ports:
-            from sim.emulators import start_emulators
+            from btfrig.sim.emulators import start_emulators
 
             scale = float(man["rig"].get("time_scale", 1.0))
             emulated = stack.enter_context(start_emulators(cfg, time_scale=scale, seed=scene.seed if scene else 0))
@@ -151,12 +172,12 @@ def open_rig(folder: ScanFolder) -> Iterator:
             cfg = scaled_settle(emulated.config, 1.0 / scale)
         if cfg.camera.backend == "sim":
             if emulated is None or scene is None:
-                raise ValueError(f"{folder.manifest_path}: a simulated camera needs a scene and emulated devices")
-            from sim.camera import SimCamera
+                raise ScanFolderError(f"{folder.manifest_path}: a simulated camera needs a scene and emulated devices")
+            from btfrig.sim.camera import SimCamera
 
             camera = SimCamera(scene, emulated, Kinematics(cfg))
         else:
-            from rig.gphoto import GphotoCamera
+            from btfrig.rig.gphoto import GphotoCamera
 
             camera = GphotoCamera(cfg.camera.model)
         yield DeviceRig(cfg, camera=camera)
@@ -169,14 +190,14 @@ def steps_of(folder: ScanFolder):
     steps = sch.steps()
     order = man.get("step_order") or list(range(len(steps)))
     if sorted(order) != list(range(len(steps))):
-        raise ValueError(f"{folder.manifest_path}: step_order is not a permutation of the {len(steps)} steps")
+        raise ScanFolderError(f"{folder.manifest_path}: step_order is not a permutation of the {len(steps)} steps")
     return [steps[i] for i in order], sch
 
 
 def plan_job(job):
     """Plan a job's scan on its rig (kinematics + motion model), without touching any device."""
-    from acquisition.planner import CaptureTiming, plan_scan
-    from rig.kinematics import Kinematics
+    from btfrig.acquisition.planner import CaptureTiming, plan_scan
+    from btfrig.rig.kinematics import Kinematics
 
     t = job.timing
     bracket = job.schedule.exposure.planning_bracket()
@@ -189,8 +210,8 @@ def plan_job(job):
     return plan
 
 
-class UnreachableSteps(ValueError):
-    pass
+class UnreachableSteps(InputError):
+    """Steps of a job the rig cannot reach (the scan is refused; nothing ran)."""
 
 
 def create_scan_from_job(out: Path, job, skip_unreachable: bool = False) -> ScanFolder:
@@ -203,7 +224,7 @@ def create_scan_from_job(out: Path, job, skip_unreachable: bool = False) -> Scan
     step_joints = {p.step.index: p.joints for p in plan.order}
     if plan.unreachable and (skip_unreachable or job.executor.skip_unreachable):
         pairs = sorted((p.step.view_index, p.step.light_index) for p in plan.order)
-        from acquisition.schedule import DirectionSet
+        from btfrig.acquisition.schedule import DirectionSet
 
         views, lights = schedule.tables()     # explicit tables: densified lights keep their indices
         schedule = schedule.model_copy(update={
@@ -221,7 +242,7 @@ def create_scan_from_job(out: Path, job, skip_unreachable: bool = False) -> Scan
             "change the schedule (`btfrig plan` lists them all) or skip them (--skip-unreachable)")
     camera = None
     if job.camera_model_path is not None:
-        camera = CameraModel.from_dict(__import__("json").loads(job.camera_model_path.read_text()))
+        camera = CameraModel.load(job.camera_model_path)
     return create_scan(out, schedule, job.scene, str(job.schedule_path),
                        str(job.scene_path) if job.scene_path else None, job.rig, str(job.rig_path),
                        job.executor.time_scale, order=order,
@@ -253,7 +274,7 @@ def sigterm_as_interrupt() -> Iterator[None]:
 
 def scan_locks(folder: ScanFolder) -> list:
     """The folder's writer lock, and the rig's lock when the rig has real device ports."""
-    from acquisition.lock import LockFile, rig_lock_path
+    from btfrig.acquisition.lock import LockFile, rig_lock_path
 
     locks = [LockFile(folder.root / ".lock", f"scan folder {folder.root}")]
     rig = folder.manifest()["rig"]
@@ -274,7 +295,7 @@ def scan(folder: ScanFolder, progress: bool = True, notes: list[str] | None = No
     joints = {int(k): v for k, v in (man.get("step_joints") or {}).items()}
     noise = None
     if man.get("noise_model"):
-        from acquisition.hdr import NoiseModel
+        from btfrig.acquisition.hdr import NoiseModel
 
         noise = NoiseModel(**man["noise_model"])
     with ExitStack() as stack:
@@ -304,7 +325,7 @@ def status(folder: ScanFolder, verify: bool = False) -> dict:
     """Progress, ETA, failures and whether a process is running the scan now."""
     import json as _json
 
-    from acquisition.lock import _alive
+    from btfrig.acquisition.lock import _alive
 
     man = folder.manifest()
     total = int(man["n_steps"])
@@ -361,7 +382,7 @@ def rectify(folder: ScanFolder, camera: CameraModel | None = None, progress: boo
     sch = validate_config(man["schedule"], Schedule, folder.manifest_path)
     if camera is None:
         if not man.get("camera_model"):
-            raise ValueError(f"{folder.manifest_path}: no camera model recorded; pass one (btfrig rectify --camera)")
+            raise ScanFolderError(f"{folder.manifest_path}: no camera model recorded; pass one (btfrig rectify --camera)")
         camera = CameraModel.from_dict(man["camera_model"])
     board = validate_config(man["board"], FiducialBoard, folder.manifest_path)
     n = int(man["n_steps"])
@@ -371,17 +392,19 @@ def rectify(folder: ScanFolder, camera: CameraModel | None = None, progress: boo
 
 
 def write_sim_truth(folder: ScanFolder) -> Path:
-    from sim.truth import write_truth
+    from btfrig.sim.truth import write_truth
 
     man = folder.manifest()
-    scene = validate_config(man["scene"], Scene, folder.manifest_path)
+    scene = manifest_scene(folder)
+    if scene is None:
+        raise ScanFolderError(f"{folder.manifest_path}: no scene (truth exists only for a simulated scan)")
     sch = validate_config(man["schedule"], Schedule, folder.manifest_path)
     views, lights = sch.tables()
     return write_truth(folder.root, scene, views, lights, sch.output.resolution_px)
 
 
 def fit_pca_rf(folder: ScanFolder, n_components: int) -> tuple[object, dict]:
-    from models import pca_rf
+    from btfrig.models import pca_rf
 
     data = open_btf(folder.btf_path)
     t0 = time.perf_counter()
@@ -408,7 +431,7 @@ def report(folder: ScanFolder, model, model_info: dict, extra: dict | None = Non
 def demo(out: Path, progress: bool = True, n_components: int = 4, job_path: Path = DEMO_JOB) -> dict:
     """The main job on the simulated rig: plan -> scan (real drivers, emulated devices) -> HDR ->
     rectify -> btf.zarr -> PCA RF -> report."""
-    from acquisition.job import load_job
+    from btfrig.job import load_job
 
     timings = {}
     t = time.perf_counter()

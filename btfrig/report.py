@@ -17,7 +17,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from models.metrics import default_white, linear_rgb_to_lab, mae_lab, mae_lab_per_view  # noqa: E402
+from btfrig.models.metrics import default_white, linear_rgb_to_lab, mae_lab, mae_lab_per_view  # noqa: E402
 
 
 def to_display(rgb: np.ndarray, white: float) -> np.ndarray:

@@ -6,10 +6,13 @@ simulated rig, from the scene's nominal camera (recorded as such in the manifest
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
+
+from btfrig.core.errors import InputError
 
 
 @dataclass(frozen=True)
@@ -28,8 +31,27 @@ class CameraModel:
         K = np.asarray(d["K"], dtype=np.float64)
         dist = np.asarray(d.get("dist", []), dtype=np.float64)
         if K.shape != (3, 3) or dist.shape not in ((0,), (4,), (5,), (8,)):
-            raise ValueError(f"camera model: K must be 3x3 and dist 0, 4, 5 or 8 long, got {K.shape}, {dist.shape}")
+            raise InputError(f"camera model: K must be 3x3 and dist 0, 4, 5 or 8 long, got {K.shape}, {dist.shape}")
         return CameraModel(K, dist, tuple(int(v) for v in d["resolution"]), d.get("source", "unknown"))
+
+    @staticmethod
+    def load(path) -> "CameraModel":
+        """Read a camera model JSON file (as written by :meth:`as_dict`); errors name the file."""
+        from pathlib import Path
+
+        path = Path(path)
+        try:
+            doc = json.loads(path.read_text())
+        except (OSError, UnicodeDecodeError) as exc:
+            raise InputError(f"{path}: cannot read the camera model ({exc})") from None
+        except json.JSONDecodeError as exc:
+            raise InputError(f"{path}: camera model is not valid JSON ({exc})") from None
+        if not isinstance(doc, dict):
+            raise InputError(f"{path}: camera model must be a JSON object")
+        try:
+            return CameraModel.from_dict(doc)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"{path}: invalid camera model ({exc})") from None
 
     @property
     def distorted(self) -> bool:

@@ -18,13 +18,13 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+from btfrig.models.errors import ModelError
+from btfrig.models.interp import barycentric_weights
+
+from btfrig.core.directions import dirs_to_vectors
 
 MODEL_FORMAT = "btfrig-model"
 MODEL_VERSION = 1
-
-
-class ModelError(ValueError):
-    """A model that cannot be fitted to the given data, or a model folder that cannot be read."""
 
 
 def check_btf(btf: np.ndarray) -> np.ndarray:
@@ -54,13 +54,6 @@ def check_dirs(dirs, n: int, what: str, required: bool = False) -> np.ndarray | 
     if np.any(dirs[:, 0] < 0) or np.any(dirs[:, 0] > 90):
         raise ModelError(f"{what}_dirs theta must lie in [0, 90] degrees")
     return dirs
-
-
-def dirs_to_vectors(dirs_deg: np.ndarray) -> np.ndarray:
-    """(theta, phi) degrees in the sample frame -> unit vectors (x, y, z), z = surface normal."""
-    d = np.radians(np.asarray(dirs_deg, dtype=np.float64))
-    th, ph = d[..., 0], d[..., 1]
-    return np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)], axis=-1)
 
 
 def _jsonable(value):
@@ -133,7 +126,7 @@ class BTFModel:
     @property
     def params(self) -> dict:
         """A JSON-able summary for reports: method, options, sizes."""
-        from models import sizes  # local: sizes imports nothing of ours but keep base light
+        from btfrig.models import sizes  # local: sizes imports nothing of ours but keep base light
 
         out = {"method": self.method, "equation": self.equation}
         out.update({k: v for k, v in self.meta.items() if k not in ("report",)})
@@ -186,7 +179,6 @@ class BTFModel:
         light dependence (PTM RF, PLM RF) evaluate the light direction directly and interpolate
         only over views.
         """
-        from models.interp import barycentric_weights
 
         if self.view_dirs is None or self.light_dirs is None:
             raise ModelError(f"{self.method}: model has no direction tables; fit with view_dirs and light_dirs")

@@ -10,10 +10,8 @@ from __future__ import annotations
 import time
 
 import numpy as np
-
-from models import metrics, registry, sizes
-from models.lpca_btf import default_clusters
-from models.tiling import PixelwiseEnlarger
+from btfrig.models import metrics, registry, sizes
+from btfrig.models.lpca_btf import default_clusters
 
 ALL = ("ptm-rf", "plm-rf", "pca-rf", "pca-btf", "lpca-btf", "gmrf", "car2d", "car3d", "tiling")
 

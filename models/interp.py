@@ -13,9 +13,10 @@ with non-negative weights. Weights are non-negative and sum to 1.
 from __future__ import annotations
 
 import numpy as np
+from btfrig.models.errors import ModelError
 from scipy.spatial import Delaunay, QhullError
 
-from models.base import ModelError, dirs_to_vectors
+from btfrig.core.directions import dirs_to_vectors
 
 
 def _disk(dirs_deg: np.ndarray) -> np.ndarray:

@@ -22,8 +22,7 @@ weights; both are reported (``params['table6_values']`` and ``stored_bytes``).
 from __future__ import annotations
 
 import numpy as np
-
-from models.base import BTFModel, ModelError, check_btf, check_dirs, make_aux, read_model_folder
+from btfrig.models.base import BTFModel, ModelError, check_btf, check_dirs, make_aux, read_model_folder
 
 METHOD = "lpca-btf"
 
@@ -71,7 +70,7 @@ def _local_pca(x: np.ndarray, k: int, seed: int = 0):
     """Mean and k leading eigenvectors (k, D) of the rows of x. Exact (Gram matrix of the short
     side, :func:`models.linalg.exact_svd`) when the short side is at most max(600, 4 k + 64);
     otherwise the randomized range finder (20 extra samples, 6 power steps). No covariance D x D."""
-    from models.linalg import exact_svd, randomized_svd
+    from btfrig.models.linalg import exact_svd, randomized_svd
 
     mu = x.mean(axis=0)
     xc = x - mu

@@ -47,12 +47,13 @@ KL matrices and means, per-band model parameters and the range-map tile.
 from __future__ import annotations
 
 import numpy as np
+from btfrig.models.base import BTFModel, ModelError, check_btf, check_dirs, make_aux, read_model_folder
+from btfrig.models.metrics import default_white, linear_rgb_to_lab
+from btfrig.models.tiling import quilt_index_map
 from scipy.ndimage import convolve1d
 from scipy.signal import lfilter
 
-from models.base import BTFModel, ModelError, check_btf, check_dirs, dirs_to_vectors, make_aux, read_model_folder
-from models.metrics import default_white, linear_rgb_to_lab
-from models.tiling import quilt_index_map
+from btfrig.core.directions import dirs_to_vectors
 
 METHODS = ("gmrf", "car2d", "car3d")
 GMRF_SHIFTS = ((0, 1), (1, 0), (1, 1), (1, -1))

@@ -20,9 +20,8 @@ is reduced to it (recorded).
 from __future__ import annotations
 
 import numpy as np
-
-from models.base import BTFModel, ModelError, check_btf, check_dirs, make_aux, read_model_folder
-from models.linalg import truncated_svd
+from btfrig.models.base import BTFModel, ModelError, check_btf, check_dirs, make_aux, read_model_folder
+from btfrig.models.linalg import truncated_svd
 
 METHOD = "pca-btf"
 

@@ -19,9 +19,8 @@ and effective values are both recorded.
 from __future__ import annotations
 
 import numpy as np
-
-from models.base import BTFModel, ModelError, check_btf, check_dirs, make_aux, read_model_folder
-from models.linalg import exact_svd
+from btfrig.models.base import BTFModel, ModelError, check_btf, check_dirs, make_aux, read_model_folder
+from btfrig.models.linalg import exact_svd
 
 METHOD = "pca-rf"
 

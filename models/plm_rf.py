@@ -31,8 +31,9 @@ measured lights are blended.
 from __future__ import annotations
 
 import numpy as np
+from btfrig.models.base import BTFModel, ModelError, check_btf, check_dirs, make_aux, read_model_folder
 
-from models.base import BTFModel, ModelError, check_btf, check_dirs, dirs_to_vectors, make_aux, read_model_folder
+from btfrig.core.directions import dirs_to_vectors
 
 METHOD = "plm-rf"
 _EPS = 1e-6
@@ -76,7 +77,7 @@ class PLMRFModel(BTFModel):
         return _poly(c, y).astype(np.float32)
 
     def evaluate_light_vector(self, view_index: int, light_vec) -> np.ndarray:
-        from models.interp import barycentric_weights
+        from btfrig.models.interp import barycentric_weights
 
         lv = np.asarray(light_vec, dtype=np.float64)
         th = np.degrees(np.arccos(np.clip(lv[2], -1, 1)))

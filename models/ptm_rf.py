@@ -18,8 +18,9 @@ polynomial, so arbitrary light directions need no interpolation (seed sec. 7.4).
 from __future__ import annotations
 
 import numpy as np
+from btfrig.models.base import BTFModel, ModelError, check_btf, check_dirs, make_aux, read_model_folder
 
-from models.base import BTFModel, ModelError, check_btf, check_dirs, dirs_to_vectors, make_aux, read_model_folder
+from btfrig.core.directions import dirs_to_vectors
 
 METHOD = "ptm-rf"
 

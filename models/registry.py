@@ -12,18 +12,18 @@ import importlib
 import json
 from pathlib import Path
 
-from models.base import ModelError
+from btfrig.models.base import ModelError
 
 METHODS = {
-    "ptm-rf": "models.ptm_rf",
-    "plm-rf": "models.plm_rf",
-    "pca-rf": "models.pca_rf",
-    "pca-btf": "models.pca_btf",
-    "lpca-btf": "models.lpca_btf",
-    "gmrf": "models.mrf",
-    "car2d": "models.mrf",
-    "car3d": "models.mrf",
-    "tiling": "models.tiling",
+    "ptm-rf": "btfrig.models.ptm_rf",
+    "plm-rf": "btfrig.models.plm_rf",
+    "pca-rf": "btfrig.models.pca_rf",
+    "pca-btf": "btfrig.models.pca_btf",
+    "lpca-btf": "btfrig.models.lpca_btf",
+    "gmrf": "btfrig.models.mrf",
+    "car2d": "btfrig.models.mrf",
+    "car3d": "btfrig.models.mrf",
+    "tiling": "btfrig.models.tiling",
 }
 
 # Defaults: the survey's averages over samples (Table 3) where it gives one, clipped by the data.

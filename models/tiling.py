@@ -18,9 +18,8 @@ periodic repetition, or by quilting.
 from __future__ import annotations
 
 import numpy as np
+from btfrig.models.base import BTFModel, ModelError, check_btf, check_dirs, make_aux, read_model_folder
 from numpy.lib.stride_tricks import sliding_window_view
-
-from models.base import BTFModel, ModelError, check_btf, check_dirs, make_aux, read_model_folder
 
 METHOD = "tiling"
 

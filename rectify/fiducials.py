@@ -12,9 +12,9 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from btfrig.calibration.camera import CameraModel
 
-from calibration.camera import CameraModel
-from rectify.board import FiducialBoard, tag_layout
+from btfrig.core.board import FiducialBoard, tag_layout
 
 _DETECTORS: dict[str, object] = {}
 
@@ -118,7 +118,7 @@ def view_direction_from_detection(det: BoardDetection, camera: CameraModel) -> t
         return None
     R, _ = cv2.Rodrigues(rvec)
     C = -R.T @ tvec.ravel()
-    from rig.base import Direction
+    from btfrig.core.directions import Direction
 
     d = Direction.from_unit(C)
     return d.theta_deg, d.phi_deg

@@ -12,17 +12,19 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+from btfrig.calibration.camera import CameraModel
+from btfrig.rectify.fiducials import BoardDetection, detect_board, view_direction_from_detection
+from btfrig.rectify.warp import rectify_image
 
-from acquisition.store import ScanFolder, read_exr
-from btfrig.btfzarr import create_btf
-from calibration.camera import CameraModel
-from rectify.board import FiducialBoard
-from rectify.fiducials import BoardDetection, detect_board, view_direction_from_detection
-from rectify.warp import rectify_image
+from btfrig.core.board import FiducialBoard
+from btfrig.core.errors import InputError
+from btfrig.core.io import read_exr
+from btfrig.formats.btfzarr import create_btf
+from btfrig.formats.scan import ScanFolder
 
 
-class RectifyError(RuntimeError):
-    pass
+class RectifyError(InputError):
+    """A scan that cannot be rectified (images missing, no fiducials found)."""
 
 
 @dataclass

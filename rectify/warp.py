@@ -12,20 +12,9 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+from btfrig.calibration.camera import CameraModel
 
-from calibration.camera import CameraModel
-
-
-def texel_grid(sample_size_mm: tuple[float, float], n_x: int, oversample: int) -> tuple[np.ndarray, float]:
-    """Board coordinates (n_y*s, n_x*s, 2) of the sub-texel sample points, and the pitch in mm."""
-    w, h = sample_size_mm
-    pitch = w / n_x
-    n_y = int(round(h / pitch))
-    s = oversample
-    xs = -w / 2 + (np.arange(n_x * s) + 0.5) * pitch / s
-    ys = h / 2 - (np.arange(n_y * s) + 0.5) * pitch / s
-    X, Y = np.meshgrid(xs, ys)
-    return np.stack([X, Y], axis=-1), pitch
+from btfrig.formats.btfzarr import texel_grid
 
 
 def rectify_image(rgb: np.ndarray, valid: np.ndarray | None, H: np.ndarray, camera: CameraModel,

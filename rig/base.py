@@ -17,32 +17,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-
-@dataclass(frozen=True)
-class Direction:
-    """A direction on the upper hemisphere of the sample frame, in degrees."""
-
-    theta_deg: float
-    phi_deg: float
-
-    def unit(self) -> np.ndarray:
-        """Unit vector (x, y, z) in the sample frame (float64)."""
-        t = np.radians(self.theta_deg)
-        p = np.radians(self.phi_deg)
-        return np.array([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)])
-
-    @staticmethod
-    def from_unit(v: np.ndarray) -> "Direction":
-        """Direction of a vector (need not be unit). At the pole phi is reported as 0."""
-        v = np.asarray(v, dtype=np.float64)
-        n = float(np.linalg.norm(v))
-        if not np.isfinite(n) or n == 0.0:
-            raise ValueError(f"cannot take the direction of vector {v!r}")
-        x, y, z = v / n
-        theta = float(np.degrees(np.arccos(np.clip(z, -1.0, 1.0))))
-        rho = float(np.hypot(x, y))
-        phi = 0.0 if rho < 1e-12 else float(np.degrees(np.arctan2(y, x))) % 360.0
-        return Direction(theta, phi)
+from btfrig.core.directions import Direction
 
 
 @dataclass

@@ -12,11 +12,12 @@ from typing import Protocol
 
 import numpy as np
 import rawpy
+from btfrig.rig.base import RawFrame
 
-from rig.base import RawFrame
+from btfrig.core.io import FileFormatError
 
 
-class RawDecodeError(ValueError):
+class RawDecodeError(FileFormatError):
     """A raw file that LibRaw cannot read, or that is not a Bayer mosaic."""
 
 

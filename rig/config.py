@@ -23,7 +23,7 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
-from btfrig.config import StrictModel, load_config, validate_config
+from btfrig.core.config import StrictModel, load_config, validate_config
 
 TOPOLOGY_JOINTS: dict[str, tuple[str, ...]] = {
     # camera on a curved rail (gantry), sample on a turntable, light arcs (optionally rotating)

@@ -26,14 +26,31 @@ import termios
 import time
 
 import serial
+from btfrig.rig.config import ServoBusConfig, ServoSpec
+from btfrig.rig.errors import (
+    Aborted,
+    DeviceDisconnected,
+    DeviceError,
+    DeviceTimeout,
+    DxlCommError,
+    DxlHardwareError,
+    DxlModelError,
+    DxlStatusError,
+    LimitError,
+)
+from btfrig.rig.motion import move_time
 from dynamixel_sdk import PacketHandler, PortHandler
-from dynamixel_sdk.robotis_def import (COMM_PORT_BUSY, COMM_RX_CORRUPT, COMM_RX_TIMEOUT, COMM_SUCCESS, COMM_TX_FAIL,
-                                       INST_PING, INST_READ, INST_REBOOT, INST_WRITE)
-
-from rig.config import ServoBusConfig, ServoSpec
-from rig.errors import (Aborted, DeviceDisconnected, DeviceError, DeviceTimeout, DxlCommError, DxlHardwareError,
-                        DxlModelError, DxlStatusError, LimitError)
-from rig.motion import move_time
+from dynamixel_sdk.robotis_def import (
+    COMM_PORT_BUSY,
+    COMM_RX_CORRUPT,
+    COMM_RX_TIMEOUT,
+    COMM_SUCCESS,
+    COMM_TX_FAIL,
+    INST_PING,
+    INST_READ,
+    INST_REBOOT,
+    INST_WRITE,
+)
 
 ADDR_MODEL_NUMBER = 0
 ADDR_OPERATING_MODE = 11

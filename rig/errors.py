@@ -6,6 +6,8 @@ were sent or received, so an operator reading a journal at 3 a.m. can tell which
 
 from __future__ import annotations
 
+from btfrig.core.errors import DeviceFault, InputError
+
 
 def _hex(data: bytes | bytearray | list[int] | None) -> str:
     if data is None:
@@ -13,7 +15,7 @@ def _hex(data: bytes | bytearray | list[int] | None) -> str:
     return " ".join(f"{b:02X}" for b in bytes(data))
 
 
-class DeviceError(RuntimeError):
+class DeviceError(DeviceFault):
     """A device did not do what it was asked.
 
     Parameters
@@ -111,7 +113,7 @@ class LightError(DeviceError):
     """The light controller reported an error (``ERR n``) or a fault (watchdog, over-temperature)."""
 
 
-class UnreachableError(ValueError):
+class UnreachableError(InputError):
     """A direction the rig cannot produce. ``reason`` says which constraint failed."""
 
     def __init__(self, what: str, reason: str):

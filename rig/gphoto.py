@@ -15,8 +15,8 @@ import os
 from fractions import Fraction
 from pathlib import Path
 
-from rig.base import RawFrame
-from rig.errors import DeviceError
+from btfrig.rig.base import RawFrame
+from btfrig.rig.errors import DeviceError
 
 
 class NoCameraError(DeviceError):
@@ -107,8 +107,7 @@ class GphotoCamera:
     def capture(self, exposure_s: float, path: Path) -> RawFrame:
         """Expose, fetch the RAW file, write it whole to ``path``, decode it with rawpy."""
         import gphoto2 as gp
-
-        from rig.camera import decode_raw  # the lead's shared rawpy path
+        from btfrig.rig.camera import decode_raw  # the lead's shared rawpy path
 
         if self.camera is None:
             self.connect()

@@ -21,11 +21,18 @@ import time
 from dataclasses import dataclass
 
 import serial
-
-from rig.config import GantryConfig
-from rig.errors import (Aborted, DeviceDisconnected, DeviceError, DeviceTimeout, GrblAlarm, GrblError, LimitError,
-                        ProtocolError)
-from rig.motion import move_time
+from btfrig.rig.config import GantryConfig
+from btfrig.rig.errors import (
+    Aborted,
+    DeviceDisconnected,
+    DeviceError,
+    DeviceTimeout,
+    GrblAlarm,
+    GrblError,
+    LimitError,
+    ProtocolError,
+)
+from btfrig.rig.motion import move_time
 
 GRBL_ERRORS = {
     1: "G-code words consist of a letter and a value. Letter was not found.",

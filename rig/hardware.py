@@ -18,13 +18,15 @@ import signal
 import threading
 from pathlib import Path
 
-from rig.base import Direction, RawFrame
-from rig.config import RigConfig
-from rig.dynamixel import DxlBus, DxlServo
-from rig.errors import Aborted, DeviceError, UnreachableError
-from rig.grbl import GrblGantry
-from rig.kinematics import Kinematics, Led, Pose
-from rig.lights import LightController
+from btfrig.rig.base import RawFrame
+from btfrig.rig.config import RigConfig
+from btfrig.rig.dynamixel import DxlBus, DxlServo
+from btfrig.rig.errors import Aborted, DeviceError, UnreachableError
+from btfrig.rig.grbl import GrblGantry
+from btfrig.rig.kinematics import Kinematics, Led, Pose
+from btfrig.rig.lights import LightController
+
+from btfrig.core.directions import Direction
 
 
 def exit_on_sigterm() -> None:

@@ -40,11 +40,11 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from btfrig.rig.config import PERIODIC_JOINTS, JointSpec, KinematicsConfig, RigConfig
+from btfrig.rig.errors import UnreachableError
+from btfrig.rig.motion import move_time
 
-from rig.base import Direction
-from rig.config import PERIODIC_JOINTS, JointSpec, KinematicsConfig, RigConfig
-from rig.errors import UnreachableError
-from rig.motion import move_time
+from btfrig.core.directions import Direction, angle_between
 
 _EPS = 1e-9
 _POLE_DEG = 1e-6
@@ -65,13 +65,6 @@ def rot_y(deg: float) -> np.ndarray:
 def sph(theta_deg: float, phi_deg: float) -> np.ndarray:
     """Unit vector of (theta, phi) in degrees."""
     return Direction(theta_deg, phi_deg).unit()
-
-
-def angle_between(a: np.ndarray, b: np.ndarray) -> float:
-    """Angle in degrees between two vectors (robust near 0 and 180)."""
-    a = np.asarray(a, float)
-    b = np.asarray(b, float)
-    return float(np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b)), np.dot(a, b))))
 
 
 @dataclass(frozen=True)

@@ -37,9 +37,8 @@ import threading
 import time
 
 import serial
-
-from rig.config import LightControllerConfig
-from rig.errors import DeviceDisconnected, DeviceError, DeviceTimeout, LightError, ProtocolError
+from btfrig.rig.config import LightControllerConfig
+from btfrig.rig.errors import DeviceDisconnected, DeviceError, DeviceTimeout, LightError, ProtocolError
 
 LIGHT_ERRORS = {1: "unknown command", 2: "bad argument", 3: "no such LED", 4: "over temperature", 5: "checksum"}
 

@@ -16,14 +16,16 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from btfrig.rig.base import RawFrame
+from btfrig.rig.camera import decode_raw
+from btfrig.sim.dng import dng_bytes
+from btfrig.sim.render import SceneRenderer, camera_pose_from_axes
+from btfrig.sim.rig import blur_if_unsettled, capture_seed, record_true_pose
+from btfrig.sim.scene import Scene
+from btfrig.sim.sensor import expose
 
-from rig.base import Direction, RawFrame
-from rig.camera import decode_raw
-from sim.dng import dng_bytes, write_atomic
-from sim.render import SceneRenderer, camera_pose_from_axes
-from sim.rig import blur_if_unsettled, capture_seed, record_true_pose
-from sim.scene import Scene
-from sim.sensor import expose
+from btfrig.core.directions import Direction
+from btfrig.core.io import write_bytes_atomic
 
 # The camera's image x axis in the rig frame: horizontal, perpendicular to the camera rail's plane.
 RIG_CAMERA_X = np.array([0.0, 1.0, 0.0])
@@ -52,13 +54,13 @@ class SimCamera:
         joints = self.emulated.joint_positions()
         if not self.scene.has("positioning_error"):
             return joints, joints
-        from sim.effects import perturb_joints
+        from btfrig.sim.effects import perturb_joints
 
         return joints, perturb_joints(self.scene, joints, self.linear_joints)
 
     def state(self) -> tuple[Direction, list[tuple[Direction, float]], tuple]:
         """(true view, [(true light, level) for each lit LED], cache key) from the emulators."""
-        from rig.kinematics import Led
+        from btfrig.rig.kinematics import Led
 
         _, joints = self.true_joints()
         self._joints = joints
@@ -113,7 +115,7 @@ class SimCamera:
         lr = Direction(round(first.theta_deg, 6), round(first.phi_deg, 6)) if first else None
         mosaic = expose(self.scene, radiance, exposure_s, capture_seed(self.scene.seed, rounded, lr, exposure_s))
         s = self.scene.sensor
-        write_atomic(Path(path), dng_bytes(mosaic, s.bayer, s.black_level, s.white_level, exposure_s))
+        write_bytes_atomic(Path(path), dng_bytes(mosaic, s.bayer, s.black_level, s.white_level, exposure_s))
         self.captures += 1
         frame = decode_raw(path, exposure_s)
         frame.meta.update({"true_view": [view.theta_deg, view.phi_deg],

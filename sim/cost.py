@@ -16,9 +16,9 @@ import time
 from pathlib import Path
 
 import numpy as np
+from btfrig.sim.scene import EFFECTS, Scene
 
-from rig.base import Direction
-from sim.scene import EFFECTS, Scene
+from btfrig.core.directions import Direction
 
 GEOMETRIC = ("masking", "shadows")
 
@@ -49,11 +49,11 @@ def default_effect_sets(scene: Scene, every: bool = False) -> list[tuple[str, li
 def time_capture(scene: Scene, view: Direction, light: Direction, exposure_s: float = 0.04,
                  repeat: int = 3, supersample: int = 2) -> dict:
     """Median stage times (s) of ``repeat`` warm captures of one image."""
-    from rig.camera import decode_raw
-    from sim.dng import dng_bytes
-    from sim.render import SceneRenderer, camera_pose
-    from sim.rig import blur_if_unsettled, capture_seed
-    from sim.sensor import expose
+    from btfrig.rig.camera import decode_raw
+    from btfrig.sim.dng import dng_bytes
+    from btfrig.sim.render import SceneRenderer, camera_pose
+    from btfrig.sim.rig import blur_if_unsettled, capture_seed
+    from btfrig.sim.sensor import expose
 
     t0 = time.perf_counter()
     r = SceneRenderer(scene, supersample)

@@ -12,8 +12,6 @@ import io
 import numpy as np
 import tifffile
 
-from acquisition.store import write_bytes_atomic as write_atomic  # noqa: F401  (one atomic writer)
-
 # CFA colour codes in TIFF/EP: 0 = red, 1 = green, 2 = blue.
 MIN_SIDE_PX = 22   # LibRaw refuses smaller images as "not a RAW file"
 CFA_CODES = {"RGGB": (0, 1, 1, 2), "BGGR": (2, 1, 1, 0), "GRBG": (1, 0, 2, 1), "GBRG": (1, 2, 0, 1)}

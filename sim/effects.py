@@ -38,8 +38,8 @@ import struct
 
 import cv2
 import numpy as np
-
-from sim.scene import Scene, VibrationSpec
+from btfrig.sim.brdf import blinn_phong_exponent
+from btfrig.sim.scene import Scene, VibrationSpec
 
 # ---------------------------------------------------------------------------------- lens
 
@@ -92,8 +92,6 @@ def anisotropic_lobe(mat, hv: np.ndarray, cos_h: np.ndarray, normals: np.ndarray
     """Ashikhmin-Shirley lobe sqrt((n_u+2)(n_v+2))/2 cos_h^(n_u (h.t)^2 + n_v (h.b)^2)/(1-(h.n)^2),
     tangent t at ``anisotropy_angle_deg`` from x (narrow lobe along t), n_v from the roughness
     stretched by 1 / (1 - anisotropy)."""
-    from sim.render import blinn_phong_exponent
-
     r = np.maximum(np.asarray(rough, np.float64), 0.01)
     n_u = blinn_phong_exponent(r if r.ndim else float(r))
     n_v = blinn_phong_exponent(np.minimum(r / (1 - mat.anisotropy), 1.0) if r.ndim else
@@ -235,7 +233,7 @@ def perturb_joints(scene: Scene, joints: dict[str, float], linear: set[str]) -> 
 def perturb_direction(scene: Scene, d, kind: str, key: tuple):
     """A direction tilted by a seeded normal error of ``positioning.sigma_deg`` (per axis) about
     two axes perpendicular to it (the in-process rig has no joints)."""
-    from rig.base import Direction
+    from btfrig.core.directions import Direction
 
     v = d.unit()
     e = scene.positioning.sigma_deg * _rng(scene.seed, kind, *key).standard_normal(2)

@@ -18,9 +18,8 @@ import os
 from dataclasses import dataclass
 
 import numpy as np
-
-from sim.heightfield import HeightMap, board_mesh
-from sim.scene import Scene
+from btfrig.sim.heightfield import HeightMap, board_mesh
+from btfrig.sim.scene import Scene
 
 MAX_SIDE = 4096
 _RENDERER = None   # one offscreen renderer per process: deleting one terminates the EGL display
@@ -79,7 +78,7 @@ class _Worker:
         env.setdefault("PYOPENGL_PLATFORM", "egl")
         root = str(Path(__file__).resolve().parent.parent)
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-        self.proc = subprocess.Popen([sys.executable, "-m", "sim.gl_worker"], stdin=subprocess.PIPE,
+        self.proc = subprocess.Popen([sys.executable, "-m", "btfrig.sim.gl_worker"], stdin=subprocess.PIPE,
                                      stdout=subprocess.PIPE, env=env, cwd=root)
         self.lock = threading.Lock()
 

@@ -18,7 +18,7 @@ def main() -> None:
     out = os.fdopen(os.dup(1), "wb")
     os.dup2(2, 1)
     inp = sys.stdin.buffer
-    from sim.gl import GLScene
+    from btfrig.sim.gl import GLScene
 
     scenes: dict[int, GLScene] = {}
     next_key = 0

@@ -11,9 +11,8 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from btfrig.sim.scene import HeightField, Scene
 from scipy import ndimage
-
-from sim.scene import HeightField, Scene
 
 
 @dataclass
@@ -77,7 +76,7 @@ def height_map(spec: HeightField, size_mm: tuple[float, float], seed: int) -> He
     if spec.kind == "flat" or spec.amplitude_mm == 0:
         t = np.zeros((ny, nx))
     elif spec.kind == "image":
-        from sim.texture import read_image_map
+        from btfrig.sim.texture import read_image_map
 
         t = read_image_map(spec.image, nx, ny, linear=True).mean(axis=2).astype(np.float64)
     elif spec.pattern == "noise":

@@ -20,11 +20,12 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from btfrig.sim.brdf import blinn_phong_exponent
+from btfrig.sim.scene import Scene
+from btfrig.sim.texture import sample_albedo_map, scalar_map
 
-from rectify.board import board_albedo_map
-from rig.base import Direction
-from sim.scene import Scene
-from sim.texture import sample_albedo_map, scalar_map
+from btfrig.core.board import board_albedo_map
+from btfrig.core.directions import Direction
 
 ALBEDO_MM_PER_PX = 0.05
 BACKGROUND_ALBEDO = 0.02
@@ -118,7 +119,7 @@ class AlbedoMaps:
         h = scene.sample.height
         self.height = None
         if h.kind != "flat" and h.amplitude_mm > 0:
-            from sim.heightfield import height_map
+            from btfrig.sim.heightfield import height_map
 
             self.height = height_map(h, (sx, sy), scene.seed)
         self._sky = None
@@ -129,7 +130,7 @@ class AlbedoMaps:
 
     def sky(self) -> np.ndarray:
         if self._sky is None:
-            from sim.heightfield import sky_visibility
+            from btfrig.sim.heightfield import sky_visibility
 
             self._sky = sky_visibility(self.height)
         return self._sky
@@ -189,7 +190,7 @@ def _pixel_rays(scene: Scene, supersample: int) -> np.ndarray:
     vs = (np.arange(h)[:, None] + offs[None, :]).ravel()
     U, V = np.meshgrid(us, vs)
     if scene.has("lens_distortion") and any(scene.camera.distortion):
-        from sim.effects import undistort_normalized
+        from btfrig.sim.effects import undistort_normalized
 
         xn, yn = undistort_normalized(U, V, K, np.asarray(scene.camera.distortion, float))
     else:
@@ -209,7 +210,7 @@ def view_geometry(scene: Scene, maps: AlbedoMaps, pose: CameraPose, supersample:
     if scene.has("masking"):
         if raster is None:
             raise ValueError("masking needs a rasteriser (sim.gl.Rasterizer)")
-        from sim.effects import depth_along_rays
+        from btfrig.sim.effects import depth_along_rays
 
         z = depth_along_rays(raster, scene, pose, rays_c, supersample)
         hit = z > 0
@@ -246,11 +247,6 @@ def view_geometry(scene: Scene, maps: AlbedoMaps, pose: CameraPose, supersample:
     return geom
 
 
-def blinn_phong_exponent(roughness):
-    return np.maximum(2.0 / np.asarray(roughness, np.float64) ** 2 - 2.0, 0.0) if not isinstance(roughness, float) \
-        else max(2.0 / roughness ** 2 - 2.0, 0.0)
-
-
 def brdf_cos(scene: Scene, albedo: np.ndarray, spec_mask: np.ndarray, l: np.ndarray, v: np.ndarray,
              normals: np.ndarray | None = None, spec=None, rough=None) -> np.ndarray:
     """cos(theta_i) * (rho_d + specular lobe) for unit light ``l`` (..., 3) and view ``v`` (..., 3)
@@ -275,7 +271,7 @@ def brdf_cos(scene: Scene, albedo: np.ndarray, spec_mask: np.ndarray, l: np.ndar
         cos_h = np.clip(hv[..., 2] if normals is None else np.einsum("...k,...k->...", normals, hv), 0.0, 1.0)
         n_u = blinn_phong_exponent(r if isinstance(r, float | int) else np.maximum(r, 0.01))
         if mat.anisotropy > 0:
-            from sim.effects import anisotropic_lobe
+            from btfrig.sim.effects import anisotropic_lobe
 
             lobe = anisotropic_lobe(mat, hv, cos_h, normals, r)
         else:
@@ -296,7 +292,7 @@ def shade(scene: Scene, geom: ViewGeometry, light: Direction, level: float = 1.0
     falloff = scene.has("light_falloff") if falloff is None else falloff
     shape = geom.view_vec.shape
     if falloff:
-        from sim.effects import led_falloff
+        from btfrig.sim.effects import led_falloff
 
         lv, gain = led_falloff(scene, l, geom.points3 if geom.points3 is not None else geom.points_mm, geom.hit)
     else:
@@ -308,7 +304,7 @@ def shade(scene: Scene, geom: ViewGeometry, light: Direction, level: float = 1.0
         sh = geom.raster.shadowed(l, np.where(geom.hit[..., None], geom.points3, 0.0), geom.normals)
         L[sh & geom.hit] = 0.0
     if scene.has("interreflection") and geom.maps is not None and geom.maps.relief:
-        from sim.effects import indirect_radiance
+        from btfrig.sim.effects import indirect_radiance
 
         L += indirect_radiance(scene, geom, l)
     if gain is not None:
@@ -349,7 +345,7 @@ class SceneRenderer:
         self.maps = maps or AlbedoMaps(scene)
         self.raster = None
         if scene.geometric:
-            from sim.gl import Rasterizer
+            from btfrig.sim.gl import Rasterizer
 
             self.raster = Rasterizer(scene, self.maps.height)
         self._vignette = None
@@ -370,7 +366,7 @@ class SceneRenderer:
                 rad += shade(self.scene, geom, light, level)
         if self.scene.has("vignetting"):
             if self._vignette is None:
-                from sim.effects import vignetting_map
+                from btfrig.sim.effects import vignetting_map
 
                 self._vignette = vignetting_map(self.scene)
             rad *= self._vignette[..., None]

@@ -22,13 +22,15 @@ import struct
 from pathlib import Path
 
 import numpy as np
+from btfrig.rig.base import RawFrame
+from btfrig.rig.camera import decode_raw
+from btfrig.sim.dng import dng_bytes
+from btfrig.sim.render import CameraPose, SceneRenderer, ViewGeometry, camera_pose
+from btfrig.sim.scene import Scene
+from btfrig.sim.sensor import expose
 
-from rig.base import Direction, RawFrame
-from rig.camera import decode_raw
-from sim.dng import dng_bytes, write_atomic
-from sim.render import CameraPose, SceneRenderer, ViewGeometry, camera_pose
-from sim.scene import Scene
-from sim.sensor import expose
+from btfrig.core.directions import Direction
+from btfrig.core.io import write_bytes_atomic
 
 
 def capture_seed(seed: int, view: Direction, light: Direction | None, exposure_s: float) -> np.random.Generator:
@@ -46,7 +48,7 @@ def blur_if_unsettled(scene: Scene, radiance: np.ndarray, since_move_s: float | 
     after a move (``since_move_s``: time from the end of the move to the exposure)."""
     if not scene.has("vibration_blur") or since_move_s is None:
         return radiance, False
-    from sim.effects import apply_kernel, vibration_kernel
+    from btfrig.sim.effects import apply_kernel, vibration_kernel
 
     k = vibration_kernel(scene.vibration, since_move_s, exposure_s)
     if k is None:
@@ -107,14 +109,14 @@ class SimulatedRig:
         """Where the camera really is for a nominal ``view`` (``positioning_error``)."""
         if not self.scene.has("positioning_error"):
             return view
-        from sim.effects import perturb_direction
+        from btfrig.sim.effects import perturb_direction
 
         return perturb_direction(self.scene, view, "view", (view.theta_deg, view.phi_deg))
 
     def true_light(self, view: Direction, light: Direction) -> Direction:
         if not self.scene.has("positioning_error"):
             return light
-        from sim.effects import perturb_direction
+        from btfrig.sim.effects import perturb_direction
 
         return perturb_direction(self.scene, light, "light", (view.theta_deg, view.phi_deg,
                                                               light.theta_deg, light.phi_deg))
@@ -162,7 +164,7 @@ class SimulatedRig:
         rng = capture_seed(self.scene.seed, self._view, self._light, exposure_s)
         mosaic = expose(self.scene, radiance, exposure_s, rng)
         s = self.scene.sensor
-        write_atomic(Path(path), dng_bytes(mosaic, s.bayer, s.black_level, s.white_level, exposure_s))
+        write_bytes_atomic(Path(path), dng_bytes(mosaic, s.bayer, s.black_level, s.white_level, exposure_s))
         self.captures += 1
         frame = decode_raw(path, exposure_s)
         tv = self._true_view

@@ -12,8 +12,8 @@ from typing import Literal
 
 from pydantic import Field, field_validator, model_validator
 
-from btfrig.config import StrictModel, load_config
-from rectify.board import FiducialBoard
+from btfrig.core.board import FiducialBoard
+from btfrig.core.config import StrictModel, load_config
 
 EFFECTS = (
     "masking", "shadows", "specular", "interreflection", "lens_distortion", "vignetting",
@@ -329,7 +329,7 @@ def _resolve_images(data, base: Path):
 def load_scene(path: Path | str) -> Scene:
     import tomllib
 
-    from btfrig.config import ConfigError, validate_config
+    from btfrig.core.config import ConfigError, validate_config
 
     path = Path(path)
     scene = load_config(path, Scene)   # every syntax and schema error, with file and field

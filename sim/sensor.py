@@ -13,8 +13,7 @@ Random draws come from a Generator seeded by the caller, so a capture is reprodu
 from __future__ import annotations
 
 import numpy as np
-
-from sim.scene import Scene
+from btfrig.sim.scene import Scene
 
 PATTERN_INDEX = {  # colour index (0 R, 1 G, 2 B) of the 2x2 CFA tile, row-major
     "RGGB": ((0, 1), (1, 2)), "BGGR": ((2, 1), (1, 0)), "GRBG": ((1, 0), (2, 1)), "GBRG": ((1, 2), (0, 1)),

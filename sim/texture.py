@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+from btfrig.sim.scene import Texture
 from scipy import ndimage
 
-from sim.scene import Texture
+from btfrig.core.errors import InputError
 
 
 def sample_albedo_map(tex: Texture, width_mm: float, height_mm: float, mm_per_px: float,
@@ -82,7 +83,7 @@ def read_image_map(path: str, width_px: int, height_px: int, linear: bool = Fals
     row 0 at the sample's +y edge."""
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
-        raise ValueError(f"{path}: cannot read image")
+        raise InputError(f"{path}: cannot read image")
     if img.ndim == 2:
         img = np.repeat(img[..., None], 3, axis=2)
     img = img[..., :3][..., ::-1]                       # BGR(A) -> RGB

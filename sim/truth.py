@@ -27,11 +27,11 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from btfrig.sim.render import AlbedoMaps, ViewGeometry, brdf_cos, camera_pose, shade
+from btfrig.sim.scene import Scene
 
-from btfrig.btfzarr import write_btf
-from rig.base import Direction
-from sim.render import AlbedoMaps, ViewGeometry, brdf_cos, camera_pose, shade
-from sim.scene import Scene
+from btfrig.core.directions import Direction
+from btfrig.formats.btfzarr import write_btf
 
 TRUTH_OVERSAMPLE = 4
 
@@ -55,7 +55,7 @@ def truth_oversample(scene: Scene, maps: AlbedoMaps, resolution_px: int) -> int:
 
 
 def _texel_points(scene: Scene, resolution_px: int, o: int) -> np.ndarray:
-    from rectify.warp import texel_grid
+    from btfrig.formats.btfzarr import texel_grid
 
     grid, _ = texel_grid(tuple(scene.sample.size_mm), resolution_px, o)
     return grid
@@ -110,7 +110,7 @@ def truth_btf(scene: Scene, views: list[Direction], lights: list[Direction], res
                 out[vi, li] = (k * brdf_cos(scene, albedo, ones, ll, vv)).astype(np.float32)
         return out
     if scene.geometric and raster is None:
-        from sim.gl import Rasterizer
+        from btfrig.sim.gl import Rasterizer
 
         raster = Rasterizer(scene, maps.height)
     o = truth_oversample(scene, maps, resolution_px)

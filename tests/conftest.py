@@ -1,8 +1,7 @@
 import numpy as np
 import pytest
-
-from acquisition.schedule import Schedule
-from sim.scene import Scene
+from btfrig.acquisition.schedule import Schedule
+from btfrig.sim.scene import Scene
 
 ROOT = __import__("pathlib").Path(__file__).resolve().parent.parent
 

@@ -12,12 +12,10 @@ from __future__ import annotations
 
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Iterator
-
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Iterator
 
 if TYPE_CHECKING:  # imported lazily: the DYNAMIXEL child process imports this package too
-    from rig.config import RigConfig
+    from btfrig.rig.config import RigConfig
 
 
 @dataclass
@@ -73,9 +71,9 @@ def start_emulators(cfg: RigConfig, time_scale: float = 1.0, seed: int = 0,
     initial_deg : dict, optional
         Power-up angle of servos by id.
     """
-    from sim.emulators.grbl import GrblEmulator
-    from sim.emulators.lights import LightEmulator
-    from sim.emulators.process import dynamixel_process
+    from btfrig.sim.emulators.grbl import GrblEmulator
+    from btfrig.sim.emulators.lights import LightEmulator
+    from btfrig.sim.emulators.process import dynamixel_process
 
     rig = EmulatedRig(config=cfg)
     update: dict = {}

@@ -23,7 +23,6 @@ import time
 import tty
 
 
-
 class PtyEmulator:
     """Base class: a pty, a thread, emulated time and output fault injection.
 

@@ -24,11 +24,11 @@ import struct
 import time
 from typing import TYPE_CHECKING
 
-from rig.motion import Trapezoid
-from sim.emulators.base import PtyEmulator
+from btfrig.rig.motion import Trapezoid
+from btfrig.sim.emulators.base import PtyEmulator
 
 if TYPE_CHECKING:
-    from rig.config import ServoBusConfig
+    from btfrig.rig.config import ServoBusConfig
 
 PULSES_PER_REV = 4096
 VEL_UNIT_PULSES_S = 0.229 / 60.0 * PULSES_PER_REV           # one profile-velocity unit in pulses/s

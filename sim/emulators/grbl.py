@@ -20,10 +20,9 @@ from __future__ import annotations
 import re
 
 import numpy as np
-
-from rig.config import GantryConfig
-from rig.motion import Trapezoid
-from sim.emulators.base import PtyEmulator
+from btfrig.rig.config import GantryConfig
+from btfrig.rig.motion import Trapezoid
+from btfrig.sim.emulators.base import PtyEmulator
 
 AXES = "XYZ"
 _WORD = re.compile(r"([A-Z])([-+]?(?:\d+\.?\d*|\.\d+))")

@@ -12,8 +12,8 @@ from __future__ import annotations
 import math
 import time
 
-from rig.lights import checksum, frame, unframe
-from sim.emulators.base import PtyEmulator
+from btfrig.rig.lights import checksum, frame, unframe
+from btfrig.sim.emulators.base import PtyEmulator
 
 
 class LightEmulator(PtyEmulator):

@@ -46,7 +46,7 @@ class EmulatorProcess:
         self.port: str | None = None
 
     def start(self) -> "EmulatorProcess":
-        self._proc = subprocess.Popen([sys.executable, "-m", "sim.emulators.process"], stdin=subprocess.PIPE,
+        self._proc = subprocess.Popen([sys.executable, "-m", "btfrig.sim.emulators.process"], stdin=subprocess.PIPE,
                                       stdout=subprocess.PIPE, text=True, bufsize=1)
         self._proc.stdin.write(json.dumps(self._init) + "\n")
         self._proc.stdin.flush()
@@ -137,7 +137,7 @@ class _Attrs(dict):
 def _main() -> None:  # the child
     from types import SimpleNamespace
 
-    from sim.emulators.dynamixel import DynamixelEmulator  # light imports only: no numpy, no pydantic
+    from btfrig.sim.emulators.dynamixel import DynamixelEmulator  # light imports only: no numpy, no pydantic
 
     out = sys.stdout
 

@@ -1,0 +1,5 @@
+import sys
+
+from btfrig.cli import main
+
+sys.exit(main())

@@ -1,0 +1,318 @@
+"""btfrig fit / render / synth / compare: the BTF models of ``models/`` on a measured btf.zarr.
+
+This is the I/O layer: it reads btf.zarr (btfrig.btfzarr), writes model folders, EXR, Zarr,
+Markdown, JSON and PNG; all numerics live in ``models/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+
+
+def _err(msg: str) -> None:
+    print(f"btfrig: {msg}", file=sys.stderr)
+
+
+def resolve_btf(src) -> Path:
+    """SRC is a scan folder (holding btf.zarr) or a btf.zarr itself."""
+    p = Path(src)
+    if (p / "btf.zarr").exists():
+        return p / "btf.zarr"
+    return p
+
+
+def _default_model_dir(src: Path, btf_path: Path, method: str) -> Path:
+    base = btf_path.parent if btf_path != src else src.parent
+    return base / "models" / method
+
+
+def _pair(text: str, what: str) -> tuple[float, float]:
+    try:
+        a, b = (float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{what} must be THETA,PHI in degrees, e.g. 30,90; got {text!r}") from None
+    if not (0.0 <= a <= 90.0) or not np.isfinite(b):
+        raise argparse.ArgumentTypeError(f"{what} theta must lie in [0, 90] degrees; got {text!r}")
+    return a, b
+
+
+def _size(text: str) -> tuple[int, int]:
+    """WxH -> (H, W)."""
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--size must be WxH, e.g. 256x256; got {text!r}") from None
+    if w < 1 or h < 1 or w * h > 64_000_000:
+        raise argparse.ArgumentTypeError(f"--size {text!r} out of range")
+    return h, w
+
+
+def _load_btf(src):
+    from btfrig.formats.btfzarr import open_btf
+
+    path = resolve_btf(src)
+    return path, open_btf(path)
+
+
+def _extra_options(args) -> dict:
+    opts = {}
+    for name in ("levels", "iterations", "solver", "mapping"):
+        v = getattr(args, name, None)
+        if v is not None:
+            opts[name] = v
+    if getattr(args, "tile", None):
+        opts["tile"] = args.tile
+    return opts
+
+
+def cmd_fit(args) -> int:
+    from btfrig.formats.btfzarr import BTFFormatError
+    from btfrig.models import metrics, registry
+    from btfrig.models.base import ModelError
+
+    try:
+        path, data = _load_btf(args.src)
+    except BTFFormatError as exc:
+        _err(str(exc))
+        return EXIT_USAGE
+    extra = _extra_options(args)
+    if args.method in ("pca-rf", "ptm-rf", "plm-rf") and "solver" in extra:
+        extra.pop("solver")
+    t0 = time.perf_counter()
+    try:
+        model = registry.fit_method(args.method, data.btf, data.view_dirs, data.light_dirs, k=args.k,
+                                    clusters=args.clusters, seed=args.seed, **extra)
+    except ModelError as exc:
+        _err(f"{args.method}: {exc}")
+        return EXIT_USAGE
+    except TypeError as exc:  # an option the method does not take
+        _err(f"{args.method}: option not applicable to this method ({exc})")
+        return EXIT_USAGE
+    analysis = time.perf_counter() - t0
+    out = Path(args.out) if args.out else _default_model_dir(Path(args.src), path, args.method)
+    model.save(out)
+    res = {"method": args.method, "btf": str(path), "model": str(out), "params": model.params,
+           "analysis_s": analysis, "stored_bytes": model.stored_bytes,
+           "compression_ratio": model.compression_ratio}
+    if model.pixelwise and args.method != "tiling":
+        t0 = time.perf_counter()
+        rec = model.reconstruct()
+        res["synthesis_s"] = time.perf_counter() - t0
+        res["mae_lab"] = metrics.mae_lab(data.btf, rec)
+        res["mae_lab_white"] = metrics.default_white(data.btf)
+    else:
+        res["mae_lab"] = None
+        res["mae_lab_note"] = "not pixelwise (seed sec. 7.2): use btfrig synth and compare statistics"
+    if args.json:
+        print(json.dumps(res, indent=2))
+        return EXIT_OK
+    p = model.params
+    opts = {k: p[k] for k in ("n_components", "n_clusters", "n_subspace", "levels", "iterations", "solver") if k in p}
+    print(f"{args.method} ({model.equation}) on {path}")
+    print(f"  parameters      {', '.join(f'{k}={v}' for k, v in opts.items()) or '-'}")
+    print(f"  analysis        {analysis:.2f} s")
+    print(f"  stored          {model.stored_bytes} bytes (Table 6: {p.get('table6_values', '-')} values), "
+          f"compression 1:{model.compression_ratio:.1f}")
+    mae = res["mae_lab"]
+    print(f"  MAE CIE Lab     {mae:.3f}" if mae is not None else f"  MAE CIE Lab     n/a ({res['mae_lab_note']})")
+    print(f"  model           {out}")
+    return EXIT_OK
+
+
+def write_exr(path: Path, img: np.ndarray) -> None:
+    import OpenEXR
+
+    arr = np.clip(np.nan_to_num(np.asarray(img, np.float32), nan=0.0), -65504, 65504).astype(np.float16)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.exr")
+    OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage},
+                 {"RGB": np.ascontiguousarray(arr)}).write(str(tmp))
+    tmp.replace(path)
+
+
+def cmd_render(args) -> int:
+    from btfrig.models import registry
+    from btfrig.models.base import ModelError
+
+    try:
+        model = registry.load(args.model)
+        img = model.evaluate_dir(args.light, args.view)
+    except ModelError as exc:
+        _err(str(exc))
+        return EXIT_USAGE
+    if not np.all(np.isfinite(img)):
+        _err("rendered image is not finite")
+        return EXIT_FAILED
+    out = Path(args.o)
+    write_exr(out, img)
+    res = {"model": str(args.model), "method": model.method, "light": list(args.light), "view": list(args.view),
+           "output": str(out), "shape": list(img.shape), "mean_rgb": img.reshape(-1, 3).mean(0).tolist()}
+    print(json.dumps(res, indent=2) if args.json else f"wrote {out} ({img.shape[1]} x {img.shape[0]}, {model.method})")
+    return EXIT_OK
+
+
+def cmd_synth(args) -> int:
+    from btfrig.formats.btfzarr import create_btf
+    from btfrig.models import registry
+    from btfrig.models.base import ModelError
+    from btfrig.models.tiling import PixelwiseEnlarger
+
+    try:
+        model = registry.load(args.model)
+    except ModelError as exc:
+        _err(str(exc))
+        return EXIT_USAGE
+    if model.view_dirs is None or model.light_dirs is None:
+        _err(f"{args.model}: the model has no direction tables")
+        return EXIT_USAGE
+    h, w = args.size
+    t0 = time.perf_counter()
+    try:
+        syn = model.synthesizer((h, w), seed=args.seed) if hasattr(model, "synthesizer") \
+            else PixelwiseEnlarger(model, (h, w), seed=args.seed)
+    except ModelError as exc:
+        _err(str(exc))
+        return EXIT_FAILED
+    out = Path(args.o)
+    out.mkdir(parents=True, exist_ok=True)
+    nv, nl = model.shape[:2]
+    root = create_btf(out / "btf.zarr", nv, nl, h, w, model.view_dirs, model.light_dirs,
+                      pixel_pitch_mm=float("nan"), dtype="float16",
+                      attrs={"source": "btfrig synth", "model": str(args.model), "method": model.method,
+                             "seed": args.seed}, with_valid=False)
+    arr = root["btf"]
+    for v in range(nv):
+        imgs = syn.view(v)
+        if not np.all(np.isfinite(imgs)):
+            _err(f"synthesis produced non-finite values at view {v}")
+            return EXIT_FAILED
+        arr[v] = np.clip(imgs, -65504, 65504).astype(np.float16)
+    seconds = time.perf_counter() - t0
+    v0 = int(np.argmin(model.view_dirs[:, 0]))
+    write_exr(out / "preview.exr", syn.image(v0, int(np.argmin(model.light_dirs[:, 0]))))
+    res = {"model": str(args.model), "method": model.method, "size": [w, h], "seed": args.seed,
+           "btf": str(out / "btf.zarr"), "preview": str(out / "preview.exr"), "synthesis_s": seconds,
+           "enlarged_by": ("mrf synthesis" if model.method in ("gmrf", "car2d", "car3d") else
+                           "periodic repetition of the toroidal tile" if model.method == "tiling" else
+                           "quilting of the parametric planes")}
+    print(json.dumps(res, indent=2) if args.json else
+          f"wrote {out / 'btf.zarr'} ({nv} x {nl} images of {w} x {h}) in {seconds:.1f} s ({res['enlarged_by']})")
+    return EXIT_OK
+
+
+def write_mae_png(path: Path, result: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4.5), dpi=100)
+    for r in result["methods"]:
+        if r.get("mae_lab_per_view"):
+            ax.plot(np.arange(1, len(r["mae_lab_per_view"]) + 1), r["mae_lab_per_view"], label=r["method"], lw=1.3)
+    ax.set_xlabel("view number (1 = top of the hemisphere, as in the btf.zarr view table)")
+    ax.set_ylabel("MAE in CIE Lab (Delta E*ab)")
+    ax.set_title("Per-view reconstruction error (cf. seed Fig. 10)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    tmp = path.with_name(path.name + ".tmp.png")
+    fig.savefig(tmp, format="png")
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def cmd_compare(args) -> int:
+    from btfrig.formats.btfzarr import BTFFormatError
+    from btfrig.models import compare
+
+    try:
+        path, data = _load_btf(args.src)
+    except BTFFormatError as exc:
+        _err(str(exc))
+        return EXIT_USAGE
+    methods = tuple(args.methods.split(",")) if args.methods else compare.ALL
+    bad = [m for m in methods if m not in compare.ALL]
+    if bad:
+        _err(f"unknown method(s) {', '.join(bad)}; known: {', '.join(compare.ALL)}")
+        return EXIT_USAGE
+    options = {}
+    if args.k is not None:
+        for m in ("pca-rf", "pca-btf", "lpca-btf"):
+            options.setdefault(m, {})["k"] = args.k
+    if args.clusters is not None:
+        options.setdefault("lpca-btf", {})["clusters"] = args.clusters
+    progress = None if (args.json or args.quiet) else (lambda name: print(f"  fitting {name} ...", file=sys.stderr))
+    res = compare.run_comparison(data.btf, data.view_dirs, data.light_dirs, methods, options, args.seed,
+                                 progress=progress)
+    res["btf"] = str(path)
+    out = Path(args.out) if args.out else path.parent / "compare"
+    out.mkdir(parents=True, exist_ok=True)
+    md = compare.markdown(res)
+    (out / "compare.md").write_text(md)
+    (out / "compare.json").write_text(json.dumps(res, indent=2))
+    write_mae_png(out / "mae_per_view.png", res)
+    res["outputs"] = {"markdown": str(out / "compare.md"), "json": str(out / "compare.json"),
+                      "png": str(out / "mae_per_view.png")}
+    if args.json:
+        print(json.dumps(res, indent=2))
+    else:
+        print(md)
+        print(f"wrote {out / 'compare.md'}, {out / 'compare.json'}, {out / 'mae_per_view.png'}")
+    failed = [r for r in res["methods"] if "error" in r]
+    return EXIT_FAILED if failed else EXIT_OK
+
+
+def register(subparsers) -> None:
+    from btfrig.models.registry import METHODS
+
+    p = subparsers.add_parser("fit", help="fit a BTF model (seed sec. 4-5) to a btf.zarr")
+    p.add_argument("src", help="scan folder (holding btf.zarr) or a btf.zarr")
+    p.add_argument("--method", required=True, choices=sorted(METHODS))
+    p.add_argument("--k", type=int, default=None, help="principal components (PCA methods)")
+    p.add_argument("--clusters", type=int, default=None,
+                   help="clusters c: LPCA BTF clusters, or subspace images for gmrf/car2d/car3d")
+    p.add_argument("--levels", type=int, default=None, help="pyramid levels p (gmrf/car2d/car3d)")
+    p.add_argument("--iterations", type=int, default=None, help="LM iterations (plm-rf) / clustering passes (lpca-btf)")
+    p.add_argument("--solver", choices=("auto", "exact", "randomized"), default=None, help="SVD solver (pca-btf)")
+    p.add_argument("--mapping", choices=("bump", "displacement"), default=None, help="range-map combination (MRF)")
+    p.add_argument("--tile", type=_size, default=None, help="tile size WxH (tiling)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("-o", "--out", default=None, help="model folder (default: <scan>/models/<method>)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(handler=cmd_fit)
+
+    p = subparsers.add_parser("render", help="render a model at an arbitrary (light, view) to EXR")
+    p.add_argument("model", help="model folder written by btfrig fit")
+    p.add_argument("--light", required=True, type=lambda s: _pair(s, "--light"), help="THETA,PHI degrees")
+    p.add_argument("--view", required=True, type=lambda s: _pair(s, "--view"), help="THETA,PHI degrees")
+    p.add_argument("-o", required=True, help="output .exr (half float, ZIP)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(handler=cmd_render)
+
+    p = subparsers.add_parser("synth", help="synthesise an enlarged BTF of any size from a model")
+    p.add_argument("model", help="model folder written by btfrig fit")
+    p.add_argument("--size", required=True, type=_size, help="WxH texels")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("-o", required=True, help="output folder (btf.zarr and preview.exr)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(handler=cmd_synth)
+
+    p = subparsers.add_parser("compare", help="compare all methods: Tables 5-8 and Fig. 10 equivalents")
+    p.add_argument("src", help="scan folder (holding btf.zarr) or a btf.zarr")
+    p.add_argument("--methods", default=None, help="comma-separated subset (default: all)")
+    p.add_argument("--k", type=int, default=None, help="components for all PCA methods (default: seed Table 3 averages)")
+    p.add_argument("--clusters", type=int, default=None, help="LPCA BTF clusters")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("-o", "--out", default=None, help="output folder (default: next to btf.zarr, compare/)")
+    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(handler=cmd_compare)

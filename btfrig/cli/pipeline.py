@@ -1,0 +1,247 @@
+"""btfrig demo / scan / status / rectify / report."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from btfrig import pipeline
+from btfrig.acquisition.executor import DiskSpaceLow, ScanInterrupted, StepFailed
+from btfrig.cli import err as _err
+from btfrig.core.errors import (
+    EXIT_FAILED,
+    EXIT_INCOMPLETE,
+    EXIT_INTERRUPTED,
+    EXIT_LOCKED,
+    EXIT_NO_SPACE,
+    EXIT_OK,
+    EXIT_USAGE,
+)
+from btfrig.formats.scan import ScanFolder
+
+
+def cmd_demo(args) -> int:
+    out = Path(args.out)
+    if (out / "manifest.json").exists():
+        if not args.force:
+            _err(f"{out} already holds a scan; pass --force to replace it or choose another --out")
+            return EXIT_USAGE
+        import shutil
+
+        shutil.rmtree(out)
+    res = pipeline.demo(out, progress=not args.quiet, n_components=args.k)
+    if args.json:
+        print(json.dumps(res, indent=2))
+        return EXIT_OK
+    t = res["timings_s"]
+    print(f"\nbtfrig demo: simulated rig ({res['rig']}: drivers talking to emulated devices), "
+          f"{res['steps']} steps ({res['frames']} raw frames)")
+    plan = res.get("plan") or {}
+    if plan:
+        print(f"  plan            {plan['estimated_s'] / 60:.1f} min on the real rig in planned order, "
+              f"{plan['naive_estimated_s'] / 60:.1f} min view-major, lower bound {plan['lower_bound_s'] / 60:.1f} min")
+    print(f"  scan folder     {res['scan_folder']}")
+    print(f"  BTF             {res['btf']}  (pitch {res['pixel_pitch_mm']:.3f} mm)")
+    print(f"  ground truth    {res['truth']}")
+    print(f"  model           {res['model']['path']}  (PCA RF, k = {res['model']['n_components']}, "
+          f"{res['model']['compression_ratio']:.2f}:1)")
+    print(f"  registration    corner RMS <= {res['registration_rms_px_max']:.3f} px, "
+          f">= {res['registration_tags_min']} tags per view")
+    print(f"  MAE CIE Lab     model vs measured {res['mae_lab_model_vs_measured']:.3f}, "
+          f"measured vs truth {res['mae_lab_measured_vs_truth']:.3f}")
+    print(f"  time (here)     plan {t['plan_s']:.1f} s, scan {t['scan_s']:.1f} s, rectify {t['rectify_s']:.1f} s, fit {t['fit_s']:.2f} s, "
+          f"report {t['report_s']:.1f} s")
+    for f in res["figures"]:
+        print(f"  figure          {f}")
+    return EXIT_OK
+
+
+def cmd_plan(args) -> int:
+    from btfrig.job import load_job
+
+    job = load_job(args.job)
+    plan = pipeline.plan_job(job)
+    d = plan.summary()
+    if args.json:
+        if args.steps:
+            d["order"] = [{"step": p.step.index, "view_index": p.step.view_index, "light_index": p.step.light_index,
+                           "joints": p.joints, "motion_s": round(p.motion_s, 4), "settle_s": round(p.settle_s, 4)}
+                          for p in plan.order]
+        print(json.dumps(d, indent=2))
+        return EXIT_OK
+    from rich.console import Console
+    from rich.table import Table
+
+    def hms(x: float) -> str:
+        return f"{int(x // 3600)}:{int(x % 3600 // 60):02d}:{x % 60:04.1f}"
+
+    t = Table(title=f"plan: {job.schedule.name} on {job.rig.name} ({d['steps']} steps)")
+    t.add_column("")
+    for c in ("total", "motion", "settle", "exposure", "io"):
+        t.add_column(c, justify="right")
+    for name, tot, br in (("planned order", d["estimated_s"], d["breakdown"]),
+                          ("naive (view-major)", d["naive_estimated_s"], d["naive_breakdown"])):
+        t.add_row(name, hms(tot), *(hms(br[k]) for k in ("motion_s", "settle_s", "exposure_s", "io_s")))
+    t.add_row("lower bound", hms(d["lower_bound_s"]), "", "", "", "")
+    Console().print(t)
+    print(f"planned order is {d['speedup_vs_naive']:.2f}x faster than view-major; "
+          f"planning took {d['planning_s']:.1f} s")
+    if d.get("estimated_bytes"):
+        print(f"the scan writes about {d['estimated_bytes'] / 1e9:.2f} GB (raw DNG + HDR EXR)")
+    if d["unreachable"]:
+        print(f"{len(d['unreachable'])} unreachable steps:")
+        for u in d["unreachable"][:20]:
+            print(f"  step {u['step']}: view {u['view']}, light {u['light']}: {u['reason']}")
+        if len(d["unreachable"]) > 20:
+            print(f"  ... and {len(d['unreachable']) - 20} more (--json lists all)")
+    return EXIT_OK
+
+
+def cmd_scan(args) -> int:
+    from btfrig.acquisition.lock import LockedError
+    from btfrig.rig.errors import DeviceError
+
+    if args.resume:
+        folder = ScanFolder(Path(args.resume))
+        folder.manifest()
+    else:
+        if not (args.job and args.out):
+            _err("a new scan needs JOB and --out DIR (or --resume DIR)")
+            return EXIT_USAGE
+        from btfrig.job import load_job
+
+        try:
+            folder = pipeline.create_scan_from_job(Path(args.out), load_job(args.job), args.skip_unreachable)
+        except pipeline.UnreachableSteps as exc:
+            _err(str(exc))
+            return EXIT_USAGE
+    notes: list[str] = []
+    try:
+        summary = pipeline.scan(folder, progress=not args.quiet, notes=notes)
+    except LockedError as exc:
+        _err(str(exc))
+        return EXIT_LOCKED
+    except ScanInterrupted as exc:
+        _err(f"{exc} {folder.root}")
+        return EXIT_INTERRUPTED
+    except DiskSpaceLow as exc:
+        _err(f"{exc}\n  the rig was made safe; free space, then `btfrig scan --resume {folder.root}`")
+        return EXIT_NO_SPACE
+    except StepFailed as exc:
+        _err(f"{exc}\n  the rig was made safe; the scan folder is consistent: "
+             f"resume with `btfrig scan --resume {folder.root}`")
+        return EXIT_FAILED
+    except DeviceError as exc:
+        _err(f"device error while connecting or homing: {exc}\n  the rig was made safe; "
+             f"resume with `btfrig scan --resume {folder.root}` once it is fixed")
+        return EXIT_FAILED
+    d = summary.as_dict()
+    d["notes"] = notes
+    if args.json:
+        print(json.dumps(d, indent=2))
+    else:
+        print(f"scan {folder.root}: {d['steps_captured']} captured, {d['steps_recaptured']} recaptured, "
+              f"{d['steps_done_before']} already done of {d['steps_total']} in {d['seconds']:.1f} s")
+        for p in d["problems"] + notes:
+            print(f"  note: {p}")
+    return EXIT_OK
+
+
+def cmd_status(args) -> int:
+    st = pipeline.status(ScanFolder(Path(args.dir)), verify=args.verify)
+    if args.json:
+        print(json.dumps(st, indent=2))
+    else:
+        eta = f"{st['eta_s']:.0f} s" if st["eta_s"] is not None else "unknown"
+        print(f"{st['folder']}: {st['state']}, {st['steps_done']}/{st['steps_total']} steps "
+              f"({100 * st['fraction']:.1f} %), eta {eta}")
+        if st["failures"]:
+            print(f"  {st['failures']} failed attempts; last: {st['last_error']}")
+        if st["interrupted"]:
+            print("  the last run was interrupted; resume with `btfrig scan --resume`")
+        for p in st["problems"]:
+            print(f"  problem: {p}")
+    return EXIT_OK if st["complete"] else EXIT_INCOMPLETE
+
+
+def cmd_rectify(args) -> int:
+    folder = ScanFolder(Path(args.dir))
+    camera = None
+    if args.camera:
+        from btfrig.calibration.camera import CameraModel
+
+        camera = CameraModel.load(args.camera)
+    summ = pipeline.rectify(folder, camera, progress=not args.quiet)
+    rows = [v.as_dict() for v in summ.views]
+    if args.json:
+        print(json.dumps({"out": str(summ.out), "shape": summ.shape, "pitch_mm": summ.pitch_mm,
+                          "valid_fraction": summ.valid_fraction, "views": rows}, indent=2))
+    else:
+        print(f"rectified {summ.shape} -> {summ.out} (pitch {summ.pitch_mm:.4f} mm, "
+              f"{100 * summ.valid_fraction:.1f} % valid texels)")
+        for r in rows:
+            print(f"  view {r['view_index']:3d}: {r['n_tags']} tags, corner RMS {r['rms_px']:.3f} px")
+    return EXIT_OK
+
+
+def cmd_report(args) -> int:
+    folder = ScanFolder(Path(args.dir))
+    from btfrig.models import pca_rf
+
+    model_dir = folder.root / "models" / "pca-rf"
+    model = pca_rf.load(model_dir)
+    info = {"method": "pca-rf", "path": str(model_dir), "stored_bytes": int(model.stored_bytes),
+            "compression_ratio": float(model.compression_ratio)}
+    res = pipeline.report(folder, model, info)
+    if args.json:
+        print(json.dumps(res, indent=2))
+    else:
+        print(f"report -> {folder.root / 'report'}: MAE CIE Lab {res['mae_lab_model_vs_measured']:.3f}")
+        for f in res["figures"]:
+            print(f"  figure {f}")
+    return EXIT_OK
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("demo", help="scan, rectify, fit and report on the embedded simulated rig")
+    p.add_argument("--out", default="btfrig-demo", help="scan folder to create (default: ./btfrig-demo)")
+    p.add_argument("--k", type=int, default=4, help="PCA RF components per view (default 4)")
+    p.add_argument("--force", action="store_true", help="replace an existing demo folder")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(handler=cmd_demo)
+
+    p = sub.add_parser("plan", help="order a job's steps for the least scan time and estimate it")
+    p.add_argument("job", help="scan job TOML (rig, schedule, scene)")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--steps", action="store_true", help="with --json: list every step's joints and times")
+    p.set_defaults(handler=cmd_plan)
+
+    p = sub.add_parser("scan", help="run (or resume) a scan")
+    p.add_argument("job", nargs="?", help="scan job TOML (rig, schedule, scene)")
+    p.add_argument("--out", help="new scan folder")
+    p.add_argument("--skip-unreachable", action="store_true",
+                   help="capture only the steps the rig can reach (the BTF is then sparse)")
+    p.add_argument("--resume", metavar="DIR", help="continue the scan in DIR")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(handler=cmd_scan)
+
+    p = sub.add_parser("status", help="progress of a scan folder (exit 0 complete, 3 incomplete)")
+    p.add_argument("dir")
+    p.add_argument("--verify", action="store_true", help="re-check every file's checksum")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(handler=cmd_status)
+
+    p = sub.add_parser("rectify", help="detect fiducials and warp a scan's HDR images into btf.zarr")
+    p.add_argument("dir")
+    p.add_argument("--camera", help="camera model JSON (default: the manifest's)")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(handler=cmd_rectify)
+
+    p = sub.add_parser("report", help="figures and numbers for a scan's fitted PCA RF model")
+    p.add_argument("dir")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(handler=cmd_report)

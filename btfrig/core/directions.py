@@ -1,0 +1,72 @@
+"""Directions on the sample's upper hemisphere.
+
+Sample frame (Filip & Haindl, "Bidirectional Texture Function Modeling: A State of the Art
+Survey", IEEE TPAMI 31(11), 2009, Fig. 3): z = surface normal, x = the sample's reference edge,
+azimuth phi counter-clockwise from +x seen from above, elevation theta from +z. Degrees in
+configs, tables and on the command line; a direction is stored as (theta, phi) and as a unit vector.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Iterable
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Direction:
+    """A direction on the upper hemisphere of the sample frame, in degrees."""
+
+    theta_deg: float
+    phi_deg: float
+
+    def unit(self) -> np.ndarray:
+        """Unit vector (x, y, z) in the sample frame (float64)."""
+        return dirs_to_vectors(np.array([self.theta_deg, self.phi_deg]))
+
+    @staticmethod
+    def from_unit(v: np.ndarray) -> "Direction":
+        """Direction of a vector (need not be unit). At the pole phi is reported as 0."""
+        v = np.asarray(v, dtype=np.float64)
+        n = float(np.linalg.norm(v))
+        if not np.isfinite(n) or n == 0.0:
+            raise ValueError(f"cannot take the direction of vector {v!r}")
+        x, y, z = v / n
+        theta = float(np.degrees(np.arccos(np.clip(z, -1.0, 1.0))))
+        rho = float(np.hypot(x, y))
+        phi = 0.0 if rho < 1e-12 else float(np.degrees(np.arctan2(y, x))) % 360.0
+        return Direction(theta, phi)
+
+
+def dirs_to_vectors(dirs_deg: np.ndarray) -> np.ndarray:
+    """(..., 2) of (theta, phi) in degrees -> (..., 3) unit vectors (x, y, z), z = surface normal."""
+    d = np.radians(np.asarray(dirs_deg, dtype=np.float64))
+    th, ph = d[..., 0], d[..., 1]
+    return np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)], axis=-1)
+
+
+def vectors_to_dirs(v: np.ndarray) -> np.ndarray:
+    """(..., 3) vectors (need not be unit) -> (..., 2) (theta, phi) in degrees; phi in [0, 360),
+    0 at the pole. Zero vectors are an error (their direction is undefined)."""
+    v = np.asarray(v, dtype=np.float64)
+    n = np.linalg.norm(v, axis=-1)
+    if not np.all(np.isfinite(n)) or np.any(n == 0):
+        raise ValueError("cannot take the direction of a zero or non-finite vector")
+    u = v / n[..., None]
+    theta = np.degrees(np.arccos(np.clip(u[..., 2], -1.0, 1.0)))
+    rho = np.hypot(u[..., 0], u[..., 1])
+    phi = np.where(rho < 1e-12, 0.0, np.degrees(np.arctan2(u[..., 1], u[..., 0])) % 360.0)
+    return np.stack([theta, phi], axis=-1)
+
+
+def direction_table(dirs: Iterable[Direction]) -> np.ndarray:
+    """(n, 2) float64 table of (theta, phi) degrees, the form btf.zarr and the manifest store."""
+    return np.array([[d.theta_deg, d.phi_deg] for d in dirs], dtype=np.float64).reshape(-1, 2)
+
+
+def angle_between(a: np.ndarray, b: np.ndarray) -> float:
+    """Angle in degrees between two vectors (robust near 0 and 180)."""
+    a = np.asarray(a, float)
+    b = np.asarray(b, float)
+    return float(np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b)), np.dot(a, b))))

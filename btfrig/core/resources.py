@@ -1,0 +1,22 @@
+"""Where the shipped configs are: ``btfrig/configs`` in an installed wheel, ``configs/`` at the top
+of a source checkout."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+_PKG = Path(__file__).resolve().parent.parent
+
+
+def configs_dir() -> Path:
+    """The folder of shipped configs (rigs, scenes, schedules, jobs)."""
+    for cand in (_PKG / "configs", _PKG.parent / "configs"):
+        if (cand / "demo-scan.toml").is_file():
+            return cand
+    raise FileNotFoundError(f"btfrig's configs are not installed (looked in {_PKG / 'configs'} and "
+                            f"{_PKG.parent / 'configs'})")
+
+
+def config_path(name: str) -> Path:
+    """A shipped config by its path relative to the configs folder, e.g. ``"demo-scan.toml"``."""
+    return configs_dir() / name

@@ -1,0 +1,1 @@
+"""The formats layer: the scan folder (manifest, journal) and btf.zarr with its texel grid."""

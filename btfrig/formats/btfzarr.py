@@ -1,0 +1,160 @@
+"""The BTF cube on disk: a Zarr v3 group ``btf.zarr`` (format described in docs/formats.md).
+
+Arrays
+    ``btf``         (n_views, n_lights, H, W, 3) float16 or float32, scene-linear RGB, one image per chunk
+    ``view_dirs``   (n_views, 2) float64, (theta, phi) in degrees in the sample frame
+    ``light_dirs``  (n_lights, 2) float64, same convention
+    ``valid``       optional (n_views, n_lights, H, W) bool, pixels that had a valid HDR value
+    ``measured``    optional (n_views, n_lights) bool, images the schedule captured (a sparse
+                    schedule leaves the others NaN)
+Attributes
+    ``format`` = "btfrig-btf", ``version`` = 1, ``frame`` (the sample-frame convention),
+    ``pixel_pitch_mm`` (size of one rectified texel on the sample), ``units`` and free provenance.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import zarr
+
+from btfrig.core.errors import InputError
+
+FORMAT_NAME = "btfrig-btf"
+FORMAT_VERSION = 1
+FRAME_CONVENTION = (
+    "sample frame: z = surface normal, x = sample reference edge, "
+    "phi counter-clockwise from +x seen from above; theta from +z; degrees"
+)
+
+
+class BTFFormatError(InputError):
+    """A btf.zarr that is missing, of another format, or inconsistent."""
+
+
+@dataclass
+class BTFData:
+    """A BTF held in memory or lazily (``btf`` may be a zarr array: index it to read)."""
+
+    btf: np.ndarray
+    view_dirs: np.ndarray
+    light_dirs: np.ndarray
+    pixel_pitch_mm: float
+    attrs: dict = field(default_factory=dict)
+    valid: np.ndarray | None = None
+    measured: np.ndarray | None = None
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return tuple(self.btf.shape)
+
+
+def create_btf(path: Path, n_views: int, n_lights: int, height: int, width: int,
+               view_dirs: np.ndarray, light_dirs: np.ndarray, pixel_pitch_mm: float,
+               dtype: str = "float16", attrs: dict | None = None, with_valid: bool = True) -> zarr.Group:
+    """Create an empty ``btf.zarr`` to be filled image by image (one chunk per image)."""
+    view_dirs = np.asarray(view_dirs, dtype=np.float64)
+    light_dirs = np.asarray(light_dirs, dtype=np.float64)
+    if view_dirs.shape != (n_views, 2) or light_dirs.shape != (n_lights, 2):
+        raise BTFFormatError(
+            f"{path}: direction tables must be ({n_views}, 2) and ({n_lights}, 2), "
+            f"got {view_dirs.shape} and {light_dirs.shape}")
+    if dtype not in ("float16", "float32"):
+        raise BTFFormatError(f"{path}: dtype must be float16 or float32, got {dtype!r}")
+    root = zarr.open_group(str(path), mode="w", zarr_format=3)
+    root.create_array("btf", shape=(n_views, n_lights, height, width, 3), dtype=dtype,
+                      chunks=(1, 1, height, width, 3), fill_value=np.nan)
+    root.create_array("view_dirs", data=view_dirs)
+    root.create_array("light_dirs", data=light_dirs)
+    if with_valid:
+        root.create_array("valid", shape=(n_views, n_lights, height, width), dtype="bool",
+                          chunks=(1, 1, height, width), fill_value=False)
+    root.attrs.update({
+        "format": FORMAT_NAME,
+        "version": FORMAT_VERSION,
+        "frame": FRAME_CONVENTION,
+        "pixel_pitch_mm": float(pixel_pitch_mm),
+        "units": "scene-linear radiance, relative",
+        **(attrs or {}),
+    })
+    return root
+
+
+def write_btf(path: Path, btf: np.ndarray, view_dirs: np.ndarray, light_dirs: np.ndarray,
+              pixel_pitch_mm: float, dtype: str = "float32", attrs: dict | None = None,
+              valid: np.ndarray | None = None) -> None:
+    """Write a whole in-memory BTF (n_views, n_lights, H, W, 3) to ``path``."""
+    btf = np.asarray(btf)
+    if btf.ndim != 5 or btf.shape[-1] != 3:
+        raise BTFFormatError(f"{path}: btf must be (n_views, n_lights, H, W, 3), got {btf.shape}")
+    nv, nl, h, w, _ = btf.shape
+    root = create_btf(path, nv, nl, h, w, view_dirs, light_dirs, pixel_pitch_mm, dtype, attrs,
+                      with_valid=valid is not None)
+    root["btf"][...] = btf.astype(dtype)
+    if valid is not None:
+        root["valid"][...] = np.asarray(valid, dtype=bool)
+
+
+def open_btf(path: Path, load: bool = True, allow_sparse: bool = False) -> BTFData:
+    """Open a ``btf.zarr``; with ``load`` the cube is read into memory as float32.
+
+    A sparse BTF (not every (view, light) image measured) is refused unless ``allow_sparse``:
+    the methods that take a full cube must not receive its NaN placeholders."""
+    path = Path(path)
+    if not path.exists():
+        raise BTFFormatError(f"{path}: no such btf.zarr")
+    try:
+        root = zarr.open_group(str(path), mode="r")
+    except Exception as exc:  # zarr raises several types for a non-group
+        raise BTFFormatError(f"{path}: not a Zarr group ({exc})") from exc
+    attrs = dict(root.attrs)
+    if attrs.get("format") != FORMAT_NAME:
+        raise BTFFormatError(f"{path}: attribute 'format' is {attrs.get('format')!r}, expected {FORMAT_NAME!r}")
+    if int(attrs.get("version", -1)) > FORMAT_VERSION:
+        raise BTFFormatError(f"{path}: format version {attrs.get('version')} is newer than this btfrig reads "
+                             f"({FORMAT_VERSION})")
+    for name in ("btf", "view_dirs", "light_dirs"):
+        if name not in root:
+            raise BTFFormatError(f"{path}: array {name!r} is missing")
+    arr = root["btf"]
+    vd = np.asarray(root["view_dirs"][...], dtype=np.float64)
+    ld = np.asarray(root["light_dirs"][...], dtype=np.float64)
+    if arr.ndim != 5 or arr.shape[-1] != 3 or vd.shape != (arr.shape[0], 2) or ld.shape != (arr.shape[1], 2):
+        raise BTFFormatError(f"{path}: btf shape {arr.shape} does not match view_dirs {vd.shape} "
+                             f"and light_dirs {ld.shape}")
+    valid = root["valid"] if "valid" in root else None
+    measured = np.asarray(root["measured"][...], bool) if "measured" in root else None
+    if measured is not None and not measured.all() and not allow_sparse:
+        raise BTFFormatError(f"{path}: sparse BTF ({int(measured.sum())} of {measured.size} images measured); "
+                             "this needs a full view x light cube")
+    btf = arr
+    if load:
+        btf = np.asarray(arr[...], dtype=np.float32)
+        if valid is not None:
+            valid = np.asarray(valid[...], dtype=bool)
+        check = btf if measured is None else btf[measured]
+        if not np.all(np.isfinite(check)):
+            bad = int(np.count_nonzero(~np.isfinite(check)))
+            raise BTFFormatError(f"{path}: {bad} non-finite values in 'btf' (unwritten images?)")
+    return BTFData(btf=btf, view_dirs=vd, light_dirs=ld,
+                   pixel_pitch_mm=float(attrs.get("pixel_pitch_mm", float("nan"))), attrs=attrs, valid=valid,
+                   measured=measured)
+
+
+def texel_grid(sample_size_mm: tuple[float, float], n_x: int, oversample: int) -> tuple[np.ndarray, float]:
+    """Board coordinates (n_y*s, n_x*s, 2) of the sub-texel sample points, and the pitch in mm.
+
+    Texel (row i, column j) of the n_y x n_x grid covers the square
+    x in [-w/2 + j p, -w/2 + (j+1) p], y in [h/2 - (i+1) p, h/2 - i p] of the sample plane (row 0
+    at +y, seen from above; pitch p = w / n_x, n_y = round(h / p)); each is sampled at
+    ``oversample`` x ``oversample`` points at the centres of equal sub-squares."""
+    w, h = sample_size_mm
+    pitch = w / n_x
+    n_y = int(round(h / pitch))
+    s = oversample
+    xs = -w / 2 + (np.arange(n_x * s) + 0.5) * pitch / s
+    ys = h / 2 - (np.arange(n_y * s) + 0.5) * pitch / s
+    X, Y = np.meshgrid(xs, ys)
+    return np.stack([X, Y], axis=-1), pitch

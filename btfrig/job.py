@@ -1,0 +1,117 @@
+"""A scan job file: which rig, which schedule, (for a simulated camera) which scene, and the
+executor's timing, retry and disk-space settings. Paths are relative to the job file.
+
+    rig = "sim-rig.toml"
+    schedule = "schedules/demo-9x9.toml"
+    scene = "scenes/flat.toml"          # only for a rig whose camera is "sim"
+    sample_size_mm = [40.0, 40.0]       # a real camera: the sample region and the board
+    camera_model = "calib/camera.json"  # optional: a calibrated camera model (JSON)
+    [board]                             # a real camera: the fiducial board (rectify/board.py)
+    tag_size_mm = 10.0
+
+    [timing]                            # capture times the planner adds to motion
+    readout_s = 0.05
+    io_s = 0.02
+
+    [executor]
+    retries = 2                         # per step, after the first try
+    backoff_s = 1.0                     # doubled after every failed try
+    min_free_mb = 200                   # stop (resumable) when free space falls below
+    time_scale = 50.0                   # simulated rigs only: emulated seconds per wall second
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from pydantic import Field
+
+from btfrig.core.board import FiducialBoard
+from btfrig.core.config import ConfigError, StrictModel, load_config
+
+
+class TimingSpec(StrictModel):
+    readout_s: float = Field(0.05, ge=0)
+    io_s: float = Field(0.02, ge=0)
+    light_s: float = Field(0.01, ge=0)
+
+
+class ExecutorSpec(StrictModel):
+    retries: int = Field(2, ge=0, le=20)
+    backoff_s: float = Field(1.0, ge=0, le=600)
+    min_free_mb: float = Field(200.0, ge=0)
+    time_scale: float = Field(50.0, gt=0, le=10000)
+    plan_budget_s: float = Field(3.0, ge=0, le=600)
+    skip_unreachable: bool = False   # capture the reachable steps only (the BTF is then sparse)
+
+
+class NoiseSpec(StrictModel):
+    full_well_e: float = Field(gt=0)
+    read_noise_e: float = Field(ge=0)
+
+
+class JobFile(StrictModel):
+    rig: str
+    schedule: str
+    scene: str | None = None
+    # A real camera: what the rig looks at, and (optionally) its calibration.
+    board: FiducialBoard | None = None
+    sample_size_mm: tuple[float, float] | None = None
+    camera_model: str | None = None
+    noise: NoiseSpec | None = None
+    timing: TimingSpec = TimingSpec()
+    executor: ExecutorSpec = ExecutorSpec()
+
+
+@dataclass
+class Job:
+    path: Path
+    rig_path: Path
+    schedule_path: Path
+    scene_path: Path | None
+    rig: object          # rig.config.RigConfig
+    schedule: object     # acquisition.schedule.Schedule
+    scene: object | None  # sim.scene.Scene
+    timing: TimingSpec
+    executor: ExecutorSpec
+    board: FiducialBoard | None = None
+    sample_size_mm: tuple[float, float] | None = None
+    camera_model_path: Path | None = None
+    noise: NoiseSpec | None = None
+
+
+def load_job(path: Path | str) -> Job:
+    """Load a job file and every file it names (each validated; errors name that file)."""
+    from btfrig.acquisition.schedule import load_schedule
+    from btfrig.rig.config import load_rig_config
+
+    path = Path(path)
+    jf = load_config(path, JobFile)
+    base = path.parent
+
+    def resolve(p: str, field: str) -> Path:
+        q = (base / p).resolve()
+        if not q.exists():
+            raise ConfigError(path, [f"{field}: file {p!r} not found (looked for {q})"])
+        return q
+
+    rig_path = resolve(jf.rig, "rig")
+    sched_path = resolve(jf.schedule, "schedule")
+    rig = load_rig_config(rig_path)
+    schedule = load_schedule(sched_path)
+    scene = scene_path = None
+    if jf.scene is not None:
+        from btfrig.sim.scene import load_scene
+
+        scene_path = resolve(jf.scene, "scene")
+        scene = load_scene(scene_path)
+    if rig.camera.backend == "sim" and scene is None:
+        raise ConfigError(path, ["scene: required when the rig's camera backend is 'sim' "
+                                 f"({rig_path.name} [camera] backend = \"sim\")"])
+    if scene is None and (jf.board is None or jf.sample_size_mm is None):
+        raise ConfigError(path, ["board, sample_size_mm: required for a real camera (no scene): the fiducial "
+                                 "board and the sample region to rectify"])
+    cam = resolve(jf.camera_model, "camera_model") if jf.camera_model else None
+    return Job(path, rig_path, sched_path, scene_path, rig, schedule, scene, jf.timing, jf.executor,
+               jf.board, jf.sample_size_mm, cam, jf.noise)

@@ -1,0 +1,75 @@
+import numpy as np
+import pytest
+from btfrig.models import metrics
+from btfrig.models.interp import barycentric_weights, nine_weights
+from btfrig.models.synthetic import hemisphere_dirs
+
+
+def test_lab_of_white_black_and_grey():
+    lab = metrics.linear_rgb_to_lab(np.array([[2.0, 2.0, 2.0], [0.0, 0.0, 0.0], [0.36, 0.36, 0.36]]), 2.0)
+    np.testing.assert_allclose(lab[0], [100.0, 0.0, 0.0], atol=1e-3)
+    np.testing.assert_allclose(lab[1], [0.0, 0.0, 0.0], atol=1e-9)
+    # Y = 0.18 -> L* = 116 * 0.18^(1/3) - 16 = 49.50
+    assert lab[2, 0] == pytest.approx(116 * 0.18 ** (1 / 3) - 16, abs=1e-3)
+    assert abs(lab[2, 1]) < 1e-3 and abs(lab[2, 2]) < 1e-3
+
+
+def test_lab_known_red():
+    # sRGB red (linear 1,0,0) under D65: L*=53.24, a*=80.09, b*=67.20 (standard reference values)
+    lab = metrics.linear_rgb_to_lab(np.array([1.0, 0.0, 0.0]), 1.0)
+    np.testing.assert_allclose(lab, [53.24, 80.09, 67.20], atol=0.05)
+
+
+def test_lab_finite_for_negative_and_huge():
+    lab = metrics.linear_rgb_to_lab(np.array([[-1.0, 0.0, 5.0], [1e6, 1e6, 1e6]]), 1.0)
+    assert np.all(np.isfinite(lab))
+
+
+def test_mae_zero_and_positive_and_per_view_average():
+    rng = np.random.default_rng(0)
+    ref = rng.random((3, 2, 4, 4, 3)).astype(np.float32)
+    assert metrics.mae_lab(ref, ref) == 0.0
+    est = ref.copy()
+    est[1] *= 1.2
+    per = metrics.mae_lab_per_view(ref, est)
+    assert per.shape == (3,) and per[0] == 0 and per[2] == 0 and per[1] > 0
+    assert np.mean(per) == pytest.approx(metrics.mae_lab(ref, est))
+
+
+def test_mae_explicit_white_and_errors():
+    ref = np.ones((1, 1, 2, 2, 3)) * 0.5
+    est = ref * 0
+    # white 0.5: reference is L*=100, estimate black -> Delta E = 100
+    assert metrics.mae_lab(ref, est, white=0.5) == pytest.approx(100.0, abs=1e-3)
+    with pytest.raises(ValueError):
+        metrics.mae_lab(ref, est[..., :2])
+    with pytest.raises(ValueError):
+        metrics.mae_lab(ref, est + np.nan)
+    with pytest.raises(ValueError):
+        metrics.linear_rgb_to_lab(ref, 0.0)
+
+
+def test_barycentric_exact_at_measured_and_sums_to_one():
+    d = hemisphere_dirs(25)
+    idx, w = barycentric_weights(d, d[7])
+    assert idx[0] == 7 and w[0] == pytest.approx(1.0)
+    for q in [(10.0, 33.0), (50.0, 200.0), (89.0, 10.0), (0.0, 0.0)]:
+        idx, w = barycentric_weights(d, q)
+        assert np.all(w >= 0) and w.sum() == pytest.approx(1.0)
+    # Interpolating the direction vectors themselves gives back (close to) the query inside the hull
+    from btfrig.core.directions import dirs_to_vectors
+    q = (40.0, 100.0)
+    idx, w = barycentric_weights(d, q)
+    p = (w[:, None] * dirs_to_vectors(d[idx])).sum(0)
+    np.testing.assert_allclose(p[:2], dirs_to_vectors(np.array(q))[:2], atol=1e-9)
+
+
+def test_nine_weights_and_degenerate_tables():
+    d = hemisphere_dirs(9)
+    nw = nine_weights(d, d, (20.0, 10.0), (60.0, 100.0))
+    assert 1 <= len(nw) <= 9 and sum(x for _, _, x in nw) == pytest.approx(1.0)
+    idx, w = barycentric_weights(np.array([[30.0, 0.0]]), (10.0, 5.0))
+    assert idx[0] == 0 and w[0] == 1.0
+    line = np.array([[0.0, 0.0], [30.0, 0.0], [60.0, 0.0]])
+    idx, w = barycentric_weights(line, (45.0, 0.0))
+    assert w.sum() == pytest.approx(1.0) and np.all(np.isfinite(w))

@@ -1,0 +1,226 @@
+"""DYNAMIXEL driver (official dynamixel-sdk, unmodified) against the Protocol 2.0 emulator on a pty."""
+
+import time
+from pathlib import Path
+
+import pytest
+from btfrig.rig.config import load_rig_config
+from btfrig.rig.dynamixel import DxlBus, DxlServo
+from btfrig.rig.errors import (
+    DeviceDisconnected,
+    DeviceTimeout,
+    DxlCommError,
+    DxlHardwareError,
+    DxlModelError,
+    DxlStatusError,
+    LimitError,
+)
+from btfrig.rig.motion import Trapezoid
+from btfrig.sim.emulators.dynamixel import build_packet, crc16, stuff, unstuff
+from btfrig.sim.emulators.process import dynamixel_process
+from dynamixel_sdk import PacketHandler
+from dynamixel_sdk.robotis_def import COMM_SUCCESS
+
+CFG = load_rig_config(Path(__file__).resolve().parents[2] / "configs" / "sim-rig.toml")
+SCALE = 20.0
+pytestmark = pytest.mark.timeout(30)
+
+
+@pytest.fixture
+def bus():
+    # the emulator runs in its own process, as a real servo would (see sim.emulators.process)
+    emu = dynamixel_process(CFG.servos, time_scale=SCALE, seed=3, initial_deg={1: 10.0}).start()
+    b = DxlBus(CFG.servos, port=emu.port)
+    b.open()
+    try:
+        yield emu, b
+    finally:
+        b.close()
+        emu.stop()
+
+
+def turntable(b):
+    return DxlServo(b, CFG.servos.servos[0])
+
+
+def test_stuffing_and_crc_match_the_sdk():
+    pk = PacketHandler(2.0)
+    payload = bytes([0x00, 0xFF, 0xFF, 0xFD, 0x12])
+    pkt = build_packet(1, 0x55, payload)
+    assert b"\xff\xff\xfd\xfd" in pkt[7:]
+    assert unstuff(stuff(payload)) == payload
+    assert crc16(pkt[:-2]) == pk.updateCRC(0, list(pkt[:-2]), len(pkt) - 2)
+
+
+def test_sdk_ping_and_read_raw(bus):
+    emu, b = bus
+    model, result, error = b.pk.ping(b.ph, 1)
+    assert (model, result, error) == (1020, COMM_SUCCESS, 0)
+    pos, result, _ = b.pk.read4ByteTxRx(b.ph, 1, 132)
+    assert result == COMM_SUCCESS and pos == round(10.0 / 360 * 4096)
+
+
+def test_connect_configures_extended_mode_and_profiles(bus):
+    emu, b = bus
+    s = turntable(b)
+    assert s.connect() == 1020
+    assert emu.get("servos[1].table[11]") == 4 and emu.get("servos[1].table[64]") == 1
+    assert emu.get("servos[1].u32(112)") == 44 and emu.get("servos[1].u32(108)") == 6         # 60 deg/s, 120 deg/s^2 in servo units
+    assert s.position() == pytest.approx(10.0, abs=0.05)
+
+
+def test_multi_turn_move_timing_follows_trapezoid(bus):
+    emu, b = bus
+    s = turntable(b)
+    s.connect()
+    t0 = time.monotonic()
+    pos = s.move_to(400.0)                                  # more than one turn
+    wall = time.monotonic() - t0
+    assert pos == pytest.approx(400.0, abs=CFG.servos.servos[0].tolerance)
+    assert emu.angle_deg(1) == pytest.approx(400.0, abs=0.05)
+    v, a = s.profile
+    model = Trapezoid(390.0, v, a).duration
+    mv = emu.get("servos[1].moves[-1]")
+    assert mv["t_end"] - mv["t_start"] == pytest.approx(model, rel=1e-3)
+    assert model / SCALE <= wall < model / SCALE + 0.3 + s.spec.settle_s
+
+
+def test_wrong_model_number():
+    emu = dynamixel_process(CFG.servos, time_scale=SCALE, model_override={1: 1060}).start()
+    b = DxlBus(CFG.servos, port=emu.port)
+    b.open()
+    try:
+        with pytest.raises(DxlModelError, match=r"model number 1060 \(XL430-W250\) but the config expects 1020"):
+            turntable(b).connect()
+        assert emu.get("servos[1].table[64]") == 0          # nothing was enabled
+    finally:
+        b.close()
+        emu.stop()
+
+
+def test_out_of_range_target_sends_nothing(bus):
+    emu, b = bus
+    s = turntable(b)
+    s.connect()
+    n = emu.get("packets_in")
+    with pytest.raises(LimitError, match=r"target 721.0 deg outside \[-720.0, 720.0\]; nothing sent"):
+        s.start_move(721.0)
+    assert emu.get("packets_in") == n
+
+
+def test_status_error_is_named(bus):
+    emu, b = bus
+    s = turntable(b)
+    s.connect()
+    with pytest.raises(DxlStatusError, match=r"error 7 \(access error\)") as ei:
+        b.write(s.name, 1, 11, 1, 3)                        # EEPROM while torque is on
+    assert ei.value.data[:4] == b"\xff\xff\xfd\x00" and emu.port in str(ei.value)
+
+
+@pytest.mark.slow
+def test_garbled_and_dropped_status_retried(bus):
+    emu, b = bus
+    s = turntable(b)
+    s.connect()
+    r0 = b.stats["retries"]
+    emu.inject("status", "garble", 1)
+    assert s.position() == pytest.approx(10.0, abs=0.05)
+    emu.inject("status", "drop", 1)
+    assert s.position() == pytest.approx(10.0, abs=0.05)
+    emu.inject("status", "mute", 2)
+    assert s.position() == pytest.approx(10.0, abs=0.05)
+    assert b.stats["retries"] - r0 == 4
+    emu.inject("status", "mute", 10)
+    with pytest.raises(DxlCommError, match=r"no valid status after 6 attempts.*There is no status packet"):
+        s.position()
+
+
+def test_late_status_is_awaited_not_resent(bus):
+    emu, b = bus
+    s = turntable(b)
+    s.connect()
+    r0, n0 = b.stats["retries"], emu.get("packets_in")
+    emu.inject("status", "late", 1, 0.12)         # 120 ms: well past the SDK's ~34 ms
+    t0 = time.monotonic()
+    assert s.position() == pytest.approx(10.0, abs=0.05)
+    assert 0.12 <= time.monotonic() - t0 < 0.25 + 0.1
+    assert b.stats["late_status"] == 1 and b.stats["retries"] == r0
+    assert emu.get("packets_in") == n0 + 1        # the instruction went out once
+
+
+def test_overload_then_reboot_recovery(bus):
+    emu, b = bus
+    s = turntable(b)
+    s.connect()
+    s.move_to(380.0)
+    s.start_move(500.0)
+    time.sleep(0.05)
+    emu.overload(1)
+    with pytest.raises(DxlHardwareError, match="overload") as ei:
+        s.wait(500.0, 5.0)
+    assert ei.value.status == 0x20 and emu.get("servos[1].table[64]") == 0     # torque off: safe
+    here = emu.angle_deg(1)
+    assert 380.0 < here < 500.0
+    pos = s.recover()
+    assert pos == pytest.approx(here, abs=0.1)             # multi-turn offset restored after reboot
+    assert emu.get("servos[1].table[70]") == 0
+    assert s.move_to(450.0) == pytest.approx(450.0, abs=0.3)
+    assert emu.angle_deg(1) == pytest.approx(450.0, abs=0.05)
+
+
+def test_hardware_error_at_connect(bus):
+    emu, b = bus
+    emu.overload(1)
+    with pytest.raises(DxlHardwareError, match="0x20 \\(overload\\)"):
+        turntable(b).connect()
+
+
+def test_stalled_servo_times_out_and_holds(bus):
+    emu, b = bus
+    s = turntable(b)
+    s.connect()
+    s.start_move(200.0)
+    time.sleep(0.02)
+    emu.stall(1)
+    with pytest.raises(DeviceTimeout, match="not at 200.000 deg after 0.30 s"):
+        s.wait(200.0, 0.3)
+    emu.stall(1, False)
+    # the goal was reset to where the horn stopped: it does not lunge on
+    time.sleep(0.05)
+    assert emu.angle_deg(1) < 200.0 - 1.0
+    assert s.wait(s.position(), 1.0) < 200.0
+
+
+def test_disconnect_mid_move(bus):
+    emu, b = bus
+    s = turntable(b)
+    s.connect()
+    s.start_move(300.0)
+    emu.disconnect()
+    with pytest.raises((DeviceDisconnected, DxlCommError)) as ei:
+        s.wait(300.0, 2.0)
+    assert emu.port in str(ei.value)
+    s.torque_off()                                          # safe path never raises
+
+
+def test_unknown_status_error_number(bus):
+    emu, b = bus
+    s = turntable(b)
+    s.connect()
+    emu.replace_next("status", list(build_packet(1, 0x55, bytes([0x09, 0, 0, 0, 0]))))
+    with pytest.raises(DxlStatusError, match=r"error 9 \(unknown error number\)") as ei:
+        s.position()
+    assert ei.value.data == build_packet(1, 0x55, bytes([0x09, 0, 0, 0, 0]))
+
+
+def test_garbled_instruction_gets_crc_error_and_is_resent(bus):
+    emu, b = bus
+    s = turntable(b)
+    s.connect()
+    r0 = b.stats["retries"]
+    for _ in range(6):
+        emu.inject("rx", "garble", 1)             # the servo receives a corrupted READ
+        assert s.position() == pytest.approx(10.0, abs=0.05)
+    # a hit in the body fails the CRC (status error 3: resent); a hit in the header or id goes
+    # unanswered (SDK timeout: resent); either way exactly one retry per corrupted packet
+    assert emu.get("crc_errors") >= 1 and b.stats["retries"] - r0 == 6

@@ -1,0 +1,223 @@
+"""DeviceRig (kinematics + all drivers) against the emulators of a whole rig on ptys."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from btfrig.rig.base import RigBackend
+from btfrig.rig.config import load_rig_config, rig_config_from_dict
+from btfrig.rig.errors import DxlHardwareError, LimitError
+from btfrig.rig.hardware import DeviceRig
+from btfrig.sim.emulators import start_emulators
+
+from btfrig.core.directions import Direction, angle_between
+
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+SCALE = 25.0
+pytestmark = pytest.mark.timeout(60)
+
+
+def fast_cfg(name):
+    """The shipped config with settle times cut (settling is wall time, not emulated time)."""
+    data = load_rig_config(CONFIGS / f"{'sim' if name == 'default' else name}-rig.toml").model_dump()
+    for sec in ("gantry", "servos"):
+        if data.get(sec):
+            for ax in data[sec]["axes" if sec == "gantry" else "servos"]:
+                ax["settle_s"] = 0.01
+    data["light_controller"]["reply_timeout_s"] = 0.3
+    return rig_config_from_dict(data)
+
+
+class FakeCamera:
+    """Stands in for the lead's camera; raises a Ctrl-C mid-exposure when asked."""
+
+    def __init__(self):
+        self.interrupt = False
+        self.calls = 0
+
+    def capture(self, exposure_s, path):
+        self.calls += 1
+        if self.interrupt:
+            raise KeyboardInterrupt
+        return None
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["default", "bonn03", "yale03"])
+def test_move_to_reaches_the_directions(name):
+    cfg = fast_cfg(name)
+    rng = np.random.default_rng(7)
+    with start_emulators(cfg, time_scale=SCALE) as emu:
+        rig = DeviceRig(emu.config, camera=FakeCamera())
+        assert isinstance(rig, RigBackend)
+        with rig:
+            rig.home()
+            moved = 0
+            for _ in range(6):
+                if moved == 3:
+                    break
+                view = Direction(rng.uniform(0, 60), rng.uniform(0, 360))
+                light = Direction(rng.uniform(10, 60), rng.uniform(0, 360))
+                try:
+                    rig.plan(view, light)
+                except Exception:
+                    continue
+                reached = rig.move_to(view, light)
+                moved += 1
+                v_meas, _ = rig.directions()
+                assert angle_between(v_meas.unit(), view.unit()) < 0.2
+                true = emu.joint_positions()
+                for j, v in reached.items():
+                    assert true[j] == pytest.approx(v, abs=0.1)
+                # forward kinematics of the *emulated* pose gives the requested view
+                led = rig.light_on(light)
+                v_got, l_got = rig.kin.forward(true, led)
+                assert angle_between(v_got.unit(), view.unit()) < 0.2
+                assert angle_between(l_got.unit(), light.unit()) < cfg.kinematics.light_tolerance_deg + 0.2
+                assert emu.lit() == {(led.arc, led.index): 1.0}
+                rig.lights_off()
+                assert emu.lit() == {}
+            assert moved == 3
+
+
+def test_limits_checked_before_anything_moves():
+    cfg = fast_cfg("default")
+    with start_emulators(cfg, time_scale=SCALE) as emu:
+        with DeviceRig(emu.config) as rig:
+            rig.home()
+            n_g, n_d = len(emu.grbl.rx_log), emu.dynamixel.get("packets_in")
+            with pytest.raises(LimitError, match="turntable"):
+                rig.move_joints({"camera": 100.0, "turntable": 9999.0})
+            assert len(emu.grbl.rx_log) == n_g and emu.dynamixel.get("packets_in") == n_d
+
+
+def test_fault_mid_move_leaves_rig_safe():
+    cfg = fast_cfg("default")
+    with start_emulators(cfg, time_scale=SCALE) as emu:
+        with DeviceRig(emu.config) as rig:
+            rig.home()
+            rig.move_to(Direction(30.0, 0.0), Direction(45.0, 90.0))
+            rig.light_on(Direction(45.0, 90.0))
+            assert emu.lit()
+            # the turntable overloads while the next move is under way
+            rig.move_timeout_s = 5.0
+            import threading
+            threading.Timer(0.05, emu.dynamixel.overload, args=(1,)).start()
+            with pytest.raises(DxlHardwareError, match="overload"):
+                rig.move_to(Direction(60.0, 200.0), Direction(30.0, 10.0))
+            assert emu.lit() == {}                                  # lights off
+            assert emu.grbl.state in ("Idle", "Hold:0", "Hold:1")   # gantry stopped or done
+            rig.make_safe()
+            rig.make_safe()                                         # idempotent
+            # documented recovery: reboot the servo, home again, carry on
+            rig.servos["turntable"].recover()
+            rig.home()
+            rig.move_to(Direction(20.0, 10.0), Direction(30.0, 10.0))
+
+
+def test_ctrl_c_during_capture_turns_lights_off(tmp_path):
+    cfg = fast_cfg("default")
+    cam = FakeCamera()
+    with start_emulators(cfg, time_scale=SCALE) as emu:
+        rig = DeviceRig(emu.config, camera=cam)
+        with pytest.raises(KeyboardInterrupt):
+            with rig:
+                rig.home()
+                rig.move_to(Direction(0.0, 0.0), Direction(30.0, 0.0))
+                rig.light_on(Direction(30.0, 0.0))
+                assert emu.lit()
+                cam.interrupt = True
+                rig.capture(0.01, tmp_path / "f.dng")
+        assert emu.lit() == {}
+        assert emu.lights.history[-1][1] == {}
+
+
+def test_disconnected_light_controller_make_safe_does_not_raise():
+    cfg = fast_cfg("default")
+    with start_emulators(cfg, time_scale=SCALE) as emu:
+        rig = DeviceRig(emu.config)
+        rig.connect()
+        emu.lights.disconnect()
+        rig.make_safe()
+        rig.close()
+
+
+def test_axes_move_concurrently():
+    from btfrig.rig.motion import Trapezoid
+
+    cfg = fast_cfg("default")
+    with start_emulators(cfg, time_scale=SCALE) as emu:
+        with DeviceRig(emu.config) as rig:
+            rig.home()
+            targets = {"camera": 400.0, "turntable": 270.0, "arc": 180.0}
+            reached = rig.move_joints(targets)
+            assert reached["camera"] == pytest.approx(400.0) and reached["arc"] == pytest.approx(180.0, abs=0.3)
+            # wall-clock intervals of the three moves (CLOCK_MONOTONIC is shared by processes)
+            g = emu.grbl.moves_done[-1]
+            t0g = emu.grbl._t0
+            spans = {"camera": (t0g + g["t_start"] / SCALE, t0g + g["t_end"] / SCALE)}
+            t0d = emu.dynamixel.get("_t0")
+            for joint, i in (("turntable", 1), ("arc", 2)):
+                m = emu.dynamixel.get(f"servos[{i}].moves[-1]")
+                spans[joint] = (t0d + m["t_start"] / SCALE, t0d + m["t_end"] / SCALE)
+            # the moves overlap: all started before any ended
+            assert max(a for a, _ in spans.values()) < min(b for _, b in spans.values())
+            # and each took its trapezoid time (emulated)
+            assert g["t_end"] - g["t_start"] == pytest.approx(Trapezoid(400.0, 100.0, 200.0).duration)
+
+
+def test_sigterm_in_a_child_process_turns_lights_off(tmp_path):
+    """A scan process killed by SIGTERM (systemd) still switches the lights off."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    cfg = fast_cfg("default")
+    with start_emulators(cfg, time_scale=SCALE) as emu:
+        script = tmp_path / "scan.py"
+        script.write_text(
+            "import sys, time\n"
+            "from btfrig.rig.config import rig_config_from_dict\n"
+            "from btfrig.rig.hardware import DeviceRig, exit_on_sigterm\n"
+            "import json\n"
+            f"cfg = rig_config_from_dict(json.loads({emu.config.model_dump_json()!r}))\n"
+            "exit_on_sigterm()\n"
+            "with DeviceRig(cfg) as rig:\n"
+            "    rig.lights.solo(0, 2, 1.0)\n"
+            "    print('lit', flush=True)\n"
+            "    time.sleep(30)\n")
+        p = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True,
+                             cwd=Path(__file__).resolve().parents[2])
+        try:
+            assert p.stdout.readline().strip() == "lit"
+            assert emu.lit() == {(0, 2): 1.0}
+            os.kill(p.pid, signal.SIGTERM)
+            assert p.wait(timeout=10) == 128 + signal.SIGTERM
+        finally:
+            if p.poll() is None:
+                p.kill()
+        assert emu.lit() == {}
+        assert "WDT" not in emu.lights.flags      # switched off by the host, not by the watchdog
+
+
+def test_gantry_alarm_aborts_servo_moves_and_recovers():
+    import threading
+    import time
+
+    cfg = fast_cfg("default")
+    with start_emulators(cfg, time_scale=SCALE) as emu:
+        with DeviceRig(emu.config) as rig:
+            rig.home()
+            rig.lights.solo(0, 3, 1.0)
+            threading.Timer(0.03, emu.grbl.alarm, args=(1,)).start()
+            from btfrig.rig.errors import GrblAlarm
+            with pytest.raises(GrblAlarm, match="ALARM:1"):
+                rig.move_joints({"camera": 800.0, "turntable": 700.0})   # turntable alone: ~0.47 s wall
+            assert emu.lit() == {}
+            true = emu.dynamixel.angle_deg(1)
+            assert true < 650.0                                          # the servo did not run to the end
+            time.sleep(0.05)
+            assert emu.dynamixel.angle_deg(1) == pytest.approx(true, abs=0.5)   # servo held
+            rig.home()                                                   # $H clears the alarm
+            assert rig.move_joints({"camera": 50.0})["camera"] == pytest.approx(50.0)

@@ -1,0 +1,162 @@
+"""Kinematics round trips (inverse then forward) for the three rig topologies."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from btfrig.rig.config import load_rig_config, rig_config_from_dict
+from btfrig.rig.errors import UnreachableError
+from btfrig.rig.kinematics import Kinematics
+
+from btfrig.core.config import ConfigError
+from btfrig.core.directions import Direction, angle_between
+
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+TOPOLOGIES = ["default", "bonn03", "yale03"]
+
+
+def kin(name):
+    return Kinematics(load_rig_config(CONFIGS / f"{'sim' if name == 'default' else name}-rig.toml"))
+
+
+def _check(k, view, light, cur=None):
+    pose = k.inverse(view, light, cur)
+    v, l_ = k.forward(pose.joints, pose.led)
+    assert angle_between(v.unit(), view.unit()) < 1e-6
+    assert angle_between(l_.unit(), light.unit()) <= k.k.light_tolerance_deg + 1e-9
+    for name, spec in k.specs.items():
+        assert spec.min - 1e-9 <= pose.joints[name] <= spec.max + 1e-9
+    return pose
+
+
+@pytest.mark.parametrize("name", TOPOLOGIES)
+def test_round_trip_random(name):
+    k = kin(name)
+    rng = np.random.default_rng(1234)
+    cur = k.home_joints()
+    ok = 0
+    for _ in range(200):
+        view = Direction(rng.uniform(0, k.k.max_view_theta_deg), rng.uniform(0, 360))
+        light = Direction(rng.uniform(0, k.k.max_light_theta_deg), rng.uniform(0, 360))
+        try:
+            pose = _check(k, view, light, cur)
+        except UnreachableError as e:
+            assert "min_separation" in e.reason  # the only legitimate failure for these rigs
+            continue
+        ok += 1
+        cur = pose.joints  # walk: next solution chosen near this one
+    assert ok >= 180
+
+
+@pytest.mark.parametrize("name", TOPOLOGIES)
+def test_view_pole_keeps_free_axis(name):
+    k = kin(name)
+    cur = k.home_joints()
+    free = {"default": "turntable", "bonn03": "yaw", "yale03": "pan"}[name]
+    cur[free] = 37.0
+    for phi in (0.0, 123.0, 359.9):
+        pose = _check(k, Direction(0.0, phi), Direction(45.0, 200.0), cur)
+        if name == "yale03":
+            assert pose.joints[free] == pytest.approx(37.0)  # phi_v undefined: do not move
+        elif name == "default":
+            # either the turntable stays or the arc does: whichever is faster
+            assert pose.joints["turntable"] == pytest.approx(37.0) or pose.joints["arc"] == pytest.approx(0.0)
+
+
+def test_default_azimuth_wrap_chooses_nearest_turn():
+    k = kin("default")
+    cur = k.home_joints()
+    cur["turntable"] = 355.0
+    # phi_v = -psi: psi = -1 (mod 360) = 359 is nearest to 355, not -1
+    pose = _check(k, Direction(30.0, 1.0), Direction(45.0, 90.0), cur)
+    assert pose.joints["turntable"] == pytest.approx(359.0)
+    cur["turntable"] = -3.0
+    pose = _check(k, Direction(30.0, 1.0), Direction(45.0, 90.0), cur)
+    assert pose.joints["turntable"] == pytest.approx(-1.0)
+    # azimuth 359.99 vs 0.01 are neighbours
+    cur = pose.joints
+    pose2 = _check(k, Direction(30.0, 359.99), Direction(45.0, 90.0), cur)
+    assert abs(pose2.joints["turntable"] - pose.joints["turntable"]) < 2.0
+
+
+def test_default_camera_side_choice():
+    k = kin("default")
+    cur = k.home_joints()
+    cur["camera"] = -500.0
+    cur["turntable"] = 180.0
+    pose = _check(k, Direction(40.0, 0.0), Direction(30.0, 10.0), cur)
+    # from the negative side of the rail, staying there (psi 180) is faster than crossing
+    assert pose.joints["camera"] < 0
+    assert pose.joints["camera"] == pytest.approx(-np.radians(40.0) * 600.0)
+
+
+def test_default_forward_matches_documented_frames():
+    k = kin("default")
+    j = {"camera": np.radians(30) * 600.0, "turntable": 40.0, "arc": 100.0}
+    v, l_ = k.forward(j, k.leds()[4])
+    assert v.theta_deg == pytest.approx(30.0)
+    assert v.phi_deg == pytest.approx(320.0)          # phi_v = -psi
+    assert l_.theta_deg == pytest.approx(30.0)        # LED 4 at 30 deg
+    assert l_.phi_deg == pytest.approx(60.0)          # phi_i = alpha - psi
+
+
+def test_unreachable_reasons():
+    k = kin("default")
+    with pytest.raises(UnreachableError, match="view theta 85.000 outside"):
+        k.inverse(Direction(85.0, 0.0), Direction(30.0, 0.0))
+    b = kin("bonn03")
+    with pytest.raises(UnreachableError, match="min_separation"):
+        b.inverse(Direction(30.0, 10.0), Direction(31.0, 10.0))
+
+
+def test_turntable_limits_reported():
+    data = load_rig_config(CONFIGS / "sim-rig.toml").model_dump()
+    data["servos"]["servos"][0].update(min=-10.0, max=10.0)
+    k = Kinematics(rig_config_from_dict(data))
+    with pytest.raises(UnreachableError, match=r"turntable .* no equivalent inside \[-10.0, 10.0\]"):
+        k.inverse(Direction(30.0, 90.0), Direction(30.0, 0.0))
+
+
+def test_fixed_arc_led_choice():
+    data = load_rig_config(CONFIGS / "sim-rig.toml").model_dump()
+    data["servos"]["servos"] = data["servos"]["servos"][:1]
+    data["kinematics"]["arcs"] = [{"index": 0, "azimuth_deg": 0.0, "elevations_deg": [0.0, 30.0, 60.0]},
+                                  {"index": 1, "azimuth_deg": 180.0, "elevations_deg": [30.0, 60.0]}]
+    k = Kinematics(rig_config_from_dict(data))
+    # view pole: the turntable is free to put the light azimuth on a fixed arc
+    pose = _check(k, Direction(0.0, 0.0), Direction(60.0, 75.0))
+    assert pose.led.index in (1, 2)
+    # off the pole the turntable is fixed by the view: only the light on the matching arc works
+    pose = _check(k, Direction(20.0, 0.0), Direction(30.0, 180.0))
+    assert (pose.led.arc, pose.led.index) == (1, 0)
+    with pytest.raises(UnreachableError, match="nearest LED"):
+        k.inverse(Direction(20.0, 0.0), Direction(30.0, 90.0))
+
+
+def test_config_errors_name_file_and_field(tmp_path):
+    text = (CONFIGS / "sim-rig.toml").read_text().replace("max_velocity = 100.0", "max_velocity = -1.0")
+    p = tmp_path / "bad-rig.toml"
+    p.write_text(text)
+    with pytest.raises(ConfigError) as ei:
+        load_rig_config(p)
+    assert "bad-rig.toml" in str(ei.value) and "gantry.axes[0].max_velocity" in str(ei.value)
+    p.write_text(text.replace("max_velocity = -1.0", "max_velocity = 100.0").replace('joint = "arc"\nid = 2', 'joint = "arcx"\nid = 2'))
+    with pytest.raises(ConfigError, match=r"not driven by any device: \['arc'\]"):
+        load_rig_config(p)
+
+
+def test_light_pole_keeps_arc():
+    k = kin("default")
+    cur = k.home_joints()
+    cur["arc"] = 123.0
+    pose = _check(k, Direction(40.0, 30.0), Direction(0.0, 0.0), cur)
+    assert pose.led.index == 0 and pose.joints["arc"] == pytest.approx(123.0)
+
+
+def test_both_poles():
+    for name in TOPOLOGIES:
+        k = kin(name)
+        try:
+            _check(k, Direction(0.0, 0.0), Direction(0.0, 0.0))
+        except UnreachableError as e:
+            assert "min_separation" in e.reason     # camera and lamp cannot coincide on these rigs

@@ -1,0 +1,176 @@
+"""Light controller driver against its emulator: protocol, checksums, watchdog, faults."""
+
+import time
+from pathlib import Path
+
+import pytest
+from btfrig.rig.config import load_rig_config
+from btfrig.rig.errors import DeviceDisconnected, DeviceTimeout, LightError, ProtocolError
+from btfrig.rig.lights import LightController, frame, unframe
+from btfrig.sim.emulators.lights import LightEmulator
+
+CFG = load_rig_config(Path(__file__).resolve().parents[2] / "configs" / "sim-rig.toml")
+LC = CFG.light_controller.model_copy(update={"heartbeat_s": 0.05, "watchdog_s": 0.3, "reply_timeout_s": 0.2})
+pytestmark = pytest.mark.timeout(30)
+
+
+@pytest.fixture
+def lights():
+    emu = LightEmulator([12, 4], time_scale=20.0, seed=5).start()
+    lc = LightController(LC, port=emu.port)
+    try:
+        yield emu, lc
+    finally:
+        lc.close()
+        emu.stop()
+
+
+def wait_for(pred, timeout=2.0):
+    deadline = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.005)
+    return True
+
+
+def test_framing():
+    assert frame("OFF") == b"OFF*4F\n"
+    assert unframe(b"OFF*4F\n") == "OFF"
+    assert unframe(b"OFG*09\n") is None
+
+
+def test_identify_select_and_state(lights):
+    emu, lc = lights
+    assert lc.connect().startswith("BTFLIGHT 1.0")
+    assert lc.leds_per_arc == [12, 4]
+    lc.solo(0, 5, 0.5)
+    assert emu.lit() == {(0, 5): 0.5}
+    lc.set(1, 2, 1.0)
+    assert lc.state()["on"] == {(0, 5): 0.5, (1, 2): 1.0}
+    lc.solo(1, 3, 0.25)
+    assert emu.lit() == {(1, 3): 0.25}
+    lc.off()
+    assert emu.lit() == {} and lc.state()["on"] == {}
+    temps = lc.temperatures()
+    assert len(temps) == 2 and all(20 < t < 30 for t in temps)
+
+
+def test_bad_led_is_rejected_before_sending(lights):
+    emu, lc = lights
+    lc.connect()
+    n = len(emu.rx_log)
+    with pytest.raises(LightError, match=r"no LED 12 on arc 0"):
+        lc.solo(0, 12)
+    with pytest.raises(LightError, match=r"level 1.5 outside"):
+        lc.solo(0, 1, 1.5)
+    assert len(emu.rx_log) == n
+
+
+def test_controller_error_is_named(lights):
+    emu, lc = lights
+    lc.connect()
+    with pytest.raises(LightError, match=r"ERR 3 \(no such LED\)") as ei:
+        lc.transact("SET 7 0 100")
+    assert ei.value.data.startswith(b"ERR SET 3") and emu.port in str(ei.value)
+    with pytest.raises(LightError, match=r"ERR 1 \(unknown command\)"):
+        lc.transact("FLASH")
+
+
+def test_heartbeat_keeps_lights_on_and_watchdog_turns_them_off(lights):
+    emu, lc = lights
+    lc.connect()
+    lc.solo(0, 3, 1.0)
+    # heartbeats (every 50 ms) keep the 300 ms watchdog from tripping
+    assert wait_for(lambda: lc.stats["heartbeats"] >= 10)
+    assert emu.lit() == {(0, 3): 1.0} and "WDT" not in emu.flags
+    lc.stop_heartbeat()                                  # the host hangs
+    t0 = time.monotonic()
+    assert wait_for(lambda: not emu.lit(), 2.0)
+    assert 0.15 < time.monotonic() - t0 < 1.5             # ~watchdog_s (0.3 s) after the last command
+    with pytest.raises(LightError, match="!WATCHDOG: every LED was switched off"):
+        lc.state()
+
+
+def test_garbled_and_dropped_replies_are_retried(lights):
+    emu, lc = lights
+    lc.connect()
+    lc.stop_heartbeat()
+    lc.transact("WDT 60000")
+    r0 = lc.stats["retries"]
+    emu.inject("reply", "garble", 1)
+    lc.solo(0, 1, 1.0)
+    emu.inject("reply", "drop", 1)
+    assert lc.state()["on"] == {(0, 1): 1.0}
+    assert lc.stats["retries"] - r0 == 2
+    emu.inject("reply", "mute", 10)
+    with pytest.raises(ProtocolError, match=r"no valid reply to 'OFF' after 4 attempts"):
+        lc.off()
+
+
+def test_over_temperature_push(lights):
+    emu, lc = lights
+    lc.connect()
+    emu.max_temperature_c = 26.0
+    lc.solo(0, 0, 1.0)
+    assert wait_for(lambda: "HOT" in emu.flags, 5.0)
+    assert emu.lit() == {}
+    with pytest.raises(LightError, match="OVERTEMP|over temperature"):
+        lc.solo(0, 0, 1.0)
+
+
+def test_close_turns_everything_off(lights):
+    emu, lc = lights
+    lc.connect()
+    lc.solo(1, 1, 1.0)
+    lc.close()
+    assert emu.lit() == {}
+
+
+def test_disconnect(lights):
+    emu, lc = lights
+    lc.connect()
+    lc.stop_heartbeat()
+    emu.disconnect()
+    with pytest.raises((DeviceDisconnected, ProtocolError, DeviceTimeout)) as ei:
+        lc.state()
+    assert emu.port in str(ei.value)
+    lc.safe_off()                                        # never raises
+
+
+def test_unknown_error_code_and_malformed_reply(lights):
+    emu, lc = lights
+    lc.connect()
+    lc.stop_heartbeat()
+    emu.replace_next("reply", frame("ERR OFF 42 flux capacitor"))
+    with pytest.raises(LightError, match=r"ERR 42 \(unknown error code\)"):
+        lc.off()
+    emu.replace_next("reply", frame("YES"))
+    with pytest.raises(ProtocolError, match="unexpected reply to 'OFF'") as ei:
+        lc.off()
+    assert ei.value.data == frame("YES")
+
+
+def test_garbled_command_gets_checksum_error_and_is_resent(lights):
+    emu, lc = lights
+    lc.connect()
+    lc.stop_heartbeat()
+    r0 = lc.stats["retries"]
+    emu.inject("rx", "garble", 1)
+    lc.solo(0, 4, 0.5)
+    assert emu.lit() == {(0, 4): 0.5} and lc.stats["retries"] - r0 == 1
+
+
+def test_late_reply_to_an_earlier_command_is_skipped(lights):
+    emu, lc = lights
+    lc.connect()
+    lc.stop_heartbeat()
+    lc.transact("WDT 60000")
+    emu.inject("reply", "late", 1, 0.3)           # the reply to SOLO comes after the driver gave up
+    lc.solo(0, 6, 1.0)                            # resent; the late "OK SOLO" arrives later
+    deadline = time.monotonic() + 2
+    while len(emu.history) < 2 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    time.sleep(0.35)                              # let the late reply land in the driver's input
+    assert lc.state()["on"] == {(0, 6): 1.0}      # not confused by the stale "OK SOLO"
+    assert lc.stats["stale"] == 1 and lc.stats["retries"] >= 1

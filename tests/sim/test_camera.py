@@ -1,0 +1,79 @@
+"""The simulated camera of an emulated rig renders from the axis positions the emulators report,
+through the rig's forward kinematics; positioning error and vibration are applied there, and the
+true state is recorded."""
+
+import json
+
+import numpy as np
+from btfrig.rig.config import load_rig_config
+from btfrig.rig.kinematics import Kinematics, Led
+from btfrig.sim.camera import SimCamera
+from btfrig.sim.scene import Scene
+from conftest import ROOT
+
+from btfrig.core.directions import Direction
+
+
+class FakeGrbl:
+    def __init__(self, now, t_end):
+        self._now, self.moves_done = now, [{"t_end": t_end}]
+
+    def now(self):
+        return self._now
+
+
+class FakeEmulated:
+    """The two methods (and the GRBL move log) SimCamera reads from sim.emulators.EmulatedRig."""
+
+    def __init__(self, joints, lit, grbl=None):
+        self.joints, self._lit, self.grbl, self.dynamixel = joints, lit, grbl, None
+
+    def joint_positions(self):
+        return dict(self.joints)
+
+    def lit(self):
+        return dict(self._lit)
+
+
+def _scene(effects, **upd):
+    return Scene.model_validate({"name": "cam", "seed": 9, "effects": effects,
+                                 "camera": {"resolution": [64, 64], "focal_px": 187.0, "distance_mm": 300.0}, **upd})
+
+
+def test_camera_renders_the_pose_of_the_emulated_joints(tmp_path):
+    kin = Kinematics(load_rig_config(ROOT / "configs" / "sim-rig.toml"))
+    pose = kin.inverse(Direction(40, 30), Direction(45, 210))
+    emu = FakeEmulated(pose.joints, {(pose.led.arc, pose.led.index): 1.0})
+    cam = SimCamera(_scene(["specular"]), emu, kin)
+    f = cam.capture(0.02, tmp_path / "a.dng")
+    v, l = kin.forward(pose.joints, pose.led)
+    assert np.allclose(f.meta["true_view"], [v.theta_deg, v.phi_deg], atol=1e-6)
+    assert abs(f.meta["true_view"][0] - 40) < 0.1
+    assert f.meta["render_path"] == "analytic" and f.meta["vibration_blur"] is False
+    # positioning error: the renderer sees joints off the reported ones, the truth records them
+    (tmp_path / "raw").mkdir()
+    cam_err = SimCamera(_scene(["specular", "positioning_error"], positioning={"sigma_deg": 0.3, "sigma_mm": 1.0}),
+                        emu, kin)
+    g = cam_err.capture(0.02, tmp_path / "raw" / "v000_l000_e0.dng")
+    off = np.degrees(np.arccos(min(1.0, Direction(*g.meta["true_view"]).unit() @ v.unit())))
+    assert 0.005 < off < 2.0
+    rec = json.loads((tmp_path / "truth" / "captures.jsonl").read_text().splitlines()[0])
+    assert rec["true_view"] == g.meta["true_view"] and set(rec["true_joints"]) == set(pose.joints)
+    assert any(abs(rec["true_joints"][j] - pose.joints[j]) > 1e-4 for j in pose.joints)
+    assert not np.array_equal(f.mosaic, g.mosaic)
+
+
+def test_camera_blurs_only_an_exposure_before_the_settle_time(tmp_path):
+    kin = Kinematics(load_rig_config(ROOT / "configs" / "sim-rig.toml"))
+    pose = kin.inverse(Direction(0, 0), Direction(30, 0))
+    lit = {(pose.led.arc, pose.led.index): 1.0}
+    scene = _scene(["vibration_blur"], vibration={"amplitude_px": 3.0, "settle_s": 0.3})
+    early = SimCamera(scene, FakeEmulated(pose.joints, lit, FakeGrbl(10.05, 10.0)), kin).capture(0.05, tmp_path / "e.dng")
+    late = SimCamera(scene, FakeEmulated(pose.joints, lit, FakeGrbl(12.0, 10.0)), kin).capture(0.05, tmp_path / "l.dng")
+    moving = SimCamera(scene, FakeEmulated(pose.joints, lit, FakeGrbl(10.0, None)), kin)
+    assert moving.since_last_move() == 0.0
+    assert early.meta["vibration_blur"] and early.meta["since_move_s"] == 0.05
+    assert not late.meta["vibration_blur"]
+    e, s = early.mosaic.astype(float), late.mosaic.astype(float)
+    assert not np.array_equal(e, s) and abs(e.mean() / s.mean() - 1) < 0.01     # blurred, same light
+    assert Led(pose.led.arc, pose.led.index) == pose.led

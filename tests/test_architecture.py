@@ -1,0 +1,152 @@
+"""The layers of docs/architecture.md, enforced: every import in the package (lazy ones inside
+functions included) goes downward or stays inside its own package, nothing imports the
+un-namespaced folder names, and there is no import cycle between modules."""
+
+from __future__ import annotations
+
+import ast
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+FOLDERS = ("rig", "acquisition", "calibration", "rectify", "models", "sim")
+
+# package prefix -> the package prefixes it may import (besides itself). Mirrors docs/architecture.md.
+GROUND = ("btfrig.core",)
+FORMATS = GROUND + ("btfrig.formats",)
+MAY_IMPORT = {
+    "btfrig.core": GROUND,
+    "btfrig.formats": FORMATS,
+    "btfrig.rig": GROUND,
+    "btfrig.models": GROUND,
+    "btfrig.calibration": FORMATS + ("btfrig.rig",),
+    "btfrig.acquisition": FORMATS + ("btfrig.rig", "btfrig.calibration", "btfrig.models"),
+    "btfrig.rectify": FORMATS + ("btfrig.rig", "btfrig.calibration", "btfrig.models"),
+    "btfrig.sim": FORMATS + ("btfrig.rig",),
+    "btfrig": ("btfrig",),          # the workflow layer and the CLI: everything
+}
+# third-party imports a layer may use beyond the standard library (None: any)
+THIRD_PARTY = {"btfrig.models": {"numpy", "scipy"}}
+
+
+def module_files():
+    for folder in ("btfrig",) + FOLDERS:
+        for path in sorted((ROOT / folder).rglob("*.py")):
+            rel = path.relative_to(ROOT).with_suffix("")
+            parts = list(rel.parts)
+            if parts[-1] == "__init__":
+                parts = parts[:-1]
+            name = ".".join(parts if parts[0] == "btfrig" else ["btfrig", *parts])
+            yield name, path
+
+
+def imports_of(path: Path, name: str, is_pkg: bool) -> list[tuple[int, str]]:
+    out = []
+    pkg = name if is_pkg else name.rpartition(".")[0]
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            out += [(node.lineno, a.name) for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = pkg.split(".")[: len(pkg.split(".")) - node.level + 1]
+                mod = ".".join(base + ([node.module] if node.module else []))
+            else:
+                mod = node.module
+            out.append((node.lineno, mod))
+            # `from btfrig.x import y` where y is a module: an edge to btfrig.x.y too
+            out += [(node.lineno, f"{mod}.{a.name}") for a in node.names]
+    return out
+
+
+def layer_of(name: str) -> str:
+    for prefix in sorted(MAY_IMPORT, key=len, reverse=True):
+        if name == prefix or name.startswith(prefix + "."):
+            return prefix
+    raise AssertionError(name)
+
+
+MODULES = dict(module_files())
+
+
+def test_every_import_goes_down_the_layers():
+    bad = []
+    for name, path in MODULES.items():
+        layer = layer_of(name)
+        allowed = (layer,) + MAY_IMPORT[layer]
+        for line, mod in imports_of(path, name, path.name == "__init__.py"):
+            top = mod.split(".")[0]
+            where = f"{path.relative_to(ROOT)}:{line}"
+            if top in FOLDERS:
+                bad.append(f"{where}: imports {mod!r}; the installed name is 'btfrig.{mod}'")
+            elif top == "btfrig":
+                if mod == "btfrig" or mod in ("btfrig.__version__",):
+                    if layer != "btfrig":
+                        bad.append(f"{where}: {layer} imports the facade 'btfrig'")
+                    continue
+                if mod not in MODULES and mod.rpartition(".")[0] in MODULES:
+                    mod = mod.rpartition(".")[0]   # `from btfrig.x import some_name`
+                target = layer_of(mod)
+                if layer != "btfrig" and target not in allowed:
+                    bad.append(f"{where}: {layer} may not import {mod} ({target})")
+            elif layer in THIRD_PARTY and top not in sys.stdlib_module_names and top != "__future__":
+                if top not in THIRD_PARTY[layer]:
+                    bad.append(f"{where}: {layer} may use only {sorted(THIRD_PARTY[layer])}, imports {mod!r}")
+    assert not bad, "\n".join(bad)
+
+
+def test_no_import_cycles_between_modules():
+    graph = {}
+    for name, path in MODULES.items():
+        deps = set()
+        for _, mod in imports_of(path, name, path.name == "__init__.py"):
+            while mod and mod not in MODULES:
+                mod = mod.rpartition(".")[0]
+            if mod and mod != name and not name.startswith(mod + ".") and mod != "btfrig":
+                deps.add(mod)
+        graph[name] = deps
+    # Tarjan's strongly connected components
+    index, low, stack, on, sccs, counter = {}, {}, [], set(), [], [0]
+
+    def visit(v):
+        index[v] = low[v] = counter[0]
+        counter[0] += 1
+        stack.append(v)
+        on.add(v)
+        for w in graph[v]:
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                sccs.append(sorted(comp))
+
+    sys.setrecursionlimit(10000)
+    for v in graph:
+        if v not in index:
+            visit(v)
+    assert not sccs, f"import cycles: {sccs}"
+
+
+def test_the_layer_table_covers_every_module():
+    assert len(MODULES) > 60
+    for name in MODULES:
+        assert layer_of(name) in MAY_IMPORT
+
+
+@pytest.mark.parametrize("bad", ["import rig.config", "from sim.scene import Scene"])
+def test_the_walk_sees_an_unnamespaced_import(bad, tmp_path):
+    p = tmp_path / "m.py"
+    p.write_text(f"def f():\n    {bad}\n")
+    mods = [m for _, m in imports_of(p, "btfrig.x.m", False)]
+    assert mods[0].split(".")[0] in FOLDERS

@@ -1,0 +1,228 @@
+"""The whole path on the simulated rig, for real: render -> DNG -> rawpy -> HDR EXR -> AprilTag
+rectification -> btf.zarr, read back and compared with the simulator's ground truth; the journal's
+checksums; resume after lost and corrupted files gives a bit-identical dataset."""
+
+import json
+
+import numpy as np
+import pytest
+from btfrig.acquisition.executor import completed_steps
+from btfrig.models import pca_rf
+from btfrig.models.metrics import mae_lab
+
+from btfrig import pipeline
+from btfrig.cli import main
+from btfrig.core.directions import Direction
+from btfrig.core.io import read_exr, sha256_file
+from btfrig.formats.btfzarr import open_btf
+
+
+@pytest.fixture
+def captured(tmp_path, small_scene, small_schedule):
+    folder = pipeline.create_scan(tmp_path / "scan", small_schedule, small_scene)
+    summary = pipeline.scan(folder, progress=False)
+    return folder, summary
+
+
+def test_scan_writes_complete_journaled_files(captured):
+    folder, summary = captured
+    assert summary.steps_captured == 9 and summary.frames == 27
+    man = folder.manifest()
+    assert man["format"] == "btfrig-scan" and man["version"] == 1
+    assert man["software"]["numpy"] and man["scene"]["name"] == "test-small"
+    recs = folder.read_journal().records
+    assert sorted(recs) == list(range(9))
+    for rec in recs.values():
+        assert len(rec["files"]) == 4           # 3 DNG + 1 EXR
+        for f in rec["files"]:
+            assert sha256_file(folder.root / f["path"]) == f["sha256"]
+        assert rec["t_end"] >= rec["t_start"]
+    rgb, valid = read_exr(folder.hdr_path(1, 2))
+    assert rgb.shape == (240, 240, 3) and rgb.dtype == np.float32
+    assert valid.mean() > 0.99 and np.all(np.isfinite(rgb))
+    assert not list(folder.root.rglob(".*tmp*"))    # no temp files left behind
+
+
+def test_rectified_btf_matches_ground_truth(captured):
+    folder, _ = captured
+    rect = pipeline.rectify(folder, progress=False)
+    pipeline.write_sim_truth(folder)
+    assert all(v.n_tags == 8 for v in rect.views)
+    assert max(v.rms_px for v in rect.views) < 0.5
+    meas = open_btf(folder.btf_path)
+    truth = open_btf(folder.root / "truth" / "btf.zarr")
+    assert meas.btf.shape == truth.btf.shape == (3, 3, 16, 16, 3)
+    assert np.allclose(meas.view_dirs, truth.view_dirs)
+    assert meas.pixel_pitch_mm == pytest.approx(40.0 / 16)
+    assert meas.valid.all()
+    ratio = meas.btf.mean(axis=(2, 3, 4)) / truth.btf.mean(axis=(2, 3, 4))
+    assert np.all(np.abs(ratio - 1) < 0.03), ratio
+    assert mae_lab(truth.btf, meas.btf) < 2.0
+    # The registration recovers the view direction from the tags alone.
+    measured = open_btf(folder.btf_path, load=False)
+    import zarr
+
+    vdm = np.asarray(zarr.open_group(str(folder.btf_path), mode="r")["view_dirs_measured"][...])
+    # PnP from 8 tags of ~23 px: about 0.3 deg at the pole, 0.1 deg at 40 deg (measured)
+    assert np.all(np.abs(vdm[:, 0] - measured.view_dirs[:, 0]) < 0.5)
+
+
+def test_resume_recaptures_only_missing_or_corrupt_and_is_identical(captured):
+    folder, _ = captured
+    before = {r["step"]: r for r in folder.read_journal().records.values()}
+    # Lose one file, corrupt another, and cut the journal's last record in half (power loss).
+    (folder.root / before[2]["files"][0]["path"]).unlink()
+    p = folder.root / before[5]["files"][3]["path"]
+    p.write_bytes(p.read_bytes()[:-7] + b"garbage")
+    data = folder.journal_path.read_bytes()
+    last = data.rstrip(b"\n").rfind(b"\n")
+    folder.journal_path.write_bytes(data[: last + 1] + data[last + 1: last + 40])
+    done, problems = completed_steps(folder)
+    assert done == set(range(9)) - {2, 5, 8}
+    assert any("step 2" in p and "missing" in p for p in problems)
+    assert any("step 5" in p and "checksum" in p for p in problems)
+    assert any("incomplete" in p for p in problems)
+    summary = pipeline.scan(folder, progress=False)
+    assert summary.steps_done_before == 6
+    assert summary.steps_captured + summary.steps_recaptured == 3
+    after = folder.read_journal().records
+    assert sorted(after) == list(range(9))
+    for i in range(9):
+        assert [f["sha256"] for f in after[i]["files"]] == [f["sha256"] for f in before[i]["files"]], i
+
+
+def test_status_and_resume_cli(captured, capsys):
+    folder, _ = captured
+    assert main(["status", str(folder.root), "--json", "--verify"]) == 0
+    st = json.loads(capsys.readouterr().out)
+    assert st["steps_done"] == 9 and st["complete"] and st["problems"] == []
+    rec = folder.read_journal().records[4]
+    (folder.root / rec["files"][1]["path"]).unlink()
+    assert main(["status", str(folder.root), "--verify"]) == 3
+    assert "missing" in capsys.readouterr().out
+    assert main(["scan", "--resume", str(folder.root), "--quiet", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["steps_recaptured"] == 1
+
+
+def test_new_scan_refuses_existing_folder(captured, small_scene, small_schedule):
+    folder, _ = captured
+    from btfrig.formats.scan import ScanFolderError
+
+    with pytest.raises(ScanFolderError, match="already exists"):
+        pipeline.create_scan(folder.root, small_schedule, small_scene)
+
+
+def test_rectify_refuses_incomplete_scan(tmp_path, small_scene, small_schedule, capsys):
+    folder = pipeline.create_scan(tmp_path / "s", small_schedule, small_scene)
+    from btfrig.rectify.scan import RectifyError
+
+    with pytest.raises(RectifyError, match="not captured yet"):
+        pipeline.rectify(folder, progress=False)
+
+
+def test_fit_and_report_on_a_scan(captured):
+    folder, _ = captured
+    pipeline.rectify(folder, progress=False)
+    pipeline.write_sim_truth(folder)
+    model, info = pipeline.fit_pca_rf(folder, 2)
+    res = pipeline.report(folder, model, info)
+    assert (folder.root / "report" / "figure.png").stat().st_size > 10_000
+    assert (folder.root / "report" / "mae_per_view.png").exists()
+    assert 0 < res["mae_lab_model_vs_measured"] < 5
+    reloaded = pca_rf.load(folder.root / "models" / "pca-rf")
+    assert np.allclose(reloaded.reconstruct(), model.reconstruct(), atol=1e-5)
+    meas = open_btf(folder.btf_path).btf
+    assert res["mae_lab_model_vs_measured"] == pytest.approx(mae_lab(meas, model.reconstruct()), rel=1e-6)
+
+
+@pytest.mark.slow
+def test_scan_through_drivers_and_emulators(tmp_path, small_scene, small_schedule):
+    """The same scan through the GRBL, DYNAMIXEL and light-controller drivers talking to their
+    emulators on ptys; the simulated camera renders from the emulated axis positions."""
+    from btfrig.acquisition.executor import run_steps
+    from btfrig.rig.config import load_rig_config
+    from btfrig.rig.kinematics import Kinematics
+
+    cfg = load_rig_config(pipeline.DEMO_RIG)
+    folder = pipeline.create_scan(tmp_path / "dev", small_schedule, small_scene, rig_config=cfg)
+    steps, sch = pipeline.steps_of(folder)
+    with pipeline.open_rig(folder) as rig:
+        rig.connect()
+        rig.home()
+        summary = run_steps(rig, folder, steps, list(sch.exposure.bracket_s))
+        emulated = rig.camera.emulated
+        assert emulated.lit() == {}                   # every light off after the scan
+        joints = emulated.joint_positions()
+        rig.close()
+    assert summary.steps_captured == 9
+    kin = Kinematics(cfg)
+    for rec in folder.read_journal().records.values():
+        led = kin.inverse(Direction(*rec["view"]), Direction(*rec["light"])).led
+        view, light = kin.forward(rec["axes"], led)
+        assert abs(view.theta_deg - rec["view"][0]) < 0.1 and abs(light.theta_deg - rec["light"][0]) < 0.1
+    assert set(joints) >= {"camera", "turntable", "arc"}
+    for rec in folder.read_journal().records.values():
+        # the LED's direction at the measured pose: within the rig's LED tolerance of the nominal
+        ang = np.degrees(np.arccos(np.clip(Direction(*rec["light_actual"]).unit() @ Direction(*rec["light"]).unit(), -1, 1)))
+        assert ang <= cfg.kinematics.light_tolerance_deg + 1e-6
+        assert abs(rec["view_actual"][0] - rec["view"][0]) < 0.1
+    rect = pipeline.rectify(folder, progress=False)
+    pipeline.write_sim_truth(folder)
+    meas = open_btf(folder.btf_path).btf
+    truth = open_btf(folder.root / "truth" / "btf.zarr").btf
+    assert all(v.n_tags == 8 for v in rect.views)
+    ratio = meas.mean(axis=(2, 3, 4)) / truth.mean(axis=(2, 3, 4))
+    assert np.all(np.abs(ratio - 1) < 0.03), ratio
+    import zarr
+
+    act = np.asarray(zarr.open_group(str(folder.btf_path), mode="r")["light_dirs_actual"][...])
+    assert np.all(np.isfinite(act)) and np.allclose(act[..., 0], open_btf(folder.btf_path).light_dirs[None, :, 0], atol=4.0)
+
+
+@pytest.mark.slow
+def test_demo_end_to_end(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--quiet", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    data = open_btf(out / "btf.zarr")
+    assert data.btf.shape == (9, 9, 64, 64, 3)
+    assert res["steps"] == 81 and res["frames"] == 243
+    assert res["rig"] == "devices"
+    assert res["registration_tags_min"] == 8
+    assert res["mae_lab_measured_vs_truth"] < 2.5
+    assert res["mae_lab_model_vs_measured"] < 1.0
+    for f in res["figures"]:
+        assert (out / "report" / f.split("/")[-1]).exists()
+    # Running it again into the same folder is refused without --force.
+    assert main(["demo", "--out", str(out), "--quiet"]) == 2
+
+
+def test_auto_exposure_scan(tmp_path, small_scene, small_schedule):
+    sch = small_schedule.model_copy(update={"exposure": small_schedule.exposure.model_validate(
+        {"mode": "auto", "meter_s": 0.04, "ratio": 4.0, "max_frames": 5})})
+    glossy = small_scene.model_copy(update={"sample": small_scene.sample.model_validate(
+        {"size_mm": [40.0, 40.0], "material": {"specular": 0.9, "roughness": 0.1}})})
+    folder = pipeline.create_scan(tmp_path / "auto", sch, glossy)
+    summary = pipeline.scan(folder, progress=False)
+    recs = folder.read_journal().records
+    assert summary.steps_captured == 9
+    brackets = {tuple(r["exposures_s"]) for r in recs.values()}
+    assert len(brackets) > 1                       # metered per step, not one fixed bracket
+    assert min(min(b) for b in brackets) < 0.04    # a highlight made some step meter shorter
+    for r in recs.values():
+        assert 0.04 in r["exposures_s"] and len(r["files"]) == len(r["exposures_s"]) + 1
+        assert r["valid_fraction"] > 0.999
+
+
+def test_sparse_schedule_scan_and_rectify(tmp_path, small_scene, small_schedule):
+    from btfrig.formats.btfzarr import BTFFormatError
+
+    sch = small_schedule.model_copy(update={"pairs": [(0, 0), (1, 2), (2, 1), (2, 2)]})
+    folder = pipeline.create_scan(tmp_path / "sparse", sch, small_scene)
+    assert pipeline.scan(folder, progress=False).steps_captured == 4
+    pipeline.rectify(folder, progress=False)
+    with pytest.raises(BTFFormatError, match="sparse BTF .4 of 9 images measured"):
+        open_btf(folder.btf_path)
+    data = open_btf(folder.btf_path, allow_sparse=True)
+    assert data.measured.sum() == 4 and data.measured[1, 2] and not data.measured[1, 1]
+    assert np.all(np.isfinite(data.btf[data.measured])) and np.all(np.isnan(data.btf[~data.measured]))
