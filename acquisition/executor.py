@@ -104,7 +104,7 @@ def capture_step(rig: RigBackend, folder: ScanFolder, step: Step, bracket, joint
         axes = rig.move_to(step.view, step.light)
     led = rig.light_on(step.light)
     actual = None
-    if led is not None and hasattr(rig, "directions"):
+    if led is not None:
         # the directions the rig really produced: the LED's, at the measured joint positions
         v_act, l_act = rig.directions(led)
         actual = {"view_actual": [v_act.theta_deg, v_act.phi_deg], "light_actual": [l_act.theta_deg, l_act.phi_deg],

@@ -90,9 +90,7 @@ class MotionModel:
         self.v = np.array([s.max_velocity for s in specs], float)
         self.a = np.array([s.acceleration for s in specs], float)
         self.settle = np.array([s.settle_s for s in specs], float)
-        from btfrig.rig.config import PERIODIC_JOINTS
-
-        self.periodic = np.array([n in PERIODIC_JOINTS or kinematics._is_arc_joint(n) for n in self.names])
+        self.periodic = np.array([kinematics.is_periodic(n) for n in self.names])
 
     def vec(self, joints: dict[str, float]) -> np.ndarray:
         return np.array([joints[n] for n in self.names], float)

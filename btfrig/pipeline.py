@@ -49,8 +49,12 @@ def progress_bar(total: int, description: str, enabled: bool = True) -> Iterator
         TimeRemainingColumn,
     )
 
+    from rich.console import Console
+
+    # on stderr: with --json, stdout carries one JSON document and nothing else
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                  TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(), transient=False) as prog:
+                  TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(), transient=False,
+                  console=Console(stderr=True)) as prog:
         task = prog.add_task(description, total=total)
         yield lambda *a, **k: prog.advance(task)
 

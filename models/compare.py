@@ -13,12 +13,7 @@ import numpy as np
 from btfrig.models import metrics, registry, sizes
 from btfrig.models.lpca_btf import default_clusters
 
-ALL = ("ptm-rf", "plm-rf", "pca-rf", "pca-btf", "lpca-btf", "gmrf", "car2d", "car3d", "tiling")
-
-COMPLEXITY = {  # Table 8, third column
-    "ptm-rf": "O(nv ni (np^3 + np^2) n)", "plm-rf": "O(nv ni np^2 t n)", "pca-rf": "O(nv ni^2 n)",
-    "pca-btf": "O((ni nv)^2 n)", "lpca-btf": "O(1/c ni nv n^2)",
-}
+ALL = tuple(registry.METHODS)
 
 
 def default_options(name: str, shape) -> dict:
@@ -44,7 +39,7 @@ def run_method(name: str, btf, view_dirs, light_dirs, white, options: dict | Non
            "analysis_s": analysis, "stored_bytes": model.stored_bytes, "raw_bytes": model.raw_bytes,
            "compression_ratio": model.compression_ratio, "table6_values": sizes.table6_values(model),
            "table6_formula": sizes.FORMULAS.get(name), "equation": model.equation,
-           "complexity": COMPLEXITY.get(name, "-"), "pixelwise": bool(model.pixelwise and name != "tiling")}
+           "complexity": registry.METHODS[name].complexity, "pixelwise": bool(model.pixelwise and name != "tiling")}
     t0 = time.perf_counter()
     if name == "tiling" or not model.pixelwise:
         # synthesis of the whole BTF space at the sample's size (statistics, not texels)

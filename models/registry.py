@@ -1,64 +1,102 @@
-"""Method registry: name -> module. Every module exposes ``METHOD``, ``fit(btf, ...)``,
-``load(dir)`` and a model class derived from :class:`models.base.BTFModel` (``evaluate``,
-``reconstruct``, ``evaluate_dir``, ``save``, ``stored_bytes``, ``params``).
+"""Method registry, as data: name -> :class:`Method` (module, kind, how the common options map
+onto its ``fit``, which extra options it takes, its defaults and its Table 8 complexity).
 
-:func:`fit_method` maps the common options (``k``, ``clusters``, ``seed``, ...) onto each
-method's own keyword arguments so the CLI and the comparison treat all methods alike.
+Every module exposes ``METHOD``, ``fit(btf, ...)``, ``load(dir)`` and a model class derived from
+:class:`btfrig.models.base.BTFModel` (``evaluate``, ``reconstruct``, ``evaluate_dir``, ``save``,
+``stored_bytes``, ``params``). Adding a method touches its module and one entry of
+:data:`METHODS`.
+
+The common options ``k`` (components), ``clusters`` and ``seed`` apply where a method has them and
+are ignored where it has none (a deterministic method has no seed); any other option is checked
+against the method's ``extra`` list before the fit and refused with a :class:`ModelError` naming
+what the method does take.
+
+Reference: [FH09] J. Filip, M. Haindl, "Bidirectional Texture Function Modeling: A State of the
+Art Survey", IEEE TPAMI 31(11), 2009: sections 4-5 (methods), Table 3 (average components), Table 8.
 """
 
 from __future__ import annotations
 
 import importlib
 import json
+from dataclasses import dataclass, field
 from pathlib import Path
 
-from btfrig.models.base import ModelError
+from btfrig.models.errors import ModelError
 
-METHODS = {
-    "ptm-rf": "btfrig.models.ptm_rf",
-    "plm-rf": "btfrig.models.plm_rf",
-    "pca-rf": "btfrig.models.pca_rf",
-    "pca-btf": "btfrig.models.pca_btf",
-    "lpca-btf": "btfrig.models.lpca_btf",
-    "gmrf": "btfrig.models.mrf",
-    "car2d": "btfrig.models.mrf",
-    "car3d": "btfrig.models.mrf",
-    "tiling": "btfrig.models.tiling",
+
+@dataclass(frozen=True)
+class Method:
+    """One entry of the registry."""
+
+    module: str
+    kind: str                                   # "pixelwise", "probabilistic" or "tiling"
+    common: dict[str, str] = field(default_factory=dict)   # common option -> fit keyword
+    extra: tuple[str, ...] = ()                 # further options passed through by name
+    defaults: dict = field(default_factory=dict)  # common option -> default ([FH09] Table 3 averages)
+    fixed: dict = field(default_factory=dict)   # keywords always passed (the variant of a module)
+    complexity: str = "-"                       # [FH09] Table 8, analysis complexity
+
+    @property
+    def pixelwise(self) -> bool:
+        return self.kind == "pixelwise"
+
+
+METHODS: dict[str, Method] = {
+    "ptm-rf": Method("btfrig.models.ptm_rf", "pixelwise", complexity="O(nv ni (np^3 + np^2) n)"),
+    "plm-rf": Method("btfrig.models.plm_rf", "pixelwise", extra=("iterations",),
+                     complexity="O(nv ni np^2 t n)"),
+    "pca-rf": Method("btfrig.models.pca_rf", "pixelwise", {"k": "n_components"}, defaults={"k": 8},
+                     complexity="O(nv ni^2 n)"),
+    "pca-btf": Method("btfrig.models.pca_btf", "pixelwise", {"k": "n_components", "seed": "seed"},
+                      extra=("solver",), defaults={"k": 41}, complexity="O((ni nv)^2 n)"),
+    "lpca-btf": Method("btfrig.models.lpca_btf", "pixelwise",
+                       {"k": "n_components", "clusters": "n_clusters", "seed": "seed"},
+                       extra=("iterations",), defaults={"k": 19}, complexity="O(1/c ni nv n^2)"),
+    # probabilistic models: `clusters` is the number c of subspace images
+    "gmrf": Method("btfrig.models.mrf", "probabilistic", {"clusters": "n_subspace", "seed": "seed"},
+                   extra=("levels", "mapping"), fixed={"kind": "gmrf"}),
+    "car2d": Method("btfrig.models.mrf", "probabilistic", {"clusters": "n_subspace", "seed": "seed"},
+                    extra=("levels", "mapping"), fixed={"kind": "car2d"}),
+    "car3d": Method("btfrig.models.mrf", "probabilistic", {"clusters": "n_subspace", "seed": "seed"},
+                    extra=("levels", "mapping"), fixed={"kind": "car3d"}),
+    "tiling": Method("btfrig.models.tiling", "tiling", extra=("tile", "overlap")),
 }
 
-# Defaults: the survey's averages over samples (Table 3) where it gives one, clipped by the data.
-DEFAULTS = {"pca-rf": {"k": 8}, "pca-btf": {"k": 41}, "lpca-btf": {"k": 19}}
-PIXELWISE = ("ptm-rf", "plm-rf", "pca-rf", "pca-btf", "lpca-btf")
-PROBABILISTIC = ("gmrf", "car2d", "car3d")
+PIXELWISE = tuple(n for n, m in METHODS.items() if m.kind == "pixelwise")
+PROBABILISTIC = tuple(n for n, m in METHODS.items() if m.kind == "probabilistic")
+DEFAULTS = {n: dict(m.defaults) for n, m in METHODS.items() if m.defaults}
+
+
+def method(name: str) -> Method:
+    """The registry entry of ``name`` (a :class:`ModelError` listing the known ones otherwise)."""
+    if name not in METHODS:
+        raise ModelError(f"unknown method {name!r}; known: {', '.join(METHODS)}")
+    return METHODS[name]
 
 
 def module(name: str):
-    if name not in METHODS:
-        raise ModelError(f"unknown method {name!r}; known: {', '.join(METHODS)}")
-    return importlib.import_module(METHODS[name])
+    """The module implementing method ``name``."""
+    return importlib.import_module(method(name).module)
 
 
 def fit_method(name: str, btf, view_dirs=None, light_dirs=None, *, k: int | None = None,
                clusters: int | None = None, seed: int = 0, **extra):
-    """Fit method ``name`` with the common options; unspecified ones take :data:`DEFAULTS`.
-    ``extra`` goes to the method's ``fit``: an option the method does not take is a TypeError."""
-    mod = module(name)
-    d = DEFAULTS.get(name, {})
-    k = k if k is not None else d.get("k")
-    clusters = clusters if clusters is not None else d.get("clusters")
-    if name == "pca-rf":
-        return mod.fit(btf, k, view_dirs=view_dirs, light_dirs=light_dirs, **extra)
-    if name == "pca-btf":
-        return mod.fit(btf, k, view_dirs=view_dirs, light_dirs=light_dirs, seed=seed, **extra)
-    if name == "lpca-btf":
-        return mod.fit(btf, k, clusters, view_dirs=view_dirs, light_dirs=light_dirs, seed=seed, **extra)
-    if name == "tiling":
-        return mod.fit(btf, extra.pop("tile", None), view_dirs=view_dirs, light_dirs=light_dirs)
-    if name in ("ptm-rf", "plm-rf"):
-        return mod.fit(btf, light_dirs=light_dirs, view_dirs=view_dirs, **extra)
-    # probabilistic models: --clusters is the number c of subspace images
-    return mod.fit(btf, view_dirs=view_dirs, light_dirs=light_dirs, kind=name,
-                   n_subspace=clusters, seed=seed, **extra)
+    """Fit method ``name`` with the common options (unspecified ones take the entry's defaults);
+    ``extra`` options must be among those the method takes, else :class:`ModelError`."""
+    m = method(name)
+    bad = sorted(set(extra) - set(m.extra))
+    if bad:
+        takes = ", ".join(sorted(set(m.common) | set(m.extra))) or "no options"
+        raise ModelError(f"{name}: option(s) {', '.join(bad)} not applicable to this method (it takes {takes})")
+    given = {"k": k, "clusters": clusters, "seed": seed}
+    kwargs = dict(m.fixed)
+    for opt, keyword in m.common.items():
+        value = given[opt] if given[opt] is not None else m.defaults.get(opt)
+        if value is not None:
+            kwargs[keyword] = value
+    kwargs.update(extra)
+    return importlib.import_module(m.module).fit(btf, view_dirs=view_dirs, light_dirs=light_dirs, **kwargs)
 
 
 def load(directory):
@@ -67,7 +105,7 @@ def load(directory):
     if not path.is_file():
         raise ModelError(f"{directory}: not a model folder (no model.json)")
     try:
-        method = json.loads(path.read_text()).get("method")
+        name = json.loads(path.read_text()).get("method")
     except (OSError, json.JSONDecodeError) as exc:
         raise ModelError(f"{path}: cannot read model description ({exc})") from None
-    return module(method).load(directory)
+    return module(name).load(directory)

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol, runtime_checkable
+from typing import Protocol
 
 import numpy as np
 
@@ -38,26 +38,42 @@ class RawFrame:
     meta: dict = field(default_factory=dict)
 
 
-@runtime_checkable
 class RigBackend(Protocol):
     """What the executor needs from a rig. Every method either completes or raises.
 
-    Implementations must make ``make_safe`` idempotent and callable from any state (after a fault,
+    Implementations: :class:`btfrig.rig.hardware.DeviceRig` (real or emulated devices) and
+    :class:`btfrig.sim.rig.SimulatedRig` (the in-process simulated rig, whose "joints" are the four
+    direction angles). ``make_safe`` must be idempotent and callable from any state (after a fault,
     on Ctrl-C, twice in a row): lights off, motion stopped.
     """
 
-    def connect(self) -> None: ...
+    def connect(self) -> object:
+        """Open and identify the devices; returns a description of what was found."""
+        ...
 
-    def home(self) -> None: ...
+    def home(self) -> object: ...
 
     def move_to(self, view: Direction, light: Direction) -> dict[str, float]:
         """Move every axis so the camera sees the sample from ``view`` and the light that will be
         switched on lights it from ``light``. Returns the axis positions actually reached."""
         ...
 
-    def light_on(self, light: Direction, level: float = 1.0) -> None: ...
+    def move_joints(self, targets: dict[str, float]) -> dict[str, float]:
+        """Move to planned joint targets (the plan's exact positions, so a resumed scan repeats an
+        uninterrupted one). Returns the positions reached."""
+        ...
+
+    def light_on(self, light: Direction, level: float = 1.0) -> object | None:
+        """Switch on (alone) the source nearest ``light``; returns which one (None if the rig
+        has no notion of individual sources)."""
+        ...
 
     def lights_off(self) -> None: ...
+
+    def directions(self, source: object | None = None) -> tuple[Direction, Direction]:
+        """(view, light) the rig produces now, from its measured positions and the lit ``source``
+        (what :meth:`light_on` returned)."""
+        ...
 
     def capture(self, exposure_s: float, path: Path) -> RawFrame:
         """Expose, write the raw file to ``path`` (whole or not at all) and return it decoded."""

@@ -24,7 +24,13 @@ class RawDecodeError(FileFormatError):
 class Camera(Protocol):
     """A camera backend: expose once, write the raw file to ``path``, return it decoded."""
 
+    def connect(self) -> str:
+        """Find and open the camera; returns its description."""
+        ...
+
     def capture(self, exposure_s: float, path: Path) -> RawFrame: ...
+
+    def close(self) -> None: ...
 
 
 def decode_raw(path: Path, exposure_s: float | None = None) -> RawFrame:

@@ -51,8 +51,8 @@ class DeviceRig:
     cfg : RigConfig
         Ports must be device paths (for ``"sim"`` ports, pass the config returned by
         :func:`sim.emulators.start_emulators`, whose ports are the emulators' ptys).
-    camera : object, optional
-        With ``capture(exposure_s, path) -> RawFrame``; optional ``connect()`` / ``close()``.
+    camera : btfrig.rig.camera.Camera, optional
+        ``connect()``, ``capture(exposure_s, path) -> RawFrame`` and ``close()``.
     move_timeout_s : float, optional
         Override of every move's timeout (default: 1.5 x the trapezoid time + margin).
     """
@@ -116,7 +116,7 @@ class DeviceRig:
             for joint, s in self.servos.items():
                 m = s.connect()
                 found[f"servo {joint}"] = f"id {s.id} model {m} on {self.bus.port}"
-        if self.camera is not None and hasattr(self.camera, "connect"):
+        if self.camera is not None:
             found["camera"] = str(self.camera.connect())
         self.found = found
         self._connected = True
@@ -159,7 +159,7 @@ class DeviceRig:
             self.gantry.close()
         if self.bus is not None:
             self.bus.close()
-        if self.camera is not None and hasattr(self.camera, "close"):
+        if self.camera is not None:
             self.camera.close()
         self._connected = False
 
@@ -192,12 +192,16 @@ class DeviceRig:
 
     def _move_to(self, view, light):
         pose = self.plan(view, light)
-        self.move_joints(pose.joints)
+        self._move_joints(pose.joints)
         self.last_pose = pose
         return dict(self.joints)
 
     def move_joints(self, targets: dict[str, float]) -> dict[str, float]:
-        """Move joints to ``targets`` concurrently (gantry in a thread, servos together)."""
+        """Move joints to ``targets`` concurrently (gantry in a thread, servos together); every
+        limit is checked before anything moves, and any failure leaves the rig safe."""
+        return self._guard(self._move_joints, targets)
+
+    def _move_joints(self, targets: dict[str, float]) -> dict[str, float]:
         gt = {j: v for j, v in targets.items() if j not in self.servos}
         st = {j: v for j, v in targets.items() if j in self.servos}
         # every limit checked before anything moves
@@ -244,14 +248,14 @@ class DeviceRig:
         if settle:
             threading.Event().wait(settle)
 
-    def directions(self, led: Led | None = None) -> tuple[Direction, Direction]:
+    def directions(self, source: Led | None = None) -> tuple[Direction, Direction]:
         """(view, light) in the sample frame at the *measured* joint positions (for the journal).
 
-        ``led`` defaults to the LED chosen by the last move (or the first LED).
+        ``source`` (the LED) defaults to the LED chosen by the last move (or the first LED).
         """
-        if led is None and self.last_pose is not None:
-            led = self.last_pose.led
-        return self.kin.forward(self.positions(), led)
+        if source is None and self.last_pose is not None:
+            source = self.last_pose.led
+        return self.kin.forward(self.positions(), source)
 
     # ---------------------------------------------------------------- light and camera
     def light_on(self, light: Direction, level: float = 1.0) -> Led:

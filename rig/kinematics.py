@@ -234,7 +234,7 @@ class Kinematics:
         out: dict[str, float] = {}
         for name, spec in self.specs.items():
             v = joints.get(name, cur[name])
-            if name in PERIODIC_JOINTS or self._is_arc_joint(name):
+            if self.is_periodic(name):
                 w = _wrap_near(v, cur[name], spec)
                 if w is None:
                     reasons.append(f"{name} {v % 360.0:.2f} (mod 360) has no equivalent inside [{spec.min}, {spec.max}]")
@@ -262,8 +262,10 @@ class Kinematics:
                  for n, s in self.specs.items()), default=0.0)
         return Pose(out, led, v_got, l_got, ev, el, t, [note] if note else [])
 
-    def _is_arc_joint(self, name: str) -> bool:
-        return any(a.joint == name for a in self.k.arcs)
+    def is_periodic(self, name: str) -> bool:
+        """Whether joint ``name`` turns about a full circle, so that targets 360 degrees apart are
+        the same pose (turntables, yaw/spin/pan stages, rotating light arcs)."""
+        return name in PERIODIC_JOINTS or any(a.joint == name for a in self.k.arcs)
 
     # -- default: camera rail + turntable + arcs
     def _cand_default(self, view, light, vs, ls, cur, reasons):

@@ -49,6 +49,14 @@ class SimCamera:
         gantry = getattr(kinematics.cfg, "gantry", None)
         self.linear_joints = {a.joint for a in gantry.axes if a.units == "mm"} if gantry is not None else set()
 
+    def connect(self) -> str:
+        """A simulated camera is always there (the Camera protocol)."""
+        s = self.scene.camera
+        return f"simulated camera {s.resolution[0]} x {s.resolution[1]} px (scene {self.scene.name!r})"
+
+    def close(self) -> None:
+        """Nothing to release (the Camera protocol)."""
+
     def true_joints(self) -> tuple[dict[str, float], dict[str, float]]:
         """(emulated joint positions, where the axes really are)."""
         joints = self.emulated.joint_positions()

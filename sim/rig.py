@@ -30,6 +30,7 @@ from btfrig.sim.scene import Scene
 from btfrig.sim.sensor import expose
 
 from btfrig.core.directions import Direction
+from btfrig.core.errors import DeviceFault, InputError
 from btfrig.core.io import write_bytes_atomic
 
 
@@ -135,6 +136,24 @@ class SimulatedRig:
         return {"view_theta_deg": view.theta_deg, "view_phi_deg": view.phi_deg,
                 "light_theta_deg": light.theta_deg, "light_phi_deg": light.phi_deg}
 
+    def move_joints(self, targets: dict[str, float]) -> dict[str, float]:
+        """The in-process rig's joints are the directions themselves (the keys :meth:`move_to`
+        returns): ``view_theta_deg``, ``view_phi_deg``, ``light_theta_deg``, ``light_phi_deg``."""
+        try:
+            view = Direction(float(targets["view_theta_deg"]), float(targets["view_phi_deg"]))
+            light = Direction(float(targets["light_theta_deg"]), float(targets["light_phi_deg"]))
+        except KeyError as exc:
+            raise InputError(f"simulated rig: joint target {exc} missing (has {sorted(targets)})") from None
+        return self.move_to(view, light)
+
+    def directions(self, source: object | None = None) -> tuple[Direction, Direction]:
+        """(view, light) as commanded: the in-process rig reports no measured positions (the true,
+        perturbed ones are what ``positioning_error`` hides from the stack)."""
+        self._require()
+        if self._view is None or self._target_light is None:
+            raise DeviceFault("simulated rig: no move yet")
+        return self._view, self._light if self._light is not None else self._target_light
+
     def light_on(self, light: Direction, level: float = 1.0) -> None:
         self._require()
         if (self._light, self._level) != (light, level):
@@ -151,7 +170,7 @@ class SimulatedRig:
     def capture(self, exposure_s: float, path: Path) -> RawFrame:
         self._require()
         if self._geom is None:
-            raise RuntimeError("simulated rig: capture before any move")
+            raise DeviceFault("simulated rig: capture before any move")
         if self._radiance is None:
             lights = [] if self._light is None else [(self._true_light, self._level)]
             self._radiance = self.renderer.radiance(self._geom, lights)
@@ -194,4 +213,4 @@ class SimulatedRig:
 
     def _require(self) -> None:
         if not self.connected:
-            raise RuntimeError("simulated rig: not connected")
+            raise DeviceFault("simulated rig: not connected")

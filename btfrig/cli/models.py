@@ -84,17 +84,12 @@ def cmd_fit(args) -> int:
         _err(str(exc))
         return EXIT_USAGE
     extra = _extra_options(args)
-    if args.method in ("pca-rf", "ptm-rf", "plm-rf") and "solver" in extra:
-        extra.pop("solver")
     t0 = time.perf_counter()
     try:
         model = registry.fit_method(args.method, data.btf, data.view_dirs, data.light_dirs, k=args.k,
                                     clusters=args.clusters, seed=args.seed, **extra)
     except ModelError as exc:
         _err(f"{args.method}: {exc}")
-        return EXIT_USAGE
-    except TypeError as exc:  # an option the method does not take
-        _err(f"{args.method}: option not applicable to this method ({exc})")
         return EXIT_USAGE
     analysis = time.perf_counter() - t0
     out = Path(args.out) if args.out else _default_model_dir(Path(args.src), path, args.method)

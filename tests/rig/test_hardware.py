@@ -35,6 +35,12 @@ class FakeCamera:
         self.interrupt = False
         self.calls = 0
 
+    def connect(self):
+        return "fake camera"
+
+    def close(self):
+        pass
+
     def capture(self, exposure_s, path):
         self.calls += 1
         if self.interrupt:
@@ -49,7 +55,6 @@ def test_move_to_reaches_the_directions(name):
     rng = np.random.default_rng(7)
     with start_emulators(cfg, time_scale=SCALE) as emu:
         rig = DeviceRig(emu.config, camera=FakeCamera())
-        assert isinstance(rig, RigBackend)
         with rig:
             rig.home()
             moved = 0
@@ -80,15 +85,51 @@ def test_move_to_reaches_the_directions(name):
             assert moved == 3
 
 
+@pytest.mark.parametrize("rig_class", ["DeviceRig", "SimulatedRig"])
+def test_both_rigs_implement_every_method_of_the_protocol(rig_class):
+    """RigBackend declares what the executor calls; both rigs define each of them with the same
+    parameters (a structural check: a Protocol isinstance() would only look at the names)."""
+    import inspect
+
+    from btfrig.sim.rig import SimulatedRig
+
+    cls = {"DeviceRig": DeviceRig, "SimulatedRig": SimulatedRig}[rig_class]
+    declared = [n for n, v in vars(RigBackend).items() if callable(v) and not n.startswith("_")]
+    assert {"move_to", "move_joints", "directions", "light_on", "capture", "make_safe"} <= set(declared)
+    for name in declared:
+        impl = getattr(cls, name, None)
+        assert callable(impl), f"{rig_class} lacks {name}"
+        want = list(inspect.signature(getattr(RigBackend, name)).parameters)
+        got = list(inspect.signature(impl).parameters)
+        assert got[:len(want)] == want, f"{rig_class}.{name}{got} vs RigBackend.{name}{want}"
+
+
+def test_move_joints_refused_by_a_limit_leaves_the_rig_safe():
+    cfg = fast_cfg("default")
+    with start_emulators(cfg, time_scale=SCALE) as emu:
+        with DeviceRig(emu.config) as rig:
+            rig.home()
+            rig.lights.solo(0, 3, 1.0)
+            assert emu.lit()
+            with pytest.raises(LimitError):
+                rig.move_joints({"turntable": 9999.0})
+            assert emu.lit() == {}          # move_joints goes through the make-safe guard
+
+
 def test_limits_checked_before_anything_moves():
     cfg = fast_cfg("default")
     with start_emulators(cfg, time_scale=SCALE) as emu:
         with DeviceRig(emu.config) as rig:
             rig.home()
-            n_g, n_d = len(emu.grbl.rx_log), emu.dynamixel.get("packets_in")
+            n_g = len(emu.grbl.rx_log)
+            before = emu.joint_positions()
             with pytest.raises(LimitError, match="turntable"):
                 rig.move_joints({"camera": 100.0, "turntable": 9999.0})
-            assert len(emu.grbl.rx_log) == n_g and emu.dynamixel.get("packets_in") == n_d
+            # no motion command went out: the gantry saw only the make-safe feed hold and status
+            # polls, and no joint moved
+            assert set(bytes(emu.grbl.rx_log[n_g:])) <= set(b"!?")
+            after = emu.joint_positions()
+            assert all(after[j] == pytest.approx(before[j], abs=1e-6) for j in before)
 
 
 def test_fault_mid_move_leaves_rig_safe():
@@ -106,7 +147,17 @@ def test_fault_mid_move_leaves_rig_safe():
             with pytest.raises(DxlHardwareError, match="overload"):
                 rig.move_to(Direction(60.0, 200.0), Direction(30.0, 10.0))
             assert emu.lit() == {}                                  # lights off
-            assert emu.grbl.state in ("Idle", "Hold:0", "Hold:1")   # gantry stopped or done
+            # the feed hold stopped the gantry mid-move: it decelerates (Hold:1) to a complete
+            # hold (Hold:0) and then stays put
+            import time
+            assert emu.grbl.state in ("Hold:0", "Hold:1")
+            deadline = time.monotonic() + 2.0
+            while emu.grbl.state != "Hold:0" and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert emu.grbl.state == "Hold:0"
+            held = emu.joint_positions()["camera"]
+            time.sleep(0.1)
+            assert emu.joint_positions()["camera"] == pytest.approx(held, abs=1e-6)
             rig.make_safe()
             rig.make_safe()                                         # idempotent
             # documented recovery: reboot the servo, home again, carry on
