@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import json
 import shutil
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -89,6 +91,89 @@ def completed_steps(folder: ScanFolder, verify: bool = True) -> tuple[set[int], 
     return done, problems
 
 
+def expose_step(rig: RigBackend, folder: ScanFolder, step: Step, bracket, joints: dict | None = None,
+                wait_camera: Callable[[], None] | None = None) -> dict:
+    """The part of a step the rig must be present for: move, (wait until the camera is free),
+    light on, the exposure bracket, light off. Returns what :func:`finish_step` needs; the frames
+    may still sit in the camera (fixed brackets), an automatic bracket fetches each frame to meter
+    the next one."""
+    t_start = time.time()
+    if joints is not None:
+        axes = rig.move_joints(joints)
+    else:
+        axes = rig.move_to(step.view, step.light)
+    if wait_camera is not None:
+        wait_camera()
+    led = rig.light_on(step.light)
+    actual = None
+    if led is not None:
+        # the directions the rig really produced: the LED's, at the measured joint positions
+        v_act, l_act = rig.directions(led)
+        actual = {"view_actual": [v_act.theta_deg, v_act.phi_deg], "light_actual": [l_act.theta_deg, l_act.phi_deg],
+                  "led": [int(led.arc), int(led.index)]}
+    files: list[Path] = []
+    pending: list[tuple[float, object]] = []
+    notes: list[str] = []
+    exposures = None
+
+    def capture(t: float) -> Exposure:
+        path = folder.raw_path(step.view_index, step.light_index, len(files))
+        frame = rig.expose(t, path).fetch()
+        files.append(path)
+        return Exposure(demosaic_linear(frame), saturated_mask(frame), t)
+
+    try:
+        if isinstance(bracket, AutoBracket):
+            exposures, notes = bracket.run(capture)
+        else:
+            for t in bracket:
+                path = folder.raw_path(step.view_index, step.light_index, len(files))
+                pending.append((t, rig.expose(t, path)))
+                files.append(path)
+    finally:
+        rig.lights_off()
+    return {"step": step, "axes": axes, "actual": actual, "files": files, "pending": pending, "notes": notes,
+            "exposures": exposures, "t_start": t_start, "t_exposed": time.time()}
+
+
+def finish_step(folder: ScanFolder, front: dict, noise: NoiseModel | None = None,
+                camera_free: threading.Event | None = None) -> dict:
+    """The part of a step that needs no rig: fetch the frames from the camera (then set
+    ``camera_free``), decode, HDR merge, write the EXR atomically, checksum every file. Returns the
+    journal record (not yet appended)."""
+    step = front["step"]
+    try:
+        exposures = front["exposures"]
+        if exposures is None:
+            exposures = []
+            for t, p in front["pending"]:
+                frame = p.fetch()
+                exposures.append(Exposure(demosaic_linear(frame), saturated_mask(frame), t))
+    finally:
+        if camera_free is not None:
+            camera_free.set()
+    bracket_s = [e.exposure_s for e in exposures]
+    radiance, valid = merge_linear(exposures, noise)
+    hdr = folder.hdr_path(step.view_index, step.light_index)
+    write_exr_atomic(hdr, radiance, valid)
+    files = front["files"] + [hdr]
+    notes = front["notes"]
+    return {
+        "step": step.index,
+        "view_index": step.view_index, "light_index": step.light_index,
+        "view": [step.view.theta_deg, step.view.phi_deg],
+        "light": [step.light.theta_deg, step.light.phi_deg],
+        "axes": {k: float(v) for k, v in front["axes"].items()},
+        **(front["actual"] or {}),
+        "exposures_s": list(map(float, bracket_s)),
+        "valid_fraction": float(np.mean(valid)),
+        **({"exposure_notes": notes} if notes else {}),
+        "files": [{"path": str(p.relative_to(folder.root)), "sha256": sha256_file(p)} for p in files],
+        "t_start": round(front["t_start"], 3), "t_exposed": round(front["t_exposed"], 3),
+        "t_end": round(time.time(), 3),
+    }
+
+
 def capture_step(rig: RigBackend, folder: ScanFolder, step: Step, bracket, joints: dict | None = None,
                  noise: NoiseModel | None = None) -> dict:
     """Capture one step and write its files; returns the journal record (not yet appended).
@@ -97,52 +182,7 @@ def capture_step(rig: RigBackend, folder: ScanFolder, step: Step, bracket, joint
     ``joints`` are the planned axis targets: with them the rig goes to exactly those positions
     (so a resumed scan reproduces an uninterrupted one, whatever the path), otherwise it solves
     the directions from where it stands."""
-    t_start = time.time()
-    if joints is not None:
-        axes = rig.move_joints(joints)
-    else:
-        axes = rig.move_to(step.view, step.light)
-    led = rig.light_on(step.light)
-    actual = None
-    if led is not None:
-        # the directions the rig really produced: the LED's, at the measured joint positions
-        v_act, l_act = rig.directions(led)
-        actual = {"view_actual": [v_act.theta_deg, v_act.phi_deg], "light_actual": [l_act.theta_deg, l_act.phi_deg],
-                  "led": [int(led.arc), int(led.index)]}
-    files = []
-    notes: list[str] = []
-
-    def capture(t: float) -> Exposure:
-        path = folder.raw_path(step.view_index, step.light_index, len(files))
-        frame = rig.capture(t, path)
-        files.append(path)
-        return Exposure(demosaic_linear(frame), saturated_mask(frame), t)
-
-    try:
-        if isinstance(bracket, AutoBracket):
-            exposures, notes = bracket.run(capture)
-        else:
-            exposures = [capture(t) for t in bracket]
-    finally:
-        rig.lights_off()
-    bracket_s = [e.exposure_s for e in exposures]
-    radiance, valid = merge_linear(exposures, noise)
-    hdr = folder.hdr_path(step.view_index, step.light_index)
-    write_exr_atomic(hdr, radiance, valid)
-    files.append(hdr)
-    return {
-        "step": step.index,
-        "view_index": step.view_index, "light_index": step.light_index,
-        "view": [step.view.theta_deg, step.view.phi_deg],
-        "light": [step.light.theta_deg, step.light.phi_deg],
-        "axes": {k: float(v) for k, v in axes.items()},
-        **(actual or {}),
-        "exposures_s": list(map(float, bracket_s)),
-        "valid_fraction": float(np.mean(valid)),
-        **({"exposure_notes": notes} if notes else {}),
-        "files": [{"path": str(p.relative_to(folder.root)), "sha256": sha256_file(p)} for p in files],
-        "t_start": round(t_start, 3), "t_end": round(time.time(), 3),
-    }
+    return finish_step(folder, expose_step(rig, folder, step, bracket, joints), noise)
 
 
 def record_bytes(folder: ScanFolder, rec: dict) -> int:
@@ -183,19 +223,32 @@ def _recover(rig: RigBackend, log: ScanLog) -> None:
     rig.home()
 
 
+class _InFlight:
+    """The step whose frames a worker is fetching, merging and writing."""
+
+    def __init__(self, step: Step, attempt: int, future, camera_free: threading.Event):
+        self.step, self.attempt, self.future, self.camera_free = step, attempt, future, camera_free
+
+
 def run_steps(rig: RigBackend, folder: ScanFolder, steps: list[Step], bracket_s,
               on_step: Callable[[Step, dict | None], None] | None = None, retries: int = 0,
               backoff_s: float = 1.0, min_free_mb: float = 0.0,
               sleep: Callable[[float], None] = time.sleep,
               joints: dict[int, dict[str, float]] | None = None,
-              noise: NoiseModel | None = None) -> ScanSummary:
+              noise: NoiseModel | None = None, overlap: bool = True) -> ScanSummary:
     """Capture every step not already complete in ``folder``, in the given order.
+
+    With ``overlap`` a step's frames are fetched from the camera, merged, written and checksummed
+    in a worker thread while the rig moves to the next step (which waits for the camera before its
+    first exposure); a step is journaled, in order, only once its files are durable, so the
+    journal always holds exactly the complete steps. At most one step is in the worker.
 
     A step that raises is retried up to ``retries`` times: the rig is made safe, the executor
     waits ``backoff_s`` (doubling each time), reconnects and re-homes the rig, and tries the step
-    again. When the tries are exhausted the rig is left safe and :class:`StepFailed` is raised;
-    the journal holds every completed step, so the scan resumes from there. Free disk space is
-    checked before the first capture and before every step (:class:`DiskSpaceLow`).
+    again (a step that failed in the worker is retried the same way, without overlap). When the
+    tries are exhausted the rig is left safe and :class:`StepFailed` is raised; the journal holds
+    every completed step, so the scan resumes from there. Free disk space is checked before the
+    first capture and before every step (:class:`DiskSpaceLow`).
     """
     log = ScanLog(folder.log_path)
     t0 = time.time()
@@ -209,65 +262,138 @@ def run_steps(rig: RigBackend, folder: ScanFolder, steps: list[Step], bracket_s,
     summary = ScanSummary(steps_total=len(steps), steps_done_before=len(done), problems=problems)
     for p in problems:
         log("recapture", problem=p)
-    log("scan_start", steps=len(steps), already_done=len(done))
+    log("scan_start", steps=len(steps), already_done=len(done), overlap=bool(overlap))
     left = sum(1 for s in steps if s.index not in done)
     n_frames = bracket_s.max_frames if isinstance(bracket_s, AutoBracket) else len(bracket_s)
+    worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="step-worker") if overlap else None
+    state = {"inflight": None, "step_bytes": 0, "measured": False, "left": left}
+    plan_joints = joints or {}
+
+    def journal(step: Step, rec: dict, attempts: int) -> None:
+        folder.append_record(rec)
+        if not state["measured"]:
+            state["step_bytes"], state["measured"] = int(record_bytes(folder, rec) * 1.05), True
+        summary.frames += len(rec["exposures_s"])
+        if step.index in journaled:
+            summary.steps_recaptured += 1
+        else:
+            summary.steps_captured += 1
+        state["left"] -= 1
+        log("step", step=step.index, view=step.view_index, light=step.light_index, attempts=attempts,
+            seconds=round(rec["t_end"] - rec["t_start"], 4), valid_fraction=rec["valid_fraction"])
+        if on_step:
+            on_step(step, rec)
+
+    def retry(step: Step, attempt: int, exc: BaseException):
+        """After a failed try ``attempt`` (0-based): log, back off, recover, try again serially;
+        returns the record and the number of tries."""
+        while True:
+            rig.make_safe()
+            log("step_failed", step=step.index, attempt=attempt + 1, error=f"{type(exc).__name__}: {exc}")
+            if attempt >= retries:
+                raise StepFailed(step, exc) from exc
+            sleep(backoff_s * (2 ** attempt))
+            attempt += 1
+            try:
+                _recover(rig, log)
+            except KeyboardInterrupt:
+                raise
+            except Exception as exc2:
+                rig.make_safe()
+                log("recover_failed", step=step.index, error=f"{type(exc2).__name__}: {exc2}")
+                raise StepFailed(step, exc2) from exc2
+            try:
+                return capture_step(rig, folder, step, bracket_s, plan_joints.get(step.index), noise), attempt + 1
+            except KeyboardInterrupt:
+                raise
+            except Exception as e:
+                exc = e
+
+    def settle_inflight() -> None:
+        """Wait for the worker's step and journal it (retrying it if it failed there)."""
+        fl = state["inflight"]
+        if fl is None:
+            return
+        state["inflight"] = None
+        try:
+            rec, tries = fl.future.result(), fl.attempt + 1
+        except Exception as exc:  # noqa: BLE001 - the worker's failure is this step's failure
+            rec, tries = retry(fl.step, fl.attempt, exc)
+        journal(fl.step, rec, tries)
+
+    def wait_camera() -> None:
+        fl = state["inflight"]
+        if fl is not None:
+            fl.camera_free.wait()
+
     try:
         # the journal is read once here; the per-step estimate is then refined from the first capture
-        step_bytes = step_bytes_estimate(folder, n_frames, st.records)
-        measured = bool(st.records)
-        check_disk(folder, left, step_bytes, min_free_mb)
+        state["step_bytes"] = step_bytes_estimate(folder, n_frames, st.records)
+        state["measured"] = bool(st.records)
+        check_disk(folder, left, state["step_bytes"], min_free_mb)
         for step in steps:
             if step.index in done:
                 if on_step:
                     on_step(step, None)
                 continue
-            check_disk(folder, 1, step_bytes, min_free_mb)
-            attempt = 0
-            while True:
-                try:
-                    rec = capture_step(rig, folder, step, bracket_s, (joints or {}).get(step.index), noise)
-                    break
-                except KeyboardInterrupt:
-                    raise
-                except Exception as exc:
-                    rig.make_safe()
-                    log("step_failed", step=step.index, attempt=attempt + 1, error=f"{type(exc).__name__}: {exc}")
-                    if attempt >= retries:
-                        raise StepFailed(step, exc) from exc
-                    sleep(backoff_s * (2 ** attempt))
-                    attempt += 1
-                    try:
-                        _recover(rig, log)
-                    except KeyboardInterrupt:
-                        raise
-                    except Exception as exc2:
-                        rig.make_safe()
-                        log("recover_failed", step=step.index, error=f"{type(exc2).__name__}: {exc2}")
-                        raise StepFailed(step, exc2) from exc2
-            folder.append_record(rec)
-            if not measured:
-                step_bytes, measured = int(record_bytes(folder, rec) * 1.05), True
-            summary.frames += len(rec["exposures_s"])
-            if step.index in journaled:
-                summary.steps_recaptured += 1
-            else:
-                summary.steps_captured += 1
-            left -= 1
-            log("step", step=step.index, view=step.view_index, light=step.light_index, attempts=attempt + 1,
-                seconds=round(rec["t_end"] - rec["t_start"], 4), valid_fraction=rec["valid_fraction"])
-            if on_step:
-                on_step(step, rec)
+            check_disk(folder, 1 + (state["inflight"] is not None), state["step_bytes"], min_free_mb)
+            target = plan_joints.get(step.index)
+            try:
+                if worker is None:
+                    rec, tries = capture_step(rig, folder, step, bracket_s, target, noise), 1
+                else:
+                    front = expose_step(rig, folder, step, bracket_s, target, wait_camera)
+            except KeyboardInterrupt:
+                raise
+            except Exception as exc:
+                rig.make_safe()
+                settle_inflight()                # what the worker holds is complete: keep it
+                rec, tries = retry(step, 0, exc)
+                journal(step, rec, tries)
+                continue
+            if worker is None:
+                journal(step, rec, tries)
+                continue
+            settle_inflight()
+            free = threading.Event()
+            state["inflight"] = _InFlight(step, 0, worker.submit(finish_step, folder, front, noise, free), free)
+        settle_inflight()
     except KeyboardInterrupt:
         rig.make_safe()
+        _drain(state, journal, log)
         log("interrupted")
         raise ScanInterrupted("scan interrupted; resume with `btfrig scan --resume`") from None
     except DiskSpaceLow as exc:
         rig.make_safe()
+        _drain(state, journal, log)
         log("disk_low", error=str(exc))
         raise
+    except BaseException:
+        rig.make_safe()
+        _drain(state, journal, log)
+        raise
     finally:
+        if worker is not None:
+            worker.shutdown(wait=True)
         summary.seconds = time.time() - t0
     log("scan_end", captured=summary.steps_captured, recaptured=summary.steps_recaptured,
         seconds=round(summary.seconds, 3))
     return summary
+
+
+def _drain(state: dict, journal, log: ScanLog) -> None:
+    """On the way out: the worker's step is journaled if its files came out whole, else dropped
+    (its files, if any, are not journaled and will be captured again on resume)."""
+    fl = state.get("inflight")
+    if fl is None:
+        return
+    state["inflight"] = None
+    try:
+        rec = fl.future.result()
+    except BaseException as exc:  # noqa: BLE001 - leaving anyway; the step is redone on resume
+        log("step_dropped", step=fl.step.index, error=f"{type(exc).__name__}: {exc}")
+        return
+    try:
+        journal(fl.step, rec, fl.attempt + 1)
+    except KeyboardInterrupt:
+        pass

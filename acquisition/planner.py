@@ -1,21 +1,31 @@
-"""The planner: schedule directions -> axis targets (rig kinematics) -> an ordering of the steps
-that minimises the scan time, with an estimate of that time and of what a naive order costs.
+"""The planner: schedule directions -> every joint solution of every step (rig kinematics) -> an
+order of the steps and a choice among their equivalent solutions that minimises the scan time,
+with the time estimate, what a naive order costs, and lower bounds.
 
-Motion model. The rig moves its joints concurrently; joint j moves |d_j| along a trapezoidal
-velocity profile (speed limit v_j, acceleration a_j; ``rig.motion``) and then settles for s_j.
-A transition costs the slowest joint: ``max_j (T_j(|d_j|) + s_j [d_j != 0])``. Capture time per
-step (light switching, the exposures, readout and writing per frame) does not depend on the order.
+Motion model: :class:`rig.motion.RigMotion` (one function for every transition cost; controllers
+run concurrently, each waits for its slowest joint and settles once).
 
-Ordering. A travelling-salesman tour over the steps with that cost, built by nearest neighbour
-from the home position and improved by 2-opt within a time budget (the cost is symmetric, so a
-segment reversal is a valid move). Candidate costs use each step's joint targets solved from home,
-with periodic joints (turntable, arcs) compared modulo 360; the final estimate replays the chosen
-order through the kinematics exactly as the executor will (each move solved from the previous
-position), so ``estimated_s`` is the executor's motion plus capture time.
+Time model (what the executor does, :mod:`acquisition.executor`). Per step: the move, then the
+light on, the exposure bracket with the sensor ``readout_s`` after every frame, the light off.
+With ``overlap`` (the default), once the last shutter has closed and the light is off the next
+move starts, while a worker transfers the frames out of the camera (``transfer_s`` per frame, when
+the camera buffers them as gphoto2 cameras do), decodes, merges, writes and checksums them
+(``io_s`` per frame). The next step's first exposure waits for the transfer (the camera talks to
+one client at a time), and a step is handed to the worker once the previous step is journaled
+(one step in flight). So with ``s_i`` the moment step i is handed to the worker::
 
-Lower bound. Capture time of every step, plus for each joint the time to sweep the range of
-targets it must visit once (the slowest joint bounds the motion, axes being concurrent), plus one
-settle of the quickest-settling joint for every distinct configuration after the first.
+    s_0 = M_0 + C
+    s_i = s_{i-1} + max(max(M_i, X) + C, X + P)      (move or transfer, capture; or the worker)
+
+with ``M_i`` the transition, ``C = light_s + sum(bracket) + n readout_s``, ``X = n transfer_s``
+and ``P = n io_s``; the scan ends at ``s_last + X + P``. Without overlap every step costs
+``M_i + C + X + P``. The ordering therefore sees the edge cost ``max(M, X)`` (a move shorter than
+the transfer is free) and the rest is the same for every order.
+
+Ordering and bounds: :mod:`acquisition.tour` (local search with the choice among equivalent
+solutions inside it; entering, leaving and Held-Karp bounds on the same graph). The estimate is
+the time model run on the chosen order and joint targets, which the executor then moves to
+exactly (the plan's ``step_joints``).
 """
 
 from __future__ import annotations
@@ -29,16 +39,35 @@ from btfrig.acquisition.schedule import Step
 
 @dataclass(frozen=True)
 class CaptureTiming:
-    """Per-step and per-frame times that motion does not change."""
+    """Per-step and per-frame times that motion does not change.
 
-    readout_s: float = 0.05     # sensor readout and transfer per frame
-    io_s: float = 0.02          # decode, merge and write per frame
-    light_s: float = 0.01       # switching the LED on and off, per step
+    ``readout_s``: sensor readout per frame (the next exposure, and the next move, wait for it);
+    ``transfer_s``: moving a frame from the camera to the host (overlaps the next move when the
+    camera buffers its frames); ``io_s``: decoding, merging, writing and checksumming, per frame;
+    ``light_s``: switching the LED on and off, per step.
+    """
+
+    readout_s: float = 0.05
+    io_s: float = 0.02
+    light_s: float = 0.01
+    transfer_s: float = 0.0
+    camera_buffers: bool = True
+    overlap: bool = True
 
     def step_s(self, bracket_s: list[float]) -> tuple[float, float]:
-        """(exposure seconds, io seconds) of one step."""
+        """(exposure seconds, the rest of a step's capture seconds when nothing overlaps)."""
         n = len(bracket_s)
-        return float(sum(bracket_s)), n * (self.readout_s + self.io_s) + self.light_s
+        return float(sum(bracket_s)), n * (self.readout_s + self.transfer_s + self.io_s) + self.light_s
+
+    def parts(self, bracket_s: list[float]) -> tuple[float, float, float, float]:
+        """(C exposures + readout + light, X deferred transfer, P processing, exposure seconds)."""
+        n = len(bracket_s)
+        exp = float(sum(bracket_s))
+        C = self.light_s + exp + n * self.readout_s
+        X = n * self.transfer_s
+        if not self.camera_buffers:
+            C, X = C + X, 0.0
+        return C, X, n * self.io_s, exp
 
 
 @dataclass
@@ -60,12 +89,25 @@ class Plan:
     lower_bound_s: float = 0.0
     planning_s: float = 0.0
     estimated_bytes: int | None = None
+    serial_estimated_s: float = 0.0
+    bounds: dict = field(default_factory=dict)
+    solver: dict = field(default_factory=dict)
+    timing: dict = field(default_factory=dict)
+    phases_s: dict = field(default_factory=dict)
 
     @property
     def steps(self) -> list[Step]:
         return [p.step for p in self.order]
 
+    @property
+    def gap_percent(self) -> float | None:
+        """How far the estimate is above the best lower bound, in percent of the bound."""
+        if self.lower_bound_s <= 0:
+            return None
+        return 100.0 * (self.estimated_s / self.lower_bound_s - 1.0)
+
     def summary(self) -> dict:
+        gap = self.gap_percent
         return {
             "steps": len(self.order),
             "estimated_s": round(self.estimated_s, 3),
@@ -74,162 +116,243 @@ class Plan:
             "naive_breakdown": {k: round(v, 3) for k, v in self.naive_breakdown.items()},
             "speedup_vs_naive": round(self.naive_estimated_s / self.estimated_s, 4) if self.estimated_s else None,
             "lower_bound_s": round(self.lower_bound_s, 3),
+            "gap_percent": round(gap, 3) if gap is not None else None,
+            "bounds_s": {k: round(v, 3) for k, v in self.bounds.items()},
+            "serial_estimated_s": round(self.serial_estimated_s, 3),
+            "overlap": bool(self.timing.get("overlap", False)),
+            "timing": self.timing,
             "unreachable": self.unreachable,
             "planning_s": round(self.planning_s, 3),
+            "planning_phases_s": {k: round(v, 4) for k, v in self.phases_s.items()},
+            "solver": self.solver,
             "estimated_bytes": self.estimated_bytes,
         }
 
 
-class MotionModel:
-    """Vectorised transition costs between joint configurations."""
-
-    def __init__(self, kinematics):
-        self.kin = kinematics
-        self.names = list(kinematics.specs)
-        specs = [kinematics.specs[n] for n in self.names]
-        self.v = np.array([s.max_velocity for s in specs], float)
-        self.a = np.array([s.acceleration for s in specs], float)
-        self.settle = np.array([s.settle_s for s in specs], float)
-        self.periodic = np.array([kinematics.is_periodic(n) for n in self.names])
-
-    def vec(self, joints: dict[str, float]) -> np.ndarray:
-        return np.array([joints[n] for n in self.names], float)
-
-    def delta(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        d = b - a
-        d = np.where(self.periodic, (d + 180.0) % 360.0 - 180.0, d)
-        return np.abs(d)
-
-    def joint_times(self, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(trapezoid time, settle time) per joint for distances ``d`` (..., J)."""
-        v, a = self.v, self.a
-        tri = d < v * v / a
-        t = np.where(tri, 2.0 * np.sqrt(d / a), d / v + v / a)
-        moving = d > 1e-9
-        return np.where(moving, t, 0.0), np.where(moving, self.settle, 0.0)
-
-    def cost(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        t, s = self.joint_times(self.delta(a, b))
-        return (t + s).max(axis=-1)
+def MotionModel(kin):
+    """The rig's motion model (:class:`rig.motion.RigMotion`) for kinematics ``kin``."""
+    return kin.motion
 
 
-def solve_steps(kin, steps: list[Step]) -> tuple[list[tuple[Step, dict]], list[dict]]:
-    """Each step's joint targets solved from home; unreachable steps with their reasons."""
+# ---------------------------------------------------------------------------- time model
+def timeline(motion_s: np.ndarray, settle_s: np.ndarray, timing: CaptureTiming, bracket_s: list[float],
+             overlap: bool | None = None) -> tuple[float, dict]:
+    """Total seconds of a scan whose transitions take ``motion_s + settle_s`` (one per step, the
+    first from home), and its critical-path breakdown (motion, settle, exposure, io: everything
+    else the scan waits for). See the module docstring for the recurrence."""
+    overlap = timing.overlap if overlap is None else overlap
+    n = len(motion_s)
+    C, X, P, exp = timing.parts(bracket_s)
+    br = {"motion_s": float(np.sum(motion_s)), "settle_s": float(np.sum(settle_s)),
+          "exposure_s": n * exp, "io_s": 0.0}
+    if n == 0:
+        return 0.0, br
+    M = np.asarray(motion_s, float) + np.asarray(settle_s, float)
+    if not overlap:
+        total = float(M.sum()) + n * (C + X + P)
+        br["io_s"] = total - br["motion_s"] - br["settle_s"] - br["exposure_s"]
+        return total, br
+    # s: when a step's worker job is submitted (its exposures done, the one before it journaled)
+    total = float(M[0] + C + np.maximum(np.maximum(M[1:], X) + C, X + P).sum() + X + P)
+    br["io_s"] = total - br["motion_s"] - br["settle_s"] - br["exposure_s"]
+    return total, br
+
+
+# ---------------------------------------------------------------------------- solving the steps
+def _unreachable_record(s: Step, reason: str) -> dict:
+    return {"step": s.index, "view_index": s.view_index, "light_index": s.light_index,
+            "view": [s.view.theta_deg, s.view.phi_deg], "light": [s.light.theta_deg, s.light.phi_deg],
+            "reason": reason}
+
+
+def solve_steps(kin, steps: list[Step]):
+    """Every joint solution of every step (vectorised), and the unreachable steps with the scalar
+    inverse's reasons. Returns (candidates, unreachable records, stats)."""
     from btfrig.rig.errors import UnreachableError
+    from btfrig.rig.ik import Candidates, solve_candidates
 
-    ok, bad = [], []
-    for s in steps:
+    m = kin.motion
+    V = np.array([[s.view.theta_deg, s.view.phi_deg] for s in steps], float).reshape(-1, 2)
+    L = np.array([[s.light.theta_deg, s.light.phi_deg] for s in steps], float).reshape(-1, 2)
+    C = solve_candidates(kin, V, L, m)
+    solved = C.solved()
+    bad, extra = [], []
+    for i in np.flatnonzero(~solved):
+        s = steps[i]
         try:
             pose = kin.inverse(s.view, s.light)
         except UnreachableError as exc:
-            bad.append({"step": s.index, "view_index": s.view_index, "light_index": s.light_index,
-                        "view": [s.view.theta_deg, s.view.phi_deg], "light": [s.light.theta_deg, s.light.phi_deg],
-                        "reason": exc.reason})
+            bad.append(_unreachable_record(s, exc.reason))
             continue
-        ok.append((s, pose.joints))
-    return ok, bad
+        # the scalar inverse found what the vectorised one missed: take its solution
+        extra.append((i, m.vec(pose.joints), [pose.led.arc, pose.led.index]))
+    if extra:
+        step = np.concatenate([C.step, [e[0] for e in extra]])
+        jts = np.vstack([C.joints] + [e[1][None, :] for e in extra])
+        led = np.vstack([C.led] + [np.array(e[2])[None, :] for e in extra])
+        coef = np.vstack([C.coef, np.zeros((len(extra), len(m.names)))])
+        o = np.argsort(step, kind="stable")
+        C = Candidates(step[o], jts[o], led[o], coef[o], C.n)
+    return C, bad, {"scalar_fallback": len(extra)}
 
 
-def nearest_neighbour(P: np.ndarray, start: np.ndarray, model: MotionModel) -> list[int]:
-    n = len(P)
-    left = np.ones(n, bool)
-    order = []
-    cur = start
-    for _ in range(n):
-        c = model.cost(cur, P)
-        c[~left] = np.inf
-        i = int(np.argmin(c))
-        order.append(i)
-        left[i] = False
-        cur = P[i]
-    return order
+def group_nodes(C, reachable: np.ndarray) -> tuple[list[list[int]], list[np.ndarray], list[np.ndarray]]:
+    """Steps with identical joint solutions form one node (captured one after the other, the
+    lights switched without a move). Returns (steps of each node, candidates, free directions)."""
+    rows = C.rows()
+    key_of: dict[bytes, int] = {}
+    nodes: list[list[int]] = []
+    cands, coefs = [], []
+    for i in np.flatnonzero(reachable):
+        a, b = rows[i], rows[i + 1]
+        J = C.joints[a:b]
+        F = C.coef[a:b]
+        key = np.round(np.nan_to_num(np.hstack([J, F]), nan=1e9), 6).tobytes() + bytes([b - a])
+        u = key_of.get(key)
+        if u is None:
+            key_of[key] = u = len(nodes)
+            nodes.append([])
+            cands.append(J)
+            coefs.append(F)
+        nodes[u].append(int(i))
+    return nodes, cands, coefs
 
 
-def two_opt(P: np.ndarray, start: np.ndarray, order: list[int], model: MotionModel,
-            budget_s: float = 3.0) -> list[int]:
-    """2-opt on the open path home -> order[0] -> ... -> order[-1] (no return)."""
-    t_end = time.perf_counter() + budget_s
-    route = np.array(order)
-    pts = np.vstack([start[None, :], P[route]])          # index 0 is home, fixed
-    improved = True
-    while improved and time.perf_counter() < t_end:
-        improved = False
-        n = len(pts)
-        for i in range(0, n - 2):
-            if time.perf_counter() > t_end:
-                break
-            a, b = pts[i], pts[i + 1]
-            c_ab = model.cost(a, b)
-            js = np.arange(i + 2, n)
-            C, D = pts[js], pts[np.minimum(js + 1, n - 1)]
-            last = js == n - 1
-            c_cd = np.where(last, 0.0, model.cost(C, D))
-            new = model.cost(a, C) + np.where(last, 0.0, model.cost(b, D))
-            gain = c_ab + c_cd - new
-            k = int(np.argmax(gain))
-            if gain[k] > 1e-9:
-                j = int(js[k])
-                pts[i + 1:j + 1] = pts[i + 1:j + 1][::-1].copy()
-                route[i:j] = route[i:j][::-1].copy()
-                improved = True
-    return route.tolist()
+def greedy_configs(g, order: list[int]) -> np.ndarray:
+    """What a plain script does in a given node order: each move to the solution nearest the
+    previous position (free families slid from there, joints that may stay left where they are)."""
+    from btfrig.acquisition.tour import realise
+    from btfrig.rig.ik import slide_free
+
+    m = g.motion
+    out = np.zeros((len(order), len(g.home)))
+    prev = g.home
+    for k, u in enumerate(order):
+        Cu = realise(prev[None, :], g.cands[u])
+        j = int(np.argmin(m.cost(prev[None, :], Cu)))
+        pt = Cu[j]
+        if np.any(g.coefs[u][j]):
+            pt = slide_free(m, prev, pt, g.coefs[u][j], None)
+        out[k] = prev = pt
+    return out
 
 
-def replay(kin, model: MotionModel, steps: list[Step], timing: CaptureTiming, bracket_s: list[float]
-           ) -> tuple[list[PlannedStep], dict]:
-    """Walk an order as the executor will: each move solved from the previous position."""
-    cur = dict(kin.home_joints())
-    out = []
-    tot = {"motion_s": 0.0, "settle_s": 0.0, "exposure_s": 0.0, "io_s": 0.0}
-    exp_s, io_s = timing.step_s(bracket_s)
-    for s in steps:
-        pose = kin.inverse(s.view, s.light, current=cur)
-        tj, sj = model.joint_times(np.abs(model.vec(pose.joints) - model.vec(cur)))
-        k = int(np.argmax(tj + sj)) if len(tj) else 0
-        m, st = (float(tj[k]), float(sj[k])) if len(tj) else (0.0, 0.0)
-        out.append(PlannedStep(s, pose.joints, m, st))
-        tot["motion_s"] += m
-        tot["settle_s"] += st
-        tot["exposure_s"] += exp_s
-        tot["io_s"] += io_s
-        cur = pose.joints
-    return out, tot
+def _step_sequence(nodes, order, configs):
+    """Node order -> (step indices in order, configuration of each step)."""
+    seq, cfg = [], []
+    for pos, u in enumerate(order):
+        for s in nodes[u]:
+            seq.append(s)
+            cfg.append(configs[pos])
+    return seq, np.array(cfg).reshape(len(seq), configs.shape[1] if len(configs) else 0)
 
 
-def lower_bound(model: MotionModel, P: np.ndarray, start: np.ndarray, n_steps: int, exp_s: float, io_s: float) -> float:
-    if len(P) == 0:
-        return 0.0
-    allp = np.vstack([start[None, :], P])
-    span = np.where(model.periodic, np.minimum(allp.max(0) - allp.min(0), 360.0), allp.max(0) - allp.min(0))
-    t, _ = model.joint_times(span)
-    distinct = len(np.unique(np.round(P, 6), axis=0))
-    min_settle = float(model.settle.min()) if len(model.settle) else 0.0
-    return n_steps * (exp_s + io_s) + float(t.max()) + max(distinct - 1, 0) * min_settle
+def _moves(m, home, cfg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    if len(cfg) == 0:
+        return np.zeros(0), np.zeros(0)
+    prev = np.vstack([home[None, :], cfg[:-1]])
+    return m.split(prev, cfg)
 
 
 def plan_scan(kin, steps: list[Step], bracket_s: list[float], timing: CaptureTiming = CaptureTiming(),
-              budget_s: float = 3.0) -> Plan:
-    """Order ``steps`` for the rig ``kin`` (a :class:`rig.kinematics.Kinematics`)."""
+              budget_s: float = 3.0, seed: int = 0) -> Plan:
+    """Order ``steps`` for the rig ``kin`` (a :class:`rig.kinematics.Kinematics`).
+
+    ``budget_s`` is the ordering's work budget in seconds (deterministic for a given ``seed``:
+    see :mod:`acquisition.tour`); everything else takes time proportional to the steps.
+    """
+    from btfrig.acquisition import tour
+
     t0 = time.perf_counter()
-    model = MotionModel(kin)
-    solved, bad = solve_steps(kin, steps)
-    start = model.vec(kin.home_joints())
-    P = np.array([model.vec(j) for _, j in solved]).reshape(len(solved), len(model.names))
-    if len(P):
-        order = nearest_neighbour(P, start, model)
-        order = two_opt(P, start, order, model, budget_s)
-    else:
-        order = []
-    ordered = [solved[i][0] for i in order]
-    planned, tot = replay(kin, model, ordered, timing, bracket_s)
-    naive_steps = [s for s, _ in solved]                       # the schedule's view-major order
-    _, naive = replay(kin, model, naive_steps, timing, bracket_s)
-    exp_s, io_s = timing.step_s(bracket_s)
-    plan = Plan(order=planned, unreachable=bad, estimated_s=sum(tot.values()), breakdown=tot,
-                naive_estimated_s=sum(naive.values()), naive_breakdown=naive,
-                lower_bound_s=lower_bound(model, P, start, len(solved), exp_s, io_s))
-    if plan.estimated_s > plan.naive_estimated_s:      # never plan worse than the plain order
-        planned, tot = replay(kin, model, naive_steps, timing, bracket_s)
-        plan.order, plan.breakdown, plan.estimated_s = planned, tot, sum(tot.values())
+    phases = {}
+    m = kin.motion
+    C, bad, stats = solve_steps(kin, steps)
+    phases["kinematics"] = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    reachable = C.solved()
+    nodes, cands, coefs = group_nodes(C, reachable)
+    Cc, X, P, _ = timing.parts(bracket_s)
+    floor = X if timing.overlap else 0.0
+    g = tour.Graph(m, m.home.copy(), cands, coefs, floor)
+    phases["graph"] = time.perf_counter() - t1
+    # the schedule's own (view-major) order, node by node, as the plain script would take it
+    naive_nodes = sorted(range(g.n), key=lambda u: min(nodes[u]))
+    t1 = time.perf_counter()
+    best = tour.solve(g, budget_s, seed=seed, initial=naive_nodes)
+    phases["solve"] = time.perf_counter() - t1
+    t1 = time.perf_counter()
+    seq, cfg = _step_sequence(nodes, best.order, best.configs)
+    _verify(kin, steps, seq, cfg)
+    mot, st = _moves(m, g.home, cfg)
+    est, br = timeline(mot, st, timing, bracket_s)
+    serial, _ = timeline(mot, st, timing, bracket_s, overlap=False)
+    # naive: view-major, each move to the nearest solution
+    naive_cfg = greedy_configs(g, naive_nodes)
+    nseq, ncfg = _step_sequence(nodes, naive_nodes, naive_cfg)
+    nm, ns = _moves(m, g.home, ncfg)
+    naive_est, naive_br = timeline(nm, ns, timing, bracket_s)
+    if naive_est < est:                         # never plan worse than the plain order
+        seq, cfg, mot, st, est, br = nseq, ncfg, nm, ns, naive_est, naive_br
+        serial, _ = timeline(mot, st, timing, bracket_s, overlap=False)
+    phases["estimate"] = time.perf_counter() - t1
+    t1 = time.perf_counter()
+    bounds = _bounds(g, nodes, len(seq), timing, bracket_s)
+    phases["bounds"] = time.perf_counter() - t1
+    planned = [PlannedStep(steps[s], dict(zip(m.names, map(float, cfg[k]))), float(mot[k]), float(st[k]))
+               for k, s in enumerate(seq)]
+    solver = {k: v for k, v in best.stats.items()}
+    solver.update(stats, budget_s=budget_s, seed=seed, path_cost_s=round(best.cost_s, 4))
+    plan = Plan(order=planned, unreachable=bad, estimated_s=est, breakdown=br, naive_estimated_s=naive_est,
+                naive_breakdown=naive_br, lower_bound_s=max(bounds.values()) if bounds else 0.0,
+                serial_estimated_s=serial, bounds=bounds, solver=solver,
+                timing={"readout_s": timing.readout_s, "transfer_s": timing.transfer_s, "io_s": timing.io_s,
+                        "light_s": timing.light_s, "camera_buffers": timing.camera_buffers,
+                        "overlap": timing.overlap})
+    plan.phases_s = phases
     plan.planning_s = time.perf_counter() - t0
     return plan
+
+
+def _bounds(g, nodes, n_steps: int, timing: CaptureTiming, bracket_s) -> dict[str, float]:
+    """Scan-time lower bounds: path bounds of the ordering graph plus what every order pays."""
+    from btfrig.acquisition import tour
+
+    if n_steps == 0:
+        return {}
+    C, X, P, _ = timing.parts(bracket_s)
+    path = tour.lower_bounds(g)
+    if timing.overlap:
+        # every step captures (C); a step after one at the same configuration waits for its
+        # predecessor's transfer (X); the last worker job ends the scan (X + P)
+        fixed = n_steps * C + (n_steps - g.n) * X + X + P
+        out = {k: v + fixed for k, v in path.items()}
+        out["worker"] = n_steps * (X + P) + C          # the worker's own work, after a first capture
+    else:
+        fixed = n_steps * (C + X + P)
+        out = {k: v + fixed for k, v in path.items()}
+    return out
+
+
+def _verify(kin, steps, seq, cfg) -> None:
+    """Every planned configuration produces its step's directions within the rig's tolerances,
+    with the LED the executor will switch on (the nearest one at that pose) and inside the joint
+    limits; a failure here is a planner bug, reported as such."""
+    from btfrig.rig.ik import _angle, _sph, forward_dirs
+
+    if not seq:
+        return
+    k = kin.k
+    V = np.array([[steps[s].view.theta_deg, steps[s].view.phi_deg] for s in seq])
+    L = np.array([[steps[s].light.theta_deg, steps[s].light.phi_deg] for s in seq])
+    el = np.full(len(seq), np.inf)
+    ev = None
+    for led in kin.leds():
+        v_s, l_s, _, _ = forward_dirs(kin, cfg, np.tile([led.arc, led.index], (len(seq), 1)))
+        ev = _angle(v_s, _sph(V[:, 0], V[:, 1])) if ev is None else ev
+        el = np.minimum(el, _angle(l_s, _sph(L[:, 0], L[:, 1])))
+    lim = np.all((cfg >= kin.motion.lo - 1e-6) & (cfg <= kin.motion.hi + 1e-6), axis=1)
+    bad = np.flatnonzero((ev > k.view_tolerance_deg + 1e-9) | (el > k.light_tolerance_deg + 1e-9) | ~lim)
+    if len(bad):
+        i = int(bad[0])
+        raise AssertionError(f"planner: step {steps[seq[i]].index} planned at {cfg[i].tolist()} misses its "
+                             f"directions (view {ev[i]:.4f} deg, light {el[i]:.4f} deg off) or a limit")

@@ -10,8 +10,10 @@ executor's timing, retry and disk-space settings. Paths are relative to the job 
     tag_size_mm = 10.0
 
     [timing]                            # capture times the planner adds to motion
-    readout_s = 0.05
-    io_s = 0.02
+    readout_s = 0.05                    # sensor readout per frame (before the next exposure)
+    transfer_s = 0.0                    # camera -> host per frame (overlaps the next move)
+    io_s = 0.02                         # decode, merge, write, checksum per frame (in a worker)
+    overlap = true                      # capture overlapped with the next move
 
     [executor]
     retries = 2                         # per step, after the first try
@@ -32,9 +34,19 @@ from btfrig.core.config import ConfigError, StrictModel, load_config
 
 
 class TimingSpec(StrictModel):
-    readout_s: float = Field(0.05, ge=0)
-    io_s: float = Field(0.02, ge=0)
+    readout_s: float = Field(0.05, ge=0, description="sensor readout per frame, before the next exposure")
+    transfer_s: float = Field(0.0, ge=0, description="camera to host per frame; overlaps the next move "
+                              "when the camera buffers its frames")
+    io_s: float = Field(0.02, ge=0, description="decode, merge, write and checksum per frame")
     light_s: float = Field(0.01, ge=0)
+    camera_buffers: bool = True
+    overlap: bool = True
+
+    def capture_timing(self):
+        from btfrig.acquisition.planner import CaptureTiming
+
+        return CaptureTiming(self.readout_s, self.io_s, self.light_s, self.transfer_s, self.camera_buffers,
+                             self.overlap)
 
 
 class ExecutorSpec(StrictModel):
@@ -43,6 +55,7 @@ class ExecutorSpec(StrictModel):
     min_free_mb: float = Field(200.0, ge=0)
     time_scale: float = Field(50.0, gt=0, le=10000)
     plan_budget_s: float = Field(3.0, ge=0, le=600)
+    plan_seed: int = Field(0, ge=0)
     skip_unreachable: bool = False   # capture the reachable steps only (the BTF is then sparse)
 
 

@@ -65,7 +65,8 @@ def create_scan(out: Path, schedule: Schedule, scene: Scene | None = None, sched
                 executor: dict | None = None, plan: dict | None = None,
                 step_joints: dict[int, dict[str, float]] | None = None,
                 board: FiducialBoard | None = None, sample_size_mm: tuple[float, float] | None = None,
-                camera_model: CameraModel | None = None, noise_model: dict | None = None) -> ScanFolder:
+                camera_model: CameraModel | None = None, noise_model: dict | None = None,
+                timing: dict | None = None) -> ScanFolder:
     """A new scan folder, its manifest holding every resolved config.
 
     Without ``rig_config`` the scan runs on the in-process simulated rig (directions set
@@ -108,6 +109,7 @@ def create_scan(out: Path, schedule: Schedule, scene: Scene | None = None, sched
         "plan": plan,
         "step_joints": {str(k): v for k, v in step_joints.items()} if step_joints else None,
         "executor": executor or {},
+        "timing": timing,
         "n_steps": len(schedule.steps()),
         "pairs": [[s.view_index, s.light_index] for s in schedule.steps()],
         "view_dirs": direction_table(views).tolist(),
@@ -179,7 +181,10 @@ def open_rig(folder: ScanFolder) -> Iterator:
                 raise ScanFolderError(f"{folder.manifest_path}: a simulated camera needs a scene and emulated devices")
             from btfrig.sim.camera import SimCamera
 
-            camera = SimCamera(scene, emulated, Kinematics(cfg))
+            timing = man.get("timing") or {}
+            # the simulated camera spends the camera's time (readout, transfer) on the emulators' clock
+            camera = SimCamera(scene, emulated, Kinematics(cfg), readout_s=float(timing.get("readout_s", 0.0)),
+                               transfer_s=float(timing.get("transfer_s", 0.0)), time_scale=scale)
         else:
             from btfrig.rig.gphoto import GphotoCamera
 
@@ -198,15 +203,16 @@ def steps_of(folder: ScanFolder):
     return [steps[i] for i in order], sch
 
 
-def plan_job(job):
-    """Plan a job's scan on its rig (kinematics + motion model), without touching any device."""
-    from btfrig.acquisition.planner import CaptureTiming, plan_scan
+def plan_job(job, budget_s: float | None = None):
+    """Plan a job's scan on its rig (kinematics + motion model), without touching any device.
+    ``budget_s`` overrides the job's ``executor.plan_budget_s``."""
+    from btfrig.acquisition.planner import plan_scan
     from btfrig.rig.kinematics import Kinematics
 
-    t = job.timing
     bracket = job.schedule.exposure.planning_bracket()
-    plan = plan_scan(Kinematics(job.rig), job.schedule.steps(), bracket,
-                     CaptureTiming(t.readout_s, t.io_s, t.light_s), job.executor.plan_budget_s)
+    budget = job.executor.plan_budget_s if budget_s is None else budget_s
+    plan = plan_scan(Kinematics(job.rig), job.schedule.steps(), bracket, job.timing.capture_timing(), budget,
+                     seed=job.executor.plan_seed)
     if job.scene is not None:
         # raw frames as uncompressed 16-bit DNG, the merged image as half-float RGB EXR (an upper bound)
         w, h = job.scene.camera.resolution
@@ -218,11 +224,11 @@ class UnreachableSteps(InputError):
     """Steps of a job the rig cannot reach (the scan is refused; nothing ran)."""
 
 
-def create_scan_from_job(out: Path, job, skip_unreachable: bool = False) -> ScanFolder:
+def create_scan_from_job(out: Path, job, skip_unreachable: bool = False, budget_s: float | None = None) -> ScanFolder:
     """Plan the job and create its scan folder. Unreachable steps refuse the scan unless
     ``skip_unreachable`` (or the job's ``executor.skip_unreachable``): then the schedule becomes
     the sparse list of reachable (view, light) pairs and the manifest's plan lists what was left out."""
-    plan = plan_job(job)
+    plan = plan_job(job, budget_s)
     schedule = job.schedule
     order = [p.step.index for p in plan.order]
     step_joints = {p.step.index: p.joints for p in plan.order}
@@ -253,7 +259,8 @@ def create_scan_from_job(out: Path, job, skip_unreachable: bool = False) -> Scan
                        executor=job.executor.model_dump(mode="json"), plan=plan.summary(),
                        step_joints=step_joints,
                        board=job.board, sample_size_mm=job.sample_size_mm, camera_model=camera,
-                       noise_model=job.noise.model_dump() if job.noise else None)
+                       noise_model=job.noise.model_dump() if job.noise else None,
+                       timing=job.timing.model_dump(mode="json"))
 
 
 @contextmanager
@@ -319,7 +326,7 @@ def scan(folder: ScanFolder, progress: bool = True, notes: list[str] | None = No
                                      on_step=lambda s, r: advance(), retries=int(ex.get("retries", 0)),
                                      backoff_s=float(ex.get("backoff_s", 1.0)),
                                      min_free_mb=float(ex.get("min_free_mb", 0.0)), joints=joints or None,
-                                     noise=noise)
+                                     noise=noise, overlap=bool((man.get("timing") or {}).get("overlap", True)))
             finally:
                 rig.make_safe()
                 rig.close()

@@ -38,6 +38,25 @@ class RawFrame:
     meta: dict = field(default_factory=dict)
 
 
+class PendingFrame(Protocol):
+    """A frame whose exposure is over (shutter closed, sensor read out) but which may still sit in
+    the camera's buffer: :meth:`fetch` transfers it, writes the raw file and decodes it. A capture
+    pipeline fetches it in a worker while the rig moves on; the camera must not be triggered
+    again before the fetch has returned."""
+
+    def fetch(self) -> RawFrame: ...
+
+
+class ReadyFrame:
+    """A :class:`PendingFrame` that is already fetched (cameras that do not buffer)."""
+
+    def __init__(self, frame: RawFrame):
+        self.frame = frame
+
+    def fetch(self) -> RawFrame:
+        return self.frame
+
+
 class RigBackend(Protocol):
     """What the executor needs from a rig. Every method either completes or raises.
 
@@ -77,6 +96,11 @@ class RigBackend(Protocol):
 
     def capture(self, exposure_s: float, path: Path) -> RawFrame:
         """Expose, write the raw file to ``path`` (whole or not at all) and return it decoded."""
+        ...
+
+    def expose(self, exposure_s: float, path: Path) -> PendingFrame:
+        """Expose and return once the shutter has closed; the frame for ``path`` is fetched later
+        (:meth:`PendingFrame.fetch`, whole or not at all)."""
         ...
 
     def make_safe(self) -> None: ...

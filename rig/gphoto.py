@@ -106,17 +106,31 @@ class GphotoCamera:
 
     def capture(self, exposure_s: float, path: Path) -> RawFrame:
         """Expose, fetch the RAW file, write it whole to ``path``, decode it with rawpy."""
+        return self.expose(exposure_s, path).fetch()
+
+    def expose(self, exposure_s: float, path: Path) -> "_GphotoPending":
+        """Expose: returns once the camera holds the RAW file in its buffer or card; the transfer
+        to the host happens in :meth:`_GphotoPending.fetch` (the next exposure must wait for it:
+        the camera serves one request at a time)."""
         import gphoto2 as gp
-        from btfrig.rig.camera import decode_raw  # the lead's shared rawpy path
 
         if self.camera is None:
             self.connect()
         choice, actual = self.set_exposure(exposure_s)
-        path = Path(path)
-        tmp = path.with_name(path.name + ".part")
         try:
             fp = self.camera.capture(gp.GP_CAPTURE_IMAGE)
-            cfile = self.camera.file_get(fp.folder, fp.name, gp.GP_FILE_TYPE_NORMAL)
+        except gp.GPhoto2Error as exc:
+            raise DeviceError(self.name, self.port, f"capture failed: {exc}") from None
+        return _GphotoPending(self, fp, Path(path), choice, actual, exposure_s)
+
+    def _fetch(self, p: "_GphotoPending") -> RawFrame:
+        import gphoto2 as gp
+        from btfrig.rig.camera import decode_raw
+
+        path = p.path
+        tmp = path.with_name(path.name + ".part")
+        try:
+            cfile = self.camera.file_get(p.fp.folder, p.fp.name, gp.GP_FILE_TYPE_NORMAL)
             data = memoryview(cfile.get_data_and_size())
             with open(tmp, "wb") as fh:
                 fh.write(data)
@@ -125,11 +139,11 @@ class GphotoCamera:
             os.replace(tmp, path)
         except gp.GPhoto2Error as exc:
             tmp.unlink(missing_ok=True)
-            raise DeviceError(self.name, self.port, f"capture failed: {exc}") from None
+            raise DeviceError(self.name, self.port, f"transfer of {p.fp.folder}/{p.fp.name} failed: {exc}") from None
         frame = decode_raw(path)
-        frame.exposure_s = actual
-        frame.meta.update({"camera": self.camera_name, "shutterspeed": choice, "requested_exposure_s": exposure_s,
-                           "camera_file": f"{fp.folder}/{fp.name}"})
+        frame.exposure_s = p.actual
+        frame.meta.update({"camera": self.camera_name, "shutterspeed": p.choice, "requested_exposure_s": p.requested,
+                           "camera_file": f"{p.fp.folder}/{p.fp.name}"})
         return frame
 
     def close(self) -> None:
@@ -138,3 +152,13 @@ class GphotoCamera:
                 self.camera.exit()
             finally:
                 self.camera = None
+
+
+class _GphotoPending:
+    """A frame on the camera, not yet transferred."""
+
+    def __init__(self, cam: GphotoCamera, fp, path: Path, choice: str, actual: float, requested: float):
+        self.cam, self.fp, self.path, self.choice, self.actual, self.requested = cam, fp, path, choice, actual, requested
+
+    def fetch(self) -> RawFrame:
+        return self.cam._fetch(self)

@@ -18,7 +18,7 @@ import signal
 import threading
 from pathlib import Path
 
-from btfrig.rig.base import RawFrame
+from btfrig.rig.base import RawFrame, ReadyFrame
 from btfrig.rig.config import RigConfig
 from btfrig.rig.dynamixel import DxlBus, DxlServo
 from btfrig.rig.errors import Aborted, DeviceError, UnreachableError
@@ -73,6 +73,7 @@ class DeviceRig:
         self.servos = {s.joint: DxlServo(self.bus, s) for s in cfg.servos.servos} if cfg.servos else {}
         self.lights = LightController(cfg.light_controller)
         self.joints: dict[str, float] = {}
+        self.commanded: dict[str, float] = {}   # last target each joint reached (what it holds)
         self.last_pose: Pose | None = None
         self.found: dict[str, str] = {}
         self._connected = False
@@ -87,6 +88,7 @@ class DeviceRig:
 
     def make_safe(self) -> None:
         """Lights off, gantry feed hold, servos hold position. Idempotent; never raises."""
+        self.commanded = {}
         try:
             self.lights.safe_off()
         except Exception:  # noqa: BLE001 - make_safe must reach every device
@@ -150,6 +152,7 @@ class DeviceRig:
                 t.join()
         if err:
             raise err[0]
+        self.commanded = {**targets, **({a.joint: a.home for a in self.cfg.gantry.axes} if self.gantry else {})}
         return self.positions()
 
     def close(self) -> None:
@@ -202,6 +205,10 @@ class DeviceRig:
         return self._guard(self._move_joints, targets)
 
     def _move_joints(self, targets: dict[str, float]) -> dict[str, float]:
+        # a joint already holding its target is sent nothing (it neither moves nor settles)
+        targets = {j: v for j, v in targets.items() if self.commanded.get(j) != v}
+        if not targets:
+            return self.positions()
         gt = {j: v for j, v in targets.items() if j not in self.servos}
         st = {j: v for j, v in targets.items() if j in self.servos}
         # every limit checked before anything moves
@@ -233,8 +240,10 @@ class DeviceRig:
             if t:
                 t.join()
         if err:
+            self.commanded = {}        # where the joints stopped is not known to be a target
             # report the cause, not the waits it aborted
             raise next((e for e in err if not isinstance(e, Aborted)), err[0])
+        self.commanded.update(targets)
         return self.positions()
 
     def _servo_moves(self, targets: dict[str, float], abort: threading.Event | None = None) -> None:
@@ -279,3 +288,12 @@ class DeviceRig:
         if self.camera is None:
             raise DeviceError("camera", "-", "no camera backend given to DeviceRig")
         return self._guard(self.camera.capture, exposure_s, path)
+
+    def expose(self, exposure_s: float, path: Path):
+        """Expose; the frame is fetched later (``fetch()``, in a worker) when the camera buffers
+        its frames (``camera.expose``), else it is captured whole now."""
+        if self.camera is None:
+            raise DeviceError("camera", "-", "no camera backend given to DeviceRig")
+        if hasattr(self.camera, "expose"):
+            return self._guard(self.camera.expose, exposure_s, path)
+        return ReadyFrame(self._guard(self.camera.capture, exposure_s, path))

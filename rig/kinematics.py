@@ -42,7 +42,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from btfrig.rig.config import PERIODIC_JOINTS, JointSpec, KinematicsConfig, RigConfig
 from btfrig.rig.errors import UnreachableError
-from btfrig.rig.motion import move_time
+from btfrig.rig.motion import RigMotion
 
 from btfrig.core.directions import Direction, angle_between
 
@@ -141,6 +141,7 @@ class Kinematics:
         self.topology = self.k.topology
         self.specs: dict[str, JointSpec] = cfg.joints()
         self.arcs = {a.index: a for a in self.k.arcs}
+        self.motion = RigMotion.from_config(cfg, {n for n in self.specs if self.is_periodic(n)})
 
     # ------------------------------------------------------------------ helpers
     def home_joints(self) -> dict[str, float]:
@@ -258,8 +259,8 @@ class Kinematics:
         if sep < self.k.min_separation_deg:
             reasons.append(f"camera and lamp {sep:.2f} deg apart < min_separation {self.k.min_separation_deg} (occlusion)")
             return None
-        t = max((move_time(out[n] - cur[n], s.max_velocity, s.acceleration, s.settle_s)
-                 for n, s in self.specs.items()), default=0.0)
+        m = self.motion
+        t = float(m.cost(np.array([cur[n] for n in m.names]), np.array([out[n] for n in m.names])))
         return Pose(out, led, v_got, l_got, ev, el, t, [note] if note else [])
 
     def is_periodic(self, name: str) -> bool:

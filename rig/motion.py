@@ -70,3 +70,124 @@ class Trapezoid:
 def move_time(distance: float, v_max: float, accel: float, settle_s: float = 0.0) -> float:
     """Time to move ``abs(distance)`` rest to rest and settle, in seconds."""
     return Trapezoid(abs(float(distance)), v_max, accel).duration + (settle_s if distance else 0.0)
+
+
+class RigMotion:
+    """The transition time between two joint configurations of a rig: the one function the
+    planner, the inverse kinematics (choosing among equivalent solutions) and the time estimate
+    use, so the motion model has a single definition.
+
+    Model. Joints are grouped by the controller that drives them (``"gantry"``: the GRBL axes,
+    ``"servos"``: the DYNAMIXEL bus). Every joint ``j`` that moves ``d_j`` takes the trapezoid
+    time ``T_j(d_j)`` (speed limit, acceleration); a group waits for its slowest joint and then
+    settles for the longest settle time among the joints that moved, as the drivers do
+    (:meth:`rig.hardware.DeviceRig.move_joints`); groups run concurrently, so a transition costs
+    ``max_g (max_{j in g} T_j + max_{j in g, d_j > 0} s_j)``. A joint that does not move costs
+    nothing (the driver sends it nothing).
+
+    ``group_time`` is where a controller's own model plugs in (for example GRBL moving its axes
+    along one coordinated path); everything else calls :meth:`cost`.
+
+    Arrays: configurations are ``(..., J)`` float arrays in the order of :attr:`names`; a NaN
+    target means "this joint may stay where it is" (it costs nothing and is not moved).
+    """
+
+    def __init__(self, specs: dict, groups: dict[str, list[str]], periodic: set[str] = frozenset()):
+        import numpy as np
+
+        self.names = list(specs)
+        sp = [specs[n] for n in self.names]
+        self.v = np.array([s.max_velocity for s in sp], float)
+        self.a = np.array([s.acceleration for s in sp], float)
+        self.settle = np.array([s.settle_s for s in sp], float)
+        self.lo = np.array([s.min for s in sp], float)
+        self.hi = np.array([s.max for s in sp], float)
+        self.home = np.array([s.home for s in sp], float)
+        self.periodic = np.array([n in periodic for n in self.names], bool)
+        index = {n: i for i, n in enumerate(self.names)}
+        self.groups = {g: np.array([index[j] for j in js], int) for g, js in groups.items() if js}
+        for n in self.names:
+            if not any(index[n] in g for g in self.groups.values()):
+                raise ValueError(f"joint {n!r} belongs to no controller group")
+
+    @classmethod
+    def from_config(cls, cfg, periodic: set[str] = frozenset()) -> "RigMotion":
+        """The motion model of a :class:`rig.config.RigConfig` (groups: gantry, servos)."""
+        groups = {"gantry": [a.joint for a in cfg.gantry.axes] if cfg.gantry else [],
+                  "servos": [s.joint for s in cfg.servos.servos] if cfg.servos else []}
+        return cls(cfg.joints(), groups, periodic)
+
+    def vec(self, joints: dict) -> "np.ndarray":
+        """A configuration dict -> its array in the order of :attr:`names`."""
+        import numpy as np
+
+        return np.array([joints[n] for n in self.names], float)
+
+    # ------------------------------------------------------------------ per joint
+    def joint_times(self, d):
+        """(trapezoid time, settle time) per joint for distances ``d`` (..., J), zero where
+        ``d`` is zero."""
+        import numpy as np
+
+        d = np.abs(np.asarray(d, float))
+        v, a = self.v, self.a
+        tri = d < v * v / a
+        t = np.where(tri, 2.0 * np.sqrt(d / a), d / v + v / a)
+        moving = d > 1e-9
+        return np.where(moving, t, 0.0), np.where(moving, self.settle, 0.0)
+
+    def delta(self, a, b, periodic: bool = False):
+        """|b - a| per joint (NaN targets: 0). ``periodic=True`` takes periodic joints the short way
+        round (a lower bound of any move between the two poses, whatever turn count is chosen)."""
+        import numpy as np
+
+        d = np.asarray(b, float) - np.asarray(a, float)
+        d = np.where(np.isnan(d), 0.0, d)
+        if periodic:
+            d = np.where(self.periodic, (d + 180.0) % 360.0 - 180.0, d)
+        return np.abs(d)
+
+    # ------------------------------------------------------------------ per transition
+    def group_time(self, group: str, t, s):
+        """Time of one controller's part of a move, from its joints' trapezoid times ``t`` and
+        settle times ``s`` (``(..., len(group))``)."""
+        return t.max(axis=-1) + s.max(axis=-1)
+
+    def time_of(self, d):
+        """Transition time for per-joint distances ``d`` (..., J)."""
+        import numpy as np
+
+        t, s = self.joint_times(d)
+        out = None
+        for g, idx in self.groups.items():
+            tg = self.group_time(g, t[..., idx], s[..., idx])
+            out = tg if out is None else np.maximum(out, tg)
+        return out if out is not None else np.zeros(np.shape(d)[:-1])
+
+    def cost(self, a, b, periodic: bool = False):
+        """Seconds to go from configuration ``a`` to ``b`` (broadcasting over leading axes)."""
+        return self.time_of(self.delta(a, b, periodic))
+
+    def lower_cost(self, a, b):
+        """A lower bound of :meth:`cost` over every equivalent turn count of the periodic joints,
+        and of every way the controller groups combine: ``max_j (T_j + s_j)`` the short way round."""
+        t, s = self.joint_times(self.delta(a, b, periodic=True))
+        return (t + s).max(axis=-1)
+
+    def split(self, a, b):
+        """(motion seconds, settle seconds) of transitions a -> b (arrays over the leading axes):
+        the trapezoid and settle parts of the group that takes longest."""
+        import numpy as np
+
+        t, s = self.joint_times(self.delta(a, b))
+        best = np.full(t.shape[:-1], -1.0)
+        mot = np.zeros(t.shape[:-1])
+        st = np.zeros(t.shape[:-1])
+        for g, idx in self.groups.items():
+            tg, sg = t[..., idx].max(axis=-1), s[..., idx].max(axis=-1)
+            tot = self.group_time(g, t[..., idx], s[..., idx])
+            better = tot > best
+            best = np.where(better, tot, best)
+            mot = np.where(better, tot - sg, mot)
+            st = np.where(better, sg, st)
+        return mot, st

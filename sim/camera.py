@@ -13,6 +13,7 @@ recorded in the frame's ``meta`` and, for a scan, in ``truth/captures.jsonl``.
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -34,8 +35,11 @@ RIG_CAMERA_X = np.array([0.0, 1.0, 0.0])
 class SimCamera:
     """``capture(exposure_s, path) -> RawFrame`` for an :class:`sim.emulators.EmulatedRig`."""
 
-    def __init__(self, scene: Scene, emulated, kinematics, supersample: int = 2):
+    def __init__(self, scene: Scene, emulated, kinematics, supersample: int = 2, readout_s: float = 0.0,
+                 transfer_s: float = 0.0, time_scale: float = 1.0):
         self.scene = scene
+        # the camera's own time per frame (emulated seconds): sensor readout, transfer to the host
+        self.readout_s, self.transfer_s, self.time_scale = float(readout_s), float(transfer_s), float(time_scale)
         self.emulated = emulated
         self.kin = kinematics
         self.supersample = supersample
@@ -106,7 +110,23 @@ class SimCamera:
         return max(0.0, round(now - max(ends), 3))
 
     def capture(self, exposure_s: float, path: Path) -> RawFrame:
+        return self.expose(exposure_s, path).fetch()
+
+    def expose(self, exposure_s: float, path: Path) -> "_SimPending":
+        """The shutter: the emulated state (axes, LEDs, time since the last move) is taken now, and
+        the camera's time passes (exposure + sensor readout, on the emulators' clock); rendering,
+        the transfer time and the DNG happen in :meth:`_SimPending.fetch`."""
         view, lights, geom_key = self.state()
+        since = self.since_last_move() if self.scene.has("vibration_blur") else None
+        self._sleep(exposure_s + self.readout_s)
+        return _SimPending(self, view, lights, geom_key, since, dict(self._joints), exposure_s, Path(path))
+
+    def _sleep(self, emulated_s: float) -> None:
+        if emulated_s > 0 and self.time_scale > 0:
+            time.sleep(emulated_s / self.time_scale)
+
+    def _render(self, p: "_SimPending") -> RawFrame:
+        view, lights, geom_key, since, exposure_s, path = p.view, p.lights, p.geom_key, p.since, p.exposure_s, p.path
         if geom_key != self._geom_key:
             pose = camera_pose_from_axes(np.array(geom_key[:3]), np.array(geom_key[3:]), self.scene.camera.distance_mm)
             self._geom = self.renderer.geometry(pose)
@@ -116,7 +136,6 @@ class SimCamera:
         rad_key = (geom_key, tuple((round(l.theta_deg, 7), round(l.phi_deg, 7), lv) for l, lv in lights))
         if rad_key != self._rad_key:
             self._radiance, self._rad_key = self.renderer.radiance(self._geom, lights), rad_key
-        since = self.since_last_move() if self.scene.has("vibration_blur") else None
         radiance, blurred = blur_if_unsettled(self.scene, self._radiance, since, exposure_s)
         first = lights[0][0] if lights else None
         rounded = Direction(round(view.theta_deg, 6), round(view.phi_deg, 6))
@@ -131,6 +150,18 @@ class SimCamera:
                            "vibration_blur": blurred, "since_move_s": since, "render_path": self.renderer.path})
         if self.scene.has("positioning_error") or blurred:
             record_true_pose(path, {"true_view": frame.meta["true_view"], "true_lights": frame.meta["true_lights"],
-                                    "true_joints": self._joints, "pose": self._pose.as_dict(),
+                                    "true_joints": p.joints, "pose": self._pose.as_dict(),
                                     "vibration_blur": blurred})
         return frame
+
+
+class _SimPending:
+    """A simulated frame exposed but not yet transferred (the camera's buffer)."""
+
+    def __init__(self, cam: SimCamera, view, lights, geom_key, since, joints, exposure_s: float, path: Path):
+        self.cam, self.view, self.lights, self.geom_key = cam, view, lights, geom_key
+        self.since, self.joints, self.exposure_s, self.path = since, joints, exposure_s, path
+
+    def fetch(self) -> RawFrame:
+        self.cam._sleep(self.cam.transfer_s)
+        return self.cam._render(self)

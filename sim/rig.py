@@ -22,7 +22,7 @@ import struct
 from pathlib import Path
 
 import numpy as np
-from btfrig.rig.base import RawFrame
+from btfrig.rig.base import RawFrame, ReadyFrame
 from btfrig.rig.camera import decode_raw
 from btfrig.sim.dng import dng_bytes
 from btfrig.sim.render import CameraPose, SceneRenderer, ViewGeometry, camera_pose
@@ -196,6 +196,10 @@ class SimulatedRig:
                                     "true_view": frame.meta["true_view"], "true_lights": frame.meta["true_lights"],
                                     "pose": self.pose(tv).as_dict()})
         return frame
+
+    def expose(self, exposure_s: float, path: Path) -> ReadyFrame:
+        """The in-process rig renders at once (it has no camera buffer)."""
+        return ReadyFrame(self.capture(exposure_s, path))
 
     def make_safe(self) -> None:
         self.lights_off()

@@ -61,7 +61,7 @@ def cmd_plan(args) -> int:
     from btfrig.job import load_job
 
     job = load_job(args.job)
-    plan = pipeline.plan_job(job)
+    plan = pipeline.plan_job(job, args.plan_budget)
     d = plan.summary()
     if args.json:
         if args.steps:
@@ -85,8 +85,22 @@ def cmd_plan(args) -> int:
         t.add_row(name, hms(tot), *(hms(br[k]) for k in ("motion_s", "settle_s", "exposure_s", "io_s")))
     t.add_row("lower bound", hms(d["lower_bound_s"]), "", "", "", "")
     Console().print(t)
-    print(f"planned order is {d['speedup_vs_naive']:.2f}x faster than view-major; "
-          f"planning took {d['planning_s']:.1f} s")
+    if d["steps"]:
+        gap = d["gap_percent"]
+        bounds = ", ".join(f"{k} {hms(v)}" for k, v in d["bounds_s"].items())
+        mode = "capture overlapped with motion" if d["overlap"] else "capture after each move (serial)"
+        print(f"estimated {hms(d['estimated_s'])} ({mode}), naive {hms(d['naive_estimated_s'])}, "
+              f"best lower bound {hms(d['lower_bound_s'])}, gap {gap:.1f} %" if gap is not None else "")
+        print(f"  bounds: {bounds}")
+        if d["overlap"]:
+            print(f"  serial executor: {hms(d['serial_estimated_s'])} "
+                  f"({100 * (1 - d['estimated_s'] / d['serial_estimated_s']):.1f} % saved by overlapping)")
+        sv = d["solver"]
+        print(f"planned order is {d['speedup_vs_naive']:.2f}x faster than view-major; planning took "
+              f"{d['planning_s']:.1f} s ({sv['nodes']} configurations, budget {sv['budget_s']:g} s, "
+              f"stopped by {sv['stopped_by']})")
+        if sv["stopped_by"] == "wall clock":
+            print("  note: the machine was too slow for the budget's work; the order depends on its speed")
     if d.get("estimated_bytes"):
         print(f"the scan writes about {d['estimated_bytes'] / 1e9:.2f} GB (raw DNG + HDR EXR)")
     if d["unreachable"]:
@@ -112,7 +126,8 @@ def cmd_scan(args) -> int:
         from btfrig.job import load_job
 
         try:
-            folder = pipeline.create_scan_from_job(Path(args.out), load_job(args.job), args.skip_unreachable)
+            folder = pipeline.create_scan_from_job(Path(args.out), load_job(args.job), args.skip_unreachable,
+                                                   args.plan_budget)
         except pipeline.UnreachableSteps as exc:
             _err(str(exc))
             return EXIT_USAGE
@@ -216,6 +231,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("job", help="scan job TOML (rig, schedule, scene)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--steps", action="store_true", help="with --json: list every step's joints and times")
+    p.add_argument("--plan-budget", type=float, metavar="S",
+                   help="seconds of ordering work (default: the job's executor.plan_budget_s); "
+                        "deterministic for a given budget and executor.plan_seed")
     p.set_defaults(handler=cmd_plan)
 
     p = sub.add_parser("scan", help="run (or resume) a scan")
@@ -224,6 +242,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--skip-unreachable", action="store_true",
                    help="capture only the steps the rig can reach (the BTF is then sparse)")
     p.add_argument("--resume", metavar="DIR", help="continue the scan in DIR")
+    p.add_argument("--plan-budget", type=float, metavar="S", help="seconds of ordering work for a new scan")
     p.add_argument("--json", action="store_true")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(handler=cmd_scan)

@@ -183,7 +183,7 @@ def test_ctrl_c_leaves_lights_off_and_journal_consistent(tmp_path, job_path):
 
 
 class FlakyRig:
-    """Wraps a rig; capture raises ``n_faults`` times at capture number ``at``."""
+    """Wraps a rig; an exposure raises ``n_faults`` times at exposure number ``at``."""
 
     def __init__(self, rig, at: int, n_faults: int):
         self.rig, self.at, self.left, self.n = rig, at, n_faults, 0
@@ -196,14 +196,14 @@ class FlakyRig:
         self.reconnects += 1
         return self.rig.connect()
 
-    def capture(self, exposure_s, path):
+    def expose(self, exposure_s, path):
         self.n += 1
         if self.n >= self.at and self.left > 0:
             self.left -= 1
             from btfrig.rig.errors import DeviceTimeout
 
             raise DeviceTimeout("camera", "sim", "no frame within 2 s")
-        return self.rig.capture(exposure_s, path)
+        return self.rig.expose(exposure_s, path)
 
 
 def test_fault_retried_with_backoff_then_fails_safe_and_resumable(tmp_path, job_path):
