@@ -144,14 +144,12 @@ def finish_step(folder: ScanFolder, front: dict, noise: NoiseModel | None = None
     step = front["step"]
     try:
         exposures = front["exposures"]
-        if exposures is None:
-            exposures = []
-            for t, p in front["pending"]:
-                frame = p.fetch()
-                exposures.append(Exposure(demosaic_linear(frame), saturated_mask(frame), t))
+        frames = [(t, p.fetch()) for t, p in front["pending"]] if exposures is None else []
     finally:
         if camera_free is not None:
-            camera_free.set()
+            camera_free.set()              # the camera may expose again; the rest is host work
+    if exposures is None:
+        exposures = [Exposure(demosaic_linear(f), saturated_mask(f), t) for t, f in frames]
     bracket_s = [e.exposure_s for e in exposures]
     radiance, valid = merge_linear(exposures, noise)
     hdr = folder.hdr_path(step.view_index, step.light_index)

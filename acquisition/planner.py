@@ -298,6 +298,10 @@ def plan_scan(kin, steps: list[Step], bracket_s: list[float], timing: CaptureTim
     t1 = time.perf_counter()
     bounds = _bounds(g, nodes, len(seq), timing, bracket_s)
     phases["bounds"] = time.perf_counter() - t1
+    for k_, b in bounds.items():
+        if b > est * (1 + 1e-9) + 1e-6:
+            raise AssertionError(f"planner: the {k_} bound {b:.6f} s exceeds the plan {est:.6f} s")
+        bounds[k_] = min(b, est)                # equal up to rounding when the bound is tight
     planned = [PlannedStep(steps[s], dict(zip(m.names, map(float, cfg[k]))), float(mot[k]), float(st[k]))
                for k, s in enumerate(seq)]
     solver = {k: v for k, v in best.stats.items()}

@@ -299,10 +299,10 @@ def _local_search(path: _Path, nb, nbd, queue: deque, inq: np.ndarray, work: lis
 def _kick(path: _Path, rng: np.random.Generator) -> list[int]:
     """A double bridge on a window of the path: segments B and C of A B C D swapped."""
     N = path.N
-    if N < 8:
+    if N < 5:
         return []
-    w = min(N - 1, 30)
-    s = int(rng.integers(1, N - w + 1))
+    w = min(N, 30)
+    s = int(rng.integers(1, N - w + 2))
     cuts = np.sort(rng.choice(np.arange(s + 1, s + w), size=3, replace=False))
     i, j, k = (int(x) for x in cuts)
     t = path.t
@@ -405,6 +405,33 @@ class NodeMetric:
 EXACT_ILS_MAX = 400           # up to this many nodes, kicks are judged by the exact assignment
 
 
+EXACT_POLISH_MAX = 12         # up to this many nodes, a last pass judges every move exactly
+
+
+def _polish(g: Graph, order: list[int], work: list, limit: int) -> list[int]:
+    """Every reversal and every single-node move, judged by the exact cost (small graphs: the
+    search's metric takes each edge's best candidates independently)."""
+    def cost(o):
+        work[0] += 1
+        return path_cost(g, assign(g, o)[1])
+
+    best = cost(order)
+    improved = True
+    while improved and work[0] < limit:
+        improved = False
+        n = len(order)
+        moves = [order[:i] + order[i:j + 1][::-1] + order[j + 1:] for i in range(n) for j in range(i + 1, n)]
+        for i in range(n):
+            rest = order[:i] + order[i + 1:]
+            moves += [rest[:j] + [order[i]] + rest[j:] for j in range(n) if j != i]
+        for o in moves:
+            c = cost(o)
+            if c < best - 1e-9:
+                best, order, improved = c, o, True
+                break
+    return order
+
+
 def _nn_path(metric: NodeMetric, n: int, nb: np.ndarray) -> np.ndarray:
     left = np.ones(n, bool)
     order = np.empty(n, int)
@@ -453,7 +480,7 @@ def solve(g: Graph, budget_s: float, seed: int = 0, initial: list[int] | None = 
         return path_cost(g, assign(g, o.tolist())[1])
 
     cur = exact_cost(path.order()) if exact else path.length()
-    while n >= 8 and work[0] < limit and "wall clock" not in work:
+    while n >= 5 and work[0] < limit and "wall clock" not in work:
         saved_t = path.t.copy()
         touched = _kick(path, rng)
         stats["kicks"] += 1
@@ -470,6 +497,8 @@ def solve(g: Graph, budget_s: float, seed: int = 0, initial: list[int] | None = 
             path.t = saved_t
             path._refresh(0, n)
     order = path.order().tolist()
+    if n <= EXACT_POLISH_MAX:
+        order = _polish(g, order, work, max(limit, work[0] + 4 * n * n))   # at least a full pass
     _, configs = assign(g, order)
     best = Tour(order, configs, path_cost(g, configs), stats)
     stats["work"] = int(work[0])

@@ -264,7 +264,8 @@ class DeviceRig:
         """
         if source is None and self.last_pose is not None:
             source = self.last_pose.led
-        return self.kin.forward(self.positions(), source)
+        # the positions measured at the end of the last move (the joints hold them since)
+        return self.kin.forward(self.joints or self.positions(), source)
 
     # ---------------------------------------------------------------- light and camera
     def light_on(self, light: Direction, level: float = 1.0) -> Led:

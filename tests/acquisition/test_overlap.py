@@ -1,0 +1,179 @@
+"""Capture overlapped with motion on the emulated rig: a fault in the worker's half of a step
+(transfer, merge, write) leaves that step's files absent or unjournaled, never journaled and
+half-written; the journal stays in order; and the time model matches what the executor does."""
+
+import time
+
+import numpy as np
+import pytest
+from btfrig.acquisition.executor import StepFailed, run_steps
+from conftest import ROOT
+
+from btfrig import pipeline
+from btfrig.formats.scan import ScanFolder
+from btfrig.job import load_job
+
+SCENE = """
+name = "overlap-test"
+seed = 5
+effects = ["sensor_noise"]
+[sample.material.diffuse]
+kind = "checker"
+base = [0.6, 0.5, 0.4]
+alt = [0.2, 0.3, 0.5]
+scale_mm = 8.0
+[camera]
+resolution = [96, 96]
+focal_px = 600.0
+distance_mm = 600.0
+"""
+
+SCHEDULE = """
+name = "overlap-2x3"
+[views]
+kind = "rings"
+theta_deg = [30.0]
+n_phi = [2]
+[lights]
+kind = "rings"
+theta_deg = [15.0, 60.0]
+n_phi = [1, 2]
+phi0_deg = 45.0
+[exposure]
+bracket_s = [0.02, 0.08]
+[output]
+resolution_px = 8
+dtype = "float32"
+"""
+
+
+def make_job(tmp_path, time_scale=100.0, timing=""):
+    (tmp_path / "scene.toml").write_text(SCENE)
+    (tmp_path / "schedule.toml").write_text(SCHEDULE)
+    p = tmp_path / "job.toml"
+    p.write_text(f'rig = "{ROOT}/configs/sim-rig.toml"\nschedule = "schedule.toml"\nscene = "scene.toml"\n'
+                 f"[timing]\n{timing}\n[executor]\nretries = 1\nbackoff_s = 0.01\nmin_free_mb = 1\n"
+                 f"time_scale = {time_scale}\nplan_budget_s = 0.2\n")
+    return load_job(p)
+
+
+class FetchFault:
+    """Wraps a rig: the fetch of exposure number ``at`` (in the worker) raises, ``times`` times."""
+
+    def __init__(self, rig, at: int, times: int = 1):
+        self.rig, self.at, self.left, self.n = rig, at, times, 0
+
+    def __getattr__(self, name):
+        return getattr(self.rig, name)
+
+    def expose(self, exposure_s, path):
+        pending = self.rig.expose(exposure_s, path)
+        self.n += 1
+        if self.n == self.at and self.left > 0:
+            self.left -= 1
+            return _Broken()
+        return pending
+
+
+class _Broken:
+    def fetch(self):
+        from btfrig.rig.errors import DeviceTimeout
+
+        raise DeviceTimeout("camera", "sim", "USB transfer stalled")
+
+
+def _consistent(folder: ScanFolder) -> dict:
+    st = folder.read_journal()
+    assert not st.torn_tail and not st.bad_lines
+    for rec in st.records.values():
+        assert not folder.verify_record(rec), rec["step"]
+    return st.records
+
+
+@pytest.mark.parametrize("retries", [0, 1])
+def test_fault_in_the_worker_half_of_a_step(tmp_path, retries):
+    job = make_job(tmp_path)
+    folder = pipeline.create_scan_from_job(tmp_path / "s", job)
+    steps, sch = pipeline.steps_of(folder)
+    joints = {int(k): v for k, v in folder.manifest()["step_joints"].items()}
+    bad_step = steps[2]                      # its first exposure is the 5th
+    with pipeline.open_rig(folder) as rig:
+        rig.connect()
+        rig.home()
+        wrapped = FetchFault(rig, at=5)
+        if retries:
+            s = run_steps(wrapped, folder, steps, list(sch.exposure.bracket_s), retries=1, backoff_s=0.0,
+                          sleep=lambda s: None, joints=joints)
+            assert s.steps_captured == len(steps)
+        else:
+            with pytest.raises(StepFailed, match="USB transfer stalled"):
+                run_steps(wrapped, folder, steps, list(sch.exposure.bracket_s), retries=0, joints=joints)
+            assert rig.camera.emulated.lit() == {}
+        rig.close()
+    recs = _consistent(folder)
+    order = [int(line.split('"step":')[1].split(",")[0]) for line in folder.journal_path.read_text().splitlines()]
+    planned = [s.index for s in steps]
+    if retries:
+        assert order == planned                              # in order, the failed step retried in place
+    else:
+        assert order == planned[:2]                          # everything before the fault, nothing after
+        assert bad_step.index not in recs
+        assert not list(folder.root.rglob(".*.tmp-*"))
+    log = folder.log_path.read_text()
+    assert log.count('"event":"step_failed"') == 1
+
+
+def test_fault_while_moving_keeps_the_worker_step(tmp_path):
+    """A move fails while the worker holds the previous step: that step is journaled (its files
+    are whole), the failing step is retried."""
+    job = make_job(tmp_path)
+    folder = pipeline.create_scan_from_job(tmp_path / "s", job)
+    steps, sch = pipeline.steps_of(folder)
+    joints = {int(k): v for k, v in folder.manifest()["step_joints"].items()}
+    with pipeline.open_rig(folder) as rig:
+        rig.connect()
+        rig.home()
+        calls = {"n": 0}
+        real = rig.move_joints
+
+        def flaky_move(t):
+            calls["n"] += 1
+            if calls["n"] == 3:
+                from btfrig.rig.errors import DeviceTimeout
+
+                raise DeviceTimeout("servos", "sim", "no status")
+            return real(t)
+
+        rig.move_joints = flaky_move
+        s = run_steps(rig, folder, steps, list(sch.exposure.bracket_s), retries=1, backoff_s=0.0,
+                      sleep=lambda s: None, joints=joints)
+        rig.close()
+    assert s.steps_captured == len(steps)
+    recs = _consistent(folder)
+    assert sorted(recs) == sorted(s_.index for s_ in steps)
+
+
+@pytest.mark.slow
+def test_time_model_matches_the_executor(tmp_path):
+    """The plan's estimate against the executor's wall time on the emulated rig (device time
+    scaled by the emulators' time_scale; host work is small at this scale). Within 5 percent,
+    overlapped and serial."""
+    scale = 2.0
+    timing = "readout_s = 0.1\ntransfer_s = 0.3\nio_s = 0.0\nlight_s = 0.0"
+    results = {}
+    for overlap in (True, False):
+        sub = tmp_path / ("o" if overlap else "s")
+        sub.mkdir()
+        job = make_job(sub, time_scale=scale, timing=timing + f"\noverlap = {str(overlap).lower()}")
+        folder = pipeline.create_scan_from_job(sub / "scan", job)
+        plan = folder.manifest()["plan"]
+        t0 = time.perf_counter()
+        pipeline.scan(folder, progress=False)
+        wall = time.perf_counter() - t0
+        recs = folder.read_journal().records
+        first = min(r["t_start"] for r in recs.values())
+        last = max(r["t_end"] for r in recs.values())
+        results[overlap] = (plan["estimated_s"], (last - first) * scale, wall * scale)
+    for overlap, (est, measured, _) in results.items():
+        assert measured == pytest.approx(est, rel=0.05), (overlap, results)
+    assert results[True][1] < results[False][1]
