@@ -264,23 +264,24 @@ def plan_scan(kin, steps: list[Step], bracket_s: list[float], timing: CaptureTim
     from btfrig.acquisition import tour
 
     t0 = time.perf_counter()
-    phases = {}
+    c0 = time.process_time()
+    phases = {}                      # CPU seconds of each phase
     m = kin.motion
     C, bad, stats = solve_steps(kin, steps)
-    phases["kinematics"] = time.perf_counter() - t0
-    t1 = time.perf_counter()
+    phases["kinematics"] = time.process_time() - c0
+    t1 = time.process_time()
     reachable = C.solved()
     nodes, cands, coefs = group_nodes(C, reachable)
     Cc, X, P, _ = timing.parts(bracket_s)
     floor = X if timing.overlap else 0.0
     g = tour.Graph(m, m.home.copy(), cands, coefs, floor)
-    phases["graph"] = time.perf_counter() - t1
+    phases["graph"] = time.process_time() - t1
     # the schedule's own (view-major) order, node by node, as the plain script would take it
     naive_nodes = sorted(range(g.n), key=lambda u: min(nodes[u]))
-    t1 = time.perf_counter()
+    t1 = time.process_time()
     best = tour.solve(g, budget_s, seed=seed, initial=naive_nodes)
-    phases["solve"] = time.perf_counter() - t1
-    t1 = time.perf_counter()
+    phases["solve"] = time.process_time() - t1
+    t1 = time.process_time()
     seq, cfg = _step_sequence(nodes, best.order, best.configs)
     _verify(kin, steps, seq, cfg)
     mot, st = _moves(m, g.home, cfg)
@@ -294,10 +295,10 @@ def plan_scan(kin, steps: list[Step], bracket_s: list[float], timing: CaptureTim
     if naive_est < est:                         # never plan worse than the plain order
         seq, cfg, mot, st, est, br = nseq, ncfg, nm, ns, naive_est, naive_br
         serial, _ = timeline(mot, st, timing, bracket_s, overlap=False)
-    phases["estimate"] = time.perf_counter() - t1
-    t1 = time.perf_counter()
+    phases["estimate"] = time.process_time() - t1
+    t1 = time.process_time()
     bounds = _bounds(g, nodes, len(seq), timing, bracket_s)
-    phases["bounds"] = time.perf_counter() - t1
+    phases["bounds"] = time.process_time() - t1
     for k_, b in bounds.items():
         if b > est * (1 + 1e-9) + 1e-6:
             raise AssertionError(f"planner: the {k_} bound {b:.6f} s exceeds the plan {est:.6f} s")
@@ -314,6 +315,7 @@ def plan_scan(kin, steps: list[Step], bracket_s: list[float], timing: CaptureTim
                         "overlap": timing.overlap})
     plan.phases_s = phases
     plan.planning_s = time.perf_counter() - t0
+    phases["total_cpu"] = time.process_time() - c0
     return plan
 
 

@@ -22,7 +22,8 @@ work budget lasts; the best exact path wins.
 Budget. The work is counted in node evaluations (``WORK_PER_SECOND`` of them per second of
 ``budget_s``, measured on a 2-core machine), so a given seed and budget always give the same
 plan; a wall-clock guard (``GUARD_FACTOR`` times the budget) stops a much slower machine, and the
-plan then says so.
+plan then says so. (The guard counts CPU seconds of this process, so a machine shared with
+other work does not cut the search short.)
 
 Lower bounds (all on the same graph, every candidate and turn count relaxed to the short way
 round, free families to the joints they do not move): each node is entered once, at least at its
@@ -291,7 +292,7 @@ def _local_search(path: _Path, nb, nbd, queue: deque, inq: np.ndarray, work: lis
                 if not inq[x]:
                     inq[x] = True
                     queue.append(x)
-        if (work[0] & 255) == 0 and time.perf_counter() > deadline:
+        if (work[0] & 255) == 0 and time.process_time() > deadline:
             work.append("wall clock")
             return
 
@@ -453,16 +454,19 @@ def _nn_path(metric: NodeMetric, n: int, nb: np.ndarray) -> np.ndarray:
 def solve(g: Graph, budget_s: float, seed: int = 0, initial: list[int] | None = None) -> Tour:
     """Order the nodes of ``g`` and choose their candidates (see the module docstring)."""
     t0 = time.perf_counter()
+    c0 = time.process_time()
     n = g.n
     stats = {"nodes": n, "work": 0, "kicks": 0, "accepted": 0, "stopped_by": "converged"}
     if n == 0:
         return Tour([], np.zeros((0, len(g.home))), 0.0, stats)
     limit = int(max(budget_s, 0.0) * WORK_PER_SECOND) + 4 * n
-    deadline = t0 + GUARD_FACTOR * max(budget_s, 0.5) + 1.0
+    # the guard counts this process's CPU time, not the wall clock: a loaded machine slows both
+    # the work and the clock alike only for CPU time
+    deadline = time.process_time() + GUARD_FACTOR * max(budget_s, 0.5) + 1.0
     rng = np.random.default_rng(seed)
     metric = NodeMetric(g)
     nb, nbd = metric.neighbours(K_NEIGHBOURS)
-    stats["setup_s"] = round(time.perf_counter() - t0, 4)
+    stats["setup_cpu_s"] = round(time.process_time() - c0, 4)
     order = _nn_path(metric, n, nb)
     if initial is not None and _Path(metric, n, np.asarray(initial, int)).length() < _Path(metric, n, order).length():
         order = np.asarray(initial, int)
@@ -508,6 +512,7 @@ def solve(g: Graph, budget_s: float, seed: int = 0, initial: list[int] | None = 
     elif work[0] >= limit:
         stats["stopped_by"] = "budget"
     stats["seconds"] = round(time.perf_counter() - t0, 4)
+    stats["cpu_s"] = round(time.process_time() - c0, 4)
     return best
 
 

@@ -1,0 +1,167 @@
+"""Planner benchmark: scan-time estimate, naive order, lower bounds and gap, the serial vs the
+overlapped night, planning time; a reference order from an independent solver (LKH-3 through
+elkai) on the same graph in the same run; and the executor's host overhead per step on the
+emulated rig.
+
+    uv run python benchmarks/bench_planner.py            # demo + Bonn 81 x 81, three rigs
+    uv run python benchmarks/bench_planner.py --quick    # demo only, no emulated run
+    uv run python benchmarks/bench_planner.py --budget 3 --lkh-runs 1
+
+The reference: LKH-3 solves the node graph with each edge at its best pair of candidates (the
+exact transition cost, every turn count), as a path from home (a dummy node pinned next to
+home); the candidates along its order are then chosen by the planner's exact assignment. Ratios
+are ours / reference and ours / best lower bound. Targets: <= 1.02 x reference, <= 1.10 x bound.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+RIGS = ["sim-rig", "bonn03-rig", "yale03-rig"]
+
+
+def reference_lkh(g, runs: int) -> tuple[float, float]:
+    """(exact cost of LKH-3's order, seconds) on graph ``g`` (acquisition.tour.Graph)."""
+    import elkai
+    from btfrig.acquisition import tour
+
+    n = g.n
+    m = g.motion
+    D = np.zeros((n + 2, n + 2))
+    for u in range(n):
+        Cu = g.cands[u]
+        for v in range(u + 1, n):
+            c = m.cost(Cu[:, None, :], g.cands[v][None, :, :]).min()
+            D[u, v] = D[v, u] = max(c, g.floor_s)
+        D[u, n] = D[n, u] = m.cost(g.home[None, :], Cu).min()
+    big = 2.0 * D.max() + 10.0
+    D[n + 1, :n] = D[:n, n + 1] = big          # the dummy end: next to home for free, else expensive
+    D[n, n + 1] = D[n + 1, n] = 0.0
+    t0 = time.perf_counter()
+    tr = elkai.DistanceMatrix(np.round(D * 1000).astype(int).tolist()).solve_tsp(runs=runs)[:-1]
+    sec = time.perf_counter() - t0
+    k = tr.index(n)
+    tr = tr[k:] + tr[:k]
+    if tr[1] == n + 1:
+        tr = [tr[0]] + tr[1:][::-1]
+    order = [u for u in tr[1:] if u < n]
+    _, cfg = tour.assign(g, order)
+    return tour.path_cost(g, cfg), sec
+
+
+def graph_of(kin, steps, timing):
+    from btfrig.acquisition import tour
+    from btfrig.acquisition.planner import group_nodes, solve_steps
+
+    C, _, _ = solve_steps(kin, steps)
+    nodes, cands, coefs = group_nodes(C, C.solved())
+    C_, X, P, _ = timing.parts([0.0])
+    return tour.Graph(kin.motion, kin.motion.home.copy(), cands, coefs, X if timing.overlap else 0.0)
+
+
+def plan_row(job_path: Path, rig: str, budget: float, lkh_runs: int, lkh_max_nodes: int):
+    from btfrig.acquisition.planner import plan_scan
+    from btfrig.job import load_job
+    from btfrig.rig.config import load_rig_config
+    from btfrig.rig.kinematics import Kinematics
+
+    job = load_job(job_path)
+    cfg = load_rig_config(ROOT / "configs" / f"{rig}.toml")
+    kin = Kinematics(cfg)
+    steps = job.schedule.steps()
+    bracket = job.schedule.exposure.planning_bracket()
+    timing = job.timing.capture_timing()
+    t0 = time.process_time()
+    plan = plan_scan(kin, steps, bracket, timing, budget)
+    cpu = time.process_time() - t0
+    s = plan.summary()
+    row = {"job": job_path.stem, "rig": rig, "steps": s["steps"], "nodes": s["solver"]["nodes"],
+           "estimated_s": s["estimated_s"], "naive_s": s["naive_estimated_s"], "bound_s": s["lower_bound_s"],
+           "gap_%": s["gap_percent"], "serial_s": s["serial_estimated_s"],
+           "overlap_saves_%": 100 * (1 - s["estimated_s"] / s["serial_estimated_s"]) if s["serial_estimated_s"] else 0,
+           "plan_wall_s": s["planning_s"], "plan_cpu_s": cpu,
+           "solve_independent_s": sum(v for k, v in s["planning_phases_s"].items() if k not in ("solve", "total_cpu"))
+           + s["solver"].get("setup_cpu_s", 0.0),
+           "stopped_by": s["solver"]["stopped_by"]}
+    # the same graph, solved by LKH-3; our path cost on it, for the ratio
+    g = graph_of(kin, steps, timing)
+    row["ours_path_s"] = s["solver"]["path_cost_s"]
+    if g.n <= lkh_max_nodes and g.n >= 3:
+        ref, sec = reference_lkh(g, lkh_runs)
+        fixed = s["estimated_s"] - row["ours_path_s"]
+        row["ref_s"] = ref + fixed
+        row["ref_solver_s"] = sec
+        row["vs_ref"] = s["estimated_s"] / row["ref_s"]
+    row["vs_bound"] = s["estimated_s"] / s["lower_bound_s"] if s["lower_bound_s"] else None
+    return row
+
+
+def host_overhead(budget: float, steps_max: int = 12, scale: float = 4.0) -> dict:
+    """Executor on the emulated rig (sim-rig, demo scene): wall time per step minus the modelled
+    device time (the plan's per-step estimate at this time scale), as a fraction of the real step."""
+    import tempfile
+
+    from btfrig import pipeline
+    from btfrig.job import load_job
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench-planner-"))
+    job_text = (ROOT / "configs" / "demo-scan.toml").read_text()
+    sched = tmp / "sched.toml"
+    sched.write_text((ROOT / "configs" / "schedules" / "demo-9x9.toml").read_text()
+                     .replace('theta_deg = [0.0, 30.0, 60.0]\nn_phi = [1, 4, 4]', 'theta_deg = [30.0]\nn_phi = [3]', 1))
+    job_path = tmp / "job.toml"
+    job_path.write_text(job_text.replace('"sim-rig.toml"', f'"{ROOT}/configs/sim-rig.toml"')
+                        .replace('"schedules/demo-9x9.toml"', f'"{sched}"')
+                        .replace('"scenes/flat.toml"', f'"{ROOT}/configs/scenes/flat.toml"')
+                        .replace("time_scale = 50.0", f"time_scale = {scale}"))
+    job = load_job(job_path)
+    folder = pipeline.create_scan_from_job(tmp / "scan", job, budget_s=budget)
+    plan = folder.manifest()["plan"]
+    t0 = time.perf_counter()
+    pipeline.scan(folder, progress=False)
+    wall = time.perf_counter() - t0
+    recs = folder.read_journal().records.values()
+    span = max(r["t_end"] for r in recs) - min(r["t_start"] for r in recs)
+    n = plan["steps"]
+    device_wall = plan["estimated_s"] / scale
+    over = (span - device_wall) / n
+    return {"steps": n, "estimated_s": plan["estimated_s"], "measured_device_s": span * scale,
+            "model_vs_executor_%": 100 * (span * scale / plan["estimated_s"] - 1),
+            "host_overhead_per_step_s": over, "real_step_s": plan["estimated_s"] / n,
+            "overhead_fraction_%": 100 * over / (plan["estimated_s"] / n), "scan_wall_s": wall}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--budget", type=float, default=3.0)
+    ap.add_argument("--quick", action="store_true", help="demo job only, no emulated run")
+    ap.add_argument("--lkh-runs", type=int, default=1)
+    ap.add_argument("--lkh-max-nodes", type=int, default=1500, help="skip the reference above this size")
+    args = ap.parse_args()
+    jobs = [ROOT / "configs" / "demo-scan.toml"] + ([] if args.quick else [ROOT / "configs" / "real-scan.toml"])
+    rows = []
+    for job in jobs:
+        for rig in RIGS:
+            r = plan_row(job, rig, args.budget, args.lkh_runs, args.lkh_max_nodes)
+            rows.append(r)
+            ref = f"{r['ref_s']:10.1f} {r['vs_ref']:6.3f}x ({r['ref_solver_s']:.1f} s)" if "ref_s" in r else \
+                "   (reference skipped)"
+            print(f"{r['job']:12s} {r['rig']:11s} {r['steps']:5d} steps {r['nodes']:5d} nodes | est "
+                  f"{r['estimated_s']:9.1f} naive {r['naive_s']:9.1f} bound {r['bound_s']:9.1f} gap {r['gap_%']:5.1f} % "
+                  f"({r['vs_bound']:.3f}x) | serial {r['serial_s']:9.1f} overlap saves {r['overlap_saves_%']:5.1f} % | "
+                  f"plan {r['plan_wall_s']:5.1f} s wall, {r['plan_cpu_s']:5.1f} s cpu, solve-independent "
+                  f"{r['solve_independent_s']:4.2f} s ({r['stopped_by']}) | LKH-3 {ref}", flush=True)
+    if not args.quick:
+        h = host_overhead(args.budget)
+        print(f"emulated rig, {h['steps']} steps: estimated {h['estimated_s']:.1f} s, executor {h['measured_device_s']:.1f} s "
+              f"({h['model_vs_executor_%']:+.1f} %); host overhead {1000 * h['host_overhead_per_step_s']:.0f} ms per "
+              f"step = {h['overhead_fraction_%']:.1f} % of a {h['real_step_s']:.2f} s step", flush=True)
+
+
+if __name__ == "__main__":
+    main()
