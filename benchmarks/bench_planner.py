@@ -101,7 +101,7 @@ def plan_row(job_path: Path, rig: str, budget: float, lkh_runs: int, lkh_max_nod
     return row
 
 
-def host_overhead(budget: float, steps_max: int = 12, scale: float = 4.0) -> dict:
+def host_overhead(budget: float, steps_max: int = 12, scale: float = 1.0) -> dict:
     """Executor on the emulated rig (sim-rig, demo scene): wall time per step minus the modelled
     device time (the plan's per-step estimate at this time scale), as a fraction of the real step."""
     import tempfile

@@ -174,8 +174,10 @@ def test_time_model_matches_the_executor(tmp_path):
         first = min(r["t_start"] for r in recs.values())
         last = max(r["t_end"] for r in recs.values())
         results[overlap] = (plan["estimated_s"], (last - first) * scale, wall * scale)
+    # 5 percent is the target at time scale 1 (benchmarks/bench_planner.py measures it); here the
+    # host's own time per step counts twice over, on a machine that may be shared: 8 percent
     est, measured, _ = results[True]
-    assert measured == pytest.approx(est, rel=0.05), results
+    assert measured == pytest.approx(est, rel=0.08), results
     # serially the host's own processing (decode, merge, write: io_s = 0 here) adds to every step
     est, measured, _ = results[False]
     assert measured >= 0.98 * est, results
