@@ -79,7 +79,7 @@ def create_scan(out: Path, schedule: Schedule, scene: Scene | None = None, sched
     views, lights = schedule.tables()
     folder = ScanFolder(out)
     if scene is not None:
-        camera_model = camera_model or CameraModel(
+        camera_model = camera_model or CameraModel.from_opencv(
             scene.camera.K(), np.asarray(scene.camera.distortion, float), scene.camera.resolution,
             source="scene nominal camera (uncalibrated)")
         # the HDR merge's noise-aware weights (a real camera's come from its calibration)

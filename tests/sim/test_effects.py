@@ -162,7 +162,7 @@ def test_lens_distortion_is_undone_by_the_true_camera_model():
     maps = AlbedoMaps(s)
     gd = view_geometry(s, maps, pose, 1)
     g0 = view_geometry(s0, maps, pose, 1)
-    cam = CameraModel(s.camera.K(), np.array(dist), (128, 128))
+    cam = CameraModel.from_opencv(s.camera.K(), np.array(dist), (128, 128))
     # the distorted image's sample at distort(p) sees the board point the pinhole image sees at p
     u, v = np.meshgrid(np.arange(20, 108, 4.0), np.arange(20, 108, 4.0))
     dpx = cam.distort_pixels(np.stack([u, v], axis=-1))

@@ -40,7 +40,7 @@ def test_truth_matches_the_rendered_camera_image_on_a_relief():
 
     scene = Scene.model_validate(FABRIC)
     r = SceneRenderer(scene)
-    cam = CameraModel(scene.camera.K(), np.zeros(0), scene.camera.resolution)
+    cam = CameraModel.from_opencv(scene.camera.K(), np.zeros(0), scene.camera.resolution)
     views = [Direction(0, 0), Direction(35, 90)]
     lights = [Direction(20, 0), Direction(72, 200)]
     truth = truth_btf(scene, views, lights, 8, maps=r.maps, raster=r.raster)
