@@ -455,11 +455,12 @@ def demo(out: Path, progress: bool = True, n_components: int = 4, job_path: Path
     model, info = fit_pca_rf(folder, n_components)
     timings["fit_s"] = time.perf_counter() - t
     t = time.perf_counter()
-    reg = [v.as_dict() for v in rect.views]
+    reg = [s for s in rect.states if s.ok]
     extra = {
         "steps": summary.steps_total, "frames": summary.frames,
-        "registration_rms_px_max": max(v["rms_px"] for v in reg),
-        "registration_tags_min": min(v["n_tags"] for v in reg),
+        "registration_rms_px_max": max(s.rms_px for s in reg),
+        "registration_tags_min": min(s.n_tags for s in reg),
+        "joint_states": len(rect.states),
         "rectified_valid_fraction": rect.valid_fraction,
         "pixel_pitch_mm": rect.pitch_mm,
     }

@@ -7,8 +7,9 @@ kinematics, and renders. A driver bug that moves the wrong axis shows up in the 
 
 With ``positioning_error`` the joints are taken to have landed off the reported positions by a
 seeded error (:func:`sim.effects.perturb_joints`); with ``vibration_blur`` an exposure that starts
-less than ``vibration.settle_s`` (emulated time) after the last move ended is blurred. Both are
-recorded in the frame's ``meta`` and, for a scan, in ``truth/captures.jsonl``.
+less than ``vibration.settle_s`` (emulated time) after the last move ended is blurred. The true
+state of every capture (joints, camera pose, lit LEDs, blur) is in the frame's ``meta`` and, for a
+scan, in ``truth/captures.jsonl``.
 """
 
 from __future__ import annotations
@@ -129,8 +130,8 @@ class SimCamera:
         frame.meta.update({"true_view": [view.theta_deg, view.phi_deg],
                            "true_lights": [[l.theta_deg, l.phi_deg, lv] for l, lv in lights],
                            "vibration_blur": blurred, "since_move_s": since, "render_path": self.renderer.path})
-        if self.scene.has("positioning_error") or blurred:
-            record_true_pose(path, {"true_view": frame.meta["true_view"], "true_lights": frame.meta["true_lights"],
-                                    "true_joints": self._joints, "pose": self._pose.as_dict(),
-                                    "vibration_blur": blurred})
+        # every capture's true state: what the camera saw, whatever the rig reported
+        record_true_pose(path, {"true_view": frame.meta["true_view"], "true_lights": frame.meta["true_lights"],
+                                "true_joints": self._joints, "pose": self._pose.as_dict(),
+                                "vibration_blur": blurred})
         return frame

@@ -2,8 +2,8 @@
 requested directions and writes DNG frames from the simulated sensor.
 
 This backend positions the virtual camera and light at the requested directions (off by a seeded
-error with ``positioning_error``; the true directions are in each frame's ``meta`` and in
-``truth/captures.jsonl``); the device-level simulation (GRBL, DYNAMIXEL and the light controller
+error with ``positioning_error``; the true directions and camera pose of every capture are in the
+frame's ``meta`` and in ``truth/captures.jsonl``); the device-level simulation (GRBL, DYNAMIXEL and the light controller
 emulated on pseudo-terminals, driven by the real drivers, :mod:`sim.camera`) replaces the
 positioning part without changing the camera side.
 
@@ -191,10 +191,9 @@ class SimulatedRig:
         frame.meta.update({"true_view": [tv.theta_deg, tv.phi_deg],
                            "true_lights": [[tl.theta_deg, tl.phi_deg, self._level]] if tl else [],
                            "vibration_blur": blurred, "render_path": self.renderer.path})
-        if self.scene.has("positioning_error"):
-            record_true_pose(path, {"view": [self._view.theta_deg, self._view.phi_deg],
-                                    "true_view": frame.meta["true_view"], "true_lights": frame.meta["true_lights"],
-                                    "pose": self.pose(tv).as_dict()})
+        record_true_pose(path, {"view": [self._view.theta_deg, self._view.phi_deg],
+                                "true_view": frame.meta["true_view"], "true_lights": frame.meta["true_lights"],
+                                "pose": self.pose(tv).as_dict(), "vibration_blur": blurred})
         return frame
 
     def make_safe(self) -> None:

@@ -11,10 +11,13 @@
                     the rig's or the camera's (no light falloff, lens, vignetting, noise, blur,
                     positioning error). For a relief with ``masking`` the orthographic camera is
                     rasterised with the same pyrender machinery (sim/gl.py).
-``truth/truth.json`` the true camera model (intrinsics, distortion, vignetting), the true camera
-                    pose (sample-plane pose) per view, the true light directions and intensities
-                    (LED distance and cone), the HDR unit; with ``positioning_error`` also the
-                    true (perturbed) state of every capture from ``truth/captures.jsonl``.
+``truth/truth.json`` the true camera model (intrinsics, distortion, vignetting), the true state of
+                    every capture (``true_captures``, from ``truth/captures.jsonl``: joints, camera
+                    pose, lit LEDs, blur) and, per HDR image, the camera pose it was taken with
+                    (``image_poses``: on a device rig the turntable turns between the lights of one
+                    view, so the images of a view need not share a pose), the nominal pose per view
+                    (``nominal_poses``: the view direction with the nominal camera roll), the light
+                    directions and intensities (LED distance and cone), the HDR unit.
 
 A measured BTF differs from this truth by everything the rig and the pipeline do: perspective (the
 view direction varies over the sample), sensor noise, demosaicing, registration.
@@ -23,6 +26,7 @@ view direction varies over the sample), sensor noise, demosaicing, registration.
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import cv2
@@ -136,6 +140,27 @@ def _captures(tdir: Path) -> list[dict]:
     return [recs[k] for k in sorted(recs)]
 
 
+_RAW_NAME = re.compile(r"v(\d+)_l(\d+)_e(\d+)\.dng$")
+
+
+def image_poses(captures: list[dict]) -> list[dict]:
+    """Per HDR image (view index, light index), the true state of its bracket's first exposure
+    (the camera does not move within a bracket), sorted by image."""
+    first: dict[tuple[int, int], tuple[int, dict]] = {}
+    for r in captures:
+        m = _RAW_NAME.search(r.get("file", ""))
+        if not m or "pose" not in r:
+            continue
+        key, e = (int(m[1]), int(m[2])), int(m[3])
+        if key not in first or e < first[key][0]:
+            first[key] = (e, r)
+    out = []
+    for (v, l), (_, r) in sorted(first.items()):
+        out.append({"view_index": v, "light_index": l, "pose": r["pose"], "true_view": r.get("true_view"),
+                    "true_lights": r.get("true_lights"), "true_joints": r.get("true_joints")})
+    return out
+
+
 def write_truth(root: Path, scene: Scene, views: list[Direction], lights: list[Direction],
                 resolution_px: int, dtype: str = "float32") -> Path:
     tdir = Path(root) / "truth"
@@ -146,6 +171,7 @@ def write_truth(root: Path, scene: Scene, views: list[Direction], lights: list[D
     pitch = scene.sample.size_mm[0] / resolution_px
     write_btf(tdir / "btf.zarr", btf, vd, ld, pitch, dtype=dtype, attrs={"truth": True, "scene": scene.name})
     cam = scene.camera
+    captures = _captures(tdir)
     doc = {
         "scene": scene.model_dump(mode="json"),
         "effects": list(scene.effects),
@@ -155,7 +181,8 @@ def write_truth(root: Path, scene: Scene, views: list[Direction], lights: list[D
                    "resolution": list(cam.resolution),
                    "vignetting": ({"cos4": cam.vignetting_cos4, "poly": list(cam.vignetting_poly)}
                                   if scene.has("vignetting") else None)},
-        "poses": [camera_pose(v, cam.distance_mm).as_dict() for v in views],
+        "nominal_poses": [camera_pose(v, cam.distance_mm).as_dict() for v in views],
+        "image_poses": image_poses(captures),
         "pose_convention": "x_cam = R x_sample + t (mm); camera x right, y down, z forward",
         "view_dirs": vd.tolist(),
         "light_dirs": ld.tolist(),
@@ -164,7 +191,7 @@ def write_truth(root: Path, scene: Scene, views: list[Direction], lights: list[D
                          "cone_half_angle_deg": scene.lights.cone_half_angle_deg}
                         if scene.has("light_falloff") else "distant"),
         "hdr_unit_per_radiance": hdr_unit_scale(scene),
-        "true_captures": _captures(tdir),
+        "true_captures": captures,
     }
     (tdir / "truth.json").write_text(json.dumps(doc, indent=2) + "\n")
     return tdir

@@ -138,6 +138,10 @@ def cmd_scan(args) -> int:
         return EXIT_FAILED
     d = summary.as_dict()
     d["notes"] = notes
+    d["truth"] = None
+    if pipeline.manifest_scene(folder) is not None:
+        # a simulated scan gets its ground truth next to it, as the demo does
+        d["truth"] = str(pipeline.write_sim_truth(folder))
     if args.json:
         print(json.dumps(d, indent=2))
     else:
@@ -145,6 +149,8 @@ def cmd_scan(args) -> int:
               f"{d['steps_done_before']} already done of {d['steps_total']} in {d['seconds']:.1f} s")
         for p in d["problems"] + notes:
             print(f"  note: {p}")
+        if d["truth"]:
+            print(f"  ground truth    {d['truth']}")
     return EXIT_OK
 
 
@@ -173,15 +179,30 @@ def cmd_rectify(args) -> int:
 
         camera = CameraModel.load(args.camera)
     summ = pipeline.rectify(folder, camera, progress=not args.quiet)
-    rows = [v.as_dict() for v in summ.views]
+    rows = [s.as_dict() for s in summ.states]
+    failed = summ.failed
     if args.json:
         print(json.dumps({"out": str(summ.out), "shape": summ.shape, "pitch_mm": summ.pitch_mm,
-                          "valid_fraction": summ.valid_fraction, "views": rows}, indent=2))
+                          "valid_fraction": summ.valid_fraction, "states": rows,
+                          "failed_states": [s.state for s in failed],
+                          "flagged_images": [list(f) for f in summ.flagged]}, indent=2))
     else:
         print(f"rectified {summ.shape} -> {summ.out} (pitch {summ.pitch_mm:.4f} mm, "
               f"{100 * summ.valid_fraction:.1f} % valid texels)")
-        for r in rows:
-            print(f"  view {r['view_index']:3d}: {r['n_tags']} tags, corner RMS {r['rms_px']:.3f} px")
+        for s in summ.states:
+            where = f"view {s.view_index:3d} state {s.state:3d} ({len(s.images)} images)"
+            if s.ok:
+                print(f"  {where}: {s.n_tags} tags, corner RMS {s.rms_px:.3f} px")
+            else:
+                print(f"  {where}: NOT REGISTERED, {s.reason}")
+        for v, l, why in summ.flagged:
+            print(f"  image view {v} light {l}: pose uncertain, {why}")
+    if failed:
+        n = sum(len(s.images) for s in failed)
+        views = sorted({s.view_index for s in failed})
+        _err(f"{folder.root}: {n} images in {len(failed)} joint states (views {', '.join(map(str, views))}) "
+             "could not be registered; they are marked not measured in btf.zarr, the rest is rectified")
+        return EXIT_USAGE
     return EXIT_OK
 
 

@@ -22,7 +22,8 @@ EXIT_INTERRUPTED = 130   # Ctrl-C / SIGTERM; the rig was made safe; resumable
 EXIT_CODES = {
     EXIT_OK: "done",
     EXIT_FAILED: "device or I/O fault after the retries (rig safe, scan resumable)",
-    EXIT_USAGE: "bad command line, config or input file, or unreachable steps (nothing was run)",
+    EXIT_USAGE: "bad command line, config or input file, or unreachable steps (nothing was run); "
+                "rectify: images that could not be registered (the rest was rectified)",
     EXIT_INCOMPLETE: "the scan is incomplete (status) or not intact (verify)",
     EXIT_NO_SPACE: "not enough free disk space (resumable)",
     EXIT_LOCKED: "the rig or the folder is in use by another scan",

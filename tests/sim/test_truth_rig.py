@@ -80,11 +80,15 @@ def test_truth_files_hold_camera_poses_lights_and_true_captures(tmp_path):
     doc = json.loads((tdir / "truth.json").read_text())
     assert doc["view_dirs"] == [[30.0, 0.0]] and doc["light_dirs"] == [[45.0, 180.0]]
     assert np.allclose(doc["camera"]["K"], scene.camera.K())
-    R = np.array(doc["poses"][0]["R"])
+    R = np.array(doc["nominal_poses"][0]["R"])
     assert np.allclose(R @ R.T, np.eye(3), atol=1e-12)
     assert doc["light_model"]["distance_mm"] == scene.lights.distance_mm
     cap = doc["true_captures"][0]
     assert cap["file"] == "v000_l000_e0.dng" and cap["true_view"] == tv and cap["view"] == [30.0, 0.0]
+    (img,) = doc["image_poses"]
+    assert (img["view_index"], img["light_index"]) == (0, 0) and img["pose"] == cap["pose"]
+    C = np.array(img["pose"]["center_mm"])
+    assert np.allclose(C / np.linalg.norm(C), Direction(*tv).unit(), atol=1e-9)
     assert doc["hdr_unit_per_radiance"] == pytest.approx(hdr_unit_scale(scene))
 
 

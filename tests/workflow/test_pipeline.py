@@ -47,8 +47,8 @@ def test_rectified_btf_matches_ground_truth(captured):
     folder, _ = captured
     rect = pipeline.rectify(folder, progress=False)
     pipeline.write_sim_truth(folder)
-    assert all(v.n_tags == 8 for v in rect.views)
-    assert max(v.rms_px for v in rect.views) < 0.5
+    assert all(v.n_tags == 8 for v in rect.states)
+    assert max(v.rms_px for v in rect.states) < 0.5
     meas = open_btf(folder.btf_path)
     truth = open_btf(folder.root / "truth" / "btf.zarr")
     assert meas.btf.shape == truth.btf.shape == (3, 3, 16, 16, 3)
@@ -170,7 +170,7 @@ def test_scan_through_drivers_and_emulators(tmp_path, small_scene, small_schedul
     pipeline.write_sim_truth(folder)
     meas = open_btf(folder.btf_path).btf
     truth = open_btf(folder.root / "truth" / "btf.zarr").btf
-    assert all(v.n_tags == 8 for v in rect.views)
+    assert all(v.n_tags == 8 for v in rect.states)
     ratio = meas.mean(axis=(2, 3, 4)) / truth.mean(axis=(2, 3, 4))
     assert np.all(np.abs(ratio - 1) < 0.03), ratio
     import zarr

@@ -1,0 +1,67 @@
+"""Accuracy of a simulated scan's rectification against the simulator's truth, image by image.
+
+Registration error of an image: the sample plane is covered by a grid of points (``grid`` x ``grid``
+over the rectified sample region); each point is mapped to camera pixels twice, through the true
+camera (``truth/truth.json``: its intrinsics and distortion, the pose the image was really taken
+with) and through the mapping the rectifier used (``btf.zarr``: its camera model and the image's
+registration). The error is the distance between the two, in camera pixels: RMS and max per image.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import zarr
+
+from btfrig.formats.scan import ScanFolder, ScanFolderError
+from btfrig.rectify.scan import used_mapping
+
+
+def sample_grid(sample_size_mm: tuple[float, float], n: int = 9) -> np.ndarray:
+    """(n*n, 2) board points (mm) evenly covering the sample region, edges included."""
+    w, h = sample_size_mm
+    xs = np.linspace(-w / 2, w / 2, n)
+    ys = np.linspace(-h / 2, h / 2, n)
+    X, Y = np.meshgrid(xs, ys)
+    return np.stack([X.ravel(), Y.ravel()], axis=1)
+
+
+def load_truth(folder: ScanFolder) -> dict:
+    p = folder.root / "truth" / "truth.json"
+    if not p.exists():
+        raise ScanFolderError(f"{p}: no truth (a simulated scan writes it at the end of `btfrig scan`)")
+    return json.loads(p.read_text())
+
+
+def true_pixels(truth: dict, pose: dict, pts_mm: np.ndarray) -> np.ndarray:
+    """Camera pixels of board points (N, 2) under the true camera and a true pose."""
+    cam = truth["camera"]
+    R = np.asarray(pose["R"], float)
+    t = np.asarray(pose["t_mm"], float)
+    p3 = np.concatenate([pts_mm, np.zeros((len(pts_mm), 1))], axis=1)
+    rvec, _ = cv2.Rodrigues(R)
+    dist = np.asarray(cam["dist"], float) if cam["dist"] else None
+    uv, _ = cv2.projectPoints(p3, rvec, t, np.asarray(cam["K"], float), dist)
+    return uv.reshape(-1, 2)
+
+
+def registration_errors(folder: ScanFolder, btf_path: Path | None = None, grid: int = 9) -> list[dict]:
+    """Per rectified image: ``view_index``, ``light_index``, ``rms_px``, ``max_px`` (true vs used
+    mapping of a grid over the sample, camera pixels)."""
+    truth = load_truth(folder)
+    root = zarr.open_group(str(btf_path or folder.btf_path), mode="r")
+    man = folder.manifest()
+    pts = sample_grid(tuple(man["sample_size_mm"]), grid)
+    measured = np.asarray(root["measured"][...], bool)
+    out = []
+    for rec in truth["image_poses"]:
+        v, l = rec["view_index"], rec["light_index"]
+        if not measured[v, l]:
+            continue
+        d = np.linalg.norm(used_mapping(root, v, l, pts) - true_pixels(truth, rec["pose"], pts), axis=1)
+        out.append({"view_index": v, "light_index": l, "rms_px": float(np.sqrt(np.mean(d ** 2))),
+                    "max_px": float(d.max())})
+    return out

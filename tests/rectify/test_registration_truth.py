@@ -1,0 +1,102 @@
+"""Registration on the device rig (drivers + emulators) against the simulator's truth, image by
+image, the view pole included (where the planner turns the turntable between lights)."""
+
+import json
+
+import numpy as np
+import pytest
+import zarr
+from btfrig.acquisition.schedule import Schedule
+from btfrig.rig.config import load_rig_config
+from btfrig.sim.scene import Scene
+
+from btfrig import pipeline
+from btfrig.accuracy import registration_errors
+from btfrig.cli import main
+from btfrig.formats.btfzarr import open_btf
+from btfrig.formats.scan import ScanFolder
+
+SCENE = {
+    "name": "reg-truth", "seed": 5, "effects": ["sensor_noise", "saturation"],
+    "sample": {"size_mm": [40.0, 40.0], "material": {
+        "specular": 0.0, "roughness": 0.3,
+        "diffuse": {"kind": "blobs", "base": [0.6, 0.45, 0.3], "alt": [0.2, 0.3, 0.5], "scale_mm": 5.0}}},
+    "camera": {"resolution": [320, 320], "focal_px": 933.0, "distance_mm": 300.0},
+}
+SCENE_TOML = """name = "reg-truth"
+seed = 5
+effects = ["specular"]
+[sample]
+size_mm = [40.0, 40.0]
+[camera]
+resolution = [160, 160]
+focal_px = 466.0
+distance_mm = 300.0
+"""
+SCHEDULE = {
+    "name": "reg-truth",
+    "views": {"kind": "list", "directions": [[0.0, 0.0], [45.0, 90.0]]},
+    "lights": {"kind": "list", "directions": [[30.0, 45.0], [30.0, 135.0], [60.0, 225.0], [45.0, 315.0]]},
+    "exposure": {"bracket_s": [0.01, 0.04, 0.16]},
+    "output": {"resolution_px": 16, "dtype": "float32"},
+}
+
+
+@pytest.fixture(scope="module")
+def device_scan(tmp_path_factory):
+    cfg = load_rig_config(pipeline.DEMO_RIG)
+    folder = pipeline.create_scan(tmp_path_factory.mktemp("reg") / "scan", Schedule.model_validate(SCHEDULE),
+                                  Scene.model_validate(SCENE), rig_config=cfg)
+    pipeline.scan(folder, progress=False)
+    pipeline.write_sim_truth(folder)
+    return folder
+
+
+@pytest.mark.slow
+def test_every_image_registers_against_truth_on_the_device_rig(device_scan):
+    folder = device_scan
+    truth = json.loads((folder.root / "truth" / "truth.json").read_text())
+    # the truth knows every image's pose: at the pole the turntable turned between the lights
+    assert len(truth["image_poses"]) == 8
+    pole = [np.asarray(p["pose"]["R"]) for p in truth["image_poses"] if p["view_index"] == 0]
+    assert max(np.degrees(np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1, 1)))
+               for a in pole for b in pole) > 80
+    rect = pipeline.rectify(folder, progress=False)
+    assert not rect.failed and not rect.flagged
+    assert len([s for s in rect.states if s.view_index == 0]) == 4
+    errs = registration_errors(folder)
+    assert len(errs) == 8 and {e["view_index"] for e in errs} == {0, 1}
+    for e in errs:
+        assert e["rms_px"] < 0.1 and e["max_px"] < 0.2, e
+    data = open_btf(folder.btf_path)
+    ref = open_btf(folder.root / "truth" / "btf.zarr")
+    ratio = data.btf.mean(axis=(2, 3, 4)) / ref.btf.mean(axis=(2, 3, 4))
+    assert np.all(np.abs(ratio - 1) < 0.03), ratio
+    # texel by texel the pole's images agree with the truth, and far better than turned by a
+    # multiple of 90 degrees (what one pose for the whole view gave)
+    for li in range(4):
+        m, t = data.btf[0, li], ref.btf[0, li]
+        corr = [float(np.corrcoef(m.ravel(), np.rot90(t, k).ravel())[0, 1]) for k in range(4)]
+        print(li, corr)
+        assert corr[0] > 0.98 and corr[0] > max(corr[1:]) + 0.1, (li, corr)
+
+
+@pytest.mark.slow
+def test_scan_command_writes_truth_for_a_simulated_job(tmp_path, capsys):
+    job = tmp_path / "job.toml"
+    (tmp_path / "scene.toml").write_text(SCENE_TOML)
+    (tmp_path / "sched.toml").write_text(
+        'name = "pole"\n[views]\nkind = "list"\ndirections = [[0.0, 0.0]]\n'
+        '[lights]\nkind = "list"\ndirections = [[30.0, 45.0], [30.0, 225.0]]\n'
+        '[exposure]\nbracket_s = [0.01, 0.04]\n[output]\nresolution_px = 8\n')
+    job.write_text(f'rig = "{pipeline.DEMO_RIG}"\nschedule = "sched.toml"\nscene = "scene.toml"\n'
+                   "[executor]\ntime_scale = 50.0\n")
+    assert main(["scan", str(job), "--out", str(tmp_path / "s"), "--quiet", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    truth = json.loads((tmp_path / "s" / "truth" / "truth.json").read_text())
+    assert doc["truth"] == str(tmp_path / "s" / "truth")
+    assert [(p["view_index"], p["light_index"]) for p in truth["image_poses"]] == [(0, 0), (0, 1)]
+    # two turntable angles 180 degrees apart at the pole: the true poses say so
+    R0, R1 = (np.asarray(p["pose"]["R"]) for p in truth["image_poses"])
+    assert np.allclose(R0[:2, :2], -R1[:2, :2], atol=1e-6)
+    assert (tmp_path / "s" / "truth" / "btf.zarr").exists()

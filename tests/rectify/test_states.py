@@ -1,0 +1,46 @@
+"""Joint states from the journal: the images that share a camera pose."""
+
+import numpy as np
+from btfrig.rectify.states import joint_states
+from btfrig.rig.config import load_rig_config
+
+from btfrig import pipeline
+
+
+def _manifest():
+    return {"rig": {"backend": "devices", "config": load_rig_config(pipeline.DEMO_RIG).model_dump(mode="json")}}
+
+
+def _rec(step, v, l, **axes):
+    return {"step": step, "view_index": v, "light_index": l, "t_end": float(step),
+            "axes": {"camera": 0.0, "turntable": 0.0, "arc": 0.0, **axes}}
+
+
+def test_turntable_turns_split_a_view_arc_moves_and_full_turns_do_not():
+    recs = [
+        _rec(0, 0, 0, turntable=-45.0), _rec(1, 0, 1, turntable=-45.0, arc=30.0),     # arc only: same pose
+        _rec(2, 0, 2, turntable=-135.0), _rec(3, 0, 3, turntable=-315.0),
+        _rec(4, 0, 4, turntable=-45.0 + 360.0),                                          # a full turn later
+        _rec(5, 1, 0, camera=314.159, turntable=-360.0), _rec(6, 1, 1, camera=314.159, turntable=-720.0),
+        _rec(7, 1, 2, camera=314.159, turntable=-719.995),                               # 0.005 deg: one state
+        _rec(8, 1, 3, camera=314.159, turntable=-719.9),                                 # 0.1 deg: its own
+    ]
+    states = joint_states(_manifest(), recs)
+    got = sorted(sorted(s.images) for s in states)
+    assert got == [[(0, 0), (0, 1), (0, 4)], [(0, 2)], [(0, 3)], [(1, 0), (1, 1), (1, 2)], [(1, 3)]]
+    assert all(s.view_index == s.images[0][0] for s in states)
+    assert [s.index for s in states] == list(range(len(states)))
+
+
+def test_states_never_span_views_and_follow_capture_order():
+    recs = [_rec(1, 1, 0), _rec(0, 0, 0)]            # same joints, different views (a schedule duplicate)
+    states = joint_states(_manifest(), recs)
+    assert [s.images for s in states] == [[(0, 0)], [(1, 0)]]
+
+
+def test_in_process_rig_state_is_the_view():
+    recs = [{"step": i, "view_index": i // 2, "light_index": i % 2, "t_end": float(i),
+             "axes": {"view_theta_deg": 10.0 * (i // 2), "view_phi_deg": 0.0}} for i in range(6)]
+    states = joint_states({"rig": {"backend": "simulated"}}, recs)
+    assert [s.images for s in states] == [[(0, 0), (0, 1)], [(1, 0), (1, 1)], [(2, 0), (2, 1)]]
+    assert np.all([s.axes is not None for s in states])
