@@ -23,7 +23,7 @@ from btfrig.rig.camera import demosaic_linear, saturated_mask
 
 from btfrig.core.errors import DeviceFault, Interrupted, NoSpace
 from btfrig.core.io import sha256_file, write_exr_atomic
-from btfrig.formats.scan import ScanFolder
+from btfrig.formats.scan import ScanFolder, step_bytes_upper_bound
 
 
 class ScanInterrupted(Interrupted):
@@ -158,7 +158,7 @@ def step_bytes_estimate(folder: ScanFolder, n_frames: int, records: dict[int, di
         if size:
             return int(size * 1.05)
     w, h = (folder.manifest().get("camera_model") or {}).get("resolution", (4000, 3000))
-    return int(n_frames * (w * h * 2 + 16384) + w * h * 6 + 4096)
+    return step_bytes_upper_bound(w, h, n_frames)
 
 
 def free_bytes(path: Path) -> int:

@@ -21,7 +21,7 @@ from btfrig.core.directions import direction_table
 from btfrig.core.errors import InputError
 from btfrig.core.resources import config_path
 from btfrig.formats.btfzarr import open_btf
-from btfrig.formats.scan import ScanFolder, ScanFolderError
+from btfrig.formats.scan import ScanFolder, ScanFolderError, step_bytes_upper_bound
 from btfrig.rectify.scan import RectifySummary, rectify_scan
 
 if TYPE_CHECKING:
@@ -40,6 +40,7 @@ def progress_bar(total: int, description: str, enabled: bool = True) -> Iterator
     if not enabled:
         yield lambda *a, **k: None
         return
+    from rich.console import Console
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
@@ -48,8 +49,6 @@ def progress_bar(total: int, description: str, enabled: bool = True) -> Iterator
         TimeElapsedColumn,
         TimeRemainingColumn,
     )
-
-    from rich.console import Console
 
     # on stderr: with --json, stdout carries one JSON document and nothing else
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
@@ -208,9 +207,8 @@ def plan_job(job):
     plan = plan_scan(Kinematics(job.rig), job.schedule.steps(), bracket,
                      CaptureTiming(t.readout_s, t.io_s, t.light_s), job.executor.plan_budget_s)
     if job.scene is not None:
-        # raw frames as uncompressed 16-bit DNG, the merged image as half-float RGB EXR (an upper bound)
         w, h = job.scene.camera.resolution
-        plan.estimated_bytes = len(plan.order) * (len(bracket) * (w * h * 2 + 16384) + w * h * 6 + 4096)
+        plan.estimated_bytes = len(plan.order) * step_bytes_upper_bound(w, h, len(bracket))
     return plan
 
 

@@ -8,7 +8,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import matplotlib
@@ -17,6 +16,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from btfrig.core.io import atomic_path, write_bytes_atomic, write_json_atomic  # noqa: E402
 from btfrig.models.metrics import default_white, linear_rgb_to_lab, mae_lab, mae_lab_per_view  # noqa: E402
 
 
@@ -36,6 +36,27 @@ def pick_pairs(view_dirs: np.ndarray, light_dirs: np.ndarray, n: int = 4) -> lis
 
 def delta_e_image(ref: np.ndarray, est: np.ndarray, white: float) -> np.ndarray:
     return np.linalg.norm(linear_rgb_to_lab(ref, white) - linear_rgb_to_lab(est, white), axis=-1)
+
+
+def plot_mae_per_view(path: Path, series: dict[str, list[float]], title: str | None = None,
+                      styles: dict[str, str] | None = None) -> Path:
+    """One line per series of per-view MAE in CIE Lab against the view index of the btf.zarr
+    view table (0 = its first view, the top of the hemisphere), as in [FH09] Fig. 10. Written
+    whole or not at all."""
+    fig, ax = plt.subplots(figsize=(8, 4.5), dpi=100)
+    for label, values in series.items():
+        ax.plot(np.arange(len(values)), values, (styles or {}).get(label, "o-"), label=label, lw=1.3, ms=3)
+    ax.set_xlabel("view index (0 = top of the hemisphere, as in the btf.zarr view table)")
+    ax.set_ylabel("MAE in CIE Lab (Delta E*ab)")
+    if title:
+        ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    with atomic_path(Path(path), ".png") as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+    return Path(path)
 
 
 def write_report(out_dir: Path, btf: np.ndarray, recon: np.ndarray, view_dirs: np.ndarray,
@@ -93,21 +114,13 @@ def write_report(out_dir: Path, btf: np.ndarray, recon: np.ndarray, view_dirs: n
     fig.savefig(out_dir / "figure.png", dpi=110)
     plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(6, 3.2))
-    ax.plot(np.arange(len(per_view)), per_view, "o-", label="model vs measured")
+    series = {"model vs measured": per_view.tolist()}
     if truth is not None:
-        ax.plot(np.arange(len(per_view)), result["mae_lab_measured_vs_truth_per_view"], "s--",
-                label="measured vs truth")
-    ax.set_xlabel("view index (0 = top of the hemisphere)")
-    ax.set_ylabel("MAE in CIE Lab")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out_dir / "mae_per_view.png", dpi=110)
-    plt.close(fig)
+        series["measured vs truth"] = result["mae_lab_measured_vs_truth_per_view"]
+    plot_mae_per_view(out_dir / "mae_per_view.png", series, styles={"measured vs truth": "s--"})
 
     result["figures"] = [str((out_dir / "figure.png").resolve()), str((out_dir / "mae_per_view.png").resolve())]
-    (out_dir / "report.json").write_text(json.dumps(result, indent=2) + "\n")
+    write_json_atomic(out_dir / "report.json", result)
     md = [f"# Report: {model_info.get('method', 'model')}", "",
           "| quantity | value |", "|---|---|",
           f"| MAE CIE Lab, model vs measured | {result['mae_lab_model_vs_measured']:.3f} |"]
@@ -120,5 +133,5 @@ def write_report(out_dir: Path, btf: np.ndarray, recon: np.ndarray, view_dirs: n
         if not isinstance(v, (list, dict)):
             md.append(f"| {k} | {v} |")
     md += ["", "![figure](figure.png)", "", "![MAE per view](mae_per_view.png)", ""]
-    (out_dir / "report.md").write_text("\n".join(md))
+    write_bytes_atomic(out_dir / "report.md", "\n".join(md).encode())
     return result

@@ -13,8 +13,6 @@ not a formula; :mod:`models.sizes` gives the Table 6 formula for comparison.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +20,7 @@ from btfrig.models.errors import ModelError
 from btfrig.models.interp import barycentric_weights
 
 from btfrig.core.directions import dirs_to_vectors
+from btfrig.core.io import atomic_path, write_json_atomic
 
 MODEL_FORMAT = "btfrig-model"
 MODEL_VERSION = 1
@@ -205,12 +204,9 @@ class BTFModel:
         directory.mkdir(parents=True, exist_ok=True)
         payload = {f"p:{k}": v for k, v in self.arrays.items()}
         payload.update({f"a:{k}": v for k, v in self.aux.items()})
-        fd, tmp = tempfile.mkstemp(dir=directory, suffix=".npz.tmp")
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **payload)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, directory / "params.npz")
+        with atomic_path(directory / "params.npz") as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, **payload)
         doc = {
             "format": MODEL_FORMAT,
             "version": MODEL_VERSION,
@@ -220,12 +216,7 @@ class BTFModel:
             "stored_bytes": self.stored_bytes,
             "arrays": {k: {"shape": list(a.shape), "dtype": str(a.dtype)} for k, a in self.arrays.items()},
         }
-        fd, tmp = tempfile.mkstemp(dir=directory, suffix=".json.tmp")
-        with os.fdopen(fd, "w") as fh:
-            json.dump(doc, fh, indent=2)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, directory / "model.json")
+        write_json_atomic(directory / "model.json", doc)
         return directory
 
 

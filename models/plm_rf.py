@@ -32,8 +32,9 @@ from __future__ import annotations
 
 import numpy as np
 from btfrig.models.base import BTFModel, ModelError, check_btf, check_dirs, make_aux, read_model_folder
+from btfrig.models.interp import barycentric_weights
 
-from btfrig.core.directions import dirs_to_vectors
+from btfrig.core.directions import dirs_to_vectors, vectors_to_dirs
 
 METHOD = "plm-rf"
 _EPS = 1e-6
@@ -77,11 +78,8 @@ class PLMRFModel(BTFModel):
         return _poly(c, y).astype(np.float32)
 
     def evaluate_light_vector(self, view_index: int, light_vec) -> np.ndarray:
-        from btfrig.models.interp import barycentric_weights
-
         lv = np.asarray(light_vec, dtype=np.float64)
-        th = np.degrees(np.arccos(np.clip(lv[2], -1, 1)))
-        ph = np.degrees(np.arctan2(lv[1], lv[0])) % 360.0
+        th, ph = vectors_to_dirs(lv)
         idx, wts = barycentric_weights(self.light_dirs, (min(th, 90.0), ph))
         y = self._lafortune(int(view_index), lv)[0]
         out = np.zeros_like(y)

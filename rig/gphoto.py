@@ -11,12 +11,13 @@ speed actually used is in ``RawFrame.meta["shutterspeed"]`` and ``exposure_s``).
 
 from __future__ import annotations
 
-import os
 from fractions import Fraction
 from pathlib import Path
 
 from btfrig.rig.base import RawFrame
 from btfrig.rig.errors import DeviceError
+
+from btfrig.core.io import write_bytes_atomic
 
 
 class NoCameraError(DeviceError):
@@ -113,18 +114,12 @@ class GphotoCamera:
             self.connect()
         choice, actual = self.set_exposure(exposure_s)
         path = Path(path)
-        tmp = path.with_name(path.name + ".part")
         try:
             fp = self.camera.capture(gp.GP_CAPTURE_IMAGE)
             cfile = self.camera.file_get(fp.folder, fp.name, gp.GP_FILE_TYPE_NORMAL)
             data = memoryview(cfile.get_data_and_size())
-            with open(tmp, "wb") as fh:
-                fh.write(data)
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, path)
+            write_bytes_atomic(path, data)
         except gp.GPhoto2Error as exc:
-            tmp.unlink(missing_ok=True)
             raise DeviceError(self.name, self.port, f"capture failed: {exc}") from None
         frame = decode_raw(path)
         frame.exposure_s = actual

@@ -123,14 +123,13 @@ def cmd_fit(args) -> int:
 
 
 def write_exr(path: Path, img: np.ndarray) -> None:
-    import OpenEXR
+    """A rendered or synthesised image as half-float EXR; values beyond the half-float range are
+    clipped to it (a model evaluated far outside its data may overshoot)."""
+    from btfrig.core.io import write_exr_atomic
 
-    arr = np.clip(np.nan_to_num(np.asarray(img, np.float32), nan=0.0), -65504, 65504).astype(np.float16)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.exr")
-    OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage},
-                 {"RGB": np.ascontiguousarray(arr)}).write(str(tmp))
-    tmp.replace(path)
+    arr = np.clip(np.nan_to_num(np.asarray(img, np.float32), nan=0.0), -65504, 65504)
+    write_exr_atomic(path, arr)
 
 
 def cmd_render(args) -> int:
@@ -204,25 +203,10 @@ def cmd_synth(args) -> int:
 
 
 def write_mae_png(path: Path, result: dict) -> None:
-    import matplotlib
+    from btfrig.report import plot_mae_per_view
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(8, 4.5), dpi=100)
-    for r in result["methods"]:
-        if r.get("mae_lab_per_view"):
-            ax.plot(np.arange(1, len(r["mae_lab_per_view"]) + 1), r["mae_lab_per_view"], label=r["method"], lw=1.3)
-    ax.set_xlabel("view number (1 = top of the hemisphere, as in the btf.zarr view table)")
-    ax.set_ylabel("MAE in CIE Lab (Delta E*ab)")
-    ax.set_title("Per-view reconstruction error (cf. seed Fig. 10)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    tmp = path.with_name(path.name + ".tmp.png")
-    fig.savefig(tmp, format="png")
-    plt.close(fig)
-    tmp.replace(path)
+    series = {r["method"]: r["mae_lab_per_view"] for r in result["methods"] if r.get("mae_lab_per_view")}
+    plot_mae_per_view(path, series, title="Per-view reconstruction error (cf. [FH09] Fig. 10)")
 
 
 def cmd_compare(args) -> int:

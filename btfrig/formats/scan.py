@@ -27,6 +27,12 @@ class ScanFolderError(InputError):
     """A scan folder that is missing, of another format, or damaged."""
 
 
+def step_bytes_upper_bound(width: int, height: int, n_frames: int) -> int:
+    """Bytes one step writes at most: ``n_frames`` raw frames as uncompressed 16-bit DNG (mosaic
+    plus headers) and the merged image as half-float RGB + valid EXR (before its ZIP compression)."""
+    return int(n_frames * (width * height * 2 + 16384) + width * height * 8 + 4096)
+
+
 def software_versions() -> dict:
     out = {"python": platform.python_version()}
     for pkg in ("btfrig", "numpy", "scipy", "rawpy", "opencv-contrib-python-headless", "zarr",
