@@ -65,6 +65,21 @@ class Plan:
     def steps(self) -> list[Step]:
         return [p.step for p in self.order]
 
+    def __str__(self) -> str:
+        d = self.summary()
+
+        def hms(x: float) -> str:
+            return f"{int(x // 3600)}:{int(x % 3600 // 60):02d}:{x % 60:04.1f}"
+
+        lines = [f"plan of {d['steps']} steps: {hms(d['estimated_s'])} estimated "
+                 f"(motion {hms(d['breakdown']['motion_s'])}, settle {hms(d['breakdown']['settle_s'])}, "
+                 f"exposure {hms(d['breakdown']['exposure_s'])}, io {hms(d['breakdown']['io_s'])})",
+                 f"  view-major order {hms(d['naive_estimated_s'])}, lower bound {hms(d['lower_bound_s'])}"]
+        if d["unreachable"]:
+            lines.append(f"  {len(d['unreachable'])} unreachable steps, e.g. step {d['unreachable'][0]['step']}: "
+                         f"{d['unreachable'][0]['reason']}")
+        return "\n".join(lines)
+
     def summary(self) -> dict:
         return {
             "steps": len(self.order),

@@ -1,5 +1,14 @@
-"""btfrig: control, acquisition and processing for a BTF measurement rig."""
+"""btfrig: control, acquisition and processing for a BTF measurement rig.
 
+``import btfrig`` gives the library facade (:mod:`btfrig.api`): ``load_rig``, ``load_schedule``,
+``load_scene``, ``load_job``, ``plan``, ``create_scan``, ``run``, ``rectify``, ``open_btf``, ``fit``
+and ``config_path``. They are imported on first use, so importing a subpackage (``btfrig.rig``,
+``btfrig.models``) loads nothing else.
+"""
+
+import importlib as _importlib
+import sys as _sys
+import types as _types
 from pathlib import Path as _Path
 
 __version__ = "0.1.0"
@@ -10,3 +19,42 @@ __version__ = "0.1.0"
 _here = _Path(__file__).resolve().parent
 if not (_here / "rig").is_dir() and (_here.parent / "rig" / "__init__.py").is_file():
     __path__.append(str(_here.parent))
+
+_API = ("config_path", "load_rig", "load_schedule", "load_scene", "load_job", "plan", "create_scan", "run",
+        "rectify", "open_btf", "fit")
+__all__ = ["__version__", *_API]
+
+
+class _RectifyPackage(_types.ModuleType):
+    """``btfrig.rectify`` is both the subpackage (``btfrig.rectify.scan``, ...) and the facade's
+    :func:`btfrig.api.rectify`: calling the package calls the function."""
+
+    def __call__(self, scan, *, camera=None, progress: bool = False):
+        from btfrig.api import rectify
+
+        return rectify(scan, camera=camera, progress=progress)
+
+
+class _Package(_types.ModuleType):
+    def __setattr__(self, name, value):
+        # the import system binds a subpackage to its parent with setattr: make btfrig.rectify callable
+        if name == "rectify" and isinstance(value, _types.ModuleType) and not isinstance(value, _RectifyPackage):
+            value.__class__ = _RectifyPackage
+        super().__setattr__(name, value)
+
+
+def __getattr__(name: str):
+    if name == "rectify":
+        return _importlib.import_module("btfrig.rectify")
+    if name in _API:
+        from btfrig import api
+
+        return getattr(api, name)
+    raise AttributeError(f"module 'btfrig' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(list(globals()) + list(_API))
+
+
+_sys.modules[__name__].__class__ = _Package

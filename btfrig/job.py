@@ -24,10 +24,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from pydantic import Field
 
 from btfrig.core.board import FiducialBoard
+
+if TYPE_CHECKING:
+    from btfrig.acquisition.schedule import Schedule
+    from btfrig.rig.config import RigConfig
+    from btfrig.sim.scene import Scene
 from btfrig.core.config import ConfigError, StrictModel, load_config
 
 
@@ -70,9 +76,9 @@ class Job:
     rig_path: Path
     schedule_path: Path
     scene_path: Path | None
-    rig: object          # rig.config.RigConfig
-    schedule: object     # acquisition.schedule.Schedule
-    scene: object | None  # sim.scene.Scene
+    rig: RigConfig
+    schedule: Schedule
+    scene: Scene | None   # only for a simulated camera
     timing: TimingSpec
     executor: ExecutorSpec
     board: FiducialBoard | None = None

@@ -25,6 +25,9 @@ from btfrig.formats.scan import ScanFolder, ScanFolderError, step_bytes_upper_bo
 from btfrig.rectify.scan import RectifySummary, rectify_scan
 
 if TYPE_CHECKING:
+    from btfrig.acquisition.planner import Plan
+    from btfrig.job import Job, TimingSpec
+    from btfrig.rig.config import RigConfig
     from btfrig.sim.scene import Scene
 
 DEMO_RIG = config_path("sim-rig.toml")
@@ -197,34 +200,48 @@ def steps_of(folder: ScanFolder):
     return [steps[i] for i in order], sch
 
 
-def plan_job(job):
-    """Plan a job's scan on its rig (kinematics + motion model), without touching any device."""
+def plan_schedule(rig: "RigConfig", schedule: Schedule, timing: "TimingSpec | None" = None, *,
+                  budget_s: float = 3.0, scene: "Scene | None" = None) -> "Plan":
+    """Plan a schedule's scan on a rig (kinematics + motion model) without touching any device:
+    the time-optimal step order, the estimated night and the unreachable steps. With a scene the
+    plan also estimates the bytes the scan writes."""
     from btfrig.acquisition.planner import CaptureTiming, plan_scan
+    from btfrig.job import TimingSpec
     from btfrig.rig.kinematics import Kinematics
 
-    t = job.timing
-    bracket = job.schedule.exposure.planning_bracket()
-    plan = plan_scan(Kinematics(job.rig), job.schedule.steps(), bracket,
-                     CaptureTiming(t.readout_s, t.io_s, t.light_s), job.executor.plan_budget_s)
-    if job.scene is not None:
-        w, h = job.scene.camera.resolution
+    t = timing or TimingSpec()
+    bracket = schedule.exposure.planning_bracket()
+    plan = plan_scan(Kinematics(rig), schedule.steps(), bracket, CaptureTiming(t.readout_s, t.io_s, t.light_s),
+                     budget_s)
+    if scene is not None:
+        w, h = scene.camera.resolution
         plan.estimated_bytes = len(plan.order) * step_bytes_upper_bound(w, h, len(bracket))
     return plan
+
+
+def plan_job(job: "Job") -> "Plan":
+    """Plan a job's scan on its rig."""
+    return plan_schedule(job.rig, job.schedule, job.timing, budget_s=job.executor.plan_budget_s, scene=job.scene)
 
 
 class UnreachableSteps(InputError):
     """Steps of a job the rig cannot reach (the scan is refused; nothing ran)."""
 
 
-def create_scan_from_job(out: Path, job, skip_unreachable: bool = False) -> ScanFolder:
-    """Plan the job and create its scan folder. Unreachable steps refuse the scan unless
-    ``skip_unreachable`` (or the job's ``executor.skip_unreachable``): then the schedule becomes
-    the sparse list of reachable (view, light) pairs and the manifest's plan lists what was left out."""
-    plan = plan_job(job)
-    schedule = job.schedule
+def create_planned_scan(out: Path, plan: "Plan", schedule: Schedule, rig: "RigConfig", *,
+                        scene: "Scene | None" = None, skip_unreachable: bool = False,
+                        what: str = "the schedule", executor: dict | None = None,
+                        time_scale: float = SIM_TIME_SCALE, rig_path: str | None = None,
+                        schedule_path: str | None = None, scene_path: str | None = None, **extra) -> ScanFolder:
+    """A scan folder that captures ``plan``'s steps in its order at its joint targets.
+
+    Unreachable steps refuse the scan (:class:`UnreachableSteps`, naming ``what``) unless
+    ``skip_unreachable``: then the schedule becomes the sparse list of reachable (view, light)
+    pairs and the manifest's plan lists what was left out. ``extra`` goes to :func:`create_scan`
+    (board, sample_size_mm, camera_model, noise_model)."""
     order = [p.step.index for p in plan.order]
     step_joints = {p.step.index: p.joints for p in plan.order}
-    if plan.unreachable and (skip_unreachable or job.executor.skip_unreachable):
+    if plan.unreachable and skip_unreachable:
         pairs = sorted((p.step.view_index, p.step.light_index) for p in plan.order)
         from btfrig.acquisition.schedule import DirectionSet
 
@@ -239,19 +256,25 @@ def create_scan_from_job(out: Path, job, skip_unreachable: bool = False) -> Scan
     elif plan.unreachable:
         u = plan.unreachable[0]
         raise UnreachableSteps(
-            f"{job.path}: {len(plan.unreachable)} steps are unreachable on rig {job.rig.name!r}, e.g. step "
+            f"{what}: {len(plan.unreachable)} steps are unreachable on rig {rig.name!r}, e.g. step "
             f"{u['step']} (view {u['view']}, light {u['light']}): {u['reason']}; "
             "change the schedule (`btfrig plan` lists them all) or skip them (--skip-unreachable)")
-    camera = None
-    if job.camera_model_path is not None:
-        camera = CameraModel.load(job.camera_model_path)
-    return create_scan(out, schedule, job.scene, str(job.schedule_path),
-                       str(job.scene_path) if job.scene_path else None, job.rig, str(job.rig_path),
-                       job.executor.time_scale, order=order,
-                       executor=job.executor.model_dump(mode="json"), plan=plan.summary(),
-                       step_joints=step_joints,
-                       board=job.board, sample_size_mm=job.sample_size_mm, camera_model=camera,
-                       noise_model=job.noise.model_dump() if job.noise else None)
+    return create_scan(out, schedule, scene, schedule_path, scene_path, rig, rig_path, time_scale, order=order,
+                       executor=executor, plan=plan.summary(), step_joints=step_joints, **extra)
+
+
+def create_scan_from_job(out: Path, job: "Job", skip_unreachable: bool = False) -> ScanFolder:
+    """Plan the job and create its scan folder (see :func:`create_planned_scan`); the job's
+    ``executor.skip_unreachable`` counts as ``skip_unreachable``."""
+    camera = CameraModel.load(job.camera_model_path) if job.camera_model_path is not None else None
+    return create_planned_scan(
+        out, plan_job(job), job.schedule, job.rig, scene=job.scene,
+        skip_unreachable=skip_unreachable or job.executor.skip_unreachable, what=str(job.path),
+        executor=job.executor.model_dump(mode="json"), time_scale=job.executor.time_scale,
+        rig_path=str(job.rig_path), schedule_path=str(job.schedule_path),
+        scene_path=str(job.scene_path) if job.scene_path else None,
+        board=job.board, sample_size_mm=job.sample_size_mm, camera_model=camera,
+        noise_model=job.noise.model_dump() if job.noise else None)
 
 
 @contextmanager

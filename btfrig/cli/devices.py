@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import time
 
 from rich.console import Console
 from rich.table import Table
 
-from btfrig.core.config import ConfigError
 
 
 def register(subparsers) -> None:
@@ -22,6 +22,7 @@ def register(subparsers) -> None:
                               description=__doc__.splitlines()[0])
     p.add_argument("config", help="rig config file (configs/*-rig.toml)")
     p.add_argument("--no-home", action="store_true", help="identify only, do not home")
+    p.add_argument("--json", action="store_true", help="one JSON document on stdout (tables go to stderr)")
     p.add_argument("--time-scale", type=float, default=10.0,
                    help="emulated seconds per wall second for 'sim' ports (default 10)")
     p.set_defaults(handler=run)
@@ -32,13 +33,10 @@ def run(args: argparse.Namespace) -> int:
     from btfrig.rig.errors import DeviceError
     from btfrig.rig.hardware import DeviceRig, exit_on_sigterm
 
-    console = Console()
+    console = Console(stderr=bool(getattr(args, "json", False)))
     exit_on_sigterm()
-    try:
-        cfg = load_rig_config(args.config)
-    except ConfigError as exc:
-        console.print(f"[red]{exc}[/red]", highlight=False)
-        return 2
+    cfg = load_rig_config(args.config)
+    report: dict = {"rig": cfg.name, "config": str(args.config)}
     sims = [s for s in ("gantry", "servos") if getattr(cfg, s) is not None and getattr(cfg, s).port == "sim"]
     if cfg.light_controller.port == "sim":
         sims.append("light_controller")
@@ -75,9 +73,15 @@ def run(args: argparse.Namespace) -> int:
                     unit = getattr(spec, "units", "deg")
                     ptab.add_row(j, f"{pos[j]:.3f} {unit}", f"[{spec.min:g}, {spec.max:g}]")
                 console.print(ptab)
+                report.update(found=dict(rig.found), homed=not args.no_home,
+                              positions={j: float(v) for j, v in pos.items()})
         except DeviceError as exc:
             console.print(f"[red]device error:[/red] {exc}", highlight=False)
             console.print("rig left safe: lights off, motion stopped")
+            if args.json:
+                print(json.dumps({**report, "ok": False, "error": str(exc)}, indent=2))
             return 1
         console.print(f"all devices ready in {time.monotonic() - t0:.2f} s")
+    if args.json:
+        print(json.dumps({**report, "ok": True, "seconds": round(time.monotonic() - t0, 3)}, indent=2))
     return 0

@@ -15,7 +15,6 @@ import argparse
 import json
 from pathlib import Path
 
-from btfrig.core.config import ConfigError
 
 
 def _pairs(text: str) -> tuple[float, float]:
@@ -47,23 +46,19 @@ def register(subparsers) -> None:
     r.add_argument("--light", type=_pairs)
     r.add_argument("--exposure", type=float, default=0.04, help="seconds (default 0.04)")
     r.add_argument("--size", type=int, help="square resolution in px")
+    r.add_argument("--json", action="store_true", help="(the output is one JSON document either way)")
     r.set_defaults(handler=run_render)
     i = sub.add_parser("info", help="the validated scene")
     i.add_argument("scene")
+    i.add_argument("--json", action="store_true", help="(the output is one JSON document either way)")
     i.set_defaults(handler=run_info)
     p.set_defaults(handler=lambda a: (p.print_help(), 2)[1])
 
 
 def _load(path):
-    import sys
-
     from btfrig.sim.scene import load_scene
 
-    try:
-        return load_scene(path)
-    except ConfigError as exc:
-        print(str(exc), file=sys.stderr)
-        return None
+    return load_scene(path)     # a ConfigError names the file and field; the CLI exits 2
 
 
 def _dirs(scene, args):
@@ -77,8 +72,6 @@ def run_cost(args) -> int:
     from btfrig.sim.cost import default_effect_sets, format_rows, measure_cost
 
     scene = _load(args.scene)
-    if scene is None:
-        return 2
     rows = measure_cost(scene, args.size, default_effect_sets(scene, args.every_effect), max(args.repeat, 1),
                         _dirs(scene, args))
     if args.json:
@@ -102,8 +95,6 @@ def run_render(args) -> int:
     from btfrig.sim.sensor import expose
 
     scene = _load(args.scene)
-    if scene is None:
-        return 2
     if args.size:
         scene = at_resolution(scene, args.size)
     vt, vp, lt, lp = _dirs(scene, args)
@@ -129,8 +120,6 @@ def run_render(args) -> int:
 
 def run_info(args) -> int:
     scene = _load(args.scene)
-    if scene is None:
-        return 2
     h = scene.sample.height
     m = scene.sample.material
     print(json.dumps({

@@ -182,7 +182,7 @@ def test_scan_through_drivers_and_emulators(tmp_path, small_scene, small_schedul
 @pytest.mark.slow
 def test_demo_end_to_end(tmp_path, capsys):
     out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out), "--quiet", "--json"]) == 0
+    assert main(["demo", "--out", str(out), "--json"]) == 0    # progress bars on stderr, JSON alone on stdout
     res = json.loads(capsys.readouterr().out)
     data = open_btf(out / "btf.zarr")
     assert data.btf.shape == (9, 9, 64, 64, 3)

@@ -1,0 +1,80 @@
+"""The library facade (`import btfrig`): objects built in memory, no job file; the README's script
+runs as printed; importing a subpackage loads nothing else."""
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import btfrig
+from btfrig.acquisition.schedule import Schedule
+from btfrig.core.errors import InputError
+from btfrig.models.errors import ModelError
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_in_memory_scan_on_the_in_process_rig(tmp_path, small_scene, small_schedule):
+    scan = btfrig.create_scan(tmp_path / "s", small_schedule, scene=small_scene)
+    summary = btfrig.run(scan)
+    assert summary.steps_captured == 9 and summary.frames == 27
+    rect = btfrig.rectify(scan)
+    assert rect.shape == (3, 3, 16, 16, 3)
+    data = btfrig.open_btf(scan.root)            # a scan folder or its btf.zarr
+    assert data.btf.shape == rect.shape and np.isfinite(data.btf).all()
+    model = btfrig.fit(data, "pca-rf", k=2)
+    rec = model.reconstruct()
+    assert rec.shape == data.btf.shape
+    assert np.abs(rec - data.btf).mean() < 0.1 * np.abs(data.btf).mean()
+    with pytest.raises(ModelError, match="not applicable"):
+        btfrig.fit(data, "pca-rf", k=2, levels=3)
+    with pytest.raises(InputError, match="fiducial board and the sample size"):
+        btfrig.create_scan(tmp_path / "t", small_schedule)
+
+
+def test_plan_of_objects_built_in_memory_is_printable():
+    rig = btfrig.load_rig(btfrig.config_path("sim-rig.toml"))
+    schedule = Schedule.model_validate({
+        "name": "two views", "views": {"kind": "rings", "theta_deg": [0.0, 45.0], "n_phi": [1, 4]},
+        "lights": {"kind": "rings", "theta_deg": [30.0], "n_phi": [3]},
+        "exposure": {"bracket_s": [0.01, 0.04]}, "output": {"resolution_px": 8}})
+    plan = btfrig.plan(rig, schedule, budget_s=0.5)
+    assert len(plan.order) == 15 and not plan.unreachable
+    text = str(plan)
+    assert "15 steps" in text and f"{plan.estimated_s // 60:.0f}:" in text.split("estimated")[0]
+    assert plan.lower_bound_s <= plan.estimated_s <= plan.naive_estimated_s
+
+
+def test_rectify_is_both_the_facade_function_and_the_subpackage():
+    from btfrig.rectify.scan import rectify_scan
+
+    assert callable(btfrig.rectify) and btfrig.rectify.scan.rectify_scan is rectify_scan
+    assert set(btfrig.api.__all__) <= set(btfrig.__all__)
+    for name in btfrig.__all__:
+        assert getattr(btfrig, name) is not None
+
+
+def test_importing_a_subpackage_loads_neither_the_facade_nor_the_simulator():
+    code = ("import sys\nimport btfrig.rig.config, btfrig.formats.scan\n"
+            "print(sorted(m for m in sys.modules if m.startswith(('btfrig.sim', 'btfrig.api', 'btfrig.pipeline'))))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
+
+
+@pytest.mark.slow
+def test_the_readme_script_runs_as_printed(tmp_path):
+    readme = (ROOT / "README.md").read_text()
+    m = re.search(r"<!-- library-example -->\s*```python\n(.*?)```", readme, re.S)
+    assert m, "README has no library example block"
+    script = m.group(1)
+    assert len(script.strip().splitlines()) <= 12
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=tmp_path, timeout=400)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "estimated" in out.stdout
+    assert (tmp_path / "my-scan" / "btf.zarr").is_dir()
+    data = btfrig.open_btf(tmp_path / "my-scan")
+    assert data.btf.shape[:2] == (9, 9) and np.isfinite(data.btf).all()

@@ -1,0 +1,104 @@
+"""With --json, every command prints one JSON document on stdout and nothing else (progress bars
+and notes go to stderr): each command's stdout is parsed whole."""
+
+import json
+
+import pytest
+
+from btfrig.cli import build_parser, main
+from btfrig.core.resources import config_path
+
+SCENE = """
+name = "json-test"
+seed = 3
+effects = ["specular", "sensor_noise", "saturation"]
+[sample]
+size_mm = [40.0, 40.0]
+[sample.material]
+specular = 0.15
+roughness = 0.3
+[sample.material.diffuse]
+kind = "blobs"
+base = [0.6, 0.45, 0.3]
+alt = [0.2, 0.3, 0.5]
+scale_mm = 6.0
+[camera]
+resolution = [240, 240]
+focal_px = 1400.0
+distance_mm = 600.0
+"""
+
+SCHEDULE = """
+name = "json-2x2"
+[views]
+kind = "rings"
+theta_deg = [0.0, 30.0]
+n_phi = [1, 1]
+[lights]
+kind = "rings"
+theta_deg = [7.5, 45.0]
+n_phi = [1, 1]
+phi0_deg = 45.0
+[exposure]
+bracket_s = [0.01, 0.04]
+[output]
+resolution_px = 16
+dtype = "float32"
+"""
+
+
+def every_command() -> set[str]:
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction")
+    names = set()
+    for name, sp in sub.choices.items():
+        inner = [a for a in sp._actions if a.__class__.__name__ == "_SubParsersAction"]
+        names |= {f"{name} {n}" for n in inner[0].choices} if inner else {name}
+    return names
+
+
+def json_of(capsys, argv, code=0):
+    rc = main(argv)
+    out = capsys.readouterr().out
+    assert rc == code, (argv, out)
+    return json.loads(out)        # the whole of stdout is one document
+
+
+@pytest.mark.slow
+def test_every_command_prints_one_json_document(tmp_path, capsys):
+    (tmp_path / "scene.toml").write_text(SCENE)
+    (tmp_path / "schedule.toml").write_text(SCHEDULE)
+    job = tmp_path / "job.toml"
+    job.write_text(f'rig = "{config_path("sim-rig.toml")}"\nschedule = "schedule.toml"\nscene = "scene.toml"\n'
+                   "[executor]\ntime_scale = 50.0\nmin_free_mb = 10\n")
+    scan, done = tmp_path / "scan", set()
+
+    def run(argv, code=0):
+        done.add(" ".join(a for a in argv[:2] if not a.startswith(("-", "/"))) if argv[0] == "sim" else argv[0])
+        return json_of(capsys, argv, code)
+
+    assert run(["plan", str(job), "--json"])["steps"] == 4
+    assert run(["scan", str(job), "--out", str(scan), "--json"])["steps_captured"] == 4   # progress bar on
+    assert run(["status", str(scan), "--json"])["complete"] is True
+    assert run(["rectify", str(scan), "--json"])["shape"] == [2, 2, 16, 16, 3]
+    fit = run(["fit", str(scan), "--method", "pca-rf", "--k", "2", "--json"])
+    assert fit["method"] == "pca-rf" and fit["mae_lab"] < 5
+    assert run(["report", str(scan), "--json"])["mae_lab_model_vs_measured"] == pytest.approx(fit["mae_lab"], rel=1e-3)
+    assert run(["render", str(scan / "models" / "pca-rf"), "--light", "20,45", "--view", "10,0",
+                "-o", str(tmp_path / "r.exr"), "--json"])["shape"] == [16, 16, 3]
+    assert run(["synth", str(scan / "models" / "pca-rf"), "--size", "24x20", "-o", str(tmp_path / "syn"),
+                "--json"])["size"] == [24, 20]
+    cmp = run(["compare", str(scan), "--methods", "pca-rf,ptm-rf", "-o", str(tmp_path / "cmp"), "--json"])
+    assert [r["method"] for r in cmp["methods"]] == ["pca-rf", "ptm-rf"]
+    assert run(["devices", str(config_path("sim-rig.toml")), "--json", "--time-scale", "40"])["ok"] is True
+    assert run(["sim", "info", str(tmp_path / "scene.toml"), "--json"])["name"] == "json-test"
+    assert run(["sim", "render", str(tmp_path / "scene.toml"), "--out", str(tmp_path / "one"), "--size", "48",
+                "--json"])["dng_round_trip_exact"] is True
+    rows = run(["sim", "cost", str(tmp_path / "scene.toml"), "--size", "32", "--repeat", "1", "--json"])
+    assert rows[0]["set"] == "none" and all(r["resolution"] == 32 and r["render_s"] > 0 for r in rows)
+    # errors keep stdout empty: the message goes to stderr with the exit code
+    assert main(["status", str(tmp_path / "nothing"), "--json"]) == 2
+    cap = capsys.readouterr()
+    assert cap.out == "" and "no manifest.json" in cap.err
+    # the demo is parsed in tests/workflow/test_pipeline.py::test_demo_end_to_end
+    assert every_command() - done == {"demo"}
