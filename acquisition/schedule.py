@@ -5,7 +5,7 @@ bracket and the rectified output size. Direction sets:
 
 ``rings``    explicit elevations ``theta_deg`` with ``n_phi`` equally spaced azimuths each
              (azimuth offset ``phi0_deg``), e.g. the Bonn/UTIA 81-direction hemisphere is
-             theta 0, 15, 30, 45, 60, 75 deg with 1, 6, 12, 18, 20, 24 azimuths (seed section 2).
+             theta 0, 15, 30, 45, 60, 75 deg with 1, 6, 12, 18, 20, 24 azimuths ([FH09] section 2).
 ``bonn81``   that hemisphere.
 ``uniform``  ``n`` directions spread uniformly over the hemisphere up to ``max_theta_deg``
              (a Fibonacci lattice: equal solid angle per direction).
@@ -15,7 +15,7 @@ bracket and the rectified output size. Direction sets:
 
 Steps are the full view x light product unless the schedule lists sparse ``pairs`` of
 (view index, light index). ``[specular]`` densifies the lights near each view's mirror direction
-(seed section 2: non-uniform sampling so a narrow specular peak is not missed): for every view it
+([FH09] section 2: non-uniform sampling so a narrow specular peak is not missed): for every view it
 adds the mirror direction and ``n`` lights on a ring of ``cone_deg`` around it, measured with that
 view only.
 """

@@ -1,4 +1,4 @@
-"""Benchmarks for models/: the PCA BTF factorisation (seed eq. 6) solved three ways on the same
+"""Benchmarks for models/: the PCA BTF factorisation ([FH09] eq. 6) solved three ways on the same
 matrix -- numpy's full thin SVD (LAPACK gesdd), scikit-learn's randomized_svd and btfrig's own
 randomized range finder (models.linalg) -- and every method's analysis / synthesis time, MAE and
 compression on one synthetic BTF (the Table 5 / 7 / 8 equivalents).
@@ -66,7 +66,7 @@ def main(argv=None) -> int:
     ap.add_argument("--views", type=int, default=81)
     ap.add_argument("--lights", type=int, default=81)
     ap.add_argument("--px", type=int, default=32, help="texels per side")
-    ap.add_argument("--k", type=int, default=41, help="components (seed Table 3 PCA BTF average)")
+    ap.add_argument("--k", type=int, default=41, help="components ([FH09] Table 3 PCA BTF average)")
     ap.add_argument("--relief", type=float, default=3.0)
     ap.add_argument("--methods", default="none", help="'all', 'none' or a comma list for the method table")
     ap.add_argument("--json", action="store_true")

@@ -6,7 +6,7 @@ executor's timing, retry and disk-space settings. Paths are relative to the job 
     scene = "scenes/flat.toml"          # only for a rig whose camera is "sim"
     sample_size_mm = [40.0, 40.0]       # a real camera: the sample region and the board
     camera_model = "calib/camera.json"  # optional: a calibrated camera model (JSON)
-    [board]                             # a real camera: the fiducial board (rectify/board.py)
+    [board]                             # a real camera: the fiducial board (btfrig/core/board.py)
     tag_size_mm = 10.0
 
     [timing]                            # capture times the planner adds to motion

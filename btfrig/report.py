@@ -2,7 +2,7 @@
 
 ``report/figure.png``      measured (rectified) vs reconstructed images for a few (view, light) pairs,
                            with the per-pixel Delta E*ab, and the ground truth where the scan has one
-``report/mae_per_view.png`` MAE in CIE Lab per view (seed Fig. 10)
+``report/mae_per_view.png`` MAE in CIE Lab per view ([FH09] Fig. 10)
 ``report/report.json`` / ``report/report.md`` the figures' numbers
 """
 

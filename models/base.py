@@ -82,7 +82,7 @@ class BTFModel:
 
     method = ""
     equation = ""
-    pixelwise = True      # reconstructs the measured texels (MAE meaningful, seed sec. 7.2)
+    pixelwise = True      # reconstructs the measured texels (MAE meaningful, [FH09] sec. 7.2)
     enlarges = False      # can synthesize a texture of any size (``synthesizer``)
     direct_light = False  # light direction is an argument of the model (PTM, PLM; sec. 7.4)
 
@@ -167,14 +167,14 @@ class BTFModel:
         return np.stack([self.evaluate(view_index, i) for i in range(nl)])
 
     def evaluate_light_vector(self, view_index: int, light_vec: np.ndarray) -> np.ndarray | None:
-        """Methods that take the light direction as an argument (PTM, PLM; seed sec. 7.4) override."""
+        """Methods that take the light direction as an argument (PTM, PLM; [FH09] sec. 7.4) override."""
         return None
 
     def evaluate_dir(self, light_dir, view_dir) -> np.ndarray:
         """Image for an arbitrary (light, view) pair of (theta, phi) degrees.
 
         Barycentric interpolation over the three nearest measured view directions and the three
-        nearest measured light directions: nine weights (seed sec. 7.4). Methods with an analytic
+        nearest measured light directions: nine weights ([FH09] sec. 7.4). Methods with an analytic
         light dependence (PTM RF, PLM RF) evaluate the light direction directly and interpolate
         only over views.
         """

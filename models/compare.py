@@ -56,7 +56,7 @@ def run_method(name: str, btf, view_dirs, light_dirs, white, options: dict | Non
     else:
         row["mae_lab"] = None
         row["mae_lab_per_view"] = None
-        row["note"] = "not pixelwise: the synthesis keeps statistics, not texels (seed sec. 7.2)"
+        row["note"] = "not pixelwise: the synthesis keeps statistics, not texels ([FH09] sec. 7.2)"
         # a statistics check instead: mean and standard deviation of luminance, model vs data
         ly, lr = metrics.luminance(btf), metrics.luminance(rec)
         row["luminance_mean_ratio"] = float(lr.mean() / max(ly.mean(), 1e-12))
@@ -100,7 +100,7 @@ def markdown(result: dict) -> str:
     for r in rows:
         worst = max(r["mae_lab_per_view"]) if r.get("mae_lab_per_view") else None
         out.append(f"| {r['method']} | {r['equation']} | {_fmt(r['mae_lab'], '.3f')} | {_fmt(worst, '.3f')} |")
-    out += ["", "MRF models (gmrf, car2d, car3d) and tiling at a new placement are not pixelwise (seed sec. 7.2);",
+    out += ["", "MRF models (gmrf, car2d, car3d) and tiling at a new placement are not pixelwise ([FH09] sec. 7.2);",
             "for them the luminance mean / std ratio synthesis vs data is given in Table 7.", "",
             "## Table 6 / 7 equivalent: parametric representation size and compression", "",
             "| method | Table 6 formula | Table 6 values | stored bytes | size [MB] | compression 1:x | lum. mean / std ratio |",

@@ -1,4 +1,4 @@
-"""Direction interpolation for arbitrary (light, view) pairs (seed sec. 7.4).
+"""Direction interpolation for arbitrary (light, view) pairs ([FH09] sec. 7.4).
 
 "Such an interpolation ... was performed by means of the three closest barycentric weights [7],
 computed separately for the three closest i and v directions resulting in nine interpolation
@@ -84,7 +84,7 @@ def _pad(idx, w) -> tuple[np.ndarray, np.ndarray]:
 
 
 def nine_weights(view_dirs, light_dirs, view_q, light_q) -> list[tuple[int, int, float]]:
-    """The nine (view index, light index, weight) triples of seed sec. 7.4 (zero weights dropped)."""
+    """The nine (view index, light index, weight) triples of [FH09] sec. 7.4 (zero weights dropped)."""
     vi, vw = barycentric_weights(view_dirs, view_q)
     li, lw = barycentric_weights(light_dirs, light_q)
     return [(int(a), int(b), float(x * y)) for a, x in zip(vi, vw) for b, y in zip(li, lw) if x * y > 0]

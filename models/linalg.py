@@ -12,7 +12,7 @@ def exact_svd(x: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray
     """Exact top-k SVD: U (m, k), s (k,), Vt (k, n).
 
     When one side is short (<= 4096) the short-side Gram matrix is eigen-decomposed in float64
-    (seed sec. 4.2.1's A A^T route, n_i x n_i for a reflectance field) and the long-side vectors
+    ([FH09] sec. 4.2.1's A A^T route, n_i x n_i for a reflectance field) and the long-side vectors
     are recovered as X^T U / s. The rank-k reconstruction U U^T X is then an orthogonal projection
     to float64 precision; singular values below ~1e-7 s_max (invisible in the reconstruction)
     are returned as zero with zero vectors. Otherwise LAPACK's gesdd on the thin matrix."""

@@ -1,11 +1,11 @@
-"""LPCA BTF: clustered local PCA of the per-texel apparent BRDFs (Mueller et al. [71]; seed
+"""LPCA BTF: clustered local PCA of the per-texel apparent BRDFs (Mueller et al. [71]; [FH09]
 sec. 4.2.3).
 
 Each texel r contributes one vector x_r of length s n_i n_v (its RGB values under every light and
 view). The texels are partitioned into c clusters; each cluster m has a mean mu_m and k
 eigenvectors E_{m,k}, and each texel is represented by its cluster index m(r) and k weights:
 
-    BTF(r, i, v) ~ sum_{k=1}^{n_c} alpha_{m(r),k}(r) E_{m(r),k}(i, v) + mu_{m(r)}        (seed eq. 7)
+    BTF(r, i, v) ~ sum_{k=1}^{n_c} alpha_{m(r),k}(r) E_{m(r),k}(i, v) + mu_{m(r)}        ([FH09] eq. 7)
 
 Clustering is the iterative vector quantisation of [71]: start from k-means++ seeds and a
 nearest-mean assignment, then repeat ``iterations`` times: fit a local PCA per cluster (exact,
@@ -34,7 +34,7 @@ def default_clusters(h: int, w: int) -> int:
 
 class LPCABTFModel(BTFModel):
     method = METHOD
-    equation = "seed eq. 7"
+    equation = "[FH09] eq. 7"
 
     def _texels(self, cols: np.ndarray) -> np.ndarray:
         """Reconstruct columns ``cols`` (indices into the s n_i n_v vector) for every texel."""

@@ -82,7 +82,7 @@ def _delta_e(reference, estimate, white):
 
 
 def mae_lab(reference: np.ndarray, estimate: np.ndarray, white=None) -> float:
-    """Mean Delta E*_ab between two images or BTFs of equal shape (..., 3) (seed Table 5).
+    """Mean Delta E*_ab between two images or BTFs of equal shape (..., 3) ([FH09] Table 5).
 
     Arrays of more than three axes are processed one leading index at a time (bounded memory)."""
     reference = np.asarray(reference)
@@ -98,7 +98,7 @@ def mae_lab(reference: np.ndarray, estimate: np.ndarray, white=None) -> float:
 
 
 def mae_lab_per_view(reference: np.ndarray, estimate: np.ndarray, white=None) -> np.ndarray:
-    """Mean Delta E*_ab per view of two BTFs (n_views, n_lights, H, W, 3) -> (n_views,) (seed Fig. 10).
+    """Mean Delta E*_ab per view of two BTFs (n_views, n_lights, H, W, 3) -> (n_views,) ([FH09] Fig. 10).
 
     The white (if not given) is computed once from the whole reference, so per-view values average
     to :func:`mae_lab`.

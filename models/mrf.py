@@ -39,7 +39,7 @@ Pipeline (shared, after Haindl & Filip [29]-[32]):
    multiplies the texture by the relative Lambertian shading max(n . l, 0) / mean; displacement
    mapping additionally shifts each texel by its height times tan(theta_v) towards the view azimuth.
 
-Not pixelwise: the synthesis reproduces the statistics, not the texels (seed sec. 7.2), so MAE
+Not pixelwise: the synthesis reproduces the statistics, not the texels ([FH09] sec. 7.2), so MAE
 is not reported for these models. Stored parameters: the cluster table (n_v x n_i, uint16),
 KL matrices and means, per-band model parameters and the range-map tile.
 """
@@ -372,8 +372,8 @@ class MRFModel(BTFModel):
 
     @property
     def equation(self):  # type: ignore[override]
-        return {"gmrf": "seed eq. 8 (sec. 5.3.1)", "car2d": "seed eq. 9 (sec. 5.3.2)",
-                "car3d": "seed eq. 10 (sec. 5.3.3)"}[self.meta["kind"]]
+        return {"gmrf": "[FH09] eq. 8 (sec. 5.3.1)", "car2d": "[FH09] eq. 9 (sec. 5.3.2)",
+                "car3d": "[FH09] eq. 10 (sec. 5.3.3)"}[self.meta["kind"]]
 
     def synthesize_subspace(self, shape, seed: int = 0) -> np.ndarray:
         """The c subspace textures (c, H', W', 3), before the range-map combination."""

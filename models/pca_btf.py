@@ -1,9 +1,9 @@
-"""PCA BTF: global factorisation of the whole BTF space (Koudelka et al.; seed sec. 4.2.2).
+"""PCA BTF: global factorisation of the whole BTF space (Koudelka et al.; [FH09] sec. 4.2.2).
 
 All n_v n_i images (RGB stacked per texel) are the rows of A (n_v n_i x 3 n_r n_c); with the mean
 image mu removed, the k leading singular triplets give eigenimages E_k and weights alpha_k(i, v):
 
-    BTF(r, i, v) ~ sum_{k=1}^{n_c} alpha_k(i, v) E_k(r) + mu(r)                     (seed eq. 6)
+    BTF(r, i, v) ~ sum_{k=1}^{n_c} alpha_k(i, v) E_k(r) + mu(r)                     ([FH09] eq. 6)
 
 The survey attributes PCA BTF's long analysis time to forming the n_i n_v x n_i n_v covariance
 A A^T. Here no covariance is formed: for large matrices a randomized range finder with power
@@ -28,7 +28,7 @@ METHOD = "pca-btf"
 
 class PCABTFModel(BTFModel):
     method = METHOD
-    equation = "seed eq. 6"
+    equation = "[FH09] eq. 6"
 
     def evaluate(self, view_index: int, light_index: int) -> np.ndarray:
         v, i = self._check_index(view_index, light_index)

@@ -1,10 +1,10 @@
-"""PCA RF: reflectance field factorisation, one PCA per view (Sattler et al.; seed sec. 4.2.1).
+"""PCA RF: reflectance field factorisation, one PCA per view (Sattler et al.; [FH09] sec. 4.2.1).
 
 For every view v the n_i images of the reflectance field R_v are the rows of a matrix A_v
 (n_i x 3 n_r n_c, RGB stacked per texel); after removing the mean image mu_v the k leading right
 singular vectors are the eigenimages E_{v,k} and the projections the weights alpha_{v,k}(i):
 
-    R_v(r, i) ~ sum_{k=1}^{n_c} alpha_{v,k}(i) E_{v,k}(r) + mu_v(r)          (seed eq. 5)
+    R_v(r, i) ~ sum_{k=1}^{n_c} alpha_{v,k}(i) E_{v,k}(r) + mu_v(r)          ([FH09] eq. 5)
 
 Stored per view: k eigenimages and the mean (s n_r n_c (k + 1) values) and the n_i x k weights,
 i.e. exactly (s n_r n_c (k+1) + k n_i) n_v float32 values (Table 6). The thin SVD of the
@@ -27,7 +27,7 @@ METHOD = "pca-rf"
 
 class PCARFModel(BTFModel):
     method = METHOD
-    equation = "seed eq. 5"
+    equation = "[FH09] eq. 5"
 
     def evaluate(self, view_index: int, light_index: int) -> np.ndarray:
         v, i = self._check_index(view_index, light_index)

@@ -1,9 +1,9 @@
 """PLM RF: one-lobe Lafortune model per view with a polynomial histogram-matching correction
-(Filip & Haindl [23], [24]; seed sec. 4.1.2).
+(Filip & Haindl [23], [24]; [FH09] sec. 4.1.2).
 
 Per view v, texel r and colour channel the one-lobe Lafortune model
 
-    Y_v(r, i) ~ rho_v(r) [a_{v,1}(r) u_1 + a_{v,2}(r) u_2 + a_{v,3}(r) u_3]^{n_v(r)}     (seed eq. 3)
+    Y_v(r, i) ~ rho_v(r) [a_{v,1}(r) u_1 + a_{v,2}(r) u_2 + a_{v,3}(r) u_3]^{n_v(r)}     ([FH09] eq. 3)
 
 (u the unit light vector) is fitted by Levenberg-Marquardt, all texels of a view at once
 (batched 5 x 5 normal equations, per-texel damping). Robust initial values: the lobe direction
@@ -16,7 +16,7 @@ that does not lower a texel's error, or is not finite, is rejected for that texe
 The per-image correction (eq. 4) maps the Lafortune image to the measured one through a
 polynomial fitted between their cumulative histograms (sorted values):
 
-    R_v(r, i) ~ sum_j a_{v,i,j} Y_v(r, i)^j                                        (seed eq. 4)
+    R_v(r, i) ~ sum_j a_{v,i,j} Y_v(r, i)^j                                        ([FH09] eq. 4)
 
 with n_p = 5 coefficients per image and channel (here j = 0..4, i.e. a rank-4 polynomial with
 an offset, as the text's "(n_p - 1) is a rank of this polynomial" and Table 6's 5 values per
@@ -60,7 +60,7 @@ def _poly(coef: np.ndarray, y: np.ndarray) -> np.ndarray:
 class PLMRFModel(BTFModel):
     method = METHOD
     direct_light = True
-    equation = "seed eqs. 3-4"
+    equation = "[FH09] eqs. 3-4"
 
     def _lafortune(self, v: int, u: np.ndarray) -> np.ndarray:
         p = self.arrays["lafortune"][v].astype(np.float64)     # (5, H, W, 3)

@@ -1,8 +1,8 @@
-"""PTM RF: polynomial texture maps, one per view (Malzbender et al.; seed sec. 4.1.1).
+"""PTM RF: polynomial texture maps, one per view (Malzbender et al.; [FH09] sec. 4.1.1).
 
 For every view v, texel r and colour channel the illumination dependence is the biquadratic
 
-    R_v(r, i) ~ a0 u_x^2 + a1 u_y^2 + a2 u_x u_y + a3 u_x + a4 u_y + a5               (seed eq. 2)
+    R_v(r, i) ~ a0 u_x^2 + a1 u_y^2 + a2 u_x u_y + a3 u_x + a4 u_y + a5               ([FH09] eq. 2)
 
 where (u_x, u_y) are the x, y components of the unit light vector in the sample frame. The six
 coefficients are fitted by least squares through the SVD of the n_i x 6 design matrix (shared by
@@ -12,7 +12,7 @@ design has rank 5; the minimum-norm solution is then returned (it still fits the
 least-squares sense) and the rank and condition number go into the fit report.
 
 Stored: 6 s n_r n_c n_v float32 values (Table 6). The light direction is an argument of the
-polynomial, so arbitrary light directions need no interpolation (seed sec. 7.4).
+polynomial, so arbitrary light directions need no interpolation ([FH09] sec. 7.4).
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ def design(light_vecs: np.ndarray) -> np.ndarray:
 class PTMRFModel(BTFModel):
     method = METHOD
     direct_light = True
-    equation = "seed eq. 2"
+    equation = "[FH09] eq. 2"
 
     def evaluate_light_vector(self, view_index: int, light_vec) -> np.ndarray:
         _, _, h, w = self.shape

@@ -8,7 +8,7 @@ import numpy as np
 
 from btfrig.core.directions import dirs_to_vectors
 
-# The Bonn / UBO sampling: 81 directions on 6 elevation rings (seed Fig. 4).
+# The Bonn / UBO sampling: 81 directions on 6 elevation rings ([FH09] Fig. 4).
 BONN_RINGS = ((0.0, 1), (15.0, 6), (30.0, 12), (45.0, 18), (60.0, 20), (75.0, 24))
 
 

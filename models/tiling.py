@@ -147,7 +147,7 @@ class _Repeater(PixelwiseEnlarger):
 
 
 class TilingModel(BTFModel):
-    """The BTF tile itself (sampling method, seed sec. 5.1 / Table 7 '10 BTF tiles')."""
+    """The BTF tile itself (sampling method, [FH09] sec. 5.1 / Table 7 '10 BTF tiles')."""
 
     method = METHOD
     equation = "toroidal tile with minimum-error cuts (seed [81], sec. 5.1); quilting [18]"

@@ -231,7 +231,7 @@ class RigConfig(StrictModel):
 
 
 def load_rig_config(path: Path | str) -> RigConfig:
-    """Read and validate a rig TOML file; raise :class:`btfrig.config.ConfigError` on any problem."""
+    """Read and validate a rig TOML file; raise :class:`btfrig.core.config.ConfigError` on any problem."""
     return load_config(path, RigConfig)
 
 

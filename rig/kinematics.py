@@ -4,7 +4,7 @@ Frames
 ------
 *Rig frame*: origin at the sample centre, z up (away from the sample holder), x towards the camera
 rail's positive end (or, for ``yale03``, an arbitrary horizontal reference). *Sample frame*: z =
-sample surface normal, x = the sample's reference edge, azimuth counter-clockwise from +x (seed
+sample surface normal, x = the sample's reference edge, azimuth counter-clockwise from +x ([FH09]
 Fig. 3). A rotation ``R`` maps sample-frame vectors to the rig frame; a direction ``d_r`` in the
 rig frame is ``d_s = R.T @ d_r`` in the sample frame.
 

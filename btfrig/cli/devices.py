@@ -16,7 +16,6 @@ from rich.console import Console
 from rich.table import Table
 
 
-
 def register(subparsers) -> None:
     p = subparsers.add_parser("devices", help="connect, identify and home every device of a rig",
                               description=__doc__.splitlines()[0])

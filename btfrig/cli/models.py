@@ -1,6 +1,6 @@
 """btfrig fit / render / synth / compare: the BTF models of ``models/`` on a measured btf.zarr.
 
-This is the I/O layer: it reads btf.zarr (btfrig.btfzarr), writes model folders, EXR, Zarr,
+This is the I/O layer: it reads btf.zarr (btfrig.formats.btfzarr), writes model folders, EXR, Zarr,
 Markdown, JSON and PNG; all numerics live in ``models/``.
 """
 
@@ -105,7 +105,7 @@ def cmd_fit(args) -> int:
         res["mae_lab_white"] = metrics.default_white(data.btf)
     else:
         res["mae_lab"] = None
-        res["mae_lab_note"] = "not pixelwise (seed sec. 7.2): use btfrig synth and compare statistics"
+        res["mae_lab_note"] = "not pixelwise ([FH09] sec. 7.2): use btfrig synth and compare statistics"
     if args.json:
         print(json.dumps(res, indent=2))
         return EXIT_OK
@@ -253,7 +253,7 @@ def cmd_compare(args) -> int:
 def register(subparsers) -> None:
     from btfrig.models.registry import METHODS
 
-    p = subparsers.add_parser("fit", help="fit a BTF model (seed sec. 4-5) to a btf.zarr")
+    p = subparsers.add_parser("fit", help="fit a BTF model ([FH09] sec. 4-5) to a btf.zarr")
     p.add_argument("src", help="scan folder (holding btf.zarr) or a btf.zarr")
     p.add_argument("--method", required=True, choices=sorted(METHODS))
     p.add_argument("--k", type=int, default=None, help="principal components (PCA methods)")
@@ -288,7 +288,7 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("compare", help="compare all methods: Tables 5-8 and Fig. 10 equivalents")
     p.add_argument("src", help="scan folder (holding btf.zarr) or a btf.zarr")
     p.add_argument("--methods", default=None, help="comma-separated subset (default: all)")
-    p.add_argument("--k", type=int, default=None, help="components for all PCA methods (default: seed Table 3 averages)")
+    p.add_argument("--k", type=int, default=None, help="components for all PCA methods (default: [FH09] Table 3 averages)")
     p.add_argument("--clusters", type=int, default=None, help="LPCA BTF clusters")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("-o", "--out", default=None, help="output folder (default: next to btf.zarr, compare/)")

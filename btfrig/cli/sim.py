@@ -16,7 +16,6 @@ import json
 from pathlib import Path
 
 
-
 def _pairs(text: str) -> tuple[float, float]:
     try:
         a, b = (float(x) for x in text.split(","))

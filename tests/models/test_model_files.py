@@ -1,13 +1,5 @@
-"""Model folders never pickle (what models/ may import is checked by tests/test_architecture.py)."""
-
-from pathlib import Path
-
-MODELS = Path(__file__).resolve().parents[2] / "models"
-
-
-def test_model_files_never_allow_pickle():
-    src = (MODELS / "base.py").read_text()
-    assert "allow_pickle=False" in src and "allow_pickle=True" not in src
+"""Model folders never unpickle: an object array in params.npz is refused (what models/ may
+import is checked by tests/test_architecture.py)."""
 
 
 def test_model_folder_with_object_array_or_wrong_format_is_rejected(tmp_path):

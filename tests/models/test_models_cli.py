@@ -92,7 +92,14 @@ def test_compare_writes_tables(scan, tmp_path, capsys):
     names = [r["method"] for r in res["methods"]]
     assert names == ["ptm-rf", "pca-rf", "pca-btf", "car2d"]
     pca = res["methods"][1]
-    assert len(pca["mae_lab_per_view"]) == 5 and pca["mae_lab"] >= 0
+    # the reported error is the one of the same fit computed here (k = 8, the Table 3 default)
+    from btfrig.models import metrics, registry
+
+    btf = open_btf(root / "btf.zarr")
+    rec = registry.fit_method("pca-rf", btf.btf, btf.view_dirs, btf.light_dirs).reconstruct()
+    per = metrics.mae_lab_per_view(btf.btf, rec, metrics.default_white(btf.btf))
+    assert pca["mae_lab_per_view"] == pytest.approx(per.tolist(), rel=1e-4)
+    assert pca["mae_lab"] == pytest.approx(float(per.mean()), rel=1e-4) and pca["mae_lab"] > 0
     md = (tmp_path / "c" / "compare.md").read_text()
     assert "Table 5" in md and "Table 7" in md and "Table 8" in md
     assert (tmp_path / "c" / "mae_per_view.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

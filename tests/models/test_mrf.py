@@ -1,4 +1,4 @@
-"""GMRF, 2D CAR, 3D CAR (seed sec. 5.3), photometric stereo, quilting and the tiling method."""
+"""GMRF, 2D CAR, 3D CAR ([FH09] sec. 5.3), photometric stereo, quilting and the tiling method."""
 
 import numpy as np
 import pytest

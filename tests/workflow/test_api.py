@@ -8,11 +8,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from btfrig.acquisition.schedule import Schedule
+from btfrig.models.errors import ModelError
 
 import btfrig
-from btfrig.acquisition.schedule import Schedule
 from btfrig.core.errors import InputError
-from btfrig.models.errors import ModelError
 
 ROOT = Path(__file__).resolve().parents[2]
 
