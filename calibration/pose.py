@@ -22,8 +22,8 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-
 from btfrig.calibration.camera import CameraModel
+
 from btfrig.core.errors import InputError
 
 

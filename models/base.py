@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 from btfrig.models.errors import ModelError
-from btfrig.models.interp import barycentric_weights
+from btfrig.models.interp import barycentric_weights, nine_weights
 
 from btfrig.core.directions import dirs_to_vectors
 from btfrig.core.io import atomic_path, write_json_atomic
@@ -190,11 +190,8 @@ class BTFModel:
                 if wv > 0:
                     out += wv * self.evaluate_light_vector(int(v), lvec)
             return out.astype(np.float32)
-        lidx, lw = barycentric_weights(self.light_dirs, light_dir)
-        for v, wv in zip(vidx, vw):
-            for i, wl in zip(lidx, lw):
-                if wv * wl > 0:
-                    out += (wv * wl) * self.evaluate(int(v), int(i))
+        for v, i, wt in nine_weights(self.view_dirs, self.light_dirs, view_dir, light_dir):
+            out += wt * self.evaluate(v, i)
         return out.astype(np.float32)
 
     # ---- persistence ----------------------------------------------------------------------

@@ -63,10 +63,6 @@ METHODS: dict[str, Method] = {
     "tiling": Method("btfrig.models.tiling", "tiling", extra=("tile", "overlap")),
 }
 
-PIXELWISE = tuple(n for n, m in METHODS.items() if m.kind == "pixelwise")
-PROBABILISTIC = tuple(n for n, m in METHODS.items() if m.kind == "probabilistic")
-DEFAULTS = {n: dict(m.defaults) for n, m in METHODS.items() if m.defaults}
-
 
 def method(name: str) -> Method:
     """The registry entry of ``name`` (a :class:`ModelError` listing the known ones otherwise)."""

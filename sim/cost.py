@@ -20,8 +20,6 @@ from btfrig.sim.scene import EFFECTS, Scene
 
 from btfrig.core.directions import Direction
 
-GEOMETRIC = ("masking", "shadows")
-
 
 def at_resolution(scene: Scene, side_px: int) -> Scene:
     """The scene with a ``side_px`` x ``side_px`` camera framing the board as before (focal

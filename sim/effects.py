@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import hashlib
 import math
-import struct
 
 import cv2
 import numpy as np
@@ -245,5 +244,3 @@ def perturb_direction(scene: Scene, d, kind: str, key: tuple):
     return Direction.from_unit(w)
 
 
-def capture_key(seed: int, *values: float) -> bytes:
-    return struct.pack(f"<q{len(values)}d", seed, *values)

@@ -16,7 +16,7 @@ import sys
 import traceback
 
 from btfrig import __version__
-from btfrig.core.errors import EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_USAGE, BtfrigError
+from btfrig.core.errors import EXIT_CODES, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_USAGE, BtfrigError
 
 # One module per group of subcommands; each defines register(subparsers).
 COMMAND_MODULES = [
@@ -33,7 +33,9 @@ def err(msg: str) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="btfrig", description="control, acquisition and processing for a BTF measurement rig")
+    epilog = "exit codes: " + "; ".join(f"{code} {what}" for code, what in EXIT_CODES.items())
+    parser = argparse.ArgumentParser(prog="btfrig", description="control, acquisition and processing for a BTF "
+                                     "measurement rig", epilog=epilog)
     parser.add_argument("--version", action="version", version=f"btfrig {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:

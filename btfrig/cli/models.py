@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+from btfrig.core.errors import EXIT_FAILED, EXIT_OK, EXIT_USAGE
 
 
 def _err(msg: str) -> None:

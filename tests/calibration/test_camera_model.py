@@ -7,7 +7,6 @@ import json
 import cv2
 import numpy as np
 import pytest
-
 from btfrig.calibration.camera import CameraModel, CameraModelError
 
 K = np.array([[2400.0, 0, 1223.5], [0, 2400.0, 1023.5], [0, 0, 1]])

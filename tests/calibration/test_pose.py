@@ -5,7 +5,6 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-
 from btfrig.calibration.camera import CameraModel
 from btfrig.calibration.pose import PoseError, solve_pose
 

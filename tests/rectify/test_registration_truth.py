@@ -5,7 +5,6 @@ import json
 
 import numpy as np
 import pytest
-import zarr
 from btfrig.acquisition.schedule import Schedule
 from btfrig.rig.config import load_rig_config
 from btfrig.sim.scene import Scene
@@ -14,7 +13,6 @@ from btfrig import pipeline
 from btfrig.accuracy import registration_errors
 from btfrig.cli import main
 from btfrig.formats.btfzarr import open_btf
-from btfrig.formats.scan import ScanFolder
 
 SCENE = {
     "name": "reg-truth", "seed": 5, "effects": ["sensor_noise", "saturation"],
