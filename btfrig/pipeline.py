@@ -82,7 +82,7 @@ def create_scan(out: Path, schedule: Schedule, scene: Scene | None = None, sched
     folder = ScanFolder(out)
     if scene is not None:
         camera_model = camera_model or CameraModel.from_opencv(
-            scene.camera.K(), np.asarray(scene.camera.distortion, float), scene.camera.resolution,
+            scene.camera.K(), np.asarray(scene.camera.distortion, float), scene.camera.image_size,
             source="scene nominal camera (uncalibrated)")
         # the HDR merge's noise-aware weights (a real camera's come from its calibration)
         # (electrons at full scale: the full well divided by the analogue gain)
@@ -214,7 +214,7 @@ def plan_schedule(rig: "RigConfig", schedule: Schedule, timing: "TimingSpec | No
     plan = plan_scan(Kinematics(rig), schedule.steps(), bracket, CaptureTiming(t.readout_s, t.io_s, t.light_s),
                      budget_s)
     if scene is not None:
-        w, h = scene.camera.resolution
+        w, h = scene.camera.image_size
         plan.estimated_bytes = len(plan.order) * step_bytes_upper_bound(w, h, len(bracket))
     return plan
 

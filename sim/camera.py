@@ -53,7 +53,7 @@ class SimCamera:
     def connect(self) -> str:
         """A simulated camera is always there (the Camera protocol)."""
         s = self.scene.camera
-        return f"simulated camera {s.resolution[0]} x {s.resolution[1]} px (scene {self.scene.name!r})"
+        return f"simulated camera {s.image_size[0]} x {s.image_size[1]} px (scene {self.scene.name!r})"
 
     def close(self) -> None:
         """Nothing to release (the Camera protocol)."""

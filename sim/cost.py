@@ -22,16 +22,21 @@ from btfrig.core.directions import Direction
 
 
 def at_resolution(scene: Scene, side_px: int) -> Scene:
-    """The scene with a ``side_px`` x ``side_px`` camera framing the board as before (focal
-    length and principal point scaled with the width)."""
+    """The scene with a ``side_px`` x ``side_px`` image (the whole sensor, no binning) framing the
+    board as the scene's delivered image did (intrinsics scaled with the image width)."""
     cam = scene.camera
-    w, h = cam.resolution
+    w, h = cam.image_size
     k = side_px / w
-    upd = {"resolution": (side_px, side_px), "focal_px": cam.focal_px * k}
-    if cam.intrinsics is not None:
-        i = cam.intrinsics
-        upd["intrinsics"] = i.model_copy(update={"fx": i.fx * k, "fy": i.fy * k, "cx": (i.cx + 0.5) * k - 0.5,
-                                                 "cy": (i.cy + 0.5) * side_px / h - 0.5})
+    K = cam.K()
+    intr = {"fx": K[0, 0] * k, "fy": K[1, 1] * k, "cx": (K[0, 2] + 0.5) * k - 0.5,
+            "cy": (K[1, 2] + 0.5) * side_px / h - 0.5}
+    upd = {"resolution": (side_px, side_px), "focal_px": K[0, 0] * k, "binning": 1, "roi": None,
+           "intrinsics": cam.intrinsics.model_copy(update=intr) if cam.intrinsics is not None else None}
+    if cam.intrinsics is None and (abs(intr["cx"] - (side_px - 1) / 2) > 1e-9 or abs(intr["cy"] - (side_px - 1) / 2) > 1e-9
+                                   or K[0, 0] != K[1, 1]):
+        from btfrig.sim.scene import Intrinsics
+
+        upd["intrinsics"] = Intrinsics(**intr)
     return scene.model_copy(update={"camera": cam.model_copy(update=upd)})
 
 
@@ -95,7 +100,7 @@ def measure_cost(scene: Scene, sizes: list[int] | None = None, sets=None, repeat
     vt, vp, lt, lp = directions or scene.preview[0]
     view, light = Direction(vt, vp), Direction(lt, lp)
     rows = []
-    for side in sizes or [scene.camera.resolution[0]]:
+    for side in sizes or [scene.camera.image_size[0]]:
         base = at_resolution(scene, side)
         for name, effects in sets or default_effect_sets(scene):
             row = time_capture(base.with_effects(effects), view, light, repeat=repeat)

@@ -17,7 +17,7 @@ interreflection     one diffuse bounce, *approximated*: the cavity at p sees, in
                     (Gaussian of the relief's scale); L_ind = rho(p) (1 - V(p)) G*(rho E).
                     A plane gets nothing (it has no self-interreflection); board-to-sample
                     light and specular bounces are ignored.
-lens_distortion     OpenCV (k1, k2, p1, p2[, k3]) applied at render time: each distorted pixel's
+lens_distortion     OpenCV (k1, k2, p1, p2[, k3[, k4, k5, k6]]) applied at render time: each distorted pixel's
                     ray goes through its undistorted position (iterative inverse)
 vignetting          natural cos^4 of the off-axis angle times 1 + a1 r^2 + a2 r^4 + ... (image)
 light_falloff       LED at ``lights.distance_mm`` along the light direction: per-point
@@ -170,18 +170,27 @@ def indirect_radiance(scene: Scene, geom, l: np.ndarray) -> np.ndarray:
 # ---------------------------------------------------------------------------------- image stages
 
 
-def vignetting_map(scene: Scene) -> np.ndarray:
-    """(H, W) relative illumination of the focal plane: cos^4 and the polynomial."""
-    w, h = scene.camera.resolution
-    K = scene.camera.K()
-    u, v = np.meshgrid(np.arange(w), np.arange(h))
+def vignetting_map(scene: Scene, supersample: int = 1) -> np.ndarray:
+    """(H*s, W*s) relative illumination at the sub-pixel sample positions of the delivered image
+    (``s = supersample``; pixel centres at integers): cos^4 of the off-axis angle and the
+    polynomial in the radius on the sensor (its half-diagonal = 1). It multiplies the radiance
+    before the samples are averaged into pixels, as it does on the sensor before binning."""
+    cam = scene.camera
+    w, h = cam.image_size
+    K = cam.K()
+    offs = (np.arange(supersample) + 0.5) / supersample - 0.5
+    us = (np.arange(w)[:, None] + offs[None, :]).ravel()
+    vs = (np.arange(h)[:, None] + offs[None, :]).ravel()
+    u, v = np.meshgrid(us, vs)
     xn, yn = (u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1]
-    out = np.ones((h, w))
-    if scene.camera.vignetting_cos4:
+    out = np.ones(u.shape)
+    if cam.vignetting_cos4:
         out /= (1 + xn ** 2 + yn ** 2) ** 2
-    if scene.camera.vignetting_poly:
-        r2 = ((u - K[0, 2]) ** 2 + (v - K[1, 2]) ** 2) / ((w / 2) ** 2 + (h / 2) ** 2)
-        out *= 1 + sum(a * r2 ** (k + 1) for k, a in enumerate(scene.camera.vignetting_poly))
+    if cam.vignetting_poly:
+        Ks = cam.K_sensor()
+        W, H = cam.resolution
+        r2 = ((xn * Ks[0, 0]) ** 2 + (yn * Ks[1, 1]) ** 2) / ((W / 2) ** 2 + (H / 2) ** 2)
+        out *= 1 + sum(a * r2 ** (k + 1) for k, a in enumerate(cam.vignetting_poly))
     return np.clip(out, 0, None).astype(np.float32)
 
 

@@ -182,7 +182,7 @@ def _pixel_rays(scene: Scene, supersample: int) -> np.ndarray:
     (pixel centres at integers). With ``lens_distortion`` the sample positions are *distorted*
     pixel coordinates and the rays go through their undistorted (ideal) positions, so an image
     rectified with the true camera model is undistorted exactly."""
-    w, h = scene.camera.resolution
+    w, h = scene.camera.image_size
     s = supersample
     K = scene.camera.K()
     offs = (np.arange(s) + 0.5) / s - 0.5
@@ -358,18 +358,23 @@ class SceneRenderer:
         return view_geometry(self.scene, self.maps, pose, self.supersample, self.raster)
 
     def radiance(self, geom: ViewGeometry, lights) -> np.ndarray:
-        """Focal-plane radiance (H, W, 3) for ``lights`` = [(Direction, level), ...]."""
-        w, h = self.scene.camera.resolution
-        rad = np.zeros((h, w, 3), np.float32)
+        """Focal-plane radiance (H, W, 3) for ``lights`` = [(Direction, level), ...]. Vignetting
+        weighs the sub-pixel samples before they are averaged into pixels."""
+        w, h = self.scene.camera.image_size
+        vignette = self.scene.has("vignetting")
+        s = geom.supersample if vignette else 1
+        rad = np.zeros((h * s, w * s, 3), np.float32)
         for light, level in lights:
             if level > 0 and light.theta_deg < 90.0:
-                rad += shade(self.scene, geom, light, level)
-        if self.scene.has("vignetting"):
+                rad += shade(self.scene, geom, light, level, downsample=not vignette)
+        if vignette:
             if self._vignette is None:
                 from btfrig.sim.effects import vignetting_map
 
-                self._vignette = vignetting_map(self.scene)
+                self._vignette = vignetting_map(self.scene, s)
             rad *= self._vignette[..., None]
+            if s > 1:
+                rad = cv2.resize(rad, (w, h), interpolation=cv2.INTER_AREA)
         return rad
 
     def render(self, pose: CameraPose, lights) -> np.ndarray:

@@ -178,23 +178,34 @@ class Intrinsics(StrictModel):
 
 
 class CameraSpec(StrictModel):
-    """Pinhole camera (plus lens distortion when the ``lens_distortion`` effect is on), always
-    aimed at the sample centre from ``distance_mm``."""
+    """The camera: a sensor of ``resolution`` pixels behind a lens (pinhole intrinsics plus, with
+    the ``lens_distortion`` effect, OpenCV distortion), always aimed at the sample centre from
+    ``distance_mm``.
 
-    resolution: tuple[int, int] = (480, 480)   # width, height
+    ``resolution``, ``intrinsics`` / ``focal_px`` and ``distortion`` describe the full sensor.
+    The image the camera delivers is its readout: the sensor region ``roi`` (x0, y0, width,
+    height in sensor pixels; default the whole sensor) binned ``binning`` x ``binning`` (sensor
+    pixels averaged), as machine-vision cameras do in hardware; :attr:`image_size` and :meth:`K`
+    describe that image (the distortion coefficients act on normalised coordinates and do not
+    change). Vignetting is a property of the lens on the full sensor."""
+
+    resolution: tuple[int, int] = (480, 480)   # sensor width, height (pixels)
     intrinsics: Intrinsics | None = None      # default: fx = fy = focal_px, centre of the frame
     focal_px: float = Field(1400.0, gt=0)
     distance_mm: float = Field(300.0, gt=0)
     distortion_model: Literal["opencv"] = "opencv"
-    distortion: tuple[float, ...] = ()        # OpenCV (k1, k2, p1, p2[, k3]) with lens_distortion
+    distortion: tuple[float, ...] = ()        # OpenCV (k1, k2, p1, p2[, k3[, k4, k5, k6]]) with lens_distortion
     vignetting_cos4: bool = True              # natural cos^4 falloff with vignetting
-    vignetting_poly: tuple[float, ...] = ()   # 1 + a1 r^2 + a2 r^4 + ... (r: half-diagonal = 1)
+    vignetting_poly: tuple[float, ...] = ()   # 1 + a1 r^2 + a2 r^4 + ... (r: sensor half-diagonal = 1)
+    binning: int = Field(1, ge=1, le=8)       # readout: b x b sensor pixels per image pixel
+    roi: tuple[int, int, int, int] | None = None   # readout region on the sensor: x0, y0, width, height
 
     @field_validator("distortion")
     @classmethod
     def _dist(cls, v):
-        if len(v) not in (0, 4, 5):
-            raise ValueError("distortion must have 0, 4 (k1, k2, p1, p2) or 5 (k1, k2, p1, p2, k3) coefficients")
+        if len(v) not in (0, 4, 5, 8):
+            raise ValueError("distortion must have 0, 4 (k1, k2, p1, p2), 5 (k1, k2, p1, p2, k3) or 8 "
+                             "(k1, k2, p1, p2, k3, k4, k5, k6) coefficients")
         return v
 
     @field_validator("resolution")
@@ -204,13 +215,49 @@ class CameraSpec(StrictModel):
             raise ValueError("resolution must be between 32 and 8192 pixels per side")
         return v
 
-    def K(self):
+    @model_validator(mode="after")
+    def _readout(self):
+        W, H = self.resolution
+        x0, y0, w, h = self.roi if self.roi is not None else (0, 0, W, H)
+        if self.roi is not None and (x0 < 0 or y0 < 0 or w <= 0 or h <= 0 or x0 + w > W or y0 + h > H):
+            raise ValueError(f"roi {self.roi} does not lie on the {W} x {H} sensor")
+        b = self.binning
+        if w % b or h % b:
+            raise ValueError(f"the readout region ({w} x {h}) is not a multiple of the binning ({b})")
+        if min(w // b, h // b) < 32:
+            raise ValueError(f"the delivered image ({w // b} x {h // b}) must be at least 32 pixels per side")
+        return self
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        """(width, height) of the delivered image: the readout region over the binning."""
+        W, H = self.resolution
+        _, _, w, h = self.roi if self.roi is not None else (0, 0, W, H)
+        return (w // self.binning, h // self.binning)
+
+    def K_sensor(self):
+        """Pinhole intrinsics of the full sensor."""
         import numpy as np
         if self.intrinsics is not None:
             i = self.intrinsics
             return np.array([[i.fx, 0, i.cx], [0, i.fy, i.cy], [0, 0, 1.0]])
         w, h = self.resolution
         return np.array([[self.focal_px, 0, (w - 1) / 2], [0, self.focal_px, (h - 1) / 2], [0, 0, 1.0]])
+
+    def K(self):
+        """Pinhole intrinsics of the delivered image (pixel centres at integers): the sensor's,
+        shifted to the readout region and scaled by the binning."""
+        Ks = self.K_sensor()
+        if self.binning == 1 and self.roi is None:
+            return Ks
+        x0, y0 = (self.roi[0], self.roi[1]) if self.roi is not None else (0, 0)
+        b = self.binning
+        K = Ks.copy()
+        K[0, 0] /= b
+        K[1, 1] /= b
+        K[0, 2] = (Ks[0, 2] - x0 + 0.5) / b - 0.5
+        K[1, 2] = (Ks[1, 2] - y0 + 0.5) / b - 0.5
+        return K
 
 
 class SensorSpec(StrictModel):

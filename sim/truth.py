@@ -178,7 +178,7 @@ def write_truth(root: Path, scene: Scene, views: list[Direction], lights: list[D
         "camera": {"K": cam.K().tolist(),
                    "dist": list(cam.distortion) if scene.has("lens_distortion") else [],
                    "distortion_model": cam.distortion_model,
-                   "resolution": list(cam.resolution),
+                   "resolution": list(cam.image_size),
                    "vignetting": ({"cos4": cam.vignetting_cos4, "poly": list(cam.vignetting_poly)}
                                   if scene.has("vignetting") else None)},
         "nominal_poses": [camera_pose(v, cam.distance_mm).as_dict() for v in views],

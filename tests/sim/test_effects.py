@@ -60,7 +60,9 @@ def test_analytic_scene_never_imports_pyrender():
     code = ("import sys\nfrom btfrig.sim.scene import load_scene\nfrom btfrig.sim.rig import SimulatedRig\n"
             "from btfrig.core.directions import Direction\n"
             f"s = load_scene(r'{ROOT / 'configs/scenes/flat.toml'}')\n"
-            "s = s.model_copy(update={'camera': s.camera.model_copy(update={'resolution': (64, 64), 'focal_px': 190.0})})\n"
+            "from btfrig.sim.cost import at_resolution\n"
+            # the material effects only: the lens and vignetting stages live in sim/effects.py
+            "s = at_resolution(s, 64).with_effects(['specular', 'sensor_noise', 'saturation'])\n"
             "r = SimulatedRig(s); r.connect(); r.move_to(Direction(30, 0), Direction(30, 180))\n"
             "r.light_on(Direction(30, 180)); img = r.renderer.render(r.pose(Direction(30, 0)), [(Direction(30, 180), 1.0)])\n"
             "assert img.mean() > 0\n"

@@ -91,7 +91,8 @@ def test_image_maps_and_relative_paths(tmp_path):
 def test_sim_cost_render_info_cli(tmp_path, capsys):
     assert main(["sim", "cost", str(SCENES / "flat.toml"), "--size", "48", "--repeat", "1", "--json"]) == 0
     rows = json.loads(capsys.readouterr().out)
-    assert [r["set"] for r in rows] == ["none", "specular", "sensor_noise", "saturation", "scene"]
+    assert [r["set"] for r in rows] == ["none", "specular", "lens_distortion", "vignetting", "sensor_noise",
+                                        "saturation", "scene"]
     assert all(r["path"] == "analytic" and r["render_s"] > 0 and r["resolution"] == 48 for r in rows)
     assert main(["sim", "cost", str(SCENES / "hard.toml"), "--size", "32", "--repeat", "1"]) == 0
     out = capsys.readouterr().out
