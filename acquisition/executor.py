@@ -9,6 +9,7 @@ the journal holds exactly the steps whose files are complete, so ``resume`` can 
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -22,7 +23,7 @@ from btfrig.rig.base import RigBackend
 from btfrig.rig.camera import demosaic_linear, saturated_mask
 
 from btfrig.core.errors import DeviceFault, Interrupted, NoSpace
-from btfrig.core.io import sha256_file, write_exr_atomic
+from btfrig.core.io import is_no_space, no_space_error, sha256_file, write_exr_atomic
 from btfrig.formats.scan import ScanFolder, step_bytes_upper_bound
 
 
@@ -45,15 +46,29 @@ class StepFailed(DeviceFault):
 
 
 class ScanLog:
-    """Structured log: one JSON object per line in the scan folder's scan.log."""
+    """Structured log: one JSON object per line in the scan folder's scan.log.
+
+    The log is informative (the journal is the proof): a line that cannot be written because the
+    disk is full is counted in ``lost`` rather than raised, so stopping cleanly on a full disk
+    does not fail on its own log line."""
 
     def __init__(self, path: Path):
         self.path = path
+        self.lost = 0
 
     def __call__(self, event: str, **fields) -> None:
         rec = {"t": round(time.time(), 3), "event": event, **fields}
-        with open(self.path, "a") as f:
-            f.write(json.dumps(rec, separators=(",", ":")) + "\n")
+        line = (json.dumps(rec, separators=(",", ":"), default=str) + "\n").encode()
+        try:
+            fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
+            try:
+                os.write(fd, line)
+            finally:
+                os.close(fd)
+        except OSError as exc:
+            if not is_no_space(exc):
+                raise
+            self.lost += 1
 
 
 @dataclass
@@ -71,14 +86,16 @@ class ScanSummary:
 
 
 def completed_steps(folder: ScanFolder, verify: bool = True) -> tuple[set[int], list[str]]:
-    """Steps whose journal record exists and whose files match their checksums."""
+    """Steps whose journal record exists and whose files match their checksums, and the problems
+    found on the way (bad journal lines with their line numbers, missing or altered files).
+    Reads only: a torn last line is reported here and dropped by :func:`run_steps`."""
     st = folder.read_journal()
     problems = []
     if st.torn_tail:
-        problems.append("journal: last record was incomplete (dropped)")
-        folder.repair_journal(st)
-    for no in st.bad_lines:
-        problems.append(f"journal line {no}: not a valid record (ignored)")
+        problems.append("journal: last record was incomplete (dropped on resume)")
+    problems.extend(f"{p} (ignored; the step is captured again)" for p in st.problems)
+    if st.n_problems > len(st.problems):
+        problems.append(f"journal: {st.n_problems - len(st.problems)} more bad lines")
     done = set()
     for idx, rec in st.records.items():
         bad = folder.verify_record(rec) if verify else []
@@ -145,19 +162,14 @@ def capture_step(rig: RigBackend, folder: ScanFolder, step: Step, bracket, joint
     }
 
 
-def record_bytes(folder: ScanFolder, rec: dict) -> int:
-    """Bytes a journaled step's files take on disk (0 for files that are gone)."""
-    return sum((folder.root / f["path"]).stat().st_size for f in rec["files"] if (folder.root / f["path"]).exists())
-
-
-def step_bytes_estimate(folder: ScanFolder, n_frames: int, records: dict[int, dict]) -> int:
+def step_bytes_estimate(folder: ScanFolder, n_frames: int, records: dict) -> int:
     """Bytes one step writes: measured from a journaled step where there is one, else from the
     camera resolution (uncompressed 16-bit DNG per frame + half-float RGB EXR)."""
     for rec in records.values():
-        size = record_bytes(folder, rec)
+        size = folder.record_bytes(rec)
         if size:
             return int(size * 1.05)
-    w, h = (folder.manifest().get("camera_model") or {}).get("resolution", (4000, 3000))
+    w, h = (folder.manifest().camera_model or {}).get("resolution", (4000, 3000))
     return step_bytes_upper_bound(w, h, n_frames)
 
 
@@ -197,6 +209,7 @@ def run_steps(rig: RigBackend, folder: ScanFolder, steps: list[Step], bracket_s,
     the journal holds every completed step, so the scan resumes from there. Free disk space is
     checked before the first capture and before every step (:class:`DiskSpaceLow`).
     """
+    folder.check_layout()
     log = ScanLog(folder.log_path)
     t0 = time.time()
     for sub in ("raw", "hdr"):
@@ -206,6 +219,8 @@ def run_steps(rig: RigBackend, folder: ScanFolder, steps: list[Step], bracket_s,
     st = folder.read_journal()
     journaled = set(st.records)
     done, problems = completed_steps(folder, verify=True)
+    if st.torn_tail:
+        folder.repair_journal(st)        # the next append must start on a fresh line
     summary = ScanSummary(steps_total=len(steps), steps_done_before=len(done), problems=problems)
     for p in problems:
         log("recapture", problem=p)
@@ -230,6 +245,10 @@ def run_steps(rig: RigBackend, folder: ScanFolder, steps: list[Step], bracket_s,
                     break
                 except KeyboardInterrupt:
                     raise
+                except OSError as exc:
+                    if not is_no_space(exc):
+                        raise
+                    raise no_space_error(exc) from None      # retrying cannot help: resumable, exit 4
                 except Exception as exc:
                     rig.make_safe()
                     log("step_failed", step=step.index, attempt=attempt + 1, error=f"{type(exc).__name__}: {exc}")
@@ -245,9 +264,9 @@ def run_steps(rig: RigBackend, folder: ScanFolder, steps: list[Step], bracket_s,
                         rig.make_safe()
                         log("recover_failed", step=step.index, error=f"{type(exc2).__name__}: {exc2}")
                         raise StepFailed(step, exc2) from exc2
-            folder.append_record(rec)
+            typed = folder.append_record(rec)
             if not measured:
-                step_bytes, measured = int(record_bytes(folder, rec) * 1.05), True
+                step_bytes, measured = int(folder.record_bytes(typed) * 1.05), True
             summary.frames += len(rec["exposures_s"])
             if step.index in journaled:
                 summary.steps_recaptured += 1
@@ -262,10 +281,17 @@ def run_steps(rig: RigBackend, folder: ScanFolder, steps: list[Step], bracket_s,
         rig.make_safe()
         log("interrupted")
         raise ScanInterrupted("scan interrupted; resume with `btfrig scan --resume`") from None
-    except DiskSpaceLow as exc:
+    except NoSpace as exc:
         rig.make_safe()
         log("disk_low", error=str(exc))
         raise
+    except OSError as exc:
+        if not is_no_space(exc):
+            raise
+        rig.make_safe()
+        err = no_space_error(exc)
+        log("disk_low", error=str(err))
+        raise err from None
     finally:
         summary.seconds = time.time() - t0
     log("scan_end", captured=summary.steps_captured, recaptured=summary.steps_recaptured,

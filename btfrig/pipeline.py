@@ -5,6 +5,7 @@ scan folder -> (rig) capture -> hdr/ -> rectify -> btf.zarr -> model -> report/
 
 from __future__ import annotations
 
+import os
 import time
 from contextlib import ExitStack, contextmanager
 from pathlib import Path
@@ -21,7 +22,9 @@ from btfrig.core.directions import direction_table
 from btfrig.core.errors import InputError
 from btfrig.core.resources import config_path
 from btfrig.formats.btfzarr import open_btf
-from btfrig.formats.scan import ScanFolder, ScanFolderError, step_bytes_upper_bound
+from btfrig.core.io import FileFormatError, open_regular, parse_json, read_regular_file
+from btfrig.core.limits import MAX_JOURNAL_LINE_BYTES
+from btfrig.formats.scan import ScanFolder, ScanFolderError, step_bytes_upper_bound, verify_scan
 from btfrig.rectify.scan import RectifySummary, rectify_scan
 
 if TYPE_CHECKING:
@@ -283,8 +286,9 @@ def sigterm_as_interrupt() -> Iterator[None]:
     import signal
     import threading
 
-    if threading.current_thread() is not threading.main_thread():
-        yield
+    if threading.current_thread() is not threading.main_thread() or \
+            signal.getsignal(signal.SIGTERM) not in (signal.SIG_DFL, None):
+        yield                    # the command line's handler already makes SIGTERM an interrupt
         return
 
     def handler(signum, frame):
@@ -316,13 +320,18 @@ def scan(folder: ScanFolder, progress: bool = True, notes: list[str] | None = No
     """Capture every step of the folder's schedule that is not already complete."""
     steps, sch = steps_of(folder)
     man = folder.manifest()
-    ex = man.get("executor") or {}
-    joints = {int(k): v for k, v in (man.get("step_joints") or {}).items()}
+    from btfrig.job import ExecutorSpec
+
+    # the manifest's executor section, checked like the job file it came from (older folders
+    # and programmatic scans may leave settings out: no retries, no reserve)
+    ex = validate_config({"retries": 0, "backoff_s": 1.0, "min_free_mb": 0.0, **man.executor}, ExecutorSpec,
+                         f"{folder.manifest_path} (executor)")
+    joints = {int(k): v for k, v in (man.step_joints or {}).items()}
     noise = None
     if man.get("noise_model"):
         from btfrig.acquisition.hdr import NoiseModel
 
-        noise = NoiseModel(**man["noise_model"])
+        noise = NoiseModel(man.noise_model.full_well_e, man.noise_model.read_noise_e)
     with ExitStack() as stack:
         for lock in scan_locks(folder):
             stack.enter_context(lock)
@@ -337,65 +346,95 @@ def scan(folder: ScanFolder, progress: bool = True, notes: list[str] | None = No
                 rig.home()
                 with progress_bar(len(steps), "scan", progress) as advance:
                     return run_steps(rig, folder, steps, sch.exposure.bracket(),
-                                     on_step=lambda s, r: advance(), retries=int(ex.get("retries", 0)),
-                                     backoff_s=float(ex.get("backoff_s", 1.0)),
-                                     min_free_mb=float(ex.get("min_free_mb", 0.0)), joints=joints or None,
+                                     on_step=lambda s, r: advance(), retries=ex.retries,
+                                     backoff_s=ex.backoff_s, min_free_mb=ex.min_free_mb, joints=joints or None,
                                      noise=noise)
             finally:
                 rig.make_safe()
                 rig.close()
 
 
-def status(folder: ScanFolder, verify: bool = False) -> dict:
-    """Progress, ETA, failures and whether a process is running the scan now."""
-    import json as _json
-
-    from btfrig.acquisition.lock import _alive
-
-    man = folder.manifest()
-    total = int(man["n_steps"])
-    st = folder.read_journal()
-    recs = sorted(st.records.values(), key=lambda r: r["t_end"])
-    done = len(st.records)
-    problems = []
-    if verify:
-        ok, problems = completed_steps(folder, verify=True)
-        done = len(ok)
-    durations = [r["t_end"] - r["t_start"] for r in recs]
-    mean_step = float(np.mean(durations)) if durations else None
+def _log_events(folder: ScanFolder, problems: list[str]) -> tuple[int, str | None, bool]:
+    """(failed attempts, last error, interrupted) from scan.log, read line by line (bounded)."""
     failures, last_error, interrupted = 0, None, False
-    if folder.log_path.exists():
-        for line in folder.log_path.read_text().splitlines():
+    try:
+        f = open_regular(folder.log_path)
+    except FileNotFoundError:
+        return failures, last_error, interrupted
+    except (OSError, FileFormatError) as exc:
+        problems.append(f"{folder.log_path}: not read ({exc})")
+        return failures, last_error, interrupted
+    with f:
+        while line := f.readline(MAX_JOURNAL_LINE_BYTES):
             try:
-                ev = _json.loads(line)
-            except _json.JSONDecodeError:
+                ev = parse_json(line, folder.log_path)
+            except FileFormatError:
+                continue                  # the log is informative: a bad line is skipped
+            if not isinstance(ev, dict):
                 continue
             if ev.get("event") == "step_failed":
                 failures += 1
-                last_error = ev.get("error")
+                err = ev.get("error")
+                last_error = err[:500] if isinstance(err, str) else None
             elif ev.get("event") == "interrupted":
                 interrupted = True
             elif ev.get("event") == "scan_start":
                 interrupted = False
+    return failures, last_error, interrupted
+
+
+def _lock_owner(folder: ScanFolder) -> dict | None:
+    """The scan folder's lock holder (pid, host, started) or None; {} when unreadable."""
     lock = folder.root / ".lock"
-    state = "complete" if done >= total else "stopped"
-    owner = None
-    if lock.exists():
-        try:
-            owner = _json.loads(lock.read_text())
-        except (OSError, _json.JSONDecodeError):
-            owner = {}
-        pid = int(owner.get("pid", -1)) if owner else -1
-        if done < total:
-            state = "running" if pid > 0 and _alive(pid) else "stopped (stale lock: its process is gone)"
-    plan = man.get("plan") or {}
+    if not os.path.lexists(lock):
+        return None
+    try:
+        doc = parse_json(read_regular_file(lock, 64 * 1024), lock)
+    except (OSError, FileFormatError):
+        return {}
+    if not isinstance(doc, dict):
+        return {}
+    return {k: doc[k] for k in ("pid", "host", "started", "what") if isinstance(doc.get(k), (int, str))
+            and not isinstance(doc.get(k), bool)}
+
+
+def status(folder: ScanFolder, verify: bool = False) -> dict:
+    """Progress, ETA, failures and whether a process is running the scan now. Reads only."""
+    from btfrig.acquisition.lock import _alive
+
+    man = folder.manifest()
+    total = man.n_steps
+    st = folder.read_journal(man)
+    recs = sorted(st.records.values(), key=lambda r: r.t_end)
+    done = len(st.records)
+    problems = [str(p) for p in st.problems]
+    if st.n_problems > len(st.problems):
+        problems.append(f"{folder.journal_path}: {st.n_problems - len(st.problems)} more bad lines")
+    if verify:
+        ver = verify_scan(folder)
+        done = ver.steps_intact
+        problems = [str(p) for p in ver.problems]
+        if ver.n_problems > len(ver.problems):
+            problems.append(f"{ver.n_problems - len(ver.problems)} more problems")
+    durations = [r.t_end - r.t_start for r in recs]
+    mean_step = float(np.mean(durations)) if durations else None
+    failures, last_error, interrupted = _log_events(folder, problems)
+    complete = done >= total and not (verify and problems)
+    state = "complete" if complete else "stopped"
+    owner = _lock_owner(folder)
+    if owner is not None and not complete:
+        pid = owner.get("pid", -1)
+        alive = isinstance(pid, int) and pid > 0 and _alive(pid)
+        state = "running" if alive else "stopped (stale lock: its process is gone)"
+    plan = man.plan or {}
+    planned = plan.get("estimated_s")
     return {
         "folder": str(folder.root), "state": state, "steps_total": total, "steps_done": done,
-        "fraction": done / total if total else 1.0, "complete": done >= total,
+        "fraction": done / total, "complete": complete,
         "mean_step_s": mean_step,
         "eta_s": (total - done) * mean_step if mean_step is not None else None,
-        "planned_total_s": plan.get("estimated_s"),
-        "last_step_end": recs[-1]["t_end"] if recs else None,
+        "planned_total_s": planned if isinstance(planned, (int, float)) and not isinstance(planned, bool) else None,
+        "last_step_end": recs[-1].t_end if recs else None,
         "failures": failures, "last_error": last_error, "interrupted": interrupted,
         "lock_owner": owner,
         "journal_torn_tail": st.torn_tail, "journal_bad_lines": st.bad_lines, "problems": problems,
@@ -437,6 +476,9 @@ def fit_pca_rf(folder: ScanFolder, n_components: int) -> tuple[object, dict]:
     seconds = time.perf_counter() - t0
     out = folder.root / "models" / "pca-rf"
     model.save(out)
+    from btfrig.verify import record_model_source
+
+    record_model_source(out, folder.btf_path)
     info = {"method": "pca-rf", "n_components": n_components, "analysis_s": round(seconds, 4),
             "stored_bytes": int(model.stored_bytes), "compression_ratio": float(model.compression_ratio),
             "path": str(out)}
@@ -490,7 +532,7 @@ def demo(out: Path, progress: bool = True, n_components: int = 4, job_path: Path
     result["timings_s"] = {k: round(v, 3) for k, v in timings.items()}
     man = folder.manifest()
     result["rig"] = man["rig"]["backend"]
-    result["plan"] = man["plan"]
+    result["plan"] = man.plan
     root = folder.root.resolve()
     result["scan_folder"] = str(root)
     result["btf"] = str(root / "btf.zarr")

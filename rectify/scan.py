@@ -27,9 +27,9 @@ from btfrig.rectify.warp import rectify_image
 
 from btfrig.core.board import FiducialBoard
 from btfrig.core.errors import InputError
-from btfrig.core.io import read_exr
-from btfrig.formats.btfzarr import create_btf
-from btfrig.formats.scan import ScanFolder
+from btfrig.core.io import atomic_dir, read_exr
+from btfrig.formats.btfzarr import create_btf, seal_btf
+from btfrig.formats.scan import ScanFolder, record_sources
 
 #: An image whose own corners miss its state's mapping by more than this (RMS, px) beyond the
 #: state's own fit residual is flagged: it was not taken where the others were.
@@ -134,8 +134,8 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
     view_dirs = np.asarray(man["view_dirs"], dtype=np.float64)
     light_dirs = np.asarray(man["light_dirs"], dtype=np.float64)
     nv, nl = len(view_dirs), len(light_dirs)
-    journal = folder.read_journal().records
-    by_pair = {(r["view_index"], r["light_index"]): r for r in journal.values()}
+    # every HDR image is checked against its journaled sha256 before it is used
+    by_pair = folder.verified_records(("hdr",))
     wanted = [tuple(p) for p in man.get("pairs") or [(v, l) for v in range(nv) for l in range(nl)]]
     missing = [p for p in wanted if p not in by_pair]
     if missing:
@@ -145,54 +145,58 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
     pitch = sample_size_mm[0] / resolution_px
     n_y = int(round(sample_size_mm[1] / pitch))
     out = Path(out) if out else folder.btf_path
-    root = create_btf(out, nv, nl, n_y, resolution_px, view_dirs, light_dirs, pitch, dtype,
-                      attrs={"source_scan": str(folder.root.resolve()), "camera_model": camera.as_dict()})
-    summary = RectifySummary(out, (nv, nl, n_y, resolution_px, 3), pitch)
-    measured = np.zeros((nv, nl), bool)
-    state_of = np.full((nv, nl), -1, np.int32)
-    homographies = np.full((len(states), 3, 3), np.nan)
-    measured_dirs = np.full((nv, 2), np.nan)
-    valid_sum, n_done = 0.0, 0
-    for st in states:
-        images = {p: read_exr(folder.hdr_path(*p)) for p in st.images}
-        dets = {p: detect_board(rgb, board, camera) for p, (rgb, _) in images.items()}
-        reg, H = register_state(st, dets, camera, min_tags)
-        summary.states.append(reg)
-        if H is None:
-            for _ in st.images:
+    # written under a temporary name and renamed when complete: never a half-written btf.zarr
+    with atomic_dir(out) as tmp:
+        root = create_btf(tmp, nv, nl, n_y, resolution_px, view_dirs, light_dirs, pitch, dtype,
+                          attrs={"source_scan": str(folder.root.resolve()), "camera_model": camera.as_dict(),
+                                 "sources": record_sources([by_pair[p] for p in wanted])})
+        summary = RectifySummary(out, (nv, nl, n_y, resolution_px, 3), pitch)
+        measured = np.zeros((nv, nl), bool)
+        state_of = np.full((nv, nl), -1, np.int32)
+        homographies = np.full((len(states), 3, 3), np.nan)
+        measured_dirs = np.full((nv, 2), np.nan)
+        valid_sum, n_done = 0.0, 0
+        for st in states:
+            images = {p: read_exr(folder.hdr_path(*p)) for p in st.images}
+            dets = {p: detect_board(rgb, board, camera) for p, (rgb, _) in images.items()}
+            reg, H = register_state(st, dets, camera, min_tags)
+            summary.states.append(reg)
+            if H is None:
+                for _ in st.images:
+                    if on_image:
+                        on_image()
+                continue
+            homographies[st.index] = H
+            if reg.measured_view is not None and not np.isfinite(measured_dirs[st.view_index, 0]):
+                measured_dirs[st.view_index] = reg.measured_view
+            for (v, l), (rgb, valid) in images.items():
+                rect, ok = rectify_image(rgb, valid, H, camera, sample_size_mm, resolution_px, oversample)
+                root["btf"][v, l] = rect.astype(dtype)
+                root["valid"][v, l] = ok
+                measured[v, l] = True
+                state_of[v, l] = st.index
+                valid_sum += float(ok.mean())
+                n_done += 1
                 if on_image:
                     on_image()
-            continue
-        homographies[st.index] = H
-        if reg.measured_view is not None and not np.isfinite(measured_dirs[st.view_index, 0]):
-            measured_dirs[st.view_index] = reg.measured_view
-        for (v, l), (rgb, valid) in images.items():
-            rect, ok = rectify_image(rgb, valid, H, camera, sample_size_mm, resolution_px, oversample)
-            root["btf"][v, l] = rect.astype(dtype)
-            root["valid"][v, l] = ok
-            measured[v, l] = True
-            state_of[v, l] = st.index
-            valid_sum += float(ok.mean())
-            n_done += 1
-            if on_image:
-                on_image()
-    root.create_array("view_dirs_measured", data=measured_dirs)
-    root.create_array("state", data=state_of)
-    root.create_array("homography", data=homographies)
-    # Per image, the directions the rig reported (kinematics at the measured joint positions, the
-    # LED actually lit); NaN where the rig does not report them.
-    act_v = np.full((nv, nl, 2), np.nan)
-    act_l = np.full((nv, nl, 2), np.nan)
-    for (v, l), rec in by_pair.items():
-        if "view_actual" in rec and v < nv and l < nl:
-            act_v[v, l] = rec["view_actual"]
-            act_l[v, l] = rec["light_actual"]
-    root.create_array("view_dirs_actual", data=act_v)
-    root.create_array("light_dirs_actual", data=act_l)
-    root.create_array("measured", data=measured)
-    root.attrs["registration"] = [r.as_dict() for r in summary.states]
-    root.attrs["joint_states"] = [s.as_dict() for s in states]
-    summary.valid_fraction = valid_sum / n_done if n_done else 0.0
+        root.create_array("view_dirs_measured", data=measured_dirs)
+        root.create_array("state", data=state_of)
+        root.create_array("homography", data=homographies)
+        # Per image, the directions the rig reported (kinematics at the measured joint positions, the
+        # LED actually lit); NaN where the rig does not report them.
+        act_v = np.full((nv, nl, 2), np.nan)
+        act_l = np.full((nv, nl, 2), np.nan)
+        for (v, l), rec in by_pair.items():
+            if "view_actual" in rec and v < nv and l < nl:
+                act_v[v, l] = rec["view_actual"]
+                act_l[v, l] = rec["light_actual"]
+        root.create_array("view_dirs_actual", data=act_v)
+        root.create_array("light_dirs_actual", data=act_l)
+        root.create_array("measured", data=measured)
+        root.attrs["registration"] = [r.as_dict() for r in summary.states]
+        root.attrs["joint_states"] = [s.as_dict() for s in states]
+        summary.valid_fraction = valid_sum / n_done if n_done else 0.0
+        seal_btf(tmp)
     return summary
 
 

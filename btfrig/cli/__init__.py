@@ -2,21 +2,45 @@
 exposes ``register(subparsers)``; the handler it sets returns the process exit code.
 
 Errors: every error btfrig raises on purpose derives from :class:`btfrig.core.errors.BtfrigError`
-and carries its exit code; :func:`main` maps exactly those (one line on stderr). Ctrl-C is 130.
-Anything else is a bug: its traceback goes to stderr and the exit code is 70, never "bad input".
-With ``--json`` a command prints one JSON document on stdout and nothing else; progress bars,
-notes and errors go to stderr.
+and carries its exit code; :func:`main` maps exactly those (one line on stderr). A write that
+fails because the disk, the quota or the file size limit is full (ENOSPC, EDQUOT, EFBIG) is 4,
+wherever it happens. Ctrl-C and SIGTERM are 130 at any moment from the first line of
+:func:`main` on (start-up included): the first signal raises KeyboardInterrupt, which unwinds
+through the rig's make-safe paths; further signals while that happens are noted, not raised, so
+making the rig safe is not itself interrupted. Anything else is a bug: its traceback goes to
+stderr and the exit code is 70, never "bad input". With ``--json`` a command prints one strict
+JSON document on stdout (:func:`print_json`: no NaN or Infinity) and nothing else; progress
+bars, notes and errors go to stderr.
 """
 
 from __future__ import annotations
 
-import argparse
-import importlib
+import os
+import signal
 import sys
-import traceback
 
-from btfrig import __version__
-from btfrig.core.errors import EXIT_CODES, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_USAGE, BtfrigError
+
+def _interrupted_at_startup(signum, frame):
+    # nothing has been opened or written yet: say so and end at once (exit 130)
+    os.write(2, b"btfrig: interrupted during start-up; nothing was changed\n")
+    os._exit(130)
+
+
+# Run as the program (`btfrig ...`, `python -m btfrig.cli`): a signal that arrives while the
+# modules are still being imported ends the process with 130 and a message, not a traceback.
+if sys.argv[:1] == ["-m"] or os.path.basename(sys.argv[0] if sys.argv else "") == "btfrig":
+    signal.signal(signal.SIGINT, _interrupted_at_startup)
+    signal.signal(signal.SIGTERM, _interrupted_at_startup)
+
+import argparse  # noqa: E402 - after the start-up signal handlers
+import importlib  # noqa: E402
+import json  # noqa: E402
+import math  # noqa: E402
+import threading  # noqa: E402
+import traceback  # noqa: E402
+
+from btfrig import __version__  # noqa: E402
+from btfrig.core.errors import EXIT_CODES, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_NO_SPACE, EXIT_USAGE, BtfrigError  # noqa: E402
 
 # One module per group of subcommands; each defines register(subparsers).
 COMMAND_MODULES = [
@@ -32,6 +56,45 @@ def err(msg: str) -> None:
     print(f"btfrig: {msg}", file=sys.stderr)
 
 
+def _strict(value):
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _strict(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_strict(v) for v in value]
+    return value
+
+
+def print_json(doc) -> None:
+    """One strict JSON document on stdout: a non-finite number (an unknown ETA, an unreachable
+    step's infinite time) is written as null, since strict JSON readers refuse NaN and Infinity."""
+    print(json.dumps(_strict(doc), indent=2, allow_nan=False))
+
+
+class _Signals:
+    """SIGINT and SIGTERM as KeyboardInterrupt, once: later signals while the first one unwinds
+    (lights off, motion stopped, temp files removed) are reported on stderr and otherwise ignored."""
+
+    def __init__(self):
+        self.received: list[int] = []
+
+    def handler(self, signum, frame):
+        self.received.append(signum)
+        if len(self.received) == 1:
+            raise KeyboardInterrupt
+        try:
+            err(f"signal {signum} again: still stopping safely, please wait")
+        except (OSError, ValueError):     # stderr closed
+            pass
+
+    def install(self) -> dict:
+        """Install the handlers (main thread only); returns the previous ones to restore."""
+        if threading.current_thread() is not threading.main_thread():
+            return {}
+        return {sig: signal.signal(sig, self.handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+
 def build_parser() -> argparse.ArgumentParser:
     epilog = "exit codes: " + "; ".join(f"{code} {what}" for code, what in EXIT_CODES.items())
     parser = argparse.ArgumentParser(prog="btfrig", description="control, acquisition and processing for a BTF "
@@ -44,19 +107,39 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if not getattr(args, "handler", None):
-        parser.print_help(sys.stderr)
-        return EXIT_USAGE
+    signals = _Signals()
+    previous = signals.install()
     try:
+        return _run(argv)
+    finally:
+        for sig, handler in previous.items():       # in-process callers (tests) get theirs back
+            signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
+
+
+def _run(argv: list[str] | None) -> int:
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        if not getattr(args, "handler", None):
+            parser.print_help(sys.stderr)
+            return EXIT_USAGE
         return int(args.handler(args) or 0)
     except BtfrigError as exc:
         err(str(exc))
         return exc.exit_code
     except KeyboardInterrupt:
-        err("interrupted")
+        err("interrupted; the rig was made safe and the scan folder is consistent (resume it with "
+            "`btfrig scan --resume DIR`)")
         return EXIT_INTERRUPTED
+    except OSError as exc:
+        from btfrig.core.io import is_no_space, no_space_error
+
+        if not is_no_space(exc):
+            traceback.print_exc(file=sys.stderr)
+            err(f"internal error ({type(exc).__name__}: {exc}); this is a bug in btfrig, not bad input")
+            return EXIT_INTERNAL
+        err(str(no_space_error(exc)))
+        return EXIT_NO_SPACE
     except Exception as exc:  # noqa: BLE001 - a bug: say so, with the traceback
         traceback.print_exc(file=sys.stderr)
         err(f"internal error ({type(exc).__name__}: {exc}); this is a bug in btfrig, not bad input")

@@ -15,6 +15,8 @@ import time
 from rich.console import Console
 from rich.table import Table
 
+from btfrig.cli.args import positive_float
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("devices", help="connect, identify and home every device of a rig",
@@ -22,7 +24,7 @@ def register(subparsers) -> None:
     p.add_argument("config", help="rig config file (configs/*-rig.toml)")
     p.add_argument("--no-home", action="store_true", help="identify only, do not home")
     p.add_argument("--json", action="store_true", help="one JSON document on stdout (tables go to stderr)")
-    p.add_argument("--time-scale", type=float, default=10.0,
+    p.add_argument("--time-scale", type=positive_float(1e4), default=10.0,
                    help="emulated seconds per wall second for 'sim' ports (default 10)")
     p.set_defaults(handler=run)
 
@@ -30,10 +32,9 @@ def register(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     from btfrig.rig.config import load_rig_config
     from btfrig.rig.errors import DeviceError
-    from btfrig.rig.hardware import DeviceRig, exit_on_sigterm
+    from btfrig.rig.hardware import DeviceRig
 
     console = Console(stderr=bool(getattr(args, "json", False)))
-    exit_on_sigterm()
     cfg = load_rig_config(args.config)
     report: dict = {"rig": cfg.name, "config": str(args.config)}
     sims = [s for s in ("gantry", "servos") if getattr(cfg, s) is not None and getattr(cfg, s).port == "sim"]

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from btfrig.cli.args import bounded_int
 from btfrig.core.errors import EXIT_FAILED, EXIT_OK, EXIT_USAGE
 
 
@@ -94,6 +95,9 @@ def cmd_fit(args) -> int:
     analysis = time.perf_counter() - t0
     out = Path(args.out) if args.out else _default_model_dir(Path(args.src), path, args.method)
     model.save(out)
+    from btfrig.verify import record_model_source
+
+    record_model_source(out, path)
     res = {"method": args.method, "btf": str(path), "model": str(out), "params": model.params,
            "analysis_s": analysis, "stored_bytes": model.stored_bytes,
            "compression_ratio": model.compression_ratio}
@@ -256,15 +260,15 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("fit", help="fit a BTF model ([FH09] sec. 4-5) to a btf.zarr")
     p.add_argument("src", help="scan folder (holding btf.zarr) or a btf.zarr")
     p.add_argument("--method", required=True, choices=sorted(METHODS))
-    p.add_argument("--k", type=int, default=None, help="principal components (PCA methods)")
-    p.add_argument("--clusters", type=int, default=None,
+    p.add_argument("--k", type=bounded_int(1, 4096), default=None, help="principal components (PCA methods)")
+    p.add_argument("--clusters", type=bounded_int(1, 4096), default=None,
                    help="clusters c: LPCA BTF clusters, or subspace images for gmrf/car2d/car3d")
-    p.add_argument("--levels", type=int, default=None, help="pyramid levels p (gmrf/car2d/car3d)")
-    p.add_argument("--iterations", type=int, default=None, help="LM iterations (plm-rf) / clustering passes (lpca-btf)")
+    p.add_argument("--levels", type=bounded_int(1, 16), default=None, help="pyramid levels p (gmrf/car2d/car3d)")
+    p.add_argument("--iterations", type=bounded_int(1, 100_000), default=None, help="LM iterations (plm-rf) / clustering passes (lpca-btf)")
     p.add_argument("--solver", choices=("auto", "exact", "randomized"), default=None, help="SVD solver (pca-btf)")
     p.add_argument("--mapping", choices=("bump", "displacement"), default=None, help="range-map combination (MRF)")
     p.add_argument("--tile", type=_size, default=None, help="tile size WxH (tiling)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=bounded_int(0, 2**63 - 1), default=0)
     p.add_argument("-o", "--out", default=None, help="model folder (default: <scan>/models/<method>)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(handler=cmd_fit)
@@ -280,7 +284,7 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("synth", help="synthesise an enlarged BTF of any size from a model")
     p.add_argument("model", help="model folder written by btfrig fit")
     p.add_argument("--size", required=True, type=_size, help="WxH texels")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=bounded_int(0, 2**63 - 1), default=0)
     p.add_argument("-o", required=True, help="output folder (btf.zarr and preview.exr)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(handler=cmd_synth)
@@ -288,9 +292,9 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("compare", help="compare all methods: Tables 5-8 and Fig. 10 equivalents")
     p.add_argument("src", help="scan folder (holding btf.zarr) or a btf.zarr")
     p.add_argument("--methods", default=None, help="comma-separated subset (default: all)")
-    p.add_argument("--k", type=int, default=None, help="components for all PCA methods (default: [FH09] Table 3 averages)")
-    p.add_argument("--clusters", type=int, default=None, help="LPCA BTF clusters")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--k", type=bounded_int(1, 4096), default=None, help="components for all PCA methods (default: [FH09] Table 3 averages)")
+    p.add_argument("--clusters", type=bounded_int(1, 4096), default=None, help="LPCA BTF clusters")
+    p.add_argument("--seed", type=bounded_int(0, 2**63 - 1), default=0)
     p.add_argument("-o", "--out", default=None, help="output folder (default: next to btf.zarr, compare/)")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--json", action="store_true")

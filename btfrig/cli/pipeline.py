@@ -1,14 +1,15 @@
-"""btfrig demo / scan / status / rectify / report."""
+"""btfrig demo / plan / scan / status / verify / rectify / report."""
 
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
+from btfrig.cli.args import bounded_int
 from btfrig import pipeline
-from btfrig.acquisition.executor import DiskSpaceLow, ScanInterrupted, StepFailed
+from btfrig.acquisition.executor import ScanInterrupted, StepFailed
 from btfrig.cli import err as _err
+from btfrig.cli import print_json
 from btfrig.core.errors import (
     EXIT_FAILED,
     EXIT_INCOMPLETE,
@@ -17,6 +18,7 @@ from btfrig.core.errors import (
     EXIT_NO_SPACE,
     EXIT_OK,
     EXIT_USAGE,
+    NoSpace,
 )
 from btfrig.formats.scan import ScanFolder
 
@@ -32,7 +34,7 @@ def cmd_demo(args) -> int:
         shutil.rmtree(out)
     res = pipeline.demo(out, progress=not args.quiet, n_components=args.k)
     if args.json:
-        print(json.dumps(res, indent=2))
+        print_json(res)
         return EXIT_OK
     t = res["timings_s"]
     print(f"\nbtfrig demo: simulated rig ({res['rig']}: drivers talking to emulated devices), "
@@ -68,7 +70,7 @@ def cmd_plan(args) -> int:
             d["order"] = [{"step": p.step.index, "view_index": p.step.view_index, "light_index": p.step.light_index,
                            "joints": p.joints, "motion_s": round(p.motion_s, 4), "settle_s": round(p.settle_s, 4)}
                           for p in plan.order]
-        print(json.dumps(d, indent=2))
+        print_json(d)
         return EXIT_OK
     from rich.console import Console
     from rich.table import Table
@@ -125,7 +127,7 @@ def cmd_scan(args) -> int:
     except ScanInterrupted as exc:
         _err(f"{exc} {folder.root}")
         return EXIT_INTERRUPTED
-    except DiskSpaceLow as exc:
+    except NoSpace as exc:
         _err(f"{exc}\n  the rig was made safe; free space, then `btfrig scan --resume {folder.root}`")
         return EXIT_NO_SPACE
     except StepFailed as exc:
@@ -143,7 +145,7 @@ def cmd_scan(args) -> int:
         # a simulated scan gets its ground truth next to it, as the demo does
         d["truth"] = str(pipeline.write_sim_truth(folder))
     if args.json:
-        print(json.dumps(d, indent=2))
+        print_json(d)
     else:
         print(f"scan {folder.root}: {d['steps_captured']} captured, {d['steps_recaptured']} recaptured, "
               f"{d['steps_done_before']} already done of {d['steps_total']} in {d['seconds']:.1f} s")
@@ -157,7 +159,7 @@ def cmd_scan(args) -> int:
 def cmd_status(args) -> int:
     st = pipeline.status(ScanFolder(Path(args.dir)), verify=args.verify)
     if args.json:
-        print(json.dumps(st, indent=2))
+        print_json(st)
     else:
         eta = f"{st['eta_s']:.0f} s" if st["eta_s"] is not None else "unknown"
         print(f"{st['folder']}: {st['state']}, {st['steps_done']}/{st['steps_total']} steps "
@@ -171,6 +173,31 @@ def cmd_status(args) -> int:
     return EXIT_OK if st["complete"] else EXIT_INCOMPLETE
 
 
+def cmd_verify(args) -> int:
+    from btfrig.verify import verify
+
+    rep = verify(ScanFolder(Path(args.dir)))
+    if args.json:
+        print_json(rep)
+    else:
+        state = "ok" if rep["ok"] else "NOT ok"
+        print(f"{rep['folder']}: {state}: {rep['steps_intact']}/{rep['steps_total']} steps intact, "
+              f"{rep['files_checked']} files ({rep['bytes_checked'] / 1e6:.1f} MB) checked")
+        if rep["missing_steps"]:
+            print(f"  {len(rep['missing_steps'])} steps not captured (first: {rep['missing_steps'][:5]})")
+        if rep["btf"]:
+            b = rep["btf"]
+            print(f"  btf.zarr: {'sealed' if b['sealed'] else 'NOT sealed'}, "
+                  f"{'made from the journal' + chr(39) + 's images' if b['sources_match'] else 'sources do NOT match'}")
+        for m in rep["models"]:
+            print(f"  model {m['path']}: {'fitted from this btf.zarr' if m['source_matches'] else 'NOT verified'}")
+        for p in rep["problems"]:
+            print(f"  problem: {p}")
+        if rep["n_problems"] > len(rep["problems"]):
+            print(f"  ... and {rep['n_problems'] - len(rep['problems'])} more problems (--json lists them)")
+    return EXIT_OK if rep["ok"] else EXIT_INCOMPLETE
+
+
 def cmd_rectify(args) -> int:
     folder = ScanFolder(Path(args.dir))
     camera = None
@@ -182,10 +209,10 @@ def cmd_rectify(args) -> int:
     rows = [s.as_dict() for s in summ.states]
     failed = summ.failed
     if args.json:
-        print(json.dumps({"out": str(summ.out), "shape": summ.shape, "pitch_mm": summ.pitch_mm,
-                          "valid_fraction": summ.valid_fraction, "states": rows,
-                          "failed_states": [s.state for s in failed],
-                          "flagged_images": [list(f) for f in summ.flagged]}, indent=2))
+        print_json({"out": str(summ.out), "shape": summ.shape, "pitch_mm": summ.pitch_mm,
+                    "valid_fraction": summ.valid_fraction, "states": rows,
+                    "failed_states": [s.state for s in failed],
+                    "flagged_images": [list(f) for f in summ.flagged]})
     else:
         print(f"rectified {summ.shape} -> {summ.out} (pitch {summ.pitch_mm:.4f} mm, "
               f"{100 * summ.valid_fraction:.1f} % valid texels)")
@@ -216,7 +243,7 @@ def cmd_report(args) -> int:
             "compression_ratio": float(model.compression_ratio)}
     res = pipeline.report(folder, model, info)
     if args.json:
-        print(json.dumps(res, indent=2))
+        print_json(res)
     else:
         print(f"report -> {folder.root / 'report'}: MAE CIE Lab {res['mae_lab_model_vs_measured']:.3f}")
         for f in res["figures"]:
@@ -227,7 +254,7 @@ def cmd_report(args) -> int:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="scan, rectify, fit and report on the embedded simulated rig")
     p.add_argument("--out", default="btfrig-demo", help="scan folder to create (default: ./btfrig-demo)")
-    p.add_argument("--k", type=int, default=4, help="PCA RF components per view (default 4)")
+    p.add_argument("--k", type=bounded_int(1, 4096), default=4, help="PCA RF components per view (default 4)")
     p.add_argument("--force", action="store_true", help="replace an existing demo folder")
     p.add_argument("--json", action="store_true")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -254,6 +281,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--verify", action="store_true", help="re-check every file's checksum")
     p.add_argument("--json", action="store_true")
     p.set_defaults(handler=cmd_status)
+
+    p = sub.add_parser("verify", help="check a scan folder and its products without changing anything "
+                                      "(exit 0 all is well, 3 not intact or incomplete)")
+    p.add_argument("dir")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(handler=cmd_verify)
 
     p = sub.add_parser("rectify", help="detect fiducials and warp a scan's HDR images into btf.zarr")
     p.add_argument("dir")

@@ -15,6 +15,8 @@ import argparse
 import json
 from pathlib import Path
 
+from btfrig.cli.args import bounded_int, positive_float
+
 
 def _pairs(text: str) -> tuple[float, float]:
     try:
@@ -30,10 +32,10 @@ def register(subparsers) -> None:
     sub = p.add_subparsers(dest="sim_command", metavar="SIMCOMMAND")
     c = sub.add_parser("cost", help="render time per image for each effect set")
     c.add_argument("scene", help="scene file (configs/scenes/*.toml)")
-    c.add_argument("--size", type=int, action="append", help="square resolution in px (repeatable; "
+    c.add_argument("--size", type=bounded_int(22, 16384), action="append", help="square resolution in px (repeatable; "
                    "default: the scene's own)")
     c.add_argument("--every-effect", action="store_true", help="time every effect alone, not only the scene's")
-    c.add_argument("--repeat", type=int, default=3, help="warm runs per set (median reported)")
+    c.add_argument("--repeat", type=bounded_int(1, 1000), default=3, help="warm runs per set (median reported)")
     c.add_argument("--view", type=_pairs, help="THETA,PHI (default: the scene's first preview)")
     c.add_argument("--light", type=_pairs, help="THETA,PHI (default: the scene's first preview)")
     c.add_argument("--json", action="store_true", help="machine-readable output")
@@ -43,8 +45,8 @@ def register(subparsers) -> None:
     r.add_argument("--out", required=True, help="output stem (writes STEM.dng, STEM.npy, STEM.png)")
     r.add_argument("--view", type=_pairs)
     r.add_argument("--light", type=_pairs)
-    r.add_argument("--exposure", type=float, default=0.04, help="seconds (default 0.04)")
-    r.add_argument("--size", type=int, help="square resolution in px")
+    r.add_argument("--exposure", type=positive_float(3600.0), default=0.04, help="seconds (default 0.04)")
+    r.add_argument("--size", type=bounded_int(22, 16384), help="square resolution in px")
     r.add_argument("--json", action="store_true", help="(the output is one JSON document either way)")
     r.set_defaults(handler=run_render)
     i = sub.add_parser("info", help="the validated scene")

@@ -7,6 +7,7 @@ and validates it; any problem raises :class:`ConfigError` whose message names th
 
 from __future__ import annotations
 
+import json
 import tomllib
 from pathlib import Path
 from typing import TypeVar
@@ -14,6 +15,7 @@ from typing import TypeVar
 from pydantic import BaseModel, ConfigDict, ValidationError
 
 from btfrig.core.errors import InputError
+from btfrig.core.limits import MAX_DOCUMENT_BYTES
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -28,9 +30,10 @@ class ConfigError(InputError):
 
 
 class StrictModel(BaseModel):
-    """Base for config sections: unknown keys are errors (a typo must not be silently ignored)."""
+    """Base for config sections: unknown keys are errors (a typo must not be silently ignored),
+    every float must be finite (NaN and infinity are refused wherever a number is expected)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 def _field_path(loc: tuple) -> str:
@@ -54,14 +57,45 @@ def format_validation_error(exc: ValidationError) -> list[str]:
         elif err.get("type") == "extra_forbidden":
             problems.append(f"{where}: unknown field (check the spelling)")
         else:
-            problems.append(f"{where}: {msg} (got {got!r})")
+            shown = repr(got)
+            if len(shown) > 80:
+                shown = shown[:60] + f"... ({len(shown)} characters)"
+            problems.append(f"{where}: {msg} (got {shown})")
     return problems
 
 
+def _plain_json(value, where: str = "") -> object:
+    """``value`` as JSON-able data (TOML tables, arrays and scalars), refusing what a config can
+    never hold (TOML dates and times) with the field's path."""
+    if isinstance(value, dict):
+        return {k: _plain_json(v, f"{where}.{k}" if where else str(k)) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain_json(v, f"{where}[{i}]") for i, v in enumerate(value)]
+    if value is None or isinstance(value, (str, int, float, bool)):
+        return value
+    raise _NotJson(f"{where or '(top level)'}: a {type(value).__name__} is not a valid value here")
+
+
+class _NotJson(Exception):
+    pass
+
+
 def validate_config(data: dict, model: type[M], path: Path | str = "<config>") -> M:
-    """Validate an already-parsed mapping against ``model``; raise :class:`ConfigError`."""
+    """Validate an already-parsed mapping against ``model``; raise :class:`ConfigError`.
+
+    Validation is strict (no coercion: ``"3"`` or ``true`` is not a number, ``1.0`` is not an
+    integer) and every float must be finite. The mapping goes through pydantic's JSON mode, where
+    a TOML array is accepted for a tuple field."""
+    if not isinstance(data, dict):
+        raise ConfigError(path, [f"(top level): expected a table of settings, got {type(data).__name__}"])
     try:
-        return model.model_validate(data)
+        text = json.dumps(_plain_json(data))
+    except _NotJson as exc:
+        raise ConfigError(path, [str(exc)]) from None
+    except (RecursionError, ValueError):      # nested too deeply / circular (only from code)
+        raise ConfigError(path, ["(top level): nested too deeply"]) from None
+    try:
+        return model.model_validate_json(text, strict=True)
     except ValidationError as exc:
         raise ConfigError(path, format_validation_error(exc)) from None
 
@@ -70,13 +104,20 @@ def load_config(path: Path | str, model: type[M]) -> M:
     """Read a TOML file and validate it against ``model``."""
     path = Path(path)
     try:
-        raw = path.read_bytes()
+        if path.is_dir():
+            raise ConfigError(path, ["is a directory, not a config file"])
+        with open(path, "rb") as f:
+            raw = f.read(MAX_DOCUMENT_BYTES + 1)
     except OSError as exc:
         raise ConfigError(path, [f"cannot read file: {exc.strerror or exc}"]) from None
+    if len(raw) > MAX_DOCUMENT_BYTES:
+        raise ConfigError(path, [f"larger than {MAX_DOCUMENT_BYTES} bytes (refused)"])
     try:
         data = tomllib.loads(raw.decode("utf-8"))
     except UnicodeDecodeError as exc:
         raise ConfigError(path, [f"not UTF-8 text (byte {exc.start})"]) from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(path, [f"TOML syntax error: {exc}"]) from None
+    except RecursionError:
+        raise ConfigError(path, ["TOML nested too deeply"]) from None
     return validate_config(data, model, path)

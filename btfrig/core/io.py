@@ -8,32 +8,102 @@ leaves either the old file or the new one, never a torn one. Temporary names mat
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
+import shutil
+import stat
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
 
 import numpy as np
 
-from btfrig.core.errors import InputError
+from btfrig.core.errors import InputError, NoSpace
 
 #: Glob of the temporary files the atomic writers create (to clean up after a killed run).
 TEMP_GLOB = ".*.tmp-*"
+
+#: errno values that mean "the disk (or the quota, or the file size limit) is full": a write that
+#: fails with one of these is resumable once space is freed (exit code 4), never a device fault.
+NO_SPACE_ERRNOS = frozenset({errno.ENOSPC, errno.EFBIG, errno.EDQUOT})
+
+#: Integers in JSON from outside longer than this are refused (no number btfrig reads needs more).
+MAX_JSON_INT_DIGITS = 40
 
 
 class FileFormatError(InputError):
     """A data file (EXR, raw, JSON) that cannot be read or does not hold what it should."""
 
 
+class DiskFull(NoSpace):
+    """A write failed because the disk, the quota or the file size limit is exhausted."""
+
+
+def is_no_space(exc: BaseException) -> bool:
+    """True for an OSError meaning the disk, the quota or the file size limit is exhausted."""
+    return isinstance(exc, OSError) and exc.errno in NO_SPACE_ERRNOS
+
+
+def no_space_error(exc: OSError, what: str | os.PathLike = "") -> DiskFull:
+    """The :class:`DiskFull` to raise for an ENOSPC / EFBIG / EDQUOT ``exc`` (naming the file)."""
+    where = str(what or getattr(exc, "filename", "") or "")
+    name = errno.errorcode.get(exc.errno, str(exc.errno))
+    return DiskFull(f"{where + ': ' if where else ''}write failed, {exc.strerror or name} ({name}); "
+                    "free space (or raise the quota), then resume")
+
+
+def _open_regular(path: Path) -> int:
+    """An fd of ``path`` opened for reading if it is a regular file, not through a symlink.
+
+    A FIFO, a device or a socket would block or never end; a symlink could point anywhere:
+    both are refused (:class:`FileFormatError`) before a byte is read."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise FileFormatError(f"{path}: is a symbolic link (refused: files of a scan folder must be its own)") from None
+        raise
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise FileFormatError(f"{path}: not a regular file (refused)")
+        os.set_blocking(fd, True)
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd
+
+
 def sha256_file(path: Path) -> str:
-    """Hex SHA-256 of a file's bytes (read in 1 MiB blocks)."""
+    """Hex SHA-256 of a regular file's bytes (read in 1 MiB blocks).
+
+    Symbolic links, FIFOs and devices are refused with :class:`FileFormatError` (hashing a FIFO
+    would block, a device would never end)."""
     h = hashlib.sha256()
-    with open(path, "rb") as f:
+    with os.fdopen(_open_regular(Path(path)), "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
+
+
+def read_regular_file(path: Path, max_bytes: int) -> bytes:
+    """The bytes of a regular file of at most ``max_bytes`` (else :class:`FileFormatError`).
+
+    For files from outside (a scan folder, a config): symlinks, FIFOs and devices are refused and
+    no file can make the reader take more memory than ``max_bytes``."""
+    path = Path(path)
+    with os.fdopen(_open_regular(path), "rb") as f:
+        data = f.read(max_bytes + 1)
+    if len(data) > max_bytes:
+        raise FileFormatError(f"{path}: larger than {max_bytes} bytes (refused)")
+    return data
+
+
+def open_regular(path: Path):
+    """A binary file object of a regular file (symlinks, FIFOs and devices refused)."""
+    return os.fdopen(_open_regular(Path(path)), "rb")
 
 
 def fsync_dir(path: Path) -> None:
@@ -61,6 +131,7 @@ def atomic_path(path: Path, suffix: str = "") -> Iterator[Path]:
     ``suffix`` is appended to the temporary name for writers that choose a format by extension."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}{suffix}")
+    tmp.unlink(missing_ok=True)          # a leftover (or planted link) of that name is not written through
     try:
         yield tmp
         _fsync_file(tmp)
@@ -69,6 +140,63 @@ def atomic_path(path: Path, suffix: str = "") -> Iterator[Path]:
         tmp.unlink(missing_ok=True)
         raise
     fsync_dir(path.parent)
+
+
+@contextmanager
+def atomic_dir(path: Path) -> Iterator[Path]:
+    """Yield a temporary directory beside ``path``; on a clean exit it replaces ``path`` (an
+    existing directory there is removed only after the new one is in place); on an exception the
+    temporary directory is removed and ``path`` is left as it was.
+
+    For directory formats (``btf.zarr``): a reader never sees a half-written store."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    old = path.with_name(f".{path.name}.old-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    try:
+        yield tmp
+        for dirpath, _, filenames in os.walk(tmp):
+            for name in filenames:
+                _fsync_file(Path(dirpath) / name)
+            fsync_dir(Path(dirpath))
+        if path.exists():
+            os.replace(path, old)
+        os.replace(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    fsync_dir(path.parent)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def parse_json(data: bytes | str, where: str | os.PathLike) -> object:
+    """Strict JSON from outside: NaN / Infinity, duplicate keys, deep nesting and over-long
+    integers are refused with a :class:`FileFormatError` naming ``where`` and the position."""
+
+    def no_constant(name):
+        raise FileFormatError(f"{where}: {name} is not valid JSON (only finite numbers)")
+
+    def no_duplicates(pairs):
+        keys = [k for k, _ in pairs]
+        if len(set(keys)) != len(keys):
+            dup = sorted({k for k in keys if keys.count(k) > 1})
+            raise FileFormatError(f"{where}: key {dup[0]!r} appears twice in one object")
+        return dict(pairs)
+
+    def bounded_int(text):
+        if len(text.lstrip("-")) > MAX_JSON_INT_DIGITS:
+            raise FileFormatError(f"{where}: integer of {len(text)} digits (refused)")
+        return int(text)
+
+    try:
+        return json.loads(data, parse_constant=no_constant, object_pairs_hook=no_duplicates, parse_int=bounded_int)
+    except json.JSONDecodeError as exc:
+        raise FileFormatError(f"{where}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})") from None
+    except UnicodeDecodeError as exc:
+        raise FileFormatError(f"{where}: not UTF-8 text (byte {exc.start})") from None
+    except RecursionError:
+        raise FileFormatError(f"{where}: JSON nested too deeply") from None
 
 
 def write_bytes_atomic(path: Path, data: bytes) -> None:

@@ -82,6 +82,40 @@ def create_btf(path: Path, n_views: int, n_lights: int, height: int, width: int,
     return root
 
 
+def content_digest(path: Path) -> str:
+    """SHA-256 over a ``btf.zarr``'s content: every file of the store (array metadata and chunks,
+    by relative path) except the root ``zarr.json``, which holds the attributes and so the digest
+    itself. Symbolic links and special files in the store are refused."""
+    import hashlib
+    import os
+
+    from btfrig.core.io import sha256_file
+
+    root = Path(path)
+    h = hashlib.sha256()
+    entries = []
+    for dirpath, dirnames, filenames in os.walk(root):
+        dirnames.sort()
+        for name in dirnames:
+            if os.path.islink(os.path.join(dirpath, name)):
+                raise BTFFormatError(f"{os.path.join(dirpath, name)}: a symbolic link in the store (refused)")
+        for name in filenames:
+            rel = os.path.relpath(os.path.join(dirpath, name), root)
+            if rel != "zarr.json":
+                entries.append(rel)
+    for rel in sorted(entries):
+        h.update(f"{rel}\0{sha256_file(root / rel)}\n".encode())
+    return h.hexdigest()
+
+
+def seal_btf(path: Path) -> str:
+    """Record the store's :func:`content_digest` in its ``content_sha256`` attribute (after the
+    last write), so ``btfrig verify`` and the models fitted from it can tell it was not changed."""
+    digest = content_digest(path)
+    zarr.open_group(str(path), mode="r+").attrs["content_sha256"] = digest
+    return digest
+
+
 def write_btf(path: Path, btf: np.ndarray, view_dirs: np.ndarray, light_dirs: np.ndarray,
               pixel_pitch_mm: float, dtype: str = "float32", attrs: dict | None = None,
               valid: np.ndarray | None = None) -> None:
@@ -95,6 +129,7 @@ def write_btf(path: Path, btf: np.ndarray, view_dirs: np.ndarray, light_dirs: np
     root["btf"][...] = btf.astype(dtype)
     if valid is not None:
         root["valid"][...] = np.asarray(valid, dtype=bool)
+    seal_btf(path)
 
 
 def open_btf(path: Path, load: bool = True, allow_sparse: bool = False) -> BTFData:

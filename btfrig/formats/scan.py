@@ -4,6 +4,22 @@ Every file is written whole or not at all (temp file, fsync, rename) and its sha
 journal, whose records are appended and fsynced one complete step at a time. A record is the proof
 that its step is done; a step without a record (or whose files no longer match their checksums)
 is captured again on resume.
+
+A scan folder is untrusted input: it may have been copied from elsewhere, edited, damaged or
+crafted. Reading one therefore
+
+- validates the manifest and every journal record against a typed model (:class:`Manifest`,
+  :class:`JournalRecord`: strict types, finite numbers, bounded sizes, no unknown keys), and
+  reports a bad record with its line number and field instead of failing on it;
+- refuses records of steps outside the manifest's schedule (a step index past ``n_steps``, a
+  (view, light) pair that is not that step's) and records whose files are not the ones the step
+  writes (``raw/v..._l..._eK.dng`` then ``hdr/v..._l....exr``), so a record cannot name an
+  arbitrary path;
+- resolves every path inside the folder (:meth:`ScanFolder.path_of`): no absolute paths, no
+  ``..``, no symbolic links, nothing but regular files (a FIFO would block a reader), so nothing
+  outside the folder is ever opened;
+- never writes: :meth:`ScanFolder.read_journal` and :func:`verify_scan` only read; repairing a
+  torn journal line is the executor's explicit step before it appends (:meth:`repair_journal`).
 """
 
 from __future__ import annotations
@@ -11,20 +27,47 @@ from __future__ import annotations
 import json
 import os
 import platform
+import stat
 import time
 from dataclasses import dataclass, field
 from importlib import metadata
-from pathlib import Path
+from pathlib import Path, PurePosixPath
+from typing import Any, Iterator, Literal
 
+from pydantic import Field, ValidationError, field_validator, model_validator
+
+from btfrig.core.config import StrictModel, format_validation_error
 from btfrig.core.errors import InputError
-from btfrig.core.io import sha256_file, write_bytes_atomic, write_json_atomic
+from btfrig.core.io import (
+    FileFormatError,
+    open_regular,
+    parse_json,
+    read_regular_file,
+    sha256_file,
+    write_bytes_atomic,
+    write_json_atomic,
+)
+from btfrig.core.limits import (
+    MAX_BRACKET,
+    MAX_DIRECTIONS,
+    MAX_DOCUMENT_BYTES,
+    MAX_JOURNAL_LINE_BYTES,
+    MAX_LISTED_PROBLEMS,
+    MAX_STEPS,
+)
 
 SCAN_FORMAT = "btfrig-scan"
 SCAN_FORMAT_VERSION = 1
+#: Tolerance (degrees) between a record's nominal directions and the manifest's tables.
+DIRECTION_MATCH_DEG = 1e-6
 
 
 class ScanFolderError(InputError):
     """A scan folder that is missing, of another format, or damaged."""
+
+
+class ChecksumMismatch(ScanFolderError):
+    """A file of the scan folder is missing or does not match the sha256 its record gives."""
 
 
 def step_bytes_upper_bound(width: int, height: int, n_frames: int) -> int:
@@ -44,11 +87,198 @@ def software_versions() -> dict:
     return out
 
 
+# -- typed records -----------------------------------------------------------------------------
+class _Record(StrictModel):
+    """A typed record read from a scan folder. Fields are attributes; ``rec["key"]``, ``key in
+    rec`` and ``rec.get(key, default)`` read them too (for ``in`` and ``get`` a field that is None
+    counts as absent), so code written against the JSON documents reads the typed records."""
+
+    def __getitem__(self, key: str):
+        if key in type(self).model_fields:
+            return getattr(self, key)
+        raise KeyError(key)
+
+    def __contains__(self, key: object) -> bool:
+        return isinstance(key, str) and key in type(self).model_fields and getattr(self, key) is not None
+
+    def get(self, key: str, default=None):
+        value = getattr(self, key, None) if key in type(self).model_fields else None
+        return default if value is None else value
+
+    def as_json(self) -> dict:
+        """The record as the JSON object it is stored as (absent fields left out)."""
+        return self.model_dump(mode="json", exclude_none=True)
+
+
+Angle2 = tuple[float, float]
+
+
+class FileEntry(_Record):
+    path: str = Field(min_length=1, max_length=255)
+    sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
+
+
+class JournalRecord(_Record):
+    """One line of journal.jsonl: the proof that a step's files are complete."""
+
+    step: int = Field(ge=0, lt=MAX_STEPS)
+    view_index: int = Field(ge=0, lt=MAX_DIRECTIONS)
+    light_index: int = Field(ge=0, lt=MAX_DIRECTIONS)
+    view: Angle2
+    light: Angle2
+    axes: dict[str, float] = Field(max_length=16)
+    view_actual: Angle2 | None = None
+    light_actual: Angle2 | None = None
+    led: tuple[int, int] | None = None
+    exposures_s: list[float] = Field(min_length=1, max_length=MAX_BRACKET)
+    valid_fraction: float = Field(ge=0.0, le=1.0)
+    exposure_notes: list[str] | None = Field(None, max_length=2 * MAX_BRACKET)
+    files: list[FileEntry] = Field(min_length=2, max_length=MAX_BRACKET + 1)
+    t_start: float = Field(ge=0.0, le=1e10, description="Unix time (s)")
+    t_end: float = Field(ge=0.0, le=1e10, description="Unix time (s)")
+
+    @field_validator("exposures_s")
+    @classmethod
+    def _positive(cls, v):
+        if any(not t > 0 for t in v):
+            raise ValueError("exposure times must be positive seconds")
+        return v
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.t_end < self.t_start:
+            raise ValueError(f"t_end {self.t_end} is before t_start {self.t_start}")
+        if len(self.files) != len(self.exposures_s) + 1:
+            raise ValueError(f"{len(self.files)} files for {len(self.exposures_s)} exposures "
+                             "(expected one DNG per exposure and one EXR)")
+        return self
+
+
+class RigSection(_Record):
+    backend: Literal["devices", "simulated"]
+    description: str | None = None
+    config: dict[str, Any] | None = None
+    config_path: str | None = None
+    time_scale: float | None = Field(None, gt=0, le=1e6)
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.backend == "devices" and self.config is None:
+            raise ValueError("a 'devices' rig needs its config")
+        return self
+
+
+class NoiseModelSpec(_Record):
+    full_well_e: float = Field(gt=0, le=1e9)
+    read_noise_e: float = Field(ge=0, le=1e6)
+
+
+class Manifest(_Record):
+    """manifest.json. The rig, scene, schedule, board, camera model and executor sections are
+    JSON objects here; each is validated by its own model (strictly) where it is used."""
+
+    format: Literal["btfrig-scan"]
+    version: int = Field(ge=1, le=SCAN_FORMAT_VERSION)
+    created: str = Field(max_length=64)
+    software: dict[str, str | None] = Field(max_length=64)
+    rig: RigSection
+    scene: dict[str, Any] | None = None
+    scene_path: str | None = None
+    schedule: dict[str, Any]
+    schedule_path: str | None = None
+    order: Literal["planned", "view-major"]
+    step_order: list[int] = Field(max_length=MAX_STEPS)
+    plan: dict[str, Any] | None = None
+    step_joints: dict[str, dict[str, float]] | None = None
+    executor: dict[str, Any] = Field(default_factory=dict)
+    n_steps: int = Field(ge=1, le=MAX_STEPS)
+    pairs: list[tuple[int, int]] = Field(max_length=MAX_STEPS)
+    view_dirs: list[Angle2] = Field(min_length=1, max_length=MAX_DIRECTIONS)
+    light_dirs: list[Angle2] = Field(min_length=1, max_length=MAX_DIRECTIONS)
+    exposure_bracket_s: list[float] | None = Field(None, max_length=MAX_BRACKET)
+    exposure_mode: Literal["fixed", "auto"] = "fixed"
+    camera_model: dict[str, Any] | None = None
+    noise_model: NoiseModelSpec | None = None
+    board: dict[str, Any]
+    sample_size_mm: tuple[float, float]
+
+    @model_validator(mode="after")
+    def _consistent(self):
+        n = self.n_steps
+        if len(self.pairs) != n:
+            raise ValueError(f"pairs has {len(self.pairs)} entries for n_steps = {n}")
+        nv, nl = len(self.view_dirs), len(self.light_dirs)
+        bad = [p for p in self.pairs if not (0 <= p[0] < nv and 0 <= p[1] < nl)]
+        if bad:
+            raise ValueError(f"pairs {bad[:3]} index outside the {nv} view x {nl} light tables")
+        if len(set(self.pairs)) != n:
+            raise ValueError("pairs lists a (view, light) pair twice")
+        if sorted(self.step_order) != list(range(n)):
+            raise ValueError(f"step_order is not a permutation of the {n} steps")
+        if self.step_joints is not None:
+            keys = [k for k in self.step_joints if not (k.isdigit() and int(k) < n)]
+            if keys:
+                raise ValueError(f"step_joints has keys {keys[:3]} that are not step indices below {n}")
+        for name in ("view_dirs", "light_dirs"):
+            for t, _ in getattr(self, name):
+                if not 0.0 <= t <= 90.0:
+                    raise ValueError(f"{name}: theta {t} outside [0, 90] degrees")
+        if any(not (0 < s <= 10_000) for s in self.sample_size_mm):
+            raise ValueError(f"sample_size_mm {list(self.sample_size_mm)} must be in (0, 10000] mm")
+        if self.exposure_bracket_s is not None and any(not (0 < t <= 3600) for t in self.exposure_bracket_s):
+            raise ValueError("exposure_bracket_s: times must be in (0, 3600] s")
+        return self
+
+
+# -- problems ----------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Problem:
+    """Something wrong in a scan folder: where (file, line), which field, and what."""
+
+    where: str
+    message: str
+    line: int | None = None
+    field: str | None = None
+    step: int | None = None
+
+    def __str__(self) -> str:
+        loc = self.where + (f":{self.line}" if self.line is not None else "")
+        return f"{loc}: {self.field + ': ' if self.field else ''}{self.message}"
+
+
 @dataclass
 class JournalState:
-    records: dict[int, dict] = field(default_factory=dict)
+    """What journal.jsonl proves: the last valid record of every step of the schedule."""
+
+    records: dict[int, JournalRecord] = field(default_factory=dict)
     torn_tail: bool = False        # the last line was incomplete (power lost while writing)
     bad_lines: list[int] = field(default_factory=list)
+    problems: list[Problem] = field(default_factory=list)
+    n_problems: int = 0            # all of them (``problems`` lists the first MAX_LISTED_PROBLEMS)
+    line_of: dict[int, int] = field(default_factory=dict)   # step -> line of its record
+
+    def add(self, problem: Problem) -> None:
+        self.n_problems += 1
+        if len(self.problems) < MAX_LISTED_PROBLEMS:
+            self.problems.append(problem)
+        if problem.line is not None and (not self.bad_lines or self.bad_lines[-1] != problem.line):
+            if len(self.bad_lines) < MAX_LISTED_PROBLEMS:
+                self.bad_lines.append(problem.line)
+
+
+def _validation_problems(exc: ValidationError, where: str, line: int | None) -> list[Problem]:
+    out = []
+    for text in format_validation_error(exc):
+        fld, _, msg = text.partition(": ")
+        out.append(Problem(where, msg or text, line=line, field=fld if msg else None))
+    return out
+
+
+def _plain_relative(rel: str) -> bool:
+    """A relative POSIX path of plain names: not absolute, no ``..``, no empty part, no NUL."""
+    p = PurePosixPath(rel)
+    return not (p.is_absolute() or "\\" in rel or "\x00" in rel or any(part in ("..", "") for part in rel.split("/"))
+                or not p.parts)
 
 
 class ScanFolder:
@@ -56,6 +286,7 @@ class ScanFolder:
 
     def __init__(self, root: Path):
         self.root = Path(root)
+        self._manifest_cache: tuple[tuple, Manifest] | None = None
 
     # -- layout --------------------------------------------------------------------------------
     @property
@@ -74,78 +305,365 @@ class ScanFolder:
     def btf_path(self) -> Path:
         return self.root / "btf.zarr"
 
+    @staticmethod
+    def raw_name(view_index: int, light_index: int, exposure_index: int) -> str:
+        return f"raw/v{view_index:03d}_l{light_index:03d}_e{exposure_index}.dng"
+
+    @staticmethod
+    def hdr_name(view_index: int, light_index: int) -> str:
+        return f"hdr/v{view_index:03d}_l{light_index:03d}.exr"
+
     def raw_path(self, view_index: int, light_index: int, exposure_index: int) -> Path:
-        return self.root / "raw" / f"v{view_index:03d}_l{light_index:03d}_e{exposure_index}.dng"
+        return self.root / self.raw_name(view_index, light_index, exposure_index)
 
     def hdr_path(self, view_index: int, light_index: int) -> Path:
-        return self.root / "hdr" / f"v{view_index:03d}_l{light_index:03d}.exr"
+        return self.root / self.hdr_name(view_index, light_index)
+
+    def path_of(self, rel: str) -> Path:
+        """The path of a folder-relative name read from a record, confined to the folder.
+
+        Absolute paths, ``..``, empty components and names that resolve (through a symbolic
+        link anywhere on the way) outside the folder raise :class:`ScanFolderError`."""
+        if not isinstance(rel, str) or not _plain_relative(rel):
+            raise ScanFolderError(f"{self.root}: path {rel!r} is not a plain relative path inside the folder (refused)")
+        p = self.root / rel
+        root = self.root.resolve()
+        try:
+            resolved = p.resolve()
+        except (OSError, RuntimeError):     # a symlink loop
+            raise ScanFolderError(f"{p}: cannot be resolved (a symbolic link loop?)") from None
+        if not resolved.is_relative_to(root):
+            raise ScanFolderError(f"{p}: resolves to {resolved}, outside the scan folder (refused)")
+        return p
 
     # -- manifest ------------------------------------------------------------------------------
     def create(self, manifest: dict) -> None:
         if self.manifest_path.exists():
             raise ScanFolderError(f"{self.root}: a scan already exists here (use --resume to continue it)")
-        for sub in ("raw", "hdr"):
-            (self.root / sub).mkdir(parents=True, exist_ok=True)
         doc = {"format": SCAN_FORMAT, "version": SCAN_FORMAT_VERSION,
                "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "software": software_versions(), **manifest}
+        try:
+            Manifest.model_validate_json(json.dumps(doc, allow_nan=False), strict=True)
+        except ValidationError as exc:
+            raise ScanFolderError(f"{self.manifest_path}: refusing to write an invalid manifest\n"
+                                  + "\n".join(f"  - {p}" for p in format_validation_error(exc))) from None
+        for sub in ("raw", "hdr"):
+            (self.root / sub).mkdir(parents=True, exist_ok=True)
         write_json_atomic(self.manifest_path, doc)
 
-    def manifest(self) -> dict:
+    def manifest(self) -> Manifest:
+        """The validated manifest (cached while the file does not change)."""
         try:
-            doc = json.loads(self.manifest_path.read_text())
+            st = os.lstat(self.manifest_path)
         except FileNotFoundError:
             raise ScanFolderError(f"{self.root}: no manifest.json (not a scan folder)") from None
-        except json.JSONDecodeError as exc:
-            raise ScanFolderError(f"{self.manifest_path}: not valid JSON ({exc})") from None
+        key = (st.st_ino, st.st_size, st.st_mtime_ns)
+        if self._manifest_cache is not None and self._manifest_cache[0] == key:
+            return self._manifest_cache[1]
+        man = self._read_manifest()
+        self._manifest_cache = (key, man)
+        return man
+
+    def _read_manifest(self) -> Manifest:
+        path = self.manifest_path
+        try:
+            data = read_regular_file(path, MAX_DOCUMENT_BYTES)
+        except FileFormatError as exc:
+            raise ScanFolderError(str(exc)) from None
+        except OSError as exc:
+            raise ScanFolderError(f"{path}: cannot read ({exc.strerror or exc})") from None
+        try:
+            doc = parse_json(data, path)
+        except FileFormatError as exc:
+            raise ScanFolderError(str(exc)) from None
+        if not isinstance(doc, dict):
+            raise ScanFolderError(f"{path}: must be a JSON object, not {type(doc).__name__}")
         if doc.get("format") != SCAN_FORMAT:
-            raise ScanFolderError(f"{self.manifest_path}: format is {doc.get('format')!r}, expected {SCAN_FORMAT!r}")
-        if int(doc.get("version", 0)) > SCAN_FORMAT_VERSION:
-            raise ScanFolderError(f"{self.manifest_path}: format version {doc['version']} is newer than this btfrig")
-        return doc
+            raise ScanFolderError(f"{path}: format is {doc.get('format')!r}, expected {SCAN_FORMAT!r}")
+        version = doc.get("version")
+        if isinstance(version, int) and not isinstance(version, bool) and version > SCAN_FORMAT_VERSION:
+            raise ScanFolderError(f"{path}: format version {version} is newer than this btfrig reads "
+                                  f"({SCAN_FORMAT_VERSION})")
+        try:
+            return Manifest.model_validate_json(data, strict=True)
+        except ValidationError as exc:
+            raise ScanFolderError(f"{path}: invalid manifest\n"
+                                  + "\n".join(f"  - {p}" for p in format_validation_error(exc))) from None
 
     # -- journal -------------------------------------------------------------------------------
-    def append_record(self, record: dict) -> None:
-        line = (json.dumps(record, separators=(",", ":")) + "\n").encode()
-        fd = os.open(self.journal_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    def expected_files(self, view_index: int, light_index: int, n_exposures: int) -> list[str]:
+        """The files a step writes, in record order: one DNG per exposure, then the EXR."""
+        return [self.raw_name(view_index, light_index, k) for k in range(n_exposures)] + \
+            [self.hdr_name(view_index, light_index)]
+
+    def check_record(self, rec: JournalRecord, man: Manifest) -> str | None:
+        """Why a (typed) record does not belong to this scan's schedule, or None if it does."""
+        if rec.step >= man.n_steps:
+            return f"step {rec.step} is outside the schedule's {man.n_steps} steps"
+        want = man.pairs[rec.step]
+        if (rec.view_index, rec.light_index) != tuple(want):
+            return (f"step {rec.step} is (view {want[0]}, light {want[1]}) in the manifest, "
+                    f"not (view {rec.view_index}, light {rec.light_index})")
+        for name, got, table, idx in (("view", rec.view, man.view_dirs, rec.view_index),
+                                      ("light", rec.light, man.light_dirs, rec.light_index)):
+            ref = table[idx]
+            if abs(got[0] - ref[0]) > DIRECTION_MATCH_DEG or abs((got[1] - ref[1] + 180.0) % 360.0 - 180.0) > DIRECTION_MATCH_DEG:
+                return f"{name} {list(got)} is not the manifest's direction {list(ref)} for index {idx}"
+        want_files = self.expected_files(rec.view_index, rec.light_index, len(rec.exposures_s))
+        got_files = [f.path for f in rec.files]
+        if got_files != want_files:
+            return f"files {got_files[:3]}... are not the step's files {want_files[:3]}..."
+        return None
+
+    def _lines(self) -> Iterator[tuple[int, bytes, bool]]:
+        """(line number, bytes, complete) of journal.jsonl, streamed; an over-long line is
+        yielded truncated to MAX_JOURNAL_LINE_BYTES + 1 bytes (so it is refused, not held)."""
+        with open_regular(self.journal_path) as f:
+            no = 0
+            while True:
+                line = f.readline(MAX_JOURNAL_LINE_BYTES + 1)
+                if not line:
+                    return
+                no += 1
+                if len(line) > MAX_JOURNAL_LINE_BYTES and not line.endswith(b"\n"):
+                    while True:                     # skip the rest of the over-long line
+                        more = f.readline(1 << 20)
+                        if not more or more.endswith(b"\n"):
+                            break
+                    yield no, line, True
+                    continue
+                yield no, line.rstrip(b"\n"), line.endswith(b"\n")
+
+    def read_journal(self, manifest: Manifest | None = None) -> JournalState:
+        """Every valid record of a step of the schedule (the last one wins); bad lines are
+        reported with their line number and field. Reads only; never changes the folder."""
+        st = JournalState()
         try:
+            os.lstat(self.journal_path)
+        except FileNotFoundError:
+            return st
+        man = manifest or self.manifest()
+        where = str(self.journal_path)
+        try:
+            for no, line, complete in self._lines():
+                if not complete:
+                    st.torn_tail = True        # no newline: the write of this record did not complete
+                    break
+                if not line.strip():
+                    continue
+                if len(line) > MAX_JOURNAL_LINE_BYTES:
+                    st.add(Problem(where, f"line longer than {MAX_JOURNAL_LINE_BYTES} bytes (refused)", line=no))
+                    continue
+                try:
+                    rec = JournalRecord.model_validate_json(line, strict=True)
+                except ValidationError as exc:
+                    for p in _validation_problems(exc, where, no):
+                        st.add(p)
+                    continue
+                why = self.check_record(rec, man)
+                if why is not None:
+                    st.add(Problem(where, why + " (record refused)", line=no, step=rec.step))
+                    continue
+                st.records[rec.step] = rec
+                st.line_of[rec.step] = no
+        except FileFormatError as exc:
+            raise ScanFolderError(str(exc)) from None
+        except OSError as exc:
+            raise ScanFolderError(f"{where}: cannot read ({exc.strerror or exc})") from None
+        return st
+
+    def check_layout(self) -> None:
+        """Before writing into the folder: raw/ and hdr/ are directories of the folder itself and
+        the journal and log are regular files, not symbolic links that would send writes elsewhere."""
+        for sub in ("raw", "hdr"):
+            p = self.root / sub
+            try:
+                st = os.lstat(p)
+            except FileNotFoundError:
+                p.mkdir(parents=True)
+                continue
+            if not stat.S_ISDIR(st.st_mode):
+                raise ScanFolderError(f"{p}: not a directory of the scan folder (a symbolic link or a file; refused)")
+        for p in (self.journal_path, self.log_path, self.manifest_path):
+            try:
+                st = os.lstat(p)
+            except FileNotFoundError:
+                continue
+            if not stat.S_ISREG(st.st_mode):
+                raise ScanFolderError(f"{p}: not a regular file (a symbolic link or a special file; refused)")
+
+    def append_record(self, record: dict | JournalRecord) -> JournalRecord:
+        """Validate a record (typed, and of this scan's schedule), append it, fsynced; return it."""
+        if isinstance(record, dict):
+            try:
+                record = JournalRecord.model_validate_json(json.dumps(record, allow_nan=False), strict=True)
+            except ValidationError as exc:
+                raise ScanFolderError(f"{self.journal_path}: refusing to append an invalid record: "
+                                      + "; ".join(format_validation_error(exc))) from None
+        why = self.check_record(record, self.manifest())
+        if why is not None:
+            raise ScanFolderError(f"{self.journal_path}: refusing to append a record: {why}")
+        line = (json.dumps(record.as_json(), separators=(",", ":"), allow_nan=False) + "\n").encode()
+        fd = os.open(self.journal_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND | os.O_NOFOLLOW, 0o644)
+        try:
+            if not stat.S_ISREG(os.fstat(fd).st_mode):
+                raise ScanFolderError(f"{self.journal_path}: not a regular file (refused)")
             os.write(fd, line)
             os.fsync(fd)
         finally:
             os.close(fd)
-
-    def read_journal(self) -> JournalState:
-        st = JournalState()
-        if not self.journal_path.exists():
-            return st
-        data = self.journal_path.read_bytes()
-        lines = data.split(b"\n")
-        if lines and lines[-1] != b"":
-            st.torn_tail = True        # no newline: the write of this record did not complete
-            lines = lines[:-1]
-        for no, line in enumerate(lines, 1):
-            if not line.strip():
-                continue
-            try:
-                rec = json.loads(line)
-                st.records[int(rec["step"])] = rec
-            except (json.JSONDecodeError, KeyError, TypeError, ValueError):
-                st.bad_lines.append(no)
-        return st
+        return record
 
     def repair_journal(self, st: JournalState) -> None:
-        """Drop a torn last line so later appends start on a fresh line."""
+        """Drop a torn last line so later appends start on a fresh line (the executor does this
+        before it appends; readers never do)."""
         if st.torn_tail:
-            data = self.journal_path.read_bytes()
+            data = read_regular_file(self.journal_path, os.lstat(self.journal_path).st_size)
             keep = data[: data.rfind(b"\n") + 1]
             write_bytes_atomic(self.journal_path, keep)
 
-    def verify_record(self, rec: dict) -> list[str]:
+    # -- files ---------------------------------------------------------------------------------
+    def file_problem(self, entry: FileEntry) -> str | None:
+        """Why a record's file is not intact (None when it matches its checksum)."""
+        try:
+            p = self.path_of(entry.path)
+        except ScanFolderError as exc:
+            return str(exc)
+        try:
+            digest = sha256_file(p)
+        except FileNotFoundError:
+            return f"{entry.path}: missing"
+        except FileFormatError as exc:
+            msg = str(exc)
+            return f"{entry.path}: {msg.removeprefix(f'{p}: ')}"
+        except OSError as exc:
+            return f"{entry.path}: unreadable ({exc.strerror or exc})"
+        if digest != entry.sha256:
+            return f"{entry.path}: checksum mismatch"
+        return None
+
+    def verify_record(self, rec: JournalRecord) -> list[str]:
         """Problems with a journaled step's files (empty when every file matches its checksum)."""
-        problems = []
-        for f in rec.get("files", []):
-            p = self.root / f["path"]
-            if not p.exists():
-                problems.append(f"{f['path']}: missing")
-            elif sha256_file(p) != f["sha256"]:
-                problems.append(f"{f['path']}: checksum mismatch")
-        return problems
+        return [p for p in (self.file_problem(f) for f in rec.files) if p is not None]
+
+    def record_bytes(self, rec: JournalRecord) -> int:
+        """Bytes a journaled step's files take on disk (0 for files that are gone or refused)."""
+        total = 0
+        for f in rec.files:
+            try:
+                st = os.lstat(self.path_of(f.path))
+            except (OSError, ScanFolderError):
+                continue
+            if stat.S_ISREG(st.st_mode):
+                total += st.st_size
+        return total
+
+    def verified_records(self, kinds: tuple[str, ...] = ("hdr",)) -> dict[tuple[int, int], JournalRecord]:
+        """The journal's records by (view, light), after checking the sha256 of each record's
+        files of the given kinds (``"raw"``, ``"hdr"``); raises :class:`ChecksumMismatch` naming
+        every file that is missing or altered. What rectification reads goes through this."""
+        man = self.manifest()
+        st = self.read_journal(man)
+        bad = []
+        for rec in st.records.values():
+            for f in rec.files:
+                if f.path.split("/", 1)[0] in kinds:
+                    why = self.file_problem(f)
+                    if why is not None:
+                        bad.append(f"step {rec.step}: {why}")
+        if bad:
+            more = f" (and {len(bad) - 10} more)" if len(bad) > 10 else ""
+            raise ChecksumMismatch(f"{self.root}: {len(bad)} files do not match the journal: "
+                                   + "; ".join(bad[:10]) + more + "; resume the scan to recapture them")
+        return {(r.view_index, r.light_index): r for r in st.records.values()}
+
+
+# -- verification ------------------------------------------------------------------------------
+@dataclass
+class ScanVerification:
+    """What :func:`verify_scan` found. ``ok`` only when nothing is wrong and every step is there."""
+
+    folder: str
+    steps_total: int = 0
+    steps_intact: int = 0
+    missing_steps: list[int] = field(default_factory=list)
+    corrupt_steps: list[int] = field(default_factory=list)
+    problems: list[Problem] = field(default_factory=list)
+    n_problems: int = 0
+    files_checked: int = 0
+    bytes_checked: int = 0
+    journal_torn_tail: bool = False
+    btf: dict | None = None
+
+    def add(self, problem: Problem) -> None:
+        self.n_problems += 1
+        if len(self.problems) < MAX_LISTED_PROBLEMS:
+            self.problems.append(problem)
+
+    @property
+    def complete(self) -> bool:
+        return self.steps_total > 0 and self.steps_intact == self.steps_total
+
+    @property
+    def ok(self) -> bool:
+        return self.complete and self.n_problems == 0
+
+    def as_dict(self) -> dict:
+        return {
+            "folder": self.folder, "ok": self.ok, "complete": self.complete,
+            "steps_total": self.steps_total, "steps_intact": self.steps_intact,
+            "missing_steps": self.missing_steps[:MAX_LISTED_PROBLEMS],
+            "corrupt_steps": self.corrupt_steps[:MAX_LISTED_PROBLEMS],
+            "files_checked": self.files_checked, "bytes_checked": self.bytes_checked,
+            "journal_torn_tail": self.journal_torn_tail,
+            "n_problems": self.n_problems, "problems": [str(p) for p in self.problems],
+            "btf": self.btf,
+        }
+
+
+def verify_scan(folder: ScanFolder, check_files: bool = True) -> ScanVerification:
+    """Check a scan folder without changing it: the manifest, every journal line, every file's
+    checksum. Raises :class:`ScanFolderError` only when there is no valid manifest (nothing else
+    can be judged without it); everything else is a :class:`Problem` in the result."""
+    man = folder.manifest()
+    out = ScanVerification(str(folder.root), steps_total=man.n_steps)
+    st = folder.read_journal(man)
+    out.journal_torn_tail = st.torn_tail
+    if st.torn_tail:
+        out.add(Problem(str(folder.journal_path), "last line is incomplete (a write was cut; resume drops it)"))
+    for p in st.problems:
+        out.add(p)
+    out.n_problems += st.n_problems - len(st.problems)
+    for step in range(man.n_steps):
+        rec = st.records.get(step)
+        if rec is None:
+            out.missing_steps.append(step)
+            continue
+        if not check_files:
+            out.steps_intact += 1
+            continue
+        bad = []
+        for f in rec.files:
+            why = folder.file_problem(f)
+            out.files_checked += 1
+            if why is None:
+                out.bytes_checked += os.lstat(folder.root / f.path).st_size
+            else:
+                bad.append(why)
+        if bad:
+            out.corrupt_steps.append(step)
+            for why in bad:
+                out.add(Problem(str(folder.journal_path), why, line=st.line_of.get(step), step=step))
+        else:
+            out.steps_intact += 1
+    return out
+
+
+def record_sources(records: dict[tuple[int, int], JournalRecord] | list[JournalRecord]) -> list[dict]:
+    """What a product (btf.zarr) was made from: ``[{"step", "path", "sha256"}, ...]`` of the HDR
+    images, by step. Stored by rectification in btf.zarr's ``sources`` attribute and compared
+    with the journal by ``btfrig verify``."""
+    recs = records.values() if isinstance(records, dict) else records
+    return [{"step": r.step, "path": r.files[-1].path, "sha256": r.files[-1].sha256}
+            for r in sorted(recs, key=lambda r: r.step)]
+

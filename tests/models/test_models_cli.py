@@ -49,8 +49,9 @@ def test_fit_errors(scan, tmp_path, capsys):
     root, _ = scan
     code, _, err = run(["fit", str(tmp_path / "nothing"), "--method", "ptm-rf"], capsys)
     assert code == 2 and "no such btf.zarr" in err
-    code, _, err = run(["fit", str(root), "--method", "pca-rf", "--k", "0"], capsys)
-    assert code == 2 and "n_components" in err
+    with pytest.raises(SystemExit) as ei:       # refused by the command line itself (a count of 0)
+        run(["fit", str(root), "--method", "pca-rf", "--k", "0"], capsys)
+    assert ei.value.code == 2 and "argument --k: 0 is outside" in capsys.readouterr().err
 
 
 def test_render_exr(scan, tmp_path, capsys):

@@ -1,0 +1,136 @@
+"""``btfrig verify DIR``: is a scan folder intact, and are its products made from what it holds?
+
+Checked, reading only (nothing in the folder is changed):
+
+1. the manifest (typed and consistent, :class:`btfrig.formats.scan.Manifest`);
+2. every journal line (typed, of a step of the schedule, files confined to the folder);
+3. every file of every record against its sha256;
+4. ``btf.zarr``: its content against the digest sealed into it when it was written, and the
+   images it records as its sources (``sources``) against the journal's HDR images;
+5. ``models/<name>/``: readable, and fitted from the ``btf.zarr`` that is there now (its
+   ``source.json`` records the content digest of the cube it was fitted from).
+
+A scan is "ok" only when every step is captured and intact and nothing above is wrong.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from btfrig.core.io import FileFormatError, parse_json, read_regular_file, write_json_atomic
+from btfrig.core.limits import MAX_LISTED_PROBLEMS
+from btfrig.formats.btfzarr import BTFFormatError, content_digest, open_btf
+from btfrig.formats.scan import ScanFolder, record_sources, verify_scan
+
+MODEL_SOURCE = "source.json"
+MODEL_SOURCE_FORMAT = "btfrig-model-source"
+
+
+def record_model_source(model_dir: Path, btf_path: Path) -> dict:
+    """Write ``model_dir/source.json``: which ``btf.zarr`` (path and content digest) a model was
+    fitted from, so ``btfrig verify`` can tell when the cube changed after the fit."""
+    data = open_btf(btf_path, load=False, allow_sparse=True)
+    digest = data.attrs.get("content_sha256")
+    if not isinstance(digest, str):
+        digest = content_digest(btf_path)
+    doc = {"format": MODEL_SOURCE_FORMAT, "version": 1, "btf": str(Path(btf_path).resolve()),
+           "content_sha256": digest}
+    write_json_atomic(Path(model_dir) / MODEL_SOURCE, doc)
+    return doc
+
+
+def _check_btf(folder: ScanFolder, journal_sources: list[dict], problems: list[str]) -> dict | None:
+    path = folder.btf_path
+    if not os.path.lexists(path):
+        return None
+    out: dict = {"path": str(path), "sealed": False, "sources_match": False, "content_sha256": None}
+    if os.path.islink(path) or not path.is_dir():
+        problems.append(f"{path}: not a directory of the scan folder (refused)")
+        return out
+    try:
+        data = open_btf(path, load=False, allow_sparse=True)
+        digest = content_digest(path)
+    except (BTFFormatError, FileFormatError) as exc:
+        problems.append(str(exc))
+        return out
+    except OSError as exc:
+        problems.append(f"{path}: unreadable ({exc.strerror or exc})")
+        return out
+    out["content_sha256"] = digest
+    man = folder.manifest()
+    if data.shape[:2] != (len(man.view_dirs), len(man.light_dirs)):
+        problems.append(f"{path}: {data.shape[0]} x {data.shape[1]} images, the manifest has "
+                        f"{len(man.view_dirs)} views x {len(man.light_dirs)} lights")
+    sealed = data.attrs.get("content_sha256")
+    if sealed is None:
+        problems.append(f"{path}: no content digest (written by an older btfrig); rectify again to verify it")
+    elif sealed != digest:
+        problems.append(f"{path}: content changed since it was written (digest mismatch)")
+    else:
+        out["sealed"] = True
+    sources = data.attrs.get("sources")
+    if sources is None:
+        problems.append(f"{path}: does not record the images it was made from; rectify again to verify it")
+    elif sources != journal_sources:
+        got = {(s.get("step"), s.get("sha256")) for s in sources if isinstance(s, dict)}
+        want = {(s["step"], s["sha256"]) for s in journal_sources}
+        differ = sorted(st for st, _ in (got ^ want) if isinstance(st, int))
+        problems.append(f"{path}: made from images that are not the journal's "
+                        f"(steps {differ[:10]}{'...' if len(differ) > 10 else ''}); rectify again")
+    else:
+        out["sources_match"] = True
+    return out
+
+
+def _check_models(folder: ScanFolder, btf_digest: str | None, problems: list[str]) -> list[dict]:
+    from btfrig.models.base import ModelError, read_model_folder
+
+    base = folder.root / "models"
+    if not base.is_dir() or base.is_symlink():
+        return []
+    out = []
+    for d in sorted(p for p in base.iterdir() if p.is_dir() and not p.is_symlink())[:MAX_LISTED_PROBLEMS]:
+        info = {"path": str(d), "readable": False, "source_matches": False}
+        out.append(info)
+        try:
+            read_model_folder(d)
+            info["readable"] = True
+        except (ModelError, OSError) as exc:
+            problems.append(f"{d}: {exc}")
+            continue
+        src = d / MODEL_SOURCE
+        try:
+            doc = parse_json(read_regular_file(src, 1 << 20), src)
+        except FileNotFoundError:
+            problems.append(f"{d}: no {MODEL_SOURCE} (which btf.zarr it was fitted from is not recorded)")
+            continue
+        except (FileFormatError, OSError) as exc:
+            problems.append(f"{src}: {exc}")
+            continue
+        digest = doc.get("content_sha256") if isinstance(doc, dict) else None
+        if btf_digest is None:
+            problems.append(f"{d}: fitted from a btf.zarr that is no longer there")
+        elif digest != btf_digest:
+            problems.append(f"{d}: fitted from another btf.zarr than the one there now; fit again")
+        else:
+            info["source_matches"] = True
+    return out
+
+
+def verify(folder: ScanFolder, check_files: bool = True) -> dict:
+    """Everything :mod:`btfrig.verify` checks, as a JSON-able report with ``ok``."""
+    ver = verify_scan(folder, check_files=check_files)
+    report = ver.as_dict()
+    extra: list[str] = []
+    st = folder.read_journal()
+    man = folder.manifest()
+    wanted = [st.records[i] for i in range(man.n_steps) if i in st.records]
+    btf = _check_btf(folder, record_sources(wanted), extra)
+    report["btf"] = btf
+    report["models"] = _check_models(folder, btf["content_sha256"] if btf else None, extra)
+    report["problems"] += extra
+    report["n_problems"] += len(extra)
+    report["ok"] = ver.ok and not extra
+    return report
+
