@@ -15,6 +15,7 @@ import time
 from rich.console import Console
 from rich.table import Table
 
+from btfrig.cli import print_json
 from btfrig.cli.args import positive_float
 
 
@@ -79,9 +80,9 @@ def run(args: argparse.Namespace) -> int:
             console.print(f"[red]device error:[/red] {exc}", highlight=False)
             console.print("rig left safe: lights off, motion stopped")
             if args.json:
-                print(json.dumps({**report, "ok": False, "error": str(exc)}, indent=2))
+                print_json({**report, "ok": False, "error": str(exc)})
             return 1
         console.print(f"all devices ready in {time.monotonic() - t0:.2f} s")
     if args.json:
-        print(json.dumps({**report, "ok": True, "seconds": round(time.monotonic() - t0, 3)}, indent=2))
+        print_json({**report, "ok": True, "seconds": round(time.monotonic() - t0, 3)})
     return 0

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from btfrig.cli import print_json
 from btfrig.cli.args import bounded_int
 from btfrig.core.errors import EXIT_FAILED, EXIT_OK, EXIT_USAGE
 
@@ -111,7 +112,7 @@ def cmd_fit(args) -> int:
         res["mae_lab"] = None
         res["mae_lab_note"] = "not pixelwise ([FH09] sec. 7.2): use btfrig synth and compare statistics"
     if args.json:
-        print(json.dumps(res, indent=2))
+        print_json(res)
         return EXIT_OK
     p = model.params
     opts = {k: p[k] for k in ("n_components", "n_clusters", "n_subspace", "levels", "iterations", "solver") if k in p}
@@ -153,7 +154,10 @@ def cmd_render(args) -> int:
     write_exr(out, img)
     res = {"model": str(args.model), "method": model.method, "light": list(args.light), "view": list(args.view),
            "output": str(out), "shape": list(img.shape), "mean_rgb": img.reshape(-1, 3).mean(0).tolist()}
-    print(json.dumps(res, indent=2) if args.json else f"wrote {out} ({img.shape[1]} x {img.shape[0]}, {model.method})")
+    if args.json:
+        print_json(res)
+    else:
+        print(f"wrote {out} ({img.shape[1]} x {img.shape[0]}, {model.method})")
     return EXIT_OK
 
 
@@ -201,8 +205,10 @@ def cmd_synth(args) -> int:
            "enlarged_by": ("mrf synthesis" if model.method in ("gmrf", "car2d", "car3d") else
                            "periodic repetition of the toroidal tile" if model.method == "tiling" else
                            "quilting of the parametric planes")}
-    print(json.dumps(res, indent=2) if args.json else
-          f"wrote {out / 'btf.zarr'} ({nv} x {nl} images of {w} x {h}) in {seconds:.1f} s ({res['enlarged_by']})")
+    if args.json:
+        print_json(res)
+    else:
+        print(f"wrote {out / 'btf.zarr'} ({nv} x {nl} images of {w} x {h}) in {seconds:.1f} s ({res['enlarged_by']})")
     return EXIT_OK
 
 
@@ -246,7 +252,7 @@ def cmd_compare(args) -> int:
     res["outputs"] = {"markdown": str(out / "compare.md"), "json": str(out / "compare.json"),
                       "png": str(out / "mae_per_view.png")}
     if args.json:
-        print(json.dumps(res, indent=2))
+        print_json(res)
     else:
         print(md)
         print(f"wrote {out / 'compare.md'}, {out / 'compare.json'}, {out / 'mae_per_view.png'}")

@@ -15,6 +15,7 @@ import argparse
 import json
 from pathlib import Path
 
+from btfrig.cli import print_json
 from btfrig.cli.args import bounded_int, positive_float
 
 
@@ -76,7 +77,7 @@ def run_cost(args) -> int:
     rows = measure_cost(scene, args.size, default_effect_sets(scene, args.every_effect), max(args.repeat, 1),
                         _dirs(scene, args))
     if args.json:
-        print(json.dumps(rows, indent=2))
+        print_json(rows)
     else:
         print(format_rows(scene, rows), end="")
     return 0

@@ -84,6 +84,7 @@ def test_every_command_prints_one_json_document(tmp_path, capsys):
     fit = run(["fit", str(scan), "--method", "pca-rf", "--k", "2", "--json"])
     assert fit["method"] == "pca-rf" and fit["mae_lab"] < 5
     assert run(["report", str(scan), "--json"])["mae_lab_model_vs_measured"] == pytest.approx(fit["mae_lab"], rel=1e-3)
+    assert run(["verify", str(scan), "--json"])["ok"] is True
     assert run(["render", str(scan / "models" / "pca-rf"), "--light", "20,45", "--view", "10,0",
                 "-o", str(tmp_path / "r.exr"), "--json"])["shape"] == [16, 16, 3]
     assert run(["synth", str(scan / "models" / "pca-rf"), "--size", "24x20", "-o", str(tmp_path / "syn"),
