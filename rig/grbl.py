@@ -88,6 +88,11 @@ GRBL_ALARMS = {
 
 _STATUS = re.compile(r"^<([A-Za-z]+(?::\d)?)\|MPos:(-?\d+\.\d+),(-?\d+\.\d+),(-?\d+\.\d+)(?:\|FS:(\d+),(\d+))?.*>$")
 _BANNER = re.compile(r"^Grbl (\d+\.\d+\w?) \['\$' for help\]$")
+_CODE = re.compile(r"^(\d{1,3})$")
+_SETTING = re.compile(r"^\$(\d{1,3})=(-?\d{1,10}(?:\.\d{1,6})?)$")
+#: A reply line longer than this is garbage (GRBL's longest, a status report with every field, is
+#: under 100 characters; a ``$$`` line under 30): the driver gives up on it instead of buffering.
+MAX_LINE_BYTES = 256
 
 
 @dataclass(frozen=True)
@@ -98,6 +103,53 @@ class GrblStatus:
     mpos: tuple[float, float, float]
     feed: float
     raw: str
+
+
+@dataclass(frozen=True)
+class GrblLine:
+    """One line from the controller, classified (the GRBL 1.1 interface document's message types).
+
+    ``kind``: ``"ok"``, ``"error"`` (``code``), ``"alarm"`` (``code``), ``"message"`` (a
+    ``[...]`` feedback line), ``"banner"`` (``text`` = the version), ``"status"`` (``status``),
+    ``"setting"`` (``code`` = the setting number, ``value``), ``"malformed"`` (an ``error:`` or
+    ``ALARM:`` line whose code does not parse) or ``"other"``."""
+
+    kind: str
+    text: str
+    code: int | None = None
+    value: float | None = None
+    status: GrblStatus | None = None
+
+
+def parse_status(line: str) -> GrblStatus | None:
+    """A status report ``<State|MPos:x,y,z|FS:f,s|...>``, or None if ``line`` is not one."""
+    m = _STATUS.match(line)
+    if not m:
+        return None
+    return GrblStatus(m.group(1), (float(m.group(2)), float(m.group(3)), float(m.group(4))),
+                      float(m.group(5) or 0), line)
+
+
+def parse_line(line: str) -> GrblLine:
+    """Classify one received line (without its CR/LF). Never raises."""
+    if line == "ok":
+        return GrblLine("ok", line)
+    for prefix, kind in (("error:", "error"), ("ALARM:", "alarm")):
+        if line.startswith(prefix):
+            m = _CODE.match(line[len(prefix):])
+            return GrblLine(kind, line, int(m.group(1))) if m else GrblLine("malformed", line)
+    if line.startswith("[") and line.endswith("]"):
+        return GrblLine("message", line)
+    m = _BANNER.match(line)
+    if m:
+        return GrblLine("banner", m.group(1))
+    st = parse_status(line)
+    if st is not None:
+        return GrblLine("status", line, status=st)
+    m = _SETTING.match(line)
+    if m:
+        return GrblLine("setting", line, int(m.group(1)), float(m.group(2)))
+    return GrblLine("other", line)
 
 
 class GrblGantry:
@@ -144,10 +196,17 @@ class GrblGantry:
                 raw = raw.rstrip(b"\r")
                 if not raw:
                     continue
+                if len(raw) > MAX_LINE_BYTES:
+                    raise ProtocolError(self.name, self.port, f"reply line longer than {MAX_LINE_BYTES} bytes",
+                                        raw[:MAX_LINE_BYTES])
                 try:
                     return raw.decode("ascii")
                 except UnicodeDecodeError:
                     raise ProtocolError(self.name, self.port, "non-ASCII reply", raw) from None
+            if len(self._buf) > MAX_LINE_BYTES:
+                data = bytes(self._buf[:MAX_LINE_BYTES])
+                self._buf.clear()
+                raise ProtocolError(self.name, self.port, f"no line end within {MAX_LINE_BYTES} bytes", data)
             if time.monotonic() > deadline:
                 raise DeviceTimeout(self.name, self.port, "no complete reply in time", bytes(self._buf))
             try:
@@ -158,16 +217,18 @@ class GrblGantry:
 
     def _push(self, line: str) -> bool:
         """Handle pushed messages. Returns True if the line was one."""
-        if line.startswith("ALARM:"):
-            try:
-                code = int(line[6:])
-            except ValueError:
-                raise ProtocolError(self.name, self.port, "malformed alarm", line.encode()) from None
+        parsed = parse_line(line)
+        if parsed.kind == "alarm":
+            code = parsed.code
             raise GrblAlarm(self.name, self.port, code, GRBL_ALARMS.get(code, "unknown alarm code"), line.encode())
-        if line.startswith("[") and line.endswith("]"):
+        if parsed.kind == "malformed" and line.startswith("ALARM:"):
+            raise ProtocolError(self.name, self.port, "malformed alarm", line.encode())
+        if parsed.kind == "message":
+            if len(self.messages) >= 1000:
+                del self.messages[:500]          # a chatty controller must not grow memory
             self.messages.append(line)
             return True
-        if _BANNER.match(line):
+        if parsed.kind == "banner":
             raise DeviceError(self.name, self.port, "controller reset itself (startup banner seen): "
                               "queued motion is lost and the position may be; home again", line.encode())
         return False
@@ -223,15 +284,15 @@ class GrblGantry:
         info: list[str] = []
         while True:
             reply = self._readline(deadline)
-            if reply == "ok":
+            parsed = parse_line(reply)
+            if parsed.kind == "ok":
                 return info
-            if reply.startswith("error:"):
-                try:
-                    code = int(reply[6:])
-                except ValueError:
-                    raise ProtocolError(self.name, self.port, f"malformed error reply to {line!r}", reply.encode()) from None
+            if parsed.kind == "error":
+                code = parsed.code
                 raise GrblError(self.name, self.port, code, GRBL_ERRORS.get(code, "unknown error code"),
                                 reply.encode(), command=line)
+            if parsed.kind == "malformed" and reply.startswith("error:"):
+                raise ProtocolError(self.name, self.port, f"malformed error reply to {line!r}", reply.encode())
             if self._push(reply):
                 info.append(reply)
                 continue
@@ -254,10 +315,9 @@ class GrblGantry:
                     line = self._readline(deadline)
                     if self._push(line):
                         continue
-                    m = _STATUS.match(line)
-                    if m:
-                        return GrblStatus(m.group(1), tuple(float(m.group(i)) for i in (2, 3, 4)),
-                                          float(m.group(5) or 0), line)
+                    st = parse_status(line)
+                    if st is not None:
+                        return st
                     last = line.encode()
                     break  # garbled: poll again
             except DeviceTimeout as exc:

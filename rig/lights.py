@@ -35,6 +35,7 @@ import re
 import termios
 import threading
 import time
+from dataclasses import dataclass
 
 import serial
 from btfrig.rig.config import LightControllerConfig
@@ -65,6 +66,79 @@ def unframe(raw: bytes) -> str | None:
     if not m or checksum(m.group(1)) != m.group(2):
         return None
     return m.group(1)
+
+
+#: A received line longer than this is garbage (the longest reply, ``STATE?`` with every LED of
+#: 16 arcs on, is far shorter): the driver gives up on it instead of buffering.
+MAX_LINE_BYTES = 4096
+
+
+@dataclass(frozen=True)
+class LightReply:
+    """One received line, classified. ``kind``: ``"ok"`` (``echo`` = the command word it answers,
+    ``rest``), ``"err"`` (``echo``, ``code``), ``"push"`` (``rest`` = ``!WATCHDOG`` ...),
+    ``"garbled"`` (checksum missing or wrong), ``"malformed"`` (an ``ERR`` line without a code)
+    or ``"other"``."""
+
+    kind: str
+    echo: str = ""
+    rest: str = ""
+    code: int | None = None
+
+
+def parse_reply(raw: bytes) -> LightReply:
+    """Classify one received line (with or without its ``\\n``). Never raises."""
+    text = unframe(raw)
+    if text is None:
+        return LightReply("garbled")
+    if text.startswith("!"):
+        return LightReply("push", rest=text)
+    if text.startswith("OK "):
+        _, echo, *rest = text.split(" ", 2)
+        return LightReply("ok", echo, rest[0] if rest else "")
+    if text.startswith("ERR "):
+        parts = text.split(" ", 3)
+        echo = parts[1] if len(parts) >= 2 else ""
+        if len(parts) >= 3 and re.fullmatch(r"\d{1,3}", parts[2]):
+            return LightReply("err", echo, parts[3] if len(parts) > 3 else "", int(parts[2]))
+        return LightReply("malformed", echo, text)
+    return LightReply("other", rest=text)
+
+
+def parse_ident(text: str) -> tuple[str, list[int]] | None:
+    """``BTFLIGHT <fw> ARCS <n> LEDS <n0>,<n1>,...`` -> (firmware, LEDs per arc), else None."""
+    m = re.fullmatch(r"BTFLIGHT (\S{1,64}) ARCS (\d{1,2}) LEDS (\d{1,4}(?:,\d{1,4}){0,15})", text)
+    if not m:
+        return None
+    leds = [int(x) for x in m.group(3).split(",")]
+    if int(m.group(2)) != len(leds):
+        return None
+    return m.group(1), leds
+
+
+def parse_state(text: str) -> dict | None:
+    """``<n> [<arc>:<led>:<lvl> ...] [flags]`` -> ``{"on": {(arc, led): level}, "flags": [...]}``."""
+    parts = text.split()
+    if not parts or not re.fullmatch(r"\d{1,4}", parts[0]):
+        return None
+    n = int(parts[0])
+    if len(parts) < 1 + n:
+        return None
+    on = {}
+    for p in parts[1:1 + n]:
+        m = re.fullmatch(r"(\d{1,2}):(\d{1,4}):(\d{1,4})", p)
+        if not m or int(m.group(3)) > 1000:
+            return None
+        on[(int(m.group(1)), int(m.group(2)))] = int(m.group(3)) / 1000.0
+    return {"on": on, "flags": parts[1 + n:]}
+
+
+def parse_temperatures(text: str) -> list[float] | None:
+    """``<t_arc0> <t_arc1> ...`` (degrees C) -> the temperatures, else None."""
+    parts = text.split()
+    if not parts or len(parts) > 16 or not all(re.fullmatch(r"-?\d{1,3}(?:\.\d{1,3})?", p) for p in parts):
+        return None
+    return [float(p) for p in parts]
 
 
 class LightController:
@@ -101,6 +175,10 @@ class LightController:
                 raw = bytes(self._buf[: i + 1])
                 del self._buf[: i + 1]
                 return raw
+            if len(self._buf) > MAX_LINE_BYTES:
+                data = bytes(self._buf[:MAX_LINE_BYTES])
+                self._buf.clear()
+                raise ProtocolError(self.name, self.port, f"no line end within {MAX_LINE_BYTES} bytes", data)
             if time.monotonic() > deadline:
                 raise DeviceTimeout(self.name, self.port, "no complete reply in time", bytes(self._buf))
             try:
@@ -129,45 +207,41 @@ class LightController:
                 try:
                     while True:
                         raw = self._readline(deadline)
-                        text = unframe(raw)
-                        if text is None:
+                        r = parse_reply(raw)
+                        if r.kind == "garbled":
                             last = raw
                             break                       # garbled: retry the (idempotent) command
-                        if text.startswith("!"):
-                            self.pushed.append(text)
-                            self._tripped = text
+                        if r.kind == "push":
+                            if len(self.pushed) >= 1000:
+                                del self.pushed[:500]   # a chatty controller must not grow memory
+                            self.pushed.append(r.rest)
+                            self._tripped = r.rest
                             continue
-                        if text.startswith("OK "):
-                            _, echo, *rest = text.split(" ", 2)
-                            if echo != cmd:
+                        if r.kind == "ok":
+                            if r.echo != cmd:
                                 self.stats["stale"] += 1
                                 continue                # a late reply to an earlier command
-                            reply = rest[0] if rest else ""
                             break
-                        if text.startswith("ERR "):
-                            parts = text.split(" ", 3)
-                            if len(parts) >= 2 and parts[1] not in (cmd, "?"):
+                        if r.kind in ("err", "malformed"):
+                            if r.echo and r.echo not in (cmd, "?"):
                                 self.stats["stale"] += 1
                                 continue
-                            try:
-                                code = int(parts[2])
-                            except (IndexError, ValueError):
-                                raise ProtocolError(self.name, self.port, f"malformed error reply to {payload!r}", raw) from None
-                            if code == 5:               # our command arrived garbled: resend
+                            if r.kind == "malformed":
+                                raise ProtocolError(self.name, self.port, f"malformed error reply to {payload!r}", raw)
+                            if r.code == 5:             # our command arrived garbled: resend
                                 last = raw
                                 break
                             raise LightError(self.name, self.port,
-                                             f"{payload!r} failed: ERR {code} "
-                                             f"({LIGHT_ERRORS.get(code, 'unknown error code')})", raw)
+                                             f"{payload!r} failed: ERR {r.code} "
+                                             f"({LIGHT_ERRORS.get(r.code, 'unknown error code')})", raw)
                         raise ProtocolError(self.name, self.port, f"unexpected reply to {payload!r}", raw)
-                    else:
-                        continue
                 except DeviceTimeout as exc:
                     last = exc.data or b""
                     self._buf.clear()
                     continue
-                if text is None or text.startswith("ERR"):
+                if r.kind != "ok":
                     continue
+                reply = r.rest
                 if self._tripped:
                     why, self._tripped = self._tripped, None
                     raise LightError(self.name, self.port,
@@ -184,11 +258,10 @@ class LightController:
             raise DeviceDisconnected(self.name, self.port, f"cannot open port: {exc}") from None
         self.ser.reset_input_buffer()
         ident = self.transact("ID?")
-        m = re.fullmatch(r"BTFLIGHT (\S+) ARCS (\d+) LEDS ([\d,]+)", ident)
-        if not m:
+        parsed = parse_ident(ident)
+        if parsed is None:
             raise ProtocolError(self.name, self.port, "not a BTFLIGHT controller", ident.encode())
-        self.firmware = m.group(1)
-        self.leds_per_arc = [int(x) for x in m.group(3).split(",")]
+        self.firmware, self.leds_per_arc = parsed
         self.transact(f"WDT {int(self.cfg.watchdog_s * 1000)}")
         self.transact("CLR")
         self.transact("OFF")
@@ -260,20 +333,15 @@ class LightController:
 
     def state(self) -> dict:
         """``{"on": {(arc, led): level}, "flags": [...]}`` as the controller reports it."""
-        parts = self.transact("STATE?").split()
-        try:
-            n = int(parts[0])
-            on = {}
-            for p in parts[1:1 + n]:
-                a, i, lv = (int(x) for x in p.split(":"))
-                on[(a, i)] = lv / 1000.0
-        except (IndexError, ValueError):
-            raise ProtocolError(self.name, self.port, "malformed STATE? reply", " ".join(parts).encode()) from None
-        return {"on": on, "flags": parts[1 + n:]}
+        reply = self.transact("STATE?")
+        st = parse_state(reply)
+        if st is None:
+            raise ProtocolError(self.name, self.port, "malformed STATE? reply", reply.encode())
+        return st
 
     def temperatures(self) -> list[float]:
         reply = self.transact("TEMP?")
-        try:
-            return [float(x) for x in reply.split()]
-        except ValueError:
-            raise ProtocolError(self.name, self.port, "malformed TEMP? reply", reply.encode()) from None
+        temps = parse_temperatures(reply)
+        if temps is None:
+            raise ProtocolError(self.name, self.port, "malformed TEMP? reply", reply.encode())
+        return temps
