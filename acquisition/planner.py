@@ -106,6 +106,21 @@ class Plan:
             return None
         return 100.0 * (self.estimated_s / self.lower_bound_s - 1.0)
 
+    def __str__(self) -> str:
+        d = self.summary()
+
+        def hms(x: float) -> str:
+            return f"{int(x // 3600)}:{int(x % 3600 // 60):02d}:{x % 60:04.1f}"
+
+        lines = [f"plan of {d['steps']} steps: {hms(d['estimated_s'])} estimated "
+                 f"(motion {hms(d['breakdown']['motion_s'])}, settle {hms(d['breakdown']['settle_s'])}, "
+                 f"exposure {hms(d['breakdown']['exposure_s'])}, io {hms(d['breakdown']['io_s'])})",
+                 f"  view-major order {hms(d['naive_estimated_s'])}, lower bound {hms(d['lower_bound_s'])}"]
+        if d["unreachable"]:
+            lines.append(f"  {len(d['unreachable'])} unreachable steps, e.g. step {d['unreachable'][0]['step']}: "
+                         f"{d['unreachable'][0]['reason']}")
+        return "\n".join(lines)
+
     def summary(self) -> dict:
         gap = self.gap_percent
         return {

@@ -6,7 +6,7 @@ executor's timing, retry and disk-space settings. Paths are relative to the job 
     scene = "scenes/flat.toml"          # only for a rig whose camera is "sim"
     sample_size_mm = [40.0, 40.0]       # a real camera: the sample region and the board
     camera_model = "calib/camera.json"  # optional: a calibrated camera model (JSON)
-    [board]                             # a real camera: the fiducial board (rectify/board.py)
+    [board]                             # a real camera: the fiducial board (btfrig/core/board.py)
     tag_size_mm = 10.0
 
     [timing]                            # capture times the planner adds to motion
@@ -26,10 +26,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from pydantic import Field
 
 from btfrig.core.board import FiducialBoard
+
+if TYPE_CHECKING:
+    from btfrig.acquisition.schedule import Schedule
+    from btfrig.rig.config import RigConfig
+    from btfrig.sim.scene import Scene
 from btfrig.core.config import ConfigError, StrictModel, load_config
 
 
@@ -83,9 +89,9 @@ class Job:
     rig_path: Path
     schedule_path: Path
     scene_path: Path | None
-    rig: object          # rig.config.RigConfig
-    schedule: object     # acquisition.schedule.Schedule
-    scene: object | None  # sim.scene.Scene
+    rig: RigConfig
+    schedule: Schedule
+    scene: Scene | None   # only for a simulated camera
     timing: TimingSpec
     executor: ExecutorSpec
     board: FiducialBoard | None = None

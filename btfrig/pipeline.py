@@ -5,6 +5,7 @@ scan folder -> (rig) capture -> hdr/ -> rectify -> btf.zarr -> model -> report/
 
 from __future__ import annotations
 
+import os
 import time
 from contextlib import ExitStack, contextmanager
 from pathlib import Path
@@ -21,10 +22,15 @@ from btfrig.core.directions import direction_table
 from btfrig.core.errors import InputError
 from btfrig.core.resources import config_path
 from btfrig.formats.btfzarr import open_btf
-from btfrig.formats.scan import ScanFolder, ScanFolderError
+from btfrig.core.io import FileFormatError, open_regular, parse_json, read_regular_file
+from btfrig.core.limits import MAX_JOURNAL_LINE_BYTES
+from btfrig.formats.scan import ScanFolder, ScanFolderError, step_bytes_upper_bound, verify_scan
 from btfrig.rectify.scan import RectifySummary, rectify_scan
 
 if TYPE_CHECKING:
+    from btfrig.acquisition.planner import Plan
+    from btfrig.job import Job, TimingSpec
+    from btfrig.rig.config import RigConfig
     from btfrig.sim.scene import Scene
 
 DEMO_RIG = config_path("sim-rig.toml")
@@ -40,6 +46,7 @@ def progress_bar(total: int, description: str, enabled: bool = True) -> Iterator
     if not enabled:
         yield lambda *a, **k: None
         return
+    from rich.console import Console
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
@@ -48,8 +55,6 @@ def progress_bar(total: int, description: str, enabled: bool = True) -> Iterator
         TimeElapsedColumn,
         TimeRemainingColumn,
     )
-
-    from rich.console import Console
 
     # on stderr: with --json, stdout carries one JSON document and nothing else
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
@@ -80,8 +85,8 @@ def create_scan(out: Path, schedule: Schedule, scene: Scene | None = None, sched
     views, lights = schedule.tables()
     folder = ScanFolder(out)
     if scene is not None:
-        camera_model = camera_model or CameraModel(
-            scene.camera.K(), np.asarray(scene.camera.distortion, float), scene.camera.resolution,
+        camera_model = camera_model or CameraModel.from_opencv(
+            scene.camera.K(), np.asarray(scene.camera.distortion, float), scene.camera.image_size,
             source="scene nominal camera (uncalibrated)")
         # the HDR merge's noise-aware weights (a real camera's come from its calibration)
         # (electrons at full scale: the full well divided by the analogue gain)
@@ -203,36 +208,49 @@ def steps_of(folder: ScanFolder):
     return [steps[i] for i in order], sch
 
 
-def plan_job(job, budget_s: float | None = None):
-    """Plan a job's scan on its rig (kinematics + motion model), without touching any device.
-    ``budget_s`` overrides the job's ``executor.plan_budget_s``."""
+def plan_schedule(rig: "RigConfig", schedule: Schedule, timing: "TimingSpec | None" = None, *,
+                  budget_s: float = 3.0, scene: "Scene | None" = None, seed: int = 0) -> "Plan":
+    """Plan a schedule's scan on a rig (kinematics + motion model) without touching any device:
+    the time-optimal step order, the estimated night and the unreachable steps. With a scene the
+    plan also estimates the bytes the scan writes."""
     from btfrig.acquisition.planner import plan_scan
+    from btfrig.job import TimingSpec
     from btfrig.rig.kinematics import Kinematics
 
-    bracket = job.schedule.exposure.planning_bracket()
-    budget = job.executor.plan_budget_s if budget_s is None else budget_s
-    plan = plan_scan(Kinematics(job.rig), job.schedule.steps(), bracket, job.timing.capture_timing(), budget,
-                     seed=job.executor.plan_seed)
-    if job.scene is not None:
-        # raw frames as uncompressed 16-bit DNG, the merged image as half-float RGB EXR (an upper bound)
-        w, h = job.scene.camera.resolution
-        plan.estimated_bytes = len(plan.order) * (len(bracket) * (w * h * 2 + 16384) + w * h * 6 + 4096)
+    t = timing or TimingSpec()
+    bracket = schedule.exposure.planning_bracket()
+    plan = plan_scan(Kinematics(rig), schedule.steps(), bracket, t.capture_timing(), budget_s, seed=seed)
+    if scene is not None:
+        w, h = scene.camera.image_size
+        plan.estimated_bytes = len(plan.order) * step_bytes_upper_bound(w, h, len(bracket))
     return plan
+
+
+def plan_job(job: "Job", budget_s: float | None = None) -> "Plan":
+    """Plan a job's scan on its rig; ``budget_s`` overrides the job's ``executor.plan_budget_s``."""
+    budget = job.executor.plan_budget_s if budget_s is None else budget_s
+    return plan_schedule(job.rig, job.schedule, job.timing, budget_s=budget, scene=job.scene,
+                         seed=job.executor.plan_seed)
 
 
 class UnreachableSteps(InputError):
     """Steps of a job the rig cannot reach (the scan is refused; nothing ran)."""
 
 
-def create_scan_from_job(out: Path, job, skip_unreachable: bool = False, budget_s: float | None = None) -> ScanFolder:
-    """Plan the job and create its scan folder. Unreachable steps refuse the scan unless
-    ``skip_unreachable`` (or the job's ``executor.skip_unreachable``): then the schedule becomes
-    the sparse list of reachable (view, light) pairs and the manifest's plan lists what was left out."""
-    plan = plan_job(job, budget_s)
-    schedule = job.schedule
+def create_planned_scan(out: Path, plan: "Plan", schedule: Schedule, rig: "RigConfig", *,
+                        scene: "Scene | None" = None, skip_unreachable: bool = False,
+                        what: str = "the schedule", executor: dict | None = None,
+                        time_scale: float = SIM_TIME_SCALE, rig_path: str | None = None,
+                        schedule_path: str | None = None, scene_path: str | None = None, **extra) -> ScanFolder:
+    """A scan folder that captures ``plan``'s steps in its order at its joint targets.
+
+    Unreachable steps refuse the scan (:class:`UnreachableSteps`, naming ``what``) unless
+    ``skip_unreachable``: then the schedule becomes the sparse list of reachable (view, light)
+    pairs and the manifest's plan lists what was left out. ``extra`` goes to :func:`create_scan`
+    (board, sample_size_mm, camera_model, noise_model)."""
     order = [p.step.index for p in plan.order]
     step_joints = {p.step.index: p.joints for p in plan.order}
-    if plan.unreachable and (skip_unreachable or job.executor.skip_unreachable):
+    if plan.unreachable and skip_unreachable:
         pairs = sorted((p.step.view_index, p.step.light_index) for p in plan.order)
         from btfrig.acquisition.schedule import DirectionSet
 
@@ -247,20 +265,26 @@ def create_scan_from_job(out: Path, job, skip_unreachable: bool = False, budget_
     elif plan.unreachable:
         u = plan.unreachable[0]
         raise UnreachableSteps(
-            f"{job.path}: {len(plan.unreachable)} steps are unreachable on rig {job.rig.name!r}, e.g. step "
+            f"{what}: {len(plan.unreachable)} steps are unreachable on rig {rig.name!r}, e.g. step "
             f"{u['step']} (view {u['view']}, light {u['light']}): {u['reason']}; "
             "change the schedule (`btfrig plan` lists them all) or skip them (--skip-unreachable)")
-    camera = None
-    if job.camera_model_path is not None:
-        camera = CameraModel.load(job.camera_model_path)
-    return create_scan(out, schedule, job.scene, str(job.schedule_path),
-                       str(job.scene_path) if job.scene_path else None, job.rig, str(job.rig_path),
-                       job.executor.time_scale, order=order,
-                       executor=job.executor.model_dump(mode="json"), plan=plan.summary(),
-                       step_joints=step_joints,
-                       board=job.board, sample_size_mm=job.sample_size_mm, camera_model=camera,
-                       noise_model=job.noise.model_dump() if job.noise else None,
-                       timing=job.timing.model_dump(mode="json"))
+    return create_scan(out, schedule, scene, schedule_path, scene_path, rig, rig_path, time_scale, order=order,
+                       executor=executor, plan=plan.summary(), step_joints=step_joints, **extra)
+
+
+def create_scan_from_job(out: Path, job: "Job", skip_unreachable: bool = False,
+                         budget_s: float | None = None) -> ScanFolder:
+    """Plan the job and create its scan folder (see :func:`create_planned_scan`); the job's
+    ``executor.skip_unreachable`` counts as ``skip_unreachable``."""
+    camera = CameraModel.load(job.camera_model_path) if job.camera_model_path is not None else None
+    return create_planned_scan(
+        out, plan_job(job, budget_s), job.schedule, job.rig, scene=job.scene,
+        skip_unreachable=skip_unreachable or job.executor.skip_unreachable, what=str(job.path),
+        executor=job.executor.model_dump(mode="json"), time_scale=job.executor.time_scale,
+        rig_path=str(job.rig_path), schedule_path=str(job.schedule_path),
+        scene_path=str(job.scene_path) if job.scene_path else None,
+        board=job.board, sample_size_mm=job.sample_size_mm, camera_model=camera,
+        noise_model=job.noise.model_dump() if job.noise else None, timing=job.timing.model_dump(mode="json"))
 
 
 @contextmanager
@@ -269,8 +293,9 @@ def sigterm_as_interrupt() -> Iterator[None]:
     import signal
     import threading
 
-    if threading.current_thread() is not threading.main_thread():
-        yield
+    if threading.current_thread() is not threading.main_thread() or \
+            signal.getsignal(signal.SIGTERM) not in (signal.SIG_DFL, None):
+        yield                    # the command line's handler already makes SIGTERM an interrupt
         return
 
     def handler(signum, frame):
@@ -302,13 +327,18 @@ def scan(folder: ScanFolder, progress: bool = True, notes: list[str] | None = No
     """Capture every step of the folder's schedule that is not already complete."""
     steps, sch = steps_of(folder)
     man = folder.manifest()
-    ex = man.get("executor") or {}
-    joints = {int(k): v for k, v in (man.get("step_joints") or {}).items()}
+    from btfrig.job import ExecutorSpec
+
+    # the manifest's executor section, checked like the job file it came from (older folders
+    # and programmatic scans may leave settings out: no retries, no reserve)
+    ex = validate_config({"retries": 0, "backoff_s": 1.0, "min_free_mb": 0.0, **man.executor}, ExecutorSpec,
+                         f"{folder.manifest_path} (executor)")
+    joints = {int(k): v for k, v in (man.step_joints or {}).items()}
     noise = None
     if man.get("noise_model"):
         from btfrig.acquisition.hdr import NoiseModel
 
-        noise = NoiseModel(**man["noise_model"])
+        noise = NoiseModel(man.noise_model.full_well_e, man.noise_model.read_noise_e)
     with ExitStack() as stack:
         for lock in scan_locks(folder):
             stack.enter_context(lock)
@@ -323,65 +353,95 @@ def scan(folder: ScanFolder, progress: bool = True, notes: list[str] | None = No
                 rig.home()
                 with progress_bar(len(steps), "scan", progress) as advance:
                     return run_steps(rig, folder, steps, sch.exposure.bracket(),
-                                     on_step=lambda s, r: advance(), retries=int(ex.get("retries", 0)),
-                                     backoff_s=float(ex.get("backoff_s", 1.0)),
-                                     min_free_mb=float(ex.get("min_free_mb", 0.0)), joints=joints or None,
+                                     on_step=lambda s, r: advance(), retries=ex.retries,
+                                     backoff_s=ex.backoff_s, min_free_mb=ex.min_free_mb, joints=joints or None,
                                      noise=noise, overlap=bool((man.get("timing") or {}).get("overlap", True)))
             finally:
                 rig.make_safe()
                 rig.close()
 
 
-def status(folder: ScanFolder, verify: bool = False) -> dict:
-    """Progress, ETA, failures and whether a process is running the scan now."""
-    import json as _json
-
-    from btfrig.acquisition.lock import _alive
-
-    man = folder.manifest()
-    total = int(man["n_steps"])
-    st = folder.read_journal()
-    recs = sorted(st.records.values(), key=lambda r: r["t_end"])
-    done = len(st.records)
-    problems = []
-    if verify:
-        ok, problems = completed_steps(folder, verify=True)
-        done = len(ok)
-    durations = [r["t_end"] - r["t_start"] for r in recs]
-    mean_step = float(np.mean(durations)) if durations else None
+def _log_events(folder: ScanFolder, problems: list[str]) -> tuple[int, str | None, bool]:
+    """(failed attempts, last error, interrupted) from scan.log, read line by line (bounded)."""
     failures, last_error, interrupted = 0, None, False
-    if folder.log_path.exists():
-        for line in folder.log_path.read_text().splitlines():
+    try:
+        f = open_regular(folder.log_path)
+    except FileNotFoundError:
+        return failures, last_error, interrupted
+    except (OSError, FileFormatError) as exc:
+        problems.append(f"{folder.log_path}: not read ({exc})")
+        return failures, last_error, interrupted
+    with f:
+        while line := f.readline(MAX_JOURNAL_LINE_BYTES):
             try:
-                ev = _json.loads(line)
-            except _json.JSONDecodeError:
+                ev = parse_json(line, folder.log_path)
+            except FileFormatError:
+                continue                  # the log is informative: a bad line is skipped
+            if not isinstance(ev, dict):
                 continue
             if ev.get("event") == "step_failed":
                 failures += 1
-                last_error = ev.get("error")
+                err = ev.get("error")
+                last_error = err[:500] if isinstance(err, str) else None
             elif ev.get("event") == "interrupted":
                 interrupted = True
             elif ev.get("event") == "scan_start":
                 interrupted = False
+    return failures, last_error, interrupted
+
+
+def _lock_owner(folder: ScanFolder) -> dict | None:
+    """The scan folder's lock holder (pid, host, started) or None; {} when unreadable."""
     lock = folder.root / ".lock"
-    state = "complete" if done >= total else "stopped"
-    owner = None
-    if lock.exists():
-        try:
-            owner = _json.loads(lock.read_text())
-        except (OSError, _json.JSONDecodeError):
-            owner = {}
-        pid = int(owner.get("pid", -1)) if owner else -1
-        if done < total:
-            state = "running" if pid > 0 and _alive(pid) else "stopped (stale lock: its process is gone)"
-    plan = man.get("plan") or {}
+    if not os.path.lexists(lock):
+        return None
+    try:
+        doc = parse_json(read_regular_file(lock, 64 * 1024), lock)
+    except (OSError, FileFormatError):
+        return {}
+    if not isinstance(doc, dict):
+        return {}
+    return {k: doc[k] for k in ("pid", "host", "started", "what") if isinstance(doc.get(k), (int, str))
+            and not isinstance(doc.get(k), bool)}
+
+
+def status(folder: ScanFolder, verify: bool = False) -> dict:
+    """Progress, ETA, failures and whether a process is running the scan now. Reads only."""
+    from btfrig.acquisition.lock import _alive
+
+    man = folder.manifest()
+    total = man.n_steps
+    st = folder.read_journal(man)
+    recs = sorted(st.records.values(), key=lambda r: r.t_end)
+    done = len(st.records)
+    problems = [str(p) for p in st.problems]
+    if st.n_problems > len(st.problems):
+        problems.append(f"{folder.journal_path}: {st.n_problems - len(st.problems)} more bad lines")
+    if verify:
+        ver = verify_scan(folder)
+        done = ver.steps_intact
+        problems = [str(p) for p in ver.problems]
+        if ver.n_problems > len(ver.problems):
+            problems.append(f"{ver.n_problems - len(ver.problems)} more problems")
+    durations = [r.t_end - r.t_start for r in recs]
+    mean_step = float(np.mean(durations)) if durations else None
+    failures, last_error, interrupted = _log_events(folder, problems)
+    complete = done >= total and not (verify and problems)
+    state = "complete" if complete else "stopped"
+    owner = _lock_owner(folder)
+    if owner is not None and not complete:
+        pid = owner.get("pid", -1)
+        alive = isinstance(pid, int) and pid > 0 and _alive(pid)
+        state = "running" if alive else "stopped (stale lock: its process is gone)"
+    plan = man.plan or {}
+    planned = plan.get("estimated_s")
     return {
         "folder": str(folder.root), "state": state, "steps_total": total, "steps_done": done,
-        "fraction": done / total if total else 1.0, "complete": done >= total,
+        "fraction": done / total, "complete": complete,
         "mean_step_s": mean_step,
         "eta_s": (total - done) * mean_step if mean_step is not None else None,
-        "planned_total_s": plan.get("estimated_s"),
-        "last_step_end": recs[-1]["t_end"] if recs else None,
+        "planned_total_s": planned if isinstance(planned, (int, float)) and not isinstance(planned, bool) else None,
+        "last_step_end": recs[-1].t_end if recs else None,
         "failures": failures, "last_error": last_error, "interrupted": interrupted,
         "lock_owner": owner,
         "journal_torn_tail": st.torn_tail, "journal_bad_lines": st.bad_lines, "problems": problems,
@@ -423,6 +483,9 @@ def fit_pca_rf(folder: ScanFolder, n_components: int) -> tuple[object, dict]:
     seconds = time.perf_counter() - t0
     out = folder.root / "models" / "pca-rf"
     model.save(out)
+    from btfrig.verify import record_model_source
+
+    record_model_source(out, folder.btf_path)
     info = {"method": "pca-rf", "n_components": n_components, "analysis_s": round(seconds, 4),
             "stored_bytes": int(model.stored_bytes), "compression_ratio": float(model.compression_ratio),
             "path": str(out)}
@@ -462,11 +525,12 @@ def demo(out: Path, progress: bool = True, n_components: int = 4, job_path: Path
     model, info = fit_pca_rf(folder, n_components)
     timings["fit_s"] = time.perf_counter() - t
     t = time.perf_counter()
-    reg = [v.as_dict() for v in rect.views]
+    reg = [s for s in rect.states if s.ok]
     extra = {
         "steps": summary.steps_total, "frames": summary.frames,
-        "registration_rms_px_max": max(v["rms_px"] for v in reg),
-        "registration_tags_min": min(v["n_tags"] for v in reg),
+        "registration_rms_px_max": max(s.rms_px for s in reg),
+        "registration_tags_min": min(s.n_tags for s in reg),
+        "joint_states": len(rect.states),
         "rectified_valid_fraction": rect.valid_fraction,
         "pixel_pitch_mm": rect.pitch_mm,
     }
@@ -475,7 +539,7 @@ def demo(out: Path, progress: bool = True, n_components: int = 4, job_path: Path
     result["timings_s"] = {k: round(v, 3) for k, v in timings.items()}
     man = folder.manifest()
     result["rig"] = man["rig"]["backend"]
-    result["plan"] = man["plan"]
+    result["plan"] = man.plan
     root = folder.root.resolve()
     result["scan_folder"] = str(root)
     result["btf"] = str(root / "btf.zarr")

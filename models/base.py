@@ -13,15 +13,14 @@ not a formula; :mod:`models.sizes` gives the Table 6 formula for comparison.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 from btfrig.models.errors import ModelError
-from btfrig.models.interp import barycentric_weights
+from btfrig.models.interp import barycentric_weights, nine_weights
 
 from btfrig.core.directions import dirs_to_vectors
+from btfrig.core.io import atomic_path, write_json_atomic
 
 MODEL_FORMAT = "btfrig-model"
 MODEL_VERSION = 1
@@ -83,7 +82,7 @@ class BTFModel:
 
     method = ""
     equation = ""
-    pixelwise = True      # reconstructs the measured texels (MAE meaningful, seed sec. 7.2)
+    pixelwise = True      # reconstructs the measured texels (MAE meaningful, [FH09] sec. 7.2)
     enlarges = False      # can synthesize a texture of any size (``synthesizer``)
     direct_light = False  # light direction is an argument of the model (PTM, PLM; sec. 7.4)
 
@@ -168,14 +167,14 @@ class BTFModel:
         return np.stack([self.evaluate(view_index, i) for i in range(nl)])
 
     def evaluate_light_vector(self, view_index: int, light_vec: np.ndarray) -> np.ndarray | None:
-        """Methods that take the light direction as an argument (PTM, PLM; seed sec. 7.4) override."""
+        """Methods that take the light direction as an argument (PTM, PLM; [FH09] sec. 7.4) override."""
         return None
 
     def evaluate_dir(self, light_dir, view_dir) -> np.ndarray:
         """Image for an arbitrary (light, view) pair of (theta, phi) degrees.
 
         Barycentric interpolation over the three nearest measured view directions and the three
-        nearest measured light directions: nine weights (seed sec. 7.4). Methods with an analytic
+        nearest measured light directions: nine weights ([FH09] sec. 7.4). Methods with an analytic
         light dependence (PTM RF, PLM RF) evaluate the light direction directly and interpolate
         only over views.
         """
@@ -191,11 +190,8 @@ class BTFModel:
                 if wv > 0:
                     out += wv * self.evaluate_light_vector(int(v), lvec)
             return out.astype(np.float32)
-        lidx, lw = barycentric_weights(self.light_dirs, light_dir)
-        for v, wv in zip(vidx, vw):
-            for i, wl in zip(lidx, lw):
-                if wv * wl > 0:
-                    out += (wv * wl) * self.evaluate(int(v), int(i))
+        for v, i, wt in nine_weights(self.view_dirs, self.light_dirs, view_dir, light_dir):
+            out += wt * self.evaluate(v, i)
         return out.astype(np.float32)
 
     # ---- persistence ----------------------------------------------------------------------
@@ -205,12 +201,9 @@ class BTFModel:
         directory.mkdir(parents=True, exist_ok=True)
         payload = {f"p:{k}": v for k, v in self.arrays.items()}
         payload.update({f"a:{k}": v for k, v in self.aux.items()})
-        fd, tmp = tempfile.mkstemp(dir=directory, suffix=".npz.tmp")
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **payload)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, directory / "params.npz")
+        with atomic_path(directory / "params.npz") as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, **payload)
         doc = {
             "format": MODEL_FORMAT,
             "version": MODEL_VERSION,
@@ -220,12 +213,7 @@ class BTFModel:
             "stored_bytes": self.stored_bytes,
             "arrays": {k: {"shape": list(a.shape), "dtype": str(a.dtype)} for k, a in self.arrays.items()},
         }
-        fd, tmp = tempfile.mkstemp(dir=directory, suffix=".json.tmp")
-        with os.fdopen(fd, "w") as fh:
-            json.dump(doc, fh, indent=2)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, directory / "model.json")
+        write_json_atomic(directory / "model.json", doc)
         return directory
 
 

@@ -1,6 +1,6 @@
 """btfrig fit / render / synth / compare: the BTF models of ``models/`` on a measured btf.zarr.
 
-This is the I/O layer: it reads btf.zarr (btfrig.btfzarr), writes model folders, EXR, Zarr,
+This is the I/O layer: it reads btf.zarr (btfrig.formats.btfzarr), writes model folders, EXR, Zarr,
 Markdown, JSON and PNG; all numerics live in ``models/``.
 """
 
@@ -14,7 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+from btfrig.cli import print_json
+from btfrig.cli.args import bounded_int
+from btfrig.core.errors import EXIT_FAILED, EXIT_OK, EXIT_USAGE
 
 
 def _err(msg: str) -> None:
@@ -94,6 +96,9 @@ def cmd_fit(args) -> int:
     analysis = time.perf_counter() - t0
     out = Path(args.out) if args.out else _default_model_dir(Path(args.src), path, args.method)
     model.save(out)
+    from btfrig.verify import record_model_source
+
+    record_model_source(out, path)
     res = {"method": args.method, "btf": str(path), "model": str(out), "params": model.params,
            "analysis_s": analysis, "stored_bytes": model.stored_bytes,
            "compression_ratio": model.compression_ratio}
@@ -105,9 +110,9 @@ def cmd_fit(args) -> int:
         res["mae_lab_white"] = metrics.default_white(data.btf)
     else:
         res["mae_lab"] = None
-        res["mae_lab_note"] = "not pixelwise (seed sec. 7.2): use btfrig synth and compare statistics"
+        res["mae_lab_note"] = "not pixelwise ([FH09] sec. 7.2): use btfrig synth and compare statistics"
     if args.json:
-        print(json.dumps(res, indent=2))
+        print_json(res)
         return EXIT_OK
     p = model.params
     opts = {k: p[k] for k in ("n_components", "n_clusters", "n_subspace", "levels", "iterations", "solver") if k in p}
@@ -123,14 +128,13 @@ def cmd_fit(args) -> int:
 
 
 def write_exr(path: Path, img: np.ndarray) -> None:
-    import OpenEXR
+    """A rendered or synthesised image as half-float EXR; values beyond the half-float range are
+    clipped to it (a model evaluated far outside its data may overshoot)."""
+    from btfrig.core.io import write_exr_atomic
 
-    arr = np.clip(np.nan_to_num(np.asarray(img, np.float32), nan=0.0), -65504, 65504).astype(np.float16)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.exr")
-    OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage},
-                 {"RGB": np.ascontiguousarray(arr)}).write(str(tmp))
-    tmp.replace(path)
+    arr = np.clip(np.nan_to_num(np.asarray(img, np.float32), nan=0.0), -65504, 65504)
+    write_exr_atomic(path, arr)
 
 
 def cmd_render(args) -> int:
@@ -150,7 +154,10 @@ def cmd_render(args) -> int:
     write_exr(out, img)
     res = {"model": str(args.model), "method": model.method, "light": list(args.light), "view": list(args.view),
            "output": str(out), "shape": list(img.shape), "mean_rgb": img.reshape(-1, 3).mean(0).tolist()}
-    print(json.dumps(res, indent=2) if args.json else f"wrote {out} ({img.shape[1]} x {img.shape[0]}, {model.method})")
+    if args.json:
+        print_json(res)
+    else:
+        print(f"wrote {out} ({img.shape[1]} x {img.shape[0]}, {model.method})")
     return EXIT_OK
 
 
@@ -198,31 +205,18 @@ def cmd_synth(args) -> int:
            "enlarged_by": ("mrf synthesis" if model.method in ("gmrf", "car2d", "car3d") else
                            "periodic repetition of the toroidal tile" if model.method == "tiling" else
                            "quilting of the parametric planes")}
-    print(json.dumps(res, indent=2) if args.json else
-          f"wrote {out / 'btf.zarr'} ({nv} x {nl} images of {w} x {h}) in {seconds:.1f} s ({res['enlarged_by']})")
+    if args.json:
+        print_json(res)
+    else:
+        print(f"wrote {out / 'btf.zarr'} ({nv} x {nl} images of {w} x {h}) in {seconds:.1f} s ({res['enlarged_by']})")
     return EXIT_OK
 
 
 def write_mae_png(path: Path, result: dict) -> None:
-    import matplotlib
+    from btfrig.report import plot_mae_per_view
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(8, 4.5), dpi=100)
-    for r in result["methods"]:
-        if r.get("mae_lab_per_view"):
-            ax.plot(np.arange(1, len(r["mae_lab_per_view"]) + 1), r["mae_lab_per_view"], label=r["method"], lw=1.3)
-    ax.set_xlabel("view number (1 = top of the hemisphere, as in the btf.zarr view table)")
-    ax.set_ylabel("MAE in CIE Lab (Delta E*ab)")
-    ax.set_title("Per-view reconstruction error (cf. seed Fig. 10)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    tmp = path.with_name(path.name + ".tmp.png")
-    fig.savefig(tmp, format="png")
-    plt.close(fig)
-    tmp.replace(path)
+    series = {r["method"]: r["mae_lab_per_view"] for r in result["methods"] if r.get("mae_lab_per_view")}
+    plot_mae_per_view(path, series, title="Per-view reconstruction error (cf. [FH09] Fig. 10)")
 
 
 def cmd_compare(args) -> int:
@@ -258,7 +252,7 @@ def cmd_compare(args) -> int:
     res["outputs"] = {"markdown": str(out / "compare.md"), "json": str(out / "compare.json"),
                       "png": str(out / "mae_per_view.png")}
     if args.json:
-        print(json.dumps(res, indent=2))
+        print_json(res)
     else:
         print(md)
         print(f"wrote {out / 'compare.md'}, {out / 'compare.json'}, {out / 'mae_per_view.png'}")
@@ -269,18 +263,18 @@ def cmd_compare(args) -> int:
 def register(subparsers) -> None:
     from btfrig.models.registry import METHODS
 
-    p = subparsers.add_parser("fit", help="fit a BTF model (seed sec. 4-5) to a btf.zarr")
+    p = subparsers.add_parser("fit", help="fit a BTF model ([FH09] sec. 4-5) to a btf.zarr")
     p.add_argument("src", help="scan folder (holding btf.zarr) or a btf.zarr")
     p.add_argument("--method", required=True, choices=sorted(METHODS))
-    p.add_argument("--k", type=int, default=None, help="principal components (PCA methods)")
-    p.add_argument("--clusters", type=int, default=None,
+    p.add_argument("--k", type=bounded_int(1, 4096), default=None, help="principal components (PCA methods)")
+    p.add_argument("--clusters", type=bounded_int(1, 4096), default=None,
                    help="clusters c: LPCA BTF clusters, or subspace images for gmrf/car2d/car3d")
-    p.add_argument("--levels", type=int, default=None, help="pyramid levels p (gmrf/car2d/car3d)")
-    p.add_argument("--iterations", type=int, default=None, help="LM iterations (plm-rf) / clustering passes (lpca-btf)")
+    p.add_argument("--levels", type=bounded_int(1, 16), default=None, help="pyramid levels p (gmrf/car2d/car3d)")
+    p.add_argument("--iterations", type=bounded_int(1, 100_000), default=None, help="LM iterations (plm-rf) / clustering passes (lpca-btf)")
     p.add_argument("--solver", choices=("auto", "exact", "randomized"), default=None, help="SVD solver (pca-btf)")
     p.add_argument("--mapping", choices=("bump", "displacement"), default=None, help="range-map combination (MRF)")
     p.add_argument("--tile", type=_size, default=None, help="tile size WxH (tiling)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=bounded_int(0, 2**63 - 1), default=0)
     p.add_argument("-o", "--out", default=None, help="model folder (default: <scan>/models/<method>)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(handler=cmd_fit)
@@ -296,7 +290,7 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("synth", help="synthesise an enlarged BTF of any size from a model")
     p.add_argument("model", help="model folder written by btfrig fit")
     p.add_argument("--size", required=True, type=_size, help="WxH texels")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=bounded_int(0, 2**63 - 1), default=0)
     p.add_argument("-o", required=True, help="output folder (btf.zarr and preview.exr)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(handler=cmd_synth)
@@ -304,9 +298,9 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("compare", help="compare all methods: Tables 5-8 and Fig. 10 equivalents")
     p.add_argument("src", help="scan folder (holding btf.zarr) or a btf.zarr")
     p.add_argument("--methods", default=None, help="comma-separated subset (default: all)")
-    p.add_argument("--k", type=int, default=None, help="components for all PCA methods (default: seed Table 3 averages)")
-    p.add_argument("--clusters", type=int, default=None, help="LPCA BTF clusters")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--k", type=bounded_int(1, 4096), default=None, help="components for all PCA methods (default: [FH09] Table 3 averages)")
+    p.add_argument("--clusters", type=bounded_int(1, 4096), default=None, help="LPCA BTF clusters")
+    p.add_argument("--seed", type=bounded_int(0, 2**63 - 1), default=0)
     p.add_argument("-o", "--out", default=None, help="output folder (default: next to btf.zarr, compare/)")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--json", action="store_true")

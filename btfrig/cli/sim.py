@@ -15,7 +15,8 @@ import argparse
 import json
 from pathlib import Path
 
-from btfrig.core.config import ConfigError
+from btfrig.cli import print_json
+from btfrig.cli.args import bounded_int, positive_float
 
 
 def _pairs(text: str) -> tuple[float, float]:
@@ -32,10 +33,10 @@ def register(subparsers) -> None:
     sub = p.add_subparsers(dest="sim_command", metavar="SIMCOMMAND")
     c = sub.add_parser("cost", help="render time per image for each effect set")
     c.add_argument("scene", help="scene file (configs/scenes/*.toml)")
-    c.add_argument("--size", type=int, action="append", help="square resolution in px (repeatable; "
+    c.add_argument("--size", type=bounded_int(22, 16384), action="append", help="square resolution in px (repeatable; "
                    "default: the scene's own)")
     c.add_argument("--every-effect", action="store_true", help="time every effect alone, not only the scene's")
-    c.add_argument("--repeat", type=int, default=3, help="warm runs per set (median reported)")
+    c.add_argument("--repeat", type=bounded_int(1, 1000), default=3, help="warm runs per set (median reported)")
     c.add_argument("--view", type=_pairs, help="THETA,PHI (default: the scene's first preview)")
     c.add_argument("--light", type=_pairs, help="THETA,PHI (default: the scene's first preview)")
     c.add_argument("--json", action="store_true", help="machine-readable output")
@@ -45,25 +46,21 @@ def register(subparsers) -> None:
     r.add_argument("--out", required=True, help="output stem (writes STEM.dng, STEM.npy, STEM.png)")
     r.add_argument("--view", type=_pairs)
     r.add_argument("--light", type=_pairs)
-    r.add_argument("--exposure", type=float, default=0.04, help="seconds (default 0.04)")
-    r.add_argument("--size", type=int, help="square resolution in px")
+    r.add_argument("--exposure", type=positive_float(3600.0), default=0.04, help="seconds (default 0.04)")
+    r.add_argument("--size", type=bounded_int(22, 16384), help="square resolution in px")
+    r.add_argument("--json", action="store_true", help="(the output is one JSON document either way)")
     r.set_defaults(handler=run_render)
     i = sub.add_parser("info", help="the validated scene")
     i.add_argument("scene")
+    i.add_argument("--json", action="store_true", help="(the output is one JSON document either way)")
     i.set_defaults(handler=run_info)
     p.set_defaults(handler=lambda a: (p.print_help(), 2)[1])
 
 
 def _load(path):
-    import sys
-
     from btfrig.sim.scene import load_scene
 
-    try:
-        return load_scene(path)
-    except ConfigError as exc:
-        print(str(exc), file=sys.stderr)
-        return None
+    return load_scene(path)     # a ConfigError names the file and field; the CLI exits 2
 
 
 def _dirs(scene, args):
@@ -77,12 +74,10 @@ def run_cost(args) -> int:
     from btfrig.sim.cost import default_effect_sets, format_rows, measure_cost
 
     scene = _load(args.scene)
-    if scene is None:
-        return 2
     rows = measure_cost(scene, args.size, default_effect_sets(scene, args.every_effect), max(args.repeat, 1),
                         _dirs(scene, args))
     if args.json:
-        print(json.dumps(rows, indent=2))
+        print_json(rows)
     else:
         print(format_rows(scene, rows), end="")
     return 0
@@ -102,8 +97,6 @@ def run_render(args) -> int:
     from btfrig.sim.sensor import expose
 
     scene = _load(args.scene)
-    if scene is None:
-        return 2
     if args.size:
         scene = at_resolution(scene, args.size)
     vt, vp, lt, lp = _dirs(scene, args)
@@ -129,8 +122,6 @@ def run_render(args) -> int:
 
 def run_info(args) -> int:
     scene = _load(args.scene)
-    if scene is None:
-        return 2
     h = scene.sample.height
     m = scene.sample.material
     print(json.dumps({

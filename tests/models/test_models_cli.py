@@ -49,8 +49,9 @@ def test_fit_errors(scan, tmp_path, capsys):
     root, _ = scan
     code, _, err = run(["fit", str(tmp_path / "nothing"), "--method", "ptm-rf"], capsys)
     assert code == 2 and "no such btf.zarr" in err
-    code, _, err = run(["fit", str(root), "--method", "pca-rf", "--k", "0"], capsys)
-    assert code == 2 and "n_components" in err
+    with pytest.raises(SystemExit) as ei:       # refused by the command line itself (a count of 0)
+        run(["fit", str(root), "--method", "pca-rf", "--k", "0"], capsys)
+    assert ei.value.code == 2 and "argument --k: 0 is outside" in capsys.readouterr().err
 
 
 def test_render_exr(scan, tmp_path, capsys):
@@ -92,7 +93,14 @@ def test_compare_writes_tables(scan, tmp_path, capsys):
     names = [r["method"] for r in res["methods"]]
     assert names == ["ptm-rf", "pca-rf", "pca-btf", "car2d"]
     pca = res["methods"][1]
-    assert len(pca["mae_lab_per_view"]) == 5 and pca["mae_lab"] >= 0
+    # the reported error is the one of the same fit computed here (k = 8, the Table 3 default)
+    from btfrig.models import metrics, registry
+
+    btf = open_btf(root / "btf.zarr")
+    rec = registry.fit_method("pca-rf", btf.btf, btf.view_dirs, btf.light_dirs).reconstruct()
+    per = metrics.mae_lab_per_view(btf.btf, rec, metrics.default_white(btf.btf))
+    assert pca["mae_lab_per_view"] == pytest.approx(per.tolist(), rel=1e-4)
+    assert pca["mae_lab"] == pytest.approx(float(per.mean()), rel=1e-4) and pca["mae_lab"] > 0
     md = (tmp_path / "c" / "compare.md").read_text()
     assert "Table 5" in md and "Table 7" in md and "Table 8" in md
     assert (tmp_path / "c" / "mae_per_view.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

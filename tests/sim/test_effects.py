@@ -60,7 +60,9 @@ def test_analytic_scene_never_imports_pyrender():
     code = ("import sys\nfrom btfrig.sim.scene import load_scene\nfrom btfrig.sim.rig import SimulatedRig\n"
             "from btfrig.core.directions import Direction\n"
             f"s = load_scene(r'{ROOT / 'configs/scenes/flat.toml'}')\n"
-            "s = s.model_copy(update={'camera': s.camera.model_copy(update={'resolution': (64, 64), 'focal_px': 190.0})})\n"
+            "from btfrig.sim.cost import at_resolution\n"
+            # the material effects only: the lens and vignetting stages live in sim/effects.py
+            "s = at_resolution(s, 64).with_effects(['specular', 'sensor_noise', 'saturation'])\n"
             "r = SimulatedRig(s); r.connect(); r.move_to(Direction(30, 0), Direction(30, 180))\n"
             "r.light_on(Direction(30, 180)); img = r.renderer.render(r.pose(Direction(30, 0)), [(Direction(30, 180), 1.0)])\n"
             "assert img.mean() > 0\n"
@@ -162,7 +164,7 @@ def test_lens_distortion_is_undone_by_the_true_camera_model():
     maps = AlbedoMaps(s)
     gd = view_geometry(s, maps, pose, 1)
     g0 = view_geometry(s0, maps, pose, 1)
-    cam = CameraModel(s.camera.K(), np.array(dist), (128, 128))
+    cam = CameraModel.from_opencv(s.camera.K(), np.array(dist), (128, 128))
     # the distorted image's sample at distort(p) sees the board point the pinhole image sees at p
     u, v = np.meshgrid(np.arange(20, 108, 4.0), np.arange(20, 108, 4.0))
     dpx = cam.distort_pixels(np.stack([u, v], axis=-1))

@@ -47,8 +47,8 @@ def test_rectified_btf_matches_ground_truth(captured):
     folder, _ = captured
     rect = pipeline.rectify(folder, progress=False)
     pipeline.write_sim_truth(folder)
-    assert all(v.n_tags == 8 for v in rect.views)
-    assert max(v.rms_px for v in rect.views) < 0.5
+    assert all(v.n_tags == 8 for v in rect.states)
+    assert max(v.rms_px for v in rect.states) < 0.5
     meas = open_btf(folder.btf_path)
     truth = open_btf(folder.root / "truth" / "btf.zarr")
     assert meas.btf.shape == truth.btf.shape == (3, 3, 16, 16, 3)
@@ -170,7 +170,7 @@ def test_scan_through_drivers_and_emulators(tmp_path, small_scene, small_schedul
     pipeline.write_sim_truth(folder)
     meas = open_btf(folder.btf_path).btf
     truth = open_btf(folder.root / "truth" / "btf.zarr").btf
-    assert all(v.n_tags == 8 for v in rect.views)
+    assert all(v.n_tags == 8 for v in rect.states)
     ratio = meas.mean(axis=(2, 3, 4)) / truth.mean(axis=(2, 3, 4))
     assert np.all(np.abs(ratio - 1) < 0.03), ratio
     import zarr
@@ -182,13 +182,15 @@ def test_scan_through_drivers_and_emulators(tmp_path, small_scene, small_schedul
 @pytest.mark.slow
 def test_demo_end_to_end(tmp_path, capsys):
     out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out), "--quiet", "--json"]) == 0
+    assert main(["demo", "--out", str(out), "--json"]) == 0    # progress bars on stderr, JSON alone on stdout
     res = json.loads(capsys.readouterr().out)
     data = open_btf(out / "btf.zarr")
     assert data.btf.shape == (9, 9, 64, 64, 3)
     assert res["steps"] == 81 and res["frames"] == 243
     assert res["rig"] == "devices"
-    assert res["registration_tags_min"] == 8
+    # the 85 mm short side of the frame cuts the corner tags when the turntable turns the board by
+    # 45 degrees at the pole (the 7.5-degree light at azimuth 45): 6 of the 8 remain
+    assert res["registration_tags_min"] >= 6
     assert res["mae_lab_measured_vs_truth"] < 2.5
     assert res["mae_lab_model_vs_measured"] < 1.0
     for f in res["figures"]:
