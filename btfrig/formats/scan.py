@@ -136,6 +136,8 @@ class JournalRecord(_Record):
     files: list[FileEntry] = Field(min_length=2, max_length=MAX_BRACKET + 1)
     t_start: float = Field(ge=0.0, le=1e10, description="Unix time (s)")
     t_end: float = Field(ge=0.0, le=1e10, description="Unix time (s)")
+    t_exposed: float | None = Field(None, ge=0.0, le=1e10,
+                                    description="Unix time (s) the last shutter closed and the light went off")
 
     @field_validator("exposures_s")
     @classmethod
