@@ -8,7 +8,7 @@ emulated rig.
     uv run python benchmarks/bench_planner.py --budget 3 --lkh-runs 1
 
 The reference: LKH-3 solves the node graph with each edge at its best pair of candidates (the
-exact transition cost, every turn count), as a path from home (a dummy node pinned next to
+planner's node metric: the transition time, periodic joints the short way), as a path from home (a dummy node pinned next to
 home); the candidates along its order are then chosen by the planner's exact assignment. Ratios
 are ours / reference and ours / best lower bound. Targets: <= 1.02 x reference, <= 1.10 x bound.
 """
@@ -31,14 +31,12 @@ def reference_lkh(g, runs: int) -> tuple[float, float]:
     from btfrig.acquisition import tour
 
     n = g.n
-    m = g.motion
+    metric = tour.NodeMetric(g)         # each edge at its best pair of candidates (turn counts folded)
     D = np.zeros((n + 2, n + 2))
-    for u in range(n):
-        Cu = g.cands[u]
-        for v in range(u + 1, n):
-            c = m.cost(Cu[:, None, :], g.cands[v][None, :, :]).min()
-            D[u, v] = D[v, u] = max(c, g.floor_s)
-        D[u, n] = D[n, u] = m.cost(g.home[None, :], Cu).min()
+    idx = np.arange(n + 1)
+    for u in range(n + 1):
+        D[u, :n + 1] = metric(np.full(n + 1, u), idx)
+    np.fill_diagonal(D, 0.0)
     big = 2.0 * D.max() + 10.0
     D[n + 1, :n] = D[:n, n + 1] = big          # the dummy end: next to home for free, else expensive
     D[n, n + 1] = D[n + 1, n] = 0.0

@@ -94,7 +94,16 @@ def test_scan_command_writes_truth_for_a_simulated_job(tmp_path, capsys):
     truth = json.loads((tmp_path / "s" / "truth" / "truth.json").read_text())
     assert doc["truth"] == str(tmp_path / "s" / "truth")
     assert [(p["view_index"], p["light_index"]) for p in truth["image_poses"]] == [(0, 0), (0, 1)]
-    # two turntable angles 180 degrees apart at the pole: the true poses say so
+    # two lights 180 degrees apart at the view pole: the planner turns the turntable between them
+    # (by whatever angle is fastest, the arc taking the rest); the true poses turn with it
+    from btfrig.formats.scan import ScanFolder
+
+    recs = ScanFolder(tmp_path / "s").read_journal().records
+    turn = abs(recs[1]["axes"]["turntable"] - recs[0]["axes"]["turntable"]) % 360.0
+    turn = min(turn, 360.0 - turn)
+    assert turn > 10.0
     R0, R1 = (np.asarray(p["pose"]["R"]) for p in truth["image_poses"])
-    assert np.allclose(R0[:2, :2], -R1[:2, :2], atol=1e-6)
+    rel = R0.T @ R1
+    angle = np.degrees(np.arccos(np.clip((np.trace(rel) - 1.0) / 2.0, -1.0, 1.0)))
+    assert angle == pytest.approx(turn, abs=0.5)
     assert (tmp_path / "s" / "truth" / "btf.zarr").exists()
