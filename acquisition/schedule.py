@@ -24,13 +24,17 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
 from pydantic import Field, model_validator
 
-from btfrig.core.config import StrictModel, load_config
+from btfrig.core.config import Azimuth, Name, PathText, StrictModel, load_config
 from btfrig.core.directions import Direction
+from btfrig.core.limits import MAX_BRACKET, MAX_DIRECTIONS, MAX_STEPS
+
+#: A direction's elevation in a schedule (degrees): the hemisphere up to 89 degrees.
+ScheduleTheta = Annotated[float, Field(ge=0.0, le=89.0)]
 
 BONN81_THETA = (0.0, 15.0, 30.0, 45.0, 60.0, 75.0)
 BONN81_NPHI = (1, 6, 12, 18, 20, 24)
@@ -38,13 +42,13 @@ BONN81_NPHI = (1, 6, 12, 18, 20, 24)
 
 class DirectionSet(StrictModel):
     kind: Literal["rings", "bonn81", "uniform", "list", "file"]
-    path: str | None = None
-    theta_deg: list[float] | None = None
-    n_phi: list[int] | None = None
-    phi0_deg: float = 0.0
-    n: int | None = Field(None, ge=1, le=100000)
+    path: PathText | None = None
+    theta_deg: list[ScheduleTheta] | None = Field(None, max_length=1000)
+    n_phi: list[Annotated[int, Field(ge=1, le=MAX_DIRECTIONS)]] | None = Field(None, max_length=1000)
+    phi0_deg: Azimuth = 0.0
+    n: int | None = Field(None, ge=1, le=MAX_DIRECTIONS)
     max_theta_deg: float = Field(75.0, gt=0, le=89.0)
-    directions: list[tuple[float, float]] | None = None
+    directions: list[tuple[ScheduleTheta, Azimuth]] | None = Field(None, max_length=MAX_DIRECTIONS)
 
     @model_validator(mode="after")
     def _check(self):
@@ -66,7 +70,21 @@ class DirectionSet(StrictModel):
                 raise ValueError("kind 'list' needs directions = [[theta, phi], ...]")
             if any(not (0.0 <= t <= 89.0) for t, _ in self.directions):
                 raise ValueError("every direction's theta must lie in [0, 89] degrees")
+        if self.count() > MAX_DIRECTIONS:
+            raise ValueError(f"{self.count()} directions; at most {MAX_DIRECTIONS} per table")
         return self
+
+    def count(self) -> int:
+        """How many directions the set resolves to (without resolving it; 0 for an unread file)."""
+        if self.kind == "bonn81":
+            return len(rings(BONN81_THETA, BONN81_NPHI, 0.0))
+        if self.kind == "rings":
+            return sum(1 if t == 0.0 else n for t, n in zip(self.theta_deg or [], self.n_phi or []))
+        if self.kind == "uniform":
+            return self.n or 0
+        if self.kind == "list":
+            return len(self.directions or [])
+        return 0
 
     def resolve(self) -> list[Direction]:
         if self.kind == "bonn81":
@@ -91,12 +109,12 @@ class ExposureSpec(StrictModel):
     """
 
     mode: Literal["fixed", "auto"] = "fixed"
-    bracket_s: list[float] | None = Field(None, min_length=1, max_length=16)
-    meter_s: float = Field(0.04, gt=0)
+    bracket_s: list[Annotated[float, Field(gt=0, le=3600)]] | None = Field(None, min_length=1, max_length=MAX_BRACKET)
+    meter_s: float = Field(0.04, gt=0, le=3600)
     ratio: float = Field(4.0, gt=1.0, le=64.0)
-    min_s: float = Field(1e-4, gt=0)
-    max_s: float = Field(2.0, gt=0)
-    max_frames: int = Field(6, ge=1, le=16)
+    min_s: float = Field(1e-4, ge=1e-6, le=3600)
+    max_s: float = Field(2.0, gt=0, le=3600)
+    max_frames: int = Field(6, ge=1, le=MAX_BRACKET)
     floor: float = Field(0.02, gt=0, lt=1)
     dark_percentile: float = Field(1.0, ge=0, le=50)
 
@@ -140,14 +158,27 @@ class SpecularDensify(StrictModel):
     max_theta_deg: float = Field(85.0, gt=0, le=89)
 
 
+StepIndex = Annotated[int, Field(ge=0, lt=MAX_DIRECTIONS)]
+
+
 class Schedule(StrictModel):
-    name: str
+    name: Name
     views: DirectionSet
     lights: DirectionSet
     exposure: ExposureSpec
     output: OutputSpec = OutputSpec()
-    pairs: list[tuple[int, int]] | None = None
+    pairs: list[tuple[StepIndex, StepIndex]] | None = Field(None, max_length=MAX_STEPS)
     specular: SpecularDensify | None = None
+
+    @model_validator(mode="after")
+    def _steps(self):
+        nv, nl = self.views.count(), self.lights.count()
+        if self.specular is not None:
+            nl += nv * (self.specular.n + 1)
+        n = len(self.pairs) if self.pairs is not None else nv * nl
+        if n > MAX_STEPS:
+            raise ValueError(f"{nv} views x {nl} lights = {n} steps; at most {MAX_STEPS} per scan")
+        return self
 
     @model_validator(mode="after")
     def _pairs(self):
@@ -262,8 +293,19 @@ def full_product(views: list[Direction], lights: list[Direction]) -> list[Step]:
 
 
 def read_direction_csv(path: Path) -> list[tuple[float, float]]:
+    """``theta,phi`` rows (degrees) of a direction file; at most MAX_DIRECTIONS rows."""
+    from btfrig.core.limits import MAX_DOCUMENT_BYTES
+
+    with open(path, "rb") as f:
+        data = f.read(MAX_DOCUMENT_BYTES + 1)
+    if len(data) > MAX_DOCUMENT_BYTES:
+        raise ValueError(f"{path}: larger than {MAX_DOCUMENT_BYTES} bytes")
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not UTF-8 text (byte {exc.start})") from None
     out = []
-    for no, line in enumerate(Path(path).read_text().splitlines(), 1):
+    for no, line in enumerate(text.splitlines(), 1):
         line = line.split("#", 1)[0].strip()
         if not line:
             continue
@@ -275,6 +317,8 @@ def read_direction_csv(path: Path) -> list[tuple[float, float]]:
                 continue          # a header row
             raise ValueError(f"{path}:{no}: expected 'theta,phi' in degrees, got {line!r}") from None
         out.append((t, ph))
+        if len(out) > MAX_DIRECTIONS:
+            raise ValueError(f"{path}: more than {MAX_DIRECTIONS} directions")
     if not out:
         raise ValueError(f"{path}: no directions")
     return out

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
 from typing import TYPE_CHECKING
 
 from pydantic import Field
@@ -34,37 +35,40 @@ if TYPE_CHECKING:
     from btfrig.acquisition.schedule import Schedule
     from btfrig.rig.config import RigConfig
     from btfrig.sim.scene import Scene
-from btfrig.core.config import ConfigError, StrictModel, load_config
+from btfrig.core.config import ConfigError, PathText, StrictModel, load_config
 
 
 class TimingSpec(StrictModel):
-    readout_s: float = Field(0.05, ge=0)
-    io_s: float = Field(0.02, ge=0)
-    light_s: float = Field(0.01, ge=0)
+    readout_s: float = Field(0.05, ge=0, le=600, description="camera readout per frame (s)")
+    io_s: float = Field(0.02, ge=0, le=600, description="processing and writing per frame (s)")
+    light_s: float = Field(0.01, ge=0, le=60, description="switching a light (s)")
 
 
 class ExecutorSpec(StrictModel):
     retries: int = Field(2, ge=0, le=20)
     backoff_s: float = Field(1.0, ge=0, le=600)
-    min_free_mb: float = Field(200.0, ge=0)
+    min_free_mb: float = Field(200.0, ge=0, le=1e9, description="stop (resumable) below this free space (MB)")
     time_scale: float = Field(50.0, gt=0, le=10000)
     plan_budget_s: float = Field(3.0, ge=0, le=600)
     skip_unreachable: bool = False   # capture the reachable steps only (the BTF is then sparse)
 
 
 class NoiseSpec(StrictModel):
-    full_well_e: float = Field(gt=0)
-    read_noise_e: float = Field(ge=0)
+    full_well_e: float = Field(gt=0, le=1e7, description="electrons at full scale")
+    read_noise_e: float = Field(ge=0, le=1e4, description="read noise RMS (electrons)")
+
+
+SampleMm = Annotated[float, Field(gt=0, le=1000.0)]
 
 
 class JobFile(StrictModel):
-    rig: str
-    schedule: str
-    scene: str | None = None
+    rig: PathText
+    schedule: PathText
+    scene: PathText | None = None
     # A real camera: what the rig looks at, and (optionally) its calibration.
     board: FiducialBoard | None = None
-    sample_size_mm: tuple[float, float] | None = None
-    camera_model: str | None = None
+    sample_size_mm: tuple[SampleMm, SampleMm] | None = None
+    camera_model: PathText | None = None
     noise: NoiseSpec | None = None
     timing: TimingSpec = TimingSpec()
     executor: ExecutorSpec = ExecutorSpec()
@@ -119,5 +123,38 @@ def load_job(path: Path | str) -> Job:
         raise ConfigError(path, ["board, sample_size_mm: required for a real camera (no scene): the fiducial "
                                  "board and the sample region to rectify"])
     cam = resolve(jf.camera_model, "camera_model") if jf.camera_model else None
+    check_memory(path, scene, schedule)
     return Job(path, rig_path, sched_path, scene_path, rig, schedule, scene, jf.timing, jf.executor,
                jf.board, jf.sample_size_mm, cam, jf.noise)
+
+
+#: Bytes the executor holds per image pixel and per frame of a step's bracket (decoded mosaic,
+#: demosaiced float32 RGB and its saturation mask) plus the merge's buffers per pixel.
+STEP_BYTES_PER_PIXEL_FRAME = 20
+STEP_BYTES_PER_PIXEL = 48
+
+
+def memory_estimate_bytes(scene, schedule) -> int:
+    """Upper estimate of the memory one step takes: the exposure bracket held for the HDR merge
+    and, for a simulated camera, the render (0 when the image size is not known from the job)."""
+    if scene is None:
+        return 0
+    from btfrig.sim.scene import render_memory_bytes
+
+    w, h = scene.camera.image_size
+    ex = schedule.exposure
+    frames = len(ex.bracket_s) if ex.mode == "fixed" else ex.max_frames
+    return render_memory_bytes(scene) + (STEP_BYTES_PER_PIXEL_FRAME * frames + STEP_BYTES_PER_PIXEL) * w * h
+
+
+def check_memory(path: Path, scene, schedule) -> None:
+    """Refuse a job whose steps need more memory than the machine has available now."""
+    from btfrig.core.resources import available_memory_bytes
+
+    need = memory_estimate_bytes(scene, schedule)
+    have = available_memory_bytes()
+    if need > have:
+        w, h = scene.camera.image_size
+        raise ConfigError(path, [f"scene camera.resolution / binning / roi: a {w} x {h} image with its render and "
+                                 f"exposure bracket needs about {need / 2**30:.1f} GiB, more than the "
+                                 f"{have / 2**30:.1f} GiB available; use a smaller image (binning, roi) or fewer frames"])

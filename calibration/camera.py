@@ -24,13 +24,13 @@ raises; :attr:`K` is the model's core (``fx, fy, cx, cy``), the "ideal pinhole" 
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
 from btfrig.core.errors import InputError
-from btfrig.core.io import atomic_path, write_json_atomic
+from btfrig.core.io import FileFormatError, atomic_path, parse_json, read_regular_file, write_json_atomic
+from btfrig.core.limits import MAX_DOCUMENT_BYTES, MAX_IMAGE_SIDE_PX
 
 _OPENCV_BY_LEN = {0: "LENSMODEL_PINHOLE", 4: "LENSMODEL_OPENCV4", 5: "LENSMODEL_OPENCV5",
                   8: "LENSMODEL_OPENCV8", 12: "LENSMODEL_OPENCV12"}
@@ -78,9 +78,12 @@ class CameraModel:
             raise CameraModelError(f"camera model: {lensmodel} has {n} intrinsics, got {intrinsics.size}")
         if not np.all(np.isfinite(intrinsics)):
             raise CameraModelError(f"camera model: non-finite intrinsics for {lensmodel}")
+        if any(isinstance(v, bool) for v in resolution):
+            raise CameraModelError(f"camera model: resolution must be integers, got {resolution}")
         w, h = (int(v) for v in resolution)
-        if w <= 0 or h <= 0:
-            raise CameraModelError(f"camera model: resolution must be positive, got {resolution}")
+        if not (0 < w <= MAX_IMAGE_SIDE_PX and 0 < h <= MAX_IMAGE_SIDE_PX):
+            raise CameraModelError(f"camera model: resolution must be 1..{MAX_IMAGE_SIDE_PX} px per side, "
+                                   f"got {resolution}")
         if mrcal.lensmodel_metadata_and_config(lensmodel)["noncentral"]:
             raise CameraModelError(f"camera model: {lensmodel} is non-central; btfrig needs a central camera")
         intrinsics.setflags(write=False)
@@ -142,7 +145,16 @@ class CameraModel:
         """Read a ``.cameramodel`` (mrcal's format; optimisation inputs kept) or a JSON file
         (:meth:`as_dict`). Errors name the file."""
         path = Path(path)
+        try:
+            size = path.stat().st_size
+        except OSError as exc:
+            raise CameraModelError(f"{path}: cannot read the camera model ({exc.strerror or exc})") from None
+        if path.is_dir():
+            raise CameraModelError(f"{path}: is a directory, not a camera model file")
+        if size > MAX_DOCUMENT_BYTES:
+            raise CameraModelError(f"{path}: larger than {MAX_DOCUMENT_BYTES} bytes (refused)")
         if path.suffix == ".cameramodel":
+            # mrcal reads the format with ast.literal_eval (data only, no code runs)
             mrcal = _mrcal()
             try:
                 m = mrcal.cameramodel(str(path))
@@ -152,11 +164,12 @@ class CameraModel:
                 raise CameraModelError(f"{path}: not a readable mrcal .cameramodel ({exc})") from None
             return CameraModel.from_mrcal(m, source=str(path))
         try:
-            doc = json.loads(path.read_text())
-        except (OSError, UnicodeDecodeError) as exc:
-            raise CameraModelError(f"{path}: cannot read the camera model ({exc})") from None
-        except json.JSONDecodeError as exc:
-            raise CameraModelError(f"{path}: camera model is not valid JSON ({exc})") from None
+            doc = parse_json(read_regular_file(path, MAX_DOCUMENT_BYTES), path)
+        except OSError as exc:
+            raise CameraModelError(f"{path}: cannot read the camera model ({exc.strerror or exc})") from None
+        except FileFormatError as exc:
+            detail = str(exc).removeprefix(f"{path}: ")
+            raise CameraModelError(f"{path}: camera model is not valid JSON ({detail})") from None
         try:
             return CameraModel.from_dict(doc)
         except CameraModelError as exc:

@@ -19,11 +19,23 @@ Load with :func:`load_rig_config`; errors name the file, the field and what was 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import Field, model_validator
 
-from btfrig.core.config import StrictModel, load_config, validate_config
+from btfrig.core.config import (
+    Azimuth,
+    BaudRate,
+    Elevation,
+    Name,
+    PathText,
+    StrictModel,
+    load_config,
+    validate_config,
+)
+
+#: A joint position in the joint's units (mm of rail or degrees): within 10 m / 10 000 degrees.
+JointPosition = Annotated[float, Field(ge=-10_000.0, le=10_000.0)]
 
 TOPOLOGY_JOINTS: dict[str, tuple[str, ...]] = {
     # camera on a curved rail (gantry), sample on a turntable, light arcs (optionally rotating)
@@ -41,14 +53,14 @@ PERIODIC_JOINTS = {"turntable", "yaw", "spin", "pan", "arm_azimuth"}
 class JointSpec(StrictModel):
     """Limits and motion parameters of one joint (in the joint's units)."""
 
-    joint: str = Field(min_length=1)
-    min: float
-    max: float
-    max_velocity: float = Field(gt=0, description="units per second")
-    acceleration: float = Field(gt=0, description="units per second squared")
-    settle_s: float = Field(default=0.1, ge=0)
-    home: float = Field(default=0.0, description="position after homing (park position)")
-    tolerance: float = Field(default=0.1, gt=0, description="in-position window")
+    joint: Name
+    min: JointPosition = Field(description="lower limit (mm or degrees)")
+    max: JointPosition = Field(description="upper limit (mm or degrees)")
+    max_velocity: float = Field(gt=0, le=10_000, description="units per second")
+    acceleration: float = Field(gt=0, le=100_000, description="units per second squared")
+    settle_s: float = Field(default=0.1, ge=0, le=60, description="wait after a move before exposing (s)")
+    home: JointPosition = Field(default=0.0, description="position after homing (park position)")
+    tolerance: float = Field(default=0.1, gt=0, le=100, description="in-position window")
 
     @model_validator(mode="after")
     def _check(self):
@@ -69,14 +81,14 @@ class GrblAxis(JointSpec):
 class GantryConfig(StrictModel):
     """The GRBL 1.1 motion controller."""
 
-    port: str = Field(min_length=1)
-    baudrate: int = 115200
+    port: PathText
+    baudrate: BaudRate = 115200
     homing: bool = Field(default=True, description="run $H on home(); needs $22=1 on the controller")
-    reply_timeout_s: float = Field(default=2.0, gt=0)
-    homing_timeout_s: float = Field(default=120.0, gt=0)
-    poll_interval_s: float = Field(default=0.02, gt=0)
-    status_retries: int = Field(default=5, ge=0, description="re-polls of a lost or garbled status report")
-    axes: list[GrblAxis] = Field(min_length=1)
+    reply_timeout_s: float = Field(default=2.0, gt=0, le=60)
+    homing_timeout_s: float = Field(default=120.0, gt=0, le=3600)
+    poll_interval_s: float = Field(default=0.02, gt=0, le=1)
+    status_retries: int = Field(default=5, ge=0, le=100, description="re-polls of a lost or garbled status report")
+    axes: list[GrblAxis] = Field(min_length=1, max_length=3)
 
     @model_validator(mode="after")
     def _unique(self):
@@ -90,21 +102,21 @@ class ServoSpec(JointSpec):
     """A joint driven by a DYNAMIXEL X-series servo (degrees)."""
 
     id: int = Field(ge=0, le=252)
-    model_number: int = Field(default=1020, description="1020 = XM430-W350")
-    tolerance: float = Field(default=0.5, gt=0, description="in-position window, degrees")
-    move_timeout_margin_s: float = Field(default=2.0, ge=0)
+    model_number: int = Field(default=1020, ge=0, le=65535, description="1020 = XM430-W350")
+    tolerance: float = Field(default=0.5, gt=0, le=360, description="in-position window, degrees")
+    move_timeout_margin_s: float = Field(default=2.0, ge=0, le=600)
 
 
 class ServoBusConfig(StrictModel):
     """A DYNAMIXEL Protocol 2.0 bus (U2D2 or similar)."""
 
-    port: str = Field(min_length=1)
-    baudrate: int = 1000000
-    retries: int = Field(default=5, ge=0, description="retries of a failed transaction (with backoff)")
-    poll_interval_s: float = Field(default=0.01, gt=0)
-    late_status_s: float = Field(default=0.25, ge=0,
+    port: PathText
+    baudrate: BaudRate = 1000000
+    retries: int = Field(default=5, ge=0, le=20, description="retries of a failed transaction (with backoff)")
+    poll_interval_s: float = Field(default=0.01, gt=0, le=1)
+    late_status_s: float = Field(default=0.25, ge=0, le=10,
                                  description="after the SDK's ~34 ms, listen this long for a late status before resending")
-    servos: list[ServoSpec] = Field(min_length=1)
+    servos: list[ServoSpec] = Field(min_length=1, max_length=32)
 
     @model_validator(mode="after")
     def _unique(self):
@@ -122,9 +134,9 @@ class LightArc(StrictModel):
     """
 
     index: int = Field(ge=0, le=15)
-    elevations_deg: list[float] = Field(min_length=1)
-    azimuth_deg: float = 0.0
-    joint: str | None = None
+    elevations_deg: list[Elevation] = Field(min_length=1, max_length=1000)
+    azimuth_deg: Azimuth = 0.0
+    joint: Name | None = None
 
     @model_validator(mode="after")
     def _check(self):
@@ -137,13 +149,14 @@ class LightArc(StrictModel):
 class LightControllerConfig(StrictModel):
     """The LED controller (line protocol documented in :mod:`rig.lights`)."""
 
-    port: str = Field(min_length=1)
-    baudrate: int = 115200
-    reply_timeout_s: float = Field(default=1.0, gt=0)
-    retries: int = Field(default=3, ge=0)
-    heartbeat_s: float = Field(default=0.5, gt=0)
-    watchdog_s: float = Field(default=2.0, gt=0, description="controller turns LEDs off after this silence")
-    max_temperature_c: float = Field(default=70.0)
+    port: PathText
+    baudrate: BaudRate = 115200
+    reply_timeout_s: float = Field(default=1.0, gt=0, le=60)
+    retries: int = Field(default=3, ge=0, le=20)
+    heartbeat_s: float = Field(default=0.5, gt=0, le=30)
+    watchdog_s: float = Field(default=2.0, ge=0.1, le=60,
+                              description="controller turns LEDs off after this silence (protocol: 100..60000 ms)")
+    max_temperature_c: float = Field(default=70.0, ge=20, le=150, description="LED arc limit, degrees C")
 
     @model_validator(mode="after")
     def _check(self):
@@ -154,28 +167,28 @@ class LightControllerConfig(StrictModel):
 
 class CameraConfig(StrictModel):
     backend: Literal["sim", "gphoto2"] = "sim"
-    model: str | None = Field(default=None, description="gphoto2: camera model to pick if several")
+    model: Name | None = Field(default=None, description="gphoto2: camera model to pick if several")
 
 
 class KinematicsConfig(StrictModel):
     """Topology and geometry. Angles in degrees."""
 
     topology: Literal["gantry-turntable-arcs", "bonn03", "yale03"]
-    rail_radius_mm: float | None = Field(default=None, gt=0, description="camera rail radius (arc length / angle)")
-    light_theta_deg: float = Field(default=45.0, description="bonn03: fixed lamp elevation in the rig frame")
-    light_phi_deg: float = Field(default=0.0, description="bonn03: fixed lamp azimuth in the rig frame")
+    rail_radius_mm: float | None = Field(default=None, gt=0, le=10_000, description="camera rail radius (arc length / angle)")
+    light_theta_deg: Elevation = Field(default=45.0, description="bonn03: fixed lamp elevation in the rig frame")
+    light_phi_deg: Azimuth = Field(default=0.0, description="bonn03: fixed lamp azimuth in the rig frame")
     max_view_theta_deg: float = Field(default=80.0, gt=0, le=90)
     max_light_theta_deg: float = Field(default=85.0, gt=0, le=90)
-    light_tolerance_deg: float = Field(default=2.0, gt=0, description="max error of a discrete LED direction")
-    view_tolerance_deg: float = Field(default=0.05, gt=0)
-    min_separation_deg: float = Field(default=5.0, ge=0, description="camera and lamp closer than this occlude")
-    arcs: list[LightArc] = Field(min_length=1)
+    light_tolerance_deg: float = Field(default=2.0, gt=0, le=45, description="max error of a discrete LED direction")
+    view_tolerance_deg: float = Field(default=0.05, gt=0, le=10)
+    min_separation_deg: float = Field(default=5.0, ge=0, le=90, description="camera and lamp closer than this occlude")
+    arcs: list[LightArc] = Field(min_length=1, max_length=16)
 
 
 class RigConfig(StrictModel):
     """A whole rig. ``gantry`` / ``servos`` may be absent when the topology needs no joint on them."""
 
-    name: str = Field(min_length=1)
+    name: Name
     kinematics: KinematicsConfig
     gantry: GantryConfig | None = None
     servos: ServoBusConfig | None = None

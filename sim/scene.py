@@ -8,12 +8,19 @@ rig's: z = surface normal, x = the sample's reference edge, azimuth counter-cloc
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import Field, field_validator, model_validator
 
 from btfrig.core.board import FiducialBoard
-from btfrig.core.config import StrictModel, load_config
+from btfrig.core.config import Azimuth, Elevation, Millimetres, Name, PathText, Seed, StrictModel, Unit, load_config
+
+#: A feature size or pitch of a procedural pattern (mm).
+FeatureMm = Annotated[float, Field(gt=0, le=1000.0)]
+#: A lens polynomial coefficient (distortion, vignetting).
+LensCoefficient = Annotated[float, Field(ge=-100.0, le=100.0)]
+#: A pixel coordinate or size on the sensor.
+SensorPx = Annotated[int, Field(ge=0, le=8192)]
 
 EFFECTS = (
     "masking", "shadows", "specular", "interreflection", "lens_distortion", "vignetting",
@@ -29,8 +36,8 @@ class Patch(StrictModel):
     """A rectangle of the sample (sample-frame mm, origin at the sample centre) painted with a
     constant value over whatever the texture draws there (e.g. a black region)."""
 
-    rect_mm: tuple[float, float, float, float]     # x0, y0, x1, y1
-    value: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rect_mm: tuple[Millimetres, Millimetres, Millimetres, Millimetres]     # x0, y0, x1, y1
+    value: tuple[Unit, Unit, Unit] = (0.0, 0.0, 0.0)
 
     @model_validator(mode="after")
     def _rect(self):
@@ -55,13 +62,13 @@ class Texture(StrictModel):
     """
 
     kind: Literal["constant", "blobs", "stripes", "checker", "wood", "image"] = "constant"
-    base: tuple[float, float, float] = (0.5, 0.5, 0.5)
-    alt: tuple[float, float, float] = (0.2, 0.2, 0.2)
-    scale_mm: float = Field(4.0, gt=0)
+    base: tuple[Unit, Unit, Unit] = (0.5, 0.5, 0.5)
+    alt: tuple[Unit, Unit, Unit] = (0.2, 0.2, 0.2)
+    scale_mm: FeatureMm = 4.0
     cross: bool = False
-    image: str | None = None
+    image: PathText | None = None
     image_linear: bool = False
-    patches: list[Patch] = []
+    patches: list[Patch] = Field([], max_length=256)
 
     @field_validator("base", "alt")
     @classmethod
@@ -84,11 +91,11 @@ class ScalarMap(StrictModel):
     kind: Literal["constant", "blobs", "stripes", "checker", "wood", "image"] = "constant"
     base: float = Field(0.5, ge=0.0, le=1.0)
     alt: float = Field(0.2, ge=0.0, le=1.0)
-    scale_mm: float = Field(4.0, gt=0)
+    scale_mm: FeatureMm = 4.0
     cross: bool = False
-    image: str | None = None
+    image: PathText | None = None
     image_linear: bool = True
-    patches: list[Patch] = []
+    patches: list[Patch] = Field([], max_length=256)
 
     def as_texture(self) -> Texture:
         p = [Patch(rect_mm=q.rect_mm, value=q.value) for q in self.patches]
@@ -109,11 +116,11 @@ class HeightField(StrictModel):
     kind: Literal["flat", "procedural", "image"] = "flat"
     pattern: Literal["noise", "weave", "ridges"] = "noise"
     amplitude_mm: float = Field(0.5, ge=0.0, le=20.0)
-    scale_mm: float = Field(2.0, gt=0)
+    scale_mm: FeatureMm = 2.0
     noise: float = Field(0.0, ge=0.0, le=1.0)
-    image: str | None = None
+    image: PathText | None = None
     pitch_mm: float = Field(0.1, gt=0.005, le=5.0)
-    border_mm: float = Field(1.0, ge=0.0)
+    border_mm: float = Field(1.0, ge=0.0, le=1000.0)
 
     @model_validator(mode="after")
     def _image(self):
@@ -131,10 +138,10 @@ class Material(StrictModel):
     wood grain)."""
 
     diffuse: Texture = Texture()
-    specular: float | ScalarMap = Field(0.0)
-    roughness: float | ScalarMap = Field(0.3)
+    specular: Unit | ScalarMap = Field(0.0)
+    roughness: Annotated[float, Field(gt=0.0, le=1.0)] | ScalarMap = Field(0.3)
     anisotropy: float = Field(0.0, ge=0.0, lt=1.0)
-    anisotropy_angle_deg: float = 0.0
+    anisotropy_angle_deg: Azimuth = 0.0
 
     @field_validator("specular")
     @classmethod
@@ -158,7 +165,7 @@ class Material(StrictModel):
 
 
 class Sample(StrictModel):
-    size_mm: tuple[float, float] = (40.0, 40.0)
+    size_mm: tuple[FeatureMm, FeatureMm] = (40.0, 40.0)
     material: Material = Material()
     height: HeightField = HeightField()
 
@@ -171,10 +178,10 @@ class Sample(StrictModel):
 
 
 class Intrinsics(StrictModel):
-    fx: float = Field(gt=0)
-    fy: float = Field(gt=0)
-    cx: float
-    cy: float
+    fx: float = Field(gt=0, le=1e6)
+    fy: float = Field(gt=0, le=1e6)
+    cx: float = Field(ge=-1e5, le=1e5)
+    cy: float = Field(ge=-1e5, le=1e5)
 
 
 class CameraSpec(StrictModel):
@@ -189,16 +196,19 @@ class CameraSpec(StrictModel):
     describe that image (the distortion coefficients act on normalised coordinates and do not
     change). Vignetting is a property of the lens on the full sensor."""
 
-    resolution: tuple[int, int] = (480, 480)   # sensor width, height (pixels)
+    resolution: tuple[SensorPx, SensorPx] = (480, 480)   # sensor width, height (pixels)
     intrinsics: Intrinsics | None = None      # default: fx = fy = focal_px, centre of the frame
-    focal_px: float = Field(1400.0, gt=0)
-    distance_mm: float = Field(300.0, gt=0)
+    focal_px: float = Field(1400.0, gt=0, le=1e6)
+    distance_mm: float = Field(300.0, gt=0, le=10_000.0)
     distortion_model: Literal["opencv"] = "opencv"
-    distortion: tuple[float, ...] = ()        # OpenCV (k1, k2, p1, p2[, k3[, k4, k5, k6]]) with lens_distortion
+    # OpenCV (k1, k2, p1, p2[, k3[, k4, k5, k6]]) with lens_distortion
+    distortion: tuple[LensCoefficient, ...] = Field((), max_length=8)
     vignetting_cos4: bool = True              # natural cos^4 falloff with vignetting
-    vignetting_poly: tuple[float, ...] = ()   # 1 + a1 r^2 + a2 r^4 + ... (r: sensor half-diagonal = 1)
+    # 1 + a1 r^2 + a2 r^4 + ... (r: sensor half-diagonal = 1)
+    vignetting_poly: tuple[LensCoefficient, ...] = Field((), max_length=8)
     binning: int = Field(1, ge=1, le=8)       # readout: b x b sensor pixels per image pixel
-    roi: tuple[int, int, int, int] | None = None   # readout region on the sensor: x0, y0, width, height
+    # readout region on the sensor: x0, y0, width, height
+    roi: tuple[SensorPx, SensorPx, SensorPx, SensorPx] | None = None
 
     @field_validator("distortion")
     @classmethod
@@ -265,12 +275,12 @@ class SensorSpec(StrictModel):
     above black; ``full_well_e`` and ``read_noise_e`` set the noise (with ``sensor_noise``)."""
 
     bayer: Literal["RGGB", "BGGR", "GRBG", "GBRG"] = "RGGB"
-    black_level: int = Field(256, ge=0)
+    black_level: int = Field(256, ge=0, le=65535)
     white_level: int = Field(16383, gt=0, le=65535)
-    full_well_e: float = Field(20000.0, gt=0)
-    read_noise_e: float = Field(3.0, ge=0)
-    dn_per_radiance_s: float = Field(60000.0, gt=0)
-    gain: float = Field(1.0, gt=0)            # analogue gain (ISO): DN per DN at gain 1
+    full_well_e: float = Field(20000.0, gt=0, le=1e7)
+    read_noise_e: float = Field(3.0, ge=0, le=1e4)
+    dn_per_radiance_s: float = Field(60000.0, gt=0, le=1e12)
+    gain: float = Field(1.0, gt=0, le=1000.0)            # analogue gain (ISO): DN per DN at gain 1
 
     @model_validator(mode="after")
     def _levels(self):
@@ -285,8 +295,8 @@ class LightSpec(StrictModel):
     config); the scene only says what one LED is like. ``cone_half_angle_deg`` is the angle off
     the LED's axis (aimed at the sample centre) where its intensity has halved."""
 
-    intensity: float = Field(1.0, gt=0)
-    distance_mm: float = Field(500.0, gt=0)
+    intensity: float = Field(1.0, gt=0, le=1e6)
+    distance_mm: float = Field(500.0, gt=0, le=10_000.0)
     cone_half_angle_deg: float = Field(30.0, gt=0, le=90)
 
 
@@ -295,8 +305,8 @@ class PositioningSpec(StrictModel):
     standard deviation (angular joints in degrees, linear ones in mm), drawn from the scene
     seed and the target (the same target lands at the same wrong place)."""
 
-    sigma_deg: float = Field(0.1, ge=0)
-    sigma_mm: float = Field(0.2, ge=0)
+    sigma_deg: float = Field(0.1, ge=0, le=10.0)
+    sigma_mm: float = Field(0.2, ge=0, le=100.0)
 
 
 class VibrationSpec(StrictModel):
@@ -306,16 +316,16 @@ class VibrationSpec(StrictModel):
     ``capture_delay_s`` is the time from the end of a move to the exposure on the in-process
     simulated rig (on emulated devices the real emulated time is used)."""
 
-    amplitude_px: float = Field(3.0, ge=0)
-    frequency_hz: float = Field(12.0, gt=0)
-    direction_deg: float = 90.0
-    settle_s: float = Field(0.3, gt=0)
-    capture_delay_s: float = Field(0.02, ge=0)
+    amplitude_px: float = Field(3.0, ge=0, le=1000.0)
+    frequency_hz: float = Field(12.0, gt=0, le=10_000.0)
+    direction_deg: Azimuth = 90.0
+    settle_s: float = Field(0.3, gt=0, le=60.0)
+    capture_delay_s: float = Field(0.02, ge=0, le=60.0)
 
 
 class Scene(StrictModel):
-    name: str
-    seed: int = 0
+    name: Name
+    seed: Seed = 0
     sample: Sample = Sample()
     board: FiducialBoard = FiducialBoard()
     camera: CameraSpec = CameraSpec()
@@ -323,10 +333,10 @@ class Scene(StrictModel):
     lights: LightSpec = LightSpec()
     positioning: PositioningSpec = PositioningSpec()
     vibration: VibrationSpec = VibrationSpec()
-    effects: list[Effect] = ["specular", "sensor_noise", "saturation"]
+    effects: list[Effect] = Field(["specular", "sensor_noise", "saturation"], max_length=len(EFFECTS))
     # (view theta, view phi, light theta, light phi) in degrees: the directions ``btfrig sim``
     # renders for a preview or a cost measurement.
-    preview: list[tuple[float, float, float, float]] = [(30.0, 0.0, 30.0, 180.0)]
+    preview: list[tuple[Elevation, Azimuth, Elevation, Azimuth]] = Field([(30.0, 0.0, 30.0, 180.0)], max_length=100)
 
     @model_validator(mode="after")
     def _geometry(self):
@@ -356,6 +366,20 @@ class Scene(StrictModel):
 
     def with_effects(self, effects) -> "Scene":
         return self.model_copy(update={"effects": list(effects)})
+
+
+#: Peak bytes of one render per image pixel and per supersample (tracemalloc, analytic path with
+#: specular, vignetting and lens distortion: about 600 B per pixel at supersample 2, plus a
+#: fixed ~50 MB of sample maps; tests/sim/test_scene_memory.py keeps the estimate an upper bound).
+RENDER_BYTES_PER_SAMPLE = 200
+RENDER_FIXED_BYTES = 80_000_000
+
+
+def render_memory_bytes(scene: Scene, supersample: int = 2) -> int:
+    """Upper estimate of the memory one render of ``scene`` takes (the camera's delivered image
+    times the supersampling), so a config that would exhaust memory is refused before it runs."""
+    w, h = scene.camera.image_size
+    return RENDER_FIXED_BYTES + RENDER_BYTES_PER_SAMPLE * supersample * supersample * w * h
 
 
 def _resolve_images(data, base: Path):

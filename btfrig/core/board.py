@@ -25,12 +25,12 @@ class FiducialBoard(StrictModel):
     detector measures); ``size_mm`` is the board's edge; ``white``/``black`` their albedos.
     """
 
-    family: str = Field("tag36h11", pattern="^tag36h11$")
+    family: str = Field("tag36h11", pattern="^tag36h11$", max_length=16)
     first_id: int = Field(0, ge=0, le=586)
-    tag_size_mm: float = Field(10.0, gt=0)
+    tag_size_mm: float = Field(10.0, gt=0, le=1000.0)
     tags_per_side: int = Field(3, ge=2, le=8)
-    ring_mm: float = Field(60.0, gt=0)
-    size_mm: float = Field(80.0, gt=0)
+    ring_mm: float = Field(60.0, gt=0, le=5000.0)
+    size_mm: float = Field(80.0, gt=0, le=5000.0)
     white: float = Field(0.85, gt=0, le=1)
     black: float = Field(0.04, ge=0, lt=1)
 

@@ -10,9 +10,9 @@ from __future__ import annotations
 import json
 import tomllib
 from pathlib import Path
-from typing import TypeVar
+from typing import Annotated, TypeVar
 
-from pydantic import BaseModel, ConfigDict, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from btfrig.core.errors import InputError
 from btfrig.core.limits import MAX_DOCUMENT_BYTES
@@ -34,6 +34,27 @@ class StrictModel(BaseModel):
     every float must be finite (NaN and infinity are refused wherever a number is expected)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+# Bounded field types shared by the config models. Every number a config can set has a physical
+# range and every string and list a maximum length (btfrig/core/limits.py); the configuration
+# reference (docs/config.md) lists them field by field.
+#: A name (rig, scene, schedule, joint): 1-200 characters.
+Name = Annotated[str, Field(min_length=1, max_length=200)]
+#: A file path or a device path as written in a config.
+PathText = Annotated[str, Field(min_length=1, max_length=4096)]
+#: A fraction or a reflectance in [0, 1].
+Unit = Annotated[float, Field(ge=0.0, le=1.0)]
+#: An elevation (theta) in degrees, [0, 90].
+Elevation = Annotated[float, Field(ge=0.0, le=90.0)]
+#: An azimuth or a rotation in degrees, [-3600, 3600] (ten turns either way).
+Azimuth = Annotated[float, Field(ge=-3600.0, le=3600.0)]
+#: A length on the rig or the sample in mm, within 10 m.
+Millimetres = Annotated[float, Field(ge=-10_000.0, le=10_000.0)]
+#: A serial baud rate (300 baud to 12 Mbaud: the fastest DYNAMIXEL X rate is 4.5 Mbaud).
+BaudRate = Annotated[int, Field(ge=300, le=12_000_000)]
+#: A random seed (a non-negative 63-bit integer).
+Seed = Annotated[int, Field(ge=0, le=2**63 - 1)]
 
 
 def _field_path(loc: tuple) -> str:

@@ -20,3 +20,18 @@ def configs_dir() -> Path:
 def config_path(name: str) -> Path:
     """A shipped config by its path relative to the configs folder, e.g. ``"demo-scan.toml"``."""
     return configs_dir() / name
+
+
+def available_memory_bytes() -> int:
+    """Memory the system can give this process now: ``MemAvailable`` of /proc/meminfo (Linux),
+    else the physical memory."""
+    try:
+        with open("/proc/meminfo", "rb") as f:
+            for line in f.read(1 << 16).decode("ascii", "replace").splitlines():
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    import os
+
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
