@@ -147,6 +147,8 @@ class CameraModel:
         path = Path(path)
         try:
             size = path.stat().st_size
+        except FileNotFoundError:
+            raise CameraModelError(f"{path}: camera model file not found") from None
         except OSError as exc:
             raise CameraModelError(f"{path}: cannot read the camera model ({exc.strerror or exc})") from None
         if path.is_dir():
