@@ -676,9 +676,7 @@ def lower_bounds(g: Graph, hk_iterations: int = HK_ITERATIONS) -> dict[str, floa
     if n == 0:
         return {"entering": 0.0, "leaving": 0.0}
     pts, owner = _bound_points(g)
-    hub = np.zeros(n, bool)
-    np.logical_or.at(hub, owner, np.zeros(len(owner), bool))
-    hub[:] = True
+    hub = np.ones(n, bool)                       # every point of the node has an "any value" joint
     np.logical_and.at(hub, owner, np.any(np.isnan(pts), axis=1))
     keep_nodes = np.flatnonzero(~hub)
     if len(keep_nodes) == 0:

@@ -229,7 +229,6 @@ def _base_bonn(kin, vt, vp, lt, lp, grid):
 def _base_yale(kin, vt, vp, lt, lp, grid):
     names = list(kin.specs)
     ix = {n: i for i, n in enumerate(names)}
-    n = len(vt)
     ls = _sph(lt, lp)
     pole = vt < _POLE_DEG
     opts = []
@@ -257,7 +256,6 @@ def _base_yale(kin, vt, vp, lt, lp, grid):
             coef[:, ix["arm_azimuth"]] = np.where(at_pole, 0.0, free)
             keep = ~(at_pole & (el < 0))          # at the arm's pole the two arm solutions coincide
             rows.append((idx[keep], jt[keep], np.tile([kin.k.arcs[0].index, 0], (int(keep.sum()), 1)), coef[keep]))
-    del n
     return rows
 
 
