@@ -62,7 +62,7 @@ class ExecutorSpec(StrictModel):
     min_free_mb: float = Field(200.0, ge=0, le=1e9, description="stop (resumable) below this free space (MB)")
     time_scale: float = Field(50.0, gt=0, le=10000)
     plan_budget_s: float = Field(3.0, ge=0, le=600)
-    plan_seed: int = Field(0, ge=0)
+    plan_seed: int = Field(0, ge=0, le=2**31 - 1, description="seed of the ordering search (with plan_budget_s: the same plan every time)")
     skip_unreachable: bool = False   # capture the reachable steps only (the BTF is then sparse)
 
 
