@@ -214,6 +214,9 @@ def fit(btf: "BTFData | ScanFolder | str | Path", method: str, *, k: int | None 
         Further options the method takes (``solver``, ``iterations``, ``levels``, ...); any other
         is refused with a :class:`btfrig.models.errors.ModelError`.
 
+    The BTF's ``valid`` mask (clipped or unmeasured texels) is honoured: those texels are left
+    out of the fit (``invalid="lower-bound"`` takes them as lower bounds instead).
+
     Returns
     -------
     BTFModel
@@ -224,4 +227,4 @@ def fit(btf: "BTFData | ScanFolder | str | Path", method: str, *, k: int | None 
 
     data = btf if isinstance(btf, BTFData) else open_btf(btf)
     return fit_method(method, data.btf, data.view_dirs, data.light_dirs, k=k, clusters=clusters, seed=seed,
-                      **options)
+                      valid=data.valid, **options)

@@ -479,7 +479,13 @@ def fit_pca_rf(folder: ScanFolder, n_components: int) -> tuple[object, dict]:
 
     data = open_btf(folder.btf_path)
     t0 = time.perf_counter()
-    model = pca_rf.fit(data.btf, n_components, data.view_dirs, data.light_dirs)
+    if data.valid is not None and not data.valid.all():
+        from btfrig.models.missing import fit_with_missing
+
+        model = fit_with_missing(lambda cube: pca_rf.fit(cube, n_components, data.view_dirs, data.light_dirs),
+                                 data.btf, data.valid)
+    else:
+        model = pca_rf.fit(data.btf, n_components, data.view_dirs, data.light_dirs)
     seconds = time.perf_counter() - t0
     out = folder.root / "models" / "pca-rf"
     model.save(out)
@@ -499,7 +505,8 @@ def report(folder: ScanFolder, model, model_info: dict, extra: dict | None = Non
     truth_path = folder.root / "truth" / "btf.zarr"
     truth = open_btf(truth_path).btf if truth_path.exists() else None
     return write_report(folder.root / "report", data.btf, model.reconstruct(), data.view_dirs,
-                        data.light_dirs, model_info, truth, extra)
+                        data.light_dirs, model_info, truth, extra, valid=data.valid,
+                        reflectance=data.reflectance)
 
 
 def demo(out: Path, progress: bool = True, n_components: int = 4, job_path: Path = DEMO_JOB) -> dict:

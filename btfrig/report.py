@@ -17,7 +17,13 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from btfrig.core.io import atomic_path, write_bytes_atomic, write_json_atomic  # noqa: E402
-from btfrig.models.metrics import default_white, linear_rgb_to_lab, mae_lab, mae_lab_per_view  # noqa: E402
+from btfrig.models.metrics import (  # noqa: E402
+    REFLECTANCE_WHITE,
+    default_white,
+    linear_rgb_to_lab,
+    mae_lab,
+    mae_lab_per_view,
+)
 
 
 def to_display(rgb: np.ndarray, white: float) -> np.ndarray:
@@ -61,23 +67,31 @@ def plot_mae_per_view(path: Path, series: dict[str, list[float]], title: str | N
 
 def write_report(out_dir: Path, btf: np.ndarray, recon: np.ndarray, view_dirs: np.ndarray,
                  light_dirs: np.ndarray, model_info: dict, truth: np.ndarray | None = None,
-                 extra: dict | None = None) -> dict:
+                 extra: dict | None = None, valid: np.ndarray | None = None,
+                 reflectance: bool = False) -> dict:
+    """Figures and numbers of a model against the measured BTF (and the truth, when given).
+
+    ``valid``: texels left out of every MAE (clipped, unmeasured). ``reflectance``: the BTF is on
+    a radiometric calibration's reflectance scale, so the CIE Lab white is the perfect diffuse
+    white (1); otherwise the brightest valid measured texel."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    white = default_white(btf)
-    per_view = mae_lab_per_view(btf, recon, white)
+    white = REFLECTANCE_WHITE if reflectance else default_white(btf, valid)
+    per_view = mae_lab_per_view(btf, recon, white, valid)
     result = {
         "model": model_info,
         "white": white,
-        "mae_lab_model_vs_measured": float(np.mean(per_view)),
+        "white_is": "perfect diffuse white (reflectance scale)" if reflectance else "brightest valid texel",
+        "valid_fraction": 1.0 if valid is None else float(np.mean(valid)),
+        "mae_lab_model_vs_measured": float(np.nanmean(per_view)),
         "mae_lab_model_vs_measured_per_view": per_view.tolist(),
         **(extra or {}),
     }
     if truth is not None:
-        pv_truth = mae_lab_per_view(truth, btf, white)
-        result["mae_lab_measured_vs_truth"] = float(np.mean(pv_truth))
+        pv_truth = mae_lab_per_view(truth, btf, white, valid)
+        result["mae_lab_measured_vs_truth"] = float(np.nanmean(pv_truth))
         result["mae_lab_measured_vs_truth_per_view"] = pv_truth.tolist()
-        result["mae_lab_model_vs_truth"] = mae_lab(truth, recon, white)
+        result["mae_lab_model_vs_truth"] = mae_lab(truth, recon, white, valid)
 
     pairs = pick_pairs(view_dirs, light_dirs)
     rows = ["measured", "reconstructed", "Delta E*ab"] + (["truth"] if truth is not None else [])

@@ -29,11 +29,12 @@ def default_options(name: str, shape) -> dict:
     return {}
 
 
-def run_method(name: str, btf, view_dirs, light_dirs, white, options: dict | None = None, seed: int = 0) -> tuple[dict, object]:
+def run_method(name: str, btf, view_dirs, light_dirs, white, options: dict | None = None, seed: int = 0,
+               valid=None) -> tuple[dict, object]:
     opts = dict(default_options(name, btf.shape))
     opts.update({k: v for k, v in (options or {}).items() if v is not None})
     t0 = time.perf_counter()
-    model = registry.fit_method(name, btf, view_dirs, light_dirs, seed=seed, **opts)
+    model = registry.fit_method(name, btf, view_dirs, light_dirs, seed=seed, valid=valid, **opts)
     analysis = time.perf_counter() - t0
     row = {"method": name, "options": {k: (list(v) if isinstance(v, tuple) else v) for k, v in opts.items()},
            "analysis_s": analysis, "stored_bytes": model.stored_bytes, "raw_bytes": model.raw_bytes,
@@ -50,8 +51,8 @@ def run_method(name: str, btf, view_dirs, light_dirs, white, options: dict | Non
     row["synthesis_s"] = time.perf_counter() - t0
     row["finite"] = bool(np.all(np.isfinite(rec)))
     if row["pixelwise"]:
-        per = metrics.mae_lab_per_view(btf, rec, white)
-        row["mae_lab"] = float(per.mean())
+        per = metrics.mae_lab_per_view(btf, rec, white, valid)
+        row["mae_lab"] = float(np.nanmean(per))
         row["mae_lab_per_view"] = per.tolist()
     else:
         row["mae_lab"] = None
@@ -67,17 +68,18 @@ def run_method(name: str, btf, view_dirs, light_dirs, white, options: dict | Non
 
 
 def run_comparison(btf, view_dirs, light_dirs, methods=ALL, options: dict | None = None, seed: int = 0,
-                   white=None, progress=None) -> dict:
-    """Fit and evaluate every method in ``methods``; ``options`` maps method -> option dict."""
+                   white=None, progress=None, valid=None) -> dict:
+    """Fit and evaluate every method in ``methods``; ``options`` maps method -> option dict.
+    ``valid``: texels left out of the fits and the errors (see :mod:`btfrig.models.missing`)."""
     btf = np.asarray(btf, dtype=np.float32)
-    white = metrics.default_white(btf) if white is None else white
+    white = metrics.default_white(btf, valid) if white is None else white
     nv, nl, h, w, _ = btf.shape
     rows = []
     for name in methods:
         if progress:
             progress(name)
         try:
-            row, _ = run_method(name, btf, view_dirs, light_dirs, white, (options or {}).get(name), seed)
+            row, _ = run_method(name, btf, view_dirs, light_dirs, white, (options or {}).get(name), seed, valid)
         except Exception as exc:  # one failing method must not lose the others' results
             row = {"method": name, "error": f"{type(exc).__name__}: {exc}"}
         rows.append(row)

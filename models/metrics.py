@@ -6,10 +6,15 @@ Colour assumptions (stated, since a BTF is scene-linear and has no absolute whit
 * the RGB values are **scene-linear with sRGB / Rec. 709 primaries and a D65 white point**
   (the convention of ``btf.zarr``); no transfer curve is applied or removed;
 * values are **normalised by a white** ``white`` before conversion: RGB = (w, w, w) maps to
-  XYZ = D65 with Y = 1, i.e. L* = 100. ``white`` may be a scalar or an RGB triple. With
-  ``white=None`` the white is the **maximum luminance Y of the reference** (negative values
-  clipped), so the brightest reference texel has L* = 100; pass an explicit white to compare
-  numbers across BTFs;
+  XYZ = D65 with Y = 1, i.e. L* = 100. ``white`` may be a scalar or an RGB triple. A BTF on the
+  reflectance scale of a radiometric calibration (``btf.zarr`` attribute ``units =
+  "reflectance"``: a texel is the radiance relative to a perfect diffuse white under the same
+  light) takes ``white = 1``, the perfect diffuse white (:data:`REFLECTANCE_WHITE`). With
+  ``white=None`` (a BTF without that scale) the white is the **maximum luminance Y of the
+  reference's valid texels**, so the brightest reference texel has L* = 100; pass an explicit
+  white to compare numbers across BTFs;
+* texels whose ``valid`` flag is false (clipped in every exposure, unmeasured) are **left out**
+  of every mean, and of the default white;
 * the error per texel is the CIE 1976 colour difference Delta E*_ab (Euclidean distance in Lab);
   MAE is its mean over texels, lights (and views).
 
@@ -27,6 +32,8 @@ RGB_TO_XYZ = np.array([[0.4124564, 0.3575761, 0.1804375],
                        [0.0193339, 0.1191920, 0.9503041]])
 D65_XYZ = np.array([0.95047, 1.00000, 1.08883])
 _DELTA = 6.0 / 29.0
+#: The white of a BTF on the reflectance scale: the perfect diffuse white reads 1 in every channel.
+REFLECTANCE_WHITE = 1.0
 
 
 def luminance(rgb: np.ndarray) -> np.ndarray:
@@ -34,9 +41,12 @@ def luminance(rgb: np.ndarray) -> np.ndarray:
     return np.asarray(rgb, dtype=np.float64) @ RGB_TO_XYZ[1]
 
 
-def default_white(reference: np.ndarray) -> float:
-    """The white used when none is given: the maximum luminance of ``reference`` (1 if it is black)."""
+def default_white(reference: np.ndarray, valid: np.ndarray | None = None) -> float:
+    """The white used when none is given: the maximum luminance of ``reference`` over its valid
+    texels (``valid``: the leading-axes mask; all when None); 1 if that is black."""
     reference = np.asarray(reference)
+    if valid is not None:
+        reference = reference[_mask(valid, reference.shape)]
     if not reference.size:
         return 1.0
     rows = reference.reshape(-1, 3)
@@ -68,6 +78,13 @@ def linear_rgb_to_lab(rgb: np.ndarray, white) -> np.ndarray:
     return np.stack([116.0 * fy - 16.0, 500.0 * (fx - fy), 200.0 * (fy - fz)], axis=-1)
 
 
+def _mask(valid, shape) -> np.ndarray:
+    valid = np.asarray(valid)
+    if valid.shape != tuple(shape[:-1]) or valid.dtype != bool:
+        raise ValueError(f"valid must be a boolean mask of shape {tuple(shape[:-1])}, got {valid.dtype} {valid.shape}")
+    return valid
+
+
 def _delta_e(reference, estimate, white):
     reference = np.asarray(reference)
     estimate = np.asarray(estimate)
@@ -81,34 +98,57 @@ def _delta_e(reference, estimate, white):
     return np.sqrt(np.sum(d * d, axis=-1))
 
 
-def mae_lab(reference: np.ndarray, estimate: np.ndarray, white=None) -> float:
-    """Mean Delta E*_ab between two images or BTFs of equal shape (..., 3) ([FH09] Table 5).
+def mae_lab(reference: np.ndarray, estimate: np.ndarray, white=None, valid: np.ndarray | None = None) -> float:
+    """Mean Delta E*_ab between two images or BTFs of equal shape (..., 3) ([FH09] Table 5), over
+    the texels ``valid`` marks (a boolean mask of the leading axes; all when None).
 
     Arrays of more than three axes are processed one leading index at a time (bounded memory)."""
     reference = np.asarray(reference)
     if np.shape(estimate) != reference.shape:
         raise ValueError(f"reference {reference.shape} and estimate {np.shape(estimate)} differ in shape")
+    if valid is not None:
+        valid = _mask(valid, reference.shape)
+        if not valid.any():
+            raise ValueError("mae_lab: no valid texel to compare")
     if white is None:
-        white = default_white(reference)
+        white = default_white(reference, valid)
     if reference.ndim > 3 and reference.shape[0] > 1:
         estimate = np.asarray(estimate)
-        total = sum(float(np.sum(_delta_e(reference[j], estimate[j], white))) for j in range(reference.shape[0]))
-        return total / (reference.size // 3)
-    return float(np.mean(_delta_e(reference, estimate, white)))
+        total, count = 0.0, 0
+        for j in range(reference.shape[0]):
+            de = _delta_e(reference[j], estimate[j], white)
+            if valid is not None:
+                de = de[valid[j]]
+            total += float(np.sum(de))
+            count += de.size
+        return total / count
+    de = _delta_e(reference, estimate, white)
+    return float(np.mean(de if valid is None else de[valid]))
 
 
-def mae_lab_per_view(reference: np.ndarray, estimate: np.ndarray, white=None) -> np.ndarray:
-    """Mean Delta E*_ab per view of two BTFs (n_views, n_lights, H, W, 3) -> (n_views,) ([FH09] Fig. 10).
+def mae_lab_per_view(reference: np.ndarray, estimate: np.ndarray, white=None,
+                     valid: np.ndarray | None = None) -> np.ndarray:
+    """Mean Delta E*_ab per view of two BTFs (n_views, n_lights, H, W, 3) -> (n_views,) ([FH09] Fig. 10),
+    over the texels ``valid`` (n_views, n_lights, H, W) marks (all when None); NaN for a view
+    without a valid texel.
 
     The white (if not given) is computed once from the whole reference, so per-view values average
-    to :func:`mae_lab`.
+    to :func:`mae_lab` (when every view has the same number of valid texels).
     """
     reference = np.asarray(reference)
     if reference.ndim != 5:
         raise ValueError(f"expected (n_views, n_lights, H, W, 3), got {reference.shape}")
     if np.shape(estimate) != reference.shape:
         raise ValueError(f"reference {reference.shape} and estimate {np.shape(estimate)} differ in shape")
+    if valid is not None:
+        valid = _mask(valid, reference.shape)
     if white is None:
-        white = default_white(reference)
+        white = default_white(reference, valid)
     nv = reference.shape[0]
-    return np.array([np.mean(_delta_e(reference[v], np.asarray(estimate)[v], white)) for v in range(nv)])
+    out = np.empty(nv)
+    for v in range(nv):
+        de = _delta_e(reference[v], np.asarray(estimate)[v], white)
+        if valid is not None:
+            de = de[valid[v]]
+        out[v] = float(np.mean(de)) if de.size else float("nan")
+    return out

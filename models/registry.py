@@ -77,9 +77,13 @@ def module(name: str):
 
 
 def fit_method(name: str, btf, view_dirs=None, light_dirs=None, *, k: int | None = None,
-               clusters: int | None = None, seed: int = 0, **extra):
+               clusters: int | None = None, seed: int = 0, valid=None, invalid: str = "omit", **extra):
     """Fit method ``name`` with the common options (unspecified ones take the entry's defaults);
-    ``extra`` options must be among those the method takes, else :class:`ModelError`."""
+    ``extra`` options must be among those the method takes, else :class:`ModelError`.
+
+    ``valid`` (n_views, n_lights, H, W) bool: texels marked false (clipped, unmeasured) are left
+    out of the fit (``invalid="omit"``) or taken as lower bounds (``"lower-bound"``); see
+    :mod:`btfrig.models.missing`."""
     m = method(name)
     bad = sorted(set(extra) - set(m.extra))
     if bad:
@@ -92,7 +96,13 @@ def fit_method(name: str, btf, view_dirs=None, light_dirs=None, *, k: int | None
         if value is not None:
             kwargs[keyword] = value
     kwargs.update(extra)
-    return importlib.import_module(m.module).fit(btf, view_dirs=view_dirs, light_dirs=light_dirs, **kwargs)
+    mod = importlib.import_module(m.module)
+    if valid is None:
+        return mod.fit(btf, view_dirs=view_dirs, light_dirs=light_dirs, **kwargs)
+    from btfrig.models.missing import fit_with_missing
+
+    return fit_with_missing(lambda cube: mod.fit(cube, view_dirs=view_dirs, light_dirs=light_dirs, **kwargs),
+                            btf, valid, mode=invalid)
 
 
 def load(directory):

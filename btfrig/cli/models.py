@@ -89,7 +89,7 @@ def cmd_fit(args) -> int:
     t0 = time.perf_counter()
     try:
         model = registry.fit_method(args.method, data.btf, data.view_dirs, data.light_dirs, k=args.k,
-                                    clusters=args.clusters, seed=args.seed, **extra)
+                                    clusters=args.clusters, seed=args.seed, valid=data.valid, **extra)
     except ModelError as exc:
         _err(f"{args.method}: {exc}")
         return EXIT_USAGE
@@ -106,8 +106,9 @@ def cmd_fit(args) -> int:
         t0 = time.perf_counter()
         rec = model.reconstruct()
         res["synthesis_s"] = time.perf_counter() - t0
-        res["mae_lab"] = metrics.mae_lab(data.btf, rec)
-        res["mae_lab_white"] = metrics.default_white(data.btf)
+        white = metrics.REFLECTANCE_WHITE if data.reflectance else metrics.default_white(data.btf, data.valid)
+        res["mae_lab"] = metrics.mae_lab(data.btf, rec, white, data.valid)
+        res["mae_lab_white"] = white
     else:
         res["mae_lab"] = None
         res["mae_lab_note"] = "not pixelwise ([FH09] sec. 7.2): use btfrig synth and compare statistics"
@@ -221,7 +222,7 @@ def write_mae_png(path: Path, result: dict) -> None:
 
 def cmd_compare(args) -> int:
     from btfrig.formats.btfzarr import BTFFormatError
-    from btfrig.models import compare
+    from btfrig.models import compare, metrics
 
     try:
         path, data = _load_btf(args.src)
@@ -240,8 +241,9 @@ def cmd_compare(args) -> int:
     if args.clusters is not None:
         options.setdefault("lpca-btf", {})["clusters"] = args.clusters
     progress = None if (args.json or args.quiet) else (lambda name: print(f"  fitting {name} ...", file=sys.stderr))
+    white = metrics.REFLECTANCE_WHITE if data.reflectance else None
     res = compare.run_comparison(data.btf, data.view_dirs, data.light_dirs, methods, options, args.seed,
-                                 progress=progress)
+                                 white=white, progress=progress, valid=data.valid)
     res["btf"] = str(path)
     out = Path(args.out) if args.out else path.parent / "compare"
     out.mkdir(parents=True, exist_ok=True)

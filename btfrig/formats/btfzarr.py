@@ -34,6 +34,10 @@ class BTFFormatError(InputError):
     """A btf.zarr that is missing, of another format, or inconsistent."""
 
 
+#: ``units`` of a btf.zarr on the reflectance scale of a radiometric calibration.
+REFLECTANCE_UNITS = "reflectance"
+
+
 @dataclass
 class BTFData:
     """A BTF held in memory or lazily (``btf`` may be a zarr array: index it to read)."""
@@ -49,6 +53,12 @@ class BTFData:
     @property
     def shape(self) -> tuple[int, ...]:
         return tuple(self.btf.shape)
+
+    @property
+    def reflectance(self) -> bool:
+        """Whether the values are on a radiometric calibration's reflectance scale (a texel is the
+        radiance relative to a perfect diffuse white under the same light)."""
+        return self.attrs.get("units") == REFLECTANCE_UNITS
 
 
 def create_btf(path: Path, n_views: int, n_lights: int, height: int, width: int,
