@@ -107,7 +107,7 @@ class Job:
 def load_job(path: Path | str) -> Job:
     """Load a job file and every file it names (each validated; errors name that file)."""
     from btfrig.acquisition.schedule import load_schedule
-    from btfrig.rig.config import load_rig_config
+    from btfrig.rig.config import load_rig_config, simulated_camera_problem
 
     path = Path(path)
     jf = load_config(path, JobFile)
@@ -122,6 +122,9 @@ def load_job(path: Path | str) -> Job:
     rig_path = resolve(jf.rig, "rig")
     sched_path = resolve(jf.schedule, "schedule")
     rig = load_rig_config(rig_path)
+    problem = simulated_camera_problem(rig)
+    if problem:
+        raise ConfigError(path, [f"rig ({rig_path.name}): {problem}"])
     schedule = load_schedule(sched_path)
     scene = scene_path = None
     if jf.scene is not None:

@@ -101,6 +101,11 @@ def create_scan(out: Path, schedule: Schedule, scene: Scene | None = None, sched
             raise InputError(f"{out}: the in-process simulated rig needs a scene")
         rig = {"backend": "simulated", "description": "in-process simulated rig (sim.rig.SimulatedRig)"}
     else:
+        from btfrig.rig.config import simulated_camera_problem
+
+        problem = simulated_camera_problem(rig_config)
+        if problem:
+            raise InputError(f"{rig_path or 'rig config'}: {problem}")
         rig = {"backend": "devices", "config": rig_config.model_dump(mode="json"), "config_path": rig_path,
                "time_scale": float(time_scale)}
     folder.create({

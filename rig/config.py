@@ -72,10 +72,20 @@ class JointSpec(StrictModel):
 
 
 class GrblAxis(JointSpec):
-    """A joint on a GRBL axis."""
+    """A joint on a GRBL axis.
+
+    The controller's settings for the axis follow from these fields (checked at connect, see
+    :func:`rig.grbl.expected_settings`): ``$11x = 60 max_velocity``, ``$12x = acceleration``,
+    ``$13x = max - min`` (the machine travel), bit x of ``$3`` = ``invert_direction`` and bit x of
+    ``$23`` = (``home_switch == "min"``). After homing the joint range maps onto GRBL's machine
+    range ``[-$13x, 0]`` through the G54 work offset, anchored at the switch (docs/rig.md).
+    """
 
     letter: Literal["X", "Y", "Z"]
     units: Literal["mm", "deg"] = "mm"
+    home_switch: Literal["max", "min"] = Field(
+        default="max", description="end of the joint range with the homing switch ($23 bit set for 'min')")
+    invert_direction: bool = Field(default=False, description="$3 bit: step direction inverted")
 
 
 class GantryConfig(StrictModel):
@@ -88,6 +98,11 @@ class GantryConfig(StrictModel):
     homing_timeout_s: float = Field(default=120.0, gt=0, le=3600)
     poll_interval_s: float = Field(default=0.02, gt=0, le=1)
     status_retries: int = Field(default=5, ge=0, le=100, description="re-polls of a lost or garbled status report")
+    soft_limits: bool = Field(default=True, description="$20: the controller's own travel check (needs homing)")
+    hard_limits: bool = Field(default=False, description="$21: limit switches stop motion (ALARM:1)")
+    homing_pulloff_mm: float = Field(default=1.0, ge=0, le=100, description="$27: retreat from the switch after homing")
+    homing_seek_rate: float = Field(default=3000.0, gt=0, le=100_000, description="$25: homing search speed, mm/min")
+    homing_feed_rate: float = Field(default=300.0, gt=0, le=100_000, description="$24: homing locate speed, mm/min")
     axes: list[GrblAxis] = Field(min_length=1, max_length=3)
 
     @model_validator(mode="after")
@@ -95,16 +110,47 @@ class GantryConfig(StrictModel):
         letters = [a.letter for a in self.axes]
         if len(set(letters)) != len(letters):
             raise ValueError(f"gantry.axes: axis letters repeat: {letters}")
+        if self.soft_limits and not self.homing:
+            raise ValueError("gantry.soft_limits = true needs gantry.homing = true (GRBL refuses $20=1 "
+                             "without $22=1: error:10); set soft_limits = false")
+        if self.homing:
+            for a in self.axes:
+                if a.max - a.min <= self.homing_pulloff_mm:
+                    raise ValueError(f"gantry.axes ({a.joint}): range {a.max - a.min} is not longer than "
+                                     f"homing_pulloff_mm {self.homing_pulloff_mm}")
         return self
 
 
+SHUTDOWN_BITS = {"input voltage": 0, "overheating": 2, "motor encoder": 3, "electrical shock": 4, "overload": 5}
+
+
 class ServoSpec(JointSpec):
-    """A joint driven by a DYNAMIXEL X-series servo (degrees)."""
+    """A joint driven by a DYNAMIXEL X-series servo (degrees), in Extended Position mode.
+
+    The control-table values the config determines are checked at connect
+    (:func:`rig.dynamixel.expected_control_table`): operating mode 4, drive mode (direction,
+    velocity-based profile), return delay time, shutdown conditions, velocity / acceleration
+    limits covering the profile.
+    """
 
     id: int = Field(ge=0, le=252)
     model_number: int = Field(default=1020, ge=0, le=65535, description="1020 = XM430-W350")
     tolerance: float = Field(default=0.5, gt=0, le=360, description="in-position window, degrees")
     move_timeout_margin_s: float = Field(default=2.0, ge=0, le=600)
+    return_delay_us: int = Field(default=500, ge=0, le=508, multiple_of=2,
+                                 description="Return Delay Time (9), 2 us units; factory 250 = 500 us")
+    reverse: bool = Field(default=False, description="Drive Mode (10) bit 0: reverse rotation")
+    shutdown: list[Literal["input voltage", "overheating", "motor encoder", "electrical shock", "overload"]] = Field(
+        default=["overheating", "electrical shock", "overload"], max_length=5,
+        description="Shutdown (63): hardware errors that drop torque (factory 52)")
+
+    @model_validator(mode="after")
+    def _extended_range(self):
+        # Extended Position mode: Goal Position -1,048,575 .. 1,048,575 pulses (256 turns each way)
+        if max(abs(self.min), abs(self.max)) > 1048575 * 360.0 / 4096:
+            raise ValueError(f"joint {self.joint!r}: range [{self.min}, {self.max}] exceeds the extended "
+                             "position range of +-92160 deg")
+        return self
 
 
 class ServoBusConfig(StrictModel):
@@ -147,21 +193,42 @@ class LightArc(StrictModel):
 
 
 class LightControllerConfig(StrictModel):
-    """The LED controller (line protocol documented in :mod:`rig.lights`)."""
+    """The LED controller: btfrig's own line protocol (``"btflight"``, :mod:`rig.lights`) or an
+    Arduino running the stock StandardFirmata sketch (``"firmata"``, :mod:`rig.firmata`), which
+    drives each LED from one digital pin (``pins[arc][led]``), dimmed by PWM with ``pwm = true``."""
 
     port: PathText
-    baudrate: BaudRate = 115200
+    protocol: Literal["btflight", "firmata"] = "btflight"
+    baudrate: BaudRate | None = Field(default=None, description="default 115200 (btflight), 57600 (StandardFirmata)")
     reply_timeout_s: float = Field(default=1.0, gt=0, le=60)
     retries: int = Field(default=3, ge=0, le=20)
     heartbeat_s: float = Field(default=0.5, gt=0, le=30)
     watchdog_s: float = Field(default=2.0, ge=0.1, le=60,
                               description="controller turns LEDs off after this silence (protocol: 100..60000 ms)")
     max_temperature_c: float = Field(default=70.0, ge=20, le=150, description="LED arc limit, degrees C")
+    pins: list[Annotated[list[Annotated[int, Field(ge=2, le=127)]], Field(max_length=1000)]] | None = Field(
+        default=None, max_length=16, description="firmata: the Arduino pin of each LED, per arc index")
+    pwm: bool = Field(default=False, description="firmata: dim with PWM (every LED pin PWM-capable)")
+
+    @property
+    def serial_baudrate(self) -> int:
+        return self.baudrate or (57600 if self.protocol == "firmata" else 115200)
 
     @model_validator(mode="after")
     def _check(self):
         if self.heartbeat_s * 2 > self.watchdog_s:
             raise ValueError("light_controller: heartbeat_s must be at most half of watchdog_s")
+        if self.protocol == "firmata":
+            if not self.pins:
+                raise ValueError("light_controller.pins: required for protocol 'firmata' (the pin of each LED, per arc)")
+            flat = [p for arc in self.pins for p in arc]
+            if len(set(flat)) != len(flat):
+                raise ValueError(f"light_controller.pins: a pin is used twice: {flat}")
+            bad = [p for p in flat if not 2 <= p <= 127]
+            if bad:
+                raise ValueError(f"light_controller.pins: {bad} not in 2..127 (pins 0 and 1 are the serial port)")
+        elif self.pins is not None or self.pwm:
+            raise ValueError("light_controller.pins / pwm: only for protocol 'firmata'")
         return self
 
 
@@ -221,6 +288,14 @@ class RigConfig(StrictModel):
         idx = [a.index for a in self.kinematics.arcs]
         if len(set(idx)) != len(idx):
             raise ValueError(f"kinematics.arcs: arc indices repeat: {idx}")
+        pins = self.light_controller.pins
+        if pins is not None:
+            for arc in self.kinematics.arcs:
+                n = len(arc.elevations_deg)
+                if arc.index >= len(pins) or len(pins[arc.index]) != n:
+                    have = len(pins[arc.index]) if arc.index < len(pins) else 0
+                    raise ValueError(f"light_controller.pins[{arc.index}]: arc {arc.index} has {n} LEDs, "
+                                     f"{have} pins given")
         if self.kinematics.topology in ("gantry-turntable-arcs", "bonn03") and self.kinematics.rail_radius_mm is None:
             raise ValueError("kinematics.rail_radius_mm is required for a camera rail")
         return self
@@ -241,6 +316,26 @@ class RigConfig(StrictModel):
         if self.servos and any(s.joint == joint for s in self.servos.servos):
             return "servos"
         raise KeyError(joint)
+
+
+def simulated_camera_problem(cfg: RigConfig) -> str | None:
+    """Why this rig cannot have a simulated camera, or None.
+
+    A ``"sim"`` camera renders the pose of the *emulated* devices (the positions the emulators
+    reached, the LEDs they lit), so it needs every device of the rig on a ``"sim"`` port: with
+    joints or lights on real ports it would render a rig that is not there.
+    """
+    if cfg.camera.backend != "sim":
+        return None
+    real = [f"{name}.port = {sec.port!r}" for name, sec in
+            (("gantry", cfg.gantry), ("servos", cfg.servos), ("light_controller", cfg.light_controller))
+            if sec is not None and sec.port != "sim"]
+    if not real:
+        return None
+    return ("[camera] backend = \"sim\" renders the emulated devices' pose, but " + ", ".join(real)
+            + (" is a real port" if len(real) == 1 else " are real ports")
+            + ": a simulated camera cannot see real joints or lights. Use a real camera "
+            "([camera] backend = \"gphoto2\") or set every port to \"sim\"")
 
 
 def load_rig_config(path: Path | str) -> RigConfig:

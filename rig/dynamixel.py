@@ -6,8 +6,16 @@ built as the SDK's own ``read*TxRx`` / ``write*TxRx`` build them and sent throug
 show the bytes sent and received.
 
 Per servo, :meth:`DxlServo.connect` pings and checks the model number, reads the Hardware Error
-Status, switches to Extended Position mode (operating mode 4, multi-turn) with torque off, writes
-the profile velocity / acceleration from the joint's motion parameters and enables torque.
+Status, reads the control-table values the config determines and compares them
+(:func:`expected_control_table`, addresses from the XM430 e-Manual control table): Operating Mode
+(11) = 4, Extended Position (multi-turn); Drive Mode (10) bit 0 = ``reverse`` and bit 2 = 0, the
+velocity-based profile the time model assumes; Return Delay Time (9); Shutdown (63), the errors
+that drop torque; Velocity Limit (44) at least the profile velocity. A mismatch raises
+:class:`~rig.errors.DxlSettingsError` naming both values (``--apply-settings`` writes the
+config's, with torque off: EEPROM). Min / Max Position Limit (48, 52) are not used in Extended
+Position mode (e-Manual), so the joint limits are the driver's to enforce; the config checks
+that they fit the extended range. Then torque off, Profile Velocity (112) / Acceleration (108)
+written from the joint's motion parameters and read back, torque on.
 :meth:`DxlServo.move_to` checks the target against the joint limits (nothing sent otherwise),
 writes Goal Position and waits for Moving = 0 with the present position within tolerance.
 
@@ -24,6 +32,7 @@ from __future__ import annotations
 import struct
 import termios
 import time
+from dataclasses import dataclass
 
 import serial
 from btfrig.rig.config import ServoBusConfig, ServoSpec
@@ -53,7 +62,13 @@ from dynamixel_sdk.robotis_def import (
 )
 
 ADDR_MODEL_NUMBER = 0
+ADDR_RETURN_DELAY = 9
+ADDR_DRIVE_MODE = 10
 ADDR_OPERATING_MODE = 11
+ADDR_VELOCITY_LIMIT = 44
+ADDR_MAX_POSITION_LIMIT = 48
+ADDR_MIN_POSITION_LIMIT = 52
+ADDR_SHUTDOWN = 63
 ADDR_TORQUE_ENABLE = 64
 ADDR_HARDWARE_ERROR = 70
 ADDR_PROFILE_ACCELERATION = 108
@@ -80,6 +95,60 @@ _RETRYABLE = {COMM_RX_TIMEOUT, COMM_RX_CORRUPT, COMM_TX_FAIL, COMM_PORT_BUSY}
 
 def hw_error_names(status: int) -> list[str]:
     return [name for bit, name in HW_ERROR_BITS.items() if status & (1 << bit)]
+
+
+def profile_units(spec: ServoSpec) -> tuple[int, int]:
+    """(Profile Velocity, Profile Acceleration) in the servo's units for the joint's v and a."""
+    return (max(1, round(spec.max_velocity / VEL_UNIT_DEG_S)), max(1, round(spec.acceleration / ACC_UNIT_DEG_S2)))
+
+
+@dataclass(frozen=True)
+class TableCheck:
+    """One control-table value the config determines. ``kind``: "eq", "min" (at least), "mask"."""
+
+    addr: int
+    size: int
+    what: str
+    expected: int
+    source: str
+    kind: str = "eq"
+    mask: int = 0xFF
+
+    def matches(self, actual: int | None) -> bool:
+        if actual is None:
+            return False
+        if self.kind == "min":
+            return actual >= self.expected
+        if self.kind == "mask":
+            return actual & self.mask == self.expected & self.mask
+        return actual == self.expected
+
+    def value_to_write(self, actual: int | None) -> int:
+        if self.kind == "mask" and actual is not None:
+            return (actual & ~self.mask) | (self.expected & self.mask)
+        return self.expected
+
+
+def expected_control_table(spec: ServoSpec) -> list[TableCheck]:
+    """The EEPROM values (XM430 e-Manual control table) a servo must hold for ``spec``."""
+    from btfrig.rig.config import SHUTDOWN_BITS
+
+    src = f"servo {spec.joint!r} (id {spec.id})"
+    shutdown = sum(1 << SHUTDOWN_BITS[n] for n in spec.shutdown)
+    vel, _ = profile_units(spec)
+    return [
+        TableCheck(ADDR_OPERATING_MODE, 1, "Operating Mode", MODE_EXTENDED_POSITION,
+                   f"{src}: the driver uses Extended Position mode (4)"),
+        TableCheck(ADDR_DRIVE_MODE, 1, "Drive Mode (bit 0 reverse, bit 2 time-based profile)",
+                   int(spec.reverse), f"{src}.reverse = {str(spec.reverse).lower()}, velocity-based profile",
+                   kind="mask", mask=0b101),
+        TableCheck(ADDR_RETURN_DELAY, 1, "Return Delay Time (2 us)", spec.return_delay_us // 2,
+                   f"{src}.return_delay_us = {spec.return_delay_us}"),
+        TableCheck(ADDR_SHUTDOWN, 1, "Shutdown", shutdown, f"{src}.shutdown = {spec.shutdown}"),
+        TableCheck(ADDR_VELOCITY_LIMIT, 4, "Velocity Limit (0.229 rev/min)", vel,
+                   f"{src}.max_velocity = {spec.max_velocity:g} deg/s = {vel} units of Profile Velocity",
+                   kind="min"),
+    ]
 
 
 class DxlBus:
@@ -184,8 +253,13 @@ class DxlBus:
         return rx, result, (rx[8] if result == COMM_SUCCESS else 0)
 
     def read(self, name, dxl_id, addr, n, signed=False) -> tuple[int, int]:
-        data, err = self.transact(name, dxl_id, INST_READ, [addr & 0xFF, addr >> 8, n & 0xFF, n >> 8])
-        if len(data) != n:
+        for attempt in range(self.cfg.retries + 1):
+            data, err = self.transact(name, dxl_id, INST_READ, [addr & 0xFF, addr >> 8, n & 0xFF, n >> 8])
+            if len(data) == n:
+                break
+            # a late duplicate status of an earlier (resent) instruction answered this one: read again
+            self.stats["stale"] = self.stats.get("stale", 0) + 1
+        else:
             raise DeviceError(name, self.port, f"read of {n} bytes at {addr} returned {len(data)}", data)
         val = int.from_bytes(data, "little", signed=signed)
         return val, err
@@ -207,6 +281,8 @@ class DxlServo:
         self.offset_pulses = 0          # joint pulses = present pulses + offset (restored after reboot)
         self.last_deg: float | None = None
         self.model = 0
+        self.table: dict[int, int] = {}
+        self.recovered: list[str] = []  # the hardware errors a connect(recover=True) cleared
 
     @property
     def port(self):
@@ -233,8 +309,13 @@ class DxlServo:
             raise DeviceError(self.name, self.port, "malformed ping status", data)
         return data[0] | (data[1] << 8)
 
-    def connect(self) -> int:
-        """Ping, check the model, check hardware errors, configure. Returns the model number."""
+    def connect(self, check_settings: bool = True, recover: bool = False) -> int:
+        """Ping, check the model and the hardware error status, read and check the control table
+        (unless ``check_settings`` is False), configure. Returns the model number.
+
+        With ``recover``, a servo in hardware error is rebooted (:meth:`recover`) instead of
+        raising :class:`DxlHardwareError`; ``self.recovered`` names the errors it cleared.
+        """
         self.model = self.ping()
         if self.model != self.spec.model_number:
             raise DxlModelError(self.name, self.port,
@@ -243,25 +324,69 @@ class DxlServo:
                                 f"({MODEL_NAMES.get(self.spec.model_number, 'unknown')})",
                                 struct.pack("<H", self.model))
         status, _ = self.bus.read(self.name, self.id, ADDR_HARDWARE_ERROR, 1)
+        self.recovered = []
         if status:
-            raise DxlHardwareError(self.name, self.port, status, hw_error_names(status), bytes([status]))
+            if not recover:
+                raise DxlHardwareError(self.name, self.port, status, hw_error_names(status), bytes([status]))
+            self.recovered = hw_error_names(status)
+            self._reboot()
+            self._restore_offset(None)
+        self.table = self.read_settings()
+        if check_settings:
+            self.check_settings()
         self._configure()
         return self.model
 
-    def _configure(self) -> None:
+    # -------------------------------------------------------------- control table
+    def read_settings(self) -> dict[int, int]:
+        """The checked control-table values (and the unused position limits, for the record)."""
+        out = {c.addr: self._read(c.addr, c.size) for c in expected_control_table(self.spec)}
+        out[ADDR_MAX_POSITION_LIMIT] = self._read(ADDR_MAX_POSITION_LIMIT, 4, signed=True)
+        out[ADDR_MIN_POSITION_LIMIT] = self._read(ADDR_MIN_POSITION_LIMIT, 4, signed=True)
+        return out
+
+    def settings_mismatches(self) -> list[tuple[int, str, int | None, str, str]]:
+        return [(c.addr, c.what, self.table.get(c.addr), (">= " if c.kind == "min" else "") + str(c.expected),
+                 c.source) for c in expected_control_table(self.spec) if not c.matches(self.table.get(c.addr))]
+
+    def check_settings(self, config_name: str = "CFG") -> None:
+        from btfrig.rig.errors import DxlSettingsError
+
+        bad = self.settings_mismatches()
+        if bad:
+            raise DxlSettingsError(self.name, self.port, bad, config_name)
+
+    def apply_settings(self) -> list[tuple[int, int | None, int]]:
+        """Write the config's value of every mismatching EEPROM entry (torque off first), read
+        them back and check. Returns ``(address, old, new)`` of each write."""
+        checks = {c.addr: c for c in expected_control_table(self.spec)}
+        written = []
         self._write(ADDR_TORQUE_ENABLE, 1, 0)
-        if self._read(ADDR_OPERATING_MODE, 1) != MODE_EXTENDED_POSITION:
-            self._write(ADDR_OPERATING_MODE, 1, MODE_EXTENDED_POSITION)
-        self._write(ADDR_PROFILE_VELOCITY, 4, max(1, round(self.spec.max_velocity / VEL_UNIT_DEG_S)))
-        self._write(ADDR_PROFILE_ACCELERATION, 4, max(1, round(self.spec.acceleration / ACC_UNIT_DEG_S2)))
+        for addr, *_ in self.settings_mismatches():
+            c = checks[addr]
+            v = c.value_to_write(self.table.get(addr))
+            self._write(addr, c.size, v)
+            written.append((addr, self.table.get(addr), v))
+        self.table = self.read_settings()
+        self.check_settings()
+        return written
+
+    def _configure(self) -> None:
+        vel, acc = profile_units(self.spec)
+        self._write(ADDR_TORQUE_ENABLE, 1, 0)
+        self._write(ADDR_PROFILE_VELOCITY, 4, vel)
+        self._write(ADDR_PROFILE_ACCELERATION, 4, acc)
+        got = (self._read(ADDR_PROFILE_VELOCITY, 4), self._read(ADDR_PROFILE_ACCELERATION, 4))
+        if got != (vel, acc):
+            raise DeviceError(self.name, self.port, f"profile read back as (velocity, acceleration) = {got}, "
+                              f"written {(vel, acc)}")
         self._write(ADDR_TORQUE_ENABLE, 1, 1)
 
     @property
     def profile(self) -> tuple[float, float]:
         """(velocity deg/s, acceleration deg/s^2) as quantised into the servo's units."""
-        v = max(1, round(self.spec.max_velocity / VEL_UNIT_DEG_S)) * VEL_UNIT_DEG_S
-        a = max(1, round(self.spec.acceleration / ACC_UNIT_DEG_S2)) * ACC_UNIT_DEG_S2
-        return v, a
+        v, a = profile_units(self.spec)
+        return v * VEL_UNIT_DEG_S, a * ACC_UNIT_DEG_S2
 
     def position(self) -> float:
         """Present joint angle in degrees."""
@@ -346,6 +471,12 @@ class DxlServo:
         angle (the horn does not move while unpowered). Returns the joint angle afterwards.
         """
         known = self.last_deg
+        self._reboot(boot_timeout_s)
+        self._restore_offset(known)
+        self._configure()
+        return self.position()
+
+    def _reboot(self, boot_timeout_s: float = 2.0) -> None:
         self.bus.transact(self.name, self.id, INST_REBOOT, [])
         deadline = time.monotonic() + boot_timeout_s
         while True:
@@ -358,9 +489,20 @@ class DxlServo:
         status = self.hardware_error()
         if status:
             raise DxlHardwareError(self.name, self.port, status, hw_error_names(status), bytes([status]))
+
+    def _restore_offset(self, known: float | None) -> None:
+        """After a reboot Present Position is within one turn: pick the whole number of turns
+        that matches the last known angle, or (none known: a new process) the equivalent angle
+        inside the joint's limits nearest its home."""
         raw = self._read(ADDR_PRESENT_POSITION, 4, signed=True)
         if known is not None:
             k = round((known / DEG_PER_PULSE - raw) / PULSES_PER_REV)
-            self.offset_pulses = k * PULSES_PER_REV
-        self._configure()
-        return self.position()
+        else:
+            s = self.spec
+            base = raw * DEG_PER_PULSE
+            ks = [k for k in range(-260, 261) if s.min <= base + 360.0 * k <= s.max]
+            if not ks:
+                raise DeviceError(self.name, self.port, f"after the reboot the servo reads {base:.2f} deg (mod 360), "
+                                  f"which has no equivalent inside [{s.min}, {s.max}]")
+            k = min(ks, key=lambda k: abs(base + 360.0 * k - s.home))
+        self.offset_pulses = k * PULSES_PER_REV

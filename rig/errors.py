@@ -72,12 +72,30 @@ class GrblError(DeviceError):
 
 
 class GrblAlarm(DeviceError):
-    """GRBL pushed ``ALARM:N``: motion is halted and G-code is locked until ``$X`` or ``$H``."""
+    """GRBL pushed ``ALARM:N``: motion is halted and G-code is locked until ``$X`` or ``$H``.
 
-    def __init__(self, device, port, code: int, meaning: str, data=None):
+    ``note`` says what the driver did about it (it reads on to the controller's reset banner, so
+    the port is clean for the next command) and what the operator does next.
+    """
+
+    def __init__(self, device, port, code: int, meaning: str, data=None, note: str = ""):
         self.code = code
         self.meaning = meaning
-        super().__init__(device, port, f"ALARM:{code} ({meaning})", data)
+        self.note = note
+        super().__init__(device, port, f"ALARM:{code} ({meaning})" + (f"; {note}" if note else ""), data)
+
+
+class GrblSettingsError(DeviceError):
+    """The controller's ``$$`` settings differ from the rig config. ``mismatches`` lists
+    ``(number, what, controller value, config value, config source)``; the message names each."""
+
+    def __init__(self, device, port, mismatches: list[tuple[int, str, float | None, float, str]], config: str = "CFG"):
+        self.mismatches = mismatches
+        parts = [f"${n} ({what}) is {'missing' if have is None else f'{have:g}'} on the controller, "
+                 f"{want:g} in the config ({src})" for n, what, have, want, src in mismatches]
+        super().__init__(device, port, f"{len(mismatches)} firmware setting(s) differ from the rig config: "
+                         + "; ".join(parts) + f". Write the config's values with `btfrig devices {config} "
+                         "--apply-settings`, or correct the config", None)
 
 
 class DxlCommError(DeviceError):
@@ -92,12 +110,27 @@ class DxlStatusError(DeviceError):
     """The servo's status packet carried an error number (instruction, CRC, range, access...)."""
 
 
+class DxlSettingsError(DeviceError):
+    """A servo's control table differs from the rig config (operating mode, drive mode, return
+    delay time, shutdown conditions, limits). ``mismatches`` as for :class:`GrblSettingsError`
+    (the first element is the control-table address)."""
+
+    def __init__(self, device, port, mismatches, config: str = "CFG"):
+        self.mismatches = mismatches
+        parts = [f"{what} (address {addr}) is {have} on the servo, {want} in the config ({src})"
+                 for addr, what, have, want, src in mismatches]
+        super().__init__(device, port, f"{len(mismatches)} control-table value(s) differ from the rig config: "
+                         + "; ".join(parts) + f". Write the config's values with `btfrig devices {config} "
+                         "--apply-settings`, or correct the config", None)
+
+
 class DxlHardwareError(DeviceError):
     """The servo reports a Hardware Error Status (overload, overheating, ...): torque is off.
 
     Recovery: :meth:`rig.dynamixel.DxlServo.recover` reboots the servo (REBOOT instruction),
-    which clears the status, then restores operating mode, profiles and the multi-turn offset.
-    Remove the cause (jammed sample, overheated motor) first.
+    which clears the status, then restores operating mode, profiles and the multi-turn offset;
+    from the command line, ``btfrig devices CFG --recover``. Remove the cause (jammed sample,
+    overheated motor) first.
     """
 
     def __init__(self, device, port, status: int, names: list[str], data=None):
@@ -106,7 +139,7 @@ class DxlHardwareError(DeviceError):
         super().__init__(
             device, port,
             f"hardware error status 0x{status:02X} ({', '.join(names) or 'unknown bits'}); torque is off. "
-            "Remove the cause, then recover() (REBOOT) and home again", data)
+            "Remove the cause, then `btfrig devices CFG --recover` (REBOOT and home again)", data)
 
 
 class LightError(DeviceError):

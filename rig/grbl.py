@@ -1,19 +1,50 @@
 """Driver for a GRBL 1.1 motion controller (the camera gantry and any stepper stage).
 
-Protocol (GRBL 1.1 interface docs): lines of G-code or ``$`` commands, each answered ``ok`` or
-``error:N``; pushed ``ALARM:N`` and ``[MSG:...]`` lines; real-time single bytes ``?`` (status
-report ``<State|MPos:x,y,z|FS:feed,speed>``), ``!`` feed hold, ``~`` cycle start / resume, 0x18
-soft reset (answered with the ``Grbl 1.1x ['$' for help]`` banner).
+Protocol (GRBL 1.1 ``doc/markdown/interface.md``, ``commands.md``, ``settings.md``): lines of
+G-code or ``$`` commands, each answered ``ok`` or ``error:N``; pushed ``ALARM:N`` and
+``[MSG:...]`` lines; real-time single bytes ``?`` (status report ``<State|MPos:x,y,z|FS:f,s>``,
+``|WCO:x,y,z`` now and then), ``!`` feed hold, ``~`` resume, 0x18 soft reset (answered with the
+``Grbl 1.1x ['$' for help]`` banner). The parsers are pure: :func:`parse_line` classifies any
+line and never raises (:class:`GrblLine`), as do :func:`parse_status` and :func:`parse_banner`
+(None: not one); :func:`parse_alarm`, :func:`parse_error`, :func:`parse_setting` and
+:func:`parse_offsets` return None for a line of another kind and raise :class:`ReplyParseError`
+(a ValueError) for a line of their kind that is malformed, which the driver turns into a
+:class:`~rig.errors.ProtocolError` carrying the port and the bytes. Lines longer than
+:data:`MAX_LINE_BYTES` are refused, and the kept messages are bounded.
 
-The driver sends one block at a time and waits for its ``ok`` (no streaming: a rig move is a
-single block), checks every target against the configured joint limits *before* sending, and
-polls ``?`` until the controller is ``Idle`` at the target. Every wait has a deadline. A reply
-that does not parse raises :class:`~rig.errors.ProtocolError` with the bytes; a lost or garbled
-status report is re-polled up to ``status_retries`` times (``stats["status_retries"]`` counts).
+Connect: soft reset, banner, ``$$``. The firmware's settings are compared with the rig config
+(:func:`expected_settings`: max rates, accelerations, travel, soft/hard limits, homing enable,
+direction and homing-direction masks, pull-off, report mask and units); a mismatch raises
+:class:`~rig.errors.GrblSettingsError` naming both values, and :meth:`GrblGantry.apply_settings`
+writes the config's values (``btfrig devices CFG --apply-settings``).
+
+Coordinates: after ``$H`` GRBL's machine range is ``[-$130, 0]`` with the position at
+``-$27`` (switch at the positive end, default ``$23``) or ``-$130 + $27`` (``$23`` bit set).
+:meth:`GrblGantry.home` then sets the G54 work offset with ``G10 L20 P1`` so that work
+coordinates are joint coordinates: the switch end of the machine range is the joint's ``max``
+(``home_switch = "max"``) or its ``min``. Targets are sent in work coordinates; the driver
+checks them against the joint limits before sending, and GRBL's soft limits (``$20=1``) check
+the machine range again (``ALARM:2``): a second guard.
+
+Moves: one ``G1`` block for all gantry joints (GRBL moves them as one straight path; the feed
+is the fastest path speed at which no axis exceeds its configured speed), then ``G4 P0``: its
+``ok`` comes only when the planner buffer is empty, which is how the end of motion is known.
+A status report right after a motion block's ``ok`` can still say ``Idle`` (GRBL 1.1h), so an
+``Idle`` report never ends a move by itself. Every wait has a deadline.
+
+Faults: any ``ALARM:N`` is followed by reading on to the controller's reset banner (GRBL sends
+``ok`` and the banner after an alarm that resets it, e.g. ``ALARM:9``; after ``ALARM:1`` /
+``ALARM:2`` it prints ``[MSG:Reset to continue]`` and waits, and the driver sends the reset),
+then one :class:`~rig.errors.GrblAlarm` is raised and the port is clean. After a move timeout
+(the driver feed-holds) or any hold, :meth:`GrblGantry.recover` is the one recovery path: soft
+reset (flushes the planner; a reset while moving or decelerating raises ``ALARM:3``, a reset in
+a completed hold ``Hold:0`` does not), unlock and re-home (``$H``, or ``$X`` without homing), and
+work offsets set again. A lost or garbled status report is re-polled ``status_retries`` times.
 """
 
 from __future__ import annotations
 
+import math
 import re
 import termios
 import threading
@@ -29,10 +60,11 @@ from btfrig.rig.errors import (
     DeviceTimeout,
     GrblAlarm,
     GrblError,
+    GrblSettingsError,
     LimitError,
     ProtocolError,
 )
-from btfrig.rig.motion import move_time
+from btfrig.rig.motion import path_limits, path_move_time
 
 GRBL_ERRORS = {
     1: "G-code words consist of a letter and a value. Letter was not found.",
@@ -86,23 +118,63 @@ GRBL_ALARMS = {
     10: "Homing fail. On dual axis machines, could not find the second limit switch for self-squaring.",
 }
 
-_STATUS = re.compile(r"^<([A-Za-z]+(?::\d)?)\|MPos:(-?\d+\.\d+),(-?\d+\.\d+),(-?\d+\.\d+)(?:\|FS:(\d+),(\d+))?.*>$")
+#: Alarms after which GRBL waits for a soft reset before doing anything ("[MSG:Reset to continue]").
+CRITICAL_ALARMS = {1, 2}
+AXES = "XYZ"
+
+_STATUS = re.compile(r"^<([A-Za-z]+(?::\d)?)((?:\|[^|<>]*)*)>$")
 _BANNER = re.compile(r"^Grbl (\d+\.\d+\w?) \['\$' for help\]$")
-_CODE = re.compile(r"^(\d{1,3})$")
-_SETTING = re.compile(r"^\$(\d{1,3})=(-?\d{1,10}(?:\.\d{1,6})?)$")
+_NUM = r"[-+]?\d{1,10}(?:\.\d{0,6})?"
 #: A reply line longer than this is garbage (GRBL's longest, a status report with every field, is
 #: under 100 characters; a ``$$`` line under 30): the driver gives up on it instead of buffering.
 MAX_LINE_BYTES = 256
+MAX_MESSAGES = 1000
+_VEC = re.compile(rf"^({_NUM}),({_NUM}),({_NUM})$")
+
+
+class ReplyParseError(ValueError):
+    """A line of a known kind (status report, alarm, error, setting) that is malformed."""
 
 
 @dataclass(frozen=True)
 class GrblStatus:
-    """One parsed status report."""
+    """One parsed status report (machine position; ``wco`` when the report carried it)."""
 
     state: str                    # Idle, Run, Hold:0, Hold:1, Alarm, Home, Door:n, Check, Sleep, Jog
     mpos: tuple[float, float, float]
     feed: float
     raw: str
+    wco: tuple[float, float, float] | None = None
+
+
+def _vec(text: str, line: str) -> tuple[float, float, float]:
+    m = _VEC.match(text)
+    if not m:
+        raise ReplyParseError(f"bad coordinate triple {text!r} in {line!r}")
+    return tuple(float(m.group(i)) for i in (1, 2, 3))
+
+
+def parse_status(line: str) -> GrblStatus | None:
+    """A status report ``<State|MPos:x,y,z|FS:f,s|...>`` (``WCO`` read when present), or None if
+    ``line`` is not a well-formed one. Needs ``MPos`` ($10 bit 0 set). Never raises."""
+    if not (line.startswith("<") and line.endswith(">")):
+        return None
+    m = _STATUS.match(line)
+    if not m:
+        return None
+    fields = {}
+    for f in m.group(2).split("|")[1:]:
+        key, sep, val = f.partition(":")
+        if not sep:
+            return None
+        fields[key] = val
+    try:
+        mpos = _vec(fields["MPos"], line)
+        wco = _vec(fields["WCO"], line) if "WCO" in fields else None
+        feed = float((fields.get("FS") or fields.get("F") or "0").split(",")[0])
+    except (KeyError, ValueError):
+        return None
+    return GrblStatus(m.group(1), mpos, feed, line, wco)
 
 
 @dataclass(frozen=True)
@@ -111,8 +183,8 @@ class GrblLine:
 
     ``kind``: ``"ok"``, ``"error"`` (``code``), ``"alarm"`` (``code``), ``"message"`` (a
     ``[...]`` feedback line), ``"banner"`` (``text`` = the version), ``"status"`` (``status``),
-    ``"setting"`` (``code`` = the setting number, ``value``), ``"malformed"`` (an ``error:`` or
-    ``ALARM:`` line whose code does not parse) or ``"other"``."""
+    ``"setting"`` (``code`` = the setting number, ``value``), ``"malformed"`` (an ``error:``,
+    ``ALARM:`` or ``$N=`` line whose number does not parse) or ``"other"``."""
 
     kind: str
     text: str
@@ -121,35 +193,154 @@ class GrblLine:
     status: GrblStatus | None = None
 
 
-def parse_status(line: str) -> GrblStatus | None:
-    """A status report ``<State|MPos:x,y,z|FS:f,s|...>``, or None if ``line`` is not one."""
-    m = _STATUS.match(line)
-    if not m:
-        return None
-    return GrblStatus(m.group(1), (float(m.group(2)), float(m.group(3)), float(m.group(4))),
-                      float(m.group(5) or 0), line)
-
-
 def parse_line(line: str) -> GrblLine:
     """Classify one received line (without its CR/LF). Never raises."""
     if line == "ok":
         return GrblLine("ok", line)
-    for prefix, kind in (("error:", "error"), ("ALARM:", "alarm")):
-        if line.startswith(prefix):
-            m = _CODE.match(line[len(prefix):])
-            return GrblLine(kind, line, int(m.group(1))) if m else GrblLine("malformed", line)
+    try:
+        for fn, kind in ((parse_error, "error"), (parse_alarm, "alarm")):
+            code = fn(line)
+            if code is not None:
+                return GrblLine(kind, line, code)
+        kv = parse_setting(line)
+        if kv is not None:
+            return GrblLine("setting", line, kv[0], kv[1])
+    except ReplyParseError:
+        return GrblLine("malformed", line)
     if line.startswith("[") and line.endswith("]"):
         return GrblLine("message", line)
-    m = _BANNER.match(line)
-    if m:
-        return GrblLine("banner", m.group(1))
+    version = parse_banner(line)
+    if version:
+        return GrblLine("banner", version)
     st = parse_status(line)
     if st is not None:
         return GrblLine("status", line, status=st)
-    m = _SETTING.match(line)
-    if m:
-        return GrblLine("setting", line, int(m.group(1)), float(m.group(2)))
     return GrblLine("other", line)
+
+
+def parse_banner(line: str) -> str | None:
+    """The version of a ``Grbl 1.1h ['$' for help]`` banner, or None."""
+    m = _BANNER.match(line)
+    return m.group(1) if m else None
+
+
+def _coded(line: str, prefix: str) -> int | None:
+    if not line.startswith(prefix):
+        return None
+    if not re.fullmatch(r"\d{1,3}", line[len(prefix):]):
+        raise ReplyParseError(f"malformed {prefix[:-1]} line {line!r}")
+    return int(line[len(prefix):])
+
+
+def parse_alarm(line: str) -> int | None:
+    """N of an ``ALARM:N`` push, or None."""
+    return _coded(line, "ALARM:")
+
+
+def parse_error(line: str) -> int | None:
+    """N of an ``error:N`` reply, or None."""
+    return _coded(line, "error:")
+
+
+def parse_setting(line: str) -> tuple[int, float] | None:
+    """(number, value) of a ``$N=V`` line of ``$$``, or None."""
+    if not line.startswith("$"):
+        return None
+    m = re.fullmatch(r"\$(\d{1,3})=(-?\d{1,10}(?:\.\d{0,6})?)", line)
+    if not m:
+        raise ReplyParseError(f"malformed setting line {line!r}")
+    return int(m.group(1)), float(m.group(2))
+
+
+def parse_offsets(lines: list[str]) -> dict[str, tuple[float, float, float]]:
+    """``{"G54": (x, y, z), ...}`` from the ``[G54:x,y,z]`` lines of ``$#`` (other lines ignored)."""
+    out = {}
+    for line in lines:
+        m = re.fullmatch(r"\[(G5[4-9]|G28|G30|G92):([^\]]*)\]", line)
+        if m:
+            out[m.group(1)] = _vec(m.group(2), line)
+    return out
+
+
+# ------------------------------------------------------------------------------ settings
+@dataclass(frozen=True)
+class SettingCheck:
+    """One controller setting the rig config determines (``mask``: only these bits count)."""
+
+    number: int
+    what: str
+    expected: float
+    source: str
+    mask: int | None = None
+
+    def matches(self, actual: float | None) -> bool:
+        if actual is None:
+            return False
+        if self.mask is not None:
+            return (int(actual) & self.mask) == (int(self.expected) & self.mask)
+        return abs(actual - self.expected) <= 1e-3 + 1e-6 * abs(self.expected)
+
+    def value_to_write(self, actual: float | None) -> float:
+        if self.mask is None or actual is None:
+            return self.expected
+        return float((int(actual) & ~self.mask) | (int(self.expected) & self.mask))
+
+
+def expected_settings(cfg: GantryConfig) -> list[SettingCheck]:
+    """The GRBL settings (``settings.md``) the rig config implies, steps/mm aside (a calibration)."""
+    checks = [
+        SettingCheck(10, "status report mask: MPos", 1, "the driver reads machine positions", mask=1),
+        SettingCheck(13, "report inches", 0, "the driver works in mm"),
+        SettingCheck(20, "soft limits", int(cfg.soft_limits), f"gantry.soft_limits = {str(cfg.soft_limits).lower()}"),
+        SettingCheck(21, "hard limits", int(cfg.hard_limits), f"gantry.hard_limits = {str(cfg.hard_limits).lower()}"),
+        SettingCheck(22, "homing cycle", int(cfg.homing), f"gantry.homing = {str(cfg.homing).lower()}"),
+    ]
+    dir_mask = inv = home_dir = 0
+    for a in cfg.axes:
+        bit = 1 << AXES.index(a.letter)
+        dir_mask |= bit
+        inv |= bit if a.invert_direction else 0
+        home_dir |= bit if a.home_switch == "min" else 0
+    checks.append(SettingCheck(3, "step direction invert mask", inv, "gantry.axes[*].invert_direction", mask=dir_mask))
+    if cfg.homing:
+        checks.append(SettingCheck(23, "homing direction invert mask", home_dir,
+                                   "gantry.axes[*].home_switch (bit set for 'min')", mask=dir_mask))
+        checks.append(SettingCheck(27, "homing pull-off, mm", cfg.homing_pulloff_mm,
+                                   f"gantry.homing_pulloff_mm = {cfg.homing_pulloff_mm:g}"))
+        checks.append(SettingCheck(24, "homing feed, mm/min", cfg.homing_feed_rate,
+                                   f"gantry.homing_feed_rate = {cfg.homing_feed_rate:g}"))
+        checks.append(SettingCheck(25, "homing seek, mm/min", cfg.homing_seek_rate,
+                                   f"gantry.homing_seek_rate = {cfg.homing_seek_rate:g}"))
+    for k, a in enumerate(cfg.axes):
+        i = AXES.index(a.letter)
+        src = f"gantry.axes[{k}] ({a.joint})"
+        checks += [
+            SettingCheck(110 + i, f"{a.letter} max rate, {a.units}/min", a.max_velocity * 60.0,
+                         f"{src}.max_velocity = {a.max_velocity:g} {a.units}/s"),
+            SettingCheck(120 + i, f"{a.letter} acceleration, {a.units}/s^2", a.acceleration,
+                         f"{src}.acceleration = {a.acceleration:g} {a.units}/s^2"),
+            SettingCheck(130 + i, f"{a.letter} max travel, {a.units}", a.max - a.min,
+                         f"{src}.max - min = {a.max:g} - {a.min:g}"),
+        ]
+    return checks
+
+
+def settings_mismatches(checks: list[SettingCheck], actual: dict[int, float]
+                        ) -> list[tuple[int, str, float | None, float, str]]:
+    """``(number, what, controller value, config value, source)`` of every check that fails."""
+    return [(c.number, c.what, actual.get(c.number), c.expected, c.source)
+            for c in checks if not c.matches(actual.get(c.number))]
+
+
+def _write_order(numbers: list[int], values: dict[int, float]) -> list[int]:
+    """GRBL refuses $20=1 while $22=0 (error:10): enable homing before soft limits, and disable
+    soft limits before homing."""
+    order = sorted(numbers)
+    if 20 in order and 22 in order:
+        order.remove(20)
+        i = order.index(22)
+        order.insert(i + 1 if values[20] else i, 20)
+    return order
 
 
 class GrblGantry:
@@ -158,7 +349,7 @@ class GrblGantry:
     Parameters
     ----------
     cfg : GantryConfig
-        Port, axes (joint name, letter, limits, speeds), timeouts.
+        Port, axes (joint name, letter, limits, speeds), timeouts, the firmware settings.
     port : str, optional
         Overrides ``cfg.port`` (e.g. the emulator's pty path when ``cfg.port == "sim"``).
     """
@@ -173,7 +364,11 @@ class GrblGantry:
         self._buf = bytearray()
         self.messages: list[str] = []
         self.stats = {"status_retries": 0, "polls": 0}
+        self.settings: dict[int, float] = {}
+        self.wco = (0.0, 0.0, 0.0)          # G54 work offset: joint = MPos - wco
+        self.homed = False
         self._target: dict[str, float] | None = None
+        self._sync_pending = False          # a G4 P0 whose ok has not arrived yet
         self._abort = threading.Event()
 
     # ---------------------------------------------------------------- io
@@ -188,6 +383,8 @@ class GrblGantry:
 
     def _readline(self, deadline: float) -> str:
         """Next line (without CR/LF) before ``deadline`` (monotonic), else DeviceTimeout."""
+        if self.ser is None:
+            raise DeviceDisconnected(self.name, self.port, "not connected")
         while True:
             i = self._buf.find(b"\n")
             if i >= 0:
@@ -215,47 +412,111 @@ class GrblGantry:
                 raise DeviceDisconnected(self.name, self.port, f"read failed: {exc}", bytes(self._buf)) from None
             self._buf += chunk
 
-    def _push(self, line: str) -> bool:
-        """Handle pushed messages. Returns True if the line was one."""
-        parsed = parse_line(line)
-        if parsed.kind == "alarm":
-            code = parsed.code
-            raise GrblAlarm(self.name, self.port, code, GRBL_ALARMS.get(code, "unknown alarm code"), line.encode())
-        if parsed.kind == "malformed" and line.startswith("ALARM:"):
-            raise ProtocolError(self.name, self.port, "malformed alarm", line.encode())
-        if parsed.kind == "message":
-            if len(self.messages) >= 1000:
-                del self.messages[:500]          # a chatty controller must not grow memory
-            self.messages.append(line)
+    def _parse(self, fn, line: str):
+        try:
+            return fn(line)
+        except ReplyParseError as exc:
+            raise ProtocolError(self.name, self.port, str(exc), line.encode()) from None
+
+    def _note(self, line: str) -> None:
+        """Keep a pushed or drained line (bounded: a chatty controller must not grow memory)."""
+        if len(self.messages) >= MAX_MESSAGES:
+            del self.messages[:MAX_MESSAGES // 2]
+        self.messages.append(line)
+
+    def _forget_motion(self) -> None:
+        self._sync_pending = False
+        self._target = None
+
+    def _drain_to_banner(self, timeout_s: float | None = None) -> tuple[list[str], bool]:
+        """Read everything up to the reset banner, sending the reset GRBL waits for after a
+        critical alarm (or when it stays silent). Returns (lines read, whether we reset it)."""
+        seen: list[str] = []
+        reset_sent = False
+        deadline = time.monotonic() + (timeout_s or self.cfg.reply_timeout_s)
+        while True:
+            try:
+                line = self._readline(deadline)
+            except DeviceTimeout:
+                if reset_sent:
+                    raise DeviceTimeout(self.name, self.port, "no startup banner after the alarm and a soft "
+                                        "reset; power-cycle the controller", "\n".join(seen).encode()) from None
+                self._write(b"\x18")                 # an alarm that does not reset by itself
+                reset_sent = True
+                deadline = time.monotonic() + self.cfg.reply_timeout_s
+                continue
+            seen.append(line)
+            if parse_banner(line):
+                break
+            if line == "[MSG:Reset to continue]" and not reset_sent:
+                self._write(b"\x18")
+                reset_sent = True
+        self._drain_messages()
+        self._forget_motion()
+        self.homed = False
+        for line in seen:
+            self._note(line)
+        return seen, reset_sent
+
+    def _on_alarm(self, code: int, raw: str) -> None:
+        """Read on to the reset banner, then raise one GrblAlarm."""
+        seen, reset_sent = self._drain_to_banner()
+        how = "the driver sent the soft reset GRBL waits for" if reset_sent else "the controller reset itself"
+        raise GrblAlarm(self.name, self.port, code, GRBL_ALARMS.get(code, "unknown alarm code"), raw.encode(),
+                        note=f"{how} (read on to its banner: {' | '.join(seen)}); motion stopped, queued moves "
+                             "lost, G-code locked: home again (`btfrig devices CFG`) before moving")
+
+    def _on_banner(self, line: str) -> None:
+        self._drain_messages()
+        self._forget_motion()
+        self.homed = False
+        raise DeviceError(self.name, self.port, "controller reset itself (startup banner seen): queued motion is "
+                          "lost and the position may be; home again", line.encode())
+
+    def _async(self, line: str) -> bool:
+        """Handle a line that can arrive at any time. True if it was one (and was handled)."""
+        code = self._parse(parse_alarm, line)
+        if code is not None:
+            self._on_alarm(code, line)
+        if line.startswith("[") and line.endswith("]"):
+            self._note(line)
             return True
-        if parsed.kind == "banner":
-            raise DeviceError(self.name, self.port, "controller reset itself (startup banner seen): "
-                              "queued motion is lost and the position may be; home again", line.encode())
+        if parse_banner(line):
+            self._on_banner(line)
         return False
 
     # ---------------------------------------------------------------- lifecycle
-    def connect(self) -> str:
-        """Open the port, soft-reset, wait for the banner; return the GRBL version string."""
+    def connect(self, check_settings: bool = True) -> str:
+        """Open the port, soft-reset, wait for the banner, read ``$$`` (and compare it with the
+        config unless ``check_settings`` is False) and the work offsets. Returns the version."""
         try:
             self.ser = serial.Serial(self.port, self.cfg.baudrate, timeout=0.01, write_timeout=1.0)
         except (serial.SerialException, OSError, termios.error) as exc:
             raise DeviceDisconnected(self.name, self.port, f"cannot open port: {exc}") from None
         self.ser.reset_input_buffer()
         self._buf.clear()
+        self._forget_motion()
+        self.homed = False
         self._write(b"\x18")
         deadline = time.monotonic() + self.cfg.reply_timeout_s
         while True:
             line = self._readline(deadline)
-            m = _BANNER.match(line)
-            if m:
-                self.version = m.group(1)
+            version = parse_banner(line)
+            if version:
+                self.version = version
                 break
-            if line.startswith("ALARM:") or (line.startswith("[") and line.endswith("]")):
-                continue  # e.g. ALARM:3 after resetting a moving machine
+            # left over from an earlier session (ok, error, alarm, message, report, setting)
+            if line in ("ok",) or line.startswith(("error:", "ALARM:", "$")) or \
+                    (line.startswith("[") and line.endswith("]")) or (line.startswith("<") and line.endswith(">")):
+                continue
             raise ProtocolError(self.name, self.port, "expected the 'Grbl 1.1x' banner", line.encode())
         if not self.version.startswith("1.1"):
             raise ProtocolError(self.name, self.port, f"GRBL {self.version} is not 1.1", line.encode())
-        # a [MSG:'$H'|'$X' to unlock] may follow; it is picked up by the next read
+        self._drain_messages()         # [MSG:'$H'|'$X' to unlock]
+        self.settings = self.read_settings()
+        if check_settings:
+            self.check_settings()
+        self.wco = self.work_offsets()
         return self.version
 
     def close(self) -> None:
@@ -264,6 +525,49 @@ class GrblGantry:
                 self.ser.close()
             finally:
                 self.ser = None
+
+    # ---------------------------------------------------------------- settings
+    def read_settings(self) -> dict[int, float]:
+        """``$$`` as ``{number: value}``."""
+        out = {}
+        for line in self.command("$$"):
+            kv = self._parse(parse_setting, line)
+            if kv is not None:
+                out[kv[0]] = kv[1]
+        if not out:
+            raise ProtocolError(self.name, self.port, "'$$' listed no settings")
+        return out
+
+    def settings_mismatches(self) -> list[tuple[int, str, float | None, float, str]]:
+        return settings_mismatches(expected_settings(self.cfg), self.settings)
+
+    def check_settings(self, config_name: str = "CFG") -> None:
+        """Raise :class:`GrblSettingsError` if the controller's settings differ from the config."""
+        bad = self.settings_mismatches()
+        if bad:
+            raise GrblSettingsError(self.name, self.port, bad, config_name)
+
+    def apply_settings(self) -> list[tuple[int, float | None, float]]:
+        """Write the config's value of every mismatching setting (``$N=V``, GRBL stores it in
+        EEPROM), read ``$$`` back and check. Returns ``(number, old, new)`` of each write."""
+        checks = {c.number: c for c in expected_settings(self.cfg)}
+        bad = [n for n, *_ in self.settings_mismatches()]
+        values = {n: checks[n].value_to_write(self.settings.get(n)) for n in bad}
+        written = []
+        for n in _write_order(bad, values):
+            v = values[n]
+            self.command(f"${n}={int(v) if v == int(v) else f'{v:.3f}'}")
+            written.append((n, self.settings.get(n), v))
+        self.settings = self.read_settings()
+        self.check_settings()
+        return written
+
+    def work_offsets(self) -> tuple[float, float, float]:
+        """The G54 work offset from ``$#``."""
+        offs = parse_offsets(self.command("$#")) if self.ser is not None else {}
+        if "G54" not in offs:
+            raise ProtocolError(self.name, self.port, "'$#' did not report G54")
+        return offs["G54"]
 
     # ---------------------------------------------------------------- commands
     def command(self, line: str, timeout_s: float | None = None) -> list[str]:
@@ -274,26 +578,26 @@ class GrblGantry:
         GrblError
             ``error:N``, with GRBL's meaning of N.
         GrblAlarm
-            An ``ALARM:N`` arrived.
+            An ``ALARM:N`` arrived (the driver has read on to the controller's reset banner).
         ProtocolError, DeviceTimeout, DeviceDisconnected
         """
         if "\n" in line or len(line) > 80:
             raise ValueError(f"not a single GRBL block (<= 80 chars): {line!r}")
+        if self._sync_pending:
+            raise DeviceError(self.name, self.port, f"cannot send {line!r}: a move is still in progress "
+                              "(wait for it, or recover())")
         self._write(line.encode("ascii") + b"\n")
         deadline = time.monotonic() + (timeout_s or self.cfg.reply_timeout_s)
         info: list[str] = []
         while True:
             reply = self._readline(deadline)
-            parsed = parse_line(reply)
-            if parsed.kind == "ok":
+            if reply == "ok":
                 return info
-            if parsed.kind == "error":
-                code = parsed.code
+            code = self._parse(parse_error, reply)
+            if code is not None:
                 raise GrblError(self.name, self.port, code, GRBL_ERRORS.get(code, "unknown error code"),
                                 reply.encode(), command=line)
-            if parsed.kind == "malformed" and reply.startswith("error:"):
-                raise ProtocolError(self.name, self.port, f"malformed error reply to {line!r}", reply.encode())
-            if self._push(reply):
+            if self._async(reply):
                 info.append(reply)
                 continue
             if reply.startswith("$") or (reply.startswith("<") and reply.endswith(">")):
@@ -302,7 +606,9 @@ class GrblGantry:
             raise ProtocolError(self.name, self.port, f"unexpected reply to {line!r}", reply.encode())
 
     def status(self) -> GrblStatus:
-        """Poll ``?`` and parse the report; lost or garbled reports are re-polled (bounded)."""
+        """Poll ``?`` and parse the report; lost or garbled reports are re-polled (bounded).
+
+        An ``ok`` or ``error:N`` read meanwhile answers the pending ``G4 P0`` of a move."""
         last = b""
         for attempt in range(self.cfg.status_retries + 1):
             if attempt:
@@ -313,10 +619,20 @@ class GrblGantry:
             try:
                 while True:
                     line = self._readline(deadline)
-                    if self._push(line):
+                    if self._sync_pending and line == "ok":
+                        self._sync_pending = False
+                        continue
+                    if self._sync_pending and line.startswith("error:"):
+                        code = self._parse(parse_error, line)
+                        self._sync_pending = False
+                        raise GrblError(self.name, self.port, code, GRBL_ERRORS.get(code, "unknown error code"),
+                                        line.encode(), command="G4 P0")
+                    if self._async(line):
                         continue
                     st = parse_status(line)
                     if st is not None:
+                        if st.wco is not None:
+                            self.wco = st.wco
                         return st
                     last = line.encode()
                     break  # garbled: poll again
@@ -326,44 +642,76 @@ class GrblGantry:
         raise ProtocolError(self.name, self.port,
                             f"no valid status report after {self.cfg.status_retries + 1} polls", last)
 
+    def _joints(self, st: GrblStatus) -> dict[str, float]:
+        return {j: st.mpos[AXES.index(a.letter)] - self.wco[AXES.index(a.letter)] for j, a in self.axes.items()}
+
     def positions(self) -> dict[str, float]:
-        """Machine position of every configured joint."""
-        st = self.status()
-        return {j: st.mpos["XYZ".index(a.letter)] for j, a in self.axes.items()}
+        """Work position (= joint position) of every configured joint."""
+        return self._joints(self.status())
 
     def unlock(self) -> None:
         self.command("$X")
 
     def home(self) -> None:
-        """Home (``$H``) if configured, else unlock (``$X``); then set absolute mm mode."""
+        """Home (``$H``) if configured, else unlock (``$X``); mm, absolute, G54; set the work offsets.
+
+        From a hold, a move in progress or an alarm this is the recovery path: a soft reset first
+        (see :meth:`recover`)."""
         self._drain_messages()
         self._abort.clear()
         st = self.status()
-        if st.state.startswith(("Hold", "Run", "Jog", "Door")):
-            # after a feed hold (make_safe) the queue still holds the interrupted move: flush it
-            # with a soft reset (GRBL then reports ALARM:3 and wants $H / $X, which follows)
+        if self._sync_pending or st.state.startswith(("Hold", "Run", "Jog", "Door", "Home")):
             self.soft_reset()
-            self._drain_messages()
         if self.cfg.homing:
             self.command("$H", timeout_s=self.cfg.homing_timeout_s)
+        elif self.status().state == "Alarm":
+            self.unlock()
+        self.command("G21 G90 G54")
+        if self.cfg.homing:
+            self._set_work_offsets()
         else:
-            st = self.status()
-            if st.state == "Alarm":
-                self.unlock()
-        self.command("G21 G90")
+            self.wco = self.work_offsets()
+        self.homed = True
 
-    def _drain_messages(self):
+    def recover(self) -> None:
+        """The one recovery path after a move timeout, a feed hold or an alarm: soft reset (the
+        planner buffer is flushed; ``ALARM:3`` if the axes were still moving), unlock, re-home
+        and set the work offsets again (:meth:`home`)."""
+        self._abort.clear()
+        if self.ser is None:
+            self.connect()
+        self.soft_reset()
+        self.home()
+
+    def _set_work_offsets(self) -> None:
+        """G10 L20 P1: the present machine position gets its joint coordinate, so that the
+        machine range [-$13x, 0] maps onto the joint range, anchored at the homing switch."""
+        st = self.status()
+        want = {}
+        words = []
+        for a in self.cfg.axes:
+            i = AXES.index(a.letter)
+            travel = self.settings.get(130 + i, a.max - a.min)
+            anchor = a.max if a.home_switch == "max" else a.min + travel   # joint value at machine 0
+            want[i] = -anchor
+            words.append(f"{a.letter}{st.mpos[i] + anchor:.3f}")
+        self.command("G10 L20 P1 " + " ".join(words))
+        self.wco = self.work_offsets()
+        off = {AXES[i]: (self.wco[i], w) for i, w in want.items() if abs(self.wco[i] - w) > 2e-3}
+        if off:
+            raise DeviceError(self.name, self.port, f"G54 work offset not as set (controller, expected): {off}")
+
+    def _drain_messages(self) -> None:
+        """Read whatever is pending for a moment (the recovery path: nothing here is an error)."""
+        if self.ser is None:
+            return
         deadline = time.monotonic() + 0.05
         try:
             while True:
                 line = self._readline(deadline)
                 if line.startswith("<") and line.endswith(">"):
                     continue                  # a late status report
-                if line.startswith("ALARM:") or _BANNER.match(line):
-                    self.messages.append(line)  # already being recovered from
-                    continue
-                if not self._push(line):
-                    raise ProtocolError(self.name, self.port, "unexpected unsolicited line", line.encode())
+                self._note(line)
         except DeviceTimeout:
             pass
 
@@ -377,51 +725,72 @@ class GrblGantry:
                 raise LimitError(self.name, self.port,
                                  f"target {j} = {v} {a.units} outside [{a.min}, {a.max}]; nothing sent")
 
+    def plan_move(self, current: dict[str, float], targets: dict[str, float]) -> tuple[float, float]:
+        """(path feed in units/min as sent, expected motion time in s) of one coordinated block."""
+        js = list(targets)
+        d = [targets[j] - current.get(j, targets[j]) for j in js]
+        v_max = [self.axes[j].max_velocity for j in js]
+        acc = [self.axes[j].acceleration for j in js]
+        _, v, _ = path_limits(d, v_max, acc)
+        feed = math.floor(v * 600.0) / 10.0          # mm/min, one decimal, never above the limit
+        return feed, path_move_time(d, v_max, acc, feed / 60.0)
+
     def start_move(self, targets: dict[str, float]) -> float:
-        """Check limits, send one ``G1`` block; return the expected motion time (s)."""
+        """Check limits, send one ``G1`` block and the ``G4 P0`` sync; return the expected time (s)."""
         self.check_limits(targets)
         if not targets:
             return 0.0
         cur = self._target if self._target is not None else self.positions()
         words = " ".join(f"{self.axes[j].letter}{v:.3f}" for j, v in targets.items())
-        feed = min(self.axes[j].max_velocity for j in targets) * 60.0
-        self._abort.clear()
-        self.command(f"G1 {words} F{feed:.1f}")
+        feed, t = self.plan_move(cur, targets)
+        if self._abort.is_set():
+            raise Aborted(self.name, self.port, "move not started: stop() was called (clear_stop() or home() first)")
+        self.command(f"G1 {words} F{max(feed, 0.1):.1f}")
         self._target = {**cur, **targets}
-        return max(move_time(abs(v - cur.get(j, v)), self.axes[j].max_velocity, self.axes[j].acceleration)
-                   for j, v in targets.items())
+        self._write(b"G4 P0\n")        # its ok comes when the planner buffer is empty
+        self._sync_pending = True
+        return t
 
     def wait_idle(self, timeout_s: float, targets: dict[str, float] | None = None) -> dict[str, float]:
-        """Poll until ``Idle`` (and at ``targets`` within tolerance); return the positions.
-
-        On timeout the gantry is feed-held and :class:`DeviceTimeout` raised.
-        """
+        """Wait for the end of the move (the ``G4 P0`` answered, then ``Idle`` at ``targets``
+        within tolerance); return the positions. On timeout the gantry is feed-held and
+        :class:`DeviceTimeout` raised (then :meth:`recover`)."""
         deadline = time.monotonic() + timeout_s
         targets = targets or {}
+        if not self._sync_pending:
+            self._write(b"G4 P0\n")
+            self._sync_pending = True
         while True:
             st = self.status()
-            pos = {j: st.mpos["XYZ".index(a.letter)] for j, a in self.axes.items()}
-            if st.state == "Idle":
+            pos = self._joints(st)
+            if st.state == "Alarm":
+                self._on_alarm(0, st.raw)     # its ALARM line was lost: same handling
+            if not self._sync_pending and st.state == "Idle":
                 off = {j: pos[j] - v for j, v in targets.items() if abs(pos[j] - v) > self.axes[j].tolerance}
                 if not off:
                     return pos
-                raise DeviceError(self.name, self.port, f"idle but not at target: offsets {off}", st.raw.encode())
-            if st.state == "Alarm":
-                raise GrblAlarm(self.name, self.port, 0, "controller in Alarm state", st.raw.encode())
-            if self._abort.is_set():
-                raise Aborted(self.name, self.port, f"wait aborted by stop() (state {st.state}, position {pos})",
+                raise DeviceError(self.name, self.port, f"motion complete but not at target: offsets {off}",
                                   st.raw.encode())
+            if self._abort.is_set():
+                self.feed_hold()          # again: the first one may have come before the block
+                raise Aborted(self.name, self.port, f"wait aborted by stop() (state {st.state}, position {pos}); "
+                              "feed hold sent", st.raw.encode())
             if time.monotonic() > deadline:
                 self.feed_hold()
                 raise DeviceTimeout(self.name, self.port,
                                     f"motion not finished after {timeout_s:.2f} s (state {st.state}, position {pos}); "
-                                    "feed hold sent", st.raw.encode())
+                                    "feed hold sent; recover with a re-home (soft reset, unlock, $H)", st.raw.encode())
             time.sleep(self.cfg.poll_interval_s)
 
     def move_to(self, targets: dict[str, float], timeout_s: float | None = None) -> dict[str, float]:
         """Move and wait: returns the positions reached."""
+        self.check_limits(targets)
+        if self._target is None:
+            self._target = self.positions()
+        before = dict(self._target)
         t = self.start_move(targets)
-        settle = max((self.axes[j].settle_s for j in targets), default=0.0)
+        moving = [j for j, v in targets.items() if abs(v - before.get(j, math.inf)) > 1e-9]
+        settle = max((self.axes[j].settle_s for j in moving), default=0.0)
         pos = self.wait_idle(timeout_s if timeout_s is not None else 1.5 * t + 2.0, targets)
         time.sleep(settle)
         return pos
@@ -434,17 +803,27 @@ class GrblGantry:
         """Real-time ``~``: resume after a feed hold."""
         self._write(b"~")
 
-    def soft_reset(self) -> None:
-        """0x18: abort everything; GRBL answers with its banner (and ALARM:3 if it was moving)."""
+    def soft_reset(self) -> int | None:
+        """0x18: abort everything and read on to the banner. Returns the alarm code GRBL raised
+        (3 when reset while moving, 6 while homing), or None (e.g. reset in ``Hold:0``)."""
         self._write(b"\x18")
         deadline = time.monotonic() + self.cfg.reply_timeout_s
+        code = None
         while True:
             line = self._readline(deadline)
-            if _BANNER.match(line):
-                return
-            if line.startswith("ALARM:") or line.startswith("["):
-                self.messages.append(line)
-                continue
+            if parse_banner(line):
+                break
+            c = parse_alarm(line) if line.startswith("ALARM:") and line[6:].isdigit() else None
+            code = c if c is not None else code
+            self._note(line)
+        self._drain_messages()
+        self._forget_motion()
+        self.homed = False
+        return code
+
+    def clear_stop(self) -> None:
+        """Allow moves again after :meth:`stop` (the caller starts a new operation)."""
+        self._abort.clear()
 
     def stop(self) -> None:
         """Best-effort safe stop for make_safe: feed hold, never raises; ends a pending wait_idle."""

@@ -24,7 +24,7 @@ from btfrig.rig.dynamixel import DxlBus, DxlServo
 from btfrig.rig.errors import Aborted, DeviceError, UnreachableError
 from btfrig.rig.grbl import GrblGantry
 from btfrig.rig.kinematics import Kinematics, Led, Pose
-from btfrig.rig.lights import LightController
+from btfrig.rig.lights import make_light_controller
 
 from btfrig.core.directions import Direction
 
@@ -71,7 +71,7 @@ class DeviceRig:
         self.gantry = GrblGantry(cfg.gantry) if cfg.gantry else None
         self.bus = DxlBus(cfg.servos) if cfg.servos else None
         self.servos = {s.joint: DxlServo(self.bus, s) for s in cfg.servos.servos} if cfg.servos else {}
-        self.lights = LightController(cfg.light_controller)
+        self.lights = make_light_controller(cfg.light_controller)
         self.joints: dict[str, float] = {}
         self.commanded: dict[str, float] = {}   # last target each joint reached (what it holds)
         self.last_pose: Pose | None = None
@@ -100,11 +100,13 @@ class DeviceRig:
                 s.hold()
 
     # ---------------------------------------------------------------- lifecycle
-    def connect(self) -> dict[str, str]:
-        """Open and identify every device; returns what was found (device -> description)."""
-        return self._guard(self._connect)
+    def connect(self, recover: bool = False) -> dict[str, str]:
+        """Open and identify every device, checking the controllers' settings against the
+        config; returns what was found (device -> description). With ``recover``, servos in
+        hardware error are rebooted (then :meth:`home` them)."""
+        return self._guard(self._connect, recover)
 
-    def _connect(self):
+    def _connect(self, recover: bool = False):
         found = {}
         ident = self.lights.connect()
         found["light_controller"] = f"{ident} on {self.lights.port}"
@@ -112,12 +114,13 @@ class DeviceRig:
         if self.gantry is not None:
             v = self.gantry.connect()
             found["gantry"] = f"GRBL {v} on {self.gantry.port}, axes " + ", ".join(
-                f"{a.letter}={a.joint}" for a in self.cfg.gantry.axes)
+                f"{a.letter}={a.joint}" for a in self.cfg.gantry.axes) + ", settings match the config"
         if self.bus is not None:
             self.bus.open()
             for joint, s in self.servos.items():
-                m = s.connect()
-                found[f"servo {joint}"] = f"id {s.id} model {m} on {self.bus.port}"
+                m = s.connect(recover=recover)
+                found[f"servo {joint}"] = f"id {s.id} model {m} on {self.bus.port}, control table matches the config" + (
+                    f"; rebooted to clear {', '.join(s.recovered)}" if s.recovered else "")
         if self.camera is not None:
             found["camera"] = str(self.camera.connect())
         self.found = found
@@ -220,6 +223,8 @@ class DeviceRig:
             self.servos[j].check_limits(v)
         err: list[BaseException] = []
         abort = threading.Event()
+        if gt:
+            self.gantry.clear_stop()
 
         def gantry_move():
             try:

@@ -141,7 +141,46 @@ def parse_temperatures(text: str) -> list[float] | None:
     return [float(p) for p in parts]
 
 
-class LightController:
+class Heartbeat:
+    """The host side of the lights' safety, shared by both backends: a daemon thread calls
+    ``_beat()`` every ``cfg.heartbeat_s``; the first DeviceError is kept in ``heartbeat_error``
+    (the next light command raises it), ``_beat_failed(exc)`` runs and the thread ends."""
+
+    heartbeat_error: DeviceError | None = None
+    _hb_thread: threading.Thread | None = None
+
+    def _beat(self) -> None:  # pragma: no cover - each backend defines it
+        raise NotImplementedError
+
+    def _beat_failed(self, exc: DeviceError) -> None:
+        pass
+
+    def _start_heartbeat(self, name: str) -> None:
+        self._hb_stop = threading.Event()
+        self._hb_thread = threading.Thread(target=self._heartbeat, name=name, daemon=True)
+        self._hb_thread.start()
+
+    def _heartbeat(self) -> None:
+        while not self._hb_stop.wait(self.cfg.heartbeat_s):
+            try:
+                self._beat()
+                self.stats["heartbeats"] += 1
+            except DeviceError as exc:
+                self.heartbeat_error = exc
+                self._beat_failed(exc)
+                return
+
+    def stop_heartbeat(self) -> None:
+        """Stop the heartbeat thread (close() does this; tests use it to play a hung host)."""
+        if self._hb_thread is None:
+            return
+        self._hb_stop.set()
+        if self._hb_thread is not threading.current_thread():
+            self._hb_thread.join(timeout=2.0)
+        self._hb_thread = None
+
+
+class LightController(Heartbeat):
     """The LED controller on a serial port.
 
     Parameters
@@ -162,9 +201,6 @@ class LightController:
         self.stats = {"retries": 0, "heartbeats": 0, "stale": 0}
         self._lock = threading.Lock()
         self._buf = bytearray()
-        self._hb_stop = threading.Event()
-        self._hb_thread: threading.Thread | None = None
-        self.heartbeat_error: DeviceError | None = None
         self._tripped: str | None = None
 
     # ---------------------------------------------------------------- io
@@ -253,7 +289,7 @@ class LightController:
     def connect(self) -> str:
         """Open, identify, arm the watchdog, switch everything off, start the heartbeat."""
         try:
-            self.ser = serial.Serial(self.port, self.cfg.baudrate, timeout=0.01, write_timeout=1.0)
+            self.ser = serial.Serial(self.port, self.cfg.serial_baudrate, timeout=0.01, write_timeout=1.0)
         except (serial.SerialException, OSError) as exc:
             raise DeviceDisconnected(self.name, self.port, f"cannot open port: {exc}") from None
         self.ser.reset_input_buffer()
@@ -265,27 +301,12 @@ class LightController:
         self.transact(f"WDT {int(self.cfg.watchdog_s * 1000)}")
         self.transact("CLR")
         self.transact("OFF")
-        self._hb_stop.clear()
-        self._hb_thread = threading.Thread(target=self._heartbeat, name="light-heartbeat", daemon=True)
-        self._hb_thread.start()
+        self._start_heartbeat("light-heartbeat")
         atexit.register(self.close)      # lights off even if the caller forgets close()
         return ident
 
-    def _heartbeat(self) -> None:
-        while not self._hb_stop.wait(self.cfg.heartbeat_s):
-            try:
-                self.transact("HB")
-                self.stats["heartbeats"] += 1
-            except DeviceError as exc:
-                self.heartbeat_error = exc
-                return
-
-    def stop_heartbeat(self) -> None:
-        """Stop the heartbeat thread (close() does this; tests use it to play a hung host)."""
-        self._hb_stop.set()
-        if self._hb_thread is not None and self._hb_thread is not threading.current_thread():
-            self._hb_thread.join(timeout=2.0)
-        self._hb_thread = None
+    def _beat(self) -> None:
+        self.transact("HB")
 
     def close(self) -> None:
         """All LEDs off (best effort), stop the heartbeat, close the port. Idempotent."""

@@ -72,6 +72,67 @@ def move_time(distance: float, v_max: float, accel: float, settle_s: float = 0.0
     return Trapezoid(abs(float(distance)), v_max, accel).duration + (settle_s if distance else 0.0)
 
 
+# ---------------------------------------------------------------------------------------------
+# Axes on one GRBL controller: one coordinated straight path.
+#
+# GRBL interpolates every axis of a block along one straight line and applies the feed rate to
+# the *path* (GRBL 1.1 doc/markdown/commands.md, G1; verified on the 1.1h firmware: 100 mm on X
+# and Y at F6000 with $120=200 takes 1.77 s, not the 1.50 s of either axis alone). Its planner
+# limits the path's speed and acceleration so that no axis exceeds its own $11x / $12x
+# (planner.c, limit_value_by_axis_maximum): with u the unit direction of the move,
+#
+#     v_path = min(F, min_i vmax_i / |u_i|),      a_path = min_i amax_i / |u_i|.
+#
+# A single block from rest to rest is then a trapezoid on the path length (no junctions). The
+# driver sends the fastest F at which no axis exceeds its configured speed, so F drops out.
+
+
+def path_limits(deltas, v_max, accel, feed: float | None = None) -> tuple[float, float, float]:
+    """(path length, path speed limit, path acceleration) of one straight GRBL block.
+
+    ``deltas``, ``v_max``, ``accel`` are per axis (units, units/s, units/s^2); ``feed`` (units/s)
+    caps the path speed (G1 F), ``None`` for none (the axes' own limits).
+    """
+    import numpy as np
+
+    d = np.abs(np.asarray(deltas, float))
+    length = float(np.sqrt((d * d).sum()))
+    if length == 0.0:
+        return 0.0, float(feed or np.min(v_max)), float(np.min(accel))
+    u = d / length
+    moving = u > 1e-12
+    v = float(np.min(np.asarray(v_max, float)[moving] / u[moving]))
+    a = float(np.min(np.asarray(accel, float)[moving] / u[moving]))
+    if feed is not None:
+        v = min(v, float(feed))
+    return length, v, a
+
+
+def path_move_time(deltas, v_max, accel, feed: float | None = None) -> float:
+    """Rest-to-rest time of one coordinated straight move (see :func:`path_limits`)."""
+    length, v, a = path_limits(deltas, v_max, accel, feed)
+    return Trapezoid(length, v, a).duration if length > 0 else 0.0
+
+
+def path_times(d, v_max, accel):
+    """Vectorised :func:`path_move_time` over leading axes of ``d`` (..., k), no feed cap."""
+    import numpy as np
+
+    d = np.abs(np.asarray(d, float))
+    length = np.sqrt((d * d).sum(-1))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = np.where(length[..., None] > 0, d / np.where(length[..., None] > 0, length[..., None], 1.0), 0.0)
+        big = u > 1e-12
+        safe = np.where(big, u, 1.0)
+        v = np.where(big, v_max / safe, np.inf).min(-1)
+        a = np.where(big, accel / safe, np.inf).min(-1)
+        v = np.where(np.isfinite(v), v, 1.0)
+        a = np.where(np.isfinite(a), a, 1.0)
+        tri = length < v * v / a
+        t = np.where(tri, 2.0 * np.sqrt(length / a), length / v + v / a)
+    return np.where(length > 1e-9, t, 0.0)
+
+
 class RigMotion:
     """The transition time between two joint configurations of a rig: the one function the
     planner, the inverse kinematics (choosing among equivalent solutions) and the time estimate
@@ -85,8 +146,9 @@ class RigMotion:
     ``max_g (max_{j in g} T_j + max_{j in g, d_j > 0} s_j)``. A joint that does not move costs
     nothing (the driver sends it nothing).
 
-    ``group_time`` is where a controller's own model plugs in (for example GRBL moving its axes
-    along one coordinated path); everything else calls :meth:`cost`.
+    ``group_time`` is where a controller's own model plugs in: the GRBL gantry's joints move
+    along one coordinated straight path (:func:`path_times`), so its part of a move is the path
+    trapezoid, never shorter than its slowest axis alone; everything else calls :meth:`cost`.
 
     Arrays: configurations are ``(..., J)`` float arrays in the order of :attr:`names`; a NaN
     target means "this joint may stay where it is" (it costs nothing and is not moved).
@@ -148,19 +210,23 @@ class RigMotion:
         return np.abs(d)
 
     # ------------------------------------------------------------------ per transition
-    def group_time(self, group: str, t, s):
-        """Time of one controller's part of a move, from its joints' trapezoid times ``t`` and
-        settle times ``s`` (``(..., len(group))``)."""
+    def group_time(self, group: str, d, t, s):
+        """Time of one controller's part of a move, from its joints' distances ``d``, trapezoid
+        times ``t`` and settle times ``s`` (``(..., len(group))``). The GRBL gantry moves its axes
+        along one straight path (:func:`path_limits`); other groups wait for their slowest joint."""
+        if group == "gantry" and d.shape[-1] > 1:
+            return path_times(d, self.v[self.groups["gantry"]], self.a[self.groups["gantry"]]) + s.max(axis=-1)
         return t.max(axis=-1) + s.max(axis=-1)
 
     def time_of(self, d):
         """Transition time for per-joint distances ``d`` (..., J)."""
         import numpy as np
 
+        d = np.abs(np.asarray(d, float))
         t, s = self.joint_times(d)
         out = None
         for g, idx in self.groups.items():
-            tg = self.group_time(g, t[..., idx], s[..., idx])
+            tg = self.group_time(g, d[..., idx], t[..., idx], s[..., idx])
             out = tg if out is None else np.maximum(out, tg)
         return out if out is not None else np.zeros(np.shape(d)[:-1])
 
@@ -179,13 +245,14 @@ class RigMotion:
         the trapezoid and settle parts of the group that takes longest."""
         import numpy as np
 
-        t, s = self.joint_times(self.delta(a, b))
+        d = self.delta(a, b)
+        t, s = self.joint_times(d)
         best = np.full(t.shape[:-1], -1.0)
         mot = np.zeros(t.shape[:-1])
         st = np.zeros(t.shape[:-1])
         for g, idx in self.groups.items():
             tg, sg = t[..., idx].max(axis=-1), s[..., idx].max(axis=-1)
-            tot = self.group_time(g, t[..., idx], s[..., idx])
+            tot = self.group_time(g, d[..., idx], t[..., idx], s[..., idx])
             better = tot > best
             best = np.where(better, tot, best)
             mot = np.where(better, tot - sg, mot)

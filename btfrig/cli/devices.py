@@ -1,8 +1,12 @@
 """``btfrig devices CONFIG``: connect, identify and home every device of a rig, print what was found.
 
 Ports set to ``"sim"`` in the config get emulators on pseudo-terminals (the same drivers then talk
-to them over the same byte protocols). Exit codes: 0 all devices found and homed, 1 a device
-failed (the message names device, port and bytes; the rig is left safe), 2 a bad config file.
+to them over the same byte protocols). At connect the drivers compare the controllers' settings
+(GRBL ``$$``, the DYNAMIXEL control table) with the config; ``--apply-settings`` writes the
+config's values (after a confirmation; every write is appended to a log next to the config).
+``--recover`` reboots servos in hardware error before homing. Exit codes: 0 all devices found
+and homed, 1 a device failed or disagrees with the config (the message names device, port, both
+values; the rig is left safe), 2 a bad config file or a refused confirmation.
 """
 
 from __future__ import annotations
@@ -10,9 +14,12 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import sys
 import time
+from pathlib import Path
 
 from rich.console import Console
+from rich.prompt import Confirm
 from rich.table import Table
 
 from btfrig.cli import print_json
@@ -25,9 +32,87 @@ def register(subparsers) -> None:
     p.add_argument("config", help="rig config file (configs/*-rig.toml)")
     p.add_argument("--no-home", action="store_true", help="identify only, do not home")
     p.add_argument("--json", action="store_true", help="one JSON document on stdout (tables go to stderr)")
+    p.add_argument("--apply-settings", action="store_true",
+                   help="write the config's values to controllers whose settings differ (asks first)")
+    p.add_argument("--yes", action="store_true", help="with --apply-settings: do not ask")
+    p.add_argument("--settings-log", type=Path, default=None,
+                   help="where --apply-settings logs its writes (default: CONFIG.settings-log.jsonl)")
+    p.add_argument("--recover", action="store_true",
+                   help="reboot servos in hardware error (REBOOT), then home")
     p.add_argument("--time-scale", type=positive_float(1e4), default=10.0,
                    help="emulated seconds per wall second for 'sim' ports (default 10)")
     p.set_defaults(handler=run)
+
+
+def _settings_changes(cfg, console: Console) -> tuple[list, list]:
+    """Open the controllers with the checks off; return (open drivers, [(device, driver, rows)])."""
+    from btfrig.rig.dynamixel import DxlBus, DxlServo
+    from btfrig.rig.grbl import GrblGantry
+
+    opened, changes = [], []
+    if cfg.gantry is not None:
+        g = GrblGantry(cfg.gantry)
+        opened.append(g)
+        g.connect(check_settings=False)
+        rows = [(f"${n}", what, have, want, src) for n, what, have, want, src in g.settings_mismatches()]
+        changes.append((f"gantry (GRBL {g.version}) on {g.port}", g, rows))
+    if cfg.servos is not None:
+        bus = DxlBus(cfg.servos)
+        opened.append(bus)
+        bus.open()
+        for spec in cfg.servos.servos:
+            s = DxlServo(bus, spec)
+            s.connect(check_settings=False)
+            s.torque_off()
+            rows = [(f"address {a}", what, have, want, src) for a, what, have, want, src in s.settings_mismatches()]
+            changes.append((f"{s.name} on {bus.port}", s, rows))
+    return opened, changes
+
+
+def apply_settings(cfg, config_path: Path, console: Console, yes: bool, log_path: Path | None) -> int | None:
+    """The ``--apply-settings`` step; returns an exit code to stop with, or None to go on."""
+    from btfrig.rig.errors import DeviceError
+
+    opened = []
+    try:
+        opened, changes = _settings_changes(cfg, console)
+        todo = [(dev, drv, rows) for dev, drv, rows in changes if rows]
+        if not todo:
+            console.print("controller settings already match the config")
+            return None
+        table = Table(title="settings to write")
+        for col in ("device", "setting", "what", "controller", "config", "from"):
+            table.add_column(col)
+        for dev, _, rows in todo:
+            for key, what, have, want, src in rows:
+                table.add_row(dev, key, what, "missing" if have is None else f"{have:g}" if isinstance(have, float) else str(have),
+                              f"{want:g}" if isinstance(want, float) else str(want), src)
+        console.print(table)
+        if not yes:
+            if not sys.stdin.isatty():
+                console.print("[red]--apply-settings writes controller EEPROM: confirm on a terminal or pass --yes[/red]")
+                return 2
+            if not Confirm.ask(f"write {sum(len(r) for _, _, r in todo)} setting(s)?", console=console, default=False):
+                console.print("nothing written")
+                return 2
+        log_path = log_path or config_path.with_name(config_path.name + ".settings-log.jsonl")
+        with open(log_path, "a", encoding="utf-8") as log:
+            for dev, drv, _ in todo:
+                for key, old, new in drv.apply_settings():
+                    rec = {"time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "config": str(config_path), "device": dev,
+                           "setting": key, "old": old, "new": new}
+                    log.write(json.dumps(rec) + "\n")
+                    log.flush()
+                    console.print(f"wrote {dev}: {key} {old} -> {new}", highlight=False)
+        console.print(f"logged to {log_path}")
+        return None
+    except DeviceError as exc:
+        console.print(f"[red]device error:[/red] {exc}", highlight=False)
+        return 1
+    finally:
+        for d in opened:
+            with contextlib.suppress(Exception):
+                d.close()
 
 
 def run(args: argparse.Namespace) -> int:
@@ -35,7 +120,7 @@ def run(args: argparse.Namespace) -> int:
     from btfrig.rig.errors import DeviceError
     from btfrig.rig.hardware import DeviceRig
 
-    console = Console(stderr=bool(getattr(args, "json", False)))
+    console = Console(soft_wrap=True, stderr=bool(getattr(args, "json", False)))
     cfg = load_rig_config(args.config)
     report: dict = {"rig": cfg.name, "config": str(args.config)}
     sims = [s for s in ("gantry", "servos") if getattr(cfg, s) is not None and getattr(cfg, s).port == "sim"]
@@ -48,6 +133,12 @@ def run(args: argparse.Namespace) -> int:
             emu = stack.enter_context(start_emulators(cfg, time_scale=args.time_scale))
             cfg = emu.config
             console.print(f"emulated: {', '.join(sims)} (time scale {args.time_scale:g})")
+        if args.apply_settings:
+            code = apply_settings(cfg, Path(args.config), console, args.yes, args.settings_log)
+            if code is not None:
+                if args.json:
+                    print_json({**report, "ok": False, "error": "settings not applied"})
+                return code
         camera = None
         if cfg.camera.backend == "gphoto2":
             from btfrig.rig.gphoto import GphotoCamera
@@ -56,7 +147,8 @@ def run(args: argparse.Namespace) -> int:
         rig = DeviceRig(cfg, camera=camera)
         t0 = time.monotonic()
         try:
-            with rig:
+            try:
+                rig.connect(recover=args.recover)
                 table = Table(title=f"{cfg.name}: devices")
                 table.add_column("device")
                 table.add_column("found")
@@ -76,6 +168,8 @@ def run(args: argparse.Namespace) -> int:
                 console.print(ptab)
                 report.update(found=dict(rig.found), homed=not args.no_home,
                               positions={j: float(v) for j, v in pos.items()})
+            finally:
+                rig.close()
         except DeviceError as exc:
             console.print(f"[red]device error:[/red] {exc}", highlight=False)
             console.print("rig left safe: lights off, motion stopped")

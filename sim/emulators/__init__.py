@@ -71,7 +71,7 @@ def start_emulators(cfg: RigConfig, time_scale: float = 1.0, seed: int = 0,
     initial_deg : dict, optional
         Power-up angle of servos by id.
     """
-    from btfrig.sim.emulators.grbl import GrblEmulator
+    from btfrig.sim.emulators.grbl import GrblEmulator, commissioned_settings
     from btfrig.sim.emulators.lights import LightEmulator
     from btfrig.sim.emulators.process import dynamixel_process
 
@@ -79,18 +79,27 @@ def start_emulators(cfg: RigConfig, time_scale: float = 1.0, seed: int = 0,
     update: dict = {}
     try:
         if cfg.gantry is not None and cfg.gantry.port == "sim":
-            rig.grbl = GrblEmulator(cfg.gantry, time_scale, seed, homing_enabled=cfg.gantry.homing).start()
+            rig.grbl = GrblEmulator(cfg.gantry, time_scale, seed, settings=commissioned_settings(cfg.gantry)).start()
             rig.ports["gantry"] = rig.grbl.port
             update["gantry"] = cfg.gantry.model_copy(update={"port": rig.grbl.port})
         if cfg.servos is not None and cfg.servos.port == "sim":
             rig.dynamixel = dynamixel_process(cfg.servos, time_scale, seed + 1, initial_deg=initial_deg).start()
             rig.ports["servos"] = rig.dynamixel.port
             update["servos"] = cfg.servos.model_copy(update={"port": rig.dynamixel.port})
-        if cfg.light_controller.port == "sim":
+        lc = cfg.light_controller
+        if lc.port == "sim" and lc.protocol == "firmata":
+            from btfrig.sim.emulators.firmata import BOARDS, FirmataEmulator
+
+            flat = [p for arc in lc.pins for p in arc]
+            uno_n, uno_pwm, _ = BOARDS["uno"]
+            board = "uno" if max(flat) < uno_n and (not lc.pwm or set(flat) <= uno_pwm) else "mega"
+            rig.lights = FirmataEmulator(lc.pins, board, time_scale, seed + 2).start()
+        elif lc.port == "sim":
             rig.lights = LightEmulator(leds_per_arc(cfg), time_scale, seed + 2,
-                                       max_temperature_c=cfg.light_controller.max_temperature_c).start()
+                                       max_temperature_c=lc.max_temperature_c).start()
+        if lc.port == "sim":
             rig.ports["light_controller"] = rig.lights.port
-            update["light_controller"] = cfg.light_controller.model_copy(update={"port": rig.lights.port})
+            update["light_controller"] = lc.model_copy(update={"port": rig.lights.port})
         rig.config = cfg.model_copy(update=update)
         yield rig
     finally:

@@ -6,16 +6,26 @@ header ``FF FF FD 00``, ID, little-endian length, instruction, parameters with b
 Status packets use instruction 0x55 and an error byte (bit 7 = hardware alert, low bits = error
 number: 1 result fail, 2 instruction, 3 CRC, 4 data range, 5 data length, 6 data limit, 7 access).
 
-Instructions: PING, READ, WRITE, REBOOT. Control table (X-series addresses): model number 0,
-firmware 6, ID 7, baud 8, drive mode 10, operating mode 11, moving threshold 24, torque enable 64,
-LED 65, hardware error status 70, profile acceleration 108, profile velocity 112, goal position
-116, realtime tick 120, moving 122, present velocity 128, present position 132, present input
-voltage 144, present temperature 146. EEPROM (< 64) is writable only with torque off (error 7).
+Instructions: PING, READ, WRITE, REBOOT. Control table (XM430-W350 e-Manual, addresses and
+factory values): model number 0 (1020), firmware 6, ID 7, baud 8, return delay time 9 (250 =
+500 us), drive mode 10 (0), operating mode 11 (3, position), moving threshold 24, velocity limit
+44 (350), max / min position limit 48 / 52 (4095 / 0, used in position mode only), shutdown 63
+(52: overheating, electrical shock, overload), torque enable 64, LED 65, hardware error status
+70, profile acceleration 108, profile velocity 112, goal position 116, realtime tick 120, moving
+122, present velocity 128, present position 132, present input voltage 144, present temperature
+146. EEPROM (< 64) is writable only with torque off (error 7). ``eeprom`` overrides the factory
+values per servo (a commissioned bus: :func:`commissioned_eeprom`).
 
 Motion: a velocity-based trapezoidal profile from the present position to the goal with the
 written profile velocity (0.229 rev/min units) and acceleration (214.577 rev/min^2 units).
-Faults: :meth:`overload` (hardware error bit 5, torque off, motion stops), :meth:`stall` (the horn
-stops: Moving stays 1), :meth:`disconnect`, and garbled / dropped / muted status packets.
+The profile velocity is capped by Velocity Limit (44). A hardware error sets its bit in Hardware
+Error Status (70) and the alert bit of every status packet; it drops torque only if its bit is
+set in Shutdown (63) (e-Manual, Shutdown). REBOOT clears the error, turns torque off and, in
+Extended Position mode, restarts Present Position within one turn.
+
+Faults: :meth:`overload` (hardware error bit 5; with the shutdown bit: torque off, motion stops),
+:meth:`stall` (the horn stops: Moving stays 1), :meth:`disconnect`, and garbled / dropped /
+muted status packets.
 """
 
 from __future__ import annotations
@@ -90,8 +100,11 @@ class ServoState:
         self.table[6] = 52           # firmware
         self.table[7] = dxl_id
         self.table[8] = 3            # 1 Mbps
+        self.table[9] = 250          # return delay time, 2 us units
         self.table[11] = 3           # position control mode at power-up
+        self.table[63] = 52          # shutdown: overheating, electrical shock, overload
         struct.pack_into("<i", self.table, 24, 10)      # moving threshold
+        struct.pack_into("<i", self.table, 44, 350)     # velocity limit
         struct.pack_into("<i", self.table, 48, 4095)
         struct.pack_into("<i", self.table, 52, 0)
         struct.pack_into("<H", self.table, 144, 120)    # 12.0 V
@@ -111,6 +124,22 @@ class ServoState:
         return struct.unpack_from("<i", self.table, addr)[0]
 
 
+def commissioned_eeprom(cfg: ServoBusConfig) -> dict[int, dict[int, tuple[int, int]]]:
+    """Per servo id, the EEPROM values ``{address: (size, value)}`` of a bus set up for ``cfg``
+    (what ``--apply-settings`` writes: :func:`rig.dynamixel.expected_control_table`)."""
+    from btfrig.rig.dynamixel import expected_control_table
+
+    factory = ServoState(0, 0, 0.0)
+    out = {}
+    for spec in cfg.servos:
+        vals = {}
+        for c in expected_control_table(spec):
+            have = int.from_bytes(factory.table[c.addr:c.addr + c.size], "little")
+            vals[c.addr] = (c.size, c.value_to_write(have) if not c.matches(have) else have)
+        out[spec.id] = vals
+    return out
+
+
 class DynamixelEmulator(PtyEmulator):
     """Servos of a :class:`~rig.config.ServoBusConfig` on one emulated bus.
 
@@ -121,13 +150,17 @@ class DynamixelEmulator(PtyEmulator):
     packet_timeout_s = 0.01
 
     def __init__(self, cfg: ServoBusConfig, time_scale: float = 1.0, seed: int = 0,
-                 initial_deg: dict[int, float] | None = None, model_override: dict[int, int] | None = None):
+                 initial_deg: dict[int, float] | None = None, model_override: dict[int, int] | None = None,
+                 eeprom: dict[int, dict[int, tuple[int, int]]] | None = None):
         super().__init__("dynamixel", time_scale, seed)
         self.cfg = cfg
         initial_deg = initial_deg or {}
         model_override = model_override or {}
         self.servos = {s.id: ServoState(s.id, model_override.get(s.id, s.model_number), initial_deg.get(s.id, 0.0))
                        for s in cfg.servos}
+        for dxl_id, values in (eeprom or {}).items():
+            for addr, (size, value) in values.items():
+                self.servos[int(dxl_id)].table[int(addr):int(addr) + size] = int(value).to_bytes(size, "little", signed=value < 0)
         self.joint_of = {s.id: s.joint for s in cfg.servos}
         self._buf = bytearray()
         self._last_rx = 0.0
@@ -147,13 +180,15 @@ class DynamixelEmulator(PtyEmulator):
         return {self.joint_of[i]: self.angle_deg(i) for i in self.servos}
 
     def overload(self, dxl_id: int) -> None:
-        """Overload hardware error: torque off, motion stops where it is, alert bit set."""
+        """Overload hardware error: alert bit set; with the overload bit in Shutdown (63, set at
+        the factory) torque goes off and motion stops where it is."""
         with self.lock:
             s = self.servos[dxl_id]
             self._advance(s)
-            s.seg = None
             s.table[70] |= HW_OVERLOAD
-            s.table[64] = 0
+            if s.table[63] & HW_OVERLOAD:
+                s.seg = None
+                s.table[64] = 0
 
     def stall(self, dxl_id: int, stalled: bool = True) -> None:
         """The horn is blocked: position stops advancing, Moving stays 1."""
@@ -186,7 +221,7 @@ class DynamixelEmulator(PtyEmulator):
     def _start_move(self, s: ServoState) -> None:
         self._advance(s)
         goal = s.u32(116) + s.turns_offset
-        vel = s.u32(112) * VEL_UNIT_PULSES_S or 1e6
+        vel = min(s.u32(112) or 1 << 30, s.u32(44)) * VEL_UNIT_PULSES_S or 1e6
         acc = s.u32(108) * ACC_UNIT_PULSES_S2 or 1e7
         prof = Trapezoid(abs(goal - s.pos), vel, acc)
         t0 = self.now()

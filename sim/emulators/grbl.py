@@ -1,18 +1,44 @@
-"""A GRBL 1.1 emulator on a pty: the byte protocol of a real controller, trapezoidal motion.
+"""A GRBL 1.1 emulator on a pty: the byte protocol of a real controller, its coordinates, its
+alarm sequences and its path-speed motion.
 
-Implemented: the startup banner (``Grbl 1.1h ['$' for help]``), the power-up alarm lock when
-homing is enabled, real-time bytes (``?`` status, ``!`` feed hold, ``~`` resume, 0x18 soft reset),
-``$X``, ``$H``, ``$$``, ``$N=V``, ``$I``, ``G90``/``G91``/``G21``, ``G0``/``G1`` with axis words and
-``F`` (mm/min), ``ok`` / ``error:N`` replies, ``ALARM:N`` pushes and ``[MSG:...]`` lines, the
-80-character line limit and soft limits (``ALARM:2``, motion not executed).
+Every behaviour below is our reading of the GRBL 1.1 documents (``doc/markdown/interface.md``:
+responses, push messages, status reports; ``commands.md``: ``$$``, ``$#``, ``$H``, ``$X``,
+real-time commands; ``settings.md``: ``$20``-``$27``, ``$110``-``$132``; the alarm and error
+tables in ``doc/csv``), checked against the 1.1h firmware run as grbl-sim where the documents
+are silent (marked *seen on 1.1h*):
 
-Motion: one linear move at a time from a queue, along a trapezoidal profile in path length with
-speed ``min(F, axis max rates)`` and acceleration the smallest of the moving axes'. A feed hold
-decelerates at that acceleration (``Hold:1`` then ``Hold:0``), ``~`` resumes from rest.
+* Start-up: banner ``Grbl 1.1h ['$' for help]``; with homing enabled (``$22=1``) the state is
+  ``Alarm`` with ``[MSG:'$H'|'$X' to unlock]``. Settings start from the 1.1h factory defaults
+  (:data:`FACTORY_SETTINGS`) unless ``settings`` overrides them (a commissioned controller).
+* Lines: ``ok`` / ``error:N``; G-code is locked in ``Alarm`` (``error:9``); ``$N=V`` only in
+  ``Idle`` or ``Alarm`` (``error:8``), ``$20=1`` needs ``$22=1`` (``error:10``); ``$H`` needs
+  ``$22=1`` (``error:5``); 80 characters per line (``error:11``).
+* Coordinates: the machine position ``MPos`` is 0 at power-up wherever the axes are; ``$H``
+  seeks the switch (``$23`` bit clear: towards +), pulls off ``$27`` and sets ``MPos`` to
+  ``-$27`` (or ``-$13x + $27`` with the bit set), so the machine range is ``[-$13x, 0]`` (*seen
+  on 1.1h*). Work coordinates ``WPos = MPos - G54``; ``G10 L2 Pn`` sets the offset, ``G10 L20
+  Pn`` sets it so that the present position gets the given value; ``$#`` reports them; the
+  status report carries ``|WCO:`` every 10th report and after a change.
+* Soft limits (``$20=1``): a target outside ``[-$13x, 0]`` is not executed: ``ALARM:2`` and
+  ``[MSG:Reset to continue]``; everything but status reports waits for a soft reset, after which
+  the line's ``ok`` and the banner follow. Hard limit (:meth:`alarm` with code 1): the same.
+* Motion: one straight block at a time from a queue, a trapezoid in path length with path speed
+  ``min(F, min_i $11i/|u_i|)`` and acceleration ``min_i $12i/|u_i|`` (the feed applies to the
+  path: *seen on 1.1h*, 100 mm on X and Y at F6000 takes 1.77 s). A block's ``ok`` comes when it
+  is queued; motion starts ``start_delay_s`` later, so a ``?`` right after the ``ok`` reports the
+  previous ``Idle`` (*seen on 1.1h*). ``G4 P<s>`` waits until the queue is empty and then dwells:
+  its ``ok`` marks the end of motion; lines sent meanwhile wait in the receive buffer.
+* Feed hold ``!`` decelerates at the path acceleration (``Hold:1``, then ``Hold:0``); ``~``
+  resumes. Soft reset 0x18 flushes everything: reset while moving or decelerating (``Run``,
+  ``Jog``, ``Hold:1``) pushes ``ALARM:3``, while homing ``ALARM:6``; a completed hold (``Hold:0``)
+  raises no alarm and leaves the position valid (*seen on 1.1h*). A line that was executing when
+  the controller reset (a ``G4``, ``$H``) still gets its ``ok``, then the banner follows.
+* Homing failure (:meth:`fail_homing`, or a homing direction that points away from the switch):
+  ``ALARM:9``, then ``ok`` and the banner (the controller resets itself: *seen on 1.1h*).
 
 Faults: :meth:`stall` (an axis stops advancing and the move never ends, state stays ``Run``),
-:meth:`alarm` (push ``ALARM:N``, halt), :meth:`disconnect` mid-move, and the base class's
-garbled / dropped / muted output (kinds ``"status"``, ``"reply"``, ``"banner"``).
+:meth:`alarm`, :meth:`fail_homing`, :meth:`disconnect` mid-move, and the base class's garbled /
+dropped / muted output (kinds ``"status"``, ``"reply"``, ``"banner"``, ``"alarm"``).
 """
 
 from __future__ import annotations
@@ -27,39 +53,87 @@ from btfrig.sim.emulators.base import PtyEmulator
 AXES = "XYZ"
 _WORD = re.compile(r"([A-Z])([-+]?(?:\d+\.?\d*|\.\d+))")
 
+#: GRBL 1.1h factory settings (defaults.h, DEFAULTS_GENERIC; settings.md).
+FACTORY_SETTINGS: dict[int, float] = {
+    0: 10, 1: 25, 2: 0, 3: 0, 4: 0, 5: 0, 6: 0, 10: 1, 11: 0.010, 12: 0.002, 13: 0,
+    20: 0, 21: 0, 22: 0, 23: 0, 24: 25.0, 25: 500.0, 26: 250, 27: 1.0, 30: 1000, 31: 0, 32: 0,
+    100: 250.0, 101: 250.0, 102: 250.0, 110: 500.0, 111: 500.0, 112: 500.0,
+    120: 10.0, 121: 10.0, 122: 10.0, 130: 200.0, 131: 200.0, 132: 200.0,
+}
+_INTEGER = {0, 1, 2, 3, 4, 5, 6, 10, 13, 20, 21, 22, 23, 26, 30, 31, 32}
+CRITICAL_ALARMS = {1, 2}
+HOMING_SEARCH_SCALAR = 1.5      # GRBL searches 1.5 x max travel for the switch (config.h)
+
+
+def commissioned_settings(cfg: GantryConfig) -> dict[int, float]:
+    """The ``$$`` of a controller set up for ``cfg``: the factory values with every setting the
+    config determines (:func:`rig.grbl.expected_settings`) written, as ``--apply-settings`` would."""
+    from btfrig.rig.grbl import expected_settings
+
+    out = dict(FACTORY_SETTINGS)
+    for c in expected_settings(cfg):
+        out[c.number] = c.value_to_write(out.get(c.number))
+    return out
+
 
 class GrblEmulator(PtyEmulator):
-    """Emulated GRBL 1.1 controller for the axes of a :class:`~rig.config.GantryConfig`."""
+    """Emulated GRBL 1.1 controller for the axes of a :class:`~rig.config.GantryConfig`.
 
-    def __init__(self, cfg: GantryConfig, time_scale: float = 1.0, seed: int = 0, homing_enabled: bool = True):
+    The config gives the *physical* machine: each axis's joint range, and the end where its
+    homing switch is (``home_switch``). ``settings`` are the controller's ``$$`` (factory values
+    for any not given). :meth:`position` is the physical joint position (``MPos`` plus the offset
+    that homing established between the machine and the mechanics).
+    """
+
+    start_delay_s = 0.002     # emulated seconds from a block's ok to the start of motion
+
+    def __init__(self, cfg: GantryConfig, time_scale: float = 1.0, seed: int = 0,
+                 settings: dict[int, float] | None = None):
         super().__init__("grbl", time_scale, seed)
         self.cfg = cfg
         self.axes = {a.letter: a for a in cfg.axes}
-        self.pos = np.zeros(3)
-        # the machine powers up somewhere: not at home
-        for a in cfg.axes:
-            self.pos[AXES.index(a.letter)] = a.home + 0.25 * (a.max - a.home)
-        self.settings = {20: 1, 21: 0, 22: 1 if homing_enabled else 0}
-        for a in cfg.axes:
+        self.settings = dict(FACTORY_SETTINGS)
+        self.settings.update({int(k): float(v) for k, v in (settings or {}).items()})
+        self.pos = np.zeros(3)                 # machine position (MPos)
+        self.m2j = np.zeros(3)                 # physical joint = MPos + m2j
+        for a in cfg.axes:                     # powered up somewhere near the switch, not at home
             i = AXES.index(a.letter)
-            self.settings[110 + i] = a.max_velocity * 60.0
-            self.settings[120 + i] = a.acceleration
-            self.settings[130 + i] = a.max - a.min
+            end = a.max if a.home_switch == "max" else a.min
+            self.m2j[i] = end - 0.2 * (end - a.home)
+        self.offsets = {p: np.zeros(3) for p in range(1, 7)}   # G54..G59 (EEPROM)
+        self.cs = 1
         self.state = "Alarm" if self.settings[22] else "Idle"
-        self.queue: list[tuple[np.ndarray, float]] = []   # (target, feed mm/s)
+        self.queue: list[tuple[np.ndarray, float]] = []   # (machine target, path feed units/s)
         self.seg = None      # (start, unit, profile, t0, target)
         self.hold = None     # (start, unit, v0, a, t0, target)
+        self.start_at: float | None = None
         self.stalled: set[str] = set()
-        self.homing_until = None
+        self.homing = None   # (t_end, success, alarm code, new machine pos, new m2j)
+        self.homing_failure: int | None = None
+        self.executing: str | None = None    # "sync" / "home" / "critical": a line that holds the buffer
+        self.dwell_until: float | None = None
+        self.dwell_s = 0.0
+        self.waiting: list[str] = []         # lines received while one is executing
+        self.critical = False
         self.absolute = True
         self.feed = 0.0
         self._line = bytearray()
+        self._reports = 0
+        self._wco_changed = True
+        self._last_feed = float("inf")
         self.moves_done: list[dict] = []    # for timing checks: {target, t_start, t_end, profile}
         self._banner()
 
     # ---------------------------------------------------------------- api for tests and sim camera
     def position(self) -> dict[str, float]:
-        """Machine position of every configured axis, by joint name (thread-safe)."""
+        """Physical position of every configured axis, by joint name (thread-safe)."""
+        with self.lock:
+            self._advance()
+            return {a.joint: float(self.pos[AXES.index(a.letter)] + self.m2j[AXES.index(a.letter)])
+                    for a in self.cfg.axes}
+
+    def machine_position(self) -> dict[str, float]:
+        """``MPos`` of every configured axis, by joint name."""
         with self.lock:
             self._advance()
             return {a.joint: float(self.pos[AXES.index(a.letter)]) for a in self.cfg.axes}
@@ -71,19 +145,54 @@ class GrblEmulator(PtyEmulator):
             self.stalled.add(letter)
 
     def alarm(self, code: int = 1) -> None:
-        """Push ``ALARM:code`` (1 = hard limit) and halt at once, as a limit switch would."""
+        """Push ``ALARM:code`` and halt at once (1: a hard limit switch). Codes 1 and 2 wait for
+        a soft reset (``[MSG:Reset to continue]``); any other resets the controller at once."""
         with self.lock:
             self._advance()
-            self.seg = self.hold = None
-            self.queue.clear()
+            self._halt()
             self.state = "Alarm"
             self.send(f"ALARM:{code}\r\n".encode(), "alarm")
+            if code in CRITICAL_ALARMS:
+                self._critical()
+            else:
+                self._reinit()
+
+    def fail_homing(self, code: int = 9) -> None:
+        """The next ``$H`` fails with ``ALARM:code`` (9: switch not found) after its search."""
+        with self.lock:
+            self.homing_failure = code
 
     # ---------------------------------------------------------------- protocol
     def _banner(self):
         self.send(b"\r\nGrbl 1.1h ['$' for help]\r\n", "banner")
         if self.state == "Alarm":
             self.send(b"[MSG:'$H'|'$X' to unlock]\r\n", "banner")
+
+    def _halt(self):
+        self.seg = self.hold = None
+        self.start_at = None
+        self.queue.clear()
+        self.homing = None
+        self.dwell_until = None
+
+    def _critical(self):
+        self.critical = True
+        self.executing = self.executing or "critical"
+        self.send(b"[MSG:Reset to continue]\r\n", "reply")
+
+    def _reinit(self):
+        """What GRBL does after a reset or an alarm that resets it: the executing line's ok,
+        the receive buffer flushed, the banner."""
+        if self.executing is not None:
+            self._reply("ok")
+        self.executing = None
+        self.waiting.clear()
+        self._line.clear()
+        self.critical = False
+        self.absolute = True
+        self.cs = 1
+        self._wco_changed = True
+        self._banner()
 
     def on_bytes(self, data: bytes) -> None:
         for b in data:
@@ -99,7 +208,10 @@ class GrblEmulator(PtyEmulator):
                 if self._line:
                     line = self._line.decode("ascii", "replace")
                     self._line.clear()
-                    self._execute(line)
+                    if self.executing is not None:
+                        self.waiting.append(line)      # waits in the receive buffer
+                    else:
+                        self._execute(line)
             else:
                 self._line.append(b)
 
@@ -110,22 +222,28 @@ class GrblEmulator(PtyEmulator):
         if self.seg is not None and self.state == "Run":
             start, unit, prof, t0, target = self.seg
             fs = prof.velocity(self.now() - t0) * 60.0
-        msg = f"<{self.state}|MPos:{p[0]:.3f},{p[1]:.3f},{p[2]:.3f}|FS:{fs:.0f},0>\r\n"
-        self.send(msg.encode(), "status")
+        msg = f"<{self.state}|MPos:{p[0]:.3f},{p[1]:.3f},{p[2]:.3f}|FS:{fs:.0f},0"
+        self._reports += 1
+        if self._wco_changed or self._reports % 10 == 0:
+            w = self.offsets[self.cs]
+            msg += f"|WCO:{w[0]:.3f},{w[1]:.3f},{w[2]:.3f}"
+            self._wco_changed = False
+        self.send((msg + ">\r\n").encode(), "status")
 
     def _reset(self):
         self._advance()
-        moving = self.seg is not None or self.hold is not None or self.state in ("Run", "Home")
-        self.seg = self.hold = None
-        self.queue.clear()
-        self.homing_until = None
-        self._line.clear()
-        if moving:
+        alarm = None
+        if self.state == "Home":
+            alarm = 6
+        elif self.state in ("Run", "Jog", "Hold:1") or self.seg is not None:
+            alarm = 3
+        self._halt()
+        if alarm is not None:
             self.state = "Alarm"
-            self.send(b"ALARM:3\r\n", "alarm")
+            self.send(f"ALARM:{alarm}\r\n".encode(), "alarm")
         elif self.state != "Alarm":
-            self.state = "Idle"
-        self._banner()
+            self.state = "Idle"        # e.g. a completed hold: position kept, no alarm
+        self._reinit()
 
     def _feed_hold(self):
         self._advance()
@@ -138,7 +256,8 @@ class GrblEmulator(PtyEmulator):
             self.hold = (here, unit, v, prof.accel, self.now(), target)
             self.seg = None
             self.state = "Hold:1" if v > 0 else "Hold:0"
-        elif self.state == "Run":
+        elif self.state == "Run" or (self.state == "Idle" and self.start_at is not None):
+            self.start_at = None
             self.state = "Hold:0"
 
     def _resume(self):
@@ -157,6 +276,9 @@ class GrblEmulator(PtyEmulator):
     def _error(self, n: int):
         self._reply(f"error:{n}")
 
+    def _motion_pending(self) -> bool:
+        return bool(self.queue) or self.seg is not None or self.hold is not None or self.start_at is not None
+
     def _execute(self, line: str):
         self._advance()
         line = line.strip()
@@ -167,59 +289,86 @@ class GrblEmulator(PtyEmulator):
             return self._dollar(up)
         if self.state == "Alarm":
             return self._error(9)
-        if self.state == "Home":
-            return self._error(9)
         words = _WORD.findall(up)
         if "".join(l + v for l, v in words) != up:
             return self._error(2 if re.search(r"[A-Z]$|[A-Z][^-+.\d]", up) else 1)
-        target = self._queued_end().copy()
+        letters = [l for l, _ in words]
+        if len(set(letters) - {"G"}) != len([l for l in letters if l != "G"]):
+            return self._error(25)                   # a word repeated
+        vals = {l: float(v) for l, v in words if l != "G"}
+        gs = [float(v) for l, v in words if l == "G"]
         motion = None
-        has_axis = False
-        for letter, val in words:
-            v = float(val)
-            if letter == "G":
-                g = int(v) if v == int(v) else v
-                if g in (0, 1):
-                    motion = g
-                elif g == 90:
-                    self.absolute = True
-                elif g == 91:
-                    self.absolute = False
-                elif g in (21, 17, 94):
-                    pass
-                else:
-                    return self._error(20)
-            elif letter == "F":
-                if v <= 0:
-                    return self._error(4)
-                self.feed = v
-            elif letter in AXES:
-                i = AXES.index(letter)
-                target[i] = v if self.absolute else target[i] + v
-                has_axis = True
-            elif letter == "M" and int(v) in (2, 30):
+        dwell = l_word = None
+        for g in gs:
+            if g in (0, 1):
+                motion = int(g)
+            elif g == 90:
+                self.absolute = True
+            elif g == 91:
+                self.absolute = False
+            elif g in (54, 55, 56, 57, 58, 59):
+                self.cs = int(g) - 53
+                self._wco_changed = True
+            elif g == 4:
+                dwell = True
+            elif g == 10:
+                l_word = True
+            elif g in (21, 17, 94):
                 pass
             else:
                 return self._error(20)
-        if has_axis:
+        for letter in vals:
+            if letter not in "XYZFPL":
+                return self._error(20)
+        if "F" in vals:
+            if vals["F"] <= 0:
+                return self._error(4)
+            self.feed = vals["F"]
+        if l_word:
+            return self._g10(vals)
+        if dwell:
+            if "P" not in vals:
+                return self._error(28)
+            self.executing = "sync"
+            self.dwell_s = max(vals["P"], 0.0)
+            self._advance()
+            return
+        axis_words = {l: v for l, v in vals.items() if l in AXES}
+        if axis_words:
+            target = self._queued_end().copy()
+            off = self.offsets[self.cs]
+            for letter, v in axis_words.items():
+                i = AXES.index(letter)
+                target[i] = v + off[i] if self.absolute else target[i] + v
             if motion is None:
                 motion = 0
             if motion == 1 and self.feed <= 0:
                 return self._error(22)
             if self.settings[20]:
-                for letter, a in self.axes.items():
+                for letter in self.axes:
                     i = AXES.index(letter)
-                    if not (a.min - 1e-6 <= target[i] <= a.max + 1e-6):
-                        self.seg = self.hold = None
-                        self.queue.clear()
+                    if not (-self.settings[130 + i] - 1e-6 <= target[i] <= 1e-6):
+                        self._halt()
                         self.state = "Alarm"
+                        self.executing = "critical"
                         self.send(b"ALARM:2\r\n", "alarm")
-                        return self._reply("ok")  # GRBL: alarm pushed, the line itself is consumed
+                        return self._critical()         # the line's ok comes after the reset
             rate = (self.feed if motion == 1 else float("inf")) / 60.0
             self.queue.append((target, rate))
-            if self.state == "Idle":
-                self.state = "Run"
-                self._next_move()
+            if self.state == "Idle" and self.seg is None and self.start_at is None:
+                self.start_at = self.now() + self.start_delay_s
+        self._reply("ok")
+
+    def _g10(self, vals: dict[str, float]):
+        lv, p = vals.get("L"), vals.get("P")
+        if lv not in (2, 20) or p is None or not 1 <= p <= 6 or p != int(p):
+            return self._error(28 if p is None or lv is None else 29)
+        off = self.offsets[int(p)]
+        for letter in AXES:
+            if letter in vals:
+                i = AXES.index(letter)
+                off[i] = vals[letter] if lv == 2 else self.pos[i] - vals[letter]
+        self._wco_changed = True
         self._reply("ok")
 
     def _dollar(self, up: str):
@@ -229,18 +378,20 @@ class GrblEmulator(PtyEmulator):
                 self._reply("[MSG:Caution: Unlocked]")
             return self._reply("ok")
         if up == "$H":
-            if not self.settings[22]:
-                return self._error(5)
-            if self.state not in ("Idle", "Alarm"):
-                return self._error(8)
-            self.state = "Home"
-            dist = max((abs(self.pos[AXES.index(l)] - a.home) for l, a in self.axes.items()), default=0.0)
-            rate = min(a.max_velocity for a in self.axes.values()) / 2.0
-            self.homing_until = self.now() + 0.5 + dist / rate
-            return  # ok comes when homing ends
+            return self._start_homing()
         if up == "$$":
             for k in sorted(self.settings):
-                self._reply(f"${k}={self.settings[k]:g}")
+                v = self.settings[k]
+                self._reply(f"${k}={int(v)}" if k in _INTEGER else f"${k}={v:.3f}")
+            return self._reply("ok")
+        if up == "$#":
+            for p in range(1, 7):
+                w = self.offsets[p]
+                self._reply(f"[G{53 + p}:{w[0]:.3f},{w[1]:.3f},{w[2]:.3f}]")
+            for name in ("G28", "G30", "G92"):
+                self._reply(f"[{name}:0.000,0.000,0.000]")
+            self._reply("[TLO:0.000]")
+            self._reply("[PRB:0.000,0.000,0.000:0]")
             return self._reply("ok")
         if up == "$I":
             self._reply("[VER:1.1h.20190825:btfrig-emulator]")
@@ -248,15 +399,67 @@ class GrblEmulator(PtyEmulator):
             return self._reply("ok")
         m = re.fullmatch(r"\$(\d+)=([-+]?\d+\.?\d*)", up)
         if m:
-            if self.state != "Idle" and self.state != "Alarm":
+            if self.state not in ("Idle", "Alarm"):
                 return self._error(8)
-            self.settings[int(m.group(1))] = float(m.group(2))
+            n, v = int(m.group(1)), float(m.group(2))
+            if n not in self.settings:
+                return self._error(3)
+            if v < 0:
+                return self._error(4)
+            if n == 20 and v and not self.settings[22]:
+                return self._error(10)
+            self.settings[n] = v
             return self._reply("ok")
         return self._error(3)
 
-    # ---------------------------------------------------------------- motion
-    _last_feed = float("inf")
+    # ---------------------------------------------------------------- homing
+    def _start_homing(self):
+        if not self.settings[22]:
+            return self._error(5)
+        if self.state not in ("Idle", "Alarm"):
+            return self._error(8)
+        self.state = "Home"
+        self.executing = "home"
+        seek = self.settings[25] / 60.0
+        feed = self.settings[24] / 60.0
+        pull = self.settings[27]
+        t = 0.0
+        new_pos, new_m2j = self.pos.copy(), self.m2j.copy()
+        ok, code = True, self.homing_failure
+        for letter, a in self.axes.items():
+            i = AXES.index(letter)
+            towards_min = bool(int(self.settings[23]) >> i & 1)
+            switch = a.max if a.home_switch == "max" else a.min
+            here = self.pos[i] + self.m2j[i]
+            search = HOMING_SEARCH_SCALAR * self.settings[130 + i]
+            if towards_min != (a.home_switch == "min") or abs(switch - here) > search:
+                ok, code = False, code or 9
+                t = max(t, search / seek)
+                continue
+            t = max(t, abs(switch - here) / seek + 3.0 * pull / feed)
+            new_pos[i] = -self.settings[130 + i] + pull if towards_min else -pull
+            phys = switch + pull if towards_min else switch - pull
+            new_m2j[i] = phys - new_pos[i]
+        if code is not None:
+            ok = False
+        self.homing_failure = None
+        self.homing = (self.now() + t, ok, code, new_pos, new_m2j)
 
+    def _homing_done(self):
+        t_end, ok, code, new_pos, new_m2j = self.homing
+        self.homing = None
+        if ok:
+            self.pos, self.m2j = new_pos, new_m2j
+            self.state = "Idle"
+            self.executing = None
+            self._reply("ok")
+            self._run_waiting()
+        else:
+            self.state = "Alarm"
+            self.send(f"ALARM:{code}\r\n".encode(), "alarm")
+            self._reinit()
+
+    # ---------------------------------------------------------------- motion
     def _queued_end(self) -> np.ndarray:
         if self.queue:
             return self.queue[-1][0]
@@ -265,6 +468,10 @@ class GrblEmulator(PtyEmulator):
         if self.hold is not None:
             return self.hold[5]
         return self.pos
+
+    def _run_waiting(self):
+        while self.waiting and self.executing is None:
+            self._execute(self.waiting.pop(0))
 
     def _next_move(self):
         if self.seg is not None or self.hold is not None:
@@ -287,24 +494,23 @@ class GrblEmulator(PtyEmulator):
         acc = min(self.settings[120 + AXES.index(l)] / abs(unit[AXES.index(l)]) for l in moving)
         prof = Trapezoid(dist, vmax, acc)
         t0 = self.now()
+        self.state = "Run"
         self.seg = (self.pos.copy(), unit, prof, t0, target.copy())
         self.moves_done.append({"target": target.copy(), "t_start": t0, "t_end": None, "profile": prof})
 
     def _advance(self):
         now = self.now()
-        if self.state == "Home" and self.homing_until is not None and now >= self.homing_until:
-            for l, a in self.axes.items():
-                self.pos[AXES.index(l)] = a.home
-            self.homing_until = None
-            self.state = "Idle"
-            self._reply("ok")
+        if self.homing is not None and now >= self.homing[0]:
+            self._homing_done()
+        if self.start_at is not None and now >= self.start_at and self.state == "Idle":
+            self.start_at = None
+            self._next_move()
         if self.hold is not None:
             here, unit, v0, a, t0, target = self.hold
             t = min(now - t0, v0 / a)
             self.pos = here + unit * (v0 * t - 0.5 * a * t * t)
             if now - t0 >= v0 / a and self.state == "Hold:1":
                 self.state = "Hold:0"
-            return
         while self.seg is not None:
             start, unit, prof, t0, target = self.seg
             t = now - t0
@@ -322,6 +528,14 @@ class GrblEmulator(PtyEmulator):
                     self.state = "Idle"
             else:
                 break
+        if self.executing == "sync" and not self._motion_pending() and self.state == "Idle":
+            if self.dwell_until is None:
+                self.dwell_until = now + self.dwell_s
+            if now >= self.dwell_until:
+                self.dwell_until = None
+                self.executing = None
+                self._reply("ok")
+                self._run_waiting()
 
     def on_tick(self):
         self._advance()

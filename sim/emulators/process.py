@@ -116,11 +116,18 @@ class EmulatorProcess:
 
 
 def dynamixel_process(cfg, time_scale: float = 1.0, seed: int = 0, initial_deg=None,
-                      model_override=None) -> EmulatorProcess:
-    """A :class:`~sim.emulators.dynamixel.DynamixelEmulator` for ``cfg`` (ServoBusConfig) in a child process."""
+                      model_override=None, eeprom="commissioned") -> EmulatorProcess:
+    """A :class:`~sim.emulators.dynamixel.DynamixelEmulator` for ``cfg`` (ServoBusConfig) in a
+    child process. ``eeprom``: ``"commissioned"`` (the config's values), ``None`` (factory) or
+    ``{id: {address: (size, value)}}``."""
+    if eeprom == "commissioned":
+        from btfrig.sim.emulators.dynamixel import commissioned_eeprom
+
+        eeprom = commissioned_eeprom(cfg)
     return EmulatorProcess(cfg.model_dump(), time_scale=time_scale, seed=seed,
                            initial_deg={str(k): v for k, v in (initial_deg or {}).items()},
-                           model_override={str(k): v for k, v in (model_override or {}).items()})
+                           model_override={str(k): v for k, v in (model_override or {}).items()},
+                           eeprom={str(i): {str(a): list(v) for a, v in t.items()} for i, t in (eeprom or {}).items()})
 
 
 class _Attrs(dict):
@@ -149,6 +156,7 @@ def _main() -> None:  # the child
     kw = init["kwargs"]
     kw["initial_deg"] = {int(k): v for k, v in kw.get("initial_deg", {}).items()}
     kw["model_override"] = {int(k): v for k, v in kw.get("model_override", {}).items()}
+    kw["eeprom"] = {int(i): {int(a): tuple(v) for a, v in t.items()} for i, t in kw.get("eeprom", {}).items()}
     try:
         cfg = SimpleNamespace(servos=[SimpleNamespace(**s) for s in init["cfg"]["servos"]])
         emu = DynamixelEmulator(cfg, **kw).start()

@@ -60,10 +60,11 @@ def test_sdk_ping_and_read_raw(bus):
     assert result == COMM_SUCCESS and pos == round(10.0 / 360 * 4096)
 
 
-def test_connect_configures_extended_mode_and_profiles(bus):
+def test_connect_checks_the_table_and_writes_the_profiles(bus):
     emu, b = bus
     s = turntable(b)
     assert s.connect() == 1020
+    assert s.table[11] == 4 and s.table[9] == 250 and s.table[63] == 52    # commissioned servo
     assert emu.get("servos[1].table[11]") == 4 and emu.get("servos[1].table[64]") == 1
     assert emu.get("servos[1].u32(112)") == 44 and emu.get("servos[1].u32(108)") == 6         # 60 deg/s, 120 deg/s^2 in servo units
     assert s.position() == pytest.approx(10.0, abs=0.05)
@@ -224,3 +225,68 @@ def test_garbled_instruction_gets_crc_error_and_is_resent(bus):
     # a hit in the body fails the CRC (status error 3: resent); a hit in the header or id goes
     # unanswered (SDK timeout: resent); either way exactly one retry per corrupted packet
     assert emu.get("crc_errors") >= 1 and b.stats["retries"] - r0 == 6
+
+
+def test_factory_servo_is_a_mismatch_and_apply_settings_fixes_it():
+    """A servo from the factory is in Position mode (11 = 3): the driver says so instead of
+    silently rewriting EEPROM; apply_settings writes the config's values with torque off."""
+    data = CFG.servos.model_dump()
+    data["servos"][0].update(return_delay_us=0, reverse=True)
+    from btfrig.rig.config import ServoBusConfig
+    from btfrig.rig.errors import DxlSettingsError
+
+    cfg = ServoBusConfig.model_validate(data)
+    emu = dynamixel_process(cfg, time_scale=SCALE, eeprom=None).start()
+    b = DxlBus(cfg, port=emu.port)
+    b.open()
+    try:
+        s = DxlServo(b, cfg.servos[0])
+        with pytest.raises(DxlSettingsError) as ei:
+            s.connect()
+        msg = str(ei.value)
+        assert "Operating Mode (address 11) is 3 on the servo, 4 in the config" in msg
+        assert "Return Delay Time (2 us) (address 9) is 250 on the servo, 0 in the config" in msg
+        assert "Drive Mode" in msg and "reverse = true" in msg and "--apply-settings" in msg
+        assert emu.get("servos[1].table[64]") == 0                  # nothing was enabled
+        s.connect(check_settings=False)
+        written = s.apply_settings()
+        assert {(a, old, new) for a, old, new in written} == {(11, 3, 4), (9, 250, 0), (10, 0, 1)}
+        assert emu.get("servos[1].table[11]") == 4 and emu.get("servos[1].table[9]") == 0
+        s.connect()                                                   # checks clean now
+        assert emu.get("servos[1].table[64]") == 1
+    finally:
+        b.close()
+        emu.stop()
+
+
+def test_shutdown_and_velocity_limit_are_checked(bus):
+    emu, b = bus
+    s = turntable(b)
+    s.connect()
+    s.torque_off()
+    b.write(s.name, 1, 63, 1, 0x04)           # only overheating drops torque
+    b.write(s.name, 1, 44, 4, 20)             # Velocity Limit below the profile (44 units)
+    from btfrig.rig.errors import DxlSettingsError
+
+    with pytest.raises(DxlSettingsError) as ei:
+        s.connect()
+    msg = str(ei.value)
+    assert "Shutdown (address 63) is 4 on the servo, 52 in the config" in msg
+    assert "Velocity Limit (0.229 rev/min) (address 44) is 20 on the servo, >= 44 in the config" in msg
+
+
+def test_recover_at_connect_without_a_known_angle(bus):
+    """A new process (``btfrig devices --recover``) has no last angle: after the reboot the
+    servo reads within one turn, and the equivalent angle inside the limits nearest home is taken."""
+    emu, b = bus
+    s = turntable(b)
+    s.connect()
+    s.move_to(-300.0)
+    emu.overload(1)
+    s2 = turntable(b)                                   # no memory of the angle
+    with pytest.raises(DxlHardwareError):
+        s2.connect()
+    s2.connect(recover=True)
+    assert s2.recovered == ["overload"] and emu.get("servos[1].table[70]") == 0
+    assert s2.position() == pytest.approx(60.0, abs=0.1)   # -300 + 360: nearest home 0 within limits
+    assert emu.get("servos[1].table[64]") == 1

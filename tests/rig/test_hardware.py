@@ -272,3 +272,23 @@ def test_gantry_alarm_aborts_servo_moves_and_recovers():
             assert emu.dynamixel.angle_deg(1) == pytest.approx(true, abs=0.5)   # servo held
             rig.home()                                                   # $H clears the alarm
             assert rig.move_joints({"camera": 50.0})["camera"] == pytest.approx(50.0)
+
+
+def test_firmata_lights_on_a_device_rig_follow_the_moves_and_go_off_on_a_fault():
+    data = fast_cfg("default").model_dump()
+    data["light_controller"] = load_rig_config(CONFIGS / "firmata-rig.toml").light_controller.model_dump()
+    cfg = rig_config_from_dict(data)
+    with start_emulators(cfg, time_scale=SCALE) as emu:
+        with DeviceRig(emu.config) as rig:
+            rig.home()
+            light = Direction(45.0, 90.0)
+            rig.move_to(Direction(30.0, 0.0), light)
+            led = rig.light_on(light)
+            assert emu.lit() == {(led.arc, led.index): 1.0}
+            _, l_got = rig.kin.forward(emu.joint_positions(), led)
+            assert angle_between(l_got.unit(), light.unit()) < cfg.kinematics.light_tolerance_deg + 0.2
+            with pytest.raises(LimitError):
+                rig.move_joints({"turntable": 9999.0})
+            assert emu.lit() == {}                      # make_safe: off and SYSTEM_RESET
+            led = rig.light_on(light)                   # the pin modes are set again
+            assert emu.lit() == {(led.arc, led.index): 1.0}

@@ -1,0 +1,450 @@
+"""LED lights on an off-the-shelf board: an Arduino running the stock StandardFirmata sketch.
+
+A small client of the Firmata protocol (firmata/protocol ``protocol.md``, version 2.5, and
+``sysex`` feature messages as StandardFirmata 2.5 implements them), 57600 8N1 by default. Bytes
+with the high bit set are commands, data bytes are 7-bit:
+
+=========================  ===========================  ======================================
+message                    bytes                        use here
+=========================  ===========================  ======================================
+report version             ``F9`` -> ``F9 major minor`` heartbeat round trip
+report firmware (sysex)    ``F0 79 F7`` -> ``F0 79 major minor name... F7``  identify at connect
+capability query (sysex)   ``F0 6B F7`` -> ``F0 6C (mode res)* 7F ... F7``   pins can be OUTPUT / PWM
+pin state query (sysex)    ``F0 6D pin F7`` -> ``F0 6E pin mode state... F7`` read back every write
+set pin mode               ``F4 pin mode``              OUTPUT (1) or PWM (3)
+digital I/O message        ``9p lsb msb``               the 8 pins of port p at once
+analog / PWM message       ``Ep lsb msb`` (pin < 16)    PWM duty 0..255 (``F0 6F pin lsb msb F7`` above 15)
+system reset               ``FF``                       all pins output low: all LEDs off
+=========================  ===========================  ======================================
+
+Every LED is one pin (``light_controller.pins[arc][led]``). ``SOLO`` is done as digital port
+messages (every other LED's pin low, this one high) or PWM duties, and every change is read
+back with a pin state query, so a lost or garbled byte is detected and the (idempotent) write
+sent again. :class:`FirmataLights` has the interface of :class:`rig.lights.LightController`.
+
+Safety. The host side is as for the btfrig controller: lights off on connect, on close, on any
+fault (``DeviceRig.make_safe``), on exit and SIGTERM; a heartbeat thread does a version round
+trip every ``heartbeat_s`` and, if the board stops answering, switches everything off (best
+effort) and makes the next light command fail. What the stock sketch cannot do: it has **no
+device-side watchdog** (if the host process is killed or hangs, LEDs stay as they were until
+the board is reset or power-cycled) and no temperature sensing (``TEMP?`` has no equivalent).
+A lab that needs those uses the btfrig controller protocol (:mod:`rig.lights`), adds a watchdog
+to the sketch, or switches the LED supply through an external watchdog relay (docs/rig.md).
+
+Parsing (:class:`FirmataParser`) is pure: bytes in, messages out; a byte sequence that breaks
+the message grammar raises :class:`FirmataParseError` (a ValueError) and the parser resynchronises
+on the next command byte.
+"""
+
+from __future__ import annotations
+
+import atexit
+import termios
+import threading
+import time
+from dataclasses import dataclass, field
+
+import serial
+from btfrig.rig.config import LightControllerConfig
+from btfrig.rig.errors import DeviceDisconnected, DeviceError, DeviceTimeout, LightError, ProtocolError
+
+DIGITAL_MESSAGE = 0x90
+ANALOG_MESSAGE = 0xE0
+REPORT_VERSION = 0xF9
+SET_PIN_MODE = 0xF4
+SET_DIGITAL_PIN_VALUE = 0xF5
+START_SYSEX = 0xF0
+END_SYSEX = 0xF7
+SYSTEM_RESET = 0xFF
+REPORT_FIRMWARE = 0x79
+CAPABILITY_QUERY = 0x6B
+CAPABILITY_RESPONSE = 0x6C
+PIN_STATE_QUERY = 0x6D
+PIN_STATE_RESPONSE = 0x6E
+EXTENDED_ANALOG = 0x6F
+MODE_OUTPUT, MODE_PWM = 0x01, 0x03
+MAX_SYSEX = 1024
+
+
+class FirmataParseError(ValueError):
+    """Bytes that break the Firmata message grammar. ``messages``: those decoded meanwhile."""
+
+    def __init__(self, message: str, messages: list | tuple = ()):
+        super().__init__(message)
+        self.messages = list(messages)
+
+
+@dataclass(frozen=True)
+class Message:
+    """One decoded Firmata message: ``kind`` and its fields in ``args``."""
+
+    kind: str              # version, firmware, capability, pin_state, digital, analog, sysex
+    args: tuple = ()
+    raw: bytes = b""
+
+
+def _u14(lsb: int, msb: int) -> int:
+    return lsb | (msb << 7)
+
+
+def _decode_sysex(body: bytes) -> Message:
+    raw = bytes([START_SYSEX]) + body + bytes([END_SYSEX])
+    if not body:
+        raise FirmataParseError("empty sysex message")
+    cmd, data = body[0], body[1:]
+    if cmd == REPORT_FIRMWARE:
+        if len(data) < 2 or (len(data) - 2) % 2:
+            raise FirmataParseError(f"malformed firmware report {raw.hex(' ')}")
+        name = bytes(_u14(data[i], data[i + 1]) & 0xFF for i in range(2, len(data), 2)).decode("latin-1")
+        return Message("firmware", (data[0], data[1], name), raw)
+    if cmd == CAPABILITY_RESPONSE:
+        pins, cur = [], {}
+        i = 0
+        while i < len(data):
+            if data[i] == 0x7F:
+                pins.append(cur)
+                cur = {}
+                i += 1
+                continue
+            if i + 1 >= len(data):
+                raise FirmataParseError(f"capability response cut in a (mode, resolution) pair {raw.hex(' ')}")
+            cur[data[i]] = data[i + 1]
+            i += 2
+        if cur:
+            raise FirmataParseError(f"capability response without its final 7F {raw.hex(' ')}")
+        return Message("capability", tuple(pins), raw)
+    if cmd == PIN_STATE_RESPONSE:
+        if len(data) < 3:
+            raise FirmataParseError(f"pin state response too short {raw.hex(' ')}")
+        state = sum(b << (7 * k) for k, b in enumerate(data[2:]))
+        return Message("pin_state", (data[0], data[1], state), raw)
+    return Message("sysex", (cmd, bytes(data)), raw)
+
+
+class FirmataParser:
+    """Incremental decoder: :meth:`feed` bytes, get complete messages."""
+
+    def __init__(self):
+        self._cmd: int | None = None
+        self._data = bytearray()
+
+    def feed(self, data: bytes) -> list[Message]:
+        out: list[Message] = []
+        errors: list[str] = []
+        for b in data:
+            try:
+                m = self._byte(b)
+            except FirmataParseError as exc:
+                errors.append(str(exc))
+                self._cmd, self._data = None, bytearray()
+                if b & 0x80 and b != END_SYSEX:
+                    m = self._byte(b)       # the offending command byte starts the next message
+                else:
+                    continue
+            if m is not None:
+                out.append(m)
+        if errors:
+            raise FirmataParseError("; ".join(errors) + (f" (then decoded {len(out)} messages)" if out else ""),
+                                    out)
+        return out
+
+    def _byte(self, b: int) -> Message | None:
+        if b & 0x80:
+            if self._cmd == START_SYSEX:
+                if b == END_SYSEX:
+                    body = bytes(self._data)
+                    self._cmd, self._data = None, bytearray()
+                    return _decode_sysex(body)
+                raise FirmataParseError(f"command byte {b:02X} inside a sysex message")
+            if self._cmd is not None and self._data:
+                raise FirmataParseError(f"message {self._cmd:02X} cut short by {b:02X}")
+            self._cmd, self._data = b, bytearray()
+            return None
+        if self._cmd is None:
+            raise FirmataParseError(f"data byte {b:02X} without a command")
+        self._data.append(b)
+        if self._cmd == START_SYSEX:
+            if len(self._data) > MAX_SYSEX:
+                raise FirmataParseError("sysex message longer than 1024 bytes")
+            return None
+        hi = self._cmd & 0xF0
+        if hi in (DIGITAL_MESSAGE, ANALOG_MESSAGE) or self._cmd in (REPORT_VERSION, SET_PIN_MODE, SET_DIGITAL_PIN_VALUE):
+            if len(self._data) < 2:
+                return None
+            c, d = self._cmd, bytes(self._data)
+            self._cmd, self._data = None, bytearray()
+            raw = bytes([c]) + d
+            if c == REPORT_VERSION:
+                return Message("version", (d[0], d[1]), raw)
+            if hi == DIGITAL_MESSAGE:
+                return Message("digital", (c & 0x0F, _u14(d[0], d[1])), raw)
+            if hi == ANALOG_MESSAGE:
+                return Message("analog", (c & 0x0F, _u14(d[0], d[1])), raw)
+            return Message("pin_mode" if c == SET_PIN_MODE else "pin_value", (d[0], d[1]), raw)
+        raise FirmataParseError(f"unknown command byte {self._cmd:02X}")
+
+
+def encode_digital_port(port: int, mask: int) -> bytes:
+    return bytes([DIGITAL_MESSAGE | (port & 0x0F), mask & 0x7F, (mask >> 7) & 0x01])
+
+
+def encode_pwm(pin: int, value: int) -> bytes:
+    if pin < 16:
+        return bytes([ANALOG_MESSAGE | pin, value & 0x7F, (value >> 7) & 0x7F])
+    return bytes([START_SYSEX, EXTENDED_ANALOG, pin, value & 0x7F, (value >> 7) & 0x7F, END_SYSEX])
+
+
+def sysex(cmd: int, *data: int) -> bytes:
+    return bytes([START_SYSEX, cmd, *data, END_SYSEX])
+
+
+@dataclass
+class _Pins:
+    """LED <-> pin tables of a config."""
+
+    of_led: dict[tuple[int, int], int] = field(default_factory=dict)
+    leds_per_arc: list[int] = field(default_factory=list)
+
+
+class FirmataLights:
+    """LEDs on the pins of a StandardFirmata board; the interface of :class:`rig.lights.LightController`."""
+
+    def __init__(self, cfg: LightControllerConfig, port: str | None = None):
+        self.cfg = cfg
+        self.port = port or cfg.port
+        self.name = "light controller (Firmata)"
+        self.ser: serial.Serial | None = None
+        self.pins = _Pins()
+        for a, arc in enumerate(cfg.pins or []):
+            self.pins.leds_per_arc.append(len(arc))
+            for i, p in enumerate(arc):
+                self.pins.of_led[(a, i)] = p
+        self.leds_per_arc = self.pins.leds_per_arc
+        self.firmware = ""
+        self.pushed: list[str] = []
+        self.stats = {"retries": 0, "heartbeats": 0, "stale": 0}
+        self._parser = FirmataParser()
+        self._inbox: list[Message] = []
+        self._lock = threading.RLock()
+        self._hb_stop = threading.Event()
+        self._hb_thread: threading.Thread | None = None
+        self.heartbeat_error: DeviceError | None = None
+        self._levels: dict[int, int] = {}      # pin -> written value (1 digital, 0..255 PWM)
+        self._modes_set = False
+
+    # ---------------------------------------------------------------- io
+    def _write(self, data: bytes) -> None:
+        if self.ser is None:
+            raise DeviceDisconnected(self.name, self.port, "not connected")
+        try:
+            self.ser.write(data)
+            self.ser.flush()
+        except (serial.SerialException, OSError, termios.error) as exc:
+            raise DeviceDisconnected(self.name, self.port, f"write failed: {exc}", data) from None
+
+    def _next(self, deadline: float) -> Message:
+        while not self._inbox:
+            if time.monotonic() > deadline:
+                raise DeviceTimeout(self.name, self.port, "no complete reply in time")
+            try:
+                chunk = self.ser.read(max(1, self.ser.in_waiting))
+            except (serial.SerialException, OSError, termios.error) as exc:
+                raise DeviceDisconnected(self.name, self.port, f"read failed: {exc}") from None
+            try:
+                self._inbox += self._parser.feed(chunk)
+            except FirmataParseError as exc:
+                self.stats["stale"] += 1           # garbled bytes: the read-back decides
+                self._inbox += exc.messages
+        return self._inbox.pop(0)
+
+    def _query(self, data: bytes, want, what: str, timeout_s: float | None = None) -> Message:
+        """Send ``data``, return the first message for which ``want(msg)``; retried on timeout."""
+        last = ""
+        with self._lock:
+            for attempt in range(self.cfg.retries + 1):
+                if attempt:
+                    self.stats["retries"] += 1
+                self._write(data)
+                deadline = time.monotonic() + (timeout_s or self.cfg.reply_timeout_s)
+                try:
+                    while True:
+                        m = self._next(deadline)
+                        if want(m):
+                            return m
+                        self.stats["stale"] += 1
+                        last = m.raw.hex(" ")
+                except DeviceTimeout:
+                    continue
+        raise ProtocolError(self.name, self.port, f"no {what} after {self.cfg.retries + 1} attempts "
+                            f"(last message: {last or 'none'})", data)
+
+    # ---------------------------------------------------------------- lifecycle
+    def connect(self) -> str:
+        """Open, identify the sketch, check the pins' capabilities, set pin modes, all off,
+        start the heartbeat. (Opening the port resets most Arduinos: the first reply waits for
+        the bootloader.)"""
+        try:
+            self.ser = serial.Serial(self.port, self.cfg.serial_baudrate, timeout=0.01, write_timeout=1.0)
+        except (serial.SerialException, OSError) as exc:
+            raise DeviceDisconnected(self.name, self.port, f"cannot open port: {exc}") from None
+        self.ser.reset_input_buffer()
+        fw = self._query(sysex(REPORT_FIRMWARE), lambda m: m.kind == "firmware", "firmware report",
+                         self.cfg.reply_timeout_s + 2.0)
+        major, minor, name = fw.args
+        self.firmware = f"{name} {major}.{minor}"
+        ver = self._query(bytes([REPORT_VERSION]), lambda m: m.kind == "version", "protocol version")
+        if ver.args < (2, 3):
+            raise ProtocolError(self.name, self.port, f"Firmata protocol {ver.args[0]}.{ver.args[1]}: "
+                                "2.3 or later needed (pin state query)", ver.raw)
+        caps = self._query(sysex(CAPABILITY_QUERY), lambda m: m.kind == "capability", "capability response")
+        need = MODE_PWM if self.cfg.pwm else MODE_OUTPUT
+        for (arc, led), pin in sorted(self.pins.of_led.items()):
+            modes = caps.args[pin] if pin < len(caps.args) else {}
+            if need not in modes:
+                raise LightError(self.name, self.port,
+                                 f"pin {pin} (arc {arc}, LED {led}) cannot be {'PWM' if self.cfg.pwm else 'a digital output'} "
+                                 f"on this board (modes {sorted(modes)}; light_controller.pins)")
+        self._set_modes()
+        self.off()
+        self._hb_stop.clear()
+        self._hb_thread = threading.Thread(target=self._heartbeat, name="firmata-heartbeat", daemon=True)
+        self._hb_thread.start()
+        atexit.register(self.close)
+        return (f"Firmata {self.firmware} (protocol {ver.args[0]}.{ver.args[1]}) ARCS {len(self.leds_per_arc)} "
+                f"LEDS {','.join(map(str, self.leds_per_arc))}")
+
+    def _set_modes(self) -> None:
+        mode = MODE_PWM if self.cfg.pwm else MODE_OUTPUT
+        with self._lock:
+            for pin in self.pins.of_led.values():
+                self._write(bytes([SET_PIN_MODE, pin, mode]))
+                self._verify(pin, 0, mode)
+            self._modes_set = True
+
+    def _heartbeat(self) -> None:
+        while not self._hb_stop.wait(self.cfg.heartbeat_s):
+            try:
+                self._query(bytes([REPORT_VERSION]), lambda m: m.kind == "version", "heartbeat reply")
+                self.stats["heartbeats"] += 1
+            except DeviceError as exc:
+                self.heartbeat_error = exc
+                self.safe_off()
+                return
+
+    def stop_heartbeat(self) -> None:
+        self._hb_stop.set()
+        if self._hb_thread is not None and self._hb_thread is not threading.current_thread():
+            self._hb_thread.join(timeout=2.0)
+        self._hb_thread = None
+
+    def close(self) -> None:
+        """All LEDs off (best effort), stop the heartbeat, close the port. Idempotent."""
+        atexit.unregister(self.close)
+        self.stop_heartbeat()
+        if self.ser is not None:
+            self.safe_off()
+            try:
+                self.ser.close()
+            finally:
+                self.ser = None
+
+    # ---------------------------------------------------------------- commands
+    def _verify(self, pin: int, value: int, mode: int | None = None) -> None:
+        m = self._query(sysex(PIN_STATE_QUERY, pin), lambda m: m.kind == "pin_state" and m.args[0] == pin,
+                        f"pin state of pin {pin}")
+        _, got_mode, got = m.args
+        if got != value or (mode is not None and got_mode != mode):
+            raise LightError(self.name, self.port, f"pin {pin} reads back mode {got_mode} value {got}, "
+                             f"expected mode {mode if mode is not None else got_mode} value {value}", m.raw)
+
+    def _apply(self, levels: dict[int, int]) -> None:
+        """Drive every LED pin to ``levels`` (others 0), then read every changed pin back."""
+        if self.heartbeat_error is not None:
+            raise self.heartbeat_error
+        with self._lock:
+            if not self._modes_set:
+                self._set_modes()
+            new = {p: levels.get(p, 0) for p in self.pins.of_led.values()}
+            changed = [p for p, v in new.items() if self._levels.get(p, -1) != v]
+            for attempt in range(self.cfg.retries + 1):
+                if self.cfg.pwm:
+                    for p in sorted(changed, key=lambda p: new[p]):       # offs before ons
+                        self._write(encode_pwm(p, new[p]))
+                else:
+                    ports: dict[int, int] = {}
+                    for p, v in new.items():
+                        ports.setdefault(p // 8, 0)
+                        if v:
+                            ports[p // 8] |= 1 << (p % 8)
+                    for port in sorted(ports, key=lambda q: ports[q] != 0):   # all-off ports first
+                        self._write(encode_digital_port(port, ports[port]))
+                try:
+                    for p in changed:
+                        self._verify(p, new[p])
+                    break
+                except LightError:
+                    if attempt == self.cfg.retries:
+                        raise
+                    self.stats["retries"] += 1
+            self._levels = new
+
+    def _check(self, arc: int, led: int, level: float) -> int:
+        if (arc, led) not in self.pins.of_led:
+            raise LightError(self.name, self.port, f"no LED {led} on arc {arc} (controller has {self.leds_per_arc})")
+        if not 0.0 <= level <= 1.0:
+            raise LightError(self.name, self.port, f"level {level} outside [0, 1]")
+        if self.cfg.pwm:
+            return int(round(level * 255))
+        if level not in (0.0, 1.0):
+            raise LightError(self.name, self.port, f"level {level}: these LEDs are switched on or off only "
+                             "(light_controller.pwm = false)")
+        return int(level)
+
+    def solo(self, arc: int, led: int, level: float = 1.0) -> None:
+        """This LED at ``level`` (0..1), every other LED off."""
+        v = self._check(arc, led, level)
+        self._apply({self.pins.of_led[(arc, led)]: v})
+
+    def set(self, arc: int, led: int, level: float) -> None:
+        v = self._check(arc, led, level)
+        cur = {p: x for p, x in self._levels.items() if x}
+        cur[self.pins.of_led[(arc, led)]] = v
+        self._apply(cur)
+
+    def off(self) -> None:
+        self._apply({})
+
+    def safe_off(self) -> None:
+        """For make_safe: every LED pin low, then SYSTEM_RESET (all pins output low); never raises."""
+        if self.ser is None:
+            return
+        try:
+            with self._lock:
+                for port in sorted({p // 8 for p in self.pins.of_led.values()}):
+                    self._write(encode_digital_port(port, 0))
+                for p in self.pins.of_led.values():
+                    if self.cfg.pwm:
+                        self._write(encode_pwm(p, 0))
+                self._write(bytes([SYSTEM_RESET]))
+                self._levels = {}
+                self._modes_set = False
+                # the board handles bytes in order: a version round trip confirms it got them
+                deadline = time.monotonic() + self.cfg.reply_timeout_s
+                self._write(bytes([REPORT_VERSION]))
+                while self._next(deadline).kind != "version":
+                    pass
+        except DeviceError:
+            pass
+
+    def state(self) -> dict:
+        """``{"on": {(arc, led): level}, "flags": []}`` read back from the board."""
+        on = {}
+        for (arc, led), pin in sorted(self.pins.of_led.items()):
+            m = self._query(sysex(PIN_STATE_QUERY, pin), lambda m, pin=pin: m.kind == "pin_state" and m.args[0] == pin,
+                            f"pin state of pin {pin}")
+            if m.args[2]:
+                on[(arc, led)] = m.args[2] / (255.0 if self.cfg.pwm else 1.0)
+        return {"on": on, "flags": []}
+
+    def temperatures(self) -> list[float]:
+        raise LightError(self.name, self.port, "StandardFirmata has no temperature sensing")
