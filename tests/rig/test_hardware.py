@@ -292,3 +292,44 @@ def test_firmata_lights_on_a_device_rig_follow_the_moves_and_go_off_on_a_fault()
             assert emu.lit() == {}                      # make_safe: off and SYSTEM_RESET
             led = rig.light_on(light)                   # the pin modes are set again
             assert emu.lit() == {(led.arc, led.index): 1.0}
+
+
+@pytest.mark.slow
+def test_bonn03_gantry_moves_match_the_coordinated_path_model():
+    """bonn03 puts the camera rail and the tilt stage on one GRBL controller: the model's path
+    time for that group agrees with the emulated motion within 2 percent, move by move."""
+    import numpy as np
+    from btfrig.rig.motion import RigMotion, Trapezoid
+
+    cfg = fast_cfg("bonn03")
+    names = [a.joint for a in cfg.gantry.axes]
+    motion = RigMotion.from_config(cfg, names)
+    rng = np.random.default_rng(3)
+    with start_emulators(cfg, time_scale=SCALE) as emu:
+        with DeviceRig(emu.config) as rig:
+            rig.home()
+            checked = 0
+            for _ in range(12):
+                if checked == 4:
+                    break
+                view = Direction(rng.uniform(10, 60), rng.uniform(0, 360))
+                light = Direction(rng.uniform(20, 60), rng.uniform(0, 360))
+                try:
+                    pose = rig.plan(view, light)
+                except Exception:
+                    continue
+                cur = rig.positions()
+                d = np.array([pose.joints[n] - cur[n] for n in names])
+                if min(abs(d)) < 1.0:
+                    continue                               # want both axes moving
+                n0 = len(emu.grbl.moves_done)
+                rig.move_joints(pose.joints)
+                assert len(emu.grbl.moves_done) == n0 + 1  # one block for both axes
+                actual = emu.grbl.moves_done[-1]["profile"].duration
+                t, _ = motion.times(d)
+                assert float(t[0]) == pytest.approx(actual, rel=0.02)
+                alone = max(Trapezoid(abs(x), a.max_velocity, a.acceleration).duration
+                            for x, a in zip(d, cfg.gantry.axes))
+                assert actual >= alone * (1 - 1e-5)        # targets sent to 0.001, feed to 0.1/min
+                checked += 1
+            assert checked == 4
