@@ -47,6 +47,7 @@ from dataclasses import dataclass, field
 import serial
 from btfrig.rig.config import LightControllerConfig
 from btfrig.rig.errors import DeviceDisconnected, DeviceError, DeviceTimeout, LightError, ProtocolError
+from btfrig.rig.lights import Heartbeat
 
 DIGITAL_MESSAGE = 0x90
 ANALOG_MESSAGE = 0xE0
@@ -206,7 +207,7 @@ class _Pins:
     leds_per_arc: list[int] = field(default_factory=list)
 
 
-class FirmataLights:
+class FirmataLights(Heartbeat):
     """LEDs on the pins of a StandardFirmata board; the interface of :class:`rig.lights.LightController`."""
 
     def __init__(self, cfg: LightControllerConfig, port: str | None = None):
@@ -226,9 +227,6 @@ class FirmataLights:
         self._parser = FirmataParser()
         self._inbox: list[Message] = []
         self._lock = threading.RLock()
-        self._hb_stop = threading.Event()
-        self._hb_thread: threading.Thread | None = None
-        self.heartbeat_error: DeviceError | None = None
         self._levels: dict[int, int] = {}      # pin -> written value (1 digital, 0..255 PWM)
         self._modes_set = False
 
@@ -306,9 +304,7 @@ class FirmataLights:
                                  f"on this board (modes {sorted(modes)}; light_controller.pins)")
         self._set_modes()
         self.off()
-        self._hb_stop.clear()
-        self._hb_thread = threading.Thread(target=self._heartbeat, name="firmata-heartbeat", daemon=True)
-        self._hb_thread.start()
+        self._start_heartbeat("firmata-heartbeat")
         atexit.register(self.close)
         return (f"Firmata {self.firmware} (protocol {ver.args[0]}.{ver.args[1]}) ARCS {len(self.leds_per_arc)} "
                 f"LEDS {','.join(map(str, self.leds_per_arc))}")
@@ -321,21 +317,11 @@ class FirmataLights:
                 self._verify(pin, 0, mode)
             self._modes_set = True
 
-    def _heartbeat(self) -> None:
-        while not self._hb_stop.wait(self.cfg.heartbeat_s):
-            try:
-                self._query(bytes([REPORT_VERSION]), lambda m: m.kind == "version", "heartbeat reply")
-                self.stats["heartbeats"] += 1
-            except DeviceError as exc:
-                self.heartbeat_error = exc
-                self.safe_off()
-                return
+    def _beat(self) -> None:
+        self._query(bytes([REPORT_VERSION]), lambda m: m.kind == "version", "heartbeat reply")
 
-    def stop_heartbeat(self) -> None:
-        self._hb_stop.set()
-        if self._hb_thread is not None and self._hb_thread is not threading.current_thread():
-            self._hb_thread.join(timeout=2.0)
-        self._hb_thread = None
+    def _beat_failed(self, exc: DeviceError) -> None:
+        self.safe_off()             # as far as the board still listens
 
     def close(self) -> None:
         """All LEDs off (best effort), stop the heartbeat, close the port. Idempotent."""

@@ -50,6 +50,16 @@ def two_axis_cfg(**over) -> GantryConfig:
     return GantryConfig.model_validate(data)
 
 
+def held_mid_move(g: GrblGantry) -> None:
+    """Start a long move, feed-hold it and wait for the completed hold (Hold:0)."""
+    g.start_move({"camera": -800.0})
+    time.sleep(0.05)
+    g.feed_hold()
+    deadline = time.monotonic() + 2
+    while g.status().state != "Hold:0":
+        assert time.monotonic() < deadline
+
+
 def test_banner_alarm_lock_and_homing_sets_machine_and_work_coordinates(rig):
     emu, g = rig
     assert g.connect() == "1.1h"
@@ -243,12 +253,7 @@ def test_feed_hold_and_resume(rig):
     emu, g = rig
     g.connect()
     g.home()
-    g.start_move({"camera": -800.0})
-    time.sleep(0.05)
-    g.feed_hold()
-    deadline = time.monotonic() + 2
-    while g.status().state != "Hold:0":
-        assert time.monotonic() < deadline
+    held_mid_move(g)
     p1 = g.positions()["camera"]
     assert -800 < p1 < 839
     time.sleep(0.05)
@@ -261,12 +266,7 @@ def test_reset_in_hold0_raises_no_alarm_and_keeps_position(rig):
     emu, g = rig
     g.connect()
     g.home()
-    g.start_move({"camera": -800.0})
-    time.sleep(0.05)
-    g.feed_hold()
-    deadline = time.monotonic() + 2
-    while g.status().state != "Hold:0":
-        assert time.monotonic() < deadline
+    held_mid_move(g)
     held = g.positions()["camera"]
     assert g.soft_reset() is None                          # Hold:0: no ALARM:3 (seen on 1.1h)
     st = g.status()
