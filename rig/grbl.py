@@ -695,8 +695,11 @@ class GrblGantry:
             anchor = a.max if a.home_switch == "max" else a.min + travel   # joint value at machine 0
             want[i] = -anchor
             words.append(f"{a.letter}{st.mpos[i] + anchor:.3f}")
-        self.command("G10 L20 P1 " + " ".join(words))
         self.wco = self.work_offsets()
+        if any(abs(self.wco[i] - w) > 2e-4 for i, w in want.items()):
+            # G10 writes EEPROM (settings.md): only when the stored offset is not already right
+            self.command("G10 L20 P1 " + " ".join(words))
+            self.wco = self.work_offsets()
         off = {AXES[i]: (self.wco[i], w) for i, w in want.items() if abs(self.wco[i] - w) > 2e-3}
         if off:
             raise DeviceError(self.name, self.port, f"G54 work offset not as set (controller, expected): {off}")
