@@ -24,9 +24,16 @@ from btfrig.rig.dynamixel import DxlBus, DxlServo
 from btfrig.rig.errors import Aborted, DeviceError, UnreachableError
 from btfrig.rig.grbl import GrblGantry
 from btfrig.rig.kinematics import Kinematics, Led, Pose
-from btfrig.rig.lights import make_light_controller
+from btfrig.rig.firmata import FirmataLights
+from btfrig.rig.lights import LightController
 
 from btfrig.core.directions import Direction
+
+
+def make_light_controller(cfg, port: str | None = None):
+    """The light driver for ``cfg.protocol`` (a LightControllerConfig): :class:`LightController`
+    (btfrig's line protocol) or :class:`rig.firmata.FirmataLights` (StandardFirmata)."""
+    return (FirmataLights if cfg.protocol == "firmata" else LightController)(cfg, port)
 
 
 def exit_on_sigterm() -> None:
