@@ -303,7 +303,8 @@ def test_bonn03_gantry_moves_match_the_coordinated_path_model():
 
     cfg = fast_cfg("bonn03")
     names = [a.joint for a in cfg.gantry.axes]
-    motion = RigMotion.from_config(cfg, names)
+    motion = RigMotion.from_config(cfg)
+    idx = motion.groups["gantry"]
     rng = np.random.default_rng(3)
     with start_emulators(cfg, time_scale=SCALE) as emu:
         with DeviceRig(emu.config) as rig:
@@ -326,8 +327,10 @@ def test_bonn03_gantry_moves_match_the_coordinated_path_model():
                 rig.move_joints(pose.joints)
                 assert len(emu.grbl.moves_done) == n0 + 1  # one block for both axes
                 actual = emu.grbl.moves_done[-1]["profile"].duration
-                t, _ = motion.times(d)
-                assert float(t[0]) == pytest.approx(actual, rel=0.02)
+                dd = motion.delta(motion.vec(cur), motion.vec(pose.joints))
+                t, st = motion.joint_times(dd)
+                model = motion.group_time("gantry", dd[idx], t[idx], st[idx]) - st[idx].max()
+                assert float(model) == pytest.approx(actual, rel=0.02)
                 alone = max(Trapezoid(abs(x), a.max_velocity, a.acceleration).duration
                             for x, a in zip(d, cfg.gantry.axes))
                 assert actual >= alone * (1 - 1e-5)        # targets sent to 0.001, feed to 0.1/min
