@@ -25,7 +25,7 @@ from btfrig.formats.btfzarr import open_btf
 from btfrig.core.io import FileFormatError, open_regular, parse_json, read_regular_file
 from btfrig.core.limits import MAX_JOURNAL_LINE_BYTES
 from btfrig.formats.scan import ScanFolder, ScanFolderError, step_bytes_upper_bound, verify_scan
-from btfrig.rectify.scan import RectifySummary, rectify_scan
+from btfrig.rectify.scan import RectifyOptions, RectifySummary, rectify_scan
 
 if TYPE_CHECKING:
     from btfrig.acquisition.planner import Plan
@@ -61,7 +61,7 @@ def progress_bar(total: int, description: str, enabled: bool = True) -> Iterator
                   TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(), transient=False,
                   console=Console(stderr=True)) as prog:
         task = prog.add_task(description, total=total)
-        yield lambda *a, **k: prog.advance(task)
+        yield lambda *a, advance=1, **k: prog.advance(task, advance)
 
 
 def create_scan(out: Path, schedule: Schedule, scene: Scene | None = None, schedule_path: str | None = None,
@@ -440,8 +440,16 @@ def status(folder: ScanFolder, verify: bool = False) -> dict:
         state = "running" if alive else "stopped (stale lock: its process is gone)"
     plan = man.plan or {}
     planned = plan.get("estimated_s")
+    registration = rectify_status(folder)
+    if registration and registration.get("problem"):
+        problems.append(registration["problem"])
+    for v, l, why in registration["flagged_images"] if registration else []:
+        problems.append(f"rectified image view {v} light {l}: {why}")
+    for rs in registration["unregistered_states"] if registration else []:
+        problems.append(f"view {rs['view_index']} ({len(rs['images'])} images) not registered: {rs['reason']}")
     return {
         "folder": str(folder.root), "state": state, "steps_total": total, "steps_done": done,
+        "registration": registration,
         "fraction": done / total, "complete": complete,
         "mean_step_s": mean_step,
         "eta_s": (total - done) * mean_step if mean_step is not None else None,
@@ -453,7 +461,34 @@ def status(folder: ScanFolder, verify: bool = False) -> dict:
     }
 
 
-def rectify(folder: ScanFolder, camera: CameraModel | None = None, progress: bool = True) -> RectifySummary:
+def rectify_status(folder: ScanFolder) -> dict | None:
+    """What ``btf.zarr`` says about the registration (None before the first ``btfrig rectify``):
+    images rectified, images whose pose is flagged (uncertain, or moved), states not registered.
+    Reads the store's ``zarr.json`` as untrusted input; an unreadable one gives a ``problem``."""
+    path = folder.btf_path / "zarr.json"
+    if not os.path.lexists(path):
+        return None
+    try:
+        doc = parse_json(read_regular_file(path, 256 << 20), path)
+        reg = doc["attributes"]["registration"]
+        flagged = [[int(r["image"][0]), int(r["image"][1]), str(r["flagged"])] for s in reg
+                   for r in s.get("per_image", []) if r.get("flagged")]
+        unregistered = [{"state": int(s["state"]), "view_index": int(s["view_index"]),
+                         "images": [[int(v), int(l)] for v, l in s["images"]], "reason": str(s["reason"])}
+                        for s in reg if not s.get("ok")]
+        n = sum(1 for s in reg for r in s.get("per_image", []) if r.get("rt"))
+    except (OSError, FileFormatError) as exc:
+        return {"problem": f"{path}: {exc}", "images_rectified": 0, "flagged_images": [], "unregistered_states": []}
+    except (KeyError, TypeError, ValueError, AttributeError):
+        return {"problem": f"{path}: no registration report (rectified by an older btfrig?)",
+                "images_rectified": 0, "flagged_images": [], "unregistered_states": []}
+    return {"images_rectified": n, "flagged_images": flagged, "unregistered_states": unregistered}
+
+
+def rectify(folder: ScanFolder, camera: CameraModel | None = None, progress: bool = True,
+            options: RectifyOptions | None = None, workers: int | None = None) -> RectifySummary:
+    """Rectify the scan's complete images into ``btf.zarr`` (see :mod:`btfrig.rectify.scan`); an
+    earlier call's results are kept where the images did not change."""
     man = folder.manifest()
     sch = validate_config(man["schedule"], Schedule, folder.manifest_path)
     if camera is None:
@@ -461,10 +496,21 @@ def rectify(folder: ScanFolder, camera: CameraModel | None = None, progress: boo
             raise ScanFolderError(f"{folder.manifest_path}: no camera model recorded; pass one (btfrig rectify --camera)")
         camera = CameraModel.from_dict(man["camera_model"])
     board = validate_config(man["board"], FiducialBoard, folder.manifest_path)
-    n = int(man["n_steps"])
+    n = len(man.get("pairs") or []) or int(man["n_steps"])
     with progress_bar(n, "rectify", progress) as advance:
         return rectify_scan(folder, camera, board, tuple(man["sample_size_mm"]), sch.output.resolution_px,
-                            sch.output.dtype, on_image=advance)
+                            sch.output.dtype, options=options, workers=workers,
+                            led_distance_mm=led_distance(folder),
+                            on_images=lambda k: advance(advance=k))
+
+
+def led_distance(folder: ScanFolder) -> float | None:
+    """The LEDs' distance from the sample centre (mm) when the lights are points, else None
+    (distant lights): a simulated scene's ``lights.distance_mm`` with ``light_falloff``."""
+    scene = manifest_scene(folder)
+    if scene is not None and scene.has("light_falloff"):
+        return float(scene.lights.distance_mm)
+    return None
 
 
 def write_sim_truth(folder: ScanFolder) -> Path:
@@ -541,7 +587,7 @@ def demo(out: Path, progress: bool = True, n_components: int = 4, job_path: Path
     extra = {
         "steps": summary.steps_total, "frames": summary.frames,
         "registration_rms_px_max": max(s.rms_px for s in reg),
-        "registration_tags_min": min(s.n_tags for s in reg),
+        "registration_tags_min": min(s.n_tag_ids for s in reg),
         "joint_states": len(rect.states),
         "rectified_valid_fraction": rect.valid_fraction,
         "pixel_pitch_mm": rect.pitch_mm,

@@ -1,70 +1,294 @@
 """Rectifying a scan: every HDR image -> the sample plane -> ``btf.zarr``.
 
-The unit of registration is the *joint state* (:mod:`btfrig.rectify.states`): the images taken with
-the camera and the sample in one place. The board is detected in every image of a state and one
-board-to-image mapping is fitted to the corners of all of them (grazing or dark lights that hide
-some tags do not cost the state its registration). Each image's own corners are then checked
-against the state's mapping: an image that disagrees (it moved, or its detection is wrong) is
-flagged in the registration report, not silently used.
+The unit of work is the *joint state* (:mod:`btfrig.rectify.states`): the images taken with the
+camera and the sample in one place. For each state, :func:`process_state` (a plain function of a
+picklable :class:`StateTask`, run by a process pool, or by anything that maps a function over
+independent tasks)
 
-A state whose images show too few tags cannot be registered: its images are marked not measured
-in ``btf.zarr`` and listed in the summary; the rest of the scan is rectified
-(:attr:`RectifySummary.failed`; the command line exits 2, bad input).
+1. detects and refines the board's tags in every image (:mod:`btfrig.rectify.fiducials`),
+2. fits one sample-plane pose to the corners of all of them through the camera model, rejecting
+   tags by their residual and splitting off images that moved (:mod:`btfrig.rectify.pose`),
+3. measures each image's sub-pixel shift against the state's best-textured image
+   (:mod:`btfrig.rectify.refine`; fiducials only where the sample is featureless, said so),
+4. builds one resampling map for the pose and applies it to every image, plus the image's shift
+   (:mod:`btfrig.rectify.warp`: one resampling, area-sampled, validity and border warped too),
+5. writes each image's chunk of ``btf.zarr`` (one chunk per image, so workers never share one).
+
+Memory stays bounded by a few images per worker: the images of a state are read once to detect
+and once to warp (kept in memory between the two only while they fit ``keep_bytes``).
+
+Streaming: only images whose step is complete in the journal are rectified; a state is redone
+when its set of images (or one of their checksums) changed since the last call, so
+``btfrig rectify`` can run while the scan is still capturing and picks up the rest on the next
+call. Incomplete and unregistrable images stay NaN with ``measured`` false.
+
+A state whose images show too few usable tags is not registered: its images are marked not
+measured and listed in :attr:`RectifySummary.failed` (the command line exits 2, bad input); the
+rest of the scan is rectified.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import hashlib
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable
 
 import cv2
 import numpy as np
+import zarr
 from btfrig.calibration.camera import CameraModel
-from btfrig.rectify.fiducials import BoardDetection, detect_board, view_direction_from_detection
+from btfrig.rectify.fiducials import detect_board
+from btfrig.rectify.pose import MAX_SIGMA_PX, StatePose, fit_state, project_board
+from btfrig.rectify.refine import Reference, Shift, crop_window, make_reference, measure_shift, noise_floor
 from btfrig.rectify.states import JointState, joint_states
-from btfrig.rectify.warp import rectify_image
+from btfrig.rectify.warp import apply_map, texel_map
 
 from btfrig.core.board import FiducialBoard
+from btfrig.core.directions import Direction, dirs_to_vectors
 from btfrig.core.errors import InputError
 from btfrig.core.io import atomic_dir, read_exr
 from btfrig.formats.btfzarr import create_btf, seal_btf
 from btfrig.formats.scan import ScanFolder, record_sources
 
-#: An image whose own corners miss its state's mapping by more than this (RMS, px) beyond the
-#: state's own fit residual is flagged: it was not taken where the others were.
-INCONSISTENT_PX = 0.5
+Image = tuple[int, int]
 
 
 class RectifyError(InputError):
-    """A scan that cannot be rectified (images missing, no fiducials found)."""
+    """A scan that cannot be rectified (no camera model, nothing captured, an unreadable image)."""
+
+
+@dataclass(frozen=True)
+class RectifyOptions:
+    """How images are registered and resampled (defaults: the accurate path)."""
+
+    detector: str = "apriltag"          # "apriltag" (pupil-apriltags) or "aruco" (cv2.aruco)
+    refine_edges: bool = True           # sub-pixel edge fitting of the tags on the HDR image
+    refine_images: bool = True          # per-image shift against the state's reference image
+    min_tags: int = 2
+    max_sigma_px: float = MAX_SIGMA_PX  # a pose less certain than this (1 sigma, px) is flagged
+    max_step_px: float = 0.5            # sub-sample spacing in the image (area sampling)
+    border_px: float = 1.0              # texels this close to the sample's edge are invalid
+    keep_bytes: int = 512 << 20         # keep a state's images in memory between the passes below this
 
 
 @dataclass
-class StateRegistration:
-    """How one joint state was registered (one entry of the registration report)."""
+class StateTask:
+    """Everything one worker needs to rectify one joint state (plain, picklable data)."""
 
+    state: JointState
+    hdr: dict[Image, str]
+    sha256: dict[Image, str]
+    camera: dict
+    board: dict
+    sample_size_mm: tuple[float, float]
+    n_x: int
+    dtype: str
+    out: str
+    options: RectifyOptions
+
+    @property
+    def signature(self) -> str:
+        return state_signature(self.sha256)
+
+
+@dataclass
+class ImageResult:
+    image: Image
+    n_tags: int = 0                      # usable tags found in this image
+    rejected_tags: list = field(default_factory=list)   # [tag, reason]
+    rms_px: float = float("nan")         # this image's corners under the pose it was warped with
+    rt: list | None = None               # the pose it was warped with
+    pose: str = ""                       # "state", "own (moved)", or "state (no tags of its own)"
+    sigma_px: float = float("nan")
+    shift: list = field(default_factory=lambda: Shift().as_list())
+    flagged: str = ""
+    valid_fraction: float = 0.0
+
+
+@dataclass
+class StateResult:
     state: int
     view_index: int
-    images: list[tuple[int, int]]
-    n_tags: int = 0                     # most tags found in one image of the state
-    n_images_detected: int = 0          # images whose own detection could be fitted
-    rms_px: float = float("nan")        # corner RMS (per point) under the state's mapping
-    measured_view: tuple[float, float] | None = None
+    images: list[Image]
+    signature: str
     ok: bool = False
     reason: str = ""
-    image_rms_px: dict[tuple[int, int], float] = field(default_factory=dict)
-    flagged: dict[tuple[int, int], str] = field(default_factory=dict)
+    rt: list | None = None
+    rms_px: float = float("nan")
+    n_tags: int = 0                      # tag observations in the pose fit (over all images)
+    n_tag_ids: int = 0                   # distinct tags in the pose fit
+    sigma_px: float = float("nan")
+    reference: Image | None = None
+    oversample: tuple[int, int] = (0, 0)
+    seconds: float = 0.0
+    per_image: list[ImageResult] = field(default_factory=list)
 
     def as_dict(self) -> dict:
-        return {"state": self.state, "view_index": self.view_index, "images": [list(p) for p in self.images],
-                "n_tags": self.n_tags, "n_images_detected": self.n_images_detected,
-                "rms_px": None if not np.isfinite(self.rms_px) else float(self.rms_px),
-                "measured_view": list(self.measured_view) if self.measured_view else None,
-                "ok": self.ok, "reason": self.reason,
-                "image_rms_px": [[v, l, (None if not np.isfinite(r) else float(r))]
-                                 for (v, l), r in sorted(self.image_rms_px.items())],
-                "flagged": [[v, l, why] for (v, l), why in sorted(self.flagged.items())]}
+        d = asdict(self)
+        d["images"] = [list(p) for p in self.images]
+        d["per_image"] = [{**asdict(r), "image": list(r.image)} for r in self.per_image]
+        return _finite(d)
+
+    @property
+    def flagged(self) -> list[tuple[int, int, str]]:
+        return [(r.image[0], r.image[1], r.flagged) for r in self.per_image if r.flagged]
+
+
+def _finite(x):
+    """NaN/inf -> None, recursively (JSON attributes)."""
+    if isinstance(x, float):
+        return x if np.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_finite(v) for v in x]
+    return x
+
+
+def state_signature(sha256: dict[Image, str]) -> str:
+    """What a state's registration depends on: its images and their checksums."""
+    h = hashlib.sha256(json.dumps(sorted([list(k), v] for k, v in sha256.items())).encode())
+    return h.hexdigest()[:16]
+
+
+def _sample_grid(sample_size_mm: tuple[float, float], n: int = 9) -> np.ndarray:
+    w, h = sample_size_mm
+    X, Y = np.meshgrid(np.linspace(-w / 2, w / 2, n), np.linspace(-h / 2, h / 2, n))
+    return np.stack([X.ravel(), Y.ravel()], axis=1)
+
+
+def _luminance(rgb: np.ndarray) -> np.ndarray:
+    return rgb.astype(np.float32) @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+
+
+def process_state(task: StateTask) -> StateResult:
+    """Register and rectify one joint state; writes its images into ``task.out`` (module docstring)."""
+    t0 = time.perf_counter()
+    opt = task.options
+    st = task.state
+    camera = CameraModel.from_dict(task.camera)
+    board = FiducialBoard.model_validate(task.board)
+    res = StateResult(st.index, st.view_index, list(st.images), task.signature)
+    grid = _sample_grid(task.sample_size_mm)
+    # pass 1: detect (and keep the images while they fit the budget)
+    kept: dict[Image, tuple[np.ndarray, np.ndarray | None]] = {}
+    dets = {}
+    budget = opt.keep_bytes
+    for img in st.images:
+        rgb, valid = _read(task.hdr[img])
+        dets[img] = detect_board(rgb, board, camera, valid, method=opt.detector, refine=opt.refine_edges)
+        if budget >= rgb.nbytes:
+            kept[img] = (rgb, valid)
+            budget -= rgb.nbytes
+    sf = fit_state(camera, dets, grid, opt.min_tags)
+    per = {img: ImageResult(img, dets[img].n_tags, [[t.tag_id, t.reason] for t in dets[img].rejected])
+           for img in st.images}
+    if sf.pose is None and not sf.own:
+        res.reason = sf.reason or "no pose"
+        res.per_image = list(per.values())
+        res.seconds = time.perf_counter() - t0
+        return res
+    poses: dict[Image, StatePose] = {}
+    if sf.pose is not None:
+        res.ok = True
+        res.rt = sf.pose.rt.tolist()
+        res.rms_px, res.n_tags, res.n_tag_ids = sf.pose.rms_px, sf.pose.n_tags, sf.pose.n_tag_ids
+        res.sigma_px = sf.pose.mapping_sigma_px
+        for img, tag, why in sf.pose.rejected:
+            per[img].rejected_tags.append([tag, why])
+        for img in st.images:
+            if img not in sf.own:
+                poses[img] = sf.pose
+                per[img].pose = "state" if img in sf.pose.image_rms_px else "state (no tags of its own)"
+                per[img].rms_px = sf.pose.image_rms_px.get(img, float("nan"))
+    else:
+        res.reason = sf.reason
+    for img, own in sf.own.items():
+        poses[img] = own
+        per[img].pose = "own (moved)"
+        per[img].rms_px = own.rms_px
+        per[img].flagged = (f"its tags miss the joint state's pose: the camera or the sample moved while the "
+                            f"joints did not; registered on its own ({own.n_tag_ids} tags, {own.rms_px:.3f} px)")
+    for img in st.images:
+        if img not in poses:
+            per[img].flagged = "its tags miss the joint state's pose and give no pose of their own"
+    # pass 2: one map per distinct pose; the reference for the image refinement per pose
+    maps: dict[int, object] = {}
+    refs: dict[int, Reference | None] = {}
+    out = zarr.open_group(task.out, mode="r+")
+    for img in st.images:
+        if img not in poses:
+            continue
+        pose = poses[img]
+        key = id(pose)
+        if key not in maps:
+            maps[key] = texel_map(camera, pose.rt, task.sample_size_mm, task.n_x, max_step_px=opt.max_step_px,
+                                  border_px=opt.border_px)
+            refs[key] = None
+            if opt.refine_images:
+                refs[key] = _reference(task, maps[key], [i for i in st.images if poses.get(i) is pose], kept)
+                if refs[key] is not None and res.reference is None:
+                    res.reference = refs[key].image
+        tmap = maps[key]
+        res.oversample = (tmap.s_x, tmap.s_y)
+        rgb, valid = kept.pop(img, None) or _read(task.hdr[img])
+        shift = Shift(note="image refinement off")
+        ref = refs[key]
+        if opt.refine_images and ref is None:
+            shift = Shift(note="no reference crop (sample too small in the image): fiducial registration only")
+        elif ref is not None:
+            shift = Shift(note="reference") if img == ref.image else measure_shift(ref, _luminance(rgb))
+        d = (shift.dx, shift.dy) if shift.used else (0.0, 0.0)
+        rect, ok = apply_map(tmap, rgb, valid, d)
+        out["btf"][img[0], img[1]] = rect.astype(task.dtype)
+        out["valid"][img[0], img[1]] = ok
+        r = per[img]
+        r.rt = pose.rt.tolist()
+        r.sigma_px = pose.mapping_sigma_px
+        r.shift = shift.as_list()
+        r.valid_fraction = float(ok.mean())
+        if not r.flagged and pose.mapping_sigma_px > opt.max_sigma_px:
+            r.flagged = (f"pose uncertain: 1-sigma mapping error {pose.mapping_sigma_px:.3f} px > "
+                         f"{opt.max_sigma_px} px ({pose.n_tag_ids} tags)")
+    res.per_image = [per[i] for i in st.images]
+    res.seconds = time.perf_counter() - t0
+    return res
+
+
+def _read(path: str) -> tuple[np.ndarray, np.ndarray | None]:
+    try:
+        return read_exr(Path(path))
+    except FileNotFoundError:
+        raise RectifyError(f"{path}: HDR image missing (journaled but deleted? `btfrig scan --resume` "
+                           "recaptures it)") from None
+
+
+def _reference(task: StateTask, tmap, images: list[Image], kept: dict) -> Reference | None:
+    """The best-textured image of a pose as the refinement's reference (its band-pass crop)."""
+    crop = None
+    best: Reference | None = None
+    for img in images:
+        rgb, _ = kept.get(img) or _read(task.hdr[img])
+        grey = _luminance(rgb)
+        if crop is None:
+            crop = crop_window(tmap.mx, tmap.my, grey.shape)
+            if crop is None:
+                return None
+        x0, y0, x1, y1 = crop
+        if not np.all(np.isfinite(grey[y0:y1, x0:x1])) or noise_floor(grey[y0:y1, x0:x1]) <= 0:
+            continue
+        ref = make_reference(img, grey, crop)
+        if best is None or ref.snr > best.snr:
+            best = ref
+    return best
+
+
+# ------------------------------------------------------------------------------------ the scan
 
 
 @dataclass
@@ -72,64 +296,90 @@ class RectifySummary:
     out: Path
     shape: tuple[int, ...]
     pitch_mm: float
-    states: list[StateRegistration] = field(default_factory=list)
+    states: list[StateResult] = field(default_factory=list)
+    images_total: int = 0                # images the schedule asks for
+    images_pending: int = 0              # not captured yet (a scan still running)
+    states_processed: int = 0            # states (re)done by this call
+    states_reused: int = 0               # states already rectified with the same images
     valid_fraction: float = 0.0
+    seconds: float = 0.0
+    workers: int = 1
 
     @property
-    def failed(self) -> list[StateRegistration]:
+    def failed(self) -> list[StateResult]:
         """States that could not be registered (their images are not measured)."""
         return [s for s in self.states if not s.ok]
 
     @property
     def flagged(self) -> list[tuple[int, int, str]]:
-        """Images whose pose is uncertain: (view, light, why)."""
-        return [(v, l, why) for s in self.states for (v, l), why in sorted(s.flagged.items())]
+        """Images whose pose is uncertain or that moved: (view, light, why)."""
+        return [f for s in self.states for f in s.flagged]
+
+    @property
+    def complete(self) -> bool:
+        return self.images_pending == 0
 
 
-def _rms(H: np.ndarray, det: BoardDetection) -> float:
-    proj = cv2.perspectiveTransform(det.board_mm.reshape(-1, 1, 2), H).reshape(-1, 2)
-    return float(np.sqrt(np.mean(np.sum((proj - det.image_px) ** 2, axis=1))))
+def _open_existing(out: Path, shape: tuple, camera: CameraModel, source: str) -> zarr.Group | None:
+    """An earlier call's ``btf.zarr`` to continue, when it is for the same scan, grid and camera."""
+    if not (out / "zarr.json").exists():
+        return None
+    try:
+        root = zarr.open_group(str(out), mode="r+")
+        a = dict(root.attrs)
+        if (tuple(root["btf"].shape) == shape and a.get("source_scan") == source
+                and a.get("camera_model") == camera.as_dict() and "rectified" in a and "camera_pose_rt" in root):
+            return root
+    except (KeyError, ValueError, OSError):
+        pass
+    return None
 
 
-def register_state(state: JointState, detections: dict[tuple[int, int], BoardDetection],
-                   camera: CameraModel, min_tags: int = 2) -> tuple[StateRegistration, np.ndarray | None]:
-    """Fit one board-to-image homography to the corners of every image of a state.
+def _light_positions(man: dict, by_pair: dict, nv: int, nl: int, led_distance_mm: float | None) -> np.ndarray:
+    """(nv, nl, 4) homogeneous LED positions in the sample frame (mm): w = 0 for a distant light
+    (x, y, z its direction), w = 1 for a point at ``led_distance_mm`` from the sample centre. The
+    direction is the one the rig reported for the image (kinematics at the measured joints, the
+    LED lit), else the schedule's."""
+    ld = np.asarray(man["light_dirs"], float)
+    out = np.full((nv, nl, 4), np.nan)
+    for (v, l), rec in by_pair.items():
+        d = rec.get("light_actual") or ld[l].tolist()
+        u = dirs_to_vectors(np.asarray(d, float))
+        out[v, l] = np.r_[u * led_distance_mm, 1.0] if led_distance_mm else np.r_[u, 0.0]
+    return out
 
-    Returns the registration record and the homography (board mm -> ideal pixel), None when no
-    image of the state shows ``min_tags`` tags."""
-    reg = StateRegistration(state.index, state.view_index, list(state.images))
-    usable = {p: d for p, d in detections.items() if d.H is not None and d.n_tags >= min_tags}
-    reg.n_tags = max((d.n_tags for d in detections.values()), default=0)
-    reg.n_images_detected = len(usable)
-    if not usable:
-        reg.reason = (f"fewer than {min_tags} fiducial tags found in any of its {len(state.images)} images "
-                      f"(most: {reg.n_tags})")
-        return reg, None
-    brd = np.concatenate([d.board_mm for d in usable.values()])
-    img = np.concatenate([d.image_px for d in usable.values()])
-    H, _ = cv2.findHomography(brd, img, 0)
-    if H is None:
-        reg.reason = "the homography fit failed (degenerate corner layout)"
-        return reg, None
-    proj = cv2.perspectiveTransform(brd.reshape(-1, 1, 2), H).reshape(-1, 2)
-    reg.rms_px = float(np.sqrt(np.mean(np.sum((proj - img) ** 2, axis=1))))
-    for p, d in usable.items():
-        r = _rms(H, d)
-        reg.image_rms_px[p] = r
-        if r > reg.rms_px + INCONSISTENT_PX and r > 2 * d.rms_px + INCONSISTENT_PX:
-            reg.flagged[p] = (f"its own corners miss the joint state's pose by {r:.2f} px RMS "
-                              f"(its own fit: {d.rms_px:.2f} px): the camera or sample moved")
-    best = max(usable.values(), key=lambda d: (d.n_tags, -d.rms_px))
-    merged = BoardDetection(best.tag_ids, img, brd, H, reg.rms_px)
-    reg.measured_view = view_direction_from_detection(merged, camera)
-    reg.ok = True
-    return reg, H
+
+def _create(path: Path, nv: int, nl: int, n_y: int, n_x: int, view_dirs, light_dirs, pitch: float, dtype: str,
+            attrs: dict) -> None:
+    """A new, empty ``btf.zarr`` with the rectifier's per-image arrays."""
+    root = create_btf(path, nv, nl, n_y, n_x, view_dirs, light_dirs, pitch, dtype, attrs=attrs)
+    for name, arr in (("state", np.full((nv, nl), -1, np.int32)),
+                      ("camera_pose_rt", np.full((nv, nl, 6), np.nan)),
+                      ("image_shift_px", np.zeros((nv, nl, 2))),
+                      ("pose_sigma_px", np.full((nv, nl), np.nan)),
+                      ("pose_flagged", np.zeros((nv, nl), bool)),
+                      ("light_position", np.full((nv, nl, 4), np.nan)),
+                      ("measured", np.zeros((nv, nl), bool)),
+                      ("view_dirs_measured", np.full((nv, 2), np.nan)),
+                      ("view_dirs_actual", np.full((nv, nl, 2), np.nan)),
+                      ("light_dirs_actual", np.full((nv, nl, 2), np.nan))):
+        root.create_array(name, data=arr)
+    root.attrs.update({"rectified": {}, "registration": []})
 
 
 def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
                  sample_size_mm: tuple[float, float], resolution_px: int, dtype: str = "float16",
-                 out: Path | None = None, oversample: int = 4, min_tags: int = 2,
-                 on_image: Callable[[], None] | None = None) -> RectifySummary:
+                 out: Path | None = None, options: RectifyOptions | None = None, workers: int | None = None,
+                 led_distance_mm: float | None = None, on_images: Callable[[int], None] | None = None,
+                 mapper: Callable | None = None) -> RectifySummary:
+    """Rectify every complete image of ``folder`` not already rectified (module docstring).
+
+    ``workers``: processes (default: one per core, one process when there is one state);
+    ``mapper``: instead of the process pool, a callable ``mapper(process_state, tasks)`` yielding
+    results (e.g. a Dask client's ``map`` + ``as_completed``); ``on_images(n)`` after each state.
+    """
+    t_start = time.perf_counter()
+    opt = options or RectifyOptions()
     man = folder.manifest()
     view_dirs = np.asarray(man["view_dirs"], dtype=np.float64)
     light_dirs = np.asarray(man["light_dirs"], dtype=np.float64)
@@ -137,76 +387,158 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
     # every HDR image is checked against its journaled sha256 before it is used
     by_pair = folder.verified_records(("hdr",))
     wanted = [tuple(p) for p in man.get("pairs") or [(v, l) for v in range(nv) for l in range(nl)]]
-    missing = [p for p in wanted if p not in by_pair]
-    if missing:
-        raise RectifyError(f"{folder.root}: {len(missing)} of {len(wanted)} images are not captured yet "
-                           f"(first: view {missing[0][0]}, light {missing[0][1]}); resume the scan first")
-    states = joint_states(man, [by_pair[p] for p in wanted])
+    done = [p for p in wanted if p in by_pair]
     pitch = sample_size_mm[0] / resolution_px
     n_y = int(round(sample_size_mm[1] / pitch))
+    shape = (nv, nl, n_y, resolution_px, 3)
     out = Path(out) if out else folder.btf_path
-    # written under a temporary name and renamed when complete: never a half-written btf.zarr
-    with atomic_dir(out) as tmp:
-        root = create_btf(tmp, nv, nl, n_y, resolution_px, view_dirs, light_dirs, pitch, dtype,
-                          attrs={"source_scan": str(folder.root.resolve()), "camera_model": camera.as_dict(),
-                                 "sources": record_sources([by_pair[p] for p in wanted])})
-        summary = RectifySummary(out, (nv, nl, n_y, resolution_px, 3), pitch)
-        measured = np.zeros((nv, nl), bool)
-        state_of = np.full((nv, nl), -1, np.int32)
-        homographies = np.full((len(states), 3, 3), np.nan)
-        measured_dirs = np.full((nv, 2), np.nan)
-        valid_sum, n_done = 0.0, 0
-        for st in states:
-            images = {p: read_exr(folder.hdr_path(*p)) for p in st.images}
-            dets = {p: detect_board(rgb, board, camera) for p, (rgb, _) in images.items()}
-            reg, H = register_state(st, dets, camera, min_tags)
-            summary.states.append(reg)
-            if H is None:
-                for _ in st.images:
-                    if on_image:
-                        on_image()
-                continue
-            homographies[st.index] = H
-            if reg.measured_view is not None and not np.isfinite(measured_dirs[st.view_index, 0]):
-                measured_dirs[st.view_index] = reg.measured_view
-            for (v, l), (rgb, valid) in images.items():
-                rect, ok = rectify_image(rgb, valid, H, camera, sample_size_mm, resolution_px, oversample)
-                root["btf"][v, l] = rect.astype(dtype)
-                root["valid"][v, l] = ok
-                measured[v, l] = True
-                state_of[v, l] = st.index
-                valid_sum += float(ok.mean())
-                n_done += 1
-                if on_image:
-                    on_image()
-        root.create_array("view_dirs_measured", data=measured_dirs)
-        root.create_array("state", data=state_of)
-        root.create_array("homography", data=homographies)
-        # Per image, the directions the rig reported (kinematics at the measured joint positions, the
-        # LED actually lit); NaN where the rig does not report them.
-        act_v = np.full((nv, nl, 2), np.nan)
-        act_l = np.full((nv, nl, 2), np.nan)
-        for (v, l), rec in by_pair.items():
-            if "view_actual" in rec and v < nv and l < nl:
-                act_v[v, l] = rec["view_actual"]
-                act_l[v, l] = rec["light_actual"]
-        root.create_array("view_dirs_actual", data=act_v)
-        root.create_array("light_dirs_actual", data=act_l)
-        root.create_array("measured", data=measured)
-        root.attrs["registration"] = [r.as_dict() for r in summary.states]
-        root.attrs["joint_states"] = [s.as_dict() for s in states]
-        summary.valid_fraction = valid_sum / n_done if n_done else 0.0
-        seal_btf(tmp)
+    source = str(folder.root.resolve())
+    root = _open_existing(out, shape, camera, source)
+    if root is None:
+        # created whole under a temporary name and renamed: never a half-made store
+        with atomic_dir(out) as tmp:
+            _create(tmp, nv, nl, n_y, resolution_px, view_dirs, light_dirs, pitch, dtype,
+                    {"source_scan": source, "camera_model": camera.as_dict(), "sample_size_mm": list(sample_size_mm)})
+        root = zarr.open_group(str(out), mode="r+")
+    elif "content_sha256" in root.attrs:
+        # updated in place from here: unsealed until the update is complete (a killed update leaves
+        # it unsealed, and the next call redoes what it did not record)
+        del root.attrs["content_sha256"]
+    summary = RectifySummary(out, shape, pitch, images_total=len(wanted), images_pending=len(wanted) - len(done))
+    states = joint_states(man, [by_pair[p] for p in done])
+    sha = {p: next((f["sha256"] for f in by_pair[p]["files"] if f["path"].startswith("hdr/")), "") for p in done}
+    prev_done: dict = dict(root.attrs.get("rectified") or {})
+    prev_reg = {r["signature"]: r for r in root.attrs.get("registration") or []}
+    cam_d = camera.as_dict()
+    tasks, reused = [], []
+    for st in states:
+        task = StateTask(st, {p: str(folder.hdr_path(*p)) for p in st.images}, {p: sha[p] for p in st.images},
+                         cam_d, board.model_dump(mode="json"), tuple(sample_size_mm), resolution_px, dtype,
+                         str(out), opt)
+        sig = task.signature
+        if sig in prev_reg and all(prev_done.get(f"{v},{l}") == sig for v, l in st.images):
+            reused.append(_result_from_dict(prev_reg[sig], st.index))
+        else:
+            tasks.append(task)
+    results: list[StateResult] = list(reused)
+    summary.states_reused = len(reused)
+    if on_images and reused:
+        on_images(sum(len(r.images) for r in reused))
+    summary.workers = _n_workers(workers, len(tasks)) if mapper is None else 0
+    for r in _run(tasks, summary.workers, mapper):
+        results.append(r)
+        if on_images:
+            on_images(len(r.images))
+    summary.states_processed = len(tasks)
+    results.sort(key=lambda r: r.state)
+    summary.states = results
+    _write_metadata(root, results, man, by_pair, nv, nl, led_distance_mm)
+    root.attrs["sources"] = record_sources([by_pair[p] for p in done])
+    seal_btf(out)
+    valid = [r.valid_fraction for s in results if s.ok for r in s.per_image if r.rt is not None]
+    summary.valid_fraction = float(np.mean(valid)) if valid else 0.0
+    summary.seconds = time.perf_counter() - t_start
     return summary
+
+
+def _n_workers(workers: int | None, n_tasks: int) -> int:
+    if n_tasks <= 1:
+        return 1
+    n = workers if workers else (os.cpu_count() or 1)
+    return max(1, min(int(n), n_tasks))
+
+
+def _run(tasks: list[StateTask], workers: int, mapper: Callable | None):
+    """Results of :func:`process_state` over ``tasks`` as they complete."""
+    if not tasks:
+        return
+    if mapper is not None:
+        yield from mapper(process_state, tasks)
+        return
+    if workers <= 1:
+        for t in tasks:
+            yield process_state(t)
+        return
+    import multiprocessing as mp
+
+    # spawn: the parent may hold threads (the progress bar) that a fork would copy mid-lock
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+        futures = [pool.submit(process_state, t) for t in tasks]
+        for f in as_completed(futures):
+            yield f.result()
+
+
+def _result_from_dict(d: dict, index: int) -> StateResult:
+    nan = float("nan")
+    per = []
+    for r in d.get("per_image", []):
+        r = dict(r)
+        r["image"] = tuple(r["image"])
+        for k in ("rms_px", "sigma_px"):
+            r[k] = nan if r.get(k) is None else r[k]
+        per.append(ImageResult(**r))
+    kw = {k: d[k] for k in ("view_index", "signature", "ok", "reason", "rt", "n_tags", "n_tag_ids", "seconds")}
+    return StateResult(index, images=[tuple(p) for p in d["images"]], per_image=per,
+                       rms_px=nan if d.get("rms_px") is None else d["rms_px"],
+                       sigma_px=nan if d.get("sigma_px") is None else d["sigma_px"],
+                       reference=tuple(d["reference"]) if d.get("reference") else None,
+                       oversample=tuple(d.get("oversample") or (0, 0)), **kw)
+
+
+def _write_metadata(root: zarr.Group, results: list[StateResult], man: dict, by_pair: dict, nv: int, nl: int,
+                    led_distance_mm: float | None) -> None:
+    """The per-image registration arrays and the report, rewritten whole (they are small)."""
+    state = np.full((nv, nl), -1, np.int32)
+    rt = np.full((nv, nl, 6), np.nan)
+    shift = np.zeros((nv, nl, 2))
+    sigma = np.full((nv, nl), np.nan)
+    flagged = np.zeros((nv, nl), bool)
+    measured = np.zeros((nv, nl), bool)
+    vdm = np.full((nv, 2), np.nan)
+    rectified = {}
+    for s in results:
+        for r in s.per_image:
+            v, l = r.image
+            rectified[f"{v},{l}"] = s.signature
+            if r.rt is None:
+                continue
+            state[v, l] = s.state
+            rt[v, l] = r.rt
+            sh = r.shift
+            if sh[3]:
+                shift[v, l] = sh[:2]
+            sigma[v, l] = r.sigma_px
+            flagged[v, l] = bool(r.flagged)
+            measured[v, l] = True
+        if s.ok and s.rt is not None and not np.isfinite(vdm[s.view_index, 0]):
+            R = cv2.Rodrigues(np.asarray(s.rt[:3]))[0]
+            C = -R.T @ np.asarray(s.rt[3:])
+            d = Direction.from_unit(C)
+            vdm[s.view_index] = (d.theta_deg, d.phi_deg)
+    act_v = np.full((nv, nl, 2), np.nan)
+    act_l = np.full((nv, nl, 2), np.nan)
+    for (v, l), rec in by_pair.items():
+        if "view_actual" in rec and v < nv and l < nl:
+            act_v[v, l] = rec["view_actual"]
+            act_l[v, l] = rec["light_actual"]
+    for name, arr in (("state", state), ("camera_pose_rt", rt), ("image_shift_px", shift), ("pose_sigma_px", sigma),
+                      ("pose_flagged", flagged), ("measured", measured), ("view_dirs_measured", vdm),
+                      ("view_dirs_actual", act_v), ("light_dirs_actual", act_l),
+                      ("light_position", _light_positions(man, by_pair, nv, nl, led_distance_mm))):
+        root[name][...] = arr
+    root.attrs.update({"registration": [s.as_dict() for s in results], "rectified": rectified,
+                       "led_distance_mm": led_distance_mm,
+                       "pose_convention": "x_cam = R(r) x_sample + t (mm), camera_pose_rt = (r, t)",
+                       "light_position_convention": "homogeneous (x, y, z, w) in the sample frame, mm: "
+                                                    "w = 0 a distant light's direction, w = 1 a point"})
 
 
 def used_mapping(root, view_index: int, light_index: int, pts_mm: np.ndarray) -> np.ndarray:
     """The camera pixels (N, 2) that the rectifier read board points ``pts_mm`` (N, 2) from, for
-    image (view, light) of an open ``btf.zarr`` group (its camera model and registration)."""
+    image (view, light) of an open ``btf.zarr`` group: its camera model, the image's pose and its
+    refinement shift."""
     camera = CameraModel.from_dict(dict(root.attrs["camera_model"]))
-    s = int(root["state"][view_index, light_index])
-    if s < 0:
+    rt = np.asarray(root["camera_pose_rt"][view_index, light_index], float)
+    if not np.all(np.isfinite(rt)):
         raise RectifyError(f"image view {view_index} light {light_index} was not registered")
-    H = np.asarray(root["homography"][s], float)
-    ideal = cv2.perspectiveTransform(np.asarray(pts_mm, float).reshape(-1, 1, 2), H).reshape(-1, 2)
-    return camera.distort_pixels(ideal)
+    return project_board(camera, rt, np.asarray(pts_mm, float)) + np.asarray(root["image_shift_px"][view_index, light_index])

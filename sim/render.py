@@ -29,6 +29,11 @@ from btfrig.core.directions import Direction
 
 ALBEDO_MM_PER_PX = 0.05
 BACKGROUND_ALBEDO = 0.02
+#: A printed edge is not a step: toner and ink spread over some 0.05-0.1 mm. The board's albedo
+#: is blurred by this Gaussian sigma (mm). It also keeps the camera's 2 x 2 point supersampling
+#: from aliasing the tag edges, which (measured with the sharp map) moves an edge that runs along
+#: the pixel grid by up to 0.15 px, more than the registration error being judged.
+PRINT_EDGE_SIGMA_MM = 0.075
 
 
 @dataclass
@@ -90,7 +95,7 @@ class AlbedoMaps:
 
     def __init__(self, scene: Scene):
         b = scene.board
-        grey = board_albedo_map(b, ALBEDO_MM_PER_PX)
+        grey = cv2.GaussianBlur(board_albedo_map(b, ALBEDO_MM_PER_PX), (0, 0), PRINT_EDGE_SIGMA_MM / ALBEDO_MM_PER_PX)
         rgb = np.repeat(grey[:, :, None], 3, axis=2)
         n = rgb.shape[0]
         sx, sy = scene.sample.size_mm

@@ -214,37 +214,49 @@ def cmd_verify(args) -> int:
 
 
 def cmd_rectify(args) -> int:
+    from btfrig.rectify.scan import RectifyOptions
+
     folder = ScanFolder(Path(args.dir))
     camera = None
     if args.camera:
         from btfrig.calibration.camera import CameraModel
 
         camera = CameraModel.load(args.camera)
-    summ = pipeline.rectify(folder, camera, progress=not args.quiet)
-    rows = [s.as_dict() for s in summ.states]
+    opt = RectifyOptions(detector=args.detector, refine_edges=not args.no_edge_refinement,
+                         refine_images=not args.no_image_refinement)
+    summ = pipeline.rectify(folder, camera, progress=not args.quiet, options=opt, workers=args.workers)
     failed = summ.failed
     if args.json:
         print_json({"out": str(summ.out), "shape": summ.shape, "pitch_mm": summ.pitch_mm,
-                    "valid_fraction": summ.valid_fraction, "states": rows,
+                    "valid_fraction": summ.valid_fraction, "seconds": round(summ.seconds, 3),
+                    "workers": summ.workers, "images_total": summ.images_total,
+                    "images_pending": summ.images_pending, "states_processed": summ.states_processed,
+                    "states_reused": summ.states_reused, "states": [s.as_dict() for s in summ.states],
                     "failed_states": [s.state for s in failed],
                     "flagged_images": [list(f) for f in summ.flagged]})
     else:
         print(f"rectified {summ.shape} -> {summ.out} (pitch {summ.pitch_mm:.4f} mm, "
-              f"{100 * summ.valid_fraction:.1f} % valid texels)")
+              f"{100 * summ.valid_fraction:.1f} % valid texels; {summ.states_processed} joint states done, "
+              f"{summ.states_reused} unchanged, {summ.seconds:.1f} s on {summ.workers} processes)")
         for s in summ.states:
             where = f"view {s.view_index:3d} state {s.state:3d} ({len(s.images)} images)"
             if s.ok:
-                print(f"  {where}: {s.n_tags} tags, corner RMS {s.rms_px:.3f} px")
+                print(f"  {where}: {s.n_tag_ids} tags, corner RMS {s.rms_px:.3f} px, "
+                      f"pose 1-sigma {s.sigma_px:.3f} px")
             else:
                 print(f"  {where}: NOT REGISTERED, {s.reason}")
         for v, l, why in summ.flagged:
-            print(f"  image view {v} light {l}: pose uncertain, {why}")
+            print(f"  image view {v} light {l}: {why}")
     if failed:
         n = sum(len(s.images) for s in failed)
         views = sorted({s.view_index for s in failed})
         _err(f"{folder.root}: {n} images in {len(failed)} joint states (views {', '.join(map(str, views))}) "
              "could not be registered; they are marked not measured in btf.zarr, the rest is rectified")
         return EXIT_USAGE
+    if summ.images_pending:
+        _err(f"{folder.root}: {summ.images_pending} of {summ.images_total} images are not captured yet; "
+             "run `btfrig rectify` again when the scan has gone on (what is done is kept)")
+        return EXIT_INCOMPLETE
     return EXIT_OK
 
 
@@ -307,9 +319,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true")
     p.set_defaults(handler=cmd_verify)
 
-    p = sub.add_parser("rectify", help="detect fiducials and warp a scan's HDR images into btf.zarr")
+    p = sub.add_parser("rectify", help="detect fiducials and warp a scan's HDR images into btf.zarr "
+                       "(exit 2: images not registered, 3: scan not complete yet)")
     p.add_argument("dir")
-    p.add_argument("--camera", help="camera model JSON (default: the manifest's)")
+    p.add_argument("--camera", help="camera model (.cameramodel or JSON; default: the manifest's)")
+    p.add_argument("--workers", type=bounded_int(1, 256), default=None, help="processes (default: one per core)")
+    p.add_argument("--detector", choices=("apriltag", "aruco"), default="apriltag",
+                   help="fiducial detector (default: apriltag, pupil-apriltags; aruco: cv2.aruco)")
+    p.add_argument("--no-edge-refinement", action="store_true",
+                   help="use the detector's tag corners as they are (no sub-pixel edge fit on the HDR image)")
+    p.add_argument("--no-image-refinement", action="store_true",
+                   help="fiducial registration only (no per-image shift against the joint state's reference)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(handler=cmd_rectify)

@@ -7,6 +7,9 @@ Arrays
     ``valid``       optional (n_views, n_lights, H, W) bool, pixels that had a valid HDR value
     ``measured``    optional (n_views, n_lights) bool, images the schedule captured (a sparse
                     schedule leaves the others NaN)
+    ``camera_pose_rt``, ``light_position``, ``state``, ... written by the rectifier: the pose and
+                    the LED of every image (:func:`texel_directions` turns them into per-texel
+                    directions); see docs/formats.md
 Attributes
     ``format`` = "btfrig-btf", ``version`` = 1, ``frame`` (the sample-frame convention),
     ``pixel_pitch_mm`` (size of one rectified texel on the sample), ``units`` and free provenance.
@@ -203,3 +206,54 @@ def texel_grid(sample_size_mm: tuple[float, float], n_x: int, oversample: int) -
     ys = h / 2 - (np.arange(n_y * s) + 0.5) * pitch / s
     X, Y = np.meshgrid(xs, ys)
     return np.stack([X, Y], axis=-1), pitch
+
+
+def texel_directions(path_or_group, view_index: int, light_index: int, *, angles: bool = True,
+                     stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """The directions texel by texel of image (view, light) of a rectified ``btf.zarr``.
+
+    The view direction of a texel is the calibrated camera centre seen from the texel's centre
+    (x, y, 0); its light direction is the LED seen from it (a point LED at ``light_position``,
+    or, for a distant light, that direction everywhere). Both come from what ``btf.zarr`` stores
+    compactly: the image's ``camera_pose_rt`` (x_cam = R(r) x + t), its ``light_position``
+    (homogeneous, sample frame, mm) and the texel grid (``sample_size_mm``, the cube's width).
+
+    Returns ``(view, light)``: (H, W, 2) (theta, phi) in degrees with ``angles`` (default), else
+    (H, W, 3) unit vectors; ``stride`` > 1 takes every stride-th texel. Raises
+    :class:`BTFFormatError` for an image that was not registered or a cube without poses."""
+    import zarr
+
+    root = path_or_group
+    if not isinstance(root, zarr.Group):
+        root = zarr.open_group(str(path_or_group), mode="r")
+    for name in ("camera_pose_rt", "light_position"):
+        if name not in root:
+            raise BTFFormatError(f"{root.store}: no {name!r} array (rectified by an older btfrig): "
+                                 "rectify the scan again for per-texel directions")
+    attrs = dict(root.attrs)
+    if "sample_size_mm" not in attrs:
+        raise BTFFormatError(f"{root.store}: attribute 'sample_size_mm' is missing")
+    rt = np.asarray(root["camera_pose_rt"][view_index, light_index], float)
+    lp = np.asarray(root["light_position"][view_index, light_index], float)
+    if not np.all(np.isfinite(rt)) or not np.all(np.isfinite(lp)):
+        raise BTFFormatError(f"{root.store}: image (view {view_index}, light {light_index}) was not registered")
+    n_x = int(root["btf"].shape[3])
+    grid, _ = texel_grid(tuple(attrs["sample_size_mm"]), n_x, 1)
+    grid = grid[::stride, ::stride]
+    X = np.concatenate([grid, np.zeros(grid.shape[:-1] + (1,))], axis=-1)
+    import cv2
+
+    R = cv2.Rodrigues(rt[:3])[0]
+    C = -R.T @ rt[3:]                               # camera centre in the sample frame
+    v = C - X
+    v /= np.linalg.norm(v, axis=-1, keepdims=True)
+    if lp[3] == 0:
+        light = np.broadcast_to(lp[:3] / np.linalg.norm(lp[:3]), v.shape).copy()
+    else:
+        light = lp[:3] / lp[3] - X
+        light /= np.linalg.norm(light, axis=-1, keepdims=True)
+    if not angles:
+        return v, light
+    from btfrig.core.directions import vectors_to_dirs
+
+    return vectors_to_dirs(v), vectors_to_dirs(light)

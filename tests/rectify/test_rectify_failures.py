@@ -22,7 +22,7 @@ def test_unregistrable_grazing_view_is_local_and_clean(tmp_path, small_scene, ca
     pipeline.scan(folder, progress=False)
     rect = pipeline.rectify(folder, progress=False)
     (bad,) = rect.failed
-    assert bad.view_index == 1 and bad.images == [(1, 0), (1, 1)] and "fewer than 2 fiducial tags" in bad.reason
+    assert bad.view_index == 1 and bad.images == [(1, 0), (1, 1)] and "no usable fiducial tags" in bad.reason
     data = open_btf(folder.btf_path, allow_sparse=True)
     assert data.measured.tolist() == [[True, True], [False, False]]
     assert np.all(np.isfinite(data.btf[0])) and np.all(np.isnan(data.btf[1]))

@@ -12,6 +12,7 @@ from btfrig.sim.scene import Scene
 from btfrig import pipeline
 from btfrig.accuracy import registration_errors
 from btfrig.cli import main
+from btfrig.core.directions import Direction
 from btfrig.formats.btfzarr import open_btf
 
 SCENE = {
@@ -65,7 +66,22 @@ def test_every_image_registers_against_truth_on_the_device_rig(device_scan):
     errs = registration_errors(folder)
     assert len(errs) == 8 and {e["view_index"] for e in errs} == {0, 1}
     for e in errs:
-        assert e["rms_px"] < 0.1 and e["max_px"] < 0.2, e
+        assert e["rms_px"] < 0.05 and e["max_px"] < 0.1, e
+    # per-texel directions from the stored pose and LED against the true camera centre and LED
+    from btfrig.formats.btfzarr import texel_directions, texel_grid
+
+    grid, _ = texel_grid((40.0, 40.0), 16, 1)
+    X = np.concatenate([grid, np.zeros(grid.shape[:-1] + (1,))], axis=-1)
+    for p in truth["image_poses"]:
+        v, l = p["view_index"], p["light_index"]
+        view, light = texel_directions(folder.btf_path, v, l, angles=False)
+        tv = np.asarray(p["pose"]["center_mm"]) - X
+        tv /= np.linalg.norm(tv, axis=-1, keepdims=True)
+        err = np.degrees(np.arccos(np.clip((view * tv).sum(-1), -1, 1)))
+        assert err.max() < 0.05, (v, l, err.max())
+        tl = Direction(*p["true_lights"][0][:2]).unit()
+        assert np.degrees(np.arccos(np.clip(light @ tl, -1, 1))).max() < 0.01
+        assert np.ptp(np.degrees(np.arccos(view[..., 2]))) > 3 if v == 0 else True   # +-3.8 deg over the sample
     data = open_btf(folder.btf_path)
     ref = open_btf(folder.root / "truth" / "btf.zarr")
     ratio = data.btf.mean(axis=(2, 3, 4)) / ref.btf.mean(axis=(2, 3, 4))
@@ -77,6 +93,21 @@ def test_every_image_registers_against_truth_on_the_device_rig(device_scan):
         corr = [float(np.corrcoef(m.ravel(), np.rot90(t, k).ravel())[0, 1]) for k in range(4)]
         print(li, corr)
         assert corr[0] > 0.98 and corr[0] > max(corr[1:]) + 0.1, (li, corr)
+
+
+@pytest.mark.slow
+def test_two_processes_give_the_same_cube_as_one(device_scan, tmp_path):
+    from btfrig.rectify.scan import rectify_scan
+
+    one = pipeline.rectify(device_scan, progress=False, workers=1)
+    a = open_btf(device_scan.btf_path).btf
+    man = device_scan.manifest()
+    two = rectify_scan(device_scan, pipeline.CameraModel.from_dict(man["camera_model"]),
+                       pipeline.FiducialBoard.model_validate(man["board"]), (40.0, 40.0), 16, "float32",
+                       out=tmp_path / "two.zarr", workers=2)
+    assert one.workers == 1 and two.workers == 2
+    assert np.array_equal(a, open_btf(tmp_path / "two.zarr").btf)
+    assert [s.rt for s in one.states] == [s.rt for s in two.states]
 
 
 @pytest.mark.slow

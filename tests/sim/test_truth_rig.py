@@ -28,9 +28,10 @@ FABRIC = {
     "camera": {"resolution": [320, 320], "focal_px": 933.0, "distance_mm": 300.0}}
 
 
-def _homography(scene, pose):
-    K = scene.camera.K()
-    return K @ np.column_stack([pose.R[:, 0], pose.R[:, 1], pose.t])
+def _rt(pose):
+    import cv2
+
+    return np.r_[cv2.Rodrigues(pose.R)[0].ravel(), pose.t]
 
 
 def test_truth_matches_the_rendered_camera_image_on_a_relief():
@@ -50,7 +51,7 @@ def test_truth_matches_the_rendered_camera_image_on_a_relief():
         g = r.geometry(pose)
         for li, l in enumerate(lights):
             img = r.radiance(g, [(l, 1.0)]) * unit
-            rect, ok = rectify_image(img, None, _homography(scene, pose), cam, (40.0, 40.0), 8, 24)
+            rect, ok = rectify_image(img, None, _rt(pose), cam, (40.0, 40.0), 8, border_px=0.0)
             assert ok.all()
             rel = np.abs(rect - truth[vi, li]) / truth[vi, li].mean()
             assert abs(rect.mean() / truth[vi, li].mean() - 1) < 0.01, (v, l)

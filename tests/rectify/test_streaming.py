@@ -1,0 +1,72 @@
+"""Rectifying while the scan is still capturing: what is complete is rectified, the rest is picked
+up on the next call, and a joint state is redone only when its images changed."""
+
+import json
+
+import numpy as np
+import pytest
+from btfrig.acquisition.executor import run_steps
+
+from btfrig import pipeline
+from btfrig.cli import main
+from btfrig.formats.btfzarr import open_btf
+
+
+@pytest.mark.slow
+def test_rectify_during_the_scan_then_after_it(tmp_path, small_scene, small_schedule, capsys):
+    folder = pipeline.create_scan(tmp_path / "s", small_schedule, small_scene)
+    steps, sch = pipeline.steps_of(folder)
+    with pipeline.open_rig(folder) as rig:           # the first four steps, then "the night goes on"
+        rig.connect()
+        rig.home()
+        run_steps(rig, folder, steps[:4], list(sch.exposure.bracket_s))
+    first = pipeline.rectify(folder, progress=False)
+    assert first.images_pending == 5 and not first.complete and not first.failed
+    done = {(s.view_index, s.light_index) for s in steps[:4]}
+    data = open_btf(folder.btf_path, allow_sparse=True)
+    assert {tuple(p) for p in np.argwhere(data.measured)} == done
+    assert np.all(np.isnan(data.btf[~data.measured]))
+    assert main(["rectify", str(folder.root), "--quiet"]) == 3        # incomplete: exit 3
+    assert "not captured yet" in capsys.readouterr().err
+    before = {p: np.asarray(data.btf[p]) for p in done}
+    pipeline.scan(folder, progress=False)
+    second = pipeline.rectify(folder, progress=False)
+    assert second.complete and second.images_pending == 0
+    # the states all of whose images were already done are kept, the others redone
+    full = {s.state: set(s.images) for s in second.states}
+    unchanged = [k for k, imgs in full.items() if imgs <= done and any(
+        set(s.images) == imgs for s in first.states)]
+    assert second.states_reused == len(unchanged) and second.states_processed == len(full) - len(unchanged)
+    after = open_btf(folder.btf_path)
+    assert after.measured.all()
+    kept = {p for k in unchanged for p in full[k]}
+    for p in done:
+        if p in kept:                       # not touched
+            assert np.array_equal(after.btf[p], before[p])
+        else:                               # redone with the pose from more images: about the same
+            assert np.allclose(after.btf[p], before[p], rtol=2e-3), p
+    assert kept and kept != done
+    # a third call has nothing to do
+    third = pipeline.rectify(folder, progress=False)
+    assert third.states_processed == 0 and third.states_reused == len(full)
+
+
+@pytest.mark.slow
+def test_an_image_that_moved_is_flagged_by_rectify_and_status(tmp_path, small_scene, small_schedule, capsys):
+    import cv2
+    from btfrig.core.io import read_exr, write_exr_atomic
+
+    folder = pipeline.create_scan(tmp_path / "m", small_schedule, small_scene)
+    pipeline.scan(folder, progress=False)
+    rgb, valid = read_exr(folder.hdr_path(1, 2))
+    M = np.float32([[1, 0, 1.5], [0, 1, -1.0]])               # the sample slid by 1.8 px for this image
+    moved = cv2.warpAffine(rgb, M, rgb.shape[1::-1], flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    write_exr_atomic(folder.hdr_path(1, 2), moved, valid)
+    rect = pipeline.rectify(folder, progress=False)
+    assert [(v, l) for v, l, _ in rect.flagged] == [(1, 2)] and "moved" in rect.flagged[0][2]
+    (st,) = [s for s in rect.states if (1, 2) in s.images]
+    assert next(r for r in st.per_image if r.image == (1, 2)).pose == "own (moved)"
+    assert main(["status", str(folder.root), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["registration"]["flagged_images"][0][:2] == [1, 2]
+    assert any("view 1 light 2" in p for p in doc["problems"])
