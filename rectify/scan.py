@@ -17,10 +17,14 @@ independent tasks)
 Memory stays bounded by a few images per worker: the images of a state are read once to detect
 and once to warp (kept in memory between the two only while they fit ``keep_bytes``).
 
-Streaming: only images whose step is complete in the journal are rectified; a state is redone
-when its set of images (or one of their checksums) changed since the last call, so
-``btfrig rectify`` can run while the scan is still capturing and picks up the rest on the next
-call. Incomplete and unregistrable images stay NaN with ``measured`` false.
+Streaming: only images whose step is complete in the journal (its HDR checksum verified) are
+rectified; a state is redone when its set of images (or one of their checksums) changed since
+the last call, so ``btfrig rectify`` can run while the scan is still capturing and picks up the
+rest on the next call. Each call writes a new ``btf.zarr`` under a temporary name (the unchanged
+states' images copied from the previous one, which is trusted only if it still matches its seal
+and was made with the same camera, grid and options) and renames it into place when complete:
+a reader never sees a half-written cube, and an interrupted call leaves the previous one.
+Incomplete and unregistrable images stay NaN with ``measured`` false.
 
 A state whose images show too few usable tags is not registered: its images are marked not
 measured and listed in :attr:`RectifySummary.failed` (the command line exits 2, bad input); the
@@ -52,7 +56,7 @@ from btfrig.core.board import FiducialBoard
 from btfrig.core.directions import Direction, dirs_to_vectors
 from btfrig.core.errors import InputError
 from btfrig.core.io import atomic_dir, read_exr
-from btfrig.formats.btfzarr import create_btf, seal_btf
+from btfrig.formats.btfzarr import content_digest, create_btf, seal_btf
 from btfrig.formats.scan import ScanFolder, record_sources
 
 Image = tuple[int, int]
@@ -320,19 +324,28 @@ class RectifySummary:
         return self.images_pending == 0
 
 
-def _open_existing(out: Path, shape: tuple, camera: CameraModel, source: str) -> zarr.Group | None:
-    """An earlier call's ``btf.zarr`` to continue, when it is for the same scan, grid and camera."""
+def _previous(out: Path, shape: tuple, camera: CameraModel, source: str, opt: RectifyOptions) -> zarr.Group | None:
+    """An earlier call's ``btf.zarr`` whose images can be kept: for the same scan, grid, camera
+    and options, sealed, and with its content still matching its seal (an edited or half-written
+    store is not trusted: everything is redone)."""
     if not (out / "zarr.json").exists():
         return None
     try:
-        root = zarr.open_group(str(out), mode="r+")
+        root = zarr.open_group(str(out), mode="r")
         a = dict(root.attrs)
-        if (tuple(root["btf"].shape) == shape and a.get("source_scan") == source
-                and a.get("camera_model") == camera.as_dict() and "rectified" in a and "camera_pose_rt" in root):
-            return root
-    except (KeyError, ValueError, OSError):
-        pass
-    return None
+        if not (tuple(root["btf"].shape) == shape and a.get("source_scan") == source
+                and a.get("camera_model") == camera.as_dict() and a.get("options") == _options_dict(opt)
+                and "rectified" in a and "camera_pose_rt" in root and a.get("content_sha256")):
+            return None
+    except (KeyError, ValueError, OSError, TypeError):
+        return None
+    return root if content_digest(out) == a["content_sha256"] else None
+
+
+def _options_dict(opt: RectifyOptions) -> dict:
+    d = asdict(opt)
+    d.pop("keep_bytes")              # memory, not results
+    return d
 
 
 def _light_positions(man: dict, by_pair: dict, nv: int, nl: int, led_distance_mm: float | None) -> np.ndarray:
@@ -350,7 +363,7 @@ def _light_positions(man: dict, by_pair: dict, nv: int, nl: int, led_distance_mm
 
 
 def _create(path: Path, nv: int, nl: int, n_y: int, n_x: int, view_dirs, light_dirs, pitch: float, dtype: str,
-            attrs: dict) -> None:
+            attrs: dict) -> zarr.Group:
     """A new, empty ``btf.zarr`` with the rectifier's per-image arrays."""
     root = create_btf(path, nv, nl, n_y, n_x, view_dirs, light_dirs, pitch, dtype, attrs=attrs)
     for name, arr in (("state", np.full((nv, nl), -1, np.int32)),
@@ -365,6 +378,7 @@ def _create(path: Path, nv: int, nl: int, n_y: int, n_x: int, view_dirs, light_d
                       ("light_dirs_actual", np.full((nv, nl, 2), np.nan))):
         root.create_array(name, data=arr)
     root.attrs.update({"rectified": {}, "registration": []})
+    return root
 
 
 def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
@@ -393,59 +407,63 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
     shape = (nv, nl, n_y, resolution_px, 3)
     out = Path(out) if out else folder.btf_path
     source = str(folder.root.resolve())
-    root = _open_existing(out, shape, camera, source)
-    if root is None:
-        # created whole under a temporary name and renamed: never a half-made store
-        with atomic_dir(out) as tmp:
-            _create(tmp, nv, nl, n_y, resolution_px, view_dirs, light_dirs, pitch, dtype,
-                    {"source_scan": source, "camera_model": camera.as_dict(), "sample_size_mm": list(sample_size_mm)})
-        root = zarr.open_group(str(out), mode="r+")
-    elif "content_sha256" in root.attrs:
-        # updated in place from here: unsealed until the update is complete (a killed update leaves
-        # it unsealed, and the next call redoes what it did not record)
-        del root.attrs["content_sha256"]
+    old = _previous(out, shape, camera, source, opt)
     summary = RectifySummary(out, shape, pitch, images_total=len(wanted), images_pending=len(wanted) - len(done))
     states = joint_states(man, [by_pair[p] for p in done])
     sha = {p: next((f["sha256"] for f in by_pair[p]["files"] if f["path"].startswith("hdr/")), "") for p in done}
-    prev_done: dict = dict(root.attrs.get("rectified") or {})
-    prev_reg = {r["signature"]: r for r in root.attrs.get("registration") or []}
+    prev_done: dict = dict(old.attrs.get("rectified") or {}) if old is not None else {}
+    prev_reg = {r["signature"]: r for r in old.attrs.get("registration") or []} if old is not None else {}
     cam_d = camera.as_dict()
-    tasks, reused = [], []
-    for st in states:
-        task = StateTask(st, {p: str(folder.hdr_path(*p)) for p in st.images}, {p: sha[p] for p in st.images},
-                         cam_d, board.model_dump(mode="json"), tuple(sample_size_mm), resolution_px, dtype,
-                         str(out), opt)
-        sig = task.signature
-        if sig in prev_reg and all(prev_done.get(f"{v},{l}") == sig for v, l in st.images):
-            reused.append(_result_from_dict(prev_reg[sig], st.index))
-        else:
-            tasks.append(task)
-    results: list[StateResult] = list(reused)
-    summary.states_reused = len(reused)
-    if on_images and reused:
-        on_images(sum(len(r.images) for r in reused))
-    summary.workers = _n_workers(workers, len(tasks)) if mapper is None else 0
-    for r in _run(tasks, summary.workers, mapper):
-        results.append(r)
-        if on_images:
-            on_images(len(r.images))
-    summary.states_processed = len(tasks)
-    results.sort(key=lambda r: r.state)
-    summary.states = results
-    _write_metadata(root, results, man, by_pair, nv, nl, led_distance_mm)
-    root.attrs["sources"] = record_sources([by_pair[p] for p in done])
-    seal_btf(out)
+    # the new store is written under a temporary name and replaces the old one when complete: a
+    # reader never sees a half-written btf.zarr, an interrupted call leaves the old one as it was
+    with atomic_dir(out) as tmp:
+        root = _create(tmp, nv, nl, n_y, resolution_px, view_dirs, light_dirs, pitch, dtype,
+                       {"source_scan": source, "camera_model": cam_d, "sample_size_mm": list(sample_size_mm),
+                        "options": _options_dict(opt)})
+        tasks, reused = [], []
+        for st in states:
+            task = StateTask(st, {p: str(folder.hdr_path(*p)) for p in st.images}, {p: sha[p] for p in st.images},
+                             cam_d, board.model_dump(mode="json"), tuple(sample_size_mm), resolution_px, dtype,
+                             str(tmp), opt)
+            sig = task.signature
+            if sig in prev_reg and all(prev_done.get(f"{v},{l}") == sig for v, l in st.images):
+                reused.append(_result_from_dict(prev_reg[sig], st.index))
+                for v, l in st.images:            # its images as they were
+                    root["btf"][v, l] = old["btf"][v, l]
+                    root["valid"][v, l] = old["valid"][v, l]
+            else:
+                tasks.append(task)
+        results: list[StateResult] = list(reused)
+        summary.states_reused = len(reused)
+        if on_images and reused:
+            on_images(sum(len(r.images) for r in reused))
+        summary.workers = _n_workers(workers, tasks) if mapper is None else 0
+        for r in _run(tasks, summary.workers, mapper):
+            results.append(r)
+            if on_images:
+                on_images(len(r.images))
+        summary.states_processed = len(tasks)
+        results.sort(key=lambda r: r.state)
+        summary.states = results
+        _write_metadata(root, results, man, by_pair, nv, nl, led_distance_mm)
+        root.attrs["sources"] = record_sources([by_pair[p] for p in done])
+        seal_btf(tmp)
     valid = [r.valid_fraction for s in results if s.ok for r in s.per_image if r.rt is not None]
     summary.valid_fraction = float(np.mean(valid)) if valid else 0.0
     summary.seconds = time.perf_counter() - t_start
     return summary
 
 
-def _n_workers(workers: int | None, n_tasks: int) -> int:
-    if n_tasks <= 1:
+#: Below this many images the work stays in this process (starting worker processes costs more).
+MIN_IMAGES_FOR_POOL = 16
+
+
+def _n_workers(workers: int | None, tasks: list[StateTask]) -> int:
+    n_images = sum(len(t.state.images) for t in tasks)
+    if len(tasks) <= 1 or (workers is None and n_images < MIN_IMAGES_FOR_POOL):
         return 1
     n = workers if workers else (os.cpu_count() or 1)
-    return max(1, min(int(n), n_tasks))
+    return max(1, min(int(n), len(tasks)))
 
 
 def _run(tasks: list[StateTask], workers: int, mapper: Callable | None):

@@ -89,7 +89,7 @@ def test_interrupted_rectify_keeps_the_old_cube(folder, monkeypatch):
     import btfrig.rectify.scan as rs
 
     calls = {"n": 0}
-    real = rs.rectify_image
+    real = rs.apply_map
 
     def dies_on_third(*a, **k):
         calls["n"] += 1
@@ -97,9 +97,10 @@ def test_interrupted_rectify_keeps_the_old_cube(folder, monkeypatch):
             raise KeyboardInterrupt
         return real(*a, **k)
 
-    monkeypatch.setattr(rs, "rectify_image", dies_on_third)
+    monkeypatch.setattr(rs, "apply_map", dies_on_third)
     before = tree(folder.btf_path)
-    assert main(["rectify", str(folder.root), "--quiet"]) == 130
+    # other options: every image is redone (with the same ones the cube is kept as it is)
+    assert main(["rectify", str(folder.root), "--quiet", "--no-image-refinement"]) == 130
     assert tree(folder.btf_path) == before
     assert not [p for p in folder.root.iterdir() if p.name.startswith(".btf.zarr")]
 
