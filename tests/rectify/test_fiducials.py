@@ -5,6 +5,8 @@ import numpy as np
 import pytest
 from btfrig.rectify.fiducials import detect_board
 
+from rectify_helpers import board  # noqa: F401 (the board fixture)
+
 
 def _rms(det, board, pose, which="corners_px"):
     used = det.used

@@ -6,7 +6,7 @@ import numpy as np
 from btfrig.rectify.refine import crop_window, make_reference, measure_shift
 from btfrig.rectify.warp import texel_map
 
-from conftest import Board, rt_of
+from rectify_helpers import Board, board, rt_of  # noqa: F401 (the board fixture)
 
 
 def _grey(img):

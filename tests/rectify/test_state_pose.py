@@ -7,7 +7,7 @@ import numpy as np
 from btfrig.rectify.fiducials import BoardDetection, detect_board
 from btfrig.rectify.pose import fit_state, project_board
 
-from conftest import rt_of
+from rectify_helpers import board, rt_of  # noqa: F401 (the board fixture)
 
 GRID = np.stack(np.meshgrid(np.linspace(-20, 20, 5), np.linspace(-20, 20, 5)), -1).reshape(-1, 2)
 

@@ -1,4 +1,6 @@
-"""Noise-free renders of the standard board for the fiducial, pose and refinement tests."""
+"""Noise-free renders of the standard board for the fiducial, pose and refinement tests
+(imported by those test modules; a module of its own, not a conftest, whose name pytest's
+default import mode would clash with tests/conftest.py)."""
 
 import numpy as np
 import pytest
@@ -39,7 +41,7 @@ class Board:
         return self.camera.project((pose.R @ (p - pose.C).T).T)
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def board():
     return Board()
 
