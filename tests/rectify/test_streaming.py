@@ -61,7 +61,12 @@ def test_an_image_that_moved_is_flagged_by_rectify_and_status(tmp_path, small_sc
     rgb, valid = read_exr(folder.hdr_path(1, 2))
     M = np.float32([[1, 0, 1.5], [0, 1, -1.0]])               # the sample slid by 1.8 px for this image
     moved = cv2.warpAffine(rgb, M, rgb.shape[1::-1], flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    from btfrig.core.io import sha256_file
+
+    old = sha256_file(folder.hdr_path(1, 2))
     write_exr_atomic(folder.hdr_path(1, 2), moved, valid)
+    # as captured so: the journal holds the moved image's checksum
+    folder.journal_path.write_text(folder.journal_path.read_text().replace(old, sha256_file(folder.hdr_path(1, 2))))
     rect = pipeline.rectify(folder, progress=False)
     assert [(v, l) for v, l, _ in rect.flagged] == [(1, 2)] and "moved" in rect.flagged[0][2]
     (st,) = [s for s in rect.states if (1, 2) in s.images]
