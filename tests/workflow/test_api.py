@@ -28,7 +28,8 @@ def test_in_memory_scan_on_the_in_process_rig(tmp_path, small_scene, small_sched
     model = btfrig.fit(data, "pca-rf", k=2)
     rec = model.reconstruct()
     assert rec.shape == data.btf.shape
-    assert np.abs(rec - data.btf).mean() < 0.1 * np.abs(data.btf).mean()
+    ok = data.valid                              # the sample's texels (the border ring mixes in the board)
+    assert ok.mean() > 0.7 and np.abs(rec - data.btf)[ok].mean() < 0.1 * np.abs(data.btf[ok]).mean()
     with pytest.raises(ModelError, match="not applicable"):
         btfrig.fit(data, "pca-rf", k=2, levels=3)
     with pytest.raises(InputError, match="fiducial board and the sample size"):

@@ -124,8 +124,9 @@ def test_fit_and_report_on_a_scan(captured):
     assert 0 < res["mae_lab_model_vs_measured"] < 5
     reloaded = pca_rf.load(folder.root / "models" / "pca-rf")
     assert np.allclose(reloaded.reconstruct(), model.reconstruct(), atol=1e-5)
-    meas = open_btf(folder.btf_path).btf
-    assert res["mae_lab_model_vs_measured"] == pytest.approx(mae_lab(meas, model.reconstruct()), rel=1e-6)
+    data = open_btf(folder.btf_path)
+    assert res["mae_lab_model_vs_measured"] == pytest.approx(
+        mae_lab(data.btf, model.reconstruct(), valid=data.valid), rel=1e-6)
 
 
 @pytest.mark.slow
