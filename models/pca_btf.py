@@ -61,14 +61,33 @@ def fit(btf: np.ndarray, n_components: int, view_dirs=None, light_dirs=None,
         u, s, vt = np.zeros((x.shape[0], k), np.float32), np.zeros(k, np.float32), np.zeros((k, x.shape[1]), np.float32)
         used = "none (constant)"
     else:
-        used = solver if solver != "auto" else ("exact" if min(a.shape) <= max(600, 4 * k + 64) else "randomized")
+        used = choose_solver(solver, a.shape, k)
         u, s, vt = truncated_svd(x, k, solver=used, seed=seed)
-    tot = float(np.sum(x.astype(np.float64) ** 2))
-    energy = float(np.sum(np.asarray(s, np.float64) ** 2) / tot) if tot > 0 else 1.0
+    tot = float(np.einsum("ij,ij->", x, x, dtype=np.float64))
+    return assemble(u, s, vt, mu, tot, k_req, used, (nv, nl, h, w), view_dirs, light_dirs)
+
+
+def choose_solver(solver: str, shape, k: int) -> str:
+    """'auto' -> 'exact' when the smaller side is at most max(600, 4 k + 64), else 'randomized'."""
+    if solver != "auto":
+        return solver
+    return "exact" if min(shape) <= max(600, 4 * k + 64) else "randomized"
+
+
+def assemble(u, s, vt, mu, total_energy: float, k_req: int, solver: str, shape, view_dirs=None,
+             light_dirs=None) -> PCABTFModel:
+    """The model from its factors (shared by the in-memory and the out-of-core fit)."""
+    nv, nl, h, w = (int(x) for x in shape)
+    k = vt.shape[0]
+    # sign convention: each component's largest weight is positive (reproducible across solvers)
+    u = np.asarray(u)
+    flip = np.where(u[np.argmax(np.abs(u), axis=0), np.arange(k)] < 0, -1, 1).astype(u.dtype) if u.size else 1
+    u, vt = u * flip, vt * np.asarray(flip)[:, None] if u.size else vt
+    energy = float(np.sum(np.asarray(s, np.float64) ** 2) / total_energy) if total_energy > 0 else 1.0
     arrays = {"eigenimages": np.ascontiguousarray(vt, dtype=np.float32),
               "weights": (u * s).astype(np.float32).reshape(nv, nl, k),
-              "mean": mu}
-    meta = {"shape": [nv, nl, h, w], "n_components": k, "n_components_requested": k_req, "solver": used,
+              "mean": np.asarray(mu, dtype=np.float32).reshape(-1)}
+    meta = {"shape": [nv, nl, h, w], "n_components": k, "n_components_requested": k_req, "solver": solver,
             "report": {"captured_energy": energy}}
     return PCABTFModel(arrays, meta, make_aux(view_dirs, light_dirs))
 

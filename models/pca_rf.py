@@ -8,8 +8,10 @@ singular vectors are the eigenimages E_{v,k} and the projections the weights alp
 
 Stored per view: k eigenimages and the mean (s n_r n_c (k + 1) values) and the n_i x k weights,
 i.e. exactly (s n_r n_c (k+1) + k n_i) n_v float32 values (Table 6). The thin SVD of the
-centred n_i x 3 n_r n_c matrix is computed exactly without forming a covariance (QR of the
-long side, then the small n_i x n_i SVD; :func:`models.linalg.exact_svd`).
+centred n_i x 3 n_r n_c matrix is computed exactly from its n_i x n_i Gram matrix (float64 syrk,
+then eigh; the seed's A A^T route for the short side), and the eigenimages as U^T X / s. The
+Gram matrix is a sum over texels, so the same three steps run per texel block out of core
+(:func:`reflectance_grams`, :func:`reflectance_basis`, :func:`reflectance_eigenimages`).
 
 ``k`` larger than n_i is reduced to n_i (a reflectance field has at most n_i - 1 non-trivial
 components; components beyond the rank have zero weight and reconstruct exactly); the requested
@@ -20,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 from btfrig.models.base import BTFModel, ModelError, check_btf, check_dirs, make_aux, read_model_folder
-from btfrig.models.linalg import exact_svd
+from scipy.linalg.blas import dsyrk as syrk
 
 METHOD = "pca-rf"
 
@@ -43,35 +45,90 @@ class PCARFModel(BTFModel):
         return out.reshape(nl, h, w, 3).astype(np.float32, copy=False)
 
 
+def reflectance_grams(block: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-view Gram matrices of the centred reflectance fields of ``block`` (n_v, n_i, ...).
+
+    Returns ``gram`` (n_v, n_i, n_i) float64 and ``mean`` (n_v, P) float64, P the product of the
+    remaining axes. The mean over the lights is per texel, so a texel block's Gram matrices are
+    exact partial sums: the Gram of the whole field is the sum over any partition of the texels
+    (how the out-of-core fit streams it). Formed by a float64 rank-k update (BLAS syrk)."""
+    nv, nl = block.shape[:2]
+    x = block.reshape(nv, nl, -1)
+    mean = x.mean(axis=1, dtype=np.float64)
+    gram = np.empty((nv, nl, nl))
+    for v in range(nv):
+        upper = syrk(1.0, x[v] - mean[v], lower=0)
+        gram[v] = upper + np.triu(upper, 1).T
+    return gram, mean
+
+
+def reflectance_basis(gram: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Leading k eigenvectors of each view's Gram matrix: ``u`` (n_v, n_i, k), the singular values
+    ``s`` (n_v, k) and the captured energy (n_v,). Singular values below 1e-7 of the largest (below
+    float32 resolution in the reconstruction) are returned as zero with zero vectors (exact)."""
+    vals, vecs = np.linalg.eigh(gram)
+    vals = np.clip(vals[:, ::-1], 0.0, None)
+    vecs = vecs[:, :, ::-1]
+    s_all = np.sqrt(vals)
+    tot = vals.sum(axis=1)
+    s = s_all[:, :k]
+    good = s > s_all[:, :1] * 1e-7
+    s = np.where(good, s, 0.0)
+    u = np.where(good[:, None, :], vecs[:, :, :k], 0.0)
+    # sign convention: each eigenvector's largest entry is positive (reproducible across solvers)
+    big = np.take_along_axis(u, np.argmax(np.abs(u), axis=1)[:, None, :], axis=1)
+    u = u * np.where(big < 0, -1.0, 1.0)
+    energy = np.where(tot > 0, np.sum(s ** 2, axis=1) / np.where(tot > 0, tot, 1.0), 1.0)
+    return u, s, energy
+
+
+def reflectance_eigenimages(block: np.ndarray, mean: np.ndarray, u: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Eigenimages (n_v, k, P) float32 of ``block`` (n_v, n_i, ...): E_v = U_v^T (X_v - mu_v) / s_v,
+    column by column, so a texel block gives its own columns. The eigenvectors with s > 0 are
+    orthogonal to the all-ones vector (the field is centred), so U^T mu is subtracted only to
+    remove the float32 rounding of U^T X."""
+    nv, nl = block.shape[:2]
+    x = block.reshape(nv, nl, -1)
+    k = u.shape[2]
+    out = np.zeros((nv, k, x.shape[2]), dtype=np.float32)
+    inv = np.where(s > 0, 1.0 / np.where(s > 0, s, 1.0), 0.0)
+    for v in range(nv):
+        ut = u[v].T
+        proj = ut.astype(np.float32) @ x[v] - (ut.sum(axis=1)[:, None] * mean[v]).astype(np.float32)
+        out[v] = proj * inv[v, :, None].astype(np.float32)
+    return out
+
+
 def fit(btf: np.ndarray, n_components: int, view_dirs=None, light_dirs=None) -> PCARFModel:
     """Fit eq. 5 per view. ``btf`` (n_views, n_lights, H, W, 3); returns a :class:`PCARFModel`."""
     btf = check_btf(btf)
     nv, nl, h, w, _ = btf.shape
     view_dirs = check_dirs(view_dirs, nv, "view")
     light_dirs = check_dirs(light_dirs, nl, "light")
+    k = effective_k(n_components, nl, h * w * 3)
+    gram, mean = reflectance_grams(btf)
+    u, s, energy = reflectance_basis(gram, k)
+    return assemble(reflectance_eigenimages(btf, mean, u, s), u, s, mean, energy, int(n_components),
+                    (nv, nl, h, w), view_dirs, light_dirs)
+
+
+def effective_k(n_components, nl: int, p: int) -> int:
+    """``k`` reduced to the rank bound min(n_i, P) (a ModelError below 1)."""
     k_req = int(n_components)
     if k_req < 1:
         raise ModelError(f"pca-rf: n_components must be >= 1, got {n_components}")
-    p = h * w * 3
-    k = min(k_req, nl, p)
-    eig = np.zeros((nv, k, p), dtype=np.float32)
-    wts = np.zeros((nv, nl, k), dtype=np.float32)
-    mean = np.empty((nv, p), dtype=np.float32)
-    energy = np.empty(nv)
-    for v in range(nv):
-        a = btf[v].reshape(nl, p).astype(np.float64)
-        mu = a.mean(axis=0)
-        x = a - mu
-        u, s, vt = exact_svd(x, min(nl, p))
-        kk = min(k, len(s))
-        eig[v, :kk] = vt[:kk]
-        wts[v, :, :kk] = u[:, :kk] * s[:kk]
-        mean[v] = mu
-        tot = float(np.sum(s ** 2))
-        energy[v] = float(np.sum(s[:kk] ** 2)) / tot if tot > 0 else 1.0
-    meta = {"shape": [nv, nl, h, w], "n_components": k, "n_components_requested": k_req,
+    return min(k_req, nl, p)
+
+
+def assemble(eig: np.ndarray, u: np.ndarray, s: np.ndarray, mean: np.ndarray, energy: np.ndarray, k_req: int,
+             shape, view_dirs=None, light_dirs=None) -> PCARFModel:
+    """The model from its parts (shared by the in-memory and the out-of-core fit)."""
+    k = eig.shape[1]
+    meta = {"shape": [int(x) for x in shape], "n_components": k, "n_components_requested": k_req,
             "report": {"captured_energy_min": float(energy.min()), "captured_energy_mean": float(energy.mean())}}
-    return PCARFModel({"eigenimages": eig, "weights": wts, "mean": mean}, meta, make_aux(view_dirs, light_dirs))
+    arrays = {"eigenimages": eig, "weights": (u * s[:, None, :]).astype(np.float32),
+              "mean": mean.astype(np.float32)}
+    return PCARFModel(arrays, meta, make_aux(view_dirs, light_dirs))
 
 
 def load(directory) -> PCARFModel:

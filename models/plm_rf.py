@@ -30,6 +30,9 @@ measured lights are blended.
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 from btfrig.models.base import BTFModel, ModelError, check_btf, check_dirs, make_aux, read_model_folder
 from btfrig.models.interp import barycentric_weights
@@ -112,94 +115,177 @@ def _initial(y: np.ndarray, u: np.ndarray, n_max: float) -> np.ndarray:
     return np.stack([rho, a[0], a[1], a[2], n])
 
 
+def _solve_spd5(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Solve the damped normal equations a x = b for a stack (P, 5, 5) of symmetric positive
+    definite matrices, vectorised over P (Cholesky, then two triangular substitutions). A matrix
+    that is not positive definite (overflowed sums) gives a non-finite x, which LM rejects."""
+    n = a.shape[-1]
+    low = np.zeros_like(a)
+    with np.errstate(all="ignore"):
+        for j in range(n):
+            d = a[:, j, j] - np.einsum("pk,pk->p", low[:, j, :j], low[:, j, :j])
+            low[:, j, j] = np.sqrt(np.where(d > 0, d, np.nan))
+            for i in range(j + 1, n):
+                low[:, i, j] = (a[:, i, j] - np.einsum("pk,pk->p", low[:, i, :j], low[:, j, :j])) / low[:, j, j]
+        z = np.empty_like(b)
+        for i in range(n):
+            z[:, i] = (b[:, i] - np.einsum("pk,pk->p", low[:, i, :i], z[:, :i])) / low[:, i, i]
+        x = np.empty_like(b)
+        for i in range(n - 1, -1, -1):
+            x[:, i] = (z[:, i] - np.einsum("pk,pk->p", low[:, i + 1:, i], x[:, i + 1:])) / low[:, i, i]
+    return x
+
+
 def _lm(y: np.ndarray, u: np.ndarray, p: np.ndarray, iters: int, n_max: float) -> tuple[np.ndarray, np.ndarray]:
-    """Batched Levenberg-Marquardt for eq. 3: y (n_i, P), p (5, P). Returns (params, rms)."""
-    # The per-sample arithmetic runs in float32 (half the memory traffic); the 5 x 5 solves and
-    # the acceptance test in float64.
-    y = y.astype(np.float32)
+    """Batched Levenberg-Marquardt for eq. 3: y (n_i, P), p (5, P). Returns (params, rms).
+
+    Every series (texel and channel) is independent: its own damping, its own acceptance test,
+    so any partition of the texels (a texel block out of core) gives the same parameters up to
+    float rounding.
+
+    The Jacobian columns for the lobe direction are w u_c with w = n f / (a . u), so the 3 x 3
+    block of J^T J is (u_c u_d)^T w^2 and its coupling with the other two columns u_c^T (w e),
+    u_c^T (w f log(a . u)): small matrix products over the lights instead of per-sample sums."""
+    # The per-sample arithmetic and the sums of the normal equations run in float32 (sums of n_i
+    # products, relative error ~n_i 6e-8, far below the damping), redone in float64 for a series
+    # whose float32 sums overflow; the 5 x 5 solves and the acceptance test in float64.
+    y = np.ascontiguousarray(y, dtype=np.float32)
     p = p.astype(np.float32)
-    u = u.astype(np.float32)
+    u = np.ascontiguousarray(u, dtype=np.float32)
     lam = np.full(p.shape[1], 1e-2)
-    ux, uy, uz = u[:, 0, None], u[:, 1, None], u[:, 2, None]
+    uu = np.stack([u[:, c] * u[:, d] for c in range(3) for d in range(c, 3)])     # (6, n_i)
+    pairs = [(c, d) for c in range(3) for d in range(c, 3)]
+    fmax = np.float32(np.exp(80.0))
 
     def model(p):
-        rho, a1, a2, a3, n = p
-        raw = ux * a1 + uy * a2 + uz * a3
-        base = np.maximum(raw, _EPS)
-        lg = np.log(base)
-        e = np.exp(np.minimum(n * lg, _MAXLOG))               # base^n <= e^60, finite in float32
-        with np.errstate(divide="ignore"):
-            f = np.where(rho > 0, np.exp(np.minimum(n * lg + np.log(rho), 80.0)), 0.0).astype(np.float32)
-        return f, (raw > _EPS), base, lg, e
+        raw = u @ p[1:4]                                      # a . u, (n_i, P)
+        lg = np.log(np.maximum(raw, _EPS))
+        e = np.exp(np.minimum(p[4] * lg, _MAXLOG))            # base^n <= e^60, finite in float32
+        f = np.minimum(p[0] * e, fmax)                        # rho >= 0: never NaN
+        return [f, raw, lg, e]
 
-    def normal_eq(p, f, active, base, lg, e, r):
-        n = p[4]
-        dnb = np.where(active, n * f / base, 0.0)
-        jac = (e, dnb * ux, dnb * uy, dnb * uz, f * lg)       # each (n_i, P)
-        jtj = np.empty((p.shape[1], 5, 5), dtype=np.float64)
-        for a in range(5):
-            for b in range(a, 5):
-                jtj[:, a, b] = jtj[:, b, a] = np.einsum("ip,ip->p", jac[a], jac[b], dtype=np.float64)
-        jtr = np.stack([np.einsum("ip,ip->p", j, r, dtype=np.float64) for j in jac], axis=-1)
+    def sums(jac_e, jac_l, w, r, dtype):
+        jtj = np.empty((r.shape[1], 5, 5), dtype=np.float64)
+        jtr = np.empty((r.shape[1], 5), dtype=np.float64)
+        d = lambda x, y: np.einsum("ip,ip->p", x, y, dtype=dtype)      # noqa: E731
+        jtj[:, 0, 0], jtj[:, 0, 4], jtj[:, 4, 4] = d(jac_e, jac_e), d(jac_e, jac_l), d(jac_l, jac_l)
+        jtj[:, 4, 0] = jtj[:, 0, 4]
+        ww = (uu.astype(dtype) @ (w * w)).astype(np.float64)
+        for q, (c, dd) in enumerate(pairs):
+            jtj[:, 1 + c, 1 + dd] = jtj[:, 1 + dd, 1 + c] = ww[q]
+        we = (u.T.astype(dtype) @ (w * jac_e)).astype(np.float64)
+        wl = (u.T.astype(dtype) @ (w * jac_l)).astype(np.float64)
+        jtj[:, 0, 1:4] = jtj[:, 1:4, 0] = we.T
+        jtj[:, 4, 1:4] = jtj[:, 1:4, 4] = wl.T
+        jtr[:, 0], jtr[:, 4] = d(jac_e, r), d(jac_l, r)
+        jtr[:, 1:4] = (u.T.astype(dtype) @ (w * r)).T
         return jtj, jtr
 
-    f, active, base, lg, e = model(p)
-    cost = np.sum((f - y).astype(np.float64) ** 2, axis=0)
-    for _ in range(iters):
-        jtj, jtr = normal_eq(p, f, active, base, lg, e, f - y)
-        diag = np.einsum("paa->pa", jtj)
-        a_mat = jtj + (lam[:, None] * diag + 1e-12)[:, :, None] * np.eye(5)
+    def normal_eq(p, state, r):
+        f, raw, lg, e = state
         with np.errstate(all="ignore"):
-            try:
-                step = np.linalg.solve(a_mat, -jtr[..., None])[..., 0]
-            except np.linalg.LinAlgError:
-                step = np.stack([np.linalg.lstsq(m, -b, rcond=None)[0] for m, b in zip(a_mat, jtr)])
+            w = np.where(raw > _EPS, p[4] * f / np.maximum(raw, _EPS), np.float32(0.0))
+        jac_l = f * lg
+        jtj, jtr = sums(e, jac_l, w, r, np.float32)
+        bad = ~(np.all(np.isfinite(jtj), axis=(1, 2)) & np.all(np.isfinite(jtr), axis=1))
+        if bad.any():                                          # float32 overflow: redo in float64
+            jtj[bad], jtr[bad] = sums(e[:, bad], jac_l[:, bad], w[:, bad], r[:, bad], np.float64)
+        return jtj, jtr
+
+    state = model(p)
+    res = state[0] - y
+    cost = np.einsum("ip,ip->p", res, res, dtype=np.float64)
+    for _ in range(iters):
+        jtj, jtr = normal_eq(p, state, res)
+        diag = np.einsum("paa->pa", jtj)
+        with np.errstate(all="ignore"):
+            a_mat = jtj.copy()
+            a_mat[:, np.arange(5), np.arange(5)] += lam[:, None] * diag + 1e-12
+            step = _solve_spd5(a_mat, -jtr)
         q = (p + step.T).astype(np.float32)
         q[0] = np.maximum(q[0], 0.0)
         q[4] = np.clip(q[4], 0.0, n_max)
         ok_step = np.all(np.isfinite(q), axis=0)
         q = np.where(ok_step, q, p)
-        fq, aq, bq, lq, eq = model(q)
-        cq = np.sum((fq - y).astype(np.float64) ** 2, axis=0)
+        new = model(q)
+        new_res = new[0] - y
+        cq = np.einsum("ip,ip->p", new_res, new_res, dtype=np.float64)
         better = ok_step & np.isfinite(cq) & (cq < cost)
         p = np.where(better, q, p)
-        f, active, base, lg, e = (np.where(better, new, old) for new, old in
-                                  ((fq, f), (aq, active), (bq, base), (lq, lg), (eq, e)))
+        for old, nw in zip(state + [res], new + [new_res]):
+            np.copyto(old, nw, where=better)
         cost = np.where(better, cq, cost)
         lam = np.where(better, lam / 3.0, np.minimum(lam * 4.0, 1e8))
     return p.astype(np.float64), np.sqrt(cost / y.shape[0])
 
 
-def _histogram_polys(yhat: np.ndarray, ref: np.ndarray, degree: int = 4) -> np.ndarray:
-    """Eq. 4 coefficients (powers 0..degree) mapping sorted yhat to sorted ref, per image/channel.
-    yhat, ref: (n_i, P_img, 3). Returns (n_i, 3, degree + 1). All images at once: the values are
-    scaled by their maximum, the (degree+1)^2 normal equations solved by SVD-based least squares
-    per image (minimum norm when an image is constant)."""
-    ni, npx, s = yhat.shape
-    y = np.moveaxis(yhat.astype(np.float64), 2, 1).reshape(ni * s, npx)     # (m, P)
-    r = np.moveaxis(ref.astype(np.float64), 2, 1).reshape(ni * s, npx)
-    scale = np.max(np.abs(y), axis=1)
+def fit_lafortune(y: np.ndarray, u: np.ndarray, iterations: int = 6, n_max: float = 256.0):
+    """Eq. 3 for every series: ``y`` (n_i, P) samples under unit light vectors ``u`` (n_i, 3).
+    Returns (params (5, P) float32 = rho, a1, a2, a3, n; rms (P,)). Series are independent."""
+    p = _initial(np.asarray(y, dtype=np.float64), u, n_max)
+    p, rms = _lm(y, u, p, int(iterations), n_max)
+    return p.astype(np.float32), rms
+
+
+DEGREE = 4
+
+
+def correction_moments(t: np.ndarray, rs: np.ndarray, degree: int = DEGREE) -> tuple[np.ndarray, np.ndarray]:
+    """Normal equations of eq. 4 for rows of rank-paired samples: ``t`` (m, P) the model values
+    scaled to [0, 1] in ascending order, ``rs`` (m, P) the measured values in ascending order.
+    Returns (A^T A (m, d+1, d+1), A^T b (m, d+1)); A^T A needs only the power sums of t (any
+    order), A^T b the rank pairing."""
+    sums = np.empty((t.shape[0], 2 * degree + 1))
+    cross = np.empty((t.shape[0], degree + 1))
+    tp = np.ones_like(t)
+    for j in range(2 * degree + 1):
+        sums[:, j] = tp.sum(axis=1)
+        if j <= degree:
+            cross[:, j] = np.einsum("mp,mp->m", tp, rs)
+        tp *= t
+    idx = np.arange(degree + 1)
+    return sums[:, idx[:, None] + idx[None, :]], cross
+
+
+def correction_candidates(ata: np.ndarray, atb: np.ndarray, scale: np.ndarray, ref_mean: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares eq. 4 coefficients (powers 0..d, of the unscaled model value) from the normal
+    equations (SVD-based, minimum norm when an image is constant), and the identity fallback
+    (the best constant for a black model image). Returns (candidate, identity), each (m, d+1)."""
     ok = scale > 0
-    t = np.sort(y, axis=1) / np.where(ok, scale, 1.0)[:, None]
-    rs = np.sort(r, axis=1)
-    powers = np.arange(degree + 1)
-    vand = t[:, :, None] ** powers                                             # (m, P, d+1)
-    ata = np.einsum("mpa,mpb->mab", vand, vand)
-    atb = np.einsum("mpa,mp->ma", vand, rs)
+    d1 = ata.shape[-1]
     u, sv, vt = np.linalg.svd(ata)
     keep = sv > 1e-12 * sv[:, :1]
     inv = np.where(keep, 1.0 / np.where(keep, sv, 1.0), 0.0)
     coef = np.einsum("mba,mb,mcb,mc->ma", vt, inv, u, atb)
-    coef = coef / np.where(ok, scale, 1.0)[:, None] ** powers
+    coef = coef / np.where(ok, scale, 1.0)[:, None] ** np.arange(d1)
     ident = np.zeros_like(coef)
     ident[:, 1] = 1.0
-    # a black model image: the best constant
     ident[~ok] = 0.0
-    ident[~ok, 0] = r[~ok].mean(axis=1)
+    ident[~ok, 0] = ref_mean[~ok]
     coef[~ok] = ident[~ok]
-    err_c = np.sum((_poly(coef[:, None, :], y) - r) ** 2, axis=1)
-    err_i = np.sum((_poly(ident[:, None, :], y) - r) ** 2, axis=1)
-    use = np.isfinite(err_c) & (err_c < err_i)
+    return coef, ident
+
+
+def _histogram_polys(yhat: np.ndarray, ref: np.ndarray, degree: int = DEGREE) -> np.ndarray:
+    """Eq. 4 coefficients (powers 0..degree) mapping sorted yhat to sorted ref, per image/channel.
+    yhat, ref: (n_i, P_img, 3). Returns (n_i, 3, degree + 1). The values are scaled by their
+    maximum, the (degree+1)^2 normal equations formed from power sums and solved by SVD-based
+    least squares per image (minimum norm when an image is constant). A correction that would
+    increase the image's pixelwise squared error is replaced by the identity."""
+    ni, npx, s = yhat.shape
+    y = np.moveaxis(yhat.astype(np.float64), 2, 1).reshape(ni * s, npx)     # (m, P)
+    r = np.moveaxis(ref.astype(np.float64), 2, 1).reshape(ni * s, npx)
+    scale = np.max(np.abs(y), axis=1)
+    t = np.sort(y, axis=1) / np.where(scale > 0, scale, 1.0)[:, None]
+    ata, atb = correction_moments(t, np.sort(r, axis=1), degree)
+    coef, ident = correction_candidates(ata, atb, scale, r.mean(axis=1))
+    pc = _poly(coef[:, None, :], y)
+    representable = np.all(np.abs(pc) < np.finfo(np.float32).max, axis=1)
+    diff = pc - r
+    err_c = np.einsum("mp,mp->m", diff, diff)
+    diff = _poly(ident[:, None, :], y) - r
+    err_i = np.einsum("mp,mp->m", diff, diff)
+    use = representable & np.isfinite(err_c) & (err_c < err_i)
     out = np.where(use[:, None], coef, ident)
     return out.reshape(ni, s, degree + 1)
 
@@ -214,21 +300,27 @@ def fit(btf: np.ndarray, light_dirs, view_dirs=None, iterations: int = 6, n_max:
     laf = np.empty((nv, 5, h, w, 3), dtype=np.float32)
     corr = np.empty((nv, nl, 3, 5), dtype=np.float32)
     rms = np.empty(nv)
-    for v in range(nv):
-        y = btf[v].reshape(nl, -1).astype(np.float64)
-        p = _initial(y, u, n_max)
-        p, r = _lm(y, u, p, int(iterations), n_max)
+
+    def one_view(v):
+        p, r = fit_lafortune(btf[v].reshape(nl, -1), u, iterations, n_max)
         laf[v] = p.reshape(5, h, w, 3)
-        yhat = lafortune(laf[v].astype(np.float64), u).reshape(nl, h * w, 3)
+        yhat = lafortune(laf[v], u).reshape(nl, h * w, 3)
         corr[v] = _histogram_polys(yhat, btf[v].reshape(nl, h * w, 3))
         rms[v] = float(np.mean(r))
-    meta = {"shape": [nv, nl, h, w], "iterations": int(iterations), "n_max": n_max,
-            "report": {"lafortune_rms_mean": float(rms.mean())}}
-    model = PLMRFModel({"lafortune": laf, "correction": corr}, meta, make_aux(view_dirs, light_dirs))
-    rec = model.reconstruct()
-    if not np.all(np.isfinite(rec)):
+
+    # Views are independent and numpy releases the GIL in its array loops: one thread per core.
+    with ThreadPoolExecutor(max_workers=max(1, min(nv, os.cpu_count() or 1))) as pool:
+        list(pool.map(one_view, range(nv)))
+    return assemble(laf, corr, rms, (nv, nl, h, w), int(iterations), n_max, view_dirs, light_dirs)
+
+
+def assemble(laf, corr, rms, shape, iterations: int, n_max: float, view_dirs=None, light_dirs=None) -> PLMRFModel:
+    """The model from its parts, checked finite (shared by the in-memory and out-of-core fits)."""
+    if not (np.all(np.isfinite(laf)) and np.all(np.isfinite(corr))):
         raise ModelError("plm-rf: fitted model is not finite (please report: this is a bug)")
-    return model
+    meta = {"shape": [int(x) for x in shape], "iterations": int(iterations), "n_max": n_max,
+            "report": {"lafortune_rms_mean": float(np.mean(rms))}}
+    return PLMRFModel({"lafortune": laf, "correction": corr}, meta, make_aux(view_dirs, light_dirs))
 
 
 def load(directory) -> PLMRFModel:

@@ -51,25 +51,39 @@ class PTMRFModel(BTFModel):
         return np.tensordot(b, self.arrays["coefficients"][int(view_index)], axes=(1, 0))
 
 
+def design_pinv(light_dirs, rcond: float = 1e-6) -> tuple[np.ndarray, dict]:
+    """Pseudo-inverse (6, n_i) of the eq. 2 design matrix with singular values below ``rcond``
+    times the largest dropped, and the fit report (rank, condition number)."""
+    a = design(dirs_to_vectors(light_dirs))                       # (n_i, 6)
+    u, s, vt = np.linalg.svd(a, full_matrices=False)
+    keep = s > rcond * s[0] if s[0] > 0 else np.zeros_like(s, dtype=bool)
+    if not keep.any():
+        raise ModelError("ptm-rf: light directions give an all-zero design matrix")
+    pinv = (vt[keep].T / s[keep]) @ u[:, keep].T
+    rank = int(keep.sum())
+    return pinv, {"design_rank": rank, "design_condition": float(s[0] / s[keep][-1]), "underdetermined": rank < 6}
+
+
+def coefficients(pinv: np.ndarray, block: np.ndarray) -> np.ndarray:
+    """Eq. 2 coefficients (n_v, 6, ...) of ``block`` (n_v, n_i, ...): per texel, so any texel block."""
+    nv, nl = block.shape[:2]
+    coef = np.einsum("pi,vik->vpk", pinv.astype(np.float32), block.reshape(nv, nl, -1), optimize=True)
+    return coef.reshape((nv, 6) + block.shape[2:]).astype(np.float32, copy=False)
+
+
 def fit(btf: np.ndarray, light_dirs, view_dirs=None, rcond: float = 1e-6) -> PTMRFModel:
     """Fit eq. 2 per view, texel and channel. ``light_dirs`` (n_lights, 2) degrees is required."""
     btf = check_btf(btf)
     nv, nl, h, w, _ = btf.shape
     light_dirs = check_dirs(light_dirs, nl, "light", required=True)
     view_dirs = check_dirs(view_dirs, nv, "view")
-    a = design(dirs_to_vectors(light_dirs))                       # (n_i, 6)
-    u, s, vt = np.linalg.svd(a, full_matrices=False)
-    keep = s > rcond * s[0] if s[0] > 0 else np.zeros_like(s, dtype=bool)
-    if not keep.any():
-        raise ModelError("ptm-rf: light directions give an all-zero design matrix")
-    pinv = (vt[keep].T / s[keep]) @ u[:, keep].T                  # (6, n_i)
-    rank = int(keep.sum())
-    cond = float(s[0] / s[keep][-1])
-    data = btf.reshape(nv, nl, -1)
-    coef = np.einsum("pi,vik->vpk", pinv.astype(np.float32), data, optimize=True)
-    coef = coef.reshape(nv, 6, h, w, 3).astype(np.float32)
-    meta = {"shape": [nv, nl, h, w], "rcond": rcond,
-            "report": {"design_rank": rank, "design_condition": cond, "underdetermined": rank < 6}}
+    pinv, report = design_pinv(light_dirs, rcond)
+    return assemble(coefficients(pinv, btf), report, (nv, nl, h, w), rcond, view_dirs, light_dirs)
+
+
+def assemble(coef: np.ndarray, report: dict, shape, rcond: float, view_dirs=None, light_dirs=None) -> PTMRFModel:
+    """The model from its coefficients (shared by the in-memory and out-of-core fits)."""
+    meta = {"shape": [int(x) for x in shape], "rcond": rcond, "report": report}
     return PTMRFModel({"coefficients": coef}, meta, make_aux(view_dirs, light_dirs))
 
 

@@ -12,7 +12,15 @@ Arrays
                     directions); see docs/formats.md
 Attributes
     ``format`` = "btfrig-btf", ``version`` = 1, ``frame`` (the sample-frame convention),
-    ``pixel_pitch_mm`` (size of one rectified texel on the sample), ``units`` and free provenance.
+    ``pixel_pitch_mm`` (size of one rectified texel on the sample), ``units``, ``chunking`` (below)
+    and free provenance.
+
+Chunking: two layouts serve the two access patterns of the stack. ``images`` (one chunk per
+image, (1, 1, H, W, 3)) is what rectification writes; ``pixelwise`` (every direction of a square
+texel block per chunk, (n_views, n_lights, b, b, 3)) is what the per-texel and out-of-core model
+fits read. ``btfrig rechunk`` converts between them, streaming (btfrig.scale.rechunk). The
+attribute ``chunking`` = {"layout": ..., "btf": [chunk shape], "valid": [chunk shape]} records
+which one a store has; a store without it (written before it existed) is one image per chunk.
 """
 
 from __future__ import annotations
@@ -27,6 +35,7 @@ from btfrig.core.errors import InputError
 
 FORMAT_NAME = "btfrig-btf"
 FORMAT_VERSION = 1
+LAYOUTS = ("images", "pixelwise")
 FRAME_CONVENTION = (
     "sample frame: z = surface normal, x = sample reference edge, "
     "phi counter-clockwise from +x seen from above; theta from +z; degrees"
@@ -66,8 +75,11 @@ class BTFData:
 
 def create_btf(path: Path, n_views: int, n_lights: int, height: int, width: int,
                view_dirs: np.ndarray, light_dirs: np.ndarray, pixel_pitch_mm: float,
-               dtype: str = "float16", attrs: dict | None = None, with_valid: bool = True) -> zarr.Group:
-    """Create an empty ``btf.zarr`` to be filled image by image (one chunk per image)."""
+               dtype: str = "float16", attrs: dict | None = None, with_valid: bool = True,
+               layout: str = "images", block: int | None = None) -> zarr.Group:
+    """Create an empty ``btf.zarr``: to be filled image by image (``layout='images'``, one chunk per
+    image) or texel block by texel block (``'pixelwise'``, ``block`` x ``block`` texels with every
+    direction per chunk; default :func:`default_block`)."""
     view_dirs = np.asarray(view_dirs, dtype=np.float64)
     light_dirs = np.asarray(light_dirs, dtype=np.float64)
     if view_dirs.shape != (n_views, 2) or light_dirs.shape != (n_lights, 2):
@@ -76,14 +88,15 @@ def create_btf(path: Path, n_views: int, n_lights: int, height: int, width: int,
             f"got {view_dirs.shape} and {light_dirs.shape}")
     if dtype not in ("float16", "float32"):
         raise BTFFormatError(f"{path}: dtype must be float16 or float32, got {dtype!r}")
+    chunks = layout_chunks(layout, (n_views, n_lights, height, width, 3), np.dtype(dtype).itemsize, block)
     root = zarr.open_group(str(path), mode="w", zarr_format=3)
     root.create_array("btf", shape=(n_views, n_lights, height, width, 3), dtype=dtype,
-                      chunks=(1, 1, height, width, 3), fill_value=np.nan)
+                      chunks=chunks, fill_value=np.nan)
     root.create_array("view_dirs", data=view_dirs)
     root.create_array("light_dirs", data=light_dirs)
     if with_valid:
         root.create_array("valid", shape=(n_views, n_lights, height, width), dtype="bool",
-                          chunks=(1, 1, height, width), fill_value=False)
+                          chunks=chunks[:4], fill_value=False)
     root.attrs.update({
         "format": FORMAT_NAME,
         "version": FORMAT_VERSION,
@@ -91,6 +104,7 @@ def create_btf(path: Path, n_views: int, n_lights: int, height: int, width: int,
         "pixel_pitch_mm": float(pixel_pitch_mm),
         "units": "scene-linear radiance, relative",
         **(attrs or {}),
+        "chunking": chunking_attr(layout, chunks, with_valid),
     })
     return root
 
@@ -127,6 +141,53 @@ def seal_btf(path: Path) -> str:
     digest = content_digest(path)
     zarr.open_group(str(path), mode="r+").attrs["content_sha256"] = digest
     return digest
+
+
+def chunking_attr(layout: str, chunks, with_valid: bool = True) -> dict:
+    """The ``chunking`` attribute for a layout (``images`` or ``pixelwise``) and its btf chunks."""
+    if layout not in LAYOUTS:
+        raise BTFFormatError(f"chunk layout must be one of {', '.join(LAYOUTS)}, got {layout!r}")
+    chunks = [int(c) for c in chunks]
+    out = {"layout": layout, "btf": chunks}
+    if with_valid:
+        out["valid"] = chunks[:4]
+    return out
+
+
+#: uncompressed bytes a pixelwise chunk aims at (a texel block with every direction)
+PIXELWISE_CHUNK_BYTES = 32 * 2 ** 20
+
+
+def default_block(n_views: int, n_lights: int, itemsize: int, height: int, width: int) -> int:
+    """Side b of the square texel block of a pixelwise chunk: the largest power of two with
+    n_views n_lights b^2 3 itemsize <= 32 MiB (81 x 81 directions: 16 in float32 and float16),
+    at least 1 and at most the image's larger side."""
+    per_texel = n_views * n_lights * 3 * itemsize
+    b = 1
+    while 4 * b * b * per_texel <= PIXELWISE_CHUNK_BYTES and b < max(height, width):
+        b *= 2
+    return b
+
+
+def layout_chunks(layout: str, shape, itemsize: int, block: int | None = None) -> tuple[int, ...]:
+    """Chunk shape of the btf array (n_v, n_i, H, W, 3) in a layout."""
+    nv, nl, h, w, _ = shape
+    if layout == "images":
+        return (1, 1, h, w, 3)
+    if layout == "pixelwise":
+        b = int(block) if block else default_block(nv, nl, itemsize, h, w)
+        if b < 1:
+            raise BTFFormatError(f"texel block must be >= 1, got {block}")
+        return (nv, nl, min(b, h), min(b, w), 3)
+    raise BTFFormatError(f"chunk layout must be one of {', '.join(LAYOUTS)}, got {layout!r}")
+
+
+def chunk_layout(attrs: dict) -> str:
+    """The layout a store's attributes record (``images`` when it predates the attribute)."""
+    layout = (attrs.get("chunking") or {}).get("layout", "images")
+    if layout not in LAYOUTS:
+        raise BTFFormatError(f"attribute chunking.layout is {layout!r}, expected one of {', '.join(LAYOUTS)}")
+    return layout
 
 
 def write_btf(path: Path, btf: np.ndarray, view_dirs: np.ndarray, light_dirs: np.ndarray,

@@ -1,0 +1,551 @@
+"""Out-of-core model fits: a btf.zarr read texel block by texel block with dask.array, the
+per-block numerics of ``btfrig.models``, and only small reductions in the driver.
+
+The store must be in the ``pixelwise`` layout (every direction of a b x b texel block per chunk;
+``btfrig rechunk SRC --for pixelwise``), so a block is a set of whole columns of every method's
+matrix. Per method ([FH09] J. Filip, M. Haindl, TPAMI 31(11), 2009, sections 4.1-4.2):
+
+``ptm-rf`` (eq. 2)
+    one pass: the coefficients are the design pseudo-inverse times each block.
+``pca-rf`` (eq. 5)
+    pass 1 sums each view's n_i x n_i Gram matrix of the centred field over the blocks (the mean
+    over lights is per texel, so it is local), the driver eigen-decomposes the n_v small
+    matrices, pass 2 projects each block onto the eigenvectors. Exactly the in-memory fit.
+``pca-btf`` (eq. 6)
+    the same randomized range finder as the in-memory fit (:func:`btfrig.models.linalg.randomized_svd`:
+    the same Gaussian test matrix, LU between power steps, QR at the end), each product with the
+    (n_i n_v x 3 n) matrix streamed over the blocks: X Omega and X Z are sums of block products,
+    X^T Q has one block of rows per texel block. 2 + 2 ``n_iter`` passes. ``solver='exact'`` sums
+    the n_i n_v x n_i n_v Gram matrix instead (one pass; for small direction counts).
+``plm-rf`` (eqs. 3-4)
+    pass 1 runs the per-texel Levenberg-Marquardt of eq. 3 on each block; the per-image polynomial
+    of eq. 4 maps sorted model values to sorted measured ones, which needs every texel of an
+    image: its normal equations are power sums (exact, summed over blocks) and one rank-paired
+    cross term, taken from the two quantile functions of the image (pass 2: histograms on a
+    square-root scale, 256 bins, linear within a bin), and the identity fallback compares exact
+    squared errors (pass 3).
+
+Memory: a worker holds a few blocks (block bytes x a small factor, docs/scale.md gives the
+measured model) and the driver the model being built (its ``stored_bytes``) plus, for PCA BTF,
+three (3 n x l) float32 matrices. Nothing scales with the BTF except the model.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from btfrig.core.directions import dirs_to_vectors
+from btfrig.core.errors import InputError
+from btfrig.formats.btfzarr import BTFData, chunk_layout, open_btf
+from btfrig.models import pca_btf, pca_rf, plm_rf, ptm_rf
+from btfrig.models.base import ModelError, check_dirs
+from btfrig.scale.cluster import DaskSession, Progress
+
+#: methods with an out-of-core fit
+METHODS = ("ptm-rf", "pca-rf", "pca-btf", "plm-rf")
+
+
+class LayoutError(InputError):
+    """The store's chunks are not texel blocks with every direction."""
+
+
+@dataclass
+class Blocks:
+    """The lazily read BTF as a list of texel blocks."""
+
+    data: BTFData
+    array: object                 # dask.array (n_v, n_i, H, W, 3)
+    regions: list                 # (slice rows, slice cols) per block
+    tasks: list                   # dask delayed, one float32 block each
+
+    @property
+    def shape(self):
+        return tuple(self.array.shape)
+
+    @property
+    def block_bytes(self) -> int:
+        nv, nl = self.shape[:2]
+        c = self.array.chunks
+        return nv * nl * max(c[2]) * max(c[3]) * 3 * 4
+
+
+def _as_float32(block):
+    return np.asarray(block, dtype=np.float32)
+
+
+def open_blocks(path) -> Blocks:
+    """Open a pixelwise btf.zarr as texel blocks (a :class:`LayoutError` for another layout)."""
+    import dask
+    import dask.array as da
+
+    data = open_btf(Path(path), load=False)
+    arr = data.btf
+    nv, nl, h, w, _ = arr.shape
+    ch = tuple(arr.chunks)
+    if ch[0] != nv or ch[1] != nl or ch[4] != 3:
+        raise LayoutError(f"{path}: chunks {ch} ({chunk_layout(data.attrs)} layout) do not hold every direction "
+                          "of a texel block; run `btfrig rechunk SRC --for pixelwise` first")
+    x = da.from_zarr(arr)
+    regions, tasks = [], []
+    for (i, j), blk in np.ndenumerate(x.to_delayed()[0, 0, :, :, 0]):
+        r = slice(i * ch[2], min((i + 1) * ch[2], h))
+        c = slice(j * ch[3], min((j + 1) * ch[3], w))
+        regions.append((r, c))
+        tasks.append(dask.delayed(_as_float32)(blk))
+    return Blocks(data, x, regions, tasks)
+
+
+def run_blocks(session: DaskSession, tasks: list, on_result, progress: Progress | None = None) -> None:
+    """Compute ``tasks`` (one per block) and hand each result to ``on_result(index, value)`` in the
+    driver as it arrives, so results never pile up. Threaded: ``on_result`` runs under a lock
+    in the worker thread; distributed: in the client as futures complete."""
+    import dask
+
+    if session.client is None:
+        lock = threading.Lock()
+
+        def deliver(i, value):
+            with lock:
+                on_result(i, value)
+                if progress:
+                    progress.step()
+
+        dask.compute(*[dask.delayed(deliver)(i, t) for i, t in enumerate(tasks)])
+        return
+    from distributed import as_completed
+
+    futures = session.client.compute(tasks)
+    index = {f.key: i for i, f in enumerate(futures)}
+    for fut, value in as_completed(futures, with_results=True):
+        on_result(index[fut.key], value)
+        fut.release()
+        if progress:
+            progress.step()
+
+
+def _share(session: DaskSession, value):
+    """A numpy array every task reads: scattered once to a cluster, passed as is to threads."""
+    if session.client is None:
+        return value
+    return session.client.scatter(value, broadcast=True, hash=False)
+
+
+def _check_finite(nonfinite: int, what: str) -> None:
+    if nonfinite:
+        raise ModelError(f"btf has {nonfinite} non-finite values ({what})")
+
+
+# ---- per-block functions (module level: picklable for a distributed cluster) -----------------
+
+def _ptm_block(block, pinv):
+    return ptm_rf.coefficients(pinv, block), int(np.count_nonzero(~np.isfinite(block)))
+
+
+def _pcarf_grams(block):
+    gram, mean = pca_rf.reflectance_grams(block)
+    return gram, mean.astype(np.float32), int(np.count_nonzero(~np.isfinite(block)))
+
+
+def _pcarf_project(block, mean, u, s):
+    return pca_rf.reflectance_eigenimages(block, mean.astype(np.float64), u, s)
+
+
+def _pcabtf_first(block, omega_block):
+    nv, nl = block.shape[:2]
+    a = block.reshape(nv * nl, -1)
+    mu = a.mean(axis=0, dtype=np.float64).astype(np.float32)
+    x = a - mu
+    return (mu, float(np.einsum("ij,ij->", x, x, dtype=np.float64)), float(np.max(np.abs(x))) if x.size else 0.0,
+            int(np.count_nonzero(~np.isfinite(a))), (x @ omega_block).astype(np.float64))
+
+
+def _pcabtf_gram(block, mu):
+    nv, nl = block.shape[:2]
+    x = block.reshape(nv * nl, -1) - mu
+    return x.astype(np.float64) @ x.T.astype(np.float64)
+
+
+def _pcabtf_xt(block, mu, q):
+    nv, nl = block.shape[:2]
+    return (block.reshape(nv * nl, -1) - mu).T @ q
+
+
+def _pcabtf_x(block, mu, z):
+    nv, nl = block.shape[:2]
+    return ((block.reshape(nv * nl, -1) - mu) @ z).astype(np.float64)
+
+
+def _plm_lm(block, u, iterations, n_max):
+    nv, nl = block.shape[:2]
+    params = np.empty((nv, 5) + block.shape[2:], np.float32)
+    rms = np.empty(nv)
+    for v in range(nv):
+        p, r = plm_rf.fit_lafortune(block[v].reshape(nl, -1), u, iterations, n_max)
+        params[v] = p.reshape((5,) + block.shape[2:])
+        rms[v] = float(np.sum(r))
+    stats = _plm_stats(block, params, u)
+    return params, rms, stats, int(np.count_nonzero(~np.isfinite(block)))
+
+
+def _plm_series(block, params, u):
+    """Model and measured values per image and channel: (n_v n_i 3, texels) float64 each."""
+    nv, nl = block.shape[:2]
+    y = np.stack([plm_rf.lafortune(params[v], u) for v in range(nv)])            # (nv, nl, b, b, 3)
+    y = np.moveaxis(y.reshape(nv, nl, -1, 3), 3, 2).reshape(nv * nl * 3, -1).astype(np.float64)
+    r = np.moveaxis(block.reshape(nv, nl, -1, 3), 3, 2).reshape(nv * nl * 3, -1).astype(np.float64)
+    return y, r
+
+
+def _plm_stats(block, params, u, degree=plm_rf.DEGREE):
+    y, r = _plm_series(block, params, u)
+    sums = np.empty((y.shape[0], 2 * degree + 1))
+    yp = np.ones_like(y)
+    for j in range(2 * degree + 1):
+        sums[:, j] = yp.sum(axis=1)
+        yp *= y
+    return {"ymax": np.max(np.abs(y), axis=1), "rmin": r.min(axis=1), "rmax": r.max(axis=1),
+            "rsum": r.sum(axis=1), "ysums": sums}
+
+
+HIST_BINS = 256
+
+
+def _sqrt_bins(values, lo, hi, bins=HIST_BINS):
+    """Per-row histogram of ``values`` (m, P) on [lo, hi] with bins uniform in sqrt(v - lo)."""
+    span = np.where(hi > lo, hi - lo, 1.0)
+    t = np.sqrt(np.clip((values - lo[:, None]) / span[:, None], 0.0, 1.0))
+    idx = np.minimum((t * bins).astype(np.int64), bins - 1)
+    rows = np.arange(values.shape[0])[:, None]
+    out = np.zeros((values.shape[0], bins), np.int32)
+    np.add.at(out, (np.broadcast_to(rows, idx.shape), idx), 1)
+    return out
+
+
+def _plm_hist(block, params, u, scale, rmin, rmax):
+    y, r = _plm_series(block, params, u)
+    return _sqrt_bins(y, np.zeros_like(scale), scale), _sqrt_bins(r, rmin, rmax)
+
+
+def _plm_errors(block, params, u, coef, ident):
+    y, r = _plm_series(block, params, u)
+    pc = plm_rf._poly(coef[:, None, :], y)
+    big = np.any(np.abs(pc) >= np.finfo(np.float32).max, axis=1)
+    err_c = np.sum((pc - r) ** 2, axis=1)
+    err_i = np.sum((plm_rf._poly(ident[:, None, :], y) - r) ** 2, axis=1)
+    return err_c, err_i, big
+
+
+def _quantiles(hist, lo, hi, levels):
+    """Quantile function at ``levels`` (Q,) in (0, 1) from sqrt-scale histograms (m, B)."""
+    m, bins = hist.shape
+    cdf = np.concatenate([np.zeros((m, 1)), np.cumsum(hist, axis=1)], axis=1)
+    cdf /= np.maximum(cdf[:, -1:], 1)
+    edges = (np.arange(bins + 1) / bins) ** 2
+    out = np.empty((m, len(levels)))
+    for i in range(m):
+        out[i] = np.interp(levels, cdf[i], edges)
+    return lo[:, None] + out * np.where(hi > lo, hi - lo, 0.0)[:, None]
+
+
+# ---- the fits ------------------------------------------------------------------------------------
+
+def fit(method: str, path, session: DaskSession, *, k: int | None = None, clusters: int | None = None,
+        seed: int = 0, quiet: bool = False, **extra):
+    """Fit ``method`` out of core on the pixelwise btf.zarr at ``path``; returns the model (same
+    class and arrays as the in-memory fit)."""
+    from btfrig.models import registry
+
+    entry = registry.method(method)
+    if method not in METHODS:
+        raise ModelError(f"{method}: no out-of-core fit (those with one: {', '.join(METHODS)})")
+    bad = sorted(set(extra) - set(entry.extra))
+    if bad:
+        raise ModelError(f"{method}: option(s) {', '.join(bad)} not applicable to this method")
+    blocks = open_blocks(path)
+    if method == "ptm-rf":
+        return fit_ptm_rf(blocks, session, quiet=quiet, **extra)
+    if method == "pca-rf":
+        return fit_pca_rf(blocks, session, k if k is not None else entry.defaults["k"], quiet=quiet)
+    if method == "pca-btf":
+        return fit_pca_btf(blocks, session, k if k is not None else entry.defaults["k"], seed=seed, quiet=quiet,
+                           **extra)
+    return fit_plm_rf(blocks, session, quiet=quiet, **extra)
+
+
+def fit_ptm_rf(blocks: Blocks, session: DaskSession, rcond: float = 1e-6, quiet: bool = False):
+    import dask
+
+    d = blocks.data
+    nv, nl, h, w, _ = blocks.shape
+    light_dirs = check_dirs(d.light_dirs, nl, "light", required=True)
+    pinv, report = ptm_rf.design_pinv(light_dirs, rcond)
+    coef = np.empty((nv, 6, h, w, 3), np.float32)
+    bad = [0]
+    shared = _share(session, pinv)
+
+    def put(i, res):
+        r, c = blocks.regions[i]
+        coef[:, :, r, c] = res[0]
+        bad[0] += res[1]
+
+    with Progress("ptm-rf: coefficients per texel block", len(blocks.tasks), quiet) as prog:
+        run_blocks(session, [dask.delayed(_ptm_block)(t, shared) for t in blocks.tasks], put, prog)
+    _check_finite(bad[0], "ptm-rf")
+    return ptm_rf.assemble(coef, report, (nv, nl, h, w), rcond, d.view_dirs, light_dirs)
+
+
+def fit_pca_rf(blocks: Blocks, session: DaskSession, n_components: int, quiet: bool = False):
+    import dask
+
+    d = blocks.data
+    nv, nl, h, w, _ = blocks.shape
+    k = pca_rf.effective_k(n_components, nl, h * w * 3)
+    gram = np.zeros((nv, nl, nl))
+    mean = np.empty((nv, h, w, 3), np.float32)
+    bad = [0]
+
+    def add(i, res):
+        nonlocal gram
+        r, c = blocks.regions[i]
+        gram += res[0]
+        mean[:, r, c] = res[1].reshape((nv, r.stop - r.start, c.stop - c.start, 3))
+        bad[0] += res[2]
+
+    n = len(blocks.tasks)
+    with Progress("pca-rf: Gram matrices", 2 * n, quiet) as prog:
+        run_blocks(session, [dask.delayed(_pcarf_grams)(t) for t in blocks.tasks], add, prog)
+        _check_finite(bad[0], "pca-rf")
+        u, s, energy = pca_rf.reflectance_basis(gram, k)
+        eig = np.empty((nv, k, h, w, 3), np.float32)
+        su, ss = _share(session, u), _share(session, s)
+
+        def put(i, res):
+            r, c = blocks.regions[i]
+            eig[:, :, r, c] = res.reshape((nv, k, r.stop - r.start, c.stop - c.start, 3))
+
+        prog.step("pca-rf: eigenimages", 0)
+        tasks = [dask.delayed(_pcarf_project)(t, mean[:, r, c].reshape(nv, -1), su, ss)
+                 for t, (r, c) in zip(blocks.tasks, blocks.regions)]
+        run_blocks(session, tasks, put, prog)
+    return pca_rf.assemble(eig.reshape(nv, k, -1), u, s, mean.reshape(nv, -1).astype(np.float64), energy,
+                           int(n_components), (nv, nl, h, w), d.view_dirs, d.light_dirs)
+
+
+def fit_pca_btf(blocks: Blocks, session: DaskSession, n_components: int, seed: int = 0, solver: str = "auto",
+                quiet: bool = False, oversample: int = 30, n_iter: int = 8):
+    """Eq. 6 out of core; ``solver`` 'auto' / 'exact' / 'randomized' as in the in-memory fit."""
+    import dask
+    from scipy.linalg import lu
+
+    d = blocks.data
+    nv, nl, h, w, _ = blocks.shape
+    m, n = nv * nl, h * w * 3
+    k_req = int(n_components)
+    if k_req < 1:
+        raise ModelError(f"pca-btf: n_components must be >= 1, got {n_components}")
+    k = min(k_req, m, n)
+    used = pca_btf.choose_solver(solver, (m, n), k)
+    if used not in ("exact", "randomized"):
+        raise ModelError(f"pca-btf: unknown solver {solver!r} (exact, randomized, auto)")
+    ell = min(k + oversample, m, n)
+    # the in-memory fit's test matrix, drawn the same way, seen as (H, W, 3, ell) texel rows
+    omega = np.random.default_rng(seed).standard_normal((n, ell)).astype(np.float32).reshape(h, w, 3, ell)
+    mu = np.empty((h, w, 3), np.float32)
+    acc = {"tot": 0.0, "max": 0.0, "bad": 0, "y": np.zeros((m, ell))}
+
+    def cols(i):
+        r, c = blocks.regions[i]
+        return r, c, (r.stop - r.start) * (c.stop - c.start) * 3
+
+    def first(i, res):
+        r, c, nb = cols(i)
+        mu[r, c] = res[0].reshape(r.stop - r.start, c.stop - c.start, 3)
+        acc["tot"] += res[1]
+        acc["max"] = max(acc["max"], res[2])
+        acc["bad"] += res[3]
+        acc["y"] += res[4]
+
+    nb_tasks = len(blocks.tasks)
+    passes = 2 if used == "exact" else 2 + 2 * n_iter
+    with Progress(f"pca-btf ({used}): pass 1 of {passes}", passes * nb_tasks, quiet) as prog:
+        run_blocks(session, [dask.delayed(_pcabtf_first)(t, omega[r, c].reshape(-1, ell))
+                             for t, (r, c) in zip(blocks.tasks, blocks.regions)], first, prog)
+        _check_finite(acc["bad"], "pca-btf")
+        mus = [mu[r, c].reshape(-1) for r, c in blocks.regions]
+        if acc["max"] == 0.0:      # constant BTF: the mean is exact
+            zeros = np.zeros
+            return pca_btf.assemble(zeros((m, k), np.float32), zeros(k, np.float32), zeros((k, n), np.float32),
+                                    mu, acc["tot"], k_req, "none (constant)", (nv, nl, h, w), d.view_dirs,
+                                    d.light_dirs)
+        if used == "exact":
+            g = np.zeros((m, m))
+
+            def add_g(i, res):
+                nonlocal g
+                g += res
+
+            prog.step("pca-btf (exact): Gram matrix", 0)
+            run_blocks(session, [dask.delayed(_pcabtf_gram)(t, mu_b) for t, mu_b in zip(blocks.tasks, mus)],
+                       add_g, prog)
+            vals, vecs = np.linalg.eigh(g)
+            order = np.argsort(vals)[::-1][:k]
+            s = np.sqrt(np.clip(vals[order], 0.0, None))
+            good = s > (s[0] * 1e-7 if s[0] > 0 else np.inf)
+            u = vecs[:, order]
+            vt = np.zeros((k, h, w, 3))
+            su = _share(session, u)
+
+            def put_v(i, res):
+                r, c, _ = cols(i)
+                vt[:, r, c] = res.T.reshape(k, r.stop - r.start, c.stop - c.start, 3)
+
+            # V^T = diag(1/s) U^T X: one more pass, counted in the Gram pass's budget
+            run_blocks(session, [dask.delayed(_pcabtf_xt)(t, mu_b, su) for t, mu_b in zip(blocks.tasks, mus)],
+                       put_v, None)
+            vt = vt.reshape(k, n)
+            vt = np.where(good[:, None], vt / np.where(good, s, 1.0)[:, None], 0.0)
+            s = np.where(good, s, 0.0)
+            return pca_btf.assemble(u.astype(np.float32), s.astype(np.float32), vt.astype(np.float32), mu,
+                                    acc["tot"], k_req, used, (nv, nl, h, w), d.view_dirs, d.light_dirs)
+
+        def xt(q, label):
+            """Z = X^T q, (H, W, 3, l) float32, one block of rows per texel block."""
+            z = np.empty((h, w, 3, q.shape[1]), np.float32)
+            sq = _share(session, q.astype(np.float32))
+
+            def put(i, res):
+                r, c, _ = cols(i)
+                z[r, c] = res.reshape(r.stop - r.start, c.stop - c.start, 3, -1)
+
+            prog.step(label, 0)
+            run_blocks(session, [dask.delayed(_pcabtf_xt)(t, mu_b, sq) for t, mu_b in zip(blocks.tasks, mus)],
+                       put, prog)
+            return z.reshape(n, -1)
+
+        def x(z, label):
+            """Y = X z, (m, l) summed over the blocks in float64."""
+            y = np.zeros((m, z.shape[1]))
+            z4 = z.reshape(h, w, 3, -1)
+
+            def add(i, res):
+                nonlocal y
+                y += res
+
+            prog.step(label, 0)
+            run_blocks(session, [dask.delayed(_pcabtf_x)(t, mu_b, np.ascontiguousarray(z4[r, c]).reshape(-1, z.shape[1]))
+                                 for t, mu_b, (r, c) in zip(blocks.tasks, mus, blocks.regions)], add, prog)
+            return y.astype(np.float32)
+
+        q = acc["y"].astype(np.float32)
+        done = 1
+        for it in range(n_iter):
+            q, _ = lu(q, permute_l=True, check_finite=False)
+            done += 1
+            z = xt(q, f"pca-btf: pass {done} of {passes} (power step {it + 1}, X^T Q)")
+            z, _ = lu(z, permute_l=True, check_finite=False)
+            done += 1
+            q = x(z, f"pca-btf: pass {done} of {passes} (power step {it + 1}, X Z)")
+            del z
+        q, _ = np.linalg.qr(q)
+        done += 1
+        b = xt(q, f"pca-btf: pass {done} of {passes} (B = Q^T X)").T          # (l, n)
+        ub, s, vt = np.linalg.svd(b, full_matrices=False)
+        del b
+        u = q @ ub
+    return pca_btf.assemble(u[:, :k], s[:k], vt[:k], mu, acc["tot"], k_req, used, (nv, nl, h, w),
+                            d.view_dirs, d.light_dirs)
+
+
+def fit_plm_rf(blocks: Blocks, session: DaskSession, iterations: int = 6, n_max: float = 256.0,
+               quiet: bool = False):
+    import dask
+
+    d = blocks.data
+    nv, nl, h, w, _ = blocks.shape
+    light_dirs = check_dirs(d.light_dirs, nl, "light", required=True)
+    u = dirs_to_vectors(light_dirs)
+    mrows = nv * nl * 3
+    laf = np.empty((nv, 5, h, w, 3), np.float32)
+    acc = {"rms": 0.0, "bad": 0, "ymax": np.zeros(mrows), "rmin": np.full(mrows, np.inf),
+           "rmax": np.full(mrows, -np.inf), "rsum": np.zeros(mrows), "ysums": np.zeros((mrows, 2 * plm_rf.DEGREE + 1))}
+
+    def first(i, res):
+        r, c = blocks.regions[i]
+        laf[:, :, r, c] = res[0]
+        acc["rms"] += float(np.sum(res[1]))
+        st = res[2]
+        acc["ymax"] = np.maximum(acc["ymax"], st["ymax"])
+        acc["rmin"] = np.minimum(acc["rmin"], st["rmin"])
+        acc["rmax"] = np.maximum(acc["rmax"], st["rmax"])
+        acc["rsum"] += st["rsum"]
+        acc["ysums"] += st["ysums"]
+        acc["bad"] += res[3]
+
+    nt = len(blocks.tasks)
+    with Progress("plm-rf: Lafortune lobes (eq. 3)", 3 * nt, quiet) as prog:
+        run_blocks(session, [dask.delayed(_plm_lm)(t, u, int(iterations), n_max) for t in blocks.tasks], first, prog)
+        _check_finite(acc["bad"], "plm-rf")
+        scale = acc["ymax"]
+        params = [laf[:, :, r, c] for r, c in blocks.regions]
+        hy = np.zeros((mrows, HIST_BINS), np.int64)
+        hr = np.zeros((mrows, HIST_BINS), np.int64)
+
+        def add_h(i, res):
+            hy[:] += res[0]
+            hr[:] += res[1]
+
+        prog.step("plm-rf: image histograms (eq. 4)", 0)
+        sh = [_share(session, a) for a in (scale, acc["rmin"], acc["rmax"])]
+        run_blocks(session, [dask.delayed(_plm_hist)(t, p, u, *sh) for t, p in zip(blocks.tasks, params)],
+                   add_h, prog)
+        npx = h * w
+        q = min(npx, 4096)
+        levels = (np.arange(q) + 0.5) / q
+        tq = _quantiles(hy, np.zeros(mrows), scale, levels) / np.where(scale > 0, scale, 1.0)[:, None]
+        rq = _quantiles(hr, acc["rmin"], acc["rmax"], levels)
+        _, atb = plm_rf.correction_moments(tq, rq)
+        atb *= npx / q
+        safe = np.where(scale > 0, scale, 1.0)[:, None] ** np.arange(2 * plm_rf.DEGREE + 1)
+        tsums = acc["ysums"] / safe
+        idx = np.arange(plm_rf.DEGREE + 1)
+        ata = tsums[:, idx[:, None] + idx[None, :]]
+        coef, ident = plm_rf.correction_candidates(ata, atb, scale, acc["rsum"] / npx)
+        err_c, err_i = np.zeros(mrows), np.zeros(mrows)
+        big = np.zeros(mrows, bool)
+
+        def add_e(i, res):
+            err_c[:] += res[0]
+            err_i[:] += res[1]
+            big[:] |= res[2]
+
+        prog.step("plm-rf: correction check", 0)
+        sc, si = _share(session, coef), _share(session, ident)
+        run_blocks(session, [dask.delayed(_plm_errors)(t, p, u, sc, si) for t, p in zip(blocks.tasks, params)],
+                   add_e, prog)
+    use = ~big & np.isfinite(err_c) & (err_c < err_i)
+    corr = np.where(use[:, None], coef, ident).reshape(nv, nl, 3, plm_rf.DEGREE + 1).astype(np.float32)
+    rms = np.array([acc["rms"] / (h * w * 3 * nv)])
+    return plm_rf.assemble(laf, corr, rms, (nv, nl, h, w), int(iterations), n_max, d.view_dirs, light_dirs)
+
+
+def memory_model(shape, block: int, itemsize: int = 4, k: int = 41, oversample: int = 30) -> dict:
+    """Bytes a worker and the driver hold for the out-of-core PCA BTF fit of ``shape``
+    (n_v, n_i, H, W): the coefficients are measured (docs/scale.md, benchmarks/bench_scale.py)."""
+    nv, nl, h, w = shape[:4]
+    ell = min(k + oversample, nv * nl, h * w * 3)
+    blk = nv * nl * block * block * 3 * 4
+    raw = nv * nl * block * block * 3 * itemsize
+    n = h * w * 3
+    return {"block_bytes_float32": blk, "block_bytes_stored": raw,
+            "worker_bytes": int(3 * blk + raw + block * block * 3 * ell * 4 + nv * nl * ell * 8),
+            "driver_bytes": int(3 * n * ell * 4 + 2 * nv * nl * ell * 8 + n * 4),
+            "passes": 2 + 2 * 8, "note": "worker: the float32 block, its centred copy and product; driver: "
+                                         "Z, its LU factor and B (3 n x l float32)"}
+
+
+def block_side(blocks: Blocks) -> int:
+    return int(max(blocks.array.chunks[2]))
