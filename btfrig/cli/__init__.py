@@ -48,6 +48,7 @@ COMMAND_MODULES = [
     "btfrig.cli.models",
     "btfrig.cli.devices",
     "btfrig.cli.pipeline",
+    "btfrig.cli.scale",
 ]
 
 

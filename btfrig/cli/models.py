@@ -77,9 +77,11 @@ def _extra_options(args) -> dict:
 
 def cmd_fit(args) -> int:
     from btfrig.formats.btfzarr import BTFFormatError
-    from btfrig.models import metrics, registry
+    from btfrig.models import registry
     from btfrig.models.base import ModelError
 
+    if args.scheduler or args.workers or args.out_of_core:
+        return _fit_out_of_core(args)
     try:
         path, data = _load_btf(args.src)
     except BTFFormatError as exc:
@@ -94,6 +96,40 @@ def cmd_fit(args) -> int:
         _err(f"{args.method}: {exc}")
         return EXIT_USAGE
     analysis = time.perf_counter() - t0
+    return _report_fit(args, path, model, analysis, data)
+
+
+def _fit_out_of_core(args) -> int:
+    """``btfrig fit`` on Dask: the store is read texel block by texel block (btfrig.scale.fit)."""
+    from btfrig.formats.btfzarr import chunk_layout, open_btf
+    from btfrig.scale import fit as scale_fit
+    from btfrig.scale.cluster import dask_session
+    from btfrig.scale.rechunk import rechunk_btf
+
+    path = resolve_btf(args.src)
+    if args.method not in scale_fit.METHODS:
+        _err(f"{args.method}: no out-of-core fit (methods with one: {', '.join(scale_fit.METHODS)}); "
+             "run without --scheduler/--workers/--out-of-core")
+        return EXIT_USAGE
+    quiet = bool(args.json or args.quiet)
+    if chunk_layout(open_btf(path, load=False).attrs) != "pixelwise":
+        if not quiet:
+            _err(f"{path} is chunked per image: rechunking it to texel blocks first "
+                 "(once; `btfrig rechunk SRC --for pixelwise` does this explicitly)")
+        rechunk_btf(path, "pixelwise", workers=args.workers or 2)
+    extra = _extra_options(args)
+    with dask_session(args.scheduler, args.workers, quiet=quiet) as session:
+        t0 = time.perf_counter()
+        model = scale_fit.fit(args.method, path, session, k=args.k, clusters=args.clusters, seed=args.seed,
+                              quiet=quiet, **extra)
+        analysis = time.perf_counter() - t0
+        described = session.describe()
+    return _report_fit(args, path, model, analysis, None, described)
+
+
+def _report_fit(args, path, model, analysis, data, dask_info=None) -> int:
+    from btfrig.models import metrics
+
     out = Path(args.out) if args.out else _default_model_dir(Path(args.src), path, args.method)
     model.save(out)
     from btfrig.verify import record_model_source
@@ -102,7 +138,12 @@ def cmd_fit(args) -> int:
     res = {"method": args.method, "btf": str(path), "model": str(out), "params": model.params,
            "analysis_s": analysis, "stored_bytes": model.stored_bytes,
            "compression_ratio": model.compression_ratio}
-    if model.pixelwise and args.method != "tiling":
+    if dask_info is not None:
+        res["dask"] = dask_info
+    if data is None:
+        res["mae_lab"] = None
+        res["mae_lab_note"] = "out-of-core fit: the BTF is not loaded; use btfrig compare on a crop"
+    elif model.pixelwise and args.method != "tiling":
         t0 = time.perf_counter()
         rec = model.reconstruct()
         res["synthesis_s"] = time.perf_counter() - t0
@@ -264,6 +305,7 @@ def cmd_compare(args) -> int:
 
 def register(subparsers) -> None:
     from btfrig.models.registry import METHODS
+    from btfrig.scale.cluster import add_arguments
 
     p = subparsers.add_parser("fit", help="fit a BTF model ([FH09] sec. 4-5) to a btf.zarr")
     p.add_argument("src", help="scan folder (holding btf.zarr) or a btf.zarr")
@@ -278,6 +320,11 @@ def register(subparsers) -> None:
     p.add_argument("--tile", type=_size, default=None, help="tile size WxH (tiling)")
     p.add_argument("--seed", type=bounded_int(0, 2**63 - 1), default=0)
     p.add_argument("-o", "--out", default=None, help="model folder (default: <scan>/models/<method>)")
+    p.add_argument("--out-of-core", action="store_true",
+                   help="read the BTF texel block by texel block on Dask (implied by --scheduler/--workers); "
+                        "for ptm-rf, plm-rf, pca-rf, pca-btf")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_arguments(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(handler=cmd_fit)
 

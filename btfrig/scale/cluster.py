@@ -134,3 +134,20 @@ class Progress:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def map_unordered(session: DaskSession, fn, items):
+    """Run ``fn(*args)`` for every tuple of ``items`` on the session; yield results as they finish.
+    On a cluster the tasks must find their files at the same paths (a shared filesystem)."""
+    if session.client is None:
+        import dask
+
+        # the local threaded scheduler: dask runs the calls on its thread pool
+        yield from dask.compute(*[dask.delayed(fn, pure=False)(*args) for args in items])
+        return
+    from distributed import as_completed
+
+    futures = [session.client.submit(fn, *args, pure=False) for args in items]
+    for fut, value in as_completed(futures, with_results=True):
+        fut.release()
+        yield value

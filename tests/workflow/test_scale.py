@@ -1,0 +1,153 @@
+"""Scale: the streaming rechunk between the two btf.zarr layouts, the out-of-core fits on Dask
+against the in-memory fits, and a fit and a rectify on a LocalCluster of two workers against the
+single-process results."""
+
+import json
+
+import numpy as np
+import pytest
+import zarr
+
+from btfrig import pipeline
+from btfrig.cli import main
+from btfrig.formats.btfzarr import chunk_layout, open_btf, write_btf
+from btfrig.models import metrics, registry
+from btfrig.models.synthetic import make_btf
+from btfrig.scale import fit as scale_fit
+from btfrig.scale.cluster import SchedulerError, dask_session
+from btfrig.scale.rechunk import plan, rechunk_btf
+
+
+@pytest.fixture(scope="module")
+def cube():
+    # 20 x 28 texels: the 8 x 8 blocks do not tile it, so edge blocks are partial
+    return make_btf(9, 9, 20, 28, seed=0, relief=2.0)
+
+
+@pytest.fixture
+def pixelwise_store(tmp_path, cube):
+    btf, vd, ld = cube
+    path = tmp_path / "btf.zarr"
+    write_btf(path, btf, vd, ld, 0.1)
+    rechunk_btf(path, "pixelwise", block=8)
+    return path
+
+
+def test_rechunk_round_trip_is_bit_identical_and_recorded(tmp_path, cube):
+    btf, vd, ld = cube
+    valid = np.random.default_rng(0).random(btf.shape[:4]) > 0.2
+    path = tmp_path / "btf.zarr"
+    write_btf(path, btf, vd, ld, 0.1, valid=valid)
+    assert chunk_layout(open_btf(path, load=False).attrs) == "images"
+    # a budget of ~10 images per worker forces one view per read unit: a real intermediate
+    s = rechunk_btf(path, "pixelwise", block=8, memory=2 * 70_000, workers=2)
+    assert s["changed"] and s["plan"]["btf"]["read_unit"][:2] == [1, 9]
+    root = zarr.open_group(str(path), mode="r")
+    assert root["btf"].chunks == (9, 9, 8, 8, 3) and root["valid"].chunks == (9, 9, 8, 8)
+    data = open_btf(path)
+    assert data.attrs["chunking"] == {"layout": "pixelwise", "btf": [9, 9, 8, 8, 3], "valid": [9, 9, 8, 8]}
+    assert np.array_equal(data.btf, btf) and np.array_equal(data.valid, valid)
+    assert not (path / ".rechunk").exists()
+    rechunk_btf(path, "images", memory=1 << 20)
+    data = open_btf(path)
+    assert zarr.open_group(str(path))["btf"].chunks == (1, 1, 20, 28, 3)
+    assert data.attrs["chunking"]["layout"] == "images"
+    assert np.array_equal(data.btf, btf) and np.array_equal(data.valid, valid)
+
+
+def test_rechunk_plan_respects_the_memory_budget():
+    p = plan((81, 81, 400, 400, 3), (1, 1, 400, 400, 3), (81, 81, 16, 16, 3), 4, 512 << 20)
+    assert p.read_bytes <= 512 << 20 and p.read[1] == 81 and p.read[0] > 1
+    assert p.inner == (p.read[0], 81, 16, 16, 3)
+
+
+@pytest.mark.parametrize("method,opts", [("ptm-rf", {}), ("pca-rf", {"k": 4}), ("pca-btf", {"k": 10}),
+                                         ("pca-btf", {"k": 10, "solver": "randomized"})])
+def test_out_of_core_fit_equals_in_memory(pixelwise_store, cube, method, opts):
+    btf, vd, ld = cube
+    extra = {k: v for k, v in opts.items() if k == "solver"}
+    with dask_session() as session:
+        a = scale_fit.fit(method, pixelwise_store, session, k=opts.get("k"), quiet=True, **extra)
+    b = registry.fit_method(method, btf, vd, ld, k=opts.get("k"), **extra)
+    assert type(a) is type(b) and a.meta["shape"] == b.meta["shape"]
+    for name in b.arrays:
+        np.testing.assert_allclose(a.arrays[name], b.arrays[name], rtol=1e-4, atol=2e-5, err_msg=name)
+    np.testing.assert_allclose(a.reconstruct(), b.reconstruct(), atol=2e-6)
+
+
+def test_out_of_core_plm_rf_within_tolerance(pixelwise_store, cube):
+    btf, vd, ld = cube
+    with dask_session() as session:
+        a = scale_fit.fit("plm-rf", pixelwise_store, session, quiet=True)
+    b = registry.fit_method("plm-rf", btf, vd, ld)
+    # eq. 3 is per texel: the same lobes; eq. 4 from the quantile functions instead of the exact
+    # rank pairing: the reconstruction error within 1 %
+    np.testing.assert_allclose(a.arrays["lafortune"], b.arrays["lafortune"], rtol=1e-5, atol=1e-6)
+    ea, eb = metrics.mae_lab(btf, a.reconstruct()), metrics.mae_lab(btf, b.reconstruct())
+    assert abs(ea - eb) < 0.01 * eb, (ea, eb)
+
+
+def test_out_of_core_refuses_image_chunks_and_unknown_methods(tmp_path, cube):
+    btf, vd, ld = cube
+    write_btf(tmp_path / "btf.zarr", btf, vd, ld, 0.1)
+    with dask_session() as session:
+        with pytest.raises(scale_fit.LayoutError, match="btfrig rechunk"):
+            scale_fit.fit("pca-btf", tmp_path / "btf.zarr", session)
+        with pytest.raises(registry.ModelError, match="out-of-core"):
+            scale_fit.fit("gmrf", tmp_path / "btf.zarr", session)
+    with pytest.raises(SchedulerError):
+        with dask_session("tcp://127.0.0.1:9", 2):
+            pass
+
+
+def test_non_finite_block_is_an_error(tmp_path, cube):
+    btf, vd, ld = cube
+    bad = btf.copy()
+    bad[3, 4, 17, 25, 1] = np.nan
+    write_btf(tmp_path / "btf.zarr", bad, vd, ld, 0.1)
+    rechunk_btf(tmp_path / "btf.zarr", "pixelwise", block=8)
+    with dask_session() as session:
+        with pytest.raises(registry.ModelError, match="non-finite"):
+            scale_fit.fit("pca-rf", tmp_path / "btf.zarr", session, k=3, quiet=True)
+
+
+def test_cli_rechunk_and_out_of_core_fit(tmp_path, cube, capsys):
+    btf, vd, ld = cube
+    write_btf(tmp_path / "btf.zarr", btf, vd, ld, 0.1)
+    assert main(["rechunk", str(tmp_path / "btf.zarr"), "--for", "pixelwise", "--block", "8", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["layout"] == "pixelwise" and out["chunks"] == [9, 9, 8, 8, 3]
+    assert main(["fit", str(tmp_path / "btf.zarr"), "--method", "ptm-rf", "--out-of-core", "--json",
+                 "-o", str(tmp_path / "m")]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["dask"]["scheduler"] == "threads" and res["mae_lab"] is None
+    m = registry.load(tmp_path / "m")
+    np.testing.assert_allclose(m.reconstruct(), registry.fit_method("ptm-rf", btf, vd, ld).reconstruct(), atol=1e-6)
+    assert main(["fit", str(tmp_path / "btf.zarr"), "--method", "gmrf", "--out-of-core"]) == 2
+
+
+@pytest.mark.slow
+def test_local_cluster_of_two_workers_fit_and_rectify(tmp_path, pixelwise_store, cube, small_scene, small_schedule):
+    from distributed import LocalCluster
+
+    btf, vd, ld = cube
+    folder = pipeline.create_scan(tmp_path / "scan", small_schedule, small_scene)
+    pipeline.scan(folder, progress=False)
+    single = pipeline.rectify(folder, progress=False)
+    reference = open_btf(folder.btf_path)
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster:
+        with dask_session(cluster.scheduler_address, quiet=True) as session:
+            assert session.kind == "distributed" and session.workers == 2
+            a = scale_fit.fit("pca-btf", pixelwise_store, session, k=10, solver="randomized", quiet=True)
+            p = scale_fit.fit("plm-rf", pixelwise_store, session, quiet=True)
+        multi = pipeline.rectify(folder, progress=False, scheduler=cluster.scheduler_address)
+    b = registry.fit_method("pca-btf", btf, vd, ld, k=10, solver="randomized")
+    np.testing.assert_allclose(a.reconstruct(), b.reconstruct(), atol=2e-6)
+    with dask_session() as session:
+        p1 = scale_fit.fit("plm-rf", pixelwise_store, session, quiet=True)
+    np.testing.assert_allclose(p.reconstruct(), p1.reconstruct(), rtol=1e-5, atol=1e-6)
+    again = open_btf(folder.btf_path)
+    assert np.array_equal(again.btf, reference.btf) and np.array_equal(again.valid, reference.valid)
+    assert [s.as_dict() for s in multi.states] == [s.as_dict() for s in single.states]
+    assert again.attrs["content_sha256"] == reference.attrs["content_sha256"]
+    assert multi.valid_fraction == pytest.approx(single.valid_fraction)
