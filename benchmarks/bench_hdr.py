@@ -45,26 +45,22 @@ def rel_err(est: np.ndarray, truth: np.ndarray, mask: np.ndarray) -> tuple[float
     return float(np.median(r)), float(np.percentile(r, 95))
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--size", type=int, default=1024)
-    ap.add_argument("--repeat", type=int, default=3)
-    args = ap.parse_args()
+def measure(n: int, repeat: int) -> dict:
+    """Every merge on the same n x n frames: name -> (estimate, times); plus the calibration time."""
     scene = Scene(name="bench", effects=["sensor_noise", "saturation"])
-    n = args.size
     L = radiance_field(n)
     times = [0.002, 0.008, 0.032, 0.128, 0.512]
     scale = scene.sensor.dn_per_radiance_s / (scene.sensor.white_level - scene.sensor.black_level)
     truth = L * scale
-    tmp = Path(tempfile.mkdtemp())
-    frames, raws = [], []
-    for i, t in enumerate(times):
-        m = expose(scene, L, t, np.random.default_rng([1, i]))
-        p = tmp / f"f{i}.dng"
-        write_bytes_atomic(p, dng_bytes(m, "RGGB", scene.sensor.black_level, scene.sensor.white_level, t))
-        f = decode_raw(p, t)
-        raws.append(f)
-        frames.append(Exposure(demosaic_linear(f), saturated_mask(f), t))
+    frames = []
+    with tempfile.TemporaryDirectory() as tmpdir:
+        tmp = Path(tmpdir)
+        for i, t in enumerate(times):
+            m = expose(scene, L, t, np.random.default_rng([1, i]))
+            p = tmp / f"f{i}.dng"
+            write_bytes_atomic(p, dng_bytes(m, "RGGB", scene.sensor.black_level, scene.sensor.white_level, t))
+            f = decode_raw(p, t)
+            frames.append(Exposure(demosaic_linear(f), saturated_mask(f), t))
     # Compare where the true radiance is measurable by some exposure (not above the shortest
     # frame's clip, not below one DN in the longest).
     v_short = truth * times[0]
@@ -74,42 +70,78 @@ def main() -> None:
     okc = np.repeat(ok[..., None], 3, axis=-1)
 
     def timed(fn):
-        best = float("inf")
-        out = None
-        for _ in range(args.repeat):
+        out, ts = None, []
+        for _ in range(repeat):
             t0 = time.perf_counter()
             out = fn()
-            best = min(best, time.perf_counter() - t0)
-        return out, best
+            ts.append(time.perf_counter() - t0)
+        return out, ts
 
-    rows = []
-    (x, _), t_ours = timed(lambda: merge_linear(frames))
-    rows.append(("btfrig merge_linear (float, linear raw)", x, t_ours))
+    rows = {}
+    (x, _), ts = timed(lambda: merge_linear(frames))
+    rows["btfrig merge_linear (float, linear raw)"] = (x, ts)
     nm = NoiseModel(scene.sensor.full_well_e, scene.sensor.read_noise_e)
-    (x2, _), t2 = timed(lambda: merge_linear(frames, nm))
-    rows.append(("btfrig merge_linear + noise-aware weights", x2, t2))
+    (x2, _), ts = timed(lambda: merge_linear(frames, nm))
+    rows["btfrig merge_linear + noise-aware weights"] = (x2, ts)
     imgs8 = [np.clip(f.rgb * 255.0 + 0.5, 0, 255).astype(np.uint8)[..., ::-1].copy() for f in frames]
     tt = np.array(times, np.float32)
     lin = np.tile(np.linspace(1e-3, 1.0, 256, dtype=np.float32)[:, None, None], (1, 1, 3))
     cal_d, t_cal_d = timed(lambda: cv2.createCalibrateDebevec().process(imgs8, tt))
-    hdr, t = timed(lambda: cv2.createMergeDebevec().process(imgs8, tt, cal_d))
-    rows.append(("OpenCV MergeDebevec, own response (8-bit)", hdr[..., ::-1], t))
-    hdr, t = timed(lambda: cv2.createMergeDebevec().process(imgs8, tt, lin))
-    rows.append(("OpenCV MergeDebevec, linear response (8-bit)", hdr[..., ::-1], t))
-    hdr, t = timed(lambda: cv2.createMergeRobertson().process(imgs8, tt, lin))
-    rows.append(("OpenCV MergeRobertson, linear response (8-bit)", hdr[..., ::-1], t))
-    print(f"HDR merge on {n}x{n} px, {len(times)} exposures {times} s, "
-          f"{100 * ok.mean():.1f} % of pixels measurable; best of {args.repeat}")
-    print(f"{'method':50s} {'median rel err':>15s} {'p95 rel err':>12s} {'seconds':>9s} {'time / ours':>11s}")
-    for name, est, t in rows:
+    hdr, ts = timed(lambda: cv2.createMergeDebevec().process(imgs8, tt, cal_d))
+    rows["OpenCV MergeDebevec, own response (8-bit)"] = (hdr[..., ::-1], ts)
+    hdr, ts = timed(lambda: cv2.createMergeDebevec().process(imgs8, tt, lin))
+    rows["OpenCV MergeDebevec, linear response (8-bit)"] = (hdr[..., ::-1], ts)
+    hdr, ts = timed(lambda: cv2.createMergeRobertson().process(imgs8, tt, lin))
+    rows["OpenCV MergeRobertson, linear response (8-bit)"] = (hdr[..., ::-1], ts)
+    errors = {}
+    for name, (est, _) in rows.items():
         est = np.asarray(est, np.float64)
         # OpenCV's radiance is up to an unknown scale: give it the best least-squares scale.
         if name.startswith("OpenCV"):
-            s = float(np.median(truth[okc] / np.maximum(est[okc], 1e-30)))
-            est = est * s
-        med, p95 = rel_err(est, truth, okc)
-        print(f"{name:50s} {med:15.4f} {p95:12.4f} {t:9.4f} {t / t_ours:11.2f}")
-    print(f"(CalibrateDebevec took {t_cal_d:.3f} s, not counted above)")
+            est = est * float(np.median(truth[okc] / np.maximum(est[okc], 1e-30)))
+        errors[name] = rel_err(est, truth, okc)
+    return {"n": n, "times": times, "measurable": float(ok.mean()), "rows": {k: v[1] for k, v in rows.items()},
+            "errors": errors, "calibrate_debevec_s": min(t_cal_d)}
+
+
+SIZE_PX = {"tiny": 128, "default": 1024, "full": 2048}
+
+
+def run(size: str, repeats: int) -> list:
+    """Figures for the benchmark runner: our merges against OpenCV's (peer: MergeDebevec, the
+    merge a user of OpenCV would call, with the linear response it is given)."""
+    from benchmarks import Figure
+
+    r = measure(SIZE_PX[size], repeats)
+    n = r["n"]
+    what = f"{n}x{n} px RGB, 5 exposures {r['times']} s (simulated DNG, rawpy)"
+    peer = "OpenCV MergeDebevec, linear response (8-bit)"
+    rob = "OpenCV MergeRobertson, linear response (8-bit)"
+    figs = []
+    for name, key, peer_name in (("hdr.merge_linear", "btfrig merge_linear (float, linear raw)", peer),
+                                 ("hdr.merge_linear_noise_aware", "btfrig merge_linear + noise-aware weights", rob)):
+        figs.append(Figure(name, what, r["rows"][key], peer_name, r["rows"][peer_name],
+                           {"median_rel_err": r["errors"][key][0], "p95_rel_err": r["errors"][key][1],
+                            "peer_median_rel_err": r["errors"][peer_name][0],
+                            "peer_p95_rel_err": r["errors"][peer_name][1], "measurable_fraction": r["measurable"]}))
+    return figs
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--size", type=int, default=1024)
+    ap.add_argument("--repeat", type=int, default=3)
+    args = ap.parse_args()
+    r = measure(args.size, args.repeat)
+    n = r["n"]
+    t_ours = min(r["rows"]["btfrig merge_linear (float, linear raw)"])
+    print(f"HDR merge on {n}x{n} px, {len(r['times'])} exposures {r['times']} s, "
+          f"{100 * r['measurable']:.1f} % of pixels measurable; best of {args.repeat}")
+    print(f"{'method':50s} {'median rel err':>15s} {'p95 rel err':>12s} {'seconds':>9s} {'time / ours':>11s}")
+    for name, ts in r["rows"].items():
+        med, p95 = r["errors"][name]
+        print(f"{name:50s} {med:15.4f} {p95:12.4f} {min(ts):9.4f} {min(ts) / t_ours:11.2f}")
+    print(f"(CalibrateDebevec took {r['calibrate_debevec_s']:.3f} s, not counted above)")
 
 
 if __name__ == "__main__":

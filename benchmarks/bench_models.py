@@ -5,6 +5,7 @@ compression on one synthetic BTF (the Table 5 / 7 / 8 equivalents).
 
     uv run python benchmarks/bench_models.py                      # 81 x 81 directions, 32 x 32 px
     uv run python benchmarks/bench_models.py --px 64 --methods all  # the issue's 81 x 81 at 64 x 64
+    uv run python benchmarks/bench_models.py --table8              # ratio to [FH09] Table 8 per method
 
 All figures are measured in the same run; ratios are time(numpy full) / time(method).
 scikit-learn is used here only (never in models/).
@@ -61,6 +62,92 @@ def bench_svd(a: np.ndarray, k: int, seed: int = 0) -> dict:
     return out
 
 
+#: [FH09] Table 8, analysis CPU time [s] of a 25 x 25 texel tile with 81 x 81 directions (AMD
+#: Athlon 2.2 GHz, 3 GB RAM)
+TABLE8_ANALYSIS_S = {"ptm-rf": 165.0, "plm-rf": 136.0, "pca-rf": 10.0, "pca-btf": 3862.0, "lpca-btf": 1098.0,
+                     "gmrf": 600.0, "car2d": 600.0, "car3d": 1200.0}
+
+
+def table8(repeats: int = 3, methods=tuple(TABLE8_ANALYSIS_S), n_dirs: int = 81, px: int = 25) -> list[dict]:
+    """Analysis time of each method on an analytic 25 x 25 tile with 81 x 81 directions (the
+    survey's Table 8 setting) and the ratio Table 8 / ours. BLAS runs single-threaded here: every
+    matrix of a 25 x 25 tile is too small for BLAS threads to pay, and on a shared machine they
+    cost several times the work; PLM RF still fits its views on one thread per core."""
+    from threadpoolctl import threadpool_limits
+
+    from benchmarks import timed
+    from btfrig.models import compare
+    from btfrig.models.synthetic import make_btf
+
+    btf, vd, ld = make_btf(n_dirs, n_dirs, px, px, seed=0, relief=3.0)
+    rows = []
+    with threadpool_limits(1):
+        for name in methods:
+            opts = compare.default_options(name, btf.shape)
+            from btfrig.models import registry
+
+            _, times = timed(lambda: registry.fit_method(name, btf, vd, ld, **opts), repeats)
+            rows.append({"method": name, "times": times, "median_s": float(np.median(times)),
+                         "table8_s": TABLE8_ANALYSIS_S[name],
+                         "ratio": TABLE8_ANALYSIS_S[name] / float(np.median(times)), "options": opts})
+    return rows
+
+
+def svd_figures(px: int, k: int, repeats: int, with_numpy: bool) -> list:
+    """btfrig's randomized range finder against scikit-learn's randomized_svd at equal settings
+    (30 extra samples, 8 power iterations) on the centred PCA BTF matrix of an 81 x 81 BTF."""
+    from benchmarks import Figure, timed
+    from btfrig.models.linalg import randomized_svd
+    from btfrig.models.synthetic import make_btf
+    from sklearn.utils.extmath import randomized_svd as sk_rsvd
+
+    btf, _, _ = make_btf(81, 81, px, px, seed=0, relief=3.0)
+    a = btf.reshape(81 * 81, -1)
+    x = a - a.mean(axis=0)
+    total = float(np.einsum("ij,ij->", x, x, dtype=np.float64))
+
+    def rel(f):
+        u, s, vt = f
+        r = x - (u * s) @ vt
+        return float(np.einsum("ij,ij->", r, r, dtype=np.float64) / total)
+
+    ours_t, peer_t = [], []
+    ours = peer = None
+    for _ in range(max(1, repeats)):          # alternate, so both see the same machine load
+        ours, t = timed(lambda: randomized_svd(x, k, oversample=30, n_iter=8, seed=0), 1)
+        ours_t += t
+        peer, t = timed(lambda: sk_rsvd(x, k, n_oversamples=30, n_iter=8, random_state=0), 1)
+        peer_t += t
+    what = f"{x.shape[0]} x {x.shape[1]} float32 (81 x 81 directions, {px} x {px} texels), k = {k}"
+    extra = {"rel_err": rel(ours), "peer_rel_err": rel(peer)}
+    figs = [Figure("models.pca_btf_svd", what, ours_t, "scikit-learn randomized_svd (30, 8)", peer_t, extra)]
+    if with_numpy:
+        full, t = timed(lambda: np.linalg.svd(x, full_matrices=False), 1)
+        figs.append(Figure("models.pca_btf_svd_vs_numpy", what, ours_t, "numpy.linalg.svd (thin, full)", t,
+                           {"rel_err": extra["rel_err"], "peer_rel_err": rel((full[0][:, :k], full[1][:k], full[2][:k]))}))
+    return figs
+
+
+def run(size: str, repeats: int) -> list:
+    """Figures for the benchmark runner: the PCA BTF factorisation against scikit-learn, and every
+    method's analysis time against [FH09] Table 8 (the peer being the survey's own figure)."""
+    from benchmarks import Figure
+
+    px = {"tiny": 8, "default": 64, "full": 64}[size]
+    figs = svd_figures(px, 41, repeats, with_numpy=size != "default")
+    if size == "tiny":
+        rows = table8(1, ("ptm-rf", "pca-rf"), n_dirs=25, px=8)
+        what = "analytic BTF, 25 x 25 directions, 8 x 8 texels (not the Table 8 setting: no ratio)"
+        figs += [Figure(f"models.analysis.{r['method']}", what, r["times"], extra={"options": r["options"]})
+                 for r in rows]
+        return figs
+    what = "analytic BTF, 81 x 81 directions, 25 x 25 texels ([FH09] Table 8 setting), BLAS 1 thread"
+    for r in table8(repeats):
+        figs.append(Figure(f"models.analysis.{r['method']}", what, r["times"], "[FH09] Table 8 (Athlon 2.2 GHz)",
+                           [r["table8_s"]], {"options": r["options"]}))
+    return figs
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--views", type=int, default=81)
@@ -69,8 +156,23 @@ def main(argv=None) -> int:
     ap.add_argument("--k", type=int, default=41, help="components ([FH09] Table 3 PCA BTF average)")
     ap.add_argument("--relief", type=float, default=3.0)
     ap.add_argument("--methods", default="none", help="'all', 'none' or a comma list for the method table")
+    ap.add_argument("--table8", action="store_true",
+                    help="every method's analysis time on the [FH09] Table 8 tile and the ratio Table 8 / ours")
+    ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
+    if args.table8:
+        rows = table8(args.repeats)
+        if args.json:
+            print(json.dumps(rows, indent=2))
+            return 0
+        print("analysis time on an analytic 81 x 81 x 25 x 25 BTF ([FH09] Table 8 setting), BLAS 1 thread, "
+              f"median of {args.repeats}")
+        print(f"  {'method':9s} {'ours s':>9s} {'Table 8 s':>10s} {'Table 8 / ours':>15s}")
+        for r in rows:
+            flag = "" if r["ratio"] >= 100 else "   < 100x"
+            print(f"  {r['method']:9s} {r['median_s']:9.3f} {r['table8_s']:10.0f} {r['ratio']:14.0f}x{flag}")
+        return 0
 
     from btfrig.models import compare
     from btfrig.models.synthetic import make_btf

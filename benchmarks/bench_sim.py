@@ -88,6 +88,27 @@ def path_agreement(side: int = 256) -> list[dict]:
     return out
 
 
+RUN_SIZES = {"tiny": (["flat"], 64), "default": (SCENES, 256), "full": (SCENES, 1024)}
+
+
+def run(size: str, repeats: int) -> list:
+    """Figures for the benchmark runner: time per simulated image (geometry, shading, camera,
+    sensor) per scene, with no effects and with the scene's effects. There is no peer: nothing
+    else renders scene-linear BTF frames with these effects."""
+    from benchmarks import Figure
+
+    scenes, side = RUN_SIZES[size]
+    figs = []
+    for name in scenes:
+        scene = load_scene(ROOT / "configs" / "scenes" / f"{name}.toml")
+        sets = [("none", []), ("scene", list(scene.effects))]
+        for row in measure_cost(scene, [side], sets=sets, repeat=repeats):
+            figs.append(Figure(f"sim.render.{name}.{row['set']}", f"{side}x{side} px, effects {row['effects'] or 'none'}, "
+                               f"path {row['path']}", row["render_runs_s"],
+                               extra={"setup_s": row["setup_s"], "dng_s": row["dng_s"]}))
+    return figs
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[256, 1024])

@@ -50,6 +50,38 @@ def height_field(h: int, w: int, seed: int = 0, smooth: float = 2.0) -> np.ndarr
     return (z - z.mean()) / (z.std() + 1e-12)
 
 
+def texture_maps(h: int, w: int, seed: int = 0, bump: float = 0.4):
+    """The texture behind :func:`make_btf`: height field (H, W), unit normals (H, W, 3) and a
+    coloured albedo (H, W, 3)."""
+    rng = np.random.default_rng(seed)
+    z = height_field(h, w, seed, smooth=max(1.0, min(h, w) / 8))
+    gy, gx = np.gradient(z)
+    nrm = np.stack([-bump * gx, -bump * gy, np.ones_like(z)], axis=-1)
+    nrm /= np.linalg.norm(nrm, axis=-1, keepdims=True)
+    base = np.array([0.55, 0.35, 0.2])
+    albedo = base * (0.75 + 0.25 * np.tanh(z))[..., None] + 0.05 * rng.random((h, w, 3))
+    return z, nrm, albedo
+
+
+def shade_block(normals: np.ndarray, albedo: np.ndarray, view_dirs, light_dirs, specular: float = 0.3,
+                shininess: float = 20.0) -> np.ndarray:
+    """Lambertian + Blinn-Phong BTF of a texel block without relief effects: ``normals`` and
+    ``albedo`` (b_h, b_w, 3) -> (n_views, n_lights, b_h, b_w, 3) float32. Per texel, so a BTF of
+    any size can be generated block by block (the scale benchmark)."""
+    vv = dirs_to_vectors(np.asarray(view_dirs, np.float64))
+    lv = dirs_to_vectors(np.asarray(light_dirs, np.float64))
+    ndl = np.clip(np.einsum("hwc,lc->lhw", normals, lv), 0.0, None).astype(np.float32)     # (nl, bh, bw)
+    diffuse = ndl[..., None] * albedo.astype(np.float32)                                     # (nl, bh, bw, 3)
+    out = np.empty((len(vv), len(lv)) + normals.shape[:2] + (3,), np.float32)
+    for a, v in enumerate(vv):
+        hv = v + lv
+        hv /= np.linalg.norm(hv, axis=1, keepdims=True)
+        ndh = np.clip(np.einsum("hwc,lc->lhw", normals, hv), 0.0, None)
+        spec = (specular * ndh ** shininess * (ndl > 0)).astype(np.float32)
+        out[a] = diffuse + spec[..., None]
+    return out
+
+
 def make_btf(n_views: int = 9, n_lights: int = 9, h: int = 8, w: int = 8, seed: int = 0,
              bump: float = 0.4, specular: float = 0.3, shininess: float = 20.0,
              relief: float = 0.0):
@@ -59,13 +91,7 @@ def make_btf(n_views: int = 9, n_lights: int = 9, h: int = 8, w: int = 8, seed: 
     field (``relief`` texels high) casts shadows (horizon test along the light azimuth) and
     shifts the texels seen from oblique views (parallax / masking).
     """
-    rng = np.random.default_rng(seed)
-    z = height_field(h, w, seed, smooth=max(1.0, min(h, w) / 8))
-    gy, gx = np.gradient(z)
-    nrm = np.stack([-bump * gx, -bump * gy, np.ones_like(z)], axis=-1)
-    nrm /= np.linalg.norm(nrm, axis=-1, keepdims=True)
-    base = np.array([0.55, 0.35, 0.2])
-    albedo = base * (0.75 + 0.25 * np.tanh(z))[..., None] + 0.05 * rng.random((h, w, 3))
+    z, nrm, albedo = texture_maps(h, w, seed, bump)
     vd = hemisphere_dirs(n_views)
     ld = hemisphere_dirs(n_lights)
     vv = dirs_to_vectors(vd)

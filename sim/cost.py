@@ -88,6 +88,7 @@ def time_capture(scene: Scene, view: Direction, light: Direction, exposure_s: fl
     med = [statistics.median(x[i] for x in rows) for i in range(5)]
     out = dict(zip(("geometry_s", "shade_s", "camera_s", "sensor_s", "dng_s"), med))
     out["render_s"] = sum(med[:4])
+    out["render_runs_s"] = [float(sum(x[:4])) for x in rows]
     out["setup_s"] = setup
     out["path"] = r.path
     r.close()

@@ -33,6 +33,7 @@ three (3 n x l) float32 matrices. Nothing scales with the BTF except the model.
 from __future__ import annotations
 
 import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -55,66 +56,77 @@ class LayoutError(InputError):
 
 @dataclass
 class Blocks:
-    """The lazily read BTF as a list of texel blocks."""
+    """The BTF as a list of texel blocks, each a dask task reading its chunk from the store."""
 
     data: BTFData
-    array: object                 # dask.array (n_v, n_i, H, W, 3)
+    shape: tuple
+    chunks: tuple                 # the store's chunk shape (n_v, n_i, b, b, 3)
     regions: list                 # (slice rows, slice cols) per block
     tasks: list                   # dask delayed, one float32 block each
 
     @property
-    def shape(self):
-        return tuple(self.array.shape)
-
-    @property
     def block_bytes(self) -> int:
-        nv, nl = self.shape[:2]
-        c = self.array.chunks
-        return nv * nl * max(c[2]) * max(c[3]) * 3 * 4
+        nv, nl, bh, bw, _ = self.chunks
+        return nv * nl * bh * bw * 3 * 4
 
 
-def _as_float32(block):
-    return np.asarray(block, dtype=np.float32)
+def _read_block(path: str, r: slice, c: slice) -> np.ndarray:
+    """One texel block (every direction) as float32: a whole chunk of the pixelwise store."""
+    import zarr
+
+    return np.asarray(zarr.open_array(path, mode="r")[:, :, r, c], dtype=np.float32)
 
 
 def open_blocks(path) -> Blocks:
-    """Open a pixelwise btf.zarr as texel blocks (a :class:`LayoutError` for another layout)."""
+    """Open a pixelwise btf.zarr as texel blocks (a :class:`LayoutError` for another layout).
+
+    The blocks are the chunks of ``dask.array.from_zarr`` on the store; each task reads its chunk
+    by path (a task graph of one key per block, so scheduling costs microseconds per block and a
+    cluster's workers read from the shared filesystem themselves)."""
     import dask
     import dask.array as da
 
-    data = open_btf(Path(path), load=False)
+    path = Path(path)
+    data = open_btf(path, load=False)
     arr = data.btf
     nv, nl, h, w, _ = arr.shape
     ch = tuple(arr.chunks)
     if ch[0] != nv or ch[1] != nl or ch[4] != 3:
         raise LayoutError(f"{path}: chunks {ch} ({chunk_layout(data.attrs)} layout) do not hold every direction "
                           "of a texel block; run `btfrig rechunk SRC --for pixelwise` first")
-    x = da.from_zarr(arr)
+    grid = da.from_zarr(arr).chunks
     regions, tasks = [], []
-    for (i, j), blk in np.ndenumerate(x.to_delayed()[0, 0, :, :, 0]):
-        r = slice(i * ch[2], min((i + 1) * ch[2], h))
-        c = slice(j * ch[3], min((j + 1) * ch[3], w))
-        regions.append((r, c))
-        tasks.append(dask.delayed(_as_float32)(blk))
-    return Blocks(data, x, regions, tasks)
+    r0 = 0
+    for bh in grid[2]:
+        c0 = 0
+        for bw in grid[3]:
+            r, c = slice(r0, r0 + bh), slice(c0, c0 + bw)
+            regions.append((r, c))
+            tasks.append(dask.delayed(_read_block, pure=True)(str(path / "btf"), r, c))
+            c0 += bw
+        r0 += bh
+    return Blocks(data, tuple(arr.shape), ch, regions, tasks)
 
 
 def run_blocks(session: DaskSession, tasks: list, on_result, progress: Progress | None = None) -> None:
     """Compute ``tasks`` (one per block) and hand each result to ``on_result(index, value)`` in the
     driver as it arrives, so results never pile up. Threaded: ``on_result`` runs under a lock
     in the worker thread; distributed: in the client as futures complete."""
-    import dask
-
     if session.client is None:
+        # one block per thread at a time, each computed synchronously: memory is the block size
+        # times the threads, whatever order a scheduler would have picked
         lock = threading.Lock()
 
-        def deliver(i, value):
+        def one(i):
+            value = tasks[i].compute(scheduler="sync", optimize_graph=False)
             with lock:
                 on_result(i, value)
                 if progress:
                     progress.step()
 
-        dask.compute(*[dask.delayed(deliver)(i, t) for i, t in enumerate(tasks)])
+        with ThreadPoolExecutor(max_workers=max(1, session.workers)) as pool:
+            for _ in pool.map(one, range(len(tasks))):
+                pass
         return
     from distributed import as_completed
 
@@ -547,5 +559,3 @@ def memory_model(shape, block: int, itemsize: int = 4, k: int = 41, oversample: 
                                          "Z, its LU factor and B (3 n x l float32)"}
 
 
-def block_side(blocks: Blocks) -> int:
-    return int(max(blocks.array.chunks[2]))
