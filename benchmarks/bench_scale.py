@@ -34,15 +34,17 @@ from pathlib import Path
 import numpy as np
 
 K = 41
+RELIEF = 3.0          # texels of height: cast shadows and parallax, as models.synthetic.make_btf
 
 
 def generate(path: Path, n_views: int, n_lights: int, px: int, block: int, seed: int = 0, threads: int = 2) -> dict:
-    """Write the synthetic BTF (Lambertian + Blinn-Phong over a bumpy coloured texture) block by block."""
+    """Write the synthetic BTF of :func:`btfrig.models.synthetic.make_btf` (Lambertian + Blinn-Phong
+    over a bumpy coloured height field with cast shadows and parallax) texel block by block."""
     from btfrig.formats.btfzarr import create_btf
-    from btfrig.models.synthetic import hemisphere_dirs, shade_block, texture_maps
+    from btfrig.models.synthetic import relief_maps, shade_texels
 
-    vd, ld = hemisphere_dirs(n_views), hemisphere_dirs(n_lights)
-    _, nrm, albedo = texture_maps(px, px, seed)
+    maps = relief_maps(n_views, n_lights, px, px, seed, relief=RELIEF)
+    vd, ld = maps["view_dirs"], maps["light_dirs"]
     root = create_btf(path, n_views, n_lights, px, px, vd, ld, 0.1, dtype="float32", with_valid=False,
                       layout="pixelwise", block=block, attrs={"source": "benchmarks/bench_scale.py"})
     arr = root["btf"]
@@ -52,7 +54,7 @@ def generate(path: Path, n_views: int, n_lights: int, px: int, block: int, seed:
 
     def one(rc):
         r, c = rc
-        arr[:, :, r, c] = shade_block(nrm[r, c], albedo[r, c], vd, ld)
+        arr[:, :, r, c] = shade_texels(maps, r, c)
 
     with ThreadPoolExecutor(max_workers=threads) as pool:
         list(pool.map(one, regions))
@@ -89,6 +91,9 @@ def fit_out_of_core(path: Path, workers: int | None, out: Path) -> dict:
     from btfrig.scale import fit as scale_fit
     from btfrig.scale.cluster import dask_session
 
+    import psutil
+
+    baseline = psutil.Process().memory_info().rss          # interpreter, numpy, dask, zarr imported
     with RSSSampler() as rss:
         with dask_session(workers=workers, quiet=True) as session:
             t0 = time.perf_counter()
@@ -96,7 +101,7 @@ def fit_out_of_core(path: Path, workers: int | None, out: Path) -> dict:
             wall = time.perf_counter() - t0
             info = session.describe()
     model.save(out)
-    return {"wall_s": wall, "peak_rss_sampled": rss.peak,
+    return {"wall_s": wall, "peak_rss_sampled": rss.peak, "baseline_rss": baseline,
             "peak_rss_getrusage": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
             "captured_energy": model.meta["report"]["captured_energy"], "dask": info}
 
@@ -139,13 +144,17 @@ def subsample_errors(path: Path, model_dir: Path, stride: int) -> dict:
             "in_memory_subsample_fit_s": t_mem}
 
 
-def memory_model(shape, block: int, measured_peak: float | None = None, workers: int = 2) -> dict:
+def memory_model(shape, block: int, measured_peak: float | None = None, workers: int = 2,
+                 baseline: float = 0.0) -> dict:
     from btfrig.scale.fit import memory_model as mm
 
     out = mm(shape, block, k=K)
+    out["workers"] = workers
+    out["baseline_rss"] = int(baseline)
+    out["model_total_bytes"] = int(baseline + out["driver_bytes"] + workers * out["worker_bytes"])
     if measured_peak is not None:
         out["measured_peak_rss"] = int(measured_peak)
-        out["measured_over_model"] = measured_peak / (out["driver_bytes"] + workers * out["worker_bytes"])
+        out["measured_over_model"] = measured_peak / out["model_total_bytes"]
     return out
 
 
@@ -165,7 +174,7 @@ def scale_run(n_dirs: int, px: int, block: int, stride: int, workers: int | None
         res["out_of_core"] = fit_in_subprocess(path, workers, base / "model-ooc")
         res["subsample"] = subsample_errors(path, base / "model-ooc", stride)
         res["memory_model"] = memory_model((n_dirs, n_dirs, px, px), block, res["out_of_core"]["peak_rss_getrusage"],
-                                           workers or os.cpu_count() or 1)
+                                           workers or os.cpu_count() or 1, res["out_of_core"]["baseline_rss"])
         if in_memory:
             import zarr
 

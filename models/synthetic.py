@@ -63,25 +63,6 @@ def texture_maps(h: int, w: int, seed: int = 0, bump: float = 0.4):
     return z, nrm, albedo
 
 
-def shade_block(normals: np.ndarray, albedo: np.ndarray, view_dirs, light_dirs, specular: float = 0.3,
-                shininess: float = 20.0) -> np.ndarray:
-    """Lambertian + Blinn-Phong BTF of a texel block without relief effects: ``normals`` and
-    ``albedo`` (b_h, b_w, 3) -> (n_views, n_lights, b_h, b_w, 3) float32. Per texel, so a BTF of
-    any size can be generated block by block (the scale benchmark)."""
-    vv = dirs_to_vectors(np.asarray(view_dirs, np.float64))
-    lv = dirs_to_vectors(np.asarray(light_dirs, np.float64))
-    ndl = np.clip(np.einsum("hwc,lc->lhw", normals, lv), 0.0, None).astype(np.float32)     # (nl, bh, bw)
-    diffuse = ndl[..., None] * albedo.astype(np.float32)                                     # (nl, bh, bw, 3)
-    out = np.empty((len(vv), len(lv)) + normals.shape[:2] + (3,), np.float32)
-    for a, v in enumerate(vv):
-        hv = v + lv
-        hv /= np.linalg.norm(hv, axis=1, keepdims=True)
-        ndh = np.clip(np.einsum("hwc,lc->lhw", normals, hv), 0.0, None)
-        spec = (specular * ndh ** shininess * (ndl > 0)).astype(np.float32)
-        out[a] = diffuse + spec[..., None]
-    return out
-
-
 def make_btf(n_views: int = 9, n_lights: int = 9, h: int = 8, w: int = 8, seed: int = 0,
              bump: float = 0.4, specular: float = 0.3, shininess: float = 20.0,
              relief: float = 0.0):
@@ -91,6 +72,17 @@ def make_btf(n_views: int = 9, n_lights: int = 9, h: int = 8, w: int = 8, seed: 
     field (``relief`` texels high) casts shadows (horizon test along the light azimuth) and
     shifts the texels seen from oblique views (parallax / masking).
     """
+    maps = relief_maps(n_views, n_lights, h, w, seed, bump, relief)
+    out = shade_texels(maps, slice(0, h), slice(0, w), specular, shininess)
+    return out, maps["view_dirs"], maps["light_dirs"]
+
+
+def relief_maps(n_views: int, n_lights: int, h: int, w: int, seed: int = 0, bump: float = 0.4,
+                relief: float = 0.0) -> dict:
+    """Everything :func:`make_btf` shades from, for the whole texture: normals and albedo
+    (H, W, 3), the cast-shadow masks (n_lights, H, W) and, per view, the parallax-shifted texel
+    each texel shows (n_views, H, W) row and column indices. Small next to the BTF, so a BTF of
+    any size can be shaded texel block by texel block (:func:`shade_texels`)."""
     z, nrm, albedo = texture_maps(h, w, seed, bump)
     vd = hemisphere_dirs(n_views)
     ld = hemisphere_dirs(n_lights)
@@ -98,9 +90,8 @@ def make_btf(n_views: int = 9, n_lights: int = 9, h: int = 8, w: int = 8, seed: 
     lv = dirs_to_vectors(ld)
     zt = relief * (z - z.min()) / max(np.ptp(z), 1e-12)
     yy, xx = np.mgrid[0:h, 0:w]
-    shadows = []
-    for l in lv:
-        lit = np.ones((h, w), bool)
+    shadows = np.ones((n_lights, h, w), bool)
+    for b, l in enumerate(lv):
         rxy = np.hypot(l[0], l[1])
         if relief > 0 and rxy > 1e-6:
             dx, dy = l[0] / rxy, l[1] / rxy
@@ -108,21 +99,34 @@ def make_btf(n_views: int = 9, n_lights: int = 9, h: int = 8, w: int = 8, seed: 
             for t in range(1, max(2, int(np.ceil(4 * relief)) + 1) * 2):
                 sy = np.round(yy + t * dy).astype(int) % h
                 sx = np.round(xx + t * dx).astype(int) % w
-                lit &= zt[sy, sx] <= zt + t * rise
-        shadows.append(lit)
-    out = np.empty((n_views, n_lights, h, w, 3), dtype=np.float32)
+                shadows[b] &= zt[sy, sx] <= zt + t * rise
+    rows = np.empty((n_views, h, w), np.int32)
+    cols = np.empty((n_views, h, w), np.int32)
     for a, v in enumerate(vv):
         if relief > 0:
             tan_v = np.hypot(v[0], v[1]) / max(v[2], 1e-3)
             off = zt * tan_v
-            sy = np.round(yy + off * (v[1] / max(np.hypot(v[0], v[1]), 1e-12))).astype(int) % h
-            sx = np.round(xx + off * (v[0] / max(np.hypot(v[0], v[1]), 1e-12))).astype(int) % w
+            rows[a] = np.round(yy + off * (v[1] / max(np.hypot(v[0], v[1]), 1e-12))).astype(int) % h
+            cols[a] = np.round(xx + off * (v[0] / max(np.hypot(v[0], v[1]), 1e-12))).astype(int) % w
         else:
-            sy, sx = yy, xx
+            rows[a], cols[a] = yy, xx
+    return {"view_dirs": vd, "light_dirs": ld, "normals": nrm, "albedo": albedo, "shadows": shadows,
+            "rows": rows, "cols": cols}
+
+
+def shade_texels(maps: dict, r: slice, c: slice, specular: float = 0.3, shininess: float = 20.0) -> np.ndarray:
+    """The BTF of texels [r, c] from :func:`relief_maps`: Lambertian + Blinn-Phong at the
+    parallax-shifted texel, in cast shadow where its mask says so. (n_v, n_i, b_h, b_w, 3) float32."""
+    vv = dirs_to_vectors(maps["view_dirs"])
+    lv = dirs_to_vectors(maps["light_dirs"])
+    nrm, albedo, shadows = maps["normals"], maps["albedo"], maps["shadows"]
+    rows, cols = maps["rows"][:, r, c], maps["cols"][:, r, c]
+    out = np.empty((len(vv), len(lv)) + rows.shape[1:] + (3,), dtype=np.float32)
+    for a, v in enumerate(vv):
+        sy, sx = rows[a], cols[a]
         n_v, alb_v = nrm[sy, sx], albedo[sy, sx]
-        for b, l in enumerate(lv):
-            ndl = np.clip(n_v @ l, 0.0, None) * shadows[b][sy, sx]
-            hv = (v + l) / np.linalg.norm(v + l)
-            spec = specular * np.clip(n_v @ hv, 0.0, None) ** shininess * (ndl > 0)
-            out[a, b] = (alb_v * ndl[..., None] + spec[..., None]).astype(np.float32)
-    return out, vd, ld
+        ndl = np.clip(np.einsum("hwc,lc->lhw", n_v, lv), 0.0, None) * shadows[:, sy, sx]      # all lights
+        hv = (v + lv) / np.linalg.norm(v + lv, axis=1, keepdims=True)
+        spec = specular * np.clip(np.einsum("hwc,lc->lhw", n_v, hv), 0.0, None) ** shininess * (ndl > 0)
+        out[a] = (alb_v * ndl[..., None] + spec[..., None]).astype(np.float32)
+    return out

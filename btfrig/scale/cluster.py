@@ -72,9 +72,12 @@ def dask_session(scheduler: str | None = None, workers: int | None = None, *, qu
                              "(a local cluster), not both")
     if not scheduler and not workers:
         import dask
+        from threadpoolctl import threadpool_limits
 
         n = os.cpu_count() or 1
-        with dask.config.set(scheduler="threads", num_workers=n):
+        # one BLAS thread per worker thread, as distributed sets for its worker processes:
+        # block-sized products gain nothing from more, and oversubscribed BLAS threads spin
+        with dask.config.set(scheduler="threads", num_workers=n), threadpool_limits(1):
             yield DaskSession(None, "threads", n)
         return
     from distributed import Client, LocalCluster
