@@ -14,8 +14,10 @@ both with one intermediate store:
 Each source and target chunk is decoded / encoded once, each byte goes through the disk twice,
 and memory is bounded by the budget: at most ``workers`` read units or target chunks at a time.
 The intermediate store lives beside the destination and is removed at the end. Conversion is in
-place by default: the new ``btf`` (and ``valid``) array is written beside the old one and
-swapped in by directory renames, so an interrupted rechunk leaves the store as it was.
+place: the new ``btf`` (and ``valid``) array is written beside the old one and swapped in by
+directory renames, so an interrupted rechunk leaves the store as it was. A sealed store
+(``content_sha256``) is sealed again: the values are identical, the chunk files are not, so a
+model fitted before the rechunk is reported by ``btfrig verify`` as fitted from another cube.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from typing import Callable
 
 import zarr
 
-from btfrig.formats.btfzarr import BTFFormatError, chunk_layout, chunking_attr, layout_chunks, open_btf
+from btfrig.formats.btfzarr import BTFFormatError, chunk_layout, chunking_attr, layout_chunks, open_btf, seal_btf
 
 DEFAULT_MEMORY = 1 << 30
 
@@ -158,6 +160,10 @@ def rechunk_btf(path, layout: str, block: int | None = None, memory: int = DEFAU
         root.attrs["chunking"] = chunking_attr(layout, target, "valid" in root)
     finally:
         shutil.rmtree(work, ignore_errors=True)
+    if "content_sha256" in root.attrs:
+        # the values are the same, the chunk files are not: seal the store again
+        summary["content_sha256_before"] = root.attrs["content_sha256"]
+        summary["content_sha256"] = seal_btf(path)
     summary["changed"] = True
     summary["plan"] = {n: {"read_unit": list(p.read), "intermediate_chunk": list(p.inner),
                            "read_unit_bytes": p.read_bytes, "target_chunk_bytes": p.target_bytes}

@@ -10,7 +10,7 @@ import zarr
 
 from btfrig import pipeline
 from btfrig.cli import main
-from btfrig.formats.btfzarr import chunk_layout, open_btf, write_btf
+from btfrig.formats.btfzarr import chunk_layout, content_digest, open_btf, write_btf
 from btfrig.models import metrics, registry
 from btfrig.models.synthetic import make_btf
 from btfrig.scale import fit as scale_fit
@@ -48,6 +48,8 @@ def test_rechunk_round_trip_is_bit_identical_and_recorded(tmp_path, cube):
     assert data.attrs["chunking"] == {"layout": "pixelwise", "btf": [9, 9, 8, 8, 3], "valid": [9, 9, 8, 8]}
     assert np.array_equal(data.btf, btf) and np.array_equal(data.valid, valid)
     assert not (path / ".rechunk").exists()
+    # the store was sealed when written; the values are the same, the files not: sealed again
+    assert data.attrs["content_sha256"] == content_digest(path) == s["content_sha256"] != s["content_sha256_before"]
     rechunk_btf(path, "images", memory=1 << 20)
     data = open_btf(path)
     assert zarr.open_group(str(path))["btf"].chunks == (1, 1, 20, 28, 3)
@@ -148,6 +150,10 @@ def test_local_cluster_of_two_workers_fit_and_rectify(tmp_path, pixelwise_store,
     np.testing.assert_allclose(p.reconstruct(), p1.reconstruct(), rtol=1e-5, atol=1e-6)
     again = open_btf(folder.btf_path)
     assert np.array_equal(again.btf, reference.btf) and np.array_equal(again.valid, reference.valid)
+    # rectify seals the store; a rechunk keeps the values and seals it again
+    s = rechunk_btf(folder.btf_path, "pixelwise", block=8)
+    assert s["content_sha256"] == content_digest(folder.btf_path) != s["content_sha256_before"]
+    assert np.array_equal(open_btf(folder.btf_path).btf, reference.btf)
     assert [s.as_dict() for s in multi.states] == [s.as_dict() for s in single.states]
     assert again.attrs["content_sha256"] == reference.attrs["content_sha256"]
     assert multi.valid_fraction == pytest.approx(single.valid_fraction)
