@@ -41,6 +41,8 @@ from btfrig.core.directions import dirs_to_vectors, vectors_to_dirs
 
 METHOD = "plm-rf"
 _EPS = 1e-6
+#: LM stops for a series once an accepted step lowers its squared error by less than this fraction
+FTOL = 1e-6
 _MAXLOG = 60.0
 
 
@@ -141,7 +143,8 @@ def _lm(y: np.ndarray, u: np.ndarray, p: np.ndarray, iters: int, n_max: float) -
 
     Every series (texel and channel) is independent: its own damping, its own acceptance test,
     so any partition of the texels (a texel block out of core) gives the same parameters up to
-    float rounding.
+    float rounding. A series stops iterating once an accepted step lowers its squared error by
+    less than ``FTOL`` (1e-6) of itself; the converged series are dropped from the arrays.
 
     The Jacobian columns for the lobe direction are w u_c with w = n f / (a . u), so the 3 x 3
     block of J^T J is (u_c u_d)^T w^2 and its coupling with the other two columns u_c^T (w e),
@@ -195,7 +198,18 @@ def _lm(y: np.ndarray, u: np.ndarray, p: np.ndarray, iters: int, n_max: float) -
     state = model(p)
     res = state[0] - y
     cost = np.einsum("ip,ip->p", res, res, dtype=np.float64)
+    out_p, out_cost = p.copy(), cost.copy()
+    idx = np.arange(p.shape[1])                 # the series still iterating
+    done = np.zeros(p.shape[1], bool)
     for _ in range(iters):
+        if done.mean() > 0.25:
+            # drop the converged series from the arrays (their results are kept)
+            out_p[:, idx], out_cost[idx] = p, cost
+            keep = ~done
+            idx, y, p, res, cost, lam, done = idx[keep], y[:, keep], p[:, keep], res[:, keep], cost[keep], lam[keep], done[keep]
+            state = [s_[:, keep] for s_ in state]
+            if not idx.size:
+                break
         jtj, jtr = normal_eq(p, state, res)
         diag = np.einsum("paa->pa", jtj)
         with np.errstate(all="ignore"):
@@ -211,12 +225,15 @@ def _lm(y: np.ndarray, u: np.ndarray, p: np.ndarray, iters: int, n_max: float) -
         new_res = new[0] - y
         cq = np.einsum("ip,ip->p", new_res, new_res, dtype=np.float64)
         better = ok_step & np.isfinite(cq) & (cq < cost)
+        # converged: an accepted step that lowered the squared error by less than FTOL of itself
+        done |= better & (cost - cq <= FTOL * cost)
         p = np.where(better, q, p)
         for old, nw in zip(state + [res], new + [new_res]):
             np.copyto(old, nw, where=better)
         cost = np.where(better, cq, cost)
         lam = np.where(better, lam / 3.0, np.minimum(lam * 4.0, 1e8))
-    return p.astype(np.float64), np.sqrt(cost / y.shape[0])
+    out_p[:, idx], out_cost[idx] = p, cost
+    return out_p.astype(np.float64), np.sqrt(out_cost / y.shape[0])
 
 
 def fit_lafortune(y: np.ndarray, u: np.ndarray, iterations: int = 6, n_max: float = 256.0):
@@ -283,7 +300,8 @@ def _histogram_polys(yhat: np.ndarray, ref: np.ndarray, degree: int = DEGREE) ->
     representable = np.all(np.abs(pc) < np.finfo(np.float32).max, axis=1)
     diff = pc - r
     err_c = np.einsum("mp,mp->m", diff, diff)
-    diff = _poly(ident[:, None, :], y) - r
+    # the identity is y itself, or the best constant for a black model image
+    diff = np.where((scale > 0)[:, None], y, ident[:, :1]) - r
     err_i = np.einsum("mp,mp->m", diff, diff)
     use = representable & np.isfinite(err_c) & (err_c < err_i)
     out = np.where(use[:, None], coef, ident)
