@@ -189,7 +189,8 @@ def _lm(y: np.ndarray, u: np.ndarray, p: np.ndarray, iters: int, n_max: float) -
         with np.errstate(all="ignore"):
             w = np.where(raw > _EPS, p[4] * f / np.maximum(raw, _EPS), np.float32(0.0))
         jac_l = f * lg
-        jtj, jtr = sums(e, jac_l, w, r, np.float32)
+        with np.errstate(over="ignore", invalid="ignore"):      # float32 overflow: redone below
+            jtj, jtr = sums(e, jac_l, w, r, np.float32)
         bad = ~(np.all(np.isfinite(jtj), axis=(1, 2)) & np.all(np.isfinite(jtr), axis=1))
         if bad.any():                                          # float32 overflow: redo in float64
             jtj[bad], jtr[bad] = sums(e[:, bad], jac_l[:, bad], w[:, bad], r[:, bad], np.float64)
@@ -224,7 +225,8 @@ def _lm(y: np.ndarray, u: np.ndarray, p: np.ndarray, iters: int, n_max: float) -
         new = model(q)
         new_res = new[0] - y
         cq = np.einsum("ip,ip->p", new_res, new_res, dtype=np.float64)
-        better = ok_step & np.isfinite(cq) & (cq < cost)
+        # a converged series takes no further step (so when it leaves the arrays does not matter)
+        better = ok_step & np.isfinite(cq) & (cq < cost) & ~done
         # converged: an accepted step that lowered the squared error by less than FTOL of itself
         done |= better & (cost - cq <= FTOL * cost)
         p = np.where(better, q, p)

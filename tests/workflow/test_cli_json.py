@@ -91,6 +91,7 @@ def test_every_command_prints_one_json_document(tmp_path, capsys):
                 "--json"])["size"] == [24, 20]
     cmp = run(["compare", str(scan), "--methods", "pca-rf,ptm-rf", "-o", str(tmp_path / "cmp"), "--json"])
     assert [r["method"] for r in cmp["methods"]] == ["pca-rf", "ptm-rf"]
+    assert run(["rechunk", str(scan), "--for", "pixelwise", "--json"])["chunks"] == [2, 2, 16, 16, 3]
     assert run(["devices", str(config_path("sim-rig.toml")), "--json", "--time-scale", "40"])["ok"] is True
     assert run(["sim", "info", str(tmp_path / "scene.toml"), "--json"])["name"] == "json-test"
     assert run(["sim", "render", str(tmp_path / "scene.toml"), "--out", str(tmp_path / "one"), "--size", "48",
