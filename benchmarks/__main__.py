@@ -40,6 +40,7 @@ BENCHMARKS = {
     "sim": "benchmarks.bench_sim",
     "models": "benchmarks.bench_models",
     "scale": "benchmarks.bench_scale",
+    "planner": "benchmarks.bench_planner",
 }
 
 LIBRARIES = ("numpy", "scipy", "dask", "distributed", "zarr", "scikit-learn", "opencv-contrib-python-headless",

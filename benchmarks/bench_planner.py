@@ -163,3 +163,27 @@ def main() -> None:
 
 if __name__ == "__main__":
     main()
+
+
+RUN_JOBS = {"tiny": (["demo-scan"], ["sim-rig"], 0.5), "default": (["demo-scan"], RIGS, 3.0),
+            "full": (["demo-scan", "real-scan"], RIGS, 3.0)}
+
+
+def run(size: str, repeats: int) -> list:
+    """Figures for the benchmark runner: planning wall time per job and rig, against LKH-3 (the
+    independent solver a user would pick) on the same graph; the plan's quality in ``extra``."""
+    from benchmarks import Figure
+
+    jobs, rigs, budget = RUN_JOBS[size]
+    figs = []
+    for job in jobs:
+        for rig in rigs:
+            rows = [plan_row(ROOT / "configs" / f"{job}.toml", rig, budget, 1, 1500) for _ in range(max(1, repeats))]
+            r = rows[-1]
+            peer = [x["ref_solver_s"] for x in rows if "ref_solver_s" in x]
+            figs.append(Figure(f"planner.{job}.{rig}", f"{r['steps']} steps, {r['nodes']} nodes, budget {budget} s",
+                               [x["plan_wall_s"] for x in rows], "LKH-3 (elkai) on the same graph" if peer else None,
+                               peer or None,
+                               {k: r.get(k) for k in ("estimated_s", "naive_s", "bound_s", "gap_%", "vs_ref",
+                                                       "vs_bound", "serial_s", "stopped_by")}))
+    return figs
