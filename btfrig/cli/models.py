@@ -124,6 +124,10 @@ def _fit_out_of_core(args) -> int:
                               quiet=quiet, **extra)
         analysis = time.perf_counter() - t0
         described = session.describe()
+    bad = model.meta["report"].get("invalid_texels_used", 0)
+    if bad and not quiet:
+        _err(f"note: {bad} texels marked invalid in {path} were fitted as measured (the out-of-core fits do not "
+             "leave them out yet; the in-memory fit does)")
     return _report_fit(args, path, model, analysis, None, described)
 
 

@@ -279,13 +279,29 @@ def fit(method: str, path, session: DaskSession, *, k: int | None = None, cluste
         raise ModelError(f"{method}: option(s) {', '.join(bad)} not applicable to this method")
     blocks = open_blocks(path)
     if method == "ptm-rf":
-        return fit_ptm_rf(blocks, session, quiet=quiet, **extra)
-    if method == "pca-rf":
-        return fit_pca_rf(blocks, session, k if k is not None else entry.defaults["k"], quiet=quiet)
-    if method == "pca-btf":
-        return fit_pca_btf(blocks, session, k if k is not None else entry.defaults["k"], seed=seed, quiet=quiet,
-                           **extra)
-    return fit_plm_rf(blocks, session, quiet=quiet, **extra)
+        model = fit_ptm_rf(blocks, session, quiet=quiet, **extra)
+    elif method == "pca-rf":
+        model = fit_pca_rf(blocks, session, k if k is not None else entry.defaults["k"], quiet=quiet)
+    elif method == "pca-btf":
+        model = fit_pca_btf(blocks, session, k if k is not None else entry.defaults["k"], seed=seed, quiet=quiet,
+                            **extra)
+    else:
+        model = fit_plm_rf(blocks, session, quiet=quiet, **extra)
+    model.meta.setdefault("report", {})["invalid_texels_used"] = invalid_count(path)
+    return model
+
+
+def invalid_count(path) -> int:
+    """Texels the store's ``valid`` mask marks invalid. The out-of-core fits use them as measured
+    (the in-memory fits leave them out, btfrig.models.missing); the count goes into the report."""
+    import zarr
+
+    root = zarr.open_group(str(path), mode="r")
+    if "valid" not in root:
+        return 0
+    valid = root["valid"]
+    step = max(1, valid.chunks[2])
+    return int(sum(np.count_nonzero(~np.asarray(valid[:, :, r:r + step])) for r in range(0, valid.shape[2], step)))
 
 
 def fit_ptm_rf(blocks: Blocks, session: DaskSession, rcond: float = 1e-6, quiet: bool = False):

@@ -11,7 +11,8 @@ import zarr
 from btfrig import pipeline
 from btfrig.cli import main
 from btfrig.formats.btfzarr import chunk_layout, content_digest, open_btf, write_btf
-from btfrig.models import metrics, registry
+from btfrig.core.directions import dirs_to_vectors
+from btfrig.models import metrics, plm_rf, registry
 from btfrig.models.synthetic import make_btf
 from btfrig.scale import fit as scale_fit
 from btfrig.scale.cluster import SchedulerError, dask_session
@@ -82,9 +83,14 @@ def test_out_of_core_plm_rf_within_tolerance(pixelwise_store, cube):
     with dask_session() as session:
         a = scale_fit.fit("plm-rf", pixelwise_store, session, quiet=True)
     b = registry.fit_method("plm-rf", btf, vd, ld)
-    # eq. 3 is per texel: the same lobes; eq. 4 from the quantile functions instead of the exact
-    # rank pairing: the reconstruction error within 1 %
-    np.testing.assert_allclose(a.arrays["lafortune"], b.arrays["lafortune"], rtol=1e-5, atol=1e-6)
+    # eq. 3 is per texel: the same lobes up to where LM stops (a step gaining < 1e-6 of the error,
+    # decided on float rounding that depends on the array widths); eq. 4 from the quantile
+    # functions instead of the exact rank pairing: the reconstruction error within 1 %
+    u = dirs_to_vectors(ld)
+    ya = np.stack([plm_rf.lafortune(p.astype(np.float64), u) for p in a.arrays["lafortune"]])
+    yb = np.stack([plm_rf.lafortune(p.astype(np.float64), u) for p in b.arrays["lafortune"]])
+    assert np.max(np.abs(ya - yb)) < 1e-3 * np.max(yb)
+    assert a.meta["report"]["lafortune_rms_mean"] == pytest.approx(b.meta["report"]["lafortune_rms_mean"], rel=1e-5)
     ea, eb = metrics.mae_lab(btf, a.reconstruct()), metrics.mae_lab(btf, b.reconstruct())
     assert abs(ea - eb) < 0.01 * eb, (ea, eb)
 
