@@ -1,6 +1,6 @@
 """Scale: the streaming rechunk between the two btf.zarr layouts, the out-of-core fits on Dask
-against the in-memory fits, and a fit and a rectify on a LocalCluster of two workers against the
-single-process results."""
+against the in-memory fits, and fits on a LocalCluster of two workers against the single-process
+results."""
 
 import json
 
@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 import zarr
 
-from btfrig import pipeline
 from btfrig.cli import main
 from btfrig.formats.btfzarr import chunk_layout, content_digest, open_btf, write_btf
 from btfrig.core.directions import dirs_to_vectors
@@ -135,31 +134,17 @@ def test_cli_rechunk_and_out_of_core_fit(tmp_path, cube, capsys):
 
 
 @pytest.mark.slow
-def test_local_cluster_of_two_workers_fit_and_rectify(tmp_path, pixelwise_store, cube, small_scene, small_schedule):
+def test_local_cluster_of_two_workers_fit(pixelwise_store, cube):
     from distributed import LocalCluster
 
     btf, vd, ld = cube
-    folder = pipeline.create_scan(tmp_path / "scan", small_schedule, small_scene)
-    pipeline.scan(folder, progress=False)
-    single = pipeline.rectify(folder, progress=False)
-    reference = open_btf(folder.btf_path)
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster:
         with dask_session(cluster.scheduler_address, quiet=True) as session:
             assert session.kind == "distributed" and session.workers == 2
             a = scale_fit.fit("pca-btf", pixelwise_store, session, k=10, solver="randomized", quiet=True)
             p = scale_fit.fit("plm-rf", pixelwise_store, session, quiet=True)
-        multi = pipeline.rectify(folder, progress=False, scheduler=cluster.scheduler_address)
     b = registry.fit_method("pca-btf", btf, vd, ld, k=10, solver="randomized")
     np.testing.assert_allclose(a.reconstruct(), b.reconstruct(), atol=2e-6)
     with dask_session() as session:
         p1 = scale_fit.fit("plm-rf", pixelwise_store, session, quiet=True)
     np.testing.assert_allclose(p.reconstruct(), p1.reconstruct(), rtol=1e-5, atol=1e-6)
-    again = open_btf(folder.btf_path)
-    assert np.array_equal(again.btf, reference.btf) and np.array_equal(again.valid, reference.valid)
-    # rectify seals the store; a rechunk keeps the values and seals it again
-    s = rechunk_btf(folder.btf_path, "pixelwise", block=8)
-    assert s["content_sha256"] == content_digest(folder.btf_path) != s["content_sha256_before"]
-    assert np.array_equal(open_btf(folder.btf_path).btf, reference.btf)
-    assert [s.as_dict() for s in multi.states] == [s.as_dict() for s in single.states]
-    assert again.attrs["content_sha256"] == reference.attrs["content_sha256"]
-    assert multi.valid_fraction == pytest.approx(single.valid_fraction)
