@@ -134,18 +134,6 @@ def create_scan(out: Path, schedule: Schedule, scene: Scene | None = None, sched
     return folder
 
 
-def scaled_settle(cfg, factor: float):
-    """A copy of a rig config with every joint's settle time multiplied by ``factor``."""
-    upd = {}
-    if cfg.gantry is not None:
-        upd["gantry"] = cfg.gantry.model_copy(update={"axes": [
-            a.model_copy(update={"settle_s": a.settle_s * factor}) for a in cfg.gantry.axes]})
-    if cfg.servos is not None:
-        upd["servos"] = cfg.servos.model_copy(update={"servos": [
-            s.model_copy(update={"settle_s": s.settle_s * factor}) for s in cfg.servos.servos]})
-    return cfg.model_copy(update=upd)
-
-
 def manifest_scene(folder: ScanFolder) -> "Scene | None":
     """The simulated scene a scan folder was made with (None for a real camera); the simulator is
     imported only when there is one."""
@@ -176,7 +164,7 @@ def open_rig(folder: ScanFolder) -> Iterator:
 
     cfg = rig_config_from_dict(man["rig"]["config"], str(folder.manifest_path))
     with ExitStack() as stack:
-        emulated = None
+        emulated = settle_wait = None
         ports = [d.port for d in (cfg.gantry, cfg.servos, cfg.light_controller) if d is not None]
         if "sim" in ports:
             from btfrig.sim.emulators import start_emulators
@@ -184,8 +172,9 @@ def open_rig(folder: ScanFolder) -> Iterator:
             scale = float(man["rig"].get("time_scale", 1.0))
             emulated = stack.enter_context(start_emulators(cfg, time_scale=scale, seed=scene.seed if scene else 0))
             # Emulated time runs `scale` times faster, settling included: the drivers' settle
-            # waits are real sleeps, so they shrink by the same factor.
-            cfg = scaled_settle(emulated.config, 1.0 / scale)
+            # waits go through the emulators' clock, which shortens them by the same factor and
+            # lets the simulated camera count them at their full length.
+            cfg, settle_wait = emulated.config, emulated.waits
         if cfg.camera.backend == "sim":
             if emulated is None or scene is None:
                 raise ScanFolderError(f"{folder.manifest_path}: a simulated camera needs a scene and emulated devices")
@@ -199,7 +188,7 @@ def open_rig(folder: ScanFolder) -> Iterator:
             from btfrig.rig.gphoto import GphotoCamera
 
             camera = GphotoCamera(cfg.camera.model)
-        yield DeviceRig(cfg, camera=camera)
+        yield DeviceRig(cfg, camera=camera, settle_wait=settle_wait)
 
 
 def steps_of(folder: ScanFolder):

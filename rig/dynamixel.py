@@ -283,6 +283,7 @@ class DxlServo:
         self.model = 0
         self.table: dict[int, int] = {}
         self.recovered: list[str] = []  # the hardware errors a connect(recover=True) cleared
+        self.settle_wait = time.sleep   # the settle wait after a move (see GrblGantry.settle_wait)
 
     @property
     def port(self):
@@ -436,7 +437,7 @@ class DxlServo:
     def move_to(self, deg: float, timeout_s: float | None = None) -> float:
         t = self.start_move(deg)
         pos = self.wait(deg, timeout_s if timeout_s is not None else 1.5 * t + self.spec.move_timeout_margin_s)
-        time.sleep(self.spec.settle_s)
+        self.settle_wait(self.spec.settle_s)
         return pos
 
     def home(self) -> float:

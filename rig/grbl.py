@@ -370,6 +370,8 @@ class GrblGantry:
         self._target: dict[str, float] | None = None
         self._sync_pending = False          # a G4 P0 whose ok has not arrived yet
         self._abort = threading.Event()
+        # the settle wait after a move (DeviceRig passes its own; an emulated rig compresses it)
+        self.settle_wait = time.sleep
 
     # ---------------------------------------------------------------- io
     def _write(self, data: bytes) -> None:
@@ -795,7 +797,7 @@ class GrblGantry:
         moving = [j for j, v in targets.items() if abs(v - before.get(j, math.inf)) > 1e-9]
         settle = max((self.axes[j].settle_s for j in moving), default=0.0)
         pos = self.wait_idle(timeout_s if timeout_s is not None else 1.5 * t + 2.0, targets)
-        time.sleep(settle)
+        self.settle_wait(settle)
         return pos
 
     def feed_hold(self) -> None:

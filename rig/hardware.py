@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import signal
 import threading
+import time
 from pathlib import Path
+from typing import Callable
 
 from btfrig.rig.base import RawFrame, ReadyFrame
 from btfrig.rig.config import RigConfig
@@ -62,9 +64,15 @@ class DeviceRig:
         ``connect()``, ``capture(exposure_s, path) -> RawFrame`` and ``close()``.
     move_timeout_s : float, optional
         Override of every move's timeout (default: 1.5 x the trapezoid time + margin).
+    settle_wait : callable, optional
+        ``settle_wait(seconds)`` is how every driver waits for its joints to settle after a move
+        (default ``time.sleep``). An emulated rig passes the emulators' clock
+        (:class:`sim.emulators.base.CompressedWaits`), which runs the wait ``time_scale`` times
+        faster and remembers it, so the simulated camera can tell how long the rig waited.
     """
 
-    def __init__(self, cfg: RigConfig, camera=None, move_timeout_s: float | None = None):
+    def __init__(self, cfg: RigConfig, camera=None, move_timeout_s: float | None = None,
+                 settle_wait: Callable[[float], None] | None = None):
         for section in ("gantry", "servos"):
             sec = getattr(cfg, section)
             if sec is not None and sec.port == "sim":
@@ -79,6 +87,9 @@ class DeviceRig:
         self.bus = DxlBus(cfg.servos) if cfg.servos else None
         self.servos = {s.joint: DxlServo(self.bus, s) for s in cfg.servos.servos} if cfg.servos else {}
         self.lights = make_light_controller(cfg.light_controller)
+        self.settle_wait = settle_wait or time.sleep
+        for drv in ([self.gantry] if self.gantry else []) + list(self.servos.values()):
+            drv.settle_wait = self.settle_wait
         self.joints: dict[str, float] = {}
         self.commanded: dict[str, float] = {}   # last target each joint reached (what it holds)
         self.last_pose: Pose | None = None
@@ -267,7 +278,7 @@ class DeviceRig:
             s.wait(v, timeout, abort)
         settle = max((self.servos[j].spec.settle_s for j in targets), default=0.0)
         if settle:
-            threading.Event().wait(settle)
+            self.settle_wait(settle)
 
     def directions(self, source: Led | None = None) -> tuple[Direction, Direction]:
         """(view, light) in the sample frame at the *measured* joint positions (for the journal).

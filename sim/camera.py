@@ -7,7 +7,11 @@ kinematics, and renders. A driver bug that moves the wrong axis shows up in the 
 
 With ``positioning_error`` the joints are taken to have landed off the reported positions by a
 seeded error (:func:`sim.effects.perturb_joints`); with ``vibration_blur`` an exposure that starts
-less than ``vibration.settle_s`` (emulated time) after the last move ended is blurred. The true
+less than ``vibration.settle_s`` after the last move ended is blurred. That interval is rig time:
+the emulators compress motion and the drivers' settle waits by the time scale, but not the
+software in between (polls, serial round trips), so the camera counts the wall time since the move
+with the compressed settle waits at their full length (:class:`sim.emulators.base.CompressedWaits`,
+``EmulatedRig.waits``): the settle time the rig config asks for is what decides the blur. The true
 state of every capture (joints, camera pose, lit LEDs, blur) is in the frame's ``meta`` and, for a
 scan, in ``truth/captures.jsonl``.
 """
@@ -88,8 +92,9 @@ class SimCamera:
         return Direction.from_unit(cdir), lights, geom_key
 
     def since_last_move(self) -> float | None:
-        """Emulated seconds since the last move of any emulated axis ended (0 while moving),
-        None when no move is on record."""
+        """Rig seconds since the last move of any emulated axis ended (0 while moving), None when
+        no move is on record. Without the emulators' clock (``emulated.waits``) the emulated
+        seconds are returned as they are."""
         ends, now = [], None
         g = self.emulated.grbl
         if g is not None and g.moves_done:
@@ -108,7 +113,11 @@ class SimCamera:
             return None
         if any(e is None for e in ends):
             return 0.0
-        return max(0.0, round(now - max(ends), 3))
+        since = max(0.0, now - max(ends))
+        waits = getattr(self.emulated, "waits", None)
+        if waits is not None:
+            since = waits.rig_seconds_since(since / waits.time_scale)
+        return round(since, 3)
 
     def capture(self, exposure_s: float, path: Path) -> RawFrame:
         return self.expose(exposure_s, path).fetch()

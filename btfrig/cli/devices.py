@@ -126,12 +126,13 @@ def run(args: argparse.Namespace) -> int:
     sims = [s for s in ("gantry", "servos") if getattr(cfg, s) is not None and getattr(cfg, s).port == "sim"]
     if cfg.light_controller.port == "sim":
         sims.append("light_controller")
+    settle_wait = None
     with contextlib.ExitStack() as stack:
         if sims:
             from btfrig.sim.emulators import start_emulators
 
             emu = stack.enter_context(start_emulators(cfg, time_scale=args.time_scale))
-            cfg = emu.config
+            cfg, settle_wait = emu.config, emu.waits
             console.print(f"emulated: {', '.join(sims)} (time scale {args.time_scale:g})")
         if args.apply_settings:
             code = apply_settings(cfg, Path(args.config), console, args.yes, args.settings_log)
@@ -144,7 +145,7 @@ def run(args: argparse.Namespace) -> int:
             from btfrig.rig.gphoto import GphotoCamera
 
             camera = GphotoCamera(cfg.camera.model)
-        rig = DeviceRig(cfg, camera=camera)
+        rig = DeviceRig(cfg, camera=camera, settle_wait=settle_wait)
         t0 = time.monotonic()
         try:
             try:

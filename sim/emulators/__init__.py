@@ -5,7 +5,10 @@
 :class:`EmulatedRig` holding the emulators, their slave paths and a copy of the config with those
 paths filled in, ready for :class:`rig.hardware.DeviceRig`. A simulated camera can read the
 *actual* emulated axis positions (:meth:`EmulatedRig.joint_positions`) and lit LEDs
-(:meth:`EmulatedRig.lit`) to render from the pose the rig really reached.
+(:meth:`EmulatedRig.lit`) to render from the pose the rig really reached. ``EmulatedRig.waits``
+is the rig's clock for the drivers' settle waits (:class:`~sim.emulators.base.CompressedWaits`:
+pass it to ``DeviceRig(..., settle_wait=...)``), so the camera can tell how long after a move an
+exposure starts in rig time.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ class EmulatedRig:
     grbl: Any = None         # sim.emulators.grbl.GrblEmulator
     dynamixel: Any = None    # sim.emulators.process.EmulatorProcess (or an in-thread DynamixelEmulator)
     lights: Any = None       # sim.emulators.lights.LightEmulator
+    waits: Any = None        # sim.emulators.base.CompressedWaits at the emulators' time scale
 
     def joint_positions(self) -> dict[str, float]:
         """True (emulated) position of every joint, by joint name, in the joint's units."""
@@ -71,11 +75,12 @@ def start_emulators(cfg: RigConfig, time_scale: float = 1.0, seed: int = 0,
     initial_deg : dict, optional
         Power-up angle of servos by id.
     """
+    from btfrig.sim.emulators.base import CompressedWaits
     from btfrig.sim.emulators.grbl import GrblEmulator, commissioned_settings
     from btfrig.sim.emulators.lights import LightEmulator
     from btfrig.sim.emulators.process import dynamixel_process
 
-    rig = EmulatedRig(config=cfg)
+    rig = EmulatedRig(config=cfg, waits=CompressedWaits(time_scale))
     update: dict = {}
     try:
         if cfg.gantry is not None and cfg.gantry.port == "sim":

@@ -21,6 +21,7 @@ import sys
 import threading
 import time
 import tty
+from collections import deque
 
 
 class PtyEmulator:
@@ -195,3 +196,54 @@ class PtyEmulator:
 
     def on_tick(self) -> None:
         pass
+
+
+class CompressedWaits:
+    """The rig's clock on an emulated rig: the drivers' deliberate waits run ``time_scale`` times
+    faster, like the emulated motion, and are remembered so elapsed *rig* time can be told.
+
+    On an emulated rig the motion and the drivers' settle waits are compressed by the time scale,
+    while the software between them (status polls, serial round trips, switching the LED, the
+    camera) runs at its real speed. Emulated time (wall time x scale) therefore overstates what
+    the real rig would see after a move by (scale - 1) x that overhead, 1 s for every 20 ms of
+    polling at scale 50, which is longer than any camera takes to stop ringing. The rig time
+    between a move's end and a later instant is instead the wall time in between with the
+    compressed waits counted at their full length (scale x their wall time): a settle wait of
+    ``s`` seconds counts ``s``, the overhead counts what it takes.
+
+    Use: ``DeviceRig(cfg, settle_wait=waits)``; the simulated camera asks
+    :meth:`rig_seconds_since` how long ago, in rig time, a move ended.
+    """
+
+    def __init__(self, time_scale: float, keep: int = 256):
+        if time_scale <= 0:
+            raise ValueError("time_scale must be positive")
+        self.time_scale = float(time_scale)
+        self._lock = threading.Lock()
+        self._waits: deque[tuple[float, float]] = deque(maxlen=keep)   # (wall start, wall end)
+
+    def __call__(self, seconds: float) -> None:
+        """Wait ``seconds`` of rig time (``seconds / time_scale`` of wall time)."""
+        if not seconds > 0:
+            return
+        wall = seconds / self.time_scale
+        t0 = time.monotonic()
+        with self._lock:
+            self._waits.append((t0, t0 + wall))
+        time.sleep(wall)
+
+    def rig_seconds_since(self, wall_ago: float, now: float | None = None) -> float:
+        """Rig seconds elapsed since the wall instant ``wall_ago`` seconds before ``now``
+        (``time.monotonic()``): the wall time, plus (scale - 1) x the part of it covered by
+        compressed waits (overlapping waits of concurrent drivers counted once)."""
+        now = time.monotonic() if now is None else now
+        start = now - max(0.0, wall_ago)
+        with self._lock:
+            spans = sorted((max(a, start), min(b, now)) for a, b in self._waits if b > start and a < now)
+        covered, end = 0.0, start
+        for a, b in spans:
+            a = max(a, end)
+            if b > a:
+                covered += b - a
+                end = b
+        return max(0.0, wall_ago) + (self.time_scale - 1.0) * covered

@@ -3,8 +3,10 @@ through the rig's forward kinematics; positioning error and vibration are applie
 true state is recorded."""
 
 import json
+import time
 
 import numpy as np
+import pytest
 from btfrig.rig.config import load_rig_config
 from btfrig.rig.kinematics import Kinematics, Led
 from btfrig.sim.camera import SimCamera
@@ -77,3 +79,56 @@ def test_camera_blurs_only_an_exposure_before_the_settle_time(tmp_path):
     e, s = early.mosaic.astype(float), late.mosaic.astype(float)
     assert not np.array_equal(e, s) and abs(e.mean() / s.mean() - 1) < 0.01     # blurred, same light
     assert Led(pose.led.arc, pose.led.index) == pose.led
+
+
+def test_compressed_waits_count_their_full_length_in_rig_time():
+    from btfrig.sim.emulators.base import CompressedWaits
+
+    w = CompressedWaits(50.0)
+    t0 = 1000.0
+    # two overlapping settle waits of concurrent drivers (wall 1000.00-1000.01, 1000.005-1000.012)
+    w._waits.extend([(t0, t0 + 0.01), (t0 + 0.005, t0 + 0.012)])
+    # 0.03 wall seconds ago: 0.012 of them inside a wait (counted once), the rest overhead
+    assert w.rig_seconds_since(0.03, now=t0 + 0.03) == pytest.approx(0.03 + 49 * 0.012)
+    # an instant after the waits: only the overhead since then
+    assert w.rig_seconds_since(0.01, now=t0 + 0.03) == pytest.approx(0.01)
+    t = time.monotonic()
+    w(0.5)                                  # 0.5 s of rig time take 0.01 s of wall time
+    assert time.monotonic() - t < 0.25
+    assert w.rig_seconds_since(time.monotonic() - t) >= 0.5
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_vibration_blur_follows_the_rig_settle_time_on_the_emulated_rig(tmp_path):
+    """At the demo's time scale the settle time in the rig config decides the blur: a short
+    settle exposes while the camera rings, a long one does not (the drivers' software overhead
+    counts at its real speed, not x time_scale)."""
+    from btfrig.rig.config import rig_config_from_dict
+    from btfrig.rig.hardware import DeviceRig
+    from btfrig.sim.emulators import start_emulators
+
+    scene = _scene(["vibration_blur"], vibration={"amplitude_px": 3.0, "settle_s": 0.8})
+    seen = {}
+    for settle in (0.05, 1.5):
+        data = load_rig_config(ROOT / "configs" / "sim-rig.toml").model_dump()
+        data["gantry"]["axes"][0]["settle_s"] = settle
+        for s in data["servos"]["servos"]:
+            s["settle_s"] = settle
+        cfg = rig_config_from_dict(data)
+        with start_emulators(cfg, time_scale=50.0) as emu:
+            cam = SimCamera(scene, emu, Kinematics(emu.config))
+            rig = DeviceRig(emu.config, camera=cam, settle_wait=emu.waits)
+            with rig:
+                rig.home()
+                t = time.monotonic()
+                rig.move_to(Direction(30, 90), Direction(45, 270))
+                wall = time.monotonic() - t
+                rig.light_on(Direction(45, 270))
+                f = rig.capture(0.01, tmp_path / f"s{settle}.dng")
+        seen[settle] = (f.meta["since_move_s"], f.meta["vibration_blur"], wall)
+    short, long_ = seen[0.05], seen[1.5]
+    assert short[1] and not long_[1], seen
+    # the settle wait counts at its full length, the overhead at its real speed (x 1, not x 50)
+    assert 0.05 <= short[0] < 0.8 and 1.5 <= long_[0] < 3.0, seen
+    assert long_[2] < 1.0, seen              # while the 1.5 s settle took 1/50 of it in wall time
