@@ -132,7 +132,11 @@ class SimCamera:
         return _SimPending(self, view, lights, geom_key, since, dict(self._joints), exposure_s, Path(path))
 
     def _sleep(self, emulated_s: float) -> None:
-        if emulated_s > 0 and self.time_scale > 0:
+        # on the emulators' clock: the time the camera takes is rig time for the vibration
+        waits = getattr(self.emulated, "waits", None)
+        if emulated_s > 0 and waits is not None and waits.time_scale == self.time_scale:
+            waits(emulated_s)
+        elif emulated_s > 0 and self.time_scale > 0:
             time.sleep(emulated_s / self.time_scale)
 
     def _render(self, p: "_SimPending") -> RawFrame:
@@ -161,7 +165,7 @@ class SimCamera:
         # every capture's true state: what the camera saw, whatever the rig reported
         record_true_pose(path, {"true_view": frame.meta["true_view"], "true_lights": frame.meta["true_lights"],
                                 "true_joints": p.joints, "pose": self._pose.as_dict(),
-                                "vibration_blur": blurred})
+                                "vibration_blur": blurred, "since_move_s": since})
         return frame
 
 

@@ -234,16 +234,27 @@ class CompressedWaits:
 
     def rig_seconds_since(self, wall_ago: float, now: float | None = None) -> float:
         """Rig seconds elapsed since the wall instant ``wall_ago`` seconds before ``now``
-        (``time.monotonic()``): the wall time, plus (scale - 1) x the part of it covered by
-        compressed waits (overlapping waits of concurrent drivers counted once)."""
+        (``time.monotonic()``), e.g. since the last move of the rig ended.
+
+        Waits that start after that instant follow it: the wall time plus (scale - 1) x the part
+        covered by them (overlapping waits of concurrent drivers counted once). A wait that had
+        started before it (a joint that stopped earlier, settling while the last one still moved)
+        runs alongside: its remaining part counts at full length, then the wall time after it.
+        The result is the larger of the two."""
         now = time.monotonic() if now is None else now
-        start = now - max(0.0, wall_ago)
+        wall_ago = max(0.0, wall_ago)
+        start = now - wall_ago
         with self._lock:
-            spans = sorted((max(a, start), min(b, now)) for a, b in self._waits if b > start and a < now)
+            waits = [(a, min(b, now)) for a, b in self._waits if b > start and a < now]
+        after = sorted((a, b) for a, b in waits if a >= start)
         covered, end = 0.0, start
-        for a, b in spans:
+        for a, b in after:
             a = max(a, end)
             if b > a:
                 covered += b - a
                 end = b
-        return max(0.0, wall_ago) + (self.time_scale - 1.0) * covered
+        since = wall_ago + (self.time_scale - 1.0) * covered
+        for a, b in waits:
+            if a < start:
+                since = max(since, self.time_scale * (b - start) + (now - b))
+        return since

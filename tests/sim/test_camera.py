@@ -92,6 +92,12 @@ def test_compressed_waits_count_their_full_length_in_rig_time():
     assert w.rig_seconds_since(0.03, now=t0 + 0.03) == pytest.approx(0.03 + 49 * 0.012)
     # an instant after the waits: only the overhead since then
     assert w.rig_seconds_since(0.01, now=t0 + 0.03) == pytest.approx(0.01)
+    # waits begun before the instant (joints that stopped earlier) run alongside what follows:
+    # each counts its remaining part at full length, then the overhead; the last to end decides
+    assert w.rig_seconds_since(0.024, now=t0 + 0.03) == pytest.approx(0.024 + 49 * (0.012 - 0.006))
+    w2 = CompressedWaits(50.0)
+    w2._waits.append((t0, t0 + 0.02))            # a 1 s settle begun before, nothing after
+    assert w2.rig_seconds_since(0.025, now=t0 + 0.03) == pytest.approx(50 * 0.015 + 0.01)
     t = time.monotonic()
     w(0.5)                                  # 0.5 s of rig time take 0.01 s of wall time
     assert time.monotonic() - t < 0.25
@@ -123,12 +129,15 @@ def test_vibration_blur_follows_the_rig_settle_time_on_the_emulated_rig(tmp_path
                 rig.home()
                 t = time.monotonic()
                 rig.move_to(Direction(30, 90), Direction(45, 270))
-                wall = time.monotonic() - t
+                moved = time.monotonic() - t
                 rig.light_on(Direction(45, 270))
                 f = rig.capture(0.01, tmp_path / f"s{settle}.dng")
-        seen[settle] = (f.meta["since_move_s"], f.meta["vibration_blur"], wall)
+                wall = time.monotonic() - t
+        seen[settle] = (f.meta["since_move_s"], f.meta["vibration_blur"], moved, wall)
     short, long_ = seen[0.05], seen[1.5]
     assert short[1] and not long_[1], seen
-    # the settle wait counts at its full length, the overhead at its real speed (x 1, not x 50)
-    assert 0.05 <= short[0] < 0.8 and 1.5 <= long_[0] < 3.0, seen
+    # the settle wait counts at its full length, the software in between at its real speed (x 1,
+    # not x 50): never more than the wall time from the move's start to the capture
+    for settle, (since, _, moved, wall) in seen.items():
+        assert settle <= since <= settle + wall, seen
     assert long_[2] < 1.0, seen              # while the 1.5 s settle took 1/50 of it in wall time
