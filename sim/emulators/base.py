@@ -211,6 +211,11 @@ class CompressedWaits:
     compressed waits counted at their full length (scale x their wall time): a settle wait of
     ``s`` seconds counts ``s``, the overhead counts what it takes.
 
+    Waits are kept per thread: the waits of one thread follow each other, those of different
+    threads (the gantry settling in its thread while the servos settle in the caller's) run side
+    by side in rig time even when their compressed wall-time spans do not overlap, so the rig time
+    is the longest of the threads' timelines.
+
     Use: ``DeviceRig(cfg, settle_wait=waits)``; the simulated camera asks
     :meth:`rig_seconds_since` how long ago, in rig time, a move ended.
     """
@@ -220,7 +225,7 @@ class CompressedWaits:
             raise ValueError("time_scale must be positive")
         self.time_scale = float(time_scale)
         self._lock = threading.Lock()
-        self._waits: deque[tuple[float, float]] = deque(maxlen=keep)   # (wall start, wall end)
+        self._waits: deque[tuple[int, float, float]] = deque(maxlen=keep)   # (thread, wall start, wall end)
 
     def __call__(self, seconds: float) -> None:
         """Wait ``seconds`` of rig time (``seconds / time_scale`` of wall time)."""
@@ -229,32 +234,26 @@ class CompressedWaits:
         wall = seconds / self.time_scale
         t0 = time.monotonic()
         with self._lock:
-            self._waits.append((t0, t0 + wall))
+            self._waits.append((threading.get_ident(), t0, t0 + wall))
         time.sleep(wall)
 
     def rig_seconds_since(self, wall_ago: float, now: float | None = None) -> float:
         """Rig seconds elapsed since the wall instant ``wall_ago`` seconds before ``now``
-        (``time.monotonic()``), e.g. since the last move of the rig ended.
-
-        Waits that start after that instant follow it: the wall time plus (scale - 1) x the part
-        covered by them (overlapping waits of concurrent drivers counted once). A wait that had
-        started before it (a joint that stopped earlier, settling while the last one still moved)
-        runs alongside: its remaining part counts at full length, then the wall time after it.
-        The result is the larger of the two."""
+        (``time.monotonic()``), e.g. since the last move of the rig ended: for every thread the
+        wall time plus (scale - 1) x the part of it its waits cover (a wait begun before the
+        instant counts its remaining part), the longest of them."""
         now = time.monotonic() if now is None else now
         wall_ago = max(0.0, wall_ago)
         start = now - wall_ago
         with self._lock:
-            waits = [(a, min(b, now)) for a, b in self._waits if b > start and a < now]
-        after = sorted((a, b) for a, b in waits if a >= start)
-        covered, end = 0.0, start
-        for a, b in after:
-            a = max(a, end)
-            if b > a:
-                covered += b - a
-                end = b
-        since = wall_ago + (self.time_scale - 1.0) * covered
-        for a, b in waits:
-            if a < start:
-                since = max(since, self.time_scale * (b - start) + (now - b))
+            waits = [(th, max(a, start), min(b, now)) for th, a, b in self._waits if b > start and a < now]
+        since = wall_ago
+        for th in {w[0] for w in waits}:
+            covered, end = 0.0, start
+            for _, a, b in sorted(w for w in waits if w[0] == th):
+                a = max(a, end)
+                if b > a:
+                    covered += b - a
+                    end = b
+            since = max(since, wall_ago + (self.time_scale - 1.0) * covered)
         return since
