@@ -101,7 +101,8 @@ def test_compressed_waits_count_their_full_length_in_rig_time():
     t = time.monotonic()
     w(0.5)                                  # 0.5 s of rig time take 0.01 s of wall time
     assert time.monotonic() - t < 0.25
-    assert w.rig_seconds_since(time.monotonic() - t) >= 0.5
+    now = time.monotonic()                  # one instant for both ends of the interval
+    assert w.rig_seconds_since(now - t, now=now) >= 0.5
 
 
 @pytest.mark.slow
