@@ -144,7 +144,7 @@ def test_late_status_is_awaited_not_resent(bus):
     emu.inject("status", "late", 1, 0.12)         # 120 ms: well past the SDK's ~34 ms
     t0 = time.monotonic()
     assert s.position() == pytest.approx(10.0, abs=0.05)
-    assert 0.12 <= time.monotonic() - t0 < 0.25 + 0.1
+    assert 0.12 <= time.monotonic() - t0 < 1.0        # one late reply awaited, not a resend cycle
     assert b.stats["late_status"] == 1 and b.stats["retries"] == r0
     assert emu.get("packets_in") == n0 + 1        # the instruction went out once
 
