@@ -6,7 +6,11 @@ bracket and the rectified output size. Direction sets:
 ``rings``    explicit elevations ``theta_deg`` with ``n_phi`` equally spaced azimuths each
              (azimuth offset ``phi0_deg``), e.g. the Bonn/UTIA 81-direction hemisphere is
              theta 0, 15, 30, 45, 60, 75 deg with 1, 6, 12, 18, 20, 24 azimuths ([FH09] section 2).
+             ``phi_offsets_deg`` adds one offset per ring (on top of ``phi0_deg``).
 ``bonn81``   that hemisphere.
+``bonn151``  the Bonn Dome 1 sampling of the UBO2014 data: theta 0, 11, 23.5, 30, 37.5, 45, 52.5,
+             60, 67.5, 75 deg with 1, 6, 12, 12, 12, 18, 18, 24, 24, 24 azimuths, rings offset by
+             0, 15, 0, 15, 0, 0, 7.5, 0, 7.5, 0 deg (:func:`btfrig.core.directions.bonn_dome1`).
 ``uniform``  ``n`` directions spread uniformly over the hemisphere up to ``max_theta_deg``
              (a Fibonacci lattice: equal solid angle per direction).
 ``list``     explicit ``directions = [[theta, phi], ...]``.
@@ -30,7 +34,7 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from btfrig.core.config import Azimuth, Name, PathText, StrictModel, load_config
-from btfrig.core.directions import Direction
+from btfrig.core.directions import Direction, bonn_dome1, ring_directions
 from btfrig.core.limits import MAX_BRACKET, MAX_DIRECTIONS, MAX_STEPS
 
 #: A direction's elevation in a schedule (degrees): the hemisphere up to 89 degrees.
@@ -41,11 +45,12 @@ BONN81_NPHI = (1, 6, 12, 18, 20, 24)
 
 
 class DirectionSet(StrictModel):
-    kind: Literal["rings", "bonn81", "uniform", "list", "file"]
+    kind: Literal["rings", "bonn81", "bonn151", "uniform", "list", "file"]
     path: PathText | None = None
     theta_deg: list[ScheduleTheta] | None = Field(None, max_length=1000)
     n_phi: list[Annotated[int, Field(ge=1, le=MAX_DIRECTIONS)]] | None = Field(None, max_length=1000)
     phi0_deg: Azimuth = 0.0
+    phi_offsets_deg: list[Azimuth] | None = Field(None, max_length=1000)
     n: int | None = Field(None, ge=1, le=MAX_DIRECTIONS)
     max_theta_deg: float = Field(75.0, gt=0, le=89.0)
     directions: list[tuple[ScheduleTheta, Azimuth]] | None = Field(None, max_length=MAX_DIRECTIONS)
@@ -61,6 +66,11 @@ class DirectionSet(StrictModel):
                 raise ValueError("every n_phi must be at least 1")
             if any(not (0.0 <= t <= 89.0) for t in self.theta_deg):
                 raise ValueError("theta_deg must lie in [0, 89] degrees")
+            if self.phi_offsets_deg is not None and len(self.phi_offsets_deg) != len(self.theta_deg):
+                raise ValueError(f"phi_offsets_deg has {len(self.phi_offsets_deg)} entries but theta_deg has "
+                                 f"{len(self.theta_deg)} (one offset per ring)")
+        elif self.phi_offsets_deg is not None:
+            raise ValueError("phi_offsets_deg is only for kind 'rings'")
         if self.kind == "uniform" and self.n is None:
             raise ValueError("kind 'uniform' needs n")
         if self.kind == "file" and not self.path:
@@ -77,7 +87,9 @@ class DirectionSet(StrictModel):
     def count(self) -> int:
         """How many directions the set resolves to (without resolving it; 0 for an unread file)."""
         if self.kind == "bonn81":
-            return len(rings(BONN81_THETA, BONN81_NPHI, 0.0))
+            return sum(BONN81_NPHI)
+        if self.kind == "bonn151":
+            return len(bonn_dome1())
         if self.kind == "rings":
             return sum(1 if t == 0.0 else n for t, n in zip(self.theta_deg or [], self.n_phi or []))
         if self.kind == "uniform":
@@ -88,9 +100,12 @@ class DirectionSet(StrictModel):
 
     def resolve(self) -> list[Direction]:
         if self.kind == "bonn81":
-            return rings(BONN81_THETA, BONN81_NPHI, 0.0)
+            return ring_directions(BONN81_THETA, BONN81_NPHI, 0.0)
+        if self.kind == "bonn151":
+            return bonn_dome1()
         if self.kind == "rings":
-            return rings(self.theta_deg, self.n_phi, self.phi0_deg)
+            offsets = [self.phi0_deg + o for o in (self.phi_offsets_deg or [0.0] * len(self.theta_deg))]
+            return ring_directions(self.theta_deg, self.n_phi, offsets)
         if self.kind == "uniform":
             return uniform_hemisphere(self.n, self.max_theta_deg)
         if self.kind == "file":
@@ -259,17 +274,6 @@ class Step:
     light_index: int
     view: Direction
     light: Direction
-
-
-def rings(thetas, n_phis, phi0_deg: float = 0.0) -> list[Direction]:
-    out = []
-    for t, n in zip(thetas, n_phis):
-        if t == 0.0:
-            out.append(Direction(0.0, 0.0))
-            continue
-        for k in range(n):
-            out.append(Direction(float(t), float((phi0_deg + 360.0 * k / n) % 360.0)))
-    return out
 
 
 def uniform_hemisphere(n: int, max_theta_deg: float = 90.0) -> list[Direction]:

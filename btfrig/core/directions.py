@@ -60,6 +60,44 @@ def vectors_to_dirs(v: np.ndarray) -> np.ndarray:
     return np.stack([theta, phi], axis=-1)
 
 
+def ring_directions(thetas_deg: Iterable[float], n_phis: Iterable[int],
+                    offsets_deg: float | Iterable[float] = 0.0) -> list[Direction]:
+    """Rings of equal elevation: ring r has ``n_phis[r]`` azimuths ``offset_r + 360 k / n`` (mod 360).
+
+    ``offsets_deg`` is one offset for every ring or one per ring. A ring at theta = 0 is the
+    single pole direction (0, 0) whatever its count and offset."""
+    thetas = [float(t) for t in thetas_deg]
+    counts = [int(n) for n in n_phis]
+    if isinstance(offsets_deg, (int, float)):
+        offsets = [float(offsets_deg)] * len(thetas)
+    else:
+        offsets = [float(o) for o in offsets_deg]
+    if not (len(thetas) == len(counts) == len(offsets)):
+        raise ValueError(f"{len(thetas)} elevations, {len(counts)} counts and {len(offsets)} offsets: "
+                         "one of each per ring")
+    out = []
+    for t, n, o in zip(thetas, counts, offsets):
+        if t == 0.0:
+            out.append(Direction(0.0, 0.0))
+            continue
+        out += [Direction(t, float((o + 360.0 * k / n) % 360.0)) for k in range(n)]
+    return out
+
+
+#: The Bonn Dome 1 sampling (151 directions, views and lights of the UBO2014 data; the dome of
+#: [FH09] Table 1, Bonn05): elevations, azimuths per ring and ring offsets in degrees, as the Bonn
+#: group's btflib generates them (``matlab/@btf/private/create_ubo_dome1_sampling.m``,
+#: github.com/cgbonn/btflib).
+BONN_DOME1_THETA = (0.0, 11.0, 23.5, 30.0, 37.5, 45.0, 52.5, 60.0, 67.5, 75.0)
+BONN_DOME1_NPHI = (1, 6, 12, 12, 12, 18, 18, 24, 24, 24)
+BONN_DOME1_OFFSET = (0.0, 15.0, 0.0, 15.0, 0.0, 0.0, 7.5, 0.0, 7.5, 0.0)
+
+
+def bonn_dome1() -> list[Direction]:
+    """The 151 directions of the Bonn Dome 1, ring by ring (pole first), azimuths increasing."""
+    return ring_directions(BONN_DOME1_THETA, BONN_DOME1_NPHI, BONN_DOME1_OFFSET)
+
+
 def direction_table(dirs: Iterable[Direction]) -> np.ndarray:
     """(n, 2) float64 table of (theta, phi) degrees, the form btf.zarr and the manifest store."""
     return np.array([[d.theta_deg, d.phi_deg] for d in dirs], dtype=np.float64).reshape(-1, 2)

@@ -79,3 +79,27 @@ def test_sparse_pairs_and_specular_densification():
             mirror = np.array([-v[0], -v[1], v[2]])
             ang = np.degrees(np.arccos(np.clip(mirror @ s.light.unit(), -1, 1)))
             assert ang <= 8.0 + 1e-6
+
+
+def test_bonn151_dome_sampling():
+    dirs = DirectionSet(kind="bonn151").resolve()
+    t = direction_table(dirs)
+    assert len(dirs) == 151 and len(set(dirs)) == 151
+    thetas, counts = np.unique(t[:, 0], return_counts=True)
+    assert thetas.tolist() == [0, 11, 23.5, 30, 37.5, 45, 52.5, 60, 67.5, 75]
+    assert counts.tolist() == [1, 6, 12, 12, 12, 18, 18, 24, 24, 24]
+    first = {th: t[t[:, 0] == th, 1].min() for th in thetas}
+    assert [first[th] for th in thetas] == [0, 15, 0, 15, 0, 0, 7.5, 0, 7.5, 0]
+    ring = t[t[:, 0] == 52.5, 1]
+    assert np.allclose(np.diff(ring), 20.0)
+    # the 81-direction hemisphere is still there beside it
+    assert len(DirectionSet(kind="bonn81").resolve()) == 81
+
+
+def test_rings_with_per_ring_offsets():
+    ds = DirectionSet(kind="rings", theta_deg=[0.0, 30.0, 60.0], n_phi=[1, 2, 4], phi0_deg=10.0,
+                      phi_offsets_deg=[0.0, 5.0, 90.0])
+    assert direction_table(ds.resolve()).tolist() == [[0, 0], [30, 15], [30, 195], [60, 100], [60, 190],
+                                                      [60, 280], [60, 10]]
+    with pytest.raises(ValueError, match="one offset per ring"):
+        DirectionSet(kind="rings", theta_deg=[30.0], n_phi=[2], phi_offsets_deg=[0.0, 1.0])
