@@ -16,6 +16,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from btfrig.core.color import srgb_encode  # noqa: E402
 from btfrig.core.io import atomic_path, write_bytes_atomic, write_json_atomic  # noqa: E402
 from btfrig.models.metrics import (  # noqa: E402
     REFLECTANCE_WHITE,
@@ -28,8 +29,7 @@ from btfrig.models.metrics import (  # noqa: E402
 
 def to_display(rgb: np.ndarray, white: float) -> np.ndarray:
     """Scene-linear RGB -> sRGB-encoded display values in [0, 1] (white -> 1)."""
-    x = np.clip(np.asarray(rgb, np.float64) / white, 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+    return srgb_encode(np.asarray(rgb, np.float64) / white)
 
 
 def pick_pairs(view_dirs: np.ndarray, light_dirs: np.ndarray, n: int = 4) -> list[tuple[int, int]]:

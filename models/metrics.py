@@ -26,10 +26,8 @@ from __future__ import annotations
 
 import numpy as np
 
-# Linear sRGB (D65) -> CIE XYZ, IEC 61966-2-1.
-RGB_TO_XYZ = np.array([[0.4124564, 0.3575761, 0.1804375],
-                       [0.2126729, 0.7151522, 0.0721750],
-                       [0.0193339, 0.1191920, 0.9503041]])
+from btfrig.core.color import RGB_TO_XYZ
+
 D65_XYZ = np.array([0.95047, 1.00000, 1.08883])
 _DELTA = 6.0 / 29.0
 #: The white of a BTF on the reflectance scale: the perfect diffuse white reads 1 in every channel.

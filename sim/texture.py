@@ -7,6 +7,7 @@ import numpy as np
 from btfrig.sim.scene import Texture
 from scipy import ndimage
 
+from btfrig.core.color import srgb_decode
 from btfrig.core.errors import InputError
 
 
@@ -74,10 +75,6 @@ def sample_albedo_map(tex: Texture, width_mm: float, height_mm: float, mm_per_px
     return np.ascontiguousarray(out, dtype=np.float32)
 
 
-def srgb_to_linear(x: np.ndarray) -> np.ndarray:
-    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
-
-
 def read_image_map(path: str, width_px: int, height_px: int, linear: bool = False) -> np.ndarray:
     """An image file as float32 RGB in [0, 1], resized (area) to ``width_px`` x ``height_px``,
     row 0 at the sample's +y edge."""
@@ -90,7 +87,7 @@ def read_image_map(path: str, width_px: int, height_px: int, linear: bool = Fals
     scale = 65535.0 if img.dtype == np.uint16 else 255.0 if img.dtype == np.uint8 else 1.0
     x = img.astype(np.float32) / np.float32(scale)
     if not linear:
-        x = srgb_to_linear(x).astype(np.float32)
+        x = srgb_decode(x)
     x = cv2.resize(x, (width_px, height_px), interpolation=cv2.INTER_AREA if x.shape[1] > width_px else cv2.INTER_LINEAR)
     return np.clip(x, 0.0, 1.0).astype(np.float32)
 

@@ -49,6 +49,7 @@ COMMAND_MODULES = [
     "btfrig.cli.devices",
     "btfrig.cli.pipeline",
     "btfrig.cli.scale",
+    "btfrig.cli.interop",
 ]
 
 

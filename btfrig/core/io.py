@@ -251,3 +251,9 @@ def read_exr(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
         raise FileFormatError(f"{path}: RGB layer has shape {rgb.shape}, expected (H, W, 3)")
     valid = np.asarray(ch["valid"].pixels) > 0.5 if "valid" in ch else None
     return rgb, valid
+
+
+def check_new_output(path: Path, replace: bool) -> None:
+    """Refuse to write over an existing ``path`` unless ``replace`` (the CLI's ``--force``)."""
+    if Path(path).exists() and not replace:
+        raise InputError(f"{path} already exists (replace it with --force)")

@@ -318,3 +318,8 @@ def texel_directions(path_or_group, view_index: int, light_index: int, *, angles
     from btfrig.core.directions import vectors_to_dirs
 
     return vectors_to_dirs(v), vectors_to_dirs(light)
+
+
+def add_table(root: zarr.Group, name: str, data: np.ndarray) -> None:
+    """Store a small whole array beside the cube (``measured``, a source's height map, ...)."""
+    root.create_array(name, data=np.asarray(data), overwrite=True)

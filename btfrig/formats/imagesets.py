@@ -1,0 +1,490 @@
+"""BTFs stored as one image file per (view, light): read into btf.zarr, written from it.
+
+Layouts (docs/formats.md cites where each is described):
+
+``ubo2003``
+    The Bonn UBO2003 and ATRIUM sets: a zip archive (or a folder) of images named
+    ``tl{theta_i:03} pl{phi_i:03} tv{theta_v:03} pv{phi_v:03}.jpg`` (integer degrees, spaces
+    between the fields; 8-bit sRGB JPEG), or ``.hdr`` (Radiance RGBE, linear) for the ATRIUM HDR
+    set. Folders inside the archive are ignored.
+``utia``
+    The UTIA database: a folder per view ``tv{theta_v:03}_pv{phi_v:03}/`` holding
+    ``tl{:03}_pl{:03}_tv{:03}_pv{:03}.png`` (8-bit sRGB) or ``.exr`` (half float, CIE XYZ with the
+    D65 white).
+``exr``
+    btfrig's plain export: ``v{view:03}_l{light:03}_tl{theta_i:06.2f}_pl..._tv..._pv....exr``
+    (half float, scene-linear RGB) and the JSON index ``index.json``.
+
+Every export also writes ``index.json`` (format ``btfrig-image-index``, version 1): the exact
+direction tables, which file holds which (view, light) image, and the ``scale`` applied (file value
+= scale x btf.zarr value), so importing an export restores btf.zarr's directions and units; an
+import without an index takes the directions from the file names (integer degrees for the Bonn
+and UTIA names) and leaves the values as the files hold them, linearised.
+
+Colour: 8-bit (and 16-bit) sRGB is linearised with the IEC 61966-2-1 curve (values 0..1); UTIA's
+CIE XYZ is converted to linear sRGB (Rec. 709 primaries, D65) with the exact inverse of the
+IEC 61966-2-1 matrix (:mod:`btfrig.core.color`); an EXR with a ``chromaticities`` attribute is
+converted by the matrix those chromaticities define. Exports invert the same steps.
+Texels clipped in an 8-bit file (a channel at 255) are marked not ``valid``.
+
+Import and export go image by image: memory is one image, whatever the size of the BTF.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import tempfile
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterator
+
+import numpy as np
+
+from btfrig.core.color import (
+    RGB_TO_XYZ,
+    XYZ_CHROMATICITIES,
+    XYZ_TO_RGB,
+    rgb_to_xyz_matrix,
+    srgb_decode,
+    srgb_encode,
+)
+from btfrig.core.io import FileFormatError, atomic_dir, atomic_path, check_new_output
+
+INDEX_NAME = "index.json"
+INDEX_FORMAT = "btfrig-image-index"
+INDEX_VERSION = 1
+LAYOUTS = ("ubo2003", "utia", "exr")
+# image kinds each layout writes
+IMAGE_KINDS = {"ubo2003": ("jpg", "hdr"), "utia": ("png", "exr"), "exr": ("exr",)}
+
+_UBO_NAME = re.compile(r"tl(\d{3}) pl(\d{3}) tv(\d{3}) pv(\d{3})\.(jpe?g|hdr)", re.IGNORECASE)
+_UTIA_NAME = re.compile(r"tl(\d{3})_pl(\d{3})_tv(\d{3})_pv(\d{3})\.(png|exr)", re.IGNORECASE)
+_UTIA_DIR = re.compile(r"tv(\d{3})_pv(\d{3})")
+
+
+class ImageSetError(FileFormatError):
+    """An image set that cannot be read (names, sizes, duplicates, an unreadable image) or written."""
+
+
+@dataclass(frozen=True)
+class Entry:
+    """One image file of a set and the (view, light) directions it holds, in degrees."""
+
+    name: str
+    view: tuple[float, float]
+    light: tuple[float, float]
+    kind: str                 # jpg, png, hdr, exr
+
+
+class _Files:
+    """The files of a folder or a zip archive, by relative name."""
+
+    def __init__(self, src: Path):
+        self.src = src
+        self.zip = None
+        if src.is_file():
+            try:
+                self.zip = zipfile.ZipFile(src)
+            except zipfile.BadZipFile:
+                raise ImageSetError(f"{src}: neither a folder nor a zip archive") from None
+            self.names = [n for n in self.zip.namelist() if not n.endswith("/")]
+        elif src.is_dir():
+            self.names = sorted(str(p.relative_to(src)) for p in src.rglob("*") if p.is_file())
+        else:
+            raise ImageSetError(f"{src}: no such file or folder")
+
+    def read(self, name: str) -> bytes:
+        try:
+            if self.zip is not None:
+                return self.zip.read(name)
+            return (self.src / name).read_bytes()
+        except (OSError, zipfile.BadZipFile, KeyError) as exc:
+            raise ImageSetError(f"{self.src}: cannot read {name} ({exc})") from None
+
+    def close(self) -> None:
+        if self.zip is not None:
+            self.zip.close()
+
+
+def _entries(files: _Files, layout: str) -> list[Entry]:
+    out = []
+    for name in files.names:
+        base = name.replace("\\", "/").rsplit("/", 1)[-1]
+        if layout == "ubo2003":
+            m = _UBO_NAME.fullmatch(base)
+        else:
+            m = _UTIA_NAME.fullmatch(base)
+        if not m:
+            continue
+        tl, pl, tv, pv = (float(m.group(i)) for i in range(1, 5))
+        if layout == "utia":
+            parent = name.replace("\\", "/").rsplit("/", 2)
+            d = _UTIA_DIR.fullmatch(parent[-2]) if len(parent) >= 2 else None
+            if d is None or (float(d.group(1)), float(d.group(2))) != (tv, pv):
+                raise ImageSetError(f"{files.src}: {name} is not in its view's folder tv{int(tv):03d}_pv{int(pv):03d}/")
+        kind = m.group(5).lower().replace("jpeg", "jpg")
+        out.append(Entry(name, (tv, pv % 360.0), (tl, pl % 360.0), kind))
+    return out
+
+
+def detect_layout(src: Path) -> str:
+    """``ubo2014`` (a .btf file), ``exr`` (a btfrig export with its index), ``utia`` or ``ubo2003``
+    from what ``src`` holds; an :class:`ImageSetError` says what was looked for otherwise."""
+    src = Path(src)
+    if src.is_file() and src.suffix.lower() == ".btf":
+        return "ubo2014"
+    files = _Files(src)
+    try:
+        if INDEX_NAME in files.names:
+            idx = _read_index(files)
+            return idx["layout"]
+        for layout in ("utia", "ubo2003"):
+            if _entries(files, layout):
+                return layout
+    finally:
+        files.close()
+    raise ImageSetError(f"{src}: no BTF images found (looked for UBO2003/ATRIUM 'tl000 pl000 tv000 pv000.jpg|.hdr', "
+                        f"UTIA 'tv000_pv000/tl000_pl000_tv000_pv000.png|.exr' and a btfrig {INDEX_NAME})")
+
+
+def _read_index(files: _Files) -> dict:
+    try:
+        idx = json.loads(files.read(INDEX_NAME))
+    except json.JSONDecodeError as exc:
+        raise ImageSetError(f"{files.src}: {INDEX_NAME} is not JSON ({exc})") from None
+    if idx.get("format") != INDEX_FORMAT:
+        raise ImageSetError(f"{files.src}: {INDEX_NAME} has format {idx.get('format')!r}, expected {INDEX_FORMAT!r}")
+    if int(idx.get("version", -1)) > INDEX_VERSION:
+        raise ImageSetError(f"{files.src}: {INDEX_NAME} version {idx.get('version')} is newer than this btfrig reads")
+    for key in ("layout", "view_dirs", "light_dirs", "images", "scale"):
+        if key not in idx:
+            raise ImageSetError(f"{files.src}: {INDEX_NAME} lacks {key!r}")
+    if idx["layout"] not in LAYOUTS:
+        raise ImageSetError(f"{files.src}: {INDEX_NAME} layout {idx['layout']!r} is not one of {LAYOUTS}")
+    return idx
+
+
+# ----------------------------------------------------------------------------- decoding images
+def _exr_rgb(data: bytes, name: str, xyz_default: bool) -> np.ndarray:
+    """Linear sRGB (H, W, 3) of an EXR: channels X, Y, Z; or R, G, B converted by the file's
+    chromaticities (or, without that attribute, taken as XYZ when ``xyz_default``)."""
+    import OpenEXR
+
+    with tempfile.NamedTemporaryFile(suffix=".exr") as tmp:
+        tmp.write(data)
+        tmp.flush()
+        try:
+            f = OpenEXR.File(tmp.name)
+            ch = f.channels()
+            header = f.header()
+        except Exception as exc:  # noqa: BLE001 - OpenEXR raises several types for an unreadable file
+            raise ImageSetError(f"{name}: not a readable OpenEXR file ({exc})") from None
+        if all(c in ch for c in "XYZ"):
+            xyz = np.stack([np.asarray(ch[c].pixels, np.float32) for c in "XYZ"], axis=-1)
+            return (xyz @ XYZ_TO_RGB.T.astype(np.float32)).astype(np.float32)
+        if "RGB" in ch:
+            rgb = np.asarray(ch["RGB"].pixels, np.float32)
+        elif all(c in ch for c in "RGB"):
+            rgb = np.stack([np.asarray(ch[c].pixels, np.float32) for c in "RGB"], axis=-1)
+        else:
+            raise ImageSetError(f"{name}: no X, Y, Z or R, G, B channels (has {sorted(ch)})")
+        chroma = header.get("chromaticities")
+        if chroma is None:
+            if not xyz_default:
+                return rgb
+            chroma = XYZ_CHROMATICITIES
+        try:
+            m = XYZ_TO_RGB @ rgb_to_xyz_matrix(chroma)
+        except ValueError as exc:
+            raise ImageSetError(f"{name}: {exc}") from None
+        return (rgb @ m.T.astype(np.float32)).astype(np.float32)
+
+
+def decode_image(data: bytes, name: str, kind: str, xyz_exr: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
+    """(linear RGB float32 (H, W, 3), valid mask or None) of one image file's bytes."""
+    if kind == "exr":
+        return _exr_rgb(data, name, xyz_exr), None
+    import cv2
+
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise ImageSetError(f"{name}: not a readable {kind.upper()} image")
+    if img.ndim == 2:
+        img = np.repeat(img[..., None], 3, axis=2)
+    img = np.ascontiguousarray(img[..., :3][..., ::-1])          # BGR(A) -> RGB
+    if kind == "hdr":
+        return img.astype(np.float32), None
+    full = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}.get(img.dtype)
+    if full is None:
+        raise ImageSetError(f"{name}: {img.dtype} samples; expected 8- or 16-bit sRGB")
+    valid = np.all(img < full, axis=-1)
+    return srgb_decode(img.astype(np.float32) / np.float32(full)), valid
+
+
+# ----------------------------------------------------------------------------- import
+def _tables(entries: list[Entry]) -> tuple[np.ndarray, np.ndarray, dict]:
+    views = sorted({e.view for e in entries})
+    lights = sorted({e.light for e in entries})
+    vi = {v: i for i, v in enumerate(views)}
+    li = {l_: i for i, l_ in enumerate(lights)}
+    where = {}
+    for e in entries:
+        key = (vi[e.view], li[e.light])
+        if key in where:
+            raise ImageSetError(f"two images for view {e.view} / light {e.light}: {where[key].name} and {e.name}")
+        where[key] = e
+    return np.array(views, float).reshape(-1, 2), np.array(lights, float).reshape(-1, 2), where
+
+
+def import_image_set(src: Path | str, out: Path | str, layout: str | None = None, dtype: str = "float16",
+                     pixel_pitch_mm: float = float("nan"), scale: float | None = None, replace: bool = False,
+                     on_image: Callable[[int], None] | None = None) -> dict:
+    """Read an image-per-file BTF (``layout`` detected when None) into ``out`` (btf.zarr), image by image.
+
+    Directions and ``scale`` come from the set's ``index.json`` when it has one (a btfrig export);
+    ``scale`` given here overrides it (stored values = file values / scale). Images missing from a
+    full view x light product make a sparse BTF (``measured``). ``out`` appears whole or not at
+    all (an existing one is replaced only with ``replace``)."""
+    src, out = Path(src), Path(out)
+    layout = layout or detect_layout(src)
+    if layout not in LAYOUTS:
+        raise ImageSetError(f"{src}: layout {layout!r} is not an image set ({', '.join(LAYOUTS)})")
+    check_new_output(out, replace)
+    files = _Files(src)
+    try:
+        with atomic_dir(out) as tmp:
+            return _import(files, src, tmp, layout, dtype, pixel_pitch_mm, scale, on_image)
+    finally:
+        files.close()
+
+
+def _import(files, src, out, layout, dtype, pixel_pitch_mm, scale, on_image) -> dict:
+    from btfrig.formats.btfzarr import add_table, create_btf
+
+    index = _read_index(files) if INDEX_NAME in files.names else None
+    if index is not None:
+        vd = np.asarray(index["view_dirs"], float).reshape(-1, 2)
+        ld = np.asarray(index["light_dirs"], float).reshape(-1, 2)
+        where = {}
+        for im in index["images"]:
+            v, l_, name = int(im["view_index"]), int(im["light_index"]), im["file"]
+            if not (0 <= v < len(vd) and 0 <= l_ < len(ld)) or name not in files.names:
+                raise ImageSetError(f"{src}: {INDEX_NAME} lists {name!r} for view {v}, light {l_}, "
+                                    "which is not in the set or outside its tables")
+            where[(v, l_)] = Entry(name, tuple(vd[v]), tuple(ld[l_]), name.rsplit(".", 1)[-1].lower())
+        scale = scale if scale is not None else float(index["scale"])
+    else:
+        entries = _entries(files, "utia" if layout == "utia" else "ubo2003")
+        if not entries:
+            raise ImageSetError(f"{src}: no {layout} images")
+        vd, ld, where = _tables(entries)
+    scale = 1.0 if scale is None else float(scale)
+    if not (scale > 0 and math.isfinite(scale)):
+        raise ImageSetError(f"{src}: scale {scale} must be a positive number")
+    keys = sorted(where)
+    first = where[keys[0]]
+    img0, valid0 = decode_image(files.read(first.name), f"{src}:{first.name}", first.kind, layout == "utia")
+    hh, ww = img0.shape[:2]
+    eight_bit = valid0 is not None
+    attrs = {"source": {"format": layout, "path": str(src.resolve()), "images": len(keys),
+                        "index": index is not None, "scale": scale},
+             "units": "scene-linear RGB (sRGB primaries, D65)" + ("" if index else ", as the files hold it")}
+    root = create_btf(out, len(vd), len(ld), hh, ww, vd, ld, pixel_pitch_mm, dtype, attrs, with_valid=eight_bit)
+    measured = np.zeros((len(vd), len(ld)), bool)
+    limit = float(np.finfo(np.float16).max) if dtype == "float16" else math.inf
+    for n, key in enumerate(keys):
+        e = where[key]
+        if n == 0:
+            img, valid = img0, valid0
+        else:
+            img, valid = decode_image(files.read(e.name), f"{src}:{e.name}", e.kind, layout == "utia")
+        if img.shape[:2] != (hh, ww):
+            raise ImageSetError(f"{src}: {e.name} is {img.shape[1]} x {img.shape[0]} px, {first.name} is "
+                                f"{ww} x {hh}: every image of a BTF has one size")
+        img = img / np.float32(scale)
+        if not np.all(np.isfinite(img)) or float(np.abs(img).max(initial=0)) > limit:
+            raise ImageSetError(f"{src}: {e.name} has values that are not finite or beyond the {dtype} range")
+        root["btf"][key[0], key[1]] = img.astype(dtype)
+        if eight_bit:
+            if valid is None:
+                raise ImageSetError(f"{src}: {e.name} is HDR but {first.name} is 8-bit: one kind per set")
+            root["valid"][key[0], key[1]] = valid
+        measured[key] = True
+        if on_image:
+            on_image(1)
+    add_table(root, "measured", measured)
+    return {"layout": layout, "shape": [len(vd), len(ld), hh, ww, 3], "images": len(keys),
+            "sparse": bool(not measured.all()), "scale": scale, "index": index is not None}
+
+
+# ----------------------------------------------------------------------------- export
+def _deg_name(x: float, azimuth: bool) -> str:
+    n = int(round(x))
+    return f"{n % 360 if azimuth else n:03d}"
+
+
+def export_names(layout: str, kind: str, view_dirs: np.ndarray, light_dirs: np.ndarray,
+                 pairs: list[tuple[int, int]]) -> dict[tuple[int, int], str]:
+    """File name of every (view, light) image in ``layout``. Integer-degree layouts refuse two
+    directions that round to the same name."""
+    out, seen = {}, {}
+    for v, l_ in pairs:
+        tv, pv = view_dirs[v]
+        tl, pl = light_dirs[l_]
+        pv = 0.0 if tv == 0 else pv % 360.0
+        pl = 0.0 if tl == 0 else pl % 360.0
+        if layout == "exr":
+            name = (f"v{v:03d}_l{l_:03d}_tl{tl:06.2f}_pl{pl:06.2f}_tv{tv:06.2f}_pv{pv:06.2f}.exr")
+        else:
+            t = {k: _deg_name(x, k[1] == "p") for k, x in (("tl", tl), ("pl", pl), ("tv", tv), ("pv", pv))}
+            if layout == "ubo2003":
+                name = f"tl{t['tl']} pl{t['pl']} tv{t['tv']} pv{t['pv']}.{kind}"
+            else:
+                name = f"tv{t['tv']}_pv{t['pv']}/tl{t['tl']}_pl{t['pl']}_tv{t['tv']}_pv{t['pv']}.{kind}"
+            if name in seen:
+                a, b = seen[name], (v, l_)
+                raise ImageSetError(f"views/lights {a} and {b} both round to {name!r} in {layout} names "
+                                    "(integer degrees); export with --format exr to keep them apart")
+        seen[name] = (v, l_)
+        out[(v, l_)] = name
+    return out
+
+
+def encode_image(rgb: np.ndarray, kind: str, name: str, jpeg_quality: int = 95) -> bytes:
+    """File bytes of a scaled linear RGB image (H, W, 3) for ``kind``."""
+    rgb = np.asarray(rgb, np.float32)
+    if kind == "exr":
+        import OpenEXR
+
+        if float(np.abs(rgb).max(initial=0)) > float(np.finfo(np.float16).max):
+            raise ImageSetError(f"{name}: values beyond the half-float range; export with a smaller --scale")
+        with tempfile.TemporaryDirectory() as d:
+            path = Path(d) / "x.exr"
+            header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+            OpenEXR.File(header, {"RGB": np.ascontiguousarray(rgb.astype(np.float16))}).write(str(path))
+            return path.read_bytes()
+    import cv2
+
+    if kind == "hdr":
+        ok, buf = cv2.imencode(".hdr", np.ascontiguousarray(np.maximum(rgb, 0)[..., ::-1]))
+    else:
+        q = np.round(srgb_encode(rgb) * 255.0).astype(np.uint8)[..., ::-1]
+        params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality), cv2.IMWRITE_JPEG_SAMPLING_FACTOR,
+                  cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444] if kind == "jpg" else []
+        ok, buf = cv2.imencode("." + kind, np.ascontiguousarray(q), params)
+    if not ok:
+        raise ImageSetError(f"{name}: OpenCV could not encode a {kind.upper()} image")
+    return buf.tobytes()
+
+
+def _utia_xyz_exr(rgb: np.ndarray, name: str) -> bytes:
+    """A UTIA-style EXR: CIE XYZ (D65 white) in R, G, B with the XYZ chromaticities attribute."""
+    import OpenEXR
+
+    xyz = rgb @ RGB_TO_XYZ.T.astype(np.float32)
+    if float(np.abs(xyz).max(initial=0)) > float(np.finfo(np.float16).max):
+        raise ImageSetError(f"{name}: values beyond the half-float range; export with a smaller --scale")
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "x.exr"
+        header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage,
+                  "chromaticities": XYZ_CHROMATICITIES}
+        OpenEXR.File(header, {"RGB": np.ascontiguousarray(xyz.astype(np.float16))}).write(str(path))
+        return path.read_bytes()
+
+
+class _Sink:
+    """Where an export's files go: a folder, or a zip archive (stored, the images are compressed)."""
+
+    def __init__(self, out: Path, as_zip: bool):
+        self.out = out
+        self.zip = zipfile.ZipFile(out, "w", zipfile.ZIP_STORED) if as_zip else None
+        if self.zip is None:
+            out.mkdir(parents=True, exist_ok=True)
+
+    def write(self, name: str, data: bytes) -> None:
+        if self.zip is not None:
+            self.zip.writestr(name, data)
+        else:
+            p = self.out / name
+            p.parent.mkdir(parents=True, exist_ok=True)
+            p.write_bytes(data)
+
+    def close(self) -> None:
+        if self.zip is not None:
+            self.zip.close()
+
+
+def _images(btf, pairs) -> Iterator[tuple[tuple[int, int], np.ndarray]]:
+    for v, l_ in pairs:
+        yield (v, l_), np.asarray(btf.btf[v, l_], np.float32)
+
+
+def export_image_set(src: Path | str, out: Path | str, layout: str, kind: str | None = None,
+                     scale: float | None = None, jpeg_quality: int = 95, replace: bool = False,
+                     on_image: Callable[[int], None] | None = None) -> dict:
+    """Write the measured images of btf.zarr ``src`` as ``layout`` to ``out`` (a folder; for
+    ``ubo2003`` a ``.zip`` path writes the archive), plus ``index.json``.
+
+    ``scale`` multiplies the values into the files. Default: 1 for HDR kinds (EXR, Radiance); for
+    8-bit kinds the one that maps the brightest channel of the cube to 1 (nothing clips; found
+    in a first pass over the images). ``out`` appears whole or not at all (an existing one is
+    replaced only with ``replace``)."""
+    from btfrig.formats.btfzarr import open_btf
+
+    src, out = Path(src), Path(out)
+    if layout not in LAYOUTS:
+        raise ImageSetError(f"export format {layout!r}: expected one of {', '.join(LAYOUTS)}")
+    kind = kind or IMAGE_KINDS[layout][0]
+    if kind not in IMAGE_KINDS[layout]:
+        raise ImageSetError(f"{layout} images are {' or '.join(IMAGE_KINDS[layout])}, not {kind!r}")
+    if out.suffix.lower() == ".zip" and layout != "ubo2003":
+        raise ImageSetError(f"{out}: only the ubo2003 layout is written as a zip archive")
+    btf = open_btf(src, load=False, allow_sparse=True)
+    nv, nl = btf.shape[:2]
+    measured = btf.measured if btf.measured is not None else np.ones((nv, nl), bool)
+    pairs = [(int(v), int(l_)) for v, l_ in zip(*np.nonzero(measured))]
+    names = export_names(layout, kind, btf.view_dirs, btf.light_dirs, pairs)
+    low_dynamic_range = kind in ("jpg", "png")
+    if scale is None:
+        scale = 1.0
+        if low_dynamic_range:
+            peak = max((float(np.max(img, initial=0.0)) for _, img in _images(btf, pairs)), default=0.0)
+            scale = 1.0 / peak if peak > 0 else 1.0
+    if not (scale > 0 and math.isfinite(scale)):
+        raise ImageSetError(f"scale {scale} must be a positive number")
+    as_zip = out.suffix.lower() == ".zip"
+    check_new_output(out, replace)
+    with (atomic_path(out, ".zip") if as_zip else atomic_dir(out)) as tmp:
+        _write_export(btf, src, tmp, as_zip, layout, kind, scale, jpeg_quality, pairs, names, on_image)
+    return {"layout": layout, "image_kind": kind, "images": len(pairs), "scale": scale, "out": str(out)}
+
+
+def _write_export(btf, src, tmp, as_zip, layout, kind, scale, jpeg_quality, pairs, names, on_image) -> None:
+    low_dynamic_range = kind in ("jpg", "png")
+    sink = _Sink(tmp, as_zip)
+    try:
+        for key, img in _images(btf, pairs):
+            if not np.all(np.isfinite(img)):
+                raise ImageSetError(f"{src}: image view {key[0]}, light {key[1]} has non-finite values")
+            name = names[key]
+            if layout == "utia" and kind == "exr":
+                data = _utia_xyz_exr(img * np.float32(scale), name)
+            else:
+                data = encode_image(img * np.float32(scale), kind, name, jpeg_quality)
+            sink.write(name, data)
+            if on_image:
+                on_image(1)
+        index = {
+            "format": INDEX_FORMAT, "version": INDEX_VERSION, "layout": layout, "image_kind": kind,
+            "scale": scale, "source": str(src.resolve()),
+            "note": "file value = scale x btf.zarr value" + (", sRGB-encoded 8-bit" if low_dynamic_range else "")
+                    + ("; CIE XYZ (D65) in R, G, B" if layout == "utia" and kind == "exr" else ""),
+            "view_dirs": btf.view_dirs.tolist(), "light_dirs": btf.light_dirs.tolist(),
+            "images": [{"file": names[k], "view_index": k[0], "light_index": k[1]} for k in pairs],
+        }
+        sink.write(INDEX_NAME, (json.dumps(index, indent=1) + "\n").encode())
+    finally:
+        sink.close()

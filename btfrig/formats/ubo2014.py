@@ -1,0 +1,542 @@
+"""The Bonn group's factorised BTF files (``.btf``, the UBO2014 database) and their decoding.
+
+A file holds a signature, a common header (meta data, the direction tables, the texture size,
+optional rotations) and one of three factorised payloads; docs/formats.md describes every field
+and where each detail comes from. In short (all little-endian; ``u32`` = uint32, ``f32`` = float32):
+
+signature
+    ``!FMF06FC``, ``!FMF12FCE`` (an FMF with the extended header), ``!DFMF08FC``, ``!PVF06FC``,
+    each optionally followed by ``R`` (the header then ends with rotations).
+meta data
+    u32 size of this block (counting itself), u32 version (1..4), three 80-byte strings
+    (measurement setup, image sensor, light source), f32 pixels per mm, 3 x f32 RGB scale;
+    version >= 2: u32 cosine flag (the data were multiplied by cos theta_light); >= 3: u32 length
+    + the measurement XML; >= 4: u32 channel count + per channel u32 length + name (else RGB).
+directions
+    u32 n_views; per view: f32 theta, f32 phi (radians), u32 n_lights, n_lights x (f32 theta,
+    f32 phi). Every view repeats the same light table (a tensor-product sampling).
+texture
+    u32 width, u32 height; with ``R``: u32 n_rotations + n_rotations x 3 x 3 f32.
+FMF payload
+    extended header only: u8 header version; >= 1: u32 dynamic-range reduction; >= 2: u32 width,
+    u32 height of a height map + its half floats. Then u32 K, u8 scalar size (2 = half, 4 = float,
+    8 = double), u32 K again, u32 rows, u32 columns, K singular values S, U (rows x K, row-major),
+    SxV (columns x K, row-major; the right singular vectors times S). Rows are
+    ``(view * n_lights + light) * n_channels + channel``, columns ``y * width + x``:
+
+        value(v, l, y, x, c) = sum_k U[(v * nL + l) * nC + c, k] * SxV[y * W + x, k]
+
+    (or the transposed arrangement, rows ``(y * W + x) * nC + c`` and columns ``v * nL + l``).
+    A non-zero dynamic-range reduction means the factorised values are ``log(value + 1e-5)``.
+DFMF payload
+    u32 K, i32 colour model, 3 x f32 colour mean, 3 x 3 f32 transform (row-major), then per
+    channel one factorisation as above with ``nC = 1`` (its own u8 scalar size, u32 K_c, u32 rows,
+    u32 columns, S, U, SxV); the decoded channels are converted back to RGB by the colour model.
+PVF payload
+    u32 K, u32 n_view_slots; per view: u8 scalar size, u32 K_v, u32 n_weights, u32 dimension,
+    K_v eigenvalues, the mean (dimension), C (dimension x K_v), W (n_weights x K_v):
+    ``value = W[y * W + x] . C[l * nC + c] + mean[l * nC + c]`` (or images along C).
+
+Decoding order (the Bonn group's btflib, ``btf.m`` ``decode_texture``): undo the colour model,
+undo the dynamic-range reduction, divide by cos theta_light if the cosine flag is set.
+
+:func:`read_ubo2014` parses and checks the whole layout without reading the payload (the
+matrices are memory-mapped); :meth:`UboBTF.decode` decodes a block of images of one view, so a
+151 x 151 x 400 x 400 file is imported image block by image block (:func:`import_ubo2014`)
+with memory bounded by the factors and one block, never the cube.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import struct
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from btfrig.core.io import FileFormatError, atomic_dir, check_new_output
+
+#: signature -> (payload, extended FMF header, rotations in the header)
+SIGNATURES: dict[bytes, tuple[str, bool, bool]] = {
+    b"!DFMF08FCR": ("DFMF", False, True),
+    b"!DFMF08FC": ("DFMF", False, False),
+    b"!FMF12FCER": ("FMF", True, True),
+    b"!FMF12FCE": ("FMF", True, False),
+    b"!FMF06FCR": ("FMF", False, True),
+    b"!FMF06FC": ("FMF", False, False),
+    b"!PVF06FCR": ("PVF", False, True),
+    b"!PVF06FC": ("PVF", False, False),
+}
+SCALAR_TYPES = {2: np.dtype("<f2"), 4: np.dtype("<f4"), 8: np.dtype("<f8")}
+#: the offset of the logarithmic dynamic-range reduction: stored = log(value + DRR_EPS)
+DRR_EPS = 1e-5
+#: PVF files of the legacy layout start (after the signature) with this int32
+PVF_LEGACY_MAGIC = 301074
+
+# DFMF colour models (btflib ``undecorrelate.m``); the YUV and YCoCg inverses as matrices M with
+# rgb = M @ (channel values).
+COLOR_MODELS = {0: "RGB", 1: "YUV", 2: "Lab", 3: "PCA", 4: "YCoCg", 5: "spectral", 6: "spectral-linear",
+                9: "Ylog-UV", 10: "Ylog-Ulog-Vlog", 11: "Ylog-UdivY-VdivY", 12: "log-RGB"}
+SUPPORTED_COLOR_MODELS = (0, 1, 3, 4, 9, 10, 11, 12)
+YUV_TO_RGB = np.array([[1.0, 0.0, 1.13983], [1.0, -0.39465, -0.5806], [1.0, 2.03211, 0.0]])
+YCOCG_TO_RGB = np.array([[1.0, 1.0, -1.0], [1.0, 0.0, 1.0], [1.0, -1.0, -1.0]])
+
+
+class UboFormatError(FileFormatError):
+    """A ``.btf`` file that is not a UBO2014 file, is truncated or inconsistent, or uses a feature
+    this reader does not decode. The message names the file, the field and its byte offset."""
+
+
+class _Cursor:
+    """Reads little-endian fields from a file, naming the field and offset when the file ends."""
+
+    def __init__(self, path: Path, f, size: int, pos: int = 0):
+        self.path, self.f, self.size = path, f, size
+        self.f.seek(pos)
+
+    @property
+    def pos(self) -> int:
+        return self.f.tell()
+
+    def raw(self, n: int, what: str) -> bytes:
+        at = self.pos
+        if n < 0 or at + n > self.size:
+            raise UboFormatError(f"{self.path}: truncated: {what} needs {n} bytes at offset {at}, "
+                                 f"the file has {self.size - at} left")
+        return self.f.read(n)
+
+    def unpack(self, fmt: str, what: str):
+        vals = struct.unpack("<" + fmt, self.raw(struct.calcsize("<" + fmt), what))
+        return vals[0] if len(vals) == 1 else vals
+
+    def u32(self, what: str) -> int:
+        return self.unpack("I", what)
+
+    def text(self, n: int, what: str) -> str:
+        return self.raw(n, what).split(b"\0", 1)[0].decode("latin-1")
+
+    def floats(self, n: int, what: str) -> np.ndarray:
+        return np.frombuffer(self.raw(4 * n, what), dtype="<f4").astype(np.float64)
+
+    def skip_array(self, dtype: np.dtype, shape: tuple[int, ...], what: str) -> np.ndarray:
+        """A read-only memory map of an array at the cursor (checked against the file size)."""
+        n = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+        at = self.pos
+        if at + n > self.size:
+            raise UboFormatError(f"{self.path}: truncated payload: {what} {shape} of {dtype.itemsize}-byte "
+                                 f"scalars needs {n} bytes at offset {at}, the file has {self.size - at} left")
+        self.f.seek(at + n)
+        if n == 0:
+            return np.zeros(shape, dtype)
+        return np.memmap(self.path, dtype=dtype, mode="r", offset=at, shape=shape)
+
+
+@dataclass
+class Factorisation:
+    """One factorised matrix ``A ~= U @ SxV.T`` of a payload (memory-mapped)."""
+
+    S: np.ndarray
+    U: np.ndarray
+    SxV: np.ndarray
+    layout: str            # "abrdf": rows of U index (view, light[, channel]); "image": rows index texels
+    mean: np.ndarray | None = None     # PVF only: the mean added to every column
+
+    @property
+    def n_components(self) -> int:
+        return int(self.U.shape[1])
+
+
+@dataclass
+class UboHeader:
+    """The common header of a UBO2014 file. Directions in radians, as stored."""
+
+    path: Path
+    signature: str
+    payload: str
+    meta_version: int
+    measurement_setup: str
+    image_sensor: str
+    light_source: str
+    pixels_per_mm: float
+    rgb_scale: tuple[float, float, float]
+    cosine_flag: bool
+    xml: str
+    channels: list[str]
+    view_dirs_rad: np.ndarray      # (n_views, 2) theta, phi
+    light_dirs_rad: np.ndarray     # (n_lights, 2)
+    width: int
+    height: int
+    rotations: np.ndarray | None = None
+
+    @property
+    def n_views(self) -> int:
+        return len(self.view_dirs_rad)
+
+    @property
+    def n_lights(self) -> int:
+        return len(self.light_dirs_rad)
+
+    @property
+    def n_channels(self) -> int:
+        return len(self.channels)
+
+    def dirs_deg(self, which: str) -> np.ndarray:
+        """(n, 2) (theta, phi) in degrees, phi in [0, 360), as btf.zarr stores them."""
+        d = np.degrees(self.view_dirs_rad if which == "view" else self.light_dirs_rad)
+        return np.stack([d[:, 0], d[:, 1] % 360.0], axis=1)
+
+
+@dataclass
+class UboBTF:
+    """A parsed UBO2014 file: its header, its (memory-mapped) factors, and the decoding settings."""
+
+    header: UboHeader
+    factors: list[Factorisation]
+    dynamic_range_reduction: int = 0
+    height_map: np.ndarray | None = None
+    color_model: int = 0
+    color_mean: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    color_matrix: np.ndarray = field(default_factory=lambda: np.eye(3))
+    _sxv_cache: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def shape(self) -> tuple[int, int, int, int, int]:
+        h = self.header
+        return (h.n_views, h.n_lights, h.height, h.width, 3)
+
+    def _f32(self, i: int, name: str) -> np.ndarray:
+        """A factor matrix as float32 in memory (the per-texel factors are reused by every block)."""
+        key = (i, name)
+        if key not in self._sxv_cache:
+            self._sxv_cache[key] = np.ascontiguousarray(getattr(self.factors[i], name), dtype=np.float32)
+        return self._sxv_cache[key]
+
+    def decode(self, view: int, lights: slice | None = None) -> np.ndarray:
+        """Linear RGB images (n_lights_in_block, H, W, 3) float32 of ``view`` for ``lights``.
+
+        Raises :class:`UboFormatError` where the decoded values are not finite (a corrupt
+        payload, or a cosine flag with a light on the horizon)."""
+        h = self.header
+        lights = lights or slice(0, h.n_lights)
+        l0, l1, _ = lights.indices(h.n_lights)
+        nl, npx = l1 - l0, h.width * h.height
+        p = h.payload
+        if p == "FMF":
+            f, nc = self.factors[0], h.n_channels
+            if f.layout == "abrdf":
+                r0 = (view * h.n_lights + l0) * nc
+                U = np.asarray(f.U[r0:r0 + nl * nc], dtype=np.float32)
+                vals = (U @ self._f32(0, "SxV").T).reshape(nl, nc, npx)
+            else:
+                r0 = view * h.n_lights + l0
+                sxv = np.asarray(f.SxV[r0:r0 + nl], dtype=np.float32)
+                vals = (self._f32(0, "U") @ sxv.T).reshape(npx, nc, nl).transpose(2, 1, 0)
+        elif p == "DFMF":
+            nc = h.n_channels
+            vals = np.empty((nl, nc, npx), np.float32)
+            for c, f in enumerate(self.factors):
+                r0 = view * h.n_lights + l0
+                if f.layout == "abrdf":
+                    vals[:, c] = np.asarray(f.U[r0:r0 + nl], np.float32) @ self._f32(c, "SxV").T
+                else:
+                    vals[:, c] = (self._f32(c, "U") @ np.asarray(f.SxV[r0:r0 + nl], np.float32).T).T
+            vals = self._undecorrelate(vals)
+        else:  # PVF: one factorisation per view
+            f, nc = self.factors[view], h.n_channels
+            mean = np.asarray(f.mean, np.float32)
+            if f.layout == "abrdf":      # light fields along C: rows l * nC + c, weights per texel
+                C = np.asarray(f.U[l0 * nc:l1 * nc], np.float32)
+                vals = (C @ self._f32(view, "SxV").T + mean[l0 * nc:l1 * nc, None]).reshape(nl, nc, npx)
+            else:                        # images along C: rows (y * W + x) * nC + c, weights per light
+                W = np.asarray(f.SxV[l0:l1], np.float32)
+                vals = (self._f32(view, "U") @ W.T + mean[:, None]).reshape(npx, nc, nl).transpose(2, 1, 0)
+        if self.dynamic_range_reduction:
+            vals = np.exp(vals) - np.float32(DRR_EPS)
+        if h.cosine_flag:
+            cos = np.cos(h.light_dirs_rad[l0:l1, 0]).astype(np.float32)
+            if np.any(cos <= 1e-6):
+                bad = l0 + int(np.argmin(cos))
+                raise UboFormatError(f"{h.path}: cosine flag set but light {bad} is on the horizon "
+                                     f"(theta {math.degrees(h.light_dirs_rad[bad, 0]):.2f} deg): cannot divide it out")
+            vals = vals / cos[:, None, None]
+        if vals.shape[1] != 3:
+            raise UboFormatError(f"{h.path}: {vals.shape[1]} channels after decoding; btf.zarr holds RGB")
+        if not np.all(np.isfinite(vals)):
+            raise UboFormatError(f"{h.path}: non-finite values decoding view {view}, lights {l0}..{l1 - 1} "
+                                 "(corrupt payload?)")
+        return vals.reshape(nl, 3, h.height, h.width).transpose(0, 2, 3, 1)
+
+    def _undecorrelate(self, vals: np.ndarray) -> np.ndarray:
+        """(n, 3, px) decorrelated channels -> RGB, by the file's colour model (btflib ``undecorrelate.m``)."""
+        m = self.color_model
+        if m == 0:
+            return vals
+        y, u, v = vals[:, 0], vals[:, 1], vals[:, 2]
+        if m == 3:   # PCA: rgb (row vector) = values @ M + mean
+            M = self.color_matrix.astype(np.float32)
+            return np.einsum("nkp,kc->ncp", vals, M) + self.color_mean.astype(np.float32)[None, :, None]
+        if m == 4:
+            return np.einsum("ck,nkp->ncp", YCOCG_TO_RGB.astype(np.float32), vals)
+        if m == 12:
+            return np.exp(vals) - np.float32(DRR_EPS)
+        if m == 9:
+            y = np.exp(y) - np.float32(DRR_EPS)
+        elif m == 10:
+            y = np.exp(y) - np.float32(DRR_EPS)
+            u = np.sign(u) * np.exp(np.abs(u) + np.float32(math.log(DRR_EPS)))
+            v = np.sign(v) * np.exp(np.abs(v) + np.float32(math.log(DRR_EPS)))
+        elif m == 11:
+            y = np.exp(y) - np.float32(DRR_EPS)
+            u = u * (y + np.float32(DRR_EPS))
+            v = v * (y + np.float32(DRR_EPS))
+        return np.einsum("ck,nkp->ncp", YUV_TO_RGB.astype(np.float32), np.stack([y, u, v], axis=1))
+
+
+def _signature(path: Path, head: bytes) -> list[bytes]:
+    cands = sorted((s for s in SIGNATURES if head.startswith(s)), key=len, reverse=True)
+    if not cands:
+        if head.startswith(b"!"):
+            shown = "!" + "".join(chr(b) for b in head[1:10]).split("\0")[0]
+            shown = shown[:1 + next((i for i, ch in enumerate(shown[1:]) if not ch.isalnum()), 9)]
+            raise UboFormatError(f"{path}: signature {shown!r} is not a UBO2014 format this reader knows "
+                                 f"(known: {', '.join(s.decode() for s in SIGNATURES)})")
+        raise UboFormatError(f"{path}: not a UBO2014 .btf file (it does not start with a '!FMF', '!DFMF' or "
+                             f"'!PVF' signature; first bytes {head[:10]!r})")
+    return cands
+
+
+def _common_header(cur: _Cursor, sig: bytes) -> UboHeader:
+    path = cur.path
+    payload, _, rotations = SIGNATURES[sig]
+    start = cur.pos
+    size = cur.u32("meta data size")
+    version = cur.u32("meta data version")
+    if not 1 <= version <= 4:
+        raise UboFormatError(f"{path}: meta data version {version} at offset {start + 4}; this reader knows 1..4")
+    setup = cur.text(80, "measurement setup string")
+    sensor = cur.text(80, "image sensor string")
+    light = cur.text(80, "light source string")
+    ppmm = float(cur.unpack("f", "pixels per mm"))
+    rgb = tuple(float(x) for x in cur.unpack("3f", "RGB scale factors"))
+    cosine = bool(cur.u32("cosine flag")) if version > 1 else False
+    xml = ""
+    if version > 2:
+        n = cur.u32("XML length")
+        xml = cur.raw(n, "measurement XML").decode("utf-8", "replace")
+    channels = ["R", "G", "B"]
+    if version > 3:
+        nc = cur.u32("channel count")
+        if not 1 <= nc <= 1024:
+            raise UboFormatError(f"{path}: channel count {nc} at offset {cur.pos - 4} is not plausible")
+        channels = [cur.raw(cur.u32(f"length of channel name {c}"), f"channel name {c}").decode("latin-1")
+                    for c in range(nc)]
+    if cur.pos - start != size:
+        raise UboFormatError(f"{path}: inconsistent sizes: the meta data block says {size} bytes but its fields "
+                             f"(version {version}) take {cur.pos - start}")
+    n_views = cur.u32("view count")
+    if n_views == 0 or n_views * 12 > cur.size - cur.pos:
+        raise UboFormatError(f"{path}: view count {n_views} at offset {cur.pos - 4} does not fit the file")
+    views = np.empty((n_views, 2))
+    lights = None
+    for v in range(n_views):
+        views[v] = cur.floats(2, f"direction of view {v}")
+        nl = cur.u32(f"light count of view {v}")
+        if nl == 0 or nl * 8 > cur.size - cur.pos:
+            raise UboFormatError(f"{path}: light count {nl} of view {v} at offset {cur.pos - 4} does not fit the file")
+        table = cur.floats(2 * nl, f"light directions of view {v}").reshape(nl, 2)
+        if lights is None:
+            lights = table
+        elif nl != len(lights):
+            raise UboFormatError(f"{path}: inconsistent sizes: view {v} has {nl} light directions, view 0 has "
+                                 f"{len(lights)} (btf.zarr needs one light table for every view)")
+        elif np.max(np.abs(table - lights)) > 1e-5:
+            raise UboFormatError(f"{path}: view {v} has other light directions than view 0 (max difference "
+                                 f"{np.degrees(np.max(np.abs(table - lights))):.3f} deg); btf.zarr needs one light table")
+    width = cur.u32("texture width")
+    height = cur.u32("texture height")
+    if width == 0 or height == 0:
+        raise UboFormatError(f"{path}: texture size {width} x {height} px")
+    rot = None
+    if rotations:
+        n = cur.u32("rotation count")
+        if n:
+            rot = cur.floats(9 * n, "rotations").reshape(n, 3, 3)
+    for name, d in (("view", views), ("light", lights)):
+        if not np.all(np.isfinite(d)):
+            raise UboFormatError(f"{path}: non-finite {name} directions")
+    return UboHeader(path, sig.decode(), payload, version, setup, sensor, light, ppmm, rgb, cosine, xml,
+                     channels, views, lights, int(width), int(height), rot)
+
+
+def _scalar(cur: _Cursor, what: str) -> np.dtype:
+    at = cur.pos
+    n = cur.unpack("B", what)
+    if n not in SCALAR_TYPES:
+        raise UboFormatError(f"{cur.path}: {what} is {n} at offset {at}; expected 2 (half), 4 (float) or 8 (double)")
+    return SCALAR_TYPES[n]
+
+
+def _factor(cur: _Cursor, dt: np.dtype, k: int, rows: int, cols: int, what: str, layouts: dict) -> Factorisation:
+    layout = layouts.get((rows, cols))
+    if layout is None:
+        expect = " or ".join(f"{r} x {c}" for r, c in layouts)
+        raise UboFormatError(f"{cur.path}: inconsistent sizes: {what} is {rows} rows x {cols} columns; with this "
+                             f"header it must be {expect}")
+    if k == 0:
+        raise UboFormatError(f"{cur.path}: {what} has no components")
+    S = cur.skip_array(dt, (k,), f"{what} singular values")
+    U = cur.skip_array(dt, (rows, k), f"{what} U")
+    SxV = cur.skip_array(dt, (cols, k), f"{what} SxV")
+    return Factorisation(S, U, SxV, layout)
+
+
+def _payload(cur: _Cursor, h: UboHeader, extended: bool) -> UboBTF:
+    nv, nl, nc, npx = h.n_views, h.n_lights, h.n_channels, h.width * h.height
+    btf = UboBTF(h, [])
+    if h.payload == "FMF":
+        if extended:
+            hv = cur.unpack("B", "FMF header version")
+            if hv >= 3:
+                raise UboFormatError(f"{h.path}: FMF header version {hv}; this reader knows 0..2")
+            if hv >= 1:
+                btf.dynamic_range_reduction = cur.u32("dynamic range reduction")
+            if hv >= 2:
+                hw, hh = cur.unpack("2I", "height map size")
+                if hw * hh:
+                    btf.height_map = np.array(cur.skip_array(SCALAR_TYPES[2], (hh, hw), "height map"), np.float32)
+        k0 = cur.u32("component count")
+        dt = _scalar(cur, "scalar size")
+        k1 = cur.u32("component count (repeated)")
+        if k0 != k1:
+            raise UboFormatError(f"{h.path}: inconsistent sizes: component count {k0}, repeated as {k1}")
+        rows, cols = cur.unpack("2I", "matrix size")
+        btf.factors.append(_factor(cur, dt, k1, rows, cols, "the FMF matrix",
+                                   {(nv * nl * nc, npx): "abrdf", (npx * nc, nv * nl): "image"}))
+    elif h.payload == "DFMF":
+        cur.u32("component count")
+        btf.color_model = cur.unpack("i", "colour model")
+        btf.color_mean = cur.floats(3, "colour mean")
+        btf.color_matrix = cur.floats(9, "colour transform").reshape(3, 3)
+        if btf.color_model not in SUPPORTED_COLOR_MODELS:
+            name = COLOR_MODELS.get(btf.color_model, "unknown")
+            raise UboFormatError(f"{h.path}: DFMF colour model {btf.color_model} ({name}) is not supported "
+                                 f"(supported: {', '.join(f'{m} {COLOR_MODELS[m]}' for m in SUPPORTED_COLOR_MODELS)})")
+        if nc != 3:
+            raise UboFormatError(f"{h.path}: DFMF with {nc} channels; colour models need 3")
+        for c in range(nc):
+            dt = _scalar(cur, f"scalar size of channel {c}")
+            k, rows, cols = cur.unpack("3I", f"size of channel {c}")
+            btf.factors.append(_factor(cur, dt, k, rows, cols, f"channel {c} ({h.channels[c]})",
+                                       {(nv * nl, npx): "abrdf", (npx, nv * nl): "image"}))
+    else:
+        cur.u32("component count")
+        slots = cur.u32("view slot count")
+        if slots != nv:
+            raise UboFormatError(f"{h.path}: inconsistent sizes: {slots} PVF view slots for {nv} views")
+        for v in range(nv):
+            dt = _scalar(cur, f"scalar size of view slot {v}")
+            k, n_weights, dim = cur.unpack("3I", f"size of view slot {v}")
+            layouts = {(nc * nl, npx): "abrdf", (nc * npx, nl): "image"}
+            if (dim, n_weights) not in layouts:
+                raise UboFormatError(f"{h.path}: inconsistent sizes: view slot {v} has dimension {dim} and {n_weights} "
+                                     f"weights; expected {nc * nl} and {npx} (or {nc * npx} and {nl})")
+            S = cur.skip_array(dt, (k,), f"view slot {v} eigenvalues")
+            mean = cur.skip_array(dt, (dim,), f"view slot {v} mean")
+            C = cur.skip_array(dt, (dim, k), f"view slot {v} components")
+            W = cur.skip_array(dt, (n_weights, k), f"view slot {v} weights")
+            btf.factors.append(Factorisation(S, C, W, layouts[(dim, n_weights)], mean))
+    if cur.pos != cur.size:
+        raise UboFormatError(f"{h.path}: inconsistent sizes: {cur.size - cur.pos} bytes after the end of the "
+                             f"{h.payload} payload (offset {cur.pos})")
+    if h.payload != "DFMF" and nc != 3:
+        raise UboFormatError(f"{h.path}: {nc} channels ({', '.join(h.channels)}); btf.zarr holds RGB")
+    return btf
+
+
+def read_ubo2014(path: Path | str) -> UboBTF:
+    """Parse a UBO2014 ``.btf`` file and check its whole layout (payload memory-mapped, not read).
+
+    Raises :class:`UboFormatError` naming the field and offset of the first problem: a wrong
+    signature, a truncated file, sizes that disagree with the header, an unsupported variant."""
+    path = Path(path)
+    try:
+        size = os.path.getsize(path)
+        f = open(path, "rb")
+    except OSError as exc:
+        raise UboFormatError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    with f:
+        head = f.read(16)
+        cands = _signature(path, head)
+        first_error = None
+        for sig in cands:
+            # a trailing 'R' may be the first byte of the meta data size: the size check decides
+            cur = _Cursor(path, f, size, len(sig))
+            try:
+                if SIGNATURES[sig][0] == "PVF":
+                    (magic,) = struct.unpack("<i", head[len(sig):len(sig) + 4].ljust(4, b"\0"))
+                    if magic == PVF_LEGACY_MAGIC:
+                        raise UboFormatError(f"{path}: legacy PVF layout (magic {PVF_LEGACY_MAGIC}); not supported")
+                header = _common_header(cur, sig)
+            except UboFormatError as exc:
+                first_error = first_error or exc
+                continue
+            return _payload(cur, header, SIGNATURES[sig][1])
+        raise first_error
+
+
+def import_ubo2014(src: Path | str, out: Path | str, dtype: str = "float16", max_block_mb: float = 128.0,
+                   on_image: Callable[[int], None] | None = None, pixel_pitch_mm: float | None = None,
+                   replace: bool = False) -> dict:
+    """Decode a UBO2014 file into ``out`` (btf.zarr), one view and block of lights at a time.
+
+    Memory: the per-texel factors as float32 plus one block of at most ``max_block_mb`` of decoded
+    images (and the zarr chunks being written), independent of the number of views and lights.
+    ``on_image(n)`` is called after every block with the number of images written.
+    ``out`` appears whole or not at all (an existing one is replaced only with ``replace``).
+    Returns a summary (shape, signature, decoding settings)."""
+    src, out = Path(src), Path(out)
+    btf = read_ubo2014(src)
+    check_new_output(out, replace)
+    with atomic_dir(out) as tmp:
+        return _decode_into(btf, src, tmp, dtype, max_block_mb, on_image, pixel_pitch_mm)
+
+
+def _decode_into(btf: UboBTF, src: Path, out: Path, dtype, max_block_mb, on_image, pixel_pitch_mm) -> dict:
+    from btfrig.formats.btfzarr import add_table, create_btf
+
+    h = btf.header
+    nv, nl, hh, ww, _ = btf.shape
+    pitch = pixel_pitch_mm if pixel_pitch_mm is not None else (1.0 / h.pixels_per_mm if h.pixels_per_mm > 0
+                                                               else float("nan"))
+    info = {
+        "signature": h.signature, "payload": h.payload, "meta_version": h.meta_version,
+        "measurement_setup": h.measurement_setup, "image_sensor": h.image_sensor, "light_source": h.light_source,
+        "pixels_per_mm": h.pixels_per_mm, "rgb_scale": list(h.rgb_scale), "cosine_flag": h.cosine_flag,
+        "channels": h.channels, "components": [f.n_components for f in btf.factors][:16],
+        "dynamic_range_reduction": btf.dynamic_range_reduction,
+        "color_model": COLOR_MODELS.get(btf.color_model, str(btf.color_model)) if h.payload == "DFMF" else None,
+        "rotations": 0 if h.rotations is None else len(h.rotations), "xml": h.xml,
+    }
+    attrs = {"source": {"format": "ubo2014", "path": str(src.resolve()), **info},
+             "units": "linear radiance as decoded from the UBO2014 factors (RGB scale not applied)"}
+    root = create_btf(out, nv, nl, hh, ww, h.dirs_deg("view"), h.dirs_deg("light"), pitch, dtype, attrs,
+                      with_valid=False)
+    if btf.height_map is not None:
+        add_table(root, "height_map", btf.height_map)
+    block = max(1, min(nl, int(max_block_mb * 2**20 // (hh * ww * 3 * 4 * 3))))
+    limit = float(np.finfo(np.float16).max) if dtype == "float16" else math.inf
+    for v in range(nv):
+        for l0 in range(0, nl, block):
+            img = btf.decode(v, slice(l0, min(nl, l0 + block)))
+            peak = float(np.abs(img).max(initial=0.0))
+            if peak > limit:
+                raise UboFormatError(f"{src}: view {v} reaches {peak:.4g}, beyond the float16 range of btf.zarr; "
+                                     "import with --dtype float32")
+            root["btf"][v, l0:l0 + len(img)] = img.astype(dtype)
+            if on_image:
+                on_image(len(img))
+    summary = {"shape": [nv, nl, hh, ww, 3], "pixel_pitch_mm": pitch, **{k: v for k, v in info.items() if k != "xml"}}
+    return summary
