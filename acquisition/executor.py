@@ -403,6 +403,111 @@ def run_steps(rig: RigBackend, folder: ScanFolder, steps: list[Step], bracket_s,
     return summary
 
 
+def run_batches(rig, folder: ScanFolder, batches: list[list[Step]], capture: Callable[[list[Step]], list[dict]],
+                n_frames: int, on_step: Callable[[Step, dict | None], None] | None = None, retries: int = 0,
+                backoff_s: float = 1.0, min_free_mb: float = 0.0,
+                sleep: Callable[[float], None] = time.sleep) -> ScanSummary:
+    """The executor's loop for steps captured together in batches (a dome's flash groups):
+    ``capture(pending)`` captures the batch's steps not yet complete and returns their journal
+    records in order, which are then appended. Faults, retries, the disk checks and Ctrl-C are
+    handled per batch as :func:`run_steps` handles them per step (serially: a batch's merge is
+    part of its capture)."""
+    folder.check_layout()
+    log = ScanLog(folder.log_path)
+    t0 = time.time()
+    for sub in ("raw", "hdr"):
+        for tmp in (folder.root / sub).glob(".*.tmp-*"):
+            tmp.unlink()                 # a write that a killed run did not finish
+            log("temp_removed", path=str(tmp.relative_to(folder.root)))
+    st = folder.read_journal()
+    journaled = set(st.records)
+    done, problems = completed_steps(folder, verify=True)
+    if st.torn_tail:
+        folder.repair_journal(st)        # the next append must start on a fresh line
+    summary = ScanSummary(steps_total=sum(len(b) for b in batches), steps_done_before=len(done), problems=problems)
+    for p in problems:
+        log("recapture", problem=p)
+    steps = [s for b in batches for s in b]
+    log("scan_start", steps=len(steps), already_done=len(done))
+    left = sum(1 for s in steps if s.index not in done)
+    try:
+        # the journal is read once here; the per-step estimate is then refined from the first capture
+        step_bytes = step_bytes_estimate(folder, n_frames, st.records)
+        measured = bool(st.records)
+        check_disk(folder, left, step_bytes, min_free_mb)
+        for batch in batches:
+            pending = [s for s in batch if s.index not in done]
+            for step in batch:
+                if step.index in done and on_step:
+                    on_step(step, None)
+            if not pending:
+                continue
+            check_disk(folder, len(pending), step_bytes, min_free_mb)
+            first = pending[0]
+            attempt = 0
+            while True:
+                try:
+                    recs = capture(pending)
+                    break
+                except KeyboardInterrupt:
+                    raise
+                except OSError as exc:
+                    if not is_no_space(exc):
+                        raise
+                    raise no_space_error(exc) from None      # retrying cannot help: resumable, exit 4
+                except Exception as exc:
+                    rig.make_safe()
+                    log("step_failed", step=first.index, steps=len(pending), attempt=attempt + 1,
+                        error=f"{type(exc).__name__}: {exc}")
+                    if attempt >= retries:
+                        raise StepFailed(first, exc) from exc
+                    sleep(backoff_s * (2 ** attempt))
+                    attempt += 1
+                    try:
+                        _recover(rig, log)
+                    except KeyboardInterrupt:
+                        raise
+                    except Exception as exc2:
+                        rig.make_safe()
+                        log("recover_failed", step=first.index, error=f"{type(exc2).__name__}: {exc2}")
+                        raise StepFailed(first, exc2) from exc2
+            for step, rec in zip(pending, recs):
+                typed = folder.append_record(rec)
+                if not measured:
+                    step_bytes, measured = int(folder.record_bytes(typed) * 1.05), True
+                summary.frames += len(rec["exposures_s"])
+                if step.index in journaled:
+                    summary.steps_recaptured += 1
+                else:
+                    summary.steps_captured += 1
+                left -= 1
+                log("step", step=step.index, view=step.view_index, light=step.light_index, attempts=attempt + 1,
+                    seconds=round((rec["t_end"] - rec["t_start"]) / len(pending), 4),
+                    valid_fraction=rec["valid_fraction"])
+                if on_step:
+                    on_step(step, rec)
+    except KeyboardInterrupt:
+        rig.make_safe()
+        log("interrupted")
+        raise ScanInterrupted("scan interrupted; resume with `btfrig scan --resume`") from None
+    except NoSpace as exc:
+        rig.make_safe()
+        log("disk_low", error=str(exc))
+        raise
+    except OSError as exc:
+        if not is_no_space(exc):
+            raise
+        rig.make_safe()
+        err = no_space_error(exc)
+        log("disk_low", error=str(err))
+        raise err from None
+    finally:
+        summary.seconds = time.time() - t0
+    log("scan_end", captured=summary.steps_captured, recaptured=summary.steps_recaptured,
+        seconds=round(summary.seconds, 3))
+    return summary
+
+
 def _no_space(exc: BaseException) -> None:
     """A full disk is not retried: it stops the scan cleanly (resumable, exit 4)."""
     if isinstance(exc, OSError) and is_no_space(exc):

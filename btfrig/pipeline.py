@@ -163,6 +163,10 @@ def open_rig(folder: ScanFolder) -> Iterator:
     from btfrig.rig.kinematics import Kinematics
 
     cfg = rig_config_from_dict(man["rig"]["config"], str(folder.manifest_path))
+    if cfg.kinematics.topology == "dome":
+        with _open_dome(folder, cfg, scene) as rig:
+            yield rig
+        return
     with ExitStack() as stack:
         emulated = settle_wait = None
         ports = [d.port for d in (cfg.gantry, cfg.servos, cfg.light_controller) if d is not None]
@@ -191,6 +195,30 @@ def open_rig(folder: ScanFolder) -> Iterator:
         yield DeviceRig(cfg, camera=camera, settle_wait=settle_wait)
 
 
+@contextmanager
+def _open_dome(folder: ScanFolder, cfg, scene) -> Iterator:
+    """A dome's backend: the flashes on the (emulated) light controller, the camera array."""
+    from btfrig.rig.dome import DomeKinematics, DomeRig
+
+    man = folder.manifest()
+    with ExitStack() as stack:
+        emulated, scale = None, 1.0
+        if cfg.light_controller.port == "sim":
+            from btfrig.sim.emulators import start_emulators
+
+            scale = float(man["rig"].get("time_scale", 1.0))
+            emulated = stack.enter_context(start_emulators(cfg, time_scale=scale, seed=scene.seed if scene else 0))
+            cfg = emulated.config
+        if cfg.camera.backend != "sim":
+            raise ScanFolderError(f"{folder.manifest_path}: a dome of {cfg.camera.backend} cameras is not supported: "
+                                  "btfrig drives the simulated dome camera array only")
+        if emulated is None or scene is None:
+            raise ScanFolderError(f"{folder.manifest_path}: a simulated dome needs a scene and an emulated light controller")
+        from btfrig.sim.dome import SimDomeCameras
+
+        yield DomeRig(cfg, SimDomeCameras(scene, emulated, DomeKinematics(cfg)), time_scale=scale)
+
+
 def steps_of(folder: ScanFolder):
     """The folder's steps in the order they are to be captured, and its schedule."""
     man = folder.manifest()
@@ -213,11 +241,25 @@ def plan_schedule(rig: "RigConfig", schedule: Schedule, timing: "TimingSpec | No
 
     t = timing or TimingSpec()
     bracket = schedule.exposure.planning_bracket()
-    plan = plan_scan(Kinematics(rig), schedule.steps(), bracket, t.capture_timing(), budget_s, seed=seed)
+    capture = t.capture_timing()
+    if rig.kinematics.topology == "dome":
+        plan = _plan_dome(rig, schedule, capture)
+    else:
+        plan = plan_scan(Kinematics(rig), schedule.steps(), bracket, capture, budget_s, seed=seed)
     if scene is not None:
         w, h = scene.camera.image_size
         plan.estimated_bytes = len(plan.order) * step_bytes_upper_bound(w, h, len(bracket))
     return plan
+
+
+def _plan_dome(rig: "RigConfig", schedule: Schedule, capture):
+    from btfrig.acquisition.dome import plan_dome
+    from btfrig.rig.dome import DomeKinematics
+
+    if schedule.exposure.mode != "fixed":
+        raise InputError(f"schedule {schedule.name!r}: a dome's cameras share one exposure time per shot; "
+                         "give a fixed bracket_s (automatic exposure meters each step on its own)")
+    return plan_dome(DomeKinematics(rig), schedule.steps(), list(schedule.exposure.bracket_s), capture)
 
 
 def plan_job(job: "Job", budget_s: float | None = None) -> "Plan":
@@ -346,6 +388,8 @@ def scan(folder: ScanFolder, progress: bool = True, notes: list[str] | None = No
                 rig.connect()
                 rig.home()
                 with progress_bar(len(steps), "scan", progress) as advance:
+                    if _is_dome(man):
+                        return _run_dome(rig, folder, steps, sch, man, ex, advance, noise)
                     return run_steps(rig, folder, steps, sch.exposure.bracket(),
                                      on_step=lambda s, r: advance(), retries=ex.retries,
                                      backoff_s=ex.backoff_s, min_free_mb=ex.min_free_mb, joints=joints or None,
@@ -353,6 +397,22 @@ def scan(folder: ScanFolder, progress: bool = True, notes: list[str] | None = No
             finally:
                 rig.make_safe()
                 rig.close()
+
+
+def _is_dome(man) -> bool:
+    return man["rig"]["backend"] == "devices" and man["rig"]["config"]["kinematics"]["topology"] == "dome"
+
+
+def _run_dome(rig, folder: ScanFolder, steps, sch: Schedule, man, ex, advance, noise) -> ScanSummary:
+    """A dome scan: shots flash group by flash group, as planned (or planned now)."""
+    from btfrig.acquisition.dome import plan_dome, run_dome
+
+    bracket = list(sch.exposure.bracket_s)
+    groups = ((man.get("plan") or {}).get("dome") or {}).get("groups")
+    if groups is None:
+        groups = plan_dome(rig.kin, steps, bracket).groups
+    return run_dome(rig, folder, steps, groups, bracket, on_step=lambda s, r: advance(),
+                    retries=ex.retries, backoff_s=ex.backoff_s, min_free_mb=ex.min_free_mb, noise=noise)
 
 
 def _log_events(folder: ScanFolder, problems: list[str]) -> tuple[int, str | None, bool]:
@@ -417,7 +477,11 @@ def status(folder: ScanFolder, verify: bool = False) -> dict:
         problems = [str(p) for p in ver.problems]
         if ver.n_problems > len(ver.problems):
             problems.append(f"{ver.n_problems - len(ver.problems)} more problems")
-    durations = [r.t_end - r.t_start for r in recs]
+    # records that share their times were captured together (a dome's flash group): split the time
+    spans: dict[tuple[float, float], int] = {}
+    for r in recs:
+        spans[(r.t_start, r.t_end)] = spans.get((r.t_start, r.t_end), 0) + 1
+    durations = [(r.t_end - r.t_start) / spans[(r.t_start, r.t_end)] for r in recs]
     mean_step = float(np.mean(durations)) if durations else None
     failures, last_error, interrupted = _log_events(folder, problems)
     complete = done >= total and not (verify and problems)

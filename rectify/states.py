@@ -42,8 +42,8 @@ def _pose_keys(manifest: dict, records: list[dict]) -> list[np.ndarray | None]:
     """Per record, the vector that fixes the camera pose in the sample frame (None: no kinematics,
     the state is the view)."""
     rig = manifest.get("rig") or {}
-    if rig.get("backend") != "devices":
-        return [None] * len(records)
+    if rig.get("backend") != "devices" or rig["config"]["kinematics"]["topology"] == "dome":
+        return [None] * len(records)      # no joints, or a dome's fixed cameras: a view is one pose
     from btfrig.rig.config import rig_config_from_dict
     from btfrig.rig.kinematics import Kinematics
 

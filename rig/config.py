@@ -33,6 +33,7 @@ from btfrig.core.config import (
     load_config,
     validate_config,
 )
+from btfrig.rig.dome_config import DomeConfig
 
 #: A joint position in the joint's units (mm of rail or degrees): within 10 m / 10 000 degrees.
 JointPosition = Annotated[float, Field(ge=-10_000.0, le=10_000.0)]
@@ -44,6 +45,8 @@ TOPOLOGY_JOINTS: dict[str, tuple[str, ...]] = {
     "bonn03": ("camera", "yaw", "tilt", "spin"),
     # Yale03-like: fixed camera, sample pan / tilt head, light on a two-axis arm
     "yale03": ("pan", "tilt", "arm_azimuth", "arm_elevation"),
+    # Bonn05-like dome: fixed cameras and flashes, nothing moves (rig.dome)
+    "dome": (),
 }
 
 #: Joints that are rotations about a full circle (multi-turn capable): equivalent targets differ by 360.
@@ -240,7 +243,7 @@ class CameraConfig(StrictModel):
 class KinematicsConfig(StrictModel):
     """Topology and geometry. Angles in degrees."""
 
-    topology: Literal["gantry-turntable-arcs", "bonn03", "yale03"]
+    topology: Literal["gantry-turntable-arcs", "bonn03", "yale03", "dome"]
     rail_radius_mm: float | None = Field(default=None, gt=0, le=10_000, description="camera rail radius (arc length / angle)")
     light_theta_deg: Elevation = Field(default=45.0, description="bonn03: fixed lamp elevation in the rig frame")
     light_phi_deg: Azimuth = Field(default=0.0, description="bonn03: fixed lamp azimuth in the rig frame")
@@ -249,7 +252,9 @@ class KinematicsConfig(StrictModel):
     light_tolerance_deg: float = Field(default=2.0, gt=0, le=45, description="max error of a discrete LED direction")
     view_tolerance_deg: float = Field(default=0.05, gt=0, le=10)
     min_separation_deg: float = Field(default=5.0, ge=0, le=90, description="camera and lamp closer than this occlude")
-    arcs: list[LightArc] = Field(min_length=1, max_length=16)
+    arcs: list[LightArc] = Field(default_factory=list, max_length=16,
+                                 description="light arcs (every topology but the dome)")
+    dome: DomeConfig | None = Field(default=None, description="dome: its cameras and flashes (rig.dome_config)")
 
 
 class RigConfig(StrictModel):
@@ -271,6 +276,16 @@ class RigConfig(StrictModel):
                 if s.joint in joints:
                     raise ValueError(f"{where}: joint {s.joint!r} is already driven by {joints[s.joint]}")
                 joints[s.joint] = where
+        if self.kinematics.topology == "dome":
+            if self.kinematics.dome is None:
+                raise ValueError("topology 'dome' needs a [kinematics.dome] section (cameras and flashes)")
+            if self.kinematics.arcs:
+                raise ValueError("kinematics.arcs: a dome's lights are its flashes ([kinematics.dome] flashes)")
+        else:
+            if self.kinematics.dome is not None:
+                raise ValueError(f"kinematics.dome is only for topology 'dome', not {self.kinematics.topology!r}")
+            if not self.kinematics.arcs:
+                raise ValueError("kinematics.arcs: at least one light arc is needed")
         needed = list(TOPOLOGY_JOINTS[self.kinematics.topology])
         for arc in self.kinematics.arcs:
             if arc.joint is not None:

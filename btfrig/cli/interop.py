@@ -24,7 +24,9 @@ def _count(src: Path, fmt: str) -> int:
 
         nv, nl = read_ubo2014(src).shape[:2]
         return nv * nl
-    return 0
+    from btfrig.formats.imagesets import count_images
+
+    return count_images(src, fmt)
 
 
 def _progress(total: int, description: str, enabled: bool):
@@ -42,7 +44,7 @@ def cmd_import(args) -> int:
     pitch = args.pitch_mm
     if pitch is not None and not (pitch > 0 and math.isfinite(pitch)):
         raise InputError(f"--pitch-mm {pitch}: must be a positive number of millimetres")
-    with _progress(_count(src, fmt), f"import {fmt}", not (args.quiet or args.json)) as advance:
+    with _progress(_count(src, fmt), f"import {fmt}", not args.quiet) as advance:
         if fmt == "ubo2014":
             res = import_ubo2014(src, out, dtype=args.dtype, pixel_pitch_mm=pitch, replace=args.force,
                                  on_image=lambda n: [advance() for _ in range(n)])

@@ -78,16 +78,25 @@ def cmd_plan(args) -> int:
     def hms(x: float) -> str:
         return f"{int(x // 3600)}:{int(x % 3600 // 60):02d}:{x % 60:04.1f}"
 
+    dome = d.get("dome")
+    naive = "one flash at a time" if dome else "view-major"
     t = Table(title=f"plan: {job.schedule.name} on {job.rig.name} ({d['steps']} steps)")
     t.add_column("")
-    for c in ("total", "motion", "settle", "exposure", "io"):
-        t.add_column(c, justify="right")
+    t.add_column("total", justify="right")
+    kinds = list(d["breakdown"])
+    for k in kinds:
+        t.add_column(k.removesuffix("_s").replace("_", " "), justify="right")
     for name, tot, br in (("planned order", d["estimated_s"], d["breakdown"]),
-                          ("naive (view-major)", d["naive_estimated_s"], d["naive_breakdown"])):
-        t.add_row(name, hms(tot), *(hms(br[k]) for k in ("motion_s", "settle_s", "exposure_s", "io_s")))
-    t.add_row("lower bound", hms(d["lower_bound_s"]), "", "", "", "")
+                          (f"naive ({naive})", d["naive_estimated_s"], d["naive_breakdown"])):
+        t.add_row(name, hms(tot), *(hms(br.get(k, 0.0)) for k in kinds))
+    t.add_row("lower bound", hms(d["lower_bound_s"]), *([""] * len(kinds)))
     Console().print(t)
-    if d["steps"]:
+    if dome:
+        print(f"{dome['shots']} shots (one flash, every camera with a step for it), flashes in groups of "
+              f"{dome['group_flashes']} per exposure round")
+        print(f"planned order is {d['speedup_vs_naive']:.2f}x faster than {naive}; "
+              f"planning took {d['planning_s']:.1f} s")
+    elif d["steps"]:
         gap = d["gap_percent"]
         bounds = ", ".join(f"{k} {hms(v)}" for k, v in d["bounds_s"].items())
         mode = "capture overlapped with motion" if d["overlap"] else "capture after each move (serial)"

@@ -150,6 +150,17 @@ def detect_layout(src: Path) -> str:
                         f"UTIA 'tv000_pv000/tl000_pl000_tv000_pv000.png|.exr' and a btfrig {INDEX_NAME})")
 
 
+def count_images(src: Path, layout: str) -> int:
+    """How many images an import of ``src`` as ``layout`` will read (0 if it cannot tell)."""
+    files = _Files(Path(src))
+    try:
+        if INDEX_NAME in files.names:
+            return len(_read_index(files)["images"])
+        return len(_entries(files, "utia" if layout == "utia" else "ubo2003"))
+    finally:
+        files.close()
+
+
 def _read_index(files: _Files) -> dict:
     try:
         idx = json.loads(files.read(INDEX_NAME))

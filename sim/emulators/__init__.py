@@ -52,7 +52,12 @@ class EmulatedRig:
 
 
 def leds_per_arc(cfg: RigConfig) -> list[int]:
-    """LED count of each controller arc 0..max index (arcs not in the config get 0 LEDs)."""
+    """LED count of each controller arc 0..max index (arcs not in the config get 0 LEDs); for a
+    dome, one arc per flash ring."""
+    if cfg.kinematics.topology == "dome":
+        from btfrig.rig.dome import leds_per_ring
+
+        return leds_per_ring(cfg.kinematics.dome.flashes.resolve())
     n = max(a.index for a in cfg.kinematics.arcs) + 1
     out = [0] * n
     for a in cfg.kinematics.arcs:

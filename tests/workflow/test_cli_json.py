@@ -81,6 +81,9 @@ def test_every_command_prints_one_json_document(tmp_path, capsys):
     assert run(["scan", str(job), "--out", str(scan), "--json"])["steps_captured"] == 4   # progress bar on
     assert run(["status", str(scan), "--json"])["complete"] is True
     assert run(["rectify", str(scan), "--json"])["shape"] == [2, 2, 16, 16, 3]
+    assert run(["export", str(scan), "--format", "exr", "-o", str(tmp_path / "exr"), "--json"])["images"] == 4
+    back = run(["import", str(tmp_path / "exr"), "-o", str(tmp_path / "back.zarr"), "--json"])   # progress bar on
+    assert back["format"] == "exr" and back["shape"] == [2, 2, 16, 16, 3]
     fit = run(["fit", str(scan), "--method", "pca-rf", "--k", "2", "--json"])
     assert fit["method"] == "pca-rf" and fit["mae_lab"] < 5
     assert run(["report", str(scan), "--json"])["mae_lab_model_vs_measured"] == pytest.approx(fit["mae_lab"], rel=1e-3)

@@ -1,0 +1,231 @@
+"""Planning and running a scan on a dome rig (fixed cameras and flashes, :mod:`rig.dome`).
+
+Nothing moves, so the order of the steps does not cost motion; what it costs is the flashes and
+the cameras' exposure setting. A *shot* fires one flash while every camera with a step for that
+flash exposes (all at once): the images of one flash and one exposure time come from one shot.
+
+Time model of a sequence of shots (flash f, exposure time t): before a shot whose t differs from
+the cameras' setting, ``exposure_change_s``; a flash fires no earlier than ``flash_recycle_s``
+after it last fired (the wait is counted as ``flash_wait_s``); the shot itself takes t, the
+cameras' readout (``readout_s``, in parallel) and the host's fetching, decoding and writing of
+every frame (``transfer_s + io_s`` each) plus the trigger (``light_s``).
+
+Plan. The flashes are taken in groups of G: for each exposure t of the bracket, every flash of the
+group fires once (so a flash fires again only after the G - 1 other shots of its group, which hides
+its recycle time when the group is large enough); when the group's last exposure is done, its
+images are merged and journaled. Small groups keep little work at risk (a fault or a power cut
+loses at most the group in progress) but change the exposure more often and wait for recycling
+flashes; large groups the opposite. The planner evaluates every G up to ``max_group_flashes``
+with the time model and takes the smallest G within 1 % of the fastest. Naive order: one flash at
+a time through its whole bracket (G = 1). Lower bound: every shot's own time plus one exposure
+change per distinct exposure time (no waits), whatever the order.
+
+Run (:func:`run_dome`): group by group, shots in the planned order, raw frames written as they
+come (``raw/``), then per step the HDR merge, the EXR and the journal record exactly as for any
+rig (:func:`acquisition.executor.finish_step`), through the executor's own loop
+(:func:`acquisition.executor.run_batches`). A fault makes the rig safe (flashes off), waits,
+reconnects and repeats the group's pending steps from the first shot; a resumed scan skips the
+journaled steps.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from btfrig.acquisition.executor import ScanLog, ScanSummary, finish_step, run_batches
+from btfrig.acquisition.hdr import Exposure, NoiseModel
+from btfrig.acquisition.planner import CaptureTiming, Plan, PlannedStep
+from btfrig.acquisition.schedule import Step
+from btfrig.rig.camera import decode_raw, demosaic_linear, saturated_mask
+
+from btfrig.formats.scan import ScanFolder, ScanFolderError
+
+WITHIN = 1.01      # the smallest group within 1 % of the fastest
+
+
+@dataclass
+class DomePlan(Plan):
+    """What :func:`plan_dome` decides: a :class:`acquisition.planner.Plan` (``order`` is the order
+    the steps complete in) plus the flash groups, the bracket and the time of every group size."""
+
+    groups: list[list[int]] = field(default_factory=list)
+    bracket_s: list[float] = field(default_factory=list)
+    group_times: dict[int, float] = field(default_factory=dict)
+
+    @property
+    def shots(self) -> int:
+        return sum(len(g) for g in self.groups) * len(self.bracket_s)
+
+    def __str__(self) -> str:
+        d = self.summary()
+
+        def hms(x: float) -> str:
+            return f"{int(x // 3600)}:{int(x % 3600 // 60):02d}:{x % 60:04.1f}"
+
+        b = d["breakdown"]
+        lines = [f"dome plan of {d['steps']} steps in {d['dome']['shots']} shots (flash groups of "
+                 f"{d['dome']['group_flashes']}): {hms(d['estimated_s'])} estimated (exposure changes "
+                 f"{hms(b.get('exposure_change_s', 0))}, flash waits {hms(b.get('flash_wait_s', 0))}, exposure "
+                 f"{hms(b.get('exposure_s', 0))}, io {hms(b.get('io_s', 0))})",
+                 f"  one flash at a time {hms(d['naive_estimated_s'])}, lower bound {hms(d['lower_bound_s'])}"]
+        if d["unreachable"]:
+            lines.append(f"  {len(d['unreachable'])} unreachable steps, e.g. step {d['unreachable'][0]['step']}: "
+                         f"{d['unreachable'][0]['reason']}")
+        return "\n".join(lines)
+
+    def summary(self) -> dict:
+        return {**super().summary(),
+                "dome": {"shots": self.shots, "group_flashes": max((len(g) for g in self.groups), default=0),
+                         "groups": self.groups, "bracket_s": self.bracket_s,
+                         "estimated_s_by_group_size": {str(k): round(v, 1) for k, v in self.group_times.items()}}}
+
+
+def shot_sequence(groups: list[list[int]], bracket_s: list[float]) -> list[tuple[int, float]]:
+    """(flash, exposure) of every shot: group by group, for each exposure every flash of the group."""
+    return [(f, t) for g in groups for t in bracket_s for f in g]
+
+
+def sequence_time(shots: list[tuple[int, float]], cameras_per_flash: dict[int, int], timing: CaptureTiming,
+                  recycle_s: float, change_s: float) -> dict:
+    """The time model (module docstring) of a shot sequence: seconds by kind."""
+    t = 0.0
+    last: dict[int, float] = {}
+    cur = None
+    tot = {"exposure_change_s": 0.0, "flash_wait_s": 0.0, "exposure_s": 0.0, "io_s": 0.0}
+    for f, e in shots:
+        if e != cur:
+            t += change_s
+            tot["exposure_change_s"] += change_s
+            cur = e
+        start = max(t, last.get(f, -float("inf")) + recycle_s)
+        tot["flash_wait_s"] += start - t
+        last[f] = start
+        io = timing.readout_s + timing.light_s + (timing.transfer_s + timing.io_s) * cameras_per_flash[f]
+        tot["exposure_s"] += e
+        tot["io_s"] += io
+        t = start + e + io
+    return tot
+
+
+def _groups(flashes: list[int], size: int) -> list[list[int]]:
+    return [flashes[i:i + size] for i in range(0, len(flashes), size)]
+
+
+def solve_steps(kin, steps: list[Step]) -> tuple[list[tuple[Step, object]], list[dict]]:
+    """Each step's :class:`rig.dome.DomePose` and the unreachable steps with their reasons."""
+    from btfrig.rig.errors import UnreachableError
+
+    solved, bad = [], []
+    for s in steps:
+        try:
+            solved.append((s, kin.inverse(s.view, s.light)))
+        except UnreachableError as exc:
+            bad.append({"step": s.index, "view_index": s.view_index, "light_index": s.light_index,
+                        "view": [s.view.theta_deg, s.view.phi_deg], "light": [s.light.theta_deg, s.light.phi_deg],
+                        "reason": exc.reason})
+    return solved, bad
+
+
+def plan_dome(kin, steps: list[Step], bracket_s: list[float], timing: CaptureTiming = CaptureTiming()) -> DomePlan:
+    """Plan ``steps`` on a dome (:class:`rig.dome.DomeKinematics`) for a fixed exposure bracket."""
+    t0 = time.perf_counter()
+    dome = kin.dome
+    solved, bad = solve_steps(kin, steps)
+    by_flash: dict[int, list] = {}
+    for s, pose in solved:
+        by_flash.setdefault(pose.flash, []).append((s, pose))
+    flashes = sorted(by_flash)                       # ring by ring, by azimuth: controller order
+    cams = {f: len({p.camera for _, p in by_flash[f]}) for f in flashes}
+    bracket = list(bracket_s)
+
+    def cost(g: int) -> dict:
+        return sequence_time(shot_sequence(_groups(flashes, g), bracket), cams, timing,
+                             dome.flash_recycle_s, dome.exposure_change_s)
+
+    times = {g: sum(cost(g).values()) for g in range(1, min(dome.max_group_flashes, max(len(flashes), 1)) + 1)}
+    best = min(times.values()) if times else 0.0
+    size = min((g for g, v in times.items() if v <= best * WITHIN), default=1)
+    groups = _groups(flashes, size)
+    tot = cost(size) if flashes else {}
+    naive = cost(1) if flashes else {}
+    order = [PlannedStep(s, {"camera": float(p.camera), "flash": float(p.flash)}, 0.0, 0.0)
+             for g in groups for f in g for s, p in sorted(by_flash[f], key=lambda sp: sp[0].index)]
+    n_shots = len(flashes) * len(bracket)
+    own = sum(e + timing.readout_s + timing.light_s + (timing.transfer_s + timing.io_s) * cams[f]
+              for f in flashes for e in bracket)
+    lower = own + len(set(bracket)) * dome.exposure_change_s if n_shots else 0.0
+    plan = DomePlan(order=order, groups=groups, bracket_s=bracket, unreachable=bad, estimated_s=sum(tot.values()),
+                    breakdown=tot, naive_estimated_s=sum(naive.values()), naive_breakdown=naive,
+                    lower_bound_s=lower, group_times=times)
+    plan.planning_s = time.perf_counter() - t0
+    return plan
+
+
+def run_dome(rig, folder: ScanFolder, steps: list[Step], groups: list[list[int]], bracket_s: list[float],
+             on_step: Callable[[Step, dict | None], None] | None = None, retries: int = 0,
+             backoff_s: float = 1.0, min_free_mb: float = 0.0, sleep: Callable[[float], None] = time.sleep,
+             noise: NoiseModel | None = None) -> ScanSummary:
+    """Capture every step of ``folder`` not already complete on a :class:`rig.dome.DomeRig`,
+    flash group by flash group (see the module docstring), through the executor's loop
+    (:func:`acquisition.executor.run_batches`: retries, disk checks, Ctrl-C, resume)."""
+    solved, bad = solve_steps(rig.kin, steps)
+    if bad:
+        raise ScanFolderError(f"{folder.manifest_path}: {len(bad)} steps have no camera or flash on this dome, "
+                              f"e.g. step {bad[0]['step']}: {bad[0]['reason']}")
+    pose = {s.index: p for s, p in solved}
+    by_flash: dict[int, list[Step]] = {}
+    for s, p in solved:
+        by_flash.setdefault(p.flash, []).append(s)
+    batches = [[s for f in g for s in by_flash.get(f, [])] for g in groups]
+    missing = {s.index for s in steps} - {s.index for b in batches for s in b}
+    if missing:
+        raise ScanFolderError(f"{folder.manifest_path}: the plan's flash groups leave out {len(missing)} steps "
+                              f"(e.g. step {min(missing)})")
+
+    def capture(pending: list[Step]) -> list[dict]:
+        return _capture_group(rig, folder, pending, pose, bracket_s, noise)
+
+    summary = run_batches(rig, folder, batches, capture, len(bracket_s), on_step=on_step, retries=retries,
+                          backoff_s=backoff_s, min_free_mb=min_free_mb, sleep=sleep)
+    ScanLog(folder.log_path)("dome_end", shots=rig.stats["shots"], frames=rig.stats["frames"],
+                             exposure_changes=rig.stats["exposure_changes"],
+                             recycle_wait_s=round(rig.stats["recycle_wait_s"], 3))
+    return summary
+
+
+def _capture_group(rig, folder: ScanFolder, pending: list[Step], pose: dict, bracket_s: list[float],
+                   noise: NoiseModel | None) -> list[dict]:
+    """The shots of one flash group (for each exposure, each flash once, every camera with a
+    pending step for it), then every pending step's merge and journal record, in ``pending`` order."""
+    t_start = time.time()
+    flashes: dict[int, list[Step]] = {}
+    for s in pending:
+        flashes.setdefault(pose[s.index].flash, []).append(s)
+    paths: dict[int, list[Path]] = {s.index: [] for s in pending}
+    for k, t in enumerate(bracket_s):
+        rig.set_exposure(t)
+        for f, todo in flashes.items():
+            shot = {pose[s.index].camera: folder.raw_path(s.view_index, s.light_index, k) for s in todo}
+            rig.fire(f, shot)
+            for s in todo:
+                paths[s.index].append(shot[pose[s.index].camera])
+    t_exposed = time.time()
+    out = []
+    for s in pending:
+        p = pose[s.index]
+        exposures = []
+        for path, t in zip(paths[s.index], bracket_s):
+            fr = decode_raw(path, t)
+            exposures.append(Exposure(demosaic_linear(fr), saturated_mask(fr), t))
+        v_act, l_act = rig.directions(p.camera, p.flash)
+        actual = {"view_actual": [v_act.theta_deg, v_act.phi_deg], "light_actual": [l_act.theta_deg, l_act.phi_deg],
+                  "led": [int(p.led.arc), int(p.led.index)]}
+        # what executor.expose_step hands over for one step; the journal's axes: the camera is the
+        # only "joint" (it fixes the pose), the flash is the LED
+        front = {"step": s, "axes": {"camera": float(p.camera)}, "actual": actual, "files": paths[s.index],
+                 "pending": [], "notes": [], "exposures": exposures, "t_start": t_start, "t_exposed": t_exposed}
+        out.append(finish_step(folder, front, noise))
+    return out

@@ -1,0 +1,91 @@
+"""The simulated cameras of a dome rig (:mod:`rig.dome`): every camera renders the sample from its
+fixed direction, lit by whichever flashes the emulated light controller has on.
+
+Like :class:`sim.camera.SimCamera`, the cameras never hear of directions: at each capture they ask
+the light-controller emulator which LEDs the driver switched on (what really went over the pty),
+map them to flashes with the dome's kinematics and render; a driver that lights the wrong flash
+shows up in the images. Each frame is exposed by the simulated sensor (noise drawn from a
+generator seeded by the scene seed and the capture's nominal state, so a resumed scan draws the
+same noise) and written as a DNG, as for every simulated camera.
+
+View geometry (rays, visible points, materials: the part of a render that does not depend on the
+light) is cached per camera up to ``cache_mb``; beyond that it is recomputed per shot.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from btfrig.rig.base import RawFrame
+from btfrig.rig.camera import decode_raw
+from btfrig.sim.dng import dng_bytes
+from btfrig.sim.render import SceneRenderer, camera_pose
+from btfrig.sim.rig import capture_seed
+from btfrig.sim.scene import Scene
+from btfrig.sim.sensor import expose
+
+from btfrig.core.errors import DeviceFault
+from btfrig.core.io import write_bytes_atomic
+
+
+class SimDomeCameras:
+    """The camera array of an emulated dome: ``capture(cameras, exposure_s, paths)``."""
+
+    def __init__(self, scene: Scene, emulated, kinematics, supersample: int = 2, cache_mb: float = 512.0):
+        self.scene = scene
+        self.emulated = emulated
+        self.kin = kinematics
+        self.renderer = SceneRenderer(scene, supersample)
+        w, h = scene.camera.image_size
+        # rays, points, albedo, masks and view vectors at the supersampled resolution, float64
+        per_view = w * h * supersample * supersample * 8 * 16
+        self.cache_views = int(cache_mb * 2**20 // per_view)
+        self._geom: dict[int, object] = {}
+        self.exposure_s: float | None = None
+        self.captures = 0
+
+    def connect(self) -> str:
+        w, h = self.scene.camera.image_size
+        return f"{len(self.kin.cameras)} simulated cameras {w} x {h} px (scene {self.scene.name!r})"
+
+    def set_exposure(self, exposure_s: float) -> None:
+        self.exposure_s = float(exposure_s)
+
+    def close(self) -> None:
+        """Nothing to release."""
+
+    def geometry(self, camera: int):
+        g = self._geom.get(camera)
+        if g is None:
+            g = self.renderer.geometry(camera_pose(self.kin.cameras[camera], self.scene.camera.distance_mm))
+            if len(self._geom) < self.cache_views:
+                self._geom[camera] = g
+        return g
+
+    def lit_flashes(self) -> list[tuple[int, float]]:
+        """(flash index, level) of every LED the emulated controller has on."""
+        from btfrig.rig.kinematics import Led
+
+        return [(self.kin.flash_of_led(Led(arc, idx)), float(level))
+                for (arc, idx), level in sorted(self.emulated.lit().items()) if level > 0]
+
+    def capture(self, cameras: list[int], exposure_s: float, paths: dict[int, Path]) -> dict[int, RawFrame]:
+        if self.exposure_s is None or abs(self.exposure_s - exposure_s) > 1e-12:
+            raise DeviceFault(f"simulated dome: cameras are set to {self.exposure_s} s, not {exposure_s} s")
+        lit = self.lit_flashes()
+        lights = [(self.kin.flashes[f], level) for f, level in lit]
+        nominal = self.kin.flashes[lit[0][0]] if lit else None
+        s = self.scene.sensor
+        out = {}
+        for c in cameras:
+            radiance = self.renderer.radiance(self.geometry(c), lights)
+            rng = capture_seed(self.scene.seed, self.kin.cameras[c], nominal, exposure_s)
+            mosaic = expose(self.scene, radiance, exposure_s, rng)
+            write_bytes_atomic(Path(paths[c]), dng_bytes(mosaic, s.bayer, s.black_level, s.white_level, exposure_s))
+            frame = decode_raw(paths[c], exposure_s)
+            frame.meta.update({"camera": c, "true_view": [self.kin.cameras[c].theta_deg, self.kin.cameras[c].phi_deg],
+                               "true_lights": [[self.kin.flashes[f].theta_deg, self.kin.flashes[f].phi_deg, lv]
+                                               for f, lv in lit]})
+            out[c] = frame
+            self.captures += 1
+        return out
