@@ -273,7 +273,7 @@ def import_image_set(src: Path | str, out: Path | str, layout: str | None = None
 
 
 def _import(files, src, out, layout, dtype, pixel_pitch_mm, scale, on_image) -> dict:
-    from btfrig.formats.btfzarr import add_table, create_btf
+    from btfrig.formats.btfzarr import add_table, create_btf, seal_btf
 
     index = _read_index(files) if INDEX_NAME in files.names else None
     if index is not None:
@@ -327,6 +327,7 @@ def _import(files, src, out, layout, dtype, pixel_pitch_mm, scale, on_image) -> 
         if on_image:
             on_image(1)
     add_table(root, "measured", measured)
+    seal_btf(out)
     return {"layout": layout, "shape": [len(vd), len(ld), hh, ww, 3], "images": len(keys),
             "sparse": bool(not measured.all()), "scale": scale, "index": index is not None}
 

@@ -505,7 +505,7 @@ def import_ubo2014(src: Path | str, out: Path | str, dtype: str = "float16", max
 
 
 def _decode_into(btf: UboBTF, src: Path, out: Path, dtype, max_block_mb, on_image, pixel_pitch_mm) -> dict:
-    from btfrig.formats.btfzarr import add_table, create_btf
+    from btfrig.formats.btfzarr import add_table, create_btf, seal_btf
 
     h = btf.header
     nv, nl, hh, ww, _ = btf.shape
@@ -538,5 +538,6 @@ def _decode_into(btf: UboBTF, src: Path, out: Path, dtype, max_block_mb, on_imag
             root["btf"][v, l0:l0 + len(img)] = img.astype(dtype)
             if on_image:
                 on_image(len(img))
+    seal_btf(out)
     summary = {"shape": [nv, nl, hh, ww, 3], "pixel_pitch_mm": pitch, **{k: v for k, v in info.items() if k != "xml"}}
     return summary

@@ -90,6 +90,9 @@ def test_fmf_float_decodes_to_the_known_cube(tmp_path):
     assert data.light_dirs[3, 1] == pytest.approx(187.5, abs=1e-4)
     assert data.pixel_pitch_mm == pytest.approx(1 / 12.5)
     assert data.attrs["source"]["format"] == "ubo2014"
+    from btfrig.formats.btfzarr import content_digest
+
+    assert data.attrs["content_sha256"] == content_digest(tmp_path / "a.zarr")     # sealed after the last write
 
 
 def test_extended_fmf_half_log_range_cosine_rotations_and_blocks(tmp_path):

@@ -79,7 +79,7 @@ def test_dome_scan_on_the_simulated_dome(tmp_path, capsys):
     # the images are what the simulator says: rectify and compare with the ground truth
     rect = pipeline.rectify(folder, progress=False)
     pipeline.write_sim_truth(folder)
-    assert all(s.n_tags == 8 for s in rect.states) and len(rect.states) == 3     # one state per camera
+    assert all(s.n_tag_ids == 8 for s in rect.states) and len(rect.states) == 3     # one state per camera
     meas = open_btf(folder.btf_path).btf
     truth = open_btf(folder.root / "truth" / "btf.zarr").btf
     ratio = meas.mean(axis=(2, 3, 4)) / truth.mean(axis=(2, 3, 4))
