@@ -111,7 +111,8 @@ def plan(rig: "RigConfig", schedule: "Schedule", *, timing: "TimingSpec | None" 
 def create_scan(out: str | Path, schedule: "Schedule", *, rig: "RigConfig | None" = None,
                 scene: "Scene | None" = None, plan: "Plan | None" = None, skip_unreachable: bool = False,
                 time_scale: float | None = None, camera_model: "CameraModel | None" = None,
-                board=None, sample_size_mm: tuple[float, float] | None = None) -> "ScanFolder":
+                board=None, sample_size_mm: tuple[float, float] | None = None,
+                calibration: str | Path | None = None) -> "ScanFolder":
     """Create a scan folder (manifest with every resolved config) ready to :func:`run`.
 
     Parameters
@@ -133,6 +134,10 @@ def create_scan(out: str | Path, schedule: "Schedule", *, rig: "RigConfig | None
         Emulated seconds per wall second for emulated devices (default 50).
     camera_model, board, sample_size_mm
         For a real camera (no scene): its calibrated model, the fiducial board and the sample region.
+    calibration : path, optional
+        A calibration folder (``btfrig calibrate rig``) the scan is rectified with. Without one a
+        simulated scene's scan uses the scene's truth, recorded in the manifest as an oracle
+        calibration (for comparisons; the command line asks for ``--oracle-calibration``).
 
     Returns
     -------
@@ -142,6 +147,11 @@ def create_scan(out: str | Path, schedule: "Schedule", *, rig: "RigConfig | None
 
     out = Path(out)
     extra = {"board": board, "sample_size_mm": sample_size_mm, "camera_model": camera_model}
+    if calibration is not None:
+        from btfrig.calibrate import load_camera
+        from btfrig.formats.calib import reference
+
+        extra.update(calibration=reference(Path(calibration)), camera_model=load_camera(Path(calibration)))
     scale = pipeline.SIM_TIME_SCALE if time_scale is None else float(time_scale)
     if rig is None:
         return pipeline.create_scan(out, schedule, scene, **extra)

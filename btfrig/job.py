@@ -5,7 +5,8 @@ executor's timing, retry and disk-space settings. Paths are relative to the job 
     schedule = "schedules/demo-9x9.toml"
     scene = "scenes/flat.toml"          # only for a rig whose camera is "sim"
     sample_size_mm = [40.0, 40.0]       # a real camera: the sample region and the board
-    camera_model = "calib/camera.json"  # optional: a calibrated camera model (JSON)
+    camera_model = "calib/camera.json"  # optional: a calibrated camera model (JSON or .cameramodel)
+    calibration = "calib/2025-06-01T221503"  # optional: a calibration folder (btfrig calibrate rig)
     [board]                             # a real camera: the fiducial board (btfrig/core/board.py)
     tag_size_mm = 10.0
 
@@ -82,6 +83,7 @@ class JobFile(StrictModel):
     board: FiducialBoard | None = None
     sample_size_mm: tuple[SampleMm, SampleMm] | None = None
     camera_model: PathText | None = None
+    calibration: PathText | None = None
     noise: NoiseSpec | None = None
     timing: TimingSpec = TimingSpec()
     executor: ExecutorSpec = ExecutorSpec()
@@ -102,6 +104,7 @@ class Job:
     sample_size_mm: tuple[float, float] | None = None
     camera_model_path: Path | None = None
     noise: NoiseSpec | None = None
+    calibration_path: Path | None = None
 
 
 def load_job(path: Path | str) -> Job:
@@ -139,9 +142,10 @@ def load_job(path: Path | str) -> Job:
         raise ConfigError(path, ["board, sample_size_mm: required for a real camera (no scene): the fiducial "
                                  "board and the sample region to rectify"])
     cam = resolve(jf.camera_model, "camera_model") if jf.camera_model else None
+    calib = resolve(jf.calibration, "calibration") if jf.calibration else None
     check_memory(path, scene, schedule)
     return Job(path, rig_path, sched_path, scene_path, rig, schedule, scene, jf.timing, jf.executor,
-               jf.board, jf.sample_size_mm, cam, jf.noise)
+               jf.board, jf.sample_size_mm, cam, jf.noise, calib)
 
 
 #: Bytes the executor holds per image pixel and per frame of a step's bracket (decoded mosaic,

@@ -26,6 +26,7 @@ from btfrig.core.io import FileFormatError, open_regular, parse_json, read_regul
 from btfrig.core.limits import MAX_JOURNAL_LINE_BYTES
 from btfrig.formats.scan import ScanFolder, ScanFolderError, step_bytes_upper_bound, verify_scan
 from btfrig.rectify.scan import RectifyOptions, RectifySummary, rectify_scan
+from btfrig.runtime import device_rig, progress_bar  # noqa: F401 - part of this facade
 
 if TYPE_CHECKING:
     from btfrig.acquisition.planner import Plan
@@ -40,29 +41,6 @@ DEMO_JOB = config_path("demo-scan.toml")
 SIM_TIME_SCALE = 50.0
 
 
-@contextmanager
-def progress_bar(total: int, description: str, enabled: bool = True) -> Iterator:
-    """A rich progress bar with ETA; yields a callable that advances it by one."""
-    if not enabled:
-        yield lambda *a, **k: None
-        return
-    from rich.console import Console
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
-
-    # on stderr: with --json, stdout carries one JSON document and nothing else
-    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                  TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(), transient=False,
-                  console=Console(stderr=True)) as prog:
-        task = prog.add_task(description, total=total)
-        yield lambda *a, advance=1, **k: prog.advance(task, advance)
-
 
 def create_scan(out: Path, schedule: Schedule, scene: Scene | None = None, schedule_path: str | None = None,
                 scene_path: str | None = None, rig_config=None, rig_path: str | None = None,
@@ -71,7 +49,7 @@ def create_scan(out: Path, schedule: Schedule, scene: Scene | None = None, sched
                 step_joints: dict[int, dict[str, float]] | None = None,
                 board: FiducialBoard | None = None, sample_size_mm: tuple[float, float] | None = None,
                 camera_model: CameraModel | None = None, noise_model: dict | None = None,
-                timing: dict | None = None) -> ScanFolder:
+                timing: dict | None = None, calibration: dict | None = None) -> ScanFolder:
     """A new scan folder, its manifest holding every resolved config.
 
     Without ``rig_config`` the scan runs on the in-process simulated rig (directions set
@@ -85,9 +63,12 @@ def create_scan(out: Path, schedule: Schedule, scene: Scene | None = None, sched
     views, lights = schedule.tables()
     folder = ScanFolder(out)
     if scene is not None:
-        camera_model = camera_model or CameraModel.from_opencv(
-            scene.camera.K(), np.asarray(scene.camera.distortion, float), scene.camera.image_size,
-            source="scene nominal camera (uncalibrated)")
+        if camera_model is None:
+            # no calibration given: the simulator's truth, recorded as such (an oracle scan)
+            from btfrig.calibrate import oracle_camera
+
+            camera_model = oracle_camera(scene)
+            calibration = calibration or {"oracle": True, "source": "the scene's true camera, poses and lights"}
         # the HDR merge's noise-aware weights (a real camera's come from its calibration)
         # (electrons at full scale: the full well divided by the analogue gain)
         noise_model = noise_model or {"full_well_e": scene.sensor.full_well_e / scene.sensor.gain,
@@ -127,6 +108,7 @@ def create_scan(out: Path, schedule: Schedule, scene: Scene | None = None, sched
         "exposure_bracket_s": schedule.exposure.bracket_s and list(schedule.exposure.bracket_s),
         "exposure_mode": schedule.exposure.mode,
         "camera_model": camera_model.as_dict() if camera_model is not None else None,
+        "calibration": calibration,
         "noise_model": noise_model,
         "board": board.model_dump(mode="json"),
         "sample_size_mm": list(sample_size_mm),
@@ -159,40 +141,15 @@ def open_rig(folder: ScanFolder) -> Iterator:
     if backend != "devices":
         raise ScanFolderError(f"{folder.manifest_path}: rig backend {backend!r} is not supported by this btfrig")
     from btfrig.rig.config import rig_config_from_dict
-    from btfrig.rig.hardware import DeviceRig
-    from btfrig.rig.kinematics import Kinematics
 
     cfg = rig_config_from_dict(man["rig"]["config"], str(folder.manifest_path))
     if cfg.kinematics.topology == "dome":
         with _open_dome(folder, cfg, scene) as rig:
             yield rig
         return
-    with ExitStack() as stack:
-        emulated = settle_wait = None
-        ports = [d.port for d in (cfg.gantry, cfg.servos, cfg.light_controller) if d is not None]
-        if "sim" in ports:
-            from btfrig.sim.emulators import start_emulators
-
-            scale = float(man["rig"].get("time_scale", 1.0))
-            emulated = stack.enter_context(start_emulators(cfg, time_scale=scale, seed=scene.seed if scene else 0))
-            # Emulated time runs `scale` times faster, settling included: the drivers' settle
-            # waits go through the emulators' clock, which shortens them by the same factor and
-            # lets the simulated camera count them at their full length.
-            cfg, settle_wait = emulated.config, emulated.waits
-        if cfg.camera.backend == "sim":
-            if emulated is None or scene is None:
-                raise ScanFolderError(f"{folder.manifest_path}: a simulated camera needs a scene and emulated devices")
-            from btfrig.sim.camera import SimCamera
-
-            timing = man.get("timing") or {}
-            # the simulated camera spends the camera's time (readout, transfer) on the emulators' clock
-            camera = SimCamera(scene, emulated, Kinematics(cfg), readout_s=float(timing.get("readout_s", 0.0)),
-                               transfer_s=float(timing.get("transfer_s", 0.0)), time_scale=scale)
-        else:
-            from btfrig.rig.gphoto import GphotoCamera
-
-            camera = GphotoCamera(cfg.camera.model)
-        yield DeviceRig(cfg, camera=camera, settle_wait=settle_wait)
+    with device_rig(cfg, scene, float(man["rig"].get("time_scale", 1.0)), str(folder.manifest_path),
+                    timing=man.get("timing") or {}) as rig:
+        yield rig
 
 
 @contextmanager
@@ -309,10 +266,15 @@ def create_planned_scan(out: Path, plan: "Plan", schedule: Schedule, rig: "RigCo
 
 
 def create_scan_from_job(out: Path, job: "Job", skip_unreachable: bool = False,
-                         budget_s: float | None = None) -> ScanFolder:
+                         budget_s: float | None = None, *, calib: Path | None = None,
+                         oracle: bool = False) -> ScanFolder:
     """Plan the job and create its scan folder (see :func:`create_planned_scan`); the job's
-    ``executor.skip_unreachable`` counts as ``skip_unreachable``."""
-    camera = CameraModel.load(job.camera_model_path) if job.camera_model_path is not None else None
+    ``executor.skip_unreachable`` counts as ``skip_unreachable``. A simulated job's scan is
+    rectified with the calibration folder ``calib`` (or the job's ``calibration``), or, with
+    ``oracle``, with the simulator's truth (comparisons); see :func:`btfrig.calibrate.scan_calibration`."""
+    from btfrig.calibrate import scan_calibration
+
+    calibration, camera = scan_calibration(job, calib, oracle)
     return create_planned_scan(
         out, plan_job(job, budget_s), job.schedule, job.rig, scene=job.scene,
         skip_unreachable=skip_unreachable or job.executor.skip_unreachable, what=str(job.path),
@@ -320,7 +282,8 @@ def create_scan_from_job(out: Path, job: "Job", skip_unreachable: bool = False,
         rig_path=str(job.rig_path), schedule_path=str(job.schedule_path),
         scene_path=str(job.scene_path) if job.scene_path else None,
         board=job.board, sample_size_mm=job.sample_size_mm, camera_model=camera,
-        noise_model=job.noise.model_dump() if job.noise else None, timing=job.timing.model_dump(mode="json"))
+        noise_model=job.noise.model_dump() if job.noise else None, timing=job.timing.model_dump(mode="json"),
+        calibration=calibration)
 
 
 @contextmanager
@@ -544,6 +507,13 @@ def rectify(folder: ScanFolder, camera: CameraModel | None = None, progress: boo
     earlier call's results are kept where the images did not change."""
     man = folder.manifest()
     sch = validate_config(man["schedule"], Schedule, folder.manifest_path)
+    calib = man.get("calibration") or None
+    if camera is None and calib and calib.get("path"):
+        # the calibration the scan recorded, checked file by file against its sha256
+        from btfrig.calibrate import load_camera
+        from btfrig.formats.calib import check_reference
+
+        camera = load_camera(check_reference(calib, str(folder.manifest_path)))
     if camera is None:
         if not man.get("camera_model"):
             raise ScanFolderError(f"{folder.manifest_path}: no camera model recorded; pass one (btfrig rectify --camera)")
@@ -554,7 +524,7 @@ def rectify(folder: ScanFolder, camera: CameraModel | None = None, progress: boo
         return rectify_scan(folder, camera, board, tuple(man["sample_size_mm"]), sch.output.resolution_px,
                             sch.output.dtype, options=options, workers=workers,
                             led_distance_mm=led_distance(folder),
-                            on_images=lambda k: advance(advance=k))
+                            on_images=lambda k: advance(advance=k), attrs={"calibration": calib})
 
 
 def led_distance(folder: ScanFolder) -> float | None:
@@ -613,15 +583,26 @@ def report(folder: ScanFolder, model, model_info: dict, extra: dict | None = Non
                         reflectance=data.reflectance)
 
 
-def demo(out: Path, progress: bool = True, n_components: int = 4, job_path: Path = DEMO_JOB) -> dict:
-    """The main job on the simulated rig: plan -> scan (real drivers, emulated devices) -> HDR ->
-    rectify -> btf.zarr -> PCA RF -> report."""
+def demo(out: Path, progress: bool = True, n_components: int = 4, job_path: Path = DEMO_JOB,
+         calib_root: Path | None = None, oracle: bool = False) -> dict:
+    """The main job on the simulated rig: calibrate (or reuse the calibration of the unchanged rig
+    under ``calib_root``, default ``btfrig-calib`` beside ``out``) -> plan -> scan (real drivers,
+    emulated devices) -> HDR -> rectify with the calibration -> btf.zarr -> PCA RF -> report.
+    ``oracle``: rectify with the scene's truth instead (no calibration)."""
     from btfrig.job import load_job
 
     timings = {}
-    t = time.perf_counter()
     job = load_job(job_path)
-    folder = create_scan_from_job(Path(out), job)
+    calib, reused = None, None
+    if not oracle:
+        from btfrig.calibrate import ensure_calibration
+
+        t = time.perf_counter()
+        calib, reused = ensure_calibration(job, Path(calib_root) if calib_root else Path(out).parent / "btfrig-calib",
+                                           progress=progress)
+        timings["calibrate_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    folder = create_scan_from_job(Path(out), job, calib=calib, oracle=oracle)
     timings["plan_s"] = time.perf_counter() - t
     t = time.perf_counter()
     summary = scan(folder, progress)
@@ -648,6 +629,7 @@ def demo(out: Path, progress: bool = True, n_components: int = 4, job_path: Path
     result = report(folder, model, info, extra)
     timings["report_s"] = time.perf_counter() - t
     result["timings_s"] = {k: round(v, 3) for k, v in timings.items()}
+    result["calibration"] = {"oracle": True} if oracle else {"path": str(Path(calib).resolve()), "reused": reused}
     man = folder.manifest()
     result["rig"] = man["rig"]["backend"]
     result["plan"] = man.plan

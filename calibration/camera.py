@@ -112,11 +112,11 @@ class CameraModel:
 
     @classmethod
     def from_mrcal(cls, model, source: str = "unknown") -> "CameraModel":
-        """Wrap an ``mrcal.cameramodel`` (kept whole: its optimisation inputs, when it has them,
-        give :meth:`projection_uncertainty`)."""
+        """Wrap an ``mrcal.cameramodel`` (kept, not copied: its optimisation inputs, when it has
+        them, give :meth:`projection_uncertainty`)."""
         lensmodel, intrinsics = model.intrinsics()
         cam = cls(lensmodel, intrinsics, tuple(int(v) for v in model.imagersize()), source)
-        cam._mrcal_model = _mrcal().cameramodel(model)
+        cam._mrcal_model = model
         return cam
 
     @staticmethod
@@ -199,11 +199,12 @@ class CameraModel:
         return d
 
     def mrcal_model(self):
-        """This model as a new ``mrcal.cameramodel`` (a copy of the calibration's, optimisation
-        inputs included, when there is one; else identity extrinsics and no inputs)."""
+        """This model as an ``mrcal.cameramodel``: the calibration's own (optimisation inputs
+        included; shared, do not modify it) when there is one, else a new one with identity
+        extrinsics and no inputs."""
         mrcal = _mrcal()
         if self._mrcal_model is not None:
-            return mrcal.cameramodel(self._mrcal_model)
+            return self._mrcal_model
         return mrcal.cameramodel(intrinsics=(self._lensmodel, np.array(self._intrinsics)),
                                  imagersize=np.array(self._resolution))
 

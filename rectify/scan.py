@@ -94,6 +94,9 @@ class StateTask:
     dtype: str
     out: str
     options: RectifyOptions
+    # the radiometric calibration (btfrig.calibration.radiometry.ImageRadiometry): flat field
+    # before the warp, each image's LED scale after it; None leaves the HDR units
+    radiometry: object | None = None
 
     @property
     def signature(self) -> str:
@@ -241,6 +244,8 @@ def process_state(task: StateTask) -> StateResult:
         tmap = maps[key]
         res.oversample = (tmap.s_x, tmap.s_y)
         rgb, valid = kept.pop(img, None) or _read(task.hdr[img])
+        if task.radiometry is not None:
+            rgb = task.radiometry.correct_image(rgb)
         shift = Shift(note="image refinement off")
         ref = refs[key]
         if opt.refine_images and ref is None:
@@ -249,6 +254,8 @@ def process_state(task: StateTask) -> StateResult:
             shift = Shift(note="reference") if img == ref.image else measure_shift(ref, _luminance(rgb))
         d = (shift.dx, shift.dy) if shift.used else (0.0, 0.0)
         rect, ok = apply_map(tmap, rgb, valid, d)
+        if task.radiometry is not None:
+            rect = task.radiometry.texels(img, rect)
         out["btf"][img[0], img[1]] = rect.astype(task.dtype)
         out["valid"][img[0], img[1]] = ok
         r = per[img]
@@ -324,7 +331,8 @@ class RectifySummary:
         return self.images_pending == 0
 
 
-def _previous(out: Path, shape: tuple, camera: CameraModel, source: str, opt: RectifyOptions) -> zarr.Group | None:
+def _previous(out: Path, shape: tuple, camera: CameraModel, source: str, opt: RectifyOptions,
+              attrs: dict | None = None) -> zarr.Group | None:
     """An earlier call's ``btf.zarr`` whose images can be kept: for the same scan, grid, camera
     and options, sealed, and with its content still matching its seal (an edited or half-written
     store is not trusted: everything is redone)."""
@@ -335,7 +343,8 @@ def _previous(out: Path, shape: tuple, camera: CameraModel, source: str, opt: Re
         a = dict(root.attrs)
         if not (tuple(root["btf"].shape) == shape and a.get("source_scan") == source
                 and a.get("camera_model") == camera.as_dict() and a.get("options") == _options_dict(opt)
-                and "rectified" in a and "camera_pose_rt" in root and a.get("content_sha256")):
+                and "rectified" in a and "camera_pose_rt" in root and a.get("content_sha256")
+                and all(a.get(k) == v for k, v in (attrs or {}).items())):
             return None
     except (KeyError, ValueError, OSError, TypeError):
         return None
@@ -385,8 +394,15 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
                  sample_size_mm: tuple[float, float], resolution_px: int, dtype: str = "float16",
                  out: Path | None = None, options: RectifyOptions | None = None, workers: int | None = None,
                  led_distance_mm: float | None = None, on_images: Callable[[int], None] | None = None,
-                 mapper: Callable | None = None) -> RectifySummary:
+                 mapper: Callable | None = None, attrs: dict | None = None,
+                 radiometry=None) -> RectifySummary:
     """Rectify every complete image of ``folder`` not already rectified (module docstring).
+
+    ``attrs``: added to the store's attributes (the calibration it was rectified with; an earlier
+    store made with other values is not reused). ``radiometry`` (a
+    :class:`btfrig.calibration.radiometry.ImageRadiometry`): every HDR image divided by the flat
+    field before the warp and every texel by its LED's intensity, falloff and incidence cosine
+    after it -- the BTF is then on the reflectance scale (``units = "reflectance"``).
 
     ``workers``: processes (default: one per core, one process when there is one state);
     ``mapper``: instead of the process pool, a callable ``mapper(process_state, tasks)`` yielding
@@ -407,7 +423,12 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
     shape = (nv, nl, n_y, resolution_px, 3)
     out = Path(out) if out else folder.btf_path
     source = str(folder.root.resolve())
-    old = _previous(out, shape, camera, source, opt)
+    extra = dict(attrs or {})
+    if radiometry is not None:
+        from btfrig.formats.btfzarr import REFLECTANCE_UNITS
+
+        extra.update(units=REFLECTANCE_UNITS, radiometry=radiometry.source)
+    old = _previous(out, shape, camera, source, opt, extra)
     summary = RectifySummary(out, shape, pitch, images_total=len(wanted), images_pending=len(wanted) - len(done))
     states = joint_states(man, [by_pair[p] for p in done])
     sha = {p: next((f["sha256"] for f in by_pair[p]["files"] if f["path"].startswith("hdr/")), "") for p in done}
@@ -419,12 +440,12 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
     with atomic_dir(out) as tmp:
         root = _create(tmp, nv, nl, n_y, resolution_px, view_dirs, light_dirs, pitch, dtype,
                        {"source_scan": source, "camera_model": cam_d, "sample_size_mm": list(sample_size_mm),
-                        "options": _options_dict(opt)})
+                        "options": _options_dict(opt), **extra})
         tasks, reused = [], []
         for st in states:
             task = StateTask(st, {p: str(folder.hdr_path(*p)) for p in st.images}, {p: sha[p] for p in st.images},
                              cam_d, board.model_dump(mode="json"), tuple(sample_size_mm), resolution_px, dtype,
-                             str(tmp), opt)
+                             str(tmp), opt, radiometry)
             sig = task.signature
             if sig in prev_reg and all(prev_done.get(f"{v},{l}") == sig for v, l in st.images):
                 reused.append(_result_from_dict(prev_reg[sig], st.index))

@@ -95,22 +95,26 @@ class AlbedoMaps:
 
     def __init__(self, scene: Scene):
         b = scene.board
-        grey = cv2.GaussianBlur(board_albedo_map(b, ALBEDO_MM_PER_PX), (0, 0), PRINT_EDGE_SIGMA_MM / ALBEDO_MM_PER_PX)
+        charuco = scene.target is not None and scene.target.kind == "charuco"
+        grey = _charuco_map(scene.target) if charuco else board_albedo_map(b, ALBEDO_MM_PER_PX)
+        grey = cv2.GaussianBlur(grey, (0, 0), PRINT_EDGE_SIGMA_MM / ALBEDO_MM_PER_PX)
         rgb = np.repeat(grey[:, :, None], 3, axis=2)
         n = rgb.shape[0]
+        size_mm = n * ALBEDO_MM_PER_PX if charuco else b.size_mm
         sx, sy = scene.sample.size_mm
         mat = scene.sample.material
         sample = sample_albedo_map(mat.diffuse, sx, sy, ALBEDO_MM_PER_PX, scene.seed)
         mask = np.zeros((n, n), np.float32)
         # Sample rectangle in map pixels (row 0 at +y).
-        c0 = int(round((b.size_mm / 2 - sx / 2) / ALBEDO_MM_PER_PX))
-        r0 = int(round((b.size_mm / 2 - sy / 2) / ALBEDO_MM_PER_PX))
+        c0 = int(round((size_mm / 2 - sx / 2) / ALBEDO_MM_PER_PX))
+        r0 = int(round((size_mm / 2 - sy / 2) / ALBEDO_MM_PER_PX))
         sl = (slice(r0, r0 + sample.shape[0]), slice(c0, c0 + sample.shape[1]))
-        rgb[sl] = sample
-        mask[sl] = 1.0
+        if not charuco:        # a ChArUco board covers the sample's place
+            rgb[sl] = sample
+            mask[sl] = 1.0
         self.rgb = np.ascontiguousarray(rgb, dtype=np.float32)
         self.mask = mask
-        self.size_mm = b.size_mm
+        self.size_mm = size_mm
         self.sample_rgb = sample
         self.spec_value = scalar_map(mat.specular, sx, sy, ALBEDO_MM_PER_PX, scene.seed)
         self.rough_value = scalar_map(mat.roughness, sx, sy, ALBEDO_MM_PER_PX, scene.seed + 1)
@@ -163,6 +167,18 @@ class AlbedoMaps:
         map_x, map_y = self._coords(pts)
         border = 0.0 if which == "spec" else 1.0
         return cv2.remap(m, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=border)
+
+
+def _charuco_map(target) -> np.ndarray:
+    """A ChArUco board's albedo on a square map centred on the sample centre (background around
+    a board that is not square), row 0 at +y."""
+    board = target.albedo_map(ALBEDO_MM_PER_PX)
+    h, w = board.shape
+    n = max(h, w)
+    out = np.full((n, n), BACKGROUND_ALBEDO, np.float32)
+    r0, c0 = (n - h) // 2, (n - w) // 2
+    out[r0:r0 + h, c0:c0 + w] = board
+    return out
 
 
 _RAYS: dict = {}
@@ -369,9 +385,13 @@ class SceneRenderer:
         vignette = self.scene.has("vignetting")
         s = geom.supersample if vignette else 1
         rad = np.zeros((h * s, w * s, 3), np.float32)
-        for light, level in lights:
-            if level > 0 and light.theta_deg < 90.0:
-                rad += shade(self.scene, geom, light, level, downsample=not vignette)
+        target = self.scene.target
+        if target is not None and target.kind == "flat-field":
+            rad[...] = np.float32(target.radiance * self.scene.lights.intensity)   # a panel filling the view
+        else:
+            for light, level in lights:
+                if level > 0 and light.theta_deg < 90.0:
+                    rad += shade(self.scene, geom, light, level, downsample=not vignette)
         if vignette:
             if self._vignette is None:
                 from btfrig.sim.effects import vignetting_map

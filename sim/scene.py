@@ -21,6 +21,7 @@ FeatureMm = Annotated[float, Field(gt=0, le=1000.0)]
 LensCoefficient = Annotated[float, Field(ge=-100.0, le=100.0)]
 #: A pixel coordinate or size on the sensor.
 SensorPx = Annotated[int, Field(ge=0, le=8192)]
+from btfrig.core.targets import CharucoTarget, FlatFieldTarget, GlossyTarget, WhiteTarget
 
 EFFECTS = (
     "masking", "shadows", "specular", "interreflection", "lens_distortion", "vignetting",
@@ -337,6 +338,8 @@ class Scene(StrictModel):
     # (view theta, view phi, light theta, light phi) in degrees: the directions ``btfrig sim``
     # renders for a preview or a cost measurement.
     preview: list[tuple[Elevation, Azimuth, Elevation, Azimuth]] = Field([(30.0, 0.0, 30.0, 180.0)], max_length=100)
+    # A calibration target in the sample's place (see btfrig.core.targets and :meth:`for_target`).
+    target: CharucoTarget | WhiteTarget | GlossyTarget | FlatFieldTarget | None = Field(None, discriminator="kind")
 
     @model_validator(mode="after")
     def _geometry(self):
@@ -366,6 +369,29 @@ class Scene(StrictModel):
 
     def with_effects(self, effects) -> "Scene":
         return self.model_copy(update={"effects": list(effects)})
+
+    def for_target(self, target) -> "Scene":
+        """This rig's scene with a calibration target in the sample's place: the same camera,
+        lens, sensor, lights and rig effects; the sample is flat (so ``masking``, ``shadows`` and
+        ``interreflection``, which act on a relief, have nothing to do and are dropped).
+        A ChArUco board replaces the fiducial board and the sample; a white or glossy tile
+        replaces the sample's material inside the fiducial board; a flat-field panel fills the
+        view with a uniform radiance."""
+        sample = self.sample.model_copy(update={"height": HeightField()})
+        if isinstance(target, WhiteTarget):
+            a = target.albedo
+            sample = sample.model_copy(update={"material": Material(diffuse=Texture(base=(a, a, a)), specular=0.0)})
+        elif isinstance(target, GlossyTarget):
+            a = target.albedo
+            sample = sample.model_copy(update={"material": Material(
+                diffuse=Texture(base=(a, a, a)), specular=target.specular, roughness=target.roughness)})
+        else:
+            sample = sample.model_copy(update={"material": Material(diffuse=Texture(base=(0.5, 0.5, 0.5)))})
+        effects = [e for e in self.effects if e not in ("masking", "shadows", "interreflection")]
+        if isinstance(target, GlossyTarget) and "specular" not in effects:
+            effects.append("specular")
+        return self.model_copy(update={"sample": sample, "target": target, "effects": effects,
+                                       "name": f"{self.name} [{target.kind} target]"})
 
 
 #: Peak bytes of one render per image pixel and per supersample (tracemalloc, analytic path with

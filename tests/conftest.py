@@ -33,3 +33,16 @@ def small_schedule() -> Schedule:
 @pytest.fixture
 def rng():
     return np.random.default_rng(1234)
+
+
+@pytest.fixture(scope="session")
+def demo_calibration(tmp_path_factory):
+    """One calibration of the demo job's simulated rig for the whole session (the demo reuses it:
+    the rig is unchanged): (job, calibration root, folder, reused on first call)."""
+    from btfrig.calibrate import ensure_calibration
+    from btfrig.job import load_job
+
+    job = load_job(ROOT / "configs" / "demo-scan.toml")
+    root = tmp_path_factory.mktemp("calib")
+    folder, reused = ensure_calibration(job, root, progress=False)
+    return job, root, folder, reused

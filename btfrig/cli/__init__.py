@@ -50,6 +50,7 @@ COMMAND_MODULES = [
     "btfrig.cli.pipeline",
     "btfrig.cli.scale",
     "btfrig.cli.interop",
+    "btfrig.cli.calibrate",
 ]
 
 

@@ -32,7 +32,9 @@ def cmd_demo(args) -> int:
         import shutil
 
         shutil.rmtree(out)
-    res = pipeline.demo(out, progress=not args.quiet, n_components=args.k)
+    res = pipeline.demo(out, progress=not args.quiet, n_components=args.k,
+                        calib_root=Path(args.calib_root) if args.calib_root else None,
+                        oracle=args.oracle_calibration)
     if args.json:
         print_json(res)
         return EXIT_OK
@@ -43,6 +45,11 @@ def cmd_demo(args) -> int:
     if plan:
         print(f"  plan            {plan['estimated_s'] / 60:.1f} min on the real rig in planned order, "
               f"{plan['naive_estimated_s'] / 60:.1f} min view-major, lower bound {plan['lower_bound_s'] / 60:.1f} min")
+    cal = res.get("calibration") or {}
+    if cal.get("oracle"):
+        print("  calibration     oracle: the scene's true camera (comparison run)")
+    else:
+        print(f"  calibration     {cal.get('path')}  ({'reused: the rig is unchanged' if cal.get('reused') else 'new'})")
     print(f"  scan folder     {res['scan_folder']}")
     print(f"  BTF             {res['btf']}  (pitch {res['pixel_pitch_mm']:.3f} mm)")
     print(f"  ground truth    {res['truth']}")
@@ -138,7 +145,9 @@ def cmd_scan(args) -> int:
 
         try:
             folder = pipeline.create_scan_from_job(Path(args.out), load_job(args.job), args.skip_unreachable,
-                                                   args.plan_budget)
+                                                   args.plan_budget,
+                                                   calib=Path(args.calib) if args.calib else None,
+                                                   oracle=args.oracle_calibration)
         except pipeline.UnreachableSteps as exc:
             _err(str(exc))
             return EXIT_USAGE
@@ -292,6 +301,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="btfrig-demo", help="scan folder to create (default: ./btfrig-demo)")
     p.add_argument("--k", type=bounded_int(1, 4096), default=4, help="PCA RF components per view (default 4)")
     p.add_argument("--force", action="store_true", help="replace an existing demo folder")
+    p.add_argument("--calib-root", metavar="DIR",
+                   help="where the simulated rig's calibrations live (default: btfrig-calib beside --out); "
+                        "the newest one of an unchanged rig is reused, else one is made first")
+    p.add_argument("--oracle-calibration", action="store_true",
+                   help="rectify with the scene's true camera, poses and lights instead (comparisons)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(handler=cmd_demo)
@@ -312,6 +326,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="capture only the steps the rig can reach (the BTF is then sparse)")
     p.add_argument("--resume", metavar="DIR", help="continue the scan in DIR")
     p.add_argument("--plan-budget", type=float, metavar="S", help="seconds of ordering work for a new scan")
+    p.add_argument("--calib", metavar="DIR", help="calibration folder to rectify with (btfrig calibrate rig)")
+    p.add_argument("--oracle-calibration", action="store_true",
+                   help="simulated rig: rectify with the scene's true camera, poses and lights (comparisons)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(handler=cmd_scan)

@@ -201,6 +201,9 @@ class Manifest(_Record):
     exposure_bracket_s: list[float] | None = Field(None, max_length=MAX_BRACKET)
     exposure_mode: Literal["fixed", "auto"] = "fixed"
     camera_model: dict[str, Any] | None = None
+    # the calibration the scan is rectified with: a calibration folder's path and the sha256 of its
+    # calibration.json (btfrig.formats.calib.reference), or {"oracle": true} (the simulator's truth)
+    calibration: dict[str, Any] | None = None
     noise_model: NoiseModelSpec | None = None
     board: dict[str, Any]
     sample_size_mm: tuple[float, float]

@@ -104,13 +104,13 @@ def test_plan_cli_reports_unreachable(tmp_path, capsys):
     d = json.loads(capsys.readouterr().out)
     reasons = " ".join(u["reason"] for u in d["unreachable"])
     assert "occlusion" in reasons and "light theta 88.000 outside" in reasons
-    assert main(["scan", str(job), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    assert main(["scan", str(job), "--out", str(tmp_path / "o"), "--quiet", "--oracle-calibration"]) == 2
     assert "unreachable" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
 
 
 def _scan_cmd(*args) -> list[str]:
-    return [sys.executable, "-m", "btfrig.cli", "scan", *args, "--quiet"]
+    return [sys.executable, "-m", "btfrig.cli", "scan", *args, "--quiet", "--oracle-calibration"]
 
 
 @pytest.mark.slow
@@ -156,7 +156,7 @@ def test_resume_after_kill_9_is_identical(tmp_path, job_path):
 
 def test_ctrl_c_leaves_lights_off_and_journal_consistent(tmp_path, job_path):
     job = load_job(job_path)
-    folder = pipeline.create_scan_from_job(tmp_path / "s", job)
+    folder = pipeline.create_scan_from_job(tmp_path / "s", job, oracle=True)
     steps, sch = pipeline.steps_of(folder)
     seen = {}
     with pipeline.open_rig(folder) as rig:
@@ -208,7 +208,7 @@ class FlakyRig:
 
 def test_fault_retried_with_backoff_then_fails_safe_and_resumable(tmp_path, job_path):
     job = load_job(job_path)
-    folder = pipeline.create_scan_from_job(tmp_path / "s", job)
+    folder = pipeline.create_scan_from_job(tmp_path / "s", job, oracle=True)
     steps, sch = pipeline.steps_of(folder)
     sleeps = []
     with pipeline.open_rig(folder) as rig:
@@ -233,7 +233,7 @@ def test_fault_retried_with_backoff_then_fails_safe_and_resumable(tmp_path, job_
 @pytest.mark.slow
 def test_disk_space_checked_before_and_during(tmp_path, job_path, monkeypatch):
     job = load_job(job_path)
-    folder = pipeline.create_scan_from_job(tmp_path / "s", job)
+    folder = pipeline.create_scan_from_job(tmp_path / "s", job, oracle=True)
     import btfrig.acquisition.executor as ex
     monkeypatch.setattr(ex, "free_bytes", lambda p: 10_000)
     with pytest.raises(DiskSpaceLow, match="MB free"):
@@ -272,7 +272,7 @@ def test_lock_prevents_two_scans_and_stale_lock_is_reported(tmp_path):
 
 def test_status_reports_failures_interruptions_and_stale_lock(tmp_path, job_path, capsys):
     job = load_job(job_path)
-    folder = pipeline.create_scan_from_job(tmp_path / "s", job)
+    folder = pipeline.create_scan_from_job(tmp_path / "s", job, oracle=True)
     log = ScanFolder(folder.root).log_path
     log.write_text('{"t":1,"event":"scan_start"}\n{"t":2,"event":"step_failed","error":"DeviceTimeout: x"}\n'
                    '{"t":3,"event":"interrupted"}\n')
@@ -295,7 +295,7 @@ def test_motion_model_matches_emulators(tmp_path, job_path):
     from btfrig.acquisition.planner import MotionModel
 
     job = load_job(job_path)
-    folder = pipeline.create_scan_from_job(tmp_path / "m", job)
+    folder = pipeline.create_scan_from_job(tmp_path / "m", job, oracle=True)
     steps, _ = pipeline.steps_of(folder)
     kin = Kinematics(job.rig)
     model = MotionModel(kin)
@@ -379,9 +379,9 @@ def test_skip_unreachable_makes_a_sparse_scan(tmp_path, capsys):
     job.write_text(f'rig = "{ROOT}/configs/sim-rig.toml"\nschedule = "s.toml"\nscene = "scene.toml"\n'
                    "[executor]\ntime_scale = 100.0\n")
     out = tmp_path / "o"
-    assert main(["scan", str(job), "--out", str(out), "--quiet"]) == 2
+    assert main(["scan", str(job), "--out", str(out), "--quiet", "--oracle-calibration"]) == 2
     assert "--skip-unreachable" in capsys.readouterr().err
-    assert main(["scan", str(job), "--out", str(out), "--quiet", "--skip-unreachable"]) == 0
+    assert main(["scan", str(job), "--out", str(out), "--quiet", "--skip-unreachable", "--oracle-calibration"]) == 0
     man = ScanFolder(out).manifest()
     skipped = {(u["view_index"], u["light_index"]) for u in man["plan"]["unreachable"]}
     assert skipped == {(0, 0), (1, 1), (2, 2)}            # camera and lamp coincide

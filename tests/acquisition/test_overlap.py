@@ -93,7 +93,7 @@ def _consistent(folder: ScanFolder) -> dict:
 @pytest.mark.parametrize("retries", [0, 1])
 def test_fault_in_the_worker_half_of_a_step(tmp_path, retries):
     job = make_job(tmp_path)
-    folder = pipeline.create_scan_from_job(tmp_path / "s", job)
+    folder = pipeline.create_scan_from_job(tmp_path / "s", job, oracle=True)
     steps, sch = pipeline.steps_of(folder)
     joints = {int(k): v for k, v in folder.manifest()["step_joints"].items()}
     bad_step = steps[2]                      # its first exposure is the 5th
@@ -127,7 +127,7 @@ def test_fault_while_moving_keeps_the_worker_step(tmp_path):
     """A move fails while the worker holds the previous step: that step is journaled (its files
     are whole), the failing step is retried."""
     job = make_job(tmp_path)
-    folder = pipeline.create_scan_from_job(tmp_path / "s", job)
+    folder = pipeline.create_scan_from_job(tmp_path / "s", job, oracle=True)
     steps, sch = pipeline.steps_of(folder)
     joints = {int(k): v for k, v in folder.manifest()["step_joints"].items()}
     with pipeline.open_rig(folder) as rig:
@@ -165,7 +165,7 @@ def test_time_model_matches_the_executor(tmp_path):
         sub = tmp_path / ("o" if overlap else "s")
         sub.mkdir()
         job = make_job(sub, time_scale=scale, timing=timing + f"\noverlap = {str(overlap).lower()}")
-        folder = pipeline.create_scan_from_job(sub / "scan", job)
+        folder = pipeline.create_scan_from_job(sub / "scan", job, oracle=True)
         plan = folder.manifest()["plan"]
         t0 = time.perf_counter()
         pipeline.scan(folder, progress=False)

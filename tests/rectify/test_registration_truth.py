@@ -120,7 +120,8 @@ def test_scan_command_writes_truth_for_a_simulated_job(tmp_path, capsys):
         '[exposure]\nbracket_s = [0.01, 0.04]\n[output]\nresolution_px = 8\n')
     job.write_text(f'rig = "{pipeline.DEMO_RIG}"\nschedule = "sched.toml"\nscene = "scene.toml"\n'
                    "[executor]\ntime_scale = 50.0\n")
-    assert main(["scan", str(job), "--out", str(tmp_path / "s"), "--quiet", "--json"]) == 0
+    assert main(["scan", str(job), "--out", str(tmp_path / "s"), "--quiet", "--json",
+                 "--oracle-calibration"]) == 0
     doc = json.loads(capsys.readouterr().out)
     truth = json.loads((tmp_path / "s" / "truth" / "truth.json").read_text())
     assert doc["truth"] == str(tmp_path / "s" / "truth")

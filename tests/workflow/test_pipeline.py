@@ -174,10 +174,16 @@ def test_scan_through_drivers_and_emulators(tmp_path, small_scene, small_schedul
 
 
 @pytest.mark.slow
-def test_demo_end_to_end(tmp_path, capsys):
+def test_demo_end_to_end(tmp_path, capsys, demo_calibration):
     out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out), "--json"]) == 0    # progress bars on stderr, JSON alone on stdout
+    _, root, folder, _ = demo_calibration
+    assert main(["demo", "--out", str(out), "--json", "--calib-root", str(root)]) == 0    # JSON alone on stdout
     res = json.loads(capsys.readouterr().out)
+    # the demo rectifies with the calibration of its (unchanged) rig, not with the scene's truth
+    assert res["calibration"] == {"path": str(folder.resolve()), "reused": True}
+    man = ScanFolder(out).manifest()
+    assert man["calibration"]["path"] == str(folder.resolve()) and "oracle" not in man["calibration"]
+    assert open_btf(out / "btf.zarr").attrs["camera_model"]["source"].endswith("camera.cameramodel")
     data = open_btf(out / "btf.zarr")
     assert data.btf.shape == (9, 9, 64, 64, 3)
     assert res["steps"] == 81 and res["frames"] == 243

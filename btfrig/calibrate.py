@@ -1,0 +1,235 @@
+"""Calibrating a rig, as a lab would: the camera from a ChArUco board, then (see the functions
+below) the rig geometry, the lights and the radiometry, every result with its uncertainty, into a
+versioned calibration folder (:mod:`btfrig.formats.calib`).
+
+On the simulated rig every capture goes through the drivers and the device emulators like a scan:
+the simulated camera renders the calibration target in the sample's place with every effect of the
+job's scene (lens, vignetting, noise, the rig's own geometry errors); nothing here reads the
+scene's true camera, poses or lights.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from btfrig.calibration.capture import capture_plan, plan_poses, view_rings
+from btfrig.calibration.intrinsics import DEFAULT_LENSMODEL, CalibrationError, solve_intrinsics
+from btfrig.calibration.targets import CornerDetection, detect_corners
+from btfrig.core.errors import InputError
+from btfrig.core.io import write_json_atomic
+from btfrig.core.targets import CharucoTarget
+
+CAMERA_FILE = "camera.cameramodel"
+
+
+def _progress(total: int, what: str, enabled: bool):
+    from btfrig.runtime import progress_bar
+
+    return progress_bar(total, what, enabled)
+
+
+def target_scene(job, target):
+    """The job's simulated scene with ``target`` in the sample's place (None for a real camera)."""
+    return job.scene.for_target(target) if job.scene is not None else None
+
+
+def capture_camera_images(job, out: Path, target: CharucoTarget, views=None, progress: bool = True):
+    """Photograph the ChArUco board at the poses the rig can take (a :class:`CalibrationPlan` of
+    ``views``, default :func:`view_rings`); returns (plan, captured images)."""
+    from btfrig.runtime import device_rig
+    from btfrig.rig.kinematics import Kinematics
+
+    kin = Kinematics(job.rig)
+    views = views or view_rings(max_elevation_deg=job.rig.kinematics.max_view_theta_deg)
+    plan = plan_poses(kin, views)
+    if len(plan.poses) < 3:
+        raise CalibrationError(f"{job.path}: the rig reaches only {len(plan.poses)} of {len(views)} calibration "
+                               f"views; first refusal: {plan.skipped[0]['reasons'][:1] if plan.skipped else '-'}")
+    scene = target_scene(job, target)
+    with device_rig(job.rig, scene, job.executor.time_scale, str(job.path),
+                    timing=job.timing.model_dump(mode="json")) as rig:
+        try:
+            rig.connect()
+            rig.home()
+            with _progress(len(plan.poses), "calibration images", progress) as advance:
+                shots = capture_plan(rig, plan, Path(out) / "raw" / "camera", on_image=advance)
+        finally:
+            rig.make_safe()
+            rig.close()
+    return plan, shots
+
+
+def read_images(folder: Path) -> list[tuple[str, np.ndarray]]:
+    """(name, linear image) of every DNG / raw, PNG or TIFF in ``folder`` (sorted by name)."""
+    from btfrig.rig.camera import decode_raw, demosaic_linear
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError(f"{folder}: not a folder of calibration images")
+    out = []
+    for p in sorted(folder.iterdir()):
+        suf = p.suffix.lower()
+        if suf in (".dng", ".cr2", ".nef", ".arw", ".raf", ".orf"):
+            out.append((p.name, demosaic_linear(decode_raw(p))))
+        elif suf in (".png", ".tif", ".tiff", ".jpg", ".jpeg"):
+            import cv2
+
+            img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+            if img is None:
+                raise InputError(f"{p}: not a readable image")
+            scale = 65535.0 if img.dtype == np.uint16 else 255.0
+            out.append((p.name, img.astype(np.float32) / scale))
+    if not out:
+        raise InputError(f"{folder}: no calibration images (DNG, camera raw, PNG or TIFF)")
+    return out
+
+
+def solve_camera(images: list[tuple[str, np.ndarray]], target: CharucoTarget, out: Path, *,
+                 lensmodel: str = DEFAULT_LENSMODEL, focal_px: float | None = None,
+                 sample_size_mm: tuple[float, float] | None = None, source: str | None = None) -> dict:
+    """Detect the board in every image, solve the intrinsics with mrcal and write
+    ``out/camera.cameramodel`` (with mrcal's optimisation inputs), ``out/camera.json`` (the
+    summary), ``out/camera-corners.json`` and ``out/camera-residuals.png``. Returns the summary."""
+    from btfrig.calibration.figures import residual_uncertainty_figure
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    sizes = {img.shape[:2] for _, img in images}
+    if len(sizes) != 1:
+        raise InputError(f"calibration images differ in size: {sorted(sizes)}")
+    h, w = sizes.pop()
+    dets: list[CornerDetection] = [detect_corners(img, target) for _, img in images]
+    names = [n for n, _ in images]
+    corners = {n: {"ids": d.ids.tolist(), "px": d.px.tolist(), "markers": d.n_markers} for n, d in zip(names, dets)}
+    write_json_atomic(out / "camera-corners.json", {"target": target.model_dump(mode="json"), "images": corners})
+    sol = solve_intrinsics(dets, target, (w, h), focal_estimate_px=focal_px or 1.5 * w, lensmodel=lensmodel,
+                           sample_size_mm=sample_size_mm, names=names,
+                           source=source or str((out / CAMERA_FILE).resolve()))
+    sol.camera.save(out / CAMERA_FILE)
+    summary = sol.summary()
+    summary["target"] = target.model_dump(mode="json")
+    summary["images"] = len(images)
+    from btfrig.calibration.intrinsics import sample_region_points
+
+    distance = sol.working_distance_mm
+    pts = None if sample_size_mm is None else sol.camera.project(sample_region_points(sol.camera, sample_size_mm,
+                                                                                     distance))
+    residual_uncertainty_figure(out / "camera-residuals.png", sol, sol.observations, sol.residuals, pts, distance)
+    summary["figure"] = str((out / "camera-residuals.png").resolve())
+    summary["cameramodel"] = str((out / CAMERA_FILE).resolve())
+    write_json_atomic(out / "camera.json", json.loads(json.dumps(summary, default=float)))
+    return summary
+
+
+def calibrate_camera(job, out: Path, *, target: CharucoTarget | None = None, lensmodel: str = DEFAULT_LENSMODEL,
+                     focal_px: float | None = None, views=None, progress: bool = True) -> dict:
+    """Capture the board on the job's rig and solve the camera (see :func:`solve_camera`)."""
+    target = target or CharucoTarget()
+    out = Path(out)
+    plan, shots = capture_camera_images(job, out, target, views, progress)
+    write_json_atomic(out / "camera-plan.json", plan.as_dict())
+    images = [(s.path.name, s.image) for s in shots]
+    sample = job.sample_size_mm or (tuple(job.scene.sample.size_mm) if job.scene is not None else None)
+    summary = solve_camera(images, target, out, lensmodel=lensmodel, focal_px=focal_px, sample_size_mm=sample)
+    summary["plan"] = {"poses": len(plan.poses), "skipped": plan.skipped}
+    write_json_atomic(out / "camera.json", json.loads(json.dumps(summary, default=float)))
+    return summary
+
+
+# --------------------------------------------------------------------------- calibration folders
+
+def oracle_camera(scene):
+    """The simulated scene's true camera (for oracle comparisons only)."""
+    from btfrig.calibration.camera import CameraModel
+
+    dist = np.asarray(scene.camera.distortion, float) if scene.has("lens_distortion") else np.zeros(0)
+    return CameraModel.from_opencv(scene.camera.K(), dist, scene.camera.image_size,
+                                   source="the scene's true camera (oracle calibration)")
+
+
+#: Bumped whenever what a calibration folder holds, or how it is solved, changes: an older folder is
+#: then not reused for an unchanged rig.
+CALIBRATION_RECIPE = 1
+
+
+def rig_fingerprint(job) -> str:
+    """What identifies "the rig is unchanged" for reusing a calibration: the rig config and, on the
+    simulated rig, everything of the scene that a calibration measures (camera, lens, sensor,
+    lights, the effects, the rig's own errors) -- not the sample, the schedule or the seed."""
+    from btfrig.formats.calib import fingerprint
+
+    rig = job.rig.model_dump(mode="json")
+    scene = None
+    if job.scene is not None:
+        sc = job.scene
+        scene = {k: sc.model_dump(mode="json")[k] for k in ("camera", "sensor", "lights", "board", "positioning",
+                                                          "vibration", "effects")}
+        scene["sample_size_mm"] = list(sc.sample.size_mm)
+        if "rig_errors" in sc.model_fields:
+            scene["rig_errors"] = sc.model_dump(mode="json")["rig_errors"]
+    return fingerprint({"rig": rig, "scene": scene, "recipe": CALIBRATION_RECIPE})
+
+
+def calibrate_rig(job, root: Path, *, progress: bool = True, lensmodel: str = DEFAULT_LENSMODEL,
+                  focal_px: float | None = None) -> Path:
+    """A full calibration of the job's rig into a new folder ``root/<date>/`` (see
+    :mod:`btfrig.formats.calib`); returns the folder."""
+    from btfrig.formats.calib import new_folder, write_index
+
+    folder = new_folder(Path(root))
+    parts = {}
+    cam = calibrate_camera(job, folder, lensmodel=lensmodel, focal_px=focal_px, progress=progress)
+    parts["camera"] = {"file": CAMERA_FILE, "rms_px": cam["rms_px"], "worst_px": cam["worst_px"],
+                       "uncertainty_px": cam["uncertainty_px"], "lensmodel": cam["lensmodel"]}
+    write_index(folder, rig_fingerprint(job), parts, {"job": str(job.path), "rig": job.rig.name})
+    return folder
+
+
+def ensure_calibration(job, root: Path, progress: bool = True) -> tuple[Path, bool]:
+    """The newest intact calibration of this rig under ``root`` if its fingerprint matches (the rig
+    is unchanged), else a new one. Returns (folder, reused)."""
+    from btfrig.formats.calib import latest
+
+    found = latest(Path(root), rig_fingerprint(job))
+    if found is not None:
+        return found, True
+    return calibrate_rig(job, root, progress=progress), False
+
+
+def load_camera(folder: Path):
+    """The camera model of a calibration folder (its .cameramodel, with the uncertainty inputs)."""
+    from btfrig.calibration.camera import CameraModel
+
+    return CameraModel.load(Path(folder) / CAMERA_FILE).with_source(str((Path(folder) / CAMERA_FILE).resolve()))
+
+
+def scan_calibration(job, calib: Path | None = None, oracle: bool = False):
+    """(manifest calibration entry, camera model) for a scan of ``job``: the calibration folder
+    ``calib`` (or the job's ``calibration``), the job's ``camera_model`` file, or the scene's
+    truth with ``oracle``. A simulated job with none of them is refused: its scans must not use
+    the simulator's truth unasked."""
+    from btfrig.formats.calib import reference
+
+    calib = calib or getattr(job, "calibration_path", None)
+    if calib is not None and oracle:
+        raise InputError(f"{job.path}: choose a calibration folder or --oracle-calibration, not both")
+    if calib is not None:
+        return reference(calib), load_camera(calib)
+    if oracle and job.camera_model_path is not None:
+        raise InputError(f"{job.path}: the job names a camera_model; --oracle-calibration would ignore it")
+    if job.camera_model_path is not None and not oracle:
+        from btfrig.calibration.camera import CameraModel
+
+        return {"camera_model": str(job.camera_model_path)}, CameraModel.load(job.camera_model_path)
+    if oracle:
+        if job.scene is None:
+            raise InputError(f"{job.path}: --oracle-calibration needs a simulated scene (the truth)")
+        return {"oracle": True, "source": "the scene's true camera, poses and lights"}, oracle_camera(job.scene)
+    if job.scene is not None:
+        raise InputError(f"{job.path}: a simulated scan needs a calibration of its rig: run `btfrig calibrate rig "
+                         f"{job.path} --out CALIB` and pass --calib CALIB/<date> (or set calibration in the job), "
+                         "or pass --oracle-calibration to compare against the simulator's truth")
+    return None, None

@@ -1,0 +1,120 @@
+"""btfrig calibrate camera / rig: calibrate a rig as a lab does (see btfrig.calibrate).
+
+``btfrig calibrate camera JOB.toml --out DIR``   capture a ChArUco board on the job's rig and solve
+                                                the camera with mrcal into DIR
+``btfrig calibrate camera --images DIR --out DIR`` solve from a folder of images (DNG, raw, PNG, TIFF)
+``btfrig calibrate rig JOB.toml --out ROOT``     a full calibration into a new ROOT/<date>/
+
+Exit codes: 0 done, 1 a device fault (rig safe), 2 bad input or observations that cannot determine
+the calibration (the message names the cause), 130 interrupted.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from btfrig.cli import print_json
+from btfrig.cli.args import positive_float
+from btfrig.core.errors import EXIT_OK
+
+
+def _target(args):
+    from btfrig.core.targets import CharucoTarget
+
+    if not args.target:
+        return CharucoTarget()
+    from btfrig.core.config import load_config
+
+    return load_config(Path(args.target), CharucoTarget)
+
+
+def _print_camera(s: dict) -> None:
+    u = s["uncertainty_px"]
+    print(f"camera: {s['lensmodel']} from {s['n_frames']} images, {s['n_points']} corners "
+          f"({s['n_outliers']} outliers)")
+    print(f"  residuals       RMS {s['rms_px']:.3f} px per axis ({s['rms_point_px']:.3f} px per point), "
+          f"worst {s['worst_px']:.3f} px")
+    if s.get("calobject_warp") is not None:
+        print(f"  board warp      {s['calobject_warp'][0]:+.3f}, {s['calobject_warp'][1]:+.3f} mm")
+    print(f"  uncertainty     over the sample region: mean {u['mean']:.4f} px, max {u['max']:.4f} px (1 sigma)")
+    print(f"  model           {s['cameramodel']}")
+    print(f"  figure          {s['figure']}")
+    for n in s.get("notes", []):
+        print(f"  note            {n}")
+
+
+def cmd_camera(args) -> int:
+    from btfrig import calibrate
+
+    target = _target(args)
+    out = Path(args.out)
+    if args.images:
+        images = calibrate.read_images(Path(args.images))
+        size = tuple(args.sample_mm) if args.sample_mm else None
+        s = calibrate.solve_camera(images, target, out, lensmodel=args.lensmodel, focal_px=args.focal_px,
+                                   sample_size_mm=size)
+    else:
+        if not args.job:
+            from btfrig.core.errors import InputError
+
+            raise InputError("calibrate camera needs a JOB file (capture on its rig) or --images DIR")
+        from btfrig.job import load_job
+
+        s = calibrate.calibrate_camera(load_job(args.job), out, target=target, lensmodel=args.lensmodel,
+                                       focal_px=args.focal_px, progress=not (args.quiet or args.json))
+    if args.json:
+        print_json(s)
+    else:
+        _print_camera(s)
+    return EXIT_OK
+
+
+def cmd_rig(args) -> int:
+    from btfrig import calibrate
+    from btfrig.formats.calib import read_index
+    from btfrig.job import load_job
+
+    folder = calibrate.calibrate_rig(load_job(args.job), Path(args.out), lensmodel=args.lensmodel,
+                                     focal_px=args.focal_px, progress=not (args.quiet or args.json))
+    doc = read_index(folder)
+    doc["folder"] = str(folder.resolve())
+    if args.json:
+        print_json(doc)
+    else:
+        print(f"calibration folder {doc['folder']}")
+        for name, part in doc["parts"].items():
+            print(f"  {name:<12} {', '.join(f'{k} {v}' for k, v in part.items() if not isinstance(v, (dict, list)))}")
+    return EXIT_OK
+
+
+def register(subparsers) -> None:
+    from btfrig.calibration.intrinsics import DEFAULT_LENSMODEL
+
+    p = subparsers.add_parser("calibrate", help="calibrate the camera or the whole rig (mrcal, geometry, lights)")
+    sub = p.add_subparsers(dest="calibrate_cmd", required=True)
+
+    def common(q):
+        q.add_argument("--lensmodel", default=DEFAULT_LENSMODEL,
+                       help=f"mrcal lens model (default {DEFAULT_LENSMODEL}; e.g. "
+                            "LENSMODEL_SPLINED_STEREOGRAPHIC_order=3_Nx=16_Ny=12_fov_x_deg=40)")
+        q.add_argument("--focal-px", type=positive_float(1e6), help="focal length guess in pixels for the seed "
+                       "(lens focal length / pixel pitch; default 1.5 x the image width)")
+        q.add_argument("--target", help="ChArUco board TOML (squares, square_mm, marker_mm, dictionary); default "
+                       "15 x 15 squares of 10 mm, 7 mm DICT_5X5_250 markers")
+        q.add_argument("--json", action="store_true")
+        q.add_argument("--quiet", action="store_true")
+
+    c = sub.add_parser("camera", help="camera intrinsics from a ChArUco board (captured on a rig, or --images)")
+    c.add_argument("job", nargs="?", help="scan job TOML whose rig captures the board")
+    c.add_argument("--images", metavar="DIR", help="solve from the images in DIR instead of capturing")
+    c.add_argument("--out", required=True, help="folder for camera.cameramodel, camera.json and the figure")
+    c.add_argument("--sample-mm", type=positive_float(1e4), nargs=2, metavar=("W", "H"),
+                   help="with --images: the sample's size, for the uncertainty over the sample region")
+    common(c)
+    c.set_defaults(handler=cmd_camera)
+
+    r = sub.add_parser("rig", help="the whole rig into a new versioned folder OUT/<date>/")
+    r.add_argument("job", help="scan job TOML (rig, schedule, scene)")
+    r.add_argument("--out", required=True, help="calibration root (a new <date> folder is made in it)")
+    common(r)
+    r.set_defaults(handler=cmd_rig)

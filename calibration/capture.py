@@ -1,0 +1,152 @@
+"""Calibration captures: which poses the rig takes a target at (a plan, data), and the loop that
+takes them on any :class:`~btfrig.rig.base.RigBackend` (the device rig, real or emulated).
+
+The camera is calibrated from what the rig can do: for each requested view direction (rings of
+elevation x azimuth in the sample frame), the rig's own inverse kinematics chooses the joints --
+camera rail position x turntable angle on the default rig; on a rig with a tilting sample stage
+(Bonn03 yaw / tilt / spin, Yale03 pan / tilt) the same view directions come out as board tilts.
+Each pose also names a light the rig can reach from there (the first of a few candidates that the
+kinematics accept), so the board is lit from above and the camera does not shadow it.
+
+Each image is exposed by metering: the frame's bright level (the 99th percentile of the
+normalised raw values) is brought to ``target_level`` of full scale in at most ``max_tries``
+frames; only the last frame is kept. A pose the rig cannot reach is left out of the plan with its
+reason (the plan's ``skipped``), never silently.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from btfrig.core.directions import Direction
+from btfrig.rig.camera import demosaic_linear, normalized_mosaic
+from btfrig.rig.errors import UnreachableError
+
+
+@dataclass
+class CalibrationPose:
+    """One pose of a calibration plan: the joints, the light to switch on, the nominal directions."""
+
+    index: int
+    joints: dict[str, float]
+    view: tuple[float, float]
+    light: tuple[float, float]
+
+    def as_dict(self) -> dict:
+        return {"index": self.index, "joints": self.joints, "view": list(self.view), "light": list(self.light)}
+
+
+@dataclass
+class CalibrationPlan:
+    poses: list[CalibrationPose]
+    skipped: list[dict] = field(default_factory=list)
+
+    def as_dict(self) -> dict:
+        return {"poses": [p.as_dict() for p in self.poses], "skipped": self.skipped}
+
+
+def view_rings(elevations_deg=(0.0, 20.0, 35.0, 50.0), n_azimuth: int = 8, n_pole: int = 2,
+               max_elevation_deg: float = 90.0) -> list[Direction]:
+    """View directions: ``n_pole`` turntable angles at the pole, ``n_azimuth`` azimuths on every
+    other ring (each ring offset by half a step from the previous, so the board turns between them)."""
+    out = []
+    k = 0
+    for e in elevations_deg:
+        if e > max_elevation_deg:
+            continue
+        if e < 1e-9:
+            out += [Direction(0.0, 360.0 * i / max(n_pole, 1)) for i in range(n_pole)]
+        else:
+            off = 0.5 * 360.0 / n_azimuth * (k % 2)
+            out += [Direction(float(e), (off + 360.0 * i / n_azimuth) % 360.0) for i in range(n_azimuth)]
+            k += 1
+    return out
+
+
+def _light_candidates(view: Direction) -> list[Direction]:
+    phi = view.phi_deg
+    return [Direction(10.0, (phi + 180.0) % 360.0), Direction(30.0, (phi + 180.0) % 360.0),
+            Direction(30.0, (phi + 90.0) % 360.0), Direction(45.0, (phi + 180.0) % 360.0),
+            Direction(60.0, (phi + 180.0) % 360.0), Direction(20.0, (phi + 90.0) % 360.0)]
+
+
+def plan_poses(kinematics, views: list[Direction], lights: Callable[[Direction], list[Direction]] | None = None
+               ) -> CalibrationPlan:
+    """A pose per view direction the rig can reach (with the first reachable light of
+    ``lights(view)``); the others are listed in ``skipped`` with the kinematics' reasons."""
+    lights = lights or _light_candidates
+    poses, skipped = [], []
+    current = None
+    for v in views:
+        reasons = []
+        for light in lights(v):
+            try:
+                pose = kinematics.inverse(v, light, current)
+            except UnreachableError as exc:
+                reasons.append(str(exc))
+                continue
+            current = pose.joints
+            # at the pole the view azimuth is the turntable's to choose: keep the requested one
+            poses.append(CalibrationPose(len(poses), dict(pose.joints), (v.theta_deg, v.phi_deg),
+                                         (pose.light.theta_deg, pose.light.phi_deg)))
+            break
+        else:
+            skipped.append({"view": [v.theta_deg, v.phi_deg], "reasons": reasons[:2]})
+    return CalibrationPlan(poses, skipped)
+
+
+@dataclass
+class CapturedImage:
+    pose: CalibrationPose
+    path: Path
+    exposure_s: float
+    image: np.ndarray          # (H, W, 3) float32 linear, normalised to full scale
+    bright_level: float        # 99th percentile of the normalised raw values
+    saturated_fraction: float
+
+
+def metered_capture(rig, path: Path, exposure_s: float, target_level: float = 0.6, max_tries: int = 4,
+                    min_s: float = 1e-4, max_s: float = 30.0):
+    """Expose so the frame's 99th percentile sits near ``target_level`` of full scale: (frame,
+    exposure, bright level, saturated fraction) of the last frame taken."""
+    t = float(exposure_s)
+    for _ in range(max(1, max_tries)):
+        frame = rig.capture(t, path)
+        v = normalized_mosaic(frame)
+        level = float(np.percentile(v, 99))
+        sat = float(np.mean(v >= 0.999))
+        if 0.35 * target_level <= level <= min(0.95, 1.5 * target_level) and sat < 1e-3:
+            break
+        new = t / 4.0 if level >= 0.95 else t * target_level / max(level, 1e-4)
+        new = min(max(new, min_s), max_s)
+        if math.isclose(new, t):
+            break
+        t = new
+    return frame, t, level, sat
+
+
+def capture_plan(rig, plan: CalibrationPlan, out_dir: Path, exposure_s: float = 0.04, prefix: str = "cal",
+                 on_image: Callable[[], None] | None = None) -> list[CapturedImage]:
+    """Take every pose of ``plan`` on ``rig`` (already connected and homed): move, light, meter,
+    keep the raw file ``out_dir/PREFIX-NNN.dng`` and its linear image. Lights off at the end."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    shots = []
+    try:
+        for pose in plan.poses:
+            rig.move_joints(pose.joints)
+            rig.light_on(Direction(*pose.light))
+            path = out_dir / f"{prefix}-{pose.index:03d}.dng"
+            frame, t, level, sat = metered_capture(rig, path, exposure_s)
+            exposure_s = t
+            shots.append(CapturedImage(pose, path, t, demosaic_linear(frame), level, sat))
+            if on_image:
+                on_image()
+    finally:
+        rig.lights_off()
+    return shots

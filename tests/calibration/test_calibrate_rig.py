@@ -1,0 +1,77 @@
+"""Calibrating the simulated rig through the drivers and the device emulators: the camera solved
+from board images the rig took, the versioned folder, its reuse, and a scan rectified with it."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from btfrig import calibrate
+from btfrig.cli import main
+from btfrig.formats.calib import CalibrationFolderError, check_reference, read_index, reference
+
+
+@pytest.fixture
+def calibrated(demo_calibration):
+    return demo_calibration
+
+
+@pytest.mark.slow
+def test_camera_from_the_rig_matches_the_true_lens(calibrated):
+    import mrcal
+
+    job, root, folder, reused = calibrated
+    assert not reused
+    doc = read_index(folder)
+    assert set(doc["parts"]) >= {"camera"} and "camera.cameramodel" in doc["files"]
+    cam = calibrate.load_camera(folder)
+    true = calibrate.oracle_camera(job.scene)
+    c = np.array(true.resolution) / 2.0
+    d, _, q0, _ = mrcal.projection_diff([cam.mrcal_model(), true.mrcal_model()], distance=300.0,
+                                        use_uncertainties=False, focus_center=c, focus_radius=130, gridn_width=30)
+    assert float(np.mean(d[np.linalg.norm(q0 - c, axis=-1) < 130])) < 0.05
+    summary = json.loads((folder / "camera.json").read_text())
+    assert summary["n_frames"] >= 20 and summary["rms_px"] < 0.2 and summary["uncertainty_px"]["mean"] < 0.05
+    assert (folder / "camera-residuals.png").stat().st_size > 10_000
+    assert len(list((folder / "raw" / "camera").glob("*.dng"))) == summary["images"]
+
+
+@pytest.mark.slow
+def test_the_calibration_is_reused_only_for_an_unchanged_rig(calibrated):
+    job, root, folder, _ = calibrated
+    again, reused = calibrate.ensure_calibration(job, root, progress=False)
+    assert reused and again == folder
+    changed = job.scene.model_copy(update={"camera": job.scene.camera.model_copy(update={"distance_mm": 310.0})})
+    assert calibrate.rig_fingerprint(type(job)(**{**job.__dict__, "scene": changed})) != \
+        calibrate.rig_fingerprint(job)
+
+
+@pytest.mark.slow
+def test_solving_from_the_saved_images_gives_the_same_camera(calibrated, tmp_path, capsys):
+    job, root, folder, _ = calibrated
+    out = tmp_path / "cam"
+    assert main(["calibrate", "camera", "--images", str(folder / "raw" / "camera"), "--out", str(out),
+                 "--sample-mm", "40", "40", "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    a = calibrate.load_camera(folder).intrinsics
+    b = calibrate.load_camera(out).intrinsics
+    np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-9)
+    assert s["n_frames"] >= 20
+    assert main(["calibrate", "camera", "--images", str(tmp_path / "none"), "--out", str(out)]) == 2
+
+
+@pytest.mark.slow
+def test_a_changed_calibration_file_is_refused(calibrated, tmp_path):
+    import shutil
+
+    _, _, folder, _ = calibrated
+    copy = tmp_path / "copy"
+    shutil.copytree(folder, copy, ignore=shutil.ignore_patterns("raw"))
+    ref = reference(copy)
+    assert check_reference(ref, "manifest.json") == copy.resolve()
+    p = copy / "camera.json"
+    p.write_text(p.read_text().replace("rms_px", "rms_pX", 1))
+    with pytest.raises(CalibrationFolderError, match="camera.json changed since the calibration was written"):
+        check_reference(ref, "manifest.json")
