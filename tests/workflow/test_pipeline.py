@@ -14,6 +14,7 @@ from btfrig import pipeline
 from btfrig.cli import main
 from btfrig.core.directions import Direction
 from btfrig.core.io import read_exr, sha256_file
+from btfrig.formats.scan import ScanFolder
 from btfrig.formats.btfzarr import open_btf
 
 
