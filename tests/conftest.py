@@ -37,12 +37,21 @@ def rng():
 
 @pytest.fixture(scope="session")
 def demo_calibration(tmp_path_factory):
-    """One calibration of the demo job's simulated rig for the whole session (the demo reuses it:
-    the rig is unchanged): (job, calibration root, folder, reused on first call)."""
-    from btfrig.calibrate import ensure_calibration
+    """One calibration of the demo job's simulated rig for the whole session, made by
+    ``btfrig calibrate rig JOB --out ROOT --json`` (the demo reuses it: the rig is unchanged):
+    (job, calibration root, folder, the command's JSON document)."""
+    import contextlib
+    import io
+    import json
+    from pathlib import Path
+
+    from btfrig.cli import main
     from btfrig.job import load_job
 
-    job = load_job(ROOT / "configs" / "demo-scan.toml")
+    job_path = ROOT / "configs" / "demo-scan.toml"
     root = tmp_path_factory.mktemp("calib")
-    folder, reused = ensure_calibration(job, root, progress=False)
-    return job, root, folder, reused
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert main(["calibrate", "rig", str(job_path), "--out", str(root), "--json"]) == 0
+    doc = json.loads(out.getvalue())          # the whole of stdout is one document
+    return load_job(job_path), root, Path(doc["folder"]), doc

@@ -114,10 +114,11 @@ class GlossyTarget(StrictModel):
 
 
 class FlatFieldTarget(StrictModel):
-    """A diffuser of uniform radiance ``radiance`` (in the scene's light units) filling the view."""
+    """A diffuser of uniform radiance ``radiance`` (in the scene's light units) filling the view;
+    0 is the panel switched off with the lens capped (a dark frame)."""
 
     kind: Literal["flat-field"] = "flat-field"
-    radiance: float = Field(0.6, gt=0, le=1000.0)
+    radiance: float = Field(0.6, ge=0, le=1000.0)
 
 
 Target = CharucoTarget | WhiteTarget | GlossyTarget | FlatFieldTarget

@@ -22,9 +22,9 @@ def calibrated(demo_calibration):
 def test_camera_from_the_rig_matches_the_true_lens(calibrated):
     import mrcal
 
-    job, root, folder, reused = calibrated
-    assert not reused
+    job, root, folder, cli_doc = calibrated
     doc = read_index(folder)
+    assert cli_doc["files"] == doc["files"] and cli_doc["rig_fingerprint"] == calibrate.rig_fingerprint(job)
     assert set(doc["parts"]) >= {"camera"} and "camera.cameramodel" in doc["files"]
     cam = calibrate.load_camera(folder)
     true = calibrate.oracle_camera(job.scene)
