@@ -42,6 +42,9 @@ def capture_camera_images(job, out: Path, target: CharucoTarget, views=None, pro
     from btfrig.runtime import device_rig
     from btfrig.rig.kinematics import Kinematics
 
+    if job.rig.kinematics.topology == "dome":
+        raise CalibrationError(f"{job.path}: a dome has no moving parts to pose the ChArUco board with; calibrate "
+                               "each dome camera from a folder of board images (btfrig calibrate camera --images)")
     kin = Kinematics(job.rig)
     views = views or view_rings(max_elevation_deg=job.rig.kinematics.max_view_theta_deg)
     plan = plan_poses(kin, views)

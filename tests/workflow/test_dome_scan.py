@@ -52,7 +52,7 @@ def small_dome_job(tmp_path):
 def test_dome_scan_on_the_simulated_dome(tmp_path, capsys):
     job = small_dome_job(tmp_path)
     out = tmp_path / "scan"
-    assert main(["scan", str(job), "--out", str(out), "--json", "--quiet"]) == 0
+    assert main(["scan", str(job), "--out", str(out), "--json", "--quiet", "--oracle-calibration"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["steps_captured"] == 6 and res["frames"] == 18
     from btfrig.formats.scan import ScanFolder
