@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 from btfrig.core.errors import Busy
+from btfrig.core.io import FileFormatError, parse_json, read_regular_file
 
 
 class LockedError(Busy):
@@ -70,10 +71,15 @@ class LockFile:
         raise LockedError(f"{self.what}: could not take lock {self.path}")
 
     def _read(self) -> dict:
+        """The lock's owner record ({} when it cannot be read: not a regular file, not JSON)."""
         try:
-            return json.loads(self.path.read_text())
-        except (OSError, json.JSONDecodeError):
+            doc = parse_json(read_regular_file(self.path, 64 * 1024), self.path)
+        except (OSError, FileFormatError):
             return {}
+        if not isinstance(doc, dict):
+            return {}
+        pid = doc.get("pid")
+        return doc if isinstance(pid, int) and not isinstance(pid, bool) else {**doc, "pid": -1}
 
     def release(self) -> None:
         if self.held:

@@ -298,12 +298,10 @@ def full_product(views: list[Direction], lights: list[Direction]) -> list[Step]:
 
 def read_direction_csv(path: Path) -> list[tuple[float, float]]:
     """``theta,phi`` rows (degrees) of a direction file; at most MAX_DIRECTIONS rows."""
+    from btfrig.core.io import read_file_bounded
     from btfrig.core.limits import MAX_DOCUMENT_BYTES
 
-    with open(path, "rb") as f:
-        data = f.read(MAX_DOCUMENT_BYTES + 1)
-    if len(data) > MAX_DOCUMENT_BYTES:
-        raise ValueError(f"{path}: larger than {MAX_DOCUMENT_BYTES} bytes")
+    data = read_file_bounded(Path(path), MAX_DOCUMENT_BYTES)    # (a FileFormatError is a ValueError)
     try:
         text = data.decode("utf-8")
     except UnicodeDecodeError as exc:

@@ -505,6 +505,7 @@ def rectify(folder: ScanFolder, camera: CameraModel | None = None, progress: boo
             options: RectifyOptions | None = None, workers: int | None = None) -> RectifySummary:
     """Rectify the scan's complete images into ``btf.zarr`` (see :mod:`btfrig.rectify.scan`); an
     earlier call's results are kept where the images did not change."""
+    folder.check_layout()                # writes go into the folder itself, never through a link
     man = folder.manifest()
     sch = validate_config(man["schedule"], Schedule, folder.manifest_path)
     calib = man.get("calibration") or None
@@ -539,6 +540,7 @@ def led_distance(folder: ScanFolder) -> float | None:
 def write_sim_truth(folder: ScanFolder) -> Path:
     from btfrig.sim.truth import write_truth
 
+    folder.check_layout()                # writes go into the folder itself, never through a link
     man = folder.manifest()
     scene = manifest_scene(folder)
     if scene is None:
@@ -551,6 +553,7 @@ def write_sim_truth(folder: ScanFolder) -> Path:
 def fit_pca_rf(folder: ScanFolder, n_components: int) -> tuple[object, dict]:
     from btfrig.models import pca_rf
 
+    folder.check_layout()                # writes go into the folder itself, never through a link
     data = open_btf(folder.btf_path)
     t0 = time.perf_counter()
     if data.valid is not None and not data.valid.all():
@@ -575,6 +578,7 @@ def fit_pca_rf(folder: ScanFolder, n_components: int) -> tuple[object, dict]:
 def report(folder: ScanFolder, model, model_info: dict, extra: dict | None = None) -> dict:
     from btfrig.report import write_report
 
+    folder.check_layout()                # writes go into the folder itself, never through a link
     data = open_btf(folder.btf_path)
     truth_path = folder.root / "truth" / "btf.zarr"
     truth = open_btf(truth_path).btf if truth_path.exists() else None

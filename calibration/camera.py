@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from btfrig.core.errors import InputError
-from btfrig.core.io import FileFormatError, atomic_path, parse_json, read_regular_file, write_json_atomic
+from btfrig.core.io import FileFormatError, atomic_path, parse_json, read_file_bounded, write_json_atomic
 from btfrig.core.limits import MAX_DOCUMENT_BYTES, MAX_IMAGE_SIDE_PX
 
 _OPENCV_BY_LEN = {0: "LENSMODEL_PINHOLE", 4: "LENSMODEL_OPENCV4", 5: "LENSMODEL_OPENCV5",
@@ -146,15 +146,13 @@ class CameraModel:
         (:meth:`as_dict`). Errors name the file."""
         path = Path(path)
         try:
-            size = path.stat().st_size
+            data = read_file_bounded(path, MAX_DOCUMENT_BYTES)
         except FileNotFoundError:
             raise CameraModelError(f"{path}: camera model file not found") from None
         except OSError as exc:
             raise CameraModelError(f"{path}: cannot read the camera model ({exc.strerror or exc})") from None
-        if path.is_dir():
-            raise CameraModelError(f"{path}: is a directory, not a camera model file")
-        if size > MAX_DOCUMENT_BYTES:
-            raise CameraModelError(f"{path}: larger than {MAX_DOCUMENT_BYTES} bytes (refused)")
+        except FileFormatError as exc:
+            raise CameraModelError(f"camera model: {exc}") from None
         if path.suffix == ".cameramodel":
             # mrcal reads the format with ast.literal_eval (data only, no code runs)
             mrcal = _mrcal()
@@ -166,9 +164,7 @@ class CameraModel:
                 raise CameraModelError(f"{path}: not a readable mrcal .cameramodel ({exc})") from None
             return CameraModel.from_mrcal(m, source=str(path))
         try:
-            doc = parse_json(read_regular_file(path, MAX_DOCUMENT_BYTES), path)
-        except OSError as exc:
-            raise CameraModelError(f"{path}: cannot read the camera model ({exc.strerror or exc})") from None
+            doc = parse_json(data, path)
         except FileFormatError as exc:
             detail = str(exc).removeprefix(f"{path}: ")
             raise CameraModelError(f"{path}: camera model is not valid JSON ({detail})") from None

@@ -372,6 +372,7 @@ class GrblGantry:
         self._abort = threading.Event()
         # the settle wait after a move (DeviceRig passes its own; an emulated rig compresses it)
         self.settle_wait = time.sleep
+        self._homing = False            # a $H cycle was started and has not answered ok
 
     # ---------------------------------------------------------------- io
     def _write(self, data: bytes) -> None:
@@ -665,7 +666,9 @@ class GrblGantry:
         if self._sync_pending or st.state.startswith(("Hold", "Run", "Jog", "Door", "Home")):
             self.soft_reset()
         if self.cfg.homing:
+            self._homing = True
             self.command("$H", timeout_s=self.cfg.homing_timeout_s)
+            self._homing = False
         elif self.status().state == "Alarm":
             self.unlock()
         self.command("G21 G90 G54")
@@ -824,6 +827,7 @@ class GrblGantry:
         self._drain_messages()
         self._forget_motion()
         self.homed = False
+        self._homing = False            # a reset ends a homing cycle too
         return code
 
     def clear_stop(self) -> None:
@@ -831,10 +835,15 @@ class GrblGantry:
         self._abort.clear()
 
     def stop(self) -> None:
-        """Best-effort safe stop for make_safe: feed hold, never raises; ends a pending wait_idle."""
+        """Best-effort safe stop for make_safe: feed hold, never raises; ends a pending wait_idle.
+
+        During a homing cycle GRBL ignores a feed hold (it executes only in Idle, Run or Jog,
+        GRBL 1.1 interface, realtime commands), so a homing cycle that did not end is stopped
+        with a soft reset (0x18, accepted at any time; the controller then wants homing again)."""
         self._abort.set()
         try:
             if self.ser is not None:
-                self._write(b"!")
+                self._write(b"\x18" if self._homing else b"!")
+                self._homing = False
         except DeviceError:
             pass

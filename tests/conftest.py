@@ -55,3 +55,130 @@ def demo_calibration(tmp_path_factory):
         assert main(["calibrate", "rig", str(job_path), "--out", str(root), "--json"]) == 0
     doc = json.loads(out.getvalue())          # the whole of stdout is one document
     return load_job(job_path), root, Path(doc["folder"]), doc
+
+
+# -- property-based fuzzing and the long soak (opt-in) -------------------------------------------
+# `uv run pytest` runs every fuzzer at a CI size (a few hundred cases per parser, seconds in all);
+# `uv run pytest --soak` multiplies the cases by BTFRIG_SOAK_FACTOR (default 100) and also runs
+# the tests marked `soak` (the long simulated night). The cases each fuzzer ran are printed at
+# the end of the session.
+import collections  # noqa: E402
+import os  # noqa: E402
+import tracemalloc  # noqa: E402
+
+FUZZ_CASES: collections.Counter = collections.Counter()
+_SOAK = {"on": False}
+
+
+def pytest_addoption(parser):
+    parser.addoption("--soak", action="store_true", default=False,
+                     help="long runs: fuzzers x BTFRIG_SOAK_FACTOR (default 100) and the tests marked soak")
+
+
+def pytest_configure(config):
+    _SOAK["on"] = bool(config.getoption("--soak"))
+    config.addinivalue_line("markers", "soak: long run (a simulated night); only with --soak")
+
+
+def pytest_collection_modifyitems(config, items):
+    if config.getoption("--soak"):
+        for item in items:                 # long runs are not bounded by the per-test timeout
+            if "soak" in item.keywords or "fuzz" in item.nodeid:
+                item.add_marker(pytest.mark.timeout(0))
+        return
+    keep = [i for i in items if "soak" not in i.keywords]
+    if len(keep) != len(items):
+        config.hook.pytest_deselected(items=[i for i in items if "soak" in i.keywords])
+        items[:] = keep
+
+
+def pytest_terminal_summary(terminalreporter):
+    if FUZZ_CASES:
+        terminalreporter.write_sep("-", f"fuzz cases per parser ({'soak' if _SOAK['on'] else 'CI size'})")
+        for name, n in sorted(FUZZ_CASES.items()):
+            terminalreporter.write_line(f"{name:40s} {n:8d}")
+
+
+def soak_factor() -> int:
+    return int(os.environ.get("BTFRIG_SOAK_FACTOR", "100")) if _SOAK["on"] else 1
+
+
+def fuzz_settings(n_ci: int, **kw):
+    """Hypothesis settings for a fuzzer: ``n_ci`` cases in CI, x the soak factor with --soak."""
+    from hypothesis import HealthCheck, settings
+
+    return settings(max_examples=n_ci * soak_factor(), deadline=None, database=None, derandomize=not _SOAK["on"],
+                    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
+                                           HealthCheck.filter_too_much, HealthCheck.function_scoped_fixture],
+                    **kw)
+
+
+def parses_or_refuses(name: str, fn, *args, max_bytes: int | None = None, **kw):
+    """The fuzz contract: ``fn(*args)`` returns a value or raises a BtfrigError (a clear message,
+    never another exception: no traceback); with ``max_bytes`` its Python allocations stay below
+    that (bounded memory). Returns ("value", v) or ("error", exc) and counts the case."""
+    from btfrig.core.errors import BtfrigError
+
+    FUZZ_CASES[name] += 1
+    if max_bytes is not None:
+        tracemalloc.start()
+    try:
+        try:
+            out = ("value", fn(*args, **kw))
+        except BtfrigError as exc:
+            assert str(exc), f"{name}: an error without a message"
+            out = ("error", exc)
+        if max_bytes is not None:
+            _, peak = tracemalloc.get_traced_memory()
+            assert peak <= max_bytes, f"{name}: {peak} bytes allocated for one input (bound {max_bytes})"
+    finally:
+        if max_bytes is not None:
+            tracemalloc.stop()
+    return out
+
+
+def json_values():
+    """Any JSON/TOML-like value, the awkward ones included (NaN, infinities, huge integers, long
+    strings, booleans where numbers go, deep lists)."""
+    from hypothesis import strategies as st
+
+    scalars = st.one_of(st.none(), st.booleans(), st.integers(-2**70, 2**70),
+                        st.sampled_from([0, -1, 1, 2**31, 2**63, 10**30]),
+                        st.floats(allow_nan=True, allow_infinity=True),
+                        st.sampled_from([float("nan"), float("inf"), -float("inf"), 1e308, -0.0, 5e-324]),
+                        st.text(max_size=30), st.sampled_from(["", "x" * 5000, "../../etc/passwd", "/dev/zero"]))
+    flat = st.one_of(st.lists(scalars, max_size=3), st.dictionaries(st.text(max_size=8), scalars, max_size=3))
+    return st.one_of(scalars, flat, st.lists(flat, max_size=2))
+
+
+def mutated_doc(doc):
+    """A deep copy of ``doc`` (a parsed config, manifest or record) with one to four edits: a
+    value replaced by any value, a key deleted, or a key added, anywhere in the tree."""
+    import copy
+
+    from hypothesis import strategies as st
+
+    @st.composite
+    def strategy(draw):
+        out = copy.deepcopy(doc)
+        for _ in range(draw(st.integers(1, 4))):
+            parent, key = None, None
+            node = out
+            while isinstance(node, (dict, list)) and node and draw(st.integers(0, 3)) > 0:
+                keys = sorted(node) if isinstance(node, dict) else list(range(len(node)))
+                parent, key = node, draw(st.sampled_from(keys))
+                node = node[key]
+            action = draw(st.sampled_from(["replace", "delete", "add"]))
+            if action == "add" and isinstance(node, dict):
+                node[draw(st.text(max_size=12))] = draw(json_values())
+            elif action == "add" and isinstance(node, list):
+                node.append(draw(json_values()))
+            elif action == "delete" and parent is not None:
+                del parent[key]
+            elif parent is not None:
+                parent[key] = draw(json_values())
+            else:
+                out = draw(json_values())
+        return out
+
+    return strategy()

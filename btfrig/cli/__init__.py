@@ -19,19 +19,6 @@ import os
 import signal
 import sys
 
-
-def _interrupted_at_startup(signum, frame):
-    # nothing has been opened or written yet: say so and end at once (exit 130)
-    os.write(2, b"btfrig: interrupted during start-up; nothing was changed\n")
-    os._exit(130)
-
-
-# Run as the program (`btfrig ...`, `python -m btfrig.cli`): a signal that arrives while the
-# modules are still being imported ends the process with 130 and a message, not a traceback.
-if sys.argv[:1] == ["-m"] or os.path.basename(sys.argv[0] if sys.argv else "") == "btfrig":
-    signal.signal(signal.SIGINT, _interrupted_at_startup)
-    signal.signal(signal.SIGTERM, _interrupted_at_startup)
-
 import argparse  # noqa: E402 - after the start-up signal handlers
 import importlib  # noqa: E402
 import json  # noqa: E402

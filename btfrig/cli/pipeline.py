@@ -161,7 +161,7 @@ def cmd_scan(args) -> int:
         _err(f"{exc} {folder.root}")
         return EXIT_INTERRUPTED
     except NoSpace as exc:
-        _err(f"{exc}\n  the rig was made safe; free space, then `btfrig scan --resume {folder.root}`")
+        _err(f"{exc}\n  the rig was made safe; then `btfrig scan --resume {folder.root}`")
         return EXIT_NO_SPACE
     except StepFailed as exc:
         _err(f"{exc}\n  the rig was made safe; the scan folder is consistent: "

@@ -123,16 +123,15 @@ def validate_config(data: dict, model: type[M], path: Path | str = "<config>") -
 
 def load_config(path: Path | str, model: type[M]) -> M:
     """Read a TOML file and validate it against ``model``."""
+    from btfrig.core.io import FileFormatError, read_file_bounded
+
     path = Path(path)
     try:
-        if path.is_dir():
-            raise ConfigError(path, ["is a directory, not a config file"])
-        with open(path, "rb") as f:
-            raw = f.read(MAX_DOCUMENT_BYTES + 1)
+        raw = read_file_bounded(path, MAX_DOCUMENT_BYTES)
     except OSError as exc:
         raise ConfigError(path, [f"cannot read file: {exc.strerror or exc}"]) from None
-    if len(raw) > MAX_DOCUMENT_BYTES:
-        raise ConfigError(path, [f"larger than {MAX_DOCUMENT_BYTES} bytes (refused)"])
+    except FileFormatError as exc:
+        raise ConfigError(path, [str(exc).removeprefix(f"{path}: ")]) from None
     try:
         data = tomllib.loads(raw.decode("utf-8"))
     except UnicodeDecodeError as exc:

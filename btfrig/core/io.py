@@ -46,12 +46,17 @@ def is_no_space(exc: BaseException) -> bool:
     return isinstance(exc, OSError) and exc.errno in NO_SPACE_ERRNOS
 
 
+_NO_SPACE_HINT = {errno.ENOSPC: "free disk space", errno.EDQUOT: "free space or raise the disk quota",
+                  errno.EFBIG: "raise the file size limit (ulimit -f)"}
+
+
 def no_space_error(exc: OSError, what: str | os.PathLike = "") -> DiskFull:
-    """The :class:`DiskFull` to raise for an ENOSPC / EFBIG / EDQUOT ``exc`` (naming the file)."""
+    """The :class:`DiskFull` to raise for an ENOSPC / EFBIG / EDQUOT ``exc`` (naming the file
+    and what to do about it)."""
     where = str(what or getattr(exc, "filename", "") or "")
     name = errno.errorcode.get(exc.errno, str(exc.errno))
-    return DiskFull(f"{where + ': ' if where else ''}write failed, {exc.strerror or name} ({name}); "
-                    "free space (or raise the quota), then resume")
+    return DiskFull(f"{where + ': ' if where else ''}cannot write, {exc.strerror or os.strerror(exc.errno)} "
+                    f"({name}); {_NO_SPACE_HINT.get(exc.errno, 'free space')}")
 
 
 def _open_regular(path: Path) -> int:
@@ -88,17 +93,43 @@ def sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
-def read_regular_file(path: Path, max_bytes: int) -> bytes:
-    """The bytes of a regular file of at most ``max_bytes`` (else :class:`FileFormatError`).
-
-    For files from outside (a scan folder, a config): symlinks, FIFOs and devices are refused and
-    no file can make the reader take more memory than ``max_bytes``."""
-    path = Path(path)
-    with os.fdopen(_open_regular(path), "rb") as f:
-        data = f.read(max_bytes + 1)
+def _read_bounded(f, path: Path, max_bytes: int) -> bytes:
+    size = os.fstat(f.fileno()).st_size
+    if size > max_bytes:
+        raise FileFormatError(f"{path}: larger than {max_bytes} bytes (refused)")
+    data = f.read(size + 1)               # (+1: a file that grows while it is read is noticed)
+    while len(data) <= max_bytes:
+        more = f.read(min(1 << 20, max_bytes + 1 - len(data)))
+        if not more:
+            break
+        data += more
     if len(data) > max_bytes:
         raise FileFormatError(f"{path}: larger than {max_bytes} bytes (refused)")
     return data
+
+
+def read_regular_file(path: Path, max_bytes: int) -> bytes:
+    """The bytes of a regular file of at most ``max_bytes`` (else :class:`FileFormatError`).
+
+    For files from outside (a scan folder): symlinks, FIFOs and devices are refused and no file
+    can make the reader take more memory than ``max_bytes``."""
+    path = Path(path)
+    with os.fdopen(_open_regular(path), "rb") as f:
+        return _read_bounded(f, path, max_bytes)
+
+
+def read_file_bounded(path: Path, max_bytes: int) -> bytes:
+    """The bytes of a file the user names (a config: symbolic links are followed) of at most
+    ``max_bytes``; a directory, a FIFO or a device is refused (:class:`FileFormatError`), and an
+    OSError (missing, unreadable) propagates."""
+    path = Path(path)
+    st = os.stat(path)
+    if stat.S_ISDIR(st.st_mode):
+        raise FileFormatError(f"{path}: is a directory, not a file")
+    if not stat.S_ISREG(st.st_mode):
+        raise FileFormatError(f"{path}: not a regular file")
+    with open(path, "rb") as f:
+        return _read_bounded(f, path, max_bytes)
 
 
 def open_regular(path: Path):
@@ -136,8 +167,10 @@ def atomic_path(path: Path, suffix: str = "") -> Iterator[Path]:
         yield tmp
         _fsync_file(tmp)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         tmp.unlink(missing_ok=True)
+        if isinstance(exc, OSError) and exc.errno in NO_SPACE_ERRNOS and not exc.filename:
+            raise OSError(exc.errno, exc.strerror, str(path)) from None     # name the file
         raise
     fsync_dir(path.parent)
 
@@ -231,17 +264,49 @@ def write_exr_atomic(path: Path, rgb: np.ndarray, valid: np.ndarray | None = Non
         channels["valid"] = np.ascontiguousarray(np.asarray(valid, dtype=np.float16))
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     with atomic_path(path, ".exr") as tmp:
-        OpenEXR.File(header, channels).write(str(tmp))
+        try:
+            OpenEXR.File(header, channels).write(str(tmp))
+        except RuntimeError as exc:
+            # OpenEXR reports a failed write as RuntimeError with the C library's message; a full
+            # disk, quota or file size limit becomes the OSError it is (resumable, exit 4)
+            for code in NO_SPACE_ERRNOS:
+                if os.strerror(code) in str(exc):
+                    raise OSError(code, os.strerror(code), str(path)) from None
+            raise
 
 
 def read_exr(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     """(rgb float32 (H, W, 3), valid bool (H, W) or None) of an EXR written by
-    :func:`write_exr_atomic` (or any EXR with an RGB layer)."""
+    :func:`write_exr_atomic` (or any EXR with an RGB layer).
+
+    The header is read and checked first (one part, a data window of at most MAX_IMAGE_PIXELS,
+    at most 16 channels), so a damaged or crafted file cannot make the decoder allocate an
+    arbitrary amount of memory; anything unreadable is a :class:`FileFormatError`."""
     import OpenEXR
 
+    from btfrig.core.limits import MAX_IMAGE_PIXELS
+
+    path = Path(path)
+    with open_regular(path):          # a regular file of our own (not a link, FIFO or device)
+        pass
     try:
-        f = OpenEXR.File(str(path))
-        ch = f.channels()
+        head = OpenEXR.File(str(path), header_only=True)
+        parts = len(head.parts)
+        hdr = head.header()
+    except Exception as exc:  # noqa: BLE001 - OpenEXR raises several types for an unreadable file
+        raise FileFormatError(f"{path}: not a readable OpenEXR file ({exc})") from None
+    if parts != 1:
+        raise FileFormatError(f"{path}: {parts} parts, expected a single-part image")
+    try:
+        (x0, y0), (x1, y1) = (int(v) for v in hdr["dataWindow"][0]), (int(v) for v in hdr["dataWindow"][1])
+        n_channels = len(hdr["channels"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise FileFormatError(f"{path}: OpenEXR header without a usable data window ({exc})") from None
+    w, h = x1 - x0 + 1, y1 - y0 + 1
+    if not (0 < w and 0 < h and w * h <= MAX_IMAGE_PIXELS) or n_channels > 16:
+        raise FileFormatError(f"{path}: OpenEXR image of {w} x {h} px and {n_channels} channels (refused)")
+    try:
+        ch = OpenEXR.File(str(path)).channels()
     except Exception as exc:  # noqa: BLE001 - OpenEXR raises several types for an unreadable file
         raise FileFormatError(f"{path}: not a readable OpenEXR file ({exc})") from None
     if "RGB" not in ch:
@@ -249,7 +314,11 @@ def read_exr(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     rgb = np.asarray(ch["RGB"].pixels, dtype=np.float32)
     if rgb.ndim != 3 or rgb.shape[-1] != 3:
         raise FileFormatError(f"{path}: RGB layer has shape {rgb.shape}, expected (H, W, 3)")
-    valid = np.asarray(ch["valid"].pixels) > 0.5 if "valid" in ch else None
+    valid = None
+    if "valid" in ch:
+        valid = np.asarray(ch["valid"].pixels) > 0.5
+        if valid.shape != rgb.shape[:2]:
+            raise FileFormatError(f"{path}: valid channel has shape {valid.shape}, the image {rgb.shape[:2]}")
     return rgb, valid
 
 

@@ -328,18 +328,26 @@ class ScanFolder:
     def path_of(self, rel: str) -> Path:
         """The path of a folder-relative name read from a record, confined to the folder.
 
-        Absolute paths, ``..``, empty components and names that resolve (through a symbolic
-        link anywhere on the way) outside the folder raise :class:`ScanFolderError`."""
+        Absolute paths, ``..``, empty components and names with a symbolic link anywhere below
+        the folder raise :class:`ScanFolderError`. The check never follows a link (each
+        component is looked at with lstat), so nothing outside the folder is touched, not even
+        looked up."""
         if not isinstance(rel, str) or not _plain_relative(rel):
             raise ScanFolderError(f"{self.root}: path {rel!r} is not a plain relative path inside the folder (refused)")
-        p = self.root / rel
-        root = self.root.resolve()
-        try:
-            resolved = p.resolve()
-        except (OSError, RuntimeError):     # a symlink loop
-            raise ScanFolderError(f"{p}: cannot be resolved (a symbolic link loop?)") from None
-        if not resolved.is_relative_to(root):
-            raise ScanFolderError(f"{p}: resolves to {resolved}, outside the scan folder (refused)")
+        p = self.root
+        parts = rel.split("/")
+        for i, part in enumerate(parts):
+            p = p / part
+            try:
+                st = os.lstat(p)
+            except FileNotFoundError:
+                return self.root / rel          # missing: the caller reports it
+            except OSError as exc:
+                raise ScanFolderError(f"{p}: cannot be looked up ({exc.strerror or exc})") from None
+            if stat.S_ISLNK(st.st_mode):
+                raise ScanFolderError(f"{p}: is a symbolic link (refused: it could point outside the scan folder)")
+            if i < len(parts) - 1 and not stat.S_ISDIR(st.st_mode):
+                return self.root / rel          # a file where a folder should be: reported as missing
         return p
 
     # -- manifest ------------------------------------------------------------------------------
@@ -479,8 +487,9 @@ class ScanFolder:
         return st
 
     def check_layout(self) -> None:
-        """Before writing into the folder: raw/ and hdr/ are directories of the folder itself and
-        the journal and log are regular files, not symbolic links that would send writes elsewhere."""
+        """Before writing into the folder: raw/ and hdr/ are directories of the folder itself, and
+        nothing btfrig writes (journal, log, lock, btf.zarr, truth/, models/, report/) is a
+        symbolic link that would send the writes elsewhere."""
         for sub in ("raw", "hdr"):
             p = self.root / sub
             try:
@@ -490,13 +499,17 @@ class ScanFolder:
                 continue
             if not stat.S_ISDIR(st.st_mode):
                 raise ScanFolderError(f"{p}: not a directory of the scan folder (a symbolic link or a file; refused)")
-        for p in (self.journal_path, self.log_path, self.manifest_path):
+        for p in (self.journal_path, self.log_path, self.manifest_path, self.root / ".lock"):
             try:
                 st = os.lstat(p)
             except FileNotFoundError:
                 continue
             if not stat.S_ISREG(st.st_mode):
                 raise ScanFolderError(f"{p}: not a regular file (a symbolic link or a special file; refused)")
+        for name in ("btf.zarr", "truth", "models", "report"):
+            p = self.root / name
+            if os.path.islink(p) or (os.path.lexists(p) and not p.is_dir()):
+                raise ScanFolderError(f"{p}: not a directory of the scan folder (a symbolic link or a file; refused)")
 
     def append_record(self, record: dict | JournalRecord) -> JournalRecord:
         """Validate a record (typed, and of this scan's schedule), append it, fsynced; return it."""

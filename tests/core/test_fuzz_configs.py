@@ -1,0 +1,85 @@
+"""Fuzzing every config kind: any bytes in a TOML file and any edit of a valid config's tree end
+in a validated config or a ConfigError naming the file (no other exception, bounded memory)."""
+
+import tempfile
+import tomllib
+from pathlib import Path
+
+from conftest import ROOT, fuzz_settings, mutated_doc, parses_or_refuses
+from hypothesis import given
+from hypothesis import strategies as st
+
+from btfrig.acquisition.schedule import Schedule
+from btfrig.calibration.camera import CameraModel
+from btfrig.core.config import load_config, validate_config
+from btfrig.job import JobFile
+from btfrig.rig.config import RigConfig
+from btfrig.sim.scene import Scene
+
+KINDS = {
+    "rig": (RigConfig, ROOT / "configs" / "sim-rig.toml"),
+    "schedule": (Schedule, ROOT / "configs" / "schedules" / "demo-9x9.toml"),
+    "scene": (Scene, ROOT / "configs" / "scenes" / "lacquered-wood.toml"),
+    "job": (JobFile, ROOT / "configs" / "real-scan.toml"),
+}
+TEXT = {k: p.read_bytes() for k, (_, p) in KINDS.items()}
+DOCS = {k: tomllib.loads(t.decode()) for k, t in TEXT.items()}
+TMP = Path(tempfile.mkdtemp(prefix="btfrig-fuzz-config-"))
+
+
+def mutate_bytes(data: bytes, ops) -> bytes:
+    b = bytearray(data)
+    for kind, pos, val in ops:
+        if not b:
+            break
+        i = pos % len(b)
+        if kind == "set":
+            b[i] = val
+        elif kind == "drop":
+            del b[i]
+        elif kind == "dup":                       # repeat a slice (duplicated keys and tables)
+            b[i:i] = b[i:i + val]
+        else:
+            b.insert(i, val)
+    return bytes(b)
+
+
+ops = st.lists(st.tuples(st.sampled_from(["set", "drop", "dup", "insert"]), st.integers(0, 10_000),
+                         st.integers(0, 255)), min_size=1, max_size=8)
+
+
+@fuzz_settings(60)
+@given(kind=st.sampled_from(sorted(KINDS)), data=st.data())
+def test_any_bytes_in_a_config_file_load_or_are_refused(kind, data):
+    model, _ = KINDS[kind]
+    raw = data.draw(st.one_of(st.builds(mutate_bytes, st.just(TEXT[kind]), ops), st.binary(max_size=500)))
+    p = TMP / f"{kind}.toml"
+    p.write_bytes(raw)
+    res, val = parses_or_refuses(f"config.{kind}.bytes", load_config, p, model, max_bytes=32 << 20)
+    if res == "error":
+        assert str(p) in str(val)
+
+
+@fuzz_settings(80)
+@given(kind=st.sampled_from(sorted(KINDS)), data=st.data())
+def test_any_edit_of_a_config_validates_or_is_refused(kind, data):
+    model, path = KINDS[kind]
+    doc = data.draw(mutated_doc(DOCS[kind]))
+    res, val = parses_or_refuses(f"config.{kind}.tree", validate_config, doc, model, path, max_bytes=32 << 20)
+    if res == "value" and kind == "schedule":
+        parses_or_refuses("config.schedule.steps", val.steps, max_bytes=256 << 20)
+
+
+CAMERA = {"lensmodel": "LENSMODEL_OPENCV5", "intrinsics": [1200.0, 1200.0, 320.0, 240.0, -0.1, 0.01, 0.0, 0.0, 0.0],
+          "resolution": [640, 480], "source": "fuzz"}
+
+
+@fuzz_settings(60)
+@given(doc=st.one_of(mutated_doc(CAMERA), mutated_doc({"K": [[900.0, 0, 320.0], [0, 900.0, 240.0], [0, 0, 1]],
+                                                        "dist": [0.1, 0.0, 0.0, 0.0], "resolution": [640, 480]})))
+def test_any_camera_model_document_loads_or_is_refused(doc):
+    import json
+
+    p = TMP / "camera.json"
+    p.write_text(json.dumps(doc))
+    parses_or_refuses("config.camera_model", CameraModel.load, p, max_bytes=32 << 20)

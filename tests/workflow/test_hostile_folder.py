@@ -1,0 +1,139 @@
+"""A hostile scan folder: journal records naming files outside it (relative, absolute, through
+symbolic links), subfolders and logs that are links out, a FIFO where an image should be. The
+file accesses of `btfrig status`, `verify`, `scan --resume` and `rectify` on it are traced with
+strace (every file-name system call of the process and its children): none touches anything
+outside the folder, and nothing is written outside it but the rig lock directory."""
+
+import hashlib
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+
+import pytest
+from conftest import ROOT
+
+from btfrig import pipeline
+from btfrig.formats.scan import ScanFolder
+
+STRACE = shutil.which("strace")
+WRITE_CALLS = {"rename", "renameat", "renameat2", "unlink", "unlinkat", "mkdir", "mkdirat", "rmdir", "link",
+               "linkat", "symlink", "symlinkat", "truncate", "chmod", "fchmodat", "chown", "fchownat", "utimensat",
+               "creat", "mknod", "mknodat"}
+
+
+@pytest.fixture(scope="module")
+def hostile(tmp_path_factory, request):
+    from btfrig.acquisition.schedule import Schedule
+    from btfrig.sim.scene import Scene
+
+    base = tmp_path_factory.mktemp("hostile")
+    scene = Scene.model_validate({"name": "hostile", "seed": 2, "effects": ["sensor_noise"],
+                                  "sample": {"material": {"diffuse": {"kind": "checker", "scale_mm": 8.0}}},
+                                  "camera": {"resolution": [160, 160], "focal_px": 1000.0, "distance_mm": 600.0}})
+    sch = Schedule.model_validate({"name": "hostile-2x2",
+                                   "views": {"kind": "rings", "theta_deg": [0.0, 40.0], "n_phi": [1, 1]},
+                                   "lights": {"kind": "rings", "theta_deg": [10.0, 45.0], "n_phi": [1, 1]},
+                                   "exposure": {"bracket_s": [0.02, 0.08]},
+                                   "output": {"resolution_px": 8, "dtype": "float32"}})
+    folder = pipeline.create_scan(base / "scan", sch, scene)
+    pipeline.scan(folder, progress=False)
+    secret = base / "secret"
+    secret.mkdir()
+    for name in ("a.exr", "b.dng", "log", "lock", "dir/x"):
+        (secret / name).parent.mkdir(exist_ok=True)
+        (secret / name).write_bytes(b"secret " + name.encode())
+    recs = folder.read_journal().records
+    # step 0: a record whose EXR is "../secret/a.exr" (the right checksum)
+    r0 = recs[0].as_json()
+    r0["files"][-1] = {"path": "../secret/a.exr", "sha256": hashlib.sha256(b"secret a.exr").hexdigest()}
+    # step 1: an absolute path
+    r1 = recs[1].as_json()
+    r1["files"][0] = {"path": str(secret / "b.dng"), "sha256": hashlib.sha256(b"secret b.dng").hexdigest()}
+    # step 2: its EXR replaced by a symbolic link to a secret file, the record updated to match it
+    exr2 = folder.root / recs[2].files[-1].path
+    exr2.unlink()
+    exr2.symlink_to(secret / "a.exr")
+    r2 = recs[2].as_json()
+    r2["files"][-1]["sha256"] = hashlib.sha256(b"secret a.exr").hexdigest()
+    # step 3: a FIFO where its first raw frame should be
+    dng3 = folder.root / recs[3].files[0].path
+    dng3.unlink()
+    os.mkfifo(dng3)
+    with open(folder.journal_path, "a") as f:
+        for r in (r0, r1, r2):
+            f.write(json.dumps(r) + "\n")
+        f.write(json.dumps({**r0, "step": 7}) + "\n")
+    # a manifest naming outside files (informative fields: never read)
+    man = json.loads(folder.manifest_path.read_text())
+    man["scene_path"] = str(secret / "dir" / "x")
+    man["schedule_path"] = "../secret/dir/x"
+    folder.manifest_path.write_text(json.dumps(man, indent=2))
+    # models/ and truth/ are links out (rectify, fit and truth must not write through them)
+    (folder.root / "models").symlink_to(secret / "dir")
+    return base, folder, secret
+
+
+def traced(cmd: list[str], cwd) -> tuple[int, list[tuple[str, str, str]]]:
+    """Run ``cmd`` under strace: (exit code, [(syscall, path, flags text)] of every file-name call)."""
+    log = cwd / "strace.log"
+    env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1", "BTFRIG_LOCK_DIR": str(cwd / "locks")}
+    p = subprocess.run([STRACE, "-f", "--seccomp-bpf", "-qq", "-s", "4096", "-e", "trace=%file", "-o", str(log), *cmd],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    calls = []
+    for line in log.read_text().splitlines():
+        m = re.match(r"^\d+\s+(\w+)\((.*)$", line)
+        if not m:
+            continue
+        for path in re.findall(r'"((?:[^"\\]|\\.)*)"', m.group(2)):
+            calls.append((m.group(1), path, m.group(2)))
+    log.unlink()
+    return p.returncode, calls, p.stderr
+
+
+def check(calls, base, folder, cwd):
+    outside_folder = []
+    for call, path, args in calls:
+        if not path.startswith("/"):
+            continue                                   # relative names (to a dirfd) come from listing the folder
+        real = os.path.normpath(path)
+        if real.startswith(str(base / "secret")):
+            outside_folder.append((call, path))
+        writes = call in WRITE_CALLS or (call in ("open", "openat") and re.search(r"O_(WRONLY|RDWR|CREAT)", args))
+        if writes and not (real.startswith(str(folder.root)) or real.startswith(str(cwd / "locks"))
+                           or real.startswith(("/dev/", "/proc/"))):
+            outside_folder.append((call, path))
+    assert outside_folder == []
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(STRACE is None, reason="strace is installed by .ci/run; without it the accesses cannot be traced")
+def test_status_verify_resume_and_rectify_stay_inside_a_hostile_folder(hostile, tmp_path):
+    base, folder, secret = hostile
+    cli = [sys.executable, "-m", "btfrig.cli"]
+    before = {p: p.read_bytes() for p in secret.rglob("*") if p.is_file()}
+
+    code, calls, err = traced(cli + ["status", str(folder.root), "--verify", "--json"], tmp_path)
+    assert code == 3, err
+    check(calls, base, folder, tmp_path)
+    code, calls, err = traced(cli + ["verify", str(folder.root), "--json"], tmp_path)
+    assert code == 3, err
+    check(calls, base, folder, tmp_path)
+    # models/ is a link out: resume refuses to write into such a folder, and says why
+    code, calls, err = traced(cli + ["scan", "--resume", str(folder.root), "--quiet"], tmp_path)
+    assert code == 2 and "models: not a directory of the scan folder" in err, err
+    check(calls, base, folder, tmp_path)
+    (folder.root / "models").unlink()
+    # now resume: every refused record is captured again, inside the folder
+    code, calls, err = traced(cli + ["scan", "--resume", str(folder.root), "--quiet"], tmp_path)
+    assert code == 0, err
+    check(calls, base, folder, tmp_path)
+    st = ScanFolder(folder.root).read_journal()
+    assert sorted(st.records) == [0, 1, 2, 3] and all(not folder.verify_record(r) for r in st.records.values())
+    assert not (folder.root / "hdr" / os.path.basename(str(st.records[2].files[-1].path))).is_symlink()
+    code, calls, err = traced(cli + ["rectify", str(folder.root), "--quiet"], tmp_path)
+    assert code == 0, err
+    check(calls, base, folder, tmp_path)
+    assert {p: p.read_bytes() for p in secret.rglob("*") if p.is_file()} == before
