@@ -5,6 +5,8 @@ import tempfile
 import tomllib
 from pathlib import Path
 
+import pytest
+
 from conftest import ROOT, fuzz_settings, mutated_doc, parses_or_refuses
 from hypothesis import given
 from hypothesis import strategies as st
@@ -48,8 +50,9 @@ ops = st.lists(st.tuples(st.sampled_from(["set", "drop", "dup", "insert"]), st.i
                          st.integers(0, 255)), min_size=1, max_size=8)
 
 
-@fuzz_settings(60)
-@given(kind=st.sampled_from(sorted(KINDS)), data=st.data())
+@pytest.mark.parametrize("kind", sorted(KINDS))
+@fuzz_settings(25)
+@given(data=st.data())
 def test_any_bytes_in_a_config_file_load_or_are_refused(kind, data):
     model, _ = KINDS[kind]
     raw = data.draw(st.one_of(st.builds(mutate_bytes, st.just(TEXT[kind]), ops), st.binary(max_size=500)))
@@ -60,8 +63,9 @@ def test_any_bytes_in_a_config_file_load_or_are_refused(kind, data):
         assert str(p) in str(val)
 
 
-@fuzz_settings(80)
-@given(kind=st.sampled_from(sorted(KINDS)), data=st.data())
+@pytest.mark.parametrize("kind", sorted(KINDS))
+@fuzz_settings(40)
+@given(data=st.data())
 def test_any_edit_of_a_config_validates_or_is_refused(kind, data):
     model, path = KINDS[kind]
     doc = data.draw(mutated_doc(DOCS[kind]))
