@@ -7,11 +7,10 @@ and ``config_path``. They are imported on first use, so importing a subpackage (
 """
 
 import importlib as _importlib
-import sys as _sys
-import types as _types
 import os as _os
 import signal as _signal
 import sys as _sys
+import types as _types
 
 
 def _interrupted_at_startup(signum, frame):

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Iterator
 
 import numpy as np
 
-from btfrig.acquisition.executor import ScanLog, ScanSummary, completed_steps, run_steps
+from btfrig.acquisition.executor import ScanLog, ScanSummary, run_steps
 from btfrig.acquisition.schedule import Schedule
 from btfrig.calibration.camera import CameraModel
 from btfrig.core.board import FiducialBoard

@@ -293,6 +293,8 @@ class LightController(Heartbeat):
         except (serial.SerialException, OSError) as exc:
             raise DeviceDisconnected(self.name, self.port, f"cannot open port: {exc}") from None
         self.ser.reset_input_buffer()
+        self.heartbeat_error = None         # a reconnect starts afresh (the old heartbeat's fault is history)
+        self._tripped = None
         ident = self.transact("ID?")
         parsed = parse_ident(ident)
         if parsed is None:

@@ -182,3 +182,83 @@ def mutated_doc(doc):
         return out
 
     return strategy()
+
+
+def mutated_bytes(valid, ops=("set", "flip", "drop", "insert", "cut", "word", "dup", "newline"), max_ops: int = 6,
+                  min_ops: int = 0):
+    """One of ``valid`` (bytes) with up to ``max_ops`` edits of the kinds in ``ops``: a byte set or
+    a bit flipped, a byte dropped or inserted, the rest cut off, a 32-bit field set to a large
+    value (an offset, a size, a count), a slice repeated, a line end inserted: the faults a
+    serial line or a damaged file really shows."""
+    from hypothesis import strategies as st
+
+    def apply(data: bytes, edits) -> bytes:
+        b = bytearray(data)
+        for kind, pos, val in edits:
+            if not b and kind != "insert":
+                break
+            i = pos % (len(b) + 1) if kind == "insert" else pos % len(b)
+            if kind == "set":
+                b[i] = val
+            elif kind == "flip":
+                b[i] ^= 1 << (val % 8)
+            elif kind == "drop":
+                del b[i]
+            elif kind == "insert":
+                b.insert(i, val)
+            elif kind == "cut":
+                del b[i:]
+            elif kind == "word":
+                b[i:i + 4] = ((val * 2654435761) & 0xFFFFFFFF).to_bytes(4, "little")
+            elif kind == "dup":
+                b[i:i] = b[i:i + val]
+            elif kind == "newline":
+                b.insert(i, 10)
+        return bytes(b)
+
+    edits = st.lists(st.tuples(st.sampled_from(list(ops)), st.integers(0, 1 << 20), st.integers(0, 255)),
+                     min_size=min_ops, max_size=max_ops)
+    return st.builds(apply, st.sampled_from(list(valid)), edits)
+
+
+SIM_SCENE = """
+name = "small"
+seed = 5
+effects = ["specular", "sensor_noise", "saturation"]
+[sample.material.diffuse]
+kind = "{texture}"
+scale_mm = 7.0
+[camera]
+resolution = [96, 96]
+focal_px = 540.0
+distance_mm = 600.0
+"""
+SIM_SCHEDULE = """
+name = "small-{nv}x{nl}"
+[views]
+kind = "rings"
+theta_deg = [0.0, 45.0]
+n_phi = [1, {nv1}]
+[lights]
+kind = "rings"
+theta_deg = [15.0, 60.0]
+n_phi = [1, {nl1}]
+phi0_deg = 45.0
+[exposure]
+bracket_s = [0.02, 0.08]
+[output]
+resolution_px = 8
+dtype = "float32"
+"""
+
+
+def sim_job(d, executor: str = "retries = 0\nmin_free_mb = 1\ntime_scale = 200.0\n", views: int = 3,
+            lights: int = 3, texture: str = "checker"):
+    """A small job on configs/sim-rig.toml (drivers and emulators): a 96 px camera, ``views`` x
+    ``lights`` steps (1 + n on two rings each), two exposures; returns the job file."""
+    (d / "scene.toml").write_text(SIM_SCENE.format(texture=texture))
+    (d / "schedule.toml").write_text(SIM_SCHEDULE.format(nv=views, nl=lights, nv1=views - 1, nl1=lights - 1))
+    job = d / "job.toml"
+    job.write_text(f'rig = "{ROOT}/configs/sim-rig.toml"\nschedule = "schedule.toml"\nscene = "scene.toml"\n'
+                   f"[executor]\n{executor}")
+    return job

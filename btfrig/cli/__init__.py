@@ -15,19 +15,17 @@ bars, notes and errors go to stderr.
 
 from __future__ import annotations
 
-import os
+import argparse
+import importlib
+import json
+import math
 import signal
 import sys
+import threading
+import traceback
 
-import argparse  # noqa: E402 - after the start-up signal handlers
-import importlib  # noqa: E402
-import json  # noqa: E402
-import math  # noqa: E402
-import threading  # noqa: E402
-import traceback  # noqa: E402
-
-from btfrig import __version__  # noqa: E402
-from btfrig.core.errors import EXIT_CODES, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_NO_SPACE, EXIT_USAGE, BtfrigError  # noqa: E402
+from btfrig import __version__
+from btfrig.core.errors import EXIT_CODES, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_NO_SPACE, EXIT_USAGE, BtfrigError
 
 # One module per group of subcommands; each defines register(subparsers).
 COMMAND_MODULES = [

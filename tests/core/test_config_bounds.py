@@ -14,7 +14,7 @@ from btfrig.acquisition.schedule import Schedule, load_schedule
 from btfrig.cli import main
 from btfrig.core.config import ConfigError
 from btfrig.core.schema import field_rows
-from btfrig.job import JobFile, load_job
+from btfrig.job import JobFile
 from btfrig.rig.config import RigConfig, load_rig_config
 from btfrig.sim.scene import Scene, load_scene
 

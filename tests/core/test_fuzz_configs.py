@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import ROOT, fuzz_settings, mutated_doc, parses_or_refuses
+from conftest import ROOT, fuzz_settings, mutated_bytes, mutated_doc, parses_or_refuses
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -29,33 +29,13 @@ DOCS = {k: tomllib.loads(t.decode()) for k, t in TEXT.items()}
 TMP = Path(tempfile.mkdtemp(prefix="btfrig-fuzz-config-"))
 
 
-def mutate_bytes(data: bytes, ops) -> bytes:
-    b = bytearray(data)
-    for kind, pos, val in ops:
-        if not b:
-            break
-        i = pos % len(b)
-        if kind == "set":
-            b[i] = val
-        elif kind == "drop":
-            del b[i]
-        elif kind == "dup":                       # repeat a slice (duplicated keys and tables)
-            b[i:i] = b[i:i + val]
-        else:
-            b.insert(i, val)
-    return bytes(b)
-
-
-ops = st.lists(st.tuples(st.sampled_from(["set", "drop", "dup", "insert"]), st.integers(0, 10_000),
-                         st.integers(0, 255)), min_size=1, max_size=8)
-
-
 @pytest.mark.parametrize("kind", sorted(KINDS))
 @fuzz_settings(25)
 @given(data=st.data())
 def test_any_bytes_in_a_config_file_load_or_are_refused(kind, data):
     model, _ = KINDS[kind]
-    raw = data.draw(st.one_of(st.builds(mutate_bytes, st.just(TEXT[kind]), ops), st.binary(max_size=500)))
+    raw = data.draw(st.one_of(mutated_bytes([TEXT[kind]], ops=("set", "drop", "dup", "insert"), min_ops=1, max_ops=8),
+                              st.binary(max_size=500)))
     p = TMP / f"{kind}.toml"
     p.write_bytes(raw)
     res, val = parses_or_refuses(f"config.{kind}.bytes", load_config, p, model, max_bytes=32 << 20)

@@ -5,7 +5,7 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-from conftest import fuzz_settings, parses_or_refuses
+from conftest import fuzz_settings, mutated_bytes, parses_or_refuses
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -17,29 +17,8 @@ write_exr_atomic(_src, np.random.default_rng(0).random((12, 16, 3), np.float32),
 EXR = _src.read_bytes()
 
 
-def mutate(data: bytes, ops) -> bytes:
-    b = bytearray(data)
-    for kind, pos, val in ops:
-        if not b:
-            break
-        i = pos % len(b)
-        if kind == "set":
-            b[i] = val
-        elif kind == "cut":
-            del b[i:]
-        elif kind == "big":                     # a large 32-bit integer (a window bound, a count)
-            b[i:i + 4] = (0x7F000000 + val).to_bytes(4, "little")
-        else:
-            b.insert(i, val)
-    return bytes(b)
-
-
-ops = st.lists(st.tuples(st.sampled_from(["set", "cut", "big", "insert"]), st.integers(0, len(EXR)),
-                         st.integers(0, 255)), min_size=1, max_size=6)
-
-
 @fuzz_settings(150)
-@given(data=st.one_of(st.builds(mutate, st.just(EXR), ops), st.binary(max_size=1000)))
+@given(data=st.one_of(mutated_bytes([EXR], ops=("set", "cut", "word", "insert"), min_ops=1), st.binary(max_size=1000)))
 def test_a_damaged_exr_is_read_or_refused(data):
     p = TMP / "f.exr"
     p.write_bytes(data)

@@ -2,14 +2,13 @@
 bytes or edit end in a typed value or a ScanFolderError (and the readers built on them, status
 and verify, in a report or a BtfrigError); nothing is written."""
 
-import copy
 import hashlib
 import json
 import shutil
 import tempfile
 from pathlib import Path
 
-from conftest import fuzz_settings, mutated_doc, parses_or_refuses
+from conftest import fuzz_settings, mutated_bytes, mutated_doc, parses_or_refuses
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -47,26 +46,8 @@ MANIFEST_BYTES = FOLDER.manifest_path.read_bytes()
 LINES = [json.dumps(r).encode() for r in RECORDS]
 
 
-def mutate(data: bytes, ops) -> bytes:
-    b = bytearray(data)
-    for kind, pos, val in ops:
-        if not b:
-            break
-        i = pos % len(b)
-        if kind == "set":
-            b[i] = val
-        elif kind == "cut":
-            del b[i:]
-        elif kind == "newline":
-            b.insert(i, 10)
-        else:
-            del b[i]
-    return bytes(b)
-
-
-ops = st.lists(st.tuples(st.sampled_from(["set", "cut", "newline", "drop"]), st.integers(0, 5000), st.integers(0, 255)),
-               max_size=4)
-line = st.one_of(st.sampled_from(LINES), st.builds(mutate, st.sampled_from(LINES), ops),
+edits = dict(ops=("set", "cut", "newline", "drop"), max_ops=4)
+line = st.one_of(st.sampled_from(LINES), mutated_bytes(LINES, **edits),
                  st.sampled_from(RECORDS).flatmap(mutated_doc).map(lambda d: json.dumps(d).encode()),
                  st.binary(max_size=200))
 journal = st.tuples(st.lists(line, max_size=6), st.booleans()).map(
@@ -93,7 +74,7 @@ def test_any_journal_is_read_or_refused_and_nothing_is_written(data):
 
 @fuzz_settings(100)
 @given(doc=st.one_of(mutated_doc(MANIFEST).map(lambda d: json.dumps(d).encode()),
-                     st.builds(mutate, st.just(MANIFEST_BYTES), ops), st.binary(max_size=300)))
+                     mutated_bytes([MANIFEST_BYTES], **edits), st.binary(max_size=300)))
 def test_any_manifest_is_read_or_refused(doc):
     root = BASE / "m"
     if not root.exists():

@@ -4,7 +4,7 @@ a valid CRC), a transaction ends in a value or a DeviceError, never another exce
 
 from unittest import mock
 
-from conftest import fuzz_settings, parses_or_refuses
+from conftest import fuzz_settings, mutated_bytes, parses_or_refuses
 from dynamixel_sdk import PortHandler
 from hypothesis import given
 from hypothesis import strategies as st
@@ -65,31 +65,16 @@ VALID = [status(1, 0, (4096).to_bytes(4, "little")), status(1, 0, bytes([0x44, 0
          status(2, 0, b"\x01\x02\x03\x04"), status(1, 4, b""), status(1, 0, b"\xff\xff\xfd\xfd\x00\x00")]
 
 
-def mutate(data: bytes, ops, fix_crc: bool) -> bytes:
-    b = bytearray(data)
-    for kind, pos, val in ops:
-        if not b:
-            break
-        i = pos % len(b)
-        if kind == "set":
-            b[i] = val
-        elif kind == "drop":
-            del b[i]
-        elif kind == "insert":
-            b.insert(i, val)
-        elif kind == "cut":
-            del b[i:]
-        elif kind == "length" and len(b) > 6:      # declare another length
-            b[5], b[6] = val, (pos >> 4) & 0xFF
-    if fix_crc and len(b) > 2:                      # a valid CRC over whatever the bytes now are
-        c = crc16(b[:-2])
-        b[-2:] = bytes([c & 0xFF, c >> 8])
-    return bytes(b)
+def with_crc(data: bytes) -> bytes:
+    """The same bytes with a valid CRC over them (so the receiver's checks after the CRC run)."""
+    if len(data) <= 2:
+        return data
+    c = crc16(data[:-2])
+    return data[:-2] + bytes([c & 0xFF, c >> 8])
 
 
-ops = st.lists(st.tuples(st.sampled_from(["set", "drop", "insert", "cut", "length"]), st.integers(0, 4000),
-                         st.integers(0, 255)), max_size=5)
-packet = st.builds(mutate, st.sampled_from(VALID), ops, st.booleans())
+packet = st.tuples(mutated_bytes(VALID, ops=("set", "drop", "insert", "cut", "word"), max_ops=5), st.booleans()).map(
+    lambda t: with_crc(t[0]) if t[1] else t[0])
 stream = st.one_of(st.lists(packet, min_size=0, max_size=4).map(b"".join), st.binary(max_size=200))
 
 

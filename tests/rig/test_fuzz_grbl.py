@@ -1,8 +1,7 @@
 """Fuzzing the GRBL reply parsers and the driver's read path: any line, any byte stream from the
 controller ends in a value or a DeviceError (no other exception, no hang, bounded memory)."""
 
-import pytest
-from conftest import fuzz_settings, parses_or_refuses
+from conftest import fuzz_settings, mutated_bytes, parses_or_refuses
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -15,27 +14,9 @@ VALID = [b"ok", b"error:9", b"ALARM:1", b"[MSG:'$H'|'$X' to unlock]", b"Grbl 1.1
 
 
 def mutated(valid: list[bytes]):
-    """A valid line, then bytes flipped, dropped, inserted or the line cut: the faults a serial
-    line really produces, plus arbitrary bytes."""
-    def mutate(data: bytes, ops) -> bytes:
-        b = bytearray(data)
-        for kind, pos, val in ops:
-            if not b and kind != "insert":
-                continue
-            i = pos % (len(b) + 1) if kind == "insert" else pos % len(b)
-            if kind == "flip":
-                b[i] ^= 1 << (val % 8)
-            elif kind == "drop":
-                del b[i]
-            elif kind == "insert":
-                b.insert(i, val)
-            else:
-                del b[i:]
-        return bytes(b)
-
-    ops = st.lists(st.tuples(st.sampled_from(["flip", "drop", "insert", "cut"]), st.integers(0, 300),
-                             st.integers(0, 255)), max_size=6)
-    return st.one_of(st.builds(mutate, st.sampled_from(valid), ops), st.binary(max_size=300))
+    """A valid line with bytes flipped, dropped, inserted or the line cut (the faults a serial line
+    really produces), or arbitrary bytes."""
+    return st.one_of(mutated_bytes(valid, ops=("flip", "drop", "insert", "cut")), st.binary(max_size=300))
 
 
 @fuzz_settings(300)

@@ -6,7 +6,7 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-from conftest import fuzz_settings, parses_or_refuses
+from conftest import fuzz_settings, mutated_bytes, parses_or_refuses
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -18,26 +18,7 @@ DNG = dng_bytes(RNG.integers(256, 16383, (24, 32), dtype=np.uint16), "RGGB", 256
 TMP = Path(tempfile.mkdtemp(prefix="btfrig-fuzz-raw-"))
 
 
-def mutate(data: bytes, ops) -> bytes:
-    b = bytearray(data)
-    for kind, pos, val in ops:
-        if not b:
-            break
-        i = pos % len(b)
-        if kind == "set":
-            b[i] = val
-        elif kind == "word":                     # a 32-bit field (an offset, a count, a size)
-            b[i:i + 4] = struct.pack("<I", (val * 2654435761) & 0xFFFFFFFF)
-        elif kind == "cut":
-            del b[i:]
-        else:
-            b.insert(i, val)
-    return bytes(b)
-
-
-ops = st.lists(st.tuples(st.sampled_from(["set", "word", "cut", "insert"]), st.integers(0, len(DNG)),
-                         st.integers(0, 255)), min_size=1, max_size=6)
-files = st.one_of(st.builds(mutate, st.just(DNG), ops), st.binary(max_size=2000))
+files = st.one_of(mutated_bytes([DNG], ops=("set", "word", "cut", "insert"), min_ops=1), st.binary(max_size=2000))
 
 
 def decode_and_demosaic(path: Path):

@@ -12,50 +12,16 @@ import subprocess
 import sys
 
 import pytest
-from conftest import ROOT
+from conftest import ROOT, sim_job
 
 from btfrig import pipeline
 from btfrig.cli import main
 from btfrig.formats.scan import ScanFolder
 
-SCENE = """
-name = "disk"
-seed = 4
-effects = ["specular", "sensor_noise", "saturation"]
-[sample.material.diffuse]
-kind = "blobs"
-scale_mm = 5.0
-[camera]
-resolution = [96, 96]
-focal_px = 540.0
-distance_mm = 600.0
-"""
-SCHEDULE = """
-name = "disk-2x2"
-[views]
-kind = "rings"
-theta_deg = [0.0, 40.0]
-n_phi = [1, 1]
-[lights]
-kind = "rings"
-theta_deg = [15.0, 60.0]
-n_phi = [1, 1]
-[exposure]
-bracket_s = [0.02, 0.08]
-[output]
-resolution_px = 8
-dtype = "float32"
-"""
-
-
 @pytest.fixture
 def job(tmp_path):
-    (tmp_path / "scene.toml").write_text(SCENE)
-    (tmp_path / "schedule.toml").write_text(SCHEDULE)
-    p = tmp_path / "job.toml"
-    p.write_text(f'rig = "{ROOT}/configs/sim-rig.toml"\nschedule = "schedule.toml"\nscene = "scene.toml"\n'
-                 "[executor]\nretries = 2\nbackoff_s = 0.01\nmin_free_mb = 1\ntime_scale = 200.0\n")
-    return p
+    return sim_job(tmp_path, "retries = 2\nbackoff_s = 0.01\nmin_free_mb = 1\ntime_scale = 200.0\n", views=2, lights=2,
+                   texture="blobs")
 
 
 def checksums(folder) -> dict:

@@ -12,51 +12,14 @@ import sys
 import time
 
 import pytest
-from conftest import ROOT
+from conftest import ROOT, sim_job
 
 from btfrig.cli import main
 from btfrig.formats.scan import ScanFolder
 
-SCENE = """
-name = "signals"
-seed = 5
-effects = ["specular", "sensor_noise", "saturation"]
-[sample.material.diffuse]
-kind = "checker"
-scale_mm = 8.0
-[camera]
-resolution = [96, 96]
-focal_px = 540.0
-distance_mm = 600.0
-"""
-
-SCHEDULE = """
-name = "signals-3x3"
-[views]
-kind = "rings"
-theta_deg = [0.0, 45.0]
-n_phi = [1, 2]
-[lights]
-kind = "rings"
-theta_deg = [15.0, 60.0]
-n_phi = [1, 2]
-phi0_deg = 45.0
-[exposure]
-bracket_s = [0.02, 0.08]
-[output]
-resolution_px = 8
-dtype = "float32"
-"""
-
-
 @pytest.fixture
 def job(tmp_path):
-    (tmp_path / "scene.toml").write_text(SCENE)
-    (tmp_path / "schedule.toml").write_text(SCHEDULE)
-    p = tmp_path / "job.toml"
-    p.write_text(f'rig = "{ROOT}/configs/sim-rig.toml"\nschedule = "schedule.toml"\nscene = "scene.toml"\n'
-                 "[executor]\nretries = 0\nmin_free_mb = 1\ntime_scale = 200.0\n")
-    return p
+    return sim_job(tmp_path)
 
 
 # where the signal arrives: (module attribute path, call number on which it is sent)
@@ -64,10 +27,10 @@ MOMENTS = [
     ("btfrig.job.load_job", 1),                                   # start-up: reading the configs
     ("btfrig.rig.hardware.DeviceRig.connect", 1),                 # opening the ports
     ("btfrig.rig.grbl.GrblGantry.home", 1),                       # homing
-    ("btfrig.rig.grbl.GrblGantry.wait_idle", 3),                  # the gantry moving
+    ("btfrig.rig.grbl.GrblGantry.wait_idle", 2),                  # the gantry moving (after homing)
     ("btfrig.rig.dynamixel.DxlServo.wait", 4),                    # a servo moving
     ("btfrig.rig.lights.LightController.solo", 2),                # switching a light on
-    ("btfrig.sim.camera.SimCamera.capture", 3),                   # an exposure
+    ("btfrig.sim.camera.SimCamera.expose", 3),                    # an exposure
     ("btfrig.core.io._fsync_file", 5),                            # an image written, not yet renamed
     ("btfrig.formats.scan.ScanFolder.append_record", 2),          # the journal append
 ]
