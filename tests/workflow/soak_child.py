@@ -106,13 +106,13 @@ class Harness:
         fault = {"kind": kind, "device": detail, "step_no": self.steps}
         # a device fault acts on this step; the camera's at its next frame (this step too); a full
         # disk at the next disk check and ENOSPC at the next append (each then ends the run)
-        self.pending.append({**fault, "fired": kind not in STOPS})
+        self.pending.append({**fault, "fired": None if kind in STOPS else time.time()})
         self.log(event="fault", **fault)
 
     def fire(self, kind: str) -> None:
         for f in self.pending:
-            if f["kind"] == kind:
-                f["fired"] = True
+            if f["kind"] == kind and f["fired"] is None:
+                f["fired"] = time.time()
 
     def heal(self) -> None:
         """The executor is recovering: the transient causes pass (cable back, jam cleared)."""
@@ -123,11 +123,14 @@ class Harness:
             except Exception as exc:  # noqa: BLE001 - a heal that fails shows as an unsurvived fault
                 self.log(event="heal_failed", error=f"{type(exc).__name__}: {exc}")
 
-    def after_append(self) -> None:
+    def after_append(self, t_start: float) -> None:
+        """A step was journaled: the faults that fired before that step began are survived (the
+        run went on past them; a step already in flight when a fault ended the run does not count)."""
         self.steps += 1
-        for f in [f for f in self.pending if f["fired"]]:
+        done = [f for f in self.pending if f["fired"] is not None and t_start > f["fired"]]
+        for f in done:
             self.log(event="survived", **{k: v for k, v in f.items() if k != "fired"})
-        self.pending = [f for f in self.pending if not f["fired"]]
+        self.pending = [f for f in self.pending if f not in done]
         self.log(event="step", rss=rss_bytes())
 
 
@@ -195,7 +198,7 @@ def install(h: Harness) -> None:
             h.fire("enospc")
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(self.journal_path))
         out = real_append(self, record)
-        h.after_append()
+        h.after_append(float(out.t_start))
         return out
 
     ScanFolder.append_record = append_record

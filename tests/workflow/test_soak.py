@@ -125,6 +125,11 @@ def summarise(events: Path, run: dict, ref_seconds: float) -> dict:
             "time_lost_s": round(run["seconds"] - ref_seconds, 1), "rss_mb": [round(r / 2**20, 1) for r in rss]}
 
 
+def rss_mb() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
 def memory_growth(rss_mb: list[float]) -> tuple[float, float]:
     """(MB growth from the first tenth of the steps to the last tenth, MB per 1000 steps by a
     least-squares slope over the second half)."""
@@ -142,10 +147,24 @@ def run_soak(tmp_path: Path, n_views: int, n_lights: int, px: int, p_fault: floa
              seed: int) -> dict:
     job = write_job(tmp_path / "job", n_views, n_lights, px, scale=500.0)
     ref = tmp_path / "ref"
-    t = time.monotonic()
     from btfrig.cli import main
+    from btfrig.formats.scan import ScanFolder as SF
 
-    assert main(["scan", str(job), "--out", str(ref), "--quiet"]) == 0        # the fault-free night
+    # the fault-free night, in this process: its memory is sampled after every journaled step
+    # (one process over the whole night: the "flat memory" figure)
+    rss, real_append = [], SF.append_record
+
+    def sampled(self, record):
+        out = real_append(self, record)
+        rss.append(rss_mb())
+        return out
+
+    SF.append_record = sampled
+    t = time.monotonic()
+    try:
+        assert main(["scan", str(job), "--out", str(ref), "--quiet"]) == 0
+    finally:
+        SF.append_record = real_append
     ref_seconds = time.monotonic() - t
     out, events = tmp_path / "night", tmp_path / "night.jsonl"
     run = night(job, out, events, seed, p_fault, kills, max_stops, random.Random(seed))
@@ -156,17 +175,22 @@ def run_soak(tmp_path: Path, n_views: int, n_lights: int, px: int, p_fault: floa
     files = sorted(str(q.relative_to(out)) for q in out.rglob("*") if q.suffix in (".dng", ".exr"))
     assert files == sorted(str(q.relative_to(ref)) for q in ref.rglob("*") if q.suffix in (".dng", ".exr"))
     assert not list(out.rglob(".*.tmp-*"))
-    return summarise(events, run, ref_seconds)
+    s = summarise(events, run, ref_seconds)
+    s["fault_free_rss_mb"] = rss
+    return s
 
 
 def report(s: dict, title: str) -> None:
-    growth, slope = memory_growth(s["rss_mb"]) if s["rss_mb"] else (0.0, 0.0)
+    growth, slope = memory_growth(s["fault_free_rss_mb"]) if s["fault_free_rss_mb"] else (0.0, 0.0)
+    ng, ns = memory_growth(s["rss_mb"]) if s["rss_mb"] else (0.0, 0.0)
     lines = [f"{title}: {s['faults_injected']} faults injected, {s['faults_survived_in_run']} survived within "
              f"their run, {s['faults_ending_a_run']} ended a run and were resumed from; {s['resumes']} resumes "
              f"({s['kill9']} after kill -9), exit codes {s['exit_codes']}",
              f"  time {s['time_s']} s vs {s['fault_free_s']} s fault-free: {s['time_lost_s']} s lost",
-             f"  memory over {s['steps_logged']} steps: {growth:+.1f} MB first to last tenth, "
-             f"{slope:+.2f} MB per 1000 steps (second half)"]
+             f"  memory of one process over the fault-free night ({len(s['fault_free_rss_mb'])} steps, "
+             f"{min(s['fault_free_rss_mb'], default=0):.0f}-{max(s['fault_free_rss_mb'], default=0):.0f} MB RSS): "
+             f"{growth:+.1f} MB first to last tenth, {slope:+.2f} MB per 1000 steps (second half)",
+             f"  the faulted night's runs ({s['steps_logged']} steps journaled): {ng:+.1f} MB first to last tenth"]
     lines += [f"  {k:14s} injected {v['injected']:4d}  survived in run {v['survived_in_run']:4d}  "
               f"ended a run {v['ended_run_then_resumed']:4d}" for k, v in s["faults_by_kind"].items()]
     print("\n" + "\n".join(lines))
@@ -186,6 +210,6 @@ def test_long_soak_night(tmp_path):
     s = run_soak(tmp_path, n_views=nv, n_lights=max(2, n // nv), px=32, p_fault=0.03, kills=5, max_stops=4, seed=23)
     report(s, "long soak")
     (Path(os.environ.get("BTFRIG_SOAK_REPORT", tmp_path / "soak.json"))).write_text(json.dumps(s, indent=2))
-    growth, slope = memory_growth(s["rss_mb"])
-    assert s["faults_injected"] >= 20
-    assert slope < 5.0, f"memory grows {slope:.1f} MB per 1000 steps"
+    growth, slope = memory_growth(s["fault_free_rss_mb"])
+    assert s["faults_injected"] >= 20 and s["kill9"] >= 1
+    assert slope < 5.0 and growth < 20.0, f"memory grows {growth:.1f} MB, {slope:.1f} MB per 1000 steps"
