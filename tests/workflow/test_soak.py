@@ -84,14 +84,22 @@ def night(job, out, events, seed, p_fault, kills: int, max_stops: int, rng: rand
     t0 = time.monotonic()
     codes, killed, resume = [], 0, False
     while len(codes) < max_runs:
+        before, exits = logged(events, "step"), logged(events, "exit")
         proc = child(job, out, events, seed, p_fault, max_stops, resume)
-        if killed < kills and rng.random() < 0.6:
-            deadline = time.monotonic() + rng.uniform(2.0, 8.0)
+        if killed < kills and killed == 0:
+            # the first kill -9 lands mid-capture: soon after this run journaled its first step
+            while proc.poll() is None and logged(events, "step") == before:
+                time.sleep(0.02)
+            time.sleep(rng.uniform(0.0, 0.3))
+        elif killed < kills and rng.random() < 0.6:
+            deadline = time.monotonic() + rng.uniform(2.0, 8.0)      # any moment, start-up included
             while proc.poll() is None and time.monotonic() < deadline:
                 time.sleep(0.05)
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGKILL)
-                killed += 1
+        else:
+            proc.wait(timeout=3600)
+        if proc.poll() is None and logged(events, "exit") == exits:     # (not a run already ending)
+            proc.send_signal(signal.SIGKILL)
+            killed += 1
         _, err = proc.communicate(timeout=3600)
         codes.append(proc.returncode)
         assert "Traceback" not in err, err
@@ -100,6 +108,13 @@ def night(job, out, events, seed, p_fault, kills: int, max_stops: int, rng: rand
             break
         resume = (out / "manifest.json").exists()
     return {"codes": codes, "kills": killed, "seconds": time.monotonic() - t0}
+
+
+def logged(events: Path, event: str) -> int:
+    try:
+        return events.read_text().count(f'"event": "{event}"')
+    except FileNotFoundError:
+        return 0
 
 
 def summarise(events: Path, run: dict, ref_seconds: float) -> dict:
@@ -117,6 +132,7 @@ def summarise(events: Path, run: dict, ref_seconds: float) -> dict:
     rss = [e["rss"] for e in evs if e["event"] == "step"]
     return {"faults_injected": len(faults), "faults_survived_in_run": len(survived),
             "faults_ending_a_run": len(ended),
+            "faults_cut_short_by_kill9": len(faults) - len(survived) - len(ended),
             "faults_by_kind": {k: {"injected": v[0], "survived_in_run": v[1], "ended_run_then_resumed": v[2]}
                                for k, v in sorted(by_kind.items())},
             "runs": len(run["codes"]), "resumes": len(run["codes"]) - 1, "kill9": run["kills"],
@@ -182,14 +198,17 @@ def run_soak(tmp_path: Path, n_views: int, n_lights: int, px: int, p_fault: floa
 
 def report(s: dict, title: str) -> None:
     growth, slope = memory_growth(s["fault_free_rss_mb"]) if s["fault_free_rss_mb"] else (0.0, 0.0)
-    ng, ns = memory_growth(s["rss_mb"]) if s["rss_mb"] else (0.0, 0.0)
+    ng, _ = memory_growth(s["rss_mb"]) if s["rss_mb"] else (0.0, 0.0)
+    per_1000 = f"{slope:+.2f} MB per 1000 steps (second half)" if len(s["fault_free_rss_mb"]) >= 200 \
+        else "too few steps for a slope"
     lines = [f"{title}: {s['faults_injected']} faults injected, {s['faults_survived_in_run']} survived within "
-             f"their run, {s['faults_ending_a_run']} ended a run and were resumed from; {s['resumes']} resumes "
+             f"their run, {s['faults_ending_a_run']} ended a run and were resumed from, {s['faults_cut_short_by_kill9']} "
+             f"were pending when a kill -9 came; {s['resumes']} resumes "
              f"({s['kill9']} after kill -9), exit codes {s['exit_codes']}",
              f"  time {s['time_s']} s vs {s['fault_free_s']} s fault-free: {s['time_lost_s']} s lost",
              f"  memory of one process over the fault-free night ({len(s['fault_free_rss_mb'])} steps, "
              f"{min(s['fault_free_rss_mb'], default=0):.0f}-{max(s['fault_free_rss_mb'], default=0):.0f} MB RSS): "
-             f"{growth:+.1f} MB first to last tenth, {slope:+.2f} MB per 1000 steps (second half)",
+             f"{growth:+.1f} MB first to last tenth, {per_1000}",
              f"  the faulted night's runs ({s['steps_logged']} steps journaled): {ng:+.1f} MB first to last tenth"]
     lines += [f"  {k:14s} injected {v['injected']:4d}  survived in run {v['survived_in_run']:4d}  "
               f"ended a run {v['ended_run_then_resumed']:4d}" for k, v in s["faults_by_kind"].items()]
@@ -198,9 +217,9 @@ def report(s: dict, title: str) -> None:
 
 @pytest.mark.slow
 def test_short_soak_night_ends_identical_to_a_fault_free_run(tmp_path):
-    s = run_soak(tmp_path, n_views=2, n_lights=3, px=40, p_fault=0.7, kills=1, max_stops=1, seed=17)
+    s = run_soak(tmp_path, n_views=2, n_lights=3, px=40, p_fault=0.3, kills=1, max_stops=1, seed=17)
     report(s, "short soak")
-    assert s["faults_injected"] >= 3 and s["resumes"] >= 1
+    assert s["faults_injected"] >= 2 and s["resumes"] >= 2 and s["kill9"] == 1
 
 
 @pytest.mark.soak
