@@ -109,8 +109,8 @@ def check(calls, base, folder, cwd):
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(STRACE is None, reason="strace is installed by .ci/run; without it the accesses cannot be traced")
 def test_status_verify_resume_and_rectify_stay_inside_a_hostile_folder(hostile, tmp_path):
+    assert STRACE is not None, "strace is not installed (apt-get install strace; .ci/run installs it)"
     base, folder, secret = hostile
     cli = [sys.executable, "-m", "btfrig.cli"]
     before = {p: p.read_bytes() for p in secret.rglob("*") if p.is_file()}

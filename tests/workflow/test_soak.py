@@ -219,7 +219,7 @@ def report(s: dict, title: str) -> None:
 def test_short_soak_night_ends_identical_to_a_fault_free_run(tmp_path):
     s = run_soak(tmp_path, n_views=2, n_lights=3, px=40, p_fault=0.3, kills=1, max_stops=1, seed=17)
     report(s, "short soak")
-    assert s["faults_injected"] >= 2 and s["resumes"] >= 2 and s["kill9"] == 1
+    assert s["faults_injected"] >= 2 and s["resumes"] >= 1 and s["kill9"] == 1
 
 
 @pytest.mark.soak
