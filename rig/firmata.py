@@ -428,8 +428,13 @@ class FirmataLights(Heartbeat):
         for (arc, led), pin in sorted(self.pins.of_led.items()):
             m = self._query(sysex(PIN_STATE_QUERY, pin), lambda m, pin=pin: m.kind == "pin_state" and m.args[0] == pin,
                             f"pin state of pin {pin}")
+            top = 255 if self.cfg.pwm else 1
+            if m.args[2] > top:
+                raise ProtocolError(self.name, self.port, f"pin {pin} (arc {arc}, LED {led}) reads back value "
+                                    f"{m.args[2]}, outside 0..{top} for {'a PWM' if self.cfg.pwm else 'a digital'} pin",
+                                    m.raw)
             if m.args[2]:
-                on[(arc, led)] = m.args[2] / (255.0 if self.cfg.pwm else 1.0)
+                on[(arc, led)] = m.args[2] / top
         return {"on": on, "flags": []}
 
     def temperatures(self) -> list[float]:
