@@ -18,9 +18,12 @@ from btfrig.job import JobFile
 from btfrig.rig.config import RigConfig
 from btfrig.sim.scene import Scene
 
-KINDS = {
+KINDS = {     # every kind, seeded from a shipped config of each rig topology and schedule kind
     "rig": (RigConfig, ROOT / "configs" / "sim-rig.toml"),
+    "rig.dome": (RigConfig, ROOT / "configs" / "dome-rig.toml"),
+    "rig.firmata": (RigConfig, ROOT / "configs" / "firmata-rig.toml"),
     "schedule": (Schedule, ROOT / "configs" / "schedules" / "demo-9x9.toml"),
+    "schedule.dome151": (Schedule, ROOT / "configs" / "schedules" / "dome151.toml"),
     "scene": (Scene, ROOT / "configs" / "scenes" / "lacquered-wood.toml"),
     "job": (JobFile, ROOT / "configs" / "real-scan.toml"),
 }
@@ -50,7 +53,7 @@ def test_any_edit_of_a_config_validates_or_is_refused(kind, data):
     model, path = KINDS[kind]
     doc = data.draw(mutated_doc(DOCS[kind]))
     res, val = parses_or_refuses(f"config.{kind}.tree", validate_config, doc, model, path, max_bytes=32 << 20)
-    if res == "value" and kind == "schedule":
+    if res == "value" and kind.startswith("schedule"):
         parses_or_refuses("config.schedule.steps", val.steps, max_bytes=256 << 20)
 
 
