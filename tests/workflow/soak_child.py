@@ -215,7 +215,7 @@ def main() -> int:
     install(h)
     from btfrig.cli import main as cli
 
-    code = cli(["scan", "--resume", out, "--quiet"] if resume else ["scan", job, "--out", out, "--quiet"])
+    code = cli(["scan", "--resume", out, "--quiet"] if resume else ["scan", job, "--out", out, "--quiet", "--oracle-calibration"])
     for f in h.pending:
         h.log(event="ended_run", code=code, **{k: v for k, v in f.items() if k != "fired"})
     h.log(event="exit", code=code, rss=rss_bytes())

@@ -48,14 +48,14 @@ def test_a_file_size_limit_is_exit_4_and_the_scan_resumes_identically(tmp_path, 
     ref = tmp_path / "ref"
     cmd = [sys.executable, "-m", "btfrig.cli", "scan"]
     env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1"}
-    assert subprocess.run(cmd + [str(job), "--out", str(ref), "--quiet"], cwd=ROOT, env=env, timeout=300).returncode == 0
+    assert subprocess.run(cmd + [str(job), "--out", str(ref), "--quiet", "--oracle-calibration"], cwd=ROOT, env=env, timeout=300).returncode == 0
     want = checksums(ref)
     dng = max(p.stat().st_size for p in (ref / "raw").iterdir())
     exr = max(p.stat().st_size for p in (ref / "hdr").iterdir())
     assert exr > dng, (dng, exr)          # the limit below can stop the EXR (C++) after the DNGs (Python)
     for limit, what in ((dng - 1, "raw"), (exr - 1, "hdr")):
         out = tmp_path / f"limited-{what}"
-        p = subprocess.run(cmd + [str(job), "--out", str(out), "--quiet"], cwd=ROOT, env=env, timeout=300,
+        p = subprocess.run(cmd + [str(job), "--out", str(out), "--quiet", "--oracle-calibration"], cwd=ROOT, env=env, timeout=300,
                            preexec_fn=limited(limit), capture_output=True, text=True)
         assert p.returncode == 4, p.stderr
         assert "File too large (EFBIG)" in p.stderr and "resume" in p.stderr and "Traceback" not in p.stderr
@@ -95,7 +95,7 @@ def test_no_space_at_a_write_is_exit_4_and_resumable(tmp_path, job, monkeypatch,
     monkeypatch.setattr(os, "write", lambda fd, data: enospc() if hits(fd) else real_write(fd, data))
     monkeypatch.setattr(io, "_fsync_file", lambda p: enospc() if hits(p) else real_fsync(p))
     out = tmp_path / "s"
-    code = main(["scan", str(job), "--out", str(out), "--quiet"])
+    code = main(["scan", str(job), "--out", str(out), "--quiet", "--oracle-calibration"])
     monkeypatch.setattr(os, "write", real_write)
     monkeypatch.setattr(io, "_fsync_file", real_fsync)
     err = capsys.readouterr().err

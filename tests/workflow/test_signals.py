@@ -61,7 +61,7 @@ def test_a_signal_at_any_moment_is_130_with_the_rig_safe(tmp_path, job, monkeypa
     import btfrig.sim.emulators as emulators
 
     ref = tmp_path / "ref"
-    assert main(["scan", str(job), "--out", str(ref), "--quiet"]) == 0
+    assert main(["scan", str(job), "--out", str(ref), "--quiet", "--oracle-calibration"]) == 0
     want = checksums(ref)
     capsys.readouterr()
 
@@ -91,7 +91,7 @@ def test_a_signal_at_any_moment_is_130_with_the_rig_safe(tmp_path, job, monkeypa
 
         monkeypatch.setattr(owner, name, interrupting)
         before = len(safe_at_stop)
-        args = ["scan", str(job), "--out", str(out), "--quiet"] if not (out / "manifest.json").exists() \
+        args = ["scan", str(job), "--out", str(out), "--quiet", "--oracle-calibration"] if not (out / "manifest.json").exists() \
             else ["scan", "--resume", str(out), "--quiet"]
         code = main(args)
         err = capsys.readouterr().err

@@ -178,7 +178,7 @@ def run_soak(tmp_path: Path, n_views: int, n_lights: int, px: int, p_fault: floa
     SF.append_record = sampled
     t = time.monotonic()
     try:
-        assert main(["scan", str(job), "--out", str(ref), "--quiet"]) == 0
+        assert main(["scan", str(job), "--out", str(ref), "--quiet", "--oracle-calibration"]) == 0
     finally:
         SF.append_record = real_append
     ref_seconds = time.monotonic() - t
