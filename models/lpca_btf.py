@@ -87,7 +87,51 @@ def _local_pca(x: np.ndarray, k: int, seed: int = 0):
     return mu.astype(np.float32), e
 
 
-def _recon_errors(x: np.ndarray, xsq: np.ndarray, mus: np.ndarray, es: np.ndarray) -> np.ndarray:
+def kmeans_pp(x: np.ndarray, xsq: np.ndarray, c: int, rng: np.random.Generator) -> list[int]:
+    """k-means++ seeding: ``c`` row indices of ``x`` (n, D), the first uniform, each further one
+    drawn with probability proportional to its squared distance to the nearest seed so far.
+    ``xsq`` holds the rows' squared norms."""
+    n = len(x)
+    centers = [int(rng.integers(n))]
+    dist = np.maximum(xsq - 2 * x @ x[centers[0]] + xsq[centers[0]], 0)
+    for _ in range(1, c):
+        tot = dist.sum()
+        nxt = int(rng.choice(n, p=dist / tot)) if tot > 0 else int(rng.integers(n))
+        centers.append(nxt)
+        dist = np.minimum(dist, np.maximum(xsq - 2 * x @ x[nxt] + xsq[nxt], 0))
+    return centers
+
+
+def nearest_center(x: np.ndarray, xsq: np.ndarray, cen: np.ndarray) -> np.ndarray:
+    """Index of the nearest of the centres ``cen`` (c, D) for every row of ``x`` (n, D)."""
+    return np.argmin(xsq[:, None] - 2 * x @ cen.T + np.einsum("ij,ij->i", cen, cen)[None], axis=1)
+
+
+def reseed_empty(labels: np.ndarray, err: np.ndarray, c: int) -> None:
+    """Give every empty cluster of ``labels`` (in place) the texel with the largest error
+    ``err`` (each texel's error under its label; the moved texel's error becomes 0)."""
+    for m in range(c):
+        if not np.any(labels == m):
+            worst = int(np.argmax(err))
+            labels[worst] = m
+            err[worst] = 0
+
+
+def basis_from_scatter(scatter: np.ndarray, k: int) -> np.ndarray:
+    """The k leading eigenvectors (k, D) of a cluster's centred scatter matrix sum (x - mu)(x - mu)^T
+    (D, D), float32; those with a singular value below 1e-6 of the largest are zero, as in
+    :func:`_local_pca`. Exact: the same subspace as the SVD of the centred members."""
+    vals, vecs = np.linalg.eigh(scatter)
+    order = np.argsort(vals)[::-1][:k]
+    sv = np.sqrt(np.clip(vals[order], 0.0, None))
+    e = np.zeros((k, scatter.shape[0]), np.float32)
+    if sv.size and sv[0] > 0:
+        good = sv > sv[0] * 1e-6
+        e[: int(good.sum())] = vecs[:, order[good]].T
+    return e
+
+
+def recon_errors(x: np.ndarray, xsq: np.ndarray, mus: np.ndarray, es: np.ndarray) -> np.ndarray:
     """Squared local-PCA reconstruction error of every row of x for every cluster: (n, c)."""
     c = len(mus)
     err = np.empty((len(x), c))
@@ -109,6 +153,39 @@ def fit(btf: np.ndarray, n_components: int, n_clusters: int | None = None, view_
     light_dirs = check_dirs(light_dirs, nl, "light")
     n = h * w
     d = nv * nl * 3
+    k_req, c, k = check_options(n_components, n_clusters, h, w, d)
+    x = np.ascontiguousarray(btf.transpose(2, 3, 0, 1, 4).reshape(n, d))
+    xsq = np.einsum("ij,ij->i", x, x)
+    rng = np.random.default_rng(seed)
+    cen = x[kmeans_pp(x, xsq, c, rng)]
+    labels = nearest_center(x, xsq, cen)
+    mus = np.zeros((c, d), np.float32)
+    es = np.zeros((c, k, d), np.float32)
+
+    def local_pca(labels):
+        for m in range(c):
+            members = np.flatnonzero(labels == m)
+            if len(members):
+                mus[m], es[m] = _local_pca(x[members], k, seed + m)
+        return mus, es
+
+    def errors(mus, es, labels):
+        err = recon_errors(x, xsq, mus, es)
+        new = np.argmin(err, axis=1)
+        return err[np.arange(n), labels], new, err[np.arange(n), new]
+
+    labels, mus, es, history = vq_iterations(labels, iterations, c, local_pca, errors)
+    alpha = np.empty((n, k), np.float32)
+    for m in range(c):
+        sel = labels == m
+        alpha[sel] = (x[sel] - mus[m]) @ es[m].T
+    return assemble(labels, mus, es, alpha, history, (nv, nl, h, w), k_req, iterations, seed, view_dirs,
+                    light_dirs)
+
+
+def check_options(n_components, n_clusters, h: int, w: int, d: int) -> tuple[int, int, int]:
+    """(k requested, c, k used) for an (H, W) texel grid of D-vectors, or a :class:`ModelError`."""
+    n = h * w
     c = int(n_clusters) if n_clusters is not None else default_clusters(h, w)
     k_req = int(n_components)
     if k_req < 1 or c < 1:
@@ -117,60 +194,46 @@ def fit(btf: np.ndarray, n_components: int, n_clusters: int | None = None, view_
         raise ModelError(f"lpca-btf: {c} clusters for only {n} texels")
     if c > 65535:
         raise ModelError("lpca-btf: at most 65535 clusters")
-    k = min(k_req, d, n)
-    x = np.ascontiguousarray(btf.transpose(2, 3, 0, 1, 4).reshape(n, d))
-    xsq = np.einsum("ij,ij->i", x, x)
-    rng = np.random.default_rng(seed)
-    # k-means++ seeding on the texel vectors
-    centers = [int(rng.integers(n))]
-    dist = np.maximum(xsq - 2 * x @ x[centers[0]] + xsq[centers[0]], 0)
-    for _ in range(1, c):
-        tot = dist.sum()
-        nxt = int(rng.choice(n, p=dist / tot)) if tot > 0 else int(rng.integers(n))
-        centers.append(nxt)
-        dist = np.minimum(dist, np.maximum(xsq - 2 * x @ x[nxt] + xsq[nxt], 0))
-    cen = x[centers]
-    labels = np.argmin(xsq[:, None] - 2 * x @ cen.T + np.einsum("ij,ij->i", cen, cen)[None], axis=1)
-    mus = np.zeros((c, d), np.float32)
-    es = np.zeros((c, k, d), np.float32)
-    history = []
-    best = None
-    for it in range(max(1, int(iterations)) + 1):
-        for m in range(c):
-            members = np.flatnonzero(labels == m)
-            if len(members) == 0:
-                continue
-            mus[m], es[m] = _local_pca(x[members], k, seed + m)
-        err = _recon_errors(x, xsq, mus, es)
-        cur = err[np.arange(n), labels]
+    return k_req, c, min(k_req, d, n)
+
+
+def vq_iterations(labels: np.ndarray, iterations: int, c: int, local_pca, errors):
+    """The iterative vector quantisation of [71] from the partition ``labels``: ``local_pca(labels)``
+    gives every cluster's mean and eigenvectors (c, D), (c, k, D); ``errors(mus, es, labels)`` gives
+    every texel's reconstruction error under its label, its best cluster and the error there.
+    Stops after ``iterations`` reassignments, when the partition no longer changes, or when the
+    total error no longer falls; returns the best partition's (labels, mus, es) and the history of
+    the total error. The in-memory and the out-of-core fit share it."""
+    history, best = [], None
+    last = max(1, int(iterations))
+    for it in range(last + 1):
+        mus, es = local_pca(labels)
+        cur, new, err_new = errors(mus, es, labels)
         history.append(float(cur.sum()))
         if best is None or history[-1] < best[0]:
             best = (history[-1], labels.copy(), mus.copy(), es.copy())
-        elif history[-1] >= best[0]:
+        else:
             break                      # no longer improving: keep the best partition
-        if it == max(1, int(iterations)):
+        if it == last:
             break
-        new = np.argmin(err, axis=1)
-        # re-seed empty clusters with the worst-reconstructed texels
-        for m in range(c):
-            if not np.any(new == m):
-                worst = int(np.argmax(err[np.arange(n), new]))
-                new[worst] = m
-                err[worst] = 0
+        reseed_empty(new, err_new, c)
         if np.array_equal(new, labels):
             break
         labels = new
-    _, labels, mus, es = best
-    alpha = np.empty((n, k), np.float32)
-    for m in range(c):
-        sel = labels == m
-        alpha[sel] = (x[sel] - mus[m]) @ es[m].T
-    arrays = {"index": labels.astype(np.uint16).reshape(h, w), "eigenvectors": es, "means": mus,
-              "weights": alpha.reshape(h, w, k)}
+    return best[1], best[2], best[3], history
+
+
+def assemble(labels, mus, es, alpha, history, shape, k_req: int, iterations: int, seed: int, view_dirs=None,
+             light_dirs=None) -> LPCABTFModel:
+    """The model from its partition, local bases and weights (shared by both fits)."""
+    nv, nl, h, w = (int(v) for v in shape)
+    c, k = es.shape[:2]
+    arrays = {"index": np.asarray(labels).astype(np.uint16).reshape(h, w), "eigenvectors": es, "means": mus,
+              "weights": np.asarray(alpha, np.float32).reshape(h, w, k)}
     meta = {"shape": [nv, nl, h, w], "n_components": k, "n_components_requested": k_req, "n_clusters": c,
             "iterations": int(iterations), "seed": int(seed),
             "report": {"squared_error_history": history,
-                       "cluster_sizes": np.bincount(labels, minlength=c).tolist()}}
+                       "cluster_sizes": np.bincount(np.asarray(labels).ravel(), minlength=c).tolist()}}
     return LPCABTFModel(arrays, meta, make_aux(view_dirs, light_dirs))
 
 

@@ -29,6 +29,9 @@ import numpy as np
 from btfrig.models.errors import ModelError
 
 MODES = ("omit", "lower-bound")
+#: the EM loop's defaults (the out-of-core fits of btfrig.scale use the same)
+EM_ITERATIONS = 10
+EM_TOL = 1e-3
 
 
 def check_valid(valid, shape: tuple[int, ...]) -> np.ndarray:
@@ -41,14 +44,16 @@ def check_valid(valid, shape: tuple[int, ...]) -> np.ndarray:
     return valid
 
 
-def initial_fill(btf: np.ndarray, valid: np.ndarray) -> np.ndarray:
+def initial_fill(btf: np.ndarray, valid: np.ndarray, total: np.ndarray | None = None) -> np.ndarray:
     """A copy of ``btf`` with every invalid texel replaced by that texel's mean over its valid
-    (view, light) samples (the mean of all valid texels where a texel has none)."""
+    (view, light) samples (``total``, per channel, where a texel has none: by default the mean of
+    all valid texels of ``btf``; a texel block of a larger cube passes the whole cube's)."""
     out = np.array(btf, dtype=np.float32, copy=True)
     w = valid[..., None].astype(np.float64)
     n = w.sum(axis=(0, 1))
     s = (np.where(valid[..., None], btf, 0.0)).sum(axis=(0, 1), dtype=np.float64)
-    total = s.sum(axis=(0, 1)) / max(float(n.sum(axis=(0, 1))[0]), 1.0)
+    if total is None:
+        total = s.sum(axis=(0, 1)) / max(float(n.sum(axis=(0, 1))[0]), 1.0)
     mean = np.where(n > 0, s / np.maximum(n, 1.0), total)
     bad = ~valid
     out[bad] = np.broadcast_to(mean[None, None], out.shape)[bad]
@@ -56,7 +61,7 @@ def initial_fill(btf: np.ndarray, valid: np.ndarray) -> np.ndarray:
 
 
 def fit_with_missing(fit: Callable[[np.ndarray], object], btf: np.ndarray, valid: np.ndarray, *,
-                     mode: str = "omit", iterations: int = 10, tol: float = 1e-3):
+                     mode: str = "omit", iterations: int = EM_ITERATIONS, tol: float = EM_TOL):
     """Fit ``fit(cube) -> model`` (a :class:`btfrig.models.base.BTFModel`) leaving the invalid
     texels of ``btf`` out (see the module docstring). The model's ``meta["invalid"]`` records the
     count, the mode and the EM iterations run."""

@@ -124,10 +124,10 @@ def _fit_out_of_core(args) -> int:
                               quiet=quiet, **extra)
         analysis = time.perf_counter() - t0
         described = session.describe()
-    bad = model.meta["report"].get("invalid_texels_used", 0)
-    if bad and not quiet:
-        _err(f"note: {bad} texels marked invalid in {path} were fitted as measured (the out-of-core fits do not "
-             "leave them out yet; the in-memory fit does)")
+    inv = model.meta.get("invalid")
+    if inv and not quiet:
+        _err(f"note: {inv['texels']} texels marked invalid in {path} left out of the fit "
+             f"({inv['em_iterations']} EM fits, last change {inv['last_change']:.2g})")
     return _report_fit(args, path, model, analysis, None, described)
 
 

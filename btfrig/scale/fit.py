@@ -32,9 +32,10 @@ three (3 n x l) float32 matrices. Nothing scales with the BTF except the model.
 
 from __future__ import annotations
 
+import sys
 import threading
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -42,12 +43,12 @@ import numpy as np
 from btfrig.core.directions import dirs_to_vectors
 from btfrig.core.errors import InputError
 from btfrig.formats.btfzarr import BTFData, chunk_layout, open_btf
-from btfrig.models import pca_btf, pca_rf, plm_rf, ptm_rf
+from btfrig.models import lpca_btf, missing, pca_btf, pca_rf, plm_rf, ptm_rf
 from btfrig.models.base import ModelError, check_dirs
 from btfrig.scale.cluster import DaskSession, Progress
 
 #: methods with an out-of-core fit
-METHODS = ("ptm-rf", "pca-rf", "pca-btf", "plm-rf")
+METHODS = ("ptm-rf", "pca-rf", "pca-btf", "plm-rf", "lpca-btf")
 
 
 class LayoutError(InputError):
@@ -63,6 +64,7 @@ class Blocks:
     chunks: tuple                 # the store's chunk shape (n_v, n_i, b, b, 3)
     regions: list                 # (slice rows, slice cols) per block
     tasks: list                   # dask delayed, one float32 block each
+    path: Path | None = None      # the store
 
     @property
     def block_bytes(self) -> int:
@@ -105,7 +107,7 @@ def open_blocks(path) -> Blocks:
             tasks.append(dask.delayed(_read_block, pure=True)(str(path / "btf"), r, c))
             c0 += bw
         r0 += bh
-    return Blocks(data, tuple(arr.shape), ch, regions, tasks)
+    return Blocks(data, tuple(arr.shape), ch, regions, tasks, path)
 
 
 def run_blocks(session: DaskSession, tasks: list, on_result, progress: Progress | None = None) -> None:
@@ -266,34 +268,48 @@ def _quantiles(hist, lo, hi, levels):
 # ---- the fits ------------------------------------------------------------------------------------
 
 def fit(method: str, path, session: DaskSession, *, k: int | None = None, clusters: int | None = None,
-        seed: int = 0, quiet: bool = False, **extra):
+        seed: int = 0, quiet: bool = False, invalid: str = "omit", em_iterations: int = missing.EM_ITERATIONS,
+        tol: float = missing.EM_TOL, **extra):
     """Fit ``method`` out of core on the pixelwise btf.zarr at ``path``; returns the model (same
-    class and arrays as the in-memory fit)."""
+    class and arrays as the in-memory fit). Texels the store's ``valid`` mask marks invalid are
+    left out (``invalid='omit'``) or taken as lower bounds (``'lower-bound'``) by the EM loop of
+    :mod:`btfrig.models.missing`, as in memory: see :func:`fit_masked`."""
     from btfrig.models import registry
 
     entry = registry.method(method)
     if method not in METHODS:
         raise ModelError(f"{method}: no out-of-core fit (those with one: {', '.join(METHODS)})")
-    bad = sorted(set(extra) - set(entry.extra))
+    bad = sorted(set(extra) - set(entry.extra) - set(OUT_OF_CORE_OPTIONS.get(method, ())))
     if bad:
         raise ModelError(f"{method}: option(s) {', '.join(bad)} not applicable to this method")
+    if invalid not in missing.MODES:
+        raise ModelError(f"invalid-texel mode {invalid!r}; one of {', '.join(missing.MODES)}")
     blocks = open_blocks(path)
-    if method == "ptm-rf":
-        model = fit_ptm_rf(blocks, session, quiet=quiet, **extra)
-    elif method == "pca-rf":
-        model = fit_pca_rf(blocks, session, k if k is not None else entry.defaults["k"], quiet=quiet)
-    elif method == "pca-btf":
-        model = fit_pca_btf(blocks, session, k if k is not None else entry.defaults["k"], seed=seed, quiet=quiet,
-                            **extra)
-    else:
-        model = fit_plm_rf(blocks, session, quiet=quiet, **extra)
-    model.meta.setdefault("report", {})["invalid_texels_used"] = invalid_count(path)
-    return model
+    k = k if k is not None else entry.defaults.get("k")
+
+    def run(b: Blocks, quiet: bool):
+        if method == "ptm-rf":
+            return fit_ptm_rf(b, session, quiet=quiet, **extra)
+        if method == "pca-rf":
+            return fit_pca_rf(b, session, k, quiet=quiet)
+        if method == "pca-btf":
+            return fit_pca_btf(b, session, k, seed=seed, quiet=quiet, **extra)
+        if method == "plm-rf":
+            return fit_plm_rf(b, session, quiet=quiet, **extra)
+        return fit_lpca_btf(b, session, k, clusters, seed=seed, quiet=quiet, **extra)
+
+    n_bad = invalid_count(path)
+    if n_bad == 0:
+        return run(blocks, quiet)
+    return fit_masked(run, blocks, session, n_bad, mode=invalid, iterations=em_iterations, tol=tol, quiet=quiet)
+
+
+#: options of the out-of-core fits beyond the in-memory ones
+OUT_OF_CORE_OPTIONS = {"lpca-btf": ("sample_bytes", "kmeans_passes", "power_iterations", "oversample", "local")}
 
 
 def invalid_count(path) -> int:
-    """Texels the store's ``valid`` mask marks invalid. The out-of-core fits use them as measured
-    (the in-memory fits leave them out, btfrig.models.missing); the count goes into the report."""
+    """Texels the store's ``valid`` mask marks invalid (0 without a mask)."""
     import zarr
 
     root = zarr.open_group(str(path), mode="r")
@@ -302,6 +318,127 @@ def invalid_count(path) -> int:
     valid = root["valid"]
     step = max(1, valid.chunks[2])
     return int(sum(np.count_nonzero(~np.asarray(valid[:, :, r:r + step])) for r in range(0, valid.shape[2], step)))
+
+
+# ---- invalid texels: the EM loop of btfrig.models.missing, block by block ---------------------------
+
+def _read_valid(path: str, r: slice, c: slice) -> np.ndarray:
+    import zarr
+
+    return np.asarray(zarr.open_array(path, mode="r")[:, :, r, c], dtype=bool)
+
+
+def _valid_sums(block, valid):
+    """Per block: per-channel sum and count of the valid texels, and their sum of squares."""
+    v = valid[..., None]
+    vals = np.where(v, block, 0.0)
+    return (vals.sum(axis=(0, 1, 2, 3), dtype=np.float64), int(np.count_nonzero(valid)),
+            float(np.sum(np.square(vals, dtype=np.float64))))
+
+
+def crop(model, rows: slice, cols: slice):
+    """The part of a pixelwise model (PTM RF, PCA RF, PCA BTF, PLM RF, LPCA BTF) over the texel
+    region ``rows`` x ``cols``: a model of the same class whose ``reconstruct()`` is that region
+    of the whole model's."""
+    nv, nl, h, w = model.shape
+    a = dict(model.arrays)
+
+    def texels(name, lead):     # (lead..., H * W * 3) or (lead..., H, W, 3) -> the region
+        arr = a[name].reshape(lead + (h, w, 3))[..., rows, cols, :]
+        a[name] = arr.reshape(lead + (-1,)) if a[name].ndim == len(lead) + 1 else arr
+
+    if model.method == "ptm-rf":
+        a["coefficients"] = a["coefficients"][:, :, rows, cols]
+    elif model.method == "plm-rf":
+        a["lafortune"] = a["lafortune"][:, :, rows, cols]
+    elif model.method == "pca-rf":
+        texels("eigenimages", a["eigenimages"].shape[:2])
+        texels("mean", (nv,))
+    elif model.method == "pca-btf":
+        texels("eigenimages", a["eigenimages"].shape[:1])
+        texels("mean", ())
+    elif model.method == "lpca-btf":
+        a["index"] = a["index"][rows, cols]
+        a["weights"] = a["weights"][rows, cols]
+    else:
+        raise ModelError(f"{model.method}: no texel-block evaluation")
+    meta = dict(model.meta, shape=[nv, nl, rows.stop - rows.start, cols.stop - cols.start])
+    return type(model)(a, meta, model.aux)
+
+
+def _filled(block, valid, model, region, total, mode):
+    """``block`` with its invalid texels replaced: by ``initial_fill`` without a model, else by the
+    model's values over the block (at least the stored values for ``mode='lower-bound'``)."""
+    if valid.all():
+        return block
+    if model is None:
+        return missing.initial_fill(block, valid, total)
+    bad = ~valid
+    pred = crop(model, *region).reconstruct()[bad]
+    out = np.array(block, copy=True)
+    out[bad] = np.maximum(pred, block[bad]) if mode == "lower-bound" else pred
+    return out
+
+
+def _fill_change(block, valid, old, new, region, total, mode):
+    """Sum of squares of the change of the filled values from model ``old`` to ``new``."""
+    if valid.all():
+        return 0.0
+    bad = ~valid
+    a = _filled(block, valid, old, region, total, mode)[bad]
+    b = _filled(block, valid, new, region, total, mode)[bad]
+    return float(np.sum(np.square(b - a, dtype=np.float64)))
+
+
+def fit_masked(run, blocks: Blocks, session: DaskSession, n_bad: int, *, mode: str = "omit",
+               iterations: int = missing.EM_ITERATIONS, tol: float = missing.EM_TOL, quiet: bool = False):
+    """:func:`btfrig.models.missing.fit_with_missing` out of core: every fit ``run(blocks)`` reads
+    blocks whose invalid texels are filled in the task (first by each texel's mean over its valid
+    samples, the cube's where it has none; then by the previous model's values over the block),
+    and one more pass measures the change of the filled values, until it falls below ``tol`` of
+    the valid data's RMS or after ``iterations`` fits. Nothing but the models is kept: the filled
+    values are recomputed from them block by block."""
+    import dask
+
+    path = str(blocks.path / "valid")
+    vtasks = [dask.delayed(_read_valid, pure=True)(path, r, c) for r, c in blocks.regions]
+    sums, count, sq = np.zeros(3), [0], [0.0]
+
+    def add(i, res):
+        sums[:] += res[0]
+        count[0] += res[1]
+        sq[0] += res[2]
+
+    with Progress(f"{n_bad} invalid texels: valid data statistics", len(vtasks), quiet) as prog:
+        run_blocks(session, [dask.delayed(_valid_sums)(t, v) for t, v in zip(blocks.tasks, vtasks)], add, prog)
+    if count[0] == 0:
+        raise ModelError("every texel of the BTF is invalid (clipped or unmeasured): nothing to fit")
+    total = sums / count[0]
+    scale = float(np.sqrt(sq[0] / (3 * count[0]))) or 1.0
+    model, prev, it, change = None, None, 0, float("inf")
+    for it in range(1, max(1, iterations) + 1):
+        shared = _share(session, prev)
+        filled = [dask.delayed(_filled)(t, v, shared, reg, total, mode)
+                  for t, v, reg in zip(blocks.tasks, vtasks, blocks.regions)]
+        if not quiet:
+            print(f"btfrig: fit {it} of at most {iterations} with {n_bad} invalid texels filled", file=sys.stderr)
+        model = run(replace(blocks, tasks=filled), quiet)
+        acc = [0.0]
+
+        def add_change(i, res):
+            acc[0] += res
+
+        snew = _share(session, model)
+        with Progress("invalid texels: change of the filled values", len(vtasks), quiet) as prog:
+            run_blocks(session, [dask.delayed(_fill_change)(t, v, shared, snew, reg, total, mode)
+                                 for t, v, reg in zip(blocks.tasks, vtasks, blocks.regions)], add_change, prog)
+        change = float(np.sqrt(acc[0] / (3 * n_bad))) / scale
+        prev = model
+        if change < tol:
+            break
+    model.meta["invalid"] = {"texels": n_bad, "fraction": n_bad / int(np.prod(blocks.shape[:4])), "mode": mode,
+                             "em_iterations": it, "last_change": change}
+    return model
 
 
 def fit_ptm_rf(blocks: Blocks, session: DaskSession, rcond: float = 1e-6, quiet: bool = False):
@@ -558,6 +695,234 @@ def fit_plm_rf(blocks: Blocks, session: DaskSession, iterations: int = 6, n_max:
     corr = np.where(use[:, None], coef, ident).reshape(nv, nl, 3, plm_rf.DEGREE + 1).astype(np.float32)
     rms = np.array([acc["rms"] / (h * w * 3 * nv)])
     return plm_rf.assemble(laf, corr, rms, (nv, nl, h, w), int(iterations), n_max, d.view_dirs, light_dirs)
+
+
+# ---- LPCA BTF (eq. 7): streamed k-means, then the local-PCA iterations pass by pass -------------
+
+def _texel_rows(block) -> np.ndarray:
+    """A texel block (n_v, n_i, b, b, 3) as LPCA's texel vectors: (b b, n_v n_i 3) rows."""
+    nv, nl, bh, bw, _ = block.shape
+    return np.ascontiguousarray(block.transpose(2, 3, 0, 1, 4).reshape(bh * bw, nv * nl * 3))
+
+
+def _lpca_gather(block, rows):
+    x = _texel_rows(block)
+    return (x if rows is None else x[rows]), int(np.count_nonzero(~np.isfinite(block)))
+
+
+def _lpca_assign(block, cen):
+    """Nearest centre per texel, and the per-cluster sums and counts (one Lloyd step's share)."""
+    x = _texel_rows(block)
+    labels = lpca_btf.nearest_center(x, np.einsum("ij,ij->i", x, x), cen)
+    sums = np.zeros((len(cen), x.shape[1]))
+    np.add.at(sums, labels, x.astype(np.float64))
+    return labels, sums, np.bincount(labels, minlength=len(cen))
+
+
+def _lpca_members(block, labels, shift):
+    """(cluster, members - shift) for every cluster present in the block."""
+    x = _texel_rows(block)
+    for m in np.unique(labels):
+        yield int(m), x[labels == m] - shift[m]
+
+
+def _lpca_scatter(block, labels, shift):
+    """Per present cluster: count, sum and scatter matrix of the shifted members (float64)."""
+    out = {}
+    for m, y in _lpca_members(block, labels, shift):
+        yd = y.astype(np.float64)
+        out[m] = (len(y), yd.sum(axis=0), yd.T @ yd)
+    return out
+
+
+def _lpca_power(block, labels, shift, q):
+    """Per present cluster: count, sum, Y^T (Y Q) (D, l) and (Y Q)^T (Y Q) (l, l) of the shifted
+    members Y (products in float32, returned in float64)."""
+    out = {}
+    for m, y in _lpca_members(block, labels, shift):
+        t = y @ q[m]
+        out[m] = (len(y), y.sum(axis=0, dtype=np.float64), (y.T @ t).astype(np.float64),
+                  t.T.astype(np.float64) @ t.astype(np.float64))
+    return out
+
+
+def _lpca_errors(block, labels, mus, es):
+    x = _texel_rows(block)
+    err = lpca_btf.recon_errors(x, np.einsum("ij,ij->i", x, x), mus, es)
+    new = np.argmin(err, axis=1)
+    rows = np.arange(len(x))
+    return err[rows, labels], new, err[rows, new]
+
+
+def _lpca_weights(block, labels, mus, es):
+    x = _texel_rows(block)
+    alpha = np.empty((len(x), es.shape[1]), np.float32)
+    for m in np.unique(labels):
+        sel = labels == m
+        alpha[sel] = (x[sel] - mus[m]) @ es[m].T
+    return alpha
+
+
+#: texel vectors held in the driver for the k-means++ seeding (all texels when they fit)
+LPCA_SAMPLE_BYTES = 256 << 20
+
+
+def fit_lpca_btf(blocks: Blocks, session: DaskSession, n_components: int, n_clusters: int | None = None,
+                 iterations: int = 5, seed: int = 0, quiet: bool = False, sample_bytes: int = LPCA_SAMPLE_BYTES,
+                 kmeans_passes: int = 3, power_iterations: int = 6, oversample: int = 20, local: str = "auto"):
+    """Eq. 7 out of core. The clustering of the in-memory fit (k-means++ seeds, nearest-seed
+    partition, then ``iterations`` rounds of local PCA and reassignment by reconstruction error,
+    :func:`btfrig.models.lpca_btf.vq_iterations`) with every pass over the texels streamed:
+
+    - seeding: k-means++ on the texel vectors held in the driver: all of them when they fit in
+      ``sample_bytes`` (then the seeds, and with them the whole fit, are the in-memory fit's),
+      else a uniform sample, refined by ``kmeans_passes`` streamed Lloyd passes over every texel
+      (assignment and per-cluster sums per block, order-independent, one read each);
+    - local PCA: for short texel vectors (D <= max(600, 4 k + 64), the in-memory exact route)
+      the D x D scatter matrix of each cluster summed over the blocks and eigen-decomposed (one
+      pass, exact); otherwise a subspace iteration for all clusters at once (``power_iterations``
+      + 1 passes of Y^T Y Q, then Rayleigh-Ritz), members centred on the previous means and
+      corrected to the current ones exactly (``local`` = 'exact' or 'subspace' forces either);
+    - reassignment (one pass), weights (one pass).
+    The driver holds per-texel labels and errors, the c (k + 1) basis vectors twice (the best
+    partition is kept) and, for the subspace iteration, c D x l float64 accumulators."""
+    import dask
+
+    d_ = blocks.data
+    nv, nl, h, w, _ = blocks.shape
+    n, d = h * w, nv * nl * 3
+    k_req, c, k = lpca_btf.check_options(n_components, n_clusters, h, w, d)
+    texels = [(np.arange(r.start, r.stop)[:, None] * w + np.arange(cc.start, cc.stop)[None]).ravel()
+              for r, cc in blocks.regions]
+    rng = np.random.default_rng(seed)
+    cap = max(c, int(sample_bytes) // (4 * d))
+    sampled = n > cap
+    picks = np.sort(rng.choice(n, cap, replace=False)) if sampled else np.arange(n)
+    where = np.full(n, -1)
+    where[picks] = np.arange(len(picks))
+    xs = np.empty((len(picks), d), np.float32)
+    bad = [0]
+    nt = len(blocks.tasks)
+    rows_of = [None if not sampled else np.flatnonzero(where[t] >= 0) for t in texels]
+
+    def put_sample(i, res):
+        t = texels[i] if rows_of[i] is None else texels[i][rows_of[i]]
+        xs[where[t]] = res[0]
+        bad[0] += res[1]
+
+    if local not in ("auto", "exact", "subspace"):
+        raise ModelError(f"lpca-btf: local PCA {local!r}; one of auto, exact, subspace")
+    exact = local == "exact" or (local == "auto" and d <= max(600, 4 * k + 64))
+    ell = min(k + oversample, d)
+    per_round = 1 + (1 if exact else power_iterations + 2)
+    with Progress("lpca-btf: texel vectors for the k-means++ seeds", nt, quiet) as prog:
+        run_blocks(session, [dask.delayed(_lpca_gather)(t, rows) for t, rows in zip(blocks.tasks, rows_of)],
+                   put_sample, prog)
+    _check_finite(bad[0], "lpca-btf")
+    cen = xs[lpca_btf.kmeans_pp(xs, np.einsum("ij,ij->i", xs, xs), c, rng)]
+    del xs
+    labels = np.empty(n, np.int64)
+    total = nt * ((kmeans_passes if sampled else 1) + per_round * (max(1, int(iterations)) + 1) + 1)
+    with Progress("lpca-btf: k-means", total, quiet) as prog:
+        for p in range(kmeans_passes if sampled else 1):
+            sums, counts = np.zeros((c, d)), np.zeros(c, np.int64)
+
+            def put_assign(i, res):
+                labels[texels[i]] = res[0]
+                sums[:] += res[1]
+                counts[:] += res[2]
+
+            scen = _share(session, cen)
+            prog.step(f"lpca-btf: k-means pass {p + 1}" if sampled else "lpca-btf: nearest seeds", 0)
+            run_blocks(session, [dask.delayed(_lpca_assign)(t, scen) for t in blocks.tasks], put_assign, prog)
+            if sampled:   # Lloyd update; an empty cluster keeps its centre
+                cen = np.where(counts[:, None] > 0, sums / np.maximum(counts, 1)[:, None], cen).astype(np.float32)
+        mus = np.zeros((c, d), np.float32)
+        es = np.zeros((c, k, d), np.float32)
+        shift = np.asarray(cen, np.float32).copy()        # members are centred on these, then corrected
+        starts = [np.random.default_rng(seed + m).standard_normal((d, ell)).astype(np.float32) for m in range(c)]
+
+        def blockwise(fn, labels, *shared):
+            sh = [_share(session, a) for a in shared]
+            return [dask.delayed(fn)(t, labels[ix], *sh) for t, ix in zip(blocks.tasks, texels)]
+
+        def local_pca(labels):
+            cnt, s1 = np.zeros(c, np.int64), np.zeros((c, d))
+            if exact:
+                s2 = np.zeros((c, d, d))
+
+                def put(i, res):
+                    for m, (nm, a, b) in res.items():
+                        cnt[m] += nm
+                        s1[m] += a
+                        s2[m] += b
+
+                prog.step("lpca-btf: local PCA (scatter matrices)", 0)
+                run_blocks(session, blockwise(_lpca_scatter, labels, shift), put, prog)
+                for m in np.flatnonzero(cnt):
+                    delta = s1[m] / cnt[m]
+                    mus[m] = shift[m] + delta
+                    es[m] = (lpca_btf.basis_from_scatter(s2[m] - cnt[m] * np.outer(delta, delta), k) if cnt[m] > 1
+                             else 0.0)
+            else:
+                q = np.stack(starts)
+                for step in range(power_iterations + 2):
+                    last = step == power_iterations + 1
+                    cnt[:], s1[:] = 0, 0.0
+                    acc = np.zeros((c, ell, ell)) if last else np.zeros((c, d, ell))
+
+                    def put(i, res):
+                        for m, (nm, a, p, g) in res.items():
+                            cnt[m] += nm
+                            s1[m] += a
+                            acc[m] += g if last else p
+
+                    prog.step(f"lpca-btf: local PCA (subspace iteration {step + 1})" if not last
+                              else "lpca-btf: local PCA (Rayleigh-Ritz)", 0)
+                    run_blocks(session, blockwise(_lpca_power, labels, shift, q), put, prog)
+                    for m in np.flatnonzero(cnt):
+                        delta = s1[m] / cnt[m]
+                        dq = delta @ q[m]
+                        if last:
+                            vals, vecs = np.linalg.eigh(acc[m] - cnt[m] * np.outer(dq, dq))
+                            order = np.argsort(vals)[::-1][:k]
+                            sv = np.sqrt(np.clip(vals[order], 0.0, None))
+                            good = sv > (sv[0] * 1e-6 if sv[0] > 0 else np.inf)
+                            es[m] = 0.0
+                            if cnt[m] > 1:
+                                es[m, : int(good.sum())] = (q[m] @ vecs[:, order[good]]).T
+                            mus[m] = shift[m] + delta
+                        else:
+                            q[m] = np.linalg.qr(acc[m] - cnt[m] * np.outer(delta, dq))[0].astype(np.float32)
+            shift[:] = np.where(cnt[:, None] > 0, mus, shift)
+            return mus, es
+
+        cur, new, err_new = np.empty(n), np.empty(n, np.int64), np.empty(n)
+
+        def errors(mus, es, labels):
+            def put(i, res):
+                t = texels[i]
+                cur[t], new[t], err_new[t] = res
+
+            prog.step("lpca-btf: reassignment", 0)
+            run_blocks(session, blockwise(_lpca_errors, labels, mus, es), put, prog)
+            return cur, new.copy(), err_new.copy()
+
+        labels, mus, es, history = lpca_btf.vq_iterations(labels, iterations, c, local_pca, errors)
+        alpha = np.empty((n, k), np.float32)
+
+        def put_alpha(i, res):
+            alpha[texels[i]] = res
+
+        prog.step("lpca-btf: weights", 0)
+        run_blocks(session, blockwise(_lpca_weights, labels, mus, es), put_alpha, prog)
+    model = lpca_btf.assemble(labels, mus, es, alpha, history, (nv, nl, h, w), k_req, iterations, seed,
+                              d_.view_dirs, d_.light_dirs)
+    model.meta["report"]["seeding"] = ({"sample_texels": int(len(picks)), "kmeans_passes": int(kmeans_passes)}
+                                       if sampled else {"sample_texels": n, "kmeans_passes": 0})
+    model.meta["report"]["local_pca"] = "scatter matrix (exact)" if exact else \
+        f"subspace iteration ({power_iterations} + 1 passes, {ell} vectors)"
+    return model
 
 
 def memory_model(shape, block: int, itemsize: int = 4, k: int = 41, oversample: int = 30) -> dict:

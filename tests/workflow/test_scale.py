@@ -94,6 +94,74 @@ def test_out_of_core_plm_rf_within_tolerance(pixelwise_store, cube):
     assert abs(ea - eb) < 0.01 * eb, (ea, eb)
 
 
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    """5 x 5 directions, 16 x 24 texels in six 8 x 8 blocks, and the same with 10 % of its texels
+    invalid (stored as 50, far off; one texel with no valid sample at all)."""
+    btf, vd, ld = make_btf(5, 5, 16, 24, seed=2, relief=2.0)
+    valid = np.random.default_rng(3).random(btf.shape[:4]) > 0.1
+    valid[:, :, 2, 3] = False
+    bad = btf.copy()
+    bad[~valid] = 50.0
+    root = tmp_path_factory.mktemp("small")
+    for name, cube, mask in (("clean", btf, None), ("masked", bad, valid)):
+        write_btf(root / name / "btf.zarr", cube, vd, ld, 0.1, valid=mask)
+        rechunk_btf(root / name / "btf.zarr", "pixelwise", block=8)
+    return {"btf": btf, "vd": vd, "ld": ld, "bad": bad, "valid": valid, "clean_path": root / "clean" / "btf.zarr",
+            "masked_path": root / "masked" / "btf.zarr"}
+
+
+@pytest.mark.slow
+def test_out_of_core_lpca_btf_equals_in_memory(small, tmp_path, capsys):
+    btf, vd, ld = small["btf"], small["vd"], small["ld"]
+    opts = {"k": 3, "clusters": 4, "seed": 1, "iterations": 3}
+    b = registry.fit_method("lpca-btf", btf, vd, ld, **opts)
+    with dask_session() as session:
+        # every texel fits in the seeding sample: the in-memory fit's seeds, partition and bases,
+        # by the exact scatter-matrix route and by the subspace iteration
+        for local in ("auto", "subspace"):
+            a = scale_fit.fit("lpca-btf", small["clean_path"], session, quiet=True, local=local, **opts)
+            assert a.meta["report"]["local_pca"].startswith("scatter" if local == "auto" else "subspace")
+            assert np.array_equal(a.arrays["index"], b.arrays["index"])
+            np.testing.assert_allclose(a.meta["report"]["squared_error_history"],
+                                       b.meta["report"]["squared_error_history"], rtol=1e-5)
+            np.testing.assert_allclose(a.reconstruct(), b.reconstruct(), atol=5e-6)
+        # 60 sampled seeds refined by streamed Lloyd passes over all 384 texels: another partition,
+        # an error within 5 % of the in-memory fit's
+        s = scale_fit.fit("lpca-btf", small["clean_path"], session, quiet=True, sample_bytes=60 * 75 * 4, **opts)
+    assert s.meta["report"]["seeding"] == {"sample_texels": 60, "kmeans_passes": 3}
+    err = [float(np.sum((m.reconstruct() - btf) ** 2)) for m in (s, b)]
+    assert abs(err[0] - err[1]) < 0.05 * err[1], err
+    assert main(["fit", str(small["clean_path"]), "--method", "lpca-btf", "--out-of-core", "--k", "3",
+                 "--clusters", "4", "--seed", "1", "--iterations", "3", "--json", "-o", str(tmp_path / "m")]) == 0
+    assert json.loads(capsys.readouterr().out)["params"]["n_clusters"] == 4
+    assert np.array_equal(registry.load(tmp_path / "m").arrays["index"], b.arrays["index"])
+
+
+@pytest.mark.parametrize("method,k,mode", [("ptm-rf", None, "omit"), ("pca-btf", 6, "lower-bound"),
+                                           pytest.param("lpca-btf", 3, "omit", marks=pytest.mark.slow)])
+def test_out_of_core_leaves_invalid_texels_out_as_in_memory(small, method, k, mode):
+    from btfrig.models.missing import fit_with_missing
+
+    bad, valid, vd, ld = small["bad"], small["valid"], small["vd"], small["ld"]
+    kw = {"n_components": k} if k else {}
+    opts = {"clusters": 4, "iterations": 2} if method == "lpca-btf" else {}
+    if opts:
+        kw.update(n_clusters=4, iterations=2)
+    with dask_session() as session:
+        a = scale_fit.fit(method, small["masked_path"], session, k=k, quiet=True, invalid=mode, em_iterations=3,
+                          tol=1e-9, **opts)
+    mod = registry.module(method)
+    b = fit_with_missing(lambda y: mod.fit(y, view_dirs=vd, light_dirs=ld, **kw), bad, valid, mode=mode,
+                         iterations=3, tol=1e-9)
+    assert a.meta["invalid"]["texels"] == b.meta["invalid"]["texels"] == np.count_nonzero(~valid)
+    assert a.meta["invalid"]["em_iterations"] == b.meta["invalid"]["em_iterations"] == 3
+    assert a.meta["invalid"]["last_change"] == pytest.approx(b.meta["invalid"]["last_change"], rel=1e-4)
+    np.testing.assert_allclose(a.reconstruct(), b.reconstruct(), atol=2e-5)
+    if mode == "omit":     # the 50s did not enter: close to the clean cube on the valid texels
+        assert np.max(np.abs(a.reconstruct() - small["btf"])[valid]) < 2.0
+
+
 def test_out_of_core_refuses_image_chunks_and_unknown_methods(tmp_path, cube):
     btf, vd, ld = cube
     write_btf(tmp_path / "btf.zarr", btf, vd, ld, 0.1)
