@@ -502,9 +502,10 @@ def rectify_status(folder: ScanFolder) -> dict | None:
 
 
 def rectify(folder: ScanFolder, camera: CameraModel | None = None, progress: bool = True,
-            options: RectifyOptions | None = None, workers: int | None = None) -> RectifySummary:
+            options: RectifyOptions | None = None, workers: int | None = None, mapper=None) -> RectifySummary:
     """Rectify the scan's complete images into ``btf.zarr`` (see :mod:`btfrig.rectify.scan`); an
-    earlier call's results are kept where the images did not change."""
+    earlier call's results are kept where the images did not change. ``mapper``: run the joint
+    states through it instead of the process pool (``btfrig rectify --scheduler``: a Dask cluster)."""
     man = folder.manifest()
     sch = validate_config(man["schedule"], Schedule, folder.manifest_path)
     calib = man.get("calibration") or None
@@ -522,7 +523,7 @@ def rectify(folder: ScanFolder, camera: CameraModel | None = None, progress: boo
     n = len(man.get("pairs") or []) or int(man["n_steps"])
     with progress_bar(n, "rectify", progress) as advance:
         return rectify_scan(folder, camera, board, tuple(man["sample_size_mm"]), sch.output.resolution_px,
-                            sch.output.dtype, options=options, workers=workers,
+                            sch.output.dtype, options=options, workers=workers, mapper=mapper,
                             led_distance_mm=led_distance(folder),
                             on_images=lambda k: advance(advance=k), attrs={"calibration": calib})
 

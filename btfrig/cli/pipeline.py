@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from contextlib import contextmanager
 from pathlib import Path
 
 from btfrig.cli.args import bounded_int
@@ -231,6 +232,20 @@ def cmd_verify(args) -> int:
     return EXIT_OK if rep["ok"] else EXIT_INCOMPLETE
 
 
+@contextmanager
+def _state_mapper(args):
+    """``btfrig rectify --scheduler ADDRESS``: the joint states as tasks on that Dask cluster
+    (``map_unordered``; its workers must see the scan folder at the same path). Without it: None,
+    rectify's own process pool (``--workers``)."""
+    if not args.scheduler:
+        yield None, None
+        return
+    from btfrig.scale.cluster import dask_session, map_unordered
+
+    with dask_session(args.scheduler, args.workers, quiet=bool(args.json or args.quiet)) as session:
+        yield (lambda fn, tasks: map_unordered(session, fn, [(t,) for t in tasks])), session.describe()
+
+
 def cmd_rectify(args) -> int:
     from btfrig.rectify.scan import RectifyOptions
 
@@ -242,7 +257,8 @@ def cmd_rectify(args) -> int:
         camera = CameraModel.load(args.camera)
     opt = RectifyOptions(detector=args.detector, refine_edges=not args.no_edge_refinement,
                          refine_images=not args.no_image_refinement)
-    summ = pipeline.rectify(folder, camera, progress=not args.quiet, options=opt, workers=args.workers)
+    with _state_mapper(args) as (mapper, dask_info):
+        summ = pipeline.rectify(folder, camera, progress=not args.quiet, options=opt, workers=args.workers, mapper=mapper)
     failed = summ.failed
     if args.json:
         print_json({"out": str(summ.out), "shape": summ.shape, "pitch_mm": summ.pitch_mm,
@@ -251,11 +267,12 @@ def cmd_rectify(args) -> int:
                     "images_pending": summ.images_pending, "states_processed": summ.states_processed,
                     "states_reused": summ.states_reused, "states": [s.as_dict() for s in summ.states],
                     "failed_states": [s.state for s in failed],
-                    "flagged_images": [list(f) for f in summ.flagged]})
+                    "flagged_images": [list(f) for f in summ.flagged], "dask": dask_info})
     else:
         print(f"rectified {summ.shape} -> {summ.out} (pitch {summ.pitch_mm:.4f} mm, "
               f"{100 * summ.valid_fraction:.1f} % valid texels; {summ.states_processed} joint states done, "
-              f"{summ.states_reused} unchanged, {summ.seconds:.1f} s on {summ.workers} processes)")
+              f"{summ.states_reused} unchanged, {summ.seconds:.1f} s on "
+              f"{summ.workers} processes{' (Dask)' if dask_info else ''})")
         for s in summ.states:
             where = f"view {s.view_index:3d} state {s.state:3d} ({len(s.images)} images)"
             if s.ok:
@@ -350,6 +367,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("dir")
     p.add_argument("--camera", help="camera model (.cameramodel or JSON; default: the manifest's)")
     p.add_argument("--workers", type=bounded_int(1, 256), default=None, help="processes (default: one per core)")
+    p.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                   help="run the joint states on this Dask distributed scheduler (tcp://host:8786 or a scheduler "
+                        "file; its workers must see the scan folder at the same path)")
     p.add_argument("--detector", choices=("apriltag", "aruco"), default="apriltag",
                    help="fiducial detector (default: apriltag, pupil-apriltags; aruco: cv2.aruco)")
     p.add_argument("--no-edge-refinement", action="store_true",

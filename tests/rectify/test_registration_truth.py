@@ -111,6 +111,33 @@ def test_two_processes_give_the_same_cube_as_one(device_scan, tmp_path):
 
 
 @pytest.mark.slow
+def test_rectify_on_a_local_cluster_of_two_workers_gives_the_same_cube(device_scan, tmp_path, capsys):
+    import shutil
+
+    from distributed import LocalCluster
+
+    from btfrig.formats.btfzarr import content_digest
+    from btfrig.formats.scan import ScanFolder
+
+    one = pipeline.rectify(device_scan, progress=False, workers=1)
+    a = open_btf(device_scan.btf_path)
+    # the same scan in a folder of its own, never rectified (nothing to reuse)
+    copy = tmp_path / "scan"
+    shutil.copytree(device_scan.root, copy, ignore=shutil.ignore_patterns("btf.zarr", "truth", "models"))
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster:
+        assert main(["rectify", str(copy), "--scheduler", cluster.scheduler_address, "--json", "--quiet"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["dask"]["scheduler"] == "distributed" and res["dask"]["workers"] == 2
+    assert res["states_processed"] == len(one.states) and res["states_reused"] == 0
+    b = open_btf(ScanFolder(copy).btf_path)
+    assert np.array_equal(a.btf, b.btf, equal_nan=True) and np.array_equal(a.valid, b.valid)
+    assert [s.rt for s in one.states] == [s["rt"] for s in res["states"]]
+    # sealed, as a single-process rectify seals it
+    assert b.attrs["content_sha256"] == content_digest(ScanFolder(copy).btf_path)
+    assert main(["rectify", str(copy), "--scheduler", "tcp://127.0.0.1:9", "--workers", "2"]) == 2
+
+
+@pytest.mark.slow
 def test_scan_command_writes_truth_for_a_simulated_job(tmp_path, capsys):
     job = tmp_path / "job.toml"
     (tmp_path / "scene.toml").write_text(SCENE_TOML)
