@@ -49,13 +49,14 @@ class Figure:
         return d
 
 
-def timed(fn, repeats: int, warmup: bool = False):
-    """Run ``fn()`` ``repeats`` times; returns (last result, list of seconds)."""
+def timed(fn, repeats: int, warmup: bool = False, clock=time.perf_counter):
+    """Run ``fn()`` ``repeats`` times; returns (last result, list of seconds by ``clock``: wall time,
+    or ``time.process_time`` for the CPU time of the whole process, every thread counted)."""
     if warmup:
         fn()
     out, times = None, []
     for _ in range(max(1, repeats)):
-        t0 = time.perf_counter()
+        t0 = clock()
         out = fn()
-        times.append(time.perf_counter() - t0)
+        times.append(clock() - t0)
     return out, times

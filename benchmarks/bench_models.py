@@ -68,27 +68,46 @@ TABLE8_ANALYSIS_S = {"ptm-rf": 165.0, "plm-rf": 136.0, "pca-rf": 10.0, "pca-btf"
                      "gmrf": 600.0, "car2d": 600.0, "car3d": 1200.0}
 
 
-def table8(repeats: int = 3, methods=tuple(TABLE8_ANALYSIS_S), n_dirs: int = 81, px: int = 25) -> list[dict]:
+#: extra rows: a method at the survey's own settings where they differ from our defaults
+#: (PLM RF: [FH09] sec. 4.1.2 fits eq. 3 with t = 2 Levenberg-Marquardt iterations; ours: 6)
+TABLE8_SURVEY_SETTINGS = {"plm-rf": {"iterations": 2}}
+
+
+def table8(repeats: int = 3, methods=tuple(TABLE8_ANALYSIS_S), n_dirs: int = 81, px: int = 25,
+           survey_settings: bool = True) -> list[dict]:
     """Analysis time of each method on an analytic 25 x 25 tile with 81 x 81 directions (the
-    survey's Table 8 setting) and the ratio Table 8 / ours. BLAS runs single-threaded here: every
-    matrix of a 25 x 25 tile is too small for BLAS threads to pay, and on a shared machine they
-    cost several times the work; PLM RF still fits its views on one thread per core."""
+    survey's Table 8 setting) and the ratio Table 8 / ours, on the process CPU time (every thread
+    counted; Table 8 is the CPU time of one Athlon core, and on a shared machine wall time
+    measures the other jobs). BLAS runs single-threaded here: every matrix of a 25 x 25 tile is
+    too small for BLAS threads to pay, and on a shared machine they cost several times the work;
+    PLM RF still fits its views on one thread per core. The wall times are recorded alongside.
+    With ``survey_settings`` a method whose default differs from the survey's setting gets a
+    second row at the survey's (``TABLE8_SURVEY_SETTINGS``), named ``method@survey``."""
     from threadpoolctl import threadpool_limits
 
     from benchmarks import timed
-    from btfrig.models import compare
+    from btfrig.models import compare, registry
     from btfrig.models.synthetic import make_btf
 
     btf, vd, ld = make_btf(n_dirs, n_dirs, px, px, seed=0, relief=3.0)
+    runs = [(name, compare.default_options(name, btf.shape)) for name in methods]
+    if survey_settings:
+        runs += [(name, {**compare.default_options(name, btf.shape), **TABLE8_SURVEY_SETTINGS[name]})
+                 for name in methods if name in TABLE8_SURVEY_SETTINGS]
     rows = []
     with threadpool_limits(1):
-        for name in methods:
-            opts = compare.default_options(name, btf.shape)
-            from btfrig.models import registry
+        for i, (name, opts) in enumerate(runs):
+            wall = []
 
-            _, times = timed(lambda: registry.fit_method(name, btf, vd, ld, **opts), repeats)
-            rows.append({"method": name, "times": times, "median_s": float(np.median(times)),
-                         "table8_s": TABLE8_ANALYSIS_S[name],
+            def once():
+                t0 = time.perf_counter()
+                registry.fit_method(name, btf, vd, ld, **opts)
+                wall.append(time.perf_counter() - t0)
+
+            _, times = timed(once, repeats, clock=time.process_time)
+            label = name if i < len(methods) else f"{name}@survey"
+            rows.append({"method": label, "times": times, "median_s": float(np.median(times)),
+                         "wall_times": wall, "clock": "process CPU time", "table8_s": TABLE8_ANALYSIS_S[name],
                          "ratio": TABLE8_ANALYSIS_S[name] / float(np.median(times)), "options": opts})
     return rows
 
@@ -136,15 +155,16 @@ def run(size: str, repeats: int) -> list:
     px = {"tiny": 8, "default": 64, "full": 64}[size]
     figs = svd_figures(px, 41, repeats, with_numpy=size != "default")
     if size == "tiny":
-        rows = table8(1, ("ptm-rf", "pca-rf"), n_dirs=25, px=8)
+        rows = table8(1, ("ptm-rf", "pca-rf"), n_dirs=25, px=8, survey_settings=False)
         what = "analytic BTF, 25 x 25 directions, 8 x 8 texels (not the Table 8 setting: no ratio)"
         figs += [Figure(f"models.analysis.{r['method']}", what, r["times"], extra={"options": r["options"]})
                  for r in rows]
         return figs
-    what = "analytic BTF, 81 x 81 directions, 25 x 25 texels ([FH09] Table 8 setting), BLAS 1 thread"
+    what = ("analytic BTF, 81 x 81 directions, 25 x 25 texels ([FH09] Table 8 setting), BLAS 1 thread, "
+            "process CPU time")
     for r in table8(repeats):
         figs.append(Figure(f"models.analysis.{r['method']}", what, r["times"], "[FH09] Table 8 (Athlon 2.2 GHz)",
-                           [r["table8_s"]], {"options": r["options"]}))
+                           [r["table8_s"]], {"options": r["options"], "wall_times": r["wall_times"]}))
     return figs
 
 
@@ -167,11 +187,12 @@ def main(argv=None) -> int:
             print(json.dumps(rows, indent=2))
             return 0
         print("analysis time on an analytic 81 x 81 x 25 x 25 BTF ([FH09] Table 8 setting), BLAS 1 thread, "
-              f"median of {args.repeats}")
-        print(f"  {'method':9s} {'ours s':>9s} {'Table 8 s':>10s} {'Table 8 / ours':>15s}")
+              f"process CPU time, median of {args.repeats} (wall time alongside: it counts the machine's other jobs)")
+        print(f"  {'method':14s} {'ours CPU s':>10s} {'wall s':>8s} {'Table 8 s':>10s} {'Table 8 / ours':>15s}")
         for r in rows:
             flag = "" if r["ratio"] >= 100 else "   < 100x"
-            print(f"  {r['method']:9s} {r['median_s']:9.3f} {r['table8_s']:10.0f} {r['ratio']:14.0f}x{flag}")
+            print(f"  {r['method']:14s} {r['median_s']:10.3f} {float(np.median(r['wall_times'])):8.3f} "
+                  f"{r['table8_s']:10.0f} {r['ratio']:14.0f}x{flag}")
         return 0
 
     from btfrig.models import compare

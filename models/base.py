@@ -26,17 +26,25 @@ MODEL_FORMAT = "btfrig-model"
 MODEL_VERSION = 1
 
 
-def check_btf(btf: np.ndarray) -> np.ndarray:
-    """Validate a BTF cube (n_views, n_lights, H, W, 3) and return it as float32 (no copy if it is)."""
+def check_btf(btf: np.ndarray, finite: bool = True) -> np.ndarray:
+    """Validate a BTF cube (n_views, n_lights, H, W, 3) and return it as float32 (no copy if it is).
+    ``finite=False`` leaves the scan for non-finite values to the caller (a fit whose first pass
+    sums every value in float64 sees them in its sums, then calls :func:`check_finite`)."""
     btf = np.asarray(btf)
     if btf.ndim != 5 or btf.shape[-1] != 3:
         raise ModelError(f"btf must have shape (n_views, n_lights, H, W, 3), got {btf.shape}")
     if min(btf.shape) < 1:
         raise ModelError(f"btf has an empty axis: {btf.shape}")
     btf = btf.astype(np.float32, copy=False)
+    if finite:
+        check_finite(btf)
+    return btf
+
+
+def check_finite(btf: np.ndarray) -> None:
+    """A :class:`ModelError` counting the non-finite values of ``btf``, if it has any."""
     if not np.all(np.isfinite(btf)):
         raise ModelError(f"btf has {int(np.count_nonzero(~np.isfinite(btf)))} non-finite values")
-    return btf
 
 
 def check_dirs(dirs, n: int, what: str, required: bool = False) -> np.ndarray | None:

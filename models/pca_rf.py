@@ -8,8 +8,8 @@ singular vectors are the eigenimages E_{v,k} and the projections the weights alp
 
 Stored per view: k eigenimages and the mean (s n_r n_c (k + 1) values) and the n_i x k weights,
 i.e. exactly (s n_r n_c (k+1) + k n_i) n_v float32 values (Table 6). The thin SVD of the
-centred n_i x 3 n_r n_c matrix is computed exactly from its n_i x n_i Gram matrix (float64 syrk,
-then eigh; the seed's A A^T route for the short side), and the eigenimages as U^T X / s. The
+centred n_i x 3 n_r n_c matrix is computed from its n_i x n_i Gram matrix (syrk in the data's
+precision, then a float64 eigh; the seed's A A^T route for the short side), and the eigenimages as U^T X / s. The
 Gram matrix is a sum over texels, so the same three steps run per texel block out of core
 (:func:`reflectance_grams`, :func:`reflectance_basis`, :func:`reflectance_eigenimages`).
 
@@ -21,8 +21,9 @@ and effective values are both recorded.
 from __future__ import annotations
 
 import numpy as np
-from btfrig.models.base import BTFModel, ModelError, check_btf, check_dirs, make_aux, read_model_folder
-from scipy.linalg.blas import dsyrk as syrk
+from btfrig.models.base import BTFModel, ModelError, check_btf, check_dirs, check_finite, make_aux, read_model_folder
+from scipy.linalg.blas import dsyrk, ssyrk
+from scipy.linalg.lapack import dsyevr
 
 METHOD = "pca-rf"
 
@@ -51,14 +52,25 @@ def reflectance_grams(block: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     Returns ``gram`` (n_v, n_i, n_i) float64 and ``mean`` (n_v, P) float64, P the product of the
     remaining axes. The mean over the lights is per texel, so a texel block's Gram matrices are
     exact partial sums: the Gram of the whole field is the sum over any partition of the texels
-    (how the out-of-core fit streams it). Formed by a float64 rank-k update (BLAS syrk)."""
+    (how the out-of-core fit streams it). Formed by a rank-k update (BLAS syrk) in the data's
+    precision: for float32 data each entry is a float32 sum of P products of the centred values,
+    accurate to about sqrt(P) float32 epsilons of the largest entry (3e-7 measured for P = 1875),
+    below the float32 resolution the eigenimages are stored at; the rank-k reconstruction error
+    is the float64 Gram's to 1e-7 relative on the Table 8 tile (benchmarks/bench_models.py)."""
     nv, nl = block.shape[:2]
     x = block.reshape(nv, nl, -1)
     mean = x.mean(axis=1, dtype=np.float64)
+    centre = mean.astype(x.dtype)
+    syrk = ssyrk if x.dtype == np.float32 else dsyrk
     gram = np.empty((nv, nl, nl))
+    buf = np.empty(x.shape[1:], x.dtype)                  # one buffer: no allocation per view
     for v in range(nv):
-        upper = syrk(1.0, x[v] - mean[v], lower=0)
-        gram[v] = upper + np.triu(upper, 1).T
+        with np.errstate(invalid="ignore"):               # non-finite values: the caller reports them
+            np.subtract(x[v], centre[v], out=buf)
+        # buf^T seen as a Fortran (P, n_i) matrix: BLAS reads it in place (no copy), A^T A
+        gram[v] = syrk(1.0, buf.T, trans=1, lower=0)       # the upper triangle, zeros below
+    low = np.tril_indices(nl, -1)
+    gram[:, low[0], low[1]] = gram[:, low[1], low[0]]
     return gram, mean
 
 
@@ -66,15 +78,21 @@ def reflectance_basis(gram: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray,
     """Leading k eigenvectors of each view's Gram matrix: ``u`` (n_v, n_i, k), the singular values
     ``s`` (n_v, k) and the captured energy (n_v,). Singular values below 1e-7 of the largest (below
     float32 resolution in the reconstruction) are returned as zero with zero vectors (exact)."""
-    vals, vecs = np.linalg.eigh(gram)
-    vals = np.clip(vals[:, ::-1], 0.0, None)
-    vecs = vecs[:, :, ::-1]
-    s_all = np.sqrt(vals)
-    tot = vals.sum(axis=1)
-    s = s_all[:, :k]
-    good = s > s_all[:, :1] * 1e-7
+    nv, nl = gram.shape[:2]
+    vals = np.empty((nv, k))
+    vecs = np.empty((nv, nl, k))
+    for v in range(nv):
+        # LAPACK dsyevr for the k largest only (MRRR: no back-transformation of the other n_i - k)
+        w, z, m, _, info = dsyevr(gram[v], compute_v=1, range="I", il=nl - k + 1, iu=nl, overwrite_a=0)
+        if info != 0 or m != k:
+            raise ModelError(f"pca-rf: the eigen-decomposition of view {v}'s Gram matrix failed (LAPACK info {info})")
+        vals[v], vecs[v] = w[k - 1::-1], z[:, ::-1]
+    vals = np.clip(vals, 0.0, None)
+    s = np.sqrt(vals)
+    tot = np.trace(gram, axis1=1, axis2=2)      # the sum of all n_i eigenvalues
+    good = s > s[:, :1] * 1e-7
     s = np.where(good, s, 0.0)
-    u = np.where(good[:, None, :], vecs[:, :, :k], 0.0)
+    u = np.where(good[:, None, :], vecs, 0.0)
     # sign convention: each eigenvector's largest entry is positive (reproducible across solvers)
     big = np.take_along_axis(u, np.argmax(np.abs(u), axis=1)[:, None, :], axis=1)
     u = u * np.where(big < 0, -1.0, 1.0)
@@ -101,12 +119,14 @@ def reflectance_eigenimages(block: np.ndarray, mean: np.ndarray, u: np.ndarray, 
 
 def fit(btf: np.ndarray, n_components: int, view_dirs=None, light_dirs=None) -> PCARFModel:
     """Fit eq. 5 per view. ``btf`` (n_views, n_lights, H, W, 3); returns a :class:`PCARFModel`."""
-    btf = check_btf(btf)
+    btf = check_btf(btf, finite=False)
     nv, nl, h, w, _ = btf.shape
     view_dirs = check_dirs(view_dirs, nv, "view")
     light_dirs = check_dirs(light_dirs, nl, "light")
     k = effective_k(n_components, nl, h * w * 3)
     gram, mean = reflectance_grams(btf)
+    if not np.all(np.isfinite(mean)):       # a non-finite value makes its texel's float64 mean so
+        check_finite(btf)
     u, s, energy = reflectance_basis(gram, k)
     return assemble(reflectance_eigenimages(btf, mean, u, s), u, s, mean, energy, int(n_components),
                     (nv, nl, h, w), view_dirs, light_dirs)
