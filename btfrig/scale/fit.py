@@ -24,6 +24,13 @@ matrix. Per method ([FH09] J. Filip, M. Haindl, TPAMI 31(11), 2009, sections 4.1
     cross term, taken from the two quantile functions of the image (pass 2: histograms on a
     square-root scale, 256 bins, linear within a bin), and the identity fallback compares exact
     squared errors (pass 3).
+``lpca-btf`` (eq. 7)
+    the in-memory clustering (k-means++ seeds, local PCA and reassignment rounds) pass by pass:
+    :func:`fit_lpca_btf` (seeds from every texel when they fit in the driver's sample, else a
+    sample refined by streamed Lloyd passes; per-cluster scatter matrices or a subspace iteration).
+
+Invalid texels (the store's ``valid`` mask) are left out by the EM loop of
+:mod:`btfrig.models.missing`, the filling done inside each block's task (:func:`fit_masked`).
 
 Memory: a worker holds a few blocks (block bytes x a small factor, docs/scale.md gives the
 measured model) and the driver the model being built (its ``stored_bytes``) plus, for PCA BTF,
