@@ -502,9 +502,10 @@ def rectify_status(folder: ScanFolder) -> dict | None:
 
 
 def rectify(folder: ScanFolder, camera: CameraModel | None = None, progress: bool = True,
-            options: RectifyOptions | None = None, workers: int | None = None) -> RectifySummary:
+            options: RectifyOptions | None = None, workers: int | None = None, mapper=None) -> RectifySummary:
     """Rectify the scan's complete images into ``btf.zarr`` (see :mod:`btfrig.rectify.scan`); an
-    earlier call's results are kept where the images did not change."""
+    earlier call's results are kept where the images did not change. ``mapper``: run the joint
+    states through it instead of the process pool (``btfrig rectify --scheduler``: a Dask cluster)."""
     folder.check_layout()                # writes go into the folder itself, never through a link
     man = folder.manifest()
     sch = validate_config(man["schedule"], Schedule, folder.manifest_path)
@@ -523,7 +524,7 @@ def rectify(folder: ScanFolder, camera: CameraModel | None = None, progress: boo
     n = len(man.get("pairs") or []) or int(man["n_steps"])
     with progress_bar(n, "rectify", progress) as advance:
         return rectify_scan(folder, camera, board, tuple(man["sample_size_mm"]), sch.output.resolution_px,
-                            sch.output.dtype, options=options, workers=workers,
+                            sch.output.dtype, options=options, workers=workers, mapper=mapper,
                             led_distance_mm=led_distance(folder),
                             on_images=lambda k: advance(advance=k), attrs={"calibration": calib})
 
