@@ -108,3 +108,24 @@ def angle_between(a: np.ndarray, b: np.ndarray) -> float:
     a = np.asarray(a, float)
     b = np.asarray(b, float)
     return float(np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b)), np.dot(a, b))))
+
+
+def spread_subset(dirs_deg: np.ndarray, n: int, chosen: Iterable[int] = ()) -> np.ndarray:
+    """Indices of ``n`` directions of a table spread as evenly as the table allows: greedy
+    farthest-point sampling, each next direction the one farthest in angle from those already
+    chosen (ties to the lower index), starting from ``chosen`` or else from the direction nearest
+    the pole. Deterministic; the first m of a larger subset are the subset of size m. ``n`` is
+    capped at the table's size; the result is in the order chosen (``chosen`` first)."""
+    v = dirs_to_vectors(np.asarray(dirs_deg, dtype=np.float64).reshape(-1, 2))
+    out = [int(i) for i in chosen]
+    n = min(int(n), len(v))
+    if len(out) >= n or not len(v):
+        return np.array(out[:max(n, 0)], dtype=np.int64)
+    if not out:
+        out.append(int(np.argmax(v[:, 2])))
+    near = np.min(np.arccos(np.clip(v @ v[out].T, -1.0, 1.0)), axis=1)
+    while len(out) < n:
+        i = int(np.argmax(near))
+        out.append(i)
+        near = np.minimum(near, np.arccos(np.clip(v @ v[i], -1.0, 1.0)))
+    return np.array(out, dtype=np.int64)

@@ -1,0 +1,263 @@
+"""Where a sparsely sampled BTF is least certain, and which (view, light) pairs to measure next.
+
+An adaptive scan ([FH09] section 2: non-uniform sampling, so that a narrow specular peak or a
+sharp shadow boundary is not missed; adaptive BRDF sampling reaches a regular grid's error with
+2-5x fewer samples, Vavra & Filip) measures a sparse first pass, estimates the error of the BTF
+reconstructed from it at every candidate (view, light) pair of the domain, and spends the next
+pass where that estimate is largest.
+
+Reconstruction between measured directions is the survey's direction interpolation
+([FH09] sec. 7.4): barycentric weights over the three nearest measured views and, at each, the
+three nearest lights measured at that view (:func:`btfrig.models.interp.sparse_weights`).
+
+Per view v with measured lights M_v, a per-texel model of the reflectance field is fitted:
+
+``pca-rf``  ([FH09] eq. 5) the images of M_v as mean + k eigenimages; between lights the k
+            weights are interpolated.
+``ptm-rf``  ([FH09] eq. 2) the biquadratic polynomial in the light vector per texel, fitted by
+            least squares to M_v.
+
+Error estimates (mean Delta E*_ab per candidate, in CIE Lab relative to ``white``,
+:mod:`btfrig.models.metrics`):
+
+``held-out``   the residual at each measured light when it is left out: for PCA RF (of the
+               reflectance, image / cos theta_i, as the reconstruction interpolates it) its weights
+               interpolated from the other lights of the view; for PTM RF the closed-form
+               leave-one-out residual of least squares, e_j / (1 - h_jj) (h the hat matrix). A
+               candidate's estimate is its interpolation neighbours' residuals, weighted by its
+               barycentric weights and scaled by its distance to the nearest measured light
+               relative to the held-out light's own spacing (min 1): an interpolated value is no
+               worse than a held-out one at twice the spacing, and exact where it was measured;
+               plus how much those neighbours disagree (the largest Delta E between one of them
+               and the interpolated image), scaled by the distance relative to the view's median
+               spacing: a highlight or a shadow edge between two measured lights makes them
+               disagree even where no held-out residual has seen it yet.
+``bootstrap``  the spread of reconstructions from ``n_boot`` random subsets (80 %) of each
+               view's measured lights: mean Delta E of each subset's reconstruction from their
+               mean.
+
+The estimates are computed on a texel grid reduced to at most ``max_side`` x ``max_side`` block
+means (the direction structure matters here, not fine texture). Views with fewer than four
+measured lights get no model and a uniform estimate (their error is unknown, so they come first).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from btfrig.models.errors import ModelError
+from btfrig.models.interp import barycentric_table
+from btfrig.models.metrics import default_white, linear_rgb_to_lab
+from btfrig.models.ptm_rf import design
+
+from btfrig.core.directions import dirs_to_vectors
+
+MODELS = ("pca-rf", "ptm-rf")
+ESTIMATES = ("held-out", "bootstrap")
+
+
+def _reduce(images: np.ndarray, max_side: int) -> np.ndarray:
+    """(..., H, W, 3) -> block means on a grid of at most max_side per side."""
+    h, w = images.shape[-3:-1]
+    fy, fx = max(1, -(-h // max_side)), max(1, -(-w // max_side))
+    hh, ww = h // fy * fy, w // fx * fx
+    x = images[..., :hh, :ww, :]
+    x = x.reshape(x.shape[:-3] + (hh // fy, fy, ww // fx, fx, 3))
+    return x.mean(axis=(-4, -2), dtype=np.float64)
+
+
+def _delta_e(a: np.ndarray, b: np.ndarray, white) -> np.ndarray:
+    """Mean Delta E*_ab over texels: (..., h, w, 3) x2 -> (...)."""
+    d = linear_rgb_to_lab(a, white) - linear_rgb_to_lab(b, white)
+    return np.sqrt(np.sum(d * d, axis=-1)).mean(axis=(-2, -1))
+
+
+def _angles(light_dirs: np.ndarray) -> np.ndarray:
+    v = dirs_to_vectors(light_dirs)
+    return np.degrees(np.arccos(np.clip(v @ v.T, -1.0, 1.0)))
+
+
+def _pca(a: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(mean (P,), weights (m, k), eigenimages (k, P)) of the rows of ``a``."""
+    mu = a.mean(axis=0)
+    u, s, vt = np.linalg.svd(a - mu, full_matrices=False)
+    k = min(k, len(s))
+    return mu, u[:, :k] * s[:k], vt[:k]
+
+
+def _cos(dirs: np.ndarray) -> np.ndarray:
+    from btfrig.models.interp import MIN_COSINE
+
+    return np.maximum(np.cos(np.radians(dirs[:, 0])), MIN_COSINE)
+
+
+def _held_out_view(imgs: np.ndarray, dirs: np.ndarray, model: str, k: int, white) -> np.ndarray:
+    """Held-out residual (m,) at each measured light of one view (PCA RF on the reflectance,
+    image / cos theta_i, as the reconstruction interpolates it)."""
+    m = len(dirs)
+    shape = imgs.shape[1:]
+    a = imgs.reshape(m, -1)
+    if model == "ptm-rf":
+        b = design(dirs_to_vectors(dirs))                       # (m, 6)
+        pinv = np.linalg.pinv(b, rcond=1e-6)
+        hat = np.clip(np.einsum("ij,ji->i", b, pinv), 0.0, 1.0 - 1e-6)
+        resid = a - b @ (pinv @ a)
+        pred = a - resid / (1.0 - hat)[:, None]
+    else:
+        c = _cos(dirs)
+        mu, wts, eig = _pca(a / c[:, None], k)
+        pred = np.empty_like(a)
+        for j in range(m):
+            others = np.delete(np.arange(m), j)
+            idx, w = barycentric_table(dirs[others], dirs[j:j + 1])
+            pred[j] = (mu + (w[0] @ wts[others[idx[0]]]) @ eig) * c[j]
+    return _delta_e(a.reshape((m,) + shape), pred.reshape((m,) + shape), white)
+
+
+def _spread(imgs: np.ndarray, dirs: np.ndarray, query: np.ndarray, li: np.ndarray, w: np.ndarray, white
+            ) -> np.ndarray:
+    """How much the interpolation neighbours of each query disagree: the largest Delta E between
+    a neighbour's image (brought to the query's light cosine) and the interpolated image."""
+    refl = imgs / _cos(dirs)[:, None, None, None]
+    cq = _cos(query)[:, None, None, None]
+    pred = np.einsum("qj,qj...->q...", w, refl[li]) * cq
+    return np.max([_delta_e(refl[li[:, j]] * cq, pred, white) * (w[:, j] > 0) for j in range(li.shape[1])], axis=0)
+
+
+def _spacing(dirs: np.ndarray) -> np.ndarray:
+    """Angle (deg) from each direction to its nearest other one."""
+    ang = _angles(dirs)
+    np.fill_diagonal(ang, np.inf)
+    return ang.min(axis=1)
+
+
+def estimate_errors(btf, measured, view_dirs, light_dirs, *, model: str = "pca-rf", k: int = 8,
+                    estimate: str = "held-out", white=None, n_boot: int = 8, seed: int = 0,
+                    max_side: int = 16) -> np.ndarray:
+    """Estimated reconstruction error (mean Delta E*_ab) at every (view, light) pair, (n_views, n_lights).
+
+    Parameters
+    ----------
+    btf : (n_views, n_lights, H, W, 3) array; only the ``measured`` images are read.
+    measured : (n_views, n_lights) bool.
+    view_dirs, light_dirs : (theta, phi) degree tables of the domain.
+    model, k, estimate : see the module docstring.
+    white : the Lab white (default: the maximum luminance of the measured images).
+
+    Returns
+    -------
+    (n_views, n_lights) float64, 0 at measured pairs, finite everywhere.
+    """
+    if model not in MODELS:
+        raise ModelError(f"unknown model {model!r} for the error estimate; known: {', '.join(MODELS)}")
+    if estimate not in ESTIMATES:
+        raise ModelError(f"unknown error estimate {estimate!r}; known: {', '.join(ESTIMATES)}")
+    measured = np.asarray(measured, bool)
+    light_dirs = np.asarray(light_dirs, np.float64)
+    nv, nl = measured.shape
+    if not measured.any():
+        raise ModelError("no measured image: nothing to estimate the error from")
+    red = {}
+    for v in range(nv):
+        idx = np.flatnonzero(measured[v])
+        if len(idx):
+            red[v] = _reduce(np.stack([np.asarray(btf[v, i], np.float64) for i in idx]), max_side)
+            if not np.all(np.isfinite(red[v])):
+                raise ModelError(f"view {v}: measured images hold non-finite values")
+    if white is None:
+        white = default_white(np.concatenate([r.reshape(-1, 3) for r in red.values()]))
+    ang = _angles(light_dirs)
+    est = np.zeros((nv, nl))
+    known = []
+    rng = np.random.default_rng(seed)
+    for v in range(nv):
+        idx = np.flatnonzero(measured[v])
+        todo = np.flatnonzero(~measured[v])
+        if not len(todo):
+            continue
+        if len(idx) < 4:
+            est[v, todo] = np.nan            # filled below: unknown, so first in line
+            continue
+        known.append(v)
+        dirs = light_dirs[idx]
+        imgs = red[v]
+        if estimate == "held-out":
+            r = _held_out_view(imgs, dirs, model, k, white)
+            spacing = _spacing(dirs)
+            li, w = barycentric_table(dirs, light_dirs[todo])
+            dnear = ang[np.ix_(todo, idx)].min(axis=1)
+            scale = np.minimum(1.0, dnear[:, None] / np.maximum(spacing[li], 1e-6))
+            spread = _spread(imgs, dirs, light_dirs[todo], li, w, white)
+            est[v, todo] = (np.sum(w * r[li] * scale, axis=1)
+                            + spread * np.minimum(1.0, dnear / max(float(np.median(spacing)), 1e-6)))
+        else:
+            recon = []
+            for _ in range(n_boot):
+                sub = np.sort(rng.choice(len(idx), size=max(3, int(round(0.8 * len(idx)))), replace=False))
+                li, w = barycentric_table(dirs[sub], light_dirs[todo])
+                recon.append(np.einsum("qj,qj...->q...", w, imgs[sub][li]))
+            recon = np.stack(recon)
+            mean = recon.mean(axis=0)
+            est[v, todo] = np.mean([_delta_e(r_, mean, white) for r_ in recon], axis=0)
+    if np.isnan(est).any():
+        top = float(np.max(est[known])) if known else 1.0
+        est[np.isnan(est)] = 2.0 * max(top, 1.0)
+    if not np.all(np.isfinite(est)):
+        raise FloatingPointError("error estimate produced non-finite values")
+    est[measured] = 0.0
+    return est
+
+
+def choose_pairs(est: np.ndarray, measured, light_dirs, n: int, spread_deg: float,
+                 allowed=None) -> list[tuple[int, int]]:
+    """The next ``n`` (view, light) pairs: greedily the largest estimate, each choice damping the
+    estimates of the lights within ``spread_deg`` of it at the same view by (angle / spread)^2, so
+    one pass covers a region of large error instead of piling onto its peak.
+
+    ``allowed`` (n_views, n_lights) bool restricts the candidates (e.g. to the pairs the rig can
+    reach). Measured pairs are never chosen; fewer than ``n`` come back when the domain runs out.
+    """
+    est = np.array(est, dtype=np.float64)
+    free = ~np.asarray(measured, bool)
+    if allowed is not None:
+        free &= np.asarray(allowed, bool)
+    est[~free] = -np.inf
+    ang = _angles(np.asarray(light_dirs, np.float64))
+    out: list[tuple[int, int]] = []
+    for _ in range(int(n)):
+        flat = int(np.argmax(est))
+        v, l = divmod(flat, est.shape[1])
+        if not np.isfinite(est[v, l]):
+            break
+        out.append((v, l))
+        est[v, l] = -np.inf
+        if spread_deg > 0:
+            near = (ang[l] < spread_deg) & np.isfinite(est[v])
+            est[v, near] *= (ang[l, near] / spread_deg) ** 2
+    return out
+
+
+def light_spacing_deg(light_dirs) -> float:
+    """Median angle (deg) from each direction of a table to its nearest other one (0 for fewer
+    than two)."""
+    light_dirs = np.asarray(light_dirs, np.float64).reshape(-1, 2)
+    return float(np.median(_spacing(light_dirs))) if len(light_dirs) > 1 else 0.0
+
+
+def reconstruct_domain(btf, measured, view_dirs, light_dirs, cosine: bool = True) -> np.ndarray:
+    """Every (view, light) image of the domain, (n_views, n_lights, H, W, 3) float32: measured ones
+    interpolated from themselves (i.e. kept), the others by the sparse direction interpolation of
+    :func:`btfrig.models.interp.interpolate_sparse`."""
+    from btfrig.models.interp import interpolate_sparse
+
+    measured = np.asarray(measured, bool)
+    view_dirs = np.asarray(view_dirs, np.float64)
+    light_dirs = np.asarray(light_dirs, np.float64)
+    nv, nl = measured.shape
+    out = None
+    for v in range(nv):
+        imgs = interpolate_sparse(btf, measured, view_dirs, light_dirs, np.repeat(view_dirs[v:v + 1], nl, 0),
+                                  light_dirs, cosine=cosine)
+        if out is None:
+            out = np.empty((nv, nl) + imgs.shape[1:], np.float32)
+        out[v] = imgs
+    return out
