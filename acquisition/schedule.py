@@ -22,6 +22,14 @@ Steps are the full view x light product unless the schedule lists sparse ``pairs
 ([FH09] section 2: non-uniform sampling so a narrow specular peak is not missed): for every view it
 adds the mirror direction and ``n`` lights on a ring of ``cone_deg`` around it, measured with that
 view only.
+
+``[adaptive]`` makes the view x light product a *domain* to sample, not a list of steps: the scan
+spends ``images`` images in passes. The first pass (the schedule's :meth:`Schedule.steps`) is the
+regular subset: every view with the same ``first_pass x images / n_views`` lights spread evenly
+over the light table (:func:`regular_light_subset`). After each pass a per-view model is fitted,
+the error of the reconstructed BTF is estimated at every unmeasured pair of the domain
+(:mod:`btfrig.models.sampling`) and the next pass measures where it is largest, planned afresh;
+``passes`` further passes share the rest of the budget. The driver is :mod:`btfrig.adaptive`.
 """
 
 from __future__ import annotations
@@ -34,7 +42,7 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from btfrig.core.config import Azimuth, Name, PathText, StrictModel, load_config
-from btfrig.core.directions import Direction, bonn_dome1, ring_directions
+from btfrig.core.directions import Direction, bonn_dome1, direction_table, ring_directions, spread_subset
 from btfrig.core.limits import MAX_BRACKET, MAX_DIRECTIONS, MAX_STEPS
 
 #: A direction's elevation in a schedule (degrees): the hemisphere up to 89 degrees.
@@ -173,6 +181,18 @@ class SpecularDensify(StrictModel):
     max_theta_deg: float = Field(85.0, gt=0, le=89)
 
 
+class AdaptiveSpec(StrictModel):
+    """An adaptive scan over the schedule's view x light domain (see the module docstring)."""
+
+    images: int = Field(ge=2, le=MAX_STEPS)
+    first_pass: float = Field(0.5, gt=0.0, le=1.0)    # fraction of ``images`` in the regular first pass
+    passes: int = Field(4, ge=0, le=64)               # further passes after the first
+    model: Literal["pca-rf", "ptm-rf"] = "pca-rf"     # the per-view model fitted between passes
+    k: int = Field(8, ge=1, le=1000)                  # its components (PCA RF)
+    estimate: Literal["held-out", "bootstrap"] = "held-out"
+    seed: int = Field(0, ge=0, le=2**31 - 1)
+
+
 StepIndex = Annotated[int, Field(ge=0, lt=MAX_DIRECTIONS)]
 
 
@@ -184,6 +204,20 @@ class Schedule(StrictModel):
     output: OutputSpec = OutputSpec()
     pairs: list[tuple[StepIndex, StepIndex]] | None = Field(None, max_length=MAX_STEPS)
     specular: SpecularDensify | None = None
+    adaptive: AdaptiveSpec | None = None
+
+    @model_validator(mode="after")
+    def _adaptive(self):
+        if self.adaptive is not None:
+            if self.pairs is not None or self.specular is not None:
+                raise ValueError("[adaptive] samples the view x light domain: give no pairs and no [specular]")
+            nv, nl = self.views.count(), self.lights.count()
+            if self.adaptive.images > nv * nl:
+                raise ValueError(f"adaptive.images {self.adaptive.images} exceeds the {nv} views x {nl} lights domain")
+            if self.adaptive.images < nv:
+                raise ValueError(f"adaptive.images {self.adaptive.images} is fewer than the {nv} views "
+                                 "(the first pass measures every view)")
+        return self
 
     @model_validator(mode="after")
     def _steps(self):
@@ -234,10 +268,21 @@ class Schedule(StrictModel):
                         table.append(d)
         return per_view, table
 
-    def steps(self) -> list[Step]:
-        """The steps in schedule order (view-major), numbered 0..n-1."""
+    def first_pass_pairs(self) -> list[tuple[int, int]]:
+        """An adaptive schedule's first pass: every view with the regular light subset."""
+        a = self.adaptive
         views, lights = self.tables()
-        if self.pairs is not None:
+        per_view = max(1, min(len(lights), int(round(a.first_pass * a.images / len(views)))))
+        subset = regular_light_subset(lights, per_view)
+        return sorted((v, int(l)) for v in range(len(views)) for l in subset)
+
+    def steps(self) -> list[Step]:
+        """The steps in schedule order (view-major), numbered 0..n-1 (an adaptive schedule: its
+        first pass)."""
+        views, lights = self.tables()
+        if self.adaptive is not None:
+            pairs = self.first_pass_pairs()
+        elif self.pairs is not None:
             pairs = sorted(self.pairs)
         elif self.specular is not None:
             n_base = len(self.lights.resolve())
@@ -248,6 +293,13 @@ class Schedule(StrictModel):
         else:
             return full_product(views, lights)
         return [Step(k, vi, li, views[vi], lights[li]) for k, (vi, li) in enumerate(pairs)]
+
+
+def regular_light_subset(lights: list[Direction], n: int) -> list[int]:
+    """Indices (sorted) of ``n`` lights of a table spread as evenly as it allows (farthest-point
+    sampling from the light nearest the pole, :func:`btfrig.core.directions.spread_subset`): the
+    regular subset an adaptive first pass measures, and what it is compared with."""
+    return sorted(int(i) for i in spread_subset(direction_table(lights), n))
 
 
 def cone_ring(center: Direction, radius_deg: float, n: int) -> list[Direction]:

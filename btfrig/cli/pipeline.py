@@ -132,45 +132,81 @@ def cmd_plan(args) -> int:
 
 def cmd_scan(args) -> int:
     from btfrig.acquisition.lock import LockedError
+    from btfrig.adaptive import is_adaptive_folder, run_adaptive
     from btfrig.rig.errors import DeviceError
 
+    job = adaptive = folder = adaptive_calibration = None
     if args.resume:
-        folder = ScanFolder(Path(args.resume))
-        folder.manifest()
+        if is_adaptive_folder(Path(args.resume)):
+            adaptive = Path(args.resume)
+        else:
+            folder = ScanFolder(Path(args.resume))
+            folder.manifest()
     else:
         if not (args.job and args.out):
             _err("a new scan needs JOB and --out DIR (or --resume DIR)")
             return EXIT_USAGE
         from btfrig.job import load_job
 
-        try:
-            folder = pipeline.create_scan_from_job(Path(args.out), load_job(args.job), args.skip_unreachable,
-                                                   args.plan_budget,
-                                                   calib=Path(args.calib) if args.calib else None,
-                                                   oracle=args.oracle_calibration)
-        except pipeline.UnreachableSteps as exc:
-            _err(str(exc))
-            return EXIT_USAGE
+        job = load_job(args.job)
+        calib = Path(args.calib) if args.calib else None
+        if job.schedule.adaptive is not None:
+            if args.plan_budget is not None:
+                job = job.model_copy(update={"executor": job.executor.model_copy(
+                    update={"plan_budget_s": args.plan_budget})})
+            from btfrig.calibrate import scan_calibration
+
+            # refused here, as for any scan, when a simulated job has no calibration
+            adaptive_calibration = scan_calibration(job, calib, args.oracle_calibration)
+            adaptive = Path(args.out)       # passes are planned one at a time (unreachable pairs left out)
+        else:
+            try:
+                folder = pipeline.create_scan_from_job(Path(args.out), job, args.skip_unreachable,
+                                                       args.plan_budget, calib=calib,
+                                                       oracle=args.oracle_calibration)
+            except pipeline.UnreachableSteps as exc:
+                _err(str(exc))
+                return EXIT_USAGE
+    where = adaptive if adaptive is not None else folder.root
     notes: list[str] = []
     try:
-        summary = pipeline.scan(folder, progress=not args.quiet, notes=notes)
+        if adaptive is not None:
+            res = run_adaptive(adaptive, job, progress=not args.quiet, notes=notes,
+                               calibration=adaptive_calibration)
+        else:
+            summary = pipeline.scan(folder, progress=not args.quiet, notes=notes)
     except LockedError as exc:
         _err(str(exc))
         return EXIT_LOCKED
     except ScanInterrupted as exc:
-        _err(f"{exc} {folder.root}")
+        _err(f"{exc} {where}")
         return EXIT_INTERRUPTED
     except NoSpace as exc:
-        _err(f"{exc}\n  the rig was made safe; free space, then `btfrig scan --resume {folder.root}`")
+        _err(f"{exc}\n  the rig was made safe; free space, then `btfrig scan --resume {where}`")
         return EXIT_NO_SPACE
     except StepFailed as exc:
         _err(f"{exc}\n  the rig was made safe; the scan folder is consistent: "
-             f"resume with `btfrig scan --resume {folder.root}`")
+             f"resume with `btfrig scan --resume {where}`")
         return EXIT_FAILED
     except DeviceError as exc:
         _err(f"device error while connecting or homing: {exc}\n  the rig was made safe; "
-             f"resume with `btfrig scan --resume {folder.root}` once it is fixed")
+             f"resume with `btfrig scan --resume {where}` once it is fixed")
         return EXIT_FAILED
+    if adaptive is not None:
+        res["notes"] = notes
+        if args.json:
+            print_json(res)
+        else:
+            print(f"adaptive scan {res['folder']}: {res['images']} of {res['budget']} images in "
+                  f"{len(res['passes'])} passes (" + ", ".join(str(p["images"]) for p in res["passes"]) +
+                  f") over a {res['domain'][0]} x {res['domain'][1]} domain; planned "
+                  f"{res['planned_total_s'] / 60:.1f} min on the rig")
+            print(f"  BTF             {res['btf']}  (sparse: 'measured' says which images)")
+            if res["truth"]:
+                print(f"  ground truth    {res['truth']}")
+            for n in notes:
+                print(f"  note: {n}")
+        return EXIT_OK
     d = summary.as_dict()
     d["notes"] = notes
     d["truth"] = None

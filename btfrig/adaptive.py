@@ -1,0 +1,306 @@
+"""Adaptive scans: the ``[adaptive]`` schedule kind run pass by pass.
+
+An adaptive schedule's view x light tables are a domain and ``adaptive.images`` a budget. Pass 0
+measures the regular first pass (:meth:`Schedule.first_pass_pairs`); after every pass the images
+measured so far are modelled per view and the reconstruction error is estimated at every pair of
+the domain the rig can reach (:func:`btfrig.models.sampling.estimate_errors`); the next pass takes
+the pairs where it is largest (:func:`btfrig.models.sampling.choose_pairs`), spread so that one
+pass covers a region rather than its peak. The ``passes`` further passes share what is left of the
+budget equally.
+
+:func:`adaptive_passes` is the loop, independent of how images are obtained (the trade-off study
+feeds it from its cache). :func:`run_adaptive` runs it on a rig: every pass is a scan folder of
+its own (``DIR/pass-NN``: a sparse schedule over the domain, planned afresh for its steps,
+captured, resumable and rectified like any scan), ``DIR/adaptive.json`` records the passes
+(written before a pass's folder is created, so a resumed scan takes the same pairs) and at the end
+``DIR/btf.zarr`` holds every measured image of the domain (sparse: ``measured`` says which) and,
+for a simulated scan, ``DIR/truth/`` the true BTF of the whole domain.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from btfrig.acquisition.schedule import AdaptiveSpec, DirectionSet, Schedule
+from btfrig.core.errors import InputError
+from btfrig.core.io import write_json_atomic
+
+STATE = "adaptive.json"
+
+
+class AdaptiveError(InputError):
+    """An adaptive scan folder that cannot be run or resumed as asked."""
+
+
+@dataclass
+class AdaptivePass:
+    """One pass: the pairs it measured and what the estimate said when they were chosen."""
+
+    index: int
+    pairs: list[tuple[int, int]]
+    estimate_max: float | None = None       # largest estimated error when the pass was chosen
+    estimate_mean: float | None = None      # mean over the unmeasured reachable pairs
+    seconds: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        return {"index": self.index, "pairs": [list(p) for p in self.pairs], "estimate_max": self.estimate_max,
+                "estimate_mean": self.estimate_mean, "seconds": self.seconds}
+
+
+def pass_sizes(spec: AdaptiveSpec, first: int) -> list[int]:
+    """Images of each further pass: the rest of the budget shared equally (the earlier ones get
+    the remainder)."""
+    left = max(0, spec.images - first)
+    if spec.passes == 0 or left == 0:
+        return []
+    base, extra = divmod(left, spec.passes)
+    return [base + (1 if p < extra else 0) for p in range(spec.passes) if base + (1 if p < extra else 0) > 0]
+
+
+def adaptive_passes(spec: AdaptiveSpec, view_dirs: np.ndarray, light_dirs: np.ndarray,
+                    first_pairs: list[tuple[int, int]],
+                    measure: Callable[[int, list[tuple[int, int]]], dict[tuple[int, int], np.ndarray]], *,
+                    allowed: np.ndarray | None = None, done: list[AdaptivePass] | None = None,
+                    on_pass: Callable[[list[AdaptivePass]], None] | None = None
+                    ) -> tuple[np.ndarray, np.ndarray, list[AdaptivePass]]:
+    """Run the passes of an adaptive scan.
+
+    Parameters
+    ----------
+    spec : the schedule's ``[adaptive]`` settings.
+    view_dirs, light_dirs : (theta, phi) degree tables of the domain.
+    first_pairs : the first pass.
+    measure : ``measure(pass_index, pairs) -> {(view, light): image (H, W, 3)}``, the images of
+        one pass (it may return fewer pairs than asked: those could not be measured).
+    allowed : (n_views, n_lights) bool, the pairs the rig can reach (default: all).
+    done : passes already chosen (a resume): their pairs are measured again through ``measure``
+        (which is expected to find them already captured) and not re-chosen.
+    on_pass : called with the list of passes whenever a pass has been chosen, before it is
+        measured (to record it).
+
+    Returns
+    -------
+    (btf, measured, passes): the sparse cube (n_views, n_lights, H, W, 3) float32 (NaN where not
+    measured), its (n_views, n_lights) mask, and the passes.
+    """
+    from btfrig.models.sampling import choose_pairs, estimate_errors, light_spacing_deg
+
+    nv, nl = len(view_dirs), len(light_dirs)
+    allowed = np.ones((nv, nl), bool) if allowed is None else np.asarray(allowed, bool)
+    passes = list(done or [])
+    first = [p for p in first_pairs if allowed[p]]
+    if not passes:
+        passes.append(AdaptivePass(0, first))
+        if on_pass:
+            on_pass(passes)
+    sizes = pass_sizes(spec, len(first))
+    spacing = light_spacing_deg(light_dirs[sorted({l for _, l in first})]) if first else 0.0
+    spread = 0.5 * spacing
+    measured = np.zeros((nv, nl), bool)
+    btf = None
+    p = 0
+    while True:
+        t0 = time.perf_counter()
+        images = measure(p, passes[p].pairs)
+        passes[p].seconds["measure"] = round(time.perf_counter() - t0, 3)
+        for (v, l), img in images.items():
+            if btf is None:
+                btf = np.full((nv, nl) + np.shape(img), np.nan, np.float32)
+            btf[v, l] = img
+            measured[v, l] = True
+        if btf is None:
+            raise AdaptiveError("the first pass measured no image")
+        if p >= len(sizes):
+            break
+        if p + 1 < len(passes):           # resumed: the next pass was chosen before the stop
+            p += 1
+            continue
+        t0 = time.perf_counter()
+        est = estimate_errors(btf, measured, view_dirs, light_dirs, model=spec.model, k=spec.k,
+                              estimate=spec.estimate, seed=spec.seed + p)
+        free = allowed & ~measured
+        chosen = choose_pairs(est, measured, light_dirs, sizes[p], spread, allowed=allowed)
+        nxt = AdaptivePass(p + 1, sorted(chosen), float(est[free].max()) if free.any() else None,
+                           float(est[free].mean()) if free.any() else None)
+        nxt.seconds["estimate"] = round(time.perf_counter() - t0, 3)
+        passes.append(nxt)
+        if on_pass:
+            on_pass(passes)
+        if not chosen:
+            break
+        p += 1
+    return btf, measured, passes
+
+
+def pass_schedule(schedule: Schedule, pairs: list[tuple[int, int]], index: int) -> Schedule:
+    """The schedule of one pass: the domain's tables as lists, the pass's pairs, no [adaptive]."""
+    views, lights = schedule.tables()
+    return schedule.model_copy(update={
+        "name": f"{schedule.name}-pass{index:02d}"[:200],
+        "views": DirectionSet(kind="list", directions=[(d.theta_deg, d.phi_deg) for d in views]),
+        "lights": DirectionSet(kind="list", directions=[(d.theta_deg, d.phi_deg) for d in lights]),
+        "pairs": sorted(pairs), "specular": None, "adaptive": None})
+
+
+def reachable_pairs(rig, schedule: Schedule) -> np.ndarray:
+    """(n_views, n_lights) bool: the domain pairs the rig's kinematics can reach."""
+    from btfrig.acquisition.planner import solve_steps
+    from btfrig.acquisition.schedule import full_product
+    from btfrig.rig.kinematics import Kinematics
+
+    views, lights = schedule.tables()
+    ok, _ = solve_steps(Kinematics(rig), full_product(views, lights))
+    mask = np.zeros((len(views), len(lights)), bool)
+    for s, _ in ok:
+        mask[s.view_index, s.light_index] = True
+    return mask
+
+
+def is_adaptive_folder(path: Path) -> bool:
+    return (Path(path) / STATE).is_file()
+
+
+def run_adaptive(out: Path, job=None, *, progress: bool = True, notes: list[str] | None = None,
+                 calibration: tuple | None = None) -> dict:
+    """Run (``job`` given: a new adaptive scan in ``out``) or resume (``job`` None) an adaptive
+    scan on the job's rig; returns a summary (passes, images, seconds, paths). ``calibration``:
+    (manifest calibration entry, camera model) every pass is rectified with
+    (:func:`btfrig.calibrate.scan_calibration`; default: none, i.e. a simulated scan records
+    the simulator's truth as its camera, an oracle scan)."""
+    import json
+
+    from btfrig import pipeline
+    from btfrig.core.config import validate_config
+    from btfrig.formats.btfzarr import open_btf
+    from btfrig.formats.scan import ScanFolder
+
+    out = Path(out)
+    state_path = out / STATE
+    if job is not None:
+        if out.exists() and any(out.iterdir()):
+            raise AdaptiveError(f"{out}: not empty; choose a new --out for an adaptive scan (or --resume it)")
+        if job.schedule.adaptive is None:
+            raise AdaptiveError(f"{job.path}: the schedule has no [adaptive] section")
+        out.mkdir(parents=True, exist_ok=True)
+        state = {"format": "btfrig-adaptive", "version": 1, "job": str(job.path),
+                 "rig": job.rig.model_dump(mode="json"), "rig_path": str(job.rig_path),
+                 "schedule": job.schedule.model_dump(mode="json"), "schedule_path": str(job.schedule_path),
+                 "scene": job.scene.model_dump(mode="json") if job.scene is not None else None,
+                 "scene_path": str(job.scene_path) if job.scene_path else None,
+                 "timing": job.timing.model_dump(mode="json"), "executor": job.executor.model_dump(mode="json"),
+                 "board": job.board.model_dump(mode="json") if job.board is not None else None,
+                 "sample_size_mm": list(job.sample_size_mm) if job.sample_size_mm else None,
+                 "noise": job.noise.model_dump(mode="json") if job.noise else None,
+                 "calibration": calibration[0] if calibration else None,
+                 "camera_model": calibration[1].as_dict() if calibration and calibration[1] is not None else None,
+                 "passes": []}
+        write_json_atomic(state_path, state)
+    else:
+        if not state_path.is_file():
+            raise AdaptiveError(f"{out}: no {STATE}: not an adaptive scan folder")
+        try:
+            state = json.loads(state_path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise AdaptiveError(f"{state_path}: unreadable ({exc})") from None
+    from btfrig.core.board import FiducialBoard
+    from btfrig.job import ExecutorSpec, NoiseSpec, TimingSpec
+    from btfrig.rig.config import rig_config_from_dict
+
+    rig = rig_config_from_dict(state["rig"], str(state_path))
+    schedule = validate_config(state["schedule"], Schedule, state_path)
+    scene = None
+    if state.get("scene"):
+        from btfrig.sim.scene import Scene
+
+        scene = validate_config(state["scene"], Scene, state_path)
+    timing = validate_config(state["timing"], TimingSpec, state_path)
+    executor = validate_config(state["executor"], ExecutorSpec, state_path)
+    board = validate_config(state["board"], FiducialBoard, state_path) if state.get("board") else None
+    noise = validate_config(state["noise"], NoiseSpec, state_path) if state.get("noise") else None
+    camera = None
+    if state.get("camera_model"):
+        from btfrig.calibration.camera import CameraModel
+
+        camera = CameraModel.from_dict(state["camera_model"])
+    spec = schedule.adaptive
+    views, lights = schedule.tables()
+    view_dirs = np.array([[d.theta_deg, d.phi_deg] for d in views])
+    light_dirs = np.array([[d.theta_deg, d.phi_deg] for d in lights])
+    allowed = reachable_pairs(rig, schedule)
+    done = [AdaptivePass(int(p["index"]), [tuple(x) for x in p["pairs"]], p.get("estimate_max"),
+                         p.get("estimate_mean"), p.get("seconds", {})) for p in state.get("passes", [])]
+    plans: dict[int, dict] = {}
+    pitch = [float("nan")]
+
+    def record(passes: list[AdaptivePass]) -> None:
+        state["passes"] = [p.as_dict() for p in passes]
+        write_json_atomic(state_path, state)
+
+    def measure(index: int, pairs: list[tuple[int, int]]) -> dict:
+        folder = ScanFolder(out / f"pass-{index:02d}")
+        if not folder.manifest_path.exists():
+            sch = pass_schedule(schedule, pairs, index)
+            plan = pipeline.plan_schedule(rig, sch, timing, budget_s=executor.plan_budget_s, scene=scene,
+                                          seed=executor.plan_seed)
+            folder = pipeline.create_planned_scan(
+                folder.root, plan, sch, rig, scene=scene, skip_unreachable=True, what=f"adaptive pass {index}",
+                executor=executor.model_dump(mode="json"), time_scale=executor.time_scale,
+                rig_path=state.get("rig_path"), schedule_path=state.get("schedule_path"),
+                scene_path=state.get("scene_path"), board=board,
+                sample_size_mm=tuple(state["sample_size_mm"]) if state.get("sample_size_mm") else None,
+                noise_model=noise.model_dump() if noise else None, timing=timing.model_dump(mode="json"),
+                camera_model=camera, calibration=state.get("calibration"))
+        plans[index] = folder.manifest().get("plan") or {}
+        pipeline.scan(folder, progress=progress, notes=notes)
+        if not folder.btf_path.exists():
+            pipeline.rectify(folder, progress=progress)
+        data = open_btf(folder.btf_path, allow_sparse=True)
+        pitch[0] = data.pixel_pitch_mm
+        got = {}
+        for v, l in pairs:
+            if data.measured is None or data.measured[v, l]:
+                got[(v, l)] = np.asarray(data.btf[v, l], np.float32)
+        return got
+
+    t0 = time.perf_counter()
+    btf, measured, passes = adaptive_passes(spec, view_dirs, light_dirs, schedule.first_pass_pairs(), measure,
+                                            allowed=allowed, done=done or None, on_pass=record)
+    record(passes)
+    write_merged(out / "btf.zarr", btf, measured, view_dirs, light_dirs, schedule, passes, pitch[0])
+    truth = None
+    if scene is not None:
+        from btfrig.sim.truth import write_truth
+
+        truth = str(write_truth(out, scene, views, lights, schedule.output.resolution_px))
+    return {"folder": str(out.resolve()), "passes": [{"index": p.index, "images": len(p.pairs),
+                                                       "estimate_max": p.estimate_max,
+                                                       "planned_s": plans.get(p.index, {}).get("estimated_s")}
+                                                      for p in passes if p.pairs],
+            "images": int(measured.sum()), "budget": spec.images, "domain": [len(views), len(lights)],
+            "planned_total_s": round(sum(float(v.get("estimated_s") or 0.0) for v in plans.values()), 3),
+            "seconds": round(time.perf_counter() - t0, 3), "btf": str((out / "btf.zarr").resolve()),
+            "truth": truth}
+
+
+def write_merged(path: Path, btf: np.ndarray, measured: np.ndarray, view_dirs, light_dirs,
+                 schedule: Schedule, passes: list[AdaptivePass], pitch_mm: float) -> None:
+    """The domain's sparse btf.zarr from every pass (written whole or not at all, and sealed)."""
+    from btfrig.core.io import atomic_dir
+    from btfrig.formats.btfzarr import create_btf, seal_btf
+
+    nv, nl = measured.shape
+    h, w = btf.shape[2:4]
+    with atomic_dir(Path(path)) as tmp:
+        root = create_btf(tmp, nv, nl, h, w, view_dirs, light_dirs, pitch_mm,
+                          schedule.output.dtype, attrs={"adaptive": {
+                              "images": int(measured.sum()), "passes": [len(p.pairs) for p in passes]}},
+                          with_valid=False)
+        for v, l in zip(*np.nonzero(measured)):
+            root["btf"][v, l] = btf[v, l].astype(schedule.output.dtype)
+        root.create_array("measured", data=measured)
+        seal_btf(tmp)
