@@ -184,13 +184,15 @@ class SpecularDensify(StrictModel):
 class AdaptiveSpec(StrictModel):
     """An adaptive scan over the schedule's view x light domain (see the module docstring)."""
 
-    images: int = Field(ge=2, le=MAX_STEPS)
-    first_pass: float = Field(0.5, gt=0.0, le=1.0)    # fraction of ``images`` in the regular first pass
-    passes: int = Field(4, ge=0, le=64)               # further passes after the first
-    model: Literal["pca-rf", "ptm-rf"] = "pca-rf"     # the per-view model fitted between passes
-    k: int = Field(8, ge=1, le=1000)                  # its components (PCA RF)
-    estimate: Literal["held-out", "bootstrap"] = "held-out"
-    seed: int = Field(0, ge=0, le=2**31 - 1)
+    images: int = Field(ge=2, le=MAX_STEPS, description="images of the whole scan (the budget, all passes)")
+    first_pass: float = Field(0.5, gt=0.0, le=1.0,
+                              description="fraction of images in the regular first pass (every view, the same lights)")
+    passes: int = Field(4, ge=0, le=64, description="further passes after the first; they share the rest equally")
+    model: Literal["pca-rf", "ptm-rf"] = Field("pca-rf", description="the per-view model fitted between passes")
+    k: int = Field(8, ge=1, le=1000, description="components of that model (PCA RF)")
+    estimate: Literal["held-out", "bootstrap"] = Field(
+        "held-out", description="error estimate: held-out residuals and neighbour spread, or a bootstrap")
+    seed: int = Field(0, ge=0, le=2**31 - 1, description="seed of the bootstrap subsets")
 
 
 StepIndex = Annotated[int, Field(ge=0, lt=MAX_DIRECTIONS)]

@@ -154,10 +154,11 @@ def reachable_pairs(rig, schedule: Schedule) -> np.ndarray:
     from btfrig.rig.kinematics import Kinematics
 
     views, lights = schedule.tables()
-    ok, _ = solve_steps(Kinematics(rig), full_product(views, lights))
+    steps = full_product(views, lights)
+    cands, _, _ = solve_steps(Kinematics(rig), steps)
     mask = np.zeros((len(views), len(lights)), bool)
-    for s, _ in ok:
-        mask[s.view_index, s.light_index] = True
+    for s in np.flatnonzero(cands.solved()):
+        mask[steps[s].view_index, steps[s].light_index] = True
     return mask
 
 
