@@ -152,7 +152,10 @@ def test_an_adaptive_scan_runs_pass_by_pass_and_resumes(tmp_path, capsys):
     (d / "schedule.toml").write_text(SCHEDULE)
     (d / "scene.toml").write_text(SCENE)
     out = tmp_path / "scan"
-    assert main(["scan", str(d / "job.toml"), "--out", str(out), "--json", "--quiet"]) == 0
+    # a simulated adaptive scan needs a calibration, as any scan does (here: the simulator's truth)
+    assert main(["scan", str(d / "job.toml"), "--out", str(out), "--quiet"]) == 2
+    assert "btfrig calibrate rig" in capsys.readouterr().err and not out.exists()
+    assert main(["scan", str(d / "job.toml"), "--out", str(out), "--oracle-calibration", "--json", "--quiet"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert [p["images"] for p in res["passes"]] == [4, 2, 2] and res["images"] == 8
     assert res["planned_total_s"] > 0
@@ -166,6 +169,7 @@ def test_an_adaptive_scan_runs_pass_by_pass_and_resumes(tmp_path, capsys):
     assert data.measured.sum() == 8 and np.isfinite(data.btf[data.measured]).all()
     assert {tuple(p) for p in zip(*np.nonzero(data.measured))} == set(pairs)
     assert (out / "truth" / "btf.zarr").exists()
+    assert state["calibration"]["oracle"] is True and state["camera_model"] is not None
     # a resume captures nothing again and ends where it was
     assert main(["scan", "--resume", str(out), "--json", "--quiet"]) == 0
     again = json.loads(capsys.readouterr().out)
@@ -174,5 +178,5 @@ def test_an_adaptive_scan_runs_pass_by_pass_and_resumes(tmp_path, capsys):
             for line in (out / f"pass-{i:02d}" / "journal.jsonl").read_text().splitlines()]
     assert len(recs) == 8
     # a new scan into a folder that is not empty is refused, naming it
-    assert main(["scan", str(d / "job.toml"), "--out", str(out), "--quiet"]) == 2
+    assert main(["scan", str(d / "job.toml"), "--out", str(out), "--oracle-calibration", "--quiet"]) == 2
     assert "not empty" in capsys.readouterr().err
