@@ -508,12 +508,12 @@ def rectify(folder: ScanFolder, camera: CameraModel | None = None, progress: boo
     man = folder.manifest()
     sch = validate_config(man["schedule"], Schedule, folder.manifest_path)
     calib = man.get("calibration") or None
-    if camera is None and calib and calib.get("path"):
-        # the calibration the scan recorded, checked file by file against its sha256
-        from btfrig.calibrate import load_camera
-        from btfrig.formats.calib import check_reference
+    radiometry, led_mm = None, led_distance(folder)
+    if calib and (calib.get("path") or calib.get("oracle")):
+        from btfrig.calibrate import image_radiometry
 
-        camera = load_camera(check_reference(calib, str(folder.manifest_path)))
+        cam, radiometry, led_mm = image_radiometry(folder, calib, sch.output.resolution_px)
+        camera = camera or cam
     if camera is None:
         if not man.get("camera_model"):
             raise ScanFolderError(f"{folder.manifest_path}: no camera model recorded; pass one (btfrig rectify --camera)")
@@ -523,13 +523,14 @@ def rectify(folder: ScanFolder, camera: CameraModel | None = None, progress: boo
     with progress_bar(n, "rectify", progress) as advance:
         return rectify_scan(folder, camera, board, tuple(man["sample_size_mm"]), sch.output.resolution_px,
                             sch.output.dtype, options=options, workers=workers,
-                            led_distance_mm=led_distance(folder),
-                            on_images=lambda k: advance(advance=k), attrs={"calibration": calib})
+                            led_distance_mm=led_mm, on_images=lambda k: advance(advance=k),
+                            attrs={"calibration": calib}, radiometry=radiometry)
 
 
 def led_distance(folder: ScanFolder) -> float | None:
     """The LEDs' distance from the sample centre (mm) when the lights are points, else None
-    (distant lights): a simulated scene's ``lights.distance_mm`` with ``light_falloff``."""
+    (distant lights): a simulated scene's ``lights.distance_mm`` with ``light_falloff`` (the
+    truth: a scan with a calibration takes the calibrated distances instead)."""
     scene = manifest_scene(folder)
     if scene is not None and scene.has("light_falloff"):
         return float(scene.lights.distance_mm)
@@ -577,7 +578,16 @@ def report(folder: ScanFolder, model, model_info: dict, extra: dict | None = Non
 
     data = open_btf(folder.btf_path)
     truth_path = folder.root / "truth" / "btf.zarr"
-    truth = open_btf(truth_path).btf if truth_path.exists() else None
+    truth = None
+    extra = dict(extra or {})
+    if truth_path.exists():
+        ref = open_btf(truth_path)
+        if ref.reflectance == data.reflectance:
+            truth = ref.btf
+        else:
+            # the truth is on the reflectance scale; a BTF rectified without a radiometric
+            # calibration is in the camera's units, and comparing the two would be meaningless
+            extra["truth_not_compared"] = "the BTF is not on the truth's reflectance scale (no radiometric calibration)"
     return write_report(folder.root / "report", data.btf, model.reconstruct(), data.view_dirs,
                         data.light_dirs, model_info, truth, extra, valid=data.valid,
                         reflectance=data.reflectance)

@@ -1,11 +1,12 @@
 """Ground truth for a simulated scan, written next to it in ``truth/``.
 
 ``truth/btf.zarr``  the exact BTF for the scan's nominal directions, in the sample frame, laid out
-                    like the measured ``btf.zarr``, in the HDR images' units (full-scale fraction
-                    per second): texel value = mean over the texel's square of the radiance the
-                    ideal orthographic camera at the nominal view direction sees through that
-                    square of the reference plane z = 0 under the nominal distant light, times
-                    ``dn_per_radiance_s * gain / (white - black)``. The same shading code as the
+                    like the measured ``btf.zarr``, on the reflectance scale (``units =
+                    "reflectance"``): texel value = mean over the texel's square of the radiance
+                    the ideal orthographic camera at the nominal view direction sees through that
+                    square of the reference plane z = 0 under the nominal distant light, relative
+                    to the radiance of a perfect diffuse white in that plane under the same light
+                    (i.e. divided by the light's intensity and cos(theta_i)). The same shading code as the
                     camera renders (sim/render.py ``shade``), with the scene's material effects
                     (``specular``, ``masking``, ``shadows``, ``interreflection``) and none of
                     the rig's or the camera's (no light falloff, lens, vignetting, noise, blur,
@@ -169,7 +170,13 @@ def write_truth(root: Path, scene: Scene, views: list[Direction], lights: list[D
     vd = np.array([[d.theta_deg, d.phi_deg] for d in views])
     ld = np.array([[d.theta_deg, d.phi_deg] for d in lights])
     pitch = scene.sample.size_mm[0] / resolution_px
-    write_btf(tdir / "btf.zarr", btf, vd, ld, pitch, dtype=dtype, attrs={"truth": True, "scene": scene.name})
+    # on the reflectance scale: relative to a perfect diffuse white in the reference plane under the
+    # same (ideal, distant) light, i.e. divided by intensity x HDR unit x cos(theta_i)
+    cos_i = np.cos(np.radians(ld[:, 0]))
+    white = scene.lights.intensity * hdr_unit_scale(scene) * np.where(cos_i > 1e-6, cos_i, np.inf)
+    btf = (btf / white[None, :, None, None, None]).astype(np.float32)
+    write_btf(tdir / "btf.zarr", btf, vd, ld, pitch, dtype=dtype,
+              attrs={"truth": True, "scene": scene.name, "units": "reflectance"})
     cam = scene.camera
     captures = _captures(tdir)
     doc = {

@@ -8,12 +8,13 @@
       camera.cameramodel    mrcal's camera model, with its optimisation inputs (uncertainty)
       camera.json           the camera solve: residuals, outliers, board warp, uncertainty
       camera-residuals.png  residuals and projection uncertainty over the image
-      geometry.json         rig geometry: kinematic parameters, per-view sample-plane poses,
-                            residuals before and after, per joint
-      lights.json           every LED: direction, distance, relative intensity, uncertainty
-      flatfield.npz         the camera's vignetting (image pixels) and each LED's falloff over
-                            the sample (texel grid)
-      radiometry.json       black and white levels, the linearity check, the reflectance scale
+      camera-corners.json   the board corners of every image (the solve's observations)
+      camera-plan.json      the poses the rig took the board at, and those it could not reach
+      radiometry.json       black levels, the linearity check, the flat field's summary, the
+                            white reference's albedo
+      flatfield.npz         the camera's vignetting V (image pixels, 1 at the principal point)
+      lights.json           every LED: intensity per channel, distance, cone exponent, residual
+                            and standard deviations (directions come from the rig's kinematics)
       raw/                  the frames the calibration was solved from
 
 A scan's manifest refers to the folder by path and to ``calibration.json`` by sha256

@@ -75,3 +75,26 @@ def test_a_changed_calibration_file_is_refused(calibrated, tmp_path):
     p.write_text(p.read_text().replace("rms_px", "rms_pX", 1))
     with pytest.raises(CalibrationFolderError, match="camera.json changed since the calibration was written"):
         check_reference(ref, "manifest.json")
+
+
+@pytest.mark.slow
+def test_flat_field_and_lights_from_the_rig_match_the_scene(calibrated):
+    """The radiometric part of the same calibration, through the drivers and emulators, against the
+    scene's truth: the vignetting map within 0.5 %, every LED's intensity within 0.5 %, the demo's
+    distant lights found distant, black levels and linearity as the sensor's."""
+    from btfrig.sim.effects import vignetting_map
+
+    job, _, folder, _ = calibrated
+    doc = read_index(folder)
+    assert {"radiometry", "lights"} <= set(doc["parts"]) and "flatfield.npz" in doc["files"]
+    rad = calibrate.load_radiometry(folder)
+    err = rad.flat.map / vignetting_map(job.scene) - 1.0
+    assert np.abs(err).max() < 0.005
+    true = calibrate.oracle_radiometry(job.scene, list(rad.leds))
+    assert len(rad.leds) == 12
+    for key, led in rad.leds.items():
+        assert np.allclose(led.intensity, true.leds[key].intensity, rtol=0.005), key
+        assert not np.isfinite(led.distance_mm), key           # the flat scene's lights are distant
+    meta = json.loads((folder / "radiometry.json").read_text())
+    assert max(abs(d) for d in meta["black_levels"]["difference_dn"]) < 0.5
+    assert meta["linearity"]["max_deviation"] < 0.01

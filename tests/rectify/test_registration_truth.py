@@ -101,10 +101,13 @@ def test_two_processes_give_the_same_cube_as_one(device_scan, tmp_path):
 
     one = pipeline.rectify(device_scan, progress=False, workers=1)
     a = open_btf(device_scan.btf_path).btf
+    from btfrig.calibrate import image_radiometry
+
     man = device_scan.manifest()
-    two = rectify_scan(device_scan, pipeline.CameraModel.from_dict(man["camera_model"]),
-                       pipeline.FiducialBoard.model_validate(man["board"]), (40.0, 40.0), 16, "float32",
-                       out=tmp_path / "two.zarr", workers=2)
+    camera, radiometry, led_mm = image_radiometry(device_scan, man["calibration"], 16)
+    two = rectify_scan(device_scan, camera, pipeline.FiducialBoard.model_validate(man["board"]), (40.0, 40.0), 16,
+                       "float32", out=tmp_path / "two.zarr", workers=2, radiometry=radiometry,
+                       led_distance_mm=led_mm)
     assert one.workers == 1 and two.workers == 2
     assert np.array_equal(a, open_btf(tmp_path / "two.zarr").btf)
     assert [s.rt for s in one.states] == [s.rt for s in two.states]

@@ -91,6 +91,14 @@ def test_truth_files_hold_camera_poses_lights_and_true_captures(tmp_path):
     C = np.array(img["pose"]["center_mm"])
     assert np.allclose(C / np.linalg.norm(C), Direction(*tv).unit(), atol=1e-9)
     assert doc["hdr_unit_per_radiance"] == pytest.approx(hdr_unit_scale(scene))
+    # the truth BTF is on the reflectance scale: the radiance over that of a perfect diffuse white
+    # under the same light
+    from btfrig.formats.btfzarr import open_btf
+
+    ref = open_btf(tdir / "btf.zarr")
+    white = scene.lights.intensity * hdr_unit_scale(scene) * np.cos(np.radians(45.0))
+    assert ref.reflectance
+    np.testing.assert_allclose(ref.btf, truth_btf(scene, [v], [l], 8) / white, rtol=1e-5)
 
 
 def test_dng_round_trip_of_a_capture_is_exact_and_linear(tmp_path):

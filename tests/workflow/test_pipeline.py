@@ -126,8 +126,10 @@ def test_fit_and_report_on_a_scan(captured):
     reloaded = pca_rf.load(folder.root / "models" / "pca-rf")
     assert np.allclose(reloaded.reconstruct(), model.reconstruct(), atol=1e-5)
     data = open_btf(folder.btf_path)
+    # rectified with the (oracle) radiometry: reflectance, so the Lab white is the perfect white
+    assert data.reflectance and res["white"] == 1.0
     assert res["mae_lab_model_vs_measured"] == pytest.approx(
-        mae_lab(data.btf, model.reconstruct(), valid=data.valid), rel=1e-6)
+        mae_lab(data.btf, model.reconstruct(), 1.0, valid=data.valid), rel=1e-6)
 
 
 @pytest.mark.slow
@@ -187,6 +189,9 @@ def test_demo_end_to_end(tmp_path, capsys, demo_calibration):
     assert open_btf(out / "btf.zarr").attrs["camera_model"]["source"].endswith("camera.cameramodel")
     data = open_btf(out / "btf.zarr")
     assert data.btf.shape == (9, 9, 64, 64, 3)
+    # flat field and lights from the same calibration: the BTF is a reflectance, like the truth
+    assert data.reflectance and data.attrs["radiometry"] == str(folder.resolve())
+    assert res["white_is"].startswith("perfect diffuse white")
     assert res["steps"] == 81 and res["frames"] == 243
     assert res["rig"] == "devices"
     # the 85 mm short side of the frame cuts the corner tags when the turntable turns the board by
