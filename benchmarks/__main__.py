@@ -41,6 +41,7 @@ BENCHMARKS = {
     "models": "benchmarks.bench_models",
     "scale": "benchmarks.bench_scale",
     "planner": "benchmarks.bench_planner",
+    "calibration": "benchmarks.bench_calibration",
 }
 
 LIBRARIES = ("numpy", "scipy", "dask", "distributed", "zarr", "scikit-learn", "opencv-contrib-python-headless",

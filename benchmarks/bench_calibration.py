@@ -1,0 +1,222 @@
+"""Calibration accuracy on the simulated rig, against the truth the simulator writes.
+
+Everything goes through the path that runs at night: the demo job's rig (GRBL and DYNAMIXEL drivers
+talking to the device emulators, the simulated 5 MP camera binned 4 x 4 behind its distorting,
+vignetting lens) photographs the ChArUco board, the flat-field panel and the white reference; the
+calibration is solved from those images alone. Then a small scan of the flat and the fabric scene
+is taken with that rig and rectified several ways, image by image against the truth.
+
+Figures (``extra`` of each):
+
+- ``calibration.camera``: mrcal's solve (seconds) against ``cv2.calibrateCamera`` (the peer, same
+  observations, the same 8-parameter rational model): per-point RMS residual of each, and each
+  model's reprojection difference from the true lens over the sample region
+  (``mrcal.projection_diff`` at the working distance), mrcal's projection uncertainty there.
+- ``calibration.radiometry``: the flat field's error against the scene's vignetting map (percent,
+  over the whole image) and every LED's intensity error (percent).
+- ``calibration.scan.<scene>``: rectification time with the calibration; per variant (calibrated,
+  oracle = the scene's true camera and lights, distortion ignored, focal length +1 %, no flat field)
+  the registration error against the true camera and pose (camera px, RMS and max over the images)
+  and the MAE in CIE Lab of the rectified BTF against the truth (reflectance scale).
+
+    uv run python -m benchmarks --only calibration           # or: uv run python benchmarks/bench_calibration.py
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+#: a small schedule for the end-to-end scans: 4 views x 4 lights (pole and 40 degrees)
+SCAN_SCHEDULE = {
+    "name": "bench-4x4",
+    "views": {"kind": "rings", "theta_deg": [0.0, 40.0], "n_phi": [1, 3]},
+    "lights": {"kind": "rings", "theta_deg": [15.0, 45.0], "n_phi": [1, 3], "phi0_deg": 30.0},
+    "exposure": {"bracket_s": [0.01, 0.04, 0.16]},
+    "output": {"resolution_px": 64, "dtype": "float32"},
+}
+RUN_SCENES = {"tiny": ["flat"], "default": ["flat", "fabric"], "full": ["flat", "fabric"]}
+
+
+def _job(scene_name: str | None = None, schedule: dict | None = None):
+    from btfrig.acquisition.schedule import Schedule
+    from btfrig.job import load_job
+    from btfrig.sim.scene import load_scene
+
+    job = load_job(ROOT / "configs" / "demo-scan.toml")
+    upd = {}
+    if scene_name is not None:
+        upd["scene"] = load_scene(ROOT / "configs" / "scenes" / f"{scene_name}.toml")
+    if schedule is not None:
+        upd["schedule"] = Schedule.model_validate(schedule)
+    return type(job)(**{**job.__dict__, **upd})
+
+
+def camera_accuracy(job, folder: Path) -> dict:
+    """mrcal's model and cv2.calibrateCamera's (on the same corners) against the true lens."""
+    import cv2
+    import mrcal
+
+    from btfrig import calibrate
+    from btfrig.calibration.camera import CameraModel
+    from btfrig.calibration.intrinsics import sample_region_points, solve_intrinsics
+    from btfrig.calibration.targets import CornerDetection
+    from btfrig.core.targets import CharucoTarget
+
+    summary = json.loads((folder / "camera.json").read_text())
+    corners = json.loads((folder / "camera-corners.json").read_text())
+    target = CharucoTarget.model_validate(corners["target"])
+    dets = [CornerDetection(np.asarray(d["ids"], int), np.asarray(d["px"], float).reshape(-1, 2), int(d["markers"]))
+            for d in corners["images"].values()]
+    true = calibrate.oracle_camera(job.scene)
+    w, h = true.resolution
+    sample = tuple(job.scene.sample.size_mm)
+
+    t0 = time.perf_counter()
+    sol = solve_intrinsics(dets, target, (w, h), focal_estimate_px=1.5 * w, sample_size_mm=sample,
+                           names=list(corners["images"]))
+    t_mrcal = time.perf_counter() - t0
+
+    grid = target.corner_grid().reshape(-1, 3)
+    obj = [grid[d.ids].astype(np.float32) for d in dets if len(d) >= 12]
+    img = [d.px.astype(np.float32) for d in dets if len(d) >= 12]
+    K0 = np.array([[1.5 * w, 0, w / 2], [0, 1.5 * w, h / 2], [0, 0, 1]])
+    t0 = time.perf_counter()
+    rms_cv, K, dist, _, _ = cv2.calibrateCamera(obj, img, (w, h), K0.copy(), np.zeros(8),
+                                                flags=cv2.CALIB_RATIONAL_MODEL | cv2.CALIB_USE_INTRINSIC_GUESS)
+    t_cv = time.perf_counter() - t0
+    cv_cam = CameraModel.from_opencv(K, np.asarray(dist, float).ravel()[:8], (w, h), source="cv2.calibrateCamera")
+
+    dist_mm = sol.working_distance_mm
+    q = sol.camera.project(sample_region_points(sol.camera, sample, dist_mm))
+    centre = q.mean(axis=0)
+    radius = float(np.max(np.linalg.norm(q - centre, axis=1)))
+
+    def diff(cam) -> dict:
+        d, _, q0, _ = mrcal.projection_diff([cam.mrcal_model(), true.mrcal_model()], distance=dist_mm,
+                                            use_uncertainties=False, focus_center=centre, focus_radius=radius,
+                                            gridn_width=40)
+        inside = np.linalg.norm(q0 - centre, axis=-1) < radius
+        return {"mean_px": float(np.mean(d[inside])), "max_px": float(np.max(d[inside]))}
+
+    return {"mrcal_s": t_mrcal, "cv2_s": t_cv, "frames": summary["n_frames"], "lensmodel": sol.camera.lensmodel,
+            "mrcal_rms_point_px": sol.rms_point_px, "cv2_rms_point_px": float(rms_cv),
+            "mrcal_projection_diff_vs_truth": diff(sol.camera), "cv2_projection_diff_vs_truth": diff(cv_cam),
+            "mrcal_uncertainty_px": sol.uncertainty_px, "sample_region": {"centre_px": centre.tolist(),
+                                                                          "radius_px": radius,
+                                                                          "distance_mm": dist_mm}}
+
+
+def radiometry_accuracy(job, folder: Path) -> dict:
+    from btfrig import calibrate
+    from btfrig.sim.effects import vignetting_map
+
+    rad = calibrate.load_radiometry(folder)
+    err = rad.flat.map / vignetting_map(job.scene) - 1.0
+    true = calibrate.oracle_radiometry(job.scene, list(rad.leds))
+    k_err = [float(np.max(np.abs(np.asarray(led.intensity) / np.asarray(true.leds[key].intensity) - 1.0)))
+             for key, led in rad.leds.items()]
+    return {"flat_field_error_max_pct": 100 * float(np.abs(err).max()),
+            "flat_field_error_rms_pct": 100 * float(np.sqrt(np.mean(err ** 2))),
+            "vignetting_corner_pct": 100 * float(1 - vignetting_map(job.scene).min()),
+            "leds": len(rad.leds), "led_intensity_error_max_pct": 100 * max(k_err)}
+
+
+def scan_variants(job, calib: Path, work: Path) -> tuple[dict, float]:
+    """A scan with the calibration, rectified with it and with the other variants."""
+    from btfrig import pipeline
+    from btfrig.accuracy import registration_errors
+    from btfrig.calibrate import image_radiometry
+    from btfrig.calibration.camera import CameraModel
+    from btfrig.calibration.radiometry import ImageRadiometry, Radiometry
+    from btfrig.core.board import FiducialBoard
+    from btfrig.formats.btfzarr import open_btf
+    from btfrig.models.metrics import REFLECTANCE_WHITE, mae_lab
+    from btfrig.rectify.scan import rectify_scan
+
+    folder = pipeline.create_scan_from_job(work / "scan", job, calib=calib)
+    pipeline.scan(folder, progress=False)
+    pipeline.write_sim_truth(folder)
+    truth = open_btf(folder.root / "truth" / "btf.zarr")
+    man = folder.manifest()
+    n = SCAN_SCHEDULE["output"]["resolution_px"]
+    board = FiducialBoard.model_validate(man["board"])
+    sample = tuple(man["sample_size_mm"])
+    cam_c, rad_c, led_c = image_radiometry(folder, man["calibration"], n)
+    cam_o, rad_o, led_o = image_radiometry(folder, {"oracle": True}, n)
+    K = cam_c.K
+    no_dist = CameraModel("LENSMODEL_PINHOLE", [K[0, 0], K[1, 1], K[0, 2], K[1, 2]], cam_c.resolution,
+                          source="calibrated core, distortion ignored")
+    intr = np.array(cam_c.intrinsics, float)
+    intr[:2] *= 1.01
+    long_f = CameraModel(cam_c.lensmodel, intr, cam_c.resolution, source="calibrated, focal length +1 %")
+    no_flat = ImageRadiometry(Radiometry(None, rad_c.radiometry.leds, rad_c.radiometry.white_albedo, "no flat field"),
+                              rad_c.lights, rad_c.points, "no flat field")
+    variants = {"calibrated": (cam_c, rad_c, led_c), "oracle": (cam_o, rad_o, led_o),
+                "distortion_ignored": (no_dist, rad_c, led_c), "focal_plus_1pct": (long_f, rad_c, led_c),
+                "no_flat_field": (cam_c, no_flat, led_c)}
+    out, t_cal = {}, 0.0
+    for name, (cam, rad, led_mm) in variants.items():
+        path = work / f"{name}.zarr"
+        t0 = time.perf_counter()
+        rectify_scan(folder, cam, board, sample, n, "float32", out=path, led_distance_mm=led_mm, radiometry=rad)
+        if name == "calibrated":
+            t_cal = time.perf_counter() - t0
+        data = open_btf(path)
+        errs = registration_errors(folder, path)
+        valid = data.valid & truth.valid if truth.valid is not None else data.valid
+        out[name] = {"registration_rms_px": float(np.sqrt(np.mean([e["rms_px"] ** 2 for e in errs]))),
+                     "registration_max_px": float(max(e["max_px"] for e in errs)),
+                     "mae_lab_vs_truth": float(mae_lab(truth.btf, data.btf, REFLECTANCE_WHITE, valid=valid))}
+    return out, t_cal
+
+
+def run(size: str, repeats: int) -> list:
+    """Figures for the benchmark runner (the module docstring). One calibration per run (it takes
+    minutes; ``repeats`` repeats the solves, not the captures)."""
+    from benchmarks import Figure
+    from btfrig import calibrate
+
+    figs = []
+    with tempfile.TemporaryDirectory(prefix="btfrig-bench-calib-") as tmp:
+        tmp = Path(tmp)
+        job = _job()
+        t0 = time.perf_counter()
+        folder = calibrate.calibrate_rig(job, tmp / "calib", progress=False)
+        t_calib = time.perf_counter() - t0
+        cams = [camera_accuracy(job, folder) for _ in range(max(1, repeats))]
+        cam = cams[-1]
+        cam["calibrate_rig_s"] = t_calib
+        figs.append(Figure("calibration.camera", f"demo rig, {cam['frames']} ChArUco images, {cam['lensmodel']}",
+                           [c["mrcal_s"] for c in cams], "cv2.calibrateCamera (CALIB_RATIONAL_MODEL)",
+                           [c["cv2_s"] for c in cams], extra=cam))
+        t0 = time.perf_counter()
+        rad = radiometry_accuracy(job, folder)
+        figs.append(Figure("calibration.radiometry", f"demo rig, flat-field panel and white reference, "
+                           f"{rad['leds']} LEDs", [time.perf_counter() - t0], extra=rad))
+        for scene in RUN_SCENES[size]:
+            sjob = _job(scene, SCAN_SCHEDULE)
+            res, t_rect = scan_variants(sjob, folder, tmp / scene)
+            figs.append(Figure(f"calibration.scan.{scene}", f"{scene} scene, 4 views x 4 lights, 64 texels, "
+                               "rectified with the calibration (time) and the variants", [t_rect], extra=res))
+    return figs
+
+
+def main() -> int:
+    figs = run("default", 1)
+    for f in figs:
+        print(f.name, f"{f.median:.2f} s", "" if f.ratio is None else f"peer ratio {f.ratio:.2f}")
+        print(json.dumps(f.extra, indent=1, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
