@@ -65,3 +65,22 @@ def registration_errors(folder: ScanFolder, btf_path: Path | None = None, grid: 
         out.append({"view_index": v, "light_index": l, "rms_px": float(np.sqrt(np.mean(d ** 2))),
                     "max_px": float(d.max())})
     return out
+
+
+def mae_against_truth(data, truth_path: Path, white: float) -> np.ndarray:
+    """Per view, the mean Delta E*_ab of a measured cube (:class:`BTFData`) against a truth cube
+    over the texels measured, valid and present in the truth ([FH09] Fig. 10), NaN for a view with
+    none."""
+    from btfrig.formats.btfzarr import open_btf
+    from btfrig.models.metrics import mae_lab
+
+    truth = open_btf(truth_path, allow_sparse=True)
+    ok = np.ones(data.btf.shape[:4], bool) if data.valid is None else np.asarray(data.valid, bool).copy()
+    if data.measured is not None:
+        ok &= np.asarray(data.measured, bool)[:, :, None, None]
+    ok &= np.isfinite(truth.btf).all(axis=-1) & np.isfinite(data.btf).all(axis=-1)
+    out = np.full(data.btf.shape[0], np.nan)
+    for v in range(data.btf.shape[0]):
+        if ok[v].any():
+            out[v] = mae_lab(np.nan_to_num(truth.btf[v]), np.nan_to_num(data.btf[v]), white, valid=ok[v])
+    return out

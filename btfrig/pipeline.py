@@ -527,6 +527,14 @@ def rectify(folder: ScanFolder, camera: CameraModel | None = None, progress: boo
                             on_images=lambda k: advance(advance=k), attrs={"calibration": calib})
 
 
+def resample_directions(folder: ScanFolder):
+    """``DIR/btf_nominal.zarr``: the rectified cube interpolated texel by texel from the directions
+    each texel was measured at to the nominal table (:mod:`btfrig.rectify.directions`)."""
+    from btfrig.rectify.directions import resample_to_nominal
+
+    return resample_to_nominal(folder.btf_path, folder.root / "btf_nominal.zarr")
+
+
 def led_distance(folder: ScanFolder) -> float | None:
     """The LEDs' distance from the sample centre (mm) when the lights are points, else None
     (distant lights): a simulated scene's ``lights.distance_mm`` with ``light_falloff``."""
@@ -578,6 +586,18 @@ def report(folder: ScanFolder, model, model_info: dict, extra: dict | None = Non
     data = open_btf(folder.btf_path)
     truth_path = folder.root / "truth" / "btf.zarr"
     truth = open_btf(truth_path).btf if truth_path.exists() else None
+    extra = {**(extra or {}), "directions": data.attrs.get("directions", "nominal")}
+    texel_path = folder.root / "truth" / "btf_texel_dirs.zarr"
+    if truth is not None and texel_path.exists():
+        from btfrig.accuracy import mae_against_truth
+        from btfrig.models.metrics import REFLECTANCE_WHITE, default_white
+
+        white = REFLECTANCE_WHITE if data.reflectance else default_white(data.btf, data.valid)
+        pv = mae_against_truth(data, texel_path, white)
+        # like with like: the truth at the directions each texel was measured at
+        extra = {**(extra or {}), "mae_lab_measured_vs_truth_texel_dirs": float(np.nanmean(pv)),
+                 "truth_texel_dirs": str(texel_path),
+                 "mae_lab_measured_vs_truth_texel_dirs_per_view": pv.tolist()}
     return write_report(folder.root / "report", data.btf, model.reconstruct(), data.view_dirs,
                         data.light_dirs, model_info, truth, extra, valid=data.valid,
                         reflectance=data.reflectance)

@@ -14,7 +14,7 @@ edges.
 The estimate is trusted only where the texture carries it: the reference's band-pass energy must
 stand out of the image noise (``min_snr``), the correlation must be strong (normalised error below
 ``max_error``) and the shift small (``max_shift_px``; the fiducials are already good to a tenth of a
-pixel). A shift below ``min_shift_px`` (0.1 px) is within the estimate's own scatter between
+pixel). A shift below ``min_shift_px`` (0.25 px) is within the estimate's own scatter between
 differently lit images and is reported, not applied. Otherwise the image keeps its fiducial
 registration and the report says why ("featureless sample", "weak correlation", ...).
 
@@ -31,9 +31,10 @@ import numpy as np
 
 
 #: Between images of one joint state under different lights, the band-pass phase correlation
-#: scatters by some 0.03-0.08 px where nothing moved (measured on the simulated demo scan, whose
-#: fiducial pose is good to 0.01 px): a smaller shift is reported, not applied.
-MIN_SHIFT_PX = 0.1
+#: scatters by up to 0.12 px where nothing moved (measured on the simulated demo scan, whose
+#: fiducial pose is good to 0.005 px): a smaller shift is reported, not applied. (An image with
+#: tags of its own that moved by more than 0.3 px is caught by its own fiducial pose.)
+MIN_SHIFT_PX = 0.25
 
 
 @dataclass

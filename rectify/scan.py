@@ -440,7 +440,10 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
     with atomic_dir(out) as tmp:
         root = _create(tmp, nv, nl, n_y, resolution_px, view_dirs, light_dirs, pitch, dtype,
                        {"source_scan": source, "camera_model": cam_d, "sample_size_mm": list(sample_size_mm),
-                        "options": _options_dict(opt), **extra})
+                        "options": _options_dict(opt),
+                        "directions": "measured: each texel at its own view and light directions "
+                                      "(btfrig.formats.btfzarr.texel_directions); view_dirs / light_dirs "
+                                      "are the nominal ones", **extra})
         tasks, reused = [], []
         for st in states:
             task = StateTask(st, {p: str(folder.hdr_path(*p)) for p in st.images}, {p: sha[p] for p in st.images},

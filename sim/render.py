@@ -303,7 +303,8 @@ def brdf_cos(scene: Scene, albedo: np.ndarray, spec_mask: np.ndarray, l: np.ndar
 
 
 def shade(scene: Scene, geom: ViewGeometry, light: Direction, level: float = 1.0,
-          falloff: bool | None = None, downsample: bool = True) -> np.ndarray:
+          falloff: bool | None = None, downsample: bool = True,
+          light_vectors: np.ndarray | None = None) -> np.ndarray:
     """Scene radiance (H, W, 3) float32 seen by the camera for one light (box-filtered over the
     supersamples). Each effect's code runs only when the scene lists it:
     ``light_falloff`` (LED at ``lights.distance_mm``: inverse square and cone, relative to the
@@ -312,7 +313,11 @@ def shade(scene: Scene, geom: ViewGeometry, light: Direction, level: float = 1.0
     l = light.unit()
     falloff = scene.has("light_falloff") if falloff is None else falloff
     shape = geom.view_vec.shape
-    if falloff:
+    if light_vectors is not None:
+        # per-point unit light vectors (the truth at each texel's own light direction); ``light``
+        # still decides the shadow test
+        lv, gain = light_vectors, None
+    elif falloff:
         from btfrig.sim.effects import led_falloff
 
         lv, gain = led_falloff(scene, l, geom.points3 if geom.points3 is not None else geom.points_mm, geom.hit)

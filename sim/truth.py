@@ -11,6 +11,10 @@
                     the rig's or the camera's (no light falloff, lens, vignetting, noise, blur,
                     positioning error). For a relief with ``masking`` the orthographic camera is
                     rasterised with the same pyrender machinery (sim/gl.py).
+``truth/btf_texel_dirs.zarr`` the same at the directions each texel of each captured image was
+                    really measured at (:func:`texel_dirs_truth_btf`: the true camera centre and the
+                    lit LED seen from the texel): what the measured cube is to be compared with,
+                    like with like; NaN (``measured`` false) for images not captured.
 ``truth/truth.json`` the true camera model (intrinsics, distortion, vignetting), the true state of
                     every capture (``true_captures``, from ``truth/captures.jsonl``: joints, camera
                     pose, lit LEDs, blur) and, per HDR image, the camera pose it was taken with
@@ -19,8 +23,9 @@
                     (``nominal_poses``: the view direction with the nominal camera roll), the light
                     directions and intensities (LED distance and cone), the HDR unit.
 
-A measured BTF differs from this truth by everything the rig and the pipeline do: perspective (the
-view direction varies over the sample), sensor noise, demosaicing, registration.
+A measured BTF differs from ``btf.zarr`` by everything the rig and the pipeline do: perspective (the
+view direction varies over the sample: +-3.8 degrees for a 40 mm sample 300 mm away), sensor
+noise, demosaicing, registration; from ``btf_texel_dirs.zarr`` by all but the perspective.
 """
 
 from __future__ import annotations
@@ -172,6 +177,18 @@ def write_truth(root: Path, scene: Scene, views: list[Direction], lights: list[D
     write_btf(tdir / "btf.zarr", btf, vd, ld, pitch, dtype=dtype, attrs={"truth": True, "scene": scene.name})
     cam = scene.camera
     captures = _captures(tdir)
+    poses = image_poses(captures)
+    if poses:
+        texel = texel_dirs_truth_btf(scene, poses, len(views), len(lights), resolution_px)
+        measured = np.isfinite(texel).all(axis=(2, 3, 4))
+        write_btf(tdir / "btf_texel_dirs.zarr", np.nan_to_num(texel), vd, ld, pitch, dtype=dtype,
+                  attrs={"truth": True, "scene": scene.name, "at": "each texel's true view and light directions"})
+        import zarr
+
+        grp = zarr.open_group(str(tdir / "btf_texel_dirs.zarr"), mode="r+")
+        grp.create_array("measured", data=measured)
+        if not measured.all():
+            grp["btf"][~measured] = np.nan
     doc = {
         "scene": scene.model_dump(mode="json"),
         "effects": list(scene.effects),
@@ -182,7 +199,7 @@ def write_truth(root: Path, scene: Scene, views: list[Direction], lights: list[D
                    "vignetting": ({"cos4": cam.vignetting_cos4, "poly": list(cam.vignetting_poly)}
                                   if scene.has("vignetting") else None)},
         "nominal_poses": [camera_pose(v, cam.distance_mm).as_dict() for v in views],
-        "image_poses": image_poses(captures),
+        "image_poses": poses,
         "pose_convention": "x_cam = R x_sample + t (mm); camera x right, y down, z forward",
         "view_dirs": vd.tolist(),
         "light_dirs": ld.tolist(),
@@ -195,3 +212,70 @@ def write_truth(root: Path, scene: Scene, views: list[Direction], lights: list[D
     }
     (tdir / "truth.json").write_text(json.dumps(doc, indent=2) + "\n")
     return tdir
+
+def texel_dirs_truth_btf(scene: Scene, poses: list[dict], n_views: int, n_lights: int, resolution_px: int,
+                         maps: AlbedoMaps | None = None, raster=None) -> np.ndarray:
+    """(n_views, n_lights, n_y, n_x, 3) float32: the exact BTF at the directions every texel of
+    every captured image was really measured at (NaN for images not in ``poses``).
+
+    ``poses``: :func:`image_poses` records. A texel's view direction is the true camera centre seen
+    from the texel's points, its light direction the lit LED seen from them (a point at
+    ``lights.distance_mm`` with ``light_falloff``, else the distant direction); otherwise as
+    :func:`truth_btf` (same shading, material effects only, orthographic texel means). For a relief
+    the visibility (``masking``) and the shadow test use the image's central directions; the
+    shading uses each point's own."""
+    maps = maps or AlbedoMaps(scene)
+    sx, sy = scene.sample.size_mm
+    n_x = resolution_px
+    n_y = int(round(sy / (sx / n_x)))
+    out = np.full((n_views, n_lights, n_y, n_x, 3), np.nan, np.float32)
+    unit = hdr_unit_scale(scene)
+    point_led = scene.has("light_falloff")
+    simple = _simple(scene, maps)
+    if simple:
+        o = 1
+        q = _texel_points(scene, resolution_px, 1)
+        albedo = cv2.resize(maps.sample_rgb, (n_x, n_y), interpolation=cv2.INTER_AREA).astype(np.float64)
+        ones = np.ones((n_y, n_x), np.float64)
+    else:
+        if scene.geometric and raster is None:
+            from btfrig.sim.gl import Rasterizer
+
+            raster = Rasterizer(scene, maps.height)
+        o = truth_oversample(scene, maps, resolution_px)
+        q = _texel_points(scene, resolution_px, o)
+    geoms: dict = {}
+    for rec in poses:
+        v, l = int(rec["view_index"]), int(rec["light_index"])
+        if v >= n_views or l >= n_lights or not rec.get("true_lights"):
+            continue
+        C = np.asarray(rec["pose"]["center_mm"], float)
+        th, ph, level = rec["true_lights"][0][:3]
+        ldir = Direction(float(th), float(ph))
+        if simple:
+            X = np.concatenate([q, np.zeros(q.shape[:-1] + (1,))], axis=-1)
+        else:
+            key = tuple(np.round(C, 6))
+            if key not in geoms:
+                if len(geoms) > 4:
+                    geoms.clear()
+                g = truth_geometry(scene, maps, Direction.from_unit(C), q, o, raster)
+                vv = C - g.points3
+                g.view_vec = (vv / np.linalg.norm(vv, axis=-1, keepdims=True)).astype(np.float32)
+                geoms[key] = g
+            g = geoms[key]
+            X = g.points3
+        if point_led:
+            lv = float(scene.lights.distance_mm) * ldir.unit() - X
+            lv /= np.linalg.norm(lv, axis=-1, keepdims=True)
+        else:
+            lv = np.broadcast_to(ldir.unit(), X.shape)
+        if simple:
+            vv = C - X
+            vv /= np.linalg.norm(vv, axis=-1, keepdims=True)
+            k = scene.lights.intensity * float(level) * unit
+            out[v, l] = (k * brdf_cos(scene, albedo, ones, lv, vv)).astype(np.float32)
+        else:
+            out[v, l] = shade(scene, g, ldir, float(level), falloff=False,
+                              light_vectors=lv.astype(np.float32)) * np.float32(unit)
+    return out

@@ -58,7 +58,8 @@ def cmd_demo(args) -> int:
     print(f"  registration    corner RMS <= {res['registration_rms_px_max']:.3f} px, "
           f">= {res['registration_tags_min']} tags per view")
     print(f"  MAE CIE Lab     model vs measured {res['mae_lab_model_vs_measured']:.3f}, "
-          f"measured vs truth {res['mae_lab_measured_vs_truth']:.3f}")
+          f"measured vs truth {res['mae_lab_measured_vs_truth']:.3f} (nominal directions), "
+          f"{res.get('mae_lab_measured_vs_truth_texel_dirs', float('nan')):.3f} (each texel's own)")
     print(f"  time (here)     plan {t['plan_s']:.1f} s, scan {t['scan_s']:.1f} s, rectify {t['rectify_s']:.1f} s, fit {t['fit_s']:.2f} s, "
           f"report {t['report_s']:.1f} s")
     for f in res["figures"]:
@@ -244,6 +245,9 @@ def cmd_rectify(args) -> int:
                          refine_images=not args.no_image_refinement)
     summ = pipeline.rectify(folder, camera, progress=not args.quiet, options=opt, workers=args.workers)
     failed = summ.failed
+    resampled = None
+    if args.resample_directions and not failed and not summ.images_pending:
+        resampled = pipeline.resample_directions(folder).as_dict()
     if args.json:
         print_json({"out": str(summ.out), "shape": summ.shape, "pitch_mm": summ.pitch_mm,
                     "valid_fraction": summ.valid_fraction, "seconds": round(summ.seconds, 3),
@@ -251,7 +255,7 @@ def cmd_rectify(args) -> int:
                     "images_pending": summ.images_pending, "states_processed": summ.states_processed,
                     "states_reused": summ.states_reused, "states": [s.as_dict() for s in summ.states],
                     "failed_states": [s.state for s in failed],
-                    "flagged_images": [list(f) for f in summ.flagged]})
+                    "flagged_images": [list(f) for f in summ.flagged], "resampled": resampled})
     else:
         print(f"rectified {summ.shape} -> {summ.out} (pitch {summ.pitch_mm:.4f} mm, "
               f"{100 * summ.valid_fraction:.1f} % valid texels; {summ.states_processed} joint states done, "
@@ -265,12 +269,19 @@ def cmd_rectify(args) -> int:
                 print(f"  {where}: NOT REGISTERED, {s.reason}")
         for v, l, why in summ.flagged:
             print(f"  image view {v} light {l}: {why}")
+        if resampled:
+            cv, cl = resampled["view_correction_deg"], resampled["light_correction_deg"]
+            print(f"resampled to the nominal directions -> {resampled['out']}: texels moved by {cv[0]:.2f} deg "
+                  f"(max {cv[1]:.2f}) in view, {cl[0]:.2f} deg (max {cl[1]:.2f}) in light; values changed by "
+                  f"{100 * resampled['relative_change_rms']:.1f} % RMS (interpolation error: docs/rectify.md)")
     if failed:
         n = sum(len(s.images) for s in failed)
         views = sorted({s.view_index for s in failed})
         _err(f"{folder.root}: {n} images in {len(failed)} joint states (views {', '.join(map(str, views))}) "
              "could not be registered; they are marked not measured in btf.zarr, the rest is rectified")
         return EXIT_USAGE
+    if args.resample_directions and resampled is None:
+        _err("--resample-directions: not done, the cube is not complete")
     if summ.images_pending:
         _err(f"{folder.root}: {summ.images_pending} of {summ.images_total} images are not captured yet; "
              "run `btfrig rectify` again when the scan has gone on (what is done is kept)")
@@ -356,6 +367,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="use the detector's tag corners as they are (no sub-pixel edge fit on the HDR image)")
     p.add_argument("--no-image-refinement", action="store_true",
                    help="fiducial registration only (no per-image shift against the joint state's reference)")
+    p.add_argument("--resample-directions", action="store_true",
+                   help="also write DIR/btf_nominal.zarr: every texel interpolated from the directions it was "
+                        "measured at to the nominal table (nine weights), with the correction it made")
     p.add_argument("--json", action="store_true")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(handler=cmd_rectify)

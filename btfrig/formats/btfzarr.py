@@ -298,12 +298,21 @@ def texel_directions(path_or_group, view_index: int, light_index: int, *, angles
     lp = np.asarray(root["light_position"][view_index, light_index], float)
     if not np.all(np.isfinite(rt)) or not np.all(np.isfinite(lp)):
         raise BTFFormatError(f"{root.store}: image (view {view_index}, light {light_index}) was not registered")
-    n_x = int(root["btf"].shape[3])
-    grid, _ = texel_grid(tuple(attrs["sample_size_mm"]), n_x, 1)
-    grid = grid[::stride, ::stride]
-    X = np.concatenate([grid, np.zeros(grid.shape[:-1] + (1,))], axis=-1)
+    return directions_at_texels(rt, lp, tuple(attrs["sample_size_mm"]), int(root["btf"].shape[3]),
+                                angles=angles, stride=stride)
+
+
+def directions_at_texels(rt: np.ndarray, light_position: np.ndarray, sample_size_mm: tuple[float, float],
+                         n_x: int, *, angles: bool = True, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`texel_directions` from a pose ``rt`` (Rodrigues r, t: x_cam = R x + t) and a
+    homogeneous LED position (sample frame, mm; w = 0 a distant light) for an ``n_x``-wide grid."""
     import cv2
 
+    rt = np.asarray(rt, float)
+    lp = np.asarray(light_position, float)
+    grid, _ = texel_grid(tuple(sample_size_mm), n_x, 1)
+    grid = grid[::stride, ::stride]
+    X = np.concatenate([grid, np.zeros(grid.shape[:-1] + (1,))], axis=-1)
     R = cv2.Rodrigues(rt[:3])[0]
     C = -R.T @ rt[3:]                               # camera centre in the sample frame
     v = C - X
