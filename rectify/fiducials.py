@@ -21,7 +21,8 @@ line, so the corner is unbiased to first order.
 Per-tag quality, from the fit itself: the RMS distance of the edge points from their lines
 (``edge_rms_px``, the worst of its four edges), the bright/dark level ratio across the edges (``contrast``) and the HDR
 validity of the samples. A tag is rejected when an edge runs through saturated (invalid) pixels,
-when its contrast is low (a tag in shadow), or when its edge residual is large (a shadow boundary
+when its contrast is low (a tag in shadow), when an edge's profiles leave the image (a tag cut
+by the image's edge), or when its edge residual is large (a shadow boundary
 or a highlight across it, blur, a tag too small to resolve); rejected tags are kept in the
 detection with their reason and are not used for the pose.
 """
@@ -213,10 +214,11 @@ def _dark_runs(tag_id: int) -> list[np.ndarray]:
 
 
 def _edge_points(grey: np.ndarray, valid: np.ndarray | None, camera: CameraModel, edges: list[tuple],
-                 step: float = 0.2) -> list[tuple[np.ndarray, np.ndarray, float, float, bool]]:
+                 step: float = 0.2) -> list[tuple[np.ndarray, np.ndarray, float, float, bool, bool]]:
     """For each edge ``(a, b, normal, cell_px, runs)`` of a tag (ideal pixels, outward normal):
-    its edge points (M, 2) in ideal pixels, their weights, the dark and bright levels, and whether
-    a sample was invalid (saturated). All edges of a tag are sampled in one pass.
+    its edge points (M, 2) in ideal pixels, their weights, the dark and bright levels, whether
+    a sample was invalid (saturated) and whether the profiles leave the image (a tag cut by the
+    image's edge). All edges of a tag are sampled in one pass.
 
     On each profile the window reaches inwards over 0.7 of the dark run behind the edge there
     (``runs``: black cells per cell along the edge, from the tag's bit pattern), so the next,
@@ -242,6 +244,9 @@ def _edge_points(grey: np.ndarray, valid: np.ndarray | None, camera: CameraModel
     prof = cv2.remap(grey, px[..., 0], px[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                      borderValue=np.nan)
     inside = offs[None, :] >= -w_in[:, None] - 2 * step
+    h, w = grey.shape[:2]
+    off_row = np.any((px[..., 0] < 0) | (px[..., 0] > w - 1) | (px[..., 1] < 0) | (px[..., 1] > h - 1), axis=1)
+    prof = np.where(off_row[:, None], 0.0, prof)              # such a profile is not used (the tag is rejected)
     bad_row = ~np.all(np.isfinite(np.where(inside, prof, 0.0)), axis=1)
     if valid is not None:
         vm = cv2.remap(valid.astype(np.float32), px[..., 0], px[..., 1], cv2.INTER_LINEAR,
@@ -274,7 +279,7 @@ def _edge_points(grey: np.ndarray, valid: np.ndarray | None, camera: CameraModel
         m = which == k
         mk = m & ok
         out.append((edge_pts[mk], weight[mk], float(np.median(lo_row[m])), float(np.median(hi_row[m])),
-                    bool(bad_row[m].any())))
+                    bool(bad_row[m].any()), bool(off_row[m].any())))
     return out
 
 
@@ -326,7 +331,10 @@ def refine_tag(grey: np.ndarray, valid: np.ndarray | None, obs: TagObservation, 
         opp = 0.5 * (ideal[(k + 2) % 4] + ideal[(k + 3) % 4])
         edges.append((a, b, n, abs(np.dot(0.5 * (a + b) - opp, n)) / 8.0, runs[k]))
     lines, rms, levels, saturated = [], [], [], False
-    for k, (pts, w, lo, hi, bad) in enumerate(_edge_points(grey, valid, camera, edges)):
+    for k, (pts, w, lo, hi, bad, off) in enumerate(_edge_points(grey, valid, camera, edges)):
+        if off:
+            obs.ok, obs.reason = False, f"edge {k}: runs off the image"
+            return obs
         saturated |= bad
         fit = _fit_line(pts, w) if len(pts) >= 3 else None
         if fit is None:

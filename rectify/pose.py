@@ -8,7 +8,7 @@ reprojection error through ``CameraModel.project``), board corners at z = 0 of t
 Outliers are rejected by their fit residual: a tag whose corners miss the pooled pose by more
 than ``max(4 sigma, 0.3 px)`` RMS (sigma the robust scatter of all tags' residuals) is dropped and
 the pose refitted. Before that, each image with enough tags gets its own pose: an image whose own
-pose maps the sample more than ``max(0.3 px, 5 sigma)`` from the median of the others' is not part
+pose maps the sample more than ``max(0.1 px, 5 sigma)`` from the median of all images' is not part
 of the state (the camera or the sample moved while the joints did not say so); it keeps its own
 pose and is flagged.
 
@@ -37,7 +37,7 @@ MAX_SIGMA_PX = 0.1
 #: Absolute floor of the tag-residual rejection threshold (px RMS over the tag's corners).
 MIN_REJECT_PX = 0.3
 #: An image whose own pose maps the sample more than this (or 5 sigma) away from the others' moved.
-MOVED_PX = 0.3
+MOVED_PX = 0.1
 
 
 @dataclass
@@ -136,8 +136,8 @@ class StateFit:
 def _moved_images(camera: CameraModel, usable: dict[Image, BoardDetection], grid_mm: np.ndarray,
                   min_tags: int) -> list[Image]:
     """Images whose own pose maps the sample elsewhere than the others' (beyond
-    ``max(MOVED_PX, 5 sigma)``): against the median mapping of all images with a pose of their own,
-    or, with no majority, against the first image."""
+    ``max(MOVED_PX, 5 sigma)``, against the median mapping of all images with a pose of their own);
+    with no majority that agrees, every image with a pose of its own."""
     own: dict[Image, StatePose] = {}
     for img, d in usable.items():
         try:
@@ -151,9 +151,9 @@ def _moved_images(camera: CameraModel, usable: dict[Image, BoardDetection], grid
     med = np.median(np.stack(list(maps.values())), axis=0)
     moved = [img for img in own if float(np.abs(maps[img] - med).max()) > tol[img]]
     if 2 * len(moved) >= len(own):
-        first = next(iter(own))
-        moved = [img for img in own if img != first and
-                 float(np.abs(maps[img] - maps[first]).max()) > tol[img] + tol[first]]
+        # no majority agrees (e.g. two images a pixel apart): none is trusted for the others,
+        # each image with tags keeps its own pose
+        return list(own)
     return moved
 
 

@@ -33,7 +33,7 @@ import numpy as np
 #: Between images of one joint state under different lights, the band-pass phase correlation
 #: scatters by up to 0.12 px where nothing moved (measured on the simulated demo scan, whose
 #: fiducial pose is good to 0.005 px): a smaller shift is reported, not applied. (An image with
-#: tags of its own that moved by more than 0.3 px is caught by its own fiducial pose.)
+#: tags of its own that moved by more than 0.1 px is caught by its own fiducial pose.)
 MIN_SHIFT_PX = 0.25
 
 

@@ -24,10 +24,12 @@ def test_turntable_turns_split_a_view_arc_moves_and_full_turns_do_not():
         _rec(5, 1, 0, camera=314.159, turntable=-360.0), _rec(6, 1, 1, camera=314.159, turntable=-720.0),
         _rec(7, 1, 2, camera=314.159, turntable=-719.995),                               # 0.005 deg: one state
         _rec(8, 1, 3, camera=314.159, turntable=-719.9),                                 # 0.1 deg: its own
+        _rec(9, 2, 0, camera=-314.159, turntable=359.996), _rec(10, 2, 1, camera=-314.159, turntable=-0.003),
     ]
     states = joint_states(_manifest(), recs)
     got = sorted(sorted(s.images) for s in states)
-    assert got == [[(0, 0), (0, 1), (0, 4)], [(0, 2)], [(0, 3)], [(1, 0), (1, 1), (1, 2)], [(1, 3)]]
+    assert got == [[(0, 0), (0, 1), (0, 4)], [(0, 2)], [(0, 3)], [(1, 0), (1, 1), (1, 2)], [(1, 3)],
+                   [(2, 0), (2, 1)]]                  # 359.996 and -0.003: across the wrap, 0.007 deg
     assert all(s.view_index == s.images[0][0] for s in states)
     assert [s.index for s in states] == list(range(len(states)))
 
