@@ -40,7 +40,7 @@ from btfrig.sim.render import AlbedoMaps, ViewGeometry, brdf_cos, camera_pose, s
 from btfrig.sim.scene import Scene
 
 from btfrig.core.directions import Direction
-from btfrig.formats.btfzarr import write_btf
+from btfrig.formats.btfzarr import seal_btf, write_btf
 
 TRUTH_OVERSAMPLE = 4
 
@@ -181,14 +181,14 @@ def write_truth(root: Path, scene: Scene, views: list[Direction], lights: list[D
     if poses:
         texel = texel_dirs_truth_btf(scene, poses, len(views), len(lights), resolution_px)
         measured = np.isfinite(texel).all(axis=(2, 3, 4))
-        write_btf(tdir / "btf_texel_dirs.zarr", np.nan_to_num(texel), vd, ld, pitch, dtype=dtype,
+        texel[~measured] = np.nan                      # an image not captured (a sparse scan)
+        write_btf(tdir / "btf_texel_dirs.zarr", texel, vd, ld, pitch, dtype=dtype,
                   attrs={"truth": True, "scene": scene.name, "at": "each texel's true view and light directions"})
         import zarr
 
         grp = zarr.open_group(str(tdir / "btf_texel_dirs.zarr"), mode="r+")
         grp.create_array("measured", data=measured)
-        if not measured.all():
-            grp["btf"][~measured] = np.nan
+        seal_btf(tdir / "btf_texel_dirs.zarr")
     doc = {
         "scene": scene.model_dump(mode="json"),
         "effects": list(scene.effects),
