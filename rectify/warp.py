@@ -109,7 +109,7 @@ def apply_map(tmap: TexelMap, rgb: np.ndarray, valid: np.ndarray | None = None,
     band = 4096
     h_img, w_img = img.shape[:2]
     inside = (mx >= 0) & (my >= 0) & (mx <= w_img - 1) & (my <= h_img - 1)
-    vm = None if valid is None else np.ascontiguousarray(valid, dtype=np.float32)
+    vm = None if valid is None or valid.all() else np.ascontiguousarray(valid, dtype=np.float32)
     for r0 in range(0, mx.shape[0], band):
         sl = slice(r0, r0 + band)
         out[sl] = cv2.remap(img, mx[sl], my[sl], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
@@ -118,8 +118,16 @@ def apply_map(tmap: TexelMap, rgb: np.ndarray, valid: np.ndarray | None = None,
             inside[sl] &= cv2.remap(vm, mx[sl], my[sl], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                                     borderValue=0) > 0.999
     ny, nx, sy, sx = tmap.n_y, tmap.n_x, tmap.s_y, tmap.s_x
-    rect = out.reshape(ny, sy, nx, sx, -1).mean(axis=(1, 3))
-    ok = inside.reshape(ny, sy, nx, sx).all(axis=(1, 3)) & ~tmap.border
+    if sx == sy == 1:
+        rect, ok = out, inside
+    else:
+        # the mean of each texel's s_y x s_x block: INTER_AREA at an integer factor is exactly
+        # that box mean (and many times faster than a reshaped numpy mean); a texel is valid when
+        # all its sub-samples are
+        rect = cv2.resize(out, (nx, ny), interpolation=cv2.INTER_AREA).reshape(ny, nx, -1)
+        frac = cv2.resize(inside.astype(np.float32), (nx, ny), interpolation=cv2.INTER_AREA)
+        ok = frac > 1.0 - 0.5 / (sx * sy)
+    ok = ok & ~tmap.border
     return rect.astype(np.float32), ok
 
 
