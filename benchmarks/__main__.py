@@ -41,6 +41,7 @@ BENCHMARKS = {
     "models": "benchmarks.bench_models",
     "scale": "benchmarks.bench_scale",
     "planner": "benchmarks.bench_planner",
+    "rectify": "benchmarks.bench_rectify",
 }
 
 LIBRARIES = ("numpy", "scipy", "dask", "distributed", "zarr", "scikit-learn", "opencv-contrib-python-headless",
