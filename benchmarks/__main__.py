@@ -42,6 +42,7 @@ BENCHMARKS = {
     "scale": "benchmarks.bench_scale",
     "planner": "benchmarks.bench_planner",
     "calibration": "benchmarks.bench_calibration",
+    "rectify": "benchmarks.bench_rectify",
 }
 
 LIBRARIES = ("numpy", "scipy", "dask", "distributed", "zarr", "scikit-learn", "opencv-contrib-python-headless",
