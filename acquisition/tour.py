@@ -30,7 +30,9 @@ round, free families to the joints they do not move): each node is entered once,
 cheapest way in (``entering``), each node but the last is left once (``leaving``), and for up to
 ``DENSE_MAX`` nodes the Held-Karp 1-tree bound with subgradient optimisation of the node
 penalties (M. Held, R. M. Karp, "The traveling-salesman problem and minimum spanning trees",
-Operations Research 18, 1970), for a path from home with a free end.
+Operations Research 18, 1970), for a path from home with a free end; above that the minimum
+spanning tree over home and the nodes (``tree``), on a sparse graph of lower edge weights
+(:func:`_sparse_edges`).
 """
 
 from __future__ import annotations
@@ -520,55 +522,35 @@ def solve(g: Graph, budget_s: float, seed: int = 0, initial: list[int] | None = 
 def _bound_points(g: Graph) -> tuple[np.ndarray, np.ndarray]:
     """Candidate points for the bounds: periodic joints reduced mod 360 (every turn count is the
     same point), free families with their moving joints relaxed (NaN: costs nothing); duplicates
-    dropped. Returns (points (M, J), node of each point)."""
+    dropped. Returns (points (M, J), node of each point), grouped by node."""
     m = g.motion
-    pts, owner = [], []
-    for u, (C, F) in enumerate(zip(g.cands, g.coefs)):
-        X = np.where(F != 0, np.nan, C)
-        X = np.where(m.periodic, np.mod(X, 360.0), X)
-        key = np.round(np.nan_to_num(X, nan=1e9), 6)
-        _, first = np.unique(key, axis=0, return_index=True)
-        pts.append(X[np.sort(first)])
-        owner.append(np.full(len(first), u))
-    return np.concatenate(pts), np.concatenate(owner)
+    J = len(g.home)
+    if g.n == 0:
+        return np.zeros((0, J)), np.zeros(0, int)
+    lens = np.fromiter((len(c) for c in g.cands), int, g.n)
+    C, F = np.concatenate(g.cands), np.concatenate(g.coefs)
+    owner = np.repeat(np.arange(g.n), lens)
+    X = np.where(F != 0, np.nan, C)
+    X = np.where(m.periodic, np.mod(X, 360.0), X)
+    key = np.round(np.nan_to_num(X, nan=1e9), 6)
+    _, first = np.unique(np.column_stack([owner, key]), axis=0, return_index=True)
+    first = np.sort(first)
+    return X[first], owner[first]
 
 
 def _min_in(g: Graph, pts: np.ndarray, owner: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per node, lower bounds of the least edge cost into it from another node and from home."""
+    """Per node, the least edge cost into it from another node and from home (dense: small
+    graphs; :func:`_sparse_edges` for large ones)."""
     m = g.motion
     n = g.n
-    M = len(pts)
     best = np.full(n, np.inf)
     from_home = np.full(n, np.inf)
     np.minimum.at(from_home, owner, m.lower_cost(g.home[None, :], pts))   # home -> node: no floor
     if n == 1:
         return best, from_home
-    nanrow = np.any(np.isnan(pts), axis=1)
-    if M <= 4000:
-        D = np.maximum(m.lower_cost(pts[:, None, :], pts[None, :, :]), g.floor_s)
-        D[owner[:, None] == owner[None, :]] = np.inf
-        col = D.min(axis=0)
-    else:
-        from scipy.spatial import cKDTree
-
-        col = np.full(M, np.inf)
-        fin = np.flatnonzero(~nanrow)
-        X, box = _scaled(g, pts[fin])
-        tree = cKDTree(X, boxsize=box)
-        kq = min(len(fin), 24)
-        dk, pre = tree.query(X, k=kq, p=np.inf)
-        pre = np.where(pre >= len(fin), 0, pre)
-        src = fin[pre]
-        c = np.maximum(m.lower_cost(pts[fin][:, None, :], pts[src]), g.floor_s)
-        c = np.where(owner[src] == owner[fin][:, None], np.inf, c)
-        # points beyond the k-th are at least the k-th's L-infinity distance away (in seconds)
-        col[fin] = np.minimum(c.min(axis=1), np.maximum(dk[:, -1], g.floor_s))
-        for r in np.flatnonzero(nanrow):      # relaxed points: brute force, both directions
-            c = np.maximum(m.lower_cost(pts[r][None, :], pts), g.floor_s)
-            c[owner == owner[r]] = np.inf
-            col[r] = min(col[r], float(c.min()))
-            col = np.minimum(col, c)
-    np.minimum.at(best, owner, col)
+    D = np.maximum(m.lower_cost(pts[:, None, :], pts[None, :, :]), g.floor_s)
+    D[owner[:, None] == owner[None, :]] = np.inf
+    np.minimum.at(best, owner, D.min(axis=0))
     return best, from_home
 
 
@@ -663,6 +645,117 @@ def _mst(W: np.ndarray) -> tuple[float, np.ndarray]:
     return tot, deg
 
 
+TREE_K = 12                   # nearest points per point costed exactly by the tree bound
+
+
+def _sparse_edges(g: Graph, pts: np.ndarray, owner: np.ndarray, k: int = TREE_K):
+    """Lower weights of the node graph without the dense matrix (for :func:`_tree_weight` and the
+    entering and leaving bounds).
+
+    Every point is costed exactly against its ``k`` nearest points in the coordinates of
+    :func:`_scaled` (a KD-tree, L-infinity). A point ``q`` farther than the ``k``-th, at distance
+    ``rho``, differs in some joint ``j`` by at least ``rho v_j``, so the transition costs at least
+    ``r = min_j (T_j(rho v_j) + s_j)`` (and the floor). With ``R_u`` the least ``r`` of node
+    ``u``'s points, a listed node pair costs at least ``min(its least costed pair,
+    max(R_u, R_v))`` and a pair not listed at least ``max(R_u, R_v)``. Points with an "any
+    value" joint are not in the KD-tree; they are costed against every point (pairs no cheaper
+    than ``max(R_u, R_v)`` dropped). ``pts`` are grouped by node (``owner`` ascending, every
+    node present), as :func:`bound_graph` returns them. Returns (u, v, w) with u < v, one row per listed pair,
+    ``R`` (n,) and ``home`` (n,) the exact lower cost from home to every node.
+    """
+    m = g.motion
+    n = g.n
+    nanrow = np.any(np.isnan(pts), axis=1)
+    fin = np.flatnonzero(~nanrow)
+    R = np.full(n, np.inf)
+    a = b = np.zeros(0, int)
+    if len(fin) > 1:
+        from scipy.spatial import cKDTree
+
+        X, box = _scaled(g, pts[fin])
+        kq = min(len(fin), k + 1)
+        dk, pre = cKDTree(X, boxsize=box).query(X, k=kq, p=np.inf)
+        pre = pre.reshape(len(fin), kq)
+        if kq < len(fin):
+            rho = dk.reshape(len(fin), kq)[:, -1]
+            T, S = m.joint_times(rho[:, None] * m.v[None, :])
+            np.minimum.at(R, owner[fin], np.maximum((T + S).min(axis=1), g.floor_s))
+        a, b = np.repeat(fin, kq), fin[pre.reshape(-1)]
+        keep = owner[a] != owner[b]
+        a, b = a[keep], b[keep]
+    us, vs = [owner[a]], [owner[b]]
+    ws = [np.maximum(m.lower_cost(pts[a], pts[b]), g.floor_s)]
+    nanp = np.flatnonzero(nanrow)
+    starts = np.searchsorted(owner, np.arange(n))             # points are grouped by node
+    for s0 in range(0, len(nanp), 16):          # "any value" points: against every point
+        P = nanp[s0:s0 + 16]
+        c = np.maximum(m.lower_cost(pts[P][:, None, :], pts[None, :, :]), g.floor_s)
+        cn = np.minimum.reduceat(c, starts, axis=1)
+        cn[np.arange(len(P)), owner[P]] = np.inf
+        ii, v = np.nonzero(cn < np.maximum(R[owner[P]][:, None], R[None, :]))
+        us.append(owner[P][ii])
+        vs.append(v)
+        ws.append(cn[ii, v])
+    u, v, w = np.concatenate(us), np.concatenate(vs), np.concatenate(ws)
+    w = np.minimum(w, np.maximum(R[u], R[v]))
+    lo, hi = np.minimum(u, v), np.maximum(u, v)
+    key = lo * max(n, 1) + hi
+    o = np.lexsort((w, key))
+    key, w = key[o], w[o]
+    first = np.r_[True, key[1:] != key[:-1]] if len(key) else np.zeros(0, bool)
+    key, w = key[first], w[first]
+    home = np.full(n, np.inf)
+    np.minimum.at(home, owner, m.lower_cost(g.home[None, :], pts))
+    return key // max(n, 1), key % max(n, 1), w, R, home
+
+
+def _tree_weight(n: int, u, v, w, R, home) -> float:
+    """Weight of a minimum spanning tree over home and the nodes for the lower weights of
+    :func:`_sparse_edges` (a path from home through every node is a spanning tree, so no path is
+    shorter; lower weights can only lower the tree). The pairs not listed (weight
+    ``max(R_u, R_v)``) are replaced by a star from the node of least ``R``: each of them is the
+    largest edge on a cycle through the star's centre, so the tree's weight is unchanged."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import minimum_spanning_tree
+
+    N = n + 1                                   # home is vertex n
+    c0 = int(np.argmin(R))
+    us, vs, ws = [u, np.full(n, n)], [v, np.arange(n)], [w, home]
+    if np.isfinite(R[c0]):
+        others = np.flatnonzero((np.arange(n) != c0) & np.isfinite(R))
+        us.append(np.full(len(others), c0))
+        vs.append(others)
+        ws.append(R[others])
+    u, v, w = np.concatenate(us), np.concatenate(vs), np.concatenate(ws)
+    lo, hi = np.minimum(u, v), np.maximum(u, v)
+    key = lo * N + hi
+    o = np.lexsort((w, key))
+    key, w = key[o], w[o]
+    first = np.r_[True, key[1:] != key[:-1]]
+    key, w = key[first], w[first]
+    # csgraph reads a zero weight as "no edge": every weight is shifted by one (every spanning
+    # tree has N - 1 edges, so the shift moves every tree's weight alike)
+    A = coo_matrix((w + 1.0, (key // N, key % N)), shape=(N, N)).tocsr()
+    tree = minimum_spanning_tree(A)
+    if tree.nnz != N - 1:
+        raise AssertionError(f"planner: the tree bound spans {tree.nnz + 1} of {N} vertices")
+    return float(tree.sum() - (N - 1))
+
+
+def bound_graph(g: Graph) -> tuple[Graph, np.ndarray, np.ndarray]:
+    """The graph the bounds are taken on: ``g`` without its hubs (see :func:`lower_bounds`), with
+    the relaxed points of its nodes (:func:`_bound_points`)."""
+    pts, owner = _bound_points(g)
+    hub = np.ones(g.n, bool)                     # every point of the node has an "any value" joint
+    np.logical_and.at(hub, owner, np.any(np.isnan(pts), axis=1))
+    keep_nodes = np.flatnonzero(~hub)
+    remap = np.full(g.n, -1)
+    remap[keep_nodes] = np.arange(len(keep_nodes))
+    sel = ~hub[owner]
+    h = Graph(g.motion, g.home, [g.cands[u] for u in keep_nodes], [g.coefs[u] for u in keep_nodes], g.floor_s)
+    return h, pts[sel], remap[owner[sel]]
+
+
 def lower_bounds(g: Graph, hk_iterations: int = HK_ITERATIONS) -> dict[str, float]:
     """Lower bounds of the path cost over every order and every candidate (see module docstring).
 
@@ -672,22 +765,18 @@ def lower_bounds(g: Graph, hk_iterations: int = HK_ITERATIONS) -> dict[str, floa
     time is subadditive), so the bounds are taken over the other nodes with hubs skipped, which
     is still a bound of the whole path.
     """
-    n = g.n
+    h, pts, owner = bound_graph(g)
+    n = h.n
     if n == 0:
         return {"entering": 0.0, "leaving": 0.0}
-    pts, owner = _bound_points(g)
-    hub = np.ones(n, bool)                       # every point of the node has an "any value" joint
-    np.logical_and.at(hub, owner, np.any(np.isnan(pts), axis=1))
-    keep_nodes = np.flatnonzero(~hub)
-    if len(keep_nodes) == 0:
-        return {"entering": 0.0, "leaving": 0.0}
-    remap = np.full(n, -1)
-    remap[keep_nodes] = np.arange(len(keep_nodes))
-    sel = ~hub[owner]
-    pts, owner = pts[sel], remap[owner[sel]]
-    h = Graph(g.motion, g.home, [g.cands[u] for u in keep_nodes], [g.coefs[u] for u in keep_nodes], g.floor_s)
-    n = h.n
-    from_nodes, from_home = _min_in(h, pts, owner)
+    dense = n <= DENSE_MAX and len(pts) <= 4 * DENSE_MAX
+    if dense:
+        from_nodes, from_home = _min_in(h, pts, owner)
+    else:
+        u, v, w, R, from_home = _sparse_edges(h, pts, owner)
+        from_nodes = R.copy()
+        np.minimum.at(from_nodes, u, w)
+        np.minimum.at(from_nodes, v, w)
     out = {"entering": float(np.minimum(from_nodes, from_home).sum())}
     # the cost is symmetric: a node's cheapest way out to another node is its cheapest way in from
     # one; home leaves once, every node but the last leaves once (the path does not return)
@@ -695,6 +784,8 @@ def lower_bounds(g: Graph, hk_iterations: int = HK_ITERATIONS) -> dict[str, floa
         out["leaving"] = float(from_home.min()) + float(from_nodes.sum() - from_nodes.max())
     else:
         out["leaving"] = float(from_home.min())
-    if 1 < n <= DENSE_MAX and len(pts) <= 4 * DENSE_MAX:
+    if n > 1 and dense:
         out["held_karp"] = _held_karp(h, pts, owner, hk_iterations)
+    elif n > 1:
+        out["tree"] = _tree_weight(n, u, v, w, R, from_home)
     return out

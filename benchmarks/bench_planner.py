@@ -52,13 +52,13 @@ def reference_lkh(g, runs: int) -> tuple[float, float]:
     return tour.path_cost(g, cfg), sec
 
 
-def graph_of(kin, steps, timing):
+def graph_of(kin, steps, timing, bracket):
     from btfrig.acquisition import tour
     from btfrig.acquisition.planner import group_nodes, solve_steps
 
     C, _, _ = solve_steps(kin, steps)
     nodes, cands, coefs = group_nodes(C, C.solved())
-    C_, X, P, _ = timing.parts([0.0])
+    C_, X, P, _ = timing.parts(bracket)             # the planner's floor: the bracket's transfer
     return tour.Graph(kin.motion, kin.motion.home.copy(), cands, coefs, X if timing.overlap else 0.0)
 
 
@@ -87,7 +87,7 @@ def plan_row(job_path: Path, rig: str, budget: float, lkh_runs: int, lkh_max_nod
            + s["solver"].get("setup_cpu_s", 0.0),
            "stopped_by": s["solver"]["stopped_by"]}
     # the same graph, solved by LKH-3; our path cost on it, for the ratio
-    g = graph_of(kin, steps, timing)
+    g = graph_of(kin, steps, timing, bracket)
     row["ours_path_s"] = s["solver"]["path_cost_s"]
     if g.n <= lkh_max_nodes and g.n >= 3:
         ref, sec = reference_lkh(g, lkh_runs)

@@ -164,3 +164,46 @@ def test_twenty_thousand_steps_bounded():
     assert plan.lower_bound_s <= plan.estimated_s <= plan.naive_estimated_s
     assert grew_mb < 1500, grew_mb
     assert cpu < 120, cpu
+
+
+def _mid_graph(rig="sim", n_views=14, n_lights=14, floor_s=0.3):
+    k = kin(rig)
+    pole = [Direction(0.0, 0.0)]
+    steps = full_product(uniform_hemisphere(n_views, 75.0) + pole, uniform_hemisphere(n_lights, 80.0) + pole)
+    C, _, _ = solve_steps(k, steps)
+    nodes, cands, coefs = group_nodes(C, C.solved())
+    return tour.Graph(k.motion, k.motion.home.copy(), cands, coefs, floor_s=floor_s)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("rig", ["sim", "yale03"])
+def test_sparse_bounds_against_the_dense_matrix(rig):
+    """The sparse entering and tree bounds never exceed their dense counterparts (every node pair
+    costed), equal them once every point is costed, and stay valid with few neighbours (the
+    bound of the pairs left out carries the tree)."""
+    g = _mid_graph(rig)
+    h, pts, owner = tour.bound_graph(g)
+    n, m = h.n, h.motion
+    assert n > 100 and n < g.n                     # hubs (the poles) left out
+    D = np.maximum(m.lower_cost(pts[:, None, :], pts[None, :, :]), h.floor_s)
+    starts = np.searchsorted(owner, np.arange(n))
+    W = np.full((n + 1, n + 1), np.inf)
+    W[:n, :n] = np.minimum.reduceat(np.minimum.reduceat(D, starts, axis=0), starts, axis=1)
+    hc = np.full(n, np.inf)
+    np.minimum.at(hc, owner, m.lower_cost(h.home[None, :], pts))
+    W[n, :n] = W[:n, n] = hc
+    np.fill_diagonal(W, np.inf)
+    dense_tree, _ = tour._mst(W)
+    dense_in = W[:n, :n].min(axis=0)
+    for k_, exact in ((len(pts), True), (4, False), (1, False)):
+        u, v, w, R, home = tour._sparse_edges(h, pts, owner, k=k_)
+        assert np.allclose(home, hc)
+        tree = tour._tree_weight(n, u, v, w, R, home)
+        into = R.copy()
+        np.minimum.at(into, u, w)
+        np.minimum.at(into, v, w)
+        assert tree <= dense_tree + 1e-9 and np.all(into <= dense_in + 1e-9)
+        if exact:
+            assert tree == pytest.approx(dense_tree, rel=1e-12) and np.allclose(into, dense_in)
+        elif k_ == 4:
+            assert tree > 0.9 * dense_tree, (tree, dense_tree)
