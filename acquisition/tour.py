@@ -19,9 +19,20 @@ free families (the view pole) slid to their best point, and joints that may stay
 left there. (3) The representatives become the chosen candidates and (1)-(2) repeat while the
 work budget lasts; the best exact path wins.
 
+Large graphs (more than ``DENSE_MAX`` nodes: the Bonn 81 x 81 night). The best-pair metric is
+optimistic there (each edge picks its own candidates; "may stay" joints and free families cost
+nothing; the short way round ignores the limits of a joint with little more than one turn), and
+the real path through the same order is about 10 % longer. So the search works in a
+*realisation* (:class:`ConfigMetric`): every node at one configuration, exact transition times.
+It starts with every node at its candidate nearest home and the greedy edge matching on each
+node's nearest nodes (fragments joined end to nearest end), runs the same 2-opt / Or-opt with the
+work queue and the kicks in that metric, and every ``REALISE_EVERY`` of the budget hands the
+order to the exact assignment, whose configurations become the next realisation (the nodes it
+moved are looked at again). Neighbour lists come from a KD-tree on the configurations.
+
 Budget. The work is counted in node evaluations (``WORK_PER_SECOND`` of them per second of
-``budget_s``, measured on a 2-core machine), so a given seed and budget always give the same
-plan; a wall-clock guard (``GUARD_FACTOR`` times the budget) stops a much slower machine, and the
+``budget_s``, ``LARGE_WORK_PER_SECOND`` on large graphs, an exact assignment counted by its size;
+measured on a 2-core machine), so a given seed and budget always give the same plan; a wall-clock guard (``GUARD_FACTOR`` times the budget) stops a much slower machine, and the
 plan then says so. (The guard counts CPU seconds of this process, so a machine shared with
 other work does not cut the search short.)
 
@@ -211,6 +222,8 @@ class _Path:
 
     # -- one node's best improving move
     def improve(self, a: int, nb: np.ndarray, nbd: np.ndarray) -> list[int] | None:
+        if len(nb) == 0:
+            return None
         N, t, pos, sc = self.N, self.t, self.pos, self.sc
         i = int(pos[a])
         j = pos[nb]
@@ -453,6 +466,201 @@ def _nn_path(metric: NodeMetric, n: int, nb: np.ndarray) -> np.ndarray:
     return order
 
 
+LARGE_WORK_PER_SECOND = 2000.0   # node evaluations per second on a large graph (2-core machine)
+REALISE_EVERY = 0.25             # share of the large graph's budget between two re-choices of candidates
+
+
+class ConfigMetric:
+    """The search metric of a large graph: every node at one fixed configuration (a
+    *realisation*: a candidate with its turn counts, free family slid, "may stay" joints at the
+    values they hold), and the exact transition time between them, raised to the floor except
+    from home (index ``n``). A path's length in this metric is what that realisation costs in
+    that order, so the search optimises the real scan time; the exact assignment
+    (:func:`assign`) then picks the best candidates for the order found, and the search goes on
+    from the new realisation."""
+
+    def __init__(self, g: Graph, configs: np.ndarray):
+        self.g = g
+        self.n = len(configs)
+        self.P = np.vstack([configs, g.home[None, :]])
+
+    def __call__(self, a, b) -> np.ndarray:
+        a, b = np.asarray(a, int), np.asarray(b, int)
+        c = self.g.motion.cost(self.P[a], self.P[b])
+        home = (a == self.n) | (b == self.n)
+        return np.where(a == b, 0.0, np.where(home, c, np.maximum(c, self.g.floor_s)))
+
+    def neighbours(self, k: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """Each node's ``k`` nearest other nodes (a KD-tree on the configurations in seconds at
+        cruise speed, ``2k`` candidates costed exactly) and home's ``k`` nearest (row ``n``)."""
+        from scipy.spatial import cKDTree
+
+        n, m = self.n, self.g.motion
+        X = (self.P[:n] - m.lo) / m.v
+        kq = min(n, 2 * k + 1)
+        _, pre = cKDTree(X).query(X, k=kq, p=np.inf)
+        pre = pre.reshape(n, kq)
+        a = np.repeat(np.arange(n), kq)
+        d = self(a, pre.reshape(-1)).reshape(n, kq)
+        d = np.where(pre == np.arange(n)[:, None], np.inf, d)
+        o = np.argsort(d, axis=1, kind="stable")[:, :min(k, n - 1)]
+        nb = np.take_along_axis(pre, o, axis=1)
+        nbd = np.take_along_axis(d, o, axis=1)
+        hd = self(np.full(n, n), np.arange(n))
+        ho = np.argsort(hd, kind="stable")[:k]
+        return list(nb) + [ho], list(nbd) + [hd[ho]]
+
+
+def _greedy_order(metric: ConfigMetric, nb: list, nbd: list) -> np.ndarray:
+    """Greedy edge matching on the neighbour edges (cheapest first, no node with a third edge,
+    no cycle), the fragments then joined from home, each to the nearest free fragment end."""
+    n = metric.n
+    a = np.repeat(np.arange(n), [len(x) for x in nb[:n]])
+    b = np.concatenate(nb[:n]).astype(int)
+    w = np.concatenate(nbd[:n])
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    o = np.lexsort((hi, lo, w))
+    parent = list(range(n))
+    deg = [0] * n
+    adj: list[list[int]] = [[] for _ in range(n)]
+
+    def find(x: int) -> int:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for u, v in zip(lo[o].tolist(), hi[o].tolist()):
+        if deg[u] >= 2 or deg[v] >= 2:
+            continue
+        ru, rv = find(u), find(v)
+        if ru == rv:
+            continue
+        parent[ru] = rv
+        deg[u] += 1
+        deg[v] += 1
+        adj[u].append(v)
+        adj[v].append(u)
+    # fragments (paths): from each end, walk to the other end
+    seen = np.zeros(n, bool)
+    frags: list[list[int]] = []
+    for s in range(n):
+        if seen[s] or deg[s] == 2:
+            continue
+        frag, prev, x = [s], -1, s
+        seen[s] = True
+        while True:
+            nxt = [y for y in adj[x] if y != prev]
+            if not nxt:
+                break
+            prev, x = x, nxt[0]
+            seen[x] = True
+            frag.append(x)
+        frags.append(frag)
+    heads = np.array([f[0] for f in frags])
+    tails = np.array([f[-1] for f in frags])
+    free = np.ones(len(frags), bool)
+    out: list[int] = []
+    cur = n
+    for _ in range(len(frags)):
+        idx = np.flatnonzero(free)
+        dh = metric(np.full(len(idx), cur), heads[idx])
+        dt = metric(np.full(len(idx), cur), tails[idx])
+        kh, kt = int(np.argmin(dh)), int(np.argmin(dt))
+        if dh[kh] <= dt[kt]:
+            f = frags[idx[kh]]
+        else:
+            f, kh = frags[idx[kt]][::-1], kt
+        free[idx[kh]] = False
+        out.extend(f)
+        cur = f[-1]
+    return np.array(out, int)
+
+
+def large_limit(g: Graph, budget_s: float) -> int:
+    """The work limit of a large graph's search: the budget in node evaluations, at least one
+    exact assignment (``n / 8`` node evaluations plus one per thousand candidate pairs)."""
+    K = np.fromiter((len(c) for c in g.cands), int, g.n)
+    dp_work = max(1, g.n // 8 + int(np.dot(K[:-1], K[1:])) // 1000)
+    return max(int(max(budget_s, 0.0) * LARGE_WORK_PER_SECOND), dp_work)
+
+
+def _solve_large(g: Graph, budget_s: float, seed: int, initial, stats: dict, c0: float) -> Tour:
+    """The search on a large graph (more than ``DENSE_MAX`` nodes): local search in the exact
+    metric of one realisation (:class:`ConfigMetric`), re-realised by the exact assignment every
+    ``REALISE_EVERY`` of the budget; the work is counted in node evaluations
+    (``LARGE_WORK_PER_SECOND`` per second of budget) and assignments (``n / 8`` each)."""
+    n = g.n
+    K = np.fromiter((len(c) for c in g.cands), int, n)
+    dp_work = max(1, n // 8 + int(np.dot(K[:-1], K[1:])) // 1000)    # an assignment, in node evaluations
+    limit = large_limit(g, budget_s)
+    deadline = time.process_time() + GUARD_FACTOR * max(budget_s, 0.5) + 1.0
+    rng = np.random.default_rng(seed)
+    work = [0]
+    # a first realisation: each node at its candidate nearest home, "may stay" joints at home
+    C = realise(g.home[None, :], np.concatenate(g.cands))
+    owner = np.repeat(np.arange(n), K)
+    o = np.lexsort((np.arange(len(C)), g.motion.cost(g.home[None, :], C), owner))
+    configs = C[o[np.searchsorted(owner[o], np.arange(n))]]
+    metric = ConfigMetric(g, configs)
+    nb, nbd = metric.neighbours(K_NEIGHBOURS)
+    order = _greedy_order(metric, nb, nbd)
+    stats["setup_cpu_s"] = round(time.process_time() - c0, 4)
+    if initial is not None and len(initial) == n:       # a given order, if it is shorter here
+        if _Path(metric, n, np.asarray(initial, int)).length() < _Path(metric, n, order).length():
+            order = np.asarray(initial, int)
+    best_order, best_cost, best_cfg, rounds = order, np.inf, configs[order], 0
+    queue = deque([n] + order.tolist())           # nodes to look at, carried across realisations
+    inq = np.ones(n + 1, bool)
+    last = limit - dp_work                        # the final assignment fits in the budget
+    while True:
+        rounds += 1
+        metric = ConfigMetric(g, configs)
+        nb, nbd = metric.neighbours(K_NEIGHBOURS)
+        path = _Path(metric, n, order)
+        stop_at = min(last, work[0] + max(1, int(REALISE_EVERY * limit)))
+        _local_search(path, nb, nbd, queue, inq, work, stop_at, deadline)
+        cur = path.length()
+        while n >= 5 and work[0] < stop_at and "wall clock" not in work:
+            saved_t = path.t.copy()
+            touched = _kick(path, rng)
+            stats["kicks"] += 1
+            work[0] += 1
+            queue = deque(touched)
+            inq[:] = False
+            inq[touched] = True
+            _local_search(path, nb, nbd, queue, inq, work, stop_at, deadline)
+            new = path.length()
+            if new < cur - 1e-9:
+                cur = new
+                stats["accepted"] += 1
+            else:
+                path.t = saved_t
+                path._refresh(0, n)
+        order = path.order()
+        work[0] += dp_work
+        _, cfg = assign(g, order.tolist())
+        c = path_cost(g, cfg)
+        if c < best_cost - 1e-9:
+            best_order, best_cost, best_cfg = order, c, cfg
+        if work[0] >= last or "wall clock" in work:
+            stats["stopped_by"] = "budget"
+            break
+        new_configs = cfg[np.argsort(order)]
+        # nodes the assignment moved, and their neighbours on the path, are looked at again
+        moved = np.flatnonzero(np.any(np.abs(new_configs - configs) > 1e-9, axis=1))
+        pos = np.empty(n, int)
+        pos[order] = np.arange(n)
+        around = np.clip(np.concatenate([pos[moved] - 1, pos[moved], pos[moved] + 1]), 0, n - 1)
+        for u in order[np.unique(around)].tolist():
+            if not inq[u]:
+                inq[u] = True
+                queue.append(u)
+        configs = new_configs
+    stats["realisations"] = rounds
+    return Tour(best_order.tolist(), best_cfg, best_cost, stats), work
+
+
 def solve(g: Graph, budget_s: float, seed: int = 0, initial: list[int] | None = None) -> Tour:
     """Order the nodes of ``g`` and choose their candidates (see the module docstring)."""
     t0 = time.perf_counter()
@@ -461,6 +669,9 @@ def solve(g: Graph, budget_s: float, seed: int = 0, initial: list[int] | None = 
     stats = {"nodes": n, "work": 0, "kicks": 0, "accepted": 0, "stopped_by": "converged"}
     if n == 0:
         return Tour([], np.zeros((0, len(g.home))), 0.0, stats)
+    if n > DENSE_MAX:
+        best, work = _solve_large(g, budget_s, seed, initial, stats, c0)
+        return _finish(best, stats, work, large_limit(g, budget_s), t0, c0)
     limit = int(max(budget_s, 0.0) * WORK_PER_SECOND) + 4 * n
     # the guard counts this process's CPU time, not the wall clock: a loaded machine slows both
     # the work and the clock alike only for CPU time
@@ -506,7 +717,10 @@ def solve(g: Graph, budget_s: float, seed: int = 0, initial: list[int] | None = 
     if n <= EXACT_POLISH_MAX:
         order = _polish(g, order, work, max(limit, work[0] + 4 * n * n))   # at least a full pass
     _, configs = assign(g, order)
-    best = Tour(order, configs, path_cost(g, configs), stats)
+    return _finish(Tour(order, configs, path_cost(g, configs), stats), stats, work, limit, t0, c0)
+
+
+def _finish(best: Tour, stats: dict, work: list, limit: int, t0: float, c0: float) -> Tour:
     stats["work"] = int(work[0])
     stats["work_limit"] = limit
     if "wall clock" in work:

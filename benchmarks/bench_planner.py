@@ -6,11 +6,16 @@ emulated rig.
     uv run python benchmarks/bench_planner.py            # demo + Bonn 81 x 81, three rigs
     uv run python benchmarks/bench_planner.py --quick    # demo only, no emulated run
     uv run python benchmarks/bench_planner.py --budget 3 --lkh-runs 1
+    uv run python benchmarks/bench_planner.py --bonn-only --lkh-trials 100   # Bonn rows, LKH capped
 
-The reference: LKH-3 solves the node graph with each edge at its best pair of candidates (the
-planner's node metric: the transition time, periodic joints the short way), as a path from home (a dummy node pinned next to
-home); the candidates along its order are then chosen by the planner's exact assignment. Ratios
-are ours / reference and ours / best lower bound. Targets: <= 1.02 x reference, <= 1.10 x bound.
+The reference on graphs up to --lkh-max-nodes: LKH-3 solves the node graph with each edge at its
+best pair of candidates (the planner's node metric: the transition time, periodic joints the
+short way), as a path from home (a dummy node pinned next to home). Above that (the Bonn night)
+only with --lkh-trials: every node at the configuration the planner realised, exact transition
+times, LKH-3 capped at that many trials (its default, one trial per node, takes far too long on
+6000 nodes). Either way the candidates along LKH's order are then chosen by the planner's exact
+assignment. Ratios are ours / reference and ours / best lower bound. Targets: <= 1.02 x
+reference, <= 1.10 x bound. CPU seconds are this process's (the machine may be shared).
 """
 
 from __future__ import annotations
@@ -25,29 +30,55 @@ ROOT = Path(__file__).resolve().parents[1]
 RIGS = ["sim-rig", "bonn03-rig", "yale03-rig"]
 
 
-def reference_lkh(g, runs: int) -> tuple[float, float]:
-    """(exact cost of LKH-3's order, seconds) on graph ``g`` (acquisition.tour.Graph)."""
-    import elkai
-    from btfrig.acquisition import tour
+def _lkh(D: np.ndarray, home: int, runs: int, max_trials: int | None) -> tuple[list[int], float]:
+    """LKH-3 (elkai's build) on the symmetric matrix ``D`` (seconds) as a path from ``home``: a
+    dummy node next to home for free and far from every other node closes the path into a tour.
+    Returns (the order of the other nodes, LKH's seconds)."""
+    from elkai import _elkai
 
-    n = g.n
-    metric = tour.NodeMetric(g)         # each edge at its best pair of candidates (turn counts folded)
-    D = np.zeros((n + 2, n + 2))
-    idx = np.arange(n + 1)
-    for u in range(n + 1):
-        D[u, :n + 1] = metric(np.full(n + 1, u), idx)
-    np.fill_diagonal(D, 0.0)
+    n = len(D) - 1
+    E = np.zeros((n + 2, n + 2))
+    E[:n + 1, :n + 1] = D
     big = 2.0 * D.max() + 10.0
-    D[n + 1, :n] = D[:n, n + 1] = big          # the dummy end: next to home for free, else expensive
-    D[n, n + 1] = D[n + 1, n] = 0.0
+    E[n + 1, :] = E[:, n + 1] = big
+    E[home, n + 1] = E[n + 1, home] = 0.0
+    np.fill_diagonal(E, 0.0)
+    W = np.round(E * 1000).astype(np.int64)
+    params = f"RUNS = {runs}\nPROBLEM_FILE = :stdin:\n" + (f"MAX_TRIALS = {max_trials}\n" if max_trials else "")
+    problem = (f"TYPE : TSP\nDIMENSION : {n + 2}\nEDGE_WEIGHT_TYPE : EXPLICIT\nEDGE_WEIGHT_FORMAT : FULL_MATRIX\n"
+               "EDGE_WEIGHT_SECTION\n" + "\n".join(" ".join(map(str, row)) for row in W.tolist()) + "\n")
     t0 = time.perf_counter()
-    tr = elkai.DistanceMatrix(np.round(D * 1000).astype(int).tolist()).solve_tsp(runs=runs)[:-1]
+    tr = [i - 1 for i in _elkai.solve_problem(params, problem)]
     sec = time.perf_counter() - t0
-    k = tr.index(n)
+    k = tr.index(home)
     tr = tr[k:] + tr[:k]
     if tr[1] == n + 1:
         tr = [tr[0]] + tr[1:][::-1]
-    order = [u for u in tr[1:] if u < n]
+    return [u for u in tr[1:] if u not in (home, n + 1)], sec
+
+
+def reference_lkh(g, runs: int, configs=None, max_trials: int | None = None) -> tuple[float, float]:
+    """(exact cost of LKH-3's order, LKH's seconds) on graph ``g`` (acquisition.tour.Graph).
+
+    Small graphs: every edge at its best pair of candidates (the planner's node metric, turn
+    counts folded). Large graphs (``configs`` given, (n, J) per node): every node at the
+    configuration the planner realised, exact transition times (the metric the planner's large
+    search works in), LKH-3 capped at ``max_trials`` trials. Either way LKH's order then gets the
+    planner's exact choice of candidates (the same dynamic programming)."""
+    from btfrig.acquisition import tour
+
+    n = g.n
+    if configs is None:
+        metric = tour.NodeMetric(g)
+    else:
+        metric = tour.ConfigMetric(g, configs)
+    D = np.zeros((n + 1, n + 1))
+    idx = np.arange(n + 1)
+    for u in range(0, n + 1, 256):
+        rows = np.arange(u, min(u + 256, n + 1))
+        D[rows] = metric(np.repeat(rows, n + 1), np.tile(idx, len(rows))).reshape(len(rows), n + 1)
+    D = np.maximum(D, D.T)                   # symmetric up to rounding
+    order, sec = _lkh(D, n, runs, max_trials)
     _, cfg = tour.assign(g, order)
     return tour.path_cost(g, cfg), sec
 
@@ -59,10 +90,13 @@ def graph_of(kin, steps, timing, bracket):
     C, _, _ = solve_steps(kin, steps)
     nodes, cands, coefs = group_nodes(C, C.solved())
     C_, X, P, _ = timing.parts(bracket)             # the planner's floor: the bracket's transfer
-    return tour.Graph(kin.motion, kin.motion.home.copy(), cands, coefs, X if timing.overlap else 0.0)
+    g = tour.Graph(kin.motion, kin.motion.home.copy(), cands, coefs, X if timing.overlap else 0.0)
+    return g, {steps[i].index: u for u, members in enumerate(nodes) for i in members}
 
 
-def plan_row(job_path: Path, rig: str, budget: float, lkh_runs: int, lkh_max_nodes: int):
+def plan_row(job_path: Path, rig: str, budget: float, lkh_runs: int, lkh_max_nodes: int,
+             lkh_trials: int | None = None):
+    from btfrig.acquisition import tour
     from btfrig.acquisition.planner import plan_scan
     from btfrig.job import load_job
     from btfrig.rig.config import load_rig_config
@@ -87,10 +121,15 @@ def plan_row(job_path: Path, rig: str, budget: float, lkh_runs: int, lkh_max_nod
            + s["solver"].get("setup_cpu_s", 0.0),
            "stopped_by": s["solver"]["stopped_by"]}
     # the same graph, solved by LKH-3; our path cost on it, for the ratio
-    g = graph_of(kin, steps, timing, bracket)
+    g, step_node = graph_of(kin, steps, timing, bracket)
     row["ours_path_s"] = s["solver"]["path_cost_s"]
-    if g.n <= lkh_max_nodes and g.n >= 3:
-        ref, sec = reference_lkh(g, lkh_runs)
+    if g.n >= 3 and (g.n <= lkh_max_nodes or lkh_trials):
+        configs = None
+        if g.n > tour.DENSE_MAX:                 # the planner's realisation, node by node
+            configs = np.zeros((g.n, len(g.home)))
+            for ps in plan.order:
+                configs[step_node[ps.step.index]] = kin.motion.vec(ps.joints)
+        ref, sec = reference_lkh(g, lkh_runs, configs, lkh_trials if g.n > lkh_max_nodes else None)
         fixed = s["estimated_s"] - row["ours_path_s"]
         row["ref_s"] = ref + fixed
         row["ref_solver_s"] = sec
@@ -139,13 +178,19 @@ def main() -> None:
     ap.add_argument("--budget", type=float, default=3.0)
     ap.add_argument("--quick", action="store_true", help="demo job only, no emulated run")
     ap.add_argument("--lkh-runs", type=int, default=1)
-    ap.add_argument("--lkh-max-nodes", type=int, default=1500, help="skip the reference above this size")
+    ap.add_argument("--lkh-max-nodes", type=int, default=1500,
+                    help="above this size the reference runs only with --lkh-trials")
+    ap.add_argument("--lkh-trials", type=int, default=None,
+                    help="LKH-3's MAX_TRIALS on graphs above --lkh-max-nodes (default: no reference there)")
+    ap.add_argument("--rigs", default=",".join(RIGS))
+    ap.add_argument("--bonn-only", action="store_true", help="the Bonn 81 x 81 night only")
     args = ap.parse_args()
-    jobs = [ROOT / "configs" / "demo-scan.toml"] + ([] if args.quick else [ROOT / "configs" / "real-scan.toml"])
+    jobs = ([] if args.bonn_only else [ROOT / "configs" / "demo-scan.toml"]) + \
+        ([] if args.quick else [ROOT / "configs" / "real-scan.toml"])
     rows = []
     for job in jobs:
-        for rig in RIGS:
-            r = plan_row(job, rig, args.budget, args.lkh_runs, args.lkh_max_nodes)
+        for rig in args.rigs.split(","):
+            r = plan_row(job, rig, args.budget, args.lkh_runs, args.lkh_max_nodes, args.lkh_trials)
             rows.append(r)
             ref = f"{r['ref_s']:10.1f} {r['vs_ref']:6.3f}x ({r['ref_solver_s']:.1f} s)" if "ref_s" in r else \
                 "   (reference skipped)"
@@ -154,7 +199,7 @@ def main() -> None:
                   f"({r['vs_bound']:.3f}x) | serial {r['serial_s']:9.1f} overlap saves {r['overlap_saves_%']:5.1f} % | "
                   f"plan {r['plan_wall_s']:5.1f} s wall, {r['plan_cpu_s']:5.1f} s cpu, solve-independent "
                   f"{r['solve_independent_s']:4.2f} s ({r['stopped_by']}) | LKH-3 {ref}", flush=True)
-    if not args.quick:
+    if not args.quick and not args.bonn_only:
         h = host_overhead(args.budget)
         print(f"emulated rig, {h['steps']} steps: estimated {h['estimated_s']:.1f} s, executor {h['measured_device_s']:.1f} s "
               f"({h['model_vs_executor_%']:+.1f} %); host overhead {1000 * h['host_overhead_per_step_s']:.0f} ms per "

@@ -207,3 +207,22 @@ def test_sparse_bounds_against_the_dense_matrix(rig):
             assert tree == pytest.approx(dense_tree, rel=1e-12) and np.allclose(into, dense_in)
         elif k_ == 4:
             assert tree > 0.9 * dense_tree, (tree, dense_tree)
+
+
+@pytest.mark.slow
+def test_large_graph_search_is_deterministic_within_its_work_and_near_the_bound():
+    """Above DENSE_MAX configurations the search runs in one realisation's exact metric: the
+    same seed and budget give the same plan, the work stays within its limit (the CPU guard
+    never decides), and the plan is within 10 % of the tree bound."""
+    k = kin()
+    pole = [Direction(0.0, 0.0)]
+    steps = full_product(uniform_hemisphere(30, 75.0) + pole, uniform_hemisphere(34, 80.0) + pole)
+    a = plan_scan(k, steps, [0.01, 0.04, 0.16], CaptureTiming(), budget_s=0.4, seed=5)
+    b = plan_scan(k, steps, [0.01, 0.04, 0.16], CaptureTiming(), budget_s=0.4, seed=5)
+    assert a.solver["nodes"] > tour.DENSE_MAX
+    assert a.solver["stopped_by"] == "budget" and a.solver["work"] <= a.solver["work_limit"]
+    assert [p.step.index for p in a.order] == [p.step.index for p in b.order]
+    assert [p.joints for p in a.order] == [p.joints for p in b.order]
+    assert "tree" in a.bounds and a.lower_bound_s == a.bounds["tree"]
+    assert a.lower_bound_s <= a.estimated_s <= 1.10 * a.lower_bound_s, a.bounds
+    assert a.estimated_s < 0.8 * a.naive_estimated_s
