@@ -31,9 +31,10 @@ order to the exact assignment, whose configurations become the next realisation 
 moved are looked at again). Neighbour lists come from a KD-tree on the configurations.
 
 Budget. The work is counted in node evaluations (``WORK_PER_SECOND`` of them per second of
-``budget_s``, ``LARGE_WORK_PER_SECOND`` on large graphs, an exact assignment counted by its size;
-measured on a 2-core machine), so a given seed and budget always give the same plan; a wall-clock guard (``GUARD_FACTOR`` times the budget) stops a much slower machine, and the
-plan then says so. (The guard counts CPU seconds of this process, so a machine shared with
+``budget_s``, ``LARGE_WORK_PER_SECOND`` on large graphs, where an exact assignment counts by its
+size; measured on a 2-core machine), so a given seed and budget always give the same plan; a
+wall-clock guard (``GUARD_FACTOR`` times the budget) stops a much slower machine, and the plan
+then says so. (The guard counts CPU seconds of this process, so a machine shared with
 other work does not cut the search short.)
 
 Lower bounds (all on the same graph, every candidate and turn count relaxed to the short way
@@ -577,22 +578,27 @@ def _greedy_order(metric: ConfigMetric, nb: list, nbd: list) -> np.ndarray:
     return np.array(out, int)
 
 
+def _assign_work(g: Graph) -> int:
+    """What an exact assignment costs, in node evaluations of a large graph: ``n / 8`` plus one
+    per thousand candidate pairs between neighbours."""
+    K = np.fromiter((len(c) for c in g.cands), int, g.n)
+    return max(1, g.n // 8 + int(np.dot(K[:-1], K[1:])) // 1000)
+
+
 def large_limit(g: Graph, budget_s: float) -> int:
     """The work limit of a large graph's search: the budget in node evaluations, at least one
-    exact assignment (``n / 8`` node evaluations plus one per thousand candidate pairs)."""
-    K = np.fromiter((len(c) for c in g.cands), int, g.n)
-    dp_work = max(1, g.n // 8 + int(np.dot(K[:-1], K[1:])) // 1000)
-    return max(int(max(budget_s, 0.0) * LARGE_WORK_PER_SECOND), dp_work)
+    exact assignment."""
+    return max(int(max(budget_s, 0.0) * LARGE_WORK_PER_SECOND), _assign_work(g))
 
 
 def _solve_large(g: Graph, budget_s: float, seed: int, initial, stats: dict, c0: float) -> Tour:
     """The search on a large graph (more than ``DENSE_MAX`` nodes): local search in the exact
     metric of one realisation (:class:`ConfigMetric`), re-realised by the exact assignment every
     ``REALISE_EVERY`` of the budget; the work is counted in node evaluations
-    (``LARGE_WORK_PER_SECOND`` per second of budget) and assignments (``n / 8`` each)."""
+    (``LARGE_WORK_PER_SECOND`` per second of budget) and assignments (:func:`_assign_work`)."""
     n = g.n
     K = np.fromiter((len(c) for c in g.cands), int, n)
-    dp_work = max(1, n // 8 + int(np.dot(K[:-1], K[1:])) // 1000)    # an assignment, in node evaluations
+    dp_work = _assign_work(g)
     limit = large_limit(g, budget_s)
     deadline = time.process_time() + GUARD_FACTOR * max(budget_s, 0.5) + 1.0
     rng = np.random.default_rng(seed)
@@ -615,8 +621,9 @@ def _solve_large(g: Graph, budget_s: float, seed: int, initial, stats: dict, c0:
     last = limit - dp_work                        # the final assignment fits in the budget
     while True:
         rounds += 1
-        metric = ConfigMetric(g, configs)
-        nb, nbd = metric.neighbours(K_NEIGHBOURS)
+        if rounds > 1:
+            metric = ConfigMetric(g, configs)
+            nb, nbd = metric.neighbours(K_NEIGHBOURS)
         path = _Path(metric, n, order)
         stop_at = min(last, work[0] + max(1, int(REALISE_EVERY * limit)))
         _local_search(path, nb, nbd, queue, inq, work, stop_at, deadline)
@@ -874,8 +881,8 @@ def _sparse_edges(g: Graph, pts: np.ndarray, owner: np.ndarray, k: int = TREE_K)
     max(R_u, R_v))`` and a pair not listed at least ``max(R_u, R_v)``. Points with an "any
     value" joint are not in the KD-tree; they are costed against every point (pairs no cheaper
     than ``max(R_u, R_v)`` dropped). ``pts`` are grouped by node (``owner`` ascending, every
-    node present), as :func:`bound_graph` returns them. Returns (u, v, w) with u < v, one row per listed pair,
-    ``R`` (n,) and ``home`` (n,) the exact lower cost from home to every node.
+    node present), as :func:`bound_graph` returns them. Returns (u, v, w) with u < v, one row
+    per listed pair, ``R`` (n,) and ``home`` (n,) the exact lower cost from home to every node.
     """
     m = g.motion
     n = g.n

@@ -46,7 +46,7 @@ def _lkh(D: np.ndarray, home: int, runs: int, max_trials: int | None) -> tuple[l
     W = np.round(E * 1000).astype(np.int64)
     params = f"RUNS = {runs}\nPROBLEM_FILE = :stdin:\n" + (f"MAX_TRIALS = {max_trials}\n" if max_trials else "")
     problem = (f"TYPE : TSP\nDIMENSION : {n + 2}\nEDGE_WEIGHT_TYPE : EXPLICIT\nEDGE_WEIGHT_FORMAT : FULL_MATRIX\n"
-               "EDGE_WEIGHT_SECTION\n" + "\n".join(" ".join(map(str, row)) for row in W.tolist()) + "\n")
+               "EDGE_WEIGHT_SECTION\n" + "\n".join(" ".join(map(str, row)) for row in W) + "\n")
     t0 = time.perf_counter()
     tr = [i - 1 for i in _elkai.solve_problem(params, problem)]
     sec = time.perf_counter() - t0
