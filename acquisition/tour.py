@@ -313,6 +313,30 @@ def _local_search(path: _Path, nb, nbd, queue: deque, inq: np.ndarray, work: lis
             return
 
 
+def _iterate(path: _Path, nb, nbd, rng: np.random.Generator, work: list, limit: int, deadline: float,
+             stats: dict, judge) -> None:
+    """Iterated local search: a kick, the local search around it, kept if ``judge()`` (the
+    path's cost) went down, else undone; until the work limit."""
+    n = path.N
+    cur = judge()
+    while n >= 5 and work[0] < limit and "wall clock" not in work:
+        saved_t = path.t.copy()
+        touched = _kick(path, rng)
+        stats["kicks"] += 1
+        work[0] += 1
+        queue = deque(touched)
+        inq = np.zeros(n + 1, bool)
+        inq[touched] = True
+        _local_search(path, nb, nbd, queue, inq, work, limit, deadline)
+        new = judge()
+        if new < cur - 1e-9:
+            cur = new
+            stats["accepted"] += 1
+        else:
+            path.t = saved_t
+            path._refresh(0, n)
+
+
 def _kick(path: _Path, rng: np.random.Generator) -> list[int]:
     """A double bridge on a window of the path: segments B and C of A B C D swapped."""
     N = path.N
@@ -627,23 +651,7 @@ def _solve_large(g: Graph, budget_s: float, seed: int, initial, stats: dict, c0:
         path = _Path(metric, n, order)
         stop_at = min(last, work[0] + max(1, int(REALISE_EVERY * limit)))
         _local_search(path, nb, nbd, queue, inq, work, stop_at, deadline)
-        cur = path.length()
-        while n >= 5 and work[0] < stop_at and "wall clock" not in work:
-            saved_t = path.t.copy()
-            touched = _kick(path, rng)
-            stats["kicks"] += 1
-            work[0] += 1
-            queue = deque(touched)
-            inq[:] = False
-            inq[touched] = True
-            _local_search(path, nb, nbd, queue, inq, work, stop_at, deadline)
-            new = path.length()
-            if new < cur - 1e-9:
-                cur = new
-                stats["accepted"] += 1
-            else:
-                path.t = saved_t
-                path._refresh(0, n)
+        _iterate(path, nb, nbd, rng, work, stop_at, deadline, stats, path.length)
         order = path.order()
         work[0] += dp_work
         _, cfg = assign(g, order.tolist())
@@ -703,23 +711,8 @@ def solve(g: Graph, budget_s: float, seed: int = 0, initial: list[int] | None = 
         work[0] += dp_work
         return path_cost(g, assign(g, o.tolist())[1])
 
-    cur = exact_cost(path.order()) if exact else path.length()
-    while n >= 5 and work[0] < limit and "wall clock" not in work:
-        saved_t = path.t.copy()
-        touched = _kick(path, rng)
-        stats["kicks"] += 1
-        work[0] += 1
-        queue = deque(touched)
-        inq = np.zeros(n + 1, bool)
-        inq[touched] = True
-        _local_search(path, nb, nbd, queue, inq, work, limit, deadline)
-        new = exact_cost(path.order()) if exact else path.length()
-        if new < cur - 1e-9:
-            cur = new
-            stats["accepted"] += 1
-        else:
-            path.t = saved_t
-            path._refresh(0, n)
+    judge = (lambda: exact_cost(path.order())) if exact else path.length
+    _iterate(path, nb, nbd, rng, work, limit, deadline, stats, judge)
     order = path.order().tolist()
     if n <= EXACT_POLISH_MAX:
         order = _polish(g, order, work, max(limit, work[0] + 4 * n * n))   # at least a full pass
