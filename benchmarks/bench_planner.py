@@ -157,7 +157,7 @@ def host_overhead(budget: float, steps_max: int = 12, scale: float = 1.0) -> dic
                         .replace('"scenes/flat.toml"', f'"{ROOT}/configs/scenes/flat.toml"')
                         .replace("time_scale = 50.0", f"time_scale = {scale}"))
     job = load_job(job_path)
-    folder = pipeline.create_scan_from_job(tmp / "scan", job, budget_s=budget)
+    folder = pipeline.create_scan_from_job(tmp / "scan", job, budget_s=budget, oracle=True)   # timing only: no rectification
     plan = folder.manifest()["plan"]
     t0 = time.perf_counter()
     pipeline.scan(folder, progress=False)
