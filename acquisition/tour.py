@@ -19,10 +19,22 @@ free families (the view pole) slid to their best point, and joints that may stay
 left there. (3) The representatives become the chosen candidates and (1)-(2) repeat while the
 work budget lasts; the best exact path wins.
 
+Large graphs (more than ``DENSE_MAX`` nodes: the Bonn 81 x 81 night). The best-pair metric is
+optimistic there (each edge picks its own candidates; "may stay" joints and free families cost
+nothing; the short way round ignores the limits of a joint with little more than one turn), and
+the real path through the same order is about 10 % longer. So the search works in a
+*realisation* (:class:`ConfigMetric`): every node at one configuration, exact transition times.
+It starts with every node at its candidate nearest home and the greedy edge matching on each
+node's nearest nodes (fragments joined end to nearest end), runs the same 2-opt / Or-opt with the
+work queue and the kicks in that metric, and every ``REALISE_EVERY`` of the budget hands the
+order to the exact assignment, whose configurations become the next realisation (the nodes it
+moved are looked at again). Neighbour lists come from a KD-tree on the configurations.
+
 Budget. The work is counted in node evaluations (``WORK_PER_SECOND`` of them per second of
-``budget_s``, measured on a 2-core machine), so a given seed and budget always give the same
-plan; a wall-clock guard (``GUARD_FACTOR`` times the budget) stops a much slower machine, and the
-plan then says so. (The guard counts CPU seconds of this process, so a machine shared with
+``budget_s``, ``LARGE_WORK_PER_SECOND`` on large graphs, where an exact assignment counts by its
+size; measured on a 2-core machine), so a given seed and budget always give the same plan; a
+wall-clock guard (``GUARD_FACTOR`` times the budget) stops a much slower machine, and the plan
+then says so. (The guard counts CPU seconds of this process, so a machine shared with
 other work does not cut the search short.)
 
 Lower bounds (all on the same graph, every candidate and turn count relaxed to the short way
@@ -30,7 +42,9 @@ round, free families to the joints they do not move): each node is entered once,
 cheapest way in (``entering``), each node but the last is left once (``leaving``), and for up to
 ``DENSE_MAX`` nodes the Held-Karp 1-tree bound with subgradient optimisation of the node
 penalties (M. Held, R. M. Karp, "The traveling-salesman problem and minimum spanning trees",
-Operations Research 18, 1970), for a path from home with a free end.
+Operations Research 18, 1970), for a path from home with a free end; above that the minimum
+spanning tree over home and the nodes (``tree``), on a sparse graph of lower edge weights
+(:func:`_sparse_edges`).
 """
 
 from __future__ import annotations
@@ -209,6 +223,8 @@ class _Path:
 
     # -- one node's best improving move
     def improve(self, a: int, nb: np.ndarray, nbd: np.ndarray) -> list[int] | None:
+        if len(nb) == 0:
+            return None
         N, t, pos, sc = self.N, self.t, self.pos, self.sc
         i = int(pos[a])
         j = pos[nb]
@@ -295,6 +311,30 @@ def _local_search(path: _Path, nb, nbd, queue: deque, inq: np.ndarray, work: lis
         if (work[0] & 255) == 0 and time.process_time() > deadline:
             work.append("wall clock")
             return
+
+
+def _iterate(path: _Path, nb, nbd, rng: np.random.Generator, work: list, limit: int, deadline: float,
+             stats: dict, judge) -> None:
+    """Iterated local search: a kick, the local search around it, kept if ``judge()`` (the
+    path's cost) went down, else undone; until the work limit."""
+    n = path.N
+    cur = judge()
+    while n >= 5 and work[0] < limit and "wall clock" not in work:
+        saved_t = path.t.copy()
+        touched = _kick(path, rng)
+        stats["kicks"] += 1
+        work[0] += 1
+        queue = deque(touched)
+        inq = np.zeros(n + 1, bool)
+        inq[touched] = True
+        _local_search(path, nb, nbd, queue, inq, work, limit, deadline)
+        new = judge()
+        if new < cur - 1e-9:
+            cur = new
+            stats["accepted"] += 1
+        else:
+            path.t = saved_t
+            path._refresh(0, n)
 
 
 def _kick(path: _Path, rng: np.random.Generator) -> list[int]:
@@ -451,6 +491,191 @@ def _nn_path(metric: NodeMetric, n: int, nb: np.ndarray) -> np.ndarray:
     return order
 
 
+LARGE_WORK_PER_SECOND = 2000.0   # node evaluations per second on a large graph (2-core machine)
+REALISE_EVERY = 0.25             # share of the large graph's budget between two re-choices of candidates
+
+
+class ConfigMetric:
+    """The search metric of a large graph: every node at one fixed configuration (a
+    *realisation*: a candidate with its turn counts, free family slid, "may stay" joints at the
+    values they hold), and the exact transition time between them, raised to the floor except
+    from home (index ``n``). A path's length in this metric is what that realisation costs in
+    that order, so the search optimises the real scan time; the exact assignment
+    (:func:`assign`) then picks the best candidates for the order found, and the search goes on
+    from the new realisation."""
+
+    def __init__(self, g: Graph, configs: np.ndarray):
+        self.g = g
+        self.n = len(configs)
+        self.P = np.vstack([configs, g.home[None, :]])
+
+    def __call__(self, a, b) -> np.ndarray:
+        a, b = np.asarray(a, int), np.asarray(b, int)
+        c = self.g.motion.cost(self.P[a], self.P[b])
+        home = (a == self.n) | (b == self.n)
+        return np.where(a == b, 0.0, np.where(home, c, np.maximum(c, self.g.floor_s)))
+
+    def neighbours(self, k: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """Each node's ``k`` nearest other nodes (a KD-tree on the configurations in seconds at
+        cruise speed, ``2k`` candidates costed exactly) and home's ``k`` nearest (row ``n``)."""
+        from scipy.spatial import cKDTree
+
+        n, m = self.n, self.g.motion
+        X = (self.P[:n] - m.lo) / m.v
+        kq = min(n, 2 * k + 1)
+        _, pre = cKDTree(X).query(X, k=kq, p=np.inf)
+        pre = pre.reshape(n, kq)
+        a = np.repeat(np.arange(n), kq)
+        d = self(a, pre.reshape(-1)).reshape(n, kq)
+        d = np.where(pre == np.arange(n)[:, None], np.inf, d)
+        o = np.argsort(d, axis=1, kind="stable")[:, :min(k, n - 1)]
+        nb = np.take_along_axis(pre, o, axis=1)
+        nbd = np.take_along_axis(d, o, axis=1)
+        hd = self(np.full(n, n), np.arange(n))
+        ho = np.argsort(hd, kind="stable")[:k]
+        return list(nb) + [ho], list(nbd) + [hd[ho]]
+
+
+def _greedy_order(metric: ConfigMetric, nb: list, nbd: list) -> np.ndarray:
+    """Greedy edge matching on the neighbour edges (cheapest first, no node with a third edge,
+    no cycle), the fragments then joined from home, each to the nearest free fragment end."""
+    n = metric.n
+    a = np.repeat(np.arange(n), [len(x) for x in nb[:n]])
+    b = np.concatenate(nb[:n]).astype(int)
+    w = np.concatenate(nbd[:n])
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    o = np.lexsort((hi, lo, w))
+    parent = list(range(n))
+    deg = [0] * n
+    adj: list[list[int]] = [[] for _ in range(n)]
+
+    def find(x: int) -> int:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for u, v in zip(lo[o].tolist(), hi[o].tolist()):
+        if deg[u] >= 2 or deg[v] >= 2:
+            continue
+        ru, rv = find(u), find(v)
+        if ru == rv:
+            continue
+        parent[ru] = rv
+        deg[u] += 1
+        deg[v] += 1
+        adj[u].append(v)
+        adj[v].append(u)
+    # fragments (paths): from each end, walk to the other end
+    seen = np.zeros(n, bool)
+    frags: list[list[int]] = []
+    for s in range(n):
+        if seen[s] or deg[s] == 2:
+            continue
+        frag, prev, x = [s], -1, s
+        seen[s] = True
+        while True:
+            nxt = [y for y in adj[x] if y != prev]
+            if not nxt:
+                break
+            prev, x = x, nxt[0]
+            seen[x] = True
+            frag.append(x)
+        frags.append(frag)
+    heads = np.array([f[0] for f in frags])
+    tails = np.array([f[-1] for f in frags])
+    free = np.ones(len(frags), bool)
+    out: list[int] = []
+    cur = n
+    for _ in range(len(frags)):
+        idx = np.flatnonzero(free)
+        dh = metric(np.full(len(idx), cur), heads[idx])
+        dt = metric(np.full(len(idx), cur), tails[idx])
+        kh, kt = int(np.argmin(dh)), int(np.argmin(dt))
+        if dh[kh] <= dt[kt]:
+            f = frags[idx[kh]]
+        else:
+            f, kh = frags[idx[kt]][::-1], kt
+        free[idx[kh]] = False
+        out.extend(f)
+        cur = f[-1]
+    return np.array(out, int)
+
+
+def _assign_work(g: Graph) -> int:
+    """What an exact assignment costs, in node evaluations of a large graph: ``n / 8`` plus one
+    per thousand candidate pairs between neighbours."""
+    K = np.fromiter((len(c) for c in g.cands), int, g.n)
+    return max(1, g.n // 8 + int(np.dot(K[:-1], K[1:])) // 1000)
+
+
+def large_limit(g: Graph, budget_s: float) -> int:
+    """The work limit of a large graph's search: the budget in node evaluations, at least one
+    exact assignment."""
+    return max(int(max(budget_s, 0.0) * LARGE_WORK_PER_SECOND), _assign_work(g))
+
+
+def _solve_large(g: Graph, budget_s: float, seed: int, initial, stats: dict, c0: float) -> Tour:
+    """The search on a large graph (more than ``DENSE_MAX`` nodes): local search in the exact
+    metric of one realisation (:class:`ConfigMetric`), re-realised by the exact assignment every
+    ``REALISE_EVERY`` of the budget; the work is counted in node evaluations
+    (``LARGE_WORK_PER_SECOND`` per second of budget) and assignments (:func:`_assign_work`)."""
+    n = g.n
+    K = np.fromiter((len(c) for c in g.cands), int, n)
+    dp_work = _assign_work(g)
+    limit = large_limit(g, budget_s)
+    deadline = time.process_time() + GUARD_FACTOR * max(budget_s, 0.5) + 1.0
+    rng = np.random.default_rng(seed)
+    work = [0]
+    # a first realisation: each node at its candidate nearest home, "may stay" joints at home
+    C = realise(g.home[None, :], np.concatenate(g.cands))
+    owner = np.repeat(np.arange(n), K)
+    o = np.lexsort((np.arange(len(C)), g.motion.cost(g.home[None, :], C), owner))
+    configs = C[o[np.searchsorted(owner[o], np.arange(n))]]
+    metric = ConfigMetric(g, configs)
+    nb, nbd = metric.neighbours(K_NEIGHBOURS)
+    order = _greedy_order(metric, nb, nbd)
+    stats["setup_cpu_s"] = round(time.process_time() - c0, 4)
+    if initial is not None and len(initial) == n:       # a given order, if it is shorter here
+        if _Path(metric, n, np.asarray(initial, int)).length() < _Path(metric, n, order).length():
+            order = np.asarray(initial, int)
+    best_order, best_cost, best_cfg, rounds = order, np.inf, configs[order], 0
+    queue = deque([n] + order.tolist())           # nodes to look at, carried across realisations
+    inq = np.ones(n + 1, bool)
+    last = limit - dp_work                        # the final assignment fits in the budget
+    while True:
+        rounds += 1
+        if rounds > 1:
+            metric = ConfigMetric(g, configs)
+            nb, nbd = metric.neighbours(K_NEIGHBOURS)
+        path = _Path(metric, n, order)
+        stop_at = min(last, work[0] + max(1, int(REALISE_EVERY * limit)))
+        _local_search(path, nb, nbd, queue, inq, work, stop_at, deadline)
+        _iterate(path, nb, nbd, rng, work, stop_at, deadline, stats, path.length)
+        order = path.order()
+        work[0] += dp_work
+        _, cfg = assign(g, order.tolist())
+        c = path_cost(g, cfg)
+        if c < best_cost - 1e-9:
+            best_order, best_cost, best_cfg = order, c, cfg
+        if work[0] >= last or "wall clock" in work:
+            stats["stopped_by"] = "budget"
+            break
+        new_configs = cfg[np.argsort(order)]
+        # nodes the assignment moved, and their neighbours on the path, are looked at again
+        moved = np.flatnonzero(np.any(np.abs(new_configs - configs) > 1e-9, axis=1))
+        pos = np.empty(n, int)
+        pos[order] = np.arange(n)
+        around = np.clip(np.concatenate([pos[moved] - 1, pos[moved], pos[moved] + 1]), 0, n - 1)
+        for u in order[np.unique(around)].tolist():
+            if not inq[u]:
+                inq[u] = True
+                queue.append(u)
+        configs = new_configs
+    stats["realisations"] = rounds
+    return Tour(best_order.tolist(), best_cfg, best_cost, stats), work
+
+
 def solve(g: Graph, budget_s: float, seed: int = 0, initial: list[int] | None = None) -> Tour:
     """Order the nodes of ``g`` and choose their candidates (see the module docstring)."""
     t0 = time.perf_counter()
@@ -459,6 +684,9 @@ def solve(g: Graph, budget_s: float, seed: int = 0, initial: list[int] | None = 
     stats = {"nodes": n, "work": 0, "kicks": 0, "accepted": 0, "stopped_by": "converged"}
     if n == 0:
         return Tour([], np.zeros((0, len(g.home))), 0.0, stats)
+    if n > DENSE_MAX:
+        best, work = _solve_large(g, budget_s, seed, initial, stats, c0)
+        return _finish(best, stats, work, large_limit(g, budget_s), t0, c0)
     limit = int(max(budget_s, 0.0) * WORK_PER_SECOND) + 4 * n
     # the guard counts this process's CPU time, not the wall clock: a loaded machine slows both
     # the work and the clock alike only for CPU time
@@ -483,28 +711,16 @@ def solve(g: Graph, budget_s: float, seed: int = 0, initial: list[int] | None = 
         work[0] += dp_work
         return path_cost(g, assign(g, o.tolist())[1])
 
-    cur = exact_cost(path.order()) if exact else path.length()
-    while n >= 5 and work[0] < limit and "wall clock" not in work:
-        saved_t = path.t.copy()
-        touched = _kick(path, rng)
-        stats["kicks"] += 1
-        work[0] += 1
-        queue = deque(touched)
-        inq = np.zeros(n + 1, bool)
-        inq[touched] = True
-        _local_search(path, nb, nbd, queue, inq, work, limit, deadline)
-        new = exact_cost(path.order()) if exact else path.length()
-        if new < cur - 1e-9:
-            cur = new
-            stats["accepted"] += 1
-        else:
-            path.t = saved_t
-            path._refresh(0, n)
+    judge = (lambda: exact_cost(path.order())) if exact else path.length
+    _iterate(path, nb, nbd, rng, work, limit, deadline, stats, judge)
     order = path.order().tolist()
     if n <= EXACT_POLISH_MAX:
         order = _polish(g, order, work, max(limit, work[0] + 4 * n * n))   # at least a full pass
     _, configs = assign(g, order)
-    best = Tour(order, configs, path_cost(g, configs), stats)
+    return _finish(Tour(order, configs, path_cost(g, configs), stats), stats, work, limit, t0, c0)
+
+
+def _finish(best: Tour, stats: dict, work: list, limit: int, t0: float, c0: float) -> Tour:
     stats["work"] = int(work[0])
     stats["work_limit"] = limit
     if "wall clock" in work:
@@ -520,55 +736,35 @@ def solve(g: Graph, budget_s: float, seed: int = 0, initial: list[int] | None = 
 def _bound_points(g: Graph) -> tuple[np.ndarray, np.ndarray]:
     """Candidate points for the bounds: periodic joints reduced mod 360 (every turn count is the
     same point), free families with their moving joints relaxed (NaN: costs nothing); duplicates
-    dropped. Returns (points (M, J), node of each point)."""
+    dropped. Returns (points (M, J), node of each point), grouped by node."""
     m = g.motion
-    pts, owner = [], []
-    for u, (C, F) in enumerate(zip(g.cands, g.coefs)):
-        X = np.where(F != 0, np.nan, C)
-        X = np.where(m.periodic, np.mod(X, 360.0), X)
-        key = np.round(np.nan_to_num(X, nan=1e9), 6)
-        _, first = np.unique(key, axis=0, return_index=True)
-        pts.append(X[np.sort(first)])
-        owner.append(np.full(len(first), u))
-    return np.concatenate(pts), np.concatenate(owner)
+    J = len(g.home)
+    if g.n == 0:
+        return np.zeros((0, J)), np.zeros(0, int)
+    lens = np.fromiter((len(c) for c in g.cands), int, g.n)
+    C, F = np.concatenate(g.cands), np.concatenate(g.coefs)
+    owner = np.repeat(np.arange(g.n), lens)
+    X = np.where(F != 0, np.nan, C)
+    X = np.where(m.periodic, np.mod(X, 360.0), X)
+    key = np.round(np.nan_to_num(X, nan=1e9), 6)
+    _, first = np.unique(np.column_stack([owner, key]), axis=0, return_index=True)
+    first = np.sort(first)
+    return X[first], owner[first]
 
 
 def _min_in(g: Graph, pts: np.ndarray, owner: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per node, lower bounds of the least edge cost into it from another node and from home."""
+    """Per node, the least edge cost into it from another node and from home (dense: small
+    graphs; :func:`_sparse_edges` for large ones)."""
     m = g.motion
     n = g.n
-    M = len(pts)
     best = np.full(n, np.inf)
     from_home = np.full(n, np.inf)
     np.minimum.at(from_home, owner, m.lower_cost(g.home[None, :], pts))   # home -> node: no floor
     if n == 1:
         return best, from_home
-    nanrow = np.any(np.isnan(pts), axis=1)
-    if M <= 4000:
-        D = np.maximum(m.lower_cost(pts[:, None, :], pts[None, :, :]), g.floor_s)
-        D[owner[:, None] == owner[None, :]] = np.inf
-        col = D.min(axis=0)
-    else:
-        from scipy.spatial import cKDTree
-
-        col = np.full(M, np.inf)
-        fin = np.flatnonzero(~nanrow)
-        X, box = _scaled(g, pts[fin])
-        tree = cKDTree(X, boxsize=box)
-        kq = min(len(fin), 24)
-        dk, pre = tree.query(X, k=kq, p=np.inf)
-        pre = np.where(pre >= len(fin), 0, pre)
-        src = fin[pre]
-        c = np.maximum(m.lower_cost(pts[fin][:, None, :], pts[src]), g.floor_s)
-        c = np.where(owner[src] == owner[fin][:, None], np.inf, c)
-        # points beyond the k-th are at least the k-th's L-infinity distance away (in seconds)
-        col[fin] = np.minimum(c.min(axis=1), np.maximum(dk[:, -1], g.floor_s))
-        for r in np.flatnonzero(nanrow):      # relaxed points: brute force, both directions
-            c = np.maximum(m.lower_cost(pts[r][None, :], pts), g.floor_s)
-            c[owner == owner[r]] = np.inf
-            col[r] = min(col[r], float(c.min()))
-            col = np.minimum(col, c)
-    np.minimum.at(best, owner, col)
+    D = np.maximum(m.lower_cost(pts[:, None, :], pts[None, :, :]), g.floor_s)
+    D[owner[:, None] == owner[None, :]] = np.inf
+    np.minimum.at(best, owner, D.min(axis=0))
     return best, from_home
 
 
@@ -663,6 +859,117 @@ def _mst(W: np.ndarray) -> tuple[float, np.ndarray]:
     return tot, deg
 
 
+TREE_K = 12                   # nearest points per point costed exactly by the tree bound
+
+
+def _sparse_edges(g: Graph, pts: np.ndarray, owner: np.ndarray, k: int = TREE_K):
+    """Lower weights of the node graph without the dense matrix (for :func:`_tree_weight` and the
+    entering and leaving bounds).
+
+    Every point is costed exactly against its ``k`` nearest points in the coordinates of
+    :func:`_scaled` (a KD-tree, L-infinity). A point ``q`` farther than the ``k``-th, at distance
+    ``rho``, differs in some joint ``j`` by at least ``rho v_j``, so the transition costs at least
+    ``r = min_j (T_j(rho v_j) + s_j)`` (and the floor). With ``R_u`` the least ``r`` of node
+    ``u``'s points, a listed node pair costs at least ``min(its least costed pair,
+    max(R_u, R_v))`` and a pair not listed at least ``max(R_u, R_v)``. Points with an "any
+    value" joint are not in the KD-tree; they are costed against every point (pairs no cheaper
+    than ``max(R_u, R_v)`` dropped). ``pts`` are grouped by node (``owner`` ascending, every
+    node present), as :func:`bound_graph` returns them. Returns (u, v, w) with u < v, one row
+    per listed pair, ``R`` (n,) and ``home`` (n,) the exact lower cost from home to every node.
+    """
+    m = g.motion
+    n = g.n
+    nanrow = np.any(np.isnan(pts), axis=1)
+    fin = np.flatnonzero(~nanrow)
+    R = np.full(n, np.inf)
+    a = b = np.zeros(0, int)
+    if len(fin) > 1:
+        from scipy.spatial import cKDTree
+
+        X, box = _scaled(g, pts[fin])
+        kq = min(len(fin), k + 1)
+        dk, pre = cKDTree(X, boxsize=box).query(X, k=kq, p=np.inf)
+        pre = pre.reshape(len(fin), kq)
+        if kq < len(fin):
+            rho = dk.reshape(len(fin), kq)[:, -1]
+            T, S = m.joint_times(rho[:, None] * m.v[None, :])
+            np.minimum.at(R, owner[fin], np.maximum((T + S).min(axis=1), g.floor_s))
+        a, b = np.repeat(fin, kq), fin[pre.reshape(-1)]
+        keep = owner[a] != owner[b]
+        a, b = a[keep], b[keep]
+    us, vs = [owner[a]], [owner[b]]
+    ws = [np.maximum(m.lower_cost(pts[a], pts[b]), g.floor_s)]
+    nanp = np.flatnonzero(nanrow)
+    starts = np.searchsorted(owner, np.arange(n))             # points are grouped by node
+    for s0 in range(0, len(nanp), 16):          # "any value" points: against every point
+        P = nanp[s0:s0 + 16]
+        c = np.maximum(m.lower_cost(pts[P][:, None, :], pts[None, :, :]), g.floor_s)
+        cn = np.minimum.reduceat(c, starts, axis=1)
+        cn[np.arange(len(P)), owner[P]] = np.inf
+        ii, v = np.nonzero(cn < np.maximum(R[owner[P]][:, None], R[None, :]))
+        us.append(owner[P][ii])
+        vs.append(v)
+        ws.append(cn[ii, v])
+    u, v, w = np.concatenate(us), np.concatenate(vs), np.concatenate(ws)
+    w = np.minimum(w, np.maximum(R[u], R[v]))
+    lo, hi = np.minimum(u, v), np.maximum(u, v)
+    key = lo * max(n, 1) + hi
+    o = np.lexsort((w, key))
+    key, w = key[o], w[o]
+    first = np.r_[True, key[1:] != key[:-1]] if len(key) else np.zeros(0, bool)
+    key, w = key[first], w[first]
+    home = np.full(n, np.inf)
+    np.minimum.at(home, owner, m.lower_cost(g.home[None, :], pts))
+    return key // max(n, 1), key % max(n, 1), w, R, home
+
+
+def _tree_weight(n: int, u, v, w, R, home) -> float:
+    """Weight of a minimum spanning tree over home and the nodes for the lower weights of
+    :func:`_sparse_edges` (a path from home through every node is a spanning tree, so no path is
+    shorter; lower weights can only lower the tree). The pairs not listed (weight
+    ``max(R_u, R_v)``) are replaced by a star from the node of least ``R``: each of them is the
+    largest edge on a cycle through the star's centre, so the tree's weight is unchanged."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import minimum_spanning_tree
+
+    N = n + 1                                   # home is vertex n
+    c0 = int(np.argmin(R))
+    us, vs, ws = [u, np.full(n, n)], [v, np.arange(n)], [w, home]
+    if np.isfinite(R[c0]):
+        others = np.flatnonzero((np.arange(n) != c0) & np.isfinite(R))
+        us.append(np.full(len(others), c0))
+        vs.append(others)
+        ws.append(R[others])
+    u, v, w = np.concatenate(us), np.concatenate(vs), np.concatenate(ws)
+    lo, hi = np.minimum(u, v), np.maximum(u, v)
+    key = lo * N + hi
+    o = np.lexsort((w, key))
+    key, w = key[o], w[o]
+    first = np.r_[True, key[1:] != key[:-1]]
+    key, w = key[first], w[first]
+    # csgraph reads a zero weight as "no edge": every weight is shifted by one (every spanning
+    # tree has N - 1 edges, so the shift moves every tree's weight alike)
+    A = coo_matrix((w + 1.0, (key // N, key % N)), shape=(N, N)).tocsr()
+    tree = minimum_spanning_tree(A)
+    if tree.nnz != N - 1:
+        raise AssertionError(f"planner: the tree bound spans {tree.nnz + 1} of {N} vertices")
+    return float(tree.sum() - (N - 1))
+
+
+def bound_graph(g: Graph) -> tuple[Graph, np.ndarray, np.ndarray]:
+    """The graph the bounds are taken on: ``g`` without its hubs (see :func:`lower_bounds`), with
+    the relaxed points of its nodes (:func:`_bound_points`)."""
+    pts, owner = _bound_points(g)
+    hub = np.ones(g.n, bool)                     # every point of the node has an "any value" joint
+    np.logical_and.at(hub, owner, np.any(np.isnan(pts), axis=1))
+    keep_nodes = np.flatnonzero(~hub)
+    remap = np.full(g.n, -1)
+    remap[keep_nodes] = np.arange(len(keep_nodes))
+    sel = ~hub[owner]
+    h = Graph(g.motion, g.home, [g.cands[u] for u in keep_nodes], [g.coefs[u] for u in keep_nodes], g.floor_s)
+    return h, pts[sel], remap[owner[sel]]
+
+
 def lower_bounds(g: Graph, hk_iterations: int = HK_ITERATIONS) -> dict[str, float]:
     """Lower bounds of the path cost over every order and every candidate (see module docstring).
 
@@ -672,22 +979,18 @@ def lower_bounds(g: Graph, hk_iterations: int = HK_ITERATIONS) -> dict[str, floa
     time is subadditive), so the bounds are taken over the other nodes with hubs skipped, which
     is still a bound of the whole path.
     """
-    n = g.n
+    h, pts, owner = bound_graph(g)
+    n = h.n
     if n == 0:
         return {"entering": 0.0, "leaving": 0.0}
-    pts, owner = _bound_points(g)
-    hub = np.ones(n, bool)                       # every point of the node has an "any value" joint
-    np.logical_and.at(hub, owner, np.any(np.isnan(pts), axis=1))
-    keep_nodes = np.flatnonzero(~hub)
-    if len(keep_nodes) == 0:
-        return {"entering": 0.0, "leaving": 0.0}
-    remap = np.full(n, -1)
-    remap[keep_nodes] = np.arange(len(keep_nodes))
-    sel = ~hub[owner]
-    pts, owner = pts[sel], remap[owner[sel]]
-    h = Graph(g.motion, g.home, [g.cands[u] for u in keep_nodes], [g.coefs[u] for u in keep_nodes], g.floor_s)
-    n = h.n
-    from_nodes, from_home = _min_in(h, pts, owner)
+    dense = n <= DENSE_MAX and len(pts) <= 4 * DENSE_MAX
+    if dense:
+        from_nodes, from_home = _min_in(h, pts, owner)
+    else:
+        u, v, w, R, from_home = _sparse_edges(h, pts, owner)
+        from_nodes = R.copy()
+        np.minimum.at(from_nodes, u, w)
+        np.minimum.at(from_nodes, v, w)
     out = {"entering": float(np.minimum(from_nodes, from_home).sum())}
     # the cost is symmetric: a node's cheapest way out to another node is its cheapest way in from
     # one; home leaves once, every node but the last leaves once (the path does not return)
@@ -695,6 +998,8 @@ def lower_bounds(g: Graph, hk_iterations: int = HK_ITERATIONS) -> dict[str, floa
         out["leaving"] = float(from_home.min()) + float(from_nodes.sum() - from_nodes.max())
     else:
         out["leaving"] = float(from_home.min())
-    if 1 < n <= DENSE_MAX and len(pts) <= 4 * DENSE_MAX:
+    if n > 1 and dense:
         out["held_karp"] = _held_karp(h, pts, owner, hk_iterations)
+    elif n > 1:
+        out["tree"] = _tree_weight(n, u, v, w, R, from_home)
     return out
