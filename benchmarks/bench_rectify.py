@@ -207,7 +207,7 @@ def demo_accuracy(base: Path) -> dict:
     from btfrig.accuracy import mae_against_truth
 
     t0 = time.perf_counter()
-    res = pipeline.demo(base / "demo", progress=False)
+    res = pipeline.demo(base / "demo", progress=False, oracle=True)      # the true camera (no calibration)
     seconds = time.perf_counter() - t0
     folder = ScanFolder(res["scan_folder"])
     acc = accuracy(folder)
