@@ -131,13 +131,16 @@ class StateFit:
     pose: StatePose | None
     own: dict[Image, StatePose] = field(default_factory=dict)     # images that moved: their own pose
     reason: str = ""                                              # why there is no shared pose
+    # images whose own pose agrees with the others': how closely that was checked (px)
+    checked: dict[Image, float] = field(default_factory=dict)
 
 
 def _moved_images(camera: CameraModel, usable: dict[Image, BoardDetection], grid_mm: np.ndarray,
-                  min_tags: int) -> list[Image]:
+                  min_tags: int) -> tuple[list[Image], dict[Image, float]]:
     """Images whose own pose maps the sample elsewhere than the others' (beyond
     ``max(MOVED_PX, 5 sigma)``, against the median mapping of all images with a pose of their own);
-    with no majority that agrees, every image with a pose of its own."""
+    with no majority that agrees, every image with a pose of its own. Also the images found in
+    place, with the tolerance they were checked to."""
     own: dict[Image, StatePose] = {}
     for img, d in usable.items():
         try:
@@ -145,7 +148,7 @@ def _moved_images(camera: CameraModel, usable: dict[Image, BoardDetection], grid
         except PoseError:
             continue
     if len(own) < 2:
-        return []
+        return [], {}
     maps = {img: project_board(camera, f.rt, grid_mm) for img, f in own.items()}
     tol = {img: max(MOVED_PX, 5.0 * f.mapping_sigma_px) for img, f in own.items()}
     med = np.median(np.stack(list(maps.values())), axis=0)
@@ -153,8 +156,8 @@ def _moved_images(camera: CameraModel, usable: dict[Image, BoardDetection], grid
     if 2 * len(moved) >= len(own):
         # no majority agrees (e.g. two images a pixel apart): none is trusted for the others,
         # each image with tags keeps its own pose
-        return list(own)
-    return moved
+        return list(own), {}
+    return moved, {img: tol[img] for img in own if img not in moved}
 
 
 def fit_state(camera: CameraModel, detections: dict[Image, BoardDetection], grid_mm: np.ndarray,
@@ -166,9 +169,9 @@ def fit_state(camera: CameraModel, detections: dict[Image, BoardDetection], grid
         most = max((len(d.tags) for d in detections.values()), default=0)
         return StateFit(None, reason=f"no usable fiducial tags in any of its {len(detections)} images "
                                      f"(most detected in one image: {most})")
-    moved = _moved_images(camera, usable, grid_mm, min_tags) if len(usable) > 1 else []
+    moved, checked = _moved_images(camera, usable, grid_mm, min_tags) if len(usable) > 1 else ([], {})
     keep = {img: d for img, d in usable.items() if img not in moved}
-    out = StateFit(None)
+    out = StateFit(None, checked=checked)
     try:
         out.pose = fit_pose(camera, keep, grid_mm, min_tags)
     except PoseError as exc:

@@ -38,7 +38,7 @@ import json
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -252,6 +252,12 @@ def process_state(task: StateTask) -> StateResult:
             shift = Shift(note="no reference crop (sample too small in the image): fiducial registration only")
         elif ref is not None:
             shift = Shift(note="reference") if img == ref.image else measure_shift(ref, _luminance(rgb))
+        tol = sf.checked.get(img)
+        if shift.used and tol is not None and float(np.hypot(shift.dx, shift.dy)) > tol:
+            # its own tags put it in place to within tol: a larger shift is the texture's change
+            # under the light (a shadow or a highlight moving across a relief), not a motion
+            shift = replace(shift, used=False, note=f"not applied: its own tags agree with the joint state's "
+                                                    f"pose within {tol:.2f} px")
         d = (shift.dx, shift.dy) if shift.used else (0.0, 0.0)
         rect, ok = apply_map(tmap, rgb, valid, d)
         if task.radiometry is not None:

@@ -55,6 +55,9 @@ def test_motion_blur_displaces_the_image_and_it_gets_its_own_pose(board):
     dets[(0, 2)] = detect_board(blurred, board.scene.board, board.camera)
     sf = fit_state(board.camera, dets, GRID)
     assert set(sf.own) == {(0, 2)}
+    # the two in place were checked by their own tags, to 0.1 px (the state's image shift is not
+    # applied beyond that)
+    assert set(sf.checked) == {(0, 0), (0, 1)} and all(0.1 <= t < 0.25 for t in sf.checked.values())
     assert _err(board, sf.pose.rt, pose) < 0.01
     assert _err(board, sf.own[(0, 2)].rt, pose, -centroid) < 0.02
 
