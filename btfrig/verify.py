@@ -29,13 +29,15 @@ MODEL_SOURCE_FORMAT = "btfrig-model-source"
 
 def record_model_source(model_dir: Path, btf_path: Path) -> dict:
     """Write ``model_dir/source.json``: which ``btf.zarr`` (path and content digest) a model was
-    fitted from, so ``btfrig verify`` can tell when the cube changed after the fit."""
+    fitted from, so ``btfrig verify`` can tell when the cube changed after the fit, and at which
+    directions its values were measured (the cube's ``directions`` attribute: each texel at its own
+    directions after rectification, or the nominal table after ``--resample-directions``)."""
     data = open_btf(btf_path, load=False, allow_sparse=True)
     digest = data.attrs.get("content_sha256")
     if not isinstance(digest, str):
         digest = content_digest(btf_path)
     doc = {"format": MODEL_SOURCE_FORMAT, "version": 1, "btf": str(Path(btf_path).resolve()),
-           "content_sha256": digest}
+           "content_sha256": digest, "directions": str(data.attrs.get("directions", "nominal"))}
     write_json_atomic(Path(model_dir) / MODEL_SOURCE, doc)
     return doc
 

@@ -56,6 +56,10 @@ def test_verify_intact_scan_is_ok_and_changes_nothing(folder, capsys):
     assert rep["ok"] and rep["steps_intact"] == 4 and rep["files_checked"] == 12 and rep["problems"] == []
     assert rep["btf"]["sealed"] and rep["btf"]["sources_match"]
     assert [m["source_matches"] for m in rep["models"]] == [True]
+    # the model says which directions it was fitted at: the cube's own (each texel's measured ones)
+    (src,) = folder.root.glob("models/*/source.json")
+    cube = zarr.open_group(str(folder.btf_path), mode="r").attrs["directions"]
+    assert json.loads(src.read_text())["directions"] == cube and cube.startswith("measured")
     assert main(["verify", str(folder.root)]) == 0
     assert ": ok:" in capsys.readouterr().out
     assert tree(folder.root) == before
