@@ -87,6 +87,7 @@ class SimulatedRig:
         self._true_light: Direction | None = None
         self._level = 0.0
         self._radiance: np.ndarray | None = None
+        self._rad_key: tuple | None = None     # what _radiance was rendered for (kept over lights off)
         self._target_light: Direction | None = None
         self._since_move: float | None = None
         self.connected = False
@@ -156,24 +157,31 @@ class SimulatedRig:
 
     def light_on(self, light: Direction, level: float = 1.0) -> None:
         self._require()
-        if (self._light, self._level) != (light, level):
-            self._radiance = None
         self._light, self._level = light, level
         if self._view is not None:
             self._true_light = self.true_light(self._view, light)
 
     def lights_off(self) -> None:
-        if self._light is not None:
-            self._radiance = None
         self._light, self._level = None, 0.0
+
+    def wait_after_move(self, seconds: float) -> None:
+        """The rig time from the end of the last move to the next exposure is ``seconds`` plus
+        ``vibration.capture_delay_s`` (instead of the delay alone): what a device rig waiting
+        ``seconds`` to settle would give (``vibration_blur``). The in-process rig does not move or
+        wait, so whoever drives it says how long the rig it stands for would have waited."""
+        if not seconds >= 0:
+            raise InputError(f"simulated rig: wait after a move must be >= 0 s, got {seconds!r}")
+        self._since_move = float(seconds) + self.scene.vibration.capture_delay_s
 
     def capture(self, exposure_s: float, path: Path) -> RawFrame:
         self._require()
         if self._geom is None:
             raise DeviceFault("simulated rig: capture before any move")
-        if self._radiance is None:
+        key = (id(self._geom), self._true_light if self._light is not None else None, self._level)
+        if self._radiance is None or key != self._rad_key:
+            # rendered once per pose and light (lights off and on again reuse it)
             lights = [] if self._light is None else [(self._true_light, self._level)]
-            self._radiance = self.renderer.radiance(self._geom, lights)
+            self._radiance, self._rad_key = self.renderer.radiance(self._geom, lights), key
         # the in-process rig exposes vibration.capture_delay_s after a move, the exposures of a
         # bracket one after the other
         since = self._since_move

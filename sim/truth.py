@@ -168,24 +168,27 @@ def image_poses(captures: list[dict]) -> list[dict]:
 
 
 def write_truth(root: Path, scene: Scene, views: list[Direction], lights: list[Direction],
-                resolution_px: int, dtype: str = "float32") -> Path:
+                resolution_px: int, dtype: str = "float32", with_btf: bool = True) -> Path:
+    """Write ``truth/`` for a scan folder; without ``with_btf`` only ``truth.json`` (the camera
+    and the true state of every capture: all that registration errors need)."""
     tdir = Path(root) / "truth"
     tdir.mkdir(parents=True, exist_ok=True)
-    btf = truth_btf(scene, views, lights, resolution_px)
     vd = np.array([[d.theta_deg, d.phi_deg] for d in views])
     ld = np.array([[d.theta_deg, d.phi_deg] for d in lights])
     pitch = scene.sample.size_mm[0] / resolution_px
-    # on the reflectance scale: relative to a perfect diffuse white in the reference plane under the
-    # same (ideal, distant) light, i.e. divided by intensity x HDR unit x cos(theta_i)
-    cos_i = np.cos(np.radians(ld[:, 0]))
-    white = scene.lights.intensity * hdr_unit_scale(scene) * np.where(cos_i > 1e-6, cos_i, np.inf)
-    btf = (btf / white[None, :, None, None, None]).astype(np.float32)
-    write_btf(tdir / "btf.zarr", btf, vd, ld, pitch, dtype=dtype,
-              attrs={"truth": True, "scene": scene.name, "units": "reflectance"})
+    if with_btf:
+        btf = truth_btf(scene, views, lights, resolution_px)
+        # on the reflectance scale: relative to a perfect diffuse white in the reference plane under
+        # the same (ideal, distant) light, i.e. divided by intensity x HDR unit x cos(theta_i)
+        cos_i = np.cos(np.radians(ld[:, 0]))
+        white = scene.lights.intensity * hdr_unit_scale(scene) * np.where(cos_i > 1e-6, cos_i, np.inf)
+        btf = (btf / white[None, :, None, None, None]).astype(np.float32)
+        write_btf(tdir / "btf.zarr", btf, vd, ld, pitch, dtype=dtype,
+                  attrs={"truth": True, "scene": scene.name, "units": "reflectance"})
     cam = scene.camera
     captures = _captures(tdir)
     poses = image_poses(captures)
-    if poses:
+    if poses and with_btf:
         texel = texel_dirs_truth_btf(scene, poses, len(views), len(lights), resolution_px)
         measured = np.isfinite(texel).all(axis=(2, 3, 4))
         texel[~measured] = np.nan                      # an image not captured (a sparse scan)

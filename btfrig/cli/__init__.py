@@ -36,6 +36,7 @@ COMMAND_MODULES = [
     "btfrig.cli.scale",
     "btfrig.cli.interop",
     "btfrig.cli.calibrate",
+    "btfrig.cli.tradeoff",
 ]
 
 

@@ -1,0 +1,89 @@
+"""btfrig tradeoff: what accuracy costs in time, for a job on its simulated rig."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from btfrig.cli import print_json
+from btfrig.cli.args import bounded_int, positive_float
+from btfrig.core.errors import EXIT_OK
+
+
+def _hours(text: str) -> float:
+    from btfrig.tradeoff.study import parse_hours
+
+    try:
+        return parse_hours(text)
+    except Exception as exc:  # noqa: BLE001 - argparse reports any parse failure as a usage error
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def cmd_tradeoff(args) -> int:
+    from btfrig.tradeoff.study import StudyOptions, run_study
+
+    opts = StudyOptions(quick=args.quick, budget_h=args.budget, target_mae=args.target_mae, workers=args.workers,
+                        scheduler=args.scheduler, joint=args.joint, eval_views=args.eval_views,
+                        eval_lights=args.eval_lights, settle_check_steps=args.settle_check_steps,
+                        seed=args.seed, dry_run=args.dry_run, progress=not (args.quiet or args.json))
+    res = run_study(Path(args.job), Path(args.out), opts)
+    if args.json:
+        print_json(res)
+        return EXIT_OK
+    if args.dry_run:
+        e = res["estimate"]
+        print(f"{res['configurations']} configurations; about {e['wall_s'] / 60:.1f} min on {e['workers']} worker(s)")
+        return EXIT_OK
+    rows = {r["key"]: r for r in res["rows"]}
+    job = rows[res["job_row"]]
+    print(f"\nbtfrig tradeoff: {len(rows)} configurations of {Path(res['job']).name} on {res['scene']!r} "
+          f"in {res['seconds'] / 60:.1f} min")
+    print(f"  job's settings  {job['images']} images, night {job['night_h']:.2f} h, MAE {job['mae']:.2f} "
+          f"(+- {job['mae_se']:.2f})")
+    print("  Pareto front    " + "\n                  ".join(
+        f"{rows[k]['hours']:7.2f} h  MAE {rows[k]['mae']:6.2f}  {rows[k]['label']}" for k in res["pareto_front"]))
+    for a in res["adaptive_vs_regular"]:
+        print(f"  adaptive        {a['adaptive']}: MAE {a['mae_adaptive']:.2f} vs regular {a['mae_regular']:.2f} "
+              f"({a['ratio']:.2f}x)")
+    rec = res["recommendation"]
+    if rec is not None:
+        if rec.get("path"):
+            print(f"  recommended     {rec['label']}: night {rec['night_h']:.2f} h, MAE {rec['mae']:.2f} ({rec['why']})")
+            print(f"                  {rec['path']}")
+        else:
+            print(f"  recommended     nothing fits: {rec['why']}")
+    print(f"  report          {res['report']}")
+    print(f"  table           {res['csv']}")
+    for f in res["figures"]:
+        print(f"  figure          {f}")
+    return EXIT_OK
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("tradeoff", help="what accuracy costs in time: sweep a job's knobs on the simulated rig "
+                                        "against the truth (table, Pareto front, recommendation)")
+    p.add_argument("job", help="scan job TOML with a simulated scene")
+    p.add_argument("--out", required=True, help="output folder (its cache/ is reused by a later run)")
+    p.add_argument("--quick", action="store_true", help="a few values per knob, a small joint grid and evaluation "
+                                                        "(minutes on 2 cores for the demo job)")
+    p.add_argument("--budget", type=_hours, default=None, metavar="DURATION",
+                   help="recommend the lowest-error settings that fit (6h, 90m, 3600s); writes recommended-scan.toml")
+    p.add_argument("--target-mae", type=positive_float(1000.0), default=None, metavar="MAE",
+                   help="recommend the cheapest settings reaching this MAE (CIE Lab); writes recommended-scan.toml")
+    p.add_argument("--joint", type=bounded_int(0, 1000), default=None, metavar="N",
+                   help="configurations of the joint grid (default 5 with --quick, brackets held at the job's; else 24)")
+    p.add_argument("--eval-views", type=bounded_int(1, 256), default=None, metavar="N")
+    p.add_argument("--eval-lights", type=bounded_int(1, 4096), default=None, metavar="N",
+                   help="lights per evaluation view")
+    p.add_argument("--settle-check-steps", type=bounded_int(0, 100000), default=None, metavar="N",
+                   help="steps per settle value on the emulated devices (0: none)")
+    p.add_argument("--seed", type=bounded_int(0, 2**31 - 1), default=0)
+    g = p.add_argument_group("parallel execution")
+    g.add_argument("--workers", type=bounded_int(1, 1024), default=None, metavar="N",
+                   help="worker processes (default: one per core)")
+    g.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                   help="a Dask distributed scheduler (address or scheduler file) to run the tasks on")
+    p.add_argument("--dry-run", action="store_true", help="say how much work and time it would take, then stop")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(handler=cmd_tradeoff)

@@ -1,0 +1,190 @@
+"""The accuracy axis of a trade-off study: end-to-end error against the true BTF.
+
+The BTF a configuration gives a user is its measured images (or a model fitted to them)
+interpolated to any (view, light) pair ([FH09] sec. 7.4, :func:`btfrig.models.interp.interpolate_sparse`;
+PTM RF evaluates its polynomial at the light itself). Its error is measured over the domain the job
+covers: ``n_views`` evaluation views spread over the job's view elevations (a Fibonacci lattice
+turned by a seeded azimuth) with ``n_lights`` lights each drawn uniformly in solid angle over the
+job's light elevations (seeded), rendered exactly by the simulator
+(:func:`btfrig.sim.truth.truth_btf`) at the study's reference resolution (its finest). The error
+is the mean Delta E*_ab in CIE Lab ([FH09] Table 5) over those pairs and their texels, with the
+perfect diffuse white lit from the zenith as the Lab white, so every configuration is judged on
+the same pairs against one scale. A coarser rectification is interpolated to the reference texel
+grid first: detail it cannot hold counts as error.
+
+Only the images the evaluation reads are measured: the views with a non-zero interpolation weight
+at an evaluation view (the view weights are those of the configuration's whole view table), with
+every light of the configuration at those views. For a method fitted per view (PCA RF, PTM RF)
+that is exactly the full scan's model at those views; PCA BTF and LPCA BTF are fitted to those
+views only (the report says so).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from btfrig.core.directions import dirs_to_vectors
+
+
+def fibonacci_cap(n: int, max_theta_deg: float, phi0_deg: float) -> np.ndarray:
+    """``n`` (theta, phi) directions of equal solid angle on the cap theta <= max_theta."""
+    zmin = np.cos(np.radians(max_theta_deg))
+    k = np.arange(n) + 0.5
+    z = 1.0 - k / n * (1.0 - zmin)
+    phi = (np.degrees(k * np.pi * (3.0 - np.sqrt(5.0))) + phi0_deg) % 360.0
+    return np.column_stack([np.degrees(np.arccos(z)), phi])
+
+
+def eval_design(max_view_theta: float, max_light_theta: float, n_views: int, n_lights: int,
+                seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """(views (E, 2), lights (E, L, 2)): the evaluation pairs (see the module docstring)."""
+    rng = np.random.default_rng(seed)
+    views = fibonacci_cap(n_views, max_view_theta, float(rng.uniform(0, 360)))
+    zmin = np.cos(np.radians(max_light_theta))
+    z = rng.uniform(zmin, 1.0, (n_views, n_lights))
+    phi = rng.uniform(0.0, 360.0, (n_views, n_lights))
+    lights = np.stack([np.degrees(np.arccos(z)), phi], axis=-1)
+    return views, lights
+
+
+def needed_views(view_dirs: np.ndarray, eval_views: np.ndarray) -> np.ndarray:
+    """Indices of the views of a table with a non-zero interpolation weight at an evaluation view."""
+    from btfrig.models.interp import barycentric_table
+
+    idx, w = barycentric_table(view_dirs, eval_views)
+    return np.unique(idx[w > 0])
+
+
+def perfect_white(scene) -> float:
+    """The HDR value of a perfect diffuse white lit from the zenith by one of the scene's lights
+    (the simulator's unit: full-scale fraction per second)."""
+    from btfrig.sim.truth import hdr_unit_scale
+
+    return float(scene.lights.intensity * hdr_unit_scale(scene))
+
+
+def _resize(img: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    import cv2
+
+    if img.shape[:2] == shape:
+        return img
+    return cv2.resize(img, (shape[1], shape[0]), interpolation=cv2.INTER_LINEAR)
+
+
+def _view_weights(view_dirs, present, eval_views):
+    from btfrig.models.interp import barycentric_table
+
+    have = np.flatnonzero(present)
+    idx, w = barycentric_table(view_dirs[have], eval_views)
+    return have[idx], w
+
+
+def evaluate(task: dict) -> dict:
+    """Error of one configuration (a worker task; see the module docstring).
+
+    ``task``: ``view_dirs``, ``light_dirs`` (the configuration's tables), ``pairs`` [[v, l, since
+    key], ...] measured, ``cache``, ``scene_key``, ``cap_key``, ``rect_key``, ``method``, ``k``,
+    ``clusters``, ``eval_views`` (E, 2), ``eval_lights`` (E, L, 2), ``truth`` (E paths of .npy),
+    ``white``. Returns the error figures and the per-image measurement statistics."""
+    from btfrig.models.interp import interpolate_sparse
+    from btfrig.models.metrics import linear_rgb_to_lab
+    from btfrig.tradeoff.measure import ImageCache, dir_key
+
+    t0 = time.perf_counter()
+    vd = np.asarray(task["view_dirs"], float)
+    ld = np.asarray(task["light_dirs"], float)
+    nv, nl = len(vd), len(ld)
+    cache = ImageCache(Path(task["cache"]))
+    mask = np.zeros((nv, nl), bool)
+    cube = None
+    stats = {k: [] for k in ("reg_px", "dir_err_deg", "blurred", "exposure_sum_s", "frames", "capture_s", "rectify_s")}
+    by_view: dict[int, list] = {}
+    for v, l, sk in task["pairs"]:
+        by_view.setdefault(int(v), []).append((int(l), sk))
+    missing = 0
+    for v, items in by_view.items():
+        entries = cache.entries(task["scene_key"], task["cap_key"], task["rect_key"], vd[v])
+        for l, sk in items:
+            hit = entries.get((dir_key(ld[l]), sk))
+            if hit is None:
+                missing += 1
+                continue
+            arr = cache.load(hit[0])
+            img = arr["images"][hit[1]]
+            if cube is None:
+                cube = np.full((nv, nl) + img.shape, np.nan, np.float32)
+            cube[v, l] = img
+            mask[v, l] = True
+            for k in stats:
+                stats[k].append(float(arr[k][hit[1]]))
+    if cube is None:
+        raise RuntimeError("no measured image of this configuration is in the cache")
+    present = np.zeros(nv, bool)
+    present[np.asarray(task.get("views_present", range(nv)), int)] = True
+    ev = np.asarray(task["eval_views"], float)
+    el = np.asarray(task["eval_lights"], float)
+    E, L = el.shape[:2]
+    q_v = np.repeat(ev, L, axis=0)
+    q_l = el.reshape(-1, 2)
+    method = task["method"]
+    fit_s = 0.0
+    fitted_views = 0
+    if method == "measured":
+        pred = interpolate_sparse(cube, mask, vd, ld, q_v, q_l, views_present=present)
+    else:
+        from btfrig.models.registry import fit_method
+
+        views = np.flatnonzero(mask.any(axis=1))
+        sub = cube[views].copy()
+        for i, v in enumerate(views):           # an image that could not be registered: interpolated
+            holes = ~mask[v]
+            if holes.any():
+                sub[i, holes] = interpolate_sparse(cube, mask, vd, ld, np.repeat(vd[v:v + 1], holes.sum(), 0),
+                                                   ld[holes], views_present=present)
+        t1 = time.perf_counter()
+        model = fit_method(method, sub, vd[views], ld, k=task.get("k") or None,
+                           clusters=task.get("clusters") or None, seed=0)
+        fit_s = time.perf_counter() - t1
+        fitted_views = len(views)
+        if model.direct_light:
+            vi, w = _view_weights(vd, present, q_v)
+            local = {int(v): i for i, v in enumerate(views)}
+            lvec = dirs_to_vectors(q_l)
+            pred = np.zeros((len(q_v),) + sub.shape[2:], np.float32)
+            for r in range(len(q_v)):
+                for j in range(3):
+                    if w[r, j] > 0:
+                        pred[r] += np.float32(w[r, j]) * model.evaluate_light_vector(local[int(vi[r, j])], lvec[r])
+        else:
+            rec = np.full_like(cube, np.nan)
+            rec[views] = model.reconstruct()
+            full = np.zeros_like(mask)
+            full[views] = True
+            pred = interpolate_sparse(rec, full, vd, ld, q_v, q_l, views_present=present)
+    white = float(task["white"])
+    per_pair = np.empty(E * L)
+    for e in range(E):
+        truth = np.load(task["truth"][e])
+        shape = truth.shape[1:3]
+        for j in range(L):
+            r = e * L + j
+            est = _resize(pred[r], shape)
+            d = linear_rgb_to_lab(truth[j], white) - linear_rgb_to_lab(est, white)
+            per_pair[r] = float(np.sqrt(np.sum(d * d, axis=-1)).mean())
+    if not np.all(np.isfinite(per_pair)):
+        raise FloatingPointError("the error of a configuration is not finite")
+
+    def mean(k):
+        x = np.asarray(stats[k], float)
+        x = x[np.isfinite(x)]
+        return float(x.mean()) if len(x) else None
+
+    return {"mae": float(per_pair.mean()), "mae_se": float(per_pair.std(ddof=1) / np.sqrt(len(per_pair)))
+            if len(per_pair) > 1 else 0.0,
+            "mae_per_eval_view": per_pair.reshape(E, L).mean(axis=1).tolist(),
+            "measured_images": int(mask.sum()), "missing_images": missing, "fitted_views": fitted_views,
+            "fit_s": fit_s, "eval_s": time.perf_counter() - t0,
+            **{f"{k}_mean": mean(k) for k in stats}}

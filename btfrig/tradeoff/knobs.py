@@ -1,0 +1,295 @@
+"""The knobs of a trade-off study and the configurations it measures.
+
+A :class:`Config` is one setting of every knob. The study measures, around the job's own settings
+(:func:`one_knob_configs`), every knob alone, and then a sampled grid of them together
+(:func:`joint_configs`). The values swept are built from the job (:func:`build_knobs`):
+
+========== =============================================================================
+sampling   the job's schedule; sparser regular subsets of it; the Bonn/UTIA 81 x 81
+           hemisphere and its subsets; denser uniform samplings; the job's schedule with
+           ``[specular]`` densification; an adaptive scan and the regular subset with as many
+           images, on one denser domain (:mod:`btfrig.adaptive`)
+bracket    1, 3, 5, 7 exposures spaced by the job's ratio around the job's middle exposure;
+           metered (automatic) brackets
+settle     the rig's settle times x 0.25, 0.5, 1, 2 (vibration blur against waiting)
+resolution rectified texels per side: the job's x 1/4, 1/2, 1, 2
+refine     registration refinement on or off (when rectify offers it)
+calib      calibration effort: board poses (when calibration offers it)
+model      the measured BTF direction-interpolated ([FH09] sec. 7.4), or a model fitted to it:
+           PCA RF ([FH09] eq. 5) with k components, PTM RF (eq. 2), PCA BTF, LPCA BTF
+========== =============================================================================
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field, replace
+
+import numpy as np
+
+from btfrig.acquisition.schedule import (
+    BONN81_NPHI,
+    BONN81_THETA,
+    AdaptiveSpec,
+    DirectionSet,
+    ExposureSpec,
+    Schedule,
+    SpecularDensify,
+    regular_light_subset,
+)
+from btfrig.core.directions import Direction, direction_table
+
+# Knob names in the order reports list them.
+KNOBS = ("sampling", "bracket", "settle", "resolution", "refine", "calib", "model")
+
+
+@dataclass(frozen=True)
+class Config:
+    """One setting of every knob (see the module docstring)."""
+
+    sampling: str = "job"
+    bracket: str = "job"
+    settle: float = 1.0
+    resolution_px: int = 64
+    refine: bool = False
+    calib_poses: int = 0            # 0: the job's camera model (no calibration run here)
+    method: str = "measured"
+    k: int = 0                      # components (0: not applicable)
+    clusters: int = 0
+
+    def key(self) -> str:
+        return hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:16]
+
+    @property
+    def model_label(self) -> str:
+        if self.method == "measured":
+            return "measured"
+        extra = (f" k={self.k}" if self.k else "") + (f" c={self.clusters}" if self.clusters else "")
+        return f"{self.method}{extra}"
+
+
+@dataclass
+class Sampling:
+    """An angular sampling: a schedule (what `btfrig scan` would run) and what it measures."""
+
+    name: str
+    label: str
+    schedule: Schedule              # bracket and resolution are set per configuration
+    regular: bool = True            # a full view x light product (models can be fitted)
+    adaptive: bool = False
+
+    @property
+    def images(self) -> int:
+        if self.schedule.adaptive is not None:
+            return self.schedule.adaptive.images
+        return len(self.schedule.steps())
+
+
+@dataclass
+class Knobs:
+    """The values a study sweeps, and the job's own settings (:attr:`base`)."""
+
+    base: Config
+    samplings: dict[str, Sampling]
+    brackets: dict[str, ExposureSpec]
+    settles: list[float]
+    resolutions: list[int]
+    refine: list[bool]
+    calib: list[int]
+    models: list[tuple[str, int, int]]          # (method, k, clusters)
+    notes: list[str] = field(default_factory=list)
+
+    def schedule_of(self, cfg: Config) -> Schedule:
+        """The schedule a configuration scans (its sampling with its bracket and resolution)."""
+        s = self.samplings[cfg.sampling].schedule
+        return s.model_copy(update={"exposure": self.brackets[cfg.bracket],
+                                    "output": s.output.model_copy(update={"resolution_px": cfg.resolution_px}),
+                                    "name": f"{s.name}"[:200]})
+
+
+def _list(dirs: list[Direction]) -> DirectionSet:
+    return DirectionSet(kind="list", directions=[(round(d.theta_deg, 9), round(d.phi_deg, 9) % 360.0) for d in dirs])
+
+
+def _max_theta(dirs: list[Direction]) -> float:
+    return max(d.theta_deg for d in dirs)
+
+
+def bracket_options(exposure: ExposureSpec, sizes=(1, 3, 5, 7), metered: bool = True) -> dict[str, ExposureSpec]:
+    """Fixed brackets of ``sizes`` exposures spaced by the job's ratio around its middle exposure,
+    and a metered one; "job" is the job's own."""
+    out = {"job": exposure}
+    if exposure.mode == "fixed":
+        b = np.asarray(exposure.bracket_s, float)
+        mid = float(np.exp(np.mean(np.log(b))))
+        ratio = float(np.exp(np.mean(np.diff(np.log(b))))) if len(b) > 1 else 4.0
+    else:
+        mid, ratio = exposure.meter_s, exposure.ratio
+    ratio = min(max(ratio, 1.5), 64.0)
+    for n in sizes:
+        times = [mid * ratio ** (i - (n - 1) / 2) for i in range(n)]
+        if exposure.mode == "fixed" and n == len(exposure.bracket_s) and np.allclose(times, exposure.bracket_s, rtol=1e-6):
+            continue                                       # the job's own
+        out[f"fixed-{n}"] = ExposureSpec(mode="fixed", bracket_s=[float(f"{t:.6g}") for t in times])
+    if metered and exposure.mode != "auto":
+        out["metered"] = ExposureSpec(mode="auto", meter_s=float(f"{mid:.6g}"), ratio=float(f"{ratio:.6g}"),
+                                      min_s=min(1e-4, mid / ratio ** 4), max_s=max(2.0, mid * ratio ** 3),
+                                      max_frames=7)
+    return out
+
+
+def bracket_label(name: str, spec: ExposureSpec) -> str:
+    if spec.mode == "auto":
+        return f"{name} (metered, up to {spec.max_frames})"
+    return f"{name} ({len(spec.bracket_s)} x " + "/".join(f"{t:g}" for t in spec.bracket_s) + " s)"
+
+
+def sampling_options(schedule: Schedule, quick: bool) -> dict[str, Sampling]:
+    """The angular samplings swept for a job's schedule (see the module docstring)."""
+    views, lights = schedule.tables()
+    nv, nl = len(views), len(lights)
+    out: dict[str, Sampling] = {}
+    if schedule.adaptive is not None:
+        out["job"] = Sampling("job", f"job ({schedule.adaptive.images} adaptive)", schedule, regular=False,
+                              adaptive=True)
+    else:
+        regular = schedule.pairs is None and schedule.specular is None
+        out["job"] = Sampling("job", f"job ({len(schedule.steps())} images)", schedule, regular=regular)
+
+    def product(name, label, vs, ls, extra=None):
+        s = schedule.model_copy(update={"name": f"{schedule.name}-{name}"[:200], "views": _list(vs),
+                                        "lights": _list(ls), "pairs": None, "specular": None,
+                                        "adaptive": None, **(extra or {})})
+        out[name] = Sampling(name, label, s, regular=extra is None)
+
+    vd, ld = direction_table(views), direction_table(lights)
+    is_bonn = nv == 81 and nl == 81 and schedule.views.kind == "bonn81" and schedule.lights.kind == "bonn81"
+    if schedule.adaptive is None and schedule.pairs is None:
+        # sparser regular subsets of the job's own tables
+        for frac, tag in ((0.5, "1/2"), (0.25, "1/4")) if not quick else ((0.5, "1/2"),):
+            n = max(2, int(round(nl * frac)))
+            if n < nl:
+                sub = [lights[i] for i in regular_light_subset(lights, n)]
+                product(f"lights-{tag}", f"lights x {tag} ({nv} x {n})", views, sub)
+        if not quick and nv >= 4:
+            n = max(2, int(round(nv * 0.5)))
+            vs = [views[i] for i in regular_light_subset(views, n)]
+            ls = [lights[i] for i in regular_light_subset(lights, max(2, int(round(nl * 0.5))))]
+            product("views-lights-1/2", f"views and lights x 1/2 ({len(vs)} x {len(ls)})", vs, ls)
+    from btfrig.acquisition.schedule import rings
+
+    bonn = rings(BONN81_THETA, BONN81_NPHI, 0.0)
+    if not is_bonn and not quick:
+        product("bonn81", "Bonn/UTIA 81 x 81", bonn, bonn)
+    if is_bonn:
+        for n in ((41, 21) if not quick else (41,)):
+            sub = [bonn[i] for i in regular_light_subset(bonn, n)]
+            product(f"bonn81-lights-{n}", f"Bonn 81 x {n}", bonn, sub)
+    # denser uniform samplings up to the job's elevations
+    from btfrig.acquisition.schedule import uniform_hemisphere
+
+    tv, tl = min(_max_theta(views), 89.0), min(_max_theta(lights), 89.0)
+    for mult in ((2,) if quick else (2, 4)):
+        vs = views if quick else uniform_hemisphere(max(nv, int(round(nv * mult ** 0.5))), max(tv, 1.0))
+        ls = uniform_hemisphere(nl * mult if quick else int(round(nl * mult ** 0.5)), max(tl, 1.0))
+        product(f"uniform-x{mult}", f"uniform {len(vs)} x {len(ls)}", vs, ls)
+    if schedule.adaptive is None and schedule.pairs is None and schedule.specular is None:
+        s = schedule.model_copy(update={"name": f"{schedule.name}-specular"[:200],
+                                        "specular": SpecularDensify(n=6, cone_deg=10.0, max_theta_deg=85.0)})
+        out["specular"] = Sampling("specular", f"job + [specular] ({len(s.steps())} images)", s, regular=False)
+    # an adaptive scan and the regular subset with as many images, on a denser light domain
+    n_img = min(len(schedule.steps()), nv * 4 * nl) if schedule.adaptive is None else schedule.adaptive.images
+    dom_l = uniform_hemisphere(max(4 * nl, 16), max(tl, 1.0))
+    dom = schedule.model_copy(update={"name": f"{schedule.name}-domain"[:200], "views": _list(views),
+                                      "lights": _list(dom_l), "pairs": None, "specular": None, "adaptive": None})
+    for n, tag in ((n_img, ""),) if quick else ((n_img, ""), (max(nv, n_img // 2), "-1/2")):
+        per_view = max(1, n // nv)
+        sub = [dom_l[i] for i in regular_light_subset(dom_l, per_view)]
+        product(f"regular{tag}", f"regular {nv} x {per_view} of {nv} x {len(dom_l)}", views, sub)
+        spec = AdaptiveSpec(images=per_view * nv)
+        a = dom.model_copy(update={"name": f"{schedule.name}-adaptive{tag}"[:200], "adaptive": spec})
+        out[f"adaptive{tag}"] = Sampling(f"adaptive{tag}", f"adaptive {per_view * nv} of {nv} x {len(dom_l)}", a,
+                                         regular=False, adaptive=True)
+    return out
+
+
+def build_knobs(schedule: Schedule, quick: bool, refine_available: bool, calib_available: bool) -> Knobs:
+    """The values to sweep for a job's schedule; ``quick`` keeps a few per knob."""
+    res = schedule.output.resolution_px
+    resolutions = sorted({max(4, int(round(res * f))) for f in ((0.5, 1.0) if quick else (0.25, 0.5, 1.0, 2.0))}
+                         | {res})
+    resolutions = [r for r in resolutions if r <= 4096]
+    views, lights = schedule.tables()
+    nl = len(lights)
+    ks = sorted({k for k in ((2, 8) if quick else (2, 4, 8, 16)) if k < nl})
+    models = [("measured", 0, 0)] + [("pca-rf", k, 0) for k in ks] + [("ptm-rf", 0, 0)]
+    if not quick:
+        models += [("pca-btf", min(16, nl * len(views) - 1), 0), ("lpca-btf", 4, 4)]
+    else:
+        models += [("pca-btf", min(16, nl * len(views) - 1), 0)]
+    knobs = Knobs(
+        base=Config(resolution_px=res),
+        samplings=sampling_options(schedule, quick),
+        brackets=bracket_options(schedule.exposure, (1, 5) if quick else (1, 3, 5, 7)),
+        settles=[0.25, 1.0] if quick else [0.25, 0.5, 1.0, 2.0],
+        resolutions=resolutions,
+        refine=[False, True] if refine_available else [False],
+        calib=[0, 5, 10, 20] if calib_available else [0],
+        models=models)
+    if not refine_available:
+        knobs.notes.append("registration refinement: not offered by this btfrig's rectify (rows left out)")
+    if not calib_available:
+        knobs.notes.append("calibration effort: this btfrig has no camera calibration run (rows left out)")
+    return knobs
+
+
+def one_knob_configs(knobs: Knobs) -> list[tuple[str, Config]]:
+    """(knob, config) for every knob value with every other knob at the job's setting."""
+    b = knobs.base
+    out = [("job", b)]
+    for name in knobs.samplings:
+        if name != "job":
+            out.append(("sampling", replace(b, sampling=name)))
+    for name in knobs.brackets:
+        if name != "job":
+            out.append(("bracket", replace(b, bracket=name)))
+    out += [("settle", replace(b, settle=s)) for s in knobs.settles if s != b.settle]
+    out += [("resolution", replace(b, resolution_px=r)) for r in knobs.resolutions if r != b.resolution_px]
+    out += [("refine", replace(b, refine=r)) for r in knobs.refine if r != b.refine]
+    out += [("calib", replace(b, calib_poses=c)) for c in knobs.calib if c != b.calib_poses]
+    if knobs.samplings["job"].regular:
+        out += [("model", replace(b, method=m, k=k, clusters=c)) for m, k, c in knobs.models if m != "measured"]
+    return out
+
+
+def joint_configs(knobs: Knobs, n: int, seed: int = 0, hold: tuple[str, ...] = ()) -> list[Config]:
+    """``n`` configurations sampled jointly: each knob's values cycled in a seeded random order
+    (a Latin design over the discrete values, so every value appears about equally), models only
+    on regular samplings; the knobs in ``hold`` stay at the job's settings; configurations already
+    in the one-knob sweep are left out."""
+    rng = np.random.default_rng(seed)
+
+    def column(values):
+        reps = -(-n // len(values))
+        col = [values[i] for _ in range(reps) for i in rng.permutation(len(values))]
+        return col[:n]
+
+    brackets = ["job"] if "bracket" in hold else list(knobs.brackets)
+    cols = {"sampling": column(list(knobs.samplings)), "bracket": column(brackets),
+            "settle": column(list(knobs.settles)), "resolution_px": column(list(knobs.resolutions)),
+            "refine": column(list(knobs.refine)), "calib_poses": column(list(knobs.calib)),
+            "model": column(list(range(len(knobs.models))))}
+    seen = {c.key() for _, c in one_knob_configs(knobs)}
+    out = []
+    for i in range(n):
+        m, k, c = knobs.models[cols["model"][i]]
+        if not knobs.samplings[cols["sampling"][i]].regular:
+            m, k, c = "measured", 0, 0
+        cfg = Config(sampling=cols["sampling"][i], bracket=cols["bracket"][i], settle=cols["settle"][i],
+                     resolution_px=cols["resolution_px"][i], refine=cols["refine"][i],
+                     calib_poses=cols["calib_poses"][i], method=m, k=k, clusters=c)
+        if cfg.key() not in seen:
+            seen.add(cfg.key())
+            out.append(cfg)
+    return out

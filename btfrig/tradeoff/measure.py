@@ -1,0 +1,340 @@
+"""Measuring images for a trade-off study on the simulated rig, with a cache.
+
+Every image a configuration needs is measured on the path a night takes: the in-process
+simulated rig (render, sensor, DNG, rawpy decode), the executor's own step
+(:func:`btfrig.acquisition.executor.capture_step`: light, bracket, HDR merge, EXR) into a scan
+folder, and rectification of that folder (:func:`btfrig.rectify.scan.rectify_scan`: AprilTag
+registration per joint state, warp to the texel grid). What repeats is done once:
+
+* one task per view: the view's geometry is rendered once, each light's radiance once, and every
+  bracket (and every settle variant) a configuration needs is exposed from it into a scan folder
+  of its own;
+* the rectified images are cached on disk per (scene, bracket, rectification, view, light, time
+  since the move), so a configuration that needs an image another one measured reads it.
+
+The time from a move's end to the exposure (``vibration_blur``) is what the rig would have waited:
+the planned settle of the step (the planner's, on the job's rig with its settle times scaled)
+plus the scene's ``capture_delay_s`` (:meth:`btfrig.sim.rig.SimulatedRig.wait_after_move`).
+Images exposed when the camera has settled share one cache entry whatever the wait.
+
+Tasks are plain dicts in, small dicts out (they run in worker processes); the images go through
+the cache directory.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+SETTLED = "settled"
+
+# One simulated rig (its renderer, rasteriser and GL worker) and one truth renderer per scene
+# and worker process, reused by every task of the study that runs there.
+_RIGS: dict[str, object] = {}
+_TRUTH: dict[str, tuple] = {}
+
+
+def digest(doc) -> str:
+    return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def dir_key(d) -> str:
+    return f"{float(d[0]):.6f}_{float(d[1]) % 360.0:.6f}"
+
+
+def since_key(scene, since: float | None, bracket_max_s: float) -> str:
+    """Cache key of the wait before an exposure: ``settled`` when no exposure of the bracket can
+    be blurred (no ``vibration_blur``, or the camera has stopped ringing), else the wait in ms."""
+    if since is None or not scene.has("vibration_blur"):
+        return SETTLED
+    from btfrig.sim.effects import vibration_kernel
+
+    if vibration_kernel(scene.vibration, since, max(bracket_max_s, 1e-4)) is None and since >= 0:
+        # the kernel decays with time: settled at the start means settled for every exposure
+        return SETTLED
+    return f"{1000.0 * since:.0f}ms"
+
+
+def scratch_root() -> Path:
+    """Where scan folders live while they are measured: RAM (/dev/shm) when it has room (their
+    raw frames are deleted once rectified), else the system's temporary directory."""
+    shm = Path("/dev/shm")
+    try:
+        if shm.is_dir() and shutil.disk_usage(shm).free > 2e9 and os.access(shm, os.W_OK):
+            return shm
+    except OSError:
+        pass
+    return Path(tempfile.gettempdir())
+
+
+class ImageCache:
+    """Rectified images on disk: ``root/<scene>/<bracket>/<rectify>/<view>/<batch>.npz``.
+
+    Each batch file holds the images of one measurement task for one view: ``lights`` (n, 2),
+    ``since`` (n,) keys, ``images`` (n, H, W, 3) float32, ``valid`` (n, H, W), ``reg_px`` (n,)
+    registration error against the truth (camera px, RMS over the sample), ``dir_err_deg``
+    (n,) the registered view direction's error, ``blurred`` (n,) fraction of the bracket's frames
+    blurred, ``exposure_sum_s`` and ``frames`` (n,) the bracket actually taken, and the
+    measurement seconds per image (``capture_s``, ``rectify_s``).
+    """
+
+    FIELDS = ("images", "valid", "reg_px", "dir_err_deg", "blurred", "exposure_sum_s", "frames",
+              "capture_s", "rectify_s")
+
+    def __init__(self, root: Path):
+        self.root = Path(root)
+        self._mem: dict[Path, dict] = {}
+
+    def folder(self, scene_key: str, cap_key: str, rect_key: str, view) -> Path:
+        return self.root / scene_key / cap_key / rect_key / dir_key(view)
+
+    def entries(self, scene_key: str, cap_key: str, rect_key: str, view) -> dict[tuple[str, str], tuple[Path, int]]:
+        """{(light key, since key): (batch file, row)} of what is cached for one view."""
+        d = self.folder(scene_key, cap_key, rect_key, view)
+        out = {}
+        if d.is_dir():
+            for f in sorted(d.glob("*.npz")):
+                meta = self._index(f)
+                if meta is None:
+                    continue
+                for i, (lk, sk) in enumerate(meta):
+                    out[(lk, sk)] = (f, i)
+        return out
+
+    def _index(self, f: Path):
+        idx = f.with_suffix(".json")
+        try:
+            return [tuple(x) for x in json.loads(idx.read_text())["keys"]]
+        except (OSError, ValueError, KeyError):
+            return None                   # a batch whose index was not written: ignored (re-measured)
+
+    def load(self, f: Path) -> dict:
+        if f not in self._mem:
+            with np.load(f, allow_pickle=False) as z:
+                self._mem[f] = {k: z[k] for k in z.files}
+            if len(self._mem) > 64:
+                self._mem.pop(next(iter(self._mem)))
+        return self._mem[f]
+
+    @staticmethod
+    def store(folder: Path, keys: list[tuple[str, str]], arrays: dict) -> Path:
+        """Write one batch (the npz, then its index: a batch without an index does not exist)."""
+        folder.mkdir(parents=True, exist_ok=True)
+        name = digest([keys, time.time_ns(), os.getpid()])
+        f = folder / f"{name}.npz"
+        tmp = folder / f".{name}.tmp.npz"
+        np.savez(tmp, **arrays)
+        os.replace(tmp, f)
+        tmpj = folder / f".{name}.tmp.json"
+        tmpj.write_text(json.dumps({"keys": [list(k) for k in keys]}))
+        os.replace(tmpj, f.with_suffix(".json"))
+        return f
+
+
+def _registration(folder, btf_path: Path, scene) -> tuple[dict, float]:
+    """Per image (view, light) the registration error against the truth (camera px) and the
+    view direction error (deg) of the joint state's registration."""
+    import zarr
+
+    from btfrig.accuracy import registration_errors
+    from btfrig.sim.truth import write_truth
+
+    man = folder.manifest()
+    from btfrig.acquisition.schedule import Schedule
+    from btfrig.core.config import validate_config
+
+    sch = validate_config(man["schedule"], Schedule, folder.manifest_path)
+    views, lights = sch.tables()
+    write_truth(folder.root, scene, views, lights, 4, with_btf=False)
+    errs = {(e["view_index"], e["light_index"]): e["rms_px"] for e in registration_errors(folder, btf_path)}
+    root = zarr.open_group(str(btf_path), mode="r")
+    measured_dir = np.asarray(root["view_dirs_measured"][...], float)
+    true = json.loads((folder.root / "truth" / "truth.json").read_text())["image_poses"]
+    dir_err = float("nan")
+    if true and np.all(np.isfinite(measured_dir[0])):
+        from btfrig.core.directions import angle_between, dirs_to_vectors
+
+        tv = np.asarray(true[0]["true_view"], float)
+        dir_err = angle_between(dirs_to_vectors(measured_dir[0]), dirs_to_vectors(tv))
+    return errs, dir_err
+
+
+def measure_view(task: dict) -> dict:
+    """One view's images for every bracket and wait a study needs (see the module docstring).
+
+    ``task``: ``scene`` (dict), ``scene_key``, ``view`` [theta, phi], ``cache`` (root), ``folders``:
+    list of {``cap_key``, ``exposure`` (ExposureSpec dict), ``items``: [[theta, phi, wait s or None,
+    since key], ...] (distinct lights), ``rectify``: [{``rect_key``, ``resolution_px``, ``refine``,
+    ``camera`` (CameraModel dict or None)}]}. Returns timings and counts."""
+    from btfrig.acquisition.executor import capture_step
+    from btfrig.acquisition.hdr import NoiseModel
+    from btfrig.acquisition.schedule import DirectionSet, ExposureSpec, OutputSpec, Schedule
+    from btfrig.calibration.camera import CameraModel
+    from btfrig.core.board import FiducialBoard
+    from btfrig.core.config import validate_config
+    from btfrig.core.directions import Direction
+    from btfrig.pipeline import create_scan
+    from btfrig.rectify.scan import rectify_scan
+    from btfrig.sim.rig import SimulatedRig
+    from btfrig.sim.scene import Scene
+
+    t_all = time.perf_counter()
+    scene = Scene.model_validate(task["scene"])
+    view = Direction(float(task["view"][0]), float(task["view"][1]))
+    cache = ImageCache(Path(task["cache"]))
+    work = Path(tempfile.mkdtemp(prefix="btfrig-tradeoff-", dir=scratch_root()))
+    out = {"images": 0, "frames": 0, "capture_s": 0.0, "rectify_s": 0.0, "renders": 0}
+    try:
+        rig = _RIGS.get(task["scene_key"])
+        if rig is None:
+            rig = _RIGS[task["scene_key"]] = SimulatedRig(scene)
+        rig.connect()
+        rig.home()
+        folders = []
+        for fi, f in enumerate(task["folders"]):
+            exposure = validate_config(f["exposure"], ExposureSpec)
+            sch = Schedule(name=f"tradeoff-{fi}", views=DirectionSet(kind="list", directions=[tuple(task["view"])]),
+                           lights=DirectionSet(kind="list", directions=[(it[0], it[1]) for it in f["items"]]),
+                           exposure=exposure, output=OutputSpec(resolution_px=16, dtype="float32"))
+            folder = create_scan(work / f"f{fi}", sch, scene)
+            man = folder.manifest()
+            nm = man.noise_model
+            noise = NoiseModel(nm.full_well_e, nm.read_noise_e) if nm is not None else None
+            steps = sch.steps()
+            folders.append((folder, f, steps, exposure.bracket(), noise, {}))
+        # lights in one order for every folder: each light's radiance is rendered once
+        by_light: dict[tuple, list] = {}
+        for fi, (folder, f, steps, bracket, noise, times) in enumerate(folders):
+            for si, it in enumerate(f["items"]):
+                by_light.setdefault((round(it[0], 9), round(it[1], 9)), []).append((fi, si))
+        for lk in sorted(by_light):
+            out["renders"] += 1
+            for fi, si in by_light[lk]:
+                folder, f, steps, bracket, noise, times = folders[fi]
+                step = steps[si]
+                t0 = time.perf_counter()
+                rig.move_to(step.view, step.light)
+                wait = f["items"][si][2]
+                if wait is not None:
+                    rig.wait_after_move(float(wait))
+                rec = capture_step(rig, folder, step, bracket, None, noise)
+                folder.append_record(rec)
+                times[si] = time.perf_counter() - t0
+                out["frames"] += len(rec["exposures_s"])
+        rig.make_safe()
+        for folder, f, steps, bracket, noise, times in folders:
+            out["capture_s"] += sum(times.values())
+            man = folder.manifest()
+            board = validate_config(man["board"], FiducialBoard, folder.manifest_path)
+            recs = {r.light_index: r for r in folder.read_journal().records.values()}
+            blurred = _blurred_fractions(folder)
+            for r in f["rectify"]:
+                camera = CameraModel.from_dict(r["camera"] or man["camera_model"])
+                btf_path = work / f"{folder.root.name}-{r['rect_key']}.zarr"
+                t0 = time.perf_counter()
+                kwargs = {"refine": True} if r.get("refine") else {}
+                summary = rectify_scan(folder, camera, board, tuple(man["sample_size_mm"]), int(r["resolution_px"]),
+                                       "float32", out=btf_path, **kwargs)
+                t_rect = time.perf_counter() - t0
+                out["rectify_s"] += t_rect
+                from btfrig.formats.btfzarr import open_btf
+
+                data = open_btf(btf_path, allow_sparse=True)
+                measured = data.measured if data.measured is not None else np.ones(data.btf.shape[:2], bool)
+                errs, dir_err = _registration(folder, btf_path, scene)
+                keys, rows = [], []
+                for si, it in enumerate(f["items"]):
+                    if not measured[0, si]:
+                        continue              # not registered: not measured
+                    rec = recs[si]
+                    keys.append((dir_key(it[:2]), it[3]))
+                    rows.append({"images": np.asarray(data.btf[0, si], np.float32),
+                                 "valid": (np.asarray(data.valid[0, si], bool) if data.valid is not None
+                                           else np.ones(data.btf.shape[2:4], bool)),
+                                 "reg_px": errs.get((0, si), np.nan), "dir_err_deg": dir_err,
+                                 "blurred": blurred.get(si, 0.0),
+                                 "exposure_sum_s": float(sum(rec.exposures_s)), "frames": len(rec.exposures_s),
+                                 "capture_s": times.get(si, 0.0), "rectify_s": t_rect / max(len(f["items"]), 1)})
+                del summary
+                if rows:
+                    arrays = {k: np.stack([np.asarray(row[k]) for row in rows]) for k in ImageCache.FIELDS}
+                    arrays["lights"] = np.array([[float(it[0]), float(it[1])] for it in f["items"]
+                                                 if (dir_key(it[:2]), it[3]) in set(keys)])
+                    ImageCache.store(cache.folder(task["scene_key"], f["cap_key"], r["rect_key"], task["view"]),
+                                     keys, arrays)
+                    out["images"] += len(rows)
+        out["seconds"] = time.perf_counter() - t_all
+        return out
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def capture_records(folder) -> dict[tuple[int, int, int], dict]:
+    """The simulator's record of every frame of a scan folder (``truth/captures.jsonl``), by
+    (view, light, exposure index); a recaptured frame's last record."""
+    import re
+
+    p = folder.root / "truth" / "captures.jsonl"
+    out: dict[tuple[int, int, int], dict] = {}
+    if p.exists():
+        for line in p.read_text().splitlines():
+            try:
+                r = json.loads(line)
+            except json.JSONDecodeError:
+                continue                 # a torn last line
+            m = re.search(r"v(\d+)_l(\d+)_e(\d+)\.dng$", r.get("file", ""))
+            if m:
+                out[(int(m[1]), int(m[2]), int(m[3]))] = r
+    return out
+
+
+def _blurred_fractions_all(folder) -> dict[tuple[int, int], float]:
+    """Per image (view, light) of a scan folder, the fraction of its frames the camera blurred
+    (an image without records had none)."""
+    out: dict[tuple[int, int], list[bool]] = {}
+    for (v, l, _), r in capture_records(folder).items():
+        out.setdefault((v, l), []).append(bool(r.get("vibration_blur")))
+    return {k: float(np.mean(x)) for k, x in out.items()}
+
+
+def _blurred_fractions(folder) -> dict[int, float]:
+    """Per light index of a one-view folder, the fraction of its frames the camera blurred."""
+    return {l: f for (_, l), f in _blurred_fractions_all(folder).items()}
+
+
+def truth_view(task: dict) -> dict:
+    """The true BTF images of one evaluation view at its lights: ``scene``, ``view``, ``lights``,
+    ``resolution_px``, ``path`` (an .npy written there)."""
+    from btfrig.core.directions import Direction
+    from btfrig.sim.scene import Scene
+    from btfrig.sim.truth import truth_btf
+
+    t0 = time.perf_counter()
+    scene = Scene.model_validate(task["scene"])
+    v = Direction(*task["view"])
+    lights = [Direction(float(a), float(b)) for a, b in task["lights"]]
+    if task["scene_key"] not in _TRUTH:
+        from btfrig.sim.render import AlbedoMaps
+
+        maps = AlbedoMaps(scene)
+        raster = None
+        if scene.geometric:
+            from btfrig.sim.gl import Rasterizer
+
+            raster = Rasterizer(scene, maps.height)
+        _TRUTH[task["scene_key"]] = (maps, raster)
+    maps, raster = _TRUTH[task["scene_key"]]
+    img = truth_btf(scene, [v], lights, int(task["resolution_px"]), maps=maps, raster=raster)[0]
+    p = Path(task["path"])
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(f".{p.name}.tmp.npy")
+    np.save(tmp, img.astype(np.float32))
+    os.replace(tmp, p)
+    return {"seconds": time.perf_counter() - t0, "images": len(lights)}

@@ -1,0 +1,388 @@
+"""A trade-off study's outputs: the table, the Pareto front, the recommendation, figures, report.
+
+``OUT/tradeoff.csv`` and ``OUT/tradeoff.json``  one row per configuration (knob values, images,
+                                                night / processing / total hours, MAE and its
+                                                standard error, registration px, view direction
+                                                error, blurred frames)
+``OUT/figures/knob-<knob>.png``                 MAE against hours for each knob swept alone
+``OUT/figures/pareto.png``                      every configuration, the Pareto front, the job's
+                                                settings and the recommendation marked
+``OUT/report.md``                               all of it for a person
+``OUT/recommended-scan.toml``                   with ``--budget`` / ``--target-mae``: a job file
+                                                for the recommended settings (with its
+                                                ``recommended-schedule.toml`` and, when the settle
+                                                times change, ``recommended-rig.toml``), which
+                                                ``btfrig plan`` and ``btfrig scan`` take as is
+
+The recommendation: with a budget, the configuration of lowest MAE whose hours (night plus
+processing) fit; with a target, the cheapest whose MAE reaches it; with both, the cheapest that
+does both.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from dataclasses import fields
+from pathlib import Path
+
+import numpy as np
+
+from btfrig.core.io import atomic_path, write_bytes_atomic, write_json_atomic
+from btfrig.tradeoff.knobs import KNOBS, Config
+
+COLUMNS = ("knob", "label", "sampling", "bracket", "settle", "resolution_px", "refine", "calib_poses", "method",
+           "k", "clusters", "images", "night_h", "processing_h", "hours", "mae", "mae_se", "reg_px", "dir_err_deg",
+           "blurred", "frames_per_image", "measured_images", "key")
+
+
+def pareto_front(rows: list[dict]) -> list[dict]:
+    """The rows no other row beats on both hours and MAE, cheapest first."""
+    front, best = [], math.inf
+    for r in sorted(rows, key=lambda r: (r["hours"], r["mae"])):
+        if r["mae"] < best - 1e-12:
+            front.append(r)
+            best = r["mae"]
+    return front
+
+
+def recommend(rows: list[dict], budget_h: float | None, target_mae: float | None) -> tuple[dict | None, str]:
+    """(row, why) for a budget and/or a target (see the module docstring); (None, why) when none
+    fits."""
+    if budget_h is None and target_mae is None:
+        return None, ""
+    ok = [r for r in rows if (budget_h is None or r["hours"] <= budget_h) and
+          (target_mae is None or r["mae"] <= target_mae)]
+    if not ok:
+        cheapest = min(rows, key=lambda r: r["hours"])
+        best = min(rows, key=lambda r: r["mae"])
+        why = []
+        if budget_h is not None and cheapest["hours"] > budget_h:
+            why.append(f"the cheapest configuration takes {cheapest['hours']:.2f} h (> {budget_h:g} h)")
+        if target_mae is not None and best["mae"] > target_mae:
+            why.append(f"the most accurate reaches MAE {best['mae']:.2f} (> {target_mae:g})")
+        if not why:
+            why.append("no configuration meets both the budget and the target")
+        return None, "; ".join(why)
+    if target_mae is not None:
+        r = min(ok, key=lambda r: (r["hours"], r["mae"]))
+        why = f"the cheapest configuration with MAE <= {target_mae:g}" + \
+              (f" within {budget_h:g} h" if budget_h is not None else "")
+    else:
+        r = min(ok, key=lambda r: (r["mae"], r["hours"]))
+        why = f"the lowest MAE within {budget_h:g} h"
+    return r, why
+
+
+# ---------------------------------------------------------------------------------- TOML
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if not math.isfinite(v):
+            raise ValueError(f"TOML cannot hold {v!r}")
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"no TOML for {type(v).__name__}")
+
+
+def to_toml(doc: dict, prefix: str = "") -> str:
+    """A TOML document for nested dicts of scalars, lists, tables and lists of tables (None
+    values are left out)."""
+    lines, tables, arrays = [], [], []
+    for k, v in doc.items():
+        if v is None:
+            continue
+        if isinstance(v, dict):
+            tables.append((k, v))
+        elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
+            arrays.append((k, v))
+        else:
+            lines.append(f"{k} = {_toml_value(v)}")
+    out = "\n".join(lines)
+    for k, v in tables:
+        name = f"{prefix}{k}"
+        body = to_toml(v, name + ".")
+        out += f"\n\n[{name}]\n{body}" if body.strip() else f"\n\n[{name}]"
+    for k, items in arrays:
+        name = f"{prefix}{k}"
+        for item in items:
+            out += f"\n\n[[{name}]]\n{to_toml(item, name + '.')}"
+    return out.strip() + "\n"
+
+
+def write_recommendation(study, row: dict, why: str, out: Path) -> dict:
+    """Write ``recommended-scan.toml`` (and its schedule / rig) for a row; the job file is loaded
+    back (every file validated) before this returns."""
+    from btfrig.job import load_job
+    from btfrig.tradeoff.timing import scaled_settle
+
+    cfg = Config(**{f.name: row[f.name] for f in fields(Config)})
+    job = study.job
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    sch = study.knobs.schedule_of(cfg)
+    sch_doc = sch.model_dump(mode="json", exclude_none=True)
+    write_bytes_atomic(out / "recommended-schedule.toml",
+                       (f"# the schedule of the recommended scan ({row['label']})\n" + to_toml(sch_doc)).encode())
+    rig_ref = str(job.rig_path)
+    if abs(cfg.settle - 1.0) > 1e-12:
+        rig = scaled_settle(job.rig, cfg.settle)
+        write_bytes_atomic(out / "recommended-rig.toml",
+                           (f"# {job.rig_path.name} with every settle time x {cfg.settle:g}\n" +
+                            to_toml(rig.model_dump(mode="json", exclude_none=True))).encode())
+        rig_ref = "recommended-rig.toml"
+    doc = {"rig": rig_ref, "schedule": "recommended-schedule.toml",
+           "scene": str(job.scene_path) if job.scene_path else None,
+           "sample_size_mm": list(job.sample_size_mm) if job.sample_size_mm else None,
+           "camera_model": str(job.camera_model_path) if job.camera_model_path else None,
+           "board": job.board.model_dump(mode="json") if job.board is not None else None,
+           "noise": job.noise.model_dump(mode="json") if job.noise is not None else None,
+           "timing": job.timing.model_dump(mode="json"), "executor": job.executor.model_dump(mode="json")}
+    fit = "" if cfg.method == "measured" else (
+        f"# then fit: btfrig fit SCAN/btf.zarr --method {cfg.method}" + (f" --k {cfg.k}" if cfg.k else "") +
+        (f" --clusters {cfg.clusters}" if cfg.clusters else "") + "\n")
+    head = (f"# Recommended by btfrig tradeoff {job.path.name}: {why}.\n"
+            f"# {row['label']}: {row['images']} images, night {row['night_h']:.2f} h on {job.rig.name!r} "
+            f"(+ {row['processing_h'] * 60:.1f} min processing), predicted MAE {row['mae']:.2f} "
+            f"(+- {row['mae_se']:.2f}) in CIE Lab\n" + fit)
+    write_bytes_atomic(out / "recommended-scan.toml", (head + to_toml(doc)).encode())
+    load_job(out / "recommended-scan.toml")
+    return {"path": str((out / "recommended-scan.toml").resolve()), "why": why, "label": row["label"],
+            "key": row["key"], "images": row["images"], "night_h": row["night_h"], "hours": row["hours"],
+            "mae": row["mae"], "mae_se": row["mae_se"], "model": cfg.model_label}
+
+
+# ---------------------------------------------------------------------------------- figures
+
+
+def _savefig(fig, path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path, ".png") as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+
+
+def plot_knob(path: Path, knob: str, rows: list[dict], job_row: dict) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 4.8))
+    pts = sorted(rows + [job_row], key=lambda r: r["hours"])
+    ax.errorbar([r["hours"] for r in pts], [r["mae"] for r in pts], yerr=[r["mae_se"] for r in pts], fmt="o-",
+                lw=1, ms=5, capsize=3, color="tab:blue")
+    for r in pts:
+        ax.annotate(r["label"] if r is not job_row else "job", (r["hours"], r["mae"]), textcoords="offset points",
+                    xytext=(4, 4), fontsize=7)
+    ax.plot([job_row["hours"]], [job_row["mae"]], "*", ms=14, color="tab:red", label="job's settings")
+    ax.set_xlabel("hours (planned night on the rig + processing)")
+    ax.set_ylabel("MAE in CIE Lab against the true BTF")
+    ax.set_title(f"{knob}: each value with the other knobs at the job's settings")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    _savefig(fig, path)
+    return path
+
+
+def plot_pareto(path: Path, rows: list[dict], front: list[dict], job_row: dict, recs: dict) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 5.2))
+    colors = dict(zip(("job",) + KNOBS + ("joint",), plt.rcParams["axes.prop_cycle"].by_key()["color"] * 2))
+    for knob in ("joint",) + KNOBS:
+        rs = [r for r in rows if r["knob"] == knob]
+        if rs:
+            ax.plot([r["hours"] for r in rs], [r["mae"] for r in rs], "o", ms=5, alpha=0.75,
+                    color=colors.get(knob), label=knob)
+    if front:
+        xs = [r["hours"] for r in front]
+        ys = [r["mae"] for r in front]
+        ax.step(xs + [max(r["hours"] for r in rows)], ys + [ys[-1]], where="post", color="k", lw=1.2,
+                label="Pareto front")
+    ax.plot([job_row["hours"]], [job_row["mae"]], "*", ms=16, color="tab:red", label="job's settings", zorder=5)
+    for name, rec in recs.items():
+        if rec:
+            ax.plot([rec["hours"]], [rec["mae"]], "D", ms=9, mfc="none", mec="k", mew=1.5, zorder=6)
+            ax.annotate(f"recommended ({name})", (rec["hours"], rec["mae"]), textcoords="offset points",
+                        xytext=(6, -12), fontsize=8)
+    ax.set_xscale("log")
+    ax.set_xlabel("hours (planned night on the rig + processing), log scale")
+    ax.set_ylabel("MAE in CIE Lab against the true BTF")
+    ax.set_title("all configurations; Pareto front: nothing measured is cheaper and more accurate")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    _savefig(fig, path)
+    return path
+
+
+# ---------------------------------------------------------------------------------- report
+
+
+def _fmt(x, spec=".2f") -> str:
+    return "-" if x is None or (isinstance(x, float) and not math.isfinite(x)) else format(x, spec)
+
+
+def _table(rows: list[dict]) -> str:
+    head = "| knob | configuration | images | night h | processing min | MAE (+- SE) | reg. px | dir. err deg | blurred |"
+    out = [head, "|" + "---|" * 9]
+    for r in rows:
+        out.append(f"| {r['knob']} | {r['label']} | {r['images']} | {r['night_h']:.2f} | {60 * r['processing_h']:.1f} | "
+                   f"{r['mae']:.2f} (+- {r['mae_se']:.2f}) | {_fmt(r['reg_px'], '.3f')} | {_fmt(r['dir_err_deg'], '.3f')} | "
+                   f"{_fmt(r['blurred'], '.0%')} |")
+    return "\n".join(out)
+
+
+def adaptive_comparison(rows: list[dict]) -> list[dict]:
+    """Adaptive scans against the regular subset of the same domain with as many images."""
+    out = []
+    for a in rows:
+        if not a["sampling"].startswith("adaptive"):
+            continue
+        tag = a["sampling"][len("adaptive"):]
+        same = [r for r in rows if r["sampling"] == f"regular{tag}" and all(
+            r[k] == a[k] for k in ("bracket", "settle", "resolution_px", "refine", "calib_poses", "method"))]
+        if same:
+            r = same[0]
+            out.append({"adaptive": a["label"], "regular": r["label"], "images": a["images"],
+                        "regular_images": r["images"], "mae_adaptive": a["mae"], "mae_regular": r["mae"],
+                        "ratio": r["mae"] / a["mae"] if a["mae"] > 0 else None,
+                        "night_h_adaptive": a["night_h"], "night_h_regular": r["night_h"]})
+    return out
+
+
+def write_results(study, rows: list[dict], check: list[dict], seconds: float) -> dict:
+    out = study.out
+    opts = study.opts
+    job_row = next(r for r in rows if r["knob"] == "job")
+    front = pareto_front(rows)
+    recs = {}
+    rec_row, why = recommend(rows, opts.budget_h, opts.target_mae)
+    recommendation = None
+    if opts.budget_h is not None or opts.target_mae is not None:
+        name = "budget" if opts.target_mae is None else "target"
+        if rec_row is not None:
+            recommendation = write_recommendation(study, rec_row, why, out)
+            recs[name] = recommendation
+        else:
+            recommendation = {"path": None, "why": why}
+    figs = []
+    for knob in KNOBS:
+        rs = [r for r in rows if r["knob"] == knob]
+        if rs:
+            figs.append(str(plot_knob(out / "figures" / f"knob-{knob}.png", knob, rs, job_row)))
+    figs.append(str(plot_pareto(out / "figures" / "pareto.png", rows, front, job_row, recs)))
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(COLUMNS), extrasaction="ignore")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in COLUMNS})
+    write_bytes_atomic(out / "tradeoff.csv", buf.getvalue().encode())
+    job = study.job
+    adaptive = adaptive_comparison(rows)
+    summary = {
+        "job": str(job.path), "scene": study.scene.name, "rig": job.rig.name, "quick": opts.quick,
+        "notes": study.notes,
+        "evaluation": {"views": len(study.eval_views), "lights_per_view": int(study.eval_lights.shape[1]),
+                       "reference_resolution_px": study.res_ref, "white": study.white,
+                       "max_view_theta_deg": study.max_view_theta, "max_light_theta_deg": study.max_light_theta},
+        "rows": rows, "pareto_front": [r["key"] for r in front], "job_row": job_row["key"],
+        "recommendation": recommendation, "budget_h": opts.budget_h, "target_mae": opts.target_mae,
+        "settle_check": check, "adaptive_vs_regular": adaptive, "figures": figs,
+        "costs_per_image_s": study.costs, "seconds": round(seconds, 1),
+        "csv": str((out / "tradeoff.csv").resolve()), "report": str((out / "report.md").resolve()),
+    }
+    write_json_atomic(out / "tradeoff.json", _finite(summary))
+    write_bytes_atomic(out / "report.md", report_md(study, summary, rows, front, job_row).encode())
+    return _finite(summary)
+
+
+def _finite(x):
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite(v) for v in x]
+    if isinstance(x, (np.floating, float)):
+        return float(x) if math.isfinite(float(x)) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, np.bool_):
+        return bool(x)
+    return x
+
+
+def report_md(study, summary: dict, rows: list[dict], front: list[dict], job_row: dict) -> str:
+    job = study.job
+    ev = summary["evaluation"]
+    lines = [f"# What accuracy costs in time: {job.path.name}", "",
+             f"Rig {job.rig.name!r} (its motion and the job's capture timing plan every night), scene "
+             f"{study.scene.name!r} on the simulated rig, {len(rows)} configurations"
+             f"{' (quick)' if summary['quick'] else ''}, {summary['seconds'] / 60:.1f} min here.", "",
+             f"Accuracy: mean Delta E*ab in CIE Lab against the simulator's true BTF at {ev['views']} evaluation "
+             f"views x {ev['lights_per_view']} lights spread over the job's domain (views up to "
+             f"{ev['max_view_theta_deg']:g} deg, lights up to {ev['max_light_theta_deg']:g} deg), at "
+             f"{ev['reference_resolution_px']} texels per side; the white is a perfect diffuse white lit from "
+             "the zenith. SE: standard error over the evaluation pairs (every configuration is judged on the "
+             "same pairs, so differences are surer than that). Time: the planner's night on the rig plus the "
+             "measured processing (rectification, fit, adaptive estimates), here.", ""]
+    if study.notes:
+        lines += ["Notes:", ""] + [f"* {n}" for n in study.notes] + [""]
+    lines += ["## The job's settings", "", _table([job_row]), "",
+              "## Each knob alone", "", _table([r for r in rows if r["knob"] not in ("job", "joint")]), "",
+              "## Jointly (sampled grid)", "", _table([r for r in rows if r["knob"] == "joint"]) if any(
+                  r["knob"] == "joint" for r in rows) else "(none)", "",
+              "## Pareto front", "", "Nothing measured is both cheaper and more accurate than these:", "",
+              _table(front), "", "![Pareto front](figures/pareto.png)", ""]
+    rec = summary["recommendation"]
+    if rec is not None:
+        lines += ["## Recommendation", ""]
+        if rec.get("path"):
+            lines += [f"{rec['why']}: **{rec['label']}**, {rec['images']} images, night {rec['night_h']:.2f} h "
+                      f"({rec['hours']:.2f} h with processing), predicted MAE {rec['mae']:.2f} (+- {rec['mae_se']:.2f}); "
+                      f"model: {rec['model']}. Job file: `recommended-scan.toml` (`btfrig plan` / `btfrig scan` "
+                      "take it as is).", ""]
+        else:
+            lines += [f"Nothing fits: {rec['why']}.", ""]
+    if summary["adaptive_vs_regular"]:
+        lines += ["## Adaptive against regular", "",
+                  "| adaptive | regular | images | MAE adaptive | MAE regular | regular / adaptive |", "|---|---|---|---|---|---|"]
+        for a in summary["adaptive_vs_regular"]:
+            lines.append(f"| {a['adaptive']} | {a['regular']} | {a['images']} / {a['regular_images']} | "
+                         f"{a['mae_adaptive']:.2f} | {a['mae_regular']:.2f} | {_fmt(a['ratio'])} |")
+        lines.append("")
+    if summary["settle_check"]:
+        lines += ["## Settle time on the emulated devices", "",
+                  "The first steps of the job's planned night at each settle factor, through the drivers and the "
+                  "device emulators (the camera rings after every move; the emulators' clock counts the drivers' "
+                  "settle waits at their full length), against the same steps on the in-process rig with the "
+                  "planned waits plus the scene's capture delay. MAE at the measured pairs. Overhead: the "
+                  "median time from the end of the planned settle wait to the first exposure on the emulated "
+                  "rig (status polls, serial round trips, the LED: this machine's, at its present load).", "",
+                  "| settle x | steps | emulated: blurred, MAE, overhead s | in-process: blurred, MAE, capture delay s |",
+                  "|---|---|---|---|"]
+        for c in summary["settle_check"]:
+            e, i = c["emulated"], c["in_process"]
+            lines.append(f"| {c['settle']:g} | {c['steps']} | {e['blurred']:.0%}, {_fmt(e['mae'])}, "
+                         f"{_fmt(e.get('overhead_s'), '.3f')} | {i['blurred']:.0%}, {_fmt(i['mae'])}, "
+                         f"{c['capture_delay_s']:.3f} |")
+        lines.append("")
+    lines += ["## Figures", ""] + [f"* `{Path(f).relative_to(study.out)}`" for f in summary["figures"]] + [""]
+    lines += ["Table: `tradeoff.csv`, `tradeoff.json`."]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,554 @@
+"""A trade-off study: what accuracy costs in time, for one job on its simulated rig.
+
+:func:`run_study` builds the configurations (:mod:`btfrig.tradeoff.knobs`), plans each night
+(:mod:`btfrig.tradeoff.timing`), measures the images they need once each
+(:mod:`btfrig.tradeoff.measure`), runs the adaptive scans pass by pass (:mod:`btfrig.adaptive`),
+scores every configuration against the truth (:mod:`btfrig.tradeoff.evaluate`), checks the settle
+rows on the emulated devices, and writes the table, figures, report and recommendation
+(:mod:`btfrig.tradeoff.results`). Before measuring it says how much work there is and how long it
+should take; everything measured is cached in ``OUT/cache`` and reused by a later run.
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from btfrig.core.directions import direction_table
+from btfrig.core.errors import InputError
+from btfrig.tradeoff.knobs import Config, Knobs, build_knobs, joint_configs, one_knob_configs
+from btfrig.tradeoff.measure import SETTLED, ImageCache, digest, dir_key, since_key
+
+
+class StudyError(InputError):
+    """A job a trade-off study cannot run on (no simulated scene, nothing reachable)."""
+
+
+@dataclass
+class StudyOptions:
+    quick: bool = False
+    budget_h: float | None = None
+    target_mae: float | None = None
+    workers: int | None = None
+    scheduler: str | None = None
+    joint: int | None = None            # configurations of the joint grid (default 5 quick, 24)
+    eval_views: int | None = None       # evaluation views (default 4 quick, 8)
+    eval_lights: int | None = None      # lights per evaluation view (default 24 quick, 48)
+    settle_check_steps: int | None = None   # emulated steps per settle value (default 12 quick, 36)
+    plan_budget_s: float = 0.5
+    seed: int = 0
+    dry_run: bool = False
+    progress: bool = True
+
+    def resolved(self) -> "StudyOptions":
+        q = self.quick
+        return StudyOptions(**{**asdict(self),
+                               "joint": self.joint if self.joint is not None else (5 if q else 24),
+                               "eval_views": self.eval_views or (4 if q else 8),
+                               "eval_lights": self.eval_lights or (24 if q else 48),
+                               "settle_check_steps": (self.settle_check_steps if self.settle_check_steps is not None
+                                                      else (12 if q else 36))})
+
+
+def refine_available() -> bool:
+    """Whether rectification offers registration refinement (``rectify_scan(..., refine=True)``).
+
+    The hook for the refinement knob: when rectify grows the option, the study sweeps it."""
+    from btfrig.rectify.scan import rectify_scan
+
+    return "refine" in inspect.signature(rectify_scan).parameters
+
+
+def calib_available() -> bool:
+    """Whether this btfrig can run a camera calibration from simulated board poses (the
+    calibration-effort knob; not yet: the rows are left out and the report says so)."""
+    return False
+
+
+def note(msg: str, quiet: bool = False) -> None:
+    if not quiet:
+        print(f"btfrig tradeoff: {msg}", file=sys.stderr)
+
+
+@dataclass
+class Prepared:
+    """What one configuration needs measured, and its plan."""
+
+    knob: str
+    cfg: Config
+    label: str
+    schedule: object
+    plan: dict
+    vd: np.ndarray
+    ld: np.ndarray
+    cap_key: str
+    rect_key: str
+    exposure: dict
+    pairs: list = field(default_factory=list)        # [v, l, wait s, since key] to measure
+    views_present: list = field(default_factory=list)
+    adaptive: bool = False
+    passes: list = field(default_factory=list)
+    result: dict = field(default_factory=dict)
+
+
+def _bracket_max(exposure) -> float:
+    return float(exposure.max_s if exposure.mode == "auto" else max(exposure.bracket_s))
+
+
+class Study:
+    def __init__(self, job, out: Path, opts: StudyOptions):
+        from btfrig.tradeoff.evaluate import eval_design, perfect_white
+        from btfrig.tradeoff.timing import Planner
+
+        self.job = job
+        self.out = Path(out)
+        self.opts = opts.resolved()
+        self.notes: list[str] = []
+        if job.scene is None:
+            raise StudyError(f"{job.path}: a trade-off study needs a simulated scene (the job's `scene`): it "
+                             "measures every configuration against the simulator's truth")
+        scene = job.scene
+        if not scene.has("vibration_blur"):
+            scene = scene.with_effects(list(scene.effects) + ["vibration_blur"])
+            v = scene.vibration
+            self.notes.append(f"the scene lists no vibration_blur; the study simulates it (amplitude "
+                              f"{v.amplitude_px:g} px at {v.frequency_hz:g} Hz, 1 % after {v.settle_s:g} s) so that "
+                              "settle time costs accuracy as on a real rig")
+        self.scene = scene
+        self.scene_doc = scene.model_dump(mode="json")
+        self.scene_key = digest(self.scene_doc)
+        self.cache_dir = self.out / "cache"
+        self.cache = ImageCache(self.cache_dir / "images")
+        self.knobs: Knobs = build_knobs(job.schedule, self.opts.quick, refine_available(), calib_available())
+        self.notes += self.knobs.notes
+        views, lights = job.schedule.tables()
+        self.max_view_theta = max(d.theta_deg for d in views)
+        self.max_light_theta = max(d.theta_deg for d in lights)
+        self.eval_views, self.eval_lights = eval_design(self.max_view_theta, self.max_light_theta,
+                                                        self.opts.eval_views, self.opts.eval_lights, self.opts.seed)
+        self.res_ref = max(self.knobs.resolutions)
+        self.white = perfect_white(scene)
+        self.planner = Planner(job.rig, job.timing, self.cache_dir / "plans", self.opts.plan_budget_s)
+        self.configs = [(k, c) for k, c in one_knob_configs(self.knobs)] + \
+                       [("joint", c) for c in joint_configs(self.knobs, self.opts.joint, self.opts.seed,
+                                                            hold=("bracket",) if self.opts.quick else ())]
+        self.costs: dict = {}
+
+    # ------------------------------------------------------------------ preparing
+    def label(self, knob: str, cfg: Config) -> str:
+        k = self.knobs
+        if knob == "job":
+            return "job's settings"
+        parts = {"sampling": k.samplings[cfg.sampling].label, "bracket": cfg.bracket,
+                 "settle": f"settle x {cfg.settle:g}", "resolution": f"{cfg.resolution_px} px",
+                 "refine": f"refine {'on' if cfg.refine else 'off'}", "calib": f"{cfg.calib_poses} poses",
+                 "model": cfg.model_label}
+        if knob != "joint":
+            return parts[knob]
+        base = k.base
+        diff = [parts[n] for n, a, b in (("sampling", cfg.sampling, base.sampling), ("bracket", cfg.bracket, base.bracket),
+                                         ("settle", cfg.settle, base.settle),
+                                         ("resolution", cfg.resolution_px, base.resolution_px),
+                                         ("refine", cfg.refine, base.refine), ("calib", cfg.calib_poses, base.calib_poses),
+                                         ("model", cfg.model_label, base.model_label)) if a != b]
+        return ", ".join(diff) or "job's settings"
+
+    def prepare(self, knob: str, cfg: Config) -> Prepared:
+        from btfrig.tradeoff.evaluate import needed_views
+
+        sch = self.knobs.schedule_of(cfg)
+        samp = self.knobs.samplings[cfg.sampling]
+        exposure = sch.exposure
+        p = Prepared(knob, cfg, self.label(knob, cfg), sch, {}, np.zeros((0, 2)), np.zeros((0, 2)),
+                     digest(exposure.model_dump(mode="json")),
+                     digest({"res": cfg.resolution_px, "refine": cfg.refine, "calib": cfg.calib_poses}),
+                     exposure.model_dump(mode="json"), adaptive=samp.adaptive)
+        views, lights = sch.tables()
+        p.vd, p.ld = direction_table(views), direction_table(lights)
+        p.views_present = list(range(len(views)))
+        if samp.adaptive:
+            return p                           # measured pass by pass
+        p.plan = self.planner.plan(sch, cfg.settle)
+        if not p.plan["steps"]:
+            raise StudyError(f"{self.job.path}: sampling {samp.label!r}: no step is reachable on the rig")
+        need = set(int(v) for v in needed_views(p.vd, self.eval_views))
+        bmax = _bracket_max(exposure)
+        delay = self.scene.vibration.capture_delay_s
+        for v, l, wait in p.plan["steps"]:
+            if int(v) in need:
+                p.pairs.append([int(v), int(l), float(wait), since_key(self.scene, wait + delay, bmax)])
+        present = sorted({int(v) for v, _, _ in p.plan["steps"]})
+        p.views_present = present
+        return p
+
+    # ------------------------------------------------------------------ measuring
+    def missing_tasks(self, items: list[Prepared]) -> list[dict]:
+        """Measurement tasks (one per view) for what ``items`` need and the cache lacks. Within a
+        view, the lights of one bracket that need the same rectifications (and one wait each)
+        share a scan folder; every bracket of a light is exposed from one render."""
+        per_view: dict[str, dict] = {}
+        for p in items:
+            rect = {"rect_key": p.rect_key, "resolution_px": p.cfg.resolution_px, "refine": p.cfg.refine,
+                    "camera": None}
+            for v, l, wait, sk in p.pairs:
+                view, light = p.vd[v], p.ld[l]
+                pv = per_view.setdefault(dir_key(view), {"view": [float(view[0]), float(view[1])], "caps": {}})
+                cap = pv["caps"].setdefault(p.cap_key, {"exposure": p.exposure, "rects": {}, "need": {}})
+                cap["rects"][p.rect_key] = rect
+                lk = dir_key(light)
+                n = cap["need"].setdefault((lk, sk), {"light": [float(light[0]), float(light[1])],
+                                                      "wait": float(wait), "rects": set()})
+                n["rects"].add(p.rect_key)
+        tasks = []
+        for vk, pv in sorted(per_view.items()):
+            folders = []
+            for cap_key, cap in sorted(pv["caps"].items()):
+                have = {rk: set(self.cache.entries(self.scene_key, cap_key, rk, pv["view"])) for rk in cap["rects"]}
+                groups: dict[tuple, dict[str, list]] = {}
+                for (lk, sk), n in sorted(cap["need"].items()):
+                    todo = tuple(sorted(rk for rk in n["rects"] if (lk, sk) not in have[rk]))
+                    if todo:
+                        groups.setdefault(todo, {}).setdefault(lk, []).append(
+                            [n["light"][0], n["light"][1], n["wait"], sk])
+                for rks, by_light in sorted(groups.items()):
+                    depth = max(len(x) for x in by_light.values())
+                    for j in range(depth):          # one folder per wait variant of a light
+                        its = [x[j] for _, x in sorted(by_light.items()) if len(x) > j]
+                        folders.append({"cap_key": cap_key, "exposure": cap["exposure"], "items": its,
+                                        "rectify": [cap["rects"][rk] for rk in rks]})
+            if folders:
+                tasks.append({"scene": self.scene_doc, "scene_key": self.scene_key, "view": pv["view"],
+                              "cache": str(self.cache.root), "folders": folders})
+        return tasks
+
+    def run_tasks(self, run, fn, tasks: list[dict], what: str) -> list[dict]:
+        from btfrig.pipeline import progress_bar
+
+        results: list[dict | None] = [None] * len(tasks)
+        if not tasks:
+            return []
+        with progress_bar(len(tasks), what, self.opts.progress) as advance:
+            for i, res in run(fn, tasks):
+                results[i] = res
+                advance()
+        return results  # type: ignore[return-value]
+
+    def truth_tasks(self) -> list[dict]:
+        out = []
+        for e, (v, ls) in enumerate(zip(self.eval_views, self.eval_lights)):
+            path = self.truth_path(e)
+            if not path.exists():
+                out.append({"scene": self.scene_doc, "scene_key": self.scene_key, "view": v.tolist(),
+                            "lights": ls.tolist(), "resolution_px": self.res_ref, "path": str(path)})
+        return out
+
+    def truth_path(self, e: int) -> Path:
+        key = digest([self.scene_key, self.eval_views[e].tolist(), self.eval_lights[e].tolist(), self.res_ref])
+        return self.cache_dir / "truth" / f"{key}.npy"
+
+    # ------------------------------------------------------------------ cost estimate
+    def calibrate(self, tasks: list[dict]) -> dict:
+        """Seconds per render, frame and rectified image, from the first measurement task run here
+        (its images are real: they go to the cache like any other)."""
+        from btfrig.tradeoff.measure import measure_view
+
+        if not tasks:
+            return {"render_s": 0.0, "frame_s": 0.0, "rectify_s": 0.0, "truth_s": 0.0}
+        t = tasks.pop(0)
+        res = measure_view(t)
+        renders = max(res["renders"], 1)
+        frames = max(res["frames"], 1)
+        # frames within a task share a render: split the capture time by a frame's share
+        # measured as the extra time of a second bracket exposure (about one frame's sensor + DNG)
+        frame_s = res["capture_s"] / (renders + frames) if frames > renders else res["capture_s"] / (2 * frames)
+        render_s = max(res["capture_s"] - frame_s * frames, 0.0) / renders
+        rect = sum(len(f["items"]) * len(f["rectify"]) for f in t["folders"])
+        return {"render_s": render_s, "frame_s": frame_s, "rectify_s": res["rectify_s"] / max(rect, 1),
+                "truth_s": None}
+
+    def estimate(self, tasks: list[dict], truth: list[dict], costs: dict, n_adaptive_images: int,
+                 n_eval: int) -> dict:
+        renders = frames = rect = 0
+        for t in tasks:
+            lights = set()
+            for f in t["folders"]:
+                exp = f["exposure"]
+                n = len(exp["bracket_s"]) if exp.get("mode", "fixed") == "fixed" else 4
+                frames += n * len(f["items"])
+                rect += len(f["items"]) * len(f["rectify"])
+                lights |= {(it[0], it[1]) for it in f["items"]}
+            renders += len(lights)
+        truth_images = sum(len(t["lights"]) for t in truth)
+        per_image = costs["render_s"] + 3 * costs["frame_s"] + costs["rectify_s"]
+        core_s = (renders * costs["render_s"] + frames * costs["frame_s"] + rect * costs["rectify_s"]
+                  + truth_images * costs["render_s"] + n_adaptive_images * per_image + n_eval * 2.0)
+        workers = self.workers
+        return {"renders": renders, "frames": frames, "rectified": rect, "truth_images": truth_images,
+                "adaptive_images": n_adaptive_images, "evaluations": n_eval, "cpu_s": core_s,
+                "wall_s": core_s / max(1, workers) + self.settle_check_estimate(costs), "workers": workers}
+
+    def settle_check_estimate(self, costs: dict) -> float:
+        n = self.opts.settle_check_steps * len(self.knobs.settles)
+        return n * (costs["render_s"] + 3 * costs["frame_s"] + costs["rectify_s"] + 0.3)
+
+    @property
+    def workers(self) -> int:
+        import os
+
+        return 1 if self.opts.scheduler is None and (self.opts.workers or os.cpu_count() or 1) <= 1 else \
+            (self.opts.workers or os.cpu_count() or 1)
+
+    # ------------------------------------------------------------------ adaptive
+    def run_adaptive(self, run, p: Prepared) -> None:
+        from btfrig.adaptive import AdaptivePass, adaptive_passes, pass_schedule
+
+        sch = p.schedule
+        spec = sch.adaptive
+        bmax = _bracket_max(sch.exposure)
+        delay = self.scene.vibration.capture_delay_s
+        nv, nl = len(p.vd), len(p.ld)
+        allowed = np.zeros((nv, nl), bool)
+        full = sch.model_copy(update={"adaptive": None})
+        for v, l, _ in self.planner.plan(full, p.cfg.settle)["steps"]:
+            allowed[int(v), int(l)] = True
+        plans: list[dict] = []
+
+        def measure(index: int, pairs):
+            ps = pass_schedule(sch, pairs, index)
+            plan = self.planner.plan(ps, p.cfg.settle)
+            plans.append(plan)
+            pp = Prepared(p.knob, p.cfg, p.label, ps, plan, p.vd, p.ld, p.cap_key, p.rect_key, p.exposure)
+            # the pass schedule keeps the domain's tables, so its indices are the domain's
+            pp.pairs = [[int(v), int(l), float(w), since_key(self.scene, w + delay, bmax)] for v, l, w in plan["steps"]]
+            p.pairs.extend(pp.pairs)
+            self.run_tasks(run, _measure, self.missing_tasks([pp]), f"adaptive pass {index}")
+            got = {}
+            for v, l, _, sk in pp.pairs:
+                hit = self.cache.entries(self.scene_key, p.cap_key, p.rect_key, p.vd[v]).get((dir_key(p.ld[l]), sk))
+                if hit is not None:
+                    got[(v, l)] = self.cache.load(hit[0])["images"][hit[1]]
+            return got
+
+        first = sch.first_pass_pairs()
+        _, measured, passes = adaptive_passes(spec, p.vd, p.ld, first, measure, allowed=allowed)
+        p.passes = [{"images": len(a.pairs), "planned_s": pl["estimated_s"], "estimate_max": a.estimate_max,
+                     "estimate_s": a.seconds.get("estimate", 0.0)} for a, pl in zip(passes, plans)]
+        p.plan = {"estimated_s": sum(pl["estimated_s"] for pl in plans),
+                  "steps": [s for pl in plans for s in pl["steps"]], "bracket": plans[0]["bracket"],
+                  "unreachable": 0}
+        p.views_present = list(range(nv))
+        del AdaptivePass, measured
+
+    # ------------------------------------------------------------------ the study
+    def run(self) -> dict:
+        from btfrig.tradeoff.evaluate import evaluate
+        from btfrig.tradeoff.parallel import task_runner
+        from btfrig.tradeoff.results import write_results
+
+        t_start = time.perf_counter()
+        quiet = not self.opts.progress
+        note(f"{len(self.configs)} configurations ({sum(1 for k, _ in self.configs if k != 'joint')} one knob at a "
+             f"time, {sum(1 for k, _ in self.configs if k == 'joint')} joint) of {self.job.path.name} on scene "
+             f"{self.scene.name!r}; planning their nights", quiet)
+        prepared = [self.prepare(k, c) for k, c in self.configs]
+        static = [p for p in prepared if not p.adaptive]
+        adaptive = [p for p in prepared if p.adaptive]
+        tasks = self.missing_tasks(static)
+        truth = self.truth_tasks()
+        n_adapt = sum(p.schedule.adaptive.images for p in adaptive)
+        with task_runner(self.opts.workers, self.opts.scheduler) as run:
+            costs = self.calibrate(tasks) if not self.opts.dry_run else self.calibrate(list(tasks[:1]))
+            self.costs = costs
+            est = self.estimate(tasks, truth, costs, n_adapt, len(prepared))
+            note(f"to measure: {est['renders']} renders, {est['frames']} raw frames, {est['rectified']} rectified images, "
+                 f"{est['truth_images']} truth images, adaptive scans of {n_adapt} images, {est['evaluations']} "
+                 f"evaluations; about {est['wall_s'] / 60:.1f} min on {est['workers']} worker(s) (measured here: "
+                 f"render {costs['render_s']:.2f} s, frame {costs['frame_s']:.2f} s, rectify {costs['rectify_s']:.2f} s "
+                 "per image); cached work is skipped", quiet)
+            if self.opts.dry_run:
+                return {"estimate": est, "configurations": len(prepared), "notes": self.notes}
+            self.run_tasks(run, _truth, truth, "truth")
+            self.run_tasks(run, _measure, tasks, "measure")
+            for p in adaptive:
+                self.run_adaptive(run, p)
+            check = self.settle_check(run)
+            eval_tasks = [self.eval_task(p) for p in prepared]
+            for p, res in zip(prepared, self.run_tasks(run, evaluate, eval_tasks, "evaluate")):
+                p.result = res
+        rows = [self.row(p) for p in prepared]
+        summary = write_results(self, rows, check, time.perf_counter() - t_start)
+        return summary
+
+    def eval_task(self, p: Prepared) -> dict:
+        return {"view_dirs": p.vd.tolist(), "light_dirs": p.ld.tolist(), "pairs": [[v, l, sk] for v, l, _, sk in p.pairs],
+                "views_present": p.views_present, "cache": str(self.cache.root), "scene_key": self.scene_key,
+                "cap_key": p.cap_key, "rect_key": p.rect_key, "method": p.cfg.method, "k": p.cfg.k,
+                "clusters": p.cfg.clusters, "eval_views": self.eval_views.tolist(),
+                "eval_lights": self.eval_lights.tolist(),
+                "truth": [str(self.truth_path(e)) for e in range(len(self.eval_views))], "white": self.white}
+
+    def row(self, p: Prepared) -> dict:
+        r = p.result
+        cfg = p.cfg
+        n_images = len(p.plan["steps"])
+        night = float(p.plan["estimated_s"])
+        if p.exposure.get("mode") == "auto" and r.get("frames_mean") is not None:
+            night += self.planner.metered_correction_s(p.plan, r["frames_mean"], r["exposure_sum_s_mean"])
+        n_views = len({s[0] for s in p.plan["steps"]}) or 1
+        rect_s = r.get("rectify_s_mean") or 0.0
+        fit_s = r.get("fit_s", 0.0) * (n_views / r["fitted_views"] if r.get("fitted_views") else 1.0)
+        adaptive_s = sum(a.get("estimate_s", 0.0) for a in p.passes)
+        processing = n_images * rect_s + fit_s + adaptive_s
+        return {"knob": p.knob, "label": p.label, "key": cfg.key(), **asdict(cfg),
+                "sampling_label": self.knobs.samplings[cfg.sampling].label,
+                "images": n_images, "night_h": night / 3600.0, "processing_h": processing / 3600.0,
+                "hours": (night + processing) / 3600.0,
+                "mae": r["mae"], "mae_se": r["mae_se"], "reg_px": r.get("reg_px_mean"),
+                "dir_err_deg": r.get("dir_err_deg_mean"), "blurred": r.get("blurred_mean"),
+                "frames_per_image": r.get("frames_mean"), "measured_images": r["measured_images"],
+                "missing_images": r["missing_images"], "fitted_views": r.get("fitted_views"),
+                "passes": p.passes, "backend": "in-process simulated rig (planned waits)"}
+
+    # ------------------------------------------------------------------ settle on the devices
+    def settle_check(self, run) -> list[dict]:
+        """The settle rows on the emulated devices: the first steps of the job's planned night at
+        every settle factor, captured through the drivers and emulators (time scale of the job),
+        against the same steps on the in-process rig with the planned waits."""
+        n = self.opts.settle_check_steps
+        if not n:
+            return []
+        from btfrig import pipeline
+        from btfrig.acquisition.schedule import DirectionSet
+        from btfrig.formats.btfzarr import open_btf
+        from btfrig.sim.truth import truth_btf
+        from btfrig.tradeoff.timing import scaled_settle
+
+        base = self.knobs.schedule_of(self.knobs.base)
+        views, lights = base.tables()
+        vd, ld = direction_table(views), direction_table(lights)
+        out = []
+        check_dir = self.cache_dir / "settle-check"
+        bmax = _bracket_max(base.exposure)
+        delay = self.scene.vibration.capture_delay_s
+        for factor in self.knobs.settles:
+            plan = self.planner.plan(base, factor)
+            steps = plan["steps"][:n]
+            pairs = sorted({(int(v), int(l)) for v, l, _ in steps})
+            sch = base.model_copy(update={
+                "name": f"{base.name}-settle-check"[:200],
+                "views": DirectionSet(kind="list", directions=[tuple(x) for x in vd.tolist()]),
+                "lights": DirectionSet(kind="list", directions=[tuple(x) for x in ld.tolist()]),
+                "pairs": pairs, "specular": None, "adaptive": None})
+            rig = scaled_settle(self.job.rig, factor)
+            folder_path = check_dir / f"settle-{factor:g}-{digest([self.scene_key, pairs, rig.model_dump(mode='json')])}"
+            t0 = time.perf_counter()
+            if not (folder_path / "btf.zarr").exists():
+                import shutil
+
+                shutil.rmtree(folder_path, ignore_errors=True)
+                splan = pipeline.plan_schedule(rig, sch, self.job.timing, budget_s=self.opts.plan_budget_s)
+                folder = pipeline.create_planned_scan(folder_path, splan, sch, rig, scene=self.scene,
+                                                      what="settle check", time_scale=self.job.executor.time_scale,
+                                                      executor={"retries": 2, "backoff_s": 0.2})
+                pipeline.scan(folder, progress=self.opts.progress)
+                pipeline.rectify(folder, progress=False)
+                for sub in ("raw", "hdr"):
+                    shutil.rmtree(folder_path / sub, ignore_errors=True)
+            from btfrig.formats.scan import ScanFolder
+
+            folder = ScanFolder(folder_path)
+            emu = open_btf(folder.btf_path, allow_sparse=True)
+            from btfrig.tradeoff.measure import _blurred_fractions_all
+
+            blurred_emu = _blurred_fractions_all(folder)
+            from btfrig.tradeoff.measure import capture_records
+
+            planned_wait = {(int(v), int(l)): float(w) for v, l, w in steps}
+            first = [(k, r) for k, r in capture_records(folder).items() if k[2] == 0 and r.get("since_move_s") is not None]
+            overhead = [float(r["since_move_s"]) - planned_wait.get(k[:2], 0.0) for k, r in first]
+            # the same steps on the in-process rig, with the planned waits
+            pp = Prepared("settle", Config(settle=factor, resolution_px=self.knobs.base.resolution_px), "", base,
+                          plan, vd, ld, digest(base.exposure.model_dump(mode="json")),
+                          digest({"res": self.knobs.base.resolution_px, "refine": False, "calib": 0}),
+                          base.exposure.model_dump(mode="json"))
+            pp.pairs = [[int(v), int(l), float(w), since_key(self.scene, w + delay, bmax)] for v, l, w in steps]
+            self.run_tasks(run, _measure, self.missing_tasks([pp]), f"settle x {factor:g} in-process")
+            errs_emu, errs_inp, blur_inp = [], [], []
+            by_view: dict[int, list] = {}
+            for v, l, _, sk in pp.pairs:
+                by_view.setdefault(v, []).append((l, sk))
+            for v, items in by_view.items():
+                ls = [l for l, _ in items]
+                truth = truth_btf(self.scene, [views[v]], [lights[l] for l in ls], self.knobs.base.resolution_px)[0]
+                entries = self.cache.entries(self.scene_key, pp.cap_key, pp.rect_key, vd[v])
+                for j, (l, sk) in enumerate(items):
+                    if emu.measured is None or emu.measured[v, l]:
+                        errs_emu.append(_mae(truth[j], np.asarray(emu.btf[v, l], np.float32), self.white))
+                    hit = entries.get((dir_key(ld[l]), sk))
+                    if hit is not None:
+                        arr = self.cache.load(hit[0])
+                        errs_inp.append(_mae(truth[j], arr["images"][hit[1]], self.white))
+                        blur_inp.append(float(arr["blurred"][hit[1]]))
+            out.append({"settle": factor, "steps": len(steps), "seconds": round(time.perf_counter() - t0, 2),
+                        "emulated": {"mae": float(np.mean(errs_emu)) if errs_emu else None,
+                                     "blurred": float(np.mean(list(blurred_emu.values()))) if blurred_emu else 0.0,
+                                     "images": len(errs_emu),
+                                     "overhead_s": float(np.median(overhead)) if overhead else None},
+                        "capture_delay_s": delay,
+                        "in_process": {"mae": float(np.mean(errs_inp)) if errs_inp else None,
+                                       "blurred": float(np.mean(blur_inp)) if blur_inp else 0.0,
+                                       "images": len(errs_inp)}})
+        return out
+
+
+def _mae(truth: np.ndarray, est: np.ndarray, white: float) -> float:
+    from btfrig.models.metrics import linear_rgb_to_lab
+
+    d = linear_rgb_to_lab(truth, white) - linear_rgb_to_lab(est, white)
+    return float(np.sqrt(np.sum(d * d, axis=-1)).mean())
+
+
+def _measure(task: dict) -> dict:
+    from btfrig.tradeoff.measure import measure_view
+
+    return measure_view(task)
+
+
+def _truth(task: dict) -> dict:
+    from btfrig.tradeoff.measure import truth_view
+
+    return truth_view(task)
+
+
+def parse_hours(text: str) -> float:
+    """``6h``, ``90m``, ``1.5h``, ``3600s`` or a bare number of hours -> hours."""
+    t = str(text).strip().lower()
+    unit = 1.0
+    for suffix, factor in (("h", 1.0), ("m", 1 / 60), ("s", 1 / 3600)):
+        if t.endswith(suffix):
+            t, unit = t[:-1], factor
+            break
+    try:
+        x = float(t) * unit
+    except ValueError:
+        raise InputError(f"--budget {text!r}: expected a duration such as 6h, 90m or 3600s") from None
+    if not (math.isfinite(x) and x > 0):
+        raise InputError(f"--budget {text!r}: must be a positive duration")
+    return x
+
+
+def run_study(job_path: Path, out: Path, opts: StudyOptions) -> dict:
+    """Run (or, with ``opts.dry_run``, estimate) the trade-off study of a job; see the module
+    docstring. Returns the summary written to ``OUT/tradeoff.json``."""
+    from btfrig.job import load_job
+
+    job = load_job(job_path)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    return Study(job, out, opts).run()

@@ -1,0 +1,73 @@
+"""The time axis of a trade-off study: the planner's estimate of the night on the job's rig.
+
+Every configuration's night is planned by the planner the scan would use
+(:func:`btfrig.pipeline.plan_schedule`: kinematics, motion model, step order, capture timing of
+the job's ``[timing]``) on the job's rig config with every joint's settle time scaled by the
+configuration's settle factor. A metered bracket is planned with the planner's assumption (three
+frames about the meter exposure) and then corrected by the frames and exposure time the meter
+actually took in the simulated scan. Plans are cached by what they depend on.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from btfrig.tradeoff.measure import digest
+
+
+def scaled_settle(cfg, factor: float):
+    """A copy of a rig config with every joint's settle time multiplied by ``factor``."""
+    upd = {}
+    if cfg.gantry is not None:
+        upd["gantry"] = cfg.gantry.model_copy(update={"axes": [
+            a.model_copy(update={"settle_s": a.settle_s * factor}) for a in cfg.gantry.axes]})
+    if cfg.servos is not None:
+        upd["servos"] = cfg.servos.model_copy(update={"servos": [
+            s.model_copy(update={"settle_s": s.settle_s * factor}) for s in cfg.servos.servos]})
+    return cfg.model_copy(update=upd)
+
+
+class Planner:
+    """Plans (cached in ``root``) of schedules on the job's rig at a settle factor."""
+
+    def __init__(self, rig, timing, root: Path, budget_s: float = 0.5):
+        self.rig = rig
+        self.timing = timing
+        self.root = Path(root)
+        self.budget_s = budget_s
+        self.planned = 0
+
+    def plan(self, schedule, settle: float) -> dict:
+        """``{"estimated_s", "breakdown", "steps": [[view, light, settle_s], ...] (plan order),
+        "unreachable", "bracket"}`` of the schedule's steps (an adaptive one: its first pass)."""
+        from btfrig.pipeline import plan_schedule
+
+        key = digest([self.rig.model_dump(mode="json"), self.timing.model_dump(mode="json"),
+                      schedule.model_dump(mode="json"), round(float(settle), 6), self.budget_s])
+        path = self.root / f"{key}.json"
+        if path.is_file():
+            try:
+                return json.loads(path.read_text())
+            except (OSError, ValueError):
+                pass
+        plan = plan_schedule(scaled_settle(self.rig, settle), schedule, self.timing, budget_s=self.budget_s)
+        self.planned += 1
+        doc = {"estimated_s": float(plan.estimated_s), "breakdown": {k: float(v) for k, v in plan.breakdown.items()},
+               "steps": [[p.step.view_index, p.step.light_index, float(p.settle_s)] for p in plan.order],
+               "unreachable": len(plan.unreachable), "bracket": schedule.exposure.planning_bracket(),
+               "planning_s": float(plan.planning_s)}
+        self.root.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+        tmp.write_text(json.dumps(doc))
+        os.replace(tmp, path)
+        return doc
+
+    def metered_correction_s(self, plan: dict, frames_mean: float, exposure_sum_mean: float) -> float:
+        """Seconds to add to a metered plan: the frames and exposure the meter took on average
+        against the planning bracket's."""
+        planned = plan["bracket"]
+        per_step = (exposure_sum_mean - sum(planned)) + (frames_mean - len(planned)) * (
+            self.timing.readout_s + self.timing.io_s)
+        return len(plan["steps"]) * per_step

@@ -1,0 +1,222 @@
+"""btfrig tradeoff on a tiny configuration: the sweep runs, its table is well formed, the
+recommendation respects the budget or target it was given on that table, the job file it writes
+validates and plans; the adaptive scan adds its steps where the error estimate is largest (one
+known highlight region) and runs through `btfrig scan` pass by pass."""
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from btfrig.acquisition.schedule import Schedule, uniform_hemisphere
+from btfrig.models.sampling import choose_pairs, estimate_errors, light_spacing_deg
+from btfrig.sim.scene import Scene
+from btfrig.sim.truth import truth_btf
+from btfrig.tradeoff.results import pareto_front, recommend, to_toml, write_recommendation
+from btfrig.tradeoff.study import Study, StudyOptions, parse_hours
+from conftest import ROOT
+
+from btfrig.cli import main
+from btfrig.core.directions import Direction, direction_table, dirs_to_vectors, spread_subset
+from btfrig.job import load_job
+
+SCENE = {"name": "tradeoff-tiny", "seed": 3, "effects": ["specular", "sensor_noise", "saturation"],
+         "sample": {"size_mm": [40.0, 40.0], "material": {
+             "specular": 0.15, "roughness": 0.3,
+             "diffuse": {"kind": "blobs", "base": [0.6, 0.45, 0.3], "alt": [0.2, 0.3, 0.5], "scale_mm": 6.0}}},
+         "camera": {"resolution": [240, 240], "focal_px": 1400.0, "distance_mm": 600.0}}
+SCHEDULE = {"name": "tiny", "views": {"kind": "rings", "theta_deg": [0.0, 40.0], "n_phi": [1, 2]},
+            "lights": {"kind": "rings", "theta_deg": [7.5, 45.0], "n_phi": [1, 2], "phi0_deg": 30.0},
+            "exposure": {"bracket_s": [0.01, 0.04, 0.16]}, "output": {"resolution_px": 8, "dtype": "float32"}}
+
+
+def write_job(folder: Path, schedule: dict = SCHEDULE, scene: dict = SCENE) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "scene.toml").write_text(to_toml(scene))
+    (folder / "schedule.toml").write_text(to_toml(schedule))
+    (folder / "job.toml").write_text(to_toml({"rig": str(ROOT / "configs" / "sim-rig.toml"),
+                                              "schedule": "schedule.toml", "scene": "scene.toml",
+                                              "executor": {"time_scale": 50.0, "retries": 1, "backoff_s": 0.1,
+                                                           "min_free_mb": 10.0, "plan_budget_s": 0.2}}))
+    return folder / "job.toml"
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    """A tiny study: a few values of each knob, measured for real on the simulated rig."""
+    out = tmp_path_factory.mktemp("tradeoff")
+    job = load_job(write_job(out / "job"))
+    opts = StudyOptions(quick=True, joint=2, eval_views=2, eval_lights=6, settle_check_steps=2, workers=1,
+                        progress=False, budget_h=1.0)
+    s = Study(job, out / "out", opts)
+    k = s.knobs
+    keep = {"job", "lights-1/2", "adaptive", "regular"}
+    k.samplings = {n: v for n, v in k.samplings.items() if n in keep}
+    k.brackets = {n: v for n, v in k.brackets.items() if n in ("job", "fixed-1")}
+    k.models = [m for m in k.models if m[0] in ("measured", "pca-rf")][:2]
+    from btfrig.tradeoff.knobs import joint_configs, one_knob_configs
+
+    s.configs = one_knob_configs(k) + [("joint", c) for c in joint_configs(k, 2, 0, hold=("bracket",))]
+    summary = s.run()
+    return s, summary
+
+
+@pytest.mark.slow
+def test_the_sweep_runs_and_its_table_is_well_formed(study):
+    s, summary = study
+    rows = summary["rows"]
+    assert len(rows) == len(s.configs) >= 8
+    knobs = {r["knob"] for r in rows}
+    assert {"job", "sampling", "bracket", "settle", "resolution", "model"} <= knobs
+    for r in rows:
+        assert r["images"] > 0 and r["night_h"] > 0 and r["hours"] >= r["night_h"]
+        assert math.isfinite(r["mae"]) and r["mae"] > 0 and r["mae_se"] >= 0
+        assert r["missing_images"] == 0 and r["measured_images"] > 0
+    job = next(r for r in rows if r["knob"] == "job")
+    half = next(r for r in rows if r["sampling"] == "lights-1/2" and r["knob"] == "sampling")
+    one = next(r for r in rows if r["bracket"] == "fixed-1" and r["knob"] == "bracket")
+    assert half["images"] < job["images"] and half["night_h"] < job["night_h"]
+    assert one["night_h"] < job["night_h"]          # one exposure a step instead of three
+    # the registration is judged against the truth: sub-pixel on this scene
+    assert 0 < job["reg_px"] < 1.0 and job["dir_err_deg"] < 1.0
+    # settle x 0.25 exposes while the camera rings, the job's settle times mostly do not
+    short = next(r for r in rows if r["knob"] == "settle")
+    assert short["blurred"] > job["blurred"]
+    with open(Path(summary["csv"])) as f:
+        table = list(csv.DictReader(f))
+    assert len(table) == len(rows) and float(table[0]["mae"]) == pytest.approx(rows[0]["mae"])
+    doc = json.loads((s.out / "tradeoff.json").read_text())
+    assert doc["job_row"] == job["key"] and set(doc["pareto_front"]) <= {r["key"] for r in rows}
+    for f in summary["figures"]:
+        assert Path(f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    report = (s.out / "report.md").read_text()
+    assert "## Pareto front" in report and "## Recommendation" in report and "## Settle time" in report
+    front = pareto_front(rows)
+    for r in rows:                         # nothing beats a front row on both axes
+        for f in front:
+            assert not (r["hours"] < f["hours"] and r["mae"] < f["mae"])
+    # the settle rows on the emulated devices: the images were captured and scored
+    assert [c["settle"] for c in summary["settle_check"]] == s.knobs.settles
+    assert all(c["emulated"]["images"] > 0 and c["emulated"]["mae"] > 0 for c in summary["settle_check"])
+
+
+@pytest.mark.slow
+def test_the_recommendation_respects_budget_and_target(study, tmp_path):
+    s, summary = study
+    rows = summary["rows"]
+    hours = sorted(r["hours"] for r in rows)
+    budget = hours[len(hours) // 2]
+    rec, _ = recommend(rows, budget, None)
+    assert rec["hours"] <= budget
+    assert all(r["mae"] >= rec["mae"] for r in rows if r["hours"] <= budget)
+    target = sorted(r["mae"] for r in rows)[len(rows) // 2]
+    rec, _ = recommend(rows, None, target)
+    assert rec["mae"] <= target
+    assert all(r["hours"] >= rec["hours"] for r in rows if r["mae"] <= target)
+    both, _ = recommend(rows, budget, target)
+    assert both is None or (both["hours"] <= budget and both["mae"] <= target)
+    none, why = recommend(rows, hours[0] / 2, None)
+    assert none is None and "cheapest" in why
+    # the run's own budget (1 h: every tiny night fits) picked the lowest error and wrote its job
+    assert summary["recommendation"]["mae"] == pytest.approx(min(r["mae"] for r in rows if r["hours"] <= 1.0))
+    job = load_job(summary["recommendation"]["path"])
+    assert job.scene is not None and job.schedule.output.resolution_px in s.knobs.resolutions
+
+
+@pytest.mark.slow
+def test_the_written_job_file_validates_and_plans(study, tmp_path, capsys):
+    s, summary = study
+    row = next(r for r in summary["rows"] if r["knob"] == "settle")       # settle changed: a rig file too
+    rec = write_recommendation(s, row, "test", tmp_path)
+    path = Path(rec["path"])
+    job = load_job(path)
+    assert job.rig.gantry.axes[0].settle_s == pytest.approx(s.job.rig.gantry.axes[0].settle_s * row["settle"])
+    assert (tmp_path / "recommended-rig.toml").exists()
+    assert main(["plan", str(path), "--json"]) == 0
+    plan = json.loads(capsys.readouterr().out)
+    assert plan["steps"] == row["images"]
+    adaptive = next(r for r in summary["rows"] if r["sampling"] == "adaptive")
+    job = load_job(write_recommendation(s, adaptive, "test", tmp_path / "a")["path"])
+    assert job.schedule.adaptive is not None and job.schedule.adaptive.images == s.knobs.samplings["adaptive"].images
+
+
+def test_budget_parsing_and_toml_round_trip():
+    import tomllib
+
+    assert parse_hours("6h") == 6.0 and parse_hours("90m") == 1.5 and parse_hours("3600s") == 1.0
+    assert parse_hours("2") == 2.0
+    for bad in ("-1h", "soon", "nanh", "0"):
+        with pytest.raises(Exception):
+            parse_hours(bad)
+    doc = {"a": 1, "b": [1.5, 2.0], "t": {"x": "y", "n": {"z": True}}, "arr": [{"p": 1}, {"p": 2}], "skip": None}
+    back = tomllib.loads(to_toml(doc))
+    assert back == {k: v for k, v in doc.items() if v is not None}
+
+
+def test_the_adaptive_pass_goes_where_the_highlight_is():
+    """A glossy flat sample seen from one view: the first pass is regular; the pairs the next pass
+    adds crowd around the mirror direction (the one highlight region), and the error estimate is
+    largest there."""
+    scene = Scene.model_validate({"name": "highlight", "seed": 1, "effects": ["specular"],
+                                  "sample": {"material": {"specular": 0.5, "roughness": 0.2,
+                                                          "diffuse": {"kind": "constant", "base": [0.3, 0.3, 0.3]}}}})
+    views = [Direction(40.0, 0.0)]
+    lights = uniform_hemisphere(120, 80.0)
+    btf = truth_btf(scene, views, lights, 4)
+    vd, ld = direction_table(views), direction_table(lights)
+    measured = np.zeros((1, len(lights)), bool)
+    measured[0, spread_subset(ld, 12)] = True
+    est = estimate_errors(btf, measured, vd, ld)
+    chosen = choose_pairs(est, measured, ld, 8, 0.5 * light_spacing_deg(ld[measured[0]]))
+    # the highlight region: where the lobe (Blinn-Phong n = 48 about the mirror direction) gives
+    # more light than the diffuse albedo does
+    matte = truth_btf(scene.with_effects([]), views, lights, 4)
+    near = btf[0].mean(axis=(1, 2, 3)) > 2 * matte[0].mean(axis=(1, 2, 3))
+    mirror = Direction(40.0, 180.0).unit()
+    assert np.degrees(np.arccos(dirs_to_vectors(ld[near]) @ mirror)).max() < 45.0 and 10 < near.sum() < 40
+    picked = np.array([l for _, l in chosen])
+    assert np.mean(near[picked]) >= 0.6, picked
+    assert np.argmax(est[0]) in np.flatnonzero(near)
+    assert est[0, near & ~measured[0]].mean() > 3 * est[0, ~near & ~measured[0]].mean()
+    # and where the reconstruction from the first pass is truly worst (the highlight smeared
+    # over the triangles around the one light that caught it)
+    from btfrig.models.metrics import default_white
+    from btfrig.models.sampling import reconstruct_domain
+
+    rec = reconstruct_domain(btf, measured, vd, ld)
+    from btfrig.models.metrics import linear_rgb_to_lab
+
+    white = default_white(btf)
+    err = np.linalg.norm(linear_rgb_to_lab(btf[0], white) - linear_rgb_to_lab(rec[0], white), axis=-1).mean(axis=(1, 2))
+    assert err[picked].mean() > 2.5 * err[~measured[0]].mean()
+
+
+@pytest.mark.slow
+def test_an_adaptive_scan_runs_pass_by_pass_and_resumes(tmp_path, capsys):
+    sched = {"name": "tiny-adaptive", "views": {"kind": "rings", "theta_deg": [0.0, 40.0], "n_phi": [1, 1]},
+             "lights": {"kind": "rings", "theta_deg": [15.0, 45.0], "n_phi": [3, 4], "phi0_deg": 30.0},
+             "exposure": {"bracket_s": [0.01, 0.04]}, "output": {"resolution_px": 8, "dtype": "float32"},
+             "adaptive": {"images": 8, "first_pass": 0.5, "passes": 2}}
+    job = write_job(tmp_path / "job", sched)
+    s = Schedule.model_validate(sched)
+    assert len(s.steps()) == 4                      # the first pass: 2 views x 2 regular lights
+    out = tmp_path / "scan"
+    assert main(["scan", str(job), "--out", str(out), "--json", "--quiet"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert [p["images"] for p in res["passes"]] == [4, 2, 2] and res["images"] == 8
+    state = json.loads((out / "adaptive.json").read_text())
+    pairs = [tuple(p) for q in state["passes"] for p in q["pairs"]]
+    assert len(set(pairs)) == 8 and all((out / f"pass-{i:02d}" / "btf.zarr").exists() for i in range(3))
+    from btfrig.formats.btfzarr import open_btf
+
+    data = open_btf(out / "btf.zarr", allow_sparse=True)
+    assert data.measured.sum() == 8 and np.isfinite(data.btf[data.measured]).all()
+    assert (out / "truth" / "btf.zarr").exists()
+    # a resume captures nothing again and ends where it was
+    assert main(["scan", "--resume", str(out), "--json", "--quiet"]) == 0
+    again = json.loads(capsys.readouterr().out)
+    assert again["images"] == 8
+    recs = [json.loads(line) for i in range(3) for line in (out / f"pass-{i:02d}" / "journal.jsonl").read_text().splitlines()]
+    assert len(recs) == 8
