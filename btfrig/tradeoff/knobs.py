@@ -13,7 +13,8 @@ bracket    1, 3, 5, 7 exposures spaced by the job's ratio around the job's middl
            metered (automatic) brackets
 settle     the rig's settle times x 0.25, 0.5, 1, 2 (vibration blur against waiting)
 resolution rectified texels per side: the job's x 1/4, 1/2, 1, 2
-refine     registration refinement on or off (when rectify offers it)
+refine     registration refinement (tag edge fitting and the per-image shift) on, as rectify
+           does by default, or off
 calib      calibration effort: board poses (when calibration offers it)
 model      the measured BTF direction-interpolated ([FH09] sec. 7.4), or a model fitted to it:
            PCA RF ([FH09] eq. 5) with k components, PTM RF (eq. 2), PCA BTF, LPCA BTF
@@ -52,7 +53,7 @@ class Config:
     bracket: str = "job"
     settle: float = 1.0
     resolution_px: int = 64
-    refine: bool = False
+    refine: bool = True             # rectify's edge and image refinement (its default)
     calib_poses: int = 0            # 0: the job's camera model (no calibration run here)
     method: str = "measured"
     k: int = 0                      # components (0: not applicable)
@@ -234,7 +235,7 @@ def build_knobs(schedule: Schedule, quick: bool, refine_available: bool, calib_a
         brackets=bracket_options(schedule.exposure, (1, 5) if quick else (1, 3, 5, 7)),
         settles=[0.25, 1.0] if quick else [0.25, 0.5, 1.0, 2.0],
         resolutions=resolutions,
-        refine=[False, True] if refine_available else [False],
+        refine=[True, False] if refine_available else [True],
         calib=[0, 5, 10, 20] if calib_available else [0],
         models=models)
     if not refine_available:

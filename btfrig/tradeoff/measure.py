@@ -181,7 +181,7 @@ def measure_view(task: dict) -> dict:
     from btfrig.core.config import validate_config
     from btfrig.core.directions import Direction
     from btfrig.pipeline import create_scan
-    from btfrig.rectify.scan import rectify_scan
+    from btfrig.rectify.scan import RectifyOptions, rectify_scan
     from btfrig.sim.rig import SimulatedRig
     from btfrig.sim.scene import Scene
 
@@ -239,9 +239,11 @@ def measure_view(task: dict) -> dict:
                 camera = CameraModel.from_dict(r["camera"] or man["camera_model"])
                 btf_path = work / f"{folder.root.name}-{r['rect_key']}.zarr"
                 t0 = time.perf_counter()
-                kwargs = {"refine": True} if r.get("refine") else {}
+                refine = bool(r.get("refine", True))
+                options = RectifyOptions(refine_edges=refine, refine_images=refine)
+                # one process: the study runs one task per core already
                 summary = rectify_scan(folder, camera, board, tuple(man["sample_size_mm"]), int(r["resolution_px"]),
-                                       "float32", out=btf_path, **kwargs)
+                                       "float32", out=btf_path, options=options, workers=1)
                 t_rect = time.perf_counter() - t0
                 out["rectify_s"] += t_rect
                 from btfrig.formats.btfzarr import open_btf

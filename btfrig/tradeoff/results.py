@@ -151,6 +151,8 @@ def write_recommendation(study, row: dict, why: str, out: Path) -> dict:
     fit = "" if cfg.method == "measured" else (
         f"# then fit: btfrig fit SCAN/btf.zarr --method {cfg.method}" + (f" --k {cfg.k}" if cfg.k else "") +
         (f" --clusters {cfg.clusters}" if cfg.clusters else "") + "\n")
+    if not cfg.refine:
+        fit = "# rectify: btfrig rectify SCAN --no-edge-refinement --no-image-refinement\n" + fit
     head = (f"# Recommended by btfrig tradeoff {job.path.name}: {why}.\n"
             f"# {row['label']}: {row['images']} images, night {row['night_h']:.2f} h on {job.rig.name!r} "
             f"(+ {row['processing_h'] * 60:.1f} min processing), predicted MAE {row['mae']:.2f} "
@@ -300,6 +302,7 @@ def write_results(study, rows: list[dict], check: list[dict], seconds: float) ->
     summary = {
         "job": str(job.path), "scene": study.scene.name, "rig": job.rig.name, "quick": opts.quick,
         "notes": study.notes,
+        "knobs": [{"knob": n, "values": v, "status": st} for n, v, st in knob_frame(study)],
         "evaluation": {"views": len(study.eval_views), "lights_per_view": int(study.eval_lights.shape[1]),
                        "reference_resolution_px": study.res_ref, "white": study.white,
                        "max_view_theta_deg": study.max_view_theta, "max_light_theta_deg": study.max_light_theta},
@@ -328,6 +331,28 @@ def _finite(x):
     return x
 
 
+def knob_frame(study) -> list[tuple[str, str, str]]:
+    """(knob, values swept, status) for every knob of the study, those this btfrig cannot sweep
+    included (marked not available)."""
+    from btfrig.tradeoff.knobs import bracket_label
+
+    k = study.knobs
+    frame = [("angular sampling", "; ".join(s.label for s in k.samplings.values()), "swept"),
+             ("HDR bracket", "; ".join(bracket_label(n, e) for n, e in k.brackets.items()), "swept"),
+             ("settle time", ", ".join(f"x {f:g}" for f in k.settles) + " of the rig's settle_s",
+              "swept (in-process with the planned waits; checked on the emulated devices)"),
+             ("rectified resolution", ", ".join(f"{r} px" for r in k.resolutions), "swept"),
+             ("registration refinement", ", ".join("on" if r else "off" for r in k.refine),
+              "swept" if len(k.refine) > 1 else "not available: rectify cannot turn it off"),
+             ("calibration effort (board poses)", ", ".join(str(c) for c in k.calib) if len(k.calib) > 1 else
+              "the job's camera model", "swept" if len(k.calib) > 1 else
+              "not available: this btfrig has no camera calibration from board poses"),
+             ("model", ", ".join(Config(method=m, k=kk, clusters=c).model_label for m, kk, c in k.models),
+              "swept" if study.knobs.samplings["job"].regular else
+              "not swept: the job's sampling is not a full view x light product")]
+    return frame
+
+
 def report_md(study, summary: dict, rows: list[dict], front: list[dict], job_row: dict) -> str:
     job = study.job
     ev = summary["evaluation"]
@@ -344,6 +369,8 @@ def report_md(study, summary: dict, rows: list[dict], front: list[dict], job_row
              "measured processing (rectification, fit, adaptive estimates), here.", ""]
     if study.notes:
         lines += ["Notes:", ""] + [f"* {n}" for n in study.notes] + [""]
+    lines += ["## Knobs swept", "", "| knob | values | |", "|---|---|---|"] + [
+        f"| {name} | {values} | {status} |" for name, values, status in knob_frame(study)] + [""]
     lines += ["## The job's settings", "", _table([job_row]), "",
               "## Each knob alone", "", _table([r for r in rows if r["knob"] not in ("job", "joint")]), "",
               "## Jointly (sampled grid)", "", _table([r for r in rows if r["knob"] == "joint"]) if any(

@@ -11,7 +11,6 @@ should take; everything measured is cached in ``OUT/cache`` and reused by a late
 
 from __future__ import annotations
 
-import inspect
 import math
 import sys
 import time
@@ -57,12 +56,14 @@ class StudyOptions:
 
 
 def refine_available() -> bool:
-    """Whether rectification offers registration refinement (``rectify_scan(..., refine=True)``).
+    """Whether rectification can turn registration refinement off (``RectifyOptions``
+    ``refine_edges`` / ``refine_images``): the refinement knob."""
+    from dataclasses import fields as dc_fields
 
-    The hook for the refinement knob: when rectify grows the option, the study sweeps it."""
-    from btfrig.rectify.scan import rectify_scan
+    from btfrig.rectify.scan import RectifyOptions
 
-    return "refine" in inspect.signature(rectify_scan).parameters
+    names = {f.name for f in dc_fields(RectifyOptions)}
+    return {"refine_edges", "refine_images"} <= names
 
 
 def calib_available() -> bool:
@@ -475,7 +476,7 @@ class Study:
             # the same steps on the in-process rig, with the planned waits
             pp = Prepared("settle", Config(settle=factor, resolution_px=self.knobs.base.resolution_px), "", base,
                           plan, vd, ld, digest(base.exposure.model_dump(mode="json")),
-                          digest({"res": self.knobs.base.resolution_px, "refine": False, "calib": 0}),
+                          digest({"res": self.knobs.base.resolution_px, "refine": self.knobs.base.refine, "calib": 0}),
                           base.exposure.model_dump(mode="json"))
             pp.pairs = [[int(v), int(l), float(w), since_key(self.scene, w + delay, bmax)] for v, l, w in steps]
             self.run_tasks(run, _measure, self.missing_tasks([pp]), f"settle x {factor:g} in-process")

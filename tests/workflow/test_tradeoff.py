@@ -1,25 +1,18 @@
 """btfrig tradeoff on a tiny configuration: the sweep runs, its table is well formed, the
 recommendation respects the budget or target it was given on that table, the job file it writes
-validates and plans; the adaptive scan adds its steps where the error estimate is largest (one
-known highlight region) and runs through `btfrig scan` pass by pass."""
+validates and plans (the adaptive scan itself: test_adaptive.py)."""
 
 import csv
 import json
 import math
 from pathlib import Path
 
-import numpy as np
 import pytest
-from btfrig.acquisition.schedule import Schedule, uniform_hemisphere
-from btfrig.models.sampling import choose_pairs, estimate_errors, light_spacing_deg
-from btfrig.sim.scene import Scene
-from btfrig.sim.truth import truth_btf
 from btfrig.tradeoff.results import pareto_front, recommend, to_toml, write_recommendation
 from btfrig.tradeoff.study import Study, StudyOptions, parse_hours
 from conftest import ROOT
 
 from btfrig.cli import main
-from btfrig.core.directions import Direction, direction_table, dirs_to_vectors, spread_subset
 from btfrig.job import load_job
 
 SCENE = {"name": "tradeoff-tiny", "seed": 3, "effects": ["specular", "sensor_noise", "saturation"],
@@ -69,7 +62,7 @@ def test_the_sweep_runs_and_its_table_is_well_formed(study):
     rows = summary["rows"]
     assert len(rows) == len(s.configs) >= 8
     knobs = {r["knob"] for r in rows}
-    assert {"job", "sampling", "bracket", "settle", "resolution", "model"} <= knobs
+    assert {"job", "sampling", "bracket", "settle", "resolution", "refine", "model"} <= knobs
     for r in rows:
         assert r["images"] > 0 and r["night_h"] > 0 and r["hours"] >= r["night_h"]
         assert math.isfinite(r["mae"]) and r["mae"] > 0 and r["mae_se"] >= 0
@@ -93,6 +86,10 @@ def test_the_sweep_runs_and_its_table_is_well_formed(study):
         assert Path(f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     report = (s.out / "report.md").read_text()
     assert "## Pareto front" in report and "## Recommendation" in report and "## Settle time" in report
+    frame = {k["knob"]: k["status"] for k in doc["knobs"]}
+    assert frame["registration refinement"] == "swept"
+    assert frame["calibration effort (board poses)"].startswith("not available")
+    assert "| calibration effort (board poses) |" in report
     front = pareto_front(rows)
     for r in rows:                         # nothing beats a front row on both axes
         for f in front:
@@ -153,70 +150,3 @@ def test_budget_parsing_and_toml_round_trip():
     doc = {"a": 1, "b": [1.5, 2.0], "t": {"x": "y", "n": {"z": True}}, "arr": [{"p": 1}, {"p": 2}], "skip": None}
     back = tomllib.loads(to_toml(doc))
     assert back == {k: v for k, v in doc.items() if v is not None}
-
-
-def test_the_adaptive_pass_goes_where_the_highlight_is():
-    """A glossy flat sample seen from one view: the first pass is regular; the pairs the next pass
-    adds crowd around the mirror direction (the one highlight region), and the error estimate is
-    largest there."""
-    scene = Scene.model_validate({"name": "highlight", "seed": 1, "effects": ["specular"],
-                                  "sample": {"material": {"specular": 0.5, "roughness": 0.2,
-                                                          "diffuse": {"kind": "constant", "base": [0.3, 0.3, 0.3]}}}})
-    views = [Direction(40.0, 0.0)]
-    lights = uniform_hemisphere(120, 80.0)
-    btf = truth_btf(scene, views, lights, 4)
-    vd, ld = direction_table(views), direction_table(lights)
-    measured = np.zeros((1, len(lights)), bool)
-    measured[0, spread_subset(ld, 12)] = True
-    est = estimate_errors(btf, measured, vd, ld)
-    chosen = choose_pairs(est, measured, ld, 8, 0.5 * light_spacing_deg(ld[measured[0]]))
-    # the highlight region: where the lobe (Blinn-Phong n = 48 about the mirror direction) gives
-    # more light than the diffuse albedo does
-    matte = truth_btf(scene.with_effects([]), views, lights, 4)
-    near = btf[0].mean(axis=(1, 2, 3)) > 2 * matte[0].mean(axis=(1, 2, 3))
-    mirror = Direction(40.0, 180.0).unit()
-    assert np.degrees(np.arccos(dirs_to_vectors(ld[near]) @ mirror)).max() < 45.0 and 10 < near.sum() < 40
-    picked = np.array([l for _, l in chosen])
-    assert np.mean(near[picked]) >= 0.6, picked
-    assert np.argmax(est[0]) in np.flatnonzero(near)
-    assert est[0, near & ~measured[0]].mean() > 3 * est[0, ~near & ~measured[0]].mean()
-    # and where the reconstruction from the first pass is truly worst (the highlight smeared
-    # over the triangles around the one light that caught it)
-    from btfrig.models.metrics import default_white
-    from btfrig.models.sampling import reconstruct_domain
-
-    rec = reconstruct_domain(btf, measured, vd, ld)
-    from btfrig.models.metrics import linear_rgb_to_lab
-
-    white = default_white(btf)
-    err = np.linalg.norm(linear_rgb_to_lab(btf[0], white) - linear_rgb_to_lab(rec[0], white), axis=-1).mean(axis=(1, 2))
-    assert err[picked].mean() > 2.5 * err[~measured[0]].mean()
-
-
-@pytest.mark.slow
-def test_an_adaptive_scan_runs_pass_by_pass_and_resumes(tmp_path, capsys):
-    sched = {"name": "tiny-adaptive", "views": {"kind": "rings", "theta_deg": [0.0, 40.0], "n_phi": [1, 1]},
-             "lights": {"kind": "rings", "theta_deg": [15.0, 45.0], "n_phi": [3, 4], "phi0_deg": 30.0},
-             "exposure": {"bracket_s": [0.01, 0.04]}, "output": {"resolution_px": 8, "dtype": "float32"},
-             "adaptive": {"images": 8, "first_pass": 0.5, "passes": 2}}
-    job = write_job(tmp_path / "job", sched)
-    s = Schedule.model_validate(sched)
-    assert len(s.steps()) == 4                      # the first pass: 2 views x 2 regular lights
-    out = tmp_path / "scan"
-    assert main(["scan", str(job), "--out", str(out), "--json", "--quiet"]) == 0
-    res = json.loads(capsys.readouterr().out)
-    assert [p["images"] for p in res["passes"]] == [4, 2, 2] and res["images"] == 8
-    state = json.loads((out / "adaptive.json").read_text())
-    pairs = [tuple(p) for q in state["passes"] for p in q["pairs"]]
-    assert len(set(pairs)) == 8 and all((out / f"pass-{i:02d}" / "btf.zarr").exists() for i in range(3))
-    from btfrig.formats.btfzarr import open_btf
-
-    data = open_btf(out / "btf.zarr", allow_sparse=True)
-    assert data.measured.sum() == 8 and np.isfinite(data.btf[data.measured]).all()
-    assert (out / "truth" / "btf.zarr").exists()
-    # a resume captures nothing again and ends where it was
-    assert main(["scan", "--resume", str(out), "--json", "--quiet"]) == 0
-    again = json.loads(capsys.readouterr().out)
-    assert again["images"] == 8
-    recs = [json.loads(line) for i in range(3) for line in (out / f"pass-{i:02d}" / "journal.jsonl").read_text().splitlines()]
-    assert len(recs) == 8
