@@ -39,7 +39,7 @@ from btfrig.acquisition.schedule import (
     SpecularDensify,
     regular_light_subset,
 )
-from btfrig.core.directions import Direction, direction_table
+from btfrig.core.directions import Direction, direction_table, ring_directions
 
 # Knob names in the order reports list them.
 KNOBS = ("sampling", "bracket", "settle", "resolution", "refine", "calib", "model")
@@ -178,9 +178,7 @@ def sampling_options(schedule: Schedule, quick: bool) -> dict[str, Sampling]:
             vs = [views[i] for i in regular_light_subset(views, n)]
             ls = [lights[i] for i in regular_light_subset(lights, max(2, int(round(nl * 0.5))))]
             product("views-lights-1/2", f"views and lights x 1/2 ({len(vs)} x {len(ls)})", vs, ls)
-    from btfrig.acquisition.schedule import rings
-
-    bonn = rings(BONN81_THETA, BONN81_NPHI, 0.0)
+    bonn = ring_directions(BONN81_THETA, BONN81_NPHI, 0.0)
     if not is_bonn and not quick:
         product("bonn81", "Bonn/UTIA 81 x 81", bonn, bonn)
     if is_bonn:

@@ -42,7 +42,7 @@ def study(tmp_path_factory):
     out = tmp_path_factory.mktemp("tradeoff")
     job = load_job(write_job(out / "job"))
     opts = StudyOptions(quick=True, joint=2, eval_views=2, eval_lights=6, settle_check_steps=2, workers=1,
-                        progress=False, budget_h=1.0)
+                        progress=False, budget_h=1.0, plan_budget_s=0.05)
     s = Study(job, out / "out", opts)
     k = s.knobs
     keep = {"job", "lights-1/2", "adaptive", "regular"}
