@@ -25,7 +25,7 @@ def cmd_tradeoff(args) -> int:
     opts = StudyOptions(quick=args.quick, budget_h=args.budget, target_mae=args.target_mae, workers=args.workers,
                         scheduler=args.scheduler, joint=args.joint, eval_views=args.eval_views,
                         eval_lights=args.eval_lights, settle_check_steps=args.settle_check_steps,
-                        seed=args.seed, dry_run=args.dry_run, progress=not (args.quiet or args.json))
+                        seed=args.seed, dry_run=args.dry_run, plan_budget_s=args.plan_budget, progress=not args.quiet)
     res = run_study(Path(args.job), Path(args.out), opts)
     if args.json:
         print_json(res)
@@ -78,6 +78,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--settle-check-steps", type=bounded_int(0, 100000), default=None, metavar="N",
                    help="steps per settle value on the emulated devices (0: none)")
     p.add_argument("--seed", type=bounded_int(0, 2**31 - 1), default=0)
+    p.add_argument("--plan-budget", type=positive_float(600.0), default=0.5, metavar="S",
+                   help="seconds of ordering work per planned night (default 0.5; the nights' estimates "
+                        "change little beyond it)")
     g = p.add_argument_group("parallel execution")
     g.add_argument("--workers", type=bounded_int(1, 1024), default=None, metavar="N",
                    help="worker processes (default: one per core)")

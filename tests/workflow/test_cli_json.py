@@ -101,6 +101,9 @@ def test_every_command_prints_one_json_document(tmp_path, capsys):
                 "--json"])["dng_round_trip_exact"] is True
     rows = run(["sim", "cost", str(tmp_path / "scene.toml"), "--size", "32", "--repeat", "1", "--json"])
     assert rows[0]["set"] == "none" and all(r["resolution"] == 32 and r["render_s"] > 0 for r in rows)
+    est = run(["tradeoff", str(job), "--out", str(tmp_path / "tradeoff"), "--quick", "--dry-run", "--joint", "0",
+               "--settle-check-steps", "0", "--plan-budget", "0.05", "--json"])
+    assert est["configurations"] > 5 and est["estimate"]["wall_s"] > 0
     # errors keep stdout empty: the message goes to stderr with the exit code
     assert main(["status", str(tmp_path / "nothing"), "--json"]) == 2
     cap = capsys.readouterr()
