@@ -113,7 +113,7 @@ def run_scene(scene: str, images: int, out: Path) -> dict:
             planned = summary["planned_total_s"]
             truth_path = folder / "truth" / "btf.zarr"
         else:
-            scan = pipeline.create_scan_from_job(folder, job)
+            scan = pipeline.create_scan_from_job(folder, job, oracle=True)     # the true camera for both
             pipeline.scan(scan, progress=False)
             pipeline.rectify(scan, progress=False)
             planned = scan.manifest().get("plan", {}).get("estimated_s")

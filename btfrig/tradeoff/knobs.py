@@ -239,7 +239,9 @@ def build_knobs(schedule: Schedule, quick: bool, refine_available: bool, calib_a
     if not refine_available:
         knobs.notes.append("registration refinement: not offered by this btfrig's rectify (rows left out)")
     if not calib_available:
-        knobs.notes.append("calibration effort: this btfrig has no camera calibration run (rows left out)")
+        knobs.notes.append("calibration effort: not swept yet (rows left out); every configuration is rectified "
+                           "with the simulator's true camera (an oracle calibration), so the figures leave out "
+                           "calibration error")
     return knobs
 
 

@@ -145,6 +145,7 @@ def write_recommendation(study, row: dict, why: str, out: Path) -> dict:
            "scene": str(job.scene_path) if job.scene_path else None,
            "sample_size_mm": list(job.sample_size_mm) if job.sample_size_mm else None,
            "camera_model": str(job.camera_model_path) if job.camera_model_path else None,
+           "calibration": str(job.calibration_path) if getattr(job, "calibration_path", None) else None,
            "board": job.board.model_dump(mode="json") if job.board is not None else None,
            "noise": job.noise.model_dump(mode="json") if job.noise is not None else None,
            "timing": job.timing.model_dump(mode="json"), "executor": job.executor.model_dump(mode="json")}
@@ -157,6 +158,9 @@ def write_recommendation(study, row: dict, why: str, out: Path) -> dict:
             f"# {row['label']}: {row['images']} images, night {row['night_h']:.2f} h on {job.rig.name!r} "
             f"(+ {row['processing_h'] * 60:.1f} min processing), predicted MAE {row['mae']:.2f} "
             f"(+- {row['mae_se']:.2f}) in CIE Lab\n" + fit)
+    if job.scene is not None and doc["calibration"] is None and doc["camera_model"] is None:
+        head += ("# The prediction used the simulator's true camera: scan with --calib CALIB/<date> "
+                 "(btfrig calibrate rig) or --oracle-calibration\n")
     write_bytes_atomic(out / "recommended-scan.toml", (head + to_toml(doc)).encode())
     load_job(out / "recommended-scan.toml")
     return {"path": str((out / "recommended-scan.toml").resolve()), "why": why, "label": row["label"],
@@ -346,7 +350,7 @@ def knob_frame(study) -> list[tuple[str, str, str]]:
               "swept" if len(k.refine) > 1 else "not available: rectify cannot turn it off"),
              ("calibration effort (board poses)", ", ".join(str(c) for c in k.calib) if len(k.calib) > 1 else
               "the job's camera model", "swept" if len(k.calib) > 1 else
-              "not available: this btfrig has no camera calibration from board poses"),
+              "not available yet: not wired to `btfrig calibrate`; the study rectifies with the true camera"),
              ("model", ", ".join(Config(method=m, k=kk, clusters=c).model_label for m, kk, c in k.models),
               "swept" if study.knobs.samplings["job"].regular else
               "not swept: the job's sampling is not a full view x light product")]

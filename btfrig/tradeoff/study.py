@@ -67,8 +67,9 @@ def refine_available() -> bool:
 
 
 def calib_available() -> bool:
-    """Whether this btfrig can run a camera calibration from simulated board poses (the
-    calibration-effort knob; not yet: the rows are left out and the report says so)."""
+    """Whether the study sweeps calibration effort (board poses of `btfrig calibrate rig`): not
+    wired yet, so the rows are left out, every configuration is rectified with the simulator's
+    true camera, and the report says so."""
     return False
 
 
