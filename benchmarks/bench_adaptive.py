@@ -111,21 +111,14 @@ def run_scene(scene: str, images: int, out: Path) -> dict:
         if name == "adaptive":
             summary = run_adaptive(folder, job, progress=False)
             planned = summary["planned_total_s"]
-            truth_path = folder / "truth" / "btf.zarr"
         else:
             scan = pipeline.create_scan_from_job(folder, job, oracle=True)     # the true camera for both
             pipeline.scan(scan, progress=False)
             pipeline.rectify(scan, progress=False)
             planned = scan.manifest().get("plan", {}).get("estimated_s")
-            truth_path = None
         cube, measured = domain_cube(folder / "btf.zarr", nv, nl)
-        if truth is None:
-            if truth_path is not None and truth_path.exists():
-                from btfrig.formats.btfzarr import open_btf
-
-                truth = np.asarray(open_btf(truth_path).btf, np.float32)
-            else:
-                truth = truth_btf(job.scene, views, lights, dom.output.resolution_px)
+        if truth is None:        # in the simulator's HDR units, as perfect_white
+            truth = truth_btf(job.scene, views, lights, dom.output.resolution_px)
         rec = reconstruct_domain(cube, measured, vd, ld)
         white = perfect_white(job.scene)
         res["scans"][name] = {"images": int(measured.sum()), "mae": mae_lab(truth, rec, white),
