@@ -240,6 +240,27 @@ class _InFlight:
         self.step, self.attempt, self.future, self.camera_free = step, attempt, future, camera_free
 
 
+def _failed_try(rig: RigBackend, log: ScanLog, step: Step, exc: BaseException, attempt: int, retries: int, backoff_s: float,
+                sleep, **fields) -> int:
+    """A failed try ``attempt`` (0-based) of ``step`` (or of the batch it leads, ``fields`` say which):
+    the rig made safe and the failure logged; when the retries are spent, StepFailed; else a back-off,
+    the rig recovered (a failed recovery is StepFailed too, with the rig safe), and the next attempt's
+    number returned."""
+    rig.make_safe()
+    log("step_failed", step=step.index, **fields, attempt=attempt + 1, error=f"{type(exc).__name__}: {exc}")
+    if attempt >= retries:
+        raise StepFailed(step, exc) from exc
+    sleep(backoff_s * (2 ** attempt))
+    try:
+        _recover(rig, log)
+    except KeyboardInterrupt:
+        raise
+    except Exception as exc2:
+        rig.make_safe()
+        log("recover_failed", step=step.index, error=f"{type(exc2).__name__}: {exc2}")
+        raise StepFailed(step, exc2) from exc2
+    return attempt + 1
+
 def run_steps(rig: RigBackend, folder: ScanFolder, steps: list[Step], bracket_s,
               on_step: Callable[[Step, dict | None], None] | None = None, retries: int = 0,
               backoff_s: float = 1.0, min_free_mb: float = 0.0,
@@ -300,20 +321,7 @@ def run_steps(rig: RigBackend, folder: ScanFolder, steps: list[Step], bracket_s,
         returns the record and the number of tries."""
         while True:
             _no_space(exc)
-            rig.make_safe()
-            log("step_failed", step=step.index, attempt=attempt + 1, error=f"{type(exc).__name__}: {exc}")
-            if attempt >= retries:
-                raise StepFailed(step, exc) from exc
-            sleep(backoff_s * (2 ** attempt))
-            attempt += 1
-            try:
-                _recover(rig, log)
-            except KeyboardInterrupt:
-                raise
-            except Exception as exc2:
-                rig.make_safe()
-                log("recover_failed", step=step.index, error=f"{type(exc2).__name__}: {exc2}")
-                raise StepFailed(step, exc2) from exc2
+            attempt = _failed_try(rig, log, step, exc, attempt, retries, backoff_s, sleep)
             try:
                 return capture_step(rig, folder, step, bracket_s, plan_joints.get(step.index), noise), attempt + 1
             except KeyboardInterrupt:
@@ -456,21 +464,8 @@ def run_batches(rig, folder: ScanFolder, batches: list[list[Step]], capture: Cal
                         raise
                     raise no_space_error(exc) from None      # retrying cannot help: resumable, exit 4
                 except Exception as exc:
-                    rig.make_safe()
-                    log("step_failed", step=first.index, steps=len(pending), attempt=attempt + 1,
-                        error=f"{type(exc).__name__}: {exc}")
-                    if attempt >= retries:
-                        raise StepFailed(first, exc) from exc
-                    sleep(backoff_s * (2 ** attempt))
-                    attempt += 1
-                    try:
-                        _recover(rig, log)
-                    except KeyboardInterrupt:
-                        raise
-                    except Exception as exc2:
-                        rig.make_safe()
-                        log("recover_failed", step=first.index, error=f"{type(exc2).__name__}: {exc2}")
-                        raise StepFailed(first, exc2) from exc2
+                    attempt = _failed_try(rig, log, first, exc, attempt, retries, backoff_s, sleep,
+                                          steps=len(pending))
             for step, rec in zip(pending, recs):
                 typed = folder.append_record(rec)
                 if not measured:
