@@ -189,11 +189,14 @@ def write_truth(root: Path, scene: Scene, views: list[Direction], lights: list[D
     captures = _captures(tdir)
     poses = image_poses(captures)
     if poses and with_btf:
-        texel = texel_dirs_truth_btf(scene, poses, len(views), len(lights), resolution_px)
+        # on the same reflectance scale as btf.zarr (and as a calibrated measurement)
+        texel = (texel_dirs_truth_btf(scene, poses, len(views), len(lights), resolution_px)
+                 / white[None, :, None, None, None]).astype(np.float32)
         measured = np.isfinite(texel).all(axis=(2, 3, 4))
         texel[~measured] = np.nan                      # an image not captured (a sparse scan)
         write_btf(tdir / "btf_texel_dirs.zarr", texel, vd, ld, pitch, dtype=dtype,
-                  attrs={"truth": True, "scene": scene.name, "at": "each texel's true view and light directions"})
+                  attrs={"truth": True, "scene": scene.name, "units": "reflectance",
+                         "at": "each texel's true view and light directions"})
         import zarr
 
         grp = zarr.open_group(str(tdir / "btf_texel_dirs.zarr"), mode="r+")

@@ -198,6 +198,9 @@ def test_demo_end_to_end(tmp_path, capsys, demo_calibration):
     # 45 degrees at the pole (the 7.5-degree light at azimuth 45): 6 of the 8 remain
     assert res["registration_tags_min"] >= 6
     assert res["mae_lab_measured_vs_truth"] < 2.5
+    # like with like (the truth at each texel's own directions, on the same reflectance scale) is
+    # closer than the nominal-direction truth
+    assert res["mae_lab_measured_vs_truth_texel_dirs"] < min(1.0, res["mae_lab_measured_vs_truth"])
     assert res["mae_lab_model_vs_measured"] < 1.0
     for f in res["figures"]:
         assert (out / "report" / f.split("/")[-1]).exists()
