@@ -223,6 +223,14 @@ def check_disk(folder: ScanFolder, steps_left: int, step_bytes: int, min_free_mb
                            f"about {need / 1e6:.0f} MB (including the {min_free_mb:.0f} MB reserve)")
 
 
+def _remove_unfinished_writes(folder: ScanFolder, log: ScanLog) -> None:
+    """Delete the temporary files of writes that a killed run did not finish (raw/, hdr/)."""
+    for sub in ("raw", "hdr"):
+        for tmp in (folder.root / sub).glob(".*.tmp-*"):
+            tmp.unlink()
+            log("temp_removed", path=str(tmp.relative_to(folder.root)))
+
+
 def _recover(rig: RigBackend, log: ScanLog) -> None:
     """After a fault: reconnect and re-home, so the next try starts from a known state."""
     try:
@@ -284,10 +292,7 @@ def run_steps(rig: RigBackend, folder: ScanFolder, steps: list[Step], bracket_s,
     folder.check_layout()
     log = ScanLog(folder.log_path)
     t0 = time.time()
-    for sub in ("raw", "hdr"):
-        for tmp in (folder.root / sub).glob(".*.tmp-*"):
-            tmp.unlink()                 # a write that a killed run did not finish
-            log("temp_removed", path=str(tmp.relative_to(folder.root)))
+    _remove_unfinished_writes(folder, log)
     st = folder.read_journal()
     journaled = set(st.records)
     done, problems = completed_steps(folder, verify=True)
@@ -423,10 +428,7 @@ def run_batches(rig, folder: ScanFolder, batches: list[list[Step]], capture: Cal
     folder.check_layout()
     log = ScanLog(folder.log_path)
     t0 = time.time()
-    for sub in ("raw", "hdr"):
-        for tmp in (folder.root / sub).glob(".*.tmp-*"):
-            tmp.unlink()                 # a write that a killed run did not finish
-            log("temp_removed", path=str(tmp.relative_to(folder.root)))
+    _remove_unfinished_writes(folder, log)
     st = folder.read_journal()
     journaled = set(st.records)
     done, problems = completed_steps(folder, verify=True)
