@@ -81,6 +81,17 @@ def pytest_configure(config):
 
 
 def pytest_collection_modifyitems(config, items):
+    # pytest-xdist (`-n 2 --dist loadgroup`, the default in pyproject.toml) makes a module- or
+    # session-scoped fixture once per worker: the tests sharing one of ours run in one worker
+    # (a module's tests together, the session's demo calibration's users together)
+    for item in items:
+        info = getattr(item, "_fixtureinfo", None)
+        scopes = {d.scope for defs in (info.name2fixturedefs.values() if info else ()) for d in defs[-1:]
+                  if str(d.baseid).startswith("tests")}
+        if "session" in scopes:
+            item.add_marker(pytest.mark.xdist_group("session-fixtures"))
+        elif "module" in scopes:
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
     if config.getoption("--soak"):
         for item in items:                 # long runs are not bounded by the per-test timeout
             if "soak" in item.keywords or "fuzz" in item.nodeid:
@@ -90,6 +101,17 @@ def pytest_collection_modifyitems(config, items):
     if len(keep) != len(items):
         config.hook.pytest_deselected(items=[i for i in items if "soak" in i.keywords])
         items[:] = keep
+
+
+def pytest_sessionfinish(session):
+    workeroutput = getattr(session.config, "workeroutput", None)
+    if workeroutput is not None:           # an xdist worker: its counts go to the controller
+        workeroutput["fuzz_cases"] = dict(FUZZ_CASES)
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_testnodedown(node, error):
+    FUZZ_CASES.update(getattr(node, "workeroutput", {}).get("fuzz_cases", {}))
 
 
 def pytest_terminal_summary(terminalreporter):

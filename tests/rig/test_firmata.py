@@ -136,8 +136,11 @@ def test_safe_off_resets_the_board_and_the_next_command_restores_the_modes(board
 def test_heartbeat_detects_a_dead_board(board):
     emu, lights = board
     lights.connect()
-    time.sleep(0.35)
-    assert lights.stats["heartbeats"] >= 2
+    deadline = time.monotonic() + 5                 # a loaded host delays the heartbeat thread
+    while lights.stats["heartbeats"] < 2:
+        assert time.monotonic() < deadline, lights.stats
+        time.sleep(0.05)
+    assert lights.heartbeat_error is None
     emu.disconnect()
     deadline = time.monotonic() + 5
     while lights.heartbeat_error is None:

@@ -133,7 +133,10 @@ def test_limits_checked_before_anything_moves():
 
 
 def test_fault_mid_move_leaves_rig_safe():
-    cfg = fast_cfg("default")
+    # the camera rail at half speed: the driver has the time of a loaded host to see the fault
+    data = fast_cfg("default").model_dump()
+    data["gantry"]["axes"][0]["max_velocity"] = 50.0
+    cfg = rig_config_from_dict(data)
     with start_emulators(cfg, time_scale=SCALE) as emu:
         with DeviceRig(emu.config) as rig:
             rig.home()
@@ -143,13 +146,19 @@ def test_fault_mid_move_leaves_rig_safe():
             # the turntable overloads while the next move is under way
             rig.move_timeout_s = 5.0
             import threading
-            threading.Timer(0.05, emu.dynamixel.overload, args=(1,)).start()
+            import time
+            def overload_once_the_gantry_runs():
+                deadline = time.monotonic() + 5.0
+                while not emu.grbl.state.startswith("Run") and time.monotonic() < deadline:
+                    time.sleep(0.002)
+                emu.dynamixel.overload(1)
+
+            threading.Thread(target=overload_once_the_gantry_runs, daemon=True).start()
             with pytest.raises(DxlHardwareError, match="overload"):
                 rig.move_to(Direction(60.0, 200.0), Direction(30.0, 10.0))
             assert emu.lit() == {}                                  # lights off
             # the feed hold stopped the gantry mid-move: it decelerates (Hold:1) to a complete
             # hold (Hold:0) and then stays put
-            import time
             assert emu.grbl.state in ("Hold:0", "Hold:1")
             deadline = time.monotonic() + 2.0
             while emu.grbl.state != "Hold:0" and time.monotonic() < deadline:
