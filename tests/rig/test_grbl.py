@@ -275,8 +275,11 @@ def test_reset_in_hold0_raises_no_alarm_and_keeps_position(rig):
 
 
 def test_reset_in_hold1_raises_alarm_3():
-    emu = emulator(time_scale=5.0)
-    g = GrblGantry(CFG.gantry, port=emu.port)
+    # a soft acceleration: the deceleration in feed hold lasts 4 s emulated (0.8 s of wall time),
+    # long enough to be seen on a loaded host
+    cfg = CFG.gantry.model_copy(update={"axes": [a.model_copy(update={"acceleration": 25.0}) for a in CFG.gantry.axes]})
+    emu = emulator(cfg, time_scale=5.0)
+    g = GrblGantry(cfg, port=emu.port)
     try:
         g.connect()
         g.home()
@@ -286,7 +289,7 @@ def test_reset_in_hold1_raises_alarm_3():
             assert time.monotonic() < deadline
             time.sleep(0.01)
         g.feed_hold()
-        assert g.status().state == "Hold:1"                    # decelerating (0.5 s emulated)
+        assert g.status().state == "Hold:1"                    # decelerating
         assert g.soft_reset() == 3                             # reset while moving: ALARM:3
         assert "ALARM:3" in g.messages and g.status().state == "Alarm"
     finally:
