@@ -14,10 +14,17 @@ Figures (``extra`` of each):
   (``mrcal.projection_diff`` at the working distance), mrcal's projection uncertainty there.
 - ``calibration.radiometry``: the flat field's error against the scene's vignetting map (percent,
   over the whole image) and every LED's intensity error (percent).
+- ``calibration.lights``: every LED's direction from the glossy tile's highlight and the rig
+  kinematics' nominal one against the scene's true LED (the arc's mounting error), degrees; the
+  reported standard deviations; the LEDs refused, with their reasons.
+- ``calibration.white``: a white reference (albedo 0.95) scanned on the rig and rectified with the
+  calibration: each image's mean against the albedo (percent) and each image's light direction
+  against the true lit LED (degrees), with the calibrated and with the kinematics' light directions.
 - ``calibration.scan.<scene>``: rectification time with the calibration; per variant (calibrated,
-  oracle = the scene's true camera and lights, distortion ignored, focal length +1 %, no flat field)
-  the registration error against the true camera and pose (camera px, RMS and max over the images)
-  and the MAE in CIE Lab of the rectified BTF against the truth (reflectance scale).
+  oracle = the scene's true camera and lights, distortion ignored, focal length +1 %, no flat field,
+  the kinematics' light directions) the registration error against the true camera and pose
+  (camera px, RMS and max over the images), the MAE in CIE Lab of the rectified BTF against the
+  truth (reflectance scale) and the per-image light direction error against the true lit LED.
 
     uv run python -m benchmarks --only calibration           # or: uv run python benchmarks/bench_calibration.py
 """
@@ -130,6 +137,92 @@ def radiometry_accuracy(job, folder: Path) -> dict:
             "leds": len(rad.leds), "led_intensity_error_max_pct": 100 * max(k_err)}
 
 
+def light_accuracy(job, folder: Path) -> dict:
+    """Every LED's direction from the glossy tile (``lights.json``) and the kinematics' nominal one
+    against the scene's true LED (its mounting error), at the pose the LED was calibrated in."""
+    from btfrig.core.directions import angle_between
+    from btfrig.rig.kinematics import Kinematics, Led
+
+    doc = json.loads((folder / "lights.json").read_text())["directions"]
+    kin = Kinematics(job.rig)
+    rows = []
+    for e in doc["leds"]:
+        key, j = tuple(e["led"]), e["joints"]
+        true = kin.sample_rotation(j).T @ kin.light_rig(j, Led(*key), job.scene.lights.mounting_offset(*key))
+        rows.append({"led": list(key), "error_deg": angle_between(np.array(e["direction"]), true),
+                     "nominal_error_deg": angle_between(np.array(e["nominal"]), true), "stdev_deg": e["stdev_deg"]})
+    err = [r["error_deg"] for r in rows]
+    nom = [r["nominal_error_deg"] for r in rows]
+    return {"leds_refined": len(rows), "error_deg_max": max(err), "error_deg_mean": float(np.mean(err)),
+            "nominal_error_deg_max": max(nom), "nominal_error_deg_mean": float(np.mean(nom)),
+            "stdev_deg_max": max(r["stdev_deg"] for r in rows),
+            "error_over_stdev_max": max(r["error_deg"] / r["stdev_deg"] for r in rows),
+            "refused": [f"{r['reason']}" for r in doc["refused"]], "per_led": rows}
+
+
+def _true_light_errors(folder, btf_path: Path) -> dict:
+    """Per-image light direction (the store's ``light_dirs_actual``) against the simulator's true
+    lit LED: RMS and max in degrees."""
+    import zarr
+
+    from btfrig.core.directions import Direction, angle_between
+    from btfrig.sim.truth import image_poses
+
+    act = np.asarray(zarr.open_group(str(btf_path), mode="r")["light_dirs_actual"][...], float)
+    caps = [json.loads(s) for s in (folder.root / "truth" / "captures.jsonl").read_text().splitlines() if s]
+    errs = [angle_between(Direction(*act[p["view_index"], p["light_index"]]).unit(),
+                          Direction(*p["true_lights"][0][:2]).unit()) for p in image_poses(caps) if p["true_lights"]]
+    return {"light_dir_rms_deg": float(np.sqrt(np.mean(np.square(errs)))), "light_dir_max_deg": float(max(errs))}
+
+
+def _reported_lights(folder, rad):
+    """``rad`` with every image's light direction as the rig reported it (its kinematics)."""
+    from btfrig.calibration.radiometry import ImageRadiometry
+    from btfrig.core.directions import Direction
+
+    lights = {}
+    for rec in folder.read_journal().records.values():
+        led = tuple(rec["led"]) if rec.get("led") is not None else None
+        lights[(int(rec["view_index"]), int(rec["light_index"]))] = (led, tuple(Direction(*rec["light_actual"]).unit()))
+    return ImageRadiometry(rad.radiometry, lights, rad.points, "light directions as the rig reported")
+
+
+def white_readback(job, calib: Path, work: Path) -> dict:
+    """A white reference (albedo 0.95) scanned on the rig (2 views x 3 lights) and rectified with
+    the calibration: each image's mean against the albedo, with the calibrated light directions
+    and with the kinematics' (percent)."""
+    from btfrig import pipeline
+    from btfrig.acquisition.schedule import Schedule
+    from btfrig.calibrate import image_radiometry
+    from btfrig.core.board import FiducialBoard
+    from btfrig.core.targets import WhiteTarget
+    from btfrig.formats.btfzarr import open_btf
+    from btfrig.rectify.scan import rectify_scan
+
+    scene = job.scene.for_target(WhiteTarget(albedo=0.95)).model_copy(update={"name": "white-reference"})
+    schedule = Schedule.model_validate({
+        "name": "white-2x3", "views": {"kind": "rings", "theta_deg": [0.0, 40.0], "n_phi": [1, 1]},
+        "lights": {"kind": "rings", "theta_deg": [7.5, 30.0, 60.0], "n_phi": [1, 1, 1], "phi0_deg": 135.0},
+        "exposure": {"bracket_s": [0.16]}, "output": {"resolution_px": 16, "dtype": "float32"}})
+    wjob = type(job)(**{**job.__dict__, "scene": scene, "schedule": schedule})
+    folder = pipeline.create_scan_from_job(work / "white", wjob, calib=calib)
+    pipeline.scan(folder, progress=False)
+    pipeline.rectify(folder, progress=False)
+    man = folder.manifest()
+    cam, rad, led_mm = image_radiometry(folder, man["calibration"], 16)
+    nominal = work / "white-nominal.zarr"
+    rectify_scan(folder, cam, FiducialBoard.model_validate(man["board"]), tuple(man["sample_size_mm"]), 16,
+                 "float32", out=nominal, led_distance_mm=led_mm, radiometry=_reported_lights(folder, rad))
+    out = {}
+    for name, path in (("calibrated", folder.btf_path), ("light_dirs_kinematic", nominal)):
+        d = open_btf(path)
+        dev = [100 * abs(float(np.mean(d.btf[v, l][d.valid[v, l]])) / 0.95 - 1.0)
+               for v in range(d.btf.shape[0]) for l in range(d.btf.shape[1])]
+        out[name] = {"albedo_error_max_pct": max(dev), "albedo_error_mean_pct": float(np.mean(dev)),
+                     **_true_light_errors(folder, path)}
+    return out
+
+
 def scan_variants(job, calib: Path, work: Path) -> tuple[dict, float]:
     """A scan with the calibration, rectified with it and with the other variants."""
     from btfrig import pipeline
@@ -160,14 +253,20 @@ def scan_variants(job, calib: Path, work: Path) -> tuple[dict, float]:
     long_f = CameraModel(cam_c.lensmodel, intr, cam_c.resolution, source="calibrated, focal length +1 %")
     no_flat = ImageRadiometry(Radiometry(None, rad_c.radiometry.leds, rad_c.radiometry.white_albedo, "no flat field"),
                               rad_c.lights, rad_c.points, "no flat field")
-    variants = {"calibrated": (cam_c, rad_c, led_c), "oracle": (cam_o, rad_o, led_o),
-                "distortion_ignored": (no_dist, rad_c, led_c), "focal_plus_1pct": (long_f, rad_c, led_c),
-                "no_flat_field": (cam_c, no_flat, led_c)}
+    from btfrig.calibrate_lights import scan_light_directions
+
+    dirs_c = scan_light_directions(folder, man["calibration"]) or None
+    dirs_o = scan_light_directions(folder, {"oracle": True}) or None
+    variants = {"calibrated": (cam_c, rad_c, led_c, dirs_c), "oracle": (cam_o, rad_o, led_o, dirs_o),
+                "distortion_ignored": (no_dist, rad_c, led_c, dirs_c), "focal_plus_1pct": (long_f, rad_c, led_c, dirs_c),
+                "no_flat_field": (cam_c, no_flat, led_c, dirs_c),
+                "light_dirs_kinematic": (cam_c, _reported_lights(folder, rad_c), led_c, None)}
     out, t_cal = {}, 0.0
-    for name, (cam, rad, led_mm) in variants.items():
+    for name, (cam, rad, led_mm, dirs) in variants.items():
         path = work / f"{name}.zarr"
         t0 = time.perf_counter()
-        rectify_scan(folder, cam, board, sample, n, "float32", out=path, led_distance_mm=led_mm, radiometry=rad)
+        rectify_scan(folder, cam, board, sample, n, "float32", out=path, led_distance_mm=led_mm, radiometry=rad,
+                     light_dirs_actual=dirs)
         if name == "calibrated":
             t_cal = time.perf_counter() - t0
         data = open_btf(path)
@@ -175,7 +274,8 @@ def scan_variants(job, calib: Path, work: Path) -> tuple[dict, float]:
         valid = data.valid & truth.valid if truth.valid is not None else data.valid
         out[name] = {"registration_rms_px": float(np.sqrt(np.mean([e["rms_px"] ** 2 for e in errs]))),
                      "registration_max_px": float(max(e["max_px"] for e in errs)),
-                     "mae_lab_vs_truth": float(mae_lab(truth.btf, data.btf, REFLECTANCE_WHITE, valid=valid))}
+                     "mae_lab_vs_truth": float(mae_lab(truth.btf, data.btf, REFLECTANCE_WHITE, valid=valid)),
+                     **_true_light_errors(folder, path)}
     return out, t_cal
 
 
@@ -202,6 +302,15 @@ def run(size: str, repeats: int) -> list:
         rad = radiometry_accuracy(job, folder)
         figs.append(Figure("calibration.radiometry", f"demo rig, flat-field panel and white reference, "
                            f"{rad['leds']} LEDs", [time.perf_counter() - t0], extra=rad))
+        t0 = time.perf_counter()
+        lights = light_accuracy(job, folder)
+        figs.append(Figure("calibration.lights", f"demo rig, glossy tile, {lights['leds_refined']} LEDs refined",
+                           [time.perf_counter() - t0], extra=lights))
+        t0 = time.perf_counter()
+        white = white_readback(job, folder, tmp)
+        figs.append(Figure("calibration.white", "white reference (albedo 0.95) scanned on the rig, 2 views x "
+                           "3 lights, rectified with the calibration (time: scan + rectify)",
+                           [time.perf_counter() - t0], extra=white))
         for scene in RUN_SCENES[size]:
             sjob = _job(scene, SCAN_SCHEDULE)
             res, t_rect = scan_variants(sjob, folder, tmp / scene)

@@ -155,24 +155,30 @@ def oracle_camera(scene):
 
 #: Bumped whenever what a calibration folder holds, or how it is solved, changes: an older folder is
 #: then not reused for an unchanged rig.
-CALIBRATION_RECIPE = 2
+CALIBRATION_RECIPE = 3
+
+#: Effects that act on the sample's material or relief only: a calibration photographs its own
+#: targets in the sample's place, so they do not change what it measures.
+MATERIAL_EFFECTS = ("masking", "shadows", "interreflection", "specular")
 
 
 def rig_fingerprint(job) -> str:
     """What identifies "the rig is unchanged" for reusing a calibration: the rig config and, on the
     simulated rig, everything of the scene that a calibration measures (camera, lens, sensor,
-    lights, the effects, the rig's own errors) -- not the sample, the schedule or the seed."""
+    lights, the board, the sample's size, the rig's and the camera's effects, the rig's own
+    errors) -- not the sample's material or relief, their effects, the schedule or the seed."""
     from btfrig.formats.calib import fingerprint
 
     rig = job.rig.model_dump(mode="json")
     scene = None
     if job.scene is not None:
         sc = job.scene
-        scene = {k: sc.model_dump(mode="json")[k] for k in ("camera", "sensor", "lights", "board", "positioning",
-                                                          "vibration", "effects")}
+        doc = sc.model_dump(mode="json")
+        scene = {k: doc[k] for k in ("camera", "sensor", "lights", "board", "positioning", "vibration")}
+        scene["effects"] = sorted(e for e in sc.effects if e not in MATERIAL_EFFECTS)
         scene["sample_size_mm"] = list(sc.sample.size_mm)
-        if "rig_errors" in sc.model_fields:
-            scene["rig_errors"] = sc.model_dump(mode="json")["rig_errors"]
+        if "rig_errors" in type(sc).model_fields:
+            scene["rig_errors"] = doc["rig_errors"]
     return fingerprint({"rig": rig, "scene": scene, "recipe": CALIBRATION_RECIPE})
 
 
@@ -189,6 +195,17 @@ def calibrate_rig(job, root: Path, *, progress: bool = True, lensmodel: str = DE
                        "uncertainty_px": cam["uncertainty_px"], "lensmodel": cam["lensmodel"]}
     captures = capture_radiometry(job, folder, progress)
     parts.update(solve_radiometry(job, captures, load_camera(folder), folder))
+    from btfrig.calibrate_lights import capture_highlights, solve_highlights
+
+    white_s = {(w["led"].arc, w["led"].index): w["exposure_s"] for w in captures["white"]}
+    highlights = capture_highlights(job, folder, white_s, progress)
+    directions = solve_highlights(job, highlights, load_camera(folder), load_radiometry(folder), folder)
+    from btfrig.calibrate_lights import load_light_directions
+
+    table = load_light_directions(folder)
+    if table is not None:      # the LEDs' intensities again, at their calibrated incidence
+        parts.update(solve_radiometry(job, captures, load_camera(folder), folder, light_dirs=table))
+    parts["lights"].update(directions)
     write_index(folder, rig_fingerprint(job), parts, {"job": str(job.path), "rig": job.rig.name})
     return folder
 
@@ -326,11 +343,12 @@ def capture_radiometry(job, out: Path, progress: bool = True) -> dict:
         try:
             rig.connect()
             rig.home()
+            t = 0.04           # each LED metered from the previous one's exposure (one frame, mostly)
             with _progress(len(poses), "white reference", progress) as advance:
                 for led, joints, light in poses:
                     rig.move_joints(joints)
                     rig.light_on(light)
-                    frame, t, img, ok = _capture(rig, raw / f"white-{led.arc}-{led.index:02d}.dng", 0.04)
+                    frame, t, img, ok = _capture(rig, raw / f"white-{led.arc}-{led.index:02d}.dng", t)
                     res["white"].append({"led": led, "joints": joints, "exposure_s": t, "image": img / t,
                                          "valid": ok})
                     advance()
@@ -340,10 +358,12 @@ def capture_radiometry(job, out: Path, progress: bool = True) -> dict:
     return res
 
 
-def solve_radiometry(job, captures: dict, camera, out: Path, kinematics=None) -> dict:
+def solve_radiometry(job, captures: dict, camera, out: Path, kinematics=None, light_dirs=None) -> dict:
     """Black levels, linearity, the flat field and every LED's intensity and falloff from
     :func:`capture_radiometry`'s frames; writes ``flatfield.npz``, ``radiometry.json`` and
-    ``lights.json`` into ``out``. Returns the parts' summaries."""
+    ``lights.json`` into ``out``. Returns the parts' summaries. ``light_dirs`` (a
+    :class:`~btfrig.calibration.lightdirs.LightDirections`): the LEDs' calibrated directions in
+    place of the kinematics' (the incidence cosine of the fit; ``lights.json`` keeps them)."""
     from btfrig.calibration.radiometry import RadiometryError, black_levels, fit_led_falloff, flat_field, linearity
     from btfrig.formats.btfzarr import texel_grid
     from btfrig.calibration.pose import PoseError
@@ -376,9 +396,10 @@ def solve_radiometry(job, captures: dict, camera, out: Path, kinematics=None) ->
             notes.append(f"LED {led.arc}/{led.index}: no pose of the fiducial board in its white-reference image ({exc})")
             continue
         rect, ok = rectify_image(img, w["valid"], pose.fit.rt, camera, sample, FALLOFF_TEXELS)
-        _, light = kin.forward(w["joints"], led)
+        light = kin.forward(w["joints"], led)[1].unit() if light_dirs is None else \
+            light_dirs.direction(kin, w["joints"], led)
         try:
-            fit = fit_led_falloff(rect.reshape(-1, 3), ok.ravel(), pts, light.unit(), WHITE_ALBEDO,
+            fit = fit_led_falloff(rect.reshape(-1, 3), ok.ravel(), pts, light, WHITE_ALBEDO,
                                   (led.arc, led.index))
         except RadiometryError as exc:
             notes.append(str(exc))
@@ -392,7 +413,11 @@ def solve_radiometry(job, captures: dict, camera, out: Path, kinematics=None) ->
     write_json_atomic(out / "radiometry.json", radiometry)
     lights = {"leds": [fit.as_dict() for fit in leds],
               "skipped": captures.get("skipped_leds", []),
-              "model": "HDR = V(p) K g(x) cos(theta_i) f; g = (D / r)^2 cos(alpha)^m (calibration/radiometry.py)"}
+              "model": "HDR = V(p) K g(x) cos(theta_i) f; g = (D / r)^2 cos(alpha)^m (calibration/radiometry.py)",
+              "fitted_with": "the kinematics' LED directions" if light_dirs is None else
+              "the calibrated LED directions (directions below)"}
+    if light_dirs is not None and (out / "lights.json").is_file():
+        lights["directions"] = json.loads((out / "lights.json").read_text()).get("directions")
     write_json_atomic(out / "lights.json", json.loads(json.dumps(lights, default=float)))
     return {"radiometry": {"file": "radiometry.json", "flat_field_residual_rms": ff.residual_rms,
                            "linearity_max_deviation": lin["max_deviation"],
@@ -469,11 +494,14 @@ def image_radiometry(folder, calib: dict, resolution_px: int):
         source = "oracle"
     if radiometry is None:
         return camera, None, None
+    from btfrig.calibrate_lights import scan_light_directions
+
     light_dirs = man["light_dirs"]
+    calibrated = scan_light_directions(folder, calib)        # the LEDs' calibrated directions, if any
     lights = {}
     for rec in folder.read_journal().records.values():
         v, l = int(rec["view_index"]), int(rec["light_index"])
-        d = rec.get("light_actual") or light_dirs[l]
+        d = calibrated.get((v, l)) or rec.get("light_actual") or light_dirs[l]
         led = tuple(rec["led"]) if rec.get("led") is not None else None
         lights[(v, l)] = (led, tuple(float(x) for x in Direction(*d).unit()))
     grid, _ = texel_grid(tuple(man["sample_size_mm"]), resolution_px, 1)

@@ -522,11 +522,16 @@ def rectify(folder: ScanFolder, camera: CameraModel | None = None, progress: boo
         camera = CameraModel.from_dict(man["camera_model"])
     board = validate_config(man["board"], FiducialBoard, folder.manifest_path)
     n = len(man.get("pairs") or []) or int(man["n_steps"])
+    from btfrig.calibrate_lights import scan_light_directions
+
+    light_dirs = scan_light_directions(folder, calib)       # the calibrated LED directions, image by image
     with progress_bar(n, "rectify", progress) as advance:
         return rectify_scan(folder, camera, board, tuple(man["sample_size_mm"]), sch.output.resolution_px,
                             sch.output.dtype, options=options, workers=workers, mapper=mapper,
                             led_distance_mm=led_mm, on_images=lambda k: advance(advance=k),
-                            attrs={"calibration": calib}, radiometry=radiometry)
+                            attrs={"calibration": calib, "light_directions": "calibrated" if light_dirs else
+                                   "as the rig reported"}, radiometry=radiometry,
+                            light_dirs_actual=light_dirs or None)
 
 
 def resample_directions(folder: ScanFolder):

@@ -363,15 +363,16 @@ def _options_dict(opt: RectifyOptions) -> dict:
     return d
 
 
-def _light_positions(man: dict, by_pair: dict, nv: int, nl: int, led_distance_mm: float | None) -> np.ndarray:
+def _light_positions(man: dict, by_pair: dict, nv: int, nl: int, led_distance_mm: float | None,
+                     light_actual: dict | None = None) -> np.ndarray:
     """(nv, nl, 4) homogeneous LED positions in the sample frame (mm): w = 0 for a distant light
     (x, y, z its direction), w = 1 for a point at ``led_distance_mm`` from the sample centre. The
-    direction is the one the rig reported for the image (kinematics at the measured joints, the
-    LED lit), else the schedule's."""
+    direction is the calibrated one (``light_actual``, by image), else the one the rig reported
+    for the image (kinematics at the measured joints, the LED lit), else the schedule's."""
     ld = np.asarray(man["light_dirs"], float)
     out = np.full((nv, nl, 4), np.nan)
     for (v, l), rec in by_pair.items():
-        d = rec.get("light_actual") or ld[l].tolist()
+        d = (light_actual or {}).get((v, l)) or rec.get("light_actual") or ld[l].tolist()
         u = dirs_to_vectors(np.asarray(d, float))
         out[v, l] = np.r_[u * led_distance_mm, 1.0] if led_distance_mm else np.r_[u, 0.0]
     return out
@@ -401,7 +402,7 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
                  out: Path | None = None, options: RectifyOptions | None = None, workers: int | None = None,
                  led_distance_mm: float | None = None, on_images: Callable[[int], None] | None = None,
                  mapper: Callable | None = None, attrs: dict | None = None,
-                 radiometry=None) -> RectifySummary:
+                 radiometry=None, light_dirs_actual: dict | None = None) -> RectifySummary:
     """Rectify every complete image of ``folder`` not already rectified (module docstring).
 
     ``attrs``: added to the store's attributes (the calibration it was rectified with; an earlier
@@ -409,6 +410,8 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
     :class:`btfrig.calibration.radiometry.ImageRadiometry`): every HDR image divided by the flat
     field before the warp and every texel by its LED's intensity, falloff and incidence cosine
     after it -- the BTF is then on the reflectance scale (``units = "reflectance"``).
+    ``light_dirs_actual``: {(view, light): (theta, phi)} the calibrated light direction of each
+    image (``light_dirs_actual``, ``light_position``), in place of the one the rig reported.
 
     ``workers``: processes (default: one per core, one process when there is one state);
     ``mapper``: instead of the process pool, a callable ``mapper(process_state, tasks)`` yielding
@@ -475,7 +478,7 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
         summary.states_processed = len(tasks)
         results.sort(key=lambda r: r.state)
         summary.states = results
-        _write_metadata(root, results, man, by_pair, nv, nl, led_distance_mm)
+        _write_metadata(root, results, man, by_pair, nv, nl, led_distance_mm, light_dirs_actual)
         root.attrs["sources"] = record_sources([by_pair[p] for p in done])
         seal_btf(tmp)
     valid = [r.valid_fraction for s in results if s.ok for r in s.per_image if r.rt is not None]
@@ -534,7 +537,7 @@ def _result_from_dict(d: dict, index: int) -> StateResult:
 
 
 def _write_metadata(root: zarr.Group, results: list[StateResult], man: dict, by_pair: dict, nv: int, nl: int,
-                    led_distance_mm: float | None) -> None:
+                    led_distance_mm: float | None, light_actual: dict | None = None) -> None:
     """The per-image registration arrays and the report, rewritten whole (they are small)."""
     state = np.full((nv, nl), -1, np.int32)
     rt = np.full((nv, nl, 6), np.nan)
@@ -568,11 +571,11 @@ def _write_metadata(root: zarr.Group, results: list[StateResult], man: dict, by_
     for (v, l), rec in by_pair.items():
         if "view_actual" in rec and v < nv and l < nl:
             act_v[v, l] = rec["view_actual"]
-            act_l[v, l] = rec["light_actual"]
+            act_l[v, l] = (light_actual or {}).get((v, l)) or rec["light_actual"]
     for name, arr in (("state", state), ("camera_pose_rt", rt), ("image_shift_px", shift), ("pose_sigma_px", sigma),
                       ("pose_flagged", flagged), ("measured", measured), ("view_dirs_measured", vdm),
                       ("view_dirs_actual", act_v), ("light_dirs_actual", act_l),
-                      ("light_position", _light_positions(man, by_pair, nv, nl, led_distance_mm))):
+                      ("light_position", _light_positions(man, by_pair, nv, nl, led_distance_mm, light_actual))):
         root[name][...] = arr
     root.attrs.update({"registration": [s.as_dict() for s in results], "rectified": rectified,
                        "led_distance_mm": led_distance_mm,

@@ -168,15 +168,22 @@ class Kinematics:
             return np.array([0.0, 0.0, 1.0])
         return self._rail_dir(j["camera"])
 
-    def light_rig(self, j: dict[str, float], led: Led) -> np.ndarray:
-        """Unit vector sample centre -> LED in the rig frame."""
+    def light_rig_angles(self, j: dict[str, float], led: Led) -> tuple[float, float]:
+        """(elevation, azimuth) in degrees of the LED in the rig frame: its arc elevation and the
+        arc's azimuth (plus the arc joint), the fixed lamp's or the lamp arm's angles."""
         if self.topology == "bonn03":
-            return sph(self.k.light_theta_deg, self.k.light_phi_deg)
+            return float(self.k.light_theta_deg), float(self.k.light_phi_deg)
         if self.topology == "yale03":
-            return sph(j["arm_elevation"], j["arm_azimuth"])
+            return float(j["arm_elevation"]), float(j["arm_azimuth"])
         arc = self.arcs[led.arc]
-        alpha = arc.azimuth_deg + (j[arc.joint] if arc.joint else 0.0)
-        return sph(arc.elevations_deg[led.index], alpha)
+        return float(arc.elevations_deg[led.index]), arc.azimuth_deg + (j[arc.joint] if arc.joint else 0.0)
+
+    def light_rig(self, j: dict[str, float], led: Led, offset_deg: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+        """Unit vector sample centre -> LED in the rig frame; ``offset_deg`` (elevation, azimuth)
+        is added to :meth:`light_rig_angles` (an LED mounted off its nominal place, as a light
+        calibration measures it)."""
+        e, a = self.light_rig_angles(j, led)
+        return sph(e + offset_deg[0], a + offset_deg[1])
 
     # ------------------------------------------------------------------ forward
     def forward(self, joints: dict[str, float], led: Led | None = None) -> tuple[Direction, Direction]:

@@ -87,7 +87,9 @@ class SimCamera:
         lights = []
         for (arc, idx), level in sorted(self.emulated.lit().items()):
             if level > 0:
-                lights.append((Direction.from_unit(Rt @ self.kin.light_rig(joints, Led(arc, idx))), float(level)))
+                # the LED where it is mounted, not where the rig config says (lights.mounting)
+                off = self.scene.lights.mounting_offset(arc, idx)
+                lights.append((Direction.from_unit(Rt @ self.kin.light_rig(joints, Led(arc, idx), off)), float(level)))
         geom_key = tuple(np.round(np.r_[cdir, xax], 9))
         return Direction.from_unit(cdir), lights, geom_key
 

@@ -290,15 +290,47 @@ class SensorSpec(StrictModel):
         return self
 
 
+#: An LED's mounting error (degrees): small, as a hand-built arc has them.
+MountingDeg = Annotated[float, Field(ge=-10.0, le=10.0)]
+
+
+class LedMounting(StrictModel):
+    """The LEDs of arc ``arc`` as built: LED ``i`` sits ``elevation_deg[i]`` higher and
+    ``azimuth_deg[i]`` further round (degrees, in the rig frame) than the rig config says
+    (missing entries: 0). The rig's kinematics does not know it; a light calibration must find it."""
+
+    arc: int = Field(ge=0, le=255)
+    elevation_deg: tuple[MountingDeg, ...] = Field((), max_length=256)
+    azimuth_deg: tuple[MountingDeg, ...] = Field((), max_length=256)
+
+
 class LightSpec(StrictModel):
     """The rig's LEDs as seen by the sample: radiance scale and (with ``light_falloff``)
     distance and cone. Directions come from the rig's kinematics (the schedule and the rig
-    config); the scene only says what one LED is like. ``cone_half_angle_deg`` is the angle off
-    the LED's axis (aimed at the sample centre) where its intensity has halved."""
+    config), off by ``mounting`` (the LEDs as built); the scene only says what one LED is like.
+    ``cone_half_angle_deg`` is the angle off the LED's axis (aimed at the sample centre) where
+    its intensity has halved."""
 
     intensity: float = Field(1.0, gt=0, le=1e6)
     distance_mm: float = Field(500.0, gt=0, le=10_000.0)
     cone_half_angle_deg: float = Field(30.0, gt=0, le=90)
+    mounting: list[LedMounting] = Field([], max_length=64)
+
+    @field_validator("mounting")
+    @classmethod
+    def _arcs_once(cls, v):
+        if len({m.arc for m in v}) != len(v):
+            raise ValueError("mounting lists an arc twice")
+        return v
+
+    def mounting_offset(self, arc: int, index: int) -> tuple[float, float]:
+        """(elevation, azimuth) offset in degrees of LED ``index`` on arc ``arc`` as built."""
+        for m in self.mounting:
+            if m.arc == arc:
+                e = m.elevation_deg[index] if index < len(m.elevation_deg) else 0.0
+                a = m.azimuth_deg[index] if index < len(m.azimuth_deg) else 0.0
+                return float(e), float(a)
+        return 0.0, 0.0
 
 
 class PositioningSpec(StrictModel):

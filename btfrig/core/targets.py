@@ -105,12 +105,20 @@ class WhiteTarget(StrictModel):
 
 class GlossyTarget(StrictModel):
     """A flat glossy tile in the sample region: diffuse ``albedo``, a Blinn-Phong lobe of albedo
-    ``specular`` and ``roughness`` (sharp: the highlight of each LED is a small spot)."""
+    ``specular`` and ``roughness`` (sharp: the highlight of each LED is a small spot). The default
+    is polished black glass: about 4 % specular reflectance (Fresnel, n = 1.5), nearly no diffuse
+    reflectance, a lobe of exponent 2 / r^2 - 2 = 20 000 (half maximum 0.5 degree off the
+    mirror direction)."""
 
     kind: Literal["glossy"] = "glossy"
-    albedo: Unit = 0.02
-    specular: float = Field(0.9, gt=0, le=1)
-    roughness: float = Field(0.03, gt=0, le=1)
+    albedo: Unit = 0.01
+    specular: float = Field(0.04, gt=0, le=1)
+    roughness: float = Field(0.01, gt=0, le=1)
+
+    @property
+    def exponent(self) -> float:
+        """The lobe's Blinn-Phong exponent 2 / r^2 - 2 (the simulator's roughness mapping)."""
+        return max(2.0 / self.roughness ** 2 - 2.0, 1.0)
 
 
 class FlatFieldTarget(StrictModel):

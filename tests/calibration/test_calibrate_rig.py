@@ -80,8 +80,12 @@ def test_a_changed_calibration_file_is_refused(calibrated, tmp_path):
 @pytest.mark.slow
 def test_flat_field_and_lights_from_the_rig_match_the_scene(calibrated):
     """The radiometric part of the same calibration, through the drivers and emulators, against the
-    scene's truth: the vignetting map within 0.5 %, every LED's intensity within 0.5 %, the demo's
-    distant lights found distant, black levels and linearity as the sensor's."""
+    scene's truth: the vignetting map within 0.5 %, every LED's intensity within 0.5 % (an LED
+    whose direction the glossy tile cannot give: the intensity x incidence cosine at its kinematic
+    direction, which is what a texel's reflectance divides by), the demo's distant lights found
+    distant, black levels and linearity as the sensor's."""
+    from btfrig.calibrate_lights import load_light_directions
+    from btfrig.rig.kinematics import Kinematics, Led
     from btfrig.sim.effects import vignetting_map
 
     job, _, folder, _ = calibrated
@@ -92,8 +96,15 @@ def test_flat_field_and_lights_from_the_rig_match_the_scene(calibrated):
     assert np.abs(err).max() < 0.005
     true = calibrate.oracle_radiometry(job.scene, list(rad.leds))
     assert len(rad.leds) == 12
+    refined = load_light_directions(folder).offsets
+    kin = Kinematics(job.rig)
     for key, led in rad.leds.items():
-        assert np.allclose(led.intensity, true.leds[key].intensity, rtol=0.005), key
+        k_true = np.asarray(true.leds[key].intensity)
+        if key not in refined:
+            j = kin.home_joints()
+            cos_true = kin.light_rig(j, Led(*key), job.scene.lights.mounting_offset(*key))[2]
+            k_true = k_true * cos_true / kin.light_rig(j, Led(*key))[2]
+        assert np.allclose(led.intensity, k_true, rtol=0.005), key
         assert not np.isfinite(led.distance_mm), key           # the flat scene's lights are distant
     meta = json.loads((folder / "radiometry.json").read_text())
     assert max(abs(d) for d in meta["black_levels"]["difference_dn"]) < 0.5

@@ -1,0 +1,294 @@
+"""The LEDs' directions on the rig, from the specular highlight of a glossy tile (black glass) in the
+sample's place (:mod:`btfrig.calibration.lightdirs` has the estimator), and the scans' per-image
+light directions from them.
+
+Capture (through the drivers and device emulators, like a scan): for each LED the rig moves the
+camera to the view that mirrors the LED's kinematic direction in the tile (the highlight then
+sits near the tile's centre), lights that LED alone and takes two frames: the fiducial board
+exposed like the white reference under the same LED (the pose of the sample plane; the highlight
+is clipped there), and the highlight metered on its peak (the board is dark there). An LED whose
+mirror view the rig cannot take, or that lights the sample near grazing, is listed with the
+reason and keeps its kinematic direction.
+
+Solve: the board image gives the sample-plane pose (and the camera centre with its covariance);
+the highlight image, divided by the flat field and rectified onto the tile, gives the LED's
+direction in the sample frame (near LEDs at the distance the white reference's falloff gave);
+through the measured joints it becomes the LED's mounting offset in the rig frame (elevation,
+azimuth), which ``lights.json`` keeps with its uncertainty. A scan rectified with the
+calibration then takes every image's light direction from its measured joints and its LED's
+offset (:func:`scan_light_directions`).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from btfrig.calibration.lightdirs import LightDirectionError, LightDirections, check_incidence
+from btfrig.core.directions import Direction
+from btfrig.core.io import write_json_atomic
+
+#: Texels per side the tile is rectified to for the highlight fit (0.17 mm on the demo's 40 mm
+#: sample: about one camera pixel).
+HIGHLIGHT_TEXELS = 240
+#: The highlight's peak is exposed to this fraction of full scale.
+HIGHLIGHT_LEVEL = 0.7
+#: The tile's brightness ratio highlight / white reference (black glass: 4 % x (n + 2) / 2 over
+#: an albedo of 0.95): the first highlight exposure's guess.
+HIGHLIGHT_RATIO = 400.0
+
+
+def highlight_poses(kin, leds=None, max_incidence_deg: float = 80.0):
+    """Per LED the joints of the view mirroring its kinematic direction (or, for an LED too near
+    the view pole for the camera to stand opposite, the nearest view the rig allows): returns
+    ([(led, joints, light Direction)], [(led, reason)])."""
+    from btfrig.rig.errors import UnreachableError
+
+    out, skipped = [], []
+    home = kin.home_joints()
+    sep = float(kin.k.min_separation_deg)
+    for led in leds or kin.leds():
+        light = kin.forward(home, led)[1]
+        try:
+            check_incidence(light.unit(), (led.arc, led.index), max_incidence_deg)
+        except LightDirectionError as exc:
+            skipped.append((led, str(exc)))
+            continue
+        e = light.theta_deg
+        view_theta = e if 2 * e >= sep + 0.5 else sep + 0.5 - e
+        found, reasons = None, []
+        for phi in (0.0, 90.0, 180.0, 270.0):
+            try:
+                pose = kin.inverse(Direction(view_theta, phi), Direction(e, (phi + 180.0) % 360.0))
+            except UnreachableError as exc:
+                reasons.append(str(exc))
+                continue
+            if pose.led == led:
+                found = (led, pose.joints, pose.light)
+                break
+        if found:
+            out.append(found)
+        else:
+            skipped.append((led, f"LED {led.arc}/{led.index}: the rig cannot take its mirror view ("
+                                 f"{reasons[0] if reasons else 'another LED is nearer'})"))
+    return out, skipped
+
+
+def _meter_peak(rig, path: Path, exposure_s: float, level: float = HIGHLIGHT_LEVEL, max_tries: int = 4,
+                min_s: float = 1e-5):
+    """Expose so the frame's brightest raw value sits near ``level`` of full scale (the highlight):
+    (frame, exposure) of the last frame taken."""
+    from btfrig.rig.camera import normalized_mosaic
+
+    t = float(exposure_s)
+    for _ in range(max_tries):
+        frame = rig.capture(t, path)
+        peak = float(np.max(normalized_mosaic(frame)))
+        if 0.4 * level <= peak <= min(0.95, 1.25 * level):
+            break
+        new = max(t / 8.0 if peak >= 0.999 else t * level / max(peak, 1e-4), min_s)
+        if np.isclose(new, t):
+            break
+        t = new
+    return frame, t
+
+
+def capture_highlights(job, out: Path, exposures: dict | None = None, progress: bool = True) -> dict:
+    """The glossy tile under every LED the rig can mirror (module docstring); ``exposures``: the
+    white reference's exposure per (arc, index), the board frames' start. Returns the frames in
+    memory (the raw files stay under ``out/raw/lights/``)."""
+    from btfrig.calibration.capture import metered_capture
+    from btfrig.core.targets import GlossyTarget
+    from btfrig.rig.camera import demosaic_linear, saturated_mask
+    from btfrig.rig.kinematics import Kinematics
+    from btfrig.runtime import device_rig, progress_bar
+
+    out = Path(out)
+    kin = Kinematics(job.rig)
+    target = GlossyTarget()
+    poses, skipped = highlight_poses(kin)
+    raw = out / "raw" / "lights"
+    raw.mkdir(parents=True, exist_ok=True)
+    res: dict = {"target": target, "shots": [], "skipped": [[[led.arc, led.index], why] for led, why in skipped]}
+    exposures = exposures or {}
+    scene = job.scene.for_target(target) if job.scene is not None else None      # None: a real camera
+    with device_rig(job.rig, scene, job.executor.time_scale, str(job.path),
+                    job.timing.model_dump(mode="json")) as rig:
+        try:
+            rig.connect()
+            rig.home()
+            t_board = 0.04
+            with progress_bar(len(poses), "glossy tile", progress) as advance:
+                for led, joints, light in poses:
+                    key = (led.arc, led.index)
+                    axes = rig.move_joints(joints)
+                    lit = rig.light_on(light)
+                    if lit is not None and (lit.arc, lit.index) != key:
+                        res["skipped"].append([list(key), f"LED {key[0]}/{key[1]}: the rig lit LED {lit.arc}/"
+                                                          f"{lit.index} at its mirror view"])
+                        continue
+                    name = f"{led.arc}-{led.index:02d}"
+                    # the board exposed as the white reference was under this LED: not metered on this
+                    # frame, whose brightest percent is the (clipped) highlight
+                    if key in exposures:
+                        tb = float(exposures[key])
+                        fb = rig.capture(tb, raw / f"board-{name}.dng")
+                    else:
+                        fb, tb, _, _ = metered_capture(rig, raw / f"board-{name}.dng", t_board, max_tries=2)
+                    t_board = tb
+                    fh, th = _meter_peak(rig, raw / f"highlight-{name}.dng", tb / HIGHLIGHT_RATIO)
+                    res["shots"].append({"led": led, "joints": dict(axes), "board": demosaic_linear(fb) / tb,
+                                         "board_valid": ~saturated_mask(fb), "highlight": demosaic_linear(fh) / th,
+                                         "saturated": saturated_mask(fh), "exposures_s": [tb, th]})
+                    advance()
+        finally:
+            rig.make_safe()
+            rig.close()
+    return res
+
+
+def _centre_cov(rt: np.ndarray, cov_rt: np.ndarray, eps: float = 1e-6) -> np.ndarray:
+    """Covariance of the camera centre -R(r)^T t (sample frame) from the pose covariance."""
+    import cv2
+
+    def centre(x):
+        R = cv2.Rodrigues(np.asarray(x[:3], float))[0]
+        return -R.T @ np.asarray(x[3:], float)
+
+    J = np.empty((3, 6))
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = eps if k < 3 else 1e-4
+        J[:, k] = (centre(rt + d) - centre(rt - d)) / (2 * d[k])
+    return J @ cov_rt @ J.T
+
+
+def solve_highlights(job, captures: dict, camera, radiometry, out: Path, kinematics=None) -> dict:
+    """Every captured LED's direction (sample frame) and mounting offset (rig frame) from
+    :func:`capture_highlights`' frames, added to ``out/lights.json`` under ``directions``.
+    ``radiometry``: the calibration's :class:`~btfrig.calibration.radiometry.Radiometry` (flat
+    field, LED distances) or None. Returns the part's summary."""
+    import cv2
+
+    from btfrig.calibration.lightdirs import fit_highlight, mounting_offset
+    from btfrig.calibration.pose import PoseError
+    from btfrig.formats.btfzarr import texel_grid
+    from btfrig.rectify.fiducials import detect_board
+    from btfrig.rectify.pose import fit_pose
+    from btfrig.rectify.warp import apply_map, texel_map
+    from btfrig.rig.kinematics import Kinematics
+
+    out = Path(out)
+    kin = kinematics or Kinematics(job.rig)
+    board = job.scene.board if job.scene is not None else job.board
+    sample = tuple(job.scene.sample.size_mm) if job.scene is not None else tuple(job.sample_size_mm)
+    grid, _ = texel_grid(sample, HIGHLIGHT_TEXELS, 1)
+    pts = np.concatenate([grid, np.zeros(grid.shape[:-1] + (1,))], axis=-1)
+    coarse = grid[::15, ::15].reshape(-1, 2)           # where the pose's mapping uncertainty is judged
+    flat = (lambda img: radiometry.correct_image(img)) if radiometry is not None else (lambda img: img)
+    target = captures["target"]
+    leds, refused = [], [{"led": k, "reason": why} for k, why in captures.get("skipped", [])]
+    for shot in captures["shots"]:
+        led = shot["led"]
+        key = (led.arc, led.index)
+        try:
+            det = detect_board(flat(shot["board"]), board, camera, shot["board_valid"])
+            pose = fit_pose(camera, {(0, 0): det}, coarse)
+        except PoseError as exc:
+            refused.append({"led": list(key), "reason": f"LED {key[0]}/{key[1]}: no pose of the fiducial board "
+                                                        f"in its highlight view ({exc})"})
+            continue
+        rt, cov = pose.fit.rt, pose.fit.cov_rt
+        R = cv2.Rodrigues(np.asarray(rt[:3], float))[0]
+        C = -R.T @ np.asarray(rt[3:], float)
+        hl = flat(shot["highlight"])
+        tmap = texel_map(camera, rt, sample, HIGHLIGHT_TEXELS)
+        rect, ok = apply_map(tmap, hl, ~shot["saturated"])
+        sat_rect, _ = apply_map(tmap, np.repeat(shot["saturated"][..., None].astype(np.float32), 3, axis=2))
+        lr = radiometry.leds.get(key) if radiometry is not None else None
+        nominal = kin.forward(shot["joints"], led)[1].unit()
+        try:
+            fit = fit_highlight(rect, ok, pts, C, nominal, key,
+                                distance_mm=lr.distance_mm if lr is not None else float("inf"),
+                                distance_stdev_mm=lr.distance_stdev_mm if lr is not None else float("nan"),
+                                cone_m=lr.cone_m if lr is not None and np.isfinite(lr.cone_m) else 0.0,
+                                exponent_hint=target.exponent,
+                                saturated=sat_rect[..., 0] > 0, centre_cov_mm2=_centre_cov(rt, cov),
+                                frame_rotation_stdev_deg=float(np.degrees(np.sqrt(max(
+                                    float(np.linalg.eigvalsh(cov[:3, :3]).max()), 0.0)))))
+        except LightDirectionError as exc:
+            refused.append({"led": list(key), "reason": str(exc)})
+            continue
+        de, da = mounting_offset(kin, shot["joints"], led, fit.direction)
+        d = fit.as_dict()
+        d.update({"elevation_offset_deg": de, "azimuth_offset_deg": da, "joints": shot["joints"],
+                  "exposures_s": shot["exposures_s"], "camera_centre_mm": C.tolist(),
+                  "distance_mm": None if lr is None or not np.isfinite(lr.distance_mm) else lr.distance_mm})
+        if lr is None:
+            d["notes"].append("no white-reference falloff for this LED: taken as a distant light")
+        leds.append(d)
+    section = {"target": target.model_dump(mode="json"), "leds": leds, "refused": refused,
+               "model": "light(joints) = R_sample(joints)^T sph(elevation + elevation_offset, azimuth + "
+                        "azimuth_offset), (elevation, azimuth) the rig kinematics' (rig/kinematics.py "
+                        "light_rig); offsets from the glossy tile's highlights (calibration/lightdirs.py)"}
+    path = out / "lights.json"
+    doc = json.loads(path.read_text()) if path.is_file() else {}
+    doc["directions"] = section
+    write_json_atomic(path, json.loads(json.dumps(doc, default=float)))
+    sds = [e["stdev_deg"] for e in leds]
+    return {"directions": len(leds), "directions_refused": len(refused),
+            "direction_stdev_deg_max": max(sds) if sds else None}
+
+
+def load_light_directions(folder: Path) -> LightDirections | None:
+    """The calibrated LED offsets of a calibration folder (None when its lights.json has none)."""
+    path = Path(folder) / "lights.json"
+    if not path.is_file():
+        return None
+    doc = json.loads(path.read_text()).get("directions")
+    return None if not doc or not doc.get("leds") else LightDirections.from_dict(doc, str(path))
+
+
+def oracle_light_directions(scene) -> LightDirections:
+    """The simulated scene's true LED mounting (comparisons only)."""
+    offs = {}
+    for m in scene.lights.mounting:
+        for i in range(max(len(m.elevation_deg), len(m.azimuth_deg))):
+            offs[(m.arc, i)] = scene.lights.mounting_offset(m.arc, i)
+    return LightDirections(offs, {}, "the scene's true LED mounting (oracle calibration)")
+
+
+def scan_light_directions(folder, calib: dict | None) -> dict[tuple[int, int], tuple[float, float]]:
+    """Per image (view, light) of scan ``folder`` the light direction (theta, phi) in degrees
+    with the calibration its manifest records (``calib``): its LED's calibrated offset at the
+    image's measured joints. Empty when the calibration has no light directions, the rig names
+    no LEDs or the manifest has no rig config."""
+    from btfrig.core.config import validate_config
+    from btfrig.formats.calib import check_reference
+    from btfrig.rig.config import rig_config_from_dict
+    from btfrig.rig.kinematics import Kinematics
+
+    if not calib:
+        return {}
+    man = folder.manifest()
+    table = None
+    if calib.get("path"):
+        table = load_light_directions(check_reference(calib, str(folder.manifest_path)))
+    elif calib.get("oracle") and man.get("scene"):
+        from btfrig.sim.scene import Scene
+
+        table = oracle_light_directions(validate_config(man["scene"], Scene, folder.manifest_path))
+    rig_cfg = (man.get("rig") or {}).get("config")
+    if table is None or not table.offsets or not rig_cfg:
+        return {}
+    kin = Kinematics(rig_config_from_dict(rig_cfg, str(folder.manifest_path)))
+    out = {}
+    for rec in folder.read_journal().records.values():
+        if rec.get("led") is None or not rec.get("axes"):
+            continue
+        u = table.direction(kin, dict(rec["axes"]), tuple(rec["led"]))
+        d = Direction.from_unit(u)
+        out[(int(rec["view_index"]), int(rec["light_index"]))] = (d.theta_deg, d.phi_deg)
+    return out

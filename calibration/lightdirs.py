@@ -1,0 +1,353 @@
+"""LED directions from the specular highlight of a flat glossy tile (black glass) in the sample's
+place: each LED's direction in the sample frame, refined from where the rig's kinematics puts it,
+with its uncertainty.
+
+Image formation (what the estimator inverts). A point ``x`` of the tile (sample frame, z = 0),
+lit by an LED at ``P`` (``|P| = D`` from the sample centre along the unit direction ``u``; a
+distant light when ``D`` is infinite) and seen from the camera centre ``C`` (from the fiducial
+pose of the same view), gives the flat-fielded HDR value
+
+    I(x) = K g(x) cos(theta_i(x)) (rho_d + k_s (n + 2) / 2 cos(theta_h(x))^n)
+
+with ``l(x) = (P - x) / |P - x|``, ``v(x) = (C - x) / |C - x|``, the half vector
+``h = (l + v) / |l + v|``, ``cos theta_h = h_z`` (the tile's normal is +z), a Blinn-Phong lobe of
+exponent ``n`` and the LED's falloff ``g = (D / r)^2 cos(alpha)^m`` (``calibration/radiometry.py``).
+The highlight peaks where ``h = z``: there ``l`` is ``v`` mirrored in the tile, so the highlight's
+place and the camera centre give the LED's direction. A near LED is not a direction: the mirrored
+ray from the peak ``x*`` meets the LED on the sphere ``|P| = D`` (``P = x* + s m``, ``m`` the
+mirrored view direction), so the LED distance (from the white reference's falloff) enters, and the
+highlight of an LED at 500 mm moves by about 3.3 mm per degree on a tile 300 mm from the camera
+(the distant-light formula would put it at the wrong place by a part of its offset from the
+centre).
+
+Estimator. The brightest texel (3 x 3 box filter) seeds the direction (the mirror construction
+above). Then, on the texels of a disk around it (three half-maximum radii), least squares fits
+``u = (u0 + a e1 + b e2) / |.|`` (``e1``, ``e2`` orthonormal to the seed ``u0``) and ``log n``;
+the lobe amplitude ``A = K k_s (n + 2) / 2`` and the diffuse term ``c = K rho_d`` enter linearly
+and are solved at every step (variable projection, so the Jacobian is of the reduced problem and
+its covariance the marginal one [Golub & Pereyra 1973]). The weights are ``1 / sqrt(I + 0.02
+I_peak)`` (shot noise, with a floor for the dark texels).
+
+Uncertainty (reported per LED, in degrees, the larger axis of the direction's covariance):
+``sigma^2 (J^T J)^{-1}`` of the fit, ``sigma`` from the weighted residuals (N - 5 degrees of
+freedom); the LED distance's standard deviation and the camera centre's covariance (from the
+fiducial pose) propagated linearly (the refit ``dq = -J^+ dr`` for each shifted by one standard
+deviation along its principal axes); the fiducial
+frame's own rotation uncertainty added in quadrature. Conditioning: ``J^T J`` with scaled columns
+must have a condition number below 1e10; the lobe must be resolved (its half-maximum radius at
+least 1.5 texels) -- otherwise the fit is refused, not returned.
+
+Refusals (:class:`LightDirectionError`, naming the LED): incidence beyond ``max_incidence_deg``
+(near grazing: the highlight stretches along the tile without bound and its place no longer fixes
+the elevation), too many saturated texels in the highlight, no highlight above the tile's
+background, a highlight whose peak lies within ``edge_margin_mm`` of the tile's edge (it falls
+off the target: its peak is not observed).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from btfrig.core.errors import InputError
+
+
+class LightDirectionError(InputError):
+    """A highlight that cannot give its LED's direction (names the LED and the cause)."""
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    v = np.asarray(v, float)
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip(float(np.dot(_unit(a), _unit(b))), -1.0, 1.0))))
+
+
+def mirrored_light(x: np.ndarray, camera_centre: np.ndarray, distance_mm: float) -> np.ndarray:
+    """The unit LED direction (from the sample centre) whose highlight on the tile z = 0 peaks at
+    ``x``, seen from ``camera_centre``; an LED at ``distance_mm`` (``inf``: distant)."""
+    x = np.array([x[0], x[1], 0.0])
+    v = _unit(np.asarray(camera_centre, float) - x)
+    m = np.array([-v[0], -v[1], v[2]])              # v mirrored in the tile: the light's ray
+    if not np.isfinite(distance_mm):
+        return m
+    b = float(x @ m)
+    disc = b * b - float(x @ x) + distance_mm ** 2
+    if disc <= 0:
+        raise LightDirectionError(f"an LED {distance_mm:.0f} mm from the centre cannot light the tile at "
+                                  f"({x[0]:.1f}, {x[1]:.1f}) mm")
+    s = -b + np.sqrt(disc)
+    return _unit(x + s * m)
+
+
+def highlight_point(direction: np.ndarray, camera_centre: np.ndarray, distance_mm: float) -> np.ndarray:
+    """Where on the tile z = 0 the highlight of the LED along unit ``direction`` (at
+    ``distance_mm``, ``inf``: distant) peaks, seen from ``camera_centre``: (x, y) mm."""
+    C = np.asarray(camera_centre, float)
+    u = _unit(direction)
+    if not np.isfinite(distance_mm):
+        # the view ray from the peak is u mirrored: x = C - (C_z / u_z) (-u_x, -u_y, u_z)
+        w = np.array([-u[0], -u[1], u[2]])
+        x = C - (C[2] / max(u[2], 1e-12)) * w
+        return x[:2]
+    P = distance_mm * u
+    Pm = np.array([P[0], P[1], -P[2]])               # the LED's mirror image below the tile
+    t = C[2] / (C[2] + P[2])
+    return (C + t * (Pm - C))[:2]
+
+
+def highlight_terms(points: np.ndarray, direction: np.ndarray, camera_centre: np.ndarray, distance_mm: float,
+                    cone_m: float, exponent: float) -> tuple[np.ndarray, np.ndarray]:
+    """(lobe, diffuse) at tile points (N, 3): ``g cos(theta_i) cos(theta_h)^n`` and
+    ``g cos(theta_i)`` for the LED along unit ``direction`` (module docstring)."""
+    u = _unit(direction)
+    if np.isfinite(distance_mm):
+        vec = distance_mm * u - points
+        r = np.linalg.norm(vec, axis=-1)
+        lv = vec / r[:, None]
+        g = (distance_mm / r) ** 2 * np.clip(lv @ u, 0.0, 1.0) ** cone_m
+    else:
+        lv = np.broadcast_to(u, points.shape)
+        g = np.ones(len(points))
+    vv = _unit(np.asarray(camera_centre, float) - points)
+    h = lv + vv
+    cos_h = np.clip(h[:, 2] / np.linalg.norm(h, axis=-1), 0.0, 1.0)
+    diffuse = g * np.clip(lv[:, 2], 0.0, None)
+    return diffuse * cos_h ** exponent, diffuse
+
+
+@dataclass
+class HighlightFit:
+    """One LED's direction from its highlight (sample frame) and how well it is determined."""
+
+    led: tuple[int, int]
+    direction: np.ndarray          # unit vector, sample frame
+    nominal: np.ndarray            # unit vector the rig's kinematics gave
+    stdev_deg: float               # total: fit, LED distance and pose, in quadrature
+    fit_stdev_deg: float
+    distance_stdev_deg: float
+    pose_stdev_deg: float
+    exponent: float                # the tile's fitted lobe exponent n
+    peak_mm: tuple[float, float]   # where the fitted highlight peaks on the tile
+    residual_rms: float            # weighted RMS residual relative to the peak's scale
+    n_texels: int
+    condition: float
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def correction_deg(self) -> float:
+        """The angle between the kinematic direction and the refined one."""
+        return _angle_deg(self.nominal, self.direction)
+
+    def as_dict(self) -> dict:
+        return {"led": list(self.led), "direction": self.direction.tolist(), "nominal": self.nominal.tolist(),
+                "stdev_deg": self.stdev_deg, "fit_stdev_deg": self.fit_stdev_deg,
+                "distance_stdev_deg": self.distance_stdev_deg, "pose_stdev_deg": self.pose_stdev_deg,
+                "correction_deg": self.correction_deg, "exponent": self.exponent,
+                "peak_mm": list(self.peak_mm), "residual_rms": self.residual_rms, "n_texels": self.n_texels,
+                "condition": self.condition, "notes": list(self.notes)}
+
+
+def check_incidence(direction: np.ndarray, led: tuple[int, int], max_incidence_deg: float = 80.0) -> None:
+    """Refuse an LED lighting the tile beyond ``max_incidence_deg`` (near grazing)."""
+    inc = float(np.degrees(np.arccos(np.clip(_unit(direction)[2], -1.0, 1.0))))
+    if inc > max_incidence_deg:
+        raise LightDirectionError(f"LED {led[0]}/{led[1]}: incidence {inc:.1f} deg is beyond {max_incidence_deg:.0f} "
+                                  "deg (near grazing): its highlight stretches along the tile and does not fix the "
+                                  "elevation")
+
+
+def _box3(a: np.ndarray) -> np.ndarray:
+    p = np.pad(a, 1, mode="edge")
+    return sum(p[i:i + a.shape[0], j:j + a.shape[1]] for i in range(3) for j in range(3)) / 9.0
+
+
+def fit_highlight(values: np.ndarray, valid: np.ndarray, points: np.ndarray, camera_centre: np.ndarray,
+                  nominal: np.ndarray, led: tuple[int, int], *, distance_mm: float = float("inf"),
+                  distance_stdev_mm: float = float("nan"), cone_m: float = 0.0, exponent_hint: float = 2000.0,
+                  saturated: np.ndarray | None = None, centre_cov_mm2: np.ndarray | None = None,
+                  frame_rotation_stdev_deg: float = 0.0, max_incidence_deg: float = 80.0,
+                  edge_margin_mm: float = 1.0, max_saturated_fraction: float = 0.05,
+                  min_contrast: float = 20.0, max_texels: int = 6000) -> HighlightFit:
+    """The direction of LED ``led`` from the rectified image of the glossy tile it lights.
+
+    Parameters
+    ----------
+    values : (ny, nx, 3) or (ny, nx)
+        Flat-fielded HDR texels of the tile (any positive scale).
+    valid : (ny, nx) bool
+        Texels seen and not saturated.
+    points : (ny, nx, 3)
+        The texels' centres on the tile (sample frame, mm, z = 0); the grid's extent is the tile.
+    camera_centre : (3,)
+        The camera centre in the sample frame (mm), from the view's fiducial pose.
+    nominal : (3,)
+        The LED's unit direction from the rig's kinematics (the refusal tests and the report).
+    distance_mm, distance_stdev_mm, cone_m
+        The LED's distance (``inf``: distant), its standard deviation and cone exponent (from the
+        white reference, :func:`btfrig.calibration.radiometry.fit_led_falloff`).
+    exponent_hint : float
+        The tile's nominal lobe exponent (the fit's start; the fit estimates it).
+    saturated : (ny, nx) bool, optional
+        Texels clipped in the highlight exposure (left out of the fit; too many is an error).
+    centre_cov_mm2 : (3, 3), optional
+        Covariance of ``camera_centre`` (from the pose fit), propagated to the direction.
+    frame_rotation_stdev_deg : float
+        The fiducial frame's rotation uncertainty, added in quadrature.
+
+    Raises
+    ------
+    LightDirectionError
+        Near grazing, saturated, no highlight, highlight off the tile, an undetermined fit.
+    """
+    from scipy.optimize import least_squares
+
+    key = tuple(int(k) for k in led)
+    name = f"LED {key[0]}/{key[1]}"
+    nominal = _unit(nominal)
+    check_incidence(nominal, key, max_incidence_deg)
+    vals = np.asarray(values, float)
+    grey = vals.mean(axis=-1) if vals.ndim == 3 else vals
+    pts = np.asarray(points, float)
+    ok = np.asarray(valid, bool) & np.isfinite(grey)
+    sat = np.zeros_like(ok) if saturated is None else np.asarray(saturated, bool)
+    seen = float((ok | sat).mean())
+    if seen < 0.5:
+        raise LightDirectionError(f"{name}: only {seen:.0%} of the tile is seen in its highlight image")
+    xs, ys = pts[..., 0], pts[..., 1]
+    x0, x1, y0, y1 = xs.min(), xs.max(), ys.min(), ys.max()
+    pitch = float(np.hypot(*(pts[0, 1, :2] - pts[0, 0, :2])))
+    bg = float(np.median(grey[ok])) if ok.any() else 0.0
+    smooth = _box3(np.where(ok | sat, np.where(sat, np.nanmax(np.where(ok, grey, -np.inf)), grey), 0.0))
+    iy, ix = np.unravel_index(int(np.argmax(smooth)), smooth.shape)
+    peak = float(smooth[iy, ix])
+    noise = float(np.median(np.abs(grey[ok] - bg))) * 1.4826 if ok.any() else 0.0
+    if not peak > bg + min_contrast * max(noise, 1e-3 * abs(bg), 1e-30):
+        raise LightDirectionError(f"{name}: no highlight on the tile (brightest texel {peak:.3g} against a "
+                                  f"background of {bg:.3g} +- {noise:.2g}): the mirror direction misses the tile")
+    px, py = float(xs[iy, ix]), float(ys[iy, ix])
+    if min(px - x0, x1 - px, py - y0, y1 - py) < edge_margin_mm:
+        raise LightDirectionError(f"{name}: the highlight falls off the target (brightest texel at "
+                                  f"({px:.1f}, {py:.1f}) mm, at the tile's edge)")
+    half = (np.where(ok, grey, 0.0) - bg > 0.5 * (peak - bg)) | sat
+    n_half = int(half.sum())
+    r_half = float(np.sqrt(max(n_half, 1) / np.pi)) * pitch
+    if r_half < 1.5 * pitch:
+        raise LightDirectionError(f"{name}: the highlight is not resolved ({n_half} texels above half its "
+                                  "maximum): rectify the tile finer")
+    n_sat = int((sat & (np.hypot(xs - px, ys - py) < 3 * r_half)).sum())
+    if n_sat > max(3, max_saturated_fraction * n_half):
+        raise LightDirectionError(f"{name}: the highlight is saturated ({n_sat} clipped texels, "
+                                  f"{n_sat / max(n_half, 1):.0%} of its core): expose it shorter or dim the LED")
+    notes = []
+    if n_sat:
+        notes.append(f"{n_sat} saturated texels left out")
+    use = ok & ~sat & (np.hypot(xs - px, ys - py) < 3.0 * r_half) & (xs > x0 + 0.5 * pitch) & \
+        (xs < x1 - 0.5 * pitch) & (ys > y0 + 0.5 * pitch) & (ys < y1 - 0.5 * pitch)
+    idx = np.flatnonzero(use.ravel())
+    if len(idx) > max_texels:
+        idx = idx[:: int(np.ceil(len(idx) / max_texels))]
+    P = pts.reshape(-1, 3)[idx]
+    obs = grey.ravel()[idx]
+    w = 1.0 / np.sqrt(np.clip(obs, 0.0, None) + 0.02 * peak)
+
+    u0 = mirrored_light(np.array([px, py]), camera_centre, distance_mm)
+    e1 = _unit(np.cross(u0, [0.0, 0.0, 1.0]) if abs(u0[2]) < 0.999 else np.cross(u0, [1.0, 0.0, 0.0]))
+    e2 = np.cross(u0, e1)
+
+    def unpack(q):
+        return _unit(u0 + q[0] * e1 + q[1] * e2), float(np.exp(q[2]))
+
+    def residual(q, C, D):
+        u, n = unpack(q)
+        lobe, diff = highlight_terms(P, u, C, D, cone_m, n)
+        M = np.stack([lobe * w, diff * w], axis=1)
+        coef, *_ = np.linalg.lstsq(M, obs * w, rcond=None)
+        return M @ coef - obs * w
+
+    def solve(C, D, q0):
+        return least_squares(residual, q0, args=(np.asarray(C, float), D), x_scale=[1e-3, 1e-3, 0.1],
+                             method="lm", xtol=1e-12, ftol=1e-12)
+
+    res = solve(camera_centre, distance_mm, np.array([0.0, 0.0, np.log(max(exponent_hint, 1.0))]))
+    u, n_exp = unpack(res.x)
+    dof = max(len(obs) - 5, 1)
+    s2 = float(np.sum(res.fun ** 2)) / dof
+    J = res.jac
+    scale = np.linalg.norm(J, axis=0)
+    if not np.all(scale > 0):
+        raise LightDirectionError(f"{name}: the highlight does not determine the direction (a flat residual)")
+    JtJ = (J / scale).T @ (J / scale)
+    cond = float(np.linalg.cond(JtJ))
+    if not np.isfinite(cond) or cond > 1e10:
+        raise LightDirectionError(f"{name}: the highlight does not determine the direction (condition {cond:.2g})")
+    cov = np.linalg.inv(JtJ) / np.outer(scale, scale) * s2
+    fit_sd = float(np.degrees(np.sqrt(max(float(np.linalg.eigvalsh(cov[:2, :2]).max()), 0.0))))
+    C0 = np.asarray(camera_centre, float)
+    r0 = residual(res.x, C0, distance_mm)
+
+    def shifted(C, D) -> float:
+        """The direction's change (deg) when C or D moves: the linearised refit dq = -J^+ dr."""
+        dq = -np.linalg.lstsq(J, residual(res.x, C, D) - r0, rcond=None)[0]
+        return _angle_deg(u, unpack(res.x + dq)[0])
+
+    dist_sd = 0.0
+    if np.isfinite(distance_mm) and np.isfinite(distance_stdev_mm) and distance_stdev_mm > 0:
+        dist_sd = shifted(C0, distance_mm + distance_stdev_mm)
+    pose_sd2 = frame_rotation_stdev_deg ** 2
+    if centre_cov_mm2 is not None:
+        lam, vec = np.linalg.eigh(np.asarray(centre_cov_mm2, float))
+        for k in range(3):
+            if lam[k] > 0:
+                pose_sd2 += shifted(C0 + np.sqrt(lam[k]) * vec[:, k], distance_mm) ** 2
+    pose_sd = float(np.sqrt(pose_sd2))
+    xp = highlight_point(u, camera_centre, distance_mm)
+    if not (x0 + edge_margin_mm <= xp[0] <= x1 - edge_margin_mm and y0 + edge_margin_mm <= xp[1] <= y1 - edge_margin_mm):
+        raise LightDirectionError(f"{name}: the fitted highlight peaks at ({xp[0]:.1f}, {xp[1]:.1f}) mm, off the "
+                                  "tile (or at its edge): its place is not observed")
+    rms = float(np.sqrt(s2) * np.sqrt(1.02 * peak) / max(peak, 1e-30))
+    total = float(np.sqrt(fit_sd ** 2 + dist_sd ** 2 + pose_sd ** 2))
+    return HighlightFit(key, u, nominal, total, fit_sd, dist_sd, pose_sd, n_exp, (float(xp[0]), float(xp[1])),
+                        rms, len(obs), cond, notes)
+
+
+# ------------------------------------------------------------------ into the rig's kinematics
+
+def mounting_offset(kinematics, joints: dict[str, float], led, direction: np.ndarray) -> tuple[float, float]:
+    """(elevation, azimuth) offset in degrees, in the rig frame, that moves the kinematic LED
+    direction at ``joints`` onto the measured unit ``direction`` (sample frame): what
+    ``kinematics.light_rig(j, led, offset)`` then gives at any joint positions."""
+    d_rig = kinematics.sample_rotation(joints) @ _unit(direction)
+    theta = float(np.degrees(np.arccos(np.clip(d_rig[2], -1.0, 1.0))))
+    phi = float(np.degrees(np.arctan2(d_rig[1], d_rig[0])))
+    e0, a0 = kinematics.light_rig_angles(joints, led)
+    return theta - e0, float((phi - a0 + 180.0) % 360.0 - 180.0)
+
+
+@dataclass
+class LightDirections:
+    """Calibrated LED mounting offsets (elevation, azimuth, degrees, rig frame) by (arc, index):
+    every image's light direction is the kinematics' at its measured joints with the LED's
+    offset (LEDs without one: the kinematics' own)."""
+
+    offsets: dict[tuple[int, int], tuple[float, float]]
+    stdev_deg: dict[tuple[int, int], float] = field(default_factory=dict)
+    source: str = ""
+
+    def direction(self, kinematics, joints: dict[str, float], led) -> np.ndarray:
+        """The unit light direction (sample frame) of ``led`` (a ``Led`` or (arc, index)) at ``joints``."""
+        from btfrig.rig.kinematics import Led
+
+        key = (int(led[0]), int(led[1])) if not isinstance(led, Led) else (led.arc, led.index)
+        off = self.offsets.get(key, (0.0, 0.0))
+        return kinematics.sample_rotation(joints).T @ kinematics.light_rig(joints, Led(*key), off)
+
+    @staticmethod
+    def from_dict(d: dict, source: str = "") -> "LightDirections":
+        offs = {tuple(e["led"]): (float(e["elevation_offset_deg"]), float(e["azimuth_offset_deg"]))
+                for e in d.get("leds", [])}
+        sds = {tuple(e["led"]): float(e["stdev_deg"]) for e in d.get("leds", [])}
+        return LightDirections(offs, sds, source)

@@ -1,0 +1,109 @@
+"""The lights of the demo rig's calibration (the session's, through the drivers and device
+emulators) against the simulator's truth: the LED directions found from the glossy tile's
+highlights, and a white reference scanned on the rig and rectified with the calibration reading
+back as its albedo, image by image at the true light directions."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from btfrig.core.directions import Direction, angle_between
+
+
+@pytest.mark.slow
+def test_led_directions_from_the_glossy_tile_find_the_mounting_error(demo_calibration):
+    from btfrig.rig.kinematics import Kinematics, Led
+
+    job, _, folder, _ = demo_calibration
+    doc = json.loads((folder / "lights.json").read_text())["directions"]
+    kin = Kinematics(job.rig)
+    refined = {tuple(e["led"]): e for e in doc["leds"]}
+    assert len(refined) >= 10
+    for key, e in refined.items():
+        j = e["joints"]
+        true = kin.sample_rotation(j).T @ kin.light_rig(j, Led(*key), job.scene.lights.mounting_offset(*key))
+        assert angle_between(np.array(e["direction"]), true) < 0.1, key
+        assert angle_between(np.array(e["nominal"]), true) > 0.25, key     # what the kinematics alone gets
+        assert 0 < e["stdev_deg"] < 0.1, key
+        assert e["elevation_offset_deg"] == pytest.approx(job.scene.lights.mounting_offset(*key)[0], abs=0.1)
+    refused = {tuple(r["led"]): r["reason"] for r in doc["refused"]}
+    # the zenith LED's highlight (a distant light) falls beside the tile; the 82.5 deg LED is grazing
+    assert set(refused) == {(0, 0), (0, 11)}
+    assert "LED 0/0" in refused[(0, 0)] and "falls off the target" in refused[(0, 0)]
+    assert "LED 0/11" in refused[(0, 11)] and "near grazing" in refused[(0, 11)]
+    from btfrig.calibrate_lights import load_light_directions
+
+    assert set(load_light_directions(folder).offsets) == set(refined)
+
+
+@pytest.fixture(scope="module")
+def white_scan(demo_calibration, tmp_path_factory):
+    """A white reference (albedo 0.95) scanned on the demo rig, 2 views x 3 lights (the LEDs at
+    7.5, 30 and 60 degrees), rectified with the session's calibration."""
+    from btfrig import pipeline
+    from btfrig.acquisition.schedule import Schedule
+    from btfrig.core.targets import WhiteTarget
+
+    job, _, folder, _ = demo_calibration
+    scene = job.scene.for_target(WhiteTarget(albedo=0.95)).model_copy(update={"name": "white-reference"})
+    schedule = Schedule.model_validate({
+        "name": "white-2x3", "views": {"kind": "rings", "theta_deg": [0.0, 40.0], "n_phi": [1, 1]},
+        "lights": {"kind": "rings", "theta_deg": [7.5, 30.0, 60.0], "n_phi": [1, 1, 1], "phi0_deg": 135.0},
+        "exposure": {"bracket_s": [0.16]}, "output": {"resolution_px": 16, "dtype": "float32"}})
+    wjob = type(job)(**{**job.__dict__, "scene": scene, "schedule": schedule})
+    scan = pipeline.create_scan_from_job(tmp_path_factory.mktemp("white") / "scan", wjob, calib=folder)
+    pipeline.scan(scan, progress=False)
+    pipeline.rectify(scan, progress=False)
+    return scan
+
+
+@pytest.mark.slow
+def test_a_white_reference_scanned_on_the_rig_reads_its_albedo(white_scan):
+    from btfrig.formats.btfzarr import open_btf
+
+    data = open_btf(white_scan.btf_path)
+    assert data.attrs["units"] == "reflectance" and data.attrs["light_directions"] == "calibrated"
+    means = np.array([[float(np.mean(data.btf[v, l][data.valid[v, l]])) for l in range(data.btf.shape[1])]
+                      for v in range(data.btf.shape[0])])
+    assert np.all(np.abs(means / 0.95 - 1.0) < 0.01), means
+
+
+@pytest.mark.slow
+def test_every_image_records_its_true_light_direction(white_scan):
+    import zarr
+
+    from btfrig.sim.truth import image_poses
+
+    root = zarr.open_group(str(white_scan.btf_path), mode="r")
+    act = np.asarray(root["light_dirs_actual"][...], float)
+    caps = [json.loads(s) for s in (white_scan.root / "truth" / "captures.jsonl").read_text().splitlines() if s]
+    recs = {(int(r["view_index"]), int(r["light_index"])): r for r in white_scan.read_journal().records.values()}
+    for p in image_poses(caps):
+        v, l = p["view_index"], p["light_index"]
+        true = Direction(*p["true_lights"][0][:2]).unit()
+        assert angle_between(Direction(*act[v, l]).unit(), true) < 0.1, (v, l)
+        # the rig's own report (its kinematics) is off by the LED's mounting error
+        assert angle_between(Direction(*recs[(v, l)]["light_actual"]).unit(), true) > 0.25, (v, l)
+
+
+def test_the_fingerprint_is_the_rigs_not_the_samples():
+    """The fabric scene is the flat scene's rig with another sample: it reuses its calibration; an
+    LED mounted elsewhere is another rig. Taking the fingerprint warns of nothing."""
+    import warnings
+
+    from btfrig.calibrate import rig_fingerprint
+    from btfrig.core.resources import config_path
+    from btfrig.job import load_job
+    from btfrig.sim.scene import LedMounting, load_scene
+
+    job = load_job(config_path("demo-scan.toml"))
+    fabric = type(job)(**{**job.__dict__, "scene": load_scene(config_path("scenes/fabric.toml"))})
+    lights = job.scene.lights.model_copy(update={"mounting": [LedMounting(arc=0, elevation_deg=(0.1,))]})
+    moved = type(job)(**{**job.__dict__, "scene": job.scene.model_copy(update={"lights": lights})})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert rig_fingerprint(fabric) == rig_fingerprint(job)
+        assert rig_fingerprint(moved) != rig_fingerprint(job)
