@@ -13,7 +13,8 @@ Figures (``extra`` of each):
   model's reprojection difference from the true lens over the sample region
   (``mrcal.projection_diff`` at the working distance), mrcal's projection uncertainty there.
 - ``calibration.radiometry``: the flat field's error against the scene's vignetting map (percent,
-  over the whole image) and every LED's intensity error (percent).
+  over the whole image) and every LED's intensity error (percent; an LED whose direction the
+  glossy tile does not give: the error of intensity x incidence cosine, what a reflectance divides by).
 - ``calibration.lights``: every LED's direction from the glossy tile's highlight and the rig
   kinematics' nominal one against the scene's true LED (the arc's mounting error), degrees; the
   reported standard deviations; the LEDs refused, with their reasons.
@@ -126,15 +127,29 @@ def radiometry_accuracy(job, folder: Path) -> dict:
     from btfrig import calibrate
     from btfrig.sim.effects import vignetting_map
 
+    from btfrig.calibrate_lights import load_light_directions
+    from btfrig.rig.kinematics import Kinematics, Led
+
     rad = calibrate.load_radiometry(folder)
     err = rad.flat.map / vignetting_map(job.scene) - 1.0
     true = calibrate.oracle_radiometry(job.scene, list(rad.leds))
-    k_err = [float(np.max(np.abs(np.asarray(led.intensity) / np.asarray(true.leds[key].intensity) - 1.0)))
-             for key, led in rad.leds.items()]
+    refined = load_light_directions(folder).offsets
+    kin = Kinematics(job.rig)
+    k_err, kcos_err = [], []
+    for key, led in rad.leds.items():
+        rel = np.asarray(led.intensity) / np.asarray(true.leds[key].intensity)
+        if key in refined:
+            k_err.append(float(np.max(np.abs(rel - 1.0))))
+        else:     # fitted at the kinematic incidence: K cos(theta) is what the reflectance divides by
+            j = kin.home_joints()
+            c = kin.light_rig(j, Led(*key))[2] / kin.light_rig(j, Led(*key), job.scene.lights.mounting_offset(*key))[2]
+            kcos_err.append(float(np.max(np.abs(rel * c - 1.0))))
     return {"flat_field_error_max_pct": 100 * float(np.abs(err).max()),
             "flat_field_error_rms_pct": 100 * float(np.sqrt(np.mean(err ** 2))),
             "vignetting_corner_pct": 100 * float(1 - vignetting_map(job.scene).min()),
-            "leds": len(rad.leds), "led_intensity_error_max_pct": 100 * max(k_err)}
+            "leds": len(rad.leds), "led_intensity_error_max_pct": 100 * max(k_err),
+            "leds_direction_not_refined": len(kcos_err),
+            "led_intensity_x_cos_error_max_pct_not_refined": 100 * max(kcos_err) if kcos_err else None}
 
 
 def light_accuracy(job, folder: Path) -> dict:

@@ -232,7 +232,9 @@ def solve_highlights(job, captures: dict, camera, radiometry, out: Path, kinemat
     section = {"target": target.model_dump(mode="json"), "leds": leds, "refused": refused,
                "model": "light(joints) = R_sample(joints)^T sph(elevation + elevation_offset, azimuth + "
                         "azimuth_offset), (elevation, azimuth) the rig kinematics' (rig/kinematics.py "
-                        "light_rig); offsets from the glossy tile's highlights (calibration/lightdirs.py)"}
+                        "light_rig); offsets from the glossy tile's highlights (calibration/lightdirs.py); "
+                        "stdev_deg: the fit, the LED distance and the fiducial pose, the camera model taken "
+                        "as exact"}
     path = out / "lights.json"
     doc = json.loads(path.read_text()) if path.is_file() else {}
     doc["directions"] = section

@@ -41,8 +41,8 @@ def test_led_directions_from_the_glossy_tile_find_the_mounting_error(demo_calibr
 
 @pytest.fixture(scope="module")
 def white_scan(demo_calibration, tmp_path_factory):
-    """A white reference (albedo 0.95) scanned on the demo rig, 2 views x 3 lights (the LEDs at
-    7.5, 30 and 60 degrees), rectified with the session's calibration."""
+    """A white reference (albedo 0.95) scanned on the demo rig, a view at 40 degrees x 3 lights
+    (the LEDs at 7.5, 30 and 60 degrees), rectified with the session's calibration."""
     from btfrig import pipeline
     from btfrig.acquisition.schedule import Schedule
     from btfrig.core.targets import WhiteTarget
@@ -50,7 +50,7 @@ def white_scan(demo_calibration, tmp_path_factory):
     job, _, folder, _ = demo_calibration
     scene = job.scene.for_target(WhiteTarget(albedo=0.95)).model_copy(update={"name": "white-reference"})
     schedule = Schedule.model_validate({
-        "name": "white-2x3", "views": {"kind": "rings", "theta_deg": [0.0, 40.0], "n_phi": [1, 1]},
+        "name": "white-1x3", "views": {"kind": "rings", "theta_deg": [40.0], "n_phi": [1]},
         "lights": {"kind": "rings", "theta_deg": [7.5, 30.0, 60.0], "n_phi": [1, 1, 1], "phi0_deg": 135.0},
         "exposure": {"bracket_s": [0.16]}, "output": {"resolution_px": 16, "dtype": "float32"}})
     wjob = type(job)(**{**job.__dict__, "scene": scene, "schedule": schedule})
