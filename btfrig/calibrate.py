@@ -267,24 +267,18 @@ def _led_poses(kin, leds=None):
     """A pose per LED for the white reference: camera at (or near) the view pole, the LED lit.
     Returns [(led, joints, light Direction)] and the LEDs the rig cannot light from near the pole."""
     from btfrig.core.directions import Direction
-    from btfrig.rig.errors import UnreachableError
+    from btfrig.calibration.capture import pose_lighting
 
     out, skipped = [], []
     for led in leds or kin.leds():
         arc = kin.arcs[led.arc]
         elev = arc.elevations_deg[led.index] if kin.topology == "gantry-turntable-arcs" else kin.k.light_theta_deg
         az = arc.azimuth_deg if kin.topology == "gantry-turntable-arcs" else kin.k.light_phi_deg
-        found = None
-        for view in (Direction(0.0, 0.0), Direction(10.0, (az + 180.0) % 360.0), Direction(10.0, (az + 90.0) % 360.0)):
-            try:
-                pose = kin.inverse(view, Direction(min(elev, 89.9), az))
-            except UnreachableError:
-                continue
-            if pose.led == led:
-                found = (led, pose.joints, pose.light)
-                break
-        if found:
-            out.append(found)
+        light = Direction(min(elev, 89.9), az)
+        pose, _ = pose_lighting(kin, led, [(view, light) for view in (
+            Direction(0.0, 0.0), Direction(10.0, (az + 180.0) % 360.0), Direction(10.0, (az + 90.0) % 360.0))])
+        if pose is not None:
+            out.append((led, pose.joints, pose.light))
         else:
             skipped.append(led)
     return out, skipped

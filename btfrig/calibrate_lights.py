@@ -44,7 +44,7 @@ def highlight_poses(kin, leds=None, max_incidence_deg: float = 80.0):
     """Per LED the joints of the view mirroring its kinematic direction (or, for an LED too near
     the view pole for the camera to stand opposite, the nearest view the rig allows): returns
     ([(led, joints, light Direction)], [(led, reason)])."""
-    from btfrig.rig.errors import UnreachableError
+    from btfrig.calibration.capture import pose_lighting
 
     out, skipped = [], []
     home = kin.home_joints()
@@ -58,21 +58,13 @@ def highlight_poses(kin, leds=None, max_incidence_deg: float = 80.0):
             continue
         e = light.theta_deg
         view_theta = e if 2 * e >= sep + 0.5 else sep + 0.5 - e
-        found, reasons = None, []
-        for phi in (0.0, 90.0, 180.0, 270.0):
-            try:
-                pose = kin.inverse(Direction(view_theta, phi), Direction(e, (phi + 180.0) % 360.0))
-            except UnreachableError as exc:
-                reasons.append(str(exc))
-                continue
-            if pose.led == led:
-                found = (led, pose.joints, pose.light)
-                break
-        if found:
-            out.append(found)
+        pose, reasons = pose_lighting(kin, led, [(Direction(view_theta, phi), Direction(e, (phi + 180.0) % 360.0))
+                                                 for phi in (0.0, 90.0, 180.0, 270.0)])
+        if pose is not None:
+            out.append((led, pose.joints, pose.light))
         else:
             skipped.append((led, f"LED {led.arc}/{led.index}: the rig cannot take its mirror view ("
-                                 f"{reasons[0] if reasons else 'another LED is nearer'})"))
+                                 f"{reasons[0] if reasons else '-'})"))
     return out, skipped
 
 

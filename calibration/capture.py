@@ -100,6 +100,22 @@ def plan_poses(kinematics, views: list[Direction], lights: Callable[[Direction],
     return CalibrationPlan(poses, skipped)
 
 
+def pose_lighting(kinematics, led, candidates) -> tuple[object | None, list[str]]:
+    """The first pose of ``candidates`` ((view, light) Directions) the rig reaches with ``led``
+    lit (None if none), and why the others failed."""
+    reasons = []
+    for view, light in candidates:
+        try:
+            pose = kinematics.inverse(view, light)
+        except UnreachableError as exc:
+            reasons.append(str(exc))
+            continue
+        if pose.led == led:
+            return pose, reasons
+        reasons.append(f"LED {pose.led.arc}/{pose.led.index} is nearer")
+    return None, reasons
+
+
 @dataclass
 class CapturedImage:
     pose: CalibrationPose
