@@ -195,13 +195,11 @@ def calibrate_rig(job, root: Path, *, progress: bool = True, lensmodel: str = DE
                        "uncertainty_px": cam["uncertainty_px"], "lensmodel": cam["lensmodel"]}
     captures = capture_radiometry(job, folder, progress)
     parts.update(solve_radiometry(job, captures, load_camera(folder), folder))
-    from btfrig.calibrate_lights import capture_highlights, solve_highlights
+    from btfrig.calibrate_lights import capture_highlights, load_light_directions, solve_highlights
 
     white_s = {(w["led"].arc, w["led"].index): w["exposure_s"] for w in captures["white"]}
     highlights = capture_highlights(job, folder, white_s, progress)
     directions = solve_highlights(job, highlights, load_camera(folder), load_radiometry(folder), folder)
-    from btfrig.calibrate_lights import load_light_directions
-
     table = load_light_directions(folder)
     if table is not None:      # the LEDs' intensities again, at their calibrated incidence
         parts.update(solve_radiometry(job, captures, load_camera(folder), folder, light_dirs=table))

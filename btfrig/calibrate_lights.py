@@ -275,8 +275,8 @@ def scan_light_directions(folder, calib: dict | None) -> dict[tuple[int, int], t
 
         table = oracle_light_directions(validate_config(man["scene"], Scene, folder.manifest_path))
     rig_cfg = (man.get("rig") or {}).get("config")
-    if table is None or not table.offsets or not rig_cfg:
-        return {}
+    if table is None or not table.offsets or not rig_cfg or rig_cfg["kinematics"]["topology"] == "dome":
+        return {}        # (a dome's flashes are fixed points of its own geometry, not LEDs on arcs)
     kin = Kinematics(rig_config_from_dict(rig_cfg, str(folder.manifest_path)))
     out = {}
     for rec in folder.read_journal().records.values():
