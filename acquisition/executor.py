@@ -155,16 +155,24 @@ def expose_step(rig: RigBackend, folder: ScanFolder, step: Step, bracket, joints
 
 def finish_step(folder: ScanFolder, front: dict, noise: NoiseModel | None = None,
                 camera_free: threading.Event | None = None) -> dict:
-    """The part of a step that needs no rig: fetch the frames from the camera (then set
+    """The part of a step that needs no rig: transfer the frames from the camera (then set
     ``camera_free``), decode, HDR merge, write the EXR atomically, checksum every file. Returns the
     journal record (not yet appended)."""
     step = front["step"]
+    exposures = front["exposures"]
+    got = []                               # (exposure, how to get the frame once the camera is free)
     try:
-        exposures = front["exposures"]
-        frames = [(t, p.fetch()) for t, p in front["pending"]] if exposures is None else []
+        for t, p in (front["pending"] if exposures is None else []):
+            if hasattr(p, "transfer"):     # off the camera now, decoded below
+                p.transfer()
+                got.append((t, p.fetch))
+            else:                          # the fetch is the transfer
+                frame = p.fetch()
+                got.append((t, lambda frame=frame: frame))
     finally:
         if camera_free is not None:
             camera_free.set()              # the camera may expose again; the rest is host work
+    frames = [(t, get()) for t, get in got]
     if exposures is None:
         exposures = [Exposure(demosaic_linear(f), saturated_mask(f), t) for t, f in frames]
     bracket_s = [e.exposure_s for e in exposures]

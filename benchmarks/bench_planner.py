@@ -7,6 +7,7 @@ emulated rig.
     uv run python benchmarks/bench_planner.py --quick    # demo only, no emulated run
     uv run python benchmarks/bench_planner.py --budget 3 --lkh-runs 1
     uv run python benchmarks/bench_planner.py --bonn-only --lkh-trials 100   # Bonn rows, LKH capped
+    uv run python benchmarks/bench_planner.py --overhead-only --overhead-runs 3   # the executor alone
 
 The reference on graphs up to --lkh-max-nodes: LKH-3 solves the node graph with each edge at its
 best pair of candidates (the planner's node metric: the transition time, periodic joints the
@@ -138,12 +139,41 @@ def plan_row(job_path: Path, rig: str, budget: float, lkh_runs: int, lkh_max_nod
     return row
 
 
-def host_overhead(budget: float, steps_max: int = 12, scale: float = 1.0) -> dict:
-    """Executor on the emulated rig (sim-rig, demo scene): wall time per step minus the modelled
-    device time (the plan's per-step estimate at this time scale), as a fraction of the real step."""
+def _timed(obj, name: str, log: list, key: str | None = None) -> None:
+    """Wrap ``obj.name`` so each call appends (key, wall start, wall end) to ``log``."""
+    f = getattr(obj, name)
+
+    def g(*a, **k):
+        t0 = time.perf_counter()
+        try:
+            return f(*a, **k)
+        finally:
+            log.append((key or name, t0, time.perf_counter()))
+
+    setattr(obj, name, g)
+
+
+def host_overhead(budget: float, scale: float = 1.0, binning: int = 4) -> dict:
+    """The executor on the emulated rig (sim-rig, the demo scene on 3 views x 9 lights, 27 steps):
+    the executor's span (first move to last journal record, in rig seconds) against the plan's
+    estimate, and where the difference goes, in rig seconds summed over the scan:
+
+    - ``move_excess_s``: moves (driver polling, serial round trips, reading the positions back)
+      beyond the modelled transition times;
+    - ``capture_excess_s``: exposures beyond exposure + readout (the shutter round trip, the
+      simulated camera asking the emulators for the axes and LEDs);
+    - ``light_excess_s``: switching the LED on and off beyond ``light_s``;
+    - ``waiting_s``: the main thread waiting for the camera or the worker (host processing, or
+      the simulated camera's rendering, on the critical path).
+
+    The worker's host work per frame (transfer, decode, merge, EXR, checksums) is
+    ``worker_per_frame_s`` (the model's ``io_s``); ``render_per_frame_s`` is the simulated
+    camera's rendering, which a real camera does not cost the host. ``binning`` is the scene's
+    sensor binning (4: the demo's 612 x 512 frames; 8: 306 x 256, rendering 4 x cheaper)."""
     import tempfile
 
     from btfrig import pipeline
+    from btfrig.acquisition import executor
     from btfrig.job import load_job
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-planner-"))
@@ -151,26 +181,85 @@ def host_overhead(budget: float, steps_max: int = 12, scale: float = 1.0) -> dic
     sched = tmp / "sched.toml"
     sched.write_text((ROOT / "configs" / "schedules" / "demo-9x9.toml").read_text()
                      .replace('theta_deg = [0.0, 30.0, 60.0]\nn_phi = [1, 4, 4]', 'theta_deg = [30.0]\nn_phi = [3]', 1))
+    scene = tmp / "scene.toml"
+    scene.write_text((ROOT / "configs" / "scenes" / "flat.toml").read_text().replace("binning = 4", f"binning = {binning}"))
     job_path = tmp / "job.toml"
     job_path.write_text(job_text.replace('"sim-rig.toml"', f'"{ROOT}/configs/sim-rig.toml"')
                         .replace('"schedules/demo-9x9.toml"', f'"{sched}"')
-                        .replace('"scenes/flat.toml"', f'"{ROOT}/configs/scenes/flat.toml"')
+                        .replace('"scenes/flat.toml"', f'"{scene}"')
                         .replace("time_scale = 50.0", f"time_scale = {scale}"))
     job = load_job(job_path)
     folder = pipeline.create_scan_from_job(tmp / "scan", job, budget_s=budget, oracle=True)   # timing only: no rectification
-    plan = folder.manifest()["plan"]
-    t0 = time.perf_counter()
-    pipeline.scan(folder, progress=False)
-    wall = time.perf_counter() - t0
+    man = folder.manifest()
+    plan, timing = man["plan"], man["plan"]["timing"]
+    steps, sch = pipeline.steps_of(folder)
+    joints = {int(k): v for k, v in man.step_joints.items()}
+    bracket = list(sch.exposure.bracket())
+    log: list = []
+    worker_log: list = []
+    real_finish = executor.finish_step
+
+    def finish(*a, **k):
+        t0 = time.perf_counter()
+        try:
+            return real_finish(*a, **k)
+        finally:
+            worker_log.append((t0, time.perf_counter()))
+
+    with pipeline.open_rig(folder) as rig:
+        rig.connect()
+        rig.home()
+        for name in ("move_joints", "light_on", "lights_off", "expose"):
+            _timed(rig, name, log)
+        executor.finish_step = finish
+        try:
+            t0 = time.perf_counter()
+            executor.run_steps(rig, folder, steps, bracket, joints=joints, overlap=bool(timing.get("overlap", True)))
+            wall = time.perf_counter() - t0
+        finally:
+            executor.finish_step = real_finish
+        render_s = getattr(rig.camera, "render_s", 0.0)
+        motion = rig.kin.motion
     recs = folder.read_journal().records.values()
-    span = max(r["t_end"] for r in recs) - min(r["t_start"] for r in recs)
-    n = plan["steps"]
-    device_wall = plan["estimated_s"] / scale
-    over = (span - device_wall) / n
-    return {"steps": n, "estimated_s": plan["estimated_s"], "measured_device_s": span * scale,
-            "model_vs_executor_%": 100 * (span * scale / plan["estimated_s"] - 1),
+    span = (max(r["t_end"] for r in recs) - min(r["t_start"] for r in recs)) * scale
+    n, frames = plan["steps"], plan["steps"] * len(bracket)
+    prev, model_moves = motion.home, 0.0
+    for st in steps:
+        v = motion.vec(joints[st.index])
+        model_moves += float(motion.cost(prev, v))
+        prev = v
+    spent = {k: scale * sum(b - a for key, a, b in log if key == k) for k in ("move_joints", "light_on", "lights_off", "expose")}
+    main = sum(spent.values())
+    over = (span - plan["estimated_s"]) / n
+    return {"steps": n, "estimated_s": plan["estimated_s"], "measured_device_s": span,
+            "model_vs_executor_%": 100 * (span / plan["estimated_s"] - 1),
             "host_overhead_per_step_s": over, "real_step_s": plan["estimated_s"] / n,
-            "overhead_fraction_%": 100 * over / (plan["estimated_s"] / n), "scan_wall_s": wall}
+            "overhead_fraction_%": 100 * over / (plan["estimated_s"] / n), "scan_wall_s": wall,
+            "move_excess_s": spent["move_joints"] - model_moves,
+            "capture_excess_s": spent["expose"] - n * sum(bracket) - frames * timing["readout_s"],
+            "light_excess_s": spent["light_on"] + spent["lights_off"] - n * timing["light_s"],
+            "waiting_s": span - main,
+            "worker_per_frame_s": sum(b - a for a, b in worker_log) / frames, "io_s": timing["io_s"],
+            "render_per_frame_s": render_s / frames, "binning": binning, "scale": scale}
+
+
+def overhead_runs(budget: float, runs: int, scale: float = 1.0, binnings=(4, 8)) -> None:
+    """Print :func:`host_overhead` ``runs`` times per scene binning, with the median and spread."""
+    for b in binnings:
+        hs = [host_overhead(budget, scale, b) for _ in range(runs)]
+        for h in hs:
+            print(f"emulated rig, {h['steps']} steps, binning {b}: estimated {h['estimated_s']:.1f} s, executor "
+                  f"{h['measured_device_s']:.1f} s ({h['model_vs_executor_%']:+.1f} %); host overhead "
+                  f"{1000 * h['host_overhead_per_step_s']:.0f} ms per step = {h['overhead_fraction_%']:.1f} % of a "
+                  f"{h['real_step_s']:.2f} s step | over the scan: moves {h['move_excess_s']:+.2f} s, captures "
+                  f"{h['capture_excess_s']:+.2f} s, light {h['light_excess_s']:+.2f} s, waiting for camera/worker "
+                  f"{h['waiting_s']:.2f} s | worker {1000 * h['worker_per_frame_s']:.0f} ms/frame (io_s "
+                  f"{1000 * h['io_s']:.0f}), simulated camera rendering {1000 * h['render_per_frame_s']:.0f} ms/frame",
+                  flush=True)
+        f = sorted(h["overhead_fraction_%"] for h in hs)
+        m = sorted(h["model_vs_executor_%"] for h in hs)
+        print(f"binning {b}, {runs} runs: host overhead median {f[len(f) // 2]:.1f} % (spread {f[0]:.1f} to {f[-1]:.1f} %), "
+              f"model vs executor median {m[len(m) // 2]:+.1f} % ({m[0]:+.1f} to {m[-1]:+.1f} %)", flush=True)
 
 
 def main() -> None:
@@ -184,9 +273,12 @@ def main() -> None:
                     help="LKH-3's MAX_TRIALS on graphs above --lkh-max-nodes (default: no reference there)")
     ap.add_argument("--rigs", default=",".join(RIGS))
     ap.add_argument("--bonn-only", action="store_true", help="the Bonn 81 x 81 night only")
+    ap.add_argument("--overhead-only", action="store_true", help="only the executor's host overhead")
+    ap.add_argument("--overhead-runs", type=int, default=3)
+    ap.add_argument("--overhead-binning", default="4,8", help="scene binnings of the emulated run")
     args = ap.parse_args()
-    jobs = ([] if args.bonn_only else [ROOT / "configs" / "demo-scan.toml"]) + \
-        ([] if args.quick else [ROOT / "configs" / "real-scan.toml"])
+    jobs = ([] if args.bonn_only or args.overhead_only else [ROOT / "configs" / "demo-scan.toml"]) + \
+        ([] if args.quick or args.overhead_only else [ROOT / "configs" / "real-scan.toml"])
     rows = []
     for job in jobs:
         for rig in args.rigs.split(","):
@@ -200,10 +292,7 @@ def main() -> None:
                   f"plan {r['plan_wall_s']:5.1f} s wall, {r['plan_cpu_s']:5.1f} s cpu, solve-independent "
                   f"{r['solve_independent_s']:4.2f} s ({r['stopped_by']}) | LKH-3 {ref}", flush=True)
     if not args.quick and not args.bonn_only:
-        h = host_overhead(args.budget)
-        print(f"emulated rig, {h['steps']} steps: estimated {h['estimated_s']:.1f} s, executor {h['measured_device_s']:.1f} s "
-              f"({h['model_vs_executor_%']:+.1f} %); host overhead {1000 * h['host_overhead_per_step_s']:.0f} ms per "
-              f"step = {h['overhead_fraction_%']:.1f} % of a {h['real_step_s']:.2f} s step", flush=True)
+        overhead_runs(args.budget, args.overhead_runs, binnings=[int(b) for b in args.overhead_binning.split(",")])
 
 
 if __name__ == "__main__":

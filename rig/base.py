@@ -42,7 +42,11 @@ class PendingFrame(Protocol):
     """A frame whose exposure is over (shutter closed, sensor read out) but which may still sit in
     the camera's buffer: :meth:`fetch` transfers it, writes the raw file and decodes it. A capture
     pipeline fetches it in a worker while the rig moves on; the camera must not be triggered
-    again before the fetch has returned."""
+    again before the transfer has returned.
+
+    A camera whose transfer is separate from the host's decoding also has ``transfer()``: it
+    moves the frame off the camera (after it the camera may expose again) and :meth:`fetch` then
+    only does host work. Without it, the whole :meth:`fetch` is the transfer."""
 
     def fetch(self) -> RawFrame: ...
 

@@ -47,7 +47,7 @@ from btfrig.rig.errors import (
     DxlStatusError,
     LimitError,
 )
-from btfrig.rig.motion import move_time
+from btfrig.rig.motion import move_time, poll_pause, quiet_s
 from dynamixel_sdk import PacketHandler, PortHandler
 from dynamixel_sdk.robotis_def import (
     COMM_PORT_BUSY,
@@ -412,16 +412,31 @@ class DxlServo:
         v, a = self.profile
         return move_time(abs(deg - here), v, a)
 
-    def wait(self, deg: float, timeout_s: float, abort=None) -> float:
+    def moving_position(self) -> tuple[int, float]:
+        """(Moving, present joint angle in degrees) in one READ of the consecutive control-table
+        block from Moving (122) to Present Position (132-135): one round trip instead of two."""
+        n = ADDR_PRESENT_POSITION + 4 - ADDR_MOVING
+        v = self._read(ADDR_MOVING, n)
+        p = (v >> (8 * (ADDR_PRESENT_POSITION - ADDR_MOVING))) & 0xFFFFFFFF
+        p -= (p >> 31) << 32                       # two's complement
+        self.last_deg = (p + self.offset_pulses) * DEG_PER_PULSE
+        return v & 0xFF, self.last_deg
+
+    def wait(self, deg: float, timeout_s: float, abort=None, expected_s: float = 0.0,
+             started: float | None = None) -> float:
         """Wait for Moving = 0 and the position within tolerance of ``deg``; return the position.
 
-        On timeout the servo is told to stay where it is and DeviceTimeout is raised. ``abort``
-        (a ``threading.Event``) ends the wait early with DeviceError: another axis failed.
+        Polls are sparse (:func:`rig.motion.poll_pause`) until shortly before ``expected_s`` (the
+        planned motion time, rig seconds) has passed since ``started`` (``time.monotonic()`` when
+        the move was sent; default now), then every ``poll_interval_s``. On timeout the servo is
+        told to stay where it is and DeviceTimeout is raised. ``abort`` (a ``threading.Event``)
+        ends the wait early with DeviceError: another axis failed.
         """
-        deadline = time.monotonic() + timeout_s
+        now = time.monotonic()
+        deadline = now + timeout_s
+        quiet_until = (now if started is None else started) + quiet_s(expected_s, self.settle_wait)
         while True:
-            moving = self._read(ADDR_MOVING, 1)
-            pos = self.position()
+            moving, pos = self.moving_position()
             if not moving and abs(pos - deg) <= self.spec.tolerance:
                 return pos
             if abort is not None and abort.is_set():
@@ -432,11 +447,16 @@ class DxlServo:
                 raise DeviceTimeout(self.name, self.port,
                                     f"not at {deg:.3f} deg after {timeout_s:.2f} s (at {pos:.3f}, moving={moving}); "
                                     "goal reset to the present position")
-            time.sleep(self.bus.cfg.poll_interval_s)
+            pause = poll_pause(quiet_until, self.bus.cfg.poll_interval_s)
+            if abort is not None:
+                abort.wait(pause)
+            else:
+                time.sleep(pause)
 
     def move_to(self, deg: float, timeout_s: float | None = None) -> float:
         t = self.start_move(deg)
-        pos = self.wait(deg, timeout_s if timeout_s is not None else 1.5 * t + self.spec.move_timeout_margin_s)
+        pos = self.wait(deg, timeout_s if timeout_s is not None else 1.5 * t + self.spec.move_timeout_margin_s,
+                        expected_s=t)
         self.settle_wait(self.spec.settle_s)
         return pos
 

@@ -124,18 +124,24 @@ class GphotoCamera:
             raise DeviceError(self.name, self.port, f"capture failed: {exc}") from None
         return _GphotoPending(self, fp, Path(path), choice, actual, exposure_s)
 
-    def _fetch(self, p: "_GphotoPending") -> RawFrame:
+    def _transfer(self, p: "_GphotoPending") -> None:
+        """The RAW file off the camera, written whole to the pending frame's path."""
         import gphoto2 as gp
-        from btfrig.rig.camera import decode_raw
 
-        path = p.path
         try:
             cfile = self.camera.file_get(p.fp.folder, p.fp.name, gp.GP_FILE_TYPE_NORMAL)
             data = memoryview(cfile.get_data_and_size())
-            write_bytes_atomic(path, data)
+            write_bytes_atomic(p.path, data)
         except gp.GPhoto2Error as exc:
             raise DeviceError(self.name, self.port, f"transfer of {p.fp.folder}/{p.fp.name} failed: {exc}") from None
-        frame = decode_raw(path)
+
+    def _fetch(self, p: "_GphotoPending") -> RawFrame:
+        from btfrig.rig.camera import decode_raw
+
+        if not p.transferred:
+            self._transfer(p)
+            p.transferred = True
+        frame = decode_raw(p.path)
         frame.exposure_s = p.actual
         frame.meta.update({"camera": self.camera_name, "shutterspeed": p.choice, "requested_exposure_s": p.requested,
                            "camera_file": f"{p.fp.folder}/{p.fp.name}"})
@@ -154,6 +160,13 @@ class _GphotoPending:
 
     def __init__(self, cam: GphotoCamera, fp, path: Path, choice: str, actual: float, requested: float):
         self.cam, self.fp, self.path, self.choice, self.actual, self.requested = cam, fp, path, choice, actual, requested
+        self.transferred = False
+
+    def transfer(self) -> None:
+        """The file off the camera (the camera is free afterwards); :meth:`fetch` then decodes it."""
+        if not self.transferred:
+            self.cam._transfer(self)
+            self.transferred = True
 
     def fetch(self) -> RawFrame:
         return self.cam._fetch(self)

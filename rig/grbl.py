@@ -64,7 +64,7 @@ from btfrig.rig.errors import (
     LimitError,
     ProtocolError,
 )
-from btfrig.rig.motion import path_limits, path_move_time
+from btfrig.rig.motion import path_limits, path_move_time, poll_pause, quiet_s
 
 GRBL_ERRORS = {
     1: "G-code words consist of a letter and a value. Letter was not found.",
@@ -759,15 +759,19 @@ class GrblGantry:
         self._sync_pending = True
         return t
 
-    def wait_idle(self, timeout_s: float, targets: dict[str, float] | None = None) -> dict[str, float]:
+    def wait_idle(self, timeout_s: float, targets: dict[str, float] | None = None,
+                  expected_s: float = 0.0) -> dict[str, float]:
         """Wait for the end of the move (the ``G4 P0`` answered, then ``Idle`` at ``targets``
-        within tolerance); return the positions. On timeout the gantry is feed-held and
-        :class:`DeviceTimeout` raised (then :meth:`recover`)."""
+        within tolerance); return the positions. Status polls are sparse
+        (:func:`rig.motion.poll_pause`) until shortly before ``expected_s`` (the planned motion
+        time, rig seconds) has passed, then every ``poll_interval_s``. On timeout the gantry is feed-held and :class:`DeviceTimeout`
+        raised (then :meth:`recover`)."""
         deadline = time.monotonic() + timeout_s
         targets = targets or {}
         if not self._sync_pending:
             self._write(b"G4 P0\n")
             self._sync_pending = True
+        quiet_until = time.monotonic() + quiet_s(expected_s, self.settle_wait)
         while True:
             st = self.status()
             pos = self._joints(st)
@@ -788,7 +792,7 @@ class GrblGantry:
                 raise DeviceTimeout(self.name, self.port,
                                     f"motion not finished after {timeout_s:.2f} s (state {st.state}, position {pos}); "
                                     "feed hold sent; recover with a re-home (soft reset, unlock, $H)", st.raw.encode())
-            time.sleep(self.cfg.poll_interval_s)
+            self._abort.wait(poll_pause(quiet_until, self.cfg.poll_interval_s))
 
     def move_to(self, targets: dict[str, float], timeout_s: float | None = None) -> dict[str, float]:
         """Move and wait: returns the positions reached."""
@@ -799,7 +803,7 @@ class GrblGantry:
         t = self.start_move(targets)
         moving = [j for j, v in targets.items() if abs(v - before.get(j, math.inf)) > 1e-9]
         settle = max((self.axes[j].settle_s for j in moving), default=0.0)
-        pos = self.wait_idle(timeout_s if timeout_s is not None else 1.5 * t + 2.0, targets)
+        pos = self.wait_idle(timeout_s if timeout_s is not None else 1.5 * t + 2.0, targets, t)
         self.settle_wait(settle)
         return pos
 

@@ -28,6 +28,7 @@ from btfrig.rig.grbl import GrblGantry
 from btfrig.rig.kinematics import Kinematics, Led, Pose
 from btfrig.rig.firmata import FirmataLights
 from btfrig.rig.lights import LightController
+from btfrig.rig.motion import WallClock
 
 from btfrig.core.directions import Direction
 
@@ -66,7 +67,7 @@ class DeviceRig:
         Override of every move's timeout (default: 1.5 x the trapezoid time + margin).
     settle_wait : callable, optional
         ``settle_wait(seconds)`` is how every driver waits for its joints to settle after a move
-        (default ``time.sleep``). An emulated rig passes the emulators' clock
+        (default :class:`rig.motion.WallClock`). An emulated rig passes the emulators' clock
         (:class:`sim.emulators.base.CompressedWaits`), which runs the wait ``time_scale`` times
         faster and remembers it, so the simulated camera can tell how long the rig waited.
     """
@@ -87,7 +88,7 @@ class DeviceRig:
         self.bus = DxlBus(cfg.servos) if cfg.servos else None
         self.servos = {s.joint: DxlServo(self.bus, s) for s in cfg.servos.servos} if cfg.servos else {}
         self.lights = make_light_controller(cfg.light_controller)
-        self.settle_wait = settle_wait or time.sleep
+        self.settle_wait = settle_wait or WallClock()
         for drv in ([self.gantry] if self.gantry else []) + list(self.servos.values()):
             drv.settle_wait = self.settle_wait
         self.joints: dict[str, float] = {}
@@ -107,6 +108,7 @@ class DeviceRig:
     def make_safe(self) -> None:
         """Lights off, gantry feed hold, servos hold position. Idempotent; never raises."""
         self.commanded = {}
+        self.joints = {}                        # where the joints stopped is read again when needed
         try:
             self.lights.safe_off()
         except Exception:  # noqa: BLE001 - make_safe must reach every device
@@ -229,7 +231,8 @@ class DeviceRig:
         # a joint already holding its target is sent nothing (it neither moves nor settles)
         targets = {j: v for j, v in targets.items() if self.commanded.get(j) != v}
         if not targets:
-            return self.positions()
+            # every joint holds the target it reached (and was measured at) in the last move
+            return dict(self.joints) if self.joints else self.positions()
         gt = {j: v for j, v in targets.items() if j not in self.servos}
         st = {j: v for j, v in targets.items() if j in self.servos}
         # every limit checked before anything moves
@@ -267,15 +270,29 @@ class DeviceRig:
             # report the cause, not the waits it aborted
             raise next((e for e in err if not isinstance(e, Aborted)), err[0])
         self.commanded.update(targets)
-        return self.positions()
+        return self._measure(gt, st)
+
+    def _measure(self, moved_gantry: dict, moved_servos: dict) -> dict[str, float]:
+        """The joint positions after a move: the controllers that moved are read again (after
+        their settle), the others hold what was measured before."""
+        if not self.joints:
+            return self.positions()
+        pos = dict(self.joints)
+        if moved_gantry:
+            pos.update(self.gantry.positions())
+        for n in moved_servos:
+            pos[n] = self.servos[n].position()
+        self.joints = pos
+        return dict(pos)
 
     def _servo_moves(self, targets: dict[str, float], abort: threading.Event | None = None) -> None:
+        started = time.monotonic()
         times = {j: self.servos[j].start_move(v) for j, v in targets.items()}
         for j, v in targets.items():
             s = self.servos[j]
             timeout = self.move_timeout_s if self.move_timeout_s is not None else \
                 1.5 * times[j] + s.spec.move_timeout_margin_s
-            s.wait(v, timeout, abort)
+            s.wait(v, timeout, abort, expected_s=times[j], started=started)
         settle = max((self.servos[j].spec.settle_s for j in targets), default=0.0)
         if settle:
             self.settle_wait(settle)

@@ -9,6 +9,7 @@ profile generator) follow this model up to jerk limiting and step quantisation.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 
 
@@ -258,3 +259,39 @@ class RigMotion:
             mot = np.where(better, tot - sg, mot)
             st = np.where(better, sg, st)
         return mot, st
+
+
+class WallClock:
+    """The rig's clock on a real rig: waits are wall time (``time_scale`` 1). A driver given a
+    clock with a ``time_scale`` (this one, or an emulated rig's compressed clock) knows how long
+    a planned move takes on the wall and stays quiet until shortly before its end."""
+
+    time_scale = 1.0
+
+    def __call__(self, seconds: float) -> None:
+        if seconds > 0:
+            time.sleep(seconds)
+
+
+# the poll interval while a move is far from its planned end: a fault (a servo's alert, a GRBL
+# alarm) is still seen within this, with a tenth of the bus traffic and host time
+QUIET_POLL_S = 0.1
+
+
+def poll_pause(quiet_until: float, poll_interval_s: float) -> float:
+    """Wall seconds to the next status poll: sparse (:data:`QUIET_POLL_S`) before ``quiet_until``
+    (``time.monotonic()``), ``poll_interval_s`` after."""
+    left = quiet_until - time.monotonic()
+    return min(QUIET_POLL_S, left) if left > poll_interval_s else poll_interval_s
+
+
+def quiet_s(expected_s: float, clock=None) -> float:
+    """Wall seconds a driver may poll sparsely after starting a move planned to take
+    ``expected_s`` rig seconds: a little short of it (5 % and 50 ms), so that fast polling
+    starts just before the end. ``clock`` is the driver's ``settle_wait``: a clock with a
+    ``time_scale`` (:class:`WallClock`, an emulated rig's clock running that many times faster
+    than the wall); without one (a bare ``time.sleep``) the driver polls from the start."""
+    scale = getattr(clock, "time_scale", None)
+    if not scale:
+        return 0.0
+    return max(0.0, 0.95 * float(expected_s) - 0.05) / float(scale)

@@ -19,6 +19,8 @@ scan, in ``truth/captures.jsonl``.
 from __future__ import annotations
 
 import time
+from collections import OrderedDict
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +37,8 @@ from btfrig.core.io import write_bytes_atomic
 
 # The camera's image x axis in the rig frame: horizontal, perpendicular to the camera rail's plane.
 RIG_CAMERA_X = np.array([0.0, 1.0, 0.0])
+# view geometries kept (a scan order comes back to a view after moving the light arc round)
+GEOMETRY_CACHE = 3
 
 
 class SimCamera:
@@ -50,11 +54,14 @@ class SimCamera:
         self.supersample = supersample
         self.renderer = SceneRenderer(scene, supersample)
         self.maps = self.renderer.maps
+        self._geoms: OrderedDict = OrderedDict()     # geometry key -> (ViewGeometry, pose), recent last
         self._geom_key = None
         self._geom = None
         self._rad_key = None
         self._radiance = None
+        self._renders: ThreadPoolExecutor | None = None
         self.captures = 0
+        self.render_s = 0.0           # host seconds spent rendering (the simulator's cost, not a camera's)
         gantry = getattr(kinematics.cfg, "gantry", None)
         self.linear_joints = {a.joint for a in gantry.axes if a.units == "mm"} if gantry is not None else set()
 
@@ -64,7 +71,11 @@ class SimCamera:
         return f"simulated camera {s.image_size[0]} x {s.image_size[1]} px (scene {self.scene.name!r})"
 
     def close(self) -> None:
-        """Nothing to release (the Camera protocol)."""
+        """Finish the renders still running (the Camera protocol); the next exposure starts a new
+        render thread."""
+        pool, self._renders = self._renders, None
+        if pool is not None:
+            pool.shutdown(wait=True)
 
     def true_joints(self) -> tuple[dict[str, float], dict[str, float]]:
         """(emulated joint positions, where the axes really are)."""
@@ -126,12 +137,20 @@ class SimCamera:
 
     def expose(self, exposure_s: float, path: Path) -> "_SimPending":
         """The shutter: the emulated state (axes, LEDs, time since the last move) is taken now, and
-        the camera's time passes (exposure + sensor readout, on the emulators' clock); rendering,
-        the transfer time and the DNG happen in :meth:`_SimPending.fetch`."""
+        the camera's time passes (exposure + sensor readout, on the emulators' clock). The frame is
+        rendered (with its DNG) by the camera's render thread from that state, starting now, while
+        the exposure runs and the rig moves on: rendering stands in for what the sensor does at the
+        shutter, so its host time is kept out of the rig's time where the machine allows (a real
+        camera has no such cost; ``render_s`` counts it). The transfer time passes in
+        :meth:`_SimPending.transfer`."""
         view, lights, geom_key = self.state()
         since = self.since_last_move() if self.scene.has("vibration_blur") else None
+        p = _SimPending(self, view, lights, geom_key, since, dict(self._joints), exposure_s, Path(path))
+        if self._renders is None:
+            self._renders = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-camera-render")
+        p.rendered = self._renders.submit(self._render, p)
         self._sleep(exposure_s + self.readout_s)
-        return _SimPending(self, view, lights, geom_key, since, dict(self._joints), exposure_s, Path(path))
+        return p
 
     def _sleep(self, emulated_s: float) -> None:
         # on the emulators' clock: the time the camera takes is rig time for the vibration
@@ -142,11 +161,23 @@ class SimCamera:
             time.sleep(emulated_s / self.time_scale)
 
     def _render(self, p: "_SimPending") -> RawFrame:
+        """The frame of exposure ``p`` (in the render thread: the caches are this thread's)."""
+        t0 = time.perf_counter()
+        try:
+            return self._render_frame(p)
+        finally:
+            self.render_s += time.perf_counter() - t0
+
+    def _render_frame(self, p: "_SimPending") -> RawFrame:
         view, lights, geom_key, since, exposure_s, path = p.view, p.lights, p.geom_key, p.since, p.exposure_s, p.path
         if geom_key != self._geom_key:
-            pose = camera_pose_from_axes(np.array(geom_key[:3]), np.array(geom_key[3:]), self.scene.camera.distance_mm)
-            self._geom = self.renderer.geometry(pose)
-            self._pose = pose
+            if geom_key not in self._geoms:
+                pose = camera_pose_from_axes(np.array(geom_key[:3]), np.array(geom_key[3:]), self.scene.camera.distance_mm)
+                self._geoms[geom_key] = (self.renderer.geometry(pose), pose)
+                while len(self._geoms) > GEOMETRY_CACHE:
+                    self._geoms.popitem(last=False)
+            self._geoms.move_to_end(geom_key)
+            self._geom, self._pose = self._geoms[geom_key]
             self._geom_key = geom_key
             self._rad_key = None
         rad_key = (geom_key, tuple((round(l.theta_deg, 7), round(l.phi_deg, 7), lv) for l, lv in lights))
@@ -177,7 +208,17 @@ class _SimPending:
     def __init__(self, cam: SimCamera, view, lights, geom_key, since, joints, exposure_s: float, path: Path):
         self.cam, self.view, self.lights, self.geom_key = cam, view, lights, geom_key
         self.since, self.joints, self.exposure_s, self.path = since, joints, exposure_s, path
+        self.rendered: Future | None = None
+        self.transferred = False
+
+    def transfer(self) -> None:
+        """The camera's transfer time (on the emulators' clock); after it the camera is free."""
+        if not self.transferred:
+            self.cam._sleep(self.cam.transfer_s)
+            self.transferred = True
 
     def fetch(self) -> RawFrame:
-        self.cam._sleep(self.cam.transfer_s)
-        return self.cam._render(self)
+        self.transfer()
+        if self.rendered is None:
+            return self.cam._render(self)
+        return self.rendered.result()
