@@ -235,20 +235,50 @@ def group_nodes(C, reachable: np.ndarray) -> tuple[list[list[int]], list[np.ndar
 
 def greedy_configs(g, order: list[int]) -> np.ndarray:
     """What a plain script does in a given node order: each move to the solution nearest the
-    previous position (free families slid from there, joints that may stay left where they are)."""
+    previous position (free families slid from there, joints that may stay left where they are).
+
+    Between two consecutive nodes whose candidates are plain (no joint that may stay, no free
+    family) the choice depends only on the previous candidate, so those transition costs are
+    computed together, candidate by candidate, and the walk only looks them up."""
     from btfrig.acquisition.tour import realise
     from btfrig.rig.ik import slide_free
 
     m = g.motion
-    out = np.zeros((len(order), len(g.home)))
-    prev = g.home
+    n, J = len(order), len(g.home)
+    out = np.zeros((n, J))
+    if n == 0:
+        return out
+    K = np.array([len(g.cands[u]) for u in order])
+    plain = np.array([not (np.isnan(g.cands[u]).any() or np.any(g.coefs[u])) for u in order])
+    both = np.flatnonzero(plain[1:] & plain[:-1]) + 1          # positions k with k-1 and k plain
+    row = np.full(n, -1)
+    row[both] = np.arange(len(both))
+    lookup = None
+    if len(both):
+        kmax = int(K[plain].max())
+        A = np.full((n, kmax, J), np.inf)
+        for k in np.flatnonzero(plain):
+            A[k, :K[k]] = g.cands[order[k]]
+        lookup = np.full((len(both), kmax, kmax), np.inf)
+        for lo in range(0, len(both), 256):                    # in cache-sized blocks
+            b = both[lo:lo + 256]
+            c = m.cost(np.where(np.isinf(A[b - 1]), 0.0, A[b - 1])[:, :, None, :],
+                       np.where(np.isinf(A[b]), 0.0, A[b])[:, None, :, :])
+            lookup[lo:lo + 256] = np.where(np.arange(A.shape[1])[None, None, :] < K[b][:, None, None], c, np.inf)
+    prev, j = g.home, -1
     for k, u in enumerate(order):
+        if row[k] >= 0 and j >= 0:
+            j = int(np.argmin(lookup[row[k], j]))
+            out[k] = prev = g.cands[u][j]
+            continue
         Cu = realise(prev[None, :], g.cands[u])
         j = int(np.argmin(m.cost(prev[None, :], Cu)))
         pt = Cu[j]
         if np.any(g.coefs[u][j]):
             pt = slide_free(m, prev, pt, g.coefs[u][j], None)
         out[k] = prev = pt
+        if not plain[k]:
+            j = -1
     return out
 
 

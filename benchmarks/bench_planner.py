@@ -22,6 +22,7 @@ reference, <= 1.10 x bound. CPU seconds are this process's (the machine may be s
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from pathlib import Path
 
@@ -174,6 +175,7 @@ def host_overhead(budget: float, scale: float = 1.0, binning: int = 4) -> dict:
 
     from btfrig import pipeline
     from btfrig.acquisition import executor
+    from btfrig.acquisition.planner import CaptureTiming, timeline
     from btfrig.job import load_job
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-planner-"))
@@ -223,11 +225,14 @@ def host_overhead(budget: float, scale: float = 1.0, binning: int = 4) -> dict:
     recs = folder.read_journal().records.values()
     span = (max(r["t_end"] for r in recs) - min(r["t_start"] for r in recs)) * scale
     n, frames = plan["steps"], plan["steps"] * len(bracket)
-    prev, model_moves = motion.home, 0.0
-    for st in steps:
-        v = motion.vec(joints[st.index])
-        model_moves += float(motion.cost(prev, v))
-        prev = v
+    cfg = np.array([motion.vec(joints[st.index]) for st in steps])
+    mot, settle = motion.split(np.vstack([motion.home[None, :], cfg[:-1]]), cfg)
+    model_moves = float(np.sum(mot + settle))
+    worker_per_frame = sum(b - a for a, b in worker_log) / (n * len(bracket))
+    # the same time model with the worker's measured time per frame as io_s
+    t_measured = CaptureTiming(**{**{k: timing[k] for k in ("readout_s", "light_s", "transfer_s", "camera_buffers",
+                                                                  "overlap")}, "io_s": worker_per_frame})
+    est_measured, _ = timeline(mot, settle, t_measured, bracket)
     spent = {k: scale * sum(b - a for key, a, b in log if key == k) for k in ("move_joints", "light_on", "lights_off", "expose")}
     main = sum(spent.values())
     over = (span - plan["estimated_s"]) / n
@@ -239,7 +244,9 @@ def host_overhead(budget: float, scale: float = 1.0, binning: int = 4) -> dict:
             "capture_excess_s": spent["expose"] - n * sum(bracket) - frames * timing["readout_s"],
             "light_excess_s": spent["light_on"] + spent["lights_off"] - n * timing["light_s"],
             "waiting_s": span - main,
-            "worker_per_frame_s": sum(b - a for a, b in worker_log) / frames, "io_s": timing["io_s"],
+            "worker_per_frame_s": worker_per_frame, "io_s": timing["io_s"],
+            "estimated_measured_io_s": est_measured, "model_measured_io_vs_executor_%": 100 * (span / est_measured - 1),
+            "load_average": os.getloadavg()[0],
             "render_per_frame_s": render_s / frames, "binning": binning, "scale": scale}
 
 
@@ -254,12 +261,16 @@ def overhead_runs(budget: float, runs: int, scale: float = 1.0, binnings=(4, 8))
                   f"{h['real_step_s']:.2f} s step | over the scan: moves {h['move_excess_s']:+.2f} s, captures "
                   f"{h['capture_excess_s']:+.2f} s, light {h['light_excess_s']:+.2f} s, waiting for camera/worker "
                   f"{h['waiting_s']:.2f} s | worker {1000 * h['worker_per_frame_s']:.0f} ms/frame (io_s "
-                  f"{1000 * h['io_s']:.0f}), simulated camera rendering {1000 * h['render_per_frame_s']:.0f} ms/frame",
+                  f"{1000 * h['io_s']:.0f}), simulated camera rendering {1000 * h['render_per_frame_s']:.0f} ms/frame | "
+                  f"model with the measured io_s: {h['estimated_measured_io_s']:.1f} s "
+                  f"({h['model_measured_io_vs_executor_%']:+.1f} %) | load average {h['load_average']:.1f}",
                   flush=True)
         f = sorted(h["overhead_fraction_%"] for h in hs)
         m = sorted(h["model_vs_executor_%"] for h in hs)
+        q = sorted(h["model_measured_io_vs_executor_%"] for h in hs)
         print(f"binning {b}, {runs} runs: host overhead median {f[len(f) // 2]:.1f} % (spread {f[0]:.1f} to {f[-1]:.1f} %), "
-              f"model vs executor median {m[len(m) // 2]:+.1f} % ({m[0]:+.1f} to {m[-1]:+.1f} %)", flush=True)
+              f"model vs executor median {m[len(m) // 2]:+.1f} % ({m[0]:+.1f} to {m[-1]:+.1f} %), with the measured "
+              f"io_s {q[len(q) // 2]:+.1f} % ({q[0]:+.1f} to {q[-1]:+.1f} %)", flush=True)
 
 
 def main() -> None:
