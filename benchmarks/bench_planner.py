@@ -14,7 +14,8 @@ best pair of candidates (the planner's node metric: the transition time, periodi
 short way), as a path from home (a dummy node pinned next to home). Above that (the Bonn night)
 only with --lkh-trials: every node at the configuration the planner realised, exact transition
 times, LKH-3 capped at that many trials (its default, one trial per node, takes far too long on
-6000 nodes). Either way the candidates along LKH's order are then chosen by the planner's exact
+6000 nodes) and with POPMUSIC candidate sets (its default alpha-nearness preprocessing is a
+subgradient ascent of O(n^2) per iteration: many minutes at 6000 nodes; --lkh-alpha keeps it). Either way the candidates along LKH's order are then chosen by the planner's exact
 assignment. Ratios are ours / reference and ours / best lower bound. Targets: <= 1.02 x
 reference, <= 1.10 x bound. CPU seconds are this process's (the machine may be shared).
 """
@@ -32,10 +33,14 @@ ROOT = Path(__file__).resolve().parents[1]
 RIGS = ["sim-rig", "bonn03-rig", "yale03-rig"]
 
 
-def _lkh(D: np.ndarray, home: int, runs: int, max_trials: int | None) -> tuple[list[int], float]:
+def _lkh(D: np.ndarray, home: int, runs: int, max_trials: int | None, time_limit_s: float | None = None,
+         popmusic: bool = False) -> tuple[list[int], float]:
     """LKH-3 (elkai's build) on the symmetric matrix ``D`` (seconds) as a path from ``home``: a
     dummy node next to home for free and far from every other node closes the path into a tour.
-    Returns (the order of the other nodes, LKH's seconds)."""
+    ``popmusic``: LKH's POPMUSIC candidate sets (built from sampled sub-paths) instead of its
+    default alpha-nearness, whose subgradient ascent is quadratic in the nodes per iteration (the
+    part that made LKH take many minutes on 6000 nodes); ``time_limit_s``: LKH's TIME_LIMIT on the
+    search after preprocessing. Returns (the order of the other nodes, LKH's seconds)."""
     from elkai import _elkai
 
     n = len(D) - 1
@@ -46,9 +51,12 @@ def _lkh(D: np.ndarray, home: int, runs: int, max_trials: int | None) -> tuple[l
     E[home, n + 1] = E[n + 1, home] = 0.0
     np.fill_diagonal(E, 0.0)
     W = np.round(E * 1000).astype(np.int64)
-    params = f"RUNS = {runs}\nPROBLEM_FILE = :stdin:\n" + (f"MAX_TRIALS = {max_trials}\n" if max_trials else "")
+    params = f"RUNS = {runs}\nPROBLEM_FILE = :stdin:\n" + (f"MAX_TRIALS = {max_trials}\n" if max_trials else "") + \
+        (f"TIME_LIMIT = {time_limit_s}\n" if time_limit_s else "") + \
+        ("CANDIDATE_SET_TYPE = POPMUSIC\nMAX_CANDIDATES = 5\n" if popmusic else "")
+    # elkai's reader takes FULL_MATRIX only
     problem = (f"TYPE : TSP\nDIMENSION : {n + 2}\nEDGE_WEIGHT_TYPE : EXPLICIT\nEDGE_WEIGHT_FORMAT : FULL_MATRIX\n"
-               "EDGE_WEIGHT_SECTION\n" + "\n".join(" ".join(map(str, row)) for row in W) + "\n")
+               "EDGE_WEIGHT_SECTION\n" + "\n".join(" ".join(map(str, row)) for row in W.tolist()) + "\n")
     t0 = time.perf_counter()
     tr = [i - 1 for i in _elkai.solve_problem(params, problem)]
     sec = time.perf_counter() - t0
@@ -59,7 +67,8 @@ def _lkh(D: np.ndarray, home: int, runs: int, max_trials: int | None) -> tuple[l
     return [u for u in tr[1:] if u not in (home, n + 1)], sec
 
 
-def reference_lkh(g, runs: int, configs=None, max_trials: int | None = None) -> tuple[float, float]:
+def reference_lkh(g, runs: int, configs=None, max_trials: int | None = None, time_limit_s: float | None = None,
+                  popmusic: bool = False) -> tuple[float, float]:
     """(exact cost of LKH-3's order, LKH's seconds) on graph ``g`` (acquisition.tour.Graph).
 
     Small graphs: every edge at its best pair of candidates (the planner's node metric, turn
@@ -80,7 +89,7 @@ def reference_lkh(g, runs: int, configs=None, max_trials: int | None = None) -> 
         rows = np.arange(u, min(u + 256, n + 1))
         D[rows] = metric(np.repeat(rows, n + 1), np.tile(idx, len(rows))).reshape(len(rows), n + 1)
     D = np.maximum(D, D.T)                   # symmetric up to rounding
-    order, sec = _lkh(D, n, runs, max_trials)
+    order, sec = _lkh(D, n, runs, max_trials, time_limit_s, popmusic)
     _, cfg = tour.assign(g, order)
     return tour.path_cost(g, cfg), sec
 
@@ -97,7 +106,7 @@ def graph_of(kin, steps, timing, bracket):
 
 
 def plan_row(job_path: Path, rig: str, budget: float, lkh_runs: int, lkh_max_nodes: int,
-             lkh_trials: int | None = None):
+             lkh_trials: int | None = None, lkh_time_limit_s: float | None = None, lkh_alpha: bool = False):
     from btfrig.acquisition import tour
     from btfrig.acquisition.planner import plan_scan
     from btfrig.job import load_job
@@ -121,7 +130,9 @@ def plan_row(job_path: Path, rig: str, budget: float, lkh_runs: int, lkh_max_nod
            "plan_wall_s": s["planning_s"], "plan_cpu_s": cpu,
            "solve_independent_s": sum(v for k, v in s["planning_phases_s"].items() if k not in ("solve", "total_cpu"))
            + s["solver"].get("setup_cpu_s", 0.0),
-           "stopped_by": s["solver"]["stopped_by"]}
+           "stopped_by": s["solver"]["stopped_by"],
+           "phases_cpu_s": {**{k: v for k, v in s["planning_phases_s"].items() if k not in ("solve", "total_cpu")},
+                            "search_setup": s["solver"].get("setup_cpu_s", 0.0)}}
     # the same graph, solved by LKH-3; our path cost on it, for the ratio
     g, step_node = graph_of(kin, steps, timing, bracket)
     row["ours_path_s"] = s["solver"]["path_cost_s"]
@@ -131,7 +142,9 @@ def plan_row(job_path: Path, rig: str, budget: float, lkh_runs: int, lkh_max_nod
             configs = np.zeros((g.n, len(g.home)))
             for ps in plan.order:
                 configs[step_node[ps.step.index]] = kin.motion.vec(ps.joints)
-        ref, sec = reference_lkh(g, lkh_runs, configs, lkh_trials if g.n > lkh_max_nodes else None)
+        large = g.n > lkh_max_nodes
+        ref, sec = reference_lkh(g, lkh_runs, configs, lkh_trials if large else None,
+                                 lkh_time_limit_s if large else None, popmusic=large and not lkh_alpha)
         fixed = s["estimated_s"] - row["ours_path_s"]
         row["ref_s"] = ref + fixed
         row["ref_solver_s"] = sec
@@ -282,6 +295,10 @@ def main() -> None:
                     help="above this size the reference runs only with --lkh-trials")
     ap.add_argument("--lkh-trials", type=int, default=None,
                     help="LKH-3's MAX_TRIALS on graphs above --lkh-max-nodes (default: no reference there)")
+    ap.add_argument("--lkh-time-limit", type=float, default=None,
+                    help="LKH-3's TIME_LIMIT (s) on graphs above --lkh-max-nodes")
+    ap.add_argument("--lkh-alpha", action="store_true",
+                    help="alpha-nearness candidates on large graphs too (default there: POPMUSIC)")
     ap.add_argument("--rigs", default=",".join(RIGS))
     ap.add_argument("--bonn-only", action="store_true", help="the Bonn 81 x 81 night only")
     ap.add_argument("--overhead-only", action="store_true", help="only the executor's host overhead")
@@ -290,10 +307,16 @@ def main() -> None:
     args = ap.parse_args()
     jobs = ([] if args.bonn_only or args.overhead_only else [ROOT / "configs" / "demo-scan.toml"]) + \
         ([] if args.quick or args.overhead_only else [ROOT / "configs" / "real-scan.toml"])
+    c0 = time.process_time()
+    import scipy.sparse.csgraph  # noqa: F401 - imported once per process; timed apart from planning
+    import scipy.spatial  # noqa: F401
+    print(f"importing scipy.spatial and scipy.sparse.csgraph: {time.process_time() - c0:.2f} s cpu "
+          "(once per process, not counted below)", flush=True)
     rows = []
     for job in jobs:
         for rig in args.rigs.split(","):
-            r = plan_row(job, rig, args.budget, args.lkh_runs, args.lkh_max_nodes, args.lkh_trials)
+            r = plan_row(job, rig, args.budget, args.lkh_runs, args.lkh_max_nodes, args.lkh_trials,
+                         args.lkh_time_limit, args.lkh_alpha)
             rows.append(r)
             ref = f"{r['ref_s']:10.1f} {r['vs_ref']:6.3f}x ({r['ref_solver_s']:.1f} s)" if "ref_s" in r else \
                 "   (reference skipped)"
@@ -302,6 +325,8 @@ def main() -> None:
                   f"({r['vs_bound']:.3f}x) | serial {r['serial_s']:9.1f} overlap saves {r['overlap_saves_%']:5.1f} % | "
                   f"plan {r['plan_wall_s']:5.1f} s wall, {r['plan_cpu_s']:5.1f} s cpu, solve-independent "
                   f"{r['solve_independent_s']:4.2f} s ({r['stopped_by']}) | LKH-3 {ref}", flush=True)
+            print("    solve-independent cpu s: " + ", ".join(f"{k} {v:.2f}" for k, v in r["phases_cpu_s"].items()),
+                  flush=True)
     if not args.quick and not args.bonn_only:
         overhead_runs(args.budget, args.overhead_runs, binnings=[int(b) for b in args.overhead_binning.split(",")])
 

@@ -153,27 +153,81 @@ def test_fault_while_moving_keeps_the_worker_step(tmp_path):
     assert sorted(recs) == sorted(s_.index for s_ in steps)
 
 
+def test_the_camera_is_free_once_the_frames_are_transferred(tmp_path):
+    """The worker marks the camera free after every frame's transfer, before any decoding (the
+    next step's exposures need not wait for the host's work); a frame without a separate
+    transfer is fetched whole first."""
+    import threading
+
+    from btfrig.acquisition.executor import finish_step
+    from btfrig.acquisition.schedule import Step
+    from btfrig.core.directions import Direction
+    from btfrig.rig.base import ReadyFrame
+
+    events = []
+    free = threading.Event()
+
+    class Buffered:
+        def __init__(self, k, frame):
+            self.k, self.frame = k, frame
+
+        def transfer(self):
+            events.append(("transfer", self.k, free.is_set()))
+
+        def fetch(self):
+            events.append(("decode", self.k, free.is_set()))
+            return self.frame
+
+    job = make_job(tmp_path)
+    folder = pipeline.create_scan_from_job(tmp_path / "s", job, oracle=True)
+    frames = []
+    with pipeline.open_rig(folder) as rig:
+        rig.connect()
+        for k, t in enumerate((0.02, 0.08)):
+            frames.append(rig.camera.capture(t, folder.raw_path(0, 0, k)))
+        rig.close()
+    step = Step(0, 0, 0, Direction(30.0, 0.0), Direction(15.0, 45.0))
+    front = {"step": step, "axes": {}, "actual": None, "files": [folder.raw_path(0, 0, k) for k in range(2)],
+             "pending": [(0.02, Buffered(0, frames[0])), (0.08, ReadyFrame(frames[1]))], "notes": [],
+             "exposures": None, "t_start": 0.0, "t_exposed": 0.0}
+    rec = finish_step(folder, front, camera_free=free)
+    assert events == [("transfer", 0, False), ("decode", 0, True)]
+    assert rec["exposures_s"] == [0.02, 0.08] and 0 < rec["valid_fraction"] <= 1
+
+
 @pytest.mark.slow
 def test_time_model_matches_the_executor(tmp_path):
     """The plan's estimate against the executor's wall time on the emulated rig (device time
     scaled by the emulators' time_scale): never below the model, and the overlap really shortens
-    the scan as the model says it does."""
+    the scan as the model says it does. Both scans run on one emulated rig, homed once; the
+    serial one starts from the home configuration, as its plan assumes."""
     scale = 2.0
     timing = "readout_s = 0.2\ntransfer_s = 0.5\nio_s = 0.0\nlight_s = 0.0"
-    results = {}
+    folders = {}
     for overlap in (True, False):
         sub = tmp_path / ("o" if overlap else "s")
         sub.mkdir()
         job = make_job(sub, time_scale=scale, timing=timing + f"\noverlap = {str(overlap).lower()}")
-        folder = pipeline.create_scan_from_job(sub / "scan", job, oracle=True)
-        plan = folder.manifest()["plan"]
-        t0 = time.perf_counter()
-        pipeline.scan(folder, progress=False)
-        wall = time.perf_counter() - t0
-        recs = folder.read_journal().records
-        first = min(r["t_start"] for r in recs.values())
-        last = max(r["t_end"] for r in recs.values())
-        results[overlap] = (plan["estimated_s"], (last - first) * scale, wall * scale)
+        folders[overlap] = pipeline.create_scan_from_job(sub / "scan", job, oracle=True)
+    results = {}
+    with pipeline.open_rig(folders[True]) as rig:
+        rig.connect()
+        rig.home()
+        home = dict(zip(rig.kin.motion.names, map(float, rig.kin.motion.home)))     # the plans' start
+        for overlap, folder in folders.items():
+            man = folder.manifest()
+            assert man["timing"]["overlap"] is overlap
+            steps, sch = pipeline.steps_of(folder)
+            joints = {int(k): v for k, v in man["step_joints"].items()}
+            rig.move_joints(home)
+            t0 = time.perf_counter()
+            run_steps(rig, folder, steps, list(sch.exposure.bracket_s), joints=joints, overlap=overlap)
+            wall = time.perf_counter() - t0
+            recs = folder.read_journal().records
+            first = min(r["t_start"] for r in recs.values())
+            last = max(r["t_end"] for r in recs.values())
+            results[overlap] = (man["plan"]["estimated_s"], (last - first) * scale, wall * scale)
+        rig.close()
     # The executor never beats the model (host work only adds time), and with capture overlapped
     # it stays close to it; the 5 percent figure at time scale 1 is measured by
     # benchmarks/bench_planner.py (a timed assertion here would depend on the machine's load).
