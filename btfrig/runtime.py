@@ -70,5 +70,7 @@ def device_rig(cfg, scene: "Scene | None", time_scale: float = 1.0, where: str =
             from btfrig.rig.gphoto import GphotoCamera
 
             camera = GphotoCamera(cfg.camera.model)
-        yield DeviceRig(cfg, camera=camera, settle_wait=settle_wait)
+        from btfrig.rig.motion import WallClock
+
+        yield DeviceRig(cfg, camera=camera, settle_wait=settle_wait or WallClock())
 

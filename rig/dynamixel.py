@@ -447,7 +447,7 @@ class DxlServo:
                 raise DeviceTimeout(self.name, self.port,
                                     f"not at {deg:.3f} deg after {timeout_s:.2f} s (at {pos:.3f}, moving={moving}); "
                                     "goal reset to the present position")
-            pause = poll_pause(quiet_until, self.bus.cfg.poll_interval_s)
+            pause = poll_pause(quiet_until, self.bus.cfg.poll_interval_s, self.settle_wait)
             if abort is not None:
                 abort.wait(pause)
             else:

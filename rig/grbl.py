@@ -792,7 +792,7 @@ class GrblGantry:
                 raise DeviceTimeout(self.name, self.port,
                                     f"motion not finished after {timeout_s:.2f} s (state {st.state}, position {pos}); "
                                     "feed hold sent; recover with a re-home (soft reset, unlock, $H)", st.raw.encode())
-            self._abort.wait(poll_pause(quiet_until, self.cfg.poll_interval_s))
+            self._abort.wait(poll_pause(quiet_until, self.cfg.poll_interval_s, self.settle_wait))
 
     def move_to(self, targets: dict[str, float], timeout_s: float | None = None) -> dict[str, float]:
         """Move and wait: returns the positions reached."""

@@ -28,7 +28,6 @@ from btfrig.rig.grbl import GrblGantry
 from btfrig.rig.kinematics import Kinematics, Led, Pose
 from btfrig.rig.firmata import FirmataLights
 from btfrig.rig.lights import LightController
-from btfrig.rig.motion import WallClock
 
 from btfrig.core.directions import Direction
 
@@ -67,7 +66,9 @@ class DeviceRig:
         Override of every move's timeout (default: 1.5 x the trapezoid time + margin).
     settle_wait : callable, optional
         ``settle_wait(seconds)`` is how every driver waits for its joints to settle after a move
-        (default :class:`rig.motion.WallClock`). An emulated rig passes the emulators' clock
+        (default ``time.sleep``). A real rig passes :class:`rig.motion.WallClock` (the same waits;
+        knowing the clock, the drivers poll sparsely until a move is nearly over), an emulated rig
+        the emulators' clock
         (:class:`sim.emulators.base.CompressedWaits`), which runs the wait ``time_scale`` times
         faster and remembers it, so the simulated camera can tell how long the rig waited.
     """
@@ -88,7 +89,7 @@ class DeviceRig:
         self.bus = DxlBus(cfg.servos) if cfg.servos else None
         self.servos = {s.joint: DxlServo(self.bus, s) for s in cfg.servos.servos} if cfg.servos else {}
         self.lights = make_light_controller(cfg.light_controller)
-        self.settle_wait = settle_wait or WallClock()
+        self.settle_wait = settle_wait or time.sleep
         for drv in ([self.gantry] if self.gantry else []) + list(self.servos.values()):
             drv.settle_wait = self.settle_wait
         self.joints: dict[str, float] = {}

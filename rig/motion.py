@@ -278,11 +278,15 @@ class WallClock:
 QUIET_POLL_S = 0.1
 
 
-def poll_pause(quiet_until: float, poll_interval_s: float) -> float:
-    """Wall seconds to the next status poll: sparse (:data:`QUIET_POLL_S`) before ``quiet_until``
+def poll_pause(quiet_until: float, poll_interval_s: float, clock=None) -> float:
+    """Wall seconds to the next status poll: sparse (:data:`QUIET_POLL_S` of rig time, on the
+    driver's ``clock``; never denser than ``poll_interval_s``) before ``quiet_until``
     (``time.monotonic()``), ``poll_interval_s`` after."""
     left = quiet_until - time.monotonic()
-    return min(QUIET_POLL_S, left) if left > poll_interval_s else poll_interval_s
+    if left <= poll_interval_s:
+        return poll_interval_s
+    sparse = max(poll_interval_s, QUIET_POLL_S / float(getattr(clock, "time_scale", 1.0) or 1.0))
+    return min(sparse, left)
 
 
 def quiet_s(expected_s: float, clock=None) -> float:

@@ -145,7 +145,9 @@ def run(args: argparse.Namespace) -> int:
             from btfrig.rig.gphoto import GphotoCamera
 
             camera = GphotoCamera(cfg.camera.model)
-        rig = DeviceRig(cfg, camera=camera, settle_wait=settle_wait)
+        from btfrig.rig.motion import WallClock
+
+        rig = DeviceRig(cfg, camera=camera, settle_wait=settle_wait or WallClock())
         t0 = time.monotonic()
         try:
             try:

@@ -292,22 +292,30 @@ def test_recover_at_connect_without_a_known_angle(bus):
     assert emu.get("servos[1].table[64]") == 1
 
 
-def test_one_read_gives_moving_and_position_and_a_clocked_wait_polls_sparsely(bus):
+@pytest.mark.slow
+def test_one_read_gives_moving_and_position_and_a_clocked_wait_polls_sparsely():
     """The block read 122-135 gives what the two separate reads give; a wait that knows the rig's
-    clock polls every 100 ms until shortly before the planned end (a bare time.sleep polls every
-    poll_interval_s all the way, about 30 times on this move), and still ends on time."""
-    from btfrig.sim.emulators.base import CompressedWaits
+    clock (real time here) polls every 100 ms until shortly before the planned end (a bare
+    time.sleep polls every poll_interval_s all the way, about 70 times on this move), and still
+    ends on time."""
+    from btfrig.rig.motion import WallClock
 
-    emu, b = bus
-    s = turntable(b)
-    s.connect()
-    assert s.moving_position() == (0, pytest.approx(s.position(), abs=1e-9))
-    s.settle_wait = CompressedWaits(SCALE)
-    before = b.stats["transactions"]
-    t0 = time.monotonic()
-    expected = s.start_move(700.0)                           # 690 deg: 0.6 s of wall at this scale
-    s.wait(700.0, 10.0, expected_s=expected, started=t0)
-    n, wall, plan_s = b.stats["transactions"] - before, time.monotonic() - t0, expected / SCALE
-    assert emu.angle_deg(1) == pytest.approx(700.0, abs=0.05)
-    assert n <= 0.95 * plan_s / 0.1 + 7, n                   # the goal write, sparse polls, a few fast ones
-    assert wall < plan_s + 0.1
+    emu = dynamixel_process(CFG.servos, time_scale=1.0, seed=3, initial_deg={1: 10.0}).start()
+    b = DxlBus(CFG.servos, port=emu.port)
+    b.open()
+    try:
+        s = turntable(b)
+        s.connect()
+        assert s.moving_position() == (0, pytest.approx(s.position(), abs=1e-9))
+        s.settle_wait = WallClock()
+        before = b.stats["transactions"]
+        t0 = time.monotonic()
+        expected = s.start_move(40.0)                        # 30 deg: a 1 s triangle
+        s.wait(40.0, 5.0, expected_s=expected, started=t0)
+        n, wall = b.stats["transactions"] - before, time.monotonic() - t0
+        assert emu.angle_deg(1) == pytest.approx(40.0, abs=0.05)
+        assert n <= 0.95 * expected / 0.1 + 10, n            # the goal write, sparse polls, a few fast ones
+        assert expected <= wall < expected + 0.3             # (a loaded host answers late)
+    finally:
+        b.close()
+        emu.stop()
