@@ -86,7 +86,7 @@ def table8(repeats: int = 3, methods=tuple(TABLE8_ANALYSIS_S), n_dirs: int = 81,
     from threadpoolctl import threadpool_limits
 
     from benchmarks import timed
-    from btfrig.models import compare, registry
+    from btfrig.models import compare, metrics, registry
     from btfrig.models.synthetic import make_btf
 
     btf, vd, ld = make_btf(n_dirs, n_dirs, px, px, seed=0, relief=3.0)
@@ -95,21 +95,37 @@ def table8(repeats: int = 3, methods=tuple(TABLE8_ANALYSIS_S), n_dirs: int = 81,
         runs += [(name, {**compare.default_options(name, btf.shape), **TABLE8_SURVEY_SETTINGS[name]})
                  for name in methods if name in TABLE8_SURVEY_SETTINGS]
     rows = []
+    white = metrics.default_white(btf)
+    total = float(np.sum(btf.astype(np.float64) ** 2))
     with threadpool_limits(1):
         for i, (name, opts) in enumerate(runs):
-            wall = []
+            wall, models = [], []
 
             def once():
                 t0 = time.perf_counter()
-                registry.fit_method(name, btf, vd, ld, **opts)
+                models[:] = [registry.fit_method(name, btf, vd, ld, **opts)]
                 wall.append(time.perf_counter() - t0)
 
             _, times = timed(once, repeats, clock=time.process_time)
             label = name if i < len(methods) else f"{name}@survey"
             rows.append({"method": label, "times": times, "median_s": float(np.median(times)),
                          "wall_times": wall, "clock": "process CPU time", "table8_s": TABLE8_ANALYSIS_S[name],
-                         "ratio": TABLE8_ANALYSIS_S[name] / float(np.median(times)), "options": opts})
+                         "ratio": TABLE8_ANALYSIS_S[name] / float(np.median(times)), "options": opts,
+                         **fit_error(models[0], btf, white, total)})
     return rows
+
+
+def fit_error(model, btf: np.ndarray, white: float, total: float) -> dict:
+    """The fit's error beside its time (a faster fit must not be a worse one unnoticed): for a
+    pixelwise model the relative squared reconstruction error ||R - Y||^2 / ||Y||^2 and the mean
+    CIE Lab error ([FH09] Table 5); the MRF models synthesise statistics, not texels (None)."""
+    from btfrig.models import metrics
+
+    if not model.pixelwise or model.method == "tiling":
+        return {"rel_sq_err": None, "mae_lab": None}
+    rec = model.reconstruct()
+    return {"rel_sq_err": float(np.sum((rec.astype(np.float64) - btf) ** 2) / total),
+            "mae_lab": float(np.mean(metrics.mae_lab_per_view(btf, rec, white)))}
 
 
 def svd_figures(px: int, k: int, repeats: int, with_numpy: bool) -> list:
@@ -164,7 +180,8 @@ def run(size: str, repeats: int) -> list:
             "process CPU time")
     for r in table8(repeats):
         figs.append(Figure(f"models.analysis.{r['method']}", what, r["times"], "[FH09] Table 8 (Athlon 2.2 GHz)",
-                           [r["table8_s"]], {"options": r["options"], "wall_times": r["wall_times"]}))
+                           [r["table8_s"]], {"options": r["options"], "wall_times": r["wall_times"],
+                                             "rel_sq_err": r["rel_sq_err"], "mae_lab": r["mae_lab"]}))
     return figs
 
 
@@ -188,11 +205,13 @@ def main(argv=None) -> int:
             return 0
         print("analysis time on an analytic 81 x 81 x 25 x 25 BTF ([FH09] Table 8 setting), BLAS 1 thread, "
               f"process CPU time, median of {args.repeats} (wall time alongside: it counts the machine's other jobs)")
-        print(f"  {'method':14s} {'ours CPU s':>10s} {'wall s':>8s} {'Table 8 s':>10s} {'Table 8 / ours':>15s}")
+        print(f"  {'method':14s} {'ours CPU s':>10s} {'wall s':>8s} {'Table 8 s':>10s} {'Table 8 / ours':>15s}"
+              f" {'rel. sq. err':>12s} {'MAE Lab':>8s}")
         for r in rows:
             flag = "" if r["ratio"] >= 100 else "   < 100x"
+            err = "" if r["rel_sq_err"] is None else f" {r['rel_sq_err']:12.4e} {r['mae_lab']:8.3f}"
             print(f"  {r['method']:14s} {r['median_s']:10.3f} {float(np.median(r['wall_times'])):8.3f} "
-                  f"{r['table8_s']:10.0f} {r['ratio']:14.0f}x{flag}")
+                  f"{r['table8_s']:10.0f} {r['ratio']:14.0f}x{err or ' ' * 22}{flag}")
         return 0
 
     from btfrig.models import compare

@@ -31,6 +31,7 @@ measured lights are blended.
 from __future__ import annotations
 
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -42,7 +43,11 @@ from btfrig.core.directions import dirs_to_vectors, vectors_to_dirs
 METHOD = "plm-rf"
 _EPS = 1e-6
 #: LM stops for a series once an accepted step lowers its squared error by less than this fraction
-FTOL = 1e-6
+#: (1e-4: on the [FH09] Table 8 tile the same final error as 1e-6 to 0.03 %, with 22 % fewer
+#: series iterations; benchmarks/bench_models.py --table8 prints both)
+FTOL = 1e-4
+#: converged series leave the arrays once they are more than this fraction of them
+_COMPACT = 0.1
 _MAXLOG = 60.0
 
 
@@ -95,155 +100,310 @@ class PLMRFModel(BTFModel):
 
 
 def _initial(y: np.ndarray, u: np.ndarray, n_max: float) -> np.ndarray:
-    """Robust start for every series: y (n_i, P), u (n_i, 3) -> params (5, P)."""
-    yp = np.clip(y, 0.0, None)
-    wsum = yp.sum(axis=0)
+    """Robust start for every series: y (n_i, P), u (n_i, 3) -> params (5, P) float64.
+
+    The lobe direction a is the intensity-weighted mean light direction (tilted to at least
+    0.05 above the horizon); (log rho, n) are the weighted least-squares line of
+    log y = log rho + n log(a . u) over the lit samples (a . u > 0.05, y > 1e-4 of the series'
+    maximum), weighted by y / max y: least squares on y weighs a sample's log error by about y^2,
+    and weight y converges fastest from here (lower LM error at every iteration count than equal
+    weights, measured on the analytic relief BTF). A series with fewer than two lit samples
+    starts at n = 1; a black series at rho = 0. Evaluated in float32 (a start, not a result)."""
+    y = np.asarray(y, dtype=np.float32)
+    u = np.asarray(u, dtype=np.float32)
+    yp = np.maximum(y, np.float32(0.0))
+    ymax = yp.max(axis=0)
+    wsum = yp.sum(axis=0, dtype=np.float64)
     a = (u.T @ yp) / np.maximum(wsum, 1e-30)                      # weighted mean light direction
     a[2] = np.maximum(a[2], 0.05)
     a /= np.linalg.norm(a, axis=0, keepdims=True)
-    base = u @ a                                                   # (n_i, P)
-    lit = (base > 0.05) & (yp > 1e-4 * np.maximum(yp.max(axis=0), 1e-30))
-    lb = np.where(lit, np.log(np.maximum(base, 1e-6)), 0.0)
-    ly = np.where(lit, np.log(np.maximum(yp, 1e-30)), 0.0)
+    base = u @ a.astype(np.float32)                                # (n_i, P)
+    lit = (base > np.float32(0.05)) & (yp > np.float32(1e-4) * ymax)
+    w = yp * lit
+    w *= (1.0 / np.maximum(ymax, np.float32(1e-30))).astype(np.float32)
+    np.maximum(base, np.float32(1e-6), out=base)
+    lb = np.log(base, out=base)
+    ly = np.log(np.maximum(yp, np.float32(1e-30), out=yp), out=yp)
+    d = lambda a_, b_: np.einsum("ip,ip->p", a_, b_).astype(np.float64)     # noqa: E731
     cnt = lit.sum(axis=0)
-    mb = lb.sum(0) / np.maximum(cnt, 1)
-    my = ly.sum(0) / np.maximum(cnt, 1)
-    sbb = np.where(lit, (lb - mb) ** 2, 0).sum(0)
-    sby = np.where(lit, (lb - mb) * (ly - my), 0).sum(0)
-    n = np.where((cnt >= 2) & (sbb > 1e-12), sby / np.maximum(sbb, 1e-12), 1.0)
+    sw = w.sum(axis=0, dtype=np.float64)
+    safe = np.maximum(sw, 1e-30)
+    mb, my = d(w, lb) / safe, d(w, ly) / safe
+    lb -= mb.astype(np.float32)                                    # centred log base
+    w *= lb
+    sbb = d(w, lb)
+    sby = d(w, ly) - my * w.sum(axis=0, dtype=np.float64)
+    with np.errstate(all="ignore"):
+        n = np.where((cnt >= 2) & (sbb > 1e-12 * safe), sby / np.where(sbb > 0, sbb, 1.0), 1.0)
     n = np.clip(n, 0.5, n_max)
     rho = np.where(cnt >= 1, np.exp(np.clip(my - n * mb, -60, 60)), 0.0)
     rho = np.where(wsum > 0, rho, 0.0)
     return np.stack([rho, a[0], a[1], a[2], n])
 
 
-def _solve_spd5(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Solve the damped normal equations a x = b for a stack (P, 5, 5) of symmetric positive
-    definite matrices, vectorised over P (Cholesky, then two triangular substitutions). A matrix
-    that is not positive definite (overflowed sums) gives a non-finite x, which LM rejects."""
-    n = a.shape[-1]
-    low = np.zeros_like(a)
+class _Scratch(threading.local):
+    """Reused work buffers, one set per thread. A freshly allocated array of a few hundred kB is
+    mapped from the kernel page by page, and glibc gives such blocks back on free, so allocating
+    the LM's arrays every iteration costs as much as the arithmetic on them; the fits therefore
+    work in column chunks of at most ``LM_CHUNK`` series in buffers kept between calls."""
+
+    def __init__(self):
+        self.bufs: dict = {}
+
+    def get(self, name: str, shape, dtype=np.float32) -> np.ndarray:
+        size = int(np.prod(shape))
+        buf = self.bufs.get(name)
+        if buf is None or buf.size < size or buf.dtype != dtype:
+            buf = self.bufs[name] = np.empty(size, dtype)
+        return buf[:size].reshape(shape)
+
+
+_SCRATCH = _Scratch()
+#: series per LM chunk (81 lights: 0.65 MB per float32 buffer, a dozen of them)
+LM_CHUNK = 2048
+
+_EPS32 = np.float32(_EPS)
+#: log of the clamped base, below which a sample counts as clamped (its a-derivative is zero)
+_LOG_EPS32 = float(np.log(_EPS32)) + 1e-5
+_FMAX = np.float32(np.exp(80.0))
+#: rows per float32 partial sum of a squared error (the partial sums are added in float64)
+_COST_ROWS = 16
+_PAIRS = [(c, d) for c in range(3) for d in range(c, 3)]
+
+
+def _sq_cost(r: np.ndarray) -> np.ndarray:
+    """Column sums of squares of ``r`` (n_i, P) float32 as float64: float32 partial sums over
+    blocks of 16 rows (relative rounding ~16 float32 epsilons at worst), added in float64; a
+    column whose float32 squares overflow is summed in float64."""
+    out = np.zeros(r.shape[1])
+    with np.errstate(over="ignore"):
+        for i in range(0, r.shape[0], _COST_ROWS):
+            blk = r[i:i + _COST_ROWS]
+            out += np.einsum("ip,ip->p", blk, blk)
+    big = np.isinf(out)
+    if big.any():                                   # float32 squares overflowed: redo in float64
+        sub = r[:, big].astype(np.float64)
+        out[big] = np.einsum("ip,ip->p", sub, sub)
+    return out
+
+
+class _Lobes:
+    """Eq. 3 for every series in float32 buffers (n_i, P): ``lg`` = log max(a . u, eps),
+    ``t`` = min(n lg, 60), ``e`` = exp t and the residual ``r`` = min(rho e, e^80) - y."""
+
+    names = ("lg", "t", "e", "r")
+
+    def __init__(self, tag: str, shape, scratch: _Scratch | None = None):
+        self.tag = tag
+        for name in self.names:
+            setattr(self, name, scratch.get(tag + name, shape) if scratch is not None else np.empty(shape, np.float32))
+
+    def evaluate(self, u: np.ndarray, p: np.ndarray, y: np.ndarray) -> None:
+        np.matmul(u, p[1:4], out=self.lg)
+        np.maximum(self.lg, _EPS32, out=self.lg)
+        np.log(self.lg, out=self.lg)
+        np.multiply(self.lg, p[4], out=self.t)
+        np.minimum(self.t, np.float32(_MAXLOG), out=self.t)          # base^n <= e^60, finite in float32
+        np.exp(self.t, out=self.e)
+        np.multiply(self.e, p[0], out=self.r)
+        if p.shape[1] and float(p[0].max()) * np.exp(_MAXLOG) >= _FMAX:
+            np.minimum(self.r, _FMAX, out=self.r)                     # rho >= 0: never NaN
+        np.subtract(self.r, y, out=self.r)
+
+    def take(self, cols: np.ndarray, into: "_Lobes | None" = None) -> "_Lobes":
+        """The columns ``cols`` (into ``into``'s buffers, resized, when given)."""
+        if into is None:
+            out = _Lobes.__new__(_Lobes)
+            out.tag = None
+            for name in self.names:
+                setattr(out, name, np.ascontiguousarray(getattr(self, name)[:, cols]))
+            return out
+        for name in self.names:
+            np.take(getattr(self, name), cols, axis=1, out=getattr(into, name))
+        return into
+
+    def copy_columns(self, src: "_Lobes", cols: np.ndarray) -> None:
+        for name in self.names:
+            getattr(self, name)[:, cols] = getattr(src, name)[:, cols]
+
+
+def _normal_sums(s: _Lobes, ut: np.ndarray, uu: np.ndarray, dtype, scratch: _Scratch | None = None) -> np.ndarray:
+    """The sums behind J^T J and J^T r of eq. 3 at the lobes ``s`` without the per-series factors
+    rho and n (:func:`_normal_equations` applies them): (20, P) float64 = e.e, e.el, el.el, e.r,
+    el.r, u^T(g e) (3 rows), u^T(g el) (3), u^T(g r) (3), uu^T(g g) (6), with el = e lg and
+    g = e / (a . u) = exp(t - lg), zero where the base is clamped."""
+    e, lg, r = (np.asarray(x, dtype) for x in (s.e, s.lg, s.r))
+    if scratch is not None and dtype == np.float32:
+        g, tmp, out = scratch.get("g", e.shape), scratch.get("tmp", e.shape), scratch.get("sums", (20, e.shape[1]), np.float64)
+    else:
+        g, tmp, out = np.empty(e.shape, dtype), np.empty(e.shape, dtype), np.empty((20, e.shape[1]))
+    np.subtract(np.asarray(s.t, dtype), lg, out=g)
+    np.exp(g, out=g)
+    if float(lg.min()) <= _LOG_EPS32:
+        g *= lg > _LOG_EPS32                                          # d(base)/da = 0 where clamped
+    ut, uu = ut.astype(dtype, copy=False), uu.astype(dtype, copy=False)
+    np.multiply(g, e, out=tmp)
+    out[5:8] = ut @ tmp
+    tmp *= lg
+    out[8:11] = ut @ tmp
+    np.multiply(g, r, out=tmp)
+    out[11:14] = ut @ tmp
+    np.multiply(g, g, out=tmp)
+    out[14:20] = uu @ tmp
+    el = np.multiply(e, lg, out=g)
+    d = lambda a, b: np.einsum("ip,ip->p", a, b)                     # noqa: E731
+    out[0], out[1], out[2], out[3], out[4] = d(e, e), d(e, el), d(el, el), d(e, r), d(el, r)
+    return out
+
+
+def _normal_equations(s: _Lobes, p: np.ndarray, ut: np.ndarray, uu: np.ndarray, scratch: _Scratch | None = None):
+    """J^T J (5, 5, P) and J^T r (5, P), float64, of eq. 3 in (rho, a1, a2, a3, n). The Jacobian
+    columns are e (rho), w u_c (a_c; w = n rho e / (a . u)) and rho e log(a . u) (n), so the sums
+    are small matrix products over the lights. Formed in float32 (sums of n_i products, relative
+    error ~n_i 6e-8, far below the damping) and redone in float64 for a series whose float32 sums
+    overflow."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        q = _normal_sums(s, ut, uu, np.float32, scratch)
+    bad = ~np.all(np.isfinite(q), axis=0)
+    if bad.any():
+        sub = s.take(np.flatnonzero(bad))
+        with np.errstate(over="ignore", invalid="ignore"):
+            q[:, bad] = _normal_sums(sub, ut, uu, np.float64)
+    npts = q.shape[1]
+    rho, n = p[0].astype(np.float64), p[4].astype(np.float64)
+    nr = n * rho
+    jtj = scratch.get("jtj", (5, 5, npts), np.float64) if scratch is not None else np.empty((5, 5, npts))
+    jtj[0, 0], jtj[0, 4], jtj[4, 4] = q[0], rho * q[1], rho * rho * q[2]
+    jtj[4, 0] = jtj[0, 4]
+    jtj[0, 1:4] = jtj[1:4, 0] = nr * q[5:8]
+    jtj[4, 1:4] = jtj[1:4, 4] = (nr * rho) * q[8:11]
+    for k, (c, d) in enumerate(_PAIRS):
+        jtj[1 + c, 1 + d] = jtj[1 + d, 1 + c] = (nr * nr) * q[14 + k]
+    jtr = np.empty((5, npts))
+    jtr[0], jtr[4], jtr[1:4] = q[3], rho * q[4], nr * q[11:14]
+    return jtj, jtr
+
+
+def _solve_spd5(a: np.ndarray, b: np.ndarray, pivots: bool = False):
+    """Solve a x = b for a stack of symmetric positive definite matrices ``a`` (n, n, P) and
+    ``b`` (n, P), vectorised over P (Cholesky, then two triangular substitutions, unrolled). A
+    matrix that is not positive definite (overflowed sums) gives a non-finite x, which LM rejects.
+    With ``pivots`` also the Cholesky pivots L_jj^2 (n, P) (NaN where not positive)."""
+    n = a.shape[0]
+    low = [[None] * n for _ in range(n)]
+    inv = [None] * n
+    piv = np.empty_like(b) if pivots else [None] * n
     with np.errstate(all="ignore"):
         for j in range(n):
-            d = a[:, j, j] - np.einsum("pk,pk->p", low[:, j, :j], low[:, j, :j])
-            low[:, j, j] = np.sqrt(np.where(d > 0, d, np.nan))
+            s = a[j, j].copy()
+            for k in range(j):
+                s -= low[j][k] * low[j][k]
+            s[~(s > 0)] = np.nan
+            piv[j] = s
+            inv[j] = 1.0 / np.sqrt(s)
             for i in range(j + 1, n):
-                low[:, i, j] = (a[:, i, j] - np.einsum("pk,pk->p", low[:, i, :j], low[:, j, :j])) / low[:, j, j]
-        z = np.empty_like(b)
+                s = a[i, j].copy()
+                for k in range(j):
+                    s -= low[i][k] * low[j][k]
+                low[i][j] = s * inv[j]
+        z = [None] * n
         for i in range(n):
-            z[:, i] = (b[:, i] - np.einsum("pk,pk->p", low[:, i, :i], z[:, :i])) / low[:, i, i]
+            s = b[i].copy()
+            for k in range(i):
+                s -= low[i][k] * z[k]
+            z[i] = s * inv[i]
         x = np.empty_like(b)
         for i in range(n - 1, -1, -1):
-            x[:, i] = (z[:, i] - np.einsum("pk,pk->p", low[:, i + 1:, i], x[:, i + 1:])) / low[:, i, i]
-    return x
+            s = z[i].copy()
+            for k in range(i + 1, n):
+                s -= low[k][i] * x[k]
+            x[i] = s * inv[i]
+    return (x, piv) if pivots else x
 
 
-def _lm(y: np.ndarray, u: np.ndarray, p: np.ndarray, iters: int, n_max: float) -> tuple[np.ndarray, np.ndarray]:
-    """Batched Levenberg-Marquardt for eq. 3: y (n_i, P), p (5, P). Returns (params, rms).
+def _lm(y: np.ndarray, u: np.ndarray, p: np.ndarray, iters: int, n_max: float,
+        values: bool = False):
+    """Batched Levenberg-Marquardt for eq. 3: y (n_i, P), p (5, P). Returns (params, rms), and
+    with ``values`` also the model values (n_i, P) float32 at the returned parameters.
 
     Every series (texel and channel) is independent: its own damping, its own acceptance test,
-    so any partition of the texels (a texel block out of core) gives the same parameters up to
-    float rounding. A series stops iterating once an accepted step lowers its squared error by
-    less than ``FTOL`` (1e-6) of itself; the converged series are dropped from the arrays.
-
-    The Jacobian columns for the lobe direction are w u_c with w = n f / (a . u), so the 3 x 3
-    block of J^T J is (u_c u_d)^T w^2 and its coupling with the other two columns u_c^T (w e),
-    u_c^T (w f log(a . u)): small matrix products over the lights instead of per-sample sums."""
-    # The per-sample arithmetic and the sums of the normal equations run in float32 (sums of n_i
-    # products, relative error ~n_i 6e-8, far below the damping), redone in float64 for a series
-    # whose float32 sums overflow; the 5 x 5 solves and the acceptance test in float64.
+    so any partition of the texels (a texel block out of core, a column chunk) gives the same
+    parameters up to float rounding. A series stops iterating once an accepted step lowers its
+    squared error by less than ``FTOL`` of itself; the converged series are dropped from the
+    arrays. The model and its residuals are evaluated in float32 into reused buffers, the squared
+    errors summed in float64 over float32 partial sums, the 5 x 5 solves and the acceptance test
+    in float64."""
     y = np.ascontiguousarray(y, dtype=np.float32)
-    p = p.astype(np.float32)
+    p = np.array(p, dtype=np.float32)
+    if y.shape[1] > LM_CHUNK:
+        parts = [_lm(y[:, j:j + LM_CHUNK], u, p[:, j:j + LM_CHUNK], iters, n_max, values)
+                 for j in range(0, y.shape[1], LM_CHUNK)]
+        return tuple(np.concatenate(z, axis=-1) for z in zip(*parts))
+    sc = _SCRATCH
     u = np.ascontiguousarray(u, dtype=np.float32)
-    lam = np.full(p.shape[1], 1e-2)
-    uu = np.stack([u[:, c] * u[:, d] for c in range(3) for d in range(c, 3)])     # (6, n_i)
-    pairs = [(c, d) for c in range(3) for d in range(c, 3)]
-    fmax = np.float32(np.exp(80.0))
-
-    def model(p):
-        raw = u @ p[1:4]                                      # a . u, (n_i, P)
-        lg = np.log(np.maximum(raw, _EPS))
-        e = np.exp(np.minimum(p[4] * lg, _MAXLOG))            # base^n <= e^60, finite in float32
-        f = np.minimum(p[0] * e, fmax)                        # rho >= 0: never NaN
-        return [f, raw, lg, e]
-
-    def sums(jac_e, jac_l, w, r, dtype):
-        jtj = np.empty((r.shape[1], 5, 5), dtype=np.float64)
-        jtr = np.empty((r.shape[1], 5), dtype=np.float64)
-        d = lambda x, y: np.einsum("ip,ip->p", x, y, dtype=dtype)      # noqa: E731
-        jtj[:, 0, 0], jtj[:, 0, 4], jtj[:, 4, 4] = d(jac_e, jac_e), d(jac_e, jac_l), d(jac_l, jac_l)
-        jtj[:, 4, 0] = jtj[:, 0, 4]
-        ww = (uu.astype(dtype) @ (w * w)).astype(np.float64)
-        for q, (c, dd) in enumerate(pairs):
-            jtj[:, 1 + c, 1 + dd] = jtj[:, 1 + dd, 1 + c] = ww[q]
-        we = (u.T.astype(dtype) @ (w * jac_e)).astype(np.float64)
-        wl = (u.T.astype(dtype) @ (w * jac_l)).astype(np.float64)
-        jtj[:, 0, 1:4] = jtj[:, 1:4, 0] = we.T
-        jtj[:, 4, 1:4] = jtj[:, 1:4, 4] = wl.T
-        jtr[:, 0], jtr[:, 4] = d(jac_e, r), d(jac_l, r)
-        jtr[:, 1:4] = (u.T.astype(dtype) @ (w * r)).T
-        return jtj, jtr
-
-    def normal_eq(p, state, r):
-        f, raw, lg, e = state
-        with np.errstate(all="ignore"):
-            w = np.where(raw > _EPS, p[4] * f / np.maximum(raw, _EPS), np.float32(0.0))
-        jac_l = f * lg
-        with np.errstate(over="ignore", invalid="ignore"):      # float32 overflow: redone below
-            jtj, jtr = sums(e, jac_l, w, r, np.float32)
-        bad = ~(np.all(np.isfinite(jtj), axis=(1, 2)) & np.all(np.isfinite(jtr), axis=1))
-        if bad.any():                                          # float32 overflow: redo in float64
-            jtj[bad], jtr[bad] = sums(e[:, bad], jac_l[:, bad], w[:, bad], r[:, bad], np.float64)
-        return jtj, jtr
-
-    state = model(p)
-    res = state[0] - y
-    cost = np.einsum("ip,ip->p", res, res, dtype=np.float64)
+    ut = np.ascontiguousarray(u.T)
+    uu = np.stack([u[:, c] * u[:, d] for c, d in _PAIRS])           # (6, n_i)
+    npts = p.shape[1]
+    lam = np.full(npts, 1e-2)
+    cur, trial = _Lobes("a.", y.shape, sc), _Lobes("b.", y.shape, sc)
+    cur.evaluate(u, p, y)
+    cost = _sq_cost(cur.r)
     out_p, out_cost = p.copy(), cost.copy()
-    idx = np.arange(p.shape[1])                 # the series still iterating
-    done = np.zeros(p.shape[1], bool)
+    out_f = np.empty(y.shape, np.float32) if values else None
+    idx = np.arange(npts)                          # the series still iterating
+    done = np.zeros(npts, bool)
+    diag = np.arange(5)
     for _ in range(iters):
-        if done.mean() > 0.25:
+        if done.mean() > _COMPACT:
             # drop the converged series from the arrays (their results are kept)
             out_p[:, idx], out_cost[idx] = p, cost
-            keep = ~done
-            idx, y, p, res, cost, lam, done = idx[keep], y[:, keep], p[:, keep], res[:, keep], cost[keep], lam[keep], done[keep]
-            state = [s_[:, keep] for s_ in state]
+            if values:
+                out_f[:, idx[done]] = cur.r[:, done] + y[:, done]
+            keep = np.flatnonzero(~done)
+            idx, y, p, cost, lam, done = idx[keep], np.ascontiguousarray(y[:, keep]), p[:, keep], cost[keep], lam[keep], done[keep]
             if not idx.size:
                 break
-        jtj, jtr = normal_eq(p, state, res)
-        diag = np.einsum("paa->pa", jtj)
+            shape = y.shape
+            cur, trial = cur.take(keep, _Lobes(trial.tag, shape, sc)), _Lobes(cur.tag, shape, sc)
+        jtj, jtr = _normal_equations(cur, p, ut, uu, sc)
+        jtj[diag, diag] += lam * jtj[diag, diag] + 1e-12
+        step = _solve_spd5(jtj, -jtr)
         with np.errstate(all="ignore"):
-            a_mat = jtj.copy()
-            a_mat[:, np.arange(5), np.arange(5)] += lam[:, None] * diag + 1e-12
-            step = _solve_spd5(a_mat, -jtr)
-        q = (p + step.T).astype(np.float32)
+            q = (p + step).astype(np.float32)
         q[0] = np.maximum(q[0], 0.0)
         q[4] = np.clip(q[4], 0.0, n_max)
         ok_step = np.all(np.isfinite(q), axis=0)
         q = np.where(ok_step, q, p)
-        new = model(q)
-        new_res = new[0] - y
-        cq = np.einsum("ip,ip->p", new_res, new_res, dtype=np.float64)
+        trial.evaluate(u, q, y)
+        cq = _sq_cost(trial.r)
         # a converged series takes no further step (so when it leaves the arrays does not matter)
         better = ok_step & np.isfinite(cq) & (cq < cost) & ~done
         # converged: an accepted step that lowered the squared error by less than FTOL of itself
         done |= better & (cost - cq <= FTOL * cost)
+        if 2 * np.count_nonzero(better) >= better.size:       # copy whichever columns are fewer
+            trial.copy_columns(cur, np.flatnonzero(~better))
+            cur, trial = trial, cur
+        else:
+            cur.copy_columns(trial, np.flatnonzero(better))
         p = np.where(better, q, p)
-        for old, nw in zip(state + [res], new + [new_res]):
-            np.copyto(old, nw, where=better)
         cost = np.where(better, cq, cost)
         lam = np.where(better, lam / 3.0, np.minimum(lam * 4.0, 1e8))
     out_p[:, idx], out_cost[idx] = p, cost
-    return out_p.astype(np.float64), np.sqrt(out_cost / y.shape[0])
+    rms = np.sqrt(out_cost / y.shape[0])
+    if values:
+        if idx.size:
+            out_f[:, idx] = cur.r + y
+        return out_p.astype(np.float64), rms, out_f
+    return out_p.astype(np.float64), rms
 
 
-def fit_lafortune(y: np.ndarray, u: np.ndarray, iterations: int = 6, n_max: float = 256.0):
+def fit_lafortune(y: np.ndarray, u: np.ndarray, iterations: int = 6, n_max: float = 256.0, values: bool = False):
     """Eq. 3 for every series: ``y`` (n_i, P) samples under unit light vectors ``u`` (n_i, 3).
-    Returns (params (5, P) float32 = rho, a1, a2, a3, n; rms (P,)). Series are independent."""
-    p = _initial(np.asarray(y, dtype=np.float64), u, n_max)
-    p, rms = _lm(y, u, p, int(iterations), n_max)
-    return p.astype(np.float32), rms
+    Returns (params (5, P) float32 = rho, a1, a2, a3, n; rms (P,)), with ``values`` also the
+    model values (n_i, P) float32 at those parameters. Series are independent."""
+    p = _initial(y, u, n_max)
+    out = _lm(y, u, p, int(iterations), n_max, values)
+    return (out[0].astype(np.float32),) + tuple(out[1:])
 
 
 DEGREE = 4
@@ -253,29 +413,45 @@ def correction_moments(t: np.ndarray, rs: np.ndarray, degree: int = DEGREE) -> t
     """Normal equations of eq. 4 for rows of rank-paired samples: ``t`` (m, P) the model values
     scaled to [0, 1] in ascending order, ``rs`` (m, P) the measured values in ascending order.
     Returns (A^T A (m, d+1, d+1), A^T b (m, d+1)); A^T A needs only the power sums of t (any
-    order), A^T b the rank pairing."""
+    order), A^T b the rank pairing. Float64 throughout: the monomial normal equations are
+    Hilbert-like (condition ~1e5 at degree 4 for values spread over [0, 1])."""
+    t = np.asarray(t, dtype=np.float64)
+    rs = np.asarray(rs, dtype=np.float64)
+    pw = [None, t]
+    for j in range(2, degree + 1):
+        pw.append(np.multiply(pw[j // 2], pw[j - j // 2], out=_SCRATCH.get(f"pw{j}", t.shape, np.float64)))
     sums = np.empty((t.shape[0], 2 * degree + 1))
     cross = np.empty((t.shape[0], degree + 1))
-    tp = np.ones_like(t)
-    for j in range(2 * degree + 1):
-        sums[:, j] = tp.sum(axis=1)
-        if j <= degree:
-            cross[:, j] = np.einsum("mp,mp->m", tp, rs)
-        tp *= t
+    sums[:, 0] = t.shape[1]
+    cross[:, 0] = rs.sum(axis=1)
+    for j in range(1, degree + 1):
+        sums[:, j] = pw[j].sum(axis=1)
+        cross[:, j] = np.einsum("mp,mp->m", pw[j], rs)
+    for j in range(degree + 1, 2 * degree + 1):
+        sums[:, j] = np.einsum("mp,mp->m", pw[degree], pw[j - degree])
     idx = np.arange(degree + 1)
     return sums[:, idx[:, None] + idx[None, :]], cross
 
 
 def correction_candidates(ata: np.ndarray, atb: np.ndarray, scale: np.ndarray, ref_mean: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Least-squares eq. 4 coefficients (powers 0..d, of the unscaled model value) from the normal
-    equations (SVD-based, minimum norm when an image is constant), and the identity fallback
+    equations (Cholesky; SVD-based, minimum norm, when an image is constant), and the identity fallback
     (the best constant for a black model image). Returns (candidate, identity), each (m, d+1)."""
     ok = scale > 0
     d1 = ata.shape[-1]
-    u, sv, vt = np.linalg.svd(ata)
-    keep = sv > 1e-12 * sv[:, :1]
-    inv = np.where(keep, 1.0 / np.where(keep, sv, 1.0), 0.0)
-    coef = np.einsum("mba,mb,mcb,mc->ma", vt, inv, u, atb)
+    # Cholesky, vectorised over the images; an image whose Cholesky pivots spread over more than
+    # 1e12 (the smallest over the largest pivot bounds the eigenvalue ratio from above: a matrix
+    # that singular is) or fail gets the SVD-based minimum-norm solution with singular values
+    # below 1e-12 of the largest dropped (a constant or two-valued image).
+    coef, piv = _solve_spd5(np.moveaxis(ata, 0, -1), atb.T, pivots=True)
+    coef = coef.T
+    with np.errstate(invalid="ignore"):
+        weak = ~(np.all(np.isfinite(coef), axis=1) & (piv.min(axis=0) > 1e-12 * piv.max(axis=0)))
+    if weak.any():
+        u, sv, vt = np.linalg.svd(ata[weak])
+        keep = sv > 1e-12 * sv[:, :1]
+        inv = np.where(keep, 1.0 / np.where(keep, sv, 1.0), 0.0)
+        coef[weak] = np.einsum("mba,mb,mcb,mc->ma", vt, inv, u, atb[weak])
     coef = coef / np.where(ok, scale, 1.0)[:, None] ** np.arange(d1)
     ident = np.zeros_like(coef)
     ident[:, 1] = 1.0
@@ -285,26 +461,64 @@ def correction_candidates(ata: np.ndarray, atb: np.ndarray, scale: np.ndarray, r
     return coef, ident
 
 
+#: elements per row chunk of the eq. 4 fit (float64 work buffers of 0.5 MB)
+HIST_CHUNK = 1 << 16
+
+
 def _histogram_polys(yhat: np.ndarray, ref: np.ndarray, degree: int = DEGREE) -> np.ndarray:
     """Eq. 4 coefficients (powers 0..degree) mapping sorted yhat to sorted ref, per image/channel.
     yhat, ref: (n_i, P_img, 3). Returns (n_i, 3, degree + 1). The values are scaled by their
-    maximum, the (degree+1)^2 normal equations formed from power sums and solved by SVD-based
-    least squares per image (minimum norm when an image is constant). A correction that would
-    increase the image's pixelwise squared error is replaced by the identity."""
+    maximum, the (degree+1)^2 normal equations formed from power sums and solved per image
+    (:func:`correction_candidates`). A correction that would increase the image's pixelwise
+    squared error is replaced by the identity. Images are independent: done in chunks of whole
+    lights of at most ``HIST_CHUNK`` values."""
     ni, npx, s = yhat.shape
-    y = np.moveaxis(yhat.astype(np.float64), 2, 1).reshape(ni * s, npx)     # (m, P)
-    r = np.moveaxis(ref.astype(np.float64), 2, 1).reshape(ni * s, npx)
-    scale = np.max(np.abs(y), axis=1)
-    t = np.sort(y, axis=1) / np.where(scale > 0, scale, 1.0)[:, None]
-    ata, atb = correction_moments(t, np.sort(r, axis=1), degree)
-    coef, ident = correction_candidates(ata, atb, scale, r.mean(axis=1))
-    pc = _poly(coef[:, None, :], y)
-    representable = np.all(np.abs(pc) < np.finfo(np.float32).max, axis=1)
-    diff = pc - r
-    err_c = np.einsum("mp,mp->m", diff, diff)
+    out = np.empty((ni, s, degree + 1))
+    step = max(1, HIST_CHUNK // max(1, npx * s))
+    for l0 in range(0, ni, step):
+        out[l0:l0 + step] = _histogram_rows(yhat[l0:l0 + step], ref[l0:l0 + step], degree)
+    return out
+
+
+def _histogram_rows(yhat: np.ndarray, ref: np.ndarray, degree: int) -> np.ndarray:
+    # The values are sorted in their own precision (float32 sorts as float64 would), everything
+    # after in float64; the pixelwise error is evaluated in the scaled variable (|t| <= 1).
+    ni, npx, s = yhat.shape
+    m = ni * s
+    y = np.moveaxis(yhat, 2, 1).reshape(m, npx)                     # (m, P), a copy
+    r = np.moveaxis(ref, 2, 1).reshape(m, npx)
+    ys = np.sort(y, axis=1)
+    scale = np.maximum(np.abs(ys[:, 0]), np.abs(ys[:, -1])).astype(np.float64)    # max |y|
+    ok = scale > 0
+    inv = np.where(ok, 1.0 / np.where(ok, scale, 1.0), 1.0)[:, None]
+    ts = _SCRATCH.get("h.t", (m, npx), np.float64)
+    np.multiply(ys, inv, out=ts)
+    r64 = _SCRATCH.get("h.r", (m, npx), np.float64)
+    r64[...] = r
+    rs = _SCRATCH.get("h.rs", (m, npx), np.float64)
+    rs[...] = np.sort(r, axis=1)
+    ata, atb = correction_moments(ts, rs, degree)
+    coef, ident = correction_candidates(ata, atb, scale, r64.mean(axis=1))
+    # the candidate in the scaled variable: coefficient j times scale^j (a black image: its constant)
+    cs = coef * np.where(ok, scale, 1.0)[:, None] ** np.arange(degree + 1)
+    t = np.multiply(y, inv, out=ts)                                 # y / scale, float64
+    pc = np.multiply(t, cs[:, degree, None], out=rs)
+    for j in range(degree - 1, -1, -1):
+        pc += cs[:, j, None]
+        if j:
+            pc *= t
+    representable = np.abs(cs).sum(axis=1) < np.finfo(np.float32).max       # |t| <= 1 bounds |poly|
+    if not representable.all():
+        rows = np.flatnonzero(~representable)
+        representable[rows] = np.all(np.abs(pc[rows]) < np.finfo(np.float32).max, axis=1)
+    pc -= r64
+    with np.errstate(over="ignore", invalid="ignore"):
+        err_c = np.einsum("mp,mp->m", pc, pc)
     # the identity is y itself, or the best constant for a black model image
-    diff = np.where((scale > 0)[:, None], y, ident[:, :1]) - r
-    err_i = np.einsum("mp,mp->m", diff, diff)
+    np.subtract(y, r64, out=pc)
+    if not ok.all():
+        pc[~ok] = ident[~ok, :1] - r64[~ok]
+    err_i = np.einsum("mp,mp->m", pc, pc)
     use = representable & np.isfinite(err_c) & (err_c < err_i)
     out = np.where(use[:, None], coef, ident)
     return out.reshape(ni, s, degree + 1)
@@ -322,10 +536,10 @@ def fit(btf: np.ndarray, light_dirs, view_dirs=None, iterations: int = 6, n_max:
     rms = np.empty(nv)
 
     def one_view(v):
-        p, r = fit_lafortune(btf[v].reshape(nl, -1), u, iterations, n_max)
+        p, r, yhat = fit_lafortune(btf[v].reshape(nl, -1), u, iterations, n_max, values=True)
         laf[v] = p.reshape(5, h, w, 3)
-        yhat = lafortune(laf[v], u).reshape(nl, h * w, 3)
-        corr[v] = _histogram_polys(yhat, btf[v].reshape(nl, h * w, 3))
+        # eq. 4 against the model values at the stored (float32) parameters, as LM evaluated them
+        corr[v] = _histogram_polys(yhat.reshape(nl, h * w, 3), btf[v].reshape(nl, h * w, 3))
         rms[v] = float(np.mean(r))
 
     # Views are independent and numpy releases the GIL in its array loops: one thread per core.
@@ -338,7 +552,7 @@ def assemble(laf, corr, rms, shape, iterations: int, n_max: float, view_dirs=Non
     """The model from its parts, checked finite (shared by the in-memory and out-of-core fits)."""
     if not (np.all(np.isfinite(laf)) and np.all(np.isfinite(corr))):
         raise ModelError("plm-rf: fitted model is not finite (please report: this is a bug)")
-    meta = {"shape": [int(x) for x in shape], "iterations": int(iterations), "n_max": n_max,
+    meta = {"shape": [int(x) for x in shape], "iterations": int(iterations), "ftol": FTOL, "n_max": n_max,
             "report": {"lafortune_rms_mean": float(np.mean(rms))}}
     return PLMRFModel({"lafortune": laf, "correction": corr}, meta, make_aux(view_dirs, light_dirs))
 
