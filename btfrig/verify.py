@@ -20,7 +20,7 @@ from pathlib import Path
 
 from btfrig.core.io import FileFormatError, parse_json, read_regular_file, write_json_atomic
 from btfrig.core.limits import MAX_LISTED_PROBLEMS
-from btfrig.formats.btfzarr import BTFFormatError, content_digest, open_btf
+from btfrig.formats.btfzarr import BTFFormatError, content_digest, open_btf, values_digest
 from btfrig.formats.scan import ScanFolder, record_sources, verify_scan
 
 MODEL_SOURCE = "source.json"
@@ -36,8 +36,12 @@ def record_model_source(model_dir: Path, btf_path: Path) -> dict:
     digest = data.attrs.get("content_sha256")
     if not isinstance(digest, str):
         digest = content_digest(btf_path)
+    vdig = data.attrs.get("values_sha256")
+    if not isinstance(vdig, str):
+        vdig = values_digest(btf_path)
     doc = {"format": MODEL_SOURCE_FORMAT, "version": 1, "btf": str(Path(btf_path).resolve()),
-           "content_sha256": digest, "directions": str(data.attrs.get("directions", "nominal"))}
+           "content_sha256": digest, "values_sha256": vdig,
+           "directions": str(data.attrs.get("directions", "nominal"))}
     write_json_atomic(Path(model_dir) / MODEL_SOURCE, doc)
     return doc
 
@@ -46,27 +50,32 @@ def _check_btf(folder: ScanFolder, journal_sources: list[dict], problems: list[s
     path = folder.btf_path
     if not os.path.lexists(path):
         return None
-    out: dict = {"path": str(path), "sealed": False, "sources_match": False, "content_sha256": None}
+    out: dict = {"path": str(path), "sealed": False, "sources_match": False, "content_sha256": None,
+                 "values_sha256": None}
     if os.path.islink(path) or not path.is_dir():
         problems.append(f"{path}: not a directory of the scan folder (refused)")
         return out
     try:
         data = open_btf(path, load=False, allow_sparse=True)
         digest = content_digest(path)
+        vdig = values_digest(path) if "values_sha256" in data.attrs else None
     except (BTFFormatError, FileFormatError) as exc:
         problems.append(str(exc))
         return out
     except OSError as exc:
         problems.append(f"{path}: unreadable ({exc.strerror or exc})")
         return out
-    out["content_sha256"] = digest
+    out["content_sha256"], out["values_sha256"] = digest, vdig
     man = folder.manifest()
     if data.shape[:2] != (len(man.view_dirs), len(man.light_dirs)):
         problems.append(f"{path}: {data.shape[0]} x {data.shape[1]} images, the manifest has "
                         f"{len(man.view_dirs)} views x {len(man.light_dirs)} lights")
     sealed = data.attrs.get("content_sha256")
+    sealed_values = data.attrs.get("values_sha256")
     if sealed is None:
         problems.append(f"{path}: no content digest (written by an older btfrig); rectify again to verify it")
+    elif sealed_values is not None and sealed_values != vdig:
+        problems.append(f"{path}: values changed since it was written (value digest mismatch)")
     elif sealed != digest:
         problems.append(f"{path}: content changed since it was written (digest mismatch)")
     else:
@@ -85,7 +94,9 @@ def _check_btf(folder: ScanFolder, journal_sources: list[dict], problems: list[s
     return out
 
 
-def _check_models(folder: ScanFolder, btf_digest: str | None, problems: list[str]) -> list[dict]:
+def _check_models(folder: ScanFolder, btf: dict | None, problems: list[str]) -> list[dict]:
+    """Each model's ``source.json`` against the cube there now: by the value digest when both
+    record one (a rechunked cube is the same cube), else by the content digest."""
     from btfrig.models.base import ModelError, read_model_folder
 
     base = folder.root / "models"
@@ -110,10 +121,12 @@ def _check_models(folder: ScanFolder, btf_digest: str | None, problems: list[str
         except (FileFormatError, OSError) as exc:
             problems.append(f"{src}: {exc}")
             continue
-        digest = doc.get("content_sha256") if isinstance(doc, dict) else None
-        if btf_digest is None:
+        doc = doc if isinstance(doc, dict) else {}
+        if btf is None or btf.get("content_sha256") is None:
             problems.append(f"{d}: fitted from a btf.zarr that is no longer there")
-        elif digest != btf_digest:
+            continue
+        key = "values_sha256" if doc.get("values_sha256") and btf.get("values_sha256") else "content_sha256"
+        if doc.get(key) != btf[key]:
             problems.append(f"{d}: fitted from another btf.zarr than the one there now; fit again")
         else:
             info["source_matches"] = True
@@ -130,7 +143,7 @@ def verify(folder: ScanFolder, check_files: bool = True) -> dict:
     wanted = [st.records[i] for i in range(man.n_steps) if i in st.records]
     btf = _check_btf(folder, record_sources(wanted), extra)
     report["btf"] = btf
-    report["models"] = _check_models(folder, btf["content_sha256"] if btf else None, extra)
+    report["models"] = _check_models(folder, btf, extra)
     report["problems"] += extra
     report["n_problems"] += len(extra)
     report["ok"] = ver.ok and not extra

@@ -25,7 +25,10 @@ which one a store has; a store without it (written before it existed) is one ima
 
 from __future__ import annotations
 
+import hashlib
+import math
 from dataclasses import dataclass, field
+from itertools import product
 from pathlib import Path
 
 import numpy as np
@@ -135,11 +138,89 @@ def content_digest(path: Path) -> str:
     return h.hexdigest()
 
 
-def seal_btf(path: Path) -> str:
-    """Record the store's :func:`content_digest` in its ``content_sha256`` attribute (after the
-    last write), so ``btfrig verify`` and the models fitted from it can tell it was not changed."""
+#: side of the canonical texel tile of the value digest
+VALUE_TILE = 16
+#: arrays up to this many elements are digested whole (direction tables, poses, flags)
+_WHOLE_ELEMENTS = 1 << 22
+VALUES_DIGEST_SCHEME = "btfrig-values-v1"
+
+
+#: bytes the value digest reads at a time (whole chunks along the leading axes up to this)
+_DIGEST_READ_BYTES = 64 << 20
+
+
+def _digest_regions(shape, chunks, tile, itemsize):
+    """Read regions of an array for the value digest: aligned to both the chunks and the
+    canonical tile along the two texel axes (their least common multiple, or the tile alone when
+    that would exceed four chunks), whole along the rest, and along the two leading axes as many
+    whole chunks as fit in 64 MiB (at least one)."""
+    ext = list(shape)
+    for ax in (2, 3):
+        m = math.lcm(chunks[ax], tile)
+        ext[ax] = min(shape[ax], m if m <= 4 * max(chunks[ax], tile) else tile)
+    for ax in (1, 0):
+        ext[ax] = chunks[ax]
+        per = math.prod(ext) * itemsize
+        ext[ax] = min(shape[ax], chunks[ax] * max(1, _DIGEST_READ_BYTES // max(1, per)))
+    starts = [range(0, n, e) for n, e in zip(shape, ext)]
+    for origin in product(*starts):
+        yield tuple(slice(o, min(o + e, n)) for o, e, n in zip(origin, ext, shape))
+
+
+def array_fingerprint(arr, tile: int = VALUE_TILE) -> str:
+    """A SHA-256 of one array's values that does not depend on how it is chunked or compressed.
+
+    An array of up to 2^22 elements is hashed whole (C order). A larger one (n_0, n_1, H, W, ...)
+    is cut into canonical units (one index of each leading axis, a ``tile`` x ``tile`` texel tile,
+    everything after): each unit's SHA-256 covers its position and its bytes in C order, and the
+    units are combined by their sum modulo 2^256 (order-free, so any chunk order and layout give
+    the same fingerprint). Reads one chunk-aligned region at a time."""
+    h = hashlib.sha256(f"{arr.dtype.str}|{list(arr.shape)}|{tile}\n".encode())
+    shape = tuple(int(n) for n in arr.shape)
+    if math.prod(shape) <= _WHOLE_ELEMENTS or len(shape) < 4:
+        h.update(np.ascontiguousarray(arr[...]).tobytes())
+        return h.hexdigest()
+    acc = 0
+    pos = np.empty(4, np.uint64)
+    for region in _digest_regions(shape, tuple(int(c) for c in arr.chunks), tile, arr.dtype.itemsize):
+        data = np.asarray(arr[region])
+        o = [s.start for s in region]
+        for v in range(data.shape[0]):
+            for lt in range(data.shape[1]):
+                img = data[v, lt]
+                for r0 in range(0, img.shape[0], tile):
+                    for c0 in range(0, img.shape[1], tile):
+                        pos[:] = (o[0] + v, o[1] + lt, (o[2] + r0) // tile, (o[3] + c0) // tile)
+                        u = hashlib.sha256(pos.tobytes())
+                        u.update(np.ascontiguousarray(img[r0:r0 + tile, c0:c0 + tile]).tobytes())
+                        acc += int.from_bytes(u.digest(), "little")
+    h.update((acc % (1 << 256)).to_bytes(32, "little"))
+    return h.hexdigest()
+
+
+def values_digest(path: Path, fingerprints: dict | None = None) -> str:
+    """SHA-256 over the values of every array of a ``btf.zarr`` (by name, dtype, shape and
+    :func:`array_fingerprint`), independent of chunking and compression: a rechunked store has
+    the same one. ``fingerprints`` (name -> fingerprint) supplies arrays already digested."""
+    root = zarr.open_group(str(path), mode="r")
+    fps = dict(fingerprints or {})
+    h = hashlib.sha256(f"{VALUES_DIGEST_SCHEME}\n".encode())
+    for name, arr in sorted(root.arrays()):
+        fp = fps.get(name) or array_fingerprint(arr)
+        h.update(f"{name}\0{fp}\n".encode())
+    return h.hexdigest()
+
+
+def seal_btf(path: Path, fingerprints: dict | None = None) -> str:
+    """Record the store's :func:`content_digest` in its ``content_sha256`` attribute and its
+    :func:`values_digest` in ``values_sha256`` (after the last write), so ``btfrig verify`` and
+    the models fitted from it can tell it was not changed: the files, and the values whatever
+    the chunking. Returns the content digest."""
+    vdig = values_digest(path, fingerprints)
+    root = zarr.open_group(str(path), mode="r+")
+    root.attrs["values_sha256"] = vdig
     digest = content_digest(path)
-    zarr.open_group(str(path), mode="r+").attrs["content_sha256"] = digest
+    root.attrs["content_sha256"] = digest
     return digest
 
 

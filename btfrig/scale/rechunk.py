@@ -15,9 +15,11 @@ Each source and target chunk is decoded / encoded once, each byte goes through t
 and memory is bounded by the budget: at most ``workers`` read units or target chunks at a time.
 The intermediate store lives beside the destination and is removed at the end. Conversion is in
 place: the new ``btf`` (and ``valid``) array is written beside the old one and swapped in by
-directory renames, so an interrupted rechunk leaves the store as it was. A sealed store
-(``content_sha256``) is sealed again: the values are identical, the chunk files are not, so a
-model fitted before the rechunk is reported by ``btfrig verify`` as fitted from another cube.
+directory renames, so an interrupted rechunk leaves the store as it was. Before the swap the
+new arrays are checked against the old by their value fingerprints (independent of chunking;
+a difference is refused). A sealed store is sealed again: the chunk files differ
+(``content_sha256`` changes), the values do not (``values_sha256`` stays), so the models fitted
+before the rechunk still verify against it.
 """
 
 from __future__ import annotations
@@ -33,7 +35,8 @@ from typing import Callable
 
 import zarr
 
-from btfrig.formats.btfzarr import BTFFormatError, chunk_layout, chunking_attr, layout_chunks, open_btf, seal_btf
+from btfrig.formats.btfzarr import (BTFFormatError, array_fingerprint, chunk_layout, chunking_attr, layout_chunks,
+                                    open_btf, seal_btf)
 
 DEFAULT_MEMORY = 1 << 30
 
@@ -142,7 +145,7 @@ def rechunk_btf(path, layout: str, block: int | None = None, memory: int = DEFAU
     try:
         staging = zarr.open_group(str(work / "new"), mode="w", zarr_format=3)
         names = ["btf"] + (["valid"] if "valid" in root else [])
-        plans = {}
+        plans, fps = {}, {}
         for name in names:
             src = root[name]
             tgt = target if name == "btf" else target[:4]
@@ -152,6 +155,12 @@ def rechunk_btf(path, layout: str, block: int | None = None, memory: int = DEFAU
                 steps += math.prod(math.ceil(n / s) for n, s in zip(src.shape, p.read))
             cb = progress_factory(f"rechunk {name} -> {layout}", steps) if progress_factory else None
             plans[name] = rechunk_array(src, staging, name, tgt, work / "intermediate", memory, workers, cb)
+        # the new arrays must equal the old value for value (the fingerprint ignores the chunking)
+        for name in names:
+            fps[name] = array_fingerprint(staging[name])
+            if array_fingerprint(root[name]) != fps[name]:
+                raise RuntimeError(f"{path}: rechunking {name!r} changed its values (please report: this is a "
+                                   "bug); the store is left as it was")
         # swap: old arrays aside, new ones in, then delete the old (each step a rename)
         for name in names:
             os.replace(path / name, work / f"old-{name}")
@@ -161,9 +170,12 @@ def rechunk_btf(path, layout: str, block: int | None = None, memory: int = DEFAU
     finally:
         shutil.rmtree(work, ignore_errors=True)
     if "content_sha256" in root.attrs:
-        # the values are the same, the chunk files are not: seal the store again
+        # the values are the same (checked above), the chunk files are not: seal the store again;
+        # its value digest is unchanged, so models fitted before still match it
         summary["content_sha256_before"] = root.attrs["content_sha256"]
-        summary["content_sha256"] = seal_btf(path)
+        summary["values_sha256_before"] = root.attrs.get("values_sha256")
+        summary["content_sha256"] = seal_btf(path, fingerprints=fps)
+        summary["values_sha256"] = zarr.open_group(str(path), mode="r").attrs["values_sha256"]
     summary["changed"] = True
     summary["plan"] = {n: {"read_unit": list(p.read), "intermediate_chunk": list(p.inner),
                            "read_unit_bytes": p.read_bytes, "target_chunk_bytes": p.target_bytes}

@@ -57,6 +57,47 @@ def test_rechunk_round_trip_is_bit_identical_and_recorded(tmp_path, cube):
     assert np.array_equal(data.btf, btf) and np.array_equal(data.valid, valid)
 
 
+@pytest.mark.slow
+def test_rechunk_keeps_the_value_digest_and_models_fitted_before_still_verify(tmp_path, cube, monkeypatch):
+    from types import SimpleNamespace
+
+    from btfrig.formats import btfzarr
+    from btfrig.verify import _check_models, record_model_source
+
+    btf, vd, ld = cube
+    path = tmp_path / "btf.zarr"
+    write_btf(path, btf, vd, ld, 0.1, valid=np.ones(btf.shape[:4], bool))
+    sealed = open_btf(path, load=False).attrs["values_sha256"]
+    model = tmp_path / "models" / "ptm"
+    registry.fit_method("ptm-rf", btf, vd, ld).save(model)
+    record_model_source(model, path)
+    # the tiled fingerprint (arrays above 2^22 elements) on this small cube: 20 x 28 texels
+    # leave partial 16 x 16 tiles, 8 x 8 chunks need two per tile
+    monkeypatch.setattr(btfzarr, "_WHOLE_ELEMENTS", 0)
+    tiled = btfzarr.array_fingerprint(zarr.open_group(str(path))["btf"])
+    monkeypatch.undo()
+    s = rechunk_btf(path, "pixelwise", block=8)
+    assert s["content_sha256"] != s["content_sha256_before"]
+    assert s["values_sha256"] == s["values_sha256_before"] == sealed == btfzarr.values_digest(path)
+    root = zarr.open_group(str(path))
+    monkeypatch.setattr(btfzarr, "_WHOLE_ELEMENTS", 0)
+    assert btfzarr.array_fingerprint(root["btf"]) == tiled
+    changed = btf.copy()
+    changed[8, 8, 19, 27, 2] += 1e-3                     # the last value of the last partial tile
+    other = tmp_path / "other.zarr"
+    write_btf(other, changed, vd, ld, 0.1)
+    assert btfzarr.array_fingerprint(zarr.open_group(str(other))["btf"]) != tiled
+    monkeypatch.undo()
+    # verify's model check: the model fitted before the rechunk matches the cube by value
+    doc = {"content_sha256": content_digest(path), "values_sha256": btfzarr.values_digest(path)}
+    problems = []
+    info = _check_models(SimpleNamespace(root=tmp_path), doc, problems)
+    assert problems == [] and info[0]["source_matches"]
+    doc["values_sha256"] = btfzarr.values_digest(other)
+    _check_models(SimpleNamespace(root=tmp_path), doc, problems)
+    assert problems and "another btf.zarr" in problems[0]
+
+
 def test_rechunk_plan_respects_the_memory_budget():
     p = plan((81, 81, 400, 400, 3), (1, 1, 400, 400, 3), (81, 81, 16, 16, 3), 4, 512 << 20)
     assert p.read_bytes <= 512 << 20 and p.read[1] == 81 and p.read[0] > 1
