@@ -75,7 +75,7 @@ def _check_btf(folder: ScanFolder, journal_sources: list[dict], problems: list[s
     if sealed is None:
         problems.append(f"{path}: no content digest (written by an older btfrig); rectify again to verify it")
     elif sealed_values is not None and sealed_values != vdig:
-        problems.append(f"{path}: values changed since it was written (value digest mismatch)")
+        problems.append(f"{path}: content changed since it was written (its values differ: value digest mismatch)")
     elif sealed != digest:
         problems.append(f"{path}: content changed since it was written (digest mismatch)")
     else:
