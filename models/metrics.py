@@ -42,15 +42,21 @@ def luminance(rgb: np.ndarray) -> np.ndarray:
 def default_white(reference: np.ndarray, valid: np.ndarray | None = None) -> float:
     """The white used when none is given: the maximum luminance of ``reference`` over its valid
     texels (``valid``: the leading-axes mask; all when None); 1 if that is black."""
+    y = max_luminance(reference, valid)
+    return y if y > 1e-12 else 1.0
+
+
+def max_luminance(reference: np.ndarray, valid: np.ndarray | None = None) -> float:
+    """The largest luminance Y of ``reference``'s valid texels (-inf when there are none): the
+    white of :func:`default_white` is the maximum of this over any partition of the texels."""
     reference = np.asarray(reference)
     if valid is not None:
         reference = reference[_mask(valid, reference.shape)]
     if not reference.size:
-        return 1.0
+        return float("-inf")
     rows = reference.reshape(-1, 3)
-    y = max(float(np.max(rows[j:j + (1 << 20)] @ RGB_TO_XYZ[1].astype(rows.dtype)))
-            for j in range(0, len(rows), 1 << 20))
-    return y if y > 1e-12 else 1.0
+    return max(float(np.max(rows[j:j + (1 << 20)] @ RGB_TO_XYZ[1].astype(rows.dtype)))
+               for j in range(0, len(rows), 1 << 20))
 
 
 def _f(t: np.ndarray) -> np.ndarray:

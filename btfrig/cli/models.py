@@ -123,15 +123,17 @@ def _fit_out_of_core(args) -> int:
         model = scale_fit.fit(args.method, path, session, k=args.k, clusters=args.clusters, seed=args.seed,
                               quiet=quiet, **extra)
         analysis = time.perf_counter() - t0
+        inv = model.meta.get("invalid")
+        if inv and not quiet:
+            _err(f"note: {inv['texels']} texels marked invalid in {path} left out of the fit "
+                 f"({inv['em_iterations']} EM fits, last change {inv['last_change']:.2g})")
+        # the in-memory fit's error figures, streamed block by block (the BTF is never loaded)
+        errs = scale_fit.errors(path, model, session, quiet=quiet)
         described = session.describe()
-    inv = model.meta.get("invalid")
-    if inv and not quiet:
-        _err(f"note: {inv['texels']} texels marked invalid in {path} left out of the fit "
-             f"({inv['em_iterations']} EM fits, last change {inv['last_change']:.2g})")
-    return _report_fit(args, path, model, analysis, None, described)
+    return _report_fit(args, path, model, analysis, None, described, errs)
 
 
-def _report_fit(args, path, model, analysis, data, dask_info=None) -> int:
+def _report_fit(args, path, model, analysis, data, dask_info=None, streamed=None) -> int:
     from btfrig.models import metrics
 
     out = Path(args.out) if args.out else _default_model_dir(Path(args.src), path, args.method)
@@ -144,9 +146,9 @@ def _report_fit(args, path, model, analysis, data, dask_info=None) -> int:
            "compression_ratio": model.compression_ratio}
     if dask_info is not None:
         res["dask"] = dask_info
-    if data is None:
-        res["mae_lab"] = None
-        res["mae_lab_note"] = "out-of-core fit: the BTF is not loaded; use btfrig compare on a crop"
+    if streamed is not None:
+        res.update(streamed)
+        res["mae_lab_note"] = "computed out of core, texel block by texel block"
     elif model.pixelwise and args.method != "tiling":
         t0 = time.perf_counter()
         rec = model.reconstruct()

@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import sys
 import threading
+import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -50,7 +51,7 @@ import numpy as np
 from btfrig.core.directions import dirs_to_vectors
 from btfrig.core.errors import InputError
 from btfrig.formats.btfzarr import BTFData, chunk_layout, open_btf
-from btfrig.models import lpca_btf, missing, pca_btf, pca_rf, plm_rf, ptm_rf
+from btfrig.models import lpca_btf, metrics, missing, pca_btf, pca_rf, plm_rf, ptm_rf
 from btfrig.models.base import ModelError, check_dirs
 from btfrig.scale.cluster import DaskSession, Progress
 
@@ -309,6 +310,66 @@ def fit(method: str, path, session: DaskSession, *, k: int | None = None, cluste
     if n_bad == 0:
         return run(blocks, quiet)
     return fit_masked(run, blocks, session, n_bad, mode=invalid, iterations=em_iterations, tol=tol, quiet=quiet)
+
+
+def _block_valid(blocks: Blocks) -> list:
+    """A task per block reading its ``valid`` mask (None per block without a mask)."""
+    import dask
+
+    if blocks.data.valid is None:
+        return [None] * len(blocks.regions)
+    path = str(blocks.path / "valid")
+    return [dask.delayed(_read_valid, pure=True)(path, r, c) for r, c in blocks.regions]
+
+
+def _white_block(block, valid):
+    return metrics.max_luminance(block, valid)
+
+
+def _error_block(block, valid, model, region, white):
+    """Sum of Delta E*_ab and texel count of one block against the model over it."""
+    rec = crop(model, *region).reconstruct()
+    n = int(np.prod(block.shape[:4])) if valid is None else int(np.count_nonzero(valid))
+    if n == 0:
+        return 0.0, 0
+    return metrics.mae_lab(block, rec, white, valid) * n, n
+
+
+def errors(path, model, session: DaskSession, quiet: bool = False) -> dict:
+    """The in-memory fit's error figures computed out of core, block by block: the mean CIE Lab
+    error of the model against the store over its valid texels ([FH09] Table 5; white: the
+    reflectance white on a calibrated cube, else the brightest valid texel, found in a first
+    pass), the white used, and the seconds it took (reading and reconstruction included). Memory
+    is one block and its reconstruction per worker."""
+    import dask
+
+    blocks = open_blocks(path)
+    vtasks = _block_valid(blocks)
+    t0 = time.perf_counter()
+    if blocks.data.reflectance:
+        white = metrics.REFLECTANCE_WHITE
+    else:
+        best = [float("-inf")]
+
+        def top(i, res):
+            best[0] = max(best[0], res)
+
+        with Progress("error: white (brightest valid texel)", len(vtasks), quiet) as prog:
+            run_blocks(session, [dask.delayed(_white_block)(t, v) for t, v in zip(blocks.tasks, vtasks)], top, prog)
+        white = best[0] if best[0] > 1e-12 else 1.0
+    shared = _share(session, model)
+    acc = [0.0, 0]
+
+    def add(i, res):
+        acc[0] += res[0]
+        acc[1] += res[1]
+
+    with Progress("error: MAE CIE Lab per block", len(vtasks), quiet) as prog:
+        run_blocks(session, [dask.delayed(_error_block)(t, v, shared, reg, white)
+                             for t, v, reg in zip(blocks.tasks, vtasks, blocks.regions)], add, prog)
+    if acc[1] == 0:
+        raise ModelError("mae_lab: no valid texel to compare")
+    return {"mae_lab": acc[0] / acc[1], "mae_lab_white": white, "synthesis_s": time.perf_counter() - t0}
 
 
 #: options of the out-of-core fits beyond the in-memory ones

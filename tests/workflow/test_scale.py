@@ -236,10 +236,30 @@ def test_cli_rechunk_and_out_of_core_fit(tmp_path, cube, capsys):
     assert main(["fit", str(tmp_path / "btf.zarr"), "--method", "ptm-rf", "--out-of-core", "--json",
                  "-o", str(tmp_path / "m")]) == 0
     res = json.loads(capsys.readouterr().out)
-    assert res["dask"]["scheduler"] == "threads" and res["mae_lab"] is None
+    assert res["dask"]["scheduler"] == "threads"
     m = registry.load(tmp_path / "m")
     np.testing.assert_allclose(m.reconstruct(), registry.fit_method("ptm-rf", btf, vd, ld).reconstruct(), atol=1e-6)
+    # the same error figures as the in-memory fit, computed block by block
+    assert main(["fit", str(tmp_path / "btf.zarr"), "--method", "ptm-rf", "--json", "-o", str(tmp_path / "m2")]) == 0
+    mem = json.loads(capsys.readouterr().out)
+    assert res["mae_lab"] == pytest.approx(mem["mae_lab"], rel=1e-5) and res["mae_lab"] > 0
+    assert res["mae_lab_white"] == pytest.approx(mem["mae_lab_white"], rel=1e-6)
     assert main(["fit", str(tmp_path / "btf.zarr"), "--method", "gmrf", "--out-of-core"]) == 2
+
+
+@pytest.mark.slow
+def test_streamed_error_equals_the_in_memory_one_over_valid_texels(tmp_path, cube):
+    btf, vd, ld = cube
+    valid = np.random.default_rng(1).random(btf.shape[:4]) > 0.1
+    valid[:, :, 0:8, 0:8] = False                     # a block with no valid texel at all
+    write_btf(tmp_path / "btf.zarr", btf, vd, ld, 0.1, valid=valid)
+    rechunk_btf(tmp_path / "btf.zarr", "pixelwise", block=8)
+    model = registry.fit_method("ptm-rf", btf, vd, ld)
+    with dask_session() as session:
+        got = scale_fit.errors(tmp_path / "btf.zarr", model, session, quiet=True)
+    white = metrics.default_white(btf, valid)
+    assert got["mae_lab_white"] == pytest.approx(white, rel=1e-7)
+    assert got["mae_lab"] == pytest.approx(metrics.mae_lab(btf, model.reconstruct(), white, valid), rel=1e-6)
 
 
 @pytest.mark.slow
