@@ -9,7 +9,8 @@ singular vectors are the eigenimages E_{v,k} and the projections the weights alp
 Stored per view: k eigenimages and the mean (s n_r n_c (k + 1) values) and the n_i x k weights,
 i.e. exactly (s n_r n_c (k+1) + k n_i) n_v float32 values (Table 6). The thin SVD of the
 centred n_i x 3 n_r n_c matrix is computed from its n_i x n_i Gram matrix (syrk in the data's
-precision, then a float64 eigh; the seed's A A^T route for the short side), and the eigenimages as U^T X / s. The
+precision, then the k leading eigenpairs by LAPACK syevr in the same precision; the A A^T route
+of [FH09] sec. 4.2.1 for the short side), and the eigenimages as U^T X / s. The
 Gram matrix is a sum over texels, so the same three steps run per texel block out of core
 (:func:`reflectance_grams`, :func:`reflectance_basis`, :func:`reflectance_eigenimages`).
 
@@ -23,7 +24,7 @@ from __future__ import annotations
 import numpy as np
 from btfrig.models.base import BTFModel, ModelError, check_btf, check_dirs, check_finite, make_aux, read_model_folder
 from scipy.linalg.blas import dsyrk, ssyrk
-from scipy.linalg.lapack import dsyevr
+from scipy.linalg.lapack import dsyevr, ssyevr
 
 METHOD = "pca-rf"
 
@@ -74,16 +75,22 @@ def reflectance_grams(block: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return gram, mean
 
 
-def reflectance_basis(gram: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def reflectance_basis(gram: np.ndarray, k: int, single: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Leading k eigenvectors of each view's Gram matrix: ``u`` (n_v, n_i, k), the singular values
     ``s`` (n_v, k) and the captured energy (n_v,). Singular values below 1e-7 of the largest (below
-    float32 resolution in the reconstruction) are returned as zero with zero vectors (exact)."""
+    float32 resolution in the reconstruction) are returned as zero with zero vectors (exact).
+    ``single``: the Gram matrices were summed from float32 data (solve in float32, below)."""
     nv, nl = gram.shape[:2]
     vals = np.empty((nv, k))
     vecs = np.empty((nv, nl, k))
+    # LAPACK syevr for the k largest only (MRRR: no back-transformation of the other n_i - k), in
+    # float32 when the Gram matrices were summed in float32: their entries carry ~sqrt(P) float32
+    # epsilons of error already, more than the float32 solver's backward error (one epsilon of
+    # the norm), so float64 would buy nothing but time (1.5x)
+    gram_in = gram.astype(np.float32) if single else gram
+    syevr = ssyevr if single else dsyevr
     for v in range(nv):
-        # LAPACK dsyevr for the k largest only (MRRR: no back-transformation of the other n_i - k)
-        w, z, m, _, info = dsyevr(gram[v], compute_v=1, range="I", il=nl - k + 1, iu=nl, overwrite_a=0)
+        w, z, m, _, info = syevr(gram_in[v], compute_v=1, range="I", il=nl - k + 1, iu=nl, overwrite_a=0)
         if info != 0 or m != k:
             raise ModelError(f"pca-rf: the eigen-decomposition of view {v}'s Gram matrix failed (LAPACK info {info})")
         vals[v], vecs[v] = w[k - 1::-1], z[:, ::-1]
@@ -127,7 +134,7 @@ def fit(btf: np.ndarray, n_components: int, view_dirs=None, light_dirs=None) -> 
     gram, mean = reflectance_grams(btf)
     if not np.all(np.isfinite(mean)):       # a non-finite value makes its texel's float64 mean so
         check_finite(btf)
-    u, s, energy = reflectance_basis(gram, k)
+    u, s, energy = reflectance_basis(gram, k, single=btf.dtype == np.float32)
     return assemble(reflectance_eigenimages(btf, mean, u, s), u, s, mean, energy, int(n_components),
                     (nv, nl, h, w), view_dirs, light_dirs)
 

@@ -552,7 +552,7 @@ def fit_pca_rf(blocks: Blocks, session: DaskSession, n_components: int, quiet: b
     with Progress("pca-rf: Gram matrices", 2 * n, quiet) as prog:
         run_blocks(session, [dask.delayed(_pcarf_grams)(t) for t in blocks.tasks], add, prog)
         _check_finite(bad[0], "pca-rf")
-        u, s, energy = pca_rf.reflectance_basis(gram, k)
+        u, s, energy = pca_rf.reflectance_basis(gram, k, single=True)      # float32 blocks
         eig = np.empty((nv, k, h, w, 3), np.float32)
         su, ss = _share(session, u), _share(session, s)
 
