@@ -461,8 +461,8 @@ def correction_candidates(ata: np.ndarray, atb: np.ndarray, scale: np.ndarray, r
     return coef, ident
 
 
-#: elements per row chunk of the eq. 4 fit (float64 work buffers of 0.5 MB)
-HIST_CHUNK = 1 << 16
+#: elements per row chunk of the eq. 4 fit (float64 work buffers of 2 MB)
+HIST_CHUNK = 1 << 18
 
 
 def _histogram_polys(yhat: np.ndarray, ref: np.ndarray, degree: int = DEGREE) -> np.ndarray:
@@ -480,9 +480,53 @@ def _histogram_polys(yhat: np.ndarray, ref: np.ndarray, degree: int = DEGREE) ->
     return out
 
 
+def _pixel_errors(y, r, cs, ident, ok, inv, dtype):
+    """Pixelwise squared errors of eq. 4's candidate (coefficients ``cs`` of the scaled variable
+    t = y / scale, |t| <= 1, Horner) and of the identity (y itself; a black image: its constant),
+    per image row, evaluated in ``dtype``; and whether the candidate is representable in float32."""
+    f32max = np.finfo(np.float32).max
+    t = (y * inv).astype(dtype, copy=False) if dtype == np.float64 else y * inv.astype(np.float32)
+    c = cs.astype(dtype)
+    pc = t * c[:, -1, None]
+    for j in range(cs.shape[1] - 2, -1, -1):
+        pc += c[:, j, None]
+        if j:
+            pc *= t
+    representable = np.abs(cs).sum(axis=1) < f32max                # |t| <= 1 bounds |poly|
+    if not representable.all():
+        rows = np.flatnonzero(~representable)
+        with np.errstate(invalid="ignore"):
+            representable[rows] = np.all(np.abs(pc[rows]) < f32max, axis=1)
+    rr = r.astype(dtype, copy=False)
+    with np.errstate(over="ignore", invalid="ignore"):
+        pc -= rr
+        err_c = np.einsum("mp,mp->m", pc, pc).astype(np.float64)
+    np.subtract(y.astype(dtype, copy=False), rr, out=pc)
+    if not ok.all():
+        pc[~ok] = ident[~ok, :1].astype(dtype) - rr[~ok]
+    err_i = np.einsum("mp,mp->m", pc, pc).astype(np.float64)
+    return err_c, err_i, representable
+
+
+def _err_bound(err, cs, r, npx, degree, ok, scale, candidate):
+    """Rounding bound of a float32 :func:`_pixel_errors` sum: each pixel's error is off by at most
+    D = u ((3 d + 2) sum |c_j| + max |r|) (Horner in |t| <= 1, the rounded t, the subtraction;
+    u = 2^-24; the identity: u (scale + max |r|)), so the sum of squares by at most
+    2 sqrt(N err) D + N D^2, plus N u err for the float32 accumulation."""
+    u = 2.0 ** -24
+    rmax = np.max(np.abs(r), axis=1).astype(np.float64)
+    if candidate:
+        dev = u * ((3 * degree + 2) * np.abs(cs).sum(axis=1) + rmax)
+    else:
+        dev = u * (np.where(ok, scale, np.abs(cs[:, 0])) + rmax + 1e-30)
+    e = np.where(np.isfinite(err), np.maximum(err, 0.0), 0.0)
+    return 2.0 * np.sqrt(npx * e) * dev + npx * dev * dev + npx * u * e
+
+
 def _histogram_rows(yhat: np.ndarray, ref: np.ndarray, degree: int) -> np.ndarray:
-    # The values are sorted in their own precision (float32 sorts as float64 would), everything
-    # after in float64; the pixelwise error is evaluated in the scaled variable (|t| <= 1).
+    # The values are sorted in their own precision (float32 sorts as float64 would), the normal
+    # equations formed in float64; the pixelwise errors are evaluated in the scaled variable
+    # (|t| <= 1) in float32, and again in float64 for an image that float32 cannot decide.
     ni, npx, s = yhat.shape
     m = ni * s
     y = np.moveaxis(yhat, 2, 1).reshape(m, npx)                     # (m, P), a copy
@@ -493,32 +537,22 @@ def _histogram_rows(yhat: np.ndarray, ref: np.ndarray, degree: int) -> np.ndarra
     inv = np.where(ok, 1.0 / np.where(ok, scale, 1.0), 1.0)[:, None]
     ts = _SCRATCH.get("h.t", (m, npx), np.float64)
     np.multiply(ys, inv, out=ts)
-    r64 = _SCRATCH.get("h.r", (m, npx), np.float64)
-    r64[...] = r
     rs = _SCRATCH.get("h.rs", (m, npx), np.float64)
     rs[...] = np.sort(r, axis=1)
     ata, atb = correction_moments(ts, rs, degree)
-    coef, ident = correction_candidates(ata, atb, scale, r64.mean(axis=1))
+    coef, ident = correction_candidates(ata, atb, scale, r.mean(axis=1, dtype=np.float64))
     # the candidate in the scaled variable: coefficient j times scale^j (a black image: its constant)
     cs = coef * np.where(ok, scale, 1.0)[:, None] ** np.arange(degree + 1)
-    t = np.multiply(y, inv, out=ts)                                 # y / scale, float64
-    pc = np.multiply(t, cs[:, degree, None], out=rs)
-    for j in range(degree - 1, -1, -1):
-        pc += cs[:, j, None]
-        if j:
-            pc *= t
-    representable = np.abs(cs).sum(axis=1) < np.finfo(np.float32).max       # |t| <= 1 bounds |poly|
-    if not representable.all():
-        rows = np.flatnonzero(~representable)
-        representable[rows] = np.all(np.abs(pc[rows]) < np.finfo(np.float32).max, axis=1)
-    pc -= r64
-    with np.errstate(over="ignore", invalid="ignore"):
-        err_c = np.einsum("mp,mp->m", pc, pc)
-    # the identity is y itself, or the best constant for a black model image
-    np.subtract(y, r64, out=pc)
-    if not ok.all():
-        pc[~ok] = ident[~ok, :1] - r64[~ok]
-    err_i = np.einsum("mp,mp->m", pc, pc)
+    err_c, err_i, representable = _pixel_errors(y, r, cs, ident, ok, inv, np.float32)
+    # float32 decided every image whose two errors differ by more than twice their rounding
+    # bounds; the others (and any with huge coefficients) are evaluated again in float64
+    redo = ~np.isfinite(err_c) | ~np.isfinite(err_i) | (np.abs(cs).sum(axis=1) > 1e30)
+    redo |= np.abs(err_c - err_i) <= 2.0 * (_err_bound(err_c, cs, r, npx, degree, ok, scale, True)
+                                            + _err_bound(err_i, cs, r, npx, degree, ok, scale, False))
+    if redo.any():
+        rows = np.flatnonzero(redo)
+        err_c[rows], err_i[rows], representable[rows] = _pixel_errors(
+            y[rows], r[rows], cs[rows], ident[rows], ok[rows], inv[rows], np.float64)
     use = representable & np.isfinite(err_c) & (err_c < err_i)
     out = np.where(use[:, None], coef, ident)
     return out.reshape(ni, s, degree + 1)
