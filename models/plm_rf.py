@@ -47,7 +47,7 @@ _EPS = 1e-6
 #: series iterations; benchmarks/bench_models.py --table8 prints both)
 FTOL = 1e-4
 #: converged series leave the arrays once they are more than this fraction of them
-_COMPACT = 0.1
+_COMPACT = 0.25
 _MAXLOG = 60.0
 
 
