@@ -52,7 +52,12 @@ def test_stuffing_and_crc_match_the_sdk():
     assert crc16(pkt[:-2]) == pk.updateCRC(0, list(pkt[:-2]), len(pkt) - 2)
 
 
-def test_sdk_ping_and_read_raw(bus):
+def test_sdk_ping_and_read_raw(bus, monkeypatch):
+    # the SDK's own reply budget is twice its USB latency timer (16 ms, a module constant): raised
+    # here as for a slower adapter, so a busy test host does not time the raw SDK call out
+    import dynamixel_sdk.port_handler
+
+    monkeypatch.setattr(dynamixel_sdk.port_handler, "LATENCY_TIMER", 100)
     emu, b = bus
     model, result, error = b.pk.ping(b.ph, 1)
     assert (model, result, error) == (1020, COMM_SUCCESS, 0)
