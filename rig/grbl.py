@@ -764,8 +764,8 @@ class GrblGantry:
         """Wait for the end of the move (the ``G4 P0`` answered, then ``Idle`` at ``targets``
         within tolerance); return the positions. Status polls are sparse
         (:func:`rig.motion.poll_pause`) until shortly before ``expected_s`` (the planned motion
-        time, rig seconds) has passed, then every ``poll_interval_s``. On timeout the gantry is feed-held and :class:`DeviceTimeout`
-        raised (then :meth:`recover`)."""
+        time, rig seconds) has passed, then every ``poll_interval_s``. On timeout the gantry is
+        feed-held and :class:`DeviceTimeout` raised (then :meth:`recover`)."""
         deadline = time.monotonic() + timeout_s
         targets = targets or {}
         if not self._sync_pending:

@@ -264,7 +264,7 @@ class RigMotion:
 class WallClock:
     """The rig's clock on a real rig: waits are wall time (``time_scale`` 1). A driver given a
     clock with a ``time_scale`` (this one, or an emulated rig's compressed clock) knows how long
-    a planned move takes on the wall and stays quiet until shortly before its end."""
+    a planned move takes on the wall and polls sparsely until shortly before its end."""
 
     time_scale = 1.0
 
