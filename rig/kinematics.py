@@ -32,6 +32,14 @@ view pole theta = 0 where phi is undefined), verifies every candidate with the f
 drops those outside the joint limits and picks the one that is fastest to reach from the current
 position under the trapezoidal time model. An impossible target raises
 :class:`~rig.errors.UnreachableError` with every reason that ruled a candidate out.
+
+Calibrated geometry (default topology): a :class:`RigGeometry` (solved by
+:mod:`btfrig.calibration.geometry`, or a simulated rig's true errors) corrects the nominal model:
+camera angle ``c = (X + camera_zero_mm) / rail_radius_mm``, sample rotation
+``R = Ry(tilt_y) Rx(tilt_x) Rz(psi + turntable_zero_deg)`` (the turntable's axis tipped by
+``tilt_x`` about the rig x axis, across the rail's plane, and ``tilt_y`` about y, within it), arc
+azimuths ``azimuth_deg + arc_azimuth_deg[arc]``. The inverse then refines the nominal candidates
+by Gauss-Newton on the joints so that the forward model of the calibrated rig hits the target.
 """
 
 from __future__ import annotations
@@ -65,6 +73,44 @@ def rot_y(deg: float) -> np.ndarray:
 def sph(theta_deg: float, phi_deg: float) -> np.ndarray:
     """Unit vector of (theta, phi) in degrees."""
     return Direction(theta_deg, phi_deg).unit()
+
+
+@dataclass(frozen=True)
+class RigGeometry:
+    """Corrections to a gantry-turntable-arcs rig's nominal geometry (see the module docstring).
+    ``rail_radius_mm`` None keeps the config's radius; ``arc_azimuth_deg`` maps an arc index to
+    its azimuth offset (degrees)."""
+
+    rail_radius_mm: float | None = None
+    camera_zero_mm: float = 0.0
+    turntable_zero_deg: float = 0.0
+    tilt_x_deg: float = 0.0
+    tilt_y_deg: float = 0.0
+    arc_azimuth_deg: dict[int, float] = field(default_factory=dict)
+
+    @property
+    def nominal(self) -> bool:
+        return (self.rail_radius_mm is None and not any(self.arc_azimuth_deg.values())
+                and not any((self.camera_zero_mm, self.turntable_zero_deg, self.tilt_x_deg, self.tilt_y_deg)))
+
+    def as_dict(self) -> dict:
+        return {"rail_radius_mm": self.rail_radius_mm, "camera_zero_mm": self.camera_zero_mm,
+                "turntable_zero_deg": self.turntable_zero_deg, "tilt_x_deg": self.tilt_x_deg,
+                "tilt_y_deg": self.tilt_y_deg, "arc_azimuth_deg": {str(k): v for k, v in self.arc_azimuth_deg.items()}}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "RigGeometry":
+        r = d.get("rail_radius_mm")
+        return cls(None if r is None else float(r), float(d.get("camera_zero_mm", 0.0)),
+                   float(d.get("turntable_zero_deg", 0.0)), float(d.get("tilt_x_deg", 0.0)),
+                   float(d.get("tilt_y_deg", 0.0)),
+                   {int(k): float(v) for k, v in (d.get("arc_azimuth_deg") or {}).items()})
+
+
+def rot_x(deg: float) -> np.ndarray:
+    a = math.radians(deg)
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
 
 
 @dataclass(frozen=True)
@@ -135,10 +181,19 @@ class Kinematics:
         device sections give each joint's limits and motion parameters.
     """
 
-    def __init__(self, cfg: RigConfig):
+    def __init__(self, cfg: RigConfig, geometry: RigGeometry | None = None):
         self.cfg = cfg
         self.k: KinematicsConfig = cfg.kinematics
         self.topology = self.k.topology
+        self.geometry = geometry if geometry is not None and not geometry.nominal else None
+        if self.geometry is not None and self.topology != "gantry-turntable-arcs":
+            from btfrig.core.errors import InputError
+
+            raise InputError(f"rig {cfg.name!r}: a calibrated geometry applies to the gantry-turntable-arcs topology, "
+                             f"not {self.topology}")
+        g = self.geometry or RigGeometry()
+        self._radius = g.rail_radius_mm or self.k.rail_radius_mm
+        self._tilt = rot_y(g.tilt_y_deg) @ rot_x(g.tilt_x_deg)
         self.specs: dict[str, JointSpec] = cfg.joints()
         self.arcs = {a.index: a for a in self.k.arcs}
         self.motion = RigMotion.from_config(cfg, {n for n in self.specs if self.is_periodic(n)})
@@ -151,12 +206,16 @@ class Kinematics:
         return [Led(a.index, i) for a in self.k.arcs for i in range(len(a.elevations_deg))]
 
     def _rail_dir(self, x_mm: float) -> np.ndarray:
-        c = math.degrees(x_mm / self.k.rail_radius_mm)
-        return np.array([math.sin(math.radians(c)), 0.0, math.cos(math.radians(c))])
+        if self.geometry is not None:
+            x_mm = x_mm + self.geometry.camera_zero_mm
+        c = x_mm / self._radius
+        return np.array([math.sin(c), 0.0, math.cos(c)])
 
     def sample_rotation(self, j: dict[str, float]) -> np.ndarray:
         """Rotation sample frame -> rig frame for joint positions ``j``."""
         if self.topology == "gantry-turntable-arcs":
+            if self.geometry is not None:
+                return self._tilt @ rot_z(j["turntable"] + self.geometry.turntable_zero_deg)
             return rot_z(j["turntable"])
         if self.topology == "bonn03":
             return rot_z(j["yaw"]) @ rot_y(j["tilt"]) @ rot_z(j["spin"])
@@ -176,7 +235,10 @@ class Kinematics:
         if self.topology == "yale03":
             return float(j["arm_elevation"]), float(j["arm_azimuth"])
         arc = self.arcs[led.arc]
-        return float(arc.elevations_deg[led.index]), arc.azimuth_deg + (j[arc.joint] if arc.joint else 0.0)
+        alpha = arc.azimuth_deg + (j[arc.joint] if arc.joint else 0.0)
+        if self.geometry is not None:
+            alpha += self.geometry.arc_azimuth_deg.get(led.arc, 0.0)
+        return float(arc.elevations_deg[led.index]), alpha
 
     def light_rig(self, j: dict[str, float], led: Led, offset_deg: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
         """Unit vector sample centre -> LED in the rig frame; ``offset_deg`` (elevation, azimuth)
@@ -252,6 +314,13 @@ class Kinematics:
                 reasons.append(f"{name} target {v:.3f} outside limits [{spec.min}, {spec.max}]")
                 return None
             out[name] = float(v)
+        if self.geometry is not None:
+            out = self._refine(out, led, vs, ls)
+            for name, spec in self.specs.items():
+                if not (spec.min - 1e-9 <= out[name] <= spec.max + 1e-9):
+                    reasons.append(f"{name} target {out[name]:.3f} outside limits [{spec.min}, {spec.max}] "
+                                   "(calibrated geometry)")
+                    return None
         v_got, l_got = self.forward(out, led)
         ev = angle_between(v_got.unit(), vs)
         el = angle_between(l_got.unit(), ls)
@@ -269,6 +338,34 @@ class Kinematics:
         m = self.motion
         t = float(m.cost(np.array([cur[n] for n in m.names]), np.array([out[n] for n in m.names])))
         return Pose(out, led, v_got, l_got, ev, el, t, [note] if note else [])
+
+    def _refine(self, joints: dict[str, float], led: Led, vs: np.ndarray, ls: np.ndarray) -> dict[str, float]:
+        """Gauss-Newton on the camera, turntable (and rotating arc) joints from a nominal candidate
+        so that the calibrated forward model gives ``vs`` (and ``ls``); the corrections are small
+        (a calibrated rig is near its nominal geometry), so a few steps converge."""
+        arc = self.arcs[led.arc]
+        names = ["camera", "turntable"] + ([arc.joint] if arc.joint else [])
+        q = np.array([joints[n] for n in names], float)
+        steps = np.array([1e-3 * self._radius / 57.3, 1e-3, 1e-3][:len(names)])
+
+        def resid(x):
+            j = dict(joints, **dict(zip(names, x)))
+            v, l_ = self.forward(j, led)
+            r = [v.unit() - vs]
+            if arc.joint:            # the view first; the LED's elevation is what the arc has
+                r.append(1e-3 * (l_.unit() - ls))
+            return np.concatenate(r)
+
+        pole = np.linalg.norm(vs[:2]) < 1e-6
+        for _ in range(6):
+            r = resid(q)
+            if np.max(np.abs(r)) < 1e-11:
+                break
+            J = np.column_stack([(resid(q + np.eye(len(q))[k] * steps[k]) - r) / steps[k] for k in range(len(q))])
+            if pole:                 # the turntable is free at the view pole: keep it (the arc takes phi)
+                J[:, 1] = 0.0
+            q = q - np.linalg.lstsq(J, r, rcond=1e-10)[0]
+        return dict(joints, **{n: float(v) for n, v in zip(names, q)})
 
     def is_periodic(self, name: str) -> bool:
         """Whether joint ``name`` turns about a full circle, so that targets 360 degrees apart are

@@ -6,7 +6,9 @@ emulators' state (what the drivers really did over their ptys), applies the rig'
 kinematics, and renders. A driver bug that moves the wrong axis shows up in the images.
 
 With ``positioning_error`` the joints are taken to have landed off the reported positions by a
-seeded error (:func:`sim.effects.perturb_joints`); with ``vibration_blur`` an exposure that starts
+seeded error (:func:`sim.effects.perturb_joints`); the scene's ``rig_errors`` (a rail radius, zero
+offsets, a tipped turntable axis, an arc's azimuth) make the rig's true geometry differ from its
+config, which is all the rig's software knows; with ``vibration_blur`` an exposure that starts
 less than ``vibration.settle_s`` after the last move ended is blurred. That interval is rig time:
 the emulators compress motion and the drivers' settle waits by the time scale, but not the
 software in between (polls, serial round trips), so the camera counts the wall time since the move
@@ -50,7 +52,9 @@ class SimCamera:
         # the camera's own time per frame (emulated seconds): sensor readout, transfer to the host
         self.readout_s, self.transfer_s, self.time_scale = float(readout_s), float(transfer_s), float(time_scale)
         self.emulated = emulated
-        self.kin = kinematics
+        # the rig as built: the config's kinematics with the scene's fixed geometry errors
+        geometry = scene.rig_errors.geometry(kinematics.cfg) if kinematics.topology == "gantry-turntable-arcs" else None
+        self.kin = type(kinematics)(kinematics.cfg, geometry) if geometry is not None else kinematics
         self.supersample = supersample
         self.renderer = SceneRenderer(scene, supersample)
         self.maps = self.renderer.maps

@@ -342,6 +342,36 @@ class PositioningSpec(StrictModel):
     sigma_mm: float = Field(0.2, ge=0, le=100.0)
 
 
+class RigErrors(StrictModel):
+    """Fixed errors of the simulated device rig's geometry (the gantry-turntable-arcs topology):
+    the simulated camera renders with them, the rig's software knows only its nominal config.
+    ``rail_radius_mm`` is added to the config's radius (the camera's angle is ``X / R``),
+    ``camera_zero_mm`` to the camera rail's position (its homing switch sits off the rail's
+    zenith), ``turntable_zero_deg`` to the turntable's angle; the turntable's axis is tipped by
+    ``tilt_x_deg`` about the rig x axis (across the rail's plane) and ``tilt_y_deg`` about y
+    (within it); every light arc's azimuth is off by ``arc_azimuth_deg``. See
+    :class:`btfrig.rig.kinematics.RigGeometry`; the truth (``truth/captures.jsonl``) records the
+    directions these give."""
+
+    rail_radius_mm: float = Field(0.0, ge=-1000.0, le=1000.0)
+    camera_zero_mm: float = Field(0.0, ge=-1000.0, le=1000.0)
+    turntable_zero_deg: float = Field(0.0, ge=-180.0, le=180.0)
+    tilt_x_deg: float = Field(0.0, ge=-10.0, le=10.0)
+    tilt_y_deg: float = Field(0.0, ge=-10.0, le=10.0)
+    arc_azimuth_deg: float = Field(0.0, ge=-180.0, le=180.0)
+
+    def geometry(self, rig_cfg):
+        """The :class:`~btfrig.rig.kinematics.RigGeometry` of these errors on rig ``rig_cfg`` (None
+        when there are none)."""
+        from btfrig.rig.kinematics import RigGeometry
+
+        k = rig_cfg.kinematics
+        g = RigGeometry(k.rail_radius_mm + self.rail_radius_mm if self.rail_radius_mm else None,
+                        self.camera_zero_mm, self.turntable_zero_deg, self.tilt_x_deg, self.tilt_y_deg,
+                        {a.index: self.arc_azimuth_deg for a in k.arcs} if self.arc_azimuth_deg else {})
+        return None if g.nominal else g
+
+
 class VibrationSpec(StrictModel):
     """With ``vibration_blur``: after a move the camera rings as a damped oscillation of
     ``amplitude_px`` at ``frequency_hz`` along image direction ``direction_deg``, decaying to 1 %
@@ -365,6 +395,7 @@ class Scene(StrictModel):
     sensor: SensorSpec = SensorSpec()
     lights: LightSpec = LightSpec()
     positioning: PositioningSpec = PositioningSpec()
+    rig_errors: RigErrors = RigErrors()
     vibration: VibrationSpec = VibrationSpec()
     effects: list[Effect] = Field(["specular", "sensor_noise", "saturation"], max_length=len(EFFECTS))
     # (view theta, view phi, light theta, light phi) in degrees: the directions ``btfrig sim``
