@@ -133,7 +133,10 @@ def calibrate_camera(job, out: Path, *, target: CharucoTarget | None = None, len
     target = target or CharucoTarget()
     out = Path(out)
     plan, shots = capture_camera_images(job, out, target, views, progress)
-    write_json_atomic(out / "camera-plan.json", plan.as_dict())
+    doc = plan.as_dict()
+    # the joint positions the rig measured at each image (the servos land on their encoder ticks)
+    doc["measured_joints"] = {f"{s.pose.index}": s.joints_measured for s in shots if s.joints_measured}
+    write_json_atomic(out / "camera-plan.json", doc)
     images = [(s.path.name, s.image) for s in shots]
     sample = job.sample_size_mm or (tuple(job.scene.sample.size_mm) if job.scene is not None else None)
     summary = solve_camera(images, target, out, lensmodel=lensmodel, focal_px=focal_px, sample_size_mm=sample)
@@ -155,7 +158,7 @@ def oracle_camera(scene):
 
 #: Bumped whenever what a calibration folder holds, or how it is solved, changes: an older folder is
 #: then not reused for an unchanged rig.
-CALIBRATION_RECIPE = 3
+CALIBRATION_RECIPE = 4
 
 #: Effects that act on the sample's material or relief only: a calibration photographs its own
 #: targets in the sample's place, so they do not change what it measures.
@@ -193,16 +196,23 @@ def calibrate_rig(job, root: Path, *, progress: bool = True, lensmodel: str = DE
     cam = calibrate_camera(job, folder, lensmodel=lensmodel, focal_px=focal_px, progress=progress)
     parts["camera"] = {"file": CAMERA_FILE, "rms_px": cam["rms_px"], "worst_px": cam["worst_px"],
                        "uncertainty_px": cam["uncertainty_px"], "lensmodel": cam["lensmodel"]}
+    if job.rig.kinematics.topology == "gantry-turntable-arcs":
+        parts["geometry"] = calibrate_geometry(job, folder)
+    # the lights' directions and incidences through the calibrated geometry (the rig as built)
+    from btfrig.rig.kinematics import Kinematics
+
+    kin = Kinematics(job.rig, load_geometry(folder))
     captures = capture_radiometry(job, folder, progress)
-    parts.update(solve_radiometry(job, captures, load_camera(folder), folder))
+    parts.update(solve_radiometry(job, captures, load_camera(folder), folder, kinematics=kin))
     from btfrig.calibrate_lights import capture_highlights, load_light_directions, solve_highlights
 
     white_s = {(w["led"].arc, w["led"].index): w["exposure_s"] for w in captures["white"]}
     highlights = capture_highlights(job, folder, white_s, progress)
-    directions = solve_highlights(job, highlights, load_camera(folder), load_radiometry(folder), folder)
+    directions = solve_highlights(job, highlights, load_camera(folder), load_radiometry(folder), folder,
+                                  kinematics=kin)
     table = load_light_directions(folder)
     if table is not None:      # the LEDs' intensities again, at their calibrated incidence
-        parts.update(solve_radiometry(job, captures, load_camera(folder), folder, light_dirs=table))
+        parts.update(solve_radiometry(job, captures, load_camera(folder), folder, light_dirs=table, kinematics=kin))
     parts["lights"].update(directions)
     write_index(folder, rig_fingerprint(job), parts, {"job": str(job.path), "rig": job.rig.name})
     return folder
@@ -253,6 +263,142 @@ def scan_calibration(job, calib: Path | None = None, oracle: bool = False):
                          f"{job.path} --out CALIB` and pass --calib CALIB/<date> (or set calibration in the job), "
                          "or pass --oracle-calibration to compare against the simulator's truth")
     return None, None
+
+
+# --------------------------------------------------------------------------- rig geometry
+
+GEOMETRY_FILE = "geometry.json"
+
+
+def charuco_sample_points(target: CharucoTarget) -> np.ndarray:
+    """(rows * columns, 3) inner corners of ``target`` in the sample frame (mm): the board lies
+    centred in the sample's place, its top edge (board y = 0) towards the sample's +y."""
+    g = target.corner_grid().reshape(-1, 3)
+    W, H = target.size_mm
+    return np.column_stack([g[:, 0] - W / 2.0, H / 2.0 - g[:, 1], np.zeros(len(g))])
+
+
+def geometry_views(folder: Path, camera, min_corners: int = 12):
+    """The ChArUco board's pose in the camera frame for every image of the camera calibration in
+    ``folder`` (``camera-plan.json``: the joints, ``camera-corners.json``: the corners), through
+    ``camera``: [:class:`~btfrig.calibration.geometry.ViewPose`], and the images left out."""
+    from btfrig.calibration.geometry import ViewPose
+    from btfrig.calibration.pose import PoseError, solve_pose
+
+    folder = Path(folder)
+    for f in ("camera-plan.json", "camera-corners.json"):
+        if not (folder / f).is_file():
+            raise CalibrationError(f"{folder}: no {f}; the rig geometry is solved from the board images of a camera "
+                                   "calibration on the rig (btfrig calibrate camera JOB --out DIR)")
+    plan = json.loads((folder / "camera-plan.json").read_text())
+    corners = json.loads((folder / "camera-corners.json").read_text())
+    target = CharucoTarget.model_validate(corners["target"])
+    pts = charuco_sample_points(target)
+    measured = plan.get("measured_joints") or {}
+    views, left_out = [], []
+    for pose in plan["poses"]:
+        name = f"cal-{int(pose['index']):03d}.dng"
+        det = corners["images"].get(name)
+        if det is None or len(det["ids"]) < min_corners:
+            left_out.append(f"{name}: {0 if det is None else len(det['ids'])} corners")
+            continue
+        try:
+            fit = solve_pose(camera, pts[np.asarray(det["ids"], int)], np.asarray(det["px"], float))
+        except PoseError as exc:
+            left_out.append(f"{name}: {exc}")
+            continue
+        joints = measured.get(str(pose["index"])) or pose["joints"]
+        views.append(ViewPose(name, {k: float(v) for k, v in joints.items()}, fit.rt))
+    return views, left_out
+
+
+def calibrate_geometry(job, folder: Path) -> dict:
+    """The rig's geometry (camera rail, turntable axis, zero offsets) from the board poses of the
+    camera calibration in ``folder`` (no images of its own); writes ``folder/geometry.json`` and
+    returns the part's summary for the calibration index."""
+    from btfrig.calibration.geometry import solve_geometry
+    from btfrig.rig.kinematics import Kinematics
+
+    folder = Path(folder)
+    views, left_out = geometry_views(folder, load_camera(folder))
+    sol = solve_geometry(Kinematics(job.rig), views)
+    doc = sol.as_dict()
+    doc.update(source="the ChArUco board's poses in the camera calibration's images (camera-plan.json, "
+                      "camera-corners.json) through camera.cameramodel", left_out=left_out,
+               views=[{"name": v.name, "joints": v.joints, "rt": [float(x) for x in v.rt]} for v in views])
+    write_json_atomic(folder / GEOMETRY_FILE, json.loads(json.dumps(doc, default=float)))
+    return {"file": GEOMETRY_FILE, "views": len(views),
+            "view_error_before_deg": round(sol.before["view_deg"]["rms"], 4),
+            "view_error_after_deg": round(sol.after["view_deg"]["rms"], 4),
+            "not_fitted": sorted(sol.fixed)}
+
+
+def load_geometry(folder: Path):
+    """The :class:`~btfrig.rig.kinematics.RigGeometry` of a calibration folder (None without one)."""
+    from btfrig.rig.kinematics import RigGeometry
+
+    p = Path(folder) / GEOMETRY_FILE
+    if not p.is_file():
+        return None
+    return RigGeometry.from_dict(json.loads(p.read_text())["geometry"])
+
+
+def oracle_geometry(scene, rig_cfg):
+    """The simulated rig's true geometry (its scene's ``rig_errors``; comparisons only)."""
+    return scene.rig_errors.geometry(rig_cfg) if rig_cfg.kinematics.topology == "gantry-turntable-arcs" else None
+
+
+def scan_directions(folder, calib: dict | None):
+    """The ``record -> record`` function (:func:`calibrated_directions`) for rectifying scan
+    ``folder`` with the calibration its manifest records: the calibration folder's geometry, or
+    with the oracle the scene's true geometry; None when neither has one."""
+    if not calib:
+        return None
+    man = folder.manifest()
+    rig = man.get("rig", {})
+    if rig.get("backend") != "devices":
+        return None
+    from btfrig.rig.config import rig_config_from_dict
+
+    return calibrated_directions(man, scan_geometry(folder, calib, rig_config_from_dict(
+        rig["config"], str(folder.manifest_path))))
+
+
+def scan_geometry(folder, calib: dict | None, rig_cfg):
+    """The :class:`~btfrig.rig.kinematics.RigGeometry` to rectify scan ``folder`` with: its
+    calibration folder's, with the oracle the scene's true one; None without one (or on a topology
+    the geometry does not cover)."""
+    if not calib or rig_cfg.kinematics.topology != "gantry-turntable-arcs":
+        return None
+    if calib.get("path"):
+        return load_geometry(calib["path"])
+    man = folder.manifest()
+    if calib.get("oracle") and man.get("scene"):
+        from btfrig.core.config import validate_config
+        from btfrig.sim.scene import Scene
+
+        return oracle_geometry(validate_config(man["scene"], Scene, folder.manifest_path), rig_cfg)
+    return None
+
+
+def calibrated_directions(man: dict, geometry):
+    """A function ``record -> record`` giving a journal record the view and light directions of
+    the calibrated kinematics at its measured joints (``axes``) and its LED; None when there is no
+    geometry to apply (the record keeps what the rig reported)."""
+    if geometry is None or man.get("rig", {}).get("backend") != "devices":
+        return None
+    from btfrig.rig.config import rig_config_from_dict
+    from btfrig.rig.kinematics import Kinematics, Led
+
+    kin = Kinematics(rig_config_from_dict(man["rig"]["config"], "manifest.json"), geometry)
+
+    def apply(rec: dict) -> dict:
+        if rec.get("led") is None or not rec.get("axes"):
+            return rec
+        v, l_ = kin.forward(rec["axes"], Led(*[int(x) for x in rec["led"]]))
+        return {**rec, "view_actual": [v.theta_deg, v.phi_deg], "light_actual": [l_.theta_deg, l_.phi_deg]}
+
+    return apply
 
 
 # --------------------------------------------------------------------------- radiometry and lights
@@ -491,7 +637,8 @@ def image_radiometry(folder, calib: dict, resolution_px: int):
     light_dirs = man["light_dirs"]
     calibrated = scan_light_directions(folder, calib)        # the LEDs' calibrated directions, if any
     lights = {}
-    for rec in folder.read_journal().records.values():
+    fix = scan_directions(folder, calib) or (lambda r: r)
+    for rec in map(fix, folder.read_journal().records.values()):
         v, l = int(rec["view_index"]), int(rec["light_index"])
         d = calibrated.get((v, l)) or rec.get("light_actual") or light_dirs[l]
         led = tuple(rec["led"]) if rec.get("led") is not None else None

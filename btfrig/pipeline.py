@@ -510,12 +510,13 @@ def rectify(folder: ScanFolder, camera: CameraModel | None = None, progress: boo
     man = folder.manifest()
     sch = validate_config(man["schedule"], Schedule, folder.manifest_path)
     calib = man.get("calibration") or None
-    radiometry, led_mm = None, led_distance(folder)
+    radiometry, led_mm, directions = None, led_distance(folder), None
     if calib and (calib.get("path") or calib.get("oracle")):
-        from btfrig.calibrate import image_radiometry
+        from btfrig.calibrate import image_radiometry, scan_directions
 
         cam, radiometry, led_mm = image_radiometry(folder, calib, sch.output.resolution_px)
         camera = camera or cam
+        directions = scan_directions(folder, calib)
     if camera is None:
         if not man.get("camera_model"):
             raise ScanFolderError(f"{folder.manifest_path}: no camera model recorded; pass one (btfrig rectify --camera)")
@@ -531,7 +532,7 @@ def rectify(folder: ScanFolder, camera: CameraModel | None = None, progress: boo
                             led_distance_mm=led_mm, on_images=lambda k: advance(advance=k),
                             attrs={"calibration": calib, "light_directions": "calibrated" if light_dirs else
                                    "as the rig reported"}, radiometry=radiometry,
-                            light_dirs_actual=light_dirs or None)
+                            light_dirs_actual=light_dirs or None, directions=directions)
 
 
 def resample_directions(folder: ScanFolder):

@@ -124,6 +124,7 @@ class CapturedImage:
     image: np.ndarray          # (H, W, 3) float32 linear, normalised to full scale
     bright_level: float        # 99th percentile of the normalised raw values
     saturated_fraction: float
+    joints_measured: dict[str, float] | None = None   # what the rig reported after the move
 
 
 def metered_capture(rig, path: Path, exposure_s: float, target_level: float = 0.6, max_tries: int = 4,
@@ -155,12 +156,13 @@ def capture_plan(rig, plan: CalibrationPlan, out_dir: Path, exposure_s: float = 
     shots = []
     try:
         for pose in plan.poses:
-            rig.move_joints(pose.joints)
+            measured = rig.move_joints(pose.joints)
             rig.light_on(Direction(*pose.light))
             path = out_dir / f"{prefix}-{pose.index:03d}.dng"
             frame, t, level, sat = metered_capture(rig, path, exposure_s)
             exposure_s = t
-            shots.append(CapturedImage(pose, path, t, demosaic_linear(frame), level, sat))
+            joints = {k: float(v) for k, v in measured.items()} if isinstance(measured, dict) else None
+            shots.append(CapturedImage(pose, path, t, demosaic_linear(frame), level, sat, joints))
             if on_image:
                 on_image()
     finally:

@@ -11,11 +11,11 @@ y along the rail's axis):
     c_i   = (X_i + camera_zero_mm) / rail_radius_mm                 camera's angle on the rail
     S_i   = Ry(tilt_y) Rx(tilt_x) Rz(psi_i + turntable_zero_deg)    sample -> rig
     R_i   = M R0 Ry(c_i)^T S_i                                      R0: the nominal camera, c = 0
-    t_i   = M R0 (Ry(c_i)^T o_i - (0, 0, D)) + (m_x, m_y, 0)
+    t_i   = M R0 (Ry(c_i)^T o_i - (0, e_y, D))
     o_i   = (a_x, 0, a_z) + S_i (p_x, p_y, 0)                       the sample centre in the rig
 
-with the camera's mounting ``M`` (small rotations about the camera's y and z axes), its distance
-``D`` from the rail's axis and offset ``(m_x, m_y)``, the turntable axis's offset from the rail's
+with the camera's mounting ``M`` (small rotations about the camera's axes: where it points), its
+centre's distance ``D`` from the rail's axis and offset ``e_y`` out of the rail's plane, the turntable axis's offset from the rail's
 axis ``(a_x, a_z)`` and the target centre's offset from the turntable axis ``(p_x, p_y)`` as
 nuisance parameters. Residuals per view: the rotation ``log(R_obs R_i^T)`` and the translation
 ``t_obs - t_i`` (lateral and depth apart), each group scaled by its own scatter (two passes: the
@@ -25,8 +25,9 @@ bounded by the search range).
 
 Some parameters are never seen from the camera side, whatever the views: a tilt of the turntable
 axis within the rail's plane (``tilt_y``) is the same as moving the camera rail's zero (only the
-light directions separate them); a rotation of the camera on its carriage about the rail's axis
-and the rig's offset along the rail's axis are gauges. Those are held at nominal and reported. The
+light directions separate them); the camera rail's zero is where the camera *centre* is (a camera
+turned on its carriage, or a camera model whose principal point is off, only changes ``M``: the
+view direction is the camera centre's); the rig's offset along the rail's axis is a gauge. Those are held at nominal and reported. The
 others are checked on the views given: a column of the (scaled) Jacobian that the others span
 (condition number above :data:`DEGENERATE_CONDITION`, e.g. one turntable angle only: the target's
 offset from the axis is then the axis's offset) is reported as not observable and held at nominal,
@@ -85,10 +86,10 @@ def _params(radius_mm: float) -> list[Param]:
         Param("turntable_zero_deg", "deg", True, 5.0),
         Param("tilt_x_deg", "deg", True, 3.0),
         Param("camera_distance_mm", "mm", False, 0.0),          # set from the seed below
+        Param("mount_x_deg", "deg", False, 5.0),
         Param("mount_y_deg", "deg", False, 5.0),
         Param("mount_z_deg", "deg", False, 5.0),
-        Param("mount_x_mm", "mm", False, 30.0),
-        Param("mount_y_mm", "mm", False, 30.0),
+        Param("camera_offset_y_mm", "mm", False, 30.0),
         Param("axis_x_mm", "mm", False, 30.0),
         Param("axis_z_mm", "mm", False, 30.0),
         Param("target_x_mm", "mm", False, 30.0),
@@ -155,11 +156,10 @@ def predict_all(p: dict, X: np.ndarray, psi: np.ndarray) -> tuple[np.ndarray, np
     c = (X + p["camera_zero_mm"]) / p["rail_radius_mm"]
     T = rot_y(p.get("tilt_y_deg", 0.0)) @ rot_x(p["tilt_x_deg"])
     S = T @ _rz(np.radians(psi + p["turntable_zero_deg"]))
-    M = _rot(np.radians([0.0, p["mount_y_deg"], p["mount_z_deg"]]))
+    M = _rot(np.radians([p["mount_x_deg"], p["mount_y_deg"], p["mount_z_deg"]]))
     A = (M @ R0) @ np.swapaxes(_ry(c), -1, -2)
     o = np.array([p["axis_x_mm"], 0.0, p["axis_z_mm"]]) + S @ np.array([p["target_x_mm"], p["target_y_mm"], 0.0])
-    t = np.einsum("nij,nj->ni", A, o) - M @ R0 @ np.array([0.0, 0.0, p["camera_distance_mm"]]) \
-        + np.array([p["mount_x_mm"], p["mount_y_mm"], 0.0])
+    t = np.einsum("nij,nj->ni", A, o) - M @ R0 @ np.array([0.0, p["camera_offset_y_mm"], p["camera_distance_mm"]])
     return A @ S, t
 
 
@@ -219,6 +219,13 @@ class GeometrySolution:
                 "notes": self.notes,
                 "model": "c = (X + camera_zero_mm) / rail_radius_mm; R = Ry(tilt_y) Rx(tilt_x) Rz(psi + "
                          "turntable_zero_deg) (btfrig.rig.kinematics.RigGeometry)"}
+
+
+def geometry_from_values(v: dict) -> RigGeometry:
+    """The :class:`~btfrig.rig.kinematics.RigGeometry` of the solve's parameter values."""
+    return RigGeometry(v["rail_radius_mm"], v["camera_zero_mm"], v["turntable_zero_deg"], v["tilt_x_deg"],
+                       v.get("tilt_y_deg", 0.0), {}, v["camera_distance_mm"], v["camera_offset_y_mm"],
+                       (v["axis_x_mm"], v["axis_z_mm"]), (v["target_x_mm"], v["target_y_mm"]))
 
 
 def _weights(res: np.ndarray, n_free: int) -> np.ndarray:
@@ -334,8 +341,7 @@ def solve_geometry(kin: Kinematics, views: list[ViewPose]) -> GeometrySolution:
     sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     stdev = {n: float(s) for n, s in zip(free, sd)}
     values = {n: float(p[n]) for n in names}
-    g = RigGeometry(values["rail_radius_mm"], values["camera_zero_mm"], values["turntable_zero_deg"],
-                    values["tilt_x_deg"], 0.0, {})
+    g = geometry_from_values(values)
     calibrated = Kinematics(kin.cfg, g)
     if len(turn) < 3:
         notes.append(f"{len(turn)} turntable angle(s): the axis is determined by the camera rail's motion alone")

@@ -402,7 +402,8 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
                  out: Path | None = None, options: RectifyOptions | None = None, workers: int | None = None,
                  led_distance_mm: float | None = None, on_images: Callable[[int], None] | None = None,
                  mapper: Callable | None = None, attrs: dict | None = None,
-                 radiometry=None, light_dirs_actual: dict | None = None) -> RectifySummary:
+                 radiometry=None, light_dirs_actual: dict | None = None,
+                 directions: Callable[[dict], dict] | None = None) -> RectifySummary:
     """Rectify every complete image of ``folder`` not already rectified (module docstring).
 
     ``attrs``: added to the store's attributes (the calibration it was rectified with; an earlier
@@ -412,6 +413,9 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
     after it -- the BTF is then on the reflectance scale (``units = "reflectance"``).
     ``light_dirs_actual``: {(view, light): (theta, phi)} the calibrated light direction of each
     image (``light_dirs_actual``, ``light_position``), in place of the one the rig reported.
+    ``directions``: maps each journal record to one whose ``view_actual`` / ``light_actual`` are
+    the calibrated rig's at its measured joints (:func:`btfrig.calibrate.calibrated_directions`);
+    the per-image directions and LED positions are then those.
 
     ``workers``: processes (default: one per core, one process when there is one state);
     ``mapper``: instead of the process pool, a callable ``mapper(process_state, tasks)`` yielding
@@ -425,6 +429,8 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
     nv, nl = len(view_dirs), len(light_dirs)
     # every HDR image is checked against its journaled sha256 before it is used
     by_pair = folder.verified_records(("hdr",))
+    if directions is not None:
+        by_pair = {p: directions(r) for p, r in by_pair.items()}
     wanted = [tuple(p) for p in man.get("pairs") or [(v, l) for v in range(nv) for l in range(nl)]]
     done = [p for p in wanted if p in by_pair]
     pitch = sample_size_mm[0] / resolution_px

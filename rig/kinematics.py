@@ -79,7 +79,11 @@ def sph(theta_deg: float, phi_deg: float) -> np.ndarray:
 class RigGeometry:
     """Corrections to a gantry-turntable-arcs rig's nominal geometry (see the module docstring).
     ``rail_radius_mm`` None keeps the config's radius; ``arc_azimuth_deg`` maps an arc index to
-    its azimuth offset (degrees)."""
+    its azimuth offset (degrees). With ``camera_distance_mm`` the view direction is the camera
+    centre's seen from the sample centre, the camera at that distance from the rail's axis (and
+    ``camera_offset_y_mm`` out of the rail's plane), the sample centre off the rail's axis by
+    ``axis_offset_mm`` (rig x, z: the turntable axis) plus ``sample_offset_mm`` (x, y on the
+    turntable, turning with it); without it the sample centre is on the rail's axis."""
 
     rail_radius_mm: float | None = None
     camera_zero_mm: float = 0.0
@@ -87,24 +91,33 @@ class RigGeometry:
     tilt_x_deg: float = 0.0
     tilt_y_deg: float = 0.0
     arc_azimuth_deg: dict[int, float] = field(default_factory=dict)
+    camera_distance_mm: float | None = None
+    camera_offset_y_mm: float = 0.0
+    axis_offset_mm: tuple[float, float] = (0.0, 0.0)
+    sample_offset_mm: tuple[float, float] = (0.0, 0.0)
 
     @property
     def nominal(self) -> bool:
-        return (self.rail_radius_mm is None and not any(self.arc_azimuth_deg.values())
+        return (self.rail_radius_mm is None and not any(self.arc_azimuth_deg.values()) and self.camera_distance_mm is None
                 and not any((self.camera_zero_mm, self.turntable_zero_deg, self.tilt_x_deg, self.tilt_y_deg)))
 
     def as_dict(self) -> dict:
         return {"rail_radius_mm": self.rail_radius_mm, "camera_zero_mm": self.camera_zero_mm,
                 "turntable_zero_deg": self.turntable_zero_deg, "tilt_x_deg": self.tilt_x_deg,
-                "tilt_y_deg": self.tilt_y_deg, "arc_azimuth_deg": {str(k): v for k, v in self.arc_azimuth_deg.items()}}
+                "tilt_y_deg": self.tilt_y_deg, "arc_azimuth_deg": {str(k): v for k, v in self.arc_azimuth_deg.items()},
+                "camera_distance_mm": self.camera_distance_mm, "camera_offset_y_mm": self.camera_offset_y_mm,
+                "axis_offset_mm": list(self.axis_offset_mm), "sample_offset_mm": list(self.sample_offset_mm)}
 
     @classmethod
     def from_dict(cls, d: dict) -> "RigGeometry":
-        r = d.get("rail_radius_mm")
+        r, D = d.get("rail_radius_mm"), d.get("camera_distance_mm")
         return cls(None if r is None else float(r), float(d.get("camera_zero_mm", 0.0)),
                    float(d.get("turntable_zero_deg", 0.0)), float(d.get("tilt_x_deg", 0.0)),
                    float(d.get("tilt_y_deg", 0.0)),
-                   {int(k): float(v) for k, v in (d.get("arc_azimuth_deg") or {}).items()})
+                   {int(k): float(v) for k, v in (d.get("arc_azimuth_deg") or {}).items()},
+                   None if D is None else float(D), float(d.get("camera_offset_y_mm", 0.0)),
+                   tuple(float(x) for x in d.get("axis_offset_mm", (0.0, 0.0))),
+                   tuple(float(x) for x in d.get("sample_offset_mm", (0.0, 0.0))))
 
 
 def rot_x(deg: float) -> np.ndarray:
@@ -225,6 +238,14 @@ class Kinematics:
         """Unit vector sample centre -> camera in the rig frame."""
         if self.topology == "yale03":
             return np.array([0.0, 0.0, 1.0])
+        g = self.geometry
+        if g is not None and g.camera_distance_mm is not None:
+            c = self._rail_dir(j["camera"])
+            cam = g.camera_distance_mm * c + np.array([0.0, g.camera_offset_y_mm, 0.0])
+            o = np.array([g.axis_offset_mm[0], 0.0, g.axis_offset_mm[1]]) + \
+                self.sample_rotation(j) @ np.array([g.sample_offset_mm[0], g.sample_offset_mm[1], 0.0])
+            d = cam - o
+            return d / np.linalg.norm(d)
         return self._rail_dir(j["camera"])
 
     def light_rig_angles(self, j: dict[str, float], led: Led) -> tuple[float, float]:

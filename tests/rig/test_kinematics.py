@@ -160,3 +160,26 @@ def test_both_poles():
             _check(k, Direction(0.0, 0.0), Direction(0.0, 0.0))
         except UnreachableError as e:
             assert "min_separation" in e.reason     # camera and lamp cannot coincide on these rigs
+
+
+def test_calibrated_geometry_forward_and_inverse():
+    """A calibrated geometry moves the forward model (rail radius and zero, turntable zero and tilt,
+    arc azimuth) and the inverse still hits the target exactly with the corrected joints."""
+    from btfrig.rig.kinematics import RigGeometry
+
+    cfg = load_rig_config(CONFIGS / "sim-rig.toml")
+    nominal = Kinematics(cfg)
+    g = RigGeometry(604.0, 1.5, 0.4, 0.25, -0.1, {0: 0.3})
+    kin = Kinematics(cfg, g)
+    assert Kinematics(cfg, RigGeometry()).geometry is None and not RigGeometry.from_dict(g.as_dict()).nominal
+    assert RigGeometry.from_dict(g.as_dict()) == g
+    for view, light in (((30.0, 20.0), (45.0, 200.0)), ((60.0, 300.0), (7.5, 10.0)), ((12.0, 95.0), (60.0, 0.0))):
+        p0 = nominal.inverse(Direction(*view), Direction(*light))
+        v_off, _ = kin.forward(p0.joints, p0.led)
+        assert angle_between(v_off.unit(), Direction(*view).unit()) > 0.2       # the nominal joints miss
+        p = kin.inverse(Direction(*view), Direction(*light))
+        v, l_ = kin.forward(p.joints, p.led)
+        assert angle_between(v.unit(), Direction(*view).unit()) < 1e-6
+        assert angle_between(l_.unit(), Direction(*light).unit()) < cfg.kinematics.light_tolerance_deg
+    with pytest.raises(Exception, match="gantry-turntable-arcs"):
+        Kinematics(load_rig_config(CONFIGS / "bonn03-rig.toml"), g)

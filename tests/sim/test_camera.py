@@ -63,6 +63,16 @@ def test_camera_renders_the_pose_of_the_emulated_joints(tmp_path):
     assert rec["true_view"] == g.meta["true_view"] and set(rec["true_joints"]) == set(pose.joints)
     assert any(abs(rec["true_joints"][j] - pose.joints[j]) > 1e-4 for j in pose.joints)
     assert not np.array_equal(f.mosaic, g.mosaic)
+    # fixed geometry errors: rendered (and recorded as the truth) with the rig as built, which the
+    # rig's software does not know
+    errs = {"rail_radius_mm": 5.0, "camera_zero_mm": 2.0, "turntable_zero_deg": 0.5, "tilt_x_deg": 0.3,
+            "tilt_y_deg": -0.2, "arc_azimuth_deg": 1.0}
+    built = SimCamera(_scene(["specular"], rig_errors=errs), emu, kin)
+    h = built.capture(0.02, tmp_path / "b.dng")
+    tv, tl = Kinematics(kin.cfg, built.scene.rig_errors.geometry(kin.cfg)).forward(pose.joints, pose.led)
+    assert np.allclose(h.meta["true_view"], [tv.theta_deg, tv.phi_deg], atol=1e-6)
+    assert np.allclose(h.meta["true_lights"][0][:2], [tl.theta_deg, tl.phi_deg], atol=1e-6)
+    assert 0.05 < np.degrees(np.arccos(min(1.0, tv.unit() @ v.unit()))) < 2.0
 
 
 def test_camera_blurs_only_an_exposure_before_the_settle_time(tmp_path):
