@@ -25,7 +25,13 @@ Figures (``extra`` of each):
   oracle = the scene's true camera and lights, distortion ignored, focal length +1 %, no flat field,
   the kinematics' light directions) the registration error against the true camera and pose
   (camera px, RMS and max over the images), the MAE in CIE Lab of the rectified BTF against the
-  truth (reflectance scale) and the per-image light direction error against the true lit LED.
+  truth (reflectance scale) and the per-image light direction error against the true lit LED; and
+  each image's view and light direction in the BTF against the simulator's
+  (``truth/captures.jsonl``), with the calibrated geometry and as the rig reported them.
+- ``calibration.geometry``: the geometry solve's time, each kinematic parameter's error against the
+  demo scene's deliberate ``rig_errors`` (with the standard deviation the solve reports), each
+  board pose's error against the true pose (mm, degrees), and the view directions of the
+  calibrated and of the nominal kinematics against the rig as built, over the calibration's views.
 
     uv run python -m benchmarks --only calibration           # or: uv run python benchmarks/bench_calibration.py
 """
@@ -62,7 +68,9 @@ def _job(scene_name: str | None = None, schedule: dict | None = None):
     job = load_job(ROOT / "configs" / "demo-scan.toml")
     upd = {}
     if scene_name is not None:
-        upd["scene"] = load_scene(ROOT / "configs" / "scenes" / f"{scene_name}.toml")
+        # another sample on the same rig: the rig's own errors are the demo rig's
+        scene = load_scene(ROOT / "configs" / "scenes" / f"{scene_name}.toml")
+        upd["scene"] = scene.model_copy(update={"rig_errors": job.scene.rig_errors})
     if schedule is not None:
         upd["schedule"] = Schedule.model_validate(schedule)
     return type(job)(**{**job.__dict__, **upd})
@@ -159,7 +167,7 @@ def light_accuracy(job, folder: Path) -> dict:
     from btfrig.rig.kinematics import Kinematics, Led
 
     doc = json.loads((folder / "lights.json").read_text())["directions"]
-    kin = Kinematics(job.rig)
+    kin = Kinematics(job.rig, job.scene.rig_errors.geometry(job.rig))      # the rig as built
     rows = []
     for e in doc["leds"]:
         key, j = tuple(e["led"]), e["joints"]
@@ -238,11 +246,76 @@ def white_readback(job, calib: Path, work: Path) -> dict:
     return out
 
 
+def geometry_accuracy(job, folder: Path) -> dict:
+    """The geometry solve from the calibration's board poses against the scene's rig errors."""
+    from btfrig import calibrate
+    from btfrig.calibration import geometry as G
+    from btfrig.core.directions import angle_between
+    from btfrig.rig.kinematics import Kinematics
+
+    cam = calibrate.load_camera(folder)
+    t0 = time.perf_counter()
+    views, _ = calibrate.geometry_views(folder, cam)
+    t_poses = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    sol = G.solve_geometry(Kinematics(job.rig), views)
+    t_solve = time.perf_counter() - t0
+    err = job.scene.rig_errors
+    true = {"rail_radius_mm": job.rig.kinematics.rail_radius_mm + err.rail_radius_mm,
+            "camera_zero_mm": err.camera_zero_mm, "turntable_zero_deg": err.turntable_zero_deg,
+            "tilt_x_deg": err.tilt_x_deg}
+    params = {n: {"true": v, "solved": sol.values[n], "error": sol.values[n] - v, "stdev": sol.stdev.get(n)}
+              for n, v in true.items()}
+    # the board's true pose: the rig as built, the camera aimed at the sample centre from its distance
+    tp = {n: 0.0 for n in sol.values}
+    tp.update(true, camera_distance_mm=job.scene.camera.distance_mm)
+    pose_deg, pose_mm = [], []
+    for v in views:
+        R, t = G.predict(tp, v.joints)
+        pose_deg.append(float(np.degrees(np.linalg.norm(G._rotvec(G._rot(v.rt[:3]) @ R.T)))))
+        pose_mm.append(float(np.linalg.norm(G._rot(v.rt[:3]).T @ v.rt[3:] - R.T @ t)))   # camera centre
+    built = Kinematics(job.rig, err.geometry(job.rig))
+    calk, nom = Kinematics(job.rig, sol.geometry), Kinematics(job.rig)
+    dirs = {"calibrated": [], "nominal": []}
+    for v in views:
+        truth = built.forward(v.joints)[0].unit()
+        dirs["calibrated"].append(angle_between(calk.forward(v.joints)[0].unit(), truth))
+        dirs["nominal"].append(angle_between(nom.forward(v.joints)[0].unit(), truth))
+    stats = lambda a: {"rms": float(np.sqrt(np.mean(np.square(a)))), "max": float(np.max(a))}  # noqa: E731
+    return {"views": len(views), "poses_s": t_poses, "solve_s": t_solve, "parameters": params,
+            "not_fitted": sorted(sol.fixed), "condition": sol.condition,
+            "pose_error_deg": stats(pose_deg), "pose_error_mm": stats(pose_mm),
+            "view_direction_error_deg": {k: stats(v) for k, v in dirs.items()},
+            "residual_rms": sol.residual_rms}
+
+
+def direction_accuracy(folder, btf_path: Path) -> dict:
+    """Each image's view and light direction in ``btf_path`` against the simulator's truth, and what
+    the rig reported from its config (the journal), in degrees."""
+    import zarr
+
+    from btfrig.core.directions import Direction, angle_between
+
+    truth = {r["file"]: r for r in map(json.loads, (folder.root / "truth" / "captures.jsonl").read_text().splitlines())}
+    store = zarr.open_group(str(btf_path), mode="r")
+    va, la = np.asarray(store["view_dirs_actual"][...]), np.asarray(store["light_dirs_actual"][...])
+    e = {"view": [], "light": [], "view_reported": [], "light_reported": []}
+    for rec in folder.read_journal().records.values():
+        t = truth[next(f.path for f in rec.files if f.path.startswith("raw/")).split("/")[-1]]
+        tv, tl = Direction(*t["true_view"]).unit(), Direction(*t["true_lights"][0][:2]).unit()
+        v, l_ = rec.view_index, rec.light_index
+        e["view"].append(angle_between(Direction(*va[v, l_]).unit(), tv))
+        e["light"].append(angle_between(Direction(*la[v, l_]).unit(), tl))
+        e["view_reported"].append(angle_between(Direction(*rec.view_actual).unit(), tv))
+        e["light_reported"].append(angle_between(Direction(*rec.light_actual).unit(), tl))
+    return {k: {"rms": float(np.sqrt(np.mean(np.square(a)))), "max": float(np.max(a))} for k, a in e.items()}
+
+
 def scan_variants(job, calib: Path, work: Path) -> tuple[dict, float]:
     """A scan with the calibration, rectified with it and with the other variants."""
     from btfrig import pipeline
     from btfrig.accuracy import registration_errors
-    from btfrig.calibrate import image_radiometry
+    from btfrig.calibrate import image_radiometry, scan_directions
     from btfrig.calibration.camera import CameraModel
     from btfrig.calibration.radiometry import ImageRadiometry, Radiometry
     from btfrig.core.board import FiducialBoard
@@ -276,14 +349,17 @@ def scan_variants(job, calib: Path, work: Path) -> tuple[dict, float]:
                 "distortion_ignored": (no_dist, rad_c, led_c, dirs_c), "focal_plus_1pct": (long_f, rad_c, led_c, dirs_c),
                 "no_flat_field": (cam_c, no_flat, led_c, dirs_c),
                 "light_dirs_kinematic": (cam_c, _reported_lights(folder, rad_c), led_c, None)}
+    geo_c, geo_o = scan_directions(folder, man["calibration"]), scan_directions(folder, {"oracle": True})
     out, t_cal = {}, 0.0
     for name, (cam, rad, led_mm, dirs) in variants.items():
         path = work / f"{name}.zarr"
         t0 = time.perf_counter()
         rectify_scan(folder, cam, board, sample, n, "float32", out=path, led_distance_mm=led_mm, radiometry=rad,
-                     light_dirs_actual=dirs)
+                     light_dirs_actual=dirs, directions=None if name == "light_dirs_kinematic" else
+                     geo_o if name == "oracle" else geo_c)
         if name == "calibrated":
             t_cal = time.perf_counter() - t0
+            out["directions_vs_truth_deg"] = direction_accuracy(folder, path)
         data = open_btf(path)
         errs = registration_errors(folder, path)
         valid = data.valid & truth.valid if truth.valid is not None else data.valid
@@ -326,6 +402,9 @@ def run(size: str, repeats: int) -> list:
         figs.append(Figure("calibration.white", "white reference (albedo 0.95) scanned on the rig, 2 views x "
                            "3 lights, rectified with the calibration (time: scan + rectify)",
                            [time.perf_counter() - t0], extra=white))
+        geos = [geometry_accuracy(job, folder) for _ in range(max(1, repeats))]
+        figs.append(Figure("calibration.geometry", f"demo rig, {geos[-1]['views']} board poses of the camera "
+                           "calibration, rail and turntable geometry", [g["solve_s"] for g in geos], extra=geos[-1]))
         for scene in RUN_SCENES[size]:
             sjob = _job(scene, SCAN_SCHEDULE)
             res, t_rect = scan_variants(sjob, folder, tmp / scene)

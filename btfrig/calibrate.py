@@ -308,7 +308,7 @@ def geometry_views(folder: Path, camera, min_corners: int = 12):
             left_out.append(f"{name}: {exc}")
             continue
         joints = measured.get(str(pose["index"])) or pose["joints"]
-        views.append(ViewPose(name, {k: float(v) for k, v in joints.items()}, fit.rt))
+        views.append(ViewPose(name, {k: float(v) for k, v in joints.items()}, fit.rt, fit.cov_rt))
     return views, left_out
 
 
@@ -392,11 +392,12 @@ def calibrated_directions(man: dict, geometry):
 
     kin = Kinematics(rig_config_from_dict(man["rig"]["config"], "manifest.json"), geometry)
 
-    def apply(rec: dict) -> dict:
+    def apply(rec):
         if rec.get("led") is None or not rec.get("axes"):
             return rec
-        v, l_ = kin.forward(rec["axes"], Led(*[int(x) for x in rec["led"]]))
-        return {**rec, "view_actual": [v.theta_deg, v.phi_deg], "light_actual": [l_.theta_deg, l_.phi_deg]}
+        v, l_ = kin.forward(dict(rec["axes"]), Led(*[int(x) for x in rec["led"]]))
+        new = {"view_actual": (v.theta_deg, v.phi_deg), "light_actual": (l_.theta_deg, l_.phi_deg)}
+        return rec.model_copy(update=new) if hasattr(rec, "model_copy") else {**rec, **new}
 
     return apply
 

@@ -18,9 +18,11 @@ with the camera's mounting ``M`` (small rotations about the camera's axes: where
 centre's distance ``D`` from the rail's axis and offset ``e_y`` out of the rail's plane, the turntable axis's offset from the rail's
 axis ``(a_x, a_z)`` and the target centre's offset from the turntable axis ``(p_x, p_y)`` as
 nuisance parameters. Residuals per view: the rotation ``log(R_obs R_i^T)`` and the translation
-``t_obs - t_i`` (lateral and depth apart), each group scaled by its own scatter (two passes: the
-scatter of the first fit sets the weights of the second, so the parameter covariance
-``(J^T J)^-1`` is in the data's own units). ``scipy.optimize.least_squares`` (trust region,
+``t_obs - t_i`` (lateral and depth apart), whitened by the covariance each pose fit reports (a
+near-fronto-parallel view's camera direction is ten times less certain than an oblique one's), the
+parameter covariance ``(J^T J)^-1`` scaled by the chi^2 per degree of freedom when the poses
+scatter more than their fits predict (joint positioning noise); poses without a covariance are
+weighted per group (rotation, lateral, depth) by the scatter of a first fit. ``scipy.optimize.least_squares`` (trust region,
 bounded by the search range).
 
 Some parameters are never seen from the camera side, whatever the views: a tilt of the turntable
@@ -69,6 +71,7 @@ class ViewPose:
     name: str
     joints: dict[str, float]
     rt: np.ndarray                 # (6,) Rodrigues r, t: x_cam = R(r) x_sample + t (mm)
+    cov_rt: np.ndarray | None = None   # (6, 6) covariance of rt from the pose fit
 
 
 @dataclass(frozen=True)
@@ -133,10 +136,11 @@ def _rz(a: np.ndarray) -> np.ndarray:
 
 def _log(R: np.ndarray) -> np.ndarray:
     """(N, 3) rotation vectors of near-identity rotations (N, 3, 3) (residuals: well below 90 deg)."""
-    cos = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
-    ang = np.arccos(cos)
+    cos = (np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0
     v = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], -1)
-    k = np.where(ang < 1e-8, 0.5, ang / (2.0 * np.maximum(np.sin(ang), 1e-300)))
+    sin = 0.5 * np.linalg.norm(v, axis=-1)
+    ang = np.arctan2(sin, cos)                      # accurate for small angles (arccos is not)
+    k = np.where(sin < 1e-12, 0.5, ang / (2.0 * np.maximum(sin, 1e-300)))
     return v * k[:, None]
 
 
@@ -148,6 +152,27 @@ class _Views:
         self.psi = np.array([v.joints["turntable"] for v in views], float)
         self.R = np.stack([_rot(v.rt[:3]) for v in views])
         self.t = np.stack([np.asarray(v.rt[3:], float) for v in views])
+        # whitening of each view's residual (rotation, translation) by its pose fit's covariance
+        self.W = None
+        if all(v.cov_rt is not None for v in views):
+            self.W = np.stack([_whitening(v) for v in views])
+
+
+def _whitening(v: ViewPose) -> np.ndarray:
+    """W with W^T W = C^-1, C the covariance of the residual (log(R R0^T), t) propagated from the
+    pose fit's covariance of (r, t)."""
+    R0_ = _rot(v.rt[:3])
+    J = np.zeros((6, 6))
+    h = 1e-6
+    for k in range(3):
+        d = np.zeros(3)
+        d[k] = h
+        J[:3, k] = (_log((_rot(v.rt[:3] + d) @ R0_.T)[None])[0] - _log((_rot(v.rt[:3] - d) @ R0_.T)[None])[0]) / (2 * h)
+    J[3:, 3:] = np.eye(3)
+    C = J @ np.asarray(v.cov_rt, float) @ J.T
+    C = 0.5 * (C + C.T) + 1e-18 * np.eye(6)
+    L = np.linalg.cholesky(C)
+    return np.linalg.inv(L)
 
 
 def predict_all(p: dict, X: np.ndarray, psi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -270,7 +295,10 @@ def solve_geometry(kin: Kinematics, views: list[ViewPose]) -> GeometrySolution:
         return p
 
     def fun(x, free, w):
-        return (_raw_residuals(full(x, free), arrays) * w).ravel()
+        raw = _raw_residuals(full(x, free), arrays)
+        if arrays.W is not None:
+            return np.einsum("nij,nj->ni", arrays.W, raw).ravel()
+        return (raw * w).ravel()
 
     def scaled_jacobian(x, free, w):
         J = np.empty((6 * len(views), len(free)))
@@ -315,15 +343,12 @@ def solve_geometry(kin: Kinematics, views: list[ViewPose]) -> GeometrySolution:
     lo = np.array([nominal[n] - half[n] for n in free])
     hi = np.array([nominal[n] + half[n] for n in free])
     x = np.array([nominal[n] for n in free])
-    before_res = None
-    for _ in range(2):
+    # with the pose fits' covariances one pass; without, a second one weighted by the first's scatter
+    for _ in range(1 if arrays.W is not None else 2):
         sol = least_squares(fun, x, bounds=(lo, hi), args=(free, w), x_scale=hi - lo, method="trf",
                             xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=400)
         x = sol.x
-        raw = _raw_residuals(full(x, free), arrays)
-        if before_res is None:
-            before_res = raw
-        w = _weights(raw, len(free))
+        w = _weights(_raw_residuals(full(x, free), arrays), len(free))
     p = full(x, free)
     raw = _raw_residuals(p, arrays)
     rms = {"rotation_deg": float(np.degrees(np.sqrt(np.mean(np.sum(raw[:, :3] ** 2, axis=1))))),
@@ -338,6 +363,13 @@ def solve_geometry(kin: Kinematics, views: list[ViewPose]) -> GeometrySolution:
     JtJ = J.T @ J
     cond = float(np.linalg.cond(JtJ / np.outer(norms, norms)))
     cov = np.linalg.inv(JtJ)
+    if arrays.W is not None:
+        # the scatter against what the pose fits predict (chi^2 per degree of freedom) scales them
+        r = fun(x, free, w)
+        scale2 = float(r @ r) / max(len(r) - len(free), 1)
+        cov = cov * max(scale2, 1.0)
+        notes.append(f"poses scatter {math.sqrt(scale2):.2f} x what their fits predict (chi^2 per degree of "
+                     "freedom, the standard deviations are scaled by it when above 1)")
     sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     stdev = {n: float(s) for n, s in zip(free, sd)}
     values = {n: float(p[n]) for n in names}

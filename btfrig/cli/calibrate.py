@@ -3,6 +3,8 @@
 ``btfrig calibrate camera JOB.toml --out DIR``   capture a ChArUco board on the job's rig and solve
                                                 the camera with mrcal into DIR
 ``btfrig calibrate camera --images DIR --out DIR`` solve from a folder of images (DNG, raw, PNG, TIFF)
+``btfrig calibrate geometry JOB.toml --out DIR`` the rig's geometry (rail, turntable axis, zeros) from
+                                                the board poses of ``calibrate camera JOB --out DIR``
 ``btfrig calibrate rig JOB.toml --out ROOT``     a full calibration into a new ROOT/<date>/
 
 Exit codes: 0 done, 1 a device fault (rig safe), 2 bad input or observations that cannot determine
@@ -69,6 +71,41 @@ def cmd_camera(args) -> int:
     return EXIT_OK
 
 
+def _print_geometry(doc: dict) -> None:
+    v, sd = doc["values"], doc["stdev"]
+    print(f"rig geometry from {doc['n_views']} board poses (condition {doc['condition']:.3g})")
+    for name in ("rail_radius_mm", "camera_zero_mm", "turntable_zero_deg", "tilt_x_deg"):
+        s = f"+- {sd[name]:.4g}" if name in sd else "(not fitted)"
+        print(f"  {name:<20} {v[name]:+.4f} {s}   (config {doc['nominal'][name]:+.4f})")
+    for key in ("before", "after"):
+        e = doc[key]
+        joints = ", ".join(f"{j} {x['rms']:.4f}" for j, x in e["per_joint"].items())
+        print(f"  view error {key:<7} RMS {e['view_deg']['rms']:.4f} deg, max {e['view_deg']['max']:.4f} ({joints})")
+    for name, why in doc["not_fitted"].items():
+        print(f"  not fitted          {name}: {why}")
+
+
+def cmd_geometry(args) -> int:
+    import json
+
+    from btfrig import calibrate
+    from btfrig.core.errors import InputError
+    from btfrig.formats.calib import INDEX
+    from btfrig.job import load_job
+
+    out = Path(args.out)
+    if (out / INDEX).is_file():
+        raise InputError(f"{out}: a versioned calibration folder (its files are sealed by {INDEX}); "
+                         "btfrig calibrate rig solves its geometry")
+    calibrate.calibrate_geometry(load_job(args.job), out)
+    doc = json.loads((out / calibrate.GEOMETRY_FILE).read_text())
+    if args.json:
+        print_json({k: v for k, v in doc.items() if k != "views"})
+    else:
+        _print_geometry(doc)
+    return EXIT_OK
+
+
 def cmd_rig(args) -> int:
     from btfrig import calibrate
     from btfrig.formats.calib import read_index
@@ -112,6 +149,14 @@ def register(subparsers) -> None:
                    help="with --images: the sample's size, for the uncertainty over the sample region")
     common(c)
     c.set_defaults(handler=cmd_camera)
+
+    g = sub.add_parser("geometry", help="rig geometry (camera rail, turntable axis, zero offsets) from the board "
+                       "poses of a camera calibration on the rig (btfrig calibrate camera JOB --out DIR)")
+    g.add_argument("job", help="scan job TOML whose rig took the board images")
+    g.add_argument("--out", required=True, help="the camera calibration's folder; geometry.json is written there")
+    g.add_argument("--json", action="store_true")
+    g.add_argument("--quiet", action="store_true")
+    g.set_defaults(handler=cmd_geometry)
 
     r = sub.add_parser("rig", help="the whole rig into a new versioned folder OUT/<date>/")
     r.add_argument("job", help="scan job TOML (rig, schedule, scene)")

@@ -109,3 +109,38 @@ def test_flat_field_and_lights_from_the_rig_match_the_scene(calibrated):
     meta = json.loads((folder / "radiometry.json").read_text())
     assert max(abs(d) for d in meta["black_levels"]["difference_dn"]) < 0.5
     assert meta["linearity"]["max_deviation"] < 0.01
+
+
+@pytest.mark.slow
+def test_geometry_from_the_rig_finds_the_scene_errors(calibrated):
+    """The rig geometry of the same calibration (the board images' poses, no images of its own)
+    against the demo scene's deliberate errors: each parameter near its true value, and the view
+    directions of the calibrated kinematics within a few thousandths of a degree of the rig as
+    built, where the config's are a quarter of a degree off."""
+    from btfrig.calibration.geometry import NOT_SEEN_FROM_THE_CAMERA
+    from btfrig.core.directions import angle_between
+    from btfrig.rig.kinematics import Kinematics
+
+    job, _, folder, _ = calibrated
+    doc = read_index(folder)
+    assert "geometry" in doc["parts"] and "geometry.json" in doc["files"]
+    geo = json.loads((folder / "geometry.json").read_text())
+    err = job.scene.rig_errors
+    true = {"rail_radius_mm": job.rig.kinematics.rail_radius_mm + err.rail_radius_mm,
+            "camera_zero_mm": err.camera_zero_mm, "turntable_zero_deg": err.turntable_zero_deg,
+            "tilt_x_deg": err.tilt_x_deg}
+    # what each costs in direction: 0.3 mm of radius at 600 mm is 0.01 deg at 50 degrees of arc
+    tol = {"rail_radius_mm": 0.3, "camera_zero_mm": 0.15, "turntable_zero_deg": 0.015, "tilt_x_deg": 0.01}
+    for name, value in true.items():
+        assert abs(geo["values"][name] - value) < tol[name], (name, geo["values"][name], geo["stdev"][name])
+        assert geo["stdev"][name] < tol[name] / 2
+    assert set(NOT_SEEN_FROM_THE_CAMERA) <= set(geo["not_fitted"])
+    built = Kinematics(job.rig, err.geometry(job.rig))
+    calibrated_kin = Kinematics(job.rig, calibrate.load_geometry(folder))
+    nominal = Kinematics(job.rig)
+    after, before = [], []
+    for v in geo["views"]:
+        truth = built.forward(v["joints"])[0].unit()
+        after.append(angle_between(calibrated_kin.forward(v["joints"])[0].unit(), truth))
+        before.append(angle_between(nominal.forward(v["joints"])[0].unit(), truth))
+    assert max(after) < 0.03 and np.mean(before) > 0.2 and max(before) > 0.4

@@ -23,16 +23,25 @@ TRUE = dict(rail_radius_mm=604.0, camera_zero_mm=1.5, turntable_zero_deg=0.4, ti
 NOISE = (3e-5, 0.01, 0.1)
 
 
-def _views(joints_list, true=TRUE, seed=0):
+def _views(joints_list, true=TRUE, seed=0, with_cov=True):
+    """Poses of the model at ``true`` plus noise; with ``with_cov`` the noise is drawn in (r, t)
+    with a covariance each pose reports (the oblique views' rotation better determined than the
+    near-pole ones', as a board fit's are), else without one."""
     rng = np.random.default_rng(seed)
     X = np.array([j["camera"] for j in joints_list])
     psi = np.array([j["turntable"] for j in joints_list])
     R, t = G.predict_all(true, X, psi)
     out = []
     for i, j in enumerate(joints_list):
-        Ri = G._rot(rng.normal(0.0, NOISE[0], 3)) @ R[i]
-        ti = t[i] + rng.normal(0.0, [NOISE[1], NOISE[1], NOISE[2]])
-        out.append(G.ViewPose(f"v{i}", dict(j), np.r_[G._rotvec(Ri), ti]))
+        rt = np.r_[G._rotvec(R[i]), t[i]]
+        if with_cov:
+            near_pole = abs(j["camera"]) < 100.0
+            sd = np.r_[[NOISE[0] * (5.0 if near_pole else 1.0)] * 3, NOISE[1], NOISE[1], NOISE[2]]
+            out.append(G.ViewPose(f"v{i}", dict(j), rt + rng.normal(0.0, sd), np.diag(sd ** 2)))
+        else:
+            Ri = G._rot(rng.normal(0.0, NOISE[0], 3)) @ R[i]
+            ti = t[i] + rng.normal(0.0, [NOISE[1], NOISE[1], NOISE[2]])
+            out.append(G.ViewPose(f"v{i}", dict(j), np.r_[G._rotvec(Ri), ti]))
     return out
 
 
@@ -52,7 +61,7 @@ def test_known_offsets_are_recovered_within_their_uncertainty():
 
 def test_one_turntable_angle_reports_what_it_cannot_separate():
     joints = [{"camera": x, "turntable": 30.0, "arc": 0.0} for x in (-500.0, -250.0, 0.0, 250.0, 500.0)]
-    sol = G.solve_geometry(KIN, _views(joints))
+    sol = G.solve_geometry(KIN, _views(joints, with_cov=False))
     unseen = {n: why for n, why in sol.fixed.items() if "one turntable angle" in why}
     # the target's offset from the turntable axis is the axis's offset when the turntable stays put
     assert unseen and set(unseen) & {"target_x_mm", "target_y_mm", "axis_x_mm"}

@@ -12,7 +12,7 @@ from btfrig.models.metrics import mae_lab
 
 from btfrig import pipeline
 from btfrig.cli import main
-from btfrig.core.directions import Direction
+from btfrig.core.directions import Direction, angle_between
 from btfrig.core.io import read_exr, sha256_file
 from btfrig.formats.scan import ScanFolder
 from btfrig.formats.btfzarr import open_btf
@@ -184,7 +184,8 @@ def test_demo_end_to_end(tmp_path, capsys, demo_calibration):
     res = json.loads(capsys.readouterr().out)
     # the demo rectifies with the calibration of its (unchanged) rig, not with the scene's truth
     assert res["calibration"] == {"path": str(folder.resolve()), "reused": True}
-    man = ScanFolder(out).manifest()
+    man_folder = ScanFolder(out)
+    man = man_folder.manifest()
     assert man["calibration"]["path"] == str(folder.resolve()) and "oracle" not in man["calibration"]
     assert open_btf(out / "btf.zarr").attrs["camera_model"]["source"].endswith("camera.cameramodel")
     data = open_btf(out / "btf.zarr")
@@ -202,6 +203,24 @@ def test_demo_end_to_end(tmp_path, capsys, demo_calibration):
     # closer than the nominal-direction truth
     assert res["mae_lab_measured_vs_truth_texel_dirs"] < min(1.0, res["mae_lab_measured_vs_truth"])
     assert res["mae_lab_model_vs_measured"] < 1.0
+    # the rig as built is not its config (the scene's rig_errors): each image's view and light
+    # directions in the BTF are the calibrated kinematics' at its measured joints, within 0.1 deg
+    # of the simulator's truth; what the rig reported from its config is a quarter of a degree off
+    truth = {r["file"]: r for r in map(json.loads, (out / "truth" / "captures.jsonl").read_text().splitlines())}
+    import zarr
+
+    store = zarr.open_group(str(out / "btf.zarr"), mode="r")
+    va, la = np.asarray(store["view_dirs_actual"][...]), np.asarray(store["light_dirs_actual"][...])
+    err = {"view": [], "light": [], "view reported": [], "light reported": []}
+    for rec in man_folder.read_journal().records.values():
+        t = truth[next(f.path for f in rec.files if f.path.startswith("raw/")).split("/")[-1]]
+        tv, tl = Direction(*t["true_view"]).unit(), Direction(*t["true_lights"][0][:2]).unit()
+        err["view"].append(angle_between(Direction(*va[rec.view_index, rec.light_index]).unit(), tv))
+        err["light"].append(angle_between(Direction(*la[rec.view_index, rec.light_index]).unit(), tl))
+        err["view reported"].append(angle_between(Direction(*rec.view_actual).unit(), tv))
+        err["light reported"].append(angle_between(Direction(*rec.light_actual).unit(), tl))
+    assert max(err["view"]) < 0.1 and max(err["light"]) < 0.1, {k: max(v) for k, v in err.items()}
+    assert np.mean(err["view reported"]) > 0.15 and np.mean(err["light reported"]) > 0.15
     for f in res["figures"]:
         assert (out / "report" / f.split("/")[-1]).exists()
     # Running it again into the same folder is refused without --force.
