@@ -278,18 +278,20 @@ def charuco_sample_points(target: CharucoTarget) -> np.ndarray:
     return np.column_stack([g[:, 0] - W / 2.0, H / 2.0 - g[:, 1], np.zeros(len(g))])
 
 
-def geometry_views(folder: Path, camera, min_corners: int = 12):
+def geometry_views(folder: Path, camera=None, min_corners: int = 12):
     """The ChArUco board's pose in the camera frame for every image of the camera calibration in
     ``folder`` (``camera-plan.json``: the joints, ``camera-corners.json``: the corners), through
-    ``camera``: [:class:`~btfrig.calibration.geometry.ViewPose`], and the images left out."""
+    ``camera`` (default the folder's): [:class:`~btfrig.calibration.geometry.ViewPose`], and the
+    images left out."""
     from btfrig.calibration.geometry import ViewPose
     from btfrig.calibration.pose import PoseError, solve_pose
 
     folder = Path(folder)
-    for f in ("camera-plan.json", "camera-corners.json"):
+    for f in ("camera-plan.json", "camera-corners.json", CAMERA_FILE):
         if not (folder / f).is_file():
             raise CalibrationError(f"{folder}: no {f}; the rig geometry is solved from the board images of a camera "
                                    "calibration on the rig (btfrig calibrate camera JOB --out DIR)")
+    camera = camera or load_camera(folder)
     plan = json.loads((folder / "camera-plan.json").read_text())
     corners = json.loads((folder / "camera-corners.json").read_text())
     target = CharucoTarget.model_validate(corners["target"])
@@ -320,7 +322,7 @@ def calibrate_geometry(job, folder: Path) -> dict:
     from btfrig.rig.kinematics import Kinematics
 
     folder = Path(folder)
-    views, left_out = geometry_views(folder, load_camera(folder))
+    views, left_out = geometry_views(folder)
     sol = solve_geometry(Kinematics(job.rig), views)
     doc = sol.as_dict()
     doc.update(source="the ChArUco board's poses in the camera calibration's images (camera-plan.json, "

@@ -351,7 +351,8 @@ class RigErrors(StrictModel):
     ``tilt_x_deg`` about the rig x axis (across the rail's plane) and ``tilt_y_deg`` about y
     (within it); every light arc's azimuth is off by ``arc_azimuth_deg``. See
     :class:`btfrig.rig.kinematics.RigGeometry`; the truth (``truth/captures.jsonl``) records the
-    directions these give."""
+    directions these give. Only the device rig's simulated camera (joints through the emulators)
+    has them; the in-process rig has no joints to be off."""
 
     rail_radius_mm: float = Field(0.0, ge=-1000.0, le=1000.0)
     camera_zero_mm: float = Field(0.0, ge=-1000.0, le=1000.0)

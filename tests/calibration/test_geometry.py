@@ -100,3 +100,15 @@ def test_the_solve_model_is_the_kinematics_it_calibrates():
     R, t = G.predict(centred, PLAN.poses[3].joints)
     v, _ = Kinematics(CFG, g).forward(PLAN.poses[3].joints)
     assert np.degrees(np.arccos(min(1.0, G.view_direction(np.r_[G._rotvec(R), t]) @ v.unit()))) < 1e-5
+
+
+def test_calibrate_geometry_command_refuses_a_folder_without_board_poses(tmp_path, capsys):
+    from btfrig.cli import main
+    from conftest import ROOT
+
+    job = str(ROOT / "configs" / "demo-scan.toml")
+    assert main(["calibrate", "geometry", job, "--out", str(tmp_path)]) == 2
+    assert "btfrig calibrate camera JOB --out DIR" in capsys.readouterr().err
+    (tmp_path / "calibration.json").write_text("{}")
+    assert main(["calibrate", "geometry", job, "--out", str(tmp_path)]) == 2
+    assert "btfrig calibrate rig solves its geometry" in capsys.readouterr().err
