@@ -144,3 +144,18 @@ def test_geometry_from_the_rig_finds_the_scene_errors(calibrated):
         after.append(angle_between(calibrated_kin.forward(v["joints"])[0].unit(), truth))
         before.append(angle_between(nominal.forward(v["joints"])[0].unit(), truth))
     assert max(after) < 0.03 and np.mean(before) > 0.2 and max(before) > 0.4
+
+
+@pytest.mark.slow
+def test_calibrate_geometry_from_a_camera_folder_prints_one_document(calibrated, tmp_path, capsys):
+    """`btfrig calibrate geometry JOB --out DIR` on a camera calibration's folder gives the same
+    geometry as the versioned folder's, as one JSON document."""
+    import shutil
+
+    job, _, folder, _ = calibrated
+    for f in ("camera.cameramodel", "camera-corners.json", "camera-plan.json"):
+        shutil.copy(folder / f, tmp_path / f)
+    assert main(["calibrate", "geometry", str(job.path), "--out", str(tmp_path), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["values"] == json.loads((folder / "geometry.json").read_text())["values"]
+    assert calibrate.load_geometry(tmp_path) == calibrate.load_geometry(folder)
