@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from btfrig.calibrate_geometry import GEOMETRY_FILE, load_geometry, oracle_geometry, scan_geometry  # noqa: F401
 from btfrig.calibration.capture import capture_plan, plan_poses, view_rings
 from btfrig.calibration.intrinsics import DEFAULT_LENSMODEL, CalibrationError, solve_intrinsics
 from btfrig.calibration.targets import CornerDetection, detect_corners
@@ -267,8 +268,6 @@ def scan_calibration(job, calib: Path | None = None, oracle: bool = False):
 
 # --------------------------------------------------------------------------- rig geometry
 
-GEOMETRY_FILE = "geometry.json"
-
 
 def charuco_sample_points(target: CharucoTarget) -> np.ndarray:
     """(rows * columns, 3) inner corners of ``target`` in the sample frame (mm): the board lies
@@ -335,21 +334,6 @@ def calibrate_geometry(job, folder: Path) -> dict:
             "not_fitted": sorted(sol.fixed)}
 
 
-def load_geometry(folder: Path):
-    """The :class:`~btfrig.rig.kinematics.RigGeometry` of a calibration folder (None without one)."""
-    from btfrig.rig.kinematics import RigGeometry
-
-    p = Path(folder) / GEOMETRY_FILE
-    if not p.is_file():
-        return None
-    return RigGeometry.from_dict(json.loads(p.read_text())["geometry"])
-
-
-def oracle_geometry(scene, rig_cfg):
-    """The simulated rig's true geometry (its scene's ``rig_errors``; comparisons only)."""
-    return scene.rig_errors.geometry(rig_cfg) if rig_cfg.kinematics.topology == "gantry-turntable-arcs" else None
-
-
 def scan_directions(folder, calib: dict | None):
     """The ``record -> record`` function (:func:`calibrated_directions`) for rectifying scan
     ``folder`` with the calibration its manifest records: the calibration folder's geometry, or
@@ -364,23 +348,6 @@ def scan_directions(folder, calib: dict | None):
 
     return calibrated_directions(man, scan_geometry(folder, calib, rig_config_from_dict(
         rig["config"], str(folder.manifest_path))))
-
-
-def scan_geometry(folder, calib: dict | None, rig_cfg):
-    """The :class:`~btfrig.rig.kinematics.RigGeometry` to rectify scan ``folder`` with: its
-    calibration folder's, with the oracle the scene's true one; None without one (or on a topology
-    the geometry does not cover)."""
-    if not calib or rig_cfg.kinematics.topology != "gantry-turntable-arcs":
-        return None
-    if calib.get("path"):
-        return load_geometry(calib["path"])
-    man = folder.manifest()
-    if calib.get("oracle") and man.get("scene"):
-        from btfrig.core.config import validate_config
-        from btfrig.sim.scene import Scene
-
-        return oracle_geometry(validate_config(man["scene"], Scene, folder.manifest_path), rig_cfg)
-    return None
 
 
 def calibrated_directions(man: dict, geometry):

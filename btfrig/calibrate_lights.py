@@ -277,7 +277,7 @@ def scan_light_directions(folder, calib: dict | None) -> dict[tuple[int, int], t
     rig_cfg = (man.get("rig") or {}).get("config")
     if table is None or not table.offsets or not rig_cfg or rig_cfg["kinematics"]["topology"] == "dome":
         return {}        # (a dome's flashes are fixed points of its own geometry, not LEDs on arcs)
-    from btfrig.calibrate import scan_geometry
+    from btfrig.calibrate_geometry import scan_geometry
 
     cfg = rig_config_from_dict(rig_cfg, str(folder.manifest_path))
     kin = Kinematics(cfg, scan_geometry(folder, calib, cfg))      # the rig as built, when calibrated
