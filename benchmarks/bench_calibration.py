@@ -68,9 +68,7 @@ def _job(scene_name: str | None = None, schedule: dict | None = None):
     job = load_job(ROOT / "configs" / "demo-scan.toml")
     upd = {}
     if scene_name is not None:
-        # another sample on the same rig: the rig's own errors are the demo rig's
-        scene = load_scene(ROOT / "configs" / "scenes" / f"{scene_name}.toml")
-        upd["scene"] = scene.model_copy(update={"rig_errors": job.scene.rig_errors})
+        upd["scene"] = load_scene(ROOT / "configs" / "scenes" / f"{scene_name}.toml")
     if schedule is not None:
         upd["schedule"] = Schedule.model_validate(schedule)
     return type(job)(**{**job.__dict__, **upd})

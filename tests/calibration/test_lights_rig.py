@@ -19,7 +19,7 @@ def test_led_directions_from_the_glossy_tile_find_the_mounting_error(demo_calibr
 
     job, _, folder, _ = demo_calibration
     doc = json.loads((folder / "lights.json").read_text())["directions"]
-    kin = Kinematics(job.rig)
+    kin = Kinematics(job.rig, job.scene.rig_errors.geometry(job.rig))     # the rig as built
     refined = {tuple(e["led"]): e for e in doc["leds"]}
     assert len(refined) >= 10
     for key, e in refined.items():
