@@ -12,9 +12,14 @@ and the device emulators (the path a night takes), each planned by the planner:
 * adaptive N: ``[adaptive]`` with N images (half in a regular first pass, the rest in further
   passes where the estimated error is largest, each planned afresh).
 
+Every scan is rectified with the oracle calibration (the simulator's true camera, vignetting and
+lights: the radiometric correction puts the BTF on the reflectance scale, as a calibrated night's).
 Each scan's measured images are direction-interpolated to every pair of the domain
-(:func:`btfrig.models.sampling.reconstruct_domain`) and compared with the simulator's true BTF of
-the domain (MAE in CIE Lab, the perfect diffuse white lit from the zenith as white). Printed: MAE
+(:func:`btfrig.models.sampling.reconstruct_domain`; the reflectance itself is interpolated) and
+compared with the simulator's true BTF of the domain on the same scale (MAE in CIE Lab, the
+perfect diffuse white as white: 1 on the reflectance scale). A scan whose btf.zarr is not on the
+reflectance scale is compared with the truth in the simulator's HDR units instead (the printed
+``units`` says which), so every comparison is like with like. Printed: MAE
 per scan, regular N / adaptive N (target: >= 2) and adaptive N against regular 2N (target: <= 1,
 the same error with half the images), planned nights.
 
@@ -75,12 +80,27 @@ def write_job(folder: Path, scene: str, schedule: dict) -> Path:
     return folder / "job.toml"
 
 
-def domain_cube(scan_btf: Path, nv: int, nl: int) -> tuple[np.ndarray, np.ndarray]:
+def domain_cube(scan_btf: Path, nv: int, nl: int) -> tuple[np.ndarray, np.ndarray, bool]:
+    """(cube, measured mask, on the reflectance scale) of a scan's btf.zarr."""
     from btfrig.formats.btfzarr import open_btf
 
     data = open_btf(scan_btf, allow_sparse=True)
     measured = data.measured if data.measured is not None else np.ones((nv, nl), bool)
-    return np.asarray(data.btf, np.float32), measured
+    return np.asarray(data.btf, np.float32), measured, data.reflectance
+
+
+def truth_on_scale(truth_hdr: np.ndarray, scene, light_dirs: np.ndarray, reflectance: bool):
+    """(truth, white, interpolate with the cosine) on the scale of a measured cube: the
+    simulator's HDR units (white: the perfect diffuse white lit from the zenith), or the
+    reflectance scale of ``truth/btf.zarr`` (divided by intensity x HDR unit x cos theta_i; white 1)."""
+    from btfrig.models.metrics import REFLECTANCE_WHITE
+    from btfrig.tradeoff.evaluate import perfect_white
+
+    if not reflectance:
+        return truth_hdr, perfect_white(scene), True
+    cos_i = np.cos(np.radians(np.asarray(light_dirs, float)[:, 0]))
+    scale = perfect_white(scene) * np.where(cos_i > 1e-6, cos_i, np.inf)
+    return (truth_hdr / scale[None, :, None, None, None]).astype(np.float32), REFLECTANCE_WHITE, False
 
 
 def run_scene(scene: str, images: int, out: Path) -> dict:
@@ -91,8 +111,8 @@ def run_scene(scene: str, images: int, out: Path) -> dict:
     from btfrig.job import load_job
     from btfrig.models.metrics import mae_lab
     from btfrig.models.sampling import reconstruct_domain
+    from btfrig.calibrate import scan_calibration
     from btfrig.sim.truth import truth_btf
-    from btfrig.tradeoff.evaluate import perfect_white
 
     dom = Schedule.model_validate(domain_schedule("domain"))
     views, lights = dom.tables()
@@ -108,22 +128,24 @@ def run_scene(scene: str, images: int, out: Path) -> dict:
         shutil.rmtree(folder, ignore_errors=True)
         job = load_job(write_job(out / scene / f"{name}-job", scene, doc))
         t0 = time.perf_counter()
-        if name == "adaptive":
-            summary = run_adaptive(folder, job, progress=False)
+        if name == "adaptive":            # the oracle calibration for every scan
+            summary = run_adaptive(folder, job, progress=False, calibration=scan_calibration(job, oracle=True))
             planned = summary["planned_total_s"]
         else:
-            scan = pipeline.create_scan_from_job(folder, job, oracle=True)     # the true camera for both
+            scan = pipeline.create_scan_from_job(folder, job, oracle=True)
             pipeline.scan(scan, progress=False)
             pipeline.rectify(scan, progress=False)
             planned = scan.manifest().get("plan", {}).get("estimated_s")
-        cube, measured = domain_cube(folder / "btf.zarr", nv, nl)
-        if truth is None:        # in the simulator's HDR units, as perfect_white
+        cube, measured, reflectance = domain_cube(folder / "btf.zarr", nv, nl)
+        if truth is None:        # in the simulator's HDR units
             truth = truth_btf(job.scene, views, lights, dom.output.resolution_px)
-        rec = reconstruct_domain(cube, measured, vd, ld)
-        white = perfect_white(job.scene)
-        res["scans"][name] = {"images": int(measured.sum()), "mae": mae_lab(truth, rec, white),
+        ref, white, cosine = truth_on_scale(truth, job.scene, ld, reflectance)
+        rec = reconstruct_domain(cube, measured, vd, ld, cosine=cosine)
+        res["scans"][name] = {"images": int(measured.sum()), "mae": mae_lab(ref, rec, white),
+                              "units": "reflectance" if reflectance else "HDR",
                               "planned_night_s": planned, "seconds": round(time.perf_counter() - t0, 1)}
-        print(f"  {scene:15s} {name:11s} {int(measured.sum()):4d} images  MAE {res['scans'][name]['mae']:.3f}  "
+        print(f"  {scene:15s} {name:11s} {int(measured.sum()):4d} images  {res['scans'][name]['units']:11s} "
+              f"MAE {res['scans'][name]['mae']:.3f}  "
               f"planned {planned / 60 if planned else float('nan'):.1f} min  ({res['scans'][name]['seconds']:.0f} s here)",
               flush=True)
     s = res["scans"]

@@ -66,8 +66,8 @@ def adaptive_passes(spec: AdaptiveSpec, view_dirs: np.ndarray, light_dirs: np.nd
                     first_pairs: list[tuple[int, int]],
                     measure: Callable[[int, list[tuple[int, int]]], dict[tuple[int, int], np.ndarray]], *,
                     allowed: np.ndarray | None = None, done: list[AdaptivePass] | None = None,
-                    on_pass: Callable[[list[AdaptivePass]], None] | None = None
-                    ) -> tuple[np.ndarray, np.ndarray, list[AdaptivePass]]:
+                    on_pass: Callable[[list[AdaptivePass]], None] | None = None,
+                    cosine: bool | Callable[[], bool] = True) -> tuple[np.ndarray, np.ndarray, list[AdaptivePass]]:
     """Run the passes of an adaptive scan.
 
     Parameters
@@ -82,6 +82,9 @@ def adaptive_passes(spec: AdaptiveSpec, view_dirs: np.ndarray, light_dirs: np.nd
         (which is expected to find them already captured) and not re-chosen.
     on_pass : called with the list of passes whenever a pass has been chosen, before it is
         measured (to record it).
+    cosine : the images are radiance-like (True) or on the reflectance scale (False; see
+        :func:`btfrig.models.sampling.estimate_errors`); a callable is asked after the first pass
+        is measured (when the scan's units are known).
 
     Returns
     -------
@@ -122,7 +125,8 @@ def adaptive_passes(spec: AdaptiveSpec, view_dirs: np.ndarray, light_dirs: np.nd
             continue
         t0 = time.perf_counter()
         est = estimate_errors(btf, measured, view_dirs, light_dirs, model=spec.model, k=spec.k,
-                              estimate=spec.estimate, seed=spec.seed + p)
+                              estimate=spec.estimate, seed=spec.seed + p,
+                              cosine=bool(cosine() if callable(cosine) else cosine))
         free = allowed & ~measured
         chosen = choose_pairs(est, measured, light_dirs, sizes[p], spread, allowed=allowed)
         nxt = AdaptivePass(p + 1, sorted(chosen), float(est[free].max()) if free.any() else None,
@@ -177,7 +181,7 @@ def run_adaptive(out: Path, job=None, *, progress: bool = True, notes: list[str]
 
     from btfrig import pipeline
     from btfrig.core.config import validate_config
-    from btfrig.formats.btfzarr import open_btf
+    from btfrig.formats.btfzarr import REFLECTANCE_UNITS, open_btf
     from btfrig.formats.scan import ScanFolder
 
     out = Path(out)
@@ -237,6 +241,7 @@ def run_adaptive(out: Path, job=None, *, progress: bool = True, notes: list[str]
                          p.get("estimate_mean"), p.get("seconds", {})) for p in state.get("passes", [])]
     plans: dict[int, dict] = {}
     pitch = [float("nan")]
+    units: dict = {}                  # the passes' btf.zarr attributes that say what the values are
 
     def record(passes: list[AdaptivePass]) -> None:
         state["passes"] = [p.as_dict() for p in passes]
@@ -262,6 +267,11 @@ def run_adaptive(out: Path, job=None, *, progress: bool = True, notes: list[str]
             pipeline.rectify(folder, progress=progress)
         data = open_btf(folder.btf_path, allow_sparse=True)
         pitch[0] = data.pixel_pitch_mm
+        here = {k: data.attrs[k] for k in ("units", "calibration") if data.attrs.get(k) is not None}
+        if units and here.get("units") != units.get("units"):
+            raise AdaptiveError(f"{folder.btf_path}: units {here.get('units')!r} differ from the first pass's "
+                                f"{units.get('units')!r} (rectified with another calibration?)")
+        units.update(here)
         got = {}
         for v, l in pairs:
             if data.measured is None or data.measured[v, l]:
@@ -270,9 +280,10 @@ def run_adaptive(out: Path, job=None, *, progress: bool = True, notes: list[str]
 
     t0 = time.perf_counter()
     btf, measured, passes = adaptive_passes(spec, view_dirs, light_dirs, schedule.first_pass_pairs(), measure,
-                                            allowed=allowed, done=done or None, on_pass=record)
+                                            allowed=allowed, done=done or None, on_pass=record,
+                                            cosine=lambda: units.get("units") != REFLECTANCE_UNITS)
     record(passes)
-    write_merged(out / "btf.zarr", btf, measured, view_dirs, light_dirs, schedule, passes, pitch[0])
+    write_merged(out / "btf.zarr", btf, measured, view_dirs, light_dirs, schedule, passes, pitch[0], units)
     truth = None
     if scene is not None:
         from btfrig.sim.truth import write_truth
@@ -289,8 +300,10 @@ def run_adaptive(out: Path, job=None, *, progress: bool = True, notes: list[str]
 
 
 def write_merged(path: Path, btf: np.ndarray, measured: np.ndarray, view_dirs, light_dirs,
-                 schedule: Schedule, passes: list[AdaptivePass], pitch_mm: float) -> None:
-    """The domain's sparse btf.zarr from every pass (written whole or not at all, and sealed)."""
+                 schedule: Schedule, passes: list[AdaptivePass], pitch_mm: float, attrs: dict | None = None) -> None:
+    """The domain's sparse btf.zarr from every pass (written whole or not at all, and sealed);
+    ``attrs``: the passes' ``units`` and ``calibration`` (a calibrated scan is on the reflectance
+    scale, like its ``truth/btf.zarr``)."""
     from btfrig.core.io import atomic_dir
     from btfrig.formats.btfzarr import create_btf, seal_btf
 
@@ -298,7 +311,7 @@ def write_merged(path: Path, btf: np.ndarray, measured: np.ndarray, view_dirs, l
     h, w = btf.shape[2:4]
     with atomic_dir(Path(path)) as tmp:
         root = create_btf(tmp, nv, nl, h, w, view_dirs, light_dirs, pitch_mm,
-                          schedule.output.dtype, attrs={"adaptive": {
+                          schedule.output.dtype, attrs={**(attrs or {}), "adaptive": {
                               "images": int(measured.sum()), "passes": [len(p.pairs) for p in passes]}},
                           with_valid=False)
         for v, l in zip(*np.nonzero(measured)):

@@ -84,13 +84,18 @@ def _pca(a: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return mu, u[:, :k] * s[:k], vt[:k]
 
 
-def _cos(dirs: np.ndarray) -> np.ndarray:
+def _cos(dirs: np.ndarray, cosine: bool = True) -> np.ndarray:
+    """Each light's cosine factor (1 for every light without ``cosine``: the images are on the
+    reflectance scale already)."""
     from btfrig.models.interp import MIN_COSINE
 
+    if not cosine:
+        return np.ones(len(dirs))
     return np.maximum(np.cos(np.radians(dirs[:, 0])), MIN_COSINE)
 
 
-def _held_out_view(imgs: np.ndarray, dirs: np.ndarray, model: str, k: int, white) -> np.ndarray:
+def _held_out_view(imgs: np.ndarray, dirs: np.ndarray, model: str, k: int, white, cosine: bool = True
+                   ) -> np.ndarray:
     """Held-out residual (m,) at each measured light of one view (PCA RF on the reflectance,
     image / cos theta_i, as the reconstruction interpolates it)."""
     m = len(dirs)
@@ -103,7 +108,7 @@ def _held_out_view(imgs: np.ndarray, dirs: np.ndarray, model: str, k: int, white
         resid = a - b @ (pinv @ a)
         pred = a - resid / (1.0 - hat)[:, None]
     else:
-        c = _cos(dirs)
+        c = _cos(dirs, cosine)
         mu, wts, eig = _pca(a / c[:, None], k)
         pred = np.empty_like(a)
         for j in range(m):
@@ -113,12 +118,12 @@ def _held_out_view(imgs: np.ndarray, dirs: np.ndarray, model: str, k: int, white
     return _delta_e(a.reshape((m,) + shape), pred.reshape((m,) + shape), white)
 
 
-def _spread(imgs: np.ndarray, dirs: np.ndarray, query: np.ndarray, li: np.ndarray, w: np.ndarray, white
-            ) -> np.ndarray:
+def _spread(imgs: np.ndarray, dirs: np.ndarray, query: np.ndarray, li: np.ndarray, w: np.ndarray, white,
+            cosine: bool = True) -> np.ndarray:
     """How much the interpolation neighbours of each query disagree: the largest Delta E between
     a neighbour's image (brought to the query's light cosine) and the interpolated image."""
-    refl = imgs / _cos(dirs)[:, None, None, None]
-    cq = _cos(query)[:, None, None, None]
+    refl = imgs / _cos(dirs, cosine)[:, None, None, None]
+    cq = _cos(query, cosine)[:, None, None, None]
     pred = np.einsum("qj,qj...->q...", w, refl[li]) * cq
     return np.max([_delta_e(refl[li[:, j]] * cq, pred, white) * (w[:, j] > 0) for j in range(li.shape[1])], axis=0)
 
@@ -132,7 +137,7 @@ def _spacing(dirs: np.ndarray) -> np.ndarray:
 
 def estimate_errors(btf, measured, view_dirs, light_dirs, *, model: str = "pca-rf", k: int = 8,
                     estimate: str = "held-out", white=None, n_boot: int = 8, seed: int = 0,
-                    max_side: int = 16) -> np.ndarray:
+                    max_side: int = 16, cosine: bool = True) -> np.ndarray:
     """Estimated reconstruction error (mean Delta E*_ab) at every (view, light) pair, (n_views, n_lights).
 
     Parameters
@@ -142,6 +147,9 @@ def estimate_errors(btf, measured, view_dirs, light_dirs, *, model: str = "pca-r
     view_dirs, light_dirs : (theta, phi) degree tables of the domain.
     model, k, estimate : see the module docstring.
     white : the Lab white (default: the maximum luminance of the measured images).
+    cosine : the images are radiance-like (an HDR scan without radiometric calibration): the
+        models interpolate image / cos theta_i, as :func:`reconstruct_domain` does; False for
+        images on the reflectance scale (divided by the incidence cosine already).
 
     Returns
     -------
@@ -181,12 +189,12 @@ def estimate_errors(btf, measured, view_dirs, light_dirs, *, model: str = "pca-r
         dirs = light_dirs[idx]
         imgs = red[v]
         if estimate == "held-out":
-            r = _held_out_view(imgs, dirs, model, k, white)
+            r = _held_out_view(imgs, dirs, model, k, white, cosine)
             spacing = _spacing(dirs)
             li, w = barycentric_table(dirs, light_dirs[todo])
             dnear = ang[np.ix_(todo, idx)].min(axis=1)
             scale = np.minimum(1.0, dnear[:, None] / np.maximum(spacing[li], 1e-6))
-            spread = _spread(imgs, dirs, light_dirs[todo], li, w, white)
+            spread = _spread(imgs, dirs, light_dirs[todo], li, w, white, cosine)
             est[v, todo] = (np.sum(w * r[li] * scale, axis=1)
                             + spread * np.minimum(1.0, dnear / max(float(np.median(spacing)), 1e-6)))
         else:

@@ -85,7 +85,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--workers", type=bounded_int(1, 1024), default=None, metavar="N",
                    help="worker processes (default: one per core)")
     g.add_argument("--scheduler", metavar="ADDRESS", default=None,
-                   help="a Dask distributed scheduler (address or scheduler file) to run the tasks on")
+                   help="a Dask distributed scheduler (tcp://host:8786 or a scheduler file) to run the tasks on "
+                        "(its workers must see --out at the same path; not with --workers)")
     p.add_argument("--dry-run", action="store_true", help="say how much work and time it would take, then stop")
     p.add_argument("--json", action="store_true")
     p.add_argument("--quiet", action="store_true")

@@ -4,8 +4,9 @@
 thread each: the tasks are single images and small fits, and oversubscribed BLAS threads only
 spin); N = 1 runs them here, in order. ``scheduler`` = a Dask distributed scheduler address (or
 scheduler file) runs them on that cluster through :mod:`btfrig.scale.cluster` (``dask_session``,
-``map_unordered``) when this btfrig has it; the tasks then need the study's output folder at the
-same path on every worker (a shared filesystem).
+``map_unordered``, the helper ``btfrig fit`` and ``btfrig rectify`` use; giving both is refused
+there as for those commands); the tasks then need the study's output folder at the same path on
+every worker (a shared filesystem). The runner's ``describe`` says where the tasks ran.
 
 Every task is a module-level function of one JSON-able dict returning a small dict; images travel
 through the study's cache directory, not through the task results.
@@ -42,15 +43,15 @@ def _init_worker() -> None:
 
 
 @contextmanager
-def task_runner(workers: int | None = None, scheduler: str | None = None
+def task_runner(workers: int | None = None, scheduler: str | None = None, quiet: bool = False
                 ) -> Iterator[Callable[[Callable[[dict], dict], list[dict]], Iterator[tuple[int, dict]]]]:
     """Yield ``run(fn, tasks)``, an iterator of ``(index, result)`` as the tasks finish."""
     if scheduler:
         dask_session, map_unordered = _dask_runner(scheduler)
-        with dask_session(scheduler, None) as session:
+        with dask_session(scheduler, workers, quiet=quiet) as session:
             def run_dask(fn, tasks):
-                indexed = [(i, t) for i, t in enumerate(tasks)]
-                yield from map_unordered(session, _indexed, [(fn, i, t) for i, t in indexed])
+                yield from map_unordered(session, _indexed, [(fn, i, t) for i, t in enumerate(tasks)])
+            run_dask.describe = session.describe()
             yield run_dask
         return
     n = workers or os.cpu_count() or 1
@@ -58,6 +59,7 @@ def task_runner(workers: int | None = None, scheduler: str | None = None
         def run_here(fn, tasks):
             for i, t in enumerate(tasks):
                 yield i, fn(t)
+        run_here.describe = {"scheduler": "this process", "workers": 1, "dashboard": None}
         yield run_here
         return
     import multiprocessing as mp
@@ -76,6 +78,7 @@ def task_runner(workers: int | None = None, scheduler: str | None = None
                 finally:
                     for fut in futures:
                         fut.cancel()
+            run_pool.describe = {"scheduler": "processes", "workers": n, "dashboard": None}
             yield run_pool
     finally:
         for k, v in saved.items():

@@ -313,7 +313,7 @@ def write_results(study, rows: list[dict], check: list[dict], seconds: float) ->
         "rows": rows, "pareto_front": [r["key"] for r in front], "job_row": job_row["key"],
         "recommendation": recommendation, "budget_h": opts.budget_h, "target_mae": opts.target_mae,
         "settle_check": check, "adaptive_vs_regular": adaptive, "figures": figs,
-        "costs_per_image_s": study.costs, "seconds": round(seconds, 1),
+        "costs_per_image_s": study.costs, "parallel": study.parallel, "seconds": round(seconds, 1),
         "csv": str((out / "tradeoff.csv").resolve()), "report": str((out / "report.md").resolve()),
     }
     write_json_atomic(out / "tradeoff.json", _finite(summary))

@@ -141,6 +141,7 @@ class Study:
                        [("joint", c) for c in joint_configs(self.knobs, self.opts.joint, self.opts.seed,
                                                             hold=("bracket",) if self.opts.quick else ())]
         self.costs: dict = {}
+        self.parallel: dict = {}
 
     # ------------------------------------------------------------------ preparing
     def label(self, knob: str, cfg: Config) -> str:
@@ -290,7 +291,7 @@ class Study:
         per_image = costs["render_s"] + 3 * costs["frame_s"] + costs["rectify_s"]
         core_s = (renders * costs["render_s"] + frames * costs["frame_s"] + rect * costs["rectify_s"]
                   + truth_images * costs["render_s"] + n_adaptive_images * per_image + n_eval * 2.0)
-        workers = self.workers
+        workers = self.parallel.get("workers") or self.workers
         return {"renders": renders, "frames": frames, "rectified": rect, "truth_images": truth_images,
                 "adaptive_images": n_adaptive_images, "evaluations": n_eval, "cpu_s": core_s,
                 "wall_s": core_s / max(1, workers) + self.settle_check_estimate(costs), "workers": workers}
@@ -364,7 +365,8 @@ class Study:
         tasks = self.missing_tasks(static)
         truth = self.truth_tasks()
         n_adapt = sum(p.schedule.adaptive.images for p in adaptive)
-        with task_runner(self.opts.workers, self.opts.scheduler) as run:
+        with task_runner(self.opts.workers, self.opts.scheduler, quiet) as run:
+            self.parallel = dict(run.describe)
             costs = self.calibrate(tasks) if not self.opts.dry_run else self.calibrate(list(tasks[:1]))
             self.costs = costs
             est = self.estimate(tasks, truth, costs, n_adapt, len(prepared))

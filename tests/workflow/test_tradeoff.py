@@ -150,3 +150,36 @@ def test_budget_parsing_and_toml_round_trip():
     doc = {"a": 1, "b": [1.5, 2.0], "t": {"x": "y", "n": {"z": True}}, "arr": [{"p": 1}, {"p": 2}], "skip": None}
     back = tomllib.loads(to_toml(doc))
     assert back == {k: v for k, v in doc.items() if v is not None}
+
+
+@pytest.mark.slow
+def test_the_sweep_on_a_dask_cluster_gives_the_single_process_table(study, tmp_path):
+    """A few of the tiny study's configurations measured and scored again on a LocalCluster of 2
+    workers (the nights' plans reused: the planner's search is time-budgeted): the same rows."""
+    import shutil
+
+    from distributed import LocalCluster
+
+    s, summary = study
+    keep = [(k, c) for k, c in s.configs if k in ("job", "model") or (k == "sampling" and c.sampling == "lights-1/2")]
+    assert len(keep) >= 3
+    out = tmp_path / "dask"
+    shutil.copytree(s.out / "cache" / "plans", out / "cache" / "plans")
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster:
+        opts = StudyOptions(quick=True, joint=0, eval_views=2, eval_lights=6, settle_check_steps=0,
+                            scheduler=cluster.scheduler_address, progress=False, plan_budget_s=0.05)
+        d = Study(s.job, out, opts)
+        d.knobs, d.configs = s.knobs, keep
+        res = d.run()
+    assert res["parallel"]["scheduler"] == "distributed" and res["parallel"]["workers"] == 2
+    assert summary["parallel"]["scheduler"] == "this process"
+    one = {r["key"]: r for r in summary["rows"]}
+    assert len(res["rows"]) == len(keep)
+    for r in res["rows"]:
+        ref = one[r["key"]]
+        for col in ("images", "night_h", "measured_images", "missing_images", "mae", "mae_se", "reg_px",
+                    "dir_err_deg", "blurred"):
+            assert r[col] == pytest.approx(ref[col], rel=1e-9, abs=1e-12), (r["label"], col)
+    # --scheduler with --workers is refused, as for fit and rectify (the same helper)
+    assert main(["tradeoff", str(s.job.path), "--out", str(tmp_path / "x"), "--scheduler", "tcp://127.0.0.1:9",
+                 "--workers", "2", "--dry-run", "--quiet"]) == 2
