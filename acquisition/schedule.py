@@ -187,7 +187,7 @@ class AdaptiveSpec(StrictModel):
     images: int = Field(ge=2, le=MAX_STEPS, description="images of the whole scan (the budget, all passes)")
     first_pass: float = Field(0.5, gt=0.0, le=1.0,
                               description="fraction of images in the regular first pass (every view, the same lights)")
-    passes: int = Field(4, ge=0, le=64, description="further passes after the first; they share the rest equally")
+    passes: int = Field(8, ge=0, le=64, description="further passes after the first; they share the rest equally")
     model: Literal["pca-rf", "ptm-rf"] = Field("pca-rf", description="the per-view model fitted between passes")
     k: int = Field(8, ge=1, le=1000, description="components of that model (PCA RF)")
     estimate: Literal["held-out", "bootstrap"] = Field(

@@ -4,8 +4,8 @@ An adaptive schedule's view x light tables are a domain and ``adaptive.images`` 
 measures the regular first pass (:meth:`Schedule.first_pass_pairs`); after every pass the images
 measured so far are modelled per view and the reconstruction error is estimated at every pair of
 the domain the rig can reach (:func:`btfrig.models.sampling.estimate_errors`); the next pass takes
-the pairs where it is largest (:func:`btfrig.models.sampling.choose_pairs`), spread so that one
-pass covers a region rather than its peak. The ``passes`` further passes share what is left of the
+the pairs that take over the most estimated error (:func:`btfrig.models.sampling.choose_pairs`),
+so that one pass covers a region rather than its peak. The ``passes`` further passes share what is left of the
 budget equally.
 
 :func:`adaptive_passes` is the loop, independent of how images are obtained (the trade-off study
@@ -91,7 +91,7 @@ def adaptive_passes(spec: AdaptiveSpec, view_dirs: np.ndarray, light_dirs: np.nd
     (btf, measured, passes): the sparse cube (n_views, n_lights, H, W, 3) float32 (NaN where not
     measured), its (n_views, n_lights) mask, and the passes.
     """
-    from btfrig.models.sampling import choose_pairs, estimate_errors, light_spacing_deg
+    from btfrig.models.sampling import choose_pairs, estimate_errors
 
     nv, nl = len(view_dirs), len(light_dirs)
     allowed = np.ones((nv, nl), bool) if allowed is None else np.asarray(allowed, bool)
@@ -102,8 +102,6 @@ def adaptive_passes(spec: AdaptiveSpec, view_dirs: np.ndarray, light_dirs: np.nd
         if on_pass:
             on_pass(passes)
     sizes = pass_sizes(spec, len(first))
-    spacing = light_spacing_deg(light_dirs[sorted({l for _, l in first})]) if first else 0.0
-    spread = 0.5 * spacing
     measured = np.zeros((nv, nl), bool)
     btf = None
     p = 0
@@ -128,7 +126,7 @@ def adaptive_passes(spec: AdaptiveSpec, view_dirs: np.ndarray, light_dirs: np.nd
                               estimate=spec.estimate, seed=spec.seed + p,
                               cosine=bool(cosine() if callable(cosine) else cosine))
         free = allowed & ~measured
-        chosen = choose_pairs(est, measured, light_dirs, sizes[p], spread, allowed=allowed)
+        chosen = choose_pairs(est, measured, light_dirs, sizes[p], allowed=allowed)
         nxt = AdaptivePass(p + 1, sorted(chosen), float(est[free].max()) if free.any() else None,
                            float(est[free].mean()) if free.any() else None)
         nxt.seconds["estimate"] = round(time.perf_counter() - t0, 3)

@@ -4,7 +4,7 @@ An adaptive scan ([FH09] section 2: non-uniform sampling, so that a narrow specu
 sharp shadow boundary is not missed; adaptive BRDF sampling reaches a regular grid's error with
 2-5x fewer samples, Vavra & Filip) measures a sparse first pass, estimates the error of the BTF
 reconstructed from it at every candidate (view, light) pair of the domain, and spends the next
-pass where that estimate is largest.
+pass where measuring takes over the most of that estimate (:func:`choose_pairs`).
 
 Reconstruction between measured directions is the survey's direction interpolation
 ([FH09] sec. 7.4): barycentric weights over the three nearest measured views and, at each, the
@@ -215,32 +215,59 @@ def estimate_errors(btf, measured, view_dirs, light_dirs, *, model: str = "pca-r
     return est
 
 
-def choose_pairs(est: np.ndarray, measured, light_dirs, n: int, spread_deg: float,
-                 allowed=None) -> list[tuple[int, int]]:
-    """The next ``n`` (view, light) pairs: greedily the largest estimate, each choice damping the
-    estimates of the lights within ``spread_deg`` of it at the same view by (angle / spread)^2, so
-    one pass covers a region of large error instead of piling onto its peak.
+def choose_pairs(est: np.ndarray, measured, light_dirs, n: int, allowed=None) -> list[tuple[int, int]]:
+    """The next ``n`` (view, light) pairs, greedily by the estimated error a new measurement takes
+    over, not by its own estimate alone.
+
+    At a view with measured lights M, a new light l becomes the nearest measured one of every light
+    l' closer to it than d(l') = min angle(l', M); its benefit is the estimate it takes over,
+
+        b(l) = sum over l' of est(l') * max(0, 1 - angle(l, l') / d(l'))^2
+
+    (its own estimate in full, its neighbours' less the farther they are; the square, as the
+    damping below, because a new light mostly fixes what is near it). The pair with the
+    largest benefit is taken, then the estimates it took over are damped by (angle / d)^2 and
+    d updated, so one pass covers a region of large error instead of piling onto its peak, and a
+    broad region (a shadowed band of grazing lights) counts for its extent, not only its peak.
 
     ``allowed`` (n_views, n_lights) bool restricts the candidates (e.g. to the pairs the rig can
-    reach). Measured pairs are never chosen; fewer than ``n`` come back when the domain runs out.
+    reach); the estimates of the others still count towards their neighbours' benefit (they are
+    interpolated too). Measured pairs are never chosen; fewer than ``n`` come back when the domain
+    runs out.
     """
-    est = np.array(est, dtype=np.float64)
-    free = ~np.asarray(measured, bool)
+    est = np.maximum(np.nan_to_num(np.array(est, dtype=np.float64)), 0.0)
+    measured = np.asarray(measured, bool)
+    free = ~measured
     if allowed is not None:
         free &= np.asarray(allowed, bool)
-    est[~free] = -np.inf
+    est[measured] = 0.0
+    nv, nl = est.shape
     ang = _angles(np.asarray(light_dirs, np.float64))
+
+    def nearest(v):
+        m = measured[v]
+        return ang[:, m].min(axis=1) if m.any() else np.full(nl, 180.0)
+
+    def benefit(v, d):
+        k = np.clip(1.0 - ang / np.maximum(d, 1e-9)[None, :], 0.0, None) ** 2   # k[l, l']
+        b = k @ est[v]
+        b[~free[v]] = -np.inf
+        return b
+
+    dist = [nearest(v) for v in range(nv)]
+    ben = np.stack([benefit(v, dist[v]) for v in range(nv)])
     out: list[tuple[int, int]] = []
     for _ in range(int(n)):
-        flat = int(np.argmax(est))
-        v, l = divmod(flat, est.shape[1])
-        if not np.isfinite(est[v, l]):
+        flat = int(np.argmax(ben))
+        v, l = divmod(flat, nl)
+        if not np.isfinite(ben[v, l]):
             break
         out.append((v, l))
-        est[v, l] = -np.inf
-        if spread_deg > 0:
-            near = (ang[l] < spread_deg) & np.isfinite(est[v])
-            est[v, near] *= (ang[l, near] / spread_deg) ** 2
+        free[v, l] = False
+        take = ang[l] < dist[v]
+        est[v, take] *= (ang[l, take] / np.maximum(dist[v][take], 1e-9)) ** 2
+        dist[v] = np.minimum(dist[v], ang[l])
+        ben[v] = benefit(v, dist[v])
     return out
 
 

@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from btfrig.acquisition.schedule import Schedule, uniform_hemisphere
-from btfrig.models.metrics import default_white, linear_rgb_to_lab
-from btfrig.models.sampling import choose_pairs, estimate_errors, light_spacing_deg, reconstruct_domain
+from btfrig.models.metrics import default_white, linear_rgb_to_lab, mae_lab
+from btfrig.models.sampling import choose_pairs, estimate_errors, reconstruct_domain
 from btfrig.sim.scene import Scene
 from btfrig.sim.truth import truth_btf
 from conftest import ROOT
@@ -113,7 +113,7 @@ def test_the_adaptive_pass_goes_where_the_highlight_is():
     measured[0, spread_subset(ld, 12)] = True
     est = estimate_errors(btf, measured, vd, ld)
     assert est.shape == (1, len(lights)) and np.all(est[measured] == 0) and np.all(est[~measured] > 0)
-    chosen = choose_pairs(est, measured, ld, 8, 0.5 * light_spacing_deg(ld[measured[0]]))
+    chosen = choose_pairs(est, measured, ld, 8)
     assert len(set(chosen)) == 8 and not any(measured[p] for p in chosen)
     # the highlight region: where the lobe about the mirror direction gives more light than the
     # diffuse albedo does
@@ -129,7 +129,18 @@ def test_the_adaptive_pass_goes_where_the_highlight_is():
     assert np.array_equal(rec[measured], btf[measured])
     white = default_white(btf)
     err = np.linalg.norm(linear_rgb_to_lab(btf[0], white) - linear_rgb_to_lab(rec[0], white), axis=-1).mean(axis=(1, 2))
-    assert err[picked].mean() > 2.5 * err[~measured[0]].mean()
+    assert err[picked].mean() > 2 * err[~measured[0]].mean()
+    # measured, they leave a smaller error than as many more lights of the regular subset would
+    # (the choice goes by the error a light takes over from its neighbours, not its own alone)
+    more = [(0, int(l)) for l in spread_subset(ld, 20) if not measured[0, l]]
+    assert len(more) == 8
+
+    def after(pairs):
+        m = measured.copy()
+        m[tuple(np.array(pairs).T)] = True
+        return mae_lab(btf, reconstruct_domain(btf, m, vd, ld), white)
+
+    assert after(chosen) < 0.95 * after(more)
     # the bootstrap's spread is larger there too (on average: its maximum is noisy at 12 lights)
     boot = estimate_errors(btf, measured, vd, ld, estimate="bootstrap", n_boot=6)
     assert boot[0, near & ~measured[0]].mean() > 2 * boot[0, ~near & ~measured[0]].mean()
@@ -140,8 +151,13 @@ def test_the_choice_stays_on_what_the_rig_can_reach():
     ld = np.array([[10.0, 0.0], [20.0, 90.0], [30.0, 180.0], [40.0, 270.0], [50.0, 0.0]])
     allowed = np.array([[False, True, True, True, True]])
     measured = np.array([[False, False, True, False, False]])
-    assert choose_pairs(est, measured, ld, 2, 0.0, allowed=allowed) == [(0, 1), (0, 3)]
-    assert len(choose_pairs(est, measured, ld, 10, 0.0, allowed=allowed)) == 3
+    two = choose_pairs(est, measured, ld, 2, allowed=allowed)
+    assert len(set(two)) == 2 and all(allowed[p] and not measured[p] for p in two)
+    # light 0 (the largest estimate, unreachable) counts towards its reachable neighbours: light 1
+    # (22 deg from it) takes over more of it than light 4 (40 deg from it) does
+    assert two[0] == (0, 1)
+    rest = choose_pairs(est, measured, ld, 10, allowed=allowed)
+    assert sorted(rest) == [(0, 1), (0, 3), (0, 4)]
 
 
 @pytest.mark.slow
