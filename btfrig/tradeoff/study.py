@@ -257,13 +257,17 @@ class Study:
 
     # ------------------------------------------------------------------ cost estimate
     def calibrate(self, tasks: list[dict]) -> dict:
-        """Seconds per render, frame and rectified image, from the first measurement task run here
-        (its images are real: they go to the cache like any other)."""
+        """Seconds per render, frame and rectified image, from one scan folder of the first
+        measurement task run here (its images are real: they go to the cache like any other)."""
         from btfrig.tradeoff.measure import measure_view
 
         if not tasks:
             return {"render_s": 0.0, "frame_s": 0.0, "rectify_s": 0.0, "truth_s": 0.0}
-        t = tasks.pop(0)
+        t, rest = split_folder(tasks[0])         # one scan folder of it: the workers do the rest
+        if rest is None:
+            tasks.pop(0)
+        else:
+            tasks[0] = rest
         res = measure_view(t)
         renders = max(res["renders"], 1)
         frames = max(res["frames"], 1)
@@ -362,7 +366,7 @@ class Study:
         prepared = [self.prepare(k, c) for k, c in self.configs]
         static = [p for p in prepared if not p.adaptive]
         adaptive = [p for p in prepared if p.adaptive]
-        tasks = self.missing_tasks(static)
+        tasks = split_tasks(self.missing_tasks(static), 4 * self.workers)
         truth = self.truth_tasks()
         n_adapt = sum(p.schedule.adaptive.images for p in adaptive)
         with task_runner(self.opts.workers, self.opts.scheduler, quiet) as run:
@@ -509,6 +513,27 @@ class Study:
                                        "blurred": float(np.mean(blur_inp)) if blur_inp else 0.0,
                                        "images": len(errs_inp)}})
         return out
+
+
+def split_folder(task: dict) -> tuple[dict, dict | None]:
+    """(the task with its first scan folder only, the rest of the task or None)."""
+    first = {**task, "folders": task["folders"][:1]}
+    return first, ({**task, "folders": task["folders"][1:]} if len(task["folders"]) > 1 else None)
+
+
+def split_tasks(tasks: list[dict], n: int) -> list[dict]:
+    """The measurement tasks cut into about ``n`` (where they hold enough scan folders), so that the
+    workers stay busy to the end. A scan folder stays whole: its images are registered together,
+    joint state by joint state, as in a scan (a dark image is registered with its state's
+    others); a light in two parts of a view is rendered in each."""
+    if len(tasks) >= n or not tasks:
+        return tasks
+    per_view = -(-n // len(tasks))
+    out = []
+    for t in tasks:
+        k = min(per_view, len(t["folders"]))
+        out += [{**t, "folders": t["folders"][j::k]} for j in range(k)]
+    return out
 
 
 def _mae(truth: np.ndarray, est: np.ndarray, white: float) -> float:
