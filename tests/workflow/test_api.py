@@ -52,8 +52,10 @@ def test_plan_of_objects_built_in_memory_is_printable():
 def test_rectify_is_both_the_facade_function_and_the_subpackage():
     from btfrig.rectify.scan import rectify_scan
 
+    from btfrig import api          # not loaded yet when this test runs first in its worker
+
     assert callable(btfrig.rectify) and btfrig.rectify.scan.rectify_scan is rectify_scan
-    assert set(btfrig.api.__all__) <= set(btfrig.__all__)
+    assert set(api.__all__) <= set(btfrig.__all__)
     for name in btfrig.__all__:
         assert getattr(btfrig, name) is not None
 
