@@ -19,6 +19,7 @@ import argparse
 import importlib
 import json
 import math
+import os
 import signal
 import sys
 import threading
@@ -103,6 +104,28 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         for sig, handler in previous.items():       # in-process callers (tests) get theirs back
             signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
+
+
+def program() -> None:
+    """The ``btfrig`` program (console script, ``python -m btfrig.cli``): :func:`main`, then exit
+    with its code.
+
+    An interrupted run leaves with 130 through ``os._exit`` after the atexit handlers and a flush:
+    CPython ends a process whose KeyboardInterrupt once passed out of an ``exec`` of source text
+    (dataclass and namedtuple creation do that while modules import) by killing itself with SIGINT
+    at exit, even when the program caught the interrupt and made everything safe."""
+    code = main()
+    if code == EXIT_INTERRUPTED:
+        import atexit
+
+        atexit._run_exitfuncs()
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):
+                pass
+        os._exit(code)
+    sys.exit(code)
 
 
 def _run(argv: list[str] | None) -> int:

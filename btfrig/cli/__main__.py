@@ -1,5 +1,3 @@
-import sys
+from btfrig.cli import program
 
-from btfrig.cli import main
-
-sys.exit(main())
+program()
