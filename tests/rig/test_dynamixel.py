@@ -313,13 +313,24 @@ def test_one_read_gives_moving_and_position_and_a_clocked_wait_polls_sparsely():
         s.connect()
         assert s.moving_position() == (0, pytest.approx(s.position(), abs=1e-9))
         s.settle_wait = WallClock()
-        before = b.stats["transactions"]
+        polls: list[float] = []                              # when each poll was made
+        read = s.moving_position
+
+        def timed_read():
+            polls.append(time.monotonic())
+            return read()
+
+        s.moving_position = timed_read
         t0 = time.monotonic()
         expected = s.start_move(40.0)                        # 30 deg: a 1 s triangle
         s.wait(40.0, 5.0, expected_s=expected, started=t0)
-        n, wall = b.stats["transactions"] - before, time.monotonic() - t0
+        wall = time.monotonic() - t0
         assert emu.angle_deg(1) == pytest.approx(40.0, abs=0.05)
-        assert n <= 0.95 * expected / 0.1 + 10, n            # the goal write, sparse polls, a few fast ones
+        # sparse (every 100 ms) until shortly before the planned end; the fast polls after it, as
+        # many as the end takes to be seen, depend on the host's load
+        early = [t for t in polls if t - t0 < 0.9 * expected]
+        assert len(early) <= 0.9 * expected / 0.1 + 2, (len(early), [round(t - t0, 3) for t in polls])
+        assert len(polls) < 0.5 * expected / CFG.servos.poll_interval_s, len(polls)   # a bare sleep: every poll
         assert expected <= wall < expected + 0.3             # (a loaded host answers late)
     finally:
         b.close()
