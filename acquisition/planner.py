@@ -94,6 +94,10 @@ class Plan:
     solver: dict = field(default_factory=dict)
     timing: dict = field(default_factory=dict)
     phases_s: dict = field(default_factory=dict)
+    #: which kinematics the joint targets aim through: ``{"model": "nominal"}`` (the rig config)
+    #: or a calibrated geometry (its parameters, the calibration's sha256, the views' planned
+    #: residuals); see :func:`plan_scan`
+    kinematics: dict = field(default_factory=lambda: {"model": "nominal"})
 
     @property
     def steps(self) -> list[Step]:
@@ -141,6 +145,7 @@ class Plan:
             "planning_phases_s": {k: round(v, 4) for k, v in self.phases_s.items()},
             "solver": self.solver,
             "estimated_bytes": self.estimated_bytes,
+            "kinematics": self.kinematics,
         }
 
 
@@ -328,7 +333,7 @@ def plan_scan(kin, steps: list[Step], bracket_s: list[float], timing: CaptureTim
     phases["solve"] = time.process_time() - t1
     t1 = time.process_time()
     seq, cfg = _step_sequence(nodes, best.order, best.configs)
-    _verify(kin, steps, seq, cfg)
+    ev, el = _verify(kin, steps, seq, cfg)
     mot, st = _moves(m, g.home, cfg)
     est, br = timeline(mot, st, timing, bracket_s)
     serial, _ = timeline(mot, st, timing, bracket_s, overlap=False)
@@ -359,6 +364,7 @@ def plan_scan(kin, steps: list[Step], bracket_s: list[float], timing: CaptureTim
                         "light_s": timing.light_s, "camera_buffers": timing.camera_buffers,
                         "overlap": timing.overlap})
     plan.phases_s = phases
+    plan.kinematics = aim_record(kin, ev, el)
     plan.planning_s = time.perf_counter() - t0
     phases["total_cpu"] = time.process_time() - c0
     return plan
@@ -384,14 +390,28 @@ def _bounds(g, nodes, n_steps: int, timing: CaptureTiming, bracket_s) -> dict[st
     return out
 
 
-def _verify(kin, steps, seq, cfg) -> None:
+def aim_record(kin, view_err: np.ndarray, light_err: np.ndarray) -> dict:
+    """What a plan records of the kinematics its joint targets aim through: the nominal model, or
+    the calibrated geometry with the view error it cannot aim away (``aim_floor_deg``) and the
+    planned steps' largest view / light errors under it (the light's elevation is the LED's)."""
+    if getattr(kin, "geometry", None) is None:
+        return {"model": "nominal"}
+    out = {"model": "calibrated", "geometry": kin.geometry.as_dict(), "aim_floor_deg": round(kin.aim_floor_deg, 5)}
+    if len(view_err):
+        out.update(view_error_deg_max=round(float(np.max(view_err)), 5),
+                   light_error_deg_max=round(float(np.max(light_err)), 5))
+    return out
+
+
+def _verify(kin, steps, seq, cfg) -> tuple[np.ndarray, np.ndarray]:
     """Every planned configuration produces its step's directions within the rig's tolerances,
     with the LED the executor will switch on (the nearest one at that pose) and inside the joint
-    limits; a failure here is a planner bug, reported as such."""
+    limits; a failure here is a planner bug, reported as such. Returns each step's view and light
+    errors (degrees)."""
     from btfrig.rig.ik import _angle, _sph, forward_dirs
 
     if not seq:
-        return
+        return np.zeros(0), np.zeros(0)
     k = kin.k
     V = np.array([[steps[s].view.theta_deg, steps[s].view.phi_deg] for s in seq])
     L = np.array([[steps[s].light.theta_deg, steps[s].light.phi_deg] for s in seq])
@@ -402,8 +422,9 @@ def _verify(kin, steps, seq, cfg) -> None:
         ev = _angle(v_s, _sph(V[:, 0], V[:, 1])) if ev is None else ev
         el = np.minimum(el, _angle(l_s, _sph(L[:, 0], L[:, 1])))
     lim = np.all((cfg >= kin.motion.lo - 1e-6) & (cfg <= kin.motion.hi + 1e-6), axis=1)
-    bad = np.flatnonzero((ev > k.view_tolerance_deg + 1e-9) | (el > k.light_tolerance_deg + 1e-9) | ~lim)
+    bad = np.flatnonzero((ev > kin.view_tolerance_deg + 1e-9) | (el > k.light_tolerance_deg + 1e-9) | ~lim)
     if len(bad):
         i = int(bad[0])
         raise AssertionError(f"planner: step {steps[seq[i]].index} planned at {cfg[i].tolist()} misses its "
                              f"directions (view {ev[i]:.4f} deg, light {el[i]:.4f} deg off) or a limit")
+    return ev, el

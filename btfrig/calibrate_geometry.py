@@ -41,3 +41,23 @@ def scan_geometry(folder, calib: dict | None, rig_cfg):
 
         return oracle_geometry(validate_config(man["scene"], Scene, folder.manifest_path), rig_cfg)
     return None
+
+
+def aim_geometry(rig_cfg, calibration: dict | None, scene=None):
+    """(geometry, record) a scan's joint targets are planned through, for its calibration entry
+    (:func:`btfrig.calibrate.scan_calibration`): the calibration folder's ``geometry.json``
+    (record: the folder and its ``calibration.json`` sha256), with the oracle the scene's true
+    geometry, otherwise the nominal model (geometry None; the record says why)."""
+    topo = rig_cfg.kinematics.topology
+    if topo != "gantry-turntable-arcs":
+        return None, {"model": "nominal", "reason": f"no calibrated geometry for the {topo} topology"}
+    if not calibration or not (calibration.get("path") or calibration.get("oracle")):
+        return None, {"model": "nominal", "reason": "no rig calibration"}
+    if calibration.get("oracle"):
+        if scene is None:
+            return None, {"model": "nominal", "reason": "an oracle calibration without a simulated scene"}
+        return oracle_geometry(scene, rig_cfg), {"source": "oracle: the scene's true rig geometry"}
+    g = load_geometry(calibration["path"])
+    if g is None:
+        return None, {"model": "nominal", "reason": f"the calibration {calibration['path']} has no {GEOMETRY_FILE}"}
+    return g, {"calibration": calibration["path"], "calibration_sha256": calibration.get("sha256")}

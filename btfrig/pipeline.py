@@ -188,10 +188,14 @@ def steps_of(folder: ScanFolder):
 
 
 def plan_schedule(rig: "RigConfig", schedule: Schedule, timing: "TimingSpec | None" = None, *,
-                  budget_s: float = 3.0, scene: "Scene | None" = None, seed: int = 0) -> "Plan":
+                  budget_s: float = 3.0, scene: "Scene | None" = None, seed: int = 0,
+                  geometry=None, aim: dict | None = None) -> "Plan":
     """Plan a schedule's scan on a rig (kinematics + motion model) without touching any device:
     the time-optimal step order, the estimated night and the unreachable steps. With a scene the
-    plan also estimates the bytes the scan writes."""
+    plan also estimates the bytes the scan writes. With a calibrated ``geometry``
+    (:class:`~btfrig.rig.kinematics.RigGeometry`) the joint targets aim the rig as calibrated;
+    ``aim`` (where the geometry came from: :func:`btfrig.calibrate_geometry.aim_geometry`) goes
+    into the plan's ``kinematics`` record."""
     from btfrig.acquisition.planner import plan_scan
     from btfrig.job import TimingSpec
     from btfrig.rig.kinematics import Kinematics
@@ -202,7 +206,9 @@ def plan_schedule(rig: "RigConfig", schedule: Schedule, timing: "TimingSpec | No
     if rig.kinematics.topology == "dome":
         plan = _plan_dome(rig, schedule, capture)
     else:
-        plan = plan_scan(Kinematics(rig), schedule.steps(), bracket, capture, budget_s, seed=seed)
+        plan = plan_scan(Kinematics(rig, geometry), schedule.steps(), bracket, capture, budget_s, seed=seed)
+    if aim:
+        plan.kinematics.update(aim)
     if scene is not None:
         w, h = scene.camera.image_size
         plan.estimated_bytes = len(plan.order) * step_bytes_upper_bound(w, h, len(bracket))
@@ -219,11 +225,16 @@ def _plan_dome(rig: "RigConfig", schedule: Schedule, capture):
     return plan_dome(DomeKinematics(rig), schedule.steps(), list(schedule.exposure.bracket_s), capture)
 
 
-def plan_job(job: "Job", budget_s: float | None = None) -> "Plan":
-    """Plan a job's scan on its rig; ``budget_s`` overrides the job's ``executor.plan_budget_s``."""
+def plan_job(job: "Job", budget_s: float | None = None, calibration: dict | None = None) -> "Plan":
+    """Plan a job's scan on its rig; ``budget_s`` overrides the job's ``executor.plan_budget_s``.
+    With a ``calibration`` entry (:func:`btfrig.calibrate.scan_calibration`) whose folder holds a
+    rig geometry (or the oracle's), the joint targets aim through the calibrated kinematics."""
+    from btfrig.calibrate_geometry import aim_geometry
+
     budget = job.executor.plan_budget_s if budget_s is None else budget_s
+    geometry, aim = aim_geometry(job.rig, calibration, job.scene)
     return plan_schedule(job.rig, job.schedule, job.timing, budget_s=budget, scene=job.scene,
-                         seed=job.executor.plan_seed)
+                         seed=job.executor.plan_seed, geometry=geometry, aim=aim)
 
 
 class UnreachableSteps(InputError):
@@ -271,12 +282,13 @@ def create_scan_from_job(out: Path, job: "Job", skip_unreachable: bool = False,
     """Plan the job and create its scan folder (see :func:`create_planned_scan`); the job's
     ``executor.skip_unreachable`` counts as ``skip_unreachable``. A simulated job's scan is
     rectified with the calibration folder ``calib`` (or the job's ``calibration``), or, with
-    ``oracle``, with the simulator's truth (comparisons); see :func:`btfrig.calibrate.scan_calibration`."""
+    ``oracle``, with the simulator's truth (comparisons); see :func:`btfrig.calibrate.scan_calibration`.
+    Its joint targets aim through that calibration's rig geometry (the plan's ``kinematics``)."""
     from btfrig.calibrate import scan_calibration
 
     calibration, camera = scan_calibration(job, calib, oracle)
     return create_planned_scan(
-        out, plan_job(job, budget_s), job.schedule, job.rig, scene=job.scene,
+        out, plan_job(job, budget_s, calibration), job.schedule, job.rig, scene=job.scene,
         skip_unreachable=skip_unreachable or job.executor.skip_unreachable, what=str(job.path),
         executor=job.executor.model_dump(mode="json"), time_scale=job.executor.time_scale,
         rig_path=str(job.rig_path), schedule_path=str(job.schedule_path),
@@ -284,6 +296,50 @@ def create_scan_from_job(out: Path, job: "Job", skip_unreachable: bool = False,
         board=job.board, sample_size_mm=job.sample_size_mm, camera_model=camera,
         noise_model=job.noise.model_dump() if job.noise else None, timing=job.timing.model_dump(mode="json"),
         calibration=calibration)
+
+
+class CalibrationMismatch(InputError):
+    """A scan resumed under another calibration than the one its joint targets aim through."""
+
+
+def check_aim(folder: ScanFolder, calib: Path | None = None, notes: list[str] | None = None) -> dict:
+    """The kinematics a scan's joint targets were planned through (the plan's ``kinematics``
+    record), checked before a capture resumes: a calibration ``calib`` named for the resume must
+    be that one (its ``calibration.json`` sha256), and the calibration folder the plan names must
+    still be the one it was (a folder solved again in place is another calibration). A folder that
+    is gone is noted (the planned joints are in the manifest; rectifying will need it) and the
+    capture goes on. Raises :class:`CalibrationMismatch` otherwise."""
+    from btfrig.core.io import sha256_file
+    from btfrig.formats.calib import INDEX, reference
+
+    man = folder.manifest()
+    aim = (man.get("plan") or {}).get("kinematics") or {"model": "nominal"}
+    want = aim.get("calibration_sha256")
+    planned = (f"the calibration {aim.get('calibration')} (calibration.json sha256 {want[:12]}...)" if want
+               else f"the {aim.get('model', 'nominal')} kinematics")
+    recorded = (man.get("calibration") or {}).get("sha256")
+    if want and recorded != want:
+        raise CalibrationMismatch(f"{folder.manifest_path}: the plan's joint targets aim through {planned}, but the "
+                                  f"manifest's calibration is another (sha256 {str(recorded)[:12]}...)")
+    if calib is not None:
+        ref = reference(calib)
+        if ref["sha256"] != want:
+            raise CalibrationMismatch(
+                f"{folder.root}: the scan's joint targets were planned through {planned}; {ref['path']} is another "
+                f"calibration (sha256 {ref['sha256'][:12]}...): resuming with it would mix two aims in one scan. "
+                "Resume without --calib (the scan keeps its own), or start a new scan with --calib")
+    if want:
+        index = Path(aim.get("calibration", "")) / INDEX
+        if not index.is_file():
+            if notes is not None:
+                notes.append(f"the calibration {aim.get('calibration')} the scan was planned through is gone; the "
+                             "capture goes on at its planned joints (rectifying needs that calibration)")
+        elif sha256_file(index) != want:
+            raise CalibrationMismatch(
+                f"{folder.root}: the scan's joint targets were planned through {planned}, but {index} has changed "
+                f"since (sha256 {sha256_file(index)[:12]}...): the rig's calibration was solved again in place. "
+                "Restore that calibration to resume, or start a new scan")
+    return aim
 
 
 @contextmanager
@@ -323,9 +379,11 @@ def scan_locks(folder: ScanFolder) -> list:
 
 
 def scan(folder: ScanFolder, progress: bool = True, notes: list[str] | None = None) -> ScanSummary:
-    """Capture every step of the folder's schedule that is not already complete."""
+    """Capture every step of the folder's schedule that is not already complete (a resume first
+    checks that the calibration its joint targets aim through is unchanged: :func:`check_aim`)."""
     steps, sch = steps_of(folder)
     man = folder.manifest()
+    aim = check_aim(folder, notes=notes)
     from btfrig.job import ExecutorSpec
 
     # the manifest's executor section, checked like the job file it came from (older folders
@@ -350,6 +408,8 @@ def scan(folder: ScanFolder, progress: bool = True, notes: list[str] | None = No
             try:
                 rig.connect()
                 rig.home()
+                ScanLog(folder.log_path)("kinematics", model=aim.get("model", "nominal"),
+                                         calibration_sha256=aim.get("calibration_sha256"))
                 with progress_bar(len(steps), "scan", progress) as advance:
                     if _is_dome(man):
                         return _run_dome(rig, folder, steps, sch, man, ex, advance, noise)

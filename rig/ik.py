@@ -81,24 +81,39 @@ def _frame(u: np.ndarray, w: np.ndarray) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------- forward model
+def _rotation(kin, J: dict) -> np.ndarray:
+    """(M, 3, 3) sample -> rig rotations of :meth:`rig.kinematics.Kinematics.sample_rotation`."""
+    g = kin.geometry
+    if kin.topology == "gantry-turntable-arcs":
+        if g is not None:
+            return kin.tilt_matrix[None] @ _rz(J["turntable"] + g.turntable_zero_deg)
+        return _rz(J["turntable"])
+    if kin.topology == "bonn03":
+        return _rz(J["yaw"]) @ _ry(J["tilt"]) @ _rz(J["spin"])
+    return _ry(J["tilt"]) @ _rz(J["pan"])
+
+
 def forward_dirs(kin, joints: np.ndarray, led: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(view unit, light unit) in the sample frame and (camera, light) in the rig frame for joint
-    rows ``joints`` (M, J) (NaN read as 0: such joints do not affect the directions) and LEDs."""
+    rows ``joints`` (M, J) (NaN read as 0: such joints do not affect the directions) and LEDs;
+    through the kinematics' calibrated geometry when it has one (as
+    :meth:`rig.kinematics.Kinematics.forward`)."""
     names = list(kin.specs)
     J = {n: np.nan_to_num(joints[:, i]) for i, n in enumerate(names)}
     k = kin.k
+    g = kin.geometry
     M = len(joints)
-    if kin.topology == "gantry-turntable-arcs":
-        R = _rz(J["turntable"])
-    elif kin.topology == "bonn03":
-        R = _rz(J["yaw"]) @ _ry(J["tilt"]) @ _rz(J["spin"])
-    else:
-        R = _ry(J["tilt"]) @ _rz(J["pan"])
+    R = _rotation(kin, J)
     if kin.topology == "yale03":
         cam = np.tile([0.0, 0.0, 1.0], (M, 1))
     else:
-        c = J["camera"] / k.rail_radius_mm
+        x = J["camera"] + (g.camera_zero_mm if g is not None else 0.0)
+        c = x / kin.rail_radius
         cam = np.stack([np.sin(c), np.zeros(M), np.cos(c)], axis=-1)
+        if g is not None and g.camera_distance_mm is not None:
+            off = np.array([g.axis_offset_mm[0], -g.camera_offset_y_mm, g.axis_offset_mm[1]])
+            cam = g.camera_distance_mm * cam - off - R @ np.array([g.sample_offset_mm[0], g.sample_offset_mm[1], 0.0])
+            cam = cam / np.linalg.norm(cam, axis=-1, keepdims=True)
     if kin.topology == "bonn03":
         lig = np.tile(_sph(k.light_theta_deg, k.light_phi_deg), (M, 1))
     elif kin.topology == "yale03":
@@ -112,9 +127,56 @@ def forward_dirs(kin, joints: np.ndarray, led: np.ndarray) -> tuple[np.ndarray, 
                 continue
             elev[m] = np.asarray(arc.elevations_deg)[led[m, 1]]
             az[m] = arc.azimuth_deg + (J[arc.joint][m] if arc.joint else 0.0)
+            if g is not None:
+                az[m] += g.arc_azimuth_deg.get(arc.index, 0.0)
         lig = _sph(elev, az)
     Rt = np.swapaxes(R, -1, -2)
     return np.einsum("mij,mj->mi", Rt, cam), np.einsum("mij,mj->mi", Rt, lig), cam, lig
+
+
+def refine_rows(kin, joints: np.ndarray, led: np.ndarray, views: np.ndarray, pole: np.ndarray) -> np.ndarray:
+    """Joint rows of the nominal model -> the rows that aim the kinematics' calibrated geometry
+    (default topology) at the same targets.
+
+    The view (unit vectors ``views``, (M, 3)) by Gauss-Newton on the camera and turntable joints
+    (the turntable kept where it is on the ``pole`` rows, where it is free); a rotating arc then
+    turns by the turntable's correction plus the turntable's zero, minus the arc's azimuth offset,
+    so that the light keeps its nominal azimuth on the sample (a fixed arc's view-pole row: the
+    turntable takes that instead). The light's elevation is the LED's and is not aimed: steps that
+    share a pose in the nominal plan (one view, several LEDs of an arc) share it here too."""
+    g = kin.geometry
+    if g is None or len(joints) == 0:
+        return joints
+    names = list(kin.specs)
+    ic, it = names.index("camera"), names.index("turntable")
+    q = joints.copy()
+    h = np.array([1e-3 * kin.rail_radius / 57.3, 1e-3])
+    for _ in range(8):
+        v = forward_dirs(kin, q, led)[0]
+        r = v - views
+        if np.max(np.abs(r)) < 1e-12:
+            break
+        cols = []
+        for j, hj in zip((ic, it), h):
+            dq = q.copy()
+            dq[:, j] += hj
+            cols.append((forward_dirs(kin, dq, led)[0] - v) / hj)
+        cols[1][pole] = 0.0
+        Jm = np.stack(cols, axis=-1)                                  # (M, 3, 2)
+        step = np.einsum("mij,mj->mi", np.linalg.pinv(Jm, rcond=1e-10), r)
+        q[:, ic] -= step[:, 0]
+        q[:, it] -= step[:, 1]
+    tz = g.turntable_zero_deg
+    for arc in kin.k.arcs:
+        m = led[:, 0] == arc.index
+        off = g.arc_azimuth_deg.get(arc.index, 0.0)
+        if arc.joint is not None:
+            ia = names.index(arc.joint)
+            q[m, ia] = joints[m, ia] + (q[m, it] - joints[m, it]) + tz - off
+        else:
+            f = m & pole
+            q[f, it] = joints[f, it] + off - tz
+    return q
 
 
 # ---------------------------------------------------------------------------- base solutions
@@ -316,8 +378,10 @@ def solve_candidates(kin, views: np.ndarray, lights: np.ndarray, motion) -> Cand
     step, jts, led, coef = step[keep], jts[keep], led[keep], coef[keep]
     # the forward model, tolerances and the camera/lamp separation, as the scalar inverse checks them
     if len(step):
+        if kin.geometry is not None:      # aim the rig as calibrated (the view exact where reachable)
+            jts = refine_rows(kin, jts, led, _sph(vt[step], vp[step]), vt[step] < _POLE_DEG)
         v_s, l_s, cam, lig = forward_dirs(kin, jts, led)
-        ok = (_angle(v_s, _sph(vt[step], vp[step])) <= k.view_tolerance_deg)
+        ok = (_angle(v_s, _sph(vt[step], vp[step])) <= kin.view_tolerance_deg)
         ok &= (_angle(l_s, _sph(lt[step], lp[step])) <= k.light_tolerance_deg)
         ok &= (_angle(cam, lig) >= k.min_separation_deg)
         ok &= np.all(np.isfinite(v_s), axis=1)

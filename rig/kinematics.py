@@ -205,13 +205,20 @@ class Kinematics:
             raise InputError(f"rig {cfg.name!r}: a calibrated geometry applies to the gantry-turntable-arcs topology, "
                              f"not {self.topology}")
         g = self.geometry or RigGeometry()
-        self._radius = g.rail_radius_mm or self.k.rail_radius_mm
-        self._tilt = rot_y(g.tilt_y_deg) @ rot_x(g.tilt_x_deg)
+        self.rail_radius: float = g.rail_radius_mm or self.k.rail_radius_mm
+        self.tilt_matrix = rot_y(g.tilt_y_deg) @ rot_x(g.tilt_x_deg)
+        self._floor: float | None = None
         self.specs: dict[str, JointSpec] = cfg.joints()
         self.arcs = {a.index: a for a in self.k.arcs}
         self.motion = RigMotion.from_config(cfg, {n for n in self.specs if self.is_periodic(n)})
 
     # ------------------------------------------------------------------ helpers
+    @property
+    def view_tolerance_deg(self) -> float:
+        """The view tolerance the inverse and the planner accept: the config's, plus the
+        calibrated geometry's :attr:`aim_floor_deg`."""
+        return self.k.view_tolerance_deg + self.aim_floor_deg
+
     def home_joints(self) -> dict[str, float]:
         return {n: s.home for n, s in self.specs.items()}
 
@@ -221,14 +228,14 @@ class Kinematics:
     def _rail_dir(self, x_mm: float) -> np.ndarray:
         if self.geometry is not None:
             x_mm = x_mm + self.geometry.camera_zero_mm
-        c = x_mm / self._radius
+        c = x_mm / self.rail_radius
         return np.array([math.sin(c), 0.0, math.cos(c)])
 
     def sample_rotation(self, j: dict[str, float]) -> np.ndarray:
         """Rotation sample frame -> rig frame for joint positions ``j``."""
         if self.topology == "gantry-turntable-arcs":
             if self.geometry is not None:
-                return self._tilt @ rot_z(j["turntable"] + self.geometry.turntable_zero_deg)
+                return self.tilt_matrix @ rot_z(j["turntable"] + self.geometry.turntable_zero_deg)
             return rot_z(j["turntable"])
         if self.topology == "bonn03":
             return rot_z(j["yaw"]) @ rot_y(j["tilt"]) @ rot_z(j["spin"])
@@ -345,8 +352,8 @@ class Kinematics:
         v_got, l_got = self.forward(out, led)
         ev = angle_between(v_got.unit(), vs)
         el = angle_between(l_got.unit(), ls)
-        if ev > self.k.view_tolerance_deg:
-            reasons.append(f"view error {ev:.3f} deg > tolerance {self.k.view_tolerance_deg}")
+        if ev > self.view_tolerance_deg:
+            reasons.append(f"view error {ev:.3f} deg > tolerance {self.view_tolerance_deg:.3f}")
             return None
         if el > self.k.light_tolerance_deg:
             reasons.append(f"nearest LED (arc {led.arc}, index {led.index}) is {el:.2f} deg off > tolerance "
@@ -361,32 +368,38 @@ class Kinematics:
         return Pose(out, led, v_got, l_got, ev, el, t, [note] if note else [])
 
     def _refine(self, joints: dict[str, float], led: Led, vs: np.ndarray, ls: np.ndarray) -> dict[str, float]:
-        """Gauss-Newton on the camera, turntable (and rotating arc) joints from a nominal candidate
-        so that the calibrated forward model gives ``vs`` (and ``ls``); the corrections are small
-        (a calibrated rig is near its nominal geometry), so a few steps converge."""
-        arc = self.arcs[led.arc]
-        names = ["camera", "turntable"] + ([arc.joint] if arc.joint else [])
-        q = np.array([joints[n] for n in names], float)
-        steps = np.array([1e-3 * self._radius / 57.3, 1e-3, 1e-3][:len(names)])
+        """The joints that aim the calibrated geometry at ``vs`` from a nominal candidate: the
+        planner's rule (:func:`rig.ik.refine_rows`) on one row."""
+        from btfrig.rig.ik import refine_rows
 
-        def resid(x):
-            j = dict(joints, **dict(zip(names, x)))
-            v, l_ = self.forward(j, led)
-            r = [v.unit() - vs]
-            if arc.joint:            # the view first; the LED's elevation is what the arc has
-                r.append(1e-3 * (l_.unit() - ls))
-            return np.concatenate(r)
+        names = list(self.specs)
+        q = np.array([[joints[n] for n in names]], float)
+        pole = np.array([np.linalg.norm(vs[:2]) < 1e-6])
+        out = refine_rows(self, q, np.array([[led.arc, led.index]]), vs[None, :], pole)[0]
+        return {n: float(v) for n, v in zip(names, out)}
 
-        pole = np.linalg.norm(vs[:2]) < 1e-6
-        for _ in range(6):
-            r = resid(q)
-            if np.max(np.abs(r)) < 1e-11:
-                break
-            J = np.column_stack([(resid(q + np.eye(len(q))[k] * steps[k]) - r) / steps[k] for k in range(len(q))])
-            if pole:                 # the turntable is free at the view pole: keep it (the arc takes phi)
-                J[:, 1] = 0.0
-            q = q - np.linalg.lstsq(J, r, rcond=1e-10)[0]
-        return dict(joints, **{n: float(v) for n, v in zip(names, q)})
+    @property
+    def aim_floor_deg(self) -> float:
+        """The view error a calibrated rig cannot aim away: the turntable axis tipped across the
+        camera rail's plane keeps the camera that far off the sample's normal at best (the view
+        pole; directions that close to the pole likewise). Added to ``view_tolerance_deg`` when
+        the inverse and the planner accept a calibrated solution; 0 for the nominal model."""
+        if self.geometry is None:
+            return 0.0
+        if self._floor is None:
+            from btfrig.rig.ik import forward_dirs
+
+            names = list(self.specs)
+            xs = np.linspace(-4.0, 4.0, 8001) * self.rail_radius / 57.29577951308232
+            worst = 0.0
+            for psi in np.arange(0.0, 360.0, 45.0):
+                q = np.zeros((len(xs), len(names)))
+                q[:, names.index("camera")] = xs
+                q[:, names.index("turntable")] = psi
+                v = forward_dirs(self, q, np.tile([self.k.arcs[0].index, 0], (len(xs), 1)))[0]
+                worst = max(worst, float(np.degrees(np.arccos(np.clip(v[:, 2], -1.0, 1.0))).min()))
+            self._floor = worst
+        return self._floor
 
     def is_periodic(self, name: str) -> bool:
         """Whether joint ``name`` turns about a full circle, so that targets 360 degrees apart are

@@ -72,7 +72,13 @@ def cmd_plan(args) -> int:
     from btfrig.job import load_job
 
     job = load_job(args.job)
-    plan = pipeline.plan_job(job, args.plan_budget)
+    calibration = None
+    calib = Path(args.calib) if args.calib else job.calibration_path
+    if calib is not None:
+        from btfrig.formats.calib import reference
+
+        calibration = reference(calib)
+    plan = pipeline.plan_job(job, args.plan_budget, calibration)
     d = plan.summary()
     if args.json:
         if args.steps:
@@ -121,6 +127,14 @@ def cmd_plan(args) -> int:
               f"stopped by {sv['stopped_by']})")
         if sv["stopped_by"] == "wall clock":
             print("  note: the machine was too slow for the budget's work; the order depends on its speed")
+    aim = d.get("kinematics") or {}
+    if aim.get("model") == "calibrated":
+        src = aim.get("calibration") or aim.get("source", "")
+        print(f"joint targets aim through the calibrated rig geometry ({src}): views within "
+              f"{aim.get('view_error_deg_max', 0.0):.3f} deg of the schedule's "
+              f"({aim['aim_floor_deg']:.3f} deg out of the camera's reach at the pole)")
+    elif not dome:
+        print(f"joint targets from the nominal kinematics ({aim.get('reason', 'the rig config')})")
     if d.get("estimated_bytes"):
         print(f"the scan writes about {d['estimated_bytes'] / 1e9:.2f} GB (raw DNG + HDR EXR)")
     if d["unreachable"]:
@@ -144,6 +158,7 @@ def cmd_scan(args) -> int:
         else:
             folder = ScanFolder(Path(args.resume))
             folder.manifest()
+            pipeline.check_aim(folder, Path(args.calib) if args.calib else None)
     else:
         if not (args.job and args.out):
             _err("a new scan needs JOB and --out DIR (or --resume DIR)")
@@ -379,6 +394,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("job", help="scan job TOML (rig, schedule, scene)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--steps", action="store_true", help="with --json: list every step's joints and times")
+    p.add_argument("--calib", metavar="DIR", help="calibration folder whose rig geometry the joint targets aim "
+                                                   "through (default: the job's calibration; none: the nominal model)")
     p.add_argument("--plan-budget", type=float, metavar="S",
                    help="seconds of ordering work (default: the job's executor.plan_budget_s); "
                         "deterministic for a given budget and executor.plan_seed")
