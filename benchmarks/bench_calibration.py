@@ -28,6 +28,11 @@ Figures (``extra`` of each):
   truth (reflectance scale) and the per-image light direction error against the true lit LED; and
   each image's view and light direction in the BTF against the simulator's
   (``truth/captures.jsonl``), with the calibrated geometry and as the rig reported them.
+- ``calibration.aim``: the demo job scanned twice, its joint targets planned through the nominal
+  kinematics and through the calibration's rig geometry: each image's true view and light
+  direction against the schedule's (degrees, RMS and max; views off the pole and at it apart; the
+  light also without the LEDs' mounting errors: the rig as built at the true joints), and each
+  plan's estimated time.
 - ``calibration.geometry``: the geometry solve's time, each kinematic parameter's error against the
   demo scene's deliberate ``rig_errors`` (with the standard deviation the solve reports), each
   board pose's error against the true pose (mm, degrees), and the view directions of the
@@ -309,6 +314,40 @@ def direction_accuracy(folder, btf_path: Path) -> dict:
     return {k: {"rms": float(np.sqrt(np.mean(np.square(a)))), "max": float(np.max(a))} for k, a in e.items()}
 
 
+def aim_accuracy(job, calib: Path, work: Path) -> dict:
+    """The job's scan planned through the nominal kinematics and through the calibration's rig
+    geometry (otherwise the same): each image's true view and lit LED's direction
+    (``truth/captures.jsonl``) against the direction the schedule asked for, in degrees (views off
+    the pole apart: a pole view is out of the rail's reach by the axis tilt; the light also from
+    the rig as built at the true joints with the LEDs where the config puts them, which the aim
+    can correct, unlike their mounting), and each plan's estimated time."""
+    from btfrig import pipeline
+    from btfrig.core.directions import Direction, angle_between
+    from btfrig.rig.kinematics import Kinematics, Led
+
+    built = Kinematics(job.rig, job.scene.rig_errors.geometry(job.rig))     # the rig as built, LEDs as designed
+    out = {}
+    for name, nominal in (("nominal_aim", True), ("calibrated_aim", False)):
+        folder = pipeline.create_scan_from_job(work / name, job, calib=calib, nominal_aim=nominal)
+        pipeline.scan(folder, progress=False)
+        truth = {r["file"]: r for r in map(json.loads, (folder.root / "truth" / "captures.jsonl").read_text().splitlines())}
+        e = {"view": [], "view_off_pole": [], "view_pole": [], "light": [], "light_without_led_mounting": []}
+        for rec in folder.read_journal().records.values():
+            t = truth[next(f.path for f in rec.files if f.path.startswith("raw/")).split("/")[-1]]
+            want_v, want_l = Direction(*rec.view).unit(), Direction(*rec.light).unit()
+            ev = angle_between(Direction(*t["true_view"]).unit(), want_v)
+            e["view"].append(ev)
+            e["view_off_pole" if rec.view[0] > 0 else "view_pole"].append(ev)
+            e["light"].append(angle_between(Direction(*t["true_lights"][0][:2]).unit(), want_l))
+            # the same joints on the rig as built with its LEDs where the config puts them
+            lb = built.forward(dict(t["true_joints"]), Led(*rec.led))[1]
+            e["light_without_led_mounting"].append(angle_between(lb.unit(), want_l))
+        plan = folder.manifest()["plan"]
+        out[name] = {k: {"rms": float(np.sqrt(np.mean(np.square(a)))), "max": float(np.max(a))} for k, a in e.items()}
+        out[name].update(images=len(e["view"]), estimated_s=plan["estimated_s"], kinematics=plan["kinematics"]["model"])
+    return out
+
+
 def scan_variants(job, calib: Path, work: Path) -> tuple[dict, float]:
     """A scan with the calibration, rectified with it and with the other variants."""
     from btfrig import pipeline
@@ -403,6 +442,11 @@ def run(size: str, repeats: int) -> list:
         geos = [geometry_accuracy(job, folder) for _ in range(max(1, repeats))]
         figs.append(Figure("calibration.geometry", f"demo rig, {geos[-1]['views']} board poses of the camera "
                            "calibration, rail and turntable geometry", [g["solve_s"] for g in geos], extra=geos[-1]))
+        t0 = time.perf_counter()
+        aim = aim_accuracy(_job(), folder, tmp / "aim")
+        figs.append(Figure("calibration.aim", "demo job (9 x 9 on the flat scene), planned through the nominal and "
+                           "the calibrated kinematics: true directions against the schedule's (time: both scans)",
+                           [time.perf_counter() - t0], extra=aim))
         for scene in RUN_SCENES[size]:
             sjob = _job(scene, SCAN_SCHEDULE)
             res, t_rect = scan_variants(sjob, folder, tmp / scene)

@@ -149,15 +149,16 @@ def pass_schedule(schedule: Schedule, pairs: list[tuple[int, int]], index: int) 
         "pairs": sorted(pairs), "specular": None, "adaptive": None})
 
 
-def reachable_pairs(rig, schedule: Schedule) -> np.ndarray:
-    """(n_views, n_lights) bool: the domain pairs the rig's kinematics can reach."""
+def reachable_pairs(rig, schedule: Schedule, geometry=None) -> np.ndarray:
+    """(n_views, n_lights) bool: the domain pairs the rig's kinematics (through a calibrated
+    ``geometry``, when given) can reach."""
     from btfrig.acquisition.planner import solve_steps
     from btfrig.acquisition.schedule import full_product
     from btfrig.rig.kinematics import Kinematics
 
     views, lights = schedule.tables()
     steps = full_product(views, lights)
-    cands, _, _ = solve_steps(Kinematics(rig), steps)
+    cands, _, _ = solve_steps(Kinematics(rig, geometry), steps)
     mask = np.zeros((len(views), len(lights)), bool)
     for s in np.flatnonzero(cands.solved()):
         mask[steps[s].view_index, steps[s].light_index] = True
@@ -234,7 +235,10 @@ def run_adaptive(out: Path, job=None, *, progress: bool = True, notes: list[str]
     views, lights = schedule.tables()
     view_dirs = np.array([[d.theta_deg, d.phi_deg] for d in views])
     light_dirs = np.array([[d.theta_deg, d.phi_deg] for d in lights])
-    allowed = reachable_pairs(rig, schedule)
+    from btfrig.calibrate_geometry import aim_geometry
+
+    geometry, aim = aim_geometry(rig, state.get("calibration"), scene)     # every pass aims the same way
+    allowed = reachable_pairs(rig, schedule, geometry)
     done = [AdaptivePass(int(p["index"]), [tuple(x) for x in p["pairs"]], p.get("estimate_max"),
                          p.get("estimate_mean"), p.get("seconds", {})) for p in state.get("passes", [])]
     plans: dict[int, dict] = {}
@@ -250,7 +254,7 @@ def run_adaptive(out: Path, job=None, *, progress: bool = True, notes: list[str]
         if not folder.manifest_path.exists():
             sch = pass_schedule(schedule, pairs, index)
             plan = pipeline.plan_schedule(rig, sch, timing, budget_s=executor.plan_budget_s, scene=scene,
-                                          seed=executor.plan_seed)
+                                          seed=executor.plan_seed, geometry=geometry, aim=aim)
             folder = pipeline.create_planned_scan(
                 folder.root, plan, sch, rig, scene=scene, skip_unreachable=True, what=f"adaptive pass {index}",
                 executor=executor.model_dump(mode="json"), time_scale=executor.time_scale,

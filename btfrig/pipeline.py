@@ -278,17 +278,19 @@ def create_planned_scan(out: Path, plan: "Plan", schedule: Schedule, rig: "RigCo
 
 def create_scan_from_job(out: Path, job: "Job", skip_unreachable: bool = False,
                          budget_s: float | None = None, *, calib: Path | None = None,
-                         oracle: bool = False) -> ScanFolder:
+                         oracle: bool = False, nominal_aim: bool = False) -> ScanFolder:
     """Plan the job and create its scan folder (see :func:`create_planned_scan`); the job's
     ``executor.skip_unreachable`` counts as ``skip_unreachable``. A simulated job's scan is
     rectified with the calibration folder ``calib`` (or the job's ``calibration``), or, with
     ``oracle``, with the simulator's truth (comparisons); see :func:`btfrig.calibrate.scan_calibration`.
-    Its joint targets aim through that calibration's rig geometry (the plan's ``kinematics``)."""
+    Its joint targets aim through that calibration's rig geometry (the plan's ``kinematics``);
+    ``nominal_aim`` plans them with the rig config's nominal model instead (comparisons: the
+    directions are then only recorded, not aimed)."""
     from btfrig.calibrate import scan_calibration
 
     calibration, camera = scan_calibration(job, calib, oracle)
     return create_planned_scan(
-        out, plan_job(job, budget_s, calibration), job.schedule, job.rig, scene=job.scene,
+        out, plan_job(job, budget_s, None if nominal_aim else calibration), job.schedule, job.rig, scene=job.scene,
         skip_unreachable=skip_unreachable or job.executor.skip_unreachable, what=str(job.path),
         executor=job.executor.model_dump(mode="json"), time_scale=job.executor.time_scale,
         rig_path=str(job.rig_path), schedule_path=str(job.schedule_path),
