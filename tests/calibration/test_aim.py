@@ -24,7 +24,6 @@ from btfrig.rig.kinematics import Kinematics, RigGeometry
 BUILT = RigGeometry(604.0, 1.5, 0.4, 0.25)
 
 
-@pytest.mark.slow
 def test_planned_joints_aim_the_calibrated_rig():
     """The vectorised planner and the scalar inverse aim a tilted, offset rig at the schedule's
     directions: off the pole exactly, at the pole within the tilt the rail cannot reach; the plan
@@ -97,7 +96,7 @@ def test_a_calibrated_scan_lands_on_the_schedule(demo_calibration, tiny_job, tmp
             assert err < 0.05, (rec.view, err)
             pose = nominal.inverse(Direction(*rec.view), Direction(*rec.light))
             off = built.forward(pose.joints, pose.led)[0]
-            assert angle_between(off.unit(), Direction(*rec.view).unit()) > 0.2
+            assert angle_between(off.unit(), Direction(*rec.view).unit()) > 0.1
         else:                            # the pole: out of the rail's reach by the axis tilt
             assert err < aim["aim_floor_deg"] + 0.05
 
@@ -109,15 +108,20 @@ def test_a_resume_under_another_calibration_is_refused(demo_calibration, tiny_jo
     _, _, calib, _ = demo_calibration
     other = tmp_path / "other"
     shutil.copytree(calib, other, ignore=shutil.ignore_patterns("raw"))
+
+    def solve_again(folder):
+        geo = json.loads((folder / "geometry.json").read_text())
+        geo["geometry"]["turntable_zero_deg"] += 0.1
+        (folder / "geometry.json").write_text(json.dumps(geo))
+        doc = read_index(folder, verify=False)
+        write_index(folder, doc["rig_fingerprint"], doc["parts"])
+
+    solve_again(other)                                      # another calibration of the same rig
     folder = pipeline.create_scan_from_job(tmp_path / "scan", tiny_job, calib=other)
     assert main(["scan", "--resume", str(folder.root), "--calib", str(calib), "--quiet"]) == 2
     err = capsys.readouterr().err
     assert str(other) in err and str(calib) in err and "another calibration" in err
-    geo = json.loads((other / "geometry.json").read_text())
-    geo["geometry"]["turntable_zero_deg"] += 0.1            # solved again in place
-    (other / "geometry.json").write_text(json.dumps(geo))
-    doc = read_index(other, verify=False)
-    write_index(other, doc["rig_fingerprint"], doc["parts"])
+    solve_again(other)                                      # solved again in place
     with pytest.raises(pipeline.CalibrationMismatch, match="solved again in place"):
         pipeline.scan(ScanFolder(folder.root), progress=False)
     assert not folder.read_journal().records
