@@ -39,7 +39,11 @@ camera angle ``c = (X + camera_zero_mm) / rail_radius_mm``, sample rotation
 ``R = Ry(tilt_y) Rx(tilt_x) Rz(psi + turntable_zero_deg)`` (the turntable's axis tipped by
 ``tilt_x`` about the rig x axis, across the rail's plane, and ``tilt_y`` about y, within it), arc
 azimuths ``azimuth_deg + arc_azimuth_deg[arc]``. The inverse then refines the nominal candidates
-by Gauss-Newton on the joints so that the forward model of the calibrated rig hits the target.
+by Gauss-Newton on the camera and turntable joints so that the calibrated forward model gives the
+target view (:func:`rig.ik.refine_rows`, which the planner applies to every candidate at once); a
+rotating arc follows the turntable's correction, so the light keeps its azimuth on the sample (its
+elevation is the LED's). A view nearer the pole than the axis's tilt across the rail's plane is out
+of the camera's reach: :attr:`Kinematics.aim_floor_deg` widens the view tolerance by that much.
 """
 
 from __future__ import annotations
