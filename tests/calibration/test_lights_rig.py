@@ -81,12 +81,17 @@ def test_every_image_records_its_true_light_direction(white_scan):
     act = np.asarray(root["light_dirs_actual"][...], float)
     caps = [json.loads(s) for s in (white_scan.root / "truth" / "captures.jsonl").read_text().splitlines() if s]
     recs = {(int(r["view_index"]), int(r["light_index"])): r for r in white_scan.read_journal().records.values()}
+    reported = []
     for p in image_poses(caps):
         v, l = p["view_index"], p["light_index"]
         true = Direction(*p["true_lights"][0][:2]).unit()
-        assert angle_between(Direction(*act[v, l]).unit(), true) < 0.1, (v, l)
-        # the rig's own report (its kinematics) is off by the LED's mounting error
-        assert angle_between(Direction(*recs[(v, l)]["light_actual"]).unit(), true) > 0.25, (v, l)
+        calibrated = angle_between(Direction(*act[v, l]).unit(), true)
+        assert calibrated < 0.1, (v, l)
+        # the rig's own report (its kinematics) is off by the LED's mounting error and the rig's
+        # geometry, which partly cancel at some poses (which depends on the planned joints)
+        reported.append(angle_between(Direction(*recs[(v, l)]["light_actual"]).unit(), true))
+        assert reported[-1] > calibrated + 0.05, (v, l)
+    assert max(reported) > 0.25
 
 
 def test_the_fingerprint_is_the_rigs_not_the_samples():
