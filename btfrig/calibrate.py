@@ -159,7 +159,7 @@ def oracle_camera(scene):
 
 #: Bumped whenever what a calibration folder holds, or how it is solved, changes: an older folder is
 #: then not reused for an unchanged rig.
-CALIBRATION_RECIPE = 4
+CALIBRATION_RECIPE = 5
 
 #: Effects that act on the sample's material or relief only: a calibration photographs its own
 #: targets in the sample's place, so they do not change what it measures.
@@ -209,9 +209,17 @@ def calibrate_rig(job, root: Path, *, progress: bool = True, lensmodel: str = DE
 
     white_s = {(w["led"].arc, w["led"].index): w["exposure_s"] for w in captures["white"]}
     highlights = capture_highlights(job, folder, white_s, progress)
-    directions = solve_highlights(job, highlights, load_camera(folder), load_radiometry(folder), folder,
-                                  kinematics=kin)
+    camera = load_camera(folder)       # one model: its intrinsics covariance is computed once
+    directions = solve_highlights(job, highlights, camera, load_radiometry(folder), folder, kinematics=kin)
     table = load_light_directions(folder)
+    needed = [led for led in kin.leds() if table is None or (led.arc, led.index) not in table.offsets]
+    if needed and table is not None:
+        # the LEDs the tile cannot give (the zenith LED, LEDs near grazing), from a mirror ball
+        from btfrig.calibrate_lights import capture_ball, solve_ball
+
+        ball = capture_ball(job, folder, needed, set(table.offsets), white_s, progress)
+        directions = solve_ball(job, ball, camera, load_radiometry(folder), folder, kinematics=kin)
+        table = load_light_directions(folder)
     if table is not None:      # the LEDs' intensities again, at their calibrated incidence
         parts.update(solve_radiometry(job, captures, load_camera(folder), folder, light_dirs=table, kinematics=kin))
     parts["lights"].update(directions)

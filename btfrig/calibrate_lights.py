@@ -157,6 +157,23 @@ def _centre_cov(rt: np.ndarray, cov_rt: np.ndarray, eps: float = 1e-6) -> np.nda
     return J @ cov_rt @ J.T
 
 
+def pose_covariance(camera, pose, det) -> np.ndarray:
+    """The covariance of a board pose: its fit's (the corners' noise) plus the camera model's own
+    uncertainty propagated through the fit (:func:`btfrig.calibration.pose.camera_pose_covariance`;
+    a camera model without optimisation inputs is taken as exact). The camera's part matters for
+    the nearly fronto-parallel views of the highlights: 0.012 px of projection uncertainty tilt
+    such a pose by a few hundredths of a degree, as much as the fit's own uncertainty."""
+    from btfrig.calibration.pose import camera_pose_covariance
+    from btfrig.rectify.pose import board_points
+
+    cov = np.array(pose.fit.cov_rt, float)
+    if not camera.has_uncertainty:
+        return cov
+    dropped = {tag for _, tag, _ in pose.rejected}
+    used = [t for t in det.used if t.tag_id not in dropped]
+    return cov + camera_pose_covariance(camera, pose.fit.rt, board_points(np.concatenate([t.board_mm for t in used])))
+
+
 def solve_highlights(job, captures: dict, camera, radiometry, out: Path, kinematics=None) -> dict:
     """Every captured LED's direction (sample frame) and mounting offset (rig frame) from
     :func:`capture_highlights`' frames, added to ``out/lights.json`` under ``directions``.
@@ -192,7 +209,7 @@ def solve_highlights(job, captures: dict, camera, radiometry, out: Path, kinemat
             refused.append({"led": list(key), "reason": f"LED {key[0]}/{key[1]}: no pose of the fiducial board "
                                                         f"in its highlight view ({exc})"})
             continue
-        rt, cov = pose.fit.rt, pose.fit.cov_rt
+        rt, cov = pose.fit.rt, pose_covariance(camera, pose, det)
         R = cv2.Rodrigues(np.asarray(rt[:3], float))[0]
         C = -R.T @ np.asarray(rt[3:], float)
         hl = flat(shot["highlight"])
@@ -225,8 +242,8 @@ def solve_highlights(job, captures: dict, camera, radiometry, out: Path, kinemat
                "model": "light(joints) = R_sample(joints)^T sph(elevation + elevation_offset, azimuth + "
                         "azimuth_offset), (elevation, azimuth) the rig kinematics' (rig/kinematics.py "
                         "light_rig); offsets from the glossy tile's highlights (calibration/lightdirs.py); "
-                        "stdev_deg: the fit, the LED distance and the fiducial pose, the camera model taken "
-                        "as exact"}
+                        "stdev_deg: the fit, the LED distance and the fiducial pose (its corners' noise and the "
+                        "camera model's uncertainty)"}
     path = out / "lights.json"
     doc = json.loads(path.read_text()) if path.is_file() else {}
     doc["directions"] = section
@@ -234,6 +251,203 @@ def solve_highlights(job, captures: dict, camera, radiometry, out: Path, kinemat
     sds = [e["stdev_deg"] for e in leds]
     return {"directions": len(leds), "directions_refused": len(refused),
             "direction_stdev_deg_max": max(sds) if sds else None}
+
+
+# ------------------------------------------------------------------ the mirror ball
+
+#: The camera's elevation for the mirror ball; the LEDs' arc stands across the camera's plane, so
+#: no LED is within the camera head's shadow and every highlight lies within 45 degrees of the
+#: ball's point facing the camera.
+BALL_VIEW_DEG = 40.0
+#: LEDs measured on the glossy tile that place the ball (its centre), spread over the arc.
+BALL_REFERENCE_ELEVATIONS_DEG = (15.0, 37.5, 60.0)
+
+
+def ball_plan(kin, needed, known) -> tuple[list[dict], list[tuple[object, str]]]:
+    """Mirror-ball captures for the LEDs ``needed`` (those the tile could not give), per arc one
+    pose: the camera at :data:`BALL_VIEW_DEG`, the arc 90 degrees round from it, and the LEDs
+    of that arc in ``known`` (directions from the tile) nearest
+    :data:`BALL_REFERENCE_ELEVATIONS_DEG` as references. Returns ([{joints, references,
+    leds, board_led}], [(led, reason)])."""
+    from btfrig.calibration.capture import pose_lighting
+
+    plans, skipped = [], []
+    home = kin.home_joints()
+    for arc in sorted({led.arc for led in needed}):
+        mine = [led for led in needed if led.arc == arc]
+        on_arc = [led for led in kin.leds() if led.arc == arc]
+        anchor = max(on_arc, key=lambda led: kin.forward(home, led)[1].theta_deg)
+        e = kin.forward(home, anchor)[1].theta_deg
+        pose, reasons = pose_lighting(kin, anchor, [(Direction(BALL_VIEW_DEG, phi), Direction(e, (phi + 90.0) % 360.0))
+                                                    for phi in (0.0, 90.0, 180.0, 270.0)])
+        refs = []
+        cands = [led for led in on_arc if (led.arc, led.index) in known and led not in mine]
+        for target in BALL_REFERENCE_ELEVATIONS_DEG:
+            if cands:
+                best = min(cands, key=lambda led: abs(kin.forward(home, led)[1].theta_deg - target))
+                refs.append(best)
+                cands.remove(best)
+        if pose is None:
+            skipped += [(led, f"LED {led.arc}/{led.index}: the rig cannot take the mirror ball's view "
+                              f"({reasons[0] if reasons else '-'})") for led in mine]
+        elif not refs:
+            skipped += [(led, f"LED {led.arc}/{led.index}: no LED of its arc has a direction from the glossy "
+                              "tile, so nothing places the mirror ball") for led in mine]
+        else:
+            plans.append({"joints": pose.joints, "references": refs, "leds": mine,
+                          "board_led": refs[len(refs) // 2]})
+    return plans, skipped
+
+
+def capture_ball(job, out: Path, needed, known, exposures: dict | None = None, progress: bool = True) -> dict:
+    """The mirror ball (:class:`~btfrig.core.targets.MirrorBallTarget`) in the sample's place under
+    the LEDs ``needed`` and the reference LEDs (:func:`ball_plan`): per pose one board frame (under
+    a reference LED, exposed like the white reference) and one highlight frame per LED, metered
+    on its peak. Frames in memory; raw files under ``out/raw/lights/``."""
+    from btfrig.core.targets import MirrorBallTarget
+    from btfrig.rig.camera import demosaic_linear, saturated_mask
+    from btfrig.rig.kinematics import Kinematics
+    from btfrig.runtime import device_rig, progress_bar
+
+    out = Path(out)
+    kin = Kinematics(job.rig)
+    target = MirrorBallTarget()
+    plans, skipped = ball_plan(kin, needed, known)
+    res: dict = {"target": target, "poses": [], "skipped": [[[led.arc, led.index], why] for led, why in skipped]}
+    if not plans:
+        return res
+    raw = out / "raw" / "lights"
+    raw.mkdir(parents=True, exist_ok=True)
+    exposures = exposures or {}
+    scene = job.scene.for_target(target) if job.scene is not None else None
+    n = sum(1 + len(p["references"]) + len(p["leds"]) for p in plans)
+    with device_rig(job.rig, scene, job.executor.time_scale, str(job.path),
+                    job.timing.model_dump(mode="json")) as rig:
+        try:
+            rig.connect()
+            rig.home()
+            with progress_bar(n, "mirror ball", progress) as advance:
+                for k, plan in enumerate(plans):
+                    axes = dict(rig.move_joints(plan["joints"]))
+                    entry = {"joints": axes, "shots": []}
+                    for led in [plan["board_led"]] + plan["references"] + plan["leds"]:
+                        key = (led.arc, led.index)
+                        lit = rig.light_on(kin.forward(axes, led)[1])
+                        if lit is not None and (lit.arc, lit.index) != key:
+                            res["skipped"].append([list(key), f"LED {key[0]}/{key[1]}: the rig lit LED {lit.arc}/"
+                                                              f"{lit.index} at the mirror ball's view"])
+                            advance()
+                            continue
+                        t0 = float(exposures.get(key, 0.04))
+                        if "board" not in entry:
+                            fb = rig.capture(t0, raw / f"ball{k}-board.dng")
+                            entry.update(board=demosaic_linear(fb) / t0, board_valid=~saturated_mask(fb))
+                            advance()
+                            continue
+                        fh, th = _meter_peak(rig, raw / f"ball{k}-{led.arc}-{led.index:02d}.dng", t0 / HIGHLIGHT_RATIO)
+                        entry["shots"].append({"led": led, "role": "reference" if led in plan["references"] else
+                                               "measure", "highlight": demosaic_linear(fh) / th,
+                                               "saturated": saturated_mask(fh), "exposures_s": [t0, th]})
+                        advance()
+                    res["poses"].append(entry)
+        finally:
+            rig.make_safe()
+            rig.close()
+    return res
+
+
+def solve_ball(job, captures: dict, camera, radiometry, out: Path, kinematics=None) -> dict:
+    """The directions of the LEDs captured on the mirror ball (:func:`capture_ball`): per pose the
+    board's pose, the ball's centre from the reference LEDs (their directions from the tile at the
+    pose's joints, :func:`~btfrig.calibration.lightdirs.locate_ball`), then each LED's direction
+    (:func:`~btfrig.calibration.lightdirs.fit_ball_highlight`) and mounting offset, added to
+    ``out/lights.json`` ``directions`` (the LED leaves ``refused``; the tile's reason stays in its
+    notes). Returns the part's summary."""
+    from btfrig.calibration.lightdirs import ball_stdev_deg, fit_ball_highlight, locate_ball, mounting_offset
+    from btfrig.calibration.pose import PoseError
+    from btfrig.rectify.fiducials import detect_board
+    from btfrig.rectify.pose import fit_pose
+    from btfrig.rig.kinematics import Kinematics
+
+    out = Path(out)
+    kin = kinematics or Kinematics(job.rig)
+    board = job.scene.board if job.scene is not None else job.board
+    table = load_light_directions(out)
+    path = out / "lights.json"
+    doc = json.loads(path.read_text())
+    section = doc["directions"]
+    refused = {tuple(r["led"]): r["reason"] for r in section["refused"]}
+    flat = (lambda img: radiometry.correct_image(img)) if radiometry is not None else (lambda img: img)
+    target = captures["target"]
+    new_refusals = {tuple(k): why for k, why in captures.get("skipped", [])}
+    found, centres = [], []
+    coarse = np.array([[0.0, 0.0]])
+    for entry in captures["poses"]:
+        measure = [sh for sh in entry["shots"] if sh["role"] == "measure"]
+        try:
+            det = detect_board(flat(entry["board"]), board, camera, entry["board_valid"])
+            pose = fit_pose(camera, {(0, 0): det}, coarse)
+        except PoseError as exc:
+            for sh in measure:
+                new_refusals[(sh["led"].arc, sh["led"].index)] = (
+                    f"LED {sh['led'].arc}/{sh['led'].index}: no pose of the fiducial board in the mirror ball's "
+                    f"view ({exc})")
+            continue
+        rt, cov = pose.fit.rt, pose_covariance(camera, pose, det)
+        joints = entry["joints"]
+
+        def fit(shot, ball, **kw):
+            led = shot["led"]
+            lr = radiometry.leds.get((led.arc, led.index)) if radiometry is not None else None
+            return fit_ball_highlight(
+                flat(shot["highlight"]), ~shot["saturated"], camera, rt, ball, kin.forward(joints, led)[1].unit(),
+                (led.arc, led.index), distance_mm=lr.distance_mm if lr is not None else float("inf"),
+                distance_stdev_mm=lr.distance_stdev_mm if lr is not None else float("nan"),
+                cone_m=lr.cone_m if lr is not None and np.isfinite(lr.cone_m) else 0.0,
+                exponent_hint=target.exponent, saturated=shot["saturated"], **kw)
+
+        refs = [(sh, table.direction(kin, joints, sh["led"]), table.stdev_deg.get((sh["led"].arc, sh["led"].index), 0.05))
+                for sh in entry["shots"] if sh["role"] == "reference"]
+        try:
+            ball, ccov, chi, fits = locate_ball(fit, refs, target)
+        except LightDirectionError as exc:
+            for sh in measure:
+                new_refusals[(sh["led"].arc, sh["led"].index)] = f"LED {sh['led'].arc}/{sh['led'].index}: {exc}"
+            continue
+        ccov = ccov * max(chi, 1.0) ** 2
+        ref_fits = [(f, sd) for f, (_, _, sd) in zip(fits, refs)]
+        centres.append({"centre_mm": list(ball.centre_mm), "stdev_mm": np.sqrt(np.diag(ccov)).tolist(),
+                        "references": [[sh["led"].arc, sh["led"].index] for sh, _, _ in refs], "chi": chi})
+        for sh in measure:
+            led = sh["led"]
+            key = (led.arc, led.index)
+            try:
+                f = fit(sh, ball)
+            except LightDirectionError as exc:
+                new_refusals[key] = str(exc)
+                continue
+            f.pose_stdev_deg, centre_sd = ball_stdev_deg(f, ref_fits, ball, rt, cov, ccov)
+            f.stdev_deg = float(np.sqrt(f.fit_stdev_deg ** 2 + f.distance_stdev_deg ** 2 + f.pose_stdev_deg ** 2 +
+                                        centre_sd ** 2))
+            f.notes.append(f"uncertainty: pose {f.pose_stdev_deg:.4f} deg (through the ball's centre), the centre's "
+                           f"own {centre_sd:.4f} deg")
+            de, da = mounting_offset(kin, joints, led, f.direction)
+            d = f.as_dict()
+            if key in refused:
+                d["notes"].append(f"glossy tile: {refused.pop(key)}")
+            d.update({"target": "mirror ball", "elevation_offset_deg": de, "azimuth_offset_deg": da,
+                      "joints": joints, "exposures_s": sh["exposures_s"]})
+            found.append(d)
+    section["leds"] = [e for e in section["leds"] if tuple(e["led"]) not in {tuple(d["led"]) for d in found}] + found
+    for key, why in new_refusals.items():
+        prev = refused.get(key)
+        refused[key] = why if prev is None else f"{prev}; mirror ball: {why}"
+    section["refused"] = [{"led": list(k), "reason": why} for k, why in refused.items()]
+    section["mirror_ball"] = {"target": target.model_dump(mode="json"), "poses": centres}
+    write_json_atomic(path, json.loads(json.dumps(doc, default=float)))
+    sds = [e["stdev_deg"] for e in section["leds"]]
+    return {"directions": len(section["leds"]), "directions_refused": len(section["refused"]),
+            "directions_from_mirror_ball": len(found), "direction_stdev_deg_max": max(sds) if sds else None}
 
 
 def load_light_directions(folder: Path) -> LightDirections | None:

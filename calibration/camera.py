@@ -65,7 +65,7 @@ class CameraModel:
     ``mrcal.cameramodel`` (with its optimisation inputs): see :meth:`from_mrcal`.
     """
 
-    __slots__ = ("_lensmodel", "_intrinsics", "_resolution", "source", "_mrcal_model")
+    __slots__ = ("_lensmodel", "_intrinsics", "_resolution", "source", "_mrcal_model", "_icov")
 
     def __init__(self, lensmodel: str, intrinsics, resolution: tuple[int, int], source: str = "unknown"):
         mrcal = _mrcal()
@@ -92,6 +92,7 @@ class CameraModel:
         self._resolution = (w, h)
         self.source = source
         self._mrcal_model = None
+        self._icov = None
 
     # --- construction -------------------------------------------------------------------------
 
@@ -330,6 +331,45 @@ class CameraModel:
         return self.project(p)
 
     # --- uncertainty --------------------------------------------------------------------------
+
+    def intrinsics_covariance(self) -> np.ndarray:
+        """Covariance (N x N, mrcal's intrinsics layout) of this model's intrinsics under the
+        calibration's noise model: ``Var(b) = sigma^2 D inv(J*^T J*) J*_obs^T J*_obs inv(J*^T J*) D``
+        restricted to the intrinsics (the board poses and the board warp marginalised), with
+        ``J*`` the packed Jacobian of the calibration's optimisation, ``J*_obs`` its rows of the
+        board observations (the regularisation's rows left out), ``D`` mrcal's state scaling and
+        ``sigma`` the observations' residual scatter (mrcal's own estimate of the input noise).
+        The same propagation as ``mrcal.projection_uncertainty``, for the intrinsics themselves,
+        so the uncertainty of anything computed through the model (a pose fitted to a target)
+        can be propagated. Needs the optimisation inputs; cached."""
+        if self._icov is not None:
+            return self._icov
+        if not self.has_uncertainty:
+            raise CameraModelError(f"camera model ({self.source}): no optimisation inputs, so no intrinsics "
+                                   "covariance; use the .cameramodel written by `btfrig calibrate camera`")
+        mrcal = _mrcal()
+        oi = self.optimization_inputs
+        n = self._intrinsics.size
+        if mrcal.num_states_intrinsics(**oi) != n:
+            raise CameraModelError(f"camera model ({self.source}): the calibration held some intrinsics fixed; "
+                                   "their covariance is not defined")
+        _, x, J, _ = mrcal.optimizer_callback(**oi)
+        n_obs = mrcal.num_measurements(**oi) - mrcal.num_measurements_regularization(**oi)
+        i0 = mrcal.state_index_intrinsics(0, **oi)
+        JtJ = (J.T @ J).toarray()
+        sel = np.zeros((JtJ.shape[0], n))
+        sel[i0:i0 + n] = np.eye(n)
+        A = np.linalg.solve(JtJ, sel)                  # inv(J*^T J*) E, (Nstate, n)
+        B = J[:n_obs] @ A                              # J*_obs inv(J*^T J*) E
+        obs = mrcal.measurements_board(oi, x=x).ravel()
+        sigma2 = float(np.mean(obs ** 2)) if obs.size else 0.0
+        d = np.ones(JtJ.shape[0])
+        mrcal.unpack_state(d, **oi)                    # the scaling D (b = D b*)
+        D = d[i0:i0 + n]
+        cov = sigma2 * (B.T @ B) * np.outer(D, D)
+        cov = 0.5 * (cov + cov.T)
+        self._icov = cov
+        return cov
 
     def projection_uncertainty(self, points_cam, what: str = "worstdirection-stdev") -> np.ndarray:
         """mrcal's projection uncertainty (pixels) of camera-frame points ``(..., 3)`` under the

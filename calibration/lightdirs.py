@@ -100,9 +100,10 @@ def highlight_point(direction: np.ndarray, camera_centre: np.ndarray, distance_m
 
 
 def highlight_terms(points: np.ndarray, direction: np.ndarray, camera_centre: np.ndarray, distance_mm: float,
-                    cone_m: float, exponent: float) -> tuple[np.ndarray, np.ndarray]:
-    """(lobe, diffuse) at tile points (N, 3): ``g cos(theta_i) cos(theta_h)^n`` and
-    ``g cos(theta_i)`` for the LED along unit ``direction`` (module docstring)."""
+                    cone_m: float, exponent: float, normals: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(lobe, diffuse) at surface points (N, 3): ``g cos(theta_i) cos(theta_h)^n`` and
+    ``g cos(theta_i)`` for the LED along unit ``direction`` (module docstring), about the points'
+    unit ``normals`` (N, 3) (default: the tile's, +z)."""
     u = _unit(direction)
     if np.isfinite(distance_mm):
         vec = distance_mm * u - points
@@ -114,8 +115,12 @@ def highlight_terms(points: np.ndarray, direction: np.ndarray, camera_centre: np
         g = np.ones(len(points))
     vv = _unit(np.asarray(camera_centre, float) - points)
     h = lv + vv
-    cos_h = np.clip(h[:, 2] / np.linalg.norm(h, axis=-1), 0.0, 1.0)
-    diffuse = g * np.clip(lv[:, 2], 0.0, None)
+    if normals is None:
+        cos_h = np.clip(h[:, 2] / np.linalg.norm(h, axis=-1), 0.0, 1.0)
+        diffuse = g * np.clip(lv[:, 2], 0.0, None)
+    else:
+        cos_h = np.clip(np.einsum("nk,nk->n", h, normals) / np.linalg.norm(h, axis=-1), 0.0, 1.0)
+        diffuse = g * np.clip(np.einsum("nk,nk->n", lv, normals), 0.0, None)
     return diffuse * cos_h ** exponent, diffuse
 
 
@@ -136,6 +141,9 @@ class HighlightFit:
     n_texels: int
     condition: float
     notes: list[str] = field(default_factory=list)
+    #: (mirror ball) the linearised change of ``direction`` (3,) when the fit's geometry is
+    #: recomputed with another board pose and ball: ``delta(rt, ball)`` (the same pixels refitted)
+    delta: object = field(default=None, repr=False, compare=False)
 
     @property
     def correction_deg(self) -> float:
@@ -312,6 +320,303 @@ def fit_highlight(values: np.ndarray, valid: np.ndarray, points: np.ndarray, cam
     total = float(np.sqrt(fit_sd ** 2 + dist_sd ** 2 + pose_sd ** 2))
     return HighlightFit(key, u, nominal, total, fit_sd, dist_sd, pose_sd, n_exp, (float(xp[0]), float(xp[1])),
                         rms, len(obs), cond, notes)
+
+
+# ------------------------------------------------------------------ the mirror ball
+
+def _led_on_ray(x: np.ndarray, m: np.ndarray, distance_mm: float) -> np.ndarray:
+    """The unit direction (from the sample centre) of an LED on the ray ``x + s m`` (s > 0) at
+    ``distance_mm`` from the centre (``inf``: the ray's direction itself)."""
+    m = _unit(m)
+    if not np.isfinite(distance_mm):
+        return m
+    b = float(x @ m)
+    disc = b * b - float(x @ x) + distance_mm ** 2
+    if disc <= 0:
+        raise LightDirectionError(f"no LED {distance_mm:.0f} mm from the centre lies on the mirrored ray")
+    return _unit(x + (-b + np.sqrt(disc)) * m)
+
+
+def ball_geometry(camera, rt: np.ndarray, px: np.ndarray, ball) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The ball points seen at pixels ``px`` (N, 2) through ``camera`` at the sample-plane pose
+    ``rt`` (sample -> camera): (hit (N,), points (N, 3), unit normals (N, 3), camera centre (3,)),
+    sample frame; ``ball`` a :class:`~btfrig.core.targets.MirrorBallTarget` where it sits."""
+    import cv2
+
+    R = cv2.Rodrigues(np.asarray(rt[:3], float))[0]
+    C = -R.T @ np.asarray(rt[3:], float)
+    rays = camera.unproject(np.asarray(px, float)) @ R          # R^T d for row vectors
+    hit, X = ball.intersect(C, rays)
+    hit &= np.isfinite(rays).all(axis=-1)
+    return hit, X, (X - ball.centre()) / ball.radius_mm, C
+
+
+def fit_ball_highlight(image: np.ndarray, valid: np.ndarray, camera, rt: np.ndarray, ball, nominal: np.ndarray,
+                       led: tuple[int, int], *, distance_mm: float = float("inf"),
+                       distance_stdev_mm: float = float("nan"), cone_m: float = 0.0, exponent_hint: float = 1000.0,
+                       saturated: np.ndarray | None = None, pose_cov: np.ndarray | None = None,
+                       centre_cov_mm2: np.ndarray | None = None, max_limb_deg: float = 70.0,
+                       max_saturated_fraction: float = 0.05, min_contrast: float = 20.0) -> HighlightFit:
+    """The direction of LED ``led`` from its highlight on a mirror ball (a chrome sphere resting on
+    the sample plane, :class:`~btfrig.core.targets.MirrorBallTarget` at its measured centre).
+
+    The image is fitted in its own pixels: every pixel's ray through ``camera`` at the board pose
+    ``rt`` meets the ball at a point ``X`` with normal ``(X - S) / r``, and the model of
+    :func:`fit_highlight` (the lobe about that normal, the LED at ``distance_mm``) is fitted to the
+    pixels around the brightest one: the LED's two angles and ``log n`` by least squares, the
+    amplitudes by variable projection. The seed is the mirror construction at the brightest pixel
+    (the view ray reflected about the ball's normal, continued to the LED's distance).
+
+    Uncertainty: the fit's covariance, the LED distance's, and -- through a refit of the same
+    pixels with the geometry recomputed (``dq = -J^+ dr``) -- the board pose's (``pose_cov``, 6 x 6,
+    the camera model's part included) and the ball centre's (``centre_cov_mm2``, 2 x 2 in x, y)
+    along their principal axes, in quadrature. A lateral error ``d`` of the ball's centre turns the
+    normal by ``d / r`` and the LED's direction by twice that: the centre must be known to a few
+    micrometres (it is measured from LEDs of known direction, ``locate_ball``).
+
+    Refusals (:class:`LightDirectionError`, naming the LED): the LED below the horizon, no
+    highlight on the ball (its bisector with the camera is hidden), a highlight within
+    ``max_limb_deg`` of the ball's limb (foreshortened), saturated, or not resolved."""
+    from scipy.optimize import least_squares
+
+    key = tuple(int(k) for k in led)
+    name = f"LED {key[0]}/{key[1]}"
+    nominal = _unit(nominal)
+    if nominal[2] <= 0.0:
+        raise LightDirectionError(f"{name}: below the sample's horizon (elevation "
+                                  f"{np.degrees(np.arccos(np.clip(nominal[2], -1, 1))):.1f} deg)")
+    img = np.asarray(image, float)
+    grey_full = img.mean(axis=-1) if img.ndim == 3 else img
+    H, W = grey_full.shape
+    S, r = ball.centre(), float(ball.radius_mm)
+    # the ball's image: the bounding box of its projected surface
+    import cv2
+
+    R = cv2.Rodrigues(np.asarray(rt[:3], float))[0]
+    t = np.asarray(rt[3:], float)
+    g = np.linspace(0, np.pi, 13)
+    a = np.linspace(0, 2 * np.pi, 25)
+    sph = S + r * np.stack([np.outer(np.sin(g), np.cos(a)), np.outer(np.sin(g), np.sin(a)),
+                            np.outer(np.cos(g), np.ones_like(a))], axis=-1).reshape(-1, 3)
+    q = camera.project(sph @ R.T + t)
+    u0_, v0_ = np.floor(q.min(axis=0)).astype(int) - 2
+    u1_, v1_ = np.ceil(q.max(axis=0)).astype(int) + 3
+    u0_, v0_, u1_, v1_ = max(u0_, 0), max(v0_, 0), min(u1_, W), min(v1_, H)
+    if u1_ - u0_ < 5 or v1_ - v0_ < 5:
+        raise LightDirectionError(f"{name}: the mirror ball is not in the image")
+    vv, uu = np.mgrid[v0_:v1_, u0_:u1_]
+    px = np.stack([uu, vv], axis=-1).reshape(-1, 2).astype(float)
+    hit, X, N, C = ball_geometry(camera, rt, px, ball)
+    grey = grey_full[v0_:v1_, u0_:u1_]
+    ok = np.asarray(valid, bool)[v0_:v1_, u0_:u1_] & np.isfinite(grey)
+    sat = np.zeros_like(ok) if saturated is None else np.asarray(saturated, bool)[v0_:v1_, u0_:u1_]
+    hit2 = hit.reshape(grey.shape)
+    V = _unit(C - np.where(hit[:, None], X, 0.0))
+    cos_v = np.where(hit, np.einsum("nk,nk->n", np.nan_to_num(N), V), -1.0).reshape(grey.shape)
+    on = hit2 & (cos_v > 0.05)
+    if not (on & ok).any():
+        raise LightDirectionError(f"{name}: no pixel of the mirror ball is usable")
+    bg = float(np.median(grey[on & ok]))
+    noise = float(np.median(np.abs(grey[on & ok] - bg))) * 1.4826
+    fill = np.nanmax(np.where(ok, grey, -np.inf))
+    smooth = _box3(np.where(on & (ok | sat), np.where(sat, fill, grey), 0.0))
+    smooth = np.where(on, smooth, -np.inf)
+    iy, ix = np.unravel_index(int(np.argmax(smooth)), smooth.shape)
+    peak = float(smooth[iy, ix])
+    if not peak > bg + min_contrast * max(noise, 1e-3 * abs(bg), 1e-30):
+        raise LightDirectionError(f"{name}: no highlight on the mirror ball (brightest pixel {peak:.3g} against "
+                                  f"{bg:.3g} +- {noise:.2g}): the normal bisecting the LED and the camera is hidden")
+    limb = float(np.degrees(np.arccos(np.clip(cos_v[iy, ix], -1.0, 1.0))))
+    if limb > max_limb_deg:
+        raise LightDirectionError(f"{name}: the highlight sits {90 - limb:.0f} deg from the ball's limb (its normal "
+                                  f"{limb:.0f} deg off the view): too foreshortened to place; take another view")
+    half = on & (((np.where(ok, grey, 0.0) - bg) > 0.5 * (peak - bg)) | sat)
+    n_half = int(half.sum())
+    r_half = float(np.sqrt(max(n_half, 1) / np.pi))
+    if r_half < 1.2:
+        raise LightDirectionError(f"{name}: the highlight on the ball is not resolved ({n_half} pixels above half "
+                                  "its maximum)")
+    dist_px = np.hypot(vv - vv[iy, ix], uu - uu[iy, ix])
+    n_sat = int((sat & on & (dist_px < 3 * r_half)).sum())
+    if n_sat > max(3, max_saturated_fraction * n_half):
+        raise LightDirectionError(f"{name}: the highlight is saturated ({n_sat} clipped pixels): expose it shorter")
+    use = (on & ok & ~sat & (dist_px < 3.0 * r_half + 1.0)).ravel()
+    idx = np.flatnonzero(use)
+    pix = px[idx]
+    obs = grey.ravel()[idx]
+    w = 1.0 / np.sqrt(np.clip(obs, 0.0, None) + 0.02 * peak)
+    k0 = iy * grey.shape[1] + ix
+    m0 = 2.0 * float(N[k0] @ V[k0]) * N[k0] - V[k0]
+    u0 = _led_on_ray(X[k0], m0, distance_mm)
+    e1 = _unit(np.cross(u0, [0.0, 0.0, 1.0]) if abs(u0[2]) < 0.999 else np.cross(u0, [1.0, 0.0, 0.0]))
+    e2 = np.cross(u0, e1)
+
+    def unpack(qv):
+        return _unit(u0 + qv[0] * e1 + qv[1] * e2), float(np.exp(qv[2]))
+
+    def geometry(rt_, ball_):
+        h_, X_, N_, C_ = ball_geometry(camera, rt_, pix, ball_)
+        if not h_.all():
+            X_ = np.where(h_[:, None], X_, X[idx])
+            N_ = np.where(h_[:, None], N_, N[idx])
+        return X_, N_, C_
+
+    geo0 = geometry(rt, ball)
+
+    def residual(qv, geo, D):
+        u, n = unpack(qv)
+        P_, N_, C_ = geo
+        lobe, diff = highlight_terms(P_, u, C_, D, cone_m, n, normals=N_)
+        M = np.stack([lobe * w, diff * w], axis=1)
+        coef, *_ = np.linalg.lstsq(M, obs * w, rcond=None)
+        return M @ coef - obs * w
+
+    res = least_squares(residual, np.array([0.0, 0.0, np.log(max(exponent_hint, 1.0))]), args=(geo0, distance_mm),
+                        x_scale=[1e-3, 1e-3, 0.1], method="lm", xtol=1e-12, ftol=1e-12)
+    u, n_exp = unpack(res.x)
+    s2 = float(np.sum(res.fun ** 2)) / max(len(obs) - 5, 1)
+    J = res.jac
+    scale = np.linalg.norm(J, axis=0)
+    if not np.all(scale > 0):
+        raise LightDirectionError(f"{name}: the highlight does not determine the direction (a flat residual)")
+    JtJ = (J / scale).T @ (J / scale)
+    cond = float(np.linalg.cond(JtJ))
+    if not np.isfinite(cond) or cond > 1e10:
+        raise LightDirectionError(f"{name}: the highlight does not determine the direction (condition {cond:.2g})")
+    cov = np.linalg.inv(JtJ) / np.outer(scale, scale) * s2
+    fit_sd = float(np.degrees(np.sqrt(max(float(np.linalg.eigvalsh(cov[:2, :2]).max()), 0.0))))
+    r0 = residual(res.x, geo0, distance_mm)
+
+    def delta(ball_, rt_=None, D=distance_mm) -> np.ndarray:
+        """The direction's change when the geometry is recomputed (the linearised refit)."""
+        geo = geometry(np.asarray(rt, float) if rt_ is None else rt_, ball_)
+        dq = -np.linalg.lstsq(J, residual(res.x, geo, D) - r0, rcond=None)[0]
+        return unpack(res.x + dq)[0] - u
+
+    def shifted(geo, D) -> float:
+        dq = -np.linalg.lstsq(J, residual(res.x, geo, D) - r0, rcond=None)[0]
+        return _angle_deg(u, unpack(res.x + dq)[0])
+
+    dist_sd = 0.0
+    if np.isfinite(distance_mm) and np.isfinite(distance_stdev_mm) and distance_stdev_mm > 0:
+        dist_sd = shifted(geo0, distance_mm + distance_stdev_mm)
+    pose_sd2 = 0.0
+    if pose_cov is not None:
+        lam, vec = np.linalg.eigh(np.asarray(pose_cov, float))
+        for k in range(6):
+            if lam[k] > 0:
+                pose_sd2 += shifted(geometry(np.asarray(rt, float) + np.sqrt(lam[k]) * vec[:, k], ball),
+                                    distance_mm) ** 2
+    centre_sd2 = 0.0
+    if centre_cov_mm2 is not None:
+        lam, vec = np.linalg.eigh(np.asarray(centre_cov_mm2, float))
+        for k in range(2):
+            if lam[k] > 0:
+                c = np.asarray(ball.centre_mm, float) + np.sqrt(lam[k]) * vec[:, k]
+                centre_sd2 += shifted(geometry(rt, ball.model_copy(update={"centre_mm": tuple(c)})), distance_mm) ** 2
+    pose_sd = float(np.sqrt(pose_sd2 + centre_sd2))
+    rms = float(np.sqrt(s2) * np.sqrt(1.02 * peak) / max(peak, 1e-30))
+    total = float(np.sqrt(fit_sd ** 2 + dist_sd ** 2 + pose_sd ** 2))
+    notes = [f"mirror ball r = {r:g} mm at ({ball.centre_mm[0]:.3f}, {ball.centre_mm[1]:.3f}) mm"]
+    if n_sat:
+        notes.append(f"{n_sat} saturated pixels left out")
+    xk = X[k0]
+    return HighlightFit(key, u, nominal, total, fit_sd, dist_sd, pose_sd, n_exp, (float(xk[0]), float(xk[1])),
+                        rms, len(obs), cond, notes, delta)
+
+
+def ball_stdev_deg(fit: HighlightFit, references: list[tuple[HighlightFit, float]], ball, rt: np.ndarray,
+                   pose_cov: np.ndarray, centre_cov_mm2: np.ndarray, step_mm: float = 1e-3,
+                   eps: float = 0.01) -> tuple[float, float]:
+    """(pose part, ball-centre part) of the uncertainty (degrees) of an LED direction ``fit`` from a
+    mirror ball whose centre was placed by ``references`` ((fit, known direction's sd) in the same
+    image set: :func:`locate_ball`). A board-pose error moves the reference highlights' fitted
+    directions too, and the centre follows them; so each principal axis of ``pose_cov`` is
+    propagated through the reference fits, the centre's least squares and the LED's own fit
+    together (all linearised), not through the LED's fit alone, which would count the pose's
+    error twice over (the centre absorbs most of it). The centre's own uncertainty
+    (``centre_cov_mm2``: the references' noise and their known directions') adds in quadrature."""
+    def at(c):
+        return ball.model_copy(update={"centre_mm": (float(c[0]), float(c[1]))})
+
+    c0 = np.asarray(ball.centre_mm, float)
+    bases, scales = [], []
+    for f, sd in references:
+        e1 = _unit(np.cross(f.direction, [0.0, 0.0, 1.0]) if abs(f.direction[2]) < 0.999 else
+                   np.cross(f.direction, [1.0, 0.0, 0.0]))
+        bases.append((e1, np.cross(f.direction, e1)))
+        scales.append(np.radians(np.hypot(sd, f.fit_stdev_deg)))
+
+    def ref_change(rt_, ball_) -> np.ndarray:
+        out = []
+        for (f, _), (e1, e2), sc in zip(references, bases, scales):
+            d = f.delta(ball_, rt_)
+            out += [float(d @ e1) / sc, float(d @ e2) / sc]
+        return np.array(out)
+
+    Js = np.stack([ref_change(rt, at(c0 + step_mm * e)) / step_mm for e in np.eye(2)], axis=1)
+    pose2 = 0.0
+    lam, vec = np.linalg.eigh(np.asarray(pose_cov, float))
+    for k in range(len(lam)):
+        if lam[k] <= 0:
+            continue
+        # a small step along the axis, scaled back: the changes are linear there (one standard
+        # deviation of lateral pose moves the highlight by a part of its width, where the
+        # linearised refit is no longer linear and the centre's compensation would not cancel)
+        rt_k = np.asarray(rt, float) + eps * np.sqrt(lam[k]) * vec[:, k]
+        dc = -np.linalg.lstsq(Js, ref_change(rt_k, ball), rcond=None)[0]
+        pose2 += (float(np.linalg.norm(fit.delta(at(c0 + dc), rt_k))) / eps) ** 2
+    centre2 = 0.0
+    lam, vec = np.linalg.eigh(np.asarray(centre_cov_mm2, float))
+    for k in range(2):
+        if lam[k] > 0:
+            centre2 += (float(np.linalg.norm(fit.delta(at(c0 + eps * np.sqrt(lam[k]) * vec[:, k])))) / eps) ** 2
+    return float(np.degrees(np.sqrt(pose2))), float(np.degrees(np.sqrt(centre2)))
+
+
+def locate_ball(fit, references: list[tuple[object, np.ndarray, float]], ball, *, iterations: int = 4,
+                tol_mm: float = 1e-5):
+    """The mirror ball's centre on the sample plane from LEDs of known direction.
+
+    ``references``: (shot, known unit direction at the shot's joints, its standard deviation in
+    degrees); ``fit(shot, ball)`` fits one highlight with the ball at a trial centre
+    (:func:`fit_ball_highlight`). Gauss-Newton over the centre (x, y) on the highlights' fitted
+    directions against the known ones, each whitened by the known direction's and its own fit's
+    uncertainty; the Jacobian from the fits' linearised refits (``HighlightFit.delta``), a full
+    refit at every new centre. Returns (ball at the solved centre, 2 x 2 covariance of the centre
+    in mm^2, the RMS whitened residual, the reference fits at the centre). One reference fixes the
+    centre (two equations, two unknowns); more average and test each other."""
+    if not references:
+        raise LightDirectionError("the mirror ball's place: no LED of known direction was captured on it")
+
+    def at(c):
+        return ball.model_copy(update={"centre_mm": (float(c[0]), float(c[1]))})
+
+    bases = []
+    for _, u_ref, _ in references:
+        e1 = _unit(np.cross(u_ref, [0.0, 0.0, 1.0]) if abs(u_ref[2]) < 0.999 else np.cross(u_ref, [1.0, 0.0, 0.0]))
+        bases.append((e1, np.cross(u_ref, e1)))
+    c = np.asarray(ball.centre_mm, float)
+    h = 1e-3
+    for it in range(iterations):
+        fits = [fit(shot, at(c)) for shot, _, _ in references]
+        r, Js = [], []
+        for f, (_, u_ref, sd), (e1, e2) in zip(fits, references, bases):
+            s = np.radians(np.hypot(sd, f.fit_stdev_deg))
+            d = f.direction - u_ref
+            r += [float(d @ e1) / s, float(d @ e2) / s]
+            cols = [f.delta(at(c + h * e)) / h for e in np.eye(2)]
+            Js += [[float(col @ e1) / s for col in cols], [float(col @ e2) / s for col in cols]]
+        r, Js = np.array(r), np.array(Js)
+        step = -np.linalg.lstsq(Js, r, rcond=None)[0]
+        if float(np.max(np.abs(step))) < tol_mm:
+            break
+        if it < iterations - 1:
+            c = c + step
+    cov = np.linalg.inv(Js.T @ Js)
+    dof = len(r) - 2
+    chi = float(np.sqrt(np.sum(r ** 2) / dof)) if dof > 0 else 1.0
+    return at(c), cov, chi, fits
 
 
 # ------------------------------------------------------------------ into the rig's kinematics

@@ -157,3 +157,25 @@ def solve_pose(camera: CameraModel, points: np.ndarray, px: np.ndarray, *, sigma
     sigma = float(sigma_px) if sigma_px is not None else float(np.sqrt(cost / dof))
     cov = sigma ** 2 * np.linalg.inv(A)
     return PoseFit(rt, -r.reshape(-1, 2), cov, sigma, cond)
+
+
+def camera_pose_covariance(camera: CameraModel, rt: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(6, 6) covariance of a pose ``rt`` fitted to ``points`` (N, 3, target frame) that the camera
+    model's own uncertainty causes (:func:`solve_pose`'s ``cov_rt`` takes the model as exact).
+
+    A change ``di`` of the intrinsics moves every projected point by ``G di`` (``G = dq/di``,
+    mrcal's gradients); the least-squares pose refit to the same observed pixels moves by
+    ``drt = -(J^T J)^-1 J^T G di`` (``J = dq/drt``), so ``Cov(rt) = M Var(i) M^T`` with
+    ``M = (J^T J)^-1 J^T G`` and ``Var(i)`` the calibration's intrinsics covariance
+    (:meth:`CameraModel.intrinsics_covariance`). It is systematic for every pose taken through
+    the same model (one realisation of the camera's error), not noise that averages out."""
+    import mrcal
+
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    y, dy_drt, _ = mrcal.transform_point_rt(np.asarray(rt, float), pts, get_gradients=True)
+    _, dq_dy, dq_di = mrcal.project(y, camera.lensmodel, np.array(camera.intrinsics), get_gradients=True)
+    J = np.einsum("nij,njk->nik", dq_dy, dy_drt).reshape(-1, 6)
+    G = dq_di.reshape(len(pts) * 2, -1)
+    M = np.linalg.solve(J.T @ J, J.T @ G)
+    cov = M @ camera.intrinsics_covariance() @ M.T
+    return 0.5 * (cov + cov.T)

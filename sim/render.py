@@ -87,6 +87,7 @@ class ViewGeometry:
     rough: np.ndarray | float | None = None   # roughness map at the points (None: material)
     maps: "AlbedoMaps | None" = None
     raster: object = None                     # sim.gl.Rasterizer for shadows
+    ball: np.ndarray | None = None            # (H*s, W*s) bool: on a mirror-ball target
 
 
 class AlbedoMaps:
@@ -243,12 +244,32 @@ def view_geometry(scene: Scene, maps: AlbedoMaps, pose: CameraPose, supersample:
         hit = (dz < -1e-9) & (tpar > 0)
         p3 = pose.C + tpar[..., None] * rays_w
         p3[..., 2] = 0.0
+    ball = scene.target if scene.target is not None and scene.target.kind == "mirror-ball" else None
+    on_ball = None
+    if ball is not None:
+        # only the rays within the ball's cone from the camera (a few percent of the image)
+        to_c = ball.centre() - pose.C
+        dist = float(np.linalg.norm(to_c))
+        cos_cone = np.sqrt(max(1.0 - (ball.radius_mm / dist) ** 2, 0.0)) if dist > ball.radius_mm else -1.0
+        near = (rays_w @ (to_c / dist)) > (cos_cone - 1e-6) * np.sqrt(np.einsum("...k,...k->...", rays_w, rays_w))
+        on_ball = np.zeros(hit.shape, bool)
+        h_b, p_b = ball.intersect(pose.C, rays_w[near])
+        on_ball[near] = h_b
+        p3[on_ball] = p_b[h_b]
+        hit = hit | on_ball
     p3[~hit] = np.nan
     pts = p3[..., :2]
     albedo, mask = maps.lookup(pts)
     albedo[~hit] = BACKGROUND_ALBEDO
     mask[~hit] = 0.0
     normals = None
+    if on_ball is not None:
+        # chrome: no diffuse part; the ball alone is specular (the plate under it is matte)
+        albedo[on_ball] = 0.0
+        mask = on_ball.astype(np.float32)
+        normals = np.zeros(p3.shape, np.float32)
+        normals[..., 2] = 1.0
+        normals[on_ball] = (p3[on_ball] - ball.centre()) / ball.radius_mm
     if maps.relief:
         if not scene.has("masking") and scene.has("shadows"):
             p3[..., 2] = np.where(hit, maps.height.height_at(pts), np.nan)
@@ -265,7 +286,50 @@ def view_geometry(scene: Scene, maps: AlbedoMaps, pose: CameraPose, supersample:
     geom.rough = maps.lookup_scalar("rough", pts)
     geom.maps = maps
     geom.raster = raster
+    geom.ball = on_ball
     return geom
+
+
+def _ball_shadowed(points: np.ndarray, lv: np.ndarray, centre: np.ndarray, radius: float) -> np.ndarray:
+    """Whether the segment from each point (..., 3) towards its light (unit ``lv``) meets the ball."""
+    oc = points - centre
+    b = np.einsum("...k,...k->...", lv, oc)
+    c = np.einsum("...k,...k->...", oc, oc) - radius ** 2
+    disc = b * b - c
+    with np.errstate(invalid="ignore"):
+        far = -b + np.sqrt(disc)
+    return (disc > 0) & (far > 0) & (c > 1e-9)
+
+
+def _ball_reflection(scene: Scene, geom: "ViewGeometry", light: Direction, falloff: bool) -> np.ndarray:
+    """The plate and the board as the chrome ball mirrors them (one bounce): at every ball point
+    whose reflected view ray goes down, the ball's reflectance times the diffuse radiance of the
+    plane point the ray meets (lit by the LED, in the ball's shadow or not). (..., 3)."""
+    ball = scene.target
+    out = np.zeros(geom.view_vec.shape, np.float32)
+    sel = geom.ball & np.isfinite(geom.points3[..., 0])
+    n = geom.normals[sel]
+    v = geom.view_vec[sel].astype(float)
+    r = 2.0 * np.einsum("nk,nk->n", n, v)[:, None] * n - v
+    down = r[:, 2] < -1e-6
+    X = geom.points3[sel][down]
+    q = X - (X[:, 2] / r[down, 2])[:, None] * r[down]
+    q[:, 2] = 0.0
+    alb, _ = geom.maps.lookup(q[None, :, :2])
+    alb = alb[0]
+    if falloff:
+        from btfrig.sim.effects import led_falloff
+
+        lv, gain = led_falloff(scene, light.unit(), q[None], np.ones((1, len(q)), bool))
+        lv, gain = lv[0], gain[0]
+    else:
+        lv = np.broadcast_to(light.unit(), q.shape)
+        gain = np.ones(len(q))
+    lit = np.clip(lv[:, 2], 0.0, None) * gain * ~_ball_shadowed(q, lv, ball.centre(), ball.radius_mm)
+    vals = np.zeros((int(sel.sum()), 3), np.float32)
+    vals[down] = (ball.specular * alb * lit[:, None]).astype(np.float32)
+    out[sel] = vals
+    return out
 
 
 def brdf_cos(scene: Scene, albedo: np.ndarray, spec_mask: np.ndarray, l: np.ndarray, v: np.ndarray,
@@ -329,6 +393,11 @@ def shade(scene: Scene, geom: ViewGeometry, light: Direction, level: float = 1.0
             raise ValueError("shadows need a rasteriser (sim.gl.Rasterizer)")
         sh = geom.raster.shadowed(l, np.where(geom.hit[..., None], geom.points3, 0.0), geom.normals)
         L[sh & geom.hit] = 0.0
+    if geom.ball is not None:
+        pts3 = np.where(geom.hit[..., None], geom.points3, 0.0)
+        sh = _ball_shadowed(pts3, np.asarray(lv, float), scene.target.centre(), scene.target.radius_mm)
+        L[sh & geom.hit & ~geom.ball] = 0.0
+        L += _ball_reflection(scene, geom, light, falloff)
     if scene.has("interreflection") and geom.maps is not None and geom.maps.relief:
         from btfrig.sim.effects import indirect_radiance
 

@@ -21,7 +21,7 @@ FeatureMm = Annotated[float, Field(gt=0, le=1000.0)]
 LensCoefficient = Annotated[float, Field(ge=-100.0, le=100.0)]
 #: A pixel coordinate or size on the sensor.
 SensorPx = Annotated[int, Field(ge=0, le=8192)]
-from btfrig.core.targets import CharucoTarget, FlatFieldTarget, GlossyTarget, WhiteTarget
+from btfrig.core.targets import CharucoTarget, FlatFieldTarget, GlossyTarget, MirrorBallTarget, WhiteTarget
 
 EFFECTS = (
     "masking", "shadows", "specular", "interreflection", "lens_distortion", "vignetting",
@@ -387,6 +387,21 @@ class VibrationSpec(StrictModel):
     capture_delay_s: float = Field(0.02, ge=0, le=60.0)
 
 
+class TargetPlacement(StrictModel):
+    """Where a calibration target placed by hand comes to rest (sample frame, mm): the simulator
+    puts it there, the calibration measures it (a mirror ball's centre, ``mirror_ball_mm``, off
+    the sample centre it is meant for)."""
+
+    mirror_ball_mm: tuple[float, float] = (0.0, 0.0)
+
+    @field_validator("mirror_ball_mm")
+    @classmethod
+    def _near(cls, v):
+        if max(abs(v[0]), abs(v[1])) > 20.0:
+            raise ValueError(f"mirror_ball_mm {v}: more than 20 mm off the sample centre")
+        return v
+
+
 class Scene(StrictModel):
     name: Name
     seed: Seed = 0
@@ -403,7 +418,9 @@ class Scene(StrictModel):
     # renders for a preview or a cost measurement.
     preview: list[tuple[Elevation, Azimuth, Elevation, Azimuth]] = Field([(30.0, 0.0, 30.0, 180.0)], max_length=100)
     # A calibration target in the sample's place (see btfrig.core.targets and :meth:`for_target`).
-    target: CharucoTarget | WhiteTarget | GlossyTarget | FlatFieldTarget | None = Field(None, discriminator="kind")
+    target: CharucoTarget | WhiteTarget | GlossyTarget | MirrorBallTarget | FlatFieldTarget | None = Field(
+        None, discriminator="kind")
+    placement: TargetPlacement = TargetPlacement()
 
     @model_validator(mode="after")
     def _geometry(self):
@@ -439,12 +456,20 @@ class Scene(StrictModel):
         lens, sensor, lights and rig effects; the sample is flat (so ``masking``, ``shadows`` and
         ``interreflection``, which act on a relief, have nothing to do and are dropped).
         A ChArUco board replaces the fiducial board and the sample; a white or glossy tile
-        replaces the sample's material inside the fiducial board; a flat-field panel fills the
-        view with a uniform radiance."""
+        replaces the sample's material inside the fiducial board; a mirror ball rests on a matte
+        plate there, where ``placement`` puts it; a flat-field panel fills the view with a uniform
+        radiance."""
         sample = self.sample.model_copy(update={"height": HeightField()})
         if isinstance(target, WhiteTarget):
             a = target.albedo
             sample = sample.model_copy(update={"material": Material(diffuse=Texture(base=(a, a, a)), specular=0.0)})
+        elif isinstance(target, MirrorBallTarget):
+            # the plate the ball rests on is matte; the material's lobe is the ball's (only the ball
+            # carries the specular mask: sim/render.py)
+            a = target.albedo
+            target = target.model_copy(update={"centre_mm": tuple(self.placement.mirror_ball_mm)})
+            sample = sample.model_copy(update={"material": Material(
+                diffuse=Texture(base=(a, a, a)), specular=target.specular, roughness=target.roughness)})
         elif isinstance(target, GlossyTarget):
             a = target.albedo
             sample = sample.model_copy(update={"material": Material(
@@ -452,7 +477,7 @@ class Scene(StrictModel):
         else:
             sample = sample.model_copy(update={"material": Material(diffuse=Texture(base=(0.5, 0.5, 0.5)))})
         effects = [e for e in self.effects if e not in ("masking", "shadows", "interreflection")]
-        if isinstance(target, GlossyTarget) and "specular" not in effects:
+        if isinstance(target, GlossyTarget | MirrorBallTarget) and "specular" not in effects:
             effects.append("specular")
         return self.model_copy(update={"sample": sample, "target": target, "effects": effects,
                                        "name": f"{self.name} [{target.kind} target]"})

@@ -10,6 +10,9 @@ bought) target, shared by the simulator, which draws it, and by the calibration,
                    radiometric scale.
 ``GlossyTarget``   a flat black glossy tile (black glass) in the sample's place: the LEDs' specular
                    highlights give their directions.
+``MirrorBallTarget`` a chrome ball resting on a matte black plate in the sample's place (the light
+                   probe): an LED's highlight on the ball gives its direction from any view, the
+                   zenith LED and LEDs near grazing included.
 ``FlatFieldTarget`` a uniformly bright diffuser filling the camera's view (a light panel in front
                    of the lens): the camera's vignetting, with nothing else in the image.
 
@@ -121,6 +124,50 @@ class GlossyTarget(StrictModel):
         return max(2.0 / self.roughness ** 2 - 2.0, 1.0)
 
 
+class MirrorBallTarget(StrictModel):
+    """A chrome ball of ``radius_mm`` resting on a matte black plate (diffuse ``albedo``) in the
+    sample's place, its centre ``radius_mm`` above the sample plane at ``centre_mm`` (sample frame;
+    nominally the sample centre: where a calibration takes it to be before it measures it).
+    ``specular`` is the chrome's reflectance, ``roughness`` the width of an LED's highlight on it
+    (the LED's diffuser seen in the ball and the ball's finish together): the default, a lobe of
+    exponent 2 / r^2 - 2 = 1248, puts the highlight's half maximum about 2 degrees of the ball's
+    normal (0.35 mm on a 10 mm ball, two pixels of the demo camera) off its peak, so the camera
+    resolves it. Wherever the camera stands, the LED's highlight sits where the ball's normal
+    bisects the LED and the camera: the zenith LED, which the camera cannot face, and an LED near
+    grazing, whose highlight on a flat tile stretches without bound, both give a compact spot."""
+
+    kind: Literal["mirror-ball"] = "mirror-ball"
+    radius_mm: float = Field(10.0, gt=0, le=200.0)
+    centre_mm: tuple[float, float] = (0.0, 0.0)
+    specular: float = Field(0.6, gt=0, le=1)
+    roughness: float = Field(0.04, gt=0, le=1)
+    albedo: Unit = 0.01
+
+    @property
+    def exponent(self) -> float:
+        """The highlight lobe's Blinn-Phong exponent 2 / r^2 - 2 (the simulator's roughness mapping)."""
+        return max(2.0 / self.roughness ** 2 - 2.0, 1.0)
+
+    def centre(self) -> np.ndarray:
+        """The ball's centre (sample frame, mm)."""
+        return np.array([self.centre_mm[0], self.centre_mm[1], self.radius_mm], float)
+
+    def intersect(self, origin, rays) -> tuple[np.ndarray, np.ndarray]:
+        """The first intersection of the rays ``origin + s rays`` (s > 0; ``rays`` (..., 3), any
+        length; sample frame) with the ball: (hit mask (...), points (..., 3), NaN where missed)."""
+        S = self.centre()
+        oc = np.asarray(origin, float) - S
+        rays = np.asarray(rays, float)
+        a = np.einsum("...k,...k->...", rays, rays)
+        b = np.einsum("...k,k->...", rays, oc)
+        c = float(oc @ oc) - self.radius_mm ** 2
+        disc = b * b - a * c
+        with np.errstate(invalid="ignore"):
+            s = (-b - np.sqrt(disc)) / a
+        hit = (disc > 0) & (s > 0)
+        return hit, np.where(hit[..., None], np.asarray(origin, float) + s[..., None] * rays, np.nan)
+
+
 class FlatFieldTarget(StrictModel):
     """A diffuser of uniform radiance ``radiance`` (in the scene's light units) filling the view;
     0 is the panel switched off with the lens capped (a dark frame)."""
@@ -129,4 +176,4 @@ class FlatFieldTarget(StrictModel):
     radiance: float = Field(0.6, ge=0, le=1000.0)
 
 
-Target = CharucoTarget | WhiteTarget | GlossyTarget | FlatFieldTarget
+Target = CharucoTarget | WhiteTarget | GlossyTarget | MirrorBallTarget | FlatFieldTarget

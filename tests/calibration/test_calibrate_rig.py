@@ -81,8 +81,9 @@ def test_a_changed_calibration_file_is_refused(calibrated, tmp_path):
 def test_flat_field_and_lights_from_the_rig_match_the_scene(calibrated):
     """The radiometric part of the same calibration, through the drivers and emulators, against the
     scene's truth: the vignetting map within 0.5 %, every LED's intensity within 0.5 % (an LED
-    whose direction the glossy tile cannot give: the intensity x incidence cosine at its kinematic
-    direction, which is what a texel's reflectance divides by), the demo's distant lights found
+    without a calibrated direction -- none on the demo rig, where the mirror ball gives the two the
+    glossy tile cannot -- on the intensity x incidence cosine at its kinematic direction, which is
+    what a texel's reflectance divides by), the demo's distant lights found
     distant, black levels and linearity as the sensor's."""
     from btfrig.calibrate_lights import load_light_directions
     from btfrig.rig.kinematics import Kinematics, Led

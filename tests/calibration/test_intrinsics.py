@@ -108,3 +108,33 @@ def test_outliers_are_rejected_and_a_warped_board_is_measured():
     assert sol.n_outliers >= 6
     assert sol.calobject_warp is not None and all(abs(w - 0.4) < 0.05 for w in sol.calobject_warp)
     assert sample_diff(sol.camera) < 0.03
+
+
+@pytest.mark.slow
+def test_the_intrinsics_covariance_predicts_the_scatter_of_repeated_calibrations():
+    """Calibrations of the same lens from independently noisy corners: the intrinsics scatter as
+    the covariance of one of them says, and so do the poses of one noise-free board view fitted
+    through each (the camera's own error tilting a nearly fronto-parallel pose), as
+    ``camera_pose_covariance`` predicts."""
+    from btfrig.calibration.pose import camera_pose_covariance, solve_pose
+
+    views = [Direction(0, 0), Direction(0, 45)] + [Direction(t, p) for t in (25, 45) for p in range(0, 360, 60)]
+    sols = [solve_intrinsics(observe(views, seed=s), TARGET, (612, 512), focal_estimate_px=1500.0,
+                             lensmodel="LENSMODEL_OPENCV4", sample_size_mm=(40, 40), board_warp=False)
+            for s in range(12)]
+    icov = sols[0].camera.intrinsics_covariance()
+    assert icov.shape == (8, 8) and np.all(np.linalg.eigvalsh(icov) > 0)
+    spread = np.std([s.camera.intrinsics for s in sols], axis=0, ddof=1)
+    ratio = spread / np.sqrt(np.diag(icov))
+    assert np.all((ratio > 0.5) & (ratio < 1.6)), ratio          # 12 samples: +-30 % on a standard deviation
+    # a board 80 mm wide seen from 10 degrees off its normal, exactly observed through the true lens
+    g = np.stack(np.meshgrid(np.linspace(-40, 40, 9), np.linspace(-40, 40, 9)), -1).reshape(-1, 2)
+    pts = np.c_[g, np.zeros(len(g))]
+    R, C = pose(Direction(10, 30))
+    px = TRUE.project((R @ (pts - C).T).T)
+    rts = np.array([solve_pose(s.camera, pts, px).rt for s in sols])
+    pcov = camera_pose_covariance(sols[0].camera, rts[0], pts)
+    ratio = np.std(rts, axis=0, ddof=1) / np.sqrt(np.diag(pcov))
+    assert np.all((ratio > 0.5) & (ratio < 1.6)), ratio
+    tilt_deg = np.degrees(np.sqrt(np.diag(pcov)[:2]))
+    assert np.all(tilt_deg > 0.002), tilt_deg       # not negligible next to the corners' own noise

@@ -1,6 +1,6 @@
 """The lights of the demo rig's calibration (the session's, through the drivers and device
-emulators) against the simulator's truth: the LED directions found from the glossy tile's
-highlights, and a white reference scanned on the rig and rectified with the calibration reading
+emulators) against the simulator's truth: the LED directions found from the glossy tile's and the
+mirror ball's highlights, and a white reference scanned on the rig and rectified with the calibration reading
 back as its albedo, image by image at the true light directions."""
 
 from __future__ import annotations
@@ -14,26 +14,35 @@ from btfrig.core.directions import Direction, angle_between
 
 
 @pytest.mark.slow
-def test_led_directions_from_the_glossy_tile_find_the_mounting_error(demo_calibration):
+def test_every_led_direction_is_found_within_a_tenth_of_a_degree(demo_calibration):
+    """All 12 LEDs of the demo arc against their true mounting: 10 from the glossy tile, the zenith
+    LED (the camera cannot stand opposite it: its tile highlight falls off the tile) and the
+    82.5 deg LED (grazing on the tile) from the mirror ball. Each within 0.1 deg, each reported
+    uncertainty covering its error (error / sd <= 3), the kinematics alone > 0.25 deg off."""
     from btfrig.rig.kinematics import Kinematics, Led
 
     job, _, folder, _ = demo_calibration
     doc = json.loads((folder / "lights.json").read_text())["directions"]
     kin = Kinematics(job.rig, job.scene.rig_errors.geometry(job.rig))     # the rig as built
     refined = {tuple(e["led"]): e for e in doc["leds"]}
-    assert len(refined) >= 10
+    assert set(refined) == {(0, i) for i in range(12)} and doc["refused"] == []
     for key, e in refined.items():
         j = e["joints"]
         true = kin.sample_rotation(j).T @ kin.light_rig(j, Led(*key), job.scene.lights.mounting_offset(*key))
-        assert angle_between(np.array(e["direction"]), true) < 0.1, key
+        err = angle_between(np.array(e["direction"]), true)
+        assert err < 0.1, key
         assert angle_between(np.array(e["nominal"]), true) > 0.25, key     # what the kinematics alone gets
-        assert 0 < e["stdev_deg"] < 0.1, key
+        assert 0 < e["stdev_deg"] < 0.1 and err <= 3 * e["stdev_deg"], (key, err, e["stdev_deg"])
         assert e["elevation_offset_deg"] == pytest.approx(job.scene.lights.mounting_offset(*key)[0], abs=0.1)
-    refused = {tuple(r["led"]): r["reason"] for r in doc["refused"]}
-    # the zenith LED's highlight (a distant light) falls beside the tile; the 82.5 deg LED is grazing
-    assert set(refused) == {(0, 0), (0, 11)}
-    assert "LED 0/0" in refused[(0, 0)] and "falls off the target" in refused[(0, 0)]
-    assert "LED 0/11" in refused[(0, 11)] and "near grazing" in refused[(0, 11)]
+    ball = {k for k, e in refined.items() if e.get("target") == "mirror ball"}
+    assert ball == {(0, 0), (0, 11)}
+    # the tile's refusals stay, with their reasons, in the notes of the LEDs the ball measured
+    notes = {k: " ".join(refined[k]["notes"]) for k in ball}
+    assert "glossy tile: LED 0/0" in notes[(0, 0)] and "falls off the target" in notes[(0, 0)]
+    assert "glossy tile: LED 0/11" in notes[(0, 11)] and "near grazing" in notes[(0, 11)]
+    # where the ball came to rest, found from the tile's LEDs
+    (placed,) = doc["mirror_ball"]["poses"]
+    assert np.hypot(*(np.array(placed["centre_mm"]) - job.scene.placement.mirror_ball_mm)) < 0.01
     from btfrig.calibrate_lights import load_light_directions
 
     assert set(load_light_directions(folder).offsets) == set(refined)
