@@ -13,11 +13,13 @@ Figures (``extra`` of each):
   model's reprojection difference from the true lens over the sample region
   (``mrcal.projection_diff`` at the working distance), mrcal's projection uncertainty there.
 - ``calibration.radiometry``: the flat field's error against the scene's vignetting map (percent,
-  over the whole image) and every LED's intensity error (percent; an LED whose direction the
-  glossy tile does not give: the error of intensity x incidence cosine, what a reflectance divides by).
-- ``calibration.lights``: every LED's direction from the glossy tile's highlight and the rig
-  kinematics' nominal one against the scene's true LED (the arc's mounting error), degrees; the
-  reported standard deviations; the LEDs refused, with their reasons.
+  over the whole image) and every LED's intensity error (percent; an LED without a calibrated
+  direction: the error of intensity x incidence cosine, what a reflectance divides by).
+- ``calibration.lights``: every LED's direction (from the glossy tile's highlight, or from the
+  mirror ball's for the LEDs the tile cannot give) and the rig kinematics' nominal one against the
+  scene's true LED (the arc's mounting error), degrees; the reported standard deviations and the
+  coverage (error / standard deviation, per LED and its maximum and RMS over the LEDs); the mirror
+  ball's located centre against where the scene placed it; the LEDs refused, with their reasons.
 - ``calibration.white``: a white reference (albedo 0.95) scanned on the rig and rectified with the
   calibration: each image's mean against the albedo (percent) and each image's light direction
   against the true lit LED (degrees), with the calibrated and with the kinematics' light directions.
@@ -175,14 +177,22 @@ def light_accuracy(job, folder: Path) -> dict:
     for e in doc["leds"]:
         key, j = tuple(e["led"]), e["joints"]
         true = kin.sample_rotation(j).T @ kin.light_rig(j, Led(*key), job.scene.lights.mounting_offset(*key))
-        rows.append({"led": list(key), "error_deg": angle_between(np.array(e["direction"]), true),
-                     "nominal_error_deg": angle_between(np.array(e["nominal"]), true), "stdev_deg": e["stdev_deg"]})
+        err = angle_between(np.array(e["direction"]), true)
+        rows.append({"led": list(key), "target": e.get("target", "glossy tile"), "error_deg": err,
+                     "nominal_error_deg": angle_between(np.array(e["nominal"]), true), "stdev_deg": e["stdev_deg"],
+                     "error_over_stdev": err / e["stdev_deg"]})
     err = [r["error_deg"] for r in rows]
     nom = [r["nominal_error_deg"] for r in rows]
-    return {"leds_refined": len(rows), "error_deg_max": max(err), "error_deg_mean": float(np.mean(err)),
+    z = np.array([r["error_over_stdev"] for r in rows])
+    ball = [r["error_deg"] for r in rows if r["target"] == "mirror ball"]
+    placed = doc.get("mirror_ball", {}).get("poses", [])
+    return {"leds_refined": len(rows), "leds_from_mirror_ball": len(ball), "error_deg_max": max(err),
+            "error_deg_mean": float(np.mean(err)), "error_deg_max_mirror_ball": max(ball) if ball else None,
             "nominal_error_deg_max": max(nom), "nominal_error_deg_mean": float(np.mean(nom)),
             "stdev_deg_max": max(r["stdev_deg"] for r in rows),
-            "error_over_stdev_max": max(r["error_deg"] / r["stdev_deg"] for r in rows),
+            "error_over_stdev_max": float(z.max()), "error_over_stdev_rms": float(np.sqrt(np.mean(z ** 2))),
+            "mirror_ball_centre_error_mm": [float(np.hypot(*(np.array(p["centre_mm"]) -
+                                                           job.scene.placement.mirror_ball_mm))) for p in placed],
             "refused": [f"{r['reason']}" for r in doc["refused"]], "per_led": rows}
 
 
@@ -432,7 +442,8 @@ def run(size: str, repeats: int) -> list:
                            f"{rad['leds']} LEDs", [time.perf_counter() - t0], extra=rad))
         t0 = time.perf_counter()
         lights = light_accuracy(job, folder)
-        figs.append(Figure("calibration.lights", f"demo rig, glossy tile, {lights['leds_refined']} LEDs refined",
+        figs.append(Figure("calibration.lights", f"demo rig, glossy tile and mirror ball, {lights['leds_refined']} "
+                           "LEDs refined",
                            [time.perf_counter() - t0], extra=lights))
         t0 = time.perf_counter()
         white = white_readback(job, folder, tmp)

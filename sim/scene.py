@@ -387,19 +387,16 @@ class VibrationSpec(StrictModel):
     capture_delay_s: float = Field(0.02, ge=0, le=60.0)
 
 
+#: How far off the sample centre a target placed by hand may rest (mm).
+PlacementMm = Annotated[float, Field(ge=-20.0, le=20.0)]
+
+
 class TargetPlacement(StrictModel):
     """Where a calibration target placed by hand comes to rest (sample frame, mm): the simulator
     puts it there, the calibration measures it (a mirror ball's centre, ``mirror_ball_mm``, off
     the sample centre it is meant for)."""
 
-    mirror_ball_mm: tuple[float, float] = (0.0, 0.0)
-
-    @field_validator("mirror_ball_mm")
-    @classmethod
-    def _near(cls, v):
-        if max(abs(v[0]), abs(v[1])) > 20.0:
-            raise ValueError(f"mirror_ball_mm {v}: more than 20 mm off the sample centre")
-        return v
+    mirror_ball_mm: tuple[PlacementMm, PlacementMm] = (0.0, 0.0)
 
 
 class Scene(StrictModel):

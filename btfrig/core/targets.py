@@ -33,6 +33,8 @@ from btfrig.core.config import StrictModel, Unit
 
 #: Squares along one side of a ChArUco board.
 SquareCount = Annotated[int, Field(ge=3, le=100)]
+#: Where on the sample plane a target sits (mm from the sample centre).
+CentreMm = Annotated[float, Field(ge=-100.0, le=100.0)]
 #: A target dimension (mm): a square, a marker, a tile.
 TargetMm = Annotated[float, Field(gt=0, le=2000.0)]
 
@@ -138,7 +140,7 @@ class MirrorBallTarget(StrictModel):
 
     kind: Literal["mirror-ball"] = "mirror-ball"
     radius_mm: float = Field(10.0, gt=0, le=200.0)
-    centre_mm: tuple[float, float] = (0.0, 0.0)
+    centre_mm: tuple[CentreMm, CentreMm] = (0.0, 0.0)
     specular: float = Field(0.6, gt=0, le=1)
     roughness: float = Field(0.04, gt=0, le=1)
     albedo: Unit = 0.01
