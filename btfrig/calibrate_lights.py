@@ -1,6 +1,6 @@
 """The LEDs' directions on the rig, from the specular highlight of a glossy tile (black glass) in the
-sample's place (:mod:`btfrig.calibration.lightdirs` has the estimator), and the scans' per-image
-light directions from them.
+sample's place, and of a mirror ball for the LEDs the tile cannot give (:mod:`btfrig.calibration.lightdirs`
+has the estimators), and the scans' per-image light directions from them.
 
 Capture (through the drivers and device emulators, like a scan): for each LED the rig moves the
 camera to the view that mirrors the LED's kinematic direction in the tile (the highlight then
@@ -8,7 +8,10 @@ sits near the tile's centre), lights that LED alone and takes two frames: the fi
 exposed like the white reference under the same LED (the pose of the sample plane; the highlight
 is clipped there), and the highlight metered on its peak (the board is dark there). An LED whose
 mirror view the rig cannot take, or that lights the sample near grazing, is listed with the
-reason and keeps its kinematic direction.
+reason; so is one whose highlight falls off the tile. Those LEDs are then taken on the mirror ball
+(:func:`capture_ball`, :func:`solve_ball`): the ball placed by hand, its centre measured from LEDs
+the tile gave, the LED's direction from its highlight on the ball. An LED neither gives keeps its
+kinematic direction, with the reasons.
 
 Solve: the board image gives the sample-plane pose (and the camera centre with its covariance);
 the highlight image, divided by the flat field and rectified onto the tile, gives the LED's
@@ -299,6 +302,15 @@ def ball_plan(kin, needed, known) -> tuple[list[dict], list[tuple[object, str]]]
     return plans, skipped
 
 
+def _ball_ratio(ball, directions, white_albedo: float = 0.95) -> float:
+    """The mirror ball's highlight peak over the white reference's level under the same LED (the
+    first highlight exposure's guess): the lobe's peak ``k_s (n + 2) / 2`` at the incidence on the
+    bisecting normal, over the white tile's albedo at the incidence on the sample plane."""
+    view, light = (d.unit() for d in directions)
+    cos_half = np.sqrt(max((1.0 + float(view @ light)) / 2.0, 1e-6))
+    return ball.specular * (ball.exponent + 2.0) / 2.0 * cos_half / (white_albedo * max(float(light[2]), 0.05))
+
+
 def capture_ball(job, out: Path, needed, known, exposures: dict | None = None, progress: bool = True) -> dict:
     """The mirror ball (:class:`~btfrig.core.targets.MirrorBallTarget`) in the sample's place under
     the LEDs ``needed`` and the reference LEDs (:func:`ball_plan`): per pose one board frame (under
@@ -344,7 +356,8 @@ def capture_ball(job, out: Path, needed, known, exposures: dict | None = None, p
                             entry.update(board=demosaic_linear(fb) / t0, board_valid=~saturated_mask(fb))
                             advance()
                             continue
-                        fh, th = _meter_peak(rig, raw / f"ball{k}-{led.arc}-{led.index:02d}.dng", t0 / HIGHLIGHT_RATIO)
+                        fh, th = _meter_peak(rig, raw / f"ball{k}-{led.arc}-{led.index:02d}.dng",
+                                             t0 / _ball_ratio(target, kin.forward(axes, led)))
                         entry["shots"].append({"led": led, "role": "reference" if led in plan["references"] else
                                                "measure", "highlight": demosaic_linear(fh) / th,
                                                "saturated": saturated_mask(fh), "exposures_s": [t0, th]})

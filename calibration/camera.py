@@ -353,7 +353,7 @@ class CameraModel:
         if mrcal.num_states_intrinsics(**oi) != n:
             raise CameraModelError(f"camera model ({self.source}): the calibration held some intrinsics fixed; "
                                    "their covariance is not defined")
-        _, x, J, _ = mrcal.optimizer_callback(**oi)
+        _, x, J, _ = mrcal.optimizer_callback(**oi, no_factorization=True)
         n_obs = mrcal.num_measurements(**oi) - mrcal.num_measurements_regularization(**oi)
         i0 = mrcal.state_index_intrinsics(0, **oi)
         JtJ = (J.T @ J).toarray()

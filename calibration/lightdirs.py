@@ -173,6 +173,33 @@ def _box3(a: np.ndarray) -> np.ndarray:
     return sum(p[i:i + a.shape[0], j:j + a.shape[1]] for i in range(3) for j in range(3)) / 9.0
 
 
+def _tangent_basis(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors orthogonal to unit ``u`` and to each other."""
+    e1 = _unit(np.cross(u, [0.0, 0.0, 1.0]) if abs(u[2]) < 0.999 else np.cross(u, [1.0, 0.0, 0.0]))
+    return e1, np.cross(u, e1)
+
+
+def _solve_lobe(residual, args, exponent_hint: float, n_obs: int, name: str):
+    """Least squares of a highlight model over (a, b, log n) from (0, 0, log hint) and its marginal
+    covariance: (result, s^2, J, covariance, fit standard deviation in degrees, condition)."""
+    from scipy.optimize import least_squares
+
+    res = least_squares(residual, np.array([0.0, 0.0, np.log(max(exponent_hint, 1.0))]), args=args,
+                        x_scale=[1e-3, 1e-3, 0.1], method="lm", xtol=1e-12, ftol=1e-12)
+    s2 = float(np.sum(res.fun ** 2)) / max(n_obs - 5, 1)
+    J = res.jac
+    scale = np.linalg.norm(J, axis=0)
+    if not np.all(scale > 0):
+        raise LightDirectionError(f"{name}: the highlight does not determine the direction (a flat residual)")
+    JtJ = (J / scale).T @ (J / scale)
+    cond = float(np.linalg.cond(JtJ))
+    if not np.isfinite(cond) or cond > 1e10:
+        raise LightDirectionError(f"{name}: the highlight does not determine the direction (condition {cond:.2g})")
+    cov = np.linalg.inv(JtJ) / np.outer(scale, scale) * s2
+    fit_sd = float(np.degrees(np.sqrt(max(float(np.linalg.eigvalsh(cov[:2, :2]).max()), 0.0))))
+    return res, s2, J, cov, fit_sd, cond
+
+
 def fit_highlight(values: np.ndarray, valid: np.ndarray, points: np.ndarray, camera_centre: np.ndarray,
                   nominal: np.ndarray, led: tuple[int, int], *, distance_mm: float = float("inf"),
                   distance_stdev_mm: float = float("nan"), cone_m: float = 0.0, exponent_hint: float = 2000.0,
@@ -211,7 +238,6 @@ def fit_highlight(values: np.ndarray, valid: np.ndarray, points: np.ndarray, cam
     LightDirectionError
         Near grazing, saturated, no highlight, highlight off the tile, an undetermined fit.
     """
-    from scipy.optimize import least_squares
 
     key = tuple(int(k) for k in led)
     name = f"LED {key[0]}/{key[1]}"
@@ -263,8 +289,7 @@ def fit_highlight(values: np.ndarray, valid: np.ndarray, points: np.ndarray, cam
     w = 1.0 / np.sqrt(np.clip(obs, 0.0, None) + 0.02 * peak)
 
     u0 = mirrored_light(np.array([px, py]), camera_centre, distance_mm)
-    e1 = _unit(np.cross(u0, [0.0, 0.0, 1.0]) if abs(u0[2]) < 0.999 else np.cross(u0, [1.0, 0.0, 0.0]))
-    e2 = np.cross(u0, e1)
+    e1, e2 = _tangent_basis(u0)
 
     def unpack(q):
         return _unit(u0 + q[0] * e1 + q[1] * e2), float(np.exp(q[2]))
@@ -276,24 +301,9 @@ def fit_highlight(values: np.ndarray, valid: np.ndarray, points: np.ndarray, cam
         coef, *_ = np.linalg.lstsq(M, obs * w, rcond=None)
         return M @ coef - obs * w
 
-    def solve(C, D, q0):
-        return least_squares(residual, q0, args=(np.asarray(C, float), D), x_scale=[1e-3, 1e-3, 0.1],
-                             method="lm", xtol=1e-12, ftol=1e-12)
-
-    res = solve(camera_centre, distance_mm, np.array([0.0, 0.0, np.log(max(exponent_hint, 1.0))]))
+    res, s2, J, cov, fit_sd, cond = _solve_lobe(residual, (np.asarray(camera_centre, float), distance_mm),
+                                                exponent_hint, len(obs), name)
     u, n_exp = unpack(res.x)
-    dof = max(len(obs) - 5, 1)
-    s2 = float(np.sum(res.fun ** 2)) / dof
-    J = res.jac
-    scale = np.linalg.norm(J, axis=0)
-    if not np.all(scale > 0):
-        raise LightDirectionError(f"{name}: the highlight does not determine the direction (a flat residual)")
-    JtJ = (J / scale).T @ (J / scale)
-    cond = float(np.linalg.cond(JtJ))
-    if not np.isfinite(cond) or cond > 1e10:
-        raise LightDirectionError(f"{name}: the highlight does not determine the direction (condition {cond:.2g})")
-    cov = np.linalg.inv(JtJ) / np.outer(scale, scale) * s2
-    fit_sd = float(np.degrees(np.sqrt(max(float(np.linalg.eigvalsh(cov[:2, :2]).max()), 0.0))))
     C0 = np.asarray(camera_centre, float)
     r0 = residual(res.x, C0, distance_mm)
 
@@ -377,7 +387,6 @@ def fit_ball_highlight(image: np.ndarray, valid: np.ndarray, camera, rt: np.ndar
     Refusals (:class:`LightDirectionError`, naming the LED): the LED below the horizon, no
     highlight on the ball (its bisector with the camera is hidden), a highlight within
     ``max_limb_deg`` of the ball's limb (foreshortened), saturated, or not resolved."""
-    from scipy.optimize import least_squares
 
     key = tuple(int(k) for k in led)
     name = f"LED {key[0]}/{key[1]}"
@@ -448,8 +457,7 @@ def fit_ball_highlight(image: np.ndarray, valid: np.ndarray, camera, rt: np.ndar
     k0 = iy * grey.shape[1] + ix
     m0 = 2.0 * float(N[k0] @ V[k0]) * N[k0] - V[k0]
     u0 = _led_on_ray(X[k0], m0, distance_mm)
-    e1 = _unit(np.cross(u0, [0.0, 0.0, 1.0]) if abs(u0[2]) < 0.999 else np.cross(u0, [1.0, 0.0, 0.0]))
-    e2 = np.cross(u0, e1)
+    e1, e2 = _tangent_basis(u0)
 
     def unpack(qv):
         return _unit(u0 + qv[0] * e1 + qv[1] * e2), float(np.exp(qv[2]))
@@ -471,20 +479,8 @@ def fit_ball_highlight(image: np.ndarray, valid: np.ndarray, camera, rt: np.ndar
         coef, *_ = np.linalg.lstsq(M, obs * w, rcond=None)
         return M @ coef - obs * w
 
-    res = least_squares(residual, np.array([0.0, 0.0, np.log(max(exponent_hint, 1.0))]), args=(geo0, distance_mm),
-                        x_scale=[1e-3, 1e-3, 0.1], method="lm", xtol=1e-12, ftol=1e-12)
+    res, s2, J, cov, fit_sd, cond = _solve_lobe(residual, (geo0, distance_mm), exponent_hint, len(obs), name)
     u, n_exp = unpack(res.x)
-    s2 = float(np.sum(res.fun ** 2)) / max(len(obs) - 5, 1)
-    J = res.jac
-    scale = np.linalg.norm(J, axis=0)
-    if not np.all(scale > 0):
-        raise LightDirectionError(f"{name}: the highlight does not determine the direction (a flat residual)")
-    JtJ = (J / scale).T @ (J / scale)
-    cond = float(np.linalg.cond(JtJ))
-    if not np.isfinite(cond) or cond > 1e10:
-        raise LightDirectionError(f"{name}: the highlight does not determine the direction (condition {cond:.2g})")
-    cov = np.linalg.inv(JtJ) / np.outer(scale, scale) * s2
-    fit_sd = float(np.degrees(np.sqrt(max(float(np.linalg.eigvalsh(cov[:2, :2]).max()), 0.0))))
     r0 = residual(res.x, geo0, distance_mm)
 
     def delta(ball_, rt_=None, D=distance_mm) -> np.ndarray:
@@ -542,9 +538,7 @@ def ball_stdev_deg(fit: HighlightFit, references: list[tuple[HighlightFit, float
     c0 = np.asarray(ball.centre_mm, float)
     bases, scales = [], []
     for f, sd in references:
-        e1 = _unit(np.cross(f.direction, [0.0, 0.0, 1.0]) if abs(f.direction[2]) < 0.999 else
-                   np.cross(f.direction, [1.0, 0.0, 0.0]))
-        bases.append((e1, np.cross(f.direction, e1)))
+        bases.append(_tangent_basis(f.direction))
         scales.append(np.radians(np.hypot(sd, f.fit_stdev_deg)))
 
     def ref_change(rt_, ball_) -> np.ndarray:
@@ -592,10 +586,7 @@ def locate_ball(fit, references: list[tuple[object, np.ndarray, float]], ball, *
     def at(c):
         return ball.model_copy(update={"centre_mm": (float(c[0]), float(c[1]))})
 
-    bases = []
-    for _, u_ref, _ in references:
-        e1 = _unit(np.cross(u_ref, [0.0, 0.0, 1.0]) if abs(u_ref[2]) < 0.999 else np.cross(u_ref, [1.0, 0.0, 0.0]))
-        bases.append((e1, np.cross(u_ref, e1)))
+    bases = [_tangent_basis(u_ref) for _, u_ref, _ in references]
     c = np.asarray(ball.centre_mm, float)
     h = 1e-3
     for it in range(iterations):
