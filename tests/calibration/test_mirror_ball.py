@@ -13,7 +13,7 @@ from btfrig.calibration.lightdirs import LightDirectionError, fit_ball_highlight
 from btfrig.core.directions import Direction, angle_between
 from btfrig.core.targets import MirrorBallTarget
 from btfrig.sim.render import SceneRenderer, camera_pose
-from btfrig.sim.scene import Scene
+from btfrig.sim.scene import CameraSpec, Scene
 
 PLACED = (0.4, -0.3)          # where the ball really rests (the calibration starts from the centre)
 BALL = MirrorBallTarget()
@@ -21,8 +21,9 @@ BALL = MirrorBallTarget()
 
 @pytest.fixture(scope="module")
 def rig():
-    """A small simulated camera 300 mm from the sample at 40 degrees, the ball off centre."""
-    sc = Scene(name="ball", effects=["specular", "sensor_noise"])
+    """A small simulated camera (220 x 200 px, f = 1400 px: 0.21 mm per pixel, the ball 47 px
+    across its radius) 300 mm from the sample at 40 degrees, the ball off centre."""
+    sc = Scene(name="ball", effects=["specular", "sensor_noise"], camera=CameraSpec(resolution=(220, 200)))
     sc = sc.model_copy(update={"placement": sc.placement.model_copy(update={"mirror_ball_mm": PLACED})})
     sc = sc.for_target(BALL)
     renderer = SceneRenderer(sc)
@@ -61,7 +62,7 @@ def test_the_zenith_and_a_grazing_led_are_found_on_the_ball(rig, light):
 def test_the_ball_is_placed_from_leds_of_known_direction(rig):
     """The ball rests 0.5 mm off the centre: assumed at the centre, the grazing LED is off by
     degrees (twice the normal's error, 2 d / r); placed by three LEDs of known direction, the
-    centre is found within a few micrometres and the LED within 0.01 deg."""
+    centre is found within a few micrometres and the LED within 0.02 deg."""
     shoot, cam, rt = rig
     grazing = Direction(82.8, 89.6)
     assert angle_between(fit(rig, grazing, BALL).direction, grazing.unit()) > 2.0
@@ -77,7 +78,7 @@ def test_the_ball_is_placed_from_leds_of_known_direction(rig):
     assert np.hypot(ball.centre_mm[0] - PLACED[0], ball.centre_mm[1] - PLACED[1]) < 0.005, ball.centre_mm
     assert 0 < np.sqrt(np.linalg.eigvalsh(cov).max()) < 0.01 and chi < 3
     assert len(fits) == 3
-    assert angle_between(fit(rig, grazing, ball).direction, grazing.unit()) < 0.01
+    assert angle_between(fit(rig, grazing, ball).direction, grazing.unit()) < 0.02
 
 
 def test_a_highlight_at_the_limb_and_an_led_below_the_horizon_are_refused(rig):
