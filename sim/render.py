@@ -397,13 +397,14 @@ def shade(scene: Scene, geom: ViewGeometry, light: Direction, level: float = 1.0
         pts3 = np.where(geom.hit[..., None], geom.points3, 0.0)
         sh = _ball_shadowed(pts3, np.asarray(lv, float), scene.target.centre(), scene.target.radius_mm)
         L[sh & geom.hit & ~geom.ball] = 0.0
-        L += _ball_reflection(scene, geom, light, falloff)
     if scene.has("interreflection") and geom.maps is not None and geom.maps.relief:
         from btfrig.sim.effects import indirect_radiance
 
         L += indirect_radiance(scene, geom, l)
     if gain is not None:
         L *= gain[..., None]
+    if geom.ball is not None:      # (with the LED's falloff at the mirrored plane point, not the ball's)
+        L += _ball_reflection(scene, geom, light, falloff)
     L *= np.float32(scene.lights.intensity * level)
     L[~geom.hit] = 0.0
     s = geom.supersample

@@ -101,3 +101,26 @@ def test_a_saturated_highlight_is_refused(rig):
     with pytest.raises(LightDirectionError, match="LED 0/4: the highlight is saturated"):
         fit_ball_highlight(np.minimum(img, 0.2 * img.max()), ~sat, cam, rt, BALL.model_copy(
             update={"centre_mm": PLACED}), light.unit(), (0, 4), saturated=sat)
+
+
+def test_the_simulated_ball_shadows_the_plate_and_mirrors_the_lit_board():
+    """The renderer's ball: the plane behind it (from the LED) is dark, the plane beside it lit;
+    the ball's lower part mirrors the lit plate, its upper part the dark room (the highlight
+    aside)."""
+    sc = Scene(name="ball", effects=["specular"], camera=CameraSpec(resolution=(220, 200))).for_target(BALL)
+    r = SceneRenderer(sc, supersample=1)
+    geom = r.geometry(camera_pose(Direction(40.0, 0.0), 300.0))
+    light = Direction(60.0, 90.0)                     # from +y, 60 deg off the zenith
+    img = r.radiance(geom, [(light, 1.0)]).mean(axis=-1)
+    p = geom.points3
+    plane = geom.hit & ~geom.ball
+    behind = plane & (np.abs(p[..., 0]) < 5.0) & (p[..., 1] < -8.0) & (p[..., 1] > -20.0)   # the shadow, -y
+    beside = plane & (np.abs(p[..., 0]) > 14.0) & (np.abs(p[..., 0]) < 18.0) & (np.abs(p[..., 1]) < 5.0)
+    assert behind.sum() > 20 and beside.sum() > 20
+    assert np.all(img[behind] == 0.0) and np.all(img[beside] > 0.0)
+    n = geom.normals
+    lower = geom.ball & (n[..., 2] < -0.2)            # facing down: mirrors the plate
+    upper = geom.ball & (n[..., 2] > 0.9)             # facing up, the highlight aside
+    assert lower.sum() > 100 and upper.sum() > 100
+    # the plate (albedo 0.01, lit at 60 deg) mirrored at 0.6: about 0.003; the room: black
+    assert 1e-3 < img[lower].mean() < 0.05 and np.median(img[upper]) == 0.0
