@@ -60,14 +60,22 @@ def reflectance_grams(block: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     is the float64 Gram's to 1e-7 relative on the Table 8 tile (benchmarks/bench_models.py)."""
     nv, nl = block.shape[:2]
     x = block.reshape(nv, nl, -1)
-    mean = x.mean(axis=1, dtype=np.float64)
-    centre = mean.astype(x.dtype)
+    mean = np.empty((nv, x.shape[2]))
     syrk = ssyrk if x.dtype == np.float32 else dsyrk
     gram = np.empty((nv, nl, nl))
     buf = np.empty(x.shape[1:], x.dtype)                  # one buffer: no allocation per view
+    ones = np.ones(nl, x.dtype)
     for v in range(nv):
+        # the mean image by a matrix-vector product in the data's precision (a float32 sum of
+        # n_i values: ~sqrt(n_i) epsilons, below the float32 it is stored and subtracted in),
+        # while the view is in cache for the centring; float64 if it overflowed
+        with np.errstate(over="ignore", invalid="ignore"):
+            mean[v] = ones @ x[v]
+        if not np.all(np.isfinite(mean[v])):
+            mean[v] = x[v].sum(axis=0, dtype=np.float64)
+        mean[v] /= nl
         with np.errstate(invalid="ignore"):               # non-finite values: the caller reports them
-            np.subtract(x[v], centre[v], out=buf)
+            np.subtract(x[v], mean[v].astype(x.dtype), out=buf)
         # buf^T seen as a Fortran (P, n_i) matrix: BLAS reads it in place (no copy), A^T A
         gram[v] = syrk(1.0, buf.T, trans=1, lower=0)       # the upper triangle, zeros below
     low = np.tril_indices(nl, -1)

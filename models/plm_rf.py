@@ -188,58 +188,55 @@ def _sq_cost(r: np.ndarray) -> np.ndarray:
 
 
 class _Lobes:
-    """Eq. 3 for every series in float32 buffers (n_i, P): ``lg`` = log max(a . u, eps),
-    ``t`` = min(n lg, 60), ``e`` = exp t and the residual ``r`` = min(rho e, e^80) - y."""
+    """Eq. 3 for every series in float32 buffers (n_i, P): ``base`` = max(a . u, eps),
+    ``lg`` = log base, ``e`` = exp(min(n lg, 60)) and the residual ``r`` = min(rho e, e^80) - y."""
 
-    names = ("lg", "t", "e", "r")
+    names = ("base", "lg", "e", "r")
 
-    def __init__(self, tag: str, shape, scratch: _Scratch | None = None):
-        self.tag = tag
+    def __init__(self, shape, scratch: _Scratch | None = None, tag: str = "s."):
         for name in self.names:
             setattr(self, name, scratch.get(tag + name, shape) if scratch is not None else np.empty(shape, np.float32))
 
     def evaluate(self, u: np.ndarray, p: np.ndarray, y: np.ndarray) -> None:
-        np.matmul(u, p[1:4], out=self.lg)
-        np.maximum(self.lg, _EPS32, out=self.lg)
-        np.log(self.lg, out=self.lg)
-        np.multiply(self.lg, p[4], out=self.t)
-        np.minimum(self.t, np.float32(_MAXLOG), out=self.t)          # base^n <= e^60, finite in float32
-        np.exp(self.t, out=self.e)
-        np.multiply(self.e, p[0], out=self.r)
+        np.matmul(u, p[1:4], out=self.base)
+        np.maximum(self.base, _EPS32, out=self.base)
+        np.log(self.base, out=self.lg)
+        np.multiply(self.lg, p[4], out=self.e)
+        if p.shape[1]:
+            # a . u <= |a| |u|: n log(a . u) exceeds 60 only where n log |a| does (|u| = 1 to rounding)
+            amax = np.sqrt(np.einsum("kp,kp->p", p[1:4], p[1:4], dtype=np.float64)) * (1.0 + 1e-5)
+            with np.errstate(divide="ignore"):
+                if float(np.max(p[4] * np.log(np.maximum(amax, _EPS)))) > _MAXLOG:
+                    np.minimum(self.e, np.float32(_MAXLOG), out=self.e)    # base^n <= e^60, finite in float32
+        np.exp(self.e, out=self.e)
         if p.shape[1] and float(p[0].max()) * np.exp(_MAXLOG) >= _FMAX:
+            with np.errstate(over="ignore"):
+                np.multiply(self.e, p[0], out=self.r)
             np.minimum(self.r, _FMAX, out=self.r)                     # rho >= 0: never NaN
+        else:
+            np.multiply(self.e, p[0], out=self.r)
         np.subtract(self.r, y, out=self.r)
 
-    def take(self, cols: np.ndarray, into: "_Lobes | None" = None) -> "_Lobes":
-        """The columns ``cols`` (into ``into``'s buffers, resized, when given)."""
-        if into is None:
-            out = _Lobes.__new__(_Lobes)
-            out.tag = None
-            for name in self.names:
-                setattr(out, name, np.ascontiguousarray(getattr(self, name)[:, cols]))
-            return out
+    def take(self, cols: np.ndarray) -> "_Lobes":
+        """The columns ``cols`` as a new set of arrays."""
+        out = _Lobes.__new__(_Lobes)
         for name in self.names:
-            np.take(getattr(self, name), cols, axis=1, out=getattr(into, name))
-        return into
-
-    def copy_columns(self, src: "_Lobes", cols: np.ndarray) -> None:
-        for name in self.names:
-            getattr(self, name)[:, cols] = getattr(src, name)[:, cols]
+            setattr(out, name, np.ascontiguousarray(getattr(self, name)[:, cols]))
+        return out
 
 
 def _normal_sums(s: _Lobes, ut: np.ndarray, uu: np.ndarray, dtype, scratch: _Scratch | None = None) -> np.ndarray:
     """The sums behind J^T J and J^T r of eq. 3 at the lobes ``s`` without the per-series factors
     rho and n (:func:`_normal_equations` applies them): (20, P) float64 = e.e, e.el, el.el, e.r,
     el.r, u^T(g e) (3 rows), u^T(g el) (3), u^T(g r) (3), uu^T(g g) (6), with el = e lg and
-    g = e / (a . u) = exp(t - lg), zero where the base is clamped."""
-    e, lg, r = (np.asarray(x, dtype) for x in (s.e, s.lg, s.r))
+    g = e / (a . u), zero where the base is clamped."""
+    e, lg, r, base = (np.asarray(x, dtype) for x in (s.e, s.lg, s.r, s.base))
     if scratch is not None and dtype == np.float32:
         g, tmp, out = scratch.get("g", e.shape), scratch.get("tmp", e.shape), scratch.get("sums", (20, e.shape[1]), np.float64)
     else:
         g, tmp, out = np.empty(e.shape, dtype), np.empty(e.shape, dtype), np.empty((20, e.shape[1]))
-    np.subtract(np.asarray(s.t, dtype), lg, out=g)
-    np.exp(g, out=g)
-    if float(lg.min()) <= _LOG_EPS32:
+    np.divide(e, base, out=g)
+    if e.size and float(lg.min()) <= _LOG_EPS32:
         g *= lg > _LOG_EPS32                                          # d(base)/da = 0 where clamped
     ut, uu = ut.astype(dtype, copy=False), uu.astype(dtype, copy=False)
     np.multiply(g, e, out=tmp)
@@ -256,29 +253,34 @@ def _normal_sums(s: _Lobes, ut: np.ndarray, uu: np.ndarray, dtype, scratch: _Scr
     return out
 
 
-def _normal_equations(s: _Lobes, p: np.ndarray, ut: np.ndarray, uu: np.ndarray, scratch: _Scratch | None = None):
-    """J^T J (5, 5, P) and J^T r (5, P), float64, of eq. 3 in (rho, a1, a2, a3, n). The Jacobian
-    columns are e (rho), w u_c (a_c; w = n rho e / (a . u)) and rho e log(a . u) (n), so the sums
-    are small matrix products over the lights. Formed in float32 (sums of n_i products, relative
-    error ~n_i 6e-8, far below the damping) and redone in float64 for a series whose float32 sums
-    overflow."""
+def _sums(s: _Lobes, ut: np.ndarray, uu: np.ndarray, scratch: _Scratch | None = None) -> np.ndarray:
+    """:func:`_normal_sums` in float32 (sums of n_i products, relative error ~n_i 6e-8, far below
+    the damping), redone in float64 for a series whose float32 sums overflow. In the thread's
+    scratch buffer (overwritten by the next call)."""
     with np.errstate(over="ignore", invalid="ignore"):
         q = _normal_sums(s, ut, uu, np.float32, scratch)
     bad = ~np.all(np.isfinite(q), axis=0)
     if bad.any():
-        sub = s.take(np.flatnonzero(bad))
         with np.errstate(over="ignore", invalid="ignore"):
-            q[:, bad] = _normal_sums(sub, ut, uu, np.float64)
+            q[:, bad] = _normal_sums(s.take(np.flatnonzero(bad)), ut, uu, np.float64)
+    return q
+
+
+def _normal_equations(q: np.ndarray, p: np.ndarray):
+    """J^T J (5, 5, P) and J^T r (5, P), float64, of eq. 3 in (rho, a1, a2, a3, n) from the sums
+    ``q`` of :func:`_normal_sums`. The Jacobian columns are e (rho), w u_c (a_c; w = n rho e /
+    (a . u)) and rho e log(a . u) (n), so the sums are small matrix products over the lights."""
     npts = q.shape[1]
     rho, n = p[0].astype(np.float64), p[4].astype(np.float64)
     nr = n * rho
-    jtj = scratch.get("jtj", (5, 5, npts), np.float64) if scratch is not None else np.empty((5, 5, npts))
+    jtj = np.empty((5, 5, npts))
     jtj[0, 0], jtj[0, 4], jtj[4, 4] = q[0], rho * q[1], rho * rho * q[2]
     jtj[4, 0] = jtj[0, 4]
     jtj[0, 1:4] = jtj[1:4, 0] = nr * q[5:8]
     jtj[4, 1:4] = jtj[1:4, 4] = (nr * rho) * q[8:11]
+    nn = nr * nr
     for k, (c, d) in enumerate(_PAIRS):
-        jtj[1 + c, 1 + d] = jtj[1 + d, 1 + c] = (nr * nr) * q[14 + k]
+        jtj[1 + c, 1 + d] = jtj[1 + d, 1 + c] = nn * q[14 + k]
     jtr = np.empty((5, npts))
     jtr[0], jtr[4], jtr[1:4] = q[3], rho * q[4], nr * q[11:14]
     return jtj, jtr
@@ -330,9 +332,10 @@ def _lm(y: np.ndarray, u: np.ndarray, p: np.ndarray, iters: int, n_max: float,
     so any partition of the texels (a texel block out of core, a column chunk) gives the same
     parameters up to float rounding. A series stops iterating once an accepted step lowers its
     squared error by less than ``FTOL`` of itself; the converged series are dropped from the
-    arrays. The model and its residuals are evaluated in float32 into reused buffers, the squared
-    errors summed in float64 over float32 partial sums, the 5 x 5 solves and the acceptance test
-    in float64."""
+    arrays. Each trial is evaluated once, into reused float32 buffers, and its normal-equation
+    sums taken there and then for every series (kept where the step is accepted): nothing per
+    sample is copied between iterations. The squared errors are summed in float64 over float32
+    partial sums, the 5 x 5 solves and the acceptance test are in float64."""
     y = np.ascontiguousarray(y, dtype=np.float32)
     p = np.array(p, dtype=np.float32)
     if y.shape[1] > LM_CHUNK:
@@ -343,57 +346,55 @@ def _lm(y: np.ndarray, u: np.ndarray, p: np.ndarray, iters: int, n_max: float,
     u = np.ascontiguousarray(u, dtype=np.float32)
     ut = np.ascontiguousarray(u.T)
     uu = np.stack([u[:, c] * u[:, d] for c, d in _PAIRS])           # (6, n_i)
-    npts = p.shape[1]
+    y_all, npts = y, p.shape[1]
     lam = np.full(npts, 1e-2)
-    cur, trial = _Lobes("a.", y.shape, sc), _Lobes("b.", y.shape, sc)
-    cur.evaluate(u, p, y)
-    cost = _sq_cost(cur.r)
+    s = _Lobes(y.shape, sc)
+    s.evaluate(u, p, y)
+    cost = _sq_cost(s.r)
+    q = _sums(s, ut, uu, sc).copy() if iters > 0 else None
     out_p, out_cost = p.copy(), cost.copy()
-    out_f = np.empty(y.shape, np.float32) if values else None
     idx = np.arange(npts)                          # the series still iterating
     done = np.zeros(npts, bool)
     diag = np.arange(5)
-    for _ in range(iters):
+    for it in range(iters):
         if done.mean() > _COMPACT:
-            # drop the converged series from the arrays (their results are kept)
+            # drop the converged series (their results are kept)
             out_p[:, idx], out_cost[idx] = p, cost
-            if values:
-                out_f[:, idx[done]] = cur.r[:, done] + y[:, done]
-            keep = np.flatnonzero(~done)
-            idx, y, p, cost, lam, done = idx[keep], np.ascontiguousarray(y[:, keep]), p[:, keep], cost[keep], lam[keep], done[keep]
+            keep = ~done
+            idx, y, p, cost, lam, q = idx[keep], np.ascontiguousarray(y[:, keep]), p[:, keep], cost[keep], lam[keep], q[:, keep]
+            done = done[keep]
             if not idx.size:
                 break
-            shape = y.shape
-            cur, trial = cur.take(keep, _Lobes(trial.tag, shape, sc)), _Lobes(cur.tag, shape, sc)
-        jtj, jtr = _normal_equations(cur, p, ut, uu, sc)
+            s = _Lobes(y.shape, sc)
+        jtj, jtr = _normal_equations(q, p)
         jtj[diag, diag] += lam * jtj[diag, diag] + 1e-12
         step = _solve_spd5(jtj, -jtr)
         with np.errstate(all="ignore"):
-            q = (p + step).astype(np.float32)
-        q[0] = np.maximum(q[0], 0.0)
-        q[4] = np.clip(q[4], 0.0, n_max)
-        ok_step = np.all(np.isfinite(q), axis=0)
-        q = np.where(ok_step, q, p)
-        trial.evaluate(u, q, y)
-        cq = _sq_cost(trial.r)
+            pt = (p + step).astype(np.float32)
+        pt[0] = np.maximum(pt[0], 0.0)
+        pt[4] = np.clip(pt[4], 0.0, n_max)
+        ok_step = np.all(np.isfinite(pt), axis=0)
+        if not ok_step.all():
+            pt = np.where(ok_step, pt, p)
+        s.evaluate(u, pt, y)
+        cq = _sq_cost(s.r)
         # a converged series takes no further step (so when it leaves the arrays does not matter)
         better = ok_step & np.isfinite(cq) & (cq < cost) & ~done
         # converged: an accepted step that lowered the squared error by less than FTOL of itself
         done |= better & (cost - cq <= FTOL * cost)
-        if 2 * np.count_nonzero(better) >= better.size:       # copy whichever columns are fewer
-            trial.copy_columns(cur, np.flatnonzero(~better))
-            cur, trial = trial, cur
-        else:
-            cur.copy_columns(trial, np.flatnonzero(better))
-        p = np.where(better, q, p)
+        p = np.where(better, pt, p)
         cost = np.where(better, cq, cost)
         lam = np.where(better, lam / 3.0, np.minimum(lam * 4.0, 1e8))
+        if it < iters - 1 and not done.all():          # the sums for the next step
+            q = np.where(better, _sums(s, ut, uu, sc), q)
     out_p[:, idx], out_cost[idx] = p, cost
     rms = np.sqrt(out_cost / y.shape[0])
     if values:
-        if idx.size:
-            out_f[:, idx] = cur.r + y
-        return out_p.astype(np.float64), rms, out_f
+        # the model at the returned parameters, evaluated once more for every series (cheaper than
+        # gathering each series' values from the iteration that accepted its last step)
+        f = _Lobes(y_all.shape, sc)
+        f.evaluate(u, out_p, y_all)
+        return out_p.astype(np.float64), rms, np.add(f.r, y_all, out=np.empty(y_all.shape, np.float32))
     return out_p.astype(np.float64), rms
 
 
