@@ -185,3 +185,21 @@ def test_plm_lm_from_an_overflowing_start_stays_finite_and_never_increases_error
     q, rms = plm_rf._lm(y, u, p, 10, 256.0)
     assert np.all(np.isfinite(q)) and np.all(np.isfinite(rms))
     assert np.all(rms ** 2 * 25 <= cost0 * (1 + 1e-4))          # float32 model arithmetic
+
+
+def test_plm_lm_values_are_the_model_at_the_returned_parameters():
+    # the LM keeps no per-sample state between iterations: the values it returns for eq. 4 are
+    # evaluated at the returned parameters, and its rms is theirs, for series stopping at
+    # different iterations (converged ones leave the arrays early)
+    ld = hemisphere_dirs(25)
+    u = dirs_to_vectors(ld)
+    btf, _, _ = make_btf(2, 25, 6, 6, seed=4, relief=3.0)
+    y = btf[1].reshape(25, -1)
+    for iters in (0, 1, 6):
+        p, rms, f = plm_rf.fit_lafortune(y, u, iters, values=True)
+        ref = plm_rf.lafortune(p.astype(np.float64), u)
+        np.testing.assert_allclose(f, ref, rtol=1e-5, atol=1e-6 * np.abs(ref).max())
+        np.testing.assert_allclose(rms, np.sqrt(np.mean((f.astype(np.float64) - y) ** 2, axis=0)), rtol=1e-4)
+    p0 = plm_rf._initial(y, u, 256.0)
+    cost0 = np.sum((plm_rf.lafortune(p0, u) - y) ** 2, axis=0)
+    assert np.all(rms ** 2 * 25 <= cost0 * (1 + 1e-4)) and np.mean(rms ** 2 * 25) < 0.9 * np.mean(cost0)
