@@ -47,6 +47,28 @@ class PCARFModel(BTFModel):
         return out.reshape(nl, h, w, 3).astype(np.float32, copy=False)
 
 
+def _centre_view(xv: np.ndarray, buf: np.ndarray, ones: np.ndarray) -> np.ndarray:
+    """The mean image (P,) float64 of one view's field ``xv`` (n_i, P), and ``buf`` = xv - mean in
+    the data's precision. The mean by a matrix-vector product in the data's precision (a float32
+    sum of n_i values: ~sqrt(n_i) epsilons, below the float32 it is stored and subtracted in)
+    while the view is in cache for the centring; in float64 if that overflowed."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        mean = (ones @ xv).astype(np.float64)
+    if not np.all(np.isfinite(mean)):
+        mean = xv.sum(axis=0, dtype=np.float64)
+    mean /= xv.shape[0]
+    with np.errstate(invalid="ignore"):                   # non-finite values: the caller reports them
+        np.subtract(xv, mean.astype(xv.dtype), out=buf)
+    return mean
+
+
+def _gram_upper(buf: np.ndarray) -> np.ndarray:
+    """buf buf^T (n_i, n_i) by BLAS syrk in buf's precision, the upper triangle (zeros below):
+    buf^T seen as a Fortran (P, n_i) matrix, read in place (no copy)."""
+    syrk = ssyrk if buf.dtype == np.float32 else dsyrk
+    return syrk(1.0, buf.T, trans=1, lower=0)
+
+
 def reflectance_grams(block: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per-view Gram matrices of the centred reflectance fields of ``block`` (n_v, n_i, ...).
 
@@ -61,57 +83,60 @@ def reflectance_grams(block: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     nv, nl = block.shape[:2]
     x = block.reshape(nv, nl, -1)
     mean = np.empty((nv, x.shape[2]))
-    syrk = ssyrk if x.dtype == np.float32 else dsyrk
     gram = np.empty((nv, nl, nl))
     buf = np.empty(x.shape[1:], x.dtype)                  # one buffer: no allocation per view
     ones = np.ones(nl, x.dtype)
     for v in range(nv):
-        # the mean image by a matrix-vector product in the data's precision (a float32 sum of
-        # n_i values: ~sqrt(n_i) epsilons, below the float32 it is stored and subtracted in),
-        # while the view is in cache for the centring; float64 if it overflowed
-        with np.errstate(over="ignore", invalid="ignore"):
-            mean[v] = ones @ x[v]
-        if not np.all(np.isfinite(mean[v])):
-            mean[v] = x[v].sum(axis=0, dtype=np.float64)
-        mean[v] /= nl
-        with np.errstate(invalid="ignore"):               # non-finite values: the caller reports them
-            np.subtract(x[v], mean[v].astype(x.dtype), out=buf)
-        # buf^T seen as a Fortran (P, n_i) matrix: BLAS reads it in place (no copy), A^T A
-        gram[v] = syrk(1.0, buf.T, trans=1, lower=0)       # the upper triangle, zeros below
+        mean[v] = _centre_view(x[v], buf, ones)
+        gram[v] = _gram_upper(buf)
     low = np.tril_indices(nl, -1)
     gram[:, low[0], low[1]] = gram[:, low[1], low[0]]
     return gram, mean
+
+
+def _leading(gram_v: np.ndarray, k: int, v: int, single: bool) -> tuple[np.ndarray, np.ndarray]:
+    """The k largest eigenvalues (descending) and their eigenvectors (n_i, k) of one symmetric
+    matrix, of which LAPACK syevr reads the upper triangle. MRRR: no back-transformation of the
+    other n_i - k. In float32 when the Gram matrix was summed in float32: its entries carry
+    ~sqrt(P) float32 epsilons of error already, more than the float32 solver's backward error (one
+    epsilon of the norm), so float64 would buy nothing but time (1.5x)."""
+    nl = gram_v.shape[0]
+    syevr = ssyevr if single else dsyevr
+    a = gram_v.astype(np.float32 if single else np.float64, copy=False)
+    w, z, m, _, info = syevr(a, compute_v=1, range="I", il=nl - k + 1, iu=nl, overwrite_a=0)
+    if info != 0 or m != k:
+        raise ModelError(f"pca-rf: the eigen-decomposition of view {v}'s Gram matrix failed (LAPACK info {info})")
+    return w[k - 1::-1], z[:, ::-1]
+
+
+def _basis_from_pairs(vals: np.ndarray, vecs: np.ndarray, tot: np.ndarray):
+    """``u``, ``s``, energy (see :func:`reflectance_basis`) from the leading eigenpairs, and the
+    factor (n_v, k) that turns the projections vecs^T (X - mu) into eigenimages (sign / s, zero for a
+    dropped component)."""
+    s = np.sqrt(np.clip(vals, 0.0, None))
+    good = s > s[:, :1] * 1e-7
+    s = np.where(good, s, 0.0)
+    u = np.where(good[:, None, :], vecs, 0.0)
+    # sign convention: each eigenvector's largest entry is positive (reproducible across solvers)
+    big = np.take_along_axis(u, np.argmax(np.abs(u), axis=1)[:, None, :], axis=1)[:, 0, :]
+    sign = np.where(big < 0, -1.0, 1.0)
+    u = u * sign[:, None, :]
+    energy = np.where(tot > 0, np.sum(s ** 2, axis=1) / np.where(tot > 0, tot, 1.0), 1.0)
+    factor = np.where(good, sign / np.where(good, s, 1.0), 0.0)
+    return u, s, energy, factor
 
 
 def reflectance_basis(gram: np.ndarray, k: int, single: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Leading k eigenvectors of each view's Gram matrix: ``u`` (n_v, n_i, k), the singular values
     ``s`` (n_v, k) and the captured energy (n_v,). Singular values below 1e-7 of the largest (below
     float32 resolution in the reconstruction) are returned as zero with zero vectors (exact).
-    ``single``: the Gram matrices were summed from float32 data (solve in float32, below)."""
+    ``single``: the Gram matrices were summed from float32 data (solve in float32, :func:`_leading`)."""
     nv, nl = gram.shape[:2]
     vals = np.empty((nv, k))
     vecs = np.empty((nv, nl, k))
-    # LAPACK syevr for the k largest only (MRRR: no back-transformation of the other n_i - k), in
-    # float32 when the Gram matrices were summed in float32: their entries carry ~sqrt(P) float32
-    # epsilons of error already, more than the float32 solver's backward error (one epsilon of
-    # the norm), so float64 would buy nothing but time (1.5x)
-    gram_in = gram.astype(np.float32) if single else gram
-    syevr = ssyevr if single else dsyevr
     for v in range(nv):
-        w, z, m, _, info = syevr(gram_in[v], compute_v=1, range="I", il=nl - k + 1, iu=nl, overwrite_a=0)
-        if info != 0 or m != k:
-            raise ModelError(f"pca-rf: the eigen-decomposition of view {v}'s Gram matrix failed (LAPACK info {info})")
-        vals[v], vecs[v] = w[k - 1::-1], z[:, ::-1]
-    vals = np.clip(vals, 0.0, None)
-    s = np.sqrt(vals)
-    tot = np.trace(gram, axis1=1, axis2=2)      # the sum of all n_i eigenvalues
-    good = s > s[:, :1] * 1e-7
-    s = np.where(good, s, 0.0)
-    u = np.where(good[:, None, :], vecs, 0.0)
-    # sign convention: each eigenvector's largest entry is positive (reproducible across solvers)
-    big = np.take_along_axis(u, np.argmax(np.abs(u), axis=1)[:, None, :], axis=1)
-    u = u * np.where(big < 0, -1.0, 1.0)
-    energy = np.where(tot > 0, np.sum(s ** 2, axis=1) / np.where(tot > 0, tot, 1.0), 1.0)
+        vals[v], vecs[v] = _leading(gram[v], k, v, single)
+    u, s, energy, _ = _basis_from_pairs(vals, vecs, np.trace(gram, axis1=1, axis2=2))
     return u, s, energy
 
 
@@ -133,18 +158,34 @@ def reflectance_eigenimages(block: np.ndarray, mean: np.ndarray, u: np.ndarray, 
 
 
 def fit(btf: np.ndarray, n_components: int, view_dirs=None, light_dirs=None) -> PCARFModel:
-    """Fit eq. 5 per view. ``btf`` (n_views, n_lights, H, W, 3); returns a :class:`PCARFModel`."""
+    """Fit eq. 5 per view. ``btf`` (n_views, n_lights, H, W, 3); returns a :class:`PCARFModel`.
+
+    One pass over the cube: per view the mean, the centring, the Gram matrix, its k leading
+    eigenpairs and the projections U^T (X - mu) follow one another while the view's field is in
+    cache (the out-of-core fit runs the same steps as three passes over texel blocks)."""
     btf = check_btf(btf, finite=False)
     nv, nl, h, w, _ = btf.shape
     view_dirs = check_dirs(view_dirs, nv, "view")
     light_dirs = check_dirs(light_dirs, nl, "light")
     k = effective_k(n_components, nl, h * w * 3)
-    gram, mean = reflectance_grams(btf)
-    if not np.all(np.isfinite(mean)):       # a non-finite value makes its texel's float64 mean so
-        check_finite(btf)
-    u, s, energy = reflectance_basis(gram, k, single=btf.dtype == np.float32)
-    return assemble(reflectance_eigenimages(btf, mean, u, s), u, s, mean, energy, int(n_components),
-                    (nv, nl, h, w), view_dirs, light_dirs)
+    x = btf.reshape(nv, nl, -1)
+    single = x.dtype == np.float32
+    mean = np.empty((nv, x.shape[2]))
+    vals, vecs, tot = np.empty((nv, k)), np.empty((nv, nl, k)), np.empty(nv)
+    eig = np.empty((nv, k, x.shape[2]), np.float32)
+    buf = np.empty(x.shape[1:], x.dtype)
+    ones = np.ones(nl, x.dtype)
+    for v in range(nv):
+        mean[v] = _centre_view(x[v], buf, ones)
+        if not np.all(np.isfinite(mean[v])):   # a non-finite value makes its texel's mean so
+            check_finite(btf)
+        gram = _gram_upper(buf)
+        tot[v] = np.trace(gram, dtype=np.float64)
+        vals[v], vecs[v] = _leading(gram, k, v, single)
+        np.matmul(vecs[v].T.astype(x.dtype), buf, out=eig[v], casting="same_kind")   # the projections
+    u, s, energy, factor = _basis_from_pairs(vals, vecs, tot)
+    eig *= factor[:, :, None].astype(np.float32)
+    return assemble(eig, u, s, mean, energy, int(n_components), (nv, nl, h, w), view_dirs, light_dirs)
 
 
 def effective_k(n_components, nl: int, p: int) -> int:
