@@ -364,7 +364,7 @@ def plan_scan(kin, steps: list[Step], bracket_s: list[float], timing: CaptureTim
                         "light_s": timing.light_s, "camera_buffers": timing.camera_buffers,
                         "overlap": timing.overlap})
     plan.phases_s = phases
-    plan.kinematics = aim_record(kin, ev, el)
+    plan.kinematics = aim_record(kin, ev, el, np.array([steps[s].view.theta_deg <= 0.0 for s in seq], bool))
     plan.planning_s = time.perf_counter() - t0
     phases["total_cpu"] = time.process_time() - c0
     return plan
@@ -390,15 +390,18 @@ def _bounds(g, nodes, n_steps: int, timing: CaptureTiming, bracket_s) -> dict[st
     return out
 
 
-def aim_record(kin, view_err: np.ndarray, light_err: np.ndarray) -> dict:
+def aim_record(kin, view_err: np.ndarray, light_err: np.ndarray, pole: np.ndarray) -> dict:
     """What a plan records of the kinematics its joint targets aim through: the nominal model, or
     the calibrated geometry with the view error it cannot aim away (``aim_floor_deg``) and the
-    planned steps' largest view / light errors under it (the light's elevation is the LED's)."""
+    planned steps' largest view errors under it (all, and those of the views off the ``pole``)
+    and light errors (the light's elevation is the LED's)."""
     if getattr(kin, "geometry", None) is None:
         return {"model": "nominal"}
     out = {"model": "calibrated", "geometry": kin.geometry.as_dict(), "aim_floor_deg": round(kin.aim_floor_deg, 5)}
     if len(view_err):
+        off = view_err[~pole]
         out.update(view_error_deg_max=round(float(np.max(view_err)), 5),
+                   view_error_deg_max_off_pole=round(float(np.max(off)), 7) if len(off) else None,
                    light_error_deg_max=round(float(np.max(light_err)), 5))
     return out
 

@@ -46,6 +46,13 @@ def cmd_demo(args) -> int:
     if plan:
         print(f"  plan            {plan['estimated_s'] / 60:.1f} min on the real rig in planned order, "
               f"{plan['naive_estimated_s'] / 60:.1f} min view-major, lower bound {plan['lower_bound_s'] / 60:.1f} min")
+        aim = plan.get("kinematics") or {}
+        if aim.get("model") == "calibrated":
+            print(f"  aim             joints through the calibrated rig geometry: views off the pole within "
+                  f"{aim.get('view_error_deg_max_off_pole') or 0.0:.4f} deg of the schedule's "
+                  f"({aim.get('aim_floor_deg', 0.0):.3f} deg at the pole, out of the camera's reach)")
+        else:
+            print(f"  aim             joints from the nominal kinematics ({aim.get('reason', 'the rig config')})")
     cal = res.get("calibration") or {}
     if cal.get("oracle"):
         print("  calibration     oracle: the scene's true camera (comparison run)")
@@ -130,8 +137,8 @@ def cmd_plan(args) -> int:
     aim = d.get("kinematics") or {}
     if aim.get("model") == "calibrated":
         src = aim.get("calibration") or aim.get("source", "")
-        print(f"joint targets aim through the calibrated rig geometry ({src}): views within "
-              f"{aim.get('view_error_deg_max', 0.0):.3f} deg of the schedule's "
+        print(f"joint targets aim through the calibrated rig geometry ({src}): views off the pole within "
+              f"{aim.get('view_error_deg_max_off_pole') or 0.0:.4f} deg of the schedule's "
               f"({aim['aim_floor_deg']:.3f} deg out of the camera's reach at the pole)")
     elif not dome:
         print(f"joint targets from the nominal kinematics ({aim.get('reason', 'the rig config')})")

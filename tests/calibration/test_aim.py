@@ -39,6 +39,7 @@ def test_planned_joints_aim_the_calibrated_rig():
     assert not plan.unreachable and len(plan.order) == len(steps)
     rec = plan.summary()["kinematics"]
     assert rec["model"] == "calibrated" and rec["geometry"]["turntable_zero_deg"] == 0.4
+    assert rec["view_error_deg_max_off_pole"] < 1e-6 and abs(rec["view_error_deg_max"] - kin.aim_floor_deg) < 1e-3
     assert plan_scan(nominal, steps, [0.01], CaptureTiming(), budget_s=0.2).kinematics == {"model": "nominal"}
     moved = []
     for p in plan.order:
