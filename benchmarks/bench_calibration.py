@@ -84,11 +84,10 @@ def _job(scene_name: str | None = None, schedule: dict | None = None):
 def camera_accuracy(job, folder: Path) -> dict:
     """mrcal's model and cv2.calibrateCamera's (on the same corners) against the true lens."""
     import cv2
-    import mrcal
 
     from btfrig import calibrate
     from btfrig.calibration.camera import CameraModel
-    from btfrig.calibration.intrinsics import sample_region_points, solve_intrinsics
+    from btfrig.calibration.intrinsics import projection_error_px, sample_region_points, solve_intrinsics
     from btfrig.calibration.targets import CornerDetection
     from btfrig.core.targets import CharucoTarget
 
@@ -122,11 +121,7 @@ def camera_accuracy(job, folder: Path) -> dict:
     radius = float(np.max(np.linalg.norm(q - centre, axis=1)))
 
     def diff(cam) -> dict:
-        d, _, q0, _ = mrcal.projection_diff([cam.mrcal_model(), true.mrcal_model()], distance=dist_mm,
-                                            use_uncertainties=False, focus_center=centre, focus_radius=radius,
-                                            gridn_width=40)
-        inside = np.linalg.norm(q0 - centre, axis=-1) < radius
-        return {"mean_px": float(np.mean(d[inside])), "max_px": float(np.max(d[inside]))}
+        return projection_error_px(cam, true, sample, dist_mm)
 
     return {"mrcal_s": t_mrcal, "cv2_s": t_cv, "frames": summary["n_frames"], "lensmodel": sol.camera.lensmodel,
             "mrcal_rms_point_px": sol.rms_point_px, "cv2_rms_point_px": float(rms_cv),

@@ -137,6 +137,7 @@ def calibrate_camera(job, out: Path, *, target: CharucoTarget | None = None, len
     doc = plan.as_dict()
     # the joint positions the rig measured at each image (the servos land on their encoder ticks)
     doc["measured_joints"] = {f"{s.pose.index}": s.joints_measured for s in shots if s.joints_measured}
+    doc["exposures_s"] = [float(s.exposure_s) for s in shots]       # the metered exposure of each pose
     write_json_atomic(out / "camera-plan.json", doc)
     images = [(s.path.name, s.image) for s in shots]
     sample = job.sample_size_mm or (tuple(job.scene.sample.size_mm) if job.scene is not None else None)

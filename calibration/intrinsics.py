@@ -133,6 +133,23 @@ def sample_region_points(camera: CameraModel, sample_size_mm, distance_mm: float
     return np.stack([X.ravel(), Y.ravel(), np.full(X.size, float(distance_mm))], axis=-1)
 
 
+def projection_error_px(camera: CameraModel, reference: CameraModel, sample_size_mm, distance_mm: float,
+                        gridn_width: int = 40) -> dict:
+    """How far ``camera`` projects from ``reference`` (the true lens, on the simulated rig) over the
+    sample region (:func:`sample_region_points` at ``distance_mm``): ``mrcal.projection_diff``
+    (the rotation between the two fitted, so what differs is the lens), mean and max in pixels
+    over the part of the image the sample covers."""
+    mrcal = _mrcal()
+    q = camera.project(sample_region_points(camera, sample_size_mm, distance_mm))
+    centre = q.mean(axis=0)
+    radius = float(np.max(np.linalg.norm(q - centre, axis=1)))
+    d, _, q0, _ = mrcal.projection_diff([camera.mrcal_model(), reference.mrcal_model()], distance=float(distance_mm),
+                                        use_uncertainties=False, focus_center=centre, focus_radius=radius,
+                                        gridn_width=gridn_width)
+    inside = np.linalg.norm(q0 - centre, axis=-1) < radius
+    return {"mean_px": float(np.mean(d[inside])), "max_px": float(np.max(d[inside]))}
+
+
 def solve_intrinsics(detections: list[CornerDetection], target: CharucoTarget, image_size: tuple[int, int], *,
                      focal_estimate_px: float, lensmodel: str = DEFAULT_LENSMODEL,
                      sample_size_mm: tuple[float, float] | None = None, board_warp: bool = True,

@@ -25,7 +25,9 @@ def cmd_tradeoff(args) -> int:
     opts = StudyOptions(quick=args.quick, budget_h=args.budget, target_mae=args.target_mae, workers=args.workers,
                         scheduler=args.scheduler, joint=args.joint, eval_views=args.eval_views,
                         eval_lights=args.eval_lights, settle_check_steps=args.settle_check_steps,
-                        seed=args.seed, dry_run=args.dry_run, plan_budget_s=args.plan_budget, progress=not args.quiet)
+                        seed=args.seed, dry_run=args.dry_run,
+                        calibration=Path(args.calib) if args.calib else None, plan_budget_s=args.plan_budget,
+                        progress=not args.quiet)
     res = run_study(Path(args.job), Path(args.out), opts)
     if args.json:
         print_json(res)
@@ -77,6 +79,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="lights per evaluation view")
     p.add_argument("--settle-check-steps", type=bounded_int(0, 100000), default=None, metavar="N",
                    help="steps per settle value on the emulated devices (0: none)")
+    p.add_argument("--calib", metavar="CALIB/<date>", default=None,
+                   help="a calibration folder of the job's rig (btfrig calibrate rig): the calibration effort rows "
+                        "solve from its board images instead of photographing the board again")
     p.add_argument("--seed", type=bounded_int(0, 2**31 - 1), default=0)
     p.add_argument("--plan-budget", type=positive_float(600.0), default=0.5, metavar="S",
                    help="seconds of ordering work per planned night (default 0.5; the nights' estimates "

@@ -9,7 +9,8 @@
       camera.json           the camera solve: residuals, outliers, board warp, uncertainty
       camera-residuals.png  residuals and projection uncertainty over the image
       camera-corners.json   the board corners of every image (the solve's observations)
-      camera-plan.json      the poses the rig took the board at (and the joints it measured there),
+      camera-plan.json      the poses the rig took the board at (the joints it measured and the
+                            metered exposure there),
                             and those it could not reach
       geometry.json         the rig's geometry from the board's poses: rail radius and zero, turntable
                             zero and axis tilt, offsets, their standard deviations, what the views

@@ -15,7 +15,8 @@ settle     the rig's settle times x 0.25, 0.5, 1, 2 (vibration blur against wait
 resolution rectified texels per side: the job's x 1/4, 1/2, 1, 2
 refine     registration refinement (tag edge fitting and the per-image shift) on, as rectify
            does by default, or off
-calib      calibration effort: board poses (when calibration offers it)
+calib      calibration effort: the camera solved from n of the board poses the calibration
+           plan offers (:mod:`btfrig.tradeoff.calib`); 0 is the simulator's true camera
 model      the measured BTF direction-interpolated ([FH09] sec. 7.4), or a model fitted to it:
            PCA RF ([FH09] eq. 5) with k components, PTM RF (eq. 2), PCA BTF, LPCA BTF
 ========== =============================================================================
@@ -54,7 +55,7 @@ class Config:
     settle: float = 1.0
     resolution_px: int = 64
     refine: bool = True             # rectify's edge and image refinement (its default)
-    calib_poses: int = 0            # 0: the job's camera model (no calibration run here)
+    calib_poses: int = 0            # 0: the simulator's true camera; n: solved from n board poses
     method: str = "measured"
     k: int = 0                      # components (0: not applicable)
     clusters: int = 0
@@ -213,8 +214,11 @@ def sampling_options(schedule: Schedule, quick: bool) -> dict[str, Sampling]:
     return out
 
 
-def build_knobs(schedule: Schedule, quick: bool, refine_available: bool, calib_available: bool) -> Knobs:
-    """The values to sweep for a job's schedule; ``quick`` keeps a few per knob."""
+def build_knobs(schedule: Schedule, quick: bool, refine_available: bool, calib_counts: list[int] | None = None,
+                calib_why: str = "") -> Knobs:
+    """The values to sweep for a job's schedule; ``quick`` keeps a few per knob. ``calib_counts``:
+    the board pose counts to calibrate the camera from (None or empty: not swept, ``calib_why``
+    says why)."""
     res = schedule.output.resolution_px
     resolutions = sorted({max(4, int(round(res * f))) for f in ((0.5, 1.0) if quick else (0.25, 0.5, 1.0, 2.0))}
                          | {res})
@@ -234,14 +238,18 @@ def build_knobs(schedule: Schedule, quick: bool, refine_available: bool, calib_a
         settles=[0.25, 1.0] if quick else [0.25, 0.5, 1.0, 2.0],
         resolutions=resolutions,
         refine=[True, False] if refine_available else [True],
-        calib=[0, 5, 10, 20] if calib_available else [0],
+        calib=[0] + sorted(set(calib_counts or []) - {0}),
         models=models)
     if not refine_available:
         knobs.notes.append("registration refinement: not offered by this btfrig's rectify (rows left out)")
-    if not calib_available:
-        knobs.notes.append("calibration effort: not swept yet (rows left out); every configuration is rectified "
-                           "with the simulator's true camera (an oracle calibration), so the figures leave out "
-                           "calibration error")
+    if calib_counts:
+        knobs.notes.append("every configuration but the calibration rows (and the joint ones with a pose count) is "
+                           "rectified with the simulator's true camera (an oracle calibration): their figures leave "
+                           "out calibration error; the calibration rows show what it adds")
+    else:
+        knobs.notes.append(f"calibration effort: not swept ({calib_why or 'not available'}); every configuration is "
+                           "rectified with the simulator's true camera (an oracle calibration), so the figures leave "
+                           "out calibration error")
     return knobs
 
 
@@ -277,9 +285,10 @@ def joint_configs(knobs: Knobs, n: int, seed: int = 0, hold: tuple[str, ...] = (
         return col[:n]
 
     brackets = ["job"] if "bracket" in hold else list(knobs.brackets)
+    calib = [knobs.base.calib_poses] if "calib" in hold else list(knobs.calib)
     cols = {"sampling": column(list(knobs.samplings)), "bracket": column(brackets),
             "settle": column(list(knobs.settles)), "resolution_px": column(list(knobs.resolutions)),
-            "refine": column(list(knobs.refine)), "calib_poses": column(list(knobs.calib)),
+            "refine": column(list(knobs.refine)), "calib_poses": column(calib),
             "model": column(list(range(len(knobs.models))))}
     seen = {c.key() for _, c in one_knob_configs(knobs)}
     out = []

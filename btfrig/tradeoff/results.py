@@ -3,7 +3,9 @@
 ``OUT/tradeoff.csv`` and ``OUT/tradeoff.json``  one row per configuration (knob values, images,
                                                 night / processing / total hours, MAE and its
                                                 standard error, registration px, view direction
-                                                error, blurred frames)
+                                                error, blurred frames; for a calibration pose
+                                                count: its hours and the solved camera's error
+                                                against the true one, or why it was refused)
 ``OUT/figures/knob-<knob>.png``                 MAE against hours for each knob swept alone
 ``OUT/figures/pareto.png``                      every configuration, the Pareto front, the job's
                                                 settings and the recommendation marked
@@ -16,7 +18,8 @@
 
 The recommendation: with a budget, the configuration of lowest MAE whose hours (night plus
 processing) fit; with a target, the cheapest whose MAE reaches it; with both, the cheapest that
-does both.
+does both. Rows that could not be measured (a calibration the solve refused) are listed with
+their reason and take no part in the front, the figures or the recommendation.
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ from btfrig.tradeoff.knobs import KNOBS, Config
 
 COLUMNS = ("knob", "label", "sampling", "bracket", "settle", "resolution_px", "refine", "calib_poses", "method",
            "k", "clusters", "images", "night_h", "processing_h", "hours", "mae", "mae_se", "reg_px", "dir_err_deg",
-           "blurred", "frames_per_image", "measured_images", "key")
+           "blurred", "frames_per_image", "measured_images", "calib_h", "cam_err_px", "cam_unc_px", "refused", "key")
 
 
 def pareto_front(rows: list[dict]) -> list[dict]:
@@ -154,11 +157,14 @@ def write_recommendation(study, row: dict, why: str, out: Path) -> dict:
         (f" --clusters {cfg.clusters}" if cfg.clusters else "") + "\n")
     if not cfg.refine:
         fit = "# rectify: btfrig rectify SCAN --no-edge-refinement --no-image-refinement\n" + fit
+    if cfg.calib_poses:
+        fit = (f"# the prediction used a camera calibrated from {cfg.calib_poses} board poses "
+               f"(`btfrig calibrate rig` photographs every pose of its plan)\n") + fit
     head = (f"# Recommended by btfrig tradeoff {job.path.name}: {why}.\n"
             f"# {row['label']}: {row['images']} images, night {row['night_h']:.2f} h on {job.rig.name!r} "
             f"(+ {row['processing_h'] * 60:.1f} min processing), predicted MAE {row['mae']:.2f} "
             f"(+- {row['mae_se']:.2f}) in CIE Lab\n" + fit)
-    if job.scene is not None and doc["calibration"] is None and doc["camera_model"] is None:
+    if job.scene is not None and doc["calibration"] is None and doc["camera_model"] is None and not cfg.calib_poses:
         head += ("# The prediction used the simulator's true camera: scan with --calib CALIB/<date> "
                  "(btfrig calibrate rig) or --oracle-calibration\n")
     write_bytes_atomic(out / "recommended-scan.toml", (head + to_toml(doc)).encode())
@@ -250,6 +256,10 @@ def _table(rows: list[dict]) -> str:
     head = "| knob | configuration | images | night h | processing min | MAE (+- SE) | reg. px | dir. err deg | blurred |"
     out = [head, "|" + "---|" * 9]
     for r in rows:
+        if r.get("mae") is None:
+            out.append(f"| {r['knob']} | {r['label']} | {r['images']} | {r['night_h']:.2f} | "
+                       f"{60 * r['processing_h']:.1f} | not measured: {r.get('refused') or '-'} | - | - | - |")
+            continue
         out.append(f"| {r['knob']} | {r['label']} | {r['images']} | {r['night_h']:.2f} | {60 * r['processing_h']:.1f} | "
                    f"{r['mae']:.2f} (+- {r['mae_se']:.2f}) | {_fmt(r['reg_px'], '.3f')} | {_fmt(r['dir_err_deg'], '.3f')} | "
                    f"{_fmt(r['blurred'], '.0%')} |")
@@ -274,10 +284,22 @@ def adaptive_comparison(rows: list[dict]) -> list[dict]:
     return out
 
 
+def calibration_table(rows: list[dict], job_row: dict) -> list[dict]:
+    """The calibration effort rows (the true camera's first), each with its pose count, hours,
+    MAE, registration error and the camera's error against the true one."""
+    out = []
+    for r in [job_row] + sorted((r for r in rows if r["knob"] == "calib"), key=lambda r: r["calib_poses"]):
+        out.append({k: r.get(k) for k in ("label", "calib_poses", "hours", "night_h", "calib_h", "mae", "mae_se",
+                                          "reg_px", "cam_err_px", "cam_err_max_px", "cam_unc_px", "refused", "key")})
+    return out
+
+
 def write_results(study, rows: list[dict], check: list[dict], seconds: float) -> dict:
     out = study.out
     opts = study.opts
     job_row = next(r for r in rows if r["knob"] == "job")
+    every = rows
+    rows = [r for r in every if r.get("mae") is not None]       # measured (a refused calibration is not)
     front = pareto_front(rows)
     recs = {}
     rec_row, why = recommend(rows, opts.budget_h, opts.target_mae)
@@ -298,7 +320,7 @@ def write_results(study, rows: list[dict], check: list[dict], seconds: float) ->
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=list(COLUMNS), extrasaction="ignore")
     w.writeheader()
-    for r in rows:
+    for r in every:
         w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in COLUMNS})
     write_bytes_atomic(out / "tradeoff.csv", buf.getvalue().encode())
     job = study.job
@@ -310,15 +332,24 @@ def write_results(study, rows: list[dict], check: list[dict], seconds: float) ->
         "evaluation": {"views": len(study.eval_views), "lights_per_view": int(study.eval_lights.shape[1]),
                        "reference_resolution_px": study.res_ref, "white": study.white,
                        "max_view_theta_deg": study.max_view_theta, "max_light_theta_deg": study.max_light_theta},
-        "rows": rows, "pareto_front": [r["key"] for r in front], "job_row": job_row["key"],
+        "rows": every, "pareto_front": [r["key"] for r in front], "job_row": job_row["key"],
+        "calibration": {**_calibration_doc(study), "rows": calibration_table(every, job_row)},
         "recommendation": recommendation, "budget_h": opts.budget_h, "target_mae": opts.target_mae,
         "settle_check": check, "adaptive_vs_regular": adaptive, "figures": figs,
         "costs_per_image_s": study.costs, "parallel": study.parallel, "seconds": round(seconds, 1),
         "csv": str((out / "tradeoff.csv").resolve()), "report": str((out / "report.md").resolve()),
     }
     write_json_atomic(out / "tradeoff.json", _finite(summary))
-    write_bytes_atomic(out / "report.md", report_md(study, summary, rows, front, job_row).encode())
+    write_bytes_atomic(out / "report.md", report_md(study, summary, every, front, job_row).encode())
     return _finite(summary)
+
+
+def _calibration_doc(study) -> dict:
+    c = study.calibration
+    solves = {str(n): {k: v for k, v in d.items() if k not in ("camera", "names")} for n, d in c.get("solves", {}).items()}
+    return {"capture": c.get("capture"), "solves": solves, "lensmodel": c.get("lensmodel"),
+            "plan_poses": study.calib_total, "job_poses": study.calib_job_poses, "job_source": study.calib_job_source,
+            "not_swept": study.calib_why or None}
 
 
 def _finite(x):
@@ -348,9 +379,10 @@ def knob_frame(study) -> list[tuple[str, str, str]]:
              ("rectified resolution", ", ".join(f"{r} px" for r in k.resolutions), "swept"),
              ("registration refinement", ", ".join("on" if r else "off" for r in k.refine),
               "swept" if len(k.refine) > 1 else "not available: rectify cannot turn it off"),
-             ("calibration effort (board poses)", ", ".join(str(c) for c in k.calib) if len(k.calib) > 1 else
-              "the job's camera model", "swept" if len(k.calib) > 1 else
-              "not available yet: not wired to `btfrig calibrate`; the study rectifies with the true camera"),
+             ("calibration effort (board poses)", ", ".join(study.calib_label(c) for c in k.calib) if len(k.calib) > 1
+              else "the true camera", "swept (the board photographed on the device rig, the camera solved per count)"
+              if len(k.calib) > 1 else f"not available: {study.calib_why or 'not swept'}; the study rectifies "
+              "with the true camera"),
              ("model", ", ".join(Config(method=m, k=kk, clusters=c).model_label for m, kk, c in k.models),
               "swept" if study.knobs.samplings["job"].regular else
               "not swept: the job's sampling is not a full view x light product")]
@@ -379,6 +411,7 @@ def report_md(study, summary: dict, rows: list[dict], front: list[dict], job_row
               "## Each knob alone", "", _table([r for r in rows if r["knob"] not in ("job", "joint")]), "",
               "## Jointly (sampled grid)", "", _table([r for r in rows if r["knob"] == "joint"]) if any(
                   r["knob"] == "joint" for r in rows) else "(none)", "",
+              *calibration_md(summary["calibration"]),
               "## Pareto front", "", "Nothing measured is both cheaper and more accurate than these:", "",
               _table(front), "", "![Pareto front](figures/pareto.png)", ""]
     rec = summary["recommendation"]
@@ -417,3 +450,32 @@ def report_md(study, summary: dict, rows: list[dict], front: list[dict], job_row
     lines += ["## Figures", ""] + [f"* `{Path(f).relative_to(study.out)}`" for f in summary["figures"]] + [""]
     lines += ["Table: `tradeoff.csv`, `tradeoff.json`."]
     return "\n".join(lines) + "\n"
+
+
+def calibration_md(cal: dict) -> list[str]:
+    """The report's calibration effort section (none when the knob was not swept)."""
+    rows = cal.get("rows") or []
+    if len(rows) < 2:
+        return []
+    cap = cal.get("capture") or {}
+    lines = ["## Calibration effort", ""]
+    if cap.get("refused"):
+        lines += [f"The board could not be photographed: {cap['refused']}.", ""]
+    else:
+        lines += [f"The ChArUco board photographed at the {cap.get('poses')} poses of the calibration plan on the device "
+                  f"rig ({cap.get('source')}), the camera ({cal.get('lensmodel')}) solved by mrcal from a spread subset "
+                  "of n of them, every image of the row rectified with that camera. Hours: the job's night plus the "
+                  "planner's estimate of photographing the n poses (one frame each) and the solve. Camera error: the "
+                  "solved camera's projection against the true one over the sample region (mean / max px); "
+                  "uncertainty: mrcal's 1-sigma projection uncertainty there (mean px). The job calibrates from "
+                  f"{cal.get('job_poses')} poses ({cal.get('job_source')}).", ""]
+    lines += ["| calibration | hours | calibration min | MAE (+- SE) | reg. px | camera error px (mean / max) | "
+              "uncertainty px |", "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        mae = (f"{r['mae']:.2f} (+- {r['mae_se']:.2f})" if r.get("mae") is not None else
+               f"not measured: {r.get('refused')}")
+        cal_min = "-" if r.get("calib_h") is None else f"{60 * r['calib_h']:.1f}"
+        err = "-" if r.get("cam_err_px") is None else f"{r['cam_err_px']:.4f} / {r['cam_err_max_px']:.4f}"
+        lines.append(f"| {r['label'] if r['calib_poses'] else 'true camera (job row)'} | {r['hours']:.3f} | {cal_min} | "
+                     f"{mae} | {_fmt(r.get('reg_px'), '.3f')} | {err} | {_fmt(r.get('cam_unc_px'), '.4f')} |")
+    return lines + [""]

@@ -1,7 +1,8 @@
 """A trade-off study: what accuracy costs in time, for one job on its simulated rig.
 
 :func:`run_study` builds the configurations (:mod:`btfrig.tradeoff.knobs`), plans each night
-(:mod:`btfrig.tradeoff.timing`), measures the images they need once each
+(:mod:`btfrig.tradeoff.timing`), photographs the calibration board and solves the camera at each
+pose count (:mod:`btfrig.tradeoff.calib`), measures the images they need once each
 (:mod:`btfrig.tradeoff.measure`), runs the adaptive scans pass by pass (:mod:`btfrig.adaptive`),
 scores every configuration against the truth (:mod:`btfrig.tradeoff.evaluate`), checks the settle
 rows on the emulated devices, and writes the table, figures, report and recommendation
@@ -41,6 +42,7 @@ class StudyOptions:
     eval_lights: int | None = None      # lights per evaluation view (default 24 quick, 48)
     settle_check_steps: int | None = None   # emulated steps per settle value (default 12 quick, 36)
     plan_budget_s: float = 0.5
+    calibration: Path | None = None     # a calibration folder of the rig whose board images to reuse
     seed: int = 0
     dry_run: bool = False
     progress: bool = True
@@ -66,11 +68,19 @@ def refine_available() -> bool:
     return {"refine_edges", "refine_images"} <= names
 
 
-def calib_available() -> bool:
-    """Whether the study sweeps calibration effort (board poses of `btfrig calibrate rig`): not
-    wired yet, so the rows are left out, every configuration is rectified with the simulator's
-    true camera, and the report says so."""
-    return False
+def calib_available(job) -> tuple[int, str]:
+    """(poses the calibration plan offers, why not) for the calibration effort knob: it photographs
+    the board on the device rig, so every device must be emulated and the rig must pose the board
+    (not a dome)."""
+    from btfrig.tradeoff.calib import plan_pose_count, simulated_devices
+
+    if not simulated_devices(job.rig):
+        return 0, "the job's rig has real devices; the study photographs the board on emulated ones only"
+    n = plan_pose_count(job)
+    if n < 2:
+        return n, (f"the rig reaches {n} calibration pose(s)" if job.rig.kinematics.topology != "dome" else
+                   "a dome has no moving parts to pose the board with")
+    return n, ""
 
 
 def note(msg: str, quiet: bool = False) -> None:
@@ -93,6 +103,8 @@ class Prepared:
     rect_key: str
     exposure: dict
     pairs: list = field(default_factory=list)        # [v, l, wait s, since key] to measure
+    camera: dict | None = None                        # the camera to rectify with (None: the true one)
+    refused: str | None = None                        # why the configuration cannot be measured
     views_present: list = field(default_factory=list)
     adaptive: bool = False
     passes: list = field(default_factory=list)
@@ -127,7 +139,17 @@ class Study:
         self.scene_key = digest(self.scene_doc)
         self.cache_dir = self.out / "cache"
         self.cache = ImageCache(self.cache_dir / "images")
-        self.knobs: Knobs = build_knobs(job.schedule, self.opts.quick, refine_available(), calib_available())
+        self.calib_total, why = calib_available(job)
+        self.calib_job_poses, self.calib_job_source = 0, ""
+        counts = None
+        if not why:
+            from btfrig.tradeoff.calib import job_pose_count, pose_counts
+
+            self.calib_job_poses, self.calib_job_source = job_pose_count(job)
+            counts = pose_counts(self.calib_total, self.opts.quick, self.calib_job_poses)
+        self.calib_why = why
+        self.knobs: Knobs = build_knobs(job.schedule, self.opts.quick, refine_available(), counts, why)
+        self.calibration: dict = {}      # the board capture and one solve per pose count (prepare_calibration)
         self.notes += self.knobs.notes
         views, lights = job.schedule.tables()
         self.max_view_theta = max(d.theta_deg for d in views)
@@ -139,7 +161,7 @@ class Study:
         self.planner = Planner(job.rig, job.timing, self.cache_dir / "plans", self.opts.plan_budget_s)
         self.configs = [(k, c) for k, c in one_knob_configs(self.knobs)] + \
                        [("joint", c) for c in joint_configs(self.knobs, self.opts.joint, self.opts.seed,
-                                                            hold=("bracket",) if self.opts.quick else ())]
+                                                            hold=("bracket", "calib") if self.opts.quick else ())]
         self.costs: dict = {}
         self.parallel: dict = {}
 
@@ -150,7 +172,7 @@ class Study:
             return "job's settings"
         parts = {"sampling": k.samplings[cfg.sampling].label, "bracket": cfg.bracket,
                  "settle": f"settle x {cfg.settle:g}", "resolution": f"{cfg.resolution_px} px",
-                 "refine": f"refine {'on' if cfg.refine else 'off'}", "calib": f"{cfg.calib_poses} poses",
+                 "refine": f"refine {'on' if cfg.refine else 'off'}", "calib": self.calib_label(cfg.calib_poses),
                  "model": cfg.model_label}
         if knob != "joint":
             return parts[knob]
@@ -162,19 +184,72 @@ class Study:
                                          ("model", cfg.model_label, base.model_label)) if a != b]
         return ", ".join(diff) or "job's settings"
 
+    def calib_label(self, n: int) -> str:
+        if n == 0:
+            return "true camera"
+        return f"{n} board poses" + (" (job's calibration)" if n == self.calib_job_poses else "")
+
+    def prepare_calibration(self, run) -> None:
+        """Photograph the board at every pose of the plan (cached) and solve the camera at every
+        pose count the configurations use (in the workers, cached): ``self.calibration``."""
+        from btfrig.calibration.intrinsics import DEFAULT_LENSMODEL, CalibrationError
+        from btfrig.tradeoff.calib import capture_poses, solve_subset, solve_tasks
+
+        counts = sorted({c.calib_poses for _, c in self.configs} - {0})
+        if not counts:
+            return
+        root = self.cache_dir / "calibration"
+        note(f"calibration effort: the board at every pose of the calibration plan ({self.calib_total}) on the device "
+             f"rig, then the camera solved from {', '.join(map(str, counts))} of them", not self.opts.progress)
+        t0 = time.perf_counter()
+        try:
+            cap = capture_poses(self.job, root, self.opts.calibration, progress=self.opts.progress)
+        except CalibrationError as exc:
+            self.calibration = {"capture": {"refused": str(exc)}, "solves": {
+                n: {"poses": n, "solved": False, "refused": f"no board capture: {exc}"} for n in counts}}
+            return
+        capture = {"poses": cap.n, "source": cap.source, "folder": str(cap.folder), "exposure_s": cap.exposure_s,
+                   "capture_s": cap.capture_s, "seconds_here": time.perf_counter() - t0, "notes": cap.notes}
+        tasks = solve_tasks(cap, counts, self.job, root, DEFAULT_LENSMODEL)
+        order = list(tasks)
+        solves = {}
+        for n, res in zip(order, self.run_tasks(run, solve_subset, [tasks[n] for n in order], "calibration solves")):
+            planned = self.planner.plan(self.calib_schedule(cap, tasks[n]["index"]), 1.0)
+            solves[n] = {**res, "index": tasks[n]["index"], "capture_planned_s": planned["estimated_s"]}
+        self.calibration = {"capture": capture, "solves": solves, "lensmodel": DEFAULT_LENSMODEL,
+                            "job_poses": self.calib_job_poses, "job_source": self.calib_job_source}
+
+    def calib_schedule(self, cap, index):
+        from btfrig.tradeoff.calib import capture_schedule
+
+        return capture_schedule(cap, index, self.job.schedule)
+
     def prepare(self, knob: str, cfg: Config) -> Prepared:
         from btfrig.tradeoff.evaluate import needed_views
 
         sch = self.knobs.schedule_of(cfg)
         samp = self.knobs.samplings[cfg.sampling]
         exposure = sch.exposure
+        camera, refused = None, None
+        if cfg.calib_poses:
+            solve = self.calibration.get("solves", {}).get(cfg.calib_poses)
+            if solve is not None and solve.get("solved"):
+                camera = solve["camera"]
+            elif solve is not None:
+                refused = f"calibration from {cfg.calib_poses} board poses refused: {solve['refused']}"
+            elif not self.opts.dry_run:
+                refused = f"calibration from {cfg.calib_poses} board poses: not solved"
         p = Prepared(knob, cfg, self.label(knob, cfg), sch, {}, np.zeros((0, 2)), np.zeros((0, 2)),
                      digest(exposure.model_dump(mode="json")),
-                     digest({"res": cfg.resolution_px, "refine": cfg.refine, "calib": cfg.calib_poses}),
-                     exposure.model_dump(mode="json"), adaptive=samp.adaptive)
+                     digest({"res": cfg.resolution_px, "refine": cfg.refine, "calib": cfg.calib_poses,
+                             **({"camera": camera["intrinsics"]} if camera else {})}),
+                     exposure.model_dump(mode="json"), adaptive=samp.adaptive, camera=camera, refused=refused)
         views, lights = sch.tables()
         p.vd, p.ld = direction_table(views), direction_table(lights)
         p.views_present = list(range(len(views)))
+        if refused is not None:
+            p.plan = self.planner.plan(sch, cfg.settle) if not samp.adaptive else {}
+            return p                           # not measured: the row says why
         if samp.adaptive:
             return p                           # measured pass by pass
         p.plan = self.planner.plan(sch, cfg.settle)
@@ -198,7 +273,7 @@ class Study:
         per_view: dict[str, dict] = {}
         for p in items:
             rect = {"rect_key": p.rect_key, "resolution_px": p.cfg.resolution_px, "refine": p.cfg.refine,
-                    "camera": None}
+                    "camera": p.camera}
             for v, l, wait, sk in p.pairs:
                 view, light = p.vd[v], p.ld[l]
                 pv = per_view.setdefault(dir_key(view), {"view": [float(view[0]), float(view[1])], "caps": {}})
@@ -363,14 +438,16 @@ class Study:
         note(f"{len(self.configs)} configurations ({sum(1 for k, _ in self.configs if k != 'joint')} one knob at a "
              f"time, {sum(1 for k, _ in self.configs if k == 'joint')} joint) of {self.job.path.name} on scene "
              f"{self.scene.name!r}; planning their nights", quiet)
-        prepared = [self.prepare(k, c) for k, c in self.configs]
-        static = [p for p in prepared if not p.adaptive]
-        adaptive = [p for p in prepared if p.adaptive]
-        tasks = split_tasks(self.missing_tasks(static), 4 * self.workers)
-        truth = self.truth_tasks()
-        n_adapt = sum(p.schedule.adaptive.images for p in adaptive)
         with task_runner(self.opts.workers, self.opts.scheduler, quiet) as run:
             self.parallel = dict(run.describe)
+            if not self.opts.dry_run:
+                self.prepare_calibration(run)
+            prepared = [self.prepare(k, c) for k, c in self.configs]
+            static = [p for p in prepared if not p.adaptive and p.refused is None]
+            adaptive = [p for p in prepared if p.adaptive and p.refused is None]
+            tasks = split_tasks(self.missing_tasks(static), 4 * self.workers)
+            truth = self.truth_tasks()
+            n_adapt = sum(p.schedule.adaptive.images for p in adaptive)
             costs = self.calibrate(tasks) if not self.opts.dry_run else self.calibrate(list(tasks[:1]))
             self.costs = costs
             est = self.estimate(tasks, truth, costs, n_adapt, len(prepared))
@@ -386,8 +463,9 @@ class Study:
             for p in adaptive:
                 self.run_adaptive(run, p)
             check = self.settle_check(run)
-            eval_tasks = [self.eval_task(p) for p in prepared]
-            for p, res in zip(prepared, self.run_tasks(run, evaluate, eval_tasks, "evaluate")):
+            scored = [p for p in prepared if p.refused is None]
+            eval_tasks = [self.eval_task(p) for p in scored]
+            for p, res in zip(scored, self.run_tasks(run, evaluate, eval_tasks, "evaluate")):
                 p.result = res
         rows = [self.row(p) for p in prepared]
         summary = write_results(self, rows, check, time.perf_counter() - t_start)
@@ -404,23 +482,34 @@ class Study:
     def row(self, p: Prepared) -> dict:
         r = p.result
         cfg = p.cfg
-        n_images = len(p.plan["steps"])
-        night = float(p.plan["estimated_s"])
+        n_images = len(p.plan.get("steps", []))
+        night = float(p.plan.get("estimated_s", 0.0))
         if p.exposure.get("mode") == "auto" and r.get("frames_mean") is not None:
             night += self.planner.metered_correction_s(p.plan, r["frames_mean"], r["exposure_sum_s_mean"])
-        n_views = len({s[0] for s in p.plan["steps"]}) or 1
+        n_views = len({s[0] for s in p.plan.get("steps", [])}) or 1
         rect_s = r.get("rectify_s_mean") or 0.0
         fit_s = r.get("fit_s", 0.0) * (n_views / r["fitted_views"] if r.get("fitted_views") else 1.0)
         adaptive_s = sum(a.get("estimate_s", 0.0) for a in p.passes)
         processing = n_images * rect_s + fit_s + adaptive_s
+        # calibration effort: photographing the poses (the planner, on the rig) and the solve
+        solve = self.calibration.get("solves", {}).get(cfg.calib_poses) if cfg.calib_poses else None
+        calib_capture = float(solve.get("capture_planned_s", 0.0)) if solve else 0.0
+        calib_solve = float(solve.get("solve_s", 0.0)) if solve else 0.0
+        night += calib_capture
+        processing += calib_solve
+        err = (solve or {}).get("error_px") or {}
         return {"knob": p.knob, "label": p.label, "key": cfg.key(), **asdict(cfg),
                 "sampling_label": self.knobs.samplings[cfg.sampling].label,
                 "images": n_images, "night_h": night / 3600.0, "processing_h": processing / 3600.0,
                 "hours": (night + processing) / 3600.0,
-                "mae": r["mae"], "mae_se": r["mae_se"], "reg_px": r.get("reg_px_mean"),
+                "calib_h": (calib_capture + calib_solve) / 3600.0 if solve else None,
+                "cam_err_px": err.get("mean_px"), "cam_err_max_px": err.get("max_px"),
+                "cam_unc_px": ((solve or {}).get("uncertainty_px") or {}).get("mean"),
+                "refused": p.refused,
+                "mae": r.get("mae"), "mae_se": r.get("mae_se"), "reg_px": r.get("reg_px_mean"),
                 "dir_err_deg": r.get("dir_err_deg_mean"), "blurred": r.get("blurred_mean"),
-                "frames_per_image": r.get("frames_mean"), "measured_images": r["measured_images"],
-                "missing_images": r["missing_images"], "fitted_views": r.get("fitted_views"),
+                "frames_per_image": r.get("frames_mean"), "measured_images": r.get("measured_images", 0),
+                "missing_images": r.get("missing_images", 0), "fitted_views": r.get("fitted_views"),
                 "passes": p.passes, "backend": "in-process simulated rig (planned waits)"}
 
     # ------------------------------------------------------------------ settle on the devices

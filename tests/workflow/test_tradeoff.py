@@ -7,6 +7,7 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 from btfrig.tradeoff.results import pareto_front, recommend, to_toml, write_recommendation
 from btfrig.tradeoff.study import Study, StudyOptions, parse_hours
@@ -49,6 +50,7 @@ def study(tmp_path_factory):
     k.samplings = {n: v for n, v in k.samplings.items() if n in keep}
     k.brackets = {n: v for n, v in k.brackets.items() if n in ("job", "fixed-1")}
     k.models = [m for m in k.models if m[0] in ("measured", "pca-rf")][:2]
+    k.calib = [0]           # this 240 px camera cannot see the board's corners: calibration rows below
     from btfrig.tradeoff.knobs import joint_configs, one_knob_configs
 
     s.configs = one_knob_configs(k) + [("joint", c) for c in joint_configs(k, 2, 0, hold=("bracket",))]
@@ -183,3 +185,64 @@ def test_the_sweep_on_a_dask_cluster_gives_the_single_process_table(study, tmp_p
     # --scheduler with --workers is refused, as for fit and rectify (the same helper)
     assert main(["tradeoff", str(s.job.path), "--out", str(tmp_path / "x"), "--scheduler", "tcp://127.0.0.1:9",
                  "--workers", "2", "--dry-run", "--quiet"]) == 2
+
+
+@pytest.mark.slow
+def test_the_calibration_effort_rows_solve_the_camera_from_the_board_poses(demo_calibration, tmp_path):
+    """The demo rig's board photographs (the session's calibration, taken through the drivers and
+    emulators) solved at 1, 3 and every pose; the study's images rectified with each camera."""
+    from dataclasses import replace
+
+    job, _, folder, _ = demo_calibration
+    small = job.schedule.model_copy(update={
+        "views": job.schedule.views.model_validate({"kind": "rings", "theta_deg": [0.0], "n_phi": [1]}),
+        "lights": job.schedule.lights.model_validate({"kind": "rings", "theta_deg": [15.0, 45.0], "n_phi": [1, 1]}),
+        "exposure": job.schedule.exposure.model_copy(update={"bracket_s": [job.schedule.exposure.bracket_s[1]]}),
+        "output": job.schedule.output.model_copy(update={"resolution_px": 16})})
+    job = replace(job, schedule=small)
+    s = Study(job, tmp_path, StudyOptions(quick=True, joint=0, eval_views=1, eval_lights=4, settle_check_steps=0,
+                                          workers=1, progress=False, plan_budget_s=0.05, calibration=folder))
+    every = s.calib_total
+    assert every >= 16 and every in s.knobs.calib and s.calib_job_poses == every
+    base = s.knobs.base
+    s.configs = [("job", base)] + [("calib", replace(base, calib_poses=n)) for n in (1, 3, every)]
+    summary = s.run()
+    assert summary["calibration"]["capture"]["source"].startswith("the calibration")     # not photographed again
+    rows = {r["calib_poses"]: r for r in summary["rows"]}
+    # one pose (the pole, fronto-parallel) cannot separate focal length and distance: refused, said so
+    assert rows[1]["mae"] is None and "fronto-parallel" in rows[1]["refused"]
+    assert rows[1]["key"] not in summary["pareto_front"]
+    assert [rows[n]["hours"] for n in (0, 3, every)] == sorted(rows[n]["hours"] for n in (0, 3, every))
+    assert 0 < rows[1]["calib_h"] < rows[3]["calib_h"] < rows[every]["calib_h"]
+    for n in (3, every):
+        r = rows[n]
+        assert r["hours"] == pytest.approx(rows[0]["hours"] + r["calib_h"], rel=0.05)
+        assert 0 < r["cam_err_px"] <= r["cam_err_max_px"] < 0.5 and r["cam_unc_px"] > 0
+        assert math.isfinite(r["mae"]) and r["measured_images"] == rows[0]["measured_images"] > 0
+        assert r["mae"] == pytest.approx(rows[0]["mae"], rel=0.1)       # sub-pixel camera error: like the truth
+        assert 0 < r["reg_px"] < 1.0
+    assert rows[every]["cam_unc_px"] < rows[3]["cam_unc_px"]
+    assert len({r["key"] for r in summary["rows"]}) == 4
+    report = (s.out / "report.md").read_text()
+    assert "## Calibration effort" in report and "(job's calibration)" in report and "not measured" in report
+    with open(Path(summary["csv"])) as f:
+        table = {int(t["calib_poses"]): t for t in csv.DictReader(f)}
+    assert float(table[3]["cam_err_px"]) == pytest.approx(rows[3]["cam_err_px"]) and table[1]["refused"]
+
+
+def test_calibration_pose_subsets_are_spread_and_nested():
+    from btfrig.calibration.capture import view_rings
+    from btfrig.core.directions import angle_between, dirs_to_vectors
+    from btfrig.tradeoff.calib import pose_counts, spread_subset
+
+    views = [(d.theta_deg, d.phi_deg) for d in view_rings()]
+    six, ten = spread_subset(views, 6), spread_subset(views, 10)
+    assert six == ten[:6] and len(set(ten)) == 10 and views[six[0]][0] == 0.0
+    v = dirs_to_vectors(np.asarray(views, float))
+
+    def closest(idx):
+        return min(angle_between(v[i], v[j]) for a, i in enumerate(idx) for j in idx[a + 1:])
+
+    assert closest(six) > 2 * closest(list(range(6)))         # spread, not the plan's first six
+    assert spread_subset(views, 99) == spread_subset(views, len(views))
+    assert pose_counts(26, True, 26) == [2, 26] and pose_counts(26, False, 20) == [1, 2, 3, 6, 10, 16, 20, 26]
