@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -164,6 +164,7 @@ class Study:
                                                             hold=("bracket", "calib") if self.opts.quick else ())]
         self.costs: dict = {}
         self.parallel: dict = {}
+        self.rect_s_true: dict[str, float] = {}    # rectification s per image of the true-camera rows
 
     # ------------------------------------------------------------------ preparing
     def label(self, knob: str, cfg: Config) -> str:
@@ -467,6 +468,11 @@ class Study:
             eval_tasks = [self.eval_task(p) for p in scored]
             for p, res in zip(scored, self.run_tasks(run, evaluate, eval_tasks, "evaluate")):
                 p.result = res
+        # rectifying with a solved camera is the same work as with the true one: a calibration row
+        # takes its twin's measured time, so that the rows differ by the calibration alone (and
+        # not by the machine's load while each was rectified)
+        self.rect_s_true = {p.cfg.key(): p.result.get("rectify_s_mean") for p in prepared
+                            if p.cfg.calib_poses == 0 and p.result.get("rectify_s_mean") is not None}
         rows = [self.row(p) for p in prepared]
         summary = write_results(self, rows, check, time.perf_counter() - t_start)
         return summary
@@ -488,6 +494,8 @@ class Study:
             night += self.planner.metered_correction_s(p.plan, r["frames_mean"], r["exposure_sum_s_mean"])
         n_views = len({s[0] for s in p.plan.get("steps", [])}) or 1
         rect_s = r.get("rectify_s_mean") or 0.0
+        if cfg.calib_poses:
+            rect_s = self.rect_s_true.get(replace(cfg, calib_poses=0).key(), rect_s)
         fit_s = r.get("fit_s", 0.0) * (n_views / r["fitted_views"] if r.get("fitted_views") else 1.0)
         adaptive_s = sum(a.get("estimate_s", 0.0) for a in p.passes)
         processing = n_images * rect_s + fit_s + adaptive_s

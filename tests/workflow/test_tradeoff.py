@@ -216,7 +216,7 @@ def test_the_calibration_effort_rows_solve_the_camera_from_the_board_poses(demo_
     assert 0 < rows[1]["calib_h"] < rows[3]["calib_h"] < rows[every]["calib_h"]
     for n in (3, every):
         r = rows[n]
-        assert r["hours"] == pytest.approx(rows[0]["hours"] + r["calib_h"], rel=0.05)
+        assert r["hours"] == pytest.approx(rows[0]["hours"] + r["calib_h"], rel=1e-9)    # the calibration alone
         assert 0 < r["cam_err_px"] <= r["cam_err_max_px"] < 0.5 and r["cam_unc_px"] > 0
         assert math.isfinite(r["mae"]) and r["measured_images"] == rows[0]["measured_images"] > 0
         assert r["mae"] == pytest.approx(rows[0]["mae"], rel=0.1)       # sub-pixel camera error: like the truth
