@@ -21,7 +21,8 @@ measures that trade-off on the path a calibration takes:
    simulator's true camera over the sample region at the calibration's working distance
    (``mrcal.projection_diff``, which fits the rotation between the two: what differs is the lens);
 4. the time: the planner's estimate of capturing those ``n`` poses on the job's rig (a schedule of
-   the poses' view and light, one frame each at the metered exposure) plus the measured solve.
+   the poses' view and light, one frame each at the metered exposure) plus the solve's CPU
+   seconds (single-threaded; its wall time on an otherwise idle machine).
 
 The study then rectifies its images with each solved camera (:mod:`btfrig.tradeoff.measure`), so
 the rows' MAE and registration error are those of the calibrated camera at that effort.
@@ -225,15 +226,15 @@ def solve_subset(task: dict) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     import mrcal  # noqa: F401 - imported before the clock starts: a worker's first solve is not slower
 
-    t0 = time.perf_counter()
+    t0 = time.process_time()          # CPU seconds: what the solve takes, whatever else the machine runs
     try:
         sol = solve_intrinsics(dets, target, (w, h), focal_estimate_px=1.5 * w, lensmodel=task["lensmodel"],
                                sample_size_mm=tuple(task["sample_size_mm"]), names=task["names"],
                                source=f"btfrig tradeoff: {len(task['names'])} board poses")
     except CalibrationError as exc:
-        doc.update(refused=str(exc), solve_s=time.perf_counter() - t0)
+        doc.update(refused=str(exc), solve_s=time.process_time() - t0)
     else:
-        doc["solve_s"] = time.perf_counter() - t0
+        doc["solve_s"] = time.process_time() - t0
         err = projection_error_px(sol.camera, truth, task["sample_size_mm"], sol.working_distance_mm)
         finite_unc = all(np.isfinite(v) for v in sol.uncertainty_px.values())
         doc.update(solved=True, rms_px=sol.rms_px, uncertainty_px=sol.uncertainty_px, error_px=err,
