@@ -200,6 +200,14 @@ def _solve_lobe(residual, args, exponent_hint: float, n_obs: int, name: str):
     return res, s2, J, cov, fit_sd, cond
 
 
+def _refit(unpack, x: np.ndarray, J: np.ndarray, r0: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """The direction the fit at ``x`` (Jacobian ``J``, residual ``r0``) moves to when the data's
+    geometry changes so that its residual at ``x`` becomes ``r``: the linearised refit
+    dq = -J^+ (r - r0)."""
+    dq = -np.linalg.lstsq(J, r - r0, rcond=None)[0]
+    return unpack(x + dq)[0]
+
+
 def fit_highlight(values: np.ndarray, valid: np.ndarray, points: np.ndarray, camera_centre: np.ndarray,
                   nominal: np.ndarray, led: tuple[int, int], *, distance_mm: float = float("inf"),
                   distance_stdev_mm: float = float("nan"), cone_m: float = 0.0, exponent_hint: float = 2000.0,
@@ -309,8 +317,7 @@ def fit_highlight(values: np.ndarray, valid: np.ndarray, points: np.ndarray, cam
 
     def shifted(C, D) -> float:
         """The direction's change (deg) when C or D moves: the linearised refit dq = -J^+ dr."""
-        dq = -np.linalg.lstsq(J, residual(res.x, C, D) - r0, rcond=None)[0]
-        return _angle_deg(u, unpack(res.x + dq)[0])
+        return _angle_deg(u, _refit(unpack, res.x, J, r0, residual(res.x, C, D)))
 
     dist_sd = 0.0
     if np.isfinite(distance_mm) and np.isfinite(distance_stdev_mm) and distance_stdev_mm > 0:
@@ -486,12 +493,10 @@ def fit_ball_highlight(image: np.ndarray, valid: np.ndarray, camera, rt: np.ndar
     def delta(ball_, rt_=None, D=distance_mm) -> np.ndarray:
         """The direction's change when the geometry is recomputed (the linearised refit)."""
         geo = geometry(np.asarray(rt, float) if rt_ is None else rt_, ball_)
-        dq = -np.linalg.lstsq(J, residual(res.x, geo, D) - r0, rcond=None)[0]
-        return unpack(res.x + dq)[0] - u
+        return _refit(unpack, res.x, J, r0, residual(res.x, geo, D)) - u
 
     def shifted(geo, D) -> float:
-        dq = -np.linalg.lstsq(J, residual(res.x, geo, D) - r0, rcond=None)[0]
-        return _angle_deg(u, unpack(res.x + dq)[0])
+        return _angle_deg(u, _refit(unpack, res.x, J, r0, residual(res.x, geo, D)))
 
     dist_sd = 0.0
     if np.isfinite(distance_mm) and np.isfinite(distance_stdev_mm) and distance_stdev_mm > 0:
