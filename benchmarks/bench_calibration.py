@@ -36,7 +36,8 @@ Figures (``extra`` of each):
   light also without the LEDs' mounting errors: the rig as built at the true joints), and each
   plan's estimated time.
 - ``calibration.geometry``: the geometry solve's time, each kinematic parameter's error against the
-  demo scene's deliberate ``rig_errors`` (with the standard deviation the solve reports), each
+  demo scene's deliberate ``rig_errors`` (with the standard deviation the solve reports: the fit's
+  alone and with the camera's part, and the coverage ``|error| / sd`` of each), each
   board pose's error against the true pose (mm, degrees), and the view directions of the
   calibrated and of the nominal kinematics against the rig as built, over the calibration's views.
 
@@ -268,12 +269,19 @@ def geometry_accuracy(job, folder: Path) -> dict:
     t0 = time.perf_counter()
     sol = G.solve_geometry(Kinematics(job.rig), views)
     t_solve = time.perf_counter() - t0
+    cam.intrinsics_covariance()                      # cached by the calibration's own run
+    t0 = time.perf_counter()
+    with_cam = G.solve_geometry(Kinematics(job.rig), views, camera=cam)
+    t_camera = time.perf_counter() - t0 - t_solve    # what the camera part adds to the solve
     err = job.scene.rig_errors
     true = {"rail_radius_mm": job.rig.kinematics.rail_radius_mm + err.rail_radius_mm,
             "camera_zero_mm": err.camera_zero_mm, "turntable_zero_deg": err.turntable_zero_deg,
             "tilt_x_deg": err.tilt_x_deg}
-    params = {n: {"true": v, "solved": sol.values[n], "error": sol.values[n] - v, "stdev": sol.stdev.get(n)}
-              for n, v in true.items()}
+    # coverage: |error| / sd, with the fit's sd alone (the camera taken as exact) and with the camera's part
+    params = {n: {"true": v, "solved": sol.values[n], "error": sol.values[n] - v, "stdev_fit": sol.stdev.get(n),
+                  "stdev_camera": with_cam.stdev_camera.get(n), "stdev": with_cam.stdev.get(n),
+                  "coverage_fit": abs(sol.values[n] - v) / sol.stdev[n],
+                  "coverage": abs(with_cam.values[n] - v) / with_cam.stdev[n]} for n, v in true.items()}
     # the board's true pose: the rig as built, the camera aimed at the sample centre from its distance
     tp = {n: 0.0 for n in sol.values}
     tp.update(true, camera_distance_mm=job.scene.camera.distance_mm)
@@ -290,7 +298,7 @@ def geometry_accuracy(job, folder: Path) -> dict:
         dirs["calibrated"].append(angle_between(calk.forward(v.joints)[0].unit(), truth))
         dirs["nominal"].append(angle_between(nom.forward(v.joints)[0].unit(), truth))
     stats = lambda a: {"rms": float(np.sqrt(np.mean(np.square(a)))), "max": float(np.max(a))}  # noqa: E731
-    return {"views": len(views), "poses_s": t_poses, "solve_s": t_solve, "parameters": params,
+    return {"views": len(views), "poses_s": t_poses, "solve_s": t_solve, "camera_part_s": t_camera, "parameters": params,
             "not_fitted": sorted(sol.fixed), "condition": sol.condition,
             "pose_error_deg": stats(pose_deg), "pose_error_mm": stats(pose_mm),
             "view_direction_error_deg": {k: stats(v) for k, v in dirs.items()},

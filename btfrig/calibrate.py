@@ -11,6 +11,7 @@ scene's true camera, poses or lights.
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -312,13 +313,14 @@ def geometry_views(folder: Path, camera=None, min_corners: int = 12):
         if det is None or len(det["ids"]) < min_corners:
             left_out.append(f"{name}: {0 if det is None else len(det['ids'])} corners")
             continue
+        board, px = pts[np.asarray(det["ids"], int)], np.asarray(det["px"], float)
         try:
-            fit = solve_pose(camera, pts[np.asarray(det["ids"], int)], np.asarray(det["px"], float))
+            fit = solve_pose(camera, board, px)
         except PoseError as exc:
             left_out.append(f"{name}: {exc}")
             continue
         joints = measured.get(str(pose["index"])) or pose["joints"]
-        views.append(ViewPose(name, {k: float(v) for k, v in joints.items()}, fit.rt, fit.cov_rt))
+        views.append(ViewPose(name, {k: float(v) for k, v in joints.items()}, fit.rt, fit.cov_rt, board, px))
     return views, left_out
 
 
@@ -330,8 +332,11 @@ def calibrate_geometry(job, folder: Path) -> dict:
     from btfrig.rig.kinematics import Kinematics
 
     folder = Path(folder)
-    views, left_out = geometry_views(folder)
-    sol = solve_geometry(Kinematics(job.rig), views)
+    camera = load_camera(folder)
+    views, left_out = geometry_views(folder, camera)
+    t0 = time.perf_counter()
+    sol = solve_geometry(Kinematics(job.rig), views, camera=camera if camera.has_uncertainty else None)
+    solve_s = time.perf_counter() - t0
     doc = sol.as_dict()
     doc.update(source="the ChArUco board's poses in the camera calibration's images (camera-plan.json, "
                       "camera-corners.json) through camera.cameramodel", left_out=left_out,
@@ -340,7 +345,8 @@ def calibrate_geometry(job, folder: Path) -> dict:
     return {"file": GEOMETRY_FILE, "views": len(views),
             "view_error_before_deg": round(sol.before["view_deg"]["rms"], 4),
             "view_error_after_deg": round(sol.after["view_deg"]["rms"], 4),
-            "not_fitted": sorted(sol.fixed)}
+            "stdev": sol.stdev, "stdev_fit": sol.stdev_fit, "stdev_camera": sol.stdev_camera,
+            "solve_s": round(solve_s, 3), "not_fitted": sorted(sol.fixed)}
 
 
 def scan_directions(folder, calib: dict | None):

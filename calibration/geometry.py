@@ -42,6 +42,7 @@ is a :class:`GeometryError` naming the parameter and what the views show.
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, field
 
@@ -56,6 +57,8 @@ DEGENERATE_CONDITION = 1e7
 #: Residual RMS above which the views do not fit the rig's model at all (rotation deg, position mm).
 MAX_ROTATION_RMS_DEG = 0.5
 MAX_POSITION_RMS_MM = 5.0
+#: Principal axes of the intrinsics covariance the camera part of the covariance is propagated along.
+MAX_CAMERA_AXES = 40
 
 R0 = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])    # rig -> camera at c = 0
 
@@ -72,6 +75,8 @@ class ViewPose:
     joints: dict[str, float]
     rt: np.ndarray                 # (6,) Rodrigues r, t: x_cam = R(r) x_sample + t (mm)
     cov_rt: np.ndarray | None = None   # (6, 6) covariance of rt from the pose fit
+    points: np.ndarray | None = None   # (N, 3) the target's points (sample frame, mm) the pose was fitted to
+    px: np.ndarray | None = None       # (N, 2) their observed pixels (for the camera part of the covariance)
 
 
 @dataclass(frozen=True)
@@ -236,9 +241,12 @@ class GeometrySolution:
     condition: float
     n_views: int
     notes: list[str] = field(default_factory=list)
+    stdev_fit: dict[str, float] | None = None      # the pose fits' noise (chi^2 scaled): the fit part
+    stdev_camera: dict[str, float] | None = None   # the calibrated camera's error (common to every pose)
 
     def as_dict(self) -> dict:
         return {"geometry": self.geometry.as_dict(), "values": self.values, "stdev": self.stdev,
+                "stdev_fit": self.stdev_fit, "stdev_camera": self.stdev_camera,
                 "nominal": self.nominal, "not_fitted": self.fixed, "before": self.before, "after": self.after,
                 "residual_rms": self.residual_rms, "condition": self.condition, "n_views": self.n_views,
                 "notes": self.notes,
@@ -265,8 +273,12 @@ def _weights(res: np.ndarray, n_free: int) -> np.ndarray:
     return w
 
 
-def solve_geometry(kin: Kinematics, views: list[ViewPose]) -> GeometrySolution:
-    """The rig's geometry from ``views`` (see the module docstring); ``kin``: the nominal kinematics."""
+def solve_geometry(kin: Kinematics, views: list[ViewPose], camera=None) -> GeometrySolution:
+    """The rig's geometry from ``views`` (see the module docstring); ``kin``: the nominal kinematics.
+    ``camera``: the calibrated :class:`~btfrig.calibration.camera.CameraModel` the poses were fitted
+    through (with its optimisation inputs, and each view's ``points`` and ``px``): its own error is
+    then propagated through the poses and the solve (:func:`_camera_covariance`) and added to the
+    standard deviations; without it they are the fit's alone (the camera taken as exact)."""
     from scipy.optimize import least_squares
 
     if kin.topology != "gantry-turntable-arcs":
@@ -294,7 +306,7 @@ def solve_geometry(kin: Kinematics, views: list[ViewPose]) -> GeometrySolution:
         p.update(zip(free, x))
         return p
 
-    def fun(x, free, w):
+    def fun(x, free, w, arrays=arrays):
         raw = _raw_residuals(full(x, free), arrays)
         if arrays.W is not None:
             return np.einsum("nij,nj->ni", arrays.W, raw).ravel()
@@ -370,6 +382,19 @@ def solve_geometry(kin: Kinematics, views: list[ViewPose]) -> GeometrySolution:
         cov = cov * max(scale2, 1.0)
         notes.append(f"poses scatter {math.sqrt(scale2):.2f} x what their fits predict (chi^2 per degree of "
                      "freedom, the standard deviations are scaled by it when above 1)")
+    stdev_fit = {n: float(s) for n, s in zip(free, np.sqrt(np.clip(np.diag(cov), 0.0, None)))}
+    stdev_camera = None
+    if camera is not None:
+        def refit(rts: np.ndarray) -> np.ndarray:
+            moved = copy.copy(arrays)
+            moved.R, moved.t = np.stack([_rot(r[:3]) for r in rts]), rts[:, 3:].copy()
+            return least_squares(fun, x, bounds=(lo, hi), args=(free, w, moved), x_scale=hi - lo, method="trf",
+                                 xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=400).x
+
+        cov_cam, note = _camera_covariance(camera, views, refit)
+        notes.append(note)
+        cov = cov + cov_cam
+        stdev_camera = {n: float(s) for n, s in zip(free, np.sqrt(np.clip(np.diag(cov_cam), 0.0, None)))}
     sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     stdev = {n: float(s) for n, s in zip(free, sd)}
     values = {n: float(p[n]) for n in names}
@@ -378,7 +403,49 @@ def solve_geometry(kin: Kinematics, views: list[ViewPose]) -> GeometrySolution:
     if len(turn) < 3:
         notes.append(f"{len(turn)} turntable angle(s): the axis is determined by the camera rail's motion alone")
     return GeometrySolution(g, values, stdev, nominal, fixed, direction_errors(kin, views),
-                            direction_errors(calibrated, views), rms, cond, len(views), notes)
+                            direction_errors(calibrated, views), rms, cond, len(views), notes,
+                            stdev_fit, stdev_camera)
+
+
+def _camera_covariance(camera, views: list[ViewPose], refit) -> tuple[np.ndarray, str]:
+    """(covariance of the fitted parameters that the camera model's own error causes, a note).
+
+    Every pose comes through the same calibrated model, so its error moves all of them together
+    (common mode, unlike the pose fits' noise). ``J Var(i) J^T`` with ``J = d(parameters)/d(intrinsics)``
+    by central differences along the principal axes of the intrinsics covariance: with
+    ``Var(i) = D C D`` (``C`` the correlation matrix, ``C = sum_k l_k u_k u_k^T``) the intrinsics
+    are moved by ``+-sqrt(l_k) D u_k`` (one standard deviation along each axis), every board pose is
+    refitted to its observed pixels through the moved model (:func:`solve_pose`, seeded at the
+    pose) and the geometry re-solved (``refit``, seeded at the solution, the same weights): the
+    half difference ``d_k`` of the solutions gives ``sum_k d_k d_k^T``. Axes of ``C`` below
+    1e-9 of its largest carry nothing; at most :data:`MAX_CAMERA_AXES` are taken (the note says
+    what fraction of ``C``'s trace they hold)."""
+    from btfrig.calibration.camera import CameraModel
+    from btfrig.calibration.pose import solve_pose
+
+    if any(v.points is None or v.px is None for v in views):
+        raise ValueError("solve_geometry(camera=...): every view needs the points and pixels its pose was fitted to")
+    icov = camera.intrinsics_covariance()
+    d = np.sqrt(np.clip(np.diag(icov), 0.0, None))
+    d = np.where(d > 0, d, 1.0)
+    lam, U = np.linalg.eigh(icov / np.outer(d, d))
+    order = np.argsort(-lam)
+    keep = [k for k in order if lam[k] > 1e-9 * lam[order[0]]][:MAX_CAMERA_AXES]
+    i0 = np.asarray(camera.intrinsics, float)
+    steps = []
+    for k in keep:
+        di = math.sqrt(lam[k]) * d * U[:, k]
+        sols = []
+        for sign in (1.0, -1.0):
+            cam = CameraModel(camera.lensmodel, i0 + sign * di, camera.resolution, source=camera.source)
+            rts = np.stack([solve_pose(cam, v.points, v.px, rt_seed=v.rt).rt for v in views])
+            sols.append(refit(rts))
+        steps.append(0.5 * (sols[0] - sols[1]))
+    S = np.array(steps).reshape(len(keep), -1)
+    share = float(np.sum(lam[keep]) / np.sum(np.clip(lam, 0.0, None)))
+    return S.T @ S, (f"camera part: the intrinsics covariance ({camera.lensmodel}) through the poses and the solve "
+                     f"along {len(keep)} principal axes ({100 * share:.4g} % of its correlation trace), added to "
+                     "the fit's (the standard deviations are the total; stdev_fit and stdev_camera the parts)")
 
 
 def _out_of_range_message(kin, views, p, at_bound, half, rms) -> str:

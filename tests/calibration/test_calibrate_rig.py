@@ -135,6 +135,12 @@ def test_geometry_from_the_rig_finds_the_scene_errors(calibrated):
     for name, value in true.items():
         assert abs(geo["values"][name] - value) < tol[name], (name, geo["values"][name], geo["stdev"][name])
         assert geo["stdev"][name] < tol[name] / 2
+        # the reported uncertainty covers the error: the pose fits' noise and the calibrated
+        # camera's own error (common to every pose) together
+        fit, cam = geo["stdev_fit"][name], geo["stdev_camera"][name]
+        assert cam > 0 and np.isclose(geo["stdev"][name] ** 2, fit ** 2 + cam ** 2, rtol=1e-9)
+        assert abs(geo["values"][name] - value) <= 3 * geo["stdev"][name], (name, geo["values"][name], fit, cam)
+    assert doc["parts"]["geometry"]["stdev_camera"] == geo["stdev_camera"]
     assert set(NOT_SEEN_FROM_THE_CAMERA) <= set(geo["not_fitted"])
     built = Kinematics(job.rig, err.geometry(job.rig))
     calibrated_kin = Kinematics(job.rig, calibrate.load_geometry(folder))
