@@ -332,8 +332,8 @@ def calibrate_geometry(job, folder: Path) -> dict:
     from btfrig.rig.kinematics import Kinematics
 
     folder = Path(folder)
+    views, left_out = geometry_views(folder)            # checks the folder's files first
     camera = load_camera(folder)
-    views, left_out = geometry_views(folder, camera)
     t0 = time.perf_counter()
     sol = solve_geometry(Kinematics(job.rig), views, camera=camera if camera.has_uncertainty else None)
     solve_s = time.perf_counter() - t0
