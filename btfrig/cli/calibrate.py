@@ -76,6 +76,8 @@ def _print_geometry(doc: dict) -> None:
     print(f"rig geometry from {doc['n_views']} board poses (condition {doc['condition']:.3g})")
     for name in ("rail_radius_mm", "camera_zero_mm", "turntable_zero_deg", "tilt_x_deg"):
         s = f"+- {sd[name]:.4g}" if name in sd else "(not fitted)"
+        if name in sd and doc.get("stdev_camera"):
+            s += f" (fit {doc['stdev_fit'][name]:.3g}, camera {doc['stdev_camera'][name]:.3g})"
         print(f"  {name:<20} {v[name]:+.4f} {s}   (config {doc['nominal'][name]:+.4f})")
     for key in ("before", "after"):
         e = doc[key]
