@@ -23,7 +23,10 @@ near-fronto-parallel view's camera direction is ten times less certain than an o
 parameter covariance ``(J^T J)^-1`` scaled by the chi^2 per degree of freedom when the poses
 scatter more than their fits predict (joint positioning noise); poses without a covariance are
 weighted per group (rotation, lateral, depth) by the scatter of a first fit. ``scipy.optimize.least_squares`` (trust region,
-bounded by the search range).
+bounded by the search range). That is the *fit part* of the uncertainty; given the calibrated
+camera the poses were fitted through, its own error (common to every pose, so no number of views
+averages it out) is propagated through the poses and the whole solve and added as the *camera
+part* (:func:`_camera_covariance`).
 
 Some parameters are never seen from the camera side, whatever the views: a tilt of the turntable
 axis within the rail's plane (``tilt_y``) is the same as moving the camera rail's zero (only the
