@@ -271,8 +271,10 @@ def geometry_accuracy(job, folder: Path) -> dict:
     t_solve = time.perf_counter() - t0
     cam.intrinsics_covariance()                      # cached by the calibration's own run
     t0 = time.perf_counter()
+    G.solve_geometry(Kinematics(job.rig), views)     # again: the first one may include imports
+    t1 = time.perf_counter()
     with_cam = G.solve_geometry(Kinematics(job.rig), views, camera=cam)
-    t_camera = time.perf_counter() - t0 - t_solve    # what the camera part adds to the solve
+    t_camera = (time.perf_counter() - t1) - (t1 - t0)    # what the camera part adds to the solve
     err = job.scene.rig_errors
     true = {"rail_radius_mm": job.rig.kinematics.rail_radius_mm + err.rail_radius_mm,
             "camera_zero_mm": err.camera_zero_mm, "turntable_zero_deg": err.turntable_zero_deg,
