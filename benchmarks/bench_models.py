@@ -68,21 +68,22 @@ TABLE8_ANALYSIS_S = {"ptm-rf": 165.0, "plm-rf": 136.0, "pca-rf": 10.0, "pca-btf"
                      "gmrf": 600.0, "car2d": 600.0, "car3d": 1200.0}
 
 
-#: extra rows: a method at the survey's own settings where they differ from our defaults
-#: (PLM RF: [FH09] sec. 4.1.2 fits eq. 3 with t = 2 Levenberg-Marquardt iterations; ours: 6)
-TABLE8_SURVEY_SETTINGS = {"plm-rf": {"iterations": 2}}
+#: extra rows: a method at other settings than its default, named ``method@tag`` (PLM RF's default
+#: is the survey's t = 2 LM iterations, [FH09] sec. 4.1.2; t = 6 lowers eq. 3's squared error and
+#: raises the Lab error)
+TABLE8_VARIANTS = {"plm-rf": ("t6", {"iterations": 6})}
 
 
 def table8(repeats: int = 3, methods=tuple(TABLE8_ANALYSIS_S), n_dirs: int = 81, px: int = 25,
-           survey_settings: bool = True) -> list[dict]:
+           variants: bool = True) -> list[dict]:
     """Analysis time of each method on an analytic 25 x 25 tile with 81 x 81 directions (the
     survey's Table 8 setting) and the ratio Table 8 / ours, on the process CPU time (every thread
     counted; Table 8 is the CPU time of one Athlon core, and on a shared machine wall time
     measures the other jobs). BLAS runs single-threaded here: every matrix of a 25 x 25 tile is
     too small for BLAS threads to pay, and on a shared machine they cost several times the work;
     PLM RF still fits its views on one thread per core. The wall times are recorded alongside.
-    With ``survey_settings`` a method whose default differs from the survey's setting gets a
-    second row at the survey's (``TABLE8_SURVEY_SETTINGS``), named ``method@survey``."""
+    With ``variants`` a method in ``TABLE8_VARIANTS`` gets a second row at those settings, named
+    ``method@tag``."""
     from threadpoolctl import threadpool_limits
 
     from benchmarks import timed
@@ -91,9 +92,13 @@ def table8(repeats: int = 3, methods=tuple(TABLE8_ANALYSIS_S), n_dirs: int = 81,
 
     btf, vd, ld = make_btf(n_dirs, n_dirs, px, px, seed=0, relief=3.0)
     runs = [(name, compare.default_options(name, btf.shape)) for name in methods]
-    if survey_settings:
-        runs += [(name, {**compare.default_options(name, btf.shape), **TABLE8_SURVEY_SETTINGS[name]})
-                 for name in methods if name in TABLE8_SURVEY_SETTINGS]
+    labels = list(methods)
+    if variants:
+        for name in methods:
+            if name in TABLE8_VARIANTS:
+                tag, extra = TABLE8_VARIANTS[name]
+                runs.append((name, {**compare.default_options(name, btf.shape), **extra}))
+                labels.append(f"{name}@{tag}")
     rows = []
     white = metrics.default_white(btf)
     total = float(np.sum(btf.astype(np.float64) ** 2))
@@ -107,7 +112,7 @@ def table8(repeats: int = 3, methods=tuple(TABLE8_ANALYSIS_S), n_dirs: int = 81,
                 wall.append(time.perf_counter() - t0)
 
             _, times = timed(once, repeats, clock=time.process_time)
-            label = name if i < len(methods) else f"{name}@survey"
+            label = labels[i]
             rows.append({"method": label, "times": times, "median_s": float(np.median(times)),
                          "wall_times": wall, "clock": "process CPU time", "table8_s": TABLE8_ANALYSIS_S[name],
                          "ratio": TABLE8_ANALYSIS_S[name] / float(np.median(times)), "options": opts,
@@ -171,7 +176,7 @@ def run(size: str, repeats: int) -> list:
     px = {"tiny": 8, "default": 64, "full": 64}[size]
     figs = svd_figures(px, 41, repeats, with_numpy=size != "default")
     if size == "tiny":
-        rows = table8(1, ("ptm-rf", "pca-rf"), n_dirs=25, px=8, survey_settings=False)
+        rows = table8(1, ("ptm-rf", "pca-rf"), n_dirs=25, px=8, variants=False)
         what = "analytic BTF, 25 x 25 directions, 8 x 8 texels (not the Table 8 setting: no ratio)"
         figs += [Figure(f"models.analysis.{r['method']}", what, r["times"], extra={"options": r["options"]})
                  for r in rows]

@@ -46,6 +46,11 @@ _EPS = 1e-6
 #: (1e-4: on the [FH09] Table 8 tile the same final error as 1e-6 to 0.03 %, with 22 % fewer
 #: series iterations; benchmarks/bench_models.py --table8 prints both)
 FTOL = 1e-4
+#: LM iterations per series by default: [FH09] sec. 4.1.2's t = 2. Further iterations lower eq. 3's
+#: squared error but raise the CIE Lab error ([FH09] Table 5's criterion) of the fitted BTF: t = 6
+#: against t = 2 measured 1-6 % lower relative squared error and 3-7 % higher MAE Lab on the
+#: Table 8 tile, three other analytic BTFs and the demo scan, at twice the time (docs/models.md)
+ITERATIONS = 2
 #: converged series leave the arrays once they are more than this fraction of them
 _COMPACT = 0.25
 _MAXLOG = 60.0
@@ -398,7 +403,7 @@ def _lm(y: np.ndarray, u: np.ndarray, p: np.ndarray, iters: int, n_max: float,
     return out_p.astype(np.float64), rms
 
 
-def fit_lafortune(y: np.ndarray, u: np.ndarray, iterations: int = 6, n_max: float = 256.0, values: bool = False):
+def fit_lafortune(y: np.ndarray, u: np.ndarray, iterations: int = ITERATIONS, n_max: float = 256.0, values: bool = False):
     """Eq. 3 for every series: ``y`` (n_i, P) samples under unit light vectors ``u`` (n_i, 3).
     Returns (params (5, P) float32 = rho, a1, a2, a3, n; rms (P,)), with ``values`` also the
     model values (n_i, P) float32 at those parameters. Series are independent."""
@@ -559,8 +564,9 @@ def _histogram_rows(yhat: np.ndarray, ref: np.ndarray, degree: int) -> np.ndarra
     return out.reshape(ni, s, degree + 1)
 
 
-def fit(btf: np.ndarray, light_dirs, view_dirs=None, iterations: int = 6, n_max: float = 256.0) -> PLMRFModel:
-    """Fit eqs. 3-4 per view. ``iterations`` of LM (the survey uses t = 2; more are cheap here)."""
+def fit(btf: np.ndarray, light_dirs, view_dirs=None, iterations: int = ITERATIONS, n_max: float = 256.0) -> PLMRFModel:
+    """Fit eqs. 3-4 per view with at most ``iterations`` LM iterations per series (default
+    :data:`ITERATIONS`, the survey's t = 2)."""
     btf = check_btf(btf)
     nv, nl, h, w, _ = btf.shape
     light_dirs = check_dirs(light_dirs, nl, "light", required=True)

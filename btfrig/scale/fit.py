@@ -693,7 +693,7 @@ def fit_pca_btf(blocks: Blocks, session: DaskSession, n_components: int, seed: i
                             d.view_dirs, d.light_dirs)
 
 
-def fit_plm_rf(blocks: Blocks, session: DaskSession, iterations: int = 6, n_max: float = 256.0,
+def fit_plm_rf(blocks: Blocks, session: DaskSession, iterations: int = plm_rf.ITERATIONS, n_max: float = 256.0,
                quiet: bool = False):
     import dask
 
