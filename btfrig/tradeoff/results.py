@@ -426,6 +426,10 @@ def report_md(study, summary: dict, rows: list[dict], front: list[dict], job_row
             lines += [f"Nothing fits: {rec['why']}.", ""]
     if summary["adaptive_vs_regular"]:
         lines += ["## Adaptive against regular", "",
+                  "Scored like every row at the evaluation pairs over the hemisphere (the BTF the user gets), not "
+                  "at the domain's pairs: an adaptive scan chooses lights at the domain's views, and between the "
+                  "views the error of the view interpolation, which no choice of lights changes, can outweigh "
+                  "its gain (docs/tradeoff.md).", "",
                   "| adaptive | regular | images | MAE adaptive | MAE regular | regular / adaptive |", "|---|---|---|---|---|---|"]
         for a in summary["adaptive_vs_regular"]:
             lines.append(f"| {a['adaptive']} | {a['regular']} | {a['images']} / {a['regular_images']} | "

@@ -88,6 +88,7 @@ def test_the_sweep_runs_and_its_table_is_well_formed(study):
         assert Path(f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     report = (s.out / "report.md").read_text()
     assert "## Pareto front" in report and "## Recommendation" in report and "## Settle time" in report
+    assert "## Adaptive against regular" in report and "over the hemisphere" in report
     frame = {k["knob"]: k["status"] for k in doc["knobs"]}
     assert frame["registration refinement"] == "swept"
     assert frame["calibration effort (board poses)"].startswith("not available")
