@@ -50,18 +50,21 @@ def main(argv=None) -> int:
     cal = summary["calibration"]
     print(f"\n{job.path.name}: board at {cal['capture'].get('poses')} poses ({cal['capture'].get('source')}); "
           f"{time.perf_counter() - t0:.0f} s here")
-    print("| poses | hours | calibration min | MAE (+- SE) | reg. px | camera error px mean / max | uncertainty px |")
-    print("|---|---|---|---|---|---|---|")
+    print("| poses | hours | calibration min | MAE (+- SE) | vs true camera: paired diff +- SE | reg. px | "
+          "camera error px mean / max | uncertainty px |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in cal["rows"]:
         if r["mae"] is None:
             print(f"| {r['calib_poses']} | {r['hours']:.4f} | {60 * (r['calib_h'] or 0):.2f} | refused: "
-                  f"{r['refused']} | - | - | - |")
+                  f"{r['refused']} | - | - | - | - |")
             continue
         err = "-" if r["cam_err_px"] is None else f"{r['cam_err_px']:.4f} / {r['cam_err_max_px']:.4f}"
         unc = "-" if r["cam_unc_px"] is None else f"{r['cam_unc_px']:.4f}"
         cmin = "-" if r["calib_h"] is None else f"{60 * r['calib_h']:.2f}"
+        vs = "-" if r["vs_job_diff"] is None else (f"{r['vs_job_diff']:+.4f} +- {r['vs_job_se']:.4f}, "
+                                                     f"{r['vs_job_verdict']}")
         print(f"| {r['calib_poses'] or 'true camera'} | {r['hours']:.4f} | {cmin} | {r['mae']:.3f} "
-              f"(+- {r['mae_se']:.2f}) | {r['reg_px']:.4f} | {err} | {unc} |")
+              f"(+- {r['mae_se']:.2f}) | {vs} | {r['reg_px']:.4f} | {err} | {unc} |")
     Path(args.out, "calibration-effort.json").write_text(json.dumps(cal, indent=1, default=str))
     return 0
 

@@ -20,6 +20,7 @@ def _hours(text: str) -> float:
 
 
 def cmd_tradeoff(args) -> int:
+    from btfrig.tradeoff.results import paired_text
     from btfrig.tradeoff.study import StudyOptions, run_study
 
     opts = StudyOptions(quick=args.quick, budget_h=args.budget, target_mae=args.target_mae, workers=args.workers,
@@ -46,7 +47,7 @@ def cmd_tradeoff(args) -> int:
         f"{rows[k]['hours']:7.2f} h  MAE {rows[k]['mae']:6.2f}  {rows[k]['label']}" for k in res["pareto_front"]))
     for a in res["adaptive_vs_regular"]:
         print(f"  adaptive        {a['adaptive']}: MAE {a['mae_adaptive']:.2f} vs regular {a['mae_regular']:.2f} "
-              f"({a['ratio']:.2f}x)")
+              f"({a['ratio']:.2f}x); {paired_text(a.get('paired'), 'adaptive', 'regular')}")
     rec = res["recommendation"]
     if rec is not None:
         if rec.get("path"):

@@ -88,7 +88,9 @@ def evaluate(task: dict) -> dict:
     ``task``: ``view_dirs``, ``light_dirs`` (the configuration's tables), ``pairs`` [[v, l, since
     key], ...] measured, ``cache``, ``scene_key``, ``cap_key``, ``rect_key``, ``method``, ``k``,
     ``clusters``, ``eval_views`` (E, 2), ``eval_lights`` (E, L, 2), ``truth`` (E paths of .npy),
-    ``white``. Returns the error figures and the per-image measurement statistics."""
+    ``white``. Returns the error figures (``mae_per_pair``: the error at every evaluation pair, view
+    by view, so that two configurations can be compared pair by pair) and the per-image
+    measurement statistics."""
     from btfrig.models.interp import interpolate_sparse
     from btfrig.models.metrics import linear_rgb_to_lab
     from btfrig.tradeoff.measure import ImageCache, dir_key
@@ -184,7 +186,7 @@ def evaluate(task: dict) -> dict:
 
     return {"mae": float(per_pair.mean()), "mae_se": float(per_pair.std(ddof=1) / np.sqrt(len(per_pair)))
             if len(per_pair) > 1 else 0.0,
-            "mae_per_eval_view": per_pair.reshape(E, L).mean(axis=1).tolist(),
+            "mae_per_eval_view": per_pair.reshape(E, L).mean(axis=1).tolist(), "mae_per_pair": per_pair.tolist(),
             "measured_images": int(mask.sum()), "missing_images": missing, "fitted_views": fitted_views,
             "fit_s": fit_s, "eval_s": time.perf_counter() - t0,
             **{f"{k}_mean": mean(k) for k in stats}}

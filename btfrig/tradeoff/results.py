@@ -2,10 +2,13 @@
 
 ``OUT/tradeoff.csv`` and ``OUT/tradeoff.json``  one row per configuration (knob values, images,
                                                 night / processing / total hours, MAE and its
-                                                standard error, registration px, view direction
+                                                standard error, the paired difference from the
+                                                job's settings, registration px, view direction
                                                 error, blurred frames; for a calibration pose
                                                 count: its hours and the solved camera's error
-                                                against the true one, or why it was refused)
+                                                against the true one, or why it was refused;
+                                                the JSON rows also hold the error at every
+                                                evaluation pair, ``mae_per_pair``)
 ``OUT/figures/knob-<knob>.png``                 MAE against hours for each knob swept alone
 ``OUT/figures/pareto.png``                      every configuration, the Pareto front, the job's
                                                 settings and the recommendation marked
@@ -20,6 +23,13 @@ The recommendation: with a budget, the configuration of lowest MAE whose hours (
 processing) fit; with a target, the cheapest whose MAE reaches it; with both, the cheapest that
 does both. Rows that could not be measured (a calibration the solve refused) are listed with
 their reason and take no part in the front, the figures or the recommendation.
+
+Comparisons are paired: every configuration is scored at the same evaluation pairs, so two rows
+are compared by the mean over the pairs of the difference of their errors at each pair, with its
+standard error (sample standard deviation of the per-pair differences / sqrt(n)); a difference
+smaller than ``NOISE_SE`` standard errors is reported as within the noise of the evaluation. The
+pairs share the evaluation views (each view's lights are drawn independently), so a difference
+that comes from one view is less sure than its standard error says.
 """
 
 from __future__ import annotations
@@ -37,8 +47,60 @@ from btfrig.core.io import atomic_path, write_bytes_atomic, write_json_atomic
 from btfrig.tradeoff.knobs import KNOBS, Config
 
 COLUMNS = ("knob", "label", "sampling", "bracket", "settle", "resolution_px", "refine", "calib_poses", "method",
-           "k", "clusters", "images", "night_h", "processing_h", "hours", "mae", "mae_se", "reg_px", "dir_err_deg",
-           "blurred", "frames_per_image", "measured_images", "calib_h", "cam_err_px", "cam_unc_px", "refused", "key")
+           "k", "clusters", "images", "night_h", "processing_h", "hours", "mae", "mae_se", "vs_job_diff",
+           "vs_job_se", "vs_job_pairs", "vs_job_verdict", "reg_px", "dir_err_deg", "blurred", "frames_per_image",
+           "measured_images", "calib_h", "cam_err_px", "cam_unc_px", "refused", "key")
+
+NOISE_SE = 2.0      # a paired difference smaller than this many standard errors is within the noise
+
+
+def paired_difference(a: dict, b: dict) -> dict | None:
+    """Row ``a``'s error minus row ``b``'s, pair by pair over the evaluation pairs both were scored
+    at: the mean difference, its standard error (the sample standard deviation of the per-pair
+    differences / sqrt(n)), n and a verdict: "within noise" when |mean| < NOISE_SE x SE, "beyond
+    noise" otherwise, "identical" when every pair's error is the same. None when either row has no
+    per-pair errors (not measured)."""
+    pa, pb = a.get("mae_per_pair"), b.get("mae_per_pair")
+    if pa is None or pb is None:
+        return None
+    if len(pa) != len(pb) or len(pa) < 2:
+        raise ValueError(f"rows {a.get('label')!r} and {b.get('label')!r} were not scored at the same "
+                         f"evaluation pairs ({len(pa)} and {len(pb)} errors)")
+    d = np.asarray(pa, float) - np.asarray(pb, float)
+    mean = float(d.mean())
+    se = float(d.std(ddof=1) / np.sqrt(len(d)))
+    verdict = ("identical" if not np.any(d) else "within noise" if abs(mean) < NOISE_SE * se else "beyond noise")
+    return {"diff": mean, "se": se, "n": int(len(d)), "verdict": verdict}
+
+
+def _pm(diff: float, se: float) -> str:
+    """'+0.72 +- 0.56': two decimals, more when the standard error is smaller (two significant digits)."""
+    places = 2 if se >= 0.01 or se == 0 else min(6, 1 - math.floor(math.log10(se)))
+    return f"{diff:+.{places}f} +- {se:.{places}f}"
+
+
+def paired_text(p: dict | None, first: str = "", second: str = "") -> str:
+    """'+0.72 +- 0.56 (paired over 96 pairs): within noise', or with names 'adaptive - regular = ...'."""
+    if p is None:
+        return "-"
+    names = f"{first} - {second} = " if first else ""
+    return f"{names}{_pm(p['diff'], p['se'])} (paired over {p['n']} pairs): {p['verdict']}"
+
+
+def more_pairs_hint(n_views: int, n_lights: int) -> str:
+    """What to run to halve the paired standard error (four times the pairs)."""
+    return (f"to tell such differences apart, score at more evaluation pairs: `--eval-views {2 * n_views} "
+            f"--eval-lights {2 * n_lights}` (4x the pairs, about half the standard error)")
+
+
+def compare_with_job(rows: list[dict], job_row: dict) -> None:
+    """Set every measured row's ``vs_job_*`` columns: its paired difference from the job's settings."""
+    for r in rows:
+        p = None if r is job_row else paired_difference(r, job_row)
+        r["vs_job_diff"] = p["diff"] if p else None
+        r["vs_job_se"] = p["se"] if p else None
+        r["vs_job_pairs"] = p["n"] if p else None
+        r["vs_job_verdict"] = p["verdict"] if p else None
 
 
 def pareto_front(rows: list[dict]) -> list[dict]:
@@ -252,22 +314,34 @@ def _fmt(x, spec=".2f") -> str:
     return "-" if x is None or (isinstance(x, float) and not math.isfinite(x)) else format(x, spec)
 
 
+def _paired_cell(p: dict | None) -> str:
+    return "-" if p is None else f"{_pm(p['diff'], p['se'])}, {p['verdict']}"
+
+
+def _vs_job(r: dict) -> str:
+    if r.get("vs_job_diff") is None:
+        return "-"
+    return _paired_cell({"diff": r["vs_job_diff"], "se": r["vs_job_se"], "verdict": r["vs_job_verdict"]})
+
+
 def _table(rows: list[dict]) -> str:
-    head = "| knob | configuration | images | night h | processing min | MAE (+- SE) | reg. px | dir. err deg | blurred |"
-    out = [head, "|" + "---|" * 9]
+    head = ("| knob | configuration | images | night h | processing min | MAE (+- SE) | vs job's: paired diff +- SE | "
+            "reg. px | dir. err deg | blurred |")
+    out = [head, "|" + "---|" * 10]
     for r in rows:
         if r.get("mae") is None:
             out.append(f"| {r['knob']} | {r['label']} | {r['images']} | {r['night_h']:.2f} | "
-                       f"{60 * r['processing_h']:.1f} | not measured: {r.get('refused') or '-'} | - | - | - |")
+                       f"{60 * r['processing_h']:.1f} | not measured: {r.get('refused') or '-'} | - | - | - | - |")
             continue
         out.append(f"| {r['knob']} | {r['label']} | {r['images']} | {r['night_h']:.2f} | {60 * r['processing_h']:.1f} | "
-                   f"{r['mae']:.2f} (+- {r['mae_se']:.2f}) | {_fmt(r['reg_px'], '.3f')} | {_fmt(r['dir_err_deg'], '.3f')} | "
-                   f"{_fmt(r['blurred'], '.0%')} |")
+                   f"{r['mae']:.2f} (+- {r['mae_se']:.2f}) | {_vs_job(r)} | {_fmt(r['reg_px'], '.3f')} | "
+                   f"{_fmt(r['dir_err_deg'], '.3f')} | {_fmt(r['blurred'], '.0%')} |")
     return "\n".join(out)
 
 
 def adaptive_comparison(rows: list[dict]) -> list[dict]:
-    """Adaptive scans against the regular subset of the same domain with as many images."""
+    """Adaptive scans against the regular subset of the same domain with as many images, each with
+    the paired difference adaptive - regular over the evaluation pairs (:func:`paired_difference`)."""
     out = []
     for a in rows:
         if not a["sampling"].startswith("adaptive"):
@@ -280,6 +354,7 @@ def adaptive_comparison(rows: list[dict]) -> list[dict]:
             out.append({"adaptive": a["label"], "regular": r["label"], "images": a["images"],
                         "regular_images": r["images"], "mae_adaptive": a["mae"], "mae_regular": r["mae"],
                         "ratio": r["mae"] / a["mae"] if a["mae"] > 0 else None,
+                        "paired": paired_difference(a, r),
                         "night_h_adaptive": a["night_h"], "night_h_regular": r["night_h"]})
     return out
 
@@ -290,6 +365,7 @@ def calibration_table(rows: list[dict], job_row: dict) -> list[dict]:
     out = []
     for r in [job_row] + sorted((r for r in rows if r["knob"] == "calib"), key=lambda r: r["calib_poses"]):
         out.append({k: r.get(k) for k in ("label", "calib_poses", "hours", "night_h", "calib_h", "mae", "mae_se",
+                                          "vs_job_diff", "vs_job_se", "vs_job_pairs", "vs_job_verdict",
                                           "reg_px", "cam_err_px", "cam_err_max_px", "cam_unc_px", "refused", "key")})
     return out
 
@@ -300,6 +376,7 @@ def write_results(study, rows: list[dict], check: list[dict], seconds: float) ->
     job_row = next(r for r in rows if r["knob"] == "job")
     every = rows
     rows = [r for r in every if r.get("mae") is not None]       # measured (a refused calibration is not)
+    compare_with_job(every, job_row)
     front = pareto_front(rows)
     recs = {}
     rec_row, why = recommend(rows, opts.budget_h, opts.target_mae)
@@ -400,15 +477,19 @@ def report_md(study, summary: dict, rows: list[dict], front: list[dict], job_row
              f"views x {ev['lights_per_view']} lights spread over the job's domain (views up to "
              f"{ev['max_view_theta_deg']:g} deg, lights up to {ev['max_light_theta_deg']:g} deg), at "
              f"{ev['reference_resolution_px']} texels per side; the white is a perfect diffuse white lit from "
-             "the zenith. SE: standard error over the evaluation pairs (every configuration is judged on the "
-             "same pairs, so differences are surer than that). Time: the planner's night on the rig plus the "
-             "measured processing (rectification, fit, adaptive estimates), here.", ""]
+             "the zenith. SE: standard error over the evaluation pairs. Every configuration is judged on the "
+             "same pairs, so two are compared pair by pair: \"vs job's\" is the mean over the pairs of "
+             "the row's error minus the job's settings' error at each pair, +- its standard error (the sample "
+             f"standard deviation of the differences / sqrt(n)); within noise when smaller than {NOISE_SE:g} SE. "
+             "Time: the planner's night on the rig plus the measured processing (rectification, fit, adaptive "
+             "estimates), here.", ""]
     if study.notes:
         lines += ["Notes:", ""] + [f"* {n}" for n in study.notes] + [""]
     lines += ["## Knobs swept", "", "| knob | values | |", "|---|---|---|"] + [
         f"| {name} | {values} | {status} |" for name, values, status in knob_frame(study)] + [""]
     lines += ["## The job's settings", "", _table([job_row]), "",
               "## Each knob alone", "", _table([r for r in rows if r["knob"] not in ("job", "joint")]), "",
+              *noise_md([r for r in rows if r["knob"] not in ("job", "joint")], ev),
               "## Jointly (sampled grid)", "", _table([r for r in rows if r["knob"] == "joint"]) if any(
                   r["knob"] == "joint" for r in rows) else "(none)", "",
               *calibration_md(summary["calibration"]),
@@ -430,10 +511,18 @@ def report_md(study, summary: dict, rows: list[dict], front: list[dict], job_row
                   "at the domain's pairs: an adaptive scan chooses lights at the domain's views, and between the "
                   "views the error of the view interpolation, which no choice of lights changes, can outweigh "
                   "its gain (docs/tradeoff.md).", "",
-                  "| adaptive | regular | images | MAE adaptive | MAE regular | regular / adaptive |", "|---|---|---|---|---|---|"]
+                  "| adaptive | regular | images | MAE adaptive | MAE regular | regular / adaptive | "
+                  "adaptive - regular (paired) |", "|---|---|---|---|---|---|---|"]
         for a in summary["adaptive_vs_regular"]:
             lines.append(f"| {a['adaptive']} | {a['regular']} | {a['images']} / {a['regular_images']} | "
-                         f"{a['mae_adaptive']:.2f} | {a['mae_regular']:.2f} | {_fmt(a['ratio'])} |")
+                         f"{a['mae_adaptive']:.2f} | {a['mae_regular']:.2f} | {_fmt(a['ratio'])} | "
+                         f"{_paired_cell(a.get('paired'))} |")
+        lines.append("")
+        for a in summary["adaptive_vs_regular"]:
+            lines.append(f"* {a['adaptive']} against {a['regular']}: "
+                         f"{paired_text(a.get('paired'), 'adaptive', 'regular')} Delta E.")
+        if any((a.get("paired") or {}).get("verdict") == "within noise" for a in summary["adaptive_vs_regular"]):
+            lines.append(f"* Within noise: {more_pairs_hint(ev['views'], ev['lights_per_view'])}.")
         lines.append("")
     if summary["settle_check"]:
         lines += ["## Settle time on the emulated devices", "",
@@ -456,6 +545,19 @@ def report_md(study, summary: dict, rows: list[dict], front: list[dict], job_row
     return "\n".join(lines) + "\n"
 
 
+def noise_md(rows: list[dict], ev: dict) -> list[str]:
+    """A sentence on the rows whose paired difference from the job's settings is within the noise."""
+    scored = [r for r in rows if r.get("vs_job_verdict") is not None]
+    noisy = [r for r in scored if r["vs_job_verdict"] == "within noise"]
+    if not noisy:
+        return []
+    n = scored[0]["vs_job_pairs"]
+    return [f"{len(noisy)} of {len(scored)} rows differ from the job's settings by less than {NOISE_SE:g} standard "
+            f"errors of the paired difference over {n} evaluation pairs (within noise: "
+            + "; ".join(r["label"] for r in noisy)
+            + f"); {more_pairs_hint(ev['views'], ev['lights_per_view'])}.", ""]
+
+
 def calibration_md(cal: dict) -> list[str]:
     """The report's calibration effort section (none when the knob was not swept)."""
     rows = cal.get("rows") or []
@@ -473,13 +575,14 @@ def calibration_md(cal: dict) -> list[str]:
                   "solved camera's projection against the true one over the sample region (mean / max px); "
                   "uncertainty: mrcal's 1-sigma projection uncertainty there (mean px). The job calibrates from "
                   f"{cal.get('job_poses')} poses ({cal.get('job_source')}).", ""]
-    lines += ["| calibration | hours | calibration min | MAE (+- SE) | reg. px | camera error px (mean / max) | "
-              "uncertainty px |", "|---|---|---|---|---|---|---|"]
+    lines += ["| calibration | hours | calibration min | MAE (+- SE) | vs true camera: paired diff +- SE | reg. px | "
+              "camera error px (mean / max) | uncertainty px |", "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         mae = (f"{r['mae']:.2f} (+- {r['mae_se']:.2f})" if r.get("mae") is not None else
                f"not measured: {r.get('refused')}")
         cal_min = "-" if r.get("calib_h") is None else f"{60 * r['calib_h']:.1f}"
         err = "-" if r.get("cam_err_px") is None else f"{r['cam_err_px']:.4f} / {r['cam_err_max_px']:.4f}"
         lines.append(f"| {r['label'] if r['calib_poses'] else 'true camera (job row)'} | {r['hours']:.3f} | {cal_min} | "
-                     f"{mae} | {_fmt(r.get('reg_px'), '.3f')} | {err} | {_fmt(r.get('cam_unc_px'), '.4f')} |")
+                     f"{mae} | {_vs_job(r)} | {_fmt(r.get('reg_px'), '.3f')} | {err} | "
+                     f"{_fmt(r.get('cam_unc_px'), '.4f')} |")
     return lines + [""]

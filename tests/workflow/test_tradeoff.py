@@ -97,6 +97,33 @@ def test_the_sweep_runs_and_its_table_is_well_formed(study):
     for r in rows:                         # nothing beats a front row on both axes
         for f in front:
             assert not (r["hours"] < f["hours"] and r["mae"] < f["mae"])
+    # comparisons are paired over the evaluation pairs, from the per-pair errors the table keeps
+    n_pairs = s.eval_views.shape[0] * s.eval_lights.shape[1]
+    stored = {r["key"]: np.asarray(r["mae_per_pair"], float) for r in doc["rows"]}
+    ref = stored[job["key"]]
+    assert len(ref) == n_pairs and ref.mean() == pytest.approx(job["mae"], rel=1e-12)
+    by_key = {t["key"]: t for t in table}
+    for r in doc["rows"]:
+        if r["key"] == job["key"]:
+            assert r["vs_job_diff"] is None
+            continue
+        d = stored[r["key"]] - ref
+        assert r["vs_job_diff"] == pytest.approx(d.mean(), rel=1e-12, abs=1e-12)
+        assert r["vs_job_se"] == pytest.approx(d.std(ddof=1) / np.sqrt(n_pairs), rel=1e-12, abs=1e-12)
+        assert r["vs_job_pairs"] == n_pairs and float(by_key[r["key"]]["vs_job_diff"]) == pytest.approx(r["vs_job_diff"])
+        assert r["vs_job_verdict"] == ("within noise" if abs(d.mean()) < 2 * d.std(ddof=1) / np.sqrt(n_pairs)
+                                       else "beyond noise") or (r["vs_job_verdict"] == "identical" and not d.any())
+    (cmp,) = doc["adaptive_vs_regular"]
+    a = next(r for r in doc["rows"] if r["label"] == cmp["adaptive"])
+    g = next(r for r in doc["rows"] if r["label"] == cmp["regular"])
+    d = stored[a["key"]] - stored[g["key"]]
+    assert cmp["paired"]["diff"] == pytest.approx(d.mean(), rel=1e-12, abs=1e-12) and cmp["paired"]["n"] == n_pairs
+    assert cmp["paired"]["se"] == pytest.approx(d.std(ddof=1) / np.sqrt(n_pairs), rel=1e-12)
+    assert f"adaptive - regular = {cmp['paired']['diff']:+.2f} +- {cmp['paired']['se']:.2f} (paired over {n_pairs} pairs)" \
+        in report
+    noisy = [r for r in doc["rows"] if r["knob"] not in ("job", "joint") and r["vs_job_verdict"] == "within noise"]
+    hint = "`--eval-views 4 --eval-lights 12`"          # twice the study's 2 x 6: half the SE
+    assert report.count(hint) == bool(noisy) + (cmp["paired"]["verdict"] == "within noise")
     # the settle rows on the emulated devices: the images were captured and scored
     assert [c["settle"] for c in summary["settle_check"]] == s.knobs.settles
     assert all(c["emulated"]["images"] > 0 and c["emulated"]["mae"] > 0 for c in summary["settle_check"])
@@ -140,6 +167,26 @@ def test_the_written_job_file_validates_and_plans(study, tmp_path, capsys):
     adaptive = next(r for r in summary["rows"] if r["sampling"] == "adaptive")
     job = load_job(write_recommendation(s, adaptive, "test", tmp_path / "a")["path"])
     assert job.schedule.adaptive is not None and job.schedule.adaptive.images == s.knobs.samplings["adaptive"].images
+
+
+def test_paired_differences_and_their_verdicts():
+    from btfrig.tradeoff.results import paired_difference, paired_text
+
+    rng = np.random.default_rng(1)
+    base = rng.uniform(5, 15, 400)
+    a = {"label": "a", "mae_per_pair": base.tolist()}
+    shifted = base + 0.5 + rng.normal(0, 1.0, 400)          # +0.5 against an SE of 0.05: beyond noise
+    p = paired_difference({"label": "b", "mae_per_pair": shifted.tolist()}, a)
+    d = shifted - base
+    assert p["diff"] == pytest.approx(d.mean()) and p["se"] == pytest.approx(d.std(ddof=1) / 20.0)
+    assert p["n"] == 400 and p["verdict"] == "beyond noise"
+    noisy = base + 0.02 + rng.normal(0, 1.0, 400)
+    assert paired_difference({"mae_per_pair": noisy.tolist()}, a)["verdict"] == "within noise"
+    assert paired_difference(a, a)["verdict"] == "identical"
+    assert paired_difference({"mae": None}, a) is None and paired_text(None) == "-"
+    assert paired_text(p, "b", "a").startswith(f"b - a = +{p['diff']:.2f} +- {p['se']:.2f} (paired over 400 pairs)")
+    with pytest.raises(ValueError, match="same evaluation pairs"):
+        paired_difference({"label": "c", "mae_per_pair": base[:10].tolist()}, a)
 
 
 def test_budget_parsing_and_toml_round_trip():
