@@ -114,8 +114,10 @@ def spread_subset(dirs_deg: np.ndarray, n: int, chosen: Iterable[int] = ()) -> n
     """Indices of ``n`` directions of a table spread as evenly as the table allows: greedy
     farthest-point sampling, each next direction the one farthest in angle from those already
     chosen (ties to the lower index), starting from ``chosen`` or else from the direction nearest
-    the pole. Deterministic; the first m of a larger subset are the subset of size m. ``n`` is
-    capped at the table's size; the result is in the order chosen (``chosen`` first)."""
+    the pole. An index is never taken twice: a table that repeats a direction (a calibration
+    plan's two poses at the pole) gives its repeats last, once every other direction is taken.
+    Deterministic; the first m of a larger subset are the subset of size m. ``n`` is capped at the
+    table's size; the result is in the order chosen (``chosen`` first)."""
     v = dirs_to_vectors(np.asarray(dirs_deg, dtype=np.float64).reshape(-1, 2))
     out = [int(i) for i in chosen]
     n = min(int(n), len(v))
@@ -124,8 +126,10 @@ def spread_subset(dirs_deg: np.ndarray, n: int, chosen: Iterable[int] = ()) -> n
     if not out:
         out.append(int(np.argmax(v[:, 2])))
     near = np.min(np.arccos(np.clip(v @ v[out].T, -1.0, 1.0)), axis=1)
+    near[out] = -1.0                       # taken: below any angle, so never taken again
     while len(out) < n:
         i = int(np.argmax(near))
         out.append(i)
         near = np.minimum(near, np.arccos(np.clip(v @ v[i], -1.0, 1.0)))
+        near[i] = -1.0
     return np.array(out, dtype=np.int64)

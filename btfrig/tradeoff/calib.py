@@ -14,7 +14,8 @@ measures that trade-off on the path a calibration takes:
    ``calibration``, or one given to the study) is read instead of capturing again;
 2. for each pose count ``n``, mrcal solves the camera (:func:`btfrig.calibration.intrinsics.solve_intrinsics`,
    the solve ``btfrig calibrate`` runs) from ``n`` poses spread over the plan (farthest-point
-   sampling of the view directions, starting at the pole), cached per ``n``. A count the solve
+   sampling of the view directions from the pole, :func:`btfrig.core.directions.spread_subset`;
+   the plan's second pose at the pole comes last), cached per ``n``. A count the solve
    refuses (too few corners or poses, every board fronto-parallel) is recorded with mrcal's or
    the solver's reason, not raised;
 3. the camera's own error: the projection difference between the solved camera and the
@@ -37,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from btfrig.core.directions import spread_subset
 from btfrig.core.errors import InputError
 from btfrig.core.io import write_json_atomic
 from btfrig.tradeoff.measure import digest
@@ -175,24 +177,6 @@ def capture_poses(job, cache_root: Path, calibration: Path | None = None, progre
     return got
 
 
-def spread_subset(views: list[tuple[float, float]], n: int) -> list[int]:
-    """``n`` indices of ``views`` spread over the directions: farthest-point sampling of the unit
-    vectors starting at the view nearest the pole (ties by order, so the subset is reproducible);
-    a subset of a larger count's subset."""
-    from btfrig.core.directions import dirs_to_vectors
-
-    v = dirs_to_vectors(np.asarray(views, float))
-    n = min(n, len(v))
-    chosen = [int(np.argmax(v[:, 2]))]
-    d = np.linalg.norm(v - v[chosen[0]], axis=1)
-    while len(chosen) < n:
-        d[chosen] = -1.0
-        i = int(np.argmax(d))
-        chosen.append(i)
-        d = np.minimum(d, np.linalg.norm(v - v[i], axis=1))
-    return chosen
-
-
 def solve_subset(task: dict) -> dict:
     """Solve the camera from a subset of a capture's poses (a task: runs in a worker).
 
@@ -255,7 +239,7 @@ def solve_tasks(capture: PoseCapture, counts: list[int], job, cache_root: Path, 
     sample = list(job.sample_size_mm or job.scene.sample.size_mm)
     out = {}
     for n in counts:
-        idx = spread_subset(capture.views, n)
+        idx = [int(i) for i in spread_subset(np.asarray(capture.views, float), n)]
         names = [capture.names[i] for i in idx]
         key = digest([RECIPE, names, lensmodel, sample, truth["intrinsics"], str(capture.folder)])
         out[n] = {"capture": str(capture.folder), "names": names, "out": str(Path(cache_root) / "solves" / f"n{n}-{key}"),

@@ -76,3 +76,11 @@ def test_spread_subset_is_nested_and_spread():
     ang_r = np.degrees(np.arccos(np.clip(r @ r.T, -1, 1))) + 1e3 * np.eye(25)
     assert ang.min() > 1.5 * ang_r.min()          # farther apart than a random subset
     assert spread_subset(d, 500).size == 200
+    # a repeated direction (two poses at the pole, a direction listed twice) is never taken twice
+    # before every other direction, and no index is taken twice
+    rep = np.vstack([[[0.0, 0.0], [0.0, 180.0]], d[1:21], d[5:6]])
+    every = spread_subset(rep, len(rep))
+    assert sorted(every) == list(range(len(rep))) and every[0] == 0
+    assert set(every[-2:]) == {1, len(rep) - 1}
+    start = spread_subset(rep, len(rep), chosen=[3])
+    assert start[0] == 3 and sorted(start) == list(range(len(rep)))

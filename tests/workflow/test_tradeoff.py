@@ -280,17 +280,20 @@ def test_the_calibration_effort_rows_solve_the_camera_from_the_board_poses(demo_
 
 def test_calibration_pose_subsets_are_spread_and_nested():
     from btfrig.calibration.capture import view_rings
-    from btfrig.core.directions import angle_between, dirs_to_vectors
-    from btfrig.tradeoff.calib import pose_counts, spread_subset
+    from btfrig.core.directions import angle_between, dirs_to_vectors, spread_subset
+    from btfrig.tradeoff.calib import pose_counts
 
-    views = [(d.theta_deg, d.phi_deg) for d in view_rings()]
-    six, ten = spread_subset(views, 6), spread_subset(views, 10)
+    views = np.array([(d.theta_deg, d.phi_deg) for d in view_rings()], float)
+    six, ten = list(spread_subset(views, 6)), list(spread_subset(views, 10))
     assert six == ten[:6] and len(set(ten)) == 10 and views[six[0]][0] == 0.0
-    v = dirs_to_vectors(np.asarray(views, float))
+    v = dirs_to_vectors(views)
 
     def closest(idx):
         return min(angle_between(v[i], v[j]) for a, i in enumerate(idx) for j in idx[a + 1:])
 
     assert closest(six) > 2 * closest(list(range(6)))         # spread, not the plan's first six
-    assert spread_subset(views, 99) == spread_subset(views, len(views))
+    every = list(spread_subset(views, 99))
+    assert every == list(spread_subset(views, len(views))) and sorted(every) == list(range(len(views)))
+    poles = [i for i in range(len(views)) if views[i][0] == 0.0]
+    assert len(poles) == 2 and every[-1] == poles[1]      # the plan's second pose at the pole: last, once
     assert pose_counts(26, True, 26) == [2, 26] and pose_counts(26, False, 20) == [1, 2, 3, 6, 10, 16, 20, 26]
