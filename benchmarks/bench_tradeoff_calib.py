@@ -26,6 +26,7 @@ sys.path.insert(0, str(ROOT))
 
 def main(argv=None) -> int:
     from btfrig.job import load_job
+    from btfrig.tradeoff.results import plus_minus
     from btfrig.tradeoff.study import Study, StudyOptions
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -61,8 +62,7 @@ def main(argv=None) -> int:
         err = "-" if r["cam_err_px"] is None else f"{r['cam_err_px']:.4f} / {r['cam_err_max_px']:.4f}"
         unc = "-" if r["cam_unc_px"] is None else f"{r['cam_unc_px']:.4f}"
         cmin = "-" if r["calib_h"] is None else f"{60 * r['calib_h']:.2f}"
-        vs = "-" if r["vs_job_diff"] is None else (f"{r['vs_job_diff']:+.4f} +- {r['vs_job_se']:.4f}, "
-                                                     f"{r['vs_job_verdict']}")
+        vs = "-" if r["vs_job_diff"] is None else f"{plus_minus(r['vs_job_diff'], r['vs_job_se'])}, {r['vs_job_verdict']}"
         print(f"| {r['calib_poses'] or 'true camera'} | {r['hours']:.4f} | {cmin} | {r['mae']:.3f} "
               f"(+- {r['mae_se']:.2f}) | {vs} | {r['reg_px']:.4f} | {err} | {unc} |")
     Path(args.out, "calibration-effort.json").write_text(json.dumps(cal, indent=1, default=str))

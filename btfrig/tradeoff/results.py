@@ -73,7 +73,7 @@ def paired_difference(a: dict, b: dict) -> dict | None:
     return {"diff": mean, "se": se, "n": int(len(d)), "verdict": verdict}
 
 
-def _pm(diff: float, se: float) -> str:
+def plus_minus(diff: float, se: float) -> str:
     """'+0.72 +- 0.56': two decimals, more when the standard error is smaller (two significant digits)."""
     places = 2 if se >= 0.01 or se == 0 else min(6, 1 - math.floor(math.log10(se)))
     return f"{diff:+.{places}f} +- {se:.{places}f}"
@@ -84,7 +84,7 @@ def paired_text(p: dict | None, first: str = "", second: str = "") -> str:
     if p is None:
         return "-"
     names = f"{first} - {second} = " if first else ""
-    return f"{names}{_pm(p['diff'], p['se'])} (paired over {p['n']} pairs): {p['verdict']}"
+    return f"{names}{plus_minus(p['diff'], p['se'])} (paired over {p['n']} pairs): {p['verdict']}"
 
 
 def more_pairs_hint(n_views: int, n_lights: int) -> str:
@@ -315,7 +315,7 @@ def _fmt(x, spec=".2f") -> str:
 
 
 def _paired_cell(p: dict | None) -> str:
-    return "-" if p is None else f"{_pm(p['diff'], p['se'])}, {p['verdict']}"
+    return "-" if p is None else f"{plus_minus(p['diff'], p['se'])}, {p['verdict']}"
 
 
 def _vs_job(r: dict) -> str:
@@ -480,7 +480,8 @@ def report_md(study, summary: dict, rows: list[dict], front: list[dict], job_row
              "the zenith. SE: standard error over the evaluation pairs. Every configuration is judged on the "
              "same pairs, so two are compared pair by pair: \"vs job's\" is the mean over the pairs of "
              "the row's error minus the job's settings' error at each pair, +- its standard error (the sample "
-             f"standard deviation of the differences / sqrt(n)); within noise when smaller than {NOISE_SE:g} SE. "
+             f"standard deviation of the differences / sqrt(n)); within noise when smaller than {NOISE_SE:g} SE "
+             "(beyond noise: these pairs tell the two apart, which is not to say the difference matters). "
              "Time: the planner's night on the rig plus the measured processing (rectification, fit, adaptive "
              "estimates), here.", ""]
     if study.notes:
