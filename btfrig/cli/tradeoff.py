@@ -19,6 +19,17 @@ def _hours(text: str) -> float:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
+def _knob_list(text: str) -> tuple[str, ...]:
+    from btfrig.tradeoff.knobs import SKIPPABLE
+
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    bad = [n for n in names if n not in SKIPPABLE]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"unknown knob {', '.join(bad) or repr(text)}: choose from "
+                                         f"{', '.join(SKIPPABLE)}")
+    return names
+
+
 def cmd_tradeoff(args) -> int:
     from btfrig.tradeoff.results import paired_text
     from btfrig.tradeoff.study import StudyOptions, run_study
@@ -28,7 +39,7 @@ def cmd_tradeoff(args) -> int:
                         eval_lights=args.eval_lights, settle_check_steps=args.settle_check_steps,
                         seed=args.seed, dry_run=args.dry_run,
                         calibration=Path(args.calib) if args.calib else None, plan_budget_s=args.plan_budget,
-                        progress=not args.quiet)
+                        progress=not args.quiet, skip=tuple(args.skip))
     res = run_study(Path(args.job), Path(args.out), opts)
     if args.json:
         print_json(res)
@@ -75,6 +86,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="recommend the cheapest settings reaching this MAE (CIE Lab); writes recommended-scan.toml")
     p.add_argument("--joint", type=bounded_int(0, 1000), default=None, metavar="N",
                    help="configurations of the joint grid (default 5 with --quick, brackets held at the job's; else 24)")
+    p.add_argument("--skip", type=_knob_list, default=(), metavar="KNOB,...",
+                   help="hold these knobs at the job's setting (sampling, bracket, settle, resolution, refine, calib, model; "
+                        "adaptive: the adaptive "
+                        "scan and its regular subset, the costliest rows of a large job)")
     p.add_argument("--eval-views", type=bounded_int(1, 256), default=None, metavar="N")
     p.add_argument("--eval-lights", type=bounded_int(1, 4096), default=None, metavar="N",
                    help="lights per evaluation view")

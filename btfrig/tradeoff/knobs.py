@@ -44,6 +44,9 @@ from btfrig.core.directions import Direction, direction_table, ring_directions
 
 # Knob names in the order reports list them.
 KNOBS = ("sampling", "bracket", "settle", "resolution", "refine", "calib", "model")
+#: what ``--skip`` accepts: a knob, or ``adaptive`` (the adaptive scan and its regular subset of as
+#: many images, the costliest part of the sampling knob on a large job)
+SKIPPABLE = KNOBS + ("adaptive",)
 
 
 @dataclass(frozen=True)
@@ -101,6 +104,7 @@ class Knobs:
     calib: list[int]
     models: list[tuple[str, int, int]]          # (method, k, clusters)
     notes: list[str] = field(default_factory=list)
+    skipped: tuple[str, ...] = ()               # held at the job's setting (:func:`skip_knobs`)
 
     def schedule_of(self, cfg: Config) -> Schedule:
         """The schedule a configuration scans (its sampling with its bracket and resolution)."""
@@ -251,6 +255,32 @@ def build_knobs(schedule: Schedule, quick: bool, refine_available: bool, calib_c
                            "rectified with the simulator's true camera (an oracle calibration), so the figures leave "
                            "out calibration error")
     return knobs
+
+
+def skip_knobs(knobs: Knobs, names) -> Knobs:
+    """``knobs`` with the knobs in ``names`` (see :data:`SKIPPABLE`) held at the job's setting:
+    their rows leave the one-knob sweep and the joint grid; ``adaptive`` drops only the adaptive
+    scan and its equal-count regular subset from the samplings. Returns a new :class:`Knobs`."""
+    names = set(names)
+    unknown = sorted(names - set(SKIPPABLE))
+    if unknown:
+        raise ValueError(f"unknown knob(s) to skip: {', '.join(unknown)} (choose from {', '.join(SKIPPABLE)})")
+    b = knobs.base
+    samplings = dict(knobs.samplings)
+    if "sampling" in names:
+        samplings = {"job": samplings["job"]}
+    elif "adaptive" in names:
+        samplings = {n: s for n, s in samplings.items()
+                     if n == "job" or not (s.adaptive or n == "regular" or n.startswith("regular-"))}
+    return replace(
+        knobs, samplings=samplings,
+        brackets={"job": knobs.brackets["job"]} if "bracket" in names else dict(knobs.brackets),
+        settles=[b.settle] if "settle" in names else list(knobs.settles),
+        resolutions=[b.resolution_px] if "resolution" in names else list(knobs.resolutions),
+        refine=[b.refine] if "refine" in names else list(knobs.refine),
+        calib=[b.calib_poses] if "calib" in names else list(knobs.calib),
+        models=[m for m in knobs.models if m[0] == "measured"] if "model" in names else list(knobs.models),
+        notes=list(knobs.notes), skipped=tuple(n for n in SKIPPABLE if n in names))
 
 
 def one_knob_configs(knobs: Knobs) -> list[tuple[str, Config]]:

@@ -463,6 +463,13 @@ def knob_frame(study) -> list[tuple[str, str, str]]:
              ("model", ", ".join(Config(method=m, k=kk, clusters=c).model_label for m, kk, c in k.models),
               "swept" if study.knobs.samplings["job"].regular else
               "not swept: the job's sampling is not a full view x light product")]
+    held = {"sampling": "angular sampling", "bracket": "HDR bracket", "settle": "settle time",
+            "resolution": "rectified resolution", "refine": "registration refinement",
+            "calib": "calibration effort (board poses)", "model": "model"}
+    skipped = {held[n] for n in k.skipped if n in held}
+    frame = [(n, v, "held at the job's setting (--skip)" if n in skipped else st) for n, v, st in frame]
+    if "adaptive" in k.skipped and "sampling" not in k.skipped:
+        frame[0] = (frame[0][0], frame[0][1], "swept, without the adaptive scan and its regular subset (--skip adaptive)")
     return frame
 
 

@@ -22,7 +22,7 @@ import numpy as np
 
 from btfrig.core.directions import direction_table
 from btfrig.core.errors import InputError
-from btfrig.tradeoff.knobs import Config, Knobs, build_knobs, joint_configs, one_knob_configs
+from btfrig.tradeoff.knobs import Config, Knobs, build_knobs, joint_configs, one_knob_configs, skip_knobs
 from btfrig.tradeoff.measure import SETTLED, ImageCache, digest, dir_key, since_key
 
 
@@ -46,6 +46,7 @@ class StudyOptions:
     seed: int = 0
     dry_run: bool = False
     progress: bool = True
+    skip: tuple[str, ...] = ()          # knobs held at the job's setting (knobs.SKIPPABLE)
 
     def resolved(self) -> "StudyOptions":
         q = self.quick
@@ -147,8 +148,16 @@ class Study:
 
             self.calib_job_poses, self.calib_job_source = job_pose_count(job)
             counts = pose_counts(self.calib_total, self.opts.quick, self.calib_job_poses)
+        if "calib" in self.opts.skip:
+            counts, why = None, "held at the true camera (--skip calib)"
         self.calib_why = why
         self.knobs: Knobs = build_knobs(job.schedule, self.opts.quick, refine_available(), counts, why)
+        if self.opts.skip:
+            try:
+                self.knobs = skip_knobs(self.knobs, self.opts.skip)
+            except ValueError as exc:
+                raise StudyError(f"--skip: {exc}") from None
+            self.knobs.notes.append(f"held at the job's setting (--skip): {', '.join(self.knobs.skipped)}")
         self.calibration: dict = {}      # the board capture and one solve per pose count (prepare_calibration)
         self.notes += self.knobs.notes
         views, lights = job.schedule.tables()
