@@ -297,3 +297,33 @@ def test_calibration_pose_subsets_are_spread_and_nested():
     poles = [i for i in range(len(views)) if views[i][0] == 0.0]
     assert len(poles) == 2 and every[-1] == poles[1]      # the plan's second pose at the pole: last, once
     assert pose_counts(26, True, 26) == [2, 26] and pose_counts(26, False, 20) == [1, 2, 3, 6, 10, 16, 20, 26]
+
+
+@pytest.mark.slow
+def test_skipped_knobs_are_held_at_the_jobs_setting(tmp_path, capsys):
+    """``--skip``: the named knobs leave the one-knob sweep and the joint grid (held at the job's
+    setting), ``adaptive`` drops only the adaptive scan and its equal-count regular subset, the
+    report's knob frame says so, and an unknown name is a usage error naming it."""
+    from btfrig.tradeoff.knobs import joint_configs, one_knob_configs
+    from btfrig.tradeoff.results import knob_frame
+
+    job = load_job(write_job(tmp_path / "job"))
+    full = Study(job, tmp_path / "a", StudyOptions(quick=True, progress=False, plan_budget_s=0.05))
+    assert {"adaptive", "regular"} <= set(full.knobs.samplings)
+    s = Study(job, tmp_path / "b", StudyOptions(quick=True, progress=False, plan_budget_s=0.05,
+                                                skip=("adaptive", "settle", "model")))
+    k = s.knobs
+    assert set(k.samplings) == set(full.knobs.samplings) - {"adaptive", "regular"}
+    assert k.settles == [k.base.settle] and k.models == [("measured", 0, 0)]
+    assert k.brackets.keys() == full.knobs.brackets.keys() and k.resolutions == full.knobs.resolutions
+    knobs_swept = {knob for knob, _ in one_knob_configs(k)}
+    assert "settle" not in knobs_swept and "model" not in knobs_swept and "bracket" in knobs_swept
+    for c in joint_configs(k, 8, 0):
+        assert c.settle == k.base.settle and c.method == "measured" and c.sampling in k.samplings
+    assert {c.settle for _, c in s.configs} == {k.base.settle}
+    frame = {name: status for name, _, status in knob_frame(s)}
+    assert frame["settle time"] == frame["model"] == "held at the job's setting (--skip)"
+    assert "without the adaptive scan" in frame["angular sampling"]
+    with pytest.raises(SystemExit) as exc:
+        main(["tradeoff", str(tmp_path / "job" / "job.toml"), "--out", str(tmp_path / "c"), "--skip", "adaptiv"])
+    assert exc.value.code == 2 and "unknown knob adaptiv" in capsys.readouterr().err
