@@ -104,8 +104,11 @@ class PLMRFModel(BTFModel):
         return out.astype(np.float32)
 
 
-def _initial(y: np.ndarray, u: np.ndarray, n_max: float) -> np.ndarray:
-    """Robust start for every series: y (n_i, P), u (n_i, 3) -> params (5, P) float64.
+def _initial(y: np.ndarray, u: np.ndarray, n_max: float, lobes: "_Lobes | None" = None) -> np.ndarray:
+    """Robust start for every series: y (n_i, P), u (n_i, 3) -> params (5, P) float64. With
+    ``lobes`` (float32 buffers of y's shape) their ``base`` and ``lg`` are left at the start's
+    lobe directions, as :meth:`_Lobes.evaluate` would compute them (LM's first evaluation starts
+    from there).
 
     The lobe direction a is the intensity-weighted mean light direction (tilted to at least
     0.05 above the horizon); (log rho, n) are the weighted least-squares line of
@@ -122,19 +125,19 @@ def _initial(y: np.ndarray, u: np.ndarray, n_max: float) -> np.ndarray:
     a = (u.T @ yp) / np.maximum(wsum, 1e-30)                      # weighted mean light direction
     a[2] = np.maximum(a[2], 0.05)
     a /= np.linalg.norm(a, axis=0, keepdims=True)
-    base = u @ a.astype(np.float32)                                # (n_i, P)
+    base = np.matmul(u, a.astype(np.float32), out=None if lobes is None else lobes.base)   # (n_i, P)
     lit = (base > np.float32(0.05)) & (yp > np.float32(1e-4) * ymax)
     w = yp * lit
     w *= (1.0 / np.maximum(ymax, np.float32(1e-30))).astype(np.float32)
-    np.maximum(base, np.float32(1e-6), out=base)
-    lb = np.log(base, out=base)
+    np.maximum(base, _EPS32, out=base)
+    lb = np.log(base, out=base if lobes is None else lobes.lg)
     ly = np.log(np.maximum(yp, np.float32(1e-30), out=yp), out=yp)
     d = lambda a_, b_: np.einsum("ip,ip->p", a_, b_).astype(np.float64)     # noqa: E731
     cnt = lit.sum(axis=0)
     sw = w.sum(axis=0, dtype=np.float64)
     safe = np.maximum(sw, 1e-30)
     mb, my = d(w, lb) / safe, d(w, ly) / safe
-    lb -= mb.astype(np.float32)                                    # centred log base
+    lb = np.subtract(lb, mb.astype(np.float32), out=lb if lobes is None else _SCRATCH.get("i.lb", lb.shape))   # centred
     w *= lb
     sbb = d(w, lb)
     sby = d(w, ly) - my * w.sum(axis=0, dtype=np.float64)
@@ -206,6 +209,10 @@ class _Lobes:
         np.matmul(u, p[1:4], out=self.base)
         np.maximum(self.base, _EPS32, out=self.base)
         np.log(self.base, out=self.lg)
+        self.evaluate_from_base(p, y)
+
+    def evaluate_from_base(self, p: np.ndarray, y: np.ndarray) -> None:
+        """:meth:`evaluate` with ``base`` and ``lg`` already at the lobe directions of ``p``."""
         np.multiply(self.lg, p[4], out=self.e)
         if p.shape[1]:
             # a . u <= |a| |u|: n log(a . u) exceeds 60 only where n log |a| does (|u| = 1 to rounding)
@@ -329,7 +336,7 @@ def _solve_spd5(a: np.ndarray, b: np.ndarray, pivots: bool = False):
 
 
 def _lm(y: np.ndarray, u: np.ndarray, p: np.ndarray, iters: int, n_max: float,
-        values: bool = False):
+        values: bool = False, start: _Lobes | None = None):
     """Batched Levenberg-Marquardt for eq. 3: y (n_i, P), p (5, P). Returns (params, rms), and
     with ``values`` also the model values (n_i, P) float32 at the returned parameters.
 
@@ -340,10 +347,15 @@ def _lm(y: np.ndarray, u: np.ndarray, p: np.ndarray, iters: int, n_max: float,
     arrays. Each trial is evaluated once, into reused float32 buffers, and its normal-equation
     sums taken there and then for every series (kept where the step is accepted): nothing per
     sample is copied between iterations. The squared errors are summed in float64 over float32
-    partial sums, the 5 x 5 solves and the acceptance test are in float64."""
+    partial sums, the 5 x 5 solves and the acceptance test are in float64. The model values are
+    those of the last trial where it was accepted and evaluated again for the other series. With
+    ``start`` (from :func:`_initial`; at most ``LM_CHUNK`` series) the first evaluation takes its
+    lobe bases."""
     y = np.ascontiguousarray(y, dtype=np.float32)
     p = np.array(p, dtype=np.float32)
     if y.shape[1] > LM_CHUNK:
+        if start is not None:
+            raise ValueError("_lm: start lobes are for at most LM_CHUNK series")
         parts = [_lm(y[:, j:j + LM_CHUNK], u, p[:, j:j + LM_CHUNK], iters, n_max, values)
                  for j in range(0, y.shape[1], LM_CHUNK)]
         return tuple(np.concatenate(z, axis=-1) for z in zip(*parts))
@@ -353,14 +365,19 @@ def _lm(y: np.ndarray, u: np.ndarray, p: np.ndarray, iters: int, n_max: float,
     uu = np.stack([u[:, c] * u[:, d] for c, d in _PAIRS])           # (6, n_i)
     y_all, npts = y, p.shape[1]
     lam = np.full(npts, 1e-2)
-    s = _Lobes(y.shape, sc)
-    s.evaluate(u, p, y)
+    if start is not None:
+        s = start
+        s.evaluate_from_base(p, y)
+    else:
+        s = _Lobes(y.shape, sc)
+        s.evaluate(u, p, y)
     cost = _sq_cost(s.r)
     q = _sums(s, ut, uu, sc).copy() if iters > 0 else None
     out_p, out_cost = p.copy(), cost.copy()
     idx = np.arange(npts)                          # the series still iterating
     done = np.zeros(npts, bool)
     diag = np.arange(5)
+    fresh = np.ones(npts, bool)                    # s holds the model at p (over idx)
     for it in range(iters):
         if done.mean() > _COMPACT:
             # drop the converged series (their results are kept)
@@ -369,6 +386,7 @@ def _lm(y: np.ndarray, u: np.ndarray, p: np.ndarray, iters: int, n_max: float,
             idx, y, p, cost, lam, q = idx[keep], np.ascontiguousarray(y[:, keep]), p[:, keep], cost[keep], lam[keep], q[:, keep]
             done = done[keep]
             if not idx.size:
+                fresh = done
                 break
             s = _Lobes(y.shape, sc)
         jtj, jtr = _normal_equations(q, p)
@@ -388,6 +406,7 @@ def _lm(y: np.ndarray, u: np.ndarray, p: np.ndarray, iters: int, n_max: float,
         # converged: an accepted step that lowered the squared error by less than FTOL of itself
         done |= better & (cost - cq <= FTOL * cost)
         p = np.where(better, pt, p)
+        fresh = better
         cost = np.where(better, cq, cost)
         lam = np.where(better, lam / 3.0, np.minimum(lam * 4.0, 1e8))
         if it < iters - 1 and not done.all():          # the sums for the next step
@@ -395,20 +414,47 @@ def _lm(y: np.ndarray, u: np.ndarray, p: np.ndarray, iters: int, n_max: float,
     out_p[:, idx], out_cost[idx] = p, cost
     rms = np.sqrt(out_cost / y.shape[0])
     if values:
-        # the model at the returned parameters, evaluated once more for every series (cheaper than
-        # gathering each series' values from the iteration that accepted its last step)
-        f = _Lobes(y_all.shape, sc)
-        f.evaluate(u, out_p, y_all)
-        return out_p.astype(np.float64), rms, np.add(f.r, y_all, out=np.empty(y_all.shape, np.float32))
+        return out_p.astype(np.float64), rms, _values(s, fresh, idx, u, out_p, y_all, y)
     return out_p.astype(np.float64), rms
+
+
+def _values(s: _Lobes, fresh: np.ndarray, idx: np.ndarray, u: np.ndarray, p: np.ndarray,
+            y_all: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """The model (n_i, P) float32 at the returned parameters ``p`` (5, P): r + y of the lobes ``s``
+    (the last trial, over the series ``idx`` still iterating, with ``y`` = y_all[:, idx]) where
+    ``fresh`` (the trial is the series' result), evaluated again for the others (a rejected last
+    step, a series that converged before). Each value is the same float32 operations on the same
+    parameters either way."""
+    out = np.empty(y_all.shape, np.float32)
+    whole = idx.size == y_all.shape[1]
+    if whole:
+        np.add(s.r, y, out=out)
+    elif idx.size:
+        out[:, idx] = s.r + y
+    stale = np.ones(y_all.shape[1], bool)
+    stale[idx[fresh]] = False
+    if stale.any():
+        cols = np.flatnonzero(stale)
+        f = _Lobes((y_all.shape[0], cols.size))
+        yc = np.ascontiguousarray(y_all[:, cols])
+        f.evaluate(u, np.ascontiguousarray(p[:, cols]), yc)
+        out[:, cols] = f.r + yc
+    return out
 
 
 def fit_lafortune(y: np.ndarray, u: np.ndarray, iterations: int = ITERATIONS, n_max: float = 256.0, values: bool = False):
     """Eq. 3 for every series: ``y`` (n_i, P) samples under unit light vectors ``u`` (n_i, 3).
     Returns (params (5, P) float32 = rho, a1, a2, a3, n; rms (P,)), with ``values`` also the
-    model values (n_i, P) float32 at those parameters. Series are independent."""
-    p = _initial(y, u, n_max)
-    out = _lm(y, u, p, int(iterations), n_max, values)
+    model values (n_i, P) float32 at those parameters. Series are independent: done in column
+    chunks of at most ``LM_CHUNK``."""
+    y = np.ascontiguousarray(y, dtype=np.float32)
+    if y.shape[1] > LM_CHUNK:
+        parts = [fit_lafortune(y[:, j:j + LM_CHUNK], u, iterations, n_max, values)
+                 for j in range(0, y.shape[1], LM_CHUNK)]
+        return tuple(np.concatenate(z, axis=-1) for z in zip(*parts))
+    start = _Lobes(y.shape, _SCRATCH)
+    p = _initial(y, u, n_max, start)
+    out = _lm(y, u, p, int(iterations), n_max, values, start)
     return (out[0].astype(np.float32),) + tuple(out[1:])
 
 
