@@ -461,28 +461,52 @@ def fit_lafortune(y: np.ndarray, u: np.ndarray, iterations: int = ITERATIONS, n_
 DEGREE = 4
 
 
+#: rows per chunk of eq. 4's moments: a (rows, degree + 2, P) float64 power buffer that stays in
+#: a core's cache (27 rows of 625 pixels: 0.8 MB)
+MOMENT_ROWS = 27
+
+
+def _moments_chunk(bm: np.ndarray, degree: int) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. 4's normal equations of rows whose powers buffer ``bm`` (k, degree + 2, P) float64 holds
+    t in row 1 and the rank-paired measured values in row degree + 1: fills t^0 and t^2..t^degree
+    and returns (A^T A (k, d+1, d+1), A^T b (k, d+1)) as one batched product of the powers with
+    themselves and b."""
+    bm[:, 0] = 1.0
+    for j in range(2, degree + 1):
+        np.multiply(bm[:, j // 2], bm[:, j - j // 2], out=bm[:, j])
+    g = np.matmul(bm[:, :degree + 1], bm.transpose(0, 2, 1))          # (k, d+1, d+2)
+    return g[:, :, :degree + 1], g[:, :, degree + 1]
+
+
 def correction_moments(t: np.ndarray, rs: np.ndarray, degree: int = DEGREE) -> tuple[np.ndarray, np.ndarray]:
     """Normal equations of eq. 4 for rows of rank-paired samples: ``t`` (m, P) the model values
     scaled to [0, 1] in ascending order, ``rs`` (m, P) the measured values in ascending order.
     Returns (A^T A (m, d+1, d+1), A^T b (m, d+1)); A^T A needs only the power sums of t (any
     order), A^T b the rank pairing. Float64 throughout: the monomial normal equations are
     Hilbert-like (condition ~1e5 at degree 4 for values spread over [0, 1])."""
-    t = np.asarray(t, dtype=np.float64)
-    rs = np.asarray(rs, dtype=np.float64)
-    pw = [None, t]
-    for j in range(2, degree + 1):
-        pw.append(np.multiply(pw[j // 2], pw[j - j // 2], out=_SCRATCH.get(f"pw{j}", t.shape, np.float64)))
-    sums = np.empty((t.shape[0], 2 * degree + 1))
-    cross = np.empty((t.shape[0], degree + 1))
-    sums[:, 0] = t.shape[1]
-    cross[:, 0] = rs.sum(axis=1)
-    for j in range(1, degree + 1):
-        sums[:, j] = pw[j].sum(axis=1)
-        cross[:, j] = np.einsum("mp,mp->m", pw[j], rs)
-    for j in range(degree + 1, 2 * degree + 1):
-        sums[:, j] = np.einsum("mp,mp->m", pw[degree], pw[j - degree])
-    idx = np.arange(degree + 1)
-    return sums[:, idx[:, None] + idx[None, :]], cross
+    m, npx = t.shape
+    ata, atb = np.empty((m, degree + 1, degree + 1)), np.empty((m, degree + 1))
+    for i in range(0, m, MOMENT_ROWS):
+        k = min(MOMENT_ROWS, m - i)
+        bm = _SCRATCH.get("h.b", (k, degree + 2, npx), np.float64)
+        bm[:, 1] = t[i:i + k]
+        bm[:, degree + 1] = rs[i:i + k]
+        ata[i:i + k], atb[i:i + k] = _moments_chunk(bm, degree)
+    return ata, atb
+
+
+def _sorted_moments(ys: np.ndarray, inv: np.ndarray, r: np.ndarray, degree: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`correction_moments` of t = ``ys`` * ``inv`` (sorted model values, float32, times
+    1 / scale) against sorted ``r`` (float32), without float64 copies of the whole rows."""
+    m, npx = ys.shape
+    ata, atb = np.empty((m, degree + 1, degree + 1)), np.empty((m, degree + 1))
+    for i in range(0, m, MOMENT_ROWS):
+        k = min(MOMENT_ROWS, m - i)
+        bm = _SCRATCH.get("h.b", (k, degree + 2, npx), np.float64)
+        np.multiply(ys[i:i + k], inv[i:i + k], out=bm[:, 1])
+        bm[:, degree + 1] = np.sort(r[i:i + k], axis=1)
+        ata[i:i + k], atb[i:i + k] = _moments_chunk(bm, degree)
+    return ata, atb
 
 
 def correction_candidates(ata: np.ndarray, atb: np.ndarray, scale: np.ndarray, ref_mean: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -513,23 +537,38 @@ def correction_candidates(ata: np.ndarray, atb: np.ndarray, scale: np.ndarray, r
     return coef, ident
 
 
-#: elements per row chunk of the eq. 4 fit (float64 work buffers of 2 MB)
-HIST_CHUNK = 1 << 18
-
-
-def _histogram_polys(yhat: np.ndarray, ref: np.ndarray, degree: int = DEGREE) -> np.ndarray:
-    """Eq. 4 coefficients (powers 0..degree) mapping sorted yhat to sorted ref, per image/channel.
-    yhat, ref: (n_i, P_img, 3). Returns (n_i, 3, degree + 1). The values are scaled by their
-    maximum, the (degree+1)^2 normal equations formed from power sums and solved per image
-    (:func:`correction_candidates`). A correction that would increase the image's pixelwise
-    squared error is replaced by the identity. Images are independent: done in chunks of whole
-    lights of at most ``HIST_CHUNK`` values."""
-    ni, npx, s = yhat.shape
-    out = np.empty((ni, s, degree + 1))
-    step = max(1, HIST_CHUNK // max(1, npx * s))
-    for l0 in range(0, ni, step):
-        out[l0:l0 + step] = _histogram_rows(yhat[l0:l0 + step], ref[l0:l0 + step], degree)
-    return out
+def _histogram_polys(y: np.ndarray, ref: np.ndarray, degree: int = DEGREE) -> np.ndarray:
+    """Eq. 4 coefficients (powers 0..degree) mapping sorted y to sorted ref, per image and channel:
+    y, ref (m, P) float32, one row per image and channel. Returns (m, degree + 1). The values are
+    scaled by their maximum, the (degree+1)^2 normal equations formed from power sums
+    (:func:`correction_moments`) and solved per row (:func:`correction_candidates`). A correction
+    that would increase the image's pixelwise squared error is replaced by the identity. The values
+    are sorted in their own precision (float32 sorts as float64 would), the normal equations formed
+    in float64; the pixelwise errors are evaluated in the scaled variable (|t| <= 1) in float32,
+    and again in float64 for an image that float32 cannot decide."""
+    y = np.ascontiguousarray(y, dtype=np.float32)
+    r = np.ascontiguousarray(ref, dtype=np.float32)
+    npx = y.shape[1]
+    ys = np.sort(y, axis=1)
+    scale = np.maximum(np.abs(ys[:, 0]), np.abs(ys[:, -1])).astype(np.float64)    # max |y|
+    ok = scale > 0
+    inv = np.where(ok, 1.0 / np.where(ok, scale, 1.0), 1.0)[:, None]
+    ata, atb = _sorted_moments(ys, inv, r, degree)
+    coef, ident = correction_candidates(ata, atb, scale, r.mean(axis=1, dtype=np.float64))
+    # the candidate in the scaled variable: coefficient j times scale^j (a black image: its constant)
+    cs = coef * np.where(ok, scale, 1.0)[:, None] ** np.arange(degree + 1)
+    err_c, err_i, representable = _pixel_errors(y, r, cs, ident, ok, inv, np.float32)
+    # float32 decided every image whose two errors differ by more than twice their rounding
+    # bounds; the others (and any with huge coefficients) are evaluated again in float64
+    redo = ~np.isfinite(err_c) | ~np.isfinite(err_i) | (np.abs(cs).sum(axis=1) > 1e30)
+    redo |= np.abs(err_c - err_i) <= 2.0 * (_err_bound(err_c, cs, r, npx, degree, ok, scale, True)
+                                            + _err_bound(err_i, cs, r, npx, degree, ok, scale, False))
+    if redo.any():
+        rows = np.flatnonzero(redo)
+        err_c[rows], err_i[rows], representable[rows] = _pixel_errors(
+            y[rows], r[rows], cs[rows], ident[rows], ok[rows], inv[rows], np.float64)
+    use = representable & np.isfinite(err_c) & (err_c < err_i)
+    return np.where(use[:, None], coef, ident)
 
 
 def _pixel_errors(y, r, cs, ident, ok, inv, dtype):
@@ -575,41 +614,6 @@ def _err_bound(err, cs, r, npx, degree, ok, scale, candidate):
     return 2.0 * np.sqrt(npx * e) * dev + npx * dev * dev + npx * u * e
 
 
-def _histogram_rows(yhat: np.ndarray, ref: np.ndarray, degree: int) -> np.ndarray:
-    # The values are sorted in their own precision (float32 sorts as float64 would), the normal
-    # equations formed in float64; the pixelwise errors are evaluated in the scaled variable
-    # (|t| <= 1) in float32, and again in float64 for an image that float32 cannot decide.
-    ni, npx, s = yhat.shape
-    m = ni * s
-    y = np.moveaxis(yhat, 2, 1).reshape(m, npx)                     # (m, P), a copy
-    r = np.moveaxis(ref, 2, 1).reshape(m, npx)
-    ys = np.sort(y, axis=1)
-    scale = np.maximum(np.abs(ys[:, 0]), np.abs(ys[:, -1])).astype(np.float64)    # max |y|
-    ok = scale > 0
-    inv = np.where(ok, 1.0 / np.where(ok, scale, 1.0), 1.0)[:, None]
-    ts = _SCRATCH.get("h.t", (m, npx), np.float64)
-    np.multiply(ys, inv, out=ts)
-    rs = _SCRATCH.get("h.rs", (m, npx), np.float64)
-    rs[...] = np.sort(r, axis=1)
-    ata, atb = correction_moments(ts, rs, degree)
-    coef, ident = correction_candidates(ata, atb, scale, r.mean(axis=1, dtype=np.float64))
-    # the candidate in the scaled variable: coefficient j times scale^j (a black image: its constant)
-    cs = coef * np.where(ok, scale, 1.0)[:, None] ** np.arange(degree + 1)
-    err_c, err_i, representable = _pixel_errors(y, r, cs, ident, ok, inv, np.float32)
-    # float32 decided every image whose two errors differ by more than twice their rounding
-    # bounds; the others (and any with huge coefficients) are evaluated again in float64
-    redo = ~np.isfinite(err_c) | ~np.isfinite(err_i) | (np.abs(cs).sum(axis=1) > 1e30)
-    redo |= np.abs(err_c - err_i) <= 2.0 * (_err_bound(err_c, cs, r, npx, degree, ok, scale, True)
-                                            + _err_bound(err_i, cs, r, npx, degree, ok, scale, False))
-    if redo.any():
-        rows = np.flatnonzero(redo)
-        err_c[rows], err_i[rows], representable[rows] = _pixel_errors(
-            y[rows], r[rows], cs[rows], ident[rows], ok[rows], inv[rows], np.float64)
-    use = representable & np.isfinite(err_c) & (err_c < err_i)
-    out = np.where(use[:, None], coef, ident)
-    return out.reshape(ni, s, degree + 1)
-
-
 def fit(btf: np.ndarray, light_dirs, view_dirs=None, iterations: int = ITERATIONS, n_max: float = 256.0) -> PLMRFModel:
     """Fit eqs. 3-4 per view with at most ``iterations`` LM iterations per series (default
     :data:`ITERATIONS`, the survey's t = 2)."""
@@ -623,10 +627,12 @@ def fit(btf: np.ndarray, light_dirs, view_dirs=None, iterations: int = ITERATION
     rms = np.empty(nv)
 
     def one_view(v):
-        p, r, yhat = fit_lafortune(btf[v].reshape(nl, -1), u, iterations, n_max, values=True)
-        laf[v] = p.reshape(5, h, w, 3)
+        # the series channel by channel: the model values are then eq. 4's rows (image, channel)
+        y = np.ascontiguousarray(np.moveaxis(btf[v].reshape(nl, h * w, 3), 2, 1)).reshape(nl, 3 * h * w)
+        p, r, yhat = fit_lafortune(y, u, iterations, n_max, values=True)
+        laf[v] = np.moveaxis(p.reshape(5, 3, h, w), 1, -1)
         # eq. 4 against the model values at the stored (float32) parameters, as LM evaluated them
-        corr[v] = _histogram_polys(yhat.reshape(nl, h * w, 3), btf[v].reshape(nl, h * w, 3))
+        corr[v] = _histogram_polys(yhat.reshape(nl * 3, h * w), y.reshape(nl * 3, h * w)).reshape(nl, 3, 5)
         rms[v] = float(np.mean(r))
 
     # Views are independent and numpy releases the GIL in its array loops: one thread per core.
