@@ -119,33 +119,37 @@ def _initial(y: np.ndarray, u: np.ndarray, n_max: float, lobes: "_Lobes | None" 
     starts at n = 1; a black series at rho = 0. Evaluated in float32 (a start, not a result)."""
     y = np.asarray(y, dtype=np.float32)
     u = np.asarray(u, dtype=np.float32)
-    yp = np.maximum(y, np.float32(0.0))
-    ymax = yp.max(axis=0)
-    wsum = yp.sum(axis=0, dtype=np.float64)
-    a = (u.T @ yp) / np.maximum(wsum, 1e-30)                      # weighted mean light direction
+    sc, shape = _SCRATCH, y.shape
+    yp = y if y.size and float(y.min()) >= 0 else np.maximum(y, np.float32(0.0), out=sc.get("i.yp", shape))
+    ymax = yp.max(axis=0) if y.size else np.zeros(shape[1], np.float32)
+    s4 = np.concatenate([u, np.ones((u.shape[0], 1), np.float32)], axis=1).T @ yp     # (4, P)
+    wsum = s4[3].astype(np.float64)
+    a = s4[:3] / np.maximum(wsum, 1e-30)                            # weighted mean light direction
     a[2] = np.maximum(a[2], 0.05)
     a /= np.linalg.norm(a, axis=0, keepdims=True)
-    base = np.matmul(u, a.astype(np.float32), out=None if lobes is None else lobes.base)   # (n_i, P)
-    lit = (base > np.float32(0.05)) & (yp > np.float32(1e-4) * ymax)
-    w = yp * lit
+    base = np.matmul(u, a.astype(np.float32), out=sc.get("i.base", shape) if lobes is None else lobes.base)
+    lit = np.greater(base, np.float32(0.05), out=sc.get("i.lit", shape, bool))
+    lit &= np.greater(yp, np.float32(1e-4) * ymax, out=sc.get("i.lit2", shape, bool))
+    w = np.multiply(yp, lit, out=sc.get("i.w", shape))
     w *= (1.0 / np.maximum(ymax, np.float32(1e-30))).astype(np.float32)
     np.maximum(base, _EPS32, out=base)
     lb = np.log(base, out=base if lobes is None else lobes.lg)
-    ly = np.log(np.maximum(yp, np.float32(1e-30), out=yp), out=yp)
+    ly = sc.get("i.ly", shape)
+    np.log(np.maximum(yp, np.float32(1e-30), out=ly), out=ly)
     d = lambda a_, b_: np.einsum("ip,ip->p", a_, b_).astype(np.float64)     # noqa: E731
-    cnt = lit.sum(axis=0)
-    sw = w.sum(axis=0, dtype=np.float64)
+    # float32 sums of the (positive) weights, as the weighted sums below; a lit sample has w > 1e-4
+    sw = w.sum(axis=0).astype(np.float64)
     safe = np.maximum(sw, 1e-30)
     mb, my = d(w, lb) / safe, d(w, ly) / safe
-    lb = np.subtract(lb, mb.astype(np.float32), out=lb if lobes is None else _SCRATCH.get("i.lb", lb.shape))   # centred
+    lb = np.subtract(lb, mb.astype(np.float32), out=lb if lobes is None else sc.get("i.lb", shape))   # centred
     w *= lb
     sbb = d(w, lb)
-    sby = d(w, ly) - my * w.sum(axis=0, dtype=np.float64)
+    sby = d(w, ly) - my * w.sum(axis=0).astype(np.float64)
+    # one lit sample: its centred log base is a rounding error (|lb| < 3 there), sbb < 1e-13 sw
     with np.errstate(all="ignore"):
-        n = np.where((cnt >= 2) & (sbb > 1e-12 * safe), sby / np.where(sbb > 0, sbb, 1.0), 1.0)
+        n = np.where(sbb > 1e-12 * safe, sby / np.where(sbb > 0, sbb, 1.0), 1.0)
     n = np.clip(n, 0.5, n_max)
-    rho = np.where(cnt >= 1, np.exp(np.clip(my - n * mb, -60, 60)), 0.0)
-    rho = np.where(wsum > 0, rho, 0.0)
+    rho = np.where(sw > 0, np.exp(np.clip(my - n * mb, -60, 60)), 0.0)
     return np.stack([rho, a[0], a[1], a[2], n])
 
 
@@ -549,7 +553,9 @@ def _histogram_polys(y: np.ndarray, ref: np.ndarray, degree: int = DEGREE) -> np
     y = np.ascontiguousarray(y, dtype=np.float32)
     r = np.ascontiguousarray(ref, dtype=np.float32)
     npx = y.shape[1]
-    ys = np.sort(y, axis=1)
+    ys = _SCRATCH.get("h.ys", y.shape)
+    np.copyto(ys, y)
+    ys.sort(axis=1)
     scale = np.maximum(np.abs(ys[:, 0]), np.abs(ys[:, -1])).astype(np.float64)    # max |y|
     ok = scale > 0
     inv = np.where(ok, 1.0 / np.where(ok, scale, 1.0), 1.0)[:, None]
@@ -561,8 +567,9 @@ def _histogram_polys(y: np.ndarray, ref: np.ndarray, degree: int = DEGREE) -> np
     # float32 decided every image whose two errors differ by more than twice their rounding
     # bounds; the others (and any with huge coefficients) are evaluated again in float64
     redo = ~np.isfinite(err_c) | ~np.isfinite(err_i) | (np.abs(cs).sum(axis=1) > 1e30)
-    redo |= np.abs(err_c - err_i) <= 2.0 * (_err_bound(err_c, cs, r, npx, degree, ok, scale, True)
-                                            + _err_bound(err_i, cs, r, npx, degree, ok, scale, False))
+    rmax = np.maximum(r.max(axis=1), -r.min(axis=1)).astype(np.float64)          # max |r|
+    redo |= np.abs(err_c - err_i) <= 2.0 * (_err_bound(err_c, cs, rmax, npx, degree, ok, scale, True)
+                                            + _err_bound(err_i, cs, rmax, npx, degree, ok, scale, False))
     if redo.any():
         rows = np.flatnonzero(redo)
         err_c[rows], err_i[rows], representable[rows] = _pixel_errors(
@@ -576,9 +583,13 @@ def _pixel_errors(y, r, cs, ident, ok, inv, dtype):
     t = y / scale, |t| <= 1, Horner) and of the identity (y itself; a black image: its constant),
     per image row, evaluated in ``dtype``; and whether the candidate is representable in float32."""
     f32max = np.finfo(np.float32).max
-    t = (y * inv).astype(dtype, copy=False) if dtype == np.float64 else y * inv.astype(np.float32)
     c = cs.astype(dtype)
-    pc = t * c[:, -1, None]
+    if dtype == np.float64:
+        t = (y * inv).astype(dtype, copy=False)
+        pc = t * c[:, -1, None]
+    else:
+        t = np.multiply(y, inv.astype(np.float32), out=_SCRATCH.get("h.pt", y.shape))
+        pc = np.multiply(t, c[:, -1, None], out=_SCRATCH.get("h.pc", y.shape))
     for j in range(cs.shape[1] - 2, -1, -1):
         pc += c[:, j, None]
         if j:
@@ -599,13 +610,12 @@ def _pixel_errors(y, r, cs, ident, ok, inv, dtype):
     return err_c, err_i, representable
 
 
-def _err_bound(err, cs, r, npx, degree, ok, scale, candidate):
+def _err_bound(err, cs, rmax, npx, degree, ok, scale, candidate):
     """Rounding bound of a float32 :func:`_pixel_errors` sum: each pixel's error is off by at most
     D = u ((3 d + 2) sum |c_j| + max |r|) (Horner in |t| <= 1, the rounded t, the subtraction;
     u = 2^-24; the identity: u (scale + max |r|)), so the sum of squares by at most
     2 sqrt(N err) D + N D^2, plus N u err for the float32 accumulation."""
     u = 2.0 ** -24
-    rmax = np.max(np.abs(r), axis=1).astype(np.float64)
     if candidate:
         dev = u * ((3 * degree + 2) * np.abs(cs).sum(axis=1) + rmax)
     else:
@@ -628,7 +638,8 @@ def fit(btf: np.ndarray, light_dirs, view_dirs=None, iterations: int = ITERATION
 
     def one_view(v):
         # the series channel by channel: the model values are then eq. 4's rows (image, channel)
-        y = np.ascontiguousarray(np.moveaxis(btf[v].reshape(nl, h * w, 3), 2, 1)).reshape(nl, 3 * h * w)
+        y = _SCRATCH.get("v.y", (nl, 3 * h * w))
+        np.copyto(y.reshape(nl, 3, h * w), np.moveaxis(btf[v].reshape(nl, h * w, 3), 2, 1))
         p, r, yhat = fit_lafortune(y, u, iterations, n_max, values=True)
         laf[v] = np.moveaxis(p.reshape(5, 3, h, w), 1, -1)
         # eq. 4 against the model values at the stored (float32) parameters, as LM evaluated them
