@@ -187,11 +187,13 @@ def _sq_cost(r: np.ndarray) -> np.ndarray:
     """Column sums of squares of ``r`` (n_i, P) float32 as float64: float32 partial sums over
     blocks of 16 rows (relative rounding ~16 float32 epsilons at worst), added in float64; a
     column whose float32 squares overflow is summed in float64."""
-    out = np.zeros(r.shape[1])
+    n, npts = r.shape
+    whole = n - n % _COST_ROWS
     with np.errstate(over="ignore"):
-        for i in range(0, r.shape[0], _COST_ROWS):
-            blk = r[i:i + _COST_ROWS]
-            out += np.einsum("ip,ip->p", blk, blk)
+        blk = r[:whole].reshape(-1, _COST_ROWS, npts)
+        out = np.einsum("bip,bip->bp", blk, blk).astype(np.float64).sum(axis=0) if whole else np.zeros(npts)
+        if whole < n:
+            out += np.einsum("ip,ip->p", r[whole:], r[whole:])
     big = np.isinf(out)
     if big.any():                                   # float32 squares overflowed: redo in float64
         sub = r[:, big].astype(np.float64)
@@ -218,12 +220,8 @@ class _Lobes:
     def evaluate_from_base(self, p: np.ndarray, y: np.ndarray) -> None:
         """:meth:`evaluate` with ``base`` and ``lg`` already at the lobe directions of ``p``."""
         np.multiply(self.lg, p[4], out=self.e)
-        if p.shape[1]:
-            # a . u <= |a| |u|: n log(a . u) exceeds 60 only where n log |a| does (|u| = 1 to rounding)
-            amax = np.sqrt(np.einsum("kp,kp->p", p[1:4], p[1:4], dtype=np.float64)) * (1.0 + 1e-5)
-            with np.errstate(divide="ignore"):
-                if float(np.max(p[4] * np.log(np.maximum(amax, _EPS)))) > _MAXLOG:
-                    np.minimum(self.e, np.float32(_MAXLOG), out=self.e)    # base^n <= e^60, finite in float32
+        if self.e.size and float(self.e.max()) > _MAXLOG:
+            np.minimum(self.e, np.float32(_MAXLOG), out=self.e)        # base^n <= e^60, finite in float32
         np.exp(self.e, out=self.e)
         if p.shape[1] and float(p[0].max()) * np.exp(_MAXLOG) >= _FMAX:
             with np.errstate(over="ignore"):
@@ -275,6 +273,8 @@ def _sums(s: _Lobes, ut: np.ndarray, uu: np.ndarray, scratch: _Scratch | None = 
     scratch buffer (overwritten by the next call)."""
     with np.errstate(over="ignore", invalid="ignore"):
         q = _normal_sums(s, ut, uu, np.float32, scratch)
+    if np.isfinite(q.sum()):                # float32 values: their float64 sum is finite iff all are
+        return q
     bad = ~np.all(np.isfinite(q), axis=0)
     if bad.any():
         with np.errstate(over="ignore", invalid="ignore"):
@@ -414,7 +414,11 @@ def _lm(y: np.ndarray, u: np.ndarray, p: np.ndarray, iters: int, n_max: float,
         cost = np.where(better, cq, cost)
         lam = np.where(better, lam / 3.0, np.minimum(lam * 4.0, 1e8))
         if it < iters - 1 and not done.all():          # the sums for the next step
-            q = np.where(better, _sums(s, ut, uu, sc), q)
+            qt = _sums(s, ut, uu, sc)
+            if not better.all():
+                rej = np.flatnonzero(~better)
+                qt[:, rej] = q[:, rej]
+            np.copyto(q, qt)
     out_p[:, idx], out_cost[idx] = p, cost
     rms = np.sqrt(out_cost / y.shape[0])
     if values:
