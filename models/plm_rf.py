@@ -35,7 +35,7 @@ import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
-from btfrig.models.base import BTFModel, ModelError, check_btf, check_dirs, make_aux, read_model_folder
+from btfrig.models.base import BTFModel, ModelError, check_btf, check_dirs, check_finite, make_aux, read_model_folder
 from btfrig.models.interp import barycentric_weights
 
 from btfrig.core.directions import dirs_to_vectors, vectors_to_dirs
@@ -273,8 +273,8 @@ def _sums(s: _Lobes, ut: np.ndarray, uu: np.ndarray, scratch: _Scratch | None = 
     scratch buffer (overwritten by the next call)."""
     with np.errstate(over="ignore", invalid="ignore"):
         q = _normal_sums(s, ut, uu, np.float32, scratch)
-    if np.isfinite(q.sum()):                # float32 values: their float64 sum is finite iff all are
-        return q
+        if np.isfinite(q.sum()):            # float32 values: their float64 sum is finite iff all are
+            return q
     bad = ~np.all(np.isfinite(q), axis=0)
     if bad.any():
         with np.errstate(over="ignore", invalid="ignore"):
@@ -340,7 +340,7 @@ def _solve_spd5(a: np.ndarray, b: np.ndarray, pivots: bool = False):
 
 
 def _lm(y: np.ndarray, u: np.ndarray, p: np.ndarray, iters: int, n_max: float,
-        values: bool = False, start: _Lobes | None = None):
+        values: bool = False, start: _Lobes | None = None, out: np.ndarray | None = None):
     """Batched Levenberg-Marquardt for eq. 3: y (n_i, P), p (5, P). Returns (params, rms), and
     with ``values`` also the model values (n_i, P) float32 at the returned parameters.
 
@@ -354,12 +354,12 @@ def _lm(y: np.ndarray, u: np.ndarray, p: np.ndarray, iters: int, n_max: float,
     partial sums, the 5 x 5 solves and the acceptance test are in float64. The model values are
     those of the last trial where it was accepted and evaluated again for the other series. With
     ``start`` (from :func:`_initial`; at most ``LM_CHUNK`` series) the first evaluation takes its
-    lobe bases."""
+    lobe bases; with ``out`` (n_i, P) float32 the values are written there."""
     y = np.ascontiguousarray(y, dtype=np.float32)
     p = np.array(p, dtype=np.float32)
     if y.shape[1] > LM_CHUNK:
-        if start is not None:
-            raise ValueError("_lm: start lobes are for at most LM_CHUNK series")
+        if start is not None or out is not None:
+            raise ValueError("_lm: start lobes and out are for at most LM_CHUNK series")
         parts = [_lm(y[:, j:j + LM_CHUNK], u, p[:, j:j + LM_CHUNK], iters, n_max, values)
                  for j in range(0, y.shape[1], LM_CHUNK)]
         return tuple(np.concatenate(z, axis=-1) for z in zip(*parts))
@@ -422,18 +422,18 @@ def _lm(y: np.ndarray, u: np.ndarray, p: np.ndarray, iters: int, n_max: float,
     out_p[:, idx], out_cost[idx] = p, cost
     rms = np.sqrt(out_cost / y.shape[0])
     if values:
-        return out_p.astype(np.float64), rms, _values(s, fresh, idx, u, out_p, y_all, y)
+        return out_p.astype(np.float64), rms, _values(s, fresh, idx, u, out_p, y_all, y, out)
     return out_p.astype(np.float64), rms
 
 
 def _values(s: _Lobes, fresh: np.ndarray, idx: np.ndarray, u: np.ndarray, p: np.ndarray,
-            y_all: np.ndarray, y: np.ndarray) -> np.ndarray:
+            y_all: np.ndarray, y: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     """The model (n_i, P) float32 at the returned parameters ``p`` (5, P): r + y of the lobes ``s``
     (the last trial, over the series ``idx`` still iterating, with ``y`` = y_all[:, idx]) where
     ``fresh`` (the trial is the series' result), evaluated again for the others (a rejected last
     step, a series that converged before). Each value is the same float32 operations on the same
-    parameters either way."""
-    out = np.empty(y_all.shape, np.float32)
+    parameters either way. Into ``out`` if given."""
+    out = np.empty(y_all.shape, np.float32) if out is None else out
     whole = idx.size == y_all.shape[1]
     if whole:
         np.add(s.r, y, out=out)
@@ -450,20 +450,25 @@ def _values(s: _Lobes, fresh: np.ndarray, idx: np.ndarray, u: np.ndarray, p: np.
     return out
 
 
-def fit_lafortune(y: np.ndarray, u: np.ndarray, iterations: int = ITERATIONS, n_max: float = 256.0, values: bool = False):
+def fit_lafortune(y: np.ndarray, u: np.ndarray, iterations: int = ITERATIONS, n_max: float = 256.0, values: bool = False,
+                  out: np.ndarray | None = None):
     """Eq. 3 for every series: ``y`` (n_i, P) samples under unit light vectors ``u`` (n_i, 3).
     Returns (params (5, P) float32 = rho, a1, a2, a3, n; rms (P,)), with ``values`` also the
-    model values (n_i, P) float32 at those parameters. Series are independent: done in column
-    chunks of at most ``LM_CHUNK``."""
+    model values (n_i, P) float32 at those parameters (into ``out`` if given). Series are
+    independent: done in column chunks of at most ``LM_CHUNK``."""
     y = np.ascontiguousarray(y, dtype=np.float32)
     if y.shape[1] > LM_CHUNK:
         parts = [fit_lafortune(y[:, j:j + LM_CHUNK], u, iterations, n_max, values)
                  for j in range(0, y.shape[1], LM_CHUNK)]
-        return tuple(np.concatenate(z, axis=-1) for z in zip(*parts))
+        res = tuple(np.concatenate(z, axis=-1) for z in zip(*parts))
+        if values and out is not None:
+            out[...] = res[2]
+            res = res[:2] + (out,)
+        return res
     start = _Lobes(y.shape, _SCRATCH)
     p = _initial(y, u, n_max, start)
-    out = _lm(y, u, p, int(iterations), n_max, values, start)
-    return (out[0].astype(np.float32),) + tuple(out[1:])
+    res = _lm(y, u, p, int(iterations), n_max, values, start, out if values else None)
+    return (res[0].astype(np.float32),) + tuple(res[1:])
 
 
 DEGREE = 4
@@ -631,7 +636,7 @@ def _err_bound(err, cs, rmax, npx, degree, ok, scale, candidate):
 def fit(btf: np.ndarray, light_dirs, view_dirs=None, iterations: int = ITERATIONS, n_max: float = 256.0) -> PLMRFModel:
     """Fit eqs. 3-4 per view with at most ``iterations`` LM iterations per series (default
     :data:`ITERATIONS`, the survey's t = 2)."""
-    btf = check_btf(btf)
+    btf = check_btf(btf, finite=False)          # each view checked as it is fitted
     nv, nl, h, w, _ = btf.shape
     light_dirs = check_dirs(light_dirs, nl, "light", required=True)
     view_dirs = check_dirs(view_dirs, nv, "view")
@@ -644,7 +649,9 @@ def fit(btf: np.ndarray, light_dirs, view_dirs=None, iterations: int = ITERATION
         # the series channel by channel: the model values are then eq. 4's rows (image, channel)
         y = _SCRATCH.get("v.y", (nl, 3 * h * w))
         np.copyto(y.reshape(nl, 3, h * w), np.moveaxis(btf[v].reshape(nl, h * w, 3), 2, 1))
-        p, r, yhat = fit_lafortune(y, u, iterations, n_max, values=True)
+        if not np.isfinite(y.sum()):                # float32: NaN or inf in, or a huge sum
+            check_finite(btf)
+        p, r, yhat = fit_lafortune(y, u, iterations, n_max, values=True, out=_SCRATCH.get("v.vals", y.shape))
         laf[v] = np.moveaxis(p.reshape(5, 3, h, w), 1, -1)
         # eq. 4 against the model values at the stored (float32) parameters, as LM evaluated them
         corr[v] = _histogram_polys(yhat.reshape(nl * 3, h * w), y.reshape(nl * 3, h * w)).reshape(nl, 3, 5)
