@@ -550,6 +550,11 @@ def correction_candidates(ata: np.ndarray, atb: np.ndarray, scale: np.ndarray, r
     return coef, ident
 
 
+#: values per block of the eq. 4 fit (float32 work buffers of 1 MB; a view of the [FH09] Table 8
+#: tile, 243 rows of 625 pixels, is one block)
+HIST_CHUNK = 1 << 18
+
+
 def _histogram_polys(y: np.ndarray, ref: np.ndarray, degree: int = DEGREE) -> np.ndarray:
     """Eq. 4 coefficients (powers 0..degree) mapping sorted y to sorted ref, per image and channel:
     y, ref (m, P) float32, one row per image and channel. Returns (m, degree + 1). The values are
@@ -558,10 +563,14 @@ def _histogram_polys(y: np.ndarray, ref: np.ndarray, degree: int = DEGREE) -> np
     that would increase the image's pixelwise squared error is replaced by the identity. The values
     are sorted in their own precision (float32 sorts as float64 would), the normal equations formed
     in float64; the pixelwise errors are evaluated in the scaled variable (|t| <= 1) in float32,
-    and again in float64 for an image that float32 cannot decide."""
+    and again in float64 for an image that float32 cannot decide. Rows are independent: done in
+    blocks of at most ``HIST_CHUNK`` values (the work buffers are kept per thread)."""
     y = np.ascontiguousarray(y, dtype=np.float32)
     r = np.ascontiguousarray(ref, dtype=np.float32)
-    npx = y.shape[1]
+    m, npx = y.shape
+    step = max(1, HIST_CHUNK // max(1, npx))
+    if m > step:
+        return np.concatenate([_histogram_polys(y[i:i + step], r[i:i + step], degree) for i in range(0, m, step)])
     ys = _SCRATCH.get("h.ys", y.shape)
     np.copyto(ys, y)
     ys.sort(axis=1)
