@@ -474,20 +474,21 @@ def fit_lafortune(y: np.ndarray, u: np.ndarray, iterations: int = ITERATIONS, n_
 DEGREE = 4
 
 
-#: rows per chunk of eq. 4's moments: a (rows, degree + 2, P) float64 power buffer that stays in
+#: rows per chunk of eq. 4's moments: a (degree + 2, rows, P) float64 power buffer that stays in
 #: a core's cache (27 rows of 625 pixels: 0.8 MB)
 MOMENT_ROWS = 27
 
 
 def _moments_chunk(bm: np.ndarray, degree: int) -> tuple[np.ndarray, np.ndarray]:
-    """Eq. 4's normal equations of rows whose powers buffer ``bm`` (k, degree + 2, P) float64 holds
-    t in row 1 and the rank-paired measured values in row degree + 1: fills t^0 and t^2..t^degree
-    and returns (A^T A (k, d+1, d+1), A^T b (k, d+1)) as one batched product of the powers with
-    themselves and b."""
-    bm[:, 0] = 1.0
+    """Eq. 4's normal equations of rows whose powers buffer ``bm`` (degree + 2, k, P) float64 holds
+    t in plane 1 and the rank-paired measured values in plane degree + 1: fills t^0 and
+    t^2..t^degree (each plane contiguous) and returns (A^T A (k, d+1, d+1), A^T b (k, d+1)) as one
+    batched product of the powers with themselves and b."""
+    bm[0] = 1.0
     for j in range(2, degree + 1):
-        np.multiply(bm[:, j // 2], bm[:, j - j // 2], out=bm[:, j])
-    g = np.matmul(bm[:, :degree + 1], bm.transpose(0, 2, 1))          # (k, d+1, d+2)
+        np.multiply(bm[j // 2], bm[j - j // 2], out=bm[j])
+    rows = bm.transpose(1, 0, 2)                                       # (k, d+2, P)
+    g = np.matmul(rows[:, :degree + 1], rows.transpose(0, 2, 1))      # (k, d+1, d+2)
     return g[:, :, :degree + 1], g[:, :, degree + 1]
 
 
@@ -501,25 +502,29 @@ def correction_moments(t: np.ndarray, rs: np.ndarray, degree: int = DEGREE) -> t
     ata, atb = np.empty((m, degree + 1, degree + 1)), np.empty((m, degree + 1))
     for i in range(0, m, MOMENT_ROWS):
         k = min(MOMENT_ROWS, m - i)
-        bm = _SCRATCH.get("h.b", (k, degree + 2, npx), np.float64)
-        bm[:, 1] = t[i:i + k]
-        bm[:, degree + 1] = rs[i:i + k]
+        bm = _SCRATCH.get("h.b", (degree + 2, k, npx), np.float64)
+        bm[1] = t[i:i + k]
+        bm[degree + 1] = rs[i:i + k]
         ata[i:i + k], atb[i:i + k] = _moments_chunk(bm, degree)
     return ata, atb
 
 
-def _sorted_moments(ys: np.ndarray, inv: np.ndarray, r: np.ndarray, degree: int) -> tuple[np.ndarray, np.ndarray]:
+def _sorted_moments(ys: np.ndarray, inv: np.ndarray, r: np.ndarray, degree: int):
     """:func:`correction_moments` of t = ``ys`` * ``inv`` (sorted model values, float32, times
-    1 / scale) against sorted ``r`` (float32), without float64 copies of the whole rows."""
+    1 / scale) against sorted ``r`` (float32), without float64 copies of the whole rows; also
+    each row's smallest and largest r."""
     m, npx = ys.shape
     ata, atb = np.empty((m, degree + 1, degree + 1)), np.empty((m, degree + 1))
+    rlo, rhi = np.empty(m, np.float32), np.empty(m, np.float32)
     for i in range(0, m, MOMENT_ROWS):
         k = min(MOMENT_ROWS, m - i)
-        bm = _SCRATCH.get("h.b", (k, degree + 2, npx), np.float64)
-        np.multiply(ys[i:i + k], inv[i:i + k], out=bm[:, 1])
-        bm[:, degree + 1] = np.sort(r[i:i + k], axis=1)
+        bm = _SCRATCH.get("h.b", (degree + 2, k, npx), np.float64)
+        np.multiply(ys[i:i + k], inv[i:i + k], out=bm[1])
+        rsort = np.sort(r[i:i + k], axis=1)
+        rlo[i:i + k], rhi[i:i + k] = rsort[:, 0], rsort[:, -1]
+        bm[degree + 1] = rsort
         ata[i:i + k], atb[i:i + k] = _moments_chunk(bm, degree)
-    return ata, atb
+    return ata, atb, rlo, rhi
 
 
 def correction_candidates(ata: np.ndarray, atb: np.ndarray, scale: np.ndarray, ref_mean: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -577,15 +582,15 @@ def _histogram_polys(y: np.ndarray, ref: np.ndarray, degree: int = DEGREE) -> np
     scale = np.maximum(np.abs(ys[:, 0]), np.abs(ys[:, -1])).astype(np.float64)    # max |y|
     ok = scale > 0
     inv = np.where(ok, 1.0 / np.where(ok, scale, 1.0), 1.0)[:, None]
-    ata, atb = _sorted_moments(ys, inv, r, degree)
-    coef, ident = correction_candidates(ata, atb, scale, r.mean(axis=1, dtype=np.float64))
+    ata, atb, rlo, rhi = _sorted_moments(ys, inv, r, degree)
+    coef, ident = correction_candidates(ata, atb, scale, atb[:, 0] / npx)      # atb[:, 0]: sum of r
     # the candidate in the scaled variable: coefficient j times scale^j (a black image: its constant)
     cs = coef * np.where(ok, scale, 1.0)[:, None] ** np.arange(degree + 1)
     err_c, err_i, representable = _pixel_errors(y, r, cs, ident, ok, inv, np.float32)
     # float32 decided every image whose two errors differ by more than twice their rounding
     # bounds; the others (and any with huge coefficients) are evaluated again in float64
     redo = ~np.isfinite(err_c) | ~np.isfinite(err_i) | (np.abs(cs).sum(axis=1) > 1e30)
-    rmax = np.maximum(r.max(axis=1), -r.min(axis=1)).astype(np.float64)          # max |r|
+    rmax = np.maximum(rhi, -rlo).astype(np.float64)                            # max |r|
     redo |= np.abs(err_c - err_i) <= 2.0 * (_err_bound(err_c, cs, rmax, npx, degree, ok, scale, True)
                                             + _err_bound(err_i, cs, rmax, npx, degree, ok, scale, False))
     if redo.any():
