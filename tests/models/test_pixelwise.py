@@ -203,3 +203,26 @@ def test_plm_lm_values_are_the_model_at_the_returned_parameters():
     p0 = plm_rf._initial(y, u, 256.0)
     cost0 = np.sum((plm_rf.lafortune(p0, u) - y) ** 2, axis=0)
     assert np.all(rms ** 2 * 25 <= cost0 * (1 + 1e-4)) and np.mean(rms ** 2 * 25) < 0.9 * np.mean(cost0)
+
+
+def test_plm_correction_moments_and_blocks():
+    # eq. 4's normal equations by the batched power products equal the monomial ones formed
+    # directly, and the fit of a set of images does not depend on how its rows are blocked
+    rng = np.random.default_rng(5)
+    t = np.sort(rng.random((30, 40)), axis=1)
+    rs = np.sort(rng.random((30, 40)), axis=1)
+    ata, atb = plm_rf.correction_moments(t, rs)
+    a = np.stack([np.vander(row, plm_rf.DEGREE + 1, increasing=True) for row in t])       # (m, P, d+1)
+    np.testing.assert_allclose(ata, np.einsum("mpi,mpj->mij", a, a), rtol=1e-12)
+    np.testing.assert_allclose(atb, np.einsum("mpi,mp->mi", a, rs), rtol=1e-12)
+    y = rng.random((70, 50), dtype=np.float32)
+    ref = (y ** 1.5 + 0.05 * rng.random((70, 50))).astype(np.float32)
+    whole = plm_rf._histogram_polys(y, ref)
+    old, plm_rf.HIST_CHUNK = plm_rf.HIST_CHUNK, 8 * 50
+    try:
+        blocked = plm_rf._histogram_polys(y, ref)
+    finally:
+        plm_rf.HIST_CHUNK = old
+    np.testing.assert_array_equal(whole, blocked)
+    # the correction fits the power law better than the identity on every image
+    assert not np.any(np.all(whole == [0, 1, 0, 0, 0], axis=1))
