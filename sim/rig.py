@@ -19,6 +19,7 @@ import hashlib
 import json
 import os
 import struct
+import time
 from pathlib import Path
 
 import numpy as np
@@ -92,6 +93,9 @@ class SimulatedRig:
         self._since_move: float | None = None
         self.connected = False
         self.captures = 0
+        # wall seconds spent rendering (view geometry, radiance per light) and how often: what a
+        # caller timing its captures needs to tell the rendering from the sensor and file work
+        self.render_stats = {"geometry_s": 0.0, "geometries": 0, "radiance_s": 0.0, "radiances": 0}
 
     @property
     def maps(self):
@@ -128,7 +132,10 @@ class SimulatedRig:
         if self._view != view:
             self._view = view
             self._true_view = self.true_view(view)
+            t0 = time.perf_counter()
             self._geom = self.renderer.geometry(self.pose(self._true_view))
+            self.render_stats["geometry_s"] += time.perf_counter() - t0
+            self.render_stats["geometries"] += 1
             self._radiance = None
             self._since_move = self.scene.vibration.capture_delay_s
         elif light != self._target_light:
@@ -181,7 +188,10 @@ class SimulatedRig:
         if self._radiance is None or key != self._rad_key:
             # rendered once per pose and light (lights off and on again reuse it)
             lights = [] if self._light is None else [(self._true_light, self._level)]
+            t0 = time.perf_counter()
             self._radiance, self._rad_key = self.renderer.radiance(self._geom, lights), key
+            self.render_stats["radiance_s"] += time.perf_counter() - t0
+            self.render_stats["radiances"] += 1
         # the in-process rig exposes vibration.capture_delay_s after a move, the exposures of a
         # bracket one after the other
         since = self._since_move

@@ -26,22 +26,39 @@ def cfa_index(pattern: str, height: int, width: int) -> np.ndarray:
 
 
 def expose(scene: Scene, radiance: np.ndarray, exposure_s: float, rng: np.random.Generator) -> np.ndarray:
-    """Raw mosaic (H, W) uint16 for scene radiance (H, W, 3) and an exposure time."""
+    """Raw mosaic (H, W) uint16 for scene radiance (H, W, 3) and an exposure time.
+
+    The arithmetic is done in place, in the order of the formulas above (so the values, and the
+    generator's draws, are those of the plain expressions bit for bit)."""
     if not (np.isfinite(exposure_s) and exposure_s > 0):
         raise ValueError(f"exposure must be a positive time in seconds, got {exposure_s!r}")
     s = scene.sensor
     h, w = radiance.shape[:2]
-    idx = cfa_index(s.bayer, h, w)
-    L = np.take_along_axis(radiance, idx[..., None].astype(np.intp), axis=2)[..., 0].astype(np.float64)
+    tile = PATTERN_INDEX[s.bayer]
+    L = np.empty((h, w), np.float64)
+    for dy in range(2):
+        for dx in range(2):                 # each CFA site's colour: a strided copy, widened exactly
+            L[dy::2, dx::2] = radiance[dy::2, dx::2, tile[dy][dx]]
     span = s.white_level - s.black_level
     e_per_dn = s.full_well_e / span
-    electrons = np.maximum(L, 0.0) * exposure_s * s.dn_per_radiance_s * e_per_dn   # photo-electrons
+    electrons = np.maximum(L, 0.0, out=L)
+    electrons *= exposure_s
+    electrons *= s.dn_per_radiance_s
+    electrons *= e_per_dn                   # photo-electrons
     if scene.has("sensor_noise"):
         small = electrons < 50
-        noisy = electrons + np.sqrt(electrons) * rng.standard_normal(electrons.shape)
+        noisy = np.sqrt(electrons)
+        noisy *= rng.standard_normal(electrons.shape)
+        noisy += electrons
         if small.any():
             noisy[small] = rng.poisson(electrons[small])
-        electrons = noisy + s.read_noise_e * rng.standard_normal(electrons.shape)
-    dn = s.black_level + electrons * (s.gain / e_per_dn)
+        read = rng.standard_normal(electrons.shape)
+        read *= s.read_noise_e
+        read += noisy
+        electrons = read
+    electrons *= s.gain / e_per_dn
+    electrons += s.black_level
     hi = s.white_level if scene.has("saturation") else 65535
-    return np.clip(np.rint(dn), 0, hi).astype(np.uint16)
+    np.rint(electrons, out=electrons)
+    np.clip(electrons, 0, hi, out=electrons)
+    return electrons.astype(np.uint16)

@@ -46,7 +46,7 @@ def cmd_tradeoff(args) -> int:
         return EXIT_OK
     if args.dry_run:
         e = res["estimate"]
-        print(f"{res['configurations']} configurations; about {e['wall_s'] / 60:.1f} min on {e['workers']} worker(s)")
+        print(f"{res['configurations']} configurations; about {e['total_s'] / 60:.1f} min on {e['workers']} worker(s)")
         return EXIT_OK
     rows = {r["key"]: r for r in res["rows"]}
     job = rows[res["job_row"]]

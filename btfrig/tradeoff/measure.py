@@ -185,18 +185,20 @@ def measure_view(task: dict) -> dict:
     from btfrig.sim.rig import SimulatedRig
     from btfrig.sim.scene import Scene
 
-    t_all = time.perf_counter()
+    t_all, cpu0 = time.perf_counter(), time.process_time()
     scene = Scene.model_validate(task["scene"])
     view = Direction(float(task["view"][0]), float(task["view"][1]))
     cache = ImageCache(Path(task["cache"]))
     work = Path(tempfile.mkdtemp(prefix="btfrig-tradeoff-", dir=scratch_root()))
-    out = {"images": 0, "frames": 0, "capture_s": 0.0, "rectify_s": 0.0, "renders": 0}
+    out = {"images": 0, "frames": 0, "steps": 0, "capture_s": 0.0, "rectify_s": 0.0, "rectified": 0,
+           "rectify_calls": 0, "renders": 0}
     try:
         rig = _RIGS.get(task["scene_key"])
         if rig is None:
             rig = _RIGS[task["scene_key"]] = SimulatedRig(scene)
         rig.connect()
         rig.home()
+        rendered = dict(rig.render_stats)
         folders = []
         for fi, f in enumerate(task["folders"]):
             exposure = validate_config(f["exposure"], ExposureSpec)
@@ -228,7 +230,10 @@ def measure_view(task: dict) -> dict:
                 folder.append_record(rec)
                 times[si] = time.perf_counter() - t0
                 out["frames"] += len(rec["exposures_s"])
+                out["steps"] += 1
         rig.make_safe()
+        out.update({k: v - rendered[k] for k, v in rig.render_stats.items()})
+
         for folder, f, steps, bracket, noise, times in folders:
             out["capture_s"] += sum(times.values())
             man = folder.manifest()
@@ -246,6 +251,8 @@ def measure_view(task: dict) -> dict:
                                        "float32", out=btf_path, options=options, workers=1)
                 t_rect = time.perf_counter() - t0
                 out["rectify_s"] += t_rect
+                out["rectified"] += len(f["items"])
+                out["rectify_calls"] += 1
                 from btfrig.formats.btfzarr import open_btf
 
                 data = open_btf(btf_path, allow_sparse=True)
@@ -273,6 +280,9 @@ def measure_view(task: dict) -> dict:
                                      keys, arrays)
                     out["images"] += len(rows)
         out["seconds"] = time.perf_counter() - t_all
+        out["cpu_s"] = time.process_time() - cpu0
+        # the rest: scan folders made, registration scored against the truth, batches stored
+        out["other_s"] = out["seconds"] - out["capture_s"] - out["rectify_s"]
         return out
     finally:
         shutil.rmtree(work, ignore_errors=True)
@@ -318,7 +328,7 @@ def truth_view(task: dict) -> dict:
     from btfrig.sim.scene import Scene
     from btfrig.sim.truth import truth_btf
 
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     scene = Scene.model_validate(task["scene"])
     v = Direction(*task["view"])
     lights = [Direction(float(a), float(b)) for a, b in task["lights"]]
@@ -339,4 +349,4 @@ def truth_view(task: dict) -> dict:
     tmp = p.with_name(f".{p.name}.tmp.npy")
     np.save(tmp, img.astype(np.float32))
     os.replace(tmp, p)
-    return {"seconds": time.perf_counter() - t0, "images": len(lights)}
+    return {"seconds": time.perf_counter() - t0, "cpu_s": time.process_time() - cpu0, "images": len(lights)}

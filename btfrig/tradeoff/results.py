@@ -413,7 +413,8 @@ def write_results(study, rows: list[dict], check: list[dict], seconds: float) ->
         "calibration": {**_calibration_doc(study), "rows": calibration_table(every, job_row)},
         "recommendation": recommendation, "budget_h": opts.budget_h, "target_mae": opts.target_mae,
         "settle_check": check, "adaptive_vs_regular": adaptive, "figures": figs,
-        "costs_per_image_s": study.costs, "parallel": study.parallel, "seconds": round(seconds, 1),
+        "costs_s": study.costs, "estimate": study.estimated, "phases_s": study.phases,
+        "tasks_s": study.task_phases, "parallel": study.parallel, "seconds": round(seconds, 1),
         "csv": str((out / "tradeoff.csv").resolve()), "report": str((out / "report.md").resolve()),
     }
     write_json_atomic(out / "tradeoff.json", _finite(summary))

@@ -12,6 +12,7 @@ should take; everything measured is cached in ``OUT/cache`` and reused by a late
 
 from __future__ import annotations
 
+import json
 import math
 import sys
 import time
@@ -174,6 +175,10 @@ class Study:
         self.costs: dict = {}
         self.parallel: dict = {}
         self.rect_s_true: dict[str, float] = {}    # rectification s per image of the true-camera rows
+        self.task_phases: dict[str, dict] = {}     # wall and task seconds of each kind of task
+        self.phases: dict[str, float] = {}         # wall seconds of each phase of the run
+        self.estimated: dict = {}
+        self._needed: dict[bytes, set[int]] = {}   # views the evaluation reads, per view table
 
     # ------------------------------------------------------------------ preparing
     def label(self, knob: str, cfg: Config) -> str:
@@ -199,9 +204,11 @@ class Study:
             return "true camera"
         return f"{n} board poses" + (" (job's calibration)" if n == self.calib_job_poses else "")
 
-    def prepare_calibration(self, run) -> None:
+    def prepare_calibration(self, run, cached_only: bool = False) -> None:
         """Photograph the board at every pose of the plan (cached) and solve the camera at every
-        pose count the configurations use (in the workers, cached): ``self.calibration``."""
+        pose count the configurations use (in the workers, cached): ``self.calibration``. With
+        ``cached_only`` (a dry run) only what the cache holds: the capture and the solves already
+        made, or nothing."""
         from btfrig.calibration.intrinsics import DEFAULT_LENSMODEL, CalibrationError
         from btfrig.tradeoff.calib import capture_poses, solve_subset, solve_tasks
 
@@ -209,6 +216,22 @@ class Study:
         if not counts:
             return
         root = self.cache_dir / "calibration"
+        if cached_only:
+            from btfrig.calibrate import rig_fingerprint
+            from btfrig.tradeoff.calib import RECIPE, _from_folder
+
+            cap = _from_folder(root / f"{rig_fingerprint(self.job)[:16]}-r{RECIPE}", "cached")
+            if cap is None:
+                return
+            tasks = solve_tasks(cap, counts, self.job, root, DEFAULT_LENSMODEL)
+            solves = {}
+            for n, t in tasks.items():
+                try:
+                    solves[n] = json.loads((Path(t["out"]) / "solve.json").read_text())
+                except (OSError, ValueError):
+                    continue
+            self.calibration = {"solves": solves}
+            return
         note(f"calibration effort: the board at every pose of the calibration plan ({self.calib_total}) on the device "
              f"rig, then the camera solved from {', '.join(map(str, counts))} of them", not self.opts.progress)
         t0 = time.perf_counter()
@@ -265,7 +288,10 @@ class Study:
         p.plan = self.planner.plan(sch, cfg.settle)
         if not p.plan["steps"]:
             raise StudyError(f"{self.job.path}: sampling {samp.label!r}: no step is reachable on the rig")
-        need = set(int(v) for v in needed_views(p.vd, self.eval_views))
+        key = p.vd.tobytes()
+        if key not in self._needed:              # the same view table in many configurations
+            self._needed[key] = set(int(v) for v in needed_views(p.vd, self.eval_views))
+        need = self._needed[key]
         bmax = _bracket_max(exposure)
         delay = self.scene.vibration.capture_delay_s
         for v, l, wait in p.plan["steps"]:
@@ -276,7 +302,7 @@ class Study:
         return p
 
     # ------------------------------------------------------------------ measuring
-    def missing_tasks(self, items: list[Prepared]) -> list[dict]:
+    def missing_tasks(self, items: list[Prepared], skip: set | None = None) -> list[dict]:
         """Measurement tasks (one per view) for what ``items`` need and the cache lacks. Within a
         view, the lights of one bracket that need the same rectifications (and one wait each)
         share a scan folder; every bracket of a light is exposed from one render."""
@@ -300,7 +326,8 @@ class Study:
                 have = {rk: set(self.cache.entries(self.scene_key, cap_key, rk, pv["view"])) for rk in cap["rects"]}
                 groups: dict[tuple, dict[str, list]] = {}
                 for (lk, sk), n in sorted(cap["need"].items()):
-                    todo = tuple(sorted(rk for rk in n["rects"] if (lk, sk) not in have[rk]))
+                    todo = tuple(sorted(rk for rk in n["rects"] if (lk, sk) not in have[rk]
+                                        and (skip is None or (vk, cap_key, rk, lk, sk) not in skip)))
                     if todo:
                         groups.setdefault(todo, {}).setdefault(lk, []).append(
                             [n["light"][0], n["light"][1], n["wait"], sk])
@@ -321,10 +348,19 @@ class Study:
         results: list[dict | None] = [None] * len(tasks)
         if not tasks:
             return []
+        t0 = time.perf_counter()
         with progress_bar(len(tasks), what, self.opts.progress) as advance:
             for i, res in run(fn, tasks):
                 results[i] = res
                 advance()
+        ph = self.task_phases.setdefault(what.split(" ")[0], {"wall_s": 0.0, "task_s": 0.0, "tasks": 0})
+        ph["wall_s"] += time.perf_counter() - t0
+        ph["tasks"] += len(tasks)
+        ph["task_s"] += sum(float(r.get("seconds", r.get("eval_s", 0.0)) or 0.0) for r in results if r)
+        for k in ("renders", "frames", "steps", "capture_s", "rectify_s", "images", "rectified", "rectify_calls",
+                  "geometries", "geometry_s", "radiances", "radiance_s", "other_s", "cpu_s"):
+            if any(k in r for r in results if r):
+                ph[k] = ph.get(k, 0) + sum(r.get(k, 0) for r in results if r)
         return results  # type: ignore[return-value]
 
     def truth_tasks(self) -> list[dict]:
@@ -341,53 +377,141 @@ class Study:
         return self.cache_dir / "truth" / f"{key}.npy"
 
     # ------------------------------------------------------------------ cost estimate
-    def calibrate(self, tasks: list[dict]) -> dict:
-        """Seconds per render, frame and rectified image, from one scan folder of the first
-        measurement task run here (its images are real: they go to the cache like any other)."""
-        from btfrig.tradeoff.measure import measure_view
+    def calibrate(self, tasks: list[dict], truth: list[dict]) -> dict:
+        """Seconds per unit of work (:mod:`btfrig.tradeoff.cost`), from one scan folder of the first
+        measurement task and the first truth task, run here (their images are real: they go to
+        the cache like any other; both are taken off their lists)."""
+        from btfrig.tradeoff.cost import sample_costs
 
-        if not tasks:
-            return {"render_s": 0.0, "frame_s": 0.0, "rectify_s": 0.0, "truth_s": 0.0}
-        t, rest = split_folder(tasks[0])         # one scan folder of it: the workers do the rest
-        if rest is None:
-            tasks.pop(0)
-        else:
-            tasks[0] = rest
-        res = measure_view(t)
-        renders = max(res["renders"], 1)
-        frames = max(res["frames"], 1)
-        # frames within a task share a render: split the capture time by a frame's share
-        # measured as the extra time of a second bracket exposure (about one frame's sensor + DNG)
-        frame_s = res["capture_s"] / (renders + frames) if frames > renders else res["capture_s"] / (2 * frames)
-        render_s = max(res["capture_s"] - frame_s * frames, 0.0) / renders
-        rect = sum(len(f["items"]) * len(f["rectify"]) for f in t["folders"])
-        return {"render_s": render_s, "frame_s": frame_s, "rectify_s": res["rectify_s"] / max(rect, 1),
-                "truth_s": None}
+        return sample_costs(self.scene, self.scene_key, tasks, truth)
 
-    def estimate(self, tasks: list[dict], truth: list[dict], costs: dict, n_adaptive_images: int,
-                 n_eval: int) -> dict:
-        renders = frames = rect = 0
-        for t in tasks:
-            lights = set()
-            for f in t["folders"]:
-                exp = f["exposure"]
-                n = len(exp["bracket_s"]) if exp.get("mode", "fixed") == "fixed" else 4
-                frames += n * len(f["items"])
-                rect += len(f["items"]) * len(f["rectify"])
-                lights |= {(it[0], it[1]) for it in f["items"]}
-            renders += len(lights)
+    def estimate(self, tasks: list[dict], truth: list[dict], costs: dict, adaptive: list[Prepared],
+                 n_eval: int, elapsed_s: float = 0.0) -> dict:
+        """The work left and its wall time on the workers (see :mod:`btfrig.tradeoff.cost`):
+        ``wall_s`` what is still to run, ``total_s`` with ``elapsed_s`` (what already ran)."""
+        from btfrig.tradeoff import cost
+
+        workers = max(1, int(self.parallel.get("workers") or self.workers))
+        phases: dict[str, float] = {}
+        ready = [costs["startup_s"]] * workers         # each worker imports and builds its rig once
+        truth_s = [len(t["lights"]) * costs["truth_s"] for t in truth]
+        phases["truth"], ready = cost.dealt_wall(truth_s, workers, ready)
+        ready = [max(ready)] * workers
+        end, _ = cost.dealt_wall([cost.task_seconds(t, costs) for t in tasks], workers, ready)
+        phases["measure"] = end - max(ready)
+        work = cost.counts(tasks)
+        done = cost.covered(tasks)                      # measured before the adaptive scans and the check
+        adapt = self.adaptive_estimate(adaptive, costs, workers, done)
+        phases["adaptive"] = adapt["wall_s"]
+        phases["settle check"] = self.settle_check_estimate(costs, workers, done)
+        phases["evaluate"] = cost.dealt_wall([cost.idle(cost.EVALUATION_S, costs)] * n_eval, workers)[0]
+        phases["results"] = cost.idle(cost.RESULTS_S, costs)
         truth_images = sum(len(t["lights"]) for t in truth)
-        per_image = costs["render_s"] + 3 * costs["frame_s"] + costs["rectify_s"]
-        core_s = (renders * costs["render_s"] + frames * costs["frame_s"] + rect * costs["rectify_s"]
-                  + truth_images * costs["render_s"] + n_adaptive_images * per_image + n_eval * 2.0)
-        workers = self.parallel.get("workers") or self.workers
-        return {"renders": renders, "frames": frames, "rectified": rect, "truth_images": truth_images,
-                "adaptive_images": n_adaptive_images, "evaluations": n_eval, "cpu_s": core_s,
-                "wall_s": core_s / max(1, workers) + self.settle_check_estimate(costs), "workers": workers}
+        wall = costs["startup_s"] + sum(phases.values())
+        cpu = (sum(truth_s) + sum(cost.task_seconds(t, costs) for t in tasks) + adapt["cpu_s"]
+               + n_eval * cost.idle(cost.EVALUATION_S, costs))
+        return {**work, "truth_images": truth_images, "adaptive_images": adapt["images"],
+                "adaptive_measured": adapt["measure_images"], "evaluations": n_eval,
+                "cpu_s": cpu, "phases_s": phases, "wall_s": wall, "elapsed_s": elapsed_s,
+                "total_s": wall + elapsed_s, "workers": workers}
 
-    def settle_check_estimate(self, costs: dict) -> float:
-        n = self.opts.settle_check_steps * len(self.knobs.settles)
-        return n * (costs["render_s"] + 3 * costs["frame_s"] + costs["rectify_s"] + 0.3)
+    def adaptive_plan(self, p: Prepared, plan: bool = True) -> tuple[np.ndarray, list[tuple[int, int]]]:
+        """(reachable pairs of the domain, the first pass's pairs) of an adaptive configuration.
+        Without ``plan`` (an estimate in a dry run) the domain is planned only if its plan is in the
+        cache, else every pair counts as reachable."""
+        sch = p.schedule
+        full = sch.model_copy(update={"adaptive": None})
+        doc = self.planner.plan(full, p.cfg.settle) if plan else self.planner.cached(full, p.cfg.settle)
+        if doc is None:
+            allowed = np.ones((len(p.vd), len(p.ld)), bool)
+        else:
+            allowed = np.zeros((len(p.vd), len(p.ld)), bool)
+            for v, l, _ in doc["steps"]:
+                allowed[int(v), int(l)] = True
+        return allowed, [x for x in sch.first_pass_pairs() if allowed[x]]
+
+    def adaptive_record(self, p: Prepared) -> Path:
+        """Where the study records the pairs an adaptive configuration measured (the passes are
+        chosen from the images, so a later study with the same cache chooses them again)."""
+        key = digest([self.scene_key, p.cap_key, p.rect_key, p.schedule.model_dump(mode="json"),
+                      round(float(p.cfg.settle), 6)])
+        return self.cache_dir / "adaptive" / f"{key}.json"
+
+    def adaptive_estimate(self, adaptive: list[Prepared], costs: dict, workers: int, done: set) -> dict:
+        """Seconds of the adaptive scans: a pass is one task per view it touches, run after the
+        main process has estimated the errors and planned the pass. The first pass's pairs are
+        known; the later passes' pairs are known when the cache records an earlier run of the
+        scan, else a pass is taken to touch one view per ``PASS_IMAGES_PER_VIEW`` images. Images
+        in the cache or in ``done`` (measured earlier in the run) are not counted."""
+        import json
+
+        from btfrig.adaptive import pass_schedule, pass_sizes
+        from btfrig.tradeoff import cost
+
+        wall = cpu = 0.0
+        images = measured = 0
+        for p in adaptive:
+            spec = p.schedule.adaptive
+            images += spec.images
+            _, first = self.adaptive_plan(p, plan=not self.opts.dry_run)
+            try:
+                passes = json.loads(self.adaptive_record(p).read_text())["passes"]
+            except (OSError, ValueError, KeyError):
+                passes = None
+            known = passes if passes is not None else [first]
+            for i, pairs in enumerate(known):
+                pp = self.pass_prepared(p, pass_schedule(p.schedule, [tuple(x) for x in pairs], i), i)
+                tasks = self.missing_tasks([pp], skip=done)
+                secs = [cost.task_seconds(t, costs) for t in tasks]
+                measured += cost.counts(tasks)["images"]
+                wall += cost.dealt_wall(secs, workers)[0] + (cost.idle(cost.ADAPTIVE_PASS_S, costs) if i else 0.0)
+                cpu += sum(secs)
+            if passes is None:
+                nf = cost.frames_of(p.exposure)
+                for n in pass_sizes(spec, len(first)):
+                    views = min(len(p.vd), max(1, round(n / cost.PASS_IMAGES_PER_VIEW)))
+                    per_view = n / views
+                    one = (costs["geometry_s"] + costs["folder_s"] + per_view * (
+                        costs["radiance_s"] + (nf + 1) * costs["frame_s"] + costs["rectify_s"]))
+                    wall += cost.dealt_wall([one] * views, workers)[0] + cost.idle(cost.ADAPTIVE_PASS_S, costs)
+                    cpu += one * views
+                    measured += n
+        return {"wall_s": wall, "cpu_s": cpu, "images": images, "measure_images": measured}
+
+    def pass_prepared(self, p: Prepared, ps, index: int) -> Prepared:
+        """The measurement of one adaptive pass ``ps`` (its schedule keeps the domain's tables, so
+        its indices are the domain's)."""
+        plan = self.planner.plan(ps, p.cfg.settle)
+        pp = Prepared(p.knob, p.cfg, p.label, ps, plan, p.vd, p.ld, p.cap_key, p.rect_key, p.exposure)
+        bmax = _bracket_max(p.schedule.exposure)
+        delay = self.scene.vibration.capture_delay_s
+        pp.pairs = [[int(v), int(l), float(w), since_key(self.scene, w + delay, bmax)] for v, l, w in plan["steps"]]
+        return pp
+
+    def settle_check_estimate(self, costs: dict, workers: int, done: set) -> float:
+        """Seconds of the settle check: per settle value, the steps on the emulated devices (their
+        planned rig time compressed by the job's time scale, the camera's rendering and frames,
+        the drivers' round trips; none when an earlier study left the folder in the cache), the
+        same steps on the in-process rig, and the truth of their pairs."""
+        from btfrig.tradeoff import cost
+
+        if not self.opts.settle_check_steps:
+            return 0.0
+        total = 0.0
+        nf = cost.frames_of(self.knobs.schedule_of(self.knobs.base).exposure.model_dump(mode="json"))
+        for factor in self.knobs.settles:
+            plan, steps, pairs, folder_path, pp = self.settle_setup(factor)
+            n = len(steps)
+            if not (folder_path / "btf.zarr").exists():
+                views = len({v for v, _ in pairs})
+                planned = float(plan["estimated_s"]) * n / max(len(plan["steps"]), 1)
+                total += (cost.idle(cost.SETTLE_START_S, costs) + planned / self.job.executor.time_scale
+                          + views * costs["geometry_s"] + costs["folder_s"]
+                          + n * (costs["radiance_s"] + (nf + 1) * costs["frame_s"] + costs["rectify_s"]))
+            tasks = self.missing_tasks([pp], skip=done)
+            total += cost.dealt_wall([cost.task_seconds(t, costs) for t in tasks], workers)[0]
+            total += n * costs["truth_s"]
+        return total
 
     @property
     def workers(self) -> int:
@@ -402,22 +526,13 @@ class Study:
 
         sch = p.schedule
         spec = sch.adaptive
-        bmax = _bracket_max(sch.exposure)
-        delay = self.scene.vibration.capture_delay_s
-        nv, nl = len(p.vd), len(p.ld)
-        allowed = np.zeros((nv, nl), bool)
-        full = sch.model_copy(update={"adaptive": None})
-        for v, l, _ in self.planner.plan(full, p.cfg.settle)["steps"]:
-            allowed[int(v), int(l)] = True
+        nv = len(p.vd)
+        allowed, _ = self.adaptive_plan(p)
         plans: list[dict] = []
 
         def measure(index: int, pairs):
-            ps = pass_schedule(sch, pairs, index)
-            plan = self.planner.plan(ps, p.cfg.settle)
-            plans.append(plan)
-            pp = Prepared(p.knob, p.cfg, p.label, ps, plan, p.vd, p.ld, p.cap_key, p.rect_key, p.exposure)
-            # the pass schedule keeps the domain's tables, so its indices are the domain's
-            pp.pairs = [[int(v), int(l), float(w), since_key(self.scene, w + delay, bmax)] for v, l, w in plan["steps"]]
+            pp = self.pass_prepared(p, pass_schedule(sch, pairs, index), index)
+            plans.append(pp.plan)
             p.pairs.extend(pp.pairs)
             self.run_tasks(run, _measure, self.missing_tasks([pp]), f"adaptive pass {index}")
             got = {}
@@ -429,6 +544,11 @@ class Study:
 
         first = sch.first_pass_pairs()
         _, measured, passes = adaptive_passes(spec, p.vd, p.ld, first, measure, allowed=allowed)
+        from btfrig.core.io import write_json_atomic
+
+        rec = self.adaptive_record(p)
+        rec.parent.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(rec, {"passes": [[list(map(int, x)) for x in a.pairs] for a in passes if a.pairs]})
         p.passes = [{"images": len(a.pairs), "planned_s": pl["estimated_s"], "estimate_max": a.estimate_max,
                      "estimate_s": a.seconds.get("estimate", 0.0)} for a, pl in zip(passes, plans)]
         p.plan = {"estimated_s": sum(pl["estimated_s"] for pl in plans),
@@ -448,41 +568,64 @@ class Study:
         note(f"{len(self.configs)} configurations ({sum(1 for k, _ in self.configs if k != 'joint')} one knob at a "
              f"time, {sum(1 for k, _ in self.configs if k == 'joint')} joint) of {self.job.path.name} on scene "
              f"{self.scene.name!r}; planning their nights", quiet)
+        marks = [time.perf_counter()]
+
+        def lap(name: str) -> None:
+            marks.append(time.perf_counter())
+            self.phases[name] = self.phases.get(name, 0.0) + marks[-1] - marks[-2]
+
         with task_runner(self.opts.workers, self.opts.scheduler, quiet) as run:
             self.parallel = dict(run.describe)
-            if not self.opts.dry_run:
-                self.prepare_calibration(run)
+            self.prepare_calibration(run, cached_only=self.opts.dry_run)
+            lap("calibration")
             prepared = [self.prepare(k, c) for k, c in self.configs]
+            lap("planning")
             static = [p for p in prepared if not p.adaptive and p.refused is None]
             adaptive = [p for p in prepared if p.adaptive and p.refused is None]
             tasks = split_tasks(self.missing_tasks(static), 4 * self.workers)
             truth = self.truth_tasks()
-            n_adapt = sum(p.schedule.adaptive.images for p in adaptive)
-            costs = self.calibrate(tasks) if not self.opts.dry_run else self.calibrate(list(tasks[:1]))
+            lap("tasks")
+            costs = self.calibrate(tasks, truth)
             self.costs = costs
-            est = self.estimate(tasks, truth, costs, n_adapt, len(prepared))
+            lap("cost sample")
+            est = self.estimate(tasks, truth, costs, adaptive, len(prepared), time.perf_counter() - t_start)
+            self.estimated = est
+            lap("estimate")
             note(f"to measure: {est['renders']} renders, {est['frames']} raw frames, {est['rectified']} rectified images, "
-                 f"{est['truth_images']} truth images, adaptive scans of {n_adapt} images, {est['evaluations']} "
-                 f"evaluations; about {est['wall_s'] / 60:.1f} min on {est['workers']} worker(s) (measured here: "
-                 f"render {costs['render_s']:.2f} s, frame {costs['frame_s']:.2f} s, rectify {costs['rectify_s']:.2f} s "
-                 "per image); cached work is skipped", quiet)
+                 f"{est['truth_images']} truth images, adaptive scans of {est['adaptive_images']} images "
+                 f"({est['adaptive_measured']} to measure), {est['evaluations']} evaluations; about "
+                 f"{est['wall_s'] / 60:.1f} min more on {est['workers']} worker(s), {est['total_s'] / 60:.1f} min in all "
+                 f"(measured here: view geometry {costs['geometry_s']:.2f} s, light {costs['radiance_s']:.2f} s, "
+                 f"frame {costs['frame_s']:.3f} s, rectified image {costs['rectify_s']:.3f} s); cached work is skipped",
+                 quiet)
             if self.opts.dry_run:
                 return {"estimate": est, "configurations": len(prepared), "notes": self.notes}
             self.run_tasks(run, _truth, truth, "truth")
+            lap("truth")
             self.run_tasks(run, _measure, tasks, "measure")
+            lap("measure")
             for p in adaptive:
                 self.run_adaptive(run, p)
+            lap("adaptive")
             check = self.settle_check(run)
+            lap("settle check")
             scored = [p for p in prepared if p.refused is None]
             eval_tasks = [self.eval_task(p) for p in scored]
             for p, res in zip(scored, self.run_tasks(run, evaluate, eval_tasks, "evaluate")):
                 p.result = res
+            lap("evaluate")
+        lap("workers exit")
         # rectifying with a solved camera is the same work as with the true one: a calibration row
         # takes its twin's measured time, so that the rows differ by the calibration alone (and
         # not by the machine's load while each was rectified)
         self.rect_s_true = {p.cfg.key(): p.result.get("rectify_s_mean") for p in prepared
                             if p.cfg.calib_poses == 0 and p.result.get("rectify_s_mean") is not None}
         rows = [self.row(p) for p in prepared]
+        import resource
+
+        self.phases["main_cpu_s"] = time.process_time()
+        self.phases["workers_cpu_s"] = sum(getattr(resource.getrusage(resource.RUSAGE_CHILDREN), k)
+                                           for k in ("ru_utime", "ru_stime"))
         summary = write_results(self, rows, check, time.perf_counter() - t_start)
         return summary
 
@@ -531,6 +674,35 @@ class Study:
                 "passes": p.passes, "backend": "in-process simulated rig (planned waits)"}
 
     # ------------------------------------------------------------------ settle on the devices
+    def settle_setup(self, factor: float):
+        """(plan, its first steps, their pairs, the emulated scan's folder, the same steps on the
+        in-process rig) of the settle check at ``factor``."""
+        from btfrig.acquisition.schedule import DirectionSet
+        from btfrig.tradeoff.timing import scaled_settle
+
+        base = self.knobs.schedule_of(self.knobs.base)
+        views, lights = base.tables()
+        vd, ld = direction_table(views), direction_table(lights)
+        plan = self.planner.plan(base, factor)
+        steps = plan["steps"][:self.opts.settle_check_steps]
+        pairs = sorted({(int(v), int(l)) for v, l, _ in steps})
+        sch = base.model_copy(update={
+            "name": f"{base.name}-settle-check"[:200],
+            "views": DirectionSet(kind="list", directions=[tuple(x) for x in vd.tolist()]),
+            "lights": DirectionSet(kind="list", directions=[tuple(x) for x in ld.tolist()]),
+            "pairs": pairs, "specular": None, "adaptive": None})
+        rig = scaled_settle(self.job.rig, factor)
+        folder_path = (self.cache_dir / "settle-check" /
+                       f"settle-{factor:g}-{digest([self.scene_key, pairs, rig.model_dump(mode='json')])}")
+        bmax = _bracket_max(base.exposure)
+        delay = self.scene.vibration.capture_delay_s
+        pp = Prepared("settle", Config(settle=factor, resolution_px=self.knobs.base.resolution_px), "", sch,
+                      plan, vd, ld, digest(base.exposure.model_dump(mode="json")),
+                      digest({"res": self.knobs.base.resolution_px, "refine": self.knobs.base.refine, "calib": 0}),
+                      base.exposure.model_dump(mode="json"))
+        pp.pairs = [[int(v), int(l), float(w), since_key(self.scene, w + delay, bmax)] for v, l, w in steps]
+        return plan, steps, pairs, folder_path, pp
+
     def settle_check(self, run) -> list[dict]:
         """The settle rows on the emulated devices: the first steps of the job's planned night at
         every settle factor, captured through the drivers and emulators (time scale of the job),
@@ -539,7 +711,6 @@ class Study:
         if not n:
             return []
         from btfrig import pipeline
-        from btfrig.acquisition.schedule import DirectionSet
         from btfrig.formats.btfzarr import open_btf
         from btfrig.sim.truth import truth_btf
         from btfrig.tradeoff.timing import scaled_settle
@@ -548,20 +719,11 @@ class Study:
         views, lights = base.tables()
         vd, ld = direction_table(views), direction_table(lights)
         out = []
-        check_dir = self.cache_dir / "settle-check"
-        bmax = _bracket_max(base.exposure)
         delay = self.scene.vibration.capture_delay_s
         for factor in self.knobs.settles:
-            plan = self.planner.plan(base, factor)
-            steps = plan["steps"][:n]
-            pairs = sorted({(int(v), int(l)) for v, l, _ in steps})
-            sch = base.model_copy(update={
-                "name": f"{base.name}-settle-check"[:200],
-                "views": DirectionSet(kind="list", directions=[tuple(x) for x in vd.tolist()]),
-                "lights": DirectionSet(kind="list", directions=[tuple(x) for x in ld.tolist()]),
-                "pairs": pairs, "specular": None, "adaptive": None})
+            plan, steps, pairs, folder_path, pp = self.settle_setup(factor)
+            sch = pp.schedule
             rig = scaled_settle(self.job.rig, factor)
-            folder_path = check_dir / f"settle-{factor:g}-{digest([self.scene_key, pairs, rig.model_dump(mode='json')])}"
             t0 = time.perf_counter()
             if not (folder_path / "btf.zarr").exists():
                 import shutil
@@ -587,12 +749,6 @@ class Study:
             planned_wait = {(int(v), int(l)): float(w) for v, l, w in steps}
             first = [(k, r) for k, r in capture_records(folder).items() if k[2] == 0 and r.get("since_move_s") is not None]
             overhead = [float(r["since_move_s"]) - planned_wait.get(k[:2], 0.0) for k, r in first]
-            # the same steps on the in-process rig, with the planned waits
-            pp = Prepared("settle", Config(settle=factor, resolution_px=self.knobs.base.resolution_px), "", base,
-                          plan, vd, ld, digest(base.exposure.model_dump(mode="json")),
-                          digest({"res": self.knobs.base.resolution_px, "refine": self.knobs.base.refine, "calib": 0}),
-                          base.exposure.model_dump(mode="json"))
-            pp.pairs = [[int(v), int(l), float(w), since_key(self.scene, w + delay, bmax)] for v, l, w in steps]
             self.run_tasks(run, _measure, self.missing_tasks([pp]), f"settle x {factor:g} in-process")
             errs_emu, errs_inp, blur_inp = [], [], []
             by_view: dict[int, list] = {}
@@ -620,12 +776,6 @@ class Study:
                                        "blurred": float(np.mean(blur_inp)) if blur_inp else 0.0,
                                        "images": len(errs_inp)}})
         return out
-
-
-def split_folder(task: dict) -> tuple[dict, dict | None]:
-    """(the task with its first scan folder only, the rest of the task or None)."""
-    first = {**task, "folders": task["folders"][:1]}
-    return first, ({**task, "folders": task["folders"][1:]} if len(task["folders"]) > 1 else None)
 
 
 def split_tasks(tasks: list[dict], n: int) -> list[dict]:

@@ -44,14 +44,10 @@ class Planner:
         "unreachable", "bracket"}`` of the schedule's steps (an adaptive one: its first pass)."""
         from btfrig.pipeline import plan_schedule
 
-        key = digest([self.rig.model_dump(mode="json"), self.timing.model_dump(mode="json"),
-                      schedule.model_dump(mode="json"), round(float(settle), 6), self.budget_s])
-        path = self.root / f"{key}.json"
-        if path.is_file():
-            try:
-                return json.loads(path.read_text())
-            except (OSError, ValueError):
-                pass
+        path = self.path(schedule, settle)
+        got = self.cached(schedule, settle)
+        if got is not None:
+            return got
         plan = plan_schedule(scaled_settle(self.rig, settle), schedule, self.timing, budget_s=self.budget_s)
         self.planned += 1
         doc = {"estimated_s": float(plan.estimated_s), "breakdown": {k: float(v) for k, v in plan.breakdown.items()},
@@ -63,6 +59,26 @@ class Planner:
         tmp.write_text(json.dumps(doc))
         os.replace(tmp, path)
         return doc
+
+    def path(self, schedule, settle: float) -> Path:
+        """The cache file of a plan: keyed by what the planner reads (the rig, the timing, the
+        schedule's directions, pairs and exposure, the settle factor, the budget), not by the
+        schedule's name or output (a configuration that differs in its rectified resolution alone
+        has the same night)."""
+        sch = schedule.model_dump(mode="json", exclude={"name", "output"})
+        key = digest([self.rig.model_dump(mode="json"), self.timing.model_dump(mode="json"), sch,
+                      round(float(settle), 6), self.budget_s])
+        return self.root / f"{key}.json"
+
+    def cached(self, schedule, settle: float) -> dict | None:
+        """The plan of ``schedule`` at ``settle`` if it is in the cache, else None."""
+        path = self.path(schedule, settle)
+        if path.is_file():
+            try:
+                return json.loads(path.read_text())
+            except (OSError, ValueError):
+                pass
+        return None
 
     def metered_correction_s(self, plan: dict, frames_mean: float, exposure_sum_mean: float) -> float:
         """Seconds to add to a metered plan: the frames and exposure the meter took on average

@@ -327,3 +327,45 @@ def test_skipped_knobs_are_held_at_the_jobs_setting(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["tradeoff", str(tmp_path / "job" / "job.toml"), "--out", str(tmp_path / "c"), "--skip", "adaptiv"])
     assert exc.value.code == 2 and "unknown knob adaptiv" in capsys.readouterr().err
+def test_the_cost_estimate_counts_the_work_the_run_measures_and_not_the_cached(study):
+    """Before measuring, the study counted exactly the frames and rectified images its tasks then
+    measured (besides the folder it sampled); asked again on the filled cache it counts none, and
+    the adaptive scans' recorded passes are found measured."""
+    s, summary = study
+    est, measured, sampled = summary["estimate"], summary["tasks_s"]["measure"], summary["costs_s"]["sampled"]
+    assert est["frames"] == measured["frames"] > 0 and sampled["frames"] > 0
+    assert est["rectified"] == measured["rectified"] and est["renders"] == measured["renders"]
+    assert est["total_s"] > est["wall_s"] > 0 and est["phases_s"]["measure"] > 0
+    prepared = [s.prepare(k, c) for k, c in s.configs]
+    static = [p for p in prepared if not p.adaptive and p.refused is None]
+    adaptive = [p for p in prepared if p.adaptive]
+    assert adaptive and all(s.adaptive_record(p).is_file() for p in adaptive)
+    tasks, truth = s.missing_tasks(static), s.truth_tasks()
+    assert tasks == [] and truth == []
+    again = s.estimate(tasks, truth, summary["costs_s"], adaptive, len(prepared))
+    assert again["frames"] == again["rectified"] == again["adaptive_measured"] == 0
+    assert again["phases_s"]["measure"] == 0
+    # the settle check's scans on the emulated devices are cached: only the truth of its pairs is left
+    steps = sum(len(s.settle_setup(f)[1]) for f in s.knobs.settles)
+    assert again["phases_s"]["settle check"] == pytest.approx(steps * summary["costs_s"]["truth_s"])
+    assert again["wall_s"] < est["wall_s"]
+
+
+def test_tasks_are_dealt_to_the_first_free_worker():
+    from btfrig.tradeoff.cost import dealt_wall
+
+    assert dealt_wall([3.0, 1.0, 1.0, 1.0], 2)[0] == 3.0
+    assert dealt_wall([1.0, 1.0, 1.0, 3.0], 2)[0] == 4.0
+    assert dealt_wall([2.0, 2.0], 1, [1.0])[0] == 5.0
+
+
+@pytest.mark.slow
+def test_configurations_with_the_same_night_share_one_plan(study):
+    """A configuration that differs in its rectified resolution alone is the job's night: one
+    plan in the cache, the same planned hours."""
+    s, summary = study
+    base = s.knobs.base
+    res = next(c for k, c in s.configs if k == "resolution")
+    assert s.planner.path(s.knobs.schedule_of(res), res.settle) == s.planner.path(s.knobs.schedule_of(base), base.settle)
+    rows = {r["key"]: r for r in summary["rows"]}
+    assert rows[res.key()]["night_h"] == rows[base.key()]["night_h"]

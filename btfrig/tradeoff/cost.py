@@ -1,0 +1,179 @@
+"""How long a trade-off study will take, said before it measures anything.
+
+One scan folder of the first measurement task is measured here (its images are real and go to
+the cache like any other), and the first truth task too. The simulated rig reports how long it
+spent rendering (:attr:`btfrig.sim.rig.SimulatedRig.render_stats`), so the sample gives, per
+unit of work:
+
+* ``startup_s``: what a worker process pays once (imports, the scene's rig and maps, the
+  camera's ray table), timed here before the sample;
+* ``geometry_s``: one view's geometry (every measurement task renders its view once);
+* ``radiance_s``: one light's radiance at a view;
+* ``frame_s``: the sensor, DNG, decode, HDR merge and EXR work, per frame and per image alike
+  (an image of n frames costs n + 1 of these: the merge and the EXR cost about one frame);
+* ``rectify_s`` per rectified image and ``folder_s`` per scan folder and rectification (the
+  folder, scoring its registration against the truth, storing the batch);
+* ``truth_s`` per true image.
+
+Each task's seconds are the sum of its parts; the tasks are dealt to the workers in the order
+they are submitted (each to the first free worker, as a process pool does), so the wall time of
+a phase is that schedule's end, not the total over the workers. Adaptive scans run pass by pass
+(their passes' images are known only as they are chosen): a pass is one task per view it
+touches, after the main process's error estimate and plan. Work already in the cache is not
+counted (an adaptive scan that ran before is known by its record in the cache).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+# Seconds on an idle machine (scaled by the sample's wall / CPU ratio, the machine's present
+# load) of what the sample does not see: a worker process starting (interpreter, imports), the
+# main process's work per adaptive pass (the error estimate and the pass's plan), an evaluation
+# (interpolation and fit, in a worker), writing the report and figures, and an emulated settle
+# check starting (devices, homing). Measured on the demo job (docs/tradeoff.md).
+WORKER_START_S = 3.0
+ADAPTIVE_PASS_S = 1.5
+EVALUATION_S = 0.4
+RESULTS_S = 5.0
+SETTLE_START_S = 1.0
+#: The sample measures a folder of at most this many lights (a larger one: this many of its lights).
+SAMPLE_LIGHTS = 12
+#: ... and this many lights of the first truth view.
+SAMPLE_TRUTH = 4
+#: An adaptive pass's images fall on about half as many views (measured on the demo job).
+PASS_IMAGES_PER_VIEW = 2.0
+
+
+def frames_of(exposure: dict) -> int:
+    """Frames an image of this exposure takes (a metered bracket: about four)."""
+    return len(exposure["bracket_s"]) if exposure.get("mode", "fixed") == "fixed" else 4
+
+
+def split_folder(task: dict) -> tuple[dict, dict | None]:
+    """(the task with its first scan folder only, the rest of the task or None)."""
+    first = {**task, "folders": task["folders"][:1]}
+    return first, ({**task, "folders": task["folders"][1:]} if len(task["folders"]) > 1 else None)
+
+
+def sample_costs(scene, scene_key: str, tasks: list[dict], truth: list[dict]) -> dict:
+    """Per-unit seconds (see the module docstring) from the first scan folder of ``tasks[0]`` and
+    the first of ``truth``, measured here; both are taken off their lists (the workers do the
+    rest)."""
+    from btfrig.tradeoff import measure
+
+    costs = {"load_factor": 1.0, "startup_s": 0.0, "geometry_s": 0.0, "radiance_s": 0.0, "frame_s": 0.0,
+             "rectify_s": 0.0, "folder_s": 0.0, "truth_s": 0.0, "sampled": {}}
+    t0 = time.perf_counter()
+    import btfrig.acquisition.executor  # noqa: F401  (what a worker imports for its first task)
+    import btfrig.pipeline  # noqa: F401
+    import btfrig.rectify.scan  # noqa: F401
+    from btfrig.sim.render import pixel_rays
+    from btfrig.sim.rig import SimulatedRig
+
+    rig = measure._RIGS.get(scene_key)
+    if rig is None:
+        rig = measure._RIGS[scene_key] = SimulatedRig(scene)
+    rig.connect()
+    pixel_rays(scene, rig.supersample)
+    setup = time.perf_counter() - t0
+    if tasks:
+        t, rest = split_folder(tasks[0])
+        items = t["folders"][0]["items"]
+        if len(items) <= SAMPLE_LIGHTS:
+            if rest is None:
+                tasks.pop(0)
+            else:
+                tasks[0] = rest
+            res = measure.measure_view(t)
+        else:
+            # a large folder (a Bonn view's 81 lights): a few of its lights, spread over it, in a
+            # folder of their own whose images are not kept (registered apart from the folder's
+            # others, they are not what the study measures); the workers measure the folder whole
+            import tempfile
+
+            step = len(items) / SAMPLE_LIGHTS
+            part = [items[int(i * step)] for i in range(SAMPLE_LIGHTS)]
+            with tempfile.TemporaryDirectory(prefix="btfrig-cost-sample-", dir=measure.scratch_root()) as tmp:
+                res = measure.measure_view({**t, "cache": tmp, "folders": [{**t["folders"][0], "items": part}]})
+        costs["sampled"] = {k: res.get(k) for k in ("frames", "steps", "renders", "rectified", "rectify_calls",
+                                                     "seconds", "cpu_s", "capture_s", "rectify_s", "other_s",
+                                                     "geometry_s", "radiance_s")}
+        costs["sampled"]["load_average"] = os.getloadavg()[0]
+        costs["load_factor"] = max(1.0, res["seconds"] / max(res["cpu_s"], 1e-6))
+        frame_work = max(res["capture_s"] - res["geometry_s"] - res["radiance_s"], 0.0)
+        costs.update({"geometry_s": res["geometry_s"] / max(res["geometries"], 1),
+                      "radiance_s": res["radiance_s"] / max(res["radiances"], 1),
+                      "frame_s": frame_work / max(res["frames"] + res["steps"], 1),
+                      "rectify_s": res["rectify_s"] / max(res["rectified"], 1),
+                      "folder_s": max(res["other_s"], 0.0) / max(res["rectify_calls"], 1)})
+    costs["startup_s"] = setup + idle(WORKER_START_S, costs)
+    if truth:
+        if len(truth[0]["lights"]) <= SAMPLE_TRUTH:
+            res = measure.truth_view(truth.pop(0))
+        else:                               # a few of its lights, not kept
+            import tempfile
+
+            with tempfile.TemporaryDirectory(prefix="btfrig-cost-sample-", dir=measure.scratch_root()) as tmp:
+                res = measure.truth_view({**truth[0], "lights": truth[0]["lights"][:SAMPLE_TRUTH],
+                                          "path": str(Path(tmp) / "truth.npy")})
+        costs["truth_s"] = res["seconds"] / max(res["images"], 1)
+    return costs
+
+
+def idle(seconds: float, costs: dict) -> float:
+    """Idle-machine seconds at the sample's load."""
+    return seconds * costs.get("load_factor", 1.0)
+
+
+def covered(tasks: list[dict]) -> set[tuple]:
+    """(view, bracket, rectification, light, wait) keys of every image ``tasks`` measure."""
+    from btfrig.tradeoff.measure import dir_key
+
+    out = set()
+    for t in tasks:
+        vk = dir_key(t["view"])
+        for f in t["folders"]:
+            for r in f["rectify"]:
+                out |= {(vk, f["cap_key"], r["rect_key"], dir_key(it[:2]), it[3]) for it in f["items"]}
+    return out
+
+
+def task_seconds(task: dict, costs: dict) -> float:
+    """A measurement task's seconds: its view's geometry, each light's radiance once, every
+    image's frames, every folder's rectifications."""
+    s = costs["geometry_s"]
+    lights = set()
+    for f in task["folders"]:
+        nf = frames_of(f["exposure"])
+        n = len(f["items"])
+        s += n * (nf + 1) * costs["frame_s"] + len(f["rectify"]) * (n * costs["rectify_s"] + costs["folder_s"])
+        lights |= {(round(it[0], 9), round(it[1], 9)) for it in f["items"]}
+    return s + len(lights) * costs["radiance_s"]
+
+
+def dealt_wall(seconds: list[float], workers: int, ready: list[float] | None = None) -> tuple[float, list[float]]:
+    """(end, each worker's free time) of tasks taking ``seconds`` dealt in order to ``workers``,
+    each to the first free one; ``ready``: when each worker is free at the start."""
+    free = list(ready) if ready is not None else [0.0] * max(1, workers)
+    for s in seconds:
+        i = int(np.argmin(free))
+        free[i] += s
+    return max(free), free
+
+
+def counts(tasks: list[dict]) -> dict:
+    renders = frames = rect = images = 0
+    for t in tasks:
+        lights = set()
+        for f in t["folders"]:
+            frames += frames_of(f["exposure"]) * len(f["items"])
+            images += len(f["items"])
+            rect += len(f["items"]) * len(f["rectify"])
+            lights |= {(round(it[0], 9), round(it[1], 9)) for it in f["items"]}
+        renders += len(lights)
+    return {"renders": renders, "frames": frames, "images": images, "rectified": rect}
