@@ -26,6 +26,7 @@ counted (an adaptive scan that ran before is known by its record in the cache).
 from __future__ import annotations
 
 import os
+import tempfile
 import time
 from pathlib import Path
 
@@ -43,6 +44,8 @@ RESULTS_S = 5.0
 SETTLE_START_S = 1.0
 #: The sample measures a folder of at most this many lights (a larger one: this many of its lights).
 SAMPLE_LIGHTS = 12
+#: Lights of the warm-up capture before the sample.
+WARM_LIGHTS = 2
 #: ... and this many lights of the first truth view.
 SAMPLE_TRUTH = 4
 #: An adaptive pass's images fall on about half as many views (measured on the demo job).
@@ -80,6 +83,12 @@ def sample_costs(scene, scene_key: str, tasks: list[dict], truth: list[dict]) ->
         rig = measure._RIGS[scene_key] = SimulatedRig(scene)
     rig.connect()
     pixel_rays(scene, rig.supersample)
+    if tasks:
+        # a first capture and rectification here pays this process's first-call costs (what a
+        # worker pays once, in WORKER_START_S), so the sample below times the steady work
+        f0 = tasks[0]["folders"][0]
+        with tempfile.TemporaryDirectory(prefix="btfrig-cost-sample-", dir=measure.scratch_root()) as tmp:
+            measure.measure_view({**tasks[0], "cache": tmp, "folders": [{**f0, "items": f0["items"][:WARM_LIGHTS]}]})
     setup = time.perf_counter() - t0
     if tasks:
         t, rest = split_folder(tasks[0])
@@ -94,8 +103,6 @@ def sample_costs(scene, scene_key: str, tasks: list[dict], truth: list[dict]) ->
             # a large folder (a Bonn view's 81 lights): a few of its lights, spread over it, in a
             # folder of their own whose images are not kept (registered apart from the folder's
             # others, they are not what the study measures); the workers measure the folder whole
-            import tempfile
-
             step = len(items) / SAMPLE_LIGHTS
             part = [items[int(i * step)] for i in range(SAMPLE_LIGHTS)]
             with tempfile.TemporaryDirectory(prefix="btfrig-cost-sample-", dir=measure.scratch_root()) as tmp:
@@ -116,8 +123,6 @@ def sample_costs(scene, scene_key: str, tasks: list[dict], truth: list[dict]) ->
         if len(truth[0]["lights"]) <= SAMPLE_TRUTH:
             res = measure.truth_view(truth.pop(0))
         else:                               # a few of its lights, not kept
-            import tempfile
-
             with tempfile.TemporaryDirectory(prefix="btfrig-cost-sample-", dir=measure.scratch_root()) as tmp:
                 res = measure.truth_view({**truth[0], "lights": truth[0]["lights"][:SAMPLE_TRUTH],
                                           "path": str(Path(tmp) / "truth.npy")})
