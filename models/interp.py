@@ -176,14 +176,16 @@ def interpolate_sparse(btf, measured, view_dirs, light_dirs, view_q, light_q, co
                        views_present=None) -> np.ndarray:
     """Images (q, H, W, 3) float32 at arbitrary (view, light) queries from the measured images of
     ``btf`` (n_views, n_lights, H, W, 3) by :func:`sparse_weights` (unmeasured images are never
-    read).
+    read: ``btf`` may be any object with that ``shape`` whose ``btf[view_indices, light_indices]``
+    gives the images, such as one that holds only the measured views).
 
     With ``cosine`` the reflectance is interpolated, not the radiance: every image is divided by
     the cosine of its light's elevation, interpolated, and multiplied by the query light's
     (a Lambertian surface then interpolates exactly at any sampling; lights below
     ``MIN_COSINE`` are clamped there so grazing images are not amplified)."""
     vi, li, w = sparse_weights(measured, view_dirs, light_dirs, view_q, light_q, views_present)
-    btf = np.asarray(btf)
+    if not hasattr(btf, "shape"):           # an array, or an object indexed like one by (views, lights)
+        btf = np.asarray(btf)
     light_dirs = np.asarray(light_dirs, np.float64)
     cos_m = np.maximum(np.cos(np.radians(light_dirs[:, 0])), MIN_COSINE) if cosine else np.ones(len(light_dirs))
     cos_q = (np.maximum(np.cos(np.radians(np.asarray(light_q, np.float64).reshape(-1, 2)[:, 0])), MIN_COSINE)

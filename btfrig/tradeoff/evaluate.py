@@ -82,6 +82,29 @@ def _view_weights(view_dirs, present, eval_views):
     return have[idx], w
 
 
+class ViewRows:
+    """A (views, lights, H, W, 3) cube that holds only some views' rows: ``data[i]`` is view
+    ``views[i]``. A study measures only the views its evaluation pairs interpolate from (a dozen of
+    a Bonn table's 81), so a dense cube of the whole table would be mostly empty (33.7 GiB for 81
+    views x 568 lights at 256 px). Indexed like the dense cube by (view indices, light indices),
+    which is all :func:`btfrig.models.interp.interpolate_sparse` reads; a view it does not hold is
+    an error."""
+
+    def __init__(self, n_views: int, data: np.ndarray, views):
+        views = np.asarray(views, int)
+        self.data = data
+        self.slot = np.full(n_views, -1, np.int64)
+        self.slot[views] = np.arange(len(views))
+        self.shape = (n_views,) + data.shape[1:]
+
+    def __getitem__(self, key):
+        vi, li = key
+        s = self.slot[np.asarray(vi)]
+        if np.any(s < 0):
+            raise IndexError(f"view(s) {sorted(set(np.asarray(vi)[s < 0].ravel().tolist()))} are not held")
+        return self.data[s, li]
+
+
 def evaluate(task: dict) -> dict:
     """Error of one configuration (a worker task; see the module docstring).
 
@@ -117,8 +140,8 @@ def evaluate(task: dict) -> dict:
             arr = cache.load(hit[0])
             img = arr["images"][hit[1]]
             if cube is None:
-                cube = np.full((nv, nl) + img.shape, np.nan, np.float32)
-            cube[v, l] = img
+                cube = ViewRows(nv, np.full((len(by_view), nl) + img.shape, np.nan, np.float32), sorted(by_view))
+            cube.data[cube.slot[v], l] = img
             mask[v, l] = True
             for k in stats:
                 stats[k].append(float(arr[k][hit[1]]))
@@ -140,7 +163,7 @@ def evaluate(task: dict) -> dict:
         from btfrig.models.registry import fit_method
 
         views = np.flatnonzero(mask.any(axis=1))
-        sub = cube[views].copy()
+        sub = cube.data[cube.slot[views]]           # a copy (fancy indexing)
         for i, v in enumerate(views):           # an image that could not be registered: interpolated
             holes = ~mask[v]
             if holes.any():
@@ -161,8 +184,7 @@ def evaluate(task: dict) -> dict:
                     if w[r, j] > 0:
                         pred[r] += np.float32(w[r, j]) * model.evaluate_light_vector(local[int(vi[r, j])], lvec[r])
         else:
-            rec = np.full_like(cube, np.nan)
-            rec[views] = model.reconstruct()
+            rec = ViewRows(nv, np.asarray(model.reconstruct(), np.float32), views)
             full = np.zeros_like(mask)
             full[views] = True
             pred = interpolate_sparse(rec, full, vd, ld, q_v, q_l, views_present=present)

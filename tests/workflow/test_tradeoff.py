@@ -369,3 +369,31 @@ def test_configurations_with_the_same_night_share_one_plan(study):
     assert s.planner.path(s.knobs.schedule_of(res), res.settle) == s.planner.path(s.knobs.schedule_of(base), base.settle)
     rows = {r["key"]: r for r in summary["rows"]}
     assert rows[res.key()]["night_h"] == rows[base.key()]["night_h"]
+
+
+def test_view_rows_interpolate_as_the_dense_cube():
+    """The evaluation holds only the measured views (``ViewRows``); interpolating from it equals
+    interpolating from the dense (views x lights) cube, and a view it does not hold is an error."""
+    from btfrig.models.interp import interpolate_sparse
+    from btfrig.tradeoff.evaluate import ViewRows
+
+    rng = np.random.default_rng(5)
+    vd = np.array([[0.0, 0.0], [30.0, 0.0], [30.0, 120.0], [30.0, 240.0], [60.0, 60.0], [60.0, 180.0]])
+    ld = np.array([[15.0, 0.0], [15.0, 180.0], [45.0, 90.0], [45.0, 270.0], [70.0, 0.0]])
+    held = [0, 1, 2, 3]
+    mask = np.zeros((len(vd), len(ld)), bool)
+    mask[held] = rng.random((len(held), len(ld))) < 0.8
+    mask[held, 0] = True
+    dense = np.full((len(vd), len(ld), 4, 4, 3), np.nan, np.float32)
+    dense[mask] = rng.random((int(mask.sum()), 4, 4, 3)).astype(np.float32)
+    rows = ViewRows(len(vd), dense[held].copy(), held)
+    assert rows.shape == dense.shape
+    present = np.zeros(len(vd), bool)
+    present[held] = True
+    q_v = np.array([[10.0, 30.0], [25.0, 100.0], [20.0, 300.0]])
+    q_l = np.array([[20.0, 45.0], [40.0, 200.0], [60.0, 10.0]])
+    a = interpolate_sparse(dense, mask, vd, ld, q_v, q_l, views_present=present)
+    b = interpolate_sparse(rows, mask, vd, ld, q_v, q_l, views_present=present)
+    assert np.all(np.isfinite(a)) and np.array_equal(a, b)
+    with pytest.raises(IndexError, match=r"\[4\]"):
+        rows[np.array([4]), np.array([0])]
