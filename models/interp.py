@@ -172,19 +172,41 @@ def sparse_weights(measured, view_dirs, light_dirs, view_q, light_q, views_prese
     return out_v, out_l, out_w
 
 
+class ViewRows:
+    """A (views, lights, H, W, 3) cube that holds only some views' rows: ``data[i]`` is view
+    ``views[i]``. A trade-off study measures only the views its evaluation pairs interpolate from
+    (a dozen of a Bonn table's 81), so a dense cube of the whole table would be mostly empty
+    (33.7 GiB for 81 views x 568 lights at 256 px). Indexed like the dense cube by (view indices,
+    light indices), which is all :func:`interpolate_sparse` reads; a view it does not hold is an
+    error."""
+
+    def __init__(self, n_views: int, data: np.ndarray, views):
+        views = np.asarray(views, int)
+        self.data = data
+        self.slot = np.full(n_views, -1, np.int64)
+        self.slot[views] = np.arange(len(views))
+        self.shape = (n_views,) + data.shape[1:]
+
+    def __getitem__(self, key):
+        vi, li = key
+        s = self.slot[np.asarray(vi)]
+        if np.any(s < 0):
+            raise IndexError(f"view(s) {sorted(set(np.asarray(vi)[s < 0].ravel().tolist()))} are not held")
+        return self.data[s, li]
+
+
 def interpolate_sparse(btf, measured, view_dirs, light_dirs, view_q, light_q, cosine: bool = True,
                        views_present=None) -> np.ndarray:
     """Images (q, H, W, 3) float32 at arbitrary (view, light) queries from the measured images of
     ``btf`` (n_views, n_lights, H, W, 3) by :func:`sparse_weights` (unmeasured images are never
-    read: ``btf`` may be any object with that ``shape`` whose ``btf[view_indices, light_indices]``
-    gives the images, such as one that holds only the measured views).
+    read; ``btf`` may be a :class:`ViewRows` that holds only the measured views).
 
     With ``cosine`` the reflectance is interpolated, not the radiance: every image is divided by
     the cosine of its light's elevation, interpolated, and multiplied by the query light's
     (a Lambertian surface then interpolates exactly at any sampling; lights below
     ``MIN_COSINE`` are clamped there so grazing images are not amplified)."""
     vi, li, w = sparse_weights(measured, view_dirs, light_dirs, view_q, light_q, views_present)
-    if not hasattr(btf, "shape"):           # an array, or an object indexed like one by (views, lights)
+    if not isinstance(btf, ViewRows):
         btf = np.asarray(btf)
     light_dirs = np.asarray(light_dirs, np.float64)
     cos_m = np.maximum(np.cos(np.radians(light_dirs[:, 0])), MIN_COSINE) if cosine else np.ones(len(light_dirs))

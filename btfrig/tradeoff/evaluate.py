@@ -82,29 +82,6 @@ def _view_weights(view_dirs, present, eval_views):
     return have[idx], w
 
 
-class ViewRows:
-    """A (views, lights, H, W, 3) cube that holds only some views' rows: ``data[i]`` is view
-    ``views[i]``. A study measures only the views its evaluation pairs interpolate from (a dozen of
-    a Bonn table's 81), so a dense cube of the whole table would be mostly empty (33.7 GiB for 81
-    views x 568 lights at 256 px). Indexed like the dense cube by (view indices, light indices),
-    which is all :func:`btfrig.models.interp.interpolate_sparse` reads; a view it does not hold is
-    an error."""
-
-    def __init__(self, n_views: int, data: np.ndarray, views):
-        views = np.asarray(views, int)
-        self.data = data
-        self.slot = np.full(n_views, -1, np.int64)
-        self.slot[views] = np.arange(len(views))
-        self.shape = (n_views,) + data.shape[1:]
-
-    def __getitem__(self, key):
-        vi, li = key
-        s = self.slot[np.asarray(vi)]
-        if np.any(s < 0):
-            raise IndexError(f"view(s) {sorted(set(np.asarray(vi)[s < 0].ravel().tolist()))} are not held")
-        return self.data[s, li]
-
-
 def evaluate(task: dict) -> dict:
     """Error of one configuration (a worker task; see the module docstring).
 
@@ -115,6 +92,7 @@ def evaluate(task: dict) -> dict:
     by view, so that two configurations can be compared pair by pair) and the per-image
     measurement statistics."""
     from btfrig.models.interp import interpolate_sparse
+    from btfrig.models.interp import ViewRows
     from btfrig.models.metrics import linear_rgb_to_lab
     from btfrig.tradeoff.measure import ImageCache, dir_key
 

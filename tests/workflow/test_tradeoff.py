@@ -374,8 +374,7 @@ def test_configurations_with_the_same_night_share_one_plan(study):
 def test_view_rows_interpolate_as_the_dense_cube():
     """The evaluation holds only the measured views (``ViewRows``); interpolating from it equals
     interpolating from the dense (views x lights) cube, and a view it does not hold is an error."""
-    from btfrig.models.interp import interpolate_sparse
-    from btfrig.tradeoff.evaluate import ViewRows
+    from btfrig.models.interp import ViewRows, interpolate_sparse
 
     rng = np.random.default_rng(5)
     vd = np.array([[0.0, 0.0], [30.0, 0.0], [30.0, 120.0], [30.0, 240.0], [60.0, 60.0], [60.0, 180.0]])
