@@ -264,47 +264,52 @@ class CheckedZip:
         self.zip.close()
 
 
-def read_npz(f: BinaryIO, where, max_member_bytes: int, max_ratio: float | None = MAX_ZIP_RATIO) -> dict:
-    """The arrays of an ``.npz`` file (``np.savez``) from outside, without pickle: the archive is
-    a :class:`CheckedZip`, and each member's ``.npy`` header is read first: an array declaring
-    more bytes than its member holds (numpy would allocate what the header declares) or an
-    object dtype is refused (:class:`FileFormatError`)."""
+def read_npy(data: bytes, where, name: str = "the array") -> "np.ndarray":
+    """One ``.npy`` array (``np.save``) from bytes read from outside, without pickle: the header is
+    read first, and an array declaring more bytes than ``data`` holds (numpy would allocate what
+    the header declares) or an object dtype is refused (:class:`FileFormatError` naming ``where``
+    and ``name``). The caller bounds ``data`` (a bounded read)."""
     import io
 
     import numpy as np
     from numpy.lib import format as npformat
 
+    buf = io.BytesIO(data)
+    try:
+        version = npformat.read_magic(buf)
+        if version == (1, 0):
+            shape, _, dtype = npformat.read_array_header_1_0(buf)
+        elif version in ((2, 0), (3, 0)):
+            shape, _, dtype = npformat.read_array_header_2_0(buf)
+        else:
+            raise ValueError(f"format version {version}")
+    except (ValueError, SyntaxError, TypeError, EOFError) as exc:
+        raise FileFormatError(f"{where}: {name} has no readable .npy header ({exc})") from None
+    if dtype.hasobject:
+        raise FileFormatError(f"{where}: {name} is unreadable here: it holds Python objects (refused: no pickle)")
+    n = 1
+    for s in shape:
+        n *= int(s)
+    if n * dtype.itemsize > len(data) - buf.tell():
+        raise FileFormatError(f"{where}: {name} declares {tuple(shape)} {dtype} "
+                              f"({n * dtype.itemsize} bytes) but holds {len(data) - buf.tell()}")
+    buf.seek(0)
+    try:
+        return np.load(buf, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as exc:
+        raise FileFormatError(f"{where}: {name} cannot be read ({exc})") from None
+
+
+def read_npz(f: BinaryIO, where, max_member_bytes: int, max_ratio: float | None = MAX_ZIP_RATIO) -> dict:
+    """The arrays of an ``.npz`` file (``np.savez``) from outside, without pickle: the archive is
+    a :class:`CheckedZip`, and each member is read by :func:`read_npy` (its header first)."""
     z = CheckedZip(f, where, max_member_bytes, max_ratio)
     out = {}
     try:
         for name in z.names:
             if not name.endswith(".npy"):
                 raise FileFormatError(f"{where}: member {name!r} is not an .npy array")
-            data = z.read(name)
-            buf = io.BytesIO(data)
-            try:
-                version = npformat.read_magic(buf)
-                if version == (1, 0):
-                    shape, _, dtype = npformat.read_array_header_1_0(buf)
-                elif version in ((2, 0), (3, 0)):
-                    shape, _, dtype = npformat.read_array_header_2_0(buf)
-                else:
-                    raise ValueError(f"format version {version}")
-            except (ValueError, SyntaxError, TypeError, EOFError) as exc:
-                raise FileFormatError(f"{where}: member {name!r} has no readable .npy header ({exc})") from None
-            if dtype.hasobject:
-                raise FileFormatError(f"{where}: member {name!r} is unreadable here: it holds Python objects (refused: no pickle)")
-            n = 1
-            for s in shape:
-                n *= int(s)
-            if n * dtype.itemsize > len(data) - buf.tell():
-                raise FileFormatError(f"{where}: member {name!r} declares {tuple(shape)} {dtype} "
-                                      f"({n * dtype.itemsize} bytes) but holds {len(data) - buf.tell()}")
-            buf.seek(0)
-            try:
-                out[name[:-4]] = np.load(buf, allow_pickle=False)
-            except (ValueError, OSError, EOFError) as exc:
-                raise FileFormatError(f"{where}: member {name!r} cannot be read ({exc})") from None
+            out[name[:-4]] = read_npy(z.read(name), where, f"member {name!r}")
     finally:
         z.close()
     return out

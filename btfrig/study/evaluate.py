@@ -34,7 +34,10 @@ from pathlib import Path
 
 import numpy as np
 
+from btfrig.core.checked import read_npy
 from btfrig.core.directions import dirs_to_vectors
+from btfrig.core.io import read_regular_file
+from btfrig.study.measure import MAX_STUDY_ARRAY_BYTES
 
 
 def fibonacci_cap(n: int, max_theta_deg: float, phi0_deg: float) -> np.ndarray:
@@ -218,7 +221,7 @@ def evaluate(task: dict) -> dict:
     white = float(task["white"])
 
     def score(pred, truth_path, rows):
-        truth = np.load(truth_path)
+        truth = read_npy(read_regular_file(Path(truth_path), MAX_STUDY_ARRAY_BYTES), truth_path)
         shape = truth.shape[1:3]
         out = []
         for j, r in enumerate(rows):

@@ -35,8 +35,12 @@ from pathlib import Path
 
 import numpy as np
 
-from btfrig.core.io import read_json_object
+from btfrig.core.checked import read_npz
+from btfrig.core.io import open_regular, read_json_object
 from btfrig.core.limits import MAX_DOCUMENT_BYTES
+
+#: Bytes of one cached array of the study (a batch of rendered or rectified images, a truth image).
+MAX_STUDY_ARRAY_BYTES = 4 << 30
 
 SETTLED = "settled"
 
@@ -122,8 +126,10 @@ class ImageCache:
 
     def load(self, f: Path) -> dict:
         if f not in self._mem:
-            with np.load(f, allow_pickle=False) as z:
-                self._mem[f] = {k: z[k] for k in z.files}
+            # the cache lives in the study folder, which may come from elsewhere (--resume):
+            # read as any outside .npz (no link followed, sizes checked before allocation)
+            with open_regular(f) as fh:
+                self._mem[f] = read_npz(fh, f, MAX_STUDY_ARRAY_BYTES)
             if len(self._mem) > 64:
                 self._mem.pop(next(iter(self._mem)))
         return self._mem[f]
