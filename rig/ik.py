@@ -728,9 +728,12 @@ class _Solver:
                                         np.full(int(m.sum()), cl), sl, (j1, j2, j3), (w1, w2, w3))
                 elif gc.dof == 0 and gl.dof == 0:
                     for (cl, ccombo, cd), (sl, lcombo, ld) in product(gc.leaves, gl.leaves):
+                        # a fixed camera-light angle: the pair's angle must match it within the view
+                        # and light tolerances together (the forward check then holds each to its own)
                         gam = math.degrees(math.acos(max(-1.0, min(1.0, float(cd @ ld)))))
-                        m = np.abs(np.degrees(np.arccos(np.clip(cosg, -1, 1))) - gam) <= 1e-6
-                        self.reasons.add(NO_CAMERA, idx[~m], 90.0)
+                        miss = np.abs(np.degrees(np.arccos(np.clip(cosg, -1, 1))) - gam)
+                        m = miss <= math.degrees(self.view_tol) + self.light_tol
+                        self.reasons.add(NO_CAMERA, idx[~m], miss[~m])
                         th, coef = self._blank(int(m.sum()))
                         self._set_settings(th, gc, ccombo)
                         self._set_settings(th, gl, lcombo)

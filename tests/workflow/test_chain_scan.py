@@ -2,7 +2,10 @@
 emulators started from its drivers, the simulated camera posed from the chain at the emulated
 joint readings, the HDR images rectified and compared with the simulator's truth. KULETH05 (a tilt
 arm, a turntable, fixed lamps: its lights from the rig), Bonn03-like (three sample rotations, a
-fixed lamp) and Yale03-like (a fixed camera, a lamp on an arm)."""
+fixed lamp) and Yale03-like (a fixed camera, a lamp on an arm); the survey's other systems shipped
+in configs/seed (CUReT99's manual camera and sample robot, KTH-TIPS' and MIT06's hand-set camera
+and light, the Rutgers skin rig's light arc and manual camera arm, a light stage's fixed lights
+and cameras), each a small subset of its own sampling."""
 
 from __future__ import annotations
 
@@ -32,13 +35,15 @@ def _scan_and_compare(tmp_path: Path, rig: Path, schedule: dict, steps: int) -> 
     rect = processing.rectify(folder, progress=False, workers=1)
     assert rect.images_pending == 0
     scanning.write_sim_truth(folder)
-    meas = open_btf(folder.btf_path)
-    truth = open_btf(folder.root / "truth" / "btf.zarr")
+    meas = open_btf(folder.btf_path, allow_sparse=True)     # a pairs schedule measures some of the cube
+    truth = open_btf(folder.root / "truth" / "btf.zarr", allow_sparse=True)
     assert meas.btf.shape == truth.btf.shape
     inner = (slice(None), slice(None), slice(1, -1), slice(1, -1))
-    assert meas.valid[inner].all()
     m, t = meas.btf[inner], truth.btf[inner]
-    present = np.isfinite(t).all(axis=(2, 3, 4)) & (t.mean(axis=(2, 3, 4)) > 0)
+    measured = np.isfinite(m).all(axis=(2, 3, 4))
+    assert int(measured.sum()) == steps
+    assert meas.valid[inner][measured].all()
+    present = measured & np.isfinite(t).all(axis=(2, 3, 4)) & (t.mean(axis=(2, 3, 4)) > 0)
     ratio = m[present].mean(axis=(1, 2, 3)) / t[present].mean(axis=(1, 2, 3))
     assert np.all(np.abs(ratio - 1) < 0.05), ratio
     assert mae_lab(t[present], m[present]) < 3.0
@@ -57,3 +62,36 @@ def test_the_shipped_chains_scan(tmp_path, rig):
                          {"kind": "list", "directions": [[30.0, 45.0], [50.0, 250.0]]}, resolution_px=8)
     _scan_and_compare(tmp_path, ROOT / "configs" / rig, sched, 4)
 
+
+
+SEED = ROOT / "configs" / "seed"
+
+
+def test_curet99_scans_two_of_its_pairs(tmp_path):
+    # two pairs (camera 22.5 and 67.5 deg from the lamp: two manual camera positions, the robot's
+    # three rotations for each)
+    sched = schedule_doc("curet99-subset", {"kind": "list", "directions": [[15.009, 191.121], [30.0, 0.0]]},
+                         {"kind": "list", "directions": [[15.009, 288.879], [37.5, 180.0]]}, resolution_px=8,
+                         pairs=[[0, 0], [1, 1]])
+    _scan_and_compare(tmp_path, SEED / "curet99-rig.toml", sched, 2)
+
+
+@pytest.mark.parametrize("system,views,lights", [
+    # KTH-TIPS: frontal and 22.5 deg views, the frontal and the side light (four manual moves)
+    ("kth-tips", [[0.0, 0.0], [22.5, 90.0]], [[7.5, 180.0], [45.0, 90.0]]),
+    # MIT06: two views, two flash positions
+    ("mit06", [[0.0, 0.0], [30.0, 60.0]], [[20.0, 200.0], [50.0, 300.0]]),
+    # the Rutgers skin rig: two arm positions, the illuminator at two points of its arc
+    ("rutgers-skin", [[0.0, 0.0], [30.0, 90.0]], [[22.5, 0.0], [52.5, 180.0]]),
+])
+def test_the_seed_systems_scan_a_subset(tmp_path, system, views, lights):
+    sched = schedule_doc(f"{system}-subset", {"kind": "list", "directions": views},
+                         {"kind": "list", "directions": lights}, resolution_px=8)
+    _scan_and_compare(tmp_path, SEED / f"{system}-rig.toml", sched, 4)
+
+
+def test_the_light_stage_scans_a_subset(tmp_path):
+    # two of its cameras, two of its fixed lights: a dome's shots (one light, every camera)
+    sched = schedule_doc("light-stage-subset", {"kind": "list", "directions": [[0.0, 0.0], [30.0, 120.0]]},
+                         {"kind": "list", "directions": [[22.5, 5.0], [45.0, 185.0]]}, resolution_px=8)
+    _scan_and_compare(tmp_path, SEED / "light-stage-rig.toml", sched, 4)
