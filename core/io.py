@@ -12,6 +12,7 @@ import errno
 import hashlib
 import json
 import os
+import re
 import shutil
 import stat
 from contextlib import contextmanager
@@ -169,6 +170,240 @@ def open_inside(root: Path, rel: str, what: str | None = None, directory_is_miss
         os.close(fd)
         raise IsADirectoryError(errno.EISDIR, "a directory", str(root / rel))
     return _checked_fd(fd, root / rel, what)
+
+
+#: ``openat2`` (Linux 5.6): the syscall number, the same on every architecture of the unified
+#: table (x86_64, aarch64, riscv64, ...), and its RESOLVE_ flags (linux/openat2.h)
+_SYS_OPENAT2 = 437
+_RESOLVE_NO_XDEV, _RESOLVE_NO_MAGICLINKS, _RESOLVE_NO_SYMLINKS, _RESOLVE_BENEATH = 0x01, 0x02, 0x04, 0x08
+_OPENAT2: list = []          # [the libc syscall function] once probed, [None] where unusable
+
+
+def _openat2_call():
+    """libc's ``syscall`` for ``openat2``, or None where it is not there (not Linux, an
+    architecture outside the unified table, no ctypes)."""
+    if not _OPENAT2:
+        fn = None
+        try:
+            import ctypes
+            import platform
+            import sys
+
+            if sys.platform.startswith("linux") and platform.machine() in ("x86_64", "aarch64", "arm64", "riscv64",
+                                                                              "ppc64le", "s390x", "loongarch64"):
+                fn = ctypes.CDLL(None, use_errno=True).syscall
+                fn.restype = ctypes.c_long
+                fn = (fn, ctypes)
+        except (ImportError, OSError, AttributeError):
+            fn = None
+        _OPENAT2.append(fn)
+    return _OPENAT2[0]
+
+
+#: a relative name of plain components in the portable file name character set (checked without
+#: splitting it; any other name goes through :func:`relative_parts`)
+_PLAIN_NAME = re.compile(r"[A-Za-z0-9_.-]+(?:/[A-Za-z0-9_.-]+)*\Z")
+
+
+class FolderReader:
+    """The checked open (:func:`open_inside`) of many files inside one folder, at one system
+    call a file: for the chunk files of a store (thousands of files of a few KB, each in its own
+    chain of directories, where a walk component by component costs seven calls a file).
+
+    The folder's root is opened once (``root`` is the folder the user named: a link to it is
+    followed, as by :func:`open_inside`) and every file is opened relative to that held fd:
+
+    - with ``openat2`` (Linux >= 5.6), one call per file with RESOLVE_BENEATH |
+      RESOLVE_NO_SYMLINKS | RESOLVE_NO_MAGICLINKS and O_NOFOLLOW: the kernel refuses a symbolic
+      link at any component (leaf included) and any resolution leaving the root, checked at
+      lookup time, component by component, inside the one call. A link swapped in for a
+      directory at any moment is either not there when the lookup passes it or refused (ELOOP);
+      there is no window between a check and a use, and no directory fd is held between files.
+    - elsewhere (an older kernel, a sandbox refusing the call: ENOSYS, EPERM), component by
+      component as :func:`open_inside` does (openat with O_NOFOLLOW | O_DIRECTORY), each
+      directory's fd kept in a cache of at most ``max_dirs`` (least recently used closed: a store
+      of one chunk per image has a directory per image, and a cache without a bound ran out of
+      file descriptors at the usual limit of 1024). A cached fd names the directory inode that was
+      verified when it was opened: a link put in its place later is never looked at (the name is
+      not resolved again), and the files read are in that real directory, wherever it has since
+      been moved (a directory the folder's writer could move, never a link's target).
+
+    In both ways the file itself is opened O_NONBLOCK and fstat'ed: a FIFO, a device or a socket
+    is refused without blocking, and :meth:`read` refuses a file larger than its bound.
+    Thread-safe (the fallback's cache is locked)."""
+
+    def __init__(self, root: Path, what: str | None = None, max_dirs: int = 64, use_openat2: bool = True):
+        import threading
+        from collections import OrderedDict
+
+        self.root = Path(root)
+        self.what = what or f"the folder {self.root}"
+        self.max_dirs = max(1, int(max_dirs))
+        self._root_fd = os.open(self.root, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
+        self._dirs: OrderedDict = OrderedDict()
+        self._lock = threading.Lock()
+        call = _openat2_call() if use_openat2 else None
+        self._how = None
+        if call is not None:
+            import struct
+
+            fn, ctypes = call
+            self._sys = fn
+            self._c_long = ctypes.c_long
+            self._get_errno = ctypes.get_errno
+            flags = os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC
+            self._how = ctypes.create_string_buffer(
+                struct.pack("=QQQ", flags, 0, _RESOLVE_BENEATH | _RESOLVE_NO_SYMLINKS | _RESOLVE_NO_MAGICLINKS), 24)
+            self._args = (ctypes.c_long(_SYS_OPENAT2), ctypes.c_long(self._root_fd))
+            self._size = ctypes.c_long(24)
+
+    @property
+    def kernel_checked(self) -> bool:
+        """Whether files are opened with ``openat2`` (else the cached component walk)."""
+        return self._how is not None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def close(self) -> None:
+        with self._lock:
+            for fd in self._dirs.values():
+                if fd is not None:
+                    os.close(fd)
+            self._dirs.clear()
+            if self._root_fd is not None:
+                os.close(self._root_fd)
+                self._root_fd = None
+
+    def _refused(self, rel: str) -> FileFormatError:
+        return _refused_link(self.root / rel, self.what)
+
+    def _openat2(self, rel: str) -> int | None:
+        """The fd of ``rel`` opened with openat2; None when openat2 turned out unusable here."""
+        name = rel.encode()
+        for _ in range(8):
+            fd = self._sys(*self._args, name, self._how, self._size)
+            if fd >= 0:
+                return fd
+            err = self._get_errno()
+            if err == errno.EAGAIN:          # a rename raced the lookup (RESOLVE_BENEATH): look up again
+                continue
+            if err in (errno.ENOSYS, errno.EPERM, errno.EINVAL, errno.E2BIG):
+                self._how = None             # no openat2 here (old kernel, seccomp): walk instead
+                return None
+            if err == errno.ELOOP:
+                # a link at some component: the walk names the first one (or, when it has gone
+                # since, the file is refused all the same)
+                try:
+                    os.close(open_inside(self.root, rel, self.what))
+                except FileFormatError:
+                    raise
+                except OSError:
+                    pass
+                raise self._refused(rel)
+            if err == errno.EXDEV:
+                raise FileFormatError(f"{self.root / rel}: resolves outside {self.what} (refused)")
+            if err == errno.ENXIO:
+                raise FileFormatError(f"{self.root / rel}: not a regular file of {self.what} (refused)")
+            raise OSError(err, os.strerror(err), str(self.root / rel))
+        raise OSError(errno.EAGAIN, "the folder keeps being renamed while it is read", str(self.root / rel))
+
+    def _dir(self, parts: tuple[str, ...]) -> int:
+        """(Fallback) the fd of the directory ``parts`` below the root, from the cache or opened
+        relative to its parent's fd (O_NOFOLLOW | O_DIRECTORY); called with the lock held."""
+        if not parts:
+            return self._root_fd
+        fd = self._dirs.get(parts)
+        if fd is not None:
+            self._dirs.move_to_end(parts)
+            return fd
+        parent = self._dir(parts[:-1])
+        try:
+            fd = os.open(parts[-1], os.O_RDONLY | os.O_DIRECTORY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC,
+                         dir_fd=parent)
+        except OSError as exc:
+            here = "/".join(parts)
+            if exc.errno == errno.ELOOP or (exc.errno == errno.ENOTDIR
+                                            and stat.S_ISLNK(os.lstat(parts[-1], dir_fd=parent).st_mode)):
+                raise self._refused(here) from None
+            if exc.errno == errno.ENOTDIR:
+                raise FileNotFoundError(errno.ENOENT, "a file where a folder should be", str(self.root / here)) \
+                    from None
+            raise
+        self._dirs[parts] = fd
+        while len(self._dirs) > self.max_dirs:
+            os.close(self._dirs.popitem(last=False)[1])
+        return fd
+
+    def _walk(self, rel: str) -> int:
+        parts = tuple(relative_parts(rel, self.root))
+        with self._lock:
+            if self._root_fd is None:
+                raise ValueError("the folder reader is closed")
+            dfd = self._dir(parts[:-1])
+            try:
+                return os.open(parts[-1], os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC, dir_fd=dfd)
+            except OSError as exc:
+                if exc.errno == errno.ELOOP:
+                    raise self._refused(rel) from None
+                if exc.errno == errno.ENXIO:
+                    raise FileFormatError(f"{self.root / rel}: not a regular file of {self.what} (refused)") from None
+                raise
+
+    def open_fd(self, rel: str) -> int:
+        """An fd of the file ``rel`` inside the folder, not yet checked to be a regular file
+        (O_NONBLOCK); FileNotFoundError / NotADirectoryError when there is none; a link at any
+        component is a :class:`FileFormatError`. ``rel`` is a plain relative name (checked)."""
+        if self._how is not None:
+            if not _PLAIN_NAME.match(rel) or "/./" in f"/{rel}/" or "/../" in f"/{rel}/":
+                relative_parts(rel, self.root)          # (refuses a name that is not plain, naming it)
+            fd = self._openat2(rel)
+            if fd is not None:
+                return fd
+        return self._walk(rel)
+
+    def open(self, rel: str) -> int:
+        """An fd for reading the regular file ``rel`` (made blocking; a special file refused)."""
+        return _checked_fd(self.open_fd(rel), self.root / rel, self.what)
+
+    def read(self, rel: str, limit: int, too_large=None) -> bytes | None:
+        """The bytes of the regular file ``rel`` (at most ``limit``, else ``too_large(message)``
+        is raised, a :class:`FileFormatError` by default); None when there is no such file (or a
+        directory is there)."""
+        try:
+            fd = self.open_fd(rel)
+        except (FileNotFoundError, NotADirectoryError, IsADirectoryError):
+            return None
+        try:
+            st = os.fstat(fd)
+            if not stat.S_ISREG(st.st_mode):
+                if stat.S_ISDIR(st.st_mode):
+                    return None
+                raise FileFormatError(f"{self.root / rel}: {file_kind(st.st_mode)}, not a regular file of "
+                                      f"{self.what} (refused)")
+            too_large = too_large or FileFormatError
+            if st.st_size > limit:
+                raise too_large(f"{self.root / rel}: {st.st_size} bytes, larger than {limit} (refused)")
+            # (O_NONBLOCK stays: it does not change a read of a regular file, and the two fcntl
+            # calls of making it blocking were a tenth of a small chunk's cost)
+            data = os.read(fd, st.st_size + 1)     # (+1: a file that grew is noticed)
+            if len(data) != st.st_size:
+                parts, total = [data], len(data)
+                while total <= limit:
+                    more = os.read(fd, min(1 << 22, limit + 1 - total))
+                    if not more:
+                        break
+                    parts.append(more)
+                    total += len(more)
+                data = b"".join(parts)
+        finally:
+            os.close(fd)
+        if len(data) > limit:
+            raise too_large(f"{self.root / rel}: grew beyond {limit} bytes while it was read (refused)")
+        return data
 
 
 def read_inside(root: Path, rel: str, max_bytes: int, what: str | None = None) -> bytes:

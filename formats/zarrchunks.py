@@ -63,99 +63,23 @@ def zstd_content_size(data: bytes) -> int | None:
     return value + 256 if size == 2 else value
 
 
-class _StoreDirs:
-    """The checked open of a store's chunk files, with each directory below the store's root
-    opened once (relative to its parent, O_NOFOLLOW: no link anywhere inside the store is
-    followed) and kept open for the read: a chunk costs one ``openat`` of its file, not one per
-    path component (:func:`btfrig.core.io.open_inside` for every chunk took 1.6x as long for a
-    store of one chunk per image)."""
+def _decoder(nbytes: int):
+    """A function decoding one Zstandard frame of ``nbytes`` decoded bytes, with one decoding
+    context per thread kept for every chunk (numcodecs' ``Zstd.decode`` makes a context a call:
+    more than the decoding itself for a chunk of a few KB)."""
+    import threading
 
-    def __init__(self, root: Path):
-        import threading
+    import zstandard
 
-        self.root = Path(root)
-        self.what = f"the store {self.root}"
-        self.lock = threading.RLock()
-        self.fds: dict[tuple[str, ...], int | None] = {(): os.open(self.root, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)}
+    local = threading.local()
 
-    def _dir(self, parts: tuple[str, ...]) -> int | None:
-        """The fd of directory ``parts`` (None: it does not exist)."""
-        import errno
-        import stat
+    def decode(raw: bytes) -> bytes:
+        d = getattr(local, "d", None)
+        if d is None:
+            d = local.d = zstandard.ZstdDecompressor()
+        return d.decompress(raw, max_output_size=nbytes)
 
-        from btfrig.core.io import FileFormatError
-
-        with self.lock:
-            if parts in self.fds:
-                return self.fds[parts]
-            parent = self._dir(parts[:-1])
-            fd = None
-            if parent is not None:
-                try:
-                    fd = os.open(parts[-1], os.O_RDONLY | os.O_DIRECTORY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC,
-                                 dir_fd=parent)
-                except OSError as exc:
-                    here = self.root.joinpath(*parts)
-                    link = exc.errno == errno.ELOOP or (exc.errno == errno.ENOTDIR and stat.S_ISLNK(
-                        os.lstat(parts[-1], dir_fd=parent).st_mode))
-                    if link:
-                        raise FileFormatError(f"{here}: is a symbolic link (refused: the files of {self.what} "
-                                              "must be its own)") from None
-                    if exc.errno not in (errno.ENOENT, errno.ENOTDIR):
-                        raise
-            self.fds[parts] = fd
-            return fd
-
-    def read(self, rel: str, limit: int) -> bytes:
-        """The bytes of chunk ``rel`` (at most ``limit``); FileNotFoundError when it is not stored."""
-        import errno
-        import stat
-
-        from btfrig.core.io import FileFormatError, file_kind, relative_parts
-
-        parts = tuple(relative_parts(rel, self.root))
-        dfd = self._dir(parts[:-1])
-        if dfd is None:
-            raise FileNotFoundError(rel)
-        path = self.root / rel
-        try:
-            fd = os.open(parts[-1], os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC, dir_fd=dfd)
-        except OSError as exc:
-            if exc.errno == errno.ELOOP:
-                raise FileFormatError(f"{path}: is a symbolic link (refused: the files of {self.what} must be its "
-                                      "own)") from None
-            if exc.errno == errno.ENXIO:
-                raise FileFormatError(f"{path}: not a regular file of {self.what} (refused)") from None
-            if exc.errno in (errno.ENOENT, errno.EISDIR, errno.ENOTDIR):
-                raise FileNotFoundError(rel) from None
-            raise
-        try:
-            st = os.fstat(fd)
-            if stat.S_ISDIR(st.st_mode):
-                raise FileNotFoundError(rel)
-            if not stat.S_ISREG(st.st_mode):
-                raise FileFormatError(f"{path}: {file_kind(st.st_mode)}, not a regular file of {self.what} (refused)")
-            if st.st_size > limit:
-                raise ChunkFileError(f"{path}: {st.st_size} bytes, more than its chunk can be compressed to (refused)")
-            os.set_blocking(fd, True)
-            chunks, total = [], 0
-            while total <= limit:
-                more = os.read(fd, min(1 << 22, limit + 1 - total))
-                if not more:
-                    break
-                chunks.append(more)
-                total += len(more)
-        finally:
-            os.close(fd)
-        if total > limit:
-            raise ChunkFileError(f"{path}: grew beyond {limit} bytes while it was read (refused)")
-        return chunks[0] if len(chunks) == 1 else b"".join(chunks)
-
-    def close(self) -> None:
-        for fd in self.fds.values():
-            if fd is not None:
-                os.close(fd)
-        self.fds.clear()
+    return decode
 
 
 def _plan(arr):
@@ -218,7 +142,13 @@ def read_region(arr, region=None, threads: int = THREADS, file_digests: dict | N
     directly when the layout allows). ``file_digests``: filled with the hex SHA-256 of every
     chunk file read, by its path relative to the store's root (what
     :func:`btfrig.formats.btfzarr.content_digest` hashes), so the store's content digest needs
-    no second read of its chunks."""
+    no second read of its chunks.
+
+    Each chunk file costs one checked open relative to the store's held root
+    (:class:`btfrig.core.io.FolderReader`: ``openat2`` refusing a link at any component, or a
+    walk with a bounded cache of directory fds), one fstat, one read and one close."""
+    from btfrig.core.io import FolderReader
+
     plan = _plan(arr)
     shape = tuple(int(n) for n in arr.shape)
     bounds = _normalise(region, shape)
@@ -227,7 +157,6 @@ def read_region(arr, region=None, threads: int = THREADS, file_digests: dict | N
     base, encode, chunks, zstd, fill = plan
     store_root = Path(arr.store.root)
     prefix = f"{arr.path}/" if arr.path else ""
-    dirs = _StoreDirs(store_root)
 
     out = np.empty(tuple(b - a for a, b in bounds), arr.dtype)
     nbytes = math.prod(chunks) * arr.dtype.itemsize
@@ -236,43 +165,52 @@ def read_region(arr, region=None, threads: int = THREADS, file_digests: dict | N
     # per axis, per chunk index: (slice in the chunk, slice in ``out``)
     cuts = [{i: (slice(max(a, i * c) - i * c, min(b, (i + 1) * c) - i * c), slice(max(a, i * c) - a, min(b, (i + 1) * c) - a))
              for i in r} for r, c, (a, b) in zip(ranges, chunks, bounds)]
+    whole = all(cut[i][0] == slice(0, c) for cut, c in zip(cuts, chunks) for i in cut)
+    dtype = arr.dtype
+    decode = _decoder(nbytes) if zstd is not None else None
+    sha = hashlib.sha256
+    reader = FolderReader(store_root, f"the store {store_root}")
+    read = reader.read
+
+    def too_large(msg):
+        return ChunkFileError(msg.replace("larger than", "more than its chunk can be compressed to:"))
+
+    def bad(rel, why):
+        return ChunkFileError(f"{store_root / rel}: a chunk cannot be decoded ({why}); the store is damaged "
+                              "(write it again: rectify, import or rechunk from a good copy)")
 
     def one(idx):
         rel = prefix + encode(idx)
-        path = store_root / rel
-        src = tuple(cut[i][0] for cut, i in zip(cuts, idx))
         dst = tuple(cut[i][1] for cut, i in zip(cuts, idx))
-        try:
-            raw = dirs.read(rel, limit)
-        except FileNotFoundError:
+        raw = read(rel, limit, too_large)
+        if raw is None:
             out[dst] = fill
             return
         if file_digests is not None:
-            file_digests[rel] = hashlib.sha256(raw).hexdigest()
-        if zstd is not None:
-            damaged = "; the store is damaged (write it again: rectify, import or rechunk from a good copy)"
-            declared = zstd_content_size(raw)
-            if declared != nbytes:
-                raise ChunkFileError(f"{path}: a chunk cannot be decoded (its Zstandard frame declares "
-                                     f"{'no size' if declared is None else f'{declared} bytes decoded'}, a chunk of "
-                                     f"{chunks} {arr.dtype} is {nbytes}; refused before decoding){damaged}")
+            file_digests[rel] = sha(raw).hexdigest()
+        if decode is not None:
+            if raw[:4] != _ZSTD_MAGIC or zstd_content_size(raw) != nbytes:
+                declared = zstd_content_size(raw)
+                raise bad(rel, f"its Zstandard frame declares "
+                               f"{'no size' if declared is None else f'{declared} bytes decoded'}, a chunk of "
+                               f"{chunks} {dtype} is {nbytes}; refused before decoding")
             try:
-                data = zstd.decode(raw)
+                data = decode(raw)
             except Exception as exc:  # noqa: BLE001 - the decoder's error, for a damaged chunk
-                raise ChunkFileError(f"{path}: a chunk cannot be decoded ({type(exc).__name__}: "
-                                     f"{str(exc)[:200]}){damaged}") from None
+                raise bad(rel, f"{type(exc).__name__}: {str(exc)[:200]}") from None
         else:
             data = raw
         if len(data) != nbytes:
-            raise ChunkFileError(f"{path}: {len(data)} bytes decoded, a chunk of {chunks} "
-                                 f"{arr.dtype} is {nbytes}")
-        out[dst] = np.frombuffer(data, arr.dtype).reshape(chunks)[src]
+            raise ChunkFileError(f"{store_root / rel}: {len(data)} bytes decoded, a chunk of {chunks} "
+                                 f"{dtype} is {nbytes}")
+        block = np.frombuffer(data, dtype).reshape(chunks)
+        out[dst] = block if whole else block[tuple(cut[i][0] for cut, i in zip(cuts, idx))]
 
     idxs = list(product(*ranges))
     try:
         _run(one, idxs, threads)
     finally:
-        dirs.close()
+        reader.close()
     return out
 
 
