@@ -201,8 +201,10 @@ def write_truth(root: Path, scene: Scene, views: list[Direction], lights: list[D
     poses = image_poses(captures)
     if poses and with_btf:
         # on the same reflectance scale as btf.zarr (and as a calibrated measurement)
-        texel = (texel_dirs_truth_btf(scene, poses, len(views), len(lights), resolution_px)
-                 / white[None, :, None, None, None]).astype(np.float32)
+        # each image relative to a perfect diffuse white under its own true light: divided by the
+        # true incidence cosine at each texel (the nominal one would put an LED mounted 0.4 deg
+        # off its place 1.2 % off at 60 deg, as the calibrated measurement is not)
+        texel = texel_dirs_truth_btf(scene, poses, len(views), len(lights), resolution_px, reflectance=True)
         measured = np.isfinite(texel).all(axis=(2, 3, 4))
         texel[~measured] = np.nan                      # an image not captured (a sparse scan)
         write_btf(tdir / "btf_texel_dirs.zarr", texel, vd, ld, pitch, dtype=dtype,
@@ -238,9 +240,12 @@ def write_truth(root: Path, scene: Scene, views: list[Direction], lights: list[D
     return tdir
 
 def texel_dirs_truth_btf(scene: Scene, poses: list[dict], n_views: int, n_lights: int, resolution_px: int,
-                         maps: AlbedoMaps | None = None, raster=None) -> np.ndarray:
+                         maps: AlbedoMaps | None = None, raster=None, reflectance: bool = False) -> np.ndarray:
     """(n_views, n_lights, n_y, n_x, 3) float32: the exact BTF at the directions every texel of
-    every captured image was really measured at (NaN for images not in ``poses``).
+    every captured image was really measured at (NaN for images not in ``poses``). With
+    ``reflectance``: on the reflectance scale, each texel divided by the light's intensity, the HDR
+    unit and the true incidence cosine on the reference plane at the texel's centre (its own
+    light's, not the nominal direction's: the scale a calibrated measurement is on).
 
     ``poses``: :func:`image_poses` records. A texel's view direction is the true camera centre seen
     from the texel's points, its light direction the lit LED seen from them (a point at
@@ -268,6 +273,7 @@ def texel_dirs_truth_btf(scene: Scene, poses: list[dict], n_views: int, n_lights
             raster = Rasterizer(scene, maps.height)
         o = truth_oversample(scene, maps, resolution_px)
         q = _texel_points(scene, resolution_px, o)
+    q0 = _texel_points(scene, resolution_px, 1)
     geoms: dict = {}
     for rec in poses:
         v, l = int(rec["view_index"]), int(rec["light_index"])
@@ -298,8 +304,28 @@ def texel_dirs_truth_btf(scene: Scene, poses: list[dict], n_views: int, n_lights
             vv = C - X
             vv /= np.linalg.norm(vv, axis=-1, keepdims=True)
             k = scene.lights.intensity * float(level) * unit
-            out[v, l] = (k * brdf_cos(scene, albedo, ones, lv, vv)).astype(np.float32)
+            val = k * brdf_cos(scene, albedo, ones, lv, vv)
         else:
-            out[v, l] = shade(scene, g, ldir, float(level), falloff=False,
-                              light_vectors=lv.astype(np.float32)) * np.float32(unit)
+            val = shade(scene, g, ldir, float(level), falloff=False,
+                        light_vectors=lv.astype(np.float32)) * np.float32(unit)
+        if reflectance:
+            val = val / (scene.lights.intensity * unit * _incidence_cos(scene, ldir, q0))[..., None]
+        out[v, l] = np.asarray(val, np.float32)
     return out
+
+
+def _incidence_cos(scene: Scene, light: Direction, centres: np.ndarray) -> np.ndarray:
+    """(n_y, n_x) cosine of the incidence on the reference plane z = 0 at texel ``centres``
+    (n_y, n_x, 2 or 3) of a light along ``light`` (a point at ``lights.distance_mm`` with
+    ``light_falloff``, else distant); zero or grazing incidence is an error (no reflectance scale)."""
+    u = light.unit()
+    if scene.has("light_falloff"):
+        X = np.concatenate([centres[..., :2], np.zeros(centres.shape[:-1] + (1,))], axis=-1)
+        d = float(scene.lights.distance_mm) * u - X
+        c = d[..., 2] / np.linalg.norm(d, axis=-1)
+    else:
+        c = np.full(centres.shape[:-1], u[2])
+    if not np.all(c > 1e-6):
+        raise ValueError(f"light ({light.theta_deg:.2f}, {light.phi_deg:.2f}) deg: grazing or below the sample plane, "
+                         "no reflectance scale")
+    return c
