@@ -77,8 +77,8 @@ def _light_candidates(view: Direction) -> list[Direction]:
             Direction(60.0, (phi + 180.0) % 360.0), Direction(20.0, (phi + 90.0) % 360.0)]
 
 
-def plan_poses(kinematics, views: list[Direction], lights: Callable[[Direction], list[Direction]] | None = None
-               ) -> CalibrationPlan:
+def plan_poses(kinematics, views: list[Direction], lights: Callable[[Direction], list[Direction]] | None = None,
+               vary: bool = False) -> CalibrationPlan:
     """A pose per view direction the rig can reach (the calibration board photographed there).
 
     Parameters
@@ -90,6 +90,12 @@ def plan_poses(kinematics, views: list[Direction], lights: Callable[[Direction],
     lights : callable, optional
         ``lights(view)``: the light directions to try for a view, the first reachable one taken
         (default: a few around the view).
+    vary : bool
+        Of the lights' poses for a view, take the one whose joints are farthest from the poses
+        taken so far (each joint's difference over its range, the smallest over the poses), not
+        the first: a chain whose joints the first poses leave still (a Bonn03 tilt and yaw) then
+        moves every joint, so that the geometry calibration from these poses can separate each
+        joint's zero and axis (:mod:`btfrig.calibration.chain_geometry`).
 
     Returns
     -------
@@ -100,21 +106,32 @@ def plan_poses(kinematics, views: list[Direction], lights: Callable[[Direction],
     lights = lights or _light_candidates
     poses, skipped = [], []
     current = None
+    span = {j.name: max(j.max - j.min, 1e-9) for j in kinematics.nominal.joints}
+
+    def distance(joints: dict[str, float]) -> float:
+        if not poses:
+            return 0.0
+        return min(sum(abs(joints[n] - p.joints.get(n, joints[n])) / span.get(n, 1.0) for n in joints) for p in poses)
+
     for v in views:
-        reasons = []
+        reasons, found = [], []
         for light in lights(v):
             try:
                 pose = kinematics.inverse(v, light, current)
             except UnreachableError as exc:
                 reasons.append(str(exc))
                 continue
-            current = pose.joints
-            # at the pole the view azimuth is the turntable's to choose: keep the requested one
-            poses.append(CalibrationPose(len(poses), dict(pose.joints), (v.theta_deg, v.phi_deg),
-                                         (pose.light.theta_deg, pose.light.phi_deg)))
-            break
-        else:
+            found.append(pose)
+            if not vary:
+                break
+        if not found:
             skipped.append({"view": [v.theta_deg, v.phi_deg], "reasons": reasons[:2]})
+            continue
+        pose = max(found, key=lambda p: distance(p.joints)) if vary else found[0]
+        current = pose.joints
+        # at the pole the view azimuth is the turntable's to choose: keep the requested one
+        poses.append(CalibrationPose(len(poses), dict(pose.joints), (v.theta_deg, v.phi_deg),
+                                     (pose.light.theta_deg, pose.light.phi_deg)))
     return CalibrationPlan(poses, skipped)
 
 

@@ -208,6 +208,18 @@ def _raw_residuals(p: dict, views: _Views) -> np.ndarray:
     return np.concatenate([_log(views.R @ np.swapaxes(R, -1, -2)), views.t - t], axis=1)
 
 
+def covers(spec) -> bool:
+    """Whether this solve's model covers the chain ``spec`` (a ChainSpec or a RigConfig): a camera
+    rail ``camera`` in mm of arc, a ``turntable`` carrying the sample, the camera ``camera`` on the
+    rail (the gantry-turntable-arcs rigs); any other chain is solved by
+    :mod:`btfrig.calibration.chain_geometry`."""
+    spec = spec.chain if hasattr(spec, "chain") else spec
+    joints = {j.name: j for j in spec.joints}
+    rail, tt = joints.get("camera"), joints.get("turntable")
+    return (rail is not None and tt is not None and rail.unit == "mm" and rail.arc_radius_mm is not None
+            and any(c.name == "camera" for c in spec.cameras))
+
+
 def view_direction(rt: np.ndarray) -> np.ndarray:
     """Unit vector from the target's centre to the camera centre, in the target (sample) frame."""
     c = -_rot(rt[:3]).T @ np.asarray(rt[3:], float)

@@ -377,8 +377,11 @@ class RigErrors(StrictModel):
     ``tilt_x_deg`` about the rig x axis (across the rail's plane) and ``tilt_y_deg`` about y
     (within it); every light arc's azimuth is off by ``arc_azimuth_deg``. See
     :class:`btfrig.rig.kinematics.RigGeometry`; the truth (``truth/captures.jsonl``) records the
-    directions these give. Only the device rig's simulated camera (joints through the emulators)
-    has them; the in-process rig has no joints to be off."""
+    directions these give. Any chain's errors are ``chain``: corrections of its geometry
+    parameters by name (:mod:`btfrig.rig.chain_geometry`: a joint's zero and axis tip, its
+    origin's offsets, a fixed frame's or the camera's mounting), e.g. ``{"tilt.zero" = 0.5,
+    "spin.tip_x_deg" = 0.4}``. Only the device rig's simulated camera (joints through the
+    emulators) has them; the in-process rig has no joints to be off."""
 
     rail_radius_mm: float = Field(0.0, ge=-1000.0, le=1000.0)
     camera_zero_mm: float = Field(0.0, ge=-1000.0, le=1000.0)
@@ -386,12 +389,32 @@ class RigErrors(StrictModel):
     tilt_x_deg: float = Field(0.0, ge=-10.0, le=10.0)
     tilt_y_deg: float = Field(0.0, ge=-10.0, le=10.0)
     arc_azimuth_deg: float = Field(0.0, ge=-180.0, le=180.0)
+    chain: dict[Annotated[str, Field(max_length=200)], Annotated[float, Field(ge=-100.0, le=100.0)]] = Field(
+        default_factory=dict, max_length=256,
+        description="errors of any chain's geometry parameters (btfrig.rig.chain_geometry: '<joint>.zero', "
+                    "'<joint>.tip_x_deg', '<joint>.z_mm', '<frame>.rx_deg', 'camera:<name>.z_mm', ...)")
+
+    @model_validator(mode="after")
+    def _one_form(self):
+        named = ("rail_radius_mm", "camera_zero_mm", "turntable_zero_deg", "tilt_x_deg", "tilt_y_deg", "arc_azimuth_deg")
+        if self.chain and any(getattr(self, n) for n in named):
+            raise ValueError("rig_errors: give the chain's parameters (rig_errors.chain) or the gantry-turntable-arcs "
+                             f"errors ({', '.join(named)}), not both")
+        return self
 
     def geometry(self, rig_cfg):
-        """The :class:`~btfrig.rig.kinematics.RigGeometry` of these errors on rig ``rig_cfg`` (None
-        when there are none)."""
+        """The rig as built: the :class:`~btfrig.rig.chain_geometry.ChainGeometry` of ``chain`` (its
+        names checked against the rig's chain: an unknown one is an InputError naming it), or the
+        :class:`~btfrig.rig.kinematics.RigGeometry` of the named errors on a gantry-turntable-arcs
+        rig ``rig_cfg``; None when there are none."""
         from btfrig.rig.kinematics import RigGeometry
 
+        if self.chain:
+            from btfrig.rig.chain_geometry import ChainGeometry
+
+            g = ChainGeometry(dict(self.chain))
+            g.check(rig_cfg.chain)
+            return None if g.nominal else g
         joints = {j.name: j for j in rig_cfg.chain.joints}
         rail = joints.get("camera")
         if rail is None or rail.arc_radius_mm is None or "turntable" not in joints:

@@ -61,9 +61,12 @@ def capture_camera_images(job, out: Path, target: CharucoTarget, views=None, pro
     if job.rig.is_array:
         raise CalibrationError(f"{job.path}: a dome has no moving parts to pose the ChArUco board with; calibrate "
                                "each dome camera from a folder of board images (btfrig calibrate camera --images)")
+    from btfrig.calibration.geometry import covers
+
     kin = Kinematics(job.rig)
     views = views or view_rings(max_elevation_deg=job.rig.chain.limits.max_view_theta_deg)
-    plan = plan_poses(kin, views)
+    # any other chain: poses that move every joint, for its geometry (calibration.chain_geometry)
+    plan = plan_poses(kin, views, vary=not covers(job.rig))
     if len(plan.poses) < 3:
         raise CalibrationError(f"{job.path}: the rig reaches only {len(plan.poses)} of {len(views)} calibration "
                                f"views; first refusal: {plan.skipped[0]['reasons'][:1] if plan.skipped else '-'}")

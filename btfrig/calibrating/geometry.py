@@ -21,7 +21,9 @@ GEOMETRY_FILE = PARTS["geometry"]
 
 
 def geometry_from_part(doc: dict | None, where: str = GEOMETRY_FILE):
-    """The :class:`~btfrig.rig.kinematics.RigGeometry` of a ``geometry.json`` document (None without one).
+    """The geometry of a ``geometry.json`` document (None without one): a chain's
+    (:class:`~btfrig.rig.chain_geometry.ChainGeometry`, ``"kind": "chain"``) or a
+    gantry-turntable-arcs rig's (:class:`~btfrig.rig.kinematics.RigGeometry`).
 
     Parameters
     ----------
@@ -32,7 +34,7 @@ def geometry_from_part(doc: dict | None, where: str = GEOMETRY_FILE):
 
     Returns
     -------
-    RigGeometry or None
+    ChainGeometry, RigGeometry or None
 
     Raises
     ------
@@ -43,11 +45,16 @@ def geometry_from_part(doc: dict | None, where: str = GEOMETRY_FILE):
     import math
 
     from btfrig.formats.calib import part_error
+    from btfrig.rig.chain_geometry import ChainGeometry
     from btfrig.rig.kinematics import RigGeometry
 
     if doc is None:
         return None
     try:
+        if not isinstance(doc["geometry"], dict):
+            raise TypeError("'geometry' must be an object")
+        if doc["geometry"].get("kind") == "chain":
+            return ChainGeometry.from_dict(doc["geometry"])
         g = RigGeometry.from_dict(doc["geometry"])
         values = []
         for v in dataclasses.astuple(g):
@@ -76,15 +83,22 @@ def load_geometry(folder: Path):
 
 def geometry_applies(rig_cfg) -> bool:
     """Whether the rig geometry solve covers this rig's chain (a camera rail in mm of arc, a
-    turntable carrying the sample, the camera on the rail)."""
-    joints = {j.name: j for j in rig_cfg.chain.joints}
-    rail, tt = joints.get("camera"), joints.get("turntable")
-    return (rail is not None and tt is not None and rail.unit == "mm" and rail.arc_radius_mm is not None
-            and any(c.name == "camera" for c in rig_cfg.chain.cameras))
+    turntable carrying the sample, the camera on the rail: :func:`btfrig.calibration.geometry.covers`)."""
+    from btfrig.calibration.geometry import covers
+
+    return covers(rig_cfg)
+
+
+def chain_geometry_applies(rig_cfg) -> bool:
+    """Whether the chain geometry solve (:mod:`btfrig.calibration.chain_geometry`) covers this rig:
+    a single camera the board is photographed with (a dome's camera array has none)."""
+    return not rig_cfg.is_array and bool(rig_cfg.chain.cameras)
 
 
 def oracle_geometry(scene, rig_cfg):
     """The simulated rig's true geometry (its scene's ``rig_errors``; comparisons only)."""
+    if scene.rig_errors.chain:
+        return scene.rig_errors.geometry(rig_cfg)
     return scene.rig_errors.geometry(rig_cfg) if geometry_applies(rig_cfg) else None
 
 
@@ -196,6 +210,8 @@ def calibrate_geometry(job, folder: Path) -> dict:
 
     folder = Path(folder)
     views, left_out = geometry_views(folder)            # checks the folder's files first
+    if not geometry_applies(job.rig):
+        return _calibrate_chain_geometry(job, folder, views, left_out)
     camera = load_camera(folder)
     t0 = time.perf_counter()
     sol = solve_geometry(Kinematics(job.rig), views, camera=camera if camera.has_uncertainty else None)
@@ -210,3 +226,26 @@ def calibrate_geometry(job, folder: Path) -> dict:
             "view_error_after_deg": round(sol.after["view_deg"]["rms"], 4),
             "stdev": sol.stdev, "stdev_fit": sol.stdev_fit, "stdev_camera": sol.stdev_camera,
             "solve_s": round(solve_s, 3), "not_fitted": sorted(sol.fixed)}
+
+
+def _calibrate_chain_geometry(job, folder: Path, views, left_out) -> dict:
+    """:func:`calibrate_geometry` for any chain (:func:`btfrig.calibration.chain_geometry.solve_chain_geometry`):
+    every joint's zero and axis, the links the poses see; ``geometry.json`` of kind ``chain``."""
+    from btfrig.calibration.chain_geometry import solve_chain_geometry
+
+    if not chain_geometry_applies(job.rig):
+        raise CalibrationError(f"rig {job.rig.name!r}: a camera array has no single camera whose board poses give the "
+                               "chain's geometry")
+    t0 = time.perf_counter()
+    sol = solve_chain_geometry(job.rig, views)
+    solve_s = time.perf_counter() - t0
+    doc = sol.as_dict()
+    doc.update(source="the ChArUco board's poses in the camera calibration's images (camera-plan.json, "
+                      "camera-corners.json) through camera.cameramodel", left_out=left_out,
+               views=[{"name": v.name, "joints": v.joints, "rt": [float(x) for x in v.rt]} for v in views])
+    write_part(folder, "geometry", doc)
+    return {"file": GEOMETRY_FILE, "kind": "chain", "views": len(views),
+            "view_error_before_deg": round(sol.view_before["rms"], 4),
+            "view_error_after_deg": round(sol.view_after["rms"], 4),
+            "stdev": sol.stdev, "condition": sol.condition, "solve_s": round(solve_s, 3),
+            "not_fitted": sorted(sol.held)}

@@ -13,7 +13,7 @@ from btfrig.calibrating.camera import (
     load_camera,
 )
 from btfrig.calibrating.geometry import (
-    geometry_applies,
+    chain_geometry_applies,
     calibrate_geometry,
     load_geometry,
 )
@@ -68,7 +68,7 @@ def calibrate_rig(job, root: Path, *, progress: bool = True, lensmodel: str = DE
     cam = calibrate_camera(job, folder, lensmodel=lensmodel, focal_px=focal_px, progress=progress)
     parts["camera"] = {"file": CAMERA_FILE, "rms_px": cam["rms_px"], "worst_px": cam["worst_px"],
                        "uncertainty_px": cam["uncertainty_px"], "lensmodel": cam["lensmodel"]}
-    if geometry_applies(job.rig):
+    if chain_geometry_applies(job.rig):
         parts["geometry"] = calibrate_geometry(job, folder)
     # the lights' directions and incidences through the calibrated geometry (the rig as built)
     from btfrig.rig.kinematics import Kinematics

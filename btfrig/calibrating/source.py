@@ -277,16 +277,24 @@ class CalibrationSource:
         return light_directions_from_part(self.folder.part("lights"), str(self.folder.path(PARTS["lights"])))
 
     def geometry(self, rig: "RigConfig") -> "RigGeometry | None":
-        """The rig as built, for ``rig``'s chain (None: no geometry calibrated for it)."""
-        from btfrig.calibrating.geometry import geometry_applies
+        """The rig as built, for ``rig``'s chain (None: no geometry calibrated for it): a chain's
+        calibrated parameters (:class:`~btfrig.rig.chain_geometry.ChainGeometry`, any chain with a
+        single camera; a parameter ``rig``'s chain does not have is an InputError naming it) or the
+        gantry-turntable-arcs solve's :class:`~btfrig.rig.kinematics.RigGeometry`."""
+        from btfrig.calibrating.geometry import chain_geometry_applies, geometry_applies
+        from btfrig.rig.chain_geometry import ChainGeometry
 
-        if not geometry_applies(rig):
+        if not chain_geometry_applies(rig):
             return None
         if self.kind == "oracle":
             from btfrig.calibrating.geometry import oracle_geometry
 
             return oracle_geometry(self.scene, rig)
-        return self._folder_geometry
+        g = self._folder_geometry
+        if isinstance(g, ChainGeometry):
+            g.check(rig.chain)
+            return g
+        return g if geometry_applies(rig) else None
 
     @cached_property
     def _folder_geometry(self):
@@ -376,9 +384,9 @@ def aim_geometry(rig: "RigConfig", source: CalibrationSource | None) -> tuple["R
     (RigGeometry or None, dict)
         The record goes into the plan's ``kinematics`` (:class:`~btfrig.formats.scan.AimRecord`).
     """
-    from btfrig.calibrating.geometry import geometry_applies
+    from btfrig.calibrating.geometry import chain_geometry_applies
 
-    if not geometry_applies(rig):
+    if not chain_geometry_applies(rig):
         return None, {"model": "nominal", "reason": f"no calibrated geometry for the chain of {rig.name!r}"}
     if source is None or source.kind == "camera":
         return None, {"model": "nominal", "reason": "no rig calibration"}

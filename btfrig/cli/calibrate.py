@@ -71,7 +71,29 @@ def cmd_camera(args) -> int:
     return EXIT_OK
 
 
+def _print_chain_geometry(doc: dict) -> None:
+    v, sd, units = doc["values"], doc["stdev"], doc.get("units", {})
+    sv = doc["singular_values"]
+    print(f"chain geometry from {doc['n_views']} board poses: {len(sd)} parameters fitted, "
+          f"{len(doc['not_fitted'])} held (condition {doc['condition']:.3g}, singular values "
+          f"{sv[0]:.3g} .. {sv[-1]:.3g})")
+    for name, s in sd.items():
+        print(f"  {name:<28} {v[name]:+.4f} +- {s:.4g} {units.get(name, '')}")
+    per = doc["residual_per_joint"]
+    print("  residual about each joint's axis (RMS, before -> after): "
+          + ", ".join(f"{j} {per['before'][j]:.4f} -> {per['after'][j]:.4f}" for j in per["before"]))
+    e = doc["view_error_deg"]
+    print(f"  view error RMS {e['before']['rms']:.4f} -> {e['after']['rms']:.4f} deg "
+          f"(max {e['before']['max']:.4f} -> {e['after']['max']:.4f})")
+    for a in doc.get("correlated", []):
+        print(f"  correlated          {a['a']} / {a['b']}: {a['correlation']:+.4f}")
+    for name, why in doc["not_fitted"].items():
+        print(f"  not fitted          {name}: {why}")
+
+
 def _print_geometry(doc: dict) -> None:
+    if doc.get("kind") == "chain":
+        return _print_chain_geometry(doc)
     v, sd = doc["values"], doc["stdev"]
     print(f"rig geometry from {doc['n_views']} board poses (condition {doc['condition']:.3g})")
     for name in ("rail_radius_mm", "camera_zero_mm", "turntable_zero_deg", "tilt_x_deg"):

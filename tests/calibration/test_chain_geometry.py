@@ -1,0 +1,246 @@
+"""The geometry of any chain from board poses (calibration/chain_geometry.py): deliberate errors of
+a simulated rig's chain (axis tips, zero offsets, a link length) recovered within three standard
+deviations on the default, a Bonn03-like, a Yale03-like and a CUReT-like chain, the aim through
+the calibrated chain within 0.05 deg, what the poses cannot separate named and held, and the
+parameterisation's three evaluations agreeing."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import btfrig
+from btfrig.calibration import chain_geometry as CG
+from btfrig.calibration import geometry as G
+from btfrig.rig.chain import Chain, sph
+from btfrig.rig.chain_geometry import ChainGeometry, chain_parameters, perturbed_chain
+
+DATA = Path(__file__).resolve().parents[1] / "data" / "rigs"
+RIGS = {
+    "default": btfrig.config_path("sim-rig.toml"),
+    "bonn03": btfrig.config_path("bonn03-rig.toml"),
+    "yale03": btfrig.config_path("yale03-rig.toml"),
+    "curet": DATA / "curet-like-rig.toml",
+}
+# the simulated rig's truth: axis tips of 0.3-1 deg, zero offsets of ~0.5 deg, one link 1 mm off
+TRUTH = {
+    "default": {"camera.zero": 5.0, "turntable.zero": 0.5, "turntable.tip_x_deg": 0.6, "camera.tip_z_deg": 0.3,
+                "camera:camera.z_mm": 1.0},
+    "bonn03": {"camera.zero": 8.0, "tilt.zero": 0.5, "tilt.tip_z_deg": 0.7, "spin.tip_x_deg": 0.4,
+               "yaw.zero": -0.5, "spin.z_mm": 1.0},
+    "yale03": {"tilt.zero": 0.5, "tilt.tip_z_deg": 0.8, "pan.tip_y_deg": -0.4, "pan.zero": 0.5, "pan.z_mm": 1.0},
+    "curet": {"base.zero": 0.5, "shoulder.zero": -0.5, "elbow.tip_x_deg": 0.5, "wrist.zero": 0.5,
+              "wrist.tip_z_deg": 1.0, "roll.tip_x_deg": 0.3, "camera_arm.zero": 0.5, "elbow.z_mm": 1.0},
+}
+# a ChArUco pose fit at a few hundred mm: 0.002 deg, 0.01 mm across, 0.1 mm in depth
+SD = np.r_[[3e-5] * 3, 0.01, 0.01, 0.1]
+
+
+def _cfg(name):
+    return btfrig.load_rig(RIGS[name])
+
+
+def _rows(chain: Chain, n: int, seed: int) -> np.ndarray:
+    """Joint rows in the joints' ranges at which the camera sees the board (view elevation below
+    the rig's limit): rejection sampling on the nominal chain. A robot's joints stay near home and
+    its base follows the camera (CUReT: the sample faces the camera)."""
+    rng = np.random.default_rng(seed)
+    cam = CG.camera_index(chain)
+    limit = chain.limits.max_view_theta_deg
+    out = np.zeros((0, len(chain.joints)))
+    while len(out) < n:
+        q = np.stack([rng.uniform(max(j.min, -180.0), min(j.max, 180.0), 400) for j in chain.joints], axis=1)
+        if chain.name.startswith("curet"):
+            i = chain.index
+            q[:, i["camera_arm"]] = rng.choice(chain.joints[i["camera_arm"]].settings, 400)
+            q[:, i["base"]] = q[:, i["camera_arm"]] + rng.normal(0.0, 15.0, 400)
+            q[:, i["shoulder"]], q[:, i["elbow"]] = rng.normal(0.0, 5.0, (2, 400))
+            q[:, i["wrist"]] = rng.uniform(15.0, 75.0, 400)
+        v = CG.view_directions(chain, q, cam)
+        out = np.concatenate([out, q[np.degrees(np.arccos(np.clip(v[:, 2], -1, 1))) < limit]])
+    return out[:n]
+
+
+def _views(truth: Chain, Q: np.ndarray, seed: int, cov: bool = True) -> list:
+    rng = np.random.default_rng(seed)
+    R, t = CG.board_poses(truth, Q, CG.camera_index(truth))
+    out = []
+    for i in range(len(Q)):
+        rt = np.r_[G._rotvec(R[i]), t[i]] + rng.normal(0.0, SD)
+        joints = {n: float(q) for n, q in zip(truth.names, Q[i])}
+        out.append(G.ViewPose(f"v{i}", joints, rt, np.diag(SD ** 2) if cov else None))
+    return out
+
+
+@pytest.mark.parametrize("rig", sorted(RIGS))
+def test_the_batched_model_the_perturbed_chain_and_the_applied_spec_agree(rig):
+    cfg = _cfg(rig)
+    chain = Chain(cfg.chain)
+    params = chain_parameters(chain)
+    rng = np.random.default_rng(3)
+    values = {p.name: float(rng.normal(0.0, 0.7)) for p in params}
+    Q = _rows(chain, 6, 1)
+    cam = CG.camera_index(chain)
+    R1, t1 = CG.board_poses(perturbed_chain(chain, values), Q, cam)
+    R2, t2 = CG.board_poses(Chain(ChainGeometry(values).apply(cfg.chain)), Q, cam)
+    P = np.repeat(np.array([[values[p.name] for p in params]]), len(Q), axis=0)
+    R3, t3 = CG._BatchModel(chain, params, cam).board_poses(P, Q)
+    R0, t0 = CG.board_poses(chain, Q, cam)
+    assert np.abs(R1 - R0).max() > 1e-3                       # the corrections move the poses
+    for R, t in ((R2, t2), (R3, t3)):
+        assert np.abs(R - R1).max() < 1e-12 and np.abs(t - t1).max() < 1e-9
+
+
+@pytest.mark.parametrize("rig", sorted(RIGS))
+def test_deliberate_errors_are_recovered_within_three_sd_and_the_aim_within_0_05_deg(rig):
+    cfg = _cfg(rig)
+    nominal = Chain(cfg.chain)
+    truth = perturbed_chain(nominal, TRUTH[rig])
+    Q = _rows(nominal, 40, 0)
+    views = _views(truth, Q, seed=1)
+    sol = CG.solve_chain_geometry(cfg, views)
+    # every injected error is fitted (none of them held) ...
+    assert not set(TRUTH[rig]) & set(sol.held), {n: sol.held[n] for n in set(TRUTH[rig]) & set(sol.held)}
+    # ... and every fitted parameter is within three of its standard deviations of the truth
+    for name, sd in sol.stdev.items():
+        err = sol.values[name] - TRUTH[rig].get(name, 0.0)
+        assert np.isfinite(sd) and sd > 0 and abs(err) < 3.0 * sd, (name, err, sd)
+    # the conditioning is stated: the fitted set's singular values and their ratio
+    assert len(sol.singular_values) == len(sol.stdev) and sol.condition < CG.DEGENERATE_CONDITION
+    assert sol.condition == pytest.approx(sol.singular_values[0] / sol.singular_values[-1])
+    # the aim: views of fresh joint rows through the calibrated chain against the truth
+    held_out = _rows(nominal, 200, 7)
+    cal = perturbed_chain(nominal, sol.values)
+    before = CG.aim_error_deg(truth, nominal, held_out)
+    after = CG.aim_error_deg(truth, cal, held_out)
+    assert before.max() > 0.3
+    assert after.max() <= 0.05, after.max()
+    # residuals per joint: every moving joint's before above after, after at the noise
+    for j, b in sol.per_joint_before.items():
+        assert sol.per_joint_after[j] < b
+        assert sol.per_joint_after[j] < 0.01, (j, sol.per_joint_after[j])
+    # the poses' own view directions: after the fit as far from the model as their noise puts them
+    noise = CG.angle_deg(np.stack([G.view_direction(v.rt) for v in views]), CG.view_directions(truth, Q, 0))
+    assert sol.view_after["rms"] < 1.2 * np.sqrt(np.mean(noise ** 2)) and sol.view_before["rms"] > 0.3
+
+
+def test_without_pose_covariances_the_scatter_weights_the_solve():
+    cfg = _cfg("yale03")
+    nominal = Chain(cfg.chain)
+    truth = perturbed_chain(nominal, TRUTH["yale03"])
+    sol = CG.solve_chain_geometry(cfg, _views(truth, _rows(nominal, 40, 0), seed=2, cov=False))
+    for name in TRUTH["yale03"]:
+        err = sol.values[name] - TRUTH["yale03"][name]
+        assert abs(err) < 3.0 * sol.stdev[name], (name, err, sol.stdev[name])
+    assert any("no pose covariances" in n for n in sol.notes)
+
+
+@pytest.mark.parametrize("rig", ["default", "bonn03"])
+def test_the_calibrated_chain_aims_the_rig(rig):
+    """Kinematics through the solved ChainGeometry (what the planner and the executor use): the
+    inverse's joints, put through the true chain, look where they were asked to."""
+    from btfrig.core.directions import Direction
+    from btfrig.rig.kinematics import Kinematics
+
+    cfg = _cfg(rig)
+    nominal = Chain(cfg.chain)
+    truth = perturbed_chain(nominal, TRUTH[rig])
+    sol = CG.solve_chain_geometry(cfg, _views(truth, _rows(nominal, 40, 0), seed=1))
+    kin_cal, kin_nom = Kinematics(cfg, sol.geometry), Kinematics(cfg)
+    errs = {"nominal": [], "calibrated": []}
+    for theta, phi in ((10.0, 30.0), (30.0, 200.0), (45.0, 90.0), (60.0, 300.0)):
+        view = Direction(theta, phi)
+        light = Direction(40.0, (phi + 150.0) % 360.0)
+        for key, kin in (("nominal", kin_nom), ("calibrated", kin_cal)):
+            pose = kin.inverse(view, light)
+            q = np.array([[pose.joints[n] for n in nominal.names]])
+            true_view = CG.view_directions(truth, q, CG.camera_index(truth))[0]
+            errs[key].append(float(np.degrees(np.arccos(np.clip(true_view @ sph(theta, phi), -1, 1)))))
+    assert max(errs["calibrated"]) <= 0.05, errs
+    assert max(errs["nominal"]) > 0.3, errs
+
+
+def test_poses_that_cannot_separate_two_parameters_name_and_hold_them():
+    """A Yale03 pan stage at one angle for every capture: its zero and the sample's rotation on it
+    move every pose alike. One is held at nominal, named with the other; the rest is fitted, finite."""
+    cfg = _cfg("yale03")
+    nominal = Chain(cfg.chain)
+    Q = _rows(nominal, 40, 0)
+    Q[:, nominal.index["pan"]] = 30.0
+    truth = perturbed_chain(nominal, {"tilt.zero": 0.5, "tilt.tip_z_deg": 0.8})
+    sol = CG.solve_chain_geometry(cfg, _views(truth, Q, seed=1))
+    pair = {"pan.zero", "sample.rz_deg"}
+    held = pair & set(sol.held)
+    assert len(held) == 1, sol.held
+    (name,) = held
+    (other,) = pair - held
+    assert "not separable from" in sol.held[name] and other in sol.held[name]
+    assert sol.values[name] == 0.0 and name not in sol.stdev
+    assert all(np.isfinite(v) for v in sol.values.values()) and all(np.isfinite(s) for s in sol.stdev.values())
+    for n in ("tilt.zero", "tilt.tip_z_deg"):
+        assert abs(sol.values[n] - {"tilt.zero": 0.5, "tilt.tip_z_deg": 0.8}[n]) < 3.0 * sol.stdev[n]
+    # the poses at that pan angle are aimed right
+    assert CG.aim_error_deg(truth, perturbed_chain(nominal, sol.values), Q).max() < 0.01
+
+
+def test_joints_that_move_only_lights_are_named_and_not_fitted():
+    cfg = _cfg("yale03")
+    nominal = Chain(cfg.chain)
+    sol = CG.solve_chain_geometry(cfg, _views(nominal, _rows(nominal, 12, 0), seed=1))
+    for j in ("arm_azimuth", "arm_elevation"):
+        assert "moves no camera" in sol.held[j]
+        assert not any(k.startswith(j + ".") for k in sol.values)
+
+
+def test_a_rig_outside_the_search_range_is_an_error_naming_the_parameter():
+    cfg = _cfg("bonn03")
+    nominal = Chain(cfg.chain)
+    truth = perturbed_chain(nominal, {"tilt.zero": 25.0})
+    with pytest.raises(G.GeometryError, match="outside the search range"):
+        CG.solve_chain_geometry(cfg, _views(truth, _rows(nominal, 30, 0), seed=1))
+    with pytest.raises(G.GeometryError, match="at least 3"):
+        CG.solve_chain_geometry(cfg, _views(nominal, _rows(nominal, 2, 0), seed=1))
+
+
+def test_a_chain_geometry_part_reads_back_and_bad_values_are_refused(tmp_path):
+    from btfrig.calibrating.geometry import geometry_from_part
+    from btfrig.core.errors import BtfrigError, InputError
+
+    g = ChainGeometry({"tilt.zero": 0.5, "spin.tip_x_deg": -0.25})
+    back = geometry_from_part({"geometry": g.as_dict()})
+    assert back == g and not back.nominal
+    for bad in ({"kind": "chain", "values": {"tilt.zero": "x"}}, {"kind": "chain", "values": [1]},
+                {"kind": "chain", "values": {"tilt.zero": float("nan")}}, {"kind": "chain"}):
+        with pytest.raises(BtfrigError, match="geometry.json"):
+            geometry_from_part({"geometry": bad})
+    with pytest.raises(InputError, match="not parameters of chain"):
+        ChainGeometry({"nonesuch.zero": 1.0}).apply(_cfg("bonn03").chain)
+
+
+def test_a_scene_gives_any_chain_its_errors_by_parameter_name():
+    from pydantic import ValidationError
+
+    from btfrig.core.errors import InputError
+    from btfrig.sim.scene import RigErrors
+
+    cfg = _cfg("bonn03")
+    g = RigErrors(chain={"tilt.zero": 0.5}).geometry(cfg)
+    assert isinstance(g, ChainGeometry) and g.values == {"tilt.zero": 0.5}
+    with pytest.raises(InputError, match="nonesuch"):
+        RigErrors(chain={"nonesuch.zero": 0.5}).geometry(cfg)
+    with pytest.raises(ValidationError, match="not both"):
+        RigErrors(chain={"tilt.zero": 0.5}, turntable_zero_deg=1.0)
+
+
+def test_a_calibration_plan_that_varies_moves_every_joint():
+    from btfrig.calibration.capture import plan_poses, view_rings
+    from btfrig.rig.kinematics import Kinematics
+
+    kin = Kinematics(_cfg("bonn03"))
+    views = view_rings(elevations_deg=(20.0, 50.0), n_azimuth=4, max_elevation_deg=75.0)
+    first, varied = plan_poses(kin, views), plan_poses(kin, views, vary=True)
+    spread = {n: np.ptp([p.joints[n] for p in varied.poses]) for n in kin.nominal.names}
+    assert len({p.joints["tilt"] for p in first.poses}) == 1           # the first light's poses leave tilt still
+    assert all(s > 10.0 for s in spread.values()), spread
