@@ -277,12 +277,14 @@ class _Problem:
             out = raw * w
         return out.reshape(out.shape[:-2] + (-1,))
 
-    def fun(self, free_idx: list[int], w: np.ndarray):
-        """(residual function of the free parameters, its central-difference Jacobian)."""
+    def fun(self, free_idx: list[int], w: np.ndarray, base: np.ndarray | None = None):
+        """(residual function of the free parameters, its central-difference Jacobian); the other
+        parameters at ``base`` (default 0: nominal)."""
         n = len(self.names)
+        base = np.zeros(n) if base is None else base
 
         def full(x):
-            P = np.zeros(n)
+            P = base.copy()
             P[free_idx] = x
             return P
 
@@ -362,6 +364,30 @@ def _view_errors(chain: Chain, views: list[ViewPose], Q: np.ndarray, camera: int
     return {"rms": float(np.sqrt(np.mean(err ** 2))), "max": float(np.max(err))}
 
 
+#: A camera further from the board than the config says by more than this starts the solve there.
+DISTANCE_SEED_MM = 5.0
+
+
+def _distance_seed(prob: "_Problem", names: list[str], notes: list[str]) -> np.ndarray:
+    """The parameters the solve starts from: nominal, but with the camera moved along its optical
+    axis by the median difference between the board's distance in the poses and in the nominal
+    chain when that exceeds :data:`DISTANCE_SEED_MM` (a config's camera leaf is often only roughly
+    where the lens's centre is; the search range is then about the seed)."""
+    base = np.zeros(len(names))
+    ch = prob.chain
+    cam = ch.cameras[prob.camera]
+    _, t = board_poses(ch, prob.Q, prob.camera)
+    d = float(np.median(np.linalg.norm(t, axis=1) - np.linalg.norm(prob.t, axis=1)))
+    keys = [f"{CAMERA_PREFIX}{cam.name}.{a}" for a in ("x_mm", "y_mm", "z_mm")]
+    if abs(d) > DISTANCE_SEED_MM and all(k in names for k in keys):
+        shift = cam.R[:, 2] * d                    # toward the board along the optical axis (parent frame)
+        for k, v in zip(keys, shift):
+            base[names.index(k)] = float(v)
+        notes.append(f"the board stands {d:+.1f} mm nearer the camera (median) than the config's camera leaf "
+                     f"{cam.name!r} says: the solve starts with the camera moved that far along its optical axis")
+    return base
+
+
 def solve_chain_geometry(spec, views: list[ViewPose], camera: str | None = None) -> ChainSolution:
     """The chain's geometry from the board's poses (module docstring).
 
@@ -406,24 +432,26 @@ def solve_chain_geometry(spec, views: list[ViewPose], camera: str | None = None)
     half = np.array([_half_range(chain, params[n]) for n in names])
     step = 1e-4 * np.maximum(half / 5.0, 1e-3)
     w = A_PRIORI.copy()
+    notes = []
+    raw0 = prob.raw({})
+    base = _distance_seed(prob, names, notes)
 
     # which parameters these poses separate: the column-scaled Jacobian at the nominal chain
     all_idx = list(range(len(names)))
-    J0 = prob.fun(all_idx, w)[1](np.zeros(len(names)), step)
+    J0 = prob.fun(all_idx, w, base)[1](base.copy(), step)
     free = _separable(J0, names, params, len(views), held)
     if not free:
         raise GeometryError(f"chain {chain.name!r}: these {len(views)} board poses determine none of its geometry")
     idx = [names.index(n) for n in free]
-    lo, hi = -half[idx], half[idx]
-    x = np.zeros(len(free))
-    raw0 = prob.raw({})
+    lo, hi = base[idx] - half[idx], base[idx] + half[idx]
+    x = base[idx].copy()
     for _ in range(1 if prob.W is not None else 2):
-        f, jac = prob.fun(idx, w)
+        f, jac = prob.fun(idx, w, base)
         sol = least_squares(f, x, jac=lambda x_: jac(x_, step[idx]), bounds=(lo, hi), x_scale=hi - lo,
                             method="trf", xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=100)
         x = sol.x
-        w = _weights(prob.raw(dict(zip(free, x))), len(free))
-    values = {n: 0.0 for n in names}
+        w = _weights(prob.raw({**dict(zip(names, base)), **dict(zip(free, x))}), len(free))
+    values = {n: float(b) for n, b in zip(names, base)}
     values.update(zip(free, (float(v) for v in x)))
     raw1 = prob.raw(values)
     rms = _rms(raw1)
@@ -436,7 +464,7 @@ def solve_chain_geometry(spec, views: list[ViewPose], camera: str | None = None)
                             f"after the fit the board poses are off by {rms['rotation_deg']:.3f} deg / "
                             f"{rms['lateral_mm']:.3f} mm lateral / {rms['depth_mm']:.3f} mm depth RMS. Check the rig "
                             "config's joints (axes, zeros, origins) against the rig")
-    fun, jac = prob.fun(idx, w)
+    fun, jac = prob.fun(idx, w, base)
     J = jac(x, step[idx])
     norms = np.linalg.norm(J, axis=0)
     Js = J / norms
@@ -447,7 +475,6 @@ def solve_chain_geometry(spec, views: list[ViewPose], camera: str | None = None)
                             f"(condition {cond:.3g}); the board poses do not determine {free[int(np.argmax(np.abs(Vt[-1])))]}")
     cov_s = (Vt.T / sv ** 2) @ Vt                    # (Js^T Js)^-1
     cov = cov_s / np.outer(norms, norms)
-    notes = []
     r = fun(x)
     dof = max(len(r) - len(free), 1)
     chi2 = float(r @ r) / dof

@@ -23,6 +23,7 @@ RIGS = {
     "bonn03": btfrig.config_path("bonn03-rig.toml"),
     "yale03": btfrig.config_path("yale03-rig.toml"),
     "curet": DATA / "curet-like-rig.toml",
+    "curet99": btfrig.config_path("seed/curet99-rig.toml"),
 }
 # the simulated rig's truth: axis tips of 0.3-1 deg, zero offsets of ~0.5 deg, one link 1 mm off
 TRUTH = {
@@ -33,6 +34,8 @@ TRUTH = {
     "yale03": {"tilt.zero": 0.5, "tilt.tip_z_deg": 0.8, "pan.tip_y_deg": -0.4, "pan.zero": 0.5, "pan.z_mm": 1.0},
     "curet": {"base.zero": 0.5, "shoulder.zero": -0.5, "elbow.tip_x_deg": 0.5, "wrist.zero": 0.5,
               "wrist.tip_z_deg": 1.0, "roll.tip_x_deg": 0.3, "camera_arm.zero": 0.5, "elbow.z_mm": 1.0},
+    "curet99": {"camera.zero": 0.5, "tilt.zero": -0.5, "tilt.tip_z_deg": 0.6, "spin.tip_y_deg": 0.4, "yaw.zero": 0.5,
+                "spin.z_mm": 1.0},
 }
 # a ChArUco pose fit at a few hundred mm: 0.002 deg, 0.01 mm across, 0.1 mm in depth
 SD = np.r_[[3e-5] * 3, 0.01, 0.01, 0.1]
@@ -51,8 +54,9 @@ def _rows(chain: Chain, n: int, seed: int) -> np.ndarray:
     limit = chain.limits.max_view_theta_deg
     out = np.zeros((0, len(chain.joints)))
     while len(out) < n:
-        q = np.stack([rng.uniform(max(j.min, -180.0), min(j.max, 180.0), 400) for j in chain.joints], axis=1)
-        if chain.name.startswith("curet"):
+        q = np.stack([rng.choice(j.settings, 400) if j.settings else rng.uniform(max(j.min, -180.0), min(j.max, 180.0), 400)
+                      for j in chain.joints], axis=1)
+        if chain.name.startswith("curet-like"):
             i = chain.index
             q[:, i["camera_arm"]] = rng.choice(chain.joints[i["camera_arm"]].settings, 400)
             q[:, i["base"]] = q[:, i["camera_arm"]] + rng.normal(0.0, 15.0, 400)
@@ -124,6 +128,21 @@ def test_deliberate_errors_are_recovered_within_three_sd_and_the_aim_within_0_05
     # the poses' own view directions: after the fit as far from the model as their noise puts them
     noise = CG.angle_deg(np.stack([G.view_direction(v.rt) for v in views]), CG.view_directions(truth, Q, 0))
     assert sol.view_after["rms"] < 1.2 * np.sqrt(np.mean(noise ** 2)) and sol.view_before["rms"] > 0.3
+
+
+def test_a_camera_much_nearer_than_its_config_says_starts_the_solve_there():
+    """The board 300 mm nearer than the rig config's camera leaf (a simulated scene's camera
+    distance): the solve starts from the median distance and still recovers the errors."""
+    cfg = _cfg("bonn03")
+    nominal = Chain(cfg.chain)
+    truth_values = {**TRUTH["bonn03"], "camera:camera.z_mm": 300.0}
+    truth = perturbed_chain(nominal, truth_values)
+    sol = CG.solve_chain_geometry(cfg, _views(truth, _rows(nominal, 40, 0), seed=1))
+    assert any("nearer the camera" in n for n in sol.notes)
+    assert abs(sol.values["camera:camera.z_mm"] - 300.0) < 3.0 * sol.stdev["camera:camera.z_mm"]
+    for name in TRUTH["bonn03"]:
+        assert abs(sol.values[name] - TRUTH["bonn03"][name]) < 3.0 * sol.stdev[name], name
+    assert CG.aim_error_deg(truth, perturbed_chain(nominal, sol.values), _rows(nominal, 100, 9)).max() <= 0.05
 
 
 def test_without_pose_covariances_the_scatter_weights_the_solve():
