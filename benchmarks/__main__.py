@@ -53,6 +53,7 @@ BENCHMARKS = {
     "btfzarr": "benchmarks.bench_btfzarr",
     "demo": "benchmarks.bench_demo",
     "camera": "benchmarks.bench_camera",
+    "systems": "benchmarks.bench_systems",
 }
 
 #: the benchmarks with a speed target (``--quick``; each knows the size "quick")

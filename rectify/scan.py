@@ -74,6 +74,11 @@ class RectifyError(InputError):
     """A scan that cannot be rectified (no camera model, nothing captured, an unreadable image)."""
 
 
+#: From this view elevation on, a state that finds no pose says the view is grazing: the board's
+#: tags foreshortened by cos(theta) (0.17 at 80 deg, 0 at 90: edge-on) are not detected.
+GRAZING_DEG = 80.0
+
+
 @dataclass(frozen=True)
 class RectifyOptions:
     """How images are registered and resampled (defaults: the accurate path)."""
@@ -109,6 +114,8 @@ class StateTask:
     # the radiometric calibration (btfrig.calibration.radiometry.ImageRadiometry): flat field
     # before the warp, each image's LED scale after it; None leaves the HDR units
     radiometry: object | None = None
+    # the state's nominal view elevation (the schedule's), for the reason of a state seen grazing
+    view_theta_deg: float | None = None
 
     @property
     def signature(self) -> str:
@@ -248,6 +255,10 @@ def process_state(task: StateTask) -> StateResult:
            if img in dets else ImageResult(img) for img in st.images}
     if sf.pose is None and not sf.own:
         res.reason = sf.reason or "no pose"
+        if task.view_theta_deg is not None and task.view_theta_deg >= GRAZING_DEG:
+            res.reason += (f"; the view is at theta {task.view_theta_deg:g} deg (grazing, >= {GRAZING_DEG:g}): "
+                           "the board around the sample is seen too obliquely for its tags to be found, so this "
+                           "view cannot be registered and its images stay unmeasured")
         res.per_image = list(per.values())
         res.seconds = time.perf_counter() - t0
         return res
@@ -581,7 +592,7 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
         for st in states:
             task = StateTask(st, {p: str(folder.hdr_path(*p)) for p in st.images}, {p: sha[p] for p in st.images},
                              cam_d, board.model_dump(mode="json"), tuple(sample_size_mm), resolution_px, dtype,
-                             str(tmp), opt, radiometry)
+                             str(tmp), opt, radiometry, float(view_dirs[st.view_index][0]))
             sig = task.signature
             if sig in prev_reg and all(prev_done.get(f"{v},{l}") == sig for v, l in st.images):
                 reused.append(_result_from_dict(prev_reg[sig], st.index))

@@ -6,7 +6,7 @@ import argparse
 from contextlib import contextmanager
 from pathlib import Path
 
-from btfrig.cli.args import bounded_int
+from btfrig.cli.args import bounded_int, positive_float
 import btfrig.runtime as runtime
 from btfrig import demo
 from btfrig import processing
@@ -87,6 +87,11 @@ def cmd_plan(args) -> int:
     from btfrig.job import load_job
 
     job = load_job(args.job)
+    for flag, out in (("--reach", args.reach), ("--chain-figure", args.chain_figure)):
+        if out and not Path(out).parent.is_dir():
+            from btfrig.core.errors import InputError
+
+            raise InputError(f"{flag} {out}: the folder {Path(out).parent} does not exist")
     calibration = None
     calib = Path(args.calib) if args.calib else job.calibration_path
     if calib is not None:
@@ -95,6 +100,19 @@ def cmd_plan(args) -> int:
         calibration = CalibrationSource.for_job(job, calib)        # (another rig's calibration is refused)
     plan = scanning.plan_job(job, args.plan_budget, calibration)
     d = plan.summary()
+    if args.reach:
+        from btfrig.scanning.reach import reach_map, write_reach_figure
+
+        vstep, lstep = args.reach_grid
+        m = reach_map(job.rig, view_step_deg=vstep, light_step_deg=lstep)
+        write_reach_figure(Path(args.reach), m)
+        d["reach"] = {**m.summary(), "figure": str(args.reach)}
+    if args.chain_figure:
+        from btfrig.scanning.chainfigure import write_chain_figure
+
+        first = plan.order[0].joints if plan.order and isinstance(plan.order[0].joints, dict) else None
+        write_chain_figure(Path(args.chain_figure), job.rig, joints=first)
+        d["chain_figure"] = str(args.chain_figure)
     if args.json:
         if args.steps:
             d["order"] = [{"step": p.step.index, "view_index": p.step.view_index, "light_index": p.step.light_index,
@@ -157,6 +175,15 @@ def cmd_plan(args) -> int:
             print(f"  step {u['step']}: view {u['view']}, light {u['light']}: {u['reason']}")
         if len(d["unreachable"]) > 20:
             print(f"  ... and {len(d['unreachable']) - 20} more (--json lists all)")
+    if args.reach:
+        r = d["reach"]
+        why = ", ".join(f"{k} {v}" for k, v in r["by_reason"].items() if k != "reachable")
+        print(f"reachability map: {r['reachable']} of {r['pairs']} view x light pairs reachable "
+              f"({100 * r['reachable_fraction']:.1f} %; views reached up to theta "
+              f"{r['max_view_theta_reached_deg']}, lights up to {r['max_light_theta_reached_deg']} deg); "
+              f"{why or 'none unreachable'}; written to {r['figure']}")
+    if args.chain_figure:
+        print(f"chain figure written to {args.chain_figure}")
     return EXIT_OK
 
 
@@ -684,6 +711,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--plan-budget", type=float, metavar="S",
                    help="seconds of ordering work (default: the job's executor.plan_budget_s); "
                         "deterministic for a given budget and executor.plan_seed")
+    p.add_argument("--reach", metavar="PNG", help="also write the rig's reachability map over the view x light "
+                                                  "hemisphere (reachable pairs, the reason of the others) to PNG; "
+                                                  "with --json its numbers under 'reach' (default: no map)")
+    p.add_argument("--chain-figure", metavar="PNG", help="also draw the rig's kinematic chain (joints, links, "
+                                                         "cameras, lights) at the first planned step to PNG "
+                                                         "(default: no figure)")
+    p.add_argument("--reach-grid", nargs=2, type=positive_float(90.0), default=(15.0, 5.0), metavar=("VIEW", "LIGHT"),
+                   help="theta steps of the map's view and light grids in degrees (default 15 5; phi every "
+                        "30 and 10 deg)")
     p.set_defaults(handler=cmd_plan)
 
     p = sub.add_parser("scan", help="run (or resume) a scan")

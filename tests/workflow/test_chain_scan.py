@@ -95,3 +95,29 @@ def test_the_light_stage_scans_a_subset(tmp_path):
     sched = schedule_doc("light-stage-subset", {"kind": "list", "directions": [[0.0, 0.0], [30.0, 120.0]]},
                          {"kind": "list", "directions": [[22.5, 5.0], [45.0, 185.0]]}, resolution_px=8)
     _scan_and_compare(tmp_path, SEED / "light-stage-rig.toml", sched, 4)
+
+
+def test_kuleth05_at_theta_90_is_scanned_and_its_registration_says_it_cannot(tmp_path):
+    # KULETH05 reaches theta 90 (the tilt arm edge-on): the schedule takes it, the rig scans it,
+    # and rectification says the view cannot be registered (the board's tags are edge-on) instead
+    # of writing a guess; the other view is rectified and matches the truth
+    sched = schedule_doc("kuleth-90", {"kind": "list", "directions": [[90.0, 0.0], [41.5385, 0.0]]},
+                         {"kind": "list", "directions": [[27.6923, 90.0], [55.3846, 165.0]]}, resolution_px=8)
+    job = load_job(sim_job(tmp_path, rig=ROOT / "configs" / "seed" / "kuleth05-rig.toml", schedule=sched,
+                           scene=SMALL_SCENE))
+    folder = create_scan_from_job(tmp_path / "scan", job, oracle=True)
+    assert scan(folder, progress=False).steps_captured == 4
+    recs = folder.read_journal().records.values()
+    assert sorted({round(r.view_actual[0], 3) for r in recs}) == [41.538, 90.0]
+    rect = processing.rectify(folder, progress=False, workers=1)
+    failed = rect.failed
+    assert [f.view_index for f in failed] == [0]
+    assert "theta 90 deg (grazing" in failed[0].reason and "cannot be registered" in failed[0].reason
+    scanning.write_sim_truth(folder)
+    meas = open_btf(folder.btf_path, allow_sparse=True)
+    truth = open_btf(folder.root / "truth" / "btf.zarr", allow_sparse=True)
+    assert not np.isfinite(meas.btf[0]).any() and not meas.valid[0].any()       # nothing written for it
+    inner = (slice(1, -1), slice(1, -1))
+    m, t = meas.btf[1][(slice(None),) + inner], truth.btf[1][(slice(None),) + inner]
+    assert meas.valid[1][(slice(None),) + inner].all()
+    assert mae_lab(t, m) < 3.0
