@@ -49,6 +49,7 @@ BENCHMARKS = {
     "scale": "benchmarks.bench_scale",
     "planner": "benchmarks.bench_planner",
     "calibration": "benchmarks.bench_calibration",
+    "chain_geometry": "benchmarks.bench_chain_geometry",
     "rectify": "benchmarks.bench_rectify",
     "btfzarr": "benchmarks.bench_btfzarr",
     "demo": "benchmarks.bench_demo",

@@ -43,6 +43,7 @@ its axis; RMS over the captures, with the nominal chain (before) and the calibra
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, field
 
@@ -118,10 +119,13 @@ class ChainSolution:
     n_views: int
     units: dict[str, str] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
+    stdev_fit: dict[str, float] | None = None      # the pose fits' noise: the fit part of stdev
+    stdev_camera: dict[str, float] | None = None   # the calibrated camera's error (common to every pose)
 
     def as_dict(self) -> dict:
         return {"kind": "chain", "geometry": self.geometry.as_dict(), "values": self.values, "stdev": self.stdev,
-                "units": self.units, "not_fitted": self.held, "singular_values": self.singular_values,
+                "stdev_fit": self.stdev_fit, "stdev_camera": self.stdev_camera, "units": self.units,
+                "not_fitted": self.held, "singular_values": self.singular_values,
                 "condition": self.condition,
                 "correlated": [{"a": a, "b": b, "correlation": c} for a, b, c in self.correlated],
                 "residual_per_joint": {"before": self.per_joint_before, "after": self.per_joint_after},
@@ -322,7 +326,7 @@ def _separable(J: np.ndarray, names: list[str], params: dict[str, ChainParam], n
             break
         null = Vt[-1]
         big = float(np.max(np.abs(null)))
-        cands = [free[k] for k in range(len(free)) if abs(null[k]) > 0.3 * big]
+        cands = [free[k] for k in range(len(free)) if abs(null[k]) > 0.1 * big]
         drop = max(cands, key=lambda n: (_priority(params[n]), abs(null[free.index(n)])))
         partners = [free[k] for k in np.argsort(-np.abs(null)) if free[k] != drop and abs(null[k]) > 0.1 * big]
         held[drop] = (f"not separable from {', '.join(partners) or 'nothing'} by these {n_views} board poses "
@@ -388,7 +392,8 @@ def _distance_seed(prob: "_Problem", names: list[str], notes: list[str]) -> np.n
     return base
 
 
-def solve_chain_geometry(spec, views: list[ViewPose], camera: str | None = None) -> ChainSolution:
+def solve_chain_geometry(spec, views: list[ViewPose], camera: str | None = None,
+                         camera_model=None) -> ChainSolution:
     """The chain's geometry from the board's poses (module docstring).
 
     Parameters
@@ -400,6 +405,13 @@ def solve_chain_geometry(spec, views: list[ViewPose], camera: str | None = None)
         each capture.
     camera : str, optional
         The camera leaf the board was photographed with (default the chain's first camera).
+    camera_model : CameraModel, optional
+        The calibrated camera the poses were fitted through (with its optimisation inputs, and
+        each view's ``points`` and ``px``): its own error, common to every pose, is then
+        propagated through the poses and the solve
+        (:func:`btfrig.calibration.geometry._camera_covariance`) and added to the standard
+        deviations (``stdev_fit`` and ``stdev_camera`` the parts); without it they are the fit's
+        alone (the camera taken as exact).
 
     Returns
     -------
@@ -485,6 +497,22 @@ def solve_chain_geometry(spec, views: list[ViewPose], camera: str | None = None)
     else:
         notes.append("no pose covariances: residuals weighted per group (rotation, lateral, depth) by a first fit's "
                      "scatter")
+    sd_fit = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    sd_cam = None
+    if camera_model is not None:
+        from btfrig.calibration.geometry import _camera_covariance
+
+        def refit(rts: np.ndarray) -> np.ndarray:
+            moved = copy.copy(prob)
+            moved.R, moved.t = np.stack([_rot(r[:3]) for r in rts]), rts[:, 3:].copy()
+            f2, j2 = moved.fun(idx, w, base)
+            return least_squares(f2, x, jac=lambda x_: j2(x_, step[idx]), bounds=(lo, hi), x_scale=hi - lo,
+                                 method="trf", xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=50).x
+
+        cov_cam, note = _camera_covariance(camera_model, views, refit)
+        notes.append(note)
+        cov = cov + cov_cam
+        sd_cam = np.sqrt(np.clip(np.diag(cov_cam), 0.0, None))
     sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     if not np.all(np.isfinite(sd)) or not np.all(np.isfinite(x)):
         raise GeometryError(f"chain {chain.name!r}: the solve gave a value or a standard deviation that is not finite")
@@ -499,7 +527,9 @@ def solve_chain_geometry(spec, views: list[ViewPose], camera: str | None = None)
                          {n: float(s) for n, s in zip(free, sd)}, held, [float(s) for s in sv], cond, correlated,
                          _per_joint(chain, prob.Q, cam, raw0), _per_joint(cal, prob.Q, cam, raw1), _rms(raw0), rms,
                          _view_errors(chain, views, prob.Q, cam), _view_errors(cal, views, prob.Q, cam), len(views),
-                         {n: params[n].unit for n in names}, notes)
+                         {n: params[n].unit for n in names}, notes,
+                         {n: float(v) for n, v in zip(free, sd_fit)},
+                         None if sd_cam is None else {n: float(v) for n, v in zip(free, sd_cam)})
 
 
 __all__ = ["ChainSolution", "solve_chain_geometry", "aim_error_deg", "board_poses", "view_directions", "joint_rows",

@@ -236,8 +236,9 @@ def _calibrate_chain_geometry(job, folder: Path, views, left_out) -> dict:
     if not chain_geometry_applies(job.rig):
         raise CalibrationError(f"rig {job.rig.name!r}: a camera array has no single camera whose board poses give the "
                                "chain's geometry")
+    camera = load_camera(folder)
     t0 = time.perf_counter()
-    sol = solve_chain_geometry(job.rig, views)
+    sol = solve_chain_geometry(job.rig, views, camera_model=camera if camera.has_uncertainty else None)
     solve_s = time.perf_counter() - t0
     doc = sol.as_dict()
     doc.update(source="the ChArUco board's poses in the camera calibration's images (camera-plan.json, "
@@ -247,5 +248,6 @@ def _calibrate_chain_geometry(job, folder: Path, views, left_out) -> dict:
     return {"file": GEOMETRY_FILE, "kind": "chain", "views": len(views),
             "view_error_before_deg": round(sol.view_before["rms"], 4),
             "view_error_after_deg": round(sol.view_after["rms"], 4),
-            "stdev": sol.stdev, "condition": sol.condition, "solve_s": round(solve_s, 3),
+            "stdev": sol.stdev, "stdev_fit": sol.stdev_fit, "stdev_camera": sol.stdev_camera,
+            "condition": sol.condition, "solve_s": round(solve_s, 3),
             "not_fitted": sorted(sol.held)}

@@ -203,7 +203,7 @@ def register(subparsers) -> None:
     c.set_defaults(handler=cmd_camera, on_interrupt="interrupted; the rig was made safe; the frames captured so far are "
                                                     "kept in OUT/raw/: the same command again resumes the capture")
 
-    g = sub.add_parser("geometry", help="rig geometry (camera rail, turntable axis, zero offsets) from the board "
+    g = sub.add_parser("geometry", help="rig geometry (every joint's zero and axis, the links the poses see; a camera rail's radius) from the board "
                        "poses of a camera calibration on the rig (btfrig calibrate camera JOB --out DIR)")
     g.add_argument("job", help="scan job TOML whose rig took the board images")
     g.add_argument("--out", required=True, help="the camera calibration's folder; geometry.json is written there")
