@@ -263,3 +263,63 @@ def test_a_calibration_plan_that_varies_moves_every_joint():
     spread = {n: np.ptp([p.joints[n] for p in varied.poses]) for n in kin.nominal.names}
     assert len({p.joints["tilt"] for p in first.poses}) == 1           # the first light's poses leave tilt still
     assert all(s > 10.0 for s in spread.values()), spread
+
+
+def test_the_planner_aims_through_a_chain_geometry():
+    """A Bonn03-like night's steps planned through the chain as built (a ChainGeometry of tips and
+    zeros): every step the nominal plan reaches is reached, and the planned joints put through the
+    calibrated chain look and light where the schedule asks, within the chain's tolerances; the
+    plan records the geometry it aimed through."""
+    from btfrig.acquisition.planner import CaptureTiming, plan_scan
+    from btfrig.acquisition.schedule import load_schedule
+    from btfrig.core.directions import angle_between
+    from btfrig.rig.kinematics import Kinematics
+
+    cfg = _cfg("bonn03")
+    g = ChainGeometry(TRUTH["bonn03"])
+    kin, nominal = Kinematics(cfg, g), Kinematics(cfg)
+    steps = load_schedule(btfrig.config_path("schedules/demo-9x9.toml")).steps()
+    plan = plan_scan(kin, steps, [0.01], CaptureTiming(), budget_s=0.2)
+    plan_nom = plan_scan(nominal, steps, [0.01], CaptureTiming(), budget_s=0.2)
+    assert len(plan.order) == len(plan_nom.order) > 0
+    rec = plan.summary()["kinematics"]
+    assert rec["model"] == "calibrated" and rec["geometry"] == g.as_dict()
+    lim = cfg.chain.limits
+    off = []
+    for p in plan.order:
+        led, el = kin.nearest_led(p.joints, p.step.light)
+        v, _ = kin.forward(p.joints, led)
+        assert angle_between(v.unit(), p.step.view.unit()) <= kin.view_tolerance_deg + 1e-6
+        assert el <= lim.light_tolerance_deg + kin.positioning_slack_deg + 1e-6
+        off.append(angle_between(nominal.forward(p.joints, led)[0].unit(), p.step.view.unit()))
+    assert max(off) > 0.3                # joints the nominal chain would not have chosen
+
+
+def test_a_chain_rigs_calibration_source_aims_and_rectifies_through_its_geometry():
+    """The calibration a scan of a Bonn03-like rig is made with (the oracle of a scene whose
+    rig_errors name the chain's parameters): the aim record is the calibrated one, the kinematics
+    carry the ChainGeometry, and a journal record's directions are recomputed through it at its
+    measured joints (what rectification does)."""
+    from btfrig.calibrating.source import CalibrationSource, aim_geometry, calibrated_directions
+    from btfrig.core.directions import Direction, angle_between
+    from btfrig.formats.scan import JournalRecord
+    from btfrig.rig.kinematics import Kinematics, Led
+    from btfrig.sim.scene import Scene
+
+    cfg = _cfg("bonn03")
+    scene = Scene.model_validate({"name": "s", "rig_errors": {"chain": TRUTH["bonn03"]}})
+    source = CalibrationSource.oracle(scene)
+    g, rec = aim_geometry(cfg, source)
+    assert isinstance(g, ChainGeometry) and g.values == TRUTH["bonn03"] and rec["source"].startswith("oracle")
+    kin = source.kinematics(cfg)
+    assert kin.geometry == g
+    joints = {"camera": 500.0, "tilt": 30.0, "spin": 40.0, "yaw": 10.0}
+    nominal = Kinematics(cfg)
+    v_nom, l_nom = nominal.forward(joints, Led(0, 0))
+    r = JournalRecord.model_construct(view_index=0, light_index=0, axes=joints, led=(0, 0),
+                                      view_actual=(v_nom.theta_deg, v_nom.phi_deg),
+                                      light_actual=(l_nom.theta_deg, l_nom.phi_deg))
+    fixed = calibrated_directions(kin)(r)
+    v_true, _ = Kinematics(cfg, ChainGeometry(TRUTH["bonn03"])).forward(joints, Led(0, 0))
+    assert angle_between(Direction(*fixed.view_actual).unit(), v_true.unit()) < 1e-9
+    assert angle_between(v_nom.unit(), v_true.unit()) > 0.3
