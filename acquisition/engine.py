@@ -65,17 +65,21 @@ import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import ExitStack, contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, ContextManager, Hashable, Iterable, Iterator, Protocol
 
 from btfrig.acquisition.control import RunControl
 from btfrig.core.errors import DeviceFault, Interrupted, NoSpace, OperatorNeeded, PausedTooLong
 from btfrig.core.io import TEMP_GLOB, is_no_space, no_space_error
-from btfrig.rig.operator import Prompt, Prompter, perform
+from btfrig.rig.errors import ManualSettingNeeded
+from btfrig.rig.operator import Confirmation, Prompt, Prompter, perform
 
 #: Errors that end a capture without a retry (each is resumable and says what to do).
 NOT_RETRIED = (OperatorNeeded, PausedTooLong)
+
+#: How many times one manual setting is asked again when the joint's reading disagrees.
+MANUAL_ATTEMPTS = 5
 
 
 class ScanInterrupted(Interrupted):
@@ -534,7 +538,7 @@ class _Run:
         self.log("continued", by=self.control.by, paused_s=round(waited, 3), rehomed=bool(lost))
         self.check_now = True
 
-    def ask(self, prompt: Prompt) -> None:
+    def ask(self, prompt: Prompt) -> Confirmation:
         """A prompt done by the rig itself, else confirmed by a person through the prompter."""
         self.settle()
         conf = perform(self.rig, prompt)
@@ -545,6 +549,33 @@ class _Run:
             conf = self.prompter(prompt, self.log)
         self.confirmed[prompt.slot] = prompt.key
         self.log("confirmed", key=prompt.key, how=conf.how, by=conf.by, **({"note": conf.note} if conf.note else {}))
+        return conf
+
+    def set_by_hand(self, need: ManualSettingNeeded) -> None:
+        """The manual settings a move needs (:mod:`btfrig.rig.manual`), each a prompt asked like
+        every other (the rig itself, else a person), with the lights off; a confirmation the
+        joint's reading disagrees with is asked again, saying what was read."""
+        self.rig.lights_off()
+        for prompt in need.prompts:
+            first = prompt
+            for _ in range(MANUAL_ATTEMPTS):
+                problem = self.rig.confirm_manual(prompt, self.ask(prompt))
+                if problem is None:
+                    break
+                self.log("manual_mismatch", key=prompt.key, joint=prompt.joint, value=prompt.value, problem=problem)
+                prompt = replace(first, detail=f"{first.detail}; asked again: {problem}")
+            else:
+                raise OperatorNeeded(f"{first.action}: confirmed {MANUAL_ATTEMPTS} times, and the joint's reading "
+                                     f"still disagrees ({problem}); nothing was captured at it")
+
+    def expose(self, step: PlanStep, pending: tuple, ctx: StepContext):
+        """The step's :meth:`StepCapture.expose`; a move that needs a manual setting nobody has
+        confirmed stops before anything moves, the setting is asked, and the step starts again."""
+        while True:
+            try:
+                return self.capture.expose(self.rig, step, pending, ctx)
+            except ManualSettingNeeded as need:
+                self.set_by_hand(need)
 
     def sentinel_due(self) -> bool:
         s = self.sentinel
@@ -577,6 +608,8 @@ class _Run:
                 return fn()
             except KeyboardInterrupt:
                 raise
+            except ManualSettingNeeded as need:
+                self.set_by_hand(need)
             except NOT_RETRIED:
                 raise
             except Exception as exc:  # noqa: BLE001 - a fault of the reference capture
@@ -588,7 +621,7 @@ class _Run:
         self.check_disk(step.frames_for(pending) + (inflight.step.frames_for(inflight.pending) if inflight else 0))
         ctx = StepContext(self.records, self.wait_camera)
         try:
-            front = self.capture.expose(self.rig, step, pending, ctx)
+            front = self.expose(step, pending, ctx)
             if worker is None:
                 recs = self.capture.finish(front, None)
         except (KeyboardInterrupt, OperatorNeeded):
@@ -634,7 +667,7 @@ class _Run:
             attempt = self.failed_try(step, pending, exc, attempt)
             try:
                 ctx = StepContext(self.records)
-                return self.capture.finish(self.capture.expose(self.rig, step, pending, ctx), None), attempt + 1
+                return self.capture.finish(self.expose(step, pending, ctx), None), attempt + 1
             except (KeyboardInterrupt, OperatorNeeded):
                 raise
             except Exception as e:  # noqa: BLE001 - the next try's failure

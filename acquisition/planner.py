@@ -310,6 +310,22 @@ def _moves(m, home, cfg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return m.split(prev, cfg)
 
 
+def _grouped_by_manual(m, seq: list, cfg: np.ndarray) -> list[tuple[list, np.ndarray]]:
+    """The steps of ``seq`` (configurations ``cfg``) regrouped so that the manual joints (a person
+    sets them: each change costs its ``manual_s``) visit each setting once: stable-sorted by the
+    manual joints' values, ascending and descending (the order within a setting is the tour's).
+    Empty for a rig without manual joints."""
+    idx = [i for i in range(len(m.names)) if m.manual[i]]
+    if not idx or len(seq) < 2:
+        return []
+    keys = np.round(cfg[:, idx], 6)
+    out = []
+    for sign in (1.0, -1.0):
+        order = np.lexsort((sign * keys).T[::-1])      # stable: the tour's order within a setting
+        out.append(([seq[k] for k in order], cfg[order]))
+    return out
+
+
 #: CPU seconds beyond ``budget_s`` a plan may take in all (kinematics, graph, bounds, estimate).
 PLAN_SLACK_S = 2.0
 #: CPU seconds kept for what follows the ordering's last check of its deadline (its last exact
@@ -375,6 +391,14 @@ def plan_scan(kin, steps: list[Step], bracket_s: list[float], timing: CaptureTim
     est, br = timeline(mot, st, timing, bracket_s)
     if naive_est < est:                         # never plan worse than the plain order
         seq, cfg, mot, st, est, br = nseq, ncfg, nm, ns, naive_est, naive_br
+    grouped = False
+    for cand in _grouped_by_manual(m, seq, cfg):
+        gm, gs = _moves(m, g.home, cand[1])
+        gest, gbr = timeline(gm, gs, timing, bracket_s)
+        if gest < est:                          # each manual setting visited once, when that is faster
+            (seq, cfg), mot, st, est, br, grouped = cand, gm, gs, gest, gbr, True
+    if m.manual.any():
+        stats = {**stats, "manual_grouped": grouped}
     serial, _ = timeline(mot, st, timing, bracket_s, overlap=False)
     ev, el = _verify(kin, steps, seq, cfg)
     phases["estimate"] = time.process_time() - t1

@@ -69,8 +69,11 @@ def device_rig(cfg, scene: "Scene | None", time_scale: float = 1.0, where: str =
         from btfrig.rig.motion import WallClock, WallMoveTimer
         from btfrig.rig.pylon import wire_trigger
 
-        # a simulated rig's manual joints are set by its simulated operator; a real one asks a person
+        # a simulated rig's manual joints: their emulated readings and the simulated operator, who
+        # sets them at once when the scene is attended, else when a person confirms the prompt
         operator = emulated.operator if emulated is not None and cfg.camera.backend == "sim" else None
+        if operator is not None:
+            operator.attended = scene.attended if scene is not None else True
         rig = DeviceRig(cfg, camera=cam, settle_wait=settle_wait or WallClock(), operator=operator)
         if cam is not None:
             wire_trigger(cam, rig)

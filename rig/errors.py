@@ -156,12 +156,15 @@ class UnreachableError(InputError):
         super().__init__(f"{what} is unreachable: {reason}")
 
 
-class OperatorNeeded(_OperatorNeeded):
-    """A joint the operator sets by hand (``driver = "manual"``) must be set, and nobody is there to
-    confirm it (no terminal): the capture stopped with the rig safe and the journal consistent
-    (the capture engine's resumable stop, exit 7); resume it where someone can answer the prompt.
-    ``requests`` are the settings asked for."""
+class ManualSettingNeeded(_OperatorNeeded):
+    """A move needs joints that a person sets by hand (``driver = "manual"``) at targets nobody
+    has confirmed yet; nothing moved. ``prompts`` are the settings to ask for
+    (:class:`~btfrig.rig.operator.Prompt`, kind ``"manual_joint"``): the capture engine asks them
+    through its one prompt path and tries the step again; outside the engine (nobody to ask)
+    this is the resumable stop of a step that needs a person (exit 7)."""
 
-    def __init__(self, message: str, requests: list | None = None):
-        self.requests = list(requests or [])
-        super().__init__(message)
+    def __init__(self, prompts: list):
+        self.prompts = list(prompts)
+        what = "; ".join(p.action for p in self.prompts)
+        super().__init__(f"a person must set a manual joint ({what}) and confirm it; nothing moved and nothing "
+                         "was guessed")

@@ -92,7 +92,8 @@ class DeviceRig(SafetyGuard):
         self.bus = DxlBus(cfg.servos) if cfg.servos else None
         self.servos = {s.joint: DxlServo(self.bus, s) for s in cfg.servos.servos} if cfg.servos else {}
         self.lights = make_light_controller(cfg.light_controller)
-        # the joints the operator sets (driver "manual"): asked through ``operator`` (rig.manual)
+        # the joints a person sets (driver "manual"): prompts of the capture engine (rig.manual);
+        # ``operator``: what else is at them (a reading, the simulated operator: rig.manual.Hands)
         self.manual = ManualJoints(cfg.name, [j for j in self.kin.nominal.joints if j.manual], operator)
         self.settle_wait = settle_wait or time.sleep
         for drv in ([self.gantry] if self.gantry else []) + list(self.servos.values()):
@@ -177,10 +178,21 @@ class DeviceRig(SafetyGuard):
         return self.positions()
 
     def perform(self, prompt):
-        """A prompt the rig does itself: its camera's ``perform`` (the simulated camera confirms
-        what its scene holds); None: a person must (:mod:`btfrig.rig.operator`)."""
+        """A prompt the rig does itself: a manual joint's setting by what is at the joint (the
+        simulated operator), anything else by its camera's ``perform`` (the simulated camera
+        confirms what its scene holds); None: a person must (:mod:`btfrig.rig.operator`)."""
+        if prompt.kind == "manual_joint" and prompt.joint in self.manual.joints:
+            return self.manual.perform(prompt)
         fn = getattr(self.camera, "perform", None)
         return fn(prompt) if fn is not None else None
+
+    def confirm_manual(self, prompt, conf) -> str | None:
+        """A manual joint's setting confirmed (``conf``) for ``prompt``: checked against the joint's
+        reading where it has one (None: recorded; else what was read, and nothing recorded)."""
+        problem = self.manual.confirm(prompt, conf)
+        if problem is None and self.joints:
+            self.joints.update(self.manual.positions())
+        return problem
 
     def probe(self, recover: bool = False) -> list[tuple[str, str, str | None]]:
         """Every device opened and identified on its own, whatever the others do, then closed:
@@ -327,7 +339,8 @@ class DeviceRig(SafetyGuard):
         for j, v in st.items():
             self.servos[j].check_limits(v)
         if mt:
-            # the operator first, with every motor holding; a setting nobody confirms stops here
+            # the manual joints first, before anything moves: a setting nobody has confirmed yet is
+            # a prompt (ManualSettingNeeded, raised with every motor holding where it stood)
             self.manual.move(mt)
             self.commanded.update(mt)
         err: list[BaseException] = []

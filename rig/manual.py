@@ -1,115 +1,150 @@
 """Joints the operator sets by hand (``driver = "manual"`` in the chain): a camera moved along a
 tripod's marks, a hand-held flash, a detented turntable.
 
-A move of such a joint is a request to the operator: :func:`ask_operator` is the one place that
-asks, on stderr, and waits for the confirmation on the terminal (Enter; ``q`` or the end of input
-stops). Without a terminal (a scheduled night, a pipe) nobody can answer: it raises
-:class:`~rig.errors.OperatorNeeded`, which the capture engine treats as a resumable stop (the rig
-made safe, the journal consistent, the step captured when the capture is resumed where someone
-answers). Whatever confirms a setting (a terminal now; a notification or a ``btfrig confirm``
-command later) goes through this function's signature: ``operator(request) -> None``, raising
-:class:`~rig.errors.OperatorNeeded` when the setting is not confirmed.
+A move of such a joint is a request to a person, and btfrig has one way to ask a person: an
+operator prompt (:class:`~btfrig.rig.operator.Prompt`, kind ``"manual_joint"``) asked by the
+capture engine (:mod:`btfrig.acquisition.engine`), which shows it on the terminal, writes it to
+the folder's ``prompt.json``, sends it as a notification and waits for Enter or ``btfrig confirm
+DIR`` (:class:`btfrig.acquisition.control.OperatorPrompter`). This module asks nobody itself:
 
-:class:`ManualJoints` keeps the readings the operator confirmed (what the kinematics take as the
-joints' positions) and asks only for joints whose target differs from them by more than their
-tolerance. A simulated rig passes its simulated operator instead (:mod:`sim.emulators.manual`),
-which sets the emulated joint the simulated camera sees.
+* :class:`ManualJoints` keeps the settings confirmed in this run. A move whose target differs
+  from the confirmed setting by more than the joint's tolerance raises
+  :class:`~btfrig.rig.errors.ManualSettingNeeded` carrying the prompt (:func:`joint_prompt`),
+  before anything moves; the engine asks it and tries the step again. A move outside the engine
+  (no one to ask) stops there with the same error, exit 7, never guessing.
+* :meth:`ManualJoints.confirm` records a confirmation. Where the joint has a reading (a sensor on
+  the joint; on the simulated rig the emulated joint), it is read and compared with the target:
+  off by more than the tolerance, the setting is refused with what was read, and the engine asks
+  again. Where it has none, the person's confirmation is what is recorded (the scan log's
+  ``confirmed`` event: how, by whom, when).
+
+One prompt per change of a joint's target: the key is ``joint/<name>=<value>``, so a resumed run
+whose first missing step needs the same setting asks the same prompt (and takes a ``btfrig
+confirm`` given for it after the run stopped), and consecutive steps at one setting ask nothing.
+The planner orders the steps so that a manual joint changes rarely: the motion model charges each
+change its ``manual_s`` (:class:`btfrig.rig.motion.RigMotion`), docs/planner.md.
 """
 
 from __future__ import annotations
 
-import sys
-from dataclasses import dataclass
-from typing import Callable, TextIO
+from typing import Callable, Protocol
 
-from btfrig.rig.errors import OperatorNeeded
-
-
-@dataclass(frozen=True)
-class ManualRequest:
-    """One setting asked of the operator: ``joint`` to ``value`` (its units), with the text to show."""
-
-    rig: str
-    joint: str
-    value: float
-    units: str
-    text: str
-    current: float | None = None
+from btfrig.rig.errors import LimitError, ManualSettingNeeded
+from btfrig.rig.operator import Confirmation, Prompt
 
 
-def request_for(rig: str, joint, value: float, current: float | None = None) -> ManualRequest:
-    """The request to set ``joint`` (a :class:`rig.chain.Joint`) to ``value``: the joint's
-    ``prompt`` with ``{name}``, ``{value:g}`` and ``{units}`` filled in, or a plain sentence."""
-    units = "deg" if joint.units == "deg" else "mm"
+def units_of(joint) -> str:
+    return "deg" if joint.units == "deg" else "mm"
+
+
+def joint_prompt(rig: str, joint, value: float, current: float | None = None, problem: str = "") -> Prompt:
+    """The prompt to set ``joint`` (a :class:`rig.chain.Joint`) to ``value``: the joint's ``prompt``
+    with ``{name}``, ``{value:g}`` and ``{units}`` filled in, or "Set joint NAME to VALUE UNITS";
+    ``current`` (the last reading or setting known) and ``problem`` (why it is asked again) go
+    into the detail."""
+    units = units_of(joint)
     if joint.prompt:
         try:
-            text = joint.prompt.format(name=joint.name, value=value, units=units)
-        except (KeyError, IndexError, ValueError):
-            text = f"{joint.prompt} ({joint.name} = {value:g} {units})"
+            action = joint.prompt.format(name=joint.name, value=value, units=units)
+        except (KeyError, IndexError, ValueError, AttributeError):
+            action = f"{joint.prompt} ({joint.name} = {value:g} {units})"
     else:
-        text = f"set {joint.name} to {value:g} {units}"
-    return ManualRequest(rig, joint.name, float(value), units, text, current)
+        action = f"Set joint {joint.name} to {value:g} {units}"
+    detail = [f"rig {rig!r}, manual joint {joint.name}: {value:g} {units} (within {joint.tolerance:g} {units})"]
+    if current is not None:
+        detail.append(f"now {current:g} {units}")
+    if problem:
+        detail.append(problem)
+    return Prompt(f"joint/{joint.name}={value:g}", action, "manual_joint", f"joint:{joint.name}", "; ".join(detail),
+                  joint=joint.name, value=float(value))
 
 
-def ask_operator(request: ManualRequest, *, stream: TextIO | None = None, stdin: TextIO | None = None) -> None:
-    """Ask the operator for one setting on stderr and wait for the confirmation (Enter) on the
-    terminal. Raises :class:`~rig.errors.OperatorNeeded` without a terminal, or when the operator
-    answers ``q`` or closes the input."""
-    stream = stream or sys.stderr
-    stdin = stdin or sys.stdin
-    now = "" if request.current is None else f" (now {request.current:g} {request.units})"
-    stream.write(f"btfrig: rig {request.rig!r} needs the operator: {request.text}{now}.\n")
-    interactive = bool(getattr(stdin, "isatty", lambda: False)())
-    if not interactive:
-        stream.write("btfrig: no terminal to confirm on: stopping (resumable; resume where the prompt can be "
-                     "answered)\n")
-        stream.flush()
-        raise OperatorNeeded(f"joint {request.joint!r} must be set by the operator to {request.value:g} "
-                             f"{request.units}: {request.text}", [request])
-    stream.write("btfrig: press Enter when it is set (q to stop): ")
-    stream.flush()
-    answer = stdin.readline()
-    if answer == "" or answer.strip().lower() in ("q", "quit", "stop"):
-        raise OperatorNeeded(f"the operator stopped at joint {request.joint!r} ({request.text})", [request])
+class Hands(Protocol):
+    """What a rig may have at its manual joints besides a person (all optional): ``reading()``,
+    the joints' measured readings by name (a sensor; the simulated rig's emulated joints);
+    ``perform(prompt)``, a :class:`Confirmation` when something sets the joint itself (the
+    simulated operator of an attended simulated rig), else None; ``person_confirmed(prompt)``,
+    told when a person confirmed a setting (the simulated rig's stand-in for the person's hand)."""
 
 
 class ManualJoints:
-    """The manual joints of a rig: their confirmed readings, and moves through the operator."""
+    """The manual joints of a rig: the settings confirmed in this run, and the prompts to change them.
 
-    def __init__(self, rig: str, joints: list, operator: Callable[[ManualRequest], None] | None = None):
+    ``hands``: see :class:`Hands` (None: a person and nothing else, no reading)."""
+
+    def __init__(self, rig: str, joints: list, hands=None):
         self.rig = rig
         self.joints = {j.name: j for j in joints}
-        self.operator = operator or ask_operator
+        self.hands = hands
         self.confirmed: dict[str, float] = {}
 
     def __bool__(self) -> bool:
         return bool(self.joints)
 
     def check_limits(self, targets: dict[str, float]) -> None:
-        from btfrig.rig.errors import LimitError
-
         for name, v in targets.items():
             j = self.joints[name]
             if not j.min - 1e-9 <= v <= j.max + 1e-9:
                 raise LimitError("operator", "-", f"manual joint {name} target {v:g} outside [{j.min:g}, {j.max:g}]")
 
-    def positions(self) -> dict[str, float]:
-        """The confirmed readings (a joint not yet set: its home, as the operator was told at the
-        start)."""
-        return {n: self.confirmed.get(n, j.home) for n, j in self.joints.items()}
+    def readings(self) -> dict[str, float] | None:
+        """The measured readings (None: the joints have no reading)."""
+        fn: Callable | None = getattr(self.hands, "reading", None)
+        return None if fn is None else {k: float(v) for k, v in fn().items() if k in self.joints}
 
-    def move(self, targets: dict[str, float]) -> dict[str, float]:
-        """Ask for every target that differs from the confirmed reading; returns the readings."""
+    def positions(self) -> dict[str, float]:
+        """Where the kinematics take the joints to be: the reading where there is one, else the
+        confirmed setting (a joint not yet set: its home)."""
+        out = {n: self.confirmed.get(n, j.home) for n, j in self.joints.items()}
+        out.update(self.readings() or {})
+        return out
+
+    def pending(self, targets: dict[str, float]) -> list[Prompt]:
+        """The prompts ``targets`` need: one per joint whose target differs from its confirmed
+        setting (or, with a reading, from what is read) by more than its tolerance."""
         self.check_limits(targets)
+        read = self.readings() or {}
+        out = []
         for name, v in targets.items():
             j = self.joints[name]
             cur = self.confirmed.get(name)
             if cur is not None and abs(cur - v) <= j.tolerance:
                 continue
-            self.operator(request_for(self.rig, j, v, cur))
-            self.confirmed[name] = float(v)
+            if name in read and abs(read[name] - v) <= j.tolerance:
+                self.confirmed[name] = read[name]        # a sensor shows it set: nothing to ask
+                continue
+            out.append(joint_prompt(self.rig, j, v, read.get(name, cur)))
+        return out
+
+    def move(self, targets: dict[str, float]) -> dict[str, float]:
+        """The readings once every target is set; :class:`ManualSettingNeeded` with the prompts
+        when a target is not confirmed (nothing asked here: the capture engine asks)."""
+        need = self.pending(targets)
+        if need:
+            raise ManualSettingNeeded(need)
         return self.positions()
 
+    def perform(self, prompt: Prompt) -> Confirmation | None:
+        fn = getattr(self.hands, "perform", None)
+        return None if fn is None else fn(prompt)
+
+    def confirm(self, prompt: Prompt, conf: Confirmation) -> str | None:
+        """Record ``conf`` for ``prompt``; with a reading, check it first: a message saying what
+        was read when it is off the target by more than the tolerance (the setting is not
+        recorded; ask again), else None."""
+        j = self.joints[prompt.joint]
+        if conf.how != "rig":
+            told = getattr(self.hands, "person_confirmed", None)
+            if told is not None:
+                told(prompt)
+        read = (self.readings() or {}).get(j.name)
+        units = units_of(j)
+        if read is not None and abs(read - prompt.value) > j.tolerance:
+            return (f"{j.name} reads {read:g} {units}, {read - prompt.value:+g} {units} from {prompt.value:g} "
+                    f"(tolerance {j.tolerance:g} {units})")
+        self.confirmed[j.name] = float(prompt.value if read is None else read)
+        return None
+
     def forget(self) -> None:
-        """After a fault nothing is assumed of what the operator did; the next move asks again."""
+        """Nothing assumed of what the operator did (a new connection); the next move asks again."""
         self.confirmed = {}

@@ -21,6 +21,8 @@ from __future__ import annotations
 from contextlib import ExitStack, contextmanager
 from typing import Callable, ContextManager, Iterator
 
+from btfrig.rig.errors import ManualSettingNeeded
+
 
 class SafetyGuard:
     """The make-safe guard. A rig lists its devices' safe commands in :meth:`_safe_actions`
@@ -47,6 +49,8 @@ class SafetyGuard:
         safe before the exception propagates."""
         try:
             return fn(*args, **kwargs)
+        except ManualSettingNeeded:
+            raise                 # raised before anything moved: the rig holds where it stands
         except BaseException:
             self.make_safe()
             raise

@@ -4,7 +4,9 @@ A capture on the simulated rig renders the scene it was started with; a calibrat
 capture with its target already in that scene (:meth:`btfrig.sim.scene.Scene.for_target`), a scan
 with its sample. So "the simulator placed it" is a fact to check, not a guess: a prompt is
 confirmed when the scene holds what it asks for, and refused (a bug in the plan) when it does
-not. A prompt the simulator has nothing for (a manual joint) returns None: a person must."""
+not. A prompt the simulator has nothing for returns None: a person must (a manual joint's setting
+is the simulated operator's: :mod:`btfrig.sim.emulators.manual`). A scene nobody attends
+(``attended = false``) confirms nothing itself: every prompt waits for a person, as on a real rig."""
 
 from __future__ import annotations
 
@@ -22,7 +24,10 @@ def _dark(scene: Scene) -> bool:
 
 
 def perform_in_scene(scene: Scene, prompt: Prompt) -> Confirmation | None:
-    """Confirmation of ``prompt`` by ``scene`` (module docstring)."""
+    """Confirmation of ``prompt`` by ``scene`` (module docstring); None when nobody attends the
+    simulated rig (``scene.attended`` false: a person must confirm, as on a real rig)."""
+    if not scene.attended:
+        return None
     have = scene.target.kind if scene.target is not None else None
     if prompt.kind == "place_target":
         if have != prompt.target or _dark(scene):

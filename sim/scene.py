@@ -500,6 +500,9 @@ class Scene(StrictModel):
     target: CharucoTarget | WhiteTarget | GlossyTarget | MirrorBallTarget | FlatFieldTarget | None = Field(
         None, discriminator="kind")
     placement: TargetPlacement = TargetPlacement()
+    attended: bool = Field(True, description="a simulated person is at the rig and does what a prompt asks (places "
+                                             "the target, sets a manual joint); false: a night nobody watches, "
+                                             "every prompt waits for a person (docs/operations.md)")
 
     @model_validator(mode="after")
     def _geometry(self):
