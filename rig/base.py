@@ -83,7 +83,10 @@ class RigBackend(Protocol):
 
     def move_joints(self, targets: dict[str, float]) -> dict[str, float]:
         """Move to planned joint targets (the plan's exact positions, so a resumed scan repeats an
-        uninterrupted one). Returns the positions reached."""
+        uninterrupted one). Returns the positions reached. A rig with joints a person sets
+        raises :class:`~btfrig.rig.errors.ManualSettingNeeded` before anything moves when such a
+        target is not confirmed; it then has ``perform(prompt)`` and ``confirm_manual(prompt,
+        confirmation)`` (:class:`btfrig.rig.hardware.DeviceRig`, :mod:`btfrig.rig.manual`)."""
         ...
 
     def light_on(self, light: Direction, level: float = 1.0) -> object | None:
