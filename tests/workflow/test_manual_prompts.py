@@ -5,8 +5,8 @@ attends (``attended = false``: the simulated rig sets nothing itself, a person m
 A scan without a terminal stops at the first setting it needs with exit 7, the prompt's message
 and a resumable folder; the prompt reached the local SMTP and HTTP servers; ``btfrig confirm DIR``
 lets the next run go on past it. A scan killed while it waits resumes to the same prompt, and a
-confirmation from another process lets the waiting scan continue. A confirmation that the
-joint's reading disagrees with is asked again, saying what was read."""
+confirmation from another process lets the waiting scan continue; on a terminal, Enter does. A
+confirmation that the joint's reading disagrees with is asked again, saying what was read."""
 
 from __future__ import annotations
 
@@ -263,3 +263,43 @@ def test_a_confirmation_the_reading_disagrees_with_is_asked_again(tmp_path, monk
     recs = [json.loads(x) for x in (out / "journal.jsonl").read_text().splitlines()]
     assert all(abs(r["axes"]["arc"] - json.loads((out / "manifest.json").read_text())["step_joints"][str(r["step"])]["arc"])
                < 1e-6 for r in recs)
+
+
+def test_enter_at_the_scans_terminal_confirms_a_manual_joint(tmp_path):
+    """The scan runs on a terminal (a pseudo-terminal: its stdin is a tty), so it waits without a
+    limit; Enter there confirms each setting."""
+    import pty
+
+    job = manual_job(tmp_path)
+    out = tmp_path / "scan"
+    master, slave = pty.openpty()
+    try:
+        proc = subprocess.Popen([sys.executable, "-m", "btfrig.cli", "scan", str(job), "--out", str(out), "--quiet",
+                                 "--oracle-calibration"], cwd=ROOT, stdin=slave, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
+        try:
+            seen = []
+            while proc.poll() is None:
+                p = _prompt(out)
+                if p is None or (seen and seen[-1] == p["token"]):
+                    time.sleep(0.05)
+                    continue
+                seen.append(p["token"])
+                time.sleep(0.3)
+                assert proc.poll() is None                 # on a terminal it waits past prompt_wait_s = 0
+                os.write(master, b"\n")                    # the operator presses Enter
+            rc = proc.wait(60)
+            stderr = proc.stderr.read()
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    finally:
+        os.close(master)
+        os.close(slave)
+    assert rc == 0, stderr
+    wanted = settings(out)
+    assert "press Enter here, or run `btfrig confirm" in stderr
+    assert len(seen) == len(wanted) == 2 and _records(out) == STEPS
+    conf = [(e["key"], e["how"]) for e in _events(out) if e["event"] == "confirmed"]
+    assert conf == [(f"joint/arc={v:g}", "terminal") for v in wanted]
