@@ -152,27 +152,97 @@ def pytest_configure(config):
     config.addinivalue_line("markers", "soak: long run (a simulated night); only with --soak")
 
 
-def pytest_collection_modifyitems(config, items):
-    # pytest-xdist (`-n 2 --dist loadgroup`, the default in pyproject.toml) makes a module- or
-    # session-scoped fixture once per worker: the tests sharing one of ours run in one worker
-    # (a module's tests together, the session's demo calibration's users together)
+def _shared_fixture_keys(item) -> set:
+    """What ``item`` shares with other tests through a fixture of ours (defined under tests/):
+    the name of each session-scoped one, module and name of a module-scoped one, and the xdist_group
+    a test file names itself."""
+    info = getattr(item, "_fixtureinfo", None)
+    keys = {("group", str(m.args[0] if m.args else m.kwargs.get("name", "default")))
+            for m in item.iter_markers("xdist_group")}
+    for defs in (info.name2fixturedefs.values() if info else ()):
+        d = defs[-1]
+        if not str(d.baseid).startswith("tests"):
+            continue
+        if d.scope == "session":
+            keys.add(("session", d.argname))
+        elif d.scope == "module":
+            keys.add(("module", f"{item.module.__name__}.{d.argname}"))
+    return keys
+
+
+def _xdist_groups(items) -> None:
+    """Tests that share a session- or module-scoped fixture of ours run in one xdist group, so the
+    fixture is made once in the run, not once per worker (pytest-xdist makes such a fixture in
+    every worker that runs a test using it). Tests joined by any shared fixture form one group
+    (a module fixture built on the session's demo calibration joins that module to its group);
+    tests sharing nothing stay free to run on either worker."""
+    parent: dict = {}
+
+    def find(k):
+        while parent.setdefault(k, k) != k:
+            parent[k] = parent[parent[k]]
+            k = parent[k]
+        return k
+
+    keys = {}
     for item in items:
-        info = getattr(item, "_fixtureinfo", None)
-        scopes = {d.scope for defs in (info.name2fixturedefs.values() if info else ()) for d in defs[-1:]
-                  if str(d.baseid).startswith("tests")}
-        if "session" in scopes:
-            item.add_marker(pytest.mark.xdist_group("session-fixtures"))
-        elif "module" in scopes:
-            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
+        ks = keys[item.nodeid] = _shared_fixture_keys(item)
+        ks = sorted(ks)
+        for k in ks[:1]:
+            find(k)
+        for k in ks[1:]:
+            parent[find(k)] = find(ks[0])
+    members: dict = collections.defaultdict(set)
+    for k in list(parent):
+        members[find(k)].add(k)
+
+    def name(root) -> str:
+        ks = members[root]
+        explicit = sorted(n for kind, n in ks if kind == "group")
+        if explicit:
+            return "_".join(explicit)
+        sessions = sorted(n for kind, n in ks if kind == "session")
+        if sessions:
+            return "session:" + "+".join(sessions)
+        return "+".join(sorted(n for kind, n in ks))
+
+    for item in items:
+        if keys[item.nodeid]:
+            item.add_marker(pytest.mark.xdist_group(name(find(next(iter(keys[item.nodeid]))))))
+
+
+#: The cost a slow test counts for in the scheduling order, in quick tests.
+SLOW_WEIGHT = 20
+
+
+def _heaviest_first(items) -> None:
+    """Order the work units of `--dist loadgroup` (an xdist group, or a test of none) heaviest
+    first, each unit's tests in their order: a worker takes the next unit when it is nearly done,
+    so the long end-to-end tests start early and the quick ones fill in at the end (longest
+    processing time first), instead of a long test collected last leaving one worker alone.
+    pyproject.toml passes --no-loadscope-reorder, xdist's own order by number of tests."""
+    units: dict = {}
+    for item in items:
+        marks = sorted({str(m.args[0] if m.args else m.kwargs.get("name", "default"))
+                        for m in item.iter_markers("xdist_group")})
+        units.setdefault("_".join(marks) if marks else item.nodeid, []).append(item)
+    cost = {u: sum(SLOW_WEIGHT if "slow" in i.keywords else 1 for i in its) for u, its in units.items()}
+    items[:] = [i for u in sorted(units, key=lambda u: -cost[u]) for i in units[u]]
+
+
+@pytest.hookimpl(trylast=True)       # after pytest's own reordering by fixture scope
+def pytest_collection_modifyitems(config, items):
+    _xdist_groups(items)
     if config.getoption("--soak"):
         for item in items:                 # long runs are not bounded by the per-test timeout
             if "soak" in item.keywords or "fuzz" in item.nodeid:
                 item.add_marker(pytest.mark.timeout(0))
-        return
-    keep = [i for i in items if "soak" not in i.keywords]
-    if len(keep) != len(items):
-        config.hook.pytest_deselected(items=[i for i in items if "soak" in i.keywords])
-        items[:] = keep
+    else:
+        keep = [i for i in items if "soak" not in i.keywords]
+        if len(keep) != len(items):
+            config.hook.pytest_deselected(items=[i for i in items if "soak" in i.keywords])
+            items[:] = keep
+    _heaviest_first(items)
 
 
 def pytest_sessionfinish(session):
