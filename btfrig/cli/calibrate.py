@@ -87,6 +87,8 @@ def _print_chain_geometry(doc: dict) -> None:
           f"(max {e['before']['max']:.4f} -> {e['after']['max']:.4f})")
     for a in doc.get("correlated", []):
         print(f"  correlated          {a['a']} / {a['b']}: {a['correlation']:+.4f}")
+    for note in doc.get("notes", []):
+        print(f"  note                {note}")
     for name, why in doc["not_fitted"].items():
         print(f"  not fitted          {name}: {why}")
 
