@@ -51,6 +51,7 @@ class StatePose:
     mapping_sigma_px: float
     image_rms_px: dict[Image, float] = field(default_factory=dict)
     rejected: list[tuple[Image, int, str]] = field(default_factory=list)   # (image, tag, why)
+    corners_mm: np.ndarray | None = None      # (N, 3) the board points the pose was fitted to
 
     @property
     def rt(self) -> np.ndarray:
@@ -121,7 +122,7 @@ def fit_pose(camera: CameraModel, detections: dict[Image, BoardDetection], grid_
         own = [t for i, t in obs if i == img]
         per_image[img] = float(np.sqrt(np.mean([_tag_rms(camera, fit.rt, t.corners_px, t.board_mm) ** 2 for t in own])))
     return StatePose(fit, images, len(obs), len({t.tag_id for _, t in obs}), mapping_sigma(camera, fit, grid_mm),
-                     per_image, rejected)
+                     per_image, rejected, pts)
 
 
 @dataclass

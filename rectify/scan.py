@@ -57,6 +57,9 @@ from btfrig.rectify.pose import MAX_SIGMA_PX, StatePose, fit_state, project_boar
 from btfrig.rectify.refine import (MAX_PART_SHIFT_PX, MIN_SHIFT_PX, Reference, Shift, crop_window, make_reference,
                                    measure_shift, noise_floor, part_shifts)
 from btfrig.rectify.states import JointState, joint_states
+from btfrig.rectify.uncertainty import (BAYER_SHARE, PoseUncertainty, divisor_rel_var, footprint_area_px,
+                                        hdr_variance, pose_uncertainty, quantisation_var, registration_var,
+                                        texel_points)
 from btfrig.rectify.warp import apply_map, texel_map
 
 from btfrig.core.board import FiducialBoard
@@ -116,6 +119,14 @@ class StateTask:
     radiometry: object | None = None
     # the state's nominal view elevation (the schedule's), for the reason of a state seen grazing
     view_theta_deg: float | None = None
+    # the per-texel uncertainty's inputs (btfrig.rectify.uncertainty): the sensor's noise model
+    # (full well e-, read noise e-), each image's exposure bracket, the camera model's intrinsics
+    # covariance, and each image's LED: the covariance (3 x 3) of its unit direction and the
+    # standard deviation of its distance (mm); None: that source taken as exact
+    noise: tuple[float, float] | None = None
+    exposures: dict[Image, list[float]] = field(default_factory=dict)
+    intrinsics_cov: list | None = None
+    light_cov: dict[Image, tuple[list, float]] | None = None
 
     @property
     def signature(self) -> str:
@@ -292,11 +303,17 @@ def process_state(task: StateTask) -> StateResult:
     premade = {id(sf.pose): first_map[1]} if first_map is not None and first_map[0] is sf.pose else {}
     refs: dict[int, Reference | None] = {}
     out = zarr.open_group(task.out, mode="r+")
+    points = texel_points(task.sample_size_mm, task.n_x)
+    icov = None if task.intrinsics_cov is None else np.asarray(task.intrinsics_cov, float)
+    uncert: dict[int, PoseUncertainty] = {}
     for img in st.images:
         if img not in poses:
             continue
         pose = poses[img]
         key = id(pose)
+        if key not in uncert:
+            uncert[key] = pose_uncertainty(camera.lensmodel, np.asarray(camera.intrinsics), pose.rt, pose.fit.cov_rt,
+                                           pose.corners_mm, icov, points)
         if key not in maps:
             maps[key] = premade.pop(key, None) or texel_map(camera, pose.rt, task.sample_size_mm, task.n_x,
                                                             max_step_px=opt.max_step_px, border_px=opt.border_px)
@@ -309,6 +326,7 @@ def process_state(task: StateTask) -> StateResult:
         tmap = maps[key]
         res.oversample = (tmap.s_x, tmap.s_y)
         rgb, valid = kept.pop(img, None) or _read(task.hdr[img])
+        raw = rgb
         if task.radiometry is not None:
             rgb = task.radiometry.correct_image(rgb)
         shift = Shift(note="image refinement off")
@@ -327,7 +345,10 @@ def process_state(task: StateTask) -> StateResult:
         rect, ok = apply_map(tmap, rgb, valid, d)
         if task.radiometry is not None:
             rect = task.radiometry.texels(img, rect)
+        sd = _value_sd(task, img, tmap, raw, d, rect, uncert[key])
         out["btf"][img[0], img[1]] = rect.astype(task.dtype)
+        out["btf_sd"][img[0], img[1]] = sd.astype(task.dtype)
+        out["camera_pose_cov"][img[0], img[1]] = uncert[key].cov_rt
         out["valid"][img[0], img[1]] = ok
         r = per[img]
         r.rt = pose.rt.tolist()
@@ -340,6 +361,45 @@ def process_state(task: StateTask) -> StateResult:
     res.per_image = [per[i] for i in st.images]
     res.seconds = time.perf_counter() - t0
     return res
+
+
+def _value_sd(task: StateTask, img: Image, tmap, raw: np.ndarray, shift_px, rect: np.ndarray,
+              pu: PoseUncertainty) -> np.ndarray:
+    """(H, W, 3) standard deviation of the rectified texels ``rect`` of ``img``: the HDR merge's
+    noise through the flat field, the warp's area average and the LED's scale; the flat field's,
+    the LED intensity's, direction's and distance's relative errors; the registration's; the
+    storage's rounding (:mod:`btfrig.rectify.uncertainty`)."""
+    var = np.zeros(rect.shape, np.float64)
+    rel = np.zeros(rect.shape[:2], np.float64)
+    rad = task.radiometry
+    if task.noise is not None and task.exposures.get(img):
+        pix = hdr_variance(raw, task.exposures[img], task.noise[0], task.noise[1]).astype(np.float32)
+        if rad is not None:
+            pix = rad.correct_image(rad.correct_image(pix))          # / V^2
+        mean_var, _ = apply_map(tmap, pix, None, shift_px)
+        n = footprint_area_px(tmap.mx, tmap.my, tmap.s_x, tmap.s_y)
+        noise = mean_var / np.maximum(n[..., None] * BAYER_SHARE, 1.0)
+        if rad is not None:
+            noise = rad.texels(img, rad.texels(img, noise.astype(np.float32)))   # / divisor^2
+        var += noise
+    if rad is not None:
+        led, u = rad.lights[tuple(img)]
+        lr = rad.radiometry.led(led)
+        flat = rad.radiometry.flat
+        if flat is not None and np.isfinite(flat.residual_rms):
+            rel += flat.residual_rms ** 2
+        k = np.asarray(lr.intensity, float)
+        ksd = np.asarray(lr.intensity_stdev, float) if lr.intensity_stdev else np.zeros(3)
+        rel_k = (ksd / np.where(k > 0, k, np.inf)) ** 2
+        cov_u, d_sd = (task.light_cov or {}).get(tuple(img), (None, float("nan")))
+        if cov_u is not None:
+            rel = rel + divisor_rel_var(lr, rad.points, np.asarray(u, float), np.asarray(cov_u, float), d_sd)
+        var += np.nan_to_num(rect.astype(np.float64)) ** 2 * (rel[..., None] + rel_k[None, None, :])
+    var += registration_var(rect, pu.cov_x_mm, task.sample_size_mm[0] / task.n_x)
+    var += quantisation_var(rect, task.dtype)
+    sd = np.sqrt(var)
+    sd[~np.isfinite(rect)] = np.nan
+    return sd
 
 
 def _read(path: str) -> tuple[np.ndarray, np.ndarray | None]:
@@ -474,7 +534,8 @@ def _previous(out: Path, shape: tuple, camera: CameraModel, source: str, opt: Re
         a = dict(root.attrs)
         if not (tuple(root["btf"].shape) == shape and a.get("source_scan") == source
                 and a.get("camera_model") == camera.as_dict() and a.get("options") == _options_dict(opt)
-                and "rectified" in a and "camera_pose_rt" in root and a.get("content_sha256")
+                and "rectified" in a and "camera_pose_rt" in root and "btf_sd" in root and "camera_pose_cov" in root
+                and a.get("content_sha256")
                 and all(a.get(k) == v for k, v in (attrs or {}).items())):
             return None
     except (KeyError, ValueError, OSError, TypeError):
@@ -518,6 +579,15 @@ def _create(path: Path, nv: int, nl: int, n_y: int, n_x: int, view_dirs, light_d
                       ("view_dirs_actual", np.full((nv, nl, 2), np.nan)),
                       ("light_dirs_actual", np.full((nv, nl, 2), np.nan))):
         root.create_array(name, data=arr)
+    # the per-texel uncertainty (btfrig.rectify.uncertainty): one chunk per image, as the cube
+    root.create_array("btf_sd", shape=(nv, nl, n_y, n_x, 3), dtype=dtype, chunks=(1, 1, n_y, n_x, 3),
+                      fill_value=np.nan)
+    for name in ("view_dir_sd_deg", "light_dir_sd_deg"):
+        root.create_array(name, shape=(nv, nl, n_y, n_x, 2), dtype="float32", chunks=(1, 1, n_y, n_x, 2),
+                          fill_value=np.nan)
+    root.create_array("camera_pose_cov", shape=(nv, nl, 6, 6), dtype="float64", chunks=(1, 1, 6, 6),
+                      fill_value=np.nan)
+    root.create_array("light_position_cov", data=np.full((nv, nl, 3, 3), np.nan))
     root.attrs.update({"rectified": {}, "registration": []})
     return root
 
@@ -528,7 +598,8 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
                  led_distance_mm: float | None = None, on_images: Callable[[int], None] | None = None,
                  mapper: Callable | None = None, attrs: dict | None = None,
                  radiometry=None, light_dirs_actual: dict | None = None,
-                 directions: Callable | None = None, *, kinematics) -> RectifySummary:
+                 directions: Callable | None = None, *, kinematics,
+                 uncertainty: "UncertaintyInputs | None" = None) -> RectifySummary:
     """Rectify every complete image of ``folder`` not already rectified (module docstring).
 
     ``attrs``: added to the store's attributes (the calibration it was rectified with; an earlier
@@ -543,6 +614,10 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
     the per-image directions and LED positions are then those. ``kinematics``: the rig's (nominal)
     kinematics, which group the images into joint states by their measured joints
     (:func:`~btfrig.rectify.states.joint_states`; None: a rig without joints, or a dome).
+
+    ``uncertainty``: what the per-texel standard deviations take as the calibration's and the
+    sensor's covariances (:class:`UncertaintyInputs`; None: the pose fits' and the rectified
+    values' own only, the sensor noise model from the manifest).
 
     ``workers``: processes (default: one per core, one process when there is one state);
     ``mapper``: instead of the process pool, a callable ``mapper(process_state, tasks)`` yielding
@@ -572,6 +647,11 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
         from btfrig.formats.btfzarr import REFLECTANCE_UNITS
 
         extra.update(units=REFLECTANCE_UNITS, radiometry=radiometry.source)
+    unc = uncertainty or UncertaintyInputs()
+    noise = unc.noise
+    if noise is None and man.noise_model is not None:
+        noise = (float(man.noise_model.full_well_e), float(man.noise_model.read_noise_e))
+    extra["uncertainty"] = unc.describe(noise)
     old = _previous(out, shape, camera, source, opt, extra)
     summary = RectifySummary(out, shape, pitch, images_total=len(wanted), images_pending=len(wanted) - len(done))
     states = joint_states(kinematics, [by_pair[p] for p in done])
@@ -592,13 +672,14 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
         for st in states:
             task = StateTask(st, {p: str(folder.hdr_path(*p)) for p in st.images}, {p: sha[p] for p in st.images},
                              cam_d, board.model_dump(mode="json"), tuple(sample_size_mm), resolution_px, dtype,
-                             str(tmp), opt, radiometry, float(view_dirs[st.view_index][0]))
+                             str(tmp), opt, radiometry, float(view_dirs[st.view_index][0]), noise, {p: list(by_pair[p].exposures_s) for p in st.images},
+                             unc.intrinsics_cov, {p: unc.light_cov[p] for p in st.images if p in unc.light_cov})
             sig = task.signature
             if sig in prev_reg and all(prev_done.get(f"{v},{l}") == sig for v, l in st.images):
                 reused.append(_result_from_dict(prev_reg[sig], st.index))
                 for v, l in st.images:            # its images as they were
-                    root["btf"][v, l] = old["btf"][v, l]
-                    root["valid"][v, l] = old["valid"][v, l]
+                    for name in ("btf", "valid", "btf_sd", "camera_pose_cov"):
+                        root[name][v, l] = old[name][v, l]
             else:
                 tasks.append(task)
         results: list[StateResult] = list(reused)
@@ -614,6 +695,7 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
         results.sort(key=lambda r: r.state)
         summary.states = results
         _write_metadata(root, results, man, by_pair, nv, nl, led_distance_mm, light_dirs_actual)
+        _write_direction_sd(root, tuple(sample_size_mm), resolution_px, unc.light_cov)
         root.attrs["sources"] = record_sources([by_pair[p] for p in done])
         seal_btf(tmp)
     valid = [r.valid_fraction for s in results if s.ok for r in s.per_image if r.rt is not None]
@@ -764,6 +846,61 @@ def _write_metadata(root: zarr.Group, results: list[StateResult], man, by_pair: 
                        "pose_convention": "x_cam = R(r) x_sample + t (mm), camera_pose_rt = (r, t)",
                        "light_position_convention": "homogeneous (x, y, z, w) in the sample frame, mm: "
                                                     "w = 0 a distant light's direction, w = 1 a point"})
+
+
+@dataclass
+class UncertaintyInputs:
+    """The covariances the per-texel uncertainty starts from (beside each pose fit's own): the
+    sensor's noise model ``(full well e-, read noise e-)`` (None: the manifest's), the camera model's
+    intrinsics covariance (mrcal's layout; None: the model taken as exact) and, per image (view,
+    light), its LED's ``(3 x 3 covariance of the unit direction, distance standard deviation mm)``
+    (an image without one: its light direction taken as exact). Plain, picklable data."""
+
+    noise: tuple[float, float] | None = None
+    intrinsics_cov: list | None = None
+    light_cov: dict = field(default_factory=dict)
+    sources: list[str] = field(default_factory=list)     # what the covariances came from, in words
+
+    def describe(self, noise) -> dict:
+        """The store's ``uncertainty`` attribute: which sources the standard deviations include."""
+        digest = hashlib.sha256(json.dumps(
+            [self.intrinsics_cov, sorted((f"{k[0]},{k[1]}", v) for k, v in self.light_cov.items())],
+            default=float).encode()).hexdigest()
+        return {"method": "linearised propagation (btfrig.rectify.uncertainty)",
+                "noise_model": None if noise is None else {"full_well_e": noise[0], "read_noise_e": noise[1]},
+                "camera_intrinsics": self.intrinsics_cov is not None,
+                "light_directions": len(self.light_cov), "sources": list(self.sources), "inputs_sha256": digest}
+
+
+def _write_direction_sd(root: zarr.Group, sample_size_mm: tuple[float, float], n_x: int, light_cov: dict) -> None:
+    """Per image, the texels' view and light direction standard deviations (``view_dir_sd_deg``,
+    ``light_dir_sd_deg``) from the stored pose covariance and LED position, and the LED position's
+    covariance (``light_position_cov``)."""
+    from btfrig.rectify.uncertainty import direction_sds, led_position_cov
+
+    points = texel_points(sample_size_mm, n_x)
+    measured = np.asarray(root["measured"][...], bool)
+    lpos = np.asarray(root["light_position"][...], float)
+    lcov = np.full(lpos.shape[:2] + (3, 3), np.nan)
+    for v, l in zip(*np.nonzero(measured)):
+        rt = np.asarray(root["camera_pose_rt"][v, l], float)
+        cov_rt = np.asarray(root["camera_pose_cov"][v, l], float)
+        lp = lpos[v, l]
+        cu, d_sd = light_cov.get((int(v), int(l)), (np.zeros((3, 3)), 0.0))
+        if lp[3] == 0:
+            u = lp[:3] / np.linalg.norm(lp[:3])
+            cl = led_position_cov(u, float("inf"), 0.0, 0.0, np.asarray(cu, float))
+        else:
+            L = lp[:3] / lp[3]
+            dist = float(np.linalg.norm(L))
+            cl = led_position_cov(L / dist, dist, 0.0, float(d_sd), np.asarray(cu, float))
+        lcov[v, l] = cl
+        if not (np.all(np.isfinite(rt)) and np.all(np.isfinite(cov_rt))):
+            continue
+        sv, sl = direction_sds(rt, cov_rt, lp, cl, points)
+        root["view_dir_sd_deg"][v, l] = sv.astype(np.float32)
+        root["light_dir_sd_deg"][v, l] = sl.astype(np.float32)
+    root["light_position_cov"][...] = lcov
 
 
 def used_mapping(root, view_index: int, light_index: int, pts_mm: np.ndarray) -> np.ndarray:

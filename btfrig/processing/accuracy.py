@@ -92,3 +92,106 @@ def mae_against_truth(data, truth_path: Path, white: float) -> np.ndarray:
         if ok[v].any():
             out[v] = mae_lab(np.nan_to_num(truth.btf[v]), np.nan_to_num(data.btf[v]), white, valid=ok[v])
     return out
+
+
+#: A calibrated uncertainty puts this share of the errors within one standard deviation (a normal
+#: error: 0.683); the coverage check accepts [0.60, 0.76].
+COVERAGE_RANGE = (0.60, 0.76)
+
+
+def _wrapped_arc_deg(est: np.ndarray, true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(theta error, azimuth error as an arc, sin(theta) dphi) in degrees between (..., 3) unit
+    vectors, on the tangent axes at the estimate (as the standard deviations are reported)."""
+    from btfrig.rectify.uncertainty import tangent_axes
+
+    e_t, e_p = tangent_axes(est)
+    d = true - est
+    return np.degrees(np.einsum("...i,...i->...", d, e_t)), np.degrees(np.einsum("...i,...i->...", d, e_p))
+
+
+def uncertainty_coverage(folder: ScanFolder, btf_path: Path | None = None, stride: int = 1) -> dict:
+    """How well ``btf.zarr``'s per-texel standard deviations describe its errors against the
+    simulator's truth: for the reflectance (each channel against ``truth/btf_texel_dirs.zarr``, the
+    exact BTF at the directions each texel was really measured at) and for the view and light
+    directions (each texel's against the true camera centre and the true LED seen from it), the
+    share of the texels whose error is within one standard deviation (``coverage``; 0.683 for a
+    normal error of that standard deviation), with the median standard deviation and error, and
+    the share within two (0.954). Texels measured, valid and finite in both.
+
+    Parameters
+    ----------
+    folder : ScanFolder
+        A simulated, rectified scan with its truth.
+    btf_path : Path, optional
+        The cube (default the folder's ``btf.zarr``).
+    stride : int
+        Every stride-th texel along each axis.
+
+    Returns
+    -------
+    dict
+        ``{"reflectance": {...}, "view_theta": {...}, "view_azimuth": {...}, "light_theta": {...},
+        "light_azimuth": {...}, "range": [0.60, 0.76]}``, each ``{coverage, coverage_2sd, n,
+        median_sd, median_abs_error}``.
+    """
+    from btfrig.core.directions import dirs_to_vectors
+    from btfrig.formats.btfzarr import BTFFormatError, directions_at_texels, open_btf, open_store, texel_grid
+
+    truth = load_truth(folder)
+    root = open_store(btf_path or folder.btf_path)
+    if "btf_sd" not in root:
+        raise BTFFormatError(f"{btf_path or folder.btf_path}: no per-texel uncertainty ('btf_sd'): rectified by an "
+                             "older btfrig; rectify the scan again")
+    tpath = folder.root / "truth" / "btf_texel_dirs.zarr"
+    ref = open_btf(tpath, allow_sparse=True)
+    attrs = dict(root.attrs)
+    size = tuple(attrs["sample_size_mm"])
+    n_x = int(root["btf"].shape[3])
+    grid, _ = texel_grid(size, n_x, 1)
+    X = np.concatenate([grid, np.zeros(grid.shape[:-1] + (1,))], axis=-1)[::stride, ::stride]
+    measured = np.asarray(root["measured"][...], bool)
+    model = truth.get("light_model")
+    acc = {k: ([], []) for k in ("reflectance", "view_theta", "view_azimuth", "light_theta", "light_azimuth")}
+    for rec in truth["image_poses"]:
+        v, l = int(rec["view_index"]), int(rec["light_index"])
+        if not measured[v, l] or not rec.get("true_lights"):
+            continue
+        sl = (v, l, slice(None, None, stride), slice(None, None, stride))
+        val = np.asarray(root["btf"][sl], np.float64)
+        sd = np.asarray(root["btf_sd"][sl], np.float64)
+        ok = np.asarray(root["valid"][sl], bool)
+        tv = np.asarray(ref.btf[sl], np.float64)
+        good = ok[..., None] & np.isfinite(val) & np.isfinite(sd) & np.isfinite(tv) & (sd > 0)
+        acc["reflectance"][0].append((val - tv)[good])
+        acc["reflectance"][1].append(sd[good])
+        rt = np.asarray(root["camera_pose_rt"][v, l], float)
+        lp = np.asarray(root["light_position"][v, l], float)
+        ev, el = directions_at_texels(rt, lp, size, n_x, angles=False, stride=stride)
+        C = np.asarray(rec["pose"]["center_mm"], float)
+        tvv = C - X
+        tvv /= np.linalg.norm(tvv, axis=-1, keepdims=True)
+        th, ph = rec["true_lights"][0][:2]
+        u = dirs_to_vectors(np.array([th, ph], float))
+        if isinstance(model, dict):
+            tl = float(model["distance_mm"]) * u - X
+            tl /= np.linalg.norm(tl, axis=-1, keepdims=True)
+        else:
+            tl = np.broadcast_to(u, X.shape)
+        for name, est, true, arr in (("view", ev, tvv, "view_dir_sd_deg"), ("light", el, tl, "light_dir_sd_deg")):
+            s = np.asarray(root[arr][sl], np.float64)
+            et, ea = _wrapped_arc_deg(est, true)
+            fin = np.isfinite(s).all(axis=-1) & (s > 0).all(axis=-1)
+            acc[f"{name}_theta"][0].append(et[fin])
+            acc[f"{name}_theta"][1].append(s[..., 0][fin])
+            acc[f"{name}_azimuth"][0].append(ea[fin])
+            acc[f"{name}_azimuth"][1].append(s[..., 1][fin])
+    out: dict = {"range": list(COVERAGE_RANGE)}
+    for k, (errs, sds) in acc.items():
+        e = np.abs(np.concatenate(errs)) if errs else np.zeros(0)
+        s = np.concatenate(sds) if sds else np.zeros(0)
+        if e.size == 0:
+            out[k] = {"coverage": None, "coverage_2sd": None, "n": 0, "median_sd": None, "median_abs_error": None}
+            continue
+        out[k] = {"coverage": float(np.mean(e <= s)), "coverage_2sd": float(np.mean(e <= 2 * s)), "n": int(e.size),
+                  "median_sd": float(np.median(s)), "median_abs_error": float(np.median(e))}
+    return out

@@ -64,6 +64,7 @@ def rectify(folder: ScanFolder, camera: CameraModel | None = None, progress: boo
         kin = Kinematics(cfg)
     # the LEDs' distance: the calibration's (None without its radiometry), else the scene's truth
     led_mm = images.led_distance_mm if images is not None else led_distance(man)
+    unc = uncertainty_inputs(source, man, list(folder.read_journal(man).records.values()), camera, images)
     with progress_bar(man.n_steps, "rectify", progress) as advance:
         return rectify_scan(folder, camera, man.board, tuple(man.sample_size_mm), sch.output.resolution_px,
                             sch.output.dtype, options=options, workers=workers, mapper=mapper,
@@ -73,7 +74,104 @@ def rectify(folder: ScanFolder, camera: CameraModel | None = None, progress: boo
                                    "as the rig reported"},
                             radiometry=images.radiometry if images else None,
                             light_dirs_actual=(images.light_dirs or None) if images else None,
-                            directions=images.directions if images else None, kinematics=kin)
+                            directions=images.directions if images else None, kinematics=kin,
+                            uncertainty=unc)
+
+
+#: The rig geometry's parameters that turn an LED's direction in the sample frame (the others move
+#: the camera, which the registration measures image by image).
+LIGHT_GEOMETRY_PARAMETERS = ("turntable_zero_deg", "tilt_x_deg", "tilt_y_deg")
+
+
+def uncertainty_inputs(source, man, records: list, camera: CameraModel, images=None):
+    """The calibration's covariances for the per-texel uncertainty
+    (:class:`btfrig.rectify.scan.UncertaintyInputs`): the camera model's intrinsics covariance
+    (mrcal's, when the model carries its optimisation inputs), and per image its LED's direction
+    covariance -- the light calibration's standard deviation (isotropic about the direction) plus
+    the rig geometry's part, the direction at the image's measured joints differentiated along
+    each geometry parameter that turns it (central differences at +-1 sd, the geometry's standard
+    deviations taken as independent) -- and the LED distance's standard deviation (radiometry).
+    The oracle (the scene's truth) has none: only the measurement's own noise remains.
+
+    Parameters
+    ----------
+    source : CalibrationSource or None
+    man : Manifest[RigConfig, Schedule, Scene]
+    records : list of JournalRecord
+    camera : CameraModel
+        The model the scan is rectified with.
+    images : ImageCalibration, optional
+        The source's :meth:`~CalibrationSource.for_images` (the LEDs' directions).
+
+    Returns
+    -------
+    UncertaintyInputs
+    """
+    import dataclasses
+
+    import numpy as np
+
+    from btfrig.calibration.camera import CameraModelError
+    from btfrig.calibration.radiometry import RadiometryError
+
+    from btfrig.core.directions import dirs_to_vectors
+    from btfrig.rectify.scan import UncertaintyInputs
+
+    icov, sources = None, []
+    if camera.has_uncertainty:
+        try:
+            icov = camera.intrinsics_covariance().tolist()
+            sources.append(f"camera intrinsics covariance ({camera.lensmodel}, mrcal)")
+        except CameraModelError as exc:                # intrinsics held fixed: no covariance, said so
+            sources.append(f"camera intrinsics taken as exact ({exc})")
+    else:
+        sources.append("camera intrinsics taken as exact (no optimisation inputs)")
+    light_cov: dict = {}
+    if source is None or source.kind in ("oracle", "camera"):
+        return UncertaintyInputs(None, icov, light_cov, sources + ["light directions taken as exact"])
+    table = source.light_directions
+    rig = man.rig.config if man.devices else None
+    kin = source.kinematics(rig) if rig is not None and not rig.is_array else None
+    geo = source.geometry(rig) if rig is not None else None
+    gpart = source.folder.part("geometry") if source.folder is not None else None
+    gsd = {k: float(v) for k, v in ((gpart or {}).get("stdev") or {}).items()
+           if k in LIGHT_GEOMETRY_PARAMETERS and v is not None and np.isfinite(v)}
+    rad = images.radiometry.radiometry if images is not None and images.radiometry is not None else None
+    perturbed = {}
+    if kin is not None and geo is not None:
+        from btfrig.rig.kinematics import Kinematics
+
+        for name, sd in gsd.items():
+            perturbed[name] = tuple(Kinematics(rig, dataclasses.replace(geo, **{name: getattr(geo, name) + s * sd}))
+                                    for s in (1.0, -1.0))
+    ld = np.asarray(man.light_dirs, float)
+    for rec in records:
+        v, l = rec.view_index, rec.light_index
+        d = (images.light_dirs.get((v, l)) if images is not None else None) or rec.light_actual or ld[l].tolist()
+        u = dirs_to_vectors(np.asarray(d, float))
+        sd_deg = 0.0
+        if table is not None and rec.led is not None:
+            sd_deg = float(table.stdev_deg.get(tuple(rec.led), 0.0))
+        cov = np.radians(sd_deg) ** 2 * (np.eye(3) - np.outer(u, u))
+        if table is not None and rec.led is not None and rec.axes and perturbed:
+            for hi, lo in perturbed.values():
+                du = 0.5 * (table.direction(hi, dict(rec.axes), tuple(rec.led))
+                            - table.direction(lo, dict(rec.axes), tuple(rec.led)))
+                cov = cov + np.outer(du, du)
+        d_sd = float("nan")
+        if rad is not None:
+            try:
+                d_sd = float(rad.led(tuple(rec.led) if rec.led is not None else None).distance_stdev_mm)
+            except RadiometryError:                    # an LED without radiometry: no distance sd
+                d_sd = float("nan")
+        light_cov[(v, l)] = (cov.tolist(), d_sd)
+    if table is not None:
+        sources.append("LED directions: the light calibration's standard deviations")
+    if perturbed:
+        sources.append("rig geometry: " + ", ".join(f"{k} +-{v:.2g}" for k, v in gsd.items()))
+    if rad is not None:
+        sources.append("radiometry: flat-field residual, LED intensity and distance standard deviations")
+    return UncertaintyInputs(None, icov, light_cov, sources)
 
 
 def resample_directions(folder: ScanFolder):

@@ -18,7 +18,7 @@ import numpy as np
 
 from btfrig.core.color import srgb_encode
 from btfrig.core.io import atomic_path, write_bytes_atomic, write_json_atomic
-from btfrig.formats.btfzarr import open_btf
+from btfrig.formats.btfzarr import open_btf, open_store
 from btfrig.formats.scan import ScanFolder
 from btfrig.models.metrics import (
     REFLECTANCE_WHITE,
@@ -191,7 +191,22 @@ def write_report(out_dir: Path, btf: np.ndarray, recon: np.ndarray, view_dirs: n
     for k, v in (extra or {}).items():
         if not isinstance(v, (list, dict)):
             md.append(f"| {k} | {v} |")
+    cov = (extra or {}).get("uncertainty_coverage")
+    if cov:
+        lo, hi = cov["range"]
+        md += ["", f"Per-texel uncertainty: the share of texels whose error against the truth is within one "
+                   f"standard deviation (accepted {lo:.2f}-{hi:.2f}; a normal error: 0.683)", "",
+               "| quantity | within 1 sd | within 2 sd | median sd | median abs error | texels |", "|---|---|---|---|---|---|"]
+        for k in ("reflectance", "view_theta", "view_azimuth", "light_theta", "light_azimuth"):
+            c = cov.get(k) or {}
+            if c.get("coverage") is None:
+                continue
+            md.append(f"| {k} | {c['coverage']:.3f} | {c['coverage_2sd']:.3f} | {c['median_sd']:.3g} | "
+                      f"{c['median_abs_error']:.3g} | {c['n']} |")
     md += ["", "![figure](figure.png)", "", "![MAE per view](mae_per_view.png)", ""]
+    if (extra or {}).get("uncertainty_figure"):
+        md += ["![uncertainty](uncertainty.png)", ""]
+        result["figures"].append(extra["uncertainty_figure"])
     write_bytes_atomic(out_dir / "report.md", "\n".join(md).encode())
     return result
 
@@ -245,6 +260,104 @@ def report(folder: ScanFolder, model, model_info: dict, extra: dict | None = Non
         extra.update({"mae_lab_measured_vs_truth_texel_dirs": float(np.nanmean(pv)),
                       "truth_texel_dirs": str(texel_path),
                       "mae_lab_measured_vs_truth_texel_dirs_per_view": pv.tolist()})
+    root = open_store(folder.btf_path)
+    coverage = None
+    if "btf_sd" in root:
+        if truth is not None and texel_path.exists() and (folder.root / "truth" / "truth.json").exists():
+            from btfrig.processing.accuracy import uncertainty_coverage
+
+            coverage = uncertainty_coverage(folder)
+            extra["uncertainty_coverage"] = coverage
+        fig_path = uncertainty_figure(folder.root / "report" / "uncertainty.png", root, data.view_dirs,
+                                      data.light_dirs, coverage)
+        extra["uncertainty_figure"] = str(fig_path.resolve())
+        extra["uncertainty"] = dict(root.attrs).get("uncertainty")
     return write_report(folder.root / "report", data.btf, model.reconstruct(), data.view_dirs,
                         data.light_dirs, model_info, truth, extra, valid=data.valid,
                         reflectance=data.reflectance)
+
+
+def uncertainty_figure(path: Path, root, view_dirs: np.ndarray, light_dirs: np.ndarray,
+                       coverage: dict | None = None) -> Path:
+    """``report/uncertainty.png``: the per-texel standard deviation of the reflectance (relative to
+    the value, green channel) of four images, the view and light directions' (theta and azimuth
+    arc, degrees) of the first, and -- with the simulator's truth -- the coverage: the share of
+    texels whose error is within one standard deviation, against the accepted band
+    (:data:`~btfrig.processing.accuracy.COVERAGE_RANGE`).
+
+    Parameters
+    ----------
+    path : Path
+        The PNG to write.
+    root : zarr.Group
+        The open ``btf.zarr`` (with ``btf_sd``, ``view_dir_sd_deg``, ``light_dir_sd_deg``).
+    view_dirs, light_dirs : ndarray
+        The nominal direction tables (titles).
+    coverage : dict, optional
+        :func:`~btfrig.processing.accuracy.uncertainty_coverage`'s result.
+
+    Returns
+    -------
+    Path
+    """
+    from matplotlib.figure import Figure
+
+    from btfrig.processing.accuracy import COVERAGE_RANGE
+
+    measured = np.asarray(root["measured"][...], bool)
+    pairs = [p for p in pick_pairs(view_dirs, light_dirs) if measured[p]] or \
+        [tuple(int(i) for i in np.argwhere(measured)[0])] if measured.any() else []
+    fig = Figure(figsize=(11.5, 5.6), layout="constrained")
+    axes = fig.subplots(2, 4, squeeze=False)
+    for c in range(4):
+        ax = axes[0, c]
+        ax.set_xticks([])
+        ax.set_yticks([])
+        if c >= len(pairs):
+            ax.set_visible(False)
+            continue
+        v, l = pairs[c]
+        val = np.asarray(root["btf"][v, l, :, :, 1], np.float64)
+        sd = np.asarray(root["btf_sd"][v, l, :, :, 1], np.float64)
+        rel = 100.0 * sd / np.where(val > 0, val, np.nan)
+        im = ax.imshow(np.ma.masked_invalid(rel), cmap="viridis", interpolation="nearest",
+                       vmin=0.0, vmax=float(np.nanpercentile(rel, 99)) if np.isfinite(rel).any() else 1.0)
+        ax.set_title(f"reflectance sd / value (%), G\nview {v} ({view_dirs[v, 0]:.0f}, {view_dirs[v, 1]:.0f}) "
+                     f"light {l} ({light_dirs[l, 0]:.0f}, {light_dirs[l, 1]:.0f})", fontsize=8)
+        fig.colorbar(im, ax=ax, shrink=0.8)
+    if pairs:
+        v, l = pairs[0]
+        for c, (name, k, label) in enumerate((("view_dir_sd_deg", 0, "view theta"),
+                                              ("view_dir_sd_deg", 1, "view azimuth (arc)"),
+                                              ("light_dir_sd_deg", 0, "light theta"))):
+            ax = axes[1, c]
+            m = np.asarray(root[name][v, l, :, :, k], np.float64)
+            im = ax.imshow(np.ma.masked_invalid(m), cmap="cividis", interpolation="nearest")
+            ax.set_title(f"{label} sd (deg), image ({v}, {l})", fontsize=8)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            fig.colorbar(im, ax=ax, shrink=0.8)
+    ax = axes[1, 3]
+    if coverage:
+        names = [k for k in ("reflectance", "view_theta", "view_azimuth", "light_theta", "light_azimuth")
+                 if coverage.get(k, {}).get("coverage") is not None]
+        vals = [coverage[k]["coverage"] for k in names]
+        ax.axhspan(*COVERAGE_RANGE, color="#cfe8cf", label=f"accepted {COVERAGE_RANGE[0]:.2f}-{COVERAGE_RANGE[1]:.2f}")
+        ax.axhline(0.683, color="#2a7a2a", lw=0.8, ls="--", label="normal: 0.683")
+        ax.bar(range(len(names)), vals, color=["#3465a4" if COVERAGE_RANGE[0] <= x <= COVERAGE_RANGE[1] else "#cc0000"
+                                               for x in vals])
+        ax.set_xticks(range(len(names)), [n.replace("_", "\n") for n in names], fontsize=7)
+        ax.set_ylim(0, 1.05)
+        ax.set_ylabel("share of texels with |error| <= 1 sd")
+        ax.legend(fontsize=7, loc="lower right")
+        ax.set_title("coverage against the simulator's truth", fontsize=8)
+    else:
+        ax.set_axis_off()
+        ax.text(0.5, 0.5, "no truth: coverage not checked", ha="center", va="center", fontsize=9)
+    fig.suptitle("Per-texel uncertainty (1 sd, linearised propagation of the calibration's and the "
+                 "measurement's covariances)", fontsize=9)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path, ".png") as tmp:
+        fig.savefig(tmp, format="png", dpi=100)
+    return path

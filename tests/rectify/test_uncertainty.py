@@ -1,0 +1,190 @@
+"""The per-texel uncertainty's propagation (btfrig.rectify.uncertainty): every analytic Jacobian
+against central finite differences of the function it linearises, the HDR merge's variance
+against the scatter of simulated brackets, and the tangent-axis standard deviations at the pole."""
+
+import cv2
+import numpy as np
+import pytest
+from btfrig.acquisition.hdr import Exposure, NoiseModel, merge_linear
+from btfrig.rectify.uncertainty import (centre_jacobian, divisor_rel_var, footprint_area_px, hdr_variance,
+                                        led_position_cov, light_direction_cov, pose_uncertainty,
+                                        quantisation_var, registration_var, tangent_axes, tangent_sd_deg,
+                                        texel_points, view_direction_cov)
+
+from btfrig.core.directions import vectors_to_dirs
+
+RT = np.array([0.31, -0.42, 0.12, 8.0, -5.0, 300.0])      # an oblique camera, 300 mm away
+
+
+def _centre(rt):
+    R = cv2.Rodrigues(rt[:3])[0]
+    return -R.T @ rt[3:]
+
+
+def _num_jac(f, x, h):
+    x = np.asarray(x, float)
+    cols = []
+    for k in range(len(x)):
+        e = np.zeros_like(x)
+        e[k] = h
+        cols.append((f(x + e) - f(x - e)) / (2 * h))
+    return np.stack(cols, axis=-1)
+
+
+def test_camera_centre_jacobian_matches_finite_differences():
+    J = centre_jacobian(RT)
+    Jn = _num_jac(_centre, RT, 1e-6)
+    assert np.allclose(J, Jn, rtol=1e-6, atol=1e-5)
+
+
+def test_view_direction_sd_matches_the_finite_difference_jacobian_of_theta_and_phi():
+    X = np.array([[12.0, -7.0, 0.0], [-15.0, 18.0, 0.0]])
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(6, 6))
+    S = np.diag(np.sqrt(np.r_[[1e-8] * 3, [1e-3] * 3]))      # rad and mm scales, correlated
+    cov = S @ A @ A.T @ S
+    v, cv = view_direction_cov(RT, cov, X)
+    sd = tangent_sd_deg(v, cv)
+    for i in range(len(X)):
+        def f(rt, i=i):
+            c = _centre(rt) - X[i]
+            return vectors_to_dirs(c / np.linalg.norm(c))
+        J = _num_jac(f, RT, 1e-6)                            # (2, 6): d(theta, phi)/d rt, degrees
+        th = np.radians(vectors_to_dirs(v[i])[0])
+        J[1] *= np.sin(th)                                   # the azimuth as an arc
+        ref = np.sqrt(np.diag(J @ cov @ J.T))
+        assert np.allclose(sd[i], ref, rtol=1e-4)
+
+
+def test_light_direction_cov_of_a_point_led_matches_finite_differences():
+    X = np.array([[10.0, 5.0, 0.0]])
+    L = 600.0 * np.array([np.sin(1.0) * np.cos(0.3), np.sin(1.0) * np.sin(0.3), np.cos(1.0)])
+    covL = np.diag([4.0, 1.0, 9.0])
+    l, cl = light_direction_cov(np.r_[L, 1.0], covL, X)
+
+    def f(p):
+        d = p - X[0]
+        return d / np.linalg.norm(d)
+    J = _num_jac(f, L, 1e-4)
+    assert np.allclose(cl[0], J @ covL @ J.T, rtol=1e-5, atol=1e-14)
+    assert np.allclose(l[0], f(L))
+
+
+def test_led_position_cov_splits_direction_and_distance():
+    u = np.array([0.0, 0.6, 0.8])
+    c = led_position_cov(u, 500.0, 1e-3, 2.0)
+    assert u @ c @ u == pytest.approx(4.0)                   # along the direction: the distance's
+    e = np.array([1.0, 0.0, 0.0])
+    assert e @ c @ e == pytest.approx((500.0 * 1e-3) ** 2)   # across: distance x angle
+    cd = led_position_cov(u, float("inf"), 1e-3, 2.0)        # distant: the unit direction's own
+    assert e @ cd @ e == pytest.approx(1e-6) and abs(u @ cd @ u) < 1e-18
+
+
+def test_tangent_sd_is_defined_at_the_pole():
+    v = np.array([0.0, 0.0, 1.0])
+    e_t, e_p = tangent_axes(v)
+    assert np.allclose(e_t, [1, 0, 0]) and np.allclose(e_p, [0, 1, 0])
+    cov = np.diag([1e-6, 4e-6, 0.0])
+    assert np.allclose(tangent_sd_deg(v, cov), np.degrees([1e-3, 2e-3]))
+
+
+def test_texel_displacement_covariance_matches_a_refit_by_finite_differences():
+    """A pose error drt moves the pixel a texel centre is read from; the sample point truly seen
+    there is dX away: dX from solving q(rt + drt, X) = q(rt, X + dX) numerically."""
+    from btfrig.calibration.camera import CameraModel
+
+    cam = CameraModel.from_opencv(np.array([[1800.0, 0, 306], [0, 1800.0, 256], [0, 0, 1]]),
+                                  np.array([-0.3, 0.2, 0.0, 0.0, 0.0]), (612, 512), "test")
+    pts = texel_points((40.0, 40.0), 4)
+    rng = np.random.default_rng(1)
+    e = rng.normal(size=6) * np.r_[[1e-4] * 3, [0.02] * 3]   # one pose error direction
+    cov = np.outer(e, e)
+    pu = pose_uncertainty(cam.lensmodel, np.asarray(cam.intrinsics), RT, cov, None, None, pts)
+
+    def q(rt, X):
+        R = cv2.Rodrigues(rt[:3])[0]
+        return cam.project(X @ R.T + rt[3:])
+    X = pts.reshape(-1, 3)
+    moved = q(RT + e, X)
+    # dX with q(RT, X + dX) = q(RT + e, X), by Newton on the 2 x 2 finite-difference Jacobian
+    dX = np.zeros((len(X), 3))
+    for _ in range(3):
+        r = q(RT, X + dX) - moved
+        A = np.stack([(q(RT, X + dX + [h, 0, 0]) - q(RT, X + dX - [h, 0, 0])) / (2 * h) for h in [1e-4]] +
+                     [(q(RT, X + dX + [0, h, 0]) - q(RT, X + dX - [0, h, 0])) / (2 * h) for h in [1e-4]], axis=-1)
+        dX[:, :2] -= np.linalg.solve(A, r[..., None])[..., 0]
+    ref = np.einsum("ni,nj->nij", dX[:, :2], dX[:, :2])
+    got = pu.cov_x_mm.reshape(-1, 2, 2)
+    assert np.allclose(got, ref, rtol=2e-3, atol=1e-12)
+
+
+def test_camera_model_part_raises_the_pose_covariance_and_needs_the_corners():
+    from btfrig.calibration.camera import CameraModel
+
+    cam = CameraModel.from_opencv(np.array([[1800.0, 0, 306], [0, 1800.0, 256], [0, 0, 1]]),
+                                  np.zeros(5), (612, 512), "test")
+    pts = texel_points((40.0, 40.0), 4)
+    corners = np.array([[x, y, 0.0] for x in (-35, -25, 25, 35) for y in (-35, -25, 25, 35)])
+    n = len(cam.intrinsics)
+    icov = np.diag([1.0, 1.0, 0.25, 0.25] + [1e-6] * (n - 4))
+    cov = np.eye(6) * 1e-10
+    exact = pose_uncertainty(cam.lensmodel, np.asarray(cam.intrinsics), RT, cov, corners, None, pts)
+    with_cam = pose_uncertainty(cam.lensmodel, np.asarray(cam.intrinsics), RT, cov, corners, icov, pts)
+    assert np.trace(with_cam.cov_rt) > 10 * np.trace(exact.cov_rt)
+    # the pose refit absorbs most of the model error at the sample (the tags surround it)
+    ev_cam = np.linalg.eigvalsh(with_cam.cov_rt[3:, 3:]).max()
+    assert np.all(np.linalg.eigvalsh(with_cam.cov_x_mm.reshape(-1, 2, 2)) < ev_cam)
+
+
+def test_hdr_variance_matches_the_scatter_of_merged_brackets():
+    F, s = 20000.0, 3.0
+    ts = [0.01, 0.04, 0.16]
+    rng = np.random.default_rng(0)
+    for x in (0.5, 3.0, 20.0):                               # all, two and one exposure unsaturated
+        n = 20000
+        frames = []
+        for t in ts:
+            e = rng.poisson(x * t * F, size=(n, 1, 3)).astype(float) + rng.normal(0, s, size=(n, 1, 3))
+            v = e / F
+            frames.append(Exposure(np.clip(v, 0, 1).astype(np.float32), (x * t >= 1.0) * np.ones((n, 1), bool), t))
+        merged, _ = merge_linear(frames, NoiseModel(F, s))
+        emp = merged.reshape(-1, 3).var(axis=0).mean()
+        pred = hdr_variance(np.full((1, 1, 3), x), ts, F, s)[0, 0, 0]
+        assert emp == pytest.approx(pred, rel=0.06)
+
+
+def test_divisor_relative_variance_of_a_distant_light_is_tan_theta_squared():
+    from btfrig.calibration.radiometry import LedRadiometry
+
+    led = LedRadiometry((0, 8), [1.0, 1.0, 1.0], float("inf"), 0.0, 0.0)
+    th = np.radians(60.0)
+    u = np.array([np.sin(th), 0.0, np.cos(th)])
+    sd = np.radians(0.1)
+    cov_u = sd ** 2 * (np.eye(3) - np.outer(u, u))
+    pts = texel_points((40.0, 40.0), 4)
+    rel = divisor_rel_var(led, pts, u, cov_u, float("nan"))
+    assert np.allclose(rel, (np.tan(th) * sd) ** 2, rtol=1e-3)
+
+
+def test_registration_variance_of_a_ramp():
+    pitch = 0.5
+    n = 8
+    i, j = np.mgrid[0:n, 0:n]
+    x = -2.0 + (j + 0.5) * pitch
+    y = 2.0 - (i + 0.5) * pitch                              # row 0 at +y
+    f = (0.3 * x - 0.2 * y)[..., None] * np.ones(3)
+    cov = np.broadcast_to(np.array([[0.01, 0.002], [0.002, 0.04]]), (n, n, 2, 2))
+    var = registration_var(f, cov, pitch)
+    g = np.array([0.3, -0.2])
+    assert np.allclose(var, g @ cov[0, 0] @ g)
+
+
+def test_footprint_and_quantisation():
+    s = 3
+    ny, nx = 4, 5
+    sub = (np.arange(nx * s) + 0.5) / s                      # 1 texel = 1 px along x ...
+    mx, my = np.meshgrid(sub * 2.0, (np.arange(ny * s) + 0.5) / s * 3.0)   # ... scaled 2 x 3
+    assert np.allclose(footprint_area_px(mx.astype(np.float32), my.astype(np.float32), s, s), 6.0)
+    q = quantisation_var(np.ones((2, 2, 3)), "float16")
+    assert np.allclose(q, (2.0 ** -10) ** 2 / 12)
+    assert not quantisation_var(np.ones(3), "float64").any()
