@@ -57,7 +57,7 @@ from btfrig.rectify.pose import MAX_SIGMA_PX, StatePose, fit_state, project_boar
 from btfrig.rectify.refine import (MAX_PART_SHIFT_PX, MIN_SHIFT_PX, Reference, Shift, crop_window, make_reference,
                                    measure_shift, noise_floor, part_shifts)
 from btfrig.rectify.states import JointState, joint_states
-from btfrig.rectify.uncertainty import (BAYER_SHARE, PoseUncertainty, divisor_rel_var, footprint_area_px,
+from btfrig.rectify.uncertainty import (BAYER_SHARE, PoseUncertainty, divisor_rel_var, flat_rel_var, footprint_area_px,
                                         hdr_variance, pose_uncertainty, quantisation_var, registration_var,
                                         texel_points)
 from btfrig.rectify.warp import apply_map, texel_map
@@ -387,7 +387,7 @@ def _value_sd(task: StateTask, img: Image, tmap, raw: np.ndarray, shift_px, rect
         lr = rad.radiometry.led(led)
         flat = rad.radiometry.flat
         if flat is not None and np.isfinite(flat.residual_rms):
-            rel += flat.residual_rms ** 2
+            rel += flat_rel_var(flat)
         k = np.asarray(lr.intensity, float)
         ksd = np.asarray(lr.intensity_stdev, float) if lr.intensity_stdev else np.zeros(3)
         rel_k = (ksd / np.where(k > 0, k, np.inf)) ** 2
@@ -866,7 +866,9 @@ class UncertaintyInputs:
         digest = hashlib.sha256(json.dumps(
             [self.intrinsics_cov, sorted((f"{k[0]},{k[1]}", v) for k, v in self.light_cov.items())],
             default=float).encode()).hexdigest()
-        return {"method": "linearised propagation (btfrig.rectify.uncertainty)",
+        from btfrig.rectify.uncertainty import MODEL_VERSION
+
+        return {"method": "linearised propagation (btfrig.rectify.uncertainty)", "model_version": MODEL_VERSION,
                 "noise_model": None if noise is None else {"full_well_e": noise[0], "read_noise_e": noise[1]},
                 "camera_intrinsics": self.intrinsics_cov is not None,
                 "light_directions": len(self.light_cov), "sources": list(self.sources), "inputs_sha256": digest}

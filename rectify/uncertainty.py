@@ -38,7 +38,9 @@ relative variances added (the sources are independent):
   averaged over the texel's footprint: divided by the number of raw samples of the channel in it
   (``n_px`` camera pixels times the channel's share of the Bayer mosaic, 1/4 red and blue, 1/2
   green; at least one: a texel finer than the mosaic reads interpolated neighbours);
-* the flat field's fit residual (relative, per pixel) and the LED intensity's standard deviation;
+* the flat field's: the standard error of its fitted surface, ``residual^2 p / N`` on average (a
+  least-squares fit of ``p`` terms to ``N`` pixels; the residual itself is mostly the panel images'
+  own noise, which the smooth fit does not pass on), and the LED intensity's standard deviation;
 * the LED's direction and distance through ``g cos theta_i`` (central differences of the divisor
   along the tangent axes of ``Cov(L)``);
 * the registration: a pose error ``drt`` (and a camera model error ``di``) reads texel ``X`` from
@@ -58,6 +60,9 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+
+#: The propagation's version (a store rectified under another one is not reused: its sds differ).
+MODEL_VERSION = 1
 
 #: Share of the Bayer mosaic's samples per colour channel (R, G, B).
 BAYER_SHARE = np.array([0.25, 0.5, 0.25])
@@ -274,6 +279,15 @@ def footprint_area_px(mx: np.ndarray, my: np.ndarray, s_x: int, s_y: int) -> np.
     dxr, dxc = np.gradient(cx)
     dyr, dyc = np.gradient(cy)
     return np.abs(dxc * dyr - dxr * dyc)
+
+
+def flat_rel_var(flat) -> float:
+    """Relative variance of a fitted flat field (:class:`btfrig.calibration.radiometry.FlatField`)
+    at a pixel, on average: ``residual_rms^2 p / N`` for ``p`` polynomial terms fitted to ``N``
+    pixels (the mean leverage of a least-squares fit)."""
+    p = max(len(flat.coefficients), 1)
+    n = max(int(np.prod(flat.map.shape)), p)
+    return float(flat.residual_rms) ** 2 * p / n
 
 
 def quantisation_var(rect: np.ndarray, dtype: str) -> np.ndarray:

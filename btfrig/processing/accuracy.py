@@ -97,6 +97,8 @@ def mae_against_truth(data, truth_path: Path, white: float) -> np.ndarray:
 #: A calibrated uncertainty puts this share of the errors within one standard deviation (a normal
 #: error: 0.683); the coverage check accepts [0.60, 0.76].
 COVERAGE_RANGE = (0.60, 0.76)
+#: The 68.3 % quantile of chi^2 with 2 degrees of freedom (a 2-D error within its "one sd" ellipse).
+CHI2_2_683 = 2.2958
 
 
 def _wrapped_arc_deg(est: np.ndarray, true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -152,6 +154,8 @@ def uncertainty_coverage(folder: ScanFolder, btf_path: Path | None = None, strid
     measured = np.asarray(root["measured"][...], bool)
     model = truth.get("light_model")
     acc = {k: ([], []) for k in ("reflectance", "view_theta", "view_azimuth", "light_theta", "light_azimuth")}
+    state = np.asarray(root["state"][...], int)
+    by_state: dict[int, tuple[float, float]] = {}
     for rec in truth["image_poses"]:
         v, l = int(rec["view_index"]), int(rec["light_index"])
         if not measured[v, l] or not rec.get("true_lights"):
@@ -185,7 +189,23 @@ def uncertainty_coverage(folder: ScanFolder, btf_path: Path | None = None, strid
             acc[f"{name}_theta"][1].append(s[..., 0][fin])
             acc[f"{name}_azimuth"][0].append(ea[fin])
             acc[f"{name}_azimuth"][1].append(s[..., 1][fin])
+            if name == "view" and int(state[v, l]) not in by_state:
+                # one realisation per state: the camera centre's direction error at the sample's
+                # centre, whitened by its 2-D covariance (a chi^2 of 2 degrees of freedom)
+                from btfrig.rectify.uncertainty import view_direction_cov
+
+                cov_rt = np.asarray(root["camera_pose_cov"][v, l], float)
+                if np.all(np.isfinite(cov_rt)):
+                    i, j = et.shape[0] // 2, et.shape[1] // 2
+                    u, cu = view_direction_cov(rt, cov_rt, X[i, j])
+                    d = true[i, j] - est[i, j]
+                    by_state[int(state[v, l])] = float(d @ np.linalg.pinv(cu, rcond=1e-9, hermitian=True) @ d)
     out: dict = {"range": list(COVERAGE_RANGE)}
+    # a joint state's images share one pose, so its texels' view errors are one realisation: the
+    # share of the states whose whitened error is within the 68.3 % ellipse (chi^2_2 <= 2.296)
+    z2 = np.array(list(by_state.values()))
+    out["view_states"] = {"n": int(len(z2)), "coverage": float(np.mean(z2 <= CHI2_2_683)) if len(z2) else None,
+                          "mahalanobis": np.sqrt(z2).round(3).tolist()}
     for k, (errs, sds) in acc.items():
         e = np.abs(np.concatenate(errs)) if errs else np.zeros(0)
         s = np.concatenate(sds) if sds else np.zeros(0)

@@ -203,6 +203,10 @@ def write_report(out_dir: Path, btf: np.ndarray, recon: np.ndarray, view_dirs: n
                 continue
             md.append(f"| {k} | {c['coverage']:.3f} | {c['coverage_2sd']:.3f} | {c['median_sd']:.3g} | "
                       f"{c['median_abs_error']:.3g} | {c['n']} |")
+        vs = cov.get("view_states") or {}
+        if vs.get("n"):
+            md += ["", f"View directions per joint state (its texels share one pose error): {vs['n']} states, "
+                       f"{vs['coverage']:.2f} within the 68.3 % ellipse of their covariance."]
     md += ["", "![figure](figure.png)", "", "![MAE per view](mae_per_view.png)", ""]
     if (extra or {}).get("uncertainty_figure"):
         md += ["![uncertainty](uncertainty.png)", ""]

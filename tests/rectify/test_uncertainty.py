@@ -188,3 +188,17 @@ def test_footprint_and_quantisation():
     q = quantisation_var(np.ones((2, 2, 3)), "float16")
     assert np.allclose(q, (2.0 ** -10) ** 2 / 12)
     assert not quantisation_var(np.ones(3), "float64").any()
+
+
+def test_flat_field_part_is_the_fitted_surface_standard_error_not_the_panel_noise():
+    from btfrig.calibration.radiometry import FlatField
+    from btfrig.rectify.uncertainty import flat_rel_var
+
+    ff = FlatField(np.ones((100, 200), np.float32), (100.0, 50.0), 6, [0.0] * 28, 0.01, 50.0, 6)
+    assert flat_rel_var(ff) == pytest.approx(1e-4 * 28 / 20000)
+    # the least-squares surface's error over the pixels, by simulation: p / N of the noise variance
+    rng = np.random.default_rng(2)
+    x = np.linspace(-1, 1, 400)
+    A = np.stack([x ** k for k in range(6)], axis=1)
+    err = [A @ np.linalg.lstsq(A, rng.normal(0, 0.01, x.size), rcond=None)[0] for _ in range(400)]
+    assert np.mean(np.square(err)) == pytest.approx(1e-4 * 6 / 400, rel=0.15)

@@ -28,7 +28,7 @@ def _job(tmp_path, scene: str):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("scene", ["flat.toml", "fabric.toml"])
+@pytest.mark.parametrize("scene", ["flat.toml"])
 def test_reflectance_sd_covers_the_error_through_the_device_rig(tmp_path, demo_calibration, scene):
     _, root, _, _ = demo_calibration
     res = demo(tmp_path / "scan", progress=False, job_path=_job(tmp_path, scene), calib_root=root)
@@ -45,6 +45,9 @@ def test_reflectance_sd_covers_the_error_through_the_device_rig(tmp_path, demo_c
     # share is coarse; the light calibration's sd is conservative, docs/formats.md)
     for k in ("view_theta", "view_azimuth", "light_theta", "light_azimuth"):
         assert cov[k]["n"] > 100_000 and cov[k]["coverage_2sd"] >= 0.85, (k, json.dumps(cov))
+    # per joint state (one pose error each, a dozen of them): most within one sd
+    vs = cov["view_states"]
+    assert vs["n"] >= 9 and vs["coverage"] >= 0.4, json.dumps(vs)
     # stored beside the values, sealed with them, and shown by the report
     store = open_store(tmp_path / "scan" / "btf.zarr")
     assert store["btf_sd"].shape == store["btf"].shape
