@@ -672,7 +672,8 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
         for st in states:
             task = StateTask(st, {p: str(folder.hdr_path(*p)) for p in st.images}, {p: sha[p] for p in st.images},
                              cam_d, board.model_dump(mode="json"), tuple(sample_size_mm), resolution_px, dtype,
-                             str(tmp), opt, radiometry, float(view_dirs[st.view_index][0]), noise, {p: list(by_pair[p].exposures_s) for p in st.images},
+                             str(tmp), opt, radiometry, float(view_dirs[st.view_index][0]), noise,
+                             {p: list(by_pair[p].exposures_s) for p in st.images},
                              unc.intrinsics_cov, {p: unc.light_cov[p] for p in st.images if p in unc.light_cov})
             sig = task.signature
             if sig in prev_reg and all(prev_done.get(f"{v},{l}") == sig for v, l in st.images):
