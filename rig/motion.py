@@ -147,7 +147,9 @@ class RigMotion:
     transition costs ``max_g (max_{j in g} T_j + max_{j in g, d_j > 0} s_j)``. A joint that does
     not move costs nothing (the driver sends it nothing). A manual joint costs its ``manual_s``
     whatever the distance (the operator's time), and the operator sets one joint after another:
-    the manual group's time is the sum.
+    the manual group's time is the sum. The operator works before the motors move (the capture
+    engine asks for the settings with every motor holding: :mod:`rig.manual`), so the manual
+    group's time adds to the motor groups' instead of running beside them.
 
     ``group_time`` is where a controller's own model plugs in: a GRBL driver's joints move
     along one coordinated straight path (:func:`path_times`), so its part of a move is the path
@@ -252,11 +254,15 @@ class RigMotion:
 
         d = np.abs(np.asarray(d, float))
         t, s = self.joint_times(d)
-        out = None
+        out = np.zeros(np.shape(d)[:-1])
+        by_hand = np.zeros(np.shape(d)[:-1])
         for g, idx in self.groups.items():
             tg = self.group_time(g, d[..., idx], t[..., idx], s[..., idx])
-            out = tg if out is None else np.maximum(out, tg)
-        return out if out is not None else np.zeros(np.shape(d)[:-1])
+            if self.kinds.get(g) == "sequential":
+                by_hand = by_hand + tg           # the operator first, then the motors
+            else:
+                out = np.maximum(out, tg)
+        return out + by_hand
 
     def cost(self, a, b, periodic: bool = False):
         """Seconds to go from configuration ``a`` to ``b`` (broadcasting over leading axes)."""
@@ -278,14 +284,18 @@ class RigMotion:
         best = np.full(t.shape[:-1], -1.0)
         mot = np.zeros(t.shape[:-1])
         st = np.zeros(t.shape[:-1])
+        by_hand = np.zeros(t.shape[:-1])
         for g, idx in self.groups.items():
             tg, sg = t[..., idx].max(axis=-1), s[..., idx].max(axis=-1)
             tot = self.group_time(g, d[..., idx], t[..., idx], s[..., idx])
+            if self.kinds.get(g) == "sequential":
+                by_hand = by_hand + tot          # the operator's time (with its settle) comes first
+                continue
             better = tot > best
             best = np.where(better, tot, best)
             mot = np.where(better, tot - sg, mot)
             st = np.where(better, sg, st)
-        return mot, st
+        return mot + by_hand, st
 
 
 class WallClock:
