@@ -54,6 +54,13 @@ between steps
     first step of the run, every ``every_steps`` steps or ``every_s`` seconds, after a pause, and
     once after the last step; a check beyond its threshold pauses the capture or marks the
     images since the last good check, as the sentinel is configured. Each of these is logged.
+manual settings
+    a move to a target of a joint a person sets (``driver = "manual"``) that nobody has
+    confirmed raises :class:`~btfrig.rig.errors.ManualSettingNeeded` before anything moves; the
+    engine turns the lights off, asks each setting as a prompt the same way (the rig itself,
+    else the prompter), has the rig check the confirmation against the joint's reading where it
+    has one (``rig.confirm_manual``; a mismatch is asked again, at most ``MANUAL_ATTEMPTS``
+    times) and starts the step again (:mod:`btfrig.rig.manual`).
 """
 
 from __future__ import annotations

@@ -22,7 +22,8 @@ One prompt per change of a joint's target: the key is ``joint/<name>=<value>``, 
 whose first missing step needs the same setting asks the same prompt (and takes a ``btfrig
 confirm`` given for it after the run stopped), and consecutive steps at one setting ask nothing.
 The planner orders the steps so that a manual joint changes rarely: the motion model charges each
-change its ``manual_s`` (:class:`btfrig.rig.motion.RigMotion`), docs/planner.md.
+change its ``manual_s`` before the motors' move (:class:`btfrig.rig.motion.RigMotion`), and the
+plan visits each setting once when that is faster than the tour (docs/planner.md).
 """
 
 from __future__ import annotations
