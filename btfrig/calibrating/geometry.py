@@ -243,6 +243,8 @@ def _calibrate_chain_geometry(job, folder: Path, views, left_out) -> dict:
     doc = sol.as_dict()
     doc.update(source="the ChArUco board's poses in the camera calibration's images (camera-plan.json, "
                       "camera-corners.json) through camera.cameramodel", left_out=left_out,
+               # the rig's chain with the corrections written in (the rig file's form; what aims)
+               calibrated_chain=sol.geometry.apply(job.rig.chain).model_dump(mode="json"),
                views=[{"name": v.name, "joints": v.joints, "rt": [float(x) for x in v.rt]} for v in views])
     write_part(folder, "geometry", doc)
     return {"file": GEOMETRY_FILE, "kind": "chain", "views": len(views),

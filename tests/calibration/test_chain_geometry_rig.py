@@ -55,6 +55,13 @@ def test_a_bonn03_chain_is_calibrated_from_the_board_images_it_took(tmp_path, ca
     truth = perturbed_chain(nominal, ERRORS)
     g = calibrating.load_geometry(out)
     calibrated = Chain(g.apply(job.rig.chain))
+    # the calibrated chain is written out in the rig file's form, and reads back as that chain
+    from btfrig.rig.chain import ChainSpec
+
+    written = Chain(ChainSpec.model_validate(doc["calibrated_chain"]))
+    Q0 = np.array([[p["joints"][n] for n in nominal.names] for p in
+                   json.loads((out / "camera-plan.json").read_text())["poses"]])
+    assert aim_error_deg(calibrated, written, Q0).max() < 1e-9
     # the captured poses and fresh joint rows across the joints' ranges the captures spanned
     plan = json.loads((out / "camera-plan.json").read_text())
     Q = np.array([[p["joints"][n] for n in nominal.names] for p in plan["poses"]])
