@@ -452,6 +452,10 @@ def solve_chain_geometry(spec, views: list[ViewPose], camera: str | None = None,
     all_idx = list(range(len(names)))
     J0 = prob.fun(all_idx, w, base)[1](base.copy(), step)
     free = _separable(J0, names, params, len(views), held)
+    for n in held:
+        if n in names and base[names.index(n)] != 0.0:
+            held[n] = held[n].replace("held at its nominal value", f"held at {base[names.index(n)]:+.4g} "
+                                      "(where the poses' median distance puts the camera)")
     if not free:
         raise GeometryError(f"chain {chain.name!r}: these {len(views)} board poses determine none of its geometry")
     idx = [names.index(n) for n in free]
