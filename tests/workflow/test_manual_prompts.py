@@ -303,3 +303,18 @@ def test_enter_at_the_scans_terminal_confirms_a_manual_joint(tmp_path):
     assert len(seen) == len(wanted) == 2 and _records(out) == STEPS
     conf = [(e["key"], e["how"]) for e in _events(out) if e["event"] == "confirmed"]
     assert conf == [(f"joint/arc={v:g}", "terminal") for v in wanted]
+
+
+def test_without_a_terminal_the_scan_waits_prompt_wait_s_then_stops_resumably(tmp_path):
+    job = manual_job(tmp_path, wait_s=1.5)
+    out = tmp_path / "scan"
+    t0 = time.monotonic()
+    r = _cli("scan", str(job), "--out", str(out), "--quiet", "--oracle-calibration")
+    assert r.returncode == 7, r.stderr
+    assert time.monotonic() - t0 >= 1.5
+    wanted = settings(out)
+    action = ACTION.format(value=wanted[0])
+    assert f"{action}: a person must do this and confirm it, and this run has no terminal (waited 1.5 s)" in r.stderr
+    (unanswered,) = [e for e in _events(out) if e["event"] == "prompt_unanswered"]
+    assert unanswered["key"] == f"joint/arc={wanted[0]:g}" and unanswered["waited_s"] >= 1.5
+    assert _records(out) == 0 and _prompt(out)["prompt"]["key"] == f"joint/arc={wanted[0]:g}"
