@@ -169,16 +169,19 @@ class Measurement:
         p.plan = self.planner.plan(sch, cfg.settle)
         if not p.plan["steps"]:
             raise StudyError(f"{self.grid.job.path}: sampling {samp.label!r}: no step is reachable on the rig")
-        key = p.vd.tobytes()
+        # the views the evaluation interpolates from: among the views the rig reaches (the
+        # evaluation's view weights are over those alone; a view table's other triangles would
+        # leave a reached view it needs unmeasured)
+        present = sorted({int(v) for v, _, _ in p.plan["steps"]})
+        key = p.vd.tobytes() + np.asarray(present, np.int64).tobytes()
         if key not in self._needed:              # the same view table in many configurations
-            self._needed[key] = set(int(v) for v in needed_views(p.vd, self.grid.eval_views))
+            self._needed[key] = {present[int(i)] for i in needed_views(p.vd[present], self.grid.eval_views)}
         need = self._needed[key]
         bmax = _bracket_max(exposure)
         delay = self.grid.scene.vibration.capture_delay_s
         for v, l, wait in p.plan["steps"]:
             if int(v) in need:
                 p.pairs.append([int(v), int(l), float(wait), since_key(self.grid.scene, wait + delay, bmax)])
-        present = sorted({int(v) for v, _, _ in p.plan["steps"]})
         p.views_present = present
         return p
 

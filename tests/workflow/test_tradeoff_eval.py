@@ -112,3 +112,42 @@ def test_fronts_and_recommendations_on_either_accuracy():
     assert none is None and "at the measured directions 0.50 (> 0.1)" in why
     with pytest.raises(ValueError, match="unknown accuracy"):
         pareto_front(rows, "texel")
+
+
+def test_the_views_measured_are_those_the_evaluation_reads_among_the_reached_ones(tmp_path):
+    """A rig that reaches only some of the schedule's views: the evaluation interpolates between the
+    reached views alone, so every reached view with a weight at an evaluation view is measured
+    (it was chosen from the whole view table: a reached view of another triangle was left out,
+    and the evaluation stopped with 'view ... has no measured image')."""
+    from itertools import combinations
+
+    from conftest import ROOT, SMALL_SCENE, rings, schedule_doc, toml_text
+
+    from btfrig.job import job_from_files
+    from btfrig.models.interp import barycentric_table
+    from btfrig.study.measuring import Measurement
+    from btfrig.study.study import StudyGrid, StudyOptions
+
+    (tmp_path / "scene.toml").write_text(toml_text(SMALL_SCENE))
+    (tmp_path / "schedule.toml").write_text(toml_text(schedule_doc(
+        "views", rings([0.0, 30.0, 60.0], [1, 4, 6]), rings([15.0, 45.0], [1, 2]))))
+    job = job_from_files(ROOT / "configs" / "sim-rig.toml", tmp_path / "schedule.toml", tmp_path / "scene.toml")
+    opts = StudyOptions(quick=True, progress=False, skip=("sampling", "bracket", "settle", "resolution", "refine",
+                                                           "calib", "model", "adaptive"), joint=0, eval_views=2)
+    grid = StudyGrid.build(job, opts)
+    n_views = len(job.schedule.tables()[0])
+    checked = 0
+    for gone in combinations(range(n_views), 2):
+        m = Measurement(grid, tmp_path / "cache")
+        reached = [v for v in range(n_views) if v not in gone]
+        m.planner.plan = lambda sch, settle, _r=reached: {
+            "estimated_s": 1.0, "breakdown": {}, "steps": [[v, l, 0.1] for v in _r for l in range(3)],
+            "unreachable": 3 * len(gone), "bracket": [0.02, 0.08], "planning_s": 0.0}
+        p = m.prepare(*grid.configs[0])
+        assert p.views_present == reached
+        measured = {v for v, _, _, _ in p.pairs}
+        idx, w = barycentric_table(p.vd[reached], grid.eval_views)
+        read = {reached[int(i)] for i in idx[w > 0]}
+        assert read <= measured, (gone, read - measured)
+        checked += 1
+    assert checked == n_views * (n_views - 1) // 2
