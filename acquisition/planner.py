@@ -115,6 +115,11 @@ class Plan:
     #: or a calibrated geometry (its parameters, the calibration's sha256, the views' planned
     #: residuals); see :func:`plan_scan`
     kinematics: dict = field(default_factory=lambda: {"model": "nominal"})
+    #: per planned step (plan order), the angle in degrees between the schedule's view (light)
+    #: and the direction the rig's chain gives at the planned joints with the light source the
+    #: executor switches on (the verification's forward model); None for a plan without joints
+    view_error_deg: np.ndarray | None = None
+    light_error_deg: np.ndarray | None = None
 
     @property
     def steps(self) -> list[Step]:
@@ -418,6 +423,7 @@ def plan_scan(kin, steps: list[Step], bracket_s: list[float], timing: CaptureTim
                         "camera_buffers": timing.camera_buffers, "overlap": timing.overlap})
     plan.phases_s = phases
     plan.kinematics = aim_record(kin, ev, el, np.array([steps[s].view.theta_deg <= 0.0 for s in seq], bool))
+    plan.view_error_deg, plan.light_error_deg = np.asarray(ev, float), np.asarray(el, float)
     plan.planning_s = time.perf_counter() - t0
     phases["total_cpu"] = time.process_time() - c0
     return plan

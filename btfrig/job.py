@@ -92,11 +92,26 @@ class Job:
 
 def load_job(path: Path | str) -> Job:
     """Load a job file and every file it names (each validated; errors name that file)."""
+    path = Path(path)
+    return assemble_job(path, load_config(path, JobFile))
+
+
+def job_from_files(rig: Path | str, schedule: Path | str, scene: Path | str | None = None) -> Job:
+    """A job of the default timing and executor settings from its rig, schedule and scene files
+    (``btfrig compare-rigs``: one schedule and scene on each of several rigs). Errors name the
+    file at fault, a job-level one (a simulated camera without a scene) the rig file."""
+    rig = Path(rig).absolute()
+    jf = JobFile(rig=str(rig), schedule=str(Path(schedule).absolute()),
+                 scene=str(Path(scene).absolute()) if scene is not None else None)
+    return assemble_job(rig, jf)
+
+
+def assemble_job(path: Path, jf: JobFile) -> Job:
+    """The :class:`Job` of a validated job document ``jf`` read from ``path`` (its relative paths
+    are relative to ``path``'s folder): every file it names loaded and validated."""
     from btfrig.acquisition.schedule import load_schedule
     from btfrig.rig.config import load_rig_config, simulated_camera_problem
 
-    path = Path(path)
-    jf = load_config(path, JobFile)
     base = path.parent
 
     def resolve(p: str, field: str) -> Path:

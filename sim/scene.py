@@ -10,7 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, field_validator, model_serializer, model_validator
 
 from btfrig.core.board import FiducialBoard
 from btfrig.core.config import Azimuth, Elevation, Millimetres, Name, PathText, Seed, StrictModel, Unit, load_config
@@ -176,6 +176,13 @@ class Material(StrictModel):
                 raise ValueError(f"a measured material (btf) takes no other field ({', '.join(given)} given): the BTF "
                                  "is the whole reflectance")
         return self
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler):
+        # a measured material is its btf alone: the other fields' defaults are not written, so
+        # that the dump validates again (a study's worker, a manifest read back)
+        doc = handler(self)
+        return {"btf": doc["btf"]} if self.btf is not None and isinstance(doc, dict) else doc
 
     def has_specular(self) -> bool:
         if self.btf is not None:

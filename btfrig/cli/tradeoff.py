@@ -129,3 +129,78 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(handler=cmd_tradeoff, on_interrupt="interrupted; what was measured is cached in OUT/cache "
                    "and reused when the same command runs again")
+    register_compare(sub)
+
+
+def cmd_compare_rigs(args) -> int:
+    from btfrig.core.io import remove_output
+    from btfrig.core.lock import LockFile
+    from btfrig.core.outputs import claim_output
+    from btfrig.study.compare_rigs import COMPARE_OUTPUT, CompareOptions, compare_rigs, load_jobs
+
+    out = Path(args.out)
+    inputs = [Path(args.schedule), Path(args.scene), *map(Path, args.rigs)]
+    jobs = load_jobs(*inputs[:2], inputs[2:])          # every input checked before the folder is touched
+    btf = jobs[0].scene.sample.material.btf
+    if btf is not None:
+        inputs.append(Path(btf))                       # a measured material is an input too
+    # a compare-rigs folder is continued (its cache reused) unless --force starts it afresh;
+    # anything else that exists is refused (with --force too), as is a link, a held folder or
+    # a folder holding one of the inputs
+    recognised = COMPARE_OUTPUT.recognise(out) if not out.is_symlink() else False
+    claim_output(out, COMPARE_OUTPUT, replace=args.force or recognised, inputs=inputs)
+    if args.force and out.exists():
+        remove_output(out)
+    out.mkdir(parents=True, exist_ok=True)
+    opts = CompareOptions(eval_views=args.eval_views, eval_lights=args.eval_lights, plan_budget_s=args.plan_budget,
+                          workers=args.workers, seed=args.seed, progress=not args.quiet)
+    with LockFile(out / ".lock", f"compare-rigs folder {out}"):
+        res = compare_rigs(inputs[0], inputs[1], inputs[2:2 + len(args.rigs)], out, opts, jobs=jobs)
+    if args.json:
+        print_json(res)
+        return EXIT_OK
+
+    def f(x, spec):
+        return "-" if x is None else format(x, spec)
+
+    print(f"\nbtfrig compare-rigs: {len(res['rows'])} rigs, scene {res['scene_name']!r}, "
+          f"{res['eval_pairs']} evaluation pairs, {res['seconds'] / 60:.1f} min")
+    print(f"  {'rig':<22} {'night h':>8} {'unreach.':>8} {'view aim':>15} {'light aim':>15} {'MAE':>14} "
+          f"{'at measured':>11}  vs {res['first_rig']}")
+    print(f"  {'':<22} {'':>8} {'':>8} {'rms/max deg':>15} {'rms/max deg':>15} {'(+- SE)':>14}")
+    for r in res["rows"]:
+        vs = "-" if r.get("vs_first_diff") is None else \
+            f"{r['vs_first_diff']:+.2f} +- {r['vs_first_se']:.2f} ({r['vs_first_verdict']})"
+        mae = r.get("refused") or f"{f(r.get('mae'), '.2f')} +- {f(r.get('mae_se'), '.2f')}"
+        print(f"  {r['rig']:<22} {r['night_h']:>8.3f} {100 * (r['unreachable_fraction'] or 0):>7.1f}% "
+              f"{f(r['view_aim_rms_deg'], '.3f'):>7}/{f(r['view_aim_max_deg'], '.3f'):<7} "
+              f"{f(r['light_aim_rms_deg'], '.3f'):>7}/{f(r['light_aim_max_deg'], '.3f'):<7} {mae:>14} "
+              f"{f(r.get('mae_measured'), '.2f'):>11}  {vs}")
+    print(f"  table           {res['csv']}")
+    print(f"  figure          {res['figure']}")
+    return EXIT_OK
+
+
+def register_compare(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("compare-rigs", help="one schedule and scene through several rigs: night hours, unreachable "
+                                            "steps, aim error and the MAE against the truth (table, figure)")
+    p.add_argument("schedule", help="the schedule TOML every rig scans")
+    p.add_argument("scene", help="the simulated scene TOML (a measured material too: material = { btf = ... })")
+    p.add_argument("rigs", nargs="+", metavar="RIG", help="rig TOML files (kinematic chains, as btfrig plan reads)")
+    p.add_argument("--out", required=True, help="output folder (a compare-rigs folder is continued, its cache "
+                                                "reused; --force starts it afresh)")
+    p.add_argument("--force", action="store_true", help="replace an existing compare-rigs folder (never a folder "
+                                                        "in use, one holding an input, or anything else)")
+    p.add_argument("--eval-views", type=bounded_int(1, 256), default=4, metavar="N",
+                   help="evaluation views (default 4, as tradeoff --quick)")
+    p.add_argument("--eval-lights", type=bounded_int(1, 4096), default=24, metavar="N",
+                   help="lights per evaluation view (default 24)")
+    p.add_argument("--plan-budget", type=positive_float(600.0), default=0.5, metavar="S",
+                   help="seconds of ordering work per rig's night (default 0.5)")
+    p.add_argument("--workers", type=bounded_int(1, 1024), default=None, metavar="N",
+                   help="worker processes (default: one per core)")
+    p.add_argument("--seed", type=bounded_int(0, 2**31 - 1), default=0, help="seed of the evaluation design (default 0)")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(handler=cmd_compare_rigs, on_interrupt="interrupted; what was measured is cached in OUT/cache "
+                   "and reused when the same command runs again on OUT")

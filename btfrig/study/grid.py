@@ -220,8 +220,15 @@ class StudyGrid:
 
     @cached_property
     def scene_key(self) -> str:
-        """What identifies the scene in the caches."""
-        return digest(self.scene_doc)
+        """What identifies the scene in the caches: its document, and for a measured material the
+        btf.zarr's content (:func:`btfrig.formats.btfzarr.content_digest`), so that a store
+        replaced at the same path is measured again rather than read from the cache."""
+        btf = self.scene.sample.material.btf
+        if btf is None:
+            return digest(self.scene_doc)
+        from btfrig.formats.btfzarr import content_digest
+
+        return digest([self.scene_doc, content_digest(Path(btf))])
 
     @property
     def res_ref(self) -> int:

@@ -39,16 +39,23 @@ class Study:
     opts : StudyOptions
     configs : list of (str, Config), optional
         The rows to measure (default: the grid's one-knob sweep and joint grid).
+    grid : StudyGrid, optional
+        The grid to measure (default: built from ``job`` and ``opts``).
+    cache : path, optional
+        The image, plan and truth cache (default ``out/cache``): studies of one scene on several
+        rigs share it (``btfrig compare-rigs``; the in-process rig's images do not depend on the
+        rig, the plans are keyed by it).
     """
 
-    def __init__(self, job, out: Path, opts: StudyOptions, configs=None, *, grid: StudyGrid | None = None):
+    def __init__(self, job, out: Path, opts: StudyOptions, configs=None, *, grid: StudyGrid | None = None,
+                 cache: Path | None = None):
         self.grid = grid or StudyGrid.build(job, opts)
         if configs is not None:
             from dataclasses import replace
 
             self.grid = replace(self.grid, configs=list(configs))
         self.out = Path(out)
-        self.measurement = Measurement(self.grid, self.out / "cache")
+        self.measurement = Measurement(self.grid, Path(cache) if cache is not None else self.out / "cache")
         self.costs: dict = {}
         self.parallel: dict = {}
         self.phases: dict[str, float] = {}         # wall seconds of each phase of the run
@@ -65,7 +72,7 @@ class Study:
         -------
         Study
         """
-        return Study(self.job, self.out, self.opts, configs, grid=self.grid)
+        return Study(self.job, self.out, self.opts, configs, grid=self.grid, cache=self.measurement.cache_dir)
 
     # what the grid says, read-only
     job = property(lambda self: self.grid.job)

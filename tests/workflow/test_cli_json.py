@@ -81,9 +81,9 @@ def test_every_command_prints_one_json_document(tmp_path, capsys):
     # commands in tests/calibration/test_calibrate_rig.py (a calibration of the demo rig, shared),
     # notify in tests/workflow/test_night.py (against local mail and HTTP servers), pause and
     # continue (a running scan) in tests/workflow/test_pause_cli.py, confirm (a waiting prompt) in
-    # tests/workflow/test_prompts.py
+    # tests/workflow/test_prompts.py, compare-rigs (two rigs measured) in tests/workflow/test_compare_rigs.py
     assert every_command() - done == {"demo", "calibrate camera", "calibrate geometry", "calibrate rig", "notify",
-                                      "pause", "continue", "confirm"}
+                                      "pause", "continue", "confirm", "compare-rigs"}
 
 
 def test_a_reader_that_goes_away_is_not_a_crash():
