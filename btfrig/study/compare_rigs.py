@@ -168,7 +168,6 @@ def compare_rigs(schedule: Path, scene: Path, rigs: list[Path], out: Path, opts:
     from btfrig.core.io import write_bytes_atomic, write_json_atomic
     from btfrig.scanning.plan import plan_schedule
     from btfrig.study.grid import StudyGrid
-    from btfrig.study.measuring import note
     from btfrig.study.results import paired_difference
     from btfrig.study.study import Study
 
@@ -229,6 +228,14 @@ def compare_rigs(schedule: Path, scene: Path, rigs: list[Path], out: Path, opts:
     plot(out / "compare-rigs.png", rows)
     write_json_atomic(out / "compare-rigs.json", _strict(doc))
     return doc
+
+
+def note(msg: str, quiet: bool = False) -> None:
+    """A line of the comparison's progress on stderr (``quiet``: none)."""
+    import sys
+
+    if not quiet:
+        print(f"btfrig compare-rigs: {msg}", file=sys.stderr)
 
 
 def _strict(x):
