@@ -27,9 +27,10 @@ error is reported beside the MAE, not inside it.
 
 Each rig's study is a trade-off study of one row (every knob held at the job's setting,
 ``DIR/rigs/<name>/``: its ``tradeoff.json`` and report); the studies share one cache
-(``DIR/cache``: the images do not depend on the rig, the plans are keyed by it), so a second rig
-measures only the pairs the first did not, and a run that was interrupted continues from what is
-cached. Outputs: ``DIR/compare-rigs.json`` (one document), ``compare-rigs.csv`` and
+(``DIR/cache``: an image is keyed by its pair and the wait after the move, not by the rig; the
+plans are keyed by the rig), so a second rig measures only the pairs the first did not take after
+the same wait (with ``vibration_blur`` an image taken before the camera settled is the rig's own),
+and a run that was interrupted continues from what is cached. Outputs: ``DIR/compare-rigs.json`` (one document), ``compare-rigs.csv`` and
 ``compare-rigs.png``.
 """
 
@@ -265,7 +266,7 @@ def plot(path: Path, rows: list[dict]) -> Path:
         if r.get("mae_measured") is not None:
             ax.plot([r["night_h"]], [r["mae_measured"]], "s", mfc="none", mec="k", ms=6)
     ax.plot([], [], "s", mfc="none", mec="k", ms=6, label="at the measured directions")
-    ax.plot([], [], "o", color="tab:blue", label="over the hemisphere (+- SE)")
+    ax.plot([], [], "o", color="0.4", label="over the hemisphere (+- SE), a colour per rig")
     ax.set_xlabel("night (planner's estimate), hours")
     ax.set_ylabel("MAE in CIE Lab against the true BTF")
     ax.set_title("accuracy against the night, per rig")

@@ -43,8 +43,8 @@ class Study:
         The grid to measure (default: built from ``job`` and ``opts``).
     cache : path, optional
         The image, plan and truth cache (default ``out/cache``): studies of one scene on several
-        rigs share it (``btfrig compare-rigs``; the in-process rig's images do not depend on the
-        rig, the plans are keyed by it).
+        rigs share it (``btfrig compare-rigs``; an image is keyed by its pair and its wait after
+        the move, not by the rig; the plans are keyed by the rig).
     """
 
     def __init__(self, job, out: Path, opts: StudyOptions, configs=None, *, grid: StudyGrid | None = None,
