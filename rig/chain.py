@@ -295,18 +295,74 @@ class SampleDef(StrictModel):
     thickness_mm: float = Field(0.0, ge=0, le=1000, description="the surface's height above the frame")
 
 
+class Mirror(StrictModel):
+    """A planar mirror: a point on it (mm, in the leaf's frame) and its normal (any length)."""
+
+    point_mm: tuple[Millimetres, Millimetres, Millimetres]
+    normal: Vector
+
+    @model_validator(mode="after")
+    def _check(self):
+        if not math.sqrt(sum(a * a for a in self.normal)) > 1e-9:
+            raise ValueError(f"mirror normal {list(self.normal)} is not a direction")
+        return self
+
+
+def mirror_viewpoints(camera_mm, mirrors: list[Mirror], max_bounces: int, max_theta_deg: float
+                      ) -> list[tuple[np.ndarray, tuple[int, ...]]]:
+    """The virtual viewpoints of a camera at ``camera_mm`` seen through planar ``mirrors``: the camera
+    reflected in every sequence of up to ``max_bounces`` mirrors (no mirror twice in a row: that is
+    the identity), as (position mm, mirror sequence), those above the sample plane within
+    ``max_theta_deg`` of its normal, each direction once (the shortest sequence kept). The mirrors
+    are unbounded planes: which sequences a finite mirror tube shows is not modelled."""
+    planes = [(np.asarray(m.point_mm, float), np.asarray(m.normal, float) / np.linalg.norm(m.normal))
+              for m in mirrors]
+    out: list[tuple[np.ndarray, tuple[int, ...]]] = []
+    seen: list[np.ndarray] = []
+    level = [(np.asarray(camera_mm, float), ())]
+    for depth in range(max_bounces + 1):
+        nxt = []
+        for x, seq in level:
+            n = float(np.linalg.norm(x))
+            if n > 1e-9 and x[2] > 0:
+                u = x / n
+                theta = math.degrees(math.acos(min(1.0, max(-1.0, float(u[2])))))
+                if theta <= max_theta_deg + 1e-9 and not any(float(u @ v) > 1.0 - 1e-12 for v in seen):
+                    seen.append(u)
+                    out.append((x, seq))
+            if depth < max_bounces:
+                for k, (p, nn) in enumerate(planes):
+                    if seq and seq[-1] == k:
+                        continue
+                    nxt.append((x - 2.0 * float((x - p) @ nn) * nn, seq + (k,)))
+        level = nxt
+    return out
+
+
 class Directions(StrictModel):
     """Where fixed cameras or sources sit, as directions from their frame's origin: the Bonn
-    Dome 1 sampling, rings of elevations with equally spaced azimuths, or an explicit list."""
+    Dome 1 sampling, rings of elevations with equally spaced azimuths, an explicit list, or the
+    virtual viewpoints of a camera seen through planar mirrors (``sampling = "mirrors"``: a
+    kaleidoscope, :func:`mirror_viewpoints`)."""
 
-    sampling: Literal["bonn-dome1", "rings", "list"] = "bonn-dome1"
+    sampling: Literal["bonn-dome1", "rings", "list", "mirrors"] = "bonn-dome1"
     directions_deg: list[tuple[Elevation, Azimuth]] | None = Field(None, max_length=MAX_DIRECTIONS)
     theta_deg: list[Elevation] | None = Field(None, max_length=1000)
     n_phi: list[Annotated[int, Field(ge=1, le=MAX_DIRECTIONS)]] | None = Field(None, max_length=1000)
     phi0_deg: Azimuth = 0.0
+    camera_mm: tuple[Millimetres, Millimetres, Millimetres] | None = Field(
+        None, description="mirrors: the real camera's centre (it looks at the frame's origin)")
+    mirrors: list[Mirror] | None = Field(None, min_length=1, max_length=8)
+    max_bounces: int = Field(2, ge=0, le=4, description="mirrors: reflections per viewpoint at most")
+    max_theta_deg: float = Field(90.0, gt=0, le=90, description="mirrors: viewpoints up to this elevation")
 
     @model_validator(mode="after")
     def _check(self):
+        if self.sampling == "mirrors":
+            if self.camera_mm is None or not self.mirrors:
+                raise ValueError("sampling 'mirrors' needs camera_mm = [x, y, z] and mirrors = [{point_mm, normal}, ...]")
+        elif self.camera_mm is not None or self.mirrors is not None:
+            raise ValueError("camera_mm and mirrors are only for sampling = 'mirrors'")
         if self.sampling == "list" and not self.directions_deg:
             raise ValueError("sampling 'list' needs directions_deg = [[theta, phi], ...]")
         if self.sampling != "list" and self.directions_deg is not None:
@@ -317,6 +373,9 @@ class Directions(StrictModel):
         elif self.theta_deg is not None or self.n_phi is not None:
             raise ValueError("theta_deg and n_phi are only for sampling = 'rings'")
         dirs = self.resolve()
+        if not dirs:
+            raise ValueError(f"sampling {self.sampling!r} gives no direction (mirrors: no viewpoint above the "
+                             f"sample within max_theta_deg {self.max_theta_deg:g})")
         if len(set(dirs)) != len(dirs):
             raise ValueError("a direction is listed twice")
         return self
@@ -326,6 +385,14 @@ class Directions(StrictModel):
             return bonn_dome1()
         if self.sampling == "rings":
             return ring_directions(self.theta_deg, self.n_phi, self.phi0_deg)
+        if self.sampling == "mirrors":
+            # rounded to 1e-4 deg: viewpoints equal by symmetry (to the precision the mirrors are written
+            # to) share a ring, the controller's arc
+            out = []
+            for x, _ in mirror_viewpoints(self.camera_mm, self.mirrors, self.max_bounces, self.max_theta_deg):
+                d = Direction.from_unit(x)
+                out.append(Direction(round(d.theta_deg, 4), round(d.phi_deg, 4) % 360.0))
+            return out
         return [Direction(float(t), float(p) % 360.0) for t, p in self.directions_deg]
 
 
@@ -875,4 +942,4 @@ class Chain:
 
 __all__ = ["FORMAT", "MANUAL", "ChainSpec", "Chain", "Joint", "Camera", "Source", "JointDef", "FrameDef",
            "Origin", "Limits", "IkPolicy", "Directions", "rpy_matrix", "matrix_rpy", "axis_angle", "rotate",
-           "sph", "angle_deg", "light_addresses", "camera_array_pose"]
+           "sph", "angle_deg", "light_addresses", "camera_array_pose", "Mirror", "mirror_viewpoints"]

@@ -121,3 +121,11 @@ def test_kuleth05_at_theta_90_is_scanned_and_its_registration_says_it_cannot(tmp
     m, t = meas.btf[1][(slice(None),) + inner], truth.btf[1][(slice(None),) + inner]
     assert meas.valid[1][(slice(None),) + inner].all()
     assert mae_lab(t, m) < 3.0
+
+
+def test_newyork03_scans_a_subset_of_its_virtual_views(tmp_path):
+    # two of the kaleidoscope's virtual viewpoints (direct, one bounce) under two of the projector's
+    # triangles (one and three bounces): one shot per triangle, both views in it
+    sched = schedule_doc("newyork03-subset", {"kind": "list", "directions": [[0.0, 0.0], [29.5808, 90.0]]},
+                         {"kind": "list", "directions": [[29.5808, 210.0], [55.0758, 21.5054]]}, resolution_px=8)
+    _scan_and_compare(tmp_path, SEED / "newyork03-rig.toml", sched, 4)

@@ -15,7 +15,7 @@ JOBS = sorted(p.stem for p in SEED.glob("*-scan.toml"))
 
 def test_the_seed_systems_are_there():
     assert JOBS == ["bonn03-scan", "bonn05-scan", "curet99-scan", "kth-tips-scan", "kuleth05-scan",
-                    "light-stage-scan", "mit06-scan", "rutgers-skin-scan", "yale03-scan"]
+                    "light-stage-scan", "mit06-scan", "newyork03-scan", "rutgers-skin-scan", "yale03-scan"]
 
 
 @pytest.mark.parametrize("job", JOBS)
@@ -24,7 +24,7 @@ def test_each_seed_job_loads(job):
     n = len(j.schedule.pairs) if j.schedule.pairs is not None else j.schedule.views.count() * j.schedule.lights.count()
     assert n == {"bonn03-scan": 81 * 81, "bonn05-scan": 151 * 151, "yale03-scan": 90 * 120,
                  "kuleth05-scan": 44184, "curet99-scan": 205, "kth-tips-scan": 3 * 3, "mit06-scan": 13 * 100,
-                 "rutgers-skin-scan": 3 * 10, "light-stage-scan": 5 * 156}[job]
+                 "rutgers-skin-scan": 3 * 10, "light-stage-scan": 5 * 156, "newyork03-scan": 22 * 22}[job]
 
 
 @pytest.mark.slow
