@@ -308,7 +308,10 @@ def _local_search(path: _Path, nb, nbd, queue: deque, inq: np.ndarray, work: lis
                 if not inq[x]:
                     inq[x] = True
                     queue.append(x)
-        if (work[0] & 255) == 0 and time.process_time() > deadline:
+        # every 16 steps: one improve costs milliseconds where nodes have many candidates (a rig
+        # of manual joints, free families at the poles: a Bonn night on KTH-TIPS' chain), and 256
+        # of them ran 1.3 s past the plan's deadline
+        if (work[0] & 15) == 0 and time.process_time() > deadline:
             work.append("wall clock")
             return
 
@@ -320,6 +323,9 @@ def _iterate(path: _Path, nb, nbd, rng: np.random.Generator, work: list, limit: 
     n = path.N
     cur = judge()
     while n >= 5 and work[0] < limit and "wall clock" not in work:
+        if time.process_time() > deadline:          # (local searches shorter than 16 steps never look)
+            work.append("wall clock")
+            break
         saved_t = path.t.copy()
         touched = _kick(path, rng)
         stats["kicks"] += 1

@@ -360,8 +360,12 @@ class Structure:
             if bad:
                 self.closed = False
                 self.notes.append(f"{kind} joints off the sample centre: " + ", ".join(ch.names[k] for k in bad))
-            # every combination of the discrete settings is a leaf of its own
-            combos = list(product(*[ch.joints[k].settings for k in sets])) if sets else [()]
+            # every combination of the discrete settings is a leaf of its own; a joint the schedule
+            # sets (schedule_axis, a scale axis) is not the inverse kinematics' to choose: it stays at
+            # its home setting here (the schedule's value replaces it, solve_candidates' axes), so its
+            # settings do not multiply every step's solutions
+            combos = list(product(*[(ch.joints[k].home,) if ch.joints[k].schedule_axis is not None
+                                    else ch.joints[k].settings for k in sets])) if sets else [()]
             for combo in combos:
                 Q = ch.readings_at_zero()[None, :].copy()
                 for k, v in zip(sets, combo):

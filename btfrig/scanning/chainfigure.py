@@ -2,9 +2,10 @@
 the chain itself (:class:`rig.chain.Chain` at its joints' home readings): the sample (a square in
 its frame), every joint's axis through its frame (coloured by what moves it: a GRBL axis, a
 DYNAMIXEL servo, the operator), the links from each frame to its parent, every camera (its centre
-and the line of sight to the sample centre) and every light source (a distant one drawn at the
-cameras' distance along its direction, a near one where it is). Lengths in mm, the world frame
-(z up) at the sample centre."""
+and the line of sight to the sample centre), every light source (a distant one drawn at the
+cameras' distance along its direction, a near one where it is) and a kaleidoscope's planar
+mirrors with the real camera its virtual cameras reflect. Lengths in mm, the world frame (z up)
+at the sample centre."""
 
 from __future__ import annotations
 
@@ -81,6 +82,23 @@ def chain_figure(rig, title: str | None = None, joints: dict[str, float] | None 
             P.append(tS + L[i] * 0.9 * reach)
     P = np.array(P)
     ax.scatter(*P.T, color="#bcbd22", s=10 if len(P) > 20 else 40, marker="o", edgecolors="k", linewidths=0.3)
+    # planar mirrors (a kaleidoscope's leaves): each a patch of its plane near the sample, and the
+    # real camera whose reflections the virtual cameras are
+    mirrored = [leaf.directions for leaf in list(rig.chain.camera_arrays) + list(rig.chain.led_domes)
+                if leaf.directions.sampling == "mirrors"]
+    for dset in mirrored[:1]:
+        for m in dset.mirrors:
+            p0 = np.asarray(m.point_mm, float)
+            n = np.asarray(m.normal, float) / np.linalg.norm(m.normal)
+            e1 = np.cross(n, [0.0, 0.0, 1.0])
+            e1 = e1 / np.linalg.norm(e1) if np.linalg.norm(e1) > 1e-9 else np.array([1.0, 0.0, 0.0])
+            e2 = np.cross(n, e1)
+            e2 = e2 if e2[2] >= 0 else -e2
+            w, hgt = 0.15 * reach, 0.35 * reach
+            quad = np.array([p0 - w * e1, p0 + w * e1, p0 + w * e1 + hgt * e2, p0 - w * e1 + hgt * e2, p0 - w * e1])
+            ax.plot(*quad.T, color="#17becf", lw=1.5)
+        ax.scatter(*np.asarray(dset.camera_mm, float), color="k", s=40, marker="s")
+        ax.text(*np.asarray(dset.camera_mm, float), " real camera", fontsize=7)
     lim = 1.05 * max(reach, float(np.abs(P).max()) if len(P) else 0.0)
     ax.set_xlim(-lim, lim)
     ax.set_ylim(-lim, lim)
@@ -96,10 +114,13 @@ def chain_figure(rig, title: str | None = None, joints: dict[str, float] | None 
     handles += [Line2D([], [], color="k", lw=2, label="sample (z: its normal)"),
                 Line2D([], [], color="#9467bd", marker="s", ls="none", label=f"camera ({len(ch.cameras)})"),
                 Line2D([], [], color="#bcbd22", marker="o", ls="none", label=f"light source ({len(ch.sources)})")]
+    if mirrored:
+        handles.append(Line2D([], [], color="#17becf", lw=1.5, label="planar mirror (virtual cameras: reflections)"))
     ax.legend(handles=handles, loc="upper left", fontsize=7)
     n_j = len(ch.joints)
-    ax.set_title(title or f"{ch.name}: {n_j} joint{'s' if n_j != 1 else ''} {where} "
-                          f"({', '.join(j.name for j in ch.joints) or 'nothing moves'})", fontsize=9)
+    ax.set_title(title or (f"{ch.name}: {n_j} joint{'s' if n_j != 1 else ''} {where} "
+                           f"({', '.join(j.name for j in ch.joints)})" if n_j else f"{ch.name}: nothing moves"),
+                 fontsize=9)
     fig.tight_layout()
     return fig
 

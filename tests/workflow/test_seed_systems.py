@@ -81,3 +81,26 @@ def test_a_camera_setting_far_from_the_pair_names_the_angle_it_misses():
     C = solve_candidates(kin, np.array([[0.0, 0.0]]), np.array([[30.0, 0.0]]))
     assert not C.solved()[0]
     assert "7.50 deg off" in C.reasons.text(0)
+
+
+def test_a_scale_axis_is_not_enumerated_by_the_inverse_kinematics():
+    # KTH-TIPS' camera distance (a manual prismatic joint with 9 settings, schedule_axis) is the
+    # schedule's to set: it stays at its home in every solution, and no two solutions of a step
+    # differ by it alone (enumerating its 9 settings made 9 x the solutions of every step: a Bonn
+    # 81 x 81 night on this rig did not finish planning)
+    import numpy as np
+
+    from btfrig.rig.ik import solve_candidates
+    from btfrig.rig.kinematics import Kinematics
+
+    rig = load_job(SEED / "kth-tips-scan.toml").rig
+    V = np.array([[0.0, 0.0], [22.5, 90.0], [22.5, 270.0]] * 3)
+    L = np.repeat(np.array([[7.5, 180.0], [45.0, 0.0], [45.0, 90.0]]), 3, axis=0)
+    kin = Kinematics(rig)
+    C = solve_candidates(kin, V, L)
+    assert C.solved().all()
+    k = kin.nominal.index["scale"]
+    assert np.all(C.joints[:, k] == 300.0)
+    others = np.delete(C.joints, k, axis=1)
+    rows = {(int(s),) + tuple(np.round(np.nan_to_num(r, nan=1e9), 6)) for s, r in zip(C.step, others)}
+    assert len(rows) == len(C.step)
