@@ -126,6 +126,9 @@ class ServoState:
         self.stalled = False
         self.booting_until = -1.0
         self.moves: list[dict] = []
+        #: (emulated time, address, length, Moving) of the latest READs: when the driver polled,
+        #: on the emulated clock (a test counts the polls after a move's end, whatever the load)
+        self.reads: list[tuple[float, int, int, int]] = []
 
     @property
     def id(self) -> int:
@@ -298,6 +301,9 @@ class DynamixelEmulator(PtyEmulator):
             if addr + n > 256:
                 return self._status(s, ERR_ACCESS)
             self._refresh(s)
+            s.reads.append((self.now(), addr, n, s.table[122]))
+            if len(s.reads) > 2000:
+                del s.reads[:1000]
             return self._status(s, 0, bytes(s.table[addr:addr + n]))
         if inst == INST_WRITE:
             if len(params) < 3:

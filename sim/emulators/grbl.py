@@ -59,6 +59,7 @@ dropped / muted output (kinds ``"status"``, ``"reply"``, ``"banner"``, ``"alarm"
 from __future__ import annotations
 
 import re
+from collections import deque
 
 import numpy as np
 from btfrig.rig.config import GantryConfig
@@ -136,6 +137,9 @@ class GrblEmulator(PtyEmulator):
         self.feed = 0.0
         self._line = bytearray()
         self._reports = 0
+        #: (emulated time, state) of the latest status reports: when the driver polled, on the
+        #: emulated clock (a test counts the polls after a move's end, whatever the host's load)
+        self.reports: deque[tuple[float, str]] = deque(maxlen=1000)
         self._wco_changed = True
         self._last_feed = float("inf")
         self.moves_done: list[dict] = []    # for timing checks: {target, t_start, t_end, profile}
@@ -247,6 +251,7 @@ class GrblEmulator(PtyEmulator):
             fs = prof.velocity(self.now() - t0) * 60.0
         msg = f"<{self.state}|MPos:{p[0]:.3f},{p[1]:.3f},{p[2]:.3f}|FS:{fs:.0f},0"
         self._reports += 1
+        self.reports.append((self.now(), self.state))
         if self._wco_changed or self._reports % 10 == 0:
             w = self.offsets[self.cs]
             msg += f"|WCO:{w[0]:.3f},{w[1]:.3f},{w[2]:.3f}"

@@ -88,7 +88,13 @@ def test_multi_turn_move_timing_follows_trapezoid(bus):
     model = Trapezoid(390.0, v, a).duration
     mv = emu.get("servos[1].moves[-1]")
     assert mv["t_end"] - mv["t_start"] == pytest.approx(model, rel=1e-3)
-    assert model / SCALE <= wall < model / SCALE + 0.3 + s.spec.settle_s
+    assert wall >= model / SCALE                     # the move's wall time at the emulator's scale
+    # the driver saw the end of motion at its first poll of Moving (122) or two after it (the
+    # emulator's clock: a loaded host answers late in wall time, not in polls)
+    polls = [(t, moving) for t, addr, n, moving in emu.get("servos[1].reads")
+             if t >= mv["t_start"] and addr <= 122 < addr + n]
+    after = [moving for t, moving in polls if t >= mv["t_end"]]
+    assert 1 <= len(after) <= 2 and after[-1] == 0, polls
 
 
 def test_wrong_model_number():
@@ -461,7 +467,13 @@ def test_one_read_gives_moving_and_position_and_a_clocked_wait_polls_sparsely():
         early = [t for t in polls if t - t0 < 0.9 * expected]
         assert len(early) <= 0.9 * expected / 0.1 + 2, (len(early), [round(t - t0, 3) for t in polls])
         assert len(polls) < 0.5 * expected / CFG.servos.poll_interval_s, len(polls)   # a bare sleep: every poll
-        assert expected <= wall < expected + 0.3             # (a loaded host answers late)
+        assert wall >= expected
+        # and still ends on time: the end of motion seen at the first poll of Moving after it or
+        # the next (the emulator's clock; a loaded host answers late in wall time, not in polls)
+        mv = emu.get("servos[1].moves[-1]")
+        after = [moving for t, addr, n, moving in emu.get("servos[1].reads")
+                 if t >= mv["t_end"] and addr <= 122 < addr + n]
+        assert 1 <= len(after) <= 2 and after[-1] == 0, after
     finally:
         b.close()
         emu.stop()

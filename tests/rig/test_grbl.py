@@ -170,8 +170,12 @@ def test_move_timing_follows_trapezoid(rig):
     model = Trapezoid(abs(400.0 - start), ax.max_velocity, ax.acceleration).duration
     move = emu.moves_done[-1]
     assert move["t_end"] - move["t_start"] == pytest.approx(model, rel=1e-9)
-    # the driver saw the end of motion within a few polls of the model (wall clock, scaled)
-    assert model / SCALE <= wall < model / SCALE + 0.5 + ax.settle_s
+    assert wall >= model / SCALE                     # the move's wall time at the emulator's scale
+    # the driver saw the end of motion at its first status poll or two after it (the emulator's
+    # clock: a loaded host answers late in wall time, not in polls), none of them while moving
+    polls = [(t, state) for t, state in emu.reports if t >= move["t_start"]]
+    after = [state for t, state in polls if t >= move["t_end"]]
+    assert 1 <= len(after) <= 2 and after[-1] == "Idle", polls
 
 
 def test_multi_axis_move_is_one_path():

@@ -91,7 +91,8 @@ def test_camera_blurs_only_an_exposure_before_the_settle_time(tmp_path):
     assert Led(pose.led.arc, pose.led.index) == pose.led
 
 
-def test_compressed_waits_count_their_full_length_in_rig_time():
+def test_compressed_waits_count_their_full_length_in_rig_time(monkeypatch):
+    import btfrig.sim.emulators.base as base
     from btfrig.sim.emulators.base import CompressedWaits
 
     w = CompressedWaits(50.0)
@@ -108,9 +109,12 @@ def test_compressed_waits_count_their_full_length_in_rig_time():
     # longer timeline decides (0.01 s of wait x 49 + the wall time), not the sum
     w._waits.append((2, t0 + 0.011, t0 + 0.021))
     assert w.rig_seconds_since(0.03, now=t0 + 0.03) == pytest.approx(0.03 + 49 * 0.015)
+    slept = []
+    real_sleep = time.sleep
+    monkeypatch.setattr(base.time, "sleep", lambda s: (slept.append(s), real_sleep(s)))
     t = time.monotonic()
     w(0.5)                                  # 0.5 s of rig time take 0.01 s of wall time
-    assert time.monotonic() - t < 0.25
+    assert slept == [pytest.approx(0.01, rel=1e-12)]   # what it asked for (a loaded host sleeps longer)
     now = time.monotonic()                  # one instant for both ends of the interval
     assert w.rig_seconds_since(now - t, now=now) >= 0.5
 
