@@ -211,6 +211,27 @@ def _xdist_groups(items) -> None:
             item.add_marker(pytest.mark.xdist_group(name(find(next(iter(keys[item.nodeid]))))))
 
 
+#: Seconds a session fixture adds to the timeout of each test using it (the first one makes it):
+#: the demo calibration (about 35 s of CPU: 26 board poses, the white reference, the LEDs) takes
+#: 1.5-3 minutes on an idle 2-core machine and over 5 minutes at a load average of 15-25.
+SESSION_FIXTURE_TIMEOUT_S = {"demo_calibration": 900}
+
+
+def _session_fixture_timeouts(config, items) -> None:
+    """A test that uses a costly session fixture gets that fixture's time on top of its own
+    timeout (pytest-timeout counts the fixture's setup in the test that makes it)."""
+    default = float(config.getini("timeout") or 0) if "timeout" in config.inicfg else 0.0
+    for item in items:
+        names = set(getattr(item, "fixturenames", ()))
+        extra = sum(t for n, t in SESSION_FIXTURE_TIMEOUT_S.items() if n in names)
+        if not extra:
+            continue
+        mark = item.get_closest_marker("timeout")
+        base = float(mark.args[0]) if mark is not None and mark.args else default
+        if base > 0:                       # 0: no timeout (--soak) stays none
+            item.add_marker(pytest.mark.timeout(base + extra))
+
+
 #: The cost a slow test counts for in the scheduling order, in quick tests.
 SLOW_WEIGHT = 20
 
@@ -242,6 +263,7 @@ def pytest_collection_modifyitems(config, items):
         if len(keep) != len(items):
             config.hook.pytest_deselected(items=[i for i in items if "soak" in i.keywords])
             items[:] = keep
+    _session_fixture_timeouts(config, items)
     _heaviest_first(items)
 
 
