@@ -104,6 +104,11 @@ def print_figures(figures: list[dict], file=sys.stdout) -> None:
         print(f"{f['name']:44s} {_fmt_s(f['median_s']):>9s} {_fmt_s(f['spread_s']):>9s} {f['repeats']:3d} "
               f"{_fmt_s(f['peer_median_s']):>13s} {ratio:>8s}  {f['peer'] or ''}", file=file)
         print(f"{'':44s} input: {f['input']}", file=file)
+        x = f.get("extra") or {}
+        if x.get("cpu_s") is not None:           # CPU time: the figure that holds when the machine is shared
+            cr = x.get("cpu_ratio")
+            print(f"{'':44s} cpu: {_fmt_s(x['cpu_s'])} s, peer {_fmt_s(x.get('peer_cpu_s'))} s"
+                  f"{f' ({cr:.2f}x)' if cr else ''}, load average {x.get('load_1m', float('nan')):.1f}", file=file)
 
 
 def compare(new: dict, old: dict, file=sys.stdout) -> list[dict]:

@@ -66,10 +66,28 @@ def foreign_store(path: Path, n: int, px: int, seed: int = 0) -> tuple[np.ndarra
     return x, valid, t
 
 
+def _timed(fn, repeats: int):
+    """(last result, wall seconds, CPU seconds of the process, every thread counted) per repeat:
+    the CPU time is the figure to compare when other jobs share the machine."""
+    out, walls, cpus = None, [], []
+    for _ in range(max(1, repeats)):
+        w, c = time.perf_counter(), time.process_time()
+        out = fn()
+        walls.append(time.perf_counter() - w)
+        cpus.append(time.process_time() - c)
+    return out, walls, cpus
+
+
+def _cpu_extra(cpu: list, peer_cpu: list, mb: float) -> dict:
+    c, pc = float(np.median(cpu)), float(np.median(peer_cpu))
+    return {"cpu_s": c, "peer_cpu_s": pc, "cpu_ratio": pc / c if c > 0 else None,
+            "mb_per_cpu_s": mb / c if c > 0 else None, "load_1m": os.getloadavg()[0]}
+
+
 def run(size: str, repeats: int) -> list:
     import zarr
 
-    from benchmarks import Figure, timed
+    from benchmarks import Figure
     from btfrig.formats.btfzarr import open_btf, values_digest, write_btf
 
     n, px = SIZE[size]
@@ -86,11 +104,12 @@ def run(size: str, repeats: int) -> list:
             g = zarr.open_group(str(a), mode="r")
             return g["btf"][...], g["valid"][...]
 
-        _, t_ours = timed(lambda: open_btf(a), repeats)
-        _, t_zarr = timed(zarr_read, repeats)
+        _, t_ours, c_ours = _timed(lambda: open_btf(a), repeats)
+        _, t_zarr, c_zarr = _timed(zarr_read, repeats)
         figs.append(Figure("btfzarr.open", f"open_btf (cube and validity into memory): {what}", t_ours,
                            "zarr: root['btf'][...] and root['valid'][...]", t_zarr,
-                           {"mb_per_s": mb / min(t_ours), "peer_mb_per_s": mb / min(t_zarr)}))
+                           {"mb_per_s": mb / min(t_ours), "peer_mb_per_s": mb / min(t_zarr),
+                            **_cpu_extra(c_ours, c_zarr, mb)}))
 
         def zarr_sha():
             b, v = zarr_read()
@@ -98,11 +117,12 @@ def run(size: str, repeats: int) -> list:
             h.update(v.tobytes())
             return h.hexdigest()
 
-        _, t_dig = timed(lambda: values_digest(a), repeats)
-        _, t_sha = timed(zarr_sha, repeats)
+        _, t_dig, c_dig = _timed(lambda: values_digest(a), repeats)
+        _, t_sha, c_sha = _timed(zarr_sha, repeats)
         figs.append(Figure("btfzarr.values_digest", f"values_digest from disk: {what}", t_dig,
                            "zarr read + one SHA-256 over the bytes", t_sha,
-                           {"mb_per_s": mb / min(t_dig), "peer_mb_per_s": mb / min(t_sha)}))
+                           {"mb_per_s": mb / min(t_dig), "peer_mb_per_s": mb / min(t_sha),
+                            **_cpu_extra(c_dig, c_sha, mb)}))
 
         d = _dirs(n)
         out = Path(tmp) / "W.zarr"
@@ -119,20 +139,26 @@ def run(size: str, repeats: int) -> list:
             root["btf"][...] = x
             root["valid"][...] = valid
 
-        _, t_w = timed(ours_write, repeats)
-        _, t_zw = timed(zarr_write, max(1, min(repeats, 2)))
+        _, t_w, c_w = _timed(ours_write, repeats)
+        _, t_zw, c_zw = _timed(zarr_write, max(1, min(repeats, 2)))
         figs.append(Figure("btfzarr.write", f"write_btf (chunks, then sealed: content and value digests): {what}",
                            t_w, "zarr: root['btf'][...] = cube, root['valid'][...] = valid (no digest)", t_zw,
-                           {"mb_per_s": mb / min(t_w), "peer_mb_per_s": mb / min(t_zw)}))
+                           {"mb_per_s": mb / min(t_w), "peer_mb_per_s": mb / min(t_zw),
+                            **_cpu_extra(c_w, c_zw, mb)}))
 
-        walls, fits = [], []
+        import resource
+
+        walls, fits, cpus = [], [], []
         env = {**os.environ, "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", "2")}
         for _ in range(max(1, repeats)):
             shutil.rmtree(Path(tmp) / "models", ignore_errors=True)
             t0 = time.perf_counter()
+            r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
             res = subprocess.run([sys.executable, "-m", "btfrig.cli", "fit", str(a), "--method", "pca-rf", "--k", "6"],
                                  capture_output=True, text=True, env=env, timeout=1800)
             walls.append(time.perf_counter() - t0)
+            r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            cpus.append((r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime))
             if res.returncode != 0:
                 raise RuntimeError(f"btfrig fit failed: {res.stderr[-2000:]}")
             m = re.search(r"analysis\s+([0-9.]+) s", res.stdout)
@@ -141,7 +167,8 @@ def run(size: str, repeats: int) -> list:
             fits.append(float(m.group(1)))
         figs.append(Figure("btfzarr.cli_fit", f"btfrig fit A.zarr --method pca-rf --k 6 (fresh process, wall): {what}",
                            walls, "the fit's own time (its reported analysis)", fits,
-                           {"command_over_fit": float(np.median(walls) / np.median(fits))}))
+                           {"command_over_fit": float(np.median(walls) / np.median(fits)),
+                            "command_cpu_s": float(np.median(cpus)), "load_1m": os.getloadavg()[0]}))
     return figs
 
 

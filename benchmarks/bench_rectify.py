@@ -350,6 +350,9 @@ s = rectify_scan(folder, camera.CameraModel.from_dict(man.camera_model.as_json()
                  tuple(man.sample_size_mm), man.schedule["output"]["resolution_px"], "float32", out=out,
                  workers=workers, kinematics=kin)
 print(json.dumps({"seconds": time.perf_counter() - t, "workers": s.workers, "images": sum(len(x.images) for x in s.states),
+                  "cpu_parent_s": sum(resource.getrusage(resource.RUSAGE_SELF)[:2]),
+                  "cpu_workers_s": sum(resource.getrusage(resource.RUSAGE_CHILDREN)[:2]),
+                  "start_method": __import__("btfrig.rectify.scan", fromlist=["x"])._pool_context().get_start_method(),
                   "peak_rss_parent": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
                   "peak_rss_largest_worker": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024}))
 """
@@ -435,13 +438,18 @@ def run(size: str, repeats: int) -> list:
         w, h = _scene("flat", pb).camera.image_size
         figs.append(Figure("rectify.scan_two_processes", f"rectify_scan of a flat-scene device-rig scan "
                            f"({n_img} images of {w}x{h} px, {pres}x{pres} texels), --workers 2 (this process "
-                           "and one spawned) on 2 cores",
+                           "and one forked, or spawned where a fork is not safe) on 2 cores",
                            [x["seconds"] for x in p["two"]], "the same in one process", [x["seconds"] for x in p["one"]],
                            {"peak_rss_parent_2": max(x["peak_rss_parent"] for x in p["two"]),
                             "peak_rss_largest_worker_2": max(x["peak_rss_largest_worker"] for x in p["two"]),
                             "peak_rss_1": max(x["peak_rss_parent"] for x in p["one"]),
                             "images_per_s_2": n_img / min(x["seconds"] for x in p["two"]),
                             "images_per_s_1": n_img / min(x["seconds"] for x in p["one"]),
+                            "start_method": p["two"][0].get("start_method"),
+                            # CPU: the parent's own and the worker's (spawned: its imports included)
+                            "cpu_parent_2_s": [x["cpu_parent_s"] for x in p["two"]],
+                            "cpu_worker_2_s": [x["cpu_workers_s"] for x in p["two"]],
+                            "cpu_1_s": [x["cpu_parent_s"] for x in p["one"]],
                             "load_average": list(os.getloadavg())}))
     return figs
 

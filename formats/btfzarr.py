@@ -523,6 +523,26 @@ def _units_sum(data: np.ndarray, origin: tuple[int, ...], tile: int) -> int:
     return acc
 
 
+def units_sum(data: np.ndarray, origin: tuple[int, ...], tile: int = VALUE_TILE) -> int:
+    """The sum of the canonical units (:func:`array_fingerprint`) of ``data``, a block of an
+    array at ``origin`` (whole along axes 3 on, tile-aligned along axis 2): the fingerprints of
+    blocks written by separate processes add up (:func:`fingerprint_of_sums`), so a writer can
+    seal a store from what it wrote, without reading it back."""
+    return _units_sum(np.asarray(data), tuple(int(o) for o in origin), tile)
+
+
+def fingerprint_of_sums(dtype, shape, total: int, tile: int = VALUE_TILE) -> str | None:
+    """:func:`array_fingerprint` of an array of ``dtype`` and ``shape`` whose units sum to
+    ``total`` (:func:`units_sum` over blocks covering it once); None for an array small enough to
+    be hashed whole (its fingerprint is not a sum of units)."""
+    shape = tuple(int(n) for n in shape)
+    if math.prod(shape) <= _WHOLE_ELEMENTS or len(shape) < 4:
+        return None
+    h = hashlib.sha256(f"{np.dtype(dtype).str}|{list(shape)}|{tile}\n".encode())
+    h.update((total % (1 << 256)).to_bytes(32, "little"))
+    return h.hexdigest()
+
+
 def array_fingerprint(arr, tile: int = VALUE_TILE) -> str:
     """A SHA-256 of one array's values that does not depend on how it is chunked or compressed.
 
@@ -576,16 +596,17 @@ def attrs_digest(attrs: dict) -> str:
     return hashlib.sha256(f"{ATTRS_DIGEST_SCHEME}\n{text}".encode()).hexdigest()
 
 
-def seal_btf(path: Path, fingerprints: dict | None = None) -> str:
+def seal_btf(path: Path, fingerprints: dict | None = None, file_digests: dict | None = None) -> str:
     """Record the store's :func:`content_digest` in its ``content_sha256`` attribute, its
     :func:`values_digest` in ``values_sha256`` and its :func:`attrs_digest` in ``attrs_sha256``
     (after the last write), so ``btfrig verify`` and the models fitted from it can tell it was
     not changed: the files, the values whatever the chunking, and the attributes. Returns the
     content digest. (A store sealed before ``attrs_sha256`` existed still verifies by the other
-    two.)"""
+    two.) ``fingerprints`` and ``file_digests``: what the writer computed from the bytes it wrote
+    (:func:`values_digest`, :func:`content_digest`), so sealing does not read them again."""
     vdig = values_digest(path, fingerprints)
     root = zarr.open_group(str(path), mode="r+")
-    digest = content_digest(path)
+    digest = content_digest(path, file_digests)
     adig = attrs_digest(dict(root.attrs))
     root.attrs.update({"values_sha256": vdig, "content_sha256": digest, "attrs_sha256": adig})
     return digest

@@ -214,11 +214,13 @@ def read_region(arr, region=None, threads: int = THREADS, file_digests: dict | N
     return out
 
 
-def write_region(arr, data, region=None, threads: int = THREADS) -> None:
+def write_region(arr, data, region=None, threads: int = THREADS, file_digests: dict | None = None) -> None:
     """``arr[region] = data`` for a ``region`` aligned to the chunk grid (every chunk it touches is
     written whole; the array's edge chunks may be partial), chunk files written directly when
     the layout allows (module docstring), else through zarr. A chunk that is all fill value is not
-    stored (its file removed), as zarr does."""
+    stored (its file removed), as zarr does. ``file_digests``: filled with the hex SHA-256 of
+    every chunk file written, by its path relative to the store's root (what
+    :func:`btfrig.formats.btfzarr.content_digest` takes as known); left empty when zarr writes."""
     plan = _plan(arr)
     shape = tuple(int(n) for n in arr.shape)
     bounds = _normalise(region, shape)
@@ -236,6 +238,7 @@ def write_region(arr, data, region=None, threads: int = THREADS) -> None:
     data = data.astype(arr.dtype, copy=False)
     fill_v = np.asarray(fill, arr.dtype)
     base_s = str(base) + os.sep
+    prefix = f"{arr.path}/" if arr.path else ""
     made: set[str] = set()
 
     def one(idx):
@@ -262,6 +265,8 @@ def write_region(arr, data, region=None, threads: int = THREADS) -> None:
         buf = chunk.tobytes()
         if zstd is not None:
             buf = zstd.encode(buf)
+        if file_digests is not None:
+            file_digests[prefix + encode(idx)] = hashlib.sha256(buf).hexdigest()
         parent = os.path.dirname(path)
         if parent not in made:
             os.makedirs(parent, exist_ok=True)

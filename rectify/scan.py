@@ -67,7 +67,15 @@ from btfrig.core.directions import Direction, dirs_to_vectors
 from btfrig.core.errors import InputError
 from btfrig.core.io import atomic_dir, read_exr
 from btfrig.core.outputs import claim_output
-from btfrig.formats.btfzarr import BTF_OUTPUT, content_digest, create_btf, seal_btf
+from btfrig.formats.btfzarr import (
+    BTF_OUTPUT,
+    content_digest,
+    create_btf,
+    fingerprint_of_sums,
+    seal_btf,
+    units_sum,
+)
+from btfrig.formats.zarrchunks import write_region
 from btfrig.formats.scan import ScanFolder, record_sources
 
 Image = tuple[int, int]
@@ -164,9 +172,13 @@ class StateResult:
     oversample: tuple[int, int] = (0, 0)
     seconds: float = 0.0
     per_image: list[ImageResult] = field(default_factory=list)
+    #: what the images written cost the seal (:func:`_seal`): {"sums": {array: units sum},
+    #: "files": {chunk file: SHA-256}, "images": [written images]}; not part of the record
+    digests: dict | None = field(default=None, repr=False, compare=False)
 
     def as_dict(self) -> dict:
         d = asdict(self)
+        d.pop("digests", None)
         d["images"] = [list(p) for p in self.images]
         d["per_image"] = [{**asdict(r), "image": list(r.image)} for r in self.per_image]
         return _finite(d)
@@ -211,6 +223,8 @@ def process_state(task: StateTask) -> StateResult:
     camera = CameraModel.from_dict(task.camera)
     board = FiducialBoard.model_validate(task.board)
     res = StateResult(st.index, st.view_index, list(st.images), task.signature)
+    # (an early return writes nothing: its images keep the fill value, as the seal counts them)
+    res.digests = {"sums": dict.fromkeys(SEALED_BY_WRITER, 0), "files": {}, "images": []}
     grid = _sample_grid(task.sample_size_mm)
     # pass 1: read every image once (kept while they fit the budget), ranked by brightness
     kept: dict[Image, tuple[np.ndarray, np.ndarray | None]] = {}
@@ -306,6 +320,7 @@ def process_state(task: StateTask) -> StateResult:
     points = texel_points(task.sample_size_mm, task.n_x)
     icov = None if task.intrinsics_cov is None else np.asarray(task.intrinsics_cov, float)
     uncert: dict[int, PoseUncertainty] = {}
+    sums, files, written = res.digests["sums"], res.digests["files"], res.digests["images"]
     for img in st.images:
         if img not in poses:
             continue
@@ -346,10 +361,15 @@ def process_state(task: StateTask) -> StateResult:
         if task.radiometry is not None:
             rect = task.radiometry.texels(img, rect)
         sd = _value_sd(task, img, tmap, raw, d, rect, uncert[key])
-        out["btf"][img[0], img[1]] = rect.astype(task.dtype)
-        out["btf_sd"][img[0], img[1]] = sd.astype(task.dtype)
+        # each image's chunk files written directly, hashed as written, and its values' share
+        # of the seal (btfzarr.units_sum): the parent seals the store without reading it again
+        at = (slice(img[0], img[0] + 1), slice(img[1], img[1] + 1))
+        for name, block in (("btf", rect.astype(task.dtype)[None, None]), ("btf_sd", sd.astype(task.dtype)[None, None]),
+                            ("valid", ok[None, None])):
+            write_region(out[name], block, at, threads=1, file_digests=files)
+            sums[name] += units_sum(block, (img[0], img[1], 0, 0))
         out["camera_pose_cov"][img[0], img[1]] = uncert[key].cov_rt
-        out["valid"][img[0], img[1]] = ok
+        written.append(img)
         r = per[img]
         r.rt = pose.rt.tolist()
         r.sigma_px = pose.mapping_sigma_px
@@ -669,6 +689,7 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
                                       "(btfrig.formats.btfzarr.texel_directions); view_dirs / light_dirs "
                                       "are the nominal ones", **extra})
         tasks, reused = [], []
+        copied, copied_images = dict.fromkeys(SEALED_BY_WRITER, 0), set()
         for st in states:
             task = StateTask(st, {p: str(folder.hdr_path(*p)) for p in st.images}, {p: sha[p] for p in st.images},
                              cam_d, board.model_dump(mode="json"), tuple(sample_size_mm), resolution_px, dtype,
@@ -679,8 +700,12 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
             if sig in prev_reg and all(prev_done.get(f"{v},{l}") == sig for v, l in st.images):
                 reused.append(_result_from_dict(prev_reg[sig], st.index))
                 for v, l in st.images:            # its images as they were
-                    for name in ("btf", "valid", "btf_sd", "camera_pose_cov"):
-                        root[name][v, l] = old[name][v, l]
+                    for name in ("btf", "valid", "btf_sd"):
+                        block = np.asarray(old[name][v, l])
+                        root[name][v, l] = block
+                        copied[name] += units_sum(block[None, None], (v, l, 0, 0))
+                    root["camera_pose_cov"][v, l] = old["camera_pose_cov"][v, l]
+                    copied_images.add((v, l))
             else:
                 tasks.append(task)
         results: list[StateResult] = list(reused)
@@ -698,11 +723,51 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
         _write_metadata(root, results, man, by_pair, nv, nl, led_distance_mm, light_dirs_actual)
         _write_direction_sd(root, tuple(sample_size_mm), resolution_px, unc.light_cov)
         root.attrs["sources"] = record_sources([by_pair[p] for p in done])
-        seal_btf(tmp)
+        _seal(tmp, root, results, copied, copied_images)
     valid = [r.valid_fraction for s in results if s.ok for r in s.per_image if r.rt is not None]
     summary.valid_fraction = float(np.mean(valid)) if valid else 0.0
     summary.seconds = time.perf_counter() - t_start
     return summary
+
+
+#: the per-image arrays whose values' digest the writers compute as they write (:func:`_seal`)
+SEALED_BY_WRITER = ("btf", "btf_sd", "valid")
+
+
+def _seal(path: Path, root: zarr.Group, results: list[StateResult], copied: dict, copied_images: set) -> None:
+    """Seal the new store (:func:`btfrig.formats.btfzarr.seal_btf`) from what was written: the
+    chunk files' SHA-256 and the units sums of the values that each state's process computed as
+    it wrote them, the images copied from the previous store, and the fill value of the images
+    never written, so the cube is not read back (it was, twice: the values and the files, in this
+    process alone, while the workers were done). A store too small for the units scheme, or a
+    state without digests (another mapper's), is digested from disk as before."""
+    sums = dict(copied)
+    covered = set(copied_images)
+    files: dict[str, str] = {}
+    for r in results:
+        if r.digests is None:
+            if r.images and not set(r.images) <= covered:
+                seal_btf(path)                       # (no digests for its images: read them)
+                return
+            continue
+        for name, v in r.digests["sums"].items():
+            sums[name] += v
+        files.update(r.digests["files"])
+        covered.update(tuple(i) for i in r.digests["images"])
+    fps = {}
+    for name in SEALED_BY_WRITER:
+        arr = root[name]
+        shape = tuple(arr.shape)
+        total = sums[name]
+        fill = np.full((1, 1) + shape[2:], arr.fill_value, arr.dtype)
+        for v in range(shape[0]):
+            for l in range(shape[1]):
+                if (v, l) not in covered:            # never written: the fill value, as read
+                    total += units_sum(fill, (v, l, 0, 0))
+        fp = fingerprint_of_sums(arr.dtype, shape, total)
+        if fp is not None:
+            fps[name] = fp
+    seal_btf(path, fps, files)
 
 
 #: Below this many images the work stays in this process (starting worker processes costs more).
@@ -728,21 +793,19 @@ def _run(tasks: list[StateTask], workers: int, mapper: Callable | None):
         for t in tasks:
             yield process_state(t)
         return
-    import multiprocessing as mp
-
-    # ``workers`` processes in all: this one and workers - 1 spawned (spawn: the parent may hold
-    # threads -- the progress bar, zarr's event loop -- that a fork would copy mid-lock). Every
-    # state is offered to both: the spawned ones take them from the end, this one from the front,
-    # and whoever claims a state first (a shared flag per state) rectifies it. So this process
-    # works while the others start (their imports cost about 2 s of CPU each), and a state never
-    # waits for a worker still starting while this one is idle.
-    ctx = mp.get_context("spawn")
+    # ``workers`` processes in all: this one and workers - 1 others (forked where that is safe,
+    # :func:`_pool_context`, else spawned). Every state is offered to both: the others take them
+    # from the end, this one from the front, and whoever claims a state first (a shared flag per
+    # state) rectifies it. So this process works while the others start (a spawned one imports
+    # for about 2 s of CPU; a forked one starts at once), and a state never waits for a worker
+    # still starting while this one is idle.
+    ctx = _pool_context()
     claims = ctx.Array("b", len(tasks))
     # the radiometry (a flat field of the camera's size) goes to each worker once, not with every state
     shared = tasks[0].radiometry if all(t.radiometry is tasks[0].radiometry for t in tasks) else None
     sent = [replace(t, radiometry=_SHARED) if shared is not None else t for t in tasks]
     with ProcessPoolExecutor(max_workers=workers - 1, mp_context=ctx, initializer=_init_worker,
-                             initargs=(claims, shared)) as pool:
+                             initargs=(claims, shared, ctx.get_start_method() == "fork")) as pool:
         futures = {pool.submit(_claimed_state, sent[i], i): i for i in reversed(range(len(tasks)))}
         mine = set()
         for i, t in enumerate(tasks):
@@ -760,9 +823,71 @@ _CLAIMS = None
 _RADIOMETRY = None
 _SHARED = "radiometry: the worker's (sent once)"
 
+#: modules whose presence means a GL context may be live in this process (a fork would copy it)
+_GL_MODULES = ("OpenGL", "pyrender", "OpenGL.EGL")
 
-def _init_worker(claims, radiometry) -> None:
+
+def _fork_safe() -> bool:
+    """Whether worker processes may be forked from this one rather than spawned: a fork copies
+    the parent as it is, so only where nothing that does not survive a fork is live:
+
+    - no GL context (pyrender / PyOpenGL never imported: an EGL or OSMesa context, its driver
+      threads and its device files do not survive a fork);
+    - no other Python thread than zarr's (its I/O loop and the loop's executor, which zarr resets
+      in a forked child: ``zarr.core.sync.reset_resources_after_fork``) and a rich progress bar's
+      refresh thread (it only draws, in the parent; a lock it might hold at the fork is that of
+      stderr, which the child replaces, :func:`_init_worker`). Another thread (a device session,
+      a Dask client, a user's) may hold a lock the child would wait on forever: spawn then.
+
+    OpenBLAS and OpenCV restart their thread pools in a forked child (both install fork handlers;
+    tests/rectify/test_parallel.py rectifies in forked workers after this process used them)."""
+    import multiprocessing as mp
+    import sys
+    import threading
+
+    if "fork" not in mp.get_all_start_methods() or sys.platform != "linux":
+        return False
+    if any(m in sys.modules for m in _GL_MODULES):
+        return False
+    for t in threading.enumerate():
+        if t is threading.main_thread():
+            continue
+        name = t.name or ""
+        if name == "zarr_io" or name.startswith(("zarr_pool", "asyncio_")):
+            continue
+        if type(t).__name__ == "_RefreshThread" and type(t).__module__ == "rich.live":
+            continue
+        return False
+    return True
+
+
+def _pool_context():
+    """The multiprocessing context of the worker pool: ``fork`` where :func:`_fork_safe`, else
+    ``spawn``."""
+    import multiprocessing as mp
+
+    return mp.get_context("fork" if _fork_safe() else "spawn")
+
+
+def _init_worker(claims, radiometry, forked: bool = False) -> None:
     global _CLAIMS, _RADIOMETRY
+    import signal
+    import sys
+
+    if forked:
+        # a forked worker: the signal handlers a spawned worker has (the parent's, which turn
+        # SIGTERM into KeyboardInterrupt for its own clean stop, were copied), and stdout and
+        # stderr anew (their buffers' locks were copied as they were, possibly held by the
+        # parent's progress-bar thread at the fork)
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        for name, fd in (("stdout", 1), ("stderr", 2)):
+            try:
+                setattr(sys, name, open(fd, "w", buffering=1, closefd=False,
+                                        encoding=getattr(getattr(sys, name), "encoding", None) or "utf-8",
+                                        errors="backslashreplace"))
+            except (OSError, ValueError):
+                pass
     _CLAIMS, _RADIOMETRY = claims, radiometry
 
 

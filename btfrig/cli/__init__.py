@@ -171,13 +171,48 @@ def error_document(message: str, code: int) -> None:
     print_json({"error": message, "exit_code": code})
 
 
-def build_parser() -> argparse.ArgumentParser:
+#: The module of ``COMMAND_MODULES`` that registers each command (tests/workflow/test_cli_commands.py
+#: checks it against what the modules register): a command line naming an offline one imports
+#: only its module (``btfrig fit`` does not import the demo, the scanner and rectification).
+COMMANDS = {
+    "sim": "btfrig.cli.sim",
+    **dict.fromkeys(("compare", "fit", "render", "synth"), "btfrig.cli.models"),
+    "devices": "btfrig.cli.devices",
+    **dict.fromkeys(("demo", "plan", "rectify", "report", "scan", "status", "verify"), "btfrig.cli.pipeline"),
+    "rechunk": "btfrig.cli.scale",
+    **dict.fromkeys(("export", "import"), "btfrig.cli.interop"),
+    "calibrate": "btfrig.cli.calibrate",
+    "tradeoff": "btfrig.cli.tradeoff",
+    "notify": "btfrig.cli.notify",
+    **dict.fromkeys(("confirm", "continue", "pause", "watch"), "btfrig.cli.operations"),
+    "queue": "btfrig.cli.queue",
+}
+
+
+#: The modules whose commands never drive the rig (offline: models, stores, imports): a command
+#: line naming one of their commands builds only that module's parser. The others (scan,
+#: calibrate, devices, ...) build every parser, as before: their start-up, and the moments at which
+#: an interrupt lands during it, stay as tested (tests/workflow/test_signals.py).
+OFFLINE_MODULES = ("btfrig.cli.models", "btfrig.cli.scale", "btfrig.cli.interop")
+
+
+def _command_of(argv: list[str] | None) -> str | None:
+    """The command a command line names (its first word), when it is an offline command."""
+    if not argv or COMMANDS.get(argv[0]) not in OFFLINE_MODULES:
+        return None
+    return argv[0]
+
+
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The parser of every command, or (``argv`` naming an offline command first,
+    :data:`OFFLINE_MODULES`) of the commands of the one module registering it."""
     epilog = "exit codes: " + "; ".join(f"{code} {what}" for code, what in EXIT_CODES.items())
     parser = _Parser(prog="btfrig", description="control, acquisition and processing for a BTF "
                                      "measurement rig", epilog=epilog)
     parser.add_argument("--version", action="version", version=f"btfrig {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in COMMAND_MODULES:
+    command = _command_of(argv)
+    for name in [COMMANDS[command]] if command else COMMAND_MODULES:
         importlib.import_module(name).register(sub)
     from btfrig.cli.args import standard_help
 
@@ -230,7 +265,7 @@ def _run(argv: list[str] | None) -> int:
     args = None
     _OUTPUT.update(document=False, error=None)
     try:
-        parser = build_parser()
+        parser = build_parser(sys.argv[1:] if argv is None else list(argv))
         try:
             args = parser.parse_args(argv)
         except _UsageExit as exc:

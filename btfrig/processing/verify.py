@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from btfrig.core.io import (
     FileFormatError,
@@ -32,7 +33,9 @@ from btfrig.formats.btfzarr import (
     open_btf,
     values_digest,
 )
-from btfrig.formats.scan import ScanFolder, record_sources, verify_scan
+
+if TYPE_CHECKING:
+    from btfrig.formats.scan import ScanFolder
 
 MODEL_SOURCE = "source.json"
 MODEL_SOURCE_FORMAT = "btfrig-model-source"
@@ -181,6 +184,8 @@ def _check_models(folder: ScanFolder, btf: dict | None, problems: list[str]) -> 
 
 def verify(folder: ScanFolder, check_files: bool = True) -> dict:
     """Everything :mod:`btfrig.processing.verify` checks, as a JSON-able report with ``ok``."""
+    from btfrig.formats.scan import record_sources, verify_scan   # (not imported for a fit's record_model_source)
+
     ver = verify_scan(folder, check_files=check_files)
     report = ver.as_dict()
     extra: list[str] = []

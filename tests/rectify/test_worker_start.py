@@ -1,0 +1,85 @@
+"""How rectification's worker processes start: forked where nothing that does not survive a fork
+is live in this process (no GL context, no thread but zarr's and a progress bar's), else
+spawned; a forked pool gives the cube one process gives."""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import oracle_scan
+
+_PROBE = r"""
+import sys, threading, time
+from btfrig.rectify import scan
+import zarr
+zarr.open_group(sys.argv[1], mode="w")           # zarr's I/O thread and loop now run
+print(scan._fork_safe(), scan._pool_context().get_start_method())
+stop = threading.Event()
+t = threading.Thread(target=stop.wait, name="a user's thread")
+t.start()
+print(scan._fork_safe())
+stop.set(); t.join()
+print(scan._fork_safe())
+sys.modules["pyrender"] = object()              # as if a GL renderer had been loaded
+print(scan._fork_safe(), scan._pool_context().get_start_method())
+"""
+
+
+def test_workers_are_forked_only_without_other_threads_or_a_gl_context(tmp_path):
+    out = subprocess.run([sys.executable, "-c", _PROBE, str(tmp_path / "z.zarr")], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["True", "fork", "False", "True", "False", "spawn"]
+
+
+@pytest.mark.slow
+def test_a_forked_pool_gives_the_cube_of_one_process(tmp_path, small_scene, small_schedule, monkeypatch):
+    from btfrig import processing, scanning
+    from btfrig.formats import btfzarr
+    from btfrig.formats.btfzarr import content_digest, open_btf, values_digest
+    from btfrig.rectify import scan
+
+    folder = oracle_scan(tmp_path / "s", small_schedule, small_scene)
+    scanning.scan(folder, progress=False)
+    one = processing.rectify(folder, progress=False, workers=1)
+    a = open_btf(folder.btf_path).btf
+    assert math.prod(a.shape) > 64
+    marks = tmp_path / "pids"
+    marks.mkdir()
+    real = scan.process_state
+
+    def recorded(task):                      # (inherited by a forked worker, not by a spawned one)
+        (marks / f"{os.getpid()}-{task.state.index}").touch()
+        return real(task)
+
+    monkeypatch.setattr(scan, "process_state", recorded)
+    monkeypatch.setattr(scan, "_fork_safe", lambda: True)
+    # the cube and its validity digested by units, as a full-size cube is (this one is small)
+    monkeypatch.setattr(btfzarr, "_WHOLE_ELEMENTS", 64)
+    read_back = []
+    real_fp = btfzarr.array_fingerprint
+
+    def fingerprint(arr, *a, **kw):
+        read_back.append(str(getattr(arr, "_where", "")).rsplit("/", 1)[-1])
+        return real_fp(arr, *a, **kw)
+
+    monkeypatch.setattr(btfzarr, "array_fingerprint", fingerprint)
+    shutil.rmtree(folder.btf_path)                 # (else every state is reused)
+    two = processing.rectify(folder, progress=False, workers=2)
+    assert "btf" not in read_back and "valid" not in read_back, read_back   # sealed from what was written
+    assert two.workers == 2
+    pids = {p.name.split("-")[0] for p in marks.iterdir()}
+    assert len(pids) == 2, "the forked worker rectified no state"
+    b = open_btf(folder.btf_path)
+    assert np.array_equal(a, b.btf)
+    assert [s.rt for s in one.states] == [s.rt for s in two.states]
+    # sealed from what the processes wrote (not read back): the digests of the store as it is
+    assert b.attrs["values_sha256"] == values_digest(folder.btf_path)
+    assert b.attrs["content_sha256"] == content_digest(folder.btf_path)
