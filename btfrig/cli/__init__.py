@@ -182,7 +182,7 @@ COMMANDS = {
     "rechunk": "btfrig.cli.scale",
     **dict.fromkeys(("export", "import"), "btfrig.cli.interop"),
     "calibrate": "btfrig.cli.calibrate",
-    "tradeoff": "btfrig.cli.tradeoff",
+    **dict.fromkeys(("compare-rigs", "tradeoff"), "btfrig.cli.tradeoff"),
     "notify": "btfrig.cli.notify",
     **dict.fromkeys(("confirm", "continue", "pause", "watch"), "btfrig.cli.operations"),
     "queue": "btfrig.cli.queue",
