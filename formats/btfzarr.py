@@ -420,6 +420,7 @@ def content_digest(path: Path, known: dict | None = None) -> str:
 
     root = str(Path(path))
     entries: list[tuple[str, str, bool]] = []       # (relative path, absolute path, small)
+    known = known or {}
     stack = [("", root)]
     while stack:
         rel_dir, abs_dir = stack.pop()
@@ -435,12 +436,13 @@ def content_digest(path: Path, known: dict | None = None) -> str:
                 if e.is_dir(follow_symlinks=False):
                     stack.append((rel + os.sep, e.path))
                 elif rel != "zarr.json":
-                    small = e.is_file(follow_symlinks=False) and e.stat(follow_symlinks=False).st_size <= (1 << 20)
+                    # (a file just hashed needs no stat: its digest is known)
+                    small = rel not in known and e.is_file(follow_symlinks=False) \
+                        and e.stat(follow_symlinks=False).st_size <= (1 << 20)
                     entries.append((rel, e.path, small))
     entries.sort()
     h = hashlib.sha256()
     try:
-        known = known or {}
         for rel, abs_path, small in entries:
             if rel in known:
                 digest = known[rel]
