@@ -220,7 +220,7 @@ SESSION_FIXTURE_TIMEOUT_S = {"demo_calibration": 900}
 def _session_fixture_timeouts(config, items) -> None:
     """A test that uses a costly session fixture gets that fixture's time on top of its own
     timeout (pytest-timeout counts the fixture's setup in the test that makes it)."""
-    default = float(config.getini("timeout") or 0) if "timeout" in config.inicfg else 0.0
+    default = float(config.getini("timeout") or 0)      # pytest-timeout's ini value (pyproject.toml)
     for item in items:
         names = set(getattr(item, "fixturenames", ()))
         extra = sum(t for n, t in SESSION_FIXTURE_TIMEOUT_S.items() if n in names)

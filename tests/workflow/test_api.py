@@ -95,16 +95,46 @@ def test_importing_a_subpackage_loads_neither_the_facade_nor_the_simulator():
     assert out.stdout.strip() == "[]"
 
 
+#: The README script's schedule made small: 3 views x 3 lights (27 frames, not the demo's 243) on
+#: the same rig and scene; `btfrig demo` (tests/workflow/test_pipeline.py) runs the 9 x 9 demo.
+SMALL_DEMO_SCHEDULE = """name = "demo-3x3"
+[views]
+kind = "rings"
+theta_deg = [0.0, 30.0]
+n_phi = [1, 2]
+[lights]
+kind = "rings"
+theta_deg = [7.5, 30.0]
+n_phi = [1, 2]
+phi0_deg = 45.0
+[exposure]
+bracket_s = [0.01, 0.04, 0.16]
+[output]
+resolution_px = 32
+dtype = "float16"
+"""
+
+
 @pytest.mark.slow
 def test_the_readme_script_runs_as_printed(tmp_path):
+    """The README's library example, its text as printed, with the shipped 9 x 9 demo schedule it
+    names swapped for a 3 x 3 one (btfrig.config_path answers with that file): every call of the
+    script runs, on the demo's rig and scene, at a ninth of the frames."""
     readme = (ROOT / "README.md").read_text()
     m = re.search(r"<!-- library-example -->\s*```python\n(.*?)```", readme, re.S)
     assert m, "README has no library example block"
     script = m.group(1)
     assert len(script.strip().splitlines()) <= 12
-    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=tmp_path, timeout=400)
+    assert script.count('btfrig.config_path("schedules/demo-9x9.toml")') == 1
+    small = tmp_path / "demo-3x3.toml"
+    small.write_text(SMALL_DEMO_SCHEDULE)
+    prelude = ("import pathlib, btfrig\n_shipped = btfrig.config_path\n"
+               f"btfrig.config_path = lambda name: pathlib.Path({str(small)!r}) if name == "
+               "'schedules/demo-9x9.toml' else _shipped(name)\n")
+    out = subprocess.run([sys.executable, "-c", prelude + script], capture_output=True, text=True, cwd=tmp_path,
+                         timeout=400)
     assert out.returncode == 0, out.stderr[-2000:]
-    assert "estimated" in out.stdout
+    assert "plan of 9 steps" in out.stdout and "estimated" in out.stdout
     assert (tmp_path / "my-scan" / "btf.zarr").is_dir()
     data = btfrig.open_btf(tmp_path / "my-scan")
-    assert data.btf.shape[:2] == (9, 9) and np.isfinite(data.btf).all()
+    assert data.btf.shape == (3, 3, 32, 32, 3) and np.isfinite(data.btf).all()
