@@ -246,17 +246,20 @@ class FirmataEmulator(PtyEmulator):
             self._boot_tick()
             return self._boot_end is not None
 
-    def _changed(self):
+    def _changed(self, at: float | None = None):
+        """Record the lit pins if they changed, at emulated time ``at`` (default now)."""
         lit = self._lit()
         if not self.history or self.history[-1][1] != lit:
-            self.history.append((self.now(), lit))
+            self.history.append((self.now() if at is None else at, lit))
 
     def _boot_tick(self) -> None:
         now = self.now()
         while self._boot_events and self._boot_events[0][0] <= now:
-            _, v = self._boot_events.pop(0)
+            t, v = self._boot_events.pop(0)
             self._digital_write(self.board.blink_pin, v)
-            self._changed()
+            # at the blink's own time: the sketch's delay() loop wrote the pin then, however late
+            # this thread (on a loaded host) catches up with the emulated clock
+            self._changed(t)
         if self._boot_end is not None and now >= self._boot_end:
             self._boot_end = None
             self._started()
