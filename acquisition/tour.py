@@ -652,9 +652,14 @@ def _solve_large(g: Graph, budget_s: float, seed: int, initial, stats: dict, c0:
     queue = deque([n] + order.tolist())           # nodes to look at, carried across realisations
     inq = np.ones(n + 1, bool)
     last = limit - dp_work                        # the final assignment fits in the budget
-    # the exact assignment ending a round must fit before the deadline too: its CPU time is
-    # guessed from the setup's until one has been measured
-    assign_s = max(0.1, 0.5 * (time.process_time() - c0))
+    # the exact assignment ending a round must fit before the deadline too: its CPU time (linear
+    # in the nodes) is measured on the first twentieth of the order until a whole one has been
+    # timed (half the setup's time, the guess before, was short on a loaded machine: a Bonn night
+    # on the Yale03-like chain ended 0.3-0.5 s past budget + slack)
+    a0 = time.process_time()
+    head = max(1, min(n, max(10, n // 20)))
+    assign(g, order[:head].tolist())
+    assign_s = max(0.1, 0.5 * (time.process_time() - c0), (time.process_time() - a0) * n / head)
     while True:
         rounds += 1
         if rounds > 1:
