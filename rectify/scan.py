@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -759,11 +760,24 @@ def _seal(path: Path, root: zarr.Group, results: list[StateResult], copied: dict
         arr = root[name]
         shape = tuple(arr.shape)
         total = sums[name]
-        fill = np.full((1, 1) + shape[2:], arr.fill_value, arr.dtype)
+        # the images never written hold the fill value, as a read gives it: their units summed a
+        # run of up to 64 MiB of images of one view at a time (as the digest from disk did)
+        per_image = max(1, math.prod(shape[2:]) * arr.dtype.itemsize)
+        k = max(1, min(shape[1], (64 << 20) // per_image))
+        fill = None
         for v in range(shape[0]):
-            for l in range(shape[1]):
-                if (v, l) not in covered:            # never written: the fill value, as read
-                    total += units_sum(fill, (v, l, 0, 0))
+            l = 0
+            while l < shape[1]:
+                if (v, l) in covered:
+                    l += 1
+                    continue
+                end = l
+                while end < shape[1] and end - l < k and (v, end) not in covered:
+                    end += 1
+                if fill is None:
+                    fill = np.full((1, k) + shape[2:], arr.fill_value, arr.dtype)
+                total += units_sum(fill[:, :end - l], (v, l, 0, 0))
+                l = end
         fp = fingerprint_of_sums(arr.dtype, shape, total)
         if fp is not None:
             fps[name] = fp

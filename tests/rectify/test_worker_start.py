@@ -83,3 +83,29 @@ def test_a_forked_pool_gives_the_cube_of_one_process(tmp_path, small_scene, smal
     # sealed from what the processes wrote (not read back): the digests of the store as it is
     assert b.attrs["values_sha256"] == values_digest(folder.btf_path)
     assert b.attrs["content_sha256"] == content_digest(folder.btf_path)
+
+
+@pytest.mark.slow
+def test_a_partial_rectification_is_sealed_with_its_unwritten_images_as_read(tmp_path, small_scene, small_schedule,
+                                                                             monkeypatch):
+    """Images not captured yet are never written: the seal counts them at the fill value, as a
+    read of the store gives them (by units, as a full-size cube is digested)."""
+    from btfrig.acquisition.executor import run_steps
+
+    from btfrig import processing, scanning
+    from btfrig.formats import btfzarr
+    from btfrig.formats.btfzarr import content_digest, open_btf, values_digest
+
+    folder = oracle_scan(tmp_path / "s", small_schedule, small_scene)
+    steps, sch = scanning.steps_of(folder)
+    with scanning.open_rig(folder) as rig:
+        rig.connect()
+        rig.home()
+        run_steps(rig, folder, steps[:4], list(sch.exposure.bracket_s))
+    monkeypatch.setattr(btfzarr, "_WHOLE_ELEMENTS", 64)
+    first = processing.rectify(folder, progress=False, workers=1)
+    assert first.images_pending == 5
+    data = open_btf(folder.btf_path, allow_sparse=True)
+    assert not data.measured.all()
+    assert data.attrs["values_sha256"] == values_digest(folder.btf_path)
+    assert data.attrs["content_sha256"] == content_digest(folder.btf_path)
