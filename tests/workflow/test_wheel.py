@@ -36,8 +36,12 @@ def test_wheel_installs_one_namespace_and_runs_the_demo_plan(tmp_path):
     _run([uv, "venv", "--python", sys.executable, str(venv)])
     py = venv / "bin" / "python"
     env = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "PYTHONPATH")}
-    _run([uv, "pip", "install", "--python", str(py), "-r", str(tmp_path / "req.txt")], env=env)
-    _run([uv, "pip", "install", "--python", str(py), "--no-deps", str(wheel)], env=env)
+    # --no-compile-bytecode: run from the checkout, uv pip takes pyproject.toml's compile-bytecode
+    # and byte-compiled all 10 000 files of the dependencies (about 50 s of CPU, nine tenths of
+    # this test) for the two commands below, which compile what they import themselves
+    _run([uv, "pip", "install", "--no-compile-bytecode", "--python", str(py), "-r", str(tmp_path / "req.txt")],
+         env=env)
+    _run([uv, "pip", "install", "--no-compile-bytecode", "--python", str(py), "--no-deps", str(wheel)], env=env)
     work = tmp_path / "elsewhere"
     work.mkdir()
     probe = ("import importlib.util, json, btfrig, btfrig.rig.config\n"
