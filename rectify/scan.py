@@ -318,6 +318,7 @@ def process_state(task: StateTask) -> StateResult:
     premade = {id(sf.pose): first_map[1]} if first_map is not None and first_map[0] is sf.pose else {}
     refs: dict[int, Reference | None] = {}
     out = zarr.open_group(task.out, mode="r+")
+    arrays = {name: out[name] for name in ("btf", "btf_sd", "valid", "camera_pose_cov")}   # opened once
     points = texel_points(task.sample_size_mm, task.n_x)
     icov = None if task.intrinsics_cov is None else np.asarray(task.intrinsics_cov, float)
     uncert: dict[int, PoseUncertainty] = {}
@@ -367,9 +368,9 @@ def process_state(task: StateTask) -> StateResult:
         at = (slice(img[0], img[0] + 1), slice(img[1], img[1] + 1))
         for name, block in (("btf", rect.astype(task.dtype)[None, None]), ("btf_sd", sd.astype(task.dtype)[None, None]),
                             ("valid", ok[None, None])):
-            write_region(out[name], block, at, threads=1, file_digests=files)
+            write_region(arrays[name], block, at, threads=1, file_digests=files)
             sums[name] += units_sum(block, (img[0], img[1], 0, 0))
-        out["camera_pose_cov"][img[0], img[1]] = uncert[key].cov_rt
+        arrays["camera_pose_cov"][img[0], img[1]] = uncert[key].cov_rt
         written.append(img)
         r = per[img]
         r.rt = pose.rt.tolist()
@@ -384,6 +385,24 @@ def process_state(task: StateTask) -> StateResult:
     return res
 
 
+def _map_window(tmap, shift_px, shape: tuple[int, int]) -> tuple[tuple[int, int], tuple[int, int]]:
+    """The rows and columns ((y0, y1), (x0, x1)) of an image of ``shape`` that ``apply_map(tmap,
+    ..., shift_px)`` reads: every sub-sample position with its bilinear neighbours, clipped to
+    the image (the whole image when no position is finite)."""
+    h, w = shape
+    xs = tmap.mx[np.isfinite(tmap.mx)]
+    ys = tmap.my[np.isfinite(tmap.my)]
+    if not xs.size or not ys.size:
+        return (0, h), (0, w)
+    x0 = int(np.clip(np.floor(float(xs.min()) + shift_px[0]) - 1, 0, w))
+    x1 = int(np.clip(np.ceil(float(xs.max()) + shift_px[0]) + 2, x0, w))
+    y0 = int(np.clip(np.floor(float(ys.min()) + shift_px[1]) - 1, 0, h))
+    y1 = int(np.clip(np.ceil(float(ys.max()) + shift_px[1]) + 2, y0, h))
+    if x1 - x0 < 2 or y1 - y0 < 2:                   # the map reads (almost) nothing of the image
+        return (0, h), (0, w)
+    return (y0, y1), (x0, x1)
+
+
 def _value_sd(task: StateTask, img: Image, tmap, raw: np.ndarray, shift_px, rect: np.ndarray,
               pu: PoseUncertainty) -> np.ndarray:
     """(H, W, 3) standard deviation of the rectified texels ``rect`` of ``img``: the HDR merge's
@@ -394,10 +413,18 @@ def _value_sd(task: StateTask, img: Image, tmap, raw: np.ndarray, shift_px, rect
     rel = np.zeros(rect.shape[:2], np.float64)
     rad = task.radiometry
     if task.noise is not None and task.exposures.get(img):
-        pix = hdr_variance(raw, task.exposures[img], task.noise[0], task.noise[1]).astype(np.float32)
-        if rad is not None:
-            pix = rad.correct_image(rad.correct_image(pix))          # / V^2
-        mean_var, _ = apply_map(tmap, pix, None, shift_px)
+        # the variance is needed only where the map reads: the camera pixels under the sample
+        # (with the bilinear neighbours), a crop of the frame; the map is moved onto the crop by
+        # the shift apply_map adds anyway
+        (y0, y1), (x0, x1) = _map_window(tmap, shift_px, raw.shape[:2])
+        pix = hdr_variance(raw[y0:y1, x0:x1], task.exposures[img], task.noise[0], task.noise[1]).astype(np.float32)
+        if rad is not None and rad.radiometry.flat is not None:
+            v = rad.radiometry.flat.map
+            if v.shape != raw.shape[:2]:
+                rad.correct_image(raw)                                # the readout mismatch, named
+            v = v[y0:y1, x0:x1, None]
+            pix = (pix / (v * v)).astype(np.float32)                  # / V^2
+        mean_var, _ = apply_map(tmap, pix, None, (shift_px[0] - x0, shift_px[1] - y0))
         n = footprint_area_px(tmap.mx, tmap.my, tmap.s_x, tmap.s_y)
         noise = mean_var / np.maximum(n[..., None] * BAYER_SHARE, 1.0)
         if rad is not None:
@@ -691,6 +718,7 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
                                       "are the nominal ones", **extra})
         tasks, reused = [], []
         copied, copied_images = dict.fromkeys(SEALED_BY_WRITER, 0), set()
+        handles: dict = {}
         for st in states:
             task = StateTask(st, {p: str(folder.hdr_path(*p)) for p in st.images}, {p: sha[p] for p in st.images},
                              cam_d, board.model_dump(mode="json"), tuple(sample_size_mm), resolution_px, dtype,
@@ -700,12 +728,15 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
             sig = task.signature
             if sig in prev_reg and all(prev_done.get(f"{v},{l}") == sig for v, l in st.images):
                 reused.append(_result_from_dict(prev_reg[sig], st.index))
+                if not handles:                   # each store's arrays opened once
+                    handles.update({(k, name): g[name] for k, g in (("old", old), ("new", root))
+                                    for name in ("btf", "valid", "btf_sd", "camera_pose_cov")})
                 for v, l in st.images:            # its images as they were
                     for name in ("btf", "valid", "btf_sd"):
-                        block = np.asarray(old[name][v, l])
-                        root[name][v, l] = block
+                        block = np.asarray(handles["old", name][v, l])
+                        handles["new", name][v, l] = block
                         copied[name] += units_sum(block[None, None], (v, l, 0, 0))
-                    root["camera_pose_cov"][v, l] = old["camera_pose_cov"][v, l]
+                    handles["new", "camera_pose_cov"][v, l] = handles["old", "camera_pose_cov"][v, l]
                     copied_images.add((v, l))
             else:
                 tasks.append(task)
@@ -1024,9 +1055,13 @@ def _write_direction_sd(root: zarr.Group, sample_size_mm: tuple[float, float], n
     measured = np.asarray(root["measured"][...], bool)
     lpos = np.asarray(root["light_position"][...], float)
     lcov = np.full(lpos.shape[:2] + (3, 3), np.nan)
+    # the small per-image arrays read whole, the outputs' handles opened once (each root[name]
+    # reads the array's metadata again)
+    rts = np.asarray(root["camera_pose_rt"][...], float)
+    covs = np.asarray(root["camera_pose_cov"][...], float)
+    out_v, out_l = root["view_dir_sd_deg"], root["light_dir_sd_deg"]
     for v, l in zip(*np.nonzero(measured)):
-        rt = np.asarray(root["camera_pose_rt"][v, l], float)
-        cov_rt = np.asarray(root["camera_pose_cov"][v, l], float)
+        rt, cov_rt = rts[v, l], covs[v, l]
         lp = lpos[v, l]
         cu, d_sd = light_cov.get((int(v), int(l)), (np.zeros((3, 3)), 0.0))
         if lp[3] == 0:
@@ -1040,8 +1075,8 @@ def _write_direction_sd(root: zarr.Group, sample_size_mm: tuple[float, float], n
         if not (np.all(np.isfinite(rt)) and np.all(np.isfinite(cov_rt))):
             continue
         sv, sl = direction_sds(rt, cov_rt, lp, cl, points)
-        root["view_dir_sd_deg"][v, l] = sv.astype(np.float32)
-        root["light_dir_sd_deg"][v, l] = sl.astype(np.float32)
+        out_v[v, l] = sv.astype(np.float32)
+        out_l[v, l] = sl.astype(np.float32)
     root["light_position_cov"][...] = lcov
 
 

@@ -17,6 +17,14 @@ if sys.dont_write_bytecode or os.environ.get("PYTHONDONTWRITEBYTECODE"):
 # before numpy is imported; a variable already set is kept.
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
+# A pytest plugin imports numpy before this file runs, so in the process that runs the tests
+# without xdist (`-n 0`) OpenBLAS has already started its threads: limit them at run time too.
+# Without it the in-process demo calibration (two BLAS threads) and its resumed copy in
+# subprocesses (one) differ in the last digit of their solved files.
+if "numpy" in sys.modules:
+    import threadpoolctl
+
+    threadpoolctl.threadpool_limits(1)
 
 import numpy as np
 import pytest

@@ -202,3 +202,25 @@ def test_flat_field_part_is_the_fitted_surface_standard_error_not_the_panel_nois
     A = np.stack([x ** k for k in range(6)], axis=1)
     err = [A @ np.linalg.lstsq(A, rng.normal(0, 0.01, x.size), rcond=None)[0] for _ in range(400)]
     assert np.mean(np.square(err)) == pytest.approx(1e-4 * 6 / 400, rel=0.15)
+
+
+def test_the_noise_is_averaged_from_the_crop_the_map_reads_as_from_the_whole_frame():
+    """_value_sd evaluates the HDR variance on the window of the frame the texel map reads (its
+    sub-sample positions and their bilinear neighbours); the texels' mean variance from that crop
+    equals the one from the whole frame, with a shift, at the image's edges and off them."""
+    from btfrig.rectify.scan import _map_window
+    from btfrig.rectify.warp import TexelMap, apply_map
+
+    rng = np.random.default_rng(7)
+    img = rng.random((300, 400, 3)).astype(np.float32)
+    for ox, oy, span in ((120.3, 80.7, 90.0), (-3.2, 250.5, 160.0), (350.0, -5.0, 60.0)):
+        gx, gy = np.meshgrid(np.linspace(0, span, 32), np.linspace(0, span * 0.7, 32))
+        mx = (ox + gx + 0.1 * gy).astype(np.float32)
+        my = (oy + gy - 0.05 * gx).astype(np.float32)
+        tmap = TexelMap(mx, my, 4, 4, 8, 8, np.zeros((8, 8), bool), (1.0, 1.0))
+        shift = (0.37, -1.4)
+        (y0, y1), (x0, x1) = _map_window(tmap, shift, img.shape[:2])
+        assert (y1 - y0) * (x1 - x0) < img.shape[0] * img.shape[1]
+        whole, _ = apply_map(tmap, img, None, shift)
+        crop, _ = apply_map(tmap, img[y0:y1, x0:x1], None, (shift[0] - x0, shift[1] - y0))
+        np.testing.assert_allclose(crop, whole, rtol=0, atol=1e-5)
