@@ -100,6 +100,18 @@ def _wait(cond, timeout=180.0, what=""):
         time.sleep(0.05)
 
 
+def _mail_text(raw: str) -> str:
+    """The text of a mail as its reader sees it: the MIME parts decoded (quoted-printable breaks
+    long lines with a soft ``=`` at a place that depends on the text, here the folder's path),
+    white space joined."""
+    import email
+
+    msg = email.message_from_string(raw)
+    parts = [m for m in msg.walk() if m.get_content_type() == "text/plain"] or \
+            [m for m in msg.walk() if not m.is_multipart()]
+    return " ".join(" ".join(m.get_payload(decode=True).decode("utf-8", "replace").split()) for m in parts)
+
+
 def test_a_scan_without_a_terminal_stops_at_a_manual_joint_and_resumes_once_confirmed(tmp_path, servers, capsys):
     job = manual_job(tmp_path)
     out = tmp_path / "scan"
@@ -129,7 +141,7 @@ def test_a_scan_without_a_terminal_stops_at_a_manual_joint_and_resumes_once_conf
         assert f"btfrig confirm {out}" in asked["message"] and "stops now (exit 7)" in asked["message"]
         assert ended["title"] == f"btfrig: scan {out.name} stopped (exit 7)"
         mail = next(m for m in reversed(servers.mails) if f"Subject: btfrig: {out.name} needs a person" in m)
-        assert f"waits for a person: {action}" in " ".join(mail.split())
+        assert f"waits for a person: {action}" in _mail_text(mail)
         # the folder says what it waits for and is resumable
         capsys.readouterr()
         main(["status", str(out), "--json"])
