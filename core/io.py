@@ -205,6 +205,23 @@ def _openat2_call():
 _PLAIN_NAME = re.compile(r"[A-Za-z0-9_.-]+(?:/[A-Za-z0-9_.-]+)*\Z")
 
 
+def read_fd_bounded(fd: int, size: int, limit: int) -> bytes:
+    """The bytes of an open regular file whose ``fstat`` size is ``size``: one read of ``size + 1``
+    (a file that grew is noticed), more only when that did not return exactly ``size`` bytes,
+    never more than ``limit + 1`` in all (the caller refuses ``len > limit``)."""
+    data = os.read(fd, size + 1)
+    if len(data) == size:
+        return data
+    parts, total = [data], len(data)
+    while total <= limit:
+        more = os.read(fd, min(1 << 22, limit + 1 - total))
+        if not more:
+            break
+        parts.append(more)
+        total += len(more)
+    return b"".join(parts)
+
+
 class FolderReader:
     """The checked open (:func:`open_inside`) of many files inside one folder, at one system
     call a file: for the chunk files of a store (thousands of files of a few KB, each in its own
@@ -389,16 +406,7 @@ class FolderReader:
                 raise too_large(f"{self.root / rel}: {st.st_size} bytes, larger than {limit} (refused)")
             # (O_NONBLOCK stays: it does not change a read of a regular file, and the two fcntl
             # calls of making it blocking were a tenth of a small chunk's cost)
-            data = os.read(fd, st.st_size + 1)     # (+1: a file that grew is noticed)
-            if len(data) != st.st_size:
-                parts, total = [data], len(data)
-                while total <= limit:
-                    more = os.read(fd, min(1 << 22, limit + 1 - total))
-                    if not more:
-                        break
-                    parts.append(more)
-                    total += len(more)
-                data = b"".join(parts)
+            data = read_fd_bounded(fd, st.st_size, limit)
         finally:
             os.close(fd)
         if len(data) > limit:
@@ -507,19 +515,12 @@ def read_regular_bytes(path: str, max_bytes: int) -> bytes:
             raise FileFormatError(f"{path}: not a regular file (refused)")
         if st.st_size > max_bytes:
             raise FileFormatError(f"{path}: larger than {max_bytes} bytes (refused)")
-        parts = [os.read(fd, st.st_size + 1)]     # (+1: a file that grows while it is read is noticed)
-        total = len(parts[0])
-        while total <= max_bytes:
-            more = os.read(fd, min(1 << 20, max_bytes + 1 - total))
-            if not more:
-                break
-            parts.append(more)
-            total += len(more)
+        data = read_fd_bounded(fd, st.st_size, max_bytes)
     finally:
         os.close(fd)
-    if total > max_bytes:
+    if len(data) > max_bytes:
         raise FileFormatError(f"{path}: larger than {max_bytes} bytes (refused)")
-    return parts[0] if len(parts) == 1 else b"".join(parts)
+    return data
 
 
 def read_file_bounded(path: Path, max_bytes: int) -> bytes:
