@@ -277,6 +277,13 @@ def device_sections(spec: ChainSpec) -> dict:
 
             raise ValueError(f"{what_}: " + "; ".join(format_validation_error(exc))) from None
 
+    def _motion_of(j) -> dict:
+        """A motorised joint's fields every driver's axis takes (its name, range, speed,
+        acceleration, settling, home and, when given, tolerance)."""
+        tol = {} if j.tolerance is None else {"tolerance": j.tolerance}
+        return dict(joint=j.name, min=j.range[0], max=j.range[1], max_velocity=j.speed, acceleration=j.accel,
+                    settle_s=j.settle_s, home=j.home, **tol)
+
     out: dict = {"gantry": None, "servos": None, "camera": CameraConfig()}
     grbl = spec.driver_of("grbl")
     if grbl is not None:
@@ -286,10 +293,8 @@ def device_sections(spec: ChainSpec) -> dict:
             if j.driver != name:
                 continue
             extra = j.grbl.model_dump() if j.grbl is not None else {}
-            tol = {} if j.tolerance is None else {"tolerance": j.tolerance}
-            axes.append(build(GrblAxis, f"joint {j.name!r} (GRBL axis {j.channel})", joint=j.name, letter=j.channel,
-                              units=j.unit, min=j.range[0], max=j.range[1], max_velocity=j.speed,
-                              acceleration=j.accel, settle_s=j.settle_s, home=j.home, **tol, **extra))
+            axes.append(build(GrblAxis, f"joint {j.name!r} (GRBL axis {j.channel})", letter=j.channel,
+                              units=j.unit, **_motion_of(j), **extra))
         if not axes:
             raise ValueError(f"drivers.{name}: no joint names this GRBL driver")
         base = d.model_dump(exclude={"kind"})
@@ -302,10 +307,8 @@ def device_sections(spec: ChainSpec) -> dict:
             if j.driver != name:
                 continue
             extra = j.dynamixel.model_dump() if j.dynamixel is not None else {}
-            tol = {} if j.tolerance is None else {"tolerance": j.tolerance}
-            servos.append(build(ServoSpec, f"joint {j.name!r} (DYNAMIXEL id {j.channel})", joint=j.name, id=j.channel,
-                                min=j.range[0], max=j.range[1], max_velocity=j.speed, acceleration=j.accel,
-                                settle_s=j.settle_s, home=j.home, **tol, **extra))
+            servos.append(build(ServoSpec, f"joint {j.name!r} (DYNAMIXEL id {j.channel})", id=j.channel,
+                                **_motion_of(j), **extra))
         if not servos:
             raise ValueError(f"drivers.{name}: no joint names this DYNAMIXEL driver")
         out["servos"] = build(ServoBusConfig, f"drivers.{name} with its joints", **d.model_dump(exclude={"kind"}),
