@@ -23,7 +23,11 @@ Parameters, each a correction added to the nominal value (named ``<owner>.<what>
 ``<frame>.x_mm`` ... ``<frame>.rz_deg``, ``camera:<name>.x_mm`` ... ``camera:<name>.rz_deg``
     a fixed frame's (the sample's place on its stage) or a camera leaf's (its mounting)
     translation in its parent's frame and a small rotation about its own axes (a rotation vector
-    in degrees, applied after the nominal rotation: ``R' = R Rot(r)``).
+    in degrees, applied after the nominal rotation: ``R' = R Rot(r)``);
+``arc:<name>.azimuth_deg``
+    an LED arc's (``[[led_arcs]]`` ``<name>``) azimuth in its frame: every LED of the arc turned
+    about the frame's z axis (no board's pose sees it: a parameter of the rig as built, e.g. a
+    simulated rig's error, not of the geometry calibration).
 
 :func:`perturbed_chain` evaluates a runtime :class:`~rig.chain.Chain` with corrections without
 validating a spec (a least-squares solve calls it hundreds of times); :meth:`ChainGeometry.apply`
@@ -46,6 +50,7 @@ from btfrig.rig.chain import Chain, ChainSpec, axis_angle, matrix_rpy
 TRANSLATIONS = ("x_mm", "y_mm", "z_mm")
 ROTATIONS = ("rx_deg", "ry_deg", "rz_deg")
 CAMERA_PREFIX = "camera:"
+ARC_PREFIX = "arc:"
 
 
 @dataclass(frozen=True)
@@ -118,6 +123,9 @@ def chain_parameters(chain: Chain, seen_only: bool = True) -> list[ChainParam]:
         n = f"{CAMERA_PREFIX}{c.name}"
         out += [ChainParam(f"{n}.{t}", c.name, "camera", t, "mm") for t in TRANSLATIONS]
         out += [ChainParam(f"{n}.{r}", c.name, "camera", r, "deg") for r in ROTATIONS]
+    if not seen_only:
+        out += [ChainParam(f"{ARC_PREFIX}{a.name}.azimuth_deg", a.name, "arc", "azimuth_deg", "deg")
+                for a in chain.spec.led_arcs]
     return out
 
 
@@ -125,6 +133,20 @@ def _rotvec_deg(r) -> np.ndarray:
     v = np.radians(np.asarray(r, float))
     a = float(np.linalg.norm(v))
     return np.eye(3) if a == 0.0 else axis_angle(v / a, a)
+
+
+def rotvec_deg(R: np.ndarray) -> np.ndarray:
+    """The rotation vector (degrees) of a rotation matrix (inverse of the frames' ``Rot(r)``; the
+    angle in [0, 180), an angle near 180 degrees is ill-conditioned and refused)."""
+    R = np.asarray(R, float)
+    c = float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))
+    angle = math.acos(c)
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if angle < 1e-12:
+        return np.degrees(w / 2.0)
+    if angle > math.pi - 1e-6:
+        raise ValueError("rotation by 180 degrees: its rotation vector's axis is ill-conditioned")
+    return np.degrees(w * (angle / (2.0 * math.sin(angle))))
 
 
 def _tipped(axis: np.ndarray, tips: tuple[float, float]) -> np.ndarray:
@@ -197,6 +219,16 @@ def perturbed_chain(chain: Chain, values: dict[str, float]) -> Chain:
         T[:3, :3], T[:3, 3] = cam.R, cam.t
         T = _origin(T, d, rotations=True)
         c.cameras[i] = dataclasses.replace(cam, R=T[:3, :3], t=T[:3, 3])
+    turns = {name[len(ARC_PREFIX):]: d.get("azimuth_deg", 0.0) for name, d in groups.items()
+             if name.startswith(ARC_PREFIX)}
+    if any(turns.values()):
+        c.sources = list(chain.sources)
+        for i, s in enumerate(chain.sources):
+            a = turns.get(s.leaf, 0.0) if s.leaf in {x.name for x in chain.spec.led_arcs} else 0.0
+            if a:
+                Rz = axis_angle(np.array([0.0, 0.0, 1.0]), math.radians(a))
+                c.sources[i] = dataclasses.replace(s, direction=None if s.direction is None else Rz @ s.direction,
+                                                   position=None if s.position is None else Rz @ s.position)
     return c
 
 
@@ -261,7 +293,9 @@ class ChainGeometry:
                   for f in spec.frames]
         cameras = [c.model_copy(update={"origin": origin(c.origin, groups[CAMERA_PREFIX + c.name], True)})
                    if CAMERA_PREFIX + c.name in groups else c for c in spec.cameras]
-        return spec.model_copy(update={"joints": joints, "frames": frames, "cameras": cameras})
+        arcs = [a.model_copy(update={"azimuth_deg": a.azimuth_deg + groups[ARC_PREFIX + a.name]["azimuth_deg"]})
+                if ARC_PREFIX + a.name in groups else a for a in spec.led_arcs]
+        return spec.model_copy(update={"joints": joints, "frames": frames, "cameras": cameras, "led_arcs": arcs})
 
 
-__all__ = ["ChainGeometry", "ChainParam", "chain_parameters", "perturbed_chain", "tip_directions"]
+__all__ = ["ARC_PREFIX", "CAMERA_PREFIX", "ChainGeometry", "ChainParam", "chain_parameters", "perturbed_chain", "rotvec_deg", "tip_directions"]

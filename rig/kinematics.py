@@ -109,6 +109,66 @@ class RigGeometry:
                    tuple(float(x) for x in d.get("axis_offset_mm", (0.0, 0.0))),
                    tuple(float(x) for x in d.get("sample_offset_mm", (0.0, 0.0))))
 
+    def chain_values(self, spec: ChainSpec) -> dict[str, float]:
+        """These corrections as the values of ``spec``'s chain geometry parameters
+        (:mod:`rig.chain_geometry`): the same rig as :meth:`apply` gives (every camera, sample and
+        light pose equal, tested), so that whatever poses a rig from a chain takes them as any
+        chain's (the simulator does).
+
+        The turntable origin's rotation ``Q`` (``R_o^T rpy(tilt_x, tilt_y, 0)``) becomes the
+        turntable axis tipped to ``Q z`` and every frame it carries rotated by ``Q`` (``R_o Rot(Qz,
+        psi) Q = R_o Q Rz(psi)``): the sample frame's rotation ``S^T Q S`` and its translation
+        ``Q p - p``. The rail radius is ``camera.radius_mm``, the camera leaf's place on the rail
+        ``camera:camera.*_mm``, an arc's azimuth ``arc:<name>.azimuth_deg``. Zero values are left out.
+
+        Raises
+        ------
+        InputError
+            ``spec`` is not a gantry-turntable-arcs chain (a camera rail ``camera`` in mm, a
+            ``turntable`` joint about its z carrying the sample frame, a camera ``camera``).
+        """
+        from btfrig.core.errors import InputError
+        from btfrig.rig.chain import rpy_matrix
+        from btfrig.rig.chain_geometry import ARC_PREFIX, CAMERA_PREFIX, rotvec_deg
+
+        joints = {j.name: j for j in spec.joints}
+        cams = {c.name: c for c in spec.cameras}
+        frames = {f.name: f for f in spec.frames}
+        rail, tt, cam = joints.get("camera"), joints.get("turntable"), cams.get("camera")
+        sample = frames.get(spec.sample.frame)
+        axis = None if tt is None else np.asarray(tt.axis, float) / np.linalg.norm(tt.axis)
+        if (rail is None or tt is None or cam is None or rail.unit != "mm" or rail.arc_radius_mm is None
+                or sample is None or sample.parent != tt.child or not np.allclose(axis, (0.0, 0.0, 1.0))
+                or any(f.parent == tt.child and f.name != sample.name for f in spec.frames)):
+            raise InputError(f"rig {spec.name!r}: the rail radius, zeros and turntable tilt are the parameters of a "
+                             "chain with a camera rail joint 'camera' in mm, a 'turntable' joint about its z carrying "
+                             "the sample frame alone, and a camera 'camera' (the gantry-turntable-arcs rigs); give "
+                             "other chains' errors by their chain parameters")
+        v: dict[str, float] = {}
+        R = self.rail_radius_mm or rail.arc_radius_mm
+        v["camera.zero"] = self.camera_zero_mm
+        v["camera.radius_mm"] = R - rail.arc_radius_mm
+        v["turntable.zero"] = self.turntable_zero_deg
+        Q = rpy_matrix(tt.origin.rpy).T @ rpy_matrix((self.tilt_x_deg, self.tilt_y_deg, 0.0))
+        a = Q[:, 2]
+        v["turntable.tip_x_deg"] = math.degrees(math.atan2(a[0], a[2]))
+        v["turntable.tip_y_deg"] = math.degrees(math.atan2(a[1], a[2]))
+        if self.camera_distance_mm:
+            v["turntable.x_mm"], v["turntable.z_mm"] = self.axis_offset_mm
+        S = rpy_matrix(sample.origin.rpy)
+        for name, r in zip(("rx_deg", "ry_deg", "rz_deg"), rotvec_deg(S.T @ Q @ S)):
+            v[f"{sample.name}.{name}"] = r
+        p = np.asarray(sample.origin.xyz, float)
+        p_new = np.array([self.sample_offset_mm[0], self.sample_offset_mm[1], 0.0]) if self.camera_distance_mm else p
+        for name, d in zip(("x_mm", "y_mm", "z_mm"), Q @ p_new - p):
+            v[f"{sample.name}.{name}"] = d
+        c_new = (0.0, self.camera_offset_y_mm, self.camera_distance_mm) if self.camera_distance_mm else (0.0, 0.0, R)
+        for name, n, o in zip(("x_mm", "y_mm", "z_mm"), c_new, cam.origin.xyz):
+            v[f"{CAMERA_PREFIX}camera.{name}"] = n - o
+        for arc in spec.led_arcs:
+            v[f"{ARC_PREFIX}{arc.name}.azimuth_deg"] = self.arc_azimuth_deg.get(arc.controller_arc, 0.0)
+        return {k: float(x) for k, x in v.items() if x != 0.0}
+
     def apply(self, spec: ChainSpec) -> ChainSpec:
         """The chain ``spec`` with these values: its joint ``camera`` (a rail in mm of arc), its joint
         ``turntable`` carrying the sample frame, its camera ``camera`` and its LED arcs ``arc<k>``."""

@@ -6,9 +6,9 @@ emulators' state (what the drivers really did over their ptys), applies the rig'
 kinematics, and renders. A driver bug that moves the wrong axis shows up in the images.
 
 With ``positioning_error`` the joints are taken to have landed off the reported positions by a
-seeded error (:func:`sim.effects.perturb_joints`); the scene's ``rig_errors`` (a rail radius, zero
-offsets, a tipped turntable axis, an arc's azimuth) make the rig's true geometry differ from its
-config, which is all the rig's software knows; with ``vibration_blur`` an exposure that starts
+seeded error (:func:`sim.effects.perturb_joints`); the scene's ``rig_errors`` (corrections of the
+chain's geometry parameters: a joint's zero, a tipped axis, a link's length, an arc's azimuth)
+make the rig's true geometry differ from its config, which is all the rig's software knows; with ``vibration_blur`` an exposure that starts
 less than ``vibration.settle_s`` after the last move ended is blurred. That interval is rig time:
 the emulators compress motion and the drivers' settle waits by the time scale, but not the
 software in between (polls, serial round trips), so the camera counts the wall time since the move
@@ -64,8 +64,8 @@ class SimCamera:
         self._renders: ThreadPoolExecutor | None = None
         self.captures = 0
         self.render_s = 0.0           # host seconds spent rendering (the simulator's cost, not a camera's)
-        gantry = getattr(kinematics.cfg, "gantry", None)
-        self.linear_joints = {a.joint for a in gantry.axes if a.units == "mm"} if gantry is not None else set()
+        # the joints read in mm (a rail in mm of arc, a prismatic stage): positioning_error's sigma_mm
+        self.linear_joints = {j.name for j in kinematics.nominal.joints if j.units == "mm"}
 
     def connect(self) -> str:
         """A simulated camera is always there (the Camera protocol)."""

@@ -376,19 +376,23 @@ class PositioningSpec(StrictModel):
 
 
 class RigErrors(StrictModel):
-    """Fixed errors of the simulated device rig's geometry (the gantry-turntable-arcs topology):
-    the simulated camera renders with them, the rig's software knows only its nominal config.
+    """Fixed errors of the simulated device rig's geometry: the simulated camera renders with them,
+    the rig's software knows only its nominal config. They are corrections of the chain's geometry
+    parameters by name, ``chain`` (:mod:`btfrig.rig.chain_geometry`: a joint's zero and axis tip,
+    its origin's offsets, a fixed frame's or the camera's mounting, an LED arc's azimuth), e.g.
+    ``{"tilt.zero" = 0.5, "spin.tip_x_deg" = 0.4}``: the simulator poses the rig from the chain
+    with them, whatever its topology.
+
+    The named fields are a gantry-turntable-arcs rig's errors in its own terms, translated into
+    its chain's parameters in one place (:meth:`btfrig.rig.kinematics.RigGeometry.chain_values`):
     ``rail_radius_mm`` is added to the config's radius (the camera's angle is ``X / R``),
     ``camera_zero_mm`` to the camera rail's position (its homing switch sits off the rail's
     zenith), ``turntable_zero_deg`` to the turntable's angle; the turntable's axis is tipped by
     ``tilt_x_deg`` about the rig x axis (across the rail's plane) and ``tilt_y_deg`` about y
-    (within it); every light arc's azimuth is off by ``arc_azimuth_deg``. See
-    :class:`btfrig.rig.kinematics.RigGeometry`; the truth (``truth/captures.jsonl``) records the
-    directions these give. Any chain's errors are ``chain``: corrections of its geometry
-    parameters by name (:mod:`btfrig.rig.chain_geometry`: a joint's zero and axis tip, its
-    origin's offsets, a fixed frame's or the camera's mounting), e.g. ``{"tilt.zero" = 0.5,
-    "spin.tip_x_deg" = 0.4}``. Only the device rig's simulated camera (joints through the
-    emulators) has them; the in-process rig has no joints to be off."""
+    (within it); every light arc's azimuth is off by ``arc_azimuth_deg``. On a chain of another
+    shape they do not apply (no error). The truth (``truth/captures.jsonl``) records the
+    directions these give. Only the device rig's simulated camera (joints through the emulators)
+    has them; the in-process rig has no joints to be off."""
 
     rail_radius_mm: float = Field(0.0, ge=-1000.0, le=1000.0)
     camera_zero_mm: float = Field(0.0, ge=-1000.0, le=1000.0)
@@ -399,7 +403,8 @@ class RigErrors(StrictModel):
     chain: dict[Annotated[str, Field(max_length=200)], Annotated[float, Field(ge=-100.0, le=100.0)]] = Field(
         default_factory=dict, max_length=256,
         description="errors of any chain's geometry parameters (btfrig.rig.chain_geometry: '<joint>.zero', "
-                    "'<joint>.tip_x_deg', '<joint>.z_mm', '<frame>.rx_deg', 'camera:<name>.z_mm', ...)")
+                    "'<joint>.tip_x_deg', '<joint>.z_mm', '<frame>.rx_deg', 'camera:<name>.z_mm', "
+                    "'arc:<name>.azimuth_deg', ...)")
 
     @model_validator(mode="after")
     def _one_form(self):
@@ -409,27 +414,37 @@ class RigErrors(StrictModel):
                              f"errors ({', '.join(named)}), not both")
         return self
 
-    def geometry(self, rig_cfg):
-        """The rig as built: the :class:`~btfrig.rig.chain_geometry.ChainGeometry` of ``chain`` (its
-        names checked against the rig's chain: an unknown one is an InputError naming it), or the
-        :class:`~btfrig.rig.kinematics.RigGeometry` of the named errors on a gantry-turntable-arcs
-        rig ``rig_cfg``; None when there are none."""
+    def chain_values(self, rig_cfg) -> dict[str, float]:
+        """The errors as values of ``rig_cfg``'s chain geometry parameters: ``chain``, or the named
+        fields translated (:meth:`~btfrig.rig.kinematics.RigGeometry.chain_values`; empty on a
+        chain they do not describe)."""
+        if self.chain:
+            return dict(self.chain)
+        from btfrig.core.errors import InputError
         from btfrig.rig.kinematics import RigGeometry
 
-        if self.chain:
-            from btfrig.rig.chain_geometry import ChainGeometry
-
-            g = ChainGeometry(dict(self.chain))
-            g.check(rig_cfg.chain)
-            return None if g.nominal else g
         joints = {j.name: j for j in rig_cfg.chain.joints}
         rail = joints.get("camera")
-        if rail is None or rail.arc_radius_mm is None or "turntable" not in joints:
-            return None
-        g = RigGeometry(rail.arc_radius_mm + self.rail_radius_mm if self.rail_radius_mm else None,
-                        self.camera_zero_mm, self.turntable_zero_deg, self.tilt_x_deg, self.tilt_y_deg,
+        R = None if rail is None or rail.arc_radius_mm is None else rail.arc_radius_mm + self.rail_radius_mm
+        g = RigGeometry(R if self.rail_radius_mm else None, self.camera_zero_mm, self.turntable_zero_deg,
+                        self.tilt_x_deg, self.tilt_y_deg,
                         {a.controller_arc: self.arc_azimuth_deg for a in rig_cfg.chain.led_arcs}
                         if self.arc_azimuth_deg else {})
+        if g.nominal:
+            return {}
+        try:
+            return g.chain_values(rig_cfg.chain)
+        except InputError:
+            return {}
+
+    def geometry(self, rig_cfg):
+        """The rig as built: the :class:`~btfrig.rig.chain_geometry.ChainGeometry` of
+        :meth:`chain_values` (its names checked against the rig's chain: an unknown one is an
+        InputError naming it); None when there are none."""
+        from btfrig.rig.chain_geometry import ChainGeometry
+
+        g = ChainGeometry(self.chain_values(rig_cfg))
+        g.check(rig_cfg.chain)
         return None if g.nominal else g
 
 

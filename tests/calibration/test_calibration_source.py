@@ -166,7 +166,7 @@ def test_a_changed_calibration_is_refused_before_anything_is_read(truth_calibrat
     source = CalibrationSource.open(copy)
     assert source.ref.sha256 == hashlib.sha256((copy / calib.INDEX).read_bytes()).hexdigest()
     geo = calib.read_part(copy, "geometry")
-    geo["geometry"]["turntable_zero_deg"] += 0.1
+    geo["geometry"]["values"]["turntable.zero"] += 0.1        # the scene's errors as the chain's parameters
     calib.write_part(copy, "geometry", geo)
     with pytest.raises(calib.CalibrationFolderError, match="geometry.json changed"):
         CalibrationSource.open(copy)

@@ -251,6 +251,15 @@ def test_a_scene_gives_any_chain_its_errors_by_parameter_name():
         RigErrors(chain={"nonesuch.zero": 0.5}).geometry(cfg)
     with pytest.raises(ValidationError, match="not both"):
         RigErrors(chain={"tilt.zero": 0.5}, turntable_zero_deg=1.0)
+    # the gantry-turntable-arcs errors by name are the same chain's parameters (one form for the
+    # simulator), and no error on a chain they do not describe
+    sim = _cfg("default")
+    named = RigErrors(rail_radius_mm=4.0, camera_zero_mm=1.5, turntable_zero_deg=0.4, tilt_x_deg=0.25)
+    g = named.geometry(sim)
+    assert isinstance(g, ChainGeometry)
+    assert g.values["camera.radius_mm"] == 4.0 and g.values["camera.zero"] == 1.5 and g.values["turntable.zero"] == 0.4
+    assert g.values["turntable.tip_y_deg"] == pytest.approx(-0.25) and g.values["sample.rx_deg"] == pytest.approx(0.25)
+    assert named.geometry(cfg) is None
 
 
 def test_a_calibration_plan_that_varies_moves_every_joint():

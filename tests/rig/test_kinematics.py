@@ -220,3 +220,41 @@ def test_positioning_slack_sums_the_revolute_windows():
 
     assert kin("bonn03").positioning_slack_deg == pytest.approx(math.degrees(0.05 / 1000.0) + 0.01 + 0.5 + 0.5)
     assert kin("default").positioning_slack_deg == pytest.approx(math.degrees(0.05 / 600.0) + 0.3 + 0.3)
+
+
+@pytest.mark.parametrize("g", [
+    dict(rail_radius_mm=604.0, camera_zero_mm=1.5, turntable_zero_deg=0.4, tilt_x_deg=0.25, tilt_y_deg=-0.1,
+         arc_azimuth_deg={0: 0.3}),
+    dict(rail_radius_mm=603.0, camera_zero_mm=-2.0, turntable_zero_deg=1.0, tilt_x_deg=0.5, tilt_y_deg=0.2,
+         arc_azimuth_deg={0: -0.7}, camera_distance_mm=612.0, camera_offset_y_mm=3.0, axis_offset_mm=(2.0, -1.5),
+         sample_offset_mm=(1.0, 2.5)),
+])
+def test_named_gantry_errors_are_the_chain_parameters_of_the_same_rig(g):
+    """RigGeometry.chain_values: the gantry-turntable-arcs corrections as chain geometry parameters
+    pose camera, sample and every LED as RigGeometry.apply does (the applied spec and the runtime
+    perturbed chain alike), at joint readings all over the rig's range."""
+    from btfrig.rig.chain import Chain
+    from btfrig.rig.chain_geometry import ChainGeometry, perturbed_chain
+    from btfrig.rig.kinematics import Led, RigGeometry
+
+    cfg = load_rig_config(CONFIGS / "sim-rig.toml")
+    rg = RigGeometry(**g)
+    values = rg.chain_values(cfg.chain)
+    assert {"turntable.tip_x_deg", "sample.rx_deg", "arc:arc0.azimuth_deg", "camera.radius_mm"} <= set(values)
+    old, new = Kinematics(cfg, rg), Kinematics(cfg, ChainGeometry(values))
+    runtime = perturbed_chain(Chain(cfg.chain), values)
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        j = {"camera": rng.uniform(-800, 800), "turntable": rng.uniform(-360, 360), "arc": rng.uniform(-180, 180)}
+        assert np.allclose(new.sample_rotation(j), old.sample_rotation(j), atol=1e-12)
+        c_old, a_old = old.camera_axes(j)
+        c_new, a_new = new.camera_axes(j)
+        assert np.allclose(c_new, c_old, atol=1e-9) and np.allclose(a_new, a_old, atol=1e-12)
+        for led in (Led(0, 0), Led(0, 5), Led(0, 11)):
+            assert np.allclose(new.light_rig(j, led), old.light_rig(j, led), atol=1e-12)
+            s = np.array([old._source(led)])
+            for a, b in zip(runtime.directions(old._row(j), np.array([0]), s),
+                            old.chain.directions(old._row(j), np.array([0]), s)):
+                assert np.allclose(a, b, atol=1e-12)
+    with pytest.raises(Exception, match="gantry-turntable-arcs"):
+        rg.chain_values(load_rig_config(CONFIGS / "bonn03-rig.toml").chain)
