@@ -191,14 +191,19 @@ class OperatorPrompter:
     leaving ``prompt.json`` in place: ``btfrig confirm DIR`` then confirms it for the next run.
 
     ``resume``: the command that continues the capture (for the messages); ``name``: what the
-    messages call the capture (default: the folder's name)."""
+    messages call the capture (default: the folder's name).
 
-    def __init__(self, root: Path, *, resume: str, notify: Callable[[str, str], object] | None = None,
+    ``root = None``: a capture without a folder (``btfrig scan JOB --dry-run``). The prompt is
+    shown and sent as above, but no file is written or read: only Enter on the terminal
+    confirms it, and without a terminal the run stops at once with exit 7 (``wait_s`` has
+    nothing to wait for, since no ``btfrig confirm`` can reach it)."""
+
+    def __init__(self, root: Path | None, *, resume: str, notify: Callable[[str, str], object] | None = None,
                  interactive: bool | None = None, wait_s: float = 0.0, poll_s: float = 0.5,
                  clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep,
                  stream=None, stdin=None, name: str | None = None):
-        self.root = Path(root)
-        self.name = name or self.root.name
+        self.root = None if root is None else Path(root)
+        self.name = name or (self.root.name if self.root is not None else "the capture")
         self.resume = resume
         self.notify = notify
         self.stdin = stdin if stdin is not None else sys.stdin
@@ -220,29 +225,97 @@ class OperatorPrompter:
             pass
 
     def _confirmed(self, token: str) -> dict | None:
+        if self.root is None:
+            return None
         doc = read_control_doc(self.root / CONFIRM_FILE)
         return doc if doc is not None and doc.get("token") == token else None
 
     def _line(self, timeout: float) -> bool:
-        """Whether a line came on the terminal within ``timeout`` seconds."""
+        """Whether a line came on the terminal within ``timeout`` seconds. At the end of its input
+        (the terminal closed: a dropped ssh session) the prompter is no longer ``interactive``:
+        it goes on as a run without a terminal, instead of reading the end again and again."""
         try:
             ready, _, _ = select.select([self.stdin], [], [], max(timeout, 0.0))
         except (OSError, ValueError, TypeError):
             self.sleep(timeout)
             return False
         if ready:
-            return self.stdin.readline() != ""
+            data = self._read_available()
+            if data is None:
+                self.interactive = False
+                return False
+            return "\n" in data or "\r" in data
         return False
 
+    def _read_available(self) -> str | None:
+        """What the terminal has ready, read from its descriptor (not through a buffer whose
+        lines ``select`` no longer sees); None at the end of its input."""
+        try:
+            fd = self.stdin.fileno()
+        except (AttributeError, OSError, ValueError):
+            try:
+                line = self.stdin.readline()
+            except (OSError, ValueError):
+                return None
+            return line or None
+        try:
+            data = os.read(fd, 4096)
+        except BlockingIOError:
+            return ""
+        except OSError:
+            return None
+        return data.decode("utf-8", "replace") if data else None
+
+    def _drain(self) -> None:
+        """Discards what was typed before the prompt was shown: an Enter pressed earlier does not
+        confirm a prompt nobody has read yet."""
+        for _ in range(64):
+            try:
+                ready, _, _ = select.select([self.stdin], [], [], 0)
+            except (OSError, ValueError, TypeError):
+                return
+            if not ready:
+                return
+            if self._read_available() is None:
+                self.interactive = False
+                return
+
     def _done(self, prompt: Prompt, how: str, by: str, log) -> Confirmation:
-        for name in (CONFIRM_FILE, PROMPT_FILE):
+        for name in (CONFIRM_FILE, PROMPT_FILE) if self.root is not None else ():
             try:
                 os.unlink(self.root / name)
             except FileNotFoundError:
                 pass
         return Confirmation(prompt.key, how, by)
 
+    def _ask_terminal(self, prompt: Prompt, log) -> Confirmation:
+        """A prompt of a capture without a folder: Enter on the terminal, or exit 7 at once."""
+        log("prompt", key=prompt.key, kind=prompt.kind, action=prompt.action, interactive=self.interactive)
+        detail = f"\n    {prompt.detail}" if prompt.detail else ""
+        if self.interactive:
+            self._drain()
+        if not self.interactive:
+            log("prompt_unanswered", key=prompt.key, waited_s=0.0)
+            raise OperatorNeeded(f"{prompt.action}: a person must do this and confirm it with Enter, and this run has "
+                                 f"no terminal (it writes no folder, so `btfrig confirm` cannot reach it). Nothing "
+                                 f"was guessed: run `{self.resume}` from a terminal")
+        self._say(f"\n*** a person is needed: {prompt.action}{detail}\n    when it is done, press Enter here")
+        if self.notify is not None:
+            try:
+                self.notify(f"btfrig: {self.name} needs a person: {prompt.action}",
+                            f"{self.name} waits for a person at its terminal: {prompt.action}.{detail}")
+            except Exception:  # noqa: BLE001 - a notification never stops the capture
+                pass
+        while not self._line(self.poll_s):
+            if not self.interactive:
+                log("prompt_unanswered", key=prompt.key, waited_s=None)
+                raise OperatorNeeded(f"{prompt.action}: the terminal closed while this run waited for Enter; "
+                                     f"nothing was guessed: run `{self.resume}` again from a terminal")
+        return self._done(prompt, "terminal", f"pid {os.getpid()}", log)
+
     def __call__(self, prompt: Prompt, log) -> Confirmation:
+        if self.root is None:
+            return self._ask_terminal(prompt, log)
         old = waiting_prompt(self.root)
         if old is not None and old["prompt"].get("key") == prompt.key:
             conf = self._confirmed(old["token"])
@@ -254,6 +327,8 @@ class OperatorPrompter:
                                                     "asked_iso": iso_time(now), "pid": os.getpid()})
         log("prompt", key=prompt.key, kind=prompt.kind, action=prompt.action, interactive=self.interactive)
         where = f"btfrig confirm {self.root}"
+        if self.interactive:
+            self._drain()
         how = "press Enter here, or run" if self.interactive else "run"
         self._say(f"\n*** a person is needed: {prompt.action}" + (f"\n    {prompt.detail}" if prompt.detail else "")
                   + f"\n    when it is done, {how} `{where}`")
@@ -275,6 +350,9 @@ class OperatorPrompter:
             if self.interactive:
                 if self._line(self.poll_s):
                     return self._done(prompt, "terminal", f"pid {os.getpid()}", log)
+                if not self.interactive:       # the terminal closed: from now on as a run without one
+                    log("prompt_terminal_closed", key=prompt.key)
+                    self._say(f"    (the terminal closed; waiting {self.wait_s:g} s for `{where}`)")
                 continue
             if self.clock() - t0 >= self.wait_s:
                 log("prompt_unanswered", key=prompt.key, waited_s=round(self.clock() - t0, 3))

@@ -7,6 +7,10 @@ targets, lights its step's LED for as long as its exposures would take, and swit
 camera is opened (``--with-camera``: it is connected and answers, and takes no exposure), and
 nothing is written: the engine journals into memory (:class:`btfrig.acquisition.engine.MemoryJournal`),
 so Ctrl-C, SIGTERM, a pause (SIGUSR1) and a device fault behave as in a scan, and no folder is made.
+A joint a person sets (``driver = "manual"``) is asked for as in a scan, on the terminal only (no
+folder, so no ``prompt.json`` and no ``btfrig confirm``): Enter confirms each setting, and a dry
+run without a terminal stops at the first one with exit 7
+(:class:`btfrig.acquisition.control.OperatorPrompter` with no folder).
 
 Each move is timed on the rig's clock (``rig.move_timer``: the wall clock on a real rig; on the
 emulated rig the devices' own records of their moves, a virtual clock that the host's load does
@@ -140,10 +144,13 @@ def expected_moves(cfg, home: dict, joints: list[dict]) -> list[tuple[float, flo
 
 
 def dry_run(job, steps: str | None = None, *, speed: float = 1.0, with_camera: bool = False, dwell: bool = True,
-            progress: bool = True, calibration: dict | None = None, control=None) -> DryRunReport:
+            progress: bool = True, calibration: dict | None = None, control=None, prompter=None) -> DryRunReport:
     """Run the job's motion as in ``btfrig scan JOB --dry-run`` (module docstring); returns what
     was measured. Raises :class:`~btfrig.acquisition.engine.ScanInterrupted` (exit 130) on Ctrl-C
-    or SIGTERM, with the rig made safe and nothing written."""
+    or SIGTERM, with the rig made safe and nothing written; ``prompter``: how a manual joint's
+    setting reaches a person (default: the terminal, :class:`~btfrig.acquisition.control.OperatorPrompter`
+    without a folder)."""
+    from btfrig.acquisition.control import OperatorPrompter
     from btfrig.core.errors import InputError
     from btfrig.rig.session import rig_session
     from btfrig.runtime import device_rig, progress_bar
@@ -168,9 +175,13 @@ def dry_run(job, steps: str | None = None, *, speed: float = 1.0, with_camera: b
     journal = MemoryJournal()
     report = DryRunReport(speed=speed, selected=(a, b), total_steps=len(plan.order))
     timing = job.timing
+    if prompter is None:
+        prompter = OperatorPrompter(None, resume=f"btfrig scan {job.path} --dry-run", name=f"the dry run of {job.path.name}")
 
     def session():
-        return rig_session(lambda: device_rig(job.rig, job.scene if with_camera else None, job.executor.time_scale,
+        # the scene goes to the simulated rig with or without its camera: whether a simulated
+        # person sets its manual joints (``attended``) is the scene's
+        return rig_session(lambda: device_rig(job.rig, job.scene, job.executor.time_scale,
                                               str(job.path), timing, camera=with_camera), on_phase=journal.log)
 
     def before(rig, log):
@@ -182,7 +193,8 @@ def dry_run(job, steps: str | None = None, *, speed: float = 1.0, with_camera: b
     try:
         with progress_bar(len(plan_steps), "dry run", progress) as advance:
             run_capture(session, journal, dplan, before=before, on_record=lambda key, rec: advance(),
-                        retries=job.executor.retries, backoff_s=job.executor.backoff_s, control=control)
+                        retries=job.executor.retries, backoff_s=job.executor.backoff_s, control=control,
+                        prompter=prompter)
     finally:
         report.seconds = time.monotonic() - t0
         report.events = journal.log.events

@@ -96,3 +96,85 @@ def test_the_command_line(tmp_path, job, capsys):
     assert main(["scan", path, "--dry-run", "--out", str(tmp_path / "x")]) == 2
     assert not (tmp_path / "x").exists()
     assert main(["scan", path, "--dry-run", "--speed", "1.5"]) == 2
+
+
+def _manual_job(d):
+    """The emulated rig with its light arc set by hand, in a scene nobody attends (the simulated
+    rig sets nothing itself): two arc settings over the plan's four steps."""
+    from test_manual_prompts import manual_job
+
+    return load_job(manual_job(d))
+
+
+def test_a_dry_run_asks_a_manual_joint_on_its_terminal_and_enter_confirms_it(tmp_path, emulators):
+    """The prompts of a manual joint in a dry run, through the engine's one prompt path: shown,
+    confirmed by Enter on the terminal (a pipe stands for it), nothing written (no prompt.json)."""
+    import io
+    import os
+
+    from btfrig.acquisition.control import OperatorPrompter
+
+    job = _manual_job(tmp_path)
+    before = _files(tmp_path)
+    r, w = os.pipe()
+    os.write(w, b"\n")           # typed before any prompt is shown: discarded, confirms nothing
+
+    class Screen(io.StringIO):
+        """The operator: presses Enter once each prompt is on the screen."""
+
+        def write(self, text):
+            n = super().write(text)
+            if "press Enter here" in text:
+                os.write(w, b"\n")
+            return n
+
+    shown = Screen()
+    with os.fdopen(r) as stdin:
+        prompter = OperatorPrompter(None, resume="btfrig scan JOB --dry-run", interactive=True, stdin=stdin,
+                                    stream=shown, poll_s=0.05)
+        rep = dry_run(job, progress=False, prompter=prompter)
+    os.close(w)
+    assert _files(tmp_path) == before
+    assert rep.summary()["steps"] == 4
+    asked = [e["key"] for e in rep.events if e["event"] == "prompt"]
+    confirmed = [(e["key"], e["how"]) for e in rep.events if e["event"] == "confirmed"]
+    assert len(asked) == 2 and confirmed == [(k, "terminal") for k in asked]
+    assert all(k.startswith("joint/arc=") for k in asked)
+    assert shown.getvalue().count("press Enter here") == 2 and "btfrig confirm" not in shown.getvalue()
+
+
+def test_a_dry_run_without_a_terminal_stops_at_the_first_manual_setting_with_exit_7(tmp_path, emulators, capsys):
+    job = _manual_job(tmp_path)
+    before = _files(tmp_path)
+    assert main(["scan", str(job.path), "--dry-run", "--quiet"]) == 7
+    err = capsys.readouterr().err
+    assert "turn the light arc to the" in err and "no terminal" in err and "--dry-run` from a terminal" in err
+    assert _files(tmp_path) == before
+
+
+def test_a_terminal_that_closes_while_a_dry_run_waits_stops_it_with_exit_7(tmp_path):
+    """End of input on the terminal (a dropped session) is not an answer, and is not read again
+    and again: the run stops, saying so."""
+    import io
+    import os
+
+    from btfrig.acquisition.control import OperatorPrompter
+    from btfrig.core.errors import OperatorNeeded
+    from btfrig.rig.operator import Prompt
+
+    r, w = os.pipe()
+    events = []
+
+    class Screen(io.StringIO):
+        def write(self, text):          # the session drops once the prompt is on the screen
+            if "press Enter here" in text:
+                os.close(w)
+            return super().write(text)
+
+    with os.fdopen(r) as stdin:
+        p = OperatorPrompter(None, resume="btfrig scan JOB --dry-run", interactive=True, stdin=stdin,
+                             stream=Screen(), poll_s=0.05)
+        with pytest.raises(OperatorNeeded, match="terminal closed"):
+            p(Prompt(key="joint/arc=30", action="turn the arc to 30", kind="manual_joint", slot="joint/arc"),
+              lambda ev, **kw: events.append(ev))
+    assert events == ["prompt", "prompt_unanswered"] and p.interactive is False
