@@ -71,14 +71,14 @@ def zstd_content_size(data: bytes) -> int | None:
     return size(data)
 
 
-def _fast_read(arr, where, region=None, file_digests: dict | None = None) -> np.ndarray:
+def _fast_read(arr, where, region=None) -> np.ndarray:
     """:func:`btfrig.formats.zarrchunks.read_region` (chunk files read directly, through the
     checked open), its refusals as a :class:`BTFFormatError` naming the chunk."""
     from btfrig.core.io import FileFormatError
     from btfrig.formats.zarrchunks import ChunkFileError, read_region as fast
 
     try:
-        return fast(arr, region, file_digests=file_digests)
+        return fast(arr, region)
     except (ChunkFileError, FileFormatError) as exc:
         raise BTFFormatError(f"{exc}" if str(where) in str(exc) else f"{where}: {exc}") from None
 
@@ -349,9 +349,6 @@ class BTFData:
     #: name -> :func:`array_fingerprint` of arrays fingerprinted while they were read
     #: (``open_btf(..., fingerprint=True)``), for :func:`values_digest` without a second read
     fingerprints: dict = field(default_factory=dict)
-    #: chunk file (relative to the store) -> its SHA-256, of the files read with the fingerprints,
-    #: for :func:`content_digest` without a second read of the chunks
-    file_digests: dict = field(default_factory=dict)
 
     @property
     def shape(self) -> tuple[int, ...]:
@@ -412,8 +409,9 @@ def content_digest(path: Path, known: dict | None = None) -> str:
     The store is listed with ``os.scandir`` (one call per directory, the entry types without a
     stat each) and each small file read whole with plain ``os`` calls (a store of one chunk per
     image has thousands of files of a few KB: the per-file cost is what counts). ``known``
-    (relative path -> hex SHA-256, ``BTFData.file_digests``): files just read and hashed, taken
-    as they were then (the listing still refuses links and special files)."""
+    (relative path -> hex SHA-256, the ``file_digests`` of
+    :func:`btfrig.formats.zarrchunks.write_region`): files just written and hashed, taken as they
+    were then (the listing still refuses links and special files)."""
     import os
 
     from btfrig.core.io import FileFormatError, read_regular_bytes, sha256_file
@@ -826,16 +824,15 @@ def open_btf(path: Path, load: bool = True, allow_sparse: bool = False, fingerpr
                              "this needs a full view x light cube")
     btf = CheckedArray(arr, f"{path}/btf")
     fps: dict = {}
-    files: dict | None = {} if fingerprint and load and not isinstance(attrs.get("content_sha256"), str) else None
     if load:
-        raw = _fast_read(arr, f"{path}/btf", file_digests=files)   # (a damaged chunk: a BTFFormatError naming it)
+        raw = _fast_read(arr, f"{path}/btf")   # (a damaged chunk: a BTFFormatError naming it)
         want_fp = fingerprint and not isinstance(attrs.get("values_sha256"), str)
         if want_fp:
             fps["btf"] = array_fingerprint(raw)
         btf = raw.astype(np.float32, copy=False)
         del raw
         if valid is not None:
-            raw_valid = _fast_read(root["valid"], f"{path}/valid", file_digests=files)
+            raw_valid = _fast_read(root["valid"], f"{path}/valid")
             if want_fp:
                 fps["valid"] = array_fingerprint(raw_valid)
             valid = raw_valid.astype(bool, copy=False)
@@ -845,7 +842,7 @@ def open_btf(path: Path, load: bool = True, allow_sparse: bool = False, fingerpr
             raise BTFFormatError(f"{path}: {bad} non-finite values in 'btf' (unwritten images?)")
     return BTFData(btf=btf, view_dirs=vd, light_dirs=ld,
                    pixel_pitch_mm=float(attrs.get("pixel_pitch_mm", float("nan"))), attrs=attrs, valid=valid,
-                   measured=measured, fingerprints=fps, file_digests=files or {})
+                   measured=measured, fingerprints=fps)
 
 
 def texel_grid(sample_size_mm: tuple[float, float], n_x: int, oversample: int) -> tuple[np.ndarray, float]:

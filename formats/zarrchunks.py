@@ -136,13 +136,10 @@ def _chunk_ranges(bounds, chunks):
     return [range(a // c, (b + c - 1) // c) if b > a else range(0) for (a, b), c in zip(bounds, chunks)]
 
 
-def read_region(arr, region=None, threads: int = THREADS, file_digests: dict | None = None) -> np.ndarray:
+def read_region(arr, region=None, threads: int = THREADS) -> np.ndarray:
     """``arr[region]`` (a tuple of contiguous slices; None: the whole array) as a numpy array in
     the array's dtype (module docstring: the same values as zarr's read, chunk files read
-    directly when the layout allows). ``file_digests``: filled with the hex SHA-256 of every
-    chunk file read, by its path relative to the store's root (what
-    :func:`btfrig.formats.btfzarr.content_digest` hashes), so the store's content digest needs
-    no second read of its chunks.
+    directly when the layout allows).
 
     Each chunk file costs one checked open relative to the store's held root
     (:class:`btfrig.core.io.FolderReader`: ``openat2`` refusing a link at any component, or a
@@ -168,7 +165,6 @@ def read_region(arr, region=None, threads: int = THREADS, file_digests: dict | N
     whole = all(cut[i][0] == slice(0, c) for cut, c in zip(cuts, chunks) for i in cut)
     dtype = arr.dtype
     decode = _decoder(nbytes) if zstd is not None else None
-    sha = hashlib.sha256
     reader = FolderReader(store_root, f"the store {store_root}")
     read = reader.read
 
@@ -186,8 +182,6 @@ def read_region(arr, region=None, threads: int = THREADS, file_digests: dict | N
         if raw is None:
             out[dst] = fill
             return
-        if file_digests is not None:
-            file_digests[rel] = sha(raw).hexdigest()
         if decode is not None:
             if raw[:4] != _ZSTD_MAGIC or zstd_content_size(raw) != nbytes:
                 declared = zstd_content_size(raw)

@@ -50,18 +50,35 @@ def max_luminance(reference: np.ndarray, valid: np.ndarray | None = None) -> flo
     """The largest luminance Y of ``reference``'s valid texels (-inf when there are none): the
     white of :func:`default_white` is the maximum of this over any partition of the texels."""
     reference = np.asarray(reference)
-    if valid is not None:
-        reference = reference[_mask(valid, reference.shape)]
-    if not reference.size:
+    mask = None if valid is None else _mask(valid, reference.shape).reshape(-1)
+    if not reference.size or (mask is not None and not mask.any()):
         return float("-inf")
     rows = reference.reshape(-1, 3)
-    return max(float(np.max(rows[j:j + (1 << 20)] @ RGB_TO_XYZ[1].astype(rows.dtype)))
-               for j in range(0, len(rows), 1 << 20))
+    coef = RGB_TO_XYZ[1].astype(rows.dtype)
+    # every row's Y, then the valid ones' maximum: the same per-row products as Y of the valid
+    # rows gathered first, without the gathered copy of the cube (most of this function's time)
+    best = float("-inf")
+    for j in range(0, len(rows), 1 << 20):
+        y = rows[j:j + (1 << 20)] @ coef
+        if mask is not None:
+            y = y[mask[j:j + (1 << 20)]]
+        if y.size:
+            best = max(best, float(np.max(y)))
+    return best
 
 
 def _f(t: np.ndarray) -> np.ndarray:
-    # CIE f(t): cube root above delta^3, linear below (also for negative t; keeps values finite).
-    return np.where(t > _DELTA ** 3, np.cbrt(np.maximum(t, _DELTA ** 3)), t / (3 * _DELTA ** 2) + 4.0 / 29.0)
+    """CIE f(t): cube root above delta^3, linear below (also for negative t; keeps values finite).
+    The linear segment is evaluated only where it applies (a cube's texels are mostly above it)."""
+    big = t > _DELTA ** 3
+    if big.all():
+        return np.cbrt(t)
+    if np.ndim(t) == 0:
+        return np.where(big, np.cbrt(np.maximum(t, _DELTA ** 3)), t / (3 * _DELTA ** 2) + 4.0 / 29.0)
+    out = np.cbrt(np.maximum(t, _DELTA ** 3))
+    small = ~big
+    out[small] = t[small] / (3 * _DELTA ** 2) + 4.0 / 29.0
+    return out
 
 
 def linear_rgb_to_lab(rgb: np.ndarray, white) -> np.ndarray:
@@ -70,6 +87,11 @@ def linear_rgb_to_lab(rgb: np.ndarray, white) -> np.ndarray:
     ``white`` (scalar or RGB triple) is the linear RGB value taken as the reference white
     (L* = 100, a* = b* = 0). See the module docstring for the assumptions.
     """
+    return np.stack(_lab_planes(rgb, white), axis=-1)
+
+
+def _lab_planes(rgb: np.ndarray, white) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`linear_rgb_to_lab` as its three planes L*, a*, b* (..., ) float64 (not stacked)."""
     rgb = np.asarray(rgb, dtype=np.float64)
     if rgb.shape[-1] != 3:
         raise ValueError(f"rgb must end in 3 channels, got {rgb.shape}")
@@ -79,7 +101,7 @@ def linear_rgb_to_lab(rgb: np.ndarray, white) -> np.ndarray:
     xyz = (rgb / white) @ RGB_TO_XYZ.T
     # A white triple that is not grey still maps to D65: divide per channel before the matrix.
     fx, fy, fz = (_f(xyz[..., c] / D65_XYZ[c]) for c in range(3))
-    return np.stack([116.0 * fy - 16.0, 500.0 * (fx - fy), 200.0 * (fy - fz)], axis=-1)
+    return 116.0 * fy - 16.0, 500.0 * (fx - fy), 200.0 * (fy - fz)
 
 
 def _mask(valid, shape) -> np.ndarray:
@@ -98,8 +120,10 @@ def _delta_e(reference, estimate, white):
         raise ValueError(f"estimate has {int(np.count_nonzero(~np.isfinite(estimate)))} non-finite values")
     if white is None:
         white = default_white(reference)
-    d = linear_rgb_to_lab(reference, white) - linear_rgb_to_lab(estimate, white)
-    return np.sqrt(np.sum(d * d, axis=-1))
+    # per plane (no stacked (..., 3) copies): the same sums as np.sum(d * d, axis=-1), in order
+    (l1, a1, b1), (l2, a2, b2) = _lab_planes(reference, white), _lab_planes(estimate, white)
+    dl, da, db = l1 - l2, a1 - a2, b1 - b2
+    return np.sqrt(dl * dl + da * da + db * db)
 
 
 def mae_lab(reference: np.ndarray, estimate: np.ndarray, white=None, valid: np.ndarray | None = None) -> float:

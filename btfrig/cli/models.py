@@ -198,7 +198,7 @@ def _report_fit(args, path, model, analysis, data, dask_info=None, streamed=None
     model.save(out)
     from btfrig.processing.verify import record_model_source
 
-    record_model_source(out, path, getattr(data, "fingerprints", None), getattr(data, "file_digests", None))
+    record_model_source(out, path, getattr(data, "fingerprints", None))
     res = {"method": args.method, "btf": str(path), "model": str(out), "params": model.params,
            "analysis_s": analysis, "stored_bytes": model.stored_bytes,
            "compression_ratio": model.compression_ratio}

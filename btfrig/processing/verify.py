@@ -8,7 +8,8 @@ Checked, reading only (nothing in the folder is changed):
 4. ``btf.zarr``: its content against the digest sealed into it when it was written, and the
    images it records as its sources (``sources``) against the journal's HDR images;
 5. ``models/<name>/``: readable, and fitted from the ``btf.zarr`` that is there now (its
-   ``source.json`` records the content digest of the cube it was fitted from).
+   ``source.json`` records the value digest of the cube it was fitted from, and the content
+   digest of a sealed one).
 
 A scan is "ok" only when every step is captured and intact and nothing above is wrong.
 """
@@ -41,23 +42,24 @@ MODEL_SOURCE = "source.json"
 MODEL_SOURCE_FORMAT = "btfrig-model-source"
 
 
-def record_model_source(model_dir: Path, btf_path: Path, fingerprints: dict | None = None,
-                        file_digests: dict | None = None) -> dict:
-    """Write ``model_dir/source.json``: which ``btf.zarr`` (path and content digest) a model was
-    fitted from, so ``btfrig verify`` can tell when the cube changed after the fit, and at which
-    directions its values were measured (the cube's ``directions`` attribute: each texel at its own
-    directions after rectification, or the nominal table after ``--resample-directions``).
-    ``fingerprints`` and ``file_digests`` (``BTFData``'s, from ``open_btf(..., fingerprint=True)``):
-    an unsealed store's digests from the fit's own read of it, not a second one."""
+def record_model_source(model_dir: Path, btf_path: Path, fingerprints: dict | None = None) -> dict:
+    """Write ``model_dir/source.json``: which ``btf.zarr`` (path, value digest and, for a sealed
+    store, content digest) a model was fitted from, so ``btfrig verify`` can tell when the cube
+    changed after the fit, and at which directions its values were measured (the cube's
+    ``directions`` attribute: each texel at its own directions after rectification, or the nominal
+    table after ``--resample-directions``). ``fingerprints`` (``BTFData``'s, from
+    ``open_btf(..., fingerprint=True)``): an unsealed store's value digest from the fit's own read
+    of it, not a second one. An unsealed store's content digest is not computed (``null``): it
+    would list every directory of the store (one per image and level of a chunk key: 33 000 for
+    an 81 x 81 cube of one chunk per image, most of a fit's I/O) for a digest ``verify`` does not
+    need, since it matches a model by value when the model records a value digest."""
     data = open_btf(btf_path, load=False, allow_sparse=True)
     digest = data.attrs.get("content_sha256")
-    if not isinstance(digest, str):
-        digest = content_digest(btf_path, file_digests)
     vdig = data.attrs.get("values_sha256")
     if not isinstance(vdig, str):
         vdig = values_digest(btf_path, fingerprints)
     doc = {"format": MODEL_SOURCE_FORMAT, "version": 1, "btf": str(Path(btf_path).resolve()),
-           "content_sha256": digest, "values_sha256": vdig,
+           "content_sha256": digest if isinstance(digest, str) else None, "values_sha256": vdig,
            "directions": str(data.attrs.get("directions", "nominal"))}
     write_json_atomic(Path(model_dir) / MODEL_SOURCE, doc)
     return doc
@@ -174,6 +176,14 @@ def _check_models(folder: ScanFolder, btf: dict | None, problems: list[str]) -> 
         if btf is None or btf.get("content_sha256") is None:
             problems.append(f"{d}: fitted from a btf.zarr that is no longer there")
             continue
+        if doc.get("values_sha256") and not btf.get("values_sha256"):
+            # a store not sealed with a value digest: computed here, once, for the models that
+            # record one (a model fitted from an unsealed store records no content digest)
+            try:
+                btf["values_sha256"] = values_digest(Path(btf["path"]))
+            except (BTFFormatError, FileFormatError, OSError) as exc:
+                problems.append(f"{btf['path']}: its value digest cannot be computed ({exc})")
+                continue
         key = "values_sha256" if doc.get("values_sha256") and btf.get("values_sha256") else "content_sha256"
         if doc.get(key) != btf[key]:
             problems.append(f"{d}: fitted from another btf.zarr than the one there now; fit again")

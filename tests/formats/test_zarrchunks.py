@@ -174,9 +174,43 @@ def test_written_store_digests_and_one_read_fingerprints(tmp_path):
     d = open_btf(q, fingerprint=True)
     assert set(d.fingerprints) == {"btf", "valid"} and d.btf.dtype == np.float32
     assert values_digest(q, d.fingerprints) == values_digest(q)
-    # and the content digest from the chunk files that read hashed
-    assert len(d.file_digests) == 2 * 3 * 4 and content_digest(q, d.file_digests) == content_digest(q) \
-        == _content_by_definition(q)
+    assert content_digest(q) == _content_by_definition(q)
     assert d.fingerprints["btf"] == _fingerprint_by_definition(btf.astype(np.float16))
     assert open_btf(p, fingerprint=True).fingerprints == {}     # sealed: its digest is recorded
     assert math.isclose(d.pixel_pitch_mm, 0.1)
+
+
+def test_a_model_of_an_unsealed_store_is_matched_by_value_without_its_content_digest(tmp_path, monkeypatch):
+    """The fit's record of an unsealed store: the value digest from its one read, no listing of
+    the store for a content digest; verify matches the model by that value digest (computed for
+    the unsealed store), and a changed value is caught."""
+    from types import SimpleNamespace
+
+    from btfrig.formats import btfzarr
+    from btfrig.processing import verify
+
+    rng = np.random.default_rng(4)
+    btf = rng.random((2, 3, 5, 5, 3)).astype(np.float32)
+    dirs = np.array([[0.0, 0.0], [30.0, 0.0], [30.0, 90.0]])
+    q = tmp_path / "btf.zarr"
+    r = create_btf(q, 2, 3, 5, 5, dirs[:2], dirs, 0.1, dtype="float32")
+    r["btf"][...] = btf
+    r["valid"][...] = True
+    d = open_btf(q, fingerprint=True)
+    listed = []
+    monkeypatch.setattr(verify, "content_digest", lambda *a, **k: listed.append(a) or "x")
+    model = tmp_path / "models" / "m"
+    model.mkdir(parents=True)
+    (model / "model.json").write_text("{}")
+    doc = verify.record_model_source(model, q, d.fingerprints)
+    monkeypatch.undo()
+    assert listed == [] and doc["content_sha256"] is None and doc["values_sha256"] == values_digest(q)
+    monkeypatch.setattr("btfrig.models.base.read_model_folder", lambda *a, **k: None)
+    store = {"path": str(q), "content_sha256": content_digest(q), "values_sha256": None}
+    problems = []
+    assert verify._check_models(SimpleNamespace(root=tmp_path), dict(store), problems)[0]["source_matches"]
+    assert problems == []
+    r["btf"][1, 2, 4, 4, 0] = 0.5 + float(btf[1, 2, 4, 4, 0])
+    verify._check_models(SimpleNamespace(root=tmp_path), dict(store), problems)
+    assert len(problems) == 1 and "another btf.zarr" in problems[0]
+    assert btfzarr.values_digest(q) != doc["values_sha256"]

@@ -73,3 +73,51 @@ def test_nine_weights_and_degenerate_tables():
     line = np.array([[0.0, 0.0], [30.0, 0.0], [60.0, 0.0]])
     idx, w = barycentric_weights(line, (45.0, 0.0))
     assert w.sum() == pytest.approx(1.0) and np.all(np.isfinite(w))
+
+
+def _delta_e_by_definition(ref, est, white):
+    """CIE 1976 Delta E*_ab as the module docstring defines it, written out once (float64)."""
+    def lab(rgb):
+        xyz = (np.asarray(rgb, np.float64) / white) @ metrics.RGB_TO_XYZ.T
+        t = xyz / metrics.D65_XYZ
+        d3 = (6 / 29) ** 3
+        f = np.where(t > d3, np.cbrt(np.maximum(t, d3)), t / (3 * (6 / 29) ** 2) + 4 / 29)
+        return np.stack([116 * f[..., 1] - 16, 500 * (f[..., 0] - f[..., 1]), 200 * (f[..., 1] - f[..., 2])], -1)
+    d = lab(ref) - lab(est)
+    return np.sqrt(np.sum(d * d, axis=-1))
+
+
+def test_mae_and_white_are_their_definitions_on_a_masked_cube_with_hard_values():
+    rng = np.random.default_rng(5)
+    ref = (0.05 + 0.2 * rng.random((3, 4, 6, 5, 3))).astype(np.float32)
+    ref[0, 0, 0] = [-0.02, 0.0, 1e-5]                      # negative and below delta^3: the linear segment
+    ref[1, 2, 3, 0] = [4.0, 4.0, 4.0]                      # far above the white
+    est = (ref + 0.01 * rng.standard_normal(ref.shape)).astype(np.float32)
+    valid = rng.random(ref.shape[:4]) > 0.2
+    valid[1, 2, 3, 0] = False                              # the brightest texel is not valid
+    y = ref.reshape(-1, 3)[valid.reshape(-1)] @ metrics.RGB_TO_XYZ[1].astype(np.float32)
+    white = metrics.default_white(ref, valid)
+    assert white == float(y.max()) < 1.0
+    de = _delta_e_by_definition(ref, est, white)
+    assert metrics.mae_lab(ref, est, white, valid) == pytest.approx(float(np.mean(de[valid])), rel=1e-13)
+    np.testing.assert_array_equal(metrics.mae_lab_per_view(ref, est, white, valid),
+                                  [np.mean(de[v][valid[v]]) for v in range(3)])
+    np.testing.assert_array_equal(metrics.linear_rgb_to_lab(ref[0, 0, 0], white),
+                                  metrics.linear_rgb_to_lab(ref[0, 0], white)[0])
+    assert metrics.max_luminance(ref, np.zeros(ref.shape[:4], bool)) == float("-inf")
+
+
+def test_the_default_white_of_a_masked_cube_makes_no_copy_of_it():
+    import tracemalloc
+
+    rng = np.random.default_rng(6)
+    ref = rng.random((32, 32, 32, 32, 3), np.float32)      # 12.6 MB, 2^20 texels
+    valid = rng.random(ref.shape[:4]) > 0.05
+    want = float(np.max(ref[valid] @ metrics.RGB_TO_XYZ[1].astype(np.float32)))
+    tracemalloc.start()
+    try:
+        got = metrics.max_luminance(ref, valid)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert got == want and peak < 0.7 * ref.nbytes
