@@ -110,7 +110,9 @@ def describe(step) -> str:
     """How messages name a step: a :class:`PlanStep`'s label, or a schedule step's indices."""
     if isinstance(step, PlanStep):
         return step.label
-    return f"step {step.index} (view {step.view_index}, light {step.light_index})"
+    scale = getattr(step, "scale_index", None)
+    at = "" if scale is None else f", scale {scale} ({step.scale_joint} {step.scale_value:g})"
+    return f"step {step.index} (view {step.view_index}, light {step.light_index}{at})"
 
 
 class ScanLog:

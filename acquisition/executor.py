@@ -177,7 +177,7 @@ def expose_step(rig: RigBackend, folder: ScanFolder, step: Step, bracket, joints
     expose_s: list[float] = []             # host seconds of each expose() call
 
     def capture(t: float) -> Exposure:
-        path = folder.raw_path(step.view_index, step.light_index, len(files))
+        path = folder.raw_path(step.view_index, step.light_index, len(files), step.scale_index)
         t0 = time.perf_counter()
         frame = rig.expose(t, path).fetch()
         expose_s.append(time.perf_counter() - t0)
@@ -190,7 +190,7 @@ def expose_step(rig: RigBackend, folder: ScanFolder, step: Step, bracket, joints
             exposures, notes = bracket.run(capture)
         else:
             for t in bracket:
-                path = folder.raw_path(step.view_index, step.light_index, len(files))
+                path = folder.raw_path(step.view_index, step.light_index, len(files), step.scale_index)
                 t0 = time.perf_counter()
                 pending.append((t, rig.expose(t, path)))
                 expose_s.append(time.perf_counter() - t0)
@@ -252,7 +252,7 @@ def finish_step(folder: ScanFolder, front: dict, noise: NoiseModel | None = None
         exposures = [Exposure(demosaic_linear(f), saturated_mask(f), frame_exposure(f, t)) for t, f in frames]
     bracket_s = [e.exposure_s for e in exposures]
     radiance, valid = merge_linear(exposures, noise)
-    hdr = folder.hdr_path(step.view_index, step.light_index)
+    hdr = folder.hdr_path(step.view_index, step.light_index, step.scale_index)
     write_exr_atomic(hdr, radiance, valid)
     files = front["files"] + [hdr]
     notes = front["notes"]
@@ -263,6 +263,7 @@ def finish_step(folder: ScanFolder, front: dict, noise: NoiseModel | None = None
     return {
         "step": step.index,
         "view_index": step.view_index, "light_index": step.light_index,
+        **({"scale_index": step.scale_index} if step.scale_index is not None else {}),
         "view": [step.view.theta_deg, step.view.phi_deg],
         "light": [step.light.theta_deg, step.light.phi_deg],
         "axes": {k: float(v) for k, v in front["axes"].items()},

@@ -209,7 +209,25 @@ def timeline(motion_s: np.ndarray, settle_s: np.ndarray, timing: CaptureTiming, 
 def _unreachable_record(s: Step, reason: str) -> dict:
     return {"step": s.index, "view_index": s.view_index, "light_index": s.light_index,
             "view": [s.view.theta_deg, s.view.phi_deg], "light": [s.light.theta_deg, s.light.phi_deg],
+            **({"scale_index": s.scale_index} if s.scale_index is not None else {}),
             "reason": reason}
+
+
+def schedule_axes(kin, steps: list[Step]) -> np.ndarray | None:
+    """(n, J) the values of the joints the schedule sets at each step (a ``[scale]``'s joint at
+    the step's setting, NaN elsewhere; :func:`rig.ik.solve_candidates`' ``axes``), or None when
+    no step sets one."""
+    names = list(kin.nominal.names)
+    if not any(s.axes for s in steps):
+        return None
+    A = np.full((len(steps), len(names)), np.nan)
+    for i, s in enumerate(steps):
+        for joint, v in s.axes.items():
+            if joint not in names:
+                raise ValueError(f"step {s.index}: the schedule sets joint {joint!r}, which rig "
+                                 f"{kin.nominal.name!r} does not have (its joints: {', '.join(names)})")
+            A[i, names.index(joint)] = v
+    return A
 
 
 def solve_steps(kin, steps: list[Step]):
@@ -221,7 +239,7 @@ def solve_steps(kin, steps: list[Step]):
     m = kin.motion
     V = np.array([[s.view.theta_deg, s.view.phi_deg] for s in steps], float).reshape(-1, 2)
     L = np.array([[s.light.theta_deg, s.light.phi_deg] for s in steps], float).reshape(-1, 2)
-    C = solve_candidates(kin, V, L, m)
+    C = solve_candidates(kin, V, L, m, axes=schedule_axes(kin, steps))
     bad_idx = np.flatnonzero(~C.solved())
     bad = [_unreachable_record(steps[i], C.reasons.text(int(i))) for i in bad_idx]
     return C, bad, {"unreachable_by_reason": C.reasons.counts(bad_idx)}

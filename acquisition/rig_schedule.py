@@ -111,3 +111,61 @@ def expand_rig_lights(schedule, kin):
     doc["lights"] = {"kind": "list", "directions": lights}
     doc["pairs"] = [list(p) for p in pairs]
     return validate_config(doc, Schedule, f"schedule {schedule.name!r} with the lights of rig {kin.chain.name!r}")
+
+
+def resolve_scale(schedule, rig):
+    """``schedule`` with its ``[scale]`` checked against the rig config ``rig`` and its settings
+    resolved (the joint's own ``settings`` when the schedule gives none); the schedule unchanged
+    without a ``[scale]``.
+
+    The joint must be in the rig's chain and marked ``schedule_axis`` there (the inverse kinematics
+    then leaves it to the schedule instead of choosing it), and every setting must lie within its
+    range and, for a joint with discrete ``settings``, be one of them (to its ``tolerance``).
+
+    Raises
+    ------
+    RigScheduleError
+        Naming the joint, the setting and the rig.
+    """
+    sc = schedule.scale
+    if sc is None:
+        return schedule
+    chain = rig.chain
+    where = f"scale.joint {sc.joint!r}"
+    if chain.camera_arrays:
+        raise RigScheduleError(f"{where}: rig {rig.name!r} is a camera array (a dome: no joints the schedule could set)")
+    joints = {j.name: j for j in chain.joints}
+    by_axis = {j.schedule_axis: j for j in chain.joints if j.schedule_axis is not None}
+    j = joints.get(sc.joint) or by_axis.get(sc.joint)
+    if j is None:
+        names = ", ".join(sorted(joints)) or "none"
+        axes = ", ".join(sorted(by_axis)) or "none"
+        raise RigScheduleError(f"{where}: rig {rig.name!r} has no such joint (its joints: {names}; its schedule "
+                               f"axes: {axes})")
+    if j.schedule_axis is None:
+        raise RigScheduleError(f"{where}: joint {j.name!r} of rig {rig.name!r} is not a schedule axis (the inverse "
+                               "kinematics chooses it); mark it `schedule_axis = \"scale\"` in the rig's [[joints]]")
+    values = list(sc.settings) if sc.settings is not None else list(j.settings or [])
+    if not values:
+        raise RigScheduleError(f"{where}: joint {j.name!r} of rig {rig.name!r} has no settings of its own; give "
+                               "scale.settings = [...]")
+    lo, hi = j.range
+    bad = [v for v in values if not lo - 1e-9 <= v <= hi + 1e-9]
+    if bad:
+        raise RigScheduleError(f"scale.settings {bad} {j.unit}: outside joint {j.name!r}'s range [{lo:g}, {hi:g}] "
+                               f"{j.unit} (rig {rig.name!r})")
+    if j.settings is not None:
+        tol = j.tolerance if j.tolerance is not None else 1e-6
+        off = [v for v in values if min(abs(v - s) for s in j.settings) > tol]
+        if off:
+            raise RigScheduleError(f"scale.settings {off} {j.unit}: not settings of joint {j.name!r} (rig "
+                                   f"{rig.name!r} has {list(j.settings)} {j.unit})")
+    if len(set(values)) != len(values):
+        raise RigScheduleError(f"scale.settings lists a setting twice: {values}")
+    from btfrig.core.limits import MAX_STEPS
+
+    n = len(schedule._base_steps()) * len(values)
+    if n > MAX_STEPS:
+        raise RigScheduleError(f"scale.settings: {len(values)} scales make {n} steps; at most {MAX_STEPS} per scan")
+    scale = sc.model_copy(update={"joint": j.name, "settings": [float(v) for v in values]})
+    return schedule.model_copy(update={"scale": scale})

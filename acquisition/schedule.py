@@ -30,6 +30,16 @@ over the light table (:func:`regular_light_subset`). After each pass a per-view 
 the error of the reconstructed BTF is estimated at every unmeasured pair of the domain
 (:mod:`btfrig.models.sampling`) and the next pass measures where it is largest, planned afresh;
 ``passes`` further passes share the rest of the budget. The driver is :mod:`btfrig.scanning.adaptive`.
+
+``[scale]`` adds a dimension the schedule sets itself: a joint of the rig (its ``joint``) at each of
+``settings`` (in the joint's units: mm for a prismatic joint, degrees for a revolute one; default
+the joint's own ``settings``). KTH-TIPS ([FH09] sec. 2, Table 1) images every view x light at 9
+scales, its camera at 9 distances from the sample. Every (view, light) step is taken at every
+setting: the steps are the scales in order, each the view x light steps above, and each step
+carries its scale's index and setting (:class:`Step`); the planner moves the joint there like any
+other (a manual joint is the operator's prompt), the scan folder records it per image and
+rectification writes one BTF per scale (docs/formats.md). Which joint, and whether the settings
+are within its range, is checked against the rig (:func:`btfrig.acquisition.rig_schedule.resolve_scale`).
 """
 
 from __future__ import annotations
@@ -202,6 +212,31 @@ class AdaptiveSpec(StrictModel):
 
 StepIndex = Annotated[int, Field(ge=0, lt=MAX_DIRECTIONS)]
 
+#: Settings of one ``[scale]`` dimension.
+MAX_SCALES = 1000
+
+
+class ScaleSpec(StrictModel):
+    """A joint the schedule sets at each of its settings (a scale axis: KTH-TIPS' camera distance)."""
+
+    joint: Name = Field(description="the rig joint the schedule sets (it must exist in the rig's chain)")
+    settings: list[Annotated[float, Field(ge=-10_000.0, le=10_000.0)]] | None = Field(
+        None, min_length=1, max_length=MAX_SCALES,
+        description="its settings in the joint's units (mm, degrees), in scan order; default the joint's own "
+                    "settings (each within the joint's range, one of its settings when it has them)")
+
+    @model_validator(mode="after")
+    def _distinct(self):
+        if self.settings is not None and len(set(self.settings)) != len(self.settings):
+            raise ValueError(f"scale.settings lists a setting twice: {self.settings}")
+        return self
+
+    def values(self) -> list[float]:
+        if self.settings is None:
+            raise ValueError(f"scale.settings of joint {self.joint!r} was not resolved (the joint's own settings "
+                             "are taken from the rig: acquisition.rig_schedule.resolve_scale; a job does it on load)")
+        return [float(v) for v in self.settings]
+
 
 class Schedule(StrictModel):
     name: Name
@@ -212,6 +247,21 @@ class Schedule(StrictModel):
     pairs: list[tuple[StepIndex, StepIndex]] | None = Field(None, max_length=MAX_STEPS)
     specular: SpecularDensify | None = None
     adaptive: AdaptiveSpec | None = None
+    scale: ScaleSpec | None = None
+
+    @model_validator(mode="after")
+    def _scale(self):
+        if self.scale is not None and self.adaptive is not None:
+            raise ValueError("[scale] with [adaptive]: an adaptive scan samples one view x light domain; "
+                             "give one of them")
+        return self
+
+    @property
+    def n_scales(self) -> int:
+        """Settings of the ``[scale]`` dimension (1 without one; 0 when they are the rig's, not yet read)."""
+        if self.scale is None:
+            return 1
+        return len(self.scale.settings) if self.scale.settings is not None else 0
 
     @model_validator(mode="after")
     def _rig_lights(self):
@@ -244,6 +294,9 @@ class Schedule(StrictModel):
         n = len(self.pairs) if self.pairs is not None else nv * nl
         if n > MAX_STEPS:
             raise ValueError(f"{nv} views x {nl} lights = {n} steps; at most {MAX_STEPS} per scan")
+        if n * max(self.n_scales, 1) > MAX_STEPS:
+            raise ValueError(f"{n} (view, light) steps x {self.n_scales} scales = {n * self.n_scales} steps; "
+                             f"at most {MAX_STEPS} per scan")
         return self
 
     @model_validator(mode="after")
@@ -295,7 +348,18 @@ class Schedule(StrictModel):
 
     def steps(self) -> list[Step]:
         """The steps in schedule order (view-major), numbered 0..n-1 (an adaptive schedule: its
-        first pass)."""
+        first pass). With a ``[scale]``: the view x light steps at each scale setting in turn
+        (scale-major), each step carrying its scale."""
+        base = self._base_steps()
+        if self.scale is None:
+            return base
+        joint, out = self.scale.joint, []
+        for k, v in enumerate(self.scale.values()):
+            out += [Step(len(out) + i, s.view_index, s.light_index, s.view, s.light, k, joint, v)
+                    for i, s in enumerate(base)]
+        return out
+
+    def _base_steps(self) -> list[Step]:
         views, lights = self.tables()
         if self.adaptive is not None:
             pairs = self.first_pass_pairs()
@@ -336,13 +400,22 @@ def cone_ring(center: Direction, radius_deg: float, n: int) -> list[Direction]:
 
 @dataclass(frozen=True)
 class Step:
-    """One capture step: a view and a light, by their indices in the schedule's tables."""
+    """One capture step: a view and a light, by their indices in the schedule's tables; with a
+    ``[scale]`` also its scale's index and the setting of the scale joint."""
 
     index: int
     view_index: int
     light_index: int
     view: Direction
     light: Direction
+    scale_index: int | None = None
+    scale_joint: str | None = None
+    scale_value: float | None = None
+
+    @property
+    def axes(self) -> dict[str, float]:
+        """The joints the schedule sets at this step (the scale joint's setting; empty without one)."""
+        return {} if self.scale_joint is None else {self.scale_joint: float(self.scale_value)}
 
 
 def uniform_hemisphere(n: int, max_theta_deg: float = 90.0) -> list[Direction]:

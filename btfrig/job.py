@@ -129,6 +129,8 @@ def assemble_job(path: Path, jf: JobFile) -> Job:
     schedule = load_schedule(sched_path)
     if schedule.lights.kind == "rig":
         schedule = _rig_lights(path, rig, rig_path, schedule)
+    if schedule.scale is not None:
+        schedule = _scale(sched_path, rig, rig_path, schedule)
     scene = scene_path = None
     if jf.scene is not None:
         from btfrig.sim.scene import load_scene
@@ -171,6 +173,17 @@ def _rig_lights(path: Path, rig, rig_path: Path, schedule):
         return expand_rig_lights(schedule, Kinematics(rig))
     except RigScheduleError as exc:
         raise ConfigError(path, [f"schedule ({rig_path.name}): {exc}"]) from None
+
+
+def _scale(path: Path, rig, rig_path: Path, schedule):
+    """The schedule with its ``[scale]`` checked against the job's rig and its settings resolved
+    (errors name the schedule file and the rig)."""
+    from btfrig.acquisition.rig_schedule import RigScheduleError, resolve_scale
+
+    try:
+        return resolve_scale(schedule, rig)
+    except RigScheduleError as exc:
+        raise ConfigError(path, [f"{exc} ({rig_path.name})"]) from None
 
 
 #: Bytes the executor holds per image pixel and per frame of a step's bracket (decoded mosaic,

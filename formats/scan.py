@@ -130,12 +130,18 @@ class FrameRecord(_Record):
     image_number: int | None = Field(None, ge=0)
 
 
+#: Settings of a scan's scale dimension (a schedule's ``[scale]``).
+MAX_SCALES = 1000
+
+
 class _Step(_Record):
-    """A step of the schedule: its index, its (view, light) indices and nominal directions."""
+    """A step of the schedule: its index, its (view, light) indices and nominal directions, and
+    its scale's index in a scan with a scale dimension (absent otherwise)."""
 
     step: int = Field(ge=0, lt=MAX_STEPS)
     view_index: int = Field(ge=0, lt=MAX_DIRECTIONS)
     light_index: int = Field(ge=0, lt=MAX_DIRECTIONS)
+    scale_index: int | None = Field(None, ge=0, lt=MAX_SCALES)
     view: Angle2
     light: Angle2
 
@@ -301,6 +307,21 @@ class DomePlanRecord(_Record):
     groups: list[list[int]] = Field(max_length=MAX_STEPS)
 
 
+class ScalesRecord(_Record):
+    """A scan's scale dimension (the schedule's ``[scale]``): the joint the schedule sets and its
+    settings, in scan order (a step's ``scale_index`` indexes them)."""
+
+    joint: str = Field(min_length=1, max_length=64)
+    units: Literal["mm", "deg"]
+    settings: list[float] = Field(min_length=1, max_length=MAX_SCALES)
+
+    @model_validator(mode="after")
+    def _distinct(self):
+        if len(set(self.settings)) != len(self.settings):
+            raise ValueError(f"settings lists a setting twice: {self.settings}")
+        return self
+
+
 class UnreachableStep(_Step):
     """A step the rig cannot reach, with the reason (a plan's ``unreachable``)."""
 
@@ -345,6 +366,10 @@ class Manifest(_Record, Generic[RigConfigT, ScheduleT, SceneT]):
     timing: TimingSpec | None = None        # the capture timing the plan assumed (job [timing])
     n_steps: int = Field(ge=1, le=MAX_STEPS)
     pairs: list[tuple[int, int]] = Field(max_length=MAX_STEPS)
+    # a scan with a scale dimension: the joint and its settings, and each step's scale index
+    # (absent: one scale, the scan as before)
+    scales: ScalesRecord | None = None
+    step_scales: list[int] | None = Field(None, max_length=MAX_STEPS)
     view_dirs: list[Angle2] = Field(min_length=1, max_length=MAX_DIRECTIONS)
     light_dirs: list[Angle2] = Field(min_length=1, max_length=MAX_DIRECTIONS)
     exposure_bracket_s: list[float] | None = Field(None, max_length=MAX_BRACKET)
@@ -375,7 +400,18 @@ class Manifest(_Record, Generic[RigConfigT, ScheduleT, SceneT]):
         bad = [p for p in self.pairs if not (0 <= p[0] < nv and 0 <= p[1] < nl)]
         if bad:
             raise ValueError(f"pairs {bad[:3]} index outside the {nv} view x {nl} light tables")
-        if len(set(self.pairs)) != n:
+        if (self.scales is None) != (self.step_scales is None):
+            raise ValueError("scales and step_scales come together (a scan with a scale dimension has both)")
+        if self.step_scales is not None:
+            if len(self.step_scales) != n:
+                raise ValueError(f"step_scales has {len(self.step_scales)} entries for n_steps = {n}")
+            ns = len(self.scales.settings)
+            bad = [k for k in self.step_scales if not 0 <= k < ns]
+            if bad:
+                raise ValueError(f"step_scales {bad[:3]} index outside the {ns} scales")
+            if len(set(zip(self.pairs, self.step_scales))) != n:
+                raise ValueError("pairs with step_scales lists a (view, light, scale) step twice")
+        elif len(set(self.pairs)) != n:
             raise ValueError("pairs lists a (view, light) pair twice")
         if sorted(self.step_order) != list(range(n)):
             raise ValueError(f"step_order is not a permutation of the {n} steps")
@@ -458,18 +494,23 @@ class ScanFolder(JournalFolder):
         return self.root / "btf.zarr"
 
     @staticmethod
-    def raw_name(view_index: int, light_index: int, exposure_index: int) -> str:
-        return f"raw/v{view_index:03d}_l{light_index:03d}_e{exposure_index}.dng"
+    def _stem(view_index: int, light_index: int, scale_index: int | None) -> str:
+        scale = "" if scale_index is None else f"_s{scale_index:03d}"
+        return f"v{view_index:03d}_l{light_index:03d}{scale}"
 
     @staticmethod
-    def hdr_name(view_index: int, light_index: int) -> str:
-        return f"hdr/v{view_index:03d}_l{light_index:03d}.exr"
+    def raw_name(view_index: int, light_index: int, exposure_index: int, scale_index: int | None = None) -> str:
+        return f"raw/{ScanFolder._stem(view_index, light_index, scale_index)}_e{exposure_index}.dng"
 
-    def raw_path(self, view_index: int, light_index: int, exposure_index: int) -> Path:
-        return self.root / self.raw_name(view_index, light_index, exposure_index)
+    @staticmethod
+    def hdr_name(view_index: int, light_index: int, scale_index: int | None = None) -> str:
+        return f"hdr/{ScanFolder._stem(view_index, light_index, scale_index)}.exr"
 
-    def hdr_path(self, view_index: int, light_index: int) -> Path:
-        return self.root / self.hdr_name(view_index, light_index)
+    def raw_path(self, view_index: int, light_index: int, exposure_index: int, scale_index: int | None = None) -> Path:
+        return self.root / self.raw_name(view_index, light_index, exposure_index, scale_index)
+
+    def hdr_path(self, view_index: int, light_index: int, scale_index: int | None = None) -> Path:
+        return self.root / self.hdr_name(view_index, light_index, scale_index)
 
     # -- manifest ------------------------------------------------------------------------------
     def create(self, manifest: Manifest) -> None:
@@ -530,10 +571,12 @@ class ScanFolder(JournalFolder):
                                   + "\n".join(f"  - {p}" for p in format_validation_error(exc))) from None
 
     # -- journal -------------------------------------------------------------------------------
-    def expected_files(self, view_index: int, light_index: int, n_exposures: int) -> list[str]:
-        """The files a step writes, in record order: one DNG per exposure, then the EXR."""
-        return [self.raw_name(view_index, light_index, k) for k in range(n_exposures)] + \
-            [self.hdr_name(view_index, light_index)]
+    def expected_files(self, view_index: int, light_index: int, n_exposures: int,
+                       scale_index: int | None = None) -> list[str]:
+        """The files a step writes, in record order: one DNG per exposure, then the EXR (a step of
+        a scale dimension: its scale index in their names)."""
+        return [self.raw_name(view_index, light_index, k, scale_index) for k in range(n_exposures)] + \
+            [self.hdr_name(view_index, light_index, scale_index)]
 
     def check_record(self, rec: JournalRecord, man: Manifest) -> str | None:
         """Why a (typed) record does not belong to this scan's schedule, or None if it does."""
@@ -543,12 +586,17 @@ class ScanFolder(JournalFolder):
         if (rec.view_index, rec.light_index) != tuple(want):
             return (f"step {rec.step} is (view {want[0]}, light {want[1]}) in the manifest, "
                     f"not (view {rec.view_index}, light {rec.light_index})")
+        want_scale = man.step_scales[rec.step] if man.step_scales is not None else None
+        if rec.scale_index != want_scale:
+            return (f"step {rec.step} is at scale {want_scale} in the manifest, not scale {rec.scale_index}"
+                    if want_scale is not None else
+                    f"step {rec.step} has scale_index {rec.scale_index}, but the scan has no scale dimension")
         for name, got, table, idx in (("view", rec.view, man.view_dirs, rec.view_index),
                                       ("light", rec.light, man.light_dirs, rec.light_index)):
             ref = table[idx]
             if abs(got[0] - ref[0]) > DIRECTION_MATCH_DEG or abs((got[1] - ref[1] + 180.0) % 360.0 - 180.0) > DIRECTION_MATCH_DEG:
                 return f"{name} {list(got)} is not the manifest's direction {list(ref)} for index {idx}"
-        want_files = self.expected_files(rec.view_index, rec.light_index, len(rec.exposures_s))
+        want_files = self.expected_files(rec.view_index, rec.light_index, len(rec.exposures_s), rec.scale_index)
         got_files = [f.path for f in rec.files]
         if got_files != want_files:
             return f"files {got_files[:3]}... are not the step's files {want_files[:3]}..."
@@ -584,14 +632,21 @@ class ScanFolder(JournalFolder):
         self.append_line(record.as_json())
         return record
 
-    def verified_records(self, kinds: tuple[str, ...] = ("hdr",)) -> dict[tuple[int, int], JournalRecord]:
+    def verified_records(self, kinds: tuple[str, ...] = ("hdr",),
+                         scale_index: int | None = None) -> dict[tuple[int, int], JournalRecord]:
         """The journal's records by (view, light), after checking the sha256 of each record's
         files of the given kinds (``"raw"``, ``"hdr"``); raises :class:`ChecksumMismatch` naming
-        every file that is missing or altered. What rectification reads goes through this."""
+        every file that is missing or altered. What rectification reads goes through this. A scan
+        with a scale dimension: the records of the scale ``scale_index`` (which it must name)."""
         man = self.manifest()
+        if (man.scales is None) != (scale_index is None):
+            raise ScanFolderError(f"{self.root}: the scan has {len(man.scales.settings)} scales; its records are "
+                                  "read one scale at a time" if man.scales is not None else
+                                  f"{self.root}: the scan has no scale dimension (scale {scale_index} asked for)")
         st = self.read_journal(man)
+        recs = [r for r in st.records.values() if r.scale_index == scale_index]
         bad = []
-        for rec in st.records.values():
+        for rec in recs:
             for f in rec.files:
                 if f.path.split("/", 1)[0] in kinds:
                     why = self.file_problem(f)
@@ -601,7 +656,7 @@ class ScanFolder(JournalFolder):
             more = f" (and {len(bad) - 10} more)" if len(bad) > 10 else ""
             raise ChecksumMismatch(f"{self.root}: {len(bad)} files do not match the journal: "
                                    + "; ".join(bad[:10]) + more + "; resume the scan to recapture them")
-        return {(r.view_index, r.light_index): r for r in st.records.values()}
+        return {(r.view_index, r.light_index): r for r in recs}
 
 
 # -- verification ------------------------------------------------------------------------------

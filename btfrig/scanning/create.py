@@ -22,6 +22,7 @@ from btfrig.formats.scan import (
     NoiseModelSpec,
     PlanRecord,
     RigSection,
+    ScalesRecord,
     ScanFolder,
     TimingSpec,
     manifest_header,
@@ -183,12 +184,26 @@ class ScanSpec(StrictModel):
             step_joints={str(p.step.index): p.joints for p in plan.order} if plan is not None else None,
             executor=self.executor, timing=self.timing, n_steps=len(steps),
             pairs=[(s.view_index, s.light_index) for s in steps],
+            **scale_fields(schedule, self.rig, steps),
             view_dirs=[tuple(d) for d in direction_table(views).tolist()],
             light_dirs=[tuple(d) for d in direction_table(lights).tolist()],
             exposure_bracket_s=list(schedule.exposure.bracket_s) if schedule.exposure.bracket_s else None,
             exposure_mode=schedule.exposure.mode, camera_model=self.camera_model, calibration=self.calibration,
             noise_model=noise, board=self.board or scene.board,
             sample_size_mm=tuple(self.sample_size_mm or scene.sample.size_mm))
+
+
+def scale_fields(schedule: Schedule, rig: RigConfig | None, steps) -> dict:
+    """The manifest's ``scales`` and ``step_scales`` of a schedule with a ``[scale]`` (its joint
+    in ``rig``'s chain, in that joint's units); empty without one."""
+    if schedule.scale is None:
+        return {}
+    joint = next((j for j in rig.chain.joints if j.name == schedule.scale.joint), None) if rig is not None else None
+    if joint is None:
+        raise InputError(f"schedule {schedule.name!r}: scale.joint {schedule.scale.joint!r} is not a joint of "
+                         f"{'rig ' + repr(rig.name) if rig is not None else 'the in-process simulated rig'}")
+    return {"scales": ScalesRecord(joint=joint.name, units=joint.unit, settings=schedule.scale.values()),
+            "step_scales": [s.scale_index for s in steps]}
 
 
 class UnreachableSteps(InputError):
@@ -246,14 +261,27 @@ def _reachable(spec: ScanSpec, plan: "Plan") -> tuple[ScanSpec, "Plan"]:
     steps renumbered to them (explicit tables: densified lights keep their indices)."""
     from dataclasses import replace
 
-    pairs = sorted((p.step.view_index, p.step.light_index) for p in plan.order)
+    pairs = sorted({(p.step.view_index, p.step.light_index) for p in plan.order})
+    n_scales = spec.schedule.n_scales if spec.schedule.scale is not None else 1
+    if spec.schedule.scale is not None:
+        # the schedule's pairs are every scale's: a pair must be reachable at all of them or none
+        at = {k: {(p.step.view_index, p.step.light_index) for p in plan.order if p.step.scale_index == k}
+              for k in range(n_scales)}
+        partial = sorted(set(pairs) - set.intersection(*at.values()))
+        if partial:
+            v, l = partial[0]
+            missing = [k for k in range(n_scales) if (v, l) not in at[k]]
+            raise InputError(f"schedule {spec.schedule.name!r}: (view {v}, light {l}) is reachable at some scales "
+                             f"but not at scale {missing[0]} ({len(partial)} such pairs); a [scale] schedule's pairs "
+                             "are taken at every scale: remove them from the schedule")
     views, lights = spec.schedule.tables()
     schedule = spec.schedule.model_copy(update={
         "views": DirectionSet(kind="list", directions=[(d.theta_deg, d.phi_deg) for d in views]),
         "lights": DirectionSet(kind="list", directions=[(d.theta_deg, d.phi_deg) for d in lights]),
         "pairs": pairs, "specular": None})
     new = {vl: i for i, vl in enumerate(pairs)}
-    order = [replace(p, step=replace(p.step, index=new[(p.step.view_index, p.step.light_index)])) for p in plan.order]
+    order = [replace(p, step=replace(p.step, index=new[(p.step.view_index, p.step.light_index)]
+                                     + (p.step.scale_index or 0) * len(pairs))) for p in plan.order]
     return spec.with_schedule(schedule), replace(plan, order=order)
 
 

@@ -51,6 +51,13 @@ def plan_schedule(rig: "RigConfig", schedule: Schedule, timing: "TimingSpec | No
     from btfrig.acquisition.planner import CaptureTiming, plan_scan
     from btfrig.rig.kinematics import Kinematics
 
+    if schedule.scale is not None:
+        from btfrig.acquisition.rig_schedule import RigScheduleError, resolve_scale
+
+        try:
+            schedule = resolve_scale(schedule, rig)
+        except RigScheduleError as exc:
+            raise InputError(f"schedule {schedule.name!r}: {exc}") from None
     bracket = schedule.exposure.planning_bracket()
     capture = CaptureTiming.from_spec(timing or TimingSpec())
     if rig.is_array:

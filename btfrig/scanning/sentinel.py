@@ -56,11 +56,11 @@ class SentinelFolder:
         self.root = Path(root)
         self.log_path = Path(log_path)          # the scan's log (what a capture reports goes there)
 
-    def raw_path(self, view_index: int, light_index: int, exposure_index: int) -> Path:
-        return self.root / ScanFolder.raw_name(view_index, light_index, exposure_index)
+    def raw_path(self, view_index: int, light_index: int, exposure_index: int, scale_index: int | None = None) -> Path:
+        return self.root / ScanFolder.raw_name(view_index, light_index, exposure_index, scale_index)
 
-    def hdr_path(self, view_index: int, light_index: int) -> Path:
-        return self.root / ScanFolder.hdr_name(view_index, light_index)
+    def hdr_path(self, view_index: int, light_index: int, scale_index: int | None = None) -> Path:
+        return self.root / ScanFolder.hdr_name(view_index, light_index, scale_index)
 
 
 @dataclass
@@ -179,7 +179,7 @@ class ScanSentinel:
         sub = SentinelFolder(self.folder.root / SENTINEL_DIR / f"{n:04d}", self.folder.log_path)
         self.folder.real_dirs((self.folder.root / SENTINEL_DIR, sub.root / "raw", sub.root / "hdr"))
         rec = finish_step(sub, expose_step(rig, sub, self.ref, self.bracket, self.joints), self.noise)
-        hdr = sub.hdr_path(self.ref.view_index, self.ref.light_index)
+        hdr = sub.hdr_path(self.ref.view_index, self.ref.light_index, self.ref.scale_index)
         files = [{"path": str((sub.root / f["path"]).relative_to(self.folder.root)), "sha256": f["sha256"]}
                  for f in rec["files"]]
         now = time.time()

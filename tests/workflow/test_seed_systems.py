@@ -22,8 +22,9 @@ def test_the_seed_systems_are_there():
 def test_each_seed_job_loads(job):
     j = load_job(SEED / f"{job}.toml")
     n = len(j.schedule.pairs) if j.schedule.pairs is not None else j.schedule.views.count() * j.schedule.lights.count()
+    n *= j.schedule.n_scales
     assert n == {"bonn03-scan": 81 * 81, "bonn05-scan": 151 * 151, "yale03-scan": 90 * 120,
-                 "kuleth05-scan": 44184, "curet99-scan": 205, "kth-tips-scan": 3 * 3, "mit06-scan": 13 * 100,
+                 "kuleth05-scan": 44184, "curet99-scan": 205, "kth-tips-scan": 3 * 3 * 9, "mit06-scan": 13 * 100,
                  "rutgers-skin-scan": 3 * 10, "light-stage-scan": 5 * 156, "newyork03-scan": 22 * 22}[job]
 
 
