@@ -296,15 +296,32 @@ class SampleDef(StrictModel):
 
 
 class Mirror(StrictModel):
-    """A planar mirror: a point on it (mm, in the leaf's frame) and its normal (any length)."""
+    """A planar mirror: a point on it (mm, in the leaf's frame) and its normal (any length, on the
+    reflecting side); with ``outline_mm`` a bounded facet, the convex polygon of its vertices in
+    order on the plane (a kaleidoscope's image is divided among the facets: rig/kaleidoscope.py)."""
 
     point_mm: tuple[Millimetres, Millimetres, Millimetres]
     normal: Vector
+    outline_mm: list[tuple[Millimetres, Millimetres, Millimetres]] | None = Field(
+        None, min_length=3, max_length=16,
+        description="the facet's convex outline on the plane, vertices in order (mm); none: an unbounded plane")
 
     @model_validator(mode="after")
     def _check(self):
         if not math.sqrt(sum(a * a for a in self.normal)) > 1e-9:
             raise ValueError(f"mirror normal {list(self.normal)} is not a direction")
+        if self.outline_mm is not None:
+            n = np.asarray(self.normal, float) / np.linalg.norm(self.normal)
+            v = np.asarray(self.outline_mm, float)
+            off = np.abs((v - np.asarray(self.point_mm, float)) @ n)
+            if off.max() > 0.01:
+                k = int(np.argmax(off))
+                raise ValueError(f"outline_mm[{k}] {list(self.outline_mm[k])} is {off[k]:.3g} mm off the mirror's plane "
+                                 "(at most 0.01 mm)")
+            turns = np.cross(np.roll(v, -1, axis=0) - v, np.roll(v, -2, axis=0) - np.roll(v, -1, axis=0)) @ n
+            if not (np.all(turns > 1e-9) or np.all(turns < -1e-9)):
+                raise ValueError("outline_mm is not a convex polygon with its vertices in order (every corner turning "
+                                 "the same way, none straight)")
         return self
 
 
@@ -314,7 +331,8 @@ def mirror_viewpoints(camera_mm, mirrors: list[Mirror], max_bounces: int, max_th
     reflected in every sequence of up to ``max_bounces`` mirrors (no mirror twice in a row: that is
     the identity), as (position mm, mirror sequence), those above the sample plane within
     ``max_theta_deg`` of its normal, each direction once (the shortest sequence kept). The mirrors
-    are unbounded planes: which sequences a finite mirror tube shows is not modelled."""
+    are taken as unbounded planes here: which of these a tube of bounded facets shows, and where in
+    the real camera's image, is :func:`btfrig.rig.kaleidoscope.kaleidoscope_regions`."""
     planes = [(np.asarray(m.point_mm, float), np.asarray(m.normal, float) / np.linalg.norm(m.normal))
               for m in mirrors]
     out: list[tuple[np.ndarray, tuple[int, ...]]] = []
