@@ -193,6 +193,18 @@ def trace(origin, dirs: np.ndarray, facets: list[Facet], max_bounces: int
     return seqs, landing
 
 
+@dataclass(frozen=True)
+class ProperView:
+    """One view of a kaleidoscope's image as a proper camera sees it (:meth:`KaleidoscopeImage.proper_view`)."""
+
+    image: np.ndarray       # (H, W[, C]) float32, 0 outside the region
+    valid: np.ndarray       # (H, W) bool: the region (and the image's own validity)
+    K: np.ndarray           # the real camera's pinhole core, principal point mirrored when flipped
+    R: np.ndarray           # world -> camera rotation (rows = the camera's axes)
+    t: np.ndarray           # x_cam = R x_world + t
+    flipped: bool           # mirrored left-right (an odd number of reflections)
+
+
 @dataclass
 class KaleidoscopeImage:
     """The regions of a kaleidoscope's one image (:func:`kaleidoscope_regions`)."""
@@ -215,6 +227,20 @@ class KaleidoscopeImage:
         if ys.size == 0:
             return None
         return int(xs.min()), int(ys.min()), int(xs.max()), int(ys.max())
+
+    def proper_view(self, view: int, image: np.ndarray, valid: np.ndarray | None = None) -> "ProperView":
+        """View ``view`` cut out of the one ``image`` as a proper camera's image: its region's pixels
+        (``valid``: the region, and ``valid`` where given), flipped left-right after an odd number
+        of reflections, with that camera's pinhole core and pose (``x_cam = R x + t``)."""
+        vc = self.views[view]
+        m = self.mask(view) if valid is None else self.mask(view) & np.asarray(valid, bool)
+        img = np.where(m[..., None] if image.ndim == 3 else m, image, 0).astype(np.float32)
+        K = self.K.copy()
+        if vc.flipped:
+            img, m = img[:, ::-1], m[:, ::-1]
+            K[0, 2] = (self.labels.shape[1] - 1) - K[0, 2]
+        R = vc.pose_R
+        return ProperView(np.ascontiguousarray(img), np.ascontiguousarray(m), K, R, -R @ vc.C, vc.flipped)
 
     def extract(self, image: np.ndarray, view: int, fill: float = np.nan) -> np.ndarray:
         """The view ``view`` cut out of the kaleidoscope's ``image`` (H, W[, C]): its region's pixels
@@ -271,5 +297,5 @@ def tube_outlines(mirrors, height_mm: float) -> list[list[tuple[float, float, fl
     return out
 
 
-__all__ = ["NO_VIEW", "Facet", "KaleidoscopeImage", "VirtualCamera", "kaleidoscope_regions", "real_camera_axes",
+__all__ = ["NO_VIEW", "Facet", "KaleidoscopeImage", "ProperView", "VirtualCamera", "kaleidoscope_regions", "real_camera_axes",
            "trace", "tube_outlines", "virtual_camera"]

@@ -1,0 +1,62 @@
+"""Rectifying one view of a kaleidoscope's one image through its virtual camera.
+
+A kaleidoscope's views are not found by their fiducials (a view shows the sample through the
+tube's floor, not the board around it): each is the region of the one image that the facets give
+it (:func:`btfrig.rig.kaleidoscope.kaleidoscope_regions`), seen by the real camera reflected in
+those facets. :func:`rectify_view` cuts the view out as a proper camera's image
+(:meth:`~btfrig.rig.kaleidoscope.KaleidoscopeImage.proper_view`: flipped left-right after an odd
+number of reflections), takes the real camera's model for it (:func:`view_camera`: mirrored, the
+principal point ``cx' = W - 1 - cx`` and the tangential coefficient ``p1' = -p1``, when flipped)
+and the virtual camera's pose, and resamples the sample's texel grid from it as every image is
+(:func:`btfrig.rectify.warp.texel_map`, :func:`~btfrig.rectify.warp.apply_map`); texels whose
+footprint leaves the region are not valid.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from btfrig.calibration.camera import CameraModel, CameraModelError
+from btfrig.rectify.warp import apply_map, texel_map
+
+
+def view_camera(camera: CameraModel, flipped: bool) -> CameraModel:
+    """The camera model of a kaleidoscope's view: ``camera``, mirrored left-right when ``flipped``
+    (a pinhole or OpenCV model: ``cx' = W - 1 - cx``, ``p1' = -p1``; the radial terms and ``p2``
+    are symmetric under ``x -> -x``)."""
+    if not flipped:
+        return camera
+    lens = camera.lensmodel
+    if lens != "LENSMODEL_PINHOLE" and not lens.startswith("LENSMODEL_OPENCV"):
+        raise CameraModelError(f"camera model {lens}: a kaleidoscope's mirrored views need a pinhole or OpenCV "
+                               "model (its mirror image)")
+    intr = np.array(camera.intrinsics, float)
+    W, _ = camera.resolution
+    intr[2] = (W - 1) - intr[2]
+    if intr.size > 6:
+        intr[6] = -intr[6]
+    return CameraModel(lens, intr, tuple(camera.resolution), source=f"{camera.source} (mirrored)")
+
+
+def rectify_view(kimage, view: int, image: np.ndarray, camera: CameraModel, sample_size_mm: tuple[float, float],
+                 n_x: int, valid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Rectified texels (n_y, n_x, 3) of view ``view`` of the one ``image`` (H, W, 3) and their
+    validity (n_y, n_x), through the view's virtual camera.
+
+    Parameters
+    ----------
+    kimage : btfrig.rig.kaleidoscope.KaleidoscopeImage
+        The regions and virtual cameras of the image (computed for ``camera``'s pinhole core).
+    camera : CameraModel
+        The real camera's model (the calibration's).
+    valid : ndarray, optional
+        The image's own validity (the HDR merge's).
+    """
+    pv = kimage.proper_view(view, image, valid)
+    rt = np.r_[cv2.Rodrigues(np.asarray(pv.R, float))[0].ravel(), pv.t]
+    tmap = texel_map(view_camera(camera, pv.flipped), rt, sample_size_mm, n_x)
+    return apply_map(tmap, pv.image, pv.valid)
+
+
+__all__ = ["rectify_view", "view_camera"]

@@ -1,0 +1,71 @@
+"""NewYork03's views rectified out of the one kaleidoscope image through their virtual cameras
+(rectify/kaleidoscope.py), compared with the sample's truth."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from btfrig.calibration.camera import CameraModel
+from btfrig.core.directions import Direction
+from btfrig.rectify.kaleidoscope import rectify_view, view_camera
+from btfrig.rectify.uncertainty import texel_points
+from btfrig.rig.config import load_rig_config
+from btfrig.sim.kaleidoscope import KaleidoscopeCamera
+from btfrig.sim.scene import Scene
+
+ROOT = Path(__file__).resolve().parents[2]
+LIGHT = [(Direction(30.0, 40.0), 1.0)]
+N_X = 20                   # 2 mm texels on the 40 mm sample
+
+
+@pytest.fixture(scope="module")
+def shot():
+    d = load_rig_config(ROOT / "configs" / "seed" / "newyork03-rig.toml").chain.camera_arrays[0].directions
+    scene = Scene.model_validate({
+        "name": "kaleidoscope", "effects": [], "camera": {"resolution": [240, 240], "focal_px": 600.0},
+        "sample": {"material": {"diffuse": {"kind": "blobs", "scale_mm": 12.0, "base": [0.7, 0.5, 0.3],
+                                            "alt": [0.2, 0.3, 0.5]}}}})
+    cam = KaleidoscopeCamera(scene, d, supersample=2)
+    model = CameraModel.from_opencv(scene.camera.K(), [], scene.camera.resolution, source="scene truth")
+    # the truth: each texel's mean albedo (8 x 8 points over its square) times the irradiance
+    # (Lambertian: the same in every view)
+    pts = texel_points(scene.sample.size_mm, N_X)[..., :2]
+    pitch = scene.sample.size_mm[0] / N_X
+    off = ((np.arange(8) + 0.5) / 8 - 0.5) * pitch
+    sub = pts[:, :, None, None, :] + np.stack(np.meshgrid(off, -off), -1)[None, None]
+    rgb, _ = cam.maps.lookup(sub.reshape(pts.shape[0], -1, 2).astype(np.float32))
+    rgb = rgb.reshape(pts.shape[:2] + (64, 3)).mean(axis=2)
+    truth = scene.lights.intensity * np.cos(np.radians(30.0)) * rgb
+    return cam, cam.radiance(LIGHT), model, truth
+
+
+@pytest.mark.parametrize("seq", [(), (0,), (1, 2), (0, 1, 0)])
+def test_a_view_cut_out_of_the_one_image_rectifies_to_the_sample(shot, seq):
+    cam, img, model, truth = shot
+    k = cam.sequences.index(seq)
+    texels, ok = rectify_view(cam.image, k, img, model, cam.scene.sample.size_mm, N_X)
+    assert texels.shape == truth.shape and ok.sum() >= 25, ok.sum()       # the floor triangle's part of the sample
+    rel = np.abs(texels[ok] - truth[ok]) / truth[ok]
+    # measured: median 0.4 % (direct, one reflection), 0.8 % (two), 1.1 % (three: 55 deg, the most
+    # foreshortened, fewest pixels per texel); 95th percentile 1.9-3.8 %
+    assert np.median(rel) < 0.015 and np.percentile(rel, 95) < 0.05, (np.median(rel), np.percentile(rel, 95))
+
+
+def test_a_mirrored_view_needs_its_mirrored_camera(shot):
+    """The one-bounce view's camera is the real one mirrored (principal point cx' = W - 1 - cx); a
+    camera off by 5 px reads the wrong texels (measured: 20 % median error)."""
+    import cv2
+
+    from btfrig.rectify.warp import apply_map, texel_map
+
+    cam, img, model, truth = shot
+    k = cam.sequences.index((0,))
+    pv = cam.image.proper_view(k, img)
+    assert pv.flipped and view_camera(model, True).intrinsics[2] == pytest.approx(239 - model.intrinsics[2])
+    rt = np.r_[cv2.Rodrigues(pv.R)[0].ravel(), pv.t]
+    W = model.resolution[0]
+    shifted = CameraModel.from_opencv(model.K + np.array([[0, 0, 5.0], [0, 0, 0], [0, 0, 0]]), [], (W, W))
+    texels, ok = apply_map(texel_map(shifted, rt, cam.scene.sample.size_mm, N_X), pv.image, pv.valid)
+    rel = np.abs(texels[ok] - truth[ok]) / truth[ok]
+    assert np.median(rel) > 0.02
