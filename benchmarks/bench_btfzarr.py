@@ -9,11 +9,21 @@ recorded digest), so the fit has to digest it itself.
 - ``btfzarr.values_digest``: :func:`values_digest` of the store from disk (MB/s in the extras)
   against zarr's read of the arrays followed by one SHA-256 over their bytes (what a user would
   write to checksum the values; not independent of the chunking, as the value digest is).
+- ``btfzarr.fingerprint``: the value digest of the cube already in memory (what ``btfrig fit``
+  computes from its one read: :func:`array_fingerprint` of ``btf`` and ``valid``, MB per CPU
+  second in the extras) against one SHA-256 over the same bytes (the hash alone, no canonical
+  units: the floor of any digest).
 - ``btfzarr.write``: :func:`write_btf` of the cube (chunks written, then sealed: both digests)
   against zarr's write of the same arrays (no digest).
 - ``btfzarr.cli_fit``: ``btfrig fit A.zarr --method pca-rf --k 6`` in a fresh process (wall
   time: start-up, open, fit, digest, model written) against the fit's own time, the
-  ``analysis`` it reports (the issue's target: the command within 1.5x of it).
+  ``analysis`` it reports (the issue's target: the command within 1.5x of it); the extras
+  hold the command's CPU time and the same fit's CPU time in this process with one BLAS
+  thread (``fit_cpu_1thread_s``: the fit's work without the spinning of idle BLAS threads,
+  which on a loaded machine is most of a two-thread fit's wall time).
+- ``btfzarr.demo_store``: a store like the demo's (9 x 9 x 64 x 64 float16, one chunk per
+  image, sealed by :func:`write_btf`): :func:`open_btf` and then :func:`values_digest` from
+  disk (what ``btfrig verify`` computes) against zarr's read of the arrays and one SHA-256.
 
     uv run python -m benchmarks --only btfzarr [--size tiny]
 """
@@ -124,6 +134,23 @@ def run(size: str, repeats: int) -> list:
                            {"mb_per_s": mb / min(t_dig), "peer_mb_per_s": mb / min(t_sha),
                             **_cpu_extra(c_dig, c_sha, mb)}))
 
+        from btfrig.formats.btfzarr import array_fingerprint
+
+        x32 = np.ascontiguousarray(x)
+        _, t_fp, c_fp = _timed(lambda: (array_fingerprint(x32), array_fingerprint(valid)), repeats)
+
+        def sha_memory():
+            h = hashlib.sha256(x32.data)
+            h.update(valid.data)
+            return h.hexdigest()
+
+        _, t_sm, c_sm = _timed(sha_memory, repeats)
+        figs.append(Figure("btfzarr.fingerprint", f"value digest of the cube in memory (btf + valid, {mb:.0f} MB; "
+                           "what btfrig fit computes from its one read)", t_fp,
+                           "one SHA-256 over the same bytes in memory", t_sm,
+                           {"mb_per_s": mb / min(t_fp), "peer_mb_per_s": mb / min(t_sm),
+                            **_cpu_extra(c_fp, c_sm, mb)}))
+
         d = _dirs(n)
         out = Path(tmp) / "W.zarr"
 
@@ -165,11 +192,67 @@ def run(size: str, repeats: int) -> list:
             if not m:
                 raise RuntimeError(f"no analysis time in: {res.stdout[-1000:]}")
             fits.append(float(m.group(1)))
+        fit_cpu = _fit_cpu_one_thread(x, valid, _dirs(n), repeats)
         figs.append(Figure("btfzarr.cli_fit", f"btfrig fit A.zarr --method pca-rf --k 6 (fresh process, wall): {what}",
                            walls, "the fit's own time (its reported analysis)", fits,
                            {"command_over_fit": float(np.median(walls) / np.median(fits)),
-                            "command_cpu_s": float(np.median(cpus)), "load_1m": os.getloadavg()[0]}))
+                            "command_cpu_s": float(np.median(cpus)), "fit_cpu_1thread_s": fit_cpu,
+                            "command_cpu_over_fit_cpu_1thread": float(np.median(cpus)) / fit_cpu,
+                            "blas_threads": env["OPENBLAS_NUM_THREADS"], "load_1m": os.getloadavg()[0]}))
+
+        figs.append(_demo_store(Path(tmp), repeats))
     return figs
+
+
+def _fit_cpu_one_thread(x, valid, d, repeats: int) -> float:
+    """CPU seconds of the command's fit (pca-rf, k = 6) in this process with one BLAS thread."""
+    from threadpoolctl import threadpool_limits
+
+    from btfrig.models import registry
+
+    cpu = []
+    with threadpool_limits(1, user_api="blas"):
+        for _ in range(max(1, repeats)):
+            c = time.process_time()
+            registry.fit_method("pca-rf", x, d, d, k=6, clusters=None, seed=0, valid=valid)
+            cpu.append(time.process_time() - c)
+    return float(np.median(cpu))
+
+
+def _demo_store(tmp: Path, repeats: int):
+    """``btfzarr.demo_store``: open and value digest of a sealed store shaped like the demo's."""
+    import zarr
+
+    from benchmarks import Figure
+    from btfrig.formats.btfzarr import open_btf, values_digest, write_btf
+
+    rng = np.random.default_rng(1)
+    n, px = 9, 64
+    x = (0.05 + 0.2 * rng.random((n, n, px, px, 3))).astype(np.float16)
+    valid = rng.random((n, n, px, px)) > 0.02
+    p = tmp / "demo.zarr"
+    d = _dirs(n)
+    write_btf(p, x, d, d, 0.1, dtype="float16", valid=valid)
+    mb = (x.nbytes + valid.nbytes) / 1e6
+    sealed = zarr.open_group(str(p), mode="r").attrs["values_sha256"]
+
+    def ours():
+        open_btf(p)
+        return values_digest(p)
+
+    def peer():
+        g = zarr.open_group(str(p), mode="r")
+        h = hashlib.sha256(g["btf"][...].tobytes())
+        h.update(g["valid"][...].tobytes())
+        return h.hexdigest()
+
+    got, t, c = _timed(ours, repeats)
+    if got != sealed:
+        raise RuntimeError(f"the value digest of {p} is not the one it was sealed with")
+    _, tp, cp = _timed(peer, repeats)
+    return Figure("btfzarr.demo_store", f"open_btf + values_digest from disk of a sealed store like the demo's "
+                  f"({n} x {n} x {px} x {px} float16, one chunk per image, {mb:.1f} MB)", t,
+                  "zarr's read of btf and valid + one SHA-256", tp, _cpu_extra(c, cp, mb))
 
 
 if __name__ == "__main__":

@@ -759,11 +759,15 @@ def remove_output(path: Path) -> None:
     lock.release()
 
 
-def parse_json(data: bytes | str, where: str | os.PathLike) -> object:
+def parse_json(data: bytes | str, where: str | os.PathLike, allow_constants: bool = False) -> object:
     """Strict JSON from outside: NaN / Infinity, duplicate keys, deep nesting and over-long
-    integers are refused with a :class:`FileFormatError` naming ``where`` and the position."""
+    integers are refused with a :class:`FileFormatError` naming ``where`` and the position.
+    ``allow_constants``: NaN, Infinity and -Infinity are read as floats (what Python's and
+    zarr's JSON writers emit for them, e.g. a btf.zarr's unknown ``pixel_pitch_mm``)."""
 
     def no_constant(name):
+        if allow_constants:
+            return float(name)
         raise FileFormatError(f"{where}: {name} is not valid JSON (only finite numbers)")
 
     def no_duplicates(pairs):

@@ -33,12 +33,18 @@ from dataclasses import dataclass, field
 from itertools import product
 from pathlib import Path
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import zarr
 
 from btfrig.core.errors import InputError
 from btfrig.core.limits import MAX_DIRECTIONS, MAX_DOCUMENT_BYTES, MAX_IMAGE_SIDE_PX
 from btfrig.core.outputs import OutputKind, json_marker
+
+from btfrig.formats.zarrchunks import PlainArray
+
+if TYPE_CHECKING:
+    import zarr
 
 FORMAT_NAME = "btfrig-btf"
 FORMAT_VERSION = 1
@@ -291,6 +297,8 @@ class CheckedArray:
 def open_store(path: Path, mode: str = "r") -> zarr.Group:
     """The Zarr group of a btf.zarr (after finishing an interrupted swap of it); read-only
     (``mode`` "r") through the checked open (:func:`_read_key`)."""
+    import zarr
+
     from btfrig.core.io import recover_swap
 
     path = Path(path)
@@ -376,6 +384,8 @@ def create_btf(path: Path, n_views: int, n_lights: int, height: int, width: int,
             f"got {view_dirs.shape} and {light_dirs.shape}")
     if dtype not in ("float16", "float32"):
         raise BTFFormatError(f"{path}: dtype must be float16 or float32, got {dtype!r}")
+    import zarr
+
     chunks = layout_chunks(layout, (n_views, n_lights, height, width, 3), np.dtype(dtype).itemsize, block)
     root = zarr.open_group(str(path), mode="w", zarr_format=3)
     # a 'lights' store is written in whole chunks: skip zarr's test of every chunk against the NaN
@@ -574,14 +584,63 @@ def array_fingerprint(arr, tile: int = VALUE_TILE) -> str:
 def values_digest(path: Path, fingerprints: dict | None = None) -> str:
     """SHA-256 over the values of every array of a ``btf.zarr`` (by name, dtype, shape and
     :func:`array_fingerprint`), independent of chunking and compression: a rechunked store has
-    the same one. ``fingerprints`` (name -> fingerprint) supplies arrays already digested."""
-    root = open_store(path)
+    the same one. ``fingerprints`` (name -> fingerprint) supplies arrays already digested. A
+    store of the plain layout (:func:`_plain_arrays`) is read without zarr."""
+    path = Path(path)
     fps = dict(fingerprints or {})
+    arrays = _plain_arrays(path)
+    if arrays is None:
+        root = open_store(path)
+        arrays = [(name, CheckedArray(arr, f"{path}/{name}")) for name, arr in sorted(root.arrays())]
     h = hashlib.sha256(f"{VALUES_DIGEST_SCHEME}\n".encode())
-    for name, arr in sorted(root.arrays()):
-        fp = fps.get(name) or array_fingerprint(CheckedArray(arr, f"{path}/{name}"))
+    for name, arr in arrays:
+        fp = fps.get(name) or array_fingerprint(arr)
         h.update(f"{name}\0{fp}\n".encode())
     return h.hexdigest()
+
+
+def _plain_arrays(path: Path) -> list | None:
+    """The arrays at the top of a store (zarr's ``group.arrays()``: every entry holding a
+    ``zarr.json`` of an array), sorted by name, as :class:`PlainArray`; None when the group or
+    one of them is not of the plain layout, or the listing finds a link or a special file (zarr
+    opens the store and reports it)."""
+    import stat
+
+    from btfrig.core.io import FileFormatError, parse_json, read_inside, recover_swap
+    from btfrig.formats.zarrchunks import plain_from_doc
+
+    recover_swap(path)
+    if os.path.islink(path) or _plain_group_attrs(path) is None:
+        return None
+    out = []
+    try:
+        with os.scandir(path) as it:
+            entries = sorted(it, key=lambda e: e.name)
+    except OSError:
+        return None
+    for e in entries:
+        if e.is_symlink():
+            return None
+        if not e.is_dir(follow_symlinks=False):
+            if not stat.S_ISREG(e.stat(follow_symlinks=False).st_mode):
+                return None
+            continue
+        try:
+            doc = parse_json(read_inside(path, f"{e.name}/zarr.json", MAX_METADATA_BYTES), f"{e.path}/zarr.json")
+        except (FileNotFoundError, NotADirectoryError):
+            continue                         # not a node (zarr lists only what has a zarr.json)
+        except (FileFormatError, OSError):
+            return None
+        if isinstance(doc, dict) and doc.get("node_type") == "group":
+            continue
+        try:
+            arr = plain_from_doc(path, e.name, doc)
+        except (KeyError, TypeError, ValueError, AttributeError):
+            arr = None
+        if arr is None:
+            return None
+        out.append((e.name, arr))
+    return out
 
 
 ATTRS_DIGEST_SCHEME = "btfrig-attrs-v1"
@@ -604,6 +663,8 @@ def seal_btf(path: Path, fingerprints: dict | None = None, file_digests: dict | 
     content digest. (A store sealed before ``attrs_sha256`` existed still verifies by the other
     two.) ``fingerprints`` and ``file_digests``: what the writer computed from the bytes it wrote
     (:func:`values_digest`, :func:`content_digest`), so sealing does not read them again."""
+    import zarr
+
     vdig = values_digest(path, fingerprints)
     root = zarr.open_group(str(path), mode="r+")
     digest = content_digest(path, file_digests)
@@ -744,16 +805,62 @@ def _checked_table(root, name: str, where, expect: tuple, dtype=np.float64) -> n
     """A small array of the store (a direction table, ``measured``), of the ``expect``ed shape
     (checked before it is read), numeric (or bool) and finite."""
     arr = root[name]
-    if not isinstance(arr, zarr.Array) or tuple(arr.shape) != expect:
-        got = tuple(arr.shape) if isinstance(arr, zarr.Array) else "a group"
+    if not _is_array(arr) or tuple(arr.shape) != expect:
+        got = tuple(arr.shape) if _is_array(arr) else "a group"
         raise BTFFormatError(f"{where}: array {name!r} has shape {got}, expected {expect}")
     if arr.dtype.kind not in ("b" if dtype is bool else "fiu"):
         raise BTFFormatError(f"{where}: array {name!r} has dtype {arr.dtype}, expected "
                              f"{'bool' if dtype is bool else 'numbers'}")
-    out = np.asarray(read_region(arr, ..., f"{where}/{name}"), dtype=dtype)
+    out = np.asarray(_fast_read(arr, f"{where}/{name}") if isinstance(arr, PlainArray)
+                     else read_region(arr, ..., f"{where}/{name}"), dtype=dtype)
     if dtype is not bool and not np.all(np.isfinite(out)):
         raise BTFFormatError(f"{where}: array {name!r} holds non-finite values")
     return out
+
+
+def _is_array(node) -> bool:
+    """Whether a node of a store is an array (zarr's, or a :class:`PlainArray` read without zarr)."""
+    if isinstance(node, PlainArray):
+        return True
+    import zarr
+
+    return isinstance(node, zarr.Array)
+
+
+def _plain_group_attrs(path: Path) -> dict | None:
+    """The root attributes of a Zarr v3 group from its ``zarr.json`` (checked open, strict
+    JSON), or None for anything else (zarr reads it and says what is wrong)."""
+    from btfrig.core.io import FileFormatError, parse_json, read_inside
+
+    try:
+        doc = parse_json(read_inside(path, "zarr.json", MAX_METADATA_BYTES), path / "zarr.json", allow_constants=True)
+    except (FileFormatError, OSError):
+        return None
+    if not isinstance(doc, dict) or doc.get("zarr_format") != 3 or doc.get("node_type") != "group" \
+            or doc.get("consolidated_metadata") is not None or not isinstance(doc.get("attributes", {}), dict):
+        return None
+    return dict(doc.get("attributes", {}))
+
+
+def _plain_nodes(path: Path) -> tuple[dict, dict] | None:
+    """(root attributes, name -> :class:`PlainArray` of the arrays open_btf reads) of a store
+    of the plain layout, read without zarr; None when the group or one of those arrays is not
+    (then zarr opens the store)."""
+    from btfrig.formats.zarrchunks import plain_array
+
+    attrs = _plain_group_attrs(path)
+    if attrs is None:
+        return None
+    nodes = {}
+    for name in ("btf", "view_dirs", "light_dirs", "valid", "measured"):
+        try:
+            node = plain_array(path, name)
+        except FileNotFoundError:
+            continue
+        if node is None:
+            return None
+        nodes[name] = node
+    return attrs, nodes
 
 
 def open_btf(path: Path, load: bool = True, allow_sparse: bool = False, fingerprint: bool = False) -> BTFData:
@@ -771,31 +878,43 @@ def open_btf(path: Path, load: bool = True, allow_sparse: bool = False, fingerpr
     the methods that take a full cube must not receive its NaN placeholders. ``fingerprint``
     (with ``load``, for a store not sealed with a value digest): the :func:`array_fingerprint`
     of ``btf`` and ``valid`` computed from the values read (``BTFData.fingerprints``), so the
-    store's :func:`values_digest` needs no second read of the cube."""
+    store's :func:`values_digest` needs no second read of the cube.
+
+    With ``load``, a store whose metadata and arrays are all of the plain layout
+    (:func:`btfrig.formats.zarrchunks.plain_array`: what btfrig and zarr write by default) is
+    read without zarr, from its ``zarr.json`` documents; any other goes through zarr (the same
+    values and checks either way)."""
     from btfrig.core.io import recover_swap
 
     path = Path(path)
     recover_swap(path)
     if not path.exists():
         raise BTFFormatError(f"{path}: no such btf.zarr")
-    root = open_store(path)
-    attrs = dict(root.attrs)
-    check_attrs(attrs, path)
-    nodes = {}
-    for name in ("btf", "view_dirs", "light_dirs", "valid", "measured"):
-        try:
-            nodes[name] = root[name]
-        except KeyError:
-            if name in ("btf", "view_dirs", "light_dirs"):
-                raise BTFFormatError(f"{path}: array {name!r} is missing") from None
-        except BTFFormatError:
-            raise
-        except Exception as exc:  # noqa: BLE001 - zarr raises several types for metadata it cannot parse
-            raise BTFFormatError(f"{path}/{name}/zarr.json: not array metadata btfrig reads "
-                                 f"({type(exc).__name__}: {str(exc)[:200]})") from None
+    plain = _plain_nodes(path) if load else None
+    if plain is not None:
+        attrs, nodes = plain
+        check_attrs(attrs, path)
+    else:
+        root = open_store(path)
+        attrs = dict(root.attrs)
+        check_attrs(attrs, path)
+        nodes = {}
+        for name in ("btf", "view_dirs", "light_dirs", "valid", "measured"):
+            try:
+                nodes[name] = root[name]
+            except KeyError:
+                pass
+            except BTFFormatError:
+                raise
+            except Exception as exc:  # noqa: BLE001 - zarr raises several types for metadata it cannot parse
+                raise BTFFormatError(f"{path}/{name}/zarr.json: not array metadata btfrig reads "
+                                     f"({type(exc).__name__}: {str(exc)[:200]})") from None
+    for name in ("btf", "view_dirs", "light_dirs"):
+        if name not in nodes:
+            raise BTFFormatError(f"{path}: array {name!r} is missing")
     root = nodes
     arr = root["btf"]
-    if not isinstance(arr, zarr.Array):
+    if not _is_array(arr):
         raise BTFFormatError(f"{path}: 'btf' is not an array")
     if arr.dtype not in (np.dtype("float16"), np.dtype("float32")):
         raise BTFFormatError(f"{path}: array 'btf' has dtype {arr.dtype}, expected float16 or float32")
@@ -812,7 +931,7 @@ def open_btf(path: Path, load: bool = True, allow_sparse: bool = False, fingerpr
     valid = None
     if "valid" in root:
         v = root["valid"]
-        if not isinstance(v, zarr.Array) or v.dtype != np.dtype(bool) or tuple(v.shape) != shape[:4] \
+        if not _is_array(v) or v.dtype != np.dtype(bool) or tuple(v.shape) != shape[:4] \
                 or math.prod(v.chunks) > MAX_CHUNK_BYTES:
             raise BTFFormatError(f"{path}: array 'valid' is not a bool array of shape {shape[:4]}")
         valid = CheckedArray(v, f"{path}/valid")

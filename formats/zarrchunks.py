@@ -82,9 +82,143 @@ def _decoder(nbytes: int):
     return decode
 
 
+#: data types of the arrays :class:`PlainArray` describes (Zarr v3 ``data_type`` names)
+_PLAIN_DTYPES = {"bool", "int8", "int16", "int32", "int64", "uint8", "uint16", "uint32", "uint64",
+                 "float16", "float32", "float64"}
+#: the fields of an array's zarr.json (any other, an extension, is left to zarr)
+_PLAIN_FIELDS = {"zarr_format", "node_type", "shape", "data_type", "chunk_grid", "chunk_key_encoding", "fill_value",
+                 "codecs", "attributes", "dimension_names", "storage_transformers"}
+_FLOAT_FILLS = {"NaN": float("nan"), "Infinity": float("inf"), "-Infinity": float("-inf")}
+
+
+class _Root:
+    __slots__ = ("root",)
+
+    def __init__(self, root: Path):
+        self.root = root
+
+
+class PlainArray:
+    """A Zarr v3 array of the layout :func:`read_region` reads directly (module docstring),
+    described by its ``zarr.json`` alone: what reading it needs without importing zarr (half a
+    second of CPU, a large part of a command that reads one store). Read-only; made by
+    :func:`plain_array`."""
+
+    def __init__(self, root: Path, path: str, shape, dtype, chunks, fill_value, zstd: bool, separator: str,
+                 v2_keys: bool):
+        self.store = _Root(Path(root))
+        self.path = path
+        self.shape = tuple(shape)
+        self.dtype = np.dtype(dtype)
+        self.chunks = tuple(chunks)
+        self.fill_value = fill_value
+        self.zstd = zstd
+        self._sep = separator
+        self._v2 = v2_keys
+        self._where = f"{Path(root) / path}"
+
+    @property
+    def ndim(self) -> int:
+        return len(self.shape)
+
+    def encode(self, idx) -> str:
+        """The chunk key of chunk ``idx`` (zarr's ``default`` or ``v2`` chunk key encoding)."""
+        if self._v2:
+            return self._sep.join(map(str, idx)) if idx else "0"
+        return "c" + "".join(self._sep + str(i) for i in idx)
+
+    def __repr__(self):
+        return f"PlainArray({self._where!r}, shape={self.shape}, dtype={self.dtype}, chunks={self.chunks})"
+
+
+def plain_array(root: Path, name: str) -> PlainArray | None:
+    """The array ``name`` of the Zarr v3 store at ``root`` as a :class:`PlainArray`, from its
+    ``zarr.json`` read through the checked open (at most a metadata document's bytes, strict
+    JSON); None when its metadata is anything else (another codec, a sharded or irregular grid,
+    a group, an unknown field value, a link, unreadable JSON: zarr reads it, and reports what is
+    wrong); ``FileNotFoundError`` when the store has no such node."""
+    from btfrig.core.io import FileFormatError, parse_json, read_inside
+    from btfrig.core.limits import MAX_DOCUMENT_BYTES
+
+    try:
+        doc = parse_json(read_inside(root, f"{name}/zarr.json", MAX_DOCUMENT_BYTES), f"{root}/{name}/zarr.json")
+    except (FileNotFoundError, NotADirectoryError):
+        raise FileNotFoundError(f"{root}/{name}") from None
+    except (FileFormatError, OSError):
+        return None
+    try:
+        return plain_from_doc(root, name, doc)
+    except (KeyError, TypeError, ValueError, AttributeError):
+        return None
+
+
+def _ints(x, positive: bool) -> tuple[int, ...]:
+    if not isinstance(x, list) or not all(isinstance(n, int) and not isinstance(n, bool) and (n > 0 or
+                                                                                              (not positive and n == 0))
+                                          for n in x):
+        raise ValueError(x)
+    return tuple(x)
+
+
+def plain_from_doc(root, name, doc) -> PlainArray | None:
+    """:func:`plain_array` from the parsed ``zarr.json`` of the array (may raise KeyError,
+    TypeError, ValueError, AttributeError for a document of another shape)."""
+    if not isinstance(doc, dict) or doc.get("zarr_format") != 3 or doc.get("node_type") != "array":
+        return None
+    if set(doc) - _PLAIN_FIELDS or doc.get("storage_transformers") not in (None, []) \
+            or not isinstance(doc.get("data_type"), str):
+        return None
+    if doc["data_type"] not in _PLAIN_DTYPES:
+        return None
+    dtype = np.dtype(doc["data_type"])
+    shape = _ints(doc["shape"], positive=False)
+    grid = doc["chunk_grid"]
+    if grid.get("name") != "regular" or set(grid) - {"name", "configuration"}:
+        return None
+    chunks = _ints(grid["configuration"]["chunk_shape"], positive=True)
+    if len(chunks) != len(shape):
+        return None
+    enc = doc.get("chunk_key_encoding", {"name": "default"})
+    conf = enc.get("configuration") or {}
+    if enc.get("name") not in ("default", "v2") or set(conf) - {"separator"}:
+        return None
+    sep = conf.get("separator", "/" if enc["name"] == "default" else ".")
+    if sep not in ("/", "."):
+        return None
+    codecs = doc["codecs"]
+    if not isinstance(codecs, list) or not 1 <= len(codecs) <= 2 or codecs[0].get("name") != "bytes":
+        return None
+    endian = (codecs[0].get("configuration") or {}).get("endian", "little")
+    if dtype.itemsize > 1 and endian != "little":
+        return None
+    zstd = len(codecs) == 2
+    if zstd:
+        c = codecs[1]
+        zc = c.get("configuration") or {}
+        if c.get("name") != "zstd" or set(zc) - {"level", "checksum"} or zc.get("checksum", False) is not False:
+            return None                  # (a frame with a checksum: zarr verifies it)
+    fill = doc["fill_value"]
+    if dtype.kind == "b":
+        if not isinstance(fill, bool):
+            return None
+    elif dtype.kind == "f":
+        if isinstance(fill, str):
+            if fill not in _FLOAT_FILLS:
+                return None              # (a hexadecimal bit pattern: zarr decodes it)
+            fill = _FLOAT_FILLS[fill]
+        elif not isinstance(fill, (int, float)) or isinstance(fill, bool):
+            return None
+    elif not isinstance(fill, int) or isinstance(fill, bool):
+        return None
+    return PlainArray(root, name, shape, dtype, chunks, fill, zstd, sep, enc["name"] == "v2")
+
+
 def _plan(arr):
     """(chunk directory, key encoder, chunk shape, zstd codec or None, fill value) of an array
-    the fast path handles, else None."""
+    the fast path handles, else None (a :class:`PlainArray`: True for its zstd codec)."""
+    if isinstance(arr, PlainArray):
+        return (Path(arr.store.root) / arr.path, arr.encode, arr.chunks, True if arr.zstd else None,
+                arr.fill_value)
     try:
         from zarr.storage import LocalStore
 
@@ -215,6 +349,8 @@ def write_region(arr, data, region=None, threads: int = THREADS, file_digests: d
     stored (its file removed), as zarr does. ``file_digests``: filled with the hex SHA-256 of
     every chunk file written, by its path relative to the store's root (what
     :func:`btfrig.formats.btfzarr.content_digest` takes as known); left empty when zarr writes."""
+    if isinstance(arr, PlainArray):
+        raise TypeError(f"{arr!r} is read-only: write through zarr")
     plan = _plan(arr)
     shape = tuple(int(n) for n in arr.shape)
     bounds = _normalise(region, shape)
@@ -297,4 +433,4 @@ def _run(fn, items, threads):
             pass
 
 
-__all__ = ["read_region", "write_region", "ChunkFileError", "THREADS"]
+__all__ = ["read_region", "write_region", "plain_array", "PlainArray", "ChunkFileError", "THREADS"]

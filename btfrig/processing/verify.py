@@ -30,8 +30,10 @@ from btfrig.core.limits import MAX_LISTED_PROBLEMS
 from btfrig.formats.btfzarr import (
     BTFFormatError,
     attrs_digest,
+    check_attrs,
     content_digest,
     open_btf,
+    store_attributes,
     values_digest,
 )
 
@@ -53,14 +55,18 @@ def record_model_source(model_dir: Path, btf_path: Path, fingerprints: dict | No
     would list every directory of the store (one per image and level of a chunk key: 33 000 for
     an 81 x 81 cube of one chunk per image, most of a fit's I/O) for a digest ``verify`` does not
     need, since it matches a model by value when the model records a value digest."""
-    data = open_btf(btf_path, load=False, allow_sparse=True)
-    digest = data.attrs.get("content_sha256")
-    vdig = data.attrs.get("values_sha256")
+    try:
+        attrs = store_attributes(btf_path)      # (the attributes only: no zarr, no array opened)
+    except BTFFormatError:                      # (not strict JSON, e.g. a NaN pixel pitch: zarr reads it)
+        attrs = open_btf(btf_path, load=False, allow_sparse=True).attrs
+    check_attrs(attrs, btf_path)
+    digest = attrs.get("content_sha256")
+    vdig = attrs.get("values_sha256")
     if not isinstance(vdig, str):
         vdig = values_digest(btf_path, fingerprints)
     doc = {"format": MODEL_SOURCE_FORMAT, "version": 1, "btf": str(Path(btf_path).resolve()),
            "content_sha256": digest if isinstance(digest, str) else None, "values_sha256": vdig,
-           "directions": str(data.attrs.get("directions", "nominal"))}
+           "directions": str(attrs.get("directions", "nominal"))}
     write_json_atomic(Path(model_dir) / MODEL_SOURCE, doc)
     return doc
 

@@ -214,3 +214,94 @@ def test_a_model_of_an_unsealed_store_is_matched_by_value_without_its_content_di
     verify._check_models(SimpleNamespace(root=tmp_path), dict(store), problems)
     assert len(problems) == 1 and "another btf.zarr" in problems[0]
     assert btfzarr.values_digest(q) != doc["values_sha256"]
+
+
+def _no_zarr_open(monkeypatch):
+    """Every way into a zarr store made to fail: what runs after this reads without zarr."""
+    def refuse(*a, **k):
+        raise AssertionError("zarr opened a store")
+
+    monkeypatch.setattr(zarr, "open_group", refuse)
+    monkeypatch.setattr(zarr, "open_array", refuse)
+
+
+@pytest.mark.parametrize("dtype,compressors,key_encoding", [("float32", "default", None), ("float16", None, None),
+                                                             ("float32", "default", {"name": "v2", "separator": "."})])
+def test_a_plain_store_is_opened_and_digested_without_zarr_with_zarrs_values(tmp_path, monkeypatch, dtype,
+                                                                             compressors, key_encoding):
+    from btfrig.formats.btfzarr import _plain_arrays
+
+    rng = np.random.default_rng(7)
+    btf = rng.random((3, 4, 6, 5, 3)).astype(dtype)
+    valid = rng.random(btf.shape[:4]) > 0.3
+    measured = np.ones((3, 4), bool)
+    measured[2, 3] = False
+    btf[2, 3] = np.nan
+    dirs = np.array([[0.0, 0.0], [30.0, 0.0], [30.0, 90.0], [60.0, 180.0]])
+    p = tmp_path / "a.zarr"
+    root = zarr.open_group(str(p), mode="w", zarr_format=3)
+    kw = {} if compressors == "default" else {"compressors": compressors}
+    if key_encoding:
+        kw["chunk_key_encoding"] = key_encoding
+    root.create_array("btf", shape=btf.shape, dtype=dtype, chunks=(1, 1, 6, 5, 3), fill_value=np.nan, **kw)
+    root["btf"][:2] = btf[:2]
+    root["btf"][2, :3] = btf[2, :3]                   # image (2, 3) never written: the fill value
+    root.create_array("valid", shape=valid.shape, dtype=bool, chunks=(1, 2, 6, 5), fill_value=False, **kw)
+    root["valid"][...] = valid
+    root.create_array("view_dirs", data=dirs[:3])
+    root.create_array("light_dirs", data=dirs)
+    root.create_array("measured", data=measured)
+    root.create_group("extra").create_array("t", data=np.arange(4))     # a group: not one of the arrays
+    root.attrs.update({"format": "btfrig-btf", "version": 1, "pixel_pitch_mm": float("nan")})
+    by_zarr = open_btf(p, allow_sparse=True)
+    digest = values_digest(p)
+    assert [n for n, _ in _plain_arrays(p)] == ["btf", "light_dirs", "measured", "valid", "view_dirs"]
+    _no_zarr_open(monkeypatch)
+    d = open_btf(p, allow_sparse=True, fingerprint=True)
+    assert np.array_equal(d.btf, by_zarr.btf, equal_nan=True) and np.isnan(d.btf[2, 3]).all()
+    assert np.array_equal(d.btf[:2], btf[:2].astype(np.float32)) and np.array_equal(d.valid, valid)
+    assert np.array_equal(d.measured, measured) and np.array_equal(d.light_dirs, dirs)
+    assert math.isnan(d.pixel_pitch_mm) and repr(d.attrs) == repr(by_zarr.attrs)
+    assert values_digest(p) == digest == values_digest(p, d.fingerprints)
+
+
+def test_a_store_of_another_codec_is_read_through_zarr_with_the_same_values(tmp_path):
+    from zarr.codecs import GzipCodec
+
+    from btfrig.formats.btfzarr import _plain_arrays, _plain_nodes
+    from btfrig.formats.zarrchunks import plain_array
+
+    rng = np.random.default_rng(8)
+    btf = rng.random((2, 3, 4, 4, 3)).astype(np.float32)
+    dirs = np.array([[0.0, 0.0], [30.0, 0.0], [30.0, 90.0]])
+    p = tmp_path / "g.zarr"
+    root = zarr.open_group(str(p), mode="w", zarr_format=3)
+    root.create_array("btf", data=btf, chunks=(1, 1, 4, 4, 3), compressors=GzipCodec())
+    root.create_array("view_dirs", data=dirs[:2])
+    root.create_array("light_dirs", data=dirs)
+    root.attrs.update({"format": "btfrig-btf", "version": 1, "pixel_pitch_mm": 0.1})
+    assert plain_array(p, "btf") is None and plain_array(p, "view_dirs") is not None
+    assert _plain_nodes(p) is None and _plain_arrays(p) is None
+    assert np.array_equal(open_btf(p).btf, btf)
+    with pytest.raises(FileNotFoundError):
+        plain_array(p, "valid")
+
+
+def test_btfrig_fit_of_a_foreign_store_reads_it_without_zarr(tmp_path, monkeypatch, capsys):
+    import json
+
+    from btfrig.cli import main
+
+    rng = np.random.default_rng(9)
+    btf = (0.1 + 0.05 * rng.random((3, 4, 6, 6, 3))).astype(np.float32)
+    dirs = np.array([[0.0, 0.0], [30.0, 0.0], [30.0, 90.0], [60.0, 180.0]])
+    p = tmp_path / "A.zarr"
+    r = create_btf(p, 3, 4, 6, 6, dirs[:3], dirs, 0.1, dtype="float32")
+    r["btf"][...] = btf
+    r["valid"][...] = True
+    digest = values_digest(p)
+    _no_zarr_open(monkeypatch)
+    assert main(["fit", str(p), "--method", "pca-rf", "--k", "2", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    src = json.loads((tmp_path / "models" / "pca-rf" / "source.json").read_text())
+    assert src["values_sha256"] == digest and src["content_sha256"] is None and res["mae_lab"] > 0
