@@ -55,6 +55,7 @@ BENCHMARKS = {
     "demo": "benchmarks.bench_demo",
     "camera": "benchmarks.bench_camera",
     "systems": "benchmarks.bench_systems",
+    "kaleidoscope": "benchmarks.bench_kaleidoscope",
 }
 
 #: the benchmarks with a speed target (``--quick``; each knows the size "quick")

@@ -71,7 +71,9 @@ class KaleidoscopeCamera:
     def maps(self):
         return self.renderer.maps
 
-    def _camera_scene(self, flipped: bool, roi) -> Scene:
+    def camera_scene(self, flipped: bool, roi) -> Scene:
+        """The scene whose camera renders a virtual view: the real camera's sensor intrinsics
+        (mirrored left-right when ``flipped``: ``cx' = W - 1 - cx``, ``p1' = -p1``), read out at ``roi``."""
         cam = self.scene.camera
         W, _ = self.size
         K = self.K
@@ -98,7 +100,7 @@ class KaleidoscopeCamera:
         x0, y0 = min(max(0, x0 - (w - (x1 - x0 + 1)) // 2), W - w), min(max(0, y0 - (h - (y1 - y0 + 1)) // 2), H - h)
         vc = self.image.views[k]
         rx0 = W - x0 - w if vc.flipped else x0
-        r = SceneRenderer(self._camera_scene(vc.flipped, (rx0, y0, w, h)), self.supersample, maps=self.renderer.maps)
+        r = SceneRenderer(self.camera_scene(vc.flipped, (rx0, y0, w, h)), self.supersample, maps=self.renderer.maps)
         geom = r.geometry(CameraPose(R=vc.pose_R, C=vc.C))
         self._views[k] = (r, geom, (x0, y0, w, h), vc.flipped)
         return self._views[k]
@@ -124,7 +126,7 @@ class KaleidoscopeCamera:
         """Virtual camera ``k``'s own whole image (H, W, 3), as the real camera's pixels (a mirror image
         after an odd number of reflections): what its region of the one image shows, everywhere."""
         vc = self.image.views[k]
-        r = SceneRenderer(self._camera_scene(vc.flipped, None), self.supersample, maps=self.renderer.maps)
+        r = SceneRenderer(self.camera_scene(vc.flipped, None), self.supersample, maps=self.renderer.maps)
         rad = r.radiance(r.geometry(CameraPose(R=vc.pose_R, C=vc.C)), lights)
         return rad[:, ::-1] if vc.flipped else rad
 
