@@ -125,7 +125,7 @@ class PlainArray:
         """The chunk key of chunk ``idx`` (zarr's ``default`` or ``v2`` chunk key encoding)."""
         if self._v2:
             return self._sep.join(map(str, idx)) if idx else "0"
-        return "c" + "".join(self._sep + str(i) for i in idx)
+        return "c" + self._sep + self._sep.join(map(str, idx)) if idx else "c"
 
     def __repr__(self):
         return f"PlainArray({self._where!r}, shape={self.shape}, dtype={self.dtype}, chunks={self.chunks})"

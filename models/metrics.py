@@ -126,6 +126,25 @@ def _delta_e(reference, estimate, white):
     return np.sqrt(dl * dl + da * da + db * db)
 
 
+#: values of one leading index above which :func:`mae_lab` spreads the indices over threads
+_THREADED_VALUES = 1 << 16
+
+
+def _map_leading(fn, n: int, values_each: int) -> list:
+    """``[fn(j) for j in range(n)]``, on up to 4 threads (at most the cores) when each index holds
+    enough values (numpy's element-wise loops and BLAS release the GIL: the cube roots of a Lab
+    conversion are most of an MAE's time)."""
+    import os
+
+    workers = min(4, os.cpu_count() or 1, n)
+    if workers < 2 or values_each < _THREADED_VALUES:
+        return [fn(j) for j in range(n)]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        return list(pool.map(fn, range(n)))
+
+
 def mae_lab(reference: np.ndarray, estimate: np.ndarray, white=None, valid: np.ndarray | None = None) -> float:
     """Mean Delta E*_ab between two images or BTFs of equal shape ([FH09] Table 5).
 
@@ -156,13 +175,17 @@ def mae_lab(reference: np.ndarray, estimate: np.ndarray, white=None, valid: np.n
         white = default_white(reference, valid)
     if reference.ndim > 3 and reference.shape[0] > 1:
         estimate = np.asarray(estimate)
-        total, count = 0.0, 0
-        for j in range(reference.shape[0]):
+
+        def part(j):
             de = _delta_e(reference[j], estimate[j], white)
             if valid is not None:
                 de = de[valid[j]]
-            total += float(np.sum(de))
-            count += de.size
+            return float(np.sum(de)), de.size
+
+        total, count = 0.0, 0
+        for s, n in _map_leading(part, reference.shape[0], reference[0].size):
+            total += s                      # (in index order, whatever thread computed each part)
+            count += n
         return total / count
     de = _delta_e(reference, estimate, white)
     return float(np.mean(de if valid is None else de[valid]))

@@ -121,3 +121,20 @@ def test_the_default_white_of_a_masked_cube_makes_no_copy_of_it():
     finally:
         tracemalloc.stop()
     assert got == want and peak < 0.7 * ref.nbytes
+
+
+def test_mae_of_a_cube_is_the_same_on_threads_as_in_one(monkeypatch):
+    rng = np.random.default_rng(7)
+    ref = (0.05 + 0.2 * rng.random((5, 3, 8, 8, 3))).astype(np.float32)
+    est = (ref + 0.01 * rng.standard_normal(ref.shape)).astype(np.float32)
+    valid = rng.random(ref.shape[:4]) > 0.2
+    monkeypatch.setattr(metrics, "_THREADED_VALUES", 1)
+    threaded = metrics.mae_lab(ref, est, 0.3, valid)
+    est_bad = est.copy()
+    est_bad[3, 1, 2, 2, 0] = np.nan
+    with pytest.raises(ValueError, match="non-finite"):          # a view's error reaches the caller
+        metrics.mae_lab(ref, est_bad, 0.3, valid)
+    monkeypatch.setattr("os.cpu_count", lambda: 1)                # one core: the indices one by one
+    assert threaded == metrics.mae_lab(ref, est, 0.3, valid)
+    de = _delta_e_by_definition(ref, est, 0.3)
+    assert threaded == pytest.approx(float(np.mean(de[valid])), rel=1e-13)
