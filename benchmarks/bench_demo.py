@@ -1,8 +1,10 @@
 """``btfrig demo`` end to end: with a fresh calibration and with the calibration reused, each in a
-fresh process (wall time, the demo's own stage timings in the extras).
+fresh process (wall time; in the extras the demo's own stage timings, wall and CPU, and the CPU
+of the whole command, its start-up and every child process included).
 
 The peer of the reused run is the fresh run measured in the same benchmark (what the reuse
-saves); the issue's targets on an idle 2-core machine are 70 s fresh and 45 s reused.
+saves); the issue's targets on an idle 2-core machine are 70 s fresh and 45 s reused. On a
+loaded machine the wall times say little: compare the CPU times (user + system), stage by stage.
 
     uv run python -m benchmarks --only demo
 """
@@ -11,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -18,19 +21,27 @@ import time
 from pathlib import Path
 
 
+def _children_cpu_s() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
 def _run_demo(out: Path, calib: Path) -> tuple[float, dict]:
-    t0 = time.perf_counter()
+    """(wall s, {"wall_s": the demo's stage timings, "cpu_s": its stages' CPU, "command_cpu_s": the
+    CPU of the whole command})."""
+    t0, c0 = time.perf_counter(), _children_cpu_s()
     res = subprocess.run([sys.executable, "-m", "btfrig.cli", "demo", "--out", str(out), "--calib-root", str(calib),
                           "--json", "--quiet"],
                          capture_output=True, text=True, timeout=3600, env=dict(os.environ))
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, _children_cpu_s() - c0
     if res.returncode != 0:
         raise RuntimeError(f"btfrig demo failed ({res.returncode}): {res.stderr[-2000:]}")
     try:
         doc = json.loads(res.stdout)
     except json.JSONDecodeError:
         doc = {}
-    return wall, doc.get("timings_s", {}) if isinstance(doc, dict) else {}
+    doc = doc if isinstance(doc, dict) else {}
+    return wall, {"wall_s": doc.get("timings_s", {}), "cpu_s": doc.get("cpu_s", {}), "command_cpu_s": round(cpu, 2)}
 
 
 def run(size: str, repeats: int) -> list:

@@ -44,16 +44,36 @@ def with_pylon_camera(job):
     return dataclasses.replace(job, rig=job.rig.model_copy(update={"camera": cam}))
 
 
+def process_cpu_s() -> float:
+    """CPU seconds (user + system) of this process and its descendants so far: this process's
+    threads, its waited-for children and the live ones (the GL worker runs for the whole demo),
+    so that a stage's difference counts the CPU the stage cost wherever it ran."""
+    import psutil
+
+    me = psutil.Process()
+    t = me.cpu_times()
+    total = t.user + t.system + t.children_user + t.children_system
+    for child in me.children(recursive=True):
+        try:
+            c = child.cpu_times()
+        except psutil.Error:           # ended in between: counted once it is waited for
+            continue
+        total += c.user + c.system
+    return total
+
+
 def demo(out: Path, progress: bool = True, n_components: int = 4, job_path: Path = DEMO_JOB,
          calib_root: Path | None = None, oracle: bool = False, camera: str = "sim") -> dict:
     """The main job on the simulated rig: calibrate (or reuse the calibration of the unchanged rig
     under ``calib_root``, default ``btfrig-calib`` beside ``out``) -> plan -> scan (real drivers,
     emulated devices) -> HDR -> rectify with the calibration -> btf.zarr -> PCA RF -> report.
+    The result's ``timings_s`` are each stage's wall time, ``cpu_s`` its CPU time (user + system,
+    :func:`process_cpu_s`: the emulator processes and the rectification's worker included).
     ``oracle``: rectify with the scene's truth instead (no calibration). ``camera = "pylon"``: the
     frames go through pylon's camera emulation (:func:`with_pylon_camera`)."""
     from btfrig.job import load_job
 
-    timings = {}
+    timings, cpu = {}, {}
     job = load_job(job_path)
     if camera == "pylon":
         job = with_pylon_camera(job)
@@ -63,26 +83,32 @@ def demo(out: Path, progress: bool = True, n_components: int = 4, job_path: Path
     if not oracle:
         from btfrig.calibrating.rig import ensure_calibration
 
-        t = time.perf_counter()
+        t, c = time.perf_counter(), process_cpu_s()
         calib, reused = ensure_calibration(job, Path(calib_root) if calib_root else Path(out).parent / "btfrig-calib",
                                            progress=progress)
         timings["calibrate_s"] = time.perf_counter() - t
-    t = time.perf_counter()
+        cpu["calibrate_s"] = process_cpu_s() - c
+    t, c = time.perf_counter(), process_cpu_s()
     folder = create_scan_from_job(Path(out), job, calib=calib, oracle=oracle)
     timings["plan_s"] = time.perf_counter() - t
-    t = time.perf_counter()
+    cpu["plan_s"] = process_cpu_s() - c
+    t, c = time.perf_counter(), process_cpu_s()
     summary = scan(folder, progress)
     timings["scan_s"] = time.perf_counter() - t
-    t = time.perf_counter()
+    cpu["scan_s"] = process_cpu_s() - c
+    t, c = time.perf_counter(), process_cpu_s()
     write_sim_truth(folder)
     timings["truth_s"] = time.perf_counter() - t
-    t = time.perf_counter()
+    cpu["truth_s"] = process_cpu_s() - c
+    t, c = time.perf_counter(), process_cpu_s()
     rect = rectify(folder, progress=progress)
     timings["rectify_s"] = time.perf_counter() - t
-    t = time.perf_counter()
+    cpu["rectify_s"] = process_cpu_s() - c
+    t, c = time.perf_counter(), process_cpu_s()
     model, info = fit_pca_rf(folder, n_components)
     timings["fit_s"] = time.perf_counter() - t
-    t = time.perf_counter()
+    cpu["fit_s"] = process_cpu_s() - c
+    t, c = time.perf_counter(), process_cpu_s()
     reg = [s for s in rect.states if s.ok]
     extra = {
         "steps": summary.steps_total, "frames": summary.frames,
@@ -94,7 +120,9 @@ def demo(out: Path, progress: bool = True, n_components: int = 4, job_path: Path
     }
     result = report(folder, model, info, extra)
     timings["report_s"] = time.perf_counter() - t
+    cpu["report_s"] = process_cpu_s() - c
     result["timings_s"] = {k: round(v, 3) for k, v in timings.items()}
+    result["cpu_s"] = {k: round(v, 3) for k, v in cpu.items()}
     result["calibration"] = {"oracle": True} if oracle else {"path": str(Path(calib).resolve()), "reused": reused}
     man = folder.manifest()
     result["rig"] = man.rig.backend

@@ -78,6 +78,10 @@ def cmd_demo(args) -> int:
           f"{res.get('mae_lab_measured_vs_truth_texel_dirs', float('nan')):.3f} (each texel's own)")
     print(f"  time (here)     plan {t['plan_s']:.1f} s, scan {t['scan_s']:.1f} s, rectify {t['rectify_s']:.1f} s, fit {t['fit_s']:.2f} s, "
           f"report {t['report_s']:.1f} s")
+    cpu = res.get("cpu_s") or {}
+    if cpu:
+        stages = ", ".join(f"{k[:-2]} {v:.1f} s" for k, v in cpu.items())
+        print(f"  CPU (here)      {stages}; {sum(cpu.values()):.1f} s in all (this process and its children)")
     for f in res["figures"]:
         print(f"  figure          {f}")
     return EXIT_OK

@@ -180,6 +180,25 @@ def test_scan_through_drivers_and_emulators(tmp_path, small_scene, small_schedul
 
 
 @pytest.mark.slow
+def test_process_cpu_counts_a_live_child():
+    """A stage's CPU counts the child processes still running (the demo's GL worker and device
+    emulators run from their stage to the end of the demo), not only the waited-for ones."""
+    import subprocess
+    import sys
+
+    burn = ("import sys, time\nt = time.process_time()\nwhile time.process_time() - t < 0.3:\n    pass\n"
+            "sys.stdout.write('x')\nsys.stdout.flush()\ntime.sleep(60)\n")
+    c0 = demo.process_cpu_s()
+    child = subprocess.Popen([sys.executable, "-c", burn], stdout=subprocess.PIPE)
+    try:
+        assert child.stdout.read(1) == b"x"          # its 0.3 s of CPU spent, still running
+        assert demo.process_cpu_s() - c0 >= 0.3
+    finally:
+        child.kill()
+        child.wait()
+        child.stdout.close()
+
+
 def test_demo_end_to_end(tmp_path, capsys, demo_calibration):
     out = tmp_path / "demo"
     _, root, folder, _ = demo_calibration
@@ -198,6 +217,9 @@ def test_demo_end_to_end(tmp_path, capsys, demo_calibration):
     assert res["white_is"].startswith("perfect diffuse white")
     assert res["steps"] == 81 and res["frames"] == 243
     assert res["rig"] == "devices"
+    # every stage's CPU time (this process and its children) beside its wall time
+    assert set(res["cpu_s"]) == set(res["timings_s"]) and all(v > 0 for v in res["cpu_s"].values())
+    assert res["cpu_s"]["scan_s"] > res["cpu_s"]["fit_s"]
     # the 85 mm short side of the frame cuts the corner tags when the turntable turns the board by
     # 45 degrees at the pole (the 7.5-degree light at azimuth 45): 6 of the 8 remain
     assert res["registration_tags_min"] >= 6
