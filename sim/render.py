@@ -265,7 +265,12 @@ def view_geometry(scene: Scene, maps: AlbedoMaps, pose: CameraPose, supersample:
         with np.errstate(divide="ignore", invalid="ignore"):
             tpar = -pose.C[2] / dz
         hit = (dz < -1e-9) & (tpar > 0)
-        p3 = pose.C + tpar[..., None] * rays_w
+        # component by component: the same products and sums as ``pose.C + tpar[..., None] *
+        # rays_w``, without numpy's inner loop over the three components of every point
+        p3 = np.empty_like(rays_w)
+        for k in range(2):
+            np.multiply(tpar, rays_w[..., k], out=p3[..., k])
+            p3[..., k] += pose.C[k]
         p3[..., 2] = 0.0
     ball = scene.target if scene.target is not None and scene.target.kind == "mirror-ball" else None
     on_ball = None
@@ -298,11 +303,16 @@ def view_geometry(scene: Scene, maps: AlbedoMaps, pose: CameraPose, supersample:
             p3[..., 2] = np.where(hit, maps.height.height_at(maps.on_sample(pts)), np.nan)
         normals = maps.height.normal_at(maps.on_sample(pts))
         normals[~hit] = (0.0, 0.0, 1.0)
-    vv = pose.C - np.where(hit[..., None], p3, 0.0)
-    vv /= np.sqrt(np.einsum("...k,...k->...", vv, vv))[..., None]
+    # (the points missed are NaN and get +z below: no np.where copy of the points for them)
+    vv = np.empty_like(p3)
+    for k in range(3):              # (component by component, as the points above)
+        np.subtract(pose.C[k], p3[..., k], out=vv[..., k])
+    norm = np.sqrt(np.einsum("...k,...k->...", vv, vv))
+    for k in range(3):
+        vv[..., k] /= norm
     vv[~hit] = (0.0, 0.0, 1.0)
-    geom = ViewGeometry(pose, pts, albedo.astype(np.float32), mask.astype(np.float32), vv.astype(np.float32),
-                        hit, supersample)
+    geom = ViewGeometry(pose, pts, albedo.astype(np.float32, copy=False), mask.astype(np.float32, copy=False),
+                        vv.astype(np.float32), hit, supersample)
     geom.points3 = p3
     geom.normals = normals
     geom.spec = maps.lookup_scalar("spec", pts)
@@ -368,14 +378,16 @@ def brdf_cos(scene: Scene, albedo: np.ndarray, spec_mask: np.ndarray, l: np.ndar
     else:
         cos_i = np.clip(np.einsum("...k,...k->...", normals, l), 0.0, None)
         cos_v = np.einsum("...k,...k->...", normals, v)
-    out = albedo * cos_i[..., None]
+    out = _times_rows(albedo, cos_i)
     if scene.has("specular") and mat.has_specular():
         ks = mat.specular if spec is None else spec
         r = mat.roughness if rough is None else rough
         if not isinstance(r, float | int):
             r = np.asarray(r)
-        hv = l + v
-        hv = hv / np.maximum(np.sqrt(np.einsum("...k,...k->...", hv, hv)), 1e-12)[..., None]
+        hv = _add_rows(l, v)
+        norm = np.maximum(np.sqrt(np.einsum("...k,...k->...", hv, hv)), 1e-12)
+        for k in range(3):
+            hv[..., k] /= norm
         cos_h = np.clip(hv[..., 2] if normals is None else np.einsum("...k,...k->...", normals, hv), 0.0, 1.0)
         n_u = blinn_phong_exponent(r if isinstance(r, float | int) else np.maximum(r, 0.01))
         if mat.anisotropy > 0:
@@ -385,7 +397,34 @@ def brdf_cos(scene: Scene, albedo: np.ndarray, spec_mask: np.ndarray, l: np.ndar
         else:
             lobe = (n_u + 2.0) / 2.0 * cos_h ** n_u
         front = (cos_v > 0).astype(np.float32)
-        out = out + (spec_mask * ks * lobe * cos_i * front)[..., None]
+        spec_part = spec_mask * ks * lobe * cos_i * front
+        out = _add_rows(out, spec_part[..., None])
+    return out
+
+
+def _components(a: np.ndarray, k: int) -> np.ndarray:
+    """Component ``k`` of ``a`` (..., 3), or of ``a`` (..., 1) broadcast along its last axis."""
+    return a[..., k if a.shape[-1] == 3 else 0]
+
+
+def _times_rows(a, s) -> np.ndarray:
+    """``a * s[..., None]`` for ``a`` (..., 3) and ``s`` (...), component by component: the same
+    products, without numpy's inner loop over the three components of every point."""
+    a, s = np.asarray(a), np.asarray(s)
+    out = np.empty(np.broadcast_shapes(a.shape, s.shape + (1,)), np.result_type(a, s))
+    for k in range(3):
+        np.multiply(a[..., k], s, out=out[..., k])
+    return out
+
+
+def _add_rows(a, b) -> np.ndarray:
+    """``a + b`` for ``a`` and ``b`` of last axis 3 (or 1, broadcast), component by component
+    (the same sums as numpy's broadcasting, a new array)."""
+    a, b = np.asarray(a), np.asarray(b)
+    shape = np.broadcast_shapes(a.shape[:-1], b.shape[:-1]) + (3,)
+    out = np.empty(shape, np.result_type(a, b))
+    for k in range(3):
+        np.add(_components(a, k), _components(b, k), out=out[..., k])
     return out
 
 
@@ -504,7 +543,8 @@ class SceneRenderer:
                 from btfrig.sim.effects import vignetting_map
 
                 self._vignette = vignetting_map(self.scene, s)
-            rad *= self._vignette[..., None]
+            for c in range(3):             # (channel by channel: the same products)
+                rad[..., c] *= self._vignette
             if s > 1:
                 rad = cv2.resize(rad, (w, h), interpolation=cv2.INTER_AREA)
         return rad

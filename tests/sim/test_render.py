@@ -95,3 +95,62 @@ def test_masking_hides_what_is_behind_the_block(tmp_path):
     g0 = SceneRenderer(scene.with_effects([]), supersample=1).geometry(camera_pose(Direction(60, 180), 300.0))
     q = g0.points3[g0.hit]
     assert ((q[:, 0] > 5.3) & (q[:, 0] < 6.0) & (np.abs(q[:, 1]) < 4)).any()
+
+
+def test_component_wise_shading_is_numpys_broadcasting_bit_for_bit():
+    """The renderer's sums and products over the three components of every point, done component
+    by component, are numpy's broadcast expressions exactly (float32 and float64, a light of shape
+    (3,) or per point, a last axis of 1 broadcast): no frame changes by a bit."""
+    from btfrig.sim.render import _add_rows, _times_rows
+
+    rng = np.random.default_rng(5)
+    v32 = rng.normal(size=(7, 9, 3)).astype(np.float32)
+    s32 = rng.random((7, 9)).astype(np.float32)
+    l32 = np.broadcast_to(np.array([0.3, -0.2, 0.9], np.float32), v32.shape)
+    for a, s in ((v32, s32), (v32.astype(np.float64), s32), (v32, s32.astype(np.float64))):
+        got = _times_rows(a, s)
+        assert got.dtype == (a * s[..., None]).dtype and np.array_equal(got, a * s[..., None])
+    for a, b in ((l32, v32), (np.array([0.3, -0.2, 0.9]), v32), (v32, s32[..., None]),
+                 (v32.astype(np.float64), l32)):
+        want = a + b
+        got = _add_rows(a, b)
+        assert got.shape == want.shape and got.dtype == want.dtype and np.array_equal(got, want)
+
+
+def test_view_geometry_and_shading_are_the_plain_formulas():
+    """A view's surface points, view vectors and one light's radiance against the plain numpy
+    expressions of the renderer's model (rays through the board plane z = 0, unit vectors to the
+    camera, cos(theta_i) (albedo + Blinn-Phong lobe)): bit for bit."""
+    from btfrig.sim.brdf import blinn_phong_exponent
+    from btfrig.sim.render import pixel_rays
+
+    flat = Scene.model_validate(FLAT)
+    r = SceneRenderer(flat)
+    pose = camera_pose(Direction(35.0, 120.0), 300.0)
+    g = r.geometry(pose)
+    rays = pixel_rays(flat, g.supersample) @ pose.R
+    t = -pose.C[2] / rays[..., 2]
+    hit = (rays[..., 2] < -1e-9) & (t > 0)
+    p3 = pose.C + t[..., None] * rays
+    p3[..., 2] = 0.0
+    p3[~hit] = np.nan
+    assert np.array_equal(g.hit, hit) and np.array_equal(g.points3, p3, equal_nan=True)
+    vv = pose.C - np.where(hit[..., None], p3, 0.0)
+    vv /= np.sqrt(np.einsum("...k,...k->...", vv, vv))[..., None]
+    vv[~hit] = (0.0, 0.0, 1.0)
+    assert np.array_equal(g.view_vec, vv.astype(np.float32))
+    light = Direction(40.0, 10.0)
+    lv = np.broadcast_to(light.unit().astype(np.float32), g.view_vec.shape)
+    mat = flat.sample.material
+    cos_i = np.clip(lv[..., 2], 0.0, None)
+    hv = lv + g.view_vec
+    hv = hv / np.maximum(np.sqrt(np.einsum("...k,...k->...", hv, hv)), 1e-12)[..., None]
+    n_u = blinn_phong_exponent(mat.roughness)
+    lobe = (n_u + 2.0) / 2.0 * np.clip(hv[..., 2], 0.0, 1.0) ** n_u
+    L = g.albedo * cos_i[..., None] + (g.specular_mask * mat.specular * lobe * cos_i
+                                       * (g.view_vec[..., 2] > 0).astype(np.float32))[..., None]
+    L *= np.float32(flat.lights.intensity)
+    L[~g.hit] = 0.0
+    want = cv2.resize(np.ascontiguousarray(L, np.float32), (L.shape[1] // 2, L.shape[0] // 2),
+                      interpolation=cv2.INTER_AREA)
+    assert np.array_equal(r.radiance(g, [(light, 1.0)]), want)
