@@ -29,7 +29,7 @@ import numpy as np
 from btfrig.rig.base import RawFrame
 from btfrig.rig.camera import decode_raw
 from btfrig.rig.dng import dng_bytes
-from btfrig.sim.render import SceneRenderer, camera_pose_from_axes
+from btfrig.sim.render import CameraPose, SceneRenderer
 from btfrig.sim.rig import blur_if_unsettled, capture_seed, record_true_pose
 from btfrig.sim.scene import Scene
 from btfrig.sim.sensor import expose
@@ -41,6 +41,50 @@ from btfrig.core.io import write_bytes_atomic
 GEOMETRY_CACHE = 3
 
 
+def scene_camera_values(scene: Scene, kinematics) -> dict[str, float]:
+    """The chain's camera moved along its optical axis to the scene's ``camera.distance_mm`` from
+    the sample (at the joints' home readings), as corrections of the camera leaf's offsets
+    (``camera:<name>.x_mm/y_mm/z_mm``, in its mounting frame): the scene's lens and sensor were
+    chosen for that distance, and the joints' angles are unchanged by it (a rail's degrees per mm
+    are the rail's). Empty when the chain already puts the camera there."""
+    chain = kinematics.nominal
+    cam = chain.cameras[0]
+    if cam.leaf != cam.name:          # a virtual camera (a mirror's image of a real one) moves with it
+        return {}
+    Q = kinematics._row(kinematics.home_joints())
+    C, A = chain.camera_world(Q, np.array([0]))
+    _, t = chain.sample_pose(Q)
+    s = float(np.linalg.norm(t[0] - C[0])) - float(scene.camera.distance_mm)
+    if abs(s) < 1e-9:
+        return {}
+    step = s * np.asarray(cam.R, float)[:, 2]          # along the lens, in the leaf's mounting frame
+    return {f"camera:{cam.name}.{a}_mm": float(v) for a, v in zip("xyz", step) if abs(v) > 1e-12}
+
+
+def truth_kinematics(scene: Scene, kinematics):
+    """The rig as built for the simulated camera: ``kinematics``' chain with the scene's geometry
+    errors (``rig_errors``) and its camera at the scene's distance (:func:`scene_camera_values`)."""
+    from btfrig.rig.chain_geometry import ChainGeometry
+
+    scene.rig_errors.geometry(kinematics.cfg)          # an error's name the chain lacks: InputError
+    values = dict(scene.rig_errors.chain_values(kinematics.cfg))
+    for k, v in scene_camera_values(scene, kinematics).items():
+        values[k] = values.get(k, 0.0) + v
+    if not any(values.values()):
+        return kinematics
+    return type(kinematics)(kinematics.cfg, ChainGeometry(values))
+
+
+def pose_from_key(key: tuple) -> CameraPose:
+    """The camera pose of a geometry key (centre, image x axis, optical axis in the sample frame)."""
+    C = np.array(key[0:3], float)
+    x, z = np.array(key[3:6], float), np.array(key[6:9], float)
+    z = z / np.linalg.norm(z)
+    x = x - np.dot(x, z) * z
+    x = x / np.linalg.norm(x)
+    return CameraPose(R=np.stack([x, np.cross(z, x), z]), C=C)
+
+
 class SimCamera:
     """``capture(exposure_s, path) -> RawFrame`` for an :class:`sim.emulators.EmulatedRig`."""
 
@@ -50,9 +94,9 @@ class SimCamera:
         # the camera's own time per frame (emulated seconds): sensor readout, transfer to the host
         self.readout_s, self.transfer_s, self.time_scale = float(readout_s), float(transfer_s), float(time_scale)
         self.emulated = emulated
-        # the rig as built: the config's kinematics with the scene's fixed geometry errors
-        geometry = scene.rig_errors.geometry(kinematics.cfg)
-        self.kin = type(kinematics)(kinematics.cfg, geometry) if geometry is not None else kinematics
+        # the rig as built: the config's kinematics with the scene's fixed geometry errors, its
+        # camera at the scene's distance (scene_camera_values)
+        self.kin = truth_kinematics(scene, kinematics)
         self.supersample = supersample
         self.renderer = SceneRenderer(scene, supersample)
         self.maps = self.renderer.maps
@@ -100,9 +144,15 @@ class SimCamera:
 
         _, joints = self.true_joints()
         self._joints = joints
-        Rt = self.kin.sample_rotation(joints).T
-        cdir = Rt @ self.kin.camera_rig(joints)
-        xax = Rt @ self.kin.camera_axes(joints)[1][:, 0]      # the camera's image x axis (its chain leaf)
+        Rs, ts = self.kin.chain.sample_pose(self.kin._row(joints))
+        Rt = Rs[0].T
+        C, A = self.kin.camera_axes(joints)
+        # the camera's whole pose in the sample frame: its centre and its optical axes (the chain
+        # leaf's x, y, z), so a link's length or a joint's offset moves the image as it moves the
+        # camera, not only through the direction it views from
+        centre = Rt @ (C - ts[0])
+        axes = Rt @ A
+        cdir = centre / np.linalg.norm(centre)
         lights = []
         for (arc, idx), level in sorted(self.emulated.lit().items()):
             if level > 0:
@@ -115,7 +165,7 @@ class SimCamera:
             from btfrig.sim.effects import slip_offset
 
             slip = slip_offset(self.scene, self.rig_time())
-        geom_key = tuple(np.round(np.r_[cdir, xax], 9)) + slip
+        geom_key = tuple(np.round(np.r_[centre, axes[:, 0], axes[:, 2]], 9)) + slip
         return Direction.from_unit(cdir), lights, geom_key
 
     def rig_time(self) -> float:
@@ -216,8 +266,8 @@ class SimCamera:
         view, lights, geom_key, since, exposure_s = p.view, p.lights, p.geom_key, p.since, p.exposure_s
         if geom_key != self._geom_key:
             if geom_key not in self._geoms:
-                pose = camera_pose_from_axes(np.array(geom_key[:3]), np.array(geom_key[3:6]), self.scene.camera.distance_mm)
-                self.maps.slip_mm = tuple(geom_key[6:8])       # sample_slip: where the sample is now
+                pose = pose_from_key(geom_key)
+                self.maps.slip_mm = tuple(geom_key[9:11])      # sample_slip: where the sample is now
                 self._geoms[geom_key] = (self.renderer.geometry(pose), pose)
                 while len(self._geoms) > GEOMETRY_CACHE:
                     self._geoms.popitem(last=False)

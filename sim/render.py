@@ -486,21 +486,6 @@ def shade(scene: Scene, geom: ViewGeometry, light: Direction, level: float = 1.0
     return L.astype(np.float32)
 
 
-def camera_pose_from_axes(center_dir: np.ndarray, x_axis: np.ndarray, distance_mm: float) -> CameraPose:
-    """Camera at ``distance_mm`` along unit ``center_dir`` (sample frame), aimed at the sample
-    centre, its image x axis as close to ``x_axis`` as the viewing direction allows."""
-    c = np.asarray(center_dir, float)
-    c = c / np.linalg.norm(c)
-    z_c = -c
-    x = np.asarray(x_axis, float) - np.dot(x_axis, z_c) * z_c
-    n = np.linalg.norm(x)
-    if n < 1e-9:
-        raise ValueError("camera x axis is parallel to the viewing direction")
-    x_c = x / n
-    y_c = np.cross(z_c, x_c)
-    return CameraPose(R=np.stack([x_c, y_c, z_c]), C=distance_mm * c)
-
-
 class SceneRenderer:
     """A scene's renderer: camera pose -> :class:`ViewGeometry` -> radiance for the lit LEDs ->
     camera-side image stages. Takes the analytic path (numpy only) unless the scene asks for

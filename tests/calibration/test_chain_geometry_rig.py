@@ -1,6 +1,6 @@
 """The chain geometry calibration end to end on the simulated device rig: a Bonn03-like rig
 (configs/bonn03-rig.toml) whose simulated truth has deliberate errors (its tilt and yaw zeros off,
-the tilt axis and the spin axis tipped) photographs the ChArUco board through the drivers and the
+the tilt axis and the spin axis tipped, the spin stage 1 mm taller) photographs the ChArUco board through the drivers and the
 device emulators (`btfrig calibrate camera`); `btfrig calibrate geometry` solves the chain from
 those images' board poses, recovers each error within three standard deviations, and the
 calibrated chain aims within 0.05 deg of where the rig as built looks."""
@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 from conftest import ROOT
 
-ERRORS = {"tilt.zero": 0.5, "yaw.zero": -0.5, "tilt.tip_z_deg": 0.6, "spin.tip_x_deg": 0.4, "camera.zero": 8.0}
+ERRORS = {"tilt.zero": 0.5, "yaw.zero": -0.5, "tilt.tip_z_deg": 0.6, "spin.tip_x_deg": 0.4, "camera.zero": 8.0,
+          "spin.z_mm": 1.0}          # the last a link's length: the spin stage's top 1 mm higher
 
 
 def _job(tmp_path):
@@ -38,6 +39,8 @@ def test_a_bonn03_chain_is_calibrated_from_the_board_images_it_took(tmp_path, ca
     from btfrig.job import load_job
     from btfrig.rig.chain import Chain
     from btfrig.rig.chain_geometry import perturbed_chain
+    from btfrig.rig.kinematics import Kinematics
+    from btfrig.sim.camera import truth_kinematics
 
     job_path = _job(tmp_path)
     out = tmp_path / "cal"
@@ -52,15 +55,18 @@ def test_a_bonn03_chain_is_calibrated_from_the_board_images_it_took(tmp_path, ca
         assert abs(err) <= 3.0 * doc["stdev"][name], (name, doc["values"][name], doc["stdev"][name])
     job = load_job(job_path)
     nominal = Chain(job.rig.chain)
-    truth = perturbed_chain(nominal, ERRORS)
+    # the rig as the simulated camera built it: the errors, and its camera at the scene's 300 mm
+    # (the chain's rail puts it at 1000 mm), where a link's error turns the view by what it does
+    truth = truth_kinematics(job.scene, Kinematics(job.rig)).chain
+    Q0 = np.array([[p["joints"][n] for n in nominal.names] for p in
+                   json.loads((out / "camera-plan.json").read_text())["poses"]])
+    assert aim_error_deg(truth, perturbed_chain(nominal, ERRORS), Q0).max() > 0.01   # the link seen from 300 mm
     g = calibrating.load_geometry(out)
     calibrated = Chain(g.apply(job.rig.chain))
     # the calibrated chain is written out in the rig file's form, and reads back as that chain
     from btfrig.rig.chain import ChainSpec
 
     written = Chain(ChainSpec.model_validate(doc["calibrated_chain"]))
-    Q0 = np.array([[p["joints"][n] for n in nominal.names] for p in
-                   json.loads((out / "camera-plan.json").read_text())["poses"]])
     assert aim_error_deg(calibrated, written, Q0).max() < 1e-9
     # the captured poses and fresh joint rows across the joints' ranges the captures spanned
     plan = json.loads((out / "camera-plan.json").read_text())
