@@ -102,28 +102,22 @@ def capture_radiometry(job, out: Path, progress: bool = True) -> dict:
     return res
 
 
-def solve_radiometry(job, captures: dict, camera, out: Path, kinematics=None, light_dirs=None) -> dict:
-    """Black levels, linearity, the flat field and every LED's intensity and falloff from
-    :func:`capture_radiometry`'s frames; writes ``flatfield.npz``, ``radiometry.json`` and
-    ``lights.json`` into ``out``. Returns the parts' summaries. ``light_dirs`` (a
-    :class:`~btfrig.calibration.lightdirs.LightDirections`): the LEDs' calibrated directions in
-    place of the kinematics' (the incidence cosine of the fit; ``lights.json`` keeps them)."""
+def _white_views(job, captures: dict, camera) -> dict:
+    """What :func:`solve_radiometry` measures of the frames that does not depend on the LEDs'
+    directions: the black levels, the linearity, the flat field and, per white-reference image,
+    the board's pose and the image rectified to the sample's texels (or why not). Kept in
+    ``captures`` for the camera it was made with, so solving again with the calibrated light
+    directions detects and rectifies nothing twice."""
     from btfrig.calibration.pose import PoseError
-    from btfrig.calibration.radiometry import (
-        RadiometryError,
-        black_levels,
-        fit_led_falloff,
-        flat_field,
-        linearity,
-    )
+    from btfrig.calibration.radiometry import black_levels, flat_field, linearity
     from btfrig.formats.btfzarr import texel_grid
     from btfrig.rectify.fiducials import detect_board
     from btfrig.rectify.pose import fit_pose
     from btfrig.rectify.warp import rectify_image
-    from btfrig.rig.kinematics import Kinematics
 
-    out = Path(out)
-    kin = kinematics or Kinematics(job.rig)
+    kept = captures.get("_white_views")
+    if kept is not None and kept["camera"] == camera:
+        return kept
     dark = captures["dark"]
     blacks = black_levels(dark.mosaic, dark.colors, dark.black_level)
     lin = linearity([p["exposure_s"] for p in captures["panel"]], [p["level"] for p in captures["panel"]])
@@ -135,7 +129,7 @@ def solve_radiometry(job, captures: dict, camera, out: Path, kinematics=None, li
     sample = tuple(job.scene.sample.size_mm) if job.scene is not None else tuple(job.sample_size_mm)
     grid, _ = texel_grid(sample, FALLOFF_TEXELS, 1)
     pts = np.concatenate([grid.reshape(-1, 2), np.zeros((grid.shape[0] * grid.shape[1], 1))], axis=1)
-    leds, notes = [], []
+    views = []                  # per white image: (rectified, valid) or the note why not
     for w in captures["white"]:
         led = w["led"]
         img = w["image"] / ff.map[..., None]
@@ -143,9 +137,38 @@ def solve_radiometry(job, captures: dict, camera, out: Path, kinematics=None, li
         try:
             pose = fit_pose(camera, {(0, 0): det}, pts[:, :2])
         except PoseError as exc:
-            notes.append(f"LED {led.arc}/{led.index}: no pose of the fiducial board in its white-reference image ({exc})")
+            views.append(f"LED {led.arc}/{led.index}: no pose of the fiducial board in its white-reference image ({exc})")
             continue
-        rect, ok = rectify_image(img, w["valid"], pose.fit.rt, camera, sample, FALLOFF_TEXELS)
+        views.append(rectify_image(img, w["valid"], pose.fit.rt, camera, sample, FALLOFF_TEXELS))
+    kept = {"camera": camera, "blacks": blacks, "linearity": lin, "flat_field": ff, "points": pts, "views": views}
+    captures["_white_views"] = kept
+    return kept
+
+
+def solve_radiometry(job, captures: dict, camera, out: Path, kinematics=None, light_dirs=None) -> dict:
+    """Black levels, linearity, the flat field and every LED's intensity and falloff from
+    :func:`capture_radiometry`'s frames; writes ``flatfield.npz``, ``radiometry.json`` and
+    ``lights.json`` into ``out``. Returns the parts' summaries. ``light_dirs`` (a
+    :class:`~btfrig.calibration.lightdirs.LightDirections`): the LEDs' calibrated directions in
+    place of the kinematics' (the incidence cosine of the fit; ``lights.json`` keeps them). The
+    board's pose in each white-reference image and its rectification are made once per camera
+    and kept in ``captures`` (:func:`_white_views`): solving again with the calibrated directions
+    fits the falloff only."""
+    from btfrig.calibration.radiometry import RadiometryError, fit_led_falloff
+    from btfrig.rig.kinematics import Kinematics
+
+    out = Path(out)
+    kin = kinematics or Kinematics(job.rig)
+    dark = captures["dark"]
+    measured = _white_views(job, captures, camera)
+    blacks, lin, ff, pts = measured["blacks"], measured["linearity"], measured["flat_field"], measured["points"]
+    leds, notes = [], []
+    for w, view in zip(captures["white"], measured["views"]):
+        led = w["led"]
+        if isinstance(view, str):
+            notes.append(view)
+            continue
+        rect, ok = view
         light = kin.forward(w["joints"], led)[1].unit() if light_dirs is None else \
             light_dirs.direction(kin, w["joints"], led)
         try:

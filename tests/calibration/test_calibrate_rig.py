@@ -113,6 +113,40 @@ def test_flat_field_and_lights_from_the_rig_match_the_scene(calibrated):
 
 
 @pytest.mark.slow
+def test_radiometry_solved_again_detects_no_white_image_twice(calibrated, tmp_path, monkeypatch):
+    """The radiometry is solved twice in a calibration (with the kinematics' LED directions, then
+    with the calibrated ones); the board's tags in each white-reference image are detected once,
+    and the two solves from the captured frames give the calibration's own files."""
+    import btfrig.rectify.fiducials as fiducials
+    from btfrig.calibrating.lights import load_light_directions
+    from btfrig.calibrating.radiometry import capture_radiometry, solve_radiometry
+    from btfrig.rig.kinematics import Kinematics
+
+    import shutil
+
+    job, _, made, _ = calibrated
+    folder = tmp_path / "calib"
+    shutil.copytree(made, folder, symlinks=True)
+    captures = capture_radiometry(job, folder, progress=False)      # the journaled frames, read back
+    out = tmp_path / "solved"
+    out.mkdir()
+    calls = []
+    real = fiducials.detect_board
+    monkeypatch.setattr(fiducials, "detect_board", lambda *a, **k: calls.append(1) or real(*a, **k))
+    kin = Kinematics(job.rig, calibrating.load_geometry(folder))
+    camera = calibrating.load_camera(folder)
+    solve_radiometry(job, captures, camera, out, kinematics=kin)
+    assert len(calls) == len(captures["white"]) > 0
+    solve_radiometry(job, captures, calibrating.load_camera(folder), out, kinematics=kin,
+                     light_dirs=load_light_directions(folder))
+    assert len(calls) == len(captures["white"])
+    assert json.loads((out / "radiometry.json").read_text()) == json.loads((made / "radiometry.json").read_text())
+    solved = json.loads((out / "lights.json").read_text())
+    assert solved["leds"] and solved == {k: v for k, v in json.loads((made / "lights.json").read_text()).items()
+                                         if k != "directions"}
+
+
+@pytest.mark.slow
 def test_geometry_from_the_rig_finds_the_scene_errors(calibrated):
     """The rig geometry of the same calibration (the board images' poses, no images of its own)
     against the demo scene's deliberate errors: each parameter near its true value, and the view
