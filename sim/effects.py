@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import os
 
 import cv2
 import numpy as np
@@ -49,11 +50,31 @@ from btfrig.sim.scene import Scene, VibrationSpec
 
 def undistort_normalized(U: np.ndarray, V: np.ndarray, K: np.ndarray, dist: np.ndarray
                          ) -> tuple[np.ndarray, np.ndarray]:
-    """Normalised ideal coordinates (x, y) of distorted pixel coordinates (U, V)."""
+    """Normalised ideal coordinates (x, y) of distorted pixel coordinates (U, V).
+
+    OpenCV iterates each point on its own (the same result in any batch), so a large grid (the
+    sub-pixels of a camera: about 2 s of CPU for the demo's 1.25 million) is split over the
+    machine's cores, in threads (OpenCV releases the GIL)."""
     pts = np.stack([U.ravel(), V.ravel()], axis=-1).reshape(-1, 1, 2).astype(np.float64)
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-14)
-    und = cv2.undistortPoints(pts, K, dist, R=None, P=None, criteria=crit).reshape(-1, 2)
+
+    def undistort(part):
+        return cv2.undistortPoints(part, K, dist, R=None, P=None, criteria=crit)
+
+    n = min(len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1), 4)
+    if n > 1 and len(pts) >= UNDISTORT_SPLIT_POINTS:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(n, thread_name_prefix="undistort") as pool:
+            und = np.concatenate(list(pool.map(undistort, np.array_split(pts, n))))
+    else:
+        und = undistort(pts)
+    und = und.reshape(-1, 2)
     return und[:, 0].reshape(U.shape), und[:, 1].reshape(U.shape)
+
+
+#: Points from which :func:`undistort_normalized` splits its work over the cores.
+UNDISTORT_SPLIT_POINTS = 100_000
 
 
 def depth_along_rays(raster, scene: Scene, pose, rays_c: np.ndarray, supersample: int) -> np.ndarray:

@@ -248,3 +248,20 @@ def test_a_slipped_sample_moves_over_the_board_which_stays():
     # the texture at x is what was at x - 0.3 mm (3 samples of 0.1 mm)
     assert np.allclose(after[0, 3:], before[0, :-3], atol=1e-5)
     assert not np.allclose(after, before, atol=1e-3) and mask.min() == 1.0
+
+
+def test_undistortion_split_over_the_cores_is_the_single_call():
+    """A large grid is undistorted in parts on the machine's cores: every point as OpenCV gives
+    it in one call (each point is iterated on its own)."""
+    import cv2
+
+    K = np.array([[400.0, 0.0, 201.3], [0.0, 400.0, 148.7], [0.0, 0.0, 1.0]])
+    dist = np.array([-0.36, 0.42, 4.0e-4, -2.5e-4, -0.9])
+    U, V = np.meshgrid(np.arange(400) + 0.25, np.arange(300) - 0.25)
+    assert U.size >= fx.UNDISTORT_SPLIT_POINTS
+    x, y = fx.undistort_normalized(U, V, K, dist)
+    pts = np.stack([U.ravel(), V.ravel()], axis=-1).reshape(-1, 1, 2)
+    one = cv2.undistortPoints(pts, K, dist, R=None, P=None,
+                              criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-14)).reshape(-1, 2)
+    assert np.array_equal(x.ravel(), one[:, 0]) and np.array_equal(y.ravel(), one[:, 1])
+    assert x.shape == U.shape and np.all(np.isfinite(x))
