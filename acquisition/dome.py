@@ -56,6 +56,8 @@ class DomePlan(Plan):
     groups: list[list[int]] = field(default_factory=list)
     bracket_s: list[float] = field(default_factory=list)
     group_times: dict[int, float] = field(default_factory=dict)
+    # raw images the shots take: one per physical camera per shot (a kaleidoscope's views share one)
+    raw_images: int = 0
 
     @property
     def shots(self) -> int:
@@ -76,7 +78,8 @@ class DomePlan(Plan):
 
     def summary(self) -> dict:
         return {**super().summary(),
-                "dome": {"shots": self.shots, "group_flashes": max((len(g) for g in self.groups), default=0),
+                "dome": {"shots": self.shots, "raw_images": self.raw_images,
+                         "group_flashes": max((len(g) for g in self.groups), default=0),
                          "groups": self.groups, "bracket_s": self.bracket_s,
                          "estimated_s_by_group_size": {str(k): round(v, 1) for k, v in self.group_times.items()}}}
 
@@ -136,7 +139,9 @@ def plan_dome(kin, steps: list[Step], bracket_s: list[float], timing: CaptureTim
     for s, pose in solved:
         by_flash.setdefault(pose.flash, []).append((s, pose))
     flashes = sorted(by_flash)                       # ring by ring, by azimuth: controller order
-    cams = {f: len({p.camera for _, p in by_flash[f]}) for f in flashes}
+    # the images a shot takes: one per physical camera (a kaleidoscope's views share one image)
+    phys = getattr(kin, "physical", None)
+    cams = {f: len({p.camera if phys is None else phys[p.camera] for _, p in by_flash[f]}) for f in flashes}
     bracket = list(bracket_s)
 
     def cost(g: int) -> dict:
@@ -157,7 +162,7 @@ def plan_dome(kin, steps: list[Step], bracket_s: list[float], timing: CaptureTim
     lower = own + len(set(bracket)) * dome.exposure_change_s if n_shots else 0.0
     plan = DomePlan(order=order, groups=groups, bracket_s=bracket, unreachable=bad, estimated_s=sum(tot.values()),
                     breakdown=tot, naive_estimated_s=sum(naive.values()), naive_breakdown=naive,
-                    lower_bound_s=lower, group_times=times)
+                    lower_bound_s=lower, group_times=times, raw_images=sum(cams.values()) * len(bracket))
     plan.planning_s = time.perf_counter() - t0
     return plan
 
@@ -175,6 +180,15 @@ class DomeGroups:
     bracket_s: list[float]
     noise: NoiseModel | None = None
     overlap: bool = False
+    # camera index -> the physical camera that takes its image (a kaleidoscope's views: the leaf's
+    # real camera); None: every camera its own
+    physical: list[int] | None = None
+    # camera index -> (regions of the physical camera's one image, the view's index in them): a
+    # kaleidoscope's view, cut out of the one image after the HDR merge
+    views: dict = field(default_factory=dict)
+
+    def _phys(self, camera: int) -> int:
+        return camera if self.physical is None else self.physical[camera]
 
     def expose(self, rig, step: PlanStep, pending: tuple, ctx: StepContext) -> dict:
         """The shots of one flash group (for each exposure, each flash once, every camera with a
@@ -190,10 +204,16 @@ class DomeGroups:
         for k, t in enumerate(self.bracket_s):
             rig.set_exposure(t)
             for f, group in flashes.items():
-                shot = {self.pose[s.index].camera: self.folder.raw_path(s.view_index, s.light_index, k) for s in group}
+                # one raw file per physical camera: a kaleidoscope's one image, named after the
+                # first of its pending views (a resumed group's is another name: a journaled
+                # image's file is never written again)
+                shot: dict[int, Path] = {}
+                for s in sorted(group, key=lambda s: s.index):
+                    shot.setdefault(self._phys(self.pose[s.index].camera),
+                                    self.folder.raw_path(s.view_index, s.light_index, k))
                 frames = rig.fire(f, shot)
                 for s in group:
-                    cam = self.pose[s.index].camera
+                    cam = self._phys(self.pose[s.index].camera)
                     paths[s.index].append(shot[cam])
                     records[s.index].append(frame_record(frames[cam]) if cam in frames else None)
         actual = {}
@@ -210,21 +230,50 @@ class DomeGroups:
         if camera_free is not None:
             camera_free.set()
         out = []
+        decoded: dict[tuple, list] = {}         # the frames of a shot's one image, decoded once for its views
         for s in front["steps"]:
             p = self.pose[s.index]
-            exposures = []
             recs = front.get("records", {}).get(s.index) or [None] * len(self.bracket_s)
-            for path, t, rec in zip(front["paths"][s.index], self.bracket_s, recs):
-                t = rec["exposure_s"] if rec else t          # the camera's own exposure where it reports one
-                fr = decode_raw(path, t)
-                exposures.append(Exposure(demosaic_linear(fr), saturated_mask(fr), t))
+            key = tuple(front["paths"][s.index])
+            if key not in decoded:
+                exposures = []
+                for path, t, rec in zip(front["paths"][s.index], self.bracket_s, recs):
+                    t = rec["exposure_s"] if rec else t          # the camera's own exposure where it reports one
+                    fr = decode_raw(path, t)
+                    exposures.append(Exposure(demosaic_linear(fr), saturated_mask(fr), t))
+                decoded[key] = exposures
             # what executor.expose_step hands over for one step; the journal's axes: the camera is the
             # only "joint" (it fixes the pose), the flash is the LED
             one = {"step": s, "axes": {"camera": float(p.camera)}, "actual": front["actual"][s.index],
-                   "files": front["paths"][s.index], "pending": [], "notes": [], "exposures": exposures,
+                   "files": front["paths"][s.index], "pending": [], "notes": [], "exposures": decoded[key],
                    "frame_records": recs, "t_start": front["t_start"], "t_exposed": front["t_exposed"]}
+            if p.camera in self.views:
+                kimage, k = self.views[p.camera]
+                one["extract"] = lambda rad, valid, kimage=kimage, k=k: _proper(kimage.proper_view(k, rad, valid))
             out.append(finish_step(self.folder, one, self.noise))
         return out
+
+
+def _proper(pv) -> tuple:
+    return pv.image, pv.valid
+
+
+def kaleidoscope_views(kin, folder: ScanFolder) -> dict:
+    """Camera index -> (regions of its kaleidoscope's one image, the view's index in them) for every
+    camera of a kaleidoscope leaf of the dome ``kin``, the regions for the scan's camera model (its
+    pinhole core and resolution: the image the HDR merge gives); {} without a kaleidoscope."""
+    if not getattr(kin, "kaleidoscopes", None):
+        return {}
+    man = folder.manifest()
+    if man.camera_model is None:
+        raise ScanFolderError(f"{folder.manifest_path}: the rig's views are a kaleidoscope's, cut out of one image by "
+                              "regions that need the camera model: the scan has none (calibrate the camera)")
+    from btfrig.calibration.camera import CameraModel
+    from btfrig.rig.kaleidoscope import leaf_regions
+
+    model = CameraModel.from_dict(man.camera_model.as_json())
+    regions = {name: leaf_regions(d, model.K, tuple(model.resolution)) for name, d in kin.kaleidoscopes.items()}
+    return {c: (regions[leaf], k) for c, (leaf, k) in enumerate(kin.camera_leaf) if leaf in regions}
 
 
 def dome_plan(rig, folder: ScanFolder, steps: list[Step], groups: list[list[int]], bracket_s: list[float],
@@ -249,7 +298,9 @@ def dome_plan(rig, folder: ScanFolder, steps: list[Step], groups: list[list[int]
     plan_steps = [PlanStep(tuple(s.index for s in b), n * len(b), list(g),
                            f"flash group {list(g)} ({describe(b[0])} and {len(b) - 1} more)" if len(b) > 1 else describe(b[0]))
                   for g, b in zip(groups, batches) if b]
-    return CapturePlan(plan_steps, DomeGroups(folder, {s.index: s for s in steps}, pose, list(bracket_s), noise))
+    views = kaleidoscope_views(rig.kin, folder)
+    return CapturePlan(plan_steps, DomeGroups(folder, {s.index: s for s in steps}, pose, list(bracket_s), noise,
+                                              physical=getattr(rig.kin, "physical", None), views=views))
 
 
 def run_dome(rig, folder: ScanFolder, steps: list[Step], groups: list[list[int]], bracket_s: list[float],

@@ -252,6 +252,9 @@ def finish_step(folder: ScanFolder, front: dict, noise: NoiseModel | None = None
         exposures = [Exposure(demosaic_linear(f), saturated_mask(f), frame_exposure(f, t)) for t, f in frames]
     bracket_s = [e.exposure_s for e in exposures]
     radiance, valid = merge_linear(exposures, noise)
+    if front.get("extract") is not None:
+        # one view of a kaleidoscope's one image: its region as a proper camera's image
+        radiance, valid = front["extract"](radiance, valid)
     hdr = folder.hdr_path(step.view_index, step.light_index, step.scale_index)
     write_exr_atomic(hdr, radiance, valid)
     files = front["files"] + [hdr]

@@ -271,6 +271,12 @@ class ExecutorSpec(_Record):
 EXECUTOR_UNSET = {"retries": 0, "backoff_s": 1.0, "min_free_mb": 0.0}
 
 
+def _raw_view(name: str) -> int:
+    """The view index of a raw file's name (``raw/v012_l003_e0.dng`` -> 12; -1 if not one)."""
+    stem = name.rpartition("/")[2]
+    return int(stem[1:4]) if len(stem) > 4 and stem[0] == "v" and stem[1:4].isdigit() else -1
+
+
 class CameraModelRecord(_Record):
     """A camera model as the manifest (and btf.zarr) store it
     (:meth:`btfrig.calibration.camera.CameraModel.as_dict`)."""
@@ -598,7 +604,11 @@ class ScanFolder(JournalFolder):
                 return f"{name} {list(got)} is not the manifest's direction {list(ref)} for index {idx}"
         want_files = self.expected_files(rec.view_index, rec.light_index, len(rec.exposures_s), rec.scale_index)
         got_files = [f.path for f in rec.files]
-        if got_files != want_files:
+        if got_files != want_files and not (len(got_files) == len(want_files) and got_files[-1] == want_files[-1] and all(
+                g == self.raw_name(v, rec.light_index, k, rec.scale_index)
+                for k, g in enumerate(got_files[:-1]) for v in [_raw_view(g)])):
+            # (a raw file another view's name at the same light and exposure: the one image of a
+            # kaleidoscope's shot, which holds every view of its camera)
             return f"files {got_files[:3]}... are not the step's files {want_files[:3]}..."
         return None
 

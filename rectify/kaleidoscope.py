@@ -59,4 +59,37 @@ def rectify_view(kimage, view: int, image: np.ndarray, camera: CameraModel, samp
     return apply_map(tmap, pv.image, pv.valid)
 
 
-__all__ = ["rectify_view", "view_camera"]
+def known_views(cfg, camera: CameraModel, records) -> dict:
+    """View index -> (camera model dict, rt) of every journaled view of a kaleidoscope on the dome
+    rig ``cfg``: the view's virtual camera (the real camera reflected in its facets in order,
+    :func:`btfrig.rig.kaleidoscope.virtual_camera`) as the proper camera its extracted image is
+    (``camera`` mirrored after an odd number of reflections, :func:`view_camera`), and its pose
+    (``x_cam = R x_sample + t``, the sample frame the rig's world); {} for any other rig. The view's
+    camera is the record's ``axes["camera"]`` (the dome's camera index)."""
+    from btfrig.rig.dome import DomeKinematics, is_dome
+    from btfrig.rig.kaleidoscope import Facet, mirror_sequences, real_camera_axes, virtual_camera
+
+    if cfg is None or not is_dome(cfg.chain):
+        return {}
+    kin = DomeKinematics(cfg)
+    if not kin.kaleidoscopes:
+        return {}
+    out: dict = {}
+    cams: dict[int, tuple] = {}
+    for rec in records:
+        c = int(round(float((rec.axes or {}).get("camera", -1))))
+        if not 0 <= c < len(kin.camera_leaf) or kin.camera_leaf[c][0] not in kin.kaleidoscopes:
+            continue
+        if c not in cams:
+            leaf, k = kin.camera_leaf[c]
+            d = kin.kaleidoscopes[leaf]
+            facets = [Facet.from_mirror(m) for m in d.mirrors]
+            vc = virtual_camera(d.camera_mm, real_camera_axes(d.camera_mm), facets, mirror_sequences(d)[k])
+            R = vc.pose_R
+            rt = np.r_[cv2.Rodrigues(R)[0].ravel(), -R @ vc.C]
+            cams[c] = (view_camera(camera, vc.flipped).as_dict(), rt.tolist())
+        out[rec.view_index] = cams[c]
+    return out
+
+
+__all__ = ["known_views", "rectify_view", "view_camera"]

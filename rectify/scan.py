@@ -54,7 +54,7 @@ import numpy as np
 import zarr
 from btfrig.calibration.camera import CameraModel
 from btfrig.rectify.fiducials import detect_board
-from btfrig.rectify.pose import MAX_SIGMA_PX, StatePose, fit_state, project_board
+from btfrig.rectify.pose import MAX_SIGMA_PX, StateFit, StatePose, fit_state, project_board
 from btfrig.rectify.refine import (MAX_PART_SHIFT_PX, MIN_SHIFT_PX, Reference, Shift, crop_window, make_reference,
                                    measure_shift, noise_floor, part_shifts)
 from btfrig.rectify.states import JointState, joint_states
@@ -136,10 +136,14 @@ class StateTask:
     exposures: dict[Image, list[float]] = field(default_factory=dict)
     intrinsics_cov: list | None = None
     light_cov: dict[Image, tuple[list, float]] | None = None
+    # a pose known without fiducials (a kaleidoscope's view: its virtual camera, x_cam = R x + t as
+    # Rodrigues r, t; ``camera`` is then that view's model): no tag is detected
+    known_rt: list | None = None
 
     @property
     def signature(self) -> str:
-        return state_signature(self.sha256)
+        return state_signature(self.sha256) + ("" if self.known_rt is None else
+                                               hashlib.sha256(json.dumps([self.known_rt, self.camera]).encode()).hexdigest()[:16])
 
 
 @dataclass
@@ -245,18 +249,27 @@ def process_state(task: StateTask) -> StateResult:
                 rgb, valid = kept.get(img) or _read(task.hdr[img])
                 dets[img] = detect_board(rgb, board, camera, valid, method=opt.detector, refine=opt.refine_edges)
 
-    # tags on the brightest few images (they share the state's pose); every image when those do
-    # not agree with each other, or when the others cannot be checked by their texture
-    detect(_probes(st.images, bright, opt.probe_images if opt.refine_images else 0))
-    sf = fit_state(camera, dets, grid, opt.min_tags)
-    if len(dets) < len(st.images) and not (sf.pose is not None and not sf.own and len(sf.checked) >= 2):
+    if task.known_rt is not None:
+        # the view's own camera (a kaleidoscope's virtual camera): its pose is known, not fitted
+        from btfrig.calibration.pose import PoseFit
+
+        known = StatePose(PoseFit(np.asarray(task.known_rt, float), np.zeros((1, 2)), np.zeros((6, 6)), 0.0, 1.0),
+                          list(st.images), 0, 0, 0.0)
+        sf = StateFit(known)
+    else:
+        # tags on the brightest few images (they share the state's pose); every image when those do
+        # not agree with each other, or when the others cannot be checked by their texture
+        detect(_probes(st.images, bright, opt.probe_images if opt.refine_images else 0))
+        sf = fit_state(camera, dets, grid, opt.min_tags)
+    if task.known_rt is None and len(dets) < len(st.images) and not (sf.pose is not None and not sf.own
+                                                                     and len(sf.checked) >= 2):
         detect(st.images)
         sf = fit_state(camera, dets, grid, opt.min_tags)
     refs_cache: dict = {}
     shifts: dict = {}
     by_texture: set[Image] = set()
     first_map = None
-    if len(dets) < len(st.images):
+    if task.known_rt is None and len(dets) < len(st.images):
         # the others: each image's phase correlation against the state's reference image; one
         # that is not in place within the refinement's noise gets its own tags after all
         tmap0 = texel_map(camera, sf.pose.rt, task.sample_size_mm, task.n_x, max_step_px=opt.max_step_px,
@@ -299,7 +312,8 @@ def process_state(task: StateTask) -> StateResult:
         for img in st.images:
             if img not in sf.own:
                 poses[img] = sf.pose
-                per[img].pose = ("state (in place by its texture: tags not detected)" if img in by_texture else
+                per[img].pose = ("known (the view's virtual camera)" if task.known_rt is not None else
+                                 "state (in place by its texture: tags not detected)" if img in by_texture else
                                  "state" if img in sf.pose.image_rms_px else "state (no tags of its own)")
                 per[img].rms_px = sf.pose.image_rms_px.get(img, float("nan"))
     else:
@@ -647,7 +661,7 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
                  mapper: Callable | None = None, attrs: dict | None = None,
                  radiometry=None, light_dirs_actual: dict | None = None,
                  directions: Callable | None = None, *, kinematics,
-                 uncertainty: "UncertaintyInputs | None" = None) -> RectifySummary:
+                 uncertainty: "UncertaintyInputs | None" = None, known_views: dict | None = None) -> RectifySummary:
     """Rectify every complete image of ``folder`` not already rectified (module docstring).
 
     ``attrs``: added to the store's attributes (the calibration it was rectified with; an earlier
@@ -662,6 +676,9 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
     the per-image directions and LED positions are then those. ``kinematics``: the rig's (nominal)
     kinematics, which group the images into joint states by their measured joints
     (:func:`~btfrig.rectify.states.joint_states`; None: a rig without joints, or a dome).
+
+    ``known_views``: view index -> (camera model dict, rt) of views whose camera and pose are known
+    without fiducials (a kaleidoscope's virtual cameras, :func:`btfrig.rectify.kaleidoscope.known_views`).
 
     ``uncertainty``: what the per-texel standard deviations take as the calibration's and the
     sensor's covariances (:class:`UncertaintyInputs`; None: the pose fits' and the rectified
@@ -725,6 +742,9 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
                              str(tmp), opt, radiometry, float(view_dirs[st.view_index][0]), noise,
                              {p: list(by_pair[p].exposures_s) for p in st.images},
                              unc.intrinsics_cov, {p: unc.light_cov[p] for p in st.images if p in unc.light_cov})
+            if known_views and st.view_index in known_views:
+                cam_v, rt_v = known_views[st.view_index]
+                task = replace(task, camera=cam_v, known_rt=list(rt_v))
             sig = task.signature
             if sig in prev_reg and all(prev_done.get(f"{v},{l}") == sig for v, l in st.images):
                 reused.append(_result_from_dict(prev_reg[sig], st.index))

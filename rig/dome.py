@@ -7,7 +7,9 @@ Kinematics
     in the ring by increasing azimuth (:class:`DomeKinematics`).
 Capture
     A *shot* fires one flash while a set of cameras expose together (every camera that has a
-    step with that flash), so one flash lights up to n_cameras images at once. The cameras'
+    step with that flash), so one flash lights up to n_cameras images at once. The views of a
+    kaleidoscope (a camera array of ``sampling = "mirrors"`` with bounded facets) are one real
+    camera's: one image per shot holds them all (:attr:`DomeKinematics.physical`). The cameras'
     exposure time is one setting for all of them (:meth:`DomeRig.set_exposure`); a flash can
     fire again only ``flash_recycle_s`` after it last fired (:meth:`DomeRig.fire` waits).
 
@@ -127,6 +129,16 @@ class DomeKinematics:
         self.flashes = [domes[ch.sources[i].leaf][ch.sources[i].index]
                         if plain and ch.sources[i].leaf in domes else Direction.from_unit(L[0][i]) for i in order]
         self.leds = [Led(*ch.sources[i].address) for i in order]
+        # a kaleidoscope's views are one real camera's (its one image holds them all): every camera
+        # of such a leaf is taken by the leaf's first camera, the physical one
+        from btfrig.rig.kaleidoscope import is_kaleidoscope
+
+        self.kaleidoscopes = {a.name: a.directions for a in spec.camera_arrays if is_kaleidoscope(a.directions)}
+        first = {}
+        for i, c in enumerate(ch.cameras):
+            first.setdefault(c.leaf, i)
+        self.physical = [first[c.leaf] if c.leaf in self.kaleidoscopes else i for i, c in enumerate(ch.cameras)]
+        self.camera_leaf = [(c.leaf, c.index) for c in ch.cameras]
         self._led_flash = {led: i for i, led in enumerate(self.leds)}
         self._cam_vec = dirs_to_vectors(direction_table(self.cameras))
         self._flash_vec = dirs_to_vectors(direction_table(self.flashes))

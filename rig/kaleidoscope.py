@@ -87,6 +87,28 @@ class VirtualCamera:
         return uv[:, :2] / uv[:, 2:3]
 
 
+def is_kaleidoscope(directions) -> bool:
+    """Whether a chain's ``Directions`` are a kaleidoscope's: mirrors with bounded facets (one real
+    camera whose one image holds every view)."""
+    return (getattr(directions, "sampling", None) == "mirrors" and bool(directions.mirrors)
+            and all(m.outline_mm is not None for m in directions.mirrors))
+
+
+def mirror_sequences(directions) -> list[tuple[int, ...]]:
+    """The facet sequence of every viewpoint of a ``sampling = "mirrors"`` leaf, in its order."""
+    from btfrig.rig.chain import mirror_viewpoints
+
+    d = directions
+    return [s for _, s in mirror_viewpoints(d.camera_mm, d.mirrors, d.max_bounces, d.max_theta_deg)]
+
+
+def leaf_regions(directions, K: np.ndarray, size: tuple[int, int]) -> "KaleidoscopeImage":
+    """:func:`kaleidoscope_regions` of a kaleidoscope leaf's ``Directions`` for a camera of pinhole
+    core ``K`` and ``size`` (width, height)."""
+    d = directions
+    return kaleidoscope_regions(d.camera_mm, d.mirrors, d.max_bounces, mirror_sequences(d), K, size)
+
+
 def real_camera_axes(camera_mm) -> np.ndarray:
     """Axes (columns x, y, z) of the real camera at ``camera_mm`` aimed at the origin, image x
     horizontal (as :func:`rig.chain.camera_array_pose`)."""
@@ -297,5 +319,6 @@ def tube_outlines(mirrors, height_mm: float) -> list[list[tuple[float, float, fl
     return out
 
 
-__all__ = ["NO_VIEW", "Facet", "KaleidoscopeImage", "ProperView", "VirtualCamera", "kaleidoscope_regions", "real_camera_axes",
+__all__ = ["NO_VIEW", "Facet", "KaleidoscopeImage", "ProperView", "VirtualCamera", "is_kaleidoscope", "kaleidoscope_regions",
+           "leaf_regions", "mirror_sequences", "real_camera_axes",
            "trace", "tube_outlines", "virtual_camera"]

@@ -9,7 +9,9 @@ generator seeded by the scene seed and the capture's nominal state, so a resumed
 same noise) and written as a DNG, as for every simulated camera.
 
 View geometry (rays, visible points, materials: the part of a render that does not depend on the
-light) is cached per camera up to ``cache_mb``; beyond that it is recomputed per shot.
+light) is cached per camera up to ``cache_mb``; beyond that it is recomputed per shot. The views
+of a kaleidoscope are one real camera's (:attr:`rig.dome.DomeKinematics.physical`): its one image
+holds every view in its region (:class:`sim.kaleidoscope.KaleidoscopeCamera`).
 """
 
 from __future__ import annotations
@@ -45,6 +47,12 @@ class SimDomeCameras:
         self._geom: dict[int, object] = {}
         self.exposure_s: float | None = None
         self.captures = 0
+        # a kaleidoscope leaf's real camera (its first camera's index) renders the one image
+        self._kaleido: dict[int, object] = {}
+        self._kaleido_leaf: dict[int, str] = {}
+        for c, (leaf, _) in enumerate(getattr(kinematics, "camera_leaf", [])):
+            if leaf in getattr(kinematics, "kaleidoscopes", {}) and leaf not in self._kaleido_leaf.values():
+                self._kaleido_leaf[c] = leaf
 
     def connect(self) -> str:
         w, h = self.scene.camera.image_size
@@ -64,6 +72,17 @@ class SimDomeCameras:
                 self._geom[camera] = g
         return g
 
+    def kaleidoscope(self, camera: int):
+        """The :class:`~btfrig.sim.kaleidoscope.KaleidoscopeCamera` of the real camera ``camera`` of a
+        kaleidoscope leaf (made once, its sample maps this dome's)."""
+        k = self._kaleido.get(camera)
+        if k is None:
+            from btfrig.sim.kaleidoscope import KaleidoscopeCamera
+
+            k = self._kaleido[camera] = KaleidoscopeCamera(self.scene, self.kin.kaleidoscopes[self._kaleido_leaf[camera]],
+                                                           self.renderer.supersample, maps=self.renderer.maps)
+        return k
+
     def lit_flashes(self) -> list[tuple[int, float]]:
         """(flash index, level) of every LED the emulated controller has on."""
         from btfrig.rig.kinematics import Led
@@ -78,7 +97,10 @@ class SimDomeCameras:
         lit = self.lit_flashes() if lit is None else lit
         lights = [(self.kin.flashes[f], level) for f, level in lit]
         nominal = self.kin.flashes[lit[0][0]] if lit else None
-        radiance = self.renderer.radiance(self.geometry(camera), lights)
+        if camera in self._kaleido_leaf:
+            radiance = self.kaleidoscope(camera).radiance(lights)       # the one image of every view
+        else:
+            radiance = self.renderer.radiance(self.geometry(camera), lights)
         rng = capture_seed(self.scene.seed, self.kin.cameras[camera], nominal, exposure_s)
         mosaic = expose(self.scene, radiance, exposure_s, rng)
         self.captures += 1

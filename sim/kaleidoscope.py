@@ -22,18 +22,12 @@ import numpy as np
 
 from btfrig.core.errors import InputError
 from btfrig.rig.chain import mirror_viewpoints
-from btfrig.rig.kaleidoscope import KaleidoscopeImage, kaleidoscope_regions
+from btfrig.rig.kaleidoscope import KaleidoscopeImage, is_kaleidoscope, kaleidoscope_regions
 from btfrig.sim.render import CameraPose, SceneRenderer
 from btfrig.sim.scene import Intrinsics, Scene
 
 #: the smallest readout region a scene camera takes (CameraSpec: 32 pixels per side)
 MIN_READOUT_PX = 32
-
-
-def is_kaleidoscope(directions) -> bool:
-    """Whether a chain's ``Directions`` are a kaleidoscope's: mirrors with bounded facets."""
-    return (getattr(directions, "sampling", None) == "mirrors" and bool(directions.mirrors)
-            and all(m.outline_mm is not None for m in directions.mirrors))
 
 
 class KaleidoscopeCamera:
@@ -47,9 +41,11 @@ class KaleidoscopeCamera:
     directions : rig.chain.Directions
         The chain's ``sampling = "mirrors"`` with every mirror's ``outline_mm``.
     supersample : int
+    maps : sim.render.AlbedoMaps, optional
+        The scene's sample maps, when another renderer has them already.
     """
 
-    def __init__(self, scene: Scene, directions, supersample: int = 2):
+    def __init__(self, scene: Scene, directions, supersample: int = 2, maps=None):
         cam = scene.camera
         if cam.roi is not None or cam.binning != 1:
             raise InputError(f"scene {scene.name!r}: a kaleidoscope's camera is read out whole (camera.roi and "
@@ -64,7 +60,7 @@ class KaleidoscopeCamera:
         self.K = cam.K_sensor()
         self.image: KaleidoscopeImage = kaleidoscope_regions(d.camera_mm, d.mirrors, d.max_bounces,
                                                              self.sequences, self.K, self.size)
-        self.renderer = SceneRenderer(scene, supersample)
+        self.renderer = SceneRenderer(scene, supersample, maps=maps)
         self._views: dict[int, tuple] = {}
 
     @property

@@ -145,6 +145,8 @@ def cmd_plan(args) -> int:
     if dome:
         print(f"{dome['shots']} shots (one flash, every camera with a step for it), flashes in groups of "
               f"{dome['group_flashes']} per exposure round")
+        if dome.get("raw_images") and dome["raw_images"] < d["steps"] * len(dome.get("bracket_s") or [1]):
+            print(f"{dome['raw_images']} raw images: a kaleidoscope's one image per shot holds all its views")
         print(f"planned order is {d['speedup_vs_naive']:.2f}x faster than {naive}; "
               f"planning took {d['planning_s']:.1f} s")
     elif d["steps"]:

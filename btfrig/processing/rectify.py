@@ -64,7 +64,12 @@ def rectify(folder: ScanFolder, camera: CameraModel | None = None, progress: boo
         kin = Kinematics(cfg)
     # the LEDs' distance: the calibration's (None without its radiometry), else the scene's truth
     led_mm = images.led_distance_mm if images is not None else led_distance(man)
-    unc = uncertainty_inputs(source, man, list(folder.read_journal(man).records.values()), camera, images)
+    records = list(folder.read_journal(man).records.values())
+    unc = uncertainty_inputs(source, man, records, camera, images)
+    # a kaleidoscope's views: each its virtual camera, known without fiducials
+    from btfrig.rectify.kaleidoscope import known_views
+
+    known = known_views(cfg, camera, records)
     with progress_bar(man.n_steps, "rectify", progress) as advance:
         return rectify_scan(folder, camera, man.board, tuple(man.sample_size_mm), sch.output.resolution_px,
                             sch.output.dtype, options=options, workers=workers, mapper=mapper,
@@ -75,7 +80,7 @@ def rectify(folder: ScanFolder, camera: CameraModel | None = None, progress: boo
                             radiometry=images.radiometry if images else None,
                             light_dirs_actual=(images.light_dirs or None) if images else None,
                             directions=images.directions if images else None, kinematics=kin,
-                            uncertainty=unc)
+                            uncertainty=unc, known_views=known or None)
 
 
 #: The rig geometry's parameters that turn an LED's direction in the sample frame (the others move

@@ -69,6 +69,10 @@ def plan_schedule(rig: "RigConfig", schedule: Schedule, timing: "TimingSpec | No
     if scene is not None:
         w, h = scene.camera.image_size
         plan.estimated_bytes = len(plan.order) * step_bytes_upper_bound(w, h, len(bracket))
+        raw = getattr(plan, "raw_images", None)
+        if raw is not None:      # a dome: the raw images its shots take (a kaleidoscope's: one per shot)
+            frame = step_bytes_upper_bound(w, h, 1) - step_bytes_upper_bound(w, h, 0)
+            plan.estimated_bytes = len(plan.order) * step_bytes_upper_bound(w, h, 0) + raw * frame
     return plan
 
 

@@ -103,3 +103,19 @@ def test_dome_plans_need_a_fixed_bracket():
 
 def kin_dirs(rig):
     return DomeKinematics(rig).cameras
+
+
+def test_a_kaleidoscopes_shot_takes_one_image_for_all_its_views():
+    """NewYork03: its 22 views are one real camera's, so each shot takes one raw image (22 lights x 2
+    exposures = 44), not one per view, and the planned host time per shot is one image's."""
+    kin = DomeKinematics(load_rig_config(config_path("seed/newyork03-rig.toml")))
+    assert set(kin.physical) == {0} and len(kin.physical) == 22
+    assert DomeKinematics(load_rig_config(config_path("dome-rig.toml"))).physical == list(range(151))
+    views = [[c.theta_deg, c.phi_deg] for c in kin.cameras]
+    sch = dome_schedule(views, views, (0.02, 0.08))
+    timing = CaptureTiming(readout_s=0.1, io_s=0.2, light_s=0.0)
+    plan = plan_dome(kin, sch.steps(), [0.02, 0.08], timing)
+    d = plan.summary()
+    assert d["steps"] == 484 and d["dome"]["shots"] == 44 and d["dome"]["raw_images"] == 44
+    per_shot = timing.trigger_s + timing.readout_s + timing.light_s + timing.transfer_s + timing.io_s
+    assert plan.breakdown["io_s"] == pytest.approx(44 * per_shot)

@@ -227,3 +227,25 @@ def test_writer_refuses_records_outside_the_schedule(folder):
     with pytest.raises(ValueError):
         folder.append_record(rec)
     assert sorted(folder.read_journal().records) == [0, 1, 2, 3]
+
+
+def test_a_step_may_name_another_views_raw_image_of_its_light_and_exposure(folder):
+    """A kaleidoscope's shot is one raw image holding every view: a step's raw files may be another
+    view's names at the same light and exposure (that one image), never another light's or
+    exposure's."""
+    man = folder.manifest()
+    step = next(i for i, (v, _) in enumerate(man.pairs) if i >= 4 and v != man.pairs[0][0])
+    v0 = man.pairs[0][0]
+    rec = forge(folder, step)
+    l = rec["light_index"]
+    shared = [folder.raw_name(v0, l, k) for k in range(2)]
+    for p in shared:
+        (folder.root / p).write_bytes(p.encode())
+    rec["files"][:2] = [{"path": p, "sha256": hashlib.sha256(p.encode()).hexdigest()} for p in shared]
+    folder.append_record(dict(rec, step=step))
+    assert folder.read_journal().records[step].files[0].path == shared[0]
+    for bad in (folder.raw_name(v0, l + 1, 0), folder.raw_name(v0, l, 1)):       # another light; exposure 1 as 0
+        other = forge(folder, step)
+        other["files"][0] = {"path": bad, "sha256": "0" * 64}
+        with pytest.raises(ScanFolderError, match="not the step's files"):
+            folder.append_record(other)

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import SMALL_SCENE, schedule_doc, sim_job
+from conftest import SMALL_SCENE, merged, schedule_doc, sim_job
 
 from btfrig import processing, scanning
 from btfrig.formats.btfzarr import open_btf
@@ -27,8 +27,8 @@ ROOT = Path(__file__).resolve().parents[2]
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 
 
-def _scan_and_compare(tmp_path: Path, rig: Path, schedule: dict, steps: int) -> None:
-    job = load_job(sim_job(tmp_path, rig=rig, schedule=schedule, scene=SMALL_SCENE))
+def _scan_and_compare(tmp_path: Path, rig: Path, schedule: dict, steps: int, scene: dict = SMALL_SCENE):
+    job = load_job(sim_job(tmp_path, rig=rig, schedule=schedule, scene=scene))
     folder = create_scan_from_job(tmp_path / "scan", job, oracle=True)
     summary = scan(folder, progress=False)
     assert summary.steps_captured == steps
@@ -47,6 +47,7 @@ def _scan_and_compare(tmp_path: Path, rig: Path, schedule: dict, steps: int) -> 
     ratio = m[present].mean(axis=(1, 2, 3)) / t[present].mean(axis=(1, 2, 3))
     assert np.all(np.abs(ratio - 1) < 0.05), ratio
     assert mae_lab(t[present], m[present]) < 3.0
+    return folder
 
 
 def test_kuleth05_scans_a_subset_of_its_own_lamps(tmp_path):
@@ -125,7 +126,12 @@ def test_kuleth05_at_theta_90_is_scanned_and_its_registration_says_it_cannot(tmp
 
 def test_newyork03_scans_a_subset_of_its_virtual_views(tmp_path):
     # two of the kaleidoscope's virtual viewpoints (direct, one bounce) under two of the projector's
-    # triangles (one and three bounces): one shot per triangle, both views in it
+    # triangles (one and three bounces): one image per triangle and exposure holds both views, each
+    # cut out of it by its region and rectified through its virtual camera (no fiducial is seen
+    # through the tube's floor); a 20 mm sample, inside the 58 mm floor triangle
     sched = schedule_doc("newyork03-subset", {"kind": "list", "directions": [[0.0, 0.0], [29.5808, 90.0]]},
                          {"kind": "list", "directions": [[29.5808, 210.0], [55.0758, 21.5054]]}, resolution_px=8)
-    _scan_and_compare(tmp_path, SEED / "newyork03-rig.toml", sched, 4)
+    folder = _scan_and_compare(tmp_path, SEED / "newyork03-rig.toml", sched, 4,
+                               merged(SMALL_SCENE, sample={"size_mm": [20.0, 20.0]}))
+    raws = sorted(p.name for p in (folder.root / "raw").iterdir())
+    assert len(raws) == 2 * 2, raws                      # 2 lights x 2 exposures: one image each, not one per view
