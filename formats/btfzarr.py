@@ -77,14 +77,14 @@ def zstd_content_size(data: bytes) -> int | None:
     return size(data)
 
 
-def _fast_read(arr, where, region=None) -> np.ndarray:
+def _fast_read(arr, where, region=None, file_digests: dict | None = None) -> np.ndarray:
     """:func:`btfrig.formats.zarrchunks.read_region` (chunk files read directly, through the
     checked open), its refusals as a :class:`BTFFormatError` naming the chunk."""
     from btfrig.core.io import FileFormatError
     from btfrig.formats.zarrchunks import ChunkFileError, read_region as fast
 
     try:
-        return fast(arr, region)
+        return fast(arr, region, file_digests=file_digests)
     except (ChunkFileError, FileFormatError) as exc:
         raise BTFFormatError(f"{exc}" if str(where) in str(exc) else f"{where}: {exc}") from None
 
@@ -420,8 +420,9 @@ def content_digest(path: Path, known: dict | None = None) -> str:
     stat each) and each small file read whole with plain ``os`` calls (a store of one chunk per
     image has thousands of files of a few KB: the per-file cost is what counts). ``known``
     (relative path -> hex SHA-256, the ``file_digests`` of
-    :func:`btfrig.formats.zarrchunks.write_region`): files just written and hashed, taken as they
-    were then (the listing still refuses links and special files)."""
+    :func:`btfrig.formats.zarrchunks.write_region` or of a read, :func:`values_digest`): files
+    just written or read and hashed, taken as they were then (the listing still refuses links
+    and special files)."""
     import os
 
     from btfrig.core.io import FileFormatError, read_regular_bytes, sha256_file
@@ -553,7 +554,7 @@ def fingerprint_of_sums(dtype, shape, total: int, tile: int = VALUE_TILE) -> str
     return h.hexdigest()
 
 
-def array_fingerprint(arr, tile: int = VALUE_TILE) -> str:
+def array_fingerprint(arr, tile: int = VALUE_TILE, file_digests: dict | None = None) -> str:
     """A SHA-256 of one array's values that does not depend on how it is chunked or compressed.
 
     An array of up to 2^22 elements is hashed whole (C order). A larger one (n_0, n_1, H, W, ...)
@@ -563,29 +564,32 @@ def array_fingerprint(arr, tile: int = VALUE_TILE) -> str:
     by their sum modulo 2^256 (order-free, so any chunk order and layout give the same
     fingerprint). ``arr`` is a zarr array (read in large regions of whole chunks,
     :func:`btfrig.formats.zarrchunks.read_region`) or a numpy array already in memory (the same
-    fingerprint without a second read)."""
+    fingerprint without a second read). ``file_digests``: filled with the SHA-256 of the chunk
+    files read (:func:`btfrig.formats.zarrchunks.read_region`)."""
     h = hashlib.sha256(f"{arr.dtype.str}|{list(arr.shape)}|{tile}\n".encode())
     where = getattr(arr, "_where", "array")
     shape = tuple(int(n) for n in arr.shape)
     in_memory = isinstance(arr, np.ndarray)
     if math.prod(shape) <= _WHOLE_ELEMENTS or len(shape) < 4:
-        h.update(np.ascontiguousarray(arr if in_memory else _fast_read(arr, where)).tobytes())
+        h.update(np.ascontiguousarray(arr if in_memory else _fast_read(arr, where, file_digests=file_digests)).tobytes())
         return h.hexdigest()
     if in_memory:
         acc = _units_sum(arr, (0,) * len(shape), tile)
     else:
         acc = 0
         for region in _digest_regions(shape, tuple(int(c) for c in arr.chunks), tile, arr.dtype.itemsize):
-            acc += _units_sum(_fast_read(arr, where, region), tuple(s.start for s in region), tile)
+            acc += _units_sum(_fast_read(arr, where, region, file_digests), tuple(s.start for s in region), tile)
     h.update((acc % (1 << 256)).to_bytes(32, "little"))
     return h.hexdigest()
 
 
-def values_digest(path: Path, fingerprints: dict | None = None) -> str:
+def values_digest(path: Path, fingerprints: dict | None = None, file_digests: dict | None = None) -> str:
     """SHA-256 over the values of every array of a ``btf.zarr`` (by name, dtype, shape and
     :func:`array_fingerprint`), independent of chunking and compression: a rechunked store has
     the same one. ``fingerprints`` (name -> fingerprint) supplies arrays already digested. A
-    store of the plain layout (:func:`_plain_arrays`) is read without zarr."""
+    store of the plain layout (:func:`_plain_arrays`) is read without zarr. ``file_digests``:
+    filled with the SHA-256 of every chunk file read directly, for :func:`content_digest`'s
+    ``known`` (``btfrig verify`` needs both digests: each chunk file is read once)."""
     path = Path(path)
     fps = dict(fingerprints or {})
     arrays = _plain_arrays(path)
@@ -594,7 +598,7 @@ def values_digest(path: Path, fingerprints: dict | None = None) -> str:
         arrays = [(name, CheckedArray(arr, f"{path}/{name}")) for name, arr in sorted(root.arrays())]
     h = hashlib.sha256(f"{VALUES_DIGEST_SCHEME}\n".encode())
     for name, arr in arrays:
-        fp = fps.get(name) or array_fingerprint(arr)
+        fp = fps.get(name) or array_fingerprint(arr, file_digests=file_digests)
         h.update(f"{name}\0{fp}\n".encode())
     return h.hexdigest()
 

@@ -270,10 +270,13 @@ def _chunk_ranges(bounds, chunks):
     return [range(a // c, (b + c - 1) // c) if b > a else range(0) for (a, b), c in zip(bounds, chunks)]
 
 
-def read_region(arr, region=None, threads: int = THREADS) -> np.ndarray:
+def read_region(arr, region=None, threads: int = THREADS, file_digests: dict | None = None) -> np.ndarray:
     """``arr[region]`` (a tuple of contiguous slices; None: the whole array) as a numpy array in
     the array's dtype (module docstring: the same values as zarr's read, chunk files read
-    directly when the layout allows).
+    directly when the layout allows). ``file_digests``: filled with the hex SHA-256 of every
+    chunk file read, by its path relative to the store's root (what
+    :func:`btfrig.formats.btfzarr.content_digest` hashes), so a command that needs both the
+    values and the content digest reads each chunk file once.
 
     Each chunk file costs one checked open relative to the store's held root
     (:class:`btfrig.core.io.FolderReader`: ``openat2`` refusing a link at any component, or a
@@ -301,6 +304,7 @@ def read_region(arr, region=None, threads: int = THREADS) -> np.ndarray:
     decode = _decoder(nbytes) if zstd is not None else None
     reader = FolderReader(store_root, f"the store {store_root}")
     read = reader.read
+    sha = hashlib.sha256
 
     def too_large(msg):
         return ChunkFileError(msg.replace("larger than", "more than its chunk can be compressed to:"))
@@ -316,6 +320,8 @@ def read_region(arr, region=None, threads: int = THREADS) -> np.ndarray:
         if raw is None:
             out[dst] = fill
             return
+        if file_digests is not None:
+            file_digests[rel] = sha(raw).hexdigest()
         if decode is not None:
             if raw[:4] != _ZSTD_MAGIC or zstd_content_size(raw) != nbytes:
                 declared = zstd_content_size(raw)

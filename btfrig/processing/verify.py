@@ -108,8 +108,11 @@ def _check_btf(folder: ScanFolder, journal_sources: list[dict], problems: list[s
             problems.append(f"{path}: a cube of shape {got} ({data.btf.dtype}); this scan's is {shown} "
                             f"({dtype or '?'}); its digests were not computed")
             return out
-        digest = content_digest(path)
-        vdig = values_digest(path) if "values_sha256" in data.attrs else None
+        # (each chunk file read once: the value digest's read hashes the files it reads for the
+        # content digest)
+        files: dict = {}
+        vdig = values_digest(path, file_digests=files) if "values_sha256" in data.attrs else None
+        digest = content_digest(path, files)
     except (BTFFormatError, FileFormatError) as exc:
         problems.append(str(exc))
         return out

@@ -305,3 +305,25 @@ def test_btfrig_fit_of_a_foreign_store_reads_it_without_zarr(tmp_path, monkeypat
     res = json.loads(capsys.readouterr().out)
     src = json.loads((tmp_path / "models" / "pca-rf" / "source.json").read_text())
     assert src["values_sha256"] == digest and src["content_sha256"] is None and res["mae_lab"] > 0
+
+
+def test_the_value_digest_read_gives_the_content_digest_its_chunk_file_hashes(tmp_path, monkeypatch):
+    """btfrig verify needs both digests of a sealed store: each chunk file is read once."""
+    import btfrig.core.io as cio
+
+    rng = np.random.default_rng(10)
+    btf = rng.random((3, 4, 9, 9, 3)).astype(np.float32)
+    dirs = np.array([[0.0, 0.0], [30.0, 0.0], [30.0, 90.0], [60.0, 180.0]])
+    p = tmp_path / "btf.zarr"
+    write_btf(p, btf, dirs[:3], dirs, 0.1, valid=rng.random((3, 4, 9, 9)) > 0.5)
+    attrs = zarr.open_group(str(p), mode="r").attrs
+    files: dict = {}
+    assert values_digest(p, file_digests=files) == attrs["values_sha256"]
+    chunks = {os.path.relpath(os.path.join(d, f), p) for d, _, fs in os.walk(p) for f in fs
+              if f != "zarr.json"}
+    assert set(files) == chunks and len(chunks) == 2 * 3 * 4 + 2       # btf, valid, the two tables
+    read = []
+    real = cio.read_regular_bytes
+    monkeypatch.setattr(cio, "read_regular_bytes", lambda path, *a: read.append(path) or real(path, *a))
+    assert content_digest(p, files) == attrs["content_sha256"] == _content_by_definition(p)
+    assert read and all(str(r).endswith("zarr.json") for r in read)    # the metadata only
