@@ -339,6 +339,77 @@ def store_attributes(path: Path, max_bytes: int = 256 << 20) -> dict:
 BTF_OUTPUT = OutputKind("btf.zarr", lambda p: json_marker(p, "zarr.json", ("attributes", "format"), FORMAT_NAME))
 
 
+#: The root of a btf.zarr of a scan with a scale dimension (a schedule's ``[scale]``): a group
+#: whose ``scales`` attribute names the joint, its units and settings and the group of each scale,
+#: each of them a btf.zarr of its own (``btf.zarr/s0``, ``btf.zarr/s1``, ...; docs/formats.md).
+SCALES_FORMAT = "btfrig-btf-scales"
+SCALES_VERSION = 1
+#: What a rectification may replace with a new btf.zarr of scales.
+BTF_SCALES_OUTPUT = OutputKind("btf.zarr of scales",
+                               lambda p: json_marker(p, "zarr.json", ("attributes", "format"), SCALES_FORMAT))
+
+
+def scale_group(index: int) -> str:
+    """The name of scale ``index``'s group in a btf.zarr of scales."""
+    return f"s{int(index)}"
+
+
+def scales_attr(joint: str, units: str, settings: list[float]) -> dict:
+    """The ``scales`` attribute of a btf.zarr of scales."""
+    return {"joint": joint, "units": units, "settings": [float(v) for v in settings],
+            "groups": [scale_group(k) for k in range(len(settings))]}
+
+
+def write_scales_root(path: Path, scales: dict) -> None:
+    """A new, empty btf.zarr of scales at ``path`` (replacing what is there, atomically): the root
+    group and its attributes; each scale's store is written into it afterwards."""
+    import zarr
+
+    from btfrig.core.io import atomic_dir
+
+    with atomic_dir(Path(path)) as tmp:
+        root = zarr.open_group(str(tmp), mode="w", zarr_format=3)
+        root.attrs.update({"format": SCALES_FORMAT, "version": SCALES_VERSION, "frame": FRAME_CONVENTION,
+                           "scales": scales})
+
+
+def scales_of(path: Path) -> dict | None:
+    """The ``scales`` attribute of a btf.zarr of scales (checked: a joint, units, as many distinct
+    finite settings as groups, the groups named ``s0``, ``s1``, ...), or None for a btf.zarr of one
+    scale (or no store). Raises :class:`BTFFormatError` naming the attribute at fault."""
+    attrs = _plain_group_attrs(Path(path))       # (None: no group btfrig reads; open_btf says why)
+    if attrs is None or attrs.get("format") != SCALES_FORMAT:
+        return None
+    where = Path(path) / "zarr.json"
+    version = attrs.get("version")
+    if not isinstance(version, int) or isinstance(version, bool) or not 1 <= version <= SCALES_VERSION:
+        raise BTFFormatError(f"{where}: attribute 'version' is {str(version)[:40]!r}; this btfrig reads "
+                             f"{SCALES_FORMAT} version {SCALES_VERSION}")
+    sc = attrs.get("scales")
+    ok = (isinstance(sc, dict) and isinstance(sc.get("joint"), str) and sc.get("units") in ("mm", "deg")
+          and isinstance(sc.get("settings"), list) and 0 < len(sc["settings"]) <= 1000
+          and all(_number(v) and math.isfinite(v) for v in sc["settings"])
+          and len(set(sc["settings"])) == len(sc["settings"])
+          and sc.get("groups") == [scale_group(k) for k in range(len(sc["settings"]))])
+    if not ok:
+        raise BTFFormatError(f"{where}: attribute 'scales' is {str(sc)[:120]}; expected {{'joint': name, 'units': "
+                             "'mm' | 'deg', 'settings': [distinct numbers], 'groups': ['s0', 's1', ...]}")
+    return sc
+
+
+def scale_path(path: Path, scale: int) -> Path:
+    """The store of scale ``scale`` of the btf.zarr of scales ``path`` (checked: the store has
+    scales, and that one)."""
+    sc = scales_of(path)
+    if sc is None:
+        raise BTFFormatError(f"{path}: a btf.zarr of one scale (no scale dimension); scale {scale} asked for")
+    n = len(sc["settings"])
+    if not (isinstance(scale, int) and 0 <= scale < n):
+        raise BTFFormatError(f"{path}: scale {scale} asked for; the store has {n} scales (0..{n - 1}: "
+                             f"{sc['joint']} at {', '.join(f'{v:g}' for v in sc['settings'])} {sc['units']})")
+    return Path(path) / scale_group(scale)
+
+
 #: ``units`` of a btf.zarr on the reflectance scale of a radiometric calibration.
 REFLECTANCE_UNITS = "reflectance"
 
@@ -867,7 +938,8 @@ def _plain_nodes(path: Path) -> tuple[dict, dict] | None:
     return attrs, nodes
 
 
-def open_btf(path: Path, load: bool = True, allow_sparse: bool = False, fingerprint: bool = False) -> BTFData:
+def open_btf(path: Path, load: bool = True, allow_sparse: bool = False, fingerprint: bool = False,
+             scale: int | None = None) -> BTFData:
     """Open a ``btf.zarr``; with ``load`` the cube is read into memory as float32 (chunk files
     read directly, :func:`btfrig.formats.zarrchunks.read_region`).
 
@@ -887,13 +959,28 @@ def open_btf(path: Path, load: bool = True, allow_sparse: bool = False, fingerpr
     With ``load``, a store whose metadata and arrays are all of the plain layout
     (:func:`btfrig.formats.zarrchunks.plain_array`: what btfrig and zarr write by default) is
     read without zarr, from its ``zarr.json`` documents; any other goes through zarr (the same
-    values and checks either way)."""
+    values and checks either way).
+
+    A btf.zarr of scales (a scan with a scale dimension, :data:`SCALES_FORMAT`) holds one such
+    store per scale: ``scale`` opens that one (``path/s<scale>`` is the same store); without
+    ``scale`` it is refused with the scales it has."""
     from btfrig.core.io import recover_swap
 
     path = Path(path)
     recover_swap(path)
     if not path.exists():
         raise BTFFormatError(f"{path}: no such btf.zarr")
+    if scale is not None:
+        path = scale_path(path, scale)
+        if not path.exists():
+            raise BTFFormatError(f"{path}: scale {scale} is not rectified yet (no such store)")
+    else:
+        sc = scales_of(path)
+        if sc is not None:
+            n = len(sc["settings"])
+            raise BTFFormatError(f"{path}: a btf.zarr of {n} scales ({sc['joint']} at "
+                                 f"{', '.join(f'{v:g}' for v in sc['settings'])} {sc['units']}); open one of them: "
+                                 f"{path}/{scale_group(0)} .. {path}/{scale_group(n - 1)} (scale=k, --scale K)")
     plain = _plain_nodes(path) if load else None
     if plain is not None:
         attrs, nodes = plain

@@ -568,6 +568,8 @@ class RectifySummary:
     valid_fraction: float = 0.0
     seconds: float = 0.0
     workers: int = 1
+    scales: list["RectifySummary"] | None = None     # a scan with a scale dimension: each scale's
+    scale_index: int | None = None                   # the scale of one scale's summary
 
     @property
     def failed(self) -> list[StateResult]:
@@ -661,7 +663,8 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
                  mapper: Callable | None = None, attrs: dict | None = None,
                  radiometry=None, light_dirs_actual: dict | None = None,
                  directions: Callable | None = None, *, kinematics,
-                 uncertainty: "UncertaintyInputs | None" = None, known_views: dict | None = None) -> RectifySummary:
+                 uncertainty: "UncertaintyInputs | None" = None, known_views: dict | None = None,
+                 scale_index: int | None = None) -> RectifySummary:
     """Rectify every complete image of ``folder`` not already rectified (module docstring).
 
     ``attrs``: added to the store's attributes (the calibration it was rectified with; an earlier
@@ -687,6 +690,10 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
     ``workers``: processes (default: one per core, one process when there is one state);
     ``mapper``: instead of the process pool, a callable ``mapper(process_state, tasks)`` yielding
     results (e.g. a Dask client's ``map`` + ``as_completed``); ``on_images(n)`` after each state.
+
+    ``scale_index``: in a scan with a scale dimension, the scale whose images are rectified (into
+    ``out``, that scale's store: the cube of that scale's steps, on the same sample-frame texel
+    grid at every scale); None for a scan without one.
     """
     t_start = time.perf_counter()
     opt = options or RectifyOptions()
@@ -695,10 +702,11 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
     light_dirs = np.asarray(man.light_dirs, dtype=np.float64)
     nv, nl = len(view_dirs), len(light_dirs)
     # every HDR image is checked against its journaled sha256 before it is used
-    by_pair = folder.verified_records(("hdr",))
+    by_pair = folder.verified_records(("hdr",), scale_index)
     if directions is not None:
         by_pair = {p: directions(r) for p, r in by_pair.items()}
-    wanted = [tuple(p) for p in man.pairs]
+    wanted = [tuple(p) for k, p in enumerate(man.pairs)
+              if man.step_scales is None or man.step_scales[k] == scale_index]
     done = [p for p in wanted if p in by_pair]
     pitch = sample_size_mm[0] / resolution_px
     n_y = int(round(sample_size_mm[1] / pitch))
@@ -737,7 +745,7 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
         copied, copied_images = dict.fromkeys(SEALED_BY_WRITER, 0), set()
         handles: dict = {}
         for st in states:
-            task = StateTask(st, {p: str(folder.hdr_path(*p)) for p in st.images}, {p: sha[p] for p in st.images},
+            task = StateTask(st, {p: str(folder.hdr_path(*p, scale_index)) for p in st.images}, {p: sha[p] for p in st.images},
                              cam_d, board.model_dump(mode="json"), tuple(sample_size_mm), resolution_px, dtype,
                              str(tmp), opt, radiometry, float(view_dirs[st.view_index][0]), noise,
                              {p: list(by_pair[p].exposures_s) for p in st.images},
@@ -779,7 +787,21 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
     valid = [r.valid_fraction for s in results if s.ok for r in s.per_image if r.rt is not None]
     summary.valid_fraction = float(np.mean(valid)) if valid else 0.0
     summary.seconds = time.perf_counter() - t_start
+    summary.scale_index = scale_index
     return summary
+
+
+def scales_summary(out: Path, per_scale: list[RectifySummary]) -> RectifySummary:
+    """One summary of a scan's rectification scale by scale (``scales``: each scale's, in order):
+    the counts summed, the states of every scale, ``shape`` (n_scales,) + one scale's."""
+    first = per_scale[0]
+    states = [s for r in per_scale for s in r.states]
+    valid = [r.valid_fraction for r in per_scale if r.states]
+    return RectifySummary(out, (len(per_scale),) + tuple(first.shape), first.pitch_mm, states,
+                          sum(r.images_total for r in per_scale), sum(r.images_pending for r in per_scale),
+                          sum(r.states_processed for r in per_scale), sum(r.states_reused for r in per_scale),
+                          float(np.mean(valid)) if valid else 0.0, sum(r.seconds for r in per_scale),
+                          max(r.workers for r in per_scale), scales=per_scale)
 
 
 #: the per-image arrays whose values' digest the writers compute as they write (:func:`_seal`)

@@ -9,10 +9,11 @@ degrees later.
 
 The state of an image is found from the joint positions the rig measured (the journal's ``axes``)
 through the rig's forward kinematics: the sample's rotation in the rig frame and the camera's
-direction in the rig frame. In every topology btfrig knows, the camera's roll about its axis is a
-function of its position on its rail, so these two determine the camera pose in the sample frame.
-Two images are in one state when those agree within ``tol_deg`` (default 0.01 degree: 3.5 um at
-the edge of a 40 mm sample, 0.02 px at 4.7 px/mm). The in-process simulated rig has no joints: its
+direction in the rig frame, its optical axes (its roll about its axis: a camera turned about the
+vertical above the sample, KTH-TIPS' tripod at elevation 0, keeps its direction and rolls) and
+its distance (a scale axis moves the camera along its axis). Two images are in one state when
+those agree within ``tol_deg`` (default 0.01 degree: 3.5 um at the edge of a 40 mm sample, 0.02 px
+at 4.7 px/mm; the distance to the same relative part). The in-process simulated rig has no joints: its
 camera moves only with the view, so there a state is a view.
 """
 
@@ -49,10 +50,12 @@ def _pose_keys(kin, records: list) -> list[np.ndarray | None]:
         try:
             R = kin.sample_rotation(axes)
             c = kin.camera_rig(axes)
+            C, A = kin.camera_axes(axes)
+            _, t = kin.chain.sample_pose(kin._row(axes))
         except KeyError:
             keys.append(None)    # a record without the joints (older scan): fall back to the view
             continue
-        keys.append(np.r_[R.ravel(), c])
+        keys.append(np.r_[R.ravel(), c, A.ravel(), math.log(max(float(np.linalg.norm(C - t[0])), 1e-9))])
     return keys
 
 

@@ -46,8 +46,12 @@ def scene_camera_values(scene: Scene, kinematics) -> dict[str, float]:
     the sample (at the joints' home readings), as corrections of the camera leaf's offsets
     (``camera:<name>.x_mm/y_mm/z_mm``, in its mounting frame): the scene's lens and sensor were
     chosen for that distance, and the joints' angles are unchanged by it (a rail's degrees per mm
-    are the rail's). Empty when the chain already puts the camera there."""
+    are the rail's). Empty when the chain already puts the camera there, and on a rig whose
+    camera distance is a joint's reading (a prismatic scale axis, ``schedule_axis``: KTH-TIPS'
+    slide), where the camera is where the chain puts it at that reading."""
     chain = kinematics.nominal
+    if any(j.schedule_axis is not None and not j.revolute for j in chain.joints):
+        return {}
     cam = chain.cameras[0]
     if cam.leaf != cam.name:          # a virtual camera (a mirror's image of a real one) moves with it
         return {}

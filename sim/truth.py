@@ -157,24 +157,26 @@ def _captures(tdir: Path) -> list[dict]:
     return [recs[k] for k in sorted(recs)]
 
 
-_RAW_NAME = re.compile(r"v(\d+)_l(\d+)_e(\d+)\.dng$")
+_RAW_NAME = re.compile(r"v(\d+)_l(\d+)(?:_s(\d+))?_e(\d+)\.dng$")
 
 
 def image_poses(captures: list[dict]) -> list[dict]:
-    """Per HDR image (view index, light index), the true state of its bracket's first exposure
-    (the camera does not move within a bracket), sorted by image."""
-    first: dict[tuple[int, int], tuple[int, dict]] = {}
+    """Per HDR image (view index, light index; and scale index in a scan with a scale dimension),
+    the true state of its bracket's first exposure (the camera does not move within a bracket),
+    sorted by image."""
+    first: dict[tuple[int, int, int], tuple[int, dict]] = {}
     for r in captures:
         m = _RAW_NAME.search(r.get("file", ""))
         if not m or "pose" not in r:
             continue
-        key, e = (int(m[1]), int(m[2])), int(m[3])
+        key, e = (int(m[1]), int(m[2]), -1 if m[3] is None else int(m[3])), int(m[4])
         if key not in first or e < first[key][0]:
             first[key] = (e, r)
     out = []
-    for (v, l), (_, r) in sorted(first.items()):
-        out.append({"view_index": v, "light_index": l, "pose": r["pose"], "true_view": r.get("true_view"),
-                    "true_lights": r.get("true_lights"), "true_joints": r.get("true_joints")})
+    for (v, l, k), (_, r) in sorted(first.items(), key=lambda kv: (kv[0][2], kv[0][0], kv[0][1])):
+        out.append({"view_index": v, "light_index": l, **({"scale_index": k} if k >= 0 else {}), "pose": r["pose"],
+                    "true_view": r.get("true_view"), "true_lights": r.get("true_lights"),
+                    "true_joints": r.get("true_joints")})
     return out
 
 
@@ -199,7 +201,9 @@ def write_truth(root: Path, scene: Scene, views: list[Direction], lights: list[D
     cam = scene.camera
     captures = _captures(tdir)
     poses = image_poses(captures)
-    if poses and with_btf:
+    # the cube at each texel's own directions: of a scan without scales (with scales the nominal
+    # cube above is every scale's truth: the rectified grid is the sample's at every distance)
+    if poses and with_btf and not any("scale_index" in p for p in poses):
         # on the same reflectance scale as btf.zarr (and as a calibrated measurement)
         # each image relative to a perfect diffuse white under its own true light: divided by the
         # true incidence cosine at each texel (the nominal one would put an LED mounted 0.4 deg

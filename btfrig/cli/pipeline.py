@@ -619,21 +619,27 @@ def cmd_rectify(args) -> int:
                     "states_reused": summ.states_reused, "states": [s.as_dict() for s in summ.states],
                     "failed_states": [s.state for s in failed],
                     "flagged_images": [list(f) for f in summ.flagged], "dask": dask_info,
+                    **({"scales": [{"scale_index": r.scale_index, "out": str(r.out),
+                                    "failed_states": [s.state for s in r.failed],
+                                    "images_pending": r.images_pending} for r in summ.scales]}
+                       if summ.scales else {}),
                     "resampled": resampled})
     else:
         print(f"rectified {summ.shape} -> {summ.out} (pitch {summ.pitch_mm:.4f} mm, "
               f"{100 * summ.valid_fraction:.1f} % valid texels; {summ.states_processed} joint states done, "
               f"{summ.states_reused} unchanged, {summ.seconds:.1f} s on "
               f"{summ.workers} processes{' (Dask)' if dask_info else ''})")
-        for s in summ.states:
-            where = f"view {s.view_index:3d} state {s.state:3d} ({len(s.images)} images)"
-            if s.ok:
-                print(f"  {where}: {s.n_tag_ids} tags, corner RMS {s.rms_px:.3f} px, "
-                      f"pose 1-sigma {s.sigma_px:.3f} px")
-            else:
-                print(f"  {where}: NOT REGISTERED, {s.reason}")
-        for v, l, why in summ.flagged:
-            print(f"  image view {v} light {l}: {why}")
+        for sub in summ.scales or [summ]:            # a scan with a scale dimension: scale by scale
+            at = "" if sub.scale_index is None else f"scale {sub.scale_index} "
+            for s in sub.states:
+                where = f"{at}view {s.view_index:3d} state {s.state:3d} ({len(s.images)} images)"
+                if s.ok:
+                    print(f"  {where}: {s.n_tag_ids} tags, corner RMS {s.rms_px:.3f} px, "
+                          f"pose 1-sigma {s.sigma_px:.3f} px")
+                else:
+                    print(f"  {where}: NOT REGISTERED, {s.reason}")
+            for v, l, why in sub.flagged:
+                print(f"  image {at}view {v} light {l}: {why}")
         if resampled:
             cv, cl = resampled["view_correction_deg"], resampled["light_correction_deg"]
             print(f"resampled to the nominal directions -> {resampled['out']}: texels moved by {cv[0]:.2f} deg "

@@ -5,11 +5,12 @@ geometry, LED directions) or the camera model it records, into ``btf.zarr``
 from __future__ import annotations
 
 from btfrig.calibration.camera import CameraModel
+from btfrig.formats.btfzarr import BTFFormatError
 from btfrig.formats.scan import (
     ScanFolder,
     ScanFolderError,
 )
-from btfrig.rectify.scan import RectifyOptions, RectifySummary, rectify_scan
+from btfrig.rectify.scan import RectifyOptions, RectifySummary, rectify_scan, scales_summary
 from btfrig.runtime import device_rig, manifest_scene, progress_bar, scan_manifest  # noqa: F401 - part of this facade
 
 
@@ -45,11 +46,41 @@ def rectify(folder: ScanFolder, camera: CameraModel | None = None, progress: boo
 
     folder.check_layout()                # writes go into the folder itself, never through a link
     man = scan_manifest(folder)
-    sch = man.schedule
     source = CalibrationSource.of_manifest(man, str(folder.manifest_path))
+    if man.scales is None:
+        return _rectify(folder, man, source, camera, progress, options, workers, mapper)
+    # a scan with a scale dimension: one store per scale in the btf.zarr of scales, each the cube of
+    # that scale's steps on the same sample-frame texel grid (docs/formats.md)
+    from btfrig.core.outputs import claim_output
+    from btfrig.formats.btfzarr import BTF_OUTPUT, BTF_SCALES_OUTPUT, scale_group, scales_attr, scales_of, \
+        write_scales_root
+
+    sc = man.scales
+    want = scales_attr(sc.joint, sc.units, sc.settings)
+    out = folder.btf_path
+    try:
+        have = scales_of(out)
+    except BTFFormatError:
+        have = None
+    if have != want:
+        # a btf.zarr of other scales (or of one scale) is replaced whole; nothing else is
+        claim_output(out, BTF_SCALES_OUTPUT if BTF_SCALES_OUTPUT.recognise(out) else BTF_OUTPUT, replace=True)
+        write_scales_root(out, want)
+    per_scale = [_rectify(folder, man, source, camera, progress, options, workers, mapper, scale_index=k,
+                          out=out / scale_group(k)) for k in range(len(sc.settings))]
+    return scales_summary(out, per_scale)
+
+
+def _rectify(folder: ScanFolder, man, source, camera: CameraModel | None, progress: bool,
+             options: RectifyOptions | None, workers: int | None, mapper, *, scale_index: int | None = None,
+             out=None) -> RectifySummary:
+    """:func:`rectify` of one scale (``scale_index``, into ``out``), or of a scan without scales."""
+    sch = man.schedule
+    records = [r for r in folder.read_journal(man).records.values() if r.scale_index == scale_index]
+    n_steps = man.n_steps if man.step_scales is None else man.step_scales.count(scale_index)
     images = None
     if source is not None and source.kind != "camera":
-        images = source.for_images(man, list(folder.read_journal(man).records.values()), sch.output.resolution_px)
+        images = source.for_images(man, records, sch.output.resolution_px)
         camera = camera or source.camera
     if camera is None:
         if man.camera_model is None:
@@ -64,23 +95,25 @@ def rectify(folder: ScanFolder, camera: CameraModel | None = None, progress: boo
         kin = Kinematics(cfg)
     # the LEDs' distance: the calibration's (None without its radiometry), else the scene's truth
     led_mm = images.led_distance_mm if images is not None else led_distance(man)
-    records = list(folder.read_journal(man).records.values())
     unc = uncertainty_inputs(source, man, records, camera, images)
     # a kaleidoscope's views: each its virtual camera, known without fiducials
     from btfrig.rectify.kaleidoscope import known_views
 
     known = known_views(cfg, camera, records)
-    with progress_bar(man.n_steps, "rectify", progress) as advance:
+    with progress_bar(n_steps, "rectify", progress) as advance:
         return rectify_scan(folder, camera, man.board, tuple(man.sample_size_mm), sch.output.resolution_px,
                             sch.output.dtype, options=options, workers=workers, mapper=mapper,
                             led_distance_mm=led_mm, on_images=lambda k: advance(advance=k),
                             attrs={"calibration": man.calibration.as_json() if man.calibration else None,
                                    "light_directions": "calibrated" if images and images.light_dirs else
-                                   "as the rig reported"},
+                                   "as the rig reported",
+                                   **({"scale": {"joint": man.scales.joint, "index": scale_index,
+                                                 "setting": man.scales.settings[scale_index],
+                                                 "units": man.scales.units}} if scale_index is not None else {})},
                             radiometry=images.radiometry if images else None,
                             light_dirs_actual=(images.light_dirs or None) if images else None,
                             directions=images.directions if images else None, kinematics=kin,
-                            uncertainty=unc, known_views=known or None)
+                            uncertainty=unc, known_views=known or None, scale_index=scale_index, out=out)
 
 
 #: The rig geometry's parameters that turn an LED's direction in the sample frame (the others move

@@ -94,6 +94,50 @@ def _check_btf(folder: ScanFolder, journal_sources: list[dict], problems: list[s
     path = folder.btf_path
     if not os.path.lexists(path):
         return None
+    man = folder.manifest()
+    if man.scales is not None:
+        return _check_scales(folder, path, man, journal_sources, problems)
+    return _check_store(folder, path, journal_sources, problems)
+
+
+def _check_scales(folder: ScanFolder, path: Path, man, journal_sources: list[dict], problems: list[str]) -> dict:
+    """A scan with a scale dimension: its btf.zarr of scales (one store per scale, docs/formats.md)
+    holds the manifest's scales, and each scale's store is checked as a btf.zarr of its own
+    (:func:`_check_store`) against the journal's images of that scale."""
+    from btfrig.formats.btfzarr import scale_group, scales_attr, scales_of
+
+    out: dict = {"path": str(path), "sealed": False, "sources_match": False, "content_sha256": None,
+                 "values_sha256": None, "scales": []}
+    if os.path.islink(path) or not path.is_dir():
+        problems.append(f"{path}: not a directory of the scan folder (refused)")
+        return out
+    sc = man.scales
+    try:
+        have = scales_of(path)
+    except (BTFFormatError, FileFormatError) as exc:
+        problems.append(str(exc))
+        return out
+    if have != scales_attr(sc.joint, sc.units, sc.settings):
+        problems.append(f"{path}: not the btf.zarr of this scan's {len(sc.settings)} scales ({sc.joint} at "
+                        f"{', '.join(f'{v:g}' for v in sc.settings)} {sc.units}); rectify again")
+        return out
+    by_step = {s["step"]: s for s in journal_sources}
+    for k in range(len(sc.settings)):
+        sub = path / scale_group(k)
+        wanted = [by_step[i] for i in range(man.n_steps) if man.step_scales[i] == k and i in by_step]
+        if not os.path.lexists(sub):
+            problems.append(f"{sub}: scale {k} ({sc.joint} {sc.settings[k]:g} {sc.units}) is not rectified")
+            out["scales"].append(None)
+            continue
+        out["scales"].append(_check_store(folder, sub, wanted, problems))
+    done = [r for r in out["scales"] if r is not None]
+    out["sealed"] = len(done) == len(sc.settings) and all(r["sealed"] for r in done)
+    out["sources_match"] = len(done) == len(sc.settings) and all(r["sources_match"] for r in done)
+    return out
+
+
+def _check_store(folder: ScanFolder, path: Path, journal_sources: list[dict], problems: list[str]) -> dict:
+    """One btf.zarr (the scan's, or one scale's): see :func:`_check_btf`."""
     out: dict = {"path": str(path), "sealed": False, "sources_match": False, "content_sha256": None,
                  "values_sha256": None}
     if os.path.islink(path) or not path.is_dir():

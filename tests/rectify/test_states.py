@@ -50,3 +50,22 @@ def test_in_process_rig_state_is_the_view():
     states = joint_states(None, recs)                # no kinematics: a state is a view
     assert [s.images for s in states] == [[(0, 0), (0, 1)], [(1, 0), (1, 1)], [(2, 0), (2, 1)]]
     assert np.all([s.axes is not None for s in states])
+
+
+def test_a_camera_that_rolls_or_slides_along_its_axis_is_another_state():
+    # KTH-TIPS' tripod at elevation 0 (straight above the sample): turning its azimuth keeps the
+    # camera's direction and rolls the image, and its scale axis moves it along its axis; both are
+    # other poses (they were one state: the image registered with the other's pose, no tags found).
+    # The lamp's joints move no camera: one state.
+    from pathlib import Path
+
+    kin = Kinematics(load_rig_config(Path(demo.__file__).resolve().parents[1] / "configs" / "seed" / "kth-tips-rig.toml"))
+
+    def rec(step, light, az, scale=300.0, lamp=0.0):
+        return SimpleNamespace(step=step, view_index=0, light_index=light, t_end=float(step),
+                               axes={"camera_azimuth": az, "camera_elevation": 0.0, "scale": scale,
+                                     "lamp_azimuth": lamp, "lamp_elevation": -45.0})
+
+    states = joint_states(kin, [rec(0, 0, 0.0), rec(1, 1, 0.0, lamp=-90.0), rec(2, 2, -90.0),
+                                rec(3, 3, -90.0, scale=424.3)])
+    assert sorted(sorted(s.images) for s in states) == [[(0, 0), (0, 1)], [(0, 2)], [(0, 3)]]

@@ -12,6 +12,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import zarr
 import pytest
 from conftest import SMALL_SCENE, merged, schedule_doc, sim_job
 
@@ -78,8 +79,7 @@ def test_curet99_scans_two_of_its_pairs(tmp_path):
 
 
 @pytest.mark.parametrize("system,views,lights", [
-    # KTH-TIPS: frontal and 22.5 deg views, the frontal and the side light (four manual moves)
-    ("kth-tips", [[0.0, 0.0], [22.5, 90.0]], [[7.5, 180.0], [45.0, 90.0]]),
+    # (KTH-TIPS: test_kth_tips_scans_rectifies_and_compares_three_of_its_scales)
     # MIT06: two views, two flash positions
     ("mit06", [[0.0, 0.0], [30.0, 60.0]], [[20.0, 200.0], [50.0, 300.0]]),
     # the Rutgers skin rig: two arm positions, the illuminator at two points of its arc
@@ -135,3 +135,61 @@ def test_newyork03_scans_a_subset_of_its_virtual_views(tmp_path):
                                merged(SMALL_SCENE, sample={"size_mm": [20.0, 20.0]}))
     raws = sorted(p.name for p in (folder.root / "raw").iterdir())
     assert len(raws) == 2 * 2, raws                      # 2 lights x 2 exposures: one image each, not one per view
+
+
+def test_kth_tips_scans_rectifies_and_compares_three_of_its_scales(tmp_path, capsys):
+    # KTH-TIPS' scale axis ([FH09] sec. 2: 9 scales, the camera at 9 distances): 2 views x 2
+    # lights at 3 of its settings. The simulated camera is posed by the chain at the scale joint's
+    # reading (the registered camera is at the setting's distance), each scale is rectified into
+    # its own store on the sample's texel grid, and each matches the truth (the same cube: the
+    # rectified grid is the sample's, not the camera's)
+    from btfrig.formats.btfzarr import BTFFormatError, scales_of
+    from btfrig.processing.verify import verify
+
+    settings = [300.0, 356.8, 424.3]
+    sched = schedule_doc("kth-tips-scales", {"kind": "list", "directions": [[0.0, 0.0], [22.5, 90.0]]},
+                         {"kind": "list", "directions": [[7.5, 180.0], [45.0, 90.0]]}, resolution_px=8,
+                         scale={"joint": "scale", "settings": settings})
+    # a camera that sees the whole board from 300 mm (96 mm across; SMALL_SCENE's 51 mm) and its
+    # 10 mm tags at 24 px from 424 mm (as SMALL_SCENE's from 600 mm)
+    scene = merged(SMALL_SCENE, camera={"resolution": [320, 320], "focal_px": 1000.0})
+    job = load_job(sim_job(tmp_path, rig=SEED / "kth-tips-rig.toml", schedule=sched, scene=scene,
+                           executor={"retries": 0, "min_free_mb": 1, "time_scale": 200.0, "plan_budget_s": 0.2}))
+    folder = create_scan_from_job(tmp_path / "scan", job, oracle=True)
+    assert scan(folder, progress=False).steps_captured == 12
+    recs = folder.read_journal().records.values()
+    assert sorted((r.scale_index, r.axes["scale"]) for r in recs) == sorted(
+        (k, v) for k, v in enumerate(settings) for _ in range(4))
+    rect = processing.rectify(folder, progress=False, workers=1)
+    assert rect.images_pending == 0 and rect.failed == [] and rect.shape[:3] == (3, 2, 2)
+    scanning.write_sim_truth(folder)
+    truth = open_btf(folder.root / "truth" / "btf.zarr")
+    sc = scales_of(folder.btf_path)
+    assert sc["joint"] == "scale" and sc["units"] == "mm" and sc["settings"] == settings
+    with pytest.raises(BTFFormatError, match="a btf.zarr of 3 scales"):
+        open_btf(folder.btf_path)
+    inner = (slice(None), slice(None), slice(1, -1), slice(1, -1))
+    for k, d in enumerate(settings):
+        meas = open_btf(folder.btf_path, scale=k)
+        assert meas.attrs["scale"] == {"joint": "scale", "index": k, "setting": d, "units": "mm"}
+        assert meas.btf.shape == truth.btf.shape and meas.valid[inner].all()
+        # the camera the registration found is at the scale's distance from the sample
+        rt = np.asarray(zarr.open_group(str(folder.btf_path / f"s{k}"), mode="r")["camera_pose_rt"])
+        dist = np.linalg.norm(rt[..., 3:], axis=-1)
+        assert np.all(np.abs(dist / d - 1) < 0.01), (d, dist)
+        m, t = meas.btf[inner], truth.btf[inner]
+        ratio = m.mean(axis=(2, 3, 4)) / t.mean(axis=(2, 3, 4))
+        assert np.all(np.abs(ratio - 1) < 0.05), (d, ratio)
+        assert mae_lab(t, m) < 3.0
+    rep = verify(folder)
+    assert rep["ok"], rep["problems"]
+    assert [s["sources_match"] for s in rep["btf"]["scales"]] == [True] * 3
+    # `btfrig rectify` again: every scale's states kept, reported scale by scale
+    from btfrig.cli import main
+
+    capsys.readouterr()
+    assert main(["rectify", str(folder.root), "--quiet", "--workers", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "(3, 2, 2, 8, 8, 3)" in out and f"0 joint states done, {len(rect.states)} unchanged" in out
+    assert [line.split(" view")[0].strip() for line in out.splitlines()[1:]] == \
+        [f"scale {sub.scale_index}" for sub in rect.scales for _ in sub.states]
