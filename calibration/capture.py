@@ -8,7 +8,9 @@ elevation x azimuth in the sample frame), the rig's own inverse kinematics choos
 camera rail position x turntable angle on the default rig; on a rig with a tilting sample stage
 (Bonn03 yaw / tilt / spin, Yale03 pan / tilt) the same view directions come out as board tilts.
 Each pose also names a light the rig can reach from there (the first of a few candidates that the
-kinematics accept), so the board is lit from above and the camera does not shadow it.
+kinematics accept), so the board is lit from above and the camera does not shadow it. On a chain
+whose view directions reach fewer poses than asked for (CUReT99's camera at seven hand-set
+angles), :func:`top_up_poses` adds poses drawn in joint space, the farthest from those taken.
 
 Each image is exposed by metering: the frame's bright level (the 99th percentile of the
 normalised raw values) is brought to ``target_level`` of full scale in at most ``max_tries``
@@ -28,6 +30,7 @@ import numpy as np
 from btfrig.core.directions import Direction
 from btfrig.rig.camera import normalized_mosaic
 from btfrig.rig.errors import UnreachableError
+from btfrig.rig.kinematics import Led
 
 
 @dataclass
@@ -133,6 +136,86 @@ def plan_poses(kinematics, views: list[Direction], lights: Callable[[Direction],
         poses.append(CalibrationPose(len(poses), dict(pose.joints), (v.theta_deg, v.phi_deg),
                                      (pose.light.theta_deg, pose.light.phi_deg)))
     return CalibrationPlan(poses, skipped)
+
+
+def top_up_poses(kinematics, plan: CalibrationPlan, n: int, seed: int = 0, candidates: int = 4000,
+                 view_max_deg: float = 60.0, light_max_deg: float = 70.0) -> CalibrationPlan:
+    """``plan`` with poses added in joint space until it has ``n``: for a chain whose view
+    directions reach few poses (a camera at a few hand-set angles to a fixed lamp, CUReT99: 10 of
+    26 views), board poses are wanted that move every joint, wherever the views fall, so that the
+    geometry calibration can tell each joint's zero and axis apart (a tilt's zero from a camera's
+    when the yaw between them turns).
+
+    ``candidates`` joint rows are drawn in the joints' ranges (a manual joint at its ``settings``,
+    or at the values ``plan`` already sets it to: every new value would be one more prompt); a
+    row is kept when the camera sees the board well enough to find its corners (view elevation
+    at most ``view_max_deg`` and within the rig's limit), one of
+    its lights lights it (elevation at most ``light_max_deg`` and the rig's ``min_separation_deg``
+    from the view: the camera does not shadow it); then the kept row farthest from every pose
+    so far (each joint's difference over its range, summed) is added, ``n - len(plan.poses)``
+    times. The poses are ordered by the manual joints' values (each hand setting asked once),
+    stably, and numbered again. Deterministic for ``seed``."""
+    poses = list(plan.poses)
+    if len(poses) >= n:
+        return plan
+    ch = kinematics.nominal
+    lim = ch.limits
+    names = [j.name for j in ch.joints]
+    rng = np.random.default_rng(seed)
+    cols, span = [], []
+    for j in ch.joints:
+        lo, hi = max(j.min, -360.0), min(j.max, 360.0)
+        span.append(max(hi - lo, 1e-9))
+        if j.manual:
+            vals = list(j.settings or ()) or sorted({p.joints[j.name] for p in poses if j.name in p.joints}) or [j.home]
+            cols.append(rng.choice(np.asarray(vals, float), candidates))
+        else:
+            cols.append(rng.uniform(lo, hi, candidates))
+    Q = np.stack(cols, axis=1)
+    span = np.asarray(span)
+    cam = 0
+    S = len(ch.sources)
+    if S == 0:
+        return plan
+    Qs = np.repeat(Q, S, axis=0)
+    v, l_, _, _ = ch.directions(Qs, np.zeros(len(Qs), int), np.tile(np.arange(S), len(Q)))
+    vt = np.degrees(np.arccos(np.clip(v[:, 2], -1.0, 1.0)))
+    lt = np.degrees(np.arccos(np.clip(l_[:, 2], -1.0, 1.0)))
+    sep = np.degrees(np.arccos(np.clip(np.sum(v * l_, axis=1), -1.0, 1.0)))
+    ok = (vt <= min(view_max_deg, lim.max_view_theta_deg)) & (lt <= min(light_max_deg, lim.max_light_theta_deg)) & \
+         (sep >= lim.min_separation_deg)
+    ok = ok.reshape(len(Q), S)
+    # the highest light that lights the board, per row
+    lt = np.where(ok, lt.reshape(len(Q), S), np.inf)
+    best = np.argmin(lt, axis=1)
+    keep = np.isfinite(lt[np.arange(len(Q)), best])
+    Q, best = Q[keep], best[keep]
+    if len(Q) == 0:
+        return plan
+
+    def row(p):
+        return np.array([p.joints.get(nm, np.nan) for nm in names], float)
+
+    taken = np.array([row(p) for p in poses]) if poses else np.zeros((0, len(names)))
+    d = (np.min(np.nansum(np.abs(Q[:, None, :] - taken[None]) / span, axis=2), axis=1)
+         if len(taken) else np.full(len(Q), np.inf))
+    added = []
+    for _ in range(n - len(poses)):
+        i = int(np.argmax(d))
+        if not np.isfinite(d[i]) and added:
+            break
+        if d[i] <= 1e-9:
+            break
+        q = Q[i]
+        joints = {nm: float(x) for nm, x in zip(names, q)}
+        vdir, ldir = kinematics.forward(joints, Led(*ch.sources[int(best[i])].address), cam)
+        added.append(CalibrationPose(0, joints, (vdir.theta_deg, vdir.phi_deg), (ldir.theta_deg, ldir.phi_deg)))
+        d = np.minimum(d, np.sum(np.abs(Q - q) / span, axis=1))
+    manual = [j.name for j in ch.joints if j.manual]
+    out = poses + added
+    if manual:
+        out = sorted(out, key=lambda p: tuple(round(p.joints.get(m, 0.0), 6) for m in manual))
+    return CalibrationPlan([CalibrationPose(k, p.joints, p.view, p.light) for k, p in enumerate(out)], plan.skipped)
 
 
 def pose_lighting(kinematics, led, candidates) -> tuple[object | None, list[str]]:

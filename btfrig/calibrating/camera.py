@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from btfrig.calibration.capture import plan_poses, view_rings
+from btfrig.calibration.capture import plan_poses, top_up_poses, view_rings
 from btfrig.calibration.intrinsics import (
     DEFAULT_LENSMODEL,
     CalibrationError,
@@ -65,8 +65,11 @@ def capture_camera_images(job, out: Path, target: CharucoTarget, views=None, pro
 
     kin = Kinematics(job.rig)
     views = views or view_rings(max_elevation_deg=job.rig.chain.limits.max_view_theta_deg)
-    # any other chain: poses that move every joint, for its geometry (calibration.chain_geometry)
+    # any other chain: poses that move every joint, for its geometry (calibration.chain_geometry),
+    # topped up in joint space where the views reach fewer poses than asked for
     plan = plan_poses(kin, views, vary=not covers(job.rig))
+    if not covers(job.rig):
+        plan = top_up_poses(kin, plan, len(views))
     if len(plan.poses) < 3:
         raise CalibrationError(f"{job.path}: the rig reaches only {len(plan.poses)} of {len(views)} calibration "
                                f"views; first refusal: {plan.skipped[0]['reasons'][:1] if plan.skipped else '-'}")

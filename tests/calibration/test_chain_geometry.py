@@ -332,3 +332,50 @@ def test_a_chain_rigs_calibration_source_aims_and_rectifies_through_its_geometry
     v_true, _ = Kinematics(cfg, ChainGeometry(TRUTH["bonn03"])).forward(joints, Led(0, 0))
     assert angle_between(Direction(*fixed.view_actual).unit(), v_true.unit()) < 1e-9
     assert angle_between(v_nom.unit(), v_true.unit()) > 0.3
+
+
+def test_the_camera_plan_of_a_rig_its_views_barely_reach_is_topped_up_in_joint_space():
+    """CUReT99's camera stands at 7 hand-set angles to a fixed lamp: of the 26 calibration views
+    its inverse kinematics reaches 10, all at one camera setting with the yaw at 0, from which its
+    tilt's zero cannot be told from the camera's. The plan is topped up in joint space to 26 board
+    poses that the camera sees and the lamp lights; from those the geometry solve fits every
+    injected error (none held) within 3 sd."""
+    from btfrig.calibration.capture import plan_poses, top_up_poses, view_rings
+    from btfrig.rig.kinematics import Kinematics
+
+    cfg = _cfg("curet99")
+    kin = Kinematics(cfg)
+    views = view_rings(max_elevation_deg=cfg.chain.limits.max_view_theta_deg)
+    first = plan_poses(kin, views, vary=True)
+    assert len(first.poses) == 10 and {p.joints["camera"] for p in first.poses} == {45.0}
+    plan = top_up_poses(kin, first, len(views))
+    assert len(plan.poses) == 26 and [p.index for p in plan.poses] == list(range(26))
+    assert top_up_poses(kin, first, len(views)).as_dict() == plan.as_dict()          # deterministic
+    settings = cfg.chain.joints[0].settings
+    cams = [p.joints["camera"] for p in plan.poses]
+    assert set(cams) <= set(settings) and len(set(cams)) >= 5
+    assert sum(a != b for a, b in zip(cams, cams[1:])) == len(set(cams)) - 1   # each hand setting once
+    nominal = Chain(cfg.chain)
+    for p in plan.poses:
+        v, light = kin.forward(p.joints, kin.leds()[0])
+        assert v.theta_deg <= 60.0 + 1e-9 and light.theta_deg <= 70.0 + 1e-9
+        assert np.allclose([v.theta_deg, v.phi_deg], p.view, atol=1e-9) or v.theta_deg < 1e-6
+    Q = np.array([[p.joints[n] for n in nominal.names] for p in plan.poses])
+    sol = CG.solve_chain_geometry(cfg, _views(perturbed_chain(nominal, TRUTH["curet99"]), Q, seed=2))
+    assert not set(TRUTH["curet99"]) & set(sol.held), {n: sol.held[n] for n in set(TRUTH["curet99"]) & set(sol.held)}
+    for name, sd in sol.stdev.items():
+        assert abs(sol.values[name] - TRUTH["curet99"].get(name, 0.0)) < 3.0 * sd, name
+    # the views alone (what the top-up is for): the camera's zero is held and the tilt's absorbs it
+    Q1 = np.array([[p.joints[n] for n in nominal.names] for p in first.poses])
+    sol1 = CG.solve_chain_geometry(cfg, _views(perturbed_chain(nominal, TRUTH["curet99"]), Q1, seed=2))
+    assert "camera.zero" in sol1.held
+    assert abs(sol1.values["tilt.zero"] - TRUTH["curet99"]["tilt.zero"]) > 100 * sol1.stdev["tilt.zero"]
+
+
+def test_a_plan_its_views_fill_is_left_as_it_is():
+    from btfrig.calibration.capture import plan_poses, top_up_poses, view_rings
+    from btfrig.rig.kinematics import Kinematics
+
+    kin = Kinematics(_cfg("bonn03"))
+    plan = plan_poses(kin, view_rings(max_elevation_deg=75.0), vary=True)
+    assert len(plan.poses) == 26 and top_up_poses(kin, plan, 26) is plan
