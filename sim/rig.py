@@ -75,7 +75,8 @@ def record_true_pose(path: Path, record: dict) -> None:
 
 
 class SimulatedRig:
-    """Simulated rig (camera, turntable and lights reduced to their effect on the image)."""
+    """Simulated rig (camera, sample and lights reduced to their effect on the image: the requested
+    directions themselves, no joints)."""
 
     def __init__(self, scene: Scene, supersample: int = 2):
         self.scene = scene
