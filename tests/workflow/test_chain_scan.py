@@ -160,6 +160,15 @@ def test_kth_tips_scans_rectifies_and_compares_three_of_its_scales(tmp_path, cap
     recs = folder.read_journal().records.values()
     assert sorted((r.scale_index, r.axes["scale"]) for r in recs) == sorted(
         (k, v) for k, v in enumerate(settings) for _ in range(4))
+    # the camera's distance set by hand: one manual prompt per change of it in capture order
+    import json
+
+    man = folder.manifest()
+    order = [man.joints[k]["scale"] for k in man.step_order]
+    changes = [v for i, v in enumerate(order) if v != (order[i - 1] if i else 300.0)]
+    log = [json.loads(line) for line in folder.log_path.read_text().splitlines()]
+    asked = [e["key"] for e in log if e.get("event") == "confirmed" and e.get("key", "").startswith("joint/scale=")]
+    assert [float(k.split("=")[1]) for k in asked] == changes and len(changes) >= 2
     rect = processing.rectify(folder, progress=False, workers=1)
     assert rect.images_pending == 0 and rect.failed == [] and rect.shape[:3] == (3, 2, 2)
     scanning.write_sim_truth(folder)
@@ -184,6 +193,21 @@ def test_kth_tips_scans_rectifies_and_compares_three_of_its_scales(tmp_path, cap
     rep = verify(folder)
     assert rep["ok"], rep["problems"]
     assert [s["sources_match"] for s in rep["btf"]["scales"]] == [True] * 3
+    # a root that is not this scan's scales, a scale's store missing: verify says which
+    import shutil
+
+    meta = folder.btf_path / "zarr.json"
+    good = meta.read_text()
+    meta.write_text(good.replace("356.8", "356.9"))
+    rep = verify(folder)
+    assert not rep["ok"] and any("not the btf.zarr of this scan's 3 scales" in p for p in rep["problems"])
+    meta.write_text(good)
+    shutil.copytree(folder.btf_path / "s2", tmp_path / "s2")
+    shutil.rmtree(folder.btf_path / "s2")
+    rep = verify(folder)
+    assert not rep["ok"] and any("scale 2 (scale 424.3 mm) is not rectified" in p for p in rep["problems"])
+    shutil.copytree(tmp_path / "s2", folder.btf_path / "s2")
+    assert verify(folder)["ok"]
     # `btfrig rectify` again: every scale's states kept, reported scale by scale
     from btfrig.cli import main
 
