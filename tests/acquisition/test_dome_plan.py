@@ -119,3 +119,40 @@ def test_a_kaleidoscopes_shot_takes_one_image_for_all_its_views():
     assert d["steps"] == 484 and d["dome"]["shots"] == 44 and d["dome"]["raw_images"] == 44
     per_shot = timing.trigger_s + timing.readout_s + timing.light_s + timing.transfer_s + timing.io_s
     assert plan.breakdown["io_s"] == pytest.approx(44 * per_shot)
+
+
+def test_a_kaleidoscope_shot_writes_one_raw_file_named_after_its_first_pending_view(tmp_path):
+    """The flash group's capture (DomeGroups.expose) on NewYork03: one raw file per shot and
+    exposure, shared by the views of the one camera; on a resume with the first view journaled, the
+    rest are shot into files of another name (a journaled record's file is never written again)."""
+    from btfrig.acquisition.dome import DomeGroups
+    from btfrig.acquisition.engine import StepContext
+    from btfrig.formats.scan import ScanFolder
+
+    kin = DomeKinematics(load_rig_config(config_path("seed/newyork03-rig.toml")))
+    views = [[c.theta_deg, c.phi_deg] for c in kin.cameras[:3]]
+    steps = dome_schedule(views, [[kin.flashes[4].theta_deg, kin.flashes[4].phi_deg]], (0.02, 0.08)).steps()
+    pose = {s.index: kin.inverse(s.view, s.light) for s in steps}
+
+    class Rig:
+        shots: list = []
+
+        def set_exposure(self, t):
+            pass
+
+        def fire(self, flash, paths):
+            self.shots.append((flash, dict(paths)))
+            return {}
+
+        def directions(self, camera, flash):
+            return kin.forward(camera, flash)
+
+    folder = ScanFolder(tmp_path)
+    cap = DomeGroups(folder, {s.index: s for s in steps}, pose, [0.02, 0.08], physical=kin.physical)
+    rig = Rig()
+    front = cap.expose(rig, None, tuple(s.index for s in steps), StepContext({}))
+    assert [list(p) for _, p in rig.shots] == [[0], [0]]           # one camera, one image per exposure
+    assert {tuple(front["paths"][s.index]) for s in steps} == {(folder.raw_path(0, 0, 0), folder.raw_path(0, 0, 1))}
+    rig.shots.clear()
+    again = cap.expose(rig, None, (steps[1].index, steps[2].index), StepContext({}))
+    assert again["paths"][steps[2].index] == [folder.raw_path(1, 0, 0), folder.raw_path(1, 0, 1)]
