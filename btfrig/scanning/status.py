@@ -161,7 +161,8 @@ def status(folder: ScanFolder, verify: bool = False) -> dict:
     for v, l, why in registration["flagged_images"] if registration else []:
         problems.append(f"rectified image view {v} light {l}: {why}")
     for rs in registration["unregistered_states"] if registration else []:
-        problems.append(f"view {rs['view_index']} ({len(rs['images'])} images) not registered: {rs['reason']}")
+        at = f"scale {rs['scale_index']} " if "scale_index" in rs else ""
+        problems.append(f"{at}view {rs['view_index']} ({len(rs['images'])} images) not registered: {rs['reason']}")
     return {
         "schema": STATUS_SCHEMA,
         "folder": str(folder.root), "state": state, "steps_total": total, "steps_done": done,
@@ -213,15 +214,42 @@ def rectify_status(folder: ScanFolder) -> dict | None:
     dict or None
         None before the first ``btfrig rectify``; else ``images_rectified``, ``flagged_images``
         ([view, light, why]: an uncertain pose, an image that moved), ``unregistered_states``
-        and, for an unreadable store, ``problem``.
+        and, for an unreadable store, ``problem``. A btf.zarr of scales (a scan with a ``[scale]``):
+        every scale's store, summed, each flagged image's reason and each unregistered state
+        saying its scale (``scale_index``).
     """
-    from btfrig.formats.btfzarr import BTFFormatError, store_attributes
+    from btfrig.formats.btfzarr import BTFFormatError, scale_group, scales_of
 
     path = folder.btf_path / "zarr.json"
     if not os.path.lexists(path):
         return None
     try:
-        reg = store_attributes(folder.btf_path)["registration"]
+        sc = scales_of(folder.btf_path)
+    except BTFFormatError as exc:
+        return {"problem": str(exc), "images_rectified": 0, "flagged_images": [], "unregistered_states": []}
+    if sc is None:
+        return _store_status(folder.btf_path)
+    out = {"images_rectified": 0, "flagged_images": [], "unregistered_states": []}
+    for k in range(len(sc["settings"])):
+        sub = folder.btf_path / scale_group(k)
+        if not os.path.lexists(sub / "zarr.json"):
+            continue                      # that scale not rectified yet
+        st = _store_status(sub)
+        if "problem" in st:
+            out.setdefault("problem", st["problem"])
+        out["images_rectified"] += st["images_rectified"]
+        out["flagged_images"] += [[v, l, f"scale {k}: {why}"] for v, l, why in st["flagged_images"]]
+        out["unregistered_states"] += [{**u, "scale_index": k} for u in st["unregistered_states"]]
+    return out
+
+
+def _store_status(store) -> dict:
+    """:func:`rectify_status` of one btf.zarr (the scan's, or one scale's)."""
+    from btfrig.formats.btfzarr import BTFFormatError, store_attributes
+
+    path = store / "zarr.json"
+    try:
+        reg = store_attributes(store)["registration"]
         flagged = [[int(r["image"][0]), int(r["image"][1]), str(r["flagged"])] for s in reg
                    for r in s.get("per_image", []) if r.get("flagged")]
         unregistered = [{"state": int(s["state"]), "view_index": int(s["view_index"]),

@@ -193,6 +193,10 @@ def test_kth_tips_scans_rectifies_and_compares_three_of_its_scales(tmp_path, cap
     rep = verify(folder)
     assert rep["ok"], rep["problems"]
     assert [s["sources_match"] for s in rep["btf"]["scales"]] == [True] * 3
+    from btfrig.scanning.status import status
+
+    reg = status(folder)["registration"]               # every scale's registration, summed
+    assert reg["images_rectified"] == 12 and "problem" not in reg and reg["unregistered_states"] == []
     # a root that is not this scan's scales, a scale's store missing: verify says which
     import shutil
 
