@@ -169,6 +169,11 @@ def test_kth_tips_scans_rectifies_and_compares_three_of_its_scales(tmp_path, cap
     log = [json.loads(line) for line in folder.log_path.read_text().splitlines()]
     asked = [e["key"] for e in log if e.get("event") == "confirmed" and e.get("key", "").startswith("joint/scale=")]
     assert [float(k.split("=")[1]) for k in asked] == changes and len(changes) >= 2
+    # a night cut short after 8 steps resumes with the 4 missing ones (their scales from the
+    # manifest, the 8 journaled ones kept)
+    lines = folder.journal_path.read_bytes().splitlines(keepends=True)
+    folder.journal_path.write_bytes(b"".join(lines[:8]))
+    assert scan(folder, progress=False).steps_captured == 4
     rect = processing.rectify(folder, progress=False, workers=1)
     assert rect.images_pending == 0 and rect.failed == [] and rect.shape[:3] == (3, 2, 2)
     scanning.write_sim_truth(folder)
