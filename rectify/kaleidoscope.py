@@ -6,7 +6,8 @@ it (:func:`btfrig.rig.kaleidoscope.kaleidoscope_regions`), seen by the real came
 those facets. :func:`rectify_view` cuts the view out as a proper camera's image
 (:meth:`~btfrig.rig.kaleidoscope.KaleidoscopeImage.proper_view`: flipped left-right after an odd
 number of reflections), takes the real camera's model for it (:func:`view_camera`: mirrored, the
-principal point ``cx' = W - 1 - cx`` and the tangential coefficient ``p1' = -p1``, when flipped)
+principal point ``cx' = W - 1 - cx``, the tangential coefficient ``p2' = -p2`` and the thin
+prism's ``s1``, ``s2``, when flipped)
 and the virtual camera's pose, and resamples the sample's texel grid from it as every image is
 (:func:`btfrig.rectify.warp.texel_map`, :func:`~btfrig.rectify.warp.apply_map`); texels whose
 footprint leaves the region are not valid.
@@ -23,8 +24,8 @@ from btfrig.rectify.warp import apply_map, texel_map
 
 def view_camera(camera: CameraModel, flipped: bool) -> CameraModel:
     """The camera model of a kaleidoscope's view: ``camera``, mirrored left-right when ``flipped``
-    (a pinhole or OpenCV model: ``cx' = W - 1 - cx``, ``p1' = -p1``; the radial terms and ``p2``
-    are symmetric under ``x -> -x``)."""
+    (a pinhole or OpenCV model: ``cx' = W - 1 - cx``, ``p2' = -p2``, ``s1' = -s1``, ``s2' = -s2``;
+    the radial terms and ``p1`` are symmetric under ``x -> -x``)."""
     if not flipped:
         return camera
     lens = camera.lensmodel
@@ -34,8 +35,11 @@ def view_camera(camera: CameraModel, flipped: bool) -> CameraModel:
     intr = np.array(camera.intrinsics, float)
     W, _ = camera.resolution
     intr[2] = (W - 1) - intr[2]
-    if intr.size > 6:
-        intr[6] = -intr[6]
+    # mrcal's OpenCV order: fx fy cx cy k1 k2 p1 p2 [k3 [k4 k5 k6 [s1 s2 s3 s4]]]; under x -> -x the
+    # radial terms and p1 keep, p2 and the thin prism's x terms s1, s2 change sign
+    for i in (7, 12, 13):
+        if intr.size > i:
+            intr[i] = -intr[i]
     return CameraModel(lens, intr, tuple(camera.resolution), source=f"{camera.source} (mirrored)")
 
 

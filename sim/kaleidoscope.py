@@ -8,7 +8,7 @@ camera (the real camera reflected in those facets, the real intrinsics and lens)
 bounding box of its region only (the scene's camera read out at that box: ``camera.roi``), and
 pastes the region's pixels into the one image. A view seen after an odd number of reflections is
 a mirror image: it is rendered as the proper camera with its x axis reversed (principal point
-and the tangential distortion coefficient ``p1`` mirrored) and flipped back left-right. The
+and the tangential distortion coefficient ``p2`` mirrored) and flipped back left-right. The
 sensor effects (noise, saturation) act on the one image, as on a real sensor.
 
 The real camera is the chain's (``camera_mm``, aimed at the origin, 600 mm for NewYork03), with the
@@ -69,14 +69,16 @@ class KaleidoscopeCamera:
 
     def camera_scene(self, flipped: bool, roi) -> Scene:
         """The scene whose camera renders a virtual view: the real camera's sensor intrinsics
-        (mirrored left-right when ``flipped``: ``cx' = W - 1 - cx``, ``p1' = -p1``), read out at ``roi``."""
+        (mirrored left-right when ``flipped``: ``cx' = W - 1 - cx``, ``p2' = -p2``), read out at ``roi``."""
         cam = self.scene.camera
         W, _ = self.size
         K = self.K
         cx = (W - 1) - K[0, 2] if flipped else K[0, 2]
         dist = list(cam.distortion)
-        if flipped and len(dist) >= 3:
-            dist[2] = -dist[2]              # p1: x y -> (-x) y under the mirror; k's and p2 keep
+        if flipped and len(dist) >= 4:
+            # under x -> -x the radial terms and p1 (2 p1 x y in x, p1 (r^2 + 2 y^2) in y) keep, p2
+            # (p2 (r^2 + 2 x^2) in x, 2 p2 x y in y) changes sign
+            dist[3] = -dist[3]
         upd = {"intrinsics": Intrinsics(fx=K[0, 0], fy=K[1, 1], cx=cx, cy=K[1, 2]), "distortion": tuple(dist),
                "roi": roi}
         return self.scene.model_copy(update={"camera": cam.model_copy(update=upd)})

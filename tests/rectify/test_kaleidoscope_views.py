@@ -69,3 +69,17 @@ def test_a_mirrored_view_needs_its_mirrored_camera(shot):
     texels, ok = apply_map(texel_map(shifted, rt, cam.scene.sample.size_mm, N_X), pv.image, pv.valid)
     rel = np.abs(texels[ok] - truth[ok]) / truth[ok]
     assert np.median(rel) > 0.02
+
+
+def test_the_mirrored_camera_model_is_the_mirror_image_of_the_lens():
+    """view_camera(flipped): the real lens (radial, tangential, thin prism) seen in a mirror: a point
+    mirrored across the optical axis's vertical plane projects to the mirrored pixel."""
+    K = np.array([[800.0, 0, 310.0], [0, 790.0, 245.0], [0, 0, 1]])
+    dist = [-0.2, 0.05, 0.003, -0.004, 0.01, 0.0, 0.0, 0.0, 0.002, 0.001, -0.001, 0.0005]   # + s1..s4
+    real = CameraModel.from_opencv(K, dist, (640, 480))
+    mirror = view_camera(real, True)
+    assert view_camera(real, False) is real
+    rng = np.random.default_rng(1)
+    p = np.c_[rng.uniform(-0.3, 0.3, (50, 2)), np.ones(50)]
+    q, qm = real.project(p), mirror.project(p * [-1.0, 1.0, 1.0])
+    assert np.abs(qm - np.c_[639.0 - q[:, 0], q[:, 1]]).max() < 1e-9

@@ -56,3 +56,19 @@ def test_each_region_shows_the_sample_point_its_ray_lands_on(kaleido):
     m = cam.image.mask(k)
     wrong = cam.view_radiance(k, LIGHT)[:, ::-1]
     assert np.median(np.abs(wrong[m] - img[m]) / img[m]) > 0.05
+
+
+def test_a_mirrored_views_camera_has_the_mirrored_lens():
+    """camera_scene(flipped): the scene camera's pixel rays through its distorted lens, mirrored
+    (x -> -x and column j -> W - 1 - j): the renderer draws a mirror image through the real lens."""
+    from btfrig.sim.render import pixel_rays
+
+    scene = Scene.model_validate({"name": "lens", "effects": ["lens_distortion"],
+                                  "camera": {"resolution": [64, 48], "focal_px": 90.0,
+                                             "intrinsics": {"fx": 90.0, "fy": 88.0, "cx": 30.0, "cy": 25.0},
+                                             "distortion": [-0.2, 0.05, 0.004, -0.006, 0.01]}})
+    d = load_rig_config(ROOT / "configs" / "seed" / "newyork03-rig.toml").chain.camera_arrays[0].directions
+    cam = KaleidoscopeCamera(scene, d, supersample=1)
+    real, mirrored = pixel_rays(scene, 1), pixel_rays(cam.camera_scene(True, None), 1)
+    assert np.abs(mirrored[:, ::-1] * [-1.0, 1.0, 1.0] - real).max() < 1e-9
+    assert np.abs(pixel_rays(cam.camera_scene(False, None), 1) - real).max() < 1e-12
