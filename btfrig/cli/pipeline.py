@@ -120,6 +120,7 @@ def cmd_plan(args) -> int:
     if args.json:
         if args.steps:
             d["order"] = [{"step": p.step.index, "view_index": p.step.view_index, "light_index": p.step.light_index,
+                           **({"scale_index": p.step.scale_index} if p.step.scale_index is not None else {}),
                            "joints": p.joints, "motion_s": round(p.motion_s, 4), "settle_s": round(p.settle_s, 4)}
                           for p in plan.order]
         print_json(d)
