@@ -261,7 +261,8 @@ def _proper(pv) -> tuple:
 def kaleidoscope_views(kin, folder: ScanFolder) -> dict:
     """Camera index -> (regions of its kaleidoscope's one image, the view's index in them) for every
     camera of a kaleidoscope leaf of the dome ``kin``, the regions for the scan's camera model (its
-    pinhole core and resolution: the image the HDR merge gives); {} without a kaleidoscope."""
+    pixels' rays through the lens, its resolution: the image the HDR merge gives); {} without a
+    kaleidoscope."""
     if not getattr(kin, "kaleidoscopes", None):
         return {}
     man = folder.manifest()
@@ -271,8 +272,13 @@ def kaleidoscope_views(kin, folder: ScanFolder) -> dict:
     from btfrig.calibration.camera import CameraModel
     from btfrig.rig.kaleidoscope import leaf_regions
 
+    import numpy as np
+
     model = CameraModel.from_dict(man.camera_model.as_json())
-    regions = {name: leaf_regions(d, model.K, tuple(model.resolution)) for name, d in kin.kaleidoscopes.items()}
+    W, H = model.resolution
+    u, v = np.meshgrid(np.arange(W, dtype=float), np.arange(H, dtype=float))
+    rays = model.unproject(np.stack([u, v], axis=-1), normalize=False)         # through the lens
+    regions = {name: leaf_regions(d, model.K, (W, H), rays) for name, d in kin.kaleidoscopes.items()}
     return {c: (regions[leaf], k) for c, (leaf, k) in enumerate(kin.camera_leaf) if leaf in regions}
 
 

@@ -21,7 +21,8 @@ that the region of every virtual view in the image and that view's camera are kn
 
 Conditioning: a ray that grazes a facet (``|d . n|`` below 1e-9) or meets it within 1e-9 mm of its
 last hit is not taken as a hit; the labels are at pixel centres, so a region's edge is exact to
-half a pixel (the facets' edges are not antialiased).
+half a pixel (the facets' edges are not antialiased). A lens's distortion enters through each
+pixel's ray (``rays``: the camera model's unprojection), so the regions are the lens's too.
 """
 
 from __future__ import annotations
@@ -102,11 +103,12 @@ def mirror_sequences(directions) -> list[tuple[int, ...]]:
     return [s for _, s in mirror_viewpoints(d.camera_mm, d.mirrors, d.max_bounces, d.max_theta_deg)]
 
 
-def leaf_regions(directions, K: np.ndarray, size: tuple[int, int]) -> "KaleidoscopeImage":
+def leaf_regions(directions, K: np.ndarray, size: tuple[int, int], rays: np.ndarray | None = None
+                 ) -> "KaleidoscopeImage":
     """:func:`kaleidoscope_regions` of a kaleidoscope leaf's ``Directions`` for a camera of pinhole
-    core ``K`` and ``size`` (width, height)."""
+    core ``K`` and ``size`` (width, height), its pixels' ``rays`` through the lens where given."""
     d = directions
-    return kaleidoscope_regions(d.camera_mm, d.mirrors, d.max_bounces, mirror_sequences(d), K, size)
+    return kaleidoscope_regions(d.camera_mm, d.mirrors, d.max_bounces, mirror_sequences(d), K, size, rays)
 
 
 def real_camera_axes(camera_mm) -> np.ndarray:
@@ -275,18 +277,24 @@ class KaleidoscopeImage:
 
 
 def kaleidoscope_regions(camera_mm, mirrors, max_bounces: int, viewpoints: list[tuple[int, ...]],
-                         K: np.ndarray, size: tuple[int, int]) -> KaleidoscopeImage:
+                         K: np.ndarray, size: tuple[int, int], rays: np.ndarray | None = None) -> KaleidoscopeImage:
     """Which pixel of the real camera (at ``camera_mm``, aimed at the origin, intrinsics ``K``,
     ``size`` = (width, height)) shows which virtual view, the views being the mirror sequences
     ``viewpoints`` (in the chain's order: :func:`rig.chain.mirror_viewpoints`); a pixel whose
     sequence is not among them (a viewpoint above the chain's ``max_theta_deg``, or the same
-    direction by a longer sequence) shows none."""
+    direction by a longer sequence) shows none. ``rays`` (H, W, 3): each pixel centre's ray in the
+    camera frame through the lens (its distortion undone); default the pinhole ``K``'s."""
     facets = [Facet.from_mirror(m) for m in mirrors]
     W, H = size
     axes = real_camera_axes(camera_mm)
-    u, v = np.meshgrid(np.arange(W, dtype=float), np.arange(H, dtype=float))
-    rays = np.stack([u.ravel(), v.ravel(), np.ones(W * H)], axis=1) @ np.linalg.inv(np.asarray(K, float)).T
-    dirs = rays @ axes.T
+    if rays is None:
+        u, v = np.meshgrid(np.arange(W, dtype=float), np.arange(H, dtype=float))
+        cam_rays = np.stack([u.ravel(), v.ravel(), np.ones(W * H)], axis=1) @ np.linalg.inv(np.asarray(K, float)).T
+    else:
+        cam_rays = np.asarray(rays, float).reshape(-1, 3)
+        if cam_rays.shape[0] != W * H or not np.isfinite(cam_rays).all():
+            raise ValueError(f"rays: {np.shape(rays)} is not one finite ray per pixel of {W} x {H}")
+    dirs = cam_rays @ axes.T
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     seqs, landing = trace(camera_mm, dirs, facets, max_bounces)
     index = {tuple(s): i for i, s in enumerate(viewpoints)}

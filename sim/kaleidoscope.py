@@ -58,8 +58,13 @@ class KaleidoscopeCamera:
         W, H = cam.resolution
         self.size = (W, H)
         self.K = cam.K_sensor()
+        rays = None
+        if scene.has("lens_distortion") and any(cam.distortion):
+            from btfrig.sim.render import pixel_rays
+
+            rays = pixel_rays(scene, 1)          # each pixel centre's ray through the lens
         self.image: KaleidoscopeImage = kaleidoscope_regions(d.camera_mm, d.mirrors, d.max_bounces,
-                                                             self.sequences, self.K, self.size)
+                                                             self.sequences, self.K, self.size, rays)
         self.renderer = SceneRenderer(scene, supersample, maps=maps)
         self._views: dict[int, tuple] = {}
 

@@ -72,3 +72,22 @@ def test_a_mirrored_views_camera_has_the_mirrored_lens():
     real, mirrored = pixel_rays(scene, 1), pixel_rays(cam.camera_scene(True, None), 1)
     assert np.abs(mirrored[:, ::-1] * [-1.0, 1.0, 1.0] - real).max() < 1e-9
     assert np.abs(pixel_rays(cam.camera_scene(False, None), 1) - real).max() < 1e-12
+
+
+def test_the_regions_of_a_distorted_lens_are_its_own(kaleido):
+    """With lens distortion the regions are traced along each pixel's ray through the lens, as the
+    renderer's: every region pixel still shows the albedo where its traced ray lands, and the lens
+    moves the regions (a pinhole's would put the pixels' landing points elsewhere)."""
+    cam0, _ = kaleido
+    d = load_rig_config(ROOT / "configs" / "seed" / "newyork03-rig.toml").chain.camera_arrays[0].directions
+    lens = cam0.scene.camera.model_copy(update={"distortion": (-2.5, 0.0, 0.004, -0.006)})   # 4 px at the tube's top
+    scene = cam0.scene.model_copy(update={"effects": ["lens_distortion"], "camera": lens})
+    cam = KaleidoscopeCamera(scene, d, supersample=1, maps=cam0.maps)
+    pinhole = KaleidoscopeCamera(scene.model_copy(update={"effects": []}), d, supersample=1, maps=cam0.maps)
+    img = cam.radiance(LIGHT)
+    on = cam.image.labels != NO_VIEW
+    rgb, _ = cam.maps.lookup(cam.image.landing[on][:, :2].astype(np.float32)[None])
+    expect = scene.lights.intensity * np.cos(np.radians(30.0)) * rgb[0]
+    rel = np.abs(img[on] - expect) / expect
+    assert on.sum() > 1500 and rel.max() < 2e-3, rel.max()
+    assert (cam.image.labels != pinhole.image.labels).sum() > 100, (cam.image.labels != pinhole.image.labels).sum()
