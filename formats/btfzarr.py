@@ -980,7 +980,8 @@ def open_btf(path: Path, load: bool = True, allow_sparse: bool = False, fingerpr
             n = len(sc["settings"])
             raise BTFFormatError(f"{path}: a btf.zarr of {n} scales ({sc['joint']} at "
                                  f"{', '.join(f'{v:g}' for v in sc['settings'])} {sc['units']}); open one of them: "
-                                 f"{path}/{scale_group(0)} .. {path}/{scale_group(n - 1)} (scale=k, --scale K)")
+                                 f"{path}/{scale_group(0)} .. {path}/{scale_group(n - 1)} (a command takes one "
+                                 "scale's store by its path, e.g. `btfrig fit`; in Python open_btf(path, scale=k))")
     plain = _plain_nodes(path) if load else None
     if plain is not None:
         attrs, nodes = plain

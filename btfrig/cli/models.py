@@ -32,7 +32,15 @@ def resolve_btf(src) -> Path:
 
 
 def _default_model_dir(src: Path, btf_path: Path, method: str) -> Path:
+    from btfrig.formats.btfzarr import BTFFormatError, scales_of
+
     base = btf_path.parent if btf_path != src else src.parent
+    try:
+        in_scales = btf_path.parent.name == "btf.zarr" and scales_of(btf_path.parent) is not None
+    except BTFFormatError:
+        in_scales = False
+    if in_scales:              # one scale's store (btf.zarr/s2): the scan's models/, by scale
+        return btf_path.parent.parent / "models" / f"{method}-{btf_path.name}"
     return base / "models" / method
 
 

@@ -226,19 +226,23 @@ def _check_models(folder: ScanFolder, btf: dict | None, problems: list[str]) -> 
             problems.append(f"{src}: {exc}")
             continue
         doc = doc if isinstance(doc, dict) else {}
-        if btf is None or btf.get("content_sha256") is None:
+        ref = btf
+        if btf is not None and btf.get("scales") is not None:
+            # a btf.zarr of scales: the model is of the scale's store it records
+            ref = next((r for r in btf["scales"] if r and str(Path(r["path"]).resolve()) == doc.get("btf")), None)
+        if ref is None or ref.get("content_sha256") is None:
             problems.append(f"{d}: fitted from a btf.zarr that is no longer there")
             continue
-        if doc.get("values_sha256") and not btf.get("values_sha256"):
+        if doc.get("values_sha256") and not ref.get("values_sha256"):
             # a store not sealed with a value digest: computed here, once, for the models that
             # record one (a model fitted from an unsealed store records no content digest)
             try:
-                btf["values_sha256"] = values_digest(Path(btf["path"]))
+                ref["values_sha256"] = values_digest(Path(ref["path"]))
             except (BTFFormatError, FileFormatError, OSError) as exc:
-                problems.append(f"{btf['path']}: its value digest cannot be computed ({exc})")
+                problems.append(f"{ref['path']}: its value digest cannot be computed ({exc})")
                 continue
-        key = "values_sha256" if doc.get("values_sha256") and btf.get("values_sha256") else "content_sha256"
-        if doc.get(key) != btf[key]:
+        key = "values_sha256" if doc.get("values_sha256") and ref.get("values_sha256") else "content_sha256"
+        if doc.get(key) != ref[key]:
             problems.append(f"{d}: fitted from another btf.zarr than the one there now; fit again")
         else:
             info["source_matches"] = True

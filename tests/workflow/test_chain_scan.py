@@ -217,9 +217,16 @@ def test_kth_tips_scans_rectifies_and_compares_three_of_its_scales(tmp_path, cap
     assert not rep["ok"] and any("scale 2 (scale 424.3 mm) is not rectified" in p for p in rep["problems"])
     shutil.copytree(tmp_path / "s2", folder.btf_path / "s2")
     assert verify(folder)["ok"]
-    # `btfrig rectify` again: every scale's states kept, reported scale by scale
+    # a model of one scale: fitted from that scale's store, into the scan's models/, verified
+    # against that store
     from btfrig.cli import main
 
+    assert main(["fit", str(folder.btf_path / "s1"), "--method", "pca-rf", "--k", "2", "--json"]) == 0
+    assert (folder.root / "models" / "pca-rf-s1").is_dir()
+    rep = verify(folder)
+    assert rep["ok"], rep["problems"]
+    assert [m["source_matches"] for m in rep["models"]] == [True]
+    # `btfrig rectify` again: every scale's states kept, reported scale by scale
     capsys.readouterr()
     assert main(["rectify", str(folder.root), "--quiet", "--workers", "1"]) == 0
     out = capsys.readouterr().out
