@@ -59,8 +59,8 @@ from btfrig.rectify.refine import (MAX_PART_SHIFT_PX, MIN_SHIFT_PX, Reference, S
                                    measure_shift, noise_floor, part_shifts)
 from btfrig.rectify.states import JointState, joint_states
 from btfrig.rectify.uncertainty import (BAYER_SHARE, PoseUncertainty, divisor_rel_var, flat_rel_var, footprint_area_px,
-                                        hdr_variance, pose_uncertainty, quantisation_var, registration_var,
-                                        texel_points)
+                                        hdr_variance, mosaic_rel_var, pose_uncertainty, quantisation_var,
+                                        registration_var, remosaic_images, texel_points)
 from btfrig.rectify.warp import apply_map, texel_map
 
 from btfrig.core.board import FiducialBoard
@@ -376,7 +376,7 @@ def process_state(task: StateTask) -> StateResult:
         rect, ok = apply_map(tmap, rgb, valid, d)
         if task.radiometry is not None:
             rect = task.radiometry.texels(img, rect)
-        sd = _value_sd(task, img, tmap, raw, d, rect, uncert[key])
+        sd = _value_sd(task, img, tmap, raw, d, rect, uncert[key], ok)
         # each image's chunk files written directly, hashed as written, and its values' share
         # of the seal (btfzarr.units_sum): the parent seals the store without reading it again
         at = (slice(img[0], img[0] + 1), slice(img[1], img[1] + 1))
@@ -418,9 +418,10 @@ def _map_window(tmap, shift_px, shape: tuple[int, int]) -> tuple[tuple[int, int]
 
 
 def _value_sd(task: StateTask, img: Image, tmap, raw: np.ndarray, shift_px, rect: np.ndarray,
-              pu: PoseUncertainty) -> np.ndarray:
+              pu: PoseUncertainty, valid: np.ndarray | None = None) -> np.ndarray:
     """(H, W, 3) standard deviation of the rectified texels ``rect`` of ``img``: the HDR merge's
-    noise through the flat field, the warp's area average and the LED's scale; the flat field's,
+    noise through the flat field, the warp's area average and the LED's scale; the colour
+    mosaic's sampling of the detail inside the texel; the flat field's,
     the LED intensity's, direction's and distance's relative errors; the registration's; the
     storage's rounding (:mod:`btfrig.rectify.uncertainty`)."""
     var = np.zeros(rect.shape, np.float64)
@@ -431,19 +432,29 @@ def _value_sd(task: StateTask, img: Image, tmap, raw: np.ndarray, shift_px, rect
         # (with the bilinear neighbours), a crop of the frame; the map is moved onto the crop by
         # the shift apply_map adds anyway
         (y0, y1), (x0, x1) = _map_window(tmap, shift_px, raw.shape[:2])
-        pix = hdr_variance(raw[y0:y1, x0:x1], task.exposures[img], task.noise[0], task.noise[1]).astype(np.float32)
+        crop = np.asarray(raw[y0:y1, x0:x1], np.float32)
+        pix = hdr_variance(crop, task.exposures[img], task.noise[0], task.noise[1]).astype(np.float32)
         if rad is not None and rad.radiometry.flat is not None:
             v = rad.radiometry.flat.map
             if v.shape != raw.shape[:2]:
                 rad.correct_image(raw)                                # the readout mismatch, named
             v = v[y0:y1, x0:x1, None]
             pix = (pix / (v * v)).astype(np.float32)                  # / V^2
-        mean_var, _ = apply_map(tmap, pix, None, (shift_px[0] - x0, shift_px[1] - y0))
+            crop = (crop / v).astype(np.float32)                      # / V
+        at = (shift_px[0] - x0, shift_px[1] - y0)
+        mean_var, _ = apply_map(tmap, pix, None, at)
         n = footprint_area_px(tmap.mx, tmap.my, tmap.s_x, tmap.s_y)
         noise = mean_var / np.maximum(n[..., None] * BAYER_SHARE, 1.0)
         if rad is not None:
             noise = rad.texels(img, rad.texels(img, noise.astype(np.float32)))   # / divisor^2
         var += noise
+        # the colour mosaic's sampling of the detail inside the texel (relative, beyond the noise)
+        phases = remosaic_images(crop[..., 1])
+        p3, _ = apply_map(tmap, phases[..., :3], None, at)
+        p1, _ = apply_map(tmap, np.dstack([phases[..., 3], crop[..., 1], crop[..., 1]]), None, at)
+        rel_mosaic = mosaic_rel_var(np.concatenate([p3, p1[..., :1]], axis=-1), p1[..., 1], mean_var[..., 1], n,
+                                    valid)
+        var += np.nan_to_num(rect.astype(np.float64)) ** 2 * rel_mosaic
     if rad is not None:
         led, u = rad.lights[tuple(img)]
         lr = rad.radiometry.led(led)

@@ -43,6 +43,17 @@ relative variances added (the sources are independent):
   own noise, which the smooth fit does not pass on), and the LED intensity's standard deviation;
 * the LED's direction and distance through ``g cos theta_i`` (central differences of the divisor
   along the tangent axes of ``Cov(L)``);
+* the colour mosaic's sampling of the image inside the texel: a channel's texel mean is, through
+  the bilinear demosaic, a mean of that channel's own raw samples only (a quarter of the pixels
+  for red and blue, half for green), so detail from pixel to pixel (fibres, shadows of a relief)
+  that the sparser lattice misses moves it. Estimated from the image itself (:func:`mosaic_rel_var`):
+  the green channel resampled on each of the four 2-pixel lattices (red's and blue's spacing) and
+  interpolated back bilinearly changes its texel mean by ``d_k``; ``mean_k d_k^2``, less the part
+  pixel noise alone gives it (``REMOSAIC_NOISE s^2 / N``, counted above), relative to the mean, is
+  red's and blue's relative variance, a third of it green's (the ratio of ``1/N_c - 1/N`` for the
+  two lattices). Measured against a render without the mosaic: the ratio of the actual errors to
+  this sd is 0.7-1.8 per channel on the woven fabric, 1.0-1.8 on pixel-scale random content
+  (``tests/rectify/test_uncertainty.py``). Nearly zero on a smooth sample;
 * the registration: a pose error ``drt`` (and a camera model error ``di``) reads texel ``X`` from
   the pixel of ``X + dX``, ``dX = -(dq/dX)^-1 (dq/drt drt + (G - dq/drt M) di)``, so the value
   moves by ``grad f . dX``; ``grad f`` is the rectified image's own gradient (central differences
@@ -62,7 +73,18 @@ import cv2
 import numpy as np
 
 #: The propagation's version (a store rectified under another one is not reused: its sds differ).
-MODEL_VERSION = 1
+MODEL_VERSION = 2
+
+#: The colour mosaic's relative variance of each channel against the re-mosaic estimate of red's
+#: (:func:`mosaic_rel_var`): red and blue sampled on a 2-pixel lattice, green on the quincunx
+#: (``1/N_c - 1/N``: 3/N and 1/N for N pixels of uncorrelated detail).
+MOSAIC_CHANNEL = np.array([1.0, 1.0 / 3.0, 1.0])
+#: What pixel noise alone of variance ``s^2`` gives the re-mosaic estimate of a texel of ``N``
+#: pixels: ``REMOSAIC_NOISE s^2 / N`` (LibRaw's bilinear demosaic's green; measured on white noise:
+#: 0.53, 0.62, 0.79 for texels of 2.6, 4, 7.3 px; ``tests/rectify/test_uncertainty.py``).
+REMOSAIC_NOISE = 0.62
+#: The bilinear interpolation of a channel sampled every other pixel in both axes.
+_BILINEAR_2PX = np.array([[1, 2, 1], [2, 4, 2], [1, 2, 1]], np.float32) / 4
 
 #: Share of the Bayer mosaic's samples per colour channel (R, G, B).
 BAYER_SHARE = np.array([0.25, 0.5, 0.25])
@@ -279,6 +301,48 @@ def footprint_area_px(mx: np.ndarray, my: np.ndarray, s_x: int, s_y: int) -> np.
     dxr, dxc = np.gradient(cx)
     dyr, dyc = np.gradient(cy)
     return np.abs(dxc * dyr - dxr * dyc)
+
+
+def remosaic_images(green: np.ndarray) -> np.ndarray:
+    """(h, w, 4) float32: the channel ``green`` (h, w) kept on each of the four 2-pixel lattices
+    (rows and columns of one parity each: the red and blue sites' spacing) and interpolated back
+    bilinearly over the others, as a bilinear demosaic does for red and blue."""
+    g = np.ascontiguousarray(green, np.float32)
+    out = np.empty(g.shape + (4,), np.float32)
+    for k, (oy, ox) in enumerate(((0, 0), (0, 1), (1, 0), (1, 1))):
+        m = np.zeros_like(g)
+        m[oy::2, ox::2] = g[oy::2, ox::2]
+        out[..., k] = cv2.filter2D(m, -1, _BILINEAR_2PX, borderType=cv2.BORDER_REFLECT)
+    return out
+
+
+def mosaic_rel_var(phase_means: np.ndarray, green_mean: np.ndarray, green_noise_var: np.ndarray | float,
+                   n_px: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
+    """(H, W, 3) relative variance of the texels' values from the colour mosaic's sampling of the
+    image inside them (the module docstring): ``phase_means`` (H, W, 4) the texel means of
+    :func:`remosaic_images` of the green channel, ``green_mean`` (H, W) its own texel means,
+    ``green_noise_var`` (H, W) its pixels' noise variance (texel mean), ``n_px`` (H, W) the
+    pixels in the footprint. ``max(mean_k (m_k - m)^2 - REMOSAIC_NOISE s^2 / N, 0) / m^2`` times
+    :data:`MOSAIC_CHANNEL` (both terms averaged over the ``valid`` (H, W) texels of each 3 x 3
+    neighbourhood before the difference: a texel at the sample's edge, mixing sample and board,
+    does not pass its contrast to its neighbours); zero where the mean is not positive."""
+    m = np.asarray(green_mean, np.float64)
+    d2 = np.nan_to_num(np.mean((np.asarray(phase_means, np.float64) - m[..., None]) ** 2, axis=-1))
+    n = np.maximum(np.asarray(n_px, np.float64), 1.0)
+    noise = np.nan_to_num(REMOSAIC_NOISE * np.broadcast_to(np.asarray(green_noise_var, np.float64), d2.shape) / n)
+    # one texel's estimate scatters by about its own size (four correlated lattices): the
+    # difference is taken on the 3 x 3 texel means, so that cutting it at zero does not leave
+    # a noise-only texel a positive variance on average
+    if d2.shape[0] >= 3 and d2.shape[1] >= 3:
+        w = np.ones(d2.shape) if valid is None else np.asarray(valid, np.float64)
+        wb = cv2.blur(w, (3, 3), borderType=cv2.BORDER_REFLECT)
+        wb = np.where(wb > 0, wb, 1.0)
+        d2 = cv2.blur(d2 * w, (3, 3), borderType=cv2.BORDER_REFLECT) / wb
+        noise = cv2.blur(noise * w, (3, 3), borderType=cv2.BORDER_REFLECT) / wb
+    d2 = np.clip(d2 - noise, 0.0, None)
+    pos = m > 0
+    rel = np.where(pos, d2 / np.where(pos, m * m, 1.0), 0.0)
+    return rel[..., None] * MOSAIC_CHANNEL
 
 
 def flat_rel_var(flat) -> float:

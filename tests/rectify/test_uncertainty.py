@@ -224,3 +224,106 @@ def test_the_noise_is_averaged_from_the_crop_the_map_reads_as_from_the_whole_fra
         whole, _ = apply_map(tmap, img, None, shift)
         crop, _ = apply_map(tmap, img[y0:y1, x0:x1], None, (shift[0] - x0, shift[1] - y0))
         np.testing.assert_allclose(crop, whole, rtol=0, atol=1e-5)
+
+
+def _demosaiced(rgb: np.ndarray, tmp_path, name: str) -> np.ndarray:
+    """``rgb`` (h, w, 3) in [0, 1] through an RGGB mosaic, a DNG and LibRaw's bilinear demosaic
+    (the scan's path: btfrig.rig.camera.demosaic_linear)."""
+    from btfrig.rig.camera import decode_raw, demosaic_linear
+    from btfrig.rig.dng import dng_bytes
+    from btfrig.sim.sensor import cfa_index
+
+    h, w = rgb.shape[:2]
+    mos = np.take_along_axis(rgb, cfa_index("RGGB", h, w)[..., None], 2)[..., 0]
+    p = tmp_path / f"{name}.dng"
+    p.write_bytes(dng_bytes((256 + mos * (16383 - 256)).round().astype(np.uint16), "RGGB", 256, 16383, 0.01))
+    return demosaic_linear(decode_raw(p, 0.01))
+
+
+def _texels(texel_px: float, h: int, w: int):
+    from btfrig.rectify.warp import TexelMap
+
+    s = int(np.ceil(texel_px))                 # sub-samples at most a pixel apart, as texel_map
+    nx, ny = int((w - 20) // texel_px), int((h - 20) // texel_px)
+    xs = 10 + (np.arange(nx * s) + 0.5) * texel_px / s
+    ys = 10 + (np.arange(ny * s) + 0.5) * texel_px / s
+    mx, my = np.meshgrid(xs, ys)
+    return TexelMap(mx.astype(np.float32), my.astype(np.float32), s, s, nx, ny, np.zeros((ny, nx), bool),
+                    (texel_px, texel_px))
+
+
+def _mosaic_sd_estimate(dem: np.ndarray, tmap, noise_var: float = 0.0):
+    from btfrig.rectify.uncertainty import mosaic_rel_var, remosaic_images
+    from btfrig.rectify.warp import apply_map
+
+    ph = remosaic_images(dem[..., 1])
+    p3, _ = apply_map(tmap, ph[..., :3])
+    p1, _ = apply_map(tmap, np.dstack([ph[..., 3], dem[..., 1], dem[..., 1]]))
+    n = footprint_area_px(tmap.mx, tmap.my, tmap.s_x, tmap.s_y)
+    rel = mosaic_rel_var(np.concatenate([p3, p1[..., :1]], axis=-1), p1[..., 1], np.full(n.shape, noise_var), n)
+    got, _ = apply_map(tmap, dem)
+    return got, got.astype(np.float64) ** 2 * rel
+
+
+@pytest.mark.parametrize("blur_px", [0.0, 0.5, 1.0])
+def test_mosaic_sd_follows_the_demosaic_error_of_pixel_scale_detail(tmp_path, blur_px):
+    """Detail from pixel to pixel (a relief's fibres and shadows) read through the Bayer mosaic and
+    the bilinear demosaic: the texel means err against the full-colour image's by about the
+    re-mosaic estimate (the actual error 1.0-1.9 times its sd over uncorrelated to 1-px detail and
+    texels of 2.6-7.3 px; without the term the sd of a noise-free image is zero)."""
+    from btfrig.rectify.warp import apply_map
+
+    rng = np.random.default_rng(3)
+    rgb = (0.3 + 0.2 * rng.random((160, 220, 3))).astype(np.float32)
+    if blur_px:
+        rgb = cv2.GaussianBlur(rgb, (0, 0), blur_px)
+    dem = _demosaiced(rgb, tmp_path, f"detail{blur_px}")
+    for texel_px in (2.6, 4.0, 7.3):
+        tmap = _texels(texel_px, *rgb.shape[:2])
+        true, _ = apply_map(tmap, rgb)
+        got, var = _mosaic_sd_estimate(dem, tmap)
+        ratio = np.sqrt(((got - true) ** 2).reshape(-1, 3).mean(0) / var.reshape(-1, 3).mean(0))
+        assert np.all((ratio > 0.7) & (ratio < 2.0)), (blur_px, texel_px, ratio)
+
+
+def test_mosaic_sd_of_a_smooth_image_is_nothing_beyond_its_noise(tmp_path):
+    """A smooth image (a flat sample's: blobs many texels wide) with pixel noise: the re-mosaic
+    estimate less the noise's share (REMOSAIC_NOISE s^2 / N) is a small fraction of the noise's own
+    variance, and the constant is what white noise gives the estimator."""
+    from btfrig.rectify.uncertainty import REMOSAIC_NOISE
+
+    rng = np.random.default_rng(5)
+    h, w = 160, 220
+    yy, xx = np.mgrid[0:h, 0:w]
+    smooth = 0.4 + 0.1 * np.sin(xx / 25.0)[..., None] * np.cos(yy / 31.0)[..., None] * np.ones(3)
+    s = 0.01
+    rgb = np.clip(smooth + rng.normal(0, s, (h, w, 3)), 0, 1).astype(np.float32)
+    dem = _demosaiced(rgb, tmp_path, "smooth")
+    tmap = _texels(4.0, h, w)
+    n = footprint_area_px(tmap.mx, tmap.my, tmap.s_x, tmap.s_y)
+    noise_mean = (s * s / (n[..., None] * np.array([0.25, 0.5, 0.25]))).mean(axis=(0, 1))
+    _, raw_est = _mosaic_sd_estimate(dem, tmap, 0.0)            # noise not subtracted
+    _, var = _mosaic_sd_estimate(dem, tmap, s * s)
+    # white noise alone gives the estimator REMOSAIC_NOISE s^2 / N on average (within 10 %)
+    red = raw_est[..., 0].mean()
+    assert red == pytest.approx(REMOSAIC_NOISE * s * s / n.mean(), rel=0.10)
+    assert np.all(var.reshape(-1, 3).mean(0) < 0.15 * noise_mean), (var.reshape(-1, 3).mean(0), noise_mean)
+
+
+def test_mosaic_sd_of_an_edge_texel_does_not_spread_to_its_valid_neighbours():
+    """A texel at the sample's edge (invalid: it mixes sample and board) with a large re-mosaic
+    spread: its valid neighbours' estimate, averaged over their 3 x 3 neighbourhoods, leaves it out."""
+    from btfrig.rectify.uncertainty import MOSAIC_CHANNEL, mosaic_rel_var
+
+    h, w = 6, 7
+    m = np.full((h, w), 2.0)
+    ph = np.repeat(m[..., None], 4, axis=-1)
+    ph[2, 3] += np.array([0.4, -0.4, 0.4, -0.4])           # spread 0.16 at one texel, (0.2)^2 relative
+    n = np.full((h, w), 16.0)
+    valid = np.ones((h, w), bool)
+    spread = mosaic_rel_var(ph, m, 0.0, n)
+    assert spread[2, 3, 0] == pytest.approx(0.04 / 9) and spread[1, 2, 0] == pytest.approx(0.04 / 9)
+    np.testing.assert_allclose(spread[2, 3], 0.04 / 9 * MOSAIC_CHANNEL)
+    valid[2, 3] = False
+    masked = mosaic_rel_var(ph, m, 0.0, n, valid)
+    assert np.all(masked[valid] == 0.0)
