@@ -40,7 +40,8 @@ def cmd_tradeoff(args) -> int:
                         eval_lights=args.eval_lights, settle_check_steps=args.settle_check_steps,
                         seed=args.seed, dry_run=args.dry_run,
                         calibration=Path(args.calib) if args.calib else None, plan_budget_s=args.plan_budget,
-                        progress=not args.quiet, skip=tuple(args.skip))
+                        progress=not args.quiet, skip=tuple(args.skip),
+                        decompose=not args.no_decompose)
     res = run_study(Path(args.job), Path(args.out), opts)
     if args.json:
         print_json(res)
@@ -124,6 +125,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--scheduler", metavar="ADDRESS", default=None,
                    help="a Dask distributed scheduler (tcp://host:8786 or a scheduler file) to run the tasks on "
                         "(its workers must see --out at the same path; not with --workers; default: local processes)")
+    p.add_argument("--no-decompose", action="store_true",
+                   help="do not split each row's error into sampling, reconstruction and measurement (saves "
+                        "rendering the truth at every measured pair and two fits per row)")
     p.add_argument("--dry-run", action="store_true", help="say how much work and time it would take, then stop")
     p.add_argument("--json", action="store_true")
     p.add_argument("--quiet", action="store_true")

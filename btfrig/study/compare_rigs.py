@@ -115,7 +115,8 @@ def study_options(opts: CompareOptions):
 
     return StudyOptions(quick=True, joint=0, settle_check_steps=0, eval_views=opts.eval_views,
                         eval_lights=opts.eval_lights, plan_budget_s=opts.plan_budget_s, workers=opts.workers,
-                        seed=opts.seed, progress=opts.progress, skip=tuple(SKIPPABLE))
+                        seed=opts.seed, progress=opts.progress, skip=tuple(SKIPPABLE),
+                        decompose=False)
 
 
 def load_jobs(schedule: Path, scene: Path, rigs: list[Path]) -> list:

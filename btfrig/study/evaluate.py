@@ -116,57 +116,13 @@ def _view_weights(view_dirs, present, eval_views):
     return have[idx], w
 
 
-def evaluate(task: dict) -> dict:
-    """Error of one configuration (a worker task; see the module docstring).
+def _predictor(method: str, cube, mask, vd, ld, present, task: dict):
+    """(predict(q_v, q_l) -> images, fit seconds, views fitted): configuration ``method``'s
+    reconstruction from the images ``cube`` holds where ``mask`` is set (for a model: fitted to
+    the measured views, an image missing there interpolated first)."""
+    from btfrig.models.interp import ViewRows, interpolate_sparse
 
-    ``task``: ``view_dirs``, ``light_dirs`` (the configuration's tables), ``pairs`` [[v, l, since
-    key], ...] measured, ``cache``, ``scene_key``, ``cap_key``, ``rect_key``, ``method``, ``k``,
-    ``clusters``, ``eval_views`` (E, 2), ``eval_lights`` (E, L, 2), ``truth`` (E paths of .npy),
-    ``white``. Returns the error figures (``mae_per_pair``: the error at every evaluation pair, view
-    by view, so that two configurations can be compared pair by pair) and the per-image
-    measurement statistics."""
-    from btfrig.models.interp import interpolate_sparse
-    from btfrig.models.interp import ViewRows
-    from btfrig.models.metrics import linear_rgb_to_lab
-    from btfrig.study.measure import ImageCache, dir_key
-
-    t0 = time.perf_counter()
-    vd = np.asarray(task["view_dirs"], float)
-    ld = np.asarray(task["light_dirs"], float)
-    nv, nl = len(vd), len(ld)
-    cache = ImageCache(Path(task["cache"]))
-    mask = np.zeros((nv, nl), bool)
-    cube = None
-    stats = {k: [] for k in ("reg_px", "dir_err_deg", "blurred", "exposure_sum_s", "frames", "capture_s", "rectify_s")}
-    by_view: dict[int, list] = {}
-    for v, l, sk in task["pairs"]:
-        by_view.setdefault(int(v), []).append((int(l), sk))
-    missing = 0
-    for v, items in by_view.items():
-        entries = cache.entries(task["scene_key"], task["cap_key"], task["rect_key"], vd[v])
-        for l, sk in items:
-            hit = entries.get((dir_key(ld[l]), sk))
-            if hit is None:
-                missing += 1
-                continue
-            arr = cache.load(hit[0])
-            img = arr["images"][hit[1]]
-            if cube is None:
-                cube = ViewRows(nv, np.full((len(by_view), nl) + img.shape, np.nan, np.float32), sorted(by_view))
-            cube.data[cube.slot[v], l] = img
-            mask[v, l] = True
-            for k in stats:
-                stats[k].append(float(arr[k][hit[1]]))
-    if cube is None:
-        raise RuntimeError("no measured image of this configuration is in the cache")
-    present = np.zeros(nv, bool)
-    present[np.asarray(task.get("views_present", range(nv)), int)] = True
-    ev = np.asarray(task["eval_views"], float)
-    el = np.asarray(task["eval_lights"], float)
-    E, L = el.shape[:2]
-    q_v = np.repeat(ev, L, axis=0)
-    q_l = el.reshape(-1, 2)
-    method = task["method"]
+    nv = len(vd)
     fit_s = 0.0
     fitted_views = 0
     if method == "measured":
@@ -218,6 +174,149 @@ def evaluate(task: dict) -> dict:
 
             def predict(q_v, q_l):
                 return interpolate_sparse(rec, full, vd, ld, q_v, q_l, views_present=present)
+    return predict, fit_s, fitted_views
+
+
+#: The reconstruction the error decomposition counts as the best available: the angular basis
+#: with its interpolated residual (:mod:`btfrig.models.basis_interp`, docs/models.md).
+BEST_RECONSTRUCTION = "basis-interp"
+
+#: The parts of a configuration's error over the hemisphere (:func:`evaluate`'s ``err_*``).
+ERROR_PARTS = ("sampling", "reconstruction", "measurement")
+
+
+def _se(x: np.ndarray) -> float:
+    return float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else 0.0
+
+
+def _decompose(task: dict, mask, vd, ld, present, per_pair, score, q_v, q_l) -> dict:
+    """The error over the hemisphere split into what the samples allow, what the configuration's
+    reconstruction adds and what its measurement adds, pair by pair at the evaluation pairs:
+
+    * ``true``: the configuration's reconstruction (its model, fitted the same way) from the
+      simulator's *true* images at the directions it measured (``task["pair_truth"]``: one image
+      per measured pair, at the study's reference resolution), scored like the row;
+    * ``best``: :data:`BEST_RECONSTRUCTION` from those true images, scored the same way;
+    * sampling = ``best``; reconstruction = ``true`` - ``best``; measurement = the row's error -
+      ``true`` (bracket, settle, resolution, registration, calibration: everything between the
+      truth at a measured direction and the image the row holds there).
+
+    The three add up to the row's error at every pair. Reconstruction is negative where the
+    configuration's reconstruction beats the best available one on these samples. Only the pairs
+    the row holds are used (an image that could not be registered is a hole in both). The two
+    true-image errors depend only on the measured pairs and the model, so they are cached under
+    ``task["decomp_cache"]`` and rows that differ by a measurement knob share them."""
+    from btfrig.core.io import read_json_object, write_json_atomic
+    from btfrig.core.limits import MAX_DOCUMENT_BYTES
+    from btfrig.models.interp import ViewRows
+    from btfrig.study.measure import digest
+
+    pairs, paths = task["pairs"], task["pair_truth"]
+    if len(pairs) != len(paths):
+        raise ValueError(f"{len(pairs)} measured pairs but {len(paths)} true images for the error decomposition")
+    el = np.asarray(task["eval_lights"], float)
+    E, L = el.shape[:2]
+    nv, nl = len(vd), len(ld)
+    held = [(int(v), int(l), path) for (v, l, _), path in zip(pairs, paths) if mask[int(v), int(l)]]
+    method, k, clusters = task["method"], task.get("k") or 0, task.get("clusters") or 0
+    key = digest([method, k, clusters, np.round(vd, 9).tolist(), np.round(ld, 9).tolist(),
+                  np.flatnonzero(present).tolist(), sorted(held), task["eval_views"], task["eval_lights"],
+                  task["truth"], BEST_RECONSTRUCTION])
+    cache = Path(task["decomp_cache"]) / f"{key}.json" if task.get("decomp_cache") else None
+    doc = None
+    if cache is not None and cache.exists():
+        try:
+            doc = read_json_object(cache, MAX_DOCUMENT_BYTES)
+        except (OSError, ValueError):
+            doc = None
+    if doc is None or len(doc.get("true", ())) != E * L or len(doc.get("best", ())) != E * L:
+        cube = None
+        for v, l, path in held:
+            img = read_npy(read_regular_file(Path(path), MAX_STUDY_ARRAY_BYTES), path)
+            if cube is None:
+                cube = ViewRows(nv, np.full((len({x[0] for x in held}), nl) + img.shape, np.nan, np.float32),
+                                sorted({x[0] for x in held}))
+            cube.data[cube.slot[v], l] = img
+        if cube is None:
+            raise RuntimeError("no true image at this configuration's measured directions")
+        t0 = time.perf_counter()
+
+        def true_error(name, kk, cc):
+            predict, _, _ = _predictor(name, cube, mask, vd, ld, present, {"k": kk, "clusters": cc})
+            pred = predict(q_v, q_l)
+            return [x for e in range(E) for x in score(pred, task["truth"][e], range(e * L, (e + 1) * L))]
+
+        same = true_error(method, k, clusters)
+        best = same if method == BEST_RECONSTRUCTION else true_error(BEST_RECONSTRUCTION, 0, 0)
+        doc = {"true": same, "best": best, "seconds": time.perf_counter() - t0}
+        if cache is not None:
+            cache.parent.mkdir(parents=True, exist_ok=True)
+            write_json_atomic(cache, doc)
+    same = np.asarray(doc["true"], float)
+    best = np.asarray(doc["best"], float)
+    if not (np.all(np.isfinite(same)) and np.all(np.isfinite(best))):
+        raise FloatingPointError("the error of a reconstruction from the true images is not finite")
+    parts = {"sampling": best, "reconstruction": same - best, "measurement": per_pair - same}
+    out = {"mae_true": float(same.mean()), "mae_true_se": _se(same), "mae_true_per_pair": same.tolist(),
+           "mae_best": float(best.mean()), "mae_best_per_pair": best.tolist(), "decomp_s": float(doc.get("seconds", 0.0))}
+    for name in ERROR_PARTS:
+        out[f"err_{name}"] = float(parts[name].mean())
+        out[f"err_{name}_se"] = _se(parts[name])
+    return out
+
+
+def evaluate(task: dict) -> dict:
+    """Error of one configuration (a worker task; see the module docstring).
+
+    ``task``: ``view_dirs``, ``light_dirs`` (the configuration's tables), ``pairs`` [[v, l, since
+    key], ...] measured, ``cache``, ``scene_key``, ``cap_key``, ``rect_key``, ``method``, ``k``,
+    ``clusters``, ``eval_views`` (E, 2), ``eval_lights`` (E, L, 2), ``truth`` (E paths of .npy),
+    ``white``. Returns the error figures (``mae_per_pair``: the error at every evaluation pair, view
+    by view, so that two configurations can be compared pair by pair) and the per-image
+    measurement statistics."""
+    from btfrig.models.interp import interpolate_sparse
+    from btfrig.models.interp import ViewRows
+    from btfrig.models.metrics import linear_rgb_to_lab
+    from btfrig.study.measure import ImageCache, dir_key
+
+    t0 = time.perf_counter()
+    vd = np.asarray(task["view_dirs"], float)
+    ld = np.asarray(task["light_dirs"], float)
+    nv, nl = len(vd), len(ld)
+    cache = ImageCache(Path(task["cache"]))
+    mask = np.zeros((nv, nl), bool)
+    cube = None
+    stats = {k: [] for k in ("reg_px", "dir_err_deg", "blurred", "exposure_sum_s", "frames", "capture_s", "rectify_s")}
+    by_view: dict[int, list] = {}
+    for v, l, sk in task["pairs"]:
+        by_view.setdefault(int(v), []).append((int(l), sk))
+    missing = 0
+    for v, items in by_view.items():
+        entries = cache.entries(task["scene_key"], task["cap_key"], task["rect_key"], vd[v])
+        for l, sk in items:
+            hit = entries.get((dir_key(ld[l]), sk))
+            if hit is None:
+                missing += 1
+                continue
+            arr = cache.load(hit[0])
+            img = arr["images"][hit[1]]
+            if cube is None:
+                cube = ViewRows(nv, np.full((len(by_view), nl) + img.shape, np.nan, np.float32), sorted(by_view))
+            cube.data[cube.slot[v], l] = img
+            mask[v, l] = True
+            for k in stats:
+                stats[k].append(float(arr[k][hit[1]]))
+    if cube is None:
+        raise RuntimeError("no measured image of this configuration is in the cache")
+    present = np.zeros(nv, bool)
+    present[np.asarray(task.get("views_present", range(nv)), int)] = True
+    ev = np.asarray(task["eval_views"], float)
+    el = np.asarray(task["eval_lights"], float)
+    E, L = el.shape[:2]
+    q_v = np.repeat(ev, L, axis=0)
+    q_l = el.reshape(-1, 2)
+    method = task["method"]
+    predict, fit_s, fitted_views = _predictor(method, cube, mask, vd, ld, present, task)
     white = float(task["white"])
 
     def score(pred, truth_path, rows):
@@ -247,6 +346,9 @@ def evaluate(task: dict) -> dict:
         if not np.all(np.isfinite(per_measured)):
             raise FloatingPointError("the error of a configuration at its measured directions is not finite")
 
+    predict = None                         # the model's memory, before the truth's is read
+    parts = _decompose(task, mask, vd, ld, present, per_pair, score, q_v, q_l) if task.get("pair_truth") else {}
+
     def mean(k):
         x = np.asarray(stats[k], float)
         x = x[np.isfinite(x)]
@@ -261,7 +363,7 @@ def evaluate(task: dict) -> dict:
             "mae_measured_per_pair": per_measured.tolist(),
             "mae_per_eval_view": per_pair.reshape(E, L).mean(axis=1).tolist(), "mae_per_pair": per_pair.tolist(),
             "measured_images": int(mask.sum()), "missing_images": missing, "fitted_views": fitted_views,
-            "fit_s": fit_s, "eval_s": time.perf_counter() - t0,
+            "fit_s": fit_s, "eval_s": time.perf_counter() - t0, **parts,
             **{f"{k}_mean": mean(k) for k in stats}}
 
 
@@ -274,4 +376,6 @@ def eval_task(m, p) -> dict:
             "clusters": p.cfg.clusters, "eval_views": m.grid.eval_views.tolist(),
             "eval_lights": m.grid.eval_lights.tolist(),
             "truth": [str(m.truth_path(e)) for e in range(len(m.grid.eval_views))], "white": m.grid.white,
-            "measured_eval": m.measured_eval(p)}
+            "measured_eval": m.measured_eval(p),
+            **({"pair_truth": m.pair_truth(p), "decomp_cache": str(m.cache_dir / "decomposition")}
+               if m.grid.opts.decompose else {})}

@@ -62,6 +62,10 @@ class StudyOptions:
     only : dict, optional
         Knob -> the values to sweep of it (:func:`btfrig.study.knobs.only_knobs`; the job's own
         stays): a smaller study of the same job.
+    decompose : bool
+        Split every row's error over the hemisphere into sampling, reconstruction and measurement
+        (:func:`btfrig.study.evaluate._decompose`): the truth rendered at every measured pair and
+        two more reconstructions per row from it (default on).
     """
 
     quick: bool = False
@@ -81,6 +85,7 @@ class StudyOptions:
     progress: bool = True
     skip: tuple[str, ...] = ()
     only: dict | None = None
+    decompose: bool = True
 
     def resolved(self) -> "StudyOptions":
         """The options with every default filled in."""

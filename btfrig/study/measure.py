@@ -365,7 +365,8 @@ def _blurred_fractions(folder) -> dict[int, float]:
 
 def truth_view(task: dict) -> dict:
     """The true BTF images of one evaluation view at its lights: ``scene``, ``view``, ``lights``,
-    ``resolution_px``, ``path`` (an .npy written there)."""
+    ``resolution_px``, ``path`` (an .npy of the view's images written there) or ``paths`` (one
+    .npy per image, in the lights' order)."""
     from btfrig.core.directions import Direction
     from btfrig.sim.scene import Scene
     from btfrig.sim.truth import truth_btf
@@ -386,9 +387,12 @@ def truth_view(task: dict) -> dict:
         _TRUTH[task["scene_key"]] = (maps, raster)
     maps, raster = _TRUTH[task["scene_key"]]
     img = truth_btf(scene, [v], lights, int(task["resolution_px"]), maps=maps, raster=raster)[0]
-    p = Path(task["path"])
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(f".{p.name}.tmp.npy")
-    np.save(tmp, img.astype(np.float32))
-    os.replace(tmp, p)
+    # one file of the view's images (``path``) or one per image (``paths``, the decomposition's)
+    out = [(Path(x), img[j]) for j, x in enumerate(task["paths"][:len(lights)])] if "paths" in task \
+        else [(Path(task["path"]), img)]
+    for p, a in out:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        tmp = p.with_name(f".{p.name}.tmp.npy")
+        np.save(tmp, a.astype(np.float32))
+        os.replace(tmp, p)
     return {"seconds": time.perf_counter() - t0, "cpu_s": time.process_time() - cpu0, "images": len(lights)}

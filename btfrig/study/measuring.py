@@ -284,6 +284,39 @@ class Measurement:
                             "lights": p.ld[ls].tolist(), "resolution_px": self.grid.res_ref, "path": path})
         return out
 
+    def pair_truth_path(self, view, light) -> Path:
+        """The true image of one measured pair (the error decomposition's), at the reference
+        resolution."""
+        key = digest([self.grid.scene_key, "pair", np.round(np.asarray(view, float), 9).tolist(),
+                      np.round(np.asarray(light, float), 9).tolist(), self.grid.res_ref])
+        return self.cache_dir / "truth" / "pairs" / f"{key}.npy"
+
+    def pair_truth(self, p: Prepared) -> list[str]:
+        """The true image of every pair configuration ``p`` measures (``p.pairs``' order)."""
+        return [str(self.pair_truth_path(p.vd[v], p.ld[l])) for v, l, _, _ in p.pairs]
+
+    def pair_truth_tasks(self, prepared: list[Prepared]) -> list[dict]:
+        """The truth tasks of the error decomposition: the true image of every pair the
+        configurations of ``prepared`` measure (each view's missing lights once, one file per
+        image, so that rows measuring some of the same pairs share them)."""
+        if not self.grid.opts.decompose:
+            return []
+        per_view: dict[str, dict] = {}
+        seen = set()
+        for p in prepared:
+            if p.refused is not None or not p.pairs:
+                continue
+            for (v, l, _, _), path in zip(p.pairs, self.pair_truth(p)):
+                if path in seen or Path(path).exists():
+                    continue
+                seen.add(path)
+                t = per_view.setdefault(dir_key(p.vd[v]), {
+                    "scene": self.grid.scene_doc, "scene_key": self.grid.scene_key, "view": p.vd[v].tolist(),
+                    "lights": [], "paths": [], "resolution_px": self.grid.res_ref})
+                t["lights"].append(p.ld[l].tolist())
+                t["paths"].append(path)
+        return [per_view[k] for k in sorted(per_view)]
+
     def truth_path(self, e: int) -> Path:
         key = digest([self.grid.scene_key, self.grid.eval_views[e].tolist(), self.grid.eval_lights[e].tolist(), self.grid.res_ref])
         return self.cache_dir / "truth" / f"{key}.npy"

@@ -51,11 +51,19 @@ from btfrig.study.knobs import KNOBS, Config
 
 COLUMNS = ("knob", "label", "sampling", "bracket", "settle", "resolution_px", "refine", "calib_poses", "method",
            "k", "clusters", "images", "night_h", "processing_h", "hours", "mae", "mae_se", "mae_measured",
-           "mae_measured_se", "vs_job_diff",
+           "mae_measured_se", "err_sampling", "err_sampling_se", "err_reconstruction", "err_reconstruction_se",
+           "err_measurement", "err_measurement_se", "vs_job_diff",
            "vs_job_se", "vs_job_pairs", "vs_job_verdict", "reg_px", "dir_err_deg", "blurred", "frames_per_image",
            "measured_images", "calib_h", "cam_err_px", "cam_unc_px", "refused", "key")
 
 NOISE_SE = 2.0      # a paired difference smaller than this many standard errors is within the noise
+
+#: The error decomposition's figures of a row (:func:`btfrig.study.evaluate._decompose`).
+ERROR_COLUMNS = ("err_sampling", "err_sampling_se", "err_reconstruction", "err_reconstruction_se", "err_measurement",
+                 "err_measurement_se", "mae_true", "mae_true_se", "mae_true_per_pair", "mae_best", "mae_best_per_pair")
+PART_LABELS = {"sampling": "sampling (the best reconstruction from the true images at the measured directions)",
+               "reconstruction": "reconstruction (the row's model from those true images, minus the best)",
+               "measurement": "measurement (the row's error minus its model from the true images)"}
 
 
 def paired_difference(a: dict, b: dict) -> dict | None:
@@ -336,6 +344,39 @@ def plot_pareto(path: Path, rows: list[dict], front: list[dict], job_row: dict, 
     return path
 
 
+def plot_error_parts(path: Path, rows: list[dict]) -> Path:
+    """Each configuration's error over the hemisphere as stacked bars (sampling, reconstruction,
+    measurement; a negative part drawn down from the part below it, hatched), the rows sorted by
+    hours, the total with its SE as a dot."""
+    from matplotlib.figure import Figure
+
+    rows = sorted((r for r in rows if r.get("err_sampling") is not None), key=lambda r: (r["hours"], r["label"]))
+    fig = Figure(figsize=(max(7.0, 0.55 * len(rows) + 2.5), 5.6))
+    ax = fig.subplots()
+    x = np.arange(len(rows))
+    colors = {"sampling": "tab:blue", "reconstruction": "tab:orange", "measurement": "tab:green"}
+    base = np.zeros(len(rows))
+    for name in ("sampling", "reconstruction", "measurement"):
+        h = np.array([r[f"err_{name}"] for r in rows], float)
+        ax.bar(x, h, 0.7, bottom=base, color=colors[name], label=name, edgecolor="k", linewidth=0.4)
+        neg = h < 0
+        if neg.any():
+            ax.bar(x[neg], h[neg], 0.7, bottom=base[neg], color="none", edgecolor="k", hatch="//", linewidth=0.4)
+        base = base + h
+    ax.errorbar(x, [r["mae"] for r in rows], yerr=[r["mae_se"] for r in rows], fmt="o", color="k", ms=4,
+                capsize=3, label="MAE over the hemisphere (+- SE)")
+    ax.axhline(0, color="k", lw=0.6)
+    ax.set_xticks(x)
+    ax.set_xticklabels([f"{r['label']}\n{r['hours']:.3g} h" for r in rows], rotation=60, ha="right", fontsize=7)
+    ax.set_ylabel("MAE in CIE Lab against the true BTF, over the hemisphere")
+    ax.set_title("where the error comes from (rows by hours; hatched: a negative part)", fontsize=10)
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    _savefig(fig, path)
+    return path
+
+
 # ---------------------------------------------------------------------------------- report
 
 
@@ -439,6 +480,7 @@ def table_row(m, p, rect_s_true: dict) -> dict:
             "mae": r.get("mae"), "mae_se": r.get("mae_se"), "mae_per_pair": r.get("mae_per_pair"),
             "mae_measured": r.get("mae_measured"), "mae_measured_se": r.get("mae_measured_se"),
             "mae_measured_per_pair": r.get("mae_measured_per_pair"),
+            **{k: r.get(k) for k in ERROR_COLUMNS},
             "reg_px": r.get("reg_px_mean"),
             "dir_err_deg": r.get("dir_err_deg_mean"), "blurred": r.get("blurred_mean"),
             "frames_per_image": r.get("frames_mean"), "measured_images": r.get("measured_images", 0),
@@ -476,6 +518,8 @@ def write_results(study, rows: list[dict], check: list[dict], seconds: float) ->
     if front_measured and job_row.get("mae_measured") is not None:
         figs.append(str(plot_pareto(out / "figures" / "pareto-measured.png", rows, front_measured, job_row,
                                     recs if at == "measured" else {}, at="measured")))
+    if any(r.get("err_sampling") is not None for r in rows):
+        figs.append(str(plot_error_parts(out / "figures" / "error-parts.png", rows)))
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=list(COLUMNS), extrasaction="ignore")
     w.writeheader()
@@ -599,6 +643,7 @@ def report_md(study, summary: dict, rows: list[dict], front: list[dict], job_row
                   "without the reconstruction between them):", "",
                   _table(front_measured), "", "![Pareto front at the measured directions](figures/pareto-measured.png)",
                   ""]
+    lines += error_parts_md(rows)
     rec = summary["recommendation"]
     if rec is not None:
         lines += ["## Recommendation", ""]
@@ -650,6 +695,33 @@ def report_md(study, summary: dict, rows: list[dict], front: list[dict], job_row
     lines += ["## Figures", ""] + [f"* `{Path(f).relative_to(study.out)}`" for f in summary["figures"]] + [""]
     lines += ["Table: `tradeoff.csv`, `tradeoff.json`."]
     return "\n".join(lines) + "\n"
+
+
+def error_parts_md(rows: list[dict]) -> list[str]:
+    """The report's section on where each row's error over the hemisphere comes from (none when
+    the study did not decompose it)."""
+    rows = sorted((r for r in rows if r.get("err_sampling") is not None), key=lambda r: (r["hours"], r["label"]))
+    if not rows:
+        return []
+
+    def cell(r, name):
+        return f"{r[f'err_{name}']:.2f} (+- {r[f'err_{name}_se']:.2f})"
+
+    lines = ["## Where the error comes from", "",
+             "Each row's MAE over the hemisphere split in three, pair by pair at the evaluation pairs (each part "
+             "+- the standard error of its per-pair values); the three add up to the MAE. Sampling: "
+             "the best reconstruction (basis-interp) from the simulator's true images at the directions the row "
+             "measured, what these samples allow. Reconstruction: the row's own model from those true images, "
+             "minus the best (negative where the row's model does better on these samples). Measurement: the "
+             "row's MAE minus its model from the true images (bracket, settle, resolution, registration, "
+             "calibration). Rows by hours.", "",
+             "| configuration | hours | MAE over the hemisphere | sampling | reconstruction | measurement | "
+             "MAE at the measured directions |", "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['label']} | {r['hours']:.3g} | {r['mae']:.2f} (+- {r['mae_se']:.2f}) | "
+                     f"{cell(r, 'sampling')} | {cell(r, 'reconstruction')} | {cell(r, 'measurement')} | "
+                     f"{_fmt(r.get('mae_measured'))} |")
+    return lines + ["", "![Where the error comes from](figures/error-parts.png)", ""]
 
 
 def noise_md(rows: list[dict], ev: dict) -> list[str]:

@@ -111,7 +111,7 @@ class Study:
         adaptive = [p for p in prepared if p.adaptive and p.refused is None]
         # the truth at the measured directions too (the adaptive scans' after their passes)
         return adaptive, split_tasks(m.missing_tasks(static), 4 * self.workers), \
-            m.truth_tasks() + m.measured_truth_tasks(static)
+            m.truth_tasks() + m.measured_truth_tasks(static) + m.pair_truth_tasks(static)
 
     def estimate(self, costs: dict | None = None) -> dict:
         """The work the study has left (what its cache lacks) and its time, measuring nothing.
@@ -197,7 +197,8 @@ class Study:
             check = m.settle_check(run)
             lap("settle check")
             scored = [p for p in prepared if p.refused is None]
-            m.run_tasks(run, _truth, m.measured_truth_tasks(scored), "truth")     # the adaptive scans' pairs
+            m.run_tasks(run, _truth, m.measured_truth_tasks(scored) + m.pair_truth_tasks(scored),
+                        "truth")     # the adaptive scans' pairs
             lap("truth")
             for p, res in zip(scored, m.run_tasks(run, evaluate, [eval_task(m, p) for p in scored], "evaluate")):
                 p.result = res

@@ -151,3 +151,63 @@ def test_the_views_measured_are_those_the_evaluation_reads_among_the_reached_one
         assert read <= measured, (gone, read - measured)
         checked += 1
     assert checked == n_views * (n_views - 1) // 2
+
+
+def _with_pair_truth(task, tmp_path, btf):
+    """The decomposition's inputs: the true image of every measured pair, one file each."""
+    paths = []
+    for v, l, _ in task["pairs"]:
+        p = tmp_path / "pairs" / f"{v}-{l}.npy"
+        p.parent.mkdir(parents=True, exist_ok=True)
+        np.save(p, btf[v, l])
+        paths.append(str(p))
+    return {**task, "pair_truth": paths, "decomp_cache": str(tmp_path / "decomposition")}
+
+
+def test_the_error_splits_into_sampling_reconstruction_and_measurement(tmp_path):
+    """The three parts add up to the row's MAE at every pair; measured images that are the truth
+    leave no measurement error (exactly), images 40 % too dark leave some; sampling is basis-interp from
+    the true images (computed here independently), reconstruction the row's model's excess over
+    it (0 for basis-interp itself, the nine weights' excess for the measured row); the true-image
+    errors are cached by what they depend on and shared by rows that differ in measurement only."""
+    from btfrig.models import metrics, registry
+    from btfrig.models.interp import interpolate_sparse
+    from btfrig.study.evaluate import evaluate
+
+    truth_btf = _glossy(VIEWS, LIGHTS, h=4, w=4, seed=8)
+    out, first = {}, None
+    for method, gain in (("measured", 1.0), ("measured", 0.6), ("basis-interp", 0.6), ("pca-rf", 0.6)):
+        task, _, ev, el = _task(tmp_path / f"{method}-{gain}", method, gain=gain)
+        task = _with_pair_truth(task, tmp_path / "shared", truth_btf)
+        task["k"] = 1 if method == "pca-rf" else 0
+        first = first if out else task["truth"]               # the study's rows share the truth's files
+        task["truth"] = first
+        r = out[method, gain] = evaluate(task)
+        parts = [np.asarray(r[f"err_{n}"]) for n in ("sampling", "reconstruction", "measurement")]
+        assert sum(parts) == pytest.approx(r["mae"], rel=1e-9, abs=1e-9)
+        assert r["err_measurement"] == pytest.approx(r["mae"] - r["mae_true"], abs=1e-12)
+        assert all(r[f"err_{n}_se"] >= 0 for n in ("sampling", "reconstruction", "measurement"))
+    qv, ql = np.repeat(ev, 3, axis=0), el.reshape(-1, 2)
+    truth = np.concatenate([np.load(p) for p in task["truth"]])
+    full = np.ones(truth_btf.shape[:2], bool)
+
+    def mae_of(pred):
+        return np.mean([metrics.mae_lab(truth[i], pred[i], 1.0) for i in range(len(qv))])
+
+    best = mae_of(registry.fit_method("basis-interp", truth_btf, VIEWS, LIGHTS).evaluate_pairs(qv, ql))
+    nine = mae_of(interpolate_sparse(truth_btf, full, VIEWS, LIGHTS, qv, ql))
+    exact = out["measured", 1.0]
+    assert exact["err_measurement"] == 0.0 and exact["err_measurement_se"] == 0.0
+    assert exact["err_sampling"] == pytest.approx(best, rel=1e-5)
+    assert exact["err_reconstruction"] == pytest.approx(nine - best, rel=1e-5) and nine - best > 1.0
+    gained = out["measured", 0.6]
+    assert gained["err_measurement"] > 0.1
+    assert gained["mae_true_per_pair"] == exact["mae_true_per_pair"]          # the same pairs and model
+    assert out["basis-interp", 0.6]["err_reconstruction"] == 0.0
+    assert out["basis-interp", 0.6]["err_sampling"] == pytest.approx(best, rel=1e-5)
+    assert out["pca-rf", 0.6]["err_reconstruction"] > 0.1
+    # one cached figure per (pairs, model): the measured rows share theirs
+    assert len(list((tmp_path / "shared" / "decomposition").glob("*.json"))) == 3
+    # without the true images at the measured pairs there is no decomposition (an older task)
+    task, _, _, _ = _task(tmp_path / "old", "measured")
+    assert "err_sampling" not in evaluate(task)
