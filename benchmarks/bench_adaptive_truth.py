@@ -6,15 +6,32 @@ drivers and device emulators.
 Domain: ``bench_adaptive``'s 9 views x 188 lights. For each scene: the adaptive passes
 (:func:`btfrig.scanning.adaptive.adaptive_passes`, the ``[adaptive]`` defaults) with ``per_view`` x 9
 images, the regular subset with as many and with twice as many (farthest-point lights, the same at
-every view); each reconstructed over the whole domain (:func:`btfrig.models.sampling.reconstruct_domain`)
-and compared with the truth (MAE in CIE Lab, the perfect diffuse white lit from the zenith).
+every view); each reconstructed over the whole domain and compared with the truth (MAE in CIE Lab,
+the perfect diffuse white lit from the zenith), by each reconstruction of ``--recon``:
+
+* ``nine-weight``: the sparse direction interpolation ([FH09] sec. 7.4,
+  :func:`btfrig.models.sampling.reconstruct_domain`);
+* ``basis-interp``: the angular basis with its interpolated residual fitted to the sparse images
+  (:func:`btfrig.models.basis_interp.fit_sparse`), its lobes and parallax chosen once per scene by
+  :func:`btfrig.models.basis_interp.fit`'s cross-validation on the first pass (the regular part
+  every scan here shares), so that every scan of a scene is reconstructed alike.
+
+The adaptive passes choose their pairs by their own error estimate (of the nine-weight
+interpolation: :func:`btfrig.models.sampling.estimate_errors`) whatever the reconstruction scored.
+``--oracle`` adds what any choice could reach from the same first pass with that reconstruction:
+a greedy choice, pair by pair, of the candidate that lowers the *true* error over the domain most
+(``--candidates`` lights per view and step, drawn afresh each step, seeded; the basis's
+coefficients refitted after every choice and held fixed while the candidates are scored, so a
+candidate's gain is that of its residual's interpolation).
 
     uv run python benchmarks/bench_adaptive_truth.py [--scenes lacquered-wood,fabric] [--res 16] [--per-view 8]
+                                                     [--recon nine-weight,basis-interp] [--oracle] [--candidates 40]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -24,13 +41,101 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
-def run_scene(name: str, res: int, per: int) -> dict:
+class DomainRows:
+    """A reconstruction of every (view, light) pair of a domain from the true images at a mask,
+    row by row (a row: every light at one of the domain's views). At a domain view the view
+    interpolation's weight is that view alone, so a row depends only on the pairs measured at
+    its view (and, for the basis, on the coefficients): a candidate pair changes one row.
+
+    ``exponents`` () is the nine-weight interpolation (``reconstruct_domain`` to float rounding),
+    otherwise :func:`btfrig.models.basis_interp.fit_sparse` with those lobes and ``parallax``."""
+
+    def __init__(self, truth, vd, ld, white, exponents=(), parallax=0.0):
+        from btfrig.models.basis_interp import light_cosine, view_shift
+
+        self.truth, self.vd, self.ld, self.white = truth, vd, ld, white
+        self.exponents, self.parallax = tuple(exponents), float(parallax)
+        self.cos = light_cosine(ld, True)
+        self.rho = truth / self.cos[None, :, None, None, None].astype(np.float32)
+        self.t = view_shift(vd)
+        self.basis = np.zeros_like(self.rho)
+
+    def refit(self, mask) -> None:
+        """The basis's coefficients from the images at ``mask`` (nothing for the nine weights)."""
+        if not self.exponents:
+            return
+        from btfrig.models.basis_interp import fit_sparse, move
+
+        m = fit_sparse(self.truth, mask, self.vd, self.ld, self.exponents, parallax=self.parallax)
+        nl = len(self.ld)
+        for v in range(len(self.vd)):
+            self.basis[v] = move(m._model(np.repeat(self.vd[v:v + 1], nl, 0), self.ld), self.parallax, (0.0, 0.0),
+                                 self.t[v])
+
+    def row(self, mask, v: int) -> np.ndarray:
+        """Row ``v`` (n_lights, H, W, 3) reconstructed from the images at ``mask`` (row ``v`` of it)."""
+        from btfrig.models.basis_interp import move
+        from btfrig.models.interp import sparse_weights
+
+        nl = len(self.ld)
+        vi, li, w = sparse_weights(mask, self.vd, self.ld, np.repeat(self.vd[v:v + 1], nl, 0), self.ld)
+        resid = self.rho - self.basis if self.exponents else self.rho
+        out = self.basis[v].astype(np.float64)
+        for k in range(w.shape[1]):
+            r = resid[vi[:, k], li[:, k]]
+            if self.parallax and self.exponents:
+                r = np.stack([move(r[j], self.parallax, self.t[vi[j, k]], self.t[v]) for j in range(nl)])
+            out += w[:, k, None, None, None] * r
+        return (out * self.cos[:, None, None, None]).astype(np.float32)
+
+    def row_error(self, mask, v: int) -> float:
+        from btfrig.models.metrics import mae_lab
+
+        return mae_lab(self.truth[v], self.row(mask, v), self.white)
+
+    def score(self, mask) -> float:
+        """The domain's MAE from the images at ``mask`` (coefficients refitted to them)."""
+        self.refit(mask)
+        return float(np.mean([self.row_error(mask, v) for v in range(len(self.vd))]))
+
+
+def oracle(rows: DomainRows, first: np.ndarray, allowed: np.ndarray, budget: int, candidates: int,
+           seed: int = 0) -> tuple[float, np.ndarray]:
+    """The greedy true-error choice (see the module docstring) from the mask ``first`` up to
+    ``budget`` images: (its domain MAE, its mask)."""
+    rng = np.random.default_rng(seed)
+    mask = first.copy()
+    nv = len(rows.vd)
+    rows.refit(mask)
+    err = np.array([rows.row_error(mask, v) for v in range(nv)])
+    while mask.sum() < budget:
+        best = (0.0, None)
+        for v in range(nv):
+            free = np.flatnonzero(allowed[v] & ~mask[v])
+            if not len(free):
+                continue
+            for l in rng.choice(free, min(candidates, len(free)), replace=False):
+                mask[v, l] = True
+                gain = err[v] - rows.row_error(mask, v)
+                mask[v, l] = False
+                if best[1] is None or gain > best[0]:
+                    best = (gain, (v, int(l)))
+        if best[1] is None:
+            break
+        mask[best[1]] = True
+        rows.refit(mask)
+        err = np.array([rows.row_error(mask, v) for v in range(nv)])
+    return float(err.mean()), mask
+
+
+def run_scene(name: str, res: int, per: int, recons: list[str], with_oracle: bool, candidates: int) -> dict:
     from bench_adaptive import domain_schedule
 
     from btfrig.acquisition.schedule import AdaptiveSpec, Schedule, regular_light_subset
     from btfrig.scanning.adaptive import adaptive_passes
     from btfrig.core.directions import direction_table
     from btfrig.core.resources import config_path
+    from btfrig.models import basis_interp
     from btfrig.models.metrics import mae_lab
     from btfrig.models.sampling import reconstruct_domain
     from btfrig.sim.scene import load_scene
@@ -42,29 +147,50 @@ def run_scene(name: str, res: int, per: int) -> dict:
     views, lights = dom.tables()
     vd, ld = direction_table(views), direction_table(lights)
     nv, nl = len(views), len(lights)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     truth = truth_btf(scene, views, lights, res)
     white = perfect_white(scene)
-
-    def score(btf, measured):
-        return mae_lab(truth, reconstruct_domain(btf, measured, vd, ld), white)
 
     def regular(n):
         m = np.zeros((nv, nl), bool)
         m[:, regular_light_subset(lights, n)] = True
-        return score(np.where(m[..., None, None, None], truth, np.nan), m), int(m.sum())
+        return m
 
     spec = AdaptiveSpec(images=per * nv)
-    btf, measured, passes = adaptive_passes(spec, vd, ld, dom.first_pass_pairs(),
-                                            lambda i, pairs: {p: truth[p] for p in pairs})
-    a = score(btf, measured)
-    r1, n1 = regular(per)
-    r2, n2 = regular(2 * per)
-    return {"scene": name, "resolution_px": res, "adaptive": {"images": int(measured.sum()), "mae": a,
-                                                                "passes": [len(p.pairs) for p in passes]},
-            "regular": {"images": n1, "mae": r1}, "regular_2x": {"images": n2, "mae": r2},
-            "regular_over_adaptive": r1 / a, "adaptive_over_regular_2x": a / r2,
-            "seconds": round(time.perf_counter() - t0, 1)}
+    first_pairs = dom.first_pass_pairs()
+    _, measured, passes = adaptive_passes(spec, vd, ld, first_pairs, lambda i, pairs: {p: truth[p] for p in pairs})
+    first = np.zeros((nv, nl), bool)
+    for p in first_pairs:
+        first[p] = True
+    masks = {"adaptive": measured, "regular": regular(per), "regular_2x": regular(2 * per)}
+    out = {"scene": name, "resolution_px": res, "images": {k: int(m.sum()) for k, m in masks.items()},
+           "first_pass": int(first.sum()), "passes": [len(p.pairs) for p in passes], "recon": {}}
+    for recon in recons:
+        if recon == "nine-weight":
+            rows = DomainRows(truth, vd, ld, white)
+            chosen = {}
+        else:
+            fl = np.flatnonzero(first.any(axis=0))
+            if not first[:, fl].all():
+                raise SystemExit(f"{name}: the first pass is not a view x light product")
+            m0 = basis_interp.fit(truth[:, fl], vd, ld[fl])
+            chosen = {"exponents": list(m0.exponents), "parallax_texels": m0.parallax}
+            rows = DomainRows(truth, vd, ld, white, m0.exponents, m0.parallax)
+        r = {k: rows.score(m) for k, m in masks.items()}
+        if recon == "nine-weight":            # the row-wise reconstruction is reconstruct_domain's
+            ref = mae_lab(truth, reconstruct_domain(np.where(masks["regular"][..., None, None, None], truth, np.nan),
+                                                    masks["regular"], vd, ld), white)
+            assert abs(ref - r["regular"]) < 1e-3 * ref, (ref, r["regular"])
+        doc = {**chosen, "mae": r, "regular_over_adaptive": r["regular"] / r["adaptive"],
+               "adaptive_over_regular_2x": r["adaptive"] / r["regular_2x"]}
+        if with_oracle:
+            o, om = oracle(rows, first, np.ones((nv, nl), bool), int(masks["adaptive"].sum()), candidates)
+            doc["oracle"] = {"mae": o, "images": int(om.sum()), "regular_over_oracle": r["regular"] / o,
+                             "candidates_per_view": candidates}
+        out["recon"][recon] = doc
+    out["seconds"] = round(time.perf_counter() - t0, 1)
+    out["cpu_s"] = round(time.process_time() - c0, 1)
+    return out
 
 
 def main(argv=None) -> int:
@@ -72,14 +198,35 @@ def main(argv=None) -> int:
     ap.add_argument("--scenes", default="lacquered-wood,fabric")
     ap.add_argument("--res", type=int, default=16)
     ap.add_argument("--per-view", type=int, default=8)
+    ap.add_argument("--recon", default="nine-weight,basis-interp")
+    ap.add_argument("--oracle", action="store_true")
+    ap.add_argument("--candidates", type=int, default=40)
+    ap.add_argument("--json", default=None, help="write the results there")
     args = ap.parse_args(argv)
+    recons = [r.strip() for r in args.recon.split(",") if r.strip()]
+    bad = set(recons) - {"nine-weight", "basis-interp"}
+    if bad:
+        ap.error(f"--recon: unknown {sorted(bad)}")
+    results = []
     for name in args.scenes.split(","):
-        r = run_scene(name, args.res, args.per_view)
-        print(f"{name:15s} adaptive {r['adaptive']['images']} MAE {r['adaptive']['mae']:.3f} | regular "
-              f"{r['regular']['images']} MAE {r['regular']['mae']:.3f} | regular {r['regular_2x']['images']} MAE "
-              f"{r['regular_2x']['mae']:.3f} | regular/adaptive {r['regular_over_adaptive']:.2f}x (target >= 2), "
-              f"adaptive/regular-2x {r['adaptive_over_regular_2x']:.2f} (target <= 1); passes "
-              f"{r['adaptive']['passes']}; {r['seconds']:.0f} s", flush=True)
+        r = run_scene(name, args.res, args.per_view, recons, args.oracle, args.candidates)
+        results.append(r)
+        for recon, d in r["recon"].items():
+            m = d["mae"]
+            line = (f"{name:15s} {recon:12s} adaptive {r['images']['adaptive']} MAE {m['adaptive']:.3f} | regular "
+                    f"{r['images']['regular']} {m['regular']:.3f} | regular {r['images']['regular_2x']} "
+                    f"{m['regular_2x']:.3f} | regular/adaptive {d['regular_over_adaptive']:.2f}x, adaptive/regular-2x "
+                    f"{d['adaptive_over_regular_2x']:.2f}")
+            if "oracle" in d:
+                line += f" | oracle {d['oracle']['mae']:.3f} ({d['oracle']['regular_over_oracle']:.2f}x)"
+            if "exponents" in d:
+                line += f" | lobes {d['exponents']}, parallax {d['parallax_texels']:.2f}"
+            print(line, flush=True)
+        print(f"{name}: passes {r['passes']}; {r['seconds']:.0f} s wall, {r['cpu_s']:.0f} s CPU", flush=True)
+    if args.json:
+        from btfrig.core.io import write_json_atomic
+
+        write_json_atomic(Path(args.json), {"results": results})
     return 0
 
 

@@ -411,6 +411,8 @@ class BasisInterpModel(BTFModel):
 
     def _evaluate(self, view_index: int, light_index: int) -> np.ndarray:
         v, i = self._check_index(view_index, light_index)
+        if self.sparse:
+            return self._pairs(self.view_dirs[v:v + 1], self.light_dirs[i:i + 1])[0].astype(np.float32)
         basis = move(self._model(self.view_dirs[v], self.light_dirs[i])[0], self.parallax, (0.0, 0.0),
                      self._t(self.view_dirs[v])[0])
         rho = basis + self.arrays["residual"][v, i]
@@ -419,6 +421,8 @@ class BasisInterpModel(BTFModel):
     def _reconstruct_view(self, view_index: int) -> np.ndarray:
         v = int(view_index)
         nl = self.shape[1]
+        if self.sparse:
+            return self._pairs(np.repeat(self.view_dirs[v:v + 1], nl, 0), self.light_dirs).astype(np.float32)
         basis = move(self._model(np.repeat(self.view_dirs[v:v + 1], nl, 0), self.light_dirs), self.parallax,
                      (0.0, 0.0), self._t(self.view_dirs[v])[0])
         rho = basis + self.arrays["residual"][v]
@@ -447,9 +451,18 @@ class BasisInterpModel(BTFModel):
                                  "[0, 90] degrees)")
         if len(view_q) != len(light_q):
             raise ModelError(f"{METHOD}: {len(view_q)} view queries for {len(light_q)} light queries")
+        return self._out(self._pairs(view_q, light_q, weights))
+
+    @property
+    def sparse(self) -> bool:
+        """Fitted to a sparse cube (:func:`fit_sparse`): the residual is held at the measured images alone."""
+        return "measured" in self.arrays
+
+    def _pairs(self, view_q, light_q, weights=None) -> np.ndarray:
         nv, nl = self.shape[:2]
-        if weights is None:
-            weights = sparse_weights(np.ones((nv, nl), bool), self.view_dirs, self.light_dirs, view_q, light_q)
+        if weights is None:            # a sparse fit's residual is held at its measured images alone
+            mask = self.arrays["measured"] if "measured" in self.arrays else np.ones((nv, nl), bool)
+            weights = sparse_weights(np.asarray(mask, bool), self.view_dirs, self.light_dirs, view_q, light_q)
         vi, li, w = (np.asarray(a) for a in weights)
         out = self._model(view_q, light_q)
         res = self.arrays["residual"]
@@ -466,7 +479,7 @@ class BasisInterpModel(BTFModel):
                         acc = acc + w[r, k] * move(res[vi[r, k], li[r, k]].astype(np.float64), s, tv[vi[r, k]], tq[r])
                 out[r] = acc
         out *= light_cosine(light_q, self.cosine)[:, None, None, None]
-        return self._out(out)
+        return out
 
     def evaluate_dir(self, light_dir, view_dir) -> np.ndarray:
         """Image for an arbitrary (light, view) pair of (theta, phi) degrees by (2)."""
@@ -544,6 +557,79 @@ def fit(btf: np.ndarray, view_dirs=None, light_dirs=None, exponents=None, cosine
     meta = {"shape": [nv, nl, h, w], "exponents": list(exponents), "cosine": bool(cosine), "ridge": float(ridge),
             "parallax_texels": parallax, "report": report}
     return BasisInterpModel({"coefficients": coef32, "residual": resid.astype(np.float32)}, meta,
+                            make_aux(view_dirs, light_dirs))
+
+
+def fit_sparse(btf: np.ndarray, measured, view_dirs, light_dirs, exponents, cosine: bool = True,
+               ridge: float = 1e-6, parallax: float = 0.0) -> BasisInterpModel:
+    """Fit (1) and (2) to a sparse cube: the images ``measured`` marks, a different set of lights
+    at each view (an adaptive scan's domain). The lobes and the parallax are given (a sparse
+    domain has no leave-one-view-out of equal folds: choose them with :func:`fit` on a regular
+    part of the scan, e.g. its first pass); the coefficients are fitted to every measured image,
+    the residual is kept at those alone and interpolated by :func:`~btfrig.models.interp.sparse_weights`
+    over them (``arrays["measured"]``), so a measured image is reproduced exactly and an
+    unmeasured one is never read.
+
+    Parameters
+    ----------
+    btf : (n_views, n_lights, H, W, 3) ndarray
+        Any value (NaN too) where not measured.
+    measured : (n_views, n_lights) bool array_like
+    view_dirs, light_dirs : (n, 2) array_like
+    exponents : sequence of float
+        The lobe exponents (``()``: the nine-weight interpolation of the sparse images).
+    cosine, ridge, parallax
+        As :func:`fit` (``parallax`` in texel pitches, given).
+
+    Returns
+    -------
+    BasisInterpModel
+    """
+    btf = np.asarray(btf)
+    mask = np.asarray(measured, bool)
+    if btf.ndim != 5 or mask.shape != btf.shape[:2]:
+        raise ModelError(f"{METHOD}: measured mask {mask.shape} does not match the cube {btf.shape}")
+    if not mask.any():
+        raise ModelError(f"{METHOD}: no measured image to fit")
+    cube = np.where(mask[:, :, None, None, None], btf, np.float32(0.0)).astype(np.float32)
+    return _fit_sparse(cube, mask, view_dirs, light_dirs, exponents, cosine, ridge, parallax)
+
+
+@scale_aware
+def _fit_sparse(btf, mask, view_dirs, light_dirs, exponents, cosine, ridge, parallax) -> BasisInterpModel:
+    btf = check_btf(btf)
+    nv, nl, h, w, _ = btf.shape
+    view_dirs = check_dirs(view_dirs, nv, "view", required=True)
+    light_dirs = check_dirs(light_dirs, nl, "light", required=True)
+    exponents = tuple(float(x) for x in exponents)
+    if len(exponents) + 1 > MAX_TERMS or any(not (np.isfinite(n) and n >= 0) for n in exponents):
+        raise ModelError(f"{METHOD}: exponents must be at most {MAX_TERMS - 1} finite numbers >= 0, got "
+                         f"{list(exponents)}")
+    if not (np.isfinite(ridge) and ridge >= 0):
+        raise ModelError(f"{METHOD}: ridge must be a finite number >= 0, got {ridge}")
+    if not (np.isfinite(parallax) and abs(parallax) <= 64):
+        raise ModelError(f"{METHOD}: parallax must be a finite number of texel pitches within +-64, got {parallax}")
+    parallax = float(parallax)
+    cos_l = light_cosine(light_dirs, cosine)
+    vi, li = np.nonzero(mask)
+    t = view_shift(view_dirs)
+    rho = np.zeros(btf.shape, np.float32)
+    for v, i in zip(vi, li):
+        r = btf[v, i] / np.float32(cos_l[i])
+        rho[v, i] = r if parallax == 0.0 else move(r, parallax, t[v], (0.0, 0.0))
+    coef = _fit_coefficients(rho.reshape(nv, nl, -1), vi, li, view_dirs, light_dirs, exponents, ridge)
+    coef32 = coef.reshape((len(exponents) + 1, h, w, 3)).astype(np.float32)
+    x = lobe_design(view_dirs[vi], light_dirs[li], exponents)
+    resid = np.zeros(btf.shape, np.float32)
+    for m, (v, i) in enumerate(zip(vi, li)):
+        basis = np.tensordot(x[m:m + 1], coef32.astype(np.float64), axes=(1, 0))[0]
+        resid[v, i] = btf[v, i] / cos_l[i] - move(basis, parallax, (0.0, 0.0), t[v])
+    xs = x / np.maximum(np.linalg.norm(x, axis=0), 1e-300)
+    meta = {"shape": [nv, nl, h, w], "exponents": list(exponents), "cosine": bool(cosine), "ridge": float(ridge),
+            "parallax_texels": parallax, "report": {
+                "design_condition": float(np.linalg.cond(xs)) if len(x) >= x.shape[1] else float("inf"),
+                "sparse": {"measured": int(mask.sum()), "of": int(mask.size)}}}
+    return BasisInterpModel({"coefficients": coef32, "residual": resid, "measured": mask}, meta,
                             make_aux(view_dirs, light_dirs))
 
 

@@ -193,3 +193,38 @@ def test_a_given_parallax_is_checked():
     btf = _glossy(VIEWS, LIGHTS)
     with pytest.raises(ModelError, match="parallax"):
         registry.fit_method("basis-interp", btf, VIEWS, LIGHTS, parallax=float("nan"))
+
+
+def test_a_sparse_cube_is_fitted_from_its_measured_images_alone(tmp_path):
+    """An adaptive scan's domain: a different five of the nine lights at each view. fit_sparse
+    reproduces every measured image, never reads an unmeasured one (NaN there changes nothing),
+    and between them the lobe (the surface's own n = 32) predicts far better than the nine-weight
+    interpolation of the same images; the model's whole-cube reconstruction is its pair
+    evaluation, and it survives a save and load."""
+    btf = _glossy(VIEWS, LIGHTS, h=4, w=4, seed=3)
+    rng = np.random.default_rng(5)
+    mask = np.zeros(btf.shape[:2], bool)
+    for v in range(len(VIEWS)):
+        mask[v, rng.choice(len(LIGHTS), 5, replace=False)] = True
+    holes = np.where(mask[:, :, None, None, None], btf, np.nan).astype(np.float32)
+    m = basis_interp.fit_sparse(holes, mask, VIEWS, LIGHTS, exponents=(32.0,))
+    vi, li = np.nonzero(mask)
+    np.testing.assert_allclose(m.evaluate_pairs(VIEWS[vi], LIGHTS[li]), btf[vi, li], rtol=1e-4, atol=1e-6)
+    np.testing.assert_array_equal(basis_interp.fit_sparse(np.where(np.isnan(holes), 7.0, holes), mask, VIEWS, LIGHTS,
+                                                          exponents=(32.0,)).reconstruct(), m.reconstruct())
+    uv, ul = np.nonzero(~mask)
+    err = metrics.mae_lab(btf[uv, ul], m.evaluate_pairs(VIEWS[uv], LIGHTS[ul]), 1.0)
+    nine = metrics.mae_lab(btf[uv, ul], interpolate_sparse(holes, mask, VIEWS, LIGHTS, VIEWS[uv], LIGHTS[ul]), 1.0)
+    assert err < 0.05 * nine and nine > 1.0
+    np.testing.assert_allclose(m.reconstruct()[uv, ul], m.evaluate_pairs(VIEWS[uv], LIGHTS[ul]), rtol=1e-5, atol=1e-7)
+    # the nine-weight interpolation itself with no lobe
+    flat = basis_interp.fit_sparse(holes, mask, VIEWS, LIGHTS, exponents=())
+    np.testing.assert_allclose(flat.evaluate_pairs(VIEWS[uv], LIGHTS[ul]),
+                               interpolate_sparse(holes, mask, VIEWS, LIGHTS, VIEWS[uv], LIGHTS[ul]), rtol=1e-4,
+                               atol=1e-6)
+    m.save(tmp_path / "m")
+    back = registry.load(tmp_path / "m")
+    assert back.sparse and not registry.fit_method("basis-interp", btf, VIEWS, LIGHTS, exponents=()).sparse
+    np.testing.assert_array_equal(back.evaluate_pairs(VIEWS[uv], LIGHTS[ul]), m.evaluate_pairs(VIEWS[uv], LIGHTS[ul]))
+    with pytest.raises(ModelError, match="no measured image"):
+        basis_interp.fit_sparse(holes, np.zeros_like(mask), VIEWS, LIGHTS, exponents=())

@@ -47,6 +47,10 @@ TINY = StudyOptions(quick=True, joint=2, eval_views=2, eval_lights=6, settle_che
                           "calib": ()})    # this 240 px camera cannot see the board's corners: rows below
 
 
+def by_key_csv(table):
+    return {t["key"]: t for t in table}
+
+
 def test_only_keeps_the_named_values_and_the_jobs(tmp_path):
     from btfrig.study.grid import StudyError
 
@@ -113,6 +117,21 @@ def test_the_sweep_runs_and_its_table_is_well_formed(study):
     assert set(doc["pareto_front_measured"]) <= {r["key"] for r in rows}
     # the measured images at their own directions are better than the reconstruction between them
     assert job["mae_measured"] < job["mae"]
+    # where the error comes from: the three parts add up to each row's MAE, pair by pair, from the
+    # true-image errors the table keeps; basis-interp is the best reconstruction, so its row has none
+    assert "## Where the error comes from" in report and "figures/error-parts.png" in report
+    assert any(f.endswith("error-parts.png") for f in summary["figures"])
+    for r in doc["rows"]:
+        true, best = np.asarray(r["mae_true_per_pair"]), np.asarray(r["mae_best_per_pair"])
+        assert len(true) == len(best) == len(r["mae_per_pair"])
+        assert r["err_sampling"] == pytest.approx(best.mean(), rel=1e-12)
+        assert r["err_reconstruction"] == pytest.approx((true - best).mean(), rel=1e-9, abs=1e-12)
+        assert r["err_measurement"] == pytest.approx((np.asarray(r["mae_per_pair"]) - true).mean(), rel=1e-9,
+                                                     abs=1e-12)
+        assert r["err_sampling"] + r["err_reconstruction"] + r["err_measurement"] == pytest.approx(r["mae"], rel=1e-9)
+        if r["method"] == "basis-interp":
+            assert r["err_reconstruction"] == 0.0
+    assert float(by_key_csv(table)[job["key"]]["err_measurement"]) == pytest.approx(job["err_measurement"])
     assert "## Adaptive against regular" in report and "over the hemisphere" in report
     frame = {k["knob"]: k["status"] for k in doc["knobs"]}
     assert frame["registration refinement"] == "swept"
