@@ -327,6 +327,20 @@ def plot_pareto(path: Path, rows: list[dict], front: list[dict], job_row: dict, 
         ys = [r[key] for r in front]
         ax.step(xs + [max(r["hours"] for r in rows)], ys + [ys[-1]], where="post", color="k", lw=1.2,
                 label="Pareto front")
+    if at == "hemisphere" and any(r.get("mae_measured") is not None for r in rows):
+        # the other accuracy beside it: each row at its measured directions, joined to its point
+        both = [r for r in rows if r.get("mae_measured") is not None]
+        for r in both:
+            ax.plot([r["hours"]] * 2, [r["mae"], r["mae_measured"]], "-", color="0.6", lw=0.6, zorder=1)
+        ax.plot([r["hours"] for r in both], [r["mae_measured"] for r in both], "o", ms=5, mfc="none", mec="0.35",
+                label="at the measured directions", zorder=2)
+        other = pareto_front(both, "measured")
+        if other:
+            xs = [r["hours"] for r in other]
+            ys = [r["mae_measured"] for r in other]
+            ax.step(xs + [max(r["hours"] for r in rows)], ys + [ys[-1]], where="post", color="0.35", lw=1.0,
+                    ls="--", label="Pareto front at the measured directions")
+        where = "over the hemisphere (filled) and at the measured directions (open)"
     ax.plot([job_row["hours"]], [job_row[key]], "*", ms=16, color="tab:red", label="job's settings", zorder=5)
     for name, rec in recs.items():
         if rec:
