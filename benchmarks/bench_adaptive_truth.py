@@ -59,6 +59,7 @@ class DomainRows:
         self.rho = truth / self.cos[None, :, None, None, None].astype(np.float32)
         self.t = view_shift(vd)
         self.basis = np.zeros_like(self.rho)
+        self._lab = None
 
     def refit(self, mask) -> None:
         """The basis's coefficients from the images at ``mask`` (nothing for the nine weights)."""
@@ -73,25 +74,27 @@ class DomainRows:
                                  self.t[v])
 
     def row(self, mask, v: int) -> np.ndarray:
-        """Row ``v`` (n_lights, H, W, 3) reconstructed from the images at ``mask`` (row ``v`` of it)."""
+        """Row ``v`` (n_lights, H, W, 3) reconstructed from the images at ``mask`` (row ``v`` of it):
+        at the domain's own view the sparse weights are the barycentric weights of the lights
+        measured there (:func:`btfrig.models.interp.barycentric_table`)."""
         from btfrig.models.basis_interp import move
-        from btfrig.models.interp import sparse_weights
+        from btfrig.models.interp import barycentric_table
 
-        nl = len(self.ld)
-        vi, li, w = sparse_weights(mask, self.vd, self.ld, np.repeat(self.vd[v:v + 1], nl, 0), self.ld)
-        resid = self.rho - self.basis if self.exponents else self.rho
+        ls = np.flatnonzero(mask[v])
+        idx, w = barycentric_table(self.ld[ls], self.ld)
+        resid = self.rho[v] - self.basis[v] if self.exponents else self.rho[v]
         out = self.basis[v].astype(np.float64)
         for k in range(w.shape[1]):
-            r = resid[vi[:, k], li[:, k]]
-            if self.parallax and self.exponents:
-                r = np.stack([move(r[j], self.parallax, self.t[vi[j, k]], self.t[v]) for j in range(nl)])
-            out += w[:, k, None, None, None] * r
+            out += w[:, k, None, None, None] * resid[ls[idx[:, k]]]
         return (out * self.cos[:, None, None, None]).astype(np.float32)
 
     def row_error(self, mask, v: int) -> float:
-        from btfrig.models.metrics import mae_lab
+        from btfrig.models.metrics import linear_rgb_to_lab
 
-        return mae_lab(self.truth[v], self.row(mask, v), self.white)
+        if self._lab is None:
+            self._lab = [linear_rgb_to_lab(self.truth[u], self.white) for u in range(len(self.vd))]
+        d = self._lab[v] - linear_rgb_to_lab(self.row(mask, v), self.white)
+        return float(np.sqrt(np.sum(d * d, axis=-1)).mean())
 
     def score(self, mask) -> float:
         """The domain's MAE from the images at ``mask`` (coefficients refitted to them)."""
@@ -128,7 +131,8 @@ def oracle(rows: DomainRows, first: np.ndarray, allowed: np.ndarray, budget: int
     return float(err.mean()), mask
 
 
-def run_scene(name: str, res: int, per: int, recons: list[str], with_oracle: bool, candidates: int) -> dict:
+def run_scene(name: str, res: int, per: int, recons: list[str], with_oracle: bool, candidates: int,
+              truth_cache: str | None = None) -> dict:
     from bench_adaptive import domain_schedule
 
     from btfrig.acquisition.schedule import AdaptiveSpec, Schedule, regular_light_subset
@@ -148,7 +152,14 @@ def run_scene(name: str, res: int, per: int, recons: list[str], with_oracle: boo
     vd, ld = direction_table(views), direction_table(lights)
     nv, nl = len(views), len(lights)
     t0, c0 = time.perf_counter(), time.process_time()
-    truth = truth_btf(scene, views, lights, res)
+    cached = Path(truth_cache) / f"truth-{name}-{res}.npy" if truth_cache else None
+    if cached is not None and cached.exists():
+        truth = np.load(cached)
+    else:
+        truth = truth_btf(scene, views, lights, res)
+        if cached is not None:
+            cached.parent.mkdir(parents=True, exist_ok=True)
+            np.save(cached, truth)
     white = perfect_white(scene)
 
     def regular(n):
@@ -202,6 +213,7 @@ def main(argv=None) -> int:
     ap.add_argument("--oracle", action="store_true")
     ap.add_argument("--candidates", type=int, default=40)
     ap.add_argument("--json", default=None, help="write the results there")
+    ap.add_argument("--truth-cache", default=None, help="a folder keeping each scene's true domain (.npy) for a rerun")
     args = ap.parse_args(argv)
     recons = [r.strip() for r in args.recon.split(",") if r.strip()]
     bad = set(recons) - {"nine-weight", "basis-interp"}
@@ -209,7 +221,7 @@ def main(argv=None) -> int:
         ap.error(f"--recon: unknown {sorted(bad)}")
     results = []
     for name in args.scenes.split(","):
-        r = run_scene(name, args.res, args.per_view, recons, args.oracle, args.candidates)
+        r = run_scene(name, args.res, args.per_view, recons, args.oracle, args.candidates, args.truth_cache)
         results.append(r)
         for recon, d in r["recon"].items():
             m = d["mae"]
