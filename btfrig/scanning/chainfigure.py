@@ -82,12 +82,16 @@ def chain_figure(rig, title: str | None = None, joints: dict[str, float] | None 
             P.append(tS + L[i] * 0.9 * reach)
     P = np.array(P)
     ax.scatter(*P.T, color="#bcbd22", s=10 if len(P) > 20 else 40, marker="o", edgecolors="k", linewidths=0.3)
-    # planar mirrors (a kaleidoscope's leaves): each a patch of its plane near the sample, and the
-    # real camera whose reflections the virtual cameras are
+    # planar mirrors (a kaleidoscope's leaves): each its facet's outline (or, unbounded, a patch of
+    # its plane near the sample), and the real camera whose reflections the virtual cameras are
     mirrored = [leaf.directions for leaf in list(rig.chain.camera_arrays) + list(rig.chain.led_domes)
                 if leaf.directions.sampling == "mirrors"]
     for dset in mirrored[:1]:
         for m in dset.mirrors:
+            if m.outline_mm is not None:          # a bounded facet: its outline
+                quad = np.asarray(list(m.outline_mm) + [m.outline_mm[0]], float)
+                ax.plot(*quad.T, color="#17becf", lw=1.5)
+                continue
             p0 = np.asarray(m.point_mm, float)
             n = np.asarray(m.normal, float) / np.linalg.norm(m.normal)
             e1 = np.cross(n, [0.0, 0.0, 1.0])
