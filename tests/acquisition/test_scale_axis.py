@@ -132,3 +132,22 @@ def test_the_scan_folder_records_each_steps_scale(tmp_path, kth):
         folder.verified_records()
     assert folder.verified_records(scale_index=1) == {}
     assert np.isfinite(man.scales.settings).all()
+
+
+def test_skipping_unreachable_steps_keeps_every_scale_of_the_pairs_left(tmp_path):
+    # the 30 deg view is beyond KTH-TIPS' 22.5 deg at every scale: skipped, the other view's two
+    # pairs kept at both scales, renumbered scale-major, each with its scale's joint target
+    from conftest import SMALL_SCENE, schedule_doc, sim_job
+
+    from btfrig.job import load_job
+    from btfrig.scanning.create import create_scan_from_job
+
+    views = {"kind": "list", "directions": [[0.0, 0.0], [30.0, 90.0]]}
+    sched = schedule_doc("kth", views, LIGHTS, scale={"joint": "scale", "settings": [178.4, 424.3]})
+    job = load_job(sim_job(tmp_path, rig=KTH, schedule=sched, scene=SMALL_SCENE,
+                           executor={"retries": 0, "min_free_mb": 1, "plan_budget_s": 0.05}))
+    folder = create_scan_from_job(tmp_path / "scan", job, skip_unreachable=True, oracle=True)
+    man = folder.manifest()
+    assert man.n_steps == 4 and man.pairs == [(0, 0), (0, 1)] * 2 and man.step_scales == [0, 0, 1, 1]
+    assert [man.joints[k]["scale"] for k in range(4)] == [178.4, 178.4, 424.3, 424.3]
+    assert len(man.plan.unreachable) == 4 and {u.scale_index for u in man.plan.unreachable} == {0, 1}
