@@ -327,3 +327,30 @@ def test_mosaic_sd_of_an_edge_texel_does_not_spread_to_its_valid_neighbours():
     valid[2, 3] = False
     masked = mosaic_rel_var(ph, m, 0.0, n, valid)
     assert np.all(masked[valid] == 0.0)
+
+
+def test_value_sd_of_a_noiseless_detailed_image_covers_its_demosaic_error(tmp_path):
+    """The rectifier's value sd (rectify.scan._value_sd) of texels read through the Bayer mosaic
+    from an image with detail from pixel to pixel (0.5 px blur) and little noise: its size is the
+    demosaic's actual error of the texel means (RMS ratio 0.7-2); without the mosaic's term (the
+    noise's and the rounding's only) the error was 5.4-8.8 times the sd."""
+    from types import SimpleNamespace
+
+    from btfrig.rectify.scan import _value_sd
+    from btfrig.rectify.uncertainty import PoseUncertainty
+    from btfrig.rectify.warp import apply_map
+
+    rng = np.random.default_rng(11)
+    rgb = cv2.GaussianBlur((0.2 + 0.6 * rng.random((160, 220, 3))).astype(np.float32), (0, 0), 0.5)
+    dem = _demosaiced(rgb, tmp_path, "value_sd")
+    tmap = _texels(4.0, *rgb.shape[:2])
+    true, _ = apply_map(tmap, rgb)
+    rect, ok = apply_map(tmap, dem)
+    task = SimpleNamespace(noise=(20000.0, 3.0), exposures={(0, 0): [0.5]}, radiometry=None, light_cov=None,
+                           sample_size_mm=(40.0, 40.0 * tmap.n_y / tmap.n_x), n_x=tmap.n_x, dtype="float32")
+    pu = PoseUncertainty(np.zeros((6, 6)), np.zeros(rect.shape[:2] + (2, 2)))
+    sd = _value_sd(task, (0, 0), tmap, dem, (0.0, 0.0), rect, pu, ok)
+    err = (rect - true)[ok]
+    ratio = np.sqrt(np.mean(err ** 2, axis=0) / np.mean(sd[ok] ** 2, axis=0))
+    assert np.all((ratio > 0.7) & (ratio < 2.0)), ratio
+    assert 0.45 < np.mean(np.abs(err) <= sd[ok]) < 0.9
