@@ -106,7 +106,9 @@ def demosaic_linear(frame: RawFrame) -> np.ndarray:
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.shape[:2] != frame.mosaic.shape:
         raise RawDecodeError(f"{frame.path}: demosaiced to {rgb.shape}, expected {frame.mosaic.shape + (3,)} "
                              "(not an RGB Bayer image)")
-    return (rgb.astype(np.float32) / 65535.0)
+    out = rgb.astype(np.float32)
+    out /= 65535.0                  # (in place: the same quotients, one image allocated)
+    return out
 
 
 def saturated_mask(frame: RawFrame, margin: float = 0.0) -> np.ndarray:

@@ -483,7 +483,7 @@ def shade(scene: Scene, geom: ViewGeometry, light: Direction, level: float = 1.0
         hs, ws = L.shape[:2]
         # box mean over each pixel's s x s supersamples (INTER_AREA is exact for an integer factor)
         L = cv2.resize(np.ascontiguousarray(L, np.float32), (ws // s, hs // s), interpolation=cv2.INTER_AREA)
-    return L.astype(np.float32)
+    return L.astype(np.float32, copy=False)
 
 
 class SceneRenderer:
