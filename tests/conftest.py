@@ -137,6 +137,26 @@ def demo_calibration(tmp_path_factory):
     return load_job(job_path), root, Path(doc["folder"]), doc
 
 
+@pytest.fixture(scope="session")
+def demo_run(demo_calibration, tmp_path_factory):
+    """One ``btfrig demo --out OUT --json --calib-root ROOT`` on the session's calibration (the
+    9 x 9 demo through the device rig: scan, rectification with its uncertainty, fit, report),
+    shared by the tests that check what it made; they read it, none changes it:
+    (output folder, the command's JSON document)."""
+    import contextlib
+    import io
+    import json
+
+    from btfrig.cli import main
+
+    _, root, _, _ = demo_calibration
+    out = tmp_path_factory.mktemp("demo") / "demo"
+    stdout = io.StringIO()
+    with contextlib.redirect_stdout(stdout):
+        assert main(["demo", "--out", str(out), "--json", "--calib-root", str(root)]) == 0
+    return out, json.loads(stdout.getvalue())          # the JSON document alone on stdout
+
+
 # -- property-based fuzzing and the long soak (opt-in) -------------------------------------------
 # `uv run pytest` runs every fuzzer at a CI size (a few hundred cases per parser, seconds in all);
 # `uv run pytest --soak` multiplies the cases by BTFRIG_SOAK_FACTOR (default 100) and also runs
@@ -221,8 +241,9 @@ def _xdist_groups(items) -> None:
 
 #: Seconds a session fixture adds to the timeout of each test using it (the first one makes it):
 #: the demo calibration (about 35 s of CPU: 26 board poses, the white reference, the LEDs) takes
-#: 1.5-3 minutes on an idle 2-core machine and over 5 minutes at a load average of 15-25.
-SESSION_FIXTURE_TIMEOUT_S = {"demo_calibration": 900}
+#: 1.5-3 minutes on an idle 2-core machine and over 5 minutes at a load average of 15-25; the demo
+#: run on it (81 steps, 243 frames, rectification, fit, report) about as long again.
+SESSION_FIXTURE_TIMEOUT_S = {"demo_calibration": 900, "demo_run": 900}
 
 
 def _session_fixture_timeouts(config, items) -> None:

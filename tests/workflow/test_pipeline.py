@@ -199,11 +199,10 @@ def test_process_cpu_counts_a_live_child():
         child.stdout.close()
 
 
-def test_demo_end_to_end(tmp_path, capsys, demo_calibration):
-    out = tmp_path / "demo"
+@pytest.mark.slow
+def test_demo_end_to_end(demo_run, demo_calibration):
+    out, res = demo_run                  # `btfrig demo --json`: its JSON document alone on stdout
     _, root, folder, _ = demo_calibration
-    assert main(["demo", "--out", str(out), "--json", "--calib-root", str(root)]) == 0    # JSON alone on stdout
-    res = json.loads(capsys.readouterr().out)
     # the demo rectifies with the calibration of its (unchanged) rig, not with the scene's truth
     assert res["calibration"] == {"path": str(folder.resolve()), "reused": True}
     man_folder = ScanFolder(out)

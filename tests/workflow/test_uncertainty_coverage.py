@@ -1,37 +1,20 @@
 """The per-texel uncertainty against the simulator's truth, through the device rig (the drivers
-talking to the emulated devices, the path a night runs on): the flat demo sample and the woven
-fabric, each scanned with the rig's calibration, rectified into btf.zarr with its standard
-deviations, and the share of texels whose error is within one standard deviation checked."""
+talking to the emulated devices, the path a night runs on): the flat demo sample scanned with the
+rig's calibration (the session's demo run), rectified into btf.zarr with its standard deviations,
+and the share of texels whose error is within one standard deviation checked."""
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
-from btfrig.demo import demo
 from btfrig.formats.btfzarr import open_store, values_digest
 from btfrig.formats.scan import ScanFolder
 from btfrig.processing.accuracy import COVERAGE_RANGE
 
-ROOT = Path(__file__).resolve().parents[2]
-
-
-def _job(tmp_path, scene: str):
-    src = (ROOT / "configs" / "demo-scan.toml").read_text()
-    cfg = ROOT / "configs"
-    text = (src.replace('rig = "sim-rig.toml"', f'rig = "{cfg / "sim-rig.toml"}"')
-               .replace('schedule = "schedules/demo-9x9.toml"', f'schedule = "{cfg / "schedules" / "demo-9x9.toml"}"')
-               .replace('scene = "scenes/flat.toml"', f'scene = "{cfg / "scenes" / scene}"'))
-    p = tmp_path / f"{scene}-job.toml"
-    p.write_text(text)
-    return p
-
 
 @pytest.mark.slow
-@pytest.mark.parametrize("scene", ["flat.toml"])
-def test_reflectance_sd_covers_the_error_through_the_device_rig(tmp_path, demo_calibration, scene):
-    _, root, _, _ = demo_calibration
-    res = demo(tmp_path / "scan", progress=False, job_path=_job(tmp_path, scene), calib_root=root)
+def test_reflectance_sd_covers_the_error_through_the_device_rig(demo_run):
+    out, res = demo_run
     assert res["rig"] == "devices" and res["calibration"]["reused"]
     cov = res["uncertainty_coverage"]
     lo, hi = COVERAGE_RANGE
@@ -49,13 +32,13 @@ def test_reflectance_sd_covers_the_error_through_the_device_rig(tmp_path, demo_c
     vs = cov["view_states"]
     assert vs["n"] >= 9 and vs["coverage"] >= 0.4, json.dumps(vs)
     # stored beside the values, sealed with them, and shown by the report
-    store = open_store(tmp_path / "scan" / "btf.zarr")
+    store = open_store(out / "btf.zarr")
     assert store["btf_sd"].shape == store["btf"].shape
     sd = np.asarray(store["btf_sd"][...], np.float64)
     ok = np.asarray(store["valid"][...], bool)
     assert np.isfinite(sd[ok]).all() and (sd[ok] > 0).all()
-    assert store.attrs["values_sha256"] == values_digest(tmp_path / "scan" / "btf.zarr")
+    assert store.attrs["values_sha256"] == values_digest(out / "btf.zarr")
     assert store.attrs["uncertainty"]["camera_intrinsics"] is True
-    assert (tmp_path / "scan" / "report" / "uncertainty.png").stat().st_size > 10_000
-    assert "within 1 sd" in (tmp_path / "scan" / "report" / "report.md").read_text()
-    assert ScanFolder(tmp_path / "scan").btf_path.exists()
+    assert (out / "report" / "uncertainty.png").stat().st_size > 10_000
+    assert "within 1 sd" in (out / "report" / "report.md").read_text()
+    assert ScanFolder(out).btf_path.exists()
