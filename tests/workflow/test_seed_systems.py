@@ -34,7 +34,9 @@ def test_each_seed_job_plans(job):
     from btfrig.scanning.plan import plan_job
 
     j = load_job(SEED / f"{job}.toml")
-    plan = plan_job(j)
+    # a short ordering budget: what is checked (every step placed or refused, the night's estimate)
+    # does not depend on how long the order is improved; the jobs' own 3 s each are a night's choice
+    plan = plan_job(j, budget_s=0.2)
     assert plan.estimated_s > 0 and len(plan.order) + len(plan.unreachable) > 0
     assert len(plan.order) >= 0.95 * (len(plan.order) + len(plan.unreachable))
 
