@@ -18,9 +18,10 @@ recorded digest), so the fit has to digest it itself.
 - ``btfzarr.cli_fit``: ``btfrig fit A.zarr --method pca-rf --k 6`` in a fresh process (wall
   time: start-up, open, fit, digest, model written) against the fit's own time, the
   ``analysis`` it reports (the issue's target: the command within 1.5x of it); the extras
-  hold the command's CPU time and the same fit's CPU time in this process with one BLAS
-  thread (``fit_cpu_1thread_s``: the fit's work without the spinning of idle BLAS threads,
-  which on a loaded machine is most of a two-thread fit's wall time).
+  hold the command's CPU time, that of the same command with one BLAS thread and the same
+  fit's CPU time in this process with one BLAS thread (``fit_cpu_1thread_s``: the fit's work
+  without the spinning of waiting BLAS threads, which on a loaded machine is most of a
+  two-thread fit's wall time) and their ratio.
 - ``btfzarr.demo_store``: a store like the demo's (9 x 9 x 64 x 64 float16, one chunk per
   image, sealed by :func:`write_btf`): :func:`open_btf` and then :func:`values_digest` from
   disk (what ``btfrig verify`` computes) against zarr's read of the arrays and one SHA-256.
@@ -192,12 +193,24 @@ def run(size: str, repeats: int) -> list:
             if not m:
                 raise RuntimeError(f"no analysis time in: {res.stdout[-1000:]}")
             fits.append(float(m.group(1)))
+        # the same command with one BLAS thread: its CPU time without the BLAS threads' spinning
+        one = []
+        for _ in range(max(1, repeats)):
+            shutil.rmtree(Path(tmp) / "models", ignore_errors=True)
+            r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            res = subprocess.run([sys.executable, "-m", "btfrig.cli", "fit", str(a), "--method", "pca-rf", "--k", "6"],
+                                 capture_output=True, text=True, env={**env, "OPENBLAS_NUM_THREADS": "1"}, timeout=1800)
+            r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            if res.returncode != 0:
+                raise RuntimeError(f"btfrig fit failed: {res.stderr[-2000:]}")
+            one.append((r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime))
         fit_cpu = _fit_cpu_one_thread(x, valid, _dirs(n), repeats)
         figs.append(Figure("btfzarr.cli_fit", f"btfrig fit A.zarr --method pca-rf --k 6 (fresh process, wall): {what}",
                            walls, "the fit's own time (its reported analysis)", fits,
                            {"command_over_fit": float(np.median(walls) / np.median(fits)),
                             "command_cpu_s": float(np.median(cpus)), "fit_cpu_1thread_s": fit_cpu,
-                            "command_cpu_over_fit_cpu_1thread": float(np.median(cpus)) / fit_cpu,
+                            "command_cpu_1thread_s": float(np.median(one)),
+                            "command_over_fit_cpu_1thread": float(np.median(one)) / fit_cpu,
                             "blas_threads": env["OPENBLAS_NUM_THREADS"], "load_1m": os.getloadavg()[0]}))
 
         figs.append(_demo_store(Path(tmp), repeats))
