@@ -218,12 +218,16 @@ def run(size: str, repeats: int) -> list:
 
 
 def _fit_cpu_one_thread(x, valid, d, repeats: int) -> float:
-    """CPU seconds of the command's fit (pca-rf, k = 6) in this process with one BLAS thread."""
+    """CPU seconds of the command's fit (pca-rf, k = 6) in this process with one BLAS thread, its
+    imports done before."""
     from threadpoolctl import threadpool_limits
 
     from btfrig.models import registry
 
     cpu = []
+    # one run untimed, before the limit: the method's module and scipy's own OpenBLAS are loaded on
+    # the first fit, and threadpoolctl limits only the libraries loaded when its limit is entered
+    registry.fit_method("pca-rf", x[:2], d[:2], d, k=6, clusters=None, seed=0, valid=valid[:2])
     with threadpool_limits(1, user_api="blas"):
         for _ in range(max(1, repeats)):
             c = time.process_time()
