@@ -7,11 +7,6 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from btfrig.cli.args import bounded_int, positive_float
-import btfrig.runtime as runtime
-from btfrig import demo
-from btfrig import processing
-from btfrig import scanning
-from btfrig.acquisition.executor import ScanInterrupted, StepFailed
 from btfrig.cli import err as _err
 from btfrig.cli import print_json
 from btfrig.core.errors import (
@@ -29,7 +24,36 @@ from btfrig.core.errors import (
     OperatorNeeded,
     PausedTooLong,
 )
-from btfrig.formats.scan import ScanFolder
+
+
+class _Module:
+    """A module imported when a command first uses one of its names, not when the command line
+    is parsed: the scanner, rectification, the demo (with the stores and zarr) cost about a second
+    of CPU to import, which ``btfrig status``, ``btfrig pause`` and every parser build of a rig
+    command paid (each ``btfrig`` process). An attribute is looked up on the module at each use,
+    so a name replaced on the module (a test's monkeypatch) is the one called."""
+
+    def __init__(self, name: str):
+        self._name = name
+
+    def __getattr__(self, attr: str):
+        import importlib
+
+        return getattr(importlib.import_module(self._name), attr)
+
+
+runtime = _Module("btfrig.runtime")
+demo = _Module("btfrig.demo")
+processing = _Module("btfrig.processing")
+scanning = _Module("btfrig.scanning")
+_executor = _Module("btfrig.acquisition.executor")
+
+
+def ScanFolder(path: Path):  # noqa: N802 - the class's name, imported on first use
+    """:class:`btfrig.formats.scan.ScanFolder` of ``path``."""
+    from btfrig.formats.scan import ScanFolder as _ScanFolder
+
+    return _ScanFolder(path)
 
 
 def cmd_demo(args) -> int:
@@ -299,7 +323,7 @@ def cmd_scan(args) -> int:
         _err(str(exc))
         failure = (EXIT_LOCKED, str(exc))
         refused = True
-    except ScanInterrupted as exc:
+    except _executor.ScanInterrupted as exc:
         _err(f"{exc} {where}")
         failure = (EXIT_INTERRUPTED, "interrupted (Ctrl-C or SIGTERM)")
     except NoSpace as exc:
@@ -311,7 +335,7 @@ def cmd_scan(args) -> int:
     except OperatorNeeded as exc:
         _err(str(exc))
         failure = (EXIT_OPERATOR, str(exc))
-    except StepFailed as exc:
+    except _executor.StepFailed as exc:
         _err(f"{exc}\n  the rig was made safe; the scan folder is consistent: "
              f"resume with `btfrig scan --resume {where}`")
         failure = (EXIT_FAILED, str(exc))
