@@ -116,6 +116,21 @@ def _view_weights(view_dirs, present, eval_views):
     return have[idx], w
 
 
+def _basis_interp_sparse(btf, mask, vd, ld):
+    """``basis-interp`` on a cube that is not a view x light product: the lobes and the parallax
+    chosen by :func:`btfrig.models.basis_interp.fit`'s cross-validation on the lights measured at
+    every view (when at least three are; else none: the nine-weight interpolation), then
+    :func:`~btfrig.models.basis_interp.fit_sparse` on every measured image."""
+    from btfrig.models import basis_interp
+
+    common = np.flatnonzero(mask.all(axis=0))
+    exponents, parallax = (), 0.0
+    if len(common) >= 3:
+        m0 = basis_interp.fit(btf[:, common], vd, ld[common])
+        exponents, parallax = m0.exponents, m0.parallax
+    return basis_interp.fit_sparse(btf, mask, vd, ld, exponents, parallax=parallax)
+
+
 def _predictor(method: str, cube, mask, vd, ld, present, task: dict):
     """(predict(q_v, q_l) -> images, fit seconds, views fitted): configuration ``method``'s
     reconstruction from the images ``cube`` holds where ``mask`` is set (for a model: fitted to
@@ -139,12 +154,18 @@ def _predictor(method: str, cube, mask, vd, ld, present, task: dict):
                 sub[i, holes] = interpolate_sparse(cube, mask, vd, ld, np.repeat(vd[v:v + 1], holes.sum(), 0),
                                                    ld[holes], views_present=present)
         t1 = time.perf_counter()
-        model = fit_method(method, sub, vd[views], ld, k=task.get("k") or None,
-                           clusters=task.get("clusters") or None, seed=0)
-        fit_s = time.perf_counter() - t1
-        fitted_views = len(views)
         full = np.zeros_like(mask)
         full[views] = True
+        if method == "basis-interp" and not mask[views].all():
+            # not a view x light product (the [specular] densification, an adaptive scan): the basis
+            # fitted to the measured images alone, its residual interpolated over them
+            model = _basis_interp_sparse(cube.data[cube.slot[views]], mask[views], vd[views], ld)
+            full = mask.copy()
+        else:
+            model = fit_method(method, sub, vd[views], ld, k=task.get("k") or None,
+                               clusters=task.get("clusters") or None, seed=0)
+        fit_s = time.perf_counter() - t1
+        fitted_views = len(views)
         if getattr(model, "evaluates_pairs", False):
             # the model evaluates the query pair itself; its residual is interpolated with the
             # weights of the configuration's whole view table (as the measured rows are), mapped
@@ -180,6 +201,10 @@ def _predictor(method: str, cube, mask, vd, ld, present, task: dict):
 #: The reconstruction the error decomposition counts as the best available: the angular basis
 #: with its interpolated residual (:mod:`btfrig.models.basis_interp`, docs/models.md).
 BEST_RECONSTRUCTION = "basis-interp"
+
+#: Part of the decomposition cache's key: a change to the reconstructions it runs is a new version
+#: (2: basis-interp of a sampling that is not a view x light product fitted to its images alone).
+DECOMPOSITION_VERSION = 2
 
 #: The parts of a configuration's error over the hemisphere (:func:`evaluate`'s ``err_*``).
 ERROR_PARTS = ("sampling", "reconstruction", "measurement")
@@ -221,7 +246,7 @@ def _decompose(task: dict, mask, vd, ld, present, per_pair, score, q_v, q_l) -> 
     method, k, clusters = task["method"], task.get("k") or 0, task.get("clusters") or 0
     key = digest([method, k, clusters, np.round(vd, 9).tolist(), np.round(ld, 9).tolist(),
                   np.flatnonzero(present).tolist(), sorted(held), task["eval_views"], task["eval_lights"],
-                  task["truth"], BEST_RECONSTRUCTION])
+                  task["truth"], BEST_RECONSTRUCTION, DECOMPOSITION_VERSION])
     cache = Path(task["decomp_cache"]) / f"{key}.json" if task.get("decomp_cache") else None
     doc = None
     if cache is not None and cache.exists():

@@ -211,3 +211,29 @@ def test_the_error_splits_into_sampling_reconstruction_and_measurement(tmp_path)
     # without the true images at the measured pairs there is no decomposition (an older task)
     task, _, _, _ = _task(tmp_path / "old", "measured")
     assert "err_sampling" not in evaluate(task)
+
+
+def test_basis_interp_of_a_sampling_that_is_not_a_product_is_fitted_to_its_images_alone(tmp_path):
+    """Lights missing at some views (the [specular] densification's or an adaptive scan's shape):
+    the row's basis-interp is the sparse fit (lobes chosen on the lights every view has, the
+    residual interpolated over the measured images), not a dense fit to holes filled by the nine
+    weights first, which took those interpolated images as measurements."""
+    from btfrig.models import basis_interp, metrics
+    from btfrig.models.interp import sparse_weights
+    from btfrig.study.evaluate import evaluate
+
+    task, btf, ev, el = _task(tmp_path, "basis-interp")
+    drop = {(1, 4), (2, 6), (3, 7), (5, 5), (6, 8), (8, 3)}
+    task["pairs"] = [p for p in task["pairs"] if (p[0], p[1]) not in drop]
+    out = evaluate(task)
+    mask = np.ones(btf.shape[:2], bool)
+    for v, l in drop:
+        mask[v, l] = False
+    common = np.flatnonzero(mask.all(axis=0))
+    m0 = basis_interp.fit(btf[:, common], VIEWS, LIGHTS[common])
+    m = basis_interp.fit_sparse(btf, mask, VIEWS, LIGHTS, m0.exponents, parallax=m0.parallax)
+    qv, ql = np.repeat(ev, 3, axis=0), el.reshape(-1, 2)
+    pred = m.evaluate_pairs(qv, ql, sparse_weights(mask, VIEWS, LIGHTS, qv, ql))
+    truth = np.concatenate([np.load(p) for p in task["truth"]])
+    np.testing.assert_allclose(out["mae_per_pair"], [metrics.mae_lab(truth[i], pred[i], 1.0) for i in range(len(qv))],
+                               rtol=1e-5)
