@@ -203,8 +203,9 @@ def _predictor(method: str, cube, mask, vd, ld, present, task: dict):
 BEST_RECONSTRUCTION = "basis-interp"
 
 #: Part of the decomposition cache's key: a change to the reconstructions it runs is a new version
-#: (2: basis-interp of a sampling that is not a view x light product fitted to its images alone).
-DECOMPOSITION_VERSION = 2
+#: (2: basis-interp of a sampling that is not a view x light product fitted to its images alone;
+#: 3: one file per reconstruction, the best one shared by the models of the same pairs).
+DECOMPOSITION_VERSION = 3
 
 #: The parts of a configuration's error over the hemisphere (:func:`evaluate`'s ``err_*``).
 ERROR_PARTS = ("sampling", "reconstruction", "measurement")
@@ -230,7 +231,8 @@ def _decompose(task: dict, mask, vd, ld, present, per_pair, score, q_v, q_l) -> 
     configuration's reconstruction beats the best available one on these samples. Only the pairs
     the row holds are used (an image that could not be registered is a hole in both). The two
     true-image errors depend only on the measured pairs and the model, so they are cached under
-    ``task["decomp_cache"]`` and rows that differ by a measurement knob share them."""
+    ``task["decomp_cache"]``, one file per reconstruction: rows that differ by a measurement knob
+    share them, and every model of the same pairs shares the best one."""
     from btfrig.core.io import read_json_object, write_json_atomic
     from btfrig.core.limits import MAX_DOCUMENT_BYTES
     from btfrig.models.interp import ViewRows
@@ -244,39 +246,44 @@ def _decompose(task: dict, mask, vd, ld, present, per_pair, score, q_v, q_l) -> 
     nv, nl = len(vd), len(ld)
     held = [(int(v), int(l), path) for (v, l, _), path in zip(pairs, paths) if mask[int(v), int(l)]]
     method, k, clusters = task["method"], task.get("k") or 0, task.get("clusters") or 0
-    key = digest([method, k, clusters, np.round(vd, 9).tolist(), np.round(ld, 9).tolist(),
-                  np.flatnonzero(present).tolist(), sorted(held), task["eval_views"], task["eval_lights"],
-                  task["truth"], BEST_RECONSTRUCTION, DECOMPOSITION_VERSION])
-    cache = Path(task["decomp_cache"]) / f"{key}.json" if task.get("decomp_cache") else None
-    doc = None
-    if cache is not None and cache.exists():
-        try:
-            doc = read_json_object(cache, MAX_DOCUMENT_BYTES)
-        except (OSError, ValueError):
-            doc = None
-    if doc is None or len(doc.get("true", ())) != E * L or len(doc.get("best", ())) != E * L:
-        cube = None
-        for v, l, path in held:
-            img = read_npy(read_regular_file(Path(path), MAX_STUDY_ARRAY_BYTES), path)
-            if cube is None:
-                cube = ViewRows(nv, np.full((len({x[0] for x in held}), nl) + img.shape, np.nan, np.float32),
-                                sorted({x[0] for x in held}))
-            cube.data[cube.slot[v], l] = img
+    common = [np.round(vd, 9).tolist(), np.round(ld, 9).tolist(), np.flatnonzero(present).tolist(), sorted(held),
+              task["eval_views"], task["eval_lights"], task["truth"], DECOMPOSITION_VERSION]
+    root = Path(task["decomp_cache"]) if task.get("decomp_cache") else None
+    cube = None
+    t0 = time.perf_counter()
+
+    def true_error(name, kk, cc) -> list:
+        """The error at the evaluation pairs of reconstruction ``name`` from the true images,
+        cached by what it depends on (the best one is shared by every model of the same pairs)."""
+        nonlocal cube
+        path = root / f"{digest([name, kk, cc, *common])}.json" if root is not None else None
+        if path is not None and path.exists():
+            try:
+                got = read_json_object(path, MAX_DOCUMENT_BYTES).get("per_pair")
+                if isinstance(got, list) and len(got) == E * L:
+                    return got
+            except (OSError, ValueError):
+                pass
         if cube is None:
-            raise RuntimeError("no true image at this configuration's measured directions")
-        t0 = time.perf_counter()
+            views = sorted({x[0] for x in held})
+            for v, l, p in held:
+                img = read_npy(read_regular_file(Path(p), MAX_STUDY_ARRAY_BYTES), p)
+                if cube is None:
+                    cube = ViewRows(nv, np.full((len(views), nl) + img.shape, np.nan, np.float32), views)
+                cube.data[cube.slot[v], l] = img
+            if cube is None:
+                raise RuntimeError("no true image at this configuration's measured directions")
+        predict, _, _ = _predictor(name, cube, mask, vd, ld, present, {"k": kk, "clusters": cc})
+        pred = predict(q_v, q_l)
+        out = [x for e in range(E) for x in score(pred, task["truth"][e], range(e * L, (e + 1) * L))]
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            write_json_atomic(path, {"method": name, "k": kk, "clusters": cc, "per_pair": out})
+        return out
 
-        def true_error(name, kk, cc):
-            predict, _, _ = _predictor(name, cube, mask, vd, ld, present, {"k": kk, "clusters": cc})
-            pred = predict(q_v, q_l)
-            return [x for e in range(E) for x in score(pred, task["truth"][e], range(e * L, (e + 1) * L))]
-
-        same = true_error(method, k, clusters)
-        best = same if method == BEST_RECONSTRUCTION else true_error(BEST_RECONSTRUCTION, 0, 0)
-        doc = {"true": same, "best": best, "seconds": time.perf_counter() - t0}
-        if cache is not None:
-            cache.parent.mkdir(parents=True, exist_ok=True)
-            write_json_atomic(cache, doc)
+    same = true_error(method, k, clusters)
+    doc = {"true": same, "best": same if method == BEST_RECONSTRUCTION else true_error(BEST_RECONSTRUCTION, 0, 0)}
+    doc["seconds"] = time.perf_counter() - t0
     same = np.asarray(doc["true"], float)
     best = np.asarray(doc["best"], float)
     if not (np.all(np.isfinite(same)) and np.all(np.isfinite(best))):

@@ -206,7 +206,7 @@ def test_the_error_splits_into_sampling_reconstruction_and_measurement(tmp_path)
     assert out["basis-interp", 0.6]["err_reconstruction"] == 0.0
     assert out["basis-interp", 0.6]["err_sampling"] == pytest.approx(best, rel=1e-5)
     assert out["pca-rf", 0.6]["err_reconstruction"] > 0.1
-    # one cached figure per (pairs, model): the measured rows share theirs
+    # one cached figure per (pairs, reconstruction): the measured rows share theirs, every row the best one
     assert len(list((tmp_path / "shared" / "decomposition").glob("*.json"))) == 3
     # without the true images at the measured pairs there is no decomposition (an older task)
     task, _, _, _ = _task(tmp_path / "old", "measured")
