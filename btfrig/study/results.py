@@ -9,11 +9,14 @@
                                                 count: its hours and the solved camera's error
                                                 against the true one, or why it was refused;
                                                 the JSON rows also hold the error at every
-                                                evaluation pair, ``mae_per_pair``)
+                                                evaluation pair, ``mae_per_pair``; the parts of
+                                                the error, ``err_*``)
 ``OUT/figures/knob-<knob>.png``                 MAE against hours for each knob swept alone
 ``OUT/figures/pareto.png``                      every configuration, the Pareto front, the job's
                                                 settings and the recommendation marked
 ``OUT/figures/pareto-measured.png``             the same for the MAE at the measured directions
+``OUT/figures/error-parts.png``                 each row's error over the hemisphere as stacked
+                                                sampling, reconstruction and measurement, by hours
 ``OUT/report.md``                               all of it for a person
 ``OUT/recommended-scan.toml``                   with ``--budget`` / ``--target-mae``: a job file
                                                 for the recommended settings (with its
