@@ -43,12 +43,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from btfrig.calibration import DEFAULT_LENSMODEL  # noqa: F401 - defined with the package (the CLI's parsers read it)
 from btfrig.calibration.camera import CameraModel
 from btfrig.calibration.targets import CornerDetection
 from btfrig.core.errors import InputError
 from btfrig.core.targets import CharucoTarget
-
-DEFAULT_LENSMODEL = "LENSMODEL_OPENCV8"
 
 
 class CalibrationError(InputError):

@@ -178,7 +178,7 @@ def _rig_interrupted(args) -> str:
 
 
 def register(subparsers) -> None:
-    from btfrig.calibration.intrinsics import DEFAULT_LENSMODEL
+    from btfrig.calibration import DEFAULT_LENSMODEL
 
     p = subparsers.add_parser("calibrate", help="calibrate the camera or the whole rig (mrcal, geometry, lights)")
     sub = p.add_subparsers(dest="calibrate_cmd", required=True)

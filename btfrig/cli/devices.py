@@ -17,13 +17,13 @@ import json
 import sys
 import time
 from pathlib import Path
-
-from rich.console import Console
-from rich.prompt import Confirm
-from rich.table import Table
+from typing import TYPE_CHECKING
 
 from btfrig.cli import print_json
 from btfrig.cli.args import positive_float
+
+if TYPE_CHECKING:      # rich is imported by the commands that print with it
+    from rich.console import Console
 
 
 def register(subparsers) -> None:
@@ -77,6 +77,9 @@ def _settings_changes(cfg, console: Console, camera=None) -> tuple[list, list]:
 def apply_settings(cfg, config_path: Path, console: Console, yes: bool, log_path: Path | None,
                    camera=None) -> int | None:
     """The ``--apply-settings`` step; returns an exit code to stop with, or None to go on."""
+    from rich.prompt import Confirm
+    from rich.table import Table
+
     from btfrig.rig.errors import DeviceError
 
     opened = []
@@ -138,6 +141,9 @@ def camera_timing_text(figures: dict) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
     from btfrig.rig.config import load_rig_config
     from btfrig.rig.errors import DeviceError
     from btfrig.rig.hardware import DeviceRig

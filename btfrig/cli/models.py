@@ -8,11 +8,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
-
-import numpy as np
 
 from btfrig.cli import print_json
 from btfrig.cli.args import bounded_int
@@ -49,7 +48,7 @@ def _pair(text: str, what: str) -> tuple[float, float]:
         a, b = (float(x) for x in text.split(","))
     except ValueError:
         raise argparse.ArgumentTypeError(f"{what} must be THETA,PHI in degrees, e.g. 30,90; got {text!r}") from None
-    if not (0.0 <= a <= 90.0) or not np.isfinite(b):
+    if not (0.0 <= a <= 90.0) or not math.isfinite(b):
         raise argparse.ArgumentTypeError(f"{what} theta must lie in [0, 90] degrees; got {text!r}")
     return a, b
 
@@ -290,6 +289,8 @@ def _fit_defaults(args, model, path, data) -> tuple[dict, list[str]]:
 def write_exr(path: Path, img: np.ndarray) -> None:
     """A rendered or synthesised image as half-float EXR; values beyond the half-float range are
     clipped to it (a model evaluated far outside its data may overshoot)."""
+    import numpy as np
+
     from btfrig.core.io import write_exr_atomic
 
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -298,6 +299,8 @@ def write_exr(path: Path, img: np.ndarray) -> None:
 
 
 def cmd_render(args) -> int:
+    import numpy as np
+
     from btfrig.models import registry
     from btfrig.models.base import ModelError
 
@@ -322,6 +325,8 @@ def cmd_render(args) -> int:
 
 
 def cmd_synth(args) -> int:
+    import numpy as np
+
     from btfrig.formats.btfzarr import create_btf
     from btfrig.models import registry
     from btfrig.models.base import ModelError

@@ -39,13 +39,15 @@ def test_a_command_line_imports_only_its_commands_module():
 
 def test_parsing_a_rig_command_line_imports_none_of_what_the_commands_run():
     """Every parser of a rig command line is built (as `btfrig scan` and `btfrig status` do) without
-    importing the scanner, rectification, the demo or zarr: `btfrig.cli.pipeline` imports them when
-    a command first uses them (about a second of CPU less for each `btfrig` process)."""
+    importing the scanner, rectification, the demo, zarr, numpy, rich or the camera solver: each
+    command module imports them when a command first uses them (about a second of CPU less for
+    each `btfrig` process)."""
     code = ("import sys\nfrom btfrig.cli import build_parser\n"
             "p = build_parser(['status', 'x'])\n"
             "assert p.parse_args(['status', 'x']).handler.__module__ == 'btfrig.cli.pipeline'\n"
             "print(sorted(m for m in ('btfrig.demo', 'btfrig.scanning', 'btfrig.runtime', 'btfrig.rectify.scan',\n"
-            "                         'btfrig.acquisition.executor', 'btfrig.formats.scan', 'zarr')\n"
+            "                         'btfrig.acquisition.executor', 'btfrig.formats.scan', 'zarr', 'numpy',\n"
+            "                         'rich.console', 'btfrig.calibration.intrinsics')\n"
             "             if m in sys.modules))\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
     assert out.stdout.splitlines() == ["[]"]
