@@ -343,7 +343,7 @@ def plot_pareto(path: Path, rows: list[dict], front: list[dict], job_row: dict, 
             ys = [r["mae_measured"] for r in other]
             ax.step(xs + [max(r["hours"] for r in rows)], ys + [ys[-1]], where="post", color="0.35", lw=1.0,
                     ls="--", label="Pareto front at the measured directions")
-        where = "over the hemisphere (filled) and at the measured directions (open)"
+        where = "filled: over the hemisphere; open: at the measured directions"
     ax.plot([job_row["hours"]], [job_row[key]], "*", ms=16, color="tab:red", label="job's settings", zorder=5)
     for name, rec in recs.items():
         if rec:
@@ -352,7 +352,7 @@ def plot_pareto(path: Path, rows: list[dict], front: list[dict], job_row: dict, 
                         xytext=(6, -12), fontsize=8)
     ax.set_xscale("log")
     ax.set_xlabel("hours (planned night on the rig + processing), log scale")
-    ax.set_ylabel(f"MAE in CIE Lab against the true BTF, {where}")
+    ax.set_ylabel(f"MAE in CIE Lab against the true BTF\n{where}", fontsize=9)
     ax.set_title("all configurations; Pareto front: nothing measured is cheaper and more accurate")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7, ncol=2)
