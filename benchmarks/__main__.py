@@ -8,8 +8,8 @@
 
 ``--quick`` runs only the benchmarks with a speed target -- rectify (per-image resampling against
 OpenCV's undistort + warpPerspective at 256 and 800 px output, tag detection per image, one
-against two processes at 800 px), btfzarr (open, value digest, write, ``btfrig fit`` on a
-foreign store against the fit's own time) and demo (fresh and reused calibration) -- each at its
+against two processes at 800 px), btfzarr (open, value digest from disk and in memory, write,
+``btfrig fit`` on a foreign store against the fit's own time, a demo-like sealed store) and demo (fresh and reused calibration) -- each at its
 ``quick`` size, two repeats.
 
 Each figure has its input, the repeat count, the median and spread (max - min) of the times, and
