@@ -237,3 +237,41 @@ def test_basis_interp_of_a_sampling_that_is_not_a_product_is_fitted_to_its_image
     truth = np.concatenate([np.load(p) for p in task["truth"]])
     np.testing.assert_allclose(out["mae_per_pair"], [metrics.mae_lab(truth[i], pred[i], 1.0) for i in range(len(qv))],
                                rtol=1e-5)
+
+
+def test_the_decomposition_renders_the_truth_of_every_measured_pair_once(tmp_path):
+    """The truth tasks of the decomposition: every measured pair's image, one file each, a view's
+    missing lights in one task, none when a file is already there or with decompose off (and the
+    evaluation task then has no pair_truth)."""
+    from dataclasses import replace
+
+    from conftest import ROOT, SMALL_SCENE, rings, schedule_doc, toml_text
+
+    from btfrig.job import job_from_files
+    from btfrig.study.evaluate import eval_task
+    from btfrig.study.measuring import Measurement
+    from btfrig.study.study import StudyGrid, StudyOptions
+
+    (tmp_path / "scene.toml").write_text(toml_text(SMALL_SCENE))
+    (tmp_path / "schedule.toml").write_text(toml_text(schedule_doc(
+        "views", rings([0.0, 30.0], [1, 4]), rings([15.0, 45.0], [1, 2]))))
+    job = job_from_files(ROOT / "configs" / "sim-rig.toml", tmp_path / "schedule.toml", tmp_path / "scene.toml")
+    opts = StudyOptions(quick=True, progress=False, skip=("sampling", "bracket", "settle", "resolution", "refine",
+                                                           "calib", "model", "adaptive"), joint=0, eval_views=2)
+    grid = StudyGrid.build(job, opts)
+    m = Measurement(grid, tmp_path / "cache")
+    m.planner.plan = lambda sch, settle: {"estimated_s": 1.0, "breakdown": {}, "steps": [[v, l, 0.1] for v in range(5)
+                                                                                        for l in range(3)],
+                                          "unreachable": 0, "bracket": [0.02], "planning_s": 0.0}
+    p = m.prepare(*grid.configs[0])
+    tasks = m.pair_truth_tasks([p, p])
+    assert sorted(len(t["lights"]) for t in tasks) == [3] * len({v for v, _, _, _ in p.pairs})
+    paths = [x for t in tasks for x in t["paths"]]
+    assert sorted(paths) == sorted(m.pair_truth(p)) and len(set(paths)) == len(p.pairs)
+    assert all(t["resolution_px"] == grid.res_ref for t in tasks)
+    Path(paths[0]).parent.mkdir(parents=True)
+    np.save(paths[0], np.zeros((2, 2, 3), np.float32))
+    assert sum(len(t["paths"]) for t in m.pair_truth_tasks([p])) == len(p.pairs) - 1
+    assert eval_task(m, p)["pair_truth"] == m.pair_truth(p)
+    off = Measurement(replace(grid, opts=replace(grid.opts, decompose=False)), tmp_path / "cache")
+    assert off.pair_truth_tasks([p]) == [] and "pair_truth" not in eval_task(off, p)
