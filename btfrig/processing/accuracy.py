@@ -215,3 +215,81 @@ def uncertainty_coverage(folder: ScanFolder, btf_path: Path | None = None, strid
         out[k] = {"coverage": float(np.mean(e <= s)), "coverage_2sd": float(np.mean(e <= 2 * s)), "n": int(e.size),
                   "median_sd": float(np.median(s)), "median_abs_error": float(np.median(e))}
     return out
+
+
+#: LibRaw's bilinear demosaic as kernels over a channel's masked samples (red and blue, green).
+_DEMOSAIC_KERNELS = {0: np.array([[1, 2, 1], [2, 4, 2], [1, 2, 1]], np.float32) / 4,
+                     1: np.array([[0, 1, 0], [1, 4, 1], [0, 1, 0]], np.float32) / 4}
+
+
+def camera_target_split(folder: ScanFolder, images: list[tuple[int, int]]) -> dict:
+    """Where a simulated scan's reflectance error comes from, image by image, and how well the
+    stored ``btf_sd`` covers it (docs/formats.md). Each image ``(view, light)`` is rendered again at
+    its true pose through the true camera with nothing of the measurement in it (no noise,
+    vignetting or saturation; full-colour pixels), rectified with the true camera and put on the
+    reflectance scale with the true light: the *camera's own target*. Per image, RMS relative
+    differences over the valid texels: ``demosaic`` (that image through an RGGB mosaic and a
+    bilinear demosaic, against it), ``rest`` (the measured cube against the demosaiced target:
+    noise, calibration, registration), ``definition`` (the target against the truth,
+    ``truth/btf_texel_dirs.zarr``); and the share of texels within one sd of the target and of the
+    truth. Returns ``{"images": [...], "coverage": {"target", "target_2sd", "truth", "truth_2sd"}}``.
+    """
+    from btfrig.calibration.camera import CameraModel
+    from btfrig.core.directions import Direction
+    from btfrig.formats.btfzarr import open_btf, open_store
+    from btfrig.rectify.warp import apply_map, texel_map
+    from btfrig.runtime import scan_manifest
+    from btfrig.sim import truth as st
+    from btfrig.sim.render import CameraPose, SceneRenderer
+    from btfrig.sim.sensor import cfa_index
+
+    root = open_store(folder.btf_path)
+    ref = open_btf(folder.root / "truth" / "btf_texel_dirs.zarr", allow_sparse=True)
+    truth = load_truth(folder)
+    scene = scan_manifest(folder).scene
+    n_x = int(root["btf"].shape[3])
+    K = np.asarray(truth["camera"]["K"], float)
+    dist = np.asarray(truth["camera"]["dist"] or [0.0] * 5, float)
+    w, h = scene.camera.image_size
+    cam = CameraModel("LENSMODEL_OPENCV5", [K[0, 0], K[1, 1], K[0, 2], K[1, 2], *dist[:5]], (w, h), "scene truth")
+    clean = scene.model_copy(update={"effects": [e for e in scene.effects
+                                                 if e not in ("vignetting", "sensor_noise", "saturation")]})
+    renderer = SceneRenderer(clean, supersample=2)
+    cfa = cfa_index(scene.sensor.bayer, h, w)
+    q0 = st._texel_points(scene, n_x, 1)
+    rows, within = [], {"target": [], "target_2sd": [], "truth": [], "truth_2sd": []}
+    wanted = set(images)
+    for rec in truth["image_poses"]:
+        v, l = int(rec["view_index"]), int(rec["light_index"])
+        if (v, l) not in wanted or not rec.get("true_lights"):
+            continue
+        R = np.asarray(rec["pose"]["R"], float)
+        C = np.asarray(rec["pose"]["center_mm"], float)
+        tmap = texel_map(cam, np.concatenate([cv2.Rodrigues(R)[0].ravel(), -R @ C]), tuple(scene.sample.size_mm), n_x)
+        th, ph, level = rec["true_lights"][0][:3]
+        light = Direction(float(th), float(ph))
+        img = renderer.render(CameraPose(R=R, C=C), [(light, float(level))])
+        dem = np.empty_like(img)
+        for c in range(3):
+            dem[..., c] = cv2.filter2D(img[..., c] * (cfa == c), -1, _DEMOSAIC_KERNELS[int(c == 1)], borderType=cv2.BORDER_REFLECT)
+        scale = (scene.lights.intensity * st._incidence_cos(scene, light, q0))[..., None]
+        target = apply_map(tmap, img)[0] / scale
+        demosaiced = apply_map(tmap, dem)[0] / scale
+        val = np.asarray(root["btf"][v, l], float)
+        sd = np.asarray(root["btf_sd"][v, l], float)
+        tv = np.asarray(ref.btf[v, l], float)
+        ok = (np.asarray(root["valid"][v, l], bool)[..., None] & np.isfinite(val) & np.isfinite(tv)
+              & np.isfinite(target) & (sd > 0))
+
+        def rel(a, b):
+            return float(np.sqrt(np.mean(((a - b)[ok] / b[ok]) ** 2)))
+
+        for name, other in (("target", target), ("truth", tv)):
+            e = np.abs(val - other)[ok]
+            within[name].append(e <= sd[ok])
+            within[f"{name}_2sd"].append(e <= 2 * sd[ok])
+        rows.append({"view": v, "light": l, "demosaic": rel(demosaiced, target), "rest": rel(val, demosaiced),
+                     "definition": rel(target, tv), "within_target": float(np.mean(within["target"][-1])),
+                     "within_truth": float(np.mean(within["truth"][-1]))})
+    total = {k: float(np.mean(np.concatenate(a))) if a else None for k, a in within.items()}
+    return {"images": rows, "coverage": total}

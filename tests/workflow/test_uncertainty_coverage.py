@@ -42,3 +42,30 @@ def test_reflectance_sd_covers_the_error_through_the_device_rig(demo_run):
     assert (out / "report" / "uncertainty.png").stat().st_size > 10_000
     assert "within 1 sd" in (out / "report" / "report.md").read_text()
     assert ScanFolder(out).btf_path.exists()
+
+
+@pytest.mark.soak
+def test_fabric_reflectance_sd_covers_the_measurement_error_through_the_device_rig(tmp_path, demo_calibration):
+    """The woven fabric (a long run: --soak): against the camera's own target (each image rendered
+    again at its true pose with nothing of the measurement in it) the sd covers the errors as a
+    normal one would; against the truth less (its relief definition differs, docs/formats.md)."""
+    from pathlib import Path
+
+    from btfrig.demo import demo
+    from btfrig.processing.accuracy import camera_target_split
+
+    cfg = Path(__file__).resolve().parents[2] / "configs"
+    job = tmp_path / "fabric-job.toml"
+    job.write_text((cfg / "demo-scan.toml").read_text()
+                   .replace('rig = "sim-rig.toml"', f'rig = "{cfg / "sim-rig.toml"}"')
+                   .replace('schedule = "schedules/demo-9x9.toml"', f'schedule = "{cfg / "schedules" / "demo-9x9.toml"}"')
+                   .replace('scene = "scenes/flat.toml"', f'scene = "{cfg / "scenes" / "fabric.toml"}"'))
+    _, root, _, _ = demo_calibration
+    res = demo(tmp_path / "scan", progress=False, job_path=job, calib_root=root)
+    split = camera_target_split(ScanFolder(tmp_path / "scan"), [(0, 0), (0, 7), (1, 2), (5, 6), (3, 0), (8, 7)])
+    cov = split["coverage"]
+    lo, hi = COVERAGE_RANGE
+    assert lo <= cov["target"] <= hi and cov["target_2sd"] > 0.85, json.dumps(split)
+    # the mosaic is the measurement's largest error on a relief, the rest is within a few percent
+    assert max(r["demosaic"] for r in split["images"]) > 0.1 > max(r["rest"] for r in split["images"])
+    assert res["uncertainty_coverage"]["reflectance"]["coverage"] < cov["target"]
