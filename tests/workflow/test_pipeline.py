@@ -192,7 +192,8 @@ def test_process_cpu_counts_a_live_child():
     child = subprocess.Popen([sys.executable, "-c", burn], stdout=subprocess.PIPE)
     try:
         assert child.stdout.read(1) == b"x"          # its 0.3 s of CPU spent, still running
-        assert demo.process_cpu_s() - c0 >= 0.3
+        # (the kernel counts a process's CPU in clock ticks, 10 ms: each of the two reads may be a tick low)
+        assert demo.process_cpu_s() - c0 >= 0.3 - 0.02
     finally:
         child.kill()
         child.wait()
@@ -217,8 +218,9 @@ def test_demo_end_to_end(demo_run, demo_calibration):
     assert res["steps"] == 81 and res["frames"] == 243
     assert res["rig"] == "devices"
     # every stage's CPU time (this process and its children) beside its wall time
-    assert set(res["cpu_s"]) == set(res["timings_s"]) and all(v > 0 for v in res["cpu_s"].values())
-    assert res["cpu_s"]["scan_s"] > res["cpu_s"]["fit_s"]
+    # (a stage that does next to nothing, the reused calibration's, can take less than a clock tick)
+    assert set(res["cpu_s"]) == set(res["timings_s"]) and all(v >= 0 for v in res["cpu_s"].values())
+    assert res["cpu_s"]["scan_s"] > res["cpu_s"]["fit_s"] and res["cpu_s"]["rectify_s"] > 0.5
     # the 85 mm short side of the frame cuts the corner tags when the turntable turns the board by
     # 45 degrees at the pole (the 7.5-degree light at azimuth 45): 6 of the 8 remain
     assert res["registration_tags_min"] >= 6
