@@ -224,6 +224,15 @@ class OperatorPrompter:
         except (OSError, ValueError):
             pass
 
+    def _notify(self, prompt: Prompt, body: str) -> None:
+        """Sends the prompt with ``notify`` (if any); a notification that fails never stops the capture."""
+        if self.notify is None:
+            return
+        try:
+            self.notify(f"btfrig: {self.name} needs a person: {prompt.action}", body)
+        except Exception:  # noqa: BLE001 - a notification never stops the capture
+            pass
+
     def _confirmed(self, token: str) -> dict | None:
         if self.root is None:
             return None
@@ -267,8 +276,10 @@ class OperatorPrompter:
         return data.decode("utf-8", "replace") if data else None
 
     def _drain(self) -> None:
-        """Discards what was typed before the prompt was shown: an Enter pressed earlier does not
-        confirm a prompt nobody has read yet."""
+        """Discards what was typed on the terminal before the prompt was shown: an Enter pressed
+        earlier does not confirm a prompt nobody has read yet (nothing without a terminal)."""
+        if not self.interactive:
+            return
         for _ in range(64):
             try:
                 ready, _, _ = select.select([self.stdin], [], [], 0)
@@ -292,20 +303,14 @@ class OperatorPrompter:
         """A prompt of a capture without a folder: Enter on the terminal, or exit 7 at once."""
         log("prompt", key=prompt.key, kind=prompt.kind, action=prompt.action, interactive=self.interactive)
         detail = f"\n    {prompt.detail}" if prompt.detail else ""
-        if self.interactive:
-            self._drain()
+        self._drain()
         if not self.interactive:
             log("prompt_unanswered", key=prompt.key, waited_s=0.0)
             raise OperatorNeeded(f"{prompt.action}: a person must do this and confirm it with Enter, and this run has "
                                  f"no terminal (it writes no folder, so `btfrig confirm` cannot reach it). Nothing "
                                  f"was guessed: run `{self.resume}` from a terminal")
         self._say(f"\n*** a person is needed: {prompt.action}{detail}\n    when it is done, press Enter here")
-        if self.notify is not None:
-            try:
-                self.notify(f"btfrig: {self.name} needs a person: {prompt.action}",
-                            f"{self.name} waits for a person at its terminal: {prompt.action}.{detail}")
-            except Exception:  # noqa: BLE001 - a notification never stops the capture
-                pass
+        self._notify(prompt, f"{self.name} waits for a person at its terminal: {prompt.action}.{detail}")
         while not self._line(self.poll_s):
             if not self.interactive:
                 log("prompt_unanswered", key=prompt.key, waited_s=None)
@@ -327,21 +332,15 @@ class OperatorPrompter:
                                                     "asked_iso": iso_time(now), "pid": os.getpid()})
         log("prompt", key=prompt.key, kind=prompt.kind, action=prompt.action, interactive=self.interactive)
         where = f"btfrig confirm {self.root}"
-        if self.interactive:
-            self._drain()
+        self._drain()
         how = "press Enter here, or run" if self.interactive else "run"
         self._say(f"\n*** a person is needed: {prompt.action}" + (f"\n    {prompt.detail}" if prompt.detail else "")
                   + f"\n    when it is done, {how} `{where}`")
-        if self.notify is not None:
-            body = (f"The capture in {self.root} waits for a person: {prompt.action}.\n"
-                    + (f"{prompt.detail}\n" if prompt.detail else "")
-                    + f"When it is done: {where}"
-                    + ("" if self.interactive or self.wait_s > 0 else
-                       f"\nThis run has no terminal and stops now (exit 7); after confirming, resume: {self.resume}"))
-            try:
-                self.notify(f"btfrig: {self.name} needs a person: {prompt.action}", body)
-            except Exception:  # noqa: BLE001 - a notification never stops the capture
-                pass
+        self._notify(prompt, f"The capture in {self.root} waits for a person: {prompt.action}.\n"
+                     + (f"{prompt.detail}\n" if prompt.detail else "")
+                     + f"When it is done: {where}"
+                     + ("" if self.interactive or self.wait_s > 0 else
+                        f"\nThis run has no terminal and stops now (exit 7); after confirming, resume: {self.resume}"))
         t0 = self.clock()
         while True:
             conf = self._confirmed(token)

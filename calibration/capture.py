@@ -159,6 +159,9 @@ def top_up_poses(kinematics, plan: CalibrationPlan, n: int, seed: int = 0, candi
     if len(poses) >= n:
         return plan
     ch = kinematics.nominal
+    S = len(ch.sources)
+    if S == 0:
+        return plan
     lim = ch.limits
     names = [j.name for j in ch.joints]
     rng = np.random.default_rng(seed)
@@ -173,10 +176,6 @@ def top_up_poses(kinematics, plan: CalibrationPlan, n: int, seed: int = 0, candi
             cols.append(rng.uniform(lo, hi, candidates))
     Q = np.stack(cols, axis=1)
     span = np.asarray(span)
-    cam = 0
-    S = len(ch.sources)
-    if S == 0:
-        return plan
     Qs = np.repeat(Q, S, axis=0)
     v, l_, _, _ = ch.directions(Qs, np.zeros(len(Qs), int), np.tile(np.arange(S), len(Q)))
     vt = np.degrees(np.arccos(np.clip(v[:, 2], -1.0, 1.0)))
@@ -202,13 +201,11 @@ def top_up_poses(kinematics, plan: CalibrationPlan, n: int, seed: int = 0, candi
     added = []
     for _ in range(n - len(poses)):
         i = int(np.argmax(d))
-        if not np.isfinite(d[i]) and added:
-            break
         if d[i] <= 1e-9:
             break
         q = Q[i]
         joints = {nm: float(x) for nm, x in zip(names, q)}
-        vdir, ldir = kinematics.forward(joints, Led(*ch.sources[int(best[i])].address), cam)
+        vdir, ldir = kinematics.forward(joints, Led(*ch.sources[int(best[i])].address), 0)
         added.append(CalibrationPose(0, joints, (vdir.theta_deg, vdir.phi_deg), (ldir.theta_deg, ldir.phi_deg)))
         d = np.minimum(d, np.sum(np.abs(Q - q) / span, axis=1))
     manual = [j.name for j in ch.joints if j.manual]

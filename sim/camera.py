@@ -70,8 +70,8 @@ def truth_kinematics(scene: Scene, kinematics):
     errors (``rig_errors``) and its camera at the scene's distance (:func:`scene_camera_values`)."""
     from btfrig.rig.chain_geometry import ChainGeometry
 
-    scene.rig_errors.geometry(kinematics.cfg)          # an error's name the chain lacks: InputError
-    values = dict(scene.rig_errors.chain_values(kinematics.cfg))
+    errors = scene.rig_errors.geometry(kinematics.cfg)  # (its names checked against the chain)
+    values = dict(errors.values) if errors is not None else {}
     for k, v in scene_camera_values(scene, kinematics).items():
         values[k] = values.get(k, 0.0) + v
     if not any(values.values()):

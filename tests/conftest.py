@@ -105,6 +105,22 @@ def small_scene() -> Scene:
     return Scene.model_validate(SMALL_SCENE)
 
 
+def kaleidoscope_camera(resolution_px: int, focal_px: float, supersample: int):
+    """NewYork03's simulated kaleidoscope camera (sim/kaleidoscope.py) at a square ``resolution_px``
+    and ``focal_px``, on a flat sample of smooth two-colour blobs (a texture that shows where each
+    view's region falls)."""
+    from btfrig.rig.config import load_rig_config
+    from btfrig.sim.kaleidoscope import KaleidoscopeCamera
+
+    d = load_rig_config(ROOT / "configs" / "seed" / "newyork03-rig.toml").chain.camera_arrays[0].directions
+    scene = Scene.model_validate({
+        "name": "kaleidoscope", "effects": [], "camera": {"resolution": [resolution_px, resolution_px],
+                                                          "focal_px": focal_px},
+        "sample": {"material": {"diffuse": {"kind": "blobs", "scale_mm": 12.0, "base": [0.7, 0.5, 0.3],
+                                            "alt": [0.2, 0.3, 0.5]}}}})
+    return KaleidoscopeCamera(scene, d, supersample=supersample)
+
+
 @pytest.fixture
 def small_schedule() -> Schedule:
     return Schedule.model_validate(SMALL_SCHEDULE)

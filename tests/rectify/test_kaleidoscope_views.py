@@ -1,32 +1,23 @@
 """NewYork03's views rectified out of the one kaleidoscope image through their virtual cameras
 (rectify/kaleidoscope.py), compared with the sample's truth."""
 
-from pathlib import Path
-
 import numpy as np
 import pytest
+from conftest import kaleidoscope_camera
 
 from btfrig.calibration.camera import CameraModel
 from btfrig.core.directions import Direction
 from btfrig.rectify.kaleidoscope import rectify_view, view_camera
 from btfrig.rectify.uncertainty import texel_points
-from btfrig.rig.config import load_rig_config
-from btfrig.sim.kaleidoscope import KaleidoscopeCamera
-from btfrig.sim.scene import Scene
 
-ROOT = Path(__file__).resolve().parents[2]
 LIGHT = [(Direction(30.0, 40.0), 1.0)]
 N_X = 20                   # 2 mm texels on the 40 mm sample
 
 
 @pytest.fixture(scope="module")
 def shot():
-    d = load_rig_config(ROOT / "configs" / "seed" / "newyork03-rig.toml").chain.camera_arrays[0].directions
-    scene = Scene.model_validate({
-        "name": "kaleidoscope", "effects": [], "camera": {"resolution": [240, 240], "focal_px": 600.0},
-        "sample": {"material": {"diffuse": {"kind": "blobs", "scale_mm": 12.0, "base": [0.7, 0.5, 0.3],
-                                            "alt": [0.2, 0.3, 0.5]}}}})
-    cam = KaleidoscopeCamera(scene, d, supersample=2)
+    cam = kaleidoscope_camera(240, 600.0, supersample=2)
+    scene = cam.scene
     model = CameraModel.from_opencv(scene.camera.K(), [], scene.camera.resolution, source="scene truth")
     # the truth: each texel's mean albedo (8 x 8 points over its square) times the irradiance
     # (Lambertian: the same in every view)

@@ -5,6 +5,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import kaleidoscope_camera
 
 from btfrig.core.directions import Direction
 from btfrig.rig.config import load_rig_config
@@ -18,12 +19,7 @@ LIGHT = [(Direction(30.0, 40.0), 1.0)]
 
 @pytest.fixture(scope="module")
 def kaleido():
-    d = load_rig_config(ROOT / "configs" / "seed" / "newyork03-rig.toml").chain.camera_arrays[0].directions
-    scene = Scene.model_validate({
-        "name": "kaleidoscope", "effects": [], "camera": {"resolution": [160, 160], "focal_px": 400.0},
-        "sample": {"material": {"diffuse": {"kind": "blobs", "scale_mm": 12.0, "base": [0.7, 0.5, 0.3],
-                                            "alt": [0.2, 0.3, 0.5]}}}})
-    cam = KaleidoscopeCamera(scene, d, supersample=1)     # one ray per pixel: its centre's, as the labels
+    cam = kaleidoscope_camera(160, 400.0, supersample=1)     # one ray per pixel: its centre's, as the labels
     return cam, cam.radiance(LIGHT)
 
 
