@@ -413,6 +413,45 @@ class FolderReader:
             raise too_large(f"{self.root / rel}: grew beyond {limit} bytes while it was read (refused)")
         return data
 
+    def read_many(self, rels, limit: int, too_large=None) -> list:
+        """``[self.read(rel, limit, too_large) for rel in rels]`` in one loop: the same checked
+        open of each file (a link at any component refused, a name that is not plain refused),
+        the same fstat (a regular file of at most ``limit`` bytes) and bounded read, without a
+        method call and a frame per file (a store of one chunk per image reads thousands of
+        files of a few KB, where that overhead was a third of a file's cost). A file that is
+        anything but a regular file within its bound, or that changed size while it was read,
+        is handed to :meth:`read` (opened again), which refuses or returns it exactly as for one
+        file."""
+        out: list = []
+        append = out.append
+        fstat, read, close = os.fstat, os.read, os.close
+        plain, kernel = _PLAIN_NAME.match, self._how is not None
+        openat2, open_fd = self._openat2, self.open_fd
+        missing = (FileNotFoundError, NotADirectoryError, IsADirectoryError)
+        for rel in rels:
+            try:
+                fd = None
+                if kernel and plain(rel) and "/." not in rel and not rel.startswith("."):
+                    fd = openat2(rel)       # (None: openat2 turned out unusable here; walk)
+                    kernel = self._how is not None
+                if fd is None:
+                    fd = open_fd(rel)
+            except missing:
+                append(None)
+                continue
+            try:
+                st = fstat(fd)
+                size = st.st_size
+                if (st.st_mode & 0o170000) == 0o100000 and size <= limit:
+                    data = read(fd, size + 1)
+                    if len(data) == size:
+                        append(data)
+                        continue
+            finally:
+                close(fd)
+            append(self.read(rel, limit, too_large))
+        return out
+
 
 def read_inside(root: Path, rel: str, max_bytes: int, what: str | None = None) -> bytes:
     """The bytes of the regular file ``rel`` inside ``root`` (:func:`open_inside`), at most

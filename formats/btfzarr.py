@@ -813,14 +813,16 @@ def chunk_layout(attrs: dict) -> str:
 
 def write_btf(path: Path, btf: np.ndarray, view_dirs: np.ndarray, light_dirs: np.ndarray,
               pixel_pitch_mm: float, dtype: str = "float32", attrs: dict | None = None,
-              valid: np.ndarray | None = None) -> None:
-    """Write a whole in-memory BTF (n_views, n_lights, H, W, 3) to ``path``."""
+              valid: np.ndarray | None = None, layout: str = "images", block: int | None = None) -> None:
+    """Write a whole in-memory BTF (n_views, n_lights, H, W, 3) to ``path``, chunked in ``layout``
+    (:func:`layout_chunks`: ``images``, one chunk per image; ``lights``, a block of lights of one
+    view per chunk, far fewer files for small images; ``pixelwise``, texel blocks)."""
     btf = np.asarray(btf)
     if btf.ndim != 5 or btf.shape[-1] != 3:
         raise BTFFormatError(f"{path}: btf must be (n_views, n_lights, H, W, 3), got {btf.shape}")
     nv, nl, h, w, _ = btf.shape
     root = create_btf(path, nv, nl, h, w, view_dirs, light_dirs, pixel_pitch_mm, dtype, attrs,
-                      with_valid=valid is not None)
+                      with_valid=valid is not None, layout=layout, block=block)
     from btfrig.formats.zarrchunks import write_region
 
     data = btf.astype(dtype, copy=False)

@@ -63,6 +63,37 @@ def zstd_content_size(data: bytes) -> int | None:
     return value + 256 if size == 2 else value
 
 
+def _zstd_header(data: bytes) -> tuple[int | None, int]:
+    """(the decoded size a Zstandard frame's header declares or None, the header's length in
+    bytes: magic, descriptor, window, dictionary id and size fields)."""
+    if len(data) < 6 or not data.startswith(_ZSTD_MAGIC):
+        return None, 0
+    fhd = data[4]
+    single = (fhd >> 5) & 1
+    size = (0 if not single else 1, 2, 4, 8)[fhd >> 6]
+    at = 5 + (0 if single else 1) + (0, 1, 2, 4)[fhd & 3]
+    return zstd_content_size(data), at + size
+
+
+_LOCAL: list = []
+
+
+def _local_decoder():
+    """This thread's Zstandard decoding function ``(frame, size) -> bytes``: one context per
+    thread, kept for every chunk it decodes (the decode releases the GIL)."""
+    if not _LOCAL:
+        import threading
+
+        _LOCAL.append(threading.local())
+    local = _LOCAL[0]
+    d = getattr(local, "decompress", None)
+    if d is None:
+        import zstandard
+
+        d = local.decompress = zstandard.ZstdDecompressor().decompress
+    return d
+
+
 def _decoder(nbytes: int):
     """A function decoding one Zstandard frame of ``nbytes`` decoded bytes, with one decoding
     context per thread kept for every chunk (numcodecs' ``Zstd.decode`` makes a context a call:
@@ -280,7 +311,15 @@ def read_region(arr, region=None, threads: int = THREADS, file_digests: dict | N
 
     Each chunk file costs one checked open relative to the store's held root
     (:class:`btfrig.core.io.FolderReader`: ``openat2`` refusing a link at any component, or a
-    walk with a bounded cache of directory fds), one fstat, one read and one close."""
+    walk with a bounded cache of directory fds), one fstat, one read and one close. Chunks are
+    read in batches of :data:`BATCH` consecutive chunk files, a batch a thread (at most one
+    thread a core): the files of a batch opened and read in one loop
+    (:meth:`~btfrig.core.io.FolderReader.read_many`) and, when each chunk is one index of the
+    leading axes and whole along the others (one chunk per image, a store's validity), each
+    Zstandard frame checked by its header (the first frame's header parsed, the same bytes
+    compared in the others: the same declared size) and decoded straight into its row of the
+    result; any other chunk (missing, partial, of another header, damaged) goes the way of one
+    chunk, which fills, refuses or names it."""
     from btfrig.core.io import FolderReader
 
     plan = _plan(arr)
@@ -313,10 +352,9 @@ def read_region(arr, region=None, threads: int = THREADS, file_digests: dict | N
         return ChunkFileError(f"{store_root / rel}: a chunk cannot be decoded ({why}); the store is damaged "
                               "(write it again: rectify, import or rechunk from a good copy)")
 
-    def one(idx):
+    def one(idx, raw):
         rel = prefix + encode(idx)
         dst = tuple(cut[i][1] for cut, i in zip(cuts, idx))
-        raw = read(rel, limit, too_large)
         if raw is None:
             out[dst] = fill
             return
@@ -340,9 +378,68 @@ def read_region(arr, region=None, threads: int = THREADS, file_digests: dict | N
         block = np.frombuffer(data, dtype).reshape(chunks)
         out[dst] = block if whole else block[tuple(cut[i][0] for cut, i in zip(cuts, idx))]
 
+    # whole chunks of one index along every axis but the last ones, which they cover whole
+    # (one chunk per image, a store's valid flags): chunk k of the region is row k of ``out``
+    # seen as (chunks in the region, values per chunk), so a batch is read, checked and decoded
+    # in one loop with no per-chunk indexing
+    lead = 0
+    while lead < len(chunks) and chunks[lead] == 1:
+        lead += 1
+    rows = out.reshape(-1, math.prod(chunks)) if (
+        whole and all(c == n == b - a for c, n, (a, b) in zip(chunks[lead:], shape[lead:], bounds[lead:]))) else None
+    header = []                                  # a frame header checked once (the writer's)
+
+    def batch(part):
+        rels = [prefix + encode(idx) for idx in part]
+        raws = reader.read_many(rels, limit, too_large)
+        if rows is None or any(r is None for r in raws):
+            for idx, raw in zip(part, raws):
+                one(idx, raw)
+            return
+        if file_digests is not None:
+            for rel, raw in zip(rels, raws):
+                file_digests[rel] = sha(raw).hexdigest()
+        base_row = _row(part[0])
+        if decode is None:
+            for k, raw in enumerate(raws):
+                if len(raw) != nbytes:
+                    raise ChunkFileError(f"{store_root / rels[k]}: {len(raw)} bytes decoded, a chunk of {chunks} "
+                                         f"{dtype} is {nbytes}")
+            rows[base_row:base_row + len(raws)] = np.frombuffer(b"".join(raws), dtype).reshape(len(raws), -1)
+            return
+        dec = _local_decoder()
+        good = header[0] if header else None
+        for k, raw in enumerate(raws):
+            if good is None or not raw.startswith(good):
+                size, hlen = _zstd_header(raw)
+                if size != nbytes:
+                    one(part[k], raw)            # (refused there, naming the chunk and its declared size)
+                    continue
+                good = raw[:hlen]
+                if not header:
+                    header.append(good)
+            try:
+                data = dec(raw, nbytes)
+            except Exception:  # noqa: BLE001 - reported with the chunk's name by one()
+                one(part[k], raw)
+                continue
+            if len(data) != nbytes:
+                one(part[k], raw)
+                continue
+            rows[base_row + k] = np.frombuffer(data, dtype)
+
+    grid = [len(r) for r in ranges]
+    starts = [r.start for r in ranges]
+
+    def _row(idx):
+        k = 0
+        for i, s0, g in zip(idx, starts, grid):
+            k = k * g + (i - s0)
+        return k
+
     idxs = list(product(*ranges))
     try:
-        _run(one, idxs, threads)
+        _run_batches(batch, idxs, threads)
     finally:
         reader.close()
     return out
@@ -422,6 +519,25 @@ def write_region(arr, data, region=None, threads: int = THREADS, file_digests: d
 
     idxs = list(product(*_chunk_ranges(bounds, chunks)))
     _run(one, idxs, threads)
+
+
+#: chunks a thread reads and decodes at a time (:func:`read_region`)
+BATCH = 128
+
+
+def _run_batches(fn, items, threads, batch: int = BATCH):
+    """``fn(part)`` for consecutive parts of ``items`` of ``batch`` items, on up to ``threads``
+    threads (at most the machine's cores: each part holds the GIL for its Python and releases it
+    for its system calls and decoding; more threads than cores only trade the GIL)."""
+    parts = [items[k:k + batch] for k in range(0, len(items), batch)]
+    n = min(threads, len(parts), os.cpu_count() or 1)
+    if n <= 1:
+        for part in parts:
+            fn(part)
+        return
+    with ThreadPoolExecutor(max_workers=n) as pool:
+        for _ in pool.map(fn, parts):
+            pass
 
 
 def _run(fn, items, threads):

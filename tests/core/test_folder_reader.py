@@ -174,3 +174,25 @@ def test_a_directory_flipping_to_a_link_while_files_are_read_never_leaks_the_out
         stop.set()
         t.join(10)
     assert seen["inside"] > 0
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_read_many_returns_and_refuses_what_read_does_file_by_file(tmp_path, mode):
+    root, out = _folder(tmp_path)
+    (root / "a" / "g").write_bytes(b"second")
+    (root / "l").symlink_to(out / "b" / "f")
+    (root / "d").symlink_to(out)
+    (root / "a" / "up").symlink_to("..")
+    os.mkfifo(root / "a" / "fifo")
+    with _reader(root, mode) as r:
+        names = ["a/b/f", "a/b/missing", "a/b", "a/g", "a/nothing/f", ".hidden", "a/g"]
+        assert r.read_many(names, 100) == [r.read(n, 100) for n in names] == \
+            [b"inside", None, None, b"second", None, None, b"second"]
+        for bad, limit, msg in [("a/g", 5, "larger than 5"), ("l", 100, r"store/l: is a symbolic link"),
+                                ("d/b/f", 100, r"store/d: is a symbolic link"),
+                                ("a/up/a/b/f", 100, r"store/a/up: is a symbolic link"),
+                                ("../outside/b/f", 100, "not a plain relative path"),
+                                ("a/./b/f", 100, "not a plain relative path"),
+                                ("a/fifo", 100, "a FIFO, not a regular file")]:
+            with pytest.raises(FileFormatError, match=msg):
+                r.read_many(["a/b/f", bad, "a/g"], limit)

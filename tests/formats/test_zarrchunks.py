@@ -327,3 +327,55 @@ def test_the_value_digest_read_gives_the_content_digest_its_chunk_file_hashes(tm
     monkeypatch.setattr(cio, "read_regular_bytes", lambda path, *a: read.append(path) or real(path, *a))
     assert content_digest(p, files) == attrs["content_sha256"] == _content_by_definition(p)
     assert read and all(str(r).endswith("zarr.json") for r in read)    # the metadata only
+
+
+def _fixed_cube():
+    """A cube of 17 x 17 x 64 x 96 x 3 float16 values (5.3 M: above the 2^22 elements digested
+    whole, so the value digest sums canonical units) and its validity, made by arithmetic alone."""
+    n = 17 * 17 * 64 * 96 * 3
+    x = ((np.arange(n, dtype=np.int64) % 1009) / 1009.0).astype(np.float16).reshape(17, 17, 64, 96, 3)
+    valid = (np.arange(n // 3).reshape(17, 17, 64, 96) % 7) != 3
+    return x, valid
+
+
+#: the value digest of :func:`_fixed_cube`'s store, as the reader of one chunk file at a time
+#: computed it (recorded in the models fitted from it and sealed stores: it must not change)
+FIXED_VALUES_SHA256 = "f7e1f9d3318d44a0a708d210401e10352240516f9cb525e65f0f83b6e3fd70a2"
+
+
+@pytest.mark.parametrize("layout", ["images", "lights"])
+def test_the_value_digest_of_a_fixed_store_is_the_recorded_one_in_any_layout(tmp_path, layout):
+    x, valid = _fixed_cube()
+    d = np.stack([np.linspace(0, 70, 17), np.linspace(0, 300, 17)], axis=1)
+    p = tmp_path / "f.zarr"
+    write_btf(p, x, d, d, 0.1, dtype="float16", valid=valid, layout=layout)
+    assert zarr.open_group(str(p), mode="r")["btf"].chunks == ((1, 1, 64, 96, 3) if layout == "images"
+                                                                else (1, 17, 64, 96, 3))
+    assert values_digest(p) == FIXED_VALUES_SHA256               # from disk, chunk files read in batches
+    root = zarr.open_group(str(p), mode="r")
+    assert root.attrs["values_sha256"] == FIXED_VALUES_SHA256    # sealed from the values in memory
+    data = open_btf(p)
+    assert np.array_equal(data.btf, x) and np.array_equal(data.valid, valid)
+
+
+def test_a_batch_of_chunk_files_reads_other_frames_fills_missing_ones_and_names_a_damaged_one(tmp_path):
+    import zstandard
+
+    shape = (3, 100, 4, 5, 3)                                    # 300 chunk files: three batches
+    a = _array(tmp_path, shape, (1, 1, 4, 5, 3))
+    x = np.random.default_rng(3).random(shape, np.float32)
+    write_region(a, x)
+    base = tmp_path / "s.zarr" / "a" / "c"
+    # a frame with another header (a checksum, no recorded size would be refused), a missing chunk
+    (base / "1" / "7" / "0" / "0" / "0").write_bytes(
+        zstandard.ZstdCompressor(level=9, write_checksum=True).compress(x[1, 7].tobytes()))
+    (base / "2" / "99" / "0" / "0" / "0").unlink()
+    want = x.copy()
+    want[2, 99] = np.nan
+    assert np.array_equal(read_region(a), want, equal_nan=True)
+    assert np.array_equal(read_region(a, threads=1), want, equal_nan=True)
+    assert np.array_equal(read_region(a, (slice(1, 3), slice(5, 60))), want[1:3, 5:60], equal_nan=True)
+    bad = base / "1" / "50" / "0" / "0" / "0"
+    bad.write_bytes(bad.read_bytes()[:-9])                       # truncated: its header still says 240 bytes
+    with pytest.raises(ChunkFileError, match=r"a/c/1/50/0/0/0: a chunk cannot be decoded"):
+        read_region(a)
