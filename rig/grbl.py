@@ -371,6 +371,10 @@ class GrblGantry(OnSerialLink):
         self._target: dict[str, float] | None = None
         self._sync_pending = False          # a G4 P0 whose ok has not arrived yet
         self._abort = threading.Event()
+        # held while a block that stop() must not overtake is written (the $H of a homing cycle, a
+        # move's G1): stop() then either comes first and the block is not sent, or comes after the
+        # block and is the command that ends it (re-entrant: an interrupt inside it stops safely)
+        self._stop_lock = threading.RLock()
         # the settle wait after a move (DeviceRig passes its own; an emulated rig compresses it)
         self.settle_wait = time.sleep
         self._homing = False            # a $H cycle was started and has not answered ok
@@ -551,12 +555,32 @@ class GrblGantry(OnSerialLink):
             An ``ALARM:N`` arrived (the driver has read on to the controller's reset banner).
         ProtocolError, DeviceTimeout, DeviceDisconnected
         """
+        self._check_block(line)
+        self._write(line.encode("ascii") + b"\n")
+        return self._await_ok(line, timeout_s)
+
+    def _check_block(self, line: str) -> None:
         if "\n" in line or len(line) > 80:
             raise ValueError(f"not a single GRBL block (<= 80 chars): {line!r}")
         if self._sync_pending:
             raise DeviceError(self.name, self.port, f"cannot send {line!r}: a move is still in progress "
                               "(wait for it, or recover())")
-        self._write(line.encode("ascii") + b"\n")
+
+    def _command_unless_stopped(self, line: str, what: str, timeout_s: float | None = None,
+                                homing: bool = False) -> list[str]:
+        """:meth:`command`, unless :meth:`stop` was called: the check and the write happen under
+        the stop lock, so a stop() from another thread (make_safe while this one homes or starts
+        a move) is either seen here, and nothing is sent, or is written after the block and ends
+        it (a soft reset for ``$H``, a feed hold for a move)."""
+        self._check_block(line)
+        with self._stop_lock:
+            if self._abort.is_set():
+                raise Aborted(self.name, self.port, f"{what} not started: stop() was called (clear_stop() or home() first)")
+            self._homing = homing
+            self._write(line.encode("ascii") + b"\n")
+        return self._await_ok(line, timeout_s)
+
+    def _await_ok(self, line: str, timeout_s: float | None = None) -> list[str]:
         deadline = time.monotonic() + (timeout_s or self.cfg.reply_timeout_s)
         info: list[str] = []
         while True:
@@ -631,19 +655,21 @@ class GrblGantry(OnSerialLink):
         self.command("M8")
         self.command("M9")
 
-    def home(self) -> None:
+    def home(self, clear_stop: bool = True) -> None:
         """Home (``$H``) if configured, else unlock (``$X``); mm, absolute, G54; set the work offsets.
 
         From a hold, a move in progress or an alarm this is the recovery path: a soft reset first
-        (see :meth:`recover`)."""
+        (see :meth:`recover`). ``clear_stop`` False: a :meth:`stop` called before (the caller
+        cleared the stop itself, then homes in a worker thread while make_safe may run in its own)
+        is kept, and the cycle is not started (:class:`Aborted`)."""
         self._drain_messages()
-        self._abort.clear()
+        if clear_stop:
+            self._abort.clear()
         st = self.status()
         if self._sync_pending or st.state.startswith(("Hold", "Run", "Jog", "Door", "Home")):
             self.soft_reset()
         if self.cfg.homing:
-            self._homing = True
-            self.command("$H", timeout_s=self.cfg.homing_timeout_s)
+            self._command_unless_stopped("$H", "homing cycle", timeout_s=self.cfg.homing_timeout_s, homing=True)
             self._homing = False
         elif self.status().state == "Alarm":
             self.unlock()
@@ -730,9 +756,7 @@ class GrblGantry(OnSerialLink):
         cur = self._target if self._target is not None else self.positions()
         words = " ".join(f"{self.axes[j].letter}{v:.3f}" for j, v in targets.items())
         feed, t = self.plan_move(cur, targets)
-        if self._abort.is_set():
-            raise Aborted(self.name, self.port, "move not started: stop() was called (clear_stop() or home() first)")
-        self.command(f"G1 {words} F{max(feed, 0.1):.1f}")
+        self._command_unless_stopped(f"G1 {words} F{max(feed, 0.1):.1f}", "move")
         self._target = {**cur, **targets}
         self._write(b"G4 P0\n")        # its ok comes when the planner buffer is empty
         self._sync_pending = True
@@ -823,10 +847,11 @@ class GrblGantry(OnSerialLink):
         During a homing cycle GRBL ignores a feed hold (it executes only in Idle, Run or Jog,
         GRBL 1.1 interface, realtime commands), so a homing cycle that did not end is stopped
         with a soft reset (0x18, accepted at any time; the controller then wants homing again)."""
-        self._abort.set()
-        try:
-            if self.ser is not None:
-                self._write(b"\x18" if self._homing else b"!")
-                self._homing = False
-        except DeviceError:
-            pass
+        with self._stop_lock:
+            self._abort.set()
+            try:
+                if self.ser is not None:
+                    self._write(b"\x18" if self._homing else b"!")
+                    self._homing = False
+            except DeviceError:
+                pass

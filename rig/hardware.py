@@ -55,6 +55,17 @@ def exit_on_sigterm() -> None:
         signal.signal(signal.SIGTERM, handler)
 
 
+def _join_worker(t: threading.Thread, cancelled: threading.Event) -> None:
+    """Wait for a worker thread to end, also one whose ``start()`` an interrupt cut short: such a
+    thread may run without being marked started yet (``join`` refuses it); ``cancelled`` then
+    tells it to return at once (if it looked before, the caller's make_safe has stopped its
+    device, and the device refuses to start: ``Aborted``)."""
+    try:
+        t.join()
+    except RuntimeError:          # start() interrupted: the thread never runs, or returns at once
+        cancelled.set()
+
+
 class DeviceRig(SafetyGuard):
     """A rig of real (or emulated) devices implementing :class:`rig.base.RigBackend`.
 
@@ -153,25 +164,33 @@ class DeviceRig(SafetyGuard):
     def _home(self):
         targets = {n: s.spec.home for n, s in self.servos.items()}
         err: list[BaseException] = []
+        cancelled = threading.Event()
 
         def gantry_home():
             try:
-                self.gantry.home()
+                if cancelled.is_set():
+                    return
+                # the stop is cleared here, in the caller's thread, not by the worker: a make_safe
+                # that runs while the worker starts (an interrupt in the caller) stays in force, and
+                # the worker neither starts the homing cycle nor the move after it (rig.grbl: Aborted)
+                self.gantry.home(clear_stop=False)
                 self.gantry.move_to({a.joint: a.home for a in self.cfg.gantry.axes}, self.move_timeout_s)
             except BaseException as exc:  # noqa: BLE001 - re-raised in the caller's thread
                 err.append(exc)
 
         t = threading.Thread(target=gantry_home, name="gantry-home") if self.gantry else None
         if t:
-            t.start()
+            self.gantry.clear_stop()
         try:
+            if t:
+                t.start()        # inside the try: an interrupt that lands in start() still joins
             self._servo_moves(targets)
         except BaseException:
             self.make_safe()
             raise
         finally:
             if t:
-                t.join()
+                _join_worker(t, cancelled)
         if err:
             raise err[0]
         self.commanded = {**targets, **({a.joint: a.home for a in self.cfg.gantry.axes} if self.gantry else {})}
@@ -348,24 +367,28 @@ class DeviceRig(SafetyGuard):
         if gt:
             self.gantry.clear_stop()
 
+        cancelled = threading.Event()
+
         def gantry_move():
             try:
+                if cancelled.is_set():
+                    return
                 self.gantry.move_to(gt, self.move_timeout_s)
             except BaseException as exc:  # noqa: BLE001 - re-raised in the caller's thread
                 err.append(exc)
                 abort.set()
 
         t = threading.Thread(target=gantry_move, name="gantry-move") if gt else None
-        if t:
-            t.start()
         try:
+            if t:
+                t.start()        # inside the try: an interrupt that lands in start() still joins
             self._servo_moves(st, abort)
         except BaseException as exc:
             err.append(exc)
             self.make_safe()          # stop the gantry now, not when its own wait times out
         finally:
             if t:
-                t.join()
+                _join_worker(t, cancelled)
         if err:
             self.commanded = {}        # where the joints stopped is not known to be a target
             # report the cause, not the waits it aborted

@@ -349,3 +349,102 @@ def test_bonn03_gantry_moves_match_the_coordinated_path_model():
                 assert actual >= alone * (1 - 1e-5)        # targets sent to 0.001, feed to 0.1/min
                 checked += 1
             assert checked == 4
+
+
+@pytest.mark.parametrize("where", ["thread start", "servo moves"])
+def test_an_interrupt_while_the_gantry_worker_starts_homing_leaves_the_gantry_unhomed_and_still(where, monkeypatch):
+    """Ctrl-C in the caller's thread while the gantry's worker thread is on its way to ``$H``: the
+    caller's make_safe stops the gantry before the worker sends it (made certain here: the worker
+    starts homing only once the stop was sent), so the worker starts neither the homing cycle nor
+    the move after it, and home() raises only once the worker has ended (before, the worker's
+    home() cleared the stop and homed and moved the gantry after the rig was made safe, or was
+    still homing when the session closed the rig: GRBL left in ``Home``). The interrupt lands at
+    the end of ``Thread.start`` (where a signal sent by the worker itself lands when the caller is
+    slower to return from ``start``, as on a loaded machine) or in the servos' moves."""
+    import threading
+    import types
+
+    from btfrig.rig import hardware
+    from btfrig.rig.errors import Aborted
+    from btfrig.rig.grbl import GrblGantry
+
+    stopped = threading.Event()
+    real_stop, real_home = GrblGantry.stop, GrblGantry.home
+
+    def stop(self):
+        real_stop(self)
+        stopped.set()
+
+    def home(self, *a, **kw):
+        assert stopped.wait(20), "make_safe did not stop the gantry"
+        return real_home(self, *a, **kw)
+
+    monkeypatch.setattr(GrblGantry, "stop", stop)
+    monkeypatch.setattr(GrblGantry, "home", home)
+    if where == "thread start":
+        class InterruptedStart(threading.Thread):
+            def start(self):
+                super().start()
+                if self.name == "gantry-home":
+                    raise KeyboardInterrupt
+
+        monkeypatch.setattr(hardware, "threading", types.SimpleNamespace(**{**vars(threading), "Thread": InterruptedStart}))
+    else:
+        def servo_moves(self, targets, abort=None):
+            raise KeyboardInterrupt
+
+        monkeypatch.setattr(DeviceRig, "_servo_moves", servo_moves)
+    cfg = fast_cfg("default")
+    with start_emulators(cfg, time_scale=SCALE) as emu:
+        with DeviceRig(emu.config) as rig:
+            rig.connect()
+            with pytest.raises(KeyboardInterrupt):
+                rig.home()
+            workers = [t for t in threading.enumerate() if t.name == "gantry-home"]
+            for t in workers:
+                t.join(30)
+            assert emu.grbl.drain()
+            assert workers == [], "home() returned while its gantry worker still ran"
+            assert emu.grbl.homing_cycles == 0 and emu.grbl.state == "Alarm"
+            assert emu.grbl.moves_done == []
+            assert b"$H" not in bytes(emu.grbl.rx_log)
+            with pytest.raises(Aborted, match="homing cycle not started"):
+                rig.gantry.home(clear_stop=False)      # the stop stays in force until cleared
+            assert b"$H" not in bytes(emu.grbl.rx_log)
+
+
+def test_a_stop_during_the_homing_cycle_soft_resets_it_into_alarm_6():
+    """make_safe while GRBL homes: a feed hold does nothing during homing (GRBL 1.1 interface.md,
+    real-time commands: ``!`` acts in Idle, Run or Jog), so the driver sends the soft reset, which
+    ends the cycle in ``ALARM:6`` (homing fail: reset during an active homing cycle, doc/csv
+    alarm_codes_en_US.csv); the worker's home() reports that alarm."""
+    import threading
+    import time
+
+    from btfrig.rig.errors import GrblAlarm
+
+    cfg = fast_cfg("default")
+    with start_emulators(cfg, time_scale=SCALE) as emu:
+        with DeviceRig(emu.config) as rig:
+            rig.connect()
+            emu.grbl.pause_clock()             # the cycle cannot end before the stop, whatever the load
+            err = []
+
+            def home():
+                try:
+                    rig.gantry.home()
+                except GrblAlarm as exc:
+                    err.append(exc)
+
+            t = threading.Thread(target=home)
+            t.start()
+            deadline = time.monotonic() + 20
+            while emu.grbl.state != "Home" and time.monotonic() < deadline:
+                time.sleep(0.001)              # the emulator's state, not a time: held by the paused clock
+            assert emu.grbl.state == "Home"
+            rig.make_safe()
+            t.join(20)
+            emu.grbl.resume_clock()
+            assert emu.grbl.drain()
+            assert emu.grbl.state == "Alarm" and emu.grbl.homing_cycles == 1
+            assert len(err) == 1 and err[0].code == 6
