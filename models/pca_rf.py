@@ -24,8 +24,51 @@ from __future__ import annotations
 import numpy as np
 from btfrig.models.base import (BTFModel, ModelError, check_btf, check_dirs, check_finite,
                                   make_aux, read_model_folder, scale_aware)
-from scipy.linalg.blas import dsyrk, ssyrk
-from scipy.linalg.lapack import dsyevr, ssyevr
+
+
+def _fortran_routines(module: str, names: tuple[str, ...]) -> tuple:
+    """The f2py routines ``names`` of SciPy's extension ``scipy.linalg.<module>`` (``_fblas``,
+    ``_flapack``): the very objects ``scipy.linalg.blas`` and ``scipy.linalg.lapack`` export
+    (``from scipy.linalg._fblas import *``), loaded from the extension's file without running
+    ``scipy.linalg``'s ``__init__``, which imports the whole of scipy.linalg and, through SciPy's
+    array-API layer (``array_api_compat.numpy`` clones numpy's namespace), numpy.f2py,
+    numpy.testing, numpy.ma, ...: about 0.25 s of CPU a command, more than a PCA RF fit of an
+    81 x 81 x 25 x 25 cube. The module is registered under its own name, so a later import of
+    scipy.linalg uses it. Anything unexpected (the extension elsewhere, a routine missing): the
+    public import."""
+    import sys
+
+    full = f"scipy.linalg.{module}"
+    mod = sys.modules.get(full)
+    if mod is None:
+        try:
+            import importlib.machinery
+            import importlib.util
+            import os
+
+            import scipy  # noqa: F401 - the package's own start-up (its bundled libraries' paths)
+
+            folder = os.path.join(os.path.dirname(scipy.__file__), "linalg")
+            for suffix in importlib.machinery.EXTENSION_SUFFIXES:
+                path = os.path.join(folder, module + suffix)
+                if os.path.isfile(path):
+                    loader = importlib.machinery.ExtensionFileLoader(full, path)
+                    spec = importlib.util.spec_from_file_location(full, path, loader=loader)
+                    mod = importlib.util.module_from_spec(spec)
+                    loader.exec_module(mod)
+                    sys.modules[full] = mod
+                    break
+        except (ImportError, OSError, AttributeError, TypeError, ValueError):
+            mod = None
+    if mod is None or not all(hasattr(mod, n) for n in names):
+        import importlib
+
+        mod = importlib.import_module("scipy.linalg.blas" if module == "_fblas" else "scipy.linalg.lapack")
+    return tuple(getattr(mod, n) for n in names)
+
+
+dsyrk, ssyrk = _fortran_routines("_fblas", ("dsyrk", "ssyrk"))
+dsyevr, ssyevr = _fortran_routines("_flapack", ("dsyevr", "ssyevr"))
 
 METHOD = "pca-rf"
 

@@ -96,3 +96,17 @@ def test_bad_input_errors():
         pca_rf.fit(bad, 1)
     with pytest.raises(ModelError):
         pca_rf.fit(np.zeros((2, 2, 3, 3, 3), np.float32), 0)
+
+
+def test_the_lapack_routines_are_scipys_own_loaded_without_scipy_linalgs_package():
+    import subprocess
+    import sys
+
+    code = ("import sys\n"
+            "import btfrig.models.pca_rf as m\n"
+            "print(sorted(n for n in ('scipy.linalg', 'scipy.linalg.blas', 'numpy.f2py', 'numpy.testing')"
+            " if n in sys.modules))\n"
+            "import scipy.linalg.blas as b, scipy.linalg.lapack as la\n"
+            "print(m.dsyrk is b.dsyrk, m.ssyrk is b.ssyrk, m.dsyevr is la.dsyevr, m.ssyevr is la.ssyevr)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True).stdout
+    assert out.split("\n")[:2] == ["[]", "True True True True"]
