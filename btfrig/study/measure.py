@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from btfrig.core.checked import read_npz
-from btfrig.core.io import open_regular, read_json_object
+from btfrig.core.io import atomic_path, open_regular, read_json_object, write_json_atomic
 from btfrig.core.limits import MAX_DOCUMENT_BYTES
 
 #: Bytes of one cached array of the study (a batch of rendered or rectified images, a truth image).
@@ -81,6 +81,70 @@ def scratch_root() -> Path:
     except OSError:
         pass
     return Path(tempfile.gettempdir())
+
+
+#: Scratch scan folders of a measuring task: ``<scratch_root>/btfrig-tradeoff-<pid>-<random>``; a task
+#: removes its own when it ends, however it ends short of a kill, and :func:`sweep_scratch` removes
+#: what a killed process left (raw frames in RAM, when the scratch root is /dev/shm).
+SCRATCH_PREFIX = "btfrig-tradeoff-"
+
+#: A temporary cache file (``.<name>.tmp-<pid>``, :func:`btfrig.core.io.atomic_path`) older than this
+#: was left by a killed writer (a batch is written in seconds): :func:`sweep_cache` removes it.
+STALE_TMP_S = 3600.0
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def sweep_scratch(root: Path | None = None) -> list[Path]:
+    """Remove the scratch folders of measuring processes of this machine that no longer run (a
+    study killed with SIGKILL, or its worker): their scan folders were only ever scratch. Folders of
+    a live process, and anything not named as a scratch folder, are left. Returns what was removed."""
+    root = scratch_root() if root is None else Path(root)
+    removed = []
+    try:
+        names = os.listdir(root)
+    except OSError:
+        return removed
+    for name in names:
+        if not name.startswith(SCRATCH_PREFIX):
+            continue
+        pid = name[len(SCRATCH_PREFIX):].split("-", 1)[0]
+        if not pid.isdigit() or _pid_alive(int(pid)):
+            continue
+        p = root / name
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p, ignore_errors=True)
+            removed.append(p)
+    return removed
+
+
+def sweep_cache(root: Path, now: float | None = None) -> list[Path]:
+    """Remove the temporary files a killed writer left in a study cache (``.*.tmp-*`` older than
+    :data:`STALE_TMP_S`; a writer of another machine sharing the folder is never that slow), without
+    following links. Returns what was removed."""
+    now = time.time() if now is None else now
+    removed = []
+    for dirpath, dirnames, filenames in os.walk(root, followlinks=False):
+        for name in filenames:
+            if not (name.startswith(".") and ".tmp-" in name):
+                continue
+            p = Path(dirpath) / name
+            try:
+                st = p.lstat()
+            except OSError:
+                continue
+            if now - st.st_mtime > STALE_TMP_S:
+                p.unlink(missing_ok=True)
+                removed.append(p)
+    return removed
 
 
 class ImageCache:
@@ -140,12 +204,9 @@ class ImageCache:
         folder.mkdir(parents=True, exist_ok=True)
         name = digest([keys, time.time_ns(), os.getpid()])
         f = folder / f"{name}.npz"
-        tmp = folder / f".{name}.tmp.npz"
-        np.savez(tmp, **arrays)
-        os.replace(tmp, f)
-        tmpj = folder / f".{name}.tmp.json"
-        tmpj.write_text(json.dumps({"keys": [list(k) for k in keys]}))
-        os.replace(tmpj, f.with_suffix(".json"))
+        with atomic_path(f) as tmp, open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
+        write_json_atomic(f.with_suffix(".json"), {"keys": [list(k) for k in keys]}, indent=None)
         return f
 
 
@@ -232,7 +293,7 @@ def measure_view(task: dict) -> dict:
     oracle = CalibrationSource.oracle(scene)       # the study measures against the simulator's truth
     view = Direction(float(task["view"][0]), float(task["view"][1]))
     cache = ImageCache(Path(task["cache"]))
-    work = Path(tempfile.mkdtemp(prefix="btfrig-tradeoff-", dir=scratch_root()))
+    work = Path(tempfile.mkdtemp(prefix=f"{SCRATCH_PREFIX}{os.getpid()}-", dir=scratch_root()))
     out = {"images": 0, "frames": 0, "steps": 0, "capture_s": 0.0, "rectify_s": 0.0, "rectified": 0,
            "rectify_calls": 0, "renders": 0}
     try:
@@ -392,7 +453,6 @@ def truth_view(task: dict) -> dict:
         else [(Path(task["path"]), img)]
     for p, a in out:
         p.parent.mkdir(parents=True, exist_ok=True)
-        tmp = p.with_name(f".{p.name}.tmp.npy")
-        np.save(tmp, a.astype(np.float32))
-        os.replace(tmp, p)
+        with atomic_path(p) as tmp, open(tmp, "wb") as fh:
+            np.save(fh, a.astype(np.float32))
     return {"seconds": time.perf_counter() - t0, "cpu_s": time.process_time() - cpu0, "images": len(lights)}

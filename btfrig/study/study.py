@@ -154,6 +154,13 @@ class Study:
         m = self.measurement
         t_start = time.perf_counter()
         quiet = not self.opts.progress
+        if not self.opts.dry_run:
+            # what a killed study (or its worker) left: scratch scan folders, half-written cache files
+            from btfrig.study.measure import sweep_cache, sweep_scratch
+
+            left = sweep_scratch() + (sweep_cache(m.cache_dir) if m.cache_dir.is_dir() else [])
+            if left:
+                note(f"removed {len(left)} leftover(s) of an earlier study that was killed", quiet)
         note(f"{len(self.configs)} configurations ({sum(1 for k, _ in self.configs if k != 'joint')} one knob at a "
              f"time, {sum(1 for k, _ in self.configs if k == 'joint')} joint) of {self.job.path.name} on scene "
              f"{self.scene.name!r}; planning their nights", quiet)

@@ -10,11 +10,9 @@ actually took in the simulated scan. Plans are cached by what they depend on.
 
 from __future__ import annotations
 
-import json
-import os
 from pathlib import Path
 
-from btfrig.core.io import read_json_object
+from btfrig.core.io import read_json_object, write_json_atomic
 from btfrig.core.limits import MAX_DOCUMENT_BYTES
 from btfrig.study.measure import digest
 
@@ -54,9 +52,7 @@ class Planner:
                "unreachable": len(plan.unreachable), "bracket": schedule.exposure.planning_bracket(),
                "planning_s": float(plan.planning_s)}
         self.root.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-        tmp.write_text(json.dumps(doc))
-        os.replace(tmp, path)
+        write_json_atomic(path, doc, indent=None)
         return doc
 
     def path(self, schedule, settle: float) -> Path:
