@@ -9,7 +9,8 @@ Checked, reading only (nothing in the folder is changed):
    images it records as its sources (``sources``) against the journal's HDR images;
 5. ``models/<name>/``: readable, and fitted from the ``btf.zarr`` that is there now (its
    ``source.json`` records the value digest of the cube it was fitted from, and the content
-   digest of a sealed one).
+   digest of a sealed one); anything in ``models/`` that is not such a folder (a link, a file, a
+   FIFO) is named, not opened.
 
 A scan is "ok" only when every step is captured and intact and nothing above is wrong.
 """
@@ -22,6 +23,7 @@ from typing import TYPE_CHECKING
 
 from btfrig.core.io import (
     FileFormatError,
+    file_kind,
     parse_json,
     read_inside,
     write_json_atomic,
@@ -206,7 +208,15 @@ def _check_models(folder: ScanFolder, btf: dict | None, problems: list[str]) -> 
     for e in entries:
         if e.is_symlink():
             problems.append(f"{e.path}: a symbolic link in models/ (refused: not followed)")
+        elif not e.name.startswith(".") and not e.is_dir(follow_symlinks=False):
+            # (hidden entries are an interrupted replacement's, which the next fit repairs)
+            kind = "a regular file" if e.is_file(follow_symlinks=False) else \
+                file_kind(e.stat(follow_symlinks=False).st_mode)
+            problems.append(f"{e.path}: {kind} in models/, not a model folder (btfrig fit writes a folder "
+                            f"per model)")
     dirs = [Path(e.path) for e in entries if not e.is_symlink() and e.is_dir(follow_symlinks=False)]
+    if len(dirs) > MAX_LISTED_PROBLEMS:
+        problems.append(f"{base}: {len(dirs)} model folders; the first {MAX_LISTED_PROBLEMS} checked, the rest not")
     for d in dirs[:MAX_LISTED_PROBLEMS]:
         info = {"path": str(d), "readable": False, "source_matches": False}
         out.append(info)

@@ -226,3 +226,20 @@ def test_params_declaring_more_than_they_hold_are_refused_before_numpy_allocates
             z.writestr(n, d)
     with pytest.raises(ModelError, match="declares .* but holds"):
         read_model_folder(model(folder))
+
+
+def test_a_file_or_fifo_in_models_is_reported_not_ignored(folder, capsys):
+    """models/ holds a folder per model; anything else there (a model's files copied in flat, a
+    FIFO) is named by verify rather than skipped, without being opened. Hidden entries are an
+    interrupted replacement's, which the next fit repairs."""
+    code, rep = verify_json(folder, capsys)
+    assert code == 0 and rep["problems"] == []
+    (model(folder).parent / "params.npz").write_bytes(b"not a folder")
+    os.mkfifo(model(folder).parent / "pipe")
+    (model(folder).parent / ".m.swap").write_bytes(b"")
+    finished, result = returns_within(lambda: verify_json(folder, capsys))
+    assert finished, "verify opened the FIFO"
+    code, rep = result
+    named = [p for p in rep["problems"] if "in models/, not a model folder" in p]
+    assert code == 3 and len(named) == 2, rep["problems"]
+    assert any("params.npz: a regular file" in p for p in named) and any("pipe: a FIFO" in p for p in named)
