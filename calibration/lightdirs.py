@@ -28,14 +28,15 @@ and are solved at every step (variable projection, so the Jacobian is of the red
 its covariance the marginal one [Golub & Pereyra 1973]). The weights are ``1 / sqrt(I + 0.02
 I_peak)`` (shot noise, with a floor for the dark texels).
 
-Uncertainty (reported per LED, in degrees, the larger axis of the direction's covariance):
-``sigma^2 (J^T J)^{-1}`` of the fit, ``sigma`` from the weighted residuals (N - 5 degrees of
-freedom); the LED distance's standard deviation and the camera centre's covariance (from the
-fiducial pose) propagated linearly (the refit ``dq = -J^+ dr`` for each shifted by one standard
-deviation along its principal axes); the fiducial
-frame's own rotation uncertainty added in quadrature. Conditioning: ``J^T J`` with scaled columns
-must have a condition number below 1e10; the lobe must be resolved (its half-maximum radius at
-least 1.5 texels) -- otherwise the fit is refused, not returned.
+Uncertainty (reported per LED, in degrees, per axis of the direction's tangent plane):
+``sigma^2 (J^T J)^{-1}`` of the fit (its larger axis), ``sigma`` from the weighted residuals
+(N - 5 degrees of freedom); the LED distance's standard deviation propagated linearly (the refit
+``dq = -J^+ dr`` with the distance one standard deviation off); the board pose's, its corners'
+noise and the camera model's, through the tile's mapping and the camera centre together
+(:func:`tile_stdev_deg`, the root mean of the two eigenvalues of each part's covariance, so that
+``sd^2 (I - u u^T)`` has the direction covariance's trace). Conditioning: ``J^T J`` with scaled
+columns must have a condition number below 1e10; the lobe must be resolved (its half-maximum
+radius at least 1.5 texels) -- otherwise the fit is refused, not returned.
 
 Refusals (:class:`LightDirectionError`, naming the LED): incidence beyond ``max_incidence_deg``
 (near grazing: the highlight stretches along the tile without bound and its place no longer fixes
@@ -141,8 +142,9 @@ class HighlightFit:
     n_texels: int
     condition: float
     notes: list[str] = field(default_factory=list)
-    #: (mirror ball) the linearised change of ``direction`` (3,) when the fit's geometry is
-    #: recomputed with another board pose and ball: ``delta(rt, ball)`` (the same pixels refitted)
+    #: the linearised change of ``direction`` (3,) when the fit's geometry is recomputed, the same
+    #: texels refitted: (tile) ``delta(camera_centre, seen)`` (:func:`fit_highlight`), (mirror
+    #: ball) ``delta(ball, rt)`` with another board pose and ball
     delta: object = field(default=None, repr=False, compare=False)
 
     @property
@@ -211,8 +213,7 @@ def _refit(unpack, x: np.ndarray, J: np.ndarray, r0: np.ndarray, r: np.ndarray) 
 def fit_highlight(values: np.ndarray, valid: np.ndarray, points: np.ndarray, camera_centre: np.ndarray,
                   nominal: np.ndarray, led: tuple[int, int], *, distance_mm: float = float("inf"),
                   distance_stdev_mm: float = float("nan"), cone_m: float = 0.0, exponent_hint: float = 2000.0,
-                  saturated: np.ndarray | None = None, centre_cov_mm2: np.ndarray | None = None,
-                  frame_rotation_stdev_deg: float = 0.0, max_incidence_deg: float = 80.0,
+                  saturated: np.ndarray | None = None, max_incidence_deg: float = 80.0,
                   edge_margin_mm: float = 1.0, max_saturated_fraction: float = 0.05,
                   min_contrast: float = 20.0, max_texels: int = 6000) -> HighlightFit:
     """The direction of LED ``led`` from the rectified image of the glossy tile it lights.
@@ -238,10 +239,6 @@ def fit_highlight(values: np.ndarray, valid: np.ndarray, points: np.ndarray, cam
         The tile's nominal lobe exponent (the fit's start; the fit estimates it).
     saturated : (ny, nx) bool, optional
         Texels clipped in the highlight exposure (left out of the fit; too many is an error).
-    centre_cov_mm2 : (3, 3), optional
-        Covariance of ``camera_centre`` (from the pose fit), propagated to the direction.
-    frame_rotation_stdev_deg : float
-        The fiducial frame's rotation uncertainty, added in quadrature.
     max_incidence_deg : float
         LEDs nearer grazing than this are refused.
     edge_margin_mm : float
@@ -256,8 +253,9 @@ def fit_highlight(values: np.ndarray, valid: np.ndarray, points: np.ndarray, cam
     Returns
     -------
     HighlightFit
-        The unit direction (sample frame) with its standard deviations (fit, LED distance,
-        pose), the lobe exponent, where the highlight peaks and the residual.
+        The unit direction (sample frame) with its standard deviations (the fit's and the LED
+        distance's; the board pose's is :func:`tile_stdev_deg`'s, from ``delta``), the lobe
+        exponent, where the highlight peaks and the residual.
 
     Raises
     ------
@@ -320,9 +318,9 @@ def fit_highlight(values: np.ndarray, valid: np.ndarray, points: np.ndarray, cam
     def unpack(q):
         return _unit(u0 + q[0] * e1 + q[1] * e2), float(np.exp(q[2]))
 
-    def residual(q, C, D):
+    def residual(q, C, D, P_=P):
         u, n = unpack(q)
-        lobe, diff = highlight_terms(P, u, C, D, cone_m, n)
+        lobe, diff = highlight_terms(P_, u, C, D, cone_m, n)
         M = np.stack([lobe * w, diff * w], axis=1)
         coef, *_ = np.linalg.lstsq(M, obs * w, rcond=None)
         return M @ coef - obs * w
@@ -337,16 +335,19 @@ def fit_highlight(values: np.ndarray, valid: np.ndarray, points: np.ndarray, cam
         """The direction's change (deg) when C or D moves: the linearised refit dq = -J^+ dr."""
         return _angle_deg(u, _refit(unpack, res.x, J, r0, residual(res.x, C, D)))
 
+    def delta(C, seen=None, D=distance_mm) -> np.ndarray:
+        """The direction's change (3,) when the camera centre is ``C`` and the tile's mapping into
+        the image changes so that the texel at each fitted point ``x`` shows what the fitted
+        rectification showed at ``seen(x)`` (points (N, 3) -> (N, 3); None: unchanged): the same
+        texels refitted (linearised) with the model evaluated at ``2 x - seen(x)``, the highlight
+        moved by ``x - seen(x)`` on the tile."""
+        P_ = P if seen is None else 2.0 * P - np.asarray(seen(P), float)
+        return _refit(unpack, res.x, J, r0, residual(res.x, np.asarray(C, float), D, P_)) - u
+
     dist_sd = 0.0
     if np.isfinite(distance_mm) and np.isfinite(distance_stdev_mm) and distance_stdev_mm > 0:
         dist_sd = shifted(C0, distance_mm + distance_stdev_mm)
-    pose_sd2 = frame_rotation_stdev_deg ** 2
-    if centre_cov_mm2 is not None:
-        lam, vec = np.linalg.eigh(np.asarray(centre_cov_mm2, float))
-        for k in range(3):
-            if lam[k] > 0:
-                pose_sd2 += shifted(C0 + np.sqrt(lam[k]) * vec[:, k], distance_mm) ** 2
-    pose_sd = float(np.sqrt(pose_sd2))
+    pose_sd = 0.0                      # the board pose's part: tile_stdev_deg (through fit.delta)
     xp = highlight_point(u, camera_centre, distance_mm)
     if not (x0 + edge_margin_mm <= xp[0] <= x1 - edge_margin_mm and y0 + edge_margin_mm <= xp[1] <= y1 - edge_margin_mm):
         raise LightDirectionError(f"{name}: the fitted highlight peaks at ({xp[0]:.1f}, {xp[1]:.1f}) mm, off the "
@@ -354,7 +355,80 @@ def fit_highlight(values: np.ndarray, valid: np.ndarray, points: np.ndarray, cam
     rms = float(np.sqrt(s2) * np.sqrt(1.02 * peak) / max(peak, 1e-30))
     total = float(np.sqrt(fit_sd ** 2 + dist_sd ** 2 + pose_sd ** 2))
     return HighlightFit(key, u, nominal, total, fit_sd, dist_sd, pose_sd, n_exp, (float(xp[0]), float(xp[1])),
-                        rms, len(obs), cond, notes)
+                        rms, len(obs), cond, notes, delta)
+
+
+def tile_stdev_deg(fit: HighlightFit, camera, rt: np.ndarray, board_points: np.ndarray, corners_px: np.ndarray,
+                   cov_rt: np.ndarray, eps: float = 0.1) -> tuple[float, float]:
+    """(corners' part, camera model's part) of the uncertainty (degrees, per axis: the root mean
+    of the direction covariance's two eigenvalues) of a tile LED's direction ``fit``
+    (:func:`fit_highlight`), from the board pose ``rt`` of its highlight view, fitted through
+    ``camera`` to ``corners_px`` (N, 2) of ``board_points`` (N, 3) with covariance ``cov_rt`` (the
+    corners' noise, the camera model taken as exact: :func:`btfrig.calibration.pose.solve_pose`).
+
+    The direction is the highlight's place on the tile seen from the camera centre; a pose error
+    moves both. The rectification puts the tile's point ``x`` where the pose and the camera
+    model project it, ``m(x) = project(R x + t)``; under another model and pose ``(i', rt')`` the
+    texel at ``x`` shows what the fitted rectification showed at ``seen(x)``, the tile point whose
+    pixel is ``m'(x)`` (``m'(x)``'s ray through the fitted model and pose, met with the tile), and
+    the camera centre is ``-R'^T t'``. :meth:`HighlightFit.delta` refits the highlight's texels to
+    that (linearised), along each principal axis:
+
+    - the corners' noise, ``cov_rt``: the pose moved, the camera model as it is; the tile's
+      mapping moves with the pose, so the frame's rotation is in the highlight's place and the
+      centre together, counted once;
+    - the camera model's (``CameraModel.intrinsics_covariance``, when it has one): the model
+      moved by ``di`` and the pose **refitted** to the same corners through it. The refit keeps
+      the board's corners where they were seen, and the tile (inside the board's ring) nearly so:
+      what the direction sees is what the refit cannot absorb, mostly the centre's move, not the
+      pose's own change. (Taken as a pose error through the fitted model, the camera's part of a
+      near-fronto-parallel pose, 0.02 degrees of tilt, would all move the direction.)
+
+    The two are independent (the highlight view's corners; the calibration's board images), so
+    their covariances add. Each axis is stepped by ``eps`` of its standard deviation and scaled
+    back (the refit is linear there). Conditioning: the pose refit is the Gauss-Newton of
+    :func:`~btfrig.calibration.pose.solve_pose` from the fitted pose, and the fit's own Jacobian
+    was checked (:func:`fit_highlight`)."""
+    import cv2
+
+    from btfrig.calibration.camera import CameraModel
+    from btfrig.calibration.pose import solve_pose
+
+    if fit.delta is None:
+        raise ValueError(f"LED {fit.led[0]}/{fit.led[1]}: the fit has no linearised refit (fit_highlight gives one)")
+    rt = np.asarray(rt, float)
+    R0 = cv2.Rodrigues(rt[:3])[0]
+    C0 = -R0.T @ rt[3:]
+    e1, e2 = _tangent_basis(fit.direction)
+    basis = np.stack([e1, e2])
+
+    def change(cam, rt_) -> np.ndarray:
+        R = cv2.Rodrigues(np.asarray(rt_[:3], float))[0]
+        t = np.asarray(rt_[3:], float)
+
+        def seen(x):
+            ray = camera.unproject(cam.project(x @ R.T + t)) @ R0        # R0^T d, sample frame
+            return C0 - (C0[2] / ray[:, 2])[:, None] * ray
+        return basis @ fit.delta(-R.T @ t, seen)
+
+    lam, vec = np.linalg.eigh(np.asarray(cov_rt, float))
+    cov_c = np.zeros((2, 2))
+    for k in range(6):
+        if lam[k] > 0:
+            d = change(camera, rt + eps * np.sqrt(lam[k]) * vec[:, k]) / eps
+            cov_c += np.outer(d, d)
+    cov_i = np.zeros((2, 2))
+    if camera.has_uncertainty:
+        pts = np.asarray(board_points, float)
+        px = np.asarray(corners_px, float)
+        lam, vec = np.linalg.eigh(camera.intrinsics_covariance())
+        for k in range(len(lam)):
+            if lam[k] > 0:
+                cam = CameraModel(camera.lensmodel, np.asarray(camera.intrinsics) + eps * np.sqrt(lam[k]) * vec[:, k],
+                                  camera.resolution)
+                d = change(cam, solve_pose(cam, pts, px, rt_seed=rt).rt) / eps
+                cov_i += np.outer(d, d)
+    return (float(np.degrees(np.sqrt(0.5 * np.trace(cov_c)))), float(np.degrees(np.sqrt(0.5 * np.trace(cov_i)))))
 
 
 # ------------------------------------------------------------------ the mirror ball
@@ -404,8 +478,9 @@ def fit_ball_highlight(image: np.ndarray, valid: np.ndarray, camera, rt: np.ndar
 
     Uncertainty: the fit's covariance, the LED distance's, and -- through a refit of the same
     pixels with the geometry recomputed (``dq = -J^+ dr``) -- the board pose's (``pose_cov``, 6 x 6,
-    the camera model's part included) and the ball centre's (``centre_cov_mm2``, 2 x 2 in x, y)
-    along their principal axes, in quadrature. A lateral error ``d`` of the ball's centre turns the
+    with the ball where it is; a ball placed by LEDs of known direction follows the pose, and
+    :func:`ball_stdev_deg` propagates through that) and the ball centre's (``centre_cov_mm2``,
+    2 x 2 in x, y) along their principal axes, in quadrature. A lateral error ``d`` of the ball's centre turns the
     normal by ``d / r`` and the LED's direction by twice that: the centre must be known to a few
     micrometres (it is measured from LEDs of known direction, ``locate_ball``).
 
@@ -431,7 +506,7 @@ def fit_ball_highlight(image: np.ndarray, valid: np.ndarray, camera, rt: np.ndar
     saturated : (H, W) bool, optional
         Pixels clipped in the highlight exposure.
     pose_cov : (6, 6), optional
-        The board pose's covariance (the camera model's part included).
+        The board pose's covariance, the ball's centre held.
     centre_cov_mm2 : (2, 2), optional
         The ball centre's covariance in x, y.
     max_limb_deg, max_saturated_fraction, min_contrast
@@ -524,8 +599,8 @@ def fit_ball_highlight(image: np.ndarray, valid: np.ndarray, camera, rt: np.ndar
     def unpack(qv):
         return _unit(u0 + qv[0] * e1 + qv[1] * e2), float(np.exp(qv[2]))
 
-    def geometry(rt_, ball_):
-        h_, X_, N_, C_ = ball_geometry(camera, rt_, pix, ball_)
+    def geometry(rt_, ball_, camera_=camera):
+        h_, X_, N_, C_ = ball_geometry(camera_, rt_, pix, ball_)
         if not h_.all():
             X_ = np.where(h_[:, None], X_, X[idx])
             N_ = np.where(h_[:, None], N_, N[idx])
@@ -545,9 +620,10 @@ def fit_ball_highlight(image: np.ndarray, valid: np.ndarray, camera, rt: np.ndar
     u, n_exp = unpack(res.x)
     r0 = residual(res.x, geo0, distance_mm)
 
-    def delta(ball_, rt_=None, D=distance_mm) -> np.ndarray:
-        """The direction's change when the geometry is recomputed (the linearised refit)."""
-        geo = geometry(np.asarray(rt, float) if rt_ is None else rt_, ball_)
+    def delta(ball_, rt_=None, D=distance_mm, camera_=None) -> np.ndarray:
+        """The direction's change when the geometry is recomputed (the linearised refit) with the
+        ball ``ball_``, the board pose ``rt_`` and the camera model ``camera_`` (None: the fit's)."""
+        geo = geometry(np.asarray(rt, float) if rt_ is None else rt_, ball_, camera if camera_ is None else camera_)
         return _refit(unpack, res.x, J, r0, residual(res.x, geo, D)) - u
 
     def shifted(geo, D) -> float:
@@ -583,15 +659,23 @@ def fit_ball_highlight(image: np.ndarray, valid: np.ndarray, camera, rt: np.ndar
 
 def ball_stdev_deg(fit: HighlightFit, references: list[tuple[HighlightFit, float]], ball, rt: np.ndarray,
                    pose_cov: np.ndarray, centre_cov_mm2: np.ndarray, step_mm: float = 1e-3,
-                   eps: float = 0.01) -> tuple[float, float]:
-    """(pose part, ball-centre part) of the uncertainty (degrees) of an LED direction ``fit`` from a
-    mirror ball whose centre was placed by ``references`` ((fit, known direction's sd) in the same
-    image set: :func:`locate_ball`). A board-pose error moves the reference highlights' fitted
-    directions too, and the centre follows them; so each principal axis of ``pose_cov`` is
-    propagated through the reference fits, the centre's least squares and the LED's own fit
-    together (all linearised), not through the LED's fit alone, which would count the pose's
-    error twice over (the centre absorbs most of it). The centre's own uncertainty
-    (``centre_cov_mm2``: the references' noise and their known directions') adds in quadrature."""
+                   eps: float = 0.01, camera=None, board_points: np.ndarray | None = None,
+                   corners_px: np.ndarray | None = None) -> tuple[float, float, float]:
+    """(pose part, ball-centre part, camera model's part) of the uncertainty (degrees, per axis:
+    the root mean of the direction covariance's two eigenvalues) of an LED direction ``fit`` from
+    a mirror ball whose centre was placed by ``references`` ((fit, known direction's sd) in the
+    same image set: :func:`locate_ball`). A board-pose error moves the reference highlights'
+    fitted directions too, and the centre follows them; so each principal axis of ``pose_cov``
+    (the corners' noise, the camera model taken as exact) is propagated through the reference
+    fits, the centre's least squares and the LED's own fit together (all linearised), not through
+    the LED's fit alone, which would count the pose's error twice over (the centre absorbs most of
+    it). The centre's own uncertainty (``centre_cov_mm2``: the references' noise and their known
+    directions') is the second part. With ``camera`` (a model with an intrinsics covariance) and
+    the pose's ``board_points`` (N, 3) and ``corners_px`` (N, 2), the camera model's part: along
+    each principal axis of its intrinsics covariance the model moved, the pose refitted to the
+    same corners through it, and every pixel's ray recomputed through both, then the same chain
+    (the refit keeps the board where it was seen, so this is not the pose's change through the
+    fitted model: :func:`tile_stdev_deg`)."""
     def at(c):
         return ball.model_copy(update={"centre_mm": (float(c[0]), float(c[1]))})
 
@@ -601,31 +685,46 @@ def ball_stdev_deg(fit: HighlightFit, references: list[tuple[HighlightFit, float
         bases.append(_tangent_basis(f.direction))
         scales.append(np.radians(np.hypot(sd, f.fit_stdev_deg)))
 
-    def ref_change(rt_, ball_) -> np.ndarray:
+    def ref_change(rt_, ball_, cam_=None) -> np.ndarray:
         out = []
         for (f, _), (e1, e2), sc in zip(references, bases, scales):
-            d = f.delta(ball_, rt_)
+            d = f.delta(ball_, rt_, camera_=cam_)
             out += [float(d @ e1) / sc, float(d @ e2) / sc]
         return np.array(out)
 
     Js = np.stack([ref_change(rt, at(c0 + step_mm * e)) / step_mm for e in np.eye(2)], axis=1)
-    pose2 = 0.0
-    lam, vec = np.linalg.eigh(np.asarray(pose_cov, float))
-    for k in range(len(lam)):
-        if lam[k] <= 0:
-            continue
+
+    def through_centre(rt_k, cam_k=None) -> float:
         # a small step along the axis, scaled back: the changes are linear there (one standard
         # deviation of lateral pose moves the highlight by a part of its width, where the
         # linearised refit is no longer linear and the centre's compensation would not cancel)
-        rt_k = np.asarray(rt, float) + eps * np.sqrt(lam[k]) * vec[:, k]
-        dc = -np.linalg.lstsq(Js, ref_change(rt_k, ball), rcond=None)[0]
-        pose2 += (float(np.linalg.norm(fit.delta(at(c0 + dc), rt_k))) / eps) ** 2
+        dc = -np.linalg.lstsq(Js, ref_change(rt_k, ball, cam_k), rcond=None)[0]
+        return (float(np.linalg.norm(fit.delta(at(c0 + dc), rt_k, camera_=cam_k))) / eps) ** 2
+
+    rt = np.asarray(rt, float)
+    pose2 = 0.0
+    lam, vec = np.linalg.eigh(np.asarray(pose_cov, float))
+    for k in range(len(lam)):
+        if lam[k] > 0:
+            pose2 += through_centre(rt + eps * np.sqrt(lam[k]) * vec[:, k])
     centre2 = 0.0
     lam, vec = np.linalg.eigh(np.asarray(centre_cov_mm2, float))
     for k in range(2):
         if lam[k] > 0:
             centre2 += (float(np.linalg.norm(fit.delta(at(c0 + eps * np.sqrt(lam[k]) * vec[:, k])))) / eps) ** 2
-    return float(np.degrees(np.sqrt(pose2))), float(np.degrees(np.sqrt(centre2)))
+    camera2 = 0.0
+    if camera is not None and camera.has_uncertainty and board_points is not None and corners_px is not None:
+        from btfrig.calibration.camera import CameraModel
+        from btfrig.calibration.pose import solve_pose
+
+        lam, vec = np.linalg.eigh(camera.intrinsics_covariance())
+        for k in range(len(lam)):
+            if lam[k] > 0:
+                cam = CameraModel(camera.lensmodel, np.asarray(camera.intrinsics) + eps * np.sqrt(lam[k]) * vec[:, k],
+                                  camera.resolution)
+                through_k = solve_pose(cam, np.asarray(board_points, float), np.asarray(corners_px, float), rt_seed=rt)
+                camera2 += through_centre(through_k.rt, cam)
+    return tuple(float(np.degrees(np.sqrt(0.5 * v))) for v in (pose2, centre2, camera2))
 
 
 def locate_ball(fit, references: list[tuple[object, np.ndarray, float]], ball, *, iterations: int = 4,

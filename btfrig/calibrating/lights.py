@@ -13,11 +13,12 @@ reason; so is one whose highlight falls off the tile. Those LEDs are then taken 
 the tile gave, the LED's direction from its highlight on the ball. An LED neither gives keeps its
 kinematic direction, with the reasons.
 
-Solve: the board image gives the sample-plane pose (and the camera centre with its covariance);
+Solve: the board image gives the sample-plane pose (and the camera centre);
 the highlight image, divided by the flat field and rectified onto the tile, gives the LED's
 direction in the sample frame (near LEDs at the distance the white reference's falloff gave);
 through the measured joints it becomes the LED's mounting offset in the rig frame (elevation,
-azimuth), which ``lights.json`` keeps with its uncertainty. A scan rectified with the
+azimuth), which ``lights.json`` keeps with its uncertainty (the pose's corners' noise and the
+camera model's, :func:`btfrig.calibration.lightdirs.tile_stdev_deg`). A scan rectified with the
 calibration then takes every image's light direction from its measured joints and its LED's
 offset (:meth:`btfrig.calibrating.source.CalibrationSource.for_images`).
 """
@@ -132,39 +133,6 @@ def capture_highlights(job, out: Path, exposures: dict | None = None, progress: 
     return res
 
 
-def _centre_cov(rt: np.ndarray, cov_rt: np.ndarray, eps: float = 1e-6) -> np.ndarray:
-    """Covariance of the camera centre -R(r)^T t (sample frame) from the pose covariance."""
-    import cv2
-
-    def centre(x):
-        R = cv2.Rodrigues(np.asarray(x[:3], float))[0]
-        return -R.T @ np.asarray(x[3:], float)
-
-    J = np.empty((3, 6))
-    for k in range(6):
-        d = np.zeros(6)
-        d[k] = eps if k < 3 else 1e-4
-        J[:, k] = (centre(rt + d) - centre(rt - d)) / (2 * d[k])
-    return J @ cov_rt @ J.T
-
-
-def pose_covariance(camera, pose, det) -> np.ndarray:
-    """The covariance of a board pose: its fit's (the corners' noise) plus the camera model's own
-    uncertainty propagated through the fit (:func:`btfrig.calibration.pose.camera_pose_covariance`;
-    a camera model without optimisation inputs is taken as exact). The camera's part matters for
-    the nearly fronto-parallel views of the highlights: 0.012 px of projection uncertainty tilt
-    such a pose by a few hundredths of a degree, as much as the fit's own uncertainty."""
-    from btfrig.calibration.pose import camera_pose_covariance
-    from btfrig.rectify.pose import board_points
-
-    cov = np.array(pose.fit.cov_rt, float)
-    if not camera.has_uncertainty:
-        return cov
-    dropped = {tag for _, tag, _ in pose.rejected}
-    used = [t for t in det.used if t.tag_id not in dropped]
-    return cov + camera_pose_covariance(camera, pose.fit.rt, board_points(np.concatenate([t.board_mm for t in used])))
-
-
 def solve_highlights(job, captures: dict, camera, radiometry, out: Path, kinematics=None) -> dict:
     """Every captured LED's direction (sample frame) and mounting offset (rig frame) from
     :func:`capture_highlights`' frames, added to ``out/lights.json`` under ``directions``.
@@ -172,11 +140,11 @@ def solve_highlights(job, captures: dict, camera, radiometry, out: Path, kinemat
     field, LED distances) or None. Returns the part's summary."""
     import cv2
 
-    from btfrig.calibration.lightdirs import fit_highlight, mounting_offset
+    from btfrig.calibration.lightdirs import fit_highlight, mounting_offset, tile_stdev_deg
     from btfrig.calibration.pose import PoseError
     from btfrig.formats.btfzarr import texel_grid
     from btfrig.rectify.fiducials import detect_board
-    from btfrig.rectify.pose import fit_pose
+    from btfrig.rectify.pose import board_points, fit_pose
     from btfrig.rectify.warp import apply_map, texel_map
     from btfrig.rig.kinematics import Kinematics
 
@@ -200,7 +168,7 @@ def solve_highlights(job, captures: dict, camera, radiometry, out: Path, kinemat
             refused.append({"led": list(key), "reason": f"LED {key[0]}/{key[1]}: no pose of the fiducial board "
                                                         f"in its highlight view ({exc})"})
             continue
-        rt, cov = pose.fit.rt, pose_covariance(camera, pose, det)
+        rt = pose.fit.rt
         R = cv2.Rodrigues(np.asarray(rt[:3], float))[0]
         C = -R.T @ np.asarray(rt[3:], float)
         hl = flat(shot["highlight"])
@@ -215,15 +183,23 @@ def solve_highlights(job, captures: dict, camera, radiometry, out: Path, kinemat
                                 distance_stdev_mm=lr.distance_stdev_mm if lr is not None else float("nan"),
                                 cone_m=lr.cone_m if lr is not None and np.isfinite(lr.cone_m) else 0.0,
                                 exponent_hint=target.exponent,
-                                saturated=sat_rect[..., 0] > 0, centre_cov_mm2=_centre_cov(rt, cov),
-                                frame_rotation_stdev_deg=float(np.degrees(np.sqrt(max(
-                                    float(np.linalg.eigvalsh(cov[:3, :3]).max()), 0.0)))))
+                                saturated=sat_rect[..., 0] > 0)
         except LightDirectionError as exc:
             refused.append({"led": list(key), "reason": str(exc)})
             continue
+        # the pose's part: its corners' noise and the camera model's, each through the tile's
+        # mapping and the camera centre together (calibration/lightdirs.py tile_stdev_deg)
+        dropped = {tag for _, tag, _ in pose.rejected}
+        used = [t for t in det.used if t.tag_id not in dropped]
+        fit.pose_stdev_deg, camera_sd = tile_stdev_deg(
+            fit, camera, rt, board_points(np.concatenate([t.board_mm for t in used])),
+            np.concatenate([t.corners_px for t in used]), pose.fit.cov_rt)
+        fit.stdev_deg = float(np.sqrt(fit.fit_stdev_deg ** 2 + fit.distance_stdev_deg ** 2 + fit.pose_stdev_deg ** 2
+                                      + camera_sd ** 2))
         de, da = mounting_offset(kin, shot["joints"], led, fit.direction)
         d = fit.as_dict()
-        d.update({"elevation_offset_deg": de, "azimuth_offset_deg": da, "joints": shot["joints"],
+        d.update({"camera_stdev_deg": camera_sd, "elevation_offset_deg": de, "azimuth_offset_deg": da,
+                  "joints": shot["joints"],
                   "exposures_s": shot["exposures_s"], "camera_centre_mm": C.tolist(),
                   "distance_mm": None if lr is None or not np.isfinite(lr.distance_mm) else lr.distance_mm})
         if lr is None:
@@ -233,8 +209,10 @@ def solve_highlights(job, captures: dict, camera, radiometry, out: Path, kinemat
                "model": "light(joints) = R_sample(joints)^T sph(elevation + elevation_offset, azimuth + "
                         "azimuth_offset), (elevation, azimuth) the rig kinematics' (rig/kinematics.py "
                         "light_rig); offsets from the glossy tile's highlights (calibration/lightdirs.py); "
-                        "stdev_deg: the fit, the LED distance and the fiducial pose (its corners' noise and the "
-                        "camera model's uncertainty)"}
+                        "stdev_deg (per axis of the direction's tangent plane): the fit, the LED distance, the "
+                        "fiducial pose's corners' noise (pose_stdev_deg) and the camera model's uncertainty with the "
+                        "pose refitted through it (camera_stdev_deg), each through the tile's mapping and the camera "
+                        "centre together"}
     write_lights(out, directions=section)        # the LEDs' intensities stay as they are
     sds = [e["stdev_deg"] for e in leds]
     return {"directions": len(leds), "directions_refused": len(refused),
@@ -373,7 +351,7 @@ def solve_ball(job, captures: dict, camera, radiometry, out: Path, kinematics=No
     )
     from btfrig.calibration.pose import PoseError
     from btfrig.rectify.fiducials import detect_board
-    from btfrig.rectify.pose import fit_pose
+    from btfrig.rectify.pose import board_points, fit_pose
     from btfrig.rig.kinematics import Kinematics
 
     out = Path(out)
@@ -409,7 +387,11 @@ def solve_ball(job, captures: dict, camera, radiometry, out: Path, kinematics=No
                     f"LED {sh['led'].arc}/{sh['led'].index}: no pose of the fiducial board in the mirror ball's "
                     f"view ({exc})")
             continue
-        rt, cov = pose.fit.rt, pose_covariance(camera, pose, det)
+        rt, cov = pose.fit.rt, pose.fit.cov_rt           # the corners' noise; the camera's part below
+        dropped = {tag for _, tag, _ in pose.rejected}
+        used = [t for t in det.used if t.tag_id not in dropped]
+        board_pts = board_points(np.concatenate([t.board_mm for t in used]))
+        corners = np.concatenate([t.corners_px for t in used])
         joints = entry["joints"]
 
         def fit(shot, ball, **kw):
@@ -442,16 +424,18 @@ def solve_ball(job, captures: dict, camera, radiometry, out: Path, kinematics=No
             except LightDirectionError as exc:
                 new_refusals[key] = str(exc)
                 continue
-            f.pose_stdev_deg, centre_sd = ball_stdev_deg(f, ref_fits, ball, rt, cov, ccov)
+            f.pose_stdev_deg, centre_sd, camera_sd = ball_stdev_deg(f, ref_fits, ball, rt, cov, ccov, camera=camera,
+                                                                   board_points=board_pts, corners_px=corners)
             f.stdev_deg = float(np.sqrt(f.fit_stdev_deg ** 2 + f.distance_stdev_deg ** 2 + f.pose_stdev_deg ** 2 +
-                                        centre_sd ** 2))
+                                        centre_sd ** 2 + camera_sd ** 2))
             f.notes.append(f"uncertainty: pose {f.pose_stdev_deg:.4f} deg (through the ball's centre), the centre's "
-                           f"own {centre_sd:.4f} deg")
+                           f"own {centre_sd:.4f} deg, the camera model's {camera_sd:.4f} deg")
             de, da = mounting_offset(kin, joints, led, f.direction)
             d = f.as_dict()
             if key in refused:
                 d["notes"].append(f"glossy tile: {refused.pop(key)}")
-            d.update({"target": "mirror ball", "elevation_offset_deg": de, "azimuth_offset_deg": da,
+            d.update({"target": "mirror ball", "camera_stdev_deg": camera_sd, "centre_stdev_deg": centre_sd,
+                      "elevation_offset_deg": de, "azimuth_offset_deg": da,
                       "joints": joints, "exposures_s": sh["exposures_s"]})
             found.append(d)
     section["leds"] = [e for e in section["leds"] if tuple(e["led"]) not in {tuple(d["led"]) for d in found}] + found

@@ -18,15 +18,17 @@ from btfrig.sim.scene import Scene
 TILE = GlossyTarget()
 
 
-def tile(light: Direction, view: Direction, distance_mm: float | None, n: int = 160, noise: float = 0.01, seed=0):
+def tile(light: Direction, view: Direction, distance_mm: float | None, n: int = 160, noise: float = 0.01, seed=0,
+         shift_mm=(0.0, 0.0)):
     """Texels (n, n, 3) of the glossy tile 300 mm from the camera at ``view`` under an LED along
-    ``light`` (a point at ``distance_mm`` with its cone, or distant), with shot-like noise."""
+    ``light`` (a point at ``distance_mm`` with its cone, or distant), with shot-like noise; each
+    texel shows the tile ``shift_mm`` from its centre (a rectification that maps it elsewhere)."""
     sc = Scene(name="tile", effects=["specular"] + (["light_falloff"] if distance_mm else [])).for_target(TILE)
     if distance_mm:
         sc = sc.model_copy(update={"lights": sc.lights.model_copy(update={"distance_mm": distance_mm})})
     grid, _ = texel_grid((40.0, 40.0), n, 1)
     pts = np.concatenate([grid, np.zeros(grid.shape[:-1] + (1,))], axis=-1)
-    flat = pts.reshape(-1, 3)
+    flat = pts.reshape(-1, 3) + np.array([shift_mm[0], shift_mm[1], 0.0])
     C = 300.0 * view.unit()
     l = light.unit()
     if distance_mm:
@@ -55,6 +57,63 @@ def test_a_mounting_offset_is_found_to_a_hundredth_of_a_degree(distance_mm):
     assert abs(fit.correction_deg - angle_between(nominal.unit(), true.unit())) < 0.01
     assert 0 < fit.stdev_deg < 0.02 and err < 5 * fit.stdev_deg + 1e-3
     assert fit.exponent == pytest.approx(TILE.exponent, rel=0.05)
+
+
+@pytest.mark.parametrize("distance_mm", [500.0, None])
+def test_the_linearised_refit_follows_the_camera_centre_and_the_tiles_mapping(distance_mm):
+    """``HighlightFit.delta``: the direction's change when the camera centre moves 0.06 mm and
+    the rectification maps every texel 0.006 mm elsewhere on the tile (its pixels the same),
+    against a full fit of the texels so resampled: within 1 % of the change (0.013 deg, the size
+    of a pose's part; the difference grows as the change squared: 3 % at ten times it)."""
+    true, view = Direction(30.4, 45.6), Direction(30.0, 225.0)
+    kw = dict(distance_mm=distance_mm or float("inf"), exponent_hint=TILE.exponent, cone_m=4.8 if distance_mm else 0.0)
+    L, pts, C = tile(true, view, distance_mm, noise=1e-3)
+    ok = np.ones(L.shape[:2], bool)
+    fit = fit_highlight(L, ok, pts, C, Direction(30.0, 45.0).unit(), (0, 4), **kw)
+    shift, C2 = np.array([0.005, -0.003, 0.0]), C + np.array([0.05, -0.03, 0.02])
+    L2, _, _ = tile(true, view, distance_mm, noise=1e-3, shift_mm=shift[:2])
+    moved = fit_highlight(L2, ok, pts, C2, Direction(30.0, 45.0).unit(), (0, 4), **kw)
+    want = moved.direction - fit.direction
+    got = fit.delta(C2, lambda x: x + shift)
+    assert np.degrees(np.linalg.norm(want)) > 0.01
+    assert np.linalg.norm(got - want) < 0.01 * np.linalg.norm(want), (got, want)
+    # nothing moved, nothing changes; the mapping alone moves it too
+    assert np.linalg.norm(fit.delta(C)) < 1e-12
+    assert np.degrees(np.linalg.norm(fit.delta(C, lambda x: x + shift))) > 5e-4
+
+
+def test_the_pose_part_counts_the_frames_rotation_once():
+    """A board pose uncertain only in its rotation about the sample's x axis (sd 0.02 deg): a
+    distant LED's direction, the highlight placed through the pose and seen from its camera
+    centre, moves by that rotation applied to the view ray (|e_x x v| sd, per axis its 1/sqrt 2),
+    once; the old sum (the centre's part, then the rotation in quadrature) counted it twice.
+    A camera model without optimisation inputs has no part of its own."""
+    import cv2
+
+    from btfrig.calibration.camera import CameraModel
+    from btfrig.calibration.lightdirs import tile_stdev_deg
+    from btfrig.sim.render import camera_pose
+
+    true, view = Direction(30.4, 45.6), Direction(30.0, 225.0)
+    L, pts, C = tile(true, view, None, noise=1e-3)
+    fit = fit_highlight(L, np.ones(L.shape[:2], bool), pts, C, Direction(30.0, 45.0).unit(), (0, 4),
+                        exponent_hint=TILE.exponent)
+    pose = camera_pose(view, 300.0)
+    rt = np.r_[cv2.Rodrigues(pose.R)[0].ravel(), pose.t]
+    cam = CameraModel("LENSMODEL_PINHOLE", [1800.0, 1800.0, 306.0, 256.0], (612, 512))
+
+    def turned(a):                            # the frame turned by a about its x axis: x_cam = R Rx(a) x + t
+        Rx = cv2.Rodrigues(np.array([a, 0.0, 0.0]))[0]
+        return np.r_[cv2.Rodrigues(pose.R @ Rx)[0].ravel(), pose.t]
+
+    Jr = (turned(1e-6) - turned(-1e-6)) / 2e-6
+    sd = np.radians(0.02)
+    corners, camera_part = tile_stdev_deg(fit, cam, rt, np.zeros((4, 3)), np.zeros((4, 2)), sd ** 2 * np.outer(Jr, Jr))
+    x = np.array([*fit.peak_mm, 0.0])
+    v = (C - x) / np.linalg.norm(C - x)
+    want = 0.02 * np.linalg.norm(np.cross([1.0, 0.0, 0.0], v)) / np.sqrt(2.0)
+    assert corners == pytest.approx(want, rel=0.02), (corners, want)
+    assert camera_part == 0.0
 
 
 def test_a_near_led_needs_its_distance():

@@ -13,6 +13,14 @@ import pytest
 from btfrig.core.directions import Direction, angle_between
 
 
+def tangent_error_deg(u: np.ndarray, true: np.ndarray) -> np.ndarray:
+    """The error of unit ``u`` against ``true`` along ``u``'s elevation and azimuth (degrees)."""
+    th, ph = np.arccos(np.clip(u[2], -1.0, 1.0)), np.arctan2(u[1], u[0])
+    e_el = np.array([np.cos(th) * np.cos(ph), np.cos(th) * np.sin(ph), -np.sin(th)])
+    e_az = np.array([-np.sin(ph), np.cos(ph), 0.0])
+    return np.degrees([(u - true) @ e_el, (u - true) @ e_az])
+
+
 @pytest.mark.slow
 def test_every_led_direction_is_found_within_a_tenth_of_a_degree(demo_calibration):
     """All 12 LEDs of the demo arc against their true mounting: 10 from the glossy tile, the zenith
@@ -26,6 +34,7 @@ def test_every_led_direction_is_found_within_a_tenth_of_a_degree(demo_calibratio
     kin = Kinematics(job.rig, job.scene.rig_errors.geometry(job.rig))     # the rig as built
     refined = {tuple(e["led"]): e for e in doc["leds"]}
     assert set(refined) == {(0, i) for i in range(12)} and doc["refused"] == []
+    normalised = {}
     for key, e in refined.items():
         j = e["joints"]
         true = kin.sample_rotation(j).T @ kin.light_rig(j, Led(*key), job.scene.lights.mounting_offset(*key))
@@ -34,6 +43,12 @@ def test_every_led_direction_is_found_within_a_tenth_of_a_degree(demo_calibratio
         assert angle_between(np.array(e["nominal"]), true) > 0.25, key     # what the kinematics alone gets
         assert 0 < e["stdev_deg"] < 0.1 and err <= 3 * e["stdev_deg"], (key, err, e["stdev_deg"])
         assert e["elevation_offset_deg"] == pytest.approx(job.scene.lights.mounting_offset(*key)[0], abs=0.1)
+        normalised[key] = tangent_error_deg(np.array(e["direction"]), true) / e["stdev_deg"]
+    # the reported sd is per axis (the scan's light covariance is sd^2 (I - u u^T)): the error's
+    # elevation and azimuth components over it, RMS about 1 (0.79-0.86 over three draws of the
+    # scene's noise; 0.20 when the camera model's part entered as a pose error)
+    tile = np.concatenate([c for k, c in normalised.items() if refined[k].get("target") != "mirror ball"])
+    assert 0.55 < np.sqrt(np.mean(tile ** 2)) < 1.5, normalised
     ball = {k for k, e in refined.items() if e.get("target") == "mirror ball"}
     assert ball == {(0, 0), (0, 11)}
     # the tile's refusals stay, with their reasons, in the notes of the LEDs the ball measured
