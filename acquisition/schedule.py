@@ -203,7 +203,9 @@ class AdaptiveSpec(StrictModel):
     first_pass: float = Field(0.5, gt=0.0, le=1.0,
                               description="fraction of images in the regular first pass (every view, the same lights)")
     passes: int = Field(8, ge=0, le=64, description="further passes after the first; they share the rest equally")
-    model: Literal["pca-rf", "ptm-rf"] = Field("pca-rf", description="the per-view model fitted between passes")
+    model: Literal["pca-rf", "ptm-rf", "basis-interp"] = Field(
+        "pca-rf", description="the model whose held-out error is estimated between passes (basis-interp: its lobes "
+                              "chosen from the images so far; pca-rf's estimate where none passes)")
     k: int = Field(8, ge=1, le=1000, description="components of that model (PCA RF)")
     estimate: Literal["held-out", "bootstrap"] = Field(
         "held-out", description="error estimate: held-out residuals and neighbour spread, or a bootstrap")

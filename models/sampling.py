@@ -16,6 +16,13 @@ Per view v with measured lights M_v, a per-texel model of the reflectance field 
             weights are interpolated.
 ``ptm-rf``  ([FH09] eq. 2) the biquadratic polynomial in the light vector per texel, fitted by
             least squares to M_v.
+``basis-interp``  the angular basis with its interpolated residual
+            (:mod:`btfrig.models.basis_interp`, eqs. 1-2) fitted to every measured image, its lobes
+            chosen afresh from the images measured so far (:func:`choose_sparse_lobes`): the
+            held-out residuals are that model's own (:func:`basis_held_out`), and a candidate's
+            neighbours disagree in their residuals from the basis. Where no lobe set beats the
+            nine-weight interpolation by more than a standard error of the paired held-out
+            differences, the ``pca-rf`` estimate.
 
 Error estimates (mean Delta E*_ab per candidate, in CIE Lab relative to ``white``,
 :mod:`btfrig.models.metrics`):
@@ -51,7 +58,7 @@ from btfrig.models.ptm_rf import design
 
 from btfrig.core.directions import dirs_to_vectors
 
-MODELS = ("pca-rf", "ptm-rf")
+MODELS = ("pca-rf", "ptm-rf", "basis-interp")
 ESTIMATES = ("held-out", "bootstrap")
 
 
@@ -119,13 +126,20 @@ def _held_out_view(imgs: np.ndarray, dirs: np.ndarray, model: str, k: int, white
 
 
 def _spread(imgs: np.ndarray, dirs: np.ndarray, query: np.ndarray, li: np.ndarray, w: np.ndarray, white,
-            cosine: bool = True) -> np.ndarray:
+            cosine: bool = True, base_m=None, base_q=None) -> np.ndarray:
     """How much the interpolation neighbours of each query disagree: the largest Delta E between
-    a neighbour's image (brought to the query's light cosine) and the interpolated image."""
+    a neighbour's image (brought to the query's light cosine) and the interpolated image. With a
+    basis (``base_m`` at the measured lights, ``base_q`` at the queries, reflectance) the
+    neighbours' residuals from it are interpolated and each brought to the query by adding the
+    query's basis (eq. 2 of :mod:`btfrig.models.basis_interp` with one neighbour)."""
     refl = imgs / _cos(dirs, cosine)[:, None, None, None]
+    if base_m is not None:
+        refl = refl - base_m
+    bq = 0.0 if base_q is None else base_q
     cq = _cos(query, cosine)[:, None, None, None]
-    pred = np.einsum("qj,qj...->q...", w, refl[li]) * cq
-    return np.max([_delta_e(refl[li[:, j]] * cq, pred, white) * (w[:, j] > 0) for j in range(li.shape[1])], axis=0)
+    pred = (np.einsum("qj,qj...->q...", w, refl[li]) + bq) * cq
+    return np.max([_delta_e((refl[li[:, j]] + bq) * cq, pred, white) * (w[:, j] > 0) for j in range(li.shape[1])],
+                  axis=0)
 
 
 def _spacing(dirs: np.ndarray) -> np.ndarray:
@@ -135,9 +149,124 @@ def _spacing(dirs: np.ndarray) -> np.ndarray:
     return ang.min(axis=1)
 
 
+def basis_held_out(btf, measured, view_dirs, light_dirs, candidates=None, *, white=None, max_side: int = 16,
+                   cosine: bool = True, ridge: float = 1e-6, min_lights: int = 4) -> tuple[np.ndarray, dict]:
+    """Leave-one-out error of the angular basis with its interpolated residual
+    (:mod:`btfrig.models.basis_interp`, eq. 2) over the measured lights of each view, for every
+    candidate lobe set.
+
+    Image j = (v, l) is left out, the basis's coefficients refitted to every other measured image
+    (a rank-one downdate of the Gram matrix X^T X and of X^T y, then the exact NNLS of
+    :func:`~btfrig.models.basis_interp.nnls_coefficients`), and the image predicted at the domain's
+    own view v, as the reconstruction does there: the basis at (v, l) plus the residuals of the
+    lights measured at v, barycentric weights over the three nearest. The score is the Delta E*_ab
+    (mean over texels, CIE Lab relative to ``white``) against the left-out image. The empty lobe
+    set is the nine-weight interpolation (its constant term cancels: the weights sum to 1). Views
+    with fewer than ``min_lights`` measured lights hold out nothing (three neighbours must remain).
+
+    Cost: one NNLS per candidate and measured image on at most ``max_side`` x ``max_side`` block
+    means (no images x texels matrix beyond the measured images).
+
+    Returns
+    -------
+    (pairs (m, 2) int, {exponents tuple: per-image errors (m,) float64})
+    """
+    from btfrig.models.basis_interp import CANDIDATES, lobe_design, nnls_coefficients
+
+    candidates = CANDIDATES if candidates is None else tuple(tuple(float(x) for x in c) for c in candidates)
+    measured = np.asarray(measured, bool)
+    view_dirs = np.asarray(view_dirs, np.float64)
+    light_dirs = np.asarray(light_dirs, np.float64)
+    vi, li = np.nonzero(measured)
+    if not len(vi):
+        raise ModelError("no measured image: nothing to hold out")
+    imgs = _reduce(np.stack([np.asarray(btf[v, l], np.float64) for v, l in zip(vi, li)]), max_side)
+    if not np.all(np.isfinite(imgs)):
+        raise ModelError("measured images hold non-finite values")
+    if white is None:
+        white = default_white(imgs.reshape(-1, 3))
+    shape = imgs.shape[1:]
+    cos_l = _cos(light_dirs, cosine)
+    y = (imgs / cos_l[li][:, None, None, None]).reshape(len(vi), -1)         # reflectance (m, T)
+    lab_true = linear_rgb_to_lab(imgs, white)
+    held, neigh = [], []              # held-out rows and, for each, (rows of its neighbours, weights)
+    for v in range(len(view_dirs)):
+        rows = np.flatnonzero(vi == v)
+        if len(rows) < min_lights:
+            continue
+        for j in rows:
+            others = rows[rows != j]
+            idx, w = barycentric_table(light_dirs[li[others]], light_dirs[li[j]:li[j] + 1])
+            held.append(j)
+            neigh.append((others[idx[0]], w[0]))
+    held = np.asarray(held, np.int64)
+    out: dict = {}
+    yty_all = np.einsum("mt,mt->t", y, y)
+    for exps in candidates:
+        per = np.empty(len(held))
+        if exps:
+            x = lobe_design(view_dirs[vi], light_dirs[li], exps)
+            gram, xty = x.T @ x, x.T @ y
+        for n, j in enumerate(held):
+            nb, w = neigh[n]
+            if exps:
+                coef = nnls_coefficients(gram - np.outer(x[j], x[j]), xty - np.outer(x[j], y[j]),
+                                         yty_all - y[j] * y[j], ridge)
+                pred = x[j] @ coef + w @ (y[nb] - x[nb] @ coef)
+            else:
+                pred = w @ y[nb]
+            pred = np.maximum(pred, 0.0) * cos_l[li[j]]
+            d = lab_true[j] - linear_rgb_to_lab(pred.reshape(shape), white)
+            per[n] = np.sqrt(np.sum(d * d, axis=-1)).mean()
+        if not np.all(np.isfinite(per)):
+            raise FloatingPointError(f"basis held-out error of lobes {list(exps)} is not finite")
+        out[exps] = per
+    return np.column_stack([vi[held], li[held]]), out
+
+
+def choose_sparse_lobes(btf, measured, view_dirs, light_dirs, candidates=None, *, margin: float = 1.0,
+                        white=None, max_side: int = 16, cosine: bool = True, ridge: float = 1e-6
+                        ) -> tuple[tuple[float, ...], dict]:
+    """The lobes of :mod:`btfrig.models.basis_interp` for a sparse scan (a different set of lights
+    at each view: no leave-one-view-out of equal folds), from its own images by their
+    :func:`basis_held_out` errors e: the candidate of least mean log(1 + e), taken only if it beats
+    the nine-weight interpolation (the empty set) by more than ``margin`` standard errors of the
+    paired per-image differences of log(1 + e) (:func:`~btfrig.models.basis_interp.choose`); else
+    ``()``.
+
+    On the log scale each held-out image counts for its relative gain or loss: in Delta E a few
+    images at a highlight the nine weights miss by 100 or more decide the mean, and a broad lobe
+    that reproduces those while adding a false highlight to most other images won on them (on
+    the simulator's lacquered wood a lobe of n = 128 took 8 of a regular scan's 17 Delta E off its
+    held-out images and doubled the error over the domain; n = 512, which the log scale takes,
+    lowers both).
+
+    Returns the exponents and the decision, with every candidate's mean held-out Delta E and
+    mean log(1 + Delta E) (``scores``) and the held-out pairs and per-image Delta E of the lobes
+    taken (``pairs``, ``per_image``: arrays)."""
+    pairs, per = basis_held_out(btf, measured, view_dirs, light_dirs, candidates, white=white,
+                                max_side=max_side, cosine=cosine, ridge=ridge)
+    return _choose_lobes(pairs, per, margin)
+
+
+def _choose_lobes(pairs, per: dict, margin: float = 1.0) -> tuple[tuple[float, ...], dict]:
+    from btfrig.models.basis_interp import choose
+
+    if () not in per:
+        raise ModelError("the candidates must include the empty lobe set (the nine-weight interpolation)")
+    scores = [{"exponents": list(e), "mae_lab": float(np.log1p(p).mean()) if len(p) else None,
+               "per_image": np.log1p(p)} for e, p in per.items()]
+    exps, decision = choose(scores, margin)
+    decision = {("log_" + k if k in ("paired_diff", "paired_se") else k): x for k, x in decision.items()}
+    return exps, {**decision, "held_out_images": int(len(pairs)),
+                  "scores": [{"exponents": list(e), "mae_lab": float(p.mean()) if len(p) else None,
+                              "mean_log1p": float(np.log1p(p).mean()) if len(p) else None} for e, p in per.items()],
+                  "pairs": pairs, "per_image": per[exps]}
+
+
 def estimate_errors(btf, measured, view_dirs, light_dirs, *, model: str = "pca-rf", k: int = 8,
                     estimate: str = "held-out", white=None, n_boot: int = 8, seed: int = 0,
-                    max_side: int = 16, cosine: bool = True) -> np.ndarray:
+                    max_side: int = 16, cosine: bool = True, report: dict | None = None) -> np.ndarray:
     """Estimated reconstruction error (mean Delta E*_ab) at every (view, light) pair, (n_views, n_lights).
 
     Parameters
@@ -152,6 +281,10 @@ def estimate_errors(btf, measured, view_dirs, light_dirs, *, model: str = "pca-r
     cosine : the images are radiance-like (an HDR scan without radiometric calibration): the
         models interpolate image / cos theta_i, as :func:`reconstruct_domain` does; False for
         images on the reflectance scale (divided by the incidence cosine already).
+    report : dict, optional
+        Filled with ``model`` (the model whose residuals were estimated: ``basis-interp`` falls
+        back to ``pca-rf`` where no lobe set passes) and, for ``basis-interp``, ``lobes`` and the
+        lobe choice (``lobe_choice``: :func:`choose_sparse_lobes`'s decision).
 
     Returns
     -------
@@ -175,6 +308,22 @@ def estimate_errors(btf, measured, view_dirs, light_dirs, *, model: str = "pca-r
                 raise ModelError(f"view {v}: measured images hold non-finite values")
     if white is None:
         white = default_white(np.concatenate([r.reshape(-1, 3) for r in red.values()]))
+    basis = None
+    if model == "basis-interp":
+        if estimate != "held-out":
+            raise ModelError("the basis-interp error estimate is held-out only")
+        pairs, per = basis_held_out(_Blocks(red, measured), measured, view_dirs, light_dirs, white=white,
+                                    max_side=max_side, cosine=cosine)
+        exps, decision = _choose_lobes(pairs, per)
+        if report is not None:
+            report.update({"lobes": list(exps), "lobe_choice": {k: x for k, x in decision.items()
+                                                                 if k not in ("pairs", "per_image")}})
+        if exps:
+            basis = _basis_parts(red, measured, view_dirs, light_dirs, exps, pairs, per[exps], cosine)
+        else:
+            model = "pca-rf"
+    if report is not None:
+        report["model"] = "basis-interp" if basis is not None else model
     ang = _angles(light_dirs)
     est = np.zeros((nv, nl))
     known = []
@@ -191,12 +340,17 @@ def estimate_errors(btf, measured, view_dirs, light_dirs, *, model: str = "pca-r
         dirs = light_dirs[idx]
         imgs = red[v]
         if estimate == "held-out":
-            r = _held_out_view(imgs, dirs, model, k, white, cosine)
             spacing = _spacing(dirs)
             li, w = barycentric_table(dirs, light_dirs[todo])
             dnear = ang[np.ix_(todo, idx)].min(axis=1)
             scale = np.minimum(1.0, dnear[:, None] / np.maximum(spacing[li], 1e-6))
-            spread = _spread(imgs, dirs, light_dirs[todo], li, w, white, cosine)
+            if basis is None:
+                r = _held_out_view(imgs, dirs, model, k, white, cosine)
+                spread = _spread(imgs, dirs, light_dirs[todo], li, w, white, cosine)
+            else:
+                r = basis["held_out"][v]
+                spread = _spread(imgs, dirs, light_dirs[todo], li, w, white, cosine, basis["at"](v, idx),
+                                 basis["at"](v, todo))
             est[v, todo] = (np.sum(w * r[li] * scale, axis=1)
                             + spread * np.minimum(1.0, dnear / max(float(np.median(spacing)), 1e-6)))
         else:
@@ -215,6 +369,47 @@ def estimate_errors(btf, measured, view_dirs, light_dirs, *, model: str = "pca-r
         raise FloatingPointError("error estimate produced non-finite values")
     est[measured] = 0.0
     return est
+
+
+def _basis_parts(red: dict, measured, view_dirs, light_dirs, exps, pairs, per, cosine: bool) -> dict:
+    """What the basis-interp estimate needs of the lobes ``exps``: each view's held-out errors in
+    the order of its measured lights (``pairs``, ``per``: :func:`basis_held_out`'s), and
+    ``at(v, lights)``, the basis fitted to every measured image (reflectance, from the block means
+    ``red`` of each view) at view v."""
+    from btfrig.models.basis_interp import lobe_design, nnls_coefficients
+
+    view_dirs = np.asarray(view_dirs, np.float64)
+    held = {}
+    for v in red:
+        sel = np.flatnonzero(pairs[:, 0] == v)
+        if len(sel):
+            order = {int(pairs[n, 1]): n for n in sel}
+            held[v] = per[[order[int(l)] for l in np.flatnonzero(measured[v])]]
+    vi, li = np.nonzero(measured)                                   # view-major, as y below
+    cos_l = _cos(light_dirs, cosine)
+    shape = next(iter(red.values())).shape[1:]
+    y = np.concatenate([red[v].reshape(len(red[v]), -1) / cos_l[np.flatnonzero(measured[v])][:, None]
+                        for v in sorted(red)])
+    x = lobe_design(view_dirs[vi], light_dirs[li], exps)
+    coef = nnls_coefficients(x.T @ x, x.T @ y, np.einsum("mt,mt->t", y, y), 1e-6)
+
+    def at(v, lights):
+        xs = lobe_design(np.repeat(view_dirs[v:v + 1], len(lights), 0), light_dirs[lights], exps)
+        return (xs @ coef).reshape((len(lights),) + shape)
+
+    return {"held_out": held, "at": at}
+
+
+class _Blocks:
+    """The block means of each view's measured images (``{view: (m, h, w, 3)}``) read as a cube
+    ``[v, l]`` at the measured pairs (what :func:`basis_held_out` reads)."""
+
+    def __init__(self, red: dict, measured):
+        self._pos = {(v, int(l)): imgs[n] for v, imgs in red.items()
+                     for n, l in enumerate(np.flatnonzero(np.asarray(measured)[v]))}
+
+    def __getitem__(self, key):
+        return self._pos[(int(key[0]), int(key[1]))]
 
 
 def choose_pairs(est: np.ndarray, measured, light_dirs, n: int, allowed=None) -> list[tuple[int, int]]:

@@ -46,10 +46,11 @@ class AdaptivePass:
     estimate_max: float | None = None       # largest estimated error when the pass was chosen
     estimate_mean: float | None = None      # mean over the unmeasured reachable pairs
     seconds: dict = field(default_factory=dict)
+    lobes: list[float] | None = None        # the basis-interp estimate's lobes when it was chosen ([]: none passed)
 
     def as_dict(self) -> dict:
         return {"index": self.index, "pairs": [list(p) for p in self.pairs], "estimate_max": self.estimate_max,
-                "estimate_mean": self.estimate_mean, "seconds": self.seconds}
+                "estimate_mean": self.estimate_mean, "seconds": self.seconds, "lobes": self.lobes}
 
 
 def pass_sizes(spec: AdaptiveSpec, first: int) -> list[int]:
@@ -122,13 +123,14 @@ def adaptive_passes(spec: AdaptiveSpec, view_dirs: np.ndarray, light_dirs: np.nd
             p += 1
             continue
         t0 = time.perf_counter()
+        report: dict = {}
         est = estimate_errors(btf, measured, view_dirs, light_dirs, model=spec.model, k=spec.k,
                               estimate=spec.estimate, seed=spec.seed + p,
-                              cosine=bool(cosine() if callable(cosine) else cosine))
+                              cosine=bool(cosine() if callable(cosine) else cosine), report=report)
         free = allowed & ~measured
         chosen = choose_pairs(est, measured, light_dirs, sizes[p], allowed=allowed)
         nxt = AdaptivePass(p + 1, sorted(chosen), float(est[free].max()) if free.any() else None,
-                           float(est[free].mean()) if free.any() else None)
+                           float(est[free].mean()) if free.any() else None, lobes=report.get("lobes"))
         nxt.seconds["estimate"] = round(time.perf_counter() - t0, 3)
         passes.append(nxt)
         if on_pass:
@@ -239,7 +241,8 @@ def run_adaptive(out: Path, job=None, *, progress: bool = True, notes: list[str]
     geometry, aim = aim_geometry(rig, source)     # every pass aims the same way
     allowed = reachable_pairs(rig, schedule, geometry)
     done = [AdaptivePass(int(p["index"]), [tuple(x) for x in p["pairs"]], p.get("estimate_max"),
-                         p.get("estimate_mean"), p.get("seconds", {})) for p in state.get("passes", [])]
+                         p.get("estimate_mean"), p.get("seconds", {}), p.get("lobes"))
+            for p in state.get("passes", [])]
     planned_s: dict[int, float | None] = {}        # each pass's planned night
     pitch = [float("nan")]
     units: dict = {}                  # the passes' btf.zarr attributes that say what the values are
