@@ -12,20 +12,27 @@ the perfect diffuse white lit from the zenith), by each reconstruction of ``--re
 * ``nine-weight``: the sparse direction interpolation ([FH09] sec. 7.4,
   :func:`btfrig.models.sampling.reconstruct_domain`);
 * ``basis-interp``: the angular basis with its interpolated residual fitted to the sparse images
-  (:func:`btfrig.models.basis_interp.fit_sparse`), its lobes and parallax chosen once per scene by
-  :func:`btfrig.models.basis_interp.fit`'s cross-validation on the first pass (the regular part
-  every scan here shares), so that every scan of a scene is reconstructed alike.
+  (:func:`btfrig.models.basis_interp.fit_sparse`), its lobes chosen for each scan from that scan's
+  own images (:func:`btfrig.models.sampling.choose_sparse_lobes`: leave-one-out over the measured
+  lights of each view, a lobe set taken only if it beats the nine weights by more than a standard
+  error of the paired held-out differences, else the nine weights), the parallax once per scene
+  by :func:`btfrig.models.basis_interp.fit` on the first pass (the regular part every scan here
+  shares).
 
-The adaptive passes choose their pairs by their own error estimate (of the nine-weight
-interpolation: :func:`btfrig.models.sampling.estimate_errors`) whatever the reconstruction scored.
+The adaptive scan of each reconstruction chooses its pairs by that reconstruction's held-out error
+(:func:`btfrig.models.sampling.estimate_errors`, ``model`` ``pca-rf``, the ``[adaptive]`` default,
+for the nine weights, ``basis-interp`` for the basis: its lobes re-chosen after every pass); both
+adaptive scans are scored by both reconstructions.
 ``--oracle`` adds what any choice could reach from the same first pass with that reconstruction:
 a greedy choice, pair by pair, of the candidate that lowers the *true* error over the domain most
-(``--candidates`` lights per view and step, drawn afresh each step, seeded; the basis's
+(``--candidates`` lights per view and step, drawn afresh each step, seeded; for ``basis-interp``
+the lobes its adaptive scan ends with, the basis's
 coefficients refitted after every choice and held fixed while the candidates are scored, so a
 candidate's gain is that of its residual's interpolation).
 
     uv run python benchmarks/bench_adaptive_truth.py [--scenes lacquered-wood,fabric] [--res 16] [--per-view 8]
                                                      [--recon nine-weight,basis-interp] [--oracle] [--candidates 40]
+                                                     [--oracle-recon basis-interp]
 """
 
 from __future__ import annotations
@@ -131,7 +138,7 @@ def oracle(rows: DomainRows, first: np.ndarray, allowed: np.ndarray, budget: int
     return float(err.mean()), mask
 
 
-def run_scene(name: str, res: int, per: int, recons: list[str], with_oracle: bool, candidates: int,
+def run_scene(name: str, res: int, per: int, recons: list[str], with_oracle, candidates: int,
               truth_cache: str | None = None) -> dict:
     from bench_adaptive import domain_schedule
 
@@ -141,7 +148,7 @@ def run_scene(name: str, res: int, per: int, recons: list[str], with_oracle: boo
     from btfrig.core.resources import config_path
     from btfrig.models import basis_interp
     from btfrig.models.metrics import mae_lab
-    from btfrig.models.sampling import reconstruct_domain
+    from btfrig.models.sampling import choose_sparse_lobes, reconstruct_domain
     from btfrig.sim.scene import load_scene
     from btfrig.sim.truth import truth_btf
     from btfrig.study.evaluate import perfect_white
@@ -167,35 +174,49 @@ def run_scene(name: str, res: int, per: int, recons: list[str], with_oracle: boo
         m[:, regular_light_subset(lights, n)] = True
         return m
 
-    spec = AdaptiveSpec(images=per * nv)
     first_pairs = dom.first_pass_pairs()
-    _, measured, passes = adaptive_passes(spec, vd, ld, first_pairs, lambda i, pairs: {p: truth[p] for p in pairs})
     first = np.zeros((nv, nl), bool)
     for p in first_pairs:
         first[p] = True
-    masks = {"adaptive": measured, "regular": regular(per), "regular_2x": regular(2 * per)}
+    masks = {"regular": regular(per), "regular_2x": regular(2 * per)}
+    passes, lobes_by_pass = {}, {}
+    for recon in recons:               # each reconstruction's adaptive scan, by its own estimate
+        spec = AdaptiveSpec(images=per * nv, model="pca-rf" if recon == "nine-weight" else "basis-interp")
+        _, masks[f"adaptive:{recon}"], ps = adaptive_passes(spec, vd, ld, first_pairs,
+                                                            lambda i, pairs: {p: truth[p] for p in pairs})
+        passes[recon] = [len(p.pairs) for p in ps]
+        lobes_by_pass[recon] = [p.lobes for p in ps[1:]]
     out = {"scene": name, "resolution_px": res, "images": {k: int(m.sum()) for k, m in masks.items()},
-           "first_pass": int(first.sum()), "passes": [len(p.pairs) for p in passes], "recon": {}}
+           "first_pass": int(first.sum()), "passes": passes, "estimate_lobes": lobes_by_pass, "recon": {}}
+    parallax, m0 = 0.0, None
+    if "basis-interp" in recons:
+        fl = np.flatnonzero(first.any(axis=0))
+        if not first[:, fl].all():
+            raise SystemExit(f"{name}: the first pass is not a view x light product")
+        m0 = basis_interp.fit(truth[:, fl], vd, ld[fl])
+        parallax = m0.parallax
     for recon in recons:
         if recon == "nine-weight":
             rows = DomainRows(truth, vd, ld, white)
+            r = {k: rows.score(m) for k, m in masks.items()}
             chosen = {}
-        else:
-            fl = np.flatnonzero(first.any(axis=0))
-            if not first[:, fl].all():
-                raise SystemExit(f"{name}: the first pass is not a view x light product")
-            m0 = basis_interp.fit(truth[:, fl], vd, ld[fl])
-            chosen = {"exponents": list(m0.exponents), "parallax_texels": m0.parallax}
-            rows = DomainRows(truth, vd, ld, white, m0.exponents, m0.parallax)
-        r = {k: rows.score(m) for k, m in masks.items()}
-        if recon == "nine-weight":            # the row-wise reconstruction is reconstruct_domain's
+            # the row-wise reconstruction is reconstruct_domain's
             ref = mae_lab(truth, reconstruct_domain(np.where(masks["regular"][..., None, None, None], truth, np.nan),
                                                     masks["regular"], vd, ld), white)
             assert abs(ref - r["regular"]) < 1e-3 * ref, (ref, r["regular"])
-        doc = {**chosen, "mae": r, "regular_over_adaptive": r["regular"] / r["adaptive"],
-               "adaptive_over_regular_2x": r["adaptive"] / r["regular_2x"]}
-        if with_oracle:
-            o, om = oracle(rows, first, np.ones((nv, nl), bool), int(masks["adaptive"].sum()), candidates)
+        else:
+            r, chosen = {}, {"parallax_texels": parallax, "first_pass_lobes": list(m0.exponents), "lobes": {}}
+            for k, m in masks.items():     # every scan's lobes from its own images
+                exps, decision = choose_sparse_lobes(truth, m, vd, ld, white=white, max_side=res)
+                chosen["lobes"][k] = list(exps)
+                r[k] = DomainRows(truth, vd, ld, white, exps, parallax).score(m)
+            chosen["oracle_lobes"] = chosen["lobes"]["adaptive:basis-interp"]
+            rows = DomainRows(truth, vd, ld, white, chosen["oracle_lobes"], parallax)     # the oracle's
+        own = r[f"adaptive:{recon}"]
+        doc = {**chosen, "mae": r, "regular_over_adaptive": r["regular"] / own,
+               "adaptive_over_regular_2x": own / r["regular_2x"]}
+        if recon in with_oracle:
+            o, om = oracle(rows, first, np.ones((nv, nl), bool), int(masks[f"adaptive:{recon}"].sum()), candidates)
             doc["oracle"] = {"mae": o, "images": int(om.sum()), "regular_over_oracle": r["regular"] / o,
                              "candidates_per_view": candidates}
         out["recon"][recon] = doc
@@ -211,6 +232,7 @@ def main(argv=None) -> int:
     ap.add_argument("--per-view", type=int, default=8)
     ap.add_argument("--recon", default="nine-weight,basis-interp")
     ap.add_argument("--oracle", action="store_true")
+    ap.add_argument("--oracle-recon", default=None, help="the reconstructions the oracle runs for (default: --recon's)")
     ap.add_argument("--candidates", type=int, default=40)
     ap.add_argument("--json", default=None, help="write the results there")
     ap.add_argument("--truth-cache", default=None, help="a folder keeping each scene's true domain (.npy) for a rerun")
@@ -219,22 +241,31 @@ def main(argv=None) -> int:
     bad = set(recons) - {"nine-weight", "basis-interp"}
     if bad:
         ap.error(f"--recon: unknown {sorted(bad)}")
+    oracle_for = set()
+    if args.oracle:
+        oracle_for = set(recons) if args.oracle_recon is None else {r.strip() for r in args.oracle_recon.split(",")}
+        if oracle_for - set(recons):
+            ap.error(f"--oracle-recon: {sorted(oracle_for - set(recons))} not in --recon")
     results = []
     for name in args.scenes.split(","):
-        r = run_scene(name, args.res, args.per_view, recons, args.oracle, args.candidates, args.truth_cache)
+        r = run_scene(name, args.res, args.per_view, recons, oracle_for, args.candidates, args.truth_cache)
         results.append(r)
         for recon, d in r["recon"].items():
             m = d["mae"]
-            line = (f"{name:15s} {recon:12s} adaptive {r['images']['adaptive']} MAE {m['adaptive']:.3f} | regular "
-                    f"{r['images']['regular']} {m['regular']:.3f} | regular {r['images']['regular_2x']} "
-                    f"{m['regular_2x']:.3f} | regular/adaptive {d['regular_over_adaptive']:.2f}x, adaptive/regular-2x "
-                    f"{d['adaptive_over_regular_2x']:.2f}")
+            line = (f"{name:15s} {recon:12s} adaptive {r['images'][f'adaptive:{recon}']} MAE "
+                    f"{m[f'adaptive:{recon}']:.3f} | regular {r['images']['regular']} {m['regular']:.3f} | regular "
+                    f"{r['images']['regular_2x']} {m['regular_2x']:.3f} | regular/adaptive "
+                    f"{d['regular_over_adaptive']:.2f}x, adaptive/regular-2x {d['adaptive_over_regular_2x']:.2f}")
+            other = [k for k in m if k.startswith("adaptive:") and k != f"adaptive:{recon}"]
+            line += "".join(f" | {k} {m[k]:.3f}" for k in other)
             if "oracle" in d:
                 line += f" | oracle {d['oracle']['mae']:.3f} ({d['oracle']['regular_over_oracle']:.2f}x)"
-            if "exponents" in d:
-                line += f" | lobes {d['exponents']}, parallax {d['parallax_texels']:.2f}"
+            if "lobes" in d:
+                line += (f" | lobes {d['lobes']} (first pass's fit: {d['first_pass_lobes']}), parallax "
+                         f"{d['parallax_texels']:.2f}")
             print(line, flush=True)
-        print(f"{name}: passes {r['passes']}; {r['seconds']:.0f} s wall, {r['cpu_s']:.0f} s CPU", flush=True)
+        print(f"{name}: passes {r['passes']}; estimate's lobes by pass {r['estimate_lobes']}; {r['seconds']:.0f} s "
+              f"wall, {r['cpu_s']:.0f} s CPU", flush=True)
     if args.json:
         from btfrig.core.io import write_json_atomic
 
