@@ -139,6 +139,11 @@ class StateTask:
     # a pose known without fiducials (a kaleidoscope's view: its virtual camera, x_cam = R x + t as
     # Rodrigues r, t; ``camera`` is then that view's model): no tag is detected
     known_rt: list | None = None
+    # each image's LED: its homogeneous position in the sample frame (what ``light_position``
+    # stores) and that position's covariance (``light_position_cov``), for the texels' direction
+    # standard deviations, which the state's process then writes with its images; None: the
+    # caller writes them (:func:`_write_direction_sd`)
+    light_position: dict[Image, tuple[list, list]] | None = None
 
     @property
     def signature(self) -> str:
@@ -332,7 +337,8 @@ def process_state(task: StateTask) -> StateResult:
     premade = {id(sf.pose): first_map[1]} if first_map is not None and first_map[0] is sf.pose else {}
     refs: dict[int, Reference | None] = {}
     out = zarr.open_group(task.out, mode="r+")
-    arrays = {name: out[name] for name in ("btf", "btf_sd", "valid", "camera_pose_cov")}   # opened once
+    arrays = {name: out[name] for name in ("btf", "btf_sd", "valid", "camera_pose_cov", "view_dir_sd_deg",
+                                           "light_dir_sd_deg")}                      # opened once
     points = texel_points(task.sample_size_mm, task.n_x)
     icov = None if task.intrinsics_cov is None else np.asarray(task.intrinsics_cov, float)
     uncert: dict[int, PoseUncertainty] = {}
@@ -385,6 +391,10 @@ def process_state(task: StateTask) -> StateResult:
             write_region(arrays[name], block, at, threads=1, file_digests=files)
             sums[name] += units_sum(block, (img[0], img[1], 0, 0))
         arrays["camera_pose_cov"][img[0], img[1]] = uncert[key].cov_rt
+        if task.light_position is not None:
+            lp, cl = task.light_position[img]
+            _write_image_direction_sd(arrays, img, pose.rt, uncert[key].cov_rt, np.asarray(lp, float),
+                                      np.asarray(cl, float), points, files)
         written.append(img)
         r = per[img]
         r.rt = pose.rt.tolist()
@@ -753,6 +763,7 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
                                       "(btfrig.formats.btfzarr.texel_directions); view_dirs / light_dirs "
                                       "are the nominal ones", **extra})
         tasks, reused = [], []
+        lpos = _light_positions(man, by_pair, nv, nl, led_distance_mm, light_dirs_actual)
         copied, copied_images = dict.fromkeys(SEALED_BY_WRITER, 0), set()
         handles: dict = {}
         for st in states:
@@ -760,7 +771,9 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
                              cam_d, board.model_dump(mode="json"), tuple(sample_size_mm), resolution_px, dtype,
                              str(tmp), opt, radiometry, float(view_dirs[st.view_index][0]), noise,
                              {p: list(by_pair[p].exposures_s) for p in st.images},
-                             unc.intrinsics_cov, {p: unc.light_cov[p] for p in st.images if p in unc.light_cov})
+                             unc.intrinsics_cov, {p: unc.light_cov[p] for p in st.images if p in unc.light_cov},
+                             light_position={p: (lpos[p].tolist(), _led_cov(lpos[p], unc.light_cov.get(p)).tolist())
+                                             for p in st.images})
             if known_views and st.view_index in known_views:
                 cam_v, rt_v = known_views[st.view_index]
                 task = replace(task, camera=cam_v, known_rt=list(rt_v))
@@ -791,8 +804,9 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
         summary.states_processed = len(tasks)
         results.sort(key=lambda r: r.state)
         summary.states = results
-        _write_metadata(root, results, man, by_pair, nv, nl, led_distance_mm, light_dirs_actual)
-        _write_direction_sd(root, tuple(sample_size_mm), resolution_px, unc.light_cov)
+        _write_metadata(root, results, man, by_pair, nv, nl, led_distance_mm, light_dirs_actual, lpos)
+        _write_direction_sd(root, tuple(sample_size_mm), resolution_px, unc.light_cov,
+                            {tuple(i) for r in results if r.digests is not None for i in r.digests["images"]})
         root.attrs["sources"] = record_sources([by_pair[p] for p in done])
         _seal(tmp, root, results, copied, copied_images)
     valid = [r.valid_fraction for s in results if s.ok for r in s.per_image if r.rt is not None]
@@ -1025,7 +1039,8 @@ def _result_from_dict(d: dict, index: int) -> StateResult:
 
 
 def _write_metadata(root: zarr.Group, results: list[StateResult], man, by_pair: dict, nv: int, nl: int,
-                    led_distance_mm: float | None, light_actual: dict | None = None) -> None:
+                    led_distance_mm: float | None, light_actual: dict | None = None,
+                    light_position: np.ndarray | None = None) -> None:
     """The per-image registration arrays and the report, rewritten whole (they are small)."""
     state = np.full((nv, nl), -1, np.int32)
     rt = np.full((nv, nl, 6), np.nan)
@@ -1063,7 +1078,8 @@ def _write_metadata(root: zarr.Group, results: list[StateResult], man, by_pair: 
     for name, arr in (("state", state), ("camera_pose_rt", rt), ("image_shift_px", shift), ("pose_sigma_px", sigma),
                       ("pose_flagged", flagged), ("measured", measured), ("view_dirs_measured", vdm),
                       ("view_dirs_actual", act_v), ("light_dirs_actual", act_l),
-                      ("light_position", _light_positions(man, by_pair, nv, nl, led_distance_mm, light_actual))):
+                      ("light_position", light_position if light_position is not None else
+                       _light_positions(man, by_pair, nv, nl, led_distance_mm, light_actual))):
         root[name][...] = arr
     root.attrs.update({"registration": [s.as_dict() for s in results], "rectified": rectified,
                        "led_distance_mm": led_distance_mm,
@@ -1098,12 +1114,43 @@ class UncertaintyInputs:
                 "light_directions": len(self.light_cov), "sources": list(self.sources), "inputs_sha256": digest}
 
 
-def _write_direction_sd(root: zarr.Group, sample_size_mm: tuple[float, float], n_x: int, light_cov: dict) -> None:
-    """Per image, the texels' view and light direction standard deviations (``view_dir_sd_deg``,
-    ``light_dir_sd_deg``) from the stored pose covariance and LED position, and the LED position's
-    covariance (``light_position_cov``)."""
-    from btfrig.rectify.uncertainty import direction_sds, led_position_cov
+def _led_cov(light_position: np.ndarray, light_cov: tuple | None) -> np.ndarray:
+    """(3, 3) covariance of an image's LED position (``light_position`` homogeneous, w = 0 a
+    distant light: that of its unit direction) from its ``(unit direction covariance, distance
+    sd)`` (None: exact)."""
+    from btfrig.rectify.uncertainty import led_position_cov
 
+    cu, d_sd = light_cov if light_cov is not None else (np.zeros((3, 3)), 0.0)
+    lp = np.asarray(light_position, float)
+    if lp[3] == 0:
+        return led_position_cov(lp[:3] / np.linalg.norm(lp[:3]), float("inf"), 0.0, 0.0, np.asarray(cu, float))
+    L = lp[:3] / lp[3]
+    dist = float(np.linalg.norm(L))
+    return led_position_cov(L / dist, dist, 0.0, float(d_sd), np.asarray(cu, float))
+
+
+def _write_image_direction_sd(arrays: dict, img: Image, rt, cov_rt, light_position: np.ndarray, cov_light: np.ndarray,
+                              points: np.ndarray, file_digests: dict | None = None) -> None:
+    """One image's texel view and light direction standard deviations into ``arrays``
+    (``view_dir_sd_deg``, ``light_dir_sd_deg``; nothing for a pose or a covariance not finite)."""
+    from btfrig.rectify.uncertainty import direction_sds
+
+    rt, cov_rt = np.asarray(rt, float), np.asarray(cov_rt, float)
+    if not (np.all(np.isfinite(rt)) and np.all(np.isfinite(cov_rt))):
+        return
+    sv, sl = direction_sds(rt, cov_rt, light_position, cov_light, points)
+    at = (slice(img[0], img[0] + 1), slice(img[1], img[1] + 1))
+    for name, sd in (("view_dir_sd_deg", sv), ("light_dir_sd_deg", sl)):
+        write_region(arrays[name], sd.astype(np.float32)[None, None], at, threads=1, file_digests=file_digests)
+
+
+def _write_direction_sd(root: zarr.Group, sample_size_mm: tuple[float, float], n_x: int, light_cov: dict,
+                        written: set = frozenset()) -> None:
+    """The LED position's covariance of every measured image (``light_position_cov``) and, of the
+    measured images not in ``written`` (those a state's process wrote them for,
+    :func:`process_state`: the images copied from the previous store, another mapper's), the
+    texels' view and light direction standard deviations from the stored pose covariance and LED
+    position (:func:`_write_image_direction_sd`)."""
     points = texel_points(sample_size_mm, n_x)
     measured = np.asarray(root["measured"][...], bool)
     lpos = np.asarray(root["light_position"][...], float)
@@ -1112,24 +1159,12 @@ def _write_direction_sd(root: zarr.Group, sample_size_mm: tuple[float, float], n
     # reads the array's metadata again)
     rts = np.asarray(root["camera_pose_rt"][...], float)
     covs = np.asarray(root["camera_pose_cov"][...], float)
-    out_v, out_l = root["view_dir_sd_deg"], root["light_dir_sd_deg"]
+    arrays = {name: root[name] for name in ("view_dir_sd_deg", "light_dir_sd_deg")}
     for v, l in zip(*np.nonzero(measured)):
-        rt, cov_rt = rts[v, l], covs[v, l]
-        lp = lpos[v, l]
-        cu, d_sd = light_cov.get((int(v), int(l)), (np.zeros((3, 3)), 0.0))
-        if lp[3] == 0:
-            u = lp[:3] / np.linalg.norm(lp[:3])
-            cl = led_position_cov(u, float("inf"), 0.0, 0.0, np.asarray(cu, float))
-        else:
-            L = lp[:3] / lp[3]
-            dist = float(np.linalg.norm(L))
-            cl = led_position_cov(L / dist, dist, 0.0, float(d_sd), np.asarray(cu, float))
-        lcov[v, l] = cl
-        if not (np.all(np.isfinite(rt)) and np.all(np.isfinite(cov_rt))):
-            continue
-        sv, sl = direction_sds(rt, cov_rt, lp, cl, points)
-        out_v[v, l] = sv.astype(np.float32)
-        out_l[v, l] = sl.astype(np.float32)
+        img = (int(v), int(l))
+        lcov[v, l] = _led_cov(lpos[v, l], light_cov.get(img))
+        if img not in written:
+            _write_image_direction_sd(arrays, img, rts[v, l], covs[v, l], lpos[v, l], lcov[v, l], points)
     root["light_position_cov"][...] = lcov
 
 

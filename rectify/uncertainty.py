@@ -190,10 +190,48 @@ def texel_points(sample_size_mm: tuple[float, float], n_x: int) -> np.ndarray:
 def direction_sds(rt: np.ndarray, cov_rt: np.ndarray, light_position: np.ndarray, cov_light: np.ndarray,
                   points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per texel, the (theta, azimuth-arc) standard deviations in degrees of the view and of the
-    light direction: two (..., 2) arrays (the module docstring)."""
-    v, cv = view_direction_cov(rt, cov_rt, points)
-    l, cl = light_direction_cov(light_position, cov_light, points)
-    return tangent_sd_deg(v, cv), tangent_sd_deg(l, cl)
+    light direction: two (..., 2) arrays (the module docstring).
+
+    The same values as :func:`tangent_sd_deg` of :func:`view_direction_cov` and
+    :func:`light_direction_cov`, without their per-texel 3 x 3 products: the Jacobian of the unit
+    vector ``u = d / |d|`` is ``P = (I - u u^T) / |d|`` and both tangent axes ``e`` at ``u`` are
+    orthogonal to it, so ``e^T P Cov P^T e = e^T Cov e / |d|^2`` with ``Cov`` the camera centre's
+    (or the LED's) one 3 x 3 covariance, shared by every texel."""
+    rt = np.asarray(rt, float)
+    X = np.asarray(points, float)
+    R = cv2.Rodrigues(rt[:3])[0]
+    Jc = centre_jacobian(rt)
+    sv = _point_direction_sd_deg(-R.T @ rt[3:] - X, Jc @ np.asarray(cov_rt, float) @ Jc.T)
+    lp = np.asarray(light_position, float)
+    cov = np.asarray(cov_light, float)
+    if lp[3] == 0:                              # a distant light: one direction at every texel
+        u = lp[:3] / np.linalg.norm(lp[:3])
+        sl = np.broadcast_to(tangent_sd_deg(u, cov), X.shape[:-1] + (2,)).copy()
+    else:
+        sl = _point_direction_sd_deg(lp[:3] / lp[3] - X, cov)
+    return sv, sl
+
+
+def _point_direction_sd_deg(d: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """(..., 2) tangent standard deviations (degrees) of the unit vectors ``u = d / |d|`` (``d``
+    (..., 3)) when the point ``d`` is measured from has covariance ``cov`` (3, 3): ``e^T cov e /
+    |d|^2`` for the axes of :func:`tangent_axes` (at the pole, where ``|d_xy| / |d| < 1e-12``, the
+    azimuth's axis at phi = 0 as there), written out component by component (no (..., 3, 3)
+    temporaries: 640 000 texels in tens of milliseconds)."""
+    c = np.asarray(cov, float)
+    dx, dy, dz = d[..., 0], d[..., 1], d[..., 2]
+    r2 = dx * dx + dy * dy
+    n2 = r2 + dz * dz
+    pole = r2 < 1e-24 * n2
+    a = np.where(pole, 1.0, dx)                     # (a, b) / |(a, b)| = (cos phi, sin phi)
+    b = np.where(pole, 0.0, dy)
+    s2 = np.where(pole, 1.0, r2)
+    var_p = (b * b * c[0, 0] - 2.0 * a * b * c[0, 1] + a * a * c[1, 1]) / (s2 * n2)
+    g = dz / np.sqrt(s2)                            # e_t |d| = (g a, g b, -|d_xy|)
+    x, y, z = g * a, g * b, -np.sqrt(r2)
+    var_t = (x * x * c[0, 0] + y * y * c[1, 1] + z * z * c[2, 2]
+             + 2.0 * (x * y * c[0, 1] + x * z * c[0, 2] + y * z * c[1, 2])) / (n2 * n2)
+    return np.degrees(np.sqrt(np.clip(np.stack([var_t, var_p], axis=-1), 0.0, None)))
 
 
 # ------------------------------------------------------------------------------- registration

@@ -117,6 +117,12 @@ def test_two_processes_give_the_same_cube_as_one(device_scan, tmp_path):
     assert one.workers == 1 and two.workers == 2
     assert np.array_equal(a, open_btf(tmp_path / "two.zarr").btf)
     assert [s.rt for s in one.states] == [s.rt for s in two.states]
+    import zarr
+
+    z1, z2 = (zarr.open_group(str(p), mode="r") for p in (device_scan.btf_path, tmp_path / "two.zarr"))
+    for name in ("btf_sd", "view_dir_sd_deg", "light_dir_sd_deg", "camera_pose_cov", "light_position_cov"):
+        x = np.asarray(z1[name][...])
+        assert np.isfinite(x).any() and np.array_equal(x, np.asarray(z2[name][...]), equal_nan=True), name
 
 
 @pytest.mark.slow

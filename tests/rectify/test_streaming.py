@@ -5,6 +5,7 @@ import json
 
 import numpy as np
 import pytest
+import zarr
 from btfrig.acquisition.executor import run_steps
 
 from btfrig import processing
@@ -31,6 +32,11 @@ def test_rectify_during_the_scan_then_after_it(tmp_path, small_scene, small_sche
     assert main(["rectify", str(folder.root), "--quiet"]) == 3        # incomplete: exit 3
     assert "not captured yet" in capsys.readouterr().err
     before = {p: np.asarray(data.btf[p]) for p in done}
+    sds = ("view_dir_sd_deg", "light_dir_sd_deg")
+    z = zarr.open_group(str(folder.btf_path), mode="r")
+    sd_before = {(name, p): np.asarray(z[name][p]) for name in sds for p in done}
+    assert all(np.all(np.isfinite(a)) and np.all(a >= 0) for a in sd_before.values())
+    assert all(np.all(a > 0) for (name, _), a in sd_before.items() if name == "view_dir_sd_deg")
     scanning.scan(folder, progress=False)
     second = processing.rectify(folder, progress=False)
     assert second.complete and second.images_pending == 0
@@ -48,6 +54,14 @@ def test_rectify_during_the_scan_then_after_it(tmp_path, small_scene, small_sche
         else:                               # redone with the pose from more images: about the same
             assert np.allclose(after.btf[p], before[p], rtol=2e-3), p
     assert kept and kept != done
+    # the direction sds: of the states redone written by their process, of those kept by this one
+    # from the poses it copied, the same as before
+    z = zarr.open_group(str(folder.btf_path), mode="r")
+    for name in sds:
+        a = np.asarray(z[name][...])
+        assert np.all(np.isfinite(a)) and np.all(a >= 0) and (name != "view_dir_sd_deg" or np.all(a > 0)), name
+        for p in kept:
+            assert np.array_equal(a[p], sd_before[name, p]), (name, p)
     # a third call has nothing to do
     third = processing.rectify(folder, progress=False)
     assert third.states_processed == 0 and third.states_reused == len(full)

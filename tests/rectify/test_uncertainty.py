@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 from btfrig.acquisition.hdr import Exposure, NoiseModel, merge_linear
-from btfrig.rectify.uncertainty import (centre_jacobian, divisor_rel_var, footprint_area_px, hdr_variance,
+from btfrig.rectify.uncertainty import (centre_jacobian, direction_sds, divisor_rel_var, footprint_area_px, hdr_variance,
                                         led_position_cov, light_direction_cov, pose_uncertainty,
                                         quantisation_var, registration_var, tangent_axes, tangent_sd_deg,
                                         texel_points, view_direction_cov)
@@ -86,6 +86,34 @@ def test_tangent_sd_is_defined_at_the_pole():
     assert np.allclose(e_t, [1, 0, 0]) and np.allclose(e_p, [0, 1, 0])
     cov = np.diag([1e-6, 4e-6, 0.0])
     assert np.allclose(tangent_sd_deg(v, cov), np.degrees([1e-3, 2e-3]))
+
+
+def test_direction_sds_equal_the_full_propagation_at_every_texel_and_at_the_pole():
+    """direction_sds (the tangent axes' quadratic form of the centre's or the LED's 3 x 3
+    covariance over |d|^2) against tangent_sd_deg of the per-texel covariances; the camera straight
+    above one texel (its view direction at the pole) and a distant light included."""
+    X = texel_points((40.0, 40.0), 9)
+    rng = np.random.default_rng(5)
+    A = rng.normal(size=(6, 6))
+    S = np.diag(np.sqrt(np.r_[[1e-8] * 3, [1e-3] * 3]))
+    cov = S @ A @ A.T @ S
+    above = np.r_[cv2.Rodrigues(np.diag([1.0, -1.0, -1.0]))[0].ravel(), 0.0, 0.0, 300.0]
+    assert np.allclose(_centre(above), [0.0, 0.0, 300.0])  # over the centre texel (4, 4)
+    B = rng.normal(size=(3, 3))
+    covL = B @ B.T
+    for rt in (RT, above):
+        for lp, cl in ((np.r_[200.0, -80.0, 500.0, 1.0], 4.0 * covL), (np.r_[0.3, 0.2, 0.9, 0.0], 1e-6 * covL)):
+            sv, sl = direction_sds(rt, cov, lp, cl, X)
+            v, cv_ = view_direction_cov(rt, cov, X)
+            l, cl_ = light_direction_cov(lp, cl, X)
+            assert sv.shape == sl.shape == (9, 9, 2)
+            assert np.allclose(sv, tangent_sd_deg(v, cv_), rtol=1e-10, atol=0)
+            assert np.allclose(sl, tangent_sd_deg(l, cl_), rtol=1e-10, atol=0)
+            assert np.all(sv > 0) and np.all(sl > 0)
+    sv, _ = direction_sds(above, cov, np.r_[0.3, 0.2, 0.9, 0.0], covL, X)
+    covC = centre_jacobian(above) @ cov @ centre_jacobian(above).T
+    # at the pole the axes are x (theta) and y (the azimuth at phi = 0), over the distance 300 mm
+    assert np.allclose(sv[4, 4], np.degrees(np.sqrt([covC[0, 0], covC[1, 1]]) / 300.0), rtol=1e-10)
 
 
 def test_texel_displacement_covariance_matches_a_refit_by_finite_differences():

@@ -50,6 +50,10 @@ def test_a_forked_pool_gives_the_cube_of_one_process(tmp_path, small_scene, smal
     scanning.scan(folder, progress=False)
     one = processing.rectify(folder, progress=False, workers=1)
     a = open_btf(folder.btf_path).btf
+    import zarr
+
+    z1 = zarr.open_group(str(folder.btf_path), mode="r")
+    sd_one = {name: np.asarray(z1[name][...]) for name in ("btf_sd", "view_dir_sd_deg", "light_dir_sd_deg")}
     assert math.prod(a.shape) > 64
     marks = tmp_path / "pids"
     marks.mkdir()
@@ -79,6 +83,14 @@ def test_a_forked_pool_gives_the_cube_of_one_process(tmp_path, small_scene, smal
     assert len(pids) == 2, "the forked worker rectified no state"
     b = open_btf(folder.btf_path)
     assert np.array_equal(a, b.btf)
+    # the per-texel sds too, the direction sds written by each state's process
+    import zarr
+
+    z = zarr.open_group(str(folder.btf_path), mode="r")
+    for name in ("btf_sd", "view_dir_sd_deg", "light_dir_sd_deg"):
+        assert np.all(np.isfinite(sd_one[name])) and np.all(sd_one[name] >= 0), name
+        assert name == "light_dir_sd_deg" or np.all(sd_one[name] > 0), name      # (the LEDs here: exact)
+        assert np.array_equal(np.asarray(z[name][...]), sd_one[name]), name
     assert [s.rt for s in one.states] == [s.rt for s in two.states]
     # sealed from what the processes wrote (not read back): the digests of the store as it is
     assert b.attrs["values_sha256"] == values_digest(folder.btf_path)
