@@ -21,7 +21,7 @@ scan, in ``truth/captures.jsonl``.
 from __future__ import annotations
 
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
@@ -111,6 +111,11 @@ class SimCamera:
         self._radiance = None
         self._renders: ThreadPoolExecutor | None = None
         self.captures = 0
+        #: (kind, wall start, wall end) of the camera's own time, ``time.monotonic()``: "expose" (the
+        #: exposure and the readout), "transfer" (a frame off the camera). With the emulators' clock
+        #: (``EmulatorClock.t0``, ``time_scale``) a test puts them on the rig's recorded timeline
+        #: beside the moves the emulators logged, instead of timing the host
+        self.timeline: deque[tuple[str, float, float]] = deque(maxlen=100_000)
         self.render_s = 0.0           # host seconds spent rendering (the simulator's cost, not a camera's)
         # the joints read in mm (a rail in mm of arc, a prismatic stage): positioning_error's sigma_mm
         self.linear_joints = {j.name for j in kinematics.nominal.joints if j.units == "mm"}
@@ -238,7 +243,9 @@ class SimCamera:
         if self._renders is None:
             self._renders = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-camera-render")
         p.rendered = self._renders.submit(self._render, p)
+        t0 = time.monotonic()
         self._sleep(exposure_s + self.readout_s)
+        self.timeline.append(("expose", t0, time.monotonic()))
         return p
 
     def _sleep(self, emulated_s: float) -> None:
@@ -318,7 +325,9 @@ class _SimPending:
     def transfer(self) -> None:
         """The camera's transfer time (on the emulators' clock); after it the camera is free."""
         if not self.transferred:
+            t0 = time.monotonic()
             self.cam._sleep(self.cam.transfer_s)
+            self.cam.timeline.append(("transfer", t0, time.monotonic()))
             self.transferred = True
 
     def fetch(self) -> RawFrame:

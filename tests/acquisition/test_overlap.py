@@ -162,14 +162,49 @@ def test_the_camera_is_free_once_the_frames_are_transferred(tmp_path):
     assert rec["exposures_s"] == [0.02, 0.08] and 0 < rec["valid_fraction"] <= 1
 
 
+def _move_spans(emu, rig_cfg) -> list[tuple[float, float]]:
+    """Every move the emulators ran, as (start, end) on the host's monotonic clock: the instants
+    each emulator logged on its own emulated clock (a move's start, plus its trapezoid's
+    duration), mapped through that clock's origin and time scale (CLOCK_MONOTONIC is one clock for
+    the emulator processes and this one)."""
+    spans = []
+    g = emu.grbl
+    if g is not None:
+        spans += [(g.clock.t0 + m["t_start"] / g.time_scale, g.clock.t0 + (m["t_start"] + m["profile"].duration) / g.time_scale)
+                  for m in g.moves_done]
+    if emu.dynamixel is not None:
+        t0, scale = emu.dynamixel.get("clock.t0"), emu.dynamixel.get("time_scale")
+        for s in rig_cfg.servos.servos:
+            spans += [(t0 + m["t_start"] / scale, t0 + (m["t_start"] + m["profile"]["duration"]) / scale)
+                      for m in emu.dynamixel.get(f"servos[{s.id}].moves")]
+    return spans
+
+
+def _covered(a: float, b: float, spans) -> float:
+    """Length of [a, b] that the union of ``spans`` covers."""
+    out, end = 0.0, a
+    for s, e in sorted(spans):
+        s, e = max(s, end), min(e, b)
+        if e > s:
+            out += e - s
+            end = e
+    return out
+
+
 @pytest.mark.slow
 def test_time_model_matches_the_executor(tmp_path):
-    """The plan's estimate against the executor's wall time on the emulated rig (device time
-    scaled by the emulators' time_scale): never below the model, and the overlap really shortens
-    the scan as the model says it does. Both scans run on one emulated rig, homed once; the
-    serial one starts from the home configuration, as its plan assumes."""
-    scale = 2.0
-    timing = {"readout_s": 0.2, "transfer_s": 0.5, "io_s": 0.0, "light_s": 0.0}
+    """The plan's estimate against what the executor did on the emulated rig, read from the
+    instants the devices recorded (the emulators' logged moves on their emulated clocks, the
+    simulated camera's exposures and transfers), not from the host's timing: the scan's rig time
+    (first move's start to the last exposure's end) is never below the model, and in the
+    overlapped scan the frames' transfers run while the rig moves to the next step, hiding at
+    least half the modelled saving, where in the serial scan no transfer overlaps a move. Both
+    scans run on one emulated rig, homed once; the serial one starts from the home configuration,
+    as its plan assumes. (Host delays only lengthen the rig time and shift a transfer against its
+    move by the host's scheduling latency, small beside a transfer: the checks hold on a loaded
+    machine; the 5 percent figure at time scale 1 is measured by benchmarks/bench_planner.py.)"""
+    scale = 20.0
+    timing = {"readout_s": 0.2, "transfer_s": 1.0, "io_s": 0.0, "light_s": 0.0}
     folders = {}
     for overlap in (True, False):
         sub = tmp_path / ("o" if overlap else "s")
@@ -180,28 +215,26 @@ def test_time_model_matches_the_executor(tmp_path):
     with scanning.open_rig(folders[True]) as rig:
         rig.connect()
         rig.home()
+        emu, cam = rig.camera.emulated, rig.camera
         home = dict(zip(rig.kin.motion.names, map(float, rig.kin.motion.home)))     # the plans' start
         for overlap, folder in folders.items():
             man = folder.manifest()
             assert man.timing.overlap is overlap
             steps, sch = scanning.steps_of(folder)
-            joints = man.joints
             rig.move_joints(home)
-            t0 = time.perf_counter()
-            run_steps(rig, folder, steps, list(sch.exposure.bracket_s), joints=joints, overlap=overlap)
-            wall = time.perf_counter() - t0
-            recs = folder.read_journal().records
-            first = min(r.t_start for r in recs.values())
-            last = max(r.t_end for r in recs.values())
-            results[overlap] = (man.plan.estimated_s, (last - first) * scale, wall * scale)
+            n_moves, n_cam = len(_move_spans(emu, rig.cfg)), len(cam.timeline)
+            run_steps(rig, folder, steps, list(sch.exposure.bracket_s), joints=man.joints, overlap=overlap)
+            moves = sorted(_move_spans(emu, rig.cfg))[n_moves:]
+            shots = [e for e in list(cam.timeline)[n_cam:] if e[0] == "expose"]
+            transfers = [e for e in list(cam.timeline)[n_cam:] if e[0] == "transfer"]
+            assert len(shots) == len(transfers) == len(steps) * len(sch.exposure.bracket_s)
+            rig_s = (shots[-1][2] - moves[0][0]) * scale
+            hidden_s = sum(_covered(a, b, moves) for _, a, b in transfers) * scale
+            results[overlap] = {"estimated_s": man.plan.estimated_s, "rig_s": rig_s, "hidden_s": hidden_s}
         rig.close()
-    # The executor never beats the model (host work only adds time), and with capture overlapped
-    # it stays close to it; the 5 percent figure at time scale 1 is measured by
-    # benchmarks/bench_planner.py (a timed assertion here would depend on the machine's load).
-    for overlap, (est, measured, _) in results.items():
-        assert measured >= 0.98 * est, (overlap, results)
-    # the overlap is real: at least half of the modelled saving (the transfers hidden behind the
-    # moves) shows in the executor's time
-    saved_model = results[False][0] - results[True][0]
-    assert saved_model > 2.0
-    assert results[False][1] - results[True][1] > 0.5 * saved_model, results
+    for overlap, r in results.items():
+        assert r["rig_s"] >= 0.98 * r["estimated_s"], (overlap, results)
+    saved_model = results[False]["estimated_s"] - results[True]["estimated_s"]
+    assert saved_model > 4.0, results
+    assert results[True]["hidden_s"] > 0.5 * saved_model, results
+    assert results[False]["hidden_s"] < 0.05 * saved_model, results
