@@ -397,6 +397,8 @@ def tile_stdev_deg(fit: HighlightFit, camera, rt: np.ndarray, board_points: np.n
     if fit.delta is None:
         raise ValueError(f"LED {fit.led[0]}/{fit.led[1]}: the fit has no linearised refit (fit_highlight gives one)")
     rt = np.asarray(rt, float)
+    if not (np.all(np.isfinite(rt)) and np.all(np.isfinite(cov_rt))):
+        raise LightDirectionError(f"LED {fit.led[0]}/{fit.led[1]}: the board pose or its covariance is not finite")
     R0 = cv2.Rodrigues(rt[:3])[0]
     C0 = -R0.T @ rt[3:]
     e1, e2 = _tangent_basis(fit.direction)
@@ -428,7 +430,11 @@ def tile_stdev_deg(fit: HighlightFit, camera, rt: np.ndarray, board_points: np.n
                                   camera.resolution)
                 d = change(cam, solve_pose(cam, pts, px, rt_seed=rt).rt) / eps
                 cov_i += np.outer(d, d)
-    return (float(np.degrees(np.sqrt(0.5 * np.trace(cov_c)))), float(np.degrees(np.sqrt(0.5 * np.trace(cov_i)))))
+    out = (float(np.degrees(np.sqrt(0.5 * np.trace(cov_c)))), float(np.degrees(np.sqrt(0.5 * np.trace(cov_i)))))
+    if not np.all(np.isfinite(out)):
+        raise LightDirectionError(f"LED {fit.led[0]}/{fit.led[1]}: the pose's part of the uncertainty is not finite "
+                                  "(a texel of the highlight the camera model cannot unproject)")
+    return out
 
 
 # ------------------------------------------------------------------ the mirror ball
@@ -724,7 +730,11 @@ def ball_stdev_deg(fit: HighlightFit, references: list[tuple[HighlightFit, float
                                   camera.resolution)
                 through_k = solve_pose(cam, np.asarray(board_points, float), np.asarray(corners_px, float), rt_seed=rt)
                 camera2 += through_centre(through_k.rt, cam)
-    return tuple(float(np.degrees(np.sqrt(0.5 * v))) for v in (pose2, centre2, camera2))
+    out = tuple(float(np.degrees(np.sqrt(0.5 * v))) for v in (pose2, centre2, camera2))
+    if not np.all(np.isfinite(out)):
+        raise LightDirectionError(f"LED {fit.led[0]}/{fit.led[1]}: the mirror ball's uncertainty is not finite "
+                                  f"(pose, centre, camera model: {out})")
+    return out
 
 
 def locate_ball(fit, references: list[tuple[object, np.ndarray, float]], ball, *, iterations: int = 4,

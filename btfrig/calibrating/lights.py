@@ -191,9 +191,13 @@ def solve_highlights(job, captures: dict, camera, radiometry, out: Path, kinemat
         # mapping and the camera centre together (calibration/lightdirs.py tile_stdev_deg)
         dropped = {tag for _, tag, _ in pose.rejected}
         used = [t for t in det.used if t.tag_id not in dropped]
-        fit.pose_stdev_deg, camera_sd = tile_stdev_deg(
-            fit, camera, rt, board_points(np.concatenate([t.board_mm for t in used])),
-            np.concatenate([t.corners_px for t in used]), pose.fit.cov_rt)
+        try:
+            fit.pose_stdev_deg, camera_sd = tile_stdev_deg(
+                fit, camera, rt, board_points(np.concatenate([t.board_mm for t in used])),
+                np.concatenate([t.corners_px for t in used]), pose.fit.cov_rt)
+        except (LightDirectionError, PoseError) as exc:
+            refused.append({"led": list(key), "reason": str(exc)})
+            continue
         fit.stdev_deg = float(np.sqrt(fit.fit_stdev_deg ** 2 + fit.distance_stdev_deg ** 2 + fit.pose_stdev_deg ** 2
                                       + camera_sd ** 2))
         de, da = mounting_offset(kin, shot["joints"], led, fit.direction)
@@ -421,11 +425,12 @@ def solve_ball(job, captures: dict, camera, radiometry, out: Path, kinematics=No
             key = (led.arc, led.index)
             try:
                 f = fit(sh, ball)
-            except LightDirectionError as exc:
+                f.pose_stdev_deg, centre_sd, camera_sd = ball_stdev_deg(f, ref_fits, ball, rt, cov, ccov,
+                                                                       camera=camera, board_points=board_pts,
+                                                                       corners_px=corners)
+            except (LightDirectionError, PoseError) as exc:
                 new_refusals[key] = str(exc)
                 continue
-            f.pose_stdev_deg, centre_sd, camera_sd = ball_stdev_deg(f, ref_fits, ball, rt, cov, ccov, camera=camera,
-                                                                   board_points=board_pts, corners_px=corners)
             f.stdev_deg = float(np.sqrt(f.fit_stdev_deg ** 2 + f.distance_stdev_deg ** 2 + f.pose_stdev_deg ** 2 +
                                         centre_sd ** 2 + camera_sd ** 2))
             f.notes.append(f"uncertainty: pose {f.pose_stdev_deg:.4f} deg (through the ball's centre), the centre's "

@@ -114,6 +114,8 @@ def test_the_pose_part_counts_the_frames_rotation_once():
     want = 0.02 * np.linalg.norm(np.cross([1.0, 0.0, 0.0], v)) / np.sqrt(2.0)
     assert corners == pytest.approx(want, rel=0.02), (corners, want)
     assert camera_part == 0.0
+    with pytest.raises(LightDirectionError, match=r"LED 0/4: the board pose or its covariance is not finite"):
+        tile_stdev_deg(fit, cam, rt, np.zeros((4, 3)), np.zeros((4, 2)), np.full((6, 6), np.nan))
 
 
 def test_a_near_led_needs_its_distance():
