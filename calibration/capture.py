@@ -236,7 +236,7 @@ class CapturedImage:
     pose: CalibrationPose
     path: Path
     exposure_s: float
-    image: np.ndarray          # (H, W, 3) float32 linear, normalised to full scale
+    image: np.ndarray          # (H, W) float32 linear grey, normalised to full scale (targets.board_image)
     bright_level: float        # 99th percentile of the normalised raw values
     saturated_fraction: float
     joints_measured: dict[str, float] | None = None   # what the rig reported after the move

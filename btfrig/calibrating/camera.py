@@ -55,7 +55,8 @@ def capture_camera_images(job, out: Path, target: CharucoTarget, views=None, pro
     captured images)."""
     from btfrig.calibrating.captures import frame_of, open_capture, run_shots, target_prompt
     from btfrig.calibration.capture import CapturedImage
-    from btfrig.rig.camera import demosaic_linear, normalized_mosaic
+    from btfrig.calibration.targets import board_image
+    from btfrig.rig.camera import normalized_mosaic
     from btfrig.rig.kinematics import Kinematics
 
     if job.rig.is_array:
@@ -81,7 +82,7 @@ def capture_camera_images(job, out: Path, target: CharucoTarget, views=None, pro
         rec = recs[f"camera/cal-{pose.index:03d}"]
         frame, t = frame_of(shots, rec)
         v = normalized_mosaic(frame)
-        images.append(CapturedImage(pose, capture.root / rec.files[0].path, t, demosaic_linear(frame),
+        images.append(CapturedImage(pose, capture.root / rec.files[0].path, t, board_image(frame),
                                     float(np.percentile(v, 99)), float(np.mean(v >= 0.999)),
                                     dict(rec.axes) if rec.axes is not None else None))
     return plan, images
@@ -98,12 +99,14 @@ def read_images(folder: Path) -> list[tuple[str, np.ndarray]]:
     Returns
     -------
     list of (str, ndarray)
-        (name, linear float32 RGB image) of each, sorted by name.
+        (name, linear float32 image) of each, sorted by name: a raw file's balanced mosaic
+        (grey, :func:`btfrig.calibration.targets.board_image`), an image file's RGB or grey.
     """
     from btfrig.core.checked import check_image_size, image_kind
     from btfrig.core.io import read_inside
     from btfrig.core.limits import MAX_IMAGE_PIXELS, MAX_IMAGE_SIDE_PX
-    from btfrig.rig.camera import decode_raw, demosaic_linear
+    from btfrig.calibration.targets import board_image
+    from btfrig.rig.camera import decode_raw
 
     folder = Path(folder)
     if not folder.is_dir():
@@ -112,7 +115,8 @@ def read_images(folder: Path) -> list[tuple[str, np.ndarray]]:
     for p in sorted(folder.iterdir()):
         suf = p.suffix.lower()
         if suf in (".dng", ".cr2", ".nef", ".arw", ".raf", ".orf"):
-            out.append((p.name, demosaic_linear(decode_raw(p))))      # (not through a link; size bounded)
+            # the mosaic, its colours balanced on the board (calibration.targets.board_image)
+            out.append((p.name, board_image(decode_raw(p))))      # (not through a link; size bounded)
         elif suf in (".png", ".tif", ".tiff", ".jpg", ".jpeg"):
             import cv2
 

@@ -46,7 +46,7 @@ from btfrig.formats.calib import CAMERA_MODEL, PARTS, CalibrationFolderError, re
 from btfrig.study.measure import digest
 
 #: Bumped when what the calibration cache holds, or how a pose subset is solved, changes.
-RECIPE = 1
+RECIPE = 2
 
 PLAN_FILE = PARTS["camera-plan"]
 CORNERS_FILE = PARTS["camera-corners"]
