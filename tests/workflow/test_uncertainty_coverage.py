@@ -26,12 +26,10 @@ def test_reflectance_sd_covers_the_error_through_the_device_rig(demo_run):
     # the directions: every texel has one, and the sd is not overconfident (their errors are
     # shared by the images of a joint state and of an LED: a dozen realisations, so the one-sd
     # share is coarse; the light calibration's sd is conservative, docs/formats.md)
-    # The view azimuth's share is lower: the calibration's camera model has an error its mrcal
-    # covariance does not explain (the principal point 2.1-2.8 sd off in every calibration of this
-    # rig, docs/formats.md), which every pose fitted through it passes on to its centre; a dozen
-    # joint states carry it, so the share moves with the calibration's draw (0.59-0.67 and above
-    # 0.85 in the draws measured). The bound here catches an sd that is wrong by far more than that.
-    floors = {"view_theta": 0.85, "view_azimuth": 0.5, "light_theta": 0.85, "light_azimuth": 0.85}
+    # (the view azimuth's share was 0.59 while the corners' pixel locking put the principal point
+    # 2-5 sd off in every calibration of this rig; with the edges' crossing it is 1.0,
+    # docs/formats.md)
+    floors = {"view_theta": 0.85, "view_azimuth": 0.85, "light_theta": 0.85, "light_azimuth": 0.85}
     for k, floor in floors.items():
         assert cov[k]["n"] > 100_000 and cov[k]["coverage_2sd"] >= floor, (k, json.dumps(cov))
     # per joint state (one pose error each, a dozen of them): most within one sd
