@@ -22,7 +22,7 @@ from btfrig.rig.motion import RigMotion, Trapezoid, path_move_time
 from btfrig.sim.emulators.grbl import FACTORY_SETTINGS, GrblEmulator, commissioned_settings
 
 CFG = load_rig_config(Path(__file__).resolve().parents[2] / "configs" / "sim-rig.toml")
-SCALE = 20.0
+SCALE = 100.0      # emulated seconds per wall second: the checks read the emulator's clock, not the host's
 pytestmark = pytest.mark.timeout(30)
 
 
@@ -50,11 +50,29 @@ def two_axis_cfg(**over) -> GantryConfig:
     return GantryConfig.model_validate(data)
 
 
-def held_mid_move(g: GrblGantry) -> None:
-    """Start a long move, feed-hold it and wait for the completed hold (Hold:0)."""
+def paused_in_motion(emu: GrblEmulator, min_speed: float = 0.0, timeout_s: float = 10.0) -> None:
+    """Wait until the emulator runs the queued block (at ``min_speed`` units/s or faster), then
+    pause its clock there: the move cannot end, nor speed up, before what the test sends next is
+    handled (:meth:`PtyEmulator.drain`), however loaded the machine. Waits on the emulator's
+    state, not on a time; the caller resumes the clock."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        with emu.lock:
+            emu._advance()
+            if emu.state == "Run" and emu.seg is not None and emu.seg[2].velocity(emu.now() - emu.seg[3]) >= min_speed:
+                emu.pause_clock()
+                return
+        assert time.monotonic() < deadline, emu.state
+        time.sleep(0.001)
+
+
+def held_mid_move(g: GrblGantry, emu: GrblEmulator) -> None:
+    """Start a long move, feed-hold it mid-way and wait for the completed hold (Hold:0)."""
     g.start_move({"camera": -800.0})
-    time.sleep(0.05)
+    paused_in_motion(emu)
     g.feed_hold()
+    assert emu.drain()
+    emu.resume_clock()
     deadline = time.monotonic() + 2
     while g.status().state != "Hold:0":
         assert time.monotonic() < deadline
@@ -141,11 +159,7 @@ def test_settings_are_refused_while_moving(rig):
     g.connect()
     g.home()
     g.command("G1 X-800.000 F6000.0")                 # a motion block (no G4 sync: the next line runs now)
-    deadline = time.monotonic() + 10
-    while emu.machine_position() and emu.state != "Run":
-        assert time.monotonic() < deadline, emu.state
-        time.sleep(0.001)
-    emu.pause_clock()
+    paused_in_motion(emu)
     try:
         with pytest.raises(GrblError) as ei:
             g.command("$110=100")
@@ -234,10 +248,12 @@ def test_stale_idle_right_after_ok_does_not_end_the_move(rig):
     g.home()
     emu.start_delay_s = 0.5               # emulated: the ok comes before the motion starts
     start = g.positions()["camera"]
+    emu.pause_clock()                     # the poll lands within the delay, however loaded the machine
     g.start_move({"camera": 500.0})
     st = g.status()
     assert st.state == "Idle"             # the previous Idle, as the 1.1h firmware reports it
     assert g.positions()["camera"] == pytest.approx(start)
+    emu.resume_clock()
     pos = g.wait_idle(10.0, {"camera": 500.0})   # the G4 P0 sync decides, not that report
     assert pos["camera"] == pytest.approx(500.0, abs=1e-3)
 
@@ -268,7 +284,7 @@ def test_feed_hold_and_resume(rig):
     emu, g = rig
     g.connect()
     g.home()
-    held_mid_move(g)
+    held_mid_move(g, emu)
     p1 = g.positions()["camera"]
     assert -800 < p1 < 839
     time.sleep(0.05)
@@ -281,7 +297,7 @@ def test_reset_in_hold0_raises_no_alarm_and_keeps_position(rig):
     emu, g = rig
     g.connect()
     g.home()
-    held_mid_move(g)
+    held_mid_move(g, emu)
     held = g.positions()["camera"]
     assert g.soft_reset() is None                          # Hold:0: no ALARM:3 (seen on 1.1h)
     st = g.status()
@@ -290,23 +306,20 @@ def test_reset_in_hold0_raises_no_alarm_and_keeps_position(rig):
 
 
 def test_reset_in_hold1_raises_alarm_3():
-    # a soft acceleration: the deceleration in feed hold lasts 4 s emulated (0.8 s of wall time),
-    # long enough to be seen on a loaded host
-    cfg = CFG.gantry.model_copy(update={"axes": [a.model_copy(update={"acceleration": 25.0}) for a in CFG.gantry.axes]})
-    emu = emulator(cfg, time_scale=5.0)
-    g = GrblGantry(cfg, port=emu.port)
+    # the emulator's clock is paused at 50 mm/s: the deceleration in feed hold (Hold:1) lasts
+    # until the reset, however loaded the host
+    emu = emulator()
+    g = GrblGantry(CFG.gantry, port=emu.port)
     try:
         g.connect()
         g.home()
         g.start_move({"camera": -800.0})
-        deadline = time.monotonic() + 5
-        while g.status().state != "Run" or emu.seg is None or emu.seg[2].velocity(emu.now() - emu.seg[3]) < 50:
-            assert time.monotonic() < deadline
-            time.sleep(0.01)
+        paused_in_motion(emu, min_speed=50.0)
         g.feed_hold()
         assert g.status().state == "Hold:1"                    # decelerating
         assert g.soft_reset() == 3                             # reset while moving: ALARM:3
         assert "ALARM:3" in g.messages and g.status().state == "Alarm"
+        emu.resume_clock()
     finally:
         g.close()
         emu.stop()
@@ -317,10 +330,9 @@ def test_soft_reset_while_moving_raises_alarm_3(rig):
     g.connect()
     g.home()
     g.start_move({"camera": -600.0})
-    deadline = time.monotonic() + 2
-    while g.status().state != "Run":               # a queued block not yet started is no motion
-        assert time.monotonic() < deadline
+    paused_in_motion(emu)                          # a queued block not yet started is no motion
     assert g.soft_reset() == 3
+    emu.resume_clock()
     assert any(m == "ALARM:3" for m in g.messages)
     assert g.status().state == "Alarm"
 
@@ -406,8 +418,9 @@ def test_hard_limit_alarm_mid_move_is_one_error_and_home_recovers(rig):
     g.connect()
     g.home()
     g.start_move({"camera": -600.0})
-    time.sleep(0.02)
+    paused_in_motion(emu)
     emu.alarm(1)
+    emu.resume_clock()
     with pytest.raises(GrblAlarm) as ei:
         g.wait_idle(5.0)
     assert ei.value.code == 1 and "Hard limit" in ei.value.meaning
