@@ -14,7 +14,8 @@ from btfrig.sim.emulators import start_emulators
 from btfrig.core.directions import Direction, angle_between
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
-SCALE = 25.0
+SCALE = 100.0        # the checks read the emulators' recorded states and instants, not the host's time
+WINDOW_SCALE = 25.0  # a fault injected while a move runs: the move lasts the reaction of a loaded host
 pytestmark = pytest.mark.timeout(60)
 
 
@@ -136,7 +137,7 @@ def test_fault_mid_move_leaves_rig_safe():
     data = chain_doc(fast_cfg("default"))
     joint_of(data, "camera")["speed"] = 50.0
     cfg = rig_config_from_dict(data)
-    with start_emulators(cfg, time_scale=SCALE) as emu:
+    with start_emulators(cfg, time_scale=WINDOW_SCALE) as emu:
         with DeviceRig(emu.config) as rig:
             rig.home()
             rig.move_to(Direction(30.0, 0.0), Direction(45.0, 90.0))
@@ -270,7 +271,7 @@ def test_gantry_alarm_aborts_servo_moves_and_recovers():
     import time
 
     cfg = fast_cfg("default")
-    with start_emulators(cfg, time_scale=SCALE) as emu:
+    with start_emulators(cfg, time_scale=WINDOW_SCALE) as emu:
         with DeviceRig(emu.config) as rig:
             rig.home()
             rig.lights.solo(0, 3, 1.0)
