@@ -234,7 +234,8 @@ def process_state(task: StateTask) -> StateResult:
     board = FiducialBoard.model_validate(task.board)
     res = StateResult(st.index, st.view_index, list(st.images), task.signature)
     # (an early return writes nothing: its images keep the fill value, as the seal counts them)
-    res.digests = {"sums": dict.fromkeys(SEALED_BY_WRITER, 0), "files": {}, "images": []}
+    res.digests = {"sums": dict.fromkeys(SEALED_BY_WRITER if task.light_position is not None else _CUBE_ARRAYS, 0),
+                   "files": {}, "images": []}
     grid = _sample_grid(task.sample_size_mm)
     # pass 1: read every image once (kept while they fit the budget), ranked by brightness
     kept: dict[Image, tuple[np.ndarray, np.ndarray | None]] = {}
@@ -393,8 +394,9 @@ def process_state(task: StateTask) -> StateResult:
         arrays["camera_pose_cov"][img[0], img[1]] = uncert[key].cov_rt
         if task.light_position is not None:
             lp, cl = task.light_position[img]
-            _write_image_direction_sd(arrays, img, pose.rt, uncert[key].cov_rt, np.asarray(lp, float),
-                                      np.asarray(cl, float), points, files)
+            for name, block in _write_image_direction_sd(arrays, img, pose.rt, uncert[key].cov_rt,
+                                                         np.asarray(lp, float), np.asarray(cl, float), points, files):
+                sums[name] += units_sum(block, (img[0], img[1], 0, 0))
         written.append(img)
         r = per[img]
         r.rt = pose.rt.tolist()
@@ -805,8 +807,9 @@ def rectify_scan(folder: ScanFolder, camera: CameraModel, board: FiducialBoard,
         results.sort(key=lambda r: r.state)
         summary.states = results
         _write_metadata(root, results, man, by_pair, nv, nl, led_distance_mm, light_dirs_actual, lpos)
-        _write_direction_sd(root, tuple(sample_size_mm), resolution_px, unc.light_cov,
-                            {tuple(i) for r in results if r.digests is not None for i in r.digests["images"]})
+        for name, v in _write_direction_sd(root, tuple(sample_size_mm), resolution_px, unc.light_cov, {
+                tuple(i) for r in results if r.digests is not None for i in r.digests["images"]}).items():
+            copied[name] += v
         root.attrs["sources"] = record_sources([by_pair[p] for p in done])
         _seal(tmp, root, results, copied, copied_images)
     valid = [r.valid_fraction for s in results if s.ok for r in s.per_image if r.rt is not None]
@@ -829,8 +832,11 @@ def scales_summary(out: Path, per_scale: list[RectifySummary]) -> RectifySummary
                           max(r.workers for r in per_scale), scales=per_scale)
 
 
-#: the per-image arrays whose values' digest the writers compute as they write (:func:`_seal`)
-SEALED_BY_WRITER = ("btf", "btf_sd", "valid")
+#: the per-image arrays whose values' digest the writers compute as they write (:func:`_seal`):
+#: the cube's, and the texels' direction sds (written by a state's process when its task carries
+#: the LED positions, else by :func:`_write_direction_sd`)
+_CUBE_ARRAYS = ("btf", "btf_sd", "valid")
+SEALED_BY_WRITER = _CUBE_ARRAYS + ("view_dir_sd_deg", "light_dir_sd_deg")
 
 
 def _seal(path: Path, root: zarr.Group, results: list[StateResult], copied: dict, copied_images: set) -> None:
@@ -843,18 +849,24 @@ def _seal(path: Path, root: zarr.Group, results: list[StateResult], copied: dict
     sums = dict(copied)
     covered = set(copied_images)
     files: dict[str, str] = {}
+    unsummed: set[str] = set()                       # arrays some writer did not sum: read from disk
     for r in results:
         if r.digests is None:
             if r.images and not set(r.images) <= covered:
                 seal_btf(path)                       # (no digests for its images: read them)
                 return
             continue
-        for name, v in r.digests["sums"].items():
-            sums[name] += v
+        for name in SEALED_BY_WRITER:
+            if name in r.digests["sums"]:
+                sums[name] += r.digests["sums"][name]
+            elif r.digests["images"]:
+                unsummed.add(name)
         files.update(r.digests["files"])
         covered.update(tuple(i) for i in r.digests["images"])
     fps = {}
     for name in SEALED_BY_WRITER:
+        if name in unsummed:
+            continue
         arr = root[name]
         shape = tuple(arr.shape)
         total = sums[name]
@@ -906,29 +918,39 @@ def _run(tasks: list[StateTask], workers: int, mapper: Callable | None):
             yield process_state(t)
         return
     # ``workers`` processes in all: this one and workers - 1 others (forked where that is safe,
-    # :func:`_pool_context`, else spawned). Every state is offered to both: the others take them
-    # from the end, this one from the front, and whoever claims a state first (a shared flag per
+    # :func:`_pool_context`, else spawned). Every state is offered to all, in one order, the
+    # largest first (:func:`_largest_first`), and whoever claims a state first (a shared flag per
     # state) rectifies it. So this process works while the others start (a spawned one imports
-    # for about 2 s of CPU; a forked one starts at once), and a state never waits for a worker
-    # still starting while this one is idle.
+    # for about 2 s of CPU; a forked one starts at once), a state never waits for a worker still
+    # starting while this one is idle, and the last states to go are the smallest: the processes
+    # finish within about one small state of each other (list scheduling, longest first).
     ctx = _pool_context()
     claims = ctx.Array("b", len(tasks))
+    order = _largest_first(tasks)
     # the radiometry (a flat field of the camera's size) goes to each worker once, not with every state
     shared = tasks[0].radiometry if all(t.radiometry is tasks[0].radiometry for t in tasks) else None
     sent = [replace(t, radiometry=_SHARED) if shared is not None else t for t in tasks]
     with ProcessPoolExecutor(max_workers=workers - 1, mp_context=ctx, initializer=_init_worker,
                              initargs=(claims, shared, ctx.get_start_method() == "fork")) as pool:
-        futures = {pool.submit(_claimed_state, sent[i], i): i for i in reversed(range(len(tasks)))}
+        futures = {pool.submit(_claimed_state, sent[i], i): i for i in order}
         mine = set()
-        for i, t in enumerate(tasks):
+        for i in order:
             if _claim(claims, i):
                 mine.add(i)
-                yield process_state(t)
+                yield process_state(tasks[i])
         for f, i in futures.items():
             if i in mine:
                 f.cancel()                   # not sent yet: never sent (else it returns None at once)
         for f in as_completed([f for f, i in futures.items() if i not in mine]):
             yield f.result()
+
+
+def _largest_first(tasks: list[StateTask]) -> list[int]:
+    """The order the processes claim the states in: by their number of images, the largest first
+    (a state's work grows with its images: on the 32-image flat scan at 800 x 800 texels about
+    1.9 s of CPU for a state of one image, whose tags are detected, and 6 s for one of eight),
+    in capture order among equals."""
+    return sorted(range(len(tasks)), key=lambda i: -len(tasks[i].state.images))
 
 
 _CLAIMS = None
@@ -1130,27 +1152,35 @@ def _led_cov(light_position: np.ndarray, light_cov: tuple | None) -> np.ndarray:
 
 
 def _write_image_direction_sd(arrays: dict, img: Image, rt, cov_rt, light_position: np.ndarray, cov_light: np.ndarray,
-                              points: np.ndarray, file_digests: dict | None = None) -> None:
+                              points: np.ndarray, file_digests: dict | None = None) -> list[tuple[str, np.ndarray]]:
     """One image's texel view and light direction standard deviations into ``arrays``
-    (``view_dir_sd_deg``, ``light_dir_sd_deg``; nothing for a pose or a covariance not finite)."""
+    (``view_dir_sd_deg``, ``light_dir_sd_deg``; nothing for a pose or a covariance not finite).
+    Returns (array name, the image's block as the array now holds it: the fill value where
+    nothing was written) for the seal's units sums."""
     from btfrig.rectify.uncertainty import direction_sds
 
     rt, cov_rt = np.asarray(rt, float), np.asarray(cov_rt, float)
+    names = ("view_dir_sd_deg", "light_dir_sd_deg")
     if not (np.all(np.isfinite(rt)) and np.all(np.isfinite(cov_rt))):
-        return
-    sv, sl = direction_sds(rt, cov_rt, light_position, cov_light, points)
+        return [(name, np.full((1, 1) + tuple(arrays[name].shape[2:]), arrays[name].fill_value, arrays[name].dtype))
+                for name in names]
     at = (slice(img[0], img[0] + 1), slice(img[1], img[1] + 1))
-    for name, sd in (("view_dir_sd_deg", sv), ("light_dir_sd_deg", sl)):
-        write_region(arrays[name], sd.astype(np.float32)[None, None], at, threads=1, file_digests=file_digests)
+    out = []
+    for name, sd in zip(names, direction_sds(rt, cov_rt, light_position, cov_light, points)):
+        block = sd.astype(arrays[name].dtype)[None, None]
+        write_region(arrays[name], block, at, threads=1, file_digests=file_digests)
+        out.append((name, block))
+    return out
 
 
 def _write_direction_sd(root: zarr.Group, sample_size_mm: tuple[float, float], n_x: int, light_cov: dict,
-                        written: set = frozenset()) -> None:
+                        written: set = frozenset()) -> dict[str, int]:
     """The LED position's covariance of every measured image (``light_position_cov``) and, of the
     measured images not in ``written`` (those a state's process wrote them for,
     :func:`process_state`: the images copied from the previous store, another mapper's), the
     texels' view and light direction standard deviations from the stored pose covariance and LED
-    position (:func:`_write_image_direction_sd`)."""
+    position (:func:`_write_image_direction_sd`). Returns the units sums of what it wrote
+    (:func:`_seal`)."""
     points = texel_points(sample_size_mm, n_x)
     measured = np.asarray(root["measured"][...], bool)
     lpos = np.asarray(root["light_position"][...], float)
@@ -1160,12 +1190,16 @@ def _write_direction_sd(root: zarr.Group, sample_size_mm: tuple[float, float], n
     rts = np.asarray(root["camera_pose_rt"][...], float)
     covs = np.asarray(root["camera_pose_cov"][...], float)
     arrays = {name: root[name] for name in ("view_dir_sd_deg", "light_dir_sd_deg")}
+    sums = dict.fromkeys(arrays, 0)
     for v, l in zip(*np.nonzero(measured)):
         img = (int(v), int(l))
         lcov[v, l] = _led_cov(lpos[v, l], light_cov.get(img))
         if img not in written:
-            _write_image_direction_sd(arrays, img, rts[v, l], covs[v, l], lpos[v, l], lcov[v, l], points)
+            for name, block in _write_image_direction_sd(arrays, img, rts[v, l], covs[v, l], lpos[v, l], lcov[v, l],
+                                                         points):
+                sums[name] += units_sum(block, img + (0, 0))
     root["light_position_cov"][...] = lcov
+    return sums
 
 
 def used_mapping(root, view_index: int, light_index: int, pts_mm: np.ndarray) -> np.ndarray:

@@ -16,7 +16,12 @@ from conftest import oracle_scan
 
 
 @pytest.mark.slow
-def test_rectify_during_the_scan_then_after_it(tmp_path, small_scene, small_schedule, capsys):
+def test_rectify_during_the_scan_then_after_it(tmp_path, small_scene, small_schedule, capsys, monkeypatch):
+    from btfrig.formats import btfzarr
+
+    # the per-image arrays digested by units, as a full-size cube's are (this one is small): the
+    # seal from the units sums of what was written and copied, checked against the store as read
+    monkeypatch.setattr(btfzarr, "_WHOLE_ELEMENTS", 64)
     folder = oracle_scan(tmp_path / "s", small_schedule, small_scene)
     steps, sch = scanning.steps_of(folder)
     with scanning.open_rig(folder) as rig:           # the first four steps, then "the night goes on"
@@ -47,6 +52,7 @@ def test_rectify_during_the_scan_then_after_it(tmp_path, small_scene, small_sche
     assert second.states_reused == len(unchanged) and second.states_processed == len(full) - len(unchanged)
     after = open_btf(folder.btf_path)
     assert after.measured.all()
+    assert after.attrs["values_sha256"] == btfzarr.values_digest(folder.btf_path)
     kept = {p for k in unchanged for p in full[k]}
     for p in done:
         if p in kept:                       # not touched

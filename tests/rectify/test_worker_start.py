@@ -77,7 +77,8 @@ def test_a_forked_pool_gives_the_cube_of_one_process(tmp_path, small_scene, smal
     monkeypatch.setattr(btfzarr, "array_fingerprint", fingerprint)
     shutil.rmtree(folder.btf_path)                 # (else every state is reused)
     two = processing.rectify(folder, progress=False, workers=2)
-    assert "btf" not in read_back and "valid" not in read_back, read_back   # sealed from what was written
+    # sealed from what was written, the direction sds too (they were read back: 330 MB at 800 px)
+    assert not {"btf", "valid", "btf_sd", "view_dir_sd_deg", "light_dir_sd_deg"} & set(read_back), read_back
     assert two.workers == 2
     pids = {p.name.split("-")[0] for p in marks.iterdir()}
     assert len(pids) == 2, "the forked worker rectified no state"
@@ -121,3 +122,21 @@ def test_a_partial_rectification_is_sealed_with_its_unwritten_images_as_read(tmp
     assert not data.measured.all()
     assert data.attrs["values_sha256"] == values_digest(folder.btf_path)
     assert data.attrs["content_sha256"] == content_digest(folder.btf_path)
+
+
+def test_the_states_are_claimed_largest_first_in_capture_order_among_equals():
+    """The processes go through the states in one order, the largest (most images) first, so the
+    last to be claimed are the smallest: on the flat scan of 8 one-image states (the view at the
+    pole, the turntable turned between lights) and 3 of eight images, the two processes end
+    within about one small state of each other, where the old order (this process from the front,
+    the worker from the back) left the worker with the three large ones (18 s of CPU against 15)."""
+    from types import SimpleNamespace
+
+    from btfrig.rectify.scan import _largest_first
+
+    sizes = [1, 1, 1, 1, 1, 1, 1, 1, 8, 8, 8]
+    tasks = [SimpleNamespace(state=SimpleNamespace(images=[(0, k)] * n)) for k, n in enumerate(sizes)]
+    order = _largest_first(tasks)
+    assert order == [8, 9, 10, 0, 1, 2, 3, 4, 5, 6, 7]
+    assert _largest_first([SimpleNamespace(state=SimpleNamespace(images=[(0, 0)] * n)) for n in (2, 5, 3, 5)]) \
+        == [1, 3, 2, 0]
