@@ -9,6 +9,10 @@ recorded digest), so the fit has to digest it itself.
 - ``btfzarr.values_digest``: :func:`values_digest` of the store from disk (MB/s in the extras)
   against zarr's read of the arrays followed by one SHA-256 over their bytes (what a user would
   write to checksum the values; not independent of the chunking, as the value digest is).
+- ``btfzarr.values_digest_lights``: the same from disk for the cube written by
+  :func:`write_btf` in the ``lights`` layout (one chunk per view, every light: 81 + 81 chunk
+  files), the layout of a whole-cube write or an import, against zarr's read of it and one
+  SHA-256: the digest where a chunk file's fixed cost does not dominate.
 - ``btfzarr.fingerprint``: the value digest of the cube already in memory (what ``btfrig fit``
   computes from its one read: :func:`array_fingerprint` of ``btf`` and ``valid``, MB per CPU
   second in the extras) against one SHA-256 over the same bytes (the hash alone, no canonical
@@ -166,6 +170,29 @@ def run(size: str, repeats: int) -> list:
             root = create_btf(out, n, n, px, px, d, d, 0.1, dtype="float32")
             root["btf"][...] = x
             root["valid"][...] = valid
+
+        # the same cube in btfrig's layout of a whole-cube write with few files: one chunk per view
+        # (every light: 81 chunk files of 607 KB for btf)
+        lights = Path(tmp) / "L.zarr"
+        write_btf(lights, x, d, d, 0.1, dtype="float32", valid=valid, layout="lights")
+        n_lfiles = sum(len(f) for _, _, f in os.walk(lights))
+
+        def zarr_sha_lights():
+            g = zarr.open_group(str(lights), mode="r")
+            h = hashlib.sha256(g["btf"][...].tobytes())
+            h.update(g["valid"][...].tobytes())
+            return h.hexdigest()
+
+        got, t_ld, c_ld = _timed(lambda: values_digest(lights), repeats)
+        if got != values_digest(a):
+            raise RuntimeError("the value digest of the lights layout differs from the one of one chunk per image")
+        _, t_lz, c_lz = _timed(zarr_sha_lights, repeats)
+        figs.append(Figure("btfzarr.values_digest_lights",
+                           f"values_digest from disk of the same cube written by write_btf(layout='lights') "
+                           f"(one chunk per view: {n_lfiles} files, {mb:.0f} MB of values)", t_ld,
+                           "zarr read + one SHA-256 over the bytes", t_lz,
+                           {"mb_per_s": mb / min(t_ld), "peer_mb_per_s": mb / min(t_lz),
+                            **_cpu_extra(c_ld, c_lz, mb)}))
 
         _, t_w, c_w = _timed(ours_write, repeats)
         _, t_zw, c_zw = _timed(zarr_write, max(1, min(repeats, 2)))
