@@ -2,7 +2,12 @@
 another process runs `btfrig pause DIR` / `btfrig continue DIR` and sends SIGUSR1 / SIGUSR2; the
 scan stops taking steps while paused (status says so), goes on without homing again, and ends
 complete. A pause longer than the job's pause limit ends the scan with exit 6, and the same
-folder resumes to the end."""
+folder resumes to the end.
+
+The scans run at time scale 20: each request is made once the scan has reached a state the test
+reads from the folder (a step journaled, a pause or a continue logged), with most of the scan's
+steps still to come, and what happened while paused is read from the scan's log (no step between
+a pause and its continue), not from a wall-time wait."""
 
 from __future__ import annotations
 
@@ -17,6 +22,9 @@ import pytest
 from conftest import ROOT, sim_job
 
 from btfrig.cli import main
+
+
+STEP_EVENT = "step"          # scan.log's event for a step journaled
 
 
 def _events(d: Path) -> list[dict]:
@@ -34,7 +42,7 @@ def _wait(cond, timeout=120.0, what=""):
     while not cond():
         if time.monotonic() - t0 > timeout:
             raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.05)
+        time.sleep(0.01)
 
 
 def _start(job: Path, out: Path) -> subprocess.Popen:
@@ -51,7 +59,7 @@ def _status(out: Path, capsys) -> dict:
 
 @pytest.mark.slow
 def test_pause_and_continue_from_another_process_and_by_signal(tmp_path, capsys):
-    job = sim_job(tmp_path, views=4, lights=3, executor={"retries": 0, "min_free_mb": 1, "time_scale": 3.0})
+    job = sim_job(tmp_path, views=4, lights=3, executor={"retries": 0, "min_free_mb": 1, "time_scale": 20.0})
     out = tmp_path / "scan"
     proc = _start(job, out)
     try:
@@ -64,8 +72,7 @@ def test_pause_and_continue_from_another_process_and_by_signal(tmp_path, capsys)
         n = _records(out)
         st = _status(out, capsys)
         assert st["state"] == "running" and st["activity"] == "paused" and st["paused_since_iso"]
-        time.sleep(1.0)
-        assert _records(out) == n                        # no step while paused
+        assert _records(out) == n                        # no step while paused (the log says so below)
         assert main(["continue", str(out)]) == 0
         _wait(lambda: any(e["event"] == "continued" for e in _events(out)), what="the request to continue")
         proc.send_signal(signal.SIGUSR1)
@@ -84,6 +91,10 @@ def test_pause_and_continue_from_another_process_and_by_signal(tmp_path, capsys)
     cont = [e for e in ev if e["event"] == "continued"]
     assert [e["by"].split(" (")[0] for e in paused] == ["btfrig pause", "SIGUSR1"]
     assert [e["by"].split(" (")[0] for e in cont] == ["btfrig continue", "SIGUSR2"]
+    names = [e["event"] for e in ev]
+    for p_at, c_at in zip([i for i, e in enumerate(names) if e == "paused"], [i for i, e in enumerate(names) if e == "continued"]):
+        assert p_at < c_at and STEP_EVENT not in names[p_at:c_at], names[p_at:c_at]     # no step while paused
+    assert names.count(STEP_EVENT) == 12
     assert all(e["rehomed"] is False for e in cont) and not [e for e in ev if e["event"] == "rehome"]
     assert [e["event"] for e in ev].count("homing") == 1
     st = _status(out, capsys)
@@ -95,7 +106,7 @@ def test_pause_and_continue_from_another_process_and_by_signal(tmp_path, capsys)
 
 @pytest.mark.slow
 def test_a_pause_past_the_limit_ends_the_scan_resumably(tmp_path, capsys):
-    job = sim_job(tmp_path, views=3, lights=3, executor={"retries": 0, "min_free_mb": 1, "time_scale": 3.0,
+    job = sim_job(tmp_path, views=3, lights=3, executor={"retries": 0, "min_free_mb": 1, "time_scale": 20.0,
                                                           "pause_limit_s": 1.0})
     out = tmp_path / "scan"
     proc = _start(job, out)
