@@ -25,9 +25,16 @@ def _files(root: Path) -> set[str]:
 
 @pytest.mark.slow
 def test_watch_follows_a_running_scan_from_another_process(tmp_path, capsys):
+    """The scan (time scale 20) is paused once it has journaled a step (``btfrig pause``: the
+    scan holds, whatever the machine's load), so the first look sees it running; the loop then
+    follows it from the request to continue to its end."""
+    import threading
+
     import cv2
 
-    job = sim_job(tmp_path, executor="retries = 0\nmin_free_mb = 1\ntime_scale = 4.0\n", views=3, lights=2)
+    from btfrig.acquisition.control import write_request
+
+    job = sim_job(tmp_path, executor="retries = 0\nmin_free_mb = 1\ntime_scale = 20.0\n", views=3, lights=2)
     out = tmp_path / "scan"
     proc = subprocess.Popen([sys.executable, "-m", "btfrig.cli", "scan", str(job), "--out", str(out), "--quiet",
                              "--oracle-calibration"], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
@@ -36,10 +43,15 @@ def test_watch_follows_a_running_scan_from_another_process(tmp_path, capsys):
         while time.monotonic() < deadline:
             if (out / "journal.jsonl").exists() and (out / "journal.jsonl").read_bytes().count(b"\n") >= 1:
                 break
-            time.sleep(0.05)
-        assert main(["watch", str(out), "--json"]) in (0, 3)
+            time.sleep(0.01)
+        assert main(["pause", str(out)]) == 0
+        while b'"event":"paused"' not in (out / "scan.log").read_bytes().replace(b" ", b""):
+            assert time.monotonic() < deadline and proc.poll() is None
+            time.sleep(0.01)
+        capsys.readouterr()
+        assert main(["watch", str(out), "--json"]) == 3        # incomplete: still running
         doc = json.loads(capsys.readouterr().out)
-        assert doc["state"] in ("running", "complete") and doc["steps_done"] >= 1 and doc["steps_total"] == 6
+        assert doc["state"] == "running" and 1 <= doc["steps_done"] < 6 and doc["steps_total"] == 6
         last = doc["last"]
         assert 0.0 <= last["saturated_fraction"] <= 1.0 and 0.0 <= last["black_fraction"] <= 1.0
         assert sum(last["histogram"]["counts"]) == 96 * 96            # every pixel of the last image
@@ -49,10 +61,13 @@ def test_watch_follows_a_running_scan_from_another_process(tmp_path, capsys):
         assert img is not None and img.shape == (96, 96, 3)
         assert not any(f.endswith(".png") for f in _files(out))
         # the loop refreshes until the scan ends, then exits 0 (complete)
+        threading.Timer(0.3, write_request, args=(out, False, "the test (btfrig continue)")).start()
         assert main(["watch", str(out), "--interval", "0.2", "--image", "none", "--no-preview"]) == 0
         text = capsys.readouterr().out
         assert "[complete]" in text and "6 / 6" in text
     finally:
+        if proc.poll() is None and (out / "manifest.json").exists():
+            write_request(out, False, "the test's clean-up")     # a scan a failed check left paused
         proc.wait(timeout=120)
     assert proc.returncode == 0, proc.stderr.read().decode()[-2000:]
 
