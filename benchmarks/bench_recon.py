@@ -73,7 +73,8 @@ def parallax_undone(scene, res: int, vd, qv, vi, vw, at_light) -> np.ndarray:
     return out
 
 
-def run_scene(name: str, res: int, n_views: int, n_lights: int, limits: bool) -> dict:
+def run_scene(name: str, res: int, n_views: int, n_lights: int, limits: bool, schedule: str = "demo-9x9",
+              needed: bool = False, cache=None) -> dict:
     import tomllib
 
     from btfrig.acquisition.schedule import Schedule
@@ -84,18 +85,21 @@ def run_scene(name: str, res: int, n_views: int, n_lights: int, limits: bool) ->
     from btfrig.models.registry import fit_method
     from btfrig.sim.scene import load_scene
     from btfrig.sim.truth import truth_btf
-    from btfrig.study.evaluate import eval_design, perfect_white
+    from btfrig.study.evaluate import eval_design, needed_views, perfect_white
 
     scene = load_scene(config_path(f"scenes/{name}.toml"))
-    sched = Schedule.model_validate(tomllib.loads(config_path("schedules/demo-9x9.toml").read_text()))
+    sched = Schedule.model_validate(tomllib.loads(config_path(f"schedules/{schedule}.toml").read_text()))
     views, lights = sched.tables()
-    vd, ld = direction_table(views), direction_table(lights)
-    t0 = time.perf_counter()
-    cube = truth_btf(scene, views, lights, res)
     ev, el = eval_design(max(v.theta_deg for v in views), max(l.theta_deg for l in lights), n_views, n_lights)
-    truth = np.concatenate([truth_btf(scene, [Direction(*ev[e])], [Direction(*x) for x in el[e]], res)[0]
-                            for e in range(n_views)])
-    render_s = time.perf_counter() - t0
+    if needed:          # the views the evaluation views interpolate from, as the study holds them (ViewRows)
+        views = [views[int(i)] for i in needed_views(direction_table(views), ev)]
+    vd, ld = direction_table(views), direction_table(lights)
+    t0 = time.process_time()
+    render = _cached_render(cache, f"{name}-{schedule}-{res}-{n_views}x{n_lights}-{int(needed)}")
+    cube = render("cube", lambda: truth_btf(scene, views, lights, res))
+    truth = render("truth", lambda: np.concatenate([
+        truth_btf(scene, [Direction(*ev[e])], [Direction(*x) for x in el[e]], res)[0] for e in range(n_views)]))
+    render_s = time.process_time() - t0
     white = perfect_white(scene)
     qv, ql = np.repeat(ev, n_lights, axis=0), el.reshape(-1, 2)
 
@@ -104,9 +108,9 @@ def run_scene(name: str, res: int, n_views: int, n_lights: int, limits: bool) ->
         return np.sqrt(np.sum(d * d, axis=-1)).mean(axis=(-2, -1))
 
     nine = per_pair(interpolate_sparse(cube, np.ones(cube.shape[:2], bool), vd, ld, qv, ql))
-    t1 = time.perf_counter()
+    t1 = time.process_time()
     model = fit_method("basis-interp", cube, vd, ld)
-    fit_s = time.perf_counter() - t1
+    fit_s = time.process_time() - t1
     new = per_pair(model.evaluate_pairs(qv, ql))
     diff, se = paired(new, nine)
     cv = model.meta["report"]["cross_validation"]
@@ -116,14 +120,16 @@ def run_scene(name: str, res: int, n_views: int, n_lights: int, limits: bool) ->
            "exponents": list(model.exponents), "parallax_texels": model.parallax, "cv_decision": cv["decision"], "fit_s": round(fit_s, 2),
            "render_s": round(render_s, 1)}
     if limits:
-        t2 = time.perf_counter()
-        at_light = truth_btf(scene, views, [Direction(*x) for x in ql], res)          # (nv, q, ...)
+        t2 = time.process_time()
+        at_light = render("at_light", lambda: truth_btf(scene, views, [Direction(*x) for x in ql], res))  # (nv, q, ...)
         vi, vw = barycentric_table(vd, qv)
         view_only = np.zeros_like(truth)
         for j in range(3):
             view_only += vw[:, j, None, None, None] * at_light[vi[:, j], np.arange(len(qv))]
+        at_view = render("at_view", lambda: np.concatenate([truth_btf(scene, [Direction(*ev[e])], lights, res)
+                                                             for e in range(n_views)]))       # (E, nl, ...)
         light_only = np.concatenate([
-            interpolate_sparse(truth_btf(scene, [Direction(*ev[e])], lights, res), np.ones((1, len(lights)), bool),
+            interpolate_sparse(at_view[e:e + 1], np.ones((1, len(lights)), bool),
                                ev[e:e + 1], ld, np.repeat(ev[e:e + 1], n_lights, 0), el[e])
             for e in range(n_views)])
         out["view_only"] = float(per_pair(view_only).mean())
@@ -132,8 +138,30 @@ def run_scene(name: str, res: int, n_views: int, n_lights: int, limits: bool) ->
                                                                               at_light)).mean())
         out["light_only"] = float(per_pair(light_only).mean())
         out["limit_ratio_perfect_view"] = float(nine.mean() / max(out["light_only"], 1e-12))
-        out["limits_s"] = round(time.perf_counter() - t2, 1)
+        out["limits_s"] = round(time.process_time() - t2, 1)
     return out
+
+
+def _cached_render(cache, key: str):
+    """``render(name, make)``: the array ``make()`` renders, kept as DIR/key-name.npy when a
+    cache folder is given (the truth is deterministic: a second run reuses it)."""
+    from pathlib import Path
+
+    from btfrig.core.checked import read_npy
+    from btfrig.core.io import atomic_path, read_regular_file
+
+    def render(name, make):
+        if cache is None:
+            return make()
+        path = Path(cache) / f"{key}-{name}.npy"
+        if path.exists():
+            return read_npy(read_regular_file(path, 1 << 34), path)
+        Path(cache).mkdir(parents=True, exist_ok=True)
+        a = np.ascontiguousarray(make(), np.float32)
+        with atomic_path(path, ".npy") as tmp:
+            np.save(tmp, a)
+        return a
+    return render
 
 
 def main(argv=None) -> int:
@@ -142,12 +170,17 @@ def main(argv=None) -> int:
     ap.add_argument("--res", type=int, default=32, help="texels per side (default 32)")
     ap.add_argument("--eval", default="4x24", help="evaluation views x lights (default 4x24, the --quick study's)")
     ap.add_argument("--no-limits", action="store_true", help="skip the truth-based limits (view only, light only)")
+    ap.add_argument("--schedule", default="demo-9x9", help="measured directions: configs/schedules/NAME.toml "
+                    "(default demo-9x9)")
+    ap.add_argument("--needed-views", action="store_true", help="measure only the views the evaluation views "
+                    "interpolate from, as the study holds a large schedule (the Bonn 81 x 81)")
+    ap.add_argument("--cache", default=None, help="keep the rendered truth in this folder (reused by a rerun)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     e, l = (int(x) for x in args.eval.lower().split("x"))
     rows = []
     for name in args.scenes.split(","):
-        r = run_scene(name, args.res, e, l, not args.no_limits)
+        r = run_scene(name, args.res, e, l, not args.no_limits, args.schedule, args.needed_views, args.cache)
         rows.append(r)
         if not args.json:
             lim = (f" | limits: view only {r['view_only']:.3f}"

@@ -144,11 +144,14 @@ def shift_matrix(n: int, delta: float, a: int = LANCZOS_A) -> np.ndarray:
     return m
 
 
-def move(img: np.ndarray, s: float, t_from, t_to) -> np.ndarray:
+def move(img: np.ndarray, s, t_from, t_to) -> np.ndarray:
     """An image (..., H, W, C) of the view with shift vector ``t_from`` as the view ``t_to`` sees it
     for a surface ``s`` texel pitches above the registration plane: out(x) = img(x + s (t_to -
     t_from)) (x along the columns, y against the rows), a translation by Lanczos interpolation;
-    the image itself when the shift is below 1e-6 texel."""
+    the image itself when the shift is below 1e-6 texel. ``s`` an (H, W) height field: the
+    displacement of each texel its own (:func:`warp`)."""
+    if np.ndim(s):
+        return warp(img, s, t_from, t_to)
     d = float(s) * (np.asarray(t_to, np.float64) - np.asarray(t_from, np.float64))
     dc, dr = d[0], -d[1]
     if abs(dc) < 1e-6 and abs(dr) < 1e-6:
@@ -157,6 +160,66 @@ def move(img: np.ndarray, s: float, t_from, t_to) -> np.ndarray:
     out = _along(a, -3, *shift_taps(a.shape[-3], dr)) if abs(dr) >= 1e-6 else a
     out = _along(out, -2, *shift_taps(a.shape[-2], dc)) if abs(dc) >= 1e-6 else out
     return out.astype(a.dtype, copy=False)
+
+
+#: fixed-point iterations of :func:`warp` for the surface point a texel sees
+WARP_ITERATIONS = 3
+
+
+def warp(img: np.ndarray, height: np.ndarray, t_from, t_to) -> np.ndarray:
+    """:func:`move` with a height field on the ground: out(y) = img(y + s(X) (t_to - t_from)),
+    ``height`` s (H, W) in texel pitches, X the surface point the view ``t_to`` sees at y, X = y +
+    s(X) t_to (exact, X = y, when moving to the ground, t_to = 0; else :data:`WARP_ITERATIONS`
+    fixed-point steps from X = y, s read bilinearly: they converge where the field's slope times
+    |t_to| is below 1, i.e. where the surface does not hide itself from that view; at a steeper
+    place, a fold seen at a grazing view, the result is one of the points along the ray). So
+    moving an image to the ground and from there to a view is the move to that view. Cubic-spline
+    interpolation (:func:`scipy.ndimage.map_coordinates`, mirrored at the border as :func:`move`)."""
+    from scipy.ndimage import map_coordinates
+
+    a = np.asarray(img)
+    hgt = np.asarray(height, np.float64)
+    h, w = a.shape[-3:-1]
+    if hgt.shape != (h, w):
+        raise ModelError(f"{METHOD}: height field {hgt.shape} does not match the images' {(h, w)}")
+    d = np.asarray(t_to, np.float64) - np.asarray(t_from, np.float64)
+    if abs(d[0]) < 1e-9 and abs(d[1]) < 1e-9:
+        return a
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    to = np.asarray(t_to, np.float64)
+    sx = hgt
+    if abs(to[0]) > 1e-9 or abs(to[1]) > 1e-9:
+        for _ in range(WARP_ITERATIONS):
+            sx = map_coordinates(hgt, np.stack([yy - sx * to[1], xx + sx * to[0]]), order=1, mode="nearest")
+    out = _cubic_at(a.reshape((-1, h, w, a.shape[-1])), yy - sx * d[1], xx + sx * d[0])
+    return out.reshape(a.shape).astype(a.dtype, copy=False)
+
+
+def _keys(x: np.ndarray) -> np.ndarray:
+    """Keys' cubic convolution kernel (a = -1/2: exact for quadratics) at offsets ``x``."""
+    x = np.abs(x)
+    return np.where(x < 1.0, (1.5 * x - 2.5) * x * x + 1.0,
+                    np.where(x < 2.0, ((-0.5 * x + 2.5) * x - 4.0) * x + 2.0, 0.0))
+
+
+def _cubic_at(a: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Images ``a`` (n, H, W, C) at the points (rows, cols) (H, W) by Keys' cubic convolution, 16
+    gathers (samples beyond the ends mirrored with the edge repeated, as :func:`shift_taps`)."""
+    h, w = a.shape[1:3]
+    r0, c0 = np.floor(rows).astype(np.int64), np.floor(cols).astype(np.int64)
+    fr, fc = rows - r0, cols - c0
+
+    def mirror(j, n):
+        j = np.mod(j, 2 * n)
+        return np.where(j >= n, 2 * n - 1 - j, j)
+
+    out = np.zeros(a.shape, np.float64)
+    for i in range(-1, 3):
+        ri, wr = mirror(r0 + i, h), _keys(fr - i)
+        for j in range(-1, 3):
+            wgt = (wr * _keys(fc - j))[None, :, :, None]
+            out += wgt * a[:, ri, mirror(c0 + j, w)]
+    return out
 
 
 def _along(a: np.ndarray, axis: int, j: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -242,7 +305,7 @@ def cross_validate(rho_small, vd, ld, cos_l, white, candidates=CANDIDATES, ridge
     """The held-out score of every candidate lobe set (see the module docstring): a list of
     {"exponents", "mae_lab", "per_image"} (mae_lab None when there are no folds); ``shift``: the
     parallax in texel pitches of ``rho_small``."""
-    if shift:
+    if np.ndim(shift) or shift:
         return _cross_validate_parallax(rho_small, vd, ld, cos_l, white, candidates, ridge, shift)
     from btfrig.models.metrics import linear_rgb_to_lab
 
@@ -360,6 +423,53 @@ def parallax_sweep(rho, vd, ld, candidates=PARALLAX) -> tuple[float | None, list
     return best, [{"texels": float(c), "cost": v} for c, v in zip(candidates, costs)]
 
 
+#: the height field's sweep: offsets (texel pitches) about the sample's one height
+HEIGHT_STEPS = tuple(float(x) for x in np.arange(-3.0, 3.001, 0.25))
+#: side (texels) of the window the height field's matching cost is summed over
+HEIGHT_WINDOW = 5
+
+
+def height_field(rho, vd, ld, base: float, steps=HEIGHT_STEPS, window: int = HEIGHT_WINDOW) -> tuple[np.ndarray, dict]:
+    """A height field (H, W) in texel pitches: a plane sweep of :func:`parallax_sweep`'s cost per
+    texel. For every height ``base + step`` every view's log luminance (the lights of the sweep,
+    each image less its mean) is moved to the ground as one translation, its variance across the
+    views taken at each texel, averaged over the lights and over a ``window`` x ``window`` box;
+    each texel takes the height of least cost, refined by a parabola through its neighbours (a
+    step at either end of the sweep is kept unrefined and counted: ``at_bound``). Conditioning: a
+    texel whose views agree at every height (a uniform patch, a black one: the log is clamped at
+    1e-6) has a flat cost and an arbitrary height; the window shares its neighbours' texture, and
+    a wrong height there costs little (the views agree anyway)."""
+    from scipy.ndimage import uniform_filter
+
+    from btfrig.core.directions import spread_subset
+
+    nv, nl, h, w = rho.shape[:4]
+    if nv < 2 or h < 8 or w < 8:
+        raise ModelError(f"{METHOD}: a height field needs two views and 8 x 8 texels (got {nv}, {h} x {w})")
+    lights = spread_subset(ld, min(PARALLAX_LIGHTS, nl))
+    lum = np.log(np.maximum(rho[:, lights].astype(np.float64) @ np.array([0.2126, 0.7152, 0.0722]), 1e-6))
+    lum = (lum - lum.mean(axis=(-2, -1), keepdims=True))[..., None]
+    t = view_shift(vd)
+    steps = np.asarray(steps, np.float64)
+    costs = np.empty((len(steps), h, w))
+    for k, st in enumerate(steps):
+        g = np.stack([move(lum[v], base + st, t[v], (0.0, 0.0)) for v in range(nv)])[..., 0]
+        c = np.mean((g - g.mean(axis=0, keepdims=True)) ** 2, axis=(0, 1))
+        costs[k] = uniform_filter(c, size=int(window), mode="reflect")
+    k = np.argmin(costs, axis=0)
+    inner = (k > 0) & (k < len(steps) - 1)
+    kc = np.clip(k, 1, len(steps) - 2)
+    yy, xx = np.mgrid[0:h, 0:w]
+    y0, y1, y2 = costs[kc - 1, yy, xx], costs[kc, yy, xx], costs[kc + 1, yy, xx]
+    den = y0 - 2.0 * y1 + y2
+    off = np.where(inner & (den > 0), 0.5 * (y0 - y2) / np.where(den > 0, den, 1.0), 0.0)
+    step = float(np.median(np.diff(steps))) if len(steps) > 1 else 0.0
+    field = base + steps[k] + np.clip(off, -0.5, 0.5) * step
+    info = {"base": float(base), "steps": [float(steps[0]), float(steps[-1]), step], "window": int(window),
+            "at_bound": int((~inner).sum()), "mean": float(field.mean()), "sd": float(field.std())}
+    return field, info
+
+
 def choose(scores: list[dict], margin: float = 1.0) -> tuple[tuple[float, ...], dict]:
     """The lobe set of least held-out error, taken if it beats the empty basis (the nine-weight
     interpolation) by more than ``margin`` standard errors of the paired per-image differences;
@@ -399,6 +509,14 @@ class BasisInterpModel(BTFModel):
         """The surface's height above the registration plane undone between views (texel pitches)."""
         return float(self.meta.get("parallax_texels", 0.0))
 
+    @property
+    def shift(self):
+        """What moves the images between the views: the height field (H, W) in texel pitches when
+        one was fitted (``arrays["height"]``), else :attr:`parallax`."""
+        if "height" in self.arrays:
+            return self.arrays["height"].astype(np.float64)
+        return self.parallax
+
     def _model(self, view_dirs, light_dirs) -> np.ndarray:
         """The basis part (m, H, W, 3) float64 at (view, light) pairs, in reflectance, on the
         ground (as the nadir view sees it)."""
@@ -413,7 +531,7 @@ class BasisInterpModel(BTFModel):
         v, i = self._check_index(view_index, light_index)
         if self.sparse:
             return self._pairs(self.view_dirs[v:v + 1], self.light_dirs[i:i + 1])[0].astype(np.float32)
-        basis = move(self._model(self.view_dirs[v], self.light_dirs[i])[0], self.parallax, (0.0, 0.0),
+        basis = move(self._model(self.view_dirs[v], self.light_dirs[i])[0], self.shift, (0.0, 0.0),
                      self._t(self.view_dirs[v])[0])
         rho = basis + self.arrays["residual"][v, i]
         return (rho * light_cosine(self.light_dirs[i], self.cosine)[0]).astype(np.float32)
@@ -423,7 +541,7 @@ class BasisInterpModel(BTFModel):
         nl = self.shape[1]
         if self.sparse:
             return self._pairs(np.repeat(self.view_dirs[v:v + 1], nl, 0), self.light_dirs).astype(np.float32)
-        basis = move(self._model(np.repeat(self.view_dirs[v:v + 1], nl, 0), self.light_dirs), self.parallax,
+        basis = move(self._model(np.repeat(self.view_dirs[v:v + 1], nl, 0), self.light_dirs), self.shift,
                      (0.0, 0.0), self._t(self.view_dirs[v])[0])
         rho = basis + self.arrays["residual"][v]
         return (rho * light_cosine(self.light_dirs, self.cosine)[:, None, None, None]).astype(np.float32)
@@ -466,8 +584,8 @@ class BasisInterpModel(BTFModel):
         vi, li, w = (np.asarray(a) for a in weights)
         out = self._model(view_q, light_q)
         res = self.arrays["residual"]
-        s = self.parallax
-        if s == 0.0:
+        s = self.shift
+        if np.ndim(s) == 0 and s == 0.0:
             for k in range(w.shape[1]):
                 out += w[:, k, None, None, None] * res[vi[:, k], li[:, k]]
         else:           # every image moved to the query view: the parallax undone (one interpolation each)
@@ -488,7 +606,7 @@ class BasisInterpModel(BTFModel):
 
 @scale_aware
 def fit(btf: np.ndarray, view_dirs=None, light_dirs=None, exponents=None, cosine: bool = True,
-        ridge: float = 1e-6, parallax=None) -> BasisInterpModel:
+        ridge: float = 1e-6, parallax=None, height=None) -> BasisInterpModel:
     """Fit the angular basis (1) with its residual (2) (see the module docstring).
 
     Parameters
@@ -507,6 +625,10 @@ def fit(btf: np.ndarray, view_dirs=None, light_dirs=None, exponents=None, cosine
         The sample surface's height above the registration plane in texel pitches, undone between
         the views (0: none); default: found by :func:`parallax_sweep` and taken only if the
         held-out views confirm it.
+    height : (H, W) array_like or False, optional
+        A height field in texel pitches undone between the views instead of the one ``parallax``
+        (False: none); default: :func:`height_field` about the parallax, taken only if the
+        held-out views confirm it against the one height (:func:`_choose_height`).
 
     Returns
     -------
@@ -540,8 +662,22 @@ def fit(btf: np.ndarray, view_dirs=None, light_dirs=None, exponents=None, cosine
     if parallax is None:
         parallax, report["parallax"] = _choose_parallax(rho, view_dirs, light_dirs, cos_l, white, exponents, ridge)
     parallax = float(parallax)
+    if height is None:
+        height, report["height"] = _choose_height(rho, view_dirs, light_dirs, cos_l, white, exponents, ridge,
+                                                  parallax)
+    elif height is not False:
+        height = np.asarray(height, np.float64)
+        if height.shape != (h, w) or not (np.all(np.isfinite(height)) and np.abs(height).max() <= 64):
+            raise ModelError(f"{METHOD}: height must be finite texel pitches within +-64 of shape {(h, w)}, got "
+                             f"shape {height.shape}")
+    if height is False or height is None:
+        height = None
+    else:
+        parallax = float(np.mean(height))
+    shift = parallax if height is None else height
     t = view_shift(view_dirs)
-    ground = rho if parallax == 0.0 else np.stack([move(rho[v], parallax, t[v], (0.0, 0.0)) for v in range(nv)])
+    ground = rho if (height is None and parallax == 0.0) else np.stack([move(rho[v], shift, t[v], (0.0, 0.0))
+                                                                          for v in range(nv)])
     flat = ground.reshape(nv, nl, -1)
     vi, li = np.repeat(np.arange(nv), nl), np.tile(np.arange(nl), nv)
     coef = _fit_coefficients(flat, vi, li, view_dirs, light_dirs, exponents, ridge)
@@ -552,12 +688,14 @@ def fit(btf: np.ndarray, view_dirs=None, light_dirs=None, exponents=None, cosine
     resid = np.empty_like(rho)
     for v in range(nv):
         basis = np.tensordot(x[v * nl:(v + 1) * nl], coef32.astype(np.float64), axes=(1, 0))
-        resid[v] = rho[v] - move(basis, parallax, (0.0, 0.0), t[v])
+        resid[v] = rho[v] - move(basis, shift, (0.0, 0.0), t[v])
     report["residual_share"] = float(np.abs(resid).sum() / max(float(np.abs(rho).sum(dtype=np.float64)), 1e-300))
     meta = {"shape": [nv, nl, h, w], "exponents": list(exponents), "cosine": bool(cosine), "ridge": float(ridge),
             "parallax_texels": parallax, "report": report}
-    return BasisInterpModel({"coefficients": coef32, "residual": resid.astype(np.float32)}, meta,
-                            make_aux(view_dirs, light_dirs))
+    arrays = {"coefficients": coef32, "residual": resid.astype(np.float32)}
+    if height is not None:
+        arrays["height"] = height.astype(np.float32)
+    return BasisInterpModel(arrays, meta, make_aux(view_dirs, light_dirs))
 
 
 def fit_sparse(btf: np.ndarray, measured, view_dirs, light_dirs, exponents, cosine: bool = True,
@@ -607,30 +745,36 @@ def _fit_sparse(btf, mask, view_dirs, light_dirs, exponents, cosine, ridge, para
                          f"{list(exponents)}")
     if not (np.isfinite(ridge) and ridge >= 0):
         raise ModelError(f"{METHOD}: ridge must be a finite number >= 0, got {ridge}")
-    if not (np.isfinite(parallax) and abs(parallax) <= 64):
-        raise ModelError(f"{METHOD}: parallax must be a finite number of texel pitches within +-64, got {parallax}")
-    parallax = float(parallax)
+    if np.ndim(parallax) and np.shape(parallax) != (h, w):
+        raise ModelError(f"{METHOD}: height field {np.shape(parallax)} does not match the images' {(h, w)}")
+    if not (np.all(np.isfinite(parallax)) and np.max(np.abs(parallax)) <= 64):
+        raise ModelError(f"{METHOD}: parallax must be finite texel pitches within +-64, got {parallax}")
+    height = np.asarray(parallax, np.float64) if np.ndim(parallax) else None
+    parallax = float(np.mean(parallax))
+    shift = parallax if height is None else height
     cos_l = light_cosine(light_dirs, cosine)
     vi, li = np.nonzero(mask)
     t = view_shift(view_dirs)
     rho = np.zeros(btf.shape, np.float32)
     for v, i in zip(vi, li):
         r = btf[v, i] / np.float32(cos_l[i])
-        rho[v, i] = r if parallax == 0.0 else move(r, parallax, t[v], (0.0, 0.0))
+        rho[v, i] = r if (height is None and parallax == 0.0) else move(r, shift, t[v], (0.0, 0.0))
     coef = _fit_coefficients(rho.reshape(nv, nl, -1), vi, li, view_dirs, light_dirs, exponents, ridge)
     coef32 = coef.reshape((len(exponents) + 1, h, w, 3)).astype(np.float32)
     x = lobe_design(view_dirs[vi], light_dirs[li], exponents)
     resid = np.zeros(btf.shape, np.float32)
     for m, (v, i) in enumerate(zip(vi, li)):
         basis = np.tensordot(x[m:m + 1], coef32.astype(np.float64), axes=(1, 0))[0]
-        resid[v, i] = btf[v, i] / cos_l[i] - move(basis, parallax, (0.0, 0.0), t[v])
+        resid[v, i] = btf[v, i] / cos_l[i] - move(basis, shift, (0.0, 0.0), t[v])
     xs = x / np.maximum(np.linalg.norm(x, axis=0), 1e-300)
     meta = {"shape": [nv, nl, h, w], "exponents": list(exponents), "cosine": bool(cosine), "ridge": float(ridge),
             "parallax_texels": parallax, "report": {
                 "design_condition": float(np.linalg.cond(xs)) if len(x) >= x.shape[1] else float("inf"),
                 "sparse": {"measured": int(mask.sum()), "of": int(mask.size)}}}
-    return BasisInterpModel({"coefficients": coef32, "residual": resid, "measured": mask}, meta,
-                            make_aux(view_dirs, light_dirs))
+    arrays = {"coefficients": coef32, "residual": resid, "measured": mask}
+    if height is not None:
+        arrays["height"] = height.astype(np.float32)
+    return BasisInterpModel(arrays, meta, make_aux(view_dirs, light_dirs))
 
 
 #: the parallax is validated on images of at most this side (block means)
@@ -658,6 +802,33 @@ def _choose_parallax(rho, vd, ld, cos_l, white, exponents, ridge) -> tuple[float
     if -float(d.mean()) > se:
         return best, {**info, "decision": f"parallax {best:.3f} texel pitches"}
     return 0.0, {**info, "decision": f"parallax {best:.3f} within 1 SE of none: not taken"}
+
+
+def _choose_height(rho, vd, ld, cos_l, white, exponents, ridge, parallax) -> tuple[np.ndarray | None, dict]:
+    """The :func:`height_field` about ``parallax``, taken if the leave-one-view-out error with it
+    (block means as :func:`_choose_parallax`'s, the field's block means scaled to them) beats the
+    error with the one height by more than one standard error of the paired differences."""
+    nv, _, h, w = rho.shape[:4]
+    if nv < 3 or h < 8 or w < 8:
+        return None, {"decision": "no height field (fewer than three views or 8 x 8 texels)"}
+    field, info = height_field(rho, vd, ld, parallax)
+    f = max(1, -(-max(h, w) // PARALLAX_CV_SIDE))
+    if f > 1:
+        small = _reduce(rho, PARALLAX_CV_SIDE)
+        hh, ww = small.shape[2:4]
+        fs = field[:hh * f, :ww * f].reshape(hh, f, ww, f).mean(axis=(1, 3)) / f
+    else:
+        small, fs = rho.astype(np.float64), field
+    a = cross_validate(small, vd, ld, cos_l, white, (exponents,), ridge, shift=parallax / f)[0]["per_image"]
+    b = cross_validate(small, vd, ld, cos_l, white, (exponents,), ridge, shift=fs)[0]["per_image"]
+    if not len(a) or len(a) != len(b):
+        return None, {**info, "decision": "no held-out views: no height field"}
+    d = b - a
+    se = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else float("inf")
+    info.update({"paired_diff": float(d.mean()), "paired_se": se, "images": int(len(d)), "block_factor": f})
+    if -float(d.mean()) > se:
+        return field, {**info, "decision": f"height field (mean {info['mean']:.3f}, sd {info['sd']:.3f} texel pitches)"}
+    return None, {**info, "decision": "height field within 1 SE of the one height: not taken"}
 
 
 def load(directory) -> BasisInterpModel:

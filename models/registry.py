@@ -82,7 +82,7 @@ METHODS: dict[str, Method] = {
                            defaults={"k": 2}, complexity="O(nv ni (4L)^2 t n)", k_max=lambda nv, nl, h, w: 3),
     # a reconstruction between the measured directions: an angular basis over the 4D domain (its
     # lobes chosen by leave-one-view-out cross-validation) and the nine-weight interpolated residual
-    "basis-interp": Method("btfrig.models.basis_interp", "pixelwise", extra=("exponents", "cosine", "ridge", "parallax"),
+    "basis-interp": Method("btfrig.models.basis_interp", "pixelwise", extra=("exponents", "cosine", "ridge", "parallax", "height"),
                            complexity="O(nv ni 2^p p n + folds |candidates| nv ni p^2)"),
 }
 

@@ -127,7 +127,7 @@ def _basis_interp_sparse(btf, mask, vd, ld):
     exponents, parallax = (), 0.0
     if len(common) >= 3:
         m0 = basis_interp.fit(btf[:, common], vd, ld[common])
-        exponents, parallax = m0.exponents, m0.parallax
+        exponents, parallax = m0.exponents, m0.shift
     return basis_interp.fit_sparse(btf, mask, vd, ld, exponents, parallax=parallax)
 
 
@@ -204,8 +204,9 @@ BEST_RECONSTRUCTION = "basis-interp"
 
 #: Part of the decomposition cache's key: a change to the reconstructions it runs is a new version
 #: (2: basis-interp of a sampling that is not a view x light product fitted to its images alone;
-#: 3: one file per reconstruction, the best one shared by the models of the same pairs).
-DECOMPOSITION_VERSION = 3
+#: 3: one file per reconstruction, the best one shared by the models of the same pairs;
+#: 4: basis-interp's height field).
+DECOMPOSITION_VERSION = 4
 
 #: The parts of a configuration's error over the hemisphere (:func:`evaluate`'s ``err_*``).
 ERROR_PARTS = ("sampling", "reconstruction", "measurement")

@@ -228,3 +228,84 @@ def test_a_sparse_cube_is_fitted_from_its_measured_images_alone(tmp_path):
     np.testing.assert_array_equal(back.evaluate_pairs(VIEWS[uv], LIGHTS[ul]), m.evaluate_pairs(VIEWS[uv], LIGHTS[ul]))
     with pytest.raises(ModelError, match="no measured image"):
         basis_interp.fit_sparse(holes, np.zeros_like(mask), VIEWS, LIGHTS, exponents=())
+
+
+def _terraces(view_dirs, light_dirs, n=32):
+    """Two terraces, 0.5 and 2.5 texel pitches above the registration plane (left and right
+    halves): view v sees at x the ground texture at x + s(x) t_v, under Lambertian lights."""
+    t = basis_interp.view_shift(view_dirs)
+    rows, cols = np.mgrid[0:n, 0:n].astype(float)
+    s = np.where(cols < n / 2, 0.5, 2.5)
+
+    def ground(x, y):
+        return (0.45 + 0.2 * np.sin(2 * np.pi * x / 7.3) * np.cos(2 * np.pi * y / 5.1)
+                + 0.1 * np.cos(2 * np.pi * (x + y) / 11.0))
+
+    tex = np.stack([ground(cols + s * tv[0], -rows + s * tv[1]) for tv in t])
+    cos = np.cos(np.radians(np.asarray(light_dirs)[:, 0]))
+    return (tex[:, None, :, :, None] * cos[None, :, None, None, None] * np.array([1.0, 0.8, 0.6])).astype(np.float32), s
+
+
+def test_warp_moves_each_texel_by_its_own_height():
+    ramp = np.tile(np.arange(16, dtype=np.float64)[None, :, None], (12, 1, 2))      # value = column
+    s = np.where(np.arange(16)[None, :] < 8, 1.0, 2.0) * np.ones((12, 1))
+    out = basis_interp.warp(ramp, s, (1.5, 0.0), (0.0, 0.0))              # to the ground: img(x - 1.5 s(x))
+    np.testing.assert_allclose(out[:, 5:8, 0], ramp[:, 5:8, 0] - 1.5, atol=2e-3)      # cubic spline, mirrored ends
+    np.testing.assert_allclose(out[:, 10:14, 1], ramp[:, 10:14, 1] - 3.0, atol=2e-3)
+    # a constant field is the one-height translation (Lanczos there, a cubic spline here)
+    yy, xx = np.mgrid[0:40, 0:40].astype(float)
+    tex = (0.5 + 0.3 * np.sin(2 * np.pi * xx / 9.0) * np.cos(2 * np.pi * yy / 7.0))[..., None]
+    a = basis_interp.move(tex, np.full((40, 40), 0.7), (0.3, -0.2), (1.1, 0.9))
+    b = basis_interp.move(tex, 0.7, (0.3, -0.2), (1.1, 0.9))
+    np.testing.assert_allclose(a[6:-6, 6:-6], b[6:-6, 6:-6], atol=0.01)
+    # through the ground to a view is the move to that view: the height read at the surface point
+    field = 1.5 + 0.8 * np.sin(2 * np.pi * xx / 17.0) * np.cos(2 * np.pi * yy / 13.0)
+    tv, tq = (0.9, -0.4), (-0.5, 0.7)
+    seen_v = basis_interp.warp(tex, field, (0.0, 0.0), tv)
+    direct = basis_interp.warp(tex, field, (0.0, 0.0), tq)
+    np.testing.assert_allclose(basis_interp.warp(seen_v, field, tv, tq)[8:-8, 8:-8], direct[8:-8, 8:-8], atol=0.03)
+    with pytest.raises(ModelError, match="height field"):
+        basis_interp.warp(tex, np.zeros((5, 5)), (0.0, 0.0), (1.0, 0.0))
+
+
+def test_a_height_field_is_found_per_texel():
+    """Two terraces 2 texel pitches apart: the plane sweep finds each one's height."""
+    lights = LIGHTS[[0, 1, 7]]
+    btf, s = _terraces(VIEWS, lights)
+    field, info = basis_interp.height_field(btf, VIEWS, lights, 1.5)
+    assert np.median(field[6:-6, 4:12]) == pytest.approx(0.5, abs=0.1)
+    assert np.median(field[6:-6, 20:28]) == pytest.approx(2.5, abs=0.1)
+    assert field[6:-6, 20:28].mean() - field[6:-6, 4:12].mean() > 1.6           # the one height would be 0
+    assert info["at_bound"] == 0 and info["window"] == basis_interp.HEIGHT_WINDOW
+    with pytest.raises(ModelError, match="two views"):
+        basis_interp.height_field(btf[:1], VIEWS[:1], lights, 1.5)
+
+
+@pytest.mark.slow
+def test_the_fit_takes_a_height_field_that_beats_one_height_between_the_views(tmp_path):
+    """The terraces: the fit takes the field over the one height (held-out views), and between
+    the measured views its prediction is several times closer to the truth than with the one
+    height; it survives a save and load and the sparse fit takes it as its parallax (about 5 s
+    of CPU)."""
+    lights = LIGHTS[[0, 1, 7]]
+    btf, s = _terraces(VIEWS, lights)
+    m = registry.fit_method("basis-interp", btf, VIEWS, lights, exponents=(), parallax=1.5)
+    assert "height" in m.arrays and m.meta["report"]["height"]["decision"].startswith("height field")
+    one = registry.fit_method("basis-interp", btf, VIEWS, lights, exponents=(), parallax=1.5, height=False)
+    assert "height" not in one.arrays
+    np.testing.assert_allclose(m.reconstruct(), btf, rtol=1e-4, atol=1e-5)       # measured images kept
+    qv = np.array([[20.0, 40.0], [45.0, 200.0], [15.0, 300.0], [50.0, 120.0]])
+    ql = np.array([[25.0, 220.0], [40.0, 10.0], [10.0, 100.0], [35.0, 30.0]])
+    truth = np.stack([_terraces(qv[i:i + 1], ql[i:i + 1])[0][0, 0] for i in range(len(qv))])
+    inner = (slice(None), slice(6, -6), np.r_[4:12, 20:28])                        # away from the step and borders
+    white = metrics.default_white(btf)
+    e_one = metrics.mae_lab(truth[inner], one.evaluate_pairs(qv, ql)[inner], white)
+    e_field = metrics.mae_lab(truth[inner], m.evaluate_pairs(qv, ql)[inner], white)
+    assert e_one > 1.0 and e_field < 0.3 * e_one
+    m.save(tmp_path / "m")
+    np.testing.assert_array_equal(registry.load(tmp_path / "m").evaluate_pairs(qv, ql), m.evaluate_pairs(qv, ql))
+    # the sparse fit takes the field as its parallax
+    sp = basis_interp.fit_sparse(btf, np.ones(btf.shape[:2], bool), VIEWS, lights, m.exponents, parallax=m.shift)
+    np.testing.assert_allclose(sp.evaluate_pairs(qv, ql), m.evaluate_pairs(qv, ql), rtol=1e-4, atol=1e-5)
+    with pytest.raises(ModelError, match="height"):
+        registry.fit_method("basis-interp", btf, VIEWS, lights, exponents=(), parallax=1.5, height=np.zeros((3, 3)))
