@@ -16,8 +16,14 @@ views at the query light (the error of the view interpolation alone), ``light on
 the lights of the exact query view (the error a perfect view interpolation would leave); on a
 relief, ``view only`` again with the parallax undone by the simulator's true height field.
 
+At the Bonn 81 x 81 (``--schedule bonn81 --needed-views``) only the views the evaluation views
+interpolate from are measured, as the study holds them. ``--one-height``: where ``basis-interp``
+fits a height field, the same fit with its one height too, paired against it. Times are CPU
+(user + sys of this process).
+
     uv run python benchmarks/bench_recon.py [--scenes flat,fabric,lacquered-wood,hard] [--res 32]
-                                            [--eval 4x24] [--no-limits] [--json]
+                                            [--eval 4x24] [--no-limits] [--schedule NAME]
+                                            [--needed-views] [--one-height] [--cache DIR] [--json]
 """
 
 from __future__ import annotations
@@ -74,7 +80,7 @@ def parallax_undone(scene, res: int, vd, qv, vi, vw, at_light) -> np.ndarray:
 
 
 def run_scene(name: str, res: int, n_views: int, n_lights: int, limits: bool, schedule: str = "demo-9x9",
-              needed: bool = False, cache=None) -> dict:
+              needed: bool = False, cache=None, one_height: bool = False) -> dict:
     import tomllib
 
     from btfrig.acquisition.schedule import Schedule
@@ -114,11 +120,20 @@ def run_scene(name: str, res: int, n_views: int, n_lights: int, limits: bool, sc
     new = per_pair(model.evaluate_pairs(qv, ql))
     diff, se = paired(new, nine)
     cv = model.meta["report"]["cross_validation"]
+    field = model.meta["report"].get("height", {})
     out = {"scene": name, "resolution_px": res, "images": int(cube.shape[0] * cube.shape[1]),
            "pairs": int(len(qv)), "nine_weight": float(nine.mean()), "basis_interp": float(new.mean()),
            "ratio": float(nine.mean() / max(new.mean(), 1e-12)), "paired_diff": diff, "paired_se": se,
            "exponents": list(model.exponents), "parallax_texels": model.parallax, "cv_decision": cv["decision"], "fit_s": round(fit_s, 2),
-           "render_s": round(render_s, 1)}
+           "render_s": round(render_s, 1), "height_field": "height" in model.arrays,
+           "height_decision": field.get("decision"), "height_sd_texels": field.get("sd")}
+    if one_height and "height" in model.arrays:     # the same fit with one height: what the field adds
+        t3 = time.process_time()
+        one = fit_method("basis-interp", cube, vd, ld, exponents=model.exponents, height=False)
+        out["one_height_fit_s"] = round(time.process_time() - t3, 2)
+        e1 = per_pair(one.evaluate_pairs(qv, ql))
+        out["one_height"] = float(e1.mean())
+        out["field_vs_one_height"], out["field_vs_one_height_se"] = paired(new, e1)
     if limits:
         t2 = time.process_time()
         at_light = render("at_light", lambda: truth_btf(scene, views, [Direction(*x) for x in ql], res))  # (nv, q, ...)
@@ -175,12 +190,15 @@ def main(argv=None) -> int:
     ap.add_argument("--needed-views", action="store_true", help="measure only the views the evaluation views "
                     "interpolate from, as the study holds a large schedule (the Bonn 81 x 81)")
     ap.add_argument("--cache", default=None, help="keep the rendered truth in this folder (reused by a rerun)")
+    ap.add_argument("--one-height", action="store_true", help="where a height field is fitted, fit again with "
+                    "the one height and report the paired difference")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     e, l = (int(x) for x in args.eval.lower().split("x"))
     rows = []
     for name in args.scenes.split(","):
-        r = run_scene(name, args.res, e, l, not args.no_limits, args.schedule, args.needed_views, args.cache)
+        r = run_scene(name, args.res, e, l, not args.no_limits, args.schedule, args.needed_views, args.cache,
+                      args.one_height)
         rows.append(r)
         if not args.json:
             lim = (f" | limits: view only {r['view_only']:.3f}"
@@ -190,7 +208,7 @@ def main(argv=None) -> int:
                    f"{r['limit_ratio_perfect_view']:.2f}x by the views alone" if "view_only" in r else "")
             print(f"{name:15s} {r['images']} images, {r['pairs']} pairs, {r['resolution_px']} px: nine-weight "
                   f"{r['nine_weight']:.3f} | basis-interp {r['basis_interp']:.3f} (lobes {r['exponents']}, parallax "
-                  f"{r['parallax_texels']:.2f} texels) | "
+                  f"{r['parallax_texels']:.2f} texels{', height field' if r['height_field'] else ''}) | "
                   f"{r['ratio']:.2f}x, paired {r['paired_diff']:+.3f} +- {r['paired_se']:.3f}{lim} | fit "
                   f"{r['fit_s']:.1f} s, render {r['render_s']:.0f} s", flush=True)
     if args.json:

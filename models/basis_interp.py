@@ -627,8 +627,9 @@ def fit(btf: np.ndarray, view_dirs=None, light_dirs=None, exponents=None, cosine
         held-out views confirm it.
     height : (H, W) array_like or False, optional
         A height field in texel pitches undone between the views instead of the one ``parallax``
-        (False: none); default: :func:`height_field` about the parallax, taken only if the
-        held-out views confirm it against the one height (:func:`_choose_height`).
+        (False: none); default: :func:`height_field` about the parallax, tried where a parallax
+        was taken and kept only if the held-out views confirm it against the one height
+        (:func:`_choose_height`).
 
     Returns
     -------
@@ -811,6 +812,8 @@ def _choose_height(rho, vd, ld, cos_l, white, exponents, ridge, parallax) -> tup
     nv, _, h, w = rho.shape[:4]
     if nv < 3 or h < 8 or w < 8:
         return None, {"decision": "no height field (fewer than three views or 8 x 8 texels)"}
+    if parallax == 0.0:
+        return None, {"decision": "no height field (no parallax taken: a sample on the registration plane)"}
     field, info = height_field(rho, vd, ld, parallax)
     f = max(1, -(-max(h, w) // PARALLAX_CV_SIDE))
     if f > 1:

@@ -171,7 +171,7 @@ def _relief(s, view_dirs, light_dirs, n=32):
 def test_the_parallax_of_a_surface_above_the_registration_plane_is_found_and_undone():
     s = 1.5
     btf = _relief(s, VIEWS, LIGHTS)
-    m = registry.fit_method("basis-interp", btf, VIEWS, LIGHTS)
+    m = registry.fit_method("basis-interp", btf, VIEWS, LIGHTS, height=False)     # the one height
     assert m.parallax == pytest.approx(s, abs=0.1)
     assert m.meta["report"]["parallax"]["decision"].startswith("parallax")
     np.testing.assert_allclose(m.reconstruct(), btf, rtol=1e-5, atol=1e-6)     # measured images kept
