@@ -438,7 +438,9 @@ def height_field(rho, vd, ld, base: float, steps=HEIGHT_STEPS, window: int = HEI
     step at either end of the sweep is kept unrefined and counted: ``at_bound``). Conditioning: a
     texel whose views agree at every height (a uniform patch, a black one: the log is clamped at
     1e-6) has a flat cost and an arbitrary height; the window shares its neighbours' texture, and
-    a wrong height there costs little (the views agree anyway)."""
+    a wrong height there costs little (the views agree anyway); where the cost does not change with
+    the height at all (no texture within the window: uniform, black or saturated in every view)
+    the texel keeps ``base`` (counted: ``flat``)."""
     from scipy.ndimage import uniform_filter
 
     from btfrig.core.directions import spread_subset
@@ -465,8 +467,11 @@ def height_field(rho, vd, ld, base: float, steps=HEIGHT_STEPS, window: int = HEI
     off = np.where(inner & (den > 0), 0.5 * (y0 - y2) / np.where(den > 0, den, 1.0), 0.0)
     step = float(np.median(np.diff(steps))) if len(steps) > 1 else 0.0
     field = base + steps[k] + np.clip(off, -0.5, 0.5) * step
+    flat = np.ptp(costs, axis=0) <= 1e-12 * (1.0 + costs.max(axis=0))
+    field[flat] = base                   # no texture to match (uniform, black, saturated): the one height
     info = {"base": float(base), "steps": [float(steps[0]), float(steps[-1]), step], "window": int(window),
-            "at_bound": int((~inner).sum()), "mean": float(field.mean()), "sd": float(field.std())}
+            "at_bound": int((~inner & ~flat).sum()), "flat": int(flat.sum()), "mean": float(field.mean()),
+            "sd": float(field.std())}
     return field, info
 
 

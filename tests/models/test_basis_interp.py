@@ -276,7 +276,10 @@ def test_a_height_field_is_found_per_texel():
     assert np.median(field[6:-6, 4:12]) == pytest.approx(0.5, abs=0.1)
     assert np.median(field[6:-6, 20:28]) == pytest.approx(2.5, abs=0.1)
     assert field[6:-6, 20:28].mean() - field[6:-6, 4:12].mean() > 1.6           # the one height would be 0
-    assert info["at_bound"] == 0 and info["window"] == basis_interp.HEIGHT_WINDOW
+    assert info["at_bound"] == 0 and info["flat"] == 0 and info["window"] == basis_interp.HEIGHT_WINDOW
+    # no texture to match (black: the log clamped; saturated alike): the one height, counted
+    black, info = basis_interp.height_field(np.zeros_like(btf), VIEWS, lights, 1.5)
+    assert np.all(black == 1.5) and info["flat"] == black.size and info["at_bound"] == 0
     with pytest.raises(ModelError, match="two views"):
         basis_interp.height_field(btf[:1], VIEWS[:1], lights, 1.5)
 
