@@ -27,6 +27,7 @@ largest worker).
 
     uv run python -m benchmarks --only rectify [--size tiny|default|full]
     uv run python benchmarks/bench_rectify.py --scenes flat,fabric --demo     # tables
+    uv run python benchmarks/bench_rectify.py --scenes '' --two-processes --repeats 2   # --workers 2 ratio
 """
 
 from __future__ import annotations
@@ -331,7 +332,7 @@ def throughput(n_out: int, repeats: int, n_images: int = 4) -> dict:
 
 
 _CHILD = r"""
-import json, resource, sys, time
+import json, os, resource, sys, time
 from pathlib import Path
 import btfrig.calibration.camera as camera
 import btfrig.core.board as board
@@ -339,17 +340,31 @@ from btfrig import demo
 from btfrig import processing
 from btfrig import scanning
 from btfrig.formats.scan import ScanFolder
-from btfrig.rectify.scan import rectify_scan
-folder, out, workers = ScanFolder(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3])
+import btfrig.rectify.scan as rs
+folder, out, workers, log = ScanFolder(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3]), Path(sys.argv[4])
+real = rs.process_state
+
+def timed_state(task):                  # each state's CPU, in the process that ran it (a forked
+    c = time.process_time()             # worker inherits this; a spawned one does not)
+    r = real(task)
+    with open(log, "a") as fh:
+        fh.write(json.dumps({"pid": os.getpid(), "state": task.state.index, "images": len(task.state.images),
+                             "cpu_s": time.process_time() - c}) + "\n")
+    return r
+
+rs.process_state = timed_state
 man = folder.manifest()
-t = time.perf_counter()
+t, c0 = time.perf_counter(), time.process_time()
 from btfrig.rig.kinematics import Kinematics
 from btfrig.runtime import scan_manifest
 kin = Kinematics(scan_manifest(folder).rig.config)
-s = rectify_scan(folder, camera.CameraModel.from_dict(man.camera_model.as_json()), man.board,
-                 tuple(man.sample_size_mm), man.schedule["output"]["resolution_px"], "float32", out=out,
-                 workers=workers, kinematics=kin)
+s = rs.rectify_scan(folder, camera.CameraModel.from_dict(man.camera_model.as_json()), man.board,
+                    tuple(man.sample_size_mm), man.schedule["output"]["resolution_px"], "float32", out=out,
+                    workers=workers, kinematics=kin)
+cpu_rectify = time.process_time() - c0
 print(json.dumps({"seconds": time.perf_counter() - t, "workers": s.workers, "images": sum(len(x.images) for x in s.states),
+                  "cpu_rectify_s": cpu_rectify, "pid": os.getpid(),
+                  "states": [json.loads(x) for x in log.read_text().splitlines()] if log.exists() else [],
                   "cpu_parent_s": sum(resource.getrusage(resource.RUSAGE_SELF)[:2]),
                   "cpu_workers_s": sum(resource.getrusage(resource.RUSAGE_CHILDREN)[:2]),
                   "start_method": __import__("btfrig.rectify.scan", fromlist=["x"])._pool_context().get_start_method(),
@@ -359,12 +374,17 @@ print(json.dumps({"seconds": time.perf_counter() - t, "workers": s.workers, "ima
 
 
 def rectify_in_subprocess(folder: Path, out: Path, workers: int) -> dict:
+    """``rectify_scan`` of ``folder`` into ``out`` with ``workers`` processes, in a fresh
+    interpreter: wall seconds, CPU (the parent's, its workers', the call's own), each state's CPU
+    in the process that ran it, peak RSS."""
     import shutil
 
     shutil.rmtree(out, ignore_errors=True)
+    log = out.with_name(out.name + ".states.jsonl")
+    log.unlink(missing_ok=True)
     env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
-    res = subprocess.run([sys.executable, "-c", _CHILD, str(folder), str(out), str(workers)], capture_output=True,
-                         text=True, cwd=ROOT, env=env, timeout=3600)
+    res = subprocess.run([sys.executable, "-c", _CHILD, str(folder), str(out), str(workers), str(log)],
+                         capture_output=True, text=True, cwd=ROOT, env=env, timeout=3600)
     if res.returncode != 0:
         raise RuntimeError(f"rectify with {workers} workers failed: {res.stderr[-2000:]}")
     return json.loads(res.stdout.strip().splitlines()[-1])
@@ -373,7 +393,64 @@ def rectify_in_subprocess(folder: Path, out: Path, workers: int) -> dict:
 def parallel(folder: Path, base: Path, repeats: int) -> dict:
     one = [rectify_in_subprocess(folder, base / "one.zarr", 1) for _ in range(repeats)]
     two = [rectify_in_subprocess(folder, base / "two.zarr", 2) for _ in range(repeats)]
-    return {"one": one, "two": two}
+    return {"one": one, "two": two, "implied": [implied_speedup(x) for x in one]}
+
+
+def implied_speedup(one: dict, processes: int = 2) -> dict:
+    """What the CPU of a one-process run implies for ``processes`` on idle cores (CPU accounting
+    holds on a loaded machine, where wall time does not): the serial part (the call's CPU outside
+    the states: checksums, the store's creation, metadata, seal) plus the makespan of the states'
+    CPU claimed in the pool's order (``_largest_first``: each process takes the next state when
+    it is free), against the call's whole CPU."""
+    from types import SimpleNamespace
+
+    from btfrig.rectify.scan import _largest_first
+
+    states = sorted(one["states"], key=lambda s: s["state"])
+    cost = [s["cpu_s"] for s in states]
+    order = _largest_first([SimpleNamespace(state=SimpleNamespace(images=[None] * s["images"])) for s in states])
+    free = [0.0] * processes
+    for i in order:
+        k = free.index(min(free))
+        free[k] += cost[i]
+    serial = one["cpu_rectify_s"] - sum(cost)
+    return {"serial_cpu_s": serial, "states_cpu_s": sum(cost), "makespan_cpu_s": max(free), "processes": processes,
+            "speedup": one["cpu_rectify_s"] / (serial + max(free))}
+
+
+def print_parallel(p: dict) -> None:
+    """The one- and two-process walls and their ratio, the CPU split, the implied speed-up."""
+    t1, t2 = min(x["seconds"] for x in p["one"]), min(x["seconds"] for x in p["two"])
+    n = p["one"][0]["images"]
+    print(f"\nrectify_scan, {n} images: 1 process {t1:.2f} s ({n / t1:.2f} images/s, peak RSS "
+          f"{max(x['peak_rss_parent'] for x in p['one']) / 2**20:.0f} MiB), 2 processes {t2:.2f} s "
+          f"({n / t2:.2f} images/s, parent {max(x['peak_rss_parent'] for x in p['two']) / 2**20:.0f} MiB, "
+          f"largest worker {max(x['peak_rss_largest_worker'] for x in p['two']) / 2**20:.0f} MiB): "
+          f"wall ratio {t1 / t2:.2f} (load average {os.getloadavg()[0]:.1f})")
+    for x in p["two"]:
+        here = sum(s["cpu_s"] for s in x["states"] if s["pid"] == x["pid"])
+        there = sum(s["cpu_s"] for s in x["states"] if s["pid"] != x["pid"])
+        print(f"  2 processes: CPU {x['cpu_rectify_s']:.2f} s in the parent (states {here:.2f} s), "
+              f"{x['cpu_workers_s']:.2f} s in the worker (states {there:.2f} s)")
+    for x, im in zip(p["one"], p["implied"]):
+        print(f"  1 process: CPU {x['cpu_rectify_s']:.2f} s: serial {im['serial_cpu_s']:.2f} s, states "
+              f"{im['states_cpu_s']:.2f} s, on 2 processes {im['makespan_cpu_s']:.2f} s: implied speed-up on 2 idle "
+              f"cores {im['speedup']:.2f}")
+
+
+def two_process_scan(base: Path, size: str = "quick"):
+    """The flat scene's device-rig scan of the one- and two-process figure (``PARALLEL[size]``),
+    scanned into ``base / "parallel"`` unless a finished one is there."""
+    from btfrig.formats.scan import ScanFolder
+
+    pv, pl, pb, pres = PARALLEL[size]
+    folder = base / "parallel"
+    if (folder / "truth").exists():
+        return ScanFolder(folder)
+    import shutil
+
+    shutil.rmtree(folder, ignore_errors=True)
+    return device_scan(folder, _scene("flat", pb), pv, pl, pres)
 
 
 # --------------------------------------------------------------------------- runner and CLI
@@ -432,7 +509,7 @@ def run(size: str, repeats: int) -> list:
                                f"camera binning {list(binnings)} (seconds: rectify)", [x["seconds"] for x in g],
                                None, None, {"per_binning": g}))
         pv, pl, pb, pres = PARALLEL[size]
-        pfolder = device_scan(base / "parallel", _scene("flat", pb), pv, pl, pres)
+        pfolder = two_process_scan(base, size)
         p = parallel(Path(pfolder.root), base, max(1, min(repeats, 2)))
         n_img = p["one"][0]["images"]
         w, h = _scene("flat", pb).camera.image_size
@@ -450,6 +527,12 @@ def run(size: str, repeats: int) -> list:
                             "cpu_parent_2_s": [x["cpu_parent_s"] for x in p["two"]],
                             "cpu_worker_2_s": [x["cpu_workers_s"] for x in p["two"]],
                             "cpu_1_s": [x["cpu_parent_s"] for x in p["one"]],
+                            # the call's own CPU, and what the one-process run's implies for two
+                            # processes on idle cores (serial part + the states' makespan)
+                            "cpu_rectify_1_s": [x["cpu_rectify_s"] for x in p["one"]],
+                            "cpu_rectify_parent_2_s": [x["cpu_rectify_s"] for x in p["two"]],
+                            "implied_speedup_2": [x["speedup"] for x in p["implied"]],
+                            "serial_cpu_s": [x["serial_cpu_s"] for x in p["implied"]],
                             "load_average": list(os.getloadavg())}))
     return figs
 
@@ -481,6 +564,9 @@ def main(argv=None) -> int:
     ap.add_argument("--grazing", action="store_true", help="also the 80 degree view at binning 4 and 2")
     ap.add_argument("--throughput", default="", help="comma list of output sizes, e.g. 256,800")
     ap.add_argument("--parallel", action="store_true", help="rectify the first scene's scan in 1 and 2 processes")
+    ap.add_argument("--two-processes", action="store_true",
+                    help="the 32-image flat device-rig scan at 800 x 800 texels (the --quick figure) rectified in 1 "
+                         "and 2 processes: wall ratio, CPU split, implied speed-up (with --keep DIR the scan is reused)")
     ap.add_argument("--detectors", action="store_true", help="both tag detectors on the first scene's images")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--keep", type=Path, default=None, help="keep the scans here")
@@ -522,13 +608,11 @@ def main(argv=None) -> int:
         if args.parallel and accs:
             p = parallel(Path(accs[0]["folder"]), base, args.repeats)
             doc["parallel"] = p
-            t1, t2 = min(x["seconds"] for x in p["one"]), min(x["seconds"] for x in p["two"])
-            n = p["one"][0]["images"]
-            print(f"\nrectify_scan, {n} images: 1 process {t1:.2f} s ({n / t1:.2f} images/s, peak RSS "
-                  f"{max(x['peak_rss_parent'] for x in p['one']) / 2**20:.0f} MiB), 2 processes {t2:.2f} s "
-                  f"({n / t2:.2f} images/s, parent {max(x['peak_rss_parent'] for x in p['two']) / 2**20:.0f} MiB, "
-                  f"largest worker {max(x['peak_rss_largest_worker'] for x in p['two']) / 2**20:.0f} MiB): "
-                  f"speed-up {t1 / t2:.2f}")
+            print_parallel(p)
+        if args.two_processes:
+            p = parallel(Path(two_process_scan(base).root), base, args.repeats)
+            doc["two_processes"] = p
+            print_parallel(p)
         if args.demo:
             d = demo_accuracy(base)
             doc["demo"] = d
