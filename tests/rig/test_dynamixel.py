@@ -39,6 +39,18 @@ def bus():
         emu.stop()
 
 
+def paused_in_motion(emu, dxl_id: int = 1, past_deg: float | None = None, timeout_s: float = 10.0) -> None:
+    """Wait until servo ``dxl_id`` moves (beyond ``past_deg``, upwards), then pause the
+    emulator's clock there (one call in the emulator's process, under its lock: the move cannot
+    end between the look and the pause), so a fault the test injects next lands mid-move however
+    loaded the machine. The caller resumes the clock."""
+    deadline = time.monotonic() + timeout_s
+    past = "True" if past_deg is None else f"emu.angle_deg({dxl_id}) > {float(past_deg)!r}"
+    while not emu.get(f"(emu.pause_clock(), True)[1] if emu._moving(servos[{dxl_id}]) and {past} else False"):
+        assert time.monotonic() < deadline, "the servo did not start moving"
+        time.sleep(0.001)
+
+
 def turntable(b):
     return DxlServo(b, CFG.servos.servos[0])
 
@@ -188,8 +200,9 @@ def test_overload_then_reboot_recovery(bus):
     s.connect()
     s.move_to(380.0)
     s.start_move(500.0)
-    time.sleep(0.05)
+    paused_in_motion(emu, past_deg=400.0)
     emu.overload(1)
+    emu.resume_clock()
     with pytest.raises(DxlHardwareError, match="overload") as ei:
         s.wait(500.0, 5.0)
     assert ei.value.status == 0x20 and emu.get("servos[1].table[64]") == 0     # torque off: safe
@@ -214,8 +227,9 @@ def test_stalled_servo_times_out_and_holds(bus):
     s = turntable(b)
     s.connect()
     s.start_move(200.0)
-    time.sleep(0.02)
+    paused_in_motion(emu, past_deg=50.0)
     emu.stall(1)
+    emu.resume_clock()
     with pytest.raises(DeviceTimeout, match="not at 200.000 deg after 0.30 s"):
         s.wait(200.0, 0.3)
     emu.stall(1, False)
