@@ -165,13 +165,14 @@ def basis_held_out(btf, measured, view_dirs, light_dirs, candidates=None, *, whi
     with fewer than ``min_lights`` measured lights hold out nothing (three neighbours must remain).
 
     Cost: one NNLS per candidate and measured image on at most ``max_side`` x ``max_side`` block
-    means (no images x texels matrix beyond the measured images).
+    means, every image's at once (:func:`_nnls_batch`; no images x texels matrix beyond the measured
+    images' and one per candidate).
 
     Returns
     -------
     (pairs (m, 2) int, {exponents tuple: per-image errors (m,) float64})
     """
-    from btfrig.models.basis_interp import CANDIDATES, lobe_design, nnls_coefficients
+    from btfrig.models.basis_interp import CANDIDATES, lobe_design
 
     candidates = CANDIDATES if candidates is None else tuple(tuple(float(x) for x in c) for c in candidates)
     measured = np.asarray(measured, bool)
@@ -200,28 +201,64 @@ def basis_held_out(btf, measured, view_dirs, light_dirs, candidates=None, *, whi
             held.append(j)
             neigh.append((others[idx[0]], w[0]))
     held = np.asarray(held, np.int64)
+    nb = np.stack([n for n, _ in neigh]) if len(held) else np.zeros((0, 3), np.int64)
+    wts = np.stack([w for _, w in neigh]) if len(held) else np.zeros((0, 3))
+    lab_true = lab_true[held]
+    yty = np.einsum("mt,mt->t", y, y)
     out: dict = {}
-    yty_all = np.einsum("mt,mt->t", y, y)
     for exps in candidates:
-        per = np.empty(len(held))
         if exps:
             x = lobe_design(view_dirs[vi], light_dirs[li], exps)
-            gram, xty = x.T @ x, x.T @ y
-        for n, j in enumerate(held):
-            nb, w = neigh[n]
-            if exps:
-                coef = nnls_coefficients(gram - np.outer(x[j], x[j]), xty - np.outer(x[j], y[j]),
-                                         yty_all - y[j] * y[j], ridge)
-                pred = x[j] @ coef + w @ (y[nb] - x[nb] @ coef)
-            else:
-                pred = w @ y[nb]
-            pred = np.maximum(pred, 0.0) * cos_l[li[j]]
-            d = lab_true[j] - linear_rgb_to_lab(pred.reshape(shape), white)
-            per[n] = np.sqrt(np.sum(d * d, axis=-1)).mean()
+            xh = x[held]
+            coef = _nnls_batch(x.T @ x - np.einsum("mp,mq->mpq", xh, xh),
+                               (x.T @ y)[None] - np.einsum("mp,mt->mpt", xh, y[held]),
+                               yty[None] - y[held] * y[held], ridge)                 # (m, p, T)
+            fit = np.einsum("mp,mpt->mt", xh, coef)
+            nres = y[nb] - np.einsum("mkp,mpt->mkt", x[nb], coef)                    # neighbours' residuals
+            pred = fit + np.einsum("mk,mkt->mt", wts, nres)
+        else:
+            pred = np.einsum("mk,mkt->mt", wts, y[nb])
+        pred = np.maximum(pred, 0.0) * cos_l[li[held]][:, None]
+        d = lab_true - linear_rgb_to_lab(pred.reshape((len(held),) + shape), white)
+        per = np.sqrt(np.sum(d * d, axis=-1)).mean(axis=(-2, -1))
         if not np.all(np.isfinite(per)):
             raise FloatingPointError(f"basis held-out error of lobes {list(exps)} is not finite")
         out[exps] = per
     return np.column_stack([vi[held], li[held]]), out
+
+
+def _nnls_batch(gram: np.ndarray, xty: np.ndarray, yty: np.ndarray, ridge: float) -> np.ndarray:
+    """:func:`btfrig.models.basis_interp.nnls_coefficients` for m systems at once: ``gram`` (m, p, p),
+    ``xty`` (m, p, T), ``yty`` (m, T) -> (m, p, T); the same enumeration of supports (every support
+    solved with ``ridge`` x its system's mean diagonal added, per column the feasible solution of
+    least residual kept, the empty support always feasible)."""
+    import itertools
+
+    from btfrig.models.basis_interp import MAX_TERMS, METHOD
+
+    m, p, t = xty.shape
+    if p > MAX_TERMS:
+        raise ModelError(f"{METHOD}: at most {MAX_TERMS} basis terms (got {p})")
+    lam = ridge * np.einsum("mpp->m", gram) / p
+    best = np.zeros((m, p, t))
+    best_sse = yty.astype(np.float64).copy()
+    for size in range(1, p + 1):
+        for sup in itertools.combinations(range(p), size):
+            sl = list(sup)
+            g = gram[:, sl][:, :, sl]
+            try:
+                c = np.linalg.solve(g + lam[:, None, None] * np.eye(size), xty[:, sl])
+            except np.linalg.LinAlgError:
+                continue
+            sse = (yty - 2.0 * np.einsum("mpt,mpt->mt", c, xty[:, sl])
+                   + np.einsum("mpt,mpq,mqt->mt", c, g, c))
+            ok = np.all(c >= 0.0, axis=1) & (sse < best_sse) & np.all(np.isfinite(c), axis=1)     # (m, T)
+            if ok.any():
+                new = np.zeros((m, p, t))
+                new[:, sl] = c
+                best = np.where(ok[:, None, :], new, best)
+                best_sse = np.where(ok, sse, best_sse)
+    return best
 
 
 def choose_sparse_lobes(btf, measured, view_dirs, light_dirs, candidates=None, *, margin: float = 1.0,
