@@ -227,6 +227,12 @@ def basis_held_out(btf, measured, view_dirs, light_dirs, candidates=None, *, whi
     return np.column_stack([vi[held], li[held]]), out
 
 
+#: a sparse scan's lobes must lower the mean held-out log(1 + Delta E) by more than this (about 1 %
+#: of the error) as well as by more than a standard error: on the simulator's fabric lobes that
+#: took 0.1 % off the held-out images (1.2 SE) added 1.5 % over the domain
+MIN_LOG_GAIN = 0.01
+
+
 def _nnls_batch(gram: np.ndarray, xty: np.ndarray, yty: np.ndarray, ridge: float) -> np.ndarray:
     """:func:`btfrig.models.basis_interp.nnls_coefficients` for m systems at once: ``gram`` (m, p, p),
     ``xty`` (m, p, T), ``yty`` (m, T) -> (m, p, T); the same enumeration of supports (every support
@@ -268,8 +274,8 @@ def choose_sparse_lobes(btf, measured, view_dirs, light_dirs, candidates=None, *
     at each view: no leave-one-view-out of equal folds), from its own images by their
     :func:`basis_held_out` errors e: the candidate of least mean log(1 + e), taken only if it beats
     the nine-weight interpolation (the empty set) by more than ``margin`` standard errors of the
-    paired per-image differences of log(1 + e) (:func:`~btfrig.models.basis_interp.choose`); else
-    ``()``.
+    paired per-image differences of log(1 + e) (:func:`~btfrig.models.basis_interp.choose`) and by
+    more than :data:`MIN_LOG_GAIN`; else ``()``.
 
     On the log scale each held-out image counts for its relative gain or loss: in Delta E a few
     images at a highlight the nine weights miss by 100 or more decide the mean, and a broad lobe
@@ -286,7 +292,8 @@ def choose_sparse_lobes(btf, measured, view_dirs, light_dirs, candidates=None, *
     return _choose_lobes(pairs, per, margin)
 
 
-def _choose_lobes(pairs, per: dict, margin: float = 1.0) -> tuple[tuple[float, ...], dict]:
+def _choose_lobes(pairs, per: dict, margin: float = 1.0, min_gain: float = MIN_LOG_GAIN
+                  ) -> tuple[tuple[float, ...], dict]:
     from btfrig.models.basis_interp import choose
 
     if () not in per:
@@ -295,6 +302,10 @@ def _choose_lobes(pairs, per: dict, margin: float = 1.0) -> tuple[tuple[float, .
                "per_image": np.log1p(p)} for e, p in per.items()]
     exps, decision = choose(scores, margin)
     decision = {("log_" + k if k in ("paired_diff", "paired_se") else k): x for k, x in decision.items()}
+    if exps and -decision["log_paired_diff"] <= min_gain:
+        exps = ()
+        decision["decision"] = (f"lobes {decision['best']} gain {-decision['log_paired_diff']:.4f} in log(1 + "
+                                f"Delta E), not above {min_gain:g}: not taken")
     return exps, {**decision, "held_out_images": int(len(pairs)),
                   "scores": [{"exponents": list(e), "mae_lab": float(p.mean()) if len(p) else None,
                               "mean_log1p": float(np.log1p(p).mean()) if len(p) else None} for e, p in per.items()],

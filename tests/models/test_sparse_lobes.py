@@ -88,6 +88,10 @@ def test_a_lobe_that_fixes_a_few_highlights_and_harms_the_rest_is_not_taken():
     assert exps == () and info["scores"][1]["mae_lab"] < info["scores"][0]["mae_lab"]
     exps, info = _choose_lobes(np.zeros((33, 2), int), {(): base, (128.0,): broad, (512.0,): narrow})
     assert exps == (512.0,) and info["log_paired_diff"] < 0
+    # a gain many SE beyond noise but of 0.2 % of the error is not taken
+    tiny = base * 0.998 - np.linspace(0, 1e-4, 33)
+    exps, info = _choose_lobes(np.zeros((33, 2), int), {(): base, (512.0,): tiny})
+    assert exps == () and info["best"] == [512.0] and -info["log_paired_diff"] > 10 * info["log_paired_se"]
 
 
 def test_the_basis_estimate_scores_that_models_residuals_or_falls_back():
