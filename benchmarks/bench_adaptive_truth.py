@@ -95,18 +95,27 @@ class DomainRows:
             out += w[:, k, None, None, None] * resid[ls[idx[:, k]]]
         return (out * self.cos[:, None, None, None]).astype(np.float32)
 
-    def row_error(self, mask, v: int) -> float:
+    def row_errors(self, mask, v: int) -> np.ndarray:
+        """Row ``v``'s mean Delta E*_ab at each light (n_lights,)."""
         from btfrig.models.metrics import linear_rgb_to_lab
 
         if self._lab is None:
             self._lab = [linear_rgb_to_lab(self.truth[u], self.white) for u in range(len(self.vd))]
         d = self._lab[v] - linear_rgb_to_lab(self.row(mask, v), self.white)
-        return float(np.sqrt(np.sum(d * d, axis=-1)).mean())
+        return np.sqrt(np.sum(d * d, axis=-1)).mean(axis=(-2, -1))
+
+    def row_error(self, mask, v: int) -> float:
+        return float(self.row_errors(mask, v).mean())
+
+    def pair_errors(self, mask) -> np.ndarray:
+        """Each domain pair's mean Delta E*_ab (n_views, n_lights) from the images at ``mask``
+        (coefficients refitted to them): their mean is the domain's MAE."""
+        self.refit(mask)
+        return np.stack([self.row_errors(mask, v) for v in range(len(self.vd))])
 
     def score(self, mask) -> float:
         """The domain's MAE from the images at ``mask`` (coefficients refitted to them)."""
-        self.refit(mask)
-        return float(np.mean([self.row_error(mask, v) for v in range(len(self.vd))]))
+        return float(self.pair_errors(mask).mean())
 
 
 def oracle(rows: DomainRows, first: np.ndarray, allowed: np.ndarray, budget: int, candidates: int,
@@ -195,31 +204,41 @@ def run_scene(name: str, res: int, per: int, recons: list[str], with_oracle, can
             raise SystemExit(f"{name}: the first pass is not a view x light product")
         m0 = basis_interp.fit(truth[:, fl], vd, ld[fl])
         parallax = m0.parallax
+    pair_err = {}
     for recon in recons:
         if recon == "nine-weight":
             rows = DomainRows(truth, vd, ld, white)
-            r = {k: rows.score(m) for k, m in masks.items()}
+            pe = {k: rows.pair_errors(m) for k, m in masks.items()}
             chosen = {}
-            # the row-wise reconstruction is reconstruct_domain's
-            ref = mae_lab(truth, reconstruct_domain(np.where(masks["regular"][..., None, None, None], truth, np.nan),
-                                                    masks["regular"], vd, ld), white)
-            assert abs(ref - r["regular"]) < 1e-3 * ref, (ref, r["regular"])
         else:
-            r, chosen = {}, {"parallax_texels": parallax, "first_pass_lobes": list(m0.exponents), "lobes": {}}
+            pe, chosen = {}, {"parallax_texels": parallax, "first_pass_lobes": list(m0.exponents), "lobes": {}}
             for k, m in masks.items():     # every scan's lobes from its own images
-                exps, decision = choose_sparse_lobes(truth, m, vd, ld, white=white, max_side=res)
+                exps, _ = choose_sparse_lobes(truth, m, vd, ld, white=white, max_side=res)
                 chosen["lobes"][k] = list(exps)
-                r[k] = DomainRows(truth, vd, ld, white, exps, parallax).score(m)
+                pe[k] = DomainRows(truth, vd, ld, white, exps, parallax).pair_errors(m)
             chosen["oracle_lobes"] = chosen["lobes"]["adaptive:basis-interp"]
             rows = DomainRows(truth, vd, ld, white, chosen["oracle_lobes"], parallax)     # the oracle's
+        if recon == "nine-weight":             # the row-wise reconstruction is reconstruct_domain's
+            ref = mae_lab(truth, reconstruct_domain(np.where(masks["regular"][..., None, None, None], truth, np.nan),
+                                                    masks["regular"], vd, ld), white)
+            assert abs(ref - pe["regular"].mean()) < 1e-3 * ref, (ref, pe["regular"].mean())
+        r = {k: float(e.mean()) for k, e in pe.items()}
         own = r[f"adaptive:{recon}"]
+        # paired over the domain's (view, light) pairs: regular less adaptive (SE of the pairs'
+        # differences; the pairs of a view are not independent, so it is a lower bound)
+        d = pe["regular"] - pe[f"adaptive:{recon}"]
         doc = {**chosen, "mae": r, "regular_over_adaptive": r["regular"] / own,
-               "adaptive_over_regular_2x": own / r["regular_2x"]}
+               "adaptive_over_regular_2x": own / r["regular_2x"],
+               "paired_regular_minus_adaptive": [float(d.mean()), float(d.std(ddof=1) / np.sqrt(d.size))]}
+        pair_err[recon] = pe[f"adaptive:{recon}"]
         if recon in with_oracle:
             o, om = oracle(rows, first, np.ones((nv, nl), bool), int(masks[f"adaptive:{recon}"].sum()), candidates)
             doc["oracle"] = {"mae": o, "images": int(om.sum()), "regular_over_oracle": r["regular"] / o,
                              "candidates_per_view": candidates}
         out["recon"][recon] = doc
+    if len(pair_err) == 2:
+        d = pair_err["nine-weight"] - pair_err["basis-interp"]
+        out["paired_adaptive_nine_minus_basis"] = [float(d.mean()), float(d.std(ddof=1) / np.sqrt(d.size))]
     out["seconds"] = round(time.perf_counter() - t0, 1)
     out["cpu_s"] = round(time.process_time() - c0, 1)
     return out
@@ -258,12 +277,16 @@ def main(argv=None) -> int:
                     f"{d['regular_over_adaptive']:.2f}x, adaptive/regular-2x {d['adaptive_over_regular_2x']:.2f}")
             other = [k for k in m if k.startswith("adaptive:") and k != f"adaptive:{recon}"]
             line += "".join(f" | {k} {m[k]:.3f}" for k in other)
+            line += " | regular - adaptive {:+.3f} +- {:.3f}".format(*d["paired_regular_minus_adaptive"])
             if "oracle" in d:
                 line += f" | oracle {d['oracle']['mae']:.3f} ({d['oracle']['regular_over_oracle']:.2f}x)"
             if "lobes" in d:
                 line += (f" | lobes {d['lobes']} (first pass's fit: {d['first_pass_lobes']}), parallax "
                          f"{d['parallax_texels']:.2f}")
             print(line, flush=True)
+        if "paired_adaptive_nine_minus_basis" in r:
+            print("{}: adaptive (nine weights) - adaptive (basis-interp), each by its own reconstruction: {:+.3f} "
+                  "+- {:.3f}".format(name, *r["paired_adaptive_nine_minus_basis"]), flush=True)
         print(f"{name}: passes {r['passes']}; estimate's lobes by pass {r['estimate_lobes']}; {r['seconds']:.0f} s "
               f"wall, {r['cpu_s']:.0f} s CPU", flush=True)
     if args.json:
