@@ -45,11 +45,13 @@ def limited(max_bytes: int):
 
 
 @pytest.mark.slow
-def test_a_file_size_limit_is_exit_4_and_the_scan_resumes_identically(tmp_path, job):
+def test_a_file_size_limit_is_exit_4_and_the_scan_resumes_identically(tmp_path, job, capsys):
+    """The limited scans in their own process (the limit is the process's); the reference scan
+    and the resumes in this one (the same command line, the same bits)."""
     ref = tmp_path / "ref"
     cmd = [sys.executable, "-m", "btfrig.cli", "scan"]
     env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1"}
-    assert subprocess.run(cmd + [str(job), "--out", str(ref), "--quiet", "--oracle-calibration"], cwd=ROOT, env=env, timeout=300).returncode == 0
+    assert main(["scan", str(job), "--out", str(ref), "--quiet", "--oracle-calibration"]) == 0
     want = checksums(ref)
     dng = max(p.stat().st_size for p in (ref / "raw").iterdir())
     exr = max(p.stat().st_size for p in (ref / "hdr").iterdir())
@@ -64,9 +66,8 @@ def test_a_file_size_limit_is_exit_4_and_the_scan_resumes_identically(tmp_path, 
         consistent(out)
         assert len(ScanFolder(out).read_journal().records) < 4         # it stopped at the write
         assert '"event":"step_failed"' not in (out / "scan.log").read_text()      # not retried: resumable
-        p = subprocess.run(cmd + ["--resume", str(out), "--quiet"], cwd=ROOT, env=env, timeout=300,
-                           capture_output=True, text=True)
-        assert p.returncode == 0, p.stderr
+        capsys.readouterr()
+        assert main(["scan", "--resume", str(out), "--quiet"]) == 0, capsys.readouterr().err
         assert checksums(out) == want
 
 
