@@ -73,6 +73,20 @@ dsyevr, ssyevr = _fortran_routines("_flapack", ("dsyevr", "ssyevr"))
 METHOD = "pca-rf"
 
 
+def one_blas_thread():
+    """A context in which BLAS and LAPACK run on one thread: the per-view fit's products are
+    small (an n_i x n_i Gram matrix, n_i x 3 n_r n_c projections: 12 MFlop a view on an
+    81 x 81 x 25 x 25 cube) and alternate between SciPy's OpenBLAS (syrk, syevr) and numpy's (the
+    projections), two libraries with their own thread pools, whose idle threads spin while the other
+    works. Measured on that cube (load 33, 2 cores): 12.0-19.6 s of wall and 3.0-4.5 s of CPU with
+    each library's default two threads against 0.50 s and 0.09-0.11 s with one; on 9 x 81 x 128 x
+    128 (320 MFlop a view) 8-24 s against 0.72-1.13 s. The eigenpairs agree to the last bits only
+    (another summation order in the blocked products)."""
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(1)
+
+
 class PCARFModel(BTFModel):
     method = METHOD
     equation = "[FH09] eq. 5"
@@ -239,14 +253,15 @@ def fit(btf: np.ndarray, n_components: int, view_dirs=None, light_dirs=None) -> 
     eig = np.empty((nv, k, x.shape[2]), np.float32)
     buf = np.empty(x.shape[1:], x.dtype)
     ones = np.ones(nl, x.dtype)
-    for v in range(nv):
-        mean[v] = _centre_view(x[v], buf, ones)
-        if not np.all(np.isfinite(mean[v])):   # a non-finite value makes its texel's mean so
-            check_finite(btf)
-        gram = _gram_upper(buf)
-        tot[v] = np.trace(gram, dtype=np.float64)
-        vals[v], vecs[v] = _leading(gram, k, v, single)
-        np.matmul(vecs[v].T.astype(x.dtype), buf, out=eig[v], casting="same_kind")   # the projections
+    with one_blas_thread():
+        for v in range(nv):
+            mean[v] = _centre_view(x[v], buf, ones)
+            if not np.all(np.isfinite(mean[v])):   # a non-finite value makes its texel's mean so
+                check_finite(btf)
+            gram = _gram_upper(buf)
+            tot[v] = np.trace(gram, dtype=np.float64)
+            vals[v], vecs[v] = _leading(gram, k, v, single)
+            np.matmul(vecs[v].T.astype(x.dtype), buf, out=eig[v], casting="same_kind")   # the projections
     u, s, energy, factor = _basis_from_pairs(vals, vecs, tot)
     eig *= factor[:, :, None].astype(np.float32)
     return assemble(eig, u, s, mean, energy, int(n_components), (nv, nl, h, w), view_dirs, light_dirs)

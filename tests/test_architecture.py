@@ -45,7 +45,7 @@ WORKFLOW = {
 }
 MAY_IMPORT.update(WORKFLOW)
 # third-party imports a layer may use beyond the standard library (None: any)
-THIRD_PARTY = {"btfrig.models": {"numpy", "scipy"}}
+THIRD_PARTY = {"btfrig.models": {"numpy", "scipy", "threadpoolctl"}}
 
 
 def module_files():

@@ -110,3 +110,27 @@ def test_the_lapack_routines_are_scipys_own_loaded_without_scipy_linalgs_package
             "print(m.dsyrk is b.dsyrk, m.ssyrk is b.ssyrk, m.dsyevr is la.dsyevr, m.ssyevr is la.ssyevr)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True).stdout
     assert out.split("\n")[:2] == ["[]", "True True True True"]
+
+
+def test_the_per_view_products_run_on_one_blas_thread_and_the_pools_are_restored(small, monkeypatch):
+    """The fit's small per-view products alternate between SciPy's and numpy's OpenBLAS, whose
+    idle threads spin while the other works (12-20 s of wall against 0.5 s on an 81 x 81 x 25 x 25
+    cube at load 33): every library runs one thread inside the fit, its own count after it."""
+    from threadpoolctl import threadpool_info
+
+    before = {i["filepath"]: i["num_threads"] for i in threadpool_info()}
+    seen = []
+    real = pca_rf._leading
+
+    def leading(*a, **k):
+        seen.append({i["filepath"]: i["num_threads"] for i in threadpool_info()})
+        return real(*a, **k)
+
+    monkeypatch.setattr(pca_rf, "_leading", leading)
+    btf, vd, ld = small
+    m = pca_rf.fit(btf, 3, vd, ld)
+    assert len(seen) == btf.shape[0] and all(set(s.values()) == {1} for s in seen), seen[:1]
+    assert {i["filepath"]: i["num_threads"] for i in threadpool_info()} == before
+    monkeypatch.undo()
+    ref = pca_rf.fit(btf, 3, vd, ld)
+    np.testing.assert_allclose(m.reconstruct(), ref.reconstruct(), rtol=0, atol=1e-6)
