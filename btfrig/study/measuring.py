@@ -476,6 +476,7 @@ class Measurement:
 
             folder = ScanFolder(folder_path)
             emu = open_btf(folder.btf_path, allow_sparse=True)
+            to_hdr = emulated_to_hdr(emu.reflectance, self.grid.scene, ld)
             from btfrig.study.measure import _blurred_fractions_all
 
             blurred_emu = _blurred_fractions_all(folder)
@@ -495,7 +496,8 @@ class Measurement:
                 entries = self.cache.entries(self.grid.scene_key, pp.cap_key, pp.rect_key, vd[v])
                 for j, (l, sk) in enumerate(items):
                     if emu.measured is None or emu.measured[v, l]:
-                        errs_emu.append(mae(truth[j], np.asarray(emu.btf[v, l], np.float32), self.grid.white))
+                        errs_emu.append(mae(truth[j], np.asarray(emu.btf[v, l], np.float32) * to_hdr[l],
+                                            self.grid.white))
                     hit = entries.get((dir_key(ld[l]), sk))
                     if hit is not None:
                         arr = self.cache.load(hit[0])
@@ -513,6 +515,22 @@ class Measurement:
         return out
 
 
+
+
+def emulated_to_hdr(reflectance: bool, scene, light_dirs: np.ndarray) -> np.ndarray:
+    """Per light (float32) the factor that takes the settle check's emulated cube to the study's
+    scale, the simulator's HDR units in which the truth and the in-process images are: a scan
+    rectified with the oracle calibration's radiometry holds reflectance, the HDR value divided by
+    the perfect diffuse white lit from the zenith and by cos theta_i (the scale of
+    ``truth/btf.zarr``), so it is multiplied back; a cube in HDR units is kept (factor 1). Compared
+    on different scales, the two columns of the settle check differed by a factor of the white
+    (Delta E 30 against 2.5 on the demo job)."""
+    ld = np.asarray(light_dirs, float)
+    if not reflectance:
+        return np.ones(len(ld), np.float32)
+    from btfrig.study.evaluate import perfect_white
+
+    return (perfect_white(scene) * np.cos(np.radians(ld[:, 0]))).astype(np.float32)
 
 
 def split_tasks(tasks: list[dict], n: int) -> list[dict]:

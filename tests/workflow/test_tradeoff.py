@@ -171,6 +171,10 @@ def test_the_sweep_runs_and_its_table_is_well_formed(study):
     # the settle rows on the emulated devices: the images were captured and scored
     assert [c["settle"] for c in summary["settle_check"]] == s.knobs.settles
     assert all(c["emulated"]["images"] > 0 and c["emulated"]["mae"] > 0 for c in summary["settle_check"])
+    # ... on the study's scale: the emulated images (rectified with the oracle's radiometry, so in
+    # reflectance) and the in-process ones (HDR units) of the same steps agree within a few Delta E
+    for c in summary["settle_check"]:
+        assert abs(c["emulated"]["mae"] - c["in_process"]["mae"]) < 0.5 * c["in_process"]["mae"] + 1.0, c
 
 
 @pytest.mark.slow
