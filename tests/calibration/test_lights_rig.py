@@ -45,8 +45,8 @@ def test_every_led_direction_is_found_within_a_tenth_of_a_degree(demo_calibratio
         assert e["elevation_offset_deg"] == pytest.approx(job.scene.lights.mounting_offset(*key)[0], abs=0.1)
         normalised[key] = tangent_error_deg(np.array(e["direction"]), true) / e["stdev_deg"]
     # the reported sd is per axis (the scan's light covariance is sd^2 (I - u u^T)): the error's
-    # elevation and azimuth components over it, RMS about 1 (0.74-0.86 over five draws of the
-    # scene's noise; 0.20 when the camera model's part entered as a pose error)
+    # elevation and azimuth components over it, RMS about 1 (0.85-0.99 over four draws of the
+    # scene's noise; 0.46 when the camera model's part entered as a pose error)
     tile = np.concatenate([c for k, c in normalised.items() if refined[k].get("target") != "mirror ball"])
     assert 0.55 < np.sqrt(np.mean(tile ** 2)) < 1.5, normalised
     ball = {k for k, e in refined.items() if e.get("target") == "mirror ball"}

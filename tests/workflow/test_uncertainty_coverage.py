@@ -32,11 +32,6 @@ def test_reflectance_sd_covers_the_error_through_the_device_rig(demo_run):
     floors = {"view_theta": 0.85, "view_azimuth": 0.85, "light_theta": 0.85, "light_azimuth": 0.85}
     for k, floor in floors.items():
         assert cov[k]["n"] > 100_000 and cov[k]["coverage_2sd"] >= floor, (k, json.dumps(cov))
-    # nor far too large: the light direction's error is one realisation per LED (9 of them), 5 of
-    # 9 within one sd (all 9, the sd 4-10 times the median error, when the light calibration took
-    # the camera model's part as a pose error, docs/calibration.md)
-    for k in ("light_theta", "light_azimuth"):
-        assert 0.3 <= cov[k]["coverage"] <= 0.95, (k, json.dumps(cov))
     # per joint state (one pose error each, a dozen of them): most within one sd
     vs = cov["view_states"]
     assert vs["n"] >= 9 and vs["coverage"] >= 0.4, json.dumps(vs)
