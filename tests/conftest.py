@@ -455,18 +455,29 @@ def mutated_bytes(valid, ops=("set", "flip", "drop", "insert", "cut", "word", "d
     return st.builds(apply, st.sampled_from(list(valid)), edits)
 
 
+#: The ordering search's budget of a :func:`sim_job` (the job default, 3 s of work, is for a night:
+#: on these jobs of 2-12 steps the search keeps kicking a path it cannot improve, 2.3 s of CPU for
+#: the 12-step plan 0.2 s also finds, the same estimate to the millisecond).
+SIM_PLAN_BUDGET_S = 0.2
+
+
 def sim_job(d, *, schedule: dict | None = None, scene: dict | None = None, executor: dict | str | None = None,
             timing: dict | None = None, views: int = 3, lights: int = 3, texture: str = "checker",
             rig=None) -> "Path":
     """A job on ``rig`` (default configs/sim-rig.toml: drivers and emulators) written into ``d``:
     ``scene`` (default :data:`SIM_SCENE` with ``texture``), ``schedule`` (default ``views`` x
     ``lights`` steps, 1 + n on two rings each, two exposures), ``timing`` and ``executor`` (a table,
-    or the TOML lines of one; default: no retries, 1 MB reserve, time scale 200). Returns the job file."""
+    or the TOML lines of one; default: no retries, 1 MB reserve, time scale 200). The ordering's
+    budget is :data:`SIM_PLAN_BUDGET_S` unless ``executor`` names one. Returns the job file."""
     rig = rig or ROOT / "configs" / "sim-rig.toml"
     scene = scene if scene is not None else merged(SIM_SCENE, sample={"material": {"diffuse": {"kind": texture}}})
     schedule = schedule or schedule_doc(f"small-{views}x{lights}", rings([0.0, 45.0], [1, views - 1]),
                                         rings([15.0, 60.0], [1, lights - 1], 45.0))
     executor = {"retries": 0, "min_free_mb": 1, "time_scale": 200.0} if executor is None else executor
+    if isinstance(executor, dict):
+        executor = {"plan_budget_s": SIM_PLAN_BUDGET_S, **executor}
+    elif "plan_budget_s" not in executor:
+        executor = f"plan_budget_s = {SIM_PLAN_BUDGET_S}\n{executor}"
     (d / "scene.toml").write_text(toml_text(scene))
     (d / "schedule.toml").write_text(toml_text(schedule))
     job = d / "job.toml"
