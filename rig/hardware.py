@@ -55,15 +55,19 @@ def exit_on_sigterm() -> None:
         signal.signal(signal.SIGTERM, handler)
 
 
-def _join_worker(t: threading.Thread, cancelled: threading.Event) -> None:
-    """Wait for a worker thread to end, also one whose ``start()`` an interrupt cut short: such a
-    thread may run without being marked started yet (``join`` refuses it); ``cancelled`` then
-    tells it to return at once (if it looked before, the caller's make_safe has stopped its
-    device, and the device refuses to start: ``Aborted``)."""
+def _join_worker(t: threading.Thread, cancelled: threading.Event, done: threading.Event) -> None:
+    """Wait for a worker thread to end (``done``: set by the worker as it ends), also one whose
+    ``start()`` an interrupt cut short: such a thread may run without being marked started yet
+    (``join`` refuses it); ``cancelled`` then tells it to return at once (if it looked before, the
+    caller's make_safe has stopped its device, and the device refuses to start: ``Aborted``).
+    ``done`` and not ``join`` alone: a join that an interrupt cut short marks the thread stopped
+    while it still runs (CPython 3.12 ``_wait_for_tstate_lock``), and a second join returns at once."""
     try:
         t.join()
     except RuntimeError:          # start() interrupted: the thread never runs, or returns at once
         cancelled.set()
+        return
+    done.wait()
 
 
 class DeviceRig(SafetyGuard):
@@ -129,6 +133,17 @@ class DeviceRig(SafetyGuard):
             out += [s.hold for s in self.servos.values()]
         return out
 
+    def _join_safely(self, t: threading.Thread, cancelled: threading.Event, done: threading.Event) -> None:
+        """Join a device's worker thread; an interrupt that lands while waiting for it (the
+        caller's own work done first) makes the rig safe, which ends the worker's wait or stops
+        its device before it starts, and the worker is still joined before the interrupt goes on."""
+        try:
+            _join_worker(t, cancelled, done)
+        except BaseException:
+            self.make_safe()
+            _join_worker(t, cancelled, done)
+            raise
+
     # ---------------------------------------------------------------- lifecycle
     def connect(self, recover: bool = False) -> dict[str, str]:
         """Open and identify every device, checking the controllers' settings against the
@@ -164,7 +179,7 @@ class DeviceRig(SafetyGuard):
     def _home(self):
         targets = {n: s.spec.home for n, s in self.servos.items()}
         err: list[BaseException] = []
-        cancelled = threading.Event()
+        cancelled, done = threading.Event(), threading.Event()
 
         def gantry_home():
             try:
@@ -177,6 +192,8 @@ class DeviceRig(SafetyGuard):
                 self.gantry.move_to({a.joint: a.home for a in self.cfg.gantry.axes}, self.move_timeout_s)
             except BaseException as exc:  # noqa: BLE001 - re-raised in the caller's thread
                 err.append(exc)
+            finally:
+                done.set()
 
         t = threading.Thread(target=gantry_home, name="gantry-home") if self.gantry else None
         if t:
@@ -190,7 +207,7 @@ class DeviceRig(SafetyGuard):
             raise
         finally:
             if t:
-                _join_worker(t, cancelled)
+                self._join_safely(t, cancelled, done)
         if err:
             raise err[0]
         self.commanded = {**targets, **({a.joint: a.home for a in self.cfg.gantry.axes} if self.gantry else {})}
@@ -367,7 +384,7 @@ class DeviceRig(SafetyGuard):
         if gt:
             self.gantry.clear_stop()
 
-        cancelled = threading.Event()
+        cancelled, done = threading.Event(), threading.Event()
 
         def gantry_move():
             try:
@@ -377,6 +394,8 @@ class DeviceRig(SafetyGuard):
             except BaseException as exc:  # noqa: BLE001 - re-raised in the caller's thread
                 err.append(exc)
                 abort.set()
+            finally:
+                done.set()
 
         t = threading.Thread(target=gantry_move, name="gantry-move") if gt else None
         try:
@@ -388,7 +407,7 @@ class DeviceRig(SafetyGuard):
             self.make_safe()          # stop the gantry now, not when its own wait times out
         finally:
             if t:
-                _join_worker(t, cancelled)
+                self._join_safely(t, cancelled, done)
         if err:
             self.commanded = {}        # where the joints stopped is not known to be a target
             # report the cause, not the waits it aborted

@@ -449,3 +449,60 @@ def test_a_stop_during_the_homing_cycle_soft_resets_it_into_alarm_6():
             assert emu.grbl.drain()
             assert emu.grbl.state == "Alarm" and emu.grbl.homing_cycles == 1
             assert len(err) == 1 and err[0].code == 6
+
+
+def test_an_interrupt_while_home_waits_for_its_gantry_worker_still_joins_it(monkeypatch):
+    """The servos are home and the caller waits for the gantry's worker (``join``) when Ctrl-C
+    lands: the rig is made safe there, so the worker does not home the gantry after it, and
+    home() raises only once the worker has ended (before, the interrupt left the join at once
+    and the worker ran on while the rig was made safe and closed; and a join an interrupt cut
+    short marks the thread stopped while it runs, so the wait is on the worker's own flag)."""
+    import os
+    import signal
+    import sys
+    import threading
+    import time
+
+    from btfrig.rig.grbl import GrblGantry
+
+    main = threading.main_thread().ident
+    stopped, returned, order = threading.Event(), threading.Event(), []
+    real_stop, real_home = GrblGantry.stop, GrblGantry.home
+
+    def stop(self):
+        real_stop(self)
+        stopped.set()
+
+    def home(self, *a, **kw):
+        deadline = time.monotonic() + 20
+        while sys._current_frames()[main].f_code.co_name != "_wait_for_tstate_lock":   # the caller joins
+            assert time.monotonic() < deadline, "the caller never waited for the worker"
+            time.sleep(0.001)
+        os.kill(os.getpid(), signal.SIGINT)
+        assert stopped.wait(20), "the interrupt did not make the rig safe"
+        try:
+            returned.wait(0.3)          # a caller that does not wait for the worker returns meanwhile
+            return real_home(self, *a, **kw)
+        finally:
+            order.append("worker ended")
+
+    monkeypatch.setattr(GrblGantry, "stop", stop)
+    monkeypatch.setattr(GrblGantry, "home", home)
+    monkeypatch.setattr(DeviceRig, "_servo_moves", lambda self, targets, abort=None: None)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with start_emulators(fast_cfg("default"), time_scale=SCALE) as emu:
+            with DeviceRig(emu.config) as rig:
+                rig.connect()
+                with pytest.raises(KeyboardInterrupt):
+                    rig.home()
+                order.append("home() raised")
+                returned.set()
+                deadline = time.monotonic() + 30           # (an interrupted join marks a running thread stopped)
+                while len(order) < 2 and time.monotonic() < deadline:
+                    time.sleep(0.01)
+                assert emu.grbl.drain()
+                assert order == ["worker ended", "home() raised"], "home() returned while its gantry worker still ran"
+                assert emu.grbl.homing_cycles == 0 and b"$H" not in bytes(emu.grbl.rx_log)
+    finally:
+        signal.signal(signal.SIGINT, previous)
