@@ -42,6 +42,7 @@ class EmulatorProcess:
     def __init__(self, cfg_data: dict, **kwargs):
         self._init = {"cfg": cfg_data, "kwargs": kwargs}
         self._lock = threading.Lock()
+        self._seq = 0
         self._proc: subprocess.Popen | None = None
         self.port: str | None = None
 
@@ -53,22 +54,31 @@ class EmulatorProcess:
         line = self._proc.stdout.readline()
         if not line:
             raise RuntimeError("DYNAMIXEL emulator process did not start")
-        msg = json.loads(line)
-        if msg[0] != "ok":
-            raise RuntimeError(f"DYNAMIXEL emulator process: {msg[1]}")
-        self.port = msg[1]
+        _, status, value = json.loads(line)
+        if status != "ok":
+            raise RuntimeError(f"DYNAMIXEL emulator process: {value}")
+        self.port = value
         return self
 
     def _call(self, name, *args, **kw):
+        """One request and its reply. Requests are numbered and the child echoes the number: a
+        call that an interrupt (Ctrl-C in the caller, a signal handler raising) cut short between
+        its request and its reply leaves that reply in the pipe, and the next call reads past it
+        instead of taking it for its own."""
         with self._lock:
             if self._proc is None or self._proc.poll() is not None:
                 raise RuntimeError("DYNAMIXEL emulator process is not running")
-            self._proc.stdin.write(json.dumps([name, args, kw]) + "\n")
+            self._seq += 1
+            seq = self._seq
+            self._proc.stdin.write(json.dumps([seq, name, args, kw]) + "\n")
             self._proc.stdin.flush()
-            line = self._proc.stdout.readline()
-        if not line:
-            raise RuntimeError("DYNAMIXEL emulator process died")
-        status, result = json.loads(line)
+            while True:
+                line = self._proc.stdout.readline()
+                if not line:
+                    raise RuntimeError("DYNAMIXEL emulator process died")
+                got, status, result = json.loads(line)
+                if got == seq:
+                    break
         if status != "ok":
             raise RuntimeError(f"DYNAMIXEL emulator: {result}")
         return result
@@ -148,8 +158,8 @@ def _main() -> None:  # the child
 
     out = sys.stdout
 
-    def reply(status, value):
-        out.write(json.dumps([status, value], default=_plain) + "\n")
+    def reply(status, value, seq=0):
+        out.write(json.dumps([seq, status, value], default=_plain) + "\n")
         out.flush()
 
     init = json.loads(sys.stdin.readline())
@@ -165,9 +175,9 @@ def _main() -> None:  # the child
         return
     reply("ok", emu.port)
     for line in sys.stdin:
-        name, args, kwargs = json.loads(line)
+        seq, name, args, kwargs = json.loads(line)
         if name == "__stop__":
-            reply("ok", None)
+            reply("ok", None, seq)
             break
         try:
             if name == "__get__":
@@ -175,9 +185,9 @@ def _main() -> None:  # the child
                     result = eval(args[0], {}, _Attrs(emu))  # noqa: S307 - own test hook
             else:
                 result = getattr(emu, name)(*args, **kwargs)
-            reply("ok", result)
+            reply("ok", result, seq)
         except Exception as exc:  # noqa: BLE001 - reported to the parent
-            reply("err", f"{type(exc).__name__}: {exc}")
+            reply("err", f"{type(exc).__name__}: {exc}", seq)
     emu.stop()
 
 

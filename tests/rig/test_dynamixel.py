@@ -491,3 +491,26 @@ def test_one_read_gives_moving_and_position_and_a_clocked_wait_polls_sparsely():
     finally:
         b.close()
         emu.stop()
+
+
+def test_a_call_to_the_emulator_process_cut_short_leaves_no_reply_for_the_next():
+    """An interrupt between a request to the emulator's process and its reply (Ctrl-C while the
+    simulated camera reads the servos' angles) leaves that reply in the pipe; the next call reads
+    past it and returns its own (before, it returned the stale reply: the rig's stop saw the
+    angles where it asked whether the servos move)."""
+    emu = dynamixel_process(CFG.servos, time_scale=SCALE, initial_deg={1: 10.0}).start()
+    try:
+        real = emu._proc.stdout
+
+        class CutShort:
+            def readline(self):
+                emu._proc.stdout = real           # once: as if the interrupt came before the reply
+                raise KeyboardInterrupt
+
+        emu._proc.stdout = CutShort()
+        with pytest.raises(KeyboardInterrupt):
+            emu.position()
+        assert emu.get("[emu._moving(s) for s in emu.servos.values()]") == [0, 0]
+        assert emu.angle_deg(1) == pytest.approx(10.0)
+    finally:
+        emu.stop()
