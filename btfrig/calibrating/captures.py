@@ -16,7 +16,7 @@ from btfrig.core.errors import InputError
 
 #: Bumped whenever what a calibration folder holds, or how it is solved, changes: an older folder is
 #: then not reused for an unchanged rig.
-CALIBRATION_RECIPE = 5
+CALIBRATION_RECIPE = 6
 
 #: Effects that act on the sample's material or relief only: a calibration photographs its own
 #: targets in the sample's place, so they do not change what it measures.

@@ -32,6 +32,12 @@ def test_camera_from_the_rig_matches_the_true_lens(calibrated):
     d, _, q0, _ = mrcal.projection_diff([cam.mrcal_model(), true.mrcal_model()], distance=300.0,
                                         use_uncertainties=False, focus_center=c, focus_radius=130, gridn_width=30)
     assert float(np.mean(d[np.linalg.norm(q0 - c, axis=-1) < 130])) < 0.05
+    # the principal point where the renderer put it (pixel centres at integers on both sides):
+    # (+0.08, +0.02) px off, 0.9 and 0.2 sd; 1.06-1.32 px low in x and 1.79-1.90 px off in y
+    # (2.1-2.8 sd) in every calibration with cv2.cornerSubPix's corners
+    off = np.asarray(cam.intrinsics[2:4]) - np.asarray(true.intrinsics[2:4])
+    sd = np.sqrt(np.diag(cam.intrinsics_covariance()))[2:4]
+    assert np.all(np.abs(off) < 0.3) and np.all(np.abs(off) < 3 * sd), (off, sd)
     summary = json.loads((folder / "camera.json").read_text())
     assert summary["n_frames"] >= 20 and summary["rms_px"] < 0.2 and summary["uncertainty_px"]["mean"] < 0.05
     assert (folder / "camera-residuals.png").stat().st_size > 10_000
