@@ -37,6 +37,7 @@ import numpy as np
 
 from btfrig.core.checked import read_npz
 from btfrig.core.io import atomic_path, open_regular, read_json_object, write_json_atomic
+from btfrig.core.lock import pid_alive
 from btfrig.core.limits import MAX_DOCUMENT_BYTES
 
 #: Bytes of one cached array of the study (a batch of rendered or rectified images, a truth image).
@@ -93,16 +94,6 @@ SCRATCH_PREFIX = "btfrig-tradeoff-"
 STALE_TMP_S = 3600.0
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def sweep_scratch(root: Path | None = None) -> list[Path]:
     """Remove the scratch folders of measuring processes of this machine that no longer run (a
     study killed with SIGKILL, or its worker): their scan folders were only ever scratch. Folders of
@@ -117,7 +108,7 @@ def sweep_scratch(root: Path | None = None) -> list[Path]:
         if not name.startswith(SCRATCH_PREFIX):
             continue
         pid = name[len(SCRATCH_PREFIX):].split("-", 1)[0]
-        if not pid.isdigit() or _pid_alive(int(pid)):
+        if not pid.isdigit() or pid_alive(int(pid)):
             continue
         p = root / name
         if p.is_dir() and not p.is_symlink():
